@@ -1,0 +1,64 @@
+"""The ``voxlung`` command line.
+
+Each stage contributes its sub-commands through a module with an
+``add_commands(subparsers)`` function; this module only wires them together.
+Errors that users can fix (bad input, a singular system, a solver that did not
+converge) are printed as one clear message with exit status 2, never as a
+traceback from inside a kernel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from voxlung.errors import VoxlungError
+
+#: modules that add sub-commands (each defines ``add_commands(subparsers)``)
+_COMMAND_MODULES = (
+    "voxlung.demo",
+    "voxlung.bench",
+    "voxlung.phantom.cli",
+    "voxlung.registration.cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="voxlung",
+        description="Patient-specific lung mechanics on the CT voxel lattice.",
+    )
+    from voxlung import __version__
+
+    parser.add_argument("--version", action="version", version=f"voxlung {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:  # a stage not built yet
+            if exc.name == name:
+                continue
+            raise
+        module.add_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except VoxlungError as exc:
+        print(f"voxlung {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        print(f"voxlung {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

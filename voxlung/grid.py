@@ -1,0 +1,290 @@
+"""The voxel lattice and its place in patient space.
+
+Conventions (DESIGN §2), enforced here and only here:
+
+* Arrays are numpy, C-order, indexed ``[z, y, x]`` (``[k, j, i]``), as
+  ``SimpleITK.GetArrayFromImage`` returns them.
+* A *lattice index* is written in ITK order ``(i, j, k)`` = (x-index, y-index,
+  z-index), as the last axis of an array, possibly fractional.
+* Physical space is patient **LPS in millimetres**: x → Left, y → Posterior,
+  z → Superior.
+* Vector fields (displacements) are stored with their components ``(x, y, z)``
+  in mm as the **last** axis: ``u.shape == grid.shape + (3,)``.
+* ``spacing`` and ``origin`` are in ITK order ``(x, y, z)``; ``direction`` is
+  the 3 × 3 matrix whose *columns* are the world directions of the lattice axes
+  i, j, k (ITK's row-major 9-tuple reshaped to 3 × 3).
+
+``world = origin + direction @ (spacing * index)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["VoxelGrid", "LabelMap"]
+
+
+def _as_vec3(value, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.size == 1:
+        arr = np.repeat(arr, 3)
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must have 3 entries (x, y, z), got {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelGrid:
+    """Geometry of a 3D image lattice in patient LPS coordinates.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        Array shape ``(nz, ny, nx)``.
+    spacing : array_like, shape (3,)
+        Voxel size ``(sx, sy, sz)`` in mm, ITK order. May be anisotropic.
+    origin : array_like, shape (3,), optional
+        World position (mm, LPS) of the centre of voxel ``[0, 0, 0]``.
+    direction : array_like, shape (3, 3), optional
+        Orthonormal matrix whose columns are the world directions of the
+        lattice axes i, j, k. Identity by default.
+
+    Examples
+    --------
+    >>> g = VoxelGrid((4, 5, 6), spacing=(1.0, 1.0, 2.5))
+    >>> g.world_from_index([1, 0, 2]).tolist()
+    [1.0, 0.0, 5.0]
+    """
+
+    shape: tuple[int, int, int]
+    spacing: np.ndarray
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    direction: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def __post_init__(self) -> None:
+        shape = tuple(int(n) for n in self.shape)
+        if len(shape) != 3 or min(shape) < 1:
+            raise ValueError(f"shape must be three positive integers (nz, ny, nx), got {self.shape}")
+        spacing = _as_vec3(self.spacing, "spacing")
+        if np.any(spacing <= 0):
+            raise ValueError(f"spacing must be positive (mm), got {spacing.tolist()}")
+        origin = _as_vec3(self.origin, "origin")
+        direction = np.asarray(self.direction, dtype=np.float64)
+        if direction.size == 9:
+            direction = direction.reshape(3, 3)
+        if direction.shape != (3, 3):
+            raise ValueError(f"direction must be 3 x 3, got shape {direction.shape}")
+        if not np.allclose(direction.T @ direction, np.eye(3), atol=1e-6):
+            raise ValueError("direction must be an orthonormal matrix (columns = lattice axes in LPS)")
+        for name, value in (("shape", shape), ("spacing", spacing), ("origin", origin),
+                            ("direction", direction)):
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def ndim(self) -> int:
+        return 3
+
+    @property
+    def size(self) -> int:
+        """Number of voxels."""
+        return int(np.prod(self.shape))
+
+    @property
+    def voxel_volume(self) -> float:
+        """Volume of one voxel in mm³."""
+        return float(np.prod(self.spacing))
+
+    @property
+    def spacing_zyx(self) -> np.ndarray:
+        """Spacing in array-axis order ``(sz, sy, sx)`` (mm)."""
+        return self.spacing[::-1].copy()
+
+    @property
+    def extent(self) -> np.ndarray:
+        """Physical size ``(x, y, z)`` of the lattice box, voxel faces to faces, in mm."""
+        return self.spacing * np.array(self.shape[::-1], dtype=np.float64)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, VoxelGrid):
+            return NotImplemented
+        return self.same_as(other)
+
+    def __hash__(self) -> int:
+        return hash((self.shape, tuple(np.round(self.spacing, 9)), tuple(np.round(self.origin, 6))))
+
+    def same_as(self, other: VoxelGrid, *, rtol: float = 1e-6, atol_mm: float = 1e-4) -> bool:
+        """True if both grids describe the same lattice (shape, spacing, origin, direction)."""
+        return (
+            self.shape == other.shape
+            and np.allclose(self.spacing, other.spacing, rtol=rtol)
+            and np.allclose(self.origin, other.origin, atol=atol_mm)
+            and np.allclose(self.direction, other.direction, atol=1e-6)
+        )
+
+    def check_same(self, other: VoxelGrid, what: str = "image") -> None:
+        """Raise ``ValueError`` naming the difference if ``other`` is another lattice."""
+        if self.shape != other.shape:
+            raise ValueError(f"{what}: shape {other.shape} differs from the reference {self.shape}")
+        if not np.allclose(self.spacing, other.spacing, rtol=1e-6):
+            raise ValueError(f"{what}: spacing {other.spacing.tolist()} mm differs from the "
+                             f"reference {self.spacing.tolist()} mm; resample first")
+        if not np.allclose(self.origin, other.origin, atol=1e-4):
+            raise ValueError(f"{what}: origin {other.origin.tolist()} mm differs from the "
+                             f"reference {self.origin.tolist()} mm; resample first")
+        if not np.allclose(self.direction, other.direction, atol=1e-6):
+            raise ValueError(f"{what}: direction differs from the reference; resample first")
+
+    def check_array(self, array: np.ndarray, name: str = "array", *, vector: bool = False) -> None:
+        """Raise ``ValueError`` if ``array`` does not live on this grid."""
+        expect = self.shape + ((3,) if vector else ())
+        if np.shape(array) != expect:
+            raise ValueError(f"{name} has shape {np.shape(array)}, expected {expect} for this grid"
+                             + (" (vector components x, y, z as the last axis)" if vector else ""))
+
+    # ------------------------------------------------------------ coordinates
+    def world_from_index(self, index) -> np.ndarray:
+        """Map lattice indices ``(..., 3)`` in (i, j, k) order to LPS mm ``(..., 3)``."""
+        index = np.asarray(index, dtype=np.float64)
+        return self.origin + (index * self.spacing) @ self.direction.T
+
+    def index_from_world(self, point) -> np.ndarray:
+        """Map LPS points ``(..., 3)`` in mm to continuous lattice indices (i, j, k)."""
+        point = np.asarray(point, dtype=np.float64)
+        return ((point - self.origin) @ self.direction) / self.spacing
+
+    def vector_to_world(self, v) -> np.ndarray:
+        """Rotate vectors ``(..., 3)`` given along the lattice axes (i, j, k) into LPS."""
+        return np.asarray(v, dtype=np.float64) @ self.direction.T
+
+    def vector_to_lattice(self, v) -> np.ndarray:
+        """Rotate LPS vectors ``(..., 3)`` into components along the lattice axes (i, j, k)."""
+        return np.asarray(v, dtype=np.float64) @ self.direction
+
+    def voxel_centres(self) -> np.ndarray:
+        """World coordinates of all voxel centres, shape ``(nz, ny, nx, 3)``, mm."""
+        k, j, i = np.meshgrid(*(np.arange(n, dtype=np.float64) for n in self.shape), indexing="ij")
+        return self.world_from_index(np.stack([i, j, k], axis=-1))
+
+    def axis_coordinates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Lattice-frame coordinates (mm from voxel 0's centre) along x, y, z as 1D arrays."""
+        return tuple(np.arange(n) * s for n, s in zip(self.shape[::-1], self.spacing, strict=True))
+
+    def bounding_box_mm(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World bounding box (min corner, max corner) of the voxel centres where ``mask``."""
+        self.check_array(mask, "mask")
+        idx = np.argwhere(mask)
+        if idx.size == 0:
+            raise ValueError("mask is empty: no bounding box")
+        lo, hi = idx.min(0)[::-1], idx.max(0)[::-1]
+        corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1])
+                            for c in (lo[2], hi[2])], dtype=np.float64)
+        w = self.world_from_index(corners)
+        return w.min(0), w.max(0)
+
+    # ------------------------------------------------------------- derived
+    def node_grid(self) -> VoxelGrid:
+        """Grid of voxel *corners* (the mechanics nodes): shape + 1, origin shifted half a voxel."""
+        return VoxelGrid(tuple(n + 1 for n in self.shape), self.spacing,
+                         self.world_from_index([-0.5, -0.5, -0.5]), self.direction)
+
+    def crop(self, lo_zyx, hi_zyx) -> VoxelGrid:
+        """Sub-grid of voxels ``[lo:hi]`` per array axis (z, y, x), same world positions."""
+        lo = np.asarray(lo_zyx, dtype=int)
+        hi = np.asarray(hi_zyx, dtype=int)
+        if np.any(lo < 0) or np.any(hi > np.array(self.shape)) or np.any(hi <= lo):
+            raise ValueError(f"crop [{lo.tolist()}, {hi.tolist()}) outside shape {self.shape}")
+        return VoxelGrid(tuple((hi - lo).tolist()), self.spacing,
+                         self.world_from_index(lo[::-1].astype(float)), self.direction)
+
+    def downsample(self, factor: int | tuple[int, int, int]) -> VoxelGrid:
+        """Grid of ``factor``-times coarser voxels covering the same box (block averaging)."""
+        f = np.broadcast_to(np.asarray(factor, dtype=int), (3,))[::-1]  # zyx -> xyz order
+        shape = tuple(int(-(-n // ff)) for n, ff in zip(self.shape, f[::-1], strict=True))
+        spacing = self.spacing * f
+        origin = self.world_from_index((f - 1) / 2.0)
+        return VoxelGrid(shape, spacing, origin, self.direction)
+
+    def with_spacing_origin(self, spacing=None, origin=None) -> VoxelGrid:
+        return VoxelGrid(self.shape, self.spacing if spacing is None else spacing,
+                         self.origin if origin is None else origin, self.direction)
+
+    def as_dict(self) -> dict:
+        """Plain-data description (for HDF5 attributes, JSON and reports)."""
+        return {"shape_zyx": list(self.shape), "spacing_xyz_mm": self.spacing.tolist(),
+                "origin_xyz_mm": self.origin.tolist(),
+                "direction": self.direction.reshape(-1).tolist(), "frame": "LPS"}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> VoxelGrid:
+        return cls(tuple(d["shape_zyx"]), d["spacing_xyz_mm"], d["origin_xyz_mm"],
+                   np.asarray(d["direction"]).reshape(3, 3))
+
+    # ------------------------------------------------------------ SimpleITK
+    @classmethod
+    def from_sitk(cls, image) -> VoxelGrid:
+        """Geometry of a 3D ``SimpleITK.Image``."""
+        if image.GetDimension() != 3:
+            raise ValueError(f"expected a 3D image, got {image.GetDimension()}D; "
+                             "voxlung works on volumes")
+        size = image.GetSize()
+        return cls(tuple(size[::-1]), image.GetSpacing(), image.GetOrigin(),
+                   np.asarray(image.GetDirection()).reshape(3, 3))
+
+    def apply_to_sitk(self, image) -> None:
+        """Copy this grid's spacing, origin and direction onto ``image`` (in place)."""
+        if tuple(image.GetSize()[::-1]) != self.shape:
+            raise ValueError(f"image size {image.GetSize()} does not match grid {self.shape[::-1]}")
+        image.SetSpacing(tuple(self.spacing.tolist()))
+        image.SetOrigin(tuple(self.origin.tolist()))
+        image.SetDirection(tuple(self.direction.reshape(-1).tolist()))
+
+    def __repr__(self) -> str:
+        sp = ", ".join(f"{s:g}" for s in self.spacing)
+        org = ", ".join(f"{o:g}" for o in self.origin)
+        ident = np.allclose(self.direction, np.eye(3))
+        return (f"VoxelGrid(shape(z,y,x)={self.shape}, spacing(x,y,z)=({sp}) mm, "
+                f"origin=({org}) mm LPS{'' if ident else ', oblique direction'})")
+
+
+@dataclass
+class LabelMap:
+    """An integer label volume on a grid, with names for its values.
+
+    Parameters
+    ----------
+    array : ndarray of int, shape ``grid.shape``
+        Label value per voxel; 0 is background.
+    grid : VoxelGrid
+    names : dict of str → int
+        e.g. ``{"lung_left": 1, "lung_right": 2, "apex": 3}``.
+    """
+
+    array: np.ndarray
+    grid: VoxelGrid
+    names: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.grid.check_array(self.array, "label array")
+        if not np.issubdtype(np.asarray(self.array).dtype, np.integer):
+            raise ValueError(f"labels must be integers, got dtype {self.array.dtype}")
+
+    def mask(self, *names: str) -> np.ndarray:
+        """Boolean mask of the union of the named labels."""
+        out = np.zeros(self.grid.shape, dtype=bool)
+        for n in names:
+            if n not in self.names:
+                raise KeyError(f"no label named {n!r}; known labels: {sorted(self.names)}")
+            out |= self.array == self.names[n]
+        return out
+
+    def volume_ml(self, *names: str) -> float:
+        """Volume of the named labels in millilitres (cm³)."""
+        return float(self.mask(*names).sum() * self.grid.voxel_volume / 1000.0)
