@@ -1,0 +1,29 @@
+"""Shared pytest fixtures. Problem factories live in the library, not here."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+import pytest
+
+matplotlib.use("Agg")
+os.environ.setdefault("VOXLUNG_SMALL", "1")
+
+
+@pytest.fixture(scope="session")
+def popi_2mm():
+    """Path of the POPI 2 mm CT; skips the test when the sample data are absent."""
+    from voxlung.datasets import popi_ct
+
+    path = popi_ct("2mm")
+    if path is None:
+        pytest.skip("POPI sample CT not found (shared/data); the test needs it")
+    return path
+
+
+@pytest.fixture()
+def rng():
+    import numpy as np
+
+    return np.random.default_rng(12345)
