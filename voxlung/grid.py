@@ -69,7 +69,7 @@ class VoxelGrid:
     def __post_init__(self) -> None:
         shape = tuple(int(n) for n in self.shape)
         if len(shape) != 3 or min(shape) < 1:
-            raise ValueError(f"shape must be three positive integers (nz, ny, nx), got {self.shape}")
+            raise ValueError(f"shape must be 3 positive integers (nz, ny, nx), got {self.shape}")
         spacing = _as_vec3(self.spacing, "spacing")
         if np.any(spacing <= 0):
             raise ValueError(f"spacing must be positive (mm), got {spacing.tolist()}")
@@ -80,7 +80,8 @@ class VoxelGrid:
         if direction.shape != (3, 3):
             raise ValueError(f"direction must be 3 x 3, got shape {direction.shape}")
         if not np.allclose(direction.T @ direction, np.eye(3), atol=1e-6):
-            raise ValueError("direction must be an orthonormal matrix (columns = lattice axes in LPS)")
+            raise ValueError("direction must be an orthonormal matrix "
+                             "(columns = lattice axes in LPS)")
         for name, value in (("shape", shape), ("spacing", spacing), ("origin", origin),
                             ("direction", direction)):
             if isinstance(value, np.ndarray):

@@ -1,0 +1,146 @@
+"""Numba kernels agree with their NumPy twins; the element has the right null space."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from voxlung.kernels import hex8 as k_hex8
+from voxlung.kernels import transfer as k_transfer
+
+from voxlung.mechanics.element import (
+    element_B,
+    hadamard8,
+    hex8_matrices,
+    modal_stiffness,
+    reference_stiffness,
+)
+from voxlung.mechanics.operator import ElasticityOperator, rigid_body_modes
+
+
+def _random_problem(rng, shape=(5, 6, 7), spacing=(1.0, 1.3, 2.5)):
+    E = np.exp(rng.uniform(-3, 3, shape))
+    E[rng.random(shape) < 0.25] = 0.0
+    nshape = tuple(n + 1 for n in shape) + (3,)
+    u = rng.standard_normal(nshape)
+    free = (rng.random(nshape) < 0.85).astype(np.uint8)
+    return E, u, free, spacing
+
+
+@pytest.mark.parametrize("nu", [0.0, 0.3, 0.45, 0.499])
+@pytest.mark.parametrize("integration", ["sri", "full"])
+def test_hex8_apply_matches_numpy_twin(rng, nu, integration):
+    E, u, free, spacing = _random_problem(rng)
+    K = reference_stiffness(spacing, nu, integration=integration)
+    rows, cols, vals = modal_stiffness(K)
+    out = np.empty_like(u)
+    k_hex8.hex8_apply(u, E, free, rows, cols, vals, out)
+    ref = k_hex8.hex8_apply_ref(u, E, free, K)
+    assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
+
+
+def test_hex8_diagonal_matches_numpy_twin(rng):
+    E, _, free, spacing = _random_problem(rng)
+    K = reference_stiffness(spacing, 0.3)
+    out = np.empty(tuple(n + 1 for n in E.shape) + (3,))
+    k_hex8.hex8_diagonal(E, free, np.diag(K).copy(), out)
+    assert np.max(np.abs(out - k_hex8.hex8_diagonal_ref(E, free, np.diag(K)))) < 1e-12
+
+
+def test_modal_form_is_exact_and_sparse():
+    """K = Tᵀ K_c T / 64 with T = H ⊗ I₃, and K_c keeps ≤ 48 of 576 entries on a box."""
+    K = reference_stiffness((0.9, 1.1, 2.5), 0.35)
+    rows, cols, vals = modal_stiffness(K)
+    T = np.kron(hadamard8(), np.eye(3))
+    Kc = np.zeros((24, 24))
+    Kc[rows, cols] = vals
+    assert np.max(np.abs(T.T @ Kc @ T - K)) < 1e-13 * np.abs(K).max()
+    assert len(vals) <= 48
+    H = hadamard8()
+    assert np.allclose(H @ H.T, 8 * np.eye(8))
+
+
+@pytest.mark.parametrize("integration", ["sri", "full"])
+def test_element_null_space_is_rigid_motion(integration):
+    """K_ref is symmetric, PSD, and its null space is exactly the 6 rigid-body modes."""
+    K = reference_stiffness((1.0, 1.5, 3.0), 0.3, integration=integration)
+    assert np.allclose(K, K.T, atol=1e-14)
+    w = np.linalg.eigvalsh(K)
+    assert w.min() > -1e-12 * w.max()
+    assert np.sum(w < 1e-10 * w.max()) == 6
+    B = rigid_body_modes((2, 2, 2), (1.0, 1.5, 3.0))
+    assert np.max(np.abs(K @ B)) < 1e-12 * np.abs(K).max()
+
+
+def test_element_energy_of_uniform_strain():
+    """½ uᵀ K u for u = ε·X equals ½ ε:C:ε · V (exact for a constant strain)."""
+    h = np.array([1.2, 0.8, 2.0])
+    nu, E = 0.3, 2.0
+    eps = np.array([[1e-2, 3e-3, 0.0], [3e-3, -2e-3, 1e-3], [0.0, 1e-3, 4e-3]])
+    off = np.array([[a & 1, a >> 1 & 1, a >> 2 & 1] for a in range(8)]) * h
+    u = (off @ eps.T).ravel()
+    lam, mu = E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
+    w_exact = 0.5 * (lam * np.trace(eps) ** 2 + 2 * mu * np.sum(eps * eps)) * h.prod()
+    for integ in ("sri", "full"):
+        K = E * reference_stiffness(h, nu, integration=integ)
+        assert abs(0.5 * u @ K @ u - w_exact) < 1e-12 * w_exact
+    Kmu, Klam = hex8_matrices(h)
+    assert np.allclose(Klam, Klam.T) and np.allclose(Kmu, Kmu.T)
+    # B reproduces the strain of a linear field at any point (Voigt, engineering shear)
+    voigt = np.array([eps[0, 0], eps[1, 1], eps[2, 2], 2 * eps[1, 2], 2 * eps[0, 2], 2 * eps[0, 1]])
+    assert np.allclose(element_B([0.3, -0.7, 0.1], h) @ u, voigt)
+
+
+def test_assembled_matrix_matches_matrix_free(rng):
+    E, _, _, spacing = _random_problem(rng)
+    fixed = rng.random(tuple(n + 1 for n in E.shape) + (3,)) < 0.1
+    springs = rng.random(fixed.shape)
+    op = ElasticityOperator(E, spacing, 0.3, fixed=fixed, springs=springs)
+    A, nodes = op.assemble()
+    x = rng.standard_normal(op.shape) * op.free
+    y = op.apply(x).reshape(-1, 3)[nodes].ravel()
+    assert np.max(np.abs(A @ x.reshape(-1, 3)[nodes].ravel() - y)) < 1e-12 * np.abs(y).max()
+    assert abs(A - A.T).max() < 1e-12 * abs(A).max()
+    d = op.diagonal().reshape(-1, 3)[nodes].ravel()
+    w = op.free.reshape(-1, 3)[nodes].ravel()
+    assert np.max(np.abs(d - A.diagonal() * w)) < 1e-12 * d.max()
+
+
+def test_rigid_body_modes_in_null_space():
+    """A @ B ≈ 0 for the unconstrained operator on an irregular mask."""
+    rng = np.random.default_rng(3)
+    E = np.where(rng.random((6, 7, 5)) < 0.7, 1.0 + rng.random((6, 7, 5)), 0.0)
+    op = ElasticityOperator(E, (1.0, 1.2, 2.5), 0.45)
+    B = op.rigid_body_modes()
+    scale = np.abs(op.apply(rng.standard_normal(op.shape), constrained=False)).max()
+    for m in range(6):
+        y = op.apply(B[:, m].reshape(op.shape), constrained=False)
+        assert np.abs(y).max() < 1e-12 * scale * np.abs(B).max()
+
+
+@pytest.mark.parametrize("fine", [(9, 8, 7), (8, 6, 5), (3, 4, 5)])
+def test_transfers_match_numpy_twins(rng, fine):
+    coarse = k_transfer.coarse_node_shape(fine)
+    xc = rng.standard_normal(coarse + (3,))
+    wc = (rng.random(coarse + (3,)) < 0.8).astype(np.uint8)
+    wf = (rng.random(fine + (3,)) < 0.8).astype(np.uint8)
+    out = np.zeros(fine + (3,))
+    k_transfer.prolong_add(xc, wc, wf, out)
+    assert np.allclose(out, k_transfer.prolong_ref(xc, wc, wf, fine), atol=1e-14)
+    rf = rng.standard_normal(fine + (3,))
+    rc = np.empty(coarse + (3,))
+    k_transfer.restrict(rf, wf, wc, rc)
+    assert np.allclose(rc, k_transfer.restrict_ref(rf, wf, wc), atol=1e-13)
+    # restriction is the transpose of prolongation
+    assert np.isclose(np.vdot(out, rf), np.vdot(xc, rc))
+
+
+def test_prolongation_reproduces_linear_fields():
+    fine = (9, 7, 5)
+    coarse = k_transfer.coarse_node_shape(fine)
+    K, J, I = np.meshgrid(*(np.arange(n) * 2.0 for n in coarse), indexing="ij")
+    xc = np.stack([I + 2 * J, J - K, 3 * K], -1)
+    out = np.zeros(fine + (3,))
+    ones_c, ones_f = np.ones(coarse + (3,), np.uint8), np.ones(fine + (3,), np.uint8)
+    k_transfer.prolong_add(xc, ones_c, ones_f, out)
+    k, j, i = np.meshgrid(*(np.arange(n, dtype=float) for n in fine), indexing="ij")
+    assert np.allclose(out, np.stack([i + 2 * j, j - k, 3 * k], -1))
