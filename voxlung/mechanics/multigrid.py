@@ -4,15 +4,22 @@ Level 0 is the fine :class:`~voxlung.mechanics.operator.ElasticityOperator`.
 Each coarser level halves the number of voxels per axis (2× coarsening,
 trilinear prolongation ``P``, restriction ``Pᵀ``). Coarse operators:
 
-``"galerkin"`` (default)
-    Level 1 is the exact Galerkin operator ``Pᵀ A₀ P``, applied matrix-free
-    through the fine kernel (its diagonal is found by 2×2×2-colour probing).
-    Deeper levels are rediscretised from level-1 moduli. The Galerkin level
-    carries the fine-scale modulus contrast (1:10⁴) that averaging blurs.
-``"rediscretise"``
+``"rediscretise"`` (default)
     Every coarse level is the hex8 operator on voxels of twice the size with
     the arithmetic mean of the 8 child moduli (empty children count 0, so a
     half-filled coarse voxel is half as stiff).
+``"galerkin"``
+    Level 1 is the exact Galerkin operator ``Pᵀ A₀ P``, applied matrix-free
+    through the fine kernel (its diagonal is found by 2×2×2-colour probing).
+    Deeper levels are rediscretised.
+
+Measured (``benchmarks/bench_solver.py``, section ``coarse_operator``): at
+random 1:10⁴ stiff inclusions, on log-uniform random E in [0.2, 80] kPa and on
+the phantom lungs, Galerkin level 1 needs the same number of CG iterations as
+rediscretisation (±1) at about twice the cost per iteration, so
+rediscretisation is the default. What limits the iteration count on lung
+shapes is geometry (coarse voxels that bridge thin gaps of the mask), not the
+modulus contrast.
 
 Coarse Dirichlet DOFs: a coarse DOF is fixed if any fine DOF within one fine
 node of its position is fixed (never under-constrains a coarse level). The
@@ -121,7 +128,7 @@ class GeometricMultigrid:
     max_levels : int
     """
 
-    def __init__(self, op: ElasticityOperator, *, coarse: str = "galerkin", degree: int = 3,
+    def __init__(self, op: ElasticityOperator, *, coarse: str = "rediscretise", degree: int = 3,
                  smooth_ratio: float = 12.0, coarse_nodes: int = 3000, max_levels: int = 12):
         if coarse not in ("galerkin", "rediscretise"):
             raise ValueError(f"coarse must be 'galerkin' or 'rediscretise', got {coarse!r}")
