@@ -146,8 +146,8 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     say(f"  solved: {sol.info.iterations} CG iterations ({method}), "
         f"residual {sol.info.residuals[-1]:.1e}, {t_solve:.1f} s")
     say(f"  max |u| = {summary['max |u| (mm)']:.2f} mm, mean |u| = "
-        f"{summary['mean |u| (mm)']:.2f} mm, volume change {summary['lung volume change (mL)']:+.1f}"
-        " mL")
+        f"{summary['mean |u| (mm)']:.2f} mm, "
+        f"volume change {summary['lung volume change (mL)']:+.1f} mL")
     say(f"  wrote {out}/results.h5, displacement.nii.gz, *.png, summary.md")
     return summary
 

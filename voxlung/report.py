@@ -52,16 +52,23 @@ def orthogonal_slices_png(path: str | Path, volume: np.ndarray, grid: VoxelGrid,
     k, j, i = centre_zyx if centre_zyx is not None else _centre_of(mask, grid.shape)
     v = np.where(mask, volume, np.nan) if mask is not None else volume
     vmax = float(np.nanmax(v)) if vmax is None else vmax
-    sx, sy, sz = grid.spacing
-    nz, ny, nx = grid.shape
+    # extents in LPS mm of the voxel faces (lattice axes; exact for identity direction)
+    lo = grid.world_from_index([-0.5, -0.5, -0.5])
+    hi = grid.world_from_index(np.array(grid.shape[::-1], dtype=float) - 0.5)
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    pos = grid.world_from_index([i, j, k])
+
+    def cut(a):
+        return None if mask is None else a
+
     panels = [
-        ("axial (z = %.0f mm)" % grid.world_from_index([0, 0, k])[2], v[k], mask[k]
-         if mask is not None else None, (0, nx * sx, ny * sy, 0), "x (mm, → L)", "y (mm, → P)"),
-        ("coronal (y = %.0f mm)" % grid.world_from_index([0, j, 0])[1], v[:, j, :],
-         mask[:, j, :] if mask is not None else None, (0, nx * sx, 0, nz * sz), "x (mm, → L)",
+        (f"axial (z = {pos[2]:.0f} mm)", v[k], cut(mask[k] if mask is not None else None),
+         (x0, x1, y1, y0), "x (mm, → L)", "y (mm, → P)"),
+        (f"coronal (y = {pos[1]:.0f} mm)", v[:, j, :],
+         cut(mask[:, j, :] if mask is not None else None), (x0, x1, z0, z1), "x (mm, → L)",
          "z (mm, → S)"),
-        ("sagittal (x = %.0f mm)" % grid.world_from_index([i, 0, 0])[0], v[:, :, i],
-         mask[:, :, i] if mask is not None else None, (0, ny * sy, 0, nz * sz), "y (mm, → P)",
+        (f"sagittal (x = {pos[0]:.0f} mm)", v[:, :, i],
+         cut(mask[:, :, i] if mask is not None else None), (y0, y1, z0, z1), "y (mm, → P)",
          "z (mm, → S)"),
     ]
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.6), constrained_layout=True)
