@@ -1,0 +1,401 @@
+"""Read and write 3D images with their geometry (SimpleITK underneath).
+
+Conventions (DESIGN §2, :mod:`voxlung.grid`):
+
+* arrays are ``[z, y, x]``; the geometry comes back as a :class:`~voxlung.grid.VoxelGrid`
+  (spacing in mm, origin in mm LPS, direction cosines);
+* vector images (e.g. displacement fields) are arrays of shape ``grid.shape + (3,)`` whose last
+  axis holds the **world (LPS) components (x, y, z)** in mm — the ITK displacement-field
+  convention, which 3D Slicer, elastix/transformix and plastimatch read;
+* formats: anything SimpleITK reads — NIfTI (``.nii``, ``.nii.gz``), MetaImage (``.mha``,
+  ``.mhd``), NRRD (``.nrrd``, ``.nhdr``) — and a DICOM series given as its **folder**.
+
+Label maps (:func:`read_labels`, :func:`write_labels`) keep their names in a JSON sidecar
+beside the image: ``lungs.nii.gz`` → ``lungs.json``
+(``{"format": "voxlung-labels", "version": 1, "names": {"lung_left": 1, ...}}``).
+A sidecar works with every image format and is readable by a person or any tool.
+
+Writers are atomic: files appear complete or not at all.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+
+from voxlung.errors import InputError
+from voxlung.grid import LabelMap, VoxelGrid
+from voxlung.io._atomic import staging_dir, write_text_atomic
+
+__all__ = ["read_image", "write_image", "write_dicom_series", "read_labels", "write_labels",
+           "label_sidecar_path", "IMAGE_SUFFIXES"]
+
+#: file endings voxlung writes (longest first so ``.nii.gz`` wins over ``.gz``)
+IMAGE_SUFFIXES = (".nii.gz", ".nii", ".mha", ".mhd", ".nrrd", ".nhdr")
+_HELP_FORMATS = ("voxlung reads NIfTI (.nii, .nii.gz), MetaImage (.mha, .mhd), NRRD (.nrrd, "
+                 ".nhdr) and DICOM series (pass the folder)")
+
+
+def _suffix(path: Path) -> str | None:
+    name = path.name.lower()
+    for s in IMAGE_SUFFIXES:
+        if name.endswith(s):
+            return s
+    return None
+
+
+# --------------------------------------------------------------------------- reading
+def _read_dicom_folder(folder: Path) -> sitk.Image:
+    reader = sitk.ImageSeriesReader()
+    try:
+        series = reader.GetGDCMSeriesIDs(str(folder))
+    except RuntimeError as exc:  # pragma: no cover - GDCM failure on a folder
+        raise InputError(f"{folder}: cannot scan the folder for DICOM files ({exc})") from exc
+    if not series:
+        raise InputError(f"{folder}: folder holds no DICOM series; {_HELP_FORMATS}")
+    if len(series) > 1:
+        raise InputError(f"{folder}: folder holds {len(series)} DICOM series ({', '.join(series)});"
+                         " put each series in its own folder")
+    files = reader.GetGDCMSeriesFileNames(str(folder), series[0])
+    if len(files) < 2:
+        raise InputError(f"{folder}: the DICOM series has a single slice; voxlung needs a 3D "
+                         "volume (a series of slices)")
+    reader.SetFileNames(files)
+    try:
+        return reader.Execute()
+    except RuntimeError as exc:
+        raise InputError(f"{folder}: cannot read the DICOM series ({exc})") from exc
+
+
+def _read_sitk(path: str | Path) -> tuple[sitk.Image, Path]:
+    path = Path(path)
+    if path.is_dir():
+        return _read_dicom_folder(path), path
+    if not path.exists():
+        raise InputError(f"{path}: no such file; check the path")
+    try:
+        return sitk.ReadImage(str(path)), path
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+        raise InputError(f"{path}: cannot read as an image ({first}); {_HELP_FORMATS}") from exc
+
+
+def _grid_and_array(image: sitk.Image, path: Path) -> tuple[np.ndarray, VoxelGrid]:
+    dim = image.GetDimension()
+    if dim != 3:
+        hint = ("store each phase as its own 3D file" if dim == 4
+                else "voxlung needs a 3D volume; for a DICOM series pass the folder, not a slice")
+        raise InputError(f"{path}: image is {dim}D (size {image.GetSize()}); {hint}")
+    if min(image.GetSize()) < 2:
+        raise InputError(f"{path}: image has size {image.GetSize()} (x, y, z): a single slice is "
+                         "not a volume; voxlung needs at least 2 voxels along each axis")
+    ncomp = image.GetNumberOfComponentsPerPixel()
+    if ncomp not in (1, 3):
+        raise InputError(f"{path}: {ncomp} components per voxel; voxlung reads scalar images "
+                         "and 3-component vector images (displacement fields)")
+    try:
+        grid = VoxelGrid.from_sitk(image)
+    except ValueError as exc:
+        raise InputError(f"{path}: unusable geometry ({exc})") from exc
+    array = sitk.GetArrayFromImage(image)
+    return array, grid
+
+
+def read_image(path: str | Path) -> tuple[np.ndarray, VoxelGrid]:
+    """Read a 3D image file, or a DICOM series folder, with its geometry.
+
+    Parameters
+    ----------
+    path : str or Path
+        An image file (NIfTI, MetaImage, NRRD, anything SimpleITK reads) or a folder holding
+        one DICOM series.
+
+    Returns
+    -------
+    array : ndarray
+        ``[z, y, x]`` voxel values in the file's pixel type (DICOM: rescaled to HU, int16 when
+        the rescale is integral). A vector image comes back as shape ``grid.shape + (3,)`` with
+        world (LPS) components ``(x, y, z)`` as the last axis (mm for a displacement field).
+    grid : VoxelGrid
+        Spacing (mm), origin (mm, LPS) and direction of the lattice.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, a 2D / 4D image or a single slice, a pixel with a number of
+        components other than 1 or 3, or a folder without exactly one DICOM series.
+    """
+    image, path = _read_sitk(path)
+    return _grid_and_array(image, path)
+
+
+# --------------------------------------------------------------------------- writing
+def _check_field(array: np.ndarray, grid: VoxelGrid, name: str) -> bool:
+    """Return True if ``array`` is a vector field on ``grid``; raise InputError if it is neither
+    a scalar nor a vector image of this grid, or holds NaN/inf."""
+    shape = np.shape(array)
+    if shape == grid.shape:
+        vector = False
+    elif shape == grid.shape + (3,):
+        vector = True
+    else:
+        raise InputError(f"{name}: array shape {shape} fits neither a scalar image {grid.shape} "
+                         f"nor a vector image {grid.shape + (3,)} of the grid; arrays are "
+                         "[z, y, x] (+ components x, y, z as last axis)")
+    arr = np.asarray(array)
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise InputError(f"{name}: {bad} NaN/inf values; refusing to write them (fix the field or "
+                         "replace them explicitly first)")
+    if arr.dtype.kind not in "biuf":
+        raise InputError(f"{name}: dtype {arr.dtype} is not a numeric image type")
+    return vector
+
+
+def _to_sitk(array: np.ndarray, grid: VoxelGrid, vector: bool) -> sitk.Image:
+    arr = np.asarray(array)
+    if arr.dtype == bool:
+        arr = arr.astype(np.uint8)
+    image = sitk.GetImageFromArray(np.ascontiguousarray(arr), isVector=vector)
+    grid.apply_to_sitk(image)
+    return image
+
+
+def write_image(path: str | Path, array: np.ndarray, grid: VoxelGrid, *, dtype=None,
+                compress: bool = True) -> Path:
+    """Write a scalar or vector image with its geometry, atomically.
+
+    Parameters
+    ----------
+    path : str or Path
+        Destination; the format follows the ending (``.nii.gz``, ``.nii``, ``.mha``, ``.mhd``,
+        ``.nrrd``, ``.nhdr``). For a DICOM series use :func:`write_dicom_series`.
+    array : ndarray, shape ``grid.shape`` or ``grid.shape + (3,)``
+        ``[z, y, x]`` values. A last axis of 3 makes a vector image whose components are world
+        (LPS) ``(x, y, z)``; holding displacements in mm, it *is* an ITK displacement field
+        (see :func:`voxlung.export.write_displacement`). Booleans are written as uint8.
+    grid : VoxelGrid
+        Geometry of the lattice.
+    dtype : numpy dtype, optional
+        Cast to this type before writing (e.g. ``np.float32`` to halve the file).
+    compress : bool
+        Compress the pixel data where the format allows it.
+
+    Returns
+    -------
+    Path of the written image.
+
+    Raises
+    ------
+    InputError
+        Wrong shape, non-numeric dtype, NaN/inf values, or an unknown file ending.
+    """
+    path = Path(path)
+    if _suffix(path) is None:
+        raise InputError(f"{path}: unknown image file ending; use one of "
+                         f"{', '.join(IMAGE_SUFFIXES)}")
+    vector = _check_field(array, grid, str(path))
+    arr = np.asarray(array) if dtype is None else np.asarray(array).astype(dtype)
+    if dtype is not None and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise InputError(f"{path}: values overflow dtype {np.dtype(dtype)}")
+    image = _to_sitk(arr, grid, vector)
+    with staging_dir(path) as tmp:
+        try:
+            sitk.WriteImage(image, str(tmp / path.name), compress)
+        except RuntimeError as exc:
+            raise InputError(f"{path}: cannot write ({exc})") from exc
+    return path
+
+
+# --------------------------------------------------------------------------- DICOM
+_CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
+
+
+def _uid(root: str, *parts: int) -> str:
+    return ".".join([root, *(str(p) for p in parts)])[:64]
+
+
+def _ds(x: float) -> str:
+    """A DICOM decimal string (at most 16 characters)."""
+    for digits in range(10, 0, -1):
+        s = f"{x:.{digits}g}"
+        if len(s) <= 16:
+            return s
+    return f"{x:.0f}"[:16]  # pragma: no cover
+
+
+def write_dicom_series(folder: str | Path, array: np.ndarray, grid: VoxelGrid, *,
+                       patient_name: str = "VOXLUNG^PHANTOM", patient_id: str = "VOXLUNG",
+                       series_description: str = "voxlung", rescale_intercept: float = 0.0,
+                       rescale_slope: float = 1.0) -> Path:
+    """Write a CT volume in HU as a DICOM series (one file per slice) that keeps its geometry.
+
+    Each slice ``k`` carries ImagePositionPatient = world position of voxel ``(0, 0, k)``,
+    ImageOrientationPatient = the first two direction columns (row and column directions),
+    PixelSpacing = ``(sy, sx)``, SliceThickness and SpacingBetweenSlices = ``sz``, and the
+    pixels as int16 stored values with RescaleSlope / RescaleIntercept so that
+    ``HU = stored * slope + intercept``. :func:`read_image` on the folder returns the same grid
+    and the HU values rounded to the stored precision.
+
+    Parameters
+    ----------
+    folder : str or Path
+        Destination folder (created; must not already hold ``.dcm`` files).
+    array : ndarray, shape ``grid.shape``
+        HU values ``[z, y, x]``.
+    grid : VoxelGrid
+        Geometry. Its direction must be right-handed (det = +1): DICOM takes the slice normal
+        as row × column direction.
+    rescale_intercept, rescale_slope : float
+        Stored-value mapping; the default (0, 1) stores integral HU.
+
+    Raises
+    ------
+    InputError
+        Wrong shape, NaN/inf, values that do not fit int16 after rescaling, a left-handed
+        direction, or a folder that already holds DICOM files.
+    """
+    folder = Path(folder)
+    if _check_field(array, grid, str(folder)):
+        raise InputError(f"{folder}: DICOM CT series hold scalar images, got a vector field")
+    if np.linalg.det(grid.direction) < 0:
+        raise InputError(f"{folder}: the grid's direction is left-handed (det = -1); DICOM takes "
+                         "the slice axis as row x column direction. Flip the z axis first "
+                         "(array[::-1] with the matching grid) or write NIfTI/NRRD instead")
+    if rescale_slope <= 0:
+        raise InputError(f"{folder}: rescale_slope must be positive, got {rescale_slope}")
+    stored = np.rint((np.asarray(array, dtype=np.float64) - rescale_intercept) / rescale_slope)
+    info = np.iinfo(np.int16)
+    if stored.min() < info.min or stored.max() > info.max:
+        raise InputError(f"{folder}: values {float(np.min(array))}..{float(np.max(array))} HU do "
+                         "not fit int16 stored values; choose rescale_slope/rescale_intercept")
+    hu_q = (stored * rescale_slope + rescale_intercept).astype(np.float32)
+    if folder.exists() and any(folder.glob("*.dcm")):
+        raise InputError(f"{folder}: folder already holds .dcm files; write into an empty folder")
+
+    stamp = int(time.time() * 1000) % 10**12
+    root = "1.2.826.0.1.3680043.10.1472"  # voxlung-generated UIDs
+    study_uid = _uid(root, 1, stamp)
+    series_uid = _uid(root, 2, stamp)
+    frame_uid = _uid(root, 3, stamp)
+    d = grid.direction
+    iop = "\\".join(_ds(v) for v in (*d[:, 0], *d[:, 1]))
+    sx, sy, sz = grid.spacing
+    date, tod = time.strftime("%Y%m%d"), time.strftime("%H%M%S")
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    nz = grid.shape[0]
+    # folder may be new: stage inside the parent, then move the whole folder into place
+    parent = folder.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    with staging_dir(parent / (folder.name + ".dicomstage")) as tmp:
+        out = tmp / "series"
+        out.mkdir()
+        for k in range(nz):
+            # GDCM applies the rescale tags when it converts float pixels to int16 stored values
+            sl = sitk.GetImageFromArray(hu_q[k])
+            sl.SetSpacing((float(sx), float(sy)))
+            pos = grid.world_from_index([0.0, 0.0, float(k)])
+            tags = {
+                "0008|0008": "DERIVED\\SECONDARY\\AXIAL",
+                "0008|0016": _CT_IMAGE_STORAGE,
+                "0008|0018": _uid(root, 4, stamp, k + 1),
+                "0008|0020": date, "0008|0030": tod, "0008|0021": date, "0008|0031": tod,
+                "0008|0060": "CT",
+                "0008|103e": series_description,
+                "0010|0010": patient_name, "0010|0020": patient_id,
+                "0018|0050": _ds(sz), "0018|0088": _ds(sz),
+                "0020|000d": study_uid, "0020|000e": series_uid, "0020|0052": frame_uid,
+                "0020|0011": "1", "0020|0013": str(k + 1),
+                "0020|0032": "\\".join(_ds(v) for v in pos),
+                "0020|0037": iop,
+                "0020|1041": _ds(float(pos @ np.cross(d[:, 0], d[:, 1]))),
+                "0028|0030": f"{_ds(sy)}\\{_ds(sx)}",
+                "0028|0100": "16", "0028|0101": "16", "0028|0102": "15", "0028|0103": "1",
+                "0028|1052": _ds(rescale_intercept), "0028|1053": _ds(rescale_slope),
+                "0028|1054": "HU",
+            }
+            for key, value in tags.items():
+                sl.SetMetaData(key, value)
+            writer.SetFileName(str(out / f"slice{k + 1:04d}.dcm"))
+            try:
+                writer.Execute(sl)
+            except RuntimeError as exc:  # pragma: no cover - GDCM failure
+                raise InputError(f"{folder}: cannot write DICOM slice {k} ({exc})") from exc
+        folder.mkdir(parents=True, exist_ok=True)
+        for f in sorted(out.iterdir()):
+            f.replace(folder / f.name)
+        out.rmdir()
+    return folder
+
+
+# --------------------------------------------------------------------------- labels
+def label_sidecar_path(path: str | Path) -> Path:
+    """The JSON sidecar that holds a label image's names: image ending replaced by ``.json``."""
+    path = Path(path)
+    suf = _suffix(path)
+    stem = path.name[: -len(suf)] if suf else path.stem
+    return path.with_name(stem + ".json")
+
+
+def write_labels(path: str | Path, labels: LabelMap) -> Path:
+    """Write a :class:`LabelMap` as an integer image plus its JSON names sidecar.
+
+    The image is uint8 when every value fits, else int16/int32; the sidecar
+    (:func:`label_sidecar_path`) holds ``{"format": "voxlung-labels", "version": 1,
+    "names": {name: value}}``. Both files are written atomically (sidecar last).
+    """
+    path = Path(path)
+    arr = np.asarray(labels.array)
+    lo, hi = (int(arr.min()), int(arr.max())) if arr.size else (0, 0)
+    for dt in (np.uint8, np.int16, np.int32):
+        if np.iinfo(dt).min <= lo and hi <= np.iinfo(dt).max:
+            break
+    for name, value in labels.names.items():
+        if not isinstance(name, str) or not isinstance(value, int | np.integer):
+            raise InputError(f"{path}: label names must map str -> int, got {name!r}: {value!r}")
+    write_image(path, arr.astype(dt), labels.grid)
+    doc = {"format": "voxlung-labels", "version": 1,
+           "names": {str(k): int(v) for k, v in labels.names.items()}}
+    write_text_atomic(label_sidecar_path(path), json.dumps(doc, indent=2) + "\n")
+    return path
+
+
+def read_labels(path: str | Path) -> LabelMap:
+    """Read a label image and its names sidecar into a :class:`LabelMap`.
+
+    Without a sidecar (e.g. a label map made by another tool) every non-zero value ``v`` is
+    named ``"label_v"`` and a warning says so.
+
+    Raises
+    ------
+    InputError
+        Unreadable image, a vector or non-integer image, or a malformed sidecar.
+    """
+    array, grid = read_image(path)
+    path = Path(path)
+    if array.ndim != 3:
+        raise InputError(f"{path}: a label map must be a scalar image, got a vector image")
+    if array.dtype.kind == "f":
+        if not np.all(array == np.round(array)):
+            raise InputError(f"{path}: label image holds non-integer values; is it a label map?")
+        array = array.astype(np.int32)
+    side = label_sidecar_path(path)
+    if side.is_file():
+        try:
+            doc = json.loads(side.read_text(encoding="utf-8"))
+            names = {str(k): int(v) for k, v in doc["names"].items()}
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise InputError(f"{side}: malformed label sidecar ({exc}); expected "
+                             '{"names": {"lung_left": 1, ...}}') from exc
+    else:
+        values = [int(v) for v in np.unique(array) if v != 0]
+        names = {f"label_{v}": v for v in values}
+        warnings.warn(f"{path}: no label sidecar {side.name}; naming values label_N",
+                      stacklevel=2)
+    return LabelMap(array, grid, names)
