@@ -1,0 +1,145 @@
+"""``voxlung phantom`` and ``voxlung segment`` sub-commands.
+
+``voxlung phantom --out DIR [--size quick|full] [--seed N] [--motion analytic|mechanical]``
+writes into DIR (created; it must not exist or be empty — it appears complete or not at all)::
+
+    ct_phase00.nii.gz … ct_phase09.nii.gz   CT per phase, int16 HU (phase 5 = end-exhale)
+    labels.nii.gz + labels.json             tissue labels and their names
+    regions.nii.gz + regions.json           apex and hilum regions
+    E.nii.gz                                Young's modulus, Pa (float32)
+    density.nii.gz                          kg/m³ (float32)
+    truth_u_phase00.nii.gz …                ITK displacement fields (mm, LPS, float64) on the
+                                            reference grid: X → X + u(X) in that phase
+    landmarks_phase00.csv …                 300 truth landmarks per phase, LPS mm
+    landmarks_phase00.mrk.json …            the same as 3D Slicer markups
+    phantom.json                            seed, size, motion, grid, phases, units
+
+``voxlung segment CT --out LABELS [--threshold HU]`` segments the lungs of a CT (file or DICOM
+folder) and writes the label image LABELS (+ its ``.json`` names: lung_left 1, lung_right 2,
+airway 3) and ``<LABELS stem>_regions`` (apex 1, hilum 2) beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from voxlung.errors import InputError
+
+
+def add_commands(subparsers) -> None:
+    p = subparsers.add_parser(
+        "phantom", help="write the synthetic 4DCT lung phantom with its ground truth",
+        description="Write the synthetic 4DCT lung phantom (10 phases, labels, E, density, "
+                    "truth displacement fields, landmarks) into a new folder.")
+    p.add_argument("--out", required=True, type=Path, help="output folder (new or empty)")
+    p.add_argument("--size", choices=("quick", "full"), default="quick",
+                   help="quick: 2.5 mm voxels (default); full: 1 x 1 x 2.5 mm")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--motion", choices=("analytic", "mechanical"), default="analytic",
+                   help="motion truth model (default analytic)")
+    p.set_defaults(func=run_phantom)
+
+    s = subparsers.add_parser(
+        "segment", help="segment the lungs of a chest CT from HU",
+        description="Segment left/right lungs (vessels filled), airways, apex and hilum regions "
+                    "of a chest CT in HU.")
+    s.add_argument("ct", type=Path, help="CT image file (NIfTI, MHA, NRRD) or DICOM folder")
+    s.add_argument("--out", required=True, type=Path, help="label image to write, e.g. "
+                   "lungs.nii.gz")
+    s.add_argument("--threshold", type=float, default=-400.0,
+                   help="air/tissue threshold in HU (default -400)")
+    s.set_defaults(func=run_segment)
+
+
+def _check_out_dir(out: Path) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"{out}: output folder exists and is not empty; choose a new folder")
+
+
+def write_phantom(ph, out: str | Path) -> Path:
+    """Write a :class:`~voxlung.phantom.Phantom` into the new folder ``out`` (see module doc);
+    all files are written in a temporary folder that is renamed to ``out`` at the end."""
+    from voxlung.export import write_displacement, write_scalar_map
+    from voxlung.io import write_image, write_labels, write_landmarks
+
+    out = Path(out)
+    _check_out_dir(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        g = ph.grid
+        for p, img in enumerate(ph.ct):
+            hu = np.clip(np.rint(img), -32768, 32767).astype(np.int16)
+            write_image(tmp / f"ct_phase{p:02d}.nii.gz", hu, g)
+            write_displacement(tmp / f"truth_u_phase{p:02d}.nii.gz", ph.displacement(p), g)
+            write_landmarks(tmp / f"landmarks_phase{p:02d}.csv", ph.landmarks[p])
+            write_landmarks(tmp / f"landmarks_phase{p:02d}.mrk.json", ph.landmarks[p])
+        write_labels(tmp / "labels.nii.gz", ph.labels)
+        write_labels(tmp / "regions.nii.gz", ph.regions)
+        write_scalar_map(tmp / "E.nii.gz", ph.E, g)
+        write_scalar_map(tmp / "density.nii.gz", ph.density, g)
+        meta = {"format": "voxlung-phantom", "seed": ph.seed, "size": ph.size,
+                "motion": ph.motion, "reference_phase": ph.reference_phase,
+                "phases_percent": [10 * p for p in range(ph.n_phases)],
+                "amplitude": ph.amplitude.tolist(), "grid": g.as_dict(),
+                "units": {"ct": "HU", "E": "Pa", "density": "kg/m^3", "truth_u": "mm (LPS)",
+                          "landmarks": "mm (LPS)"},
+                "convention": "truth_u_phaseNN maps reference (end-exhale) X to X + u(X)"}
+        (tmp / "phantom.json").write_text(json.dumps(meta, indent=2) + "\n")
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def run_phantom(args: argparse.Namespace) -> int:
+    from voxlung.phantom import make_phantom
+
+    _check_out_dir(args.out)
+    ph = make_phantom(args.size, seed=args.seed, motion=args.motion)
+    write_phantom(ph, args.out)
+    lungs_ml = ph.masks["lungs"].sum() * ph.grid.voxel_volume / 1000.0
+    print(f"voxlung phantom: wrote {args.out} ({args.size}, seed {args.seed}, {args.motion} "
+          f"motion; {ph.grid.shape[::-1]} voxels, lungs {lungs_ml:.0f} mL, reference phase "
+          f"{ph.reference_phase})")
+    return 0
+
+
+def _regions_path(path: Path) -> Path:
+    from voxlung.io.images import IMAGE_SUFFIXES
+
+    name = path.name
+    for suf in IMAGE_SUFFIXES:
+        if name.lower().endswith(suf):
+            return path.with_name(name[: -len(suf)] + "_regions" + suf)
+    raise InputError(f"{path}: unknown image file ending; use one of {', '.join(IMAGE_SUFFIXES)}")
+
+
+def run_segment(args: argparse.Namespace) -> int:
+    from voxlung.grid import LabelMap
+    from voxlung.io import read_image, write_labels
+    from voxlung.segment import segment_lungs
+
+    regions_path = _regions_path(args.out)
+    ct, grid = read_image(args.ct)
+    if ct.ndim != 3:
+        raise InputError(f"{args.ct}: a CT must be a scalar image, got a vector image")
+    seg = segment_lungs(ct, grid, threshold_hu=args.threshold, name=str(args.ct))
+    reg = np.zeros(grid.shape, np.uint8)
+    reg[seg.masks["apex"]] = 1
+    reg[seg.masks["hilum"]] = 2
+    write_labels(args.out, seg.labels)
+    write_labels(regions_path, LabelMap(reg, grid, {"apex": 1, "hilum": 2}))
+    v = seg.volumes_ml
+    print(f"voxlung segment: lungs {v['lungs']:.0f} mL (left {v['lung_left']:.0f}, right "
+          f"{v['lung_right']:.0f}); wrote {args.out} and {regions_path}")
+    return 0

@@ -1,0 +1,132 @@
+"""Analytic breathing motion of the phantom: a model independent of voxlung's solver.
+
+The displacement at breathing amplitude ``a`` (0 at end-exhale, 1 at end-inhale) is
+``u(X) = a · U(X)`` with ``U`` piecewise smooth:
+
+* inside the lungs, ``U_L``: diaphragm-driven superior–inferior motion
+  ``U_z = −D(x) · t^1.6`` with ``t`` the normalised depth below the apex (``D`` ≈ 16 mm right,
+  13 mm left at the base, fading to 0 at the apex), and rib-driven expansion
+  ``U_x = A_lr · x/100``, ``U_y = −A_ap (95 − y)/190`` (3–5 mm laterally and anteriorly at the
+  chest wall, the spine fixed), both a little larger at the base;
+* outside the lungs, ``U_W``: the same (continuous) LR/AP components, so the pleural surfaces
+  stay in contact, but an SI component that is the diaphragm's own motion, fading below it into
+  the abdomen and above it into the mediastinum, and vanishing in the chest wall and spine. The lung
+  therefore **slides** along the chest wall: the SI component jumps at the pleura.
+
+Both fields are smooth (C¹ where it matters), their Jacobian determinants are positive, and
+each maps its region one-to-one (tests check ``min det J > 0``). Lung intensities follow mass
+preservation ``HU_phase + 1000 = (HU_exhale + 1000) / J`` with ``J = det(I + a ∇U_L)``.
+
+Breathing amplitude over the cycle (Lujan's cos^4 model): ``a(p) = cos⁴(π (p / 10 − f_inhale))``
+for phase ``p = 0..9`` (0 %…90 %): phase 0 is end-inhale, phase 5 end-exhale (the reference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from voxlung.phantom.anatomy import cavity_radius, diaphragm_z
+
+__all__ = ["AnalyticMotion", "breathing_amplitude", "N_PHASES", "REFERENCE_PHASE"]
+
+N_PHASES = 10
+REFERENCE_PHASE = 5
+
+
+def breathing_amplitude(phase: int | np.ndarray) -> np.ndarray:
+    """Breathing amplitude ``a ∈ [0, 1]`` of phase index 0..9 (1 = end-inhale at phase 0,
+    0 = end-exhale at phase 5)."""
+    t = np.asarray(phase, dtype=np.float64) / N_PHASES
+    a = np.cos(np.pi * t) ** 4
+    return np.where(np.isclose(t % 1.0, 0.5), 0.0, a)  # exactly 0 at end-exhale
+
+
+def _smoothstep(e0: float, e1: float, x):
+    t = np.clip((np.asarray(x) - e0) / (e1 - e0), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@dataclass(frozen=True)
+class AnalyticMotion:
+    """The phantom's analytic motion model at full inhale (amplitude 1), in the reference frame.
+
+    Parameters (mm): ``D_right``, ``D_left`` diaphragm excursion at the lung base,
+    ``A_lr`` lateral and ``A_ap`` anterior rib-driven expansion at the chest wall.
+    """
+
+    D_right: float = 16.0
+    D_left: float = 13.0
+    A_lr: float = 4.0
+    A_ap: float = 4.5
+    z_apex: float = 88.0
+    z_base: float = -90.0
+    x_mid: float = 0.0
+    x_half: float = 100.0
+    y_post: float = 95.0
+    y_depth: float = 190.0
+
+    @classmethod
+    def from_seed(cls, rng: np.random.Generator) -> AnalyticMotion:
+        """Amplitudes varied by ±10 % (diaphragm) and ±15 % (ribs) around the defaults."""
+        r = rng.uniform(-1.0, 1.0, size=4)
+        return cls(D_right=16.0 * (1 + 0.1 * r[0]), D_left=13.0 * (1 + 0.1 * r[1]),
+                   A_lr=4.0 * (1 + 0.15 * r[2]), A_ap=4.5 * (1 + 0.15 * r[3]))
+
+    # ---------------------------------------------------------------- pieces
+    def _t(self, z):
+        return np.clip((self.z_apex - z) / (self.z_apex - self.z_base), 0.0, 1.0)
+
+    def _D(self, x):
+        s = 0.5 * (1.0 + np.tanh((np.asarray(x) - self.x_mid) / 25.0))
+        return self.D_right * (1.0 - s) + self.D_left * s
+
+    def _rib_xy(self, x, y, f):
+        w = 0.6 + 0.4 * f
+        ux = self.A_lr * ((x - self.x_mid) / self.x_half) * w
+        uy = -self.A_ap * ((self.y_post - y) / self.y_depth) * w
+        return ux, uy
+
+    def lung_field(self, p) -> np.ndarray:
+        """``U_L(p)``: the lung motion at full inhale, mm, shape ``p.shape``."""
+        p = np.asarray(p, dtype=np.float64)
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        f = self._t(z) ** 1.6
+        ux, uy = self._rib_xy(x, y, f)
+        uz = -self._D(x) * f
+        return np.stack([ux, uy, uz], axis=-1)
+
+    def wall_field(self, p) -> np.ndarray:
+        """``U_W(p)``: the motion outside the lungs at full inhale, mm, shape ``p.shape``."""
+        p = np.asarray(p, dtype=np.float64)
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        zd = diaphragm_z(x, y)
+        fd = self._t(zd) ** 1.6
+        # footprint of the diaphragm's pull: the cavity, not the chest wall, not the spine
+        m = 1.0 - _smoothstep(0.88, 1.0, cavity_radius(x, y))
+        m = m * _smoothstep(22.0, 40.0, np.hypot(x, y - 58.0))
+        s = z - zd
+        g = np.where(s < 0.0, np.exp(np.minimum(s, 0.0) / 70.0),
+                     np.exp(-np.maximum(s, 0.0) / 60.0))
+        ux, uy = self._rib_xy(x, y, self._t(z) ** 1.6)
+        uz = -self._D(x) * fd * m * g
+        return np.stack([ux, uy, uz], axis=-1)
+
+    # ---------------------------------------------------------------- maps
+    @staticmethod
+    def invert(field, y: np.ndarray, a: float, *, tol_mm: float = 1e-4,
+               max_iter: int = 30) -> np.ndarray:
+        """Points ``X`` with ``X + a·field(X) = y`` by fixed-point iteration (the fields are
+        contractions, ``a·|∇U| < 0.5``, so it converges geometrically); stops when no point
+        moves by more than ``tol_mm``."""
+        X = np.array(y, dtype=np.float64, copy=True)
+        if a == 0.0:
+            return X
+        for _ in range(max_iter):
+            X_new = y - a * field(X)
+            step = float(np.max(np.abs(X_new - X))) if X.size else 0.0
+            X = X_new
+            if step < tol_mm:
+                break
+        return X

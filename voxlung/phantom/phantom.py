@@ -1,0 +1,475 @@
+"""The synthetic 4DCT lung phantom with exact ground truth (:func:`make_phantom`).
+
+One factory builds it for the demo, tests, benchmarks, notebooks and the command line.
+Everything is deterministic by ``seed``.
+
+Frames and units: the phantom grid has identity direction and its box centred on the world
+origin, so world LPS millimetres *are* the anatomy's reference frame
+(:mod:`voxlung.phantom.anatomy`). HU for CT values, Pa for E, kg/m³ for density, mm for
+displacements and landmarks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from voxlung.errors import InputError
+from voxlung.grid import LabelMap, VoxelGrid
+from voxlung.phantom import anatomy as A
+from voxlung.phantom.motion import (
+    N_PHASES,
+    REFERENCE_PHASE,
+    AnalyticMotion,
+    breathing_amplitude,
+)
+from voxlung.phantom.trees import grow_tree, sample_points, tube_signed_distance
+
+__all__ = ["Phantom", "make_phantom", "phantom_grid", "LABELS", "N_LANDMARKS", "SIZES"]
+
+#: lattice of each size: (shape z, y, x), spacing (x, y, z) mm
+SIZES = {
+    "quick": ((80, 76, 104), (2.5, 2.5, 2.5)),
+    "full": ((80, 190, 260), (1.0, 1.0, 2.5)),
+}
+#: tissue labels of :attr:`Phantom.labels` (exclusive; later ones drawn over earlier ones)
+LABELS = {"body": 1, "bone": 2, "heart": 3, "lung_right": 4, "lung_left": 5, "airway": 6,
+          "vessel": 7, "tumour": 8}
+#: region labels of :attr:`Phantom.regions` (subsets of the lungs)
+REGION_LABELS = {"apex": 1, "hilum": 2}
+N_LANDMARKS = 300
+
+# HU of the tissues (clean reference, end-exhale)
+HU = {"air": -1000.0, "fat": -100.0, "muscle": 40.0, "abdomen": 55.0, "heart": 40.0,
+      "rib": 650.0, "spine": 450.0, "blood": 40.0, "airway": -1000.0, "tumour": 30.0,
+      "parenchyma": -790.0}
+# Young's modulus (Pa): lung from ~10 Pa at the apex to ~4 kPa at the base, log-linear
+E_APEX, E_BASE, E_TUMOUR_FACTOR = 10.0, 4000.0, 20.0
+E_OTHER = {"body": 1.0e4, "heart": 1.0e4, "bone": 1.0e7}
+
+
+def phantom_grid(size: str = "quick") -> VoxelGrid:
+    """The lattice of a phantom size: ``"quick"`` (2.5 mm isotropic, 104 × 76 × 80 voxels) or
+    ``"full"`` (1 × 1 × 2.5 mm, 260 × 190 × 80); box 260 × 190 × 200 mm centred on the origin."""
+    if size not in SIZES:
+        raise InputError(f"phantom size must be one of {sorted(SIZES)}, got {size!r}")
+    shape, spacing = SIZES[size]
+    spacing = np.asarray(spacing, float)
+    extent = spacing * np.array(shape[::-1])
+    if not np.allclose(extent, A.REF_EXTENT):
+        raise AssertionError("phantom size table does not match the anatomy box")
+    return VoxelGrid(shape, spacing, origin=-extent / 2.0 + spacing / 2.0)
+
+
+@dataclass
+class Phantom:
+    """A synthetic 4DCT with its ground truth (see :func:`make_phantom`).
+
+    Attributes
+    ----------
+    grid : VoxelGrid
+        The reference (end-exhale) lattice of every field.
+    ct : list of 10 float32 arrays ``[z, y, x]``
+        HU per phase, phase ``p`` at ``10 p`` % of the cycle (0 = end-inhale).
+    reference_phase : int
+        The end-exhale phase (5): ``displacement(reference_phase) == 0``.
+    labels : LabelMap
+        Exclusive tissue labels :data:`LABELS` (``lung_*`` = parenchyma not covered by the
+        airway, vessel or tumour labels).
+    regions : LabelMap
+        ``apex`` and ``hilum`` regions (:data:`REGION_LABELS`).
+    masks : dict of bool arrays
+        ``"lungs"``, ``"lung_left"``, ``"lung_right"`` (whole lungs, embedded vessels, airways
+        and tumour included — the mechanics domain), ``"apex"``, ``"hilum"``, ``"tumour"``,
+        ``"vessel"``, ``"airway"``, ``"bone"``, ``"body"`` (inside the skin). They may overlap.
+    E : float64 array, Pa
+        Young's modulus: heterogeneous in the lungs (log-linear ~10 Pa at the apex to ~4 kPa at
+        the base with a smooth ±15 % random texture), tumour 20× the parenchyma it replaces;
+        1e4 Pa soft tissue, 1e7 Pa bone, 0 outside the body (no material).
+    density : float64 array, kg/m³
+        From the clean end-exhale HU: ``max(HU + 1000, 1.2)`` (lung parenchyma ≈ 170–250).
+    landmarks : float64 array ``(10, 300, 3)``, LPS mm
+        Truth positions in every phase (vessel bifurcations first, then points spread through
+        both lungs); ``landmarks[p] = X + u_p(X)`` with ``X = landmarks[reference_phase]``.
+    lung_masks_phase : list of 10 bool arrays
+        The lungs as they lie in each phase image.
+    hu_clean : float32 array
+        The noise-free end-exhale CT.
+    amplitude : ndarray (10,)
+        Breathing amplitude per phase (1 end-inhale, 0 end-exhale).
+    seed, size, motion : the factory's arguments.
+    """
+
+    grid: VoxelGrid
+    ct: list
+    reference_phase: int
+    labels: LabelMap
+    regions: LabelMap
+    masks: dict
+    E: np.ndarray
+    density: np.ndarray
+    landmarks: np.ndarray
+    lung_masks_phase: list
+    hu_clean: np.ndarray
+    amplitude: np.ndarray
+    seed: int
+    size: str
+    motion: str
+    _U: np.ndarray = field(repr=False)
+    _lung_field: object = field(repr=False, default=None)
+
+    @property
+    def n_phases(self) -> int:
+        return len(self.ct)
+
+    @property
+    def phase_fractions(self) -> np.ndarray:
+        """Position of each phase in the cycle, 0.0 … 0.9."""
+        return np.arange(self.n_phases) / self.n_phases
+
+    def _check_phase(self, phase: int) -> int:
+        if not (0 <= int(phase) < self.n_phases) or int(phase) != phase:
+            raise InputError(f"phase must be an integer 0..{self.n_phases - 1}, got {phase!r}")
+        return int(phase)
+
+    def displacement(self, phase: int) -> np.ndarray:
+        """Truth displacement of ``phase`` on the reference grid.
+
+        Returns
+        -------
+        u : float64 array, shape ``grid.shape + (3,)``, mm, LPS components (x, y, z)
+            Maps the reference (end-exhale) voxel centre ``X`` to ``X + u(X)`` in ``phase``.
+            Lung voxels follow the lung motion, all others the chest-wall/abdomen motion: the
+            field jumps tangentially at the pleura (sliding).
+        """
+        p = self._check_phase(phase)
+        return self.amplitude[p] * self._U
+
+    def jacobian_determinant(self, phase: int, region: str = "lungs") -> np.ndarray:
+        """``det(I + ∇u)`` of ``phase`` on the reference grid, from the smooth field of
+        ``region`` (``"lungs"``: lung motion, ``"wall"``: the motion outside the lungs)
+        evaluated everywhere (central differences, h = 0.25 mm). Dimensionless."""
+        p = self._check_phase(phase)
+        if self._lung_field is None:  # mechanical truth: differences on the grid
+            lungs = self.masks["lungs"]
+            inside = lungs if region == "lungs" else ~lungs
+            u = np.stack([_extend(self._U[..., c], inside) for c in range(3)], axis=-1)
+            G = np.stack([np.stack(np.gradient(self.amplitude[p] * u[..., c],
+                                               *self.grid.spacing_zyx)[::-1], axis=-1)
+                          for c in range(3)], axis=-2)
+            return np.linalg.det(np.eye(3) + G)
+        model = self._lung_field
+        fieldfn = {"lungs": model.lung_field, "wall": model.wall_field}[region]
+        return _jacobian_det(fieldfn, self.grid.voxel_centres(), self.amplitude[p])
+
+
+def _jacobian_det(fieldfn, X: np.ndarray, a: float, h: float = 0.25) -> np.ndarray:
+    """det(I + a ∇U) at points ``X`` (..., 3) by central differences of the analytic field."""
+    G = np.empty(X.shape[:-1] + (3, 3))
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        G[..., :, j] = (fieldfn(X + e) - fieldfn(X - e)) / (2.0 * h)
+    F = np.eye(3) + a * G
+    return np.linalg.det(F)
+
+
+# --------------------------------------------------------------------------- building blocks
+def _random_field(shape, sigma_vox, rng) -> np.ndarray:
+    g = ndimage.gaussian_filter(rng.standard_normal(shape).astype(np.float32), sigma_vox,
+                                mode="wrap")
+    return g / max(float(g.std()), 1e-12)
+
+
+def _sample(image: np.ndarray, grid: VoxelGrid, X: np.ndarray) -> np.ndarray:
+    """Trilinear samples of ``image`` at world points ``X`` (..., 3)."""
+    idx = grid.index_from_world(X)
+    coords = [idx[..., 2].ravel(), idx[..., 1].ravel(), idx[..., 0].ravel()]
+    vals = ndimage.map_coordinates(image, coords, order=1, mode="nearest")
+    return vals.reshape(X.shape[:-1])
+
+
+def _extend(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``values`` inside ``mask``, the value of the nearest ``mask`` voxel outside it."""
+    idx = ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
+    return values[tuple(idx)]
+
+
+def _farthest_points(cands: np.ndarray, chosen: np.ndarray, n: int,
+                     rng: np.random.Generator) -> np.ndarray:
+    """Add ``n`` points of ``cands`` one by one, each the farthest from all chosen so far."""
+    d = np.full(len(cands), np.inf)
+    for c in chosen:
+        d = np.minimum(d, np.sum((cands - c) ** 2, axis=1))
+    picked = []
+    if len(chosen) == 0:
+        first = int(rng.integers(len(cands)))
+        picked.append(first)
+        d = np.minimum(d, np.sum((cands - cands[first]) ** 2, axis=1))
+    while len(picked) < n:
+        i = int(np.argmax(d))
+        picked.append(i)
+        d = np.minimum(d, np.sum((cands - cands[i]) ** 2, axis=1))
+    return cands[np.array(picked[:n], dtype=int)]
+
+
+# --------------------------------------------------------------------------- factory
+def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic",
+                 noise_hu: float = 15.0, mechanical_refine: int = 2) -> Phantom:
+    """Build the synthetic 4DCT lung phantom with exact motion, labels, E, density, landmarks.
+
+    Parameters
+    ----------
+    size : {"quick", "full"}
+        ``"quick"``: 2.5 mm voxels, 104 × 76 × 80 (≈ 0.63 M voxels), a few seconds — the demo and
+        test default. ``"full"``: 1 × 1 × 2.5 mm, 260 × 190 × 80 (≈ 4 M voxels), for benchmarks.
+    seed : int
+        Seeds everything random: vessel and airway trees, tumour position and size, parenchyma
+        texture, E texture, motion amplitudes (±10–15 %), CT noise.
+    motion : {"analytic", "mechanical"}
+        ``"analytic"`` (default): the solver-independent model of
+        :mod:`voxlung.phantom.motion` — diaphragm-driven SI motion (≈ 13–16 mm at the base,
+        fading to the apex), rib-driven LR/AP expansion (3–5 mm), sliding at the pleura, an
+        invertible map (det J > 0) and mass-preserving lung intensities.
+        ``"mechanical"``: motion from voxlung's own forward solve
+        (:func:`voxlung.phantom.mechanical.mechanical_motion`). **Inverse-crime risk**: a
+        phantom made by the same discretisation that an inverse method then uses flatters that
+        method; prefer ``"analytic"`` for registration and validation claims.
+        The forward solve runs on a ``mechanical_refine``-times finer lattice (2 by default,
+        minutes on two cores for ``"quick"``) loaded by a pleural-pressure drop scaled so that the
+        peak motion is 15 mm; outside the lungs the motion is zero.
+    noise_hu : float
+        Standard deviation of the white CT noise added to every phase (HU).
+    mechanical_refine : int
+        Sub-voxels per voxel and axis of the mechanical solve.
+
+    Returns
+    -------
+    Phantom
+    """
+    if motion not in ("analytic", "mechanical"):
+        raise InputError(f"motion must be 'analytic' or 'mechanical', got {motion!r}")
+    if not np.isfinite(noise_hu) or noise_hu < 0:
+        raise InputError(f"noise_hu must be a finite value >= 0 HU, got {noise_hu}")
+    grid = phantom_grid(size)
+    rng = np.random.default_rng([int(seed), 3])
+    P = grid.voxel_centres()  # world == anatomy reference frame on the phantom grid
+    h = float(grid.spacing.mean())
+
+    masks = A.lung_shape_masks(grid)
+    lungs = masks["lungs"]
+    body = A.body(P)
+    ribs, spine, sternum = A.ribs(P), A.spine(P), A.sternum(P)
+    bone = (ribs | spine | sternum) & body
+    heart = A.heart(P) & ~lungs
+    zd = A.diaphragm_z(P[..., 0], P[..., 1])
+    abdomen = body & (P[..., 2] < zd) & (A.cavity_radius(P[..., 0], P[..., 1]) < 1.0) & ~lungs
+
+    # -- trees (reference frame == world here)
+    lo, hi = -A.REF_EXTENT / 2, A.REF_EXTENT / 2
+    vessel_sd = np.full(grid.shape, np.inf)
+    airway_sd = np.full(grid.shape, np.inf)
+    bifurcations = []
+    for side in ("right", "left"):
+        inside = lambda q, s=side: A.lung_side(q, s)
+        root = A.hilum_point(side)
+        vpts = sample_points(inside, lo, hi, 2500, rng)
+        vt = grow_tree(root, vpts, r0=5.0, max_gen=8)
+        keep = vt.radii >= 0.6
+        tube_signed_distance(grid, P, vt.segments[keep], vt.radii[keep], out=vessel_sd)
+        bifurcations.append(vt.bifurcations)
+        apts = sample_points(inside, lo, hi, 1500, rng)
+        at = grow_tree(root, apts, r0=4.5, max_gen=5)
+        tube_signed_distance(grid, P, at.segments, at.radii, out=airway_sd)
+    # trachea and main bronchi (outside the lungs)
+    central = [np.array([A.TRACHEA_TOP, A.CARINA])]
+    radii = [8.0]
+    for side, r in (("right", 6.0), ("left", 5.5)):
+        central.append(np.array([A.CARINA, A.hilum_point(side)]))
+        radii.append(r)
+    central_sd = tube_signed_distance(grid, P, np.array(central), np.array(radii),
+                                      reach=4.0 * h)
+    airway_sd = np.minimum(airway_sd, central_sd)
+    vessel = (vessel_sd <= 0) & lungs
+    airway = (airway_sd <= 0) & (lungs | body) & ~vessel
+    trachea_wall = (central_sd > 0) & (central_sd <= 2.0) & ~lungs
+
+    # -- tumour: right lower lung, away from the pleura
+    r_t = float(rng.uniform(9.0, 13.0))
+    depth = ndimage.distance_transform_edt(masks["lung_right"], sampling=grid.spacing_zyx)
+    cand = np.argwhere((depth >= r_t + 8.0) & (P[..., 2] < 0.0) & masks["lung_right"])
+    if len(cand) == 0:  # pragma: no cover - the anatomy always leaves room
+        cand = np.argwhere(depth >= depth.max() * 0.8)
+    centre = P[tuple(cand[rng.integers(len(cand))])]
+    tumour = (np.sum((P - centre) ** 2, axis=-1) <= r_t ** 2) & lungs
+
+    # -- clean end-exhale CT
+    hu = np.full(grid.shape, HU["air"], dtype=np.float32)
+    skin_depth = ndimage.distance_transform_edt(body, sampling=grid.spacing_zyx)
+    hu[body] = HU["muscle"]
+    hu[body & (skin_depth <= 10.0)] = HU["fat"]
+    hu[abdomen] = HU["abdomen"]
+    hu[heart] = HU["heart"]
+    hu[ribs & body] = HU["rib"]
+    hu[(spine | sternum) & body] = HU["spine"]
+    hu[trachea_wall & body] = HU["muscle"]
+    yc = A.LUNG_PARAMS["right"]["yc"]
+    texture = _random_field(grid.shape, 1.5 / grid.spacing_zyx, rng)
+    paren = HU["parenchyma"] + 35.0 * (P[..., 1] - yc) / 66.0 + 30.0 * texture
+    hu[lungs] = paren[lungs]
+    # partial-volume blending of tubes (vessels in the lungs, airways everywhere)
+    fv = np.clip(0.5 - vessel_sd / h, 0.0, 1.0) * lungs
+    hu = (1 - fv) * hu + fv * HU["blood"]
+    fa = np.clip(0.5 - airway_sd / h, 0.0, 1.0) * (lungs | (body & ~bone))
+    hu = ((1 - fa) * hu + fa * HU["airway"]).astype(np.float32)
+    hu[tumour] = HU["tumour"] + 10.0 * texture[tumour]
+
+    # -- labels and regions
+    lab = np.zeros(grid.shape, dtype=np.uint8)
+    lab[body] = LABELS["body"]
+    lab[bone] = LABELS["bone"]
+    lab[heart] = LABELS["heart"]
+    lab[masks["lung_right"]] = LABELS["lung_right"]
+    lab[masks["lung_left"]] = LABELS["lung_left"]
+    lab[airway] = LABELS["airway"]
+    lab[vessel] = LABELS["vessel"]
+    lab[tumour] = LABELS["tumour"]
+    labels = LabelMap(lab, grid, dict(LABELS))
+    reg = np.zeros(grid.shape, dtype=np.uint8)
+    reg[masks["apex"]] = REGION_LABELS["apex"]
+    reg[masks["hilum"]] = REGION_LABELS["hilum"]
+    regions = LabelMap(reg, grid, dict(REGION_LABELS))
+    masks.update({"tumour": tumour, "vessel": vessel, "airway": airway, "bone": bone,
+                  "body": body | lungs, "heart": heart})
+
+    # -- material truth
+    E = np.zeros(grid.shape)
+    E[body] = E_OTHER["body"]
+    E[heart] = E_OTHER["heart"]
+    E[bone] = E_OTHER["bone"]
+    t_si = np.zeros(grid.shape)
+    for side in ("left", "right"):
+        m = masks[f"lung_{side}"]
+        top = A.LUNG_PARAMS[side]["z_top"]
+        t_si[m] = np.clip((top - P[..., 2][m]) / (top - zd[m]), 0.0, 1.0)
+    E_tex = np.exp(0.15 * _random_field(grid.shape, 8.0 / grid.spacing_zyx, rng))
+    E_paren = E_APEX * (E_BASE / E_APEX) ** t_si * E_tex
+    E[lungs] = E_paren[lungs]
+    E[tumour] = E_TUMOUR_FACTOR * E_paren[tumour]
+    density = np.maximum(hu.astype(np.float64) + 1000.0, 1.2)
+
+    # -- motion truth
+    amplitude = breathing_amplitude(np.arange(N_PHASES))
+    if motion == "analytic":
+        model = AnalyticMotion.from_seed(rng)
+        U = np.where(lungs[..., None], model.lung_field(P), model.wall_field(P))
+    else:
+        from voxlung.phantom.mechanical import mechanical_motion
+
+        model = None
+        truth = mechanical_motion(grid, E, refine=mechanical_refine)
+        U = truth.U
+    ct, lung_phase = _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed)
+
+    # -- landmarks: vessel bifurcations, then spread points
+    X = _choose_landmarks(grid, P, masks, np.concatenate(bifurcations), rng, model)
+    if model is not None:
+        UX = model.lung_field(X)
+    else:  # the lung field continued outwards, so sampling does not mix in the wall's zero
+        UX = np.stack([_sample(_extend(U[..., c], lungs), grid, X) for c in range(3)], axis=-1)
+    landmarks = X[None] + amplitude[:, None, None] * UX[None]
+
+    return Phantom(grid=grid, ct=ct, reference_phase=REFERENCE_PHASE, labels=labels,
+                   regions=regions, masks=masks, E=E, density=density, landmarks=landmarks,
+                   lung_masks_phase=lung_phase, hu_clean=hu, amplitude=amplitude, seed=int(seed),
+                   size=size, motion=motion, _U=U, _lung_field=model)
+
+
+def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
+    """Warp the clean end-exhale CT into every phase with sliding and mass preservation."""
+    hu_lung = _extend(hu, lungs)    # lung intensities continued outwards (no wall mixing)
+    hu_wall = _extend(hu, ~lungs)   # wall intensities continued into the lungs
+    if model is not None:
+        lung_fn, wall_fn, inside = model.lung_field, model.wall_field, A.lungs
+    else:
+        U_lung = np.stack([_extend(U[..., c], lungs) for c in range(3)], axis=-1)
+        U_wall = np.stack([_extend(U[..., c], ~lungs) for c in range(3)], axis=-1)
+
+        def lung_fn(X):
+            return np.stack([_sample(U_lung[..., c], grid, X) for c in range(3)], axis=-1)
+
+        def wall_fn(X):
+            return np.stack([_sample(U_wall[..., c], grid, X) for c in range(3)], axis=-1)
+
+        lungs_f = lungs.astype(np.float32)
+
+        def inside(X):
+            return _sample(lungs_f, grid, X) >= 0.5
+
+    # distances (mm) to decide where each inverse map is needed at all
+    d_out = ndimage.distance_transform_edt(~lungs, sampling=grid.spacing_zyx)
+    d_in = ndimage.distance_transform_edt(lungs, sampling=grid.spacing_zyx)
+    u_max = float(np.sqrt(np.max(np.sum(U * U, axis=-1))))
+    margin = 2.0 * float(grid.spacing.max())
+    clean = {}  # amplitude -> (clean warped image, lungs in that phase); phases share them
+    ct, lung_phase = [], []
+    for p, a in enumerate(amplitude):
+        key = round(float(a), 12)
+        if key not in clean:
+            clean[key] = _warp_clean(grid, P, hu, lungs, hu_lung, hu_wall, lung_fn, wall_fn,
+                                     inside, float(a), d_out, d_in, a * u_max + margin)
+        img, lp = clean[key]
+        if noise_hu > 0:
+            noise_rng = np.random.default_rng([int(seed), 1000 + p])
+            img = img + noise_rng.normal(0.0, noise_hu, size=grid.shape).astype(np.float32)
+        ct.append(img.astype(np.float32))
+        lung_phase.append(lp.copy())
+    return ct, lung_phase
+
+
+def _warp_clean(grid, P, hu, lungs, hu_lung, hu_wall, lung_fn, wall_fn, inside, a, d_out, d_in,
+                reach):
+    """The clean CT and lung mask at amplitude ``a``: every voxel centre ``y`` takes the lung
+    value at ``X_L`` (``X_L + a U_L(X_L) = y``) if that point is lung, else the wall value at
+    ``X_W``. Lung values are scaled by ``1/J`` (mass preservation)."""
+    if a == 0.0:
+        return hu.copy(), lungs.copy()
+    need_L = d_out <= reach            # only there can a lung point arrive
+    need_W = d_in <= reach             # deeper inside, the wall map cannot reach
+    XL = AnalyticMotion.invert(lung_fn, P[need_L], a)
+    XW = AnalyticMotion.invert(wall_fn, P[need_W], a)
+    in_lung = np.zeros(grid.shape, dtype=bool)
+    in_lung[need_L] = inside(XL)
+    in_wall_pre = np.ones(grid.shape, dtype=bool)
+    in_wall_pre[need_W] = inside(XW)
+    lp = in_lung | in_wall_pre  # overlap → lung; a gap left by the lung → lung too
+    img = np.empty(grid.shape, dtype=np.float64)
+    wall_here = need_W & ~lp
+    img[wall_here] = _sample(hu_wall, grid, XW[wall_here[need_W]])
+    sel = lp[need_L]
+    XLs = XL[sel]
+    J = _jacobian_det(lung_fn, XLs, a)
+    img[lp] = (_sample(hu_lung, grid, XLs) + 1000.0) / J - 1000.0
+    return img.astype(np.float32), lp
+
+
+def _choose_landmarks(grid, P, masks, bifs, rng, model):
+    lungs = masks["lungs"]
+    depth = ndimage.distance_transform_edt(lungs, sampling=grid.spacing_zyx)
+    idx = np.rint(grid.index_from_world(bifs)).astype(int)
+    hi = np.array(grid.shape[::-1]) - 1
+    ok = np.all((idx >= 0) & (idx <= hi), axis=1)
+    bifs, idx = bifs[ok], idx[ok]
+    ok = (depth[idx[:, 2], idx[:, 1], idx[:, 0]] >= 4.0) & A.lungs(bifs)
+    bifs = bifs[ok]
+    n_bif = min(len(bifs), 2 * N_LANDMARKS // 3)
+    chosen = _farthest_points(bifs, np.empty((0, 3)), n_bif, rng) if n_bif else bifs[:0]
+    cand = P[(depth >= 5.0) & ~masks["tumour"]]
+    if len(cand) > 60000:
+        cand = cand[rng.choice(len(cand), 60000, replace=False)]
+    cand = cand + rng.uniform(-0.4, 0.4, size=cand.shape) * grid.spacing
+    cand = cand[A.lungs(cand)]
+    fill = _farthest_points(cand, chosen, N_LANDMARKS - n_bif, rng)
+    return np.concatenate([chosen, fill])
