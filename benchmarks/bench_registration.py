@@ -1,0 +1,397 @@
+"""Registration benchmark: voxlung presets against SimpleITK demons, elastix and scikit-image.
+
+Cases (same pairs for every method): the quick phantom (end-exhale → end-inhale), the full
+phantom (``--full``), and a real-texture pair made from the POPI 2 mm CT with phantom-style
+motion (when the sample data are present). Metrics: endpoint error inside the lungs (mean,
+p95, max, mm), landmark error (phantoms), folding % of lung voxels, median time of repeats,
+peak memory (RSS growth of a forked child that runs the method, MB). All methods run with 2
+threads. A Pareto sweep over levels × warps × iterations × α writes a table and a PNG.
+
+    python benchmarks/bench_registration.py --json reg.json            # quick
+    python benchmarks/bench_registration.py --json reg.json --full     # + full phantom
+
+Peers are optional (the ``bench`` extra); a missing one is skipped with a note. They are
+imported here only, never by the library.
+
+POPI data citation: J. Vandemeulebroucke, D. Sarrut, P. Clarysse, "The POPI-model, a
+point-validated pixel-based breathing thorax model", ICCR, Toronto, 2007.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import multiprocessing as mp
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _runner import measure, peak_rss_mb, print_table, write_json  # noqa: E402
+
+from voxlung.grid import VoxelGrid  # noqa: E402
+from voxlung.registration import diagnostics as D  # noqa: E402
+from voxlung.registration import register  # noqa: E402
+
+THREADS = 2
+
+
+# ------------------------------------------------------------------------- cases
+def _phantom_case(size: str) -> dict:
+    from voxlung.phantom import make_phantom
+
+    ph = make_phantom(size, seed=0)
+    ref, tgt = ph.reference_phase, 0
+    return {"name": f"phantom-{size}", "fixed": ph.ct[ref], "moving": ph.ct[tgt],
+            "grid": ph.grid, "truth": ph.displacement(tgt), "mask": ph.masks["lungs"],
+            "landmarks": (ph.landmarks[ref], ph.landmarks[tgt]),
+            "note": "phantom end-exhale -> end-inhale, analytic motion with sliding"}
+
+
+def _popi_case(amplitude_mm: float = 15.0) -> dict | None:
+    from voxlung.datasets import popi_ct
+    from voxlung.io import read_image
+
+    path = popi_ct("2mm")
+    if path is None:
+        return None
+    ct, grid = read_image(path)
+    try:
+        from voxlung.phantom import real_texture_pair
+    except ImportError:
+        real_texture_pair = None
+    if real_texture_pair is not None:
+        fixed, moving, truth, mask = real_texture_pair(ct, grid, seed=0, amplitude_mm=amplitude_mm)
+        note = "voxlung.phantom.real_texture_pair"
+    else:  # stand-in until the phantom's factory exists: smooth breathing-like field
+        fixed, moving, truth, mask = _popi_standin(ct.astype(np.float32), grid, amplitude_mm)
+        note = "stand-in motion (real_texture_pair not available)"
+    return {"name": "popi-2mm-real-texture", "fixed": fixed, "moving": moving, "grid": grid,
+            "truth": truth, "mask": mask, "landmarks": None, "note": note}
+
+
+def _popi_standin(ct, grid, amplitude_mm):
+    from scipy import ndimage
+
+    from voxlung.registration.synthetic import warp_image
+
+    mask = ndimage.binary_opening(ct < -400, iterations=2)
+    lab, n = ndimage.label(mask)
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    body_air = lab[0, 0, 0]
+    sizes[body_air] = 0
+    mask = lab == np.argmax(sizes)
+    P = grid.voxel_centres()
+    lo, hi = grid.bounding_box_mm(mask)
+    t = np.clip((hi[2] - P[..., 2]) / (hi[2] - lo[2]), 0, 1)  # 0 at apex, 1 at base
+    u = np.zeros(grid.shape + (3,))
+    u[..., 2] = -amplitude_mm * t**1.5                       # diaphragm pulls inferiorly
+    u[..., 1] = 0.25 * amplitude_mm * t * np.sin(np.pi * (P[..., 1] - lo[1]) / (hi[1] - lo[1]))
+    u[..., 0] = 0.15 * amplitude_mm * (P[..., 0] - 0.5 * (lo[0] + hi[0])) / (hi[0] - lo[0])
+    u = ndimage.gaussian_filter(u, (4, 4, 4, 0)) * mask[..., None]
+    u += ndimage.gaussian_filter(u, (6, 6, 6, 0)) * (~mask)[..., None] * 0.2
+    moving = ct
+    fixed = warp_image(moving, grid, u)
+    return fixed, moving, u.astype(np.float32), mask
+
+
+# ------------------------------------------------------------------------ methods
+def voxlung_method(preset: str, **kw):
+    def run(case):
+        r = register((case["fixed"], case["grid"]), (case["moving"], case["grid"]),
+                     mask=case["mask"], preset=preset, diagnostics=False, **kw)
+        return r.displacement
+    return run
+
+
+def sitk_demons(case, iterations=(50, 50, 50), sigma_mm=1.5):
+    """SimpleITK FastSymmetricForcesDemons, 3 levels (shrink 4, 2, 1)."""
+    import SimpleITK as sitk
+
+    sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(THREADS)
+    g = case["grid"]
+
+    def img(a):
+        im = sitk.GetImageFromArray(np.asarray(a, np.float32))
+        g.apply_to_sitk(im)
+        return im
+
+    F, M = img(case["fixed"]), img(case["moving"])
+    field = None
+    for shrink, its in zip((4, 2, 1), iterations, strict=True):
+        f = sitk.Shrink(sitk.SmoothingRecursiveGaussian(F, 0.5 * shrink * g.spacing.min()),
+                        [shrink] * 3) if shrink > 1 else F
+        m = sitk.Shrink(sitk.SmoothingRecursiveGaussian(M, 0.5 * shrink * g.spacing.min()),
+                        [shrink] * 3) if shrink > 1 else M
+        demons = sitk.FastSymmetricForcesDemonsRegistrationFilter()
+        demons.SetNumberOfIterations(int(its))
+        demons.SetStandardDeviations(sigma_mm)
+        if field is None:
+            field = demons.Execute(f, m)
+        else:
+            init = sitk.Resample(field, f, sitk.Transform(), sitk.sitkLinear, 0.0,
+                                 field.GetPixelID())
+            field = demons.Execute(f, m, init)
+    return sitk.GetArrayFromImage(field).astype(np.float32)
+
+
+def elastix_bspline(case, grid_spacing_mm=10.0, iterations=250, resolutions=4):
+    """elastix B-spline (itk-elastix), mean squares, 2 threads."""
+    import itk
+
+    itk.MultiThreaderBase.SetGlobalDefaultNumberOfThreads(THREADS)
+    g = case["grid"]
+
+    def img(a):
+        im = itk.image_from_array(np.ascontiguousarray(a, np.float32))
+        im.SetSpacing(tuple(g.spacing.tolist()))
+        im.SetOrigin(tuple(g.origin.tolist()))
+        if not np.allclose(g.direction, np.eye(3)):
+            im.SetDirection(itk.matrix_from_array(np.ascontiguousarray(g.direction)))
+        return im
+
+    F, M = img(case["fixed"]), img(case["moving"])
+    po = itk.ParameterObject.New()
+    pm = po.GetDefaultParameterMap("bspline", resolutions, grid_spacing_mm)
+    pm["Metric"] = ["AdvancedMeanSquares"]
+    pm["MaximumNumberOfIterations"] = [str(iterations)]
+    pm["WriteResultImage"] = ["false"]
+    po.AddParameterMap(pm)
+    _, params = itk.elastix_registration_method(F, M, parameter_object=po,
+                                                log_to_console=False)
+    field = itk.transformix_deformation_field(M, params)
+    return np.asarray(itk.array_from_image(field), dtype=np.float32)
+
+
+def skimage_ilk(case, radius=4, num_warp=10):
+    """scikit-image optical_flow_ilk on intensities scaled to [0, 1] (voxel units -> mm)."""
+    from skimage.registration import optical_flow_ilk
+
+    from voxlung.registration import normalize_intensities
+
+    F, M, _ = normalize_intensities(case["fixed"], case["moving"])
+    flow = optical_flow_ilk(F, M, radius=radius, num_warp=num_warp, prefilter=True)
+    g = case["grid"]
+    u = np.stack([flow[2], flow[1], flow[0]], axis=-1) * g.spacing
+    return u.astype(np.float32)
+
+
+PEERS = {"sitk-demons-fsf": ("SimpleITK", sitk_demons),
+         "elastix-bspline": ("itk", elastix_bspline),
+         "skimage-ilk": ("skimage", skimage_ilk)}
+
+
+# ------------------------------------------------------------------------ running
+def _child(conn, fn, case, repeat, warmup):
+    try:
+        import numba
+
+        numba.set_num_threads(min(THREADS, numba.config.NUMBA_NUM_THREADS))
+        base = peak_rss_mb()
+        t = measure(lambda: fn(case), repeat=repeat, warmup=warmup)
+        conn.send({"times": t.times, "u": t.result, "peak_mb": peak_rss_mb() - base})
+    except Exception:  # report, never hang the parent
+        conn.send({"error": traceback.format_exc(limit=3)})
+    finally:
+        conn.close()
+
+
+def run_isolated(fn, case, *, repeat=3, warmup=1) -> dict:
+    """Run ``fn(case)`` in a forked child: times (warm-up untimed), field, peak RSS growth."""
+    ctx = mp.get_context("fork")
+    a, b = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_child, args=(b, fn, case, repeat, warmup))
+    p.start()
+    b.close()
+    try:
+        out = a.recv()
+    except EOFError:  # the child died (a crash inside a peer's C++ code)
+        out = {"error": f"child process died (exit code {p.exitcode})"}
+    p.join()
+    if p.exitcode not in (0, None) and "error" not in out:
+        out["error"] = f"child exit code {p.exitcode}"
+    return out
+
+
+def evaluate(case, u) -> dict:
+    g, mask = case["grid"], case["mask"]
+    e = D.endpoint_error(u, case["truth"], mask)
+    row = {"epe_mean": e["mean"], "epe_p95": e["p95"], "epe_max": e["max"],
+           "folding_pct": 100 * D.jacobian_stats(u, g, mask)["folding_fraction"]}
+    if case.get("landmarks") is not None:
+        X, Y = case["landmarks"]
+        row["tre_mean"] = D.landmark_error(u, g, X, Y)["magnitude"]["mean"]
+    return row
+
+
+def sweep(case, *, quick=True) -> list[dict]:
+    """Accuracy vs time over levels × warps × iterations × α (one timed run each, warm)."""
+    if quick:
+        grid = {"levels": [3, 5], "warps": [2, 4], "iterations": [10, 30], "alpha": [0.01, 0.03]}
+    else:
+        grid = {"levels": [3, 4, 5], "warps": [2, 4, 6], "iterations": [10, 30, 60],
+                "alpha": [0.01, 0.02, 0.05]}
+    register((case["fixed"], case["grid"]), (case["moving"], case["grid"]), levels=2, warps=1,
+             iterations=1)  # warm numba
+    rows = []
+    for lv, w, it, al in itertools.product(*grid.values()):
+        t0 = time.perf_counter()
+        r = register((case["fixed"], case["grid"]), (case["moving"], case["grid"]),
+                     mask=case["mask"], levels=lv, warps=w, iterations=it, alpha=al,
+                     finest_level=0, diagnostics=False)
+        dt = time.perf_counter() - t0
+        rows.append({"levels": lv, "warps": w, "iterations": it, "alpha": al, "time_s": dt,
+                     **evaluate(case, r.displacement)})
+    front, best = [], np.inf
+    for r in sorted(rows, key=lambda r: r["time_s"]):
+        if r["epe_mean"] < best:
+            best = r["epe_mean"]
+            front.append(r)
+    for r in rows:
+        r["pareto"] = r in front
+    return rows
+
+
+def pareto_png(rows, path, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    t = [r["time_s"] for r in rows]
+    e = [r["epe_mean"] for r in rows]
+    ax.scatter(t, e, c=[r["alpha"] for r in rows], cmap="viridis", s=18, label="settings")
+    fr = [r for r in rows if r["pareto"]]
+    ax.plot([r["time_s"] for r in fr], [r["epe_mean"] for r in fr], "r-o", ms=4, label="Pareto")
+    ax.set_xscale("log")
+    ax.set_xlabel("time (s, 2 threads)")
+    ax.set_ylabel("mean endpoint error in lungs (mm)")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
+                  pareto: bool = True, popi: bool = True) -> dict:
+    """Run the registration benchmark; write JSON (and ``*_pareto.png`` beside it)."""
+    os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
+    cases = [_phantom_case("quick")]
+    if not quick:
+        cases.append(_phantom_case("full"))
+    notes = []
+    if popi:
+        c = _popi_case()
+        if c is None:
+            notes.append("POPI sample CT not found: real-texture case skipped")
+        else:
+            cases.append(c)
+            notes.append(f"POPI case: {c['note']}")
+    repeat = 3
+    methods = {f"voxlung-{p}": voxlung_method(p) for p in ("fast", "default", "accurate")}
+    if peers:
+        for name, (module, fn) in PEERS.items():
+            try:
+                __import__(module)
+                methods[name] = fn
+            except ImportError:
+                notes.append(f"{name} skipped: {module} not installed (pip install "
+                             "'voxlung[bench]')")
+    rows = []
+    for case in cases:
+        for name, fn in methods.items():
+            is_vox = name.startswith("voxlung")
+            out = run_isolated(fn, case, repeat=repeat if is_vox or quick is False else 1,
+                               warmup=1 if is_vox else 0)
+            row = {"case": case["name"], "method": name}
+            if "error" in out:
+                row["error"] = out["error"].strip().splitlines()[-1]
+                rows.append(row)
+                print(f"{case['name']} {name}: FAILED {row['error']}", flush=True)
+                continue
+            row.update(evaluate(case, out["u"]))
+            row["time_s"] = float(np.median(out["times"]))
+            row["repeats"] = len(out["times"])
+            row["peak_mb"] = out["peak_mb"]
+            rows.append(row)
+            print(f"{case['name']:>22} {name:>18}: epe {row['epe_mean']:.3f} mm, "
+                  f"{row['time_s']:.1f} s", flush=True)
+        # ratios against elastix, same case, same run
+        ref = next((r for r in rows if r["case"] == case["name"]
+                    and r["method"] == "elastix-bspline" and "time_s" in r), None)
+        if ref:
+            for r in rows:
+                if r["case"] == case["name"] and "time_s" in r:
+                    r["time_vs_elastix"] = r["time_s"] / ref["time_s"]
+                    r["epe_vs_elastix"] = r["epe_mean"] / ref["epe_mean"]
+    cols = ["case", "method", "epe_mean", "epe_p95", "epe_max", "tre_mean", "folding_pct",
+            "time_s", "time_vs_elastix", "peak_mb"]
+    print_table(rows, cols)
+    results = {"rows": rows, "notes": notes, "threads": THREADS,
+               "cases": {c["name"]: {"shape_zyx": list(c["grid"].shape),
+                                     "spacing_xyz_mm": c["grid"].spacing.tolist(),
+                                     "note": c["note"]} for c in cases}}
+    if pareto:
+        sw = sweep(cases[0], quick=quick)
+        results["sweep"] = {"case": cases[0]["name"], "rows": sw}
+        print_table([r for r in sw if r["pareto"]],
+                    ["levels", "warps", "iterations", "alpha", "time_s", "epe_mean", "folding_pct"])
+        if json_path is not None:
+            png = Path(json_path).with_suffix("").as_posix() + "_pareto.png"
+            pareto_png(sw, png, f"voxlung registration, {cases[0]['name']}")
+            results["sweep"]["png"] = png
+    return write_json(json_path, "registration", results)
+
+
+def memory_check(shape=(141, 512, 512), spacing=(0.977, 0.977, 2.0), preset="default",
+                 warps=1, iterations=5) -> dict:
+    """Peak RSS of registering a POPI-sized pair (synthetic texture, smooth motion) at full
+    resolution (``finest_level=0``). Memory does not depend on the sweep counts, so few
+    are used; the time reported is therefore not that of the preset."""
+    from voxlung.registration.synthetic import textured_volume, warp_image
+
+    g = VoxelGrid(shape, spacing)
+    moving = textured_volume(shape, seed=0)
+    z = np.linspace(0, 1, shape[0], dtype=np.float32)[:, None, None]
+    u = np.zeros(shape + (3,), np.float32)
+    u[..., 2] = -10.0 * z**1.5
+    fixed = warp_image(moving, g, u)
+    case = {"fixed": fixed, "moving": moving, "grid": g, "mask": None}
+    del u
+    out = run_isolated(lambda c: register((c["fixed"], c["grid"]), (c["moving"], c["grid"]),
+                                          preset=preset, warps=warps, iterations=iterations,
+                                          finest_level=0, diagnostics=True).displacement[:1],
+                       case, repeat=1, warmup=0)
+    return {"shape_zyx": list(shape), "preset": preset, "peak_mb_above_inputs": out.get("peak_mb"),
+            "time_s": out.get("times"), "error": out.get("error")}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", default="bench_registration.json")
+    ap.add_argument("--full", action="store_true", help="full phantom, 3 repeats for peers, "
+                    "bigger sweep")
+    ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--no-pareto", action="store_true")
+    ap.add_argument("--no-popi", action="store_true")
+    ap.add_argument("--memory", action="store_true", help="only the 512x512x141 memory check")
+    a = ap.parse_args(argv)
+    if a.memory:
+        res = memory_check()
+        print(res)
+        write_json(a.json, "registration-memory", res)
+        return 0
+    run_benchmark(a.json, quick=not a.full, peers=not a.no_peers, pareto=not a.no_pareto,
+                  popi=not a.no_popi)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

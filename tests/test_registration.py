@@ -1,0 +1,236 @@
+"""Properties of :func:`voxlung.register` on problems with known answers.
+
+Pairs come from :mod:`voxlung.registration.synthetic` (``fixed(X) = moving(X + u(X))``, so the
+truth ``u`` is exact) and from the quick phantom. Volumes are 24–40³ to keep the suite fast.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voxlung.grid import VoxelGrid
+from voxlung.registration import PRESETS, register
+from voxlung.registration import diagnostics as D
+from voxlung.registration.synthetic import (
+    sliding_blocks_pair,
+    smooth_field_pair,
+    textured_volume,
+    translation_pair,
+)
+
+
+def _epe_vox(u, truth, spacing, sl=(slice(None),) * 3):
+    """Endpoint error in voxels (each component divided by its spacing)."""
+    return np.linalg.norm((u - truth) / np.asarray(spacing), axis=-1)[sl]
+
+
+INNER = (slice(3, -3),) * 3
+
+
+def test_zero_motion_gives_exactly_zero_flow():
+    """Identical images: the linearised data term is b = 0 everywhere, so SOR started from
+    u = 0 never moves: the flow is exactly zero (not merely small)."""
+    img = textured_volume((24, 24, 24), seed=3)
+    r = register(img, img.copy())
+    assert np.array_equal(r.displacement, np.zeros_like(r.displacement))
+    assert r.diagnostics["jacobian"]["folding_fraction"] == 0.0
+    assert r.confidence.mean() > 0.8  # textured and perfectly matched
+
+
+def test_constant_subvoxel_translation_is_recovered():
+    """A constant (0.4, −0.3, 0.25) voxel shift is found to < 0.06 voxel (mean, interior)."""
+    p = translation_pair((32, 32, 32), shift_mm=(0.4, -0.3, 0.25))
+    r = register(p.fixed, p.moving, grid=p.grid)
+    e = _epe_vox(r.displacement, p.truth, p.grid.spacing, INNER)
+    assert e.mean() < 0.06, e.mean()
+    mean_u = r.displacement[INNER].reshape(-1, 3).mean(0)
+    assert np.max(np.abs(mean_u - [0.4, -0.3, 0.25])) < 0.03
+
+
+def test_smooth_field_on_texture_mean_error_below_0p2_voxel():
+    """The issue's acceptance bound: smooth field of 2 voxels peak, mean EPE < 0.2 voxel."""
+    p = smooth_field_pair((40, 40, 40), amplitude_vox=2.0, seed=0)
+    r = register(p.fixed, p.moving, grid=p.grid)
+    e = _epe_vox(r.displacement, p.truth, p.grid.spacing)
+    before = _epe_vox(np.zeros_like(p.truth), p.truth, p.grid.spacing)
+    assert e.mean() < 0.2, e.mean()
+    assert e.mean() < 0.15 * before.mean()
+
+
+def test_anisotropic_spacing():
+    """1 × 1 × 2.5 mm: the pyramid halves x, y first (spacing 2 × 2 × 2.5), then all axes, and
+    the field (in mm) is still recovered to < 0.25 voxel mean in the interior."""
+    p = smooth_field_pair((16, 40, 40), spacing=(1.0, 1.0, 2.5), amplitude_vox=2.0, seed=1)
+    r = register(p.fixed, p.moving, grid=p.grid)
+    shapes = [tuple(lv["shape_zyx"]) for lv in r.diagnostics["levels"]]
+    assert (16, 20, 20) in shapes  # x, y halved, z kept
+    e = _epe_vox(r.displacement, p.truth, p.grid.spacing, (slice(2, -2), slice(3, -3),
+                                                            slice(3, -3)))
+    assert e.mean() < 0.25, e.mean()
+
+
+def test_float32_and_float64_agree():
+    p = smooth_field_pair((24, 24, 24), seed=2)
+    r32 = register(p.fixed, p.moving, grid=p.grid, dtype=np.float32)
+    r64 = register(p.fixed.astype(np.float64), p.moving.astype(np.float64), grid=p.grid,
+                   dtype=np.float64)
+    assert r32.displacement.dtype == np.float32 and r64.displacement.dtype == np.float64
+    assert np.max(np.abs(r32.displacement - r64.displacement)) < 1e-3  # mm
+
+
+def test_sliding_interface_needs_mask_aware_regularisation():
+    """Two blocks slide 1.5 voxel in opposite x directions. With the block as mask
+    (separate smoothing) the error in the 6 slices at the interface stays < 0.2 voxel mean;
+    one smoothness across the interface blurs the jump: > 3× worse there."""
+    p = sliding_blocks_pair((32, 32, 32), shift_vox=1.5)
+    band = np.zeros(p.grid.shape, bool)
+    band[13:19] = True
+    e_mask = _epe_vox(register(p.fixed, p.moving, grid=p.grid, mask=p.mask).displacement,
+                      p.truth, p.grid.spacing)[band].mean()
+    e_plain = _epe_vox(register(p.fixed, p.moving, grid=p.grid).displacement,
+                       p.truth, p.grid.spacing)[band].mean()
+    assert e_mask < 0.2, e_mask
+    assert e_plain > 3 * e_mask, (e_plain, e_mask)
+
+
+def test_robust_tv_model_recovers_field():
+    p = smooth_field_pair((24, 24, 24), seed=4, amplitude_vox=1.5)
+    r = register(p.fixed, p.moving, grid=p.grid, model="tv", warps=3, iterations=20)
+    assert _epe_vox(r.displacement, p.truth, p.grid.spacing).mean() < 0.25
+
+
+def test_textureless_image_is_finite_with_zero_confidence():
+    flat = np.full((24, 24, 24), -700.0, np.float32)
+    r = register(flat, flat + 0.0)
+    assert np.all(np.isfinite(r.displacement)) and np.all(np.isfinite(r.confidence))
+    assert np.max(np.abs(r.displacement)) == 0.0
+    assert r.confidence.max() < 1e-3
+
+
+def test_very_noisy_image_is_finite_with_low_confidence(rng):
+    """Noise 5× the texture's full range: no NaN, bounded flow, and mean τ far below the
+    clean pair's."""
+    p = smooth_field_pair((24, 24, 24), seed=5, amplitude_vox=1.0)
+    clean = register(p.fixed, p.moving, grid=p.grid)
+    noisy = register(p.fixed + rng.normal(0, 5, p.fixed.shape).astype(np.float32),
+                     p.moving + rng.normal(0, 5, p.fixed.shape).astype(np.float32), grid=p.grid)
+    assert np.all(np.isfinite(noisy.displacement)) and np.all(np.isfinite(noisy.confidence))
+    assert np.max(np.abs(noisy.displacement)) < 24  # inside the box
+    assert noisy.confidence.mean() < 0.35
+    assert clean.confidence.mean() > 0.7
+
+
+def test_oblique_direction_rotates_the_field_into_lps():
+    """Same arrays on a lattice whose axes are permuted in LPS: the displacement must be the
+    identity-grid one with its components rotated (the lattice→LPS rule of VoxelGrid)."""
+    p = translation_pair((24, 24, 24), shift_mm=(0.5, 0.0, 0.0))
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # i -> +y, j -> -x
+    g_rot = VoxelGrid(p.grid.shape, p.grid.spacing, direction=R)
+    u_id = register(p.fixed, p.moving, grid=p.grid).displacement
+    u_rot = register(p.fixed, p.moving, grid=g_rot).displacement
+    assert np.max(np.abs(u_rot - u_id @ R.T)) < 1e-5
+    assert abs(float(u_rot[INNER][..., 1].mean()) - 0.5) < 0.05
+
+
+@pytest.mark.parametrize("what", ["shape", "spacing", "origin", "direction", "mask"])
+def test_mismatched_inputs_raise_value_error(what):
+    img = textured_volume((12, 12, 12))
+    g = VoxelGrid(img.shape, 1.0)
+    other = {"shape": (np.zeros((12, 12, 13), np.float32), VoxelGrid((12, 12, 13), 1.0)),
+             "spacing": (img, VoxelGrid(img.shape, (1.0, 1.0, 2.0))),
+             "origin": (img, VoxelGrid(img.shape, 1.0, origin=(0.0, 5.0, 0.0))),
+             "direction": (img, VoxelGrid(img.shape, 1.0, direction=np.diag([1.0, -1.0, -1.0]))),
+             "mask": (img, g)}[what]
+    with pytest.raises(ValueError):
+        if what == "mask":
+            register((img, g), other, mask=np.ones((12, 12, 11), bool))
+        else:
+            register((img, g), other)
+
+
+@pytest.mark.parametrize("kw", [{"preset": "slow"}, {"alpha": -1.0}, {"model": "l7"},
+                                {"omega": 2.5}, {"sliding": True}, {"dtype": np.int16}])
+def test_bad_options_raise_value_error(kw):
+    img = textured_volume((12, 12, 12))
+    with pytest.raises(ValueError):
+        register(img, img, **kw)
+
+
+def test_presets_trade_time_for_accuracy_in_the_stated_direction():
+    """``fast`` stops at half resolution and does fewer sweeps than ``default``."""
+    f, d = PRESETS["fast"], PRESETS["default"]
+    assert f["finest_level"] > d["finest_level"]
+    assert f["warps"] * f["iterations"] < d["warps"] * d["iterations"]
+
+
+# ------------------------------------------------------------------ diagnostics
+def test_landmark_error_of_the_truth_field_is_zero():
+    p = smooth_field_pair((20, 20, 20), seed=6)
+    rng = np.random.default_rng(0)
+    idx = rng.uniform(2, 17, size=(30, 3))
+    X = p.grid.world_from_index(idx)
+    Y = X + D.sample_field(p.truth, p.grid, X)
+    le = D.landmark_error(p.truth, p.grid, X, Y)
+    assert le["magnitude"]["max"] < 1e-9 and le["n"] == 30 and not le["snapped"]
+    assert le["before"]["magnitude"]["mean"] > 0.3
+    snapped = D.landmark_error(p.truth, p.grid, X, Y, snap=True)
+    assert snapped["snapped"] and snapped["magnitude"]["max"] <= np.sqrt(3) * 1.5
+    assert set(le["per_direction"]) == {"LR", "AP", "SI"}
+
+
+def test_inverse_consistency_of_opposite_translations_is_zero():
+    g = VoxelGrid((10, 10, 10), 1.0)
+    u = np.broadcast_to([0.3, -0.2, 0.1], g.shape + (3,)).astype(np.float32)
+    ic = D.inverse_consistency(u, -u, g)
+    assert ic["max"] < 1e-6
+    assert D.inverse_consistency(u, u, g)["mean"] > 0.5
+
+
+def test_register_reports_inverse_consistency_and_landmarks():
+    p = smooth_field_pair((24, 24, 24), seed=7, amplitude_vox=1.0)
+    X = p.grid.world_from_index(np.array([[8.0, 9.0, 10.0], [12.0, 14.0, 11.0]]))
+    Y = X + D.sample_field(p.truth, p.grid, X)
+    r = register(p.fixed, p.moving, grid=p.grid, inverse_consistency=True,
+                 fixed_landmarks=X, moving_landmarks=Y)
+    d = r.diagnostics
+    assert d["inverse_consistency"]["mean"] < 0.3
+    assert d["landmarks"]["unsnapped"]["magnitude"]["mean"] < 0.3
+    assert d["landmarks"]["snapped"]["snapped"] is True
+    assert d["residual_after"]["rms"] < d["residual_before"]["rms"]
+    import json
+
+    json.dumps(r.report())  # JSON-ready
+
+
+def test_noise_sigma_estimates_white_noise(rng):
+    a = rng.normal(0, 2.0, (30, 30, 30))
+    assert abs(D.noise_sigma(a) - 2.0) < 0.1
+
+
+# ------------------------------------------------------------------ phantom
+@pytest.fixture(scope="module")
+def quick_phantom():
+    phantom = pytest.importorskip("voxlung.phantom")
+    return phantom.make_phantom("quick", seed=0)
+
+
+def test_quick_phantom_pair_inside_the_lungs(quick_phantom):
+    """End-exhale → end-inhale of the quick phantom (up to ~16 mm SI, sliding at the pleura):
+    inside the lungs the mean endpoint error is < 1 mm (2.5 mm voxels), 4× below no
+    registration, and mask-aware sliding helps; landmarks likewise; folding < 0.1 %."""
+    ph = quick_phantom
+    ref, tgt = ph.reference_phase, 0
+    lungs = ph.masks["lungs"]
+    U = ph.displacement(tgt)
+    F, M = (ph.ct[ref], ph.grid), (ph.ct[tgt], ph.grid)
+    r = register(F, M, mask=lungs, fixed_landmarks=ph.landmarks[ref],
+                 moving_landmarks=ph.landmarks[tgt])
+    e = D.endpoint_error(r.displacement, U, lungs)
+    e0 = D.endpoint_error(np.zeros_like(U), U, lungs)
+    assert e["mean"] < 1.0 and e["mean"] < 0.25 * e0["mean"], (e, e0)
+    lm = r.diagnostics["landmarks"]["unsnapped"]["magnitude"]
+    assert lm["mean"] < 1.0, lm
+    assert r.diagnostics["jacobian"]["folding_fraction"] < 1e-3
+    plain = register(F, M)
+    assert D.endpoint_error(plain.displacement, U, lungs)["mean"] > 1.3 * e["mean"]

@@ -1,0 +1,127 @@
+"""Every registration numba kernel agrees with its NumPy twin (kernels/registration.py).
+
+Random inputs on small odd-sized lattices (so that red-black parity, borders and
+anisotropic spacing are all exercised), both float32 and float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from voxlung.kernels import registration as K
+
+SHAPE = (5, 6, 7)
+SP = (0.9, 1.3, 2.1)  # sx, sy, sz
+
+
+def _tol(dtype):
+    return 2e-5 if dtype == np.float32 else 1e-11
+
+
+@pytest.fixture(params=[np.float32, np.float64], ids=["f32", "f64"])
+def dtype(request):
+    return request.param
+
+
+def test_warp_trilinear_matches_twin(rng, dtype):
+    src = rng.random(SHAPE).astype(dtype)
+    flow = (rng.standard_normal(SHAPE + (3,)) * 2.5).astype(dtype)  # some points fall outside
+    out = np.empty(SHAPE, dtype)
+    valid = np.empty(SHAPE, np.uint8)
+    K.warp_trilinear(src, flow, *SP, out, valid)
+    ref, vref = K.warp_trilinear_ref(src, flow, *SP)
+    assert np.max(np.abs(out - ref)) < _tol(dtype)
+    assert np.array_equal(valid, vref)
+    assert 0 < valid.sum() < valid.size
+
+
+def test_warp_zero_flow_is_identity(rng, dtype):
+    src = rng.random(SHAPE).astype(dtype)
+    out = np.empty(SHAPE, dtype)
+    valid = np.empty(SHAPE, np.uint8)
+    K.warp_trilinear(src, np.zeros(SHAPE + (3,), dtype), *SP, out, valid)
+    assert np.array_equal(out, src) and valid.all()
+
+
+def test_resample_separable_matches_twin(rng, dtype):
+    src = rng.random((3, 4, 5, 3)).astype(dtype)
+    zc, yc, xc = (np.linspace(-0.7, n - 0.2, m) for n, m in ((3, 6), (4, 7), (5, 9)))
+    out = np.empty((6, 7, 9, 3), dtype)
+    K.resample_separable(src, zc, yc, xc, out)
+    assert np.max(np.abs(out - K.resample_separable_ref(src, zc, yc, xc))) < _tol(dtype)
+
+
+def test_data_terms_match_twin(rng, dtype):
+    F = rng.random(SHAPE).astype(dtype)
+    Mw = rng.random(SHAPE).astype(dtype)
+    valid = (rng.random(SHAPE) > 0.2).astype(np.uint8)
+    u = rng.standard_normal(SHAPE + (3,)).astype(dtype)
+    g = np.empty(SHAPE + (3,), dtype)
+    b = np.empty(SHAPE, dtype)
+    K.data_terms(F, Mw, valid, u, *SP, g, b)
+    gr, br = K.data_terms_ref(F, Mw, valid, u, *SP)
+    assert np.max(np.abs(g - gr)) < 10 * _tol(dtype)
+    assert np.max(np.abs(b - br)) < 10 * _tol(dtype)
+
+
+@pytest.mark.parametrize("use_diff", [False, True], ids=["quadratic", "tv"])
+def test_sor_flow_matches_twin(rng, dtype, use_diff):
+    u = rng.standard_normal(SHAPE + (3,)).astype(dtype)
+    g = rng.standard_normal(SHAPE + (3,)).astype(dtype)
+    b = rng.standard_normal(SHAPE).astype(dtype)
+    wd = rng.random(SHAPE).astype(dtype)
+    wd[0, 0, :3] = 0.0  # voxels without data
+    labels = (rng.random(SHAPE) > 0.6).astype(np.uint8)
+    diff = (rng.random(SHAPE) + 0.1).astype(dtype)
+    args = (g, b, wd, labels, diff, use_diff, 0.3, 0.2, 0.1, 0.25, 1.7, 4)
+    ref = K.sor_flow_ref(u, *args)
+    K.sor_flow(u, *args)
+    assert np.max(np.abs(u - ref)) < 50 * _tol(dtype) * max(1.0, np.abs(ref).max())
+
+
+def test_sor_flow_isolated_voxel_takes_normal_flow(dtype):
+    """With slide = 0 a single voxel of its own label has no smoothing neighbour: it must take
+    the normal flow ``u = -b g / |g|²`` (data residual zero), not divide by zero."""
+    shape = (3, 3, 3)
+    u = np.zeros(shape + (3,), dtype)
+    g = np.zeros(shape + (3,), dtype)
+    g[1, 1, 1] = (1.0, 2.0, 2.0)
+    b = np.zeros(shape, dtype)
+    b[1, 1, 1] = -0.9
+    labels = np.zeros(shape, np.uint8)
+    labels[1, 1, 1] = 1
+    K.sor_flow(u, g, b, np.ones(shape, dtype), labels, np.ones((1, 1, 1), dtype), False,
+               1.0, 1.0, 1.0, 0.0, 1.0, 3)
+    assert np.allclose(u[1, 1, 1], [0.1, 0.2, 0.2], atol=1e-6)
+    assert np.all(np.isfinite(u))
+
+
+def test_robust_weights_match_twin(rng, dtype):
+    g = rng.standard_normal(SHAPE + (3,)).astype(dtype)
+    b = rng.standard_normal(SHAPE).astype(dtype)
+    u = rng.standard_normal(SHAPE + (3,)).astype(dtype)
+    valid = (rng.random(SHAPE) > 0.3).astype(np.uint8)
+    out = np.empty(SHAPE, dtype)
+    K.robust_data_weights(g, b, u, valid, 0.05, out)
+    assert np.max(np.abs(out - K.robust_data_weights_ref(g, b, u, valid, 0.05))) < _tol(dtype)
+
+
+def test_tv_diffusivity_matches_twin(rng, dtype):
+    u = rng.standard_normal(SHAPE + (3,)).astype(dtype)
+    out = np.empty(SHAPE, dtype)
+    K.tv_diffusivity(u, *SP, 0.1, out)
+    assert np.max(np.abs(out - K.tv_diffusivity_ref(u, *SP, 0.1))) < _tol(dtype)
+
+
+def test_jacobian_matches_twin_and_affine_exact(rng, dtype):
+    u = (0.3 * rng.standard_normal(SHAPE + (3,))).astype(dtype)
+    out = np.empty(SHAPE, dtype)
+    K.jacobian_det(u, *SP, out)
+    assert np.max(np.abs(out - K.jacobian_det_ref(u, *SP))) < 20 * _tol(dtype)
+    # an affine field u = A x has det(I + A) everywhere, borders included
+    A = np.array([[0.1, 0.05, 0.0], [-0.02, -0.1, 0.03], [0.0, 0.04, 0.2]])
+    k, j, i = np.meshgrid(*(np.arange(n) for n in SHAPE), indexing="ij")
+    x = np.stack([i * SP[0], j * SP[1], k * SP[2]], axis=-1)
+    ua = (x @ A.T).astype(dtype)
+    K.jacobian_det(ua, *SP, out)
+    assert np.max(np.abs(out - np.linalg.det(np.eye(3) + A))) < 20 * _tol(dtype)

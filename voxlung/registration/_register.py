@@ -1,0 +1,309 @@
+"""Public registration entry point :func:`register` and its result (DESIGN §4)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+
+from voxlung.grid import VoxelGrid
+from voxlung.registration import diagnostics as _diag
+from voxlung.registration._optical_flow import solve_level
+from voxlung.registration._pyramid import coarse_to_fine
+
+__all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities"]
+
+#: Named settings. ``finest_level=1`` stops at half resolution (the field is resampled).
+PRESETS: dict[str, dict] = {
+    "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
+             "finest_level": 1},
+    "default": {"levels": 5, "warps": 4, "iterations": 30, "alpha": 0.02,
+                "model": "quadratic", "finest_level": 0},
+    "accurate": {"levels": 5, "warps": 6, "iterations": 50, "alpha": 0.02, "model": "tv",
+                 "finest_level": 0},
+}
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of :func:`register`.
+
+    Attributes
+    ----------
+    displacement : ndarray, ``grid.shape + (3,)``
+        ``u`` in mm, LPS components (x, y, z) as last axis, on the fixed grid:
+        fixed point ``X`` ↦ ``X + u(X)`` in the moving image.
+    grid : VoxelGrid
+        The fixed image's lattice.
+    confidence : ndarray, ``grid.shape``, float32 in [0, 1]
+        Per-voxel confidence τ (see :func:`voxlung.registration.diagnostics.confidence_map`).
+    diagnostics : dict
+        Jacobian statistics, residuals, τ summary, landmark error and inverse consistency
+        (when asked for), per-level timings.
+    options : dict
+        The settings used (preset resolved).
+    """
+
+    displacement: np.ndarray
+    grid: VoxelGrid
+    confidence: np.ndarray
+    diagnostics: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)
+
+    def warp(self, moving: np.ndarray) -> np.ndarray:
+        """The moving image resampled on the fixed grid: ``moving(X + u(X))`` (trilinear)."""
+        from voxlung.registration.warp import warp_image
+
+        return warp_image(np.asarray(moving), self.grid, self.displacement)
+
+    def landmark_error(self, fixed_points, moving_points, *, snap: bool = False) -> dict:
+        """See :func:`voxlung.registration.diagnostics.landmark_error`."""
+        return _diag.landmark_error(self.displacement, self.grid, fixed_points, moving_points,
+                                    snap=snap)
+
+    def report(self) -> dict:
+        """JSON-ready summary: grid, options, diagnostics."""
+        return {"grid": self.grid.as_dict(), "options": self.options,
+                "diagnostics": self.diagnostics,
+                "convention": "u on the fixed grid, mm, LPS, X -> X + u(X)"}
+
+
+# ------------------------------------------------------------------------ inputs
+def _as_image(image, grid: VoxelGrid | None, name: str):
+    """(array, grid) from an array (+grid), an (array, grid) tuple or a SimpleITK image."""
+    if isinstance(image, tuple) and len(image) == 2 and isinstance(image[1], VoxelGrid):
+        arr, g = image
+    elif hasattr(image, "GetSize") and hasattr(image, "GetSpacing"):
+        import SimpleITK as sitk
+
+        g = VoxelGrid.from_sitk(image)
+        arr = sitk.GetArrayFromImage(image)
+    else:
+        arr, g = image, grid
+    arr = np.asarray(arr)
+    if arr.ndim != 3:
+        raise ValueError(f"{name} must be a 3D scalar image [z, y, x], got shape {arr.shape}")
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(f"{name}: dtype {arr.dtype} is not numeric")
+    if g is None:
+        g = VoxelGrid(arr.shape, 1.0)
+    g.check_array(arr, name)
+    if min(arr.shape) < 2:
+        raise ValueError(f"{name}: every axis needs at least 2 voxels, got shape {arr.shape}")
+    return arr, g
+
+
+def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str = "auto",
+                          dtype=np.float32) -> tuple[np.ndarray, np.ndarray, str]:
+    """Map both images to a common scale of order 1; returns ``(F, M, method_used)``.
+
+    * ``"hu"``: CT in Hounsfield units → density-like ``clip(HU + 1000, 0, 1200) / 1000``
+      (air 0, water 1), the scale on which mass preservation holds;
+    * ``"minmax"``: joint 0.5–99.5 percentile window to [0, 1];
+    * ``"none"``: as given;
+    * ``"auto"``: ``"hu"`` if the images look like CT (joint minimum below −500 and maximum
+      above −200), else ``"minmax"``.
+
+    Non-finite voxels become the joint minimum. The same map is applied to both images.
+    """
+    F = np.asarray(fixed, dtype=dtype)
+    M = np.asarray(moving, dtype=dtype)
+    if method == "auto":
+        lo = min(float(np.nanmin(F)), float(np.nanmin(M)))
+        hi = max(float(np.nanmax(F)), float(np.nanmax(M)))
+        method = "hu" if (lo < -500 and hi > -200) else "minmax"
+    if method == "hu":
+        F = np.clip(F + 1000.0, 0.0, 1200.0) / 1000.0
+        M = np.clip(M + 1000.0, 0.0, 1200.0) / 1000.0
+    elif method == "minmax":
+        both = np.concatenate([F[::2, ::2, ::2].ravel(), M[::2, ::2, ::2].ravel()])
+        both = both[np.isfinite(both)]
+        lo, hi = (np.percentile(both, [0.5, 99.5]) if both.size else (0.0, 1.0))
+        if not hi > lo:
+            lo, hi = (float(both.min()), float(both.max())) if both.size else (0.0, 1.0)
+        scale = 1.0 / (hi - lo) if hi > lo else 1.0
+        F = np.clip((F - lo) * scale, -0.5, 1.5)
+        M = np.clip((M - lo) * scale, -0.5, 1.5)
+    elif method != "none":
+        raise ValueError(f"normalize must be 'auto', 'hu', 'minmax' or 'none', got {method!r}")
+    for a in (F, M):
+        bad = ~np.isfinite(a)
+        if bad.any():
+            a[bad] = np.nanmin(a[~bad]) if (~bad).any() else 0.0
+    return (np.ascontiguousarray(F, dtype=dtype), np.ascontiguousarray(M, dtype=dtype), method)
+
+
+def _resolve(preset: str, **overrides) -> dict:
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    opts = dict(PRESETS[preset])
+    opts.update({k: v for k, v in overrides.items() if v is not None})
+    for key in ("levels", "warps", "iterations"):
+        if int(opts[key]) < 1:
+            raise ValueError(f"{key} must be >= 1, got {opts[key]}")
+        opts[key] = int(opts[key])
+    if not opts["alpha"] > 0:
+        raise ValueError(f"alpha must be > 0, got {opts['alpha']}")
+    if opts["model"] not in ("quadratic", "tv"):
+        raise ValueError(f"model must be 'quadratic' or 'tv', got {opts['model']!r}")
+    opts["finest_level"] = int(min(max(opts["finest_level"], 0), opts["levels"] - 1))
+    return opts
+
+
+# -------------------------------------------------------------------------- API
+def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
+             moving_grid: VoxelGrid | None = None, preset: str = "default",
+             levels: int | None = None, warps: int | None = None, iterations: int | None = None,
+             alpha: float | None = None, model: str | None = None,
+             finest_level: int | None = None, sliding: bool | None = None,
+             slide_weight: float = 0.0, normalize: str = "auto", mass_preserving: bool = False,
+             omega: float = 1.8, min_size: int = 8, dtype=np.float32,
+             inverse_consistency: bool = False, fixed_landmarks=None, moving_landmarks=None,
+             diagnostics: bool = True, progress=None) -> RegistrationResult:
+    """Deformable registration of two CT volumes by multiresolution variational optical flow.
+
+    Finds ``u`` on the fixed grid such that ``moving(X + u(X)) ≈ fixed(X)``: a Gaussian
+    pyramid (anisotropy-aware), several warps per level, and at each warp a Horn–Schunck
+    (``model="quadratic"``) or robust TV-L1-type (``model="tv"``) energy linearised by a
+    local Taylor expansion, solved by red-black SOR (numba). See
+    :mod:`voxlung.registration._optical_flow` for the energy.
+
+    Parameters
+    ----------
+    fixed, moving : ndarray ``[z, y, x]`` with ``grid``, an ``(array, VoxelGrid)`` tuple (as
+        :func:`voxlung.io.read_image` returns) or a ``SimpleITK.Image``
+        The reference (e.g. end-exhale) and the target phase; same lattice required.
+    mask : ndarray of bool, ``grid.shape``, optional
+        Lung mask on the fixed grid: statistics are reported inside it, and with
+        ``sliding`` the smoothness term is applied inside and outside separately.
+    grid, moving_grid : VoxelGrid, optional
+        Geometry for plain arrays (``moving_grid`` defaults to ``grid``). Without any, unit
+        spacing is assumed.
+    preset : {"fast", "default", "accurate"}
+        Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, model,
+        finest_level`` given explicitly overrides the preset.
+    levels : int
+        Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
+        axis).
+    warps, iterations : int
+        Linearisations per level and SOR sweeps per linearisation.
+    alpha : float
+        Smoothness weight α (squared normalised-intensity units; spacing independent).
+    model : {"quadratic", "tv"}
+    finest_level : int
+        Stop at this pyramid level (0 = full resolution) and resample the field up.
+    sliding : bool, optional
+        Smooth inside and outside ``mask`` separately (default: True when a mask is given).
+    slide_weight : float in [0, 1]
+        Coupling left across the mask boundary when sliding (0 = free sliding).
+    normalize : {"auto", "hu", "minmax", "none"}
+        Intensity normalisation, see :func:`normalize_intensities`.
+    mass_preserving : bool
+        Use the mass-preserving data term ``ρ_M(X + u) det(I + ∇u) = ρ_F(X)`` (densities from
+        HU; use with ``normalize="hu"``).
+    omega : float in (0, 2)
+        SOR relaxation factor.
+    dtype : numpy float dtype
+        Working precision (float32 default; float64 gives the same field to ~1e-4 mm).
+    inverse_consistency : bool
+        Also register moving → fixed and report the inverse-consistency error (twice the time).
+    fixed_landmarks, moving_landmarks : (N, 3) array_like, LPS mm, optional
+        Landmark pairs; their error (snapped and unsnapped) goes into the diagnostics.
+    diagnostics : bool
+        Compute Jacobian, residual and τ statistics (τ is always computed).
+    progress : callable(str), optional
+        Receives one line per finished level.
+
+    Returns
+    -------
+    RegistrationResult
+        ``displacement`` (mm, LPS, fixed grid), ``confidence`` τ, ``diagnostics``.
+
+    Raises
+    ------
+    ValueError
+        Images of different shape, spacing, origin or direction; a mask of the wrong shape;
+        a bad option.
+    """
+    t_start = time.perf_counter()
+    F0, g = _as_image(fixed, grid, "fixed")
+    M0, gm = _as_image(moving, moving_grid if moving_grid is not None else grid, "moving")
+    g.check_same(gm, "moving image")
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float32, np.float64):
+        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+    if not 0.0 < omega < 2.0:
+        raise ValueError(f"omega must lie in (0, 2), got {omega}")
+    if not 0.0 <= slide_weight <= 1.0:
+        raise ValueError(f"slide_weight must lie in [0, 1], got {slide_weight}")
+    opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
+                    model=model, finest_level=finest_level)
+    if mask is not None:
+        if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
+            g.check_same(mask[1], "mask")
+            mask = mask[0]
+        mask = np.asarray(mask)
+        g.check_array(mask, "mask")
+        mask = mask.astype(bool)
+        if not mask.any():
+            raise ValueError("mask is empty")
+    sliding = (mask is not None) if sliding is None else bool(sliding)
+    if sliding and mask is None:
+        raise ValueError("sliding=True needs a mask")
+    labels = (mask.astype(np.uint8) if sliding else np.zeros(g.shape, dtype=np.uint8))
+    F, M, norm_used = normalize_intensities(F0, M0, method=normalize, dtype=dtype)
+    solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
+                     iterations=opts["iterations"], model=opts["model"],
+                     slide=(slide_weight if sliding else 1.0), omega=omega,
+                     mass_preserving=mass_preserving)
+    u_lat, level_info = coarse_to_fine(F, M, g, labels, solver, levels=opts["levels"],
+                                       min_size=min_size, finest_level=opts["finest_level"],
+                                       progress=progress)
+    t_solve = time.perf_counter() - t_start
+
+    from voxlung.registration.warp import warp_image
+
+    identity = np.allclose(g.direction, np.eye(3))
+    u = u_lat if identity else g.vector_to_world(u_lat).astype(dtype)
+    del u_lat
+    warped, valid = warp_image(M, g, u, return_valid=True)
+    tau, tau_info = _diag.confidence_map(F, warped, g, valid=valid)
+    diag: dict = {"normalize": norm_used, "levels": level_info, "seconds_solve": t_solve,
+                  "confidence": tau_info, "sliding": sliding}
+    if not np.all(np.isfinite(u)):  # never hand back NaN (DESIGN §9)
+        n_bad = int(np.sum(~np.isfinite(u)))
+        u = np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0)
+        tau[~np.all(np.isfinite(u), axis=-1)] = 0.0
+        diag["non_finite_replaced"] = n_bad
+    if diagnostics:
+        diag["jacobian"] = _diag.jacobian_stats(u, g, mask)
+        diag["residual_before"] = _diag.residual_stats(F, M, mask)
+        diag["residual_after"] = _diag.residual_stats(F, warped, mask)
+        diag["residual_units"] = "normalised intensity" if norm_used != "none" else "input"
+    del warped
+    if fixed_landmarks is not None or moving_landmarks is not None:
+        if fixed_landmarks is None or moving_landmarks is None:
+            raise ValueError("give both fixed_landmarks and moving_landmarks")
+        diag["landmarks"] = {
+            "unsnapped": _diag.landmark_error(u, g, fixed_landmarks, moving_landmarks),
+            "snapped": _diag.landmark_error(u, g, fixed_landmarks, moving_landmarks, snap=True)}
+    if inverse_consistency:
+        back = register((M0, g), (F0, g), mask=None, preset=preset, levels=levels, warps=warps,
+                        iterations=iterations, alpha=alpha, model=model,
+                        finest_level=finest_level, sliding=False, normalize=normalize,
+                        mass_preserving=mass_preserving, omega=omega, min_size=min_size,
+                        dtype=dtype, diagnostics=False)
+        diag["inverse_consistency"] = _diag.inverse_consistency(u, back.displacement, g, mask)
+        diag["inverse_consistency"]["note"] = ("backward registration without a mask (the mask "
+                                               "lives on the fixed grid)")
+    diag["seconds_total"] = time.perf_counter() - t_start
+    options = dict(opts, preset=preset, normalize=normalize, mass_preserving=mass_preserving,
+                   sliding=sliding, slide_weight=slide_weight, omega=omega,
+                   dtype=str(dtype), min_size=min_size)
+    return RegistrationResult(u, g, tau, diag, options)
+
+
+def _solver(F, M, grid, u, labels, **kw):
+    return solve_level(F, M, grid, u, labels, **kw)

@@ -1,0 +1,134 @@
+"""``voxlung register``: deformable registration of two CT volumes from the command line.
+
+    voxlung register FIXED MOVING -o DISP.nii.gz [--mask M]
+        [--fixed-landmarks F --moving-landmarks M] [--preset fast|default|accurate]
+        [--json REPORT]
+
+Reads anything :func:`voxlung.io.read_image` reads (NIfTI, MetaImage, NRRD, DICOM folders) and
+writes an ITK displacement field (vector image on the fixed grid, LPS mm, float64) that 3D
+Slicer, elastix/transformix and plastimatch read.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from voxlung.errors import InputError
+
+
+def add_commands(subparsers) -> None:
+    p = subparsers.add_parser(
+        "register", help="deformable registration (multiresolution optical flow)",
+        description="Register MOVING to FIXED: writes u on the fixed grid (mm, LPS) with "
+                    "moving(X + u(X)) ≈ fixed(X), as an ITK displacement field.")
+    p.add_argument("fixed", help="reference image (e.g. end-exhale phase)")
+    p.add_argument("moving", help="image to register (e.g. end-inhale phase)")
+    p.add_argument("-o", "--output", required=True, help="displacement field file (.nii.gz, ...)")
+    p.add_argument("--mask", help="lung mask on the fixed grid (enables sliding regularisation)")
+    p.add_argument("--fixed-landmarks", help="landmarks of the fixed image (DIR-Lab .txt, "
+                   "Slicer .mrk.json/.fcsv, CSV in mm)")
+    p.add_argument("--moving-landmarks", help="corresponding landmarks of the moving image")
+    p.add_argument("--preset", choices=["fast", "default", "accurate"], default="default")
+    p.add_argument("--alpha", type=float, help="smoothness weight (overrides the preset)")
+    p.add_argument("--levels", type=int, help="pyramid levels (overrides the preset)")
+    p.add_argument("--warps", type=int, help="warps per level (overrides the preset)")
+    p.add_argument("--iterations", type=int, help="SOR sweeps per warp (overrides the preset)")
+    p.add_argument("--model", choices=["quadratic", "tv"], help="regulariser (overrides preset)")
+    p.add_argument("--no-sliding", action="store_true",
+                   help="one smoothness across the mask boundary")
+    p.add_argument("--mass-preserving", action="store_true",
+                   help="mass-preserving data term (CT densities)")
+    p.add_argument("--inverse-consistency", action="store_true",
+                   help="also register MOVING→FIXED and report the inverse-consistency error")
+    p.add_argument("--confidence", help="also write the confidence map τ to this file")
+    p.add_argument("--warped", help="also write the moving image warped onto the fixed grid")
+    p.add_argument("--json", help="write the diagnostics report (JSON) to this file")
+    p.set_defaults(func=run_register)
+
+
+def _summary(diag: dict) -> str:
+    lines = []
+    j = diag.get("jacobian")
+    if j:
+        lines.append(f"  Jacobian det: min {j['min']:.3f}, mean {j['mean']:.3f}, "
+                     f"folding {100 * j['folding_fraction']:.4f} %")
+    lm = diag.get("landmarks")
+    if lm:
+        for kind in ("unsnapped", "snapped"):
+            m = lm[kind]["magnitude"]
+            b = lm[kind]["before"]["magnitude"]
+            pd = lm[kind]["per_direction"]
+            lines.append(f"  landmarks ({kind}, n={lm[kind]['n']}): {m['mean']:.2f} ± "
+                         f"{m['sd']:.2f} mm (before {b['mean']:.2f} ± {b['sd']:.2f}); "
+                         + ", ".join(f"{k} {v['mean']:.2f}" for k, v in pd.items()))
+    ic = diag.get("inverse_consistency")
+    if ic:
+        lines.append(f"  inverse consistency: mean {ic['mean']:.3f} mm, p95 {ic['p95']:.3f} mm")
+    lines.append(f"  mean confidence τ: {diag['confidence']['mean_tau']:.3f}; "
+                 f"time {diag['seconds_total']:.1f} s")
+    return "\n".join(lines)
+
+
+def run_register(args) -> int:
+    from voxlung.io import read_image, read_landmarks, write_image
+    from voxlung.registration import register
+
+    fixed, grid = read_image(args.fixed)
+    moving, mgrid = read_image(args.moving)
+    for name, a in (("fixed", fixed), ("moving", moving)):
+        if a.ndim != 3:
+            raise InputError(f"{name} image must be scalar (one value per voxel), got array "
+                             f"shape {a.shape}")
+    grid.check_same(mgrid, f"moving image {args.moving}")
+    mask = None
+    if args.mask:
+        marr, mg = read_image(args.mask)
+        grid.check_same(mg, f"mask {args.mask}")
+        mask = marr > 0
+        if not mask.any():
+            raise InputError(f"mask {args.mask} is empty")
+    if bool(args.fixed_landmarks) != bool(args.moving_landmarks):
+        raise InputError("give both --fixed-landmarks and --moving-landmarks")
+    X = Y = None
+    if args.fixed_landmarks:
+        X = read_landmarks(args.fixed_landmarks, grid=grid)
+        Y = read_landmarks(args.moving_landmarks, grid=mgrid)
+        if X.shape != Y.shape:
+            raise InputError(f"landmark files hold {len(X)} and {len(Y)} points; they must "
+                             "correspond one to one")
+    res = register((fixed, grid), (moving, mgrid), mask=mask, preset=args.preset,
+                   alpha=args.alpha, levels=args.levels, warps=args.warps,
+                   iterations=args.iterations, model=args.model,
+                   sliding=(False if args.no_sliding else None),
+                   mass_preserving=args.mass_preserving,
+                   inverse_consistency=args.inverse_consistency, fixed_landmarks=X,
+                   moving_landmarks=Y,
+                   progress=lambda s: print("  " + s, file=sys.stderr))
+    out = write_image(args.output, res.displacement.astype(np.float64), grid)
+    print(f"wrote displacement field {out} (mm, LPS, fixed grid {grid.shape[::-1]} x,y,z)")
+    if args.confidence:
+        write_image(args.confidence, res.confidence, grid)
+    if args.warped:
+        write_image(args.warped, res.warp(moving.astype(np.float32)), grid)
+    print(_summary(res.diagnostics))
+    if args.json:
+        report = res.report()
+        report["inputs"] = {"fixed": str(args.fixed), "moving": str(args.moving),
+                            "mask": args.mask, "fixed_landmarks": args.fixed_landmarks,
+                            "moving_landmarks": args.moving_landmarks,
+                            "output": str(args.output)}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2, default=_jsonable))
+    return 0
+
+
+def _jsonable(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")

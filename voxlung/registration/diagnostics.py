@@ -1,0 +1,227 @@
+"""How good is a displacement field? Landmarks, inverse consistency, Jacobian, residual, τ.
+
+All fields follow DESIGN §2: ``u`` on the fixed grid, ``grid.shape + (3,)``, mm, LPS, mapping
+a fixed point ``X`` to ``X + u(X)`` in the moving image. Points are ``(N, 3)`` LPS mm.
+Directions are reported as LR (x), AP (y) and SI (z).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from voxlung.grid import VoxelGrid
+from voxlung.kernels import registration as _k
+
+__all__ = ["sample_field", "landmark_error", "jacobian_determinant", "jacobian_stats",
+           "inverse_consistency", "residual_stats", "noise_sigma", "confidence_map",
+           "endpoint_error"]
+
+_DIRS = ("LR", "AP", "SI")
+
+
+def _lattice(u: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """Field components along the lattice axes (a view when the direction is the identity)."""
+    if np.allclose(grid.direction, np.eye(3)):
+        return u
+    return grid.vector_to_lattice(u).astype(u.dtype)
+
+
+def sample_field(u: np.ndarray, grid: VoxelGrid, points) -> np.ndarray:
+    """Trilinear samples of field ``u`` at LPS points ``(N, 3)`` mm (clamped at the border)."""
+    grid.check_array(u, "displacement", vector=True)
+    idx = grid.index_from_world(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    coords = idx[:, ::-1].T  # (k, j, i)
+    return np.stack([ndimage.map_coordinates(np.asarray(u[..., c], dtype=np.float64), coords,
+                                             order=1, mode="nearest") for c in range(3)], axis=-1)
+
+
+def _stats(e: np.ndarray) -> dict:
+    e = np.asarray(e, dtype=np.float64)
+    if e.size == 0:
+        return {"mean": float("nan"), "sd": float("nan"), "p95": float("nan"),
+                "max": float("nan")}
+    return {"mean": float(e.mean()), "sd": float(e.std()), "p95": float(np.percentile(e, 95)),
+            "max": float(e.max())}
+
+
+def landmark_error(u: np.ndarray, grid: VoxelGrid, fixed_points, moving_points, *,
+                   snap: bool = False) -> dict:
+    """Target registration error of landmark pairs.
+
+    Parameters
+    ----------
+    u : ndarray, ``grid.shape + (3,)``, mm, LPS
+    fixed_points, moving_points : array_like, (N, 3), LPS mm
+        Corresponding points in the fixed and the moving image.
+    snap : bool
+        ``False`` (unsnapped): ``u`` is interpolated at the exact fixed points.
+        ``True`` (snapped, the DIR-Lab habit): fixed points are moved to their nearest voxel
+        centre, ``u`` is read there, and the predicted moving point is rounded to the nearest
+        voxel centre before comparing.
+
+    Returns
+    -------
+    dict with ``n``, ``snapped``, ``magnitude`` (mean, sd, p95, max in mm), ``per_direction``
+    (mean ± sd of the absolute LR/AP/SI error), ``before`` (the same for ``u = 0``).
+    """
+    X = np.asarray(fixed_points, dtype=np.float64).reshape(-1, 3)
+    Y = np.asarray(moving_points, dtype=np.float64).reshape(-1, 3)
+    if X.shape != Y.shape:
+        raise ValueError(f"fixed and moving landmarks differ in number: {X.shape} vs {Y.shape}")
+    if snap:
+        X = grid.world_from_index(np.round(grid.index_from_world(X)))
+    pred = X + sample_field(u, grid, X)
+    if snap:
+        pred = grid.world_from_index(np.round(grid.index_from_world(pred)))
+    d = pred - Y
+    d0 = X - Y
+
+    def table(dv):
+        mag = np.linalg.norm(dv, axis=1)
+        return {"magnitude": _stats(mag),
+                "per_direction": {n: {"mean": float(np.abs(dv[:, a]).mean()),
+                                      "sd": float(np.abs(dv[:, a]).std()),
+                                      "signed_mean": float(dv[:, a].mean())}
+                                  for a, n in enumerate(_DIRS)}}
+
+    out = {"n": int(len(X)), "snapped": bool(snap), "units": "mm"}
+    out.update(table(d))
+    out["before"] = table(d0)
+    return out
+
+
+def jacobian_determinant(u: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """``det(I + ∇u)`` per voxel (central differences, mm); < 0 means folding."""
+    grid.check_array(u, "displacement", vector=True)
+    ul = np.ascontiguousarray(_lattice(u, grid))
+    out = np.empty(grid.shape, dtype=np.result_type(u.dtype, np.float32))
+    _k.jacobian_det(ul, *map(float, grid.spacing), out)
+    return out
+
+
+def jacobian_stats(u: np.ndarray, grid: VoxelGrid, mask=None) -> dict:
+    """Jacobian determinant statistics (inside ``mask`` if given) and the folding fraction."""
+    J = jacobian_determinant(u, grid)
+    sel = J[mask] if mask is not None else J.reshape(-1)
+    if sel.size == 0:
+        sel = J.reshape(-1)
+    return {"min": float(sel.min()), "max": float(sel.max()), "mean": float(sel.mean()),
+            "sd": float(sel.std()), "p01": float(np.percentile(sel, 1)),
+            "p99": float(np.percentile(sel, 99)),
+            "folding_fraction": float(np.mean(sel <= 0.0)),
+            "folding_voxels": int(np.sum(sel <= 0.0)), "voxels": int(sel.size)}
+
+
+def inverse_consistency(u_fw: np.ndarray, u_bw: np.ndarray, grid: VoxelGrid, mask=None) -> dict:
+    """Inverse-consistency error ``|u_fw(X) + u_bw(X + u_fw(X))|`` (mm).
+
+    ``u_fw`` registers fixed → moving (on the fixed grid), ``u_bw`` moving → fixed (on the
+    moving grid, which must be the same lattice). Statistics inside ``mask`` if given.
+    """
+    grid.check_array(u_fw, "forward displacement", vector=True)
+    grid.check_array(u_bw, "backward displacement", vector=True)
+    from voxlung.registration.warp import warp_image
+
+    comp = np.stack([warp_image(np.ascontiguousarray(u_bw[..., c]), grid, u_fw)
+                     for c in range(3)], axis=-1)
+    e = np.linalg.norm(u_fw + comp, axis=-1)
+    sel = e[mask] if mask is not None else e.reshape(-1)
+    out = _stats(sel)
+    out["units"] = "mm"
+    return out
+
+
+def endpoint_error(u: np.ndarray, truth: np.ndarray, mask=None) -> dict:
+    """Endpoint error ``|u − truth|`` statistics (mm), inside ``mask`` if given."""
+    e = np.linalg.norm(np.asarray(u, np.float64) - truth, axis=-1)
+    out = _stats(e[mask] if mask is not None else e.reshape(-1))
+    out["units"] = "mm"
+    return out
+
+
+def residual_stats(fixed: np.ndarray, warped: np.ndarray, mask=None) -> dict:
+    """Intensity residual ``warped − fixed`` (in the images' units): mean |r|, rms, p95."""
+    r = np.asarray(warped, np.float64) - np.asarray(fixed, np.float64)
+    if mask is not None:
+        r = r[mask]
+    a = np.abs(r)
+    return {"mean_abs": float(a.mean()), "rms": float(np.sqrt(np.mean(r * r))),
+            "p95_abs": float(np.percentile(a, 95)), "max_abs": float(a.max())}
+
+
+def noise_sigma(image: np.ndarray) -> float:
+    """Robust white-noise σ estimate: MAD of ``I − mean of its 6 neighbours``.
+
+    For white noise of σ that difference has variance ``σ² (1 + 1/6)``; the median absolute
+    deviation ignores the few large values at edges.
+    """
+    a = np.asarray(image, np.float32)
+    if min(a.shape) < 3:
+        return 0.0
+    c = a[1:-1, 1:-1, 1:-1]
+    nb = (a[:-2, 1:-1, 1:-1] + a[2:, 1:-1, 1:-1] + a[1:-1, :-2, 1:-1] + a[1:-1, 2:, 1:-1]
+          + a[1:-1, 1:-1, :-2] + a[1:-1, 1:-1, 2:]) / 6.0
+    d = c - nb
+    mad = np.median(np.abs(d - np.median(d)))
+    return float(1.4826 * mad / np.sqrt(7.0 / 6.0))
+
+
+def _smoothed_gradient_energy(image: np.ndarray, spacing_zyx, sigma_vox: float):
+    """``|∇(G_σ * I)|²`` (mm⁻²) and, for unit white noise, its expected value."""
+    grad2 = np.zeros(image.shape, dtype=np.float32)
+    for axis in range(3):
+        order = [0, 0, 0]
+        order[axis] = 1
+        d = ndimage.gaussian_filter(np.asarray(image, np.float32), sigma_vox, order=order,
+                                    mode="nearest") / spacing_zyx[axis]
+        grad2 += d * d
+    # noise gain: energy of the derivative-of-Gaussian impulse responses
+    n = int(2 * np.ceil(4 * sigma_vox) + 3)
+    delta = np.zeros((n, n, n))
+    delta[n // 2, n // 2, n // 2] = 1.0
+    gain = 0.0
+    for axis in range(3):
+        order = [0, 0, 0]
+        order[axis] = 1
+        h = ndimage.gaussian_filter(delta, sigma_vox, order=order, mode="constant")
+        gain += float(np.sum(h * h)) / spacing_zyx[axis] ** 2
+    return grad2, gain
+
+
+def confidence_map(fixed: np.ndarray, warped: np.ndarray, grid: VoxelGrid, *, valid=None,
+                   sigma_vox: float = 1.0, residual_k: float = 3.0) -> tuple[np.ndarray, dict]:
+    """Per-voxel confidence τ ∈ [0, 1] of a registration (for fusion, DESIGN §5).
+
+    ``τ = τ_texture · τ_residual`` where
+
+    * ``τ_texture = s / (s + 4 s_noise)``, ``s = |∇(G_σ * F)|²`` is the local structure of the
+      fixed image and ``s_noise`` the value white noise of the estimated σ
+      (:func:`noise_sigma`) would give: flow is only determined where there is structure
+      above the noise (textureless or noise-dominated regions get τ → 0);
+    * ``τ_residual = exp(−½ (r / (k σ_r))²)`` with ``r`` the final intensity residual and
+      ``σ_r`` its robust spread (plus the noise floor): voxels the warp could not match
+      get low confidence.
+
+    Zero where the moving sample fell outside the image (``valid == 0``).
+    Returns ``(tau, info)``.
+    """
+    F = np.asarray(fixed, np.float32)
+    rng = float(np.ptp(F)) if F.size else 0.0
+    sigma_n = noise_sigma(F)
+    s, gain = _smoothed_gradient_energy(F, grid.spacing_zyx, sigma_vox)
+    floor = (1e-4 * max(rng, 1e-12) / float(np.mean(grid.spacing))) ** 2 + 1e-30
+    s_noise = sigma_n**2 * gain
+    tau_tex = s / (s + 4.0 * s_noise + floor)
+    r = np.asarray(warped, np.float32) - F
+    rv = r if valid is None else r[valid.astype(bool)]
+    sigma_r = 1.4826 * float(np.median(np.abs(rv - np.median(rv)))) if rv.size else 0.0
+    sigma_r = max(sigma_r, np.sqrt(2.0) * sigma_n, 1e-6 * max(rng, 1e-12))
+    tau_res = np.exp(-0.5 * (r / (residual_k * sigma_r)) ** 2)
+    tau = tau_tex * tau_res
+    if valid is not None:
+        tau = np.where(valid.astype(bool), tau, 0.0)
+    tau = np.nan_to_num(tau, nan=0.0, posinf=0.0, neginf=0.0)
+    info = {"noise_sigma": sigma_n, "residual_sigma": sigma_r, "mean_tau": float(tau.mean()),
+            "mean_tau_texture": float(tau_tex.mean())}
+    return tau.astype(np.float32), info
