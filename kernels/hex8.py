@@ -72,11 +72,7 @@ def hex8_apply(u, E, free, rows, cols, vals, out):
     """
     nz, ny, nx = E.shape
     nnz = vals.shape[0]
-    for k in nb.prange(nz + 1):
-        for j in range(ny + 1):
-            for i in range(nx + 1):
-                for c in range(3):
-                    out[k, j, i, c] = 0.0
+    out[...] = 0.0
     for parity in range(2):
         nlayers = (nz - parity + 1) // 2
         for kk in nb.prange(nlayers):

@@ -27,7 +27,10 @@ coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised
 (SuperLU). Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned)
 of degree ``degree``, pre and post, on the interval
 ``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from power iterations; the
-V-cycle is symmetric, so it is a valid CG preconditioner.
+V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
+``[λ_max/30, λ_max]`` was chosen by measurement: degrees 3…12 cost about the same
+time to rtol 1e-8 on the benchmark cube and the POPI lung, and degree 6 needs
+~25 % fewer iterations than degree 3 (more robust when a problem is hard).
 """
 
 from __future__ import annotations
@@ -128,8 +131,8 @@ class GeometricMultigrid:
     max_levels : int
     """
 
-    def __init__(self, op: ElasticityOperator, *, coarse: str = "rediscretise", degree: int = 3,
-                 smooth_ratio: float = 12.0, coarse_nodes: int = 3000, max_levels: int = 12):
+    def __init__(self, op: ElasticityOperator, *, coarse: str = "rediscretise", degree: int = 6,
+                 smooth_ratio: float = 30.0, coarse_nodes: int = 3000, max_levels: int = 12):
         if coarse not in ("galerkin", "rediscretise"):
             raise ValueError(f"coarse must be 'galerkin' or 'rediscretise', got {coarse!r}")
         self.coarse = coarse

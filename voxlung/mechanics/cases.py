@@ -1,0 +1,89 @@
+"""Benchmark problems without closed-form answers: one factory each.
+
+* :func:`random_modulus_cube`: the solver benchmark — an ``n³`` cube of voxels
+  with log-uniform random E (seeded), clamped bottom and an axial compression
+  of the top (the micro-FE "axial test"), as used by ParOSol-type solvers.
+* :func:`ct_lung_problem`: a real lung geometry from a chest CT (both lungs
+  segmented), apex and hilum anchored, pleural pressure, for iteration counts
+  and timing at realistic size.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from voxlung.grid import VoxelGrid
+from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.problem import MechanicsProblem
+
+__all__ = ["random_modulus_cube", "axial_test_constraints", "ct_lung_problem"]
+
+
+def axial_test_constraints(shape, spacing, strain: float):
+    """Dirichlet data of the axial test on a box of voxels ``shape`` (z, y, x).
+
+    Bottom nodes (z = 0) clamped in all components; top nodes (z = H) displaced
+    by ``strain · H`` along z and held laterally (u_x = u_y = 0) — the constrained
+    axial test of ParOSol-type micro-FE solvers, so both solve the same problem.
+
+    Returns
+    -------
+    fixed : bool (nz+1, ny+1, nx+1, 3)
+    values : float (nz+1, ny+1, nx+1, 3), mm
+    """
+    nshape = tuple(n + 1 for n in shape)
+    fixed = np.zeros(nshape + (3,), dtype=bool)
+    values = np.zeros(nshape + (3,))
+    fixed[0] = True
+    fixed[-1] = True
+    values[-1, ..., 2] = strain * shape[0] * float(np.asarray(spacing).reshape(-1)[-1])
+    return fixed, values
+
+
+def random_modulus_cube(n: int, *, seed: int = 0, E_min: float = 200.0, E_max: float = 80e3,
+                        nu: float = 0.35, spacing=(1.0, 1.0, 1.0), strain: float = -0.01
+                        ) -> MechanicsProblem:
+    """``n³`` voxels, E log-uniform in ``[E_min, E_max]`` Pa (seeded), axial test.
+
+    Parameters
+    ----------
+    n : int
+        Voxels per edge.
+    spacing : (hx, hy, hz), mm
+    strain : float
+        Prescribed axial strain of the top face (negative = compression).
+    """
+    rng = np.random.default_rng(seed)
+    shape = (n, n, n)
+    E = np.exp(rng.uniform(np.log(E_min), np.log(E_max), shape))
+    fixed, values = axial_test_constraints(shape, spacing, strain)
+    return MechanicsProblem(box_grid(shape, spacing), np.ones(shape, bool), E, nu=nu,
+                            prescribed=(fixed, values))
+
+
+def ct_lung_problem(path: str | Path, *, seed: int = 0, E_min: float = 200.0,
+                    E_max: float = 80e3, nu: float = 0.35, pleural_pressure: float = -100.0,
+                    downsample: int = 1) -> tuple[MechanicsProblem, VoxelGrid]:
+    """Lungs of a chest CT (:func:`voxlung.segment.segment_lungs`: airways removed, vessels
+    filled), anchored at the apex and hilum regions, log-uniform random E (as the cube
+    benchmark), pleural pressure (Pa). ``downsample`` > 1 block-averages the CT first."""
+    from voxlung.io import read_image
+    from voxlung.segment import segment_lungs
+
+    hu, grid = read_image(path)
+    if downsample > 1:
+        f = int(downsample)
+        shape = tuple(n // f for n in hu.shape)
+        hu = hu[:shape[0] * f, :shape[1] * f, :shape[2] * f].reshape(
+            shape[0], f, shape[1], f, shape[2], f).mean(axis=(1, 3, 5))
+        g = grid.downsample(f)
+        grid = VoxelGrid(shape, g.spacing, g.origin, g.direction)
+    seg = segment_lungs(hu, grid)
+    mask = seg.masks["lungs"]
+    anchors = (seg.masks["apex"] | seg.masks["hilum"]) & mask
+    rng = np.random.default_rng(seed)
+    E = np.where(mask, np.exp(rng.uniform(np.log(E_min), np.log(E_max), mask.shape)), 0.0)
+    return MechanicsProblem(grid, mask, E, nu=nu, anchors=anchors,
+                            pleural_pressure=pleural_pressure), grid
