@@ -1,0 +1,59 @@
+"""``voxlung bench NAME --json FILE``: run a benchmark of the source checkout.
+
+Benchmarks live in ``benchmarks/bench_*.py`` beside the package (they compare
+against peer tools of the optional ``bench`` extra, which the library never
+imports), so this command needs a source checkout (an editable install).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+from voxlung.errors import InputError
+
+BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.py",
+              "phantom": "bench_phantom.py"}
+
+
+def benchmarks_dir() -> Path:
+    """The checkout's ``benchmarks/`` folder; :class:`InputError` if this is no checkout."""
+    d = Path(__file__).resolve().parent.parent / "benchmarks"
+    if not (d / "_runner.py").is_file():
+        raise InputError("the benchmarks ship with the source checkout, not with an installed "
+                         "wheel: clone the repository and `pip install -e .[bench]`")
+    return d
+
+
+def load_benchmark(name: str):
+    """Import ``benchmarks/bench_<name>.py`` as a module."""
+    if name not in BENCHMARKS:
+        raise InputError(f"unknown benchmark {name!r}; choose one of {sorted(BENCHMARKS)}")
+    d = benchmarks_dir()
+    root = str(d.parent)
+    if root not in sys.path:
+        sys.path.insert(0, root)
+    spec = importlib.util.spec_from_file_location(f"benchmarks.{name}", d / BENCHMARKS[name])
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(args) -> int:
+    module = load_benchmark(args.name)
+    if hasattr(module, "run_benchmark"):
+        module.run_benchmark(args.json, quick=args.quick)
+        print(f"wrote {args.json}")
+        return 0
+    return int(module.main(["--json", args.json] + (["--quick"] if args.quick else [])) or 0)
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a benchmark (source checkout) and write JSON",
+                       description=__doc__)
+    p.add_argument("name", choices=sorted(BENCHMARKS))
+    p.add_argument("--json", required=True, help="output JSON file")
+    p.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
+    p.set_defaults(func=_run)
