@@ -56,9 +56,9 @@ def _traced(fn):
 
 
 def bench_matvec(op, repeat: int = 5) -> dict:
-    x = np.random.default_rng(0).standard_normal(op.shape)
+    x = np.random.default_rng(0).standard_normal(op.shape) * op.free
     y = np.empty(op.shape)
-    fast = measure(lambda: op.apply(x, y), repeat=repeat, warmup=2, min_time=0.05)
+    fast = measure(lambda: op.apply_masked(x, y), repeat=repeat, warmup=2, min_time=0.05)
     naive = measure(lambda: naive_apply(x, op.E, op.free, op.K_ref, y), repeat=repeat,
                     warmup=1, min_time=0.05)
     n_el = op.n_active_voxels

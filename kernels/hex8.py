@@ -7,8 +7,10 @@ Data layout (shared by every kernel here):
 * ``E``: element (voxel) moduli, float64, shape ``(nz, ny, nx)``; ``E == 0``
   marks an inactive voxel.
 * ``free``: uint8 mask, shape like ``u``; 0 marks a DOF removed from the system
-  (Dirichlet or untouched by any active voxel). The operator applied is
-  ``W A W`` with ``W = diag(free)``.
+  (Dirichlet or untouched by any active voxel). The constrained operator is
+  ``W A W`` with ``W = diag(free)``; :func:`hex8_apply` computes the unmasked
+  ``A u`` and the caller applies ``W`` (inside CG and multigrid every vector
+  already lies in the free subspace, so the input mask costs nothing there).
 
 The fast kernel works in the monomial ("modal") basis of each element: a
 Walsh–Hadamard butterfly turns the 8 nodal values of each component into
@@ -55,15 +57,14 @@ def _butterfly_t(v, c):
                 v[i1] = w0 + w1
 
 
-@nb.njit(cache=True, parallel=True, fastmath=False)
-def hex8_apply(u, E, free, rows, cols, vals, out):
-    """``out = W A W u`` for the hex8 stiffness ``A = Σ_e E_e K_ref`` (modal form).
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def hex8_apply(u, E, rows, cols, vals, out):
+    """``out = A u`` for the hex8 stiffness ``A = Σ_e E_e P_eᵀ K_ref P_e`` (modal form).
 
     Parameters
     ----------
     u : float64 (nz+1, ny+1, nx+1, 3)
     E : float64 (nz, ny, nx)
-    free : uint8 (nz+1, ny+1, nx+1, 3)
     rows, cols : int32 (nnz,)
     vals : float64 (nnz,)
         Sparse modal element matrix for E = 1 (``K_c / 64``).
@@ -89,8 +90,7 @@ def hex8_apply(u, E, free, rows, cols, vals, out):
                         dj = (a >> 1) & 1
                         dk = (a >> 2) & 1
                         for c in range(3):
-                            loc[3 * a + c] = u[k + dk, j + dj, i + di, c] * free[k + dk, j + dj,
-                                                                                 i + di, c]
+                            loc[3 * a + c] = u[k + dk, j + dj, i + di, c]
                     for c in range(3):
                         _butterfly(loc, c)
                     for q in range(24):
@@ -104,8 +104,7 @@ def hex8_apply(u, E, free, rows, cols, vals, out):
                         dj = (a >> 1) & 1
                         dk = (a >> 2) & 1
                         for c in range(3):
-                            out[k + dk, j + dj, i + di, c] += (e * res[3 * a + c]
-                                                               * free[k + dk, j + dj, i + di, c])
+                            out[k + dk, j + dj, i + di, c] += e * res[3 * a + c]
     return out
 
 
@@ -115,20 +114,19 @@ def _corner_slices(a: int, shape):
     return (slice(dk, dk + nz), slice(dj, dj + ny), slice(di, di + nx))
 
 
-def hex8_apply_ref(u, E, free, K):
+def hex8_apply_ref(u, E, K):
     """NumPy reference twin of :func:`hex8_apply`, with the dense 24 × 24 ``K_ref``.
 
-    ``out = W Σ_e E_e P_eᵀ K_ref P_e W u``: gather the 24 element DOFs of every
+    ``out = Σ_e E_e P_eᵀ K_ref P_e u``: gather the 24 element DOFs of every
     voxel, multiply by ``K_ref``, scale by ``E_e`` and scatter-add to the nodes.
     """
     shape = E.shape
-    w = u * free
-    ue = np.concatenate([w[_corner_slices(a, shape)] for a in range(8)], axis=-1)  # (..., 24)
+    ue = np.concatenate([u[_corner_slices(a, shape)] for a in range(8)], axis=-1)  # (..., 24)
     fe = (ue @ K.T) * E[..., None]
     out = np.zeros_like(u)
     for a in range(8):
         out[_corner_slices(a, shape)] += fe[..., 3 * a:3 * a + 3]
-    return out * free
+    return out
 
 
 @nb.njit(cache=True, parallel=True)

@@ -33,9 +33,15 @@ def test_hex8_apply_matches_numpy_twin(rng, nu, integration):
     K = reference_stiffness(spacing, nu, integration=integration)
     rows, cols, vals = modal_stiffness(K)
     out = np.empty_like(u)
-    k_hex8.hex8_apply(u, E, free, rows, cols, vals, out)
-    ref = k_hex8.hex8_apply_ref(u, E, free, K)
+    k_hex8.hex8_apply(u, E, rows, cols, vals, out)
+    ref = k_hex8.hex8_apply_ref(u, E, K)
     assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
+    # the constrained operator W A W through the public operator
+    op = ElasticityOperator(E, spacing, nu, fixed=free.astype(bool) == 0,
+                            integration=integration)
+    w = op.free
+    assert np.max(np.abs(op.apply(u) - k_hex8.hex8_apply_ref(u * w, E, K) * w)) <= (
+        1e-12 * np.max(np.abs(ref)))
 
 
 def test_hex8_diagonal_matches_numpy_twin(rng):

@@ -80,9 +80,11 @@ class _GalerkinLevel:
             out = np.empty(self.shape)
         self._xf[...] = 0.0
         _t.prolong_add(x, self.free, self.fine.free, self._xf)
-        self.fine.apply(self._xf, self._yf)
+        self.fine.apply_masked(self._xf, self._yf)
         _t.restrict(self._yf, self.fine.free, self.free, out)
         return out
+
+    apply_masked = apply
 
     def diagonal(self):
         if self._diag is None:
@@ -109,8 +111,8 @@ class _Level:
     r: np.ndarray
     d: np.ndarray
     t: np.ndarray
-    x: np.ndarray
-    b: np.ndarray
+    x: np.ndarray | None     # coarse levels only (the finest writes into the caller's array)
+    b: np.ndarray | None
 
 
 class GeometricMultigrid:
@@ -160,23 +162,29 @@ class GeometricMultigrid:
                 ops.append(nxt)
             cur = nxt
         self._ops = ops
-        for lvl_op in ops[:-1]:
-            self.levels.append(self._make_level(lvl_op))
+        for i, lvl_op in enumerate(ops[:-1]):
+            self.levels.append(self._make_level(lvl_op, finest=(i == 0)))
         self._setup_coarsest(cur if not isinstance(ops[-1], _GalerkinLevel) else ops[-1])
 
     # --------------------------------------------------------------- setup
-    def _make_level(self, op) -> _Level:
+    def _make_level(self, op, *, finest: bool = False) -> _Level:
         diag = op.diagonal()
         dinv = np.zeros_like(diag)
         np.divide(1.0, diag, out=dinv, where=diag > 0)
+        if hasattr(op, "_diag"):
+            op._diag = None  # the operator recomputes it on demand; keep only D⁻¹
+        del diag
         lmax = self._lambda_max(op, dinv)
         s = op.shape
-        return _Level(op, dinv, lmax, *(np.zeros(s) for _ in range(5)))
+        # the finest level smooths into the caller's output and reads the caller's rhs
+        xb = (None, None) if finest else (np.zeros(s), np.zeros(s))
+        return _Level(op, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
 
     @staticmethod
     def _lambda_max(op, dinv, iters: int = 12) -> float:
         rng = np.random.default_rng(0)
-        v = rng.standard_normal(op.shape) * op.free
+        v = rng.standard_normal(op.shape)
+        v *= op.free
         lam = 1.0
         y = np.empty(op.shape)
         for _ in range(iters):
@@ -184,7 +192,7 @@ class GeometricMultigrid:
             if nv == 0:
                 return 1.0
             v /= nv
-            op.apply(v, y)
+            op.apply_masked(v, y)
             y *= dinv
             lam = float(np.vdot(v, y))
             v, y = y, v
@@ -229,7 +237,7 @@ class GeometricMultigrid:
         if zero_guess:
             r[...] = b
         else:
-            L.op.apply(x, t)
+            L.op.apply_masked(x, t)
             np.subtract(b, t, out=r)
         np.multiply(L.dinv, r, out=d)
         d /= theta
@@ -237,7 +245,7 @@ class GeometricMultigrid:
             x += d
             if it == self.degree - 1:
                 break
-            L.op.apply(d, t)
+            L.op.apply_masked(d, t)
             r -= t
             rho_new = 1.0 / (2.0 * sigma - rho)
             d *= rho_new * rho
@@ -267,7 +275,7 @@ class GeometricMultigrid:
         nxt_free = nxt_op.free
         bc = (self.levels[level + 1].b if level + 1 < len(self.levels)
               else np.empty(nxt_op.shape))
-        L.op.apply(x, L.t)
+        L.op.apply_masked(x, L.t)
         np.subtract(b, L.t, out=L.r)
         _t.restrict(L.r, L.op.free, nxt_free, bc)
         xc = self.vcycle(bc, None, level + 1)
@@ -275,9 +283,11 @@ class GeometricMultigrid:
         self._smooth(L, x, b, zero_guess=False)
         return x
 
+    def apply(self, r: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Preconditioner ``out = M⁻¹ r`` (one V-cycle), nodal shape."""
+        return self.vcycle(r.reshape(self._ops[0].shape), out.reshape(self._ops[0].shape), 0)
+
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""
         r = np.asarray(r).reshape(self._ops[0].shape)
-        z = np.empty_like(r)
-        self.vcycle(r, z, 0)
-        return z
+        return self.apply(r, np.empty_like(r))

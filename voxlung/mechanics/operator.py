@@ -116,17 +116,28 @@ class ElasticityOperator:
 
     # ----------------------------------------------------------------- apply
     def apply(self, x: np.ndarray, out: np.ndarray | None = None, *,
-              constrained: bool = True) -> np.ndarray:
-        """``out = W (K + S) W x`` (or the unconstrained ``K + S`` on active DOFs)."""
+              constrained: bool = True, masked: bool = False) -> np.ndarray:
+        """``out = W (K + S) W x`` (or the unconstrained ``K + S`` on active DOFs).
+
+        ``masked=True`` promises that ``x`` is already zero outside the free DOFs
+        (true for every vector inside CG and multigrid) and skips masking the input.
+        """
         x = np.asarray(x, dtype=np.float64).reshape(self.shape)
         if out is None:
             out = np.empty(self.shape)
         w = self.free if constrained else self.active_dofs
+        if not masked:
+            x = x * w
         rows, cols, vals = self._modal
-        _k.hex8_apply(x, self.E, w, rows, cols, vals, out)
+        _k.hex8_apply(x, self.E, rows, cols, vals, out)
         if self.springs is not None:
-            out += self.springs * x * w
+            out += self.springs * x
+        out *= w
         return out
+
+    def apply_masked(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out = W (K + S) W x`` for ``x`` already in the free subspace (no temporaries)."""
+        return self.apply(x, out, masked=True)
 
     __call__ = apply
 

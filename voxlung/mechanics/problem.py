@@ -218,7 +218,9 @@ class MechanicsProblem:
         return lo, hi
 
     def system(self):
-        """``(operator, rhs, u_prescribed)`` in kernel units on the cropped lattice (cached)."""
+        """``(operator, rhs, u_prescribed)`` in kernel units on the cropped lattice (cached).
+
+        ``u_prescribed`` is ``None`` when every Dirichlet value is zero."""
         if self._system is not None:
             return self._system
         u = self.units
@@ -229,12 +231,14 @@ class MechanicsProblem:
         h = u.length(self.grid.spacing)  # (hx, hy, hz) lattice axes
         E = np.where(mask, u.stress(self.E[vs]), 0.0)
         fixed = np.zeros(tuple(n + 1 for n in mask.shape) + (3,), dtype=bool)
-        values = np.zeros(fixed.shape)
+        values = None
         if self.anchors is not None:
             fixed |= anchor_nodes(self.anchors[vs] & mask)[..., None]
         if self.prescribed is not None:
             pf = self.prescribed[0][ns]
-            values = np.where(pf, u.length(self.prescribed[1][ns]), values)
+            pv = self.prescribed[1][ns]
+            if np.any(pv[pf] != 0):
+                values = np.where(pf, u.length(pv), 0.0)
             fixed |= pf
         springs = None
         if self.support_stiffness is not None:
@@ -260,9 +264,11 @@ class MechanicsProblem:
             f += _loads.gravity_load(mask, h, bf)
         if self.nodal_forces is not None:
             f += self.nodal_forces[ns] * u.stress_per_pa * (1000.0 * u.length_per_mm) ** 2
-        if np.any(values):
-            f -= op.apply(values * fixed, constrained=False)
-        self._system = (op, f * op.free, values * fixed)
+        if values is not None:
+            values *= fixed
+            f -= op.apply(values, constrained=False)
+        f *= op.free
+        self._system = (op, f, values)
         return self._system
 
     def load_summary(self) -> dict:
@@ -316,7 +322,10 @@ class MechanicsProblem:
         finally:
             if bar is not None:
                 bar.close()
-        u_nodes = (x + uD) * op.active[..., None]
+        if uD is not None:
+            x += uD
+        x *= op.active[..., None]
+        u_nodes = x
         if not np.all(np.isfinite(u_nodes)):
             raise InputError("the solve produced non-finite displacements")
         return self._solution(u_nodes, info)

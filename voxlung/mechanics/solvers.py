@@ -75,13 +75,15 @@ class SolveInfo:
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
         callback: Callable | None = None, raise_on_failure: bool = True):
-    """Solve ``A x = b`` by preconditioned CG.
+    """Solve ``A x = b`` by preconditioned CG, with six work vectors and no temporaries.
 
     Parameters
     ----------
-    apply_A : callable ``x -> A x`` (same array shape as ``b``); SPD.
+    apply_A : callable ``(v, out) -> out``
+        Writes ``A v`` into ``out`` (same shape as ``b``); ``A`` SPD.
     b : ndarray
-    apply_M : callable ``r -> M⁻¹ r``, optional; SPD preconditioner.
+    apply_M : callable ``(r, out) -> out``, optional
+        Writes ``M⁻¹ r`` into ``out``; ``M`` SPD.
     x0 : ndarray, optional
         Initial guess (warm start); zero by default.
     rtol : float
@@ -98,18 +100,29 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     info = info or SolveInfo("pcg")
     info.rtol = rtol
     t0 = time.perf_counter()
+    b = np.ascontiguousarray(b, dtype=np.float64)
     bnorm = float(np.linalg.norm(b))
     x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64, copy=True)
     if bnorm == 0.0:
         info.converged, info.residuals = True, [0.0]
         info.solve_s = time.perf_counter() - t0
         return x, info
-    r = b - apply_A(x) if x0 is not None else b.copy()
+    q = np.empty_like(b)
+    if x0 is not None:
+        apply_A(x, q)
+        r = b - q
+    else:
+        r = b.copy()
     res = float(np.linalg.norm(r)) / bnorm
     info.residuals = [res]
-    z = apply_M(r) if apply_M is not None else r.copy()
+    z = np.empty_like(b)
+    if apply_M is not None:
+        apply_M(r, z)
+    else:
+        z[...] = r
     p = z.copy()
     rz = float(np.vdot(r, z))
+    xf, rf, pf, qf = x.reshape(-1), r.reshape(-1), p.reshape(-1), q.reshape(-1)
     k = 0
     failure = None
     while res > rtol and k < maxiter:
@@ -120,15 +133,15 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
             failure = ("the preconditioner is not positive definite "
                        f"(r·M⁻¹r = {rz:.3e}) — a singular or indefinite system")
             break
-        q = apply_A(p)
+        apply_A(p, q)
         pq = float(np.vdot(p, q))
         if not (pq > 0.0):
             failure = (f"the operator is not positive definite (pᵀAp = {pq:.3e}): the system "
                        "is singular (a floating part?) or a modulus is not positive")
             break
         alpha = rz / pq
-        x += alpha * p
-        r -= alpha * q
+        _axpy(pf, xf, alpha)
+        _axpy(qf, rf, -alpha)
         k += 1
         res = float(np.linalg.norm(r)) / bnorm
         info.residuals.append(res)
@@ -136,7 +149,10 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
             callback(k, res)
         if res <= rtol:
             break
-        z = apply_M(r) if apply_M is not None else r
+        if apply_M is not None:
+            apply_M(r, z)
+        else:
+            z[...] = r
         rz_new = float(np.vdot(r, z))
         beta = rz_new / rz
         rz = rz_new
@@ -154,6 +170,15 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     return x, info
 
 
+def _axpy(xv: np.ndarray, yv: np.ndarray, a: float) -> None:
+    """``y += a x`` in place (BLAS daxpy on contiguous 1D views; no temporary)."""
+    from scipy.linalg.blas import daxpy
+
+    out = daxpy(xv, yv, a=a)
+    if out is not yv and not np.shares_memory(out, yv):  # pragma: no cover - defensive
+        yv[...] = out
+
+
 def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg",
                    rtol: float = 1e-8, maxiter: int = 500, x0=None, callback=None,
                    mg_options: dict | None = None, raise_on_failure: bool = True,
@@ -168,14 +193,18 @@ def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg"
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     info = SolveInfo(method)
     t0 = time.perf_counter()
-    b = np.asarray(b, dtype=np.float64).reshape(op.shape) * op.free
+    b = np.asarray(b, dtype=np.float64).reshape(op.shape)
+    if np.any(b[op.free == 0]):
+        b = b * op.free
+    if x0 is not None:
+        x0 = np.asarray(x0, dtype=np.float64).reshape(op.shape) * op.free
     if method == "gmg":
         from voxlung.mechanics.multigrid import GeometricMultigrid
 
         mg = preconditioner or GeometricMultigrid(op, **(mg_options or {}))
         info.setup_s = time.perf_counter() - t0
         info.levels = mg.describe()
-        x, info = pcg(op.apply, b, mg, x0=x0, rtol=rtol, maxiter=maxiter, info=info,
+        x, info = pcg(op.apply_masked, b, mg.apply, x0=x0, rtol=rtol, maxiter=maxiter, info=info,
                       callback=callback, raise_on_failure=raise_on_failure)
         info.preconditioner = mg
         return x, info
@@ -184,7 +213,8 @@ def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg"
         dinv = np.zeros_like(d)
         np.divide(1.0, d, out=dinv, where=d > 0)
         info.setup_s = time.perf_counter() - t0
-        return pcg(op.apply, b, lambda r: dinv * r, x0=x0, rtol=rtol, maxiter=maxiter,
+        return pcg(op.apply_masked, b, lambda r, out: np.multiply(dinv, r, out=out), x0=x0,
+                   rtol=rtol, maxiter=maxiter,
                    info=info, callback=callback, raise_on_failure=raise_on_failure)
     A, nodes = op.assemble(compress=True)
     bv = b.reshape(-1, 3)[nodes].ravel()
@@ -211,13 +241,21 @@ def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg"
         info.setup_s = time.perf_counter() - t0
         info.levels = [{"level": i, "dofs": int(lv.A.shape[0]), "nnz": int(lv.A.nnz)}
                        for i, lv in enumerate(ml.levels)]
-        xv, info = pcg(lambda v: A @ v, bv, lambda v: M @ v, x0=x0v, rtol=rtol,
+        xv, info = pcg(_into(lambda v: A @ v), bv, _into(lambda v: M @ v), x0=x0v, rtol=rtol,
                        maxiter=maxiter, info=info, callback=callback,
                        raise_on_failure=raise_on_failure)
         info.preconditioner = ml
     x = np.zeros(op.shape)
     x.reshape(-1, 3)[nodes] = xv.reshape(-1, 3)
     return x * op.free, info
+
+
+def _into(f):
+    """Adapt ``v -> f(v)`` to the ``(v, out)`` convention of :func:`pcg`."""
+    def g(v, out):
+        out[...] = f(v)
+        return out
+    return g
 
 
 def rigid_modes_compressed(op: ElasticityOperator, nodes: np.ndarray) -> np.ndarray:
