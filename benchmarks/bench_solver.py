@@ -205,16 +205,10 @@ def section_accuracy(ns, rtols, png: Path | None) -> list[dict]:
             t = measure(lambda c=case, r=rtol: c.solve(method="gmg", rtol=r), repeat=3,
                         warmup=1)
             sol = t.result
-            ng = sol.node_grid
-            idx = np.stack(np.meshgrid(*(np.arange(k) for k in ng.shape), indexing="ij"),
-                           -1)[..., ::-1]
-            ue = case.exact(ng.world_from_index(idx))
-            d = np.linalg.norm(sol.nodal_displacement - ue, axis=-1)[op.active]
-            un = np.linalg.norm(ue, axis=-1)[op.active]
+            err, umax = case.nodal_error(sol)
             rows.append({"b_over_h": n, "rtol": rtol, "dofs": op.n_free,
-                         "rms_rel_error": float(np.sqrt(np.mean(d ** 2) / np.mean(un ** 2))),
-                         "max_rel_error": float(d.max() / un.max()), "time_s": t.median,
-                         "iterations": sol.info.iterations})
+                         "rms_rel_error": case.rms_error(sol), "max_rel_error": err / umax,
+                         "time_s": t.median, "iterations": sol.info.iterations})
     print_table(rows, ["b_over_h", "rtol", "dofs", "iterations", "rms_rel_error", "time_s"])
     if png is not None:
         _pareto_png(rows, png)

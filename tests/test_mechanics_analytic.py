@@ -102,16 +102,7 @@ def _lame_errors(ns):
     errs = []
     for n in ns:
         case = an.lame_shell_case(n)
-        sol = case.solve(method="gmg", rtol=1e-10)
-        op = case.problem.system()[0]
-        ng = sol.node_grid
-        idx = np.stack(np.meshgrid(*(np.arange(k) for k in ng.shape), indexing="ij"),
-                       -1)[..., ::-1]
-        X = ng.world_from_index(idx)
-        ue = case.exact(X)
-        d = np.linalg.norm(sol.nodal_displacement - ue, axis=-1)[op.active]
-        un = np.linalg.norm(ue, axis=-1)[op.active]
-        errs.append(np.sqrt(np.mean(d ** 2) / np.mean(un ** 2)))
+        errs.append(case.rms_error(case.solve(method="gmg", rtol=1e-10)))
     return np.array(errs)
 
 

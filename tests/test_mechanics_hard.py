@@ -15,14 +15,7 @@ from voxlung.mechanics.problem import MechanicsProblem
 def _lame_rms(n, nu, integration="sri", spacing_ratio=(1.0, 1.0, 1.0)):
     case = an.lame_shell_case(n, nu=nu, spacing_ratio=spacing_ratio)
     case.problem.integration = integration
-    sol = case.solve(method="gmg", rtol=1e-10)
-    op = case.problem.system()[0]
-    ng = sol.node_grid
-    idx = np.stack(np.meshgrid(*(np.arange(k) for k in ng.shape), indexing="ij"), -1)[..., ::-1]
-    ue = case.exact(ng.world_from_index(idx))
-    d = np.linalg.norm(sol.nodal_displacement - ue, axis=-1)[op.active]
-    un = np.linalg.norm(ue, axis=-1)[op.active]
-    return float(np.sqrt(np.mean(d ** 2) / np.mean(un ** 2)))
+    return case.rms_error(case.solve(method="gmg", rtol=1e-10))
 
 
 @pytest.mark.parametrize("nu", [0.45, 0.49, 0.499])

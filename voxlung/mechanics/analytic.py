@@ -51,17 +51,26 @@ class AnalyticCase:
     def solve(self, **kw) -> StaticSolution:
         return self.problem.solve(**kw)
 
-    def nodal_error(self, sol: StaticSolution, *, where: np.ndarray | None = None
-                    ) -> tuple[float, float]:
-        """``(max |u_h − u| over active nodes, max |u|)`` in mm."""
+    def _exact_at_nodes(self, sol: StaticSolution):
         op = self.problem.system()[0]
         idx = np.stack(np.meshgrid(*(np.arange(n) for n in sol.node_grid.shape),
                                    indexing="ij"), axis=-1)[..., ::-1]
-        pts = sol.node_grid.world_from_index(idx)
-        ue = self.exact(pts)
-        sel = op.active if where is None else (op.active & where)
+        return self.exact(sol.node_grid.world_from_index(idx)), op.active
+
+    def nodal_error(self, sol: StaticSolution, *, where: np.ndarray | None = None
+                    ) -> tuple[float, float]:
+        """``(max |u_h − u| over active nodes and components, max |u|)`` in mm."""
+        ue, active = self._exact_at_nodes(sol)
+        sel = active if where is None else (active & where)
         err = np.abs(sol.nodal_displacement - ue)[sel]
         return float(err.max()), float(np.abs(ue[sel]).max())
+
+    def rms_error(self, sol: StaticSolution) -> float:
+        """RMS of ``|u_h − u|`` over the active nodes relative to the RMS of ``|u|``."""
+        ue, active = self._exact_at_nodes(sol)
+        d = np.linalg.norm(sol.nodal_displacement - ue, axis=-1)[active]
+        un = np.linalg.norm(ue, axis=-1)[active]
+        return float(np.sqrt(np.mean(d ** 2) / np.mean(un ** 2)))
 
 
 def box_grid(shape_zyx, spacing_xyz, *, direction=None) -> VoxelGrid:

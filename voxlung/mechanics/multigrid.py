@@ -26,7 +26,7 @@ node of its position is fixed (never under-constrains a coarse level). The
 coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised
 (SuperLU). Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned)
 of degree ``degree``, pre and post, on the interval
-``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from power iterations; the
+``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from CG-Lanczos; the
 V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
 ``[λ_max/30, λ_max]`` was chosen by measurement: degrees 3…12 cost about the same
 time to rtol 1e-8 on the benchmark cube and the POPI lung, and degree 6 needs
@@ -181,22 +181,46 @@ class GeometricMultigrid:
         return _Level(op, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
 
     @staticmethod
-    def _lambda_max(op, dinv, iters: int = 12) -> float:
+    def _lambda_max(op, dinv, iters: int = 15) -> float:
+        """Largest eigenvalue of ``D⁻¹A`` (× 1.05) from the Lanczos tridiagonal matrix of
+        ``iters`` Jacobi-preconditioned CG steps on a random right-hand side.
+
+        CG-Lanczos finds the extreme eigenvalue far faster than power iteration; an
+        under-estimate would make the Chebyshev smoother amplify the top of the spectrum.
+        """
         rng = np.random.default_rng(0)
-        v = rng.standard_normal(op.shape)
-        v *= op.free
-        lam = 1.0
-        y = np.empty(op.shape)
+        r = rng.standard_normal(op.shape)
+        r *= op.free
+        z = dinv * r
+        p = z.copy()
+        q = np.empty(op.shape)
+        rz = float(np.vdot(r, z))
+        alphas, betas = [], []
         for _ in range(iters):
-            nv = np.sqrt(np.vdot(v, v))
-            if nv == 0:
-                return 1.0
-            v /= nv
-            op.apply_masked(v, y)
-            y *= dinv
-            lam = float(np.vdot(v, y))
-            v, y = y, v
-        return 1.1 * lam
+            if rz <= 0.0:
+                break
+            op.apply_masked(p, q)
+            pq = float(np.vdot(p, q))
+            if pq <= 0.0:
+                break
+            alpha = rz / pq
+            r -= alpha * q
+            np.multiply(dinv, r, out=z)
+            rz_new = float(np.vdot(r, z))
+            alphas.append(alpha)
+            betas.append(rz_new / rz)
+            rz = rz_new
+            p *= betas[-1]
+            p += z
+        if not alphas:
+            return 1.0
+        k = len(alphas)
+        T = np.zeros((k, k))
+        for m in range(k):
+            T[m, m] = 1.0 / alphas[m] + (betas[m - 1] / alphas[m - 1] if m > 0 else 0.0)
+            if m + 1 < k:
+                T[m, m + 1] = T[m + 1, m] = np.sqrt(betas[m]) / alphas[m]
+        return 1.05 * float(np.linalg.eigvalsh(T).max())
 
     def _setup_coarsest(self, op) -> None:
         if isinstance(op, _GalerkinLevel):

@@ -1,0 +1,53 @@
+"""Geometric multigrid: a symmetric positive preconditioner whose convergence factor is
+bounded and does not grow with the grid (pyamg-style convergence-factor checks)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voxlung.mechanics.cases import random_modulus_cube
+from voxlung.mechanics.multigrid import GeometricMultigrid
+from voxlung.mechanics.solvers import solve_operator
+
+
+def test_lanczos_lambda_max_brackets_the_true_value():
+    op, _, _ = random_modulus_cube(6).system()
+    A, nodes = op.assemble()
+    A = A.toarray()
+    free = op.free.reshape(-1, 3)[nodes].ravel().astype(bool)
+    Af = A[np.ix_(free, free)]
+    d = np.diag(Af)
+    true = np.linalg.eigvalsh(Af / np.sqrt(np.outer(d, d))).max()
+    dinv = np.zeros(op.shape)
+    diag = op.diagonal()
+    np.divide(1.0, diag, out=dinv, where=diag > 0)
+    est = GeometricMultigrid._lambda_max(op, dinv)
+    assert true <= est <= 1.15 * true
+
+
+def test_vcycle_is_symmetric_positive_definite(rng):
+    op, _, _ = random_modulus_cube(12).system()
+    mg = GeometricMultigrid(op, coarse_nodes=100)
+    assert mg.n_levels >= 3
+    x = rng.standard_normal(op.shape) * op.free
+    y = rng.standard_normal(op.shape) * op.free
+    Mx, My = mg(x), mg(y)
+    assert abs(np.vdot(Mx, y) - np.vdot(x, My)) < 1e-10 * abs(np.vdot(Mx, y))
+    assert np.vdot(Mx, x) > 0 and np.vdot(My, y) > 0
+
+
+@pytest.mark.parametrize("coarse", ["rediscretise", "galerkin"])
+def test_convergence_factor_bounded_and_grid_independent(coarse):
+    """Random log-uniform E (contrast 400, uncorrelated voxel to voxel): the mean CG residual
+    reduction per iteration stays below 0.45 and the iteration count grows by at most 30 %
+    from 12³ to 32³."""
+    its, factors = [], []
+    for n in (12, 20, 32):
+        op, b, _ = random_modulus_cube(n).system()
+        _, info = solve_operator(op, b, method="gmg", rtol=1e-8,
+                                 mg_options={"coarse": coarse, "coarse_nodes": 300})
+        its.append(info.iterations)
+        factors.append(info.convergence_factor)
+    assert max(factors) < 0.45, factors
+    assert its[-1] <= 1.3 * its[0] + 1, its
