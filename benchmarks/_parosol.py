@@ -352,9 +352,9 @@ def run_parosol(E_pa: np.ndarray, spacing_mm, *, nu: float, tol: float = 1e-8,
             cmd.insert(1, "--oversubscribe")
         rc, stdout, stderr = _run(cmd, cwd=case_res.input_file.parent,
                                   env=mpi_runtime_environment(cmd), timeout_s=timeout_s)
-        (case / "parosol_stdout.log").write_text(stdout)
+        (case / "parosol_stdout.log").write_text(stdout, encoding="utf-8")
         if stderr:
-            (case / "parosol_stderr.log").write_text(stderr)
+            (case / "parosol_stderr.log").write_text(stderr, encoding="utf-8")
         if rc != 0:
             raise RuntimeError(f"ParOSol exited with {rc}: {' '.join(cmd)}\n"
                                f"stdout:\n{stdout[-3000:]}\nstderr:\n{stderr[-3000:]}")
@@ -495,7 +495,7 @@ def _main(argv=None) -> int:
               f"{s.info.setup_s:.3f} s, solve {s.info.solve_s:.3f} s, "
               f"{s.info.iterations} it)")
     if args.json:
-        args.json.write_text(json.dumps(report, indent=2, default=str))
+        args.json.write_text(json.dumps(report, indent=2, default=str), encoding="utf-8")
     return 0
 
 

@@ -127,7 +127,7 @@ def write_json(path: str | Path | None, name: str, results: dict) -> dict:
     if path is not None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(doc, indent=2, default=_default))
+        path.write_text(json.dumps(doc, indent=2, default=_default), encoding="utf-8")
     return doc
 
 

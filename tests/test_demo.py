@@ -30,7 +30,7 @@ def test_demo_writes_run_folder(tmp_path, capsys):
     assert grid.same_as(r.grid) and np.allclose(disp, u, atol=1e-4)
     text = capsys.readouterr().out
     assert "CG iterations" in text and "volume change" in text
-    assert "Loads" in (out / "summary.md").read_text()
+    assert "Loads" in (out / "summary.md").read_text(encoding="utf-8")
 
 
 def test_cli_reports_user_errors_cleanly(tmp_path, capsys):

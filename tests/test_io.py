@@ -154,7 +154,7 @@ def test_labels_round_trip_with_names_sidecar(tmp_path, rng):
     write_labels(tmp_path / "labels.nii.gz", lm)
     side = label_sidecar_path(tmp_path / "labels.nii.gz")
     assert side.name == "labels.json"
-    assert json.loads(side.read_text())["names"]["tumour"] == 3
+    assert json.loads(side.read_text(encoding="utf-8"))["names"]["tumour"] == 3
     lm2 = read_labels(tmp_path / "labels.nii.gz")
     assert lm2.names == lm.names
     _assert_same_grid(lm2.grid, g)
@@ -202,7 +202,7 @@ def test_hdf5_refuses_nan_and_keeps_the_previous_file(tmp_path):
 
 
 def test_hdf5_rejects_other_files(tmp_path):
-    (tmp_path / "x.h5").write_text("not hdf5")
+    (tmp_path / "x.h5").write_text("not hdf5", encoding="utf-8")
     with pytest.raises(InputError, match="not an HDF5"):
         load_results(tmp_path / "x.h5")
 
@@ -221,7 +221,7 @@ def test_world_landmark_formats_round_trip(tmp_path, rng, name):
 def test_dirlab_is_one_based_voxel_index(tmp_path):
     """DIR-Lab '1 1 1' is the centre of voxel [0, 0, 0] (the grid origin); 'i j k' is x, y, z."""
     g = _grid()
-    (tmp_path / "lm.txt").write_text("1 1 1\n7\t2\t3\n")
+    (tmp_path / "lm.txt").write_text("1 1 1\n7\t2\t3\n", encoding="utf-8")
     pts = read_landmarks(tmp_path / "lm.txt", grid=g)
     np.testing.assert_allclose(pts[0], g.origin)
     np.testing.assert_allclose(pts[1], g.world_from_index([6, 1, 2]))
@@ -247,16 +247,16 @@ def test_slicer_ras_files_are_converted_to_lps(tmp_path):
     np.testing.assert_allclose(read_landmarks(tmp_path / "r.fcsv"), [[-1, -2, 3]])
     doc = {"markups": [{"type": "Fiducial", "coordinateSystem": "RAS",
                         "controlPoints": [{"label": "a", "position": [1, 2, 3]}]}]}
-    (tmp_path / "r.mrk.json").write_text(json.dumps(doc))
+    (tmp_path / "r.mrk.json").write_text(json.dumps(doc), encoding="utf-8")
     np.testing.assert_allclose(read_landmarks(tmp_path / "r.mrk.json"), [[-1, -2, 3]])
 
 
 def test_mismatched_landmark_files_raise(tmp_path):
     g = _grid()
-    (tmp_path / "far.txt").write_text("1 1 1\n500 2 2\n")
+    (tmp_path / "far.txt").write_text("1 1 1\n500 2 2\n", encoding="utf-8")
     with pytest.raises(InputError, match="outside the image lattice"):
         read_landmarks(tmp_path / "far.txt", grid=g)
-    (tmp_path / "bad.txt").write_text("1 1\n")
+    (tmp_path / "bad.txt").write_text("1 1\n", encoding="utf-8")
     with pytest.raises(InputError, match=r"bad.txt:1"):
         read_landmarks(tmp_path / "bad.txt", grid=g)
     write_landmarks(tmp_path / "p.csv", np.zeros((4, 3)))

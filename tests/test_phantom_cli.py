@@ -14,7 +14,7 @@ from voxlung.io import read_image, read_labels, read_landmarks
 def test_phantom_then_segment_round_trip(tmp_path, capsys):
     out = tmp_path / "ph"
     assert main(["phantom", "--out", str(out), "--seed", "2"]) == 0
-    meta = json.loads((out / "phantom.json").read_text())
+    meta = json.loads((out / "phantom.json").read_text(encoding="utf-8"))
     assert meta["reference_phase"] == 5 and meta["seed"] == 2 and meta["size"] == "quick"
     ct0, g = read_image(out / "ct_phase00.nii.gz")
     assert ct0.dtype == np.int16 and g.shape == tuple(meta["grid"]["shape_zyx"])

@@ -44,7 +44,7 @@ def test_register_command_writes_field_and_report(pair_files, capsys):
     assert g.same_as(grid) and u.shape == grid.shape + (3,)
     inner = (slice(4, -4),) * 3
     assert np.abs(u[inner] - truth[inner]).mean() < 0.1
-    rep = json.loads((d / "rep.json").read_text())
+    rep = json.loads((d / "rep.json").read_text(encoding="utf-8"))
     assert rep["diagnostics"]["landmarks"]["unsnapped"]["magnitude"]["mean"] < 0.3
     assert rep["options"]["sliding"] is True
     assert "landmarks" in capsys.readouterr().out

@@ -109,5 +109,5 @@ def write_summary_md(path: str | Path, title: str, sections: Mapping[str, Mappin
             lines.append(f"| {key} | {val} |")
         lines.append("")
     path = Path(path)
-    path.write_text("\n".join(lines))
+    path.write_text("\n".join(lines), encoding="utf-8")
     return path

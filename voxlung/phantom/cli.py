@@ -92,7 +92,7 @@ def write_phantom(ph, out: str | Path) -> Path:
                 "units": {"ct": "HU", "E": "Pa", "density": "kg/m^3", "truth_u": "mm (LPS)",
                           "landmarks": "mm (LPS)"},
                 "convention": "truth_u_phaseNN maps reference (end-exhale) X to X + u(X)"}
-        (tmp / "phantom.json").write_text(json.dumps(meta, indent=2) + "\n")
+        (tmp / "phantom.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)

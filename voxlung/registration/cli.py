@@ -122,7 +122,8 @@ def run_register(args) -> int:
                             "moving_landmarks": args.moving_landmarks,
                             "output": str(args.output)}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2, default=_jsonable))
+        Path(args.json).write_text(json.dumps(report, indent=2, default=_jsonable),
+                                   encoding="utf-8")
     return 0
 
 
