@@ -14,9 +14,9 @@ trilinear prolongation ``P``, restriction ``Pᵀ``). Coarse operators:
     Deeper levels are rediscretised.
 
 Measured (``benchmarks/bench_solver.py``, section ``coarse_operator``): at
-random 1:10⁴ stiff inclusions, on log-uniform random E in [0.2, 80] kPa and on
-the phantom lungs, Galerkin level 1 needs the same number of CG iterations as
-rediscretisation (±1) at about twice the cost per iteration, so
+random 1:10⁴ stiff inclusions (15 vs 15 iterations), on log-uniform random E in
+[0.2, 80] kPa (13 vs 14) and on the phantom lungs (24 vs 25), Galerkin level 1
+saves at most one CG iteration and costs 1.2–1.4× the time, so
 rediscretisation is the default. What limits the iteration count on lung
 shapes is geometry (coarse voxels that bridge thin gaps of the mask), not the
 modulus contrast.
