@@ -28,7 +28,11 @@ import time
 import traceback
 from pathlib import Path
 
-import numpy as np
+# every method runs in a forked child; GNU OpenMP (numba's default threading layer here) cannot
+# survive a fork once used, so the benchmark uses numba's fork-safe workqueue layer
+os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import measure, peak_rss_mb, print_table, write_json  # noqa: E402
