@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from voxlung.io.hdf5 import _json_default as json_default  # one JSON encoder for numpy
+
 
 @dataclass
 class Timing:
@@ -110,16 +112,6 @@ def machine_info() -> dict:
     return info
 
 
-def _default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")
-
-
 def write_json(path: str | Path | None, name: str, results: dict) -> dict:
     """Write ``{"benchmark": name, "machine": ..., "results": results}`` to ``path``."""
     doc = {"benchmark": name, "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -127,7 +119,7 @@ def write_json(path: str | Path | None, name: str, results: dict) -> dict:
     if path is not None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(doc, indent=2, default=_default), encoding="utf-8")
+        path.write_text(json.dumps(doc, indent=2, default=json_default), encoding="utf-8")
     return doc
 
 
