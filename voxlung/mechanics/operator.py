@@ -130,8 +130,11 @@ class ElasticityOperator:
             x = x * w
         rows, cols, vals = self._modal
         _k.hex8_apply(x, self.E, rows, cols, vals, out)
-        if self.springs is not None:
-            out += self.springs * x
+        if self.springs is not None:  # S x without a temporary per product (CG hot path)
+            if getattr(self, "_sx", None) is None:
+                self._sx = np.empty(self.shape)
+            np.multiply(self.springs, x, out=self._sx)
+            out += self._sx
         out *= w
         return out
 
