@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from voxlung.io.hdf5 import _json_default as json_default  # one JSON encoder for numpy
+from voxlung.io.jsonio import json_default  # one JSON encoder for numpy
 
 
 @dataclass

@@ -60,9 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     except VoxlungError as exc:
         print(f"voxlung {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError, KeyError) as exc:
-        print(f"voxlung {args.command}: error: {exc}", file=sys.stderr)
+    except OSError as exc:  # a file system refusal: name the file and the reason, no traceback
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"voxlung {args.command}: error: {where}{exc.strerror or exc}; check the path and "
+              "its permissions", file=sys.stderr)
         return 2
+    # anything else (ValueError, KeyError, ...) from inside voxlung is a bug: let it show
+    # its traceback
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -27,3 +27,7 @@ class ConvergenceError(VoxlungError):
     def __init__(self, message: str, history=None):
         super().__init__(message)
         self.history = list(history or [])
+
+
+class OutputPathError(InputError):
+    """An output location cannot be written (checked before any computation)."""

@@ -30,6 +30,7 @@ import numpy as np
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.io._atomic import staging_dir
+from voxlung.io.jsonio import json_default
 
 __all__ = ["save_results", "load_results", "Results", "UNSPECIFIED_UNITS"]
 
@@ -105,19 +106,11 @@ def _attr_value(name: str, value):
             raise InputError(f"attribute {name!r} is {value}; refusing to write NaN/inf")
         return value, False
     try:
-        return json.dumps(value, allow_nan=False, default=_json_default), True
+        return json.dumps(value, allow_nan=False, default=json_default), True
     except (TypeError, ValueError) as exc:
         raise InputError(f"attribute {name!r} is not JSON-serialisable ({exc})") from exc
 
 
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 def save_results(path: str | Path, fields: Mapping, *, grid: VoxelGrid,

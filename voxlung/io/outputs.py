@@ -1,0 +1,102 @@
+"""Check output locations before any computation starts.
+
+A command that computes for minutes and then fails to write its result is the
+worst kind of failure. Every command calls :func:`check_output_file` /
+:func:`check_output_dir` for each output it will write, before it reads or
+computes anything: the location must be creatable and writable, a file output
+must not name a folder, a folder output must not name a file, and existing
+results are only replaced when the user says so.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from voxlung.errors import OutputPathError
+
+__all__ = ["check_output_file", "check_output_dir", "OutputPathError"]
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path
+    while not p.exists():
+        if p.parent == p:
+            break
+        p = p.parent
+    return p
+
+
+def _probe_writable(folder: Path, what: str, target: Path) -> None:
+    """Create and delete a file in ``folder`` (or its nearest existing ancestor):
+    permission bits alone do not tell (root, read-only mounts)."""
+    base = _nearest_existing(folder)
+    if not base.is_dir():
+        raise OutputPathError(f"{what} {target}: {base} is a file, not a folder; choose another "
+                              "location")
+    try:
+        fd, name = tempfile.mkstemp(prefix=".voxlung-write-probe.", dir=base)
+    except OSError as exc:
+        raise OutputPathError(f"{what} {target}: cannot write into {base} "
+                              f"({exc.strerror or exc}); choose a writable location") from None
+    os.close(fd)
+    os.unlink(name)
+
+
+def check_output_file(path: str | Path, *, what: str = "output file",
+                      overwrite: bool = True) -> Path:
+    """Check that ``path`` can be written as a file.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        How the message names the output (``"--json report"``).
+    overwrite : bool
+        Whether an existing file may be replaced.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    OutputPathError
+        ``path`` is a folder, exists and may not be replaced, or its folder cannot
+        be created or written.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputPathError(f"{what} {path} is a folder; give a file name")
+    if path.exists() and not overwrite:
+        raise OutputPathError(f"{what} {path} exists; remove it or choose another name")
+    _probe_writable(path.parent, what, path)
+    return path
+
+
+def check_output_dir(path: str | Path, *, what: str = "output folder",
+                     overwrite: bool = False) -> Path:
+    """Check that ``path`` can be used as a new (or empty) output folder.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+    overwrite : bool
+        Allow a non-empty existing folder (its files are replaced).
+
+    Raises
+    ------
+    OutputPathError
+        ``path`` is a file, is a non-empty folder without ``overwrite``, or cannot be
+        created or written.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{what} {path} is a file; give a folder name")
+    if path.is_dir() and not overwrite and any(path.iterdir()):
+        raise OutputPathError(f"{what} {path} exists and is not empty; choose a new folder "
+                              "or pass --overwrite")
+    _probe_writable(path, what, path)
+    return path
