@@ -31,3 +31,8 @@ class ConvergenceError(VoxlungError):
 
 class OutputPathError(InputError):
     """An output location cannot be written (checked before any computation)."""
+
+
+class TruncatedFileError(InputError):
+    """An input file is cut short or damaged (fewer bytes than its header promises, a gzip
+    stream without its end or with a wrong CRC)."""

@@ -28,9 +28,11 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from voxlung.errors import InputError
+from voxlung.errors import InputError, TruncatedFileError
 from voxlung.grid import LabelMap, VoxelGrid
 from voxlung.io._atomic import staging_dir, write_text_atomic
+from voxlung.io._integrity import metaimage_diagnosis, nifti_check, nrrd_check
+from voxlung.io.finite import check_finite
 
 __all__ = ["read_image", "write_image", "write_dicom_series", "read_labels", "write_labels",
            "label_sidecar_path", "IMAGE_SUFFIXES"]
@@ -50,6 +52,66 @@ def _suffix(path: Path) -> str | None:
 
 
 # --------------------------------------------------------------------------- reading
+def _slice_positions(files) -> tuple[np.ndarray, np.ndarray] | None:
+    """Position of each slice along the slice normal (mm) and the normal, from
+    ImagePositionPatient / ImageOrientationPatient, or None if a file lacks them."""
+    reader = sitk.ImageFileReader()
+    pos, normal = [], None
+    for f in files:
+        reader.SetFileName(str(f))
+        try:
+            reader.ReadImageInformation()
+        except RuntimeError:
+            return None
+        if not (reader.HasMetaDataKey("0020|0032") and reader.HasMetaDataKey("0020|0037")):
+            return None
+        try:
+            p = np.array([float(v) for v in reader.GetMetaData("0020|0032").split("\\")])
+            o = np.array([float(v) for v in reader.GetMetaData("0020|0037").split("\\")])
+        except ValueError:
+            return None
+        if p.shape != (3,) or o.shape != (6,):
+            return None
+        if normal is None:
+            normal = np.cross(o[:3], o[3:])
+        pos.append(float(p @ normal))
+    return np.array(pos), normal
+
+
+def _check_slice_spacing(folder: Path, files) -> None:
+    """Raise InputError if the slices of a series are not evenly spaced (a missing or
+    duplicated slice): ITK would silently average the spacing."""
+    got = _slice_positions(files)
+    if got is None or len(got[0]) < 3:
+        return
+    s, _ = got
+    order = np.argsort(s)
+    s = s[order]
+    d = np.diff(s)
+    step = float(np.median(d))
+    tol = max(0.01 * abs(step), 1e-3)
+    bad = np.nonzero(np.abs(d - step) > tol)[0]
+    if not bad.size:
+        return
+    names = [Path(files[i]).name for i in order]
+    k = int(bad[0])
+    gap = float(d[k])
+    if step <= tol or gap <= tol:
+        what = "two slices at the same position (a duplicated slice?)"
+    elif gap > step:
+        missing = int(round(gap / step)) - 1
+        what = (f"about {missing} slice(s) missing between positions {s[k]:.2f} and "
+                f"{s[k + 1]:.2f} mm")
+    else:
+        what = "slices closer than the others (an extra slice?)"
+    raise InputError(
+        f"{folder}: the DICOM series is not evenly spaced: slices {names[k]} and "
+        f"{names[k + 1]} are {gap:.3f} mm apart along the slice normal where the others are "
+        f"{step:.3f} mm apart ({len(bad)} uneven gap(s)); {what}. voxlung does not average the "
+        "spacing (volumes would be wrong): restore the missing files or resample the series "
+        "onto a regular grid first")
+
+
 def _read_dicom_folder(folder: Path) -> sitk.Image:
     reader = sitk.ImageSeriesReader()
     try:
@@ -65,6 +127,7 @@ def _read_dicom_folder(folder: Path) -> sitk.Image:
     if len(files) < 2:
         raise InputError(f"{folder}: the DICOM series has a single slice; voxlung needs a 3D "
                          "volume (a series of slices)")
+    _check_slice_spacing(folder, files)
     reader.SetFileNames(files)
     try:
         return reader.Execute()
@@ -72,17 +135,56 @@ def _read_dicom_folder(folder: Path) -> sitk.Image:
         raise InputError(f"{folder}: cannot read the DICOM series ({exc})") from exc
 
 
-def _read_sitk(path: str | Path) -> tuple[sitk.Image, Path]:
+def _read_sitk(path: str | Path) -> tuple[sitk.Image, Path, np.ndarray | None]:
+    """The image, its path and (NIfTI with float voxels) the raw stored values."""
     path = Path(path)
     if path.is_dir():
-        return _read_dicom_folder(path), path
+        return _read_dicom_folder(path), path, None
     if not path.exists():
         raise InputError(f"{path}: no such file; check the path")
+    if not path.is_file():
+        raise InputError(f"{path}: not a regular file")
+    suffix = _suffix(path)
+    raw = None
+    if suffix in (".nii", ".nii.gz"):
+        checked = nifti_check(path)  # raises TruncatedFileError
+        raw = None if checked is None else checked[1]
+    elif suffix == ".nrrd":
+        nrrd_check(path)
     try:
-        return sitk.ReadImage(str(path)), path
+        return sitk.ReadImage(str(path)), path, raw
     except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
-        raise InputError(f"{path}: cannot read as an image ({first}); {_HELP_FORMATS}") from exc
+        why = metaimage_diagnosis(path) if suffix in (".mha", ".mhd") else None
+        if why is None:
+            lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+            why = lines[-1] if lines else "unknown reason"
+            if "No such file or directory" in why:  # ITK's errno, misleading here
+                why = "SimpleITK cannot parse it: damaged, or cut short?"
+            elif any(m in why for m in ("fread got only", "data not read completely",
+                                           "but received")):
+                raise TruncatedFileError(f"{path}: the file is truncated: its voxel data end "
+                                         f"early ({why}); copy the file again") from None
+            why = f"cannot read as an image ({why}); {_HELP_FORMATS}"
+        if "truncated" in why:
+            raise TruncatedFileError(f"{path}: {why}") from None
+        raise InputError(f"{path}: {why}") from None
+
+
+def _restore_non_finite(array: np.ndarray, raw: np.ndarray) -> np.ndarray:
+    """Put back the NaN/inf that ITK's NIfTI reader turned into 0 (same voxel order: the
+    raw block is ``[components..., z, y, x]``)."""
+    bad = ~np.isfinite(raw)
+    if not bad.any():
+        return array
+    r = np.asarray(raw, dtype=np.float64).reshape((-1,) + raw.shape[-3:])
+    b = bad.reshape(r.shape)
+    out = np.array(array, dtype=np.result_type(array.dtype, np.float32), copy=True)
+    if out.ndim == 3:
+        out[b[0]] = r[0][b[0]]
+    else:
+        rv, bv = np.moveaxis(r, 0, -1), np.moveaxis(b, 0, -1)
+        out[bv] = rv[bv]
+    return out
 
 
 def _grid_and_array(image: sitk.Image, path: Path) -> tuple[np.ndarray, VoxelGrid]:
@@ -106,7 +208,7 @@ def _grid_and_array(image: sitk.Image, path: Path) -> tuple[np.ndarray, VoxelGri
     return array, grid
 
 
-def read_image(path: str | Path) -> tuple[np.ndarray, VoxelGrid]:
+def read_image(path: str | Path, *, non_finite: str = "raise") -> tuple[np.ndarray, VoxelGrid]:
     """Read a 3D image file, or a DICOM series folder, with its geometry.
 
     Parameters
@@ -114,6 +216,11 @@ def read_image(path: str | Path) -> tuple[np.ndarray, VoxelGrid]:
     path : str or Path
         An image file (NIfTI, MetaImage, NRRD, anything SimpleITK reads) or a folder holding
         one DICOM series.
+    non_finite : {"raise", "keep"}
+        What to do with NaN/inf voxels (the same for every format, see
+        :mod:`voxlung.io.finite`): ``"raise"`` refuses the image with their count and index
+        box; ``"keep"`` returns them as stored (also from NIfTI, whose reader would turn them
+        into 0).
 
     Returns
     -------
@@ -128,10 +235,22 @@ def read_image(path: str | Path) -> tuple[np.ndarray, VoxelGrid]:
     ------
     InputError
         Missing or unreadable file, a 2D / 4D image or a single slice, a pixel with a number of
-        components other than 1 or 3, or a folder without exactly one DICOM series.
+        components other than 1 or 3, a folder without exactly one DICOM series, a DICOM
+        series whose slices are not evenly spaced (a missing slice), or non-finite voxels
+        (with ``non_finite="raise"``).
+    TruncatedFileError
+        A file cut short: a gzip stream without its end or with a wrong CRC, or fewer voxel
+        bytes than the header promises (NIfTI, MetaImage, NRRD).
     """
-    image, path = _read_sitk(path)
-    return _grid_and_array(image, path)
+    if non_finite not in ("raise", "keep"):
+        raise InputError(f"non_finite must be 'raise' or 'keep', got {non_finite!r}")
+    image, path, raw = _read_sitk(path)
+    array, grid = _grid_and_array(image, path)
+    if raw is not None:
+        array = _restore_non_finite(array, raw)
+    if non_finite == "raise":
+        check_finite(array, str(path))
+    return array, grid
 
 
 # --------------------------------------------------------------------------- writing

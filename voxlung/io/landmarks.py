@@ -19,8 +19,8 @@ In memory, landmarks are an ``(N, 3)`` float array of **LPS world positions in m
   desc,associatedNodeID``.
 * **CSV in mm** (``.csv``): header ``label,x_mm,y_mm,z_mm``, LPS world positions.
 
-A file that does not fit (bad rows, a point outside the grid, a count other than
-``expected_count``) raises :class:`~voxlung.errors.InputError` naming the file and line;
+A file that does not fit (bad rows, NaN/inf coordinates, a point outside the grid, a count
+other than ``expected_count``) raises :class:`~voxlung.errors.InputError` naming the file and line;
 writers are atomic.
 """
 
@@ -86,6 +86,15 @@ def _labels(labels, n: int, name: str) -> list[str]:
     return labels
 
 
+def _check_row(path, lineno: int, row: int, vals) -> None:
+    """Refuse a landmark whose coordinates are not finite (NaN/inf make every statistic NaN
+    and the JSON report invalid)."""
+    if not all(np.isfinite(v) for v in vals):
+        raise InputError(f"{path}:{lineno}: landmark row {row} (line {lineno}) holds a value "
+                         f"that is not finite: {[float(v) for v in vals]}; nan/inf are not "
+                         "positions — fix or remove that landmark (and its partner)")
+
+
 def _read_text(path: Path) -> str:
     if not path.is_file():
         raise InputError(f"{path}: no such landmark file")
@@ -117,6 +126,7 @@ def read_dirlab(path: str | Path, grid: VoxelGrid, *, expected_count: int | None
                              ) from exc
         if len(vals) != 3:
             raise InputError(f"{path}:{lineno}: expected three numbers 'i j k', got {line!r}")
+        _check_row(path, lineno, len(rows) + 1, vals)
         rows.append(vals)
     if not rows:
         raise InputError(f"{path}: no landmarks in the file")
@@ -194,6 +204,10 @@ def read_markups_json(path: str | Path) -> tuple[np.ndarray, list[str]]:
                 raise InputError(f"{path}: control point {i} has no valid position") from exc
             if p.shape != (3,):
                 raise InputError(f"{path}: control point {i} position is not 3D")
+            if not np.all(np.isfinite(p)):
+                raise InputError(f"{path}: control point {i} (label "
+                                 f"{cp.get('label', '?')!r}) position {p.tolist()} is not "
+                                 "finite; fix or remove that landmark")
             pts.append(p * _RAS_FLIP if system == "RAS" else p)
             labs.append(str(cp.get("label", f"L-{len(labs) + 1}")))
     if not pts:
@@ -251,6 +265,7 @@ def read_fcsv(path: str | Path) -> tuple[np.ndarray, list[str]]:
             p = np.array([float(row[ix]), float(row[iy]), float(row[iz])])
         except (IndexError, ValueError) as exc:
             raise InputError(f"{path}:{lineno}: no numeric x, y, z in {row!r}") from exc
+        _check_row(path, lineno, len(pts) + 1, p)
         pts.append(p * _RAS_FLIP if system == "RAS" else p)
         labs.append(row[il] if il is not None and il < len(row) else f"L-{len(labs) + 1}")
     if not pts:
@@ -296,9 +311,11 @@ def read_csv_mm(path: str | Path) -> tuple[np.ndarray, list[str]]:
         if not row or not "".join(row).strip():
             continue
         try:
-            pts.append([float(row[ix]), float(row[iy]), float(row[iz])])
+            p = [float(row[ix]), float(row[iy]), float(row[iz])]
         except (IndexError, ValueError) as exc:
             raise InputError(f"{path}:{lineno}: no numeric x, y, z in {row!r}") from exc
+        _check_row(path, lineno, len(pts) + 1, p)
+        pts.append(p)
         labs.append(row[il] if il is not None else f"L-{len(labs) + 1}")
     if not pts:
         raise InputError(f"{path}: no landmarks in the file")
