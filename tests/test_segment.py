@@ -78,3 +78,37 @@ def test_popi_lungs_are_about_five_litres(popi_2mm):
     assert X[s.masks["lung_left"]].mean() > X[s.masks["lung_right"]].mean()  # LPS +x = left
     assert 10.0 < s.masks["airway"].sum() * g.voxel_volume / 1000.0 < 300.0
     assert s.masks["apex"].any() and s.masks["hilum"].any()
+
+
+def test_nan_voxels_are_a_named_error_not_an_inner_helper_failure(ph):
+    """Used to leak 'cannot convert float NaN to integer' from the airway growth."""
+    ct = ph.ct[5].astype(np.float32).copy()
+    ct[3:5, 10, 10:13] = np.nan
+    with pytest.raises(InputError, match=r"CT: 6 non-finite voxels \(6 NaN\) in the index box "
+                       r"z 3\.\.4, y 10\.\.10, x 10\.\.12"):
+        segment_lungs(ct, ph.grid)
+
+
+def test_segment_command_checks_its_outputs_before_reading(tmp_path, capsys):
+    """An unwritable output fails at once (exit 2, one line) — here before the CT is even
+    read (it does not exist), so no work is lost and nothing is written."""
+    from voxlung.cli import main
+
+    folder = tmp_path / "lungs.nii.gz"
+    folder.mkdir()
+    assert main(["segment", str(tmp_path / "no_ct.nii.gz"), "--out", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert "lungs.nii.gz is a folder" in err and "Traceback" not in err
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["segment", str(tmp_path / "no_ct.nii.gz"), "--out",
+                 str(blocker / "l.nii.gz")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "lungs.nii.gz"]
+
+
+def test_segment_cli_lives_in_its_own_module():
+    from voxlung.phantom import cli as phantom_cli
+    from voxlung.segment import cli as segment_cli
+
+    assert hasattr(segment_cli, "run_segment") and not hasattr(phantom_cli, "run_segment")

@@ -1,4 +1,4 @@
-"""``voxlung phantom`` and ``voxlung segment`` sub-commands.
+"""``voxlung phantom`` sub-command (``voxlung segment`` lives in :mod:`voxlung.segment.cli`).
 
 ``voxlung phantom --out DIR [--size quick|full] [--seed N] [--motion analytic|mechanical]``
 writes into DIR (created; it must not exist or be empty — it appears complete or not at all)::
@@ -13,10 +13,6 @@ writes into DIR (created; it must not exist or be empty — it appears complete 
     landmarks_phase00.csv …                 300 truth landmarks per phase, LPS mm
     landmarks_phase00.mrk.json …            the same as 3D Slicer markups
     phantom.json                            seed, size, motion, grid, phases, units
-
-``voxlung segment CT --out LABELS [--threshold HU]`` segments the lungs of a CT (file or DICOM
-folder) and writes the label image LABELS (+ its ``.json`` names: lung_left 1, lung_right 2,
-airway 3) and ``<LABELS stem>_regions`` (apex 1, hilum 2) beside it.
 """
 
 from __future__ import annotations
@@ -45,17 +41,6 @@ def add_commands(subparsers) -> None:
     p.add_argument("--motion", choices=("analytic", "mechanical"), default="analytic",
                    help="motion truth model (default analytic)")
     p.set_defaults(func=run_phantom)
-
-    s = subparsers.add_parser(
-        "segment", help="segment the lungs of a chest CT from HU",
-        description="Segment left/right lungs (vessels filled), airways, apex and hilum regions "
-                    "of a chest CT in HU.")
-    s.add_argument("ct", type=Path, help="CT image file (NIfTI, MHA, NRRD) or DICOM folder")
-    s.add_argument("--out", required=True, type=Path, help="label image to write, e.g. "
-                   "lungs.nii.gz")
-    s.add_argument("--threshold", type=float, default=-400.0,
-                   help="air/tissue threshold in HU (default -400)")
-    s.set_defaults(func=run_segment)
 
 
 def _check_out_dir(out: Path) -> None:
@@ -113,33 +98,3 @@ def run_phantom(args: argparse.Namespace) -> int:
           f"{ph.reference_phase})")
     return 0
 
-
-def _regions_path(path: Path) -> Path:
-    from voxlung.io.images import IMAGE_SUFFIXES
-
-    name = path.name
-    for suf in IMAGE_SUFFIXES:
-        if name.lower().endswith(suf):
-            return path.with_name(name[: -len(suf)] + "_regions" + suf)
-    raise InputError(f"{path}: unknown image file ending; use one of {', '.join(IMAGE_SUFFIXES)}")
-
-
-def run_segment(args: argparse.Namespace) -> int:
-    from voxlung.grid import LabelMap
-    from voxlung.io import read_image, write_labels
-    from voxlung.segment import segment_lungs
-
-    regions_path = _regions_path(args.out)
-    ct, grid = read_image(args.ct)
-    if ct.ndim != 3:
-        raise InputError(f"{args.ct}: a CT must be a scalar image, got a vector image")
-    seg = segment_lungs(ct, grid, threshold_hu=args.threshold, name=str(args.ct))
-    reg = np.zeros(grid.shape, np.uint8)
-    reg[seg.masks["apex"]] = 1
-    reg[seg.masks["hilum"]] = 2
-    write_labels(args.out, seg.labels)
-    write_labels(regions_path, LabelMap(reg, grid, {"apex": 1, "hilum": 2}))
-    v = seg.volumes_ml
-    print(f"voxlung segment: lungs {v['lungs']:.0f} mL (left {v['lung_left']:.0f}, right "
-          f"{v['lung_right']:.0f}); wrote {args.out} and {regions_path}")
-    return 0

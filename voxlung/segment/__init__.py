@@ -33,6 +33,7 @@ from scipy import ndimage
 
 from voxlung.errors import InputError
 from voxlung.grid import LabelMap, VoxelGrid
+from voxlung.io.finite import check_finite
 
 __all__ = ["segment_lungs", "LungSegmentation", "NotHUWarning", "check_hu", "dice",
            "SEGMENT_LABELS"]
@@ -82,6 +83,11 @@ def check_hu(ct: np.ndarray, name: str = "image") -> bool:
     reaches soft tissue (the 99th percentile above −200) and stays below ~4000.
     """
     sample = np.asarray(ct).ravel()[:: max(1, np.size(ct) // 200000)]
+    sample = sample[np.isfinite(sample)] if sample.dtype.kind == "f" else sample
+    if sample.size == 0:
+        warnings.warn(f"{name} does not look like a CT in HU: it holds no finite value",
+                      NotHUWarning, stacklevel=3)
+        return False
     lo, hi = np.percentile(sample, [1, 99])
     reasons = []
     if lo > -900:
@@ -249,11 +255,13 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
     Raises
     ------
     InputError
-        Wrong shape, or no lung found (no air region of ``min_lung_ml`` inside the body).
+        Wrong shape, NaN/inf voxels (count and index box; see :mod:`voxlung.io.finite`), or no
+        lung found (no air region of ``min_lung_ml`` inside the body).
     """
     ct = np.asarray(ct)
     if ct.shape != grid.shape:
         raise InputError(f"{name}: CT shape {ct.shape} does not match the grid {grid.shape}")
+    check_finite(ct, name)
     check_hu(ct, name)
     hu = ct.astype(np.float32, copy=False)
     vox_ml = grid.voxel_volume / 1000.0
