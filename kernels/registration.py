@@ -34,7 +34,14 @@ __all__ = [
 # --------------------------------------------------------------------------- warping
 @njit(cache=True, inline="always")
 def _cell(x, n):
-    """Clamp continuous index ``x`` into ``[0, n-1]``; return (i0, i1, frac)."""
+    """Clamp continuous index ``x`` into ``[0, n-1]``; return (i0, i1, frac).
+
+    A NaN index returns ``(0, 0, nan)``: the indices stay in range (no out-of-bounds read,
+    which ``int(floor(nan))`` would give) and the NaN weight makes the sample NaN, so a
+    non-finite flow shows in the result instead of reading arbitrary memory.
+    """
+    if x != x:  # NaN
+        return 0, 0, x
     if x <= 0.0:
         return 0, 0, 0.0
     if x >= n - 1:
@@ -81,9 +88,10 @@ def warp_trilinear(src, flow, sx, sy, sz, out, valid):
 
 def _cell_ref(x, n):
     x = np.clip(x, 0.0, n - 1)
-    i0 = np.minimum(np.floor(x).astype(np.int64), max(n - 2, 0))
-    i1 = np.minimum(i0 + 1, n - 1)
-    return i0, i1, x - i0
+    nan = np.isnan(x)
+    i0 = np.minimum(np.floor(np.where(nan, 0.0, x)).astype(np.int64), max(n - 2, 0))
+    i1 = np.where(nan, 0, np.minimum(i0 + 1, n - 1))
+    return i0, i1, x - i0  # NaN index: cell (0, 0) with a NaN weight, as the kernel
 
 
 def _trilinear_ref(src, z, y, x):

@@ -125,3 +125,61 @@ def test_jacobian_matches_twin_and_affine_exact(rng, dtype):
     ua = (x @ A.T).astype(dtype)
     K.jacobian_det(ua, *SP, out)
     assert np.max(np.abs(out - np.linalg.det(np.eye(3) + A))) < 20 * _tol(dtype)
+
+
+def _nan_flow(rng, dtype):
+    flow = (rng.standard_normal(SHAPE + (3,)) * 2.5).astype(dtype)
+    flow[1, 2, 3, 0] = np.nan
+    flow[4, 5, 6, 2] = np.nan
+    flow[0, 0, 0, 1] = np.inf
+    return flow
+
+
+def test_warp_with_nan_flow_stays_in_range_and_agrees_with_twin(rng, dtype):
+    """A NaN coordinate used to become int(floor(nan)), an index far out of range; now it
+    samples cell 0 with a NaN weight: the voxel comes out NaN and invalid, nothing else
+    changes, and kernel and twin agree."""
+    src = rng.random(SHAPE).astype(dtype)
+    flow = _nan_flow(rng, dtype)
+    out = np.empty(SHAPE, dtype)
+    valid = np.empty(SHAPE, np.uint8)
+    K.warp_trilinear(src, flow, *SP, out, valid)
+    ref, vref = K.warp_trilinear_ref(src, flow, *SP)
+    np.testing.assert_allclose(out, ref, atol=_tol(dtype), equal_nan=True)
+    assert np.array_equal(valid, vref)
+    assert np.isnan(out[1, 2, 3]) and np.isnan(out[4, 5, 6]) and not valid[1, 2, 3]
+    assert np.isfinite(np.delete(out.ravel(), [np.ravel_multi_index(i, SHAPE)
+                                               for i in ((1, 2, 3), (4, 5, 6))])).all()
+    zc = np.array([0.0, np.nan, 2.5])
+    yc = np.array([np.nan, 1.0])
+    xc = np.array([0.5, 3.0, np.nan])
+    src4 = rng.random((4, 5, 6, 3)).astype(dtype)
+    out4 = np.empty((3, 2, 3, 3), dtype)
+    K.resample_separable(src4, zc, yc, xc, out4)
+    np.testing.assert_allclose(out4, K.resample_separable_ref(src4, zc, yc, xc),
+                               atol=_tol(dtype), equal_nan=True)
+
+
+def test_nan_coordinates_never_index_out_of_range_with_bounds_checking(tmp_path):
+    """The kernels compiled with numba's bounds checking (fresh cache): a NaN flow must not
+    raise IndexError (it did before the guard in ``_cell``)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\n"
+            "from voxlung.kernels import registration as K\n"
+            "src = np.random.default_rng(0).random((5, 6, 7))\n"
+            "flow = np.zeros((5, 6, 7, 3)); flow[1, 2, 3] = np.nan\n"
+            "out = np.empty((5, 6, 7)); valid = np.empty((5, 6, 7), np.uint8)\n"
+            "K.warp_trilinear(src, flow, 1.0, 1.0, 1.0, out, valid)\n"
+            "o4 = np.empty((2, 2, 2, 3))\n"
+            "K.resample_separable(flow, np.array([0.0, np.nan]), np.array([np.nan, 1.0]),"
+            " np.array([1.0, np.nan]), o4)\n"
+            "assert np.isnan(out[1, 2, 3]) and valid[1, 2, 3] == 0\n"
+            "print('ok')\n")
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path),
+               NUMBA_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]
