@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.registration import PRESETS, register
 from voxlung.registration import diagnostics as D
@@ -101,11 +102,16 @@ def test_robust_tv_model_recovers_field():
 
 
 def test_textureless_image_is_finite_with_zero_confidence():
+    """A constant image carries no information: refused. Nearly textureless (flat but for
+    one small blob): finite, and zero confidence away from the blob."""
     flat = np.full((24, 24, 24), -700.0, np.float32)
+    with pytest.raises(InputError, match="constant"):
+        register(flat, flat + 0.0)
+    flat[10:13, 10:13, 10:13] = -600.0
     r = register(flat, flat + 0.0)
     assert np.all(np.isfinite(r.displacement)) and np.all(np.isfinite(r.confidence))
     assert np.max(np.abs(r.displacement)) == 0.0
-    assert r.confidence.max() < 1e-3
+    assert r.confidence[:5].max() < 1e-3
 
 
 def test_very_noisy_image_is_finite_with_low_confidence(rng):
@@ -211,8 +217,9 @@ def test_noise_sigma_estimates_white_noise(rng):
 # ------------------------------------------------------------------ phantom
 @pytest.fixture(scope="module")
 def quick_phantom():
-    phantom = pytest.importorskip("voxlung.phantom")
-    return phantom.make_phantom("quick", seed=0)
+    from voxlung.phantom import make_phantom
+
+    return make_phantom("quick", seed=0)
 
 
 def test_quick_phantom_pair_inside_the_lungs(quick_phantom):

@@ -7,11 +7,15 @@ Diagnostics live in :mod:`.diagnostics`, problems with known answers in :mod:`.s
 """
 
 from voxlung.registration._register import (
+    FOLDING_WARN_FRACTION,
     PRESETS,
+    FoldingWarning,
     RegistrationResult,
+    intensity_convention,
     normalize_intensities,
     register,
 )
 from voxlung.registration.warp import warp_image
 
-__all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities", "warp_image"]
+__all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities", "warp_image",
+           "FoldingWarning", "FOLDING_WARN_FRACTION", "intensity_convention"]

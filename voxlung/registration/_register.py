@@ -3,17 +3,29 @@
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
 
+from voxlung.errors import ConvergenceError, InputError
 from voxlung.grid import VoxelGrid
+from voxlung.io.finite import check_finite
 from voxlung.registration import diagnostics as _diag
 from voxlung.registration._optical_flow import solve_level
 from voxlung.registration._pyramid import coarse_to_fine
 
-__all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities"]
+__all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities",
+           "FoldingWarning", "intensity_convention", "FOLDING_WARN_FRACTION"]
+
+#: folding (det J <= 0) inside the mask above this fraction makes a :class:`FoldingWarning`
+FOLDING_WARN_FRACTION = 0.01
+
+
+class FoldingWarning(UserWarning):
+    """The registered field folds (det J <= 0) in more than 1 % of the mask: not a usable
+    deformation (inputs with different intensity conventions, too small α, ...)."""
 
 #: Named settings. ``finest_level=1`` stops at half resolution (the field is resampled).
 PRESETS: dict[str, dict] = {
@@ -84,15 +96,68 @@ def _as_image(image, grid: VoxelGrid | None, name: str):
         arr, g = image, grid
     arr = np.asarray(arr)
     if arr.ndim != 3:
-        raise ValueError(f"{name} must be a 3D scalar image [z, y, x], got shape {arr.shape}")
+        raise InputError(f"{name} must be a 3D scalar image [z, y, x], got shape {arr.shape}")
     if arr.dtype.kind not in "biuf":
-        raise ValueError(f"{name}: dtype {arr.dtype} is not numeric")
+        raise InputError(f"{name}: dtype {arr.dtype} is not numeric")
     if g is None:
         g = VoxelGrid(arr.shape, 1.0)
-    g.check_array(arr, name)
+    try:
+        g.check_array(arr, name)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
     if min(arr.shape) < 2:
-        raise ValueError(f"{name}: every axis needs at least 2 voxels, got shape {arr.shape}")
+        raise InputError(f"{name}: every axis needs at least 2 voxels, got shape {arr.shape}")
+    check_finite(arr, f"{name} image")
+    lo, hi = float(arr.min()), float(arr.max())
+    if not hi > lo:
+        raise InputError(f"{name} image is constant (every voxel = {lo:g}): it carries no "
+                         "information to register; check the file (an empty or failed export?)")
     return arr, g
+
+
+def _percentiles(a: np.ndarray) -> tuple[float, float]:
+    sample = np.asarray(a).ravel()[:: max(1, np.size(a) // 200000)]
+    lo, hi = np.percentile(sample, [1, 99])
+    return float(lo), float(hi)
+
+
+def intensity_convention(image: np.ndarray) -> str:
+    """``"ct"`` if ``image`` looks like CT in Hounsfield units — its 1st percentile below
+    −500 (air) and its 99th above −200 (tissue) — else ``"other"``."""
+    lo, hi = _percentiles(image)
+    return "ct" if (lo < -500.0 and hi > -200.0) else "other"
+
+
+def _check_conventions(F: np.ndarray, M: np.ndarray, normalize: str) -> list[str]:
+    """Apply the intensity-convention rule of :func:`register`; return warning texts."""
+    if normalize == "none":
+        return []
+    conv = {"fixed": intensity_convention(F), "moving": intensity_convention(M)}
+    if conv["fixed"] != conv["moving"]:
+        ct, other = ("fixed", "moving") if conv["fixed"] == "ct" else ("moving", "fixed")
+        lo_c, _ = _percentiles(F if ct == "fixed" else M)
+        lo_o, hi_o = _percentiles(M if ct == "fixed" else F)
+        shifted = lo_o - 1024.0 < -500.0 and hi_o - 1024.0 > -200.0
+        hint = " (a phase stored without its rescale intercept, HU + 1024?)" if shifted else ""
+        raise InputError(
+            f"the {ct} image looks like CT in HU (1st percentile {lo_c:.0f}) but the {other} "
+            f"image does not (1st / 99th percentile {lo_o:.0f} / {hi_o:.0f}){hint}: the two "
+            "phases do not share an intensity convention, so no displacement can match them; "
+            "convert both to HU (stored * slope + intercept) first")
+    found: list[str] = []
+    if conv["fixed"] == "ct" or normalize == "hu":
+        from voxlung.segment import check_hu
+
+        for name, a in (("fixed", F), ("moving", M)):
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                ok = check_hu(a, f"{name} image")
+            if not ok:
+                text = "; ".join(str(w.message) for w in caught) or f"{name} image is not HU"
+                if normalize == "hu":
+                    raise InputError(f"normalize='hu' but {text}")
+                found.append(text)
+    return found
 
 
 def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str = "auto",
@@ -106,8 +171,12 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
     * ``"auto"``: ``"hu"`` if the images look like CT (joint minimum below −500 and maximum
       above −200), else ``"minmax"``.
 
-    Non-finite voxels become the joint minimum. The same map is applied to both images.
+    Non-finite voxels are refused (:class:`~voxlung.errors.InputError` with their count and
+    box, the rule of :mod:`voxlung.io.finite`): they used to become a plausible intensity
+    (``+inf`` bone-like after the HU clip). The same map is applied to both images.
     """
+    check_finite(fixed, "fixed image")
+    check_finite(moving, "moving image")
     F = np.asarray(fixed, dtype=dtype)
     M = np.asarray(moving, dtype=dtype)
     if method == "auto":
@@ -127,27 +196,23 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
         F = np.clip((F - lo) * scale, -0.5, 1.5)
         M = np.clip((M - lo) * scale, -0.5, 1.5)
     elif method != "none":
-        raise ValueError(f"normalize must be 'auto', 'hu', 'minmax' or 'none', got {method!r}")
-    for a in (F, M):
-        bad = ~np.isfinite(a)
-        if bad.any():
-            a[bad] = np.nanmin(a[~bad]) if (~bad).any() else 0.0
+        raise InputError(f"normalize must be 'auto', 'hu', 'minmax' or 'none', got {method!r}")
     return (np.ascontiguousarray(F, dtype=dtype), np.ascontiguousarray(M, dtype=dtype), method)
 
 
 def _resolve(preset: str, **overrides) -> dict:
     if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        raise InputError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     opts = dict(PRESETS[preset])
     opts.update({k: v for k, v in overrides.items() if v is not None})
     for key in ("levels", "warps", "iterations"):
         if int(opts[key]) < 1:
-            raise ValueError(f"{key} must be >= 1, got {opts[key]}")
+            raise InputError(f"{key} must be >= 1, got {opts[key]}")
         opts[key] = int(opts[key])
-    if not opts["alpha"] > 0:
-        raise ValueError(f"alpha must be > 0, got {opts['alpha']}")
+    if not (opts["alpha"] > 0 and np.isfinite(opts["alpha"])):
+        raise InputError(f"alpha must be a finite number > 0, got {opts['alpha']}")
     if opts["model"] not in ("quadratic", "tv"):
-        raise ValueError(f"model must be 'quadratic' or 'tv', got {opts['model']!r}")
+        raise InputError(f"model must be 'quadratic' or 'tv', got {opts['model']!r}")
     opts["finest_level"] = int(min(max(opts["finest_level"], 0), opts["levels"] - 1))
     return opts
 
@@ -199,7 +264,16 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     slide_weight : float in [0, 1]
         Coupling left across the mask boundary when sliding (0 = free sliding).
     normalize : {"auto", "hu", "minmax", "none"}
-        Intensity normalisation, see :func:`normalize_intensities`.
+        Intensity normalisation, see :func:`normalize_intensities`. **Intensity-convention
+        rule** (checked before any work, except with ``"none"``, where the user vouches for
+        the intensities): each image is classified by :func:`intensity_convention` — CT in
+        HU (air and tissue present) or other. Both must have the same class, else
+        :class:`~voxlung.errors.InputError` (typically a phase stored without its rescale
+        intercept, HU + 1024, against one in HU: it used to give 48 % folding). When they
+        look like CT, or with ``"hu"``, each image also passes the HU plausibility check of
+        :func:`voxlung.segment.check_hu`: a failure is an error with ``"hu"`` and a warning
+        (also in ``diagnostics["warnings"]``) with ``"auto"``. Synthetic images on any other
+        scale (e.g. [0, 1]) are both "other" and are registered as before.
     mass_preserving : bool
         Use the mass-preserving data term ``ρ_M(X + u) det(I + ∇u) = ρ_F(X)`` (densities from
         HU; use with ``normalize="hu"``).
@@ -219,39 +293,71 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     Returns
     -------
     RegistrationResult
-        ``displacement`` (mm, LPS, fixed grid), ``confidence`` τ, ``diagnostics``.
+        ``displacement`` (mm, LPS, fixed grid), ``confidence`` τ, ``diagnostics``
+        (``diagnostics["warnings"]``: list of str, the warnings below, for the JSON report).
 
     Raises
     ------
-    ValueError
+    InputError
         Images of different shape, spacing, origin or direction; a mask of the wrong shape;
-        a bad option.
+        a bad option; NaN/inf voxels (count and box); an image that carries no information
+        (constant); images with different intensity conventions (rule above); non-finite
+        landmarks (with the row).
+    ConvergenceError
+        The flow became non-finite at some pyramid level (raised before it is warped again:
+        a NaN flow is never replaced by zeros and returned).
+
+    Warns
+    -----
+    FoldingWarning
+        det J <= 0 in more than :data:`FOLDING_WARN_FRACTION` (1 %) of the mask (of the image
+        without a mask).
+    UserWarning
+        CT-like images that fail the HU plausibility check (``normalize="auto"``).
     """
     t_start = time.perf_counter()
     F0, g = _as_image(fixed, grid, "fixed")
     M0, gm = _as_image(moving, moving_grid if moving_grid is not None else grid, "moving")
-    g.check_same(gm, "moving image")
+    try:
+        g.check_same(gm, "moving image")
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
     dtype = np.dtype(dtype)
     if dtype not in (np.float32, np.float64):
-        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+        raise InputError(f"dtype must be float32 or float64, got {dtype}")
     if not 0.0 < omega < 2.0:
-        raise ValueError(f"omega must lie in (0, 2), got {omega}")
+        raise InputError(f"omega must lie in (0, 2), got {omega}")
     if not 0.0 <= slide_weight <= 1.0:
-        raise ValueError(f"slide_weight must lie in [0, 1], got {slide_weight}")
+        raise InputError(f"slide_weight must lie in [0, 1], got {slide_weight}")
     opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
                     model=model, finest_level=finest_level)
     if mask is not None:
         if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
-            g.check_same(mask[1], "mask")
+            try:
+                g.check_same(mask[1], "mask")
+            except ValueError as exc:
+                raise InputError(str(exc)) from None
             mask = mask[0]
         mask = np.asarray(mask)
-        g.check_array(mask, "mask")
+        try:
+            g.check_array(mask, "mask")
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
         mask = mask.astype(bool)
         if not mask.any():
-            raise ValueError("mask is empty")
+            raise InputError("mask is empty")
     sliding = (mask is not None) if sliding is None else bool(sliding)
     if sliding and mask is None:
-        raise ValueError("sliding=True needs a mask")
+        raise InputError("sliding=True needs a mask")
+    if (fixed_landmarks is None) != (moving_landmarks is None):
+        raise InputError("give both fixed_landmarks and moving_landmarks")
+    if fixed_landmarks is not None:
+        fixed_landmarks = _check_landmarks(fixed_landmarks, "fixed_landmarks")
+        moving_landmarks = _check_landmarks(moving_landmarks, "moving_landmarks")
+        if fixed_landmarks.shape != moving_landmarks.shape:
+            raise InputError(f"fixed_landmarks ({len(fixed_landmarks)}) and moving_landmarks "
+                             f"({len(moving_landmarks)}) must correspond one to one")
+    warn_texts = _check_conventions(F0, M0, normalize)
     labels = (mask.astype(np.uint8) if sliding else np.zeros(g.shape, dtype=np.uint8))
     F, M, norm_used = normalize_intensities(F0, M0, method=normalize, dtype=dtype)
     solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
@@ -261,6 +367,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     u_lat, level_info = coarse_to_fine(F, M, g, labels, solver, levels=opts["levels"],
                                        min_size=min_size, finest_level=opts["finest_level"],
                                        progress=progress)
+    _check_flow(u_lat, "the final flow")
     t_solve = time.perf_counter() - t_start
 
     from voxlung.registration.warp import warp_image
@@ -271,30 +378,37 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     warped, valid = warp_image(M, g, u, return_valid=True)
     tau, tau_info = _diag.confidence_map(F, warped, g, valid=valid)
     diag: dict = {"normalize": norm_used, "levels": level_info, "seconds_solve": t_solve,
-                  "confidence": tau_info, "sliding": sliding}
-    if not np.all(np.isfinite(u)):  # never hand back NaN (DESIGN §9)
-        n_bad = int(np.sum(~np.isfinite(u)))
-        u = np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0)
-        tau[~np.all(np.isfinite(u), axis=-1)] = 0.0
-        diag["non_finite_replaced"] = n_bad
+                  "confidence": tau_info, "sliding": sliding, "warnings": []}
+    jac = _diag.jacobian_stats(u, g, mask)
+    if jac["folding_fraction"] > FOLDING_WARN_FRACTION:
+        where = "inside the mask" if mask is not None else "of the image"
+        warn_texts.append(
+            f"the registered field folds (det J <= 0) in {100 * jac['folding_fraction']:.2f} % "
+            f"{where} (min det J {jac['min']:.2f}; more than {100 * FOLDING_WARN_FRACTION:g} %"
+            "): it is not a usable deformation; check that both images use the same intensity "
+            "convention, or increase alpha")
+    for text in warn_texts:
+        diag["warnings"].append(text)
+        category = FoldingWarning if "folds" in text else UserWarning
+        warnings.warn(text, category, stacklevel=2)
     if diagnostics:
-        diag["jacobian"] = _diag.jacobian_stats(u, g, mask)
+        diag["jacobian"] = jac
         diag["residual_before"] = _diag.residual_stats(F, M, mask)
         diag["residual_after"] = _diag.residual_stats(F, warped, mask)
         diag["residual_units"] = "normalised intensity" if norm_used != "none" else "input"
     del warped
-    if fixed_landmarks is not None or moving_landmarks is not None:
-        if fixed_landmarks is None or moving_landmarks is None:
-            raise ValueError("give both fixed_landmarks and moving_landmarks")
+    if fixed_landmarks is not None:
         diag["landmarks"] = {
             "unsnapped": _diag.landmark_error(u, g, fixed_landmarks, moving_landmarks),
             "snapped": _diag.landmark_error(u, g, fixed_landmarks, moving_landmarks, snap=True)}
     if inverse_consistency:
-        back = register((M0, g), (F0, g), mask=None, preset=preset, levels=levels, warps=warps,
-                        iterations=iterations, alpha=alpha, model=model,
-                        finest_level=finest_level, sliding=False, normalize=normalize,
-                        mass_preserving=mass_preserving, omega=omega, min_size=min_size,
-                        dtype=dtype, diagnostics=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # reported by the forward run already
+            back = register((M0, g), (F0, g), mask=None, preset=preset, levels=levels,
+                            warps=warps, iterations=iterations, alpha=alpha, model=model,
+                            finest_level=finest_level, sliding=False, normalize=normalize,
+                            mass_preserving=mass_preserving, omega=omega, min_size=min_size,
+                            dtype=dtype, diagnostics=False)
         diag["inverse_consistency"] = _diag.inverse_consistency(u, back.displacement, g, mask)
         diag["inverse_consistency"]["note"] = ("backward registration without a mask (the mask "
                                                "lives on the fixed grid)")
@@ -305,5 +419,30 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     return RegistrationResult(u, g, tau, diag, options)
 
 
+def _check_landmarks(points, name: str) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"{name}: landmarks must have shape (N, 3) (LPS mm), got {pts.shape}")
+    bad = ~np.all(np.isfinite(pts), axis=1)
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InputError(f"{name}: {int(bad.sum())} landmarks are not finite (first: row "
+                         f"{row + 1} of {len(pts)}, {pts[row].tolist()}); every statistic "
+                         "would be NaN — fix or remove them (and their partners)")
+    return pts
+
+
+def _check_flow(u: np.ndarray, where: str) -> None:
+    """Raise ConvergenceError if the flow holds NaN/inf (the iteration diverged)."""
+    if not np.all(np.isfinite(u)):
+        n_bad = int(np.sum(~np.all(np.isfinite(u), axis=-1)))
+        raise ConvergenceError(
+            f"registration diverged: {where} has {n_bad} voxels with a non-finite "
+            f"displacement (grid {u.shape[:3]}); a bug or degenerate input — try a larger "
+            "alpha, a smaller omega, or model='quadratic'")
+
+
 def _solver(F, M, grid, u, labels, **kw):
-    return solve_level(F, M, grid, u, labels, **kw)
+    u = solve_level(F, M, grid, u, labels, **kw)
+    _check_flow(u, f"the flow of pyramid level {grid.shape}")  # before it is warped again
+    return u

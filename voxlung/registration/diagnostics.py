@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.kernels import registration as _k
 
@@ -60,6 +61,11 @@ def landmark_error(u: np.ndarray, grid: VoxelGrid, fixed_points, moving_points, 
         centre, ``u`` is read there, and the predicted moving point is rounded to the nearest
         voxel centre before comparing.
 
+    Raises
+    ------
+    InputError
+        Point sets of different sizes, or non-finite points (with the row).
+
     Returns
     -------
     dict with ``n``, ``snapped``, ``magnitude`` (mean, sd, p95, max in mm), ``per_direction``
@@ -68,7 +74,13 @@ def landmark_error(u: np.ndarray, grid: VoxelGrid, fixed_points, moving_points, 
     X = np.asarray(fixed_points, dtype=np.float64).reshape(-1, 3)
     Y = np.asarray(moving_points, dtype=np.float64).reshape(-1, 3)
     if X.shape != Y.shape:
-        raise ValueError(f"fixed and moving landmarks differ in number: {X.shape} vs {Y.shape}")
+        raise InputError(f"fixed and moving landmarks differ in number: {X.shape} vs {Y.shape}")
+    for name, P in (("fixed", X), ("moving", Y)):
+        bad = ~np.all(np.isfinite(P), axis=1)
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise InputError(f"{name} landmarks: {int(bad.sum())} are not finite (first: row "
+                             f"{row + 1}, {P[row].tolist()}); every statistic would be NaN")
     if snap:
         X = grid.world_from_index(np.round(grid.index_from_world(X)))
     pred = X + sample_field(u, grid, X)
