@@ -7,11 +7,17 @@
 Reads anything :func:`voxlung.io.read_image` reads (NIfTI, MetaImage, NRRD, DICOM folders) and
 writes an ITK displacement field (vector image on the fixed grid, LPS mm, float64) that 3D
 Slicer, elastix/transformix and plastimatch read.
+
+Every output location (``-o``, ``--confidence``, ``--warped``, ``--json``) is checked before
+anything is read or computed; the files are written only once everything is computed (the
+report is serialised, and so checked for NaN, before any file is written), the JSON report
+(strict JSON, atomic, :func:`voxlung.io.jsonio.write_json`) last. Warnings (folding above
+1 % inside the mask, implausible HU) are printed to stderr and kept in the report's
+``diagnostics.warnings``.
 """
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -73,9 +79,36 @@ def _summary(diag: dict) -> str:
     return "\n".join(lines)
 
 
+def _same_grid(grid, other, what: str) -> None:
+    try:
+        grid.check_same(other, what)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+
+
 def run_register(args) -> int:
+    """Check every output location, read, register, then write: the images first, the JSON
+    report last (serialised before any file is written, so a report that cannot be written
+    never leaves a displacement without it)."""
+    import warnings
+
     from voxlung.io import read_image, read_landmarks, write_image
+    from voxlung.io.jsonio import to_json, write_json
+    from voxlung.io.outputs import check_output_file
     from voxlung.registration import register
+
+    outputs = {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
+               "--warped image": args.warped, "--json report": args.json}
+    seen: dict[Path, str] = {}
+    for what, path in outputs.items():
+        if path is None:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise InputError(f"{what} {path} is also the {seen[key]}; give each output its own "
+                             "file")
+        seen[key] = what
+        check_output_file(path, what=what)
 
     fixed, grid = read_image(args.fixed)
     moving, mgrid = read_image(args.moving)
@@ -83,11 +116,11 @@ def run_register(args) -> int:
         if a.ndim != 3:
             raise InputError(f"{name} image must be scalar (one value per voxel), got array "
                              f"shape {a.shape}")
-    grid.check_same(mgrid, f"moving image {args.moving}")
+    _same_grid(grid, mgrid, f"moving image {args.moving}")
     mask = None
     if args.mask:
         marr, mg = read_image(args.mask)
-        grid.check_same(mg, f"mask {args.mask}")
+        _same_grid(grid, mg, f"mask {args.mask}")
         mask = marr > 0
         if not mask.any():
             raise InputError(f"mask {args.mask} is empty")
@@ -100,36 +133,36 @@ def run_register(args) -> int:
         if X.shape != Y.shape:
             raise InputError(f"landmark files hold {len(X)} and {len(Y)} points; they must "
                              "correspond one to one")
-    res = register((fixed, grid), (moving, mgrid), mask=mask, preset=args.preset,
-                   alpha=args.alpha, levels=args.levels, warps=args.warps,
-                   iterations=args.iterations, model=args.model,
-                   sliding=(False if args.no_sliding else None),
-                   mass_preserving=args.mass_preserving,
-                   inverse_consistency=args.inverse_consistency, fixed_landmarks=X,
-                   moving_landmarks=Y,
-                   progress=lambda s: print("  " + s, file=sys.stderr))
-    out = write_image(args.output, res.displacement.astype(np.float64), grid)
-    print(f"wrote displacement field {out} (mm, LPS, fixed grid {grid.shape[::-1]} x,y,z)")
-    if args.confidence:
-        write_image(args.confidence, res.confidence, grid)
-    if args.warped:
-        write_image(args.warped, res.warp(moving.astype(np.float32)), grid)
-    print(_summary(res.diagnostics))
+    with warnings.catch_warnings():  # printed below as one line each, and in the report
+        warnings.simplefilter("ignore")
+        res = register((fixed, grid), (moving, mgrid), mask=mask, preset=args.preset,
+                       alpha=args.alpha, levels=args.levels, warps=args.warps,
+                       iterations=args.iterations, model=args.model,
+                       sliding=(False if args.no_sliding else None),
+                       mass_preserving=args.mass_preserving,
+                       inverse_consistency=args.inverse_consistency, fixed_landmarks=X,
+                       moving_landmarks=Y,
+                       progress=lambda s: print("  " + s, file=sys.stderr))
+    warped = res.warp(moving.astype(np.float32)) if args.warped else None
+    report = None
     if args.json:
         report = res.report()
         report["inputs"] = {"fixed": str(args.fixed), "moving": str(args.moving),
                             "mask": args.mask, "fixed_landmarks": args.fixed_landmarks,
                             "moving_landmarks": args.moving_landmarks,
-                            "output": str(args.output)}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2, default=_jsonable),
-                                   encoding="utf-8")
+                            "output": str(args.output), "confidence": args.confidence,
+                            "warped": args.warped}
+        to_json(report, what="registration report")  # refuses NaN now, before any file
+    for text in res.diagnostics.get("warnings", []):
+        print(f"voxlung register: warning: {text}", file=sys.stderr)
+
+    out = write_image(args.output, res.displacement.astype(np.float64), grid)
+    print(f"wrote displacement field {out} (mm, LPS, fixed grid {grid.shape[::-1]} x,y,z)")
+    if args.confidence:
+        write_image(args.confidence, res.confidence, grid)
+    if warped is not None:
+        write_image(args.warped, warped, grid)
+    print(_summary(res.diagnostics))
+    if report is not None:
+        write_json(args.json, report, what="registration report")
     return 0
-
-
-def _jsonable(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
