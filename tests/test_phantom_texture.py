@@ -19,25 +19,50 @@ def pair():
 
 
 def _pullback_error(g, fixed, moving, u, lungs):
-    """Median |moving(X + u(X)) · J(X) − fixed(X)| (HU + 1000, mass preserving) in the lungs."""
+    """Median |moving(X + u(X)) · J(X) − fixed(X)| (HU + 1000, mass preserving) in the lungs,
+    with cubic interpolation and the residual smoothed over one voxel: the interpolation
+    noise of the rough texture is high frequency (13 HU with linear interpolation and no
+    smoothing, the floor that let a 10 % wrong truth pass), a wrong field is not."""
     X = g.voxel_centres() + u
     idx = g.index_from_world(X)
-    back = ndimage.map_coordinates(moving, [idx[..., 2], idx[..., 1], idx[..., 0]], order=1)
+    back = ndimage.map_coordinates(moving, [idx[..., 2], idx[..., 1], idx[..., 0]], order=3)
     G = np.stack([np.stack(np.gradient(u[..., c], *g.spacing_zyx)[::-1], axis=-1)
                   for c in range(3)], axis=-2)
     J = np.linalg.det(np.eye(3) + G)
+    r = ndimage.gaussian_filter((back + 1000.0) * J - 1000.0 - fixed, 1.0)
     inner = ndimage.binary_erosion(lungs, iterations=3)
-    return float(np.median(np.abs((back + 1000.0) * J - 1000.0 - fixed)[inner]))
+    return float(np.median(np.abs(r[inner])))
+
+
+_SHIFT_SI = np.array([0.0, 0.0, 1.0])  # mm
+
+
+def _assert_is_the_truth(g, fixed, moving, v, lungs):
+    """``v`` aligns the pair 10× better than no motion and 1.5× better than itself scaled by
+    ±10 % or shifted by ±1 mm SI (measured for the real truth: 16.5×; 1.9×, 2.3×, 1.9×, 1.9×)."""
+    err = _pullback_error(g, fixed, moving, v, lungs)
+    assert err < 0.1 * _pullback_error(g, fixed, moving, 0.0 * v, lungs)
+    for other in (0.9 * v, 1.1 * v, v + _SHIFT_SI, v - _SHIFT_SI):
+        assert 1.5 * err < _pullback_error(g, fixed, moving, other, lungs)
 
 
 def test_truth_pulls_the_moving_image_back_onto_the_fixed_one(pair):
-    """The truth field aligns the pair better than no motion or a 30 % wrong amplitude (the
-    rest is the interpolation of a rough texture)."""
     g, (fixed, moving, u, lungs) = pair
-    err = _pullback_error(g, fixed, moving, u, lungs)
-    assert err < 0.6 * _pullback_error(g, fixed, moving, 0.0 * u, lungs)
-    assert err < _pullback_error(g, fixed, moving, 0.7 * u, lungs)
-    assert err < _pullback_error(g, fixed, moving, 1.3 * u, lungs)
+    _assert_is_the_truth(g, fixed, moving, u, lungs)
+
+
+@pytest.mark.parametrize("wrong", ["amplitude_minus_5_percent", "amplitude_plus_10_percent",
+                                   "shift_1mm_SI", "LR_sign_flipped"])
+def test_a_noticeably_wrong_truth_fails_the_same_check(pair, wrong):
+    """The check above is not vacuous: fields a few percent or a millimetre off fail it (a
+    10 % wrong amplitude passed the former check)."""
+    g, (fixed, moving, u, lungs) = pair
+    v = {"amplitude_minus_5_percent": lambda: 0.95 * u,
+         "amplitude_plus_10_percent": lambda: 1.1 * u,
+         "shift_1mm_SI": lambda: u + _SHIFT_SI,
+         "LR_sign_flipped": lambda: u * np.array([-1.0, 1.0, 1.0])}[wrong]()
+    with pytest.raises(AssertionError):
+        _assert_is_the_truth(g, fixed, moving, v, lungs)
 
 
 def test_motion_sizes_and_sliding(pair):

@@ -72,12 +72,14 @@ def test_anisotropic_spacing():
 
 
 def test_float32_and_float64_agree():
+    """The docstring's promise (~1e-4 mm), with margin: measured 2.2e-7 mm max (seed 2) and
+    2.4e-7 mm (seed 3) on this pair, so bound at 1e-5 mm."""
     p = smooth_field_pair((24, 24, 24), seed=2)
     r32 = register(p.fixed, p.moving, grid=p.grid, dtype=np.float32)
     r64 = register(p.fixed.astype(np.float64), p.moving.astype(np.float64), grid=p.grid,
                    dtype=np.float64)
     assert r32.displacement.dtype == np.float32 and r64.displacement.dtype == np.float64
-    assert np.max(np.abs(r32.displacement - r64.displacement)) < 1e-3  # mm
+    assert np.max(np.abs(r32.displacement - r64.displacement)) < 1e-5  # mm
 
 
 def test_sliding_interface_needs_mask_aware_regularisation():
@@ -163,11 +165,27 @@ def test_bad_options_raise_value_error(kw):
         register(img, img, **kw)
 
 
+def _sweep_work(r) -> int:
+    """Voxel updates the run did: Σ over the levels it solved of voxels × warps × sweeps
+    (a machine-independent cost, instead of wall-clock time)."""
+    o = r.options
+    return int(sum(np.prod(lv["shape_zyx"]) for lv in r.diagnostics["levels"])
+               * o["warps"] * o["iterations"])
+
+
 def test_presets_trade_time_for_accuracy_in_the_stated_direction():
-    """``fast`` stops at half resolution and does fewer sweeps than ``default``."""
-    f, d = PRESETS["fast"], PRESETS["default"]
-    assert f["finest_level"] > d["finest_level"]
-    assert f["warps"] * f["iterations"] < d["warps"] * d["iterations"]
+    """On one pair, fast → default → accurate do strictly more work and give strictly smaller
+    errors (measured mean EPE 0.37, 0.21, 0.16 mm; work 0.28 M, 4.5 M, 11.2 M voxel
+    updates)."""
+    p = smooth_field_pair((32, 32, 32), amplitude_vox=2.0, seed=0)
+    work, err = {}, {}
+    for name in ("fast", "default", "accurate"):
+        r = register(p.fixed, p.moving, grid=p.grid, preset=name)
+        work[name] = _sweep_work(r)
+        err[name] = float(np.linalg.norm(r.displacement - p.truth, axis=-1).mean())
+    assert work["fast"] < work["default"] < work["accurate"], work
+    assert err["fast"] > 1.3 * err["default"] > 1.3 * 1.1 * err["accurate"], err
+    assert PRESETS["fast"]["finest_level"] > PRESETS["default"]["finest_level"]
 
 
 # ------------------------------------------------------------------ diagnostics

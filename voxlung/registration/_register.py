@@ -280,7 +280,8 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     omega : float in (0, 2)
         SOR relaxation factor.
     dtype : numpy float dtype
-        Working precision (float32 default; float64 gives the same field to ~1e-4 mm).
+        Working precision (float32 default; float64 gives the same field to better than
+        1e-5 mm: 2e-7 mm measured on a 24³ smooth-field pair).
     inverse_consistency : bool
         Also register moving → fixed and report the inverse-consistency error (twice the time).
     fixed_landmarks, moving_landmarks : (N, 3) array_like, LPS mm, optional
