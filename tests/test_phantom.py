@@ -205,3 +205,21 @@ def test_landmarks_move_as_X_plus_u_of_X(ph):
         idx = ph.grid.index_from_world(ph.landmarks[p][:100])
         hu = ndimage.map_coordinates(ph.ct[p], [idx[:, 2], idx[:, 1], idx[:, 0]], order=1)
         assert np.median(hu) > -700.0
+
+
+def test_invert_returns_converged_points_or_raises_with_count_and_residual():
+    """AnalyticMotion.invert used to return unconverged points silently."""
+    from voxlung.errors import ConvergenceError
+    from voxlung.phantom.motion import AnalyticMotion
+
+    m = AnalyticMotion()
+    y = np.array([[10.0, 20.0, -40.0], [-50.0, 0.0, -80.0], [30.0, -10.0, 60.0]])
+    X = AnalyticMotion.invert(m.lung_field, y, 1.0)
+    assert np.max(np.abs(X + m.lung_field(X) - y)) < 1e-4
+    with pytest.raises(ConvergenceError, match=r"3 of 3 points did not converge in 30 "
+                       r"iterations \(largest residual .* mm > tol 0.0001 mm"):
+        AnalyticMotion.invert(lambda p: -3.0 * p, y, 1.0)  # not a contraction: diverges
+    with pytest.raises(ConvergenceError, match=r"1 of 3 points .* 1 not finite"):
+        AnalyticMotion.invert(m.lung_field, np.where([[0], [1], [0]], np.nan, y), 1.0)
+    with pytest.raises(ConvergenceError, match="in 1 iterations"):
+        AnalyticMotion.invert(m.lung_field, y, 1.0, max_iter=1)

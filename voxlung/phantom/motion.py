@@ -119,7 +119,19 @@ class AnalyticMotion:
                max_iter: int = 30) -> np.ndarray:
         """Points ``X`` with ``X + a·field(X) = y`` by fixed-point iteration (the fields are
         contractions, ``a·|∇U| < 0.5``, so it converges geometrically); stops when no point
-        moves by more than ``tol_mm``."""
+        moves by more than ``tol_mm``.
+
+        Rule for points that do not converge: after ``max_iter`` iterations, every point
+        whose residual ``|X + a·field(X) − y|`` (max norm, mm) exceeds ``tol_mm`` (or is not
+        finite) makes the call raise :class:`~voxlung.errors.ConvergenceError` with their
+        count and the largest residual — unconverged points are never returned silently.
+
+        Raises
+        ------
+        ConvergenceError
+            Some points did not converge (the field is not a contraction at amplitude ``a``
+            there, or ``y`` holds NaN/inf).
+        """
         X = np.array(y, dtype=np.float64, copy=True)
         if a == 0.0:
             return X
@@ -128,5 +140,17 @@ class AnalyticMotion:
             step = float(np.max(np.abs(X_new - X))) if X.size else 0.0
             X = X_new
             if step < tol_mm:
-                break
+                return X
+        res = np.max(np.abs(X + a * field(X) - y), axis=-1) if X.size else np.zeros(0)
+        bad = ~(res <= tol_mm)
+        if bad.any():
+            from voxlung.errors import ConvergenceError
+
+            worst = float(np.nanmax(res)) if np.isfinite(res).any() else float("nan")
+            raise ConvergenceError(
+                f"AnalyticMotion.invert: {int(bad.sum())} of {bad.size} points did not "
+                f"converge in {max_iter} iterations (largest residual {worst:.3g} mm > "
+                f"tol {tol_mm:g} mm; {int(np.sum(~np.isfinite(res)))} not finite): the field "
+                f"is not a contraction at amplitude {a} there; lower the amplitude or raise "
+                "max_iter")
         return X
