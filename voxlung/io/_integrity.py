@@ -45,10 +45,24 @@ def _parse_nifti_header(head: bytes) -> dict | None:
     return None
 
 
-def _read_gzip_fully(path: Path) -> bytes:
+def _read_gzip_fully(path: Path, keep) -> tuple[int, bytes]:
+    """Decompress the whole stream (the gzip module checks CRC and length at its end);
+    return ``(uncompressed size, data)`` where ``data`` is everything if
+    ``keep(first_chunk)`` is true, else only the first chunk (saves memory for integer
+    images, whose voxels need no check)."""
+    chunks, size, keep_all = [], 0, None
     try:
         with gzip.open(path, "rb") as f:
-            return f.read()
+            while True:
+                b = f.read(1 << 22)
+                if not b:
+                    break
+                size += len(b)
+                if keep_all is None:
+                    keep_all = bool(keep(b))
+                    chunks.append(b)
+                elif keep_all:
+                    chunks.append(b)
     except EOFError:
         raise TruncatedFileError(
             f"{path}: the file is truncated: its gzip stream ends before the end-of-stream "
@@ -60,6 +74,12 @@ def _read_gzip_fully(path: Path) -> bytes:
     except zlib.error as exc:
         raise TruncatedFileError(f"{path}: the file is damaged: its gzip data cannot be "
                                  f"decompressed ({exc}); copy the file again") from None
+    return size, b"".join(chunks)
+
+
+def _is_float_nifti(head: bytes) -> bool:
+    hdr = _parse_nifti_header(head)
+    return hdr is not None and _NIFTI_DTYPES.get(int(hdr["datatype"]), "u")[0] == "f"
 
 
 def nifti_check(path: Path) -> tuple[dict, np.ndarray | None] | None:
@@ -81,8 +101,7 @@ def nifti_check(path: Path) -> tuple[dict, np.ndarray | None] | None:
             magic = f.read(2)
         if magic != b"\x1f\x8b":
             return None
-        data = _read_gzip_fully(path)
-        size = len(data)
+        size, data = _read_gzip_fully(path, _is_float_nifti)
         head = data[:540]
     else:
         size = path.stat().st_size
@@ -113,7 +132,7 @@ def nifti_check(path: Path) -> tuple[dict, np.ndarray | None] | None:
     shape = tuple(reversed(dims))
     if data is None:
         raw = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)
-    else:
+    else:  # a float image: _read_gzip_fully kept all of it
         raw = np.frombuffer(data, dtype=dtype, count=n_vox, offset=offset).reshape(shape)
     return hdr, raw
 
