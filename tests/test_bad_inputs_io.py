@@ -60,6 +60,16 @@ def test_truncated_files_raise_a_named_error(tmp_path, rng, ext, cut):
     assert "No such file" not in str(info.value)
 
 
+@pytest.mark.parametrize("ext", [".mha", ".nrrd", ".nii"])
+def test_uncompressed_files_cut_short_say_how_much_is_missing(tmp_path, rng, ext):
+    g = _grid()
+    p = tmp_path / f"a{ext}"
+    write_image(p, _volume(g, rng), g, compress=False)
+    p.write_bytes(p.read_bytes()[:-1000])
+    with pytest.raises(TruncatedFileError, match=r"truncated.*\b2360 of the 3360 bytes"):
+        read_image(p)
+
+
 def test_plain_nifti_shorter_than_its_header_says(tmp_path, rng):
     """vox_offset + voxels × bytes is checked against the file size."""
     g = _grid()
