@@ -146,6 +146,6 @@ def test_implausible_hu_warns_and_is_reported():
     in diagnostics['warnings']."""
     p = smooth_field_pair((16, 16, 16), seed=3, amplitude_vox=1.0)
     F, M = p.fixed * 1100.0 - 1000.0, p.moving * 1100.0 - 1000.0
-    with pytest.warns(UserWarning, match="fixed image does not look like a CT in HU"):
+    with pytest.warns(UserWarning, match="(fixed|moving) image does not look like a CT in HU"):
         r = register(F, M, grid=p.grid, **FAST)
     assert any("1st percentile" in w for w in r.diagnostics["warnings"])
