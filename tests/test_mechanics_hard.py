@@ -13,8 +13,8 @@ from voxlung.mechanics.problem import MechanicsProblem
 
 
 def _lame_rms(n, nu, integration="sri", spacing_ratio=(1.0, 1.0, 1.0)):
-    case = an.lame_shell_case(n, nu=nu, spacing_ratio=spacing_ratio)
-    case.problem.integration = integration
+    case = an.lame_shell_case(n, nu=nu, spacing_ratio=spacing_ratio).replace(
+        integration=integration)
     return case.rms_error(case.solve(method="gmg", rtol=1e-10))
 
 

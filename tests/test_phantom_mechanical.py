@@ -3,16 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from voxlung.grid import VoxelGrid
 from voxlung.phantom import lung_shape_masks
-
-mechanics = pytest.importorskip("voxlung.mechanics")
-if not hasattr(mechanics, "solve_static"):  # pragma: no cover - solver not there yet
-    pytest.skip("voxlung.mechanics.solve_static not available", allow_module_level=True)
-
-from voxlung.phantom.mechanical import mechanical_motion, refined_grid  # noqa: E402
+from voxlung.phantom.mechanical import mechanical_motion, refined_grid
 
 
 def test_refined_grid_covers_the_same_box():

@@ -1,7 +1,9 @@
 """Problems with exact answers: one factory each, shared by tests, benchmarks and notebooks.
 
 Every factory returns an :class:`AnalyticCase`: the declared
-:class:`~voxlung.mechanics.problem.MechanicsProblem` and the exact
+:class:`~voxlung.mechanics.problem.MechanicsProblem` (posed with the public loads and
+constraints: :class:`~voxlung.mechanics.loads.Pressure` on face sets,
+:class:`~voxlung.mechanics.constraints.Dirichlet` on node sets) and the exact
 displacement as a function of position. Coordinates: the box's corner node
 ``[0, 0, 0]`` sits at the world origin, identity direction unless a factory
 says otherwise, so world x, y, z equal the lattice coordinates in mm.
@@ -10,6 +12,9 @@ With ``M_c = E (1 − ν) / ((1 + ν)(1 − 2ν))`` (the constrained, P-wave mod
 
 * patch test: any linear field prescribed on the boundary is reproduced;
 * uniaxial stress: ``u = ε (−ν x, −ν y, z)`` under a top displacement ``ε H``;
+* a block on rollers with a pressure ``p`` on its top face (uniaxial stress):
+  ``u = (p / E)(ν x, ν y, −z)``, reaction ``p A`` on the bottom;
+* symmetry: a half block on a roller plane reproduces the symmetric full block;
 * confined compression: ``u_z = −p z / M_c`` under top pressure ``p``;
 * confined self-weight column: ``u_z = −(ρ g / M_c)(H z − z²/2)``;
 * series laminate (confined): ``u_z(z) = −p Σ_layers dz_i / M_i``;
@@ -19,6 +24,7 @@ With ``M_c = E (1 − ν) / ((1 + ν)(1 − 2ν))`` (the constrained, P-wave mod
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -26,12 +32,13 @@ import numpy as np
 from scipy import ndimage
 
 from voxlung.grid import VoxelGrid
-from voxlung.mechanics.loads import _face_to_nodes
+from voxlung.mechanics.constraints import Dirichlet, NodeSet
+from voxlung.mechanics.loads import FaceSet, Pressure
 from voxlung.mechanics.problem import MechanicsProblem, StaticSolution
 
 __all__ = ["AnalyticCase", "constrained_modulus", "patch_case", "uniaxial_case",
-           "confined_compression_case", "self_weight_column_case", "laminate_case",
-           "lame_shell_case", "box_grid"]
+           "top_pressure_block_case", "confined_compression_case", "self_weight_column_case",
+           "laminate_case", "lame_shell_case", "box_grid", "rollers"]
 
 
 def constrained_modulus(E, nu):
@@ -39,7 +46,7 @@ def constrained_modulus(E, nu):
     return E * (1.0 - nu) / ((1.0 + nu) * (1.0 - 2.0 * nu))
 
 
-@dataclass
+@dataclass(frozen=True)
 class AnalyticCase:
     """A problem and its exact solution ``exact(points_mm) -> u_mm`` (both ``(..., 3)``)."""
 
@@ -48,14 +55,18 @@ class AnalyticCase:
     exact: Callable[[np.ndarray], np.ndarray]
     length_mm: float = 1.0
 
+    def replace(self, **changes) -> AnalyticCase:
+        """The same case with the problem changed (``dataclasses.replace`` of the problem:
+        e.g. ``units=``, ``integration=``; the exact answer must not depend on them)."""
+        return dataclasses.replace(self, problem=dataclasses.replace(self.problem, **changes))
+
     def solve(self, **kw) -> StaticSolution:
         return self.problem.solve(**kw)
 
     def _exact_at_nodes(self, sol: StaticSolution):
-        op = self.problem.system()[0]
         idx = np.stack(np.meshgrid(*(np.arange(n) for n in sol.node_grid.shape),
                                    indexing="ij"), axis=-1)[..., ::-1]
-        return self.exact(sol.node_grid.world_from_index(idx)), op.active
+        return self.exact(sol.node_grid.world_from_index(idx)), sol.system.operator.active
 
     def nodal_error(self, sol: StaticSolution, *, where: np.ndarray | None = None
                     ) -> tuple[float, float]:
@@ -81,41 +92,14 @@ def box_grid(shape_zyx, spacing_xyz, *, direction=None) -> VoxelGrid:
     return VoxelGrid(tuple(shape_zyx), spacing, origin, direction)
 
 
-def _node_coords(grid: VoxelGrid) -> np.ndarray:
-    ng = grid.node_grid()
-    idx = np.stack(np.meshgrid(*(np.arange(n) for n in ng.shape), indexing="ij"),
-                   axis=-1)[..., ::-1]
-    return ng.world_from_index(idx)
+def rollers(*sides: str) -> tuple[Dirichlet, ...]:
+    """Rollers (normal component held) on the named sides of the mask's bounding box."""
+    return tuple(Dirichlet.roller(s) for s in sides)
 
 
-def _plane(node_shape, axis_comp: int, index: int) -> np.ndarray:
-    """Nodal bool mask of the plane ``lattice component axis_comp == index``."""
-    m = np.zeros(node_shape, dtype=bool)
-    ax = 2 - axis_comp
-    sl = [slice(None)] * 3
-    sl[ax] = index
-    m[tuple(sl)] = True
-    return m
-
-
-def _top_traction(shape, spacing, traction_z_pa: float) -> np.ndarray:
-    """Nodal forces (N) of a uniform traction ``t_z`` on the top (z = H) face of the box."""
-    face = np.zeros(shape, dtype=bool)
-    face[-1] = True
-    area = spacing[0] * spacing[1]
-    f = np.zeros(tuple(n + 1 for n in shape) + (3,))
-    f[..., 2] = _face_to_nodes(face, 2, +1, traction_z_pa * area) * 1e-6  # Pa·mm² → N
-    return f
-
-
-def _confine(node_shape) -> np.ndarray:
-    """Rollers on the four side faces (normal component fixed) and a clamped-normal bottom."""
-    fixed = np.zeros(tuple(node_shape) + (3,), dtype=bool)
-    nz, ny, nx = node_shape
-    fixed[..., 0] |= _plane(node_shape, 0, 0) | _plane(node_shape, 0, nx - 1)
-    fixed[..., 1] |= _plane(node_shape, 1, 0) | _plane(node_shape, 1, ny - 1)
-    fixed[..., 2] |= _plane(node_shape, 2, 0)
-    return fixed
+def _confine() -> tuple[Dirichlet, ...]:
+    """Rollers on the four side faces and the bottom (normal components held)."""
+    return rollers("-x", "+x", "-y", "+y", "-z")
 
 
 def patch_case(shape=(9, 10, 11), spacing=(1.0, 1.3, 2.1), *, E=1000.0, nu=0.3,
@@ -142,12 +126,8 @@ def patch_case(shape=(9, 10, 11), spacing=(1.0, 1.3, 2.1), *, E=1000.0, nu=0.3,
     def exact(X):
         return X @ G.T + c
 
-    from voxlung.mechanics.loads import foundation_springs
-
-    boundary = foundation_springs(mask, spacing, 1.0).sum(-1) > 0
-    fixed = np.repeat(boundary[..., None], 3, axis=-1)
-    values = exact(_node_coords(grid))
-    prob = MechanicsProblem(grid, mask, Ef, nu=nu, prescribed=(fixed, values))
+    prob = MechanicsProblem(grid, mask, Ef, nu=nu,
+                            fixed_nodes=Dirichlet(NodeSet.boundary(), "xyz", exact))
     return AnalyticCase("patch", prob, exact, float(np.max(grid.extent)))
 
 
@@ -158,14 +138,7 @@ def uniaxial_case(shape=(6, 5, 4), spacing=(1.0, 1.0, 1.0), *, E=1000.0, nu=0.3,
     Exact: ``u = strain · (−ν x, −ν y, z)`` (homogeneous stress σ_zz = E · strain).
     """
     grid = box_grid(shape, spacing, direction=direction)
-    nshape = tuple(n + 1 for n in shape)
     H = shape[0] * spacing[2]
-    fixed = np.zeros(nshape + (3,), dtype=bool)
-    fixed[..., 0] |= _plane(nshape, 0, 0)
-    fixed[..., 1] |= _plane(nshape, 1, 0)
-    fixed[..., 2] |= _plane(nshape, 2, 0) | _plane(nshape, 2, nshape[0] - 1)
-    values = np.zeros(nshape + (3,))
-    values[-1, ..., 2] = strain * H
 
     def exact_lattice(X):
         return strain * np.stack([-nu * X[..., 0], -nu * X[..., 1], X[..., 2]], axis=-1)
@@ -174,8 +147,29 @@ def uniaxial_case(shape=(6, 5, 4), spacing=(1.0, 1.0, 1.0), *, E=1000.0, nu=0.3,
         X = grid.vector_to_lattice(P)
         return grid.vector_to_world(exact_lattice(X))
 
-    prob = MechanicsProblem(grid, np.ones(shape, bool), E, nu=nu, prescribed=(fixed, values))
+    prob = MechanicsProblem(grid, np.ones(shape, bool), E, nu=nu,
+                            fixed_nodes=rollers("-x", "-y", "-z")
+                            + (Dirichlet("+z", "z", strain * H),))
     return AnalyticCase("uniaxial", prob, exact, float(H))
+
+
+def top_pressure_block_case(shape=(6, 5, 4), spacing=(1.0, 1.2, 0.8), *, E=1000.0, nu=0.3,
+                            pressure=100.0) -> AnalyticCase:
+    """A block on rollers (x = 0, y = 0, z = 0) with a pressure ``p`` (Pa) on its top face.
+
+    Uniaxial stress ``σ_zz = −p``: exact ``u = (p / E)(ν x, ν y, −z)``; the bottom's
+    reaction is ``+p A`` along z (A the top area), the other totals zero.
+    """
+    grid = box_grid(shape, spacing)
+    H = shape[0] * spacing[2]
+
+    def exact(X):
+        return (pressure / E) * np.stack([nu * X[..., 0], nu * X[..., 1], -X[..., 2]], axis=-1)
+
+    prob = MechanicsProblem(grid, np.ones(shape, bool), E, nu=nu,
+                            fixed_nodes=rollers("-x", "-y", "-z"),
+                            pressure=Pressure(pressure, on="+z"))
+    return AnalyticCase("top_pressure", prob, exact, float(H))
 
 
 def confined_compression_case(shape=(8, 3, 3), spacing=(1.0, 1.0, 1.0), *, E=1000.0, nu=0.3,
@@ -185,7 +179,6 @@ def confined_compression_case(shape=(8, 3, 3), spacing=(1.0, 1.0, 1.0), *, E=100
     Exact: ``u_z = −p z / M_c``, ``u_x = u_y = 0``.
     """
     grid = box_grid(shape, spacing)
-    nshape = tuple(n + 1 for n in shape)
     Mc = constrained_modulus(E, nu)
 
     def exact(X):
@@ -193,9 +186,8 @@ def confined_compression_case(shape=(8, 3, 3), spacing=(1.0, 1.0, 1.0), *, E=100
         out[..., 2] = -pressure * X[..., 2] / Mc
         return out
 
-    prob = MechanicsProblem(grid, np.ones(shape, bool), E, nu=nu,
-                            prescribed=(_confine(nshape), 0.0),
-                            nodal_forces=_top_traction(shape, spacing, -pressure))
+    prob = MechanicsProblem(grid, np.ones(shape, bool), E, nu=nu, fixed_nodes=_confine(),
+                            pressure=Pressure(pressure, on="+z"))
     return AnalyticCase("confined", prob, exact, shape[0] * spacing[2])
 
 
@@ -208,7 +200,6 @@ def self_weight_column_case(nz=16, *, width=2, spacing=(2.0, 2.0, 2.5), E=1000.0
     """
     shape = (nz, width, width)
     grid = box_grid(shape, spacing)
-    nshape = tuple(n + 1 for n in shape)
     H = nz * spacing[2]
     Mc = constrained_modulus(E, nu)  # Pa
     q = rho * g / Mc * 1e-3  # (N/m³)/Pa = 1/m → 1/mm
@@ -220,7 +211,7 @@ def self_weight_column_case(nz=16, *, width=2, spacing=(2.0, 2.0, 2.5), E=1000.0
         return out
 
     prob = MechanicsProblem(grid, np.ones(shape, bool), E, nu=nu, density=rho,
-                            gravity=(0.0, 0.0, -g), prescribed=(_confine(nshape), 0.0))
+                            gravity=(0.0, 0.0, -g), fixed_nodes=_confine())
     return AnalyticCase("self_weight", prob, exact, H)
 
 
@@ -233,7 +224,6 @@ def laminate_case(layers=((3, 500.0), (2, 5000.0), (4, 50.0)), *, width=2,
     nz = sum(n for n, _ in layers)
     shape = (nz, width, width)
     grid = box_grid(shape, spacing)
-    nshape = tuple(n + 1 for n in shape)
     E = np.concatenate([np.full(n, e) for n, e in layers])
     Ez = np.broadcast_to(E[:, None, None], shape).copy()
     bounds = np.concatenate([[0.0], np.cumsum([n for n, _ in layers]) * spacing[2]])
@@ -249,9 +239,8 @@ def laminate_case(layers=((3, 500.0), (2, 5000.0), (4, 50.0)), *, width=2,
         out[..., 2] = uz
         return out
 
-    prob = MechanicsProblem(grid, np.ones(shape, bool), Ez, nu=nu,
-                            prescribed=(_confine(nshape), 0.0),
-                            nodal_forces=_top_traction(shape, spacing, -pressure))
+    prob = MechanicsProblem(grid, np.ones(shape, bool), Ez, nu=nu, fixed_nodes=_confine(),
+                            pressure=Pressure(pressure, on="+z"))
     return AnalyticCase("laminate", prob, exact, float(bounds[-1]))
 
 
@@ -261,8 +250,9 @@ def lame_shell_case(n: int = 12, *, a: float = 10.0, b: float = 20.0, E: float =
     """Octant of a thick spherical shell (radii a < b, mm) under inner pressure ``p`` (Pa).
 
     Voxelised: a voxel belongs to the shell if its centre radius is in [a, b];
-    ``n`` voxels span ``b`` along x. Symmetry planes x=0, y=0, z=0 carry rollers;
-    the pressure acts on the exposed faces that face the cavity (a staircase
+    ``n`` voxels span ``b`` along x. Symmetry planes x=0, y=0, z=0 carry rollers
+    (``Dirichlet.roller(NodeSet.plane(axis, 0))``); the pressure acts on the boundary the
+    shell shares with the cavity (``FaceSet.bordering``) (a staircase
     whose projected areas equal those of the sphere). Exact:
     ``u_r = p a³ ((1 − 2ν) r + (1 + ν) b³ / (2 r²)) / (E (b³ − a³))``.
     The voxel boundary makes the error O(h): fit the rate over several ``n``.
@@ -275,10 +265,6 @@ def lame_shell_case(n: int = 12, *, a: float = 10.0, b: float = 20.0, E: float =
     r = np.linalg.norm(c, axis=-1)
     shell = (r >= a) & (r <= b)
     cavity = r < a
-    nshape = tuple(s + 1 for s in shape)
-    fixed = np.zeros(nshape + (3,), dtype=bool)
-    for comp in range(3):
-        fixed[..., comp] |= _plane(nshape, comp, 0)
     coef = pressure / (E * (b ** 3 - a ** 3)) * a ** 3
 
     def exact(X):
@@ -286,6 +272,7 @@ def lame_shell_case(n: int = 12, *, a: float = 10.0, b: float = 20.0, E: float =
         ur = coef * ((1 - 2 * nu) * rr + (1 + nu) * b ** 3 / (2 * rr ** 2))
         return X * (ur / rr)[..., None]
 
-    prob = MechanicsProblem(grid, shell, E, nu=nu, pleural_pressure=pressure,
-                            pressure_toward=cavity, prescribed=(fixed, 0.0))
+    symmetry = tuple(Dirichlet.roller(NodeSet.plane(ax, 0)) for ax in "xyz")
+    prob = MechanicsProblem(grid, shell, E, nu=nu, fixed_nodes=symmetry,
+                            pressure=Pressure(pressure, on=FaceSet.bordering(cavity)))
     return AnalyticCase("lame", prob, exact, b)

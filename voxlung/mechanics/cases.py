@@ -16,6 +16,7 @@ import numpy as np
 
 from voxlung.grid import VoxelGrid
 from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.constraints import Dirichlet
 from voxlung.mechanics.problem import MechanicsProblem
 
 __all__ = ["random_modulus_cube", "axial_test_constraints", "ct_lung_problem"]
@@ -58,9 +59,10 @@ def random_modulus_cube(n: int, *, seed: int = 0, E_min: float = 200.0, E_max: f
     rng = np.random.default_rng(seed)
     shape = (n, n, n)
     E = np.exp(rng.uniform(np.log(E_min), np.log(E_max), shape))
-    fixed, values = axial_test_constraints(shape, spacing, strain)
+    H = n * float(np.asarray(spacing, dtype=np.float64).reshape(-1)[-1])
     return MechanicsProblem(box_grid(shape, spacing), np.ones(shape, bool), E, nu=nu,
-                            prescribed=(fixed, values))
+                            fixed_nodes=(Dirichlet.clamp("-z"),
+                                         Dirichlet("+z", "xyz", (0.0, 0.0, strain * H))))
 
 
 def ct_lung_problem(path: str | Path, *, seed: int = 0, E_min: float = 200.0,

@@ -1,29 +1,52 @@
-"""Loads and supports on the voxel lattice (kernel units, lattice frame).
+"""Loads and supports on the voxel lattice: declarations (public units) and nodal forces.
 
-* Pleural pressure: on every exposed face of the mask (a face whose neighbour
-  voxel is outside the mask or outside the box), the traction ``t = −p n``
-  (``n`` the outward unit normal) acts on the face area ``A``; each of the 4
-  face nodes receives ``−p n A / 4``. ``p > 0`` pushes on the surface
-  (compresses), ``p < 0`` (a drop of pleural pressure) pulls it outwards and
-  inflates the lung.
-* Gravity: body force ``ρ g`` per voxel, ``ρ g V / 8`` to each of its nodes.
-* Chest-wall support: normal springs on the exposed faces (an elastic
-  foundation of stiffness ``k`` traction per displacement); voxel faces are
-  axis-aligned, so each face adds ``k A / 4`` to the normal component of its
-  4 nodes — a diagonal term of the operator.
+Declarations (used by :class:`~voxlung.mechanics.problem.MechanicsProblem`):
+
+* :class:`FaceSet` — which boundary faces of the mask: all exposed faces (optionally of some
+  voxels only), one side of the mask's bounding box (``"+z"``, ``"x-"`` …), the boundary
+  shared with a region (a label, a cavity), or faces listed explicitly.
+* :class:`Pressure` — a pressure (Pa) on a face set: the traction ``t = −p n`` (``n`` the
+  outward unit normal) acts on each face of area ``A``; each of its 4 nodes receives
+  ``−p n A / 4``. ``p > 0`` pushes on the surface (compresses), ``p < 0`` pulls it outwards
+  (a drop of pleural pressure inflates the lung).
+
+Nodal forces (kernel units, lattice frame; see :mod:`voxlung.mechanics.units`):
+
+* :func:`pressure_load`, :func:`faces_load` — surface pressure;
+* :func:`gravity_load` — a body force density ``b`` (``ρ g``): ``b V / 8`` to each node of a
+  voxel;
+* :func:`foundation_springs` — chest-wall support as normal springs on exposed faces (an
+  elastic foundation of stiffness ``k``, traction per displacement); voxel faces are
+  axis-aligned, so each face adds ``k A / 4`` to the normal component of its 4 nodes — a
+  diagonal term of the operator.
+
+Directions ``x, y, z`` of sides and components are the grid's lattice axes (i, j, k) — the
+LPS axes when the grid direction is the identity.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["exposed_faces", "pressure_load", "gravity_load", "foundation_springs"]
+from voxlung.errors import InputError
+from voxlung.lattice import (
+    COMPONENT_AXIS,
+    FACE_SIDES,
+    as_mask,
+    face_to_nodes,
+    parse_side,
+    scatter_corners,
+)
 
-# (array axis, component) for lattice directions x, y, z
-_AXIS = {0: 2, 1: 1, 2: 0}
+__all__ = ["FaceSet", "Pressure", "exposed_faces", "pressure_load", "faces_load",
+           "gravity_load", "foundation_springs"]
+
+Faces = dict  # {(component, sign): bool (nz, ny, nx)}
 
 
-def exposed_faces(mask: np.ndarray, toward=None) -> dict[tuple[int, int], np.ndarray]:
+def exposed_faces(mask: np.ndarray, toward=None) -> Faces:
     """Exposed voxel faces of ``mask`` (optionally only those facing the region ``toward``).
 
     Returns
@@ -37,32 +60,12 @@ def exposed_faces(mask: np.ndarray, toward=None) -> dict[tuple[int, int], np.nda
     t = None if toward is None else np.pad(np.asarray(toward, dtype=bool), 1)
     out = {}
     core = (slice(1, -1),) * 3
-    for comp in range(3):
-        ax = _AXIS[comp]
-        for side in (-1, 1):
-            face = m & ~np.roll(m, -side, axis=ax)
-            if t is not None:
-                face &= np.roll(t, -side, axis=ax)
-            out[(comp, side)] = face[core]
-    return out
-
-
-def _face_to_nodes(face: np.ndarray, comp: int, side: int, value) -> np.ndarray:
-    """Spread ``value`` (per face) equally to the 4 nodes of each face: nodal (N+1) scalar."""
-    nz, ny, nx = face.shape
-    out = np.zeros((nz + 1, ny + 1, nx + 1))
-    w = np.where(face, value, 0.0) / 4.0
-    ax = _AXIS[comp]
-    shift = 1 if side > 0 else 0
-    others = [a for a in range(3) if a != ax]
-    for o1 in (0, 1):
-        for o2 in (0, 1):
-            start = [0, 0, 0]
-            start[ax] = shift
-            start[others[0]] = o1
-            start[others[1]] = o2
-            sl = tuple(slice(s, s + n) for s, n in zip(start, (nz, ny, nx), strict=True))
-            out[sl] += w
+    for comp, side in FACE_SIDES:
+        ax = COMPONENT_AXIS[comp]
+        face = m & ~np.roll(m, -side, axis=ax)
+        if t is not None:
+            face &= np.roll(t, -side, axis=ax)
+        out[(comp, side)] = face[core]
     return out
 
 
@@ -71,8 +74,190 @@ def _face_area(spacing, comp: int) -> float:
     return float(np.prod([h[c] for c in range(3) if c != comp]))
 
 
+# --------------------------------------------------------------------------- declarations
+def _bool_voxels(a, name: str) -> np.ndarray:
+    out = np.array(as_mask(a, name), dtype=bool)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class FaceSet:
+    """A set of boundary faces of the mask (a declaration; resolved when discretised).
+
+    Build it with one of the constructors: :meth:`exposed`, :meth:`side`,
+    :meth:`bordering`, :meth:`explicit`.
+    """
+
+    kind: str
+    side_name: str | None = None
+    region: np.ndarray | None = None
+    faces: np.ndarray | None = None
+
+    @classmethod
+    def exposed(cls, voxels=None) -> FaceSet:
+        """Every exposed face of the mask (a face whose neighbour voxel is outside the mask),
+        or only those of ``voxels`` (bool, grid shape) — e.g. the pleura without the hilum."""
+        return cls("exposed", region=None if voxels is None else _bool_voxels(voxels, "voxels"))
+
+    @classmethod
+    def side(cls, name: str) -> FaceSet:
+        """The exposed faces on one side of the mask's bounding box: ``"+z"`` (or ``"z+"``)
+        is the faces with outward normal +z lying in the box's top plane."""
+        try:
+            parse_side(name)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        return cls("side", side_name=str(name))
+
+    @classmethod
+    def bordering(cls, region) -> FaceSet:
+        """The boundary the mask shares with ``region`` (bool, grid shape): exposed faces
+        whose outside neighbour voxel is in the region (a neighbouring label, a cavity)."""
+        return cls("bordering", region=_bool_voxels(region, "region"))
+
+    @classmethod
+    def explicit(cls, faces) -> FaceSet:
+        """Faces listed explicitly: bool ``grid.shape + (6,)``, the last axis in the order
+        ``-x, +x, -y, +y, -z, +z`` (:data:`voxlung.lattice.FACE_SIDES`). Every listed face
+        must be an exposed face of a mask voxel."""
+        f = np.asarray(faces)
+        if f.dtype != bool or f.ndim != 4 or f.shape[-1] != 6:
+            raise InputError(f"explicit faces must be a bool array of shape grid.shape + (6,) "
+                             f"(-x, +x, -y, +y, -z, +z), got {f.dtype} {f.shape}")
+        f = np.array(f, dtype=bool)
+        f.setflags(write=False)
+        return cls("explicit", faces=f)
+
+    def check(self, grid_shape) -> None:
+        """Raise :class:`InputError` if arrays do not match the grid."""
+        for name, a, shape in (("region", self.region, tuple(grid_shape)),
+                               ("faces", self.faces, tuple(grid_shape) + (6,))):
+            if a is not None and a.shape != shape:
+                raise InputError(f"FaceSet.{self.kind}: {name} has shape {a.shape}, "
+                                 f"expected {shape} (z, y, x) for this grid")
+
+    def select(self, mask: np.ndarray, vs: tuple[slice, ...]) -> Faces:
+        """The faces on the cropped lattice: ``mask`` is the cropped mask, ``vs`` the crop of
+        the grid (slices z, y, x)."""
+        if self.kind == "exposed":
+            faces = exposed_faces(mask)
+            if self.region is not None:
+                r = self.region[vs]
+                faces = {k: v & r for k, v in faces.items()}
+            return faces
+        if self.kind == "bordering":
+            return exposed_faces(mask, self.region[vs])
+        if self.kind == "side":
+            comp, sign = parse_side(self.side_name)
+            ax = COMPONENT_AXIS[comp]
+            faces = {k: np.zeros(mask.shape, dtype=bool) for k in FACE_SIDES}
+            idx = np.nonzero(mask.any(axis=tuple(a for a in range(3) if a != ax)))[0]
+            plane = idx.max() if sign > 0 else idx.min()
+            f = exposed_faces(mask)[(comp, sign)]
+            sl = [slice(None)] * 3
+            sl[ax] = plane
+            faces[(comp, sign)][tuple(sl)] = f[tuple(sl)]
+            return faces
+        if self.kind == "explicit":
+            ex = exposed_faces(mask)
+            out = {}
+            for n, key in enumerate(FACE_SIDES):
+                want = self.faces[vs + (n,)]
+                bad = want & ~ex[key]
+                if bad.any():
+                    raise InputError(
+                        f"FaceSet.explicit lists {int(bad.sum())} faces on side "
+                        f"{'-+'[key[1] > 0]}{'xyz'[key[0]]} that are not exposed faces of the "
+                        "mask (interior faces, or faces of voxels outside the mask); list only "
+                        "boundary faces")
+                out[key] = want
+            outside = self.faces.copy()
+            outside[vs] = False
+            if outside.any():
+                raise InputError("FaceSet.explicit lists faces of voxels outside the mask")
+            return out
+        raise AssertionError(self.kind)  # pragma: no cover
+
+    def describe(self) -> str:
+        if self.kind == "side":
+            return f"side {self.side_name}"
+        if self.kind == "exposed":
+            return "exposed faces" + ("" if self.region is None else " of selected voxels")
+        if self.kind == "bordering":
+            return "boundary shared with a region"
+        return "explicit faces"
+
+
+@dataclass(frozen=True, eq=False)
+class Pressure:
+    """A surface pressure on a face set (declaration, public units).
+
+    Parameters
+    ----------
+    value : float or ndarray ``grid.shape``
+        Pressure ``p``, Pa (per voxel: the value of the voxel owning the face); the traction
+        is ``−p n``: ``p > 0`` pushes on the surface.
+    on : FaceSet or str
+        The loaded faces; a string names a side of the mask's bounding box (``"+z"``) or
+        ``"exposed"`` (every exposed face).
+    """
+
+    value: float | np.ndarray
+    on: FaceSet | str = "exposed"
+
+    def __post_init__(self):
+        v = np.asarray(self.value, dtype=np.float64)
+        if not np.all(np.isfinite(v)):
+            raise InputError(f"pressure must be finite (Pa); it has "
+                             f"{int((~np.isfinite(v)).sum())} NaN/inf values")
+        if v.ndim:
+            v = v.copy()
+            v.setflags(write=False)
+            object.__setattr__(self, "value", v)
+        else:
+            object.__setattr__(self, "value", float(v))
+        on = self.on
+        if isinstance(on, str):
+            on = FaceSet.exposed() if on == "exposed" else FaceSet.side(on)
+        if not isinstance(on, FaceSet):
+            raise InputError(f"Pressure(on=...) takes a FaceSet or a side name such as '+z', "
+                             f"got {type(on).__name__}")
+        object.__setattr__(self, "on", on)
+
+    def check(self, grid_shape) -> None:
+        self.on.check(grid_shape)
+        if np.ndim(self.value) and np.shape(self.value) != tuple(grid_shape):
+            raise InputError(f"pressure value has shape {np.shape(self.value)}; expected a "
+                             f"number or the grid shape {tuple(grid_shape)}")
+
+
+# --------------------------------------------------------------------------- nodal forces
+def faces_load(faces: Faces, spacing, pressure) -> np.ndarray:
+    """Nodal forces of a pressure on the given faces.
+
+    Parameters
+    ----------
+    faces : dict ``{(component, sign): bool (nz, ny, nx)}``
+    spacing : (hx, hy, hz), kernel length
+    pressure : float or ndarray (nz, ny, nx)
+        Pressure ``p`` (kernel stress) on the faces of each voxel; traction ``−p n``.
+
+    Returns
+    -------
+    f : ndarray (nz+1, ny+1, nx+1, 3), kernel force
+    """
+    shape = next(iter(faces.values())).shape
+    f = np.zeros(tuple(n + 1 for n in shape) + (3,))
+    for (comp, side), face in faces.items():
+        if face.any():
+            f[..., comp] += face_to_nodes(face, comp, side,
+                                          -pressure * side * _face_area(spacing, comp))
+    return f
+
+
 def pressure_load(mask, spacing, pressure, *, faces=None, toward=None) -> np.ndarray:
-    """Nodal forces of a uniform surface pressure on the exposed faces of ``mask``.
+    """Nodal forces of a pressure on the exposed faces of ``mask``.
 
     Parameters
     ----------
@@ -90,14 +275,10 @@ def pressure_load(mask, spacing, pressure, *, faces=None, toward=None) -> np.nda
     -------
     f : ndarray (nz+1, ny+1, nx+1, 3), kernel force
     """
-    mask = np.asarray(mask, dtype=bool)
-    f = np.zeros(tuple(n + 1 for n in mask.shape) + (3,))
-    for (comp, side), face in exposed_faces(mask, toward).items():
-        if faces is not None:
-            face = face & faces
-        f[..., comp] += _face_to_nodes(face, comp, side, -pressure * side
-                                       * _face_area(spacing, comp))
-    return f
+    ex = exposed_faces(np.asarray(mask, dtype=bool), toward)
+    if faces is not None:
+        ex = {k: v & faces for k, v in ex.items()}
+    return faces_load(ex, spacing, pressure)
 
 
 def gravity_load(mask, spacing, body_force) -> np.ndarray:
@@ -111,13 +292,7 @@ def gravity_load(mask, spacing, body_force) -> np.ndarray:
     mask = np.asarray(mask, dtype=bool)
     vol = float(np.prod(spacing))
     b = np.broadcast_to(np.asarray(body_force, dtype=np.float64), mask.shape + (3,))
-    fe = np.where(mask[..., None], b, 0.0) * (vol / 8.0)
-    nz, ny, nx = mask.shape
-    f = np.zeros((nz + 1, ny + 1, nx + 1, 3))
-    for a in range(8):
-        dk, dj, di = a >> 2 & 1, a >> 1 & 1, a & 1
-        f[dk:dk + nz, dj:dj + ny, di:di + nx] += fe
-    return f
+    return scatter_corners(np.where(mask[..., None], b, 0.0) * (vol / 8.0))
 
 
 def foundation_springs(mask, spacing, stiffness, *, faces=None) -> np.ndarray:
@@ -127,6 +302,8 @@ def foundation_springs(mask, spacing, stiffness, *, faces=None) -> np.ndarray:
     ----------
     stiffness : float or ndarray (nz, ny, nx)
         Foundation modulus ``k`` (kernel stress per length): traction ``−k (u·n) n``.
+    faces : bool (nz, ny, nx), optional
+        Only faces of these voxels get springs.
 
     Returns
     -------
@@ -137,5 +314,5 @@ def foundation_springs(mask, spacing, stiffness, *, faces=None) -> np.ndarray:
     for (comp, side), face in exposed_faces(mask).items():
         if faces is not None:
             face = face & faces
-        s[..., comp] += _face_to_nodes(face, comp, side, stiffness * _face_area(spacing, comp))
+        s[..., comp] += face_to_nodes(face, comp, side, stiffness * _face_area(spacing, comp))
     return s

@@ -1,41 +1,69 @@
 """Static linear elasticity on a masked CT lattice: the public entry point.
 
-:class:`MechanicsProblem` gathers a declaration — grid, mask, Young's modulus,
-Poisson's ratio, anchors, loads, support — validates it, converts it to kernel
-units at one boundary (:mod:`voxlung.mechanics.units`), crops the lattice to
-the mask's bounding box, checks that no component floats, and solves.
-Displacements come back in mm with LPS components, on voxel centres of the
-input grid (and on the voxel corners, where the FE solution lives).
+:class:`MechanicsProblem` is an immutable declaration — grid, mask, Young's modulus,
+Poisson's ratio, Dirichlet conditions, loads, support — validated and normalised when it is
+made and changed with :func:`dataclasses.replace`. :meth:`MechanicsProblem.discretise`
+converts it to kernel units at one boundary (:mod:`voxlung.mechanics.units`), crops the
+lattice to the mask's bounding box, checks that no component floats and returns a
+:class:`DiscreteSystem` (operator, right-hand side, prescribed values, bookkeeping).
+A :class:`~voxlung.mechanics.solvers.LinearSolver` on that system holds the preconditioner;
+:class:`StaticSolution` carries displacements (mm, LPS) on voxel centres and nodes and the
+reaction forces (N) on the constrained nodes.
 
-Units at this surface: lengths mm, E and pressures Pa, density kg/m³, gravity
-m/s² (LPS vector; supine gravity is ``(0, +9.81, 0)``), support stiffness Pa/mm.
+Units at this surface: lengths and displacements mm, E and pressures Pa, density kg/m³,
+gravity m/s² (LPS vector; supine gravity is ``(0, +9.81, 0)``), body force density N/m³,
+support stiffness Pa/mm, forces N.
+
+Example — a block under a pressure on its top face, on rollers (uniaxial stress)::
+
+    from voxlung.mechanics import Dirichlet, MechanicsProblem, Pressure
+    prob = MechanicsProblem(grid, mask, 1000.0, nu=0.3,
+                            fixed_nodes=[Dirichlet.roller("-x"), Dirichlet.roller("-y"),
+                                         Dirichlet.roller("-z")],
+                            pressure=Pressure(100.0, on="+z"))
+    sol = prob.solve()
+    sol.reaction_total   # (0, 0, +100 Pa × top area) in N
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
+from functools import cached_property
 
 import numpy as np
 
-from voxlung.errors import InputError
+from voxlung.errors import ConvergenceError, InputError
 from voxlung.grid import VoxelGrid
+from voxlung.lattice import as_mask, corner_mean
 from voxlung.mechanics import loads as _loads
-from voxlung.mechanics.constraints import anchor_nodes, check_supported
+from voxlung.mechanics.constraints import Dirichlet, NodeSet, check_supported
 from voxlung.mechanics.element import check_nu
+from voxlung.mechanics.loads import FaceSet, Pressure
 from voxlung.mechanics.operator import ElasticityOperator
-from voxlung.mechanics.solvers import METHODS, SolveInfo, solve_operator
+from voxlung.mechanics.solvers import METHODS, LinearSolver, SolveInfo, check_tolerances
 from voxlung.mechanics.units import MM_KPA, UnitSystem
 
-__all__ = ["MechanicsProblem", "StaticSolution", "solve_static", "STANDARD_GRAVITY"]
+__all__ = ["MechanicsProblem", "DiscreteSystem", "StaticSolution", "solve_static",
+           "STANDARD_GRAVITY", "NU_WARN", "NU_MAX"]
 
 #: m/s²
 STANDARD_GRAVITY = 9.80665
 
+#: Poisson's ratios above NU_WARN are accepted with a warning of the cost, above NU_MAX refused.
+#: Measured (Lamé octant shell, b/h = 24, SRI hex8, GMG-CG to rtol 1e-8): ν = 0.45: 8 CG
+#: iterations, 0.49: 20, 0.499: 115, 0.4995: 215, 0.4999: 995 (over the default maxiter;
+#: 40× the time of 0.499) — the count grows like (1 − 2ν)^(−0.9) — for no change of the
+#: answer (RMS error vs Lamé 4.775e-2 at 0.499, 0.4995 and 0.4999 alike).
+NU_WARN = 0.499
+NU_MAX = 0.4995
 
-@dataclass
+
+# =============================================================================== solution
+@dataclass(frozen=True, eq=False)
 class StaticSolution:
-    """Result of a static solve.
+    """Result of a static solve (public units: mm, N, LPS components).
 
     Attributes
     ----------
@@ -45,11 +73,16 @@ class StaticSolution:
         u at voxel centres (mean of the 8 corner nodes), mm, LPS components
         ``(x, y, z)``; zero outside the mask.
     node_grid : VoxelGrid
-        Grid of the voxel corners of the cropped box where the FE solution lives.
+        Grid of the voxel corners of the cropped box where the FE solution lives
+        (see :meth:`nodal_displacement_full` for the input grid's nodes).
     nodal_displacement : ndarray, shape ``node_grid.shape + (3,)``
         u at the nodes, mm, LPS components; zero at nodes touched by no voxel.
+    reactions : ndarray, shape ``node_grid.shape + (3,)``
+        Reaction force of the Dirichlet constraints on each constrained DOF, N, LPS
+        components (``(K + S) u − f`` there; zero on free DOFs).
     info : SolveInfo
     problem : MechanicsProblem
+    system : DiscreteSystem
     """
 
     grid: VoxelGrid
@@ -58,154 +91,461 @@ class StaticSolution:
     nodal_displacement: np.ndarray
     info: SolveInfo
     problem: MechanicsProblem = field(repr=False)
+    reactions: np.ndarray | None = field(default=None, repr=False)
+    system: DiscreteSystem | None = field(default=None, repr=False)
+    applied_load_total: np.ndarray | None = None
+    support_force_total: np.ndarray | None = None
 
     def magnitude(self) -> np.ndarray:
         """|u| at voxel centres, mm."""
         return np.linalg.norm(self.displacement, axis=-1)
 
+    @property
+    def node_offset(self) -> tuple[int, int, int]:
+        """Index (z, y, x) of ``node_grid``'s first node in the input grid's node lattice."""
+        return tuple(int(v) for v in self.system.offset)
+
+    @property
+    def input_node_grid(self) -> VoxelGrid:
+        """The node lattice of the input grid (``grid.shape + 1``)."""
+        return self.grid.node_grid()
+
+    def _embed(self, a: np.ndarray) -> np.ndarray:
+        full = np.zeros(tuple(n + 1 for n in self.grid.shape) + a.shape[3:])
+        lo = self.node_offset
+        full[tuple(slice(o, o + n) for o, n in zip(lo, a.shape[:3], strict=True))] = a
+        return full
+
+    def nodal_displacement_full(self) -> np.ndarray:
+        """u at every node of the input grid, ``(nz+1, ny+1, nx+1, 3)``, mm, LPS; zero at
+        nodes touched by no mask voxel."""
+        return self._embed(self.nodal_displacement)
+
+    def reactions_full(self) -> np.ndarray:
+        """:attr:`reactions` on every node of the input grid, N, LPS."""
+        return self._embed(self.reactions)
+
+    @property
+    def reaction_total(self) -> np.ndarray:
+        """Sum of the reaction forces, N, LPS ``(3,)``. In equilibrium
+        ``reaction_total + applied_load_total + support_force_total = 0``."""
+        return self.reactions.reshape(-1, 3).sum(axis=0)
+
     def summary(self) -> dict:
         m = self.magnitude()[self.problem.mask]
         return {"max_displacement_mm": float(m.max()), "mean_displacement_mm": float(m.mean()),
+                "reaction_total_N": self.reaction_total.tolist(),
+                "applied_load_total_N": self.applied_load_total.tolist(),
                 **self.info.as_dict()}
 
 
+# =============================================================================== system
+@dataclass(frozen=True, eq=False)
+class DiscreteSystem:
+    """A discretised problem on the cropped lattice (kernel units, lattice frame).
+
+    Attributes
+    ----------
+    operator : ElasticityOperator
+        ``A`` on the cropped box.
+    rhs : ndarray ``operator.shape``
+        Right-hand side on the free DOFs: ``W (f − A u_D)``.
+    prescribed : ndarray or None
+        Dirichlet values ``u_D`` (kernel length, lattice components; zero elsewhere), None
+        when all are zero.
+    load : ndarray ``operator.shape``
+        External nodal forces ``f`` (pressure, body force, nodal forces), kernel force.
+    offset, stop : tuple of int
+        Crop ``[offset, stop)`` of the input grid's voxels (z, y, x); the node lattice starts
+        at the input node ``offset``.
+    grid : VoxelGrid
+        The input grid.
+    node_grid : VoxelGrid
+        The cropped node lattice.
+    mask : ndarray bool
+        Cropped mask.
+    units : UnitSystem
+    problem : MechanicsProblem
+    """
+
+    operator: ElasticityOperator
+    rhs: np.ndarray
+    prescribed: np.ndarray | None
+    load: np.ndarray
+    offset: tuple
+    stop: tuple
+    grid: VoxelGrid
+    node_grid: VoxelGrid
+    mask: np.ndarray
+    units: UnitSystem
+    problem: MechanicsProblem = field(repr=False)
+
+    @property
+    def constrained(self) -> np.ndarray:
+        """Dirichlet DOFs of active nodes, bool ``operator.shape``."""
+        op = self.operator
+        return op.fixed & op.active[..., None]
+
+    def solver(self, method: str = "gmg", options: dict | None = None) -> LinearSolver:
+        """A :class:`~voxlung.mechanics.solvers.LinearSolver` on this system (holds the
+        preconditioner: build once, solve many times)."""
+        return LinearSolver(self, method, options)
+
+    def with_E(self, E) -> DiscreteSystem:
+        """The same lattice, constraints and loads with another Young's modulus (Pa, a number
+        or ``grid.shape``); the right-hand side is refreshed where it depends on E
+        (prescribed displacements). For repeated solves on a changing E."""
+        Ef = _voxel_field(E, self.grid.shape, "E (Young's modulus, Pa)")
+        _check_modulus(Ef, self.problem.mask)
+        vs = _slices(self.offset, self.stop)
+        Ek = np.where(self.mask, self.units.stress(Ef[vs]), 0.0)
+        op = self.operator.with_E(Ek)
+        return _finish_system(self, op)
+
+    def x0_from(self, x0) -> np.ndarray:
+        """A warm start in kernel units from a StaticSolution or a nodal displacement in mm
+        (LPS) on the cropped node lattice or on the input grid's node lattice."""
+        if isinstance(x0, StaticSolution):
+            x0 = x0.nodal_displacement
+        u = np.asarray(x0, dtype=np.float64)
+        full = tuple(n + 1 for n in self.grid.shape) + (3,)
+        if u.shape == full:
+            u = u[_slices(self.offset, tuple(b + 1 for b in self.stop))]
+        if u.shape != self.operator.shape:
+            raise InputError(f"x0 has shape {u.shape}: give a StaticSolution or a nodal "
+                             f"displacement (mm, LPS) of shape {self.operator.shape} or {full}")
+        if not np.all(np.isfinite(u)):
+            raise InputError("x0 has NaN/inf values")
+        x = self.units.length(self.grid.vector_to_lattice(u))
+        if self.prescribed is not None:
+            x = x - self.prescribed
+        return x * self.operator.free
+
+    def solve(self, *, method: str = "gmg", rtol: float = 1e-8, maxiter: int = 500,
+              options: dict | None = None, x0=None, callback: Callable | None = None,
+              solver: LinearSolver | None = None) -> StaticSolution:
+        """Solve with ``solver`` (re-used) or a new :class:`LinearSolver` (``method``,
+        ``options``); ``x0`` as in :meth:`x0_from`."""
+        check_tolerances(rtol, maxiter)
+        solver = solver or self.solver(method, options)
+        xk = None if x0 is None else self.x0_from(x0)
+        x, info = solver.solve(self.rhs, x0=xk, rtol=rtol, maxiter=maxiter, callback=callback)
+        return self.solution(x, info)
+
+    def solution(self, x: np.ndarray, info: SolveInfo) -> StaticSolution:
+        """Public :class:`StaticSolution` from the free-DOF solution ``x`` (kernel units)."""
+        op = self.operator
+        u = np.array(x, dtype=np.float64).reshape(op.shape)
+        if self.prescribed is not None:
+            u += self.prescribed
+        u *= op.active[..., None]
+        if not np.all(np.isfinite(u)):
+            raise ConvergenceError(
+                f"{info.method}: the solve produced {int((~np.isfinite(u)).sum())} non-finite "
+                "displacements (a solver failure, not bad input): try method='direct' on a "
+                "small problem or 'amg', check the range of E (contrast, tiny or huge values) "
+                "and the constraints", info.residuals)
+        units, grid = self.units, self.grid
+        r = op.apply(u, constrained=False) - self.load * op.active_dofs
+        reactions = np.where(self.constrained, r, 0.0)
+        to_n = units.force_to_newton
+        reactions_n = grid.vector_to_world(to_n(reactions))
+        load_total = grid.vector_to_world(to_n(self.load * op.active_dofs).reshape(-1, 3)
+                                          .sum(0))
+        support = np.zeros(3)
+        if op.springs is not None:
+            support = grid.vector_to_world(to_n(-(op.springs * u)).reshape(-1, 3).sum(0))
+        u_world = grid.vector_to_world(units.displacement_to_mm(u))
+        centres = corner_mean(u_world)
+        full = np.zeros(grid.shape + (3,))
+        full[_slices(self.offset, self.stop)] = centres * self.mask[..., None]
+        return StaticSolution(grid, full, self.node_grid, u_world, info, self.problem,
+                              reactions_n, self, load_total, support)
+
+
+def _slices(lo, hi):
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+
+
+def _finish_system(sysobj: DiscreteSystem, op: ElasticityOperator) -> DiscreteSystem:
+    """``rhs = W (f − A u_D)`` for a new operator of an existing system."""
+    f = sysobj.load.copy()
+    if sysobj.prescribed is not None:
+        f -= op.apply(sysobj.prescribed, constrained=False)
+    f *= op.free
+    return DiscreteSystem(op, f, sysobj.prescribed, sysobj.load, sysobj.offset, sysobj.stop,
+                          sysobj.grid, sysobj.node_grid, sysobj.mask, sysobj.units,
+                          sysobj.problem)
+
+
+# =============================================================================== checks
+def _readonly(a, dtype):
+    if isinstance(a, np.ndarray) and a.dtype == dtype and not a.flags.writeable:
+        return a
+    out = np.array(a, dtype=dtype)
+    out.setflags(write=False)
+    return out
+
+
+def _voxel_mask(a, shape, name):
+    m = as_mask(a, name)
+    if m.shape != tuple(shape):
+        raise InputError(f"{name} has shape {m.shape}, but the grid is {tuple(shape)} "
+                         "(z, y, x); resample it onto the grid")
+    return _readonly(m, bool)
+
+
+def _voxel_field(a, shape, name):
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number or an array of the grid shape") from None
+    if arr.ndim == 0:
+        arr = np.full(tuple(shape), float(arr))
+    elif arr.shape != tuple(shape):
+        raise InputError(f"{name} has shape {arr.shape}, but the grid is {tuple(shape)} "
+                         "(z, y, x)")
+    return _readonly(arr, np.float64)
+
+
+def _scalar_or_field(a, shape, name, *, nonneg=False):
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number or an array of the grid shape") from None
+    if arr.ndim and arr.shape != tuple(shape):
+        raise InputError(f"{name} has shape {arr.shape}; expected a number or {tuple(shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite; it has {int((~np.isfinite(arr)).sum())} "
+                         "NaN/inf values")
+    if nonneg and np.any(arr < 0):
+        raise InputError(f"{name} must be >= 0")
+    return _readonly(arr, np.float64) if arr.ndim else float(arr)
+
+
+def _check_modulus(E, mask):
+    Em = E[mask]
+    if not np.all(np.isfinite(Em)):
+        raise InputError(f"E has {int((~np.isfinite(Em)).sum())} NaN/inf values inside the "
+                         "mask; fill them before solving")
+    if np.any(Em <= 0):
+        raise InputError(f"E must be > 0 Pa inside the mask; {int((Em <= 0).sum())} voxels "
+                         f"have E <= 0 (min {Em.min():g} Pa). Remove them from the mask or "
+                         "give them a modulus")
+
+
+def _check_poisson(nu) -> float:
+    try:
+        nu = float(nu)
+        check_nu(nu)
+    except (TypeError, ValueError) as exc:
+        raise InputError(str(exc)) from None
+    if nu > NU_MAX:
+        raise InputError(
+            f"Poisson's ratio nu={nu} is above {NU_MAX}: the hex8 element with selective-"
+            "reduced integration gives the same answer as at 0.499, but multigrid-CG needs of "
+            "the order of (1 - 2 nu)^-0.9 iterations (measured on a 24-voxel shell: 995 at "
+            "0.4999, 115 at 0.499). Use nu <= 0.499 for near-incompressible tissue")
+    if nu > NU_WARN:
+        warnings.warn(
+            f"Poisson's ratio nu={nu} > {NU_WARN}: expect about "
+            f"{(1 - 2 * nu) / (1 - 2 * NU_WARN):.2f}^-0.9 = "
+            f"{((1 - 2 * nu) / (1 - 2 * NU_WARN)) ** -0.9:.1f}x the CG iterations of "
+            f"nu={NU_WARN} (raise maxiter), for a displacement that differs by < 0.1 %",
+            UserWarning, stacklevel=4)
+    return nu
+
+
+def _as_tuple(x, kind, name):
+    if x is None:
+        return ()
+    if isinstance(x, kind):
+        return (x,)
+    try:
+        items = tuple(x)
+    except TypeError:
+        raise InputError(f"{name} must be a {kind.__name__} or a sequence of them, got "
+                         f"{type(x).__name__}") from None
+    for it in items:
+        if not isinstance(it, kind):
+            raise InputError(f"{name} must hold {kind.__name__} objects, got "
+                             f"{type(it).__name__}")
+    return items
+
+
+# =============================================================================== problem
+@dataclass(frozen=True, eq=False)
 class MechanicsProblem:
-    """A declared static problem on a voxel mask.
+    """A declared static problem on a voxel mask (immutable; change it with
+    :func:`dataclasses.replace`, which validates again).
 
     Parameters
     ----------
     grid : VoxelGrid
     mask : bool ndarray, shape ``grid.shape``
-        Voxels that are solid (each a hex8 element).
+        Voxels that are solid (each a hex8 element). Boolean, or numeric with values 0/1
+        only: NaN (a float mask with NaN background) or other labels are refused — threshold
+        explicitly (:func:`voxlung.lattice.as_mask`).
     E : float or ndarray ``grid.shape``
         Young's modulus, Pa; must be finite and > 0 inside the mask.
     nu : float
-        Poisson's ratio, ``-1 < ν < 0.5`` (≤ 0.499 is handled without locking).
+        Poisson's ratio, ``-1 < ν ≤ 0.4995``; ν ≤ 0.499 is handled without locking or extra
+        cost, ``0.499 < ν ≤ 0.4995`` warns of the iteration cost (see :data:`NU_MAX`).
     anchors : bool ndarray ``grid.shape``, optional
         Voxels whose 8 corners are clamped (u = 0), e.g. apex and hilum labels.
+    fixed_nodes : Dirichlet or sequence of Dirichlet, optional
+        Prescribed displacement components on node sets (planes, sides, rollers, clamps),
+        mm along the lattice axes (:class:`~voxlung.mechanics.constraints.Dirichlet`).
+    prescribed : tuple (fixed, values), optional
+        Raw Dirichlet arrays on the full node grid (``grid.shape + 1``): ``fixed`` bool
+        ``(nz+1, ny+1, nx+1, 3)``, ``values`` mm along the lattice axes (broadcastable).
+    pressure : float, ndarray, Pressure or sequence of Pressure, optional
+        Surface pressures, Pa (:class:`~voxlung.mechanics.loads.Pressure` on a
+        :class:`~voxlung.mechanics.loads.FaceSet`: a side of the bounding box, the boundary
+        shared with a label, explicit faces, all exposed faces). A bare number or voxel
+        array is a pressure on every exposed face.
     pleural_pressure : float or ndarray ``grid.shape``
-        Pressure on the exposed mask faces, Pa; traction ``−p n``. Negative
-        values (a drop of pleural pressure) inflate.
+        The lung case: pressure on the exposed mask faces (the pleura), Pa; traction
+        ``−p n``. Negative values (a drop of pleural pressure) inflate.
     pressure_faces : bool ndarray, optional
-        Only faces of these voxels carry the pressure (default: all exposed faces).
-    pressure_toward : bool ndarray, optional
-        Only exposed faces whose outside neighbour is in this region carry pressure
-        (e.g. the cavity of a pressurised shell).
+        Only faces of these voxels carry the pleural pressure (default: all exposed faces).
     density : float or ndarray ``grid.shape``, optional
-        Mass density, kg/m³ (needed with gravity).
+        Mass density, kg/m³ (needed with gravity); finite and ≥ 0 inside the mask.
     gravity : array_like (3,), optional
-        Gravitational acceleration in LPS, m/s²; supine ``(0, 9.80665, 0)``.
+        Gravitational acceleration in LPS, m/s²; supine ``(0, 9.80665, 0)``. The body force
+        is ``density × gravity``.
+    body_force : array_like (3,) or ``grid.shape + (3,)``, optional
+        A body force density given directly, N/m³ (= Pa/m), LPS components (added to
+        ``density × gravity``).
     support_stiffness : float or ndarray, optional
         Chest-wall support as normal springs on the exposed faces, Pa/mm.
     support_faces : bool ndarray, optional
         Voxels whose exposed faces get springs (default: all).
-    prescribed : tuple (fixed, values), optional
-        Extra Dirichlet conditions on the full node grid (``grid.shape + 1``):
-        ``fixed`` bool ``(nz+1, ny+1, nx+1, 3)``, ``values`` mm along the lattice
-        axes, same shape. For analytic tests and symmetry planes.
     nodal_forces : ndarray ``(nz+1, ny+1, nx+1, 3)``, optional
         Extra nodal forces in N along the lattice axes.
     units : UnitSystem
         Kernel unit system (results do not depend on it).
     integration : {"sri", "full"}
+        Volumetric integration of the hex8 element: ``"sri"`` (selective-reduced, the
+        default) does not lock as ν → 0.5 and is exact for the uniform-strain cases;
+        ``"full"`` (2×2×2 Gauss for all terms) is the textbook element of micro-FE codes
+        (ParOSol), for comparisons with them; it locks (too stiff) for ν ≳ 0.45.
     """
 
-    def __init__(self, grid: VoxelGrid, mask, E, *, nu: float = 0.3, anchors=None,
-                 pleural_pressure=0.0, pressure_faces=None, pressure_toward=None,
-                 density=None, gravity=None, support_stiffness=None, support_faces=None,
-                 prescribed=None, nodal_forces=None, units: UnitSystem = MM_KPA,
-                 integration: str = "sri"):
+    grid: VoxelGrid
+    mask: np.ndarray
+    E: np.ndarray
+    _: KW_ONLY
+    nu: float = 0.3
+    anchors: np.ndarray | None = None
+    fixed_nodes: tuple = ()
+    prescribed: tuple | None = None
+    pressure: tuple = ()
+    pleural_pressure: float | np.ndarray = 0.0
+    pressure_faces: np.ndarray | None = None
+    density: float | np.ndarray | None = None
+    gravity: np.ndarray | None = None
+    body_force: np.ndarray | None = None
+    support_stiffness: float | np.ndarray | None = None
+    support_faces: np.ndarray | None = None
+    nodal_forces: np.ndarray | None = None
+    units: UnitSystem = MM_KPA
+    integration: str = "sri"
+
+    def __post_init__(self):
+        grid = self.grid
         if not isinstance(grid, VoxelGrid):
             raise InputError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
-        self.grid = grid
-        self.mask = self._voxel_bool(mask, "mask")
-        if not self.mask.any():
+        shape = grid.shape
+        nshape = tuple(n + 1 for n in shape) + (3,)
+
+        def set_(name, value):  # frozen: normalise once, here
+            object.__setattr__(self, name, value)
+
+        mask = _voxel_mask(self.mask, shape, "mask")
+        if not mask.any():
             raise InputError("the mask is empty: there is no tissue to model; check the "
                              "segmentation or the label value")
-        self.E = self._voxel_field(E, "E (Young's modulus, Pa)")
-        Em = self.E[self.mask]
-        if not np.all(np.isfinite(Em)):
-            raise InputError(f"E has {int((~np.isfinite(Em)).sum())} NaN/inf values inside the "
-                             "mask; fill them before solving")
-        if np.any(Em <= 0):
-            raise InputError(f"E must be > 0 Pa inside the mask; {int((Em <= 0).sum())} voxels "
-                             f"have E <= 0 (min {Em.min():g} Pa). Remove them from the mask or "
-                             "give them a modulus")
-        try:
-            check_nu(float(nu))
-        except ValueError as exc:
-            raise InputError(str(exc)) from None
-        self.nu = float(nu)
-        self.anchors = None if anchors is None else self._voxel_bool(anchors, "anchors")
-        self.pleural_pressure = self._finite(pleural_pressure, "pleural_pressure")
-        self.pressure_faces = (None if pressure_faces is None
-                               else self._voxel_bool(pressure_faces, "pressure_faces"))
-        self.pressure_toward = (None if pressure_toward is None
-                                else self._voxel_bool(pressure_toward, "pressure_toward"))
-        self.gravity = None
-        if gravity is not None:
-            g = np.asarray(gravity, dtype=np.float64)
-            if g.shape != (3,) or not np.all(np.isfinite(g)):
-                raise InputError(f"gravity must be a finite LPS vector (3,) in m/s², got {g}")
-            if density is None:
-                raise InputError("gravity needs a density (kg/m³): pass density=")
-            self.gravity = g
-        self.density = None if density is None else self._voxel_field(density, "density")
-        if self.density is not None and np.any(self.density[self.mask] < 0):
-            raise InputError("density must be >= 0 kg/m³ inside the mask")
-        self.support_stiffness = (None if support_stiffness is None
-                                  else self._finite(support_stiffness, "support_stiffness"))
-        if self.support_stiffness is not None and np.any(np.asarray(self.support_stiffness) < 0):
-            raise InputError("support_stiffness must be >= 0 Pa/mm")
-        self.support_faces = (None if support_faces is None
-                              else self._voxel_bool(support_faces, "support_faces"))
-        nshape = tuple(n + 1 for n in grid.shape) + (3,)
-        if prescribed is not None:
-            fixed, values = prescribed
-            fixed = np.asarray(fixed, dtype=bool)
-            values = np.broadcast_to(np.asarray(values, dtype=np.float64), nshape)
+        set_("mask", mask)
+        E = _voxel_field(self.E, shape, "E (Young's modulus, Pa)")
+        _check_modulus(E, mask)
+        set_("E", E)
+        set_("nu", _check_poisson(self.nu))
+        if self.anchors is not None:
+            set_("anchors", _voxel_mask(self.anchors, shape, "anchors"))
+        fixed_nodes = _as_tuple(self.fixed_nodes, Dirichlet, "fixed_nodes")
+        for d in fixed_nodes:
+            d.check(shape)
+        set_("fixed_nodes", fixed_nodes)
+        if self.prescribed is not None:
+            try:
+                fixed, values = self.prescribed
+            except (TypeError, ValueError):
+                raise InputError("prescribed must be a pair (fixed, values)") from None
+            fixed = as_mask(fixed, "prescribed fixed mask")
             if fixed.shape != nshape:
                 raise InputError(f"prescribed fixed mask has shape {fixed.shape}, expected "
                                  f"{nshape} (nodes = voxels + 1, components x, y, z)")
+            try:
+                values = np.broadcast_to(np.asarray(values, dtype=np.float64), nshape)
+            except ValueError:
+                raise InputError(f"prescribed values must broadcast to {nshape}") from None
             if not np.all(np.isfinite(values[fixed])):
                 raise InputError("prescribed displacement values must be finite")
-            prescribed = (fixed, values)
-        self.prescribed = prescribed
-        if nodal_forces is not None:
-            nodal_forces = np.asarray(nodal_forces, dtype=np.float64)
-            if nodal_forces.shape != nshape:
-                raise InputError(f"nodal_forces has shape {nodal_forces.shape}, expected "
-                                 f"{nshape}")
-        self.nodal_forces = nodal_forces
-        self.units = units
-        self.integration = integration
-        self._system = None
-
-    # ------------------------------------------------------------ checks
-    def _voxel_bool(self, a, name):
-        a = np.asarray(a)
-        if a.shape != self.grid.shape:
-            raise InputError(f"{name} has shape {a.shape}, but the grid is {self.grid.shape} "
-                             "(z, y, x); resample it onto the grid")
-        return a.astype(bool)
-
-    def _voxel_field(self, a, name):
-        a = np.asarray(a, dtype=np.float64)
-        if a.ndim == 0:
-            return np.full(self.grid.shape, float(a))
-        if a.shape != self.grid.shape:
-            raise InputError(f"{name} has shape {a.shape}, but the grid is {self.grid.shape} "
-                             "(z, y, x)")
-        return a
-
-    def _finite(self, a, name):
-        arr = np.asarray(a, dtype=np.float64)
-        if arr.ndim and arr.shape != self.grid.shape:
-            raise InputError(f"{name} has shape {arr.shape}; expected a number or "
-                             f"{self.grid.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise InputError(f"{name} must be finite")
-        return arr if arr.ndim else float(arr)
+            set_("prescribed", (_readonly(fixed, bool), _readonly(values, np.float64)))
+        p = self.pressure
+        if p is None or (isinstance(p, tuple) and not p):
+            p = ()
+        elif isinstance(p, (int, float, np.ndarray)) and not isinstance(p, bool):
+            p = (Pressure(p, "exposed"),)
+        p = _as_tuple(p, Pressure, "pressure")
+        for q in p:
+            q.check(shape)
+        set_("pressure", p)
+        set_("pleural_pressure", _scalar_or_field(self.pleural_pressure, shape,
+                                                  "pleural_pressure"))
+        if self.pressure_faces is not None:
+            set_("pressure_faces", _voxel_mask(self.pressure_faces, shape, "pressure_faces"))
+        if self.density is not None:
+            rho = _voxel_field(self.density, shape, "density (kg/m³)")
+            rm = rho[mask]
+            if not np.all(np.isfinite(rm)):
+                raise InputError(f"density has {int((~np.isfinite(rm)).sum())} NaN/inf values "
+                                 "inside the mask; fill them (kg/m³) before solving")
+            if np.any(rm < 0):
+                raise InputError("density must be >= 0 kg/m³ inside the mask")
+            set_("density", rho)
+        if self.gravity is not None:
+            g = np.asarray(self.gravity, dtype=np.float64)
+            if g.shape != (3,) or not np.all(np.isfinite(g)):
+                raise InputError(f"gravity must be a finite LPS vector (3,) in m/s², got {g}")
+            if self.density is None:
+                raise InputError("gravity needs a density (kg/m³): pass density=")
+            set_("gravity", _readonly(g, np.float64))
+        if self.body_force is not None:
+            b = np.asarray(self.body_force, dtype=np.float64)
+            if b.shape not in ((3,), shape + (3,)):
+                raise InputError(f"body_force has shape {b.shape}; expected (3,) or "
+                                 f"{shape + (3,)} (N/m³, LPS components)")
+            if not np.all(np.isfinite(b[mask] if b.ndim == 4 else b)):
+                raise InputError("body_force must be finite inside the mask (N/m³)")
+            set_("body_force", _readonly(b, np.float64))
+        if self.support_stiffness is not None:
+            set_("support_stiffness", _scalar_or_field(
+                self.support_stiffness, shape, "support_stiffness (Pa/mm)", nonneg=True))
+        if self.support_faces is not None:
+            set_("support_faces", _voxel_mask(self.support_faces, shape, "support_faces"))
+        if self.nodal_forces is not None:
+            f = np.asarray(self.nodal_forces, dtype=np.float64)
+            if f.shape != nshape:
+                raise InputError(f"nodal_forces has shape {f.shape}, expected {nshape}")
+            if not np.all(np.isfinite(f)):
+                raise InputError("nodal_forces must be finite (N)")
+            set_("nodal_forces", _readonly(f, np.float64))
+        if not isinstance(self.units, UnitSystem):
+            raise InputError(f"units must be a UnitSystem, got {type(self.units).__name__}")
+        if self.integration not in ("sri", "full"):
+            raise InputError(f"integration must be 'sri' or 'full', got {self.integration!r}")
 
     # ------------------------------------------------------------ system
     @property
@@ -217,29 +557,40 @@ class MechanicsProblem:
         hi = np.minimum(idx.max(0) + 2, np.array(self.grid.shape))
         return lo, hi
 
-    def system(self):
-        """``(operator, rhs, u_prescribed)`` in kernel units on the cropped lattice (cached).
+    def discretise(self) -> DiscreteSystem:
+        """A new :class:`DiscreteSystem` (kernel units, cropped lattice).
 
-        ``u_prescribed`` is ``None`` when every Dirichlet value is zero."""
-        if self._system is not None:
-            return self._system
+        Raises
+        ------
+        SingularSystemError
+            A component of the mask has no anchor and no support.
+        InputError
+            Dirichlet conditions that select no node or contradict each other.
+        """
         u = self.units
         lo, hi = self.crop
-        vs = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
-        ns = tuple(slice(a, b + 1) for a, b in zip(lo, hi, strict=True))
+        vs = _slices(lo, hi)
+        ns = _slices(lo, hi + 1)
         mask = self.mask[vs]
         h = u.length(self.grid.spacing)  # (hx, hy, hz) lattice axes
         E = np.where(mask, u.stress(self.E[vs]), 0.0)
         fixed = np.zeros(tuple(n + 1 for n in mask.shape) + (3,), dtype=bool)
-        values = None
+        values = np.zeros(fixed.shape)
         if self.anchors is not None:
-            fixed |= anchor_nodes(self.anchors[vs] & mask)[..., None]
+            fixed |= NodeSet.voxels(self.anchors).select(self.grid.shape, mask, lo, hi)[..., None]
+        conditions = [(d.describe(), *d.resolve(self.grid, mask, lo, hi))
+                      for d in self.fixed_nodes]
         if self.prescribed is not None:
-            pf = self.prescribed[0][ns]
-            pv = self.prescribed[1][ns]
-            if np.any(pv[pf] != 0):
-                values = np.where(pf, u.length(pv), 0.0)
-            fixed |= pf
+            conditions.append(("prescribed", self.prescribed[0][ns],
+                               np.where(self.prescribed[0][ns], self.prescribed[1][ns], 0.0)))
+        for what, fx, val in conditions:
+            clash = fixed & fx & ~np.isclose(values, val, rtol=1e-12, atol=1e-12)
+            if clash.any():
+                raise InputError(f"Dirichlet condition '{what}' prescribes other values on "
+                                 f"{int(clash.sum())} DOFs that an earlier condition (or an "
+                                 "anchor) already fixes")
+            values = np.where(fx, val, values)
+            fixed |= fx
         springs = None
         if self.support_stiffness is not None:
             k = self.support_stiffness
@@ -251,100 +602,120 @@ class MechanicsProblem:
         check_supported(mask, fixed & op.active[..., None], springs, h, grid=self.grid,
                         offset_zyx=tuple(lo))
         f = np.zeros(op.shape)
+        for q in self._pressures():
+            pk = u.stress(q.value[vs] if np.ndim(q.value) else q.value)
+            f += _loads.faces_load(q.on.select(mask, vs), h, pk)
+        bf = np.zeros(3) if self.body_force is None or self.body_force.ndim == 4 else \
+            np.array(self.body_force)
+        if self.gravity is not None:
+            bf = bf + self.density[vs][..., None] * self.gravity
+        if self.body_force is not None and self.body_force.ndim == 4:
+            bf = bf + self.body_force[vs]
+        if np.any(bf != 0):
+            f += _loads.gravity_load(mask, h, u.body_force(self.grid.vector_to_lattice(bf)))
+        if self.nodal_forces is not None:
+            f += u.force(self.nodal_forces[ns])
+        prescribed = None
+        if np.any(values[fixed] != 0):
+            prescribed = u.length(np.where(fixed, values, 0.0)) * op.active[..., None]
+        node_grid = self.grid.crop(lo, hi).node_grid()
+        proto = DiscreteSystem(op, f, prescribed, f, tuple(int(v) for v in lo),
+                               tuple(int(v) for v in hi), self.grid, node_grid, mask, u, self)
+        return _finish_system(proto, op)
+
+    def _pressures(self) -> tuple[Pressure, ...]:
+        out = list(self.pressure)
         p = self.pleural_pressure
         if np.any(np.asarray(p) != 0):
-            pk = u.stress(p[vs] if np.ndim(p) else p)
-            faces = None if self.pressure_faces is None else self.pressure_faces[vs]
-            toward = None if self.pressure_toward is None else self.pressure_toward[vs]
-            f += _loads.pressure_load(mask, h, pk, faces=faces, toward=toward)
-        if self.gravity is not None:
-            g_lat = self.grid.vector_to_lattice(self.gravity)
-            rho = self.density[vs]
-            bf = u.body_force(rho[..., None] * g_lat)
-            f += _loads.gravity_load(mask, h, bf)
-        if self.nodal_forces is not None:
-            f += self.nodal_forces[ns] * u.stress_per_pa * (1000.0 * u.length_per_mm) ** 2
-        if values is not None:
-            values *= fixed
-            f -= op.apply(values, constrained=False)
-        f *= op.free
-        self._system = (op, f, values)
-        return self._system
+            out.append(Pressure(p, FaceSet.exposed(self.pressure_faces)))
+        return tuple(out)
+
+    @cached_property
+    def _discrete(self) -> DiscreteSystem:
+        # computed once per (immutable) declaration; dataclasses.replace makes a new one
+        return self.discretise()
+
+    def system(self):
+        """``(operator, rhs, u_prescribed)`` of this declaration's discretisation (computed
+        once; :meth:`discretise` returns a new :class:`DiscreteSystem` every call).
+
+        ``u_prescribed`` is ``None`` when every Dirichlet value is zero."""
+        s = self._discrete
+        return s.operator, s.rhs, s.prescribed
 
     def load_summary(self) -> dict:
-        """The loads this problem applies, in public units (for reports)."""
-        out = {"pleural_pressure_Pa": (float(np.mean(self.pleural_pressure))
-                                       if np.ndim(self.pleural_pressure)
-                                       else self.pleural_pressure),
-               "gravity_m_s2": None if self.gravity is None else self.gravity.tolist(),
-               "density_kg_m3_mean": (None if self.density is None
-                                      else float(self.density[self.mask].mean())),
-               "support_stiffness_Pa_per_mm": (None if self.support_stiffness is None else
-                                               float(np.mean(self.support_stiffness))),
-               "anchored_voxels": 0 if self.anchors is None else int(
-                   (self.anchors & self.mask).sum())}
-        return out
+        """The loads and constraints this problem applies, in public units (for reports)."""
+        p = self.pleural_pressure
+        return {"pleural_pressure_Pa": float(np.mean(p)) if np.ndim(p) else p,
+                "pressures": [{"faces": q.on.describe(), "pressure_Pa_mean":
+                               float(np.mean(q.value))} for q in self.pressure],
+                "gravity_m_s2": None if self.gravity is None else self.gravity.tolist(),
+                "density_kg_m3_mean": (None if self.density is None
+                                       else float(self.density[self.mask].mean())),
+                "body_force_N_m3": (None if self.body_force is None else
+                                    np.asarray(self.body_force).reshape(-1, 3).mean(0).tolist()),
+                "support_stiffness_Pa_per_mm": (None if self.support_stiffness is None else
+                                                float(np.mean(self.support_stiffness))),
+                "nodal_force_total_N": (None if self.nodal_forces is None else
+                                        self.nodal_forces.reshape(-1, 3).sum(0).tolist()),
+                "anchored_voxels": 0 if self.anchors is None else int(
+                    (self.anchors & self.mask).sum()),
+                "dirichlet": [d.describe() for d in self.fixed_nodes]
+                + (["prescribed arrays"] if self.prescribed is not None else [])}
 
     # ------------------------------------------------------------ solve
     def solve(self, *, method: str = "gmg", rtol: float = 1e-8, maxiter: int = 500,
               progress: bool | Callable = False, mg_options: dict | None = None,
-              x0=None) -> StaticSolution:
+              options: dict | None = None, x0=None) -> StaticSolution:
         """Solve the static problem.
 
         Parameters
         ----------
         method : {"gmg", "amg", "jacobi", "direct"}
-            Preconditioner for CG (or a direct solve); see :mod:`.solvers`.
+            Preconditioner for CG (see :mod:`.preconditioners`); ``"direct"`` is CG with an
+            exact factorisation, its residual checked like the others.
         rtol : float
-            Relative residual tolerance ``‖b − A u‖ / ‖b‖``.
+            Relative residual tolerance ``‖b − A u‖ / ‖b‖``, in (0, 1).
         maxiter : int
+            ≥ 1.
         progress : bool or callable
             Show a progress bar (tqdm) of the residual, or call ``progress(k, relres)``.
         mg_options : dict, optional
-            Options of :class:`~voxlung.mechanics.multigrid.GeometricMultigrid`.
-        x0 : ndarray, optional
-            Warm start, nodal kernel-unit array from an earlier solve.
+            Options of :class:`~voxlung.mechanics.multigrid.GeometricMultigrid` (gmg).
+        options : dict, optional
+            Options of the preconditioner of any method (amg: ``max_coarse``, ``theta``,
+            ``cycle``).
+        x0 : StaticSolution or ndarray, optional
+            Warm start: an earlier solution, or a nodal displacement in mm (LPS) on its
+            ``node_grid`` or on the input grid's nodes.
 
         Raises
         ------
+        InputError
+            rtol, maxiter or x0 unusable, unknown method or options.
         SingularSystemError
             A component of the mask has no anchor and no support.
         ConvergenceError
-            CG did not reach ``rtol`` (the message carries the residual history).
+            CG did not reach ``rtol`` (the message carries the residual history), or the
+            solution is not finite.
         """
         if method not in METHODS:
             raise InputError(f"method must be one of {METHODS}, got {method!r}")
-        op, f, uD = self.system()
+        check_tolerances(rtol, maxiter)
+        opts = dict(options or {})
+        if mg_options:
+            if method != "gmg":
+                raise InputError(f"mg_options are options of method='gmg', not {method!r}; "
+                                 "use options=")
+            opts.update(mg_options)
+        system = self._discrete
         callback, bar = _progress_callback(progress, rtol)
         try:
-            x, info = solve_operator(op, f, method=method, rtol=rtol, maxiter=maxiter, x0=x0,
-                                     callback=callback, mg_options=mg_options)
+            return system.solve(method=method, rtol=rtol, maxiter=maxiter, options=opts,
+                                x0=x0, callback=callback)
         finally:
             if bar is not None:
                 bar.close()
-        if uD is not None:
-            x += uD
-        x *= op.active[..., None]
-        u_nodes = x
-        if not np.all(np.isfinite(u_nodes)):
-            raise InputError("the solve produced non-finite displacements")
-        return self._solution(u_nodes, info)
-
-    def _solution(self, u_nodes_kernel: np.ndarray, info: SolveInfo) -> StaticSolution:
-        lo, hi = self.crop
-        u_mm = self.units.displacement_to_mm(u_nodes_kernel)
-        u_world = self.grid.vector_to_world(u_mm)
-        node_grid = self.grid.crop(lo, hi).node_grid()
-        centres = np.zeros(tuple(int(n) for n in hi - lo) + (3,))
-        nz, ny, nx = centres.shape[:3]
-        for a in range(8):
-            dk, dj, di = a >> 2 & 1, a >> 1 & 1, a & 1
-            centres += u_world[dk:dk + nz, dj:dj + ny, di:di + nx]
-        centres /= 8.0
-        full = np.zeros(self.grid.shape + (3,))
-        vs = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
-        full[vs] = centres * self.mask[vs][..., None]
-        return StaticSolution(self.grid, full, node_grid, u_world, info, self)
 
 
 def _progress_callback(progress, rtol):
@@ -368,13 +739,17 @@ def _progress_callback(progress, rtol):
 
 
 def solve_static(grid: VoxelGrid, mask, E, *, method: str = "gmg", rtol: float = 1e-8,
-                 maxiter: int = 500, progress=False, **problem_kwargs) -> StaticSolution:
-    """Build a :class:`MechanicsProblem` and solve it (see its parameters).
+                 maxiter: int = 500, progress=False, mg_options: dict | None = None,
+                 options: dict | None = None, x0=None, **problem_kwargs) -> StaticSolution:
+    """Build a :class:`MechanicsProblem` and solve it (see its parameters and
+    :meth:`MechanicsProblem.solve` for the solver options).
 
     Returns
     -------
     StaticSolution
-        ``.displacement``: ``grid.shape + (3,)``, mm, LPS components, voxel centres.
+        ``.displacement``: ``grid.shape + (3,)``, mm, LPS components, voxel centres;
+        ``.reactions`` (N) on the constrained nodes.
     """
     return MechanicsProblem(grid, mask, E, **problem_kwargs).solve(
-        method=method, rtol=rtol, maxiter=maxiter, progress=progress)
+        method=method, rtol=rtol, maxiter=maxiter, progress=progress, mg_options=mg_options,
+        options=options, x0=x0)

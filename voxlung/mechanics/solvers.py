@@ -4,14 +4,14 @@
 iteration, stops at ``rtol`` or ``maxiter``, and raises
 :class:`~voxlung.errors.ConvergenceError` (with the history) when it did not
 converge, when the preconditioner is not positive definite, or when a NaN
-appears — never a silent wrong answer. Preconditioners:
+appears — never a silent wrong answer.
 
-* ``"gmg"``: :class:`~voxlung.mechanics.multigrid.GeometricMultigrid`
-  (matrix-free; the scalable default),
-* ``"amg"``: pyamg smoothed aggregation on the assembled BSR matrix with the
-  six rigid-body modes as near-null space,
-* ``"jacobi"``: diagonal scaling (for comparison),
-* ``"direct"``: SuperLU on the assembled matrix (small problems, tests).
+:class:`LinearSolver` is the solver object: it holds one preconditioner of the registry in
+:mod:`voxlung.mechanics.preconditioners` (``"gmg"``, ``"amg"``, ``"jacobi"``, ``"direct"``),
+built on the first solve and re-used by every later one (several right-hand sides, warm
+starts); :meth:`LinearSolver.update` follows a new operator on the same lattice (another E).
+Every method, ``"direct"`` included, runs through :func:`pcg`, so every result carries a
+computed residual checked against ``rtol``.
 """
 
 from __future__ import annotations
@@ -21,14 +21,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse.linalg as spla
 
-from voxlung.errors import ConvergenceError
+from voxlung.errors import ConvergenceError, InputError
+from voxlung.mechanics import preconditioners as _pre
 from voxlung.mechanics.operator import ElasticityOperator
+from voxlung.mechanics.preconditioners import METHODS, rigid_modes_compressed
 
-__all__ = ["SolveInfo", "pcg", "solve_operator", "METHODS"]
-
-METHODS = ("gmg", "amg", "jacobi", "direct")
+__all__ = ["SolveInfo", "LinearSolver", "pcg", "solve_operator", "check_tolerances", "METHODS",
+           "rigid_modes_compressed"]
 
 
 @dataclass
@@ -47,6 +47,10 @@ class SolveInfo:
         Wall-clock seconds for preconditioner setup and for the iterations.
     levels : list of dict
         Multigrid hierarchy (GMG) or AMG level sizes.
+    preconditioner_info : dict
+        ``describe()`` of the preconditioner (builds, updates, set-up time, options).
+    preconditioner : object
+        The preconditioner used (pass a :class:`LinearSolver` around to re-use it).
     """
 
     method: str
@@ -57,6 +61,8 @@ class SolveInfo:
     setup_s: float = 0.0
     solve_s: float = 0.0
     levels: list = field(default_factory=list)
+    preconditioner_info: dict = field(default_factory=dict)
+    preconditioner: object = field(default=None, repr=False, compare=False)
 
     @property
     def convergence_factor(self) -> float:
@@ -69,7 +75,9 @@ class SolveInfo:
         return {"method": self.method, "iterations": self.iterations,
                 "converged": self.converged, "rtol": self.rtol,
                 "final_residual": self.residuals[-1] if self.residuals else None,
-                "setup_s": self.setup_s, "solve_s": self.solve_s, "levels": self.levels}
+                "setup_s": self.setup_s, "solve_s": self.solve_s, "levels": self.levels,
+                "preconditioner": {k: v for k, v in self.preconditioner_info.items()
+                                   if k != "levels"}}
 
 
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
@@ -179,87 +187,128 @@ def _axpy(xv: np.ndarray, yv: np.ndarray, a: float) -> None:
         yv[...] = out
 
 
+def check_tolerances(rtol, maxiter) -> tuple[float, int]:
+    """Validate ``rtol`` (0 < rtol < 1) and ``maxiter`` (an integer ≥ 1); InputError otherwise."""
+    try:
+        r = float(rtol)
+    except (TypeError, ValueError):
+        raise InputError(f"rtol must be a number, got {rtol!r}") from None
+    if not (np.isfinite(r) and 0.0 < r < 1.0):
+        raise InputError(f"rtol must be a relative residual in (0, 1), got {rtol!r} "
+                         "(e.g. 1e-8)")
+    if isinstance(maxiter, bool) or int(maxiter) != maxiter or int(maxiter) < 1:
+        raise InputError(f"maxiter must be an integer >= 1, got {maxiter!r}")
+    return r, int(maxiter)
+
+
+class LinearSolver:
+    """CG with one preconditioner of the registry, re-used across solves.
+
+    Parameters
+    ----------
+    system : DiscreteSystem or ElasticityOperator
+        What to solve (:meth:`MechanicsProblem.discretise
+        <voxlung.mechanics.problem.MechanicsProblem.discretise>`), or a bare operator.
+    method : {"gmg", "amg", "jacobi", "direct"}
+        Preconditioner (see :mod:`voxlung.mechanics.preconditioners`).
+    options : dict, optional
+        Options of the preconditioner (``mg_options`` for GMG).
+    preconditioner : Preconditioner, optional
+        An already built one (its ``update`` is called when the operator differs).
+
+    The preconditioner is built on the first :meth:`solve` (its time is that solve's
+    ``setup_s``); later solves re-use it (``setup_s`` 0, ``preconditioner_info["builds"]``
+    unchanged).
+    """
+
+    def __init__(self, system, method: str = "gmg", options: dict | None = None, *,
+                 preconditioner=None):
+        if method not in _pre.REGISTRY:
+            raise InputError(f"method must be one of {tuple(_pre.REGISTRY)}, got {method!r}")
+        self.system = None if isinstance(system, ElasticityOperator) else system
+        self.operator = system if isinstance(system, ElasticityOperator) else system.operator
+        self.method = method
+        self.options = dict(options or {})
+        self._M = preconditioner
+        self._unreported_setup = 0.0
+        if preconditioner is not None and preconditioner.operator is not self.operator:
+            preconditioner.update(self.operator)
+            self._unreported_setup = preconditioner.setup_s
+
+    @property
+    def preconditioner(self):
+        """The preconditioner (built on first use)."""
+        if self._M is None:
+            self._M = _pre.build(self.method, self.operator, **self.options)
+            self._unreported_setup = self._M.setup_s
+        return self._M
+
+    def update(self, system) -> None:
+        """Follow a new system or operator on the same lattice and constraints (another E):
+        the preconditioner's ``update`` re-uses what it can."""
+        op = system if isinstance(system, ElasticityOperator) else system.operator
+        self.system = None if isinstance(system, ElasticityOperator) else system
+        if self._M is not None:
+            self._M.update(op)
+            self._unreported_setup = self._M.setup_s
+        self.operator = op
+
+    def solve(self, b=None, *, x0=None, rtol: float = 1e-8, maxiter: int = 500,
+              callback: Callable | None = None, raise_on_failure: bool = True):
+        """Solve ``A x = b`` (nodal arrays, kernel units; ``b`` defaults to the system's
+        right-hand side). Returns ``(x, SolveInfo)``; ``x`` is zero on removed DOFs.
+
+        Raises
+        ------
+        InputError
+            rtol outside (0, 1), maxiter < 1, arrays of the wrong shape.
+        ConvergenceError
+            CG did not reach ``rtol`` (unless ``raise_on_failure=False``).
+        """
+        rtol, maxiter = check_tolerances(rtol, maxiter)
+        op = self.operator
+        if b is None:
+            if self.system is None:
+                raise InputError("solve() needs a right-hand side b for a bare operator")
+            b = self.system.rhs
+        b = np.asarray(b, dtype=np.float64)
+        if b.size != int(np.prod(op.shape)):
+            raise InputError(f"right-hand side has shape {b.shape}, expected {op.shape}")
+        b = b.reshape(op.shape)
+        if np.any(b[op.free == 0]):
+            b = b * op.free
+        if x0 is not None:
+            x0 = np.asarray(x0, dtype=np.float64)
+            if x0.size != b.size:
+                raise InputError(f"x0 has shape {x0.shape}, expected {op.shape}")
+            x0 = x0.reshape(op.shape) * op.free
+        info = SolveInfo(self.method)
+        M = self.preconditioner
+        info.setup_s, self._unreported_setup = self._unreported_setup, 0.0
+        x, info = pcg(op.apply_masked, b, M.apply, x0=x0, rtol=rtol, maxiter=maxiter,
+                      info=info, callback=callback, raise_on_failure=raise_on_failure)
+        d = M.describe()
+        info.levels = d.get("levels", [])
+        info.preconditioner_info = d
+        info.preconditioner = M
+        x *= op.free
+        return x, info
+
+
 def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg",
                    rtol: float = 1e-8, maxiter: int = 500, x0=None, callback=None,
                    mg_options: dict | None = None, raise_on_failure: bool = True,
                    preconditioner=None):
-    """Solve ``op · x = b`` (nodal arrays, kernel units) with the named method.
+    """Solve ``op · x = b`` (nodal arrays, kernel units) with the named method — a one-call
+    form of :class:`LinearSolver`.
 
-    ``preconditioner`` lets a caller reuse a GMG/AMG set-up across solves
-    (time stepping, Newton, adjoints): pass the object returned in
-    ``info.preconditioner`` of an earlier call.
+    ``preconditioner`` re-uses a set-up across calls: pass ``info.preconditioner`` of an
+    earlier call (any method). For repeated solves prefer holding a :class:`LinearSolver`.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    info = SolveInfo(method)
-    t0 = time.perf_counter()
-    b = np.asarray(b, dtype=np.float64).reshape(op.shape)
-    if np.any(b[op.free == 0]):
-        b = b * op.free
-    if x0 is not None:
-        x0 = np.asarray(x0, dtype=np.float64).reshape(op.shape) * op.free
-    if method == "gmg":
-        from voxlung.mechanics.multigrid import GeometricMultigrid
-
-        mg = preconditioner or GeometricMultigrid(op, **(mg_options or {}))
-        info.setup_s = time.perf_counter() - t0
-        info.levels = mg.describe()
-        x, info = pcg(op.apply_masked, b, mg.apply, x0=x0, rtol=rtol, maxiter=maxiter, info=info,
-                      callback=callback, raise_on_failure=raise_on_failure)
-        info.preconditioner = mg
-        return x, info
-    if method == "jacobi":
-        d = op.diagonal()
-        dinv = np.zeros_like(d)
-        np.divide(1.0, d, out=dinv, where=d > 0)
-        info.setup_s = time.perf_counter() - t0
-        return pcg(op.apply_masked, b, lambda r, out: np.multiply(dinv, r, out=out), x0=x0,
-                   rtol=rtol, maxiter=maxiter,
-                   info=info, callback=callback, raise_on_failure=raise_on_failure)
-    A, nodes = op.assemble(compress=True)
-    bv = b.reshape(-1, 3)[nodes].ravel()
-    x0v = None if x0 is None else np.asarray(x0).reshape(-1, 3)[nodes].ravel()
-    if method == "direct":
-        lu = spla.splu(A.tocsc())
-        info.setup_s = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        xv = lu.solve(bv)
-        info.solve_s = time.perf_counter() - t1
-        res = float(np.linalg.norm(bv - A @ xv) / max(np.linalg.norm(bv), 1e-300))
-        if not np.all(np.isfinite(xv)):
-            raise ConvergenceError("direct: the factorisation produced NaN (singular system)")
-        info.converged, info.residuals, info.rtol = True, [1.0, res], rtol
-    else:  # amg
-        import pyamg
-
-        B = rigid_modes_compressed(op, nodes)
-        ml = pyamg.smoothed_aggregation_solver(
-            A, B=B, strength=("symmetric", {"theta": 0.0}), smooth="jacobi",
-            presmoother=("block_gauss_seidel", {"sweep": "symmetric"}),
-            postsmoother=("block_gauss_seidel", {"sweep": "symmetric"}), max_coarse=300)
-        M = ml.aspreconditioner(cycle="V")
-        info.setup_s = time.perf_counter() - t0
-        info.levels = [{"level": i, "dofs": int(lv.A.shape[0]), "nnz": int(lv.A.nnz)}
-                       for i, lv in enumerate(ml.levels)]
-        xv, info = pcg(_into(lambda v: A @ v), bv, _into(lambda v: M @ v), x0=x0v, rtol=rtol,
-                       maxiter=maxiter, info=info, callback=callback,
-                       raise_on_failure=raise_on_failure)
-        info.preconditioner = ml
-    x = np.zeros(op.shape)
-    x.reshape(-1, 3)[nodes] = xv.reshape(-1, 3)
-    return x * op.free, info
-
-
-def _into(f):
-    """Adapt ``v -> f(v)`` to the ``(v, out)`` convention of :func:`pcg`."""
-    def g(v, out):
-        out[...] = f(v)
-        return out
-    return g
-
-
-def rigid_modes_compressed(op: ElasticityOperator, nodes: np.ndarray) -> np.ndarray:
-    """Rigid-body modes on the kept nodes, zero on removed DOFs: ``(3 m, 6)``."""
-    B = op.rigid_body_modes().reshape(-1, 3, 6)[nodes]
-    B = B * op.free.reshape(-1, 3)[nodes][:, :, None]
-    return np.ascontiguousarray(B.reshape(-1, 6))
+    if preconditioner is not None and not isinstance(preconditioner, _pre.Preconditioner):
+        raise InputError("preconditioner must come from an earlier solve's info.preconditioner "
+                         "(a voxlung.mechanics.preconditioners object)")
+    opts = mg_options if method == "gmg" else None
+    solver = LinearSolver(op, method, opts, preconditioner=preconditioner)
+    return solver.solve(b, x0=x0, rtol=rtol, maxiter=maxiter, callback=callback,
+                        raise_on_failure=raise_on_failure)

@@ -1,7 +1,9 @@
 """The one boundary between public units and kernel units.
 
 Public surface (DESIGN §2): lengths and displacements in mm, moduli and
-pressures in Pa, density in kg/m³, gravity in m/s², support stiffness in Pa/mm.
+pressures in Pa, density in kg/m³, gravity in m/s², body force density in N/m³,
+support stiffness in Pa/mm, and **forces in N everywhere** (nodal forces, reactions,
+load totals).
 
 Kernels work in one consistent system. The default, :data:`MM_KPA`, is
 millimetre / kilopascal / millinewton (1 kPa · mm² = 1 mN), which keeps lung
@@ -51,13 +53,19 @@ class UnitSystem:
         """Elastic-foundation stiffness (traction per displacement) Pa/mm → kernel units."""
         return np.asarray(pa_per_mm, dtype=np.float64) * self.stress_per_pa / self.length_per_mm
 
+    def force(self, newton):
+        """Force in N → kernel force (stress · length²)."""
+        return np.asarray(newton, dtype=np.float64) * (
+            self.stress_per_pa * (1000.0 * self.length_per_mm) ** 2)
+
     def displacement_to_mm(self, u):
         """Kernel length → mm."""
         return np.asarray(u) / self.length_per_mm
 
     def force_to_newton(self, f):
         """Kernel force (stress · length²) → N."""
-        return np.asarray(f) / (self.stress_per_pa * (1000.0 * self.length_per_mm) ** 2)
+        return np.asarray(f, dtype=np.float64) / (
+            self.stress_per_pa * (1000.0 * self.length_per_mm) ** 2)
 
 
 MM_KPA = UnitSystem(1.0, 1e-3, "mm-kPa-mN")

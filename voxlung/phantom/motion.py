@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from voxlung.lattice import smoothstep as _smoothstep
 from voxlung.phantom.anatomy import cavity_radius, diaphragm_z
 
 __all__ = ["AnalyticMotion", "breathing_amplitude", "N_PHASES", "REFERENCE_PHASE"]
@@ -41,11 +42,6 @@ def breathing_amplitude(phase: int | np.ndarray) -> np.ndarray:
     t = np.asarray(phase, dtype=np.float64) / N_PHASES
     a = np.cos(np.pi * t) ** 4
     return np.where(np.isclose(t % 1.0, 0.5), 0.0, a)  # exactly 0 at end-exhale
-
-
-def _smoothstep(e0: float, e1: float, x):
-    t = np.clip((np.asarray(x) - e0) / (e1 - e0), 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
 
 
 @dataclass(frozen=True)

@@ -16,14 +16,10 @@ from scipy import ndimage
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
+from voxlung.lattice import smoothstep as _smoothstep
 from voxlung.phantom.motion import AnalyticMotion
 
 __all__ = ["real_texture_pair", "FittedMotion"]
-
-
-def _smoothstep(e0, e1, x):
-    t = np.clip((np.asarray(x) - e0) / (e1 - e0), 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
 
 
 @dataclass(frozen=True)
