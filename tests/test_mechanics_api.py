@@ -352,3 +352,19 @@ def test_poisson_ratio_limits():
         _block(nu=0.4995)
     with pytest.raises(InputError, match="0.499"):
         _block(nu=0.4999)
+
+
+def test_with_E_refreshes_the_right_hand_side_of_prescribed_displacements():
+    """Displacement-driven axial test: scaling E leaves u unchanged and scales the
+    reactions (the right-hand side −A u_D depends on E and is rebuilt)."""
+    from voxlung.mechanics.cases import random_modulus_cube
+
+    s = random_modulus_cube(4).discretise()
+    a = s.solve(method="direct", rtol=1e-12)
+    b = s.with_E(3.0 * np.asarray(s.problem.E)).solve(method="direct", rtol=1e-12)
+    assert np.abs(b.nodal_displacement - a.nodal_displacement).max() <= \
+        1e-10 * np.abs(a.nodal_displacement).max()
+    assert np.abs(b.reactions - 3.0 * a.reactions).max() <= 1e-9 * np.abs(b.reactions).max()
+    assert abs(a.reaction_total[2]) <= 1e-9 * np.abs(a.reactions[..., 2]).max()  # self-equilibrated
+    with pytest.raises(InputError, match="NaN"):
+        s.with_E(np.full(s.grid.shape, np.nan))

@@ -19,28 +19,7 @@ from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.constraints import Dirichlet
 from voxlung.mechanics.problem import MechanicsProblem
 
-__all__ = ["random_modulus_cube", "axial_test_constraints", "ct_lung_problem"]
-
-
-def axial_test_constraints(shape, spacing, strain: float):
-    """Dirichlet data of the axial test on a box of voxels ``shape`` (z, y, x).
-
-    Bottom nodes (z = 0) clamped in all components; top nodes (z = H) displaced
-    by ``strain · H`` along z and held laterally (u_x = u_y = 0) — the constrained
-    axial test of ParOSol-type micro-FE solvers, so both solve the same problem.
-
-    Returns
-    -------
-    fixed : bool (nz+1, ny+1, nx+1, 3)
-    values : float (nz+1, ny+1, nx+1, 3), mm
-    """
-    nshape = tuple(n + 1 for n in shape)
-    fixed = np.zeros(nshape + (3,), dtype=bool)
-    values = np.zeros(nshape + (3,))
-    fixed[0] = True
-    fixed[-1] = True
-    values[-1, ..., 2] = strain * shape[0] * float(np.asarray(spacing).reshape(-1)[-1])
-    return fixed, values
+__all__ = ["random_modulus_cube", "ct_lung_problem"]
 
 
 def random_modulus_cube(n: int, *, seed: int = 0, E_min: float = 200.0, E_max: float = 80e3,
@@ -55,6 +34,10 @@ def random_modulus_cube(n: int, *, seed: int = 0, E_min: float = 200.0, E_max: f
     spacing : (hx, hy, hz), mm
     strain : float
         Prescribed axial strain of the top face (negative = compression).
+
+    Bottom nodes (z = 0) clamped; top nodes (z = H) displaced by ``strain · H`` along z and
+    held laterally — the constrained axial test of ParOSol-type micro-FE solvers, so both
+    solve the same problem.
     """
     rng = np.random.default_rng(seed)
     shape = (n, n, n)

@@ -27,6 +27,7 @@ Example — a block under a pressure on its top face, on rollers (uniaxial stres
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable
 from dataclasses import KW_ONLY, dataclass, field
@@ -153,8 +154,12 @@ class DiscreteSystem:
     prescribed : ndarray or None
         Dirichlet values ``u_D`` (kernel length, lattice components; zero elsewhere), None
         when all are zero.
-    load : ndarray ``operator.shape``
-        External nodal forces ``f`` (pressure, body force, nodal forces), kernel force.
+    constrained_load : ndarray, 1-D
+        External nodal forces on the constrained DOFs (``np.flatnonzero(constrained)``
+        order), kernel force: what the reactions balance there (the full load is
+        :attr:`load`; only this part is stored, to keep one nodal vector per system).
+    load_total : ndarray (3,)
+        Sum of the external nodal forces on active nodes, kernel force, lattice components.
     offset, stop : tuple of int
         Crop ``[offset, stop)`` of the input grid's voxels (z, y, x); the node lattice starts
         at the input node ``offset``.
@@ -171,7 +176,8 @@ class DiscreteSystem:
     operator: ElasticityOperator
     rhs: np.ndarray
     prescribed: np.ndarray | None
-    load: np.ndarray
+    constrained_load: np.ndarray
+    load_total: np.ndarray
     offset: tuple
     stop: tuple
     grid: VoxelGrid
@@ -185,6 +191,17 @@ class DiscreteSystem:
         """Dirichlet DOFs of active nodes, bool ``operator.shape``."""
         op = self.operator
         return op.fixed & op.active[..., None]
+
+    @property
+    def load(self) -> np.ndarray:
+        """External nodal forces ``f`` (pressure, body force, nodal forces) on the active
+        DOFs, kernel force, ``operator.shape`` (rebuilt from ``rhs``: a new array)."""
+        op = self.operator
+        f = self.rhs.copy()
+        if self.prescribed is not None:
+            f += op.apply(self.prescribed, constrained=False) * op.free
+        f.reshape(-1)[np.flatnonzero(self.constrained)] = self.constrained_load
+        return f
 
     def solver(self, method: str = "gmg", options: dict | None = None) -> LinearSolver:
         """A :class:`~voxlung.mechanics.solvers.LinearSolver` on this system (holds the
@@ -200,7 +217,11 @@ class DiscreteSystem:
         vs = _slices(self.offset, self.stop)
         Ek = np.where(self.mask, self.units.stress(Ef[vs]), 0.0)
         op = self.operator.with_E(Ek)
-        return _finish_system(self, op)
+        rhs = self.rhs
+        if self.prescribed is not None:  # W (f − A' u_D) = rhs + W (A − A') u_D
+            rhs = rhs + (self.operator.apply(self.prescribed, constrained=False)
+                         - op.apply(self.prescribed, constrained=False)) * op.free
+        return dataclasses.replace(self, operator=op, rhs=rhs)
 
     def x0_from(self, x0) -> np.ndarray:
         """A warm start in kernel units from a StaticSolution or a nodal displacement in mm
@@ -246,12 +267,13 @@ class DiscreteSystem:
                 "small problem or 'amg', check the range of E (contrast, tiny or huge values) "
                 "and the constraints", info.residuals)
         units, grid = self.units, self.grid
-        r = op.apply(u, constrained=False) - self.load * op.active_dofs
-        reactions = np.where(self.constrained, r, 0.0)
+        idx = np.flatnonzero(self.constrained)
+        reactions = np.zeros(op.shape)
+        reactions.reshape(-1)[idx] = (op.apply(u, constrained=False).reshape(-1)[idx]
+                                      - self.constrained_load)
         to_n = units.force_to_newton
         reactions_n = grid.vector_to_world(to_n(reactions))
-        load_total = grid.vector_to_world(to_n(self.load * op.active_dofs).reshape(-1, 3)
-                                          .sum(0))
+        load_total = grid.vector_to_world(to_n(self.load_total))
         support = np.zeros(3)
         if op.springs is not None:
             support = grid.vector_to_world(to_n(-(op.springs * u)).reshape(-1, 3).sum(0))
@@ -265,17 +287,6 @@ class DiscreteSystem:
 
 def _slices(lo, hi):
     return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
-
-
-def _finish_system(sysobj: DiscreteSystem, op: ElasticityOperator) -> DiscreteSystem:
-    """``rhs = W (f − A u_D)`` for a new operator of an existing system."""
-    f = sysobj.load.copy()
-    if sysobj.prescribed is not None:
-        f -= op.apply(sysobj.prescribed, constrained=False)
-    f *= op.free
-    return DiscreteSystem(op, f, sysobj.prescribed, sysobj.load, sysobj.offset, sysobj.stop,
-                          sysobj.grid, sysobj.node_grid, sysobj.mask, sysobj.units,
-                          sysobj.problem)
 
 
 # =============================================================================== checks
@@ -575,7 +586,7 @@ class MechanicsProblem:
         h = u.length(self.grid.spacing)  # (hx, hy, hz) lattice axes
         E = np.where(mask, u.stress(self.E[vs]), 0.0)
         fixed = np.zeros(tuple(n + 1 for n in mask.shape) + (3,), dtype=bool)
-        values = np.zeros(fixed.shape)
+        values = None  # prescribed values, mm, only where a condition gives some
         if self.anchors is not None:
             fixed |= NodeSet.voxels(self.anchors).select(self.grid.shape, mask, lo, hi)[..., None]
         conditions = [(d.describe(), *d.resolve(self.grid, mask, lo, hi))
@@ -584,6 +595,8 @@ class MechanicsProblem:
             conditions.append(("prescribed", self.prescribed[0][ns],
                                np.where(self.prescribed[0][ns], self.prescribed[1][ns], 0.0)))
         for what, fx, val in conditions:
+            if values is None:
+                values = np.zeros(fixed.shape)
             clash = fixed & fx & ~np.isclose(values, val, rtol=1e-12, atol=1e-12)
             if clash.any():
                 raise InputError(f"Dirichlet condition '{what}' prescribes other values on "
@@ -615,13 +628,19 @@ class MechanicsProblem:
             f += _loads.gravity_load(mask, h, u.body_force(self.grid.vector_to_lattice(bf)))
         if self.nodal_forces is not None:
             f += u.force(self.nodal_forces[ns])
+        f *= op.active_dofs
+        load_total = f.reshape(-1, 3).sum(0)
+        constrained = fixed & op.active[..., None]
+        constrained_load = f.reshape(-1)[np.flatnonzero(constrained)].copy()
         prescribed = None
-        if np.any(values[fixed] != 0):
-            prescribed = u.length(np.where(fixed, values, 0.0)) * op.active[..., None]
+        if values is not None and np.any(values[constrained] != 0):
+            prescribed = u.length(np.where(constrained, values, 0.0))
+            f -= op.apply(prescribed, constrained=False)
+        f *= op.free  # rhs = W (f − A u_D), in place: one nodal vector
         node_grid = self.grid.crop(lo, hi).node_grid()
-        proto = DiscreteSystem(op, f, prescribed, f, tuple(int(v) for v in lo),
-                               tuple(int(v) for v in hi), self.grid, node_grid, mask, u, self)
-        return _finish_system(proto, op)
+        return DiscreteSystem(op, f, prescribed, constrained_load, load_total,
+                              tuple(int(v) for v in lo), tuple(int(v) for v in hi), self.grid,
+                              node_grid, mask, u, self)
 
     def _pressures(self) -> tuple[Pressure, ...]:
         out = list(self.pressure)
