@@ -254,10 +254,15 @@ def test_solver_update_follows_a_new_modulus(method):
     s = prob.discretise()
     solver = s.solver(method)
     u1 = s.solve(solver=solver, rtol=1e-11).nodal_displacement
-    solver.update(s.with_E(2000.0))
-    u2 = s.with_E(2000.0).solve(solver=solver, rtol=1e-11).nodal_displacement
+    stiffer = s.with_E(2000.0)
+    solver.update(stiffer)
+    u2 = stiffer.solve(solver=solver, rtol=1e-11).nodal_displacement
     assert np.abs(u2 - 0.5 * u1).max() < 1e-8 * np.abs(u1).max()
-    assert solver.preconditioner.updates == 1
+    assert solver.preconditioner.updates == 1 and np.all(stiffer.problem.E == 2000.0)
+    # a solver handed a system it was not built for follows it (never the stale operator)
+    u3 = s.with_E(4000.0).solve(solver=solver, rtol=1e-11).nodal_displacement
+    assert np.abs(u3 - 0.25 * u1).max() < 1e-8 * np.abs(u1).max()
+    assert solver.preconditioner.updates == 2
     other = _block((4, 4, 4), pressure=Pressure(5.0, "+z")).discretise()
     with pytest.raises(InputError, match="same lattice"):
         solver.update(other)

@@ -221,7 +221,8 @@ class DiscreteSystem:
         if self.prescribed is not None:  # W (f − A' u_D) = rhs + W (A − A') u_D
             rhs = rhs + (self.operator.apply(self.prescribed, constrained=False)
                          - op.apply(self.prescribed, constrained=False)) * op.free
-        return dataclasses.replace(self, operator=op, rhs=rhs)
+        return dataclasses.replace(self, operator=op, rhs=rhs,
+                                   problem=dataclasses.replace(self.problem, E=Ef))
 
     def x0_from(self, x0) -> np.ndarray:
         """A warm start in kernel units from a StaticSolution or a nodal displacement in mm
@@ -245,10 +246,13 @@ class DiscreteSystem:
     def solve(self, *, method: str = "gmg", rtol: float = 1e-8, maxiter: int = 500,
               options: dict | None = None, x0=None, callback: Callable | None = None,
               solver: LinearSolver | None = None) -> StaticSolution:
-        """Solve with ``solver`` (re-used) or a new :class:`LinearSolver` (``method``,
+        """Solve with ``solver`` (re-used; updated first if it was built for another
+        operator, e.g. before :meth:`with_E`) or a new :class:`LinearSolver` (``method``,
         ``options``); ``x0`` as in :meth:`x0_from`."""
         check_tolerances(rtol, maxiter)
         solver = solver or self.solver(method, options)
+        if solver.operator is not self.operator:
+            solver.update(self)
         xk = None if x0 is None else self.x0_from(x0)
         x, info = solver.solve(self.rhs, x0=xk, rtol=rtol, maxiter=maxiter, callback=callback)
         return self.solution(x, info)
