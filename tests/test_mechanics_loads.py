@@ -60,3 +60,20 @@ def test_exposed_faces_count_equals_surface_of_box():
     toward[4] = True
     only_top = exposed_faces(mask, toward)
     assert sum(int(v.sum()) for v in only_top.values()) == 2 * 2
+
+
+def test_side_face_set_takes_only_the_bounding_box_plane():
+    """On a stepped mask, "+z" loads the faces in the top plane of the mask's bounding box,
+    not every upward-facing face; the total is −p × (area of that plane's faces)."""
+    from voxlung.mechanics.loads import FaceSet, faces_load
+
+    mask = np.zeros((5, 4, 6), bool)
+    mask[:3] = True
+    mask[3:, :, :2] = True  # a tower on the left: top plane z = 4 holds 4 × 2 faces
+    vs = (slice(None),) * 3
+    faces = FaceSet.side("+z").select(mask, vs)
+    assert int(faces[(2, 1)].sum()) == 4 * 2 and sum(int(v.sum()) for v in faces.values()) == 8
+    f = faces_load(faces, (1.0, 2.0, 3.0), 5.0)
+    assert np.isclose(f[..., 2].sum(), -5.0 * 8 * (1.0 * 2.0))
+    low = FaceSet.side("-x").select(mask, vs)
+    assert int(low[(0, -1)].sum()) == 5 * 4  # the whole x = 0 plane of the mask
