@@ -20,8 +20,6 @@ from voxlung.export import (
 from voxlung.grid import VoxelGrid
 from voxlung.io import read_image
 
-pytest.importorskip("pyevtk")
-
 ROT = Rotation.from_euler("zyx", [20.0, -10.0, 15.0], degrees=True).as_matrix()
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import SimpleITK as sitk
 
 from voxlung.grid import LabelMap, VoxelGrid
 
@@ -21,7 +22,6 @@ def test_index_world_round_trip():
 
 
 def test_world_from_index_matches_itk():
-    sitk = pytest.importorskip("SimpleITK")
     g = _oblique()
     img = sitk.Image(9, 8, 7, sitk.sitkFloat32)
     g.apply_to_sitk(img)
@@ -81,3 +81,15 @@ def test_label_map_masks_and_volume():
     assert np.isclose(lm.volume_ml("lung_left", "lung_right"), (32 + 8) * 10 / 1000)
     with pytest.raises(KeyError, match="known labels"):
         lm.mask("tumour")
+
+
+def test_equal_grids_hash_equal():
+    """Equality is tolerant (origin within 1e-4 mm, spacing within rtol 1e-6): grids that
+    compare equal must land in the same hash bucket, or sets and dict keys disagree with ==."""
+    a = VoxelGrid((4, 5, 6), (0.97, 0.97, 2.5), (10.0, -3.0, 7.0))
+    # just either side of the 6th decimal of the origin and the 9th of the spacing
+    b = VoxelGrid((4, 5, 6), (0.97 + 4e-10, 0.97, 2.5), (10.0 + 4e-5, -3.0 + 6e-7, 7.0 - 5e-5))
+    assert a == b
+    assert hash(a) == hash(b)
+    assert len({a, b}) == 1 and {a: 1}[b] == 1
+    assert a != VoxelGrid((4, 5, 6), (0.97, 0.97, 2.5), (10.0, -3.0, 7.1))

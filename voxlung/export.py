@@ -98,10 +98,8 @@ def write_vtk(path: str | Path, grid: VoxelGrid, fields: Mapping[str, np.ndarray
     -------
     Path of the written file (with the ending chosen).
     """
-    try:
-        from pyevtk.hl import gridToVTK, imageToVTK
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise InputError("VTK export needs the 'pyevtk' package: pip install pyevtk") from exc
+    from pyevtk.hl import gridToVTK, imageToVTK  # a core dependency, imported on first use
+
     if not fields:
         raise InputError(f"{path}: no fields to write")
     data = {}

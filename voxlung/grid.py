@@ -114,12 +114,16 @@ class VoxelGrid:
         return self.spacing * np.array(self.shape[::-1], dtype=np.float64)
 
     def __eq__(self, other: object) -> bool:
+        """Same lattice within :meth:`same_as`'s default tolerances (shape exactly)."""
         if not isinstance(other, VoxelGrid):
             return NotImplemented
         return self.same_as(other)
 
     def __hash__(self) -> int:
-        return hash((self.shape, tuple(np.round(self.spacing, 9)), tuple(np.round(self.origin, 6))))
+        # Equality tolerates tiny differences of spacing, origin and direction, so the hash may
+        # only use what equality compares exactly: the shape. (Rounding the floats would put two
+        # equal grids on either side of a rounding boundary into different hash buckets.)
+        return hash(self.shape)
 
     def same_as(self, other: VoxelGrid, *, rtol: float = 1e-6, atol_mm: float = 1e-4) -> bool:
         """True if both grids describe the same lattice (shape, spacing, origin, direction)."""
