@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from voxlung.cli import main
@@ -11,8 +13,10 @@ def test_demo_writes_run_folder(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
     for name in ("results.h5", "displacement.nii.gz", "displacement_magnitude.png",
-                 "youngs_modulus.png", "summary.md"):
+                 "youngs_modulus.png", "summary.md", "run.json"):
         assert (out / name).is_file(), name
+    record = json.loads((out / "run.json").read_text(encoding="utf-8"))  # completion marker
+    assert record["status"] == "complete" and record["options"]["size"] == "quick"
     from voxlung.io import load_results, read_image
 
     r = load_results(out / "results.h5")
@@ -24,6 +28,8 @@ def test_demo_writes_run_folder(tmp_path, capsys):
     mag = np.linalg.norm(u, axis=-1)
     # a pleural-pressure drop inflates: the lungs grow, anchored voxels barely move
     assert r.attrs["summary"]["lung volume change (mL)"] > 0
+    assert record["summary"]["lung volume change (mL)"] == r.attrs["summary"][
+        "lung volume change (mL)"]
     assert np.median(mag[anchors]) < 0.05 * mag[lungs].max()
     assert mag[~lungs].max() == 0.0
     disp, grid = read_image(out / "displacement.nii.gz")

@@ -2,9 +2,12 @@
 
 Each stage contributes its sub-commands through a module with an
 ``add_commands(subparsers)`` function; this module only wires them together.
-Errors that users can fix (bad input, a singular system, a solver that did not
-converge) are printed as one clear message with exit status 2, never as a
-traceback from inside a kernel.
+Errors that users can fix (:class:`~voxlung.errors.VoxlungError`: bad input, an
+output location that cannot be written, a singular system, a solver that did not
+converge) and refusals of the file system (:class:`OSError`, with the file named)
+are printed as one clear message with exit status 2. Anything else (a bare
+``ValueError`` or ``KeyError`` from inside voxlung) is a bug and keeps its
+traceback.
 """
 
 from __future__ import annotations
@@ -34,13 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"voxlung {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # a stage not built yet
-            if exc.name == name:
-                continue
-            raise
-        module.add_commands(sub)
+        importlib.import_module(name).add_commands(sub)
     return parser
 
 

@@ -1,25 +1,29 @@
 """``voxlung demo``: the main job, on the embedded synthetic phantom (no download).
 
-Today it solves the static lung model of the foundation: both lungs of the
-quick phantom, anchored at the apex and hilum regions, with the phantom's
-heterogeneous Young's modulus (~10 Pa at the apex rising to ~4 kPa at the base,
-a stiffer tumour) under a 100 Pa drop of pleural pressure, and writes a run
-folder. Later stages (registration, fusion, inverse E, validation) extend this
-one demo and its one report.
+It solves the static lung model: both lungs of the quick phantom, anchored at
+the apex and hilum regions, with the phantom's heterogeneous Young's modulus
+(~10 Pa at the apex rising to ~4 kPa at the base, a stiffer tumour) under a
+100 Pa drop of pleural pressure, and writes a run folder.
 
-Run folder::
+Run folder (``--out``; new or empty, or any folder with ``--overwrite``)::
 
     results.h5              fields (u in mm LPS, |u|, E in Pa, masks), loads, solver report
     displacement.nii.gz     ITK displacement field (3D Slicer, elastix/transformix)
     displacement_magnitude.png   orthogonal slices of |u|
     youngs_modulus.png      orthogonal slices of E
     summary.md              what was run, with which loads, and what came out
+    run.json                completion marker, written LAST: {"status": "complete", version,
+                            command options, files, summary}
+
+The output folder is checked before anything is computed. Each file is written
+atomically; a folder without ``run.json`` is an unfinished (failed or
+interrupted) run. ``--overwrite`` first removes an old ``run.json``, so an
+interrupted re-run is never mistaken for a finished one.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +33,7 @@ import numpy as np
 from voxlung.grid import VoxelGrid
 from voxlung.mechanics.problem import MechanicsProblem, StaticSolution
 
-__all__ = ["DemoScene", "demo_scene", "run_demo", "add_commands"]
+__all__ = ["DemoScene", "demo_scene", "run_demo", "add_commands", "MARKER", "RUN_FILES"]
 
 #: pleural pressure of the demo, Pa: a 100 Pa drop (suction) that inflates the lungs
 DEMO_PLEURAL_PRESSURE = -100.0
@@ -75,15 +79,43 @@ def demo_scene(size: str = "quick", *, seed: int = 0, nu: float = 0.3,
     return DemoScene(ph.grid, ph.masks, E, problem, desc)
 
 
+#: the completion marker of a run folder (written last)
+MARKER = "run.json"
+
+#: the files of a complete run folder, in the order they are written
+RUN_FILES = ("results.h5", "displacement.nii.gz", "displacement_magnitude.png",
+             "youngs_modulus.png", "summary.md", MARKER)
+
+
 def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str = "gmg",
-             rtol: float = 1e-8, progress: bool = True, quiet: bool = False) -> dict:
-    """Run the demo and write its run folder; returns the summary dict."""
+             rtol: float = 1e-8, progress: bool = True, quiet: bool = False,
+             overwrite: bool = False) -> dict:
+    """Run the demo and write its run folder (see the module docstring); returns the summary.
+
+    Parameters
+    ----------
+    out : str or Path
+        Run folder: new or empty unless ``overwrite``.
+    overwrite : bool
+        Reuse a non-empty folder: its old marker is removed first, its run files replaced.
+
+    Raises
+    ------
+    OutputPathError
+        ``out`` is a file, a non-empty folder without ``overwrite``, or not writable
+        (checked before anything is computed).
+    """
     from voxlung import __version__
     from voxlung.io import save_results, write_image
+    from voxlung.io.jsonio import to_json, write_json
+    from voxlung.io.outputs import check_output_dir, check_output_file
     from voxlung.report import orthogonal_slices_png, write_summary_md
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out, what="demo --out folder", overwrite=overwrite)
+    if out.is_dir():  # --overwrite: each run file must be replaceable (not a folder)
+        for name in RUN_FILES:
+            check_output_file(out / name, what="demo run file")
+        (out / MARKER).unlink(missing_ok=True)  # from here on the folder reads as unfinished
     say = (lambda *a: None) if quiet else print
     t0 = time.perf_counter()
     say(f"voxlung {__version__} demo: building the {size} phantom (seed {seed}) ...")
@@ -118,6 +150,7 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
         "phantom build (s)": round(t_build, 2),
     }
     loads = prob.load_summary()
+    out.mkdir(parents=True, exist_ok=True)
     save_results(out / "results.h5",
                  {"displacement": sol.displacement.astype(np.float32),
                   "displacement_magnitude": mag.astype(np.float32),
@@ -137,18 +170,22 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
                           title="Young's modulus E", units="E (kPa)", cmap="magma")
     write_summary_md(out / "summary.md", "voxlung demo", {
         "Scene": scene.description,
-        "Loads (what E and u assume)": {k: json.dumps(v) if isinstance(v, list) else v
-                                        for k, v in loads.items()},
+        "Loads (what E and u assume)": {k: to_json(v, indent=None) if isinstance(v, list)
+                                        else v for k, v in loads.items()},
         "Results": {k: v for k, v in summary.items() if k != "scene"},
-        "Files": "results.h5, displacement.nii.gz, displacement_magnitude.png, "
-                 "youngs_modulus.png",
+        "Files": ", ".join(RUN_FILES) + f" ({MARKER} is written last: a folder without it "
+                 "is unfinished)",
     })
+    write_json(out / MARKER, {
+        "status": "complete", "command": "voxlung demo", "version": __version__,
+        "options": {"size": size, "seed": seed, "method": method, "rtol": rtol},
+        "files": list(RUN_FILES), "summary": summary}, what="demo run record")
     say(f"  solved: {sol.info.iterations} CG iterations ({method}), "
         f"residual {sol.info.residuals[-1]:.1e}, {t_solve:.1f} s")
     say(f"  max |u| = {summary['max |u| (mm)']:.2f} mm, mean |u| = "
         f"{summary['mean |u| (mm)']:.2f} mm, "
         f"volume change {summary['lung volume change (mL)']:+.1f} mL")
-    say(f"  wrote {out}/results.h5, displacement.nii.gz, *.png, summary.md")
+    say(f"  wrote {out}/results.h5, displacement.nii.gz, *.png, summary.md, {MARKER}")
     return summary
 
 
@@ -168,11 +205,19 @@ def _volume_change_ml(sol: StaticSolution) -> float:
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the main job on the embedded synthetic phantom",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="voxlung-demo", help="run folder (default: ./voxlung-demo)")
+    p.add_argument("--out", default="voxlung-demo",
+                   help="run folder, new or empty (default: ./voxlung-demo)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty --out folder, replacing its run files")
     p.add_argument("--size", choices=("quick", "full"), default="quick")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--method", choices=("gmg", "amg", "jacobi", "direct"), default="gmg")
     p.add_argument("--rtol", type=float, default=1e-8)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=lambda a: run_demo(a.out, size=a.size, seed=a.seed, method=a.method,
-                                           rtol=a.rtol, progress=not a.no_progress) and 0)
+    p.set_defaults(func=_run)
+
+
+def _run(a: argparse.Namespace) -> int:
+    run_demo(a.out, size=a.size, seed=a.seed, method=a.method, rtol=a.rtol,
+             progress=not a.no_progress, overwrite=a.overwrite)
+    return 0

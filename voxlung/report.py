@@ -2,7 +2,8 @@
 
 Figures use physical aspect ratios (mm) and radiological labelling: axial
 slices are seen from the feet (patient left on the image right), coronal and
-sagittal slices have superior up.
+sagittal slices have superior up. Every file is written atomically (complete or
+absent).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from voxlung.grid import VoxelGrid
+from voxlung.io._atomic import staging_dir, write_text_atomic
 
 __all__ = ["orthogonal_slices_png", "write_summary_md"]
 
@@ -88,9 +90,11 @@ def orthogonal_slices_png(path: str | Path, volume: np.ndarray, grid: VoxelGrid,
     if title:
         fig.suptitle(title)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with staging_dir(path) as tmp:  # atomic: no half-written PNG on failure
+            fig.savefig(tmp / path.name, dpi=110)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -109,5 +113,5 @@ def write_summary_md(path: str | Path, title: str, sections: Mapping[str, Mappin
             lines.append(f"| {key} | {val} |")
         lines.append("")
     path = Path(path)
-    path.write_text("\n".join(lines), encoding="utf-8")
+    write_text_atomic(path, "\n".join(lines))
     return path

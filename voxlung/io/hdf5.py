@@ -30,7 +30,7 @@ import numpy as np
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.io._atomic import staging_dir
-from voxlung.io.jsonio import json_default
+from voxlung.io.jsonio import to_json
 
 __all__ = ["save_results", "load_results", "Results", "UNSPECIFIED_UNITS"]
 
@@ -105,9 +105,9 @@ def _attr_value(name: str, value):
         if isinstance(value, float | np.floating) and not np.isfinite(value):
             raise InputError(f"attribute {name!r} is {value}; refusing to write NaN/inf")
         return value, False
-    try:
-        return json.dumps(value, allow_nan=False, default=json_default), True
-    except (TypeError, ValueError) as exc:
+    try:  # a NaN/inf inside is refused by to_json with its location
+        return to_json(value, indent=None, what=f"attribute {name!r}"), True
+    except TypeError as exc:
         raise InputError(f"attribute {name!r} is not JSON-serialisable ({exc})") from exc
 
 

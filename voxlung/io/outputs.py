@@ -76,7 +76,8 @@ def check_output_file(path: str | Path, *, what: str = "output file",
 
 
 def check_output_dir(path: str | Path, *, what: str = "output folder",
-                     overwrite: bool = False) -> Path:
+                     overwrite: bool = False, overwrite_option: str | None = "--overwrite"
+                     ) -> Path:
     """Check that ``path`` can be used as a new (or empty) output folder.
 
     Parameters
@@ -85,6 +86,9 @@ def check_output_dir(path: str | Path, *, what: str = "output folder",
     what : str
     overwrite : bool
         Allow a non-empty existing folder (its files are replaced).
+    overwrite_option : str or None
+        The command's option that allows it, named in the message (None: the command has
+        none).
 
     Raises
     ------
@@ -96,7 +100,8 @@ def check_output_dir(path: str | Path, *, what: str = "output folder",
     if path.exists() and not path.is_dir():
         raise OutputPathError(f"{what} {path} is a file; give a folder name")
     if path.is_dir() and not overwrite and any(path.iterdir()):
-        raise OutputPathError(f"{what} {path} exists and is not empty; choose a new folder "
-                              "or pass --overwrite")
+        hint = f" or pass {overwrite_option}" if overwrite_option else ""
+        raise OutputPathError(f"{what} {path} exists and is not empty; choose a new "
+                              f"folder{hint}")
     _probe_writable(path, what, path)
     return path

@@ -22,7 +22,6 @@ airway 3) and ``<LABELS stem>_regions`` (apex 1, hilum 2) beside it.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import tempfile
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from voxlung.errors import InputError
+from voxlung.io.outputs import check_output_dir
 
 
 def add_commands(subparsers) -> None:
@@ -58,19 +58,14 @@ def add_commands(subparsers) -> None:
     s.set_defaults(func=run_segment)
 
 
-def _check_out_dir(out: Path) -> None:
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"{out}: output folder exists and is not empty; choose a new folder")
-
-
 def write_phantom(ph, out: str | Path) -> Path:
     """Write a :class:`~voxlung.phantom.Phantom` into the new folder ``out`` (see module doc);
     all files are written in a temporary folder that is renamed to ``out`` at the end."""
     from voxlung.export import write_displacement, write_scalar_map
     from voxlung.io import write_image, write_labels, write_landmarks
+    from voxlung.io.jsonio import write_json
 
-    out = Path(out)
-    _check_out_dir(out)
+    out = check_output_dir(out, what="phantom --out folder", overwrite_option=None)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -92,7 +87,7 @@ def write_phantom(ph, out: str | Path) -> Path:
                 "units": {"ct": "HU", "E": "Pa", "density": "kg/m^3", "truth_u": "mm (LPS)",
                           "landmarks": "mm (LPS)"},
                 "convention": "truth_u_phaseNN maps reference (end-exhale) X to X + u(X)"}
-        (tmp / "phantom.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+        write_json(tmp / "phantom.json", meta, what="phantom metadata")
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)
@@ -104,7 +99,8 @@ def write_phantom(ph, out: str | Path) -> Path:
 def run_phantom(args: argparse.Namespace) -> int:
     from voxlung.phantom import make_phantom
 
-    _check_out_dir(args.out)
+    # before the minutes of work
+    check_output_dir(args.out, what="phantom --out folder", overwrite_option=None)
     ph = make_phantom(args.size, seed=args.seed, motion=args.motion)
     write_phantom(ph, args.out)
     lungs_ml = ph.masks["lungs"].sum() * ph.grid.voxel_volume / 1000.0

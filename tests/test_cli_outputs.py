@@ -1,0 +1,254 @@
+"""Output locations are checked before any computation; the CLI's exit statuses.
+
+`demo`, `phantom` and `bench` check every output location first (a folder output that is a
+file or a non-empty folder, a file output that is a folder, a location that cannot be
+written) and end with one message and exit status 2, having computed and written nothing.
+Reports are written atomically; `demo` writes its completion marker last.
+
+CI and the development machines run as root, for whom permission bits do not make a folder
+unwritable: unwritable locations are made with a parent that is a file, or by making the
+write probe fail (monkeypatch); the chmod case runs only for other users.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+
+import numpy as np
+import pytest
+
+import voxlung.bench
+import voxlung.demo
+import voxlung.phantom
+from voxlung.cli import main
+from voxlung.errors import InputError, VoxlungError
+from voxlung.grid import VoxelGrid
+
+
+def _forbid(monkeypatch, module, name):
+    """Replace ``module.name`` with a function that fails the test if it is called."""
+    def called(*a, **k):
+        raise AssertionError(f"{name} was called: the output location was not checked first")
+    monkeypatch.setattr(module, name, called)
+
+
+@pytest.fixture
+def no_compute(monkeypatch):
+    """Every command fails the test if it gets as far as computing."""
+    _forbid(monkeypatch, voxlung.demo, "demo_scene")
+    _forbid(monkeypatch, voxlung.phantom, "make_phantom")
+    _forbid(monkeypatch, voxlung.bench, "load_benchmark")
+
+
+def _unwritable(monkeypatch):
+    """Make the write probe fail as on a read-only folder (root ignores chmod)."""
+    import voxlung.io.outputs as outputs
+
+    def refuse(*a, dir=None, **k):
+        raise PermissionError(errno.EACCES, "Permission denied", dir)
+    monkeypatch.setattr(outputs.tempfile, "mkstemp", refuse)
+
+
+def _err(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err  # one clear message
+    return err
+
+
+# ------------------------------------------------------------------ checked before computing
+def _commands(target):
+    return {"demo": ["demo", "--out", str(target), "--no-progress"],
+            "phantom": ["phantom", "--out", str(target)],
+            "bench": ["bench", "phantom", "--quick", "--json", str(target)]}
+
+
+@pytest.mark.parametrize("command", ["demo", "phantom"])
+def test_folder_output_naming_a_file_is_refused_first(command, tmp_path, capsys, no_compute):
+    f = tmp_path / "taken"
+    f.write_text("keep me", encoding="utf-8")
+    assert main(_commands(f)[command]) == 2
+    assert "is a file" in _err(capsys)
+    assert f.read_text(encoding="utf-8") == "keep me" and sorted(os.listdir(tmp_path)) == ["taken"]
+
+
+def test_json_output_naming_a_folder_is_refused_first(tmp_path, capsys, no_compute):
+    d = tmp_path / "a_folder"
+    d.mkdir()
+    assert main(_commands(d)["bench"]) == 2
+    assert "is a folder" in _err(capsys)
+    assert not any(d.iterdir())
+
+
+@pytest.mark.parametrize("command", ["demo", "phantom", "bench"])
+def test_output_under_a_file_is_refused_first(command, tmp_path, capsys, no_compute):
+    (tmp_path / "file").write_text("", encoding="utf-8")
+    target = tmp_path / "file" / "sub" / ("x.json" if command == "bench" else "out")
+    assert main(_commands(target)[command]) == 2
+    assert "is a file, not a folder" in _err(capsys)
+    assert sorted(os.listdir(tmp_path)) == ["file"]
+
+
+@pytest.mark.parametrize("command", ["demo", "phantom", "bench"])
+def test_unwritable_location_is_refused_first(command, tmp_path, capsys, monkeypatch,
+                                              no_compute):
+    _unwritable(monkeypatch)
+    target = tmp_path / "ro" / ("x.json" if command == "bench" else "out")
+    assert main(_commands(target)[command]) == 2
+    err = _err(capsys)
+    assert "cannot write into" in err and str(tmp_path) in err
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
+                    reason="root writes into read-only folders")
+@pytest.mark.parametrize("command", ["demo", "phantom", "bench"])
+def test_read_only_folder_is_refused_first(command, tmp_path, capsys, no_compute):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        target = ro / ("x.json" if command == "bench" else "out")
+        assert main(_commands(target)[command]) == 2
+        assert "cannot write into" in _err(capsys)
+        assert not any(ro.iterdir())
+    finally:
+        ro.chmod(0o755)
+
+
+def test_demo_refuses_a_non_empty_folder_without_overwrite(tmp_path, capsys, no_compute):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine", encoding="utf-8")
+    assert main(["demo", "--out", str(out), "--no-progress"]) == 2
+    assert "not empty" in (err := _err(capsys)) and "--overwrite" in err
+    assert os.listdir(out) == ["notes.txt"]
+
+
+def test_phantom_refusal_names_no_option_it_lacks(tmp_path, capsys, no_compute):
+    out = tmp_path / "ph"
+    out.mkdir()
+    (out / "x").write_text("", encoding="utf-8")
+    assert main(["phantom", "--out", str(out)]) == 2
+    err = _err(capsys)
+    assert "not empty" in err and "--overwrite" not in err
+
+
+# ------------------------------------------------------------------ demo: marker written last
+def _tiny_scene(size="quick", *, seed=0, **kw):
+    """A 6 x 6 x 8-voxel block anchored at its base: the demo's pipeline in a second."""
+    from voxlung.mechanics.problem import MechanicsProblem
+
+    g = VoxelGrid((10, 8, 8), (2.0, 2.0, 2.5), (-8.0, -8.0, 0.0))
+    lungs = np.zeros(g.shape, bool)
+    lungs[1:9, 1:7, 1:7] = True
+    anchors = np.zeros(g.shape, bool)
+    anchors[1] = lungs[1]
+    E = np.where(lungs, 1000.0, 0.0)
+    prob = MechanicsProblem(g, lungs, E, nu=0.3, anchors=anchors, pleural_pressure=-100.0)
+    return voxlung.demo.DemoScene(g, {"lungs": lungs}, E, prob, "tiny test block")
+
+
+def test_demo_writes_its_marker_last_and_overwrite_replaces(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(voxlung.demo, "demo_scene", _tiny_scene)
+    out = tmp_path / "run"
+    assert main(["demo", "--out", str(out), "--no-progress"]) == 0
+    assert sorted(os.listdir(out)) == sorted(voxlung.demo.RUN_FILES)
+    marker = out / voxlung.demo.MARKER
+    record = json.loads(marker.read_text(encoding="utf-8"))
+    assert record["status"] == "complete" and record["files"] == list(voxlung.demo.RUN_FILES)
+    last = max(os.stat(out / n).st_mtime_ns for n in voxlung.demo.RUN_FILES[:-1])
+    assert marker.stat().st_mtime_ns >= last
+    # the folder is now non-empty: refused without --overwrite, replaced with it
+    assert main(["demo", "--out", str(out), "--no-progress"]) == 2
+    assert main(["demo", "--out", str(out), "--no-progress", "--overwrite"]) == 0
+    assert sorted(os.listdir(out)) == sorted(voxlung.demo.RUN_FILES)  # no staging left over
+
+
+def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys, monkeypatch):
+    """An old marker is removed before the re-run starts: a run that then fails (here a full
+    disk while writing a figure) leaves no marker, exit 2 and the file named."""
+    import voxlung.report
+
+    monkeypatch.setattr(voxlung.demo, "demo_scene", _tiny_scene)
+    out = tmp_path / "run"
+    assert main(["demo", "--out", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+
+    def disk_full(path, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    monkeypatch.setattr(voxlung.report, "orthogonal_slices_png", disk_full)
+    assert main(["demo", "--out", str(out), "--no-progress", "--overwrite"]) == 2
+    err = _err(capsys)
+    assert "displacement_magnitude.png" in err and "No space left" in err
+    assert not (out / voxlung.demo.MARKER).exists()
+
+
+def test_demo_refuses_overwriting_a_run_file_that_is_a_folder(tmp_path, capsys, no_compute):
+    out = tmp_path / "run"
+    (out / "summary.md").mkdir(parents=True)
+    assert main(["demo", "--out", str(out), "--no-progress", "--overwrite"]) == 2
+    assert "summary.md is a folder" in _err(capsys)
+
+
+# ------------------------------------------------------------------ atomic report writers
+def test_figure_write_failure_leaves_nothing(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from voxlung.report import orthogonal_slices_png
+
+    def half_written(self, fname, *a, **k):
+        with open(fname, "wb") as f:
+            f.write(b"\x89PNG half")
+        raise OSError(errno.ENOSPC, "No space left on device", str(fname))
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", half_written)
+    g = VoxelGrid((4, 5, 6), 1.0)
+    with pytest.raises(OSError):
+        orthogonal_slices_png(tmp_path / "f.png", np.ones(g.shape), g)
+    assert os.listdir(tmp_path) == []
+
+
+def test_results_attribute_with_nan_is_refused_with_its_location(tmp_path):
+    from voxlung.io import save_results
+
+    g = VoxelGrid((2, 2, 2), 1.0)
+    with pytest.raises(InputError, match=r"\$\.solver\.residuals\[1\]"):
+        save_results(tmp_path / "r.h5", {"a": np.zeros(g.shape, np.float32)}, grid=g,
+                     attrs={"summary": {"solver": {"residuals": [1.0, float("nan")]}}})
+    assert os.listdir(tmp_path) == []
+
+
+# ------------------------------------------------------------------ what the CLI classifies
+def _raising(monkeypatch, exc):
+    def run(args):
+        raise exc
+    monkeypatch.setattr(voxlung.bench, "_run", run)
+    return ["bench", "solver", "--json", "x.json"]
+
+
+@pytest.mark.parametrize("bug", [ValueError("inner bug"), KeyError("inner bug")])
+def test_a_bare_value_or_key_error_is_a_bug_and_keeps_its_traceback(bug, monkeypatch):
+    with pytest.raises(type(bug), match="inner bug"):
+        main(_raising(monkeypatch, bug))
+
+
+def test_a_voxlung_error_is_one_message_and_exit_2(monkeypatch, capsys):
+    assert main(_raising(monkeypatch, VoxlungError("what went wrong; what to do"))) == 2
+    assert _err(capsys).startswith("voxlung bench: error: what went wrong; what to do")
+
+
+def test_an_os_error_names_the_file_and_exits_2(monkeypatch, capsys):
+    exc = OSError(errno.EROFS, "Read-only file system", "/results/x.json")
+    assert main(_raising(monkeypatch, exc)) == 2
+    err = _err(capsys)
+    assert "/results/x.json" in err and "Read-only file system" in err
+
+
+def test_the_probe_leaves_no_file_behind(tmp_path):
+    from voxlung.io.outputs import check_output_dir, check_output_file
+
+    check_output_file(tmp_path / "a" / "b.json")
+    check_output_dir(tmp_path / "c")
+    assert os.listdir(tmp_path) == []
