@@ -3,26 +3,42 @@
 Each size is built in a fresh child process (so peak memory is that of one build, not of the
 benchmark): the child reports its peak RSS growth and the traced NumPy peak (tracemalloc), and
 the wall time of ``make_phantom`` (median of ``--repeat`` builds in that child, after a warm-up
-build that is not timed). Also reported: the voxel count, lung volume and the segmentation
-Dice against the truth labels for each size.
+build that is not timed; ``--quick``: one). Also reported: the voxel count, lung volume and
+the segmentation Dice against the truth labels for each size.
 
     python benchmarks/bench_phantom.py --json phantom.json             # quick and full
-    python benchmarks/bench_phantom.py --sizes quick --repeat 3
+    python benchmarks/bench_phantom.py --quick --json phantom.json     # quick size only
+    voxlung bench phantom --quick --json phantom.json                  # the same
+
+No peer tools. The children build phantoms in memory only: nothing is written but the
+``--json`` file.
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import queue
 import sys
+import time
+import traceback
 import tracemalloc
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import measure, peak_rss_mb, print_table, write_json  # noqa: E402
+from _runner import Timing, measure, peak_rss_mb, print_table, write_json  # noqa: E402
+
+from voxlung.io import jsonio  # noqa: E402
 
 
-def _case(size: str, repeat: int, queue) -> None:
+def _case(size: str, repeat: int, out_q) -> None:
+    try:
+        out_q.put(_measure_case(size, repeat))
+    except Exception:  # report to the parent, never leave it waiting
+        out_q.put({"size": size, "error": traceback.format_exc(limit=3)})
+
+
+def _measure_case(size: str, repeat: int) -> dict:
     from voxlung.phantom import make_phantom
     from voxlung.segment import dice, segment_lungs
 
@@ -33,14 +49,19 @@ def _case(size: str, repeat: int, queue) -> None:
     tracemalloc.stop()
     rss_peak = peak_rss_mb() - rss0
     del ph
-    timing = measure(lambda: make_phantom(size, seed=0), repeat=repeat, warmup=0)
+    if repeat >= 3:
+        timing = measure(lambda: make_phantom(size, seed=0), repeat=repeat, warmup=0)
+    else:  # --quick: one timed build (the traced build above was the warm-up)
+        t0 = time.perf_counter()
+        built = make_phantom(size, seed=0)
+        timing = Timing([time.perf_counter() - t0], built)
     ph = timing.result
     seg = segment_lungs(ph.ct[ph.reference_phase], ph.grid)
-    queue.put({"size": size, "voxels": ph.grid.size, "spacing_mm": ph.grid.spacing.tolist(),
-               "lungs_ml": float(ph.masks["lungs"].sum() * ph.grid.voxel_volume / 1000.0),
-               **timing.as_dict(), "peak_rss_growth_mb": rss_peak,
-               "traced_peak_mb": traced_peak / 2**20,
-               "segment_dice": dice(seg.masks["lungs"], ph.masks["lungs"])})
+    return {"size": size, "voxels": ph.grid.size, "spacing_mm": ph.grid.spacing.tolist(),
+            "lungs_ml": float(ph.masks["lungs"].sum() * ph.grid.voxel_volume / 1000.0),
+            **timing.as_dict(), "peak_rss_growth_mb": rss_peak,
+            "traced_peak_mb": traced_peak / 2**20,
+            "segment_dice": dice(seg.masks["lungs"], ph.masks["lungs"])}
 
 
 def run(sizes, repeat: int) -> list[dict]:
@@ -50,21 +71,49 @@ def run(sizes, repeat: int) -> list[dict]:
         q = ctx.Queue()
         p = ctx.Process(target=_case, args=(size, repeat, q))
         p.start()
-        rows.append(q.get())
+        while True:
+            try:
+                rows.append(q.get(timeout=2.0))
+                break
+            except queue.Empty:
+                if not p.is_alive() and q.empty():  # killed (out of memory, a signal)
+                    rows.append({"size": size,
+                                 "error": f"child process died (exit code {p.exitcode})"})
+                    break
         p.join()
     return rows
 
 
+def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, repeat: int = 3) -> dict:
+    """Run the benchmark and return its document; ``json_path`` (when given) is written as
+    strict JSON, atomically. ``quick`` (a smoke test): the quick size only, one timed build."""
+    if sizes is None:
+        sizes = ["quick"] if quick else ["quick", "full"]
+    if quick:
+        repeat = 1
+    rows = run(sizes, repeat)
+    print_table(rows, ["size", "voxels", "median_s", "spread", "peak_rss_growth_mb",
+                       "traced_peak_mb", "lungs_ml", "segment_dice"])
+    doc = write_json(None, "phantom", {"cases": rows})
+    if json_path is not None:
+        jsonio.write_json(json_path, doc, what="phantom benchmark")
+    failed = [r for r in rows if "error" in r]
+    if failed:  # recorded in the JSON; a failed build is a bug, not a result
+        raise RuntimeError("phantom benchmark: " + "; ".join(
+            f"{r['size']}: {r['error'].strip().splitlines()[-1]}" for r in failed))
+    return doc
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", nargs="+", default=["quick", "full"], choices=["quick", "full"])
+    ap.add_argument("--sizes", nargs="+", default=None, choices=["quick", "full"],
+                    help="default: quick and full (quick only with --quick)")
+    ap.add_argument("--quick", action="store_true",
+                    help="the quick size only, one timed build (a smoke test)")
     ap.add_argument("--repeat", type=int, default=3, help="timed builds per size (>= 3)")
     ap.add_argument("--json", type=Path, default=None, help="write results here")
     a = ap.parse_args(argv)
-    rows = run(a.sizes, a.repeat)
-    print_table(rows, ["size", "voxels", "median_s", "spread", "peak_rss_growth_mb",
-                       "traced_peak_mb", "lungs_ml", "segment_dice"])
-    write_json(a.json, "phantom", {"cases": rows})
+    run_benchmark(a.json, quick=a.quick, sizes=a.sizes, repeat=a.repeat)
     return 0
 
 

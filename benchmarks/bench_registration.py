@@ -7,11 +7,15 @@ p95, max, mm), landmark error (phantoms), folding % of lung voxels, median time 
 peak memory (RSS growth of a forked child that runs the method, MB). All methods run with 2
 threads. A Pareto sweep over levels × warps × iterations × α writes a table and a PNG.
 
-    python benchmarks/bench_registration.py --json reg.json            # quick
+    python benchmarks/bench_registration.py --json reg.json            # quick phantom + POPI
     python benchmarks/bench_registration.py --json reg.json --full     # + full phantom
+    voxlung bench registration --quick --json reg.json                 # smoke test: no POPI
 
-Peers are optional (the ``bench`` extra); a missing one is skipped with a note. They are
-imported here only, never by the library.
+Peers are optional (the ``bench`` extra); a missing one is skipped, and recorded in the JSON
+(``results.peers``: available or not, and why). They are imported here only, never by the
+library. Every method runs in a forked child whose working folder is a fresh temporary folder
+(elastix/transformix also get an explicit temporary output folder), so the benchmark writes
+nothing but the ``--json`` file and its ``*_pareto.png`` beside it.
 
 POPI data citation: J. Vandemeulebroucke, D. Sarrut, P. Clarysse, "The POPI-model, a
 point-validated pixel-based breathing thorax model", ICCR, Toronto, 2007.
@@ -24,6 +28,7 @@ import itertools
 import multiprocessing as mp
 import os
 import sys
+import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -32,12 +37,21 @@ from pathlib import Path
 # survive a fork once used, so the benchmark uses numba's fork-safe workqueue layer
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
+import numba  # noqa: E402
 import numpy as np  # noqa: E402
+from numba.np.ufunc import parallel as _numba_parallel  # noqa: E402
+
+if not _numba_parallel._is_initialized:
+    # `voxlung bench` imports numba (through the library) before this file: the environment
+    # variable came too late for numba's configuration, so set the layer it will launch too
+    numba.config.THREADING_LAYER = os.environ["NUMBA_THREADING_LAYER"]
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import measure, peak_rss_mb, print_table, write_json  # noqa: E402
 
 from voxlung.grid import VoxelGrid  # noqa: E402
+from voxlung.io import jsonio  # noqa: E402
+from voxlung.io._atomic import staging_dir  # noqa: E402
 from voxlung.registration import diagnostics as D  # noqa: E402
 from voxlung.registration import register  # noqa: E402
 
@@ -64,44 +78,12 @@ def _popi_case(amplitude_mm: float = 15.0) -> dict | None:
     if path is None:
         return None
     ct, grid = read_image(path)
-    try:
-        from voxlung.phantom import real_texture_pair
-    except ImportError:
-        real_texture_pair = None
-    if real_texture_pair is not None:
-        fixed, moving, truth, mask = real_texture_pair(ct, grid, seed=0, amplitude_mm=amplitude_mm)
-        note = "voxlung.phantom.real_texture_pair"
-    else:  # stand-in until the phantom's factory exists: smooth breathing-like field
-        fixed, moving, truth, mask = _popi_standin(ct.astype(np.float32), grid, amplitude_mm)
-        note = "stand-in motion (real_texture_pair not available)"
+    from voxlung.phantom import real_texture_pair
+
+    fixed, moving, truth, mask = real_texture_pair(ct, grid, seed=0, amplitude_mm=amplitude_mm)
     return {"name": "popi-2mm-real-texture", "fixed": fixed, "moving": moving, "grid": grid,
-            "truth": truth, "mask": mask, "landmarks": None, "note": note}
-
-
-def _popi_standin(ct, grid, amplitude_mm):
-    from scipy import ndimage
-
-    from voxlung.registration.synthetic import warp_image
-
-    mask = ndimage.binary_opening(ct < -400, iterations=2)
-    lab, n = ndimage.label(mask)
-    sizes = np.bincount(lab.ravel())
-    sizes[0] = 0
-    body_air = lab[0, 0, 0]
-    sizes[body_air] = 0
-    mask = lab == np.argmax(sizes)
-    P = grid.voxel_centres()
-    lo, hi = grid.bounding_box_mm(mask)
-    t = np.clip((hi[2] - P[..., 2]) / (hi[2] - lo[2]), 0, 1)  # 0 at apex, 1 at base
-    u = np.zeros(grid.shape + (3,))
-    u[..., 2] = -amplitude_mm * t**1.5                       # diaphragm pulls inferiorly
-    u[..., 1] = 0.25 * amplitude_mm * t * np.sin(np.pi * (P[..., 1] - lo[1]) / (hi[1] - lo[1]))
-    u[..., 0] = 0.15 * amplitude_mm * (P[..., 0] - 0.5 * (lo[0] + hi[0])) / (hi[0] - lo[0])
-    u = ndimage.gaussian_filter(u, (4, 4, 4, 0)) * mask[..., None]
-    u += ndimage.gaussian_filter(u, (6, 6, 6, 0)) * (~mask)[..., None] * 0.2
-    moving = ct
-    fixed = warp_image(moving, grid, u)
-    return fixed, moving, u.astype(np.float32), mask
+            "truth": truth, "mask": mask, "landmarks": None,
+            "note": "voxlung.phantom.real_texture_pair"}
 
 
 # ------------------------------------------------------------------------ methods
@@ -160,6 +142,15 @@ def elastix_bspline(case, grid_spacing_mm=10.0, iterations=250, resolutions=4):
         return im
 
     F, M = img(case["fixed"]), img(case["moving"])
+    # elastix and transformix write logs, parameter files and deformationField.nii into their
+    # output folder (the current folder by default): give them a temporary one
+    with tempfile.TemporaryDirectory(prefix="voxlung-elastix-") as work:
+        return _elastix_in(F, M, work + os.sep, grid_spacing_mm, iterations, resolutions)
+
+
+def _elastix_in(F, M, work, grid_spacing_mm, iterations, resolutions):
+    import itk
+
     po = itk.ParameterObject.New()
     pm = po.GetDefaultParameterMap("bspline", resolutions, grid_spacing_mm)
     pm["Metric"] = ["AdvancedMeanSquares"]
@@ -167,8 +158,8 @@ def elastix_bspline(case, grid_spacing_mm=10.0, iterations=250, resolutions=4):
     pm["WriteResultImage"] = ["false"]
     po.AddParameterMap(pm)
     _, params = itk.elastix_registration_method(F, M, parameter_object=po,
-                                                log_to_console=False)
-    field = itk.transformix_deformation_field(M, params)
+                                                log_to_console=False, output_directory=work)
+    field = itk.transformix_deformation_field(M, params, output_directory=work)
     return np.asarray(itk.array_from_image(field), dtype=np.float32)
 
 
@@ -192,7 +183,9 @@ PEERS = {"sitk-demons-fsf": ("SimpleITK", sitk_demons),
 
 # ------------------------------------------------------------------------ running
 def _child(conn, fn, case, repeat, warmup):
+    work = tempfile.mkdtemp(prefix="voxlung-bench-")
     try:
+        os.chdir(work)  # whatever a method writes into "." lands here and is removed
         import numba
 
         numba.set_num_threads(min(THREADS, numba.config.NUMBA_NUM_THREADS))
@@ -203,6 +196,9 @@ def _child(conn, fn, case, repeat, warmup):
         conn.send({"error": traceback.format_exc(limit=3)})
     finally:
         conn.close()
+        import shutil
+
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def run_isolated(fn, case, *, repeat=3, warmup=1) -> dict:
@@ -214,7 +210,8 @@ def run_isolated(fn, case, *, repeat=3, warmup=1) -> dict:
     b.close()
     try:
         out = a.recv()
-    except EOFError:  # the child died (a crash inside a peer's C++ code)
+    except EOFError:  # the child died (a crash inside a peer's C++ code, a signal)
+        p.join()
         out = {"error": f"child process died (exit code {p.exitcode})"}
     p.join()
     if p.exitcode not in (0, None) and "error" not in out:
@@ -236,7 +233,7 @@ def evaluate(case, u) -> dict:
 def sweep(case, *, quick=True) -> list[dict]:
     """Accuracy vs time over levels × warps × iterations × α (one timed run each, warm)."""
     if quick:
-        grid = {"levels": [3, 5], "warps": [2, 4], "iterations": [10, 30], "alpha": [0.01, 0.03]}
+        grid = {"levels": [3, 5], "warps": [2, 4], "iterations": [30], "alpha": [0.02]}
     else:
         grid = {"levels": [3, 4, 5], "warps": [2, 4, 6], "iterations": [10, 30, 60],
                 "alpha": [0.01, 0.02, 0.05]}
@@ -279,14 +276,24 @@ def pareto_png(rows, path, title):
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    path = Path(path)
+    try:
+        with staging_dir(path) as tmp:
+            fig.savefig(tmp / path.name, dpi=100)
+    finally:
+        plt.close(fig)
 
 
 def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
-                  pareto: bool = True, popi: bool = True) -> dict:
-    """Run the registration benchmark; write JSON (and ``*_pareto.png`` beside it)."""
+                  pareto: bool = True, popi: bool | None = None) -> dict:
+    """Run the registration benchmark; write JSON (and ``*_pareto.png`` beside it).
+
+    ``quick``: the quick phantom only (``popi`` defaults to ``not quick``), one timed run per
+    peer, the small sweep. The JSON is strict (no NaN) and written atomically.
+    """
     os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
+    if popi is None:
+        popi = not quick
     cases = [_phantom_case("quick")]
     if not quick:
         cases.append(_phantom_case("full"))
@@ -300,14 +307,23 @@ def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
             notes.append(f"POPI case: {c['note']}")
     repeat = 3
     methods = {f"voxlung-{p}": voxlung_method(p) for p in ("fast", "default", "accurate")}
-    if peers:
-        for name, (module, fn) in PEERS.items():
-            try:
-                __import__(module)
-                methods[name] = fn
-            except ImportError:
-                notes.append(f"{name} skipped: {module} not installed (pip install "
-                             "'voxlung[bench]')")
+    peer_status = {}
+    for name, (module, fn) in PEERS.items():
+        if not peers:
+            peer_status[name] = {"module": module, "available": None, "ran": False,
+                                 "note": "peers not requested"}
+            continue
+        try:
+            __import__(module)
+        except ImportError:
+            peer_status[name] = {"module": module, "available": False, "ran": False,
+                                 "note": f"{module} not installed (pip install "
+                                         "'voxlung[bench]')"}
+            notes.append(f"{name} skipped: {module} not installed (pip install "
+                         "'voxlung[bench]')")
+            continue
+        peer_status[name] = {"module": module, "available": True, "ran": True}
+        methods[name] = fn
     rows = []
     for case in cases:
         for name, fn in methods.items():
@@ -338,7 +354,7 @@ def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
     cols = ["case", "method", "epe_mean", "epe_p95", "epe_max", "tre_mean", "folding_pct",
             "time_s", "time_vs_elastix", "peak_mb"]
     print_table(rows, cols)
-    results = {"rows": rows, "notes": notes, "threads": THREADS,
+    results = {"rows": rows, "notes": notes, "threads": THREADS, "peers": peer_status,
                "cases": {c["name"]: {"shape_zyx": list(c["grid"].shape),
                                      "spacing_xyz_mm": c["grid"].spacing.tolist(),
                                      "note": c["note"]} for c in cases}}
@@ -351,7 +367,10 @@ def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
             png = Path(json_path).with_suffix("").as_posix() + "_pareto.png"
             pareto_png(sw, png, f"voxlung registration, {cases[0]['name']}")
             results["sweep"]["png"] = png
-    return write_json(json_path, "registration", results)
+    doc = write_json(None, "registration", results)  # the document; written strictly below
+    if json_path is not None:
+        jsonio.write_json(json_path, doc, what="registration benchmark")
+    return doc
 
 
 def memory_check(shape=(141, 512, 512), spacing=(0.977, 0.977, 2.0), preset="default",
@@ -379,21 +398,24 @@ def memory_check(shape=(141, 512, 512), spacing=(0.977, 0.977, 2.0), preset="def
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", default="bench_registration.json")
+    ap.add_argument("--json", default=None, help="write results here (and *_pareto.png "
+                    "beside it); nothing is written without it")
     ap.add_argument("--full", action="store_true", help="full phantom, 3 repeats for peers, "
                     "bigger sweep")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--no-pareto", action="store_true")
-    ap.add_argument("--no-popi", action="store_true")
+    ap.add_argument("--no-popi", action="store_true", help="skip the POPI real-texture case")
     ap.add_argument("--memory", action="store_true", help="only the 512x512x141 memory check")
     a = ap.parse_args(argv)
     if a.memory:
         res = memory_check()
         print(res)
-        write_json(a.json, "registration-memory", res)
+        doc = write_json(None, "registration-memory", res)
+        if a.json is not None:
+            jsonio.write_json(a.json, doc, what="registration memory check")
         return 0
     run_benchmark(a.json, quick=not a.full, peers=not a.no_peers, pareto=not a.no_pareto,
-                  popi=not a.no_popi)
+                  popi=not a.no_popi)  # run directly, the quick run includes POPI if present
     return 0
 
 

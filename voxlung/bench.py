@@ -2,7 +2,11 @@
 
 Benchmarks live in ``benchmarks/bench_*.py`` beside the package (they compare
 against peer tools of the optional ``bench`` extra, which the library never
-imports), so this command needs a source checkout (an editable install).
+imports), so this command needs a source checkout (an editable install). Each
+defines ``run_benchmark(json_path, *, quick)``; ``--quick`` is its smoke-test
+size. A peer that is not installed is skipped and recorded as unavailable in the
+JSON. The ``--json`` location is checked before the benchmark starts; a benchmark
+writes only that file and figures beside it (its peers run in temporary folders).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import sys
 from pathlib import Path
 
 from voxlung.errors import InputError
+from voxlung.io.outputs import check_output_file
 
 BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.py",
               "phantom": "bench_phantom.py"}
@@ -35,19 +40,26 @@ def load_benchmark(name: str):
     root = str(d.parent)
     if root not in sys.path:
         sys.path.insert(0, root)
-    spec = importlib.util.spec_from_file_location(f"benchmarks.{name}", d / BENCHMARKS[name])
+    # under its real dotted name, registered: a child process started with "spawn" (the phantom
+    # benchmark) unpickles its target function by importing this name again
+    modname = f"benchmarks.{Path(BENCHMARKS[name]).stem}"
+    spec = importlib.util.spec_from_file_location(modname, d / BENCHMARKS[name])
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    sys.modules[modname] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[modname]
+        raise
     return module
 
 
 def _run(args) -> int:
+    out = check_output_file(args.json, what="bench --json report")  # before the benchmark runs
     module = load_benchmark(args.name)
-    if hasattr(module, "run_benchmark"):
-        module.run_benchmark(args.json, quick=args.quick)
-        print(f"wrote {args.json}")
-        return 0
-    return int(module.main(["--json", args.json] + (["--quick"] if args.quick else [])) or 0)
+    module.run_benchmark(out, quick=args.quick)
+    print(f"wrote {out}")
+    return 0
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:

@@ -1,0 +1,68 @@
+"""Every benchmark entry point runs quickly through `voxlung bench NAME --quick --json FILE`.
+
+Each runs in its own process (as a user runs it; numba's threading layer is chosen per
+process, and the registration benchmark forks), from an empty working folder given a
+relative ``--json`` path: the JSON holds the benchmark's top-level sections, and nothing but
+that JSON and its figures appears in the folder. Peer tools of the ``bench`` extra are not
+needed: a missing one is recorded as unavailable.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def _bench(name: str, cwd) -> dict:
+    env = dict(os.environ, MPLBACKEND="Agg")
+    proc = subprocess.run([sys.executable, "-m", "voxlung.cli", "bench", name, "--quick",
+                           "--json", "x.json"], cwd=cwd, env=env, capture_output=True,
+                          text=True, encoding="utf-8", errors="replace", timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    doc = json.loads((cwd / "x.json").read_text(encoding="utf-8"))
+    assert doc["benchmark"] == name
+    assert {"date", "machine", "results"} <= set(doc)
+    return doc
+
+
+def _only(cwd, *allowed):
+    left = sorted(os.listdir(cwd))
+    assert set(left) <= {"x.json", *allowed}, f"benchmark left {left} in its working folder"
+
+
+def test_solver_quick(tmp_path):
+    r = _bench("solver", tmp_path)["results"]
+    assert {"cubes", "accuracy", "popi", "coarse_operator"} <= set(r)
+    assert r["cubes"] and all(c["iterations"] > 0 for c in r["cubes"])
+    _only(tmp_path, "x.pareto.png")
+
+
+def test_registration_quick(tmp_path):
+    r = _bench("registration", tmp_path)["results"]
+    assert {"rows", "notes", "peers", "cases", "sweep"} <= set(r)
+    assert list(r["cases"]) == ["phantom-quick"]  # quick: no POPI even when the data are here
+    methods = {row["method"]: row for row in r["rows"]}
+    for preset in ("fast", "default", "accurate"):
+        row = methods[f"voxlung-{preset}"]
+        assert "error" not in row and row["epe_mean"] < 2.0, row
+    for name, peer in r["peers"].items():  # installed peers ran, missing ones are recorded
+        available = importlib.util.find_spec(peer["module"]) is not None
+        assert peer["available"] is available and peer["ran"] is available, (name, peer)
+        assert (name in methods) is available
+    assert any(row["pareto"] for row in r["sweep"]["rows"])
+    _only(tmp_path, "x_pareto.png")
+
+
+def test_phantom_quick(tmp_path):
+    r = _bench("phantom", tmp_path)["results"]
+    assert [c["size"] for c in r["cases"]] == ["quick"]
+    case = r["cases"][0]
+    assert "error" not in case and case["median_s"] > 0 and case["segment_dice"] > 0.95
+    _only(tmp_path)
