@@ -1,7 +1,11 @@
 """voxlung: patient-specific mechanics of the breathing lung on the CT voxel lattice.
 
-Stages (DESIGN §1): grid and I/O → phantom / segmentation → registration and
-mechanics → fusion → inverse Young's modulus → validation and reports.
+What it holds: the voxel grid and image / label / landmark / HDF5 I/O
+(:mod:`voxlung.grid`, :mod:`voxlung.io`, :mod:`voxlung.export`), the synthetic
+4DCT phantom with exact truth (:mod:`voxlung.phantom`), lung segmentation
+(:mod:`voxlung.segment`), optical-flow registration (:mod:`voxlung.registration`),
+static hex8 elasticity with multigrid CG (:mod:`voxlung.mechanics`), run reports
+(:mod:`voxlung.report`) and the ``voxlung`` command line (:mod:`voxlung.cli`).
 """
 
 from voxlung.grid import LabelMap, VoxelGrid
