@@ -52,6 +52,7 @@ from _runner import measure, peak_rss_mb, print_table, write_json  # noqa: E402
 from voxlung.grid import VoxelGrid  # noqa: E402
 from voxlung.io import jsonio  # noqa: E402
 from voxlung.io._atomic import staging_dir  # noqa: E402
+from voxlung.io.outputs import check_output_file  # noqa: E402
 from voxlung.registration import diagnostics as D  # noqa: E402
 from voxlung.registration import register  # noqa: E402
 
@@ -294,6 +295,12 @@ def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
     os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
     if popi is None:
         popi = not quick
+    png = None
+    if json_path is not None:  # both outputs checked before the minutes of work
+        check_output_file(json_path, what="benchmark JSON")
+        png = Path(json_path).with_suffix("").as_posix() + "_pareto.png"
+        if pareto:
+            check_output_file(png, what="Pareto figure")
     cases = [_phantom_case("quick")]
     if not quick:
         cases.append(_phantom_case("full"))
@@ -363,8 +370,7 @@ def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
         results["sweep"] = {"case": cases[0]["name"], "rows": sw}
         print_table([r for r in sw if r["pareto"]],
                     ["levels", "warps", "iterations", "alpha", "time_s", "epe_mean", "folding_pct"])
-        if json_path is not None:
-            png = Path(json_path).with_suffix("").as_posix() + "_pareto.png"
+        if png is not None:
             pareto_png(sw, png, f"voxlung registration, {cases[0]['name']}")
             results["sweep"]["png"] = png
     doc = write_json(None, "registration", results)  # the document; written strictly below

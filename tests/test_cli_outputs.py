@@ -252,3 +252,17 @@ def test_the_probe_leaves_no_file_behind(tmp_path):
     check_output_file(tmp_path / "a" / "b.json")
     check_output_dir(tmp_path / "c")
     assert os.listdir(tmp_path) == []
+
+
+def test_bench_checks_its_figure_location_before_running(tmp_path, capsys, monkeypatch):
+    """The registration benchmark writes x_pareto.png beside x.json: a folder there is
+    refused before the benchmark builds its first case."""
+    import numba
+
+    monkeypatch.delenv("NUMBA_THREADING_LAYER", raising=False)  # set by the benchmark module
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", numba.config.THREADING_LAYER)
+    _forbid(monkeypatch, voxlung.phantom, "make_phantom")
+    (tmp_path / "x_pareto.png").mkdir()
+    assert main(["bench", "registration", "--quick", "--json", str(tmp_path / "x.json")]) == 2
+    assert "x_pareto.png is a folder" in _err(capsys)
+    assert os.listdir(tmp_path) == ["x_pareto.png"]
