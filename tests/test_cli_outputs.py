@@ -15,6 +15,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -116,6 +117,34 @@ def test_read_only_folder_is_refused_first(command, tmp_path, capsys, no_compute
         assert not any(ro.iterdir())
     finally:
         ro.chmod(0o755)
+
+
+def _root_unwritable_folder():
+    """A folder even root cannot create files in (Linux sysfs), or None."""
+    import tempfile
+
+    d = Path("/sys")
+    if not d.is_dir():
+        return None
+    try:
+        fd, name = tempfile.mkstemp(dir=d)
+    except OSError:
+        return d
+    os.close(fd)  # pragma: no cover - a writable /sys
+    os.unlink(name)
+    return None
+
+
+@pytest.mark.parametrize("command", ["demo", "phantom", "bench"])
+def test_a_folder_root_cannot_write_is_refused_first(command, capsys, no_compute):
+    """The same refusal from the real file system, for any user (no monkeypatch)."""
+    d = _root_unwritable_folder()
+    if d is None:
+        pytest.skip("no folder here that every user is refused (Linux /sys)")
+    target = d / ("voxlung-x.json" if command == "bench" else "voxlung-out")
+    assert main(_commands(target)[command]) == 2
+    assert f"cannot write into {d}" in _err(capsys)
+    assert not target.exists()
 
 
 def test_demo_refuses_a_non_empty_folder_without_overwrite(tmp_path, capsys, no_compute):
