@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 
-from voxlung.errors import InputError
 from voxlung.io.outputs import check_output_dir
 
 
