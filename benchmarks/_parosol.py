@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["available", "axial_test_bcs", "axial_prescribed", "run_parosol"]
+__all__ = ["available", "axial_test_bcs", "axial_prescribed", "as_parosol_sees", "run_parosol"]
 
 #: Hard-coded iteration cap of the native PCG (``main.cpp``: ``PCGSolver(..., 1000, ...)``).
 PAROSOL_MAX_ITERATIONS = 1000
@@ -81,7 +81,7 @@ def available() -> bool:
     exits); that proves the native binary and its bundled MPI libraries load.
     """
     try:
-        from parosol_py.runner import mpi_runtime_environment, packaged_executable
+        from parosol_py.runner import packaged_executable
     except Exception:  # noqa: BLE001 - any import failure means "not available"
         return False
     try:
@@ -89,11 +89,28 @@ def available() -> bool:
         if not exe.is_file():
             return False
         cmd = [str(exe)]
-        proc = subprocess.run(cmd, env=mpi_runtime_environment(cmd), capture_output=True,
-                              text=True, timeout=60, check=False)
+        with tempfile.TemporaryDirectory(prefix="voxlung_parosol_probe_") as tmp:
+            proc = subprocess.run(cmd, cwd=tmp, env=_environment(cmd, Path(tmp)),
+                                  capture_output=True, text=True, timeout=60, check=False)
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return False
     return "usage" in (proc.stdout + proc.stderr).lower()
+
+
+def _environment(cmd: list[str], tmpdir: Path) -> dict:
+    """The bundled MPI runtime's environment, with every temporary file under ``tmpdir``.
+
+    OpenMPI puts its session directory under ``TMPDIR`` (and ``OMPI_MCA_*tmpdir_base``):
+    pointing both at the case's temporary folder keeps a run from writing anywhere else.
+    """
+    from parosol_py.runner import mpi_runtime_environment
+
+    base = dict(os.environ)
+    base["TMPDIR"] = str(tmpdir)
+    base["OMPI_MCA_orte_tmpdir_base"] = str(tmpdir)
+    base["OMPI_MCA_prte_tmpdir_base"] = str(tmpdir)
+    env = mpi_runtime_environment(cmd, base)
+    return base if env is None else env
 
 
 # --------------------------------------------------------------------------- the test
@@ -225,21 +242,41 @@ def _parse_stdout(text: str) -> dict:
     return out
 
 
-def _run(cmd: list[str], *, cwd: Path, env, timeout_s: float) -> tuple[int, str, str]:
-    """Run in its own session so that a timeout ends mpirun *and* its ranks."""
-    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
+def _run(cmd: list[str], *, cwd: Path, env, timeout_s: float,
+         poll_memory: bool = False) -> tuple[int, str, str, dict | None]:
+    """Run in its own session so that a timeout ends mpirun *and* its ranks.
+
+    stdout/stderr go to files in ``cwd`` (the case's temporary folder), so that a
+    memory-polling wait cannot block on a full pipe. With ``poll_memory`` the peak
+    RSS of the ParOSol processes is sampled while it runs
+    (:func:`benchmarks._runner.process_tree_peak_rss`).
+    """
+    out_path, err_path = cwd / "parosol_stdout.log", cwd / "parosol_stderr.log"
+    memory = None
+    with open(out_path, "w", encoding="utf-8") as fo, open(err_path, "w", encoding="utf-8") as fe:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=fo, stderr=fe, text=True,
+                                start_new_session=True)
         try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        stdout, stderr = proc.communicate()
-        raise TimeoutError(f"ParOSol did not finish within {timeout_s:g} s: {' '.join(cmd)}\n"
-                           f"{(stdout or '')[-2000:]}") from None
-    return proc.returncode, stdout, stderr
+            if poll_memory:
+                from parosol_py.runner import packaged_executable
+
+                from benchmarks._runner import process_tree_peak_rss
+
+                memory = process_tree_peak_rss(proc, exe_name=packaged_executable().name,
+                                               timeout_s=timeout_s)
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait()
+            stdout = out_path.read_text(encoding="utf-8", errors="replace")
+            raise TimeoutError(f"ParOSol did not finish within {timeout_s:g} s: "
+                               f"{' '.join(cmd)}\n{stdout[-2000:]}") from None
+    stdout = out_path.read_text(encoding="utf-8", errors="replace")
+    stderr = err_path.read_text(encoding="utf-8", errors="replace")
+    return proc.returncode, stdout, stderr, memory
 
 
 def _read_back(path: Path, shape_zyx: tuple[int, int, int], h: float) -> dict:
@@ -279,7 +316,7 @@ def _read_back(path: Path, shape_zyx: tuple[int, int, int], h: float) -> dict:
 
 def run_parosol(E_pa: np.ndarray, spacing_mm, *, nu: float, tol: float = 1e-8,
                 ranks: int = 2, strain: float = -0.01, workdir=None,
-                timeout_s: float = 1800, level: int = 6) -> dict:
+                timeout_s: float = 1800, level: int = 6, poll_memory: bool = False) -> dict:
     """Solve ParOSol's axial test (:func:`axial_test_bcs`) on a voxel E field.
 
     Parameters
@@ -303,6 +340,9 @@ def run_parosol(E_pa: np.ndarray, spacing_mm, *, nu: float, tol: float = 1e-8,
         Wall-clock limit of the native run (mpirun and its ranks are killed).
     level : int
         ParOSol ``--level``: maximal number of multigrid levels (its default 6).
+    poll_memory : bool
+        Sample the peak RSS of the ParOSol rank processes while it runs
+        (``memory`` in the result; slightly perturbs the timing: use a separate run).
 
     Returns
     -------
@@ -314,10 +354,11 @@ def run_parosol(E_pa: np.ndarray, spacing_mm, *, nu: float, tol: float = 1e-8,
     ``(nz+1, ny+1, nx+1, 3)`` mm along (x, y, z) (0 at nodes of no voxel) or None,
     ``forces`` (N, same layout) or None, ``prescribed`` ``(fixed, values)`` as
     written to ParOSol's input (voxlung layout), ``command``, ``bcs``
-    (:func:`axial_test_bcs`) and ``stdout_tail``.
+    (:func:`axial_test_bcs`), ``stdout_tail`` and ``memory`` (with ``poll_memory``).
+    Nothing is written outside ``workdir`` (default: a temporary folder, removed):
+    the native solver runs there, and OpenMPI's session files go there too.
     """
     from parosol_py import solve as _parosol_solve
-    from parosol_py.runner import mpi_runtime_environment
 
     E = np.asarray(E_pa, dtype=np.float64)
     if E.ndim != 3:
@@ -350,11 +391,9 @@ def run_parosol(E_pa: np.ndarray, spacing_mm, *, nu: float, tol: float = 1e-8,
         cmd[-1] = case_res.input_file.name  # the native code prefers a short local path
         if ranks > 1 and ranks > (os.cpu_count() or 1):
             cmd.insert(1, "--oversubscribe")
-        rc, stdout, stderr = _run(cmd, cwd=case_res.input_file.parent,
-                                  env=mpi_runtime_environment(cmd), timeout_s=timeout_s)
-        (case / "parosol_stdout.log").write_text(stdout, encoding="utf-8")
-        if stderr:
-            (case / "parosol_stderr.log").write_text(stderr, encoding="utf-8")
+        run_dir = case_res.input_file.parent
+        rc, stdout, stderr, memory = _run(cmd, cwd=run_dir, env=_environment(cmd, run_dir),
+                                          timeout_s=timeout_s, poll_memory=poll_memory)
         if rc != 0:
             raise RuntimeError(f"ParOSol exited with {rc}: {' '.join(cmd)}\n"
                                f"stdout:\n{stdout[-3000:]}\nstderr:\n{stderr[-3000:]}")
@@ -384,6 +423,7 @@ def run_parosol(E_pa: np.ndarray, spacing_mm, *, nu: float, tol: float = 1e-8,
         "command": cmd,
         "bcs": axial_test_bcs(),
         "stdout_tail": tail,
+        "memory": memory,
     }
 
 
@@ -393,9 +433,9 @@ def _random_E(n: int, seed: int = 0, lo: float = 200.0, hi: float = 80000.0) -> 
     return np.exp(rng.uniform(math.log(lo), math.log(hi), (n, n, n)))
 
 
-def _as_parosol_sees(E_pa: np.ndarray) -> np.ndarray:
+def as_parosol_sees(E_pa: np.ndarray) -> np.ndarray:
     """E after ParOSol's float32 GPa storage, back in Pa (float64)."""
-    return np.asarray(E_pa / 1e9, dtype=np.float32).astype(np.float64) * 1e9
+    return np.asarray(np.asarray(E_pa) / 1e9, dtype=np.float32).astype(np.float64) * 1e9
 
 
 def _voxlung_axial(E_pa, h, *, nu, tol, strain=-0.01, integration="full"):
@@ -429,7 +469,7 @@ def _main(argv=None) -> int:
               "(pip install 'voxlung[bench]')")
         return 1
     report: dict = {"bcs": axial_test_bcs()}
-    E = _as_parosol_sees(_random_E(args.n, seed=0))
+    E = as_parosol_sees(_random_E(args.n, seed=0))
     h, nu, tol = args.h, args.nu, args.tol
     print(f"== {args.n}^3 random E (log-uniform 200..80000 Pa, seed 0), h = {h} mm, "
           f"nu = {nu}, tol = {tol:g}")
@@ -474,7 +514,7 @@ def _main(argv=None) -> int:
         from benchmarks._runner import measure
 
         n = args.timing_n
-        Et = _as_parosol_sees(_random_E(n, seed=0))
+        Et = as_parosol_sees(_random_E(n, seed=0))
         print(f"== timings {n}^3, {args.ranks} ranks, median of {args.repeats} "
               "(shared 2-core machine: noisy)")
         tp = measure(lambda: run_parosol(Et, (h, h, h), nu=nu, tol=tol, ranks=args.ranks),

@@ -1,0 +1,351 @@
+"""Inputs and cases of the solver benchmark (importable by its memory children).
+
+*Input builders* return the loaded inputs of a case: a dict of
+:class:`~voxlung.mechanics.problem.MechanicsProblem` keyword arguments (arrays
+in public units). Large real-data inputs (POPI, phantom) are built once by the
+benchmark and saved to ``.npz`` in its temporary folder (:func:`save_inputs`),
+so that a memory child only loads them (:func:`npz_inputs`).
+
+*Case runners* ``run(inputs, **options) -> dict`` do the timed work — from the
+loaded inputs to a solution, through the public API only (:mod:`._mech`) — and
+return ``{"phases": {...}, "convergence": {...}, "dofs": ...}``; the same function
+is timed in the benchmark process and memory-measured in a child.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import _mech
+
+#: Element of each ``integration`` setting, for the labels of every column.
+ELEMENT = {"sri": "hex8, selective reduced integration (voxlung default 'sri')",
+           "full": "hex8, full 2x2x2 Gauss integration (voxlung 'full')"}
+PAROSOL_ELEMENT = "hex8, full 2x2x2 Gauss integration (ParOSol; = voxlung 'full')"
+
+#: Supine gravity in LPS (+y is posterior), m/s².
+SUPINE_GRAVITY = (0.0, 9.80665, 0.0)
+
+
+# --------------------------------------------------------------------------- inputs
+def problem_inputs(problem) -> dict:
+    """The constructor arguments of a factory-made problem (its public attributes)."""
+    keys = ("grid", "mask", "E", "nu", "anchors", "pleural_pressure", "pressure_faces",
+            "pressure_toward", "density", "gravity", "support_stiffness", "support_faces",
+            "prescribed", "nodal_forces", "integration")
+    return {k: getattr(problem, k) for k in keys if getattr(problem, k, None) is not None}
+
+
+def cube_inputs(n: int, *, integration: str = "sri", seed: int = 0,
+                parosol: bool = False) -> dict:
+    """``random_modulus_cube(n)`` (log-uniform E, axial test) as inputs.
+
+    ``parosol=True``: E rounded as ParOSol stores it (float32 GPa) and the Dirichlet
+    data of ParOSol's axial test (:func:`benchmarks._parosol.axial_prescribed`), so
+    both tools solve the same discrete problem.
+    """
+    from voxlung.mechanics.cases import random_modulus_cube
+
+    inp = problem_inputs(random_modulus_cube(int(n), seed=seed))
+    inp["integration"] = integration
+    if parosol:
+        from benchmarks._parosol import as_parosol_sees, axial_prescribed
+
+        inp["E"] = as_parosol_sees(inp["E"])
+        inp["prescribed"] = axial_prescribed(inp["E"], inp["grid"].spacing)
+    return inp
+
+
+def two_blocks_inputs(n: int = 8, *, E: float = 1000.0, nu: float = 0.3,
+                      pressure: float = -100.0) -> dict:
+    """Two ``n³`` blocks joined by one voxel; only the first is anchored (at its base).
+
+    The second block hangs on a one-voxel bridge: coarse voxels that bridge the gap
+    tie the blocks together, so this is the smallest test of topology-aware coarsening.
+    """
+    from voxlung.mechanics.analytic import box_grid
+
+    g = 2
+    shape = (n + 2, n + 2, 2 * n + g + 2)
+    mask = np.zeros(shape, bool)
+    mask[1:n + 1, 1:n + 1, 1:n + 1] = True
+    mask[1:n + 1, 1:n + 1, n + 1 + g:2 * n + 1 + g] = True
+    c = 1 + n // 2
+    mask[c, c, n + 1:n + 1 + g] = True  # the bridge
+    anchors = np.zeros(shape, bool)
+    anchors[1, 1:n + 1, 1:n + 1] = True
+    return {"grid": box_grid(shape, (1.0, 1.0, 1.0)), "mask": mask,
+            "E": np.where(mask, E, 0.0), "nu": nu, "anchors": anchors,
+            "pleural_pressure": pressure}
+
+
+def lung_pair_inputs(scale: int = 1, *, nu: float = 0.35, pressure: float = -100.0,
+                     seed: int = 0) -> dict:
+    """Two ellipsoidal 'lungs' in a small box, anchored at their top slices, heterogeneous E.
+
+    A cheap stand-in of the lung cases for the quick mode (two components, curved
+    boundary, pressure on the outside). ``scale`` multiplies the size (base 16 × 20 × 28).
+    """
+    from voxlung.mechanics.analytic import box_grid
+
+    nz, ny, nx = 16 * scale, 20 * scale, 28 * scale
+    z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
+                          (np.arange(nx) + 0.5) / nx, indexing="ij")
+    mask = np.zeros((nz, ny, nx), bool)
+    for cx in (0.27, 0.73):
+        mask |= ((x - cx) / 0.22) ** 2 + ((y - 0.5) / 0.42) ** 2 + ((z - 0.5) / 0.45) ** 2 <= 1
+    top = np.nonzero(mask.any(axis=(1, 2)))[0].max()
+    anchors = np.zeros_like(mask)
+    anchors[top - scale:top + 1] = mask[top - scale:top + 1]
+    rng = np.random.default_rng(seed)
+    E = np.where(mask, np.exp(rng.uniform(np.log(300.0), np.log(30e3), mask.shape)), 0.0)
+    return {"grid": box_grid(mask.shape, (2.0, 2.0, 2.0)), "mask": mask, "E": E, "nu": nu,
+            "anchors": anchors, "pleural_pressure": pressure}
+
+
+def hu_modulus(hu: np.ndarray, mask: np.ndarray, *, E_ref: float = 1000.0,
+               hu_ref: float = -850.0, exponent: float = 2.0, E_min: float = 200.0,
+               E_max: float = 80e3) -> np.ndarray:
+    """Young's modulus from CT numbers (Pa): a power law of the tissue fraction.
+
+    Tissue fraction ``f = (HU + 1000) / 1000`` (air 0, water/tissue 1);
+    ``E = E_ref (f / f_ref)^exponent`` with ``f_ref`` at ``hu_ref`` (parenchyma),
+    clipped to ``[E_min, E_max]`` — the cellular-solid scaling ``E ∝ ρ²``. At the
+    defaults: −918 HU → 0.3 kPa, −850 HU → 1 kPa, −634 HU → 6 kPa, vessels → 44 kPa.
+    A benchmark modulus (realistic contrast and spatial correlation), not a
+    calibrated material law.
+    """
+    f = np.clip((np.asarray(hu, np.float64) + 1000.0) / 1000.0, 1e-3, 1.0)
+    f_ref = (hu_ref + 1000.0) / 1000.0
+    E = np.clip(E_ref * (f / f_ref) ** exponent, E_min, E_max)
+    return np.where(mask, E, 0.0)
+
+
+def popi_inputs(path, *, E: str = "hu", nu: float = 0.35, pleural_pressure: float = -100.0,
+                homogeneous_E: float = 1000.0) -> tuple[dict, np.ndarray]:
+    """POPI lungs (segmented as ``ct_lung_problem`` does), apex + hilum anchored, pressure.
+
+    ``E``: ``"hu"`` (:func:`hu_modulus`) or ``"homogeneous"`` (``homogeneous_E`` Pa).
+    Returns ``(inputs, hu)``.
+    """
+    from voxlung.io import read_image
+    from voxlung.segment import segment_lungs
+
+    hu, grid = read_image(path)
+    seg = segment_lungs(hu, grid)
+    mask = seg.masks["lungs"]
+    anchors = (seg.masks["apex"] | seg.masks["hilum"]) & mask
+    Ev = hu_modulus(hu, mask) if E == "hu" else np.where(mask, homogeneous_E, 0.0)
+    return ({"grid": grid, "mask": mask, "E": Ev, "nu": nu, "anchors": anchors,
+             "pleural_pressure": pleural_pressure}, hu)
+
+
+def tissue_density(hu: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """kg/m³ from HU (``1000 + HU``, clipped to [1, 1100]) inside the mask."""
+    return np.where(mask, np.clip(1000.0 + np.asarray(hu, np.float64), 1.0, 1100.0), 0.0)
+
+
+def axial_slab_inputs(mask: np.ndarray, E: np.ndarray, *, h: float, nu: float) -> tuple[dict,
+                                                                                        dict]:
+    """ParOSol's axial test on the voxels of a (lung) mask, where it can be posed.
+
+    ParOSol clamps the voxels of the bottom layer and prescribes the top layer of
+    its image, on cubic voxels only. On a lung mask: keep the z-slab that every
+    large component spans (so each lung is compressed end to end), drop pieces of
+    that slab that touch neither end layer (they would float), crop to the kept
+    voxels, take isotropic voxels of ``h`` mm for both tools, E as ParOSol stores
+    it (float32 GPa), and the Dirichlet data of ParOSol's test for voxlung with
+    full integration (ParOSol's element).
+
+    Returns ``(inputs, description)``.
+    """
+    from scipy import ndimage
+
+    from benchmarks._parosol import as_parosol_sees, axial_prescribed
+    from voxlung.mechanics.analytic import box_grid
+
+    lab, n = ndimage.label(mask)
+    sizes = ndimage.sum(mask, lab, range(1, n + 1))
+    big = [i + 1 for i, s in enumerate(sizes) if s >= 0.01 * mask.sum()]
+    zr = [np.nonzero(np.any(lab == i, axis=(1, 2)))[0] for i in big]
+    zlo, zhi = max(z.min() for z in zr), min(z.max() for z in zr)
+    slab = mask[zlo:zhi + 1]
+    lab2, n2 = ndimage.label(slab)
+    ends = set(np.unique(lab2[0])) | set(np.unique(lab2[-1]))
+    ends.discard(0)
+    kept = np.isin(lab2, sorted(ends))
+    idx = np.argwhere(kept)
+    lo, hi = idx.min(0), idx.max(0) + 1
+    vs = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    kept = kept[vs]
+    Es = as_parosol_sees(np.where(kept, E[zlo:zhi + 1][vs], 0.0))
+    inputs = {"grid": box_grid(kept.shape, (h, h, h)), "mask": kept, "E": Es, "nu": nu,
+              "prescribed": axial_prescribed(Es, (h, h, h)), "integration": "full"}
+    desc = {"z_slab_voxels": [int(zlo), int(zhi) + 1], "components_spanning": len(big),
+            "voxels_kept": int(kept.sum()), "voxels_of_mask": int(mask.sum()),
+            "pieces_dropped_floating": int(n2 - len(ends)),
+            "voxels_dropped": int(slab.sum() - kept.sum()),
+            "shape_zyx": list(kept.shape), "isotropic_voxel_mm": h,
+            "bcs": "ParOSol axial test: nodes of bottom-layer voxels clamped, top-layer voxel "
+                   "nodes u_x = u_y = 0, u_z = -1 % of the height; lateral faces free"}
+    return inputs, desc
+
+
+def save_inputs(inputs: dict, path: Path) -> Path:
+    """Save inputs (arrays, scalars, the grid, prescribed pairs) to ``.npz``."""
+    arrays = {}
+    for k, v in inputs.items():
+        if k == "grid":
+            g = v.as_dict()
+            arrays["grid__shape"] = np.asarray(g["shape_zyx"])
+            arrays["grid__spacing"] = np.asarray(g["spacing_xyz_mm"])
+            arrays["grid__origin"] = np.asarray(g["origin_xyz_mm"])
+            arrays["grid__direction"] = np.asarray(g["direction"])
+        elif k == "prescribed":
+            arrays["prescribed__fixed"], arrays["prescribed__values"] = v
+        elif isinstance(v, str):
+            arrays["str__" + k] = np.asarray(v)
+        else:
+            arrays[k] = np.asarray(v)
+    path = Path(path)
+    np.savez(path, **arrays)
+    return path
+
+
+def npz_inputs(path: str) -> dict:
+    """Inverse of :func:`save_inputs`."""
+    from voxlung.grid import VoxelGrid
+
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files}
+    out = {"grid": VoxelGrid.from_dict({
+        "shape_zyx": d.pop("grid__shape").tolist(), "spacing_xyz_mm": d.pop("grid__spacing"),
+        "origin_xyz_mm": d.pop("grid__origin"), "direction": d.pop("grid__direction")})}
+    if "prescribed__fixed" in d:
+        out["prescribed"] = (d.pop("prescribed__fixed"), d.pop("prescribed__values"))
+    for k, v in d.items():
+        if k.startswith("str__"):
+            out[k[5:]] = str(v)
+        else:
+            out[k] = v if v.ndim else v.item()
+    return out
+
+
+# --------------------------------------------------------------------------- cases
+def _conv(info) -> dict:
+    return {"iterations": int(info.iterations), "converged": bool(info.converged),
+            "final_residual": float(info.residuals[-1]) if info.residuals else None,
+            "rtol": float(info.rtol)}
+
+
+def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8,
+             maxiter: int = 500, keep_solution: bool = False) -> dict:
+    """Declare, discretise, build GMG, solve: loaded inputs → solution (timed as a whole)."""
+    t0 = time.perf_counter()
+    problem = _mech.make_problem(inputs)
+    op, b, uD = _mech.discretise(problem)
+    t1 = time.perf_counter()
+    mg = _mech.build_gmg(op, mg_options)
+    t2 = time.perf_counter()
+    x, info = _mech.solve(op, b, preconditioner=mg, rtol=rtol, maxiter=maxiter)
+    t3 = time.perf_counter()
+    out = {"phases": {"discretise_s": t1 - t0, "setup_s": t2 - t1, "solve_s": t3 - t2},
+           "convergence": _conv(info), "dofs": op.n_free,
+           "active_voxels": op.n_active_voxels, "levels": len(info.levels)}
+    if keep_solution:
+        out["solution"] = _mech.nodal_mm(problem, x, uD)
+    return out
+
+
+def amg_case(inputs: dict, *, rtol: float = 1e-8, maxiter: int = 500) -> dict:
+    """Declare, discretise, assemble, pyamg setup, PCG (phases timed apart)."""
+    t0 = time.perf_counter()
+    problem = _mech.make_problem(inputs)
+    op, b, _ = _mech.discretise(problem)
+    t1 = time.perf_counter()
+    A, nodes, ml, t_asm, t_setup = _mech.build_amg(op)
+    t2 = time.perf_counter()
+    _, info = _mech.amg_solve(A, nodes, ml, b, rtol=rtol, maxiter=maxiter)
+    t3 = time.perf_counter()
+    return {"phases": {"discretise_s": t1 - t0, "assembly_s": t_asm, "setup_s": t_setup,
+                       "solve_s": t3 - t2},
+            "convergence": _conv(info), "dofs": op.n_free, "levels": len(ml.levels)}
+
+
+def parosol_case(inputs: dict, *, rtol: float = 1e-8, ranks: int = 2,
+                 keep_solution: bool = False, poll_memory: bool = False) -> dict:
+    """ParOSol's axial test on ``inputs["E"]`` (wall time = measured by the caller)."""
+    from benchmarks._parosol import run_parosol
+
+    h = float(np.asarray(inputs["grid"].spacing)[0])
+    res = run_parosol(np.asarray(inputs["E"]), (h, h, h), nu=float(inputs["nu"]), tol=rtol,
+                      ranks=ranks, poll_memory=poll_memory)
+    from voxlung.mechanics.operator import active_nodes
+
+    fixed = np.asarray(inputs["prescribed"][0])
+    active = active_nodes(np.asarray(inputs["E"]))
+    dofs = int((active[..., None] & ~fixed).sum())
+    out = {"phases": {"parosol_wall_s": res["wall_s"], "parosol_solving_s": res["solve_s"],
+                      "parosol_constant_s": res["setup_s"],
+                      "parosol_overall_s": res["overall_s"]},
+           "convergence": {"iterations": res["iterations"], "converged": res["converged"],
+                           "final_residual": res["residual"], "rtol": rtol},
+           "dofs": dofs, "ranks": ranks}
+    if poll_memory:
+        out["memory"] = res.get("memory")
+    if keep_solution:
+        out["solution"] = res["displacement"]
+    return out
+
+
+def sequence_case(inputs: dict, *, E2, gravity_inputs: dict, mg_options: dict | None = None,
+                  rtol: float = 1e-8, maxiter: int = 500) -> dict:
+    """Repeated solves: cold, adjoint, a second load pattern, then a solve after E changes.
+
+    1. *cold*: declare, discretise, build GMG, solve (pressure).
+    2. *adjoint*: same operator, right-hand side ``g = u`` (the gradient of ½‖u‖²),
+       reusing the forward preconditioner; no warm start.
+    3. *second load pattern*: gravity (density × g) as a second right-hand side on
+       the same operator and preconditioner (its discretisation is timed too).
+    4. *E changed*: a new declaration with ``E2``; the GMG is updated
+       (``GeometricMultigrid.update``) or rebuilt, and CG starts from the cold
+       solution (warm start).
+    """
+    t0 = time.perf_counter()
+    p1 = _mech.make_problem(inputs)
+    op, b, _ = _mech.discretise(p1)
+    t1 = time.perf_counter()
+    mg = _mech.build_gmg(op, mg_options)
+    t2 = time.perf_counter()
+    x1, i1 = _mech.solve(op, b, preconditioner=mg, rtol=rtol, maxiter=maxiter)
+    t3 = time.perf_counter()
+    g = x1 * op.free
+    _, ia = _mech.solve(op, g, preconditioner=mg, rtol=rtol, maxiter=maxiter)
+    t4 = time.perf_counter()
+    pg = _mech.make_problem({**inputs, **gravity_inputs})
+    _, bg, _ = _mech.discretise(pg)
+    if bg.shape != b.shape:
+        raise RuntimeError("the gravity pattern was discretised on another lattice")
+    t5 = time.perf_counter()
+    _, ig = _mech.solve(op, bg, preconditioner=mg, rtol=rtol, maxiter=maxiter)
+    t6 = time.perf_counter()
+    p2 = _mech.make_problem({**inputs, "E": E2})
+    op2, b2, _ = _mech.discretise(p2)
+    t7 = time.perf_counter()
+    mg2, how = _mech.update_gmg(mg, op2, mg_options)
+    t8 = time.perf_counter()
+    _, i2 = _mech.solve(op2, b2, preconditioner=mg2, rtol=rtol, maxiter=maxiter, x0=x1)
+    t9 = time.perf_counter()
+    return {"phases": {"cold_s": t3 - t0, "cold_discretise_s": t1 - t0,
+                       "cold_setup_s": t2 - t1, "cold_solve_s": t3 - t2,
+                       "adjoint_s": t4 - t3, "pattern2_s": t6 - t4,
+                       "pattern2_discretise_s": t5 - t4, "pattern2_solve_s": t6 - t5,
+                       "second_s": t9 - t6, "second_discretise_s": t7 - t6,
+                       "second_update_s": t8 - t7, "second_solve_s": t9 - t8},
+            "convergence": _conv(i1),
+            "sub_convergence": {"cold": _conv(i1), "adjoint": _conv(ia),
+                                "pattern2": _conv(ig), "second": _conv(i2)},
+            "preconditioner_refresh": how, "dofs": op.n_free}
