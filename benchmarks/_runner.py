@@ -352,6 +352,31 @@ def child_peak_rss(build: str, build_kwargs: dict, run: str, *, run_kwargs: dict
     return out
 
 
+def probe_inputs(mb: float) -> np.ndarray:
+    """Calibration input of :func:`child_peak_rss`: ``mb`` MB of touched memory."""
+    return np.ones(int(mb * 2**20) // 8)
+
+
+def probe_run(inputs: np.ndarray, *, mb: float) -> dict:
+    """Calibration case: allocates and touches ``mb`` MB more, then frees it."""
+    extra = np.ones(int(mb * 2**20) // 8)
+    s = float(extra[::4096].sum() + inputs[::4096].sum())
+    del extra
+    return {"dofs": int(mb * 2**20) // 8, "note": f"checksum {s:g}"}
+
+
+def memory_method_check(mb: float = 64.0) -> dict:
+    """Run :func:`child_peak_rss` on a case that allocates exactly ``mb`` MB over inputs
+    of ``2 mb`` MB: the measured growth should be ``mb`` (and not count the inputs)."""
+    m = child_peak_rss("benchmarks._runner:probe_inputs", {"mb": 2 * mb},
+                       "benchmarks._runner:probe_run", run_kwargs={"mb": mb})
+    if "error" in m:
+        return m
+    return {"allocated_MB": mb, "inputs_MB": 2 * mb, "measured_growth_MB":
+            m["peak_rss_growth_MB"], "relative_error": m["peak_rss_growth_MB"] / mb - 1.0,
+            "method": m["method"]}
+
+
 def process_tree_peak_rss(proc: subprocess.Popen, *, exe_name: str | None = None,
                           interval_s: float = 0.02, timeout_s: float | None = None) -> dict:
     """Wait for ``proc`` while sampling the peak RSS of it and its descendants.

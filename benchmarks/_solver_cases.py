@@ -187,7 +187,8 @@ def axial_slab_inputs(mask: np.ndarray, E: np.ndarray, *, h: float, nu: float) -
     desc = {"z_slab_voxels": [int(zlo), int(zhi) + 1], "components_spanning": len(big),
             "voxels_kept": int(kept.sum()), "voxels_of_mask": int(mask.sum()),
             "pieces_dropped_floating": int(n2 - len(ends)),
-            "voxels_dropped": int(slab.sum() - kept.sum()),
+            "voxels_dropped_floating": int(slab.sum() - kept.sum()),
+            "voxels_outside_slab": int(mask.sum() - slab.sum()),
             "shape_zyx": list(kept.shape), "isotropic_voxel_mm": h,
             "bcs": "ParOSol axial test: nodes of bottom-layer voxels clamped, top-layer voxel "
                    "nodes u_x = u_y = 0, u_z = -1 % of the height; lateral faces free"}

@@ -39,6 +39,11 @@ Sections:
 ``targets``
     Issue 8's targets, each with the measured value, the limit and met/missed.
 
+GMG variants are named ``mg_options`` (default: ``box`` and ``topology``
+coarsening); e.g. the Galerkin-vs-rediscretised comparison of the multigrid
+docstring is ``--variant redisc='{"coarse": "rediscretise"}' --variant
+galerkin='{"coarse": "galerkin"}'``.
+
 The ``quick`` mode (``run_benchmark(path, quick=True)``, ``voxlung bench solver
 --quick``) uses tiny sizes, no real data and no peer but pyamg: a smoke test in
 well under a minute. Nothing is written outside the JSON's folder and a
@@ -71,6 +76,7 @@ from benchmarks._runner import (  # noqa: E402
     child_peak_rss,
     convergence,
     measure,
+    memory_method_check,
     print_table,
     ratio,
     target_row,
@@ -657,6 +663,8 @@ def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, pyamg_max:
         tmp = Path(tmpd)
         cfg = _Config(variants=variants, repeat=repeat, rtol=rtol, memory=memory, tmp=tmp,
                       quick=quick, parosol_ranks=parosol_ranks)
+        if memory:
+            results["memory_method_check"] = memory_method_check(32.0)
         prepared = _prepare_lungs(tmp, cfg, popi and ("popi" in sections
                                                        or "repeated_solves" in sections),
                                   phantom and "phantom" in sections)

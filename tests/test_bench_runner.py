@@ -1,0 +1,152 @@
+"""The benchmark measuring helpers: fair timing, child-process memory, refused ratios.
+
+No wall-clock assertions: these check what is timed and reported, not how fast.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from voxlung.bench import benchmarks_dir
+
+sys.path.insert(0, str(benchmarks_dir().parent))
+
+from benchmarks import _mech, _runner  # noqa: E402
+from benchmarks import _solver_cases as sc  # noqa: E402
+
+
+def test_measure_refuses_to_time_under_tracemalloc():
+    tracemalloc.start()
+    try:
+        with pytest.raises(RuntimeError, match="tracemalloc"):
+            _runner.measure(lambda: None)
+    finally:
+        tracemalloc.stop()
+
+
+def test_measure_warms_up_untimed_repeats_at_least_three_times_and_collects_phases():
+    calls = {"case": 0, "warm": 0}
+
+    def case():
+        calls["case"] += 1
+        return {"phases": {"setup_s": 1.0, "solve_s": float(calls["case"])},
+                "convergence": {"iterations": 5, "converged": True, "final_residual": 1e-9}}
+
+    def warm():
+        calls["warm"] += 1
+
+    t = _runner.measure(case, repeat=1, warmup=1, warmup_fn=warm)
+    assert calls == {"case": 3, "warm": 1}
+    assert len(t.times) == 3
+    assert t.phase_medians() == {"setup_s": 1.0, "solve_s": 2.0}
+    d = t.as_dict()
+    assert d["repeats"] == 3 and "smaller instance" in d["warmup"]
+    assert _runner.convergence(t.results)["converged"] is True
+
+
+def test_convergence_is_false_when_any_repeat_failed():
+    res = [{"convergence": {"iterations": 10, "converged": True, "final_residual": 1e-9}},
+           {"convergence": {"iterations": 500, "converged": False, "final_residual": 1e-3}}]
+    c = _runner.convergence(res)
+    assert c["converged"] is False and c["final_residual"] == 1e-3
+
+
+def test_ratio_is_refused_when_a_side_did_not_converge_or_is_missing():
+    ok = _runner.ratio(1.0, 4.0)
+    assert ok["value"] == 0.25
+    bad = _runner.ratio(1.0, 4.0, den_converged=False)
+    assert bad["value"] is None and "did not converge" in bad["reason"]
+    unknown = _runner.ratio(1.0, 4.0, num_converged=None)
+    assert unknown["value"] is None and "unknown" in unknown["reason"]
+    missing = _runner.ratio(None, 4.0)
+    assert missing["value"] is None and "not measured" in missing["reason"]
+
+
+def test_target_row_is_computed_and_null_when_coverage_is_incomplete():
+    assert _runner.target_row("t", measured=12, limit=15, unit="it", description="")["met"]
+    assert not _runner.target_row("t", measured=16, limit=15, unit="it", description="")["met"]
+    row = _runner.target_row("t", measured=12, limit=15, unit="it", description="",
+                             coverage_ok=False, reason="sizes 8..14 only")
+    assert row["met"] is None and row["reason"] == "sizes 8..14 only"
+    assert _runner.target_row("t", measured=None, limit=1, unit="x",
+                              description="")["met"] is None
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/clear_refs"), reason="Linux /proc only")
+def test_child_memory_counts_the_case_not_its_inputs():
+    """64 MB allocated over 128 MB of inputs: the growth is ~64 MB, not 192."""
+    m = _runner.memory_method_check(64.0)
+    assert "error" not in m, m
+    assert abs(m["measured_growth_MB"] - 64.0) < 8.0
+
+
+def test_unknown_gmg_option_is_unsupported_not_a_crash():
+    op, _, _ = _mech.discretise(_mech.make_problem(sc.cube_inputs(4)))
+    with pytest.raises(_mech.Unsupported):
+        _mech.build_gmg(op, {"no_such_option": 1})
+
+
+def test_box_coarsening_is_the_implicit_behaviour_of_a_gmg_without_the_option():
+    opts, note = _mech.effective_mg_options({"coarsening": "box", "degree": 6})
+    if "coarsening" in _mech._gmg_parameters():
+        assert opts == {"coarsening": "box", "degree": 6} and note is None
+    else:
+        assert opts == {"degree": 6} and "no 'coarsening' option" in note
+
+
+def test_gmg_case_builds_a_fresh_problem_each_call_and_reports_phases():
+    inputs = sc.cube_inputs(6)
+    a = sc.gmg_case(inputs, keep_solution=True)
+    b = sc.gmg_case(inputs, keep_solution=True)
+    assert set(a["phases"]) == {"discretise_s", "setup_s", "solve_s"}
+    assert a["convergence"]["converged"] and a["dofs"] > 0
+    np.testing.assert_allclose(a["solution"], b["solution"], rtol=0, atol=1e-12)
+
+
+def test_axial_slab_keeps_only_constrained_pieces():
+    mask = np.zeros((6, 8, 12), bool)
+    mask[0:6, 1:7, 1:5] = True        # spans the slab
+    mask[1:6, 1:7, 7:11] = True       # second big piece, starts one layer higher
+    mask[3, 3, 6] = False
+    E = np.where(mask, 1000.0, 0.0)
+    inputs, desc = sc.axial_slab_inputs(mask, E, h=2.0, nu=0.3)
+    assert desc["z_slab_voxels"] == [1, 6]   # the common z-range of both pieces
+    assert inputs["integration"] == "full"
+    fixed = inputs["prescribed"][0]
+    assert fixed[0].any() and fixed[-1].any()
+    sol = _mech.make_problem(inputs).solve(rtol=1e-8)   # well posed: no floating piece
+    assert np.isfinite(sol.nodal_displacement).all()
+
+
+def test_inputs_round_trip_through_npz(tmp_path):
+    inputs = sc.two_blocks_inputs(4)
+    back = sc.npz_inputs(str(sc.save_inputs(inputs, tmp_path / "x.npz")))
+    assert back["grid"] == inputs["grid"]
+    assert set(back) == set(inputs)
+    np.testing.assert_array_equal(back["mask"], inputs["mask"])
+    assert back["pleural_pressure"] == inputs["pleural_pressure"]
+
+
+def test_quick_benchmark_writes_only_its_json(tmp_path, monkeypatch):
+    """Issue 7: a benchmark writes into its output folder or a temporary folder only."""
+    bench = __import__("voxlung.bench", fromlist=["load_benchmark"]).load_benchmark("solver")
+    work = tmp_path / "cwd"
+    out = tmp_path / "out"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    doc = bench.run_benchmark(out / "solver.json", quick=True,
+                              sections=["two_blocks", "repeated_solves"], memory=False)
+    assert sorted(p.name for p in out.iterdir()) == ["solver.json"]
+    assert list(work.iterdir()) == []
+    data = json.loads((out / "solver.json").read_text(encoding="utf-8"))
+    assert data["results"]["mode"] == "quick"
+    ids = {r["id"] for r in doc["results"]["targets"]}
+    assert {"second_solve_after_E_change", "adjoint_solve", "popi_2mm_iterations"} <= ids
+    rep = data["results"]["repeated_solves"]["variants"]
+    assert any(v.get("supported") for v in rep.values())
