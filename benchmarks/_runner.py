@@ -258,6 +258,21 @@ def _trim_heap() -> None:
         pass
 
 
+#: (label, VmHWM kB, VmRSS kB) recorded by :func:`mark` inside a memory child
+_MARKS: list | None = None
+
+
+def mark(label: str) -> None:
+    """Record the peak and current RSS at a phase boundary of a case (memory children only).
+
+    A no-op in the benchmark process; in a memory child the phases' figures come
+    back as ``memory["phases"]`` (growth over the loaded inputs), the profile of
+    where the memory goes.
+    """
+    if _MARKS is not None:
+        _MARKS.append((label, _proc_status_kb("VmHWM"), _proc_status_kb("VmRSS")))
+
+
 def _resolve(qualname: str) -> Callable:
     mod, _, name = qualname.partition(":")
     return getattr(importlib.import_module(mod), name)
@@ -276,14 +291,18 @@ def _child_main() -> int:
     rss0 = _proc_status_kb("VmRSS")
     reset = _reset_high_water_mark()
     hwm0 = _proc_status_kb("VmHWM")
+    runner = importlib.import_module("benchmarks._runner")  # not __main__: the cases' copy
+    runner._MARKS = []
     t0 = time.perf_counter()
     out = run(inputs, **run_kwargs)
     wall = time.perf_counter() - t0
     hwm = _proc_status_kb("VmHWM")
+    marks = runner._MARKS
+    runner._MARKS = None
     keep = {k: v for k, v in (out or {}).items()
             if k in ("dofs", "convergence", "phases", "active_voxels", "note")}
     answer = {"rss_inputs_kB": rss0, "hwm_kB": hwm, "hwm_reset": reset, "hwm_start_kB": hwm0,
-              "wall_s": wall, **keep}
+              "wall_s": wall, "marks": marks, **keep}
     sys.stdout.write("\n" + _CHILD_MARK + json.dumps(answer, default=json_default) + "\n")
     sys.stdout.flush()
     return 0
@@ -347,6 +366,10 @@ def child_peak_rss(build: str, build_kwargs: dict, run: str, *, run_kwargs: dict
     for k in ("dofs", "convergence", "active_voxels", "note"):
         if k in a:
             out[k] = a[k]
+    if a.get("marks") and a["hwm_reset"]:
+        out["phases"] = {lab: {"peak_growth_MB": (h - base) / 1024.0,
+                               "rss_growth_MB": (r - base) / 1024.0}
+                         for lab, h, r in a["marks"] if h is not None and r is not None}
     if a.get("dofs"):
         out["bytes_per_dof"] = growth_mb * 2**20 / a["dofs"]
     return out

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import _mech
+from benchmarks._runner import mark
 
 #: Element of each ``integration`` setting, for the labels of every column.
 ELEMENT = {"sri": "hex8, selective reduced integration (voxlung default 'sri')",
@@ -249,10 +250,13 @@ def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8
     problem = _mech.make_problem(inputs)
     op, b, uD = _mech.discretise(problem)
     t1 = time.perf_counter()
+    mark("discretised")
     mg = _mech.build_gmg(op, mg_options)
     t2 = time.perf_counter()
+    mark("preconditioner built")
     x, info = _mech.solve(op, b, preconditioner=mg, rtol=rtol, maxiter=maxiter)
     t3 = time.perf_counter()
+    mark("solved")
     out = {"phases": {"discretise_s": t1 - t0, "setup_s": t2 - t1, "solve_s": t3 - t2},
            "convergence": _conv(info), "dofs": op.n_free,
            "active_voxels": op.n_active_voxels, "levels": len(info.levels)}
@@ -267,10 +271,13 @@ def amg_case(inputs: dict, *, rtol: float = 1e-8, maxiter: int = 500) -> dict:
     problem = _mech.make_problem(inputs)
     op, b, _ = _mech.discretise(problem)
     t1 = time.perf_counter()
+    mark("discretised")
     A, nodes, ml, t_asm, t_setup = _mech.build_amg(op)
     t2 = time.perf_counter()
+    mark("assembled + AMG set up")
     _, info = _mech.amg_solve(A, nodes, ml, b, rtol=rtol, maxiter=maxiter)
     t3 = time.perf_counter()
+    mark("solved")
     return {"phases": {"discretise_s": t1 - t0, "assembly_s": t_asm, "setup_s": t_setup,
                        "solve_s": t3 - t2},
             "convergence": _conv(info), "dofs": op.n_free, "levels": len(ml.levels)}

@@ -624,7 +624,8 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
 
 def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, pyamg_max: int = 64,
                   parosol_max: int = 128, repeat: int = 3, popi: bool = True,
-                  phantom: bool = True, variants: dict | None = None, memory: bool = True,
+                  phantom: bool = True, popi_parosol: bool = True,
+                  variants: dict | None = None, memory: bool = True,
                   sections=None, png=None, rtol: float = 1e-8, parosol_ranks: int = 2) -> dict:
     """Run the sections and write the JSON (``quick``: a smoke test, well under a minute).
 
@@ -692,6 +693,9 @@ def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, pyamg_max:
                     results["popi"][ev] = section_lungs(cfg, f"popi_2mm_{ev}",
                                                         prepared[f"popi_{ev}"],
                                                         warm_npz=warm_npz)
+            if "popi_hu" in prepared and not popi_parosol:
+                results["popi_parosol"] = {"reason": "not requested (--no-popi-parosol)"}
+            elif "popi_hu" in prepared:
                 _log("POPI: ParOSol axial test on the lung voxels")
                 slab = sc.npz_inputs(str(prepared["popi_slab"]))
                 results["popi_parosol"] = {
@@ -759,6 +763,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-8)
     ap.add_argument("--no-popi", action="store_true")
     ap.add_argument("--no-phantom", action="store_true")
+    ap.add_argument("--no-popi-parosol", action="store_true",
+                    help="skip ParOSol's axial test on the POPI lungs (minutes per run)")
     ap.add_argument("--no-memory", action="store_true", help="skip the memory children")
     ap.add_argument("--sections", nargs="*", help="subset of sections to run")
     ap.add_argument("--variant", action="append", metavar="NAME=JSON",
@@ -768,7 +774,8 @@ def main(argv=None) -> int:
     variants = dict(_parse_variant(v) for v in a.variant) if a.variant else None
     run_benchmark(a.json, quick=a.quick, sizes=a.sizes, pyamg_max=a.pyamg_max,
                   parosol_max=a.parosol_max, repeat=a.repeat, popi=not a.no_popi,
-                  phantom=not a.no_phantom, variants=variants, memory=not a.no_memory,
+                  phantom=not a.no_phantom, popi_parosol=not a.no_popi_parosol,
+                  variants=variants, memory=not a.no_memory,
                   sections=a.sections, rtol=a.rtol, parosol_ranks=a.parosol_ranks)
     print(f"wrote {a.json}")
     return 0
