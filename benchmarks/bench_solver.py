@@ -635,13 +635,38 @@ def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, pyamg_max:
         Output JSON; the Pareto PNG goes next to it. Nothing else is written outside
         a temporary folder.
     quick : bool
-        Tiny sizes, no real data, no ParOSol above 8³, memory children for the GMG
-        cubes only.
+        Tiny sizes, no real data, no ParOSol above 8³, one memory child, one numba
+        thread (a smoke test of every code path, not a measurement).
     variants : dict name -> mg_options, optional
         GMG variants (default :data:`DEFAULT_VARIANTS`).
     sections : iterable of str, optional
         Subset of ``cubes, popi, phantom, two_blocks, repeated_solves, accuracy``.
     """
+    if quick:
+        # a smoke test: one numba thread keeps it well under a minute even on a loaded
+        # 2-core machine, where a 2-thread team can be many times slower (issue 8 item 4)
+        import numba
+
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            return _run_benchmark(json_path, quick=True, sizes=sizes, pyamg_max=pyamg_max,
+                                  parosol_max=parosol_max, repeat=repeat, popi=popi,
+                                  phantom=phantom, popi_parosol=popi_parosol,
+                                  variants=variants, memory=memory, sections=sections,
+                                  png=png, rtol=rtol, parosol_ranks=parosol_ranks)
+        finally:
+            numba.set_num_threads(threads)
+    return _run_benchmark(json_path, quick=False, sizes=sizes, pyamg_max=pyamg_max,
+                          parosol_max=parosol_max, repeat=repeat, popi=popi, phantom=phantom,
+                          popi_parosol=popi_parosol, variants=variants, memory=memory,
+                          sections=sections, png=png, rtol=rtol, parosol_ranks=parosol_ranks)
+
+
+def _run_benchmark(json_path, *, quick, sizes, pyamg_max, parosol_max, repeat, popi, phantom,
+                   popi_parosol, variants, memory, sections, png, rtol, parosol_ranks) -> dict:
+    import numba
+
     t_start = time.perf_counter()
     variants = dict(DEFAULT_VARIANTS if variants is None else variants)
     all_sections = ("cubes", "popi", "phantom", "two_blocks", "repeated_solves", "accuracy")
@@ -654,6 +679,7 @@ def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, pyamg_max:
     if png is None and json_path is not None:
         png = Path(json_path).with_suffix(".pareto.png")
     results: dict = {"mode": "quick" if quick else "full", "rtol": rtol,
+                     "numba_threads": numba.get_num_threads(),
                      "variants": variants,
                      "timing_method": "median of >= 3 repeats after untimed warm-up (a smaller "
                                       "instance of the same case), never under tracemalloc",
