@@ -43,12 +43,14 @@ def make_problem(inputs: dict) -> MechanicsProblem:
 
 
 def discretise(problem: MechanicsProblem):
-    """``(operator, rhs, prescribed_values_or_None)`` in kernel units."""
-    return problem.system()
+    """``(operator, rhs, prescribed_values_or_None)`` in kernel units (a fresh system)."""
+    s = problem.discretise()
+    return s.operator, s.rhs, s.prescribed
 
 
 def _gmg_parameters() -> set:
     return set(inspect.signature(GeometricMultigrid.__init__).parameters) - {"self", "op"}
+
 
 
 def effective_mg_options(mg_options: dict | None) -> tuple[dict, str | None]:
@@ -64,32 +66,27 @@ def effective_mg_options(mg_options: dict | None) -> tuple[dict, str | None]:
 
 
 def build_gmg(op, mg_options: dict | None):
-    """``GeometricMultigrid(op, **mg_options)``; :class:`Unsupported` for unknown options."""
+    """The GMG preconditioner of the registry (``build("gmg", op, **mg_options)``);
+    :class:`Unsupported` for options this version does not know."""
+    from voxlung.errors import InputError
+    from voxlung.mechanics import preconditioners as pre
+
     opts, _ = effective_mg_options(mg_options)
     try:
-        return GeometricMultigrid(op, **opts)
-    except TypeError as exc:  # an option this version does not have
-        raise Unsupported(f"GeometricMultigrid does not accept {opts}: {exc}") from None
-    except ValueError as exc:  # an option value this version does not have
+        return pre.build("gmg", op, **opts)
+    except (TypeError, InputError) as exc:  # an option (or value) this version does not have
         if set(opts) - {"coarse", "degree", "smooth_ratio", "coarse_nodes", "max_levels"}:
             raise Unsupported(f"GeometricMultigrid rejects {opts}: {exc}") from None
         raise
 
 
 def update_gmg(mg, op, mg_options: dict | None):
-    """Refresh ``mg`` for a new operator (new E); returns ``(mg, how)``.
-
-    Uses ``mg.update`` when this voxlung has it (issue 8's cheap repeated
-    solves), else rebuilds and says so.
-    """
-    upd = getattr(mg, "update", None)
-    if callable(upd):
-        try:
-            out = upd(op)
-        except TypeError:
-            out = upd(E=op.E)
-        return (out if isinstance(out, GeometricMultigrid) else mg), "GeometricMultigrid.update"
-    return build_gmg(op, mg_options), "rebuild (GeometricMultigrid has no update())"
+    """Refresh ``mg`` for a new operator (new E) with the protocol's ``update``; returns
+    ``(mg, how)``: a real refresh when ``GeometricMultigrid.update`` exists, else a rebuild."""
+    real = callable(getattr(mg.mg, "update", None))
+    mg.update(op)
+    return mg, ("GeometricMultigrid.update" if real
+                else "rebuild (GeometricMultigrid has no update())")
 
 
 def solve(op, b, *, preconditioner, rtol: float, maxiter: int = 500, x0=None):
