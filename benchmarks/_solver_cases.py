@@ -33,11 +33,12 @@ SUPINE_GRAVITY = (0.0, 9.80665, 0.0)
 
 # --------------------------------------------------------------------------- inputs
 def problem_inputs(problem) -> dict:
-    """The constructor arguments of a factory-made problem (its public attributes)."""
-    keys = ("grid", "mask", "E", "nu", "anchors", "pleural_pressure", "pressure_faces",
-            "pressure_toward", "density", "gravity", "support_stiffness", "support_faces",
-            "prescribed", "nodal_forces", "integration")
-    return {k: getattr(problem, k) for k in keys if getattr(problem, k, None) is not None}
+    """The constructor arguments of a factory-made problem (the fields of its frozen
+    declaration that are set)."""
+    import dataclasses
+
+    return {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem)
+            if f.init and getattr(problem, f.name) is not None}
 
 
 def cube_inputs(n: int, *, integration: str = "sri", seed: int = 0,
