@@ -1,0 +1,35 @@
+"""Smoke test of the fusion benchmark's quick mode (no wall-clock assertions)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_fusion.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("bench_fusion", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_quick_benchmark_writes_complete_json(tmp_path):
+    """``main(['--json', F, '--quick'])`` writes strict JSON with the three parts: spectral
+    timings against one FFT (ratios positive), CG iterations, and the α sweep with each rule."""
+    out = tmp_path / "fusion.json"
+    assert _load().main(["--json", str(out), "--quick"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["benchmark"] == "fusion" and doc["quick"] is True
+    res = doc["results"]
+    assert {r["dtype"] for r in res["spectral"]} == {"float64", "float32"}
+    for r in res["spectral"]:
+        assert r["fusion_repeats"] >= 3 and r["ratio_vs_rfft"] > 0 and r["ratio_vs_fft_c2c"] > 0
+    assert res["target"]["applies"] is False  # quick sizes are not the 256³ target
+    assert all(0 < c["iterations"] < 50 for c in res["cg"])
+    sweep = res["alpha_sweep"]
+    assert len(sweep["alpha"]) == len(sweep["rms_error_mm"])
+    assert set(sweep["rules"]) == {"gcv", "discrepancy", "lcurve"}
+    assert sweep["optimal_rms_error_mm"] < sweep["registration_rms_error_mm"]
