@@ -7,6 +7,8 @@ Notation: ``g = f − u_model``, ``d = u_dir − u_model``; the Euler–Lagrange
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -15,6 +17,7 @@ import scipy.sparse.linalg as spla
 from voxlung.errors import ConvergenceError, InputError
 from voxlung.fusion import fuse, make_fusion_case
 from voxlung.grid import VoxelGrid
+from voxlung.io.jsonio import to_json
 
 SPACING = (0.9, 1.3, 2.5)  # (x, y, z) mm: anisotropic on purpose
 
@@ -279,9 +282,10 @@ def test_lcurve_and_spatial_tau_rules(case12):
     assert r.alpha_rule == "lcurve" and r.method == "cg" and r.alpha in r.curve["alpha"]
     r = fuse(c.u_model, c.u_dir, grid=c.grid, alpha="auto", beta=2.0, tau=tau,
              noise_mm=c.noise_mm, alphas=np.logspace(-2, 3, 6))
-    assert r.alpha_rule == "discrepancy"
-    if r.curve["bracketed"]:
-        assert r.curve["chosen"]["residual_norm"] == pytest.approx(r.curve["target"], rel=1e-3)
+    assert r.alpha_rule == "discrepancy" and r.curve["bracketed"]
+    assert r.curve["chosen"]["residual_norm"] == pytest.approx(r.curve["target"], rel=1e-3)
+    doc = json.loads(to_json(r.as_dict()))  # strict JSON a report can plot
+    assert doc["curve"]["alpha"] == list(np.logspace(-2, 3, 6)) and doc["iterations"] > 0
     with pytest.raises(InputError, match="gcv"):
         fuse(c.u_model, c.u_dir, grid=c.grid, alpha="auto", beta=2.0, tau=tau, alpha_rule="gcv")
 
