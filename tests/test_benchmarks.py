@@ -39,8 +39,9 @@ def _only(cwd, *allowed):
 
 def test_solver_quick(tmp_path):
     r = _bench("solver", tmp_path)["results"]
-    assert {"cubes", "accuracy", "popi", "coarse_operator"} <= set(r)
-    assert r["cubes"] and all(c["iterations"] > 0 for c in r["cubes"])
+    assert {"cubes", "accuracy", "popi", "targets", "repeated_solves"} <= set(r)
+    assert r["cubes"] and all(v["convergence"]["iterations"] > 0 and v["convergence"]["converged"]
+                              for c in r["cubes"] for v in c["gmg"].values() if v["supported"])
     _only(tmp_path, "x.pareto.png")
 
 
