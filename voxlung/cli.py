@@ -21,6 +21,7 @@ _COMMAND_MODULES = (
     "voxlung.bench",
     "voxlung.phantom.cli",
     "voxlung.registration.cli",
+    "voxlung.scene_cli",
 )
 
 

@@ -1,0 +1,555 @@
+"""From a scene to a run folder: build the lung model, decide the effects, solve the cycle.
+
+:func:`build_model` turns a :class:`~voxlung.scene.Scene` into a :class:`LungModel`
+(grid, lung mask, anchors, E, density, landmarks) — the one factory shared by
+the ``run``, ``effects`` and ``compare`` commands, the tests, the benchmarks and
+the notebooks. :func:`scene_numbers` measures the scales the "auto" decisions
+need; :func:`solve_cycle` builds only the operators of the enabled effects and
+solves the linear drained cycle by superposition; :func:`run_scene` writes the
+run folder (see :func:`write_cycle`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from voxlung.breathing import (
+    QUIET_BREATHING,
+    Waveform,
+    compliance_ml_per_cmh2o,
+    csv_waveform,
+    gravity_ramp,
+    output_times,
+    principal_strains,
+    seed_waveform,
+    sinusoid_waveform,
+    superpose,
+    voxel_strain,
+)
+from voxlung.effects import (
+    THRESHOLDS,
+    EffectDecision,
+    SceneNumbers,
+    decide_effects,
+    require_built,
+    revise_nonlinear,
+)
+from voxlung.errors import InputError
+from voxlung.grid import VoxelGrid
+from voxlung.scene import HU_PRESETS, Scene, SceneError
+
+__all__ = ["LungModel", "build_model", "scene_numbers", "hu_to_E", "hu_to_density",
+           "CycleResult", "solve_cycle", "UnsupportedGravityError", "LargeStrainWarning",
+           "volume_change_ml"]
+
+
+class UnsupportedGravityError(InputError):
+    """Gravity is on but nothing that can carry the lung's weight is (no chest-wall support)."""
+
+
+class LargeStrainWarning(UserWarning):
+    """The linear model's peak strain exceeds the small-strain threshold."""
+
+
+# ------------------------------------------------------------------ material rules
+def hu_to_density(hu: np.ndarray) -> np.ndarray:
+    """Mass density from HU, kg/m³: ``ρ = HU + 1000`` (water 1000, air ≈ 0), clipped to
+    [1.2, 2000]."""
+    return np.clip(np.asarray(hu, dtype=np.float64) + 1000.0, 1.2, 2000.0)
+
+
+def hu_to_E(hu: np.ndarray, preset: str = "gibson-ashby") -> np.ndarray:
+    """Young's modulus from HU by a named rule of :data:`voxlung.scene.HU_PRESETS`, Pa:
+    ``E = E_ref (ρ/ρ_ref)^n`` with ``ρ = HU + 1000`` kg/m³ clipped, E clipped."""
+    if preset not in HU_PRESETS:
+        raise InputError(f"unknown HU rule preset {preset!r}; allowed: {sorted(HU_PRESETS)}")
+    p = HU_PRESETS[preset]
+    rho = np.clip(np.asarray(hu, dtype=np.float64) + 1000.0, p["rho_min_kg_m3"],
+                  p["rho_max_kg_m3"])
+    E = p["E_ref_Pa"] * (rho / p["rho_ref_kg_m3"]) ** p["n"]
+    return np.clip(E, p["E_min_Pa"], p["E_max_Pa"])
+
+
+# ------------------------------------------------------------------ the model
+@dataclass(frozen=True)
+class LungModel:
+    """The lung a scene models, on the reference (end-exhale) grid.
+
+    Attributes
+    ----------
+    grid : VoxelGrid
+    masks : dict of bool arrays ``grid.shape``
+        ``"lungs"`` (the mechanics domain), ``"lung_left"``, ``"lung_right"``, ``"apex"``,
+        ``"hilum"`` (subsets of the lungs).
+    E : ndarray, Pa
+        Young's modulus as declared (0 outside the lungs).
+    density : ndarray, kg/m³
+    ct : ndarray or None
+        Reference CT, HU.
+    landmarks : ndarray ``(n, 3)`` or None
+        Reference landmark positions, LPS mm (phantom truth).
+    landmarks_inhale : ndarray ``(n, 3)`` or None
+        The same landmarks at end-inhale (phantom truth), for comparison.
+    phase_volume_change_ml : float or None
+        Lung volume change between the reference and the inhale phase (segmented), mL.
+    description : str
+    """
+
+    grid: VoxelGrid
+    masks: dict
+    E: np.ndarray
+    density: np.ndarray
+    ct: np.ndarray | None = None
+    landmarks: np.ndarray | None = None
+    landmarks_inhale: np.ndarray | None = None
+    phase_volume_change_ml: float | None = None
+    description: str = ""
+
+    @property
+    def lungs(self) -> np.ndarray:
+        return self.masks["lungs"]
+
+    @property
+    def lung_volume_ml(self) -> float:
+        return float(self.lungs.sum() * self.grid.voxel_volume / 1000.0)
+
+    def anchors(self, names) -> np.ndarray:
+        """Union of the named anchor regions, restricted to the lungs."""
+        a = np.zeros(self.grid.shape, dtype=bool)
+        for n in names:
+            if n not in self.masks:
+                raise SceneError(f"constraints.anchors: region {n!r} is not available for this "
+                                 f"volume (have: {sorted(self.masks)})")
+            a |= self.masks[n]
+        a &= self.lungs
+        if names and not a.any():
+            raise SceneError(f"constraints.anchors = {list(names)}: the regions are empty "
+                             "inside the lungs; check the labels")
+        return a
+
+
+def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) -> LungModel:
+    """Build the :class:`LungModel` of a scene (reads images, segments, applies the material).
+
+    Raises
+    ------
+    SceneError, InputError
+        Missing files, an empty lung, a map on another grid.
+    """
+    say = progress or (lambda s: None)
+    v = scene.volume
+    ct = landmarks = landmarks_inhale = None
+    dV_phases = None
+    if v.source == "phantom":
+        from voxlung.phantom import make_phantom
+
+        say(f"building the {v.size} phantom (seed {v.seed})")
+        ph = make_phantom(v.size, seed=v.seed)
+        grid = ph.grid
+        masks = {k: ph.masks[k].copy() for k in ("lungs", "lung_left", "lung_right", "apex",
+                                                 "hilum")}
+        ct = ph.ct[v.reference_phase]
+        landmarks = ph.landmarks[v.reference_phase]
+        landmarks_inhale = ph.landmarks[v.inhale_phase]
+        vol = [m.sum() * grid.voxel_volume / 1000.0 for m in ph.lung_masks_phase]
+        dV_phases = float(vol[v.inhale_phase] - vol[v.reference_phase])
+        E_phantom, rho_phantom = ph.E, ph.density
+    else:
+        from voxlung.io import read_image
+
+        paths = [scene.path(v.ct)] if v.source == "ct" else [scene.path(p) for p in v.phases]
+        ref_path = paths[0] if v.source == "ct" else paths[v.reference_phase]
+        say(f"reading {ref_path}")
+        ct, grid = read_image(ref_path)
+        if ct.ndim != 3:
+            raise SceneError(f"volume: {ref_path} is a vector image, not a CT")
+        masks = _labels_for(scene, ct, grid, say)
+        if v.source == "4dct" and scene.loading.calibrate == "phases":
+            from voxlung.segment import segment_lungs
+
+            inh_path = paths[v.inhale_phase]
+            say(f"reading and segmenting {inh_path}")
+            ct_i, grid_i = read_image(inh_path)
+            grid.check_same(grid_i, f"phase {inh_path}")
+            seg_i = segment_lungs(ct_i, grid_i, name=str(inh_path))
+            dV_phases = float(seg_i.volumes_ml["lungs"]
+                              - masks["lungs"].sum() * grid.voxel_volume / 1000.0)
+        E_phantom = rho_phantom = None
+    lungs = masks["lungs"]
+    if not lungs.any():
+        raise SceneError("the lung mask is empty: check [labels]")
+    m = scene.material
+    if isinstance(m.E, float):
+        E = np.full(grid.shape, m.E)
+    elif m.E == "phantom":
+        E = np.asarray(E_phantom, dtype=np.float64)
+    elif m.E == "hu-rule":
+        E = hu_to_E(ct, m.E_preset)
+    else:
+        from voxlung.io import read_image
+
+        E, g = read_image(scene.path(m.E_map))
+        grid.check_same(g, f"material.E_map {m.E_map}")
+        E = np.asarray(E, dtype=np.float64)
+        bad = lungs & ~(np.isfinite(E) & (E > 0))
+        if bad.any():
+            raise SceneError(f"material.E_map {m.E_map}: {int(bad.sum())} lung voxels have a "
+                             "non-finite or non-positive modulus")
+    if isinstance(m.density, float):
+        rho = np.full(grid.shape, m.density)
+    elif m.density == "phantom":
+        rho = np.asarray(rho_phantom, dtype=np.float64)
+    else:
+        rho = hu_to_density(ct)
+    E = np.where(lungs, E, 0.0)
+    rho = np.where(lungs, rho, 0.0)
+    desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": f"CT {v.ct}",
+            "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
+            }[v.source]
+    return LungModel(grid, masks, E, rho, ct, landmarks, landmarks_inhale, dV_phases, desc)
+
+
+def _labels_for(scene: Scene, ct, grid, say) -> dict:
+    lab = scene.labels
+    if lab.source == "auto":
+        from voxlung.segment import segment_lungs
+
+        say("segmenting the lungs (HU threshold)")
+        seg = segment_lungs(ct, grid, name="reference CT")
+        return {k: seg.masks[k] for k in ("lungs", "lung_left", "lung_right", "apex", "hilum")}
+    from voxlung.io import read_image
+
+    arr, g = read_image(scene.path(lab.file))
+    grid.check_same(g, f"labels.file {lab.file}")
+    arr = np.rint(np.nan_to_num(arr, nan=0.0)).astype(np.int64)
+    lungs = np.isin(arr, lab.lung_values)
+    masks = {"lungs": lungs}
+    if len(lab.lung_values) >= 2:
+        masks["lung_left"] = arr == lab.lung_values[0]
+        masks["lung_right"] = arr == lab.lung_values[1]
+    if lab.regions_file:
+        reg, g2 = read_image(scene.path(lab.regions_file))
+        grid.check_same(g2, f"labels.regions_file {lab.regions_file}")
+        reg = np.rint(np.nan_to_num(reg, nan=0.0)).astype(np.int64)
+        masks["apex"] = (reg == 1) & lungs
+        masks["hilum"] = (reg == 2) & lungs
+    return masks
+
+
+def inferior_surface(mask: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """Voxels of ``mask`` whose inferior neighbour (world −z, along the lattice axis closest
+    to SI) is outside the mask: the diaphragmatic surface of a lung."""
+    col = np.abs(grid.direction[2])          # world z component of each lattice axis (x, y, z)
+    lat = int(np.argmax(col))                 # lattice axis closest to SI
+    ax = 2 - lat                              # array axis (z, y, x order)
+    up = np.sign(grid.direction[2, lat])      # +1: index grows superior
+    m = np.pad(np.asarray(mask, dtype=bool), 1)
+    below = np.roll(m, int(up), axis=ax)      # value of the inferior neighbour
+    return (m & ~below)[1:-1, 1:-1, 1:-1]
+
+
+def scene_numbers(scene: Scene, model: LungModel) -> SceneNumbers:
+    """The physical scales of a scene for the "auto" decisions (SI)."""
+    lungs = model.lungs
+    z = np.flatnonzero(lungs.any(axis=(1, 2)))
+    length_m = (z[-1] - z[0] + 1) * model.grid.spacing[2] / 1000.0
+    E = model.E[lungs]
+    E_mean = float(E.mean())
+    cv = float(E.std() / E_mean)
+    rho = float(model.density[lungs].mean())
+    nu = scene.material.nu
+    V = model.lung_volume_ml
+    target = _target_volume_ml(scene, model)
+    from voxlung.effects import bulk_modulus
+
+    if target is not None:
+        eps_v = target / V
+        pressure = bulk_modulus(E_mean, nu) * eps_v
+    else:
+        eps_v = None
+        pressure = abs(scene.loading.amplitude_Pa or 0.0) or 1.0
+    g = float(np.linalg.norm(scene.loading.gravity_m_s2))
+    return SceneNumbers(length_m, E_mean, cv, rho, nu, pressure, eps_v, g)
+
+
+def _target_volume_ml(scene: Scene, model: LungModel) -> float | None:
+    L = scene.loading
+    if L.calibrate == "volume":
+        return float(L.target_volume_ml)
+    if L.calibrate == "phases":
+        if model.phase_volume_change_ml is None:
+            raise SceneError('loading.calibrate = "phases": the volume has no inhale phase '
+                             "to measure the volume change from")
+        if model.phase_volume_change_ml <= 0:
+            raise SceneError(f"loading.calibrate = \"phases\": the inhale phase is not larger "
+                             f"than the reference ({model.phase_volume_change_ml:+.0f} mL); "
+                             "check volume.reference_phase / inhale_phase")
+        return float(model.phase_volume_change_ml)
+    return None
+
+
+def check_targets(scene: Scene, model: LungModel) -> None:
+    """Calibration targets that cannot be met: negative, or larger than the lung."""
+    target = _target_volume_ml(scene, model)
+    if target is not None and target >= model.lung_volume_ml:
+        raise SceneError(f"loading.target_volume_ml = {target:g}: larger than the lung itself "
+                         f"({model.lung_volume_ml:.0f} mL); a tidal volume is a fraction of it "
+                         "(quiet breathing 400–600 mL)")
+
+
+def waveform_of(scene: Scene) -> Waveform:
+    """The scene's pleural-pressure waveform."""
+    L, T = scene.loading, scene.time
+    if L.waveform == "seed":
+        return seed_waveform(T.period_s, T.inhale_s)
+    if L.waveform == "sinusoid":
+        return sinusoid_waveform(T.period_s)
+    w = csv_waveform(scene.path(L.waveform_csv), period_s=T.period_s)
+    if L.calibrate != "none":  # the calibration sets the amplitude: normalise the shape
+        peak = float(np.max(np.abs(w.values)))
+        if peak == 0:
+            raise SceneError(f"loading.waveform_csv {L.waveform_csv}: the pressure never "
+                             "changes; nothing to calibrate")
+        w = dataclasses.replace(w, values=w.values / peak, normalised=True)
+    return w
+
+
+# ------------------------------------------------------------------ the cycle
+@dataclass
+class CycleResult:
+    """A solved breathing cycle (superposition of load patterns).
+
+    Attributes
+    ----------
+    times_s : ndarray (n_t,)
+    factors : dict pattern → ndarray (n_t,)
+        Time function of each pattern (pressure in Pa, gravity 0 … 1).
+    patterns : dict pattern → StaticSolution
+        The unit solves (``"pressure"``: 1 Pa pleural pressure; ``"gravity"``: full gravity).
+    amplitude_Pa : float
+        Peak pleural-pressure change (given or calibrated).
+    volume_ml : ndarray (n_t,)
+        Lung volume change over the cycle.
+    decisions : dict name → EffectDecision
+    numbers : SceneNumbers
+    calibration : dict
+    stats : dict
+        Peak displacement, base motion, peak principal strain, compliance, and the solver
+        report of every pattern.
+    landmarks_mm : ndarray (n_t, n, 3) or None
+        Landmark positions over the cycle.
+    """
+
+    times_s: np.ndarray
+    factors: dict
+    patterns: dict
+    amplitude_Pa: float
+    volume_ml: np.ndarray
+    decisions: dict
+    numbers: SceneNumbers
+    calibration: dict
+    stats: dict
+    model: LungModel = field(repr=False)
+    scene: Scene = field(repr=False)
+    landmarks_mm: np.ndarray | None = None
+
+    def displacement(self, k: int) -> np.ndarray:
+        """u at output time ``k`` on the voxel centres, ``grid.shape + (3,)``, mm, LPS."""
+        return superpose({n: s.displacement for n, s in self.patterns.items()},
+                         {n: f[k:k + 1] for n, f in self.factors.items()})[0]
+
+    @property
+    def peak_index(self) -> int:
+        return int(np.argmax(np.abs(self.volume_ml)))
+
+
+def volume_change_ml(sol, unit_load: np.ndarray) -> float:
+    """Volume change of the mask for a solution, mL: ``ΔV = ∮ u·n dA = −f₁ · u`` with
+    ``f₁`` the nodal load of a unit pressure on the exposed faces (exact for the discrete
+    field); ``unit_load`` in mm² per node along the lattice axes on the solution's node grid."""
+    u_lat = sol.grid.vector_to_lattice(sol.nodal_displacement)
+    return float(-np.vdot(unit_load, u_lat) / 1000.0)
+
+
+def _unit_pressure_load(problem) -> np.ndarray:
+    from voxlung.mechanics.loads import pressure_load
+
+    lo, hi = problem.crop
+    vs = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    return pressure_load(problem.mask[vs], problem.grid.spacing, 1.0)
+
+
+def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
+                say: Callable[[str], None] | None = None,
+                decisions: dict[str, EffectDecision] | None = None) -> CycleResult:
+    """Solve the linear drained quasi-static cycle of a scene by superposition.
+
+    One solve per enabled load pattern (pleural pressure; gravity when on) with the
+    constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``.
+
+    Raises
+    ------
+    EffectNotAvailableError
+        An effect is called for (explicitly or by "auto") that this version cannot build.
+    UnsupportedGravityError
+        Gravity is on, the chest wall off, and the anchors alone would carry the weight with
+        a strain ``ρgL/E`` above the small-strain threshold.
+    """
+    from voxlung.mechanics import MechanicsProblem
+
+    say = say or (lambda s: None)
+    check_targets(scene, model)
+    numbers = scene_numbers(scene, model)
+    decisions = decisions or decide_effects(scene, numbers)
+    require_built(decisions)
+    on = {k: d.enabled for k, d in decisions.items()}
+    lungs = model.lungs
+    E = model.E if on["heterogeneity"] else np.where(lungs, numbers.E_mean_Pa, 0.0)
+    anchors = model.anchors(scene.constraints.anchors)
+    if on["gravity"] and not on["chest_wall"]:
+        hang = numbers.density_kg_m3 * numbers.gravity_m_s2 * numbers.length_m / \
+            numbers.E_mean_Pa
+        if hang > THRESHOLDS["nonlinear_geometry"]:
+            names = ", ".join(scene.constraints.anchors) or "none"
+            raise UnsupportedGravityError(
+                f"gravity is on but the chest wall is off: the anchors ({names}) alone would "
+                "carry the lung's weight "
+                f"with a strain ρgL/E ≈ {hang:.2f} (ρ {numbers.density_kg_m3:.0f} kg/m³, L "
+                f"{numbers.length_m * 1000:.0f} mm, E {numbers.E_mean_Pa:.0f} Pa) — far beyond "
+                "small strain. Turn effects.chest_wall on (or \"auto\"), or gravity off")
+    common = dict(nu=scene.material.nu, anchors=anchors if anchors.any() else None)
+    if on["chest_wall"]:
+        common["support_stiffness"] = scene.constraints.chest_wall_stiffness_Pa_per_mm
+        if scene.constraints.chest_wall_faces == "costal":
+            common["support_faces"] = lungs & ~inferior_surface(lungs, model.grid)
+    solve_kw = dict(method=scene.solver.method, rtol=scene.solver.rtol,
+                    maxiter=scene.solver.maxiter, progress=progress)
+    patterns = {}
+    say("solving the pleural-pressure pattern (1 Pa)")
+    p_prob = MechanicsProblem(model.grid, lungs, E, pleural_pressure=1.0, **common)
+    patterns["pressure"] = p_prob.solve(**solve_kw)
+    if on["gravity"]:
+        say("solving the gravity pattern")
+        g_prob = MechanicsProblem(model.grid, lungs, E, density=model.density,
+                                  gravity=scene.loading.gravity_m_s2, **common)
+        patterns["gravity"] = g_prob.solve(**solve_kw)
+    f1 = _unit_pressure_load(p_prob)
+    dV = {n: volume_change_ml(s, f1) for n, s in patterns.items()}
+    target = _target_volume_ml(scene, model)
+    wave = waveform_of(scene)
+    if target is not None:
+        if dV["pressure"] == 0:
+            raise InputError("the unit pleural pressure does not change the lung volume; "
+                             "check the anchors and the mask")
+        amplitude = target / dV["pressure"]
+        calibration = {"mode": scene.loading.calibrate, "target_volume_ml": target,
+                       "amplitude_Pa": amplitude,
+                       "volume_per_Pa_ml": dV["pressure"]}
+    else:
+        amplitude = float(scene.loading.amplitude_Pa) if wave.normalised else 1.0
+        calibration = {"mode": "none", "amplitude_Pa": amplitude,
+                       "volume_per_Pa_ml": dV["pressure"]}
+    t = output_times(scene.time.period_s, scene.time.dt_s, scene.time.cycles)
+    factors = {"pressure": amplitude * wave(t)}
+    if "gravity" in patterns:
+        factors["gravity"] = gravity_ramp(t, scene.loading.gravity_ramp_s)
+    volume = sum(factors[n] * dV[n] for n in patterns)
+    peak_p = float(np.max(np.abs(factors["pressure"])))
+    tidal = float(np.max(volume) - np.min(volume)) if "gravity" not in patterns else float(
+        abs(peak_p * dV["pressure"]))
+    calibration["tidal_volume_ml"] = tidal
+    calibration["peak_pressure_Pa"] = float(factors["pressure"][np.argmax(
+        np.abs(factors["pressure"]))])
+    calibration["compliance_ml_per_cmh2o"] = compliance_ml_per_cmh2o(tidal, peak_p)
+    res = CycleResult(t, factors, patterns, amplitude, volume, decisions, numbers, calibration,
+                      {}, model, scene)
+    res.stats.update(_cycle_stats(res))
+    if model.landmarks is not None:
+        res.landmarks_mm = _landmark_trajectories(res)
+    res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])
+    if res.stats["peak_principal_strain"] > THRESHOLDS["nonlinear_geometry"]:
+        warnings.warn(f"peak principal strain {res.stats['peak_principal_strain']:.3f} exceeds "
+                      f"the small-strain threshold {THRESHOLDS['nonlinear_geometry']}: the "
+                      "linear model is outside its range", LargeStrainWarning, stacklevel=2)
+    require_built(res.decisions)
+    return res
+
+
+def _cycle_stats(res: CycleResult) -> dict:
+    model, k = res.model, res.peak_index
+    lungs = model.lungs
+    p = res.patterns["pressure"]
+    grid = model.grid
+    # breath part of the motion at end-inhale (what a 4DCT pair shows)
+    breath = res.factors["pressure"][k] * p.displacement
+    mag = np.linalg.norm(breath, axis=-1)[lungs]
+    # lung base: the inferior 15 % of the lungs' SI extent (world z, superior +)
+    zs = grid.world_from_index(np.argwhere(lungs)[:, ::-1])[:, 2]
+    base = zs <= zs.min() + 0.15 * (zs.max() - zs.min())
+    si = breath[lungs][base, 2]
+    # strain of the whole field at the peak (pressure and gravity)
+    u_nodes = sum(res.factors[n][k] * grid.vector_to_lattice(s.nodal_displacement)
+                  for n, s in res.patterns.items())
+    lo, hi = p.problem.crop
+    vs = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    eps = voxel_strain(u_nodes, grid.spacing, lungs[vs])
+    pe = np.abs(principal_strains(eps)).max(axis=1)
+    stats = {
+        "peak_displacement_mm": float(mag.max()),
+        "mean_displacement_mm": float(mag.mean()),
+        "base_motion_mm": float(np.percentile(np.abs(si), 95)),
+        "base_motion_direction": "inferior" if np.median(si) < 0 else "superior",
+        "peak_principal_strain": float(np.percentile(pe, 99)),
+        "max_principal_strain": float(pe.max()),
+        "solver": {n: s.info.as_dict() for n, s in res.patterns.items()},
+        "solves": len(res.patterns),
+    }
+    if "gravity" in res.patterns:
+        g = np.linalg.norm(res.patterns["gravity"].displacement, axis=-1)[lungs]
+        stats["gravity_peak_displacement_mm"] = float(g.max())
+        stats["gravity_mean_displacement_mm"] = float(g.mean())
+    ranges = QUIET_BREATHING
+    stats["in_quiet_breathing_range"] = {
+        "tidal_volume_ml": _inside(res.calibration["tidal_volume_ml"],
+                                   ranges["tidal_volume_ml"]),
+        "base_motion_mm": _inside(stats["base_motion_mm"], ranges["base_motion_mm"]),
+        "compliance_ml_per_cmh2o": _inside(res.calibration["compliance_ml_per_cmh2o"],
+                                           ranges["compliance_ml_per_cmh2o"]),
+    }
+    return stats
+
+
+def _inside(v, rng) -> bool:
+    return bool(rng[0] <= v <= rng[1])
+
+
+def sample_nodal(sol, points_mm: np.ndarray) -> np.ndarray:
+    """Trilinear interpolation of a solution's nodal displacement at world points (n, 3) mm."""
+    from scipy.ndimage import map_coordinates
+
+    ng = sol.node_grid
+    idx = ng.index_from_world(points_mm)  # (n, 3) as (x, y, z) indices
+    coords = np.asarray(idx)[:, ::-1].T
+    return np.stack([map_coordinates(sol.nodal_displacement[..., c], coords, order=1,
+                                     mode="nearest") for c in range(3)], axis=-1)
+
+
+def _landmark_trajectories(res: CycleResult) -> np.ndarray:
+    X = res.model.landmarks
+    per = {n: sample_nodal(s, X) for n, s in res.patterns.items()}
+    u = superpose(per, res.factors)
+    return X[None] + u
+
+
+def timed(fn, *a, **k):
+    """``(result, seconds)`` of a call."""
+    t0 = time.perf_counter()
+    out = fn(*a, **k)
+    return out, time.perf_counter() - t0
