@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.registration import PRESETS, register
 from voxlung.registration import diagnostics as D
@@ -71,12 +72,14 @@ def test_anisotropic_spacing():
 
 
 def test_float32_and_float64_agree():
+    """The docstring's promise (~1e-4 mm), with margin: measured 2.2e-7 mm max (seed 2) and
+    2.4e-7 mm (seed 3) on this pair, so bound at 1e-5 mm."""
     p = smooth_field_pair((24, 24, 24), seed=2)
     r32 = register(p.fixed, p.moving, grid=p.grid, dtype=np.float32)
     r64 = register(p.fixed.astype(np.float64), p.moving.astype(np.float64), grid=p.grid,
                    dtype=np.float64)
     assert r32.displacement.dtype == np.float32 and r64.displacement.dtype == np.float64
-    assert np.max(np.abs(r32.displacement - r64.displacement)) < 1e-3  # mm
+    assert np.max(np.abs(r32.displacement - r64.displacement)) < 1e-5  # mm
 
 
 def test_sliding_interface_needs_mask_aware_regularisation():
@@ -101,11 +104,16 @@ def test_robust_tv_model_recovers_field():
 
 
 def test_textureless_image_is_finite_with_zero_confidence():
+    """A constant image carries no information: refused. Nearly textureless (flat but for
+    one small blob): finite, and zero confidence away from the blob."""
     flat = np.full((24, 24, 24), -700.0, np.float32)
+    with pytest.raises(InputError, match="constant"):
+        register(flat, flat + 0.0)
+    flat[10:13, 10:13, 10:13] = -600.0
     r = register(flat, flat + 0.0)
     assert np.all(np.isfinite(r.displacement)) and np.all(np.isfinite(r.confidence))
     assert np.max(np.abs(r.displacement)) == 0.0
-    assert r.confidence.max() < 1e-3
+    assert r.confidence[:5].max() < 1e-3
 
 
 def test_very_noisy_image_is_finite_with_low_confidence(rng):
@@ -157,11 +165,27 @@ def test_bad_options_raise_value_error(kw):
         register(img, img, **kw)
 
 
+def _sweep_work(r) -> int:
+    """Voxel updates the run did: Σ over the levels it solved of voxels × warps × sweeps
+    (a machine-independent cost, instead of wall-clock time)."""
+    o = r.options
+    return int(sum(np.prod(lv["shape_zyx"]) for lv in r.diagnostics["levels"])
+               * o["warps"] * o["iterations"])
+
+
 def test_presets_trade_time_for_accuracy_in_the_stated_direction():
-    """``fast`` stops at half resolution and does fewer sweeps than ``default``."""
-    f, d = PRESETS["fast"], PRESETS["default"]
-    assert f["finest_level"] > d["finest_level"]
-    assert f["warps"] * f["iterations"] < d["warps"] * d["iterations"]
+    """On one pair, fast → default → accurate do strictly more work and give strictly smaller
+    errors (measured mean EPE 0.37, 0.21, 0.16 mm; work 0.28 M, 4.5 M, 11.2 M voxel
+    updates)."""
+    p = smooth_field_pair((32, 32, 32), amplitude_vox=2.0, seed=0)
+    work, err = {}, {}
+    for name in ("fast", "default", "accurate"):
+        r = register(p.fixed, p.moving, grid=p.grid, preset=name)
+        work[name] = _sweep_work(r)
+        err[name] = float(np.linalg.norm(r.displacement - p.truth, axis=-1).mean())
+    assert work["fast"] < work["default"] < work["accurate"], work
+    assert err["fast"] > 1.3 * err["default"] > 1.3 * 1.1 * err["accurate"], err
+    assert PRESETS["fast"]["finest_level"] > PRESETS["default"]["finest_level"]
 
 
 # ------------------------------------------------------------------ diagnostics
@@ -211,8 +235,9 @@ def test_noise_sigma_estimates_white_noise(rng):
 # ------------------------------------------------------------------ phantom
 @pytest.fixture(scope="module")
 def quick_phantom():
-    phantom = pytest.importorskip("voxlung.phantom")
-    return phantom.make_phantom("quick", seed=0)
+    from voxlung.phantom import make_phantom
+
+    return make_phantom("quick", seed=0)
 
 
 def test_quick_phantom_pair_inside_the_lungs(quick_phantom):
