@@ -190,7 +190,7 @@ def voxel_strain(u_nodes: np.ndarray, spacing_xyz, mask: np.ndarray) -> np.ndarr
     G = np.zeros((nz, ny, nx, 3, 3))  # G[..., i, j] = ∂u_i/∂x_j
     u = u_nodes
     # derivative along lattice axis j at the centre: mean over the 4 edges along j
-    for j, ax in ((0, 2), (1, 1), (2, 0)):
+    for j in range(3):
         acc = np.zeros((nz, ny, nx, 3))
         for a in range(8):
             dk, dj, di = a >> 2 & 1, a >> 1 & 1, a & 1

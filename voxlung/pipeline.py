@@ -16,7 +16,6 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -45,9 +44,9 @@ from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.scene import HU_PRESETS, Scene, SceneError
 
-__all__ = ["LungModel", "build_model", "scene_numbers", "hu_to_E", "hu_to_density",
-           "CycleResult", "solve_cycle", "UnsupportedGravityError", "LargeStrainWarning",
-           "volume_change_ml"]
+__all__ = ["LungModel", "build_model", "ellipsoid_lungs", "scene_numbers", "hu_to_E",
+           "hu_to_density", "CycleResult", "solve_cycle", "UnsupportedGravityError",
+           "LargeStrainWarning", "volume_change_ml", "solve_patterns", "inferior_surface"]
 
 
 class UnsupportedGravityError(InputError):
@@ -133,6 +132,56 @@ class LungModel:
             raise SceneError(f"constraints.anchors = {list(names)}: the regions are empty "
                              "inside the lungs; check the labels")
         return a
+
+
+def ellipsoid_lungs(shape_zyx=(24, 20, 28), spacing_mm=(5.0, 5.0, 5.0), *,
+                    E_Pa: float | np.ndarray = 1000.0, density_kg_m3: float = 250.0,
+                    gradient: float = 0.0) -> LungModel:
+    """A small two-lung model for tests, benchmarks and notebooks (no image needed).
+
+    Two ellipsoids side by side (left lung at +x, LPS), each with its apex (the top 12 % of
+    its SI extent) and a hilum (a small ball on its medial face at mid height).
+
+    Parameters
+    ----------
+    shape_zyx : tuple of 3 int
+        Lattice size ``(nz, ny, nx)``.
+    spacing_mm : (3,)
+        Voxel size ``(x, y, z)``, mm.
+    E_Pa : float or ndarray
+        Young's modulus; with ``gradient`` ≠ 0 it varies base → apex as
+        ``E (1 + gradient (z − z̄)/H)`` (H the lung height).
+    density_kg_m3 : float
+    """
+    grid = VoxelGrid(tuple(shape_zyx), spacing_mm,
+                     origin=-(np.array(shape_zyx[::-1]) - 1) * np.asarray(spacing_mm) / 2)
+    X = grid.voxel_centres()
+    ext = np.array(shape_zyx[::-1]) * np.asarray(spacing_mm)
+    a = np.array([0.21, 0.42, 0.45]) * ext            # semi-axes x, y, z
+    masks = {}
+    for name, cx in (("lung_left", +0.25 * ext[0]), ("lung_right", -0.25 * ext[0])):
+        r = ((X[..., 0] - cx) / a[0]) ** 2 + (X[..., 1] / a[1]) ** 2 + (X[..., 2] / a[2]) ** 2
+        masks[name] = r <= 1.0
+    lungs = masks["lung_left"] | masks["lung_right"]
+    z = X[..., 2]
+    apex = np.zeros_like(lungs)
+    hilum = np.zeros_like(lungs)
+    for name, cx in (("lung_left", +0.25 * ext[0]), ("lung_right", -0.25 * ext[0])):
+        m = masks[name]
+        zt = z[m].max()
+        apex |= m & (z >= zt - 0.12 * (zt - z[m].min()))
+        medial = cx - np.sign(cx) * 0.6 * a[0]
+        hilum |= m & (np.linalg.norm(X - np.array([medial, 0.0, 0.0]), axis=-1)
+                      <= 1.6 * max(spacing_mm))
+    masks.update(lungs=lungs, apex=apex, hilum=hilum)
+    E = np.broadcast_to(np.asarray(E_Pa, dtype=np.float64), grid.shape).copy()
+    if gradient:
+        H = z[lungs].max() - z[lungs].min()
+        E = E * (1.0 + gradient * (z - z[lungs].mean()) / H)
+    E = np.where(lungs, E, 0.0)
+    rho = np.where(lungs, float(density_kg_m3), 0.0)
+    return LungModel(grid, masks, E, rho, None, None, None, None,
+                     f"two ellipsoid lungs {shape_zyx[::-1]} voxels")
 
 
 def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) -> LungModel:
@@ -382,7 +431,7 @@ def _unit_pressure_load(problem) -> np.ndarray:
     from voxlung.mechanics.loads import pressure_load
 
     lo, hi = problem.crop
-    vs = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    vs = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
     return pressure_load(problem.mask[vs], problem.grid.spacing, 1.0)
 
 
@@ -429,17 +478,13 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
         common["support_stiffness"] = scene.constraints.chest_wall_stiffness_Pa_per_mm
         if scene.constraints.chest_wall_faces == "costal":
             common["support_faces"] = lungs & ~inferior_surface(lungs, model.grid)
-    solve_kw = dict(method=scene.solver.method, rtol=scene.solver.rtol,
-                    maxiter=scene.solver.maxiter, progress=progress)
-    patterns = {}
-    say("solving the pleural-pressure pattern (1 Pa)")
-    p_prob = MechanicsProblem(model.grid, lungs, E, pleural_pressure=1.0, **common)
-    patterns["pressure"] = p_prob.solve(**solve_kw)
+    problems = {"pressure": MechanicsProblem(model.grid, lungs, E, pleural_pressure=1.0,
+                                             **common)}
     if on["gravity"]:
-        say("solving the gravity pattern")
-        g_prob = MechanicsProblem(model.grid, lungs, E, density=model.density,
-                                  gravity=scene.loading.gravity_m_s2, **common)
-        patterns["gravity"] = g_prob.solve(**solve_kw)
+        problems["gravity"] = MechanicsProblem(model.grid, lungs, E, density=model.density,
+                                               gravity=scene.loading.gravity_m_s2, **common)
+    patterns = solve_patterns(problems, scene.solver, progress=progress, say=say)
+    p_prob = problems["pressure"]
     f1 = _unit_pressure_load(p_prob)
     dV = {n: volume_change_ml(s, f1) for n, s in patterns.items()}
     target = _target_volume_ml(scene, model)
@@ -480,6 +525,42 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
                       "linear model is outside its range", LargeStrainWarning, stacklevel=2)
     require_built(res.decisions)
     return res
+
+
+def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None) -> dict:
+    """Solve load patterns that share one operator (same lattice, E, constraints) with one
+    preconditioner: the first solve builds it, the others re-use it.
+
+    Parameters
+    ----------
+    problems : dict name → MechanicsProblem
+        Problems that differ only in their loads.
+    solver_spec : SolverSpec
+        Method, rtol, maxiter.
+
+    Returns
+    -------
+    dict name → StaticSolution
+    """
+    from voxlung.mechanics.problem import progress_callback
+
+    say = say or (lambda s: None)
+    solver = None
+    out = {}
+    for name, prob in problems.items():
+        say(f"solving the {name} pattern")
+        system = prob.discretise()
+        if solver is None:
+            solver = system.solver(solver_spec.method)
+        callback, bar = progress_callback(progress, solver_spec.rtol)
+        try:
+            x, info = solver.solve(system.rhs, rtol=solver_spec.rtol,
+                                   maxiter=solver_spec.maxiter, callback=callback)
+        finally:
+            if bar is not None:
+                bar.close()
+        out[name] = system.solution(x, info)
+    return out
 
 
 def _cycle_stats(res: CycleResult) -> dict:

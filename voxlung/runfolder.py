@@ -224,8 +224,9 @@ def summary_markdown(r: dict) -> str:
               f"{str(lo['chest_wall_support_Pa_per_mm']) + ' Pa/mm' if lo['chest_wall_support_Pa_per_mm'] else 'none'}",  # noqa: E501
               f"- anchors: {', '.join(lo['anchors']) or 'none'}",
               "", "## Results", "",
-              f"- tidal volume change: {c['tidal_volume_ml']:.0f} mL ({mark[ok['tidal_volume_ml']]} "
-              f"the quiet-breathing range {rng['tidal_volume_ml'][0]:.0f}–"
+              f"- tidal volume change: {c['tidal_volume_ml']:.0f} mL "
+              f"({mark[ok['tidal_volume_ml']]} the quiet-breathing range "
+              f"{rng['tidal_volume_ml'][0]:.0f}–"
               f"{rng['tidal_volume_ml'][1]:.0f} mL)",
               f"- base motion (95th percentile SI, inferior 15 % of the lungs): "
               f"{s['base_motion_mm']:.1f} mm {s['base_motion_direction']} "

@@ -732,7 +732,7 @@ class MechanicsProblem:
                                  "use options=")
             opts.update(mg_options)
         system = self._discrete
-        callback, bar = _progress_callback(progress, rtol)
+        callback, bar = progress_callback(progress, rtol)
         try:
             return system.solve(method=method, rtol=rtol, maxiter=maxiter, options=opts,
                                 x0=x0, callback=callback)
@@ -741,7 +741,7 @@ class MechanicsProblem:
                 bar.close()
 
 
-def _progress_callback(progress, rtol):
+def progress_callback(progress, rtol):
     if callable(progress):
         return progress, None
     if not progress:

@@ -1,0 +1,297 @@
+"""Scenes: the TOML language, its validation, the effects engine and the breathing cycle.
+
+Physics checked here:
+* superposition of the unit load patterns equals a direct solve with the combined load at
+  every output time (linearity; 1e-8 relative);
+* calibration reaches the target tidal volume (1e-9 relative) and the implied compliance is
+  ΔV/|Δp|;
+* a column standing on chest-wall springs under its own weight (ν = 0): the nodal solution is
+  the exact ``u_z(z) = −ρgL/k − (ρg/E)(L z − z²/2)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from voxlung.breathing import (
+    CM_H2O_PA,
+    csv_waveform,
+    gravity_ramp,
+    output_times,
+    seed_waveform,
+    voxel_strain,
+)
+from voxlung.cli import main
+from voxlung.effects import EffectNotAvailableError, decide_effects
+from voxlung.errors import InputError
+from voxlung.grid import VoxelGrid
+from voxlung.mechanics import MechanicsProblem
+from voxlung.pipeline import (
+    UnsupportedGravityError,
+    ellipsoid_lungs,
+    scene_numbers,
+    solve_cycle,
+)
+from voxlung.scene import Scene, SceneError, load_scene, parse_scene, scene_template
+
+# ------------------------------------------------------------------ small fixtures
+TOY = {"scene": {"name": "toy"}, "volume": {"source": "phantom"},
+       "material": {"E": 1000.0, "density": 250.0},
+       "loading": {"calibrate": "volume", "target_volume_ml": 15.0},
+       "time": {"dt_s": 0.5}, "solver": {"rtol": 1e-11},
+       "effects": {"nonlinear_geometry": False}}
+
+
+def toy_scene(**sections) -> Scene:
+    d = {k: dict(v) for k, v in TOY.items()}
+    for k, v in sections.items():
+        d.setdefault(k, {}).update(v)
+    return parse_scene(d)
+
+
+@pytest.fixture(scope="module")
+def toy_model():
+    return ellipsoid_lungs(gradient=0.8)
+
+
+# ------------------------------------------------------------------ the language
+def test_template_parses_to_the_defaults(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text(scene_template(), encoding="utf-8")
+    s = load_scene(p)
+    d = parse_scene({})
+    assert dataclasses.replace(s, name=d.name, base_dir=d.base_dir) == d
+
+
+@pytest.mark.parametrize("doc, fragment", [
+    ({"volume": {"sourse": "phantom"}}, "unknown key 'volume.sourse'"),
+    ({"colume": {}}, "unknown key 'colume'"),
+    ({"volume": {"source": "mri"}}, "volume.source = 'mri'"),
+    ({"material": {"nu": 0.5}}, "material.nu = 0.5"),
+    ({"material": {"nu": "0.3"}}, "material.nu = '0.3': expected a number"),
+    ({"material": {"E": -5.0}}, "material.E = -5.0"),
+    ({"material": {"porosity": 1.0}}, "material.porosity = 1.0"),
+    ({"material": {"permeability_m2": 0.0}}, "material.permeability_m2 = 0.0"),
+    ({"time": {"dt_s": 0.0}}, "time.dt_s = 0.0"),
+    ({"time": {"dt_s": -0.1}}, "time.dt_s = -0.1"),
+    ({"time": {"period_s": float("nan")}}, "must be finite"),
+    ({"loading": {"target_volume_ml": -100.0}}, "loading.target_volume_ml = -100.0"),
+    ({"loading": {"amplitude_Pa": -100.0, "calibrate": "volume"}}, "exclusive"),
+    ({"loading": {"calibrate": "none"}}, "loading.amplitude_Pa"),
+    ({"loading": {"gravity_m_s2": [0, 9.8]}}, "three finite numbers"),
+    ({"effects": {"gravity": "yes"}}, 'true, false or "auto"'),
+    ({"effects": {"magnetism": True}}, "unknown key 'effects.magnetism'"),
+    ({"constraints": {"anchors": ["apex", "knee"]}}, "'knee' is not allowed"),
+    ({"solver": {"method": "lu"}}, "solver.method = 'lu'"),
+    ({"volume": {"source": "ct"}}, "volume.ct"),
+    ({"volume": {"source": "4dct", "phases": ["a.nii"]}}, "at least two"),
+])
+def test_bad_scene_keys_name_the_key_the_value_and_what_is_allowed(doc, fragment):
+    with pytest.raises(SceneError, match=None) as e:
+        parse_scene(doc)
+    assert fragment in str(e.value)
+
+
+def test_scene_file_errors_name_the_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[volume]\nsource = \n", encoding="utf-8")
+    with pytest.raises(SceneError, match="bad.toml: not a valid TOML"):
+        load_scene(p)
+    with pytest.raises(SceneError, match="no such scene file"):
+        load_scene(tmp_path / "missing.toml")
+
+
+def test_waveforms_and_time_axis(tmp_path):
+    w = seed_waveform(5.0, 2.0)
+    assert w(0.0) == pytest.approx(0.0, abs=1e-12)
+    assert w(2.0) == pytest.approx(1.0, abs=1e-6)
+    assert w(5.0) == pytest.approx(0.0, abs=1e-12)
+    assert w(1.0) == pytest.approx(0.5, abs=1e-3)
+    t = output_times(5.0, 0.1)
+    assert len(t) == 51 and t[-1] == pytest.approx(5.0)
+    with pytest.raises(InputError, match="dt_s"):
+        output_times(5.0, 0.0)
+    with pytest.raises(InputError, match="whole steps"):
+        output_times(5.0, 0.3)
+    np.testing.assert_allclose(gravity_ramp([0.0, 0.5, 1.0, 3.0], 1.0), [0, 0.5, 1, 1])
+    p = tmp_path / "w.csv"
+    p.write_text("time_s,pressure_Pa\n0,0\n1,-100\n2,nan\n", encoding="utf-8")
+    with pytest.raises(InputError, match="sample 3 is not finite"):
+        csv_waveform(p)
+    p.write_text("time_s,pressure_Pa\n0,0\n1,-100\n1,0\n", encoding="utf-8")
+    with pytest.raises(InputError, match="strictly increase"):
+        csv_waveform(p)
+
+
+# ------------------------------------------------------------------ effects
+def test_seed_parameters_leave_poroelasticity_and_inertia_off_with_the_reason(toy_model):
+    """DESIGN §6: k = 1e-5 m², μ = 1.83e-5 Pa·s, E ≈ 1 kPa, T = 5 s → drained, quasi-static."""
+    sc = toy_scene(material={"E": 1000.0, "density": 700.0})
+    model = dataclasses.replace(toy_model, E=np.where(toy_model.lungs, 1000.0, 0.0),
+                                density=np.where(toy_model.lungs, 700.0, 0.0))
+    d = decide_effects(sc, scene_numbers(sc, model))
+    assert not d["poroelastic"].enabled and "drained" in d["poroelastic"].reason
+    assert d["poroelastic"].number < 1e-3
+    assert not d["inertia"].enabled and "quasi-static" in d["inertia"].reason
+    assert not d["heterogeneity"].enabled  # uniform E
+    assert d["gravity"].enabled and d["chest_wall"].enabled
+
+
+def test_low_permeability_short_period_calls_for_poroelasticity_which_is_a_named_error(
+        toy_model):
+    sc = toy_scene(material={"permeability_m2": 1e-13}, time={"period_s": 1.0, "dt_s": 0.5,
+                                                               "inhale_s": 0.4})
+    d = decide_effects(sc, scene_numbers(sc, toy_model))
+    assert d["poroelastic"].enabled and "cannot leave" in d["poroelastic"].reason
+    with pytest.raises(EffectNotAvailableError, match="poroelastic"):
+        solve_cycle(sc, toy_model)
+
+
+def test_disabled_effects_never_enter_their_code(toy_model, monkeypatch):
+    """Gravity off and chest wall off: the gravity load and the springs are never built."""
+    import voxlung.mechanics.loads as loads
+
+    def boom(*a, **k):
+        raise AssertionError("a disabled effect's operator was built")
+
+    monkeypatch.setattr(loads, "gravity_load", boom)
+    monkeypatch.setattr(loads, "foundation_springs", boom)
+    sc = toy_scene(effects={"gravity": False, "chest_wall": False})
+    res = solve_cycle(sc, toy_model)
+    assert set(res.patterns) == {"pressure"} and res.stats["solves"] == 1
+    assert not res.decisions["gravity"].enabled and not res.decisions["chest_wall"].enabled
+    sc_on = toy_scene(effects={"gravity": True, "chest_wall": True})
+    with pytest.raises(AssertionError, match="disabled effect"):
+        solve_cycle(sc_on, toy_model)
+
+
+def test_gravity_with_nothing_to_carry_it_is_a_named_error_before_any_solve(toy_model,
+                                                                            monkeypatch):
+    import voxlung.mechanics.problem as problem
+
+    monkeypatch.setattr(problem.MechanicsProblem, "discretise",
+                        lambda self: (_ for _ in ()).throw(AssertionError("solved")))
+    sc = toy_scene(material={"E": 200.0}, effects={"gravity": True, "chest_wall": False})
+    with pytest.raises(UnsupportedGravityError, match="chest wall is off"):
+        solve_cycle(sc, toy_model)
+
+
+def test_calibration_target_larger_than_the_lung_is_refused(toy_model):
+    sc = toy_scene(loading={"target_volume_ml": 1.1 * toy_model.lung_volume_ml})
+    with pytest.raises(SceneError, match="larger than the lung"):
+        solve_cycle(sc, toy_model)
+
+
+# ------------------------------------------------------------------ the cycle
+@pytest.mark.filterwarnings("ignore::voxlung.pipeline.LargeStrainWarning")
+def test_superposition_equals_solving_each_time_step(toy_model):
+    """u(t) = a_p(t) u_p + a_g(t) u_g against a direct solve with the combined load."""
+    sc = toy_scene(effects={"gravity": True, "chest_wall": True})
+    res = solve_cycle(sc, toy_model)
+    assert res.stats["solves"] == 2
+    E = res.patterns["pressure"].problem.E
+    kw = dict(nu=sc.material.nu, anchors=toy_model.anchors(sc.constraints.anchors),
+              support_stiffness=sc.constraints.chest_wall_stiffness_Pa_per_mm,
+              support_faces=res.patterns["pressure"].problem.support_faces)
+    for k in (1, 3, 6, 9):
+        a_p, a_g = res.factors["pressure"][k], res.factors["gravity"][k]
+        direct = MechanicsProblem(toy_model.grid, toy_model.lungs, E, pleural_pressure=a_p,
+                                  density=a_g * toy_model.density,
+                                  gravity=sc.loading.gravity_m_s2, **kw).solve(
+            method="direct", rtol=1e-12)
+        u = res.displacement(k)
+        scale = np.abs(direct.displacement).max()
+        assert np.abs(u - direct.displacement).max() <= 1e-8 * scale
+
+
+def test_calibration_reaches_the_target_volume_and_reports_compliance(toy_model):
+    sc = toy_scene(effects={"gravity": False, "chest_wall": False})
+    res = solve_cycle(sc, toy_model)
+    c = res.calibration
+    assert c["tidal_volume_ml"] == pytest.approx(15.0, rel=1e-9)
+    assert np.max(res.volume_ml) == pytest.approx(15.0, rel=1e-9)
+    assert c["amplitude_Pa"] < 0  # a drop of pleural pressure inflates
+    assert c["compliance_ml_per_cmh2o"] == pytest.approx(
+        15.0 / (abs(c["peak_pressure_Pa"]) / CM_H2O_PA), rel=1e-12)
+    # linear: twice the target, twice the pressure, the same compliance
+    res2 = solve_cycle(toy_scene(effects={"gravity": False, "chest_wall": False},
+                                 loading={"target_volume_ml": 30.0}), toy_model)
+    assert res2.calibration["peak_pressure_Pa"] == pytest.approx(
+        2 * c["peak_pressure_Pa"], rel=1e-8)
+    assert res.stats["base_motion_direction"] == "inferior"
+
+
+def test_column_on_springs_under_its_own_weight_is_exact():
+    """ν = 0 column (1 × 1 × n voxels) on normal springs at its bottom voxel, gravity −z.
+
+    Exact: u_z(z) = −ρgL/k − (ρg/E)(L z − z²/2) (hex8 with lumped = consistent body load is
+    nodally exact for this 1D state)."""
+    n, h = 12, 2.0
+    grid = VoxelGrid((n, 1, 1), (h, h, h))
+    mask = np.ones(grid.shape, bool)
+    bottom = np.zeros_like(mask)
+    bottom[0] = True
+    E, rho, g, k = 500.0, 300.0, 9.80665, 40.0            # Pa, kg/m³, m/s², Pa/mm
+    sol = MechanicsProblem(grid, mask, E, nu=0.0, density=rho, gravity=(0, 0, -g),
+                           support_stiffness=k, support_faces=bottom).solve(
+        method="direct", rtol=1e-12)
+    L = n * h
+    z = np.arange(n + 1) * h
+    exact = -rho * g * L / 1000.0 / k - (rho * g / E) * (L * z - z ** 2 / 2) / 1000.0  # mm
+    uz = sol.nodal_displacement[:, 0, 0, 2]
+    assert np.abs(uz - exact).max() <= 1e-9 * np.abs(exact).max()
+    assert np.abs(sol.nodal_displacement[..., :2]).max() <= 1e-9 * np.abs(exact).max()
+
+
+def test_voxel_strain_of_a_homogeneous_stretch_is_exact():
+    grid = VoxelGrid((3, 4, 5), (1.0, 2.0, 3.0))
+    mask = np.ones(grid.shape, bool)
+    F = np.array([[0.01, 0.002, 0.0], [0.002, -0.003, 0.001], [0.0, 0.001, 0.02]])
+    ng = grid.node_grid()
+    X = ng.voxel_centres() - ng.origin
+    u = X @ F.T
+    eps = voxel_strain(u, grid.spacing, mask)
+    np.testing.assert_allclose(eps, np.broadcast_to(0.5 * (F + F.T), eps.shape), atol=1e-14)
+
+
+# ------------------------------------------------------------------ commands
+def test_scene_init_writes_a_template_that_loads_and_refuses_to_overwrite(tmp_path, capsys):
+    p = tmp_path / "my.toml"
+    assert main(["scene", "init", str(p)]) == 0
+    assert load_scene(p).volume.source == "phantom"
+    assert main(["scene", "init", str(p)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_effects_command_lists_every_effect_with_its_reason(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text('[volume]\nsource = "phantom"\n[material]\nE = 1000.0\n', encoding="utf-8")
+    assert main(["effects", str(p)]) == 0
+    out = capsys.readouterr().out
+    for e in ("heterogeneity", "gravity", "chest_wall", "poroelastic", "nonlinear_geometry",
+              "inertia"):
+        assert e in out
+    assert "drained" in out and "quasi-static" in out
+
+
+def test_run_command_bad_scene_writes_nothing(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text('[time]\ndt_s = -1\n', encoding="utf-8")
+    out = tmp_path / "run"
+    assert main(["run", str(p), "--out", str(out)]) == 2
+    assert "time.dt_s = -1" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_example_scenes_load():
+    from pathlib import Path
+
+    d = Path(__file__).resolve().parent.parent / "scenes"
+    names = sorted(q.name for q in d.glob("*.toml"))
+    assert {"seed_patient1.toml", "seed_patient2.toml", "gravity_on.toml", "gravity_off.toml",
+            "popi_ct.toml"} <= set(names)
+    for q in d.glob("*.toml"):
+        load_scene(q)
