@@ -4,7 +4,8 @@ Run folder::
 
     cycle.h5                 times, pressure and gravity factors, lung volume, landmark
                              trajectories, the unit load patterns, and u(t) at every output
-                             time (chunked, gzip; cropped to the lungs' bounding box, float32)
+                             time (chunked, gzip, quantised to 1 µm; cropped to the lungs'
+                             bounding box, float32)
     displacement_peak.nii.gz ITK displacement field at end-inhale (mm, LPS, X → X + u(X))
     volume.csv               t, pleural pressure, gravity factor, lung volume change
     landmarks.csv            landmark trajectories (phantom), one row per time and point
@@ -117,9 +118,11 @@ def _write_all(res: CycleResult, d: Path, say) -> None:
             h.create_dataset("landmarks", data=res.landmarks_mm).attrs["units"] = "mm (LPS)"
         if scene.output.fields:
             shp = (nt,) + lungs[bb].shape + (3,)
+            # quantised to 1 µm (HDF5 scale-offset filter) before gzip: half the size
             ds = h.create_dataset("displacement", shape=shp, dtype=np.float32,
-                                  chunks=(1,) + shp[1:], **opts)
+                                  chunks=(1,) + shp[1:], scaleoffset=3, **opts)
             ds.attrs["units"] = "mm"
+            ds.attrs["precision"] = "0.001 mm"
             for k in range(nt):
                 ds[k] = res.displacement(k)[bb].astype(np.float32)
     rows = io.StringIO()
