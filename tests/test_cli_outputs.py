@@ -166,34 +166,32 @@ def test_phantom_refusal_names_no_option_it_lacks(tmp_path, capsys, no_compute):
 
 
 # ------------------------------------------------------------------ demo: marker written last
-def _tiny_scene(size="quick", *, seed=0, **kw):
-    """A 6 x 6 x 8-voxel block anchored at its base: the demo's pipeline in a second."""
-    from voxlung.mechanics.problem import MechanicsProblem
+def _tiny_model(scene):
+    """Two small ellipsoid lungs instead of the phantom: the demo's pipeline in seconds."""
+    from voxlung.pipeline import ellipsoid_lungs
 
-    g = VoxelGrid((10, 8, 8), (2.0, 2.0, 2.5), (-8.0, -8.0, 0.0))
-    lungs = np.zeros(g.shape, bool)
-    lungs[1:9, 1:7, 1:7] = True
-    anchors = np.zeros(g.shape, bool)
-    anchors[1] = lungs[1]
-    E = np.where(lungs, 1000.0, 0.0)
-    prob = MechanicsProblem(g, lungs, E, nu=0.3, anchors=anchors, pleural_pressure=-100.0)
-    return voxlung.demo.DemoScene(g, {"lungs": lungs}, E, prob, "tiny test block")
+    return ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
+
+
+def _files(out):
+    return sorted(n for n in os.listdir(out))
 
 
 def test_demo_writes_its_marker_last_and_overwrite_replaces(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(voxlung.demo, "demo_scene", _tiny_scene)
+    monkeypatch.setattr(voxlung.demo, "demo_model", _tiny_model)
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
-    assert sorted(os.listdir(out)) == sorted(voxlung.demo.RUN_FILES)
     marker = out / voxlung.demo.MARKER
     record = json.loads(marker.read_text(encoding="utf-8"))
-    assert record["status"] == "complete" and record["files"] == list(voxlung.demo.RUN_FILES)
-    last = max(os.stat(out / n).st_mtime_ns for n in voxlung.demo.RUN_FILES[:-1])
+    assert record["status"] == "complete" and record["files"][-1] == voxlung.demo.MARKER
+    assert _files(out) == sorted(record["files"])
+    assert set(record["files"]) <= set(voxlung.demo.RUN_FILES)
+    last = max(os.stat(out / n).st_mtime_ns for n in record["files"][:-1])
     assert marker.stat().st_mtime_ns >= last
     # the folder is now non-empty: refused without --overwrite, replaced with it
     assert main(["demo", "--out", str(out), "--no-progress"]) == 2
     assert main(["demo", "--out", str(out), "--no-progress", "--overwrite"]) == 0
-    assert sorted(os.listdir(out)) == sorted(voxlung.demo.RUN_FILES)  # no staging left over
+    assert _files(out) == sorted(record["files"])  # no staging left over
 
 
 def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys, monkeypatch):
@@ -201,7 +199,7 @@ def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys,
     disk while writing a figure) leaves no marker, exit 2 and the file named."""
     import voxlung.report
 
-    monkeypatch.setattr(voxlung.demo, "demo_scene", _tiny_scene)
+    monkeypatch.setattr(voxlung.demo, "demo_model", _tiny_model)
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
     capsys.readouterr()
@@ -210,8 +208,9 @@ def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys,
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
     monkeypatch.setattr(voxlung.report, "orthogonal_slices_png", disk_full)
     assert main(["demo", "--out", str(out), "--no-progress", "--overwrite"]) == 2
-    err = _err(capsys)
-    assert "displacement_magnitude.png" in err and "No space left" in err
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert "displacement_peak.png" in err and "No space left" in err
     assert not (out / voxlung.demo.MARKER).exists()
 
 

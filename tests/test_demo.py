@@ -1,42 +1,68 @@
-"""`voxlung demo` runs end to end on the embedded phantom and writes a complete run folder."""
+"""`voxlung demo` runs the calibrated breathing cycle on the embedded phantom end to end.
+
+Checked: a complete run folder (marker last, every listed file present); the breath reaches
+its 400 mL target exactly and its base motion lies in the quiet-breathing range (10–20 mm);
+the effects report says drained and quasi-static; the exported ITK field equals the HDF5
+field at end-inhale; the strain warning is printed; the demo's scene is the one in scenes/.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from pathlib import Path
 
+import h5py
 import numpy as np
 
 from voxlung.cli import main
 
 
-def test_demo_writes_run_folder(tmp_path, capsys):
+def test_demo_runs_the_calibrated_cycle(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
-    for name in ("results.h5", "displacement.nii.gz", "displacement_magnitude.png",
-                 "youngs_modulus.png", "summary.md", "run.json"):
-        assert (out / name).is_file(), name
     record = json.loads((out / "run.json").read_text(encoding="utf-8"))  # completion marker
     assert record["status"] == "complete" and record["options"]["size"] == "quick"
-    from voxlung.io import load_results, read_image
+    assert sorted(p.name for p in out.iterdir()) == sorted(record["files"])
+    for name in ("cycle.h5", "displacement_peak.nii.gz", "cycle.mp4", "breathing.png",
+                 "landmarks.csv", "summary.md", "report.json"):
+        assert name in record["files"], name
+    rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    cal, res = rep["calibration"], rep["results"]
+    assert abs(cal["tidal_volume_ml"] - 400.0) < 1e-6
+    assert res["in_quiet_breathing_range"]["tidal_volume_ml"]
+    assert res["in_quiet_breathing_range"]["base_motion_mm"], res["base_motion_mm"]
+    assert cal["peak_pressure_Pa"] < 0  # a drop of pleural pressure inflates
+    eff = rep["effects"]
+    assert not eff["poroelastic"]["enabled"] and "drained" in eff["poroelastic"]["reason"]
+    assert not eff["inertia"]["enabled"] and "quasi-static" in eff["inertia"]["reason"]
+    assert eff["gravity"]["enabled"] and eff["chest_wall"]["enabled"]
+    assert rep["loads"]["gravity"] and rep["loads"]["chest_wall_support_Pa_per_mm"] > 0
+    with h5py.File(out / "cycle.h5") as h:
+        t = h["times"][...]
+        u = h["displacement"]
+        assert u.shape[0] == len(t) == 51
+        vol = h["volume_change"][...]
+        k = int(np.argmax(np.abs(vol)))
+        u_peak = u[k]
+        bb = h.attrs["bbox_zyx"]
+        assert np.all(np.isfinite(u_peak))
+    from voxlung.io import read_image
 
-    r = load_results(out / "results.h5")
-    u = r["displacement"]
-    lungs = r["masks/lungs"].astype(bool)
-    anchors = r["masks/anchors"].astype(bool)
-    assert r.units["displacement"] == "mm" and r.units["youngs_modulus"] == "Pa"
-    assert np.all(np.isfinite(u))
-    mag = np.linalg.norm(u, axis=-1)
-    # a pleural-pressure drop inflates: the lungs grow, anchored voxels barely move
-    assert r.attrs["summary"]["lung volume change (mL)"] > 0
-    assert record["summary"]["lung volume change (mL)"] == r.attrs["summary"][
-        "lung volume change (mL)"]
-    assert np.median(mag[anchors]) < 0.05 * mag[lungs].max()
-    assert mag[~lungs].max() == 0.0
-    disp, grid = read_image(out / "displacement.nii.gz")
-    assert grid.same_as(r.grid) and np.allclose(disp, u, atol=1e-4)
-    text = capsys.readouterr().out
-    assert "CG iterations" in text and "volume change" in text
-    assert "Loads" in (out / "summary.md").read_text(encoding="utf-8")
+    disp, grid = read_image(out / "displacement_peak.nii.gz")
+    sl = tuple(slice(a, b) for a, b in bb)
+    assert np.abs(disp[sl] - u_peak).max() < 2e-3  # h5 fields are quantised to 1 µm
+    err = capsys.readouterr().err
+    assert "warning: peak principal strain" in err
+
+
+def test_demo_scene_is_the_example_scene():
+    from voxlung.demo import demo_scene
+    from voxlung.scene import load_scene
+
+    p = Path(__file__).resolve().parent.parent / "scenes" / "seed_patient1.toml"
+    s = load_scene(p)
+    assert dataclasses.replace(demo_scene(), base_dir=s.base_dir) == s
 
 
 def test_cli_reports_user_errors_cleanly(tmp_path, capsys):

@@ -15,10 +15,14 @@ Run folder::
     report.json              scene, effect decisions with numbers and reasons, loads,
                              calibration, results
     summary.md               the same, for people
-    COMPLETE                 written last: a folder without it is unfinished
+    run.json                 completion marker, written LAST: {"status": "complete",
+                             command, version, options, files, summary}
 
-Everything is written into a staging folder first and moved into place at the end, so a
-failure leaves no partial run folder behind.
+The folder is checked before anything is computed (by the commands). Everything is
+written into a staging folder first and moved into place at the end, the marker last, so a
+failure leaves no partial file behind and a folder without ``run.json`` is unfinished.
+``overwrite`` first removes an old ``run.json``, so an interrupted re-run is never mistaken
+for a finished one.
 """
 
 from __future__ import annotations
@@ -35,10 +39,16 @@ import numpy as np
 from voxlung.breathing import CM_H2O_PA, QUIET_BREATHING
 from voxlung.pipeline import CycleResult
 
-__all__ = ["write_cycle", "MARKER"]
+__all__ = ["write_cycle", "MARKER", "RUN_FILES", "check_run_folder"]
 
-#: file written last into every complete run folder
-MARKER = "COMPLETE"
+#: the completion marker of a run folder (written last)
+MARKER = "run.json"
+
+#: the files of a complete run folder (``landmarks.csv`` and ``cycle.mp4`` only when the
+#: scene has landmarks and asks for a movie), the marker last
+RUN_FILES = ("cycle.h5", "volume.csv", "landmarks.csv", "displacement_peak.nii.gz",
+             "displacement_peak.png", "breathing.png", "cycle.mp4", "report.json",
+             "summary.md", MARKER)
 
 
 def _bbox(mask: np.ndarray) -> tuple[slice, ...]:
@@ -47,8 +57,29 @@ def _bbox(mask: np.ndarray) -> tuple[slice, ...]:
     return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
 
 
+def check_run_folder(out: str | Path, *, overwrite: bool = False,
+                     what: str = "--out folder") -> Path:
+    """Check a run folder before computing: new or empty, or (``overwrite``) a folder whose
+    run files can all be replaced; with ``overwrite`` the old marker is removed at once, so
+    the folder reads as unfinished until the new run completes.
+
+    Raises
+    ------
+    OutputPathError
+    """
+    from voxlung.io.outputs import check_output_dir, check_output_file
+
+    out = check_output_dir(out, what=what, overwrite=overwrite)
+    if out.is_dir() and overwrite:
+        for name in RUN_FILES:
+            check_output_file(out / name, what="run file")
+        (out / MARKER).unlink(missing_ok=True)
+    return out
+
+
 def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
-                progress=None) -> Path:
+                progress=None, command: str = "voxlung run", options: dict | None = None
+                ) -> list[str]:
     """Write the run folder of a solved cycle (see the module docstring).
 
     Parameters
@@ -58,23 +89,48 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
         New (or empty) folder; an existing non-empty one only with ``overwrite``.
     overwrite : bool
     progress : callable ``str -> None``, optional
-    """
-    from voxlung.io.outputs import check_output_dir
+    command, options : recorded in the marker.
 
-    out = check_output_dir(out, overwrite=overwrite)
+    Returns
+    -------
+    list of str
+        The files written, the marker last.
+    """
+    from voxlung import __version__
+    from voxlung.io.jsonio import write_json
+
+    out = check_run_folder(out, overwrite=overwrite)
     say = progress or (lambda s: None)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
         _write_all(res, tmp, say)
         out.mkdir(parents=True, exist_ok=True)
-        for f in sorted(tmp.iterdir()):
-            if f.name != MARKER:
-                os.replace(f, out / f.name)
-        os.replace(tmp / MARKER, out / MARKER)
+        files = [n for n in RUN_FILES if (tmp / n).is_file()]
+        for name in files:
+            os.replace(tmp / name, out / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return out
+    files.append(MARKER)
+    write_json(out / MARKER, {"status": "complete", "command": command,
+                              "version": __version__, "options": options or {},
+                              "files": files, "summary": run_summary(res)},
+               what="run record")
+    return files
+
+
+def run_summary(res: CycleResult) -> dict:
+    """The headline numbers of a run (for the marker and the command line)."""
+    c, s = res.calibration, res.stats
+    return {"scene": res.scene.name, "peak_pleural_pressure_Pa": c["peak_pressure_Pa"],
+            "tidal_volume_ml": c["tidal_volume_ml"],
+            "compliance_ml_per_cmh2o": c["compliance_ml_per_cmh2o"],
+            "base_motion_mm": s["base_motion_mm"],
+            "peak_displacement_mm": s["peak_displacement_mm"],
+            "peak_principal_strain": s["peak_principal_strain"],
+            "solves": s["solves"],
+            "in_quiet_breathing_range": s["in_quiet_breathing_range"],
+            "effects_on": [k for k, d in res.decisions.items() if d.enabled]}
 
 
 def _write_all(res: CycleResult, d: Path, say) -> None:
@@ -158,7 +214,6 @@ def _write_all(res: CycleResult, d: Path, say) -> None:
                           lungs, labels=labels, fps=1.0 / scene.time.dt_s)
     write_json(d / "report.json", report)
     (d / "summary.md").write_text(summary_markdown(report), encoding="utf-8")
-    (d / MARKER).write_text("voxlung run complete\n", encoding="utf-8")
 
 
 def run_report(res: CycleResult) -> dict:

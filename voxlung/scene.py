@@ -31,7 +31,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 __all__ = ["Scene", "VolumeSpec", "LabelsSpec", "MaterialSpec", "LoadingSpec",
            "ConstraintsSpec", "EffectsSpec", "TimeSpec", "SolverSpec", "OutputSpec",
-           "load_scene", "parse_scene", "scene_template", "SceneError", "EFFECTS",
+           "load_scene", "loads_scene", "parse_scene", "scene_template", "SceneError", "EFFECTS",
            "HU_PRESETS"]
 
 
@@ -608,6 +608,15 @@ def load_scene(path: str | Path) -> Scene:
         return parse_scene(data, base_dir=path.resolve().parent)
     except SceneError as exc:
         raise SceneError(f"{path}: {exc}") from None
+
+
+def loads_scene(text: str, *, base_dir: str | Path = ".") -> Scene:
+    """Parse and validate a scene from TOML text (paths resolve against ``base_dir``)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"not valid TOML: {exc}") from None
+    return parse_scene(data, base_dir=base_dir)
 
 
 def scene_template() -> str:

@@ -28,13 +28,12 @@ def _say(s: str) -> None:
 
 
 def _run(args) -> int:
-    from voxlung.io.outputs import check_output_dir
     from voxlung.pipeline import build_model, solve_cycle
-    from voxlung.runfolder import write_cycle
+    from voxlung.runfolder import check_run_folder, write_cycle
     from voxlung.scene import load_scene
 
     scene = load_scene(args.scene)
-    check_output_dir(args.out, overwrite=args.overwrite)
+    check_run_folder(args.out, overwrite=args.overwrite, what="run --out folder")
     model = build_model(scene, progress=_say)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -43,7 +42,8 @@ def _run(args) -> int:
         print(f"voxlung run: warning: {w.message}", file=sys.stderr)
     for d in res.decisions.values():
         print("  " + d.line())
-    write_cycle(res, args.out, overwrite=args.overwrite, progress=_say)
+    write_cycle(res, args.out, overwrite=args.overwrite, progress=_say,
+                command="voxlung run", options={"scene": str(args.scene)})
     c, s = res.calibration, res.stats
     print(f"voxlung run: {scene.name}: peak pleural Δp {c['peak_pressure_Pa']:+.1f} Pa, "
           f"tidal volume {c['tidal_volume_ml']:.0f} mL, compliance "
