@@ -1,0 +1,569 @@
+"""Scenes benchmark: what a breathing cycle costs, per effect set, solver and output step.
+
+Four sections, one JSON document (``{"benchmark": "scenes", "machine": …, "results": …}``):
+
+``effect_sets``
+    The same cycle with effect sets from {pressure only} to {pressure + gravity + chest wall}
+    and {heterogeneity off}: load-pattern solves, CG iterations, preconditioner set-up,
+    iterations, the rest of :func:`~voxlung.pipeline.solve_cycle` and the run-folder output
+    (:func:`~voxlung.runfolder.write_cycle`, into a temporary folder), with the time each set
+    saves against the full set — what "only what the scene calls for" saves.
+``superposition_vs_stepping``
+    The pressure + gravity + chest-wall cycle solved by superposition (one solve per load
+    pattern) and by stepping (one full solve per output time with the combined load, warm
+    started from the previous step, one preconditioner shared by all steps), the largest
+    difference between them (mm) and the time ratio; against one cold static solve with the
+    peak load, the issue's target: ≤ 3 solves and a cycle ≤ 1.5 × one static solve (plus the
+    output, which both sides pay) — recorded as met or missed.
+``accuracy``
+    Accuracy costs time: ``dt`` (0.5 … 0.05 s; landmark and volume trajectories interpolated
+    linearly onto the finest ``dt``'s times, difference in mm and mL) and the CG tolerance
+    (1e-4 … 1e-10; difference of u over the whole cycle in mm and of the volume in mL against
+    rtol 1e-12), each with its time: error-vs-time tables.
+``popi``
+    Effect sets on the POPI real CT (``scenes/popi_ct.toml``), only in the full mode and
+    only when the sample data is on this machine; otherwise the reason it was skipped.
+
+The full mode models the quick phantom (seed-like patient 1: HU-rule E, HU density, 400 mL
+breath); ``--quick`` models the small two-ellipsoid lung of
+:func:`~voxlung.pipeline.ellipsoid_lungs` (a smoke run: well under a minute on an idle
+machine). Numba is warmed up first; each case is timed ``--repeat`` times and the median is
+reported with the spread (the full mode defaults to one repeat: a cycle of the phantom takes
+tens of seconds). Nothing is written outside a temporary folder and the JSON file.
+
+    python benchmarks/bench_scenes.py --json scenes.json                 # full
+    python benchmarks/bench_scenes.py --json scenes.json --quick
+    voxlung bench scenes --json scenes.json --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _runner import machine_info  # noqa: E402
+
+#: the issue's target for a linear drained cycle with pressure and gravity
+TARGET_MAX_SOLVES = 3
+TARGET_MAX_RATIO = 1.5
+
+DTS_S = (0.5, 0.25, 0.1, 0.05)
+RTOLS = (1e-4, 1e-6, 1e-8, 1e-10)
+RTOL_REF = 1e-12
+
+#: effect sets of the ``effect_sets`` section: name → effects overrides (the rest as the
+#: scene declares them; nonlinear_geometry stays off: it is not built yet)
+EFFECT_SETS = {
+    "pressure only": {"gravity": False, "chest_wall": False, "heterogeneity": True},
+    "pressure + chest wall": {"gravity": False, "chest_wall": True, "heterogeneity": True},
+    "pressure + gravity + chest wall": {"gravity": True, "chest_wall": True,
+                                        "heterogeneity": True},
+    "heterogeneity off": {"gravity": True, "chest_wall": True, "heterogeneity": False},
+    "as declared (auto)": {},
+}
+FULL_SET = "pressure + gravity + chest wall"
+POPI_SETS = ("pressure only", FULL_SET)
+
+#: the quick phantom scene (seed-like patient 1, written out so that edits of the example
+#: scenes do not change the benchmark)
+PHANTOM_SCENE = {
+    "scene": {"name": "bench: quick phantom"},
+    "volume": {"source": "phantom", "size": "quick", "seed": 0},
+    "material": {"E": "hu-rule", "E_preset": "gibson-ashby", "nu": 0.35, "density": "hu"},
+    "loading": {"waveform": "seed", "calibrate": "volume", "target_volume_ml": 400.0},
+    "effects": {"gravity": True, "chest_wall": "auto", "nonlinear_geometry": False},
+    "time": {"period_s": 5.0, "inhale_s": 2.0, "dt_s": 0.1},
+    "solver": {"method": "gmg", "rtol": 1e-8},
+}
+#: the toy scene of the quick mode (E and density come from the toy model)
+TOY_SCENE = {
+    "scene": {"name": "bench: toy ellipsoid lungs"},
+    "volume": {"source": "phantom"},
+    "material": {"E": 1000.0, "density": 250.0},
+    "loading": {"waveform": "seed", "calibrate": "volume", "target_volume_ml": 10.0},
+    "effects": {"gravity": True, "chest_wall": "auto", "nonlinear_geometry": False},
+    "time": {"period_s": 5.0, "inhale_s": 2.0, "dt_s": 0.5},
+    "solver": {"method": "gmg", "rtol": 1e-8},
+}
+TOY_SHAPE = (14, 12, 16)
+TOY_SPACING_MM = (8.0, 8.0, 8.0)
+
+
+# ------------------------------------------------------------------ small helpers
+def _stats(times: list[float]) -> dict:
+    med = float(statistics.median(times))
+    return {"median_s": med, "min_s": min(times), "max_s": max(times), "repeats": len(times),
+            "spread": (max(times) - min(times)) / med if med > 0 else 0.0}
+
+
+def _timed(fn, repeat: int) -> tuple[dict, object]:
+    """Run ``fn`` ``repeat`` times; ``(timing dict of _stats, last result)``."""
+    times, out = [], None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return _stats(times), out
+
+
+def _quiet(fn):
+    """Call ``fn()`` with warnings recorded; ``(result, [messages])``."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = fn()
+    return out, sorted({f"{w.category.__name__}: {w.message}" for w in caught})
+
+
+def _scene(doc: dict, **sections):
+    from voxlung.scene import parse_scene
+
+    d = {k: dict(v) for k, v in doc.items()}
+    for k, v in sections.items():
+        d.setdefault(k, {}).update(v)
+    return parse_scene(d)
+
+
+def _with(scene, *, effects=None, dt_s=None, rtol=None, fields=None):
+    s = scene
+    if effects:
+        s = s.with_effects(**effects)
+    if dt_s is not None:
+        s = dataclasses.replace(s, time=dataclasses.replace(s.time, dt_s=dt_s))
+    if rtol is not None:
+        s = dataclasses.replace(s, solver=dataclasses.replace(s.solver, rtol=rtol))
+    if fields is not None:
+        s = dataclasses.replace(s, output=dataclasses.replace(s.output, fields=fields))
+    return s
+
+
+def _toy_model():
+    """The quick mode's lung: two small ellipsoids with a base-to-apex E gradient and
+    landmarks (apex, mid and base of each lung)."""
+    from voxlung.pipeline import ellipsoid_lungs
+
+    m = ellipsoid_lungs(TOY_SHAPE, TOY_SPACING_MM, E_Pa=1000.0, gradient=0.8)
+    X = m.grid.voxel_centres()
+    pts = []
+    for name in ("lung_left", "lung_right"):
+        P = X[m.masks[name]]
+        z = P[:, 2]
+        for q in (0.1, 0.5, 0.9):
+            band = np.abs(z - np.quantile(z, q)) <= m.grid.spacing[2]
+            pts.append(P[band].mean(axis=0))
+    return dataclasses.replace(m, landmarks=np.array(pts))
+
+
+def _cycle(scene, model, out_dir: Path | None, repeat: int) -> dict:
+    """Time solve_cycle (and write_cycle into ``out_dir`` when given): the row of one case,
+    medians over the repeats of the wall time and of the solver's set-up and iteration
+    times."""
+    from voxlung.pipeline import solve_cycle
+
+    runs = []
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        res, warns = _quiet(lambda: solve_cycle(scene, model))
+        runs.append((time.perf_counter() - t0, res))
+    walls = [w for w, _ in runs]
+    solver = [r.stats["solver"].values() for _, r in runs]
+    setup = [sum(s["setup_s"] for s in v) for v in solver]
+    iters_s = [sum(s["solve_s"] for s in v) for v in solver]
+    res = runs[-1][1]
+    row = _cycle_row(res)
+    cyc = _stats(walls)
+    row.update(cycle=cyc, cycle_s=cyc["median_s"], setup_s=statistics.median(setup),
+               iterations_s=statistics.median(iters_s), warnings=warns)
+    row["rest_of_cycle_s"] = max(row["cycle_s"] - row["setup_s"] - row["iterations_s"], 0.0)
+    if out_dir is not None:
+        from voxlung.runfolder import write_cycle
+
+        k = [0]
+
+        def write():
+            k[0] += 1
+            return write_cycle(res, out_dir / f"run{k[0]}")
+
+        t_out, _ = _timed(lambda: _quiet(write), repeat)
+        row["output"] = t_out
+        row["output_s"] = t_out["median_s"]
+        row["total_s"] = row["cycle_s"] + row["output_s"]
+    row["_result"] = res
+    return row
+
+
+def _cycle_row(res) -> dict:
+    solver = res.stats["solver"]
+    return {
+        "solves": res.stats["solves"], "patterns": sorted(res.patterns),
+        "iterations": {n: s["iterations"] for n, s in solver.items()},
+        "iterations_total": int(sum(s["iterations"] for s in solver.values())),
+        "output_times": len(res.times_s),
+        "effects_on": sorted(k for k, d in res.decisions.items() if d.enabled),
+        "tidal_volume_ml": res.calibration["tidal_volume_ml"],
+        "amplitude_Pa": res.amplitude_Pa,
+        "peak_displacement_mm": res.stats["peak_displacement_mm"],
+    }
+
+
+def _public(row: dict) -> dict:
+    return {k: v for k, v in row.items() if not k.startswith("_")}
+
+
+def _say(verbose: bool):
+    return (lambda s: print(f"[bench scenes] {s}", flush=True)) if verbose else (lambda s: None)
+
+
+# ------------------------------------------------------------------ sections
+def bench_effect_sets(scene, model, tmp: Path, repeat: int, sets=None, say=None) -> dict:
+    """Cost of the cycle for each effect set (see :data:`EFFECT_SETS`)."""
+    say = say or (lambda s: None)
+    rows = {}
+    for name, eff in EFFECT_SETS.items():
+        if sets is not None and name not in sets:
+            continue
+        say(f"effect set {name!r}")
+        sc = _with(scene, effects=eff)
+        rows[name] = _public(_cycle(sc, model, tmp / f"set{len(rows)}", repeat))
+    full = rows.get(FULL_SET)
+    if full is not None:
+        for r in rows.values():
+            r["saves_vs_full_set"] = {
+                "solves": full["solves"] - r["solves"],
+                "iterations": full["iterations_total"] - r["iterations_total"],
+                "total_s": full["total_s"] - r["total_s"],
+                "fraction_of_time": (1.0 - r["total_s"] / full["total_s"]
+                                     if full["total_s"] > 0 else 0.0)}
+    return {"reference_set": FULL_SET, "sets": rows,
+            "effects": {n: dict(e) for n, e in EFFECT_SETS.items()
+                        if sets is None or n in sets}}
+
+
+def _static_problem(res, k: int):
+    """The combined-load problem of output time ``k`` (same operator as the patterns)."""
+    a_p = float(res.factors["pressure"][k])
+    if "gravity" in res.patterns:
+        g = res.patterns["gravity"].problem
+        return dataclasses.replace(g, pleural_pressure=a_p,
+                                   density=float(res.factors["gravity"][k]) * g.density)
+    return dataclasses.replace(res.patterns["pressure"].problem, pleural_pressure=a_p)
+
+
+def _stepping(res, method: str, rtol: float, maxiter: int) -> dict:
+    """One full solve per output time (discretise the combined load, CG warm-started from
+    the previous step, one preconditioner for all steps)."""
+    solver = None
+    prev = None
+    iters, t_disc, t_setup, t_solve = [], 0.0, 0.0, 0.0
+    max_diff = 0.0
+    lungs = res.model.lungs
+    t0 = time.perf_counter()
+    for k in range(len(res.times_s)):
+        s0 = time.perf_counter()
+        system = _static_problem(res, k).discretise()
+        t_disc += time.perf_counter() - s0
+        if solver is None:
+            solver = system.solver(method)
+        x0 = None if prev is None else system.x0_from(prev)
+        x, info = solver.solve(system.rhs, x0=x0, rtol=rtol, maxiter=maxiter)
+        sol = system.solution(x, info)
+        iters.append(info.iterations)
+        t_setup += info.setup_s
+        t_solve += info.solve_s
+        prev = sol
+        d = np.linalg.norm(sol.displacement - res.displacement(k), axis=-1)[lungs]
+        max_diff = max(max_diff, float(d.max()))
+    wall = time.perf_counter() - t0
+    return {"solves": len(iters), "iterations": iters, "iterations_total": int(sum(iters)),
+            "discretise_s": t_disc, "setup_s": t_setup, "iterations_s": t_solve,
+            "wall_s": wall, "max_difference_mm": max_diff,
+            "preconditioner": "built once, shared by all steps; x0 = previous step"}
+
+
+def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=None) -> dict:
+    """Superposition (solve_cycle) vs one solve per output time, and the issue's target."""
+    say = say or (lambda s: None)
+    sc = _with(scene, effects=EFFECT_SETS[FULL_SET])
+    say(f"superposition cycle ({sc.time.dt_s} s steps)")
+    sup = _cycle(sc, model, tmp / "superposition", repeat)
+    res = sup.pop("_result")
+    k = res.peak_index
+    spec = sc.solver
+    say("one cold static solve with the peak load")
+    t_static, static = _timed(lambda: _static_problem(res, k).solve(
+        method=spec.method, rtol=spec.rtol, maxiter=spec.maxiter), repeat)
+    say(f"stepping: {len(res.times_s)} full solves")
+    step = _stepping(res, spec.method, spec.rtol, spec.maxiter)
+    scale = float(np.linalg.norm(res.displacement(k), axis=-1)[model.lungs].max())
+    step["max_difference_relative"] = step["max_difference_mm"] / scale if scale else 0.0
+    static_s = t_static["median_s"]
+    limit = TARGET_MAX_RATIO * static_s
+    target = {
+        "rule": f"solves <= {TARGET_MAX_SOLVES} and cycle + output <= {TARGET_MAX_RATIO} x "
+                "one static solve + output (output on both sides)",
+        "solves": sup["solves"], "cycle_s": sup["cycle_s"], "static_solve_s": static_s,
+        "output_s": sup["output_s"], "cycle_over_static": sup["cycle_s"] / static_s,
+        "limit_s": limit + sup["output_s"], "measured_s": sup["total_s"],
+        "solves_met": sup["solves"] <= TARGET_MAX_SOLVES,
+        "time_met": sup["cycle_s"] <= limit,
+    }
+    target["met"] = bool(target["solves_met"] and target["time_met"])
+    return {
+        "dt_s": sc.time.dt_s, "output_times": len(res.times_s),
+        "superposition": sup,
+        "static_solve": {"timing": t_static, "static_s": static_s,
+                         "iterations": static.info.iterations, "setup_s": static.info.setup_s,
+                         "iterations_s": static.info.solve_s, "load": "peak pressure + gravity"},
+        "stepping": step,
+        "stepping_over_superposition": step["wall_s"] / sup["cycle_s"],
+        "target": target,
+    }
+
+
+def _interp_to(t_from, y_from, t_to):
+    """Linear interpolation of ``y_from`` (n_t, ...) onto ``t_to``."""
+    flat = y_from.reshape(len(t_from), -1)
+    out = np.stack([np.interp(t_to, t_from, flat[:, j]) for j in range(flat.shape[1])], 1)
+    return out.reshape((len(t_to),) + y_from.shape[1:])
+
+
+def bench_dt(scene, model, tmp: Path, repeat: int, say=None) -> list[dict]:
+    """Error of the trajectories vs the finest dt, with each dt's cycle + output time."""
+    say = say or (lambda s: None)
+    runs = {}
+    for dt in DTS_S:
+        say(f"dt = {dt} s")
+        sc = _with(scene, effects=EFFECT_SETS[FULL_SET], dt_s=dt)
+        runs[dt] = _cycle(sc, model, tmp / f"dt{dt}", repeat)
+    ref = runs[min(DTS_S)]["_result"]
+    rows = []
+    for dt in DTS_S:
+        r = runs[dt]
+        res = r["_result"]
+        v = _interp_to(res.times_s, res.volume_ml, ref.times_s)
+        row = {"dt_s": dt, "output_times": r["output_times"], "cycle_s": r["cycle_s"],
+               "output_s": r["output_s"], "total_s": r["total_s"],
+               "volume_error_ml": float(np.abs(v - ref.volume_ml).max())}
+        if res.landmarks_mm is not None:
+            lm = _interp_to(res.times_s, res.landmarks_mm, ref.times_s)
+            row["landmark_error_mm"] = float(np.linalg.norm(lm - ref.landmarks_mm,
+                                                            axis=-1).max())
+            row["landmarks"] = int(res.landmarks_mm.shape[1])
+        rows.append(row)
+    return rows
+
+
+def _cycle_field_error(res, ref) -> float:
+    """max over output times and lung voxels of |u − u_ref|, mm (same output times)."""
+    lungs = ref.model.lungs
+    err = 0.0
+    for k in range(len(ref.times_s)):
+        d = np.linalg.norm(res.displacement(k) - ref.displacement(k), axis=-1)[lungs]
+        err = max(err, float(d.max()))
+    return err
+
+
+def bench_rtol(scene, model, repeat: int, say=None) -> list[dict]:
+    """Error of u over the cycle vs the rtol 1e-12 answer, with the cycle time."""
+    say = say or (lambda s: None)
+    runs = {}
+    for rtol in (*RTOLS, RTOL_REF):
+        say(f"rtol = {rtol:g}")
+        sc = _with(scene, effects=EFFECT_SETS[FULL_SET], rtol=rtol)
+        runs[rtol] = _cycle(sc, model, None, repeat)
+    ref = runs[RTOL_REF]["_result"]
+    scale = float(max(np.linalg.norm(ref.displacement(k), axis=-1)[model.lungs].max()
+                      for k in range(len(ref.times_s))))
+    rows = []
+    for rtol in (*RTOLS, RTOL_REF):
+        r = runs[rtol]
+        res = r["_result"]
+        e = _cycle_field_error(res, ref)
+        row = {"rtol": rtol, "iterations": r["iterations"],
+               "iterations_total": r["iterations_total"], "cycle_s": r["cycle_s"],
+               "iterations_s": r["iterations_s"], "max_error_mm": e,
+               "max_error_relative": e / scale if scale else 0.0,
+               "volume_error_ml": float(np.abs(res.volume_ml - ref.volume_ml).max())}
+        if res.landmarks_mm is not None:
+            row["landmark_error_mm"] = float(np.linalg.norm(
+                res.landmarks_mm - ref.landmarks_mm, axis=-1).max())
+        rows.append(row)
+    return rows
+
+
+def bench_popi(tmp: Path, repeat: int, say=None) -> dict:
+    """Effect sets on the POPI lungs (scenes/popi_ct.toml), or why they were skipped."""
+    from voxlung.datasets import popi_ct
+    from voxlung.pipeline import build_model
+    from voxlung.scene import load_scene
+
+    say = say or (lambda s: None)
+    path = Path(__file__).resolve().parent.parent / "scenes" / "popi_ct.toml"
+    if not path.is_file():
+        return {"skipped": f"no scene file {path}"}
+    if popi_ct("2mm") is None:
+        return {"skipped": "the POPI sample CT (popi-4dct-phase00-2mm.nii.gz) is not on this "
+                           "machine (see voxlung.datasets)"}
+    scene = load_scene(path)
+    say("building the POPI model (read + segment)")
+    t_build, model = _timed(lambda: build_model(scene), 1)
+    out = {"scene": str(path.name), "build": t_build,
+           "lung_voxels": int(model.lungs.sum()), "lung_volume_ml": model.lung_volume_ml,
+           "shape_zyx": list(model.grid.shape)}
+    out.update(bench_effect_sets(scene, model, tmp / "popi", repeat, sets=POPI_SETS, say=say))
+    return out
+
+
+# ------------------------------------------------------------------ driver
+def _warm_up() -> None:
+    """Compile the numba kernels (solve, strain, output) on a tiny model, untimed."""
+    from voxlung.pipeline import ellipsoid_lungs, solve_cycle
+
+    m = ellipsoid_lungs((8, 8, 10), (10.0, 10.0, 10.0))
+    sc = _scene(TOY_SCENE, loading={"target_volume_ml": 0.01 * m.lung_volume_ml},
+                time={"dt_s": 2.5})
+    _quiet(lambda: solve_cycle(sc.with_effects(gravity=True, chest_wall=True), m))
+
+
+def run(quick: bool = False, *, repeat: int | None = None, popi: bool = True,
+        threads: int | None = None, verbose: bool = False) -> dict:
+    """Run every section; the ``results`` of the JSON document."""
+    say = _say(verbose)
+    if threads:
+        import numba
+
+        numba.set_num_threads(int(threads))
+    t_all = time.perf_counter()
+    if repeat is None:
+        repeat = 3 if quick else 1
+    say("warming numba up")
+    _warm_up()
+    if quick:
+        model = _toy_model()
+        scene = _scene(TOY_SCENE, loading={"target_volume_ml": 0.02 * model.lung_volume_ml})
+        build = None
+    else:
+        from voxlung.pipeline import build_model
+
+        scene = _scene(PHANTOM_SCENE)
+        say("building the quick phantom")
+        build, model = _timed(lambda: build_model(scene), 1)
+    results = {
+        "config": {"quick": quick, "repeat": repeat, "model": model.description,
+                   "lung_voxels": int(model.lungs.sum()),
+                   "lung_volume_ml": model.lung_volume_ml,
+                   "shape_zyx": list(model.grid.shape),
+                   "spacing_mm": [float(s) for s in model.grid.spacing],
+                   "scene": scene.as_dict(), "build": build, "dts_s": list(DTS_S),
+                   "rtols": list(RTOLS), "rtol_reference": RTOL_REF,
+                   "numba_threads": _numba_threads()},
+    }
+    with tempfile.TemporaryDirectory(prefix="voxlung-bench-scenes-") as d:
+        tmp = Path(d)
+        results["effect_sets"] = bench_effect_sets(scene, model, tmp, repeat, say=say)
+        results["superposition_vs_stepping"] = bench_superposition_vs_stepping(
+            scene, model, tmp, repeat, say=say)
+        results["accuracy"] = {
+            "dt": bench_dt(scene, model, tmp, repeat, say=say),
+            "rtol": bench_rtol(scene, model, repeat, say=say),
+            "note": "superposition solves the same load patterns for every dt: dt costs "
+                    "output time only; the rtol error is max |u − u(rtol 1e-12)| over all "
+                    "output times and lung voxels",
+        }
+        if quick or not popi:
+            results["popi"] = {"skipped": "quick mode" if quick else "--no-popi"}
+        else:
+            results["popi"] = bench_popi(tmp, repeat, say=say)
+    results["targets"] = results["superposition_vs_stepping"]["target"]
+    results["total_s"] = time.perf_counter() - t_all
+    return results
+
+
+def _numba_threads() -> int:
+    import numba
+
+    return int(numba.get_num_threads())
+
+
+def run_benchmark(path, quick: bool = False, **kw) -> dict:
+    """Run the benchmark and write its JSON document to ``path`` (``voxlung bench``)."""
+    from voxlung.io.jsonio import write_json
+
+    doc = {"benchmark": "scenes", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+           "machine": machine_info(), "results": run(quick, **kw)}
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, doc, what="benchmark result")
+    return doc
+
+
+def _table(rows: list[dict], cols: list[str]) -> None:
+    def f(v):
+        if isinstance(v, float):
+            return f"{v:.3g}"
+        return str(v)
+
+    cells = [[f(r.get(c, "")) for c in cols] for r in rows]
+    w = [max([len(c)] + [len(x[i]) for x in cells]) for i, c in enumerate(cols)]
+    print("  ".join(c.rjust(n) for c, n in zip(cols, w, strict=True)))
+    for x in cells:
+        print("  ".join(v.rjust(n) for v, n in zip(x, w, strict=True)))
+
+
+def print_summary(results: dict) -> None:
+    sets = results["effect_sets"]["sets"]
+    _table([{"set": n, **r} for n, r in sets.items()],
+           ["set", "solves", "iterations_total", "setup_s", "iterations_s", "cycle_s",
+            "output_s", "total_s"])
+    sv = results["superposition_vs_stepping"]
+    print(f"\nsuperposition {sv['superposition']['cycle_s']:.3g} s "
+          f"({sv['superposition']['solves']} solves) vs stepping {sv['stepping']['wall_s']:.3g} s "
+          f"({sv['stepping']['solves']} solves): ratio {sv['stepping_over_superposition']:.3g}, "
+          f"max difference {sv['stepping']['max_difference_mm']:.3g} mm")
+    t = sv["target"]
+    print(f"target: cycle {t['cycle_s']:.3g} s vs 1.5 x static {1.5 * t['static_solve_s']:.3g} s"
+          f", {t['solves']} solves -> {'met' if t['met'] else 'missed'}\n")
+    _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",
+                                       "total_s", "volume_error_ml", "landmark_error_mm"])
+    print()
+    _table(results["accuracy"]["rtol"], ["rtol", "iterations_total", "cycle_s",
+                                         "max_error_mm", "volume_error_ml"])
+    popi = results["popi"]
+    if "skipped" in popi:
+        print(f"\nPOPI: skipped ({popi['skipped']})")
+    else:
+        print(f"\nPOPI ({popi['lung_voxels']} lung voxels):")
+        _table([{"set": n, **r} for n, r in popi["sets"].items()],
+               ["set", "solves", "iterations_total", "setup_s", "iterations_s", "cycle_s",
+                "output_s", "total_s"])
+    print(f"\ntotal {results['total_s']:.1f} s")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=None, help="write results here")
+    ap.add_argument("--quick", action="store_true",
+                    help="toy two-ellipsoid lungs instead of the quick phantom (smoke run)")
+    ap.add_argument("--repeat", type=int, default=None,
+                    help="timed runs per case (default 3 quick, 1 full)")
+    ap.add_argument("--no-popi", action="store_true", help="skip the POPI section")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="numba threads (default: numba's own choice)")
+    ap.add_argument("-v", "--verbose", action="store_true", help="say what runs")
+    a = ap.parse_args(argv)
+    doc = run_benchmark(a.json, quick=a.quick, repeat=a.repeat, popi=not a.no_popi,
+                        threads=a.threads, verbose=a.verbose)
+    print_summary(doc["results"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""The scenes benchmark's quick mode runs and writes every section (no timing assertions).
+
+Run in its own process from an empty working folder with a relative ``--json`` path, as a
+user runs it: nothing but that JSON may appear in the folder (run folders go to a temporary
+directory).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_scenes.py"
+
+
+def test_scenes_benchmark_quick_writes_every_section(tmp_path):
+    env = dict(os.environ, MPLBACKEND="Agg")
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--repeat", "1",
+                           "--json", "x.json"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, encoding="utf-8", errors="replace", timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert sorted(os.listdir(tmp_path)) == ["x.json"]
+    doc = json.loads((tmp_path / "x.json").read_text(encoding="utf-8"))
+    assert doc["benchmark"] == "scenes"
+    assert {"date", "machine", "results"} <= set(doc)
+    r = doc["results"]
+    assert {"config", "effect_sets", "superposition_vs_stepping", "accuracy", "popi",
+            "targets", "total_s"} <= set(r)
+    assert r["config"]["quick"] is True
+    assert r["popi"] == {"skipped": "quick mode"}
+
+    sets = r["effect_sets"]["sets"]
+    assert sets["pressure only"]["solves"] == 1
+    assert sets["pressure only"]["patterns"] == ["pressure"]
+    assert sets["pressure + gravity + chest wall"]["solves"] == 2
+    assert "heterogeneity" not in sets["heterogeneity off"]["effects_on"]
+    for row in sets.values():
+        assert row["iterations_total"] > 0 and "saves_vs_full_set" in row
+
+    sv = r["superposition_vs_stepping"]
+    assert sv["stepping"]["solves"] == sv["output_times"] == sv["superposition"]["output_times"]
+    assert sv["stepping"]["max_difference_relative"] < 1e-6  # same cycle, both at rtol 1e-8
+    assert set(sv["target"]) >= {"solves_met", "time_met", "met", "cycle_s", "static_solve_s"}
+    assert r["targets"] == sv["target"]
+
+    dts = [row["dt_s"] for row in r["accuracy"]["dt"]]
+    assert dts == [0.5, 0.25, 0.1, 0.05]
+    assert r["accuracy"]["dt"][-1]["landmark_error_mm"] == 0.0  # the reference itself
+    assert r["accuracy"]["dt"][0]["landmark_error_mm"] > 0.0
+    rt = r["accuracy"]["rtol"]
+    assert [row["rtol"] for row in rt] == [1e-4, 1e-6, 1e-8, 1e-10, 1e-12]
+    assert rt[-1]["max_error_mm"] == 0.0
+    assert rt[0]["max_error_mm"] >= rt[-2]["max_error_mm"]  # looser tolerance, larger error
