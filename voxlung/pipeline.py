@@ -44,8 +44,8 @@ from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.scene import HU_PRESETS, Scene, SceneError
 
-__all__ = ["LungModel", "build_model", "ellipsoid_lungs", "scene_numbers", "hu_to_E",
-           "hu_to_density", "CycleResult", "solve_cycle", "UnsupportedGravityError",
+__all__ = ["LungModel", "build_model", "apply_material", "ellipsoid_lungs", "scene_numbers",
+           "hu_to_E", "hu_to_density", "CycleResult", "solve_cycle", "UnsupportedGravityError",
            "LargeStrainWarning", "volume_change_ml", "solve_patterns", "inferior_surface"]
 
 
@@ -99,6 +99,8 @@ class LungModel:
     phase_volume_change_ml : float or None
         Lung volume change between the reference and the inhale phase (segmented), mL.
     description : str
+    truth_E, truth_density : ndarray or None
+        The phantom's true E (Pa) and density (kg/m³), when the model is a phantom.
     """
 
     grid: VoxelGrid
@@ -110,6 +112,8 @@ class LungModel:
     landmarks_inhale: np.ndarray | None = None
     phase_volume_change_ml: float | None = None
     description: str = ""
+    truth_E: np.ndarray | None = field(default=None, repr=False)
+    truth_density: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def lungs(self) -> np.ndarray:
@@ -181,7 +185,8 @@ def ellipsoid_lungs(shape_zyx=(24, 20, 28), spacing_mm=(5.0, 5.0, 5.0), *,
     E = np.where(lungs, E, 0.0)
     rho = np.where(lungs, float(density_kg_m3), 0.0)
     return LungModel(grid, masks, E, rho, None, None, None, None,
-                     f"two ellipsoid lungs {shape_zyx[::-1]} voxels")
+                     f"two ellipsoid lungs {shape_zyx[::-1]} voxels", truth_E=E,
+                     truth_density=rho)
 
 
 def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) -> LungModel:
@@ -234,13 +239,37 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
     lungs = masks["lungs"]
     if not lungs.any():
         raise SceneError("the lung mask is empty: check [labels]")
-    m = scene.material
+    model = LungModel(grid, masks, np.zeros(grid.shape), np.zeros(grid.shape), ct, landmarks,
+                      landmarks_inhale, dV_phases, "", truth_E=E_phantom,
+                      truth_density=rho_phantom)
+    desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": f"CT {v.ct}",
+            "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
+            }[v.source]
+    return apply_material(scene, dataclasses.replace(model, description=desc))
+
+
+def apply_material(scene: Scene, model: LungModel) -> LungModel:
+    """The model with E and density as the scene's material declares them (Pa, kg/m³; zero
+    outside the lungs). A constant, the phantom's truth (``model.truth_E``), an HU rule on
+    ``model.ct``, or a map file.
+
+    Raises
+    ------
+    SceneError
+        The material needs what the model lacks (an HU rule without a CT), or a map with
+        non-finite or non-positive values in the lungs.
+    """
+    m, grid, lungs = scene.material, model.grid, model.lungs
     if isinstance(m.E, float):
         E = np.full(grid.shape, m.E)
     elif m.E == "phantom":
-        E = np.asarray(E_phantom, dtype=np.float64)
+        if model.truth_E is None:
+            raise SceneError('material.E = "phantom": this model has no truth E')
+        E = np.asarray(model.truth_E, dtype=np.float64)
     elif m.E == "hu-rule":
-        E = hu_to_E(ct, m.E_preset)
+        if model.ct is None:
+            raise SceneError('material.E = "hu-rule": this model has no CT')
+        E = hu_to_E(model.ct, m.E_preset)
     else:
         from voxlung.io import read_image
 
@@ -254,15 +283,15 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
     if isinstance(m.density, float):
         rho = np.full(grid.shape, m.density)
     elif m.density == "phantom":
-        rho = np.asarray(rho_phantom, dtype=np.float64)
+        if model.truth_density is None:
+            raise SceneError('material.density = "phantom": this model has no truth density')
+        rho = np.asarray(model.truth_density, dtype=np.float64)
     else:
-        rho = hu_to_density(ct)
-    E = np.where(lungs, E, 0.0)
-    rho = np.where(lungs, rho, 0.0)
-    desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": f"CT {v.ct}",
-            "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
-            }[v.source]
-    return LungModel(grid, masks, E, rho, ct, landmarks, landmarks_inhale, dV_phases, desc)
+        if model.ct is None:
+            raise SceneError('material.density = "hu": this model has no CT')
+        rho = hu_to_density(model.ct)
+    return dataclasses.replace(model, E=np.where(lungs, E, 0.0),
+                               density=np.where(lungs, rho, 0.0))
 
 
 def _labels_for(scene: Scene, ct, grid, say) -> dict:
@@ -305,7 +334,9 @@ def inferior_surface(mask: np.ndarray, grid: VoxelGrid) -> np.ndarray:
 
 
 def scene_numbers(scene: Scene, model: LungModel) -> SceneNumbers:
-    """The physical scales of a scene for the "auto" decisions (SI)."""
+    """The physical scales of a scene for the "auto" decisions (SI), with the scene's
+    material applied to the model."""
+    model = apply_material(scene, model)
     lungs = model.lungs
     z = np.flatnonzero(lungs.any(axis=(1, 2)))
     length_m = (z[-1] - z[0] + 1) * model.grid.spacing[2] / 1000.0
@@ -454,6 +485,7 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     from voxlung.mechanics import MechanicsProblem
 
     say = say or (lambda s: None)
+    model = apply_material(scene, model)
     check_targets(scene, model)
     numbers = scene_numbers(scene, model)
     decisions = decisions or decide_effects(scene, numbers)
