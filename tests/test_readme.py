@@ -54,6 +54,11 @@ def test_readme_commands_and_options_exist():
     assert {"demo", "phantom", "segment", "register", "bench"} <= set(documented)
     for command, options in documented.items():
         assert command in sub.choices, command
-        known = {o for a in sub.choices[command]._actions for o in a.option_strings}
+        parser = sub.choices[command]
+        known = {o for a in parser._actions for o in a.option_strings}
+        for a in parser._actions:  # nested actions (`voxlung scene init`)
+            if isinstance(a, argparse._SubParsersAction):
+                known |= {o for p in a.choices.values() for b in p._actions
+                          for o in b.option_strings}
         missing = sorted(set(options) - known)
         assert not missing, f"README shows `voxlung {command}` options it lacks: {missing}"
