@@ -295,3 +295,33 @@ def test_example_scenes_load():
             "popi_ct.toml"} <= set(names)
     for q in d.glob("*.toml"):
         load_scene(q)
+
+
+@pytest.mark.filterwarnings("ignore::voxlung.pipeline.LargeStrainWarning")
+def test_4dct_scene_calibrates_to_the_volume_change_between_its_phases(tmp_path):
+    """Two phantom phases written as CT files: the lungs are segmented from HU in both, and
+    the breath is calibrated to their volume difference (close to the phantom's truth)."""
+    from voxlung.io import write_image
+    from voxlung.phantom import make_phantom
+    from voxlung.pipeline import build_model
+
+    ph = make_phantom("quick", seed=0)
+    for p in (0, ph.reference_phase):
+        write_image(tmp_path / f"p{p:02d}.nii.gz", np.rint(ph.ct[p]).astype(np.int16), ph.grid)
+    sc = parse_scene({"volume": {"source": "4dct", "phases": ["p05.nii.gz", "p00.nii.gz"],
+                                 "reference_phase": 0, "inhale_phase": 1},
+                      "loading": {"calibrate": "phases"},
+                      "effects": {"gravity": False, "chest_wall": False,
+                                  "nonlinear_geometry": False},
+                      "time": {"dt_s": 1.0}}, base_dir=tmp_path)
+    model = build_model(sc)
+    truth = (ph.lung_masks_phase[0].sum() - ph.lung_masks_phase[ph.reference_phase].sum()) \
+        * ph.grid.voxel_volume / 1000.0
+    assert model.phase_volume_change_ml == pytest.approx(truth, rel=0.15)
+    res = solve_cycle(sc, model)
+    assert res.calibration["tidal_volume_ml"] == pytest.approx(model.phase_volume_change_ml,
+                                                               rel=1e-9)
+    with pytest.raises(SceneError, match="inhale phase is not larger"):
+        bad = dataclasses.replace(sc, volume=dataclasses.replace(sc.volume, reference_phase=1,
+                                                                 inhale_phase=0))
+        solve_cycle(bad, build_model(bad))
