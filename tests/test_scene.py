@@ -78,6 +78,9 @@ def test_template_parses_to_the_defaults(tmp_path):
     ({"time": {"dt_s": 0.0}}, "time.dt_s = 0.0"),
     ({"time": {"dt_s": -0.1}}, "time.dt_s = -0.1"),
     ({"time": {"period_s": float("nan")}}, "must be finite"),
+    ({"time": {"dt_s": 0.3}}, "whole steps"),
+    ({"time": {"output_times_s": [0.0, 3.0, 2.0]}}, "times must increase"),
+    ({"time": {"output_times_s": [0.0, 6.0]}}, "within [0, 5] s"),
     ({"loading": {"target_volume_ml": -100.0}}, "loading.target_volume_ml = -100.0"),
     ({"loading": {"amplitude_Pa": -100.0, "calibrate": "volume"}}, "exclusive"),
     ({"loading": {"calibrate": "none"}}, "loading.amplitude_Pa"),
@@ -102,6 +105,12 @@ def test_scene_file_errors_name_the_file(tmp_path):
         load_scene(p)
     with pytest.raises(SceneError, match="no such scene file"):
         load_scene(tmp_path / "missing.toml")
+
+
+def test_explicit_output_times():
+    sc = parse_scene({"time": {"output_times_s": [0.0, 2.0, 4.5]}})
+    np.testing.assert_array_equal(sc.time.times(), [0.0, 2.0, 4.5])
+    assert len(parse_scene({}).time.times()) == 51
 
 
 def test_waveforms_and_time_axis(tmp_path):

@@ -25,7 +25,6 @@ from voxlung.breathing import (
     compliance_ml_per_cmh2o,
     csv_waveform,
     gravity_ramp,
-    output_times,
     principal_strains,
     seed_waveform,
     sinusoid_waveform,
@@ -533,7 +532,7 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
         amplitude = float(scene.loading.amplitude_Pa) if wave.normalised else 1.0
         calibration = {"mode": "none", "amplitude_Pa": amplitude,
                        "volume_per_Pa_ml": dV["pressure"]}
-    t = output_times(scene.time.period_s, scene.time.dt_s, scene.time.cycles)
+    t = scene.time.times()
     factors = {"pressure": amplitude * wave(t)}
     if "gravity" in patterns:
         factors["gravity"] = gravity_ramp(t, scene.loading.gravity_ramp_s)

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from voxlung.errors import InputError
 
 try:  # Python ≥ 3.11
@@ -235,12 +237,24 @@ class TimeSpec:
         Output interval (> 0, ≤ period).
     cycles : int
         Number of cycles (≥ 1).
+    output_times_s : tuple of float
+        Explicit output times (s, increasing, within ``[0, cycles · period]``) instead of
+        every ``dt_s``; empty: every ``dt_s``.
     """
 
     period_s: float = 5.0
     inhale_s: float = 2.0
     dt_s: float = 0.1
     cycles: int = 1
+    output_times_s: tuple[float, ...] = ()
+
+    def times(self) -> np.ndarray:
+        """The output times, s."""
+        from voxlung.breathing import output_times
+
+        if self.output_times_s:
+            return np.asarray(self.output_times_s, dtype=np.float64)
+        return output_times(self.period_s, self.dt_s, self.cycles)
 
 
 @dataclass(frozen=True)
@@ -526,8 +540,24 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
                       hi_open=True, unit="s")
     dt = t.number("dt_s", 0.1, lo=0.0, hi=period, lo_open=True, unit="s")
     cycles = t.integer("cycles", 1, lo=1, hi=100)
+    outs = t.raw("output_times_s", [])
+    if (not isinstance(outs, (list, tuple)) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            for v in outs)):
+        raise t._bad("output_times_s", outs, "expected a list of finite times in s")
+    outs = tuple(float(v) for v in outs)
+    if outs and (outs[0] < 0 or outs[-1] > cycles * period or any(
+            b <= a for a, b in zip(outs[:-1], outs[1:], strict=True))):
+        raise t._bad("output_times_s", list(outs), f"times must increase within [0, "
+                                                   f"{cycles * period:g}] s (cycles × period)")
     t.finish()
-    time = TimeSpec(period, inhale, dt, cycles)
+    if not outs:
+        n = round(cycles * period / dt)
+        if abs(n * dt - cycles * period) > 1e-9 * period:
+            raise SceneError(f"time.dt_s = {dt}: does not divide the cycle ({cycles} × "
+                             f"{period} s) into whole steps; choose a divisor or give "
+                             "output_times_s")
+    time = TimeSpec(period, inhale, dt, cycles, outs)
 
     t = _sub(top, "loading")
     waveform = t.string("waveform", "seed", choices=("seed", "sinusoid", "csv"))
@@ -686,6 +716,7 @@ period_s = 5.0
 inhale_s = 2.0
 dt_s = 0.1                  # output interval
 cycles = 1
+# output_times_s = [0.0, 2.0, 5.0]   # explicit output times instead of every dt_s
 
 [solver]
 method = "gmg"              # "gmg" | "amg" | "jacobi" | "direct"
