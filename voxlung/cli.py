@@ -25,6 +25,7 @@ _COMMAND_MODULES = (
     "voxlung.phantom.cli",
     "voxlung.registration.cli",
     "voxlung.segment.cli",
+    "voxlung.scene_cli",
 )
 
 
