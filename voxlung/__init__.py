@@ -4,15 +4,19 @@ What it holds: the voxel grid and image / label / landmark / HDF5 I/O
 (:mod:`voxlung.grid`, :mod:`voxlung.io`, :mod:`voxlung.export`), the synthetic
 4DCT phantom with exact truth (:mod:`voxlung.phantom`), lung segmentation
 (:mod:`voxlung.segment`), optical-flow registration (:mod:`voxlung.registration`),
-static hex8 elasticity with multigrid CG (:mod:`voxlung.mechanics`), run reports
-(:mod:`voxlung.report`) and the ``voxlung`` command line (:mod:`voxlung.cli`).
+static hex8 elasticity with multigrid CG (:mod:`voxlung.mechanics`), scenes and the
+linear breathing cycle (:mod:`voxlung.scene`, :mod:`voxlung.effects`,
+:mod:`voxlung.pipeline`), spectral Tikhonov fusion of model and registration
+(:mod:`voxlung.fusion`), run reports (:mod:`voxlung.report`,
+:mod:`voxlung.runfolder`) and the ``voxlung`` command line (:mod:`voxlung.cli`).
 """
 
 from voxlung.grid import LabelMap, VoxelGrid
 
 __version__ = "0.1.0"
 
-__all__ = ["VoxelGrid", "LabelMap", "register", "solve_static", "make_phantom", "__version__"]
+__all__ = ["VoxelGrid", "LabelMap", "register", "solve_static", "make_phantom", "fuse",
+           "load_scene", "__version__"]
 
 
 def __getattr__(name):
@@ -29,4 +33,12 @@ def __getattr__(name):
         from voxlung.phantom import make_phantom
 
         return make_phantom
+    if name == "fuse":
+        from voxlung.fusion import fuse
+
+        return fuse
+    if name == "load_scene":
+        from voxlung.scene import load_scene
+
+        return load_scene
     raise AttributeError(f"module 'voxlung' has no attribute {name!r}")

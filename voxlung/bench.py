@@ -20,7 +20,8 @@ from voxlung.errors import InputError
 from voxlung.io.outputs import check_output_file
 
 BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.py",
-              "phantom": "bench_phantom.py"}
+              "phantom": "bench_phantom.py", "scenes": "bench_scenes.py",
+              "fusion": "bench_fusion.py"}
 
 
 def benchmarks_dir() -> Path:
