@@ -433,9 +433,14 @@ def _warm_up() -> None:
     _quiet(lambda: solve_cycle(sc.with_effects(gravity=True, chest_wall=True), m))
 
 
+#: the sections of the results, in the order they run
+SECTIONS = ("effect_sets", "superposition_vs_stepping", "accuracy", "popi")
+
+
 def run(quick: bool = False, *, repeat: int | None = None, popi: bool = True,
-        threads: int | None = None, verbose: bool = False) -> dict:
-    """Run every section; the ``results`` of the JSON document."""
+        threads: int | None = None, verbose: bool = False, sections=SECTIONS) -> dict:
+    """Run the ``sections`` (default: all of :data:`SECTIONS`); the ``results`` of the JSON
+    document."""
     say = _say(verbose)
     if threads:
         import numba
@@ -446,7 +451,9 @@ def run(quick: bool = False, *, repeat: int | None = None, popi: bool = True,
         repeat = 3 if quick else 1
     say("warming numba up")
     _warm_up()
-    if quick:
+    if sections == ("popi",) and not quick:  # nothing needs the phantom
+        model, scene, build = None, None, None
+    elif quick:
         model = _toy_model()
         scene = _scene(TOY_SCENE, loading={"target_volume_ml": 0.02 * model.lung_volume_ml})
         build = None
@@ -456,33 +463,37 @@ def run(quick: bool = False, *, repeat: int | None = None, popi: bool = True,
         scene = _scene(PHANTOM_SCENE)
         say("building the quick phantom")
         build, model = _timed(lambda: build_model(scene), 1)
-    results = {
-        "config": {"quick": quick, "repeat": repeat, "model": model.description,
-                   "lung_voxels": int(model.lungs.sum()),
-                   "lung_volume_ml": model.lung_volume_ml,
-                   "shape_zyx": list(model.grid.shape),
-                   "spacing_mm": [float(s) for s in model.grid.spacing],
-                   "scene": scene.as_dict(), "build": build, "dts_s": list(DTS_S),
-                   "rtols": list(RTOLS), "rtol_reference": RTOL_REF,
-                   "numba_threads": _numba_threads()},
-    }
+    config = {"quick": quick, "repeat": repeat, "sections": list(sections),
+              "dts_s": list(DTS_S), "rtols": list(RTOLS), "rtol_reference": RTOL_REF,
+              "numba_threads": _numba_threads()}
+    if model is not None:
+        config.update(model=model.description, lung_voxels=int(model.lungs.sum()),
+                      lung_volume_ml=model.lung_volume_ml, shape_zyx=list(model.grid.shape),
+                      spacing_mm=[float(v) for v in model.grid.spacing],
+                      scene=scene.as_dict(), build=build)
+    results = {"config": config}
     with tempfile.TemporaryDirectory(prefix="voxlung-bench-scenes-") as d:
         tmp = Path(d)
-        results["effect_sets"] = bench_effect_sets(scene, model, tmp, repeat, say=say)
-        results["superposition_vs_stepping"] = bench_superposition_vs_stepping(
-            scene, model, tmp, repeat, say=say)
-        results["accuracy"] = {
-            "dt": bench_dt(scene, model, tmp, repeat, say=say),
-            "rtol": bench_rtol(scene, model, repeat, say=say),
-            "note": "superposition solves the same load patterns for every dt: dt costs "
-                    "output time only; the rtol error is max |u − u(rtol 1e-12)| over all "
-                    "output times and lung voxels",
-        }
-        if quick or not popi:
-            results["popi"] = {"skipped": "quick mode" if quick else "--no-popi"}
-        else:
-            results["popi"] = bench_popi(tmp, repeat, say=say)
-    results["targets"] = results["superposition_vs_stepping"]["target"]
+        if "effect_sets" in sections:
+            results["effect_sets"] = bench_effect_sets(scene, model, tmp, repeat, say=say)
+        if "superposition_vs_stepping" in sections:
+            results["superposition_vs_stepping"] = bench_superposition_vs_stepping(
+                scene, model, tmp, repeat, say=say)
+            results["targets"] = results["superposition_vs_stepping"]["target"]
+        if "accuracy" in sections:
+            results["accuracy"] = {
+                "dt": bench_dt(scene, model, tmp, repeat, say=say),
+                "rtol": bench_rtol(scene, model, repeat, say=say),
+                "note": "superposition solves the same load patterns for every dt: dt costs "
+                        "output time only; the rtol error is max |u − u(rtol 1e-12)| over "
+                        "all output times and lung voxels (the volume is calibrated to the "
+                        "target at every rtol, so its error stays tiny)",
+            }
+        if "popi" in sections:
+            if quick or not popi:
+                results["popi"] = {"skipped": "quick mode" if quick else "--no-popi"}
+            else:
+                results["popi"] = bench_popi(tmp, repeat, say=say)
     results["total_s"] = time.perf_counter() - t_all
     return results
 
@@ -519,31 +530,32 @@ def _table(rows: list[dict], cols: list[str]) -> None:
 
 
 def print_summary(results: dict) -> None:
-    sets = results["effect_sets"]["sets"]
-    _table([{"set": n, **r} for n, r in sets.items()],
-           ["set", "solves", "iterations_total", "setup_s", "iterations_s", "cycle_s",
-            "output_s", "total_s"])
-    sv = results["superposition_vs_stepping"]
-    print(f"\nsuperposition {sv['superposition']['cycle_s']:.3g} s "
-          f"({sv['superposition']['solves']} solves) vs stepping {sv['stepping']['wall_s']:.3g} s "
-          f"({sv['stepping']['solves']} solves): ratio {sv['stepping_over_superposition']:.3g}, "
-          f"max difference {sv['stepping']['max_difference_mm']:.3g} mm")
-    t = sv["target"]
-    print(f"target: cycle {t['cycle_s']:.3g} s vs 1.5 x static {1.5 * t['static_solve_s']:.3g} s"
-          f", {t['solves']} solves -> {'met' if t['met'] else 'missed'}\n")
-    _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",
-                                       "total_s", "volume_error_ml", "landmark_error_mm"])
-    print()
-    _table(results["accuracy"]["rtol"], ["rtol", "iterations_total", "cycle_s",
-                                         "max_error_mm", "volume_error_ml"])
-    popi = results["popi"]
-    if "skipped" in popi:
+    cols = ["set", "solves", "iterations_total", "setup_s", "iterations_s", "cycle_s",
+            "output_s", "total_s"]
+    if "effect_sets" in results:
+        _table([{"set": n, **r} for n, r in results["effect_sets"]["sets"].items()], cols)
+    if "superposition_vs_stepping" in results:
+        sv = results["superposition_vs_stepping"]
+        sup, step, t = sv["superposition"], sv["stepping"], sv["target"]
+        print(f"\nsuperposition {sup['cycle_s']:.3g} s ({sup['solves']} solves) vs stepping "
+              f"{step['wall_s']:.3g} s ({step['solves']} solves): ratio "
+              f"{sv['stepping_over_superposition']:.3g}, max difference "
+              f"{step['max_difference_mm']:.3g} mm")
+        print(f"target: cycle {t['cycle_s']:.3g} s vs 1.5 x static "
+              f"{1.5 * t['static_solve_s']:.3g} s, {t['solves']} solves -> "
+              f"{'met' if t['met'] else 'missed'}\n")
+    if "accuracy" in results:
+        _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",
+                                           "total_s", "volume_error_ml", "landmark_error_mm"])
+        print()
+        _table(results["accuracy"]["rtol"], ["rtol", "iterations_total", "cycle_s",
+                                             "max_error_mm", "volume_error_ml"])
+    popi = results.get("popi")
+    if popi is not None and "skipped" in popi:
         print(f"\nPOPI: skipped ({popi['skipped']})")
-    else:
+    elif popi is not None:
         print(f"\nPOPI ({popi['lung_voxels']} lung voxels):")
-        _table([{"set": n, **r} for n, r in popi["sets"].items()],
-               ["set", "solves", "iterations_total", "setup_s", "iterations_s", "cycle_s",
-                "output_s", "total_s"])
+        _table([{"set": n, **r} for n, r in popi["sets"].items()], cols)
     print(f"\ntotal {results['total_s']:.1f} s")
 
 
@@ -557,10 +569,13 @@ def main(argv=None) -> int:
     ap.add_argument("--no-popi", action="store_true", help="skip the POPI section")
     ap.add_argument("--threads", type=int, default=None,
                     help="numba threads (default: numba's own choice)")
+    ap.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS),
+                    help="run only these sections (default: all)")
     ap.add_argument("-v", "--verbose", action="store_true", help="say what runs")
     a = ap.parse_args(argv)
     doc = run_benchmark(a.json, quick=a.quick, repeat=a.repeat, popi=not a.no_popi,
-                        threads=a.threads, verbose=a.verbose)
+                        threads=a.threads, verbose=a.verbose,
+                        sections=tuple(a.sections))
     print_summary(doc["results"])
     return 0
 
