@@ -143,7 +143,9 @@ def ellipsoid_lungs(shape_zyx=(24, 20, 28), spacing_mm=(5.0, 5.0, 5.0), *,
     """A small two-lung model for tests, benchmarks and notebooks (no image needed).
 
     Two ellipsoids side by side (left lung at +x, LPS), each with its apex (the top 12 % of
-    its SI extent) and a hilum (a small ball on its medial face at mid height).
+    its SI extent) and a hilum (a small ball on its medial face at mid height), and a
+    synthetic CT consistent with the density (``HU = ρ − 1000`` in the lungs, air outside),
+    so that HU-rule materials apply too.
 
     Parameters
     ----------
@@ -183,7 +185,8 @@ def ellipsoid_lungs(shape_zyx=(24, 20, 28), spacing_mm=(5.0, 5.0, 5.0), *,
         E = E * (1.0 + gradient * (z - z[lungs].mean()) / H)
     E = np.where(lungs, E, 0.0)
     rho = np.where(lungs, float(density_kg_m3), 0.0)
-    return LungModel(grid, masks, E, rho, None, None, None, None,
+    ct = np.where(lungs, rho - 1000.0, -1000.0)  # HU consistent with ρ = HU + 1000
+    return LungModel(grid, masks, E, rho, ct, None, None, None,
                      f"two ellipsoid lungs {shape_zyx[::-1]} voxels", truth_E=E,
                      truth_density=rho)
 
