@@ -42,10 +42,15 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy import ndimage
 
+from voxlung.kernels import agglomerate as _ag
 from voxlung.kernels import transfer as _t
+from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.operator import ElasticityOperator
 
-__all__ = ["GeometricMultigrid", "coarsen_E"]
+__all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS"]
+
+#: Coarse-space constructions (see the module docstring).
+COARSENINGS = ("box", "topology")
 
 
 def coarsen_E(E: np.ndarray) -> np.ndarray:
@@ -102,10 +107,179 @@ class _GalerkinLevel:
             self._diag = d * self.free
         return self._diag
 
+# (k, j, i) offsets of the 8 local nodes a = di + 2 dj + 4 dk
+_OFF_KJI = np.array([[(a >> 2) & 1, (a >> 1) & 1, a & 1] for a in range(8)], dtype=np.int64)
+
+
+class _PieceOperator:
+    """``W (K + S) W`` on a piece mesh (a composite coarse level, :mod:`.kernels.agglomerate`).
+
+    Vectors are compressed over node copies: shape ``(n_nodes, 3)``.
+    """
+
+    def __init__(self, conn, E, layer_ptr, npos, spacing, nu, fixed, springs, integration):
+        self.conn = conn
+        self.E = E
+        self.layer_ptr = layer_ptr
+        self.npos = npos
+        self.spacing = np.asarray(spacing, dtype=np.float64)
+        self.nu = nu
+        self.integration = integration
+        self.K_ref = reference_stiffness(self.spacing, nu, integration=integration)
+        self._modal = modal_stiffness(self.K_ref)
+        self.fixed = fixed
+        self.free = (~fixed).astype(np.uint8)
+        self.springs = springs
+        self.shape = (npos.shape[0], 3)
+        self._sx = None
+
+    def with_E(self, E) -> _PieceOperator:
+        return _PieceOperator(self.conn, E, self.layer_ptr, self.npos, self.spacing, self.nu,
+                              self.fixed, self.springs, self.integration)
+
+    def apply_masked(self, x, out):
+        rows, cols, vals = self._modal
+        _ag.piece_apply(x, self.conn, self.E, self.layer_ptr, rows, cols, vals, out)
+        if self.springs is not None:
+            if self._sx is None:
+                self._sx = np.empty(self.shape)
+            np.multiply(self.springs, x, out=self._sx)
+            out += self._sx
+        out *= self.free
+        return out
+
+    apply = apply_masked
+
+    def diagonal(self):
+        d = np.empty(self.shape)
+        _ag.piece_diagonal(self.conn, self.E, np.ascontiguousarray(np.diag(self.K_ref)),
+                           self.free, d)
+        if self.springs is not None:
+            d += self.springs * self.free
+        return d
+
+    def assemble(self, compress: bool = True):
+        """Constrained BSR matrix (identity rows on fixed DOFs) and ``nodes = arange(n)``."""
+        n = self.shape[0]
+        dof = (3 * self.conn[:, :, None] + np.arange(3)).reshape(-1, 24)
+        vals = self.E[:, None, None] * self.K_ref[None]
+        rows = np.broadcast_to(dof[:, :, None], vals.shape).ravel()
+        cols = np.broadcast_to(dof[:, None, :], vals.shape).ravel()
+        A = sp.coo_matrix((vals.ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
+        if self.springs is not None:
+            A = A + sp.diags(self.springs.ravel())
+        w = self.free.ravel().astype(np.float64)
+        W = sp.diags(w)
+        A = W @ A @ W + sp.diags(1.0 - w)
+        return sp.bsr_matrix(A, blocksize=(3, 3)), np.arange(n)
+
+
+class _AssembledOperator:
+    """Assembled Galerkin level ``W_c Pᵀ A P W_c`` (block CSR, 3 × 3 blocks; identity rows on
+    removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``."""
+
+    def __init__(self, pattern, data, free, springs=None):
+        self.indptr, self.indices, self.diagpos = pattern
+        self.free = free
+        self.shape = (free.shape[0], 3)
+        idx = np.arange(3)
+        if springs is not None:  # lumped foundation springs on the diagonal
+            data[self.diagpos[:, None], idx, idx] += springs * free
+        fixed = free == 0
+        dd = data[self.diagpos]  # (n, 3, 3) copy
+        dd[:, idx, idx] = np.where(fixed, 1.0, dd[:, idx, idx])
+        data[self.diagpos] = dd
+        self.data = data
+
+    def apply_masked(self, x, out):
+        _ag.bsr_apply(self.indptr, self.indices, self.data, x, out)
+        return out
+
+    apply = apply_masked
+
+    def diagonal(self):
+        idx = np.arange(3)
+        return self.data[self.diagpos][:, idx, idx] * self.free
+
+    def assemble(self, compress: bool = True):
+        n = self.shape[0]
+        A = sp.bsr_matrix((self.data, self.indices, self.indptr), shape=(3 * n, 3 * n))
+        return A, np.arange(n)
+
+
+class _BoxTransfer:
+    """Lattice transfers of the ``"box"`` hierarchy (masked trilinear ``P`` and ``Pᵀ``)."""
+
+    def __init__(self, fine_free, coarse_free):
+        self.wf, self.wc = fine_free, coarse_free
+
+    def restrict(self, rf, out):
+        _t.restrict(rf, self.wf, self.wc, out)
+
+    def prolong_add(self, xc, out):
+        _t.prolong_add(xc, self.wc, self.wf, out)
+
+
+class _PieceTransfer:
+    """Composite transfers (CSR ``P`` and ``Pᵀ`` between node copies)."""
+
+    def __init__(self, p, r, rowmap, fine_free, coarse_free):
+        self.p, self.r, self.rowmap = p, r, rowmap
+        self.wf = fine_free.reshape(-1, 3)
+        self.wc = coarse_free
+
+    def restrict(self, rf, out):
+        r_ptr, r_row, r_w = self.r
+        _ag.restrict_csr(r_ptr, r_row, r_w, self.rowmap, rf.reshape(-1, 3), self.wf, self.wc, out)
+
+    def prolong_add(self, xc, out):
+        p_ptr, p_col, p_w = self.p
+        _ag.prolong_add_csr(p_ptr, p_col, p_w, self.rowmap, xc, self.wc, self.wf,
+                            out.reshape(-1, 3))
+
+
+def _fine_piece_mesh(op: ElasticityOperator):
+    """The fine lattice as a piece mesh: elements = active voxels, copies = active nodes."""
+    vox = np.flatnonzero(op.E.ravel() > 0)
+    epos = np.stack(np.unravel_index(vox, op.E.shape), axis=1).astype(np.int64)
+    rowmap = np.flatnonzero(op.active.ravel())
+    index = np.full(int(np.prod(op.node_shape)), -1, dtype=np.int32)
+    index[rowmap] = np.arange(rowmap.size, dtype=np.int32)
+    corners = epos[:, None, :] + _OFF_KJI[None]
+    flat = np.ravel_multi_index(tuple(corners[..., d] for d in range(3)), op.node_shape)
+    conn = index[flat]
+    npos = np.stack(np.unravel_index(rowmap, op.node_shape), axis=1).astype(np.int64)
+    return epos, conn, npos, rowmap, vox
+
+
+def _coarsen_piece_mesh(epos, conn, n_nodes):
+    """Composite coarsening with coarse elements sorted by lattice cell and coarse node
+    copies by lattice node (memory locality). Returns ``(parent, cpos, cconn, cnpos)``."""
+    parent, cpos, cconn, ncn = _ag.coarsen_pieces(epos, conn, n_nodes)
+    order = np.lexsort((cpos[:, 2], cpos[:, 1], cpos[:, 0]))
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    parent = inv[parent]
+    cpos = cpos[order]
+    cconn = cconn[order]
+    cnpos = np.empty((ncn, 3), dtype=np.int64)
+    cnpos[cconn.ravel()] = (cpos[:, None, :] + _OFF_KJI[None]).reshape(-1, 3)
+    norder = np.lexsort((cnpos[:, 2], cnpos[:, 1], cnpos[:, 0]))
+    ninv = np.empty_like(norder)
+    ninv[norder] = np.arange(norder.size)
+    cconn = ninv[cconn].astype(np.int32)
+    return parent, cpos, cconn, cnpos[norder]
+
+
+def _layer_ptr(cpos):
+    nlay = int(cpos[:, 0].max()) + 1 if cpos.size else 0
+    return np.searchsorted(cpos[:, 0], np.arange(nlay + 1)).astype(np.int64)
+
 
 @dataclass
 class _Level:
     op: object               # .apply(x, out), .diagonal(), .free, .shape
+    transfer: object         # .restrict(r_fine, out_coarse), .prolong_add(x_coarse, out_fine)
     dinv: np.ndarray
     lmax: float
     r: np.ndarray
@@ -133,14 +307,32 @@ class GeometricMultigrid:
     max_levels : int
     """
 
-    def __init__(self, op: ElasticityOperator, *, coarse: str = "rediscretise", degree: int = 6,
-                 smooth_ratio: float = 30.0, coarse_nodes: int = 3000, max_levels: int = 12):
+    def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
+                 coarse: str | None = None, degree: int = 6, smooth_ratio: float = 30.0,
+                 coarse_nodes: int = 3000, max_levels: int = 12):
+        if coarsening not in COARSENINGS:
+            raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
+        if coarse is None:
+            coarse = "galerkin" if coarsening == "topology" else "rediscretise"
         if coarse not in ("galerkin", "rediscretise"):
             raise ValueError(f"coarse must be 'galerkin' or 'rediscretise', got {coarse!r}")
+        self.coarsening = coarsening
         self.coarse = coarse
         self.degree = int(degree)
         self.smooth_ratio = float(smooth_ratio)
         self.levels: list[_Level] = []
+        if coarsening == "box":
+            ops, transfers = self._box_hierarchy(op, coarse, coarse_nodes, max_levels)
+        else:
+            ops, transfers = self._topology_hierarchy(op, coarse, coarse_nodes, max_levels)
+        self._ops = ops
+        for i, lvl_op in enumerate(ops[:-1]):
+            self.levels.append(self._make_level(lvl_op, transfers[i], finest=(i == 0)))
+        last = ops[-1]
+        self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
+
+    @staticmethod
+    def _box_hierarchy(op, coarse, coarse_nodes, max_levels):
         ops = [op]
         cur = op
         while len(ops) < max_levels and int(np.prod(cur.node_shape)) > coarse_nodes and \
@@ -161,13 +353,127 @@ class GeometricMultigrid:
             else:
                 ops.append(nxt)
             cur = nxt
-        self._ops = ops
-        for i, lvl_op in enumerate(ops[:-1]):
-            self.levels.append(self._make_level(lvl_op, finest=(i == 0)))
-        self._setup_coarsest(cur if not isinstance(ops[-1], _GalerkinLevel) else ops[-1])
+        transfers = [_BoxTransfer(a.free, b.free) for a, b in zip(ops[:-1], ops[1:], strict=True)]
+        return ops, transfers
+
+    def _topology_hierarchy(self, op, coarse, coarse_nodes, max_levels):
+        """Composite levels: one coarse node copy per connected piece of its support.
+
+        Builds the E-independent structure (pieces, transfers, sparsity) once into
+        ``self._struct``; :meth:`_topology_numerics` fills in what depends on E."""
+        epos, conn, npos, rowmap, vox = _fine_piece_mesh(op)
+        self._fine_voxels = vox
+        galerkin = coarse == "galerkin"
+        wf_rows = op.free.reshape(-1, 3)[rowmap]
+        fixed_f = op.fixed.reshape(-1, 3)[rowmap]
+        springs_f = None if op.springs is None else op.springs.reshape(-1, 3)[rowmap]
+        spacing = op.spacing
+        n = npos.shape[0]
+        struct = []
+        while len(struct) + 1 < max_levels and n > coarse_nodes:
+            parent, cpos, cconn, cnpos = _coarsen_piece_mesh(epos, conn, n)
+            ncn = cnpos.shape[0]
+            if ncn >= n:
+                break
+            p_ptr, p_col, p_w, r_ptr, r_row, r_w, _ = _ag.prolongation(
+                npos, conn, parent, cpos, cconn, ncn)
+            rows = np.repeat(np.arange(n), np.diff(p_ptr))
+            if galerkin:  # a coarse DOF is removed only when no free fine DOF feeds it
+                free_c = np.stack([np.bincount(p_col, weights=wf_rows[rows, c], minlength=ncn)
+                                   > 0 for c in range(3)], axis=1).astype(np.uint8)
+            else:  # rediscretised: fixed if any fine DOF within one fine node is fixed
+                fixed_c = np.stack([np.bincount(p_col, weights=fixed_f[rows, c], minlength=ncn)
+                                    > 0 for c in range(3)], axis=1)
+                free_c = (~fixed_c).astype(np.uint8)
+            springs_c = None
+            if springs_f is not None:  # lumped P^T S P
+                springs_c = np.stack([np.bincount(p_col, weights=p_w * springs_f[rows, c],
+                                                  minlength=ncn) for c in range(3)], axis=1)
+            spacing = spacing * 2.0
+            child_idx = np.argsort(parent, kind="stable")
+            child_ptr = np.searchsorted(parent[child_idx], np.arange(cpos.shape[0] + 1))
+            child_s = (epos - 2 * cpos[parent]) @ np.array([4, 2, 1])
+            lvl = {"parent": parent, "cpos": cpos, "conn": cconn, "npos": cnpos,
+                   "free": free_c, "springs": springs_c, "spacing": spacing,
+                   "layer_ptr": _layer_ptr(cpos), "rowmap": rowmap,
+                   "p": (p_ptr, p_col, p_w), "r": (r_ptr, r_row, r_w),
+                   "child_ptr": child_ptr, "child_idx": child_idx,
+                   "child_s": child_s.astype(np.int64), "child_conn": conn}
+            if galerkin:
+                lvl["pattern"] = _ag.bsr_pattern(cconn, ncn)
+            struct.append(lvl)
+            epos, conn, npos, n = cpos, cconn, cnpos, ncn
+            wf_rows = free_c
+            fixed_f = (free_c == 0)
+            springs_f = springs_c
+            rowmap = np.arange(n)
+        self._struct = struct
+        ops = [op] + self._topology_numerics(op, coarse)
+        transfers = [_PieceTransfer(lv["p"], lv["r"], lv["rowmap"], f.free, c.free)
+                     for lv, f, c in zip(struct, ops[:-1], ops[1:], strict=True)]
+        return ops, transfers
+
+    def _topology_numerics(self, op, coarse):
+        """Coarse operators of the composite hierarchy for the fine moduli ``op.E``."""
+        struct = self._struct
+        Ef = op.E.ravel()[self._fine_voxels]
+        out = []
+        if coarse == "rediscretise":
+            for lv in struct:
+                Ef = np.bincount(lv["parent"], weights=Ef, minlength=lv["cpos"].shape[0]) / 8.0
+                out.append(_PieceOperator(lv["conn"], Ef, lv["layer_ptr"], lv["npos"],
+                                          lv["spacing"], op.nu, lv["free"] == 0, lv["springs"],
+                                          op.integration))
+            return out
+        W = _ag.local_weights()
+        G = _ag.galerkin_reference(op.K_ref)
+        empty = np.zeros((0, 24, 24))
+        fine_free = op.free.reshape(-1, 3)
+
+        def elements(i, lo, hi, K_child, k_off, scale):
+            lv = struct[i]
+            wf = fine_free if i == 0 else struct[i - 1]["free"]
+            res = np.empty((hi - lo, 24, 24))
+            _ag.galerkin_elements(lo, hi, lv["child_ptr"], lv["child_idx"] - k_off,
+                                  lv["child_s"][k_off:] if k_off else lv["child_s"],
+                                  lv["child_conn"][k_off:] if k_off else lv["child_conn"],
+                                  scale, K_child, op.K_ref, G, wf, lv["rowmap"],
+                                  lv["free"], lv["conn"], W, res)
+            return res
+
+        datas = [np.zeros((lv["pattern"][1].size, 3, 3)) for lv in struct]
+
+        def add(i, K, lo, hi):
+            ip, ind, _ = struct[i]["pattern"]
+            _ag.bsr_add_elements(K, struct[i]["conn"][lo:hi], ip, ind, datas[i])
+
+        n_e1 = struct[0]["cpos"].shape[0]
+        if len(struct) == 1:
+            add(0, elements(0, 0, n_e1, empty, 0, Ef), 0, n_e1)
+            K_prev = None
+        else:  # level 1 streamed by level-2 layers: its element matrices are never all stored
+            lp1, lp2 = struct[0]["layer_ptr"], struct[1]["layer_ptr"]
+            K_prev = np.empty((struct[1]["cpos"].shape[0], 24, 24))
+            for m in range(lp2.size - 1):
+                lo2, hi2 = lp2[m], lp2[m + 1]
+                lo1 = lp1[min(2 * m, lp1.size - 1)]
+                hi1 = lp1[min(2 * m + 2, lp1.size - 1)]
+                if hi1 > lo1:
+                    K1 = elements(0, lo1, hi1, empty, 0, Ef)
+                    add(0, K1, lo1, hi1)
+                    K_prev[lo2:hi2] = elements(1, lo2, hi2, K1, lo1, Ef)
+            add(1, K_prev, 0, K_prev.shape[0])
+            for i in range(2, len(struct)):
+                K_new = elements(i, 0, struct[i]["cpos"].shape[0], K_prev, 0, Ef)
+                add(i, K_new, 0, K_new.shape[0])
+                K_prev = K_new
+        del K_prev
+        for lv, data in zip(struct, datas, strict=True):
+            out.append(_AssembledOperator(lv["pattern"], data, lv["free"], lv["springs"]))
+        return out
 
     # --------------------------------------------------------------- setup
-    def _make_level(self, op, *, finest: bool = False) -> _Level:
+    def _make_level(self, op, transfer, *, finest: bool = False) -> _Level:
         diag = op.diagonal()
         dinv = np.zeros_like(diag)
         np.divide(1.0, diag, out=dinv, where=diag > 0)
@@ -178,7 +484,7 @@ class GeometricMultigrid:
         s = op.shape
         # the finest level smooths into the caller's output and reads the caller's rhs
         xb = (None, None) if finest else (np.zeros(s), np.zeros(s))
-        return _Level(op, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
+        return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
 
     @staticmethod
     def _lambda_max(op, dinv, iters: int = 15) -> float:
@@ -223,9 +529,8 @@ class GeometricMultigrid:
         return 1.05 * float(np.linalg.eigvalsh(T).max())
 
     def _setup_coarsest(self, op) -> None:
-        if isinstance(op, _GalerkinLevel):
-            # assemble the Galerkin operator by probing is expensive; use its rediscretised twin
-            op = op._redisc
+        # a Galerkin coarsest level is factorised through its rediscretised twin (probing
+        # the Galerkin operator would be expensive)
         self._coarse_op = op
         A, nodes = op.assemble(compress=True)
         A = sp.csc_matrix(A)
@@ -242,9 +547,13 @@ class GeometricMultigrid:
         out = []
         for i, op in enumerate(self._ops):
             kind = "galerkin" if isinstance(op, _GalerkinLevel) else "hex8"
+            if isinstance(op, _PieceOperator):
+                kind = "composite-hex8"
+            elif isinstance(op, _AssembledOperator):
+                kind = "composite-galerkin"
             if i == len(self._ops) - 1:
                 kind += "+direct"
-            out.append({"level": i, "nodes": int(np.prod(op.shape[:3])),
+            out.append({"level": i, "nodes": int(np.prod(op.shape[:-1])),
                         "free_dofs": int(op.free.sum()), "operator": kind})
         return out
 
@@ -296,14 +605,13 @@ class GeometricMultigrid:
         x[...] = 0.0
         self._smooth(L, x, b, zero_guess=True)
         nxt_op = self._ops[level + 1]
-        nxt_free = nxt_op.free
         bc = (self.levels[level + 1].b if level + 1 < len(self.levels)
               else np.empty(nxt_op.shape))
         L.op.apply_masked(x, L.t)
         np.subtract(b, L.t, out=L.r)
-        _t.restrict(L.r, L.op.free, nxt_free, bc)
+        L.transfer.restrict(L.r, bc)
         xc = self.vcycle(bc, None, level + 1)
-        _t.prolong_add(xc, nxt_free, L.op.free, x)
+        L.transfer.prolong_add(xc, x)
         self._smooth(L, x, b, zero_guess=False)
         return x
 

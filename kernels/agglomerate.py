@@ -1,0 +1,517 @@
+"""Connectivity-preserving (composite) coarsening of a voxel mesh, its operator and transfers.
+
+A *piece mesh* is a voxel lattice on which one lattice cell may hold several elements and one
+lattice node several node copies: the coarse levels of a multigrid hierarchy that never ties
+together fine voxels the mask does not connect.
+
+Data layout (shared by every kernel here):
+
+* element ``e``: lattice cell ``epos[e] = (k, j, i)``, modulus ``E[e]``, and the node copies of
+  its 8 corners ``conn[e, a]`` (local node ``a = di + 2 dj + 4 dk``, as in :mod:`.hex8`).
+  Elements are sorted by layer ``k``; ``layer_ptr[k] : layer_ptr[k + 1]`` are layer ``k``'s.
+* node copy ``n``: lattice node ``npos[n] = (k, j, i)``; vectors are ``(n_nodes, 3)`` float64
+  (components along the lattice axes x, y, z); masks ``free`` are uint8 of the same shape.
+* transfers: prolongation ``P`` (fine copies × coarse copies, the trilinear weights of the
+  lattice, one scalar per node pair, the same for the 3 components) in CSR form by fine row
+  (``p_ptr, p_col, p_w``) and by coarse row (``r_ptr, r_row, r_w``, the transpose). Fine
+  vectors are addressed through ``rowmap`` (fine copy → row of the fine vector array), so the
+  finest level can keep its bounding-box arrays (``rowmap`` = flat lattice index).
+
+Coarsening rule (:func:`coarsen_pieces`): the elements of one coarse cell (its 2 × 2 × 2
+children) that are connected through shared node copies form one coarse element; a coarse node
+gets one copy per connected piece of the fine elements in its support (the 8 coarse cells around
+it), so a coarse basis function spans one connected piece of the mask only. The prolongation of
+a fine copy to a coarse lattice node picks the copy of the piece that holds the fine copy's
+elements (they all share the fine copy, hence lie in one piece). On a mask without thin gaps this
+is the ordinary 2× lattice hierarchy with trilinear ``P``.
+
+Parallelism: the operator runs ``prange`` over element layers of equal parity (layers ``k`` and
+``k + 2`` share no node copy); transfers gather by rows (race-free). Setup kernels are serial.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+from voxlung.kernels.hex8 import _butterfly, _butterfly_t
+
+__all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_ref",
+           "prolong_add_csr", "restrict_csr", "prolong_ref", "restrict_ref",
+           "node_incidence", "coarsen_pieces", "prolongation"]
+
+
+# ----------------------------------------------------------------------------- operator
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def piece_apply(u, conn, E, layer_ptr, rows, cols, vals, out):
+    """``out = Σ_e E_e P_eᵀ K_ref P_e u`` on a piece mesh (modal element form, unmasked).
+
+    Parameters
+    ----------
+    u, out : float64 (n_nodes, 3)
+    conn : int32 (n_elem, 8); E : float64 (n_elem,)
+    layer_ptr : int64 (n_layers + 1,)
+    rows, cols, vals : sparse modal element matrix for E = 1 (see :mod:`.hex8`).
+    """
+    nnz = vals.shape[0]
+    nlay = layer_ptr.shape[0] - 1
+    out[...] = 0.0
+    for parity in range(2):
+        for kk in nb.prange((nlay - parity + 1) // 2):
+            k = 2 * kk + parity
+            loc = np.empty(24)
+            res = np.empty(24)
+            for e in range(layer_ptr[k], layer_ptr[k + 1]):
+                ee = E[e]
+                if ee == 0.0:
+                    continue
+                for a in range(8):
+                    n = conn[e, a]
+                    for c in range(3):
+                        loc[3 * a + c] = u[n, c]
+                for c in range(3):
+                    _butterfly(loc, c)
+                for q in range(24):
+                    res[q] = 0.0
+                for m in range(nnz):
+                    res[rows[m]] += vals[m] * loc[cols[m]]
+                for c in range(3):
+                    _butterfly_t(res, c)
+                for a in range(8):
+                    n = conn[e, a]
+                    for c in range(3):
+                        out[n, c] += ee * res[3 * a + c]
+    return out
+
+
+def piece_apply_ref(u, conn, E, K):
+    """NumPy twin of :func:`piece_apply` with the dense 24 × 24 ``K_ref``."""
+    ue = u[conn].reshape(-1, 24)
+    fe = (ue @ K.T) * E[:, None]
+    out = np.zeros_like(u)
+    np.add.at(out, conn, fe.reshape(-1, 8, 3))
+    return out
+
+
+@nb.njit(cache=True)
+def piece_diagonal(conn, E, kdiag, free, out):
+    """Diagonal of ``W A W``: ``out[n, c] = Σ_{e ∋ n} E_e K_ref[3a+c, 3a+c]`` on free DOFs."""
+    out[...] = 0.0
+    for e in range(conn.shape[0]):
+        for a in range(8):
+            n = conn[e, a]
+            for c in range(3):
+                out[n, c] += E[e] * kdiag[3 * a + c]
+    for n in range(out.shape[0]):
+        for c in range(3):
+            out[n, c] *= free[n, c]
+    return out
+
+
+def piece_diagonal_ref(conn, E, kdiag, free, n_nodes):
+    """NumPy twin of :func:`piece_diagonal`."""
+    out = np.zeros((n_nodes, 3))
+    np.add.at(out, conn, E[:, None, None] * kdiag.reshape(8, 3))
+    return out * free
+
+
+# ----------------------------------------------------------------------------- transfers
+@nb.njit(cache=True, parallel=True)
+def prolong_add_csr(p_ptr, p_col, p_w, rowmap, xc, wc, wf, out):
+    """``out[rowmap] += W_f P W_c xc`` (fine rows gather their coarse copies)."""
+    for n in nb.prange(p_ptr.shape[0] - 1):
+        r = rowmap[n]
+        for c in range(3):
+            if wf[r, c] == 0:
+                continue
+            s = 0.0
+            for m in range(p_ptr[n], p_ptr[n + 1]):
+                q = p_col[m]
+                s += p_w[m] * xc[q, c] * wc[q, c]
+            out[r, c] += s
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def restrict_csr(r_ptr, r_row, r_w, rowmap, rf, wf, wc, out):
+    """``out = W_c Pᵀ W_f rf[rowmap]`` (coarse rows gather their fine copies)."""
+    for q in nb.prange(r_ptr.shape[0] - 1):
+        for c in range(3):
+            if wc[q, c] == 0:
+                out[q, c] = 0.0
+                continue
+            s = 0.0
+            for m in range(r_ptr[q], r_ptr[q + 1]):
+                r = rowmap[r_row[m]]
+                s += r_w[m] * rf[r, c] * wf[r, c]
+            out[q, c] = s
+    return out
+
+
+def _p_matrix(p_ptr, p_col, p_w, n_coarse):
+    import scipy.sparse as sp
+
+    return sp.csr_matrix((p_w, p_col, p_ptr), shape=(p_ptr.size - 1, n_coarse))
+
+
+def prolong_ref(p_ptr, p_col, p_w, rowmap, xc, wc, wf, out):
+    """NumPy twin of :func:`prolong_add_csr` (returns the updated ``out``, a copy)."""
+    P = _p_matrix(p_ptr, p_col, p_w, xc.shape[0])
+    out = out.copy()
+    out[rowmap] += (P @ (xc * wc)) * wf[rowmap]
+    return out
+
+
+def restrict_ref(p_ptr, p_col, p_w, rowmap, rf, wf, wc):
+    """NumPy twin of :func:`restrict_csr` from the prolongation's CSR form."""
+    P = _p_matrix(p_ptr, p_col, p_w, wc.shape[0])
+    return (P.T @ (rf[rowmap] * wf[rowmap])) * wc
+
+
+# ----------------------------------------------------------------------------- setup
+@nb.njit(cache=True)
+def node_incidence(conn, n_nodes):
+    """CSR ``(ptr, elem)`` of the elements touching each node copy."""
+    cnt = np.zeros(n_nodes + 1, np.int64)
+    for e in range(conn.shape[0]):
+        for a in range(8):
+            cnt[conn[e, a] + 1] += 1
+    for n in range(n_nodes):
+        cnt[n + 1] += cnt[n]
+    fill = cnt[:-1].copy()
+    elem = np.empty(cnt[-1], np.int64)
+    for e in range(conn.shape[0]):
+        for a in range(8):
+            n = conn[e, a]
+            elem[fill[n]] = e
+            fill[n] += 1
+    return cnt, elem
+
+
+@nb.njit(cache=True)
+def _find(parent, x):
+    root = x
+    while parent[root] != root:
+        root = parent[root]
+    while parent[x] != root:
+        nxt = parent[x]
+        parent[x] = root
+        x = nxt
+    return root
+
+
+@nb.njit(cache=True)
+def _union(parent, a, b):
+    ra = _find(parent, a)
+    rb = _find(parent, b)
+    if ra != rb:
+        if ra < rb:
+            parent[rb] = ra
+        else:
+            parent[ra] = rb
+
+
+@nb.njit(cache=True)
+def coarsen_pieces(epos, conn, n_nodes):
+    """One composite coarsening step of a piece mesh (see the module docstring).
+
+    Parameters
+    ----------
+    epos : int64 (n_elem, 3)
+        Lattice cell ``(k, j, i)`` of each fine element.
+    conn : int32 (n_elem, 8)
+        Fine node copies of each element.
+    n_nodes : int
+
+    Returns
+    -------
+    parent : int64 (n_elem,)
+        Coarse element of each fine element (coarse elements unsorted).
+    cpos : int64 (n_coarse_elem, 3)
+        Coarse lattice cell of each coarse element.
+    cconn : int32 (n_coarse_elem, 8)
+        Coarse node copies of each coarse element.
+    n_coarse_nodes : int
+    """
+    ne = conn.shape[0]
+    ptr, inc = node_incidence(conn, n_nodes)
+    # 1. coarse elements: children of one coarse cell connected through shared node copies
+    par = np.arange(ne)
+    for n in range(n_nodes):
+        for x in range(ptr[n], ptr[n + 1]):
+            e1 = inc[x]
+            for y in range(x + 1, ptr[n + 1]):
+                e2 = inc[y]
+                if (epos[e1, 0] // 2 == epos[e2, 0] // 2 and epos[e1, 1] // 2 == epos[e2, 1] // 2
+                        and epos[e1, 2] // 2 == epos[e2, 2] // 2):
+                    _union(par, e1, e2)
+    label = -np.ones(ne, np.int64)
+    parent = np.empty(ne, np.int64)
+    nc = 0
+    for e in range(ne):
+        r = _find(par, e)
+        if label[r] < 0:
+            label[r] = nc
+            nc += 1
+        parent[e] = label[r]
+    cpos = np.empty((nc, 3), np.int64)
+    for e in range(ne):
+        for d in range(3):
+            cpos[parent[e], d] = epos[e, d] // 2
+    # 2. coarse node copies: items (coarse element q, corner a) = 8 q + a, joined when two
+    #    coarse elements share a fine node copy and both have that coarse lattice node as corner
+    items = np.arange(8 * nc)
+    for n in range(n_nodes):
+        for x in range(ptr[n], ptr[n + 1]):
+            q1 = parent[inc[x]]
+            for y in range(x + 1, ptr[n + 1]):
+                q2 = parent[inc[y]]
+                if q1 == q2:
+                    continue
+                for a1 in range(8):
+                    a2 = 0
+                    ok = True
+                    for d in range(3):
+                        o1 = (a1 >> (2 - d)) & 1  # d = 0: k (bit 2), 1: j (bit 1), 2: i (bit 0)
+                        o2 = cpos[q1, d] + o1 - cpos[q2, d]
+                        if o2 < 0 or o2 > 1:
+                            ok = False
+                            break
+                        a2 |= o2 << (2 - d)
+                    if ok:
+                        _union(items, 8 * q1 + a1, 8 * q2 + a2)
+    nlabel = -np.ones(8 * nc, np.int64)
+    cconn = np.empty((nc, 8), np.int32)
+    ncn = 0
+    for t in range(8 * nc):
+        r = _find(items, t)
+        if nlabel[r] < 0:
+            nlabel[r] = ncn
+            ncn += 1
+        cconn[t // 8, t % 8] = nlabel[r]
+    return parent, cpos, cconn, ncn
+
+
+@nb.njit(cache=True)
+def prolongation(npos, conn, parent, cpos, cconn, n_coarse_nodes):
+    """Trilinear prolongation between a piece mesh and its composite coarsening.
+
+    Returns ``(p_ptr, p_col, p_w)`` (CSR by fine copy) and ``(r_ptr, r_row, r_w)`` (the
+    transpose, CSR by coarse copy), and the coarse copies' lattice nodes ``cnpos``.
+    """
+    nn = npos.shape[0]
+    ptr, inc = node_incidence(conn, nn)
+    p_ptr = np.zeros(nn + 1, np.int64)
+    p_col = np.empty(8 * nn, np.int32)
+    p_w = np.empty(8 * nn)
+    cnpos = np.empty((n_coarse_nodes, 3), np.int64)
+    m = 0
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for n in range(nn):
+        if ptr[n + 1] > ptr[n]:
+            q = parent[inc[ptr[n]]]
+            for d in range(3):
+                lo[d] = npos[n, d] // 2
+                hi[d] = (npos[n, d] + 1) // 2
+            for ck in range(lo[0], hi[0] + 1):
+                for cj in range(lo[1], hi[1] + 1):
+                    for ci in range(lo[2], hi[2] + 1):
+                        w = 1.0
+                        for d in range(3):
+                            if lo[d] != hi[d]:
+                                w *= 0.5
+                        a = ((ck - cpos[q, 0]) << 2) | ((cj - cpos[q, 1]) << 1) | (ci - cpos[q, 2])
+                        col = cconn[q, a]
+                        cnpos[col, 0] = ck
+                        cnpos[col, 1] = cj
+                        cnpos[col, 2] = ci
+                        p_col[m] = col
+                        p_w[m] = w
+                        m += 1
+        p_ptr[n + 1] = m
+    p_col = p_col[:m]
+    p_w = p_w[:m]
+    # transpose
+    r_ptr = np.zeros(n_coarse_nodes + 1, np.int64)
+    for x in range(m):
+        r_ptr[p_col[x] + 1] += 1
+    for q in range(n_coarse_nodes):
+        r_ptr[q + 1] += r_ptr[q]
+    fill = r_ptr[:-1].copy()
+    r_row = np.empty(m, np.int64)
+    r_w = np.empty(m)
+    for n in range(nn):
+        for x in range(p_ptr[n], p_ptr[n + 1]):
+            q = p_col[x]
+            r_row[fill[q]] = n
+            r_w[fill[q]] = p_w[x]
+            fill[q] += 1
+    return p_ptr, p_col, p_w, r_ptr, r_row, r_w, cnpos
+
+
+# ----------------------------------------------------------------------------- Galerkin
+def local_weights() -> np.ndarray:
+    """Trilinear weights inside one coarse cell: ``W[s, a, b]`` = weight of coarse corner ``b``
+    at local node ``a`` of the child cell ``s`` (all indices ``di + 2 dj + 4 dk``), (8, 8, 8)."""
+    w1 = np.array([[1.0, 0.0], [0.5, 0.5], [0.0, 1.0]])  # fine coordinate 0, 1, 2 -> corners
+    W = np.zeros((8, 8, 8))
+    for s in range(8):
+        for a in range(8):
+            for b in range(8):
+                w = 1.0
+                for bit in range(3):
+                    f = ((s >> bit) & 1) + ((a >> bit) & 1)
+                    w *= w1[f, (b >> bit) & 1]
+                W[s, a, b] = w
+    return W
+
+
+@nb.njit(cache=True, parallel=True)
+def galerkin_elements(q_lo, q_hi, child_ptr, child_idx, child_s, child_conn, child_scale,
+                      child_K, Kref, G, wf, rowmap, wc, cconn, W, out):
+    """Galerkin element matrices ``out[q - q_lo] = Σ_{e child of q} P̃_eᵀ K_e P̃_e`` for the
+    coarse elements ``q_lo ≤ q < q_hi``.
+
+    ``K_e = child_scale[e] · Kref`` when ``child_K`` is empty (fine voxels), else
+    ``child_K[e]``; ``P̃_e = W_f P_e W_c`` is the local trilinear prolongation of child cell
+    ``child_s[e]`` masked by the fine (``wf[rowmap[n]]``) and coarse (``wc``) free DOFs.
+    """
+    use_K = child_K.shape[0] > 0
+    for q in nb.prange(q_lo, q_hi):
+        Kq = out[q - q_lo]
+        Kq[...] = 0.0
+        Pm = np.zeros((24, 24))
+        KP = np.empty((24, 24))
+        for x in range(child_ptr[q], child_ptr[q + 1]):
+            e = child_idx[x]
+            s = child_s[e]
+            for a in range(8):
+                r = rowmap[child_conn[e, a]]
+                for b in range(8):
+                    w = W[s, a, b]
+                    for c in range(3):
+                        Pm[3 * a + c, 3 * b + c] = w * wf[r, c] * wc[cconn[q, b], c]
+            # KP = K_e Pm (Pm is block diagonal per component: 24 x 24 with zeros elsewhere)
+            for i in range(24):
+                for j in range(24):
+                    s_ = 0.0
+                    c = j % 3
+                    for a in range(8):
+                        p = Pm[3 * a + c, j]
+                        if p != 0.0:
+                            if use_K:
+                                s_ += child_K[e, i, 3 * a + c] * p
+                            else:
+                                s_ += Kref[i, 3 * a + c] * p
+                    KP[i, j] = s_
+            sc = 1.0 if use_K else child_scale[e]
+            for i in range(24):
+                c = i % 3
+                for j in range(24):
+                    s_ = 0.0
+                    for a in range(8):
+                        p = Pm[3 * a + c, i]
+                        if p != 0.0:
+                            s_ += p * KP[3 * a + c, j]
+                    Kq[i, j] += sc * s_
+    return out
+
+
+@nb.njit(cache=True)
+def bsr_pattern(conn, n_nodes):
+    """Block sparsity of the assembled element matrices: ``(indptr, indices, diagpos)``."""
+    ptr, inc = node_incidence(conn, n_nodes)
+    mark = -np.ones(n_nodes, np.int64)
+    cnt = np.zeros(n_nodes + 1, np.int64)
+    for n in range(n_nodes):
+        for x in range(ptr[n], ptr[n + 1]):
+            e = inc[x]
+            for b in range(8):
+                m = conn[e, b]
+                if mark[m] != n:
+                    mark[m] = n
+                    cnt[n + 1] += 1
+    for n in range(n_nodes):
+        cnt[n + 1] += cnt[n]
+    indices = np.empty(cnt[-1], np.int32)
+    diagpos = np.empty(n_nodes, np.int64)
+    mark[:] = -1
+    for n in range(n_nodes):
+        k = cnt[n]
+        for x in range(ptr[n], ptr[n + 1]):
+            e = inc[x]
+            for b in range(8):
+                m = conn[e, b]
+                if mark[m] != n:
+                    mark[m] = n
+                    indices[k] = m
+                    k += 1
+        indices[cnt[n]:cnt[n + 1]].sort()
+        for k in range(cnt[n], cnt[n + 1]):
+            if indices[k] == n:
+                diagpos[n] = k
+    return cnt, indices, diagpos
+
+
+@nb.njit(cache=True)
+def bsr_add_elements(Ke, conn, indptr, indices, data):
+    """``data += Σ_e`` element matrices ``Ke[e]`` (24 × 24) scattered into 3 × 3 blocks."""
+    for e in range(Ke.shape[0]):
+        for a in range(8):
+            r = conn[e, a]
+            for b in range(8):
+                col = conn[e, b]
+                lo = indptr[r]
+                hi = indptr[r + 1] - 1
+                while lo < hi:  # binary search for the column
+                    mid = (lo + hi) // 2
+                    if indices[mid] < col:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                for i in range(3):
+                    for j in range(3):
+                        data[lo, i, j] += Ke[e, 3 * a + i, 3 * b + j]
+    return data
+
+
+@nb.njit(cache=True, parallel=True)
+def bsr_apply(indptr, indices, data, x, out):
+    """``out = A x`` for a block-CSR matrix with 3 × 3 blocks, ``x, out`` (n, 3)."""
+    for n in nb.prange(indptr.shape[0] - 1):
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for k in range(indptr[n], indptr[n + 1]):
+            m = indices[k]
+            x0 = x[m, 0]
+            x1 = x[m, 1]
+            x2 = x[m, 2]
+            s0 += data[k, 0, 0] * x0 + data[k, 0, 1] * x1 + data[k, 0, 2] * x2
+            s1 += data[k, 1, 0] * x0 + data[k, 1, 1] * x1 + data[k, 1, 2] * x2
+            s2 += data[k, 2, 0] * x0 + data[k, 2, 1] * x1 + data[k, 2, 2] * x2
+        out[n, 0] = s0
+        out[n, 1] = s1
+        out[n, 2] = s2
+    return out
+
+
+def galerkin_reference(Kref) -> np.ndarray:
+    """``G[s] = P_sᵀ Kref P_s`` for the 8 child cells ``s`` of a coarse cell: (8, 24, 24)."""
+    W = local_weights()
+    G = np.empty((8, 24, 24))
+    for s in range(8):
+        P = np.kron(W[s], np.eye(3))
+        G[s] = P.T @ Kref @ P
+    return G
+
+
+def galerkin_elements_ref(child_idx_of_q, child_s, child_conn, Ke, wf, rowmap, wc, cconn_q):
+    """NumPy twin of :func:`galerkin_elements` for one coarse element (list of children)."""
+    W = local_weights()
+    out = np.zeros((24, 24))
+    for e in child_idx_of_q:
+        P = np.kron(W[child_s[e]], np.eye(3))
+        P = wf[rowmap[child_conn[e]]].reshape(24)[:, None] * P * wc[cconn_q].reshape(24)[None]
+        out += P.T @ Ke[e] @ P
+    return out
