@@ -150,3 +150,51 @@ def test_prolongation_reproduces_linear_fields():
     k_transfer.prolong_add(xc, ones_c, ones_f, out)
     k, j, i = np.meshgrid(*(np.arange(n, dtype=float) for n in fine), indexing="ij")
     assert np.allclose(out, np.stack([i + 2 * j, j - k, 3 * k], -1))
+
+
+def test_fused_vector_kernels_match_numpy_twins(rng):
+    from voxlung.kernels import vector as k_vec
+
+    n = 1001
+    vecs = [rng.standard_normal(n) for _ in range(6)]
+    for zero_guess in (True, False):
+        a = [v.copy() for v in vecs]
+        b = [v.copy() for v in vecs]
+        k_vec.cheb_start(a[0], a[1], a[2], a[3], a[4], a[5], 0.7, zero_guess)
+        k_vec.cheb_start_ref(b[0], b[1], b[2], b[3], b[4], b[5], 0.7, zero_guess)
+        assert all(np.allclose(u, v, rtol=1e-14, atol=1e-14) for u, v in zip(a, b, strict=True))
+    a = [v.copy() for v in vecs]
+    b = [v.copy() for v in vecs]
+    k_vec.cheb_step(a[0], a[1], a[2], a[3], a[4], 0.3, -1.2)
+    k_vec.cheb_step_ref(b[0], b[1], b[2], b[3], b[4], 0.3, -1.2)
+    assert all(np.allclose(u, v, rtol=1e-14, atol=1e-14) for u, v in zip(a, b, strict=True))
+    a = [v.copy() for v in vecs]
+    b = [v.copy() for v in vecs]
+    ra = k_vec.cg_step(a[0], a[1], a[2], a[3], 0.37)
+    rb = k_vec.cg_step_ref(b[0], b[1], b[2], b[3], 0.37)
+    assert np.isclose(ra, rb, rtol=1e-12)
+    assert all(np.allclose(u, v, rtol=1e-14, atol=1e-14) for u, v in zip(a, b, strict=True))
+    k_vec.cg_direction(a[2], a[4], 0.8)
+    k_vec.cg_direction_ref(b[2], b[4], 0.8)
+    assert np.allclose(a[2], b[2], rtol=1e-14, atol=1e-14)
+
+
+@pytest.mark.parametrize("coarsening", ["topology", "box"])
+def test_fused_smoother_and_thread_fallback_change_nothing(rng, monkeypatch, coarsening):
+    """The V-cycle with fused numba updates equals the NumPy path, with or without the
+    single-thread fallback for small levels."""
+    import voxlung.mechanics.multigrid as mgm
+    import voxlung.mechanics.operator as opm
+    from voxlung.mechanics.cases import random_modulus_cube
+
+    op, _, _ = random_modulus_cube(10).system()
+    mg = mgm.GeometricMultigrid(op, coarsening=coarsening, coarse_nodes=50)
+    r = rng.standard_normal(op.shape) * op.free
+    out = {}
+    for fused, thr in ((False, 0), (True, 0), (True, 1 << 30)):
+        monkeypatch.setattr(mgm, "_FUSED", fused)
+        monkeypatch.setattr(opm, "PARALLEL_MIN_DOFS", thr)
+        out[fused, thr] = mg(r)
+    ref = out[False, 0]
+    for z in out.values():
+        assert np.max(np.abs(z - ref)) <= 1e-12 * np.max(np.abs(ref))

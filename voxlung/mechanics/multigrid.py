@@ -37,13 +37,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy import ndimage
 
+from voxlung.errors import InputError
 from voxlung.kernels import agglomerate as _ag
 from voxlung.kernels import transfer as _t
+from voxlung.kernels import vector as _v
+from voxlung.mechanics import operator as _op
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.operator import ElasticityOperator
 
@@ -51,6 +55,9 @@ __all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS"]
 
 #: Coarse-space constructions (see the module docstring).
 COARSENINGS = ("box", "topology")
+
+#: Fused numba vector updates in the smoother (False: the NumPy reference path).
+_FUSED = True
 
 
 def coarsen_E(E: np.ndarray) -> np.ndarray:
@@ -539,6 +546,73 @@ class GeometricMultigrid:
         self._coarse_lu = spla.splu(A)
         self._coarse_shape = op.shape
 
+    # --------------------------------------------------------------- update
+    def update(self, op: ElasticityOperator) -> GeometricMultigrid:
+        """Refresh the hierarchy for ``op``: the same lattice, mask, constraints and springs
+        with new moduli ``op.E`` (e.g. ``old_op.with_E(E_new)``), in place.
+
+        Re-used (built once, independent of E): the composite pieces and their
+        connectivity, the transfer operators, the coarse Dirichlet masks, the block sparsity
+        of the Galerkin levels and every work vector. Refreshed: the coarse operators
+        (Galerkin element matrices or coarse moduli), the Jacobi diagonals, the smoother
+        bounds ``λ_max`` and the coarsest factorisation (SuperLU has no numeric-only
+        refactorisation). The result equals a fresh build on ``op``.
+
+        Cost, measured on the POPI lungs at 2 mm (2.14 M DOF, 2 cores): see the module
+        docstring (section "Repeated solves").
+
+        Raises
+        ------
+        InputError
+            ``op.E`` has another shape, non-finite or negative values, or another set of
+            active voxels, or the constraints differ: build a new preconditioner instead.
+        """
+        old = self._ops[0]
+        E = getattr(op, "E", None)
+        if E is None or np.shape(E) != old.E.shape:
+            raise InputError(f"update: E has shape {np.shape(E)}, but the multigrid was built "
+                             f"for {old.E.shape}; build a new GeometricMultigrid for another "
+                             "lattice")
+        if not np.all(np.isfinite(E)):
+            raise InputError(f"update: E has {int((~np.isfinite(E)).sum())} NaN/inf values; "
+                             "fill them before solving")
+        if np.any(E < 0):
+            raise InputError("update: E must be >= 0 (0 marks voxels outside the mask)")
+        if not np.array_equal(E > 0, old.E > 0):
+            raise InputError("update: the set of active voxels (E > 0) changed; a new mask "
+                             "needs a new GeometricMultigrid")
+        if not np.array_equal(op.free, old.free) or (op.springs is None) != (
+                old.springs is None) or (op.springs is not None
+                                         and not np.array_equal(op.springs, old.springs)):
+            raise InputError("update: the constraints or springs changed; build a new "
+                             "GeometricMultigrid")
+        if self.coarsening == "topology":
+            ops = [op] + self._topology_numerics(op, self.coarse)
+        else:
+            ops = [op]
+            for lvl_op in self._ops[1:]:
+                prev = ops[-1]
+                fine = prev._redisc if isinstance(prev, _GalerkinLevel) else prev
+                red = lvl_op._redisc if isinstance(lvl_op, _GalerkinLevel) else lvl_op
+                nxt = red.with_E(coarsen_E(fine.E))
+                if isinstance(lvl_op, _GalerkinLevel):
+                    g = _GalerkinLevel(prev, nxt.free)
+                    g._redisc = nxt
+                    nxt = g
+                ops.append(nxt)
+        self._ops = ops
+        for L, lvl_op in zip(self.levels, ops[:-1], strict=True):
+            L.op = lvl_op
+            diag = lvl_op.diagonal()
+            L.dinv[...] = 0.0
+            np.divide(1.0, diag, out=L.dinv, where=diag > 0)
+            if hasattr(lvl_op, "_diag"):
+                lvl_op._diag = None
+            L.lmax = self._lambda_max(lvl_op, L.dinv)
+        last = ops[-1]
+        self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
+        return self
+
     @property
     def n_levels(self) -> int:
         return len(self.levels) + 1
@@ -559,7 +633,10 @@ class GeometricMultigrid:
 
     # --------------------------------------------------------------- cycle
     def _smooth(self, L: _Level, x: np.ndarray, b: np.ndarray, zero_guess: bool) -> None:
-        """Chebyshev smoothing of ``A x = b`` in place (Saad's three-term recurrence)."""
+        """Chebyshev smoothing of ``A x = b`` in place (Saad's three-term recurrence).
+
+        ``zero_guess`` promises ``x = 0`` (it is then overwritten, not read). The vector
+        updates of each step run as one fused kernel (:mod:`voxlung.kernels.vector`)."""
         lmax = L.lmax
         lmin = lmax / self.smooth_ratio
         theta = 0.5 * (lmax + lmin)
@@ -567,22 +644,34 @@ class GeometricMultigrid:
         sigma = theta / delta
         rho = 1.0 / sigma
         r, d, t = L.r, L.d, L.t
-        if zero_guess:
-            r[...] = b
-        else:
+        if not _FUSED:  # NumPy reference path (for comparison and tests)
+            if zero_guess:
+                x[...] = 0.0
+                r[...] = b
+            else:
+                L.op.apply_masked(x, t)
+                np.subtract(b, t, out=r)
+            np.multiply(L.dinv, r, out=d)
+            d /= theta
+            for it in range(self.degree):
+                x += d
+                if it == self.degree - 1:
+                    break
+                L.op.apply_masked(d, t)
+                r -= t
+                rho_new = 1.0 / (2.0 * sigma - rho)
+                d *= rho_new * rho
+                d += (2.0 * rho_new / delta) * (L.dinv * r)
+                rho = rho_new
+            return
+        xf, rf, df, tf, dinvf = (v.reshape(-1) for v in (x, r, d, t, L.dinv))
+        if not zero_guess:
             L.op.apply_masked(x, t)
-            np.subtract(b, t, out=r)
-        np.multiply(L.dinv, r, out=d)
-        d /= theta
-        for it in range(self.degree):
-            x += d
-            if it == self.degree - 1:
-                break
+        _v.cheb_start(xf, b.reshape(-1), tf, rf, df, dinvf, 1.0 / theta, zero_guess)
+        for _ in range(1, self.degree):
             L.op.apply_masked(d, t)
-            r -= t
             rho_new = 1.0 / (2.0 * sigma - rho)
-            d *= rho_new * rho
-            d += (2.0 * rho_new / delta) * (L.dinv * r)
+            _v.cheb_step(xf, rf, df, tf, dinvf, rho_new * rho, 2.0 * rho_new / delta)
             rho = rho_new
 
     def _coarse_solve(self, b: np.ndarray, out: np.ndarray) -> None:
@@ -602,7 +691,8 @@ class GeometricMultigrid:
             return out
         L = self.levels[level]
         x = L.x if out is None else out
-        x[...] = 0.0
+        parallel = L.op.shape[0] * int(np.prod(L.op.shape[1:])) >= _op.PARALLEL_MIN_DOFS
+        numba.set_num_threads(self._threads if parallel else 1)
         self._smooth(L, x, b, zero_guess=True)
         nxt_op = self._ops[level + 1]
         bc = (self.levels[level + 1].b if level + 1 < len(self.levels)
@@ -611,13 +701,22 @@ class GeometricMultigrid:
         np.subtract(b, L.t, out=L.r)
         L.transfer.restrict(L.r, bc)
         xc = self.vcycle(bc, None, level + 1)
+        numba.set_num_threads(self._threads if parallel else 1)
         L.transfer.prolong_add(xc, x)
         self._smooth(L, x, b, zero_guess=False)
         return x
 
     def apply(self, r: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """Preconditioner ``out = M⁻¹ r`` (one V-cycle), nodal shape."""
-        return self.vcycle(r.reshape(self._ops[0].shape), out.reshape(self._ops[0].shape), 0)
+        """Preconditioner ``out = M⁻¹ r`` (one V-cycle), nodal shape.
+
+        Levels below :data:`voxlung.mechanics.operator.PARALLEL_MIN_DOFS` unknowns run on
+        one numba thread (waking the thread team costs more than their work)."""
+        self._threads = numba.get_num_threads()
+        try:
+            return self.vcycle(r.reshape(self._ops[0].shape), out.reshape(self._ops[0].shape),
+                               0)
+        finally:
+            numba.set_num_threads(self._threads)
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""

@@ -13,13 +13,19 @@ in ``E``, so :meth:`ElasticityOperator.with_E` makes a sibling cheaply.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 
 from voxlung.kernels import hex8 as _k
 from voxlung.mechanics.element import modal_stiffness, node_offsets, reference_stiffness
 
-__all__ = ["ElasticityOperator", "rigid_body_modes", "active_nodes"]
+__all__ = ["ElasticityOperator", "rigid_body_modes", "active_nodes", "PARALLEL_MIN_DOFS"]
+
+#: Below this many nodal DOFs an operator product (and a multigrid level) runs on one numba
+#: thread: waking the thread team for a small product costs more than the product, and on a
+#: loaded machine a 2-thread team was measured up to 20× slower than one thread.
+PARALLEL_MIN_DOFS = 1 << 16
 
 
 def active_nodes(E: np.ndarray) -> np.ndarray:
@@ -129,7 +135,15 @@ class ElasticityOperator:
         if not masked:
             x = x * w
         rows, cols, vals = self._modal
-        _k.hex8_apply(x, self.E, rows, cols, vals, out)
+        if out.size < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
+            threads = numba.get_num_threads()
+            numba.set_num_threads(1)
+            try:
+                _k.hex8_apply(x, self.E, rows, cols, vals, out)
+            finally:
+                numba.set_num_threads(threads)
+        else:
+            _k.hex8_apply(x, self.E, rows, cols, vals, out)
         if self.springs is not None:  # S x without a temporary per product (CG hot path)
             if getattr(self, "_sx", None) is None:
                 self._sx = np.empty(self.shape)

@@ -1,0 +1,104 @@
+"""Fused vector updates of the Krylov and smoothing loops (numba) and their NumPy twins.
+
+Each kernel does in one pass over memory what NumPy does in three to five (each NumPy
+operation reads and writes whole vectors): on small and medium problems these updates, not
+the operator, dominated the V-cycle. Arrays are 1D float64 views of contiguous vectors of one
+length (nodal arrays ``.reshape(-1)``); updates are in place.
+
+The kernels are deliberately serial: a fused update is one memory-bound pass, and a numba
+thread team woken for it costs more than it saves whenever the cores are shared. Measured on
+the 2-core machine under load (300 k entries, median of 5 × 50 calls): NumPy 3.4 ms,
+fused serial 1.3 ms, fused ``parallel=True`` 15 ms (1.5 ms on one thread).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+__all__ = ["cheb_start", "cheb_start_ref", "cheb_step", "cheb_step_ref", "cg_step",
+           "cg_step_ref", "cg_direction", "cg_direction_ref"]
+
+
+@nb.njit(cache=True)
+def cheb_start(x, b, t, r, d, dinv, s, zero_guess):
+    """Start of a Chebyshev smoothing pass: ``r = b − t`` (``r = b`` for a zero guess, then
+    ``t`` is not read), ``d = s D⁻¹ r``, ``x += d`` (``x = d`` for a zero guess)."""
+    n = x.shape[0]
+    for i in range(n):
+        ri = b[i] if zero_guess else b[i] - t[i]
+        r[i] = ri
+        di = s * dinv[i] * ri
+        d[i] = di
+        x[i] = di if zero_guess else x[i] + di
+    return x
+
+
+def cheb_start_ref(x, b, t, r, d, dinv, s, zero_guess):
+    """NumPy twin of :func:`cheb_start`."""
+    r[...] = b if zero_guess else b - t
+    d[...] = s * dinv * r
+    if zero_guess:
+        x[...] = d
+    else:
+        x += d
+    return x
+
+
+@nb.njit(cache=True)
+def cheb_step(x, r, d, t, dinv, a, c):
+    """One Chebyshev three-term step after ``t = A d``: ``r −= t``, ``d = a d + c D⁻¹ r``,
+    ``x += d``."""
+    n = x.shape[0]
+    for i in range(n):
+        ri = r[i] - t[i]
+        r[i] = ri
+        di = a * d[i] + c * dinv[i] * ri
+        d[i] = di
+        x[i] += di
+    return x
+
+
+def cheb_step_ref(x, r, d, t, dinv, a, c):
+    """NumPy twin of :func:`cheb_step`."""
+    r -= t
+    d *= a
+    d += c * (dinv * r)
+    x += d
+    return x
+
+
+@nb.njit(cache=True)
+def cg_step(x, r, p, q, alpha):
+    """CG update ``x += α p``, ``r −= α q``; returns ``‖r‖²`` (one pass)."""
+    n = x.shape[0]
+    acc = 0.0
+    for i in range(n):
+        x[i] += alpha * p[i]
+        ri = r[i] - alpha * q[i]
+        r[i] = ri
+        acc += ri * ri
+    return acc
+
+
+def cg_step_ref(x, r, p, q, alpha):
+    """NumPy twin of :func:`cg_step`."""
+    x += alpha * p
+    r -= alpha * q
+    return float(np.vdot(r, r))
+
+
+@nb.njit(cache=True)
+def cg_direction(p, z, beta):
+    """New CG search direction ``p = z + β p`` in place."""
+    n = p.shape[0]
+    for i in range(n):
+        p[i] = z[i] + beta * p[i]
+    return p
+
+
+def cg_direction_ref(p, z, beta):
+    """NumPy twin of :func:`cg_direction`."""
+    p *= beta
+    p += z
+    return p
