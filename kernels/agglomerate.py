@@ -296,13 +296,14 @@ def prolongation(npos, conn, parent, cpos, cconn, n_coarse_nodes):
     """Trilinear prolongation between a piece mesh and its composite coarsening.
 
     Returns ``(p_ptr, p_col, p_w)`` (CSR by fine copy) and ``(r_ptr, r_row, r_w)`` (the
-    transpose, CSR by coarse copy), and the coarse copies' lattice nodes ``cnpos``.
+    transpose, CSR by coarse copy), and the coarse copies' lattice nodes ``cnpos``. Weights
+    are float32 (exact: powers of 1/2), indices int32 (16 bytes per entry for both forms).
     """
     nn = npos.shape[0]
     ptr, inc = node_incidence(conn, nn)
     p_ptr = np.zeros(nn + 1, np.int64)
     p_col = np.empty(8 * nn, np.int32)
-    p_w = np.empty(8 * nn)
+    p_w = np.empty(8 * nn, np.float32)  # 1, 1/2, 1/4, 1/8: exact in float32
     cnpos = np.empty((n_coarse_nodes, 3), np.int64)
     m = 0
     lo = np.empty(3, np.int64)
@@ -338,8 +339,8 @@ def prolongation(npos, conn, parent, cpos, cconn, n_coarse_nodes):
     for q in range(n_coarse_nodes):
         r_ptr[q + 1] += r_ptr[q]
     fill = r_ptr[:-1].copy()
-    r_row = np.empty(m, np.int64)
-    r_w = np.empty(m)
+    r_row = np.empty(m, np.int32)
+    r_w = np.empty(m, np.float32)
     for n in range(nn):
         for x in range(p_ptr[n], p_ptr[n + 1]):
             q = p_col[x]

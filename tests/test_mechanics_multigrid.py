@@ -51,3 +51,40 @@ def test_convergence_factor_bounded_and_grid_independent(coarse):
         factors.append(info.convergence_factor)
     assert max(factors) < 0.45, factors
     assert its[-1] <= 1.3 * its[0] + 1, its
+
+
+@pytest.mark.parametrize("opts", [{"coarsening": "topology", "coarse": "galerkin"},
+                                  {"coarsening": "topology", "coarse": "rediscretise"},
+                                  {"coarsening": "box", "coarse": "rediscretise"},
+                                  {"coarsening": "box", "coarse": "galerkin"}])
+def test_update_equals_a_fresh_build(rng, opts):
+    """``update(op with E')`` gives the preconditioner a fresh build on E' gives."""
+    op, _, _ = random_modulus_cube(10).system()
+    E2 = op.E * rng.uniform(0.7, 1.3, op.E.shape)
+    mg = GeometricMultigrid(op, coarse_nodes=40, **opts)
+    assert mg.n_levels >= 3
+    op2 = op.with_E(E2)
+    fresh = GeometricMultigrid(op2, coarse_nodes=40, **opts)
+    assert mg.update(op2) is mg
+    for _ in range(2):
+        r = rng.standard_normal(op.shape) * op.free
+        a, b = mg(r), fresh(r)
+        assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b))
+
+
+def test_update_refuses_another_shape_or_non_finite_moduli(rng):
+    from voxlung.errors import InputError
+
+    op, _, _ = random_modulus_cube(6).system()
+    mg = GeometricMultigrid(op, coarse_nodes=40)
+    other, _, _ = random_modulus_cube(7).system()
+    with pytest.raises(InputError, match="shape"):
+        mg.update(other)
+    E = op.E.copy()
+    E[2, 2, 2] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        mg.update(op.with_E(E))
+    E = op.E.copy()
+    E[1, 1, 1] = 0.0
+    with pytest.raises(InputError, match="active voxels"):
+        mg.update(op.with_E(E))

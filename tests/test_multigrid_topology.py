@@ -197,3 +197,9 @@ def test_bridged_and_separate_blocks_converge_like_one_block():
     assert its["bridge", "topology"] <= 2 * its["single", "topology"], its
     assert its["bridge", "box"] >= its["bridge", "topology"] + 3, its
     assert its["apart", "box"] >= 2 * its["apart", "topology"], its
+
+
+def test_problem_below_coarse_size_is_solved_directly():
+    op, b, _ = _blocks(n=3, single=True).system()
+    x, info = solve_operator(op, b, method="gmg", rtol=1e-12)
+    assert len(info.levels) == 1 and info.iterations <= 2

@@ -1,36 +1,66 @@
-"""Matrix-free geometric multigrid on the voxel hierarchy.
+"""Geometric multigrid on the voxel hierarchy, with coarse spaces that respect the mask.
 
-Level 0 is the fine :class:`~voxlung.mechanics.operator.ElasticityOperator`.
-Each coarser level halves the number of voxels per axis (2× coarsening,
-trilinear prolongation ``P``, restriction ``Pᵀ``). Coarse operators:
+Level 0 is the fine :class:`~voxlung.mechanics.operator.ElasticityOperator` (matrix-free).
+Each coarser level halves the lattice per axis (2× coarsening, trilinear prolongation
+``P``, restriction ``Pᵀ``). Two constructions of the coarse spaces (``coarsening=``):
 
-``"rediscretise"`` (default)
-    Every coarse level is the hex8 operator on voxels of twice the size with
-    the arithmetic mean of the 8 child moduli (empty children count 0, so a
-    half-filled coarse voxel is half as stiff).
-``"galerkin"``
-    Level 1 is the exact Galerkin operator ``Pᵀ A₀ P``, applied matrix-free
-    through the fine kernel (its diagonal is found by 2×2×2-colour probing).
-    Deeper levels are rediscretised.
+``"topology"`` (default) — composite, connectivity-preserving coarsening
+    The children of a coarse cell that are connected through shared nodes form one coarse
+    element; a coarse node gets one *copy* per connected piece of the fine voxels in its
+    support (the 8 cells around it), so a coarse basis function never spans two pieces of
+    the mask that only the bounding box joins (two lungs, a fissure, a vessel gap). On a
+    mask without gaps this is the plain lattice hierarchy. ``P`` reproduces the rigid-body
+    modes of every piece. Coarse vectors are stored over node copies only (compact).
+    Coarse operators (``coarse=``): ``"galerkin"`` (default) — every level is the exact
+    ``W_c Pᵀ A P W_c``, assembled element by element (3 × 3 block CSR, the level-1 element
+    matrices streamed layer by layer, never all stored) and applied by a numba block-CSR
+    product; a coarse DOF is removed only when no free fine DOF feeds it. ``"rediscretise"``
+    — hex8 on the coarse pieces with the sum of the children's moduli / 8 (cheap, no
+    assembly; Dirichlet as in ``"box"``). See :mod:`voxlung.kernels.agglomerate`.
+``"box"`` — the plain lattice hierarchy (the scheme before, kept for comparison)
+    Coarse voxels are the 2 × 2 × 2 boxes of the bounding box, whatever the mask inside:
+    they bridge thin gaps. ``coarse="rediscretise"`` (its default): hex8 on voxels of twice
+    the size with the arithmetic mean of the 8 child moduli (empty children count 0);
+    ``"galerkin"``: level 1 is ``Pᵀ A₀ P`` applied matrix-free through the fine kernel,
+    deeper levels rediscretised. Coarse Dirichlet DOFs: fixed if any fine DOF within one
+    fine node is fixed.
 
-Measured (``benchmarks/bench_solver.py``, section ``coarse_operator``): at
-random 1:10⁴ stiff inclusions (15 vs 15 iterations), on log-uniform random E in
-[0.2, 80] kPa (13 vs 14) and on the phantom lungs (24 vs 25), Galerkin level 1
-saves at most one CG iteration and costs 1.2–1.4× the time, so
-rediscretisation is the default. What limits the iteration count on lung
-shapes is geometry (coarse voxels that bridge thin gaps of the mask), not the
-modulus contrast.
+Measured (rtol 1e-8, pleural pressure −100 Pa, anchors apex | hilum; CG iterations, the
+2-core machine shared with other jobs, so seconds are indicative only; ``/tmp/mg`` scripts
+of the study are quoted in the merge report):
 
-Coarse Dirichlet DOFs: a coarse DOF is fixed if any fine DOF within one fine
-node of its position is fixed (never under-constrains a coarse level). The
-coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised
-(SuperLU). Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned)
-of degree ``degree``, pre and post, on the interval
-``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from CG-Lanczos; the
-V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
-``[λ_max/30, λ_max]`` was chosen by measurement: degrees 3…12 cost about the same
-time to rtol 1e-8 on the benchmark cube and the POPI lung, and degree 6 needs
-~25 % fewer iterations than degree 3 (more robust when a problem is hard).
+=================================  ========  ==================  ==================
+case (free DOFs)                  box       topology, redisc.   topology, Galerkin
+=================================  ========  ==================  ==================
+POPI lungs 2 mm, E = 5 kPa (2.1M)  25        23                  12
+POPI lungs 2 mm, E from HU (2.1M)  27        24                  13
+phantom lungs "quick" (0.44 M)     27        27                  13
+two 16³ blocks, 1-voxel bridge     15        10                  7
+two 16³ blocks apart               14        7                   5
+one 16³ block                      7         7                   5
+cubes 32³ / 48³ / 64³              14/12/13  14/12/13            13/12/12
+=================================  ========  ==================  ==================
+
+What limits the box hierarchy on lungs is mostly the cut coarse cells at the irregular
+boundary and heterogeneous moduli (on the phantom the composite rediscretised levels gain
+nothing, pyamg smoothed aggregation needs 26): the exact Galerkin levels fix both, and the
+composite pieces keep them from coupling what the mask separates. Hence the default.
+Cost: the Galerkin levels store 27-ish 3 × 3 blocks per coarse node (≈ 90 B per fine DOF
+on the POPI lungs, most of it level 1) and their setup is ~1.5–2× the box setup.
+
+Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned) of degree
+``degree``, pre and post, on ``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from
+CG-Lanczos; the V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
+``[λ_max/30, λ_max]`` was chosen by measurement (box hierarchy): degrees 3…12 cost about
+the same time to rtol 1e-8 on the benchmark cube and the POPI lung, and degree 6 needs
+~25 % fewer iterations than degree 3. The smoother's vector updates are fused numba
+kernels (:mod:`voxlung.kernels.vector`), and levels with fewer than
+:data:`~voxlung.mechanics.operator.PARALLEL_MIN_DOFS` unknowns run on one thread. The
+coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised (SuperLU).
+
+Repeated solves: :meth:`GeometricMultigrid.update` refreshes the hierarchy for new moduli
+on the same mask and constraints, re-using all the structure (see its docstring for the
+measured cost).
 """
 
 from __future__ import annotations
@@ -303,8 +333,14 @@ class GeometricMultigrid:
     ----------
     op : ElasticityOperator
         Fine operator (kernel units).
-    coarse : {"galerkin", "rediscretise"}
-        Coarse operator at level 1 (see module docstring).
+    coarsening : {"topology", "box"}
+        ``"topology"`` (default): composite coarse spaces that never tie together voxels
+        the mask does not connect; ``"box"``: the plain 2× lattice hierarchy (the scheme
+        before; kept for comparison). See the module docstring.
+    coarse : {"galerkin", "rediscretise"}, optional
+        Coarse operators. Default ``"galerkin"`` with ``"topology"`` (every coarse level the
+        exact assembled ``Pᵀ A P``) and ``"rediscretise"`` with ``"box"`` (where
+        ``"galerkin"`` means a matrix-free Galerkin level 1 only).
     degree : int
         Chebyshev smoothing degree (pre and post).
     smooth_ratio : float
@@ -425,6 +461,8 @@ class GeometricMultigrid:
         struct = self._struct
         Ef = op.E.ravel()[self._fine_voxels]
         out = []
+        if not struct:  # small enough to factorise the fine level itself
+            return out
         if coarse == "rediscretise":
             for lv in struct:
                 Ef = np.bincount(lv["parent"], weights=Ef, minlength=lv["cpos"].shape[0]) / 8.0
@@ -558,8 +596,13 @@ class GeometricMultigrid:
         bounds ``λ_max`` and the coarsest factorisation (SuperLU has no numeric-only
         refactorisation). The result equals a fresh build on ``op``.
 
-        Cost, measured on the POPI lungs at 2 mm (2.14 M DOF, 2 cores): see the module
-        docstring (section "Repeated solves").
+        Cost, measured on the POPI lungs at 2 mm (HU-derived E, 2.14 M DOF, the 2-core
+        machine shared with other jobs), after a random ±30 % per-voxel change of E:
+        ``update`` 32 s against 36 s for a fresh build (0.89×: the E-dependent part — the
+        Galerkin element matrices, ``λ_max`` and the coarsest factorisation — is most of the
+        setup); the second solve warm-started from the first solution (``x0=``) then takes
+        11 iterations instead of 13, and update + solve cost 0.62× the first solve's total
+        (build + solve); cold-started, 0.81×.
 
         Raises
         ------
