@@ -17,7 +17,8 @@ import numba as nb
 import numpy as np
 
 __all__ = ["cheb_start", "cheb_start_ref", "cheb_step", "cheb_step_ref", "cg_step",
-           "cg_step_ref", "cg_direction", "cg_direction_ref"]
+           "cg_step_ref", "cg_direction", "cg_direction_ref", "jacobi_residual_step",
+           "jacobi_residual_step_ref"]
 
 
 @nb.njit(cache=True)
@@ -102,3 +103,25 @@ def cg_direction_ref(p, z, beta):
     p *= beta
     p += z
     return p
+
+
+@nb.njit(cache=True)
+def jacobi_residual_step(r, q, z, dinv, alpha):
+    """Jacobi-preconditioned CG residual update ``r −= α q``, ``z = D⁻¹ r``; returns
+    ``r · z`` (one pass; the Lanczos estimate of ``λ_max``)."""
+    n = r.shape[0]
+    acc = 0.0
+    for i in range(n):
+        ri = r[i] - alpha * q[i]
+        r[i] = ri
+        zi = dinv[i] * ri
+        z[i] = zi
+        acc += ri * zi
+    return acc
+
+
+def jacobi_residual_step_ref(r, q, z, dinv, alpha):
+    """NumPy twin of :func:`jacobi_residual_step`."""
+    r -= alpha * q
+    np.multiply(dinv, r, out=z)
+    return float(np.vdot(r, z))

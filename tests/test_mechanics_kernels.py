@@ -177,6 +177,10 @@ def test_fused_vector_kernels_match_numpy_twins(rng):
     k_vec.cg_direction(a[2], a[4], 0.8)
     k_vec.cg_direction_ref(b[2], b[4], 0.8)
     assert np.allclose(a[2], b[2], rtol=1e-14, atol=1e-14)
+    ra = k_vec.jacobi_residual_step(a[0], a[1], a[2], a[3], 0.21)
+    rb = k_vec.jacobi_residual_step_ref(b[0], b[1], b[2], b[3], 0.21)
+    assert np.isclose(ra, rb, rtol=1e-12)
+    assert all(np.allclose(u, v, rtol=1e-14, atol=1e-14) for u, v in zip(a, b, strict=True))
 
 
 @pytest.mark.parametrize("coarsening", ["topology", "box"])

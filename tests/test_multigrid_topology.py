@@ -203,3 +203,18 @@ def test_problem_below_coarse_size_is_solved_directly():
     op, b, _ = _blocks(n=3, single=True).system()
     x, info = solve_operator(op, b, method="gmg", rtol=1e-12)
     assert len(info.levels) == 1 and info.iterations <= 2
+
+
+def test_springs_supported_lungs_with_hilum_anchors_converge():
+    """Regression: on a spring-supported phantom-lung mask anchored at the hilum the composite
+    Galerkin coarsest level is singular (dependent prolongation columns near the anchors);
+    the V-cycle must stay positive definite and CG converge."""
+    from voxlung.grid import VoxelGrid
+    from voxlung.phantom import lung_shape_masks
+
+    g = VoxelGrid((30, 29, 40), 6.5, origin=(-126.75, -91.0, -97.5))
+    m = lung_shape_masks(g)
+    prob = MechanicsProblem(g, m["lungs"], 800.0, nu=0.3, anchors=m["hilum"],
+                            pleural_pressure=-100.0, support_stiffness=0.5)
+    sol = prob.solve(method="gmg", rtol=1e-8)
+    assert sol.info.converged and sol.info.iterations <= 20

@@ -89,6 +89,9 @@ COARSENINGS = ("box", "topology")
 #: Fused numba vector updates in the smoother (False: the NumPy reference path).
 _FUSED = True
 
+#: Relative diagonal shift of a factorised Galerkin coarsest level (see ``_setup_coarsest``).
+_COARSE_SHIFT = 1e-9
+
 
 def coarsen_E(E: np.ndarray) -> np.ndarray:
     """Arithmetic mean of the 8 children of each coarse voxel (missing children count 0)."""
@@ -547,6 +550,7 @@ class GeometricMultigrid:
         q = np.empty(op.shape)
         rz = float(np.vdot(r, z))
         alphas, betas = [], []
+        rf, zf, pf, qf, df = (v.reshape(-1) for v in (r, z, p, q, dinv))
         for _ in range(iters):
             if rz <= 0.0:
                 break
@@ -555,14 +559,11 @@ class GeometricMultigrid:
             if pq <= 0.0:
                 break
             alpha = rz / pq
-            r -= alpha * q
-            np.multiply(dinv, r, out=z)
-            rz_new = float(np.vdot(r, z))
+            rz_new = _v.jacobi_residual_step(rf, qf, zf, df, alpha)
             alphas.append(alpha)
             betas.append(rz_new / rz)
             rz = rz_new
-            p *= betas[-1]
-            p += z
+            _v.cg_direction(pf, zf, betas[-1])
         if not alphas:
             return 1.0
         k = len(alphas)
@@ -579,6 +580,13 @@ class GeometricMultigrid:
         self._coarse_op = op
         A, nodes = op.assemble(compress=True)
         A = sp.csc_matrix(A)
+        if isinstance(op, _AssembledOperator):
+            # A Galerkin level is singular where P has dependent columns (a coarse copy fed
+            # only by fine DOFs that feed another, e.g. near anchors on a springs-supported
+            # mask). Its null space is null(P): the restricted residual has no component
+            # there and prolongation removes whatever the solve puts there, so a relative
+            # diagonal shift of 1e-9 makes the factorisation regular and changes nothing else.
+            A = (A + _COARSE_SHIFT * sp.diags(A.diagonal())).tocsc()
         self._coarse_nodes = nodes
         self._coarse_free = op.free.reshape(-1, 3)[nodes].ravel().astype(bool)
         self._coarse_lu = spla.splu(A)
