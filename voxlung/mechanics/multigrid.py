@@ -45,8 +45,10 @@ What limits the box hierarchy on lungs is mostly the cut coarse cells at the irr
 boundary and heterogeneous moduli (on the phantom the composite rediscretised levels gain
 nothing, pyamg smoothed aggregation needs 26): the exact Galerkin levels fix both, and the
 composite pieces keep them from coupling what the mask separates. Hence the default.
-Cost: the Galerkin levels store 27-ish 3 × 3 blocks per coarse node (≈ 90 B per fine DOF
-on the POPI lungs, most of it level 1) and their setup is ~1.5–2× the box setup.
+Cost: the Galerkin levels store ~25 3 × 3 blocks per coarse node — on the POPI lungs
+240 MB, 112 B per fine DOF (level 1: 204 MB), plus 24 B per fine DOF of transfers — and
+their setup measured 1.2× (POPI), 1.8× (phantom) and 2.0× (cubes 48³, 64³) the box setup;
+the solve phase is shorter wherever the iterations drop.
 
 Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned) of degree
 ``degree``, pre and post, on ``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from
