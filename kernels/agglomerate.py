@@ -368,54 +368,89 @@ def local_weights() -> np.ndarray:
 
 
 @nb.njit(cache=True, parallel=True)
-def galerkin_elements(q_lo, q_hi, child_ptr, child_idx, child_s, child_conn, child_scale,
-                      child_K, Kref, G, wf, rowmap, wc, cconn, W, out):
+def galerkin_elements(q_lo, q_hi, child_ptr, child_idx, k_off, child_s, child_conn,
+                      child_scale, child_K, Kref, G, wf, rowmap, wc, cconn, W, out):
     """Galerkin element matrices ``out[q - q_lo] = Σ_{e child of q} P̃_eᵀ K_e P̃_e`` for the
     coarse elements ``q_lo ≤ q < q_hi``.
 
     ``K_e = child_scale[e] · Kref`` when ``child_K`` is empty (fine voxels), else
-    ``child_K[e]``; ``P̃_e = W_f P_e W_c`` is the local trilinear prolongation of child cell
-    ``child_s[e]`` masked by the fine (``wf[rowmap[n]]``) and coarse (``wc``) free DOFs.
+    ``child_K[e − k_off]`` (the children's matrices from element ``k_off`` on);
+    ``P̃_e = W_f P_e W_c`` is the local trilinear prolongation of child cell ``child_s[e]``
+    masked by the fine (``wf[rowmap[n]]``) and coarse (``wc``) free DOFs. For a fine voxel
+    whose DOFs and coarse corners are all free (most of them) the unmasked
+    ``G[s] = P_sᵀ Kref P_s`` (:func:`galerkin_reference`) is used: 576 multiply-adds
+    instead of ~10⁴.
     """
     use_K = child_K.shape[0] > 0
-    for q in nb.prange(q_lo, q_hi):
-        Kq = out[q - q_lo]
-        Kq[...] = 0.0
+    block = 32  # coarse elements per task: work arrays allocated once per block
+    nblk = (q_hi - q_lo + block - 1) // block
+    for bk in nb.prange(nblk):
         Pm = np.zeros((24, 24))
         KP = np.empty((24, 24))
-        for x in range(child_ptr[q], child_ptr[q + 1]):
-            e = child_idx[x]
-            s = child_s[e]
-            for a in range(8):
-                r = rowmap[child_conn[e, a]]
-                for b in range(8):
-                    w = W[s, a, b]
-                    for c in range(3):
-                        Pm[3 * a + c, 3 * b + c] = w * wf[r, c] * wc[cconn[q, b], c]
-            # KP = K_e Pm (Pm is block diagonal per component: 24 x 24 with zeros elsewhere)
-            for i in range(24):
-                for j in range(24):
-                    s_ = 0.0
-                    c = j % 3
+        for q in range(q_lo + bk * block, min(q_lo + (bk + 1) * block, q_hi)):
+            Kq = out[q - q_lo]
+            Kq[...] = 0.0
+            allc = True
+            for b in range(8):
+                for c in range(3):
+                    if wc[cconn[q, b], c] == 0:
+                        allc = False
+            for x in range(child_ptr[q], child_ptr[q + 1]):
+                e = child_idx[x] - k_off
+                s = child_s[e]
+                if not use_K and allc:
+                    allf = True
                     for a in range(8):
-                        p = Pm[3 * a + c, j]
-                        if p != 0.0:
-                            if use_K:
-                                s_ += child_K[e, i, 3 * a + c] * p
-                            else:
-                                s_ += Kref[i, 3 * a + c] * p
-                    KP[i, j] = s_
-            sc = 1.0 if use_K else child_scale[e]
-            for i in range(24):
-                c = i % 3
-                for j in range(24):
-                    s_ = 0.0
-                    for a in range(8):
-                        p = Pm[3 * a + c, i]
-                        if p != 0.0:
-                            s_ += p * KP[3 * a + c, j]
-                    Kq[i, j] += sc * s_
+                        r = rowmap[child_conn[e, a]]
+                        for c in range(3):
+                            if wf[r, c] == 0:
+                                allf = False
+                    if allf:
+                        sc = child_scale[e]
+                        for i in range(24):
+                            for j in range(24):
+                                Kq[i, j] += sc * G[s, i, j]
+                        continue
+                for a in range(8):
+                    r = rowmap[child_conn[e, a]]
+                    for b in range(8):
+                        w = W[s, a, b]
+                        for c in range(3):
+                            Pm[3 * a + c, 3 * b + c] = w * wf[r, c] * wc[cconn[q, b], c]
+                # KP = K_e Pm (Pm couples equal components only)
+                for i in range(24):
+                    for j in range(24):
+                        acc = 0.0
+                        c = j % 3
+                        for a in range(8):
+                            pv = Pm[3 * a + c, j]
+                            if pv != 0.0:
+                                if use_K:
+                                    acc += child_K[e, i, 3 * a + c] * pv
+                                else:
+                                    acc += Kref[i, 3 * a + c] * pv
+                        KP[i, j] = acc
+                sc = 1.0 if use_K else child_scale[e]
+                for i in range(24):
+                    c = i % 3
+                    for j in range(24):
+                        acc = 0.0
+                        for a in range(8):
+                            pv = Pm[3 * a + c, i]
+                            if pv != 0.0:
+                                acc += pv * KP[3 * a + c, j]
+                        Kq[i, j] += sc * acc
     return out
+
+
+def galerkin_reference(Kref) -> np.ndarray:
+    """``G[s] = P_sᵀ Kref P_s`` for the 8 child cells ``s`` of a coarse cell: (8, 24, 24)."""
+    W = local_weights()
+    G = np.empty((8, 24, 24))
+    for s in range(8):
+        P = np.kron(W[s], np.eye(3))
+        G[s] = P.T @ Kref @ P
+    return G
 
 
 @nb.njit(cache=True)
@@ -495,16 +530,6 @@ def bsr_apply(indptr, indices, data, x, out):
         out[n, 1] = s1
         out[n, 2] = s2
     return out
-
-
-def galerkin_reference(Kref) -> np.ndarray:
-    """``G[s] = P_sᵀ Kref P_s`` for the 8 child cells ``s`` of a coarse cell: (8, 24, 24)."""
-    W = local_weights()
-    G = np.empty((8, 24, 24))
-    for s in range(8):
-        P = np.kron(W[s], np.eye(3))
-        G[s] = P.T @ Kref @ P
-    return G
 
 
 def galerkin_elements_ref(child_idx_of_q, child_s, child_conn, Ke, wf, rowmap, wc, cconn_q):

@@ -484,9 +484,8 @@ class GeometricMultigrid:
             lv = struct[i]
             wf = fine_free if i == 0 else struct[i - 1]["free"]
             res = np.empty((hi - lo, 24, 24))
-            _ag.galerkin_elements(lo, hi, lv["child_ptr"], lv["child_idx"] - k_off,
-                                  lv["child_s"][k_off:] if k_off else lv["child_s"],
-                                  lv["child_conn"][k_off:] if k_off else lv["child_conn"],
+            _ag.galerkin_elements(lo, hi, lv["child_ptr"], lv["child_idx"], k_off,
+                                  lv["child_s"][k_off:], lv["child_conn"][k_off:],
                                   scale, K_child, op.K_ref, G, wf, lv["rowmap"],
                                   lv["free"], lv["conn"], W, res)
             return res
