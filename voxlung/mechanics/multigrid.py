@@ -347,7 +347,9 @@ class GeometricMultigrid:
         exact assembled ``Pᵀ A P``) and ``"rediscretise"`` with ``"box"`` (where
         ``"galerkin"`` means a matrix-free Galerkin level 1 only).
     degree : int
-        Chebyshev smoothing degree (pre and post).
+        Chebyshev smoothing degree (pre and post) on the finest level.
+    coarse_degree : int, optional
+        The same on the coarse levels (default ``degree``).
     smooth_ratio : float
         Chebyshev interval ``[λ_max/smooth_ratio, λ_max]``.
     coarse_nodes : int
@@ -357,7 +359,8 @@ class GeometricMultigrid:
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
                  coarse: str | None = None, degree: int = 6, smooth_ratio: float = 30.0,
-                 coarse_nodes: int = 3000, max_levels: int = 12):
+                 coarse_nodes: int = 3000, max_levels: int = 12,
+                 coarse_degree: int | None = None):
         if coarsening not in COARSENINGS:
             raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
         if coarse is None:
@@ -367,6 +370,7 @@ class GeometricMultigrid:
         self.coarsening = coarsening
         self.coarse = coarse
         self.degree = int(degree)
+        self.coarse_degree = self.degree if coarse_degree is None else int(coarse_degree)
         self.smooth_ratio = float(smooth_ratio)
         self.levels: list[_Level] = []
         if coarsening == "box":
@@ -696,6 +700,7 @@ class GeometricMultigrid:
         sigma = theta / delta
         rho = 1.0 / sigma
         r, d, t = L.r, L.d, L.t
+        degree = self.degree if L is self.levels[0] else self.coarse_degree
         if not _FUSED:  # NumPy reference path (for comparison and tests)
             if zero_guess:
                 x[...] = 0.0
@@ -705,9 +710,9 @@ class GeometricMultigrid:
                 np.subtract(b, t, out=r)
             np.multiply(L.dinv, r, out=d)
             d /= theta
-            for it in range(self.degree):
+            for it in range(degree):
                 x += d
-                if it == self.degree - 1:
+                if it == degree - 1:
                     break
                 L.op.apply_masked(d, t)
                 r -= t
@@ -720,7 +725,7 @@ class GeometricMultigrid:
         if not zero_guess:
             L.op.apply_masked(x, t)
         _v.cheb_start(xf, b.reshape(-1), tf, rf, df, dinvf, 1.0 / theta, zero_guess)
-        for _ in range(1, self.degree):
+        for _ in range(1, degree):
             L.op.apply_masked(d, t)
             rho_new = 1.0 / (2.0 * sigma - rho)
             _v.cheb_step(xf, rf, df, tf, dinvf, rho_new * rho, 2.0 * rho_new / delta)
