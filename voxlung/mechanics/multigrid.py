@@ -609,13 +609,14 @@ class GeometricMultigrid:
         bounds ``λ_max`` and the coarsest factorisation (SuperLU has no numeric-only
         refactorisation). The result equals a fresh build on ``op``.
 
-        Cost, measured on the POPI lungs at 2 mm (HU-derived E, 2.14 M DOF, the 2-core
-        machine shared with other jobs), after a random ±30 % per-voxel change of E:
-        ``update`` 32 s against 36 s for a fresh build (0.89×: the E-dependent part — the
-        Galerkin element matrices, ``λ_max`` and the coarsest factorisation — is most of the
-        setup); the second solve warm-started from the first solution (``x0=``) then takes
-        11 iterations instead of 13, and update + solve cost 0.62× the first solve's total
-        (build + solve); cold-started, 0.81×.
+        Cost, measured on the POPI lungs at 2 mm (HU-derived E, 2.14 M DOF, 2 cores, machine
+        otherwise idle) after a random ±30 % per-voxel change of E: ``update`` 3.6 s against
+        5.1 s for a fresh build (0.71×: the E-dependent part — the Galerkin element
+        matrices, ``λ_max`` and the coarsest factorisation — is most of the setup). The
+        first solve took 21.1 s (build 5.3 s + 13 iterations); the second, warm-started from
+        the first solution (``x0=``), 11 iterations, and update + solve 0.77× the first
+        (cold-started: 13 iterations, 0.86×). The adjoint of a self-adjoint problem re-uses
+        the same preconditioner unchanged (pass it as ``preconditioner=``).
 
         Raises
         ------
