@@ -1,51 +1,98 @@
-"""Matrix-free geometric multigrid on the voxel hierarchy.
+"""Geometric multigrid on the voxel hierarchy, with coarse spaces that respect the mask.
 
-Level 0 is the fine :class:`~voxlung.mechanics.operator.ElasticityOperator`.
-Each coarser level halves the number of voxels per axis (2× coarsening,
-trilinear prolongation ``P``, restriction ``Pᵀ``). Coarse operators:
+Level 0 is the fine :class:`~voxlung.mechanics.operator.ElasticityOperator` (matrix-free).
+Each coarser level halves the lattice per axis (2× coarsening, trilinear prolongation
+``P``, restriction ``Pᵀ``). Two constructions of the coarse spaces (``coarsening=``):
 
-``"rediscretise"`` (default)
-    Every coarse level is the hex8 operator on voxels of twice the size with
-    the arithmetic mean of the 8 child moduli (empty children count 0, so a
-    half-filled coarse voxel is half as stiff).
-``"galerkin"``
-    Level 1 is the exact Galerkin operator ``Pᵀ A₀ P``, applied matrix-free
-    through the fine kernel (its diagonal is found by 2×2×2-colour probing).
-    Deeper levels are rediscretised.
+``"topology"`` (default) — composite, connectivity-preserving coarsening
+    The children of a coarse cell that are connected through shared nodes form one coarse
+    element; a coarse node gets one *copy* per connected piece of the fine voxels in its
+    support (the 8 cells around it), so a coarse basis function never spans two pieces of
+    the mask that only the bounding box joins (two lungs, a fissure, a vessel gap). On a
+    mask without gaps this is the plain lattice hierarchy. ``P`` reproduces the rigid-body
+    modes of every piece. Coarse vectors are stored over node copies only (compact).
+    Coarse operators (``coarse=``): ``"galerkin"`` (default) — every level is the exact
+    ``W_c Pᵀ A P W_c``, assembled element by element (3 × 3 block CSR, the level-1 element
+    matrices streamed layer by layer, never all stored) and applied by a numba block-CSR
+    product; a coarse DOF is removed only when no free fine DOF feeds it. ``"rediscretise"``
+    — hex8 on the coarse pieces with the sum of the children's moduli / 8 (cheap, no
+    assembly; Dirichlet as in ``"box"``). See :mod:`voxlung.kernels.agglomerate`.
+``"box"`` — the plain lattice hierarchy (the scheme before, kept for comparison)
+    Coarse voxels are the 2 × 2 × 2 boxes of the bounding box, whatever the mask inside:
+    they bridge thin gaps. ``coarse="rediscretise"`` (its default): hex8 on voxels of twice
+    the size with the arithmetic mean of the 8 child moduli (empty children count 0);
+    ``"galerkin"``: level 1 is ``Pᵀ A₀ P`` applied matrix-free through the fine kernel,
+    deeper levels rediscretised. Coarse Dirichlet DOFs: fixed if any fine DOF within one
+    fine node is fixed.
 
-Measured (``benchmarks/bench_solver.py``, section ``coarse_operator``): at
-random 1:10⁴ stiff inclusions (15 vs 15 iterations), on log-uniform random E in
-[0.2, 80] kPa (13 vs 14) and on the phantom lungs (24 vs 25), Galerkin level 1
-saves at most one CG iteration and costs 1.2–1.4× the time, so
-rediscretisation is the default. What limits the iteration count on lung
-shapes is geometry (coarse voxels that bridge thin gaps of the mask), not the
-modulus contrast.
+Measured (rtol 1e-8, pleural pressure −100 Pa, anchors apex | hilum; CG iterations, the
+2-core machine shared with other jobs, so seconds are indicative only; ``/tmp/mg`` scripts
+of the study are quoted in the merge report):
 
-Coarse Dirichlet DOFs: a coarse DOF is fixed if any fine DOF within one fine
-node of its position is fixed (never under-constrains a coarse level). The
-coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised
-(SuperLU). Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned)
-of degree ``degree``, pre and post, on the interval
-``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from CG-Lanczos; the
-V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
-``[λ_max/30, λ_max]`` was chosen by measurement: degrees 3…12 cost about the same
-time to rtol 1e-8 on the benchmark cube and the POPI lung, and degree 6 needs
-~25 % fewer iterations than degree 3 (more robust when a problem is hard).
+=================================  ========  ==================  ==================
+case (free DOFs)                  box       topology, redisc.   topology, Galerkin
+=================================  ========  ==================  ==================
+POPI lungs 2 mm, E = 5 kPa (2.1M)  25        23                  12
+POPI lungs 2 mm, E from HU (2.1M)  27        24                  13
+phantom lungs "quick" (0.44 M)     27        27                  13
+two 16³ blocks, 1-voxel bridge     15        10                  7
+two 16³ blocks apart               14        7                   5
+one 16³ block                      7         7                   5
+cubes 32³ / 48³ / 64³              14/12/13  14/12/13            13/12/12
+=================================  ========  ==================  ==================
+
+What limits the box hierarchy on lungs is mostly the cut coarse cells at the irregular
+boundary and heterogeneous moduli (on the phantom the composite rediscretised levels gain
+nothing, pyamg smoothed aggregation needs 26): the exact Galerkin levels fix both, and the
+composite pieces keep them from coupling what the mask separates. Hence the default.
+Cost: the Galerkin levels store ~25 3 × 3 blocks per coarse node — on the POPI lungs
+240 MB, 112 B per fine DOF (level 1: 204 MB), plus 24 B per fine DOF of transfers — and
+their setup measured 1.2× (POPI), 1.8× (phantom) and 2.0× (cubes 48³, 64³) the box setup;
+the solve phase is shorter wherever the iterations drop.
+
+Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned) of degree
+``degree``, pre and post, on ``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from
+CG-Lanczos; the V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
+``[λ_max/30, λ_max]`` was chosen by measurement (box hierarchy): degrees 3…12 cost about
+the same time to rtol 1e-8 on the benchmark cube and the POPI lung, and degree 6 needs
+~25 % fewer iterations than degree 3. The smoother's vector updates are fused numba
+kernels (:mod:`voxlung.kernels.vector`), and levels with fewer than
+:data:`~voxlung.mechanics.operator.PARALLEL_MIN_DOFS` unknowns run on one thread. The
+coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised (SuperLU).
+
+Repeated solves: :meth:`GeometricMultigrid.update` refreshes the hierarchy for new moduli
+on the same mask and constraints, re-using all the structure (see its docstring for the
+measured cost).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy import ndimage
 
+from voxlung.errors import InputError
+from voxlung.kernels import agglomerate as _ag
 from voxlung.kernels import transfer as _t
+from voxlung.kernels import vector as _v
+from voxlung.mechanics import operator as _op
+from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.operator import ElasticityOperator
 
-__all__ = ["GeometricMultigrid", "coarsen_E"]
+__all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS"]
+
+#: Coarse-space constructions (see the module docstring).
+COARSENINGS = ("box", "topology")
+
+#: Fused numba vector updates in the smoother (False: the NumPy reference path).
+_FUSED = True
+
+#: Relative diagonal shift of a factorised Galerkin coarsest level (see ``_setup_coarsest``).
+_COARSE_SHIFT = 1e-9
 
 
 def coarsen_E(E: np.ndarray) -> np.ndarray:
@@ -102,10 +149,179 @@ class _GalerkinLevel:
             self._diag = d * self.free
         return self._diag
 
+# (k, j, i) offsets of the 8 local nodes a = di + 2 dj + 4 dk
+_OFF_KJI = np.array([[(a >> 2) & 1, (a >> 1) & 1, a & 1] for a in range(8)], dtype=np.int64)
+
+
+class _PieceOperator:
+    """``W (K + S) W`` on a piece mesh (a composite coarse level, :mod:`.kernels.agglomerate`).
+
+    Vectors are compressed over node copies: shape ``(n_nodes, 3)``.
+    """
+
+    def __init__(self, conn, E, layer_ptr, npos, spacing, nu, fixed, springs, integration):
+        self.conn = conn
+        self.E = E
+        self.layer_ptr = layer_ptr
+        self.npos = npos
+        self.spacing = np.asarray(spacing, dtype=np.float64)
+        self.nu = nu
+        self.integration = integration
+        self.K_ref = reference_stiffness(self.spacing, nu, integration=integration)
+        self._modal = modal_stiffness(self.K_ref)
+        self.fixed = fixed
+        self.free = (~fixed).astype(np.uint8)
+        self.springs = springs
+        self.shape = (npos.shape[0], 3)
+        self._sx = None
+
+    def with_E(self, E) -> _PieceOperator:
+        return _PieceOperator(self.conn, E, self.layer_ptr, self.npos, self.spacing, self.nu,
+                              self.fixed, self.springs, self.integration)
+
+    def apply_masked(self, x, out):
+        rows, cols, vals = self._modal
+        _ag.piece_apply(x, self.conn, self.E, self.layer_ptr, rows, cols, vals, out)
+        if self.springs is not None:
+            if self._sx is None:
+                self._sx = np.empty(self.shape)
+            np.multiply(self.springs, x, out=self._sx)
+            out += self._sx
+        out *= self.free
+        return out
+
+    apply = apply_masked
+
+    def diagonal(self):
+        d = np.empty(self.shape)
+        _ag.piece_diagonal(self.conn, self.E, np.ascontiguousarray(np.diag(self.K_ref)),
+                           self.free, d)
+        if self.springs is not None:
+            d += self.springs * self.free
+        return d
+
+    def assemble(self, compress: bool = True):
+        """Constrained BSR matrix (identity rows on fixed DOFs) and ``nodes = arange(n)``."""
+        n = self.shape[0]
+        dof = (3 * self.conn[:, :, None] + np.arange(3)).reshape(-1, 24)
+        vals = self.E[:, None, None] * self.K_ref[None]
+        rows = np.broadcast_to(dof[:, :, None], vals.shape).ravel()
+        cols = np.broadcast_to(dof[:, None, :], vals.shape).ravel()
+        A = sp.coo_matrix((vals.ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
+        if self.springs is not None:
+            A = A + sp.diags(self.springs.ravel())
+        w = self.free.ravel().astype(np.float64)
+        W = sp.diags(w)
+        A = W @ A @ W + sp.diags(1.0 - w)
+        return sp.bsr_matrix(A, blocksize=(3, 3)), np.arange(n)
+
+
+class _AssembledOperator:
+    """Assembled Galerkin level ``W_c Pᵀ A P W_c`` (block CSR, 3 × 3 blocks; identity rows on
+    removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``."""
+
+    def __init__(self, pattern, data, free, springs=None):
+        self.indptr, self.indices, self.diagpos = pattern
+        self.free = free
+        self.shape = (free.shape[0], 3)
+        idx = np.arange(3)
+        if springs is not None:  # lumped foundation springs on the diagonal
+            data[self.diagpos[:, None], idx, idx] += springs * free
+        fixed = free == 0
+        dd = data[self.diagpos]  # (n, 3, 3) copy
+        dd[:, idx, idx] = np.where(fixed, 1.0, dd[:, idx, idx])
+        data[self.diagpos] = dd
+        self.data = data
+
+    def apply_masked(self, x, out):
+        _ag.bsr_apply(self.indptr, self.indices, self.data, x, out)
+        return out
+
+    apply = apply_masked
+
+    def diagonal(self):
+        idx = np.arange(3)
+        return self.data[self.diagpos][:, idx, idx] * self.free
+
+    def assemble(self, compress: bool = True):
+        n = self.shape[0]
+        A = sp.bsr_matrix((self.data, self.indices, self.indptr), shape=(3 * n, 3 * n))
+        return A, np.arange(n)
+
+
+class _BoxTransfer:
+    """Lattice transfers of the ``"box"`` hierarchy (masked trilinear ``P`` and ``Pᵀ``)."""
+
+    def __init__(self, fine_free, coarse_free):
+        self.wf, self.wc = fine_free, coarse_free
+
+    def restrict(self, rf, out):
+        _t.restrict(rf, self.wf, self.wc, out)
+
+    def prolong_add(self, xc, out):
+        _t.prolong_add(xc, self.wc, self.wf, out)
+
+
+class _PieceTransfer:
+    """Composite transfers (CSR ``P`` and ``Pᵀ`` between node copies)."""
+
+    def __init__(self, p, r, rowmap, fine_free, coarse_free):
+        self.p, self.r, self.rowmap = p, r, rowmap
+        self.wf = fine_free.reshape(-1, 3)
+        self.wc = coarse_free
+
+    def restrict(self, rf, out):
+        r_ptr, r_row, r_w = self.r
+        _ag.restrict_csr(r_ptr, r_row, r_w, self.rowmap, rf.reshape(-1, 3), self.wf, self.wc, out)
+
+    def prolong_add(self, xc, out):
+        p_ptr, p_col, p_w = self.p
+        _ag.prolong_add_csr(p_ptr, p_col, p_w, self.rowmap, xc, self.wc, self.wf,
+                            out.reshape(-1, 3))
+
+
+def _fine_piece_mesh(op: ElasticityOperator):
+    """The fine lattice as a piece mesh: elements = active voxels, copies = active nodes."""
+    vox = np.flatnonzero(op.E.ravel() > 0)
+    epos = np.stack(np.unravel_index(vox, op.E.shape), axis=1).astype(np.int64)
+    rowmap = np.flatnonzero(op.active.ravel())
+    index = np.full(int(np.prod(op.node_shape)), -1, dtype=np.int32)
+    index[rowmap] = np.arange(rowmap.size, dtype=np.int32)
+    corners = epos[:, None, :] + _OFF_KJI[None]
+    flat = np.ravel_multi_index(tuple(corners[..., d] for d in range(3)), op.node_shape)
+    conn = index[flat]
+    npos = np.stack(np.unravel_index(rowmap, op.node_shape), axis=1).astype(np.int64)
+    return epos, conn, npos, rowmap, vox
+
+
+def _coarsen_piece_mesh(epos, conn, n_nodes):
+    """Composite coarsening with coarse elements sorted by lattice cell and coarse node
+    copies by lattice node (memory locality). Returns ``(parent, cpos, cconn, cnpos)``."""
+    parent, cpos, cconn, ncn = _ag.coarsen_pieces(epos, conn, n_nodes)
+    order = np.lexsort((cpos[:, 2], cpos[:, 1], cpos[:, 0]))
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    parent = inv[parent]
+    cpos = cpos[order]
+    cconn = cconn[order]
+    cnpos = np.empty((ncn, 3), dtype=np.int64)
+    cnpos[cconn.ravel()] = (cpos[:, None, :] + _OFF_KJI[None]).reshape(-1, 3)
+    norder = np.lexsort((cnpos[:, 2], cnpos[:, 1], cnpos[:, 0]))
+    ninv = np.empty_like(norder)
+    ninv[norder] = np.arange(norder.size)
+    cconn = ninv[cconn].astype(np.int32)
+    return parent, cpos, cconn, cnpos[norder]
+
+
+def _layer_ptr(cpos):
+    nlay = int(cpos[:, 0].max()) + 1 if cpos.size else 0
+    return np.searchsorted(cpos[:, 0], np.arange(nlay + 1)).astype(np.int64)
+
 
 @dataclass
 class _Level:
     op: object               # .apply(x, out), .diagonal(), .free, .shape
+    transfer: object         # .restrict(r_fine, out_coarse), .prolong_add(x_coarse, out_fine)
     dinv: np.ndarray
     lmax: float
     r: np.ndarray
@@ -122,10 +338,18 @@ class GeometricMultigrid:
     ----------
     op : ElasticityOperator
         Fine operator (kernel units).
-    coarse : {"galerkin", "rediscretise"}
-        Coarse operator at level 1 (see module docstring).
+    coarsening : {"topology", "box"}
+        ``"topology"`` (default): composite coarse spaces that never tie together voxels
+        the mask does not connect; ``"box"``: the plain 2× lattice hierarchy (the scheme
+        before; kept for comparison). See the module docstring.
+    coarse : {"galerkin", "rediscretise"}, optional
+        Coarse operators. Default ``"galerkin"`` with ``"topology"`` (every coarse level the
+        exact assembled ``Pᵀ A P``) and ``"rediscretise"`` with ``"box"`` (where
+        ``"galerkin"`` means a matrix-free Galerkin level 1 only).
     degree : int
-        Chebyshev smoothing degree (pre and post).
+        Chebyshev smoothing degree (pre and post) on the finest level.
+    coarse_degree : int, optional
+        The same on the coarse levels (default ``degree``).
     smooth_ratio : float
         Chebyshev interval ``[λ_max/smooth_ratio, λ_max]``.
     coarse_nodes : int
@@ -133,14 +357,34 @@ class GeometricMultigrid:
     max_levels : int
     """
 
-    def __init__(self, op: ElasticityOperator, *, coarse: str = "rediscretise", degree: int = 6,
-                 smooth_ratio: float = 30.0, coarse_nodes: int = 3000, max_levels: int = 12):
+    def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
+                 coarse: str | None = None, degree: int = 6, smooth_ratio: float = 30.0,
+                 coarse_nodes: int = 3000, max_levels: int = 12,
+                 coarse_degree: int | None = None):
+        if coarsening not in COARSENINGS:
+            raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
+        if coarse is None:
+            coarse = "galerkin" if coarsening == "topology" else "rediscretise"
         if coarse not in ("galerkin", "rediscretise"):
             raise ValueError(f"coarse must be 'galerkin' or 'rediscretise', got {coarse!r}")
+        self.coarsening = coarsening
         self.coarse = coarse
         self.degree = int(degree)
+        self.coarse_degree = self.degree if coarse_degree is None else int(coarse_degree)
         self.smooth_ratio = float(smooth_ratio)
         self.levels: list[_Level] = []
+        if coarsening == "box":
+            ops, transfers = self._box_hierarchy(op, coarse, coarse_nodes, max_levels)
+        else:
+            ops, transfers = self._topology_hierarchy(op, coarse, coarse_nodes, max_levels)
+        self._ops = ops
+        for i, lvl_op in enumerate(ops[:-1]):
+            self.levels.append(self._make_level(lvl_op, transfers[i], finest=(i == 0)))
+        last = ops[-1]
+        self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
+
+    @staticmethod
+    def _box_hierarchy(op, coarse, coarse_nodes, max_levels):
         ops = [op]
         cur = op
         while len(ops) < max_levels and int(np.prod(cur.node_shape)) > coarse_nodes and \
@@ -161,13 +405,128 @@ class GeometricMultigrid:
             else:
                 ops.append(nxt)
             cur = nxt
-        self._ops = ops
-        for i, lvl_op in enumerate(ops[:-1]):
-            self.levels.append(self._make_level(lvl_op, finest=(i == 0)))
-        self._setup_coarsest(cur if not isinstance(ops[-1], _GalerkinLevel) else ops[-1])
+        transfers = [_BoxTransfer(a.free, b.free) for a, b in zip(ops[:-1], ops[1:], strict=True)]
+        return ops, transfers
+
+    def _topology_hierarchy(self, op, coarse, coarse_nodes, max_levels):
+        """Composite levels: one coarse node copy per connected piece of its support.
+
+        Builds the E-independent structure (pieces, transfers, sparsity) once into
+        ``self._struct``; :meth:`_topology_numerics` fills in what depends on E."""
+        epos, conn, npos, rowmap, vox = _fine_piece_mesh(op)
+        self._fine_voxels = vox
+        galerkin = coarse == "galerkin"
+        wf_rows = op.free.reshape(-1, 3)[rowmap]
+        fixed_f = op.fixed.reshape(-1, 3)[rowmap]
+        springs_f = None if op.springs is None else op.springs.reshape(-1, 3)[rowmap]
+        spacing = op.spacing
+        n = npos.shape[0]
+        struct = []
+        while len(struct) + 1 < max_levels and n > coarse_nodes:
+            parent, cpos, cconn, cnpos = _coarsen_piece_mesh(epos, conn, n)
+            ncn = cnpos.shape[0]
+            if ncn >= n:
+                break
+            p_ptr, p_col, p_w, r_ptr, r_row, r_w, _ = _ag.prolongation(
+                npos, conn, parent, cpos, cconn, ncn)
+            rows = np.repeat(np.arange(n), np.diff(p_ptr))
+            if galerkin:  # a coarse DOF is removed only when no free fine DOF feeds it
+                free_c = np.stack([np.bincount(p_col, weights=wf_rows[rows, c], minlength=ncn)
+                                   > 0 for c in range(3)], axis=1).astype(np.uint8)
+            else:  # rediscretised: fixed if any fine DOF within one fine node is fixed
+                fixed_c = np.stack([np.bincount(p_col, weights=fixed_f[rows, c], minlength=ncn)
+                                    > 0 for c in range(3)], axis=1)
+                free_c = (~fixed_c).astype(np.uint8)
+            springs_c = None
+            if springs_f is not None:  # lumped P^T S P
+                springs_c = np.stack([np.bincount(p_col, weights=p_w * springs_f[rows, c],
+                                                  minlength=ncn) for c in range(3)], axis=1)
+            spacing = spacing * 2.0
+            child_idx = np.argsort(parent, kind="stable")
+            child_ptr = np.searchsorted(parent[child_idx], np.arange(cpos.shape[0] + 1))
+            child_s = (epos - 2 * cpos[parent]) @ np.array([4, 2, 1])
+            lvl = {"parent": parent, "cpos": cpos, "conn": cconn, "npos": cnpos,
+                   "free": free_c, "springs": springs_c, "spacing": spacing,
+                   "layer_ptr": _layer_ptr(cpos), "rowmap": rowmap,
+                   "p": (p_ptr, p_col, p_w), "r": (r_ptr, r_row, r_w),
+                   "child_ptr": child_ptr, "child_idx": child_idx,
+                   "child_s": child_s.astype(np.int64), "child_conn": conn}
+            if galerkin:
+                lvl["pattern"] = _ag.bsr_pattern(cconn, ncn)
+            struct.append(lvl)
+            epos, conn, npos, n = cpos, cconn, cnpos, ncn
+            wf_rows = free_c
+            fixed_f = (free_c == 0)
+            springs_f = springs_c
+            rowmap = np.arange(n)
+        self._struct = struct
+        ops = [op] + self._topology_numerics(op, coarse)
+        transfers = [_PieceTransfer(lv["p"], lv["r"], lv["rowmap"], f.free, c.free)
+                     for lv, f, c in zip(struct, ops[:-1], ops[1:], strict=True)]
+        return ops, transfers
+
+    def _topology_numerics(self, op, coarse):
+        """Coarse operators of the composite hierarchy for the fine moduli ``op.E``."""
+        struct = self._struct
+        Ef = op.E.ravel()[self._fine_voxels]
+        out = []
+        if not struct:  # small enough to factorise the fine level itself
+            return out
+        if coarse == "rediscretise":
+            for lv in struct:
+                Ef = np.bincount(lv["parent"], weights=Ef, minlength=lv["cpos"].shape[0]) / 8.0
+                out.append(_PieceOperator(lv["conn"], Ef, lv["layer_ptr"], lv["npos"],
+                                          lv["spacing"], op.nu, lv["free"] == 0, lv["springs"],
+                                          op.integration))
+            return out
+        W = _ag.local_weights()
+        G = _ag.galerkin_reference(op.K_ref)
+        empty = np.zeros((0, 24, 24))
+        fine_free = op.free.reshape(-1, 3)
+
+        def elements(i, lo, hi, K_child, k_off, scale):
+            lv = struct[i]
+            wf = fine_free if i == 0 else struct[i - 1]["free"]
+            res = np.empty((hi - lo, 24, 24))
+            _ag.galerkin_elements(lo, hi, lv["child_ptr"], lv["child_idx"], k_off,
+                                  lv["child_s"][k_off:], lv["child_conn"][k_off:],
+                                  scale, K_child, op.K_ref, G, wf, lv["rowmap"],
+                                  lv["free"], lv["conn"], W, res)
+            return res
+
+        datas = [np.zeros((lv["pattern"][1].size, 3, 3)) for lv in struct]
+
+        def add(i, K, lo, hi):
+            ip, ind, _ = struct[i]["pattern"]
+            _ag.bsr_add_elements(K, struct[i]["conn"][lo:hi], ip, ind, datas[i])
+
+        n_e1 = struct[0]["cpos"].shape[0]
+        if len(struct) == 1:
+            add(0, elements(0, 0, n_e1, empty, 0, Ef), 0, n_e1)
+            K_prev = None
+        else:  # level 1 streamed by level-2 layers: its element matrices are never all stored
+            lp1, lp2 = struct[0]["layer_ptr"], struct[1]["layer_ptr"]
+            K_prev = np.empty((struct[1]["cpos"].shape[0], 24, 24))
+            for m in range(lp2.size - 1):
+                lo2, hi2 = lp2[m], lp2[m + 1]
+                lo1 = lp1[min(2 * m, lp1.size - 1)]
+                hi1 = lp1[min(2 * m + 2, lp1.size - 1)]
+                if hi1 > lo1:
+                    K1 = elements(0, lo1, hi1, empty, 0, Ef)
+                    add(0, K1, lo1, hi1)
+                    K_prev[lo2:hi2] = elements(1, lo2, hi2, K1, lo1, Ef)
+            add(1, K_prev, 0, K_prev.shape[0])
+            for i in range(2, len(struct)):
+                K_new = elements(i, 0, struct[i]["cpos"].shape[0], K_prev, 0, Ef)
+                add(i, K_new, 0, K_new.shape[0])
+                K_prev = K_new
+        del K_prev
+        for lv, data in zip(struct, datas, strict=True):
+            out.append(_AssembledOperator(lv["pattern"], data, lv["free"], lv["springs"]))
+        return out
 
     # --------------------------------------------------------------- setup
-    def _make_level(self, op, *, finest: bool = False) -> _Level:
+    def _make_level(self, op, transfer, *, finest: bool = False) -> _Level:
         diag = op.diagonal()
         dinv = np.zeros_like(diag)
         np.divide(1.0, diag, out=dinv, where=diag > 0)
@@ -178,7 +537,7 @@ class GeometricMultigrid:
         s = op.shape
         # the finest level smooths into the caller's output and reads the caller's rhs
         xb = (None, None) if finest else (np.zeros(s), np.zeros(s))
-        return _Level(op, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
+        return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
 
     @staticmethod
     def _lambda_max(op, dinv, iters: int = 15) -> float:
@@ -196,6 +555,7 @@ class GeometricMultigrid:
         q = np.empty(op.shape)
         rz = float(np.vdot(r, z))
         alphas, betas = [], []
+        rf, zf, pf, qf, df = (v.reshape(-1) for v in (r, z, p, q, dinv))
         for _ in range(iters):
             if rz <= 0.0:
                 break
@@ -204,14 +564,11 @@ class GeometricMultigrid:
             if pq <= 0.0:
                 break
             alpha = rz / pq
-            r -= alpha * q
-            np.multiply(dinv, r, out=z)
-            rz_new = float(np.vdot(r, z))
+            rz_new = _v.jacobi_residual_step(rf, qf, zf, df, alpha)
             alphas.append(alpha)
             betas.append(rz_new / rz)
             rz = rz_new
-            p *= betas[-1]
-            p += z
+            _v.cg_direction(pf, zf, betas[-1])
         if not alphas:
             return 1.0
         k = len(alphas)
@@ -223,16 +580,95 @@ class GeometricMultigrid:
         return 1.05 * float(np.linalg.eigvalsh(T).max())
 
     def _setup_coarsest(self, op) -> None:
-        if isinstance(op, _GalerkinLevel):
-            # assemble the Galerkin operator by probing is expensive; use its rediscretised twin
-            op = op._redisc
+        # a Galerkin coarsest level is factorised through its rediscretised twin (probing
+        # the Galerkin operator would be expensive)
         self._coarse_op = op
         A, nodes = op.assemble(compress=True)
         A = sp.csc_matrix(A)
+        if isinstance(op, _AssembledOperator):
+            # A Galerkin level is singular where P has dependent columns (a coarse copy fed
+            # only by fine DOFs that feed another, e.g. near anchors on a springs-supported
+            # mask). Its null space is null(P): the restricted residual has no component
+            # there and prolongation removes whatever the solve puts there, so a relative
+            # diagonal shift of 1e-9 makes the factorisation regular and changes nothing else.
+            A = (A + _COARSE_SHIFT * sp.diags(A.diagonal())).tocsc()
         self._coarse_nodes = nodes
         self._coarse_free = op.free.reshape(-1, 3)[nodes].ravel().astype(bool)
         self._coarse_lu = spla.splu(A)
         self._coarse_shape = op.shape
+
+    # --------------------------------------------------------------- update
+    def update(self, op: ElasticityOperator) -> GeometricMultigrid:
+        """Refresh the hierarchy for ``op``: the same lattice, mask, constraints and springs
+        with new moduli ``op.E`` (e.g. ``old_op.with_E(E_new)``), in place.
+
+        Re-used (built once, independent of E): the composite pieces and their
+        connectivity, the transfer operators, the coarse Dirichlet masks, the block sparsity
+        of the Galerkin levels and every work vector. Refreshed: the coarse operators
+        (Galerkin element matrices or coarse moduli), the Jacobi diagonals, the smoother
+        bounds ``λ_max`` and the coarsest factorisation (SuperLU has no numeric-only
+        refactorisation). The result equals a fresh build on ``op``.
+
+        Cost, measured on the POPI lungs at 2 mm (HU-derived E, 2.14 M DOF, 2 cores, machine
+        otherwise idle) after a random ±30 % per-voxel change of E: ``update`` 3.6 s against
+        5.1 s for a fresh build (0.71×: the E-dependent part — the Galerkin element
+        matrices, ``λ_max`` and the coarsest factorisation — is most of the setup). The
+        first solve took 21.1 s (build 5.3 s + 13 iterations); the second, warm-started from
+        the first solution (``x0=``), 11 iterations, and update + solve 0.77× the first
+        (cold-started: 13 iterations, 0.86×). The adjoint of a self-adjoint problem re-uses
+        the same preconditioner unchanged (pass it as ``preconditioner=``).
+
+        Raises
+        ------
+        InputError
+            ``op.E`` has another shape, non-finite or negative values, or another set of
+            active voxels, or the constraints differ: build a new preconditioner instead.
+        """
+        old = self._ops[0]
+        E = getattr(op, "E", None)
+        if E is None or np.shape(E) != old.E.shape:
+            raise InputError(f"update: E has shape {np.shape(E)}, but the multigrid was built "
+                             f"for {old.E.shape}; build a new GeometricMultigrid for another "
+                             "lattice")
+        if not np.all(np.isfinite(E)):
+            raise InputError(f"update: E has {int((~np.isfinite(E)).sum())} NaN/inf values; "
+                             "fill them before solving")
+        if np.any(E < 0):
+            raise InputError("update: E must be >= 0 (0 marks voxels outside the mask)")
+        if not np.array_equal(E > 0, old.E > 0):
+            raise InputError("update: the set of active voxels (E > 0) changed; a new mask "
+                             "needs a new GeometricMultigrid")
+        if not np.array_equal(op.free, old.free) or (op.springs is None) != (
+                old.springs is None) or (op.springs is not None
+                                         and not np.array_equal(op.springs, old.springs)):
+            raise InputError("update: the constraints or springs changed; build a new "
+                             "GeometricMultigrid")
+        if self.coarsening == "topology":
+            ops = [op] + self._topology_numerics(op, self.coarse)
+        else:
+            ops = [op]
+            for lvl_op in self._ops[1:]:
+                prev = ops[-1]
+                fine = prev._redisc if isinstance(prev, _GalerkinLevel) else prev
+                red = lvl_op._redisc if isinstance(lvl_op, _GalerkinLevel) else lvl_op
+                nxt = red.with_E(coarsen_E(fine.E))
+                if isinstance(lvl_op, _GalerkinLevel):
+                    g = _GalerkinLevel(prev, nxt.free)
+                    g._redisc = nxt
+                    nxt = g
+                ops.append(nxt)
+        self._ops = ops
+        for L, lvl_op in zip(self.levels, ops[:-1], strict=True):
+            L.op = lvl_op
+            diag = lvl_op.diagonal()
+            L.dinv[...] = 0.0
+            np.divide(1.0, diag, out=L.dinv, where=diag > 0)
+            if hasattr(lvl_op, "_diag"):
+                lvl_op._diag = None
+            L.lmax = self._lambda_max(lvl_op, L.dinv)
+        last = ops[-1]
+        self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
+        return self
 
     @property
     def n_levels(self) -> int:
@@ -242,15 +678,22 @@ class GeometricMultigrid:
         out = []
         for i, op in enumerate(self._ops):
             kind = "galerkin" if isinstance(op, _GalerkinLevel) else "hex8"
+            if isinstance(op, _PieceOperator):
+                kind = "composite-hex8"
+            elif isinstance(op, _AssembledOperator):
+                kind = "composite-galerkin"
             if i == len(self._ops) - 1:
                 kind += "+direct"
-            out.append({"level": i, "nodes": int(np.prod(op.shape[:3])),
+            out.append({"level": i, "nodes": int(np.prod(op.shape[:-1])),
                         "free_dofs": int(op.free.sum()), "operator": kind})
         return out
 
     # --------------------------------------------------------------- cycle
     def _smooth(self, L: _Level, x: np.ndarray, b: np.ndarray, zero_guess: bool) -> None:
-        """Chebyshev smoothing of ``A x = b`` in place (Saad's three-term recurrence)."""
+        """Chebyshev smoothing of ``A x = b`` in place (Saad's three-term recurrence).
+
+        ``zero_guess`` promises ``x = 0`` (it is then overwritten, not read). The vector
+        updates of each step run as one fused kernel (:mod:`voxlung.kernels.vector`)."""
         lmax = L.lmax
         lmin = lmax / self.smooth_ratio
         theta = 0.5 * (lmax + lmin)
@@ -258,22 +701,35 @@ class GeometricMultigrid:
         sigma = theta / delta
         rho = 1.0 / sigma
         r, d, t = L.r, L.d, L.t
-        if zero_guess:
-            r[...] = b
-        else:
+        degree = self.degree if L is self.levels[0] else self.coarse_degree
+        if not _FUSED:  # NumPy reference path (for comparison and tests)
+            if zero_guess:
+                x[...] = 0.0
+                r[...] = b
+            else:
+                L.op.apply_masked(x, t)
+                np.subtract(b, t, out=r)
+            np.multiply(L.dinv, r, out=d)
+            d /= theta
+            for it in range(degree):
+                x += d
+                if it == degree - 1:
+                    break
+                L.op.apply_masked(d, t)
+                r -= t
+                rho_new = 1.0 / (2.0 * sigma - rho)
+                d *= rho_new * rho
+                d += (2.0 * rho_new / delta) * (L.dinv * r)
+                rho = rho_new
+            return
+        xf, rf, df, tf, dinvf = (v.reshape(-1) for v in (x, r, d, t, L.dinv))
+        if not zero_guess:
             L.op.apply_masked(x, t)
-            np.subtract(b, t, out=r)
-        np.multiply(L.dinv, r, out=d)
-        d /= theta
-        for it in range(self.degree):
-            x += d
-            if it == self.degree - 1:
-                break
+        _v.cheb_start(xf, b.reshape(-1), tf, rf, df, dinvf, 1.0 / theta, zero_guess)
+        for _ in range(1, degree):
             L.op.apply_masked(d, t)
-            r -= t
             rho_new = 1.0 / (2.0 * sigma - rho)
-            d *= rho_new * rho
-            d += (2.0 * rho_new / delta) * (L.dinv * r)
+            _v.cheb_step(xf, rf, df, tf, dinvf, rho_new * rho, 2.0 * rho_new / delta)
             rho = rho_new
 
     def _coarse_solve(self, b: np.ndarray, out: np.ndarray) -> None:
@@ -293,23 +749,32 @@ class GeometricMultigrid:
             return out
         L = self.levels[level]
         x = L.x if out is None else out
-        x[...] = 0.0
+        parallel = L.op.shape[0] * int(np.prod(L.op.shape[1:])) >= _op.PARALLEL_MIN_DOFS
+        numba.set_num_threads(self._threads if parallel else 1)
         self._smooth(L, x, b, zero_guess=True)
         nxt_op = self._ops[level + 1]
-        nxt_free = nxt_op.free
         bc = (self.levels[level + 1].b if level + 1 < len(self.levels)
               else np.empty(nxt_op.shape))
         L.op.apply_masked(x, L.t)
         np.subtract(b, L.t, out=L.r)
-        _t.restrict(L.r, L.op.free, nxt_free, bc)
+        L.transfer.restrict(L.r, bc)
         xc = self.vcycle(bc, None, level + 1)
-        _t.prolong_add(xc, nxt_free, L.op.free, x)
+        numba.set_num_threads(self._threads if parallel else 1)
+        L.transfer.prolong_add(xc, x)
         self._smooth(L, x, b, zero_guess=False)
         return x
 
     def apply(self, r: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """Preconditioner ``out = M⁻¹ r`` (one V-cycle), nodal shape."""
-        return self.vcycle(r.reshape(self._ops[0].shape), out.reshape(self._ops[0].shape), 0)
+        """Preconditioner ``out = M⁻¹ r`` (one V-cycle), nodal shape.
+
+        Levels below :data:`voxlung.mechanics.operator.PARALLEL_MIN_DOFS` unknowns run on
+        one numba thread (waking the thread team costs more than their work)."""
+        self._threads = numba.get_num_threads()
+        try:
+            return self.vcycle(r.reshape(self._ops[0].shape), out.reshape(self._ops[0].shape),
+                               0)
+        finally:
+            numba.set_num_threads(self._threads)
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""
