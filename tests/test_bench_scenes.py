@@ -39,7 +39,8 @@ def test_scenes_benchmark_quick_writes_every_section(tmp_path):
     sets = r["effect_sets"]["sets"]
     assert sets["pressure only"]["solves"] == 1
     assert sets["pressure only"]["patterns"] == ["pressure"]
-    assert sets["pressure + gravity + chest wall"]["solves"] == 2
+    full_set = sets["pressure + gravity + chest wall"]
+    assert full_set["solves"] == 2
     assert "heterogeneity" not in sets["heterogeneity off"]["effects_on"]
     for row in sets.values():
         assert row["iterations_total"] > 0 and "saves_vs_full_set" in row

@@ -36,8 +36,10 @@ def test_demo_runs_the_calibrated_cycle(tmp_path, capsys):
     eff = rep["effects"]
     assert not eff["poroelastic"]["enabled"] and "drained" in eff["poroelastic"]["reason"]
     assert not eff["inertia"]["enabled"] and "quasi-static" in eff["inertia"]["reason"]
-    assert eff["gravity"]["enabled"] and eff["chest_wall"]["enabled"]
-    assert rep["loads"]["gravity"] and rep["loads"]["chest_wall_support_Pa_per_mm"] > 0
+    support = eff["chest_wall"]
+    assert eff["gravity"]["enabled"] and support["enabled"]
+    springs = rep["loads"]["chest_wall_support_Pa_per_mm"]
+    assert rep["loads"]["gravity"] and springs > 0
     with h5py.File(out / "cycle.h5") as h:
         t = h["times"][...]
         u = h["displacement"]

@@ -146,7 +146,8 @@ def test_seed_parameters_leave_poroelasticity_and_inertia_off_with_the_reason(to
     assert d["poroelastic"].number < 1e-3
     assert not d["inertia"].enabled and "quasi-static" in d["inertia"].reason
     assert not d["heterogeneity"].enabled  # uniform E
-    assert d["gravity"].enabled and d["chest_wall"].enabled
+    support = d["chest_wall"]
+    assert d["gravity"].enabled and support.enabled
 
 
 def test_low_permeability_short_period_calls_for_poroelasticity_which_is_a_named_error(
@@ -171,7 +172,8 @@ def test_disabled_effects_never_enter_their_code(toy_model, monkeypatch):
     sc = toy_scene(effects={"gravity": False, "chest_wall": False})
     res = solve_cycle(sc, toy_model)
     assert set(res.patterns) == {"pressure"} and res.stats["solves"] == 1
-    assert not res.decisions["gravity"].enabled and not res.decisions["chest_wall"].enabled
+    support = res.decisions["chest_wall"]
+    assert not res.decisions["gravity"].enabled and not support.enabled
     sc_on = toy_scene(effects={"gravity": True, "chest_wall": True})
     with pytest.raises(AssertionError, match="disabled effect"):
         solve_cycle(sc_on, toy_model)
