@@ -66,8 +66,8 @@ def parse_side(name: str) -> tuple[int, int]:
 
     Raises
     ------
-    ValueError
-        For any other name (callers turn it into their own user error).
+    InputError
+        For any other name (a ``ValueError`` too).
     """
     s = str(name).strip().lower()
     if len(s) == 2 and s[0] in "+-" and s[1] in "xyz":
@@ -75,7 +75,7 @@ def parse_side(name: str) -> tuple[int, int]:
     elif len(s) == 2 and s[1] in "+-" and s[0] in "xyz":
         axis, sign = s[0], s[1]
     else:
-        raise ValueError(f"side {name!r} is not one of {', '.join(_SIDE_NAMES)} "
+        raise InputError(f"side {name!r} is not one of {', '.join(_SIDE_NAMES)} "
                          "(or 'x+', 'z-', …)")
     return "xyz".index(axis), (1 if sign == "+" else -1)
 

@@ -85,10 +85,7 @@ class NodeSet:
     @classmethod
     def side(cls, name: str) -> NodeSet:
         """The node plane on one side of the mask's bounding box (``"-z"`` = its bottom)."""
-        try:
-            parse_side(name)
-        except ValueError as exc:
-            raise InputError(str(exc)) from None
+        parse_side(name)  # InputError for a name that is no side
         return cls("side", side_name=str(name))
 
     @classmethod

@@ -104,10 +104,7 @@ class FaceSet:
     def side(cls, name: str) -> FaceSet:
         """The exposed faces on one side of the mask's bounding box: ``"+z"`` (or ``"z+"``)
         is the faces with outward normal +z lying in the box's top plane."""
-        try:
-            parse_side(name)
-        except ValueError as exc:
-            raise InputError(str(exc)) from None
+        parse_side(name)  # InputError for a name that is no side
         return cls("side", side_name=str(name))
 
     @classmethod
