@@ -525,7 +525,9 @@ class _CGCurve:
         self.x0 = None
 
     def evaluate(self, alpha: float):
-        g, _, _ = self.solve(alpha, x0=None)
+        # warm start from the last point of the curve (neighbouring α: few iterations)
+        g, _, _ = self.solve(alpha, x0=self.x0)
+        self.x0 = g
         r = self.d - g
         res2 = float(np.sum(self.t2 * np.sum(r * r, axis=0)))
         semi2 = float(np.vdot(g, fusion_operator(g, weight=0.0, beta=self.beta,
@@ -717,8 +719,12 @@ def fuse(u_model, u_dir, *, grid: VoxelGrid, alpha="auto", beta: float = 4.0, ta
             wsum = 3.0 * (float(np.sum(t2)) if spatial else t2c * grid.size)
             target = noise_mm * math.sqrt(wsum)
         if spatial:
+            # the curve needs residual and seminorm to a few digits, not the final rtol
+            curve_rtol = max(rtol, 1e-5)
+
             def solve_g(a, x0=None):
-                return _cg_solve(d, t2, a, beta, gamma, basis, spacing, rtol, maxiter)
+                return _cg_solve(d, t2, a, beta, gamma, basis, spacing, curve_rtol, maxiter,
+                                 x0=x0)
             curve = _CGCurve(solve_g, d, t2, beta, gamma, spacing)
         else:
             curve = _SpectralCurve(basis, d, t2c, beta, gamma)
@@ -743,7 +749,8 @@ def fuse(u_model, u_dir, *, grid: VoxelGrid, alpha="auto", beta: float = 4.0, ta
                         curve=curve_out, boundary=boundary, preconditioner_alpha=pa)
 
 
-def _cg_solve(d, t2, alpha, beta, gamma, basis, spacing, rtol, maxiter, *, full=False):
+def _cg_solve(d, t2, alpha, beta, gamma, basis, spacing, rtol, maxiter, *, full=False,
+              x0=None):
     """CG on ``(ατ² + 1 − βΔ − γ∇∇·) g = ατ² d`` preconditioned by the spectral solve with the
     constant shift ``α · q₁₀(τ²)`` (module docstring: measured against ``α · mean(τ²)``)."""
     w = alpha * t2
@@ -756,7 +763,7 @@ def _cg_solve(d, t2, alpha, beta, gamma, basis, spacing, rtol, maxiter, *, full=
     def precond(r):
         return basis.solve(r, pa, beta, gamma)
 
-    g, it, hist = _pcg(apply_A, b, precond, rtol=rtol, maxiter=int(maxiter))
+    g, it, hist = _pcg(apply_A, b, precond, rtol=rtol, maxiter=int(maxiter), x0=x0)
     return (g, it, hist, pa) if full else (g, it, hist)
 
 
