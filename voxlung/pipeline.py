@@ -100,6 +100,11 @@ class LungModel:
     description : str
     truth_E, truth_density : ndarray or None
         The phantom's true E (Pa) and density (kg/m³), when the model is a phantom.
+    ct_inhale : ndarray or None
+        The inhale phase's CT (HU) on the same grid, when the volume has one (the chain
+        registers it).
+    truth_displacement : ndarray ``grid.shape + (3,)`` or None
+        The phantom's true reference → inhale displacement (mm, LPS).
     """
 
     grid: VoxelGrid
@@ -113,6 +118,8 @@ class LungModel:
     description: str = ""
     truth_E: np.ndarray | None = field(default=None, repr=False)
     truth_density: np.ndarray | None = field(default=None, repr=False)
+    ct_inhale: np.ndarray | None = field(default=None, repr=False)
+    truth_displacement: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def lungs(self) -> np.ndarray:
@@ -201,7 +208,7 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
     """
     say = progress or (lambda s: None)
     v = scene.volume
-    ct = landmarks = landmarks_inhale = None
+    ct = landmarks = landmarks_inhale = ct_inhale = truth_u = None
     dV_phases = None
     if v.source == "phantom":
         from voxlung.phantom import make_phantom
@@ -217,6 +224,8 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
         vol = [m.sum() * grid.voxel_volume / 1000.0 for m in ph.lung_masks_phase]
         dV_phases = float(vol[v.inhale_phase] - vol[v.reference_phase])
         E_phantom, rho_phantom = ph.E, ph.density
+        ct_inhale = ph.ct[v.inhale_phase]
+        truth_u = ph.displacement(v.inhale_phase) - ph.displacement(v.reference_phase)
     else:
         from voxlung.io import read_image
 
@@ -227,13 +236,19 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
         if ct.ndim != 3:
             raise SceneError(f"volume: {ref_path} is a vector image, not a CT")
         masks = _labels_for(scene, ct, grid, say)
+        if v.source == "4dct" and (scene.loading.calibrate == "phases"
+                                   or scene.chain is not None):
+            inh_path = paths[v.inhale_phase]
+            say(f"reading {inh_path}")
+            ct_i, grid_i = read_image(inh_path)
+            grid.check_same(grid_i, f"phase {inh_path}")
+            if ct_i.ndim != 3:
+                raise SceneError(f"volume: {inh_path} is a vector image, not a CT")
+            ct_inhale = ct_i
         if v.source == "4dct" and scene.loading.calibrate == "phases":
             from voxlung.segment import segment_lungs
 
-            inh_path = paths[v.inhale_phase]
-            say(f"reading and segmenting {inh_path}")
-            ct_i, grid_i = read_image(inh_path)
-            grid.check_same(grid_i, f"phase {inh_path}")
+            say(f"segmenting {inh_path}")
             seg_i = segment_lungs(ct_i, grid_i, name=str(inh_path))
             dV_phases = float(seg_i.volumes_ml["lungs"]
                               - masks["lungs"].sum() * grid.voxel_volume / 1000.0)
@@ -243,7 +258,8 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
         raise SceneError("the lung mask is empty: check [labels]")
     model = LungModel(grid, masks, np.zeros(grid.shape), np.zeros(grid.shape), ct, landmarks,
                       landmarks_inhale, dV_phases, "", truth_E=E_phantom,
-                      truth_density=rho_phantom)
+                      truth_density=rho_phantom, ct_inhale=ct_inhale,
+                      truth_displacement=truth_u)
     desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": f"CT {v.ct}",
             "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
             }[v.source]

@@ -33,8 +33,8 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 __all__ = ["Scene", "VolumeSpec", "LabelsSpec", "MaterialSpec", "LoadingSpec",
            "ConstraintsSpec", "EffectsSpec", "TimeSpec", "SolverSpec", "OutputSpec",
-           "load_scene", "loads_scene", "parse_scene", "scene_template", "SceneError", "EFFECTS",
-           "HU_PRESETS"]
+           "ChainSpec", "load_scene", "loads_scene", "parse_scene", "scene_template",
+           "SceneError", "EFFECTS", "HU_PRESETS", "CHAIN_SECTIONS"]
 
 
 class SceneError(InputError):
@@ -286,6 +286,66 @@ class OutputSpec:
 
 
 @dataclass(frozen=True)
+class ChainSpec:
+    """The end-to-end chain (DESIGN §5, §7), present when a scene has any of the sections
+    ``[registration]``, ``[fusion]``, ``[inverse]``, ``[validation]``: the reference and
+    inhale phases are registered, the forward model with a homogeneous E₀ is calibrated to
+    the registered volume change, model and registration are fused, the Young's modulus E*
+    is estimated from the fused field, and model, registration, fused field and the model
+    with E* are validated on the landmarks.
+
+    Attributes
+    ----------
+    registration_preset : {"fast", "default", "accurate"}
+        :data:`voxlung.registration.PRESETS`.
+    sliding : bool
+        Smoothness inside and outside the lungs separately (sliding at the pleura).
+    fusion_alpha : float or "auto"
+        Data weight α of the fusion (dimensionless), or chosen by ``fusion_alpha_rule``.
+    fusion_alpha_rule : {"auto", "gcv", "lcurve", "discrepancy"}
+        "auto": :func:`voxlung.fuse` decides (GCV for a constant τ, the L-curve for the
+        registration's confidence map).
+    fusion_beta_mm2 : float
+        Smoothness weight β of the correction, mm².
+    fusion_confidence : bool
+        Weight the registration by its confidence τ (else τ = 1 in the lungs).
+    inverse : bool
+        Estimate E* (off: the chain stops after the fusion).
+    inverse_coarsen : int
+        The inverse runs on a lattice this many times coarser than the CT's (data block-
+        averaged onto it; E* is carried back to the CT lattice for the forward run).
+    inverse_stages : tuple of str
+        Parameter grids, coarse → fine: ``"regions"``, ``"blocks"``, ``"voxels"``.
+    inverse_block : int
+        Voxels per block edge of the ``"blocks"`` stage (on the inverse lattice).
+    inverse_maxiter : int
+        L-BFGS-B iterations per stage.
+    inverse_regularisation : {"h1", "tv"}
+    inverse_reg_weight : float or "auto"
+    validation_layers : int
+        SI layers per lung of the landmark tables.
+    """
+
+    registration_preset: str = "default"
+    sliding: bool = True
+    fusion_alpha: float | str = _AUTO
+    fusion_alpha_rule: str = _AUTO
+    fusion_beta_mm2: float = 4.0
+    fusion_confidence: bool = True
+    inverse: bool = True
+    inverse_coarsen: int = 2
+    inverse_stages: tuple[str, ...] = ("regions", "blocks", "voxels")
+    inverse_block: int = 4
+    inverse_maxiter: int = 30
+    inverse_regularisation: str = "h1"
+    inverse_reg_weight: float | str = _AUTO
+    validation_layers: int = 5
+
+
+CHAIN_SECTIONS = ("registration", "fusion", "inverse", "validation")
+
+
+@dataclass(frozen=True)
 class Scene:
     """A complete scene declaration (immutable; change it with :func:`dataclasses.replace`)."""
 
@@ -301,6 +361,7 @@ class Scene:
     solver: SolverSpec = field(default_factory=SolverSpec)
     output: OutputSpec = field(default_factory=OutputSpec)
     base_dir: str = "."
+    chain: ChainSpec | None = None
 
     def path(self, p: str | None) -> Path | None:
         """A path of the scene file, resolved against the scene file's folder;
@@ -611,9 +672,51 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
     output = OutputSpec(t.boolean("fields", True), t.boolean("movie", True),
                         t.boolean("landmarks", True))
     t.finish()
+    chain = _parse_chain(top, source)
     top.finish()
     return Scene(name, description, volume, labels, material, loading, constraints, effects,
-                 time, solver, output, str(base_dir))
+                 time, solver, output, str(base_dir), chain)
+
+
+def _parse_chain(top: _Table, source: str) -> ChainSpec | None:
+    if not any(top.has(k) for k in CHAIN_SECTIONS):
+        for k in CHAIN_SECTIONS:
+            top.used.add(k)
+        return None
+    if source == "ct":
+        raise SceneError('[registration]/[fusion]/[inverse]: the chain registers two phases; '
+                         'volume.source = "ct" has one (use "4dct" or "phantom")')
+    d = ChainSpec()
+    t = _sub(top, "registration")
+    preset = t.string("preset", d.registration_preset, choices=("fast", "default", "accurate"))
+    sliding = t.boolean("sliding", d.sliding)
+    t.finish()
+    t = _sub(top, "fusion")
+    alpha = _number_or_choice(t, "alpha", _AUTO, (_AUTO,), lo=0.0, unit="(dimensionless)")
+    rule = t.string("alpha_rule", _AUTO, choices=(_AUTO, "gcv", "lcurve", "discrepancy"))
+    beta = t.number("beta_mm2", d.fusion_beta_mm2, lo=0.0, unit="mm²")
+    conf = t.boolean("confidence", d.fusion_confidence)
+    t.finish()
+    if rule == "gcv" and conf:
+        raise SceneError('fusion.alpha_rule = "gcv": needs a constant τ; set fusion.confidence '
+                         '= false, or use "lcurve"/"auto"')
+    t = _sub(top, "inverse")
+    enabled = t.boolean("enabled", True)
+    coarsen = t.integer("coarsen", d.inverse_coarsen, lo=1, hi=8)
+    stages = t.strings("stages", list(d.inverse_stages),
+                       choices=("regions", "blocks", "voxels"))
+    if not stages:
+        raise t._bad("stages", [], 'give at least one of "regions", "blocks", "voxels"')
+    block = t.integer("block", d.inverse_block, lo=2, hi=64)
+    maxiter = t.integer("maxiter", d.inverse_maxiter, lo=1, hi=1000)
+    reg = t.string("regularisation", d.inverse_regularisation, choices=("h1", "tv"))
+    w = _number_or_choice(t, "reg_weight", _AUTO, (_AUTO,), lo=0.0, unit="(dimensionless)")
+    t.finish()
+    t = _sub(top, "validation")
+    layers = t.integer("si_layers", d.validation_layers, lo=1, hi=50)
+    t.finish()
+    return ChainSpec(preset, sliding, alpha, rule, beta, conf, enabled, coarsen, stages, block,
+                     maxiter, reg, w, layers)
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -727,4 +830,27 @@ maxiter = 500
 fields = true               # displacement at every output time (cycle.h5)
 movie = true                # MP4 of coronal and axial slices (OpenCV)
 landmarks = true            # landmark trajectories (phantom)
+
+# --- The end-to-end chain (optional: any of these sections turns it on; needs two phases).
+# Registration of the reference -> inhale phase, a forward model with a homogeneous E0
+# calibrated to the registered volume change, fusion, the inverse Young's modulus E*, the
+# forward model with E*, and landmark tables (DESIGN 5, 7).
+# [registration]
+# preset = "default"        # "fast" | "default" | "accurate"
+# sliding = true            # smoothness separately inside/outside the lungs
+# [fusion]
+# alpha = "auto"            # data weight (dimensionless) or "auto"
+# alpha_rule = "auto"       # "auto" | "gcv" (needs confidence = false) | "lcurve" | "discrepancy"
+# beta_mm2 = 4.0            # smoothness of the correction, mm2
+# confidence = true         # weight the registration by its confidence tau
+# [inverse]
+# enabled = true
+# coarsen = 2               # the inverse runs on a 2x coarser lattice
+# stages = ["regions", "blocks", "voxels"]
+# block = 4                 # voxels per block edge (blocks stage)
+# maxiter = 30              # L-BFGS-B iterations per stage
+# regularisation = "h1"     # "h1" | "tv"
+# reg_weight = "auto"
+# [validation]
+# si_layers = 5             # SI layers per lung in the landmark tables
 '''
