@@ -1,0 +1,880 @@
+"""The inverse Young's modulus: which E makes the model move like the images.
+
+Given a static problem (mask, anchors, loads: pleural pressure, gravity, support) and a target
+displacement ``d`` at the voxel centres (a registration's or a fused field, mm, LPS), find the
+modulus ``E* = exp(θ*)`` that minimises
+
+    J(θ) = ½ Σ_v w_v |u_v(e^θ) − d_v|²  +  β R(θ)
+
+over ``θ = log E`` (positivity by construction; bounds from ``bounds_pa``) with L-BFGS-B, where
+``u(E)`` is the voxel-centre displacement of the forward model (the mean of the 8 corner nodes,
+:class:`~voxlung.mechanics.problem.StaticSolution`), ``w`` a per-voxel weight and ``R`` an H¹ or
+TV regulariser of ``θ``.
+
+Gradient by the adjoint (one forward and one adjoint solve per evaluation). With ``A(E) x = b``
+the discrete equilibrium on the free DOFs (``A = Σ_e E_e K⁰_e`` plus springs, symmetric) and
+``u = C x`` the voxel-centre map::
+
+    A λ = Cᵀ W (C x − d),        ∂J/∂θ_e = −E_e λ_eᵀ K⁰ x_e
+
+(:func:`voxlung.kernels.sensitivity.hex8_sensitivity`). The adjoint solve re-uses the forward
+solve's :class:`~voxlung.mechanics.solvers.LinearSolver` (same operator, same preconditioner)
+and both solves start warm from the previous evaluation's solutions.
+
+Coarse to fine: the parameter grid is refined in stages — label regions (two lungs, lobes) →
+blocks of ``k`` voxels → voxels — each stage started from the previous one's estimate; a stage
+with ``n`` parameters sets ``θ = P φ`` (``P`` piecewise constant) and its gradient is ``Pᵀ ∂J/∂θ``.
+
+**Scale.** Displacements fix E only relative to the loads: doubling every load doubles E*.
+The estimate is reported with the loads it assumes (:attr:`ModulusEstimate.loads`), and a
+problem without a load is refused (:class:`NoLoadError`).
+
+:func:`make_inverse_case` is the one factory of test cases with a known E whose data come from a
+finer lattice than the inverse uses (no inverse crime); tests, the benchmark and the notebook
+use it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from scipy import ndimage, optimize
+
+from voxlung.errors import InputError
+from voxlung.grid import VoxelGrid
+from voxlung.kernels.hex8 import hex8_apply
+from voxlung.kernels.sensitivity import hex8_sensitivity
+from voxlung.lattice import corner_mean, scatter_corners
+from voxlung.mechanics.element import modal_stiffness
+from voxlung.mechanics.operator import PARALLEL_MIN_DOFS
+from voxlung.mechanics.problem import MechanicsProblem
+from voxlung.mechanics.solvers import SolveInfo, pcg
+
+__all__ = ["ModulusEstimate", "ModulusObjective", "NoLoadError", "InverseCase",
+           "estimate_modulus", "make_inverse_case", "h1_regulariser", "tv_regulariser",
+           "noise_level", "STAGES", "PRIOR_LOG_JUMP"]
+
+STAGES = ("regions", "blocks", "voxels")
+
+#: The prior scale of the jump of log E between face neighbours used by the ``"auto"`` weight
+#: rule (:func:`auto_reg_weight`): 0.1 = a 10 % change of E from one voxel to the next.
+PRIOR_LOG_JUMP = 0.1
+
+
+class NoLoadError(InputError):
+    """The problem applies no load: displacements alone fix E only up to a scale."""
+
+
+# =============================================================================== results
+@dataclass(frozen=True, eq=False)
+class ModulusEstimate:
+    """The estimated Young's modulus and how it was found.
+
+    Attributes
+    ----------
+    E : ndarray ``grid.shape``, Pa
+        The estimate inside the mask; outside it, the problem's E.
+    loads : dict
+        The loads the estimate assumes (:meth:`MechanicsProblem.load_summary` plus ν and a
+        note): E is fixed only up to their scale.
+    regularisation : dict
+        ``{"kind", "weight", "rule", ...}``: the regulariser, its weight β (mm², the misfit's
+        unit) and how β was chosen.
+    parameterisation : list of dict
+        The coarse → fine stages run, e.g. ``[{"kind": "regions", "n": 2}, {"kind": "blocks",
+        "k": 4, "n": 61}, {"kind": "voxels", "n": 2270}]``, each with its iterations, result
+        and time.
+    history : list of dict
+        One record per L-BFGS iteration: ``stage``, ``iteration``, ``objective`` (mm²),
+        ``misfit_rms_mm``, ``regulariser``, ``grad_norm``, ``n_solves``, ``time_s``.
+    misfit_rms_mm : float
+        Weighted RMS of ``|u(E*) − d|`` over the weighted voxels, mm.
+    n_forward, n_adjoint : int
+        Linear solves made.
+    time_s : float
+        Wall-clock seconds of :func:`estimate_modulus`.
+    mask : ndarray bool
+        The voxels whose E was estimated.
+    noise_mm : float
+        The data noise level estimated from the target (:func:`noise_level`), mm.
+    """
+
+    E: np.ndarray
+    loads: dict
+    regularisation: dict
+    parameterisation: list
+    history: list
+    misfit_rms_mm: float
+    n_forward: int
+    n_adjoint: int
+    time_s: float
+    mask: np.ndarray | None = field(default=None, repr=False)
+    noise_mm: float | None = None
+    converged: bool | None = None
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary (no arrays; E summarised by its quantiles inside the mask)."""
+        Em = self.E[self.mask] if self.mask is not None else self.E.ravel()
+        q = np.quantile(Em, [0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0])
+        return {"E_pa_quantiles": dict(zip(("min", "p05", "p25", "median", "p75", "p95",
+                                             "max"), (float(v) for v in q), strict=True)),
+                "E_pa_geometric_mean": float(np.exp(np.mean(np.log(Em)))),
+                "loads": _jsonable(self.loads), "regularisation": _jsonable(self.regularisation),
+                "parameterisation": _jsonable(self.parameterisation),
+                "history": _jsonable(self.history), "misfit_rms_mm": float(self.misfit_rms_mm),
+                "noise_mm": None if self.noise_mm is None else float(self.noise_mm),
+                "n_forward": int(self.n_forward), "n_adjoint": int(self.n_adjoint),
+                "time_s": float(self.time_s), "converged": self.converged}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+# =============================================================================== regularisers
+def _neighbour_pairs(mask: np.ndarray, spacing_xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Face-neighbour pairs ``(i, j)`` of mask voxels (indices into ``np.flatnonzero(mask)``)
+    and their weights ``(h_min / h_axis)²`` (anisotropic spacing)."""
+    index = -np.ones(mask.shape, dtype=np.int64)
+    index[mask] = np.arange(int(mask.sum()))
+    h = np.asarray(spacing_xyz, dtype=np.float64)[::-1]  # (hz, hy, hx) for array axes
+    I, J, W = [], [], []
+    for ax in range(3):
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[ax], b[ax] = slice(0, -1), slice(1, None)
+        both = mask[tuple(a)] & mask[tuple(b)]
+        I.append(index[tuple(a)][both])
+        J.append(index[tuple(b)][both])
+        W.append(np.full(int(both.sum()), (h.min() / h[ax]) ** 2))
+    return np.concatenate(I), np.concatenate(J), np.concatenate(W)
+
+
+def h1_regulariser(theta, pairs) -> tuple[float, np.ndarray]:
+    """``R = ½ Σ_(i,j) w_ij (θ_i − θ_j)²`` over face-neighbour pairs, and ``∂R/∂θ``."""
+    i, j, w = pairs
+    d = theta[i] - theta[j]
+    g = np.zeros_like(theta)
+    wd = w * d
+    np.add.at(g, i, wd)
+    np.subtract.at(g, j, wd)
+    return 0.5 * float(np.dot(wd, d)), g
+
+
+def tv_regulariser(theta, pairs, eps: float = 0.02) -> tuple[float, np.ndarray]:
+    """Smoothed anisotropic total variation ``R = Σ_(i,j) w_ij (√((θ_i − θ_j)² + ε²) − ε)``
+    (ε in log E: jumps well above ε cost their size, not its square), and ``∂R/∂θ``."""
+    i, j, w = pairs
+    d = theta[i] - theta[j]
+    s = np.sqrt(d * d + eps * eps)
+    g = np.zeros_like(theta)
+    wd = w * d / s
+    np.add.at(g, i, wd)
+    np.subtract.at(g, j, wd)
+    return float(np.sum(w * (s - eps))), g
+
+
+_REGULARISERS = {"h1": h1_regulariser, "tv": tv_regulariser}
+
+
+def noise_level(u, mask) -> float:
+    """Noise level of a displacement field (mm): the robust spread of its discrete Laplacian.
+
+    White noise of standard deviation σ per component gives a 7-point Laplacian of standard
+    deviation ``√42 σ``; a smooth field contributes little. Returns
+    ``1.4826 · MAD(Δu) / √42`` over the voxels whose 6 neighbours are all in ``mask``, pooled
+    over the components (0 when no voxel qualifies).
+    """
+    u = np.asarray(u, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool)
+    inner = ndimage.binary_erosion(m, border_value=0)
+    if not inner.any():
+        return 0.0
+    lap = -6.0 * u
+    for ax in range(3):
+        lap = lap + np.roll(u, 1, axis=ax) + np.roll(u, -1, axis=ax)
+    v = lap[inner].ravel()
+    mad = np.median(np.abs(v - np.median(v)))
+    return float(1.4826 * mad / np.sqrt(42.0))
+
+
+# =============================================================================== objective
+class ModulusObjective:
+    """The misfit ``½ Σ w |u(e^θ) − d|²`` of a problem and a target, with its adjoint gradient.
+
+    Holds the discretised system and one :class:`~voxlung.mechanics.solvers.LinearSolver`
+    (preconditioner refreshed for each new E, shared by the forward and the adjoint solve) and
+    the last solutions (warm starts). ``θ`` is ``log E`` (E in Pa) on the mask voxels, in the
+    order of ``np.flatnonzero(problem.mask)``.
+
+    Parameters
+    ----------
+    problem : MechanicsProblem
+    u_target : ndarray ``grid.shape + (3,)``, mm, LPS
+    weight : ndarray ``grid.shape``, optional
+        Non-negative misfit weight per voxel (default: 1 on the mask).
+    method : str
+        Preconditioner of the solves (``"gmg"``).
+    rtol : float
+        Relative residual of every linear solve.
+    """
+
+    def __init__(self, problem: MechanicsProblem, u_target, weight=None, *,
+                 method: str = "gmg", rtol: float = 1e-8, maxiter: int = 1000):
+        self.problem = problem
+        self.rtol, self.maxiter = float(rtol), int(maxiter)
+        self.system = problem.discretise()
+        s = self.system
+        self.solver = s.solver(method)
+        self._vs = tuple(slice(a, b) for a, b in zip(s.offset, s.stop, strict=True))
+        self.mask_c = s.mask  # cropped mask
+        self.n = int(self.mask_c.sum())
+        d = np.asarray(u_target, dtype=np.float64)[self._vs]
+        self.d = d[self.mask_c]  # (n, 3) world mm
+        w = np.ones(problem.grid.shape) if weight is None else np.asarray(weight, float)
+        self.w = w[self._vs][self.mask_c]
+        self.w_sum = float(self.w.sum())
+        self.direction = np.asarray(problem.grid.direction, dtype=np.float64)
+        self.to_mm = 1.0 / s.units.length_per_mm
+        self.stress_per_pa = s.units.stress_per_pa
+        self.rows, self.cols, self.vals = modal_stiffness(s.operator.K_ref)
+        self._x = None
+        self._lam = None
+        self.n_forward = 0
+        self.n_adjoint = 0
+        self.last_info = None
+        self._fresh_its = None
+        self.n_refresh = 0
+        self.cg_iterations = 0
+
+    # ---------------------------------------------------------------- pieces
+    def E_full(self, theta) -> np.ndarray:
+        """E on the whole grid (Pa): ``exp(θ)`` on the mask, the problem's E elsewhere."""
+        E = np.array(self.problem.E, dtype=np.float64)
+        Ec = E[self._vs]
+        Ec[self.mask_c] = np.exp(theta)
+        return E
+
+    def theta_of(self, E) -> np.ndarray:
+        """``log E`` on the mask voxels (the parameter vector) from a grid-shaped E."""
+        return np.log(np.asarray(E, dtype=np.float64)[self._vs][self.mask_c])
+
+    def _C(self, x) -> np.ndarray:
+        """Voxel-centre displacement (n, 3) world mm of a nodal kernel-unit field."""
+        c = corner_mean(x)[self.mask_c]  # lattice components, kernel length
+        return (c @ self.direction.T) * self.to_mm
+
+    def _Ct(self, y) -> np.ndarray:
+        """Adjoint of :meth:`_C`: (n, 3) → nodal field."""
+        v = np.zeros(self.mask_c.shape + (3,))
+        v[self.mask_c] = (np.asarray(y) @ self.direction) * self.to_mm / 8.0
+        return scatter_corners(v)
+
+    def _system(self, theta):
+        return self.system.with_E(self.E_full(theta))
+
+    def _solve(self, sys_, b, x0):
+        """Solve ``A(E) x = b`` by CG with the held preconditioner, refreshed lazily.
+
+        The preconditioner built for an earlier E stays SPD, so CG still converges with it,
+        only in more iterations; it is refreshed (``LinearSolver.update``) when a solve needs
+        more than ``max(2 n₀, n₀ + 10)`` iterations, ``n₀`` the count right after the last
+        refresh (and on the first solve)."""
+        op = sys_.operator
+        b = np.asarray(b, dtype=np.float64).reshape(op.shape) * op.free
+        x0 = None if x0 is None else x0 * op.free
+        if self._fresh_its is not None:
+            limit = max(2 * self._fresh_its, self._fresh_its + 10)
+            x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
+                          rtol=self.rtol, maxiter=min(limit, self.maxiter),
+                          info=SolveInfo(self.solver.method), raise_on_failure=False)
+            if info.converged:
+                self.last_info = info
+                self.cg_iterations += info.iterations
+                return x * op.free
+            x0 = x  # continue from there after the refresh
+        self.solver.update(sys_)
+        self.n_refresh += 1
+        x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
+                      rtol=self.rtol, maxiter=self.maxiter, info=SolveInfo(self.solver.method))
+        self._fresh_its = max(info.iterations, 1)
+        self.last_info = info
+        self.cg_iterations += info.iterations
+        return x * op.free
+
+    def _total(self, sys_, x):
+        return x if sys_.prescribed is None else x + sys_.prescribed
+
+    def forward(self, theta) -> tuple[np.ndarray, object]:
+        """Voxel-centre displacement (n, 3) mm at ``θ`` and the system (one solve)."""
+        sys_ = self._system(theta)
+        x = self._solve(sys_, sys_.rhs, self._x)
+        self._x = x
+        self.n_forward += 1
+        return self._C(self._total(sys_, x)), sys_
+
+    def displacement(self, theta) -> np.ndarray:
+        """The model's voxel-centre displacement on the grid, ``grid.shape + (3,)``, mm."""
+        u, _ = self.forward(theta)
+        out = np.zeros(self.problem.grid.shape + (3,))
+        oc = out[self._vs]
+        oc[self.mask_c] = u
+        return out
+
+    def _sensitivity(self, sys_, lam, u_tot) -> np.ndarray:
+        """``−E_e λ_eᵀ K⁰ u_e`` on the mask voxels: ∂(λᵀ b − λᵀ A u)/∂θ."""
+        Ek = sys_.operator.E
+        g = np.empty(Ek.shape)
+        args = (np.ascontiguousarray(lam), np.ascontiguousarray(u_tot), Ek, self.rows,
+                self.cols, self.vals, g)
+        threads = numba.get_num_threads()
+        if lam.size < PARALLEL_MIN_DOFS and threads > 1:  # as the operator: small → 1 thread
+            numba.set_num_threads(1)
+            try:
+                hex8_sensitivity(*args)
+            finally:
+                numba.set_num_threads(threads)
+        else:
+            hex8_sensitivity(*args)
+        return -(Ek * g)[self.mask_c]
+
+    def misfit(self, theta) -> tuple[float, np.ndarray, float]:
+        """``(J, ∂J/∂θ, rms)``: misfit (mm²), its gradient (n,) and the weighted RMS (mm).
+        One forward and one adjoint solve."""
+        u, sys_ = self.forward(theta)
+        r = u - self.d
+        wr = self.w[:, None] * r
+        J = 0.5 * float(np.sum(wr * r))
+        b = self._Ct(wr) * sys_.operator.free
+        lam = self._solve(sys_, b, self._lam)
+        self._lam = lam
+        self.n_adjoint += 1
+        g = self._sensitivity(sys_, lam, self._total(sys_, self._x))
+        rms = float(np.sqrt(2.0 * J / self.w_sum))
+        return J, g, rms
+
+    # ------------------------------------------------------ linearisation (tests)
+    def linearised(self, theta, dtheta) -> np.ndarray:
+        """``δu = (∂u/∂θ) δθ`` (n, 3) mm: ``A δx = −(∂A/∂θ · δθ) u``."""
+        u, sys_ = self.forward(theta)
+        op = sys_.operator
+        dA_u = np.empty(op.shape)  # raw kernel: δE may be negative (with_E would drop it)
+        hex8_apply(np.ascontiguousarray(self._total(sys_, self._x)),
+                   op.E * _on_box(dtheta, self.mask_c), self.rows, self.cols, self.vals, dA_u)
+        dx = self._solve(sys_, -dA_u * op.free, None)
+        return self._C(dx)
+
+    def adjoint(self, theta, y) -> np.ndarray:
+        """``(∂u/∂θ)ᵀ y`` (n,) for ``y`` (n, 3) mm."""
+        _, sys_ = self.forward(theta)
+        lam = self._solve(sys_, self._Ct(y) * sys_.operator.free, None)
+        return self._sensitivity(sys_, lam, self._total(sys_, self._x))
+
+
+def _on_box(values, mask):
+    out = np.zeros(mask.shape)
+    out[mask] = values
+    return out
+
+
+# =============================================================================== stages
+def _groups_regions(labels_c: np.ndarray, mask_c: np.ndarray) -> np.ndarray:
+    _, inv = np.unique(labels_c[mask_c], return_inverse=True)
+    return inv.astype(np.int64).ravel()
+
+
+def _groups_blocks(labels_c: np.ndarray, mask_c: np.ndarray, k: int) -> np.ndarray:
+    idx = np.argwhere(mask_c) // k
+    keys = np.column_stack([labels_c[mask_c].astype(np.int64), idx])
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    return inv.astype(np.int64).ravel()
+
+
+def _stage_list(stages, block) -> list[tuple[str, int | None]]:
+    if isinstance(stages, str):
+        stages = (stages,)
+    ks = list(block) if isinstance(block, (list, tuple)) else [block]
+    out = []
+    for s in stages:
+        if s not in STAGES:
+            raise InputError(f"stages must be drawn from {STAGES}, got {s!r}")
+        if s == "blocks":
+            for k in ks:
+                if isinstance(k, bool) or int(k) != k or int(k) < 1:
+                    raise InputError(f"block must be an integer >= 1 (voxels per block edge), "
+                                     f"got {k!r}")
+                out.append((s, int(k)))
+        else:
+            out.append((s, None))
+    if not out:
+        raise InputError("stages is empty: name at least one of 'regions', 'blocks', 'voxels'")
+    return out
+
+
+# =============================================================================== checks
+def _check_inputs(problem, u_target, weight, init, bounds_pa, regions):
+    if not isinstance(problem, MechanicsProblem):
+        raise InputError(f"problem must be a MechanicsProblem, got {type(problem).__name__}")
+    shape = problem.grid.shape
+    mask = problem.mask
+    u = np.asarray(u_target, dtype=np.float64) if not isinstance(u_target, np.ndarray) \
+        else u_target.astype(np.float64, copy=False)
+    if u.shape != shape + (3,):
+        raise InputError(f"u_target has shape {u.shape}; expected {shape + (3,)} (the "
+                         "voxel-centre displacement on the problem's grid, mm, LPS components "
+                         "x, y, z last): resample the displacement field onto the mask's grid")
+    bad = ~np.isfinite(u[mask])
+    if bad.any():
+        raise InputError(f"u_target has {int(bad.any(axis=-1).sum())} voxels with NaN/inf "
+                         "inside the mask; fill them or exclude them with weight=0 and a "
+                         "finite value")
+    if weight is None:
+        w = mask.astype(np.float64)
+    else:
+        w = np.asarray(weight)
+        if w.shape != shape:
+            raise InputError(f"weight has shape {w.shape}; expected the grid shape {shape}")
+        w = w.astype(np.float64)
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise InputError("weight must be finite and >= 0 (a bool mask or per-voxel "
+                             "weights of the misfit)")
+        w = np.where(mask, w, 0.0)
+    if not np.any(w > 0):
+        raise InputError("weight is zero on every voxel of the mask: there is no data to fit; "
+                         "give weight > 0 where the displacement is known")
+    lo, hi = _check_bounds(bounds_pa)
+    if init is None:
+        E0 = np.array(problem.E, dtype=np.float64)
+    else:
+        try:
+            E0 = np.asarray(init, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError("init must be a number or an array of the grid shape (Pa)") \
+                from None
+        if E0.ndim == 0:
+            E0 = np.full(shape, float(E0))
+        elif E0.shape != shape:
+            raise InputError(f"init has shape {E0.shape}; expected a number or {shape} (Pa)")
+        E0 = np.array(E0)
+    Em = E0[mask]
+    if not np.all(np.isfinite(Em)) or np.any(Em <= 0):
+        raise InputError("init must be a finite modulus > 0 Pa inside the mask (the "
+                         "estimate works on log E)")
+    if regions is not None:
+        lab = np.asarray(regions)
+        if lab.shape != shape:
+            raise InputError(f"regions has shape {lab.shape}; expected a label array of the "
+                             f"grid shape {shape}")
+        if not np.issubdtype(lab.dtype, np.integer) and lab.dtype != bool:
+            if not np.all(np.isfinite(lab)) or np.any(lab != np.round(lab)):
+                raise InputError("regions must hold integer labels")
+        lab = lab.astype(np.int64)
+    else:
+        lab, _ = ndimage.label(mask)
+    return u, w, E0, (lo, hi), lab
+
+
+def _check_bounds(bounds_pa):
+    try:
+        lo, hi = (float(v) for v in bounds_pa)
+    except (TypeError, ValueError):
+        raise InputError(f"bounds_pa must be a pair (low, high) in Pa, got {bounds_pa!r}") \
+            from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        raise InputError(f"bounds_pa must satisfy 0 < low < high < inf (Pa), got {bounds_pa!r}")
+    return lo, hi
+
+
+def _check_load(objective: ModulusObjective) -> None:
+    s = objective.system
+    if not np.any(s.load):
+        what = ("only prescribed displacements" if s.prescribed is not None else
+                "no pressure, no gravity, no body force and no nodal force")
+        raise NoLoadError(
+            f"the problem applies {what}: displacements alone fix E only up to a scale "
+            "(E and 2E move alike under prescribed displacements; with no force nothing moves). "
+            "Give the load the motion answers to — the pleural pressure change "
+            "(pleural_pressure=, Pa) and/or gravity with a density — so that E is fixed "
+            "relative to it")
+
+
+def auto_reg_weight(noise_mm: float, data_rms_mm: float, *,
+                    prior_log_jump: float = PRIOR_LOG_JUMP) -> tuple[float, str]:
+    """The ``"auto"`` H¹/TV weight: ``β = σ² / s²`` (a MAP weight).
+
+    With Gaussian data noise σ per component and Gaussian increments of log E between face
+    neighbours of scale ``s`` (:data:`PRIOR_LOG_JUMP`), the negative log posterior is
+    ``(1/σ²) [½ Σ w |u − d|² + (σ²/s²) · ½ Σ (θ_i − θ_j)²]``. σ is the target's noise level
+    (:func:`noise_level`) floored at 1 % of the data's RMS (the discretisation error of a
+    model fitted to data from another lattice: noiseless data still need some smoothing).
+    """
+    sigma = max(float(noise_mm), 0.01 * float(data_rms_mm))
+    beta = sigma ** 2 / prior_log_jump ** 2
+    rule = (f"MAP: beta = sigma^2 / s^2 with sigma = max(noise estimate {noise_mm:.3g} mm, "
+            f"1 % of the data RMS {data_rms_mm:.3g} mm) = {sigma:.3g} mm and s = "
+            f"{prior_log_jump:g} (prior log-E jump between neighbours)")
+    return beta, rule
+
+
+# =============================================================================== driver
+def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, regions=None,
+                     stages: Sequence[str] = STAGES, block: int | Sequence[int] = 4,
+                     init=None, bounds_pa=(1.0, 1e6), regularisation: str = "h1",
+                     reg_weight: float | str = "auto", maxiter: int = 30, rtol: float = 1e-8,
+                     method: str = "gmg", tv_eps: float = 0.02,
+                     progress: bool | Callable = False) -> ModulusEstimate:
+    """Estimate the Young's modulus that makes the model reproduce a displacement field.
+
+    Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
+    L-BFGS-B with adjoint gradients, on coarse → fine parameter grids (see the module notes).
+
+    Parameters
+    ----------
+    problem : MechanicsProblem
+        Mask, anchors, ν, loads and support (its E is the default start and the value kept
+        outside the mask). Must apply a load (pleural pressure, gravity, body or nodal force).
+    u_target : ndarray ``grid.shape + (3,)``
+        Target displacement at the voxel centres, mm, LPS components, ``X → X + u(X)``.
+    weight : ndarray ``grid.shape``, bool or float, optional
+        Weight ``w`` of each voxel's misfit (e.g. a registration confidence); default 1 on the
+        mask. Ignored outside the mask.
+    regions : int ndarray ``grid.shape``, optional
+        Labels of the ``"regions"`` stage (one parameter per label present in the mask; lobes,
+        lungs); default the mask's connected components. Blocks never straddle two labels.
+    stages : sequence of {"regions", "blocks", "voxels"}
+        The parameter grids, run in order, each started from the previous estimate.
+    block : int or sequence of int
+        Block edge ``k`` (voxels) of the ``"blocks"`` stage; a sequence runs one blocks stage
+        per entry (e.g. ``(8, 4)``).
+    init : float or ndarray, optional
+        Starting modulus, Pa (default the problem's E); clipped into ``bounds_pa``.
+    bounds_pa : (float, float)
+        Bounds of E, Pa, ``0 < low < high``.
+    regularisation : {"h1", "tv"}
+        ``R`` on log E over face-neighbour voxel pairs: ``½ Σ (θ_i − θ_j)²`` (smooth E) or
+        ``Σ √((θ_i − θ_j)² + ε²) − ε`` (piecewise-constant E, sharp jumps). Applied in the
+        blocks and voxels stages; the regions stage (a few parameters) is unregularised.
+    reg_weight : float or "auto"
+        β (mm², the misfit's unit); ``"auto"``: :func:`auto_reg_weight` (reported with its
+        rule in :attr:`ModulusEstimate.regularisation`).
+    maxiter : int
+        L-BFGS-B iterations per stage.
+    rtol : float
+        Relative residual of every forward and adjoint solve.
+    method : str
+        Preconditioner of the solves (``"gmg"`` default).
+    tv_eps : float
+        ε of the TV regulariser (log E).
+    progress : bool or callable
+        A tqdm bar per stage (iterations, misfit), or ``progress(record)`` called with each
+        history record.
+
+    Returns
+    -------
+    ModulusEstimate
+
+    Raises
+    ------
+    InputError
+        ``u_target`` of the wrong shape or not finite in the mask, ``weight`` zero everywhere or
+        negative, ``init`` ≤ 0 or not finite, invalid ``bounds_pa``, ``stages``, ``block``,
+        ``regularisation``, ``reg_weight``, ``maxiter`` — all before any solve.
+    NoLoadError
+        The problem applies no load.
+    """
+    t_start = time.perf_counter()
+    u, w, E0, (lo, hi), labels = _check_inputs(problem, u_target, weight, init, bounds_pa,
+                                               regions)
+    plan = _stage_list(stages, block)
+    if regularisation not in _REGULARISERS:
+        raise InputError(f"regularisation must be one of {tuple(_REGULARISERS)}, got "
+                         f"{regularisation!r}")
+    if not (isinstance(reg_weight, str) and reg_weight == "auto"):
+        try:
+            beta = float(reg_weight)
+        except (TypeError, ValueError):
+            raise InputError(f"reg_weight must be a number >= 0 or 'auto', got "
+                             f"{reg_weight!r}") from None
+        if not (np.isfinite(beta) and beta >= 0):
+            raise InputError(f"reg_weight must be a finite number >= 0 or 'auto', got "
+                             f"{reg_weight!r}")
+    if isinstance(maxiter, bool) or int(maxiter) != maxiter or int(maxiter) < 1:
+        raise InputError(f"maxiter must be an integer >= 1, got {maxiter!r}")
+    if not (0.0 < float(rtol) < 1.0):
+        raise InputError(f"rtol must be in (0, 1), got {rtol!r}")
+
+    obj = ModulusObjective(problem, u, w, method=method, rtol=rtol)
+    _check_load(obj)
+    mask_c = obj.mask_c
+    labels_c = labels[obj._vs]
+    pairs = _neighbour_pairs(mask_c, problem.grid.spacing)
+    reg_fn = _REGULARISERS[regularisation]
+    noise = noise_level(u, problem.mask)
+    data_rms = float(np.sqrt(np.sum(obj.w[:, None] * obj.d ** 2) / obj.w_sum))
+    if isinstance(reg_weight, str):
+        beta, rule = auto_reg_weight(noise, data_rms)
+    else:
+        rule = "given"
+    reg_info = {"kind": regularisation, "weight": beta, "rule": rule,
+                "on": "log E over face-neighbour voxel pairs, weight (h_min/h_axis)^2",
+                "stages": [s for s, _ in plan if s != "regions"]}
+    if regularisation == "tv":
+        reg_info["eps"] = tv_eps
+    J_scale = max(0.5 * float(np.sum(obj.w[:, None] * obj.d ** 2)), 1e-300)
+
+    theta = np.clip(obj.theta_of(np.where(problem.mask, E0, 1.0)), np.log(lo), np.log(hi))
+    history: list[dict] = []
+    params: list[dict] = []
+    converged = True
+    for stage, k in plan:
+        if stage == "regions":
+            groups = _groups_regions(labels_c, mask_c)
+        elif stage == "blocks":
+            groups = _groups_blocks(labels_c, mask_c, k)
+        else:
+            groups = np.arange(obj.n, dtype=np.int64)
+        ng = int(groups.max()) + 1
+        counts = np.bincount(groups, minlength=ng).astype(np.float64)
+        phi0 = np.bincount(groups, weights=theta, minlength=ng) / counts  # log-mean per group
+        b_s = 0.0 if stage == "regions" else beta
+        cache: dict = {}
+        t_stage = time.perf_counter()
+        n0 = obj.n_forward + obj.n_adjoint
+
+        def fun(phi, groups=groups, ng=ng, b_s=b_s, cache=cache):
+            th = phi[groups]
+            J, g, rms = obj.misfit(th)
+            R, gR = reg_fn(th, pairs, tv_eps) if regularisation == "tv" else reg_fn(th, pairs)
+            total = J + b_s * R
+            gt = g + b_s * gR
+            gphi = np.bincount(groups, weights=gt, minlength=ng)
+            cache["last"] = (phi.copy(), total, J, R, rms, float(np.linalg.norm(gphi)))
+            return total / J_scale, gphi / J_scale
+
+        bar = None
+        if progress is True:
+            from tqdm.auto import tqdm
+
+            desc = f"inverse E: {stage}" + (f" k={k}" if k else "") + f" ({ng} parameters)"
+            bar = tqdm(total=int(maxiter), desc=desc, unit="it")
+
+        def record(phi, stage=stage, k=k, cache=cache, t_stage=t_stage, bar=bar):
+            _, total, J, R, rms, gn = cache["last"]
+            cache["it"] = cache.get("it", 0) + 1
+            rec = {"stage": stage if k is None else f"{stage}:{k}",
+                   "iteration": cache["it"], "objective": total, "misfit": J,
+                   "misfit_rms_mm": rms, "regulariser": R, "grad_norm": gn,
+                   "n_solves": obj.n_forward + obj.n_adjoint,
+                   "time_s": time.perf_counter() - t_start}
+            history.append(rec)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"misfit {rms:.3f} mm", refresh=False)
+            elif callable(progress):
+                progress(rec)
+
+        try:
+            res = optimize.minimize(fun, phi0, jac=True, method="L-BFGS-B",
+                                    bounds=[(np.log(lo), np.log(hi))] * ng, callback=record,
+                                    options={"maxiter": int(maxiter), "ftol": 1e-10,
+                                             "gtol": 1e-9, "maxcor": 20})
+        finally:
+            if bar is not None:
+                bar.close()
+        theta = res.x[groups]
+        converged = converged and bool(res.success)
+        last = cache.get("last")
+        params.append({"kind": stage, **({"k": k} if k else {}), "n": ng,
+                       "iterations": int(res.nit), "evaluations": int(res.nfev),
+                       "solves": obj.n_forward + obj.n_adjoint - n0,
+                       "misfit_rms_mm": None if last is None else last[4],
+                       "regularised": b_s > 0, "message": str(res.message),
+                       "success": bool(res.success), "time_s": time.perf_counter() - t_stage})
+    u_fit = obj.forward(theta)[0]
+    rms = float(np.sqrt(np.sum(obj.w[:, None] * (u_fit - obj.d) ** 2) / obj.w_sum))
+    loads = dict(problem.load_summary())
+    loads.update(nu=problem.nu, pleural_pressure_pa=loads.get("pleural_pressure_Pa"),
+                 scale_note="E* is fixed only relative to these loads: scaling every load by "
+                            "c scales E* by c (the displacements are unchanged)")
+    return ModulusEstimate(obj.E_full(theta), loads, reg_info, params, history, rms,
+                           obj.n_forward, obj.n_adjoint, time.perf_counter() - t_start,
+                           mask=problem.mask.copy(), noise_mm=noise, converged=converged)
+
+
+# =============================================================================== cases
+@dataclass(frozen=True, eq=False)
+class InverseCase:
+    """A test case of the inverse with a known E (see :func:`make_inverse_case`).
+
+    Attributes
+    ----------
+    kind : str
+    problem : MechanicsProblem
+        The coarse problem the inverse uses (its E is a uniform start value).
+    u_target : ndarray ``grid.shape + (3,)``, mm
+        Data: the fine lattice's voxel-centre displacement block-averaged onto the coarse
+        voxels (plus noise).
+    E_true : ndarray ``grid.shape``, Pa
+        The truth on the coarse grid (geometric mean of the sub-voxels' E).
+    regions : int ndarray ``grid.shape``
+        Region labels of the regions stage.
+    weight : ndarray ``grid.shape``
+        The fraction of each coarse voxel's sub-voxels inside the fine mask (0 outside).
+    noise_mm : float
+    refine : int
+    info : dict
+    """
+
+    kind: str
+    problem: MechanicsProblem
+    u_target: np.ndarray
+    E_true: np.ndarray
+    regions: np.ndarray
+    weight: np.ndarray
+    noise_mm: float
+    refine: int
+    info: dict = field(default_factory=dict)
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.problem.mask
+
+    def relative_error(self, E) -> np.ndarray:
+        """``|E − E_true| / E_true`` on the mask voxels (1-D)."""
+        m = self.mask
+        return np.abs(np.asarray(E)[m] - self.E_true[m]) / self.E_true[m]
+
+
+INVERSE_CASES = ("two-regions", "gradient-nodule")
+
+
+def _lung_geometry(grid: VoxelGrid, extent_xyz, hilum_radius_mm: float):
+    """Two ellipsoid lungs (as :func:`voxlung.pipeline.ellipsoid_lungs`) rasterised at the
+    voxel centres of ``grid``: masks ``lungs``, ``hilum`` and the centres X."""
+    X = grid.voxel_centres()
+    ext = np.asarray(extent_xyz, dtype=np.float64)
+    a = np.array([0.21, 0.42, 0.45]) * ext
+    lungs = np.zeros(grid.shape, dtype=bool)
+    hilum = np.zeros(grid.shape, dtype=bool)
+    side = np.zeros(grid.shape, dtype=np.int64)
+    for n, cx in enumerate((+0.25 * ext[0], -0.25 * ext[0])):
+        r = ((X[..., 0] - cx) / a[0]) ** 2 + (X[..., 1] / a[1]) ** 2 + (X[..., 2] / a[2]) ** 2
+        m = r <= 1.0
+        lungs |= m
+        side[m] = n + 1
+        medial = cx - np.sign(cx) * 0.6 * a[0]
+        hilum |= m & (np.linalg.norm(X - np.array([medial, 0.0, 0.0]), axis=-1)
+                      <= hilum_radius_mm)
+    return lungs, hilum, side, X, a
+
+
+def _truth_E(kind: str, X, side, a, ext, rng) -> tuple[np.ndarray, np.ndarray]:
+    """E (Pa) at points X and region labels: the analytic truth of a case."""
+    z = X[..., 2]
+    if kind == "two-regions":
+        # upper / lower "lobes" of each lung split at z = 0.15 a_z: 1 kPa above, 3 kPa below
+        upper = z > 0.15 * a[2]
+        E = np.where(upper, 1000.0, 3000.0)
+        regions = np.where(side > 0, 2 * side - upper.astype(np.int64), 0)
+        return E, regions
+    # base-to-apex log-linear 4 kPa → 0.5 kPa, a stiff nodule (5×) in the left lung
+    t = np.clip((z + a[2]) / (2 * a[2]), 0.0, 1.0)
+    E = np.exp(np.log(4000.0) + t * (np.log(500.0) - np.log(4000.0)))
+    c = np.array([+0.25 * ext[0] + 0.1 * a[0], -0.15 * a[1], -0.35 * a[2]])
+    nodule = np.linalg.norm(X - c, axis=-1) <= 0.5 * a[0]
+    E = np.where(nodule, 5.0 * E, E)
+    return E, side
+
+
+def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_mm=5.0,
+                      refine: int = 2, noise_mm: float = 0.0, seed: int = 0,
+                      pleural_pressure_pa: float = -100.0, support_stiffness: float = 0.5,
+                      nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8
+                      ) -> InverseCase:
+    """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
+
+    The same analytic geometry (two ellipsoid lungs, a hilum ball on each medial face; the toy
+    model of :func:`voxlung.pipeline.ellipsoid_lungs`) and the same analytic E are rasterised
+    on the coarse grid (the inverse's) and on the fine one (``refine³`` sub-voxels per voxel,
+    :func:`voxlung.phantom.mechanical.refined_grid`); the fine forward solve (pleural pressure,
+    hilum anchored, chest-wall springs) is block-averaged onto the coarse voxels as in
+    :func:`voxlung.phantom.mechanical.mechanical_motion`. Discretisation, boundary and E differ
+    between the two lattices: no inverse crime.
+
+    Parameters
+    ----------
+    kind : {"two-regions", "gradient-nodule"}
+        ``"two-regions"``: 1 kPa upper and 3 kPa lower region in each lung (4 region labels).
+        ``"gradient-nodule"``: log-linear 4 kPa (base) → 0.5 kPa (apex) with a 5× stiffer ball
+        in the lower left lung (2 region labels: the lungs).
+    shape : tuple of 3 int
+        Coarse lattice ``(nz, ny, nx)``.
+    spacing_mm : float
+        Coarse voxel size, mm (isotropic).
+    refine : int
+        Sub-voxels per coarse voxel and axis of the data's lattice (≥ 2 avoids the crime).
+    noise_mm : float
+        Standard deviation of Gaussian noise added to each displacement component, mm.
+    seed : int
+        Seed of the noise.
+    pleural_pressure_pa, support_stiffness, nu : the loads and material of both lattices.
+    init_pa : float
+        The coarse problem's (uniform) E: the inverse's default start.
+    """
+    from voxlung.phantom.mechanical import _block_mean, refined_grid
+
+    if kind not in INVERSE_CASES:
+        raise InputError(f"kind must be one of {INVERSE_CASES}, got {kind!r}")
+    if isinstance(refine, bool) or int(refine) != refine or int(refine) < 1:
+        raise InputError(f"refine must be an integer >= 1, got {refine!r}")
+    if not (np.isfinite(noise_mm) and noise_mm >= 0):
+        raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
+    r = int(refine)
+    shape = tuple(int(n) for n in shape)
+    h = float(spacing_mm)
+    grid = VoxelGrid(shape, (h, h, h), origin=-(np.array(shape[::-1]) - 1) * h / 2)
+    ext = np.array(shape[::-1], dtype=np.float64) * h
+    hilum_r = 1.6 * h
+    rng = np.random.default_rng(seed)
+    fine = refined_grid(grid, r)
+    lungs_f, hilum_f, side_f, X_f, a = _lung_geometry(fine, ext, hilum_r)
+    E_f, _ = _truth_E(kind, X_f, side_f, a, ext, rng)
+    E_f = np.where(lungs_f, E_f, 1.0)
+    fine_problem = MechanicsProblem(fine, lungs_f, E_f, nu=nu, anchors=hilum_f,
+                                    pleural_pressure=pleural_pressure_pa,
+                                    support_stiffness=support_stiffness)
+    t0 = time.perf_counter()
+    sol = fine_problem.solve(rtol=rtol)
+    t_fine = time.perf_counter() - t0
+    lungs, hilum, side, X, _ = _lung_geometry(grid, ext, hilum_r)
+    frac = _block_mean(lungs_f.astype(np.float64), r)
+    U = _block_mean(sol.displacement * lungs_f[..., None], r)
+    U = np.where((lungs & (frac > 0))[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
+    if noise_mm > 0:
+        U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
+    # truth on the coarse grid: geometric mean of the sub-voxels' E inside the fine lungs
+    logE = _block_mean(np.where(lungs_f, np.log(E_f), 0.0), r)
+    E_true = np.where(frac > 0, np.exp(logE / np.maximum(frac, 1e-12)), 0.0)
+    E_c, regions = _truth_E(kind, X, side, a, ext, rng)
+    E_true = np.where(lungs & (frac > 0), E_true, np.where(lungs, E_c, 0.0))
+    weight = np.where(lungs, frac, 0.0)
+    problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0), nu=nu,
+                               anchors=hilum, pleural_pressure=pleural_pressure_pa,
+                               support_stiffness=support_stiffness)
+    info = {"fine_shape": fine.shape, "fine_solve_s": t_fine,
+            "fine_iterations": sol.info.iterations, "coarse_voxels": int(lungs.sum()),
+            "peak_mm": float(np.linalg.norm(U, axis=-1).max())}
+    return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
+                       float(noise_mm), r, info)
