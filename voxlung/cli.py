@@ -26,6 +26,7 @@ _COMMAND_MODULES = (
     "voxlung.registration.cli",
     "voxlung.segment.cli",
     "voxlung.scene_cli",
+    "voxlung.inverse_cli",
 )
 
 

@@ -1,0 +1,145 @@
+"""``voxlung estimate-modulus``: the inverse from plain images, and its refusals.
+
+The case is :func:`voxlung.inverse.make_inverse_case` on a tiny lattice (two ellipsoid lungs,
+hilum anchors, 1 kPa above / 3 kPa below in each lung, pleural pressure −100 Pa, chest-wall
+springs 0.5 Pa/mm), written to NIfTI. With ``refine=1`` the data come from the same lattice,
+so the regions stage must recover E almost exactly: a check of the command's wiring (units,
+load sign, anchors, support), not of the inverse's accuracy (tests/test_inverse.py does that).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from voxlung.cli import main
+from voxlung.grid import VoxelGrid
+from voxlung.inverse import make_inverse_case
+from voxlung.io import read_image, write_image
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=1)
+    d = tmp_path_factory.mktemp("estimate_modulus")
+    g = c.problem.grid
+    files = {"mask": d / "mask.nii.gz", "u": d / "u.nii.gz", "anchors": d / "anchors.nii.gz",
+             "regions": d / "regions.nii.gz"}
+    write_image(files["mask"], c.mask.astype(np.uint8), g)
+    write_image(files["u"], c.u_target, g)
+    write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
+    write_image(files["regions"], c.regions.astype(np.int16), g)
+    return c, files
+
+
+def _args(files, out, **over):
+    opts = {"--mask": files["mask"], "--displacement": files["u"],
+            "--anchors": files["anchors"], "--pleural-pressure": "-100", "--nu": "0.3",
+            "--chest-wall": "0.5", "--regions": files["regions"], "--stages": "regions",
+            "-o": out}
+    opts.update(over)
+    argv = ["estimate-modulus", "--no-progress"]
+    for k, v in opts.items():
+        if v is None:
+            continue
+        argv += [k] if v is True else [k, str(v)]
+    return argv
+
+
+def test_estimates_the_modulus_and_reports_the_loads(case, tmp_path, capsys):
+    c, files = case
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "report.json"
+    assert main(_args(files, out, **{"--json": rep})) == 0
+    E, grid = read_image(out)
+    assert grid == c.problem.grid and E.shape == c.mask.shape
+    assert np.all(E[~c.mask] == 0)
+    assert np.median(c.relative_error(E)) < 0.01  # same-lattice data: almost exact
+    r = json.loads(rep.read_text())
+    loads = r["estimate"]["loads"]
+    assert loads["pleural_pressure_Pa"] == -100.0
+    assert loads["support_stiffness_Pa_per_mm"] == 0.5
+    assert r["anchored_voxels"] == int(c.problem.anchors.sum())
+    assert r["options"]["gravity_m_s2"] is None
+    assert "loads assumed" in capsys.readouterr().out
+
+
+def test_gravity_from_a_ct(case, tmp_path):
+    """--ct implies gravity (supine +y) with ρ = HU + 1000; the report says so."""
+    c, files = case
+    ct = tmp_path / "ct.nii.gz"
+    write_image(ct, np.where(c.mask, -750, -1000).astype(np.int16), c.problem.grid)
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    assert main(_args(files, out, **{"--ct": ct, "--json": rep, "--maxiter": "3"})) == 0
+    loads = json.loads(rep.read_text())["estimate"]["loads"]
+    assert loads["gravity_m_s2"] == [0.0, 9.80665, 0.0]
+    assert abs(loads["density_kg_m3_mean"] - 250.0) < 1e-9
+
+
+def _bad(kind, case, tmp_path):
+    c, files = case
+    g = c.problem.grid
+    over = {}
+    if kind == "grid":
+        other = VoxelGrid(g.shape, g.spacing, g.origin + 3.0)
+        write_image(tmp_path / "u2.nii.gz", c.u_target, other)
+        over["--displacement"] = tmp_path / "u2.nii.gz"
+    elif kind == "nan":
+        u = c.u_target.copy()
+        u[5, 4, 6, 0] = np.nan
+        import SimpleITK as sitk  # write_image refuses NaN: write the bad file by hand
+
+        img = sitk.GetImageFromArray(u, isVector=True)
+        g.apply_to_sitk(img)
+        sitk.WriteImage(img, str(tmp_path / "u2.nii.gz"))
+        over["--displacement"] = tmp_path / "u2.nii.gz"
+    elif kind == "scalar":
+        write_image(tmp_path / "u2.nii.gz", c.u_target[..., 0], g)
+        over["--displacement"] = tmp_path / "u2.nii.gz"
+    elif kind == "anchors_outside":
+        write_image(tmp_path / "a2.nii.gz", (~c.mask).astype(np.uint8) * 2, g)
+        over["--anchors"] = tmp_path / "a2.nii.gz"
+    elif kind == "anchors_empty":
+        write_image(tmp_path / "a2.nii.gz", np.zeros(g.shape, np.uint8), g)
+        over["--anchors"] = tmp_path / "a2.nii.gz"
+    elif kind == "mask_empty":
+        write_image(tmp_path / "m2.nii.gz", np.zeros(g.shape, np.uint8), g)
+        over["--mask"] = tmp_path / "m2.nii.gz"
+    elif kind == "no_load":
+        over["--pleural-pressure"] = "0"
+    elif kind == "nu":
+        over["--nu"] = "0.5"
+    elif kind == "gravity_no_density":
+        over["--gravity"] = True
+    elif kind == "density":
+        over["--density"] = "-3"
+    elif kind == "stages":
+        over["--stages"] = "regions,lobes"
+    elif kind == "output_is_input":
+        return _args(files, files["u"], **over)
+    return _args(files, tmp_path / "E.nii.gz", **over)
+
+
+@pytest.mark.parametrize("kind, match", [
+    ("grid", "origin"),
+    ("nan", "NaN"),
+    ("scalar", "not a vector image"),
+    ("anchors_outside", "outside the mask"),
+    ("anchors_empty", "empty"),
+    ("mask_empty", "empty"),
+    ("no_load", "no load"),
+    ("nu", "--nu"),
+    ("gravity_no_density", "density"),
+    ("density", "--density"),
+    ("stages", "--stages"),
+    ("output_is_input", "one of the inputs"),
+])
+def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsys):
+    argv = _bad(kind, case, tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "voxlung estimate-modulus: error:" in err and match in err
+    assert "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # no E, no report

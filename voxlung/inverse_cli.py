@@ -1,0 +1,340 @@
+"""``voxlung estimate-modulus``: the inverse Young's modulus from images a user brings.
+
+    voxlung estimate-modulus --mask MASK --displacement U.nii.gz --anchors LABELS
+        --pleural-pressure PA [--nu 0.35] [--density RHO | --ct CT] [--gravity]
+        [--chest-wall K] [--regions LABELS] [--weight TAU] [--init E0] -o E.nii.gz
+        [--json REPORT]
+
+Inputs (anything :func:`voxlung.io.read_image` reads: NIfTI, MetaImage, NRRD, DICOM folders),
+all on one lattice — the mask's (same shape, spacing, origin and direction; resample first
+otherwise):
+
+* ``--mask``: the lungs, every nonzero voxel (a binary mask or a label image of both lungs).
+* ``--displacement``: an ITK displacement field — a vector image with 3 components on the
+  mask's grid, voxel-centre samples, mm, LPS, mapping a reference (end-exhale) point ``X`` to
+  ``X + u(X)`` in the target phase; what ``voxlung register``, elastix/transformix
+  (``-def all``), plastimatch or ANTs write. Its NaN/inf voxels are refused.
+* ``--anchors``: a label image whose **nonzero** voxels inside the mask are clamped (u = 0) —
+  the scene files' anchor regions (1 apex, 2 hilum) work as they are; every anchor label
+  counts. Anchors wholly outside the mask, or none, are refused; anchor voxels outside the
+  mask are ignored (with a note).
+* ``--regions`` (optional): a label image; the first parameter grid has one modulus per label
+  present in the mask (lungs, lobes). Default: the mask's connected components.
+* ``--weight`` (optional): a per-voxel weight of the misfit (e.g. the registration confidence
+  τ of ``voxlung register --confidence``), ≥ 0.
+
+The load fixes the scale. Displacements determine E only relative to the loads (twice the
+pressure, twice the E), so a load is required and the report states it:
+``--pleural-pressure`` is the change of pleural pressure between the two phases in Pa, as the
+forward model uses it (negative = a drop that inflates the lung, e.g. -100 for inhalation);
+``--gravity`` adds the lung's weight (supine, +y posterior, 9.80665 m/s²) with the density of
+``--density`` (kg/m³, uniform) or of ``--ct`` (a CT in HU on the mask's grid, ρ = HU + 1000,
+at least 1.2); a density implies ``--gravity``. ``--chest-wall K`` adds the chest-wall support
+(normal springs on the pleura, Pa/mm). A pleural pressure of 0 without gravity is no load and
+is refused.
+
+Every check (files, grids, NaN, anchors, load, ν, the output locations) is made before the
+estimate starts; the modulus map (Pa, float32, 0 outside the mask, the mask's geometry) is
+written only when the estimate has finished, the JSON report (strict JSON, the estimate's
+summary with the loads it assumes, the inputs and the options) last. User errors exit with
+status 2 and one message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from voxlung.errors import InputError
+
+__all__ = ["add_commands", "run_estimate_modulus"]
+
+#: supine gravity in LPS (DESIGN §2: gravity points to +y, posterior), m/s²
+_SUPINE = (0.0, 9.80665, 0.0)
+
+
+def add_commands(subparsers) -> None:
+    p = subparsers.add_parser(
+        "estimate-modulus",
+        help="estimate the Young's modulus map that reproduces a displacement field",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mask", required=True, help="lung mask or label image (lungs = nonzero)")
+    p.add_argument("--displacement", required=True,
+                   help="ITK displacement field on the mask's grid (3-component vector image, "
+                        "mm, LPS, X -> X + u(X))")
+    p.add_argument("--anchors", required=True,
+                   help="label image: nonzero voxels inside the mask are clamped (u = 0)")
+    p.add_argument("--pleural-pressure", required=True, type=float, metavar="PA",
+                   help="pleural pressure change between the phases, Pa (negative inflates)")
+    p.add_argument("--nu", type=float, default=0.35, help="Poisson's ratio (default 0.35)")
+    dens = p.add_mutually_exclusive_group()
+    dens.add_argument("--density", type=float, metavar="RHO",
+                      help="uniform lung density for gravity, kg/m^3 (implies --gravity)")
+    dens.add_argument("--ct", help="CT in HU on the mask's grid: density = HU + 1000 kg/m^3 "
+                                   "(implies --gravity)")
+    p.add_argument("--gravity", action="store_true",
+                   help="load the lung with its weight (supine: +y, 9.80665 m/s^2); needs "
+                        "--density or --ct")
+    p.add_argument("--chest-wall", type=float, metavar="K",
+                   help="chest-wall support: normal springs on the pleura, Pa/mm")
+    p.add_argument("--regions", help="label image of the first parameter grid's regions")
+    p.add_argument("--weight", help="per-voxel misfit weight image (e.g. confidence τ), >= 0")
+    p.add_argument("--init", type=float, default=1000.0, metavar="E0",
+                   help="starting modulus, Pa (default 1000)")
+    p.add_argument("--bounds", type=float, nargs=2, default=(1.0, 1e6), metavar=("LOW", "HIGH"),
+                   help="bounds of E, Pa (default 1 1e6)")
+    p.add_argument("--stages", default="regions,blocks,voxels",
+                   help="coarse-to-fine parameter grids, comma-separated, from regions, "
+                        "blocks, voxels (default: all three)")
+    p.add_argument("--block", type=int, default=4, help="block edge of the blocks stage, voxels")
+    p.add_argument("--regularisation", choices=("h1", "tv"), default="h1",
+                   help="regulariser of log E (default h1)")
+    p.add_argument("--reg-weight", default="auto",
+                   help='regularisation weight (mm^2) or "auto" (default)')
+    p.add_argument("--maxiter", type=int, default=30, help="L-BFGS-B iterations per stage")
+    p.add_argument("--rtol", type=float, default=1e-8, help="relative residual of each solve")
+    p.add_argument("-o", "--output", required=True, help="modulus map to write (Pa), e.g. "
+                                                         "E.nii.gz")
+    p.add_argument("--json", help="write the report (JSON) to this file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run_estimate_modulus)
+
+
+def _same_grid(grid, other, what: str) -> None:
+    try:
+        grid.check_same(other, what)
+    except ValueError as exc:
+        raise InputError(f"{exc} (every input must be on the mask's grid)") from None
+
+
+def _read_on(path, grid, what: str):
+    from voxlung.io import read_image
+
+    arr, g = read_image(path)
+    _same_grid(grid, g, f"{what} {path}")
+    return arr
+
+
+def _labels(arr, what: str, path) -> np.ndarray:
+    if arr.ndim != 3:
+        raise InputError(f"{what} {path} is a vector image (shape {arr.shape}); give a label "
+                         "image (one value per voxel)")
+    if arr.dtype.kind == "f" and np.any(arr != np.round(arr)):
+        raise InputError(f"{what} {path} holds non-integer values; give integer labels")
+    return np.asarray(arr).astype(np.int64)
+
+
+def _stages(text: str) -> tuple[str, ...]:
+    from voxlung.inverse import STAGES
+
+    out = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [s for s in out if s not in STAGES]
+    if not out or bad:
+        raise InputError(f"--stages {text!r}: give a comma-separated list of {', '.join(STAGES)}")
+    return out
+
+
+def _reg_weight(text: str):
+    if text == "auto":
+        return "auto"
+    try:
+        v = float(text)
+    except ValueError:
+        raise InputError(f'--reg-weight {text!r}: give a number (mm^2) or "auto"') from None
+    if not (np.isfinite(v) and v >= 0):
+        raise InputError(f"--reg-weight {text}: must be a finite number >= 0")
+    return v
+
+
+def _check_numbers(args) -> None:
+    """Option values that need no file: checked before anything is read."""
+    def finite(name, v):
+        if v is not None and not np.isfinite(v):
+            raise InputError(f"{name} {v}: must be a finite number")
+
+    finite("--pleural-pressure", args.pleural_pressure)
+    finite("--nu", args.nu)
+    if not (-1.0 < args.nu < 0.5):
+        raise InputError(f"--nu {args.nu}: Poisson's ratio must lie in (-1, 0.5); lung "
+                         "parenchyma is about 0.3-0.45")
+    if args.density is not None and not (np.isfinite(args.density) and args.density > 0):
+        raise InputError(f"--density {args.density}: must be a density > 0 kg/m^3 (lung "
+                         "parenchyma about 200-300)")
+    if args.chest_wall is not None and not (np.isfinite(args.chest_wall)
+                                            and args.chest_wall >= 0):
+        raise InputError(f"--chest-wall {args.chest_wall}: must be a stiffness >= 0 Pa/mm")
+    if not (np.isfinite(args.init) and args.init > 0):
+        raise InputError(f"--init {args.init}: must be a modulus > 0 Pa")
+    lo, hi = args.bounds
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        raise InputError(f"--bounds {lo:g} {hi:g}: need 0 < LOW < HIGH (Pa)")
+    if args.block < 1:
+        raise InputError(f"--block {args.block}: must be >= 1 voxel")
+    if args.maxiter < 1:
+        raise InputError(f"--maxiter {args.maxiter}: must be >= 1")
+    if not (np.isfinite(args.rtol) and 0 < args.rtol < 1):
+        raise InputError(f"--rtol {args.rtol}: must lie in (0, 1)")
+    if args.gravity and args.density is None and args.ct is None:
+        raise InputError("--gravity needs the lung's density: give --density RHO (kg/m^3) or "
+                         "--ct CT (HU)")
+
+
+def _no_load_message() -> str:
+    return ("--pleural-pressure 0 and no gravity: the problem applies no load. Displacements "
+            "alone fix E only up to a scale (E and 2E move alike when nothing pushes; with no "
+            "force nothing moves), so there is nothing to estimate E against. Give the "
+            "pleural pressure change between the two phases (Pa; negative inflates) and/or "
+            "the lung's weight (--density RHO or --ct CT)")
+
+
+def run_estimate_modulus(args) -> int:
+    """Check options, outputs and inputs, estimate, then write E and the report."""
+    from voxlung.inverse import NoLoadError, estimate_modulus
+    from voxlung.io import read_image, write_image
+    from voxlung.io.jsonio import to_json, write_json
+    from voxlung.io.outputs import check_output_file
+    from voxlung.mechanics import MechanicsProblem
+
+    _check_numbers(args)
+    stages = _stages(args.stages)
+    reg_weight = _reg_weight(args.reg_weight)
+    gravity = bool(args.gravity or args.density is not None or args.ct is not None)
+    if args.pleural_pressure == 0 and not gravity:
+        raise NoLoadError(_no_load_message())
+    outputs = {"-o/--output modulus map": args.output, "--json report": args.json}
+    seen: dict[Path, str] = {}
+    inputs = [p for p in (args.mask, args.displacement, args.anchors, args.ct, args.regions,
+                          args.weight) if p]
+    for what, path in outputs.items():
+        if path is None:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise InputError(f"{what} {path} is also the {seen[key]}; give each output its own "
+                             "file")
+        if any(Path(i).resolve() == key for i in inputs):
+            raise InputError(f"{what} {path} is one of the inputs; choose another file name")
+        seen[key] = what
+        check_output_file(path, what=what)
+
+    # -- inputs, all on the mask's grid
+    marr, grid = read_image(args.mask)
+    if marr.ndim != 3:
+        raise InputError(f"--mask {args.mask} is a vector image (shape {marr.shape}); give a "
+                         "binary mask or label image")
+    mask = marr != 0
+    if not mask.any():
+        raise InputError(f"--mask {args.mask} is empty (no nonzero voxel)")
+    u, ugrid = read_image(args.displacement)
+    if u.ndim != 4 or u.shape[-1] != 3:
+        raise InputError(f"--displacement {args.displacement} is not a vector image (array "
+                         f"shape {u.shape}); give an ITK displacement field: 3 components per "
+                         "voxel (x, y, z in mm, LPS)")
+    _same_grid(grid, ugrid, f"--displacement {args.displacement}")
+    anchors_all = _labels(_read_on(args.anchors, grid, "--anchors"), "--anchors",
+                          args.anchors) != 0
+    if not anchors_all.any():
+        raise InputError(f"--anchors {args.anchors} is empty (no nonzero voxel): the model "
+                         "needs anchor voxels (e.g. apex, hilum) to hold the lungs")
+    anchors = anchors_all & mask
+    if not anchors.any():
+        raise InputError(f"--anchors {args.anchors}: all {int(anchors_all.sum())} anchor "
+                         f"voxels lie outside the mask {args.mask}; is it the label image of "
+                         "this mask?")
+    notes = []
+    n_out = int((anchors_all & ~mask).sum())
+    if n_out:
+        notes.append(f"{n_out} of {int(anchors_all.sum())} anchor voxels lie outside the mask "
+                     "and are ignored")
+    regions = None
+    if args.regions:
+        regions = _labels(_read_on(args.regions, grid, "--regions"), "--regions", args.regions)
+        if not np.any(regions[mask] != 0):
+            raise InputError(f"--regions {args.regions} has no nonzero label inside the mask")
+    weight = None
+    if args.weight:
+        weight = _read_on(args.weight, grid, "--weight")
+        if weight.ndim != 3:
+            raise InputError(f"--weight {args.weight} is a vector image; give one weight per "
+                             "voxel")
+        weight = np.asarray(weight, dtype=np.float64)
+        if np.any(weight < 0):
+            raise InputError(f"--weight {args.weight} has negative values; weights are >= 0")
+    density = None
+    if args.ct:
+        from voxlung.pipeline import hu_to_density
+
+        ct = _read_on(args.ct, grid, "--ct")
+        if ct.ndim != 3:
+            raise InputError(f"--ct {args.ct} is a vector image; give a CT in HU")
+        density = hu_to_density(np.asarray(ct, dtype=np.float64))
+    elif args.density is not None:
+        density = float(args.density)
+
+    E0 = np.where(mask, float(args.init), 0.0)
+    kw = {}
+    if gravity:
+        kw.update(density=density, gravity=_SUPINE)
+    if args.chest_wall is not None:
+        kw["support_stiffness"] = float(args.chest_wall)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        problem = MechanicsProblem(grid, mask, E0, nu=args.nu, anchors=anchors,
+                                   pleural_pressure=float(args.pleural_pressure), **kw)
+    notes += [str(w.message) for w in caught]
+    if gravity and args.chest_wall is None:
+        notes.append("gravity without --chest-wall: the anchors alone carry the lung's weight; "
+                     "a soft lung then strains far beyond the linear model's range")
+    for text in notes:
+        print(f"voxlung estimate-modulus: note: {text}", file=sys.stderr)
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        est = estimate_modulus(problem, u, weight=weight, regions=regions, stages=stages,
+                               block=args.block, init=float(args.init),
+                               bounds_pa=tuple(args.bounds),
+                               regularisation=args.regularisation, reg_weight=reg_weight,
+                               maxiter=args.maxiter, rtol=args.rtol,
+                               progress=not args.no_progress)
+    for w in caught:
+        print(f"voxlung estimate-modulus: warning: {w.message}", file=sys.stderr)
+        notes.append(str(w.message))
+
+    E = np.where(mask, est.E, 0.0).astype(np.float32)
+    report = None
+    if args.json:
+        report = {"command": "voxlung estimate-modulus", "estimate": est.as_dict(),
+                  "inputs": {"mask": str(args.mask), "displacement": str(args.displacement),
+                             "anchors": str(args.anchors), "ct": args.ct,
+                             "regions": args.regions, "weight": args.weight,
+                             "output": str(args.output)},
+                  "options": {"pleural_pressure_Pa": float(args.pleural_pressure),
+                              "nu": float(args.nu), "gravity_m_s2": list(_SUPINE) if gravity
+                              else None,
+                              "density": ("from CT (HU + 1000)" if args.ct else args.density),
+                              "chest_wall_Pa_per_mm": args.chest_wall,
+                              "init_Pa": float(args.init), "bounds_Pa": list(args.bounds),
+                              "stages": list(stages), "block": args.block,
+                              "regularisation": args.regularisation,
+                              "reg_weight": reg_weight, "maxiter": args.maxiter,
+                              "rtol": args.rtol},
+                  "grid": grid.as_dict(), "anchored_voxels": int(anchors.sum()),
+                  "lung_voxels": int(mask.sum()), "notes": notes}
+        to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
+    out = write_image(args.output, E, grid)
+    q = est.as_dict().get("E_pa_quantiles", {})
+    print(f"wrote modulus map {out} (Pa, mask grid {grid.shape[::-1]} x,y,z): median "
+          f"{q.get('median', float(np.median(E[mask]))):.0f} Pa, p05–p95 "
+          f"{q.get('p05', float('nan')):.0f}–{q.get('p95', float('nan')):.0f} Pa; misfit RMS "
+          f"{est.misfit_rms_mm:.3f} mm; {est.n_forward} forward + {est.n_adjoint} adjoint "
+          f"solves in {est.time_s:.1f} s")
+    print(f"  loads assumed (E scales with them): pleural pressure {args.pleural_pressure:+g} "
+          f"Pa" + (", gravity (supine)" if gravity else "")
+          + (f", chest wall {args.chest_wall:g} Pa/mm" if args.chest_wall is not None else ""))
+    if report is not None:
+        write_json(args.json, report, what="estimate-modulus report")
+    return 0
