@@ -143,3 +143,37 @@ def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsy
     assert "voxlung estimate-modulus: error:" in err and match in err
     assert "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no E, no report
+
+
+def test_default_stages_with_weight_on_finer_data(tmp_path):
+    """All three stages (regions → blocks → voxels) and a --weight image, on data from a
+    twice finer lattice (no inverse crime): a sensible E (median relative error ≤ 25 %)."""
+    c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=2)
+    g = c.problem.grid
+    files = {"mask": tmp_path / "mask.nii.gz", "u": tmp_path / "u.nii.gz",
+             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz"}
+    write_image(files["mask"], c.mask.astype(np.uint8), g)
+    write_image(files["u"], c.u_target, g)
+    write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
+    write_image(files["regions"], c.regions.astype(np.int16), g)
+    write_image(tmp_path / "w.nii.gz", c.weight, g)
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    argv = _args(files, out, **{"--stages": "regions,blocks,voxels", "--json": rep,
+                                "--weight": tmp_path / "w.nii.gz"})
+    assert main(argv) == 0
+    E, _ = read_image(out)
+    assert np.median(c.relative_error(E)) <= 0.25
+    kinds = [p["kind"] for p in json.loads(rep.read_text())["estimate"]["parameterisation"]]
+    assert kinds == ["regions", "blocks", "voxels"]
+
+
+def test_anchors_partly_outside_the_mask_are_ignored_with_a_note(case, tmp_path, capsys):
+    c, files = case
+    g = c.problem.grid
+    a = c.problem.anchors | ~c.mask
+    write_image(tmp_path / "a.nii.gz", a.astype(np.uint8), g)
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    assert main(_args(files, out, **{"--anchors": tmp_path / "a.nii.gz", "--json": rep,
+                                     "--maxiter": "2"})) == 0
+    assert "outside the mask and are ignored" in capsys.readouterr().err
+    assert json.loads(rep.read_text())["anchored_voxels"] == int(c.problem.anchors.sum())
