@@ -83,6 +83,8 @@ def test_exact_field_zero_and_offset_exact(case):
                 assert abs(v[f"{d}_mean_abs"] - abs(want[a])) < 1e-9
                 assert v[f"{d}_sd"] < 1e-9 and v[f"{d}_sd_abs"] < 1e-9
             assert abs(v["magnitude_mean"] - np.linalg.norm(want)) < 1e-9
+    lines = t.summary_lines()
+    assert lines[1].startswith("exact: 0.00 ± 0.00 mm") and len(lines) == 3
     # the baseline is the landmarks' own motion
     base = t.stats(NO_MOTION, "all")
     assert abs(base.values["magnitude_mean"] - np.linalg.norm(Y - X, axis=1).mean()) < 1e-12
@@ -180,6 +182,7 @@ def test_field_forms_registration_like_object(case):
     ("baseline_name", "baseline"),
     ("layers", "n_layers"),
     ("slash", "without '/'"),
+    ("lung_named_all", "group name"),
 ])
 def test_bad_inputs_named(case, what, match):
     X, Y, u = case
@@ -210,6 +213,8 @@ def test_bad_inputs_named(case, what, match):
         kw = {"n_layers": 0}
     elif what == "slash":
         fields = {"a/b": u}
+    elif what == "lung_named_all":
+        lungs = {"all": lungs["left"]}
     with pytest.raises(InputError, match=match):
         landmark_errors(fields, GRID, X, Y, lungs=lungs, **kw)
 

@@ -31,6 +31,8 @@ Groups
     Each lung's SI extent cut into ``n_layers`` equal-thickness layers, numbered from the base
     (1, inferior) to the apex (``n_layers``); landmarks beyond the extent join the end layers.
 
+A landmark on a split plane or a layer boundary joins the upper / +x / more superior side.
+
 Statistics per group (mm): for LR, AP and SI the mean and sd of the absolute error and the
 mean and sd of the signed error (the bias); for the magnitude ``|e|`` the mean, sd and max.
 The sd is the population sd (``ddof=0``). A group without landmarks keeps its row with
@@ -197,6 +199,20 @@ class ValidationTable:
         raise KeyError(f"no row for field {field_name!r} and group {group!r}; fields: "
                        f"{list(self.fields)}; groups: {groups}")
 
+    def summary_lines(self, group: str = "all") -> list[str]:
+        """One line per field for ``group``: mean ± sd of the 3D error and per direction, mm
+        (for a command's or a report's summary)."""
+        out = []
+        for f in self.fields:
+            s = self.stats(f, group)
+            if s.values is None:
+                out.append(f"{f}: no landmarks in {group}")
+                continue
+            v = s.values
+            out.append(f"{f}: {v['magnitude_mean']:.2f} ± {v['magnitude_sd']:.2f} mm (n={s.n}; "
+                       + ", ".join(f"{d} {v[f'{d}_mean_abs']:.2f}" for d in DIRECTIONS) + ")")
+        return out
+
     def as_dict(self) -> dict:
         """Plain, strict-JSON-serialisable data (empty groups: statistics None)."""
         tables = {}
@@ -331,6 +347,9 @@ def _lung_masks(lungs, grid: VoxelGrid) -> dict[str, np.ndarray]:
     for name, m in lungs.items():
         if not isinstance(name, str) or not name or "/" in name:
             raise InputError(f"lung name {name!r} must be a non-empty string without '/'")
+        if name in ("all", OUTSIDE):
+            raise InputError(f"lung name {name!r} is a group name of the tables; call the lung "
+                             "e.g. 'left' or 'right'")
         m = np.asarray(m)
         if m.shape != grid.shape:
             raise InputError(f"lung {name!r}: mask shape {m.shape} differs from the grid's "
