@@ -18,6 +18,7 @@ from voxlung.validation import (
     TABLES,
     compare_tables,
     landmark_errors,
+    lungs_from_masks,
     read_validation,
     write_validation,
 )
@@ -152,6 +153,18 @@ def test_single_lung_names_and_outside_group(case):
         "left lung lower-lateral"}
     t2 = landmark_errors({"u": u}, GRID, X, Y, lungs={"a": lungs["left"]})
     assert "a upper-patient-left" in {g for _f, _l, g, _s in t2.rows["regions"]}
+
+
+def test_lungs_from_masks():
+    lungs = _lungs()
+    both = lungs_from_masks({"lung_left": lungs["left"], "lung_right": lungs["right"],
+                             "lungs": lungs["left"] | lungs["right"]})
+    assert sorted(both) == ["left", "right"]
+    one = lungs_from_masks({"lung_left": lungs["left"], "lung_right": np.zeros(GRID.shape, bool),
+                            "lungs": lungs["left"]})
+    assert list(one) == ["lungs"]
+    with pytest.raises(InputError, match="neither"):
+        lungs_from_masks({"apex": lungs["left"]})
 
 
 def test_field_forms_registration_like_object(case):
@@ -305,7 +318,7 @@ def test_phantom_truth_has_no_error(phantom):
     r, p = ph.reference_phase, 0
     t = landmark_errors({"truth": ph.displacement(p)}, ph.grid, ph.landmarks[r],
                         ph.landmarks[p],
-                        lungs={"left": ph.masks["lung_left"], "right": ph.masks["lung_right"]})
+                        lungs=lungs_from_masks(ph.masks))
     truth = t.stats("truth", "all")
     assert truth.n == ph.landmarks.shape[1]
     assert truth.values["magnitude_max"] < 0.01

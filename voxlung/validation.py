@@ -60,9 +60,9 @@ from voxlung.io.jsonio import to_json
 from voxlung.io.outputs import check_output_file
 from voxlung.registration.diagnostics import sample_field
 
-__all__ = ["landmark_errors", "ValidationTable", "ErrorStats", "Comparison", "compare_tables",
-           "write_validation", "read_validation", "NO_MOTION", "TABLES", "DIRECTIONS",
-           "REGIONS"]
+__all__ = ["landmark_errors", "lungs_from_masks", "ValidationTable", "ErrorStats", "Comparison",
+           "compare_tables", "write_validation", "read_validation", "NO_MOTION", "TABLES",
+           "DIRECTIONS", "REGIONS"]
 
 #: name of the baseline row (``u = 0``)
 NO_MOTION = "no motion"
@@ -403,6 +403,25 @@ def _region_names(sp: dict) -> tuple[str, str, str, str]:
 
 
 # ------------------------------------------------------------------ public API
+def lungs_from_masks(masks: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The ``lungs=`` argument from voxlung's mask dicts (:attr:`Phantom.masks`,
+    :attr:`LungModel.masks`, a segmentation's masks): ``{"left": lung_left, "right":
+    lung_right}`` where both are there and non-empty, else ``{"lungs": lungs}``.
+
+    Raises
+    ------
+    InputError
+        Neither the two lungs nor ``"lungs"`` are in ``masks``.
+    """
+    pair = {side: masks.get(f"lung_{side}") for side in ("left", "right")}
+    if all(m is not None and np.any(m) for m in pair.values()):
+        return {k: np.asarray(m, dtype=bool) for k, m in pair.items()}
+    if masks.get("lungs") is not None:
+        return {"lungs": np.asarray(masks["lungs"], dtype=bool)}
+    raise InputError(f"masks hold neither 'lung_left' and 'lung_right' nor 'lungs' (have: "
+                     f"{sorted(masks)})")
+
+
 def landmark_errors(fields: Mapping[str, Any], grid: VoxelGrid, ref_points_mm,
                     target_points_mm, *, lungs: Mapping[str, np.ndarray], n_layers: int = 4,
                     notes: Mapping | None = None) -> ValidationTable:
