@@ -328,3 +328,22 @@ def test_phantom_truth_has_no_error(phantom):
     # the base moves more than the apex in the seed's sense: layer 1 baseline > layer 4
     assert (t.stats(NO_MOTION, "right layer 1").values["SI_mean_abs"]
             > t.stats(NO_MOTION, "right layer 4").values["SI_mean_abs"])
+
+
+def test_oblique_grid_exact_field(rng):
+    """On a rotated lattice the landmarks, the field's LPS components and the splits are all
+    world quantities: the true linear motion still gives zero error, the offset its value."""
+    c, s = np.cos(0.4), np.sin(0.4)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    grid = VoxelGrid(GRID.shape, GRID.spacing, GRID.origin, R)
+    lungs = _lungs()
+    P = grid.world_from_index(np.argwhere(lungs["left"])[:, ::-1].astype(float))
+    # points on segments between random pairs of voxel centres of the (convex, box) lung
+    i, j = rng.integers(0, len(P), size=(2, 30))
+    X = P[i] + rng.uniform(0, 1, (30, 1)) * (P[j] - P[i])
+    Y = X + _linear(X)
+    u = _linear(grid.voxel_centres())
+    t = landmark_errors({"exact": u, "offset": u + [0.0, 0.0, -1.5]}, grid, X, Y, lungs=lungs)
+    assert np.max(np.abs(t.errors["exact"])) < 1e-9
+    assert abs(t.stats("offset", "left").values["SI_mean"] + 1.5) < 1e-9
+    assert t.stats("offset", "left").n == 30

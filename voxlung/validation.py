@@ -439,7 +439,8 @@ def landmark_errors(fields: Mapping[str, Any], grid: VoxelGrid, ref_points_mm,
     grid : VoxelGrid
         The reference (end-exhale) lattice.
     ref_points_mm : array_like ``(N, 3)``, LPS mm
-        Landmarks ``X`` in the reference phase; inside the grid's box.
+        Landmarks ``X`` in the reference phase; inside the grid's box (voxel faces to faces;
+        within half a voxel of the border the field is read at the border voxels' centres).
     target_points_mm : array_like ``(N, 3)``, LPS mm
         The same landmarks ``Y`` in the target phase.
     lungs : mapping str → bool ndarray ``grid.shape``
