@@ -303,12 +303,17 @@ class ChainSpec:
     fusion_alpha : float or "auto"
         Data weight α of the fusion (dimensionless), or chosen by ``fusion_alpha_rule``.
     fusion_alpha_rule : {"auto", "gcv", "lcurve", "discrepancy"}
-        "auto": :func:`voxlung.fuse` decides (GCV for a constant τ, the L-curve for the
-        registration's confidence map).
+        "auto": the discrepancy principle with ``fusion_noise_mm``
+        (:func:`voxlung.chain.registration_noise_mm`); the rule runs on the exact spectral
+        solve (τ ≡ 1).
+    fusion_noise_mm : float or "auto"
+        The registration's expected error per component, mm (discrepancy rule); "auto": a
+        tenth of the mean voxel size.
     fusion_beta_mm2 : float
         Smoothness weight β of the correction, mm².
     fusion_confidence : bool
-        Weight the registration by its confidence τ (else τ = 1 in the lungs).
+        Solve the final fused field with the registration's confidence τ in the lungs (CG;
+        else τ ≡ 1 over the box, the exact spectral solve).
     inverse : bool
         Estimate E* (off: the chain stops after the fusion).
     inverse_coarsen : int
@@ -330,8 +335,9 @@ class ChainSpec:
     sliding: bool = True
     fusion_alpha: float | str = _AUTO
     fusion_alpha_rule: str = _AUTO
+    fusion_noise_mm: float | str = _AUTO
     fusion_beta_mm2: float = 4.0
-    fusion_confidence: bool = True
+    fusion_confidence: bool = False
     inverse: bool = True
     inverse_coarsen: int = 2
     inverse_stages: tuple[str, ...] = ("regions", "blocks", "voxels")
@@ -694,12 +700,10 @@ def _parse_chain(top: _Table, source: str) -> ChainSpec | None:
     t = _sub(top, "fusion")
     alpha = _number_or_choice(t, "alpha", _AUTO, (_AUTO,), lo=0.0, unit="(dimensionless)")
     rule = t.string("alpha_rule", _AUTO, choices=(_AUTO, "gcv", "lcurve", "discrepancy"))
+    noise = _number_or_choice(t, "noise_mm", _AUTO, (_AUTO,), lo=0.0, lo_open=True, unit="mm")
     beta = t.number("beta_mm2", d.fusion_beta_mm2, lo=0.0, unit="mm²")
     conf = t.boolean("confidence", d.fusion_confidence)
     t.finish()
-    if rule == "gcv" and conf:
-        raise SceneError('fusion.alpha_rule = "gcv": needs a constant τ; set fusion.confidence '
-                         '= false, or use "lcurve"/"auto"')
     t = _sub(top, "inverse")
     enabled = t.boolean("enabled", True)
     coarsen = t.integer("coarsen", d.inverse_coarsen, lo=1, hi=8)
@@ -715,8 +719,8 @@ def _parse_chain(top: _Table, source: str) -> ChainSpec | None:
     t = _sub(top, "validation")
     layers = t.integer("si_layers", d.validation_layers, lo=1, hi=50)
     t.finish()
-    return ChainSpec(preset, sliding, alpha, rule, beta, conf, enabled, coarsen, stages, block,
-                     maxiter, reg, w, layers)
+    return ChainSpec(preset, sliding, alpha, rule, noise, beta, conf, enabled, coarsen, stages,
+                     block, maxiter, reg, w, layers)
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -840,9 +844,10 @@ landmarks = true            # landmark trajectories (phantom)
 # sliding = true            # smoothness separately inside/outside the lungs
 # [fusion]
 # alpha = "auto"            # data weight (dimensionless) or "auto"
-# alpha_rule = "auto"       # "auto" | "gcv" (needs confidence = false) | "lcurve" | "discrepancy"
+# alpha_rule = "auto"       # "auto" (discrepancy with noise_mm) | "gcv" | "lcurve"
+# noise_mm = "auto"         # registration error per component, mm ("auto": voxel size / 10)
 # beta_mm2 = 4.0            # smoothness of the correction, mm2
-# confidence = true         # weight the registration by its confidence tau
+# confidence = false        # final solve weighted by the registration's confidence tau (CG)
 # [inverse]
 # enabled = true
 # coarsen = 2               # the inverse runs on a 2x coarser lattice

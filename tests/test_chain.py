@@ -1,0 +1,89 @@
+"""The end-to-end chain's parts: scene sections, the coarse inverse lattice, the registered
+volume change, and its refusals. The whole chain on the phantom is checked by test_demo."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from voxlung.chain import coarsen_lungs, phase_volume_change_ml, run_chain
+from voxlung.grid import VoxelGrid
+from voxlung.pipeline import ellipsoid_lungs
+from voxlung.scene import SceneError, loads_scene
+
+
+def test_chain_sections_parse_with_defaults_and_named_errors():
+    s = loads_scene("[registration]\npreset = 'fast'\n[inverse]\ncoarsen = 3\nstages = ['blocks']")
+    assert s.chain.registration_preset == "fast" and s.chain.inverse_coarsen == 3
+    assert s.chain.inverse_stages == ("blocks",) and s.chain.fusion_alpha == "auto"
+    assert loads_scene("[scene]\nname = 'x'").chain is None  # no section: no chain
+    with pytest.raises(SceneError, match="inverse.coarsen"):
+        loads_scene("[inverse]\ncoarsen = 0")
+    with pytest.raises(SceneError, match="fusion.alpha"):
+        loads_scene("[fusion]\nalpha = -1.0")
+    with pytest.raises(SceneError, match="unknown key 'fusion.alpah'"):
+        loads_scene("[fusion]\nalpah = 1.0")
+    with pytest.raises(SceneError, match="fusion.alpha_rule"):
+        loads_scene("[fusion]\nalpha_rule = 'best'")
+    with pytest.raises(SceneError, match="two phases"):
+        loads_scene("[volume]\nsource = 'ct'\nct = 'a.nii.gz'\n[material]\nE = 1000.0\n"
+                    "density = 200.0\n[registration]\npreset = 'fast'")
+
+
+def test_uniform_dilation_changes_the_volume_by_the_cube_of_the_stretch():
+    g = VoxelGrid((20, 18, 16), (2.0, 2.0, 2.0))
+    X = g.voxel_centres()
+    eps = 0.04
+    u = eps * (X - X.reshape(-1, 3).mean(0))
+    lungs = np.zeros(g.shape, bool)
+    lungs[4:16, 4:14, 3:13] = True
+    V = lungs.sum() * g.voxel_volume / 1000.0
+    assert phase_volume_change_ml(u, g, lungs) == pytest.approx(((1 + eps) ** 3 - 1) * V,
+                                                                rel=1e-9)
+
+
+def test_coarse_lattice_keeps_constants_and_averages_by_lung_fraction():
+    m = ellipsoid_lungs((24, 20, 28), (4.0, 4.0, 4.0))
+    anchors = m.masks["apex"] | m.masks["hilum"]
+    c = coarsen_lungs(m, anchors, 2, costal_support=True)
+    assert c.grid.shape == (12, 10, 14)
+    assert np.allclose(c.grid.spacing, 8.0)
+    # the coarse voxel centre is the mean of its fine voxel centres
+    Xf, Xc = m.grid.voxel_centres(), c.grid.voxel_centres()
+    assert np.allclose(Xc[0, 0, 0], Xf[:2, :2, :2].reshape(-1, 3).mean(0))
+    assert c.anchors.any() and not (c.anchors & ~c.lungs).any()
+    assert not (c.left & c.right).any() and ((c.left | c.right) == c.lungs).all()
+    # a constant field restricts to the constant; a linear one to its value at the centre
+    one = c.restrict(np.full(m.grid.shape + (3,), 2.5), m.lungs)
+    assert np.allclose(one[c.fraction > 0], 2.5)
+    lin = c.restrict(Xf[..., 2], np.ones(m.grid.shape))
+    assert np.allclose(lin, Xc[..., 2])
+    # prolongation is piecewise constant and fills every fine lung voxel
+    E = np.where(c.lungs, np.arange(c.lungs.size).reshape(c.lungs.shape) + 1.0, 0.0)
+    Ef = c.prolong(E, m.grid.shape, m.lungs)
+    assert (Ef[m.lungs] > 0).all() and (Ef[~m.lungs] == 0).all()
+    inner = m.lungs & np.repeat(np.repeat(np.repeat(c.lungs, 2, 0), 2, 1), 2, 2)
+    up = np.repeat(np.repeat(np.repeat(E, 2, 0), 2, 1), 2, 2)
+    assert np.array_equal(Ef[inner], up[inner])
+
+
+def test_chain_refuses_a_scene_without_chain_or_a_volume_with_one_phase():
+    m = ellipsoid_lungs()
+    plain = loads_scene("[material]\nE = 1000.0\ndensity = 250.0")
+    with pytest.raises(SceneError, match="no chain"):
+        run_chain(plain, m)
+    chained = dataclasses.replace(plain, chain=loads_scene("[registration]").chain)
+    with pytest.raises(SceneError, match="two phases"):
+        run_chain(chained, m)  # the toy model has no inhale phase
+
+
+def test_coarse_lattice_drops_pieces_no_anchor_holds():
+    m = ellipsoid_lungs((24, 20, 28), (4.0, 4.0, 4.0))
+    lungs = m.lungs.copy()
+    lungs[0:2, 0:2, 0:2] = True  # a stray 2³ block far from both lungs: one coarse voxel
+    lungs[2:4, 2:4, 2:4] = True  # and one touching it along an edge only
+    m2 = dataclasses.replace(m, masks={**m.masks, "lungs": lungs})
+    c = coarsen_lungs(m2, m.masks["apex"] | m.masks["hilum"], 2, costal_support=False)
+    assert not c.lungs[0, 0, 0] and not c.lungs[1, 1, 1] and c.lungs.sum() > 100

@@ -1,0 +1,460 @@
+"""The end-to-end chain: registration → model → fusion → inverse E* → validation (DESIGN §5, §7).
+
+:func:`run_chain` takes a scene with a chain (:class:`voxlung.scene.ChainSpec`) and its
+:class:`~voxlung.pipeline.LungModel` (two phases: the reference, end-exhale, and the inhale
+phase) and runs, in order:
+
+1. **registration** of the reference phase to the inhale phase
+   (:func:`voxlung.registration.register`): ``u_dir`` on the reference grid, X → X + u(X),
+   and its confidence τ;
+2. the **forward model** with a homogeneous E₀ (the mean of the scene's material over the
+   lungs), loaded by a pleural-pressure change Δp **calibrated** so that the model's lung
+   volume change equals the registered one (``∫ (det(I + ∇u_dir) − 1) dV`` over the lungs);
+   anchors and chest-wall springs as the scene declares. In a linear drained model the
+   weight acts alike in both phases and cancels from the phase-to-phase motion, so gravity
+   does not enter this field (the cycle's tables show its effect, see below);
+3. **fusion** of model and registration (:func:`voxlung.fuse`), α by the discrepancy
+   principle with the registration's expected error (:func:`registration_noise_mm`),
+   solved exactly per wavenumber over the box (τ ≡ 1), or
+   with the registration's confidence τ in the lungs;
+4. the **inverse Young's modulus** E* from the fused field under the same Δp
+   (:func:`voxlung.inverse.estimate_modulus`), on a lattice ``inverse_coarsen`` times coarser
+   than the CT's (the fused field block-averaged onto it), carried back to the CT lattice;
+5. the **forward model with E***, and with the mean of E* (homogeneous);
+6. **validation** on the landmarks (:func:`voxlung.validation.landmark_errors`): every field
+   per lung, region and SI layer; with the breathing cycle of the same scene (when given) the
+   cycle's end-inhale field with gravity (its sag from the unloaded CT geometry included)
+   and without.
+
+E* is only determined up to the scale of the load: the report states the Δp it assumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from voxlung.errors import InputError
+from voxlung.grid import VoxelGrid
+from voxlung.pipeline import (
+    LungModel,
+    _unit_pressure_load,
+    apply_material,
+    inferior_surface,
+    scene_numbers,
+    volume_change_ml,
+)
+from voxlung.scene import ChainSpec, Scene, SceneError
+
+__all__ = ["ChainResult", "run_chain", "coarsen_lungs", "CoarseLungs", "phase_volume_change_ml",
+           "registration_noise_mm", "chain_scene"]
+
+
+@dataclass
+class CoarseLungs:
+    """The lungs on a ``factor``-times coarser lattice (for the inverse).
+
+    Attributes
+    ----------
+    grid : VoxelGrid
+        The coarse lattice (same box, voxels ``factor`` times larger).
+    lungs, anchors, support, left, right : bool ndarray ``grid.shape``
+        Coarse voxels at least half inside the lungs; anchors / costal support faces / each
+        lung on them.
+    fraction : ndarray ``grid.shape``
+        Lung fraction of each coarse voxel.
+    factor : int
+    """
+
+    grid: VoxelGrid
+    lungs: np.ndarray
+    anchors: np.ndarray
+    support: np.ndarray | None
+    left: np.ndarray
+    right: np.ndarray
+    fraction: np.ndarray
+    factor: int
+
+    def restrict(self, a: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """Weighted block mean of a fine field (scalar or ``(..., 3)``) onto the coarse
+        lattice: ``Σ w a / Σ w`` per coarse voxel (0 where ``Σ w = 0``)."""
+        f = self.factor
+        w = _blocks(np.asarray(weight, dtype=np.float64), f)
+        s = w.sum(axis=(1, 3, 5))
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim == 4:
+            num = np.stack([(_blocks(a[..., c], f) * w).sum(axis=(1, 3, 5)) for c in range(3)],
+                           axis=-1)
+            return np.where(s[..., None] > 0, num / np.maximum(s, 1e-300)[..., None], 0.0)
+        num = (_blocks(a, f) * w).sum(axis=(1, 3, 5))
+        return np.where(s > 0, num / np.maximum(s, 1e-300), 0.0)
+
+    def prolong(self, a: np.ndarray, fine_shape, fine_lungs: np.ndarray) -> np.ndarray:
+        """A coarse scalar field carried to the fine lattice (piecewise constant); fine lung
+        voxels whose coarse voxel is outside the coarse lungs take the nearest coarse lung
+        value."""
+        from scipy import ndimage
+
+        a = np.asarray(a, dtype=np.float64)
+        idx = ndimage.distance_transform_edt(~self.lungs, return_distances=False,
+                                             return_indices=True)
+        filled = a[tuple(idx)]
+        f = self.factor
+        up = np.repeat(np.repeat(np.repeat(filled, f, 0), f, 1), f, 2)
+        up = up[: fine_shape[0], : fine_shape[1], : fine_shape[2]]
+        return np.where(fine_lungs, up, 0.0)
+
+
+def _blocks(a: np.ndarray, f: int) -> np.ndarray:
+    """``a`` (zero-padded to multiples of ``f``) viewed as ``(nz, f, ny, f, nx, f)``."""
+    pad = [(0, (-n) % f) for n in a.shape[:3]]
+    a = np.pad(a, pad)
+    nz, ny, nx = (n // f for n in a.shape)
+    return a.reshape(nz, f, ny, f, nx, f)
+
+
+def coarsen_lungs(model: LungModel, anchors: np.ndarray, factor: int, *,
+                  costal_support: bool) -> CoarseLungs:
+    """The model's lungs, anchors and costal support on a ``factor``-times coarser lattice."""
+    f = int(factor)
+    grid = model.grid.downsample(f)
+    from scipy import ndimage
+
+    frac = _blocks(model.lungs.astype(np.float64), f).mean(axis=(1, 3, 5))
+    lungs = frac >= 0.5
+    anch = _blocks(anchors.astype(np.float64), f).max(axis=(1, 3, 5)) > 0
+    anch &= lungs
+    if not anch.any() and anchors.any():
+        raise InputError(f"the anchors vanish on the {f}× coarser inverse lattice; lower "
+                         "inverse.coarsen")
+    # coarse pieces that lost their face connection to an anchored piece (the mechanics'
+    # components are face-connected): dropped — only a hinge or nothing would hold them, and
+    # their data are a handful of fine voxels
+    lab, n = ndimage.label(lungs)
+    if anchors.any() and n > 1:
+        held = np.unique(lab[anch])
+        lungs &= np.isin(lab, held[held > 0])
+    left = lungs & (_blocks(model.masks["lung_left"].astype(float), f).mean(axis=(1, 3, 5))
+                    >= _blocks(model.masks["lung_right"].astype(float), f).mean(axis=(1, 3, 5)))
+    right = lungs & ~left
+    support = lungs & ~inferior_surface(lungs, grid) if costal_support else None
+    return CoarseLungs(grid, lungs, anch, support, left, right, frac, f)
+
+
+def phase_volume_change_ml(u: np.ndarray, grid: VoxelGrid, lungs: np.ndarray) -> float:
+    """Lung volume change of a displacement field, ``∫_lungs (det(I + ∇u) − 1) dV``, mL."""
+    from voxlung.registration.diagnostics import jacobian_determinant
+
+    J = jacobian_determinant(u, grid)
+    return float(np.sum(J[lungs] - 1.0) * grid.voxel_volume / 1000.0)
+
+
+@dataclass
+class ChainResult:
+    """Everything :func:`run_chain` computed (fields on the reference grid, mm, LPS).
+
+    Attributes
+    ----------
+    fields : dict name → ndarray ``grid.shape + (3,)``
+        The validated displacement fields (registration, model E₀, fused, model E*, …).
+    E0_Pa : float
+        The homogeneous modulus of the first forward model.
+    pressure_Pa : float
+        The calibrated pleural-pressure change Δp (negative: suction), the load E* assumes.
+    calibration : dict
+    registration, fusion, estimate :
+        :class:`~voxlung.registration.RegistrationResult`,
+        :class:`~voxlung.fusion.FusionResult`, :class:`~voxlung.inverse.ModulusEstimate`
+        (None when the inverse is off).
+    E_star : ndarray ``grid.shape`` or None
+        E* on the CT lattice, Pa (0 outside the lungs).
+    validation : ValidationTable
+    coarse : CoarseLungs or None
+    timings_s : dict
+    """
+
+    scene: Scene = field(repr=False)
+    model: LungModel = field(repr=False)
+    spec: ChainSpec
+    fields: dict = field(repr=False)
+    E0_Pa: float
+    pressure_Pa: float
+    calibration: dict
+    registration: object = field(repr=False)
+    fusion: object = field(repr=False)
+    estimate: object | None = field(repr=False)
+    E_star: np.ndarray | None = field(repr=False)
+    validation: object = field(repr=False)
+    coarse: CoarseLungs | None = field(repr=False)
+    timings_s: dict = field(default_factory=dict)
+    solver: dict = field(default_factory=dict)
+
+    def E_error(self) -> dict | None:
+        """E* against the phantom's truth E on the lungs (median / mean relative error,
+        per lung and apex/base thirds), or None without a truth."""
+        truth = self.model.truth_E
+        if truth is None or self.E_star is None:
+            return None
+        lungs = self.model.lungs
+        rel = np.abs(self.E_star - truth)[lungs] / np.maximum(truth[lungs], 1e-30)
+        zs = self.model.grid.world_from_index(np.argwhere(lungs)[:, ::-1])[:, 2]
+        lo, hi = zs.min(), zs.max()
+        third = (hi - lo) / 3.0
+        out = {"median_relative_error": float(np.median(rel)),
+               "mean_relative_error": float(np.mean(rel)),
+               "log10_ratio_sd": float(np.std(np.log10(self.E_star[lungs] / truth[lungs]))),
+               "spearman_rank_correlation": _spearman(self.E_star[lungs], truth[lungs])}
+        for name, sel in (("base", zs < lo + third), ("middle", (zs >= lo + third)
+                                                      & (zs < hi - third)),
+                          ("apex", zs >= hi - third)):
+            out[f"median_relative_error_{name}"] = float(np.median(rel[sel]))
+        return out
+
+    def summary(self) -> dict:
+        """JSON-ready headline numbers."""
+        reg = self.registration
+        s = {"E0_Pa": self.E0_Pa, "pleural_pressure_Pa": self.pressure_Pa,
+             "calibration": self.calibration,
+             "registration": {"preset": self.spec.registration_preset,
+                              "time_s": self.timings_s.get("registration")},
+             "fusion": self.fusion.as_dict(), "timings_s": self.timings_s,
+             "solver": self.solver}
+        s["registration"]["jacobian"] = reg.diagnostics.get("jacobian")
+        if self.estimate is not None:
+            est = self.estimate.as_dict()
+            est.pop("history", None)
+            s["inverse"] = est
+            lungs = self.model.lungs
+            s["inverse"]["E_star_Pa"] = {
+                "median": float(np.median(self.E_star[lungs])),
+                "p5": float(np.percentile(self.E_star[lungs], 5)),
+                "p95": float(np.percentile(self.E_star[lungs], 95))}
+            s["inverse"]["E_error_vs_truth"] = self.E_error()
+        if self.validation is not None:
+            from voxlung.chain_report import overall_errors
+
+            s["landmark_error_mm"] = overall_errors(self.validation)
+        return s
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(a, b).statistic)
+
+
+def _constraints(scene: Scene, grid: VoxelGrid, lungs, anchors, support, chest_wall: bool):
+    common = {"nu": scene.material.nu, "anchors": anchors if anchors.any() else None}
+    if chest_wall:
+        common["support_stiffness"] = scene.constraints.chest_wall_stiffness_Pa_per_mm
+        if support is not None:
+            common["support_faces"] = support
+    return common
+
+
+def registration_noise_mm(spec: ChainSpec, grid: VoxelGrid) -> float:
+    """The registration's expected error σ per component (mm) the fusion's discrepancy rule
+    uses: ``fusion_noise_mm``, or for "auto" a tenth of the mean voxel size — the sub-voxel
+    accuracy a registration reaches inside textured CT lung (the quick phantom's default
+    registration: 0.43 mm RMS per component at 2.5 mm voxels, measured against its truth).
+    A prior, stated in the report, not an estimate from the images: the intensity residual
+    after the warp is dominated by CT noise (on the phantom its spread equals √2 × the
+    noise), and the displacement field's own roughness (:func:`voxlung.inverse.noise_level`,
+    0.007 mm there) misses its smooth errors."""
+    v = spec.fusion_noise_mm
+    return 0.1 * float(np.mean(grid.spacing)) if v == "auto" else float(v)
+
+
+def _fuse(spec: ChainSpec, u_model, u_dir, reg, model: LungModel):
+    """The chain's fusion: α by the spec's rule (default: the discrepancy principle with the
+    noise level :func:`registration_noise_mm`) on the exact spectral solve over the box
+    (τ ≡ 1); with ``fusion_confidence`` the final field is then solved with the
+    registration's confidence τ in the lungs (CG) at that α."""
+    from voxlung.fusion import fuse
+
+    grid, lungs = model.grid, model.lungs
+    noise = registration_noise_mm(spec, grid)
+    kw = {"grid": grid, "beta": spec.fusion_beta_mm2}
+    rule = spec.fusion_alpha_rule
+    alpha = spec.fusion_alpha
+    if alpha == "auto":
+        if rule in ("auto", "discrepancy"):
+            kw.update(noise_mm=noise, alpha_rule="discrepancy")
+        else:
+            kw["alpha_rule"] = rule
+    fus = fuse(u_model, u_dir, alpha=alpha, **kw)
+    if spec.fusion_confidence:
+        curve, rule_used = fus.curve, fus.alpha_rule
+        fus = fuse(u_model, u_dir, grid=grid, alpha=fus.alpha, beta=spec.fusion_beta_mm2,
+                   tau=reg.confidence, mask=lungs, rtol=1e-6, maxiter=500)
+        fus = dataclasses.replace(fus, curve=curve, alpha_rule=rule_used)
+    return fus, noise
+
+
+def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = False,
+              say: Callable[[str], None] | None = None) -> ChainResult:
+    """Run the end-to-end chain of a scene (see the module docstring).
+
+    Parameters
+    ----------
+    scene : Scene
+        With ``scene.chain`` set (a ``[registration]``/``[fusion]``/``[inverse]`` section).
+    model : LungModel
+        With ``ct`` and ``ct_inhale`` (two phases), on the reference grid.
+    cycle : CycleResult, optional
+        The scene's breathing cycle: its end-inhale field with and without gravity joins the
+        landmark tables.
+    progress : bool
+        Progress bars (registration levels, solves, inverse stages).
+    say : callable ``str -> None``, optional
+        Status lines.
+
+    Raises
+    ------
+    SceneError
+        The scene has no chain or the model has no second phase.
+    """
+    from voxlung.effects import decide_effects
+    from voxlung.mechanics import MechanicsProblem
+    from voxlung.registration import register
+
+    say = say or (lambda s: None)
+    spec = scene.chain
+    if spec is None:
+        raise SceneError("the scene has no chain: add a [registration] section (see `voxlung "
+                         "scene init`)")
+    if model.ct is None or model.ct_inhale is None:
+        raise SceneError("the chain registers two phases, but this volume has one; use "
+                         'volume.source = "4dct" (with inhale_phase) or "phantom"')
+    timings: dict[str, float] = {}
+    model = apply_material(scene, model)
+    grid, lungs = model.grid, model.lungs
+    numbers = scene_numbers(scene, model)
+    decisions = cycle.decisions if cycle is not None else decide_effects(scene, numbers)
+    chest_wall = bool(decisions["chest_wall"].enabled)
+    costal = scene.constraints.chest_wall_faces == "costal"
+    anchors = model.anchors(scene.constraints.anchors)
+
+    # 1. registration ------------------------------------------------------------------
+    t0 = time.perf_counter()
+    say(f"registering phase {scene.volume.reference_phase} → {scene.volume.inhale_phase} "
+        f"({spec.registration_preset})")
+    reg = register(model.ct, model.ct_inhale, mask=lungs, grid=grid,
+                   preset=spec.registration_preset, sliding=spec.sliding,
+                   progress=say if progress else None)
+    u_dir = np.asarray(reg.displacement, dtype=np.float64)
+    timings["registration"] = time.perf_counter() - t0
+    dV = phase_volume_change_ml(u_dir, grid, lungs)
+    if not dV > 0:
+        raise InputError(f"the registered lung volume change is {dV:+.0f} mL: the inhale phase "
+                         "is not larger than the reference; check volume.reference_phase / "
+                         "inhale_phase")
+
+    # 2. calibrated forward model with E0 -------------------------------------------------
+    t0 = time.perf_counter()
+    E0 = float(numbers.E_mean_Pa)
+    support = lungs & ~inferior_surface(lungs, grid) if costal else None
+    common = _constraints(scene, grid, lungs, anchors, support, chest_wall)
+    s = scene.solver
+    say(f"forward model, homogeneous E0 = {E0:.0f} Pa")
+    p0 = MechanicsProblem(grid, lungs, np.where(lungs, E0, 0.0), pleural_pressure=1.0,
+                          **common)
+    sol0 = p0.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter, progress=progress)
+    dV1 = volume_change_ml(sol0, _unit_pressure_load(p0))
+    if dV1 == 0:
+        raise InputError("the unit pleural pressure does not change the lung volume; check "
+                         "the anchors and the mask")
+    dp = dV / dV1
+    u_model = sol0.displacement * dp
+    timings["forward_E0"] = time.perf_counter() - t0
+    calibration = {"target": "registered volume change", "volume_change_ml": dV,
+                   "volume_per_Pa_ml": dV1, "pleural_pressure_Pa": dp, "E0_Pa": E0,
+                   "segmented_volume_change_ml": model.phase_volume_change_ml}
+    solver = {"forward_E0": sol0.info.as_dict()}
+
+    # 3. fusion ------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    say("fusing model and registration")
+    fus, noise = _fuse(spec, u_model, u_dir, reg, model)
+    u_fused = np.where(lungs[..., None], fus.f, 0.0)
+    timings["fusion"] = time.perf_counter() - t0
+    calibration["registration_noise_mm"] = noise
+    fields = {"registration": u_dir, "model E0 (homogeneous)": u_model, "fused": u_fused}
+
+    # 4. inverse E* ----------------------------------------------------------------------------
+    estimate = E_star = coarse = None
+    if spec.inverse:
+        from voxlung.inverse import estimate_modulus
+
+        t0 = time.perf_counter()
+        coarse = coarsen_lungs(model, anchors, spec.inverse_coarsen,
+                               costal_support=costal)
+        cg = coarse.grid
+        say(f"estimating E* on the {spec.inverse_coarsen}× coarser lattice {cg.shape[::-1]} "
+            f"({int(coarse.lungs.sum())} voxels), Δp = {dp:+.1f} Pa")
+        f_c = coarse.restrict(u_fused, lungs)
+        regions = np.zeros(cg.shape, dtype=np.int32)
+        zc = cg.world_from_index(np.argwhere(coarse.lungs)[:, ::-1])[:, 2]
+        zmid = 0.5 * (zc.min() + zc.max())
+        zall = cg.voxel_centres()[..., 2]
+        for k, (m, upper) in enumerate(((coarse.right, False), (coarse.right, True),
+                                        (coarse.left, False), (coarse.left, True)), start=1):
+            regions[m & ((zall >= zmid) == upper)] = k
+        common_c = _constraints(scene, cg, coarse.lungs, coarse.anchors, coarse.support,
+                                chest_wall)
+        pc = MechanicsProblem(cg, coarse.lungs, np.where(coarse.lungs, E0, 0.0),
+                              pleural_pressure=dp, **common_c)
+        estimate = estimate_modulus(pc, f_c, weight=coarse.lungs, regions=regions,
+                                    stages=spec.inverse_stages, block=spec.inverse_block,
+                                    init=E0, regularisation=spec.inverse_regularisation,
+                                    reg_weight=spec.inverse_reg_weight,
+                                    maxiter=spec.inverse_maxiter, rtol=min(s.rtol, 1e-6),
+                                    progress=progress)
+        timings["inverse"] = time.perf_counter() - t0
+        E_star = coarse.prolong(estimate.E, grid.shape, lungs)
+
+        # 5. forward with E* (and its mean) ------------------------------------------------
+        t0 = time.perf_counter()
+        say("forward model with E*")
+        p1 = MechanicsProblem(grid, lungs, E_star, pleural_pressure=dp, **common)
+        sol1 = p1.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter, progress=progress,
+                        x0=sol0.nodal_displacement * dp)
+        solver["forward_E_star"] = sol1.info.as_dict()
+        timings["forward_E_star"] = time.perf_counter() - t0
+        E_mean = float(E_star[lungs].mean())
+        fields["model E*"] = sol1.displacement
+        # homogeneous: u scales as 1/E exactly
+        fields["model mean E* (homogeneous)"] = u_model * (E0 / E_mean)
+    if cycle is not None and "gravity" in cycle.patterns:
+        k = cycle.peak_index
+        fields["cycle, gravity (sag from the CT geometry)"] = cycle.displacement(k)
+        fields["cycle, no gravity"] = cycle.factors["pressure"][k] * \
+            cycle.patterns["pressure"].displacement
+
+    # 6. validation ------------------------------------------------------------------------
+    table = None
+    if model.landmarks is not None and model.landmarks_inhale is not None:
+        from voxlung.validation import landmark_errors
+
+        t0 = time.perf_counter()
+        table = landmark_errors(fields, grid, model.landmarks, model.landmarks_inhale,
+                                lungs={"left": model.masks["lung_left"],
+                                       "right": model.masks["lung_right"]},
+                                n_layers=spec.validation_layers,
+                                notes={"pleural_pressure_Pa": dp, "E0_Pa": E0,
+                                       "phases": [scene.volume.reference_phase,
+                                                  scene.volume.inhale_phase]})
+        timings["validation"] = time.perf_counter() - t0
+    return ChainResult(scene, model, spec, fields, E0, dp, calibration, reg, fus, estimate,
+                       E_star, table, coarse, timings, solver)
+
+
+def chain_scene(scene: Scene, **changes) -> Scene:
+    """The scene with its chain settings changed (a chain with the defaults added if it had
+    none)."""
+    spec = scene.chain or ChainSpec()
+    return dataclasses.replace(scene, chain=dataclasses.replace(spec, **changes))

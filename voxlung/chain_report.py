@@ -1,0 +1,303 @@
+"""The chain's report: fields, figures, landmark tables and a markdown narrative.
+
+Files (in the run folder, next to the cycle's)::
+
+    chain.h5                     u_dir, τ, u_model (E₀), fused, E*, u(E*) — float32, gzip
+    registration_displacement.nii.gz, fused_displacement.nii.gz
+                                 ITK displacement fields (mm, LPS, X → X + u(X))
+    E_star.nii.gz                the estimated Young's modulus, Pa
+    validation.h5, validation_{lungs,regions,layers}.csv, validation.md
+                                 landmark tables (:mod:`voxlung.validation`)
+    E_true_vs_estimated.png      truth E (phantom), E₀ and E* on coronal and axial slices
+    displacement_maps.png        |u| of registration, model, fused, model E*
+    error_maps.png               |u − truth| (phantom) or |u − u_dir| of each field
+    alpha_curve.png              the fusion's α curve and the chosen α
+    inverse_history.png          misfit and objective over the L-BFGS iterations per stage
+    landmark_errors.png          mean ± sd landmark error of every field, per lung
+    report.md                    the narrative with every table and figure
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from voxlung.io._atomic import staging_dir, write_text_atomic
+from voxlung.report import _centre_of
+
+__all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
+
+#: files :func:`write_chain` writes (those that apply)
+CHAIN_FILES = ("chain.h5", "registration_displacement.nii.gz", "fused_displacement.nii.gz",
+               "E_star.nii.gz", "validation.h5", "validation_lungs.csv",
+               "validation_regions.csv", "validation_layers.csv", "validation.md",
+               "E_true_vs_estimated.png", "displacement_maps.png", "error_maps.png",
+               "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    plt = _plt()
+    try:
+        with staging_dir(path) as tmp:
+            fig.savefig(tmp / path.name, dpi=100)
+    finally:
+        plt.close(fig)
+
+
+def _slices(grid, mask):
+    """(name, index tuple, extent, origin, xlabel, ylabel) of a coronal and an axial cut."""
+    k, j, _ = _centre_of(mask, grid.shape)
+    lo = grid.world_from_index([-0.5, -0.5, -0.5])
+    hi = grid.world_from_index(np.array(grid.shape[::-1], dtype=float) - 0.5)
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    return [("coronal", (slice(None), j, slice(None)), (x0, x1, z0, z1), "lower",
+             "x (mm, → L)", "z (mm, → S)"),
+            ("axial", (k, slice(None), slice(None)), (x0, x1, y1, y0), "upper",
+             "x (mm, → L)", "y (mm, → P)")]
+
+
+def _panel_grid(path: Path, grid, mask, panels, *, cmap, vmin, vmax, label, title,
+                log=False):
+    plt = _plt()
+    cuts = _slices(grid, mask)
+    fig, axes = plt.subplots(len(cuts), len(panels), figsize=(3.6 * len(panels), 6.4),
+                             constrained_layout=True, squeeze=False)
+    im = None
+    for r, (cname, sl, extent, origin, xl, yl) in enumerate(cuts):
+        m = mask[sl]
+        for c, (pname, vol) in enumerate(panels):
+            ax = axes[r, c]
+            img = np.where(m, vol[sl], np.nan)
+            if log:
+                img = np.log10(np.where(img > 0, img, np.nan))
+            im = ax.imshow(img, cmap=cmap, vmin=vmin, vmax=vmax, extent=extent,
+                           origin=origin, interpolation="nearest")
+            ax.set_facecolor("0.15")
+            ax.set_title(f"{pname} ({cname})", fontsize=9)
+            ax.set_xlabel(xl, fontsize=8)
+            ax.set_ylabel(yl, fontsize=8)
+    fig.colorbar(im, ax=axes, shrink=0.8, label=label)
+    fig.suptitle(title)
+    _save(fig, path)
+
+
+def _write_figures(ch, d: Path) -> list[str]:
+    model, grid, lungs = ch.model, ch.model.grid, ch.model.lungs
+    out = []
+    # E
+    if ch.E_star is not None:
+        panels = []
+        if model.truth_E is not None:
+            panels.append(("truth E", np.where(lungs, model.truth_E, 0.0)))
+        panels.append(("E0 (homogeneous)", np.where(lungs, ch.E0_Pa, 0.0)))
+        panels.append(("E* (estimated)", ch.E_star))
+        vals = np.concatenate([p[1][lungs] for p in panels])
+        vmin, vmax = np.log10(np.percentile(vals, 1)), np.log10(np.percentile(vals, 99))
+        _panel_grid(d / "E_true_vs_estimated.png", grid, lungs, panels, cmap="magma",
+                    vmin=vmin, vmax=vmax, label="log10 E (Pa)", log=True,
+                    title=f"Young's modulus (E* assumes pleural Δp = {ch.pressure_Pa:+.0f} Pa)")
+        out.append("E_true_vs_estimated.png")
+    names = [n for n in ("registration", "model E0 (homogeneous)", "fused", "model E*")
+             if n in ch.fields]
+    mags = [(n, np.linalg.norm(ch.fields[n], axis=-1)) for n in names]
+    vmax = float(max(np.percentile(m[lungs], 99.5) for _, m in mags))
+    _panel_grid(d / "displacement_maps.png", grid, lungs, mags, cmap="viridis", vmin=0.0,
+                vmax=vmax, label="|u| (mm)", title="reference → inhale displacement")
+    out.append("displacement_maps.png")
+    ref = model.truth_displacement
+    ref_name = "truth" if ref is not None else "registration"
+    if ref is None:
+        ref = ch.fields["registration"]
+    errs = [(f"{n} − {ref_name}", np.linalg.norm(ch.fields[n] - ref, axis=-1)) for n in names
+            if not (ref_name == "registration" and n == "registration")]
+    vmax = float(max(np.percentile(e[lungs], 99) for _, e in errs))
+    _panel_grid(d / "error_maps.png", grid, lungs, errs, cmap="inferno", vmin=0.0, vmax=vmax,
+                label="|Δu| (mm)", title=f"displacement error against the {ref_name}")
+    out.append("error_maps.png")
+    plt = _plt()
+    c = ch.fusion.curve
+    if c:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+        a = np.asarray(c["alpha"])
+        axes[0].loglog(c["residual_norm"], c["seminorm"], "o-", ms=3)
+        i = int(np.argmin(np.abs(np.log(a) - np.log(ch.fusion.alpha))))
+        axes[0].loglog([c["residual_norm"][i]], [c["seminorm"][i]], "r*", ms=12,
+                       label=f"chosen α = {ch.fusion.alpha:.3g}")
+        axes[0].set_xlabel("‖τ(u_dir − f)‖ (mm)")
+        axes[0].set_ylabel("correction seminorm (mm)")
+        axes[0].legend()
+        axes[0].set_title(f"fusion α curve ({ch.fusion.alpha_rule or 'given'})")
+        if c.get("gcv"):
+            axes[1].loglog(a, c["gcv"], "o-", ms=3)
+            axes[1].set_ylabel("GCV (mm²)")
+        else:
+            axes[1].loglog(a, c["residual_norm"], "o-", ms=3, label="residual")
+            axes[1].loglog(a, c["seminorm"], "s-", ms=3, label="seminorm")
+            axes[1].legend()
+        axes[1].axvline(ch.fusion.alpha, color="r", lw=0.8)
+        axes[1].set_xlabel("α")
+        _save(fig, d / "alpha_curve.png")
+        out.append("alpha_curve.png")
+    est = ch.estimate
+    if est is not None and est.history:
+        fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+        stages = [h.get("stage", "") for h in est.history]
+        x = np.arange(len(est.history))
+        ax.semilogy(x, [h.get("misfit_rms_mm", np.nan) for h in est.history], "o-", ms=3,
+                    label="misfit RMS (mm)")
+        for k in range(1, len(stages)):
+            if stages[k] != stages[k - 1]:
+                ax.axvline(k - 0.5, color="0.6", lw=0.8)
+        ax.set_xlabel("L-BFGS iteration (stages separated)")
+        ax.set_title(" → ".join(dict.fromkeys(str(s) for s in stages)))
+        ax.legend()
+        _save(fig, d / "inverse_history.png")
+        out.append("inverse_history.png")
+    tab = ch.validation
+    if tab is not None:
+        rows = _overall_rows(tab)
+        if rows:
+            fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
+            labels = [r[0] for r in rows]
+            y = np.arange(len(rows))
+            ax.barh(y, [r[1] for r in rows], xerr=[r[2] for r in rows], color="C0")
+            ax.set_yticks(y, labels, fontsize=8)
+            ax.invert_yaxis()
+            ax.set_xlabel("landmark error magnitude, mean ± sd (mm)")
+            _save(fig, d / "landmark_errors.png")
+            out.append("landmark_errors.png")
+    return out
+
+
+def _overall_rows(tab) -> list[tuple[str, float, float]]:
+    """(field, mean, sd) of the magnitude error over all landmarks, from the table."""
+    return [(n, v["mean"], v["sd"]) for n, v in overall_errors(tab).items()]
+
+
+def overall_errors(tab) -> dict:
+    """Field → {"mean", "sd", "max"} of the 3-D landmark error over all landmarks, mm."""
+    out = {}
+    for f in tab.fields:
+        st = tab.stats(f, "all")
+        out[f] = {"mean": st.get("magnitude_mean"), "sd": st.get("magnitude_sd"),
+                  "max": st.get("magnitude_max")}
+    return out
+
+
+def write_chain(ch, d: Path, say=None) -> list[str]:
+    """Write the chain's files (see the module docstring) into folder ``d``."""
+    from voxlung.io.hdf5 import save_results
+    from voxlung.io.images import write_image
+
+    say = say or (lambda s: None)
+    d = Path(d)
+    grid, lungs = ch.model.grid, ch.model.lungs
+    say("writing the chain's fields")
+    arrays = {"displacement": {k.replace("/", "-"): v.astype(np.float32)
+                               for k, v in ch.fields.items()},
+              "confidence": np.asarray(ch.registration.confidence, np.float32),
+              "lungs": lungs.astype(np.uint8)}
+    units = {f"displacement/{k.replace('/', '-')}": "mm" for k in ch.fields}
+    units.update(confidence="1", lungs="1")
+    if ch.E_star is not None:
+        arrays["E_star"] = ch.E_star.astype(np.float32)
+        units["E_star"] = "Pa"
+    save_results(d / "chain.h5", arrays, grid=grid, units=units,
+                 attrs={"pleural_pressure_Pa": ch.pressure_Pa, "E0_Pa": ch.E0_Pa,
+                        "summary": ch.summary()})
+    files = ["chain.h5"]
+    write_image(d / "registration_displacement.nii.gz",
+                ch.fields["registration"].astype(np.float32), grid)
+    write_image(d / "fused_displacement.nii.gz", ch.fields["fused"].astype(np.float32), grid)
+    files += ["registration_displacement.nii.gz", "fused_displacement.nii.gz"]
+    if ch.E_star is not None:
+        write_image(d / "E_star.nii.gz", ch.E_star.astype(np.float32), grid)
+        files.append("E_star.nii.gz")
+    if ch.validation is not None:
+        from voxlung.validation import write_validation
+
+        written = write_validation(ch.validation, d, stem="validation")
+        files += [Path(p).name for p in written.values()]
+    say("drawing the chain's figures")
+    figs = _write_figures(ch, d)
+    files += figs
+    write_text_atomic(d / "report.md", chain_markdown(ch, figs))
+    files.append("report.md")
+    return files
+
+
+def _fmt(v, nd=3):
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.{nd}g}"
+    return str(v)
+
+
+def chain_markdown(ch, figures=()) -> str:
+    """The chain's report as markdown (figures referenced by file name)."""
+    s = ch.summary()
+    c = ch.calibration
+    L = [f"# voxlung report — {ch.scene.name}", "", ch.scene.description, "",
+         "## Chain", "",
+         "phases → registration → forward model (homogeneous E₀, calibrated Δp) → fusion → "
+         "inverse E* → forward model with E* → landmark validation.", "",
+         "| step | result | time (s) |", "|---|---|---|"]
+    t = ch.timings_s
+    reg = ch.registration.diagnostics
+    jac = reg.get("jacobian") or {}
+    L.append(f"| registration ({ch.spec.registration_preset}) | volume change "
+             f"{c['volume_change_ml']:.0f} mL, det J min {_fmt(jac.get('min'))}, folding "
+             f"{_fmt(jac.get('folding_fraction'))} | {_fmt(t.get('registration'))} |")
+    L.append(f"| forward model E₀ = {ch.E0_Pa:.0f} Pa | calibrated pleural Δp = "
+             f"{ch.pressure_Pa:+.1f} Pa ({c['volume_per_Pa_ml']:.3g} mL/Pa) | "
+             f"{_fmt(t.get('forward_E0'))} |")
+    f = ch.fusion
+    L.append(f"| fusion | α = {f.alpha:.3g} ({f.alpha_rule or 'given'}), β = {f.beta:g} mm², "
+             f"{f.method}, {f.iterations} CG iterations | {_fmt(t.get('fusion'))} |")
+    if ch.estimate is not None:
+        e = ch.estimate
+        stages = " → ".join(str(p.get("kind", p)) if isinstance(p, dict) else str(p)
+                            for p in e.parameterisation)
+        L.append(f"| inverse E* ({stages}) | misfit RMS {e.misfit_rms_mm:.3g} mm, "
+                 f"{e.n_forward} forward + {e.n_adjoint} adjoint solves, regularisation "
+                 f"{e.regularisation.get('kind')} weight {_fmt(e.regularisation.get('weight'))}"
+                 f" ({e.regularisation.get('rule', '')}) | {_fmt(t.get('inverse'))} |")
+        L.append(f"| forward model E* | | {_fmt(t.get('forward_E_star'))} |")
+    L += ["", f"E* assumes the pleural pressure change Δp = {ch.pressure_Pa:+.1f} Pa (calibrated "
+          "so that the homogeneous model reaches the registered volume change); displacements "
+          "fix E only up to the scale of the load. In the linear drained model the weight "
+          "acts alike in both phases and cancels from the phase-to-phase motion.", ""]
+    inv = s.get("inverse")
+    if inv:
+        es = inv["E_star_Pa"]
+        L += ["## Young's modulus", "",
+              f"E* median {es['median']:.0f} Pa (5–95 %: {es['p5']:.0f}–{es['p95']:.0f} Pa).", ""]
+        err = inv.get("E_error_vs_truth")
+        if err:
+            L += ["| against the phantom's truth E | value |", "|---|---|"]
+            L += [f"| {k.replace('_', ' ')} | {_fmt(v)} |" for k, v in err.items()]
+            L += ["", "The phantom's breathing motion is its analytic model (not made by this "
+                  "mechanical model), so E* is the modulus that makes the pressure-loaded model "
+                  "reproduce that motion, not a recovery of the phantom's E; the inverse's "
+                  "accuracy on data a mechanical truth made is measured by `voxlung bench "
+                  "inverse`.", ""]
+    if ch.validation is not None:
+        L += ["## Landmark errors", ""]
+        L.append(ch.validation.to_markdown() if hasattr(ch.validation, "to_markdown") else "")
+        L.append("")
+    if figures:
+        L += ["## Figures", ""]
+        L += [f"![{Path(p).stem}]({p})" for p in figures]
+        L.append("")
+    return "\n".join(L)
