@@ -1,9 +1,13 @@
-"""`voxlung demo` runs the calibrated breathing cycle on the embedded phantom end to end.
+"""`voxlung demo` runs the end-to-end chain and the calibrated breathing cycle on the
+embedded phantom.
 
 Checked: a complete run folder (marker last, every listed file present); the breath reaches
 its 400 mL target exactly and its base motion lies in the quiet-breathing range (10–20 mm);
 the effects report says drained and quasi-static; the exported ITK field equals the HDF5
 field at end-inhale; the strain warning is printed; the demo's scene is the one in scenes/.
+The chain: registration, calibrated model, fusion, E* and the model with E* are all in the
+landmark tables; the fused field is no worse than the registration and within the seed's
+1.5 mm; E* is positive and finite in the lungs and its report states the load it assumes.
 """
 
 from __future__ import annotations
@@ -56,13 +60,30 @@ def test_demo_runs_the_calibrated_cycle(tmp_path, capsys):
     assert np.abs(disp[sl] - u_peak).max() < 2e-3  # h5 fields are quantised to 1 µm
     err = capsys.readouterr().err
     assert "warning: peak principal strain" in err
+    # --- the chain
+    for name in ("report.md", "E_star.nii.gz", "fused_displacement.nii.gz", "chain.h5",
+                 "validation.md", "validation.h5", "E_true_vs_estimated.png",
+                 "displacement_maps.png", "error_maps.png", "alpha_curve.png"):
+        assert name in record["files"], name
+    chain = rep["chain"]
+    lm = chain["landmark_error_mm"]
+    for f in ("registration", "model E0 (homogeneous)", "fused", "model E*", "no motion"):
+        assert f in lm, f
+    assert lm["fused"]["mean"] <= lm["registration"]["mean"] + 1e-9
+    assert lm["fused"]["mean"] <= 1.5
+    assert lm["registration"]["mean"] < lm["no motion"]["mean"] / 4
+    E, g = read_image(out / "E_star.nii.gz")
+    lungs = E > 0
+    assert np.all(np.isfinite(E)) and lungs.sum() > 1000
+    dp = chain["pleural_pressure_Pa"]
+    assert dp < 0 and f"{dp:+.1f} Pa" in (out / "report.md").read_text(encoding="utf-8")
 
 
 def test_demo_scene_is_the_example_scene():
     from voxlung.demo import demo_scene
     from voxlung.scene import load_scene
 
-    p = Path(__file__).resolve().parent.parent / "scenes" / "seed_patient1.toml"
+    p = Path(__file__).resolve().parent.parent / "scenes" / "full_pipeline.toml"
     s = load_scene(p)
     assert dataclasses.replace(demo_scene(), base_dir=s.base_dir) == s
 

@@ -303,7 +303,7 @@ def test_example_scenes_load():
     d = Path(__file__).resolve().parent.parent / "scenes"
     names = sorted(q.name for q in d.glob("*.toml"))
     assert {"seed_patient1.toml", "seed_patient2.toml", "gravity_on.toml", "gravity_off.toml",
-            "popi_ct.toml"} <= set(names)
+            "popi_ct.toml", "full_pipeline.toml"} <= set(names)
     for q in d.glob("*.toml"):
         load_scene(q)
 

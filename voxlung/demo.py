@@ -1,7 +1,16 @@
 """``voxlung demo``: the main job, on the embedded synthetic phantom (no download).
 
-It runs the demo scene — the same declaration as ``scenes/seed_patient1.toml``,
-embedded here so that an installed package needs no file: both lungs of the
+It runs the demo scene — the same declaration as ``scenes/full_pipeline.toml``,
+embedded here so that an installed package needs no file — in two parts.
+
+**The end-to-end chain** (:mod:`voxlung.chain`): the phantom's end-exhale and end-inhale
+CT phases are registered; a forward model with a homogeneous E₀ is calibrated to the
+registered volume change; model and registration are fused; the Young's modulus E* is
+estimated from the fused field; the model with E* is solved; and registration, model,
+fused field and model with E* are validated on the phantom's 300 landmarks (per lung, per
+region, per SI layer). The report (``report.md`` with figures and tables) is the chain's.
+
+**The breathing cycle** (:mod:`voxlung.pipeline`): both lungs of the
 quick phantom, heterogeneous Young's modulus from its CT by the Gibson–Ashby HU
 rule, density from HU, anchored at the apex and hilum regions, supine gravity
 carried by chest-wall springs on the costal pleura, and one breathing cycle
@@ -29,22 +38,32 @@ import time
 import warnings
 from pathlib import Path
 
+from voxlung.chain import run_chain
 from voxlung.pipeline import LungModel, build_model, solve_cycle
-from voxlung.runfolder import MARKER, RUN_FILES, check_run_folder, run_summary, write_cycle
+from voxlung.runfolder import (
+    MARKER,
+    RUN_FILES,
+    chain_headline,
+    check_run_folder,
+    run_summary,
+    write_cycle,
+)
 from voxlung.scene import Scene, SceneError, loads_scene
 
 __all__ = ["demo_scene", "demo_model", "run_demo", "add_commands", "MARKER", "RUN_FILES",
            "DEMO_SCENE_TOML"]
 
-#: the demo's scene (identical to ``scenes/seed_patient1.toml``, which a test checks)
+#: the demo's scene (identical to ``scenes/full_pipeline.toml``, which a test checks)
 DEMO_SCENE_TOML = """\
-# Seed-like patient 1: the quick phantom (seed 0), heterogeneous E from its CT by the
-# Gibson-Ashby HU rule, anchored at apex and hilum, supine gravity carried by the costal
-# chest wall, breath calibrated to a 400 mL tidal volume (seed waveform: inhale 2 s,
-# exhale 3 s).
+# The full pipeline on seed-like patient 1: the quick phantom (seed 0). The chain registers
+# end-exhale (phase 5) to end-inhale (phase 0), calibrates a homogeneous model to the
+# registered volume change, fuses, estimates E* and validates on the landmarks. The cycle:
+# heterogeneous E from its CT by the Gibson-Ashby HU rule, anchored at apex and hilum,
+# supine gravity carried by the costal chest wall, breath calibrated to a 400 mL tidal
+# volume (seed waveform: inhale 2 s, exhale 3 s).
 [scene]
-name = "seed-like patient 1"
-description = "Quick phantom seed 0; HU-rule E; calibrated to 400 mL; supine gravity with costal chest-wall support."
+name = "full pipeline, seed-like patient 1"
+description = "Quick phantom seed 0: registration, calibrated model, fusion, inverse E*, landmark validation; breathing cycle with HU-rule E, 400 mL, supine gravity with costal chest-wall support."
 
 [volume]
 source = "phantom"
@@ -73,6 +92,25 @@ nonlinear_geometry = false
 period_s = 5.0
 inhale_s = 2.0
 dt_s = 0.1
+
+[registration]
+preset = "default"
+sliding = true
+
+[fusion]
+alpha = "auto"
+beta_mm2 = 4.0
+confidence = false
+
+[inverse]
+coarsen = 2
+stages = ["regions", "blocks"]
+block = 4
+maxiter = 20
+regularisation = "h1"
+
+[validation]
+si_layers = 5
 """  # noqa: E501
 
 
@@ -138,14 +176,24 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = solve_cycle(scene, model, progress=progress, say=note)
+        chain = run_chain(scene, model, cycle=res, progress=progress, say=note)
     for w in caught:
         print(f"voxlung demo: warning: {w.message}", file=sys.stderr)
     for d in res.decisions.values():
         say("  " + d.line())
     files = write_cycle(res, out, overwrite=overwrite, progress=note, command="voxlung demo",
-                        options={"size": size, "seed": seed, "method": method, "rtol": rtol})
+                        options={"size": size, "seed": seed, "method": method, "rtol": rtol},
+                        chain=chain)
     s = run_summary(res)
+    s["chain"] = chain_headline(chain)
     s["wall_s"] = round(time.perf_counter() - t0, 1)
+    h = s["chain"]
+    say(f"  chain: registration → model (E0 {h['E0_Pa']:.0f} Pa, Δp "
+        f"{h['pleural_pressure_Pa']:+.1f} Pa) → fusion (α {h['fusion_alpha']:.3g}) → E*" +
+        (f" (median error vs the phantom's E {h['E_star_median_relative_error_vs_truth']:.2f})"
+         if "E_star_median_relative_error_vs_truth" in h else ""))
+    for n, v in h.get("landmark_error_mm", {}).items():
+        say(f"    landmark error {n:<45s} {v:6.2f} mm")
     c = res.calibration
     its = ", ".join(f"{n} {i['iterations']}" for n, i in res.stats["solver"].items())
     say(f"  calibrated breath: pleural Δp {c['peak_pressure_Pa']:+.1f} Pa → tidal volume "

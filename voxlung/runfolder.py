@@ -18,6 +18,10 @@ Run folder::
     run.json                 completion marker, written LAST: {"status": "complete",
                              command, version, options, files, summary}
 
+A scene with a chain (``[registration]``, ``[fusion]``, ``[inverse]``) adds the chain's files
+(:data:`voxlung.chain_report.CHAIN_FILES`: fields, E*, landmark tables, figures and
+``report.md``) and its headline numbers to ``report.json``, ``summary.md`` and the marker.
+
 The folder is checked before anything is computed (by the commands). Everything is
 written into a staging folder first and moved into place at the end, the marker last, so a
 failure leaves no partial file behind and a folder without ``run.json`` is unfinished.
@@ -51,6 +55,12 @@ RUN_FILES = ("cycle.h5", "volume.csv", "landmarks.csv", "displacement_peak.nii.g
              "summary.md", MARKER)
 
 
+def _all_files() -> tuple[str, ...]:
+    from voxlung.chain_report import CHAIN_FILES
+
+    return RUN_FILES[:-1] + CHAIN_FILES + (MARKER,)
+
+
 def _bbox(mask: np.ndarray) -> tuple[slice, ...]:
     idx = np.argwhere(mask)
     lo, hi = idx.min(0), idx.max(0) + 1
@@ -71,15 +81,15 @@ def check_run_folder(out: str | Path, *, overwrite: bool = False,
 
     out = check_output_dir(out, what=what, overwrite=overwrite)
     if out.is_dir() and overwrite:
-        for name in RUN_FILES:
+        for name in _all_files():
             check_output_file(out / name, what="run file")
         (out / MARKER).unlink(missing_ok=True)
     return out
 
 
 def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
-                progress=None, command: str = "voxlung run", options: dict | None = None
-                ) -> list[str]:
+                progress=None, command: str = "voxlung run", options: dict | None = None,
+                chain=None) -> list[str]:
     """Write the run folder of a solved cycle (see the module docstring).
 
     Parameters
@@ -90,6 +100,9 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     overwrite : bool
     progress : callable ``str -> None``, optional
     command, options : recorded in the marker.
+    chain : ChainResult, optional
+        The end-to-end chain of the same scene (:func:`voxlung.chain.run_chain`): its files
+        join the folder, its numbers the reports.
 
     Returns
     -------
@@ -104,19 +117,43 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        _write_all(res, tmp, say)
+        _write_all(res, tmp, say, chain)
+        if chain is not None:
+            from voxlung.chain_report import write_chain
+
+            write_chain(chain, tmp, say)
         out.mkdir(parents=True, exist_ok=True)
-        files = [n for n in RUN_FILES if (tmp / n).is_file()]
+        files = [n for n in _all_files() if (tmp / n).is_file()]
         for name in files:
             os.replace(tmp / name, out / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     files.append(MARKER)
+    summary = run_summary(res)
+    if chain is not None:
+        summary["chain"] = chain_headline(chain)
     write_json(out / MARKER, {"status": "complete", "command": command,
                               "version": __version__, "options": options or {},
-                              "files": files, "summary": run_summary(res)},
+                              "files": files, "summary": summary},
                what="run record")
     return files
+
+
+def chain_headline(chain) -> dict:
+    """The chain's headline numbers (landmark error per field, E* error, times)."""
+    h = {"pleural_pressure_Pa": chain.pressure_Pa, "E0_Pa": chain.E0_Pa,
+         "fusion_alpha": chain.fusion.alpha, "timings_s": chain.timings_s}
+    if chain.validation is not None:
+        from voxlung.chain_report import overall_errors
+
+        h["landmark_error_mm"] = {n: v["mean"] for n, v in
+                                  overall_errors(chain.validation).items()}
+    err = chain.E_error()
+    if err is not None:
+        h["E_star_median_relative_error_vs_truth"] = err["median_relative_error"]
+    if chain.estimate is not None:
+        h["inverse_misfit_rms_mm"] = chain.estimate.misfit_rms_mm
+    return h
 
 
 def run_summary(res: CycleResult) -> dict:
@@ -133,7 +170,7 @@ def run_summary(res: CycleResult) -> dict:
             "effects_on": [k for k, d in res.decisions.items() if d.enabled]}
 
 
-def _write_all(res: CycleResult, d: Path, say) -> None:
+def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
     import h5py
 
     from voxlung import __version__
@@ -148,6 +185,8 @@ def _write_all(res: CycleResult, d: Path, say) -> None:
     bb = _bbox(lungs)
     k_peak = res.peak_index
     report = run_report(res)
+    if chain is not None:
+        report["chain"] = chain.summary()
     say(f"writing {nt} output times")
     opts = dict(compression="gzip", compression_opts=4, shuffle=True)
     with h5py.File(d / "cycle.h5", "w") as h:
@@ -213,7 +252,26 @@ def _write_all(res: CycleResult, d: Path, say) -> None:
                           lambda k: np.linalg.norm(res.displacement(k), axis=-1), nt, grid,
                           lungs, labels=labels, fps=1.0 / scene.time.dt_s)
     write_json(d / "report.json", report)
-    (d / "summary.md").write_text(summary_markdown(report), encoding="utf-8")
+    md = summary_markdown(report)
+    if chain is not None:
+        md += _chain_summary_md(chain)
+    (d / "summary.md").write_text(md, encoding="utf-8")
+
+
+def _chain_summary_md(chain) -> str:
+    h = chain_headline(chain)
+    lines = ["## End-to-end chain (details: report.md)", "",
+             f"- registration → homogeneous model E₀ = {h['E0_Pa']:.0f} Pa, calibrated "
+             f"pleural Δp {h['pleural_pressure_Pa']:+.1f} Pa to the registered volume change",
+             f"- fusion α = {h['fusion_alpha']:.3g}"]
+    if "inverse_misfit_rms_mm" in h:
+        lines.append(f"- inverse E*: misfit RMS {h['inverse_misfit_rms_mm']:.2f} mm" + (
+            f", median relative error against the phantom's E "
+            f"{h['E_star_median_relative_error_vs_truth']:.2f}"
+            if "E_star_median_relative_error_vs_truth" in h else ""))
+    for n, v in h.get("landmark_error_mm", {}).items():
+        lines.append(f"- landmark error, {n}: {v:.2f} mm")
+    return "\n".join(lines) + "\n"
 
 
 def run_report(res: CycleResult) -> dict:
