@@ -1,0 +1,842 @@
+"""Quasi-static Biot poroelasticity with Darcy flow on the voxel lattice (DESIGN §3).
+
+Equations (small strain, quasi-static; ``u`` displacement, ``p`` pore (air) pressure above
+the airway reference, σ' the drained elastic stress of the skeleton)::
+
+    ∇·(σ'(u) − α p I) + f = 0                                  (equilibrium)
+    ∂/∂t (p / M + α ∇·u) − ∇·((k / μ_f) ∇p) = 0                (fluid mass, Darcy)
+
+with the Biot–Willis coefficient ``α``, the Biot modulus ``M``
+(``1/M = φ/K_f + (α − φ)/K_s``; ``φ`` porosity, ``K_f`` the fluid's and ``K_s`` the
+grains' bulk modulus), permeability ``k`` (m²) and fluid viscosity ``μ_f`` (Pa·s). The
+drained bulk modulus is ``K_dr = E / (3 (1 − 2ν))``, the undrained one
+``K_u = K_dr + α² M``.
+
+Boundary conditions: the mechanics problem's loads and Dirichlet conditions (a
+:class:`~voxlung.mechanics.problem.MechanicsProblem`, scaled in time by ``load_factor``);
+for the flow, ``p = p_in(t)`` on the *drains* — voxels (the hilum: the airway opening, a
+stress-free inlet: the air pressure there acts on the skeleton, no traction is added) and/or
+boundary faces (a drained surface, e.g. the top of a Terzaghi column); every other boundary
+face is impermeable (no flux through the pleura).
+
+Discretisation — Q1 displacement / P0 pressure
+----------------------------------------------
+Displacement on the voxel corners (hex8, selective-reduced integration, the existing
+:class:`~voxlung.mechanics.operator.ElasticityOperator`), **pressure one value per voxel**.
+The coupling ``(B u)_e = α_e V ∇·u|_centre`` is the hex8 divergence row at the voxel centre
+— the same one-point rule the SRI elasticity uses for its volumetric part, so the
+undrained limit (``p = −α M ∇·u``) is exactly the SRI elasticity with ``λ_u = λ + α² M``
+(locking-free). Darcy flow is a cell-centred finite volume with two-point fluxes (TPFA)
+between face-neighbour voxels, transmissibility ``t_ef = A / (h/(2λ_e) + h/(2λ_f))``
+(``λ = k/μ_f`` the mobility; harmonic mean across a jump of k); a drained face adds
+``2 λ_e A / h`` to its voxel's diagonal. Why this pairing: on a voxel lattice the TPFA
+Darcy operator is the natural, locally mass-conservative flow discretisation (the air
+volume through the hilum balances the lung's volume change to round-off), and P0 pressure
+needs no pressure nodes on the pleura. Q1–P0 is not uniformly inf–sup stable: in the
+undrained, nearly incompressible limit (the lung: ``α² M / K_dr`` ≈ 60) it can show
+checkerboard pressures; measured here it does not (the undrained footing at ν_u → 0.5
+and Terzaghi's first tiny step stay monotone and free of zigzags: ``tests/test_poro.py``),
+so the stabilisation is off by default. The optional stabilisation adds to the mass balance the
+perturbation ``−β ∇·∇(∂p/∂t)`` with ``β = h² / (4 (λ + 2G))`` (Aguilar, Gaspar, Lisbona &
+Rodrigo, IJNME 75 (2008) 1282; Rodrigo, Gaspar, Hu & Zikatanov, CMAME 298 (2016) 183),
+discretised with the same TPFA stencil; it is O(h²) consistent and vanishes as h → 0.
+
+Time stepping — backward Euler (unconditionally stable), each step::
+
+    A u − Bᵀ p = f(t)
+    −B u − (S + Δt T + β L) p = −(B u_n + (S + β L) p_n) + (fluxes from the drains)
+
+with ``S = diag(V / M)`` and ``T`` the TPFA matrix. The first output time is the undrained
+response (a step with Δt = 0) to the loads at that time, from rest.
+
+Solvers:
+
+* ``"fixed-stress"`` split (Kim, Tchelepi & Juanes 2011; Mikelić & Wheeler 2013): the flow
+  step with the extra diagonal ``L = α²/K_dr`` (per voxel, times V), then the mechanics with
+  the new pressure — the multigrid-preconditioned CG of
+  :class:`~voxlung.mechanics.solvers.LinearSolver`, built **once** and re-used (warm
+  started) by every iteration of every step. Iterates until the relative change of both
+  ``p`` and ``B u`` is below ``tol``; iterations per step are reported. Converges for any
+  Δt; the contraction factor is about ``L / (1/M + L)`` in the undrained limit, so it slows
+  when the coupling strength ``α² M / K_dr`` is large and Δt small.
+* ``"monolithic"``: the block system assembled sparsely
+  (:meth:`ElasticityOperator.assemble` for the elasticity block) and factorised once per
+  Δt — the reference for small problems.
+
+Units: public surface mm, Pa, s, m² (permeability), Pa·s (viscosity); kernel units those of
+the mechanics problem (:mod:`voxlung.mechanics.units`), the mobility ``k/μ_f`` converted at
+one place (:meth:`BiotMaterial.mobility`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import KW_ONLY, dataclass, field
+
+import numba
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from voxlung.errors import ConvergenceError, InputError
+from voxlung.kernels import darcy as _kd
+from voxlung.lattice import FACE_SIDES, as_mask
+from voxlung.mechanics.loads import FaceSet
+from voxlung.mechanics.operator import PARALLEL_MIN_DOFS
+from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem
+from voxlung.mechanics.solvers import LinearSolver, pcg
+from voxlung.mechanics.units import UnitSystem
+
+__all__ = ["BiotMaterial", "PoroelasticProblem", "PoroSystem", "PoroSolution", "DarcyOperator",
+           "AIR_BULK_MODULUS_PA", "MIN_STEPS_PER_PERIOD", "solve_poroelastic"]
+
+#: Isothermal bulk modulus of air at one atmosphere, Pa (``K_f = p_atm``).
+AIR_BULK_MODULUS_PA = 101325.0
+
+#: A periodic drive needs at least this many backward-Euler steps per period (see
+#: :meth:`PoroelasticProblem.check_times`).
+MIN_STEPS_PER_PERIOD = 8
+
+
+def _time_function(f, name):
+    if f is None:
+        return lambda t: 1.0
+    if callable(f):
+        return f
+    try:
+        v = float(f)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number or a function of time t (s)") from None
+    if not np.isfinite(v):
+        raise InputError(f"{name} must be finite, got {f!r}")
+    return lambda t: v
+
+
+def _kernel(fn, size: int, *args):
+    """Call a parallel kernel, on one numba thread below ``PARALLEL_MIN_DOFS`` values: waking
+    the thread team costs more than a small product (measured 14 ms per call on the loaded
+    2-core machine for a 20-voxel column, against microseconds of work)."""
+    if size < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            return fn(*args)
+        finally:
+            numba.set_num_threads(threads)
+    return fn(*args)
+
+
+def _dt_key(dt: float) -> float:
+    """Time steps equal to 12 digits share one factorisation (linspace steps differ in the
+    last bits)."""
+    return float(f"{dt:.12g}")
+
+
+# =============================================================================== material
+@dataclass(frozen=True)
+class BiotMaterial:
+    """Biot parameters of the porous lung (public units).
+
+    Parameters
+    ----------
+    permeability_m2 : float or ndarray ``grid.shape``
+        Intrinsic permeability ``k`` (m²), > 0 in the lung. DESIGN §3: 1e-5 m².
+    viscosity_Pa_s : float
+        Fluid (air) dynamic viscosity ``μ_f`` (Pa·s), > 0. Air: 1.83e-5.
+    porosity : float
+        ``φ`` in (0, 1). Air in parenchyma: 0.99.
+    alpha : float
+        Biot–Willis coefficient ``α`` in (0, 1]; 1 for incompressible grains.
+    fluid_bulk_modulus_Pa : float
+        ``K_f`` (Pa); isothermal air 101 325 Pa.
+    solid_bulk_modulus_Pa : float
+        ``K_s`` (Pa); ``inf`` for incompressible grains.
+    biot_modulus_Pa : float, optional
+        ``M`` (Pa) given directly (overrides φ, K_f, K_s); ``inf`` for incompressible
+        constituents.
+    """
+
+    permeability_m2: float | np.ndarray = 1.0e-5
+    viscosity_Pa_s: float = 1.83e-5
+    porosity: float = 0.99
+    alpha: float = 1.0
+    fluid_bulk_modulus_Pa: float = AIR_BULK_MODULUS_PA
+    solid_bulk_modulus_Pa: float = np.inf
+    biot_modulus_Pa: float | None = None
+
+    def __post_init__(self):
+        k = np.asarray(self.permeability_m2, dtype=np.float64)
+        if not np.all(np.isfinite(k)) or np.any(k <= 0):
+            raise InputError(f"permeability must be > 0 m² and finite (got min "
+                             f"{float(np.min(k)):g}); the parenchyma's is about 1e-5 m²")
+        if not (np.isfinite(self.viscosity_Pa_s) and self.viscosity_Pa_s > 0):
+            raise InputError(f"viscosity must be > 0 Pa·s, got {self.viscosity_Pa_s!r} "
+                             "(air: 1.83e-5)")
+        if not (0.0 < self.porosity < 1.0):
+            raise InputError(f"porosity must lie in (0, 1), got {self.porosity!r} "
+                             "(parenchyma: 0.99)")
+        if not (0.0 < self.alpha <= 1.0):
+            raise InputError(f"Biot coefficient alpha must lie in (0, 1], got {self.alpha!r}")
+        if not (self.fluid_bulk_modulus_Pa > 0):
+            raise InputError("fluid_bulk_modulus_Pa must be > 0")
+        if not (self.solid_bulk_modulus_Pa > 0):
+            raise InputError("solid_bulk_modulus_Pa must be > 0 (inf: incompressible grains)")
+        if self.biot_modulus_Pa is not None and not (self.biot_modulus_Pa > 0):
+            raise InputError(f"biot_modulus_Pa must be > 0, got {self.biot_modulus_Pa!r}")
+        if self.alpha < self.porosity and self.biot_modulus_Pa is None:
+            raise InputError(f"alpha = {self.alpha} < porosity = {self.porosity}: then "
+                             "1/M = φ/K_f + (α − φ)/K_s can be negative; give biot_modulus_Pa")
+
+    @property
+    def inverse_biot_modulus(self) -> float:
+        """``1/M`` (1/Pa): ``φ/K_f + (α − φ)/K_s``, or ``1/biot_modulus_Pa``."""
+        if self.biot_modulus_Pa is not None:
+            return 1.0 / self.biot_modulus_Pa
+        return (self.porosity / self.fluid_bulk_modulus_Pa
+                + (self.alpha - self.porosity) / self.solid_bulk_modulus_Pa)
+
+    def mobility(self, units: UnitSystem) -> np.ndarray:
+        """``k / μ_f`` in kernel units (length² / (stress · s)): m² → kernel length², Pa·s →
+        kernel stress · s."""
+        per_m = 1000.0 * units.length_per_mm
+        return np.asarray(self.permeability_m2, dtype=np.float64) * per_m ** 2 / (
+            self.viscosity_Pa_s * units.stress_per_pa)
+
+
+# =============================================================================== flow operator
+class DarcyOperator:
+    """The TPFA Darcy operator on the voxels of a (cropped) lattice, matrix-free.
+
+    ``apply(p) = W (D + T) W p`` where ``T`` is the two-point flux operator with face
+    transmissibilities ``tx, ty, tz`` (see :mod:`voxlung.kernels.darcy`), ``D`` a cell
+    diagonal and ``W`` the 0/1 mask of free (unknown) cells.
+
+    Parameters
+    ----------
+    tx, ty, tz : ndarray
+        Face transmissibilities, shapes ``(nz, ny, nx−1)``, ``(nz, ny−1, nx)``,
+        ``(nz−1, ny, nx)`` (kernel length³ / (stress · s) for Darcy; any consistent unit).
+    diag : ndarray ``(nz, ny, nx)``
+    free : ndarray of bool ``(nz, ny, nx)``
+    """
+
+    def __init__(self, tx, ty, tz, diag, free):
+        self.tx, self.ty, self.tz = (np.ascontiguousarray(t, np.float64) for t in (tx, ty, tz))
+        self.diag = np.ascontiguousarray(diag, np.float64)
+        self.free = np.asarray(free, dtype=bool)
+        self.w = self.free.astype(np.float64)
+        self.shape = self.diag.shape
+
+    @property
+    def n_free(self) -> int:
+        return int(self.free.sum())
+
+    def apply(self, p, out=None, *, constrained: bool = True):
+        """``out = W (D + T) W p`` (or the unconstrained ``(D + T) p``)."""
+        p = np.asarray(p, dtype=np.float64).reshape(self.shape)
+        if constrained:
+            p = p * self.w
+        if out is None:
+            out = np.empty(self.shape)
+        _kernel(_kd.tpfa_apply, p.size, p, self.tx, self.ty, self.tz, self.diag, out)
+        if constrained:
+            out *= self.w
+        return out
+
+    def apply_masked(self, p, out):
+        return self.apply(p, out)
+
+    def assemble(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """The constrained operator on the free cells as CSR ``(n, n)`` and the flat cell
+        indices of the ``n`` free cells (in order)."""
+        cells = np.flatnonzero(self.free)
+        new = -np.ones(self.free.size, dtype=np.int64)
+        new[cells] = np.arange(cells.size)
+        idx = np.arange(self.free.size).reshape(self.shape)
+        rows, cols, vals = [new[cells]], [new[cells]], [self.diag.reshape(-1)[cells]]
+        dg = np.zeros(self.shape)
+        for t, ax in ((self.tx, 2), (self.ty, 1), (self.tz, 0)):
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[ax] = slice(0, -1)
+            hi[ax] = slice(1, None)
+            a, b = idx[tuple(lo)].ravel(), idx[tuple(hi)].ravel()
+            tv = t.ravel()
+            dg[tuple(lo)] += t
+            dg[tuple(hi)] += t
+            ok = (tv != 0) & self.free.reshape(-1)[a] & self.free.reshape(-1)[b]
+            rows += [new[a[ok]], new[b[ok]]]
+            cols += [new[b[ok]], new[a[ok]]]
+            vals += [-tv[ok], -tv[ok]]
+        rows.append(new[cells])
+        cols.append(new[cells])
+        vals.append(dg.reshape(-1)[cells])
+        n = cells.size
+        M = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(n, n))
+        return M, cells
+
+
+def _face_transmissibility(coef, mask, h):
+    """Harmonic-mean TPFA transmissibilities of a per-voxel coefficient ``coef`` (mobility):
+    ``A / (h/(2 c_e) + h/(2 c_f))``, zero where either voxel is outside ``mask``."""
+    out = []
+    for comp, ax in ((0, 2), (1, 1), (2, 0)):
+        area = float(np.prod([h[c] for c in range(3) if c != comp]))
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[ax] = slice(0, -1)
+        hi[ax] = slice(1, None)
+        ce, cf = coef[tuple(lo)], coef[tuple(hi)]
+        both = mask[tuple(lo)] & mask[tuple(hi)]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(both, 2.0 * area * ce * cf / (h[comp] * (ce + cf)), 0.0)
+        out.append(np.nan_to_num(t))
+    return out
+
+
+# =============================================================================== declaration
+@dataclass(frozen=True, eq=False)
+class PoroelasticProblem:
+    """A quasi-static poroelastic problem (an immutable declaration; public units).
+
+    Parameters
+    ----------
+    mechanics : MechanicsProblem
+        Grid, lung mask, E (Pa), ν (the *drained* Poisson's ratio), anchors and Dirichlet
+        conditions, loads. Its loads and prescribed displacements are scaled by
+        ``load_factor(t)``.
+    material : BiotMaterial
+    drain_voxels : ndarray of bool ``grid.shape``, optional
+        Voxels where the pore pressure is prescribed, ``p = inlet_pressure(t)``: the hilum
+        (airway opening). Must be non-empty and inside the mask.
+    drain_faces : FaceSet, optional
+        Boundary faces with ``p = inlet_pressure(t)`` (a drained surface).
+    load_factor : callable ``t (s) -> float`` or float, optional
+        Time function of the mechanics loads (default 1 at all times).
+    inlet_pressure : callable ``t -> Pa`` or float
+        Air pressure at the drains (relative to the reference state), Pa. Default 0.
+    extra_loads : tuple of (MechanicsProblem, time function)
+        Further load patterns on the same lattice and constraints (e.g. gravity with its
+        ramp); their loads add ``factor(t) ·`` their load.
+    stabilisation : float
+        Multiplier of the optional pressure stabilisation ``β = h²/(4(λ + 2G))``; 0 (the
+        default) turns it off — Q1–P0 with TPFA showed no oscillation in the tests
+        (``tests/test_poro.py``: undrained incompressible footing, Terzaghi's first step).
+    period_s : float, optional
+        Period of a periodic drive; then every time step must be ≤ period / 8.
+    """
+
+    mechanics: MechanicsProblem
+    material: BiotMaterial
+    _: KW_ONLY
+    drain_voxels: np.ndarray | None = None
+    drain_faces: FaceSet | None = None
+    load_factor: Callable | float | None = None
+    inlet_pressure: Callable | float = 0.0
+    extra_loads: tuple = ()
+    stabilisation: float = 0.0
+    period_s: float | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.mechanics, MechanicsProblem):
+            raise InputError("mechanics must be a MechanicsProblem")
+        if not isinstance(self.material, BiotMaterial):
+            raise InputError("material must be a BiotMaterial")
+        mask = self.mechanics.mask
+        k = np.asarray(self.material.permeability_m2)
+        if k.ndim and k.shape != mask.shape:
+            raise InputError(f"permeability has shape {k.shape}; expected a number or "
+                             f"{mask.shape} (z, y, x)")
+        if self.drain_voxels is not None:
+            d = as_mask(self.drain_voxels, "drain_voxels (hilum)")
+            if d.shape != mask.shape:
+                raise InputError(f"drain_voxels (hilum) has shape {d.shape}, but the grid is "
+                                 f"{mask.shape}")
+            if not d.any():
+                raise InputError("the hilum (drain_voxels) is empty: the air needs an opening "
+                                 "where its pressure is prescribed; check the hilum label")
+            out = d & ~mask
+            if out.any():
+                raise InputError(f"the hilum (drain_voxels) has {int(out.sum())} of "
+                                 f"{int(d.sum())} voxels outside the lung mask: the airway "
+                                 "opening must be lung voxels (intersect the label with the "
+                                 "lungs)")
+            object.__setattr__(self, "drain_voxels", np.array(d, dtype=bool))
+        if self.drain_faces is not None:
+            if not isinstance(self.drain_faces, FaceSet):
+                raise InputError("drain_faces must be a FaceSet")
+            self.drain_faces.check(mask.shape)
+        if not (np.isfinite(self.stabilisation) and self.stabilisation >= 0):
+            raise InputError(f"stabilisation must be >= 0, got {self.stabilisation!r}")
+        if self.period_s is not None and not (self.period_s > 0):
+            raise InputError(f"period_s must be > 0 s, got {self.period_s!r}")
+        for item in self.extra_loads:
+            if not (isinstance(item, tuple) and len(item) == 2
+                    and isinstance(item[0], MechanicsProblem)):
+                raise InputError("extra_loads must be pairs (MechanicsProblem, time function)")
+
+    def check_times(self, times) -> np.ndarray:
+        """Validate the output times (s): finite, strictly increasing; with a period, no step
+        longer than ``period / MIN_STEPS_PER_PERIOD``.
+
+        Why the limit: backward Euler is unconditionally stable but first order — it damps
+        and delays a periodic drive. For the airflow driven at ``ω = 2π/T`` its error is
+        about ``ω Δt / 2``: 8 steps per period (``ω Δt = π/4``) is a ~40 % phase error of
+        the flow already (measured in ``benchmarks/bench_poro.py``); a longer step cannot
+        represent the waveform at all (an inhale of 2 s in one step), so it is refused
+        rather than returning a smooth but wrong cycle.
+        """
+        t = np.asarray(times, dtype=np.float64).reshape(-1)
+        if t.size < 1 or not np.all(np.isfinite(t)):
+            raise InputError("times must be a non-empty array of finite times (s)")
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            raise InputError("times must increase strictly (a time step dt ≤ 0 s)")
+        if self.period_s is not None and dt.size:
+            lim = self.period_s / MIN_STEPS_PER_PERIOD
+            if dt.max() > lim * (1 + 1e-12):
+                raise InputError(
+                    f"time step {dt.max():g} s is too large for backward Euler on a periodic "
+                    f"drive of period {self.period_s:g} s: use dt ≤ period/"
+                    f"{MIN_STEPS_PER_PERIOD} = {lim:g} s (the scheme is stable for any dt, "
+                    "but first order: it smears the waveform and lags the airflow by about "
+                    "ω·dt/2)")
+        return t
+
+    def discretise(self) -> PoroSystem:
+        """The discrete system (kernel units, cropped lattice)."""
+        return PoroSystem(self)
+
+
+# =============================================================================== system
+class PoroSystem:
+    """Discrete Q1–P0 Biot system of a :class:`PoroelasticProblem` (kernel units, lattice
+    frame, the mechanics problem's cropped lattice). Holds the mechanics
+    :class:`LinearSolver` (built once) and the flow factorisations (one per Δt)."""
+
+    def __init__(self, problem: PoroelasticProblem):
+        self.problem = problem
+        mech: DiscreteSystem = problem.mechanics.discretise()
+        self.mech = mech
+        self.units = u = mech.units
+        op = mech.operator
+        self.h = h = op.spacing
+        self.vol = float(np.prod(h))
+        mask = mech.mask
+        self.mask = mask
+        vs = tuple(slice(a, b) for a, b in zip(mech.offset, mech.stop, strict=True))
+        self.vs = vs
+        mat = problem.material
+        # loads: (rhs, prescribed, factor)
+        self.loads = [(mech.rhs, mech.prescribed,
+                       _time_function(problem.load_factor, "load_factor"))]
+        for mp, f in problem.extra_loads:
+            s = mp.discretise()
+            if s.operator.shape != op.shape or np.any(s.operator.free != op.free):
+                raise InputError("extra_loads must share the lattice and constraints of the "
+                                 "mechanics problem (same mask, anchors, Dirichlet nodes)")
+            self.loads.append((s.rhs, s.prescribed, _time_function(f, "extra load factor")))
+        self.inlet = _time_function(problem.inlet_pressure, "inlet_pressure")
+        self.inlet_kernel = lambda t: float(u.stress(self.inlet(t)))
+        # cells
+        k = np.asarray(mat.permeability_m2, dtype=np.float64)
+        mob = np.broadcast_to(mat.mobility(u) if k.ndim == 0 else
+                              BiotMaterial.mobility(mat, u)[vs], mask.shape)
+        mob = np.where(mask, mob, 0.0)
+        self.mobility = mob
+        fixed = np.zeros(mask.shape, dtype=bool)
+        if problem.drain_voxels is not None:
+            fixed = problem.drain_voxels[vs] & mask
+        self.fixed = fixed
+        self.free = mask & ~fixed
+        self.t_mob = _face_transmissibility(mob, mask, h)
+        g = np.zeros(mask.shape)
+        if problem.drain_faces is not None:
+            faces = problem.drain_faces.select(mask, vs)
+            for comp, side in FACE_SIDES:
+                area = float(np.prod([h[c] for c in range(3) if c != comp]))
+                g += faces[(comp, side)] * (2.0 * mob * area / h[comp])
+        self.g_drain = np.where(mask, g, 0.0)
+        E = op.E
+        nu = op.nu
+        lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+        G = E / (2 * (1 + nu))
+        self.K_dr = np.where(mask, lam + 2.0 * G / 3.0, 0.0)
+        Mc = lam + 2 * G
+        self.alpha = mat.alpha
+        self.S = np.where(mask, self.vol * mat.inverse_biot_modulus / u.stress_per_pa, 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.L_fs = np.where(mask, self.vol * mat.alpha ** 2 / self.K_dr, 0.0)
+        # stabilisation β L: face coefficient V · 2/(Mc_e + Mc_f) / 4, times the multiplier
+        self.t_stab = []
+        for ax in (2, 1, 0):
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[ax] = slice(0, -1)
+            hi[ax] = slice(1, None)
+            both = mask[tuple(lo)] & mask[tuple(hi)]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = np.where(both, problem.stabilisation * self.vol * 0.5
+                             / (Mc[tuple(lo)] + Mc[tuple(hi)]), 0.0)
+            self.t_stab.append(np.nan_to_num(s))
+        self._mech_solver: LinearSolver | None = None
+        self._flow = {}
+        self._mono = {}
+        self.mech_solve_info = []
+
+    # ------------------------------------------------------------------ coupling
+    def B(self, u_all: np.ndarray) -> np.ndarray:
+        """``(B u)_e = α V ∇·u`` per voxel (kernel length³), zero outside the mask."""
+        out = np.empty(self.mask.shape)
+        _kernel(_kd.voxel_divergence, u_all.size, np.ascontiguousarray(u_all), *self.h, out)
+        out *= self.alpha * self.vol
+        out *= self.mask
+        return out
+
+    def Bt(self, p: np.ndarray) -> np.ndarray:
+        """``Bᵀ p``: nodal force ``α V p_e ∂N_a/∂x`` (kernel force), on the free DOFs."""
+        op = self.mech.operator
+        out = np.empty(op.shape)
+        q = np.ascontiguousarray(np.where(self.mask, p, 0.0) * (self.alpha * self.vol))
+        _kernel(_kd.divergence_transpose, out.size, q, *self.h, out)
+        out *= op.free
+        return out
+
+    def mech_rhs(self, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Mechanics right-hand side ``W (f(t) − A u_D(t))`` and ``u_D(t)`` (or None)."""
+        rhs = np.zeros(self.mech.operator.shape)
+        uD = None
+        for r, pres, f in self.loads:
+            a = float(f(t))
+            if a:
+                rhs += a * r
+                if pres is not None:
+                    uD = a * pres if uD is None else uD + a * pres
+        return rhs, uD
+
+    def mech_solver(self, method="gmg", options=None) -> LinearSolver:
+        if self._mech_solver is None:
+            self._mech_solver = LinearSolver(self.mech, method, options)
+        return self._mech_solver
+
+    # ------------------------------------------------------------------ flow step
+    def flow_operator(self, dt: float, *, fixed_stress: bool) -> DarcyOperator:
+        """Step operator ``S (+ L) + Δt (T + G_drain) + β L_h`` on the free cells."""
+        t = [dt * a + b for a, b in zip(self.t_mob, self.t_stab, strict=True)]
+        diag = self.S + dt * self.g_drain
+        if fixed_stress:
+            diag = diag + self.L_fs
+        return DarcyOperator(*t, diag, self.free)
+
+    def _flow_solver(self, dt, method):
+        key = (_dt_key(dt), method)
+        if key not in self._flow:
+            op = self.flow_operator(dt, fixed_stress=True)
+            t0 = time.perf_counter()
+            M, cells = op.assemble()
+            if method == "direct":
+                lu = spla.splu(M.tocsc())
+
+                def prec(r, out, lu=lu, cells=cells):
+                    out[...] = 0.0
+                    out.reshape(-1)[cells] = lu.solve(r.reshape(-1)[cells])
+                    return out
+            else:
+                import pyamg
+
+                ml = pyamg.smoothed_aggregation_solver(M.tocsr(), max_coarse=500)
+                Mp = ml.aspreconditioner()
+
+                def prec(r, out, Mp=Mp, cells=cells):
+                    out[...] = 0.0
+                    out.reshape(-1)[cells] = Mp @ r.reshape(-1)[cells]
+                    return out
+            self._flow[key] = (op, prec, time.perf_counter() - t0)
+        return self._flow[key]
+
+    def drain_pressure(self, t: float) -> np.ndarray:
+        """Cell field with ``p_in(t)`` on the drain voxels, zero elsewhere (kernel)."""
+        return np.where(self.fixed, self.inlet_kernel(t), 0.0)
+
+    def flow_rhs(self, dt, t, u_n, p_n):
+        """The step's flow right-hand side without the ``−B u`` term (free cells): storage,
+        stabilisation memory and the drains' contributions (kernel length³)."""
+        p_fix = self.drain_pressure(t)
+        stab = DarcyOperator(*self.t_stab, np.zeros(self.mask.shape), self.mask)
+        noL = self.flow_operator(dt, fixed_stress=False)
+        rhs = self.S * p_n + self.B(u_n) + stab.apply(p_n, constrained=False)
+        rhs -= noL.apply(p_fix, constrained=False)
+        rhs += dt * self.g_drain * self.inlet_kernel(t)
+        return rhs * self.free
+
+    def outflow(self, dt, t, p_all, p_n):
+        """Fluid volume leaving the free cells over the step (to the drain voxels and through
+        the drained faces), kernel length³: ``Σ_free [Δt (T + G) p − Δt g p_in + β L Δp]``."""
+        T = DarcyOperator(*self.t_mob, self.g_drain, self.mask)
+        stab = DarcyOperator(*self.t_stab, np.zeros(self.mask.shape), self.mask)
+        q = dt * (T.apply(p_all, constrained=False) - self.g_drain * self.inlet_kernel(t))
+        q += stab.apply(p_all - p_n, constrained=False)
+        return float(np.sum(q[self.free]))
+
+    # ------------------------------------------------------------------ steps
+    def step_fixed_stress(self, dt, t, u_n, p_n, x_prev, *, tol, maxiter, mech_method,
+                          mech_options, mech_rtol, flow_method):
+        """One backward-Euler step by the fixed-stress split. Returns
+        ``(u_all, p_all, x, iterations, history)``."""
+        if dt == 0.0 and np.any(self.S[self.free] <= 0):
+            raise InputError(
+                "the fixed-stress split cannot take the undrained (Δt = 0) step with "
+                "incompressible constituents (1/M = 0: its contraction factor is 1); use "
+                "scheme='monolithic', or start the times from rest with zero load")
+        op, prec, _ = self._flow_solver(dt, flow_method)
+        solver = self.mech_solver(mech_method, mech_options)
+        rhs_base = self.flow_rhs(dt, t, u_n, p_n)
+        frhs, uD = self.mech_rhs(t)
+        p_fix = self.drain_pressure(t)
+        x = x_prev.copy()
+        u_all = x + (uD if uD is not None else 0.0)
+        p = np.where(self.free, p_n, 0.0) + p_fix
+        hist = []
+        for it in range(1, maxiter + 1):
+            Bu = self.B(u_all)
+            r = rhs_base - Bu * self.free + self.L_fs * np.where(self.free, p, 0.0) * self.free
+            pf, info = pcg(op.apply_masked, r, prec, x0=np.where(self.free, p, 0.0),
+                           rtol=min(1e-12, tol * 1e-3), maxiter=200)
+            p_new = pf * self.free + p_fix
+            b = frhs + self.Bt(p_new)
+            x, minfo = solver.solve(b, x0=x, rtol=mech_rtol, maxiter=1000)
+            self.mech_solve_info.append(minfo.iterations)
+            u_new = x + (uD if uD is not None else 0.0)
+            Bn = self.B(u_new)
+            dp = np.linalg.norm((p_new - p)[self.mask])
+            db = np.linalg.norm((Bn - Bu)[self.mask])
+            sp_ = max(np.linalg.norm(p_new[self.mask]), 1e-300)
+            sb = max(np.linalg.norm(Bn[self.mask]), 1e-300)
+            err = max(dp / sp_ if dp else 0.0, db / sb if db else 0.0)
+            hist.append(err)
+            p, u_all = p_new, u_new
+            if err <= tol:
+                return u_all, p, x, it, hist
+        raise ConvergenceError(
+            f"fixed-stress split: no convergence in {maxiter} iterations at t = {t:g} s "
+            f"(relative change {hist[-1]:.2e} > tol {tol:.1e}); the coupling "
+            "α²M/K_dr is strong for this Δt: take a larger Δt, a larger maxiter, or "
+            "scheme='monolithic' on a small problem", hist)
+
+    def _monolithic_factor(self, dt):
+        key = _dt_key(dt)
+        if key in self._mono:
+            return self._mono[key]
+        op = self.mech.operator
+        A, nodes = op.assemble(compress=True)
+        A = A.tocsr()
+        nn = int(np.prod(op.node_shape))
+        new = -np.ones(nn, dtype=np.int64)
+        new[nodes] = np.arange(nodes.size)
+        cells = np.flatnonzero(self.free)
+        nz, ny, nx = self.mask.shape
+        kk, jj, ii = np.unravel_index(cells, self.mask.shape)
+        freed = op.free.reshape(nn, 3)
+        rows, cols, vals = [], [], []
+        c = self.alpha * self.vol * 0.25 / np.asarray(self.h)
+        for a in range(8):
+            di, dj, dk = a & 1, (a >> 1) & 1, (a >> 2) & 1
+            node = np.ravel_multi_index((kk + dk, jj + dj, ii + di), op.node_shape)
+            for comp, s in ((0, 2 * di - 1), (1, 2 * dj - 1), (2, 2 * dk - 1)):
+                ok = freed[node, comp] > 0
+                rows.append(np.arange(cells.size)[ok])
+                cols.append(3 * new[node[ok]] + comp)
+                vals.append(np.full(int(ok.sum()), s * c[comp]))
+        Bm = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(cells.size, 3 * nodes.size))
+        C, cells2 = self.flow_operator(dt, fixed_stress=False).assemble()
+        assert np.array_equal(cells, cells2)
+        K = sp.bmat([[A, -Bm.T], [-Bm, -C]], format="csc")
+        lu = spla.splu(K)
+        self._mono[key] = (lu, nodes, cells)
+        return self._mono[key]
+
+    def step_monolithic(self, dt, t, u_n, p_n):
+        """One backward-Euler step of the assembled block system (direct solve)."""
+        lu, nodes, cells = self._monolithic_factor(dt)
+        op = self.mech.operator
+        frhs, uD = self.mech_rhs(t)
+        p_fix = self.drain_pressure(t)
+        bu = (frhs + self.Bt(p_fix)).reshape(-1, 3)[nodes].reshape(-1)
+        fr = self.flow_rhs(dt, t, u_n, p_n)
+        if uD is not None:
+            fr = fr - self.B(uD) * self.free
+        rhs = np.concatenate([bu, -fr.reshape(-1)[cells]])
+        sol = lu.solve(rhs)
+        x = np.zeros(op.shape)
+        x.reshape(-1, 3)[nodes] = sol[:3 * nodes.size].reshape(-1, 3)
+        x *= op.free
+        p = p_fix.copy()
+        p.reshape(-1)[cells] = sol[3 * nodes.size:]
+        u_all = x + (uD if uD is not None else 0.0)
+        return u_all, p, x
+
+    # ------------------------------------------------------------------ run
+    def run(self, times, *, scheme="fixed-stress", tol=1e-8, maxiter=200, mech_method="gmg",
+            mech_options=None, mech_rtol=None, flow_method="direct", progress=None
+            ) -> PoroSolution:
+        """Step through ``times`` (s); see :func:`solve_poroelastic`."""
+        if scheme not in ("fixed-stress", "monolithic"):
+            raise InputError(f"scheme must be 'fixed-stress' or 'monolithic', got {scheme!r}")
+        if flow_method not in ("direct", "amg"):
+            raise InputError(f"flow_method must be 'direct' or 'amg', got {flow_method!r}")
+        if not (0 < tol < 1):
+            raise InputError(f"tol must be in (0, 1), got {tol!r}")
+        t_all = self.problem.check_times(times)
+        mech_rtol = mech_rtol or min(1e-10, tol * 1e-2)
+        op = self.mech.operator
+        u_n = np.zeros(op.shape)
+        p_n = np.zeros(self.mask.shape)
+        x = np.zeros(op.shape)
+        us, ps, iters, hists, out_vol = [], [], [], [], []
+        cum = 0.0
+        t_prev = None
+        t0 = time.perf_counter()
+        for n, t in enumerate(t_all):
+            dt = 0.0 if t_prev is None else float(t - t_prev)
+            if scheme == "fixed-stress":
+                u_all, p, x, it, hist = self.step_fixed_stress(
+                    dt, float(t), u_n, p_n, x, tol=tol, maxiter=maxiter,
+                    mech_method=mech_method, mech_options=mech_options, mech_rtol=mech_rtol,
+                    flow_method=flow_method)
+            else:
+                u_all, p, x = self.step_monolithic(dt, float(t), u_n, p_n)
+                it, hist = 1, []
+            cum += self.outflow(dt, float(t), p, p_n)
+            us.append(u_all * op.active[..., None])
+            ps.append(np.where(self.mask, p, 0.0))
+            iters.append(it)
+            hists.append(hist)
+            out_vol.append(cum)
+            u_n, p_n, t_prev = u_all, p, t
+            if progress is not None:
+                progress(n, float(t), it)
+        return PoroSolution(self, t_all, np.array(us), np.array(ps), iters, hists,
+                            np.array(out_vol), scheme, time.perf_counter() - t0)
+
+
+# =============================================================================== solution
+@dataclass(eq=False)
+class PoroSolution:
+    """Result of a poroelastic run.
+
+    Attributes
+    ----------
+    times_s : ndarray (n_t,)
+    iterations : list of int
+        Fixed-stress iterations per step (1 for the monolithic scheme).
+    histories : list of list of float
+        Fixed-stress relative change per iteration, per step.
+    scheme : str
+    wall_s : float
+    """
+
+    system: PoroSystem = field(repr=False)
+    times_s: np.ndarray
+    _u: np.ndarray = field(repr=False)
+    _p: np.ndarray = field(repr=False)
+    iterations: list
+    histories: list = field(repr=False)
+    _outflow: np.ndarray = field(repr=False)
+    scheme: str = "fixed-stress"
+    wall_s: float = 0.0
+
+    @property
+    def grid(self):
+        return self.system.mech.grid
+
+    @property
+    def node_grid(self):
+        return self.system.mech.node_grid
+
+    @property
+    def pressure(self) -> np.ndarray:
+        """Pore pressure per voxel, Pa, ``(n_t,) + grid.shape`` (zero outside the mask)."""
+        s = self.system
+        out = np.zeros((len(self.times_s),) + s.mech.grid.shape)
+        out[(slice(None),) + s.vs] = self._p / s.units.stress_per_pa
+        return out
+
+    @property
+    def pressure_cropped(self) -> np.ndarray:
+        """Pore pressure, Pa, on the cropped lattice ``(n_t,) + system.mask.shape``."""
+        return self._p / self.system.units.stress_per_pa
+
+    @property
+    def nodal_displacement(self) -> np.ndarray:
+        """u at the nodes of :attr:`node_grid`, mm, LPS components, ``(n_t, …, 3)``."""
+        s = self.system
+        return s.mech.grid.vector_to_world(s.units.displacement_to_mm(self._u))
+
+    @property
+    def volume_change_ml(self) -> np.ndarray:
+        """Lung (skeleton) volume change ``∫ ∇·u dV`` over time, mL ``(n_t,)``."""
+        s = self.system
+        v = [np.sum(s.B(u)) / s.alpha for u in self._u]
+        return np.array(v) / (1000.0 * s.units.length_per_mm) ** 3 * 1e6
+
+    @property
+    def air_outflow_ml(self) -> np.ndarray:
+        """Cumulative air volume that left the free voxels through the drains, mL ``(n_t,)``
+        (negative: inflow). With the drain voxels' own content change (see
+        :attr:`air_through_drains_ml`)."""
+        return self._outflow / (1000.0 * self.system.units.length_per_mm) ** 3 * 1e6
+
+    @property
+    def air_through_drains_ml(self) -> np.ndarray:
+        """Cumulative air volume out through the airway (the drains), mL ``(n_t,)``: flux out
+        of the free voxels minus what the drain voxels themselves stored
+        (``α ∇·u + p/M`` of the drain voxels)."""
+        s = self.system
+        stored = np.array([np.sum((s.B(u) + s.S * p)[s.fixed]) for u, p in
+                           zip(self._u, self._p, strict=True)])
+        # the rest state stores nothing, so the content change is the content itself
+        return (self._outflow - stored) / (1000.0 * s.units.length_per_mm) ** 3 * 1e6
+
+    def summary(self) -> dict:
+        it = np.asarray(self.iterations)
+        return {"scheme": self.scheme, "steps": len(self.times_s),
+                "iterations_mean": float(it.mean()), "iterations_max": int(it.max()),
+                "wall_s": self.wall_s,
+                "peak_pressure_Pa": float(np.abs(self.pressure_cropped).max()),
+                "mech_cg_iterations": list(self.system.mech_solve_info)}
+
+
+def solve_poroelastic(problem: PoroelasticProblem, times, *, scheme: str = "fixed-stress",
+                      tol: float = 1e-8, maxiter: int = 200, mech_method: str = "gmg",
+                      mech_options: dict | None = None, mech_rtol: float | None = None,
+                      flow_method: str = "direct", progress=None) -> PoroSolution:
+    """Solve a poroelastic problem at the output ``times``.
+
+    Parameters
+    ----------
+    problem : PoroelasticProblem
+    times : array_like (n_t,), s
+        Strictly increasing. The state at ``times[0]`` is the undrained response (Δt = 0)
+        to the loads at that time; then one backward-Euler step per interval.
+    scheme : {"fixed-stress", "monolithic"}
+    tol : float
+        Fixed-stress stop: relative change of ``p`` and of ``B u`` per iteration.
+    maxiter : int
+        Fixed-stress iterations per step (:class:`~voxlung.errors.ConvergenceError` beyond).
+    mech_method, mech_options, mech_rtol
+        The mechanics :class:`~voxlung.mechanics.solvers.LinearSolver` (built once) and its
+        CG tolerance (default ``min(1e-10, tol/100)``).
+    flow_method : {"direct", "amg"}
+        Preconditioner of the flow CG: a sparse LU (exact) or pyamg smoothed aggregation.
+
+    Returns
+    -------
+    PoroSolution
+    """
+    return problem.discretise().run(times, scheme=scheme, tol=tol, maxiter=maxiter,
+                                    mech_method=mech_method, mech_options=mech_options,
+                                    mech_rtol=mech_rtol, flow_method=flow_method,
+                                    progress=progress)
