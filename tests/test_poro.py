@@ -311,3 +311,69 @@ def test_undrained_step_with_incompressible_constituents_needs_the_monolithic_sc
     prob = PoroelasticProblem(mech, mat, drain_voxels=hilum)
     with pytest.raises(InputError, match="monolithic"):
         solve_poroelastic(prob, [0.0, 0.1])
+
+
+# ----------------------------------------------------------------------------- the scene effect
+def _toy_scene(dt_s=0.1, **material):
+    from voxlung.scene import parse_scene
+
+    return parse_scene({
+        "scene": {"name": "poro-toy"}, "volume": {"source": "phantom"},
+        "material": {"E": 1000.0, "density": 250.0, **material},
+        "loading": {"calibrate": "volume", "target_volume_ml": 15.0},
+        "time": {"dt_s": dt_s, "period_s": 1.0, "inhale_s": 0.4}, "solver": {"rtol": 1e-10},
+        "effects": {"nonlinear_geometry": False, "gravity": False, "inertia": False}})
+
+
+@pytest.fixture(scope="module")
+def small_lungs():
+    from voxlung.pipeline import ellipsoid_lungs
+
+    return ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
+
+
+def test_seed_parameters_stay_drained_and_poroelasticity_is_built(small_lungs):
+    from voxlung.effects import BUILT_EFFECTS, decide_effects
+    from voxlung.pipeline import scene_numbers
+    from voxlung.scene import parse_scene
+
+    assert "poroelastic" in BUILT_EFFECTS
+    seed = parse_scene({"material": {"E": 1000.0, "density": 700.0}})  # k 1e-5, μ 1.83e-5, 5 s
+    assert seed.material.permeability_m2 == 1e-5 and seed.time.period_s == 5.0
+    d = decide_effects(seed, scene_numbers(seed, small_lungs))["poroelastic"]
+    assert not d.enabled and "drained" in d.reason and d.number < 1e-3
+
+
+def test_poroelastic_breathing_cycle_air_through_the_hilum_is_the_volume_change(small_lungs):
+    """k = 3e-10 m², period 1 s: t_c/T ≈ 0.1 → "auto" turns the effect on. The lung's volume
+    lags the drained (calibrated) one and stays below it; the air through the hilum equals
+    the volume change within 1 % of the tidal volume at every output (measured 0.3 %; the
+    rest is the air's compression p/K_air)."""
+    from voxlung.effects import decide_effects
+    from voxlung.pipeline import scene_numbers, solve_cycle
+
+    sc = _toy_scene(permeability_m2=3e-10)
+    d = decide_effects(sc, scene_numbers(sc, small_lungs))["poroelastic"]
+    assert d.enabled and "cannot leave" in d.reason
+    res = solve_cycle(sc, small_lungs)
+    po = res.poro
+    assert po is not None and res.stats["poroelastic"]["steps"] == len(res.times_s)
+    dV = po.volume_change_ml
+    air_in = -po.air_through_drains_ml
+    assert np.max(np.abs(air_in - dV)) <= 0.01 * np.abs(dV).max()
+    drained = res.factors["pressure"] * res.calibration["volume_per_Pa_ml"]
+    assert dV.max() < drained.max()  # the air resists ...
+    assert res.times_s[np.argmax(dV)] > res.times_s[np.argmax(drained)]  # ... and lags
+    assert np.allclose(res.volume_ml, dV)
+    assert res.displacement(3).shape == small_lungs.grid.shape + (3,)
+
+
+def test_poroelastic_scene_refuses_a_too_large_step_before_any_solve(small_lungs, monkeypatch):
+    import voxlung.pipeline as pipeline
+
+    def boom(*a, **k):
+        raise AssertionError("solved before checking the time step")
+
+    monkeypatch.setattr(pipeline, "solve_patterns", boom)
+    with pytest.raises(InputError, match="too large"):
+        pipeline.solve_cycle(_toy_scene(dt_s=0.25, permeability_m2=3e-10), small_lungs)

@@ -25,7 +25,7 @@ from voxlung.breathing import (
     voxel_strain,
 )
 from voxlung.cli import main
-from voxlung.effects import EffectNotAvailableError, decide_effects
+from voxlung.effects import decide_effects
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.mechanics import MechanicsProblem
@@ -150,13 +150,16 @@ def test_seed_parameters_leave_poroelasticity_and_inertia_off_with_the_reason(to
     assert d["gravity"].enabled and support.enabled
 
 
-def test_low_permeability_short_period_calls_for_poroelasticity_which_is_a_named_error(
+def test_low_permeability_short_period_calls_for_poroelasticity_and_its_time_step_rule(
         toy_model):
+    """Poroelasticity is built (tests/test_poro.py runs its cycle); a step of period/2 is
+    refused before any solve."""
     sc = toy_scene(material={"permeability_m2": 1e-13}, time={"period_s": 1.0, "dt_s": 0.5,
-                                                               "inhale_s": 0.4})
+                                                               "inhale_s": 0.4},
+                   effects={"inertia": False})
     d = decide_effects(sc, scene_numbers(sc, toy_model))
     assert d["poroelastic"].enabled and "cannot leave" in d["poroelastic"].reason
-    with pytest.raises(EffectNotAvailableError, match="poroelastic"):
+    with pytest.raises(InputError, match="too large for backward Euler"):
         solve_cycle(sc, toy_model)
 
 

@@ -57,6 +57,9 @@ THRESHOLDS = {"heterogeneity": 0.1, "gravity": 0.05, "poroelastic": 0.01, "inert
 
 G_STANDARD = 9.80665
 
+#: the poroelastic effect: quasi-static Biot, :mod:`voxlung.mechanics.poro`
+BUILT_EFFECTS = BUILT_EFFECTS | {"poroelastic"}
+
 
 class EffectNotAvailableError(InputError):
     """A scene calls for an effect (explicitly or by "auto") that this version cannot build."""

@@ -441,9 +441,12 @@ class CycleResult:
     model: LungModel = field(repr=False)
     scene: Scene = field(repr=False)
     landmarks_mm: np.ndarray | None = None
+    poro: object = None  # PoroSolution of the poroelastic effect (voxlung.mechanics.poro)
 
     def displacement(self, k: int) -> np.ndarray:
         """u at output time ``k`` on the voxel centres, ``grid.shape + (3,)``, mm, LPS."""
+        if self.poro is not None:
+            return self.poro.displacement(k)
         return superpose({n: s.displacement for n, s in self.patterns.items()},
                          {n: f[k:k + 1] for n, f in self.factors.items()})[0]
 
@@ -492,6 +495,10 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     numbers = scene_numbers(scene, model)
     decisions = decisions or decide_effects(scene, numbers)
     require_built(decisions)
+    if decisions["poroelastic"].enabled:  # its time-step rule, before any solve
+        from voxlung.mechanics.poro import check_scene_times
+
+        check_scene_times(scene)
     on = {k: d.enabled for k, d in decisions.items()}
     lungs = model.lungs
     E = model.E if on["heterogeneity"] else np.where(lungs, numbers.E_mean_Pa, 0.0)
@@ -550,6 +557,13 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     res = CycleResult(t, factors, patterns, amplitude, volume, decisions, numbers, calibration,
                       {}, model, scene)
     res.stats.update(_cycle_stats(res))
+    if on["poroelastic"]:  # step the coupled air–tissue cycle (the drained solves calibrate it)
+        from voxlung.mechanics.poro import scene_cycle
+
+        res.poro = scene_cycle(scene, model, problems, factors, t, say=say)
+        res.volume_ml = res.poro.volume_change_ml
+        res.stats["poroelastic"] = {**res.poro.summary(), "air_through_hilum_ml":
+                                    (-res.poro.air_through_drains_ml).tolist()}
     if model.landmarks is not None:
         res.landmarks_mm = _landmark_trajectories(res)
     res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])

@@ -89,7 +89,8 @@ from voxlung.mechanics.solvers import LinearSolver, pcg
 from voxlung.mechanics.units import UnitSystem
 
 __all__ = ["BiotMaterial", "PoroelasticProblem", "PoroSystem", "PoroSolution", "DarcyOperator",
-           "AIR_BULK_MODULUS_PA", "MIN_STEPS_PER_PERIOD", "solve_poroelastic"]
+           "AIR_BULK_MODULUS_PA", "MIN_STEPS_PER_PERIOD", "solve_poroelastic", "scene_cycle",
+           "check_scene_times", "MONOLITHIC_MAX_DOFS"]
 
 #: Isothermal bulk modulus of air at one atmosphere, Pa (``K_f = p_atm``).
 AIR_BULK_MODULUS_PA = 101325.0
@@ -97,6 +98,10 @@ AIR_BULK_MODULUS_PA = 101325.0
 #: A periodic drive needs at least this many backward-Euler steps per period (see
 #: :meth:`PoroelasticProblem.check_times`).
 MIN_STEPS_PER_PERIOD = 8
+
+#: :func:`scene_cycle` factorises the block system directly up to this many displacement
+#: unknowns, and uses the fixed-stress split with the multigrid above.
+MONOLITHIC_MAX_DOFS = 3000
 
 
 def _time_function(f, name):
@@ -602,8 +607,11 @@ class PoroSystem:
         for it in range(1, maxiter + 1):
             Bu = self.B(u_all)
             r = rhs_base - Bu * self.free + self.L_fs * np.where(self.free, p, 0.0) * self.free
-            pf, info = pcg(op.apply_masked, r, prec, x0=np.where(self.free, p, 0.0),
-                           rtol=min(1e-12, tol * 1e-3), maxiter=200)
+            if flow_method == "direct":  # the factorisation is exact: no CG around it
+                pf = prec(r, np.empty(self.mask.shape))
+            else:
+                pf, _ = pcg(op.apply_masked, r, prec, x0=np.where(self.free, p, 0.0),
+                            rtol=min(1e-12, tol * 1e-3), maxiter=200)
             p_new = pf * self.free + p_fix
             b = frhs + self.Bt(p_new)
             x, minfo = solver.solve(b, x0=x, rtol=mech_rtol, maxiter=1000)
@@ -775,6 +783,17 @@ class PoroSolution:
         s = self.system
         return s.mech.grid.vector_to_world(s.units.displacement_to_mm(self._u))
 
+    def displacement(self, k: int) -> np.ndarray:
+        """u at output time ``k`` on the voxel centres of the input grid, ``grid.shape + (3,)``,
+        mm, LPS (mean of the 8 corners; zero outside the mask)."""
+        from voxlung.lattice import corner_mean
+
+        s = self.system
+        u = s.mech.grid.vector_to_world(s.units.displacement_to_mm(self._u[k]))
+        full = np.zeros(s.mech.grid.shape + (3,))
+        full[s.vs] = corner_mean(u) * s.mask[..., None]
+        return full
+
     @property
     def volume_change_ml(self) -> np.ndarray:
         """Lung (skeleton) volume change ``∫ ∇·u dV`` over time, mL ``(n_t,)``."""
@@ -807,6 +826,72 @@ class PoroSolution:
                 "wall_s": self.wall_s,
                 "peak_pressure_Pa": float(np.abs(self.pressure_cropped).max()),
                 "mech_cg_iterations": list(self.system.mech_solve_info)}
+
+
+def check_scene_times(scene) -> None:
+    """The poroelastic time-step rule (:meth:`PoroelasticProblem.check_times`) on a scene's
+    output times — called before any solve. Raises :class:`~voxlung.errors.InputError`."""
+    t = np.asarray(scene.time.times(), dtype=np.float64)
+    lim = scene.time.period_s / MIN_STEPS_PER_PERIOD
+    dt = np.diff(t)
+    if dt.size and dt.max() > lim * (1 + 1e-12):
+        raise InputError(
+            f"time: the poroelastic effect steps through the output times, and a step of "
+            f"{dt.max():g} s is too large for backward Euler on a period of "
+            f"{scene.time.period_s:g} s: use time.dt_s ≤ period/{MIN_STEPS_PER_PERIOD} = "
+            f"{lim:g} s (the scheme is stable for any step but first order: it smears the "
+            "waveform and lags the airflow by about ω·dt/2)")
+
+
+def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
+                say: Callable[[str], None] | None = None) -> PoroSolution:
+    """The poroelastic breathing cycle of a scene (the hook of
+    :func:`voxlung.pipeline.solve_cycle` when the ``poroelastic`` effect is on).
+
+    Parameters
+    ----------
+    scene : voxlung.scene.Scene
+        Its material gives ``k`` (m²), ``μ_air`` (Pa·s) and ``φ``; α = 1 (incompressible
+        tissue), ``K_f`` the isothermal air (:data:`AIR_BULK_MODULUS_PA`).
+    model : voxlung.pipeline.LungModel
+        Its ``"hilum"`` region (inside the lungs) is the airway opening, ``p = 0`` there.
+    problems : dict name → MechanicsProblem
+        The drained load patterns (``"pressure"`` for a unit pleural pressure, optionally
+        ``"gravity"``), all on the same lattice and constraints.
+    factors : dict name → ndarray (n_t,)
+        Each pattern's time function at ``times``.
+    times : ndarray (n_t,), s
+
+    The monolithic scheme is used up to :data:`MONOLITHIC_MAX_DOFS` displacement unknowns
+    (exact, one factorisation per Δt), the fixed-stress split with the scene's multigrid
+    above.
+    """
+    say = say or (lambda s: None)
+    hilum = model.masks.get("hilum")
+    if hilum is None:
+        raise InputError("the poroelastic effect needs a hilum region (the airway opening) in "
+                         "the labels; this volume has none")
+    m = scene.material
+    mat = BiotMaterial(permeability_m2=m.permeability_m2, viscosity_Pa_s=m.air_viscosity_Pa_s,
+                       porosity=m.porosity)
+    times = np.asarray(times, dtype=np.float64)
+
+    def factor(name):
+        f = np.asarray(factors[name], dtype=np.float64)
+        return lambda s: float(np.interp(s, times, f))
+
+    prob = PoroelasticProblem(problems["pressure"], mat, drain_voxels=hilum & model.lungs
+                              if (hilum & model.lungs).any() else hilum,
+                              load_factor=factor("pressure"),
+                              extra_loads=tuple((problems[n], factor(n)) for n in problems
+                                                if n != "pressure"),
+                              period_s=scene.time.period_s)
+    prob.check_times(times)
+    system = prob.discretise()
+    scheme = "monolithic" if system.mech.operator.n_free <= MONOLITHIC_MAX_DOFS else "fixed-stress"
+    say(f"poroelastic cycle: {len(times)} backward-Euler steps ({scheme})")
+    return system.run(times, scheme=scheme, mech_method=scene.solver.method,
+                      mech_rtol=min(scene.solver.rtol, 1e-8), maxiter=500)
 
 
 def solve_poroelastic(problem: PoroelasticProblem, times, *, scheme: str = "fixed-stress",
