@@ -1,0 +1,174 @@
+"""Poroelasticity benchmark: fixed-stress iterations vs coupling, accuracy vs Δt, cost vs drained.
+
+Three parts, in one process so that every ratio is between measurements of the same run:
+
+* ``coupling``: fixed-stress iterations per step (tol 1e-8) on Terzaghi's column against the
+  coupling strength ``τ = α² M / K_dr`` (α = 1, M varied) and the step size ``ΔT_v``; the
+  theory: contraction ≈ ``L/(1/M + L)``, ``L = α²/K_dr``, in the undrained limit (small Δt),
+  i.e. ``τ/(1 + τ)`` — iterations grow like ``(1 + τ)``.
+* ``dt_accuracy``: Terzaghi (20 voxels) with uniform ``ΔT_v``: max ``|p − p_series| / p₀`` at
+  ``T_v`` = 0.05, 0.2, 0.8 and the run time, monolithic and fixed-stress — error vs time.
+* ``cost_vs_drained``: the toy two-lung model (:func:`voxlung.pipeline.ellipsoid_lungs`),
+  hilum as the airway, pleural suction with the seed waveform over one 1-s cycle
+  (10 steps): one drained elastic solve (the linear cycle's whole cost is one such solve by
+  superposition) against the poroelastic cycle, fixed-stress (GMG inside, built once) and
+  monolithic (one LU per Δt).
+
+    python benchmarks/bench_poro.py --json poro.json          # the toy lungs at 5 mm (minutes)
+    python benchmarks/bench_poro.py --json poro.json --quick  # small sizes (≤ 1 min smoke run)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _runner import machine_info, measure, peak_rss_mb, print_table  # noqa: E402
+
+from voxlung.io.jsonio import write_json  # noqa: E402
+from voxlung.mechanics import MechanicsProblem  # noqa: E402
+from voxlung.mechanics.poro import BiotMaterial, PoroelasticProblem  # noqa: E402
+from voxlung.mechanics.poro_analytic import (  # noqa: E402
+    ISSUE_CONSTANTS,
+    BiotConstants,
+    terzaghi_case,
+    terzaghi_pressure,
+)
+
+
+def coupling_case(taus, dts, *, nz: int = 12) -> list[dict]:
+    """Fixed-stress iterations vs τ = α²M/K_dr and ΔT_v (Terzaghi, G = 3, K_dr = 4, α = 1)."""
+    rows = []
+    for tau in taus:
+        b = BiotConstants(3.0, 4.0, 1.0, tau * 4.0, 1.5)
+        case = terzaghi_case(nz, constants=b)
+        for dT in dts:
+            T = np.arange(0, 6) * dT
+            t0 = time.perf_counter()
+            sol = case.solve(T, scheme="fixed-stress", tol=1e-8, mech_method="gmg",
+                             maxiter=2000)
+            rows.append({"tau": tau, "dT_v": dT, "contraction_theory": tau / (1 + tau),
+                         "iterations_undrained_step": sol.iterations[0],
+                         "iterations_per_step": float(np.mean(sol.iterations[1:])),
+                         "wall_s": time.perf_counter() - t0})
+    return rows
+
+
+def _terzaghi_error(case, sol, T) -> dict:
+    b = case.constants
+    p0 = b.alpha * b.M / b.oedometric[1]
+    nz = sol.pressure_cropped.shape[1]
+    z = (np.arange(nz) + 0.5) / nz * case.length_m
+    out = {}
+    for Tv in (0.05, 0.2, 0.8):
+        k = int(np.argmin(np.abs(T - Tv)))
+        ex = terzaghi_pressure(b, z, case.time(T[k]), H=case.length_m)
+        out[f"Tv_{Tv}"] = float(np.abs(sol.pressure_cropped[k, :, 0, 0] - ex).max() / p0)
+    return out
+
+
+def dt_accuracy_case(dts, *, nz: int = 20, repeat: int = 3) -> list[dict]:
+    """Terzaghi error (vs the series) and time for uniform steps ΔT_v."""
+    case = terzaghi_case(nz, constants=ISSUE_CONSTANTS)
+    rows = []
+    for dT in dts:
+        T = np.round(np.arange(0, int(round(0.8 / dT)) + 1) * dT, 12)
+        for scheme in ("monolithic", "fixed-stress"):
+            tm = measure(lambda s=scheme, T=T: case.solve(T, scheme=s, mech_method="direct"),
+                         repeat=repeat, warmup=1)
+            err = _terzaghi_error(case, tm.result, T)
+            rows.append({"dT_v": dT, "steps": len(T) - 1, "scheme": scheme,
+                         "max_err_over_p0": max(err.values()), **err, **tm.as_dict()})
+    return rows
+
+
+def cost_case(shape, spacing, *, repeat: int = 3, k: float = 3e-10) -> dict:
+    """Drained elastic solve vs the poroelastic cycle on the toy lungs (one 1-s cycle)."""
+    from voxlung.breathing import seed_waveform
+    from voxlung.pipeline import ellipsoid_lungs
+
+    model = ellipsoid_lungs(shape, spacing)
+    lungs = model.lungs
+    anchors = (model.masks["apex"] | model.masks["hilum"]) & lungs
+    mech = MechanicsProblem(model.grid, lungs, model.E, nu=0.3, anchors=anchors,
+                            pleural_pressure=-1.0)
+    wave = seed_waveform(1.0, 0.4)
+    t = np.round(np.arange(0, 11) * 0.1, 12)
+    amp = 30.0
+    prob = PoroelasticProblem(mech, BiotMaterial(permeability_m2=k),
+                              drain_voxels=model.masks["hilum"] & lungs,
+                              load_factor=lambda s: amp * float(wave(np.array([s]))[0]),
+                              period_s=1.0)
+    out = {"shape_zyx": list(shape), "spacing_mm": list(spacing),
+           "voxels": int(lungs.sum()), "permeability_m2": k, "steps": len(t) - 1}
+    drained = measure(lambda: mech.discretise().solve(method="gmg", rtol=1e-8),
+                      repeat=repeat, warmup=1)
+    out["drained_solve"] = {**drained.as_dict(), "cg_iterations": drained.result.info.iterations}
+    out["dofs"] = int(drained.result.system.operator.n_free)
+    for scheme, kw in (("fixed-stress", {"mech_method": "gmg", "mech_rtol": 1e-8,
+                                         "tol": 1e-6, "maxiter": 500}),
+                       ("monolithic", {})):
+        if scheme == "monolithic" and out["dofs"] > 40_000:
+            out[scheme] = {"skipped": f"{out['dofs']} unknowns: too large for the direct solve"}
+            continue
+        tm = measure(lambda s=scheme, kw=kw: prob.discretise().run(t, scheme=s, **kw),
+                     repeat=repeat, warmup=1)
+        sol = tm.result
+        out[scheme] = {**tm.as_dict(), "iterations": list(sol.iterations),
+                       "ratio_to_drained_solve": tm.median / drained.median,
+                       "peak_pressure_Pa": float(np.abs(sol.pressure_cropped).max()),
+                       "peak_volume_change_ml": float(sol.volume_change_ml.max())}
+    if "median_s" in out.get("monolithic", {}) and "median_s" in out["fixed-stress"]:
+        fs = prob.discretise().run(t, scheme="fixed-stress", mech_method="gmg", mech_rtol=1e-10,
+                                   tol=1e-8)
+        mo = prob.discretise().run(t, scheme="monolithic")
+        out["fixed_stress_vs_monolithic_max_dp_Pa"] = float(
+            np.abs(fs.pressure_cropped - mo.pressure_cropped).max())
+    return out
+
+
+def run_benchmark(path: Path | None, *, quick: bool = False) -> dict:
+    repeat = 3
+    taus = [0.1, 1.0, 10.0] if quick else [0.1, 0.5, 1.0, 4.0, 10.0, 50.0]
+    dts = [1e-3, 0.05] if quick else [1e-4, 1e-3, 0.01, 0.05, 0.2]
+    coupling = coupling_case(taus, dts)
+    acc = dt_accuracy_case([0.02, 0.01] if quick else [0.04, 0.02, 0.01, 0.005, 0.0025],
+                           repeat=repeat)
+    cost = cost_case((12, 10, 14) if quick else (24, 20, 28), (10.0,) * 3 if quick else
+                     (5.0,) * 3, repeat=repeat)
+    results = {"note": "loaded shared 2-core machine; ratios are within this run",
+               "coupling": coupling, "dt_accuracy": acc, "cost_vs_drained": cost,
+               "peak_rss_mb": peak_rss_mb()}
+    doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+           "machine": machine_info(), "quick": bool(quick), "results": results}
+    print_table(coupling, ["tau", "dT_v", "contraction_theory", "iterations_undrained_step",
+                           "iterations_per_step", "wall_s"])
+    print_table(acc, ["dT_v", "steps", "scheme", "max_err_over_p0", "Tv_0.05", "Tv_0.2",
+                      "Tv_0.8", "median_s"])
+    rows = [{"what": "drained solve", "median_s": cost["drained_solve"]["median_s"]}]
+    for s in ("fixed-stress", "monolithic"):
+        if "median_s" in cost[s]:
+            rows.append({"what": f"cycle {s}", "median_s": cost[s]["median_s"],
+                         "ratio": cost[s]["ratio_to_drained_solve"]})
+    print_table(rows, ["what", "median_s", "ratio"])
+    if path is not None:
+        write_json(path, doc, what="poroelasticity benchmark")
+    return doc
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=None, help="write results here")
+    ap.add_argument("--quick", action="store_true", help="small sizes (≤ 1 min smoke run)")
+    a = ap.parse_args(argv)
+    run_benchmark(a.json, quick=a.quick)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""Smoke test of the poroelasticity benchmark's quick mode (no wall-clock assertions)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_poro.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("bench_poro", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_quick_benchmark_writes_complete_json(tmp_path):
+    """Three parts: fixed-stress iterations grow with the coupling strength τ, the Terzaghi
+    error falls with Δt and both schemes agree, and the cycle's cost is set against one
+    drained solve."""
+    out = tmp_path / "poro.json"
+    assert _load().main(["--json", str(out), "--quick"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["benchmark"] == "poro" and doc["quick"] is True
+    res = doc["results"]
+    by_tau = {}
+    for r in res["coupling"]:
+        by_tau.setdefault(r["tau"], []).append(r["iterations_per_step"])
+    taus = sorted(by_tau)
+    assert max(by_tau[taus[0]]) < min(by_tau[taus[-1]])
+    acc = res["dt_accuracy"]
+    errs = [r["max_err_over_p0"] for r in acc if r["scheme"] == "monolithic"]
+    assert errs == sorted(errs, reverse=True) and errs[-1] < 0.05
+    for a, b in zip(acc[::2], acc[1::2], strict=True):
+        assert abs(a["max_err_over_p0"] - b["max_err_over_p0"]) < 1e-5
+    cost = res["cost_vs_drained"]
+    assert cost["drained_solve"]["median_s"] > 0
+    assert cost["fixed-stress"]["ratio_to_drained_solve"] > 0
+    assert cost["fixed_stress_vs_monolithic_max_dp_Pa"] < 1e-3 * cost["monolithic"][
+        "peak_pressure_Pa"]
