@@ -377,3 +377,47 @@ def test_poroelastic_scene_refuses_a_too_large_step_before_any_solve(small_lungs
     monkeypatch.setattr(pipeline, "solve_patterns", boom)
     with pytest.raises(InputError, match="too large"):
         pipeline.solve_cycle(_toy_scene(dt_s=0.25, permeability_m2=3e-10), small_lungs)
+
+
+def test_a_change_of_units_changes_nothing():
+    from voxlung.mechanics import SI
+
+    case = terzaghi_case(8)
+    T = [0.0, 0.05, 0.1]
+    a = case.solve(T, scheme="monolithic")
+    mech = dataclasses.replace(case.problem.mechanics, units=SI)
+    b = dataclasses.replace(case, problem=dataclasses.replace(case.problem, mechanics=mech))
+    b = b.solve(T, scheme="monolithic")
+    assert np.allclose(a.pressure, b.pressure, rtol=1e-10, atol=1e-14)
+    assert np.allclose(a.nodal_displacement, b.nodal_displacement, rtol=1e-10, atol=1e-16)
+
+
+def test_heterogeneous_permeability_uses_harmonic_face_means():
+    """Two layers of k (top 10× the bottom) in the column: late in the consolidation the
+    pressure decays with the slowest mode; the layered column drains slower than the
+    uniform column of the top k and faster than the uniform column of the bottom k. Zero k
+    outside the mask is allowed, inside it is a named error."""
+    case = terzaghi_case(10)
+    mask = case.problem.mechanics.mask
+    k = np.where(np.arange(10)[:, None, None] >= 5, 15.0, 1.5) * np.ones(mask.shape)
+    mat = case.problem.material
+
+    def run(kk):
+        m = dataclasses.replace(mat, permeability_m2=kk)
+        c = dataclasses.replace(case, problem=dataclasses.replace(case.problem, material=m))
+        return np.abs(c.solve([0.0, 0.1, 0.2], scheme="monolithic").pressure).max(
+            axis=(1, 2, 3))[-1]
+
+    fast, mid, slow = run(15.0), run(k), run(1.5)
+    assert fast < mid < slow
+    # the interface transmissibility is the series (harmonic) one: A / (h/2λ₁ + h/2λ₂)
+    m = dataclasses.replace(mat, permeability_m2=k)
+    sys_ = dataclasses.replace(case.problem, material=m).discretise()
+    tz = sys_.t_mob[2][:, 0, 0]
+    h = sys_.h[2]
+    lam = m.mobility(sys_.units)[:, 0, 0]
+    assert tz[4] == pytest.approx(h * h / (h / (2 * lam[4]) + h / (2 * lam[5])), rel=1e-12)
+    assert tz[0] == pytest.approx(h * lam[0], rel=1e-12)
+    with pytest.raises(InputError, match="inside the lung"):
+        bad = dataclasses.replace(mat, permeability_m2=np.where(k > 2, 0.0, k))
+        PoroelasticProblem(case.problem.mechanics, bad)

@@ -103,6 +103,10 @@ MIN_STEPS_PER_PERIOD = 8
 #: unknowns, and uses the fixed-stress split with the multigrid above.
 MONOLITHIC_MAX_DOFS = 3000
 
+#: :func:`scene_cycle` factorises the flow step (a 7-point scalar operator) up to this many
+#: cells and preconditions its CG with pyamg smoothed aggregation above.
+FLOW_DIRECT_MAX_CELLS = 200_000
+
 
 def _time_function(f, name):
     if f is None:
@@ -172,7 +176,7 @@ class BiotMaterial:
 
     def __post_init__(self):
         k = np.asarray(self.permeability_m2, dtype=np.float64)
-        if not np.all(np.isfinite(k)) or np.any(k <= 0):
+        if not np.all(np.isfinite(k)) or np.any(k < 0) or (k.ndim == 0 and k <= 0):
             raise InputError(f"permeability must be > 0 m² and finite (got min "
                              f"{float(np.min(k)):g}); the parenchyma's is about 1e-5 m²")
         if not (np.isfinite(self.viscosity_Pa_s) and self.viscosity_Pa_s > 0):
@@ -354,6 +358,9 @@ class PoroelasticProblem:
         if k.ndim and k.shape != mask.shape:
             raise InputError(f"permeability has shape {k.shape}; expected a number or "
                              f"{mask.shape} (z, y, x)")
+        if k.ndim and np.any(k[mask] <= 0):
+            raise InputError(f"permeability must be > 0 m² inside the lung: "
+                             f"{int((k[mask] <= 0).sum())} voxels have k ≤ 0")
         if self.drain_voxels is not None:
             d = as_mask(self.drain_voxels, "drain_voxels (hilum)")
             if d.shape != mask.shape:
@@ -727,7 +734,8 @@ class PoroSystem:
             if progress is not None:
                 progress(n, float(t), it)
         return PoroSolution(self, t_all, np.array(us), np.array(ps), iters, hists,
-                            np.array(out_vol), scheme, time.perf_counter() - t0)
+                            np.array(out_vol), scheme, time.perf_counter() - t0,
+                            tol if scheme == "fixed-stress" else None)
 
 
 # =============================================================================== solution
@@ -744,6 +752,9 @@ class PoroSolution:
         Fixed-stress relative change per iteration, per step.
     scheme : str
     wall_s : float
+    tol : float or None
+        The fixed-stress tolerance (relative change of ``p`` and ``B u``); None for the
+        monolithic scheme.
     """
 
     system: PoroSystem = field(repr=False)
@@ -755,6 +766,7 @@ class PoroSolution:
     _outflow: np.ndarray = field(repr=False)
     scheme: str = "fixed-stress"
     wall_s: float = 0.0
+    tol: float | None = None
 
     @property
     def grid(self):
@@ -821,7 +833,7 @@ class PoroSolution:
 
     def summary(self) -> dict:
         it = np.asarray(self.iterations)
-        return {"scheme": self.scheme, "steps": len(self.times_s),
+        return {"scheme": self.scheme, "steps": len(self.times_s), "tol": self.tol,
                 "iterations_mean": float(it.mean()), "iterations_max": int(it.max()),
                 "wall_s": self.wall_s,
                 "peak_pressure_Pa": float(np.abs(self.pressure_cropped).max()),
@@ -890,8 +902,9 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
     system = prob.discretise()
     scheme = "monolithic" if system.mech.operator.n_free <= MONOLITHIC_MAX_DOFS else "fixed-stress"
     say(f"poroelastic cycle: {len(times)} backward-Euler steps ({scheme})")
+    flow = "direct" if int(system.free.sum()) <= FLOW_DIRECT_MAX_CELLS else "amg"
     return system.run(times, scheme=scheme, mech_method=scene.solver.method,
-                      mech_rtol=min(scene.solver.rtol, 1e-8), maxiter=500)
+                      mech_rtol=min(scene.solver.rtol, 1e-8), maxiter=500, flow_method=flow)
 
 
 def solve_poroelastic(problem: PoroelasticProblem, times, *, scheme: str = "fixed-stress",
