@@ -421,3 +421,17 @@ def test_heterogeneous_permeability_uses_harmonic_face_means():
     with pytest.raises(InputError, match="inside the lung"):
         bad = dataclasses.replace(mat, permeability_m2=np.where(k > 2, 0.0, k))
         PoroelasticProblem(case.problem.mechanics, bad)
+
+
+def test_poroelastic_cycle_landmarks_follow_the_stepped_field(small_lungs):
+    import dataclasses as dc
+
+    from voxlung.pipeline import sample_nodal, solve_cycle
+
+    X = small_lungs.grid.world_from_index(np.argwhere(small_lungs.lungs)[::50, ::-1])
+    model = dc.replace(small_lungs, landmarks=X)
+    res = solve_cycle(_toy_scene(permeability_m2=3e-10), model)
+    k = int(np.argmax(res.poro.volume_change_ml))
+    shim = type("S", (), {"node_grid": res.poro.node_grid,
+                          "nodal_displacement": res.poro.nodal_displacement[k]})()
+    assert np.allclose(res.landmarks_mm[k], X + sample_nodal(shim, X), atol=1e-12)

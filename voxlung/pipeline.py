@@ -672,6 +672,8 @@ def sample_nodal(sol, points_mm: np.ndarray) -> np.ndarray:
 
 def _landmark_trajectories(res: CycleResult) -> np.ndarray:
     X = res.model.landmarks
+    if res.poro is not None:  # the stepped poroelastic field, not the drained superposition
+        return X[None] + res.poro.sample(X)
     per = {n: sample_nodal(s, X) for n, s in res.patterns.items()}
     u = superpose(per, res.factors)
     return X[None] + u

@@ -12,6 +12,11 @@ grains' bulk modulus), permeability ``k`` (m²) and fluid viscosity ``μ_f`` (Pa
 drained bulk modulus is ``K_dr = E / (3 (1 − 2ν))``, the undrained one
 ``K_u = K_dr + α² M``.
 
+The pore pressure is measured from the reference (end-exhale) state, in which the air is
+at rest; the air's own weight (``ρ_f g`` in Darcy's law, DESIGN §3: 1.2 kg/m³ · 9.81 m/s² ·
+0.2 m ≈ 2.4 Pa over a lung) is part of that hydrostatic reference and is not modelled as a
+change — not built in this version.
+
 Boundary conditions: the mechanics problem's loads and Dirichlet conditions (a
 :class:`~voxlung.mechanics.problem.MechanicsProblem`, scaled in time by ``load_factor``);
 for the flow, ``p = p_in(t)`` on the *drains* — voxels (the hilum: the airway opening, a
@@ -806,6 +811,16 @@ class PoroSolution:
         full[s.vs] = corner_mean(u) * s.mask[..., None]
         return full
 
+    def sample(self, points_mm: np.ndarray) -> np.ndarray:
+        """u at world points over time: trilinear interpolation of the nodal field, mm, LPS,
+        shape ``(n_t, n, 3)`` for ``points_mm`` of shape ``(n, 3)`` (LPS mm)."""
+        from scipy.ndimage import map_coordinates
+
+        idx = np.asarray(self.node_grid.index_from_world(points_mm))[:, ::-1].T
+        U = self.nodal_displacement
+        return np.stack([np.stack([map_coordinates(U[k, ..., c], idx, order=1, mode="nearest")
+                                   for c in range(3)], axis=-1) for k in range(len(U))])
+
     @property
     def volume_change_ml(self) -> np.ndarray:
         """Lung (skeleton) volume change ``∫ ∇·u dV`` over time, mL ``(n_t,)``."""
@@ -837,7 +852,8 @@ class PoroSolution:
                 "iterations_mean": float(it.mean()), "iterations_max": int(it.max()),
                 "wall_s": self.wall_s,
                 "peak_pressure_Pa": float(np.abs(self.pressure_cropped).max()),
-                "mech_cg_iterations": list(self.system.mech_solve_info)}
+                "mech_cg_iterations_total": int(sum(self.system.mech_solve_info)),
+                "mech_cg_iterations_max": int(max(self.system.mech_solve_info, default=0))}
 
 
 def check_scene_times(scene) -> None:
