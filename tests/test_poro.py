@@ -114,7 +114,7 @@ def terzaghi():
 
 @pytest.mark.parametrize("Tv", [0.05, 0.2, 0.8])
 def test_terzaghi_pressure_within_2_percent(terzaghi, Tv):
-    """Column of 20 voxels: measured max |p − p_series| / p₀ = 0.86 %, 0.17 %, 0.37 % at
+    """Column of 20 voxels: measured max |p − p_series| / p₀ = 0.86 %, 0.17 %, 0.21 % at
     T_v = 0.05, 0.2, 0.8 (ΔT_v = 0.0025 then 0.005)."""
     case, T, sol = terzaghi
     k = int(np.argmin(np.abs(T - Tv)))
