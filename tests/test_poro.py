@@ -435,3 +435,18 @@ def test_poroelastic_cycle_landmarks_follow_the_stepped_field(small_lungs):
     shim = type("S", (), {"node_grid": res.poro.node_grid,
                           "nodal_displacement": res.poro.nodal_displacement[k]})()
     assert np.allclose(res.landmarks_mm[k], X + sample_nodal(shim, X), atol=1e-12)
+
+
+def test_optional_stabilisation_and_amg_flow_solver_agree_with_the_reference():
+    """The stabilisation (β = h²/(4(λ + 2G)), O(h²)) keeps Terzaghi within 2 %, and both
+    schemes solve the same stabilised system; the AMG-preconditioned flow CG equals the
+    factorised flow step."""
+    case = terzaghi_case(12, stabilisation=1.0)
+    T = np.concatenate([[0.0], np.arange(1, 21) * 0.005])
+    mono = case.solve(T, scheme="monolithic")
+    fs = case.solve(T, scheme="fixed-stress", tol=1e-10, flow_method="amg")
+    assert np.abs(fs.pressure_cropped - mono.pressure_cropped).max() < 1e-7
+    z = (np.arange(12) + 0.5) / 12 * case.length_m
+    exact = terzaghi_pressure(B, z, case.time(T[-1]), H=case.length_m)
+    p0 = B.alpha * B.M / (B.K_u + 4 * B.G / 3)
+    assert np.abs(mono.pressure_cropped[-1, :, 0, 0] - exact).max() < 0.02 * p0
