@@ -412,8 +412,8 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
                                     stages=spec.inverse_stages, block=spec.inverse_block,
                                     init=E0, regularisation=spec.inverse_regularisation,
                                     reg_weight=spec.inverse_reg_weight,
-                                    maxiter=spec.inverse_maxiter, rtol=min(s.rtol, 1e-6),
-                                    progress=progress)
+                                    maxiter=spec.inverse_maxiter, rtol=max(s.rtol, 1e-6),
+                                    progress=progress or _inverse_lines(say))
         timings["inverse"] = time.perf_counter() - t0
         E_star = coarse.prolong(estimate.E, grid.shape, lungs)
 
@@ -451,6 +451,20 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         timings["validation"] = time.perf_counter() - t0
     return ChainResult(scene, model, spec, fields, E0, dp, calibration, reg, fus, estimate,
                        E_star, table, coarse, timings, solver)
+
+
+def _inverse_lines(say):
+    """A status line every 5th L-BFGS iteration and at each new stage."""
+    seen = set()
+
+    def line(rec):
+        first = rec["stage"] not in seen
+        seen.add(rec["stage"])
+        if first or rec["iteration"] % 5 == 0:
+            say(f"inverse {rec['stage']}: iteration {rec['iteration']}, misfit RMS "
+                f"{rec['misfit_rms_mm']:.3f} mm, {rec['n_solves']} solves, "
+                f"{rec['time_s']:.0f} s")
+    return line
 
 
 def chain_scene(scene: Scene, **changes) -> Scene:
