@@ -2,8 +2,9 @@
 ``voxlung compare``.
 
 ``voxlung run SCENE --out DIR``
-    Build the scene's lung model, decide its effects, solve the breathing cycle and write the
-    run folder (:mod:`voxlung.runfolder`).
+    Build the scene's lung model, decide its effects, solve the breathing cycle, run the
+    end-to-end chain when the scene declares one (:mod:`voxlung.chain`), and write the run
+    folder (:mod:`voxlung.runfolder`).
 ``voxlung effects SCENE``
     Print every effect's decision with its number and reason; no solve.
 ``voxlung scene init PATH``
@@ -35,15 +36,23 @@ def _run(args) -> int:
     scene = load_scene(args.scene)
     check_run_folder(args.out, overwrite=args.overwrite, what="run --out folder")
     model = build_model(scene, progress=_say)
+    chain = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = solve_cycle(scene, model, progress=not args.no_progress, say=_say)
+        if scene.chain is not None:
+            from voxlung.chain import run_chain
+
+            chain = run_chain(scene, model, cycle=res, progress=not args.no_progress, say=_say)
     for w in caught:
         print(f"voxlung run: warning: {w.message}", file=sys.stderr)
     for d in res.decisions.values():
         print("  " + d.line())
     write_cycle(res, args.out, overwrite=args.overwrite, progress=_say,
-                command="voxlung run", options={"scene": str(args.scene)})
+                command="voxlung run", options={"scene": str(args.scene)}, chain=chain)
+    if chain is not None:
+        for line in chain.validation.summary_lines() if chain.validation is not None else []:
+            print(f"  landmarks: {line}")
     c, s = res.calibration, res.stats
     print(f"voxlung run: {scene.name}: peak pleural Δp {c['peak_pressure_Pa']:+.1f} Pa, "
           f"tidal volume {c['tidal_volume_ml']:.0f} mL, compliance "
