@@ -12,6 +12,10 @@ Three parts, all in one process so that every ratio is between measurements of t
 * ``cg``: spatial τ (1 in a ball of radius 0.3 box, 0.1 outside): time and iterations.
 * ``alpha_sweep``: synthetic case (u_model = truth + 2 mm smooth bias, u_dir = truth + 1 mm
   white noise): RMS error vs α, and the α of GCV, the discrepancy principle and the L-curve.
+* ``landmarks`` (full mode): the chain's own inputs on the quick phantom — its registration
+  (end-exhale → end-inhale) and the calibrated homogeneous model — fused over an α grid:
+  landmark error (300 truth landmarks) and the error against the truth field in the lungs vs
+  α, and the α each rule picks (the chain's default: discrepancy with noise_mm = voxel/10).
 
     python benchmarks/bench_fusion.py --json fusion.json          # 64³ … 256³ (minutes)
     python benchmarks/bench_fusion.py --json fusion.json --quick  # ≤ 30 s smoke run
@@ -132,6 +136,47 @@ def alpha_sweep(n: int, *, n_alpha: int = 25, beta: float = 16.0) -> dict:
             "rules": rules}
 
 
+def landmark_sweep(n_alpha: int = 13) -> dict:
+    """α vs landmark error on the quick phantom with the chain's registration and model."""
+    from voxlung.chain import chain_scene, registration_noise_mm, run_chain
+    from voxlung.demo import demo_scene
+    from voxlung.pipeline import build_model
+    from voxlung.registration.diagnostics import landmark_error
+
+    scene = chain_scene(demo_scene(), inverse=False)
+    model = build_model(scene)
+    ch = run_chain(scene, model)
+    g, lungs = model.grid, model.lungs
+    um, ud = ch.fields["model E0 (homogeneous)"], ch.fields["registration"]
+    truth = model.truth_displacement
+
+    def scores(f):
+        lm = landmark_error(f, g, model.landmarks, model.landmarks_inhale)["magnitude"]["mean"]
+        return lm, float(np.sqrt(np.mean(np.sum((f - truth)[lungs] ** 2, axis=-1))))
+
+    alphas = np.logspace(-1, 3, n_alpha)
+    rows = []
+    for a in alphas:
+        t0 = time.perf_counter()
+        f = fuse(um, ud, grid=g, alpha=float(a), beta=scene.chain.fusion_beta_mm2).f
+        lm, rms_truth = scores(f)
+        rows.append({"alpha": float(a), "landmark_error_mm": lm, "rms_vs_truth_mm": rms_truth,
+                     "seconds": time.perf_counter() - t0})
+    noise = registration_noise_mm(scene.chain, g)
+    rules = {}
+    for rule in ("gcv", "discrepancy", "lcurve"):
+        r = fuse(um, ud, grid=g, alpha="auto", beta=scene.chain.fusion_beta_mm2,
+                 alpha_rule=rule, noise_mm=noise if rule == "discrepancy" else None)
+        lm, rms_truth = scores(r.f)
+        rules[rule] = {"alpha": r.alpha, "landmark_error_mm": lm, "rms_vs_truth_mm": rms_truth}
+    best = min(rows, key=lambda r: r["landmark_error_mm"])
+    return {"rows": rows, "rules": rules, "noise_mm": noise, "best": best,
+            "registration": dict(zip(("landmark_error_mm", "rms_vs_truth_mm"), scores(ud),
+                                     strict=True)),
+            "model": dict(zip(("landmark_error_mm", "rms_vs_truth_mm"), scores(um),
+                              strict=True))}
+
+
 def run_benchmark(path=None, quick: bool = False) -> dict:
     """Run all parts and write the JSON document to ``path`` (if given); return it."""
     repeat = 3
@@ -140,12 +185,13 @@ def run_benchmark(path=None, quick: bool = False) -> dict:
     spectral.append(spectral_case(sizes[-1], repeat=repeat, dtype=np.float32))
     cg = [cg_case(n, repeat=repeat) for n in ([24] if quick else [32, 64, 128])]
     sweep = alpha_sweep(24 if quick else 48, n_alpha=11 if quick else 25)
+    landmarks = None if quick else landmark_sweep()
     top = [r for r in spectral if r["dtype"] == "float64"][-1]
     gc.collect()
     results = {
         "note": "loaded shared 2-core machine; ratios are within this run",
         "threads": THREADS, "planner": FLAG, "spectral": spectral, "cg": cg,
-        "alpha_sweep": sweep,
+        "alpha_sweep": sweep, "landmarks": landmarks,
         "target": {"n": top["n"], "limit_ratio": 10.0,
                    "ratio_vs_rfft": top["ratio_vs_rfft"],
                    "ratio_vs_fft_c2c": top["ratio_vs_fft_c2c"],
@@ -166,6 +212,10 @@ def run_benchmark(path=None, quick: bool = False) -> dict:
     print(f"optimal alpha {sweep['optimal_alpha']:.3g}: rms {sweep['optimal_rms_error_mm']:.3f} mm"
           f" (model {sweep['model_rms_error_mm']:.3f}, registration "
           f"{sweep['registration_rms_error_mm']:.3f})")
+    if landmarks is not None:
+        print_table(landmarks["rows"], ["alpha", "landmark_error_mm", "rms_vs_truth_mm"])
+        print_table([{"rule": k, **v} for k, v in landmarks["rules"].items()],
+                    ["rule", "alpha", "landmark_error_mm", "rms_vs_truth_mm"])
     if path is not None:
         write_json(path, doc, what="fusion benchmark")
     return doc
