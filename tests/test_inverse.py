@@ -133,7 +133,8 @@ def test_estimate_reports_loads_regularisation_stages_and_history(small_case):
 
     est = estimate_modulus(small_case.problem, small_case.u_target, regions=small_case.regions,
                            maxiter=3)
-    assert est.loads["pleural_pressure_pa"] == pytest.approx(-100.0)
+    assert est.loads["pleural_pressure_pa"] == pytest.approx(small_case.info["pleural_pressure_pa"])
+    assert est.loads["pleural_pressure_pa"] < 0
     assert est.regularisation["kind"] == "h1" and est.regularisation["weight"] > 0
     assert "MAP" in est.regularisation["rule"]
     assert [p["kind"] for p in est.parameterisation] == ["regions", "blocks", "voxels"]
@@ -147,3 +148,67 @@ def test_estimate_reports_loads_regularisation_stages_and_history(small_case):
     out = ~small_case.mask
     assert np.array_equal(est.E[out], small_case.problem.E[out])
     assert np.all(est.E[small_case.mask] > 0)
+
+
+# ----------------------------------------------------------------------------- recovery
+RECOVERY = (16, 12, 18)  # 5 mm voxels, 1184 lung voxels; data from a 32 × 24 × 36 lattice
+MAXITER = 15  # L-BFGS iterations per stage (the default 30 gains < 1 % here)
+
+
+@pytest.fixture(scope="module")
+def cases():
+    """The two recovery cases (one fine forward solve each), noise-free."""
+    return {k: make_inverse_case(k, shape=RECOVERY) for k in ("two-regions", "gradient-nodule")}
+
+
+@pytest.fixture(scope="module", params=["two-regions", "gradient-nodule"])
+def recovered(request, cases):
+    """A case, and the estimates from uniform starts of 0.5 kPa and 5 kPa (noise-free data)."""
+    case = cases[request.param]
+    est = {init: estimate_modulus(case.problem, case.u_target, weight=case.weight,
+                                  regions=case.regions, init=init, maxiter=MAXITER)
+           for init in (500.0, 5000.0)}
+    return case, est
+
+
+def test_recovery_without_inverse_crime(recovered):
+    """Noise-free data from the 2× finer lattice: median relative error of E* ≤ 10 % (measured
+    3.7 % for two regions, 4.2 % for the gradient with a nodule)."""
+    case, est = recovered
+    assert np.median(case.relative_error(est[500.0].E)) <= 0.10
+
+
+def test_uniqueness_from_different_starts(recovered):
+    """Starts at uniform 0.5 kPa and 5 kPa converge to the same E*: median relative difference
+    ≤ 5 % (measured < 1e-5: the regions stage lands both at the same point)."""
+    _, est = recovered
+    a, b = est[500.0].E, est[5000.0].E
+    m = est[500.0].mask
+    assert np.median(np.abs(a[m] - b[m]) / b[m]) <= 0.05
+
+
+def test_consistency_forward_with_estimate_reproduces_target(recovered):
+    """An independent forward solve with E* (a fresh MechanicsProblem) reproduces the target
+    within 0.5 mm RMS over the mask (measured ≈ 0.1 mm, peak motion 10 mm), and agrees with the
+    estimate's own reported misfit."""
+    case, est = recovered
+    e = est[500.0]
+    sol = dataclasses.replace(case.problem, E=e.E).solve(rtol=1e-8)
+    m = case.mask
+    w = case.weight[m]
+    r2 = np.sum((sol.displacement[m] - case.u_target[m]) ** 2, axis=-1)
+    rms = float(np.sqrt(np.sum(w * r2) / w.sum()))
+    assert rms <= 0.5
+    assert rms == pytest.approx(e.misfit_rms_mm, rel=1e-3, abs=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["two-regions", "gradient-nodule"])
+def test_recovery_with_displacement_noise(kind, cases):
+    """0.5 mm Gaussian noise per displacement component (peak motion 10 mm): median relative
+    error ≤ 25 % (measured 13.5 % two regions, 8.0 % gradient-nodule); the noise level is
+    estimated from the data within 10 % and sets the H¹ weight."""
+    case = cases[kind].with_noise(0.5, seed=1)
+    est = estimate_modulus(case.problem, case.u_target, weight=case.weight, regions=case.regions,
+                           maxiter=MAXITER)
+    assert np.median(case.relative_error(est.E)) <= 0.25
+    assert est.noise_mm == pytest.approx(0.5, rel=0.1)

@@ -36,6 +36,8 @@ use it.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -528,13 +530,62 @@ def auto_reg_weight(noise_mm: float, data_rms_mm: float, *,
     return beta, rule
 
 
+# =============================================================================== threads
+_BLAS_SYMBOLS = (("openblas_get_num_threads", "openblas_set_num_threads"),
+                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+                 ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"))
+
+
+@contextlib.contextmanager
+def _blas_threads(n: int | None):
+    """Run the block with ``n`` OpenBLAS threads in every OpenBLAS the process has loaded
+    (numpy's and scipy's own copies), restoring the old counts after; ``None`` changes nothing.
+
+    Why: CG on the inverse's systems (10³–10⁵ DOFs) makes thousands of small dot products and
+    axpys; on a loaded 2-core machine each threaded BLAS call waits for a descheduled helper
+    thread. Measured on the 16 × 12 × 18 recovery case with 6 other jobs running: 125 s with
+    2 BLAS threads, 14 s with 1 (the kernels' own numba threads are unaffected).
+    """
+    if n is None:
+        yield
+        return
+    import ctypes
+
+    restore = []
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = {ln.split()[-1] for ln in f
+                     if "openblas" in ln.lower() and ln.split()[-1].startswith("/")}
+    except OSError:  # not Linux: leave the threads alone
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, set_ in _BLAS_SYMBOLS:
+            g, s = getattr(lib, get, None), getattr(lib, set_, None)
+            if g is not None and s is not None:
+                old = int(g())
+                s(int(n))
+                restore.append((s, old))
+                break
+    try:
+        yield
+    finally:
+        for s, old in restore:
+            s(old)
+
+
 # =============================================================================== driver
 def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, regions=None,
                      stages: Sequence[str] = STAGES, block: int | Sequence[int] = 4,
                      init=None, bounds_pa=(1.0, 1e6), regularisation: str = "h1",
                      reg_weight: float | str = "auto", maxiter: int = 30, rtol: float = 1e-8,
                      method: str = "gmg", tv_eps: float = 0.02,
-                     progress: bool | Callable = False) -> ModulusEstimate:
+                     progress: bool | Callable = False,
+                     blas_threads: int | None = 1) -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -580,6 +631,9 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     progress : bool or callable
         A tqdm bar per stage (iterations, misfit), or ``progress(record)`` called with each
         history record.
+    blas_threads : int or None
+        OpenBLAS threads while the estimate runs (restored after; None: leave them). One is
+        fastest for CG on these systems on a loaded machine (see ``_blas_threads``).
 
     Returns
     -------
@@ -594,6 +648,15 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     NoLoadError
         The problem applies no load.
     """
+    with _blas_threads(blas_threads):
+        return _estimate(problem, u_target, weight=weight, regions=regions, stages=stages,
+                         block=block, init=init, bounds_pa=bounds_pa,
+                         regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
+                         rtol=rtol, method=method, tv_eps=tv_eps, progress=progress)
+
+
+def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
+              regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress):
     t_start = time.perf_counter()
     u, w, E0, (lo, hi), labels = _check_inputs(problem, u_target, weight, init, bounds_pa,
                                                regions)
@@ -735,6 +798,9 @@ class InverseCase:
     noise_mm : float
     refine : int
     info : dict
+        The fine solve (shape, time, iterations), the scaled pleural pressure, the peak.
+    u_clean : ndarray
+        The target before noise.
     """
 
     kind: str
@@ -746,10 +812,21 @@ class InverseCase:
     noise_mm: float
     refine: int
     info: dict = field(default_factory=dict)
+    u_clean: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def mask(self) -> np.ndarray:
         return self.problem.mask
+
+    def with_noise(self, noise_mm: float, *, seed: int = 0) -> InverseCase:
+        """The same case with Gaussian noise of ``noise_mm`` (mm, per component) added to the
+        noise-free target inside the mask (no new forward solve)."""
+        if not (np.isfinite(noise_mm) and noise_mm >= 0):
+            raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
+        clean = self.u_target if self.u_clean is None else self.u_clean
+        rng = np.random.default_rng(seed)
+        u = clean + np.where(self.mask[..., None], rng.normal(0.0, noise_mm, clean.shape), 0.0)
+        return dataclasses.replace(self, u_target=u, noise_mm=float(noise_mm))
 
     def relative_error(self, E) -> np.ndarray:
         """``|E − E_true| / E_true`` on the mask voxels (1-D)."""
@@ -800,7 +877,8 @@ def _truth_E(kind: str, X, side, a, ext, rng) -> tuple[np.ndarray, np.ndarray]:
 
 def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_mm=5.0,
                       refine: int = 2, noise_mm: float = 0.0, seed: int = 0,
-                      pleural_pressure_pa: float = -100.0, support_stiffness: float = 0.5,
+                      peak_mm: float | None = 10.0, pleural_pressure_pa: float = -100.0,
+                      support_stiffness: float = 0.5,
                       nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8
                       ) -> InverseCase:
     """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
@@ -829,6 +907,10 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
         Standard deviation of Gaussian noise added to each displacement component, mm.
     seed : int
         Seed of the noise.
+    peak_mm : float or None
+        Scale the pleural pressure (linearity makes this exact) so that the largest data
+        displacement is ``peak_mm`` (lungs move ~10–15 mm between exhale and inhale); None
+        keeps ``pleural_pressure_pa``.
     pleural_pressure_pa, support_stiffness, nu : the loads and material of both lattices.
     init_pa : float
         The coarse problem's (uniform) E: the inverse's default start.
@@ -856,12 +938,20 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
                                     pleural_pressure=pleural_pressure_pa,
                                     support_stiffness=support_stiffness)
     t0 = time.perf_counter()
-    sol = fine_problem.solve(rtol=rtol)
+    with _blas_threads(1):
+        sol = fine_problem.solve(rtol=rtol)
     t_fine = time.perf_counter() - t0
     lungs, hilum, side, X, _ = _lung_geometry(grid, ext, hilum_r)
     frac = _block_mean(lungs_f.astype(np.float64), r)
     U = _block_mean(sol.displacement * lungs_f[..., None], r)
+    p = float(pleural_pressure_pa)
+    if peak_mm is not None:
+        if not (np.isfinite(peak_mm) and peak_mm > 0):
+            raise InputError(f"peak_mm must be > 0 mm or None, got {peak_mm!r}")
+        scale = float(peak_mm) / float(np.linalg.norm(sol.displacement, axis=-1).max())
+        U, p = U * scale, p * scale
     U = np.where((lungs & (frac > 0))[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
+    U_clean = U
     if noise_mm > 0:
         U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
     # truth on the coarse grid: geometric mean of the sub-voxels' E inside the fine lungs
@@ -871,10 +961,10 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     E_true = np.where(lungs & (frac > 0), E_true, np.where(lungs, E_c, 0.0))
     weight = np.where(lungs, frac, 0.0)
     problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0), nu=nu,
-                               anchors=hilum, pleural_pressure=pleural_pressure_pa,
+                               anchors=hilum, pleural_pressure=p,
                                support_stiffness=support_stiffness)
-    info = {"fine_shape": fine.shape, "fine_solve_s": t_fine,
+    info = {"pleural_pressure_pa": p, "fine_shape": fine.shape, "fine_solve_s": t_fine,
             "fine_iterations": sol.info.iterations, "coarse_voxels": int(lungs.sum()),
-            "peak_mm": float(np.linalg.norm(U, axis=-1).max())}
+            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max())}
     return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
-                       float(noise_mm), r, info)
+                       float(noise_mm), r, info, U_clean)
