@@ -578,6 +578,20 @@ def _blas_threads(n: int | None):
             s(old)
 
 
+@contextlib.contextmanager
+def _numba_threads(n: int | None):
+    """Run the block with ``n`` numba threads (restored after); ``None`` changes nothing."""
+    if n is None:
+        yield
+        return
+    old = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
+
+
 # =============================================================================== driver
 def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, regions=None,
                      stages: Sequence[str] = STAGES, block: int | Sequence[int] = 4,
@@ -585,7 +599,8 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
                      reg_weight: float | str = "auto", maxiter: int = 30, rtol: float = 1e-8,
                      method: str = "gmg", tv_eps: float = 0.02,
                      progress: bool | Callable = False,
-                     blas_threads: int | None = 1) -> ModulusEstimate:
+                     blas_threads: int | None = 1, threads: int | None = None
+                     ) -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -634,6 +649,10 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     blas_threads : int or None
         OpenBLAS threads while the estimate runs (restored after; None: leave them). One is
         fastest for CG on these systems on a loaded machine (see ``_blas_threads``).
+    threads : int or None
+        numba threads of the kernels while the estimate runs (restored after; None: numba's
+        setting). On a machine whose cores are busy with other work, 1 can be much faster
+        than 2 (a parallel product waits for its descheduled partner thread).
 
     Returns
     -------
@@ -648,7 +667,7 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     NoLoadError
         The problem applies no load.
     """
-    with _blas_threads(blas_threads):
+    with _blas_threads(blas_threads), _numba_threads(threads):
         return _estimate(problem, u_target, weight=weight, regions=regions, stages=stages,
                          block=block, init=init, bounds_pa=bounds_pa,
                          regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
@@ -801,6 +820,8 @@ class InverseCase:
         The fine solve (shape, time, iterations), the scaled pleural pressure, the peak.
     u_clean : ndarray
         The target before noise.
+    truth : MechanicalTruth or None
+        The phantom's mechanical truth (``kind="phantom"``), for re-use.
     """
 
     kind: str
@@ -813,6 +834,7 @@ class InverseCase:
     refine: int
     info: dict = field(default_factory=dict)
     u_clean: np.ndarray | None = field(default=None, repr=False)
+    truth: object = field(default=None, repr=False)
 
     @property
     def mask(self) -> np.ndarray:
@@ -834,7 +856,7 @@ class InverseCase:
         return np.abs(np.asarray(E)[m] - self.E_true[m]) / self.E_true[m]
 
 
-INVERSE_CASES = ("two-regions", "gradient-nodule")
+INVERSE_CASES = ("two-regions", "gradient-nodule", "phantom")
 
 
 def _lung_geometry(grid: VoxelGrid, extent_xyz, hilum_radius_mm: float):
@@ -879,8 +901,8 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
                       refine: int = 2, noise_mm: float = 0.0, seed: int = 0,
                       peak_mm: float | None = 10.0, pleural_pressure_pa: float = -100.0,
                       support_stiffness: float = 0.5,
-                      nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8
-                      ) -> InverseCase:
+                      nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8,
+                      coarsen: int = 2, phantom_seed: int = 0, truth=None) -> InverseCase:
     """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
 
     The same analytic geometry (two ellipsoid lungs, a hilum ball on each medial face; the toy
@@ -914,6 +936,14 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     pleural_pressure_pa, support_stiffness, nu : the loads and material of both lattices.
     init_pa : float
         The coarse problem's (uniform) E: the inverse's default start.
+    coarsen, phantom_seed, truth
+        ``kind="phantom"`` only: the quick phantom (:func:`voxlung.phantom.make_phantom`,
+        2.5 mm, E ~10 Pa at the apex to ~4 kPa at the base, a 20× stiffer tumour) with its
+        mechanical truth (:func:`~voxlung.phantom.mechanical.mechanical_motion` on a ``refine``×
+        finer lattice, 15 mm peak; pass ``truth`` to re-use one); the inverse's lattice is the
+        phantom grid downsampled by ``coarsen`` (5 mm by default), its data the block averages
+        of the truth. ``shape``, ``spacing_mm``, ``peak_mm``, the pressure and the support are
+        the mechanical truth's then (support 0.5 Pa/mm, ν 0.3).
     """
     from voxlung.phantom.mechanical import _block_mean, refined_grid
 
@@ -924,6 +954,9 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     if not (np.isfinite(noise_mm) and noise_mm >= 0):
         raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
     r = int(refine)
+    if kind == "phantom":
+        return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
+                             init_pa=init_pa, phantom_seed=phantom_seed, truth=truth)
     shape = tuple(int(n) for n in shape)
     h = float(spacing_mm)
     grid = VoxelGrid(shape, (h, h, h), origin=-(np.array(shape[::-1]) - 1) * h / 2)
@@ -968,3 +1001,50 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
             "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max())}
     return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
                        float(noise_mm), r, info, U_clean)
+
+
+def _phantom_case(*, refine, coarsen, noise_mm, seed, init_pa, phantom_seed, truth):
+    from voxlung.phantom import make_phantom
+    from voxlung.phantom.anatomy import lung_shape_masks
+    from voxlung.phantom.mechanical import _block_mean, mechanical_motion
+
+    if isinstance(coarsen, bool) or int(coarsen) != coarsen or int(coarsen) < 1:
+        raise InputError(f"coarsen must be an integer >= 1, got {coarsen!r}")
+    c = int(coarsen)
+    ph = make_phantom("quick", seed=phantom_seed)
+    t0 = time.perf_counter()
+    if truth is None:
+        with _blas_threads(1):
+            truth = mechanical_motion(ph.grid, ph.E, refine=refine)
+    t_truth = time.perf_counter() - t0
+    if any(n % c for n in ph.grid.shape):
+        raise InputError(f"coarsen={c} does not divide the phantom grid {ph.grid.shape}")
+    grid = ph.grid.downsample(c)
+    m_f = ph.masks["lungs"]
+    masks = lung_shape_masks(grid)
+    lungs = masks["lungs"]
+    frac = _block_mean(m_f.astype(np.float64), c)
+    lungs = lungs & (frac > 0)
+    U = _block_mean(truth.U * m_f[..., None], c)
+    U = np.where(lungs[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
+    logE = _block_mean(np.where(m_f, np.log(np.where(m_f, ph.E, 1.0)), 0.0), c)
+    E_true = np.where(lungs, np.exp(logE / np.maximum(frac, 1e-12)), 0.0)
+    regions = np.where(masks["lung_left"], 1, np.where(masks["lung_right"], 2, 0)) * lungs
+    problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0),
+                               nu=truth.info["nu"], anchors=masks["hilum"] & lungs,
+                               pleural_pressure=truth.pleural_pressure_pa,
+                               support_stiffness=truth.info["support_stiffness_pa_per_mm"])
+    U_clean = U
+    if noise_mm > 0:
+        rng = np.random.default_rng(seed)
+        U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
+    apex = masks["apex"] & lungs
+    info = {"pleural_pressure_pa": truth.pleural_pressure_pa, "truth_refine": refine,
+            "truth_lattice": list(truth.fine_grid.shape), "truth_solve_s": t_truth,
+            "phantom_grid": list(ph.grid.shape), "coarsen": c, "coarse_voxels": int(lungs.sum()),
+            "anchored_voxels": int(problem.anchors.sum()), "apex_voxels": int(apex.sum()),
+            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
+            "E_true_range_pa": [float(E_true[lungs].min()), float(E_true[lungs].max())]}
+    return InverseCase("phantom", problem, U, E_true, regions.astype(np.int64),
+                       np.where(lungs, frac, 0.0), float(noise_mm), int(refine), info, U_clean,
+                       truth)
