@@ -1,0 +1,230 @@
+"""Inverse Young's modulus benchmark: accuracy costs time, and the quick-phantom target.
+
+Two parts, in one process:
+
+* ``sweep``: on :func:`voxlung.inverse.make_inverse_case` ("gradient-nodule": log-linear
+  4 kPa → 0.5 kPa with a 5× nodule, data from a 2× finer lattice), the parameter grid (regions
+  only → + blocks of k voxels → + voxels) and the L-BFGS iterations per stage against the
+  median relative E error and the time (median of ≥ 3 repeats after a warm-up).
+* ``phantom`` (full mode): E* on the quick phantom (2.5 mm, E ~10 Pa at the apex to ~4 kPa at
+  the base, a 20× tumour) from its mechanical truth (:func:`mechanical_motion`, ``refine=2``:
+  a solve on 1.25 mm voxels, minutes) block-averaged onto the inverse's lattice (10 mm and
+  5 mm); median relative error overall, by SI third (base / middle / apex), per lung, in the
+  anchored hilum and the tumour, against the truth on the inverse's lattice and on the 2.5 mm
+  phantom grid; with 1 and 2 numba threads. Target (issue 10): median error ≤ 10 % in ≤ 60 s
+  on 2 cores. One timed run per setting (each is tens of seconds): ``repeats: 1``.
+
+    python benchmarks/bench_inverse.py --json inverse.json            # minutes
+    python benchmarks/bench_inverse.py --json inverse.json --quick    # ≤ 1 min smoke run
+    python benchmarks/bench_inverse.py --json inverse.json --truth-cache truth.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _runner import machine_info, measure, peak_rss_mb, print_table, target_row  # noqa: E402
+
+from voxlung.inverse import estimate_modulus, make_inverse_case  # noqa: E402
+from voxlung.io.jsonio import write_json  # noqa: E402
+
+ERROR_LIMIT = 0.10
+TIME_LIMIT_S = 60.0
+
+
+# --------------------------------------------------------------------------- sweep
+def _sweep_configs(quick: bool) -> list[dict]:
+    grids = [{"name": "regions", "stages": ("regions",), "block": 4},
+             {"name": "regions+blocks8", "stages": ("regions", "blocks"), "block": 8},
+             {"name": "regions+blocks4", "stages": ("regions", "blocks"), "block": 4},
+             {"name": "regions+blocks2", "stages": ("regions", "blocks"), "block": 2},
+             {"name": "regions+blocks4+voxels", "stages": ("regions", "blocks", "voxels"),
+              "block": 4},
+             {"name": "voxels only", "stages": ("voxels",), "block": 4}]
+    iters = [3, 10] if quick else [5, 10, 20, 40]
+    if quick:
+        grids = [g for g in grids if g["name"] in ("regions", "regions+blocks4",
+                                                   "regions+blocks4+voxels")]
+    return [{**g, "maxiter": m} for g in grids for m in iters]
+
+
+def sweep(shape, *, quick: bool, repeat: int = 3) -> dict:
+    """Median E error and time per parameter grid × L-BFGS iterations."""
+    case = make_inverse_case("gradient-nodule", shape=shape)
+    rows = []
+    for cfg in _sweep_configs(quick):
+        def run(cfg=cfg):
+            return estimate_modulus(case.problem, case.u_target, weight=case.weight,
+                                    regions=case.regions, stages=cfg["stages"],
+                                    block=cfg["block"], maxiter=cfg["maxiter"])
+        timing = measure(run, repeat=repeat, warmup=1 if not rows else 0)
+        est = timing.result
+        err = case.relative_error(est.E)
+        rows.append({"grid": cfg["name"], "maxiter": cfg["maxiter"],
+                     "parameters": est.parameterisation[-1]["n"],
+                     "median_error": float(np.median(err)),
+                     "p90_error": float(np.percentile(err, 90)),
+                     "misfit_rms_mm": est.misfit_rms_mm, "solves": est.n_forward + est.n_adjoint,
+                     **{f"time_{k}": v for k, v in timing.as_dict().items()}})
+    return {"case": "gradient-nodule", "shape": list(shape),
+            "lung_voxels": int(case.mask.sum()), "fine_lattice": case.info["fine_shape"],
+            "peak_mm": case.info["peak_mm"], "rows": rows}
+
+
+# --------------------------------------------------------------------------- phantom
+def _truth(cache: Path | None, refine: int):
+    from voxlung.phantom import make_phantom, phantom_grid
+    from voxlung.phantom.mechanical import MechanicalTruth, mechanical_motion, refined_grid
+
+    if cache is not None and Path(cache).is_file():
+        z = np.load(cache)
+        if int(z["refine"]) == refine:
+            info = {"nu": float(z["nu"]), "support_stiffness_pa_per_mm": float(z["support"]),
+                    "refine": refine, "cached": str(cache)}
+            g = phantom_grid("quick")
+            return MechanicalTruth(z["U"], float(z["p"]), refined_grid(g, refine), info), 0.0
+    ph = make_phantom("quick")
+    t0 = time.perf_counter()
+    from voxlung.inverse import _blas_threads
+
+    with _blas_threads(1):
+        truth = mechanical_motion(ph.grid, ph.E, refine=refine)
+    dt = time.perf_counter() - t0
+    if cache is not None:
+        np.savez(cache, U=truth.U, p=truth.pleural_pressure_pa, refine=refine,
+                 nu=truth.info["nu"], support=truth.info["support_stiffness_pa_per_mm"])
+    return truth, dt
+
+
+def _error_table(case, E, phantom) -> dict:
+    """Median relative error by SI third, lung, anchors, tumour (inverse lattice), and against
+    the 2.5 mm phantom truth (E* repeated onto the phantom's voxels)."""
+    m = case.mask
+    err = np.zeros(m.shape)
+    err[m] = case.relative_error(E)
+    z = np.nonzero(m)[0]
+    zlo, zhi = z.min(), z.max()
+    zz = np.broadcast_to(np.arange(m.shape[0])[:, None, None], m.shape)
+    anch = case.problem.anchors & m
+    out = {"median": float(np.median(err[m])), "p75": float(np.percentile(err[m], 75)),
+           "p90": float(np.percentile(err[m], 90)),
+           "median_not_anchored": float(np.median(err[m & ~anch])),
+           "median_anchored": float(np.median(err[anch])) if anch.any() else None}
+    thirds = {}
+    for name, lo, hi in (("base", 0.0, 1 / 3), ("middle", 1 / 3, 2 / 3), ("apex", 2 / 3, 1.01)):
+        sel = m & (zz >= zlo + lo * (zhi - zlo)) & (zz < zlo + hi * (zhi - zlo))
+        ratio = E[sel] / case.E_true[sel]
+        thirds[name] = {"voxels": int(sel.sum()), "median_error": float(np.median(err[sel])),
+                        "median_ratio_estimate_to_truth": float(np.median(ratio)),
+                        "E_true_median_pa": float(np.median(case.E_true[sel])),
+                        "displacement_median_mm": float(np.median(
+                            np.linalg.norm(case.u_target[sel], axis=-1)))}
+    out["si_thirds"] = thirds
+    out["lungs"] = {name: float(np.median(err[m & (case.regions == lab)]))
+                    for name, lab in (("left", 1), ("right", 2)) if np.any(case.regions == lab)}
+    c = case.info["coarsen"]
+    Ef = np.repeat(np.repeat(np.repeat(E, c, 0), c, 1), c, 2)
+    mf = phantom.masks["lungs"] & (np.repeat(np.repeat(np.repeat(m, c, 0), c, 1), c, 2))
+    ef = np.abs(Ef[mf] - phantom.E[mf]) / phantom.E[mf]
+    out["median_vs_phantom_grid"] = float(np.median(ef))
+    tum = phantom.masks["tumour"] & mf
+    if tum.any():
+        out["tumour_median_vs_phantom_grid"] = float(np.median(
+            np.abs(Ef[tum] - phantom.E[tum]) / phantom.E[tum]))
+    return out
+
+
+def phantom_part(*, refine: int = 2, coarsens=(4, 2), threads=(1, 2),
+                 cache: Path | None = None) -> dict:
+    from voxlung.phantom import make_phantom
+
+    truth, truth_s = _truth(cache, refine)
+    phantom = make_phantom("quick")
+    runs = []
+    for c in coarsens:
+        case = make_inverse_case("phantom", refine=refine, coarsen=c, truth=truth)
+        for th in threads:
+            est = estimate_modulus(case.problem, case.u_target, weight=case.weight,
+                                   regions=case.regions, threads=th)
+            runs.append({"coarsen": c, "spacing_mm": float(case.problem.grid.spacing[0]),
+                         "lung_voxels": case.info["coarse_voxels"], "threads": th,
+                         "time_s": est.time_s, "repeats": 1, "misfit_rms_mm": est.misfit_rms_mm,
+                         "n_forward": est.n_forward, "n_adjoint": est.n_adjoint,
+                         "regularisation": est.regularisation,
+                         "stages": [{k: p[k] for k in ("kind", "n", "iterations", "time_s")}
+                                    for p in est.parameterisation],
+                         "error": _error_table(case, est.E, phantom),
+                         "load_average_1_5_15": list(os.getloadavg())})
+    return {"truth_refine": refine, "truth_solve_s": truth_s,
+            "pleural_pressure_pa": truth.pleural_pressure_pa, "runs": runs}
+
+
+# --------------------------------------------------------------------------- driver
+def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = None) -> dict:
+    """Run the parts and write the JSON document to ``path`` (if given); return it."""
+    results = {"note": "loaded shared 2-core machine: times are of this run; OpenBLAS runs "
+                       "single-threaded inside estimate_modulus"}
+    results["sweep"] = sweep((12, 10, 14) if quick else (16, 12, 18), quick=quick)
+    if quick:
+        results["phantom"] = None
+        rows = [target_row("inverse-phantom-median-error", measured=None, limit=ERROR_LIMIT,
+                           unit="relative", description="E* on the quick phantom",
+                           reason="quick mode does not run the phantom"),
+                target_row("inverse-phantom-time", measured=None, limit=TIME_LIMIT_S, unit="s",
+                           description="E* on the quick phantom, 2 cores",
+                           reason="quick mode does not run the phantom")]
+    else:
+        ph = phantom_part(cache=truth_cache)
+        results["phantom"] = ph
+        best = min((r for r in ph["runs"] if r["coarsen"] == 2), key=lambda r: r["time_s"])
+        rows = [target_row("inverse-phantom-median-error", measured=best["error"]["median"],
+                           limit=ERROR_LIMIT, unit="relative",
+                           description="median |E* - E| / E on the 5 mm inverse lattice, data "
+                                       "from the 1.25 mm mechanical truth"),
+                target_row("inverse-phantom-time", measured=best["time_s"], limit=TIME_LIMIT_S,
+                           unit="s", description=f"estimate_modulus on the 5 mm lattice, "
+                                                 f"{best['threads']} numba thread(s)")]
+    results["targets"] = rows
+    results["peak_rss_mb"] = peak_rss_mb()
+    doc = {"benchmark": "inverse", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+           "machine": machine_info(), "quick": bool(quick), "results": results}
+    print_table(results["sweep"]["rows"], ["grid", "maxiter", "parameters", "median_error",
+                                           "p90_error", "misfit_rms_mm", "solves",
+                                           "time_median_s"])
+    if results["phantom"]:
+        print_table([{"coarsen": r["coarsen"], "threads": r["threads"], "time_s": r["time_s"],
+                      "median": r["error"]["median"],
+                      "base": r["error"]["si_thirds"]["base"]["median_error"],
+                      "middle": r["error"]["si_thirds"]["middle"]["median_error"],
+                      "apex": r["error"]["si_thirds"]["apex"]["median_error"],
+                      "vs_2.5mm": r["error"]["median_vs_phantom_grid"]}
+                     for r in results["phantom"]["runs"]],
+                    ["coarsen", "threads", "time_s", "median", "base", "middle", "apex",
+                     "vs_2.5mm"])
+    for r in rows:
+        print(f"{r['id']}: measured {r['measured']} (target {r['target']}): met {r['met']}")
+    if path is not None:
+        write_json(path, doc, what="inverse benchmark")
+    return doc
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=None, help="write results here")
+    ap.add_argument("--quick", action="store_true", help="small sizes (≤ 1 min smoke run)")
+    ap.add_argument("--truth-cache", type=Path, default=None,
+                    help="npz file: re-use (or save) the phantom's mechanical truth")
+    a = ap.parse_args(argv)
+    run_benchmark(a.json, quick=a.quick, truth_cache=a.truth_cache)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
