@@ -36,6 +36,8 @@ use it.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -528,13 +530,77 @@ def auto_reg_weight(noise_mm: float, data_rms_mm: float, *,
     return beta, rule
 
 
+# =============================================================================== threads
+_BLAS_SYMBOLS = (("openblas_get_num_threads", "openblas_set_num_threads"),
+                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+                 ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"))
+
+
+@contextlib.contextmanager
+def _blas_threads(n: int | None):
+    """Run the block with ``n`` OpenBLAS threads in every OpenBLAS the process has loaded
+    (numpy's and scipy's own copies), restoring the old counts after; ``None`` changes nothing.
+
+    Why: CG on the inverse's systems (10³–10⁵ DOFs) makes thousands of small dot products and
+    axpys; on a loaded 2-core machine each threaded BLAS call waits for a descheduled helper
+    thread. Measured on the 16 × 12 × 18 recovery case with 6 other jobs running: 125 s with
+    2 BLAS threads, 14 s with 1 (the kernels' own numba threads are unaffected).
+    """
+    if n is None:
+        yield
+        return
+    import ctypes
+
+    restore = []
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = {ln.split()[-1] for ln in f
+                     if "openblas" in ln.lower() and ln.split()[-1].startswith("/")}
+    except OSError:  # not Linux: leave the threads alone
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, set_ in _BLAS_SYMBOLS:
+            g, s = getattr(lib, get, None), getattr(lib, set_, None)
+            if g is not None and s is not None:
+                old = int(g())
+                s(int(n))
+                restore.append((s, old))
+                break
+    try:
+        yield
+    finally:
+        for s, old in restore:
+            s(old)
+
+
+@contextlib.contextmanager
+def _numba_threads(n: int | None):
+    """Run the block with ``n`` numba threads (restored after); ``None`` changes nothing."""
+    if n is None:
+        yield
+        return
+    old = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
+
+
 # =============================================================================== driver
 def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, regions=None,
                      stages: Sequence[str] = STAGES, block: int | Sequence[int] = 4,
                      init=None, bounds_pa=(1.0, 1e6), regularisation: str = "h1",
                      reg_weight: float | str = "auto", maxiter: int = 30, rtol: float = 1e-8,
                      method: str = "gmg", tv_eps: float = 0.02,
-                     progress: bool | Callable = False) -> ModulusEstimate:
+                     progress: bool | Callable = False,
+                     blas_threads: int | None = 1, threads: int | None = None
+                     ) -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -580,6 +646,13 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     progress : bool or callable
         A tqdm bar per stage (iterations, misfit), or ``progress(record)`` called with each
         history record.
+    blas_threads : int or None
+        OpenBLAS threads while the estimate runs (restored after; None: leave them). One is
+        fastest for CG on these systems on a loaded machine (see ``_blas_threads``).
+    threads : int or None
+        numba threads of the kernels while the estimate runs (restored after; None: numba's
+        setting). On a machine whose cores are busy with other work, 1 can be much faster
+        than 2 (a parallel product waits for its descheduled partner thread).
 
     Returns
     -------
@@ -594,6 +667,15 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     NoLoadError
         The problem applies no load.
     """
+    with _blas_threads(blas_threads), _numba_threads(threads):
+        return _estimate(problem, u_target, weight=weight, regions=regions, stages=stages,
+                         block=block, init=init, bounds_pa=bounds_pa,
+                         regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
+                         rtol=rtol, method=method, tv_eps=tv_eps, progress=progress)
+
+
+def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
+              regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress):
     t_start = time.perf_counter()
     u, w, E0, (lo, hi), labels = _check_inputs(problem, u_target, weight, init, bounds_pa,
                                                regions)
@@ -735,6 +817,11 @@ class InverseCase:
     noise_mm : float
     refine : int
     info : dict
+        The fine solve (shape, time, iterations), the scaled pleural pressure, the peak.
+    u_clean : ndarray
+        The target before noise.
+    truth : MechanicalTruth or None
+        The phantom's mechanical truth (``kind="phantom"``), for re-use.
     """
 
     kind: str
@@ -746,10 +833,22 @@ class InverseCase:
     noise_mm: float
     refine: int
     info: dict = field(default_factory=dict)
+    u_clean: np.ndarray | None = field(default=None, repr=False)
+    truth: object = field(default=None, repr=False)
 
     @property
     def mask(self) -> np.ndarray:
         return self.problem.mask
+
+    def with_noise(self, noise_mm: float, *, seed: int = 0) -> InverseCase:
+        """The same case with Gaussian noise of ``noise_mm`` (mm, per component) added to the
+        noise-free target inside the mask (no new forward solve)."""
+        if not (np.isfinite(noise_mm) and noise_mm >= 0):
+            raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
+        clean = self.u_target if self.u_clean is None else self.u_clean
+        rng = np.random.default_rng(seed)
+        u = clean + np.where(self.mask[..., None], rng.normal(0.0, noise_mm, clean.shape), 0.0)
+        return dataclasses.replace(self, u_target=u, noise_mm=float(noise_mm))
 
     def relative_error(self, E) -> np.ndarray:
         """``|E − E_true| / E_true`` on the mask voxels (1-D)."""
@@ -757,7 +856,7 @@ class InverseCase:
         return np.abs(np.asarray(E)[m] - self.E_true[m]) / self.E_true[m]
 
 
-INVERSE_CASES = ("two-regions", "gradient-nodule")
+INVERSE_CASES = ("two-regions", "gradient-nodule", "phantom")
 
 
 def _lung_geometry(grid: VoxelGrid, extent_xyz, hilum_radius_mm: float):
@@ -800,9 +899,10 @@ def _truth_E(kind: str, X, side, a, ext, rng) -> tuple[np.ndarray, np.ndarray]:
 
 def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_mm=5.0,
                       refine: int = 2, noise_mm: float = 0.0, seed: int = 0,
-                      pleural_pressure_pa: float = -100.0, support_stiffness: float = 0.5,
-                      nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8
-                      ) -> InverseCase:
+                      peak_mm: float | None = 10.0, pleural_pressure_pa: float = -100.0,
+                      support_stiffness: float = 0.5,
+                      nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8,
+                      coarsen: int = 2, phantom_seed: int = 0, truth=None) -> InverseCase:
     """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
 
     The same analytic geometry (two ellipsoid lungs, a hilum ball on each medial face; the toy
@@ -829,9 +929,21 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
         Standard deviation of Gaussian noise added to each displacement component, mm.
     seed : int
         Seed of the noise.
+    peak_mm : float or None
+        Scale the pleural pressure (linearity makes this exact) so that the largest data
+        displacement is ``peak_mm`` (lungs move ~10–15 mm between exhale and inhale); None
+        keeps ``pleural_pressure_pa``.
     pleural_pressure_pa, support_stiffness, nu : the loads and material of both lattices.
     init_pa : float
         The coarse problem's (uniform) E: the inverse's default start.
+    coarsen, phantom_seed, truth
+        ``kind="phantom"`` only: the quick phantom (:func:`voxlung.phantom.make_phantom`,
+        2.5 mm, E ~10 Pa at the apex to ~4 kPa at the base, a 20× stiffer tumour) with its
+        mechanical truth (:func:`~voxlung.phantom.mechanical.mechanical_motion` on a ``refine``×
+        finer lattice, 15 mm peak; pass ``truth`` to re-use one); the inverse's lattice is the
+        phantom grid downsampled by ``coarsen`` (5 mm by default), its data the block averages
+        of the truth. ``shape``, ``spacing_mm``, ``peak_mm``, the pressure and the support are
+        the mechanical truth's then (support 0.5 Pa/mm, ν 0.3).
     """
     from voxlung.phantom.mechanical import _block_mean, refined_grid
 
@@ -842,6 +954,9 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     if not (np.isfinite(noise_mm) and noise_mm >= 0):
         raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
     r = int(refine)
+    if kind == "phantom":
+        return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
+                             init_pa=init_pa, phantom_seed=phantom_seed, truth=truth)
     shape = tuple(int(n) for n in shape)
     h = float(spacing_mm)
     grid = VoxelGrid(shape, (h, h, h), origin=-(np.array(shape[::-1]) - 1) * h / 2)
@@ -856,12 +971,20 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
                                     pleural_pressure=pleural_pressure_pa,
                                     support_stiffness=support_stiffness)
     t0 = time.perf_counter()
-    sol = fine_problem.solve(rtol=rtol)
+    with _blas_threads(1):
+        sol = fine_problem.solve(rtol=rtol)
     t_fine = time.perf_counter() - t0
     lungs, hilum, side, X, _ = _lung_geometry(grid, ext, hilum_r)
     frac = _block_mean(lungs_f.astype(np.float64), r)
     U = _block_mean(sol.displacement * lungs_f[..., None], r)
+    p = float(pleural_pressure_pa)
+    if peak_mm is not None:
+        if not (np.isfinite(peak_mm) and peak_mm > 0):
+            raise InputError(f"peak_mm must be > 0 mm or None, got {peak_mm!r}")
+        scale = float(peak_mm) / float(np.linalg.norm(sol.displacement, axis=-1).max())
+        U, p = U * scale, p * scale
     U = np.where((lungs & (frac > 0))[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
+    U_clean = U
     if noise_mm > 0:
         U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
     # truth on the coarse grid: geometric mean of the sub-voxels' E inside the fine lungs
@@ -871,10 +994,57 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     E_true = np.where(lungs & (frac > 0), E_true, np.where(lungs, E_c, 0.0))
     weight = np.where(lungs, frac, 0.0)
     problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0), nu=nu,
-                               anchors=hilum, pleural_pressure=pleural_pressure_pa,
+                               anchors=hilum, pleural_pressure=p,
                                support_stiffness=support_stiffness)
-    info = {"fine_shape": fine.shape, "fine_solve_s": t_fine,
+    info = {"pleural_pressure_pa": p, "fine_shape": fine.shape, "fine_solve_s": t_fine,
             "fine_iterations": sol.info.iterations, "coarse_voxels": int(lungs.sum()),
-            "peak_mm": float(np.linalg.norm(U, axis=-1).max())}
+            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max())}
     return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
-                       float(noise_mm), r, info)
+                       float(noise_mm), r, info, U_clean)
+
+
+def _phantom_case(*, refine, coarsen, noise_mm, seed, init_pa, phantom_seed, truth):
+    from voxlung.phantom import make_phantom
+    from voxlung.phantom.anatomy import lung_shape_masks
+    from voxlung.phantom.mechanical import _block_mean, mechanical_motion
+
+    if isinstance(coarsen, bool) or int(coarsen) != coarsen or int(coarsen) < 1:
+        raise InputError(f"coarsen must be an integer >= 1, got {coarsen!r}")
+    c = int(coarsen)
+    ph = make_phantom("quick", seed=phantom_seed)
+    t0 = time.perf_counter()
+    if truth is None:
+        with _blas_threads(1):
+            truth = mechanical_motion(ph.grid, ph.E, refine=refine)
+    t_truth = time.perf_counter() - t0
+    if any(n % c for n in ph.grid.shape):
+        raise InputError(f"coarsen={c} does not divide the phantom grid {ph.grid.shape}")
+    grid = ph.grid.downsample(c)
+    m_f = ph.masks["lungs"]
+    masks = lung_shape_masks(grid)
+    lungs = masks["lungs"]
+    frac = _block_mean(m_f.astype(np.float64), c)
+    lungs = lungs & (frac > 0)
+    U = _block_mean(truth.U * m_f[..., None], c)
+    U = np.where(lungs[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
+    logE = _block_mean(np.where(m_f, np.log(np.where(m_f, ph.E, 1.0)), 0.0), c)
+    E_true = np.where(lungs, np.exp(logE / np.maximum(frac, 1e-12)), 0.0)
+    regions = np.where(masks["lung_left"], 1, np.where(masks["lung_right"], 2, 0)) * lungs
+    problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0),
+                               nu=truth.info["nu"], anchors=masks["hilum"] & lungs,
+                               pleural_pressure=truth.pleural_pressure_pa,
+                               support_stiffness=truth.info["support_stiffness_pa_per_mm"])
+    U_clean = U
+    if noise_mm > 0:
+        rng = np.random.default_rng(seed)
+        U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
+    apex = masks["apex"] & lungs
+    info = {"pleural_pressure_pa": truth.pleural_pressure_pa, "truth_refine": refine,
+            "truth_lattice": list(truth.fine_grid.shape), "truth_solve_s": t_truth,
+            "phantom_grid": list(ph.grid.shape), "coarsen": c, "coarse_voxels": int(lungs.sum()),
+            "anchored_voxels": int(problem.anchors.sum()), "apex_voxels": int(apex.sum()),
+            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
+            "E_true_range_pa": [float(E_true[lungs].min()), float(E_true[lungs].max())]}
+    return InverseCase("phantom", problem, U, E_true, regions.astype(np.int64),
+                       np.where(lungs, frac, 0.0), float(noise_mm), int(refine), info, U_clean,
+                       truth)
