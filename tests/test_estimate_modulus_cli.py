@@ -1,10 +1,11 @@
 """``voxlung estimate-modulus``: the inverse from plain images, and its refusals.
 
 The case is :func:`voxlung.inverse.make_inverse_case` on a tiny lattice (two ellipsoid lungs,
-hilum anchors, 1 kPa above / 3 kPa below in each lung, pleural pressure −100 Pa, chest-wall
-springs 0.5 Pa/mm), written to NIfTI. With ``refine=1`` the data come from the same lattice,
-so the regions stage must recover E almost exactly: a check of the command's wiring (units,
-load sign, anchors, support), not of the inverse's accuracy (tests/test_inverse.py does that).
+hilum anchors, 1 kPa above / 3 kPa below in each lung, the case's pleural-pressure drop,
+chest-wall springs 0.5 Pa/mm), written to NIfTI. With ``refine=1`` the data come from the same
+lattice, so the regions stage must recover E almost exactly: a check of the command's wiring
+(units, load sign, anchors, support), not of the inverse's accuracy (tests/test_inverse.py
+does that).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def case(tmp_path_factory):
     d = tmp_path_factory.mktemp("estimate_modulus")
     g = c.problem.grid
     files = {"mask": d / "mask.nii.gz", "u": d / "u.nii.gz", "anchors": d / "anchors.nii.gz",
-             "regions": d / "regions.nii.gz"}
+             "regions": d / "regions.nii.gz", "case": c}
     write_image(files["mask"], c.mask.astype(np.uint8), g)
     write_image(files["u"], c.u_target, g)
     write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
@@ -34,13 +35,20 @@ def case(tmp_path_factory):
     return c, files
 
 
+def _pressure(c) -> float:
+    """The case's pleural pressure, Pa (the factory may scale it to a chosen peak motion)."""
+    return float(c.problem.pleural_pressure)
+
+
 def _args(files, out, **over):
     opts = {"--mask": files["mask"], "--displacement": files["u"],
-            "--anchors": files["anchors"], "--pleural-pressure": "-100", "--nu": "0.3",
+            "--anchors": files["anchors"], "--pleural-pressure": repr(_pressure(files["case"])),
+            "--nu": "0.3",
             "--chest-wall": "0.5", "--regions": files["regions"], "--stages": "regions",
             "-o": out}
     opts.update(over)
     argv = ["estimate-modulus", "--no-progress"]
+    assert _pressure(files["case"]) < 0  # the cases inflate
     for k, v in opts.items():
         if v is None:
             continue
@@ -58,7 +66,7 @@ def test_estimates_the_modulus_and_reports_the_loads(case, tmp_path, capsys):
     assert np.median(c.relative_error(E)) < 0.01  # same-lattice data: almost exact
     r = json.loads(rep.read_text())
     loads = r["estimate"]["loads"]
-    assert loads["pleural_pressure_Pa"] == -100.0
+    assert loads["pleural_pressure_Pa"] == _pressure(c)
     assert loads["support_stiffness_Pa_per_mm"] == 0.5
     assert r["anchored_voxels"] == int(c.problem.anchors.sum())
     assert r["options"]["gravity_m_s2"] is None
@@ -151,7 +159,8 @@ def test_default_stages_with_weight_on_finer_data(tmp_path):
     c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=2)
     g = c.problem.grid
     files = {"mask": tmp_path / "mask.nii.gz", "u": tmp_path / "u.nii.gz",
-             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz"}
+             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz",
+             "case": c}
     write_image(files["mask"], c.mask.astype(np.uint8), g)
     write_image(files["u"], c.u_target, g)
     write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
