@@ -186,3 +186,14 @@ def test_anchors_partly_outside_the_mask_are_ignored_with_a_note(case, tmp_path,
                                      "--maxiter": "2"})) == 0
     assert "outside the mask and are ignored" in capsys.readouterr().err
     assert json.loads(rep.read_text())["anchored_voxels"] == int(c.problem.anchors.sum())
+
+
+def test_pressure_sign_against_the_volume_change(case, tmp_path, capsys):
+    """The case's field inflates the lungs; a positive pressure (which deflates) is noted."""
+    c, files = case
+    argv = _args(files, tmp_path / "E.nii.gz", **{"--maxiter": "1"})
+    argv[argv.index("--pleural-pressure") + 1] = repr(-_pressure(c))
+    assert main(argv) == 0
+    assert "did you mean" in capsys.readouterr().err
+    assert main(_args(files, tmp_path / "E.nii.gz", **{"--maxiter": "1"})) == 0
+    assert "did you mean" not in capsys.readouterr().err

@@ -191,6 +191,30 @@ def _no_load_message() -> str:
             "the lung's weight (--density RHO or --ct CT)")
 
 
+def _volume_change_ml(u: np.ndarray, mask: np.ndarray, grid) -> float:
+    """∫ div u over the mask, mL: the lung's volume change the displacement field implies."""
+    ul = grid.vector_to_lattice(u) if not np.allclose(grid.direction, np.eye(3)) else u
+    sx, sy, sz = grid.spacing
+    div = (np.gradient(ul[..., 0], sx, axis=2) + np.gradient(ul[..., 1], sy, axis=1)
+           + np.gradient(ul[..., 2], sz, axis=0))
+    return float(div[mask].sum() * grid.voxel_volume / 1000.0)
+
+
+def _sign_note(pressure: float, u, mask, grid) -> str | None:
+    """A note when the pressure's sign contradicts the field's volume change (a negative
+    pleural pressure change inflates the lung, a positive one deflates it)."""
+    if pressure == 0:
+        return None
+    dV = _volume_change_ml(u, mask, grid)
+    volume_ml = float(mask.sum() * grid.voxel_volume / 1000.0)
+    if dV * pressure > 0 and abs(dV) > 0.01 * volume_ml:
+        return (f"the displacement field {'inflates' if dV > 0 else 'deflates'} the lungs "
+                f"({dV:+.0f} mL) but --pleural-pressure {pressure:+g} Pa "
+                f"{'deflates' if pressure > 0 else 'inflates'} them (negative = a drop, which "
+                f"inflates): did you mean {-pressure:+g}? With this sign E runs to its bounds")
+    return None
+
+
 def run_estimate_modulus(args) -> int:
     """Check options, outputs and inputs, estimate, then write E and the report."""
     from voxlung.inverse import NoLoadError, estimate_modulus
@@ -275,6 +299,9 @@ def run_estimate_modulus(args) -> int:
     elif args.density is not None:
         density = float(args.density)
 
+    sign = _sign_note(float(args.pleural_pressure), u, mask, grid)
+    if sign and not gravity:
+        notes.append(sign)
     E0 = np.where(mask, float(args.init), 0.0)
     kw = {}
     if gravity:
