@@ -59,7 +59,7 @@ def _args(files, out, **over):
 def test_estimates_the_modulus_and_reports_the_loads(case, tmp_path, capsys):
     c, files = case
     out, rep = tmp_path / "E.nii.gz", tmp_path / "report.json"
-    assert main(_args(files, out, **{"--json": rep})) == 0
+    assert main(_args(files, out, **{"--json": rep, "--threads": "1"})) == 0
     E, grid = read_image(out)
     assert grid == c.problem.grid and E.shape == c.mask.shape
     assert np.all(E[~c.mask] == 0)
@@ -122,6 +122,8 @@ def _bad(kind, case, tmp_path):
         over["--gravity"] = True
     elif kind == "density":
         over["--density"] = "-3"
+    elif kind == "threads":
+        over["--threads"] = "0"
     elif kind == "stages":
         over["--stages"] = "regions,lobes"
     elif kind == "output_is_input":
@@ -141,6 +143,7 @@ def _bad(kind, case, tmp_path):
     ("gravity_no_density", "density"),
     ("density", "--density"),
     ("stages", "--stages"),
+    ("threads", "--threads"),
     ("output_is_input", "one of the inputs"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsys):

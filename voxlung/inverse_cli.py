@@ -97,6 +97,9 @@ def add_commands(subparsers) -> None:
                    help='regularisation weight (mm^2) or "auto" (default)')
     p.add_argument("--maxiter", type=int, default=30, help="L-BFGS-B iterations per stage")
     p.add_argument("--rtol", type=float, default=1e-8, help="relative residual of each solve")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="numba threads of the kernels during the estimate (default: numba's; "
+                        "1 is fastest on a machine whose cores are busy)")
     p.add_argument("-o", "--output", required=True, help="modulus map to write (Pa), e.g. "
                                                          "E.nii.gz")
     p.add_argument("--json", help="write the report (JSON) to this file")
@@ -176,6 +179,8 @@ def _check_numbers(args) -> None:
         raise InputError(f"--block {args.block}: must be >= 1 voxel")
     if args.maxiter < 1:
         raise InputError(f"--maxiter {args.maxiter}: must be >= 1")
+    if args.threads is not None and args.threads < 1:
+        raise InputError(f"--threads {args.threads}: must be >= 1")
     if not (np.isfinite(args.rtol) and 0 < args.rtol < 1):
         raise InputError(f"--rtol {args.rtol}: must lie in (0, 1)")
     if args.gravity and args.density is None and args.ct is None:
@@ -326,7 +331,7 @@ def run_estimate_modulus(args) -> int:
                                bounds_pa=tuple(args.bounds),
                                regularisation=args.regularisation, reg_weight=reg_weight,
                                maxiter=args.maxiter, rtol=args.rtol,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, threads=args.threads)
     for w in caught:
         print(f"voxlung estimate-modulus: warning: {w.message}", file=sys.stderr)
         notes.append(str(w.message))
@@ -348,7 +353,7 @@ def run_estimate_modulus(args) -> int:
                               "stages": list(stages), "block": args.block,
                               "regularisation": args.regularisation,
                               "reg_weight": reg_weight, "maxiter": args.maxiter,
-                              "rtol": args.rtol},
+                              "rtol": args.rtol, "threads": args.threads},
                   "grid": grid.as_dict(), "anchored_voxels": int(anchors.sum()),
                   "lung_voxels": int(mask.sum()), "notes": notes}
         to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
