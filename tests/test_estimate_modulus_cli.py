@@ -1,10 +1,11 @@
 """``voxlung estimate-modulus``: the inverse from plain images, and its refusals.
 
 The case is :func:`voxlung.inverse.make_inverse_case` on a tiny lattice (two ellipsoid lungs,
-hilum anchors, 1 kPa above / 3 kPa below in each lung, pleural pressure −100 Pa, chest-wall
-springs 0.5 Pa/mm), written to NIfTI. With ``refine=1`` the data come from the same lattice,
-so the regions stage must recover E almost exactly: a check of the command's wiring (units,
-load sign, anchors, support), not of the inverse's accuracy (tests/test_inverse.py does that).
+hilum anchors, 1 kPa above / 3 kPa below in each lung, the case's pleural-pressure drop,
+chest-wall springs 0.5 Pa/mm), written to NIfTI. With ``refine=1`` the data come from the same
+lattice, so the regions stage must recover E almost exactly: a check of the command's wiring
+(units, load sign, anchors, support), not of the inverse's accuracy (tests/test_inverse.py
+does that).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def case(tmp_path_factory):
     d = tmp_path_factory.mktemp("estimate_modulus")
     g = c.problem.grid
     files = {"mask": d / "mask.nii.gz", "u": d / "u.nii.gz", "anchors": d / "anchors.nii.gz",
-             "regions": d / "regions.nii.gz"}
+             "regions": d / "regions.nii.gz", "case": c}
     write_image(files["mask"], c.mask.astype(np.uint8), g)
     write_image(files["u"], c.u_target, g)
     write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
@@ -34,13 +35,20 @@ def case(tmp_path_factory):
     return c, files
 
 
+def _pressure(c) -> float:
+    """The case's pleural pressure, Pa (the factory may scale it to a chosen peak motion)."""
+    return float(c.problem.pleural_pressure)
+
+
 def _args(files, out, **over):
     opts = {"--mask": files["mask"], "--displacement": files["u"],
-            "--anchors": files["anchors"], "--pleural-pressure": "-100", "--nu": "0.3",
+            "--anchors": files["anchors"], "--pleural-pressure": repr(_pressure(files["case"])),
+            "--nu": "0.3",
             "--chest-wall": "0.5", "--regions": files["regions"], "--stages": "regions",
             "-o": out}
     opts.update(over)
     argv = ["estimate-modulus", "--no-progress"]
+    assert _pressure(files["case"]) < 0  # the cases inflate
     for k, v in opts.items():
         if v is None:
             continue
@@ -51,14 +59,14 @@ def _args(files, out, **over):
 def test_estimates_the_modulus_and_reports_the_loads(case, tmp_path, capsys):
     c, files = case
     out, rep = tmp_path / "E.nii.gz", tmp_path / "report.json"
-    assert main(_args(files, out, **{"--json": rep})) == 0
+    assert main(_args(files, out, **{"--json": rep, "--threads": "1"})) == 0
     E, grid = read_image(out)
     assert grid == c.problem.grid and E.shape == c.mask.shape
     assert np.all(E[~c.mask] == 0)
     assert np.median(c.relative_error(E)) < 0.01  # same-lattice data: almost exact
     r = json.loads(rep.read_text())
     loads = r["estimate"]["loads"]
-    assert loads["pleural_pressure_Pa"] == -100.0
+    assert loads["pleural_pressure_Pa"] == _pressure(c)
     assert loads["support_stiffness_Pa_per_mm"] == 0.5
     assert r["anchored_voxels"] == int(c.problem.anchors.sum())
     assert r["options"]["gravity_m_s2"] is None
@@ -114,6 +122,8 @@ def _bad(kind, case, tmp_path):
         over["--gravity"] = True
     elif kind == "density":
         over["--density"] = "-3"
+    elif kind == "threads":
+        over["--threads"] = "0"
     elif kind == "stages":
         over["--stages"] = "regions,lobes"
     elif kind == "output_is_input":
@@ -133,6 +143,7 @@ def _bad(kind, case, tmp_path):
     ("gravity_no_density", "density"),
     ("density", "--density"),
     ("stages", "--stages"),
+    ("threads", "--threads"),
     ("output_is_input", "one of the inputs"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsys):
@@ -151,7 +162,8 @@ def test_default_stages_with_weight_on_finer_data(tmp_path):
     c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=2)
     g = c.problem.grid
     files = {"mask": tmp_path / "mask.nii.gz", "u": tmp_path / "u.nii.gz",
-             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz"}
+             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz",
+             "case": c}
     write_image(files["mask"], c.mask.astype(np.uint8), g)
     write_image(files["u"], c.u_target, g)
     write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
@@ -177,3 +189,14 @@ def test_anchors_partly_outside_the_mask_are_ignored_with_a_note(case, tmp_path,
                                      "--maxiter": "2"})) == 0
     assert "outside the mask and are ignored" in capsys.readouterr().err
     assert json.loads(rep.read_text())["anchored_voxels"] == int(c.problem.anchors.sum())
+
+
+def test_pressure_sign_against_the_volume_change(case, tmp_path, capsys):
+    """The case's field inflates the lungs; a positive pressure (which deflates) is noted."""
+    c, files = case
+    argv = _args(files, tmp_path / "E.nii.gz", **{"--maxiter": "1"})
+    argv[argv.index("--pleural-pressure") + 1] = repr(-_pressure(c))
+    assert main(argv) == 0
+    assert "did you mean" in capsys.readouterr().err
+    assert main(_args(files, tmp_path / "E.nii.gz", **{"--maxiter": "1"})) == 0
+    assert "did you mean" not in capsys.readouterr().err

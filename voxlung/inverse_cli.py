@@ -97,6 +97,9 @@ def add_commands(subparsers) -> None:
                    help='regularisation weight (mm^2) or "auto" (default)')
     p.add_argument("--maxiter", type=int, default=30, help="L-BFGS-B iterations per stage")
     p.add_argument("--rtol", type=float, default=1e-8, help="relative residual of each solve")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="numba threads of the kernels during the estimate (default: numba's; "
+                        "1 is fastest on a machine whose cores are busy)")
     p.add_argument("-o", "--output", required=True, help="modulus map to write (Pa), e.g. "
                                                          "E.nii.gz")
     p.add_argument("--json", help="write the report (JSON) to this file")
@@ -176,6 +179,8 @@ def _check_numbers(args) -> None:
         raise InputError(f"--block {args.block}: must be >= 1 voxel")
     if args.maxiter < 1:
         raise InputError(f"--maxiter {args.maxiter}: must be >= 1")
+    if args.threads is not None and args.threads < 1:
+        raise InputError(f"--threads {args.threads}: must be >= 1")
     if not (np.isfinite(args.rtol) and 0 < args.rtol < 1):
         raise InputError(f"--rtol {args.rtol}: must lie in (0, 1)")
     if args.gravity and args.density is None and args.ct is None:
@@ -189,6 +194,30 @@ def _no_load_message() -> str:
             "force nothing moves), so there is nothing to estimate E against. Give the "
             "pleural pressure change between the two phases (Pa; negative inflates) and/or "
             "the lung's weight (--density RHO or --ct CT)")
+
+
+def _volume_change_ml(u: np.ndarray, mask: np.ndarray, grid) -> float:
+    """∫ div u over the mask, mL: the lung's volume change the displacement field implies."""
+    ul = grid.vector_to_lattice(u) if not np.allclose(grid.direction, np.eye(3)) else u
+    sx, sy, sz = grid.spacing
+    div = (np.gradient(ul[..., 0], sx, axis=2) + np.gradient(ul[..., 1], sy, axis=1)
+           + np.gradient(ul[..., 2], sz, axis=0))
+    return float(div[mask].sum() * grid.voxel_volume / 1000.0)
+
+
+def _sign_note(pressure: float, u, mask, grid) -> str | None:
+    """A note when the pressure's sign contradicts the field's volume change (a negative
+    pleural pressure change inflates the lung, a positive one deflates it)."""
+    if pressure == 0:
+        return None
+    dV = _volume_change_ml(u, mask, grid)
+    volume_ml = float(mask.sum() * grid.voxel_volume / 1000.0)
+    if dV * pressure > 0 and abs(dV) > 0.01 * volume_ml:
+        return (f"the displacement field {'inflates' if dV > 0 else 'deflates'} the lungs "
+                f"({dV:+.0f} mL) but --pleural-pressure {pressure:+g} Pa "
+                f"{'deflates' if pressure > 0 else 'inflates'} them (negative = a drop, which "
+                f"inflates): did you mean {-pressure:+g}? With this sign E runs to its bounds")
+    return None
 
 
 def run_estimate_modulus(args) -> int:
@@ -275,6 +304,9 @@ def run_estimate_modulus(args) -> int:
     elif args.density is not None:
         density = float(args.density)
 
+    sign = _sign_note(float(args.pleural_pressure), u, mask, grid)
+    if sign and not gravity:
+        notes.append(sign)
     E0 = np.where(mask, float(args.init), 0.0)
     kw = {}
     if gravity:
@@ -299,7 +331,7 @@ def run_estimate_modulus(args) -> int:
                                bounds_pa=tuple(args.bounds),
                                regularisation=args.regularisation, reg_weight=reg_weight,
                                maxiter=args.maxiter, rtol=args.rtol,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, threads=args.threads)
     for w in caught:
         print(f"voxlung estimate-modulus: warning: {w.message}", file=sys.stderr)
         notes.append(str(w.message))
@@ -321,7 +353,7 @@ def run_estimate_modulus(args) -> int:
                               "stages": list(stages), "block": args.block,
                               "regularisation": args.regularisation,
                               "reg_weight": reg_weight, "maxiter": args.maxiter,
-                              "rtol": args.rtol},
+                              "rtol": args.rtol, "threads": args.threads},
                   "grid": grid.as_dict(), "anchored_voxels": int(anchors.sum()),
                   "lung_voxels": int(mask.sum()), "notes": notes}
         to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
