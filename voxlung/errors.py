@@ -36,3 +36,24 @@ class OutputPathError(InputError):
 class TruncatedFileError(InputError):
     """An input file is cut short or damaged (fewer bytes than its header promises, a gzip
     stream without its end or with a wrong CRC)."""
+
+
+class NonlinearConvergenceError(ConvergenceError):
+    """Newton with load stepping could not carry the load to its full value.
+
+    Attributes
+    ----------
+    last_converged : NonlinearSolution or None
+        The state at the last converged load factor (displacements, reactions, steps).
+    load_factor : float
+        That load factor (0 when no step converged).
+    attempts : tuple of NewtonStep
+        Every step tried, the failed ones included (their reasons in ``.reason``).
+    """
+
+    def __init__(self, message: str, history=None, *, last_converged=None,
+                 load_factor: float = 0.0, attempts=()):
+        super().__init__(message, history)
+        self.last_converged = last_converged
+        self.load_factor = float(load_factor)
+        self.attempts = tuple(attempts)

@@ -1,0 +1,512 @@
+"""Geometric nonlinearity: total-Lagrangian St Venant–Kirchhoff on the voxel lattice.
+
+The same declaration as the linear solve (:class:`~voxlung.mechanics.MechanicsProblem`:
+lattice, E, ν, Dirichlet conditions, pressure, body force, chest-wall springs) is solved with
+large-deformation kinematics (DESIGN §3): Green–Lagrange strain ``E = ½(FᵀF − I)``, second
+Piola–Kirchhoff stress ``S = λ tr(E) I + 2μ E`` (St Venant–Kirchhoff), equilibrium in the
+reference configuration
+
+    R(u) = f_int(u) + S_springs u − t f_ext = 0     on the free DOFs,
+
+for the load factor ``t`` stepped from 0 to 1. Every load of the problem is scaled by
+``t``: prescribed displacements, pressures, body force and nodal forces.
+
+**Loads are dead loads.** Pressure tractions act on the *reference* faces with the
+reference normal and area (``−p N dA₀``), and the body force per reference volume; they do
+not follow the deforming surface. For the pleural pressures of a quiet breath (strains of a
+few per cent) the follower correction is of the order of the strain times the load.
+
+**Integration (locking).** The shear energy ``μ E:E`` is integrated at the 2×2×2 Gauss
+points, the volumetric energy ``½ λ (tr E)²`` at the voxel centre only (selective-reduced
+integration). In the small-strain limit this is exactly the linear SRI element of
+:mod:`voxlung.mechanics.element`, which does not lock as ν → 0.5 (full 2×2×2 integration of
+the λ term locks the hex8 for ν ≳ 0.45); the shear part stays fully integrated, so no
+hourglass modes appear. ``integration="full"`` follows the problem's choice.
+
+**Solver.** Newton–Raphson with a backtracking (Armijo) line search on ``‖R‖``, each linear
+solve by CG on the exact tangent ``K_T(u)``, preconditioned by the *linear-elastic*
+multigrid of the problem (built once: the tangent at moderate strain is spectrally close to
+the small-strain stiffness). The inner tolerance follows the Newton residual
+(``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``), which keeps the convergence
+quadratic down to the round-off level. Load
+stepping is adaptive: a step that fails (too many Newton iterations, a stalled line search,
+an indefinite tangent, a NaN) is cut in half and retried from the last converged state; a
+run whose step would fall below ``min_step`` stops with
+:class:`~voxlung.errors.NonlinearConvergenceError`, which carries the last converged state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from voxlung.errors import InputError, NonlinearConvergenceError
+from voxlung.kernels import svk as _k
+from voxlung.mechanics.element import _GAUSS, _shape_gradients, lame, node_offsets
+from voxlung.mechanics.operator import PARALLEL_MIN_DOFS, ElasticityOperator
+from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem, StaticSolution
+from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
+
+__all__ = ["SVKOperator", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
+           "integration_rule", "NonlinearConvergenceError", "svk_uniaxial"]
+
+
+# ============================================================================ closed form
+def svk_uniaxial(stretch, E, nu):
+    """Homogeneous uniaxial St Venant–Kirchhoff response, lateral faces traction-free.
+
+    With ``F = diag(λ₁, λ₂, λ₂)`` and ``S₂₂ = 0``: ``E₂₂ = −ν E₁₁``, ``S₁₁ = E E₁₁`` with
+    ``E₁₁ = (λ₁² − 1)/2``, so ``λ₂ = √(1 − 2ν E₁₁)`` and the nominal (first Piola–Kirchhoff)
+    stress ``P₁₁ = λ₁ E E₁₁`` (units of ``E``). In compression ``P₁₁`` has its extreme
+    ``−E/(3√3)`` at ``λ₁ = 1/√3``: a larger dead load has no equilibrium.
+
+    Returns
+    -------
+    lateral_stretch, P11 : float
+    """
+    E11 = 0.5 * (stretch ** 2 - 1.0)
+    return math.sqrt(1.0 - 2.0 * nu * E11), stretch * E * E11
+
+
+# ============================================================================ the operator
+def integration_rule(spacing, integration: str = "sri"):
+    """Points and weights of the SVK element: ``(G, wmu, wlam)``.
+
+    ``G`` (9, 8, 3): shape-function gradients at the 8 Gauss points (±1/√3) and the centre;
+    ``wmu`` / ``wlam`` (9,): the volume weights of the shear and the volumetric energy at
+    each point. ``"sri"``: shear on the Gauss points, volumetric on the centre;
+    ``"full"``: both on the Gauss points.
+    """
+    if integration not in ("sri", "full"):
+        raise InputError(f"integration must be 'sri' or 'full', got {integration!r}")
+    h = np.asarray(spacing, dtype=np.float64).reshape(3)
+    vol = float(np.prod(h))
+    pts = [(2.0 * p - 1.0) * _GAUSS for p in node_offsets()] + [np.zeros(3)]
+    G = np.ascontiguousarray(np.stack([_shape_gradients(np.asarray(x, float), h) for x in pts]))
+    wmu = np.array([vol / 8.0] * 8 + [0.0])
+    wlam = np.array([0.0] * 8 + [vol]) if integration == "sri" else wmu.copy()
+    return G, wmu, wlam
+
+
+class SVKOperator:
+    """SVK internal force, tangent product and energy on a lattice (kernel units, lattice
+    frame), with the constraints and springs of an :class:`ElasticityOperator`.
+
+    Parameters
+    ----------
+    linear : ElasticityOperator
+        The small-strain operator of the same problem (E, spacing, ν, free DOFs, springs).
+    engine : {"numba", "numpy"}
+        The kernels or their NumPy twins (tests compare them).
+    """
+
+    def __init__(self, linear: ElasticityOperator, *, engine: str = "numba"):
+        if engine not in ("numba", "numpy"):
+            raise InputError(f"engine must be 'numba' or 'numpy', got {engine!r}")
+        self.linear = linear
+        self.E = linear.E
+        self.free = linear.free
+        self.springs = linear.springs
+        self.shape = linear.shape
+        self.engine = engine
+        lam1, mu1 = lame(1.0, linear.nu)
+        self.lam1, self.mu1 = float(lam1), float(mu1)
+        self.G, self.wmu, self.wlam = integration_rule(linear.spacing, linear.integration)
+
+    def _run(self, kernel, *args):
+        if self.shape[0] * self.shape[1] * self.shape[2] * 3 < PARALLEL_MIN_DOFS \
+                and numba.get_num_threads() > 1:
+            threads = numba.get_num_threads()
+            numba.set_num_threads(1)
+            try:
+                return kernel(*args)
+            finally:
+                numba.set_num_threads(threads)
+        return kernel(*args)
+
+    def force(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Unconstrained ``f_int(u) + S u`` on the nodes (kernel force)."""
+        u = np.ascontiguousarray(u, dtype=np.float64).reshape(self.shape)
+        args = (self.E, self.lam1, self.mu1, self.G, self.wmu, self.wlam)
+        if self.engine == "numpy":
+            f = _k.svk_force_ref(u, *args)
+            if out is None:
+                out = f
+            else:
+                out[...] = f
+        else:
+            if out is None:
+                out = np.empty(self.shape)
+            self._run(_k.svk_force, u, *args, out)
+        if self.springs is not None:
+            out += self.springs * u
+        return out
+
+    def tangent(self, u: np.ndarray, du: np.ndarray, out: np.ndarray | None = None
+                ) -> np.ndarray:
+        """Unconstrained ``(K_T(u) + S) du`` (kernel force)."""
+        u = np.ascontiguousarray(u, dtype=np.float64).reshape(self.shape)
+        du = np.ascontiguousarray(du, dtype=np.float64).reshape(self.shape)
+        args = (self.E, self.lam1, self.mu1, self.G, self.wmu, self.wlam)
+        if self.engine == "numpy":
+            f = _k.svk_tangent_ref(u, du, *args)
+            if out is None:
+                out = f
+            else:
+                out[...] = f
+        else:
+            if out is None:
+                out = np.empty(self.shape)
+            self._run(_k.svk_tangent, u, du, *args, out)
+        if self.springs is not None:
+            out += self.springs * du
+        return out
+
+    def energy(self, u: np.ndarray) -> float:
+        """Strain energy (SVK) plus spring energy at ``u`` (kernel energy)."""
+        u = np.ascontiguousarray(u, dtype=np.float64).reshape(self.shape)
+        args = (self.E, self.lam1, self.mu1, self.G, self.wmu, self.wlam)
+        if self.engine == "numpy":
+            w = _k.svk_energy_ref(u, *args)
+        else:
+            w = float(self._run(_k.svk_energy, u, *args))
+        if self.springs is not None:
+            w += 0.5 * float(np.vdot(u, self.springs * u))
+        return w
+
+
+# ============================================================================ results
+@dataclass(frozen=True)
+class NewtonStep:
+    """One load step (converged or not).
+
+    Attributes
+    ----------
+    load_factor : float
+        The load factor ``t`` this step aimed at.
+    increment : float
+        ``Δt`` of the step.
+    residuals : list of float
+        ``‖R_k‖ / ‖R_ref‖`` before each Newton iteration (index 0 = the step's start), with
+        ``‖R_ref‖ = max(‖R_0‖, t ‖f_ext‖)``.
+    cg_iterations : list of int
+        CG iterations of each Newton iteration.
+    line_search : list of float
+        Accepted step length α of each Newton iteration.
+    converged : bool
+    reason : str
+        Why a step failed ("" when it converged).
+    """
+
+    load_factor: float
+    increment: float
+    residuals: list = field(default_factory=list)
+    cg_iterations: list = field(default_factory=list)
+    line_search: list = field(default_factory=list)
+    converged: bool = False
+    reason: str = ""
+
+    @property
+    def newton_iterations(self) -> int:
+        return len(self.cg_iterations)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self) | {"newton_iterations": self.newton_iterations}
+
+
+@dataclass(frozen=True, eq=False)
+class NonlinearSolution(StaticSolution):
+    """A :class:`~voxlung.mechanics.StaticSolution` of the SVK problem (mm, N, LPS), with
+    the load-stepping record. ``reactions`` are the nonlinear ones
+    (``f_int(u) + S u − t f`` on the constrained DOFs).
+
+    Attributes
+    ----------
+    load_factor : float
+        The load factor reached (1.0 for a complete solve; less in the ``last_converged`` of
+        a :class:`~voxlung.errors.NonlinearConvergenceError`).
+    steps : tuple of NewtonStep
+        Converged steps, in order.
+    attempts : tuple of NewtonStep
+        Every attempted step, the failed (cut-back) ones included.
+    """
+
+    load_factor: float = 1.0
+    steps: tuple = ()
+    attempts: tuple = ()
+    elapsed_s: float = 0.0
+
+    @property
+    def newton_iterations(self) -> int:
+        """Newton iterations of all attempts (failed ones included)."""
+        return sum(s.newton_iterations for s in self.attempts)
+
+    @property
+    def cg_iterations(self) -> int:
+        """CG iterations of all attempts."""
+        return sum(sum(s.cg_iterations) for s in self.attempts)
+
+    @property
+    def cut_backs(self) -> int:
+        """Failed (cut-back) attempts."""
+        return sum(not s.converged for s in self.attempts)
+
+    def summary(self) -> dict:
+        m = self.magnitude()[self.problem.mask]
+        return {"max_displacement_mm": float(m.max()) if m.size else 0.0,
+                "load_factor": self.load_factor, "load_steps": len(self.steps),
+                "cut_backs": self.cut_backs, "newton_iterations": self.newton_iterations,
+                "cg_iterations": self.cg_iterations, "elapsed_s": self.elapsed_s,
+                "reaction_total_N": self.reaction_total.tolist()}
+
+
+# ============================================================================ the solver
+#: A relative residual this small counts as converged when the line search finds no
+#: decrease (round-off of the internal force: a tighter rtol cannot be reached).
+_ROUND_OFF = 1e-13
+
+class _Newton:
+    """Newton with line search at one load factor (private: :func:`solve_nonlinear`)."""
+
+    def __init__(self, system: DiscreteSystem, svk: SVKOperator, M, *, rtol, max_newton,
+                 cg_maxiter):
+        self.system, self.svk, self.M = system, svk, M
+        op = system.operator
+        self.free = op.free.astype(np.float64)
+        self.f_ext = system.load * self.free
+        self.f_norm = float(np.linalg.norm(self.f_ext))
+        self.uD = (np.zeros(op.shape) if system.prescribed is None
+                   else np.asarray(system.prescribed, dtype=np.float64))
+        self.rtol, self.max_newton, self.cg_maxiter = rtol, max_newton, cg_maxiter
+        self._f = np.empty(op.shape)
+
+    def residual(self, x, t):
+        u = x + t * self.uD
+        R = self.svk.force(u, self._f) - t * self.f_ext
+        R *= self.free
+        return R, float(np.linalg.norm(R))
+
+    def solve(self, x0, t, dt) -> tuple[np.ndarray, NewtonStep]:
+        x = x0.copy()
+        R, r = self.residual(x, t)
+        ref = max(r, t * self.f_norm, 1e-300)
+        res, cgits, alphas = [r / ref], [], []
+
+        def fail(why):
+            return x0, NewtonStep(t, dt, res, cgits, alphas, False, why)
+
+        if not math.isfinite(r):
+            return fail("the residual is not finite")
+        svk, free = self.svk, self.free
+        for _ in range(self.max_newton):
+            if r <= self.rtol * ref:
+                return x, NewtonStep(t, dt, res, cgits, alphas, True, "")
+            u = x + t * self.uD
+
+            def apply_A(v, out, u=u):
+                svk.tangent(u, v, out)
+                out *= free
+                return out
+
+            eta = min(1e-2, max(0.1 * r / ref, 1e-8))
+            try:
+                du, info = pcg(apply_A, -R, self.M.apply, rtol=eta, maxiter=self.cg_maxiter,
+                               info=SolveInfo("newton-cg"), raise_on_failure=False)
+            except (FloatingPointError, ValueError) as exc:  # pragma: no cover - defensive
+                return fail(f"the linear solve failed: {exc}")
+            cgits.append(info.iterations)
+            if not info.converged:
+                last = info.residuals[-1] if info.residuals else math.nan
+                if not (last < 0.5):
+                    return fail(f"CG on the tangent failed (relative residual {last:.2e} after "
+                                f"{info.iterations} iterations: an indefinite or singular "
+                                "tangent — a limit point or buckling)")
+            du *= free
+            alpha = 1.0
+            while True:
+                xt = x + alpha * du
+                Rt, rt = self.residual(xt, t)
+                if math.isfinite(rt) and rt <= (1.0 - 1e-4 * alpha) * r:
+                    break
+                alpha *= 0.5
+                if alpha < 1.0 / 64:
+                    if r <= _ROUND_OFF * ref:  # nothing left to decrease: round-off level
+                        return x, NewtonStep(t, dt, res, cgits, alphas, True, "")
+                    alphas.append(alpha)
+                    return fail("the line search stalled (no decrease of the residual)")
+            alphas.append(alpha)
+            x, R, r = xt, Rt, rt
+            res.append(r / ref)
+        if r <= self.rtol * ref:
+            return x, NewtonStep(t, dt, res, cgits, alphas, True, "")
+        return fail(f"no convergence in max_newton={self.max_newton} iterations "
+                    f"(relative residual {r / ref:.2e} > rtol {self.rtol:.1e})")
+
+
+def _check_options(load_steps, max_newton, min_step, max_steps):
+    if isinstance(load_steps, str):
+        if load_steps != "auto":
+            raise InputError(f"load_steps must be 'auto' or an integer >= 1, got {load_steps!r}")
+    elif isinstance(load_steps, bool) or not isinstance(load_steps, (int, np.integer)) \
+            or load_steps < 1:
+        raise InputError(f"load_steps must be 'auto' or an integer >= 1, got {load_steps!r}")
+    for name, v in (("max_newton", max_newton), ("max_steps", max_steps)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise InputError(f"{name} must be an integer >= 1, got {v!r}")
+    if not (isinstance(min_step, (int, float)) and 0.0 < min_step <= 1.0):
+        raise InputError(f"min_step must be a load-factor increment in (0, 1], got {min_step!r}")
+
+
+def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto",
+                    rtol: float = 1e-10, max_newton: int = 12, min_step: float = 1.0 / 256,
+                    max_steps: int = 200, method: str = "gmg", cg_maxiter: int = 500,
+                    progress: bool | Callable = False, engine: str = "numba",
+                    system: DiscreteSystem | None = None) -> NonlinearSolution:
+    """Solve ``problem`` with total-Lagrangian St Venant–Kirchhoff kinematics.
+
+    Parameters
+    ----------
+    problem : MechanicsProblem
+        The declaration (public units: mm, Pa, N). Every load (pressure — a dead load on
+        the reference faces —, body force, nodal forces, prescribed displacements) is
+        applied in full at load factor 1.
+    load_steps : "auto" or int
+        ``"auto"``: start with the full load and adapt — halve a step that fails, double the
+        next one after a step that took ≤ 4 Newton iterations. An integer ``n``: ``n`` equal
+        steps (a failing one is still cut back).
+    rtol : float
+        Newton tolerance ``‖R‖ ≤ rtol · max(‖R_0‖, t ‖f_ext‖)`` per step, in (0, 1).
+    max_newton : int
+        Newton iterations per attempt before the step is cut back.
+    min_step : float
+        Smallest load-factor increment; a step that must be cut below it stops the run.
+    max_steps : int
+        Attempts in all (converged and failed) before the run stops.
+    method : str
+        Preconditioner of the tangent CG, built once on the linear operator ("gmg").
+    cg_maxiter : int
+        CG iterations per Newton iteration.
+    progress : bool or callable
+        ``True``: a tqdm bar of the load factor; a callable gets ``(t, NewtonStep)``.
+    engine : {"numba", "numpy"}
+        Kernels or their NumPy twins.
+    system : DiscreteSystem, optional
+        ``problem.discretise()`` when already at hand.
+
+    Returns
+    -------
+    NonlinearSolution
+        Displacements like :class:`~voxlung.mechanics.StaticSolution` (mm, LPS) and the
+        Newton record per step.
+
+    Raises
+    ------
+    NonlinearConvergenceError
+        The load could not be carried to 1 (``.last_converged`` holds the
+        :class:`NonlinearSolution` at the last converged load factor, ``.attempts`` every
+        step tried).
+    InputError
+        Bad options.
+    """
+    rtol, _ = check_tolerances(rtol, 1)
+    check_tolerances(1e-8, cg_maxiter)
+    _check_options(load_steps, max_newton, min_step, max_steps)
+    t0 = time.perf_counter()
+    sys_ = problem.discretise() if system is None else system
+    svk = SVKOperator(sys_.operator, engine=engine)
+    M = sys_.solver(method).preconditioner
+    newton = _Newton(sys_, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+    auto = load_steps == "auto"
+    dt = 1.0 if auto else 1.0 / int(load_steps)
+    t = 0.0
+    x = np.zeros(sys_.operator.shape)
+    steps, attempts = [], []
+    cb, bar = _progress(progress)
+    try:
+        while t < 1.0 - 1e-12:
+            dt = min(dt, 1.0 - t)
+            if len(attempts) >= max_steps:
+                raise _stop(f"reached max_steps={max_steps} attempts at load factor {t:.4g}",
+                            sys_, svk, newton, x, t, steps, attempts, t0)
+            t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
+            x_new, rec = newton.solve(x, t_new, dt)
+            attempts.append(rec)
+            if rec.converged:
+                x, t = x_new, t_new
+                steps.append(rec)
+                if cb is not None:
+                    cb(t, rec)
+                if auto and rec.newton_iterations <= 4:
+                    dt *= 2.0
+            else:
+                dt *= 0.5
+                if dt < min_step * (1.0 - 1e-12):
+                    raise _stop(f"the step from load factor {t:.4g} failed ({rec.reason}) "
+                                f"and would need an increment below min_step={min_step:g}",
+                                sys_, svk, newton, x, t, steps, attempts, t0)
+    finally:
+        if bar is not None:
+            bar.close()
+    return _solution(sys_, svk, newton, x, t, steps, attempts, t0)
+
+
+def _stop(why, sys_, svk, newton, x, t, steps, attempts, t0):
+    last = _solution(sys_, svk, newton, x, t, steps, attempts, t0)
+    history = [r for s in attempts for r in s.residuals]
+    return NonlinearConvergenceError(
+        f"nonlinear solve stopped: {why}. The last converged state (load factor {t:.4g}) is "
+        "in .last_converged. Try more load steps, a smaller load, a larger max_newton, or "
+        "check for a physical limit point (St Venant–Kirchhoff softens in compression: a "
+        "uniaxial dead load above E/(3√3) has no equilibrium)", history,
+        last_converged=last, load_factor=t, attempts=tuple(attempts))
+
+
+def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: _Newton, x, t, steps, attempts,
+              t0) -> NonlinearSolution:
+    info = SolveInfo("svk-newton", iterations=sum(s.newton_iterations for s in attempts),
+                     converged=bool(steps) or t == 0.0,
+                     residuals=[r for s in steps for r in s.residuals], rtol=newton.rtol)
+    # DiscreteSystem.solution adds the full prescribed values: hand it x − (1 − t) u_D
+    base = sys_.solution(x - (1.0 - t) * newton.uD, info)
+    u = x + t * newton.uD
+    op = sys_.operator
+    idx = np.flatnonzero(sys_.constrained)
+    reactions = np.zeros(op.shape)
+    f = svk.force(u)
+    reactions.reshape(-1)[idx] = f.reshape(-1)[idx] - t * sys_.constrained_load
+    units, grid = sys_.units, sys_.grid
+    reactions_n = grid.vector_to_world(units.force_to_newton(reactions))
+    support = np.zeros(3)
+    if op.springs is not None:
+        support = grid.vector_to_world(units.force_to_newton(
+            -(op.springs * u)).reshape(-1, 3).sum(0))
+    fields = {f_.name: getattr(base, f_.name) for f_ in dataclasses.fields(StaticSolution)}
+    fields.update(reactions=reactions_n, support_force_total=support,
+                  applied_load_total=t * base.applied_load_total)
+    return NonlinearSolution(**fields, load_factor=float(t), steps=tuple(steps),
+                             attempts=tuple(attempts), elapsed_s=time.perf_counter() - t0)
+
+
+def _progress(progress):
+    if callable(progress):
+        return progress, None
+    if not progress:
+        return None, None
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=1.0, desc="SVK load factor", bar_format="{desc}: {bar} {n:.3f} "
+               "[{elapsed}] {postfix}")
+
+    def cb(t, rec):
+        bar.n = round(t, 3)
+        bar.set_postfix_str(f"{rec.newton_iterations} Newton its", refresh=False)
+        bar.refresh()
+
+    return cb, bar
+
