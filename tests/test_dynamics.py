@@ -138,3 +138,18 @@ def test_bad_density_is_an_input_error(density):
                             nu=0.0, fixed_nodes=(Dirichlet.clamp("-x"),))
     with pytest.raises(InputError, match="density"):
         solve_dynamic(prob, np.arange(5) * 1e-3, density=density)
+
+
+def test_auto_substeps_subdivide_coarse_output_times():
+    """Outputs 4 per period: substeps='auto' steps at the largest dt meeting the 1 % period
+    error and records every output time — the same as stepping the fine times directly."""
+    coarse = np.arange(9) * T1 / 4
+    sol = solve_dynamic(_bar(10), coarse, lambda t: 0.0, u0=_mode(10), substeps="auto",
+                        rtol=1e-12)
+    m = round((coarse[1] - coarse[0]) / sol.dt_s)
+    assert m >= 5 and sol.period_error <= 0.01 and sol.cg_iterations.size == 8 * m
+    fine = solve_dynamic(_bar(10), np.arange(8 * m + 1) * sol.dt_s, lambda t: 0.0,
+                         u0=_mode(10), rtol=1e-12)
+    assert np.abs(sol.nodal_displacement - fine.nodal_displacement[::m]).max() <= 1e-9
+    with pytest.raises(InputError, match="substeps"):
+        solve_dynamic(_bar(10), coarse, substeps=0)

@@ -115,8 +115,10 @@ class DynamicSolution:
     external_work_J : ndarray (n,)
         Work of the loads since the start (trapezoidal in time), J; with
         ``kinetic + strain − external_work`` constant for the undamped scheme.
-    cg_iterations : ndarray of int (n − 1,)
+    cg_iterations : ndarray of int (steps,)
+        CG iterations of every Newmark step (``substeps`` per output interval).
     dt_s : float
+        The Newmark step (output interval / substeps).
     omega1_rad_s : float
         Rayleigh estimate of the fundamental angular frequency.
     period_error : float
@@ -155,7 +157,7 @@ class DynamicSolution:
 
     def summary(self) -> dict:
         m = np.linalg.norm(self.nodal_displacement, axis=-1)
-        return {"steps": int(self.times_s.size - 1), "dt_s": self.dt_s,
+        return {"steps": int(self.cg_iterations.size), "dt_s": self.dt_s,
                 "fundamental_Hz": self.omega1_rad_s / (2 * math.pi),
                 "period_error": self.period_error,
                 "max_displacement_mm": float(m.max()),
@@ -217,7 +219,8 @@ def _times(times_s):
 def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None = None, *,
                   u0=None, v0=None, density=None, rtol: float = 1e-10, maxiter: int = 500,
                   method: str = "gmg", period_error: float | None = 0.01,
-                  system: DiscreteSystem | None = None) -> DynamicSolution:
+                  substeps: int | str = 1, system: DiscreteSystem | None = None
+                  ) -> DynamicSolution:
     """Integrate ``M ü + (K + S) u = s(t) f`` in time with implicit Newmark (β = ¼, γ = ½).
 
     Parameters
@@ -243,6 +246,10 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
     period_error : float or None
         Largest accepted period elongation ``(ω₁Δt)²/12`` of the fundamental mode (ω₁ by a
         Rayleigh estimate); ``None`` skips the check (and the estimate).
+    substeps : int or "auto"
+        Newmark steps per output interval (``Δt = (times_s[1] − times_s[0]) / substeps``);
+        ``"auto"``: the fewest that meet ``period_error`` (a breathing scene's 0.1 s outputs
+        with a fundamental period of a fraction of a second).
 
     Returns
     -------
@@ -276,8 +283,19 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
     free = op.free.astype(np.float64)
     mf = m3 * free
     omega1, perr = math.nan, math.nan
+    if isinstance(substeps, str):
+        if substeps != "auto" or period_error is None:
+            raise InputError(f"substeps must be an integer >= 1 or 'auto' (with a "
+                             f"period_error), got {substeps!r}")
+    elif isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) \
+            or substeps < 1:
+        raise InputError(f"substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+    dt_out = dt
     if period_error is not None:
         omega1 = fundamental_frequency(sys_, m3, method=method)
+        if substeps == "auto":
+            substeps = max(1, math.ceil(dt_out / _dt_for(period_error, omega1) - 1e-9))
+        dt = dt_out / substeps
         perr = newmark_period_error(omega1 * dt)
         if perr > period_error:
             dt_max = _dt_for(period_error, omega1)
@@ -286,7 +304,10 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
                 f"f₁ = {omega1 / (2 * math.pi):.4g} Hz, period {2 * math.pi / omega1:.4g} s, "
                 f"{2 * math.pi / omega1 / dt:.1f} steps per period): the average-acceleration "
                 f"scheme is stable for any dt but lengthens that period by {perr:.2%} > "
-                f"{period_error:.2%}. Use dt <= {dt_max:.4g} s, or raise period_error")
+                f"{period_error:.2%}. Use dt <= {dt_max:.4g} s (or substeps='auto'), or raise "
+                "period_error")
+    else:
+        dt = dt_out / substeps
     c = 4.0 / dt ** 2
     eff = _effective(op, m3, c)
     solver = LinearSolver(eff, method)
@@ -311,7 +332,6 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
     n = t.size
     U = np.empty((n,) + op.shape)
     ek, es, wext = np.zeros(n), np.zeros(n), np.zeros(n)
-    its = np.zeros(n - 1, dtype=np.int64)
     e_to_J = 1.0 / (units.force(1.0) * units.length(1000.0))  # kernel energy → J
     f_full = sys_.load * free  # external forces on the free DOFs (for the work)
 
@@ -324,17 +344,22 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
     record(0, x, v, s0)
     rhs = np.empty(op.shape)
     s_prev = s0
-    for i in range(1, n):
-        si = load_factor(t[i])
+    its = np.zeros((n - 1) * substeps, dtype=np.int64)
+    w = 0.0
+    for j in range(1, (n - 1) * substeps + 1):
+        tj = t[0] + j * dt if j % substeps else t[j // substeps]
+        si = load_factor(tj)
         rhs[...] = si * b + mf * (c * x + (4.0 / dt) * v + a)
         guess = x + dt * v + 0.25 * dt ** 2 * a
         x_new, info = solver.solve(rhs, x0=guess, rtol=rtol, maxiter=maxiter)
-        its[i - 1] = info.iterations
+        its[j - 1] = info.iterations
         a_new = (c * (x_new - x) - (4.0 / dt) * v - a) * (mf > 0)
         v_new = v + 0.5 * dt * (a + a_new)
-        wext[i] = wext[i - 1] + 0.5 * (s_prev + si) * float(np.vdot(f_full, x_new - x)) * e_to_J
+        w += 0.5 * (s_prev + si) * float(np.vdot(f_full, x_new - x)) * e_to_J
         x, v, a, s_prev = x_new, v_new, a_new, si
-        record(i, x, v, si)
+        if j % substeps == 0:
+            wext[j // substeps] = w
+            record(j // substeps, x, v, si)
     grid = sys_.grid
     U_world = grid.vector_to_world(units.displacement_to_mm(U * op.active[..., None]))
     v_world = grid.vector_to_world(units.displacement_to_mm(v))
