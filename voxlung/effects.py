@@ -49,7 +49,8 @@ __all__ = ["EffectDecision", "SceneNumbers", "decide_effects", "EffectNotAvailab
            "BUILT_EFFECTS", "THRESHOLDS", "require_built", "revise_nonlinear"]
 
 #: effects this version can simulate
-BUILT_EFFECTS = frozenset({"heterogeneity", "gravity", "chest_wall"})
+BUILT_EFFECTS = frozenset({"heterogeneity", "gravity", "chest_wall", "nonlinear_geometry",
+                           "inertia"})
 
 #: thresholds of the "auto" decisions (see module docstring)
 THRESHOLDS = {"heterogeneity": 0.1, "gravity": 0.05, "poroelastic": 0.01, "inertia": 0.01,

@@ -441,9 +441,14 @@ class CycleResult:
     model: LungModel = field(repr=False)
     scene: Scene = field(repr=False)
     landmarks_mm: np.ndarray | None = None
+    #: the nonlinear (NonlinearSequence) or inertial (DynamicSolution) cycle when that effect
+    #: is on: its fields replace the superposition of the linear quasi-static patterns
+    transient: object | None = None
 
     def displacement(self, k: int) -> np.ndarray:
         """u at output time ``k`` on the voxel centres, ``grid.shape + (3,)``, mm, LPS."""
+        if self.transient is not None:
+            return self.transient.displacement(k)
         return superpose({n: s.displacement for n, s in self.patterns.items()},
                          {n: f[k:k + 1] for n, f in self.factors.items()})[0]
 
@@ -553,12 +558,68 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     if model.landmarks is not None:
         res.landmarks_mm = _landmark_trajectories(res)
     res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])
-    if res.stats["peak_principal_strain"] > THRESHOLDS["nonlinear_geometry"]:
+    if res.stats["peak_principal_strain"] > THRESHOLDS["nonlinear_geometry"] and not \
+            res.decisions["nonlinear_geometry"].enabled:
         warnings.warn(f"peak principal strain {res.stats['peak_principal_strain']:.3f} exceeds "
                       f"the small-strain threshold {THRESHOLDS['nonlinear_geometry']}: the "
                       "linear model is outside its range", LargeStrainWarning, stacklevel=2)
     require_built(res.decisions)
+    _transient_cycle(res, say)
     return res
+
+
+def _transient_cycle(res: CycleResult, say) -> None:
+    """The nonlinear or inertial cycle, when that effect is on (after the linear patterns,
+    which calibrate the amplitude and give the comparison). Nonlinear: SVK equilibria at
+    every output time, each load-stepped from the previous (dead loads). Inertia: Newmark
+    per load pattern (linear, so the patterns superpose), substepped to a 1 % period error."""
+    from voxlung.effects import EffectNotAvailableError
+
+    on = {k: d.enabled for k, d in res.decisions.items()}
+    if not (on["nonlinear_geometry"] or on["inertia"]):
+        return
+    if on["nonlinear_geometry"] and on["inertia"]:
+        raise EffectNotAvailableError(
+            "the scene calls for nonlinear_geometry and inertia together, which this version "
+            "does not simulate in one run (each alone it does): set one of them to false")
+    t = res.times_s
+    u_lin = sum(res.factors[n][:, None, None, None, None] * s.nodal_displacement
+                for n, s in res.patterns.items())
+    if on["nonlinear_geometry"]:
+        from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
+
+        say("solving the nonlinear (St Venant–Kirchhoff) cycle")
+        res.transient = solve_nonlinear_sequence(
+            {n: s.system for n, s in res.patterns.items()}, res.factors,
+            rtol=max(res.scene.solver.rtol, 1e-10), method=res.scene.solver.method)
+        key, info = "nonlinear", res.transient.summary()
+    else:
+        from voxlung.mechanics.dynamics import solve_dynamic
+
+        say("solving the inertial (Newmark) cycle")
+        dyn = {n: solve_dynamic(s.problem, t, (lambda tt, f=res.factors[n]: np.interp(tt, t, f)),
+                                density=res.model.density, substeps="auto", system=s.system,
+                                rtol=max(res.scene.solver.rtol, 1e-10),
+                                method=res.scene.solver.method)
+               for n, s in res.patterns.items()}
+        first = next(iter(dyn.values()))
+        res.transient = dataclasses.replace(
+            first, nodal_displacement=sum(d.nodal_displacement for d in dyn.values()),
+            velocity=sum(d.velocity for d in dyn.values()))
+        key, info = "inertia", {**first.summary(), "patterns": len(dyn),
+                                "cg_iterations_total": int(sum(d.cg_iterations.sum()
+                                                               for d in dyn.values()))}
+    diff = np.linalg.norm(res.transient.nodal_displacement - u_lin, axis=-1).max(axis=(1, 2, 3))
+    info["difference_from_linear_quasistatic_mm"] = diff.tolist()
+    info["max_difference_mm"] = float(diff.max())
+    res.stats[key] = info
+    if res.model.landmarks is not None:
+        from types import SimpleNamespace
+
+        ng = res.transient.system.node_grid
+        res.landmarks_mm = res.model.landmarks[None] + np.stack([sample_nodal(
+            SimpleNamespace(node_grid=ng, nodal_displacement=u), res.model.landmarks)
+            for u in res.transient.nodal_displacement])
 
 
 def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None) -> dict:

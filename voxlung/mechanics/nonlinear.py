@@ -48,13 +48,15 @@ import numpy as np
 
 from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.kernels import svk as _k
+from voxlung.lattice import corner_mean
 from voxlung.mechanics.element import _GAUSS, _shape_gradients, lame, node_offsets
 from voxlung.mechanics.operator import PARALLEL_MIN_DOFS, ElasticityOperator
 from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem, StaticSolution
 from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
 
 __all__ = ["SVKOperator", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
-           "integration_rule", "NonlinearConvergenceError", "svk_uniaxial"]
+           "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
+           "NonlinearSequence", "solve_nonlinear_sequence"]
 
 
 # ============================================================================ closed form
@@ -279,23 +281,35 @@ class _Newton:
         self.system, self.svk, self.M = system, svk, M
         op = system.operator
         self.free = op.free.astype(np.float64)
-        self.f_ext = system.load * self.free
-        self.f_norm = float(np.linalg.norm(self.f_ext))
-        self.uD = (np.zeros(op.shape) if system.prescribed is None
-                   else np.asarray(system.prescribed, dtype=np.float64))
+        f_ext = system.load * self.free
+        uD = (np.zeros(op.shape) if system.prescribed is None
+              else np.asarray(system.prescribed, dtype=np.float64))
         self.rtol, self.max_newton, self.cg_maxiter = rtol, max_newton, cg_maxiter
         self._f = np.empty(op.shape)
+        self.segment(np.zeros(op.shape), f_ext, np.zeros(op.shape), uD)
+
+    def segment(self, f_a, f_b, uD_a, uD_b) -> None:
+        """Follow the load path ``f(t) = f_a + t (f_b − f_a)``, ``u_D(t)`` alike, t ∈ [0, 1]
+        (free-DOF forces and prescribed values, kernel units)."""
+        self.f_a, self.df = f_a, f_b - f_a
+        self.uD_a, self.duD = uD_a, uD_b - uD_a
+        self.fa_norm = float(np.linalg.norm(f_a))
+        self.f_norm = float(np.linalg.norm(f_b))
+
+    def displacement(self, x, t):
+        """Full nodal displacement at path parameter ``t`` (free part ``x``)."""
+        return x + self.uD_a + t * self.duD
 
     def residual(self, x, t):
-        u = x + t * self.uD
-        R = self.svk.force(u, self._f) - t * self.f_ext
+        u = self.displacement(x, t)
+        R = self.svk.force(u, self._f) - self.f_a - t * self.df
         R *= self.free
         return R, float(np.linalg.norm(R))
 
     def solve(self, x0, t, dt) -> tuple[np.ndarray, NewtonStep]:
         x = x0.copy()
         R, r = self.residual(x, t)
-        ref = max(r, t * self.f_norm, 1e-300)
+        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, 1e-300)
         res, cgits, alphas = [r / ref], [], []
 
         def fail(why):
@@ -307,7 +321,7 @@ class _Newton:
         for _ in range(self.max_newton):
             if r <= self.rtol * ref:
                 return x, NewtonStep(t, dt, res, cgits, alphas, True, "")
-            u = x + t * self.uD
+            u = self.displacement(x, t)
 
             def apply_A(v, out, u=u):
                 svk.tangent(u, v, out)
@@ -423,37 +437,47 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     M = sys_.solver(method).preconditioner
     newton = _Newton(sys_, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
     auto = load_steps == "auto"
-    dt = 1.0 if auto else 1.0 / int(load_steps)
-    t = 0.0
-    x = np.zeros(sys_.operator.shape)
     steps, attempts = [], []
     cb, bar = _progress(progress)
     try:
-        while t < 1.0 - 1e-12:
-            dt = min(dt, 1.0 - t)
-            if len(attempts) >= max_steps:
-                raise _stop(f"reached max_steps={max_steps} attempts at load factor {t:.4g}",
-                            sys_, svk, newton, x, t, steps, attempts, t0)
-            t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
-            x_new, rec = newton.solve(x, t_new, dt)
-            attempts.append(rec)
-            if rec.converged:
-                x, t = x_new, t_new
-                steps.append(rec)
-                if cb is not None:
-                    cb(t, rec)
-                if auto and rec.newton_iterations <= 4:
-                    dt *= 2.0
-            else:
-                dt *= 0.5
-                if dt < min_step * (1.0 - 1e-12):
-                    raise _stop(f"the step from load factor {t:.4g} failed ({rec.reason}) "
-                                f"and would need an increment below min_step={min_step:g}",
-                                sys_, svk, newton, x, t, steps, attempts, t0)
+        x, t, why = _follow(newton, np.zeros(sys_.operator.shape), auto=auto,
+                            dt=1.0 if auto else 1.0 / int(load_steps), min_step=min_step,
+                            max_steps=max_steps, steps=steps, attempts=attempts, callback=cb)
     finally:
         if bar is not None:
             bar.close()
+    if why:
+        raise _stop(why, sys_, svk, newton, x, t, steps, attempts, t0)
     return _solution(sys_, svk, newton, x, t, steps, attempts, t0)
+
+
+def _follow(newton: _Newton, x, *, auto, dt, min_step, max_steps, steps, attempts,
+            callback=None):
+    """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
+
+    Returns ``(x, t, why)``: the last converged state and ``why`` = "" on success, else the
+    reason the run stops (``x`` at ``t`` < 1 then)."""
+    t = 0.0
+    while t < 1.0 - 1e-12:
+        dt = min(dt, 1.0 - t)
+        if len(attempts) >= max_steps:
+            return x, t, f"reached max_steps={max_steps} attempts at load factor {t:.4g}"
+        t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
+        x_new, rec = newton.solve(x, t_new, dt)
+        attempts.append(rec)
+        if rec.converged:
+            x, t = x_new, t_new
+            steps.append(rec)
+            if callback is not None:
+                callback(t, rec)
+            if auto and rec.newton_iterations <= 4:
+                dt *= 2.0
+        else:
+            dt *= 0.5
+            if dt < min_step * (1.0 - 1e-12):
+                return x, t, (f"the step from load factor {t:.4g} failed ({rec.reason}) and "
+                              f"would need an increment below min_step={min_step:g}")
+    return x, 1.0, ""
 
 
 def _stop(why, sys_, svk, newton, x, t, steps, attempts, t0):
@@ -472,9 +496,9 @@ def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: _Newton, x, t, ste
     info = SolveInfo("svk-newton", iterations=sum(s.newton_iterations for s in attempts),
                      converged=bool(steps) or t == 0.0,
                      residuals=[r for s in steps for r in s.residuals], rtol=newton.rtol)
-    # DiscreteSystem.solution adds the full prescribed values: hand it x − (1 − t) u_D
-    base = sys_.solution(x - (1.0 - t) * newton.uD, info)
-    u = x + t * newton.uD
+    # DiscreteSystem.solution adds the full prescribed values: hand it u − u_D
+    u = newton.displacement(x, t)
+    base = sys_.solution(u - (0.0 if sys_.prescribed is None else sys_.prescribed), info)
     op = sys_.operator
     idx = np.flatnonzero(sys_.constrained)
     reactions = np.zeros(op.shape)
@@ -491,6 +515,135 @@ def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: _Newton, x, t, ste
                   applied_load_total=t * base.applied_load_total)
     return NonlinearSolution(**fields, load_factor=float(t), steps=tuple(steps),
                              attempts=tuple(attempts), elapsed_s=time.perf_counter() - t0)
+
+
+# ============================================================================ sequences
+@dataclass(frozen=True, eq=False)
+class NonlinearSequence:
+    """SVK equilibria along a sequence of load combinations (e.g. a breathing cycle's
+    output times), each reached from the previous one (public units: mm, LPS).
+
+    Attributes
+    ----------
+    nodal_displacement : ndarray (n, *node_shape, 3)
+        u at the nodes of the cropped lattice for every load combination, mm, LPS.
+    steps : tuple of tuple of NewtonStep
+        The converged load steps that reached each combination from the previous one.
+    attempts : tuple of tuple of NewtonStep
+        Every step tried, per combination.
+    system : DiscreteSystem
+        The first pattern's system (lattice, crop, units).
+    """
+
+    nodal_displacement: np.ndarray
+    steps: tuple
+    attempts: tuple
+    system: DiscreteSystem = field(repr=False)
+    elapsed_s: float = 0.0
+
+    @property
+    def newton_iterations(self) -> int:
+        return sum(a.newton_iterations for per in self.attempts for a in per)
+
+    @property
+    def cg_iterations(self) -> int:
+        return sum(sum(a.cg_iterations) for per in self.attempts for a in per)
+
+    @property
+    def cut_backs(self) -> int:
+        return sum(not a.converged for per in self.attempts for a in per)
+
+    def displacement(self, k: int) -> np.ndarray:
+        """u at voxel centres for combination ``k``, ``grid.shape + (3,)``, mm, LPS."""
+        s = self.system
+        full = np.zeros(s.grid.shape + (3,))
+        sl = tuple(slice(a, b) for a, b in zip(s.offset, s.stop, strict=True))
+        full[sl] = corner_mean(self.nodal_displacement[k]) * s.mask[..., None]
+        return full
+
+    def summary(self) -> dict:
+        return {"states": int(self.nodal_displacement.shape[0]),
+                "newton_iterations": self.newton_iterations,
+                "cg_iterations": self.cg_iterations, "cut_backs": self.cut_backs,
+                "elapsed_s": self.elapsed_s}
+
+
+def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8,
+                             max_newton: int = 12, min_step: float = 1.0 / 64,
+                             max_steps: int = 100, method: str = "gmg",
+                             cg_maxiter: int = 500) -> NonlinearSequence:
+    """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
+    each reached from the previous one by adaptive load steps (a quasi-static path: the
+    loads are dead loads, every pattern's loads scaled by its factor).
+
+    Parameters
+    ----------
+    systems : dict name → DiscreteSystem
+        Load patterns on one lattice with the same E, constraints and springs (e.g. the
+        unit pleural pressure and full gravity of a scene).
+    factors : dict name → ndarray (n,)
+        Each pattern's factor at every combination (Pa for a unit-pressure pattern).
+    rtol, max_newton, min_step, method, cg_maxiter
+        As :func:`solve_nonlinear`; ``max_steps`` counts attempts per combination.
+
+    Raises
+    ------
+    NonlinearConvergenceError
+        A combination cannot be reached; ``.last_converged`` is the sequence up to the last
+        reached combination, ``.load_factor`` the fraction of the failed segment reached.
+    """
+    rtol, _ = check_tolerances(rtol, 1)
+    _check_options("auto", max_newton, min_step, max_steps)
+    t0 = time.perf_counter()
+    if not systems or set(systems) != set(factors):
+        raise InputError("systems and factors must name the same load patterns")
+    names = list(systems)
+    first = systems[names[0]]
+    op = first.operator
+    for n in names[1:]:
+        o = systems[n].operator
+        if o.shape != op.shape or not np.array_equal(o.free, op.free) \
+                or not np.array_equal(o.E, op.E):
+            raise InputError(f"pattern {n!r} is on another lattice, E or constraints than "
+                             f"{names[0]!r}: a sequence needs one operator")
+    fac = {n: np.asarray(factors[n], dtype=np.float64).reshape(-1) for n in names}
+    n_t = fac[names[0]].size
+    if any(f.size != n_t or not np.all(np.isfinite(f)) for f in fac.values()):
+        raise InputError("every pattern needs one finite factor per combination")
+    svk = SVKOperator(op)
+    M = first.solver(method).preconditioner
+    newton = _Newton(first, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+    free = newton.free
+    loads = {n: systems[n].load * free for n in names}
+    pres = {n: (np.zeros(op.shape) if systems[n].prescribed is None
+                else np.asarray(systems[n].prescribed)) for n in names}
+    units, grid = first.units, first.grid
+    U = np.empty((n_t,) + op.shape)
+    x = np.zeros(op.shape)
+    f_prev, uD_prev = np.zeros(op.shape), np.zeros(op.shape)
+    all_steps, all_attempts = [], []
+    for k in range(n_t):
+        f_k = sum(fac[n][k] * loads[n] for n in names)
+        uD_k = sum(fac[n][k] * pres[n] for n in names)
+        newton.segment(f_prev, f_k, uD_prev, uD_k)
+        steps, attempts = [], []
+        x, t, why = _follow(newton, x, auto=True, dt=1.0, min_step=min_step,
+                            max_steps=max_steps, steps=steps, attempts=attempts)
+        all_steps.append(tuple(steps))
+        all_attempts.append(tuple(attempts))
+        if why:
+            part = NonlinearSequence(
+                grid.vector_to_world(units.displacement_to_mm(U[:k])), tuple(all_steps[:k]),
+                tuple(all_attempts), first, time.perf_counter() - t0)
+            raise NonlinearConvergenceError(
+                f"nonlinear sequence stopped at combination {k} of {n_t}: {why}. The states "
+                f"reached are in .last_converged", [r for a in attempts for r in a.residuals],
+                last_converged=part, load_factor=t, attempts=tuple(attempts))
+        U[k] = newton.displacement(x, 1.0) * op.active[..., None]
+        f_prev, uD_prev = f_k, uD_k
+    return NonlinearSequence(grid.vector_to_world(units.displacement_to_mm(U)),
+                             tuple(all_steps), tuple(all_attempts), first,
+                             time.perf_counter() - t0)
 
 
 def _progress(progress):

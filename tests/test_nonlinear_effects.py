@@ -1,0 +1,120 @@
+"""Geometric nonlinearity and inertia as scene effects: "auto" turns them on when the numbers
+call for them, the cycle then runs the SVK sequence or Newmark, and the seed's parameters
+leave inertia off with the reason.
+
+Also: a sequence of SVK equilibria reached one from another equals each solved from rest
+(hyperelastic, so the path does not matter away from instabilities).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from voxlung.effects import BUILT_EFFECTS, decide_effects
+from voxlung.mechanics import Dirichlet, MechanicsProblem, Pressure
+from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.dynamics import DynamicSolution
+from voxlung.mechanics.nonlinear import (
+    NonlinearSequence,
+    solve_nonlinear,
+    solve_nonlinear_sequence,
+)
+from voxlung.pipeline import ellipsoid_lungs, scene_numbers, solve_cycle
+from voxlung.scene import parse_scene
+
+BASE = {"scene": {"name": "toy"}, "volume": {"source": "phantom"},
+        "material": {"E": 1000.0, "density": 250.0},
+        "loading": {"calibrate": "volume", "target_volume_ml": 15.0},
+        "time": {"dt_s": 0.5}, "solver": {"rtol": 1e-10},
+        "effects": {"gravity": False, "chest_wall": False}}
+
+
+def _scene(**sections):
+    d = {k: dict(v) for k, v in BASE.items()}
+    for k, v in sections.items():
+        d.setdefault(k, {}).update(v)
+    return parse_scene(d)
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return ellipsoid_lungs(shape_zyx=(12, 10, 14), spacing_mm=(10.0, 10.0, 10.0))
+
+
+def test_both_effects_are_built():
+    assert {"nonlinear_geometry", "inertia"} <= BUILT_EFFECTS
+
+
+def test_seed_parameters_leave_inertia_off_with_the_reason(toy):
+    sc = _scene(material={"E": 1000.0, "density": 700.0}, time={"period_s": 5.0})
+    model = dataclasses.replace(toy, density=np.where(toy.lungs, 700.0, 0.0))
+    d = decide_effects(sc, scene_numbers(sc, model))["inertia"]
+    assert not d.enabled and "quasi-static" in d.reason and d.number < 0.01
+    res = solve_cycle(sc, model)
+    assert res.transient is None and "inertia" not in res.stats
+
+
+def test_short_period_calls_for_inertia_and_the_cycle_is_dynamic(toy):
+    """E = 1 kPa, ρ = 250 kg/m³, lungs ~0.1 m tall: the first mode (~5 Hz) is near a 0.5 s
+    breath, so "auto" keeps inertia; the cycle is then stepped by Newmark (substeps chosen
+    for a 1 % period error) and differs from the quasi-static one."""
+    sc = _scene(time={"period_s": 0.5, "inhale_s": 0.2, "dt_s": 0.05},
+                effects={"inertia": "auto", "nonlinear_geometry": False})
+    d = decide_effects(sc, scene_numbers(sc, toy))["inertia"]
+    assert d.enabled and "dynamics matter" in d.reason
+    res = solve_cycle(sc, toy)
+    assert isinstance(res.transient, DynamicSolution)
+    info = res.stats["inertia"]
+    assert info["period_error"] <= 0.01 and info["max_difference_mm"] > 0
+    u_dyn = res.displacement(5)
+    u_qs = res.factors["pressure"][5] * res.patterns["pressure"].displacement
+    assert np.abs(u_dyn - u_qs).max() > 0.01 * np.abs(u_qs).max()
+
+
+def test_large_calibrated_volume_change_calls_for_nonlinearity(toy):
+    """A 40 % inflation: the predicted strain ΔV/(3V) ≈ 0.13 > 0.1 turns the nonlinear effect
+    on, and the cycle is the SVK sequence (different from the linear one by millimetres)."""
+    V = toy.lung_volume_ml
+    sc = _scene(loading={"target_volume_ml": 0.4 * V}, time={"dt_s": 1.0},
+                effects={"nonlinear_geometry": "auto", "inertia": False})
+    d = decide_effects(sc, scene_numbers(sc, toy))["nonlinear_geometry"]
+    assert d.enabled and "large strain" in d.reason
+    res = solve_cycle(sc, toy)
+    assert isinstance(res.transient, NonlinearSequence)
+    info = res.stats["nonlinear"]
+    assert info["max_difference_mm"] > 1.0 and info["newton_iterations"] > 0
+    k = res.peak_index
+    assert not np.allclose(res.displacement(k), res.factors["pressure"][k]
+                           * res.patterns["pressure"].displacement)
+
+
+def test_small_volume_change_keeps_the_linear_cycle(toy):
+    sc = _scene(effects={"nonlinear_geometry": "auto", "inertia": "auto"})
+    res = solve_cycle(sc, toy)
+    assert not res.decisions["nonlinear_geometry"].enabled and res.transient is None
+
+
+def _block(**kw):
+    shape = (4, 3, 3)
+    E = np.random.default_rng(5).uniform(500.0, 2000.0, shape)
+    return MechanicsProblem(box_grid(shape, (1.0, 1.0, 1.0)), np.ones(shape, bool), E, nu=0.3,
+                            fixed_nodes=(Dirichlet.clamp("-z"),), **kw)
+
+
+def test_sequence_equals_each_state_solved_from_rest():
+    pressure = _block(pressure=Pressure(1.0, on="+z"))
+    gravity = _block(density=1000.0, gravity=(0.0, 9.81, 0.0))
+    fac = {"p": np.array([0.0, -40.0, -80.0, -20.0]), "g": np.array([0.0, 1.0, 2.0, 2.0])}
+    seq = solve_nonlinear_sequence({"p": pressure.discretise(), "g": gravity.discretise()},
+                                   fac, rtol=1e-11)
+    assert seq.nodal_displacement.shape[0] == 4
+    for k in (2, 3):
+        direct = solve_nonlinear(_block(pressure=Pressure(fac["p"][k], on="+z"),
+                                        density=1000.0 * fac["g"][k], gravity=(0.0, 9.81, 0.0)),
+                                 rtol=1e-11)
+        ref = np.abs(direct.nodal_displacement).max()
+        assert np.abs(seq.nodal_displacement[k] - direct.nodal_displacement).max() <= 1e-8 * ref
+    assert np.abs(seq.nodal_displacement[0]).max() == 0.0
