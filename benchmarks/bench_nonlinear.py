@@ -18,13 +18,15 @@ hilum anchored, pleural pressure on the pleura, E 1 kPa with a base-to-apex grad
     nonlinear − linear difference in mm at every output time.
 ``newmark_dt``
     Implicit Newmark (:func:`~voxlung.mechanics.dynamics.solve_dynamic`) of the toy lungs
-    under a pleural pressure ramped in over one period T₁ (half cosine; ρ = 250 kg/m³; T₁
-    the Rayleigh estimate of the fundamental period), for steps from T₁/4 to T₁/128: error
-    in mm against T₁/512 at the output times (every T₁/4 over 1.5 T₁), the scheme's
-    predicted period error and the wall time — plus the 1-D bar's measured period error
-    against ``(ωΔt)²/12 + (kh)²/24``. (A suddenly applied load excites every lattice mode
-    up to periods of about h/c; the max-norm error then converges only once dt resolves
-    those: the ramp keeps the comparison about the modes that carry the motion.)
+    under a pleural pressure ramped in over one period T₁ (quintic smoothstep; ρ = 250
+    kg/m³; T₁ the Rayleigh estimate of the fundamental period), for steps from T₁/4 to
+    T₁/128: error in mm against T₁/512 at the output times (every T₁/4 over 1.5 T₁), the
+    scheme's predicted period error of the fundamental mode and the wall time — plus the 1-D
+    bar's measured period error against ``(ωΔt)²/12 + (kh)²/24``. The lungs' max-norm error
+    is pre-asymptotic (about first order) until dt also resolves the higher modes the
+    surface load excites (periods down to about h/c); the fundamental's period error is
+    second order from the start, as the bar shows. (A suddenly applied load excites every
+    lattice mode: the ramp keeps the comparison about the modes that carry the motion.)
 
 ``--quick`` shrinks the lattice and the tables (a smoke run of well under a minute on an
 idle machine). Numba is warmed up first (untimed); times are medians of ``--repeat`` runs.
@@ -186,8 +188,9 @@ def newmark_dt(quick, repeat, say):
     subs = (1, 2, 4) if quick else (1, 2, 4, 8, 16, 32)
     ref_sub = 4 * subs[-1]
     say(f"newmark_dt: T1 = {T1:.4g} s, reference {4 * ref_sub} steps per period")
-    def ramp(t):  # a smooth half-cosine ramp over one period: the low modes carry the motion
-        return 0.5 * (1.0 - math.cos(math.pi * min(t / T1, 1.0)))
+    def ramp(t):  # quintic smoothstep over one period (s, s', s'' continuous)
+        x = min(t / T1, 1.0)
+        return x ** 3 * (10.0 - 15.0 * x + 6.0 * x ** 2)
 
     ref = solve_dynamic(prob, t_out, ramp, substeps=ref_sub, period_error=None, rtol=1e-10,
                         system=sys_)

@@ -28,11 +28,18 @@ solve by CG on the exact tangent ``K_T(u)``, preconditioned by the *linear-elast
 multigrid of the problem (built once: the tangent at moderate strain is spectrally close to
 the small-strain stiffness). The inner tolerance follows the Newton residual
 (``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``), which keeps the convergence
-quadratic down to the round-off level. Load
-stepping is adaptive: a step that fails (too many Newton iterations, a stalled line search,
-an indefinite tangent, a NaN) is cut in half and retried from the last converged state; a
-run whose step would fall below ``min_step`` stops with
-:class:`~voxlung.errors.NonlinearConvergenceError`, which carries the last converged state.
+quadratic down to the round-off level. Load stepping is adaptive: a step that fails (too
+many Newton iterations, a stalled line search, an indefinite tangent, a NaN) is cut in half
+and retried from the last converged state; a run whose step would fall below ``min_step``
+stops with :class:`~voxlung.errors.NonlinearConvergenceError`, which carries the last
+converged state. :func:`solve_nonlinear_sequence` follows a sequence of load combinations
+(a breathing cycle's output times), each from the previous equilibrium.
+
+**Limits of the material.** St Venant–Kirchhoff softens in compression: the uniaxial
+nominal stress has its extreme ``−E/(3√3)`` at the stretch ``1/√3``, and a strong lateral
+contraction makes the tangent indefinite (measured: a uniaxial stretch of 1.5 at ν = 0.49,
+lateral stretch 0.62, stops near load factor 0.99; 1.3 converges). Such runs stop with the
+named error, never a wrong answer. Lung strains of a breath (≲ 20 %) are far from this.
 """
 
 from __future__ import annotations
