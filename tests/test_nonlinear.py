@@ -208,3 +208,49 @@ def test_numpy_engine_gives_the_same_answer():
     a = solve_nonlinear(_uniaxial(1.3, 0.3, shape=(2, 2, 3)), engine="numpy")
     b = solve_nonlinear(_uniaxial(1.3, 0.3, shape=(2, 2, 3)))
     assert np.abs(a.nodal_displacement - b.nodal_displacement).max() <= 1e-10
+
+
+def _hydrostatic(p):
+    shape = (3, 3, 3)
+    from voxlung.mechanics.loads import FaceSet
+
+    return MechanicsProblem(box_grid(shape, SPACING), np.ones(shape, bool), 1000.0, nu=0.3,
+                            fixed_nodes=(Dirichlet.roller("-x"), Dirichlet.roller("-y"),
+                                         Dirichlet.roller("-z")),
+                            pressure=Pressure(p, on=FaceSet.exposed()))
+
+
+def test_follower_pressure_force_and_tangent():
+    """At rest the follower load is the dead load; its tangent is its derivative."""
+    from voxlung.mechanics.nonlinear import FollowerPressure
+
+    s = _hydrostatic(100.0).discretise()
+    fol = FollowerPressure(s)
+    f0 = fol.force(np.zeros(s.operator.shape))
+    assert np.abs(f0 * s.operator.active_dofs - s.load).max() <= 1e-14 * np.abs(s.load).max()
+    rng = np.random.default_rng(0)
+    u, du = 0.1 * rng.normal(size=f0.shape), rng.normal(size=f0.shape)
+    eps = 1e-6
+    fd = (fol.force(u + eps * du) - fol.force(u - eps * du)) / (2 * eps)
+    t = fol.tangent(u, du)
+    assert np.abs(fd - t).max() <= 1e-8 * np.abs(t).max()
+
+
+@pytest.mark.parametrize("p", [100.0, -100.0])
+def test_hydrostatic_pressure_dead_and_follower_match_closed_forms(p):
+    """A box (symmetry rollers on three sides) under a uniform pressure p on its outer faces
+    stretches uniformly, F = λI, S = 3K E: a dead load gives P = λ S = −p, i.e.
+    ``(3K/2) λ (λ² − 1) = −p``; a follower load gives σ = S/λ = −p, i.e.
+    ``(3K/2)(λ² − 1)/λ = −p`` (K = E/(3(1 − 2ν)))."""
+    K = 1000.0 / (3 * (1 - 2 * 0.3))
+    L = 3 * SPACING[0]
+    for mode, law in (("dead", lambda lam: 1.5 * K * lam * (lam ** 2 - 1)),
+                      ("follower", lambda lam: 1.5 * K * (lam ** 2 - 1) / lam)):
+        sol = solve_nonlinear(_hydrostatic(p), pressure=mode, rtol=1e-11)
+        u = sol.nodal_displacement
+        lam = 1.0 + u[0, 0, -1, 0] / L
+        assert law(lam) == pytest.approx(-p, rel=1e-9)
+        assert 1.0 + u[0, -1, 0, 1] / (3 * SPACING[1]) == pytest.approx(lam, rel=1e-12)
+        assert 1.0 + u[-1, 0, 0, 2] / (3 * SPACING[2]) == pytest.approx(lam, rel=1e-12)
+    with pytest.raises(InputError, match="pressure"):
+        solve_nonlinear(_hydrostatic(p), pressure="moving")

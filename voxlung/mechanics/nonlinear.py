@@ -11,10 +11,13 @@ reference configuration
 for the load factor ``t`` stepped from 0 to 1. Every load of the problem is scaled by
 ``t``: prescribed displacements, pressures, body force and nodal forces.
 
-**Loads are dead loads.** Pressure tractions act on the *reference* faces with the
-reference normal and area (``−p N dA₀``), and the body force per reference volume; they do
-not follow the deforming surface. For the pleural pressures of a quiet breath (strains of a
-few per cent) the follower correction is of the order of the strain times the load.
+**Loads.** By default every load is a dead load: pressure tractions act on the
+*reference* faces with the reference normal and area (``−p N dA₀``), the body force per
+reference volume. ``pressure="follower"`` makes the pressures follow the deforming faces
+(``−p n da``, :class:`FollowerPressure`, with its load stiffness in the tangent); the
+difference is of the order of the strain times the load (a hydrostatic test has both
+closed forms). Body forces stay dead. Cycles (:func:`solve_nonlinear_sequence`) use dead
+loads.
 
 **Integration (locking).** The shear energy ``μ E:E`` is integrated at the 2×2×2 Gauss
 points, the volumetric energy ``½ λ (tr E)²`` at the voxel centre only (selective-reduced
@@ -61,7 +64,7 @@ from voxlung.mechanics.operator import PARALLEL_MIN_DOFS, ElasticityOperator
 from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem, StaticSolution
 from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
 
-__all__ = ["SVKOperator", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
+__all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
            "NonlinearSequence", "solve_nonlinear_sequence"]
 
@@ -190,6 +193,93 @@ class SVKOperator:
         return w
 
 
+# ============================================================================ follower pressure
+class FollowerPressure:
+    """The problem's pressures as follower loads: traction ``−p n da`` on the *current*
+    faces (kernel units, lattice frame; NumPy — faces are a surface, O(N^⅔)).
+
+    Each loaded voxel face is a bilinear quad with corners ``x_a = X_a + u_a``; with ξ₁, ξ₂
+    along its two tangent axes (ordered so that ``e_t1 × e_t2 = e_n``) the nodal forces are
+    ``f_a = −p s ∫ N_a (x,₁ × x,₂) dξ`` (2×2 Gauss, exact), ``s`` = ±1 the face's side;
+    at ``u = 0`` they equal the dead load of :mod:`voxlung.mechanics.loads`. The load
+    stiffness ``∂f/∂u`` is symmetric for a uniform pressure on a closed surface (the
+    pleura, or a box closed by symmetry rollers), which CG needs.
+    """
+
+    def __init__(self, system: DiscreteSystem):
+        problem, units = system.problem, system.units
+        vs = tuple(slice(a, b) for a, b in zip(system.offset, system.stop, strict=True))
+        h = np.asarray(system.operator.spacing, dtype=np.float64)
+        self.node_shape = system.operator.node_shape
+        nodes, pres, sides = [], [], []
+        for q in problem._pressures():
+            pk = units.stress(q.value[vs] if np.ndim(q.value) else q.value)
+            for (comp, side), face in q.on.select(system.mask, vs).items():
+                idx = np.argwhere(face)  # (k, j, i)
+                if not idx.size:
+                    continue
+                t1, t2 = (comp + 1) % 3, (comp + 2) % 3  # lattice components
+                corners = []
+                for a2 in (0, 1):
+                    for a1 in (0, 1):
+                        off = np.zeros(3, dtype=np.int64)  # in (x, y, z) components
+                        off[comp] = 1 if side > 0 else 0
+                        off[t1], off[t2] = a1, a2
+                        kji = idx + off[[2, 1, 0]]
+                        corners.append(np.ravel_multi_index(kji.T, self.node_shape))
+                nodes.append(np.stack(corners, axis=1))  # (nf, 4): (0,0) (1,0) (0,1) (1,1)
+                p = pk[face] if np.ndim(pk) else np.full(idx.shape[0], float(pk))
+                pres.append(p)
+                sides.append(np.full(idx.shape[0], float(side)))
+        self.nodes = np.concatenate(nodes) if nodes else np.zeros((0, 4), np.int64)
+        self.p_side = (np.concatenate(pres) * np.concatenate(sides)) if nodes else np.zeros(0)
+        k, j, i = np.unravel_index(np.arange(int(np.prod(self.node_shape))), self.node_shape)
+        self.X = np.stack([i * h[0], j * h[1], k * h[2]], axis=-1)  # lattice coordinates
+        g = 1.0 / math.sqrt(3.0)
+        s1 = np.array([-1.0, 1.0, -1.0, 1.0])
+        s2 = np.array([-1.0, -1.0, 1.0, 1.0])
+        # corner order (t1 fastest; t1 = n + 1, t2 = n + 2 cyclic): x,₁ × x,₂ = +e_n at u = 0
+        self._N, self._d1, self._d2 = [], [], []
+        for x2 in (-g, g):
+            for x1 in (-g, g):
+                self._N.append(0.25 * (1 + s1 * x1) * (1 + s2 * x2))
+                self._d1.append(0.25 * s1 * (1 + s2 * x2))
+                self._d2.append(0.25 * (1 + s1 * x1) * s2)
+
+    @property
+    def empty(self) -> bool:
+        return self.nodes.shape[0] == 0
+
+    def _corners(self, u):
+        x = self.X + u.reshape(-1, 3)
+        return x[self.nodes]  # (nf, 4, 3)
+
+    def _scatter(self, fe):
+        out = np.zeros((int(np.prod(self.node_shape)), 3))
+        np.add.at(out, self.nodes.ravel(), fe.reshape(-1, 3))
+        return out.reshape(self.node_shape + (3,))
+
+    def force(self, u) -> np.ndarray:
+        """Nodal forces of the pressures on the deformed faces (unit load factor)."""
+        xc = self._corners(u)
+        fe = np.zeros(xc.shape)
+        for N, d1, d2 in zip(self._N, self._d1, self._d2, strict=True):
+            a = np.cross(np.einsum("a,fac->fc", d1, xc), np.einsum("a,fac->fc", d2, xc))
+            fe -= (self.p_side[:, None] * a)[:, None, :] * N[None, :, None]
+        return self._scatter(fe)
+
+    def tangent(self, u, du) -> np.ndarray:
+        """``(∂f/∂u) du`` at ``u`` (unit load factor)."""
+        xc, dxc = self._corners(u), du.reshape(-1, 3)[self.nodes]
+        fe = np.zeros(xc.shape)
+        for N, d1, d2 in zip(self._N, self._d1, self._d2, strict=True):
+            x1, x2 = np.einsum("a,fac->fc", d1, xc), np.einsum("a,fac->fc", d2, xc)
+            dx1, dx2 = np.einsum("a,fac->fc", d1, dxc), np.einsum("a,fac->fc", d2, dxc)
+            da = np.cross(dx1, x2) + np.cross(x1, dx2)
+            fe -= (self.p_side[:, None] * da)[:, None, :] * N[None, :, None]
+        return self._scatter(fe)
+
+
 # ============================================================================ results
 @dataclass(frozen=True)
 class NewtonStep:
@@ -284,14 +374,19 @@ class _Newton:
     """Newton with line search at one load factor (private: :func:`solve_nonlinear`)."""
 
     def __init__(self, system: DiscreteSystem, svk: SVKOperator, M, *, rtol, max_newton,
-                 cg_maxiter):
+                 cg_maxiter, follower: FollowerPressure | None = None):
         self.system, self.svk, self.M = system, svk, M
         op = system.operator
         self.free = op.free.astype(np.float64)
         f_ext = system.load * self.free
+        self.follower = follower
+        if follower is not None:  # the dead part is what is not pressure
+            f_ext = f_ext - follower.force(np.zeros(op.shape)) * self.free
         uD = (np.zeros(op.shape) if system.prescribed is None
               else np.asarray(system.prescribed, dtype=np.float64))
         self.rtol, self.max_newton, self.cg_maxiter = rtol, max_newton, cg_maxiter
+        self.fol_norm = 0.0 if follower is None else float(np.linalg.norm(
+            follower.force(np.zeros(op.shape)) * self.free))
         self._f = np.empty(op.shape)
         self.segment(np.zeros(op.shape), f_ext, np.zeros(op.shape), uD)
 
@@ -310,13 +405,15 @@ class _Newton:
     def residual(self, x, t):
         u = self.displacement(x, t)
         R = self.svk.force(u, self._f) - self.f_a - t * self.df
+        if self.follower is not None:
+            R -= t * self.follower.force(u)
         R *= self.free
         return R, float(np.linalg.norm(R))
 
     def solve(self, x0, t, dt) -> tuple[np.ndarray, NewtonStep]:
         x = x0.copy()
         R, r = self.residual(x, t)
-        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, 1e-300)
+        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, t * self.fol_norm, 1e-300)
         res, cgits, alphas = [r / ref], [], []
 
         def fail(why):
@@ -330,8 +427,10 @@ class _Newton:
                 return x, NewtonStep(t, dt, res, cgits, alphas, True, "")
             u = self.displacement(x, t)
 
-            def apply_A(v, out, u=u):
+            def apply_A(v, out, u=u, t=t, fol=self.follower):
                 svk.tangent(u, v, out)
+                if fol is not None:
+                    out -= t * fol.tangent(u, v)
                 out *= free
                 return out
 
@@ -388,7 +487,8 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
                     rtol: float = 1e-10, max_newton: int = 12, min_step: float = 1.0 / 256,
                     max_steps: int = 200, method: str = "gmg", cg_maxiter: int = 500,
                     progress: bool | Callable = False, engine: str = "numba",
-                    system: DiscreteSystem | None = None) -> NonlinearSolution:
+                    pressure: str = "dead", system: DiscreteSystem | None = None
+                    ) -> NonlinearSolution:
     """Solve ``problem`` with total-Lagrangian St Venant–Kirchhoff kinematics.
 
     Parameters
@@ -417,6 +517,11 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         ``True``: a tqdm bar of the load factor; a callable gets ``(t, NewtonStep)``.
     engine : {"numba", "numpy"}
         Kernels or their NumPy twins.
+    pressure : {"dead", "follower"}
+        ``"dead"``: pressures act on the reference faces (default). ``"follower"``: on the
+        deformed faces, ``−p n da`` (:class:`FollowerPressure`; its load stiffness is
+        symmetric — as CG needs — for a uniform pressure on a closed surface such as the
+        pleura, or one closed by symmetry rollers).
     system : DiscreteSystem, optional
         ``problem.discretise()`` when already at hand.
 
@@ -438,11 +543,18 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     rtol, _ = check_tolerances(rtol, 1)
     check_tolerances(1e-8, cg_maxiter)
     _check_options(load_steps, max_newton, min_step, max_steps)
+    if pressure not in ("dead", "follower"):
+        raise InputError(f"pressure must be 'dead' or 'follower', got {pressure!r}")
     t0 = time.perf_counter()
     sys_ = problem.discretise() if system is None else system
     svk = SVKOperator(sys_.operator, engine=engine)
     M = sys_.solver(method).preconditioner
-    newton = _Newton(sys_, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+    fol = None
+    if pressure == "follower":
+        fol = FollowerPressure(sys_)
+        fol = None if fol.empty else fol
+    newton = _Newton(sys_, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
+                     follower=fol)
     auto = load_steps == "auto"
     steps, attempts = [], []
     cb, bar = _progress(progress)
@@ -510,6 +622,8 @@ def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: _Newton, x, t, ste
     idx = np.flatnonzero(sys_.constrained)
     reactions = np.zeros(op.shape)
     f = svk.force(u)
+    if newton.follower is not None:  # the constrained part of the pressure follows too
+        f -= t * (newton.follower.force(u) - newton.follower.force(np.zeros_like(u)))
     reactions.reshape(-1)[idx] = f.reshape(-1)[idx] - t * sys_.constrained_load
     units, grid = sys_.units, sys_.grid
     reactions_n = grid.vector_to_world(units.force_to_newton(reactions))
