@@ -14,8 +14,9 @@ hilum anchored, pleural pressure on the pleura, E 1 kPa with a base-to-apex grad
 ``cycle``
     Accuracy costs time — linear vs nonlinear: the same calibrated breathing cycle
     (:func:`~voxlung.pipeline.solve_cycle`) with ``nonlinear_geometry`` off and on, for
-    tidal volumes of a few to 30 % of the lung volume: cycle time of each and the
-    nonlinear − linear difference in mm at every output time.
+    tidal volumes of a few to 30 % of the lung volume (the nonlinear cycle's pleural
+    pressure a follower load): cycle time of each and the nonlinear − linear difference in
+    mm at every output time.
 ``newmark_dt``
     Implicit Newmark (:func:`~voxlung.mechanics.dynamics.solve_dynamic`) of the toy lungs
     under a pleural pressure ramped in over one period T₁ (quintic smoothstep; ρ = 250

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from voxlung.effects import BUILT_EFFECTS, decide_effects
+from voxlung.errors import InputError
 from voxlung.mechanics import Dirichlet, MechanicsProblem, Pressure
 from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.dynamics import DynamicSolution
@@ -118,3 +119,24 @@ def test_sequence_equals_each_state_solved_from_rest():
         ref = np.abs(direct.nodal_displacement).max()
         assert np.abs(seq.nodal_displacement[k] - direct.nodal_displacement).max() <= 1e-8 * ref
     assert np.abs(seq.nodal_displacement[0]).max() == 0.0
+
+
+def test_sequence_with_a_follower_pressure_matches_the_closed_form():
+    """Hydrostatic box (see test_nonlinear): a follower pressure p gives F = λI with
+    (3K/2)(λ² − 1)/λ = −p at every state of the sequence, inflation and compression alike."""
+    from voxlung.mechanics.loads import FaceSet
+
+    shape, h = (3, 3, 3), (1.0, 1.2, 0.8)
+    unit = MechanicsProblem(box_grid(shape, h), np.ones(shape, bool), 1000.0, nu=0.3,
+                            fixed_nodes=(Dirichlet.roller("-x"), Dirichlet.roller("-y"),
+                                         Dirichlet.roller("-z")),
+                            pressure=Pressure(1.0, on=FaceSet.exposed()))
+    p = np.array([0.0, 50.0, 100.0, -50.0, -100.0])
+    seq = solve_nonlinear_sequence({"pressure": unit.discretise()}, {"pressure": p},
+                                   rtol=1e-11, follower="pressure")
+    K = 1000.0 / (3 * (1 - 2 * 0.3))
+    lam = 1.0 + seq.nodal_displacement[:, 0, 0, -1, 0] / (3 * h[0])
+    assert np.abs(1.5 * K * (lam ** 2 - 1) / lam + p).max() <= 1e-8 * np.abs(p).max()
+    with pytest.raises(InputError, match="follower"):
+        solve_nonlinear_sequence({"pressure": unit.discretise()}, {"pressure": p},
+                                 follower="gravity")

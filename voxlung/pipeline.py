@@ -571,7 +571,8 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
 def _transient_cycle(res: CycleResult, say) -> None:
     """The nonlinear or inertial cycle, when that effect is on (after the linear patterns,
     which calibrate the amplitude and give the comparison). Nonlinear: SVK equilibria at
-    every output time, each load-stepped from the previous (dead loads). Inertia: Newmark
+    every output time, each load-stepped from the previous (the pleural pressure a follower
+    load on the deformed pleura, gravity a dead load). Inertia: Newmark
     per load pattern (linear, so the patterns superpose), substepped to a 1 % period error."""
     from voxlung.effects import EffectNotAvailableError
 
@@ -589,8 +590,8 @@ def _transient_cycle(res: CycleResult, say) -> None:
         from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
 
         say("solving the nonlinear (St Venant–Kirchhoff) cycle")
-        res.transient = solve_nonlinear_sequence(
-            {n: s.system for n, s in res.patterns.items()}, res.factors,
+        res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
+            {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
             rtol=max(res.scene.solver.rtol, 1e-10), method=res.scene.solver.method)
         key, info = "nonlinear", res.transient.summary()
     else:

@@ -16,8 +16,8 @@ for the load factor ``t`` stepped from 0 to 1. Every load of the problem is scal
 reference volume. ``pressure="follower"`` makes the pressures follow the deforming faces
 (``−p n da``, :class:`FollowerPressure`, with its load stiffness in the tangent); the
 difference is of the order of the strain times the load (a hydrostatic test has both
-closed forms). Body forces stay dead. Cycles (:func:`solve_nonlinear_sequence`) use dead
-loads.
+closed forms). Body forces stay dead. In a sequence (:func:`solve_nonlinear_sequence`)
+one load pattern may follow (the breathing cycle's pleural pressure does).
 
 **Integration (locking).** The shear energy ``μ E:E`` is integrated at the 2×2×2 Gauss
 points, the volumetric energy ``½ λ (tr E)²`` at the voxel centre only (selective-reduced
@@ -390,9 +390,11 @@ class _Newton:
         self._f = np.empty(op.shape)
         self.segment(np.zeros(op.shape), f_ext, np.zeros(op.shape), uD)
 
-    def segment(self, f_a, f_b, uD_a, uD_b) -> None:
-        """Follow the load path ``f(t) = f_a + t (f_b − f_a)``, ``u_D(t)`` alike, t ∈ [0, 1]
-        (free-DOF forces and prescribed values, kernel units)."""
+    def segment(self, f_a, f_b, uD_a, uD_b, c_a=0.0, c_b=1.0) -> None:
+        """Follow the load path ``f(t) = f_a + t (f_b − f_a)``, ``u_D(t)`` and the follower
+        pressure's factor ``c(t)`` alike, t ∈ [0, 1] (free-DOF forces and prescribed values,
+        kernel units)."""
+        self.c_a, self.dc = float(c_a), float(c_b) - float(c_a)
         self.f_a, self.df = f_a, f_b - f_a
         self.uD_a, self.duD = uD_a, uD_b - uD_a
         self.fa_norm = float(np.linalg.norm(f_a))
@@ -406,14 +408,15 @@ class _Newton:
         u = self.displacement(x, t)
         R = self.svk.force(u, self._f) - self.f_a - t * self.df
         if self.follower is not None:
-            R -= t * self.follower.force(u)
+            R -= (self.c_a + t * self.dc) * self.follower.force(u)
         R *= self.free
         return R, float(np.linalg.norm(R))
 
     def solve(self, x0, t, dt) -> tuple[np.ndarray, NewtonStep]:
         x = x0.copy()
         R, r = self.residual(x, t)
-        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, t * self.fol_norm, 1e-300)
+        c = self.c_a + t * self.dc
+        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, abs(c) * self.fol_norm, 1e-300)
         res, cgits, alphas = [r / ref], [], []
 
         def fail(why):
@@ -427,10 +430,10 @@ class _Newton:
                 return x, NewtonStep(t, dt, res, cgits, alphas, True, "")
             u = self.displacement(x, t)
 
-            def apply_A(v, out, u=u, t=t, fol=self.follower):
+            def apply_A(v, out, u=u, c=c, fol=self.follower):
                 svk.tangent(u, v, out)
                 if fol is not None:
-                    out -= t * fol.tangent(u, v)
+                    out -= c * fol.tangent(u, v)
                 out *= free
                 return out
 
@@ -692,7 +695,8 @@ class NonlinearSequence:
 def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8,
                              max_newton: int = 12, min_step: float = 1.0 / 64,
                              max_steps: int = 100, method: str = "gmg",
-                             cg_maxiter: int = 500) -> NonlinearSequence:
+                             cg_maxiter: int = 500, follower: str | None = None
+                             ) -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
     loads are dead loads, every pattern's loads scaled by its factor).
@@ -706,6 +710,9 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         Each pattern's factor at every combination (Pa for a unit-pressure pattern).
     rtol, max_newton, min_step, method, cg_maxiter
         As :func:`solve_nonlinear`; ``max_steps`` counts attempts per combination.
+    follower : str, optional
+        The pattern whose pressures follow the deforming faces (``pressure="follower"`` of
+        :func:`solve_nonlinear`), e.g. ``"pressure"``; the others stay dead loads.
 
     Raises
     ------
@@ -731,11 +738,19 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     n_t = fac[names[0]].size
     if any(f.size != n_t or not np.all(np.isfinite(f)) for f in fac.values()):
         raise InputError("every pattern needs one finite factor per combination")
+    if follower is not None and follower not in systems:
+        raise InputError(f"follower names no pattern: {follower!r} (have {names})")
     svk = SVKOperator(op)
     M = first.solver(method).preconditioner
-    newton = _Newton(first, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+    fol = None if follower is None else FollowerPressure(systems[follower])
+    fol = None if fol is None or fol.empty else fol
+    newton = _Newton(first, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
+                     follower=fol)
     free = newton.free
     loads = {n: systems[n].load * free for n in names}
+    if fol is not None:
+        loads[follower] = loads[follower] - fol.force(np.zeros(op.shape)) * free
+    c_prev = 0.0
     pres = {n: (np.zeros(op.shape) if systems[n].prescribed is None
                 else np.asarray(systems[n].prescribed)) for n in names}
     units, grid = first.units, first.grid
@@ -746,7 +761,8 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     for k in range(n_t):
         f_k = sum(fac[n][k] * loads[n] for n in names)
         uD_k = sum(fac[n][k] * pres[n] for n in names)
-        newton.segment(f_prev, f_k, uD_prev, uD_k)
+        c_k = 0.0 if fol is None else float(fac[follower][k])
+        newton.segment(f_prev, f_k, uD_prev, uD_k, c_prev, c_k)
         steps, attempts = [], []
         x, t, why = _follow(newton, x, auto=True, dt=1.0, min_step=min_step,
                             max_steps=max_steps, steps=steps, attempts=attempts)
@@ -761,7 +777,7 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                 f"reached are in .last_converged", [r for a in attempts for r in a.residuals],
                 last_converged=part, load_factor=t, attempts=tuple(attempts))
         U[k] = newton.displacement(x, 1.0) * op.active[..., None]
-        f_prev, uD_prev = f_k, uD_k
+        f_prev, uD_prev, c_prev = f_k, uD_k, c_k
     return NonlinearSequence(grid.vector_to_world(units.displacement_to_mm(U)),
                              tuple(all_steps), tuple(all_attempts), first,
                              time.perf_counter() - t0)
