@@ -140,3 +140,14 @@ def test_sequence_with_a_follower_pressure_matches_the_closed_form():
     with pytest.raises(InputError, match="follower"):
         solve_nonlinear_sequence({"pressure": unit.discretise()}, {"pressure": p},
                                  follower="gravity")
+
+
+def test_two_transient_effects_together_are_a_named_error_before_any_solve(toy, monkeypatch):
+    import voxlung.mechanics.problem as problem
+    from voxlung.effects import EffectNotAvailableError
+
+    monkeypatch.setattr(problem.MechanicsProblem, "discretise",
+                        lambda self: (_ for _ in ()).throw(AssertionError("solved")))
+    sc = _scene(effects={"nonlinear_geometry": True, "inertia": True})
+    with pytest.raises(EffectNotAvailableError, match="nonlinear_geometry and inertia"):
+        solve_cycle(sc, toy)

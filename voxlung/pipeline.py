@@ -100,6 +100,11 @@ class LungModel:
     description : str
     truth_E, truth_density : ndarray or None
         The phantom's true E (Pa) and density (kg/m³), when the model is a phantom.
+    ct_inhale : ndarray or None
+        The inhale phase's CT (HU) on the same grid, when the volume has one (the chain
+        registers it).
+    truth_displacement : ndarray ``grid.shape + (3,)`` or None
+        The phantom's true reference → inhale displacement (mm, LPS).
     """
 
     grid: VoxelGrid
@@ -113,6 +118,8 @@ class LungModel:
     description: str = ""
     truth_E: np.ndarray | None = field(default=None, repr=False)
     truth_density: np.ndarray | None = field(default=None, repr=False)
+    ct_inhale: np.ndarray | None = field(default=None, repr=False)
+    truth_displacement: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def lungs(self) -> np.ndarray:
@@ -201,7 +208,7 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
     """
     say = progress or (lambda s: None)
     v = scene.volume
-    ct = landmarks = landmarks_inhale = None
+    ct = landmarks = landmarks_inhale = ct_inhale = truth_u = None
     dV_phases = None
     if v.source == "phantom":
         from voxlung.phantom import make_phantom
@@ -217,6 +224,8 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
         vol = [m.sum() * grid.voxel_volume / 1000.0 for m in ph.lung_masks_phase]
         dV_phases = float(vol[v.inhale_phase] - vol[v.reference_phase])
         E_phantom, rho_phantom = ph.E, ph.density
+        ct_inhale = ph.ct[v.inhale_phase]
+        truth_u = ph.displacement(v.inhale_phase) - ph.displacement(v.reference_phase)
     else:
         from voxlung.io import read_image
 
@@ -227,13 +236,19 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
         if ct.ndim != 3:
             raise SceneError(f"volume: {ref_path} is a vector image, not a CT")
         masks = _labels_for(scene, ct, grid, say)
+        if v.source == "4dct" and (scene.loading.calibrate == "phases"
+                                   or scene.chain is not None):
+            inh_path = paths[v.inhale_phase]
+            say(f"reading {inh_path}")
+            ct_i, grid_i = read_image(inh_path)
+            grid.check_same(grid_i, f"phase {inh_path}")
+            if ct_i.ndim != 3:
+                raise SceneError(f"volume: {inh_path} is a vector image, not a CT")
+            ct_inhale = ct_i
         if v.source == "4dct" and scene.loading.calibrate == "phases":
             from voxlung.segment import segment_lungs
 
-            inh_path = paths[v.inhale_phase]
-            say(f"reading and segmenting {inh_path}")
-            ct_i, grid_i = read_image(inh_path)
-            grid.check_same(grid_i, f"phase {inh_path}")
+            say(f"segmenting {inh_path}")
             seg_i = segment_lungs(ct_i, grid_i, name=str(inh_path))
             dV_phases = float(seg_i.volumes_ml["lungs"]
                               - masks["lungs"].sum() * grid.voxel_volume / 1000.0)
@@ -243,7 +258,8 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
         raise SceneError("the lung mask is empty: check [labels]")
     model = LungModel(grid, masks, np.zeros(grid.shape), np.zeros(grid.shape), ct, landmarks,
                       landmarks_inhale, dV_phases, "", truth_E=E_phantom,
-                      truth_density=rho_phantom)
+                      truth_density=rho_phantom, ct_inhale=ct_inhale,
+                      truth_displacement=truth_u)
     desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": f"CT {v.ct}",
             "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
             }[v.source]
@@ -441,12 +457,15 @@ class CycleResult:
     model: LungModel = field(repr=False)
     scene: Scene = field(repr=False)
     landmarks_mm: np.ndarray | None = None
+    poro: object = None  # PoroSolution of the poroelastic effect (voxlung.mechanics.poro)
     #: the nonlinear (NonlinearSequence) or inertial (DynamicSolution) cycle when that effect
     #: is on: its fields replace the superposition of the linear quasi-static patterns
     transient: object | None = None
 
     def displacement(self, k: int) -> np.ndarray:
         """u at output time ``k`` on the voxel centres, ``grid.shape + (3,)``, mm, LPS."""
+        if self.poro is not None:
+            return self.poro.displacement(k)
         if self.transient is not None:
             return self.transient.displacement(k)
         return superpose({n: s.displacement for n, s in self.patterns.items()},
@@ -497,6 +516,11 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     numbers = scene_numbers(scene, model)
     decisions = decisions or decide_effects(scene, numbers)
     require_built(decisions)
+    _one_transient(decisions)
+    if decisions["poroelastic"].enabled:  # its time-step rule, before any solve
+        from voxlung.mechanics.poro import check_scene_times
+
+        check_scene_times(scene)
     on = {k: d.enabled for k, d in decisions.items()}
     lungs = model.lungs
     E = model.E if on["heterogeneity"] else np.where(lungs, numbers.E_mean_Pa, 0.0)
@@ -555,6 +579,13 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     res = CycleResult(t, factors, patterns, amplitude, volume, decisions, numbers, calibration,
                       {}, model, scene)
     res.stats.update(_cycle_stats(res))
+    if on["poroelastic"]:  # step the coupled air–tissue cycle (the drained solves calibrate it)
+        from voxlung.mechanics.poro import scene_cycle
+
+        res.poro = scene_cycle(scene, model, problems, factors, t, say=say)
+        res.volume_ml = res.poro.volume_change_ml
+        res.stats["poroelastic"] = {**res.poro.summary(), "air_through_hilum_ml":
+                                    (-res.poro.air_through_drains_ml).tolist()}
     if model.landmarks is not None:
         res.landmarks_mm = _landmark_trajectories(res)
     res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])
@@ -568,21 +599,29 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     return res
 
 
+def _one_transient(decisions) -> None:
+    """Poroelasticity, nonlinear geometry and inertia each alone, never two together."""
+    from voxlung.effects import EffectNotAvailableError
+
+    both = [e for e in ("poroelastic", "nonlinear_geometry", "inertia")
+            if e in decisions and decisions[e].enabled]
+    if len(both) > 1:
+        raise EffectNotAvailableError(
+            f"the scene calls for {' and '.join(both)} together, which this version does not "
+            "simulate in one run (each alone it does): set all but one of them to false")
+
+
 def _transient_cycle(res: CycleResult, say) -> None:
     """The nonlinear or inertial cycle, when that effect is on (after the linear patterns,
     which calibrate the amplitude and give the comparison). Nonlinear: SVK equilibria at
     every output time, each load-stepped from the previous (the pleural pressure a follower
     load on the deformed pleura, gravity a dead load). Inertia: Newmark
     per load pattern (linear, so the patterns superpose), substepped to a 1 % period error."""
-    from voxlung.effects import EffectNotAvailableError
 
     on = {k: d.enabled for k, d in res.decisions.items()}
     if not (on["nonlinear_geometry"] or on["inertia"]):
         return
-    if on["nonlinear_geometry"] and on["inertia"]:
-        raise EffectNotAvailableError(
-            "the scene calls for nonlinear_geometry and inertia together, which this version "
-            "does not simulate in one run (each alone it does): set one of them to false")
+    _one_transient(res.decisions)
     t = res.times_s
     u_lin = sum(res.factors[n][:, None, None, None, None] * s.nodal_displacement
                 for n, s in res.patterns.items())
@@ -720,6 +759,8 @@ def sample_nodal(sol, points_mm: np.ndarray) -> np.ndarray:
 
 def _landmark_trajectories(res: CycleResult) -> np.ndarray:
     X = res.model.landmarks
+    if res.poro is not None:  # the stepped poroelastic field, not the drained superposition
+        return X[None] + res.poro.sample(X)
     per = {n: sample_nodal(s, X) for n, s in res.patterns.items()}
     u = superpose(per, res.factors)
     return X[None] + u
