@@ -254,3 +254,23 @@ def test_hydrostatic_pressure_dead_and_follower_match_closed_forms(p):
         assert 1.0 + u[-1, 0, 0, 2] / (3 * SPACING[2]) == pytest.approx(lam, rel=1e-12)
     with pytest.raises(InputError, match="pressure"):
         solve_nonlinear(_hydrostatic(p), pressure="moving")
+
+
+def test_enclosed_volume_of_a_homogeneous_stretch_is_exact():
+    """u = (λ − 1) X on a box: the volume enclosed by the deformed pleura is λ³ V₀ exactly;
+    for a small u, ΔV is the linear functional −f₁·u of the unit pressure's load."""
+    from voxlung.mechanics.nonlinear import FollowerPressure
+
+    shape = (3, 4, 5)
+    prob = MechanicsProblem(box_grid(shape, SPACING), np.ones(shape, bool), 1000.0, nu=0.3,
+                            fixed_nodes=(Dirichlet.clamp("-z"),), pleural_pressure=1.0)
+    s = prob.discretise()
+    fol, op = FollowerPressure(s), s.operator
+    k, j, i = np.meshgrid(*[np.arange(n) for n in op.node_shape], indexing="ij")
+    X = np.stack([i * SPACING[0], j * SPACING[1], k * SPACING[2]], axis=-1)
+    V0 = fol.volume(np.zeros(op.shape))
+    assert V0 == pytest.approx(np.prod(shape) * np.prod(SPACING), rel=1e-14)
+    assert fol.volume(0.2 * X) - V0 == pytest.approx((1.2 ** 3 - 1) * V0, rel=1e-13)
+    w = 1e-5 * np.random.default_rng(0).normal(size=op.shape)
+    f1 = fol.force(np.zeros(op.shape)) / s.units.stress(1.0)  # per unit pressure, mm²
+    assert fol.volume(w) - V0 == pytest.approx(-np.vdot(f1, w), rel=1e-4)

@@ -70,6 +70,7 @@ def test_short_period_calls_for_inertia_and_the_cycle_is_dynamic(toy):
     assert isinstance(res.transient, DynamicSolution)
     info = res.stats["inertia"]
     assert info["period_error"] <= 0.01 and info["max_difference_mm"] > 0
+    assert info["tidal_volume_ml"] > 0 and len(res.volume_ml) == res.times_s.size
     u_dyn = res.displacement(5)
     u_qs = res.factors["pressure"][5] * res.patterns["pressure"].displacement
     assert np.abs(u_dyn - u_qs).max() > 0.01 * np.abs(u_qs).max()
@@ -87,6 +88,10 @@ def test_large_calibrated_volume_change_calls_for_nonlinearity(toy):
     assert isinstance(res.transient, NonlinearSequence)
     info = res.stats["nonlinear"]
     assert info["max_difference_mm"] > 1.0 and info["newton_iterations"] > 0
+    # the volume is the deformed pleura's: near the calibrated (linear) tidal volume, not equal
+    assert len(res.volume_ml) == res.times_s.size and res.volume_ml[0] == 0.0
+    lin, nl = info["linear_quasistatic_tidal_volume_ml"], info["tidal_volume_ml"]
+    assert lin == pytest.approx(0.4 * V, rel=1e-6) and 0.5 * lin < nl < 2 * lin and nl != lin
     k = res.peak_index
     assert not np.allclose(res.displacement(k), res.factors["pressure"][k]
                            * res.patterns["pressure"].displacement)

@@ -649,6 +649,19 @@ def _transient_cycle(res: CycleResult, say) -> None:
         key, info = "inertia", {**first.summary(), "patterns": len(dyn),
                                 "cg_iterations_total": int(sum(d.cg_iterations.sum()
                                                                for d in dyn.values()))}
+    if on["nonlinear_geometry"]:  # the enclosed volume of the deformed pleura
+        volume = res.transient.volume_change_ml
+    else:  # linear in u: the same functional as the quasi-static cycle's
+        from types import SimpleNamespace
+
+        f1 = _unit_pressure_load(res.patterns["pressure"].problem)
+        g = res.model.grid
+        volume = np.array([volume_change_ml(SimpleNamespace(grid=g, nodal_displacement=u), f1)
+                           for u in res.transient.nodal_displacement])
+    info["volume_change_ml"] = volume.tolist()
+    info["tidal_volume_ml"] = float(volume.max() - volume.min())
+    info["linear_quasistatic_tidal_volume_ml"] = float(res.volume_ml.max() - res.volume_ml.min())
+    res.volume_ml = volume
     diff = np.linalg.norm(res.transient.nodal_displacement - u_lin, axis=-1).max(axis=(1, 2, 3))
     info["difference_from_linear_quasistatic_mm"] = diff.tolist()
     info["max_difference_mm"] = float(diff.max())

@@ -268,6 +268,21 @@ class FollowerPressure:
             fe -= (self.p_side[:, None] * a)[:, None, :] * N[None, :, None]
         return self._scatter(fe)
 
+    def volume(self, u) -> float:
+        """Volume enclosed by the loaded faces deformed by ``u``, ``⅓ ∮ x·n da`` (kernel
+        length³; exact for the bilinear faces with 2×2 Gauss): the lung volume when the faces
+        are the whole pleura (a closed surface). ``volume(u) − volume(0)`` is ΔV."""
+        xc = self._corners(u)
+        side = np.sign(self.p_side)
+        if np.any(side == 0):
+            raise InputError("volume() needs a nonzero pressure on every face (its side)")
+        v = 0.0
+        for N, d1, d2 in zip(self._N, self._d1, self._d2, strict=True):
+            a = np.cross(np.einsum("a,fac->fc", d1, xc), np.einsum("a,fac->fc", d2, xc))
+            x = np.einsum("a,fac->fc", N, xc)
+            v += float(np.sum(side * np.einsum("fc,fc->f", x, a)))
+        return v / 3.0
+
     def tangent(self, u, du) -> np.ndarray:
         """``(∂f/∂u) du`` at ``u`` (unit load factor)."""
         xc, dxc = self._corners(u), du.reshape(-1, 3)[self.nodes]
@@ -664,6 +679,9 @@ class NonlinearSequence:
     attempts: tuple
     system: DiscreteSystem = field(repr=False)
     elapsed_s: float = 0.0
+    #: change of the volume enclosed by the follower pattern's faces (the pleura), mL,
+    #: exact for the deformed faces (:meth:`FollowerPressure.volume`); None without follower
+    volume_change_ml: np.ndarray | None = None
 
     @property
     def newton_iterations(self) -> int:
@@ -755,6 +773,9 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                 else np.asarray(systems[n].prescribed)) for n in names}
     units, grid = first.units, first.grid
     U = np.empty((n_t,) + op.shape)
+    dV = None if fol is None else np.zeros(n_t)
+    V0 = 0.0 if fol is None else fol.volume(np.zeros(op.shape))
+    ml = 1000.0 * units.length_per_mm ** 3  # kernel length³ per mL
     x = np.zeros(op.shape)
     f_prev, uD_prev = np.zeros(op.shape), np.zeros(op.shape)
     all_steps, all_attempts = [], []
@@ -777,10 +798,12 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                 f"reached are in .last_converged", [r for a in attempts for r in a.residuals],
                 last_converged=part, load_factor=t, attempts=tuple(attempts))
         U[k] = newton.displacement(x, 1.0) * op.active[..., None]
+        if dV is not None:
+            dV[k] = (fol.volume(U[k]) - V0) / ml
         f_prev, uD_prev, c_prev = f_k, uD_k, c_k
     return NonlinearSequence(grid.vector_to_world(units.displacement_to_mm(U)),
                              tuple(all_steps), tuple(all_attempts), first,
-                             time.perf_counter() - t0)
+                             time.perf_counter() - t0, dV)
 
 
 def _progress(progress):
