@@ -458,11 +458,16 @@ class CycleResult:
     scene: Scene = field(repr=False)
     landmarks_mm: np.ndarray | None = None
     poro: object = None  # PoroSolution of the poroelastic effect (voxlung.mechanics.poro)
+    #: the nonlinear (NonlinearSequence) or inertial (DynamicSolution) cycle when that effect
+    #: is on: its fields replace the superposition of the linear quasi-static patterns
+    transient: object | None = None
 
     def displacement(self, k: int) -> np.ndarray:
         """u at output time ``k`` on the voxel centres, ``grid.shape + (3,)``, mm, LPS."""
         if self.poro is not None:
             return self.poro.displacement(k)
+        if self.transient is not None:
+            return self.transient.displacement(k)
         return superpose({n: s.displacement for n, s in self.patterns.items()},
                          {n: f[k:k + 1] for n, f in self.factors.items()})[0]
 
@@ -511,6 +516,7 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     numbers = scene_numbers(scene, model)
     decisions = decisions or decide_effects(scene, numbers)
     require_built(decisions)
+    _one_transient(decisions)
     if decisions["poroelastic"].enabled:  # its time-step rule, before any solve
         from voxlung.mechanics.poro import check_scene_times
 
@@ -583,12 +589,90 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     if model.landmarks is not None:
         res.landmarks_mm = _landmark_trajectories(res)
     res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])
-    if res.stats["peak_principal_strain"] > THRESHOLDS["nonlinear_geometry"]:
+    if res.stats["peak_principal_strain"] > THRESHOLDS["nonlinear_geometry"] and not \
+            res.decisions["nonlinear_geometry"].enabled:
         warnings.warn(f"peak principal strain {res.stats['peak_principal_strain']:.3f} exceeds "
                       f"the small-strain threshold {THRESHOLDS['nonlinear_geometry']}: the "
                       "linear model is outside its range", LargeStrainWarning, stacklevel=2)
     require_built(res.decisions)
+    _transient_cycle(res, say)
     return res
+
+
+def _one_transient(decisions) -> None:
+    """Poroelasticity, nonlinear geometry and inertia each alone, never two together."""
+    from voxlung.effects import EffectNotAvailableError
+
+    both = [e for e in ("poroelastic", "nonlinear_geometry", "inertia")
+            if e in decisions and decisions[e].enabled]
+    if len(both) > 1:
+        raise EffectNotAvailableError(
+            f"the scene calls for {' and '.join(both)} together, which this version does not "
+            "simulate in one run (each alone it does): set all but one of them to false")
+
+
+def _transient_cycle(res: CycleResult, say) -> None:
+    """The nonlinear or inertial cycle, when that effect is on (after the linear patterns,
+    which calibrate the amplitude and give the comparison). Nonlinear: SVK equilibria at
+    every output time, each load-stepped from the previous (the pleural pressure a follower
+    load on the deformed pleura, gravity a dead load). Inertia: Newmark
+    per load pattern (linear, so the patterns superpose), substepped to a 1 % period error."""
+
+    on = {k: d.enabled for k, d in res.decisions.items()}
+    if not (on["nonlinear_geometry"] or on["inertia"]):
+        return
+    _one_transient(res.decisions)
+    t = res.times_s
+    u_lin = sum(res.factors[n][:, None, None, None, None] * s.nodal_displacement
+                for n, s in res.patterns.items())
+    if on["nonlinear_geometry"]:
+        from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
+
+        say("solving the nonlinear (St Venant–Kirchhoff) cycle")
+        res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
+            {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
+            rtol=max(res.scene.solver.rtol, 1e-10), method=res.scene.solver.method)
+        key, info = "nonlinear", res.transient.summary()
+    else:
+        from voxlung.mechanics.dynamics import solve_dynamic
+
+        say("solving the inertial (Newmark) cycle")
+        dyn = {n: solve_dynamic(s.problem, t, (lambda tt, f=res.factors[n]: np.interp(tt, t, f)),
+                                density=res.model.density, substeps="auto", system=s.system,
+                                rtol=max(res.scene.solver.rtol, 1e-10),
+                                method=res.scene.solver.method)
+               for n, s in res.patterns.items()}
+        first = next(iter(dyn.values()))
+        res.transient = dataclasses.replace(
+            first, nodal_displacement=sum(d.nodal_displacement for d in dyn.values()),
+            velocity=sum(d.velocity for d in dyn.values()))
+        key, info = "inertia", {**first.summary(), "patterns": len(dyn),
+                                "cg_iterations_total": int(sum(d.cg_iterations.sum()
+                                                               for d in dyn.values()))}
+    if on["nonlinear_geometry"]:  # the enclosed volume of the deformed pleura
+        volume = res.transient.volume_change_ml
+    else:  # linear in u: the same functional as the quasi-static cycle's
+        from types import SimpleNamespace
+
+        f1 = _unit_pressure_load(res.patterns["pressure"].problem)
+        g = res.model.grid
+        volume = np.array([volume_change_ml(SimpleNamespace(grid=g, nodal_displacement=u), f1)
+                           for u in res.transient.nodal_displacement])
+    info["volume_change_ml"] = volume.tolist()
+    info["tidal_volume_ml"] = float(volume.max() - volume.min())
+    info["linear_quasistatic_tidal_volume_ml"] = float(res.volume_ml.max() - res.volume_ml.min())
+    res.volume_ml = volume
+    diff = np.linalg.norm(res.transient.nodal_displacement - u_lin, axis=-1).max(axis=(1, 2, 3))
+    info["difference_from_linear_quasistatic_mm"] = diff.tolist()
+    info["max_difference_mm"] = float(diff.max())
+    res.stats[key] = info
+    if res.model.landmarks is not None:
+        from types import SimpleNamespace
+
+        ng = res.transient.system.node_grid
+        res.landmarks_mm = res.model.landmarks[None] + np.stack([sample_nodal(
+            SimpleNamespace(node_grid=ng, nodal_displacement=u), res.model.landmarks)
+            for u in res.transient.nodal_displacement])
 
 
 def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None) -> dict:
