@@ -22,7 +22,7 @@ from voxlung.io.outputs import check_output_file
 BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.py",
               "phantom": "bench_phantom.py", "scenes": "bench_scenes.py",
               "fusion": "bench_fusion.py", "poro": "bench_poro.py",
-              "inverse": "bench_inverse.py"}
+              "inverse": "bench_inverse.py", "nonlinear": "bench_nonlinear.py"}
 
 
 def benchmarks_dir() -> Path:

@@ -85,7 +85,8 @@ target_volume_ml = 400
 gravity = true
 chest_wall = "auto"
 # the linear model is requested explicitly: a 400 mL breath strains parts of this small lung
-# beyond 10 %, and geometric nonlinearity is not built yet (the report says so)
+# beyond 10 %; the large-deformation cycle (nonlinear_geometry = true) costs 13-30x the
+# linear one, so the demo stays linear and its report warns
 nonlinear_geometry = false
 
 [time]
