@@ -22,7 +22,8 @@
 # 1. follow landmarks over a cycle with and without gravity (the breath calibrated to the same
 #    tidal volume in both, the chest wall carrying the weight), and
 # 2. compare the phantom's heterogeneous E with uniform E of 800, 8 000 and 80 000 Pa under the
-#    same pleural-pressure change, at an apex and a base point (the seed's figure 3-6, in form).
+#    same pleural-pressure change, at an apex and a base point (the seed's figure 3-6, in form);
+# 3. switch on poroelastic air flow and large deformation where their numbers call for them.
 #
 # `VOXLUNG_SMALL=1` (set by the tests) uses a coarser time axis.
 
@@ -114,3 +115,59 @@ for label, res in runs.items():
 r = runs["800 Pa"].calibration["tidal_volume_ml"] / runs["8 000 Pa"].calibration[
     "tidal_volume_ml"]
 assert abs(r - 10.0) < 1e-6 * 10, r
+
+# %% [markdown]
+# ## 3. Poroelastic air flow and large deformation
+#
+# Two effects the seed's parameters leave off, switched on where their numbers call for them
+# (on the small two-lung toy model, so that the comparison runs in seconds):
+#
+# * **poroelastic**: with a permeability of 3e-10 m² (≈ 30 000× below the seed's) and a 1 s
+#   breath, the consolidation time is not ≪ the period: air must flow out through the hilum,
+#   so the lung's volume lags the drained (elastic) response and stays below it;
+# * **nonlinear geometry**: a breath of 40 % of the lung volume strains it beyond the
+#   small-strain range; the total-Lagrangian St Venant–Kirchhoff cycle (pressure following
+#   the deformed pleura) differs from the linear one by millimetres.
+
+# %%
+from voxlung.pipeline import ellipsoid_lungs  # noqa: E402
+
+toy = ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
+toy_base = {"scene": {"name": "toy"}, "volume": {"source": "phantom"},
+            "material": {"E": 1000.0, "density": 250.0},
+            "effects": {"gravity": False, "inertia": False}}
+poro_scene = parse_scene({**toy_base,
+                          "material": {"E": 1000.0, "density": 250.0, "permeability_m2": 3e-10},
+                          "loading": {"calibrate": "volume", "target_volume_ml": 15.0},
+                          "time": {"period_s": 1.0, "inhale_s": 0.4, "dt_s": 0.1},
+                          "effects": {"gravity": False, "inertia": False,
+                                      "nonlinear_geometry": False, "poroelastic": "auto"}})
+poro = solve_cycle(poro_scene, toy)
+print(poro.decisions["poroelastic"].line())
+drained = poro.factors["pressure"] * poro.calibration["volume_per_Pa_ml"]
+big = 0.4 * toy.lung_volume_ml
+nl_scene = parse_scene({**toy_base, "loading": {"calibrate": "volume", "target_volume_ml": big},
+                        "time": {"dt_s": 1.0 if small else 0.5},
+                        "effects": {"gravity": False, "inertia": False, "poroelastic": False,
+                                    "nonlinear_geometry": "auto"}})
+nl = solve_cycle(nl_scene, toy)
+print(nl.decisions["nonlinear_geometry"].line())
+k = nl.peak_index
+lin = nl.factors["pressure"][k] * nl.patterns["pressure"].displacement
+diff = np.linalg.norm(nl.displacement(k) - lin, axis=-1)[toy.lungs]
+print(f"nonlinear vs linear at end-inhale: max {diff.max():.2f} mm, mean {diff.mean():.2f} mm")
+
+fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+ax[0].plot(poro.times_s, drained, "--", label="drained (elastic)")
+ax[0].plot(poro.times_s, poro.volume_ml, "-", label="poroelastic")
+ax[0].plot(poro.times_s, -poro.poro.air_through_drains_ml, ":", label="air in through the hilum")
+ax[0].set_xlabel("time (s)")
+ax[0].set_ylabel("ΔV (mL)")
+ax[0].legend(fontsize=7)
+ax[1].plot(nl.times_s, nl.factors["pressure"] * nl.calibration["volume_per_Pa_ml"], "--",
+           label="linear")
+ax[1].plot(nl.times_s, nl.volume_ml, "-", label="St Venant–Kirchhoff")
+ax[1].set_xlabel("time (s)")
+ax[1].set_ylabel("ΔV (mL)")
+ax[1].legend(fontsize=7)
+fig.tight_layout()
