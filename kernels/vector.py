@@ -9,6 +9,11 @@ The kernels are deliberately serial: a fused update is one memory-bound pass, an
 thread team woken for it costs more than it saves whenever the cores are shared. Measured on
 the 2-core machine under load (300 k entries, median of 5 × 50 calls): NumPy 3.4 ms,
 fused serial 1.3 ms, fused ``parallel=True`` 15 ms (1.5 ms on one thread).
+
+The same holds for the BLAS calls they replace in CG (``daxpy``, ``ddot``, ``dnrm2``): the
+threaded BLAS wakes its own thread team for every call, and on the shared 2-core machine a
+``daxpy`` of 100 k entries was measured at 26 ms and a ``ddot`` at 32 ms under load — more
+than the V-cycle's whole finest-level smoothing. Serial numba passes are immune to that.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import numpy as np
 
 __all__ = ["cheb_start", "cheb_start_ref", "cheb_step", "cheb_step_ref", "cg_step",
            "cg_step_ref", "cg_direction", "cg_direction_ref", "jacobi_residual_step",
-           "jacobi_residual_step_ref"]
+           "jacobi_residual_step_ref", "dot", "dot_ref"]
 
 
 @nb.njit(cache=True)
@@ -125,3 +130,19 @@ def jacobi_residual_step_ref(r, q, z, dinv, alpha):
     r -= alpha * q
     np.multiply(dinv, r, out=z)
     return float(np.vdot(r, z))
+
+
+@nb.njit(cache=True)
+def dot(a, b):
+    """``a · b`` (one serial pass; no BLAS thread team)."""
+    n = a.shape[0]
+    acc = 0.0
+    for i in range(n):
+        acc += a[i] * b[i]
+    return acc
+
+
+def dot_ref(a, b):
+    """NumPy twin of :func:`dot`."""
+    return float(np.vdot(a, b))
+

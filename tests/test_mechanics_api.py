@@ -164,7 +164,7 @@ def test_nodal_displacement_on_the_input_node_grid():
     k, j, i = sol.node_offset
     n = sol.nodal_displacement.shape
     assert np.array_equal(full[k:k + n[0], j:j + n[1], i:i + n[2]], sol.nodal_displacement)
-    assert np.abs(full).sum() == np.abs(sol.nodal_displacement).sum()
+    assert np.isclose(np.abs(full).sum(), np.abs(sol.nodal_displacement).sum(), rtol=1e-13)
     top = full[8, 3:7, 2:7, 2]  # node plane z = 8 (top of the mask): pushed down
     assert np.all(top < 0)
     assert sol.reactions_full().shape == full.shape

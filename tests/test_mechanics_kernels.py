@@ -181,6 +181,36 @@ def test_fused_vector_kernels_match_numpy_twins(rng):
     rb = k_vec.jacobi_residual_step_ref(b[0], b[1], b[2], b[3], 0.21)
     assert np.isclose(ra, rb, rtol=1e-12)
     assert all(np.allclose(u, v, rtol=1e-14, atol=1e-14) for u, v in zip(a, b, strict=True))
+    assert np.isclose(k_vec.dot(a[0], a[1]), k_vec.dot_ref(a[0], a[1]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("preconditioned", [True, False])
+def test_pcg_fused_engine_equals_numpy_engine(preconditioned):
+    """CG with the fused numba updates takes the same iterates as the NumPy/BLAS path (to
+    rounding): the same iteration count, residual history and solution."""
+    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.mechanics.preconditioners import build
+    from voxlung.mechanics.solvers import pcg
+
+    op, b, _ = random_modulus_cube(8).system()
+    M = build("gmg", op, coarse_nodes=50).apply if preconditioned else None
+    maxiter = 500 if preconditioned else 2000
+    out = {e: pcg(op.apply_masked, b, M, rtol=1e-9, maxiter=maxiter, engine=e)
+           for e in ("numba", "numpy")}
+    (xa, ia), (xb, ib) = out["numba"], out["numpy"]
+    assert ia.converged and ib.converged
+    assert abs(ia.iterations - ib.iterations) <= (0 if preconditioned else 3)
+    m = 20  # plain CG on a 1:1000 contrast runs hundreds of steps: rounding grows late
+    assert np.allclose(ia.residuals[:m], ib.residuals[:m], rtol=1e-6, atol=0)
+    assert np.max(np.abs(xa - xb)) <= 1e-7 * np.max(np.abs(xb))
+
+
+def test_pcg_unknown_engine_is_a_named_error():
+    from voxlung.errors import InputError
+    from voxlung.mechanics.solvers import pcg
+
+    with pytest.raises(InputError, match="engine"):
+        pcg(lambda v, o: o, np.ones(3), engine="blas")
 
 
 @pytest.mark.parametrize("coarsening", ["topology", "box"])

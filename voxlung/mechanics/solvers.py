@@ -23,12 +23,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from voxlung.errors import ConvergenceError, InputError
+from voxlung.kernels import vector as _v
 from voxlung.mechanics import preconditioners as _pre
 from voxlung.mechanics.operator import ElasticityOperator
 from voxlung.mechanics.preconditioners import METHODS, rigid_modes_compressed
 
 __all__ = ["SolveInfo", "LinearSolver", "pcg", "solve_operator", "check_tolerances", "METHODS",
-           "rigid_modes_compressed"]
+           "rigid_modes_compressed", "ENGINES"]
 
 
 @dataclass
@@ -80,10 +81,15 @@ class SolveInfo:
                                    if k != "levels"}}
 
 
+#: CG vector-update engines: fused serial numba passes (default) or NumPy/BLAS (reference).
+ENGINES = ("numba", "numpy")
+
+
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
-        callback: Callable | None = None, raise_on_failure: bool = True):
-    """Solve ``A x = b`` by preconditioned CG, with six work vectors and no temporaries.
+        callback: Callable | None = None, raise_on_failure: bool = True,
+        engine: str = "numba"):
+    """Solve ``A x = b`` by preconditioned CG, with five work vectors and no temporaries.
 
     Parameters
     ----------
@@ -99,17 +105,27 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     maxiter : int
     callback : callable ``(k, relres)``, optional
         Called after every iteration (progress bars).
+    engine : {"numba", "numpy"}
+        Vector updates: ``"numba"`` (default) runs each iteration's updates as three fused
+        serial passes (:func:`~voxlung.kernels.vector.cg_step`: ``x += αp, r −= αq`` and
+        ``‖r‖²``; :func:`~voxlung.kernels.vector.dot`; :func:`~voxlung.kernels.vector.
+        cg_direction`) instead of seven NumPy/BLAS passes whose thread team is slow on a
+        shared machine; ``"numpy"`` is the reference path (same iterates to rounding).
 
     Returns
     -------
     x : ndarray
     info : SolveInfo
     """
+    if engine not in ENGINES:
+        raise InputError(f"engine must be one of {ENGINES}, got {engine!r}")
+    fused = engine == "numba"
+    dot = _v.dot if fused else _v.dot_ref
     info = info or SolveInfo("pcg")
     info.rtol = rtol
     t0 = time.perf_counter()
     b = np.ascontiguousarray(b, dtype=np.float64)
-    bnorm = float(np.linalg.norm(b))
+    bnorm = float(np.sqrt(dot(b.reshape(-1), b.reshape(-1))))
     x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64, copy=True)
     if bnorm == 0.0:
         info.converged, info.residuals = True, [0.0]
@@ -121,16 +137,19 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         r = b - q
     else:
         r = b.copy()
-    res = float(np.linalg.norm(r)) / bnorm
+    xf, rf, qf = x.reshape(-1), r.reshape(-1), q.reshape(-1)
+    rr = dot(rf, rf)
+    res = float(np.sqrt(rr)) / bnorm
     info.residuals = [res]
-    z = np.empty_like(b)
     if apply_M is not None:
+        z = np.empty_like(b)
         apply_M(r, z)
     else:
-        z[...] = r
+        z = r  # unpreconditioned: z is r itself (never written through z)
+    zf = z.reshape(-1)
     p = z.copy()
-    rz = float(np.vdot(r, z))
-    xf, rf, pf, qf = x.reshape(-1), r.reshape(-1), p.reshape(-1), q.reshape(-1)
+    pf = p.reshape(-1)
+    rz = dot(rf, zf) if apply_M is not None else rr
     k = 0
     failure = None
     while res > rtol and k < maxiter:
@@ -142,30 +161,31 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
                        f"(r·M⁻¹r = {rz:.3e}) — a singular or indefinite system")
             break
         apply_A(p, q)
-        pq = float(np.vdot(p, q))
+        pq = dot(pf, qf)
         if not (pq > 0.0):
             failure = (f"the operator is not positive definite (pᵀAp = {pq:.3e}): the system "
                        "is singular (a floating part?) or a modulus is not positive")
             break
         alpha = rz / pq
-        _axpy(pf, xf, alpha)
-        _axpy(qf, rf, -alpha)
+        rr = (_v.cg_step if fused else _v.cg_step_ref)(xf, rf, pf, qf, alpha)
         k += 1
-        res = float(np.linalg.norm(r)) / bnorm
+        res = float(np.sqrt(rr)) / bnorm if rr >= 0.0 else float("nan")
         info.residuals.append(res)
         if callback is not None:
             callback(k, res)
         if res <= rtol:
             break
+        if not np.isfinite(res):
+            failure = "a NaN or infinity appeared in the residual"
+            break
         if apply_M is not None:
             apply_M(r, z)
+            rz_new = dot(rf, zf)
         else:
-            z[...] = r
-        rz_new = float(np.vdot(r, z))
+            rz_new = rr
         beta = rz_new / rz
         rz = rz_new
-        p *= beta
-        p += z
+        (_v.cg_direction if fused else _v.cg_direction_ref)(pf, zf, beta)
     info.iterations = k
     info.converged = bool(res <= rtol) and failure is None
     info.solve_s = time.perf_counter() - t0
@@ -176,15 +196,6 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
             f"> rtol {rtol:.1e}: {why}. Try a looser rtol, a larger maxiter, or check the "
             "constraints and moduli.", info.residuals)
     return x, info
-
-
-def _axpy(xv: np.ndarray, yv: np.ndarray, a: float) -> None:
-    """``y += a x`` in place (BLAS daxpy on contiguous 1D views; no temporary)."""
-    from scipy.linalg.blas import daxpy
-
-    out = daxpy(xv, yv, a=a)
-    if out is not yv and not np.shares_memory(out, yv):  # pragma: no cover - defensive
-        yv[...] = out
 
 
 def check_tolerances(rtol, maxiter) -> tuple[float, int]:
