@@ -26,7 +26,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["hex8_apply", "hex8_apply_ref", "hex8_diagonal", "hex8_diagonal_ref"]
+__all__ = ["hex8_apply", "hex8_apply_ref", "hex8_diagonal", "hex8_diagonal_ref",
+           "node_blocks_add", "node_blocks_add_ref"]
 
 
 @nb.njit(cache=True, inline="always")
@@ -158,3 +159,32 @@ def hex8_diagonal_ref(E, free, kdiag):
     for a in range(8):
         out[_corner_slices(a, E.shape)] += E[..., None] * kdiag[3 * a:3 * a + 3]
     return out * free
+
+
+@nb.njit(cache=True)
+def node_blocks_add(x, nodes, blocks, out):
+    """``out[n] += B_m x[n]`` for the 3 × 3 nodal blocks of a node list (springs).
+
+    Parameters
+    ----------
+    x, out : float64 (N, 3)
+        Nodal vectors (any node indexing: a lattice ``.reshape(-1, 3)`` or compressed).
+    nodes : int64 (m,)
+        Distinct node indices (so the loop is race-free; it is serial: surface nodes are a
+        small fraction of all nodes).
+    blocks : float64 (m, 3, 3)
+    """
+    for m in range(nodes.shape[0]):
+        n = nodes[m]
+        x0 = x[n, 0]
+        x1 = x[n, 1]
+        x2 = x[n, 2]
+        for a in range(3):
+            out[n, a] += blocks[m, a, 0] * x0 + blocks[m, a, 1] * x1 + blocks[m, a, 2] * x2
+    return out
+
+
+def node_blocks_add_ref(x, nodes, blocks, out):
+    """NumPy twin of :func:`node_blocks_add`."""
+    out[nodes] += np.einsum("nab,nb->na", blocks, x[nodes])
+    return out

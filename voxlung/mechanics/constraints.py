@@ -278,8 +278,31 @@ def mask_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return ndimage.label(np.asarray(mask, dtype=bool))
 
 
+def _block_gram(spring_blocks, node_label, cen, size, h, n):
+    """``Σ_nodes R_nᵀ B̂_n R_n`` per component: the rigid modes a block spring holds (``B̂``
+    the block divided by its trace, so each node weighs like one constrained DOF)."""
+    nodes, blocks = spring_blocks
+    kk, jj, ii = np.unravel_index(np.asarray(nodes), node_label.shape)
+    lab = node_label[kk, jj, ii]
+    ok = lab > 0
+    kk, jj, ii, lab, B = kk[ok], jj[ok], ii[ok], lab[ok], np.asarray(blocks)[ok]
+    tr = np.trace(B, axis1=1, axis2=2)
+    B = B / np.where(tr > 0, tr, 1.0)[:, None, None]
+    x = np.stack([ii * h[0], jj * h[1], kk * h[2]], axis=1) - cen[lab]
+    x /= size[lab][:, None]
+    R = np.zeros((lab.size, 3, 6))  # component c of rigid mode q at the node
+    R[:, 0, 0] = R[:, 1, 1] = R[:, 2, 2] = 1.0
+    R[:, 1, 3], R[:, 2, 3] = -x[:, 2], x[:, 1]
+    R[:, 0, 4], R[:, 2, 4] = x[:, 2], -x[:, 0]
+    R[:, 0, 5], R[:, 1, 5] = -x[:, 1], x[:, 0]
+    Gn = np.einsum("nci,ncd,ndj->nij", R, B, R)
+    G = np.zeros((n + 1, 6, 6))
+    np.add.at(G, lab, Gn)
+    return G
+
+
 def check_supported(mask, fixed, springs, spacing, *, grid: VoxelGrid | None = None,
-                    offset_zyx=(0, 0, 0)) -> int:
+                    offset_zyx=(0, 0, 0), spring_blocks=None) -> int:
     """Raise :class:`SingularSystemError` if a component of ``mask`` can move rigidly.
 
     Parameters
@@ -296,6 +319,11 @@ def check_supported(mask, fixed, springs, spacing, *, grid: VoxelGrid | None = N
         Grid of the (possibly cropped) mask, for naming positions in mm.
     offset_zyx : tuple of int
         Index of ``mask[0, 0, 0]`` in ``grid`` when the mask is a crop.
+    spring_blocks : tuple (nodes, blocks), optional
+        Nodal 3 × 3 spring blocks (flat node indices, ``(m, 3, 3)``): a normal spring
+        ``k A n nᵀ`` holds only the motion along ``n``, so a body of revolution on normal
+        springs alone is held against spinning about its axis only by the small errors of
+        its normals (an ill-conditioned system): anchor it.
 
     Returns
     -------
@@ -335,6 +363,8 @@ def check_supported(mask, fixed, springs, spacing, *, grid: VoxelGrid | None = N
         for q in range(p, 6):
             G[:, p, q] = G[:, q, p] = np.bincount(lab, weights=R[:, p] * R[:, q],
                                                   minlength=n + 1)
+    if spring_blocks is not None and len(spring_blocks[0]):
+        G += _block_gram(spring_blocks, node_label, cen, size, h, n)
     bad = []
     for comp in range(1, n + 1):
         w = np.linalg.eigvalsh(G[comp])

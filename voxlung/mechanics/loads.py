@@ -15,10 +15,15 @@ Nodal forces (kernel units, lattice frame; see :mod:`voxlung.mechanics.units`):
 * :func:`pressure_load`, :func:`faces_load` — surface pressure;
 * :func:`gravity_load` — a body force density ``b`` (``ρ g``): ``b V / 8`` to each node of a
   voxel;
-* :func:`foundation_springs` — chest-wall support as normal springs on exposed faces (an
-  elastic foundation of stiffness ``k``, traction per displacement); voxel faces are
-  axis-aligned, so each face adds ``k A / 4`` to the normal component of its 4 nodes — a
-  diagonal term of the operator.
+* :func:`foundation_springs` — chest-wall support as springs on exposed faces along the
+  voxel face's axis (an elastic foundation of stiffness ``k``, traction per displacement):
+  each face adds ``k A / 4`` to the axis component of its 4 nodes — a diagonal term of the
+  operator (``support_mode="axis"``). On a staircase surface that is not normal to a lattice
+  axis this also resists sliding along the surface.
+* :func:`normal_springs` — the same support along the smooth surface normal
+  (``support_mode="normal"``): one 3 × 3 block ``k A n nᵀ`` per surface node, ``n`` the unit
+  outward normal from a Gaussian-smoothed signed distance of the mask, ``A`` the node's share
+  of the surface area. The lung slides freely along the chest wall.
 
 Directions ``x, y, z`` of sides and components are the grid's lattice axes (i, j, k) — the
 LPS axes when the grid direction is the identity.
@@ -41,7 +46,7 @@ from voxlung.lattice import (
 )
 
 __all__ = ["FaceSet", "Pressure", "exposed_faces", "pressure_load", "faces_load",
-           "gravity_load", "foundation_springs"]
+           "gravity_load", "foundation_springs", "normal_springs", "surface_normals"]
 
 Faces = dict  # {(component, sign): bool (nz, ny, nx)}
 
@@ -313,3 +318,115 @@ def foundation_springs(mask, spacing, stiffness, *, faces=None) -> np.ndarray:
             face = face & faces
         s[..., comp] += face_to_nodes(face, comp, side, stiffness * _face_area(spacing, comp))
     return s
+
+
+def surface_normals(mask, spacing, *, smoothing: float = 1.5) -> np.ndarray:
+    """Unit outward normals at the nodes of ``mask`` from its smoothed signed distance.
+
+    The signed distance ``φ`` (mm or any length unit of ``spacing``; < 0 inside) of the
+    voxel centres is smoothed by a Gaussian of ``smoothing`` voxels per axis and
+    differentiated at each node from its 8 surrounding voxel centres (the trilinear
+    gradient of the dual cell); ``n = ∇φ / |∇φ|``. The mask is continued beyond its array by
+    replication: a mask cut by the array's border (a grid that ends inside the body)
+    continues there; pad it with False to close it.
+
+    Parameters
+    ----------
+    mask : bool (nz, ny, nx)
+    spacing : (hx, hy, hz)
+    smoothing : float
+        Gaussian σ in voxels (> 0). Measured on a sphere of radius 12 voxels, median (95th
+        percentile) angle to the exact normal at the surface nodes: σ = 0.5: 9.8° (20°),
+        1: 3.0° (6.2°), 1.5: 1.1° (3.2°), 2: 0.6° (1.8°); the area of
+        :func:`normal_springs` at σ = 1.5 is 1808.6 against 4πR² = 1809.6 voxel faces.
+        Larger σ rounds edges and corners over about 2σ. Default 1.5.
+
+    Returns
+    -------
+    n : ndarray (nz+1, ny+1, nx+1, 3)
+        Lattice components (x, y, z); zero where ``|∇φ|`` vanishes (far from the surface, or
+        a thin structure whose two sides cancel).
+    """
+    from scipy import ndimage
+
+    m = np.asarray(mask, dtype=bool)
+    h = np.asarray(spacing, dtype=np.float64).reshape(3)
+    sig = float(smoothing)
+    if not (np.isfinite(sig) and sig > 0):
+        raise InputError(f"support smoothing must be a number of voxels > 0, got {smoothing!r}")
+    P = max(2, int(np.ceil(4 * sig)) + 1)
+    mp = np.pad(m, P, mode="edge")
+    samp = (h[2], h[1], h[0])
+    phi = (ndimage.distance_transform_edt(~mp, sampling=samp)
+           - ndimage.distance_transform_edt(mp, sampling=samp))
+    phi = ndimage.gaussian_filter(phi, sigma=sig, mode="nearest")
+    nz, ny, nx = m.shape
+    f = phi[P - 1:P + nz + 1, P - 1:P + ny + 1, P - 1:P + nx + 1]  # (nz+2, ny+2, nx+2)
+
+    def mean4(a, axes):  # mean over the two voxel layers on each side along two axes
+        for ax in axes:
+            a = 0.5 * (np.take(a, range(a.shape[ax] - 1), axis=ax)
+                       + np.take(a, range(1, a.shape[ax]), axis=ax))
+        return a
+
+    gx = mean4(np.diff(f, axis=2) / h[0], (0, 1))
+    gy = mean4(np.diff(f, axis=1) / h[1], (0, 2))
+    gz = mean4(np.diff(f, axis=0) / h[2], (1, 2))
+    g = np.stack([gx, gy, gz], axis=-1)
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    return np.divide(g, norm, out=np.zeros_like(g), where=norm > 1e-6)
+
+
+def normal_springs(mask, spacing, stiffness, *, faces=None, smoothing: float = 1.5,
+                   normals=None):
+    """Springs along the surface normal on the exposed faces of ``mask``: 3 × 3 nodal blocks.
+
+    Each surface node gets ``K_n = k A n nᵀ`` with ``n`` from :func:`surface_normals` and
+    ``A = Σ_faces (a_f / 4) |n · e_f|`` its share of the surface area: a voxel face of area
+    ``a_f`` and axis ``e_f`` touching the node, projected on the normal, so that the areas of
+    the staircase faces of a plane sum to the plane's area (``Σ_c |n_c| · |n_c| = 1``). The
+    traction is ``−k (u·n) n``: the springs resist motion into or away from the wall, never
+    along it. Where ``n`` is undefined (``|∇φ| ≈ 0``) the node falls back to the axis
+    springs of :func:`foundation_springs`.
+
+    Parameters
+    ----------
+    mask : bool (nz, ny, nx)
+    spacing : (hx, hy, hz)
+        Kernel length units.
+    stiffness : float or ndarray (nz, ny, nx)
+        Foundation modulus ``k`` (kernel stress per length), per voxel.
+    faces : bool (nz, ny, nx), optional
+        Only exposed faces of these voxels get springs.
+    smoothing : float
+        Gaussian σ of the signed distance, voxels.
+    normals : ndarray (nz+1, ny+1, nx+1, 3), optional
+        Nodal unit normals (lattice components) to use instead of :func:`surface_normals`.
+
+    Returns
+    -------
+    nodes : ndarray int64 (m,)
+        Flat indices into the node lattice ``(nz+1, ny+1, nx+1)``, increasing.
+    blocks : ndarray (m, 3, 3)
+        Symmetric, rank one (``k A n nᵀ``) or diagonal (fallback), kernel force per length.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    n = surface_normals(mask, spacing, smoothing=smoothing) if normals is None else \
+        np.asarray(normals, dtype=np.float64)
+    kA = np.zeros(n.shape)  # per node and axis: Σ k a_f / 4 of the faces of that axis
+    for (comp, side), face in exposed_faces(mask).items():
+        if faces is not None:
+            face = face & faces
+        kA[..., comp] += face_to_nodes(face, comp, side, stiffness * _face_area(spacing, comp))
+    A = (kA * np.abs(n)).sum(-1)
+    nodes = np.flatnonzero(kA.reshape(-1, 3).sum(1) > 0)
+    nn = n.reshape(-1, 3)[nodes]
+    a = A.reshape(-1)[nodes]
+    blocks = a[:, None, None] * (nn[:, :, None] * nn[:, None, :])  # exactly symmetric
+    bad = np.linalg.norm(nn, axis=1) < 0.5
+    if bad.any():  # no normal: the axis springs of these nodes
+        idx = np.arange(3)
+        blocks[bad] = 0.0
+        blocks[np.flatnonzero(bad)[:, None], idx, idx] = kA.reshape(-1, 3)[nodes[bad]]
+    keep = np.abs(blocks).reshape(-1, 9).max(1) > 0
+    return nodes[keep].astype(np.int64), np.ascontiguousarray(blocks[keep])

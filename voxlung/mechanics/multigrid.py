@@ -77,6 +77,7 @@ from scipy import ndimage
 
 from voxlung.errors import InputError
 from voxlung.kernels import agglomerate as _ag
+from voxlung.kernels import hex8 as _hex8
 from voxlung.kernels import transfer as _t
 from voxlung.kernels import vector as _v
 from voxlung.mechanics import operator as _op
@@ -109,6 +110,50 @@ def _coarsen_fixed(fixed: np.ndarray, coarse_shape) -> np.ndarray:
     sub = grown[::2, ::2, ::2]
     out[:sub.shape[0], :sub.shape[1], :sub.shape[2]] = sub
     return out
+
+
+def _same_springs(a, b) -> bool:
+    """The same diagonal and block springs on two operators."""
+    def same(x, y):
+        return (x is None) == (y is None) and (x is None or np.array_equal(x, y))
+
+    ab, bb = a.spring_blocks, b.spring_blocks
+    return same(a.springs, b.springs) and (ab is None) == (bb is None) and (
+        ab is None or (np.array_equal(ab[0], bb[0]) and np.array_equal(ab[1], bb[1])))
+
+
+def _lump_blocks(blocks_f, wf_rows, p_ptr, p_col, p_w):
+    """Lumped ``Pᵀ (W_f S W_f) P`` of nodal 3 × 3 spring blocks: each fine block, masked by
+    the fine free DOFs, goes to the coarse copies of its prolongation row with the weights of
+    ``P`` (row-sum lumping, as for the diagonal springs). Returns ``(rows_c, blocks_c)``."""
+    rows, B = blocks_f
+    w = wf_rows[rows].astype(np.float64)
+    B = B * w[:, :, None] * w[:, None, :]
+    cnt = (p_ptr[rows + 1] - p_ptr[rows]).astype(np.int64)
+    start = np.repeat(p_ptr[rows].astype(np.int64) - (np.cumsum(cnt) - cnt), cnt)
+    e = start + np.arange(int(cnt.sum()))
+    src = np.repeat(np.arange(rows.size), cnt)
+    cols, inv = np.unique(p_col[e], return_inverse=True)
+    Bc = np.zeros((cols.size, 3, 3))
+    np.add.at(Bc, inv, p_w[e][:, None, None] * B[src])
+    return cols.astype(np.int64), Bc
+
+
+def _restrict_blocks_box(cur, cshape):
+    """Lumped restriction of ``cur``'s block springs to the coarse lattice ``cshape``."""
+    nodes, B = cur.spring_blocks
+    ones = np.ones(cur.shape, dtype=np.uint8)
+    ones_c = np.ones(tuple(cshape) + (3,), dtype=np.uint8)
+    Bc = np.zeros(tuple(cshape) + (3, 3))
+    for a in range(3):
+        fa = np.zeros(cur.shape)
+        fa.reshape(-1, 3)[nodes] = B[:, a, :]
+        ca = np.zeros(tuple(cshape) + (3,))
+        _t.restrict(fa, ones, ones_c, ca)
+        Bc[..., a, :] = ca
+    Bv = Bc.reshape(-1, 3, 3)
+    nodes_c = np.flatnonzero(np.abs(Bv).reshape(-1, 9).max(1) > 0)
+    return nodes_c, np.ascontiguousarray(Bv[nodes_c])
 
 
 class _GalerkinLevel:
@@ -159,7 +204,8 @@ class _PieceOperator:
     Vectors are compressed over node copies: shape ``(n_nodes, 3)``.
     """
 
-    def __init__(self, conn, E, layer_ptr, npos, spacing, nu, fixed, springs, integration):
+    def __init__(self, conn, E, layer_ptr, npos, spacing, nu, fixed, springs, integration,
+                 blocks=None):
         self.conn = conn
         self.E = E
         self.layer_ptr = layer_ptr
@@ -172,12 +218,13 @@ class _PieceOperator:
         self.fixed = fixed
         self.free = (~fixed).astype(np.uint8)
         self.springs = springs
+        self.blocks = blocks
         self.shape = (npos.shape[0], 3)
         self._sx = None
 
     def with_E(self, E) -> _PieceOperator:
         return _PieceOperator(self.conn, E, self.layer_ptr, self.npos, self.spacing, self.nu,
-                              self.fixed, self.springs, self.integration)
+                              self.fixed, self.springs, self.integration, self.blocks)
 
     def apply_masked(self, x, out):
         rows, cols, vals = self._modal
@@ -187,6 +234,8 @@ class _PieceOperator:
                 self._sx = np.empty(self.shape)
             np.multiply(self.springs, x, out=self._sx)
             out += self._sx
+        if self.blocks is not None:
+            _hex8.node_blocks_add(x, self.blocks[0], self.blocks[1], out)
         out *= self.free
         return out
 
@@ -198,6 +247,9 @@ class _PieceOperator:
                            self.free, d)
         if self.springs is not None:
             d += self.springs * self.free
+        if self.blocks is not None:
+            rows, B = self.blocks
+            d[rows] += np.diagonal(B, axis1=1, axis2=2) * self.free[rows]
         return d
 
     def assemble(self, compress: bool = True):
@@ -210,6 +262,12 @@ class _PieceOperator:
         A = sp.coo_matrix((vals.ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
         if self.springs is not None:
             A = A + sp.diags(self.springs.ravel())
+        if self.blocks is not None:
+            rows, B = self.blocks
+            r3 = (3 * rows[:, None] + np.arange(3))
+            A = A + sp.coo_matrix((B.ravel(), (np.repeat(r3, 3, axis=1).ravel(),
+                                               np.tile(r3, (1, 3)).ravel())),
+                                  shape=A.shape).tocsr()
         w = self.free.ravel().astype(np.float64)
         W = sp.diags(w)
         A = W @ A @ W + sp.diags(1.0 - w)
@@ -220,13 +278,17 @@ class _AssembledOperator:
     """Assembled Galerkin level ``W_c Pᵀ A P W_c`` (block CSR, 3 × 3 blocks; identity rows on
     removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``."""
 
-    def __init__(self, pattern, data, free, springs=None):
+    def __init__(self, pattern, data, free, springs=None, blocks=None):
         self.indptr, self.indices, self.diagpos = pattern
         self.free = free
         self.shape = (free.shape[0], 3)
         idx = np.arange(3)
         if springs is not None:  # lumped foundation springs on the diagonal
             data[self.diagpos[:, None], idx, idx] += springs * free
+        if blocks is not None:  # lumped block springs W_c (Σ P S_f) W_c on the diagonal
+            rows, B = blocks
+            w = free[rows].astype(np.float64)
+            data[self.diagpos[rows]] += B * w[:, :, None] * w[:, None, :]
         fixed = free == 0
         dd = data[self.diagpos]  # (n, 3, 3) copy
         dd[:, idx, idx] = np.where(fixed, 1.0, dd[:, idx, idx])
@@ -397,8 +459,11 @@ class GeometricMultigrid:
                 springs_c = np.zeros(tuple(cshape) + (3,))
                 ones = np.ones(cur.shape, dtype=np.uint8)
                 _t.restrict(cur.springs, ones, np.ones(springs_c.shape, np.uint8), springs_c)
+            blocks_c = None if cur.spring_blocks is None else _restrict_blocks_box(
+                cur, cshape)
             nxt = ElasticityOperator(Ec, cur.spacing * 2.0, cur.nu, fixed=fixed_c,
-                                     springs=springs_c, integration=cur.integration)
+                                     springs=springs_c, integration=cur.integration,
+                                     spring_blocks=blocks_c)
             if len(ops) == 1 and coarse == "galerkin":
                 ops.append(_GalerkinLevel(cur, nxt.free))
                 ops[-1]._redisc = nxt  # geometry for the next coarsening
@@ -419,6 +484,9 @@ class GeometricMultigrid:
         wf_rows = op.free.reshape(-1, 3)[rowmap]
         fixed_f = op.fixed.reshape(-1, 3)[rowmap]
         springs_f = None if op.springs is None else op.springs.reshape(-1, 3)[rowmap]
+        blocks_f = None
+        if op.spring_blocks is not None:  # fine block springs on the compressed rows
+            blocks_f = (np.searchsorted(rowmap, op.spring_blocks[0]), op.spring_blocks[1])
         spacing = op.spacing
         n = npos.shape[0]
         struct = []
@@ -441,12 +509,15 @@ class GeometricMultigrid:
             if springs_f is not None:  # lumped P^T S P
                 springs_c = np.stack([np.bincount(p_col, weights=p_w * springs_f[rows, c],
                                                   minlength=ncn) for c in range(3)], axis=1)
+            blocks_c = None if blocks_f is None else _lump_blocks(
+                blocks_f, wf_rows, p_ptr, p_col, p_w)
             spacing = spacing * 2.0
             child_idx = np.argsort(parent, kind="stable")
             child_ptr = np.searchsorted(parent[child_idx], np.arange(cpos.shape[0] + 1))
             child_s = (epos - 2 * cpos[parent]) @ np.array([4, 2, 1])
             lvl = {"parent": parent, "cpos": cpos, "conn": cconn, "npos": cnpos,
-                   "free": free_c, "springs": springs_c, "spacing": spacing,
+                   "free": free_c, "springs": springs_c, "blocks": blocks_c,
+                   "spacing": spacing,
                    "layer_ptr": _layer_ptr(cpos), "rowmap": rowmap,
                    "p": (p_ptr, p_col, p_w), "r": (r_ptr, r_row, r_w),
                    "child_ptr": child_ptr, "child_idx": child_idx,
@@ -458,6 +529,7 @@ class GeometricMultigrid:
             wf_rows = free_c
             fixed_f = (free_c == 0)
             springs_f = springs_c
+            blocks_f = blocks_c
             rowmap = np.arange(n)
         self._struct = struct
         ops = [op] + self._topology_numerics(op, coarse)
@@ -477,7 +549,7 @@ class GeometricMultigrid:
                 Ef = np.bincount(lv["parent"], weights=Ef, minlength=lv["cpos"].shape[0]) / 8.0
                 out.append(_PieceOperator(lv["conn"], Ef, lv["layer_ptr"], lv["npos"],
                                           lv["spacing"], op.nu, lv["free"] == 0, lv["springs"],
-                                          op.integration))
+                                          op.integration, lv["blocks"]))
             return out
         W = _ag.local_weights()
         G = _ag.galerkin_reference(op.K_ref)
@@ -522,7 +594,8 @@ class GeometricMultigrid:
                 K_prev = K_new
         del K_prev
         for lv, data in zip(struct, datas, strict=True):
-            out.append(_AssembledOperator(lv["pattern"], data, lv["free"], lv["springs"]))
+            out.append(_AssembledOperator(lv["pattern"], data, lv["free"], lv["springs"],
+                                          lv["blocks"]))
         return out
 
     # --------------------------------------------------------------- setup
@@ -638,9 +711,7 @@ class GeometricMultigrid:
         if not np.array_equal(E > 0, old.E > 0):
             raise InputError("update: the set of active voxels (E > 0) changed; a new mask "
                              "needs a new GeometricMultigrid")
-        if not np.array_equal(op.free, old.free) or (op.springs is None) != (
-                old.springs is None) or (op.springs is not None
-                                         and not np.array_equal(op.springs, old.springs)):
+        if not np.array_equal(op.free, old.free) or not _same_springs(op, old):
             raise InputError("update: the constraints or springs changed; build a new "
                              "GeometricMultigrid")
         if self.coarsening == "topology":

@@ -5,8 +5,10 @@ and in the lattice frame: vector components are along the array axes
 (x = i, y = j, z = k). Nodal arrays have shape ``(nz+1, ny+1, nx+1, 3)``.
 
 The operator is ``A = W (K(E) + S) W + (I − W)`` restricted to the free DOFs:
-``K(E) = Σ_e E_e P_eᵀ K_ref P_e`` is the hex8 stiffness, ``S`` a diagonal of
-elastic-foundation springs, and ``W`` the 0/1 mask of free DOFs. The same
+``K(E) = Σ_e E_e P_eᵀ K_ref P_e`` is the hex8 stiffness, ``S`` the elastic-foundation
+springs — a diagonal per DOF (``springs``, axis springs) and/or one symmetric 3 × 3 block per
+listed node (``spring_blocks``, e.g. the normal springs ``k A n nᵀ`` of
+:func:`voxlung.mechanics.loads.normal_springs`) — and ``W`` the 0/1 mask of free DOFs. The same
 object serves CG, multigrid smoothing, Newton and adjoint solves: it is linear
 in ``E``, so :meth:`ElasticityOperator.with_E` makes a sibling cheaply.
 """
@@ -61,6 +63,25 @@ def rigid_body_modes(node_shape, spacing, *, centre=None) -> np.ndarray:
     return B.reshape(n * 3, 6)
 
 
+def _check_blocks(spring_blocks, n_nodes):
+    """Normalise ``(nodes, blocks)``: int64 distinct indices, float64 (m, 3, 3) blocks."""
+    if spring_blocks is None:
+        return None
+    nodes, blocks = spring_blocks
+    nodes = np.ascontiguousarray(nodes, dtype=np.int64)
+    if nodes.ndim != 1:
+        nodes = nodes.reshape(-1)
+    blocks = np.ascontiguousarray(blocks, dtype=np.float64)
+    if blocks.shape != (nodes.size, 3, 3):
+        raise ValueError(f"spring_blocks: blocks of shape {blocks.shape} for {nodes.size} nodes")
+    if nodes.size and (nodes.min() < 0 or nodes.max() >= n_nodes
+                       or np.unique(nodes).size != nodes.size):
+        raise ValueError("spring_blocks: node indices must be distinct and inside the lattice")
+    if nodes.size == 0:
+        return None
+    return nodes, blocks
+
+
 class ElasticityOperator:
     """Matrix-free ``W (K(E) + S) W`` on a box of voxels (kernel units, lattice frame).
 
@@ -76,11 +97,16 @@ class ElasticityOperator:
         Dirichlet DOFs (removed from the unknowns).
     springs : ndarray, shape (nz+1, ny+1, nx+1, 3), optional
         Diagonal elastic-foundation stiffness per DOF (kernel force / length).
+    spring_blocks : tuple (nodes, blocks), optional
+        Nodal 3 × 3 spring blocks: ``nodes`` int (m,) distinct flat indices into the node
+        lattice, ``blocks`` (m, 3, 3) symmetric positive semidefinite (kernel force /
+        length); added to ``springs`` where both are given.
     integration : {"sri", "full"}
         Volumetric integration; ``"sri"`` avoids locking (default).
     """
 
-    def __init__(self, E, spacing, nu, *, fixed=None, springs=None, integration: str = "sri"):
+    def __init__(self, E, spacing, nu, *, fixed=None, springs=None, integration: str = "sri",
+                 spring_blocks=None):
         self.E = np.ascontiguousarray(E, dtype=np.float64)
         self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
         self.nu = float(nu)
@@ -98,6 +124,7 @@ class ElasticityOperator:
         self.free = (self.active[..., None] & ~self.fixed).astype(np.uint8)
         self.active_dofs = np.repeat(self.active[..., None], 3, axis=-1).astype(np.uint8)
         self.springs = None if springs is None else np.ascontiguousarray(springs, np.float64)
+        self.spring_blocks = _check_blocks(spring_blocks, int(np.prod(self.node_shape)))
         self._diag = None
 
     # ----------------------------------------------------------------- sizes
@@ -118,7 +145,24 @@ class ElasticityOperator:
     def with_E(self, E) -> ElasticityOperator:
         """Same lattice, constraints and springs with another modulus field."""
         return ElasticityOperator(E, self.spacing, self.nu, fixed=self.fixed,
-                                  springs=self.springs, integration=self.integration)
+                                  springs=self.springs, integration=self.integration,
+                                  spring_blocks=self.spring_blocks)
+
+    @property
+    def has_springs(self) -> bool:
+        """True when any foundation spring (diagonal or block) is present."""
+        return self.springs is not None or self.spring_blocks is not None
+
+    def spring_force(self, u: np.ndarray) -> np.ndarray:
+        """``S u``: the springs' (unconstrained) restoring force on a nodal field, a new
+        nodal array (kernel force; zero without springs)."""
+        u = np.asarray(u, dtype=np.float64).reshape(self.shape)
+        out = np.zeros(self.shape) if self.springs is None else self.springs * u
+        if self.spring_blocks is not None:
+            nodes, blocks = self.spring_blocks
+            _k.node_blocks_add(np.ascontiguousarray(u).reshape(-1, 3), nodes, blocks,
+                               out.reshape(-1, 3))
+        return out
 
     # ----------------------------------------------------------------- apply
     def apply(self, x: np.ndarray, out: np.ndarray | None = None, *,
@@ -149,6 +193,14 @@ class ElasticityOperator:
                 self._sx = np.empty(self.shape)
             np.multiply(self.springs, x, out=self._sx)
             out += self._sx
+        if self.spring_blocks is not None:
+            nodes, blocks = self.spring_blocks
+            xv = np.ascontiguousarray(x).reshape(-1, 3)
+            if out.flags.c_contiguous:
+                _k.node_blocks_add(xv, nodes, blocks, out.reshape(-1, 3))
+            else:  # pragma: no cover - every caller inside voxlung passes contiguous arrays
+                out += _k.node_blocks_add(xv, nodes, blocks, np.zeros_like(xv)).reshape(
+                    self.shape)
         out *= w
         return out
 
@@ -165,6 +217,10 @@ class ElasticityOperator:
             _k.hex8_diagonal(self.E, self.free, np.ascontiguousarray(np.diag(self.K_ref)), d)
             if self.springs is not None:
                 d += self.springs * self.free
+            if self.spring_blocks is not None:
+                nodes, blocks = self.spring_blocks
+                dv = d.reshape(-1, 3)
+                dv[nodes] += np.diagonal(blocks, axis1=1, axis2=2) * self.free.reshape(-1, 3)[nodes]
             self._diag = d
         return self._diag
 
@@ -194,6 +250,9 @@ class ElasticityOperator:
                     self.E[..., None, None] * K[3 * a:3 * a + 3, 3 * b:3 * b + 3])
         if self.springs is not None:
             S[13][..., [0, 1, 2], [0, 1, 2]] += self.springs
+        if self.spring_blocks is not None:
+            nodes, blocks = self.spring_blocks
+            S[13].reshape(-1, 3, 3)[nodes] += blocks
         return S
 
     def assemble(self, *, compress: bool = True) -> tuple[sp.bsr_matrix, np.ndarray]:

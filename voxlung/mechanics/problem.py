@@ -47,7 +47,7 @@ from voxlung.mechanics.solvers import METHODS, LinearSolver, SolveInfo, check_to
 from voxlung.mechanics.units import MM_KPA, UnitSystem
 
 __all__ = ["MechanicsProblem", "DiscreteSystem", "StaticSolution", "solve_static",
-           "STANDARD_GRAVITY", "NU_WARN", "NU_MAX"]
+           "STANDARD_GRAVITY", "NU_WARN", "NU_MAX", "SUPPORT_MODES"]
 
 #: m/s²
 STANDARD_GRAVITY = 9.80665
@@ -59,6 +59,9 @@ STANDARD_GRAVITY = 9.80665
 #: answer (RMS error vs Lamé 4.775e-2 at 0.499, 0.4995 and 0.4999 alike).
 NU_WARN = 0.499
 NU_MAX = 0.4995
+
+#: Chest-wall spring models (``MechanicsProblem.support_mode``).
+SUPPORT_MODES = ("axis", "normal")
 
 
 # =============================================================================== solution
@@ -279,8 +282,8 @@ class DiscreteSystem:
         reactions_n = grid.vector_to_world(to_n(reactions))
         load_total = grid.vector_to_world(to_n(self.load_total))
         support = np.zeros(3)
-        if op.springs is not None:
-            support = grid.vector_to_world(to_n(-(op.springs * u)).reshape(-1, 3).sum(0))
+        if op.has_springs:
+            support = grid.vector_to_world(to_n(-op.spring_force(u)).reshape(-1, 3).sum(0))
         u_world = grid.vector_to_world(units.displacement_to_mm(u))
         centres = corner_mean(u_world)
         full = np.zeros(grid.shape + (3,))
@@ -433,9 +436,19 @@ class MechanicsProblem:
         A body force density given directly, N/m³ (= Pa/m), LPS components (added to
         ``density × gravity``).
     support_stiffness : float or ndarray, optional
-        Chest-wall support as normal springs on the exposed faces, Pa/mm.
+        Chest-wall support as springs on the exposed faces (an elastic foundation), Pa/mm.
     support_faces : bool ndarray, optional
         Voxels whose exposed faces get springs (default: all).
+    support_mode : {"axis", "normal"}
+        ``"axis"`` (default, the scheme before): each exposed voxel face gets a spring along
+        its own lattice axis (a diagonal term; on a staircase surface it also resists sliding
+        along the wall). ``"normal"``: one spring per surface node along the smooth outward
+        normal, stiffness block ``k A n nᵀ`` (``n`` from the Gaussian-smoothed signed distance
+        of the mask, ``A`` the node's share of the surface area): the lung slides freely
+        along the chest wall (:func:`~voxlung.mechanics.loads.normal_springs`).
+    support_smoothing : float
+        ``"normal"`` mode: σ of the Gaussian smoothing of the signed distance, in voxels
+        (> 0; default 1.5 — 1.1° median normal error on a sphere of 12 voxels radius).
     nodal_forces : ndarray ``(nz+1, ny+1, nx+1, 3)``, optional
         Extra nodal forces in N along the lattice axes.
     units : UnitSystem
@@ -466,6 +479,8 @@ class MechanicsProblem:
     nodal_forces: np.ndarray | None = None
     units: UnitSystem = MM_KPA
     integration: str = "sri"
+    support_mode: str = "axis"
+    support_smoothing: float = 1.5
 
     def __post_init__(self):
         grid = self.grid
@@ -561,6 +576,17 @@ class MechanicsProblem:
             raise InputError(f"units must be a UnitSystem, got {type(self.units).__name__}")
         if self.integration not in ("sri", "full"):
             raise InputError(f"integration must be 'sri' or 'full', got {self.integration!r}")
+        if self.support_mode not in SUPPORT_MODES:
+            raise InputError(f"support_mode must be one of {SUPPORT_MODES}, got "
+                             f"{self.support_mode!r}")
+        try:
+            sm = float(self.support_smoothing)
+        except (TypeError, ValueError):
+            sm = float("nan")
+        if not (np.isfinite(sm) and sm > 0):
+            raise InputError("support_smoothing must be a number of voxels > 0, got "
+                             f"{self.support_smoothing!r}")
+        set_("support_smoothing", sm)
 
     # ------------------------------------------------------------ system
     @property
@@ -608,16 +634,20 @@ class MechanicsProblem:
                                  "anchor) already fixes")
             values = np.where(fx, val, values)
             fixed |= fx
-        springs = None
+        springs = blocks = None
         if self.support_stiffness is not None:
             k = self.support_stiffness
             k = u.foundation(k[vs] if np.ndim(k) else k)
             faces = None if self.support_faces is None else self.support_faces[vs]
-            springs = _loads.foundation_springs(mask, h, k, faces=faces)
+            if self.support_mode == "normal":
+                blocks = _loads.normal_springs(mask, h, k, faces=faces,
+                                               smoothing=self.support_smoothing)
+            else:
+                springs = _loads.foundation_springs(mask, h, k, faces=faces)
         op = ElasticityOperator(E, h, self.nu, fixed=fixed, springs=springs,
-                                integration=self.integration)
+                                integration=self.integration, spring_blocks=blocks)
         check_supported(mask, fixed & op.active[..., None], springs, h, grid=self.grid,
-                        offset_zyx=tuple(lo))
+                        offset_zyx=tuple(lo), spring_blocks=op.spring_blocks)
         f = np.zeros(op.shape)
         for q in self._pressures():
             pk = u.stress(q.value[vs] if np.ndim(q.value) else q.value)
@@ -679,6 +709,7 @@ class MechanicsProblem:
                                     np.asarray(self.body_force).reshape(-1, 3).mean(0).tolist()),
                 "support_stiffness_Pa_per_mm": (None if self.support_stiffness is None else
                                                 float(np.mean(self.support_stiffness))),
+                "support_mode": None if self.support_stiffness is None else self.support_mode,
                 "nodal_force_total_N": (None if self.nodal_forces is None else
                                         self.nodal_forces.reshape(-1, 3).sum(0).tolist()),
                 "anchored_voxels": 0 if self.anchors is None else int(
