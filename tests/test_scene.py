@@ -206,7 +206,8 @@ def test_superposition_equals_solving_each_time_step(toy_model):
     E = res.patterns["pressure"].problem.E
     kw = dict(nu=sc.material.nu, anchors=toy_model.anchors(sc.constraints.anchors),
               support_stiffness=sc.constraints.chest_wall_stiffness_Pa_per_mm,
-              support_faces=res.patterns["pressure"].problem.support_faces)
+              support_faces=res.patterns["pressure"].problem.support_faces,
+              support_mode=res.patterns["pressure"].problem.support_mode)
     for k in (1, 3, 6, 9):
         a_p, a_g = res.factors["pressure"][k], res.factors["gravity"][k]
         direct = MechanicsProblem(toy_model.grid, toy_model.lungs, E, pleural_pressure=a_p,
