@@ -192,8 +192,10 @@ def test_apply_equals_assembled_with_normal_springs(rng):
     assert np.abs(A - A.T).max() <= 1e-13 * np.abs(A).max()
 
 
-@pytest.mark.parametrize("coarsening", ["topology", "box"])
-def test_multigrid_with_normal_springs_converges_like_axis_springs(coarsening):
+@pytest.mark.parametrize("coarsening,coarse", [("topology", "galerkin"),
+                                               ("topology", "rediscretise"),
+                                               ("box", "rediscretise")])
+def test_multigrid_with_normal_springs_converges_like_axis_springs(coarsening, coarse):
     """Pleural suction and supine gravity on an anchored ellipsoid on chest-wall springs:
     the multigrid hierarchy carries the block springs (lumped Pᵀ S P on every level), so CG
     agrees with the direct solve in a few more iterations than with the axis springs (the
@@ -207,7 +209,8 @@ def test_multigrid_with_normal_springs_converges_like_axis_springs(coarsening):
                                 pleural_pressure=-100.0, density=300.0,
                                 gravity=(0.0, G, 0.0))
         sol = prob.solve(method="gmg", rtol=1e-10,
-                         mg_options={"coarsening": coarsening, "coarse_nodes": 100})
+                         mg_options={"coarsening": coarsening, "coarse": coarse,
+                                     "coarse_nodes": 100})
         ref = prob.solve(method="direct", rtol=1e-12)
         err = np.abs(sol.nodal_displacement - ref.nodal_displacement).max()
         assert err <= 1e-7 * np.abs(ref.nodal_displacement).max()
