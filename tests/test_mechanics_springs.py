@@ -262,3 +262,25 @@ def test_block_springs_are_kept_by_with_E():
     assert isinstance(op, ElasticityOperator)
     op2 = op.with_E(op.E * 2)
     assert all(a is b for a, b in zip(op2.spring_blocks, op.spring_blocks, strict=True))
+
+
+def test_scene_chooses_the_chest_wall_springs():
+    """Scenes put the chest wall on normal springs by default; ``constraints.
+    chest_wall_springs = "axis"`` selects the axis springs; other values are named errors."""
+    from voxlung.pipeline import ellipsoid_lungs, solve_cycle
+    from voxlung.scene import SceneError, parse_scene
+
+    doc = {"volume": {"source": "phantom"}, "material": {"E": 1000.0, "density": 250.0},
+           "loading": {"calibrate": "volume", "target_volume_ml": 10.0},
+           "time": {"dt_s": 0.5}, "effects": {"nonlinear_geometry": False, "gravity": True,
+                                              "chest_wall": True}}
+    model = ellipsoid_lungs()
+    assert parse_scene(doc).constraints.chest_wall_springs == "normal"
+    for springs in ("normal", "axis"):
+        sc = parse_scene({**doc, "constraints": {"chest_wall_springs": springs}})
+        res = solve_cycle(sc, model)
+        op = res.patterns["gravity"].system.operator
+        assert (op.spring_blocks is not None) == (springs == "normal")
+        assert (op.springs is not None) == (springs == "axis")
+    with pytest.raises(SceneError, match="chest_wall_springs"):
+        parse_scene({"constraints": {"chest_wall_springs": "tangent"}})

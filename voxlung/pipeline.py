@@ -510,9 +510,8 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     common = dict(nu=scene.material.nu, anchors=anchors if anchors.any() else None)
     if on["chest_wall"]:
         common["support_stiffness"] = scene.constraints.chest_wall_stiffness_Pa_per_mm
-        # springs along the smoothed pleural normal: the lung slides along the chest wall
-        # (a scene may choose the per-face axis springs with constraints.chest_wall_springs)
-        common["support_mode"] = getattr(scene.constraints, "chest_wall_springs", "normal")
+        # default: springs along the smoothed pleural normal, the lung slides along the wall
+        common["support_mode"] = scene.constraints.chest_wall_springs
         if scene.constraints.chest_wall_faces == "costal":
             common["support_faces"] = lungs & ~inferior_surface(lungs, model.grid)
     problems = {"pressure": MechanicsProblem(model.grid, lungs, E, pleural_pressure=1.0,

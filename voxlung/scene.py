@@ -201,11 +201,17 @@ class ConstraintsSpec:
         ``"costal"``: springs on the pleura facing the ribs — every lung surface voxel except
         those facing inferior (the diaphragm, which moves with the breath rather than holding
         the lung); ``"all"``: the whole pleural surface.
+    chest_wall_springs : {"normal", "axis"}
+        ``"normal"`` (default): one spring per pleural node along the smoothed outward normal
+        (``k A n nᵀ``), so the lung slides along the wall; ``"axis"``: a spring along the
+        axis of each exposed voxel face (the scheme before; on the staircase pleura it also
+        resists sliding). See ``MechanicsProblem.support_mode``.
     """
 
     anchors: tuple[str, ...] = ("apex", "hilum")
     chest_wall_stiffness_Pa_per_mm: float = 50.0
     chest_wall_faces: str = "costal"
+    chest_wall_springs: str = "normal"
 
 
 @dataclass(frozen=True)
@@ -593,8 +599,9 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
     kcw = t.number("chest_wall_stiffness_Pa_per_mm", 50.0, lo=0.0, lo_open=True,
                    unit="Pa/mm")
     faces = t.string("chest_wall_faces", "costal", choices=("costal", "all"))
+    springs = t.string("chest_wall_springs", "normal", choices=("normal", "axis"))
     t.finish()
-    constraints = ConstraintsSpec(anchors, kcw, faces)
+    constraints = ConstraintsSpec(anchors, kcw, faces, springs)
 
     t = _sub(top, "effects")
     defaults = EffectsSpec()
@@ -702,6 +709,8 @@ gravity_ramp_s = 1.0        # gravity ramps in over this time
 anchors = ["apex", "hilum"] # clamped regions
 chest_wall_stiffness_Pa_per_mm = 50.0   # normal springs on the pleura (chest_wall effect)
 chest_wall_faces = "costal" # "costal": all but the diaphragmatic surface | "all"
+chest_wall_springs = "normal"  # "normal": along the smoothed pleural normal (the lung slides
+                               # along the wall) | "axis": along each voxel face's axis
 
 [effects]
 heterogeneity = "auto"      # spatially varying E (off: the lung's mean E)
