@@ -50,6 +50,14 @@ Cost: the Galerkin levels store ~25 3 × 3 blocks per coarse node — on the POP
 their setup measured 1.2× (POPI), 1.8× (phantom) and 2.0× (cubes 48³, 64³) the box setup;
 the solve phase is shorter wherever the iterations drop.
 
+Chest-wall springs enter every coarse level lumped: the diagonal (axis) springs as
+``Σ_f P_fc s_f`` per coarse DOF, the 3 × 3 nodal blocks of the normal springs
+(``k A n nᵀ``) as ``Σ_f P_fc W_f S_f W_f`` on the coarse node's diagonal block (row-sum
+lumping of ``Pᵀ S P``; exact for rigid translations). Measured on the quick phantom
+(demo scene, rtol 1e-8): CG iterations pressure 17 → 16, gravity 18 → 18 from axis to
+normal springs; on an anchored 24 × 28 × 36 ellipsoid 5 → 7 (topology) and 7 → 11 (box) —
+the sliding the normal springs leave free is softer.
+
 Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned) of degree
 ``degree``, pre and post, on ``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from
 CG-Lanczos; the V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
