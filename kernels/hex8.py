@@ -26,8 +26,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["hex8_apply", "hex8_apply_ref", "hex8_diagonal", "hex8_diagonal_ref",
-           "node_blocks_add", "node_blocks_add_ref"]
+__all__ = ["hex8_apply", "hex8_apply_w", "hex8_apply_ref", "hex8_diagonal", "hex8_diagonal_ref",
+           "node_blocks_add", "node_blocks_add_ref", "node_blocks_add_w"]
 
 
 @nb.njit(cache=True, inline="always")
@@ -109,6 +109,53 @@ def hex8_apply(u, E, rows, cols, vals, out):
     return out
 
 
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def hex8_apply_w(u, E, rows, cols, vals, w, out):
+    """``out = W (A u)``: :func:`hex8_apply` with the 0/1 DOF mask ``w`` (uint8, shape of
+    ``u``) applied inside the same parallel region instead of by a NumPy pass afterwards."""
+    nz, ny, nx = E.shape
+    nnz = vals.shape[0]
+    out[...] = 0.0
+    for parity in range(2):
+        nlayers = (nz - parity + 1) // 2
+        for kk in nb.prange(nlayers):
+            k = 2 * kk + parity
+            loc = np.empty(24)
+            res = np.empty(24)
+            for j in range(ny):
+                for i in range(nx):
+                    e = E[k, j, i]
+                    if e == 0.0:
+                        continue
+                    for a in range(8):
+                        di = a & 1
+                        dj = (a >> 1) & 1
+                        dk = (a >> 2) & 1
+                        for c in range(3):
+                            loc[3 * a + c] = u[k + dk, j + dj, i + di, c]
+                    for c in range(3):
+                        _butterfly(loc, c)
+                    for q in range(24):
+                        res[q] = 0.0
+                    for n in range(nnz):
+                        res[rows[n]] += vals[n] * loc[cols[n]]
+                    for c in range(3):
+                        _butterfly_t(res, c)
+                    for a in range(8):
+                        di = a & 1
+                        dj = (a >> 1) & 1
+                        dk = (a >> 2) & 1
+                        for c in range(3):
+                            out[k + dk, j + dj, i + di, c] += e * res[3 * a + c]
+    for k in nb.prange(nz + 1):
+        for j in range(ny + 1):
+            for i in range(nx + 1):
+                for c in range(3):
+                    if w[k, j, i, c] == 0:
+                        out[k, j, i, c] = 0.0
+    return out
+
+
 def _corner_slices(a: int, shape):
     nz, ny, nx = shape
     di, dj, dk = a & 1, (a >> 1) & 1, (a >> 2) & 1
@@ -187,4 +234,19 @@ def node_blocks_add(x, nodes, blocks, out):
 def node_blocks_add_ref(x, nodes, blocks, out):
     """NumPy twin of :func:`node_blocks_add`."""
     out[nodes] += np.einsum("nab,nb->na", blocks, x[nodes])
+    return out
+
+
+@nb.njit(cache=True)
+def node_blocks_add_w(x, nodes, blocks, w, out):
+    """``out[n] += W_n B_m x[n]``: :func:`node_blocks_add` with the DOF mask ``w`` (uint8
+    (N, 3)) on the rows it writes."""
+    for m in range(nodes.shape[0]):
+        n = nodes[m]
+        x0 = x[n, 0]
+        x1 = x[n, 1]
+        x2 = x[n, 2]
+        for a in range(3):
+            if w[n, a] != 0:
+                out[n, a] += blocks[m, a, 0] * x0 + blocks[m, a, 1] * x1 + blocks[m, a, 2] * x2
     return out

@@ -36,6 +36,8 @@ def test_hex8_apply_matches_numpy_twin(rng, nu, integration):
     k_hex8.hex8_apply(u, E, rows, cols, vals, out)
     ref = k_hex8.hex8_apply_ref(u, E, K)
     assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
+    k_hex8.hex8_apply_w(u, E, rows, cols, vals, free, out)  # the mask fused in
+    assert np.max(np.abs(out - ref * free)) <= 1e-12 * np.max(np.abs(ref))
     # the constrained operator W A W through the public operator
     op = ElasticityOperator(E, spacing, nu, fixed=free.astype(bool) == 0,
                             integration=integration)

@@ -164,6 +164,11 @@ def test_block_spring_kernel_matches_numpy_twin(rng):
     k_hex8.node_blocks_add(x, nodes, B, a)
     k_hex8.node_blocks_add_ref(x, nodes, B, b)
     assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b))
+    w = (rng.random((500, 3)) < 0.7).astype(np.uint8)
+    a = np.zeros((500, 3))
+    k_hex8.node_blocks_add_w(x, nodes, B, w, a)
+    b = k_hex8.node_blocks_add_ref(x, nodes, B, np.zeros((500, 3))) * w
+    assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b))
 
 
 def _lung_like(shape=(12, 14, 18)):

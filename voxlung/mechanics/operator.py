@@ -179,15 +179,17 @@ class ElasticityOperator:
         if not masked:
             x = x * w
         rows, cols, vals = self._modal
+        # W (K x) in one kernel (the mask inside its parallel region); x = W x, so the
+        # diagonal springs need no mask and the block springs mask the rows they write
         if out.size < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
             threads = numba.get_num_threads()
             numba.set_num_threads(1)
             try:
-                _k.hex8_apply(x, self.E, rows, cols, vals, out)
+                _k.hex8_apply_w(x, self.E, rows, cols, vals, w, out)
             finally:
                 numba.set_num_threads(threads)
         else:
-            _k.hex8_apply(x, self.E, rows, cols, vals, out)
+            _k.hex8_apply_w(x, self.E, rows, cols, vals, w, out)
         if self.springs is not None:  # S x without a temporary per product (CG hot path)
             if getattr(self, "_sx", None) is None:
                 self._sx = np.empty(self.shape)
@@ -196,12 +198,12 @@ class ElasticityOperator:
         if self.spring_blocks is not None:
             nodes, blocks = self.spring_blocks
             xv = np.ascontiguousarray(x).reshape(-1, 3)
+            wv = w.reshape(-1, 3)
             if out.flags.c_contiguous:
-                _k.node_blocks_add(xv, nodes, blocks, out.reshape(-1, 3))
+                _k.node_blocks_add_w(xv, nodes, blocks, wv, out.reshape(-1, 3))
             else:  # pragma: no cover - every caller inside voxlung passes contiguous arrays
-                out += _k.node_blocks_add(xv, nodes, blocks, np.zeros_like(xv)).reshape(
+                out += _k.node_blocks_add_w(xv, nodes, blocks, wv, np.zeros_like(xv)).reshape(
                     self.shape)
-        out *= w
         return out
 
     def apply_masked(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
