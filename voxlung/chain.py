@@ -251,6 +251,7 @@ def _constraints(scene: Scene, grid: VoxelGrid, lungs, anchors, support, chest_w
     common = {"nu": scene.material.nu, "anchors": anchors if anchors.any() else None}
     if chest_wall:
         common["support_stiffness"] = scene.constraints.chest_wall_stiffness_Pa_per_mm
+        common["support_mode"] = scene.constraints.chest_wall_springs
         if support is not None:
             common["support_faces"] = support
     return common
