@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import machine_info, measure, peak_rss_mb, print_table, target_row  # noqa: E402
 
-from voxlung.inverse import estimate_modulus, make_inverse_case  # noqa: E402
+from voxlung.inverse import estimate_modulus, make_inverse_case, relative_weight  # noqa: E402
 from voxlung.io.jsonio import write_json  # noqa: E402
 
 ERROR_LIMIT = 0.10
@@ -141,37 +141,84 @@ def _error_table(case, E, phantom) -> dict:
     return out
 
 
-def phantom_part(*, refine: int = 2, coarsens=(4, 2), threads=(1, 2),
-                 cache: Path | None = None) -> dict:
+def _upsample(E_coarse, factor: int, mask, fill=None):
+    """A coarse E* repeated onto a ``factor``-times finer lattice (its start), Pa."""
+    f = int(factor)
+    E = np.repeat(np.repeat(np.repeat(E_coarse, f, 0), f, 1), f, 2)
+    ok = np.asarray(E_coarse) > 0
+    fill = float(np.exp(np.mean(np.log(E_coarse[ok])))) if fill is None else fill
+    return np.where(mask, np.where(E > 0, E, fill), 0.0)
+
+
+def _run_record(label, case, est, phantom, *, time_s, threads, extra=None):
+    return {"protocol": label, "coarsen": case.info["coarsen"],
+            "spacing_mm": float(case.problem.grid.spacing[0]),
+            "lung_voxels": case.info["coarse_voxels"], "threads": threads, "time_s": time_s,
+            "repeats": 1, "misfit_rms_mm": est.misfit_rms_mm, "n_forward": est.n_forward,
+            "n_adjoint": est.n_adjoint, "regularisation": est.regularisation,
+            "stages": [{k: p[k] for k in ("kind", "n", "iterations", "time_s")}
+                       for p in est.parameterisation],
+            "error": _error_table(case, est.E, phantom),
+            "load_average_1_5_15": list(os.getloadavg()), **(extra or {})}
+
+
+def phantom_part(*, refine: int = 2, threads: int = 1, cache: Path | None = None,
+                 fine_maxiter: int = 20, fine_rtol: float = 1e-6,
+                 weights=("fraction", "relative"), full_5mm: bool = True) -> dict:
+    """Three protocols on the quick phantom's mechanical truth:
+
+    * ``10 mm``: the three stages on the phantom grid downsampled 4×;
+    * ``5 mm``: the three stages on the grid downsampled 2×;
+    * ``10 mm → 5 mm``: the 10 mm estimate repeated onto the 5 mm lattice starts a voxels
+      stage there (``fine_maxiter`` iterations, solves to ``fine_rtol``); its time is the sum;
+
+    each with two misfit weights: ``fraction`` (the share of each voxel inside the truth's
+    lungs) and ``relative`` (that over ``max(|d|, 1 mm)``,
+    :func:`voxlung.inverse.relative_weight`).
+    """
     from voxlung.phantom import make_phantom
 
     truth, truth_s = _truth(cache, refine)
     phantom = make_phantom("quick")
+    c4 = make_inverse_case("phantom", refine=refine, coarsen=4, truth=truth, phantom=phantom)
+    c2 = make_inverse_case("phantom", refine=refine, coarsen=2, truth=truth, phantom=phantom)
     runs = []
-    for c in coarsens:
-        case = make_inverse_case("phantom", refine=refine, coarsen=c, truth=truth)
-        for th in threads:
-            est = estimate_modulus(case.problem, case.u_target, weight=case.weight,
-                                   regions=case.regions, threads=th)
-            runs.append({"coarsen": c, "spacing_mm": float(case.problem.grid.spacing[0]),
-                         "lung_voxels": case.info["coarse_voxels"], "threads": th,
-                         "time_s": est.time_s, "repeats": 1, "misfit_rms_mm": est.misfit_rms_mm,
-                         "n_forward": est.n_forward, "n_adjoint": est.n_adjoint,
-                         "regularisation": est.regularisation,
-                         "stages": [{k: p[k] for k in ("kind", "n", "iterations", "time_s")}
-                                    for p in est.parameterisation],
-                         "error": _error_table(case, est.E, phantom),
-                         "load_average_1_5_15": list(os.getloadavg())})
-    return {"truth_refine": refine, "truth_solve_s": truth_s,
+    kw = {"threads": threads}
+    for wname in weights:
+        def w(case, wname=wname):
+            return case.weight if wname == "fraction" else relative_weight(case.u_target,
+                                                                           case.weight)
+        extra = {"weight": wname}
+        e4 = estimate_modulus(c4.problem, c4.u_target, weight=w(c4), regions=c4.regions, **kw)
+        runs.append(_run_record("10 mm", c4, e4, phantom, time_s=e4.time_s, threads=threads,
+                                extra=extra))
+        if full_5mm:
+            e2 = estimate_modulus(c2.problem, c2.u_target, weight=w(c2), regions=c2.regions,
+                                  **kw)
+            runs.append(_run_record("5 mm", c2, e2, phantom, time_s=e2.time_s,
+                                    threads=threads, extra=extra))
+        t0 = time.perf_counter()
+        init = _upsample(e4.E, 2, c2.mask)
+        e42 = estimate_modulus(c2.problem, c2.u_target, weight=w(c2), regions=c2.regions,
+                               init=init, stages=("voxels",), maxiter=fine_maxiter,
+                               rtol=fine_rtol, **kw)
+        t42 = e4.time_s + (time.perf_counter() - t0)
+        runs.append(_run_record("10 mm -> 5 mm", c2, e42, phantom, time_s=t42, threads=threads,
+                                extra={**extra, "coarse_time_s": e4.time_s,
+                                       "fine_time_s": e42.time_s, "fine_maxiter": fine_maxiter,
+                                       "fine_rtol": fine_rtol}))
+    return {"truth_refine": refine, "truth_lattice_mm": 2.5 / refine, "truth_solve_s": truth_s,
             "pleural_pressure_pa": truth.pleural_pressure_pa, "runs": runs}
 
 
 # --------------------------------------------------------------------------- driver
-def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = None) -> dict:
+def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = None,
+                  refine: int = 2, threads: int = 1, sweep_part: bool = True) -> dict:
     """Run the parts and write the JSON document to ``path`` (if given); return it."""
     results = {"note": "loaded shared 2-core machine: times are of this run; OpenBLAS runs "
                        "single-threaded inside estimate_modulus"}
-    results["sweep"] = sweep((12, 10, 14) if quick else (16, 12, 18), quick=quick)
+    results["sweep"] = (sweep((12, 10, 14) if quick else (16, 12, 18), quick=quick)
+                        if sweep_part or quick else {"rows": []})
     if quick:
         results["phantom"] = None
         rows = [target_row("inverse-phantom-median-error", measured=None, limit=ERROR_LIMIT,
@@ -181,16 +228,20 @@ def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = 
                            description="E* on the quick phantom, 2 cores",
                            reason="quick mode does not run the phantom")]
     else:
-        ph = phantom_part(cache=truth_cache)
+        ph = phantom_part(cache=truth_cache, refine=refine, threads=threads)
         results["phantom"] = ph
-        best = min((r for r in ph["runs"] if r["coarsen"] == 2), key=lambda r: r["time_s"])
-        rows = [target_row("inverse-phantom-median-error", measured=best["error"]["median"],
-                           limit=ERROR_LIMIT, unit="relative",
-                           description="median |E* - E| / E on the 5 mm inverse lattice, data "
-                                       "from the 1.25 mm mechanical truth"),
-                target_row("inverse-phantom-time", measured=best["time_s"], limit=TIME_LIMIT_S,
-                           unit="s", description=f"estimate_modulus on the 5 mm lattice, "
-                                                 f"{best['threads']} numba thread(s)")]
+        rows = []
+        for r in ph["runs"]:
+            what = (f"{r['protocol']}, {r['weight']} weight ({r['lung_voxels']} lung voxels), "
+                    f"data from the "
+                    f"{ph['truth_lattice_mm']:g} mm mechanical truth, {r['threads']} thread(s)")
+            tag = f"{r['protocol']}, {r['weight']}"
+            rows.append(target_row(f"inverse-phantom-median-error [{tag}]",
+                                   measured=r["error"]["median"], limit=ERROR_LIMIT,
+                                   unit="relative", description="median |E* - E| / E, " + what))
+            rows.append(target_row(f"inverse-phantom-time [{tag}]",
+                                   measured=r["time_s"], limit=TIME_LIMIT_S, unit="s",
+                                   description="estimate_modulus wall time, " + what))
     results["targets"] = rows
     results["peak_rss_mb"] = peak_rss_mb()
     doc = {"benchmark": "inverse", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -199,14 +250,14 @@ def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = 
                                            "p90_error", "misfit_rms_mm", "solves",
                                            "time_median_s"])
     if results["phantom"]:
-        print_table([{"coarsen": r["coarsen"], "threads": r["threads"], "time_s": r["time_s"],
+        print_table([{"protocol": r["protocol"], "weight": r["weight"], "time_s": r["time_s"],
                       "median": r["error"]["median"],
                       "base": r["error"]["si_thirds"]["base"]["median_error"],
                       "middle": r["error"]["si_thirds"]["middle"]["median_error"],
                       "apex": r["error"]["si_thirds"]["apex"]["median_error"],
                       "vs_2.5mm": r["error"]["median_vs_phantom_grid"]}
                      for r in results["phantom"]["runs"]],
-                    ["coarsen", "threads", "time_s", "median", "base", "middle", "apex",
+                    ["protocol", "weight", "time_s", "median", "base", "middle", "apex",
                      "vs_2.5mm"])
     for r in rows:
         print(f"{r['id']}: measured {r['measured']} (target {r['target']}): met {r['met']}")
@@ -221,8 +272,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (≤ 1 min smoke run)")
     ap.add_argument("--truth-cache", type=Path, default=None,
                     help="npz file: re-use (or save) the phantom's mechanical truth")
+    ap.add_argument("--refine", type=int, default=2,
+                    help="sub-voxels per phantom voxel of the mechanical truth (2: 1.25 mm)")
+    ap.add_argument("--threads", type=int, default=1, help="numba threads of the estimates")
+    ap.add_argument("--skip-sweep", action="store_true", help="only the phantom part")
     a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick, truth_cache=a.truth_cache)
+    run_benchmark(a.json, quick=a.quick, truth_cache=a.truth_cache, refine=a.refine,
+                  threads=a.threads, sweep_part=not a.skip_sweep)
     return 0
 
 

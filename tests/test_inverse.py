@@ -128,11 +128,15 @@ def test_no_load_is_refused_with_the_scale_explanation(small_case):
 def test_estimate_reports_loads_regularisation_stages_and_history(small_case):
     """The estimate carries what it assumed and did: the loads (pleural pressure), the
     regulariser and its rule, the stages run with their parameter counts, one history record
-    per iteration, and a JSON-ready summary; E keeps the problem's value outside the mask."""
+    per iteration (also handed to a progress callable), and a JSON-ready summary; E keeps the
+    problem's value outside the mask."""
     import json
 
+    seen = []
     est = estimate_modulus(small_case.problem, small_case.u_target, regions=small_case.regions,
-                           maxiter=3)
+                           maxiter=3, progress=seen.append)
+    assert seen == est.history  # a callable progress receives each record as it is made
+    assert est.solver["cg_iterations"] > 0 and est.solver["preconditioner_refreshes"] >= 1
     assert est.loads["pleural_pressure_pa"] == pytest.approx(small_case.info["pleural_pressure_pa"])
     assert est.loads["pleural_pressure_pa"] < 0
     assert est.regularisation["kind"] == "h1" and est.regularisation["weight"] > 0
@@ -212,3 +216,18 @@ def test_recovery_with_displacement_noise(kind, cases):
                            maxiter=MAXITER)
     assert np.median(case.relative_error(est.E)) <= 0.25
     assert est.noise_mm == pytest.approx(0.5, rel=0.1)
+
+
+def test_relative_weight_divides_by_the_motion_with_a_floor():
+    """``relative_weight``: weight / max(|d|, floor) — a voxel moving 4 mm counts a quarter of
+    one moving ≤ 1 mm; a bad floor is refused."""
+    from voxlung.inverse import relative_weight
+
+    u = np.zeros((1, 1, 3, 3))
+    u[0, 0, 0] = (0.0, 0.0, 0.2)
+    u[0, 0, 1] = (0.0, 4.0, 0.0)
+    u[0, 0, 2] = (3.0, 0.0, 4.0)
+    w = relative_weight(u, np.array([[[1.0, 1.0, 0.5]]]))
+    assert np.allclose(w, [[[1.0, 0.25, 0.1]]])
+    with pytest.raises(InputError, match="floor_mm"):
+        relative_weight(u, np.ones((1, 1, 3)), floor_mm=0.0)

@@ -25,6 +25,14 @@ Coarse to fine: the parameter grid is refined in stages — label regions (two l
 blocks of ``k`` voxels → voxels — each stage started from the previous one's estimate; a stage
 with ``n`` parameters sets ``θ = P φ`` (``P`` piecewise constant) and its gradient is ``Pᵀ ∂J/∂θ``.
 
+**What the data determine.** E enters only through strain: voxels whose 8 corners are anchored
+(the hilum) do not strain at all, and stiff tissue embedded in soft tissue (the phantom's base,
+~2 kPa under ~0.3 kPa) strains little and moves with its surroundings, so the data bound its E
+mainly from below; there the estimate leans on the regulariser (toward its neighbours: too
+soft). On the quick phantom (1.25 mm mechanical truth, 5 mm inverse lattice) the median error is
+~6–9 % in the middle and apical thirds and ~28–35 % in the basal third (see
+``benchmarks/bench_inverse.py``). :func:`relative_weight` makes the small motions count.
+
 **Scale.** Displacements fix E only relative to the loads: doubling every load doubles E*.
 The estimate is reported with the loads it assumes (:attr:`ModulusEstimate.loads`), and a
 problem without a load is refused (:class:`NoLoadError`).
@@ -58,6 +66,7 @@ from voxlung.mechanics.solvers import SolveInfo, pcg
 
 __all__ = ["ModulusEstimate", "ModulusObjective", "NoLoadError", "InverseCase",
            "estimate_modulus", "make_inverse_case", "h1_regulariser", "tv_regulariser",
+           "relative_weight",
            "noise_level", "STAGES", "PRIOR_LOG_JUMP"]
 
 STAGES = ("regions", "blocks", "voxels")
@@ -103,6 +112,10 @@ class ModulusEstimate:
         The voxels whose E was estimated.
     noise_mm : float
         The data noise level estimated from the target (:func:`noise_level`), mm.
+    converged : bool
+        Every stage ended by L-BFGS-B's tolerance (not by ``maxiter``).
+    solver : dict
+        The linear solves: method, rtol, CG iterations in all, preconditioner refreshes.
     """
 
     E: np.ndarray
@@ -117,6 +130,7 @@ class ModulusEstimate:
     mask: np.ndarray | None = field(default=None, repr=False)
     noise_mm: float | None = None
     converged: bool | None = None
+    solver: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         """JSON-ready summary (no arrays; E summarised by its quantiles inside the mask)."""
@@ -130,7 +144,8 @@ class ModulusEstimate:
                 "history": _jsonable(self.history), "misfit_rms_mm": float(self.misfit_rms_mm),
                 "noise_mm": None if self.noise_mm is None else float(self.noise_mm),
                 "n_forward": int(self.n_forward), "n_adjoint": int(self.n_adjoint),
-                "time_s": float(self.time_s), "converged": self.converged}
+                "time_s": float(self.time_s), "converged": self.converged,
+                "solver": _jsonable(self.solver)}
 
 
 def _jsonable(x):
@@ -210,6 +225,28 @@ def noise_level(u, mask) -> float:
     v = lap[inner].ravel()
     mad = np.median(np.abs(v - np.median(v)))
     return float(1.4826 * mad / np.sqrt(42.0))
+
+
+def relative_weight(u_target, weight, *, floor_mm: float = 1.0) -> np.ndarray:
+    """A misfit weight that fits every voxel's motion relative to its size:
+    ``weight / max(|d|, floor_mm)``.
+
+    The plain misfit is dominated by the voxels that move most (the soft apex moves ~10× the
+    stiff base under a pleural pressure); dividing by ``|d|`` makes the small motions of stiff
+    tissue count too. ``floor_mm`` (mm) keeps nearly still voxels, whose ``|d|`` is mostly
+    noise, from taking over: use at least twice the displacement noise.
+
+    Parameters
+    ----------
+    u_target : ndarray ``grid.shape + (3,)``, mm
+    weight : ndarray ``grid.shape`` (bool or float), e.g. the mask or a confidence map
+    floor_mm : float
+        > 0, mm.
+    """
+    if not (np.isfinite(floor_mm) and floor_mm > 0):
+        raise InputError(f"floor_mm must be > 0 mm, got {floor_mm!r}")
+    mag = np.linalg.norm(np.nan_to_num(np.asarray(u_target, dtype=np.float64)), axis=-1)
+    return np.asarray(weight, dtype=np.float64) / np.maximum(mag, float(floor_mm))
 
 
 # =============================================================================== objective
@@ -792,7 +829,10 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
                             "c scales E* by c (the displacements are unchanged)")
     return ModulusEstimate(obj.E_full(theta), loads, reg_info, params, history, rms,
                            obj.n_forward, obj.n_adjoint, time.perf_counter() - t_start,
-                           mask=problem.mask.copy(), noise_mm=noise, converged=converged)
+                           mask=problem.mask.copy(), noise_mm=noise, converged=converged,
+                           solver={"method": method, "rtol": float(rtol),
+                                   "cg_iterations": obj.cg_iterations,
+                                   "preconditioner_refreshes": obj.n_refresh})
 
 
 # =============================================================================== cases
@@ -902,7 +942,8 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
                       peak_mm: float | None = 10.0, pleural_pressure_pa: float = -100.0,
                       support_stiffness: float = 0.5,
                       nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8,
-                      coarsen: int = 2, phantom_seed: int = 0, truth=None) -> InverseCase:
+                      coarsen: int = 2, phantom_seed: int = 0, truth=None,
+                      phantom=None) -> InverseCase:
     """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
 
     The same analytic geometry (two ellipsoid lungs, a hilum ball on each medial face; the toy
@@ -940,7 +981,8 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
         ``kind="phantom"`` only: the quick phantom (:func:`voxlung.phantom.make_phantom`,
         2.5 mm, E ~10 Pa at the apex to ~4 kPa at the base, a 20× stiffer tumour) with its
         mechanical truth (:func:`~voxlung.phantom.mechanical.mechanical_motion` on a ``refine``×
-        finer lattice, 15 mm peak; pass ``truth`` to re-use one); the inverse's lattice is the
+        finer lattice, 15 mm peak; pass ``truth`` and ``phantom`` to re-use them); the inverse's
+        lattice is the
         phantom grid downsampled by ``coarsen`` (5 mm by default), its data the block averages
         of the truth. ``shape``, ``spacing_mm``, ``peak_mm``, the pressure and the support are
         the mechanical truth's then (support 0.5 Pa/mm, ν 0.3).
@@ -956,7 +998,8 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     r = int(refine)
     if kind == "phantom":
         return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
-                             init_pa=init_pa, phantom_seed=phantom_seed, truth=truth)
+                             init_pa=init_pa, phantom_seed=phantom_seed, truth=truth,
+                             phantom=phantom)
     shape = tuple(int(n) for n in shape)
     h = float(spacing_mm)
     grid = VoxelGrid(shape, (h, h, h), origin=-(np.array(shape[::-1]) - 1) * h / 2)
@@ -1003,7 +1046,7 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
                        float(noise_mm), r, info, U_clean)
 
 
-def _phantom_case(*, refine, coarsen, noise_mm, seed, init_pa, phantom_seed, truth):
+def _phantom_case(*, refine, coarsen, noise_mm, seed, init_pa, phantom_seed, truth, phantom):
     from voxlung.phantom import make_phantom
     from voxlung.phantom.anatomy import lung_shape_masks
     from voxlung.phantom.mechanical import _block_mean, mechanical_motion
@@ -1011,7 +1054,7 @@ def _phantom_case(*, refine, coarsen, noise_mm, seed, init_pa, phantom_seed, tru
     if isinstance(coarsen, bool) or int(coarsen) != coarsen or int(coarsen) < 1:
         raise InputError(f"coarsen must be an integer >= 1, got {coarsen!r}")
     c = int(coarsen)
-    ph = make_phantom("quick", seed=phantom_seed)
+    ph = make_phantom("quick", seed=phantom_seed) if phantom is None else phantom
     t0 = time.perf_counter()
     if truth is None:
         with _blas_threads(1):
