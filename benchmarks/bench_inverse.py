@@ -32,7 +32,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import machine_info, measure, peak_rss_mb, print_table, target_row  # noqa: E402
 
-from voxlung.inverse import estimate_modulus, make_inverse_case, relative_weight  # noqa: E402
+from voxlung.inverse import (  # noqa: E402
+    estimate_modulus,
+    make_inverse_case,
+    prolong_modulus,
+    relative_weight,
+)
 from voxlung.io.jsonio import write_json  # noqa: E402
 
 ERROR_LIMIT = 0.10
@@ -141,15 +146,6 @@ def _error_table(case, E, phantom) -> dict:
     return out
 
 
-def _upsample(E_coarse, factor: int, mask, fill=None):
-    """A coarse E* repeated onto a ``factor``-times finer lattice (its start), Pa."""
-    f = int(factor)
-    E = np.repeat(np.repeat(np.repeat(E_coarse, f, 0), f, 1), f, 2)
-    ok = np.asarray(E_coarse) > 0
-    fill = float(np.exp(np.mean(np.log(E_coarse[ok])))) if fill is None else fill
-    return np.where(mask, np.where(E > 0, E, fill), 0.0)
-
-
 def _run_record(label, case, est, phantom, *, time_s, threads, extra=None):
     return {"protocol": label, "coarsen": case.info["coarsen"],
             "spacing_mm": float(case.problem.grid.spacing[0]),
@@ -198,7 +194,7 @@ def phantom_part(*, refine: int = 2, threads: int = 1, cache: Path | None = None
             runs.append(_run_record("5 mm", c2, e2, phantom, time_s=e2.time_s,
                                     threads=threads, extra=extra))
         t0 = time.perf_counter()
-        init = _upsample(e4.E, 2, c2.mask)
+        init = prolong_modulus(e4.E, 2, c2.mask)
         e42 = estimate_modulus(c2.problem, c2.u_target, weight=w(c2), regions=c2.regions,
                                init=init, stages=("voxels",), maxiter=fine_maxiter,
                                rtol=fine_rtol, **kw)

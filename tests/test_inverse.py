@@ -165,14 +165,27 @@ def cases():
     return {k: make_inverse_case(k, shape=RECOVERY) for k in ("two-regions", "gradient-nodule")}
 
 
+@pytest.fixture(scope="module")
+def estimated(cases):
+    """``estimated(kind, init, regularisation)``: the estimate on the noise-free case, computed
+    once per module."""
+    done = {}
+
+    def get(kind, init, reg="h1"):
+        if (kind, init, reg) not in done:
+            case = cases[kind]
+            done[kind, init, reg] = estimate_modulus(
+                case.problem, case.u_target, weight=case.weight, regions=case.regions,
+                init=init, maxiter=MAXITER, regularisation=reg)
+        return done[kind, init, reg]
+
+    return get
+
+
 @pytest.fixture(scope="module", params=["two-regions", "gradient-nodule"])
-def recovered(request, cases):
+def recovered(request, cases, estimated):
     """A case, and the estimates from uniform starts of 0.5 kPa and 5 kPa (noise-free data)."""
-    case = cases[request.param]
-    est = {init: estimate_modulus(case.problem, case.u_target, weight=case.weight,
-                                  regions=case.regions, init=init, maxiter=MAXITER)
-           for init in (500.0, 5000.0)}
-    return case, est
+    return cases[request.param], {init: estimated(request.param, init) for init in (500.0, 5000.0)}
 
 
 def test_recovery_without_inverse_crime(recovered):
@@ -231,3 +244,31 @@ def test_relative_weight_divides_by_the_motion_with_a_floor():
     assert np.allclose(w, [[[1.0, 0.25, 0.1]]])
     with pytest.raises(InputError, match="floor_mm"):
         relative_weight(u, np.ones((1, 1, 3)), floor_mm=0.0)
+
+
+def test_tv_recovers_piecewise_constant_regions_sharper_than_h1(cases, estimated):
+    """On the two-region truth (1 kPa above, 3 kPa below a plane) the TV regulariser keeps the
+    jump: median error ≤ 5 % (measured 1.7 %), below H¹'s on the same data (measured 3.7 %)."""
+    case = cases["two-regions"]
+    err = {}
+    for reg in ("tv", "h1"):
+        est = estimated("two-regions", 500.0, reg)
+        assert est.regularisation["kind"] == reg
+        err[reg] = float(np.median(case.relative_error(est.E)))
+    assert err["tv"] <= 0.05
+    assert err["tv"] < err["h1"]
+
+
+def test_prolong_modulus_repeats_coarse_voxels():
+    """A 2 × 1 × 1 coarse E onto a 4 × 2 × 2 lattice: each coarse value fills its 8 sub-voxels
+    inside the mask (0 outside; a fine voxel under a coarse 0 gets the geometric mean)."""
+    from voxlung.inverse import prolong_modulus
+
+    Ec = np.array([[[100.0]], [[0.0]]])
+    mask = np.ones((4, 2, 2), dtype=bool)
+    mask[0, 0, 0] = False
+    E = prolong_modulus(Ec, 2, mask)
+    assert E[0, 0, 0] == 0.0 and np.all(E[:2][mask[:2]] == 100.0)
+    assert np.allclose(E[2:], 100.0)
+    with pytest.raises(InputError, match="fine shape"):
+        prolong_modulus(Ec, 3, mask)

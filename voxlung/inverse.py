@@ -66,7 +66,7 @@ from voxlung.mechanics.solvers import SolveInfo, pcg
 
 __all__ = ["ModulusEstimate", "ModulusObjective", "NoLoadError", "InverseCase",
            "estimate_modulus", "make_inverse_case", "h1_regulariser", "tv_regulariser",
-           "relative_weight",
+           "relative_weight", "prolong_modulus",
            "noise_level", "STAGES", "PRIOR_LOG_JUMP"]
 
 STAGES = ("regions", "blocks", "voxels")
@@ -247,6 +247,25 @@ def relative_weight(u_target, weight, *, floor_mm: float = 1.0) -> np.ndarray:
         raise InputError(f"floor_mm must be > 0 mm, got {floor_mm!r}")
     mag = np.linalg.norm(np.nan_to_num(np.asarray(u_target, dtype=np.float64)), axis=-1)
     return np.asarray(weight, dtype=np.float64) / np.maximum(mag, float(floor_mm))
+
+
+def prolong_modulus(E_coarse, factor: int, mask) -> np.ndarray:
+    """A modulus on a lattice ``factor`` times coarser (:meth:`VoxelGrid.downsample`) repeated
+    onto the fine lattice, to start :func:`estimate_modulus` there (e.g. a 10 mm estimate
+    starting a ``stages=("voxels",)`` run on 5 mm). Fine mask voxels whose coarse voxel has no
+    modulus get the coarse estimate's geometric mean; 0 outside ``mask``. Pa."""
+    Ec = np.asarray(E_coarse, dtype=np.float64)
+    f = int(factor)
+    mask = np.asarray(mask, dtype=bool)
+    if f < 1 or tuple(n * f for n in Ec.shape) != mask.shape:
+        raise InputError(f"E_coarse {Ec.shape} times {factor} is not the fine shape "
+                         f"{mask.shape}")
+    ok = Ec > 0
+    if not ok.any():
+        raise InputError("E_coarse has no positive modulus")
+    E = np.repeat(np.repeat(np.repeat(Ec, f, 0), f, 1), f, 2)
+    fill = float(np.exp(np.mean(np.log(Ec[ok]))))
+    return np.where(mask, np.where(E > 0, E, fill), 0.0)
 
 
 # =============================================================================== objective
