@@ -118,11 +118,17 @@ def test_bad_inputs_are_named_before_any_solve(small_case):
 
 def test_no_load_is_refused_with_the_scale_explanation(small_case):
     """Without a pleural pressure (or any other load) the estimate is refused: the message
-    says that displacements fix E only up to a scale."""
+    says that displacements fix E only up to a scale. Gravity alone (a drained scene's body
+    force) is a load."""
     p = dataclasses.replace(small_case.problem, pleural_pressure=0.0)
     with pytest.raises(NoLoadError, match="only up to a scale"):
         estimate_modulus(p, small_case.u_target)
     assert issubclass(NoLoadError, InputError)
+    # gravity alone is a load: the estimate runs and reports it
+    g = dataclasses.replace(p, density=250.0, gravity=(0.0, 9.81, 0.0))
+    est = estimate_modulus(g, small_case.u_target, stages=("regions",), maxiter=1)
+    assert est.loads["gravity_m_s2"] == [0.0, 9.81, 0.0]
+    assert est.loads["density_kg_m3_mean"] == pytest.approx(250.0)
 
 
 def test_estimate_reports_loads_regularisation_stages_and_history(small_case):
