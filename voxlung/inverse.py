@@ -29,9 +29,11 @@ with ``n`` parameters sets ``θ = P φ`` (``P`` piecewise constant) and its grad
 (the hilum) do not strain at all, and stiff tissue embedded in soft tissue (the phantom's base,
 ~2 kPa under ~0.3 kPa) strains little and moves with its surroundings, so the data bound its E
 mainly from below; there the estimate leans on the regulariser (toward its neighbours: too
-soft). On the quick phantom (1.25 mm mechanical truth, 5 mm inverse lattice) the median error is
-~6–9 % in the middle and apical thirds and ~28–35 % in the basal third (see
-``benchmarks/bench_inverse.py``). :func:`relative_weight` makes the small motions count.
+soft). On the quick phantom (1.25 mm mechanical truth, 5 mm inverse lattice, measured with
+``benchmarks/bench_inverse.py``) the median relative error is 6–9 % in the middle and apical
+thirds and 28–35 % in the basal third with the partial-volume weight (10.2–10.5 % overall);
+:func:`relative_weight`, which makes the small motions count, brings it to 5–7 %, 20–25 % and
+8.2–8.6 % overall.
 
 **Scale.** Displacements fix E only relative to the loads: doubling every load doubles E*.
 The estimate is reported with the loads it assumes (:attr:`ModulusEstimate.loads`), and a
