@@ -118,21 +118,31 @@ def test_bad_inputs_are_named_before_any_solve(small_case):
 
 def test_no_load_is_refused_with_the_scale_explanation(small_case):
     """Without a pleural pressure (or any other load) the estimate is refused: the message
-    says that displacements fix E only up to a scale."""
+    says that displacements fix E only up to a scale. Gravity alone (a drained scene's body
+    force) is a load."""
     p = dataclasses.replace(small_case.problem, pleural_pressure=0.0)
     with pytest.raises(NoLoadError, match="only up to a scale"):
         estimate_modulus(p, small_case.u_target)
     assert issubclass(NoLoadError, InputError)
+    # gravity alone is a load: the estimate runs and reports it
+    g = dataclasses.replace(p, density=250.0, gravity=(0.0, 9.81, 0.0))
+    est = estimate_modulus(g, small_case.u_target, stages=("regions",), maxiter=1)
+    assert est.loads["gravity_m_s2"] == [0.0, 9.81, 0.0]
+    assert est.loads["density_kg_m3_mean"] == pytest.approx(250.0)
 
 
 def test_estimate_reports_loads_regularisation_stages_and_history(small_case):
     """The estimate carries what it assumed and did: the loads (pleural pressure), the
     regulariser and its rule, the stages run with their parameter counts, one history record
-    per iteration, and a JSON-ready summary; E keeps the problem's value outside the mask."""
+    per iteration (also handed to a progress callable), and a JSON-ready summary; E keeps the
+    problem's value outside the mask."""
     import json
 
+    seen = []
     est = estimate_modulus(small_case.problem, small_case.u_target, regions=small_case.regions,
-                           maxiter=3)
+                           maxiter=3, progress=seen.append)
+    assert seen == est.history  # a callable progress receives each record as it is made
+    assert est.solver["cg_iterations"] > 0 and est.solver["preconditioner_refreshes"] >= 1
     assert est.loads["pleural_pressure_pa"] == pytest.approx(small_case.info["pleural_pressure_pa"])
     assert est.loads["pleural_pressure_pa"] < 0
     assert est.regularisation["kind"] == "h1" and est.regularisation["weight"] > 0
@@ -161,14 +171,27 @@ def cases():
     return {k: make_inverse_case(k, shape=RECOVERY) for k in ("two-regions", "gradient-nodule")}
 
 
+@pytest.fixture(scope="module")
+def estimated(cases):
+    """``estimated(kind, init, regularisation)``: the estimate on the noise-free case, computed
+    once per module."""
+    done = {}
+
+    def get(kind, init, reg="h1"):
+        if (kind, init, reg) not in done:
+            case = cases[kind]
+            done[kind, init, reg] = estimate_modulus(
+                case.problem, case.u_target, weight=case.weight, regions=case.regions,
+                init=init, maxiter=MAXITER, regularisation=reg)
+        return done[kind, init, reg]
+
+    return get
+
+
 @pytest.fixture(scope="module", params=["two-regions", "gradient-nodule"])
-def recovered(request, cases):
+def recovered(request, cases, estimated):
     """A case, and the estimates from uniform starts of 0.5 kPa and 5 kPa (noise-free data)."""
-    case = cases[request.param]
-    est = {init: estimate_modulus(case.problem, case.u_target, weight=case.weight,
-                                  regions=case.regions, init=init, maxiter=MAXITER)
-           for init in (500.0, 5000.0)}
-    return case, est
+    return cases[request.param], {init: estimated(request.param, init) for init in (500.0, 5000.0)}
 
 
 def test_recovery_without_inverse_crime(recovered):
@@ -212,3 +235,46 @@ def test_recovery_with_displacement_noise(kind, cases):
                            maxiter=MAXITER)
     assert np.median(case.relative_error(est.E)) <= 0.25
     assert est.noise_mm == pytest.approx(0.5, rel=0.1)
+
+
+def test_relative_weight_divides_by_the_motion_with_a_floor():
+    """``relative_weight``: weight / max(|d|, floor) — a voxel moving 4 mm counts a quarter of
+    one moving ≤ 1 mm; a bad floor is refused."""
+    from voxlung.inverse import relative_weight
+
+    u = np.zeros((1, 1, 3, 3))
+    u[0, 0, 0] = (0.0, 0.0, 0.2)
+    u[0, 0, 1] = (0.0, 4.0, 0.0)
+    u[0, 0, 2] = (3.0, 0.0, 4.0)
+    w = relative_weight(u, np.array([[[1.0, 1.0, 0.5]]]))
+    assert np.allclose(w, [[[1.0, 0.25, 0.1]]])
+    with pytest.raises(InputError, match="floor_mm"):
+        relative_weight(u, np.ones((1, 1, 3)), floor_mm=0.0)
+
+
+def test_tv_recovers_piecewise_constant_regions_sharper_than_h1(cases, estimated):
+    """On the two-region truth (1 kPa above, 3 kPa below a plane) the TV regulariser keeps the
+    jump: median error ≤ 5 % (measured 1.7 %), below H¹'s on the same data (measured 3.7 %)."""
+    case = cases["two-regions"]
+    err = {}
+    for reg in ("tv", "h1"):
+        est = estimated("two-regions", 500.0, reg)
+        assert est.regularisation["kind"] == reg
+        err[reg] = float(np.median(case.relative_error(est.E)))
+    assert err["tv"] <= 0.05
+    assert err["tv"] < err["h1"]
+
+
+def test_prolong_modulus_repeats_coarse_voxels():
+    """A 2 × 1 × 1 coarse E onto a 4 × 2 × 2 lattice: each coarse value fills its 8 sub-voxels
+    inside the mask (0 outside; a fine voxel under a coarse 0 gets the geometric mean)."""
+    from voxlung.inverse import prolong_modulus
+
+    Ec = np.array([[[100.0]], [[0.0]]])
+    mask = np.ones((4, 2, 2), dtype=bool)
+    mask[0, 0, 0] = False
+    E = prolong_modulus(Ec, 2, mask)
+    assert E[0, 0, 0] == 0.0 and np.all(E[:2][mask[:2]] == 100.0)
+    assert np.allclose(E[2:], 100.0)
+    with pytest.raises(InputError, match="fine shape"):
+        prolong_modulus(Ec, 3, mask)
