@@ -122,6 +122,8 @@ def _bad(kind, case, tmp_path):
         over["--gravity"] = True
     elif kind == "density":
         over["--density"] = "-3"
+    elif kind == "relative_weight":
+        over["--relative-weight"] = "0"
     elif kind == "threads":
         over["--threads"] = "0"
     elif kind == "stages":
@@ -144,6 +146,7 @@ def _bad(kind, case, tmp_path):
     ("density", "--density"),
     ("stages", "--stages"),
     ("threads", "--threads"),
+    ("relative_weight", "--relative-weight"),
     ("output_is_input", "one of the inputs"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsys):
@@ -157,7 +160,8 @@ def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsy
 
 
 def test_default_stages_with_weight_on_finer_data(tmp_path):
-    """All three stages (regions → blocks → voxels) and a --weight image, on data from a
+    """All three stages (regions → blocks → voxels), a --weight image made relative to the
+    motion (--relative-weight), on data from a
     twice finer lattice (no inverse crime): a sensible E (median relative error ≤ 25 %)."""
     c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=2)
     g = c.problem.grid
@@ -171,7 +175,7 @@ def test_default_stages_with_weight_on_finer_data(tmp_path):
     write_image(tmp_path / "w.nii.gz", c.weight, g)
     out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
     argv = _args(files, out, **{"--stages": "regions,blocks,voxels", "--json": rep,
-                                "--weight": tmp_path / "w.nii.gz"})
+                                "--weight": tmp_path / "w.nii.gz", "--relative-weight": "1"})
     assert main(argv) == 0
     E, _ = read_image(out)
     assert np.median(c.relative_error(E)) <= 0.25

@@ -21,7 +21,8 @@ otherwise):
 * ``--regions`` (optional): a label image; the first parameter grid has one modulus per label
   present in the mask (lungs, lobes). Default: the mask's connected components.
 * ``--weight`` (optional): a per-voxel weight of the misfit (e.g. the registration confidence
-  τ of ``voxlung register --confidence``), ≥ 0.
+  τ of ``voxlung register --confidence``), ≥ 0; ``--relative-weight FLOOR_MM`` divides it by
+  ``max(|u|, FLOOR_MM)`` so that small motions (the stiff base's) count as much as large ones.
 
 The load fixes the scale. Displacements determine E only relative to the loads (twice the
 pressure, twice the E), so a load is required and the report states it:
@@ -83,6 +84,10 @@ def add_commands(subparsers) -> None:
                    help="chest-wall support: normal springs on the pleura, Pa/mm")
     p.add_argument("--regions", help="label image of the first parameter grid's regions")
     p.add_argument("--weight", help="per-voxel misfit weight image (e.g. confidence τ), >= 0")
+    p.add_argument("--relative-weight", type=float, metavar="FLOOR_MM",
+                   help="fit each voxel's motion relative to its size: weight / max(|u|, "
+                        "FLOOR_MM) (lets the stiff base's small motions count; FLOOR_MM at "
+                        "least twice the displacement noise, e.g. 1)")
     p.add_argument("--init", type=float, default=1000.0, metavar="E0",
                    help="starting modulus, Pa (default 1000)")
     p.add_argument("--bounds", type=float, nargs=2, default=(1.0, 1e6), metavar=("LOW", "HIGH"),
@@ -179,6 +184,9 @@ def _check_numbers(args) -> None:
         raise InputError(f"--block {args.block}: must be >= 1 voxel")
     if args.maxiter < 1:
         raise InputError(f"--maxiter {args.maxiter}: must be >= 1")
+    if args.relative_weight is not None and not (np.isfinite(args.relative_weight)
+                                                 and args.relative_weight > 0):
+        raise InputError(f"--relative-weight {args.relative_weight}: the floor must be > 0 mm")
     if args.threads is not None and args.threads < 1:
         raise InputError(f"--threads {args.threads}: must be >= 1")
     if not (np.isfinite(args.rtol) and 0 < args.rtol < 1):
@@ -293,6 +301,11 @@ def run_estimate_modulus(args) -> int:
         weight = np.asarray(weight, dtype=np.float64)
         if np.any(weight < 0):
             raise InputError(f"--weight {args.weight} has negative values; weights are >= 0")
+    if args.relative_weight is not None:
+        from voxlung.inverse import relative_weight
+
+        weight = relative_weight(u, mask if weight is None else weight,
+                                 floor_mm=float(args.relative_weight))
     density = None
     if args.ct:
         from voxlung.pipeline import hu_to_density
@@ -353,7 +366,8 @@ def run_estimate_modulus(args) -> int:
                               "stages": list(stages), "block": args.block,
                               "regularisation": args.regularisation,
                               "reg_weight": reg_weight, "maxiter": args.maxiter,
-                              "rtol": args.rtol, "threads": args.threads},
+                              "rtol": args.rtol, "threads": args.threads,
+                              "relative_weight_floor_mm": args.relative_weight},
                   "grid": grid.as_dict(), "anchored_voxels": int(anchors.sum()),
                   "lung_voxels": int(mask.sum()), "notes": notes}
         to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
