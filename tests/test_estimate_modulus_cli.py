@@ -161,8 +161,8 @@ def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsy
 
 def test_default_stages_with_weight_on_finer_data(tmp_path):
     """All three stages (regions → blocks → voxels), a --weight image made relative to the
-    motion (--relative-weight), on data from a
-    twice finer lattice (no inverse crime): a sensible E (median relative error ≤ 25 %)."""
+    motion (--relative-weight), on data from a twice finer lattice (no inverse crime): a
+    sensible E (median relative error ≤ 25 %)."""
     c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=2)
     g = c.problem.grid
     files = {"mask": tmp_path / "mask.nii.gz", "u": tmp_path / "u.nii.gz",
