@@ -28,6 +28,7 @@ __all__ = [
     "robust_data_weights", "robust_data_weights_ref",
     "tv_diffusivity", "tv_diffusivity_ref",
     "jacobian_det", "jacobian_det_ref",
+    "median_flow", "median_flow_ref",
 ]
 
 
@@ -523,3 +524,69 @@ def jacobian_det_ref(u, sx, sy, sz):
     # A[..., c, d] = d u_c / d x_d
     A = np.stack([_grad_ref(u[..., c], sx, sy, sz) for c in range(3)], axis=-2)
     return np.linalg.det(A + np.eye(3)).astype(u.dtype)
+
+
+# ------------------------------------------------------------ compartment-wise median
+@njit(parallel=True, cache=True)
+def median_flow(u, labels, out):
+    """3 × 3 × 3 median of each flow component over the neighbours of the *same label*.
+
+    The outlier guard of the warping loop ("Secrets of optical flow", Sun et al. 2010): a
+    voxel whose flow disagrees with its neighbourhood (a jump of tens of mm in a textureless
+    airway lumen) takes the neighbourhood's median, while a jump across a label boundary
+    (sliding at the pleura) is kept because the two sides never mix. With an even count the
+    mean of the two middle values is taken.
+
+    Parameters
+    ----------
+    u : (nz, ny, nx, 3) float flow (read)
+    labels : (nz, ny, nx) uint8 compartments
+    out : (nz, ny, nx, 3) float, written (must not alias ``u``)
+    """
+    nz, ny, nx = labels.shape
+    for k in prange(nz):
+        buf = np.empty(27, dtype=u.dtype)
+        for j in range(ny):
+            for i in range(nx):
+                la = labels[k, j, i]
+                for c in range(3):
+                    n = 0
+                    for dk in range(-1, 2):
+                        kk = k + dk
+                        if kk < 0 or kk >= nz:
+                            continue
+                        for dj in range(-1, 2):
+                            jj = j + dj
+                            if jj < 0 or jj >= ny:
+                                continue
+                            for di in range(-1, 2):
+                                ii = i + di
+                                if ii < 0 or ii >= nx or labels[kk, jj, ii] != la:
+                                    continue
+                                buf[n] = u[kk, jj, ii, c]
+                                n += 1
+                    s = np.sort(buf[:n])
+                    if n % 2 == 1:
+                        out[k, j, i, c] = s[n // 2]
+                    else:
+                        out[k, j, i, c] = 0.5 * (s[n // 2 - 1] + s[n // 2])
+
+
+def median_flow_ref(u, labels):
+    """NumPy twin of :func:`median_flow` (loops over the 27 offsets, NaN for other labels)."""
+    nz, ny, nx = labels.shape
+    stack = np.full((27,) + u.shape, np.nan)
+    lab = labels.astype(np.int64)
+    pad_u = np.pad(u.astype(np.float64), ((1, 1), (1, 1), (1, 1), (0, 0)),
+                   constant_values=np.nan)
+    pad_l = np.pad(lab, 1, constant_values=-1)
+    n = 0
+    for dk in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for di in (-1, 0, 1):
+                sl = (slice(1 + dk, 1 + dk + nz), slice(1 + dj, 1 + dj + ny),
+                      slice(1 + di, 1 + di + nx))
+                same = (pad_l[sl] == lab)[..., None]
+                stack[n] = np.where(same, pad_u[sl], np.nan)
+                n += 1
+    return np.nanmedian(stack, axis=0).astype(u.dtype)

@@ -183,3 +183,21 @@ def test_nan_coordinates_never_index_out_of_range_with_bounds_checking(tmp_path)
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]
+
+
+def test_median_flow_matches_twin(rng, dtype):
+    """Compartment-wise 3³ median (the outlier guard): kernel and twin agree, and a lone
+    outlier is removed while a jump across a label boundary survives."""
+    u = rng.standard_normal(SHAPE + (3,)).astype(dtype)
+    labels = (rng.random(SHAPE) > 0.5).astype(np.uint8)
+    out = np.empty_like(u)
+    K.median_flow(u, labels, out)
+    assert np.max(np.abs(out - K.median_flow_ref(u, labels))) < _tol(dtype)
+    v = np.zeros(SHAPE + (3,), dtype)
+    v[2, 3, 3, 2] = 40.0  # a 40 mm jump of one voxel
+    lab = np.zeros(SHAPE, np.uint8)
+    lab[:, :, 4:] = 1
+    v[:, :, 4:, 0] = 5.0  # sliding: the other compartment moves 5 mm along x
+    K.median_flow(v, lab, out)
+    assert out[2, 3, 3, 2] == 0.0
+    assert np.all(out[:, :, 4:, 0] == 5.0) and np.all(out[:, :, :4, 0] == 0.0)

@@ -21,7 +21,7 @@ from voxlung.io.outputs import check_output_file
 
 BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.py",
               "phantom": "bench_phantom.py", "scenes": "bench_scenes.py",
-              "fusion": "bench_fusion.py"}
+              "fusion": "bench_fusion.py", "registration-eval": "registration_eval.py"}
 
 
 def benchmarks_dir() -> Path:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from scipy import ndimage
 
 from voxlung.grid import VoxelGrid
 from voxlung.kernels import registration as _k
@@ -35,11 +36,36 @@ from voxlung.kernels import registration as _k
 PARALLEL_MIN_VOXELS = 1 << 15
 
 
+def local_density_ratio(F: np.ndarray, Mw: np.ndarray, valid: np.ndarray, region: np.ndarray,
+                        grid: VoxelGrid, *, sigma_mm: float = 12.0,
+                        lo: float = 0.02, hi: float = 0.6, clip: float = 2.0) -> np.ndarray:
+    """Smooth multiplicative correction ``c`` with ``c · Mw ≈ F`` in ``region`` (1 elsewhere).
+
+    ``c = G_σ * (F w) / G_σ * (Mw w)``, ``w`` = valid parenchyma-range voxels of both images
+    (``lo < F, Mw < hi`` on the density scale of :func:`normalize_intensities` "hu": air 0,
+    water 1), so vessels, airway lumen and chest wall do not bias the local means. For lung
+    that inflates, ``HU + 1000`` scales with ``1/J`` and ``c`` estimates that smooth ``J``
+    from the images themselves (no feedback from the flow's own Jacobian, which is what made
+    the lagged mass-preserving term fold). Clipped to ``[1/clip, clip]``.
+    """
+    sig = sigma_mm / grid.spacing_zyx
+    w = (region & (valid > 0) & (F > lo) & (F < hi) & (Mw > lo) & (Mw < hi)).astype(F.dtype)
+    num = ndimage.gaussian_filter(F * w, sig, mode="nearest")
+    den = ndimage.gaussian_filter(Mw * w, sig, mode="nearest")
+    cnt = ndimage.gaussian_filter(w, sig, mode="nearest")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.where((cnt > 0.05) & (den > 1e-6), num / den, 1.0)
+    c = np.clip(c, 1.0 / clip, clip)
+    return np.where(region, c, 1.0).astype(F.dtype)
+
+
 def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 labels: np.ndarray, *, alpha: float, warps: int, iterations: int,
                 model: str = "quadratic", slide: float = 1.0, omega: float = 1.8,
                 mass_preserving: bool = False, eps_data: float = 0.02,
-                eps_smooth: float = 0.05, lag_every: int = 10) -> np.ndarray:
+                eps_smooth: float = 0.05, lag_every: int = 10, density: str = "none",
+                density_sigma_mm: float = 12.0, median: bool = False,
+                data_norm: float = 0.0, region: np.ndarray | None = None) -> np.ndarray:
     """Refine flow ``u`` (``grid.shape + (3,)``, mm, lattice frame) on one level, in place.
 
     Parameters
@@ -62,6 +88,20 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
         Charbonnier ε of the robust data term (image units) and of TV (strain), ``model="tv"``.
     lag_every : int
         Sweeps between updates of the lagged robust weights (``model="tv"``).
+    density : {"none", "local"}
+        ``"local"``: before each linearisation the warped moving image is multiplied, inside
+        ``region``, by the smooth local density ratio of :func:`local_density_ratio`.
+    density_sigma_mm : float
+        Its Gaussian window σ, mm.
+    median : bool
+        After each warp replace the flow by its compartment-wise 3³ median
+        (:func:`voxlung.kernels.registration.median_flow`): the outlier guard.
+    data_norm : float
+        ζ (mm⁻¹) > 0 normalises the data term, weight ``ζ² / (|g|² + ζ²)``: strong edges
+        (pleura, vessel walls) stop dominating the parenchyma's texture (demons-like).
+    region : bool ndarray, optional
+        Where the density ratio applies (the lungs); default ``labels == 1`` if any, else
+        everywhere.
     """
     if model not in ("quadratic", "tv"):
         raise ValueError(f"model must be 'quadratic' or 'tv', got {model!r}")
@@ -75,6 +115,11 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     tv = model == "tv"
     diff = np.empty_like(F) if tv else np.ones((1, 1, 1), dtype=dtype)
     ax, ay, az = (alpha / sx**2, alpha / sy**2, alpha / sz**2)
+    if density not in ("none", "local"):
+        raise ValueError(f"density must be 'none' or 'local', got {density!r}")
+    if region is None:
+        region = labels > 0 if labels.any() else np.ones(F.shape, bool)
+    med = np.empty_like(u) if median else None
     threads = numba.get_num_threads()
     if F.size < PARALLEL_MIN_VOXELS:
         numba.set_num_threads(1)
@@ -85,19 +130,28 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 _k.jacobian_det(u, sx, sy, sz, b)
                 np.clip(b, 0.25, 4.0, out=b)
                 Mw *= b
+            if density == "local":
+                Mw *= local_density_ratio(F, Mw, valid, region, grid,
+                                          sigma_mm=density_sigma_mm)
             _k.data_terms(F, Mw, valid, u, sx, sy, sz, g, b)
             if not tv:
                 np.copyto(wd, valid, casting="unsafe")
+                if data_norm > 0:
+                    z2 = dtype.type(data_norm * data_norm)
+                    wd *= z2 / (np.einsum("...i,...i->...", g, g) + z2)
                 _k.sor_flow(u, g, b, wd, labels, diff, False, ax, ay, az, slide, omega,
                             iterations)
-                continue
-            done = 0
-            while done < iterations:
-                n = min(lag_every, iterations - done)
-                _k.robust_data_weights(g, b, u, valid, eps_data, wd)
-                _k.tv_diffusivity(u, sx, sy, sz, eps_smooth, diff)
-                _k.sor_flow(u, g, b, wd, labels, diff, True, ax, ay, az, slide, omega, n)
-                done += n
+            else:
+                done = 0
+                while done < iterations:
+                    n = min(lag_every, iterations - done)
+                    _k.robust_data_weights(g, b, u, valid, eps_data, wd)
+                    _k.tv_diffusivity(u, sx, sy, sz, eps_smooth, diff)
+                    _k.sor_flow(u, g, b, wd, labels, diff, True, ax, ay, az, slide, omega, n)
+                    done += n
+            if median:
+                _k.median_flow(u, labels, med)
+                u[...] = med
     finally:
         numba.set_num_threads(threads)
     return u

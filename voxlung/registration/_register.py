@@ -200,10 +200,15 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
     return (np.ascontiguousarray(F, dtype=dtype), np.ascontiguousarray(M, dtype=dtype), method)
 
 
+#: options a preset may set beyond the pyramid counts, with their values when it does not
+_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0}
+
+
 def _resolve(preset: str, **overrides) -> dict:
     if preset not in PRESETS:
         raise InputError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    opts = dict(PRESETS[preset])
+    opts = dict(_METHOD_DEFAULTS)
+    opts.update(PRESETS[preset])
     opts.update({k: v for k, v in overrides.items() if v is not None})
     for key in ("levels", "warps", "iterations"):
         if int(opts[key]) < 1:
@@ -214,6 +219,12 @@ def _resolve(preset: str, **overrides) -> dict:
     if opts["model"] not in ("quadratic", "tv"):
         raise InputError(f"model must be 'quadratic' or 'tv', got {opts['model']!r}")
     opts["finest_level"] = int(min(max(opts["finest_level"], 0), opts["levels"] - 1))
+    if opts["density"] not in ("none", "local"):
+        raise InputError(f"density must be 'none' or 'local', got {opts['density']!r}")
+    opts["median"] = bool(opts["median"])
+    if not (np.isfinite(opts["data_norm"]) and opts["data_norm"] >= 0):
+        raise InputError(f"data_norm must be a finite number >= 0, got {opts['data_norm']}")
+    opts["data_norm"] = float(opts["data_norm"])
     return opts
 
 
@@ -226,7 +237,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
              slide_weight: float = 0.0, normalize: str = "auto", mass_preserving: bool = False,
              omega: float = 1.8, min_size: int = 8, dtype=np.float32,
              inverse_consistency: bool = False, fixed_landmarks=None, moving_landmarks=None,
-             diagnostics: bool = True, progress=None) -> RegistrationResult:
+             diagnostics: bool = True, progress=None, density: str | None = None,
+             median: bool | None = None, data_norm: float | None = None
+             ) -> RegistrationResult:
     """Deformable registration of two CT volumes by multiresolution variational optical flow.
 
     Finds ``u`` on the fixed grid such that ``moving(X + u(X)) ≈ fixed(X)``: a Gaussian
@@ -331,7 +344,8 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     if not 0.0 <= slide_weight <= 1.0:
         raise InputError(f"slide_weight must lie in [0, 1], got {slide_weight}")
     opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
-                    model=model, finest_level=finest_level)
+                    model=model, finest_level=finest_level, density=density, median=median,
+                    data_norm=data_norm)
     if mask is not None:
         if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
             try:
@@ -364,7 +378,8 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
                      iterations=opts["iterations"], model=opts["model"],
                      slide=(slide_weight if sliding else 1.0), omega=omega,
-                     mass_preserving=mass_preserving)
+                     mass_preserving=mass_preserving, density=opts["density"],
+                     median=opts["median"], data_norm=opts["data_norm"])
     u_lat, level_info = coarse_to_fine(F, M, g, labels, solver, levels=opts["levels"],
                                        min_size=min_size, finest_level=opts["finest_level"],
                                        progress=progress)

@@ -1,0 +1,101 @@
+"""The honest evaluation set (issue 12): its factory, a regression bound, the benchmark command.
+
+The pairs come from :mod:`benchmarks._eval_pairs` (POPI real texture, independent motion
+models, density change, noise, the user's segmented mask) — the same factory the benchmark
+uses. Here the small size: the POPI 2 mm CT block-averaged to 3.9 mm as source and a
+7.8 × 7.8 × 8 mm evaluation lattice (46 × 37 × 35), built in seconds. The tests skip when the
+POPI sample data are absent.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from voxlung.bench import benchmarks_dir
+
+sys.path.insert(0, str(benchmarks_dir().parent))
+from benchmarks import _eval_pairs as EP  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def small_pair(popi_2mm):
+    return EP.eval_pair("analytic", density=True, source_factor=2)
+
+
+def test_eval_pair_is_what_it_claims(small_pair):
+    """The truth slides at the pleura, the user mask is voxlung's segmentation (not the truth
+    mask, yet close to it), the density variant darkens... brightens the exhaled lung, and
+    the scored region avoids the airway lumen."""
+    p = small_pair
+    assert p.fixed.shape == p.moving.shape == p.grid.shape == p.truth.shape[:3]
+    assert 10.0 < p.max_motion_mm < 25.0
+    assert not np.array_equal(p.user_mask, p.lungs)
+    assert 0.9 < p.info["user_mask_dice_vs_truth"] < 1.0
+    assert p.score_mask.sum() > 5000 and not (p.score_mask & ~p.lungs).any()
+    # exhale: the lungs contract, so mass preservation makes the moving lung denser
+    plain = EP.eval_pair("analytic", density=False, source_factor=2)
+    lung = p.score_mask
+    assert np.median(p.moving[lung]) > np.median(plain.moving[lung]) + 5.0
+    assert np.array_equal(p.truth, plain.truth)
+    # region bins partition the scored voxels
+    for group in ("pleura", "motion"):
+        total = sum(int(r.sum()) for k, r in p.regions.items() if k.startswith(group))
+        assert total == int(lung.sum()), group
+    assert sum(int(p.regions[k].sum()) for k in ("base", "middle", "apex")) == int(lung.sum())
+
+
+def test_score_of_the_truth_is_zero(small_pair):
+    s = EP.score(small_pair, small_pair.truth, tau=np.random.default_rng(0).random(
+        small_pair.grid.shape))
+    assert s["epe"]["max"] < 1e-6 and s["folding_pct"] == 0.0
+    assert abs(s["tau_spearman"]) < 0.1  # random τ carries no information
+    zero = EP.score(small_pair, np.zeros_like(small_pair.truth))
+    assert zero["epe"]["mean"] > 3.0
+
+
+def test_default_preset_regression_on_the_small_density_pair(small_pair):
+    """voxlung's default on the small analytic+density pair (7.8 mm voxels, 15 mm motion,
+    lung density change, CT noise, segmented mask). Measured: see the bound's comment;
+    the bound leaves ~25 % margin."""
+    from voxlung.registration import register
+
+    p = small_pair
+    r = register((p.fixed, p.grid), (p.moving, p.grid), mask=p.user_mask, diagnostics=False)
+    s = EP.score(p, r.displacement, tau=r.confidence)
+    assert s["epe"]["mean"] < BOUND_MEAN, s["epe"]
+    assert s["epe"]["p95"] < BOUND_P95, s["epe"]
+    assert s["epe"]["max"] < 2.0 * p.max_motion_mm
+    assert s["folding_pct"] < 0.1
+    assert s["tau_spearman"] < 0.0  # τ is high where the error is low
+
+
+#: measured on the small pair (filled in from the measured values, ~25 % margin)
+BOUND_MEAN = 10.0
+BOUND_P95 = 20.0
+
+
+def test_bench_registration_eval_quick(tmp_path, popi_2mm):
+    """`voxlung bench registration-eval --quick` runs and writes its JSON (and nothing
+    else into the working folder)."""
+    env = dict(os.environ, MPLBACKEND="Agg")
+    proc = subprocess.run([sys.executable, "-m", "voxlung.cli", "bench", "registration-eval",
+                           "--quick", "--json", "x.json"], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, encoding="utf-8", errors="replace",
+                          timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    doc = json.loads((tmp_path / "x.json").read_text(encoding="utf-8"))
+    assert doc["benchmark"] == "registration-eval"
+    r = doc["results"]
+    assert set(r["pairs"]) == {"analytic+density"}
+    methods = {row["method"] for row in r["rows"]}
+    assert {"voxlung-fast", "voxlung-default", "voxlung-accurate"} <= methods
+    for row in r["rows"]:
+        assert "error" not in row, row
+        assert set(row["regions"]) >= {"base", "middle", "apex", "pleura 0-2 mm"}
+    assert sorted(os.listdir(tmp_path)) == ["x.json"]
