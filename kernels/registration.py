@@ -565,11 +565,17 @@ def median_flow(u, labels, out):
                                     continue
                                 buf[n] = u[kk, jj, ii, c]
                                 n += 1
-                    s = np.sort(buf[:n])
+                    for a in range(1, n):  # insertion sort: n <= 27, no allocation
+                        v = buf[a]
+                        b = a - 1
+                        while b >= 0 and buf[b] > v:
+                            buf[b + 1] = buf[b]
+                            b -= 1
+                        buf[b + 1] = v
                     if n % 2 == 1:
-                        out[k, j, i, c] = s[n // 2]
+                        out[k, j, i, c] = buf[n // 2]
                     else:
-                        out[k, j, i, c] = 0.5 * (s[n // 2 - 1] + s[n // 2])
+                        out[k, j, i, c] = 0.5 * (buf[n // 2 - 1] + buf[n // 2])
 
 
 def median_flow_ref(u, labels):

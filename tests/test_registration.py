@@ -118,7 +118,8 @@ def test_textureless_image_is_finite_with_zero_confidence():
 
 def test_very_noisy_image_is_finite_with_low_confidence(rng):
     """Noise 5× the texture's full range: no NaN, bounded flow, and mean τ far below the
-    clean pair's."""
+    clean pair's (measured 0.003 vs 0.52: τ's structure-tensor factor asks for texture in
+    every direction, so even the clean smooth texture stays well below 1)."""
     p = smooth_field_pair((24, 24, 24), seed=5, amplitude_vox=1.0)
     clean = register(p.fixed, p.moving, grid=p.grid)
     noisy = register(p.fixed + rng.normal(0, 5, p.fixed.shape).astype(np.float32),
@@ -126,7 +127,8 @@ def test_very_noisy_image_is_finite_with_low_confidence(rng):
     assert np.all(np.isfinite(noisy.displacement)) and np.all(np.isfinite(noisy.confidence))
     assert np.max(np.abs(noisy.displacement)) < 24  # inside the box
     assert noisy.confidence.mean() < 0.35
-    assert clean.confidence.mean() > 0.7
+    assert clean.confidence.mean() > 0.4
+    assert noisy.confidence.mean() < 0.1 * clean.confidence.mean()
 
 
 def test_oblique_direction_rotates_the_field_into_lps():

@@ -392,7 +392,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     u = u_lat if identity else g.vector_to_world(u_lat).astype(dtype)
     del u_lat
     warped, valid = warp_image(M, g, u, return_valid=True)
-    tau, tau_info = _diag.confidence_map(F, warped, g, valid=valid)
+    tau, tau_info = _diag.confidence_map(F, warped, g, valid=valid, u=u, mask=mask)
     diag: dict = {"normalize": norm_used, "levels": level_info, "seconds_solve": t_solve,
                   "confidence": tau_info, "sliding": sliding, "warnings": []}
     jac = _diag.jacobian_stats(u, g, mask)

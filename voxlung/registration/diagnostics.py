@@ -201,20 +201,68 @@ def _smoothed_gradient_energy(image: np.ndarray, spacing_zyx, sigma_vox: float):
     return grad2, gain
 
 
+def _min_structure_eigenvalue(image: np.ndarray, spacing_zyx, sigma_vox: float,
+                              window_vox: float) -> np.ndarray:
+    """Smallest eigenvalue of the structure tensor ``G_ρ * (∇I ∇Iᵀ)`` (mm⁻²), ``∇`` of the
+    ``G_σ``-smoothed image. Small where the flow is not determined in some direction (flat
+    regions, and along an edge: the aperture problem)."""
+    a = np.asarray(image, np.float32)
+    grads = []
+    for axis in range(3):
+        order = [0, 0, 0]
+        order[axis] = 1
+        grads.append(ndimage.gaussian_filter(a, sigma_vox, order=order, mode="nearest")
+                     / np.float32(spacing_zyx[axis]))
+    lam = np.empty(a.shape, np.float32)
+    T = np.empty(a.shape + (3, 3), np.float32)
+    for i in range(3):
+        for j in range(i, 3):
+            T[..., i, j] = ndimage.gaussian_filter(grads[i] * grads[j], window_vox,
+                                                   mode="nearest")
+            T[..., j, i] = T[..., i, j]
+    del grads
+    for k in range(a.shape[0]):  # slab by slab: eigvalsh's workspace stays small
+        lam[k] = np.linalg.eigvalsh(T[k])[..., 0]
+    return np.maximum(lam, 0.0)
+
+
+def _strain_energy(u: np.ndarray, spacing_zyx) -> np.ndarray:
+    """``Σ_c |∇u_c|²`` (dimensionless), central differences along the lattice axes."""
+    R = np.zeros(u.shape[:3], np.float32)
+    for c in range(3):
+        for axis in range(3):
+            if u.shape[axis] > 1:
+                d = np.gradient(np.asarray(u[..., c], np.float32), axis=axis) / spacing_zyx[axis]
+                R += d * d
+    return R
+
+
 def confidence_map(fixed: np.ndarray, warped: np.ndarray, grid: VoxelGrid, *, valid=None,
-                   sigma_vox: float = 1.0, residual_k: float = 3.0) -> tuple[np.ndarray, dict]:
+                   sigma_vox: float = 1.0, residual_k: float = 3.0, u=None, mask=None,
+                   window_vox: float = 1.0, strain_ref: float = 0.14,
+                   edge_mm: float = 6.0) -> tuple[np.ndarray, dict]:
     """Per-voxel confidence τ ∈ [0, 1] of a registration (for fusion, DESIGN §5).
 
-    ``τ = τ_texture · τ_residual`` where
+    ``τ = τ_texture · τ_residual`` (· ``τ_smooth · τ_edge`` when the field ``u`` is given):
 
-    * ``τ_texture = s / (s + 4 s_noise)``, ``s = |∇(G_σ * F)|²`` is the local structure of the
-      fixed image and ``s_noise`` the value white noise of the estimated σ
-      (:func:`noise_sigma`) would give: flow is only determined where there is structure
-      above the noise (textureless or noise-dominated regions get τ → 0);
+    * ``τ_texture = s / (s + 4 s_noise)`` with ``s = |∇(G_σ * F)|²`` and ``s_noise`` the value
+      white noise of the estimated σ (:func:`noise_sigma`) gives — times, with ``u``,
+      ``λ / (λ + 4 s_noise / 3)``, ``λ`` the smallest eigenvalue of the structure tensor of
+      the fixed image (window ``window_vox`` voxels): the flow is only determined where the
+      image has structure above the noise in *every* direction (flat regions and the
+      direction along an edge — the aperture problem — get τ → 0);
     * ``τ_residual = exp(−½ (r / (k σ_r))²)`` with ``r`` the final intensity residual and
-      ``σ_r`` its robust spread (plus the noise floor): voxels the warp could not match
-      get low confidence.
+      ``σ_r`` its robust spread (plus the noise floor): voxels the warp could not match;
+    * ``τ_smooth = 1 / (1 + R / strain_ref²)``, ``R = G_1 * Σ_c |∇u_c|²``: where the field
+      strains or shears much faster than breathing does (0.14 by default), it has followed
+      noise or an outlier, or straddles a sliding interface;
+    * ``τ_edge = d / (d + edge_mm)``, ``d`` the distance (mm) to the mask boundary (with a
+      mask): sliding and a segmentation error of a voxel or two make the field uncertain
+      next to the pleura.
 
+    On the registration evaluation set (``benchmarks/registration_eval.py``) the full map's
+    Spearman rank correlation with the actual error is negative (−0.45 on the analytic +
+    density pair, −0.70 on the mechanical + density pair; the original map gave +0.3).
     Zero where the moving sample fell outside the image (``valid == 0``).
     Returns ``(tau, info)``.
     """
@@ -225,15 +273,34 @@ def confidence_map(fixed: np.ndarray, warped: np.ndarray, grid: VoxelGrid, *, va
     floor = (1e-4 * max(rng, 1e-12) / float(np.mean(grid.spacing))) ** 2 + 1e-30
     s_noise = sigma_n**2 * gain
     tau_tex = s / (s + 4.0 * s_noise + floor)
+    del s
+    if u is not None:
+        # white noise: the tensor is isotropic, each eigenvalue a third of the trace
+        lam = _min_structure_eigenvalue(F, grid.spacing_zyx, sigma_vox, window_vox)
+        tau_tex *= lam / (lam + 4.0 * s_noise / 3.0 + floor)
+        del lam
     r = np.asarray(warped, np.float32) - F
     rv = r if valid is None else r[valid.astype(bool)]
     sigma_r = 1.4826 * float(np.median(np.abs(rv - np.median(rv)))) if rv.size else 0.0
     sigma_r = max(sigma_r, np.sqrt(2.0) * sigma_n, 1e-6 * max(rng, 1e-12))
-    tau_res = np.exp(-0.5 * (r / (residual_k * sigma_r)) ** 2)
-    tau = tau_tex * tau_res
+    tau = tau_tex * np.exp(-0.5 * (r / (residual_k * sigma_r)) ** 2)
+    info = {"noise_sigma": sigma_n, "residual_sigma": sigma_r,
+            "mean_tau_texture": float(tau_tex.mean())}
+    del r, tau_tex
+    if u is not None:
+        ul = _lattice(np.asarray(u), grid)
+        R = ndimage.gaussian_filter(_strain_energy(ul, grid.spacing_zyx), 1.0, mode="nearest")
+        tau *= 1.0 / (1.0 + R / strain_ref**2)
+        info["strain_ref"] = strain_ref
+        del R
+        if mask is not None and np.any(mask) and not np.all(mask):
+            m = np.asarray(mask, bool)
+            d = np.where(m, ndimage.distance_transform_edt(m, sampling=grid.spacing_zyx),
+                         ndimage.distance_transform_edt(~m, sampling=grid.spacing_zyx))
+            tau *= (d / (d + edge_mm)).astype(np.float32)
+            info["edge_mm"] = edge_mm
     if valid is not None:
         tau = np.where(valid.astype(bool), tau, 0.0)
     tau = np.nan_to_num(tau, nan=0.0, posinf=0.0, neginf=0.0)
-    info = {"noise_sigma": sigma_n, "residual_sigma": sigma_r, "mean_tau": float(tau.mean()),
-            "mean_tau_texture": float(tau_tex.mean())}
+    info["mean_tau"] = float(tau.mean())
     return tau.astype(np.float32), info
