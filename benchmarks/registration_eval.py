@@ -8,8 +8,8 @@ mask). Every method registers every pair in ONE run, in a forked child with 2 th
   benchmark's :func:`bench_registration.sitk_demons`), on the HU images;
 * ``elastix``: itk-elastix B-spline, a lung parameter map (:func:`elastix_lung_map`:
   normalised correlation, 4 resolutions, final control-point grid 2.5 voxels, adaptive
-  stochastic gradient descent, 250 iterations), the same user lung mask (dilated 2 voxels)
-  as fixed mask (skipped cleanly when itk-elastix is not installed);
+  stochastic gradient descent, 200 iterations per resolution), the same user lung mask
+  (dilated 2 voxels) as fixed mask (skipped cleanly when itk-elastix is not installed);
 * ``voxlung-fast`` / ``voxlung-default`` / ``voxlung-accurate``: :func:`voxlung.register` with
   ``mask=`` the user mask.
 
@@ -75,7 +75,7 @@ def _demons(pair):
     return {"u": BR.sitk_demons(case)}
 
 
-def elastix_lung_map(itk, grid_spacing_mm: float, iterations: int = 250):
+def elastix_lung_map(itk, grid_spacing_mm: float, iterations: int = 200):
     """A lung B-spline parameter map: 4 resolutions, normalised correlation (insensitive to
     the global density change), adaptive stochastic gradient descent, random samples inside
     the fixed mask. Chosen on the quick analytic+density pair (7.8 mm, 100 iterations): NCC

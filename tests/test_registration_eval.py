@@ -30,8 +30,8 @@ def small_pair(popi_2mm):
 
 def test_eval_pair_is_what_it_claims(small_pair):
     """The truth slides at the pleura, the user mask is voxlung's segmentation (not the truth
-    mask, yet close to it), the density variant darkens... brightens the exhaled lung, and
-    the scored region avoids the airway lumen."""
+    mask, yet close to it), the density variant makes the exhaled (contracted) lung denser,
+    and the scored region avoids the airway lumen."""
     p = small_pair
     assert p.fixed.shape == p.moving.shape == p.grid.shape == p.truth.shape[:3]
     assert 10.0 < p.max_motion_mm < 25.0
@@ -61,8 +61,9 @@ def test_score_of_the_truth_is_zero(small_pair):
 
 def test_default_preset_regression_on_the_small_density_pair(small_pair):
     """voxlung's default on the small analytic+density pair (7.8 mm voxels, 15 mm motion,
-    lung density change, CT noise, segmented mask). Measured: see the bound's comment;
-    the bound leaves ~25 % margin."""
+    lung density change, CT noise, segmented mask). Measured: mean 1.31 mm, p95 2.59 mm,
+    max 9.1 mm, no folding, τ rank correlation −0.33 (the presets of before issue 12 gave
+    3.10 / 6.28 / 13.5 mm here); the bounds leave ~25 % margin."""
     from voxlung.registration import register
 
     p = small_pair
@@ -72,12 +73,12 @@ def test_default_preset_regression_on_the_small_density_pair(small_pair):
     assert s["epe"]["p95"] < BOUND_P95, s["epe"]
     assert s["epe"]["max"] < 2.0 * p.max_motion_mm
     assert s["folding_pct"] < 0.1
-    assert s["tau_spearman"] < 0.0  # τ is high where the error is low
+    assert s["tau_spearman"] < -0.2  # τ is high where the error is low
 
 
-#: measured on the small pair (filled in from the measured values, ~25 % margin)
-BOUND_MEAN = 10.0
-BOUND_P95 = 20.0
+#: measured on the small pair (1.31 / 2.59 mm), ~25 % margin
+BOUND_MEAN = 1.65
+BOUND_P95 = 3.25
 
 
 def test_bench_registration_eval_quick(tmp_path, popi_2mm):

@@ -65,7 +65,8 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 mass_preserving: bool = False, eps_data: float = 0.02,
                 eps_smooth: float = 0.05, lag_every: int = 10, density: str = "none",
                 density_sigma_mm: float = 12.0, median: bool = False,
-                data_norm: float = 0.0, region: np.ndarray | None = None) -> np.ndarray:
+                data_norm: float = 0.0, region: np.ndarray | None = None,
+                median_every_warp: bool = True) -> np.ndarray:
     """Refine flow ``u`` (``grid.shape + (3,)``, mm, lattice frame) on one level, in place.
 
     Parameters
@@ -94,8 +95,9 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     density_sigma_mm : float
         Its Gaussian window σ, mm.
     median : bool
-        After each warp replace the flow by its compartment-wise 3³ median
-        (:func:`voxlung.kernels.registration.median_flow`): the outlier guard.
+        Replace the flow by its compartment-wise 3³ median
+        (:func:`voxlung.kernels.registration.median_flow`), the outlier guard: after every
+        warp (``median_every_warp``) or after the last warp of the level only.
     data_norm : float
         ζ (mm⁻¹) > 0 normalises the data term, weight ``ζ² / (|g|² + ζ²)``: strong edges
         (pleura, vessel walls) stop dominating the parenchyma's texture (demons-like).
@@ -124,7 +126,7 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     if F.size < PARALLEL_MIN_VOXELS:
         numba.set_num_threads(1)
     try:
-        for _ in range(warps):
+        for w in range(warps):
             _k.warp_trilinear(M, u, sx, sy, sz, Mw, valid)
             if mass_preserving:
                 _k.jacobian_det(u, sx, sy, sz, b)
@@ -149,7 +151,7 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                     _k.tv_diffusivity(u, sx, sy, sz, eps_smooth, diff)
                     _k.sor_flow(u, g, b, wd, labels, diff, True, ax, ay, az, slide, omega, n)
                     done += n
-            if median:
+            if median and (median_every_warp or w == warps - 1):
                 _k.median_flow(u, labels, med)
                 u[...] = med
     finally:

@@ -28,13 +28,19 @@ class FoldingWarning(UserWarning):
     deformation (inputs with different intensity conventions, too small α, ...)."""
 
 #: Named settings. ``finest_level=1`` stops at half resolution (the field is resampled).
+#: All three use the data term that absorbs the lung's density change (``density="local"``),
+#: the compartment-wise median after every warp (the outlier guard) and a normalised data
+#: term (``data_norm``), chosen on the registration evaluation set
+#: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
+#: change); the measured errors and times are in the README's registration section.
 PRESETS: dict[str, dict] = {
     "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
-             "finest_level": 1},
+             "finest_level": 1, "density": "local", "median": True, "data_norm": 0.05},
     "default": {"levels": 5, "warps": 4, "iterations": 30, "alpha": 0.02,
-                "model": "quadratic", "finest_level": 0},
-    "accurate": {"levels": 5, "warps": 6, "iterations": 50, "alpha": 0.02, "model": "tv",
-                 "finest_level": 0},
+                "model": "quadratic", "finest_level": 0, "density": "local", "median": True,
+                "data_norm": 0.05},
+    "accurate": {"levels": 5, "warps": 6, "iterations": 30, "alpha": 0.02, "model": "quadratic",
+                 "finest_level": 0, "density": "local", "median": True, "data_norm": 0.05},
 }
 
 
@@ -261,7 +267,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         spacing is assumed.
     preset : {"fast", "default", "accurate"}
         Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, model,
-        finest_level`` given explicitly overrides the preset.
+        finest_level, density, median, data_norm`` given explicitly overrides the preset.
+        On the registration evaluation set (POPI texture, 3.9 mm, four independent motion
+        models with and without density change; README, "Registration") they are ordered
+        by accuracy: ``fast`` (half resolution, ~1/3 of ``default``'s time), ``default``,
+        ``accurate`` (6 warps per level, best where the motion is large and unusual).
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
@@ -288,8 +298,26 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         (also in ``diagnostics["warnings"]``) with ``"auto"``. Synthetic images on any other
         scale (e.g. [0, 1]) are both "other" and are registered as before.
     mass_preserving : bool
-        Use the mass-preserving data term ``ρ_M(X + u) det(I + ∇u) = ρ_F(X)`` (densities from
-        HU; use with ``normalize="hu"``).
+        Use the lagged mass-preserving data term ``ρ_M(X + u) det(I + ∇u) = ρ_F(X)``
+        (densities from HU; use with ``normalize="hu"``). Superseded by ``density="local"``,
+        which the presets use: the lagged Jacobian feeds the flow's own errors back into the
+        data term and folded on the issue-12 density pair.
+    density : {"none", "local"}, optional
+        ``"local"`` (every preset): inside the mask, the warped moving image is scaled by the
+        smooth local ratio of lung densities (:func:`~voxlung.registration._optical_flow.
+        local_density_ratio`, 12 mm window), so parenchyma that is darker or brighter in the
+        other phase (HU + 1000 ∝ 1/J) still matches; it is ≈ 1 where nothing changed.
+    median : bool, optional
+        Compartment-wise 3³ median of the flow after every warp (every preset): the outlier
+        guard (no voxel jumps tens of mm in the textureless airway lumen), blind to the
+        jump across the mask boundary.
+    data_norm : float, optional
+        ζ (mm⁻¹ on the density scale; presets 0.05 = 50 HU/mm) of the normalised data term
+        ``ζ² / (|∇I|² + ζ²)``, so the pleura and vessel walls stop dominating the
+        parenchyma's texture. ``density``, ``median`` and ``data_norm`` are the lung-CT terms:
+        they act only on images normalised as CT (``normalize`` resolved to ``"hu"``; other
+        images, e.g. synthetic textures in [0, 1], are registered as before), and
+        ``diagnostics["hu_terms"]`` says what ran.
     omega : float in (0, 2)
         SOR relaxation factor.
     dtype : numpy float dtype
@@ -375,11 +403,14 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     warn_texts = _check_conventions(F0, M0, normalize)
     labels = (mask.astype(np.uint8) if sliding else np.zeros(g.shape, dtype=np.uint8))
     F, M, norm_used = normalize_intensities(F0, M0, method=normalize, dtype=dtype)
+    hu_terms = norm_used == "hu"  # the lung-CT terms: defined on the density scale of CT
     solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
                      iterations=opts["iterations"], model=opts["model"],
                      slide=(slide_weight if sliding else 1.0), omega=omega,
-                     mass_preserving=mass_preserving, density=opts["density"],
-                     median=opts["median"], data_norm=opts["data_norm"])
+                     mass_preserving=mass_preserving,
+                     density=opts["density"] if hu_terms else "none",
+                     median=opts["median"] and hu_terms,
+                     data_norm=opts["data_norm"] if hu_terms else 0.0)
     u_lat, level_info = coarse_to_fine(F, M, g, labels, solver, levels=opts["levels"],
                                        min_size=min_size, finest_level=opts["finest_level"],
                                        progress=progress)
@@ -394,6 +425,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     warped, valid = warp_image(M, g, u, return_valid=True)
     tau, tau_info = _diag.confidence_map(F, warped, g, valid=valid, u=u, mask=mask)
     diag: dict = {"normalize": norm_used, "levels": level_info, "seconds_solve": t_solve,
+                  "hu_terms": {"density": opts["density"] if hu_terms else "none",
+                               "median": opts["median"] and hu_terms,
+                               "data_norm": opts["data_norm"] if hu_terms else 0.0},
                   "confidence": tau_info, "sliding": sliding, "warnings": []}
     jac = _diag.jacobian_stats(u, g, mask)
     if jac["folding_fraction"] > FOLDING_WARN_FRACTION:
