@@ -36,6 +36,7 @@ point-validated pixel-based breathing thorax model", ICCR, Toronto, 2007.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import tempfile
@@ -95,7 +96,7 @@ def elastix_lung_map(itk, grid_spacing_mm: float, iterations: int = 200):
     return po
 
 
-def _elastix(pair):
+def _elastix(pair, iterations: int = 200):
     import itk
 
     itk.MultiThreaderBase.SetGlobalDefaultNumberOfThreads(THREADS)
@@ -112,7 +113,7 @@ def _elastix(pair):
 
     # the user's lung mask, dilated by 2 voxels so that the pleural edge drives the metric
     fmask = img(ndimage.binary_dilation(pair.user_mask, iterations=2), np.uint8)
-    po = elastix_lung_map(itk, 2.5 * float(g.spacing.max()))
+    po = elastix_lung_map(itk, 2.5 * float(g.spacing.max()), iterations)
     with tempfile.TemporaryDirectory(prefix="voxlung-elastix-") as work:
         _, params = itk.elastix_registration_method(F, M, parameter_object=po,
                                                     fixed_mask=fmask, log_to_console=False,
@@ -121,7 +122,7 @@ def _elastix(pair):
     return {"u": np.asarray(itk.array_from_image(field), dtype=np.float32)}
 
 
-def methods_available(names) -> tuple[dict, dict]:
+def methods_available(names, *, quick: bool = False) -> tuple[dict, dict]:
     """``{name: fn}`` of the methods that can run, and ``{name: status}`` of all asked."""
     fns, status = {}, {}
     for name in names:
@@ -140,8 +141,13 @@ def methods_available(names) -> tuple[dict, dict]:
             status[name] = {"available": False,
                             "note": f"{module} not installed (pip install 'voxlung[bench]')"}
             continue
-        fns[name] = _demons if name == "sitk-demons" else _elastix
-        status[name] = {"available": True}
+        if name == "sitk-demons":
+            fns[name] = _demons
+            status[name] = {"available": True}
+        else:
+            its = 100 if quick else 200
+            fns[name] = functools.partial(_elastix, iterations=its)
+            status[name] = {"available": True, "iterations_per_resolution": its}
     return fns, status
 
 
@@ -283,7 +289,7 @@ def run_benchmark(json_path=None, *, quick: bool = True, pairs=None, methods=Non
     if md_path is not None:
         check_output_file(md_path, what="markdown table")
     names = list(methods or (["sitk-demons", "elastix"] + [f"voxlung-{p}" for p in PRESETS]))
-    fns, status = methods_available(names)
+    fns, status = methods_available(names, quick=quick)
     notes = []
     results = {"rows": [], "notes": notes, "threads": THREADS, "methods": status, "pairs": {}}
     if not popi_available():

@@ -51,9 +51,11 @@ def test_eval_pair_is_what_it_claims(small_pair):
 
 
 def test_score_of_the_truth_is_zero(small_pair):
-    s = EP.score(small_pair, small_pair.truth, tau=np.random.default_rng(0).random(
-        small_pair.grid.shape))
+    s = EP.score(small_pair, small_pair.truth)
     assert s["epe"]["max"] < 1e-6 and s["folding_pct"] == 0.0
+    rng = np.random.default_rng(0)
+    noisy = small_pair.truth + rng.normal(0, 0.5, small_pair.truth.shape).astype(np.float32)
+    s = EP.score(small_pair, noisy, tau=rng.random(small_pair.grid.shape))
     assert abs(s["tau_spearman"]) < 0.1  # random τ carries no information
     zero = EP.score(small_pair, np.zeros_like(small_pair.truth))
     assert zero["epe"]["mean"] > 3.0
@@ -79,6 +81,24 @@ def test_default_preset_regression_on_the_small_density_pair(small_pair):
 #: measured on the small pair (1.31 / 2.59 mm), ~25 % margin
 BOUND_MEAN = 1.65
 BOUND_P95 = 3.25
+
+
+def test_mask_that_misses_lung_is_reported(small_pair):
+    """A mask eroded by 2 voxels in the lower third (the base missed, as a poor segmentation
+    does): lung-like voxels just outside it move unlike the lung beside them. Measured: 1018
+    voxels (11 % of the mask) and a warning; 107 (1 %) and none with the segmented mask."""
+    from scipy import ndimage
+
+    from voxlung.registration import register
+
+    p = small_pair
+    bad = p.user_mask.copy()
+    third = p.grid.shape[0] // 3
+    bad[:third] = ndimage.binary_erosion(p.user_mask, iterations=2)[:third]
+    with pytest.warns(UserWarning, match="mask disagrees with the image"):
+        r = register((p.fixed, p.grid), (p.moving, p.grid), mask=bad)
+    mc = r.diagnostics["mask_check"]
+    assert mc["fraction_of_mask"] > 0.05 and mc["moving_unlike_lung"] > 300, mc
 
 
 def test_bench_registration_eval_quick(tmp_path, popi_2mm):

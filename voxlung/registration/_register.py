@@ -21,6 +21,9 @@ __all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities",
 
 #: folding (det J <= 0) inside the mask above this fraction makes a :class:`FoldingWarning`
 FOLDING_WARN_FRACTION = 0.01
+#: lung-like voxels outside the mask moving unlike the lung (``diagnostics["mask_check"]``),
+#: as a fraction of the mask, above which :func:`register` warns
+MASK_WARN_FRACTION = 0.02
 
 
 class FoldingWarning(UserWarning):
@@ -345,6 +348,13 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         a bad option; NaN/inf voxels (count and box); an image that carries no information
         (constant); images with different intensity conventions (rule above); non-finite
         landmarks (with the row).
+
+    Notes
+    -----
+    With a mask on CT images, ``diagnostics["mask_check"]``
+    (:func:`~voxlung.registration.diagnostics.mask_disagreement`) counts lung-looking voxels
+    just outside the mask that move unlike the lung beside them; above
+    :data:`MASK_WARN_FRACTION` of the mask it warns (the mask misses lung).
     ConvergenceError
         The flow became non-finite at some pyramid level (raised before it is warped again:
         a NaN flow is never replaced by zeros and returned).
@@ -441,6 +451,16 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         diag["warnings"].append(text)
         category = FoldingWarning if "folds" in text else UserWarning
         warnings.warn(text, category, stacklevel=2)
+    if mask is not None and diagnostics and norm_used == "hu":
+        mc = _diag.mask_disagreement(F, u, g, mask)
+        diag["mask_check"] = mc
+        if mc["fraction_of_mask"] > MASK_WARN_FRACTION:
+            text = (f"the mask disagrees with the image: {mc['moving_unlike_lung']} lung-like "
+                    f"voxels (HU < -500) just outside it ({100 * mc['fraction_of_mask']:.1f} % "
+                    "of the mask) move more than 3 mm unlike the lung beside them; check the "
+                    "lung segmentation (vessels filled, the whole base included)")
+            diag["warnings"].append(text)
+            warnings.warn(text, UserWarning, stacklevel=2)
     if diagnostics:
         diag["jacobian"] = jac
         diag["residual_before"] = _diag.residual_stats(F, M, mask)

@@ -16,7 +16,7 @@ from voxlung.kernels import registration as _k
 
 __all__ = ["sample_field", "landmark_error", "jacobian_determinant", "jacobian_stats",
            "inverse_consistency", "residual_stats", "noise_sigma", "confidence_map",
-           "endpoint_error"]
+           "endpoint_error", "mask_disagreement"]
 
 _DIRS = ("LR", "AP", "SI")
 
@@ -304,3 +304,32 @@ def confidence_map(fixed: np.ndarray, warped: np.ndarray, grid: VoxelGrid, *, va
     tau = np.nan_to_num(tau, nan=0.0, posinf=0.0, neginf=0.0)
     info["mean_tau"] = float(tau.mean())
     return tau.astype(np.float32), info
+
+
+def mask_disagreement(fixed_density: np.ndarray, u: np.ndarray, grid: VoxelGrid, mask, *,
+                      shell_vox: float = 2.0, lung_max: float = 0.5,
+                      jump_mm: float = 3.0) -> dict:
+    """Does the mask agree with the image? Lung-looking voxels just outside it that move
+    unlike the lung beside them.
+
+    In the shell of ``shell_vox`` voxels outside ``mask``, voxels whose fixed density is
+    lung-like (``fixed_density < lung_max`` on the scale of
+    :func:`~voxlung.registration.normalize_intensities` "hu": HU < −500 by default) and
+    whose displacement differs from that of the nearest mask voxel by more than ``jump_mm``
+    are counted: lung the mask missed, sliding with the chest wall instead of the lung.
+
+    Returns ``shell_voxels``, ``lung_like_outside``, ``moving_unlike_lung`` (the count),
+    ``fraction_of_mask`` (that count over the mask's voxels), ``max_jump_mm``.
+    """
+    m = np.asarray(mask, bool)
+    d, idx = ndimage.distance_transform_edt(~m, return_indices=True)
+    shell = (~m) & (d <= shell_vox)
+    lungish = shell & (np.asarray(fixed_density) < lung_max)
+    sel = np.nonzero(lungish)
+    near = tuple(i[sel] for i in idx)
+    jump = np.linalg.norm(np.asarray(u)[sel] - np.asarray(u)[near], axis=-1)
+    bad = int(np.sum(jump > jump_mm))
+    return {"shell_voxels": int(shell.sum()), "lung_like_outside": int(lungish.sum()),
+            "moving_unlike_lung": bad, "fraction_of_mask": bad / max(int(m.sum()), 1),
+            "max_jump_mm": float(jump.max()) if jump.size else 0.0, "jump_mm": jump_mm,
+            "lung_max_density": lung_max}
