@@ -35,7 +35,9 @@ class FoldingWarning(UserWarning):
 #: the compartment-wise median after every warp (the outlier guard) and a normalised data
 #: term (``data_norm``), chosen on the registration evaluation set
 #: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
-#: change); the measured errors and times are in the README's registration section.
+#: change). Mean EPE over its 8 pairs / time per pair: fast 1.89 mm / 1-3 s, default
+#: 0.87 mm / 4-11 s, accurate 0.82 mm / 9-15 s (demons 1.34 mm, elastix 1.32 mm); per pair
+#: in the README's registration section.
 PRESETS: dict[str, dict] = {
     "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
              "finest_level": 1, "density": "local", "median": True, "data_norm": 0.05},
@@ -273,8 +275,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         finest_level, density, median, data_norm`` given explicitly overrides the preset.
         On the registration evaluation set (POPI texture, 3.9 mm, four independent motion
         models with and without density change; README, "Registration") they are ordered
-        by accuracy: ``fast`` (half resolution, ~1/3 of ``default``'s time), ``default``,
-        ``accurate`` (6 warps per level, best where the motion is large and unusual).
+        by accuracy — mean endpoint error over the eight pairs / time per pair (2 threads,
+        shared machine): ``fast`` 1.89 mm / 1–3 s (half resolution), ``default`` 0.87 mm /
+        4–11 s, ``accurate`` 0.82 mm / 9–15 s (6 warps per level; best on the mechanical
+        pairs, 0.95 and 1.13 mm against default's 1.17 and 1.40); SimpleITK demons 1.34 mm,
+        elastix 1.32 mm in the same run.
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
