@@ -214,15 +214,18 @@ def _min_structure_eigenvalue(image: np.ndarray, spacing_zyx, sigma_vox: float,
         grads.append(ndimage.gaussian_filter(a, sigma_vox, order=order, mode="nearest")
                      / np.float32(spacing_zyx[axis]))
     lam = np.empty(a.shape, np.float32)
-    T = np.empty(a.shape + (3, 3), np.float32)
-    for i in range(3):
-        for j in range(i, 3):
-            T[..., i, j] = ndimage.gaussian_filter(grads[i] * grads[j], window_vox,
-                                                   mode="nearest")
-            T[..., j, i] = T[..., i, j]
+    # the six distinct tensor components as separate volumes (not one (..., 3, 3) array:
+    # a third less memory at 512 × 512 × 141), each window-smoothed
+    pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    T = {ij: ndimage.gaussian_filter(grads[ij[0]] * grads[ij[1]], window_vox, mode="nearest")
+         for ij in pairs}
     del grads
+    slab = np.empty(a.shape[1:] + (3, 3), np.float32)
     for k in range(a.shape[0]):  # slab by slab: eigvalsh's workspace stays small
-        lam[k] = np.linalg.eigvalsh(T[k])[..., 0]
+        for (i, j), t in T.items():
+            slab[..., i, j] = t[k]
+            slab[..., j, i] = t[k]
+        lam[k] = np.linalg.eigvalsh(slab)[..., 0]
     return np.maximum(lam, 0.0)
 
 
