@@ -21,6 +21,9 @@ __all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities",
 
 #: folding (det J <= 0) inside the mask above this fraction makes a :class:`FoldingWarning`
 FOLDING_WARN_FRACTION = 0.01
+#: lung-like voxels outside the mask moving unlike the lung (``diagnostics["mask_check"]``),
+#: as a fraction of the mask, above which :func:`register` warns
+MASK_WARN_FRACTION = 0.02
 
 
 class FoldingWarning(UserWarning):
@@ -28,13 +31,21 @@ class FoldingWarning(UserWarning):
     deformation (inputs with different intensity conventions, too small α, ...)."""
 
 #: Named settings. ``finest_level=1`` stops at half resolution (the field is resampled).
+#: All three use the data term that absorbs the lung's density change (``density="local"``),
+#: the compartment-wise median after every warp (the outlier guard) and a normalised data
+#: term (``data_norm``), chosen on the registration evaluation set
+#: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
+#: change). Mean EPE over its 8 pairs / time per pair: fast 1.89 mm / 1-3 s, default
+#: 0.87 mm / 4-11 s, accurate 0.82 mm / 9-15 s (demons 1.34 mm, elastix 1.32 mm); per pair
+#: in the README's registration section.
 PRESETS: dict[str, dict] = {
     "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
-             "finest_level": 1},
+             "finest_level": 1, "density": "local", "median": True, "data_norm": 0.05},
     "default": {"levels": 5, "warps": 4, "iterations": 30, "alpha": 0.02,
-                "model": "quadratic", "finest_level": 0},
-    "accurate": {"levels": 5, "warps": 6, "iterations": 50, "alpha": 0.02, "model": "tv",
-                 "finest_level": 0},
+                "model": "quadratic", "finest_level": 0, "density": "local", "median": True,
+                "data_norm": 0.05},
+    "accurate": {"levels": 5, "warps": 6, "iterations": 30, "alpha": 0.02, "model": "quadratic",
+                 "finest_level": 0, "density": "local", "median": True, "data_norm": 0.05},
 }
 
 
@@ -200,10 +211,15 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
     return (np.ascontiguousarray(F, dtype=dtype), np.ascontiguousarray(M, dtype=dtype), method)
 
 
+#: options a preset may set beyond the pyramid counts, with their values when it does not
+_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0}
+
+
 def _resolve(preset: str, **overrides) -> dict:
     if preset not in PRESETS:
         raise InputError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    opts = dict(PRESETS[preset])
+    opts = dict(_METHOD_DEFAULTS)
+    opts.update(PRESETS[preset])
     opts.update({k: v for k, v in overrides.items() if v is not None})
     for key in ("levels", "warps", "iterations"):
         if int(opts[key]) < 1:
@@ -214,6 +230,12 @@ def _resolve(preset: str, **overrides) -> dict:
     if opts["model"] not in ("quadratic", "tv"):
         raise InputError(f"model must be 'quadratic' or 'tv', got {opts['model']!r}")
     opts["finest_level"] = int(min(max(opts["finest_level"], 0), opts["levels"] - 1))
+    if opts["density"] not in ("none", "local"):
+        raise InputError(f"density must be 'none' or 'local', got {opts['density']!r}")
+    opts["median"] = bool(opts["median"])
+    if not (np.isfinite(opts["data_norm"]) and opts["data_norm"] >= 0):
+        raise InputError(f"data_norm must be a finite number >= 0, got {opts['data_norm']}")
+    opts["data_norm"] = float(opts["data_norm"])
     return opts
 
 
@@ -226,7 +248,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
              slide_weight: float = 0.0, normalize: str = "auto", mass_preserving: bool = False,
              omega: float = 1.8, min_size: int = 8, dtype=np.float32,
              inverse_consistency: bool = False, fixed_landmarks=None, moving_landmarks=None,
-             diagnostics: bool = True, progress=None) -> RegistrationResult:
+             diagnostics: bool = True, progress=None, density: str | None = None,
+             median: bool | None = None, data_norm: float | None = None
+             ) -> RegistrationResult:
     """Deformable registration of two CT volumes by multiresolution variational optical flow.
 
     Finds ``u`` on the fixed grid such that ``moving(X + u(X)) ≈ fixed(X)``: a Gaussian
@@ -248,7 +272,14 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         spacing is assumed.
     preset : {"fast", "default", "accurate"}
         Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, model,
-        finest_level`` given explicitly overrides the preset.
+        finest_level, density, median, data_norm`` given explicitly overrides the preset.
+        On the registration evaluation set (POPI texture, 3.9 mm, four independent motion
+        models with and without density change; README, "Registration") they are ordered
+        by accuracy — mean endpoint error over the eight pairs / time per pair (2 threads,
+        shared machine): ``fast`` 1.89 mm / 1–3 s (half resolution), ``default`` 0.87 mm /
+        4–11 s, ``accurate`` 0.82 mm / 9–15 s (6 warps per level; best on the mechanical
+        pairs, 0.95 and 1.13 mm against default's 1.17 and 1.40); SimpleITK demons 1.34 mm,
+        elastix 1.32 mm in the same run.
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
@@ -275,8 +306,26 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         (also in ``diagnostics["warnings"]``) with ``"auto"``. Synthetic images on any other
         scale (e.g. [0, 1]) are both "other" and are registered as before.
     mass_preserving : bool
-        Use the mass-preserving data term ``ρ_M(X + u) det(I + ∇u) = ρ_F(X)`` (densities from
-        HU; use with ``normalize="hu"``).
+        Use the lagged mass-preserving data term ``ρ_M(X + u) det(I + ∇u) = ρ_F(X)``
+        (densities from HU; use with ``normalize="hu"``). Superseded by ``density="local"``,
+        which the presets use: the lagged Jacobian feeds the flow's own errors back into the
+        data term and folded on the issue-12 density pair.
+    density : {"none", "local"}, optional
+        ``"local"`` (every preset): inside the mask, the warped moving image is scaled by the
+        smooth local ratio of lung densities (:func:`~voxlung.registration._optical_flow.
+        local_density_ratio`, 12 mm window), so parenchyma that is darker or brighter in the
+        other phase (HU + 1000 ∝ 1/J) still matches; it is ≈ 1 where nothing changed.
+    median : bool, optional
+        Compartment-wise 3³ median of the flow after every warp (every preset): the outlier
+        guard (no voxel jumps tens of mm in the textureless airway lumen), blind to the
+        jump across the mask boundary.
+    data_norm : float, optional
+        ζ (mm⁻¹ on the density scale; presets 0.05 = 50 HU/mm) of the normalised data term
+        ``ζ² / (|∇I|² + ζ²)``, so the pleura and vessel walls stop dominating the
+        parenchyma's texture. ``density``, ``median`` and ``data_norm`` are the lung-CT terms:
+        they act only on images normalised as CT (``normalize`` resolved to ``"hu"``; other
+        images, e.g. synthetic textures in [0, 1], are registered as before), and
+        ``diagnostics["hu_terms"]`` says what ran.
     omega : float in (0, 2)
         SOR relaxation factor.
     dtype : numpy float dtype
@@ -304,6 +353,13 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         a bad option; NaN/inf voxels (count and box); an image that carries no information
         (constant); images with different intensity conventions (rule above); non-finite
         landmarks (with the row).
+
+    Notes
+    -----
+    With a mask on CT images, ``diagnostics["mask_check"]``
+    (:func:`~voxlung.registration.diagnostics.mask_disagreement`) counts lung-looking voxels
+    just outside the mask that move unlike the lung beside them; above
+    :data:`MASK_WARN_FRACTION` of the mask it warns (the mask misses lung).
     ConvergenceError
         The flow became non-finite at some pyramid level (raised before it is warped again:
         a NaN flow is never replaced by zeros and returned).
@@ -331,7 +387,8 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     if not 0.0 <= slide_weight <= 1.0:
         raise InputError(f"slide_weight must lie in [0, 1], got {slide_weight}")
     opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
-                    model=model, finest_level=finest_level)
+                    model=model, finest_level=finest_level, density=density, median=median,
+                    data_norm=data_norm)
     if mask is not None:
         if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
             try:
@@ -361,10 +418,14 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     warn_texts = _check_conventions(F0, M0, normalize)
     labels = (mask.astype(np.uint8) if sliding else np.zeros(g.shape, dtype=np.uint8))
     F, M, norm_used = normalize_intensities(F0, M0, method=normalize, dtype=dtype)
+    hu_terms = norm_used == "hu"  # the lung-CT terms: defined on the density scale of CT
     solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
                      iterations=opts["iterations"], model=opts["model"],
                      slide=(slide_weight if sliding else 1.0), omega=omega,
-                     mass_preserving=mass_preserving)
+                     mass_preserving=mass_preserving,
+                     density=opts["density"] if hu_terms else "none",
+                     median=opts["median"] and hu_terms,
+                     data_norm=opts["data_norm"] if hu_terms else 0.0)
     u_lat, level_info = coarse_to_fine(F, M, g, labels, solver, levels=opts["levels"],
                                        min_size=min_size, finest_level=opts["finest_level"],
                                        progress=progress)
@@ -377,8 +438,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     u = u_lat if identity else g.vector_to_world(u_lat).astype(dtype)
     del u_lat
     warped, valid = warp_image(M, g, u, return_valid=True)
-    tau, tau_info = _diag.confidence_map(F, warped, g, valid=valid)
+    tau, tau_info = _diag.confidence_map(F, warped, g, valid=valid, u=u, mask=mask)
     diag: dict = {"normalize": norm_used, "levels": level_info, "seconds_solve": t_solve,
+                  "hu_terms": {"density": opts["density"] if hu_terms else "none",
+                               "median": opts["median"] and hu_terms,
+                               "data_norm": opts["data_norm"] if hu_terms else 0.0},
                   "confidence": tau_info, "sliding": sliding, "warnings": []}
     jac = _diag.jacobian_stats(u, g, mask)
     if jac["folding_fraction"] > FOLDING_WARN_FRACTION:
@@ -392,6 +456,16 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         diag["warnings"].append(text)
         category = FoldingWarning if "folds" in text else UserWarning
         warnings.warn(text, category, stacklevel=2)
+    if mask is not None and diagnostics and norm_used == "hu":
+        mc = _diag.mask_disagreement(F, u, g, mask)
+        diag["mask_check"] = mc
+        if mc["fraction_of_mask"] > MASK_WARN_FRACTION:
+            text = (f"the mask disagrees with the image: {mc['moving_unlike_lung']} lung-like "
+                    f"voxels (HU < -500) just outside it ({100 * mc['fraction_of_mask']:.1f} % "
+                    "of the mask) move more than 3 mm unlike the lung beside them; check the "
+                    "lung segmentation (vessels filled, the whole base included)")
+            diag["warnings"].append(text)
+            warnings.warn(text, UserWarning, stacklevel=2)
     if diagnostics:
         diag["jacobian"] = jac
         diag["residual_before"] = _diag.residual_stats(F, M, mask)
