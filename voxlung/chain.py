@@ -414,6 +414,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
                                     init=E0, regularisation=spec.inverse_regularisation,
                                     reg_weight=spec.inverse_reg_weight,
                                     maxiter=spec.inverse_maxiter, rtol=max(s.rtol, 1e-6),
+                                    ftol=1e-6,
                                     progress=progress or _inverse_lines(say))
         timings["inverse"] = time.perf_counter() - t0
         E_star = coarse.prolong(estimate.E, grid.shape, lungs)

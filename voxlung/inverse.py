@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -657,8 +658,8 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
                      reg_weight: float | str = "auto", maxiter: int = 30, rtol: float = 1e-8,
                      method: str = "gmg", tv_eps: float = 0.02,
                      progress: bool | Callable = False,
-                     blas_threads: int | None = 1, threads: int | None = None
-                     ) -> ModulusEstimate:
+                     blas_threads: int | None = 1, threads: int | None = None,
+                     ftol: float = 1e-10) -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -701,6 +702,11 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         Preconditioner of the solves (``"gmg"`` default).
     tv_eps : float
         ε of the TV regulariser (log E).
+    ftol : float
+        L-BFGS-B's relative objective-decrease tolerance per stage (``(f_k − f_{k+1}) /
+        max(|f_k|, |f_{k+1}|, 1) ≤ ftol`` stops a stage). The default runs each stage to
+        ``maxiter`` in practice; 1e-6 ends a stage that has stalled (the demo: the regions
+        stage stops after ~9 of its 20 iterations, its misfit unchanged to 4 digits).
     progress : bool or callable
         A tqdm bar per stage (iterations, misfit), or ``progress(record)`` called with each
         history record.
@@ -729,12 +735,15 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         return _estimate(problem, u_target, weight=weight, regions=regions, stages=stages,
                          block=block, init=init, bounds_pa=bounds_pa,
                          regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
-                         rtol=rtol, method=method, tv_eps=tv_eps, progress=progress)
+                         rtol=rtol, method=method, tv_eps=tv_eps, progress=progress,
+                         ftol=ftol)
 
 
 def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
-              regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress):
+              regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress, ftol):
     t_start = time.perf_counter()
+    if not (math.isfinite(ftol) and 0 < ftol < 1):
+        raise InputError(f"ftol must be a number in (0, 1), got {ftol!r}")
     u, w, E0, (lo, hi), labels = _check_inputs(problem, u_target, weight, init, bounds_pa,
                                                regions)
     plan = _stage_list(stages, block)
@@ -828,7 +837,7 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
         try:
             res = optimize.minimize(fun, phi0, jac=True, method="L-BFGS-B",
                                     bounds=[(np.log(lo), np.log(hi))] * ng, callback=record,
-                                    options={"maxiter": int(maxiter), "ftol": 1e-10,
+                                    options={"maxiter": int(maxiter), "ftol": float(ftol),
                                              "gtol": 1e-9, "maxcor": 20})
         finally:
             if bar is not None:
