@@ -21,7 +21,7 @@ def test_quick_benchmark_writes_complete_json(tmp_path):
     timings against one FFT (ratios positive), CG iterations, and the α sweep with each rule."""
     out = tmp_path / "fusion.json"
     assert _load().main(["--json", str(out), "--quick"]) == 0
-    doc = json.loads(out.read_text())
+    doc = json.loads(out.read_text(encoding="utf-8"))
     assert doc["benchmark"] == "fusion" and doc["quick"] is True
     res = doc["results"]
     assert {r["dtype"] for r in res["spectral"]} == {"float64", "float32"}

@@ -22,7 +22,7 @@ def test_quick_benchmark_writes_complete_json(tmp_path):
     grid at least as accurate as regions alone, and the phantom targets left unmeasured."""
     out = tmp_path / "inverse.json"
     assert _load().main(["--json", str(out), "--quick"]) == 0
-    doc = json.loads(out.read_text())
+    doc = json.loads(out.read_text(encoding="utf-8"))
     assert doc["benchmark"] == "inverse" and doc["quick"] is True
     rows = doc["results"]["sweep"]["rows"]
     assert {r["grid"] for r in rows} == {"regions", "regions+blocks4", "regions+blocks4+voxels"}

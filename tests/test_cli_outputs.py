@@ -173,12 +173,19 @@ def _tiny_model(scene):
     return ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
 
 
+def _tiny_demo(monkeypatch):
+    """The demo's run folder on the toy lungs: no inhale phase, so the chain is left out
+    (the whole chain on the phantom is test_demo's)."""
+    monkeypatch.setattr(voxlung.demo, "demo_model", _tiny_model)
+    monkeypatch.setattr(voxlung.demo, "run_chain", lambda *a, **k: None)
+
+
 def _files(out):
     return sorted(n for n in os.listdir(out))
 
 
 def test_demo_writes_its_marker_last_and_overwrite_replaces(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(voxlung.demo, "demo_model", _tiny_model)
+    _tiny_demo(monkeypatch)
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
     marker = out / voxlung.demo.MARKER
@@ -199,7 +206,7 @@ def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys,
     disk while writing a figure) leaves no marker, exit 2 and the file named."""
     import voxlung.report
 
-    monkeypatch.setattr(voxlung.demo, "demo_model", _tiny_model)
+    _tiny_demo(monkeypatch)
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
     capsys.readouterr()

@@ -64,7 +64,7 @@ def test_estimates_the_modulus_and_reports_the_loads(case, tmp_path, capsys):
     assert grid == c.problem.grid and E.shape == c.mask.shape
     assert np.all(E[~c.mask] == 0)
     assert np.median(c.relative_error(E)) < 0.01  # same-lattice data: almost exact
-    r = json.loads(rep.read_text())
+    r = json.loads(rep.read_text(encoding="utf-8"))
     loads = r["estimate"]["loads"]
     assert loads["pleural_pressure_Pa"] == _pressure(c)
     assert loads["support_stiffness_Pa_per_mm"] == 0.5
@@ -80,7 +80,7 @@ def test_gravity_from_a_ct(case, tmp_path):
     write_image(ct, np.where(c.mask, -750, -1000).astype(np.int16), c.problem.grid)
     out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
     assert main(_args(files, out, **{"--ct": ct, "--json": rep, "--maxiter": "3"})) == 0
-    loads = json.loads(rep.read_text())["estimate"]["loads"]
+    loads = json.loads(rep.read_text(encoding="utf-8"))["estimate"]["loads"]
     assert loads["gravity_m_s2"] == [0.0, 9.80665, 0.0]
     assert abs(loads["density_kg_m3_mean"] - 250.0) < 1e-9
 
@@ -179,7 +179,8 @@ def test_default_stages_with_weight_on_finer_data(tmp_path):
     assert main(argv) == 0
     E, _ = read_image(out)
     assert np.median(c.relative_error(E)) <= 0.25
-    kinds = [p["kind"] for p in json.loads(rep.read_text())["estimate"]["parameterisation"]]
+    report = json.loads(rep.read_text(encoding="utf-8"))
+    kinds = [p["kind"] for p in report["estimate"]["parameterisation"]]
     assert kinds == ["regions", "blocks", "voxels"]
 
 
@@ -192,7 +193,8 @@ def test_anchors_partly_outside_the_mask_are_ignored_with_a_note(case, tmp_path,
     assert main(_args(files, out, **{"--anchors": tmp_path / "a.nii.gz", "--json": rep,
                                      "--maxiter": "2"})) == 0
     assert "outside the mask and are ignored" in capsys.readouterr().err
-    assert json.loads(rep.read_text())["anchored_voxels"] == int(c.problem.anchors.sum())
+    report = json.loads(rep.read_text(encoding="utf-8"))
+    assert report["anchored_voxels"] == int(c.problem.anchors.sum())
 
 
 def test_pressure_sign_against_the_volume_change(case, tmp_path, capsys):

@@ -22,7 +22,7 @@ def test_quick_benchmark_writes_complete_json(tmp_path):
     drained solve."""
     out = tmp_path / "poro.json"
     assert _load().main(["--json", str(out), "--quick"]) == 0
-    doc = json.loads(out.read_text())
+    doc = json.loads(out.read_text(encoding="utf-8"))
     assert doc["benchmark"] == "poro" and doc["quick"] is True
     res = doc["results"]
     by_tau = {}

@@ -122,7 +122,7 @@ def test_phase_without_rescale_intercept_is_refused_and_nothing_written(tmp_path
 
 def test_nan_landmarks_are_refused_with_file_and_row(pair_files, capsys):
     d, _, _ = pair_files
-    text = (d / "lm.csv").read_text().splitlines()
+    text = (d / "lm.csv").read_text(encoding="utf-8").splitlines()
     parts = text[2].split(",")
     parts[2] = "nan"
     text[2] = ",".join(parts)

@@ -250,15 +250,16 @@ def test_writers_round_trip(case, tmp_path):
     with h5py.File(paths["h5"], "r") as h:
         assert set(h["tables"]) == set(TABLES)
         assert '"magnitude_mean": "mm"' in h["tables/lungs"].attrs["units"]
-    rows = list(csv.DictReader(io.StringIO(paths["csv_lungs"].read_text())))
+    rows = list(csv.DictReader(io.StringIO(paths["csv_lungs"].read_text(encoding="utf-8"))))
     r = next(r for r in rows if r["field"] == "offset" and r["group"] == "all"
              and r["direction"] == "SI")
     assert abs(float(r["mean_mm"]) - 1.0) < 1e-9 and int(r["n"]) == len(X)
-    md = paths["md"].read_text()
+    md = paths["md"].read_text(encoding="utf-8")
     for _f, _l, g, _s in t.rows["regions"]:
         assert f"| {g} |" in md
     assert "pleural 100 Pa" in md and "exact − offset" in md
-    contrasts = list(csv.DictReader(io.StringIO(paths["csv_contrasts"].read_text())))
+    text = paths["csv_contrasts"].read_text(encoding="utf-8")
+    contrasts = list(csv.DictReader(io.StringIO(text)))
     allrow = next(r for r in contrasts if r["group"] == "all")
     assert abs(float(allrow["d_magnitude_mean_mm"]) + np.sqrt(3.0)) < 1e-9
     assert int(allrow["b_better"]) == len(X)

@@ -186,15 +186,16 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
                         options={"size": size, "seed": seed, "method": method, "rtol": rtol},
                         chain=chain)
     s = run_summary(res)
-    s["chain"] = chain_headline(chain)
     s["wall_s"] = round(time.perf_counter() - t0, 1)
-    h = s["chain"]
-    say(f"  chain: registration → model (E0 {h['E0_Pa']:.0f} Pa, Δp "
-        f"{h['pleural_pressure_Pa']:+.1f} Pa) → fusion (α {h['fusion_alpha']:.3g}) → E*" +
-        (f" (median error vs the phantom's E {h['E_star_median_relative_error_vs_truth']:.2f})"
-         if "E_star_median_relative_error_vs_truth" in h else ""))
-    for n, v in h.get("landmark_error_mm", {}).items():
-        say(f"    landmark error {n:<45s} {v:6.2f} mm")
+    if chain is not None:
+        s["chain"] = h = chain_headline(chain)
+        say(f"  chain: registration → model (E0 {h['E0_Pa']:.0f} Pa, Δp "
+            f"{h['pleural_pressure_Pa']:+.1f} Pa) → fusion (α {h['fusion_alpha']:.3g}) → E*" +
+            (f" (median error vs the phantom's E "
+             f"{h['E_star_median_relative_error_vs_truth']:.2f})"
+             if "E_star_median_relative_error_vs_truth" in h else ""))
+        for n, v in h.get("landmark_error_mm", {}).items():
+            say(f"    landmark error {n:<45s} {v:6.2f} mm")
     c = res.calibration
     its = ", ".join(f"{n} {i['iterations']}" for n, i in res.stats["solver"].items())
     say(f"  calibrated breath: pleural Δp {c['peak_pressure_Pa']:+.1f} Pa → tidal volume "
