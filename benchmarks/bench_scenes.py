@@ -14,7 +14,9 @@ Four sections, one JSON document (``{"benchmark": "scenes", "machine": …, "res
     started from the previous step, one preconditioner shared by all steps), the largest
     difference between them (mm) and the time ratio; against one cold static solve with the
     peak load, the issue's target: ≤ 3 solves and a cycle ≤ 1.5 × one static solve (plus the
-    output, which both sides pay) — recorded as met or missed.
+    output, which both sides pay) — recorded as met or missed, with the profile of both
+    sides (set-up, each pattern's CG seconds and iterations, the rest) and the ratio the
+    cycle would reach were the later patterns' solves free.
 ``accuracy``
     Accuracy costs time: ``dt`` (0.5 … 0.05 s; landmark and volume trajectories interpolated
     linearly onto the finest ``dt``'s times, difference in mm and mL) and the CG tolerance
@@ -182,6 +184,10 @@ def _cycle(scene, model, out_dir: Path | None, repeat: int) -> dict:
     cyc = _stats(walls)
     row.update(cycle=cyc, cycle_s=cyc["median_s"], setup_s=statistics.median(setup),
                iterations_s=statistics.median(iters_s), warnings=warns)
+    # per pattern, in solve order: the first builds the preconditioner, the others re-use it
+    row["pattern_cg_s"] = {n: statistics.median(r.stats["solver"][n]["solve_s"]
+                                                for _, r in runs)
+                           for n in res.stats["solver"]}
     row["rest_of_cycle_s"] = max(row["cycle_s"] - row["setup_s"] - row["iterations_s"], 0.0)
     if out_dir is not None:
         from voxlung.runfolder import write_cycle
@@ -298,8 +304,15 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
     k = res.peak_index
     spec = sc.solver
     say("one cold static solve with the peak load")
-    t_static, static = _timed(lambda: _static_problem(res, k).solve(
-        method=spec.method, rtol=spec.rtol, maxiter=spec.maxiter), repeat)
+    static_runs = []
+
+    def one_static():
+        sol = _static_problem(res, k).solve(method=spec.method, rtol=spec.rtol,
+                                            maxiter=spec.maxiter)
+        static_runs.append(sol.info)
+        return sol
+
+    t_static, static = _timed(one_static, repeat)
     say(f"stepping: {len(res.times_s)} full solves")
     step = _stepping(res, spec.method, spec.rtol, spec.maxiter)
     scale = float(np.linalg.norm(res.displacement(k), axis=-1)[model.lungs].max())
@@ -316,6 +329,7 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
         "time_met": sup["cycle_s"] <= limit,
     }
     target["met"] = bool(target["solves_met"] and target["time_met"])
+    target["profile"] = _cycle_profile(sup, static_s, static_runs)
     return {
         "dt_s": sc.time.dt_s, "output_times": len(res.times_s),
         "superposition": sup,
@@ -325,6 +339,36 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
         "stepping": step,
         "stepping_over_superposition": step["wall_s"] / sup["cycle_s"],
         "target": target,
+    }
+
+
+def _cycle_profile(sup: dict, static_s: float, static_infos: list) -> dict:
+    """Where the cycle's time goes against the static solve's (medians, seconds).
+
+    ``cycle_s = setup_s + Σ pattern_cg_s + rest_s`` (rest: material, both discretisations,
+    calibration, strain statistics, landmarks); ``static_s = setup_s + cg_s + rest_s``
+    (rest: one discretisation and the solution). ``ratio_if_later_patterns_free`` is the
+    ratio the cycle would reach were every pattern after the first free: the floor no
+    initial guess for the later solves can go below; ``later_patterns_budget_s`` is what the
+    later CG solves may cost together for the ratio to meet the target."""
+    names = list(sup["pattern_cg_s"])
+    cg = sup["pattern_cg_s"]
+    later = sum(cg[n] for n in names[1:])
+    s_setup = statistics.median(i.setup_s for i in static_infos)
+    s_cg = statistics.median(i.solve_s for i in static_infos)
+    first_part = sup["cycle_s"] - later
+    return {
+        "cycle": {"setup_s": sup["setup_s"], "pattern_cg_s": dict(cg),
+                  "pattern_iterations": dict(sup["iterations"]),
+                  "rest_s": max(sup["cycle_s"] - sup["setup_s"] - sum(cg.values()), 0.0),
+                  "output_s": sup.get("output_s")},
+        "static": {"setup_s": s_setup, "cg_s": s_cg,
+                   "iterations": static_infos[-1].iterations,
+                   "rest_s": max(static_s - s_setup - s_cg, 0.0)},
+        "seconds_per_cg_iteration": {n: cg[n] / max(sup["iterations"][n], 1) for n in names},
+        "later_patterns_over_static": later / static_s,
+        "ratio_if_later_patterns_free": first_part / static_s,
+        "later_patterns_budget_s": TARGET_MAX_RATIO * static_s - first_part,
     }
 
 
@@ -543,7 +587,15 @@ def print_summary(results: dict) -> None:
               f"{step['max_difference_mm']:.3g} mm")
         print(f"target: cycle {t['cycle_s']:.3g} s vs 1.5 x static "
               f"{1.5 * t['static_solve_s']:.3g} s, {t['solves']} solves -> "
-              f"{'met' if t['met'] else 'missed'}\n")
+              f"{'met' if t['met'] else 'missed'}")
+        pr = t["profile"]
+        c, st = pr["cycle"], pr["static"]
+        cg = ", ".join(f"{n} {v:.3g} s ({c['pattern_iterations'][n]} it)"
+                       for n, v in c["pattern_cg_s"].items())
+        print(f"  cycle: set-up {c['setup_s']:.3g} s, CG {cg}, rest {c['rest_s']:.3g} s; "
+              f"static: set-up {st['setup_s']:.3g} s, CG {st['cg_s']:.3g} s "
+              f"({st['iterations']} it), rest {st['rest_s']:.3g} s; ratio were the later "
+              f"patterns free {pr['ratio_if_later_patterns_free']:.3g}\n")
     if "accuracy" in results:
         _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",
                                            "total_s", "volume_error_ml", "landmark_error_mm"])

@@ -50,6 +50,17 @@ def test_scenes_benchmark_quick_writes_every_section(tmp_path):
     assert sv["stepping"]["max_difference_relative"] < 1e-6  # same cycle, both at rtol 1e-8
     assert set(sv["target"]) >= {"solves_met", "time_met", "met", "cycle_s", "static_solve_s"}
     assert r["targets"] == sv["target"]
+    pr = sv["target"]["profile"]  # where the time goes: parts add up to the walls measured
+    cyc = pr["cycle"]
+    assert list(cyc["pattern_cg_s"]) == ["pressure", "gravity"]  # solve order: first builds
+    assert cyc["pattern_iterations"] == full_set["iterations"] == sv["superposition"][
+        "iterations"]
+    assert cyc["setup_s"] + sum(cyc["pattern_cg_s"].values()) <= sv["superposition"][
+        "cycle_s"] + 1e-9
+    st = pr["static"]
+    assert st["setup_s"] + st["cg_s"] <= sv["target"]["static_solve_s"] + 1e-9  # one repeat
+    assert st["iterations"] == sv["static_solve"]["iterations"]
+    assert pr["ratio_if_later_patterns_free"] <= sv["target"]["cycle_over_static"] + 1e-12
 
     dts = [row["dt_s"] for row in r["accuracy"]["dt"]]
     assert dts == [0.5, 0.25, 0.1, 0.05]

@@ -691,6 +691,15 @@ def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None) -> 
     Returns
     -------
     dict name → StaticSolution
+
+    Notes
+    -----
+    Each pattern is a cold CG solve to ``rtol`` of its own load: the multigrid spectrum has
+    no outliers to recycle. Measured on the quick phantom (pressure + gravity + chest wall,
+    rtol 1e-8, 2-core machine loaded): pressure 16, gravity 18 iterations cold; gravity
+    started from the Galerkin projection onto the pressure solve's 16 A-conjugate directions
+    19, with those directions deflated 16 (at 2 × 16 stored vectors, 272 MB), with smooth
+    polynomial fields (degree ≤ 2, 30 vectors) deflated 18 — none pays for itself.
     """
     from voxlung.mechanics.problem import progress_callback
 
