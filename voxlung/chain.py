@@ -330,7 +330,8 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
                          "scene init`)")
     if model.ct is None or model.ct_inhale is None:
         raise SceneError("the chain registers two phases, but this volume has one; use "
-                         'volume.source = "4dct" (with inhale_phase) or "phantom"')
+                         'volume.source = "4dct" (with inhale_phase) or "phantom", or add a '
+                         "[volume.synthetic_motion] table to a single CT")
     timings: dict[str, float] = {}
     model = apply_material(scene, model)
     grid, lungs = model.grid, model.lungs

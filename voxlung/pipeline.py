@@ -92,9 +92,10 @@ class LungModel:
     ct : ndarray or None
         Reference CT, HU.
     landmarks : ndarray ``(n, 3)`` or None
-        Reference landmark positions, LPS mm (phantom truth).
+        Reference landmark positions, LPS mm (the phantom's truth, or a synthetic phase's:
+        ``[volume.synthetic_motion]``, :mod:`voxlung.synthetic`).
     landmarks_inhale : ndarray ``(n, 3)`` or None
-        The same landmarks at end-inhale (phantom truth), for comparison.
+        The same landmarks at end-inhale (the same truth), for comparison.
     phase_volume_change_ml : float or None
         Lung volume change between the reference and the inhale phase (segmented), mL.
     description : str
@@ -104,7 +105,8 @@ class LungModel:
         The inhale phase's CT (HU) on the same grid, when the volume has one (the chain
         registers it).
     truth_displacement : ndarray ``grid.shape + (3,)`` or None
-        The phantom's true reference → inhale displacement (mm, LPS).
+        The true reference → inhale displacement (mm, LPS) of the phantom or of a synthetic
+        phase.
     """
 
     grid: VoxelGrid
@@ -201,6 +203,13 @@ def ellipsoid_lungs(shape_zyx=(24, 20, 28), spacing_mm=(5.0, 5.0, 5.0), *,
 def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) -> LungModel:
     """Build the :class:`LungModel` of a scene (reads images, segments, applies the material).
 
+    With ``[volume.synthetic_motion]`` the CT is phase 0 (end-inhale) and a synthetic exhale
+    (:func:`voxlung.synthetic.breath_pair`) the reference phase 1: the model lives on the
+    CT's lung crop coarsened by ``coarsen × source_coarsen``, its lungs segmented from the
+    synthetic phase, with the synthesis's landmarks and true displacement (no truth E).
+    Measured (POPI 2 mm CT, coarsen 2, 2 shared cores, loaded): the synthesis takes about
+    2–3 minutes.
+
     Raises
     ------
     SceneError, InputError
@@ -235,7 +244,19 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
         ct, grid = read_image(ref_path)
         if ct.ndim != 3:
             raise SceneError(f"volume: {ref_path} is a vector image, not a CT")
+        if v.synthetic_motion is not None:
+            ct, ct_inhale, grid, landmarks, landmarks_inhale, truth_u = _synthetic_phases(
+                v.synthetic_motion, ct, grid, say)
         masks = _labels_for(scene, ct, grid, say)
+        if v.synthetic_motion is not None and scene.loading.calibrate == "phases":
+            from voxlung.segment import segment_lungs
+
+            say("segmenting the synthetic inhale phase (the CT)")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                seg_i = segment_lungs(ct_inhale, grid, name="inhale phase (the CT)")
+            dV_phases = float(seg_i.volumes_ml["lungs"]
+                              - masks["lungs"].sum() * grid.voxel_volume / 1000.0)
         if v.source == "4dct" and (scene.loading.calibrate == "phases"
                                    or scene.chain is not None):
             inh_path = paths[v.inhale_phase]
@@ -260,10 +281,34 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
                       landmarks_inhale, dV_phases, "", truth_E=E_phantom,
                       truth_density=rho_phantom, ct_inhale=ct_inhale,
                       truth_displacement=truth_u)
-    desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": f"CT {v.ct}",
+    sm = v.synthetic_motion
+    ct_desc = f"CT {v.ct}" if sm is None else (
+        f"CT {v.ct} (end-inhale) and its synthetic exhale ({sm.model} motion, "
+        f"{sm.base_motion_mm:g} mm, density change {'on' if sm.density_change else 'off'}, "
+        f"noise {sm.noise_hu:g} HU, seed {sm.seed}) on a "
+        f"{sm.coarsen * sm.source_coarsen}× coarser lattice")
+    desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": ct_desc,
             "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
             }[v.source]
     return apply_material(scene, dataclasses.replace(model, description=desc))
+
+
+def _synthetic_phases(sm, ct: np.ndarray, grid: VoxelGrid, say):
+    """The two phases of ``[volume.synthetic_motion]`` (:func:`voxlung.synthetic.breath_pair`):
+    the synthetic exhale (reference) and the CT (inhale) on the CT's lung crop coarsened by
+    ``sm.coarsen``, the landmarks in both, and the true reference → inhale displacement."""
+    from voxlung.synthetic import breath_pair, breath_source
+
+    say(f"synthesising the exhale phase: {sm.model} motion, {sm.base_motion_mm:g} mm "
+        f"(segmenting the CT, warping it on a {sm.source_coarsen}× coarsened lattice, then "
+        f"{sm.coarsen}× block average)")
+    src = breath_source(ct, grid, source_factor=sm.source_coarsen, factor=sm.coarsen)
+    pair = breath_pair(src, sm.model, density=sm.density_change,
+                       amplitude_mm=sm.base_motion_mm, noise_hu=sm.noise_hu, seed=sm.seed)
+    X_inhale, X_exhale = pair.landmarks(sm.landmarks, seed=sm.seed)
+    truth_u = pair.inverse_truth()
+    return (pair.moving.astype(np.float64), pair.fixed.astype(np.float64), pair.grid,
+            X_exhale, X_inhale, truth_u)
 
 
 def apply_material(scene: Scene, model: LungModel) -> LungModel:

@@ -31,8 +31,8 @@ try:  # Python ≥ 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-__all__ = ["Scene", "VolumeSpec", "LabelsSpec", "MaterialSpec", "LoadingSpec",
-           "ConstraintsSpec", "EffectsSpec", "TimeSpec", "SolverSpec", "OutputSpec",
+__all__ = ["Scene", "VolumeSpec", "SyntheticMotionSpec", "LabelsSpec", "MaterialSpec",
+           "LoadingSpec", "ConstraintsSpec", "EffectsSpec", "TimeSpec", "SolverSpec", "OutputSpec",
            "ChainSpec", "load_scene", "loads_scene", "parse_scene", "scene_template",
            "SceneError", "EFFECTS", "HU_PRESETS", "CHAIN_SECTIONS"]
 
@@ -64,6 +64,48 @@ _AUTO = "auto"
 
 # ------------------------------------------------------------------ sections
 @dataclass(frozen=True)
+class SyntheticMotionSpec:
+    """A second phase synthesised from a single CT by a known breathing motion
+    (``[volume.synthetic_motion]``, :func:`voxlung.synthetic.breath_pair`): the CT is taken as
+    end-inhale (phase 0), the synthetic phase is its exhale (phase 1, the reference). The
+    motion is independent of voxlung's mechanics, so the chain's landmark errors are against
+    a truth the model did not make.
+
+    Attributes
+    ----------
+    model : {"analytic", "large"}
+        :data:`voxlung.synthetic.BREATHING_MODELS` (the phantom's analytic breathing fitted
+        to the CT's lungs, or a steeper profile with asymmetry and shear).
+    base_motion_mm : float
+        The model's amplitude, the diaphragm excursion, mm.
+    density_change : bool
+        The exhaled lung's HU follow mass preservation.
+    noise_hu : float
+        Independent CT noise added to each phase, HU (σ).
+    seed : int
+        Seeds the motion and the noise.
+    landmarks : int
+        Number of validation landmarks (lung points with their exact motion).
+    coarsen : int
+        The phases' lattice: the warp's source lattice block-averaged by this (the warp is
+        made on the finer source lattice, so the synthetic phase is not a warp on the lattice
+        that is registered).
+    source_coarsen : int
+        The warp's source lattice: the CT block-averaged by this first (1: the CT's own
+        lattice; 2 halves the cost of the synthesis and the resolution, for tests).
+    """
+
+    model: str = "analytic"
+    base_motion_mm: float = 15.0
+    density_change: bool = True
+    noise_hu: float = 15.0
+    seed: int = 0
+    landmarks: int = 300
+    coarsen: int = 2
+    source_coarsen: int = 1
+
+
+@dataclass(frozen=True)
 class VolumeSpec:
     """Which images the scene models.
 
@@ -82,6 +124,8 @@ class VolumeSpec:
         Index of the end-exhale (reference) phase: the model lives on its grid.
     inhale_phase : int
         Index of the end-inhale phase (for calibration to the phases' volume change).
+    synthetic_motion : SyntheticMotionSpec or None
+        ``source = "ct"`` only: a synthetic exhale phase (1) of the CT (0) with a known motion.
     """
 
     source: str = "phantom"
@@ -91,6 +135,12 @@ class VolumeSpec:
     phases: tuple[str, ...] = ()
     reference_phase: int = 5
     inhale_phase: int = 0
+    synthetic_motion: SyntheticMotionSpec | None = None
+
+    @property
+    def two_phases(self) -> bool:
+        """The volume has a reference and an inhale phase (phantom, 4DCT, synthetic)."""
+        return self.source != "ct" or self.synthetic_motion is not None
 
 
 @dataclass(frozen=True)
@@ -559,9 +609,14 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
     seed = t.integer("seed", 0, lo=0)
     ct = t.string("ct", None)
     phases = t.strings("phases", [])
-    ref = t.integer("reference_phase", 5 if source == "phantom" else 0, lo=0)
+    synth = _parse_synthetic(t, source)
+    ref = t.integer("reference_phase", 5 if source == "phantom" else 1 if synth else 0, lo=0)
     inh = t.integer("inhale_phase", 0, lo=0)
     t.finish()
+    if synth is not None and (ref, inh) != (1, 0):
+        raise SceneError(f"volume.reference_phase = {ref}, inhale_phase = {inh}: with "
+                         "[volume.synthetic_motion] the CT is phase 0 (end-inhale) and the "
+                         "synthetic exhale phase 1 (the reference); leave both out")
     if source == "ct" and not ct:
         raise SceneError('volume.ct: source = "ct" needs the CT file or DICOM folder '
                          '(ct = "path")')
@@ -577,7 +632,7 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
         for k, v in (("reference_phase", ref), ("inhale_phase", inh)):
             if v > 9:
                 raise SceneError(f"volume.{k} = {v}: the phantom has phases 0 … 9")
-    volume = VolumeSpec(source, size, seed, ct, phases, ref, inh)
+    volume = VolumeSpec(source, size, seed, ct, phases, ref, inh, synth)
 
     t = _sub(top, "labels")
     labels = LabelsSpec(t.string("source", "auto", choices=("auto", "file")),
@@ -586,6 +641,10 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
     t.finish()
     if labels.source == "file" and not labels.file:
         raise SceneError('labels.file: source = "file" needs a label image (file = "path")')
+    if labels.source == "file" and synth is not None:
+        raise SceneError('labels.source = "file": with [volume.synthetic_motion] the phases '
+                         'live on a cropped, coarsened lattice and the reference is the '
+                         'synthetic phase; the lungs are segmented from it (source = "auto")')
 
     t = _sub(top, "material")
     E = _number_or_choice(t, "E", "phantom" if source == "phantom" else "hu-rule",
@@ -656,9 +715,9 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
     if calibrate == "volume" and target is None:
         raise SceneError('loading.target_volume_ml: calibrate = "volume" needs the tidal '
                          "volume change in mL")
-    if calibrate == "phases" and source == "ct":
+    if calibrate == "phases" and not volume.two_phases:
         raise SceneError('loading.calibrate = "phases": needs two phases (volume.source = '
-                         '"4dct" or "phantom")')
+                         '"4dct" or "phantom", or a [volume.synthetic_motion] of the CT)')
     loading = LoadingSpec(waveform, wcsv, amp, calibrate, target, g, ramp)
 
     t = _sub(top, "constraints")
@@ -685,20 +744,53 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
     output = OutputSpec(t.boolean("fields", True), t.boolean("movie", True),
                         t.boolean("landmarks", True))
     t.finish()
-    chain = _parse_chain(top, source)
+    chain = _parse_chain(top, volume)
     top.finish()
     return Scene(name, description, volume, labels, material, loading, constraints, effects,
                  time, solver, output, str(base_dir), chain)
 
 
-def _parse_chain(top: _Table, source: str) -> ChainSpec | None:
+def _parse_synthetic(vol: _Table, source: str) -> SyntheticMotionSpec | None:
+    if not vol.has("synthetic_motion"):
+        vol.used.add("synthetic_motion")
+        return None
+    if source != "ct":
+        raise SceneError(f'[volume.synthetic_motion]: synthesises a second phase of one CT; '
+                         f'needs volume.source = "ct" (got {source!r})')
+    from voxlung.synthetic import BREATHING_MODELS
+
+    t = _Table(vol.raw("synthetic_motion", {}), "volume.synthetic_motion")
+    d = SyntheticMotionSpec()
+    model = t.raw("model", d.model)
+    why = {"mechanical": "voxlung's own mechanics made that motion, and the chain would judge "
+                         "the model on its own forward model",
+           "random": "volume-neutral (about 0 mL), no breath to calibrate to"}
+    if model in why:
+        raise t._bad("model", model, f"{why[model]}; allowed: "
+                     f"{', '.join(map(repr, BREATHING_MODELS))}")
+    model = t.string("model", d.model, choices=BREATHING_MODELS)
+    spec = SyntheticMotionSpec(
+        model, t.number("base_motion_mm", d.base_motion_mm, lo=0.0, hi=40.0, lo_open=True,
+                        unit="mm"),
+        t.boolean("density_change", d.density_change),
+        t.number("noise_hu", d.noise_hu, lo=0.0, hi=500.0, unit="HU"),
+        t.integer("seed", d.seed, lo=0),
+        t.integer("landmarks", d.landmarks, lo=10, hi=10000),
+        t.integer("coarsen", d.coarsen, lo=1, hi=8),
+        t.integer("source_coarsen", d.source_coarsen, lo=1, hi=8))
+    t.finish()
+    return spec
+
+
+def _parse_chain(top: _Table, volume: VolumeSpec) -> ChainSpec | None:
     if not any(top.has(k) for k in CHAIN_SECTIONS):
         for k in CHAIN_SECTIONS:
             top.used.add(k)
         return None
-    if source == "ct":
+    if not volume.two_phases:
         raise SceneError('[registration]/[fusion]/[inverse]: the chain registers two phases; '
-                         'volume.source = "ct" has one (use "4dct" or "phantom")')
+                         'volume.source = "ct" has one (use "4dct" or "phantom", or add a '
+                         '[volume.synthetic_motion] table)')
     d = ChainSpec()
     t = _sub(top, "registration")
     preset = t.string("preset", d.registration_preset, choices=("fast", "default", "accurate"))
@@ -785,6 +877,15 @@ seed = 0                    # phantom seed
 # phases = ["p00.nii.gz", "p50.nii.gz"]   # source = "4dct": phase images
 reference_phase = 5         # end-exhale: the model lives on this phase's grid
 inhale_phase = 0            # end-inhale (calibrate = "phases")
+# [volume.synthetic_motion]  # source = "ct": a synthetic exhale phase (1) of the CT (0, taken
+# model = "analytic"         # as end-inhale) by a known motion independent of the model:
+# base_motion_mm = 15.0      #   "analytic" | "large"; diaphragm excursion, mm
+# density_change = true      # exhaled lung HU follow mass preservation
+# noise_hu = 15.0            # CT noise added to each phase (sigma)
+# seed = 0
+# landmarks = 300            # validation landmarks with their exact motion
+# coarsen = 2                # the phases' lattice: the warp's source block-averaged by this
+# source_coarsen = 1         # the warp's source: the CT block-averaged by this first
 
 [labels]
 source = "auto"             # "auto": phantom labels or HU segmentation | "file"
