@@ -207,8 +207,8 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
     (:func:`voxlung.synthetic.breath_pair`) the reference phase 1: the model lives on the
     CT's lung crop coarsened by ``coarsen × source_coarsen``, its lungs segmented from the
     synthetic phase, with the synthesis's landmarks and true displacement (no truth E).
-    Measured (POPI 2 mm CT, coarsen 2, 2 shared cores, loaded): the synthesis takes about
-    2–3 minutes.
+    Measured (POPI 2 mm CT, ``coarsen = 2``, 2 shared cores, loaded): the whole model 44 s
+    CPU (132 s wall); with ``source_coarsen = 2`` 5 s CPU.
 
     Raises
     ------

@@ -46,9 +46,10 @@ pairs (``benchmarks/_eval_pairs.py`` and ``[volume.synthetic_motion]`` scenes bu
 :meth:`BreathPair.inverse_truth`: moving → fixed) and landmarks with their exact positions
 in both images (:meth:`BreathPair.landmarks`).
 
-Measured cost (POPI 2 mm CT, 2 shared cores, loaded): ``source_factor=2, factor=2``
-(7.8 mm lattice) a few seconds; ``source_factor=1, factor=2`` (3.9 mm) about a minute,
-dominated by the inversions on the 1.95 mm source lattice.
+Measured cost (POPI 2 mm CT, 2 shared cores, loaded), source, pair, 300 landmarks, the
+inverse truth and two segmentations together: ``source_factor=2, factor=2`` (7.8 mm
+lattice) 5 s CPU; ``source_factor=1, factor=2`` (3.9 mm lattice, the example scene) 44 s
+CPU, dominated by the inversions on the 1.95 mm source lattice.
 
 POPI data citation: J. Vandemeulebroucke, D. Sarrut, P. Clarysse, "The POPI-model, a
 point-validated pixel-based breathing thorax model", ICCR, Toronto, 2007.
