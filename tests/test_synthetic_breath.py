@@ -156,11 +156,13 @@ def test_landmarks_and_inverse_truth_agree(small_pair):
     np.testing.assert_array_equal(p.landmarks(100, seed=0)[0], Xf)  # seeded
 
 
+@pytest.mark.slow
 def test_chain_runs_through_the_synthetic_scene(tmp_path, popi_2mm, capsys):
     """`voxlung run` on the example scene's code path at toy size (a 3.9 mm warp source,
-    7.8 mm phases, 40 landmarks, fast registration, no gravity, a 2-iteration regional inverse on a
-    15.6 mm lattice): the chain's files are written, the landmark tables hold every field
-    against the synthetic truth, and the report claims no E error (there is no truth E)."""
+    7.8 mm phases, 40 landmarks, fast registration, no gravity, a 2-iteration regional
+    inverse on a 15.6 mm lattice): the chain's files are written, the landmark tables hold
+    every field against the synthetic truth, and the report claims no E error (there is no
+    truth E). Measured: about 30 s CPU (170 s wall on the shared, heavily loaded cores)."""
     import json
 
     from voxlung.chain_report import CHAIN_FILES
