@@ -329,3 +329,34 @@ def test_nan_in_field_named(case12):
     ud[3, 4, 5, 1] = np.nan
     with pytest.raises(InputError, match="u_dir holds 1 NaN"):
         _bad(case12, u_dir=ud)()
+
+
+@pytest.mark.parametrize("buf_dtype", [np.float64, np.float32])
+def test_fusion_kernels_match_numpy_twins(buf_dtype):
+    """Each numba pass of the τ-constant solve (difference into the component-first buffer,
+    add-back, mode power, the α-curve sums) equals its NumPy twin on a random 5×6×7 lattice
+    (elementwise passes exactly, sums to 1e-12 relative)."""
+    from voxlung.kernels import fusion as kf
+
+    rng = np.random.default_rng(4)
+    shape = (5, 6, 7)
+    ud, um = rng.standard_normal((2,) + shape + (3,))
+    got = kf.difference_cf(ud, um, np.empty((3,) + shape, dtype=buf_dtype))
+    ref = kf.difference_cf_ref(ud, um, np.empty((3,) + shape, dtype=buf_dtype))
+    assert np.array_equal(got, ref) and not np.array_equal(got[0], got[1])
+    got_f = kf.add_back(um, got, np.empty(shape + (3,), dtype=buf_dtype))
+    ref_f = kf.add_back_ref(um, ref, np.empty(shape + (3,), dtype=buf_dtype))
+    assert np.array_equal(got_f, ref_f)
+    np.testing.assert_allclose(got_f, ud.astype(buf_dtype), rtol=1e-6 if buf_dtype is np.float32
+                               else 1e-13, atol=1e-6)
+    w = [rng.uniform(0.5, 1.5, n) for n in shape]
+    p = kf.mode_power(got, *w, np.empty(shape))
+    p_ref = kf.mode_power_ref(ref, *w, np.empty(shape))
+    np.testing.assert_allclose(p, p_ref, rtol=1e-14)
+    eig = [np.sort(rng.uniform(0.0, 4.0, n)) for n in shape]
+    for round32 in (False, True):
+        for a, beta in ((0.3, 4.0), (50.0, 0.0), (1e-3, 16.0)):
+            s = kf.curve_sums(p, *eig, a, beta, round32)
+            s_ref = kf.curve_sums_ref(p, *eig, a, beta, round32)
+            np.testing.assert_allclose(s, s_ref, rtol=1e-12)
+            assert np.all(s > 0)

@@ -63,6 +63,7 @@ import numpy as np
 
 from voxlung.errors import ConvergenceError, InputError
 from voxlung.grid import VoxelGrid
+from voxlung.kernels.fusion import add_back, curve_sums, difference_cf, mode_power
 
 __all__ = ["fuse", "FusionResult", "SpectralBasis", "spectral_basis", "fusion_operator",
            "FusionCase", "make_fusion_case",
@@ -186,9 +187,42 @@ class SpectralBasis:
                                    zip(self.shape, odd_axes, strict=True)])
         # λ of component 0 (all components when there is no divergence term)
         self.lam = [self._lam3(c) for c in range(ncomp)]
+        self.threads, self.planner_effort = int(threads), planner_effort
+        self._batch = None        # (buffer (3,) + shape, forward, inverse), built on first use
+        self._transfer = None     # ((a, β), T) of the last τ-constant solve
         if self.divergence:  # divergence symbol s_a(k_a) = sin(π k_a / N_a) / h_a on the DCT grid
             self.sym = [np.sin(np.pi * np.arange(n) / n) / h
                         for n, h in zip(self.shape, self.spacing_zyx, strict=True)]
+
+    def batch(self):
+        """``(buffer, forward, inverse)``: one in-place 3-D DCT-II / DCT-III plan pair over the
+        three components of a component-first aligned buffer ``(3,) + shape`` (FFTW
+        ``howmany = 3``; no divergence term). Built on first use and kept."""
+        if self.divergence:
+            raise InputError("the batched plan is the DCT of all three components; with the "
+                             "divergence term each component has its own basis")
+        if self._batch is None:
+            import pyfftw
+
+            buf = pyfftw.empty_aligned((3,) + self.shape, dtype=self.dtype)
+            kw = dict(axes=(1, 2, 3), flags=(self.planner_effort, "FFTW_DESTROY_INPUT"),
+                      threads=self.threads)
+            fwd = pyfftw.FFTW(buf, buf, direction=["FFTW_REDFT10"] * 3, **kw)
+            inv = pyfftw.FFTW(buf, buf, direction=["FFTW_REDFT01"] * 3, **kw)
+            self._batch = (buf, fwd, inv)
+        return self._batch
+
+    def transfer(self, a: float, beta: float) -> np.ndarray:
+        """``T = a · scale / (1 + a + βλ)``: the transfer ``g = T · d`` per mode with the FFTW
+        normalisation folded in (no divergence term). The last one is kept."""
+        key = (float(a), float(beta))
+        if self._transfer is None or self._transfer[0] != key:
+            self._transfer = None
+            T = self.lam[0] * beta
+            T += 1.0 + a
+            np.divide(a * self.scale, T, out=T)
+            self._transfer = (key, T)
+        return self._transfer[1]
 
     def _lam3(self, c: int) -> np.ndarray:
         ez, ey, ex = self.eig1d[c]
@@ -451,19 +485,12 @@ def _pcg(apply_A, b, precond, *, rtol, maxiter, x0=None):
 def _spectral_fuse(u_model, u_dir, basis: SpectralBasis, a: float, beta: float, gamma: float,
                    dtype) -> np.ndarray:
     """``f = u_model + g``, ``(1 + a − βΔ_h − γ∇∇·) g = a (u_dir − u_model)``, exactly."""
-    f = np.empty(u_model.shape, dtype=dtype)
     if not basis.divergence:
-        buf, fwd, inv = basis.buffers[0], basis.forward[0], basis.inverse[0]
-        T = basis.lam[0] * beta          # transfer a/(1 + a + βλ) with the FFTW scale folded in
-        T += 1.0 + a
-        np.divide(a * basis.scale, T, out=T)
-        for c in range(3):
-            np.subtract(u_dir[..., c], u_model[..., c], out=buf)
-            fwd.execute()
-            buf *= T
-            inv.execute()
-            np.add(u_model[..., c], buf, out=f[..., c])
-        return f
+        buf, fwd, _ = basis.batch()
+        difference_cf(_c(u_dir), _c(u_model), buf)
+        fwd.execute()
+        return _spectral_finish(u_model, basis, a, beta, dtype)
+    f = np.empty(u_model.shape, dtype=dtype)
     d = np.stack([u_dir[..., c] - u_model[..., c] for c in range(3)])
     g = basis.solve(a * d, a, beta, gamma)
     for c in range(3):
@@ -471,28 +498,51 @@ def _spectral_fuse(u_model, u_dir, basis: SpectralBasis, a: float, beta: float, 
     return f
 
 
+def _c(u: np.ndarray) -> np.ndarray:
+    """``u`` as the kernels take it: C-contiguous float32 or float64 (a copy only if not)."""
+    if u.dtype not in (np.float32, np.float64):
+        return np.ascontiguousarray(u, dtype=np.float64)
+    return u if u.flags.c_contiguous else np.ascontiguousarray(u)
+
+
+def _spectral_finish(u_model, basis: SpectralBasis, a: float, beta: float, dtype) -> np.ndarray:
+    """``f = u_model + IDCT(T · d̂)`` from the DCT ``d̂`` of the difference, held in the batched
+    buffer (no divergence term)."""
+    buf, _, inv = basis.batch()
+    buf *= basis.transfer(a, beta)
+    inv.execute()
+    f = np.empty(u_model.shape, dtype=dtype)
+    add_back(_c(u_model), buf, f)
+    return f
+
+
 class _SpectralCurve:
     """Residual, seminorm and GCV of the τ-constant problem as functions of α (exact, per mode)."""
 
     def __init__(self, basis: SpectralBasis, d_fields, t2: float, beta: float, gamma: float):
+        """``d_fields``: the comp-first difference ``u_dir − u_model``, or None when its DCT is
+        already in ``basis.batch()``'s buffer (no divergence term; the buffer is only read)."""
         self.basis, self.t2, self.beta, self.gamma = basis, t2, beta, gamma
         self.n = 3 * int(np.prod(basis.shape))
-        self.dhat = basis.coeffs(d_fields)
         if not basis.divergence:
-            w = basis.weights(0)
-            self.power = w * sum(dh.astype(np.float64) ** 2 for dh in self.dhat)
-            self.lam = basis.lam[0].astype(np.float64)
-            del self.dhat
+            if d_fields is None:
+                dhat = basis.batch()[0]
+            else:
+                dhat = np.stack(basis.coeffs(d_fields))
+            self.power = mode_power(dhat, *basis.weights1d[0], np.empty(basis.shape))
+            self.eig = [np.asarray(e, dtype=np.float64) for e in basis.eig1d[0]]
+            self.round32 = basis.dtype == np.dtype(np.float32)
+        else:
+            self.dhat = basis.coeffs(d_fields)
 
     def evaluate(self, alpha: float) -> tuple[float, float, float]:
         a = alpha * self.t2
         b = self.basis
-        if not b.divergence:
-            den = 1.0 + a + self.beta * self.lam
-            h = a / den                                     # transfer of g
-            res2 = float(np.sum(self.power * ((1.0 - h) ** 2)))
-            semi2 = float(np.sum(self.power * (1.0 + self.beta * self.lam) * h**2))
-            trace = 3.0 * float(np.sum(h))
+        if not b.divergence:   # one pass over the modes, h = a / (1 + a + βλ) the transfer of g
+            res2, semi2, trace = (float(v) for v in
+                                  curve_sums(self.power, *self.eig, float(a), float(self.beta),
+                                             self.round32))
+            trace *= 3.0
         else:
             ghat = b.solve_coeffs([a * dh for dh in self.dhat], a, self.beta, self.gamma)
             res2 = semi2 = trace = 0.0
@@ -713,7 +763,14 @@ def fuse(u_model, u_dir, *, grid: VoxelGrid, alpha="auto", beta: float = 4.0, ta
         if grid_alphas.ndim != 1 or len(grid_alphas) < 3 or np.any(grid_alphas <= 0) \
                 or np.any(np.diff(grid_alphas) <= 0):
             raise InputError("alphas must be ≥ 3 increasing positive numbers")
-        d = np.stack([u_dir[..., c] - u_model[..., c] for c in range(3)]).astype(np.float64)
+        spectral_batch = not spatial and not use_cg and gamma == 0
+        if spectral_batch:   # d̂ = DCT(u_dir − u_model) stays in the batched buffer for the end
+            buf, fwd, _ = basis.batch()
+            difference_cf(_c(u_dir), _c(u_model), buf)
+            fwd.execute()
+            d = None
+        else:
+            d = np.stack([u_dir[..., c] - u_model[..., c] for c in range(3)]).astype(np.float64)
         target = None
         if noise_mm is not None:
             wsum = 3.0 * (float(np.sum(t2)) if spatial else t2c * grid.size)
@@ -732,6 +789,11 @@ def fuse(u_model, u_dir, *, grid: VoxelGrid, alpha="auto", beta: float = 4.0, ta
         del d, curve
 
     # --- final solve
+    if auto and spectral_batch:
+        f = _spectral_finish(u_model, basis, alpha * t2c, beta, dtype)
+        return FusionResult(f=f, alpha=float(alpha), beta=beta, divergence=gamma,
+                            method="spectral", alpha_rule=rule, curve=curve_out,
+                            boundary=boundary)
     if not use_cg:
         f = _spectral_fuse(u_model, u_dir, basis, alpha * t2c, beta, gamma, dtype)
         return FusionResult(f=f, alpha=float(alpha), beta=beta, divergence=gamma,
