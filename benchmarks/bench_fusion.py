@@ -2,13 +2,17 @@
 
 Three parts, all in one process so that every ratio is between measurements of the same run:
 
-* ``spectral``: :func:`voxlung.fusion.fuse` with τ ≡ 1 (fixed α, β) on n³ grids (64³ … 256³)
-  against ONE pyfftw transform of a scalar n³ field with a warm plan, same planner flag
-  (FFTW_ESTIMATE) and threads (2): the real-to-complex FFT (``rfftn``, the transform real data
-  would use), the complex FFT (``fftn``) and the DCT-II (REDFT10) the fusion is made of. The
-  fusion of a 3-component field needs 6 DCTs (3 forward, 3 inverse), so ~6× one DCT is its
-  floor. Target (issue 10): ≤ 10× one FFT at 256³; ``target_met`` is recorded against the
-  r2c FFT (strict) and the c2c FFT. Medians of ≥ 3 after a warm-up call. Also float32.
+* ``spectral``: :func:`voxlung.fusion.fuse` with τ ≡ 1 on n³ grids (64³ … 256³), 3-component
+  float64 fields, at a fixed α (α = 5, β = 4 mm²: the solve itself) and with α = "auto" (GCV:
+  the α curve plus the solve), against ONE pyfftw transform of a scalar n³ float64 field with
+  a warm plan, the same planner flag (``--planner``, default FFTW_ESTIMATE, the fusion's
+  default) and threads (2): the real-to-complex FFT (``rfftn``, the transform real data would
+  use), the complex FFT (``fftn``) and the DCT-II (REDFT10) the fusion is made of. The fusion
+  of a 3-component field needs 6 DCTs (3 forward, 3 inverse), so ~6× one DCT is its floor.
+  Target (issue 10): ≤ 10× one FFT at 256³; ``target`` records it against the r2c FFT
+  (strict) and the c2c FFT. Every tool is timed by the runner's ``measure`` (warm-up call,
+  medians of 3) in interleaved rounds (``--rounds``, default 2), ratios per round, their
+  median and range reported. Also float32.
 * ``cg``: spatial τ (1 in a ball of radius 0.3 box, 0.1 outside): time and iterations.
 * ``alpha_sweep``: synthetic case (u_model = truth + 2 mm smooth bias, u_dir = truth + 1 mm
   white noise): RMS error vs α, and the α of GCV, the discrepancy principle and the L-curve.
@@ -19,6 +23,7 @@ Three parts, all in one process so that every ratio is between measurements of t
 
     python benchmarks/bench_fusion.py --json fusion.json          # 64³ … 256³ (minutes)
     python benchmarks/bench_fusion.py --json fusion.json --quick  # ≤ 30 s smoke run
+    python benchmarks/bench_fusion.py --json f.json --parts spectral   # fusion vs FFT only
 """
 
 from __future__ import annotations
@@ -40,55 +45,78 @@ from voxlung.io.jsonio import write_json  # noqa: E402
 
 THREADS = 2
 FLAG = "FFTW_ESTIMATE"
+TARGET_RATIO = 10.0
 
 
-def _fft_baselines(n: int, repeat: int) -> dict:
+def _fft_plans(n: int, flag: str):
+    """Warm-able pyfftw plans of one scalar n³ float64 field: r2c, c2c and the DCT-II."""
     import pyfftw
 
     shape = (n, n, n)
     rng = np.random.default_rng(0)
-    out = {}
     a = pyfftw.empty_aligned(shape, dtype="float64")
     o = pyfftw.empty_aligned((n, n, n // 2 + 1), dtype="complex128")
-    plan = pyfftw.FFTW(a, o, axes=(0, 1, 2), flags=(FLAG,), threads=THREADS)
-    a[...] = rng.standard_normal(shape)
-    out["rfft"] = measure(plan.execute, repeat=repeat, warmup=1).as_dict()
-    del plan, o
-    plan = pyfftw.FFTW(a, a, axes=(0, 1, 2), direction=["FFTW_REDFT10"] * 3, flags=(FLAG,),
-                       threads=THREADS)
-    out["dct"] = measure(plan.execute, repeat=repeat, warmup=1).as_dict()
-    del plan, a
+    rfft = pyfftw.FFTW(a, o, axes=(0, 1, 2), flags=(flag,), threads=THREADS)
+    d = pyfftw.empty_aligned(shape, dtype="float64")
+    dct = pyfftw.FFTW(d, d, axes=(0, 1, 2), direction=["FFTW_REDFT10"] * 3, flags=(flag,),
+                      threads=THREADS)
     c = pyfftw.empty_aligned(shape, dtype="complex128")
-    c[...] = rng.standard_normal(shape)
-    plan = pyfftw.FFTW(c, c, axes=(0, 1, 2), flags=(FLAG,), threads=THREADS)
-    out["fft_c2c"] = measure(plan.execute, repeat=repeat, warmup=1).as_dict()
-    del plan, c
-    gc.collect()
-    return out
+    c2c = pyfftw.FFTW(c, c, axes=(0, 1, 2), flags=(flag,), threads=THREADS)
+    a[...] = rng.standard_normal(shape)
+    d[...] = a
+    c[...] = a
+    return {"rfft": rfft.execute, "fft_c2c": c2c.execute, "dct": dct.execute}
 
 
-def spectral_case(n: int, *, repeat: int = 3, dtype=np.float64) -> dict:
-    """Fusion (τ ≡ 1, α = 5, β = 4 mm²) of random n³ × 3 fields vs one FFT of n³."""
+def spectral_case(n: int, *, repeat: int = 3, rounds: int = 1, dtype=np.float64,
+                  flag: str = FLAG, auto: bool = True) -> dict:
+    """Fusion (τ ≡ 1, α = 5, β = 4 mm²; and α = "auto", GCV) of random n³ × 3 fields against
+    ONE transform of a scalar n³ float64 field, all timed alike and side by side.
+
+    Every tool is timed by :func:`measure` (warm plans, ``repeat`` ≥ 3 calls, median) in each
+    of ``rounds`` interleaved rounds (rfft, c2c, DCT, fusion, auto fusion, then again), so a
+    change of the machine's load hits all of them; ratios are taken per round and their
+    median reported with the range over rounds.
+    """
     grid = VoxelGrid((n, n, n), spacing=(0.98, 0.98, 2.0))
-    base = _fft_baselines(n, repeat)
+    tools = _fft_plans(n, flag)
     rng = np.random.default_rng(1)
     u_model = rng.standard_normal(grid.shape + (3,)).astype(dtype)
     u_dir = rng.standard_normal(grid.shape + (3,)).astype(dtype)
     t0 = time.perf_counter()
-    spectral_basis(grid, dtype=dtype, threads=THREADS)
+    basis = spectral_basis(grid, dtype=dtype, threads=THREADS, planner_effort=flag)
+    basis.batch()
     plan_s = time.perf_counter() - t0
-    timing = measure(lambda: fuse(u_model, u_dir, grid=grid, alpha=5.0, beta=4.0, dtype=dtype,
-                                  threads=THREADS).f, repeat=repeat, warmup=1)
-    timing.result = None  # the fused field (400 MB at 256³): let it go before the next size
-    t = timing.median
-    row = {"n": n, "voxels": grid.size, "dtype": np.dtype(dtype).name, "plan_s": plan_s,
-           **{f"fusion_{k}": v for k, v in timing.as_dict().items()},
-           "rfft_median_s": base["rfft"]["median_s"],
-           "fft_c2c_median_s": base["fft_c2c"]["median_s"],
-           "dct_median_s": base["dct"]["median_s"],
-           "ratio_vs_rfft": t / base["rfft"]["median_s"],
-           "ratio_vs_fft_c2c": t / base["fft_c2c"]["median_s"],
-           "ratio_vs_dct": t / base["dct"]["median_s"], "baselines": base}
+    tools["fusion"] = lambda: fuse(u_model, u_dir, grid=grid, alpha=5.0, beta=4.0, dtype=dtype,
+                                   basis=basis, threads=THREADS).f
+    if auto:
+        tools["fusion_auto"] = lambda: fuse(u_model, u_dir, grid=grid, alpha="auto", beta=4.0,
+                                            dtype=dtype, basis=basis, threads=THREADS).f
+    per_round = {k: [] for k in tools}
+    times = {k: [] for k in tools}
+    for r in range(max(1, rounds)):
+        for k, fn in tools.items():
+            t = measure(fn, repeat=repeat, warmup=1 if r == 0 else 0)
+            t.result = None   # the fused field (400 MB at 256³): let it go
+            per_round[k].append(t.median)
+            times[k].extend(t.times)
+            gc.collect()
+    med = {k: float(np.median(v)) for k, v in per_round.items()}
+    row = {"n": n, "voxels": grid.size, "dtype": np.dtype(dtype).name, "planner": flag,
+           "threads": THREADS, "plan_s": plan_s, "rounds": max(1, rounds),
+           "repeats_per_round": max(3, repeat)}
+    for k in tools:
+        row[f"{k}_median_s"] = med[k]
+        row[f"{k}_round_medians_s"] = per_round[k]
+        row[f"{k}_times_s"] = times[k]
+    row["fusion_repeats"] = len(times["fusion"])
+    row["fusion_spread"] = (max(times["fusion"]) - min(times["fusion"])) / med["fusion"]
+    for k in [t for t in ("fusion", "fusion_auto") if t in tools]:
+        for base in ("rfft", "fft_c2c", "dct"):
+            rr = [f / b for f, b in zip(per_round[k], per_round[base], strict=True)]
+            key = ("ratio" if k == "fusion" else "auto_ratio") + f"_vs_{base}"
+            row[key] = float(np.median(rr))
+            row[key + "_range"] = [float(min(rr)), float(max(rr))]
     return row
 
 
@@ -177,41 +205,60 @@ def landmark_sweep(n_alpha: int = 13) -> dict:
                               strict=True))}
 
 
-def run_benchmark(path=None, quick: bool = False) -> dict:
-    """Run all parts and write the JSON document to ``path`` (if given); return it."""
+def run_benchmark(path=None, quick: bool = False, *, sizes=None, rounds: int | None = None,
+                  planner: str = FLAG, parts=("spectral", "cg", "sweep", "landmarks")) -> dict:
+    """Run the ``parts`` and write the JSON document to ``path`` (if given); return it.
+
+    ``sizes`` (cube edges of the spectral part, default 64 … 256, quick 32, 48), ``rounds``
+    (interleaved timing rounds of the spectral part, default 2, quick 1) and ``planner`` (FFTW
+    flag of the fusion and of the FFT baselines alike) tune the spectral part.
+    """
     repeat = 3
-    sizes = [32, 48] if quick else [64, 128, 192, 256]
-    spectral = [spectral_case(n, repeat=repeat) for n in sizes]
-    spectral.append(spectral_case(sizes[-1], repeat=repeat, dtype=np.float32))
-    cg = [cg_case(n, repeat=repeat) for n in ([24] if quick else [32, 64, 128])]
-    sweep = alpha_sweep(24 if quick else 48, n_alpha=11 if quick else 25)
-    landmarks = None if quick else landmark_sweep()
+    sizes = list(sizes) if sizes else ([32, 48] if quick else [64, 128, 192, 256])
+    rounds = rounds or (1 if quick else 2)
+    spectral = [spectral_case(n, repeat=repeat, rounds=rounds, flag=planner) for n in sizes]
+    spectral.append(spectral_case(sizes[-1], repeat=repeat, rounds=1, dtype=np.float32,
+                                  flag=planner, auto=False))
+    cg = ([cg_case(n, repeat=repeat) for n in ([24] if quick else [32, 64, 128])]
+          if "cg" in parts else [])
+    sweep = (alpha_sweep(24 if quick else 48, n_alpha=11 if quick else 25)
+             if "sweep" in parts else None)
+    landmarks = None if quick or "landmarks" not in parts else landmark_sweep()
     top = [r for r in spectral if r["dtype"] == "float64"][-1]
     gc.collect()
+    target = {"n": top["n"], "limit_ratio": TARGET_RATIO, "applies": top["n"] == 256,
+              "planner": planner, "threads": THREADS}
+    for pre, what in (("", "fixed_alpha"), ("auto_", "auto_alpha")):
+        target[what] = {f"ratio_vs_{b}": top[f"{pre}ratio_vs_{b}"]
+                        for b in ("rfft", "fft_c2c", "dct")}
+        target[what].update({f"ratio_vs_{b}_range": top[f"{pre}ratio_vs_{b}_range"]
+                             for b in ("rfft", "fft_c2c")})
+        target[what]["met_vs_rfft"] = bool(top[f"{pre}ratio_vs_rfft"] <= TARGET_RATIO)
+        target[what]["met_vs_fft_c2c"] = bool(top[f"{pre}ratio_vs_fft_c2c"] <= TARGET_RATIO)
+    # the issue's target is the fixed-α solve; kept flat for readers of the older layout
+    target.update({k: target["fixed_alpha"][k] for k in
+                   ("ratio_vs_rfft", "ratio_vs_fft_c2c", "met_vs_rfft", "met_vs_fft_c2c")})
     results = {
-        "note": "loaded shared 2-core machine; ratios are within this run",
-        "threads": THREADS, "planner": FLAG, "spectral": spectral, "cg": cg,
-        "alpha_sweep": sweep, "landmarks": landmarks,
-        "target": {"n": top["n"], "limit_ratio": 10.0,
-                   "ratio_vs_rfft": top["ratio_vs_rfft"],
-                   "ratio_vs_fft_c2c": top["ratio_vs_fft_c2c"],
-                   "met_vs_rfft": bool(top["ratio_vs_rfft"] <= 10.0),
-                   "met_vs_fft_c2c": bool(top["ratio_vs_fft_c2c"] <= 10.0),
-                   "applies": top["n"] == 256},
+        "note": "loaded shared 2-core machine; ratios are per interleaved round, within this run",
+        "threads": THREADS, "planner": planner, "parts": list(parts), "spectral": spectral,
+        "cg": cg, "alpha_sweep": sweep, "landmarks": landmarks, "target": target,
         "peak_rss_mb": peak_rss_mb()}
     doc = {"benchmark": "fusion", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "machine": machine_info(), "quick": bool(quick), "results": results}
-    print_table(spectral, ["n", "dtype", "fusion_median_s", "fusion_spread", "rfft_median_s",
-                           "fft_c2c_median_s", "dct_median_s", "ratio_vs_rfft",
-                           "ratio_vs_fft_c2c", "ratio_vs_dct"])
-    print_table(cg, ["n", "alpha", "iterations", "median_s", "spread"])
-    print_table([{"rule": k, **{kk: v[kk] for kk in ("alpha", "rms_error_mm",
-                                                     "ratio_to_optimal_alpha")}}
-                 for k, v in sweep["rules"].items()],
-                ["rule", "alpha", "rms_error_mm", "ratio_to_optimal_alpha"])
-    print(f"optimal alpha {sweep['optimal_alpha']:.3g}: rms {sweep['optimal_rms_error_mm']:.3f} mm"
-          f" (model {sweep['model_rms_error_mm']:.3f}, registration "
-          f"{sweep['registration_rms_error_mm']:.3f})")
+    print_table(spectral, ["n", "dtype", "fusion_median_s", "fusion_auto_median_s",
+                           "rfft_median_s", "fft_c2c_median_s", "dct_median_s", "ratio_vs_rfft",
+                           "ratio_vs_fft_c2c", "ratio_vs_dct", "auto_ratio_vs_rfft",
+                           "auto_ratio_vs_fft_c2c"])
+    if cg:
+        print_table(cg, ["n", "alpha", "iterations", "median_s", "spread"])
+    if sweep is not None:
+        print_table([{"rule": k, **{kk: v[kk] for kk in ("alpha", "rms_error_mm",
+                                                         "ratio_to_optimal_alpha")}}
+                     for k, v in sweep["rules"].items()],
+                    ["rule", "alpha", "rms_error_mm", "ratio_to_optimal_alpha"])
+        print(f"optimal alpha {sweep['optimal_alpha']:.3g}: rms "
+              f"{sweep['optimal_rms_error_mm']:.3f} mm (model {sweep['model_rms_error_mm']:.3f},"
+              f" registration {sweep['registration_rms_error_mm']:.3f})")
     if landmarks is not None:
         print_table(landmarks["rows"], ["alpha", "landmark_error_mm", "rms_vs_truth_mm"])
         print_table([{"rule": k, **v} for k, v in landmarks["rules"].items()],
@@ -225,8 +272,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=None, help="write results here")
     ap.add_argument("--quick", action="store_true", help="small sizes (≤ 30 s smoke run)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=None,
+                    help="cube edges of the fusion-vs-FFT part (default 64 128 192 256)")
+    ap.add_argument("--rounds", type=int, default=None,
+                    help="interleaved timing rounds of the fusion-vs-FFT part (default 2)")
+    ap.add_argument("--planner", default=FLAG,
+                    choices=["FFTW_ESTIMATE", "FFTW_MEASURE", "FFTW_PATIENT"],
+                    help="FFTW planner flag of the fusion and the FFT baselines alike")
+    ap.add_argument("--parts", nargs="+", default=["spectral", "cg", "sweep", "landmarks"],
+                    choices=["spectral", "cg", "sweep", "landmarks"],
+                    help="parts to run (the fusion-vs-FFT part always runs); e.g. "
+                         "'--parts spectral' for the FFT comparison alone")
     a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick)
+    run_benchmark(a.json, quick=a.quick, sizes=a.sizes, rounds=a.rounds, planner=a.planner,
+                  parts=tuple(a.parts))
     return 0
 
 

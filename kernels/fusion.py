@@ -14,7 +14,8 @@ The fused field of the τ-constant problem is ``f = u_model + IDCT(T · DCT(u_di
   ``Σ P (1 − h)²``, ``Σ P (1 + βλ) h²`` and ``Σ h`` with ``h = a / (1 + a + βλ)`` and
   ``λ = λ_z + λ_y + λ_x`` built per mode from the 1-D eigenvalues (no 3-D λ array is read).
   The sums are taken per ``z`` slab and the slabs added in order, so the result does not
-  depend on the number of threads.
+  depend on the number of threads; within a slab they may be reassociated (SIMD: 1.6× faster
+  at 256³, sums equal to ~1e-15 relative).
 
 Each ``*_ref`` is the readable NumPy twin (``tests/test_fusion.py`` checks that they agree).
 Arrays are C-contiguous; dtypes follow the inputs (float32 buffers get float64 arithmetic
@@ -71,7 +72,7 @@ def mode_power(ghat, wz, wy, wx, out):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, fastmath={"reassoc", "nsz"})
 def curve_sums(power, ez, ey, ex, a, beta, round32):
     """``[Σ P (1 − h)², Σ P (1 + βλ) h², Σ h]`` over all modes, ``h = a / (1 + a + βλ)``.
 

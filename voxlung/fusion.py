@@ -50,7 +50,13 @@ Transforms are pyfftw's multi-dimensional real-to-real FFTW plans (``pyfftw.FFTW
 ``direction=['FFTW_REDFT10'] * 3``: ``pyfftw.builders.dct`` only offers 1-D transforms, and one
 3-D r2r plan is faster than three 1-D passes), built once per (shape, spacing, dtype) and cached
 in a :class:`SpectralBasis` (the last two are kept, like ``pyfftw.interfaces.cache``; pass
-``basis=`` to hold one yourself).
+``basis=`` to hold one yourself). Without the divergence term the τ-constant solve is
+``f = u_model + IDCT(T · DCT(u_dir − u_model))`` with ``T = α/(1 + α + βλ)`` (the FFTW
+normalisation folded in, kept per (α, β)): the difference is written by one numba pass
+(``voxlung.kernels.fusion``) straight into a component-first aligned buffer ``(3,) + shape``,
+one batched in-place plan pair (``howmany = 3``) transforms it, and one pass adds ``u_model``
+back; with ``alpha="auto"`` the α curve is built from the same DCT and the final solve only
+needs the inverse transforms.
 """
 
 from __future__ import annotations
