@@ -72,13 +72,19 @@ def mode_power(ghat, wz, wy, wx, out):
     return out
 
 
-@nb.njit(cache=True, parallel=True, fastmath={"reassoc", "nsz"})
 def curve_sums(power, ez, ey, ex, a, beta, round32):
     """``[Σ P (1 − h)², Σ P (1 + βλ) h², Σ h]`` over all modes, ``h = a / (1 + a + βλ)``.
 
     ``λ = (λ_z[k] + λ_y[j]) + λ_x[i]`` (mm⁻²), rounded to float32 first when ``round32``
-    (the λ of a float32 basis).
+    (the λ of a float32 basis). Dispatches to one of two kernels (a run-time flag inside the
+    loop keeps it from vectorising).
     """
+    kernel = _curve_sums32 if round32 else _curve_sums64
+    return kernel(power, ez, ey, ex, float(a), float(beta))
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"reassoc", "nsz"})
+def _curve_sums64(power, ez, ey, ex, a, beta):
     nz, ny, nx = power.shape
     part = np.zeros((nz, 3))
     one_a = 1.0 + a
@@ -89,10 +95,7 @@ def curve_sums(power, ez, ey, ex, a, beta, round32):
         for j in range(ny):
             ezy = ez[k] + ey[j]
             for i in range(nx):
-                lam = ezy + ex[i]
-                if round32:
-                    lam = np.float64(np.float32(lam))
-                bl = beta * lam
+                bl = beta * (ezy + ex[i])
                 h = a / (one_a + bl)
                 p = power[k, j, i]
                 s0 += p * ((1.0 - h) * (1.0 - h))
@@ -101,8 +104,38 @@ def curve_sums(power, ez, ey, ex, a, beta, round32):
         part[k, 0] = s0
         part[k, 1] = s1
         part[k, 2] = s2
+    return _ordered_sum(part)
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"reassoc", "nsz"})
+def _curve_sums32(power, ez, ey, ex, a, beta):
+    nz, ny, nx = power.shape
+    part = np.zeros((nz, 3))
+    one_a = 1.0 + a
+    for k in nb.prange(nz):
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for j in range(ny):
+            ezy = ez[k] + ey[j]
+            for i in range(nx):
+                bl = beta * np.float64(np.float32(ezy + ex[i]))
+                h = a / (one_a + bl)
+                p = power[k, j, i]
+                s0 += p * ((1.0 - h) * (1.0 - h))
+                s1 += (p * (1.0 + bl)) * (h * h)
+                s2 += h
+        part[k, 0] = s0
+        part[k, 1] = s1
+        part[k, 2] = s2
+    return _ordered_sum(part)
+
+
+@nb.njit(cache=True)
+def _ordered_sum(part):
+    """Column sums of the per-slab partial sums, slab by slab (thread-count independent)."""
     out = np.zeros(3)
-    for k in range(nz):
+    for k in range(part.shape[0]):
         out[0] += part[k, 0]
         out[1] += part[k, 1]
         out[2] += part[k, 2]
