@@ -14,6 +14,7 @@ is adopted by editing these functions only:
   version does not know is reported as :class:`Unsupported`, not raised,
 * :func:`build_amg`           pyamg smoothed aggregation, same settings as ``solve_operator``,
 * :func:`solve`               PCG through ``solve_operator`` with a given preconditioner,
+* :func:`compact`             the system over active nodes only (``storage="compact"`` cases),
 * :func:`nodal_mm`            kernel-unit solution → nodal displacement in mm.
 """
 
@@ -46,6 +47,13 @@ def discretise(problem: MechanicsProblem):
     """``(operator, rhs, prescribed_values_or_None)`` in kernel units (a fresh system)."""
     s = problem.discretise()
     return s.operator, s.rhs, s.prescribed
+
+
+def compact(op, b, u_prescribed=None):
+    """``(operator, rhs, prescribed)`` over the active nodes only (compact storage); the
+    prescribed values stay in box storage (they are only added back to the solution)."""
+    oc = op.compact()
+    return oc, oc.compress(b), u_prescribed
 
 
 def _gmg_parameters() -> set:

@@ -245,11 +245,21 @@ def _conv(info) -> dict:
 
 
 def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8,
-             maxiter: int = 500, keep_solution: bool = False) -> dict:
-    """Declare, discretise, build GMG, solve: loaded inputs → solution (timed as a whole)."""
+             maxiter: int = 500, keep_solution: bool = False, storage: str | None = None) -> dict:
+    """Declare, discretise, build GMG, solve: loaded inputs → solution (timed as a whole).
+
+    ``storage="compact"`` (default: ``mg_options["storage"]``, else ``"box"``): the
+    discretised system is compressed to the active nodes
+    (:meth:`~voxlung.mechanics.operator.ElasticityOperator.compact`) and the box arrays are
+    dropped before the preconditioner is built, so CG, the V-cycle and every vector live
+    over active voxels and nodes only (the compression counts as discretisation)."""
+    if storage is None:
+        storage = (mg_options or {}).get("storage", "box")
     t0 = time.perf_counter()
     problem = _mech.make_problem(inputs)
     op, b, uD = _mech.discretise(problem)
+    if storage == "compact":
+        op, b, uD = _mech.compact(op, b, uD)
     t1 = time.perf_counter()
     mark("discretised")
     mg = _mech.build_gmg(op, mg_options)
@@ -262,6 +272,8 @@ def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8
            "convergence": _conv(info), "dofs": op.n_free,
            "active_voxels": op.n_active_voxels, "levels": len(info.levels)}
     if keep_solution:
+        if storage == "compact":
+            x = op.expand(x)
         out["solution"] = _mech.nodal_mm(problem, x, uD)
     return out
 

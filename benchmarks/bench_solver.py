@@ -27,6 +27,13 @@ Sections:
     HU-derived and homogeneous E, each GMG variant; and ``popi_parosol``:
     ParOSol's axial test on the lung voxels (:func:`_solver_cases.axial_slab_inputs`)
     beside voxlung on the same problem (full integration).
+``popi_full``
+    The POPI lungs at full resolution (0.98 × 0.98 × 2 mm, ~9 M DOF; HU-derived E, the
+    same loads), each GMG variant run once in a fresh memory child (peak RSS, growth
+    over the loaded inputs, CG iterations, the child's wall time of the one run — too
+    slow for repeats). Not in the default sections (``--sections popi_full``); use the
+    compact variant, e.g. ``--variant compact='{"storage": "compact", "coarse_dtype":
+    "float32"}'``.
 ``phantom``, ``two_blocks``
     The phantom's lungs (the demo problem) and two blocks joined by one voxel,
     each GMG variant.
@@ -357,6 +364,24 @@ def section_lungs(cfg: _Config, case: str, npz: Path, *, warm_npz: Path,
                              memory=memory)}
 
 
+def section_popi_full(cfg: _Config, npz: Path, *, warm_npz: Path) -> dict:
+    """Full-resolution POPI: one run per variant in a fresh memory child (see the module
+    docstring); the 2 mm comparison is made in :func:`compute_targets`."""
+    out: dict = {"case": "popi_full_hu", "variants": {}}
+    for name, opts in cfg.variants.items():
+        _log(f"POPI full resolution [{name}]")
+        m = child_peak_rss(f"{CASES}:npz_inputs", {"path": str(npz)}, f"{CASES}:gmg_case",
+                           run_kwargs={"mg_options": opts, "rtol": cfg.rtol},
+                           warm_build_kwargs={"path": str(warm_npz)}, timeout_s=7200)
+        out["variants"][name] = {"mg_options": opts, "memory": m,
+                                 "convergence": m.get("convergence"), "dofs": m.get("dofs"),
+                                 "wall_s_one_run": m.get("child_wall_s")}
+        _log(f"POPI full [{name}]: {m.get('dofs')} DOF, "
+             f"{(m.get('convergence') or {}).get('iterations')} it, peak RSS "
+             f"{m.get('peak_rss_MB', float('nan')):.0f} MB ({m.get('error', 'ok')})")
+    return out
+
+
 def section_repeated(cfg: _Config, case: str, inputs: dict, density, *,
                      warm_inputs: dict, seed: int = 1) -> dict:
     """Cold / adjoint / second load pattern / E changed ±30 %, per supported variant."""
@@ -514,11 +539,31 @@ def compute_targets(results: dict) -> list[dict]:
                                    description="POPI lungs 2 mm, median total (declare + "
                                                "discretise + setup + solve) on this machine",
                                    **ctx))
-    rows.append(target_row("popi_full_resolution", measured=None, limit=2, unit="GB",
-                           description="full-resolution POPI lungs solved, <= 2 GB peak, "
-                                       "iterations within 20 % of 2 mm",
-                           reason="not run by this benchmark (needs compact storage, issue 8 "
-                                  "item 2)"))
+    full = results.get("popi_full") or {}
+    if not full.get("variants"):
+        rows.append(target_row("popi_full_resolution", measured=None, limit=2, unit="GB",
+                               description="full-resolution POPI lungs solved, <= 2 GB peak, "
+                                           "iterations within 20 % of 2 mm",
+                               reason=full.get("reason") or "not run (--sections popi_full)"))
+    for name, r in (full.get("variants") or {}).items():
+        mem, conv = r.get("memory") or {}, r.get("convergence") or {}
+        peak = mem.get("peak_rss_MB")
+        ok = bool(conv.get("converged"))
+        rows.append(target_row("popi_full_peak_rss", variant=name,
+                               measured=None if peak is None else peak / 1024.0, limit=2,
+                               unit="GB", coverage_ok=ok,
+                               reason=mem.get("error") or (None if ok else "did not converge"),
+                               description="full-resolution POPI lungs (HU E), peak RSS of the "
+                                           "child process (inputs included)"))
+        two = (((results.get("popi") or {}).get("hu") or {}).get("variants") or {}).get(name)
+        it2 = ((two or {}).get("convergence") or {}).get("iterations")
+        ratio = (conv["iterations"] / it2 if ok and it2 else None)
+        rows.append(target_row("popi_full_iterations_vs_2mm", variant=name, measured=ratio,
+                               limit=1.2, unit="x", coverage_ok=ok,
+                               reason=None if ratio is not None else
+                               "needs the converged 2 mm run of the same variant (popi section)",
+                               description="CG iterations full resolution / 2 mm, same "
+                                           "variant, HU E"))
     # --- repeated solves
     rep = results.get("repeated_solves") or {}
     variants = (rep.get("variants") or {}) if isinstance(rep, dict) else {}
@@ -622,6 +667,21 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
     return prepared
 
 
+def _popi_full(tmp: Path, cfg: _Config, warm_npz: Path, wanted: bool) -> dict:
+    if not wanted:
+        return {"reason": "skipped (quick mode or --no-popi)"}
+    from voxlung.datasets import popi_ct
+
+    path = popi_ct("full")
+    if path is None:
+        return {"reason": "full-resolution POPI CT not found (set VOXLUNG_DATA)"}
+    _log("POPI full resolution: reading and segmenting")
+    inputs, _ = sc.popi_inputs(path, E="hu")
+    npz = sc.save_inputs(inputs, tmp / "popi_full_hu.npz")
+    del inputs
+    return section_popi_full(cfg, npz, warm_npz=warm_npz)
+
+
 def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, pyamg_max: int = 64,
                   parosol_max: int = 128, repeat: int = 3, popi: bool = True,
                   phantom: bool = True, popi_parosol: bool = True,
@@ -670,7 +730,7 @@ def _run_benchmark(json_path, *, quick, sizes, pyamg_max, parosol_max, repeat, p
     t_start = time.perf_counter()
     variants = dict(DEFAULT_VARIANTS if variants is None else variants)
     all_sections = ("cubes", "popi", "phantom", "two_blocks", "repeated_solves", "accuracy")
-    sections = set(all_sections if sections is None else sections)
+    sections = set(all_sections if sections is None else sections)  # + "popi_full" on request
     if quick:
         sizes = sizes or [8, 14]  # 14^3 has two multigrid levels
         pyamg_max, parosol_max = min(pyamg_max, 14), min(parosol_max, 8)
@@ -696,6 +756,8 @@ def _run_benchmark(json_path, *, quick, sizes, pyamg_max, parosol_max, repeat, p
                                                        or "repeated_solves" in sections),
                                   phantom and "phantom" in sections)
         warm_npz = prepared["warm_npz"]
+        if "popi_full" in sections:
+            results["popi_full"] = _popi_full(tmp, cfg, warm_npz, popi and not quick)
         if "cubes" in sections:
             results["cubes"] = section_cubes(sizes, cfg, pyamg_max=pyamg_max,
                                              parosol_max=parosol_max,

@@ -286,7 +286,7 @@ class _AssembledOperator:
     """Assembled Galerkin level ``W_c Pᵀ A P W_c`` (block CSR, 3 × 3 blocks; identity rows on
     removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``."""
 
-    def __init__(self, pattern, data, free, springs=None, blocks=None):
+    def __init__(self, pattern, data, free, springs=None, blocks=None, dtype=np.float64):
         self.indptr, self.indices, self.diagpos = pattern
         self.free = free
         self.shape = (free.shape[0], 3)
@@ -301,7 +301,7 @@ class _AssembledOperator:
         dd = data[self.diagpos]  # (n, 3, 3) copy
         dd[:, idx, idx] = np.where(fixed, 1.0, dd[:, idx, idx])
         data[self.diagpos] = dd
-        self.data = data
+        self.data = data if data.dtype == dtype else data.astype(dtype)
 
     def apply_masked(self, x, out):
         _ag.bsr_apply(self.indptr, self.indices, self.data, x, out)
@@ -311,7 +311,7 @@ class _AssembledOperator:
 
     def diagonal(self):
         idx = np.arange(3)
-        return self.data[self.diagpos][:, idx, idx] * self.free
+        return self.data[self.diagpos][:, idx, idx].astype(np.float64) * self.free
 
     def assemble(self, compress: bool = True):
         n = self.shape[0]
@@ -352,6 +352,10 @@ class _PieceTransfer:
 
 def _fine_piece_mesh(op: ElasticityOperator):
     """The fine lattice as a piece mesh: elements = active voxels, copies = active nodes."""
+    if op.storage == "compact":  # already a piece mesh: rows are the compact node indices
+        epos = np.stack(np.unravel_index(op.voxels, op.voxel_shape), axis=1).astype(np.int64)
+        npos = np.stack(np.unravel_index(op.nodes, op.node_shape), axis=1).astype(np.int64)
+        return epos, op.conn, npos, np.arange(op.nodes.size, dtype=np.int32), None
     vox = np.flatnonzero(op.E.ravel() > 0)
     epos = np.stack(np.unravel_index(vox, op.E.shape), axis=1).astype(np.int64)
     rowmap = np.flatnonzero(op.active.ravel())
@@ -425,14 +429,41 @@ class GeometricMultigrid:
     coarse_nodes : int
         Assemble and factorise once a level has at most this many nodes.
     max_levels : int
+    storage : {"box", "compact"}
+        Layout of the finest level's arrays (smoother vectors, Jacobi diagonal, moduli,
+        connectivity). ``"box"`` (default): the operator as given. ``"compact"``: the V-cycle
+        runs on :meth:`op.compact() <voxlung.mechanics.operator.ElasticityOperator.compact>`
+        — vectors over the active nodes only — and :meth:`apply` gathers / scatters the box
+        vectors of a box ``op`` at its ends. An ``op`` that is already a
+        :class:`~voxlung.mechanics.operator.CompactElasticityOperator` is always compact
+        (``apply`` then takes compact vectors). Topology coarsening only.
+    coarse_dtype : {"float64", "float32"}
+        Storage of the assembled Galerkin coarse matrices (topology + galerkin): float32
+        halves their memory (the element matrices are computed in float64 and summed into
+        the float32 blocks; products accumulate in float64; the coarsest level is
+        factorised in float64).
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
                  coarse: str | None = None, degree: int = 6, smooth_ratio: float = 30.0,
                  coarse_nodes: int = 3000, max_levels: int = 12,
-                 coarse_degree: int | None = None):
+                 coarse_degree: int | None = None, storage: str = "box",
+                 coarse_dtype: str = "float64"):
         if coarsening not in COARSENINGS:
             raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
+        if storage not in _op.STORAGES:
+            raise InputError(f"storage must be one of {_op.STORAGES}, got {storage!r}")
+        if coarse_dtype not in ("float64", "float32"):
+            raise InputError(f"coarse_dtype must be 'float64' or 'float32', got {coarse_dtype!r}")
+        self.coarse_dtype = np.dtype(coarse_dtype)
+        self._outer = None  # the box operator whose vectors apply() gathers / scatters
+        if storage == "compact" and op.storage == "box":
+            self._outer = op
+            op = op.compact()
+        self.storage = op.storage
+        if self.storage == "compact" and coarsening == "box":
+            raise InputError("storage='compact' needs coarsening='topology' (the box "
+                             "hierarchy works on bounding-box arrays)")
         if coarse is None:
             coarse = "galerkin" if coarsening == "topology" else "rediscretise"
         if coarse not in ("galerkin", "rediscretise"):
@@ -452,6 +483,9 @@ class GeometricMultigrid:
             self.levels.append(self._make_level(lvl_op, transfers[i], finest=(i == 0)))
         last = ops[-1]
         self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
+        if self._outer is not None:  # compact in/out vectors of apply()
+            self._rc = np.empty(op.shape)
+            self._xc = np.empty(op.shape)
 
     @staticmethod
     def _box_hierarchy(op, coarse, coarse_nodes, max_levels):
@@ -520,16 +554,19 @@ class GeometricMultigrid:
             blocks_c = None if blocks_f is None else _lump_blocks(
                 blocks_f, wf_rows, p_ptr, p_col, p_w)
             spacing = spacing * 2.0
-            child_idx = np.argsort(parent, kind="stable")
+            # kept for update(): int32 indices and int8 child positions (setup structure
+            # only; the solve never reads them)
+            child_idx = np.argsort(parent, kind="stable").astype(np.int32)
             child_ptr = np.searchsorted(parent[child_idx], np.arange(cpos.shape[0] + 1))
             child_s = (epos - 2 * cpos[parent]) @ np.array([4, 2, 1])
+            parent = parent.astype(np.int32)
             lvl = {"parent": parent, "cpos": cpos, "conn": cconn, "npos": cnpos,
                    "free": free_c, "springs": springs_c, "blocks": blocks_c,
                    "spacing": spacing,
                    "layer_ptr": _layer_ptr(cpos), "rowmap": rowmap,
                    "p": (p_ptr, p_col, p_w), "r": (r_ptr, r_row, r_w),
                    "child_ptr": child_ptr, "child_idx": child_idx,
-                   "child_s": child_s.astype(np.int64), "child_conn": conn}
+                   "child_s": child_s.astype(np.int8), "child_conn": conn}
             if galerkin:
                 lvl["pattern"] = _ag.bsr_pattern(cconn, ncn)
             struct.append(lvl)
@@ -538,7 +575,7 @@ class GeometricMultigrid:
             fixed_f = (free_c == 0)
             springs_f = springs_c
             blocks_f = blocks_c
-            rowmap = np.arange(n)
+            rowmap = np.arange(n, dtype=np.int32)
         self._struct = struct
         ops = [op] + self._topology_numerics(op, coarse)
         transfers = [_PieceTransfer(lv["p"], lv["r"], lv["rowmap"], f.free, c.free)
@@ -548,7 +585,7 @@ class GeometricMultigrid:
     def _topology_numerics(self, op, coarse):
         """Coarse operators of the composite hierarchy for the fine moduli ``op.E``."""
         struct = self._struct
-        Ef = op.E.ravel()[self._fine_voxels]
+        Ef = op.E if self._fine_voxels is None else op.E.ravel()[self._fine_voxels]
         out = []
         if not struct:  # small enough to factorise the fine level itself
             return out
@@ -574,7 +611,9 @@ class GeometricMultigrid:
                                   lv["free"], lv["conn"], W, res)
             return res
 
-        datas = [np.zeros((lv["pattern"][1].size, 3, 3)) for lv in struct]
+        # accumulated in the storage dtype: a float32 hierarchy never holds a float64 copy
+        datas = [np.zeros((lv["pattern"][1].size, 3, 3), dtype=self.coarse_dtype)
+                 for lv in struct]
 
         def add(i, K, lo, hi):
             ip, ind, _ = struct[i]["pattern"]
@@ -601,9 +640,10 @@ class GeometricMultigrid:
                 add(i, K_new, 0, K_new.shape[0])
                 K_prev = K_new
         del K_prev
-        for lv, data in zip(struct, datas, strict=True):
-            out.append(_AssembledOperator(lv["pattern"], data, lv["free"], lv["springs"],
-                                          lv["blocks"]))
+        for i, lv in enumerate(struct):
+            out.append(_AssembledOperator(lv["pattern"], datas[i], lv["free"], lv["springs"],
+                                          lv["blocks"], dtype=self.coarse_dtype))
+            datas[i] = None
         return out
 
     # --------------------------------------------------------------- setup
@@ -665,7 +705,7 @@ class GeometricMultigrid:
         # the Galerkin operator would be expensive)
         self._coarse_op = op
         A, nodes = op.assemble(compress=True)
-        A = sp.csc_matrix(A)
+        A = sp.csc_matrix(A, dtype=np.float64)
         if isinstance(op, _AssembledOperator):
             # A Galerkin level is singular where P has dependent columns (a coarse copy fed
             # only by fine DOFs that feed another, e.g. near anchors on a springs-supported
@@ -705,7 +745,10 @@ class GeometricMultigrid:
             ``op.E`` has another shape, non-finite or negative values, or another set of
             active voxels, or the constraints differ: build a new preconditioner instead.
         """
-        old = self._ops[0]
+        old = self._ops[0] if self._outer is None else self._outer
+        if getattr(op, "storage", "box") != old.storage:
+            raise InputError(f"update: the multigrid was built for a {old.storage}-storage "
+                             f"operator, got a {getattr(op, 'storage', '?')}-storage one")
         E = getattr(op, "E", None)
         if E is None or np.shape(E) != old.E.shape:
             raise InputError(f"update: E has shape {np.shape(E)}, but the multigrid was built "
@@ -722,6 +765,9 @@ class GeometricMultigrid:
         if not np.array_equal(op.free, old.free) or not _same_springs(op, old):
             raise InputError("update: the constraints or springs changed; build a new "
                              "GeometricMultigrid")
+        if self._outer is not None:  # box operator outside, compact V-cycle inside
+            self._outer = op
+            op = self._ops[0].with_E(op.E.ravel()[self._ops[0].voxels])
         if self.coarsening == "topology":
             ops = [op] + self._topology_numerics(op, self.coarse)
         else:
@@ -850,6 +896,11 @@ class GeometricMultigrid:
         one numba thread (waking the thread team costs more than their work)."""
         self._threads = numba.get_num_threads()
         try:
+            if self._outer is not None:  # box vectors outside, compact V-cycle inside
+                fine = self._ops[0]
+                fine.compress(r, self._rc)
+                self.vcycle(self._rc, self._xc, 0)
+                return fine.expand(self._xc, out.reshape(fine.box_shape))
             return self.vcycle(r.reshape(self._ops[0].shape), out.reshape(self._ops[0].shape),
                                0)
         finally:
@@ -857,5 +908,6 @@ class GeometricMultigrid:
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""
-        r = np.asarray(r).reshape(self._ops[0].shape)
+        outer = self._ops[0] if self._outer is None else self._outer
+        r = np.asarray(r).reshape(outer.shape)
         return self.apply(r, np.empty_like(r))

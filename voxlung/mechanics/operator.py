@@ -19,10 +19,16 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
+from voxlung.kernels import agglomerate as _ag
 from voxlung.kernels import hex8 as _k
 from voxlung.mechanics.element import modal_stiffness, node_offsets, reference_stiffness
 
-__all__ = ["ElasticityOperator", "rigid_body_modes", "active_nodes", "PARALLEL_MIN_DOFS"]
+__all__ = ["ElasticityOperator", "CompactElasticityOperator", "rigid_body_modes", "active_nodes",
+           "PARALLEL_MIN_DOFS", "STORAGES"]
+
+#: Storage layouts of the operator and its vectors: ``"box"`` (nodal arrays over the bounding
+#: box) and ``"compact"`` (over active voxels and nodes only, :class:`CompactElasticityOperator`).
+STORAGES = ("box", "compact")
 
 #: Below this many nodal DOFs an operator product (and a multigrid level) runs on one numba
 #: thread: waking the thread team for a small product costs more than the product, and on a
@@ -310,3 +316,242 @@ class ElasticityOperator:
     def rigid_body_modes(self) -> np.ndarray:
         """Rigid-body modes on this lattice, ``(n_nodes * 3, 6)`` (see module function)."""
         return rigid_body_modes(self.node_shape, self.spacing)
+
+    #: Layout of this operator's vectors (see :data:`STORAGES`).
+    storage = "box"
+
+    def compact(self) -> CompactElasticityOperator:
+        """The same operator stored over active voxels and nodes only (see
+        :class:`CompactElasticityOperator`); equal to this one on every active DOF."""
+        return CompactElasticityOperator.from_box(self)
+
+
+def _run_small_serial(n_dofs: int, fn, *args) -> None:
+    """Call the numba kernel ``fn(*args)`` on one thread when ``n_dofs`` is small (see
+    :data:`PARALLEL_MIN_DOFS`)."""
+    if n_dofs < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            fn(*args)
+        finally:
+            numba.set_num_threads(threads)
+    else:
+        fn(*args)
+
+
+class CompactElasticityOperator(ElasticityOperator):
+    """``W (K(E) + S) W`` stored over the active voxels and nodes only (no bounding box).
+
+    The same operator as :class:`ElasticityOperator` (build it with
+    :meth:`ElasticityOperator.compact`), with every array compressed: vectors, masks and
+    springs are ``(n_nodes, 3)`` over the active nodes (``nodes``: their flat indices into the
+    node lattice ``node_shape``, ascending), moduli ``(n_voxels,)`` over the active voxels
+    (``voxels``: flat indices into the voxel lattice, ascending), and the voxels' 8 corner
+    nodes ``conn`` (int32 ``(n_voxels, 8)``, local node ``a = di + 2 dj + 4 dk``). The product
+    runs the piece-mesh kernel :func:`voxlung.kernels.agglomerate.piece_apply` over active
+    voxels only (``prange`` over voxel layers of equal parity).
+
+    Memory per active node (≈ 3 DOFs): 24 B per vector, 3 + 3 B of masks, 8 B of node index;
+    per active voxel 8 B of E, 32 B of connectivity, 8 B of voxel index — against 24 B per
+    *box* node per vector (plus masks and E over the box) in box storage. On the POPI lungs
+    at 2 mm the active DOFs are 29 % of the box's.
+
+    Use :meth:`compress` / :meth:`expand` to move nodal fields between the two layouts.
+    """
+
+    storage = "compact"
+
+    def __init__(self, conn, E, layer_ptr, voxels, nodes, voxel_shape, spacing, nu, *,
+                 fixed, springs=None, spring_blocks=None, integration: str = "sri"):
+        self.conn = np.ascontiguousarray(conn, dtype=np.int32)
+        self.E = np.ascontiguousarray(E, dtype=np.float64)
+        self.layer_ptr = np.ascontiguousarray(layer_ptr, dtype=np.int64)
+        self.voxels = np.ascontiguousarray(voxels, dtype=np.int64)
+        self.nodes = np.ascontiguousarray(nodes, dtype=np.int64)
+        self.voxel_shape = tuple(int(n) for n in voxel_shape)
+        self.node_shape = tuple(n + 1 for n in self.voxel_shape)
+        self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
+        self.nu = float(nu)
+        self.integration = integration
+        self.K_ref = reference_stiffness(self.spacing, self.nu, integration=integration)
+        self._modal = modal_stiffness(self.K_ref)
+        n = self.nodes.size
+        self.fixed = np.asarray(fixed, dtype=bool).reshape(n, 3)
+        self.free = (~self.fixed).astype(np.uint8)
+        self.active_dofs = np.ones((n, 3), dtype=np.uint8)
+        self.springs = None if springs is None else np.ascontiguousarray(
+            springs, np.float64).reshape(n, 3)
+        self.spring_blocks = _check_blocks(spring_blocks, n)
+        self._diag = None
+        self._sx = None
+
+    @classmethod
+    def from_box(cls, op: ElasticityOperator) -> CompactElasticityOperator:
+        """Compress a bounding-box operator (temporaries: one int32 index over the box
+        nodes and a few arrays over the active voxels)."""
+        vshape = op.E.shape
+        voxels = np.flatnonzero(op.E.ravel() > 0)
+        nodes = np.flatnonzero(op.active.ravel())
+        index = np.full(int(np.prod(op.node_shape)), -1, dtype=np.int32)
+        index[nodes] = np.arange(nodes.size, dtype=np.int32)
+        k, j, i = np.unravel_index(voxels, vshape)
+        Ny, Nx = op.node_shape[1], op.node_shape[2]
+        base = (k * Ny + j) * Nx + i
+        del j, i
+        conn = np.empty((voxels.size, 8), dtype=np.int32)
+        for a in range(8):
+            conn[:, a] = index[base + ((a >> 2) & 1) * Ny * Nx + ((a >> 1) & 1) * Nx + (a & 1)]
+        del base
+        layer_ptr = np.searchsorted(k, np.arange(vshape[0] + 1))
+        del k
+        blocks = None
+        if op.spring_blocks is not None:  # blocks on inactive nodes act on no free DOF
+            bn, B = op.spring_blocks
+            keep = index[bn] >= 0
+            blocks = (index[bn[keep]].astype(np.int64), B[keep])
+        del index
+        springs = None if op.springs is None else op.springs.reshape(-1, 3)[nodes]
+        return cls(conn, op.E.ravel()[voxels], layer_ptr, voxels, nodes, vshape, op.spacing,
+                   op.nu, fixed=op.fixed.reshape(-1, 3)[nodes], springs=springs,
+                   spring_blocks=blocks, integration=op.integration)
+
+    # ----------------------------------------------------------------- layouts
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Shape of compact nodal vectors ``(n_nodes, 3)``."""
+        return (self.nodes.size, 3)
+
+    @property
+    def box_shape(self) -> tuple[int, int, int, int]:
+        """Shape of the same vectors in box storage ``(nz+1, ny+1, nx+1, 3)``."""
+        return self.node_shape + (3,)
+
+    @property
+    def active(self) -> np.ndarray:
+        """Boolean nodal mask over the box (a new array, for callers that need the box)."""
+        out = np.zeros(int(np.prod(self.node_shape)), dtype=bool)
+        out[self.nodes] = True
+        return out.reshape(self.node_shape)
+
+    @property
+    def n_active_voxels(self) -> int:
+        return int(np.count_nonzero(self.E))
+
+    def compress(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """A box nodal field ``(nz+1, ny+1, nx+1, 3)`` on the active nodes: ``(n_nodes, 3)``."""
+        v = np.asarray(v).reshape(-1, 3)
+        if out is None:
+            return v[self.nodes]
+        np.take(v, self.nodes, axis=0, out=out)
+        return out
+
+    def expand(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """A compact nodal field on the box (zero on inactive nodes), ``box_shape``."""
+        if out is None:
+            out = np.zeros(self.box_shape, dtype=np.asarray(v).dtype)
+        else:
+            out[...] = 0
+        out.reshape(-1, 3)[self.nodes] = np.asarray(v).reshape(-1, 3)
+        return out
+
+    def expand_E(self, E: np.ndarray | None = None) -> np.ndarray:
+        """Moduli over the voxel box (0 outside the active voxels), ``voxel_shape``."""
+        E = self.E if E is None else E
+        out = np.zeros(int(np.prod(self.voxel_shape)))
+        out[self.voxels] = E
+        return out.reshape(self.voxel_shape)
+
+    def with_E(self, E) -> CompactElasticityOperator:
+        """Same voxels, constraints and springs with other moduli: ``(n_voxels,)`` over the
+        active voxels, or a box field ``voxel_shape`` (read on the active voxels)."""
+        E = np.asarray(E, dtype=np.float64)
+        if E.shape == self.voxel_shape:
+            E = E.ravel()[self.voxels]
+        if E.shape != self.E.shape:
+            raise ValueError(f"with_E: E has shape {E.shape}, expected {self.E.shape} (active "
+                             f"voxels) or {self.voxel_shape}")
+        return CompactElasticityOperator(
+            self.conn, E, self.layer_ptr, self.voxels, self.nodes, self.voxel_shape,
+            self.spacing, self.nu, fixed=self.fixed, springs=self.springs,
+            spring_blocks=self.spring_blocks, integration=self.integration)
+
+    def compact(self) -> CompactElasticityOperator:
+        return self
+
+    # ----------------------------------------------------------------- apply
+    def apply(self, x: np.ndarray, out: np.ndarray | None = None, *,
+              constrained: bool = True, masked: bool = False) -> np.ndarray:
+        """``out = W (K + S) W x`` on compact vectors (or the unconstrained ``K + S``)."""
+        x = np.asarray(x, dtype=np.float64).reshape(self.shape)
+        if out is None:
+            out = np.empty(self.shape)
+        w = self.free if constrained else self.active_dofs
+        if not masked and constrained:
+            x = x * w
+        rows, cols, vals = self._modal
+        _run_small_serial(out.size, _ag.piece_apply, x, self.conn, self.E, self.layer_ptr,
+                          rows, cols, vals, out)
+        if self.springs is not None:
+            if self._sx is None:
+                self._sx = np.empty(self.shape)
+            np.multiply(self.springs, x, out=self._sx)
+            out += self._sx
+        if self.spring_blocks is not None:
+            nodes, blocks = self.spring_blocks
+            _k.node_blocks_add(x, nodes, blocks, out)
+        if constrained:
+            out *= w
+        return out
+
+    __call__ = apply
+
+    def spring_force(self, u: np.ndarray) -> np.ndarray:
+        u = np.ascontiguousarray(u, dtype=np.float64).reshape(self.shape)
+        out = np.zeros(self.shape) if self.springs is None else self.springs * u
+        if self.spring_blocks is not None:
+            _k.node_blocks_add(u, self.spring_blocks[0], self.spring_blocks[1], out)
+        return out
+
+    def diagonal(self) -> np.ndarray:
+        """Diagonal of the constrained operator (0 on removed DOFs), ``(n_nodes, 3)``."""
+        if self._diag is None:
+            d = np.empty(self.shape)
+            _ag.piece_diagonal(self.conn, self.E, np.ascontiguousarray(np.diag(self.K_ref)),
+                               self.free, d)
+            if self.springs is not None:
+                d += self.springs * self.free
+            if self.spring_blocks is not None:
+                nodes, blocks = self.spring_blocks
+                d[nodes] += np.diagonal(blocks, axis1=1, axis2=2) * self.free[nodes]
+            self._diag = d
+        return self._diag
+
+    def stencil(self):  # pragma: no cover - box-only helper
+        raise NotImplementedError("stencil() needs box storage: use assemble()")
+
+    def assemble(self, *, compress: bool = True) -> tuple[sp.bsr_matrix, np.ndarray]:
+        """Assembled constrained system (BSR, 3 × 3 blocks; identity rows on removed DOFs)
+        over the active nodes; ``nodes = arange(n_nodes)`` (compact row indices)."""
+        n = self.nodes.size
+        dof = (3 * self.conn.astype(np.int64)[:, :, None] + np.arange(3)).reshape(-1, 24)
+        vals = self.E[:, None, None] * self.K_ref[None]
+        rows = np.broadcast_to(dof[:, :, None], vals.shape).ravel()
+        cols = np.broadcast_to(dof[:, None, :], vals.shape).ravel()
+        A = sp.coo_matrix((vals.ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
+        if self.springs is not None:
+            A = A + sp.diags(self.springs.ravel())
+        if self.spring_blocks is not None:
+            bn, B = self.spring_blocks
+            r3 = 3 * bn[:, None] + np.arange(3)
+            A = A + sp.coo_matrix((B.ravel(), (np.repeat(r3, 3, axis=1).ravel(),
+                                               np.tile(r3, (1, 3)).ravel())),
+                                  shape=A.shape).tocsr()
+        w = self.free.ravel().astype(np.float64)
+        A = sp.diags(w) @ A @ sp.diags(w) + sp.diags(1.0 - w)
+        return sp.bsr_matrix(A, blocksize=(3, 3)), np.arange(n)
+
+    def rigid_body_modes(self) -> np.ndarray:
+        """Rigid-body modes on the active nodes, ``(n_nodes * 3, 6)``."""
+        B = rigid_body_modes(self.node_shape, self.spacing).reshape(-1, 3, 6)
+        return np.ascontiguousarray(B[self.nodes].reshape(-1, 6))

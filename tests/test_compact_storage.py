@@ -1,0 +1,134 @@
+"""Compact storage (arrays over active voxels and nodes, no bounding box): the compact
+operator, the compact multigrid and a float32 Galerkin hierarchy give the bounding-box
+results — operator products, diagonal, solutions — to rounding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voxlung.errors import InputError
+from voxlung.mechanics import MechanicsProblem
+from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.multigrid import GeometricMultigrid
+from voxlung.mechanics.operator import CompactElasticityOperator
+from voxlung.mechanics.solvers import solve_operator
+
+SUPPORTS = [{}, {"support_stiffness": 0.5}, {"support_stiffness": 0.5, "support_mode": "normal"}]
+
+
+def _lungs(support: dict, seed: int = 0) -> MechanicsProblem:
+    """Two ellipsoids in a box (29 % of it active at this size), heterogeneous E, anchored at
+    their tops, pleural pressure, optionally on chest-wall springs."""
+    nz, ny, nx = 12, 14, 20
+    z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
+                          (np.arange(nx) + 0.5) / nx, indexing="ij")
+    mask = np.zeros((nz, ny, nx), bool)
+    for cx in (0.27, 0.73):
+        mask |= ((x - cx) / 0.22) ** 2 + ((y - 0.5) / 0.42) ** 2 + ((z - 0.5) / 0.45) ** 2 <= 1
+    top = np.nonzero(mask.any(axis=(1, 2)))[0].max()
+    anchors = np.zeros_like(mask)
+    anchors[top] = mask[top]
+    E = np.where(mask, np.exp(np.random.default_rng(seed).uniform(np.log(300.0),
+                                                                   np.log(30e3), mask.shape)),
+                 0.0)
+    return MechanicsProblem(box_grid(mask.shape, (2.0, 2.0, 2.0)), mask, E, nu=0.35,
+                            anchors=anchors, pleural_pressure=-100.0, **support)
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_compact_operator_equals_box_operator(rng, support):
+    """apply (constrained, unconstrained), diagonal, springs and the assembled matrix of the
+    compact operator are the box operator's on the active DOFs, and zero is all it drops."""
+    op, b, _ = _lungs(support).system()
+    oc = op.compact()
+    assert isinstance(oc, CompactElasticityOperator) and oc.storage == "compact"
+    assert oc.shape == (int(op.active.sum()), 3) and oc.n_free == op.n_free
+    assert np.array_equal(oc.expand(oc.compress(b)), b)  # b is zero off the active nodes
+    x = rng.standard_normal(op.shape)
+    for constrained in (True, False):
+        y = op.apply(x, constrained=constrained)
+        yc = oc.apply(oc.compress(x), constrained=constrained)
+        assert np.max(np.abs(oc.compress(y) - yc)) <= 1e-12 * np.max(np.abs(y))
+        assert np.array_equal(oc.expand(yc) != 0, y != 0)
+    d = op.diagonal()
+    assert np.max(np.abs(oc.compress(d) - oc.diagonal())) <= 1e-13 * d.max()
+    assert np.allclose(oc.compress(op.spring_force(x)), oc.spring_force(oc.compress(x)),
+                       rtol=0, atol=1e-13 * (1 + np.abs(op.spring_force(x)).max()))
+    A, nodes = op.assemble()
+    Ac, nc = oc.assemble()
+    assert np.array_equal(nodes, oc.nodes) and np.array_equal(nc, np.arange(oc.nodes.size))
+    assert abs(A - Ac).max() <= 1e-12 * abs(A).max()
+    assert np.allclose(oc.expand_E(), op.E, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_compact_solves_equal_box_solves(support):
+    """The same CG iterates to rounding: box operator + box multigrid, box operator +
+    compact V-cycle (``storage="compact"``), compact operator + compact multigrid."""
+    op, b, _ = _lungs(support).system()
+    oc = op.compact()
+    mgo = {"coarse_nodes": 40}
+    xb, ib = solve_operator(op, b, rtol=1e-10, mg_options=mgo)
+    xm, im = solve_operator(op, b, rtol=1e-10, mg_options={**mgo, "storage": "compact"})
+    xc, ic = solve_operator(oc, oc.compress(b), rtol=1e-10, mg_options=mgo)
+    assert ib.levels[0]["nodes"] > 10 * ib.levels[-1]["nodes"]  # a real hierarchy
+    scale = np.max(np.abs(xb))
+    assert ib.iterations == im.iterations == ic.iterations
+    assert np.max(np.abs(xm - xb)) <= 1e-10 * scale
+    assert np.max(np.abs(oc.expand(xc) - xb)) <= 1e-10 * scale
+
+
+def test_float32_coarse_matrices_keep_the_iterations(rng):
+    """Galerkin matrices stored in float32: the same CG iteration count and a solution within
+    the solver tolerance of the float64 hierarchy's; the stored matrices are the float64
+    ones to float32 rounding (summed in float32: a few ulps)."""
+    op, b, _ = _lungs({"support_stiffness": 0.5, "support_mode": "normal"}).system()
+    oc = op.compact()
+    bc = oc.compress(b)
+    x64, i64 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
+    mg32 = GeometricMultigrid(oc, coarse_dtype="float32", coarse_nodes=40)
+    mg64 = GeometricMultigrid(oc, coarse_nodes=40)
+    assert mg64.n_levels >= 3
+    for a, c in zip(mg32._ops[1:], mg64._ops[1:], strict=True):
+        assert a.data.dtype == np.float32 and c.data.dtype == np.float64
+        assert np.max(np.abs(a.data - c.data)) <= 1e-6 * np.max(np.abs(c.data))
+    x32, i32 = solve_operator(oc, bc, rtol=1e-10,
+                              mg_options={"coarse_dtype": "float32", "coarse_nodes": 40})
+    assert i32.iterations == i64.iterations
+    assert np.max(np.abs(x32 - x64)) <= 1e-9 * np.max(np.abs(x64))
+
+
+@pytest.mark.parametrize("outer", ["box", "compact"])
+def test_compact_update_equals_a_fresh_build(rng, outer):
+    """``update`` of a compact multigrid (box or compact operator outside) for new moduli
+    gives what a fresh build gives."""
+    op, _, _ = _lungs({"support_stiffness": 0.5}).system()
+    E2 = op.E * rng.uniform(0.7, 1.3, op.E.shape)
+    if outer == "box":
+        op1, op2 = op, op.with_E(E2)
+    else:
+        op1 = op.compact()
+        op2 = op1.with_E(E2)
+    mg = GeometricMultigrid(op1, storage="compact", coarse_nodes=40)
+    assert mg.n_levels >= 3
+    fresh = GeometricMultigrid(op2, storage="compact", coarse_nodes=40)
+    assert mg.update(op2) is mg
+    r = rng.standard_normal(op1.shape) * op1.free
+    a, c = mg(r), fresh(r)
+    assert np.max(np.abs(a - c)) <= 1e-12 * np.max(np.abs(c))
+
+
+def test_compact_storage_bad_options_are_named_errors():
+    op, _, _ = _lungs({}).system()
+    with pytest.raises(InputError, match="storage must be"):
+        GeometricMultigrid(op, storage="sparse")
+    with pytest.raises(InputError, match="coarsening='topology'"):
+        GeometricMultigrid(op, storage="compact", coarsening="box")
+    with pytest.raises(InputError, match="coarse_dtype"):
+        GeometricMultigrid(op, coarse_dtype="float16")
+    mg = GeometricMultigrid(op.compact())
+    with pytest.raises(InputError, match="compact-storage"):
+        mg.update(op)
+    with pytest.raises(ValueError, match="with_E"):
+        op.compact().with_E(np.ones(3))
