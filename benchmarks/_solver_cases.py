@@ -219,11 +219,15 @@ def save_inputs(inputs: dict, path: Path) -> Path:
 
 
 def npz_inputs(path: str) -> dict:
-    """Inverse of :func:`save_inputs`."""
+    """Inverse of :func:`save_inputs`. The arrays come back read-only, as loaded inputs are
+    (a :class:`~voxlung.mechanics.problem.MechanicsProblem` then keeps them instead of
+    copying: on the full-resolution POPI case E alone is 296 MB)."""
     from voxlung.grid import VoxelGrid
 
     with np.load(path) as z:
         d = {k: z[k] for k in z.files}
+    for v in d.values():
+        v.setflags(write=False)
     out = {"grid": VoxelGrid.from_dict({
         "shape_zyx": d.pop("grid__shape").tolist(), "spacing_xyz_mm": d.pop("grid__spacing"),
         "origin_xyz_mm": d.pop("grid__origin"), "direction": d.pop("grid__direction")})}

@@ -37,6 +37,7 @@ from voxlung.kernels.hex8 import _butterfly, _butterfly_t
 
 __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_ref",
            "prolong_add_csr", "restrict_csr", "prolong_ref", "restrict_ref",
+           "prolong_add_rows", "restrict_rows", "row_weights",
            "node_incidence", "coarsen_pieces", "prolongation"]
 
 
@@ -145,6 +146,54 @@ def restrict_csr(r_ptr, r_row, r_w, rowmap, rf, wf, wc, out):
                 s += r_w[m] * rf[r, c] * wf[r, c]
             out[q, c] = s
     return out
+
+
+@nb.njit(cache=True, parallel=True)
+def prolong_add_rows(p_ptr, p_col, rowmap, xc, wc, wf, out):
+    """:func:`prolong_add_csr` without stored weights: a row of the trilinear ``P`` holds
+    ``2^m`` entries of weight ``2^-m`` (``m`` = odd coordinates of the fine node), so the
+    weight is ``1 / row length`` — the weights need no memory (8 B per entry less)."""
+    for n in nb.prange(p_ptr.shape[0] - 1):
+        r = rowmap[n]
+        lo = p_ptr[n]
+        hi = p_ptr[n + 1]
+        if hi == lo:
+            continue
+        w = 1.0 / (hi - lo)
+        for c in range(3):
+            if wf[r, c] == 0:
+                continue
+            s = 0.0
+            for m in range(lo, hi):
+                q = p_col[m]
+                s += xc[q, c] * wc[q, c]
+            out[r, c] += w * s
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def restrict_rows(r_ptr, r_row, p_ptr, rowmap, rf, wf, wc, out):
+    """:func:`restrict_csr` without stored weights: the weight of fine row ``n`` is
+    ``1 / (p_ptr[n + 1] − p_ptr[n])`` (see :func:`prolong_add_rows`)."""
+    for q in nb.prange(r_ptr.shape[0] - 1):
+        for c in range(3):
+            if wc[q, c] == 0:
+                out[q, c] = 0.0
+                continue
+            s = 0.0
+            for m in range(r_ptr[q], r_ptr[q + 1]):
+                n = r_row[m]
+                r = rowmap[n]
+                s += rf[r, c] * wf[r, c] / (p_ptr[n + 1] - p_ptr[n])
+            out[q, c] = s
+    return out
+
+
+def row_weights(p_ptr) -> np.ndarray:
+    """The weights of the trilinear ``P`` in CSR order from its row lengths (NumPy; the
+    twin input of :func:`prolong_add_rows` / :func:`restrict_rows`)."""
+    cnt = np.diff(p_ptr)
+    return np.repeat(1.0 / np.maximum(cnt, 1), cnt)
 
 
 def _p_matrix(p_ptr, p_col, p_w, n_coarse):

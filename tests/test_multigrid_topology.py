@@ -82,11 +82,33 @@ def test_transfer_and_bsr_kernels_match_numpy_twins(rng):
     T.restrict(rf, got)
     assert np.allclose(got, k_ag.restrict_ref(*T.p, T.rowmap, rf.reshape(-1, 3), T.wf, T.wc),
                        rtol=0, atol=1e-12)
+    # the weights are 1 / row length (what the stored-pattern kernels assume)
+    p_ptr, p_col, p_w, r_ptr, r_row, r_w, _ = k_ag.prolongation(
+        *_prolongation_args(op, mg))
+    assert np.array_equal(p_w, k_ag.row_weights(p_ptr))
+    outw = rng.standard_normal(op.shape).reshape(-1, 3)
+    ref_w = outw.copy()
+    k_ag.prolong_add_csr(p_ptr, p_col, p_w, T.rowmap, xc, T.wc, T.wf, ref_w)
+    k_ag.prolong_add_rows(p_ptr, p_col, T.rowmap, xc, T.wc, T.wf, outw)
+    assert np.allclose(outw, ref_w, rtol=0, atol=1e-13)
+    rw, rr = np.empty(T.wc.shape), np.empty(T.wc.shape)
+    k_ag.restrict_csr(r_ptr, r_row, r_w, T.rowmap, rf.reshape(-1, 3), T.wf, T.wc, rw)
+    k_ag.restrict_rows(r_ptr, r_row, p_ptr, T.rowmap, rf.reshape(-1, 3), T.wf, T.wc, rr)
+    assert np.allclose(rr, rw, rtol=0, atol=1e-12)
     A1 = mg._ops[1]
     x = rng.standard_normal(A1.shape)
     y = np.empty_like(x)
     A1.apply_masked(x, y)
     assert np.allclose(y.ravel(), A1.assemble()[0] @ x.ravel(), rtol=1e-13, atol=0)
+
+
+def _prolongation_args(op, mg):
+    """Arguments of ``prolongation`` for the fine → level-1 step of ``mg``."""
+    from voxlung.mechanics.multigrid import _coarsen_piece_mesh
+
+    epos, conn, npos, _, _ = _fine_piece_mesh(op)
+    parent, cpos, cconn, cnpos = _coarsen_piece_mesh(epos, conn, npos.shape[0])
+    return npos, conn, parent, cpos, cconn, cnpos.shape[0]
 
 
 def test_galerkin_levels_are_exact_triple_products(rng):
@@ -131,8 +153,8 @@ def test_coarse_space_holds_rigid_modes_of_each_piece():
     assert mg.n_levels >= 3
     _, _, npos, _, _ = _fine_piece_mesh(op)
     fine_pos, fine_side = npos, npos[:, 2] <= 8  # block A: node columns 0..8
-    for lv in mg._struct:
-        P = _P(type("T", (), {"p": lv["p"], "wc": lv["free"]})())
+    for lv, L in zip(mg._struct, mg.levels, strict=True):
+        P = _P(L.transfer)
         cpos = lv["npos"]
         # each coarse copy is fed by fine copies of one block only
         feeds_a = P.T @ fine_side.astype(float)

@@ -333,21 +333,29 @@ class _BoxTransfer:
 
 
 class _PieceTransfer:
-    """Composite transfers (CSR ``P`` and ``Pᵀ`` between node copies)."""
+    """Composite transfers (CSR ``P`` and ``Pᵀ`` between node copies). Only the pattern is
+    stored (``p = (p_ptr, p_col)``, ``r = (r_ptr, r_row)``): every weight of the trilinear
+    ``P`` is ``1 / row length`` (:func:`voxlung.kernels.agglomerate.prolong_add_rows`)."""
 
     def __init__(self, p, r, rowmap, fine_free, coarse_free):
-        self.p, self.r, self.rowmap = p, r, rowmap
+        self._p, self._r, self.rowmap = p[:2], r[:2], rowmap
         self.wf = fine_free.reshape(-1, 3)
         self.wc = coarse_free
 
+    @property
+    def p(self):
+        """``(p_ptr, p_col, p_w)``: CSR of ``P`` by fine row (weights rebuilt, a new array)."""
+        return (*self._p, _ag.row_weights(self._p[0]))
+
     def restrict(self, rf, out):
-        r_ptr, r_row, r_w = self.r
-        _ag.restrict_csr(r_ptr, r_row, r_w, self.rowmap, rf.reshape(-1, 3), self.wf, self.wc, out)
+        r_ptr, r_row = self._r
+        _ag.restrict_rows(r_ptr, r_row, self._p[0], self.rowmap, rf.reshape(-1, 3), self.wf,
+                          self.wc, out)
 
     def prolong_add(self, xc, out):
-        p_ptr, p_col, p_w = self.p
-        _ag.prolong_add_csr(p_ptr, p_col, p_w, self.rowmap, xc, self.wc, self.wf,
-                            out.reshape(-1, 3))
+        p_ptr, p_col = self._p
+        _ag.prolong_add_rows(p_ptr, p_col, self.rowmap, xc, self.wc, self.wf,
+                             out.reshape(-1, 3))
 
 
 def _fine_piece_mesh(op: ElasticityOperator):
@@ -564,7 +572,7 @@ class GeometricMultigrid:
                    "free": free_c, "springs": springs_c, "blocks": blocks_c,
                    "spacing": spacing,
                    "layer_ptr": _layer_ptr(cpos), "rowmap": rowmap,
-                   "p": (p_ptr, p_col, p_w), "r": (r_ptr, r_row, r_w),
+                   "p": (p_ptr, p_col), "r": (r_ptr, r_row),  # weights: 1 / row length
                    "child_ptr": child_ptr, "child_idx": child_idx,
                    "child_s": child_s.astype(np.int8), "child_conn": conn}
             if galerkin:
