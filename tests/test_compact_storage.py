@@ -132,3 +132,15 @@ def test_compact_storage_bad_options_are_named_errors():
         mg.update(op)
     with pytest.raises(ValueError, match="with_E"):
         op.compact().with_E(np.ones(3))
+
+
+@pytest.mark.parametrize("method", ["jacobi", "direct", "amg"])
+def test_every_method_solves_the_compact_system(method):
+    """The preconditioner registry works on a compact operator: the solution is the box
+    solution (its assembled form is the box operator's restricted to active nodes)."""
+    op, b, _ = _lungs({"support_stiffness": 0.5, "support_mode": "normal"}).system()
+    oc = op.compact()
+    xb, _ = solve_operator(op, b, method="direct", rtol=1e-10)
+    xc, info = solve_operator(oc, oc.compress(b), method=method, rtol=1e-10, maxiter=3000)
+    assert info.converged
+    assert np.max(np.abs(oc.expand(xc) - xb)) <= 1e-8 * np.max(np.abs(xb))
