@@ -50,6 +50,22 @@ Cost: the Galerkin levels store ~25 3 × 3 blocks per coarse node — on the POP
 their setup measured 1.2× (POPI), 1.8× (phantom) and 2.0× (cubes 48³, 64³) the box setup;
 the solve phase is shorter wherever the iterations drop.
 
+Storage (``storage=``, ``coarse_dtype=``; defaults unchanged: box, float64). With
+``storage="compact"`` the finest level runs on
+:class:`~voxlung.mechanics.operator.CompactElasticityOperator` (moduli, connectivity, masks,
+Jacobi diagonal and smoother vectors over active voxels and nodes only, the product over
+active voxels only); a compact operator passed in keeps CG's vectors compact too.
+``coarse_dtype="float32"`` halves the Galerkin matrices. The composite transfers store only
+their pattern (every trilinear weight is 1 / row length). Measured on the POPI lungs at 2 mm
+(HU E, 2.14 M DOF, rtol 1e-8; child-process peak RSS growth over the loaded inputs, loaded
+machine): box 486 B/DOF; compact operator + compact V-cycle 262; + float32 Galerkin 215,
+17 CG iterations in every case (float32 changes no iteration count measured: POPI, test
+lungs). Full-resolution POPI (8.4 M DOF) compact + float32: 1.73 GB growth, 27 iterations
+(box: 4.95 GB process peak). What remains at 215 B/DOF: CG's five vectors and the
+right-hand side (~51 B/DOF), the finest smoother's three vectors and D⁻¹ (~34), the level-1
+Galerkin blocks (~45 in float32), the fine connectivity (~10), the composite transfers and
+setup structure (~25), the declaration and discretisation (the rest).
+
 Chest-wall springs enter every coarse level lumped: the diagonal (axis) springs as
 ``Σ_f P_fc s_f`` per coarse DOF, the 3 × 3 nodal blocks of the normal springs
 (``k A n nᵀ``) as ``Σ_f P_fc W_f S_f W_f`` on the coarse node's diagonal block (row-sum
