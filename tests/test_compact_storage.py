@@ -144,3 +144,20 @@ def test_every_method_solves_the_compact_system(method):
     xc, info = solve_operator(oc, oc.compress(b), method=method, rtol=1e-10, maxiter=3000)
     assert info.converged
     assert np.max(np.abs(oc.expand(xc) - xb)) <= 1e-8 * np.max(np.abs(xb))
+
+
+def test_benchmark_case_in_compact_storage_gives_the_box_solution():
+    """The solver benchmark's compact variant (the system compressed before the
+    preconditioner) solves the same problem: same DOFs, iterations and displacements."""
+    from benchmarks import _solver_cases as sc
+
+    inputs = sc.two_blocks_inputs(6)
+    box = sc.gmg_case(inputs, mg_options={"coarse_nodes": 40}, keep_solution=True)
+    cmp_ = sc.gmg_case(inputs, mg_options={"coarse_nodes": 40, "storage": "compact",
+                                           "coarse_dtype": "float32"}, keep_solution=True)
+    assert cmp_["dofs"] == box["dofs"]
+    assert cmp_["convergence"]["iterations"] == box["convergence"]["iterations"]
+    u, v = box["solution"], cmp_["solution"]
+    # two solves to rtol 1e-8 of a bridged (ill-conditioned) problem: measured 1.5e-7 apart
+    # (float32 coarse matrices; 1e-10 with float64 ones)
+    assert u.shape == v.shape and np.max(np.abs(u - v)) <= 1e-6 * np.max(np.abs(u))
