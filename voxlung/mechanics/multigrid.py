@@ -60,7 +60,7 @@ their pattern (every trilinear weight is 1 / row length). Measured on the POPI l
 (HU E, 2.14 M DOF, rtol 1e-8; child-process peak RSS growth over the loaded inputs, loaded
 machine): box 486 B/DOF; compact operator + compact V-cycle 262; + float32 Galerkin 215,
 17 CG iterations in every case (float32 changes no iteration count measured: POPI, test
-lungs). Full-resolution POPI (8.4 M DOF) compact + float32: 1.73 GB growth, 27 iterations
+lungs). Full-resolution POPI (8.4 M DOF) compact + float32: 1.65 GB growth, 27 iterations
 (box: 4.95 GB process peak). What remains at 215 B/DOF: CG's five vectors and the
 right-hand side (~51 B/DOF), the finest smoother's three vectors and D⁻¹ (~34), the level-1
 Galerkin blocks (~45 in float32), the fine connectivity (~10), the composite transfers and
