@@ -219,11 +219,15 @@ def save_inputs(inputs: dict, path: Path) -> Path:
 
 
 def npz_inputs(path: str) -> dict:
-    """Inverse of :func:`save_inputs`."""
+    """Inverse of :func:`save_inputs`. The arrays come back read-only, as loaded inputs are
+    (a :class:`~voxlung.mechanics.problem.MechanicsProblem` then keeps them instead of
+    copying: on the full-resolution POPI case E alone is 296 MB)."""
     from voxlung.grid import VoxelGrid
 
     with np.load(path) as z:
         d = {k: z[k] for k in z.files}
+    for v in d.values():
+        v.setflags(write=False)
     out = {"grid": VoxelGrid.from_dict({
         "shape_zyx": d.pop("grid__shape").tolist(), "spacing_xyz_mm": d.pop("grid__spacing"),
         "origin_xyz_mm": d.pop("grid__origin"), "direction": d.pop("grid__direction")})}
@@ -245,11 +249,21 @@ def _conv(info) -> dict:
 
 
 def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8,
-             maxiter: int = 500, keep_solution: bool = False) -> dict:
-    """Declare, discretise, build GMG, solve: loaded inputs → solution (timed as a whole)."""
+             maxiter: int = 500, keep_solution: bool = False, storage: str | None = None) -> dict:
+    """Declare, discretise, build GMG, solve: loaded inputs → solution (timed as a whole).
+
+    ``storage="compact"`` (default: ``mg_options["storage"]``, else ``"box"``): the
+    discretised system is compressed to the active nodes
+    (:meth:`~voxlung.mechanics.operator.ElasticityOperator.compact`) and the box arrays are
+    dropped before the preconditioner is built, so CG, the V-cycle and every vector live
+    over active voxels and nodes only (the compression counts as discretisation)."""
+    if storage is None:
+        storage = (mg_options or {}).get("storage", "box")
     t0 = time.perf_counter()
     problem = _mech.make_problem(inputs)
     op, b, uD = _mech.discretise(problem)
+    if storage == "compact":
+        op, b, uD = _mech.compact(op, b, uD)
     t1 = time.perf_counter()
     mark("discretised")
     mg = _mech.build_gmg(op, mg_options)
@@ -262,6 +276,8 @@ def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8
            "convergence": _conv(info), "dofs": op.n_free,
            "active_voxels": op.n_active_voxels, "levels": len(info.levels)}
     if keep_solution:
+        if storage == "compact":
+            x = op.expand(x)
         out["solution"] = _mech.nodal_mm(problem, x, uD)
     return out
 
