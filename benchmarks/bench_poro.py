@@ -14,8 +14,17 @@ Three parts, in one process so that every ratio is between measurements of the s
   superposition) against the poroelastic cycle, fixed-stress (GMG inside, built once) and
   monolithic (one LU per Δt).
 
+* ``popi`` (``--popi``, off by default): the cost of each effect on the POPI lungs (2 mm CT,
+  lungs segmented from HU, :file:`scenes/popi_ct.toml`) relative to the linear drained cycle
+  measured in the same run — the scene's cycle (:func:`voxlung.pipeline.solve_cycle`) with
+  poroelasticity, inertia and nonlinear geometry off, then each one on alone (one timed run
+  each after an untimed warm-up of every path on the toy lungs; output every 0.25 s over the
+  5-s breath, a step the poroelastic rule accepts). Skipped, with the reason, when the data
+  is not on the machine (``VOXLUNG_DATA``).
+
     python benchmarks/bench_poro.py --json poro.json          # the toy lungs at 5 mm (minutes)
     python benchmarks/bench_poro.py --json poro.json --quick  # small sizes (≤ 1 min smoke run)
+    python benchmarks/bench_poro.py --json popi.json --popi --only-popi   # POPI (~10–20 min)
 """
 
 from __future__ import annotations
@@ -132,7 +141,149 @@ def cost_case(shape, spacing, *, repeat: int = 3, k: float = 3e-10) -> dict:
     return out
 
 
-def run_benchmark(path: Path | None, *, quick: bool = False) -> dict:
+#: the effect sets of the ``popi`` section: name → the transient effects switched on (the
+#: rest of the scene as declared)
+POPI_EFFECT_SETS = {
+    "linear drained": {},
+    "poroelastic": {"poroelastic": True},
+    "nonlinear_geometry": {"nonlinear_geometry": True},
+    "inertia": {"inertia": True},
+}
+TRANSIENT = ("poroelastic", "nonlinear_geometry", "inertia")
+
+
+def _effect_counts(res) -> dict:
+    """Solves and iterations of one cycle: the linear patterns plus the effect's own."""
+    st = res.stats
+    out = {"pattern_solves": st["solves"],
+           "pattern_cg_iterations": int(sum(s["iterations"] for s in st["solver"].values()))}
+    if "poroelastic" in st:
+        p = st["poroelastic"]
+        out.update(scheme=p["scheme"], steps=p["steps"],
+                   fixed_stress_iterations_mean=p["iterations_mean"],
+                   fixed_stress_iterations_max=p["iterations_max"],
+                   mech_cg_iterations=p["mech_cg_iterations_total"])
+    if "nonlinear" in st:
+        n = st["nonlinear"]
+        out.update(newton_iterations=n["newton_iterations"], cg_iterations=n["cg_iterations"],
+                   cut_backs=n["cut_backs"], max_difference_mm=n["max_difference_mm"])
+    if "inertia" in st:
+        d = st["inertia"]
+        out.update({k: d[k] for k in ("steps", "substeps", "cg_iterations_total",
+                                      "max_difference_mm") if k in d})
+    return out
+
+
+def effect_costs(scene, model, *, dt_s: float = 0.25, sets=None, say=None) -> dict:
+    """Cost of each transient effect against the linear drained cycle of the same scene.
+
+    Every set switches the transient effects (poroelasticity, nonlinear geometry, inertia)
+    off except its own; one timed :func:`~voxlung.pipeline.solve_cycle` each, in this
+    process (ratios within one run). A set that stops with a voxlung error is recorded with
+    the error instead of a time.
+    """
+    import dataclasses
+    import warnings
+
+    from voxlung.errors import VoxlungError
+    from voxlung.pipeline import solve_cycle
+
+    say = say or (lambda s: None)
+    sets = sets or POPI_EFFECT_SETS
+    sc0 = dataclasses.replace(scene, time=dataclasses.replace(scene.time, dt_s=dt_s))
+    rows = {}
+    for name, on in sets.items():
+        eff = {e: bool(on.get(e, False)) for e in TRANSIENT}
+        sc = sc0.with_effects(**eff)
+        say(f"effect set {name!r}")
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = solve_cycle(sc, model)
+        except VoxlungError as exc:
+            rows[name] = {"error": f"{type(exc).__name__}: {exc}",
+                          "wall_s": time.perf_counter() - t0}
+            continue
+        rows[name] = {"wall_s": time.perf_counter() - t0,
+                      "effects_on": sorted(k for k, d in res.decisions.items() if d.enabled),
+                      "tidal_volume_ml": float(res.volume_ml.max() - res.volume_ml.min()),
+                      **_effect_counts(res)}
+    base = rows.get("linear drained", {}).get("wall_s")
+    for r in rows.values():
+        if base and "error" not in r:
+            r["ratio_to_linear_drained"] = r["wall_s"] / base
+    return {"dt_s": dt_s, "output_times": len(sc0.time.times()), "sets": rows}
+
+
+def _warm_effect_paths() -> None:
+    """Compile every effect path (numba) on the toy lungs, untimed."""
+    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.scene import parse_scene
+
+    model = ellipsoid_lungs((10, 8, 12), (10.0,) * 3)
+    doc = {"scene": {"name": "warm-up"}, "volume": {"source": "phantom"},
+           "material": {"E": 1000.0, "density": 250.0, "permeability_m2": 1e-9},
+           "loading": {"waveform": "seed", "calibrate": "volume", "target_volume_ml": 5.0},
+           "time": {"period_s": 5.0, "inhale_s": 2.0, "dt_s": 0.5}}
+    effect_costs(parse_scene(doc), model, dt_s=0.5)
+
+
+def popi_case(say=None) -> dict:
+    """:func:`effect_costs` on the POPI lungs (``scenes/popi_ct.toml``), or why skipped."""
+    from voxlung.datasets import popi_ct
+    from voxlung.pipeline import build_model
+    from voxlung.scene import load_scene
+
+    say = say or (lambda s: None)
+    path = Path(__file__).resolve().parent.parent / "scenes" / "popi_ct.toml"
+    if not path.is_file():
+        return {"skipped": f"no scene file {path}"}
+    if popi_ct("2mm") is None:
+        return {"skipped": "the POPI sample CT (popi-4dct-phase00-2mm.nii.gz) is not on this "
+                           "machine: set VOXLUNG_DATA (see voxlung.datasets)"}
+    say("warming up the effect paths on the toy lungs")
+    _warm_effect_paths()
+    scene = load_scene(path)
+    say("building the POPI model (read + segment)")
+    t0 = time.perf_counter()
+    model = build_model(scene)
+    out = {"scene": path.name, "build_s": time.perf_counter() - t0,
+           "lung_voxels": int(model.lungs.sum()), "lung_volume_ml": model.lung_volume_ml,
+           "shape_zyx": list(model.grid.shape), "spacing_mm": list(model.grid.spacing)}
+    out.update(effect_costs(scene, model, say=say))
+    return out
+
+
+def print_effect_costs(r: dict) -> None:
+    if "skipped" in r:
+        print(f"POPI: skipped ({r['skipped']})")
+        return
+    print(f"POPI lungs: {r['lung_voxels']} voxels, {len(r['sets'])} effect sets, "
+          f"{r['output_times']} output times (dt {r['dt_s']} s)")
+    rows = []
+    for name, x in r["sets"].items():
+        its = {k: x[k] for k in ("pattern_cg_iterations", "fixed_stress_iterations_mean",
+                                 "mech_cg_iterations", "newton_iterations", "cg_iterations",
+                                 "cg_iterations_total") if k in x}
+        rows.append({"set": name, "wall_s": x["wall_s"],
+                     "ratio": x.get("ratio_to_linear_drained", x.get("error", "")),
+                     "solves/its": ", ".join(f"{k}={v:g}" for k, v in its.items())})
+    print_table(rows, ["set", "wall_s", "ratio", "solves/its"])
+
+
+def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
+                  only_popi: bool = False) -> dict:
+    if only_popi:
+        res = popi_case(say=lambda s: print(f"[bench poro] {s}", flush=True))
+        doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+               "machine": machine_info(), "quick": False,
+               "results": {"note": "loaded shared 2-core machine; ratios are within this run",
+                           "popi": res, "peak_rss_mb": peak_rss_mb()}}
+        print_effect_costs(res)
+        if path is not None:
+            write_json(path, doc, what="poroelasticity benchmark")
+        return doc
     repeat = 3
     taus = [0.1, 1.0, 10.0] if quick else [0.1, 0.5, 1.0, 4.0, 10.0, 50.0]
     dts = [1e-3, 0.05] if quick else [1e-4, 1e-3, 0.01, 0.05, 0.2]
@@ -142,8 +293,10 @@ def run_benchmark(path: Path | None, *, quick: bool = False) -> dict:
     cost = cost_case((12, 10, 14) if quick else (24, 20, 28), (10.0,) * 3 if quick else
                      (5.0,) * 3, repeat=repeat)
     results = {"note": "loaded shared 2-core machine; ratios are within this run",
-               "coupling": coupling, "dt_accuracy": acc, "cost_vs_drained": cost,
-               "peak_rss_mb": peak_rss_mb()}
+               "coupling": coupling, "dt_accuracy": acc, "cost_vs_drained": cost}
+    if popi:
+        results["popi"] = popi_case()
+    results["peak_rss_mb"] = peak_rss_mb()
     doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "machine": machine_info(), "quick": bool(quick), "results": results}
     print_table(coupling, ["tau", "dT_v", "contraction_theory", "iterations_undrained_step",
@@ -156,6 +309,8 @@ def run_benchmark(path: Path | None, *, quick: bool = False) -> dict:
             rows.append({"what": f"cycle {s}", "median_s": cost[s]["median_s"],
                          "ratio": cost[s]["ratio_to_drained_solve"]})
     print_table(rows, ["what", "median_s", "ratio"])
+    if "popi" in results:
+        print_effect_costs(results["popi"])
     if path is not None:
         write_json(path, doc, what="poroelasticity benchmark")
     return doc
@@ -165,8 +320,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=None, help="write results here")
     ap.add_argument("--quick", action="store_true", help="small sizes (≤ 1 min smoke run)")
+    ap.add_argument("--popi", action="store_true",
+                    help="add the effect costs on the POPI lungs (needs VOXLUNG_DATA)")
+    ap.add_argument("--only-popi", action="store_true", help="run only the POPI section")
     a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick)
+    run_benchmark(a.json, quick=a.quick, popi=a.popi, only_popi=a.only_popi)
     return 0
 
 

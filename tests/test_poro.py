@@ -279,6 +279,11 @@ def test_cryer_centre_overshoot_converges_as_voxels_shrink():
                                       ({"permeability_m2": -1e-5}, "permeability"),
                                       ({"porosity": 0.0}, "porosity"),
                                       ({"porosity": 1.0}, "porosity"),
+                                      ({"porosity": 1.5}, "porosity"),
+                                      ({"porosity": -0.2}, "porosity"),
+                                      ({"porosity": float("nan")}, "porosity"),
+                                      ({"permeability_m2": float("nan")}, "permeability"),
+                                      ({"permeability_m2": np.inf}, "permeability"),
                                       ({"viscosity_Pa_s": 0.0}, "viscosity")])
 def test_bad_material_is_a_named_error(kw, what):
     with pytest.raises(InputError, match=what):
@@ -377,6 +382,30 @@ def test_poroelastic_scene_refuses_a_too_large_step_before_any_solve(small_lungs
     monkeypatch.setattr(pipeline, "solve_patterns", boom)
     with pytest.raises(InputError, match="too large"):
         pipeline.solve_cycle(_toy_scene(dt_s=0.25, permeability_m2=3e-10), small_lungs)
+
+
+@pytest.mark.parametrize("hilum, what", [("missing", "has none"), ("empty", "is empty"),
+                                         ("outside", "entirely outside the lungs")])
+def test_poroelastic_scene_refuses_a_bad_hilum_before_any_solve(small_lungs, monkeypatch,
+                                                                hilum, what):
+    import voxlung.pipeline as pipeline
+
+    def boom(*a, **k):
+        raise AssertionError("solved before checking the hilum")
+
+    monkeypatch.setattr(pipeline, "solve_patterns", boom)
+    masks = dict(small_lungs.masks)
+    if hilum == "missing":
+        del masks["hilum"]
+    elif hilum == "empty":
+        masks["hilum"] = np.zeros_like(masks["hilum"])
+    else:
+        out = ~small_lungs.lungs
+        assert out.any()
+        masks["hilum"] = out
+    model = dataclasses.replace(small_lungs, masks=masks)
+    with pytest.raises(InputError, match=what):
+        pipeline.solve_cycle(_toy_scene(permeability_m2=3e-10), model)
 
 
 def test_a_change_of_units_changes_nothing():

@@ -517,10 +517,11 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     decisions = decisions or decide_effects(scene, numbers)
     require_built(decisions)
     _one_transient(decisions)
-    if decisions["poroelastic"].enabled:  # its time-step rule, before any solve
-        from voxlung.mechanics.poro import check_scene_times
+    if decisions["poroelastic"].enabled:  # its time-step rule and hilum, before any solve
+        from voxlung.mechanics.poro import check_scene_times, scene_hilum
 
         check_scene_times(scene)
+        scene_hilum(model)
     on = {k: d.enabled for k, d in decisions.items()}
     lungs = model.lungs
     E = model.E if on["heterogeneity"] else np.where(lungs, numbers.E_mean_Pa, 0.0)

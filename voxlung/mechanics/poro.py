@@ -95,7 +95,7 @@ from voxlung.mechanics.units import UnitSystem
 
 __all__ = ["BiotMaterial", "PoroelasticProblem", "PoroSystem", "PoroSolution", "DarcyOperator",
            "AIR_BULK_MODULUS_PA", "MIN_STEPS_PER_PERIOD", "solve_poroelastic", "scene_cycle",
-           "check_scene_times", "MONOLITHIC_MAX_DOFS"]
+           "check_scene_times", "scene_hilum", "MONOLITHIC_MAX_DOFS"]
 
 #: Isothermal bulk modulus of air at one atmosphere, Pa (``K_f = p_atm``).
 AIR_BULK_MODULUS_PA = 101325.0
@@ -871,6 +871,34 @@ def check_scene_times(scene) -> None:
             "waveform and lags the airflow by about ω·dt/2)")
 
 
+def scene_hilum(model) -> np.ndarray:
+    """The airway opening of a scene's lungs: the ``"hilum"`` region intersected with the
+    lungs (a label that spills over the lung boundary keeps its lung voxels). Called before
+    any solve (:func:`voxlung.pipeline.solve_cycle`).
+
+    Raises
+    ------
+    InputError
+        No hilum region, an empty one, or one with no voxel inside the lungs.
+    """
+    hilum = model.masks.get("hilum")
+    if hilum is None:
+        raise InputError("the poroelastic effect needs a hilum region (the airway opening) in "
+                         "the labels; this volume has none: add a hilum label, or set "
+                         "effects.poroelastic = false")
+    hilum = np.asarray(hilum, dtype=bool)
+    if not hilum.any():
+        raise InputError("the hilum region (the airway opening of the poroelastic effect) is "
+                         "empty: the air needs an opening where its pressure is prescribed; "
+                         "check the hilum label or set effects.poroelastic = false")
+    inside = hilum & model.lungs
+    if not inside.any():
+        raise InputError(f"the hilum region ({int(hilum.sum())} voxels) lies entirely outside "
+                         "the lungs: the airway opening must be lung voxels; check that the "
+                         "hilum label and the lung mask belong to the same volume")
+    return inside
+
+
 def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
                 say: Callable[[str], None] | None = None) -> PoroSolution:
     """The poroelastic breathing cycle of a scene (the hook of
@@ -882,7 +910,8 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
         Its material gives ``k`` (m²), ``μ_air`` (Pa·s) and ``φ``; α = 1 (incompressible
         tissue), ``K_f`` the isothermal air (:data:`AIR_BULK_MODULUS_PA`).
     model : voxlung.pipeline.LungModel
-        Its ``"hilum"`` region (inside the lungs) is the airway opening, ``p = 0`` there.
+        Its ``"hilum"`` region (:func:`scene_hilum`: its lung voxels) is the airway
+        opening, ``p = 0`` there.
     problems : dict name → MechanicsProblem
         The drained load patterns (``"pressure"`` for a unit pleural pressure, optionally
         ``"gravity"``), all on the same lattice and constraints.
@@ -895,10 +924,7 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
     above.
     """
     say = say or (lambda s: None)
-    hilum = model.masks.get("hilum")
-    if hilum is None:
-        raise InputError("the poroelastic effect needs a hilum region (the airway opening) in "
-                         "the labels; this volume has none")
+    hilum = scene_hilum(model)
     m = scene.material
     mat = BiotMaterial(permeability_m2=m.permeability_m2, viscosity_Pa_s=m.air_viscosity_Pa_s,
                        porosity=m.porosity)
@@ -908,8 +934,7 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
         f = np.asarray(factors[name], dtype=np.float64)
         return lambda s: float(np.interp(s, times, f))
 
-    prob = PoroelasticProblem(problems["pressure"], mat, drain_voxels=hilum & model.lungs
-                              if (hilum & model.lungs).any() else hilum,
+    prob = PoroelasticProblem(problems["pressure"], mat, drain_voxels=hilum,
                               load_factor=factor("pressure"),
                               extra_loads=tuple((problems[n], factor(n)) for n in problems
                                                 if n != "pressure"),
