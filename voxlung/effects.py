@@ -34,7 +34,11 @@ The numbers (SI inside, from the scene's public units):
     solve the measured peak principal strain (99th percentile over the lung) replaces it.
 
 Effects that are called for but not built in this version raise
-:class:`EffectNotAvailableError` — never silently dropped.
+:class:`EffectNotAvailableError` — never silently dropped. Of the transient effects,
+``poroelastic`` and ``nonlinear_geometry`` run together (the fixed-stress split with the SVK
+Newton mechanics, porosity and permeability updated with J:
+:mod:`voxlung.mechanics.poro`); ``inertia`` with either of them is refused with that reason
+before any solve (:func:`voxlung.pipeline.solve_cycle`).
 """
 
 from __future__ import annotations

@@ -583,15 +583,13 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
                       {}, model, scene)
     res.stats.update(_cycle_stats(res))
     if on["poroelastic"]:  # step the coupled air–tissue cycle (the drained solves calibrate it)
-        from voxlung.mechanics.poro import scene_cycle
-
-        res.poro = scene_cycle(scene, model, problems, factors, t, say=say)
-        res.volume_ml = res.poro.volume_change_ml
-        res.stats["poroelastic"] = {**res.poro.summary(), "air_through_hilum_ml":
-                                    (-res.poro.air_through_drains_ml).tolist()}
+        _poro_cycle(res, problems, on["nonlinear_geometry"], say)
+    res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])
+    if on["poroelastic"] and res.decisions["nonlinear_geometry"].enabled and \
+            not on["nonlinear_geometry"]:  # "auto" turned it on: the large-deformation cycle
+        _poro_cycle(res, problems, True, say)
     if model.landmarks is not None:
         res.landmarks_mm = _landmark_trajectories(res)
-    res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])
     if res.stats["peak_principal_strain"] > THRESHOLDS["nonlinear_geometry"] and not \
             res.decisions["nonlinear_geometry"].enabled:
         warnings.warn(f"peak principal strain {res.stats['peak_principal_strain']:.3f} exceeds "
@@ -602,16 +600,37 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     return res
 
 
+def _poro_cycle(res: CycleResult, problems: dict, nonlinear: bool, say) -> None:
+    """Step the coupled air–tissue cycle (the drained solves calibrate it), with small-strain
+    or large-deformation (SVK, follower pleural pressure) mechanics."""
+    from voxlung.mechanics.poro import scene_cycle
+
+    res.poro = scene_cycle(res.scene, res.model, problems, res.factors, res.times_s, say=say,
+                           nonlinear=nonlinear)
+    res.volume_ml = res.poro.volume_change_ml
+    res.stats["poroelastic"] = {**res.poro.summary(), "air_through_hilum_ml":
+                                (-res.poro.air_through_drains_ml).tolist(),
+                                "volume_change_ml": res.poro.volume_change_ml.tolist()}
+
+
+#: transient effects that one run can combine (poroelasticity with large deformation:
+#: the fixed-stress split with the SVK Newton solve as its mechanics step)
+COMBINABLE = frozenset({"poroelastic", "nonlinear_geometry"})
+
+
 def _one_transient(decisions) -> None:
-    """Poroelasticity, nonlinear geometry and inertia each alone, never two together."""
+    """Poroelasticity, nonlinear geometry and inertia each alone, or poroelasticity with
+    nonlinear geometry; inertia with either is not built."""
     from voxlung.effects import EffectNotAvailableError
 
     both = [e for e in ("poroelastic", "nonlinear_geometry", "inertia")
             if e in decisions and decisions[e].enabled]
-    if len(both) > 1:
+    if len(both) > 1 and not set(both) <= COMBINABLE:
         raise EffectNotAvailableError(
             f"the scene calls for {' and '.join(both)} together, which this version does not "
-            "simulate in one run (each alone it does): set all but one of them to false")
+            "simulate in one run (inertia is built alone only: Newmark on the linear, drained "
+            "lung; poroelastic with nonlinear_geometry is built): set all but one of them to "
+            "false")
 
 
 def _transient_cycle(res: CycleResult, say) -> None:
@@ -625,6 +644,8 @@ def _transient_cycle(res: CycleResult, say) -> None:
     if not (on["nonlinear_geometry"] or on["inertia"]):
         return
     _one_transient(res.decisions)
+    if on["poroelastic"]:  # large deformation is inside the poroelastic cycle
+        return
     t = res.times_s
     u_lin = sum(res.factors[n][:, None, None, None, None] * s.nodal_displacement
                 for n, s in res.patterns.items())

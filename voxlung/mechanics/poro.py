@@ -68,6 +68,41 @@ Solvers:
   (:meth:`ElasticityOperator.assemble` for the elasticity block) and factorised once per
   Δt — the reference for small problems.
 
+Large deformation — porosity and permeability updated with J
+------------------------------------------------------------
+``PoroelasticProblem(geometry="nonlinear")`` (the scene's ``poroelastic`` and
+``nonlinear_geometry`` effects together), fixed-stress split only:
+
+* the **mechanics step** of every fixed-stress iteration is the total-Lagrangian
+  St Venant–Kirchhoff equilibrium ``f_int(u) = f(t) + Bᵀ p`` of
+  :mod:`voxlung.mechanics.nonlinear` (Newton with line search, the linear multigrid as the
+  tangent's preconditioner, adaptive load steps from the previous iterate; pressures dead
+  or following the deformed faces, ``pressure=``). The pore pressure's force ``Bᵀ p`` is
+  the Biot coupling **in the reference configuration** (``α p`` times the reference
+  divergence row): the first Piola stress of the pore pressure, ``−α p J F⁻ᵀ``, is
+  replaced by ``−α p I``, an error of the order of the strain times ``p`` — small next to
+  the skeleton's stress while ``|p| ≪ E`` (the lung: a few Pa against a kPa). Not the
+  consistent tangent either: ``Bᵀ p`` is a dead load in Newton.
+* the **fluid content** of a voxel is its current volume change ``α V (J̄ − 1)``
+  (:func:`volume_ratio`: the exact volume of the deformed hexahedron, 2×2×2 Gauss) in
+  place of ``α V ∇·u``, so the air through the hilum balances the *current* lung volume
+  change (to the air's own compression ``p/M``), as the mass balance of the air requires;
+  ``1/M`` stays at its reference value.
+* the **permeability** follows the deformation: ``φ(J) = 1 − (1 − φ₀)/J``
+  (:func:`porosity_of_J`: the solid incompressible, its volume conserved) and the
+  Kozeny–Carman law ``k = k₀ (φ/φ₀)³ ((1 − φ₀)/(1 − φ))²`` (:func:`kozeny_carman`),
+  pulled back to the reference lattice by ``(J C⁻¹)_aa`` per axis
+  (:func:`pullback_factors`), evaluated at the state at the **start of each step** (lagged
+  one step: the flow operator is refactorised once per step, not per iteration — an O(Δt)
+  error like backward Euler's own). ``permeability_law="kozeny-carman"`` alone updates
+  the permeability in the small-strain solver too (``J̄`` from the same formula).
+
+Tests (``tests/test_poro_nonlinear.py``): a small load equals the linear solve (≤ 1e-6),
+``k → ∞`` equals the SVK elastic solve (≤ 1e-6), the laws are exact at ``J = 1`` and
+conserve the solid, and over a breath the air through the hilum equals the volume enclosed
+by the deformed pleura within 1 % (measured 1e-4). Not built: inertia with poroelasticity,
+and the monolithic scheme for large deformation.
+
 Units: public surface mm, Pa, s, m² (permeability), Pa·s (viscosity); kernel units those of
 the mechanics problem (:mod:`voxlung.mechanics.units`), the mobility ``k/μ_f`` converted at
 one place (:meth:`BiotMaterial.mobility`).
@@ -84,7 +119,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from voxlung.errors import ConvergenceError, InputError
+from voxlung.errors import ConvergenceError, InputError, NonlinearConvergenceError
 from voxlung.kernels import darcy as _kd
 from voxlung.lattice import FACE_SIDES, as_mask
 from voxlung.mechanics.loads import FaceSet
@@ -95,7 +130,8 @@ from voxlung.mechanics.units import UnitSystem
 
 __all__ = ["BiotMaterial", "PoroelasticProblem", "PoroSystem", "PoroSolution", "DarcyOperator",
            "AIR_BULK_MODULUS_PA", "MIN_STEPS_PER_PERIOD", "solve_poroelastic", "scene_cycle",
-           "check_scene_times", "scene_hilum", "MONOLITHIC_MAX_DOFS"]
+           "check_scene_times", "scene_hilum", "MONOLITHIC_MAX_DOFS", "PERMEABILITY_LAWS",
+           "porosity_of_J", "kozeny_carman", "volume_ratio", "pullback_factors"]
 
 #: Isothermal bulk modulus of air at one atmosphere, Pa (``K_f = p_atm``).
 AIR_BULK_MODULUS_PA = 101325.0
@@ -218,6 +254,109 @@ class BiotMaterial:
             self.viscosity_Pa_s * units.stress_per_pa)
 
 
+# =============================================================================== J-dependent laws
+#: permeability laws of :class:`PoroelasticProblem` (``permeability_law``)
+PERMEABILITY_LAWS = ("constant", "kozeny-carman")
+
+
+def porosity_of_J(J, phi0):
+    """Porosity of the deformed skeleton, ``φ(J) = 1 − (1 − φ₀)/J``.
+
+    The solid is taken as incompressible (α = 1, ``K_s`` → ∞): the solid volume per
+    reference volume, ``(1 − φ) J``, stays ``1 − φ₀`` — the solid mass is conserved. ``J``
+    is the volume ratio (deformed / reference, > 0); ``φ(1) = φ₀``; ``φ`` → 1 as the
+    skeleton expands and reaches 0 at ``J = 1 − φ₀`` (the pores closed).
+
+    Parameters
+    ----------
+    J : float or ndarray, dimensionless, > 0
+    phi0 : float in (0, 1), the reference porosity
+
+    Returns
+    -------
+    ndarray like ``J``
+    """
+    J = np.asarray(J, dtype=np.float64)
+    return (phi0 + (J - 1.0)) / J  # = 1 − (1 − φ₀)/J, exactly φ₀ at J = 1
+
+
+def kozeny_carman(phi, phi0, k0):
+    """The Kozeny–Carman permeability relative to a reference state:
+    ``k(φ) = k₀ (φ/φ₀)³ ((1 − φ₀)/(1 − φ))²``.
+
+    Kozeny–Carman's law ``k ∝ φ³ / ((1 − φ)² S²)`` (Carman, Trans. Inst. Chem. Eng. 15
+    (1937) 150; the specific surface ``S`` per solid volume held fixed) taken relative to
+    ``k(φ₀) = k₀``. With :func:`porosity_of_J`, ``(1 − φ₀)/(1 − φ) = J``, so
+    ``k = k₀ (φ/φ₀)³ J²``: the parenchyma (φ₀ = 0.99) inflated by 10 % in volume is ~21 %
+    more permeable.
+
+    Parameters
+    ----------
+    phi : float or ndarray in (0, 1)
+    phi0 : float in (0, 1)
+    k0 : float or ndarray, m² (any unit: the result has it)
+    """
+    phi = np.asarray(phi, dtype=np.float64)
+    return k0 * (phi / phi0) ** 3 * ((1.0 - phi0) / (1.0 - phi)) ** 2
+
+
+def _gradient_at(u, h, s):
+    """``∂u_i/∂X_j`` at the local point ``s = (s_x, s_y, s_z)`` ∈ [0, 1]³ of every voxel of
+    a nodal field ``u`` (nz+1, ny+1, nx+1, 3) on spacing ``h = (h_x, h_y, h_z)``: the
+    trilinear (hex8) interpolation; ``(nz, ny, nx, 3, 3)``."""
+    nz, ny, nx = (n - 1 for n in u.shape[:3])
+    G = np.zeros((nz, ny, nx, 3, 3))
+    for a in range(8):
+        d = (a & 1, (a >> 1) & 1, (a >> 2) & 1)  # (x, y, z) corner offsets
+        ua = u[d[2]:d[2] + nz, d[1]:d[1] + ny, d[0]:d[0] + nx]
+        for j in range(3):
+            w = (2 * d[j] - 1) / h[j]
+            for m in range(3):
+                if m != j:
+                    w *= s[m] if d[m] else 1.0 - s[m]
+            G[..., :, j] += w * ua
+    return G
+
+
+_GP = (0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0))
+
+
+def volume_ratio(u, h) -> np.ndarray:
+    """Deformed over reference volume of every voxel, ``J̄ = (1/V) ∫ det(I + ∇u) dV``, for a
+    nodal displacement ``u`` (nz+1, ny+1, nx+1, 3) on spacing ``h = (h_x, h_y, h_z)`` (any
+    length unit, the same for both).
+
+    The 2×2×2 Gauss rule is exact: ``det F`` of the trilinear map is of degree ≤ 2 in each
+    local coordinate. ``Σ J̄ V`` over a region is the volume of its deformed hexahedra —
+    the volume the deformed boundary encloses. Returns ``(nz, ny, nx)``.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    J = np.zeros(tuple(n - 1 for n in u.shape[:3]))
+    eye = np.eye(3)
+    for sz in _GP:
+        for sy in _GP:
+            for sx in _GP:
+                J += np.linalg.det(eye + _gradient_at(u, h, (sx, sy, sz)))
+    return J / 8.0
+
+
+def pullback_factors(u, h) -> np.ndarray:
+    """Diagonal of ``J C⁻¹`` at every voxel centre (``C = FᵀF``, ``F = I + ∇u``):
+    ``(nz, ny, nx, 3)`` along the lattice axes (x, y, z).
+
+    Darcy's law on the deformed lung, ``w = −(k/μ) ∇ₓp``, pulled back to the reference
+    lattice is ``W = −(k/μ) J C⁻¹ ∇_X p`` (the flux through reference faces); the two-point
+    fluxes along lattice axis ``a`` carry the factor ``(J C⁻¹)_aa`` (its off-diagonal
+    part, zero for a deformation along the lattice axes, is dropped, as TPFA drops
+    any non-orthogonal part).
+    """
+    F = np.eye(3) + _gradient_at(np.asarray(u, dtype=np.float64), h, (0.5, 0.5, 0.5))
+    J = np.linalg.det(F)
+    Finv = np.linalg.inv(F)
+    Cinv = Finv @ np.swapaxes(Finv, -1, -2)
+    return J[..., None] * np.diagonal(Cinv, axis1=-2, axis2=-1)
+
+
 # =============================================================================== flow operator
 class DarcyOperator:
     """The TPFA Darcy operator on the voxels of a (cropped) lattice, matrix-free.
@@ -294,7 +433,8 @@ class DarcyOperator:
 
 def _face_transmissibility(coef, mask, h):
     """Harmonic-mean TPFA transmissibilities of a per-voxel coefficient ``coef`` (mobility):
-    ``A / (h/(2 c_e) + h/(2 c_f))``, zero where either voxel is outside ``mask``."""
+    ``A / (h/(2 c_e) + h/(2 c_f))``, zero where either voxel is outside ``mask``. ``coef``
+    ``(nz, ny, nx)``, or ``(nz, ny, nx, 3)`` for one coefficient per lattice axis (x, y, z)."""
     out = []
     for comp, ax in ((0, 2), (1, 1), (2, 0)):
         area = float(np.prod([h[c] for c in range(3) if c != comp]))
@@ -302,7 +442,8 @@ def _face_transmissibility(coef, mask, h):
         hi = [slice(None)] * 3
         lo[ax] = slice(0, -1)
         hi[ax] = slice(1, None)
-        ce, cf = coef[tuple(lo)], coef[tuple(hi)]
+        c = coef[..., comp] if coef.ndim == 4 else coef
+        ce, cf = c[tuple(lo)], c[tuple(hi)]
         both = mask[tuple(lo)] & mask[tuple(hi)]
         with np.errstate(divide="ignore", invalid="ignore"):
             t = np.where(both, 2.0 * area * ce * cf / (h[comp] * (ce + cf)), 0.0)
@@ -340,6 +481,20 @@ class PoroelasticProblem:
         (``tests/test_poro.py``: undrained incompressible footing, Terzaghi's first step).
     period_s : float, optional
         Period of a periodic drive; then every time step must be ≤ period / 8.
+    geometry : {"linear", "nonlinear"}
+        ``"nonlinear"``: large deformation — the mechanics of every fixed-stress iteration
+        is the total-Lagrangian St Venant–Kirchhoff Newton solve of
+        :mod:`voxlung.mechanics.nonlinear`, the fluid content the current volume change
+        (see the module docstring, "Large deformation"). Fixed-stress scheme only.
+    permeability_law : {"auto", "constant", "kozeny-carman"}
+        ``"kozeny-carman"``: the permeability follows the deformation, ``k(φ(J))`` by
+        :func:`kozeny_carman` and :func:`porosity_of_J` with ``J`` the voxel's volume ratio
+        (:func:`volume_ratio`) at the start of each step. ``"auto"``: Kozeny–Carman with
+        ``geometry="nonlinear"``, constant otherwise.
+    pressure : {"dead", "follower"}
+        With ``geometry="nonlinear"``: the mechanics problem's pressures act on the
+        reference faces (``"dead"``) or follow the deformed faces (``"follower"``, as the
+        nonlinear breathing cycle's pleural pressure does).
     """
 
     mechanics: MechanicsProblem
@@ -352,8 +507,21 @@ class PoroelasticProblem:
     extra_loads: tuple = ()
     stabilisation: float = 0.0
     period_s: float | None = None
+    geometry: str = "linear"
+    permeability_law: str = "auto"
+    pressure: str = "dead"
 
     def __post_init__(self):
+        if self.geometry not in ("linear", "nonlinear"):
+            raise InputError(f"geometry must be 'linear' or 'nonlinear', got {self.geometry!r}")
+        if self.permeability_law not in ("auto",) + PERMEABILITY_LAWS:
+            raise InputError(f"permeability_law must be one of auto, "
+                             f"{', '.join(PERMEABILITY_LAWS)}; got {self.permeability_law!r}")
+        if self.pressure not in ("dead", "follower"):
+            raise InputError(f"pressure must be 'dead' or 'follower', got {self.pressure!r}")
+        if self.pressure == "follower" and self.geometry != "nonlinear":
+            raise InputError("pressure='follower' needs geometry='nonlinear' (in small strain "
+                             "a pressure acts on the reference faces)")
         if not isinstance(self.mechanics, MechanicsProblem):
             raise InputError("mechanics must be a MechanicsProblem")
         if not isinstance(self.material, BiotMaterial):
@@ -422,6 +590,13 @@ class PoroelasticProblem:
                     "ω·dt/2)")
         return t
 
+    @property
+    def law(self) -> str:
+        """The permeability law in use (``"auto"`` resolved)."""
+        if self.permeability_law == "auto":
+            return "kozeny-carman" if self.geometry == "nonlinear" else "constant"
+        return self.permeability_law
+
     def discretise(self) -> PoroSystem:
         """The discrete system (kernel units, cropped lattice)."""
         return PoroSystem(self)
@@ -449,12 +624,17 @@ class PoroSystem:
         # loads: (rhs, prescribed, factor)
         self.loads = [(mech.rhs, mech.prescribed,
                        _time_function(problem.load_factor, "load_factor"))]
+        self.load_systems = [mech]
         for mp, f in problem.extra_loads:
             s = mp.discretise()
             if s.operator.shape != op.shape or np.any(s.operator.free != op.free):
                 raise InputError("extra_loads must share the lattice and constraints of the "
                                  "mechanics problem (same mask, anchors, Dirichlet nodes)")
             self.loads.append((s.rhs, s.prescribed, _time_function(f, "extra load factor")))
+            self.load_systems.append(s)
+        self.nonlinear = problem.geometry == "nonlinear"
+        self.law = problem.law
+        self.phi0 = mat.porosity
         self.inlet = _time_function(problem.inlet_pressure, "inlet_pressure")
         self.inlet_kernel = lambda t: float(u.stress(self.inlet(t)))
         # cells
@@ -462,20 +642,15 @@ class PoroSystem:
         mob = np.broadcast_to(mat.mobility(u) if k.ndim == 0 else
                               BiotMaterial.mobility(mat, u)[vs], mask.shape)
         mob = np.where(mask, mob, 0.0)
-        self.mobility = mob
+        self.mobility0 = mob  # the reference (undeformed) mobility
         fixed = np.zeros(mask.shape, dtype=bool)
         if problem.drain_voxels is not None:
             fixed = problem.drain_voxels[vs] & mask
         self.fixed = fixed
         self.free = mask & ~fixed
-        self.t_mob = _face_transmissibility(mob, mask, h)
-        g = np.zeros(mask.shape)
-        if problem.drain_faces is not None:
-            faces = problem.drain_faces.select(mask, vs)
-            for comp, side in FACE_SIDES:
-                area = float(np.prod([h[c] for c in range(3) if c != comp]))
-                g += faces[(comp, side)] * (2.0 * mob * area / h[comp])
-        self.g_drain = np.where(mask, g, 0.0)
+        self._drain_faces = (None if problem.drain_faces is None
+                             else problem.drain_faces.select(mask, vs))
+        self._set_mobility(mob)
         E = op.E
         nu = op.nu
         lam = E * nu / ((1 + nu) * (1 - 2 * nu))
@@ -502,6 +677,70 @@ class PoroSystem:
         self._flow = {}
         self._mono = {}
         self.mech_solve_info = []
+        self.newton_iterations = 0
+        self._newton = None
+        self._nl_prev = None  # (f, u_D, follower factor) of the last mechanics solve
+
+    # ------------------------------------------------------------------ mobility
+    def _set_mobility(self, mob):
+        """Face transmissibilities and drained-face coefficients of a mobility field
+        ``(nz, ny, nx)`` or, per lattice axis, ``(nz, ny, nx, 3)`` (kernel units); the flow
+        factorisations of the previous field are dropped."""
+        self.mobility = mob
+        h = self.h
+        self.t_mob = _face_transmissibility(mob, self.mask, h)
+        g = np.zeros(self.mask.shape)
+        if self._drain_faces is not None:
+            for comp, side in FACE_SIDES:
+                area = float(np.prod([h[c] for c in range(3) if c != comp]))
+                m = mob[..., comp] if mob.ndim == 4 else mob
+                g += self._drain_faces[(comp, side)] * (2.0 * m * area / h[comp])
+        self.g_drain = np.where(self.mask, g, 0.0)
+        self._flow = {}
+        self._mono = {}
+
+    @property
+    def updates_flow(self) -> bool:
+        """Whether the mobility follows the deformation (a J-dependent law or large
+        deformation)."""
+        return self.nonlinear or self.law != "constant"
+
+    def update_mobility(self, u_all: np.ndarray, t: float = 0.0) -> None:
+        """Mobility at the deformation ``u_all`` (kernel units, cropped lattice): the
+        permeability law at ``φ(J̄)`` (:func:`volume_ratio`) and, for large deformation,
+        the pull-back ``(J C⁻¹)_aa`` per lattice axis (:func:`pullback_factors`).
+
+        Raises
+        ------
+        ConvergenceError
+            The deformation closes a voxel's pores (``J̄ ≤ 1 − φ₀``) or inverts it.
+        """
+        J = volume_ratio(u_all, self.h)
+        Jm = J[self.mask]
+        if Jm.size and Jm.min() <= 1.0 - self.phi0:
+            raise ConvergenceError(
+                f"at t = {t:g} s a voxel is compressed to J = {Jm.min():.3g} ≤ 1 − φ₀ = "
+                f"{1.0 - self.phi0:.3g}: its pores are closed and the porosity law has no "
+                "meaning; reduce the load or the time step")
+        mob = self.mobility0
+        if self.law == "kozeny-carman":
+            Jc = np.where(self.mask, J, 1.0)
+            mob = kozeny_carman(porosity_of_J(Jc, self.phi0), self.phi0, mob)
+        if self.nonlinear:
+            pb = pullback_factors(u_all, self.h)
+            mob = mob[..., None] * np.where(self.mask[..., None], pb, 1.0)
+        self._set_mobility(np.where(self.mask[..., None] if mob.ndim == 4 else self.mask,
+                                    mob, 0.0))
+
+    def content(self, u_all: np.ndarray) -> np.ndarray:
+        """Fluid content change per voxel from the skeleton, kernel length³: ``(B u)_e``
+        (small strain) or, for large deformation, ``α V (J̄_e − 1)`` — the current
+        volume change of the voxel (:func:`volume_ratio`)."""
+        if not self.nonlinear:
+            return self.B(u_all)
+        out = volume_ratio(u_all, self.h) - 1.0
+        out *= self.alpha * self.vol
+        return out * self.mask
 
     # ------------------------------------------------------------------ coupling
     def B(self, u_all: np.ndarray) -> np.ndarray:
@@ -583,7 +822,7 @@ class PoroSystem:
         p_fix = self.drain_pressure(t)
         stab = DarcyOperator(*self.t_stab, np.zeros(self.mask.shape), self.mask)
         noL = self.flow_operator(dt, fixed_stress=False)
-        rhs = self.S * p_n + self.B(u_n) + stab.apply(p_n, constrained=False)
+        rhs = self.S * p_n + self.content(u_n) + stab.apply(p_n, constrained=False)
         rhs -= noL.apply(p_fix, constrained=False)
         rhs += dt * self.g_drain * self.inlet_kernel(t)
         return rhs * self.free
@@ -608,7 +847,7 @@ class PoroSystem:
                 "incompressible constituents (1/M = 0: its contraction factor is 1); use "
                 "scheme='monolithic', or start the times from rest with zero load")
         op, prec, _ = self._flow_solver(dt, flow_method)
-        solver = self.mech_solver(mech_method, mech_options)
+        solver = None if self.nonlinear else self.mech_solver(mech_method, mech_options)
         rhs_base = self.flow_rhs(dt, t, u_n, p_n)
         frhs, uD = self.mech_rhs(t)
         p_fix = self.drain_pressure(t)
@@ -617,7 +856,7 @@ class PoroSystem:
         p = np.where(self.free, p_n, 0.0) + p_fix
         hist = []
         for it in range(1, maxiter + 1):
-            Bu = self.B(u_all)
+            Bu = self.content(u_all)
             r = rhs_base - Bu * self.free + self.L_fs * np.where(self.free, p, 0.0) * self.free
             if flow_method == "direct":  # the factorisation is exact: no CG around it
                 pf = prec(r, np.empty(self.mask.shape))
@@ -625,11 +864,14 @@ class PoroSystem:
                 pf, _ = pcg(op.apply_masked, r, prec, x0=np.where(self.free, p, 0.0),
                             rtol=min(1e-12, tol * 1e-3), maxiter=200)
             p_new = pf * self.free + p_fix
-            b = frhs + self.Bt(p_new)
-            x, minfo = solver.solve(b, x0=x, rtol=mech_rtol, maxiter=1000)
-            self.mech_solve_info.append(minfo.iterations)
-            u_new = x + (uD if uD is not None else 0.0)
-            Bn = self.B(u_new)
+            if self.nonlinear:
+                x, u_new = self.mech_newton(x, p_new, t, mech_method, mech_options, mech_rtol)
+            else:
+                b = frhs + self.Bt(p_new)
+                x, minfo = solver.solve(b, x0=x, rtol=mech_rtol, maxiter=1000)
+                self.mech_solve_info.append(minfo.iterations)
+                u_new = x + (uD if uD is not None else 0.0)
+            Bn = self.content(u_new)
             dp = np.linalg.norm((p_new - p)[self.mask])
             db = np.linalg.norm((Bn - Bu)[self.mask])
             sp_ = max(np.linalg.norm(p_new[self.mask]), 1e-300)
@@ -644,6 +886,61 @@ class PoroSystem:
             f"(relative change {hist[-1]:.2e} > tol {tol:.1e}); the coupling "
             "α²M/K_dr is strong for this Δt: take a larger Δt, a larger maxiter, or "
             "scheme='monolithic' on a small problem", hist)
+
+    def mech_newton(self, x, p, t, mech_method, mech_options, rtol):
+        """Large-deformation mechanics of one fixed-stress iteration: the SVK equilibrium
+        ``f_int(u) = f(t) + Bᵀ p`` (total Lagrangian, :mod:`voxlung.mechanics.nonlinear`;
+        the pore pressure's force in the reference configuration, the pressures dead or
+        following the faces) by Newton with line search from the previous iterate, the load
+        path from the previous iteration's forces, cut back when a step fails.
+
+        Returns ``(x, u_all)``: free part and full displacement (kernel units).
+
+        Raises
+        ------
+        NonlinearConvergenceError
+            The load step cannot be carried (``.last_converged`` is None: the last
+            converged poroelastic state is the previous time step of the run).
+        """
+        from voxlung.mechanics.nonlinear import FollowerPressure, SVKOperator, _follow, _Newton
+
+        op = self.mech.operator
+        if self._newton is None:
+            fol = None
+            if self.problem.pressure == "follower":
+                fol = FollowerPressure(self.mech)
+                fol = None if fol.empty else fol
+            M = self.mech_solver(mech_method, mech_options).preconditioner
+            self._newton = _Newton(self.mech, SVKOperator(op), M, rtol=rtol, max_newton=12,
+                                   cg_maxiter=500, follower=fol)
+            free = self._newton.free
+            self._dead = [s_.load * free for s_ in self.load_systems]
+            if fol is not None:  # the follower's reference part is not a dead load
+                self._dead[0] = self._dead[0] - fol.force(np.zeros(op.shape)) * free
+            self._pres = [np.zeros(op.shape) if s_.prescribed is None
+                          else np.asarray(s_.prescribed, np.float64) for s_ in self.load_systems]
+            self._nl_prev = (np.zeros(op.shape), np.zeros(op.shape), 0.0)
+        newton = self._newton
+        newton.rtol = rtol
+        a = [float(f(t)) for _, _, f in self.loads]
+        f_new = sum(ai * d for ai, d in zip(a, self._dead, strict=True)) + self.Bt(p)
+        uD_new = sum(ai * d for ai, d in zip(a, self._pres, strict=True))
+        c_new = a[0] if newton.follower is not None else 0.0
+        f_a, uD_a, c_a = self._nl_prev
+        newton.segment(f_a, f_new, uD_a, uD_new, c_a, c_new)
+        steps, attempts = [], []
+        x, reached, why = _follow(newton, x, auto=True, dt=1.0, min_step=1.0 / 64,
+                                  max_steps=100, steps=steps, attempts=attempts)
+        self.newton_iterations += sum(s_.newton_iterations for s_ in attempts)
+        self.mech_solve_info.append(int(sum(sum(s_.cg_iterations) for s_ in attempts)))
+        if why:
+            raise NonlinearConvergenceError(
+                f"poroelastic large-deformation mechanics at t = {t:g} s: {why}. The states "
+                "up to the previous time step converged; reduce the load or the time step",
+                [r for s_ in attempts for r in s_.residuals], load_factor=reached,
+                attempts=tuple(attempts))
+        self._nl_prev = (f_new, uD_new, c_new)
+        return x, newton.displacement(x, 1.0)
 
     def _monolithic_factor(self, dt):
         key = _dt_key(dt)
@@ -709,6 +1006,10 @@ class PoroSystem:
             raise InputError(f"flow_method must be 'direct' or 'amg', got {flow_method!r}")
         if not (0 < tol < 1):
             raise InputError(f"tol must be in (0, 1), got {tol!r}")
+        if self.nonlinear and scheme != "fixed-stress":
+            raise InputError("geometry='nonlinear' is solved by the fixed-stress split only "
+                             "(its mechanics step is the SVK Newton solve): use "
+                             "scheme='fixed-stress'")
         t_all = self.problem.check_times(times)
         mech_rtol = mech_rtol or min(1e-10, tol * 1e-2)
         op = self.mech.operator
@@ -721,6 +1022,8 @@ class PoroSystem:
         t0 = time.perf_counter()
         for n, t in enumerate(t_all):
             dt = 0.0 if t_prev is None else float(t - t_prev)
+            if self.updates_flow and n:  # the permeability of the state at the step's start
+                self.update_mobility(u_n, float(t))
             if scheme == "fixed-stress":
                 u_all, p, x, it, hist = self.step_fixed_stress(
                     dt, float(t), u_n, p_n, x, tol=tol, maxiter=maxiter,
@@ -823,9 +1126,10 @@ class PoroSolution:
 
     @property
     def volume_change_ml(self) -> np.ndarray:
-        """Lung (skeleton) volume change ``∫ ∇·u dV`` over time, mL ``(n_t,)``."""
+        """Lung (skeleton) volume change over time, mL ``(n_t,)``: ``∫ ∇·u dV`` (small
+        strain) or the current-configuration ``∫ (J − 1) dV`` (large deformation)."""
         s = self.system
-        v = [np.sum(s.B(u)) / s.alpha for u in self._u]
+        v = [np.sum(s.content(u)) / s.alpha for u in self._u]
         return np.array(v) / (1000.0 * s.units.length_per_mm) ** 3 * 1e6
 
     @property
@@ -841,14 +1145,17 @@ class PoroSolution:
         of the free voxels minus what the drain voxels themselves stored
         (``α ∇·u + p/M`` of the drain voxels)."""
         s = self.system
-        stored = np.array([np.sum((s.B(u) + s.S * p)[s.fixed]) for u, p in
+        stored = np.array([np.sum((s.content(u) + s.S * p)[s.fixed]) for u, p in
                            zip(self._u, self._p, strict=True)])
         # the rest state stores nothing, so the content change is the content itself
         return (self._outflow - stored) / (1000.0 * s.units.length_per_mm) ** 3 * 1e6
 
     def summary(self) -> dict:
         it = np.asarray(self.iterations)
+        s = self.system
         return {"scheme": self.scheme, "steps": len(self.times_s), "tol": self.tol,
+                "geometry": s.problem.geometry, "permeability_law": s.law,
+                "newton_iterations": s.newton_iterations,
                 "iterations_mean": float(it.mean()), "iterations_max": int(it.max()),
                 "wall_s": self.wall_s,
                 "peak_pressure_Pa": float(np.abs(self.pressure_cropped).max()),
@@ -900,7 +1207,8 @@ def scene_hilum(model) -> np.ndarray:
 
 
 def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
-                say: Callable[[str], None] | None = None) -> PoroSolution:
+                say: Callable[[str], None] | None = None, nonlinear: bool = False
+                ) -> PoroSolution:
     """The poroelastic breathing cycle of a scene (the hook of
     :func:`voxlung.pipeline.solve_cycle` when the ``poroelastic`` effect is on).
 
@@ -918,6 +1226,11 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
     factors : dict name → ndarray (n_t,)
         Each pattern's time function at ``times``.
     times : ndarray (n_t,), s
+    nonlinear : bool
+        Large deformation (the ``nonlinear_geometry`` effect on too): the fixed-stress
+        split with the SVK Newton mechanics, the pleural pressure following the pleura, the
+        permeability by Kozeny–Carman (``geometry="nonlinear"`` of
+        :class:`PoroelasticProblem`).
 
     The monolithic scheme is used up to :data:`MONOLITHIC_MAX_DOFS` displacement unknowns
     (exact, one factorisation per Δt), the fixed-stress split with the scene's multigrid
@@ -938,11 +1251,15 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
                               load_factor=factor("pressure"),
                               extra_loads=tuple((problems[n], factor(n)) for n in problems
                                                 if n != "pressure"),
-                              period_s=scene.time.period_s)
+                              period_s=scene.time.period_s,
+                              geometry="nonlinear" if nonlinear else "linear",
+                              pressure="follower" if nonlinear else "dead")
     prob.check_times(times)
     system = prob.discretise()
-    scheme = "monolithic" if system.mech.operator.n_free <= MONOLITHIC_MAX_DOFS else "fixed-stress"
-    say(f"poroelastic cycle: {len(times)} backward-Euler steps ({scheme})")
+    scheme = ("monolithic" if system.mech.operator.n_free <= MONOLITHIC_MAX_DOFS
+              and not nonlinear else "fixed-stress")
+    say(f"poroelastic cycle: {len(times)} backward-Euler steps ({scheme}"
+        f"{', large deformation' if nonlinear else ''})")
     flow = "direct" if int(system.free.sum()) <= FLOW_DIRECT_MAX_CELLS else "amg"
     return system.run(times, scheme=scheme, mech_method=scene.solver.method,
                       mech_rtol=min(scene.solver.rtol, 1e-8), maxiter=500, flow_method=flow)
