@@ -22,6 +22,10 @@ Kernels:
   with ``s_a = ±1`` the corner's side.
 * :func:`divergence_transpose` — its transpose, cell → node: ``out_{n,c} = Σ_{e ∋ n}
   q_e ∂N_a/∂x_c`` (a node gather over its ≤ 8 voxels, race-free).
+* :func:`pore_pressure_corners` + :func:`gather_corners` — the pore pressure's force
+  ``Σ q J F⁻ᵀ ∇N`` on the deformed skeleton and its tangent (2×2×2 Gauss), per voxel
+  corner then gathered per node; the NumPy twin is
+  :class:`voxlung.mechanics.poro.PorePressureForce` with ``engine="numpy"``.
 """
 
 from __future__ import annotations
@@ -189,4 +193,128 @@ def divergence_transpose_ref(q, spacing):
         out[sl + (0,)] += (2 * di - 1) * q / (4 * hx)
         out[sl + (1,)] += (2 * dj - 1) * q / (4 * hy)
         out[sl + (2,)] += (2 * dk - 1) * q / (4 * hz)
+    return out
+
+
+# --------------------------------------------------------------------------- large deformation
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def pore_pressure_corners(u, du, q, dN, tangent, fe):
+    """Per-voxel corner forces of the pore pressure on the deformed skeleton.
+
+    ``fe[k, j, i, a, :] = q_e Σ_g P_g ∇N_a(g)`` with, at each of the 8 Gauss points ``g``,
+    ``F = I + Σ_a u_a ⊗ ∇N_a(g)`` and ``P = cof F = J F⁻ᵀ`` (``tangent`` false) or its
+    derivative along ``dF = Σ_a du_a ⊗ ∇N_a(g)`` (``tangent`` true):
+    ``d(cof F) = J (tr A · F⁻ᵀ − (A F⁻¹)ᵀ)``, ``A = F⁻¹ dF``.
+
+    Parameters
+    ----------
+    u, du : float64 (nz+1, ny+1, nx+1, 3)
+        Displacement and (tangent only) its increment.
+    q : float64 (nz, ny, nx)
+        ``α p_e V / 8`` per voxel (0 skips the voxel).
+    dN : float64 (8, 8, 3)
+        ``∇N_a`` at Gauss point ``g`` for corner ``a = di + 2 dj + 4 dk``.
+    tangent : bool
+    fe : float64 (nz, ny, nx, 8, 3)
+        Overwritten.
+    """
+    nz, ny, nx = q.shape
+    for k in nb.prange(nz):
+        F = np.empty((3, 3))
+        dF = np.empty((3, 3))
+        C = np.empty((3, 3))
+        Fi = np.empty((3, 3))
+        A = np.empty((3, 3))
+        for j in range(ny):
+            for i in range(nx):
+                for a in range(8):
+                    for r in range(3):
+                        fe[k, j, i, a, r] = 0.0
+                qe = q[k, j, i]
+                if qe == 0.0:
+                    continue
+                for g in range(8):
+                    for r in range(3):
+                        for c in range(3):
+                            F[r, c] = 1.0 if r == c else 0.0
+                            dF[r, c] = 0.0
+                    for a in range(8):
+                        di = a & 1
+                        dj = (a >> 1) & 1
+                        dk = (a >> 2) & 1
+                        for r in range(3):
+                            ur = u[k + dk, j + dj, i + di, r]
+                            for c in range(3):
+                                F[r, c] += ur * dN[g, a, c]
+                            if tangent:
+                                dr = du[k + dk, j + dj, i + di, r]
+                                for c in range(3):
+                                    dF[r, c] += dr * dN[g, a, c]
+                    # cofactor matrix: C = J F^-T
+                    C[0, 0] = F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]
+                    C[0, 1] = F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]
+                    C[0, 2] = F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]
+                    C[1, 0] = F[0, 2] * F[2, 1] - F[0, 1] * F[2, 2]
+                    C[1, 1] = F[0, 0] * F[2, 2] - F[0, 2] * F[2, 0]
+                    C[1, 2] = F[0, 1] * F[2, 0] - F[0, 0] * F[2, 1]
+                    C[2, 0] = F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]
+                    C[2, 1] = F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]
+                    C[2, 2] = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
+                    if tangent:
+                        J = F[0, 0] * C[0, 0] + F[0, 1] * C[0, 1] + F[0, 2] * C[0, 2]
+                        for r in range(3):
+                            for c in range(3):
+                                Fi[r, c] = C[c, r] / J
+                        tr = 0.0
+                        for r in range(3):
+                            for c in range(3):
+                                s = 0.0
+                                for m in range(3):
+                                    s += Fi[r, m] * dF[m, c]
+                                A[r, c] = s
+                            tr += A[r, r]
+                        # dC[r, c] = J (tr Fi[c, r] − (A Fi)[c, r]) = tr C[r, c] − J (A Fi)[c, r]
+                        for r in range(3):
+                            for c in range(3):
+                                s = 0.0
+                                for m in range(3):
+                                    s += A[c, m] * Fi[m, r]
+                                dF[r, c] = tr * C[r, c] - J * s  # reuse dF as dC
+                        for a in range(8):
+                            for r in range(3):
+                                s = 0.0
+                                for c in range(3):
+                                    s += dF[r, c] * dN[g, a, c]
+                                fe[k, j, i, a, r] += qe * s
+                    else:
+                        for a in range(8):
+                            for r in range(3):
+                                s = 0.0
+                                for c in range(3):
+                                    s += C[r, c] * dN[g, a, c]
+                                fe[k, j, i, a, r] += qe * s
+    return fe
+
+
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def gather_corners(fe, out):
+    """Node sums of per-voxel corner vectors: ``out[n] = Σ_{e ∋ n} fe[e, a_e(n)]``
+    (a node gather over its ≤ 8 voxels, race-free). ``fe`` (nz, ny, nx, 8, 3), ``out``
+    (nz+1, ny+1, nx+1, 3), overwritten."""
+    nz, ny, nx = fe.shape[:3]
+    for K in nb.prange(nz + 1):
+        for J in range(ny + 1):
+            for I in range(nx + 1):
+                for r in range(3):
+                    out[K, J, I, r] = 0.0
+                for a in range(8):
+                    di = a & 1
+                    dj = (a >> 1) & 1
+                    dk = (a >> 2) & 1
+                    k = K - dk
+                    j = J - dj
+                    i = I - di
+                    if 0 <= k < nz and 0 <= j < ny and 0 <= i < nx:
+                        for r in range(3):
+                            out[K, J, I, r] += fe[k, j, i, a, r]
     return out

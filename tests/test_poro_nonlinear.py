@@ -16,6 +16,7 @@ from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.nonlinear import FollowerPressure, solve_nonlinear
 from voxlung.mechanics.poro import (
     BiotMaterial,
+    PorePressureForce,
     PoroelasticProblem,
     kozeny_carman,
     porosity_of_J,
@@ -84,6 +85,40 @@ def test_volume_ratio_is_exact_for_affine_maps_and_sums_to_the_enclosed_volume()
     assert ours == pytest.approx(enclosed, rel=1e-11)
 
 
+def test_pore_pressure_force_is_the_gradient_of_the_content_and_its_tangent_the_hessian():
+    """g(u; p) = ∂/∂u Σ α p V J̄(u): central differences of the content (and of g for the
+    tangent) agree to 1e-7; at u = 0 it is the small-strain coupling Bᵀ p (1e-13)."""
+    mech, hilum = _block(-1.0)
+    s = PoroelasticProblem(mech, BiotMaterial(), drain_voxels=hilum,
+                           geometry="nonlinear").discretise()
+    rng = np.random.default_rng(3)
+    shape = s.mech.operator.shape
+    u = rng.normal(0.0, 0.05 * min(s.h), shape)
+    p = rng.normal(0.0, 1.0, s.mask.shape)
+    pp = PorePressureForce(s.h, s.mask, s.alpha)
+    free = s.mech.operator.free
+    g0 = pp.force(np.zeros(shape), p)
+    assert np.abs((g0 - s.Bt(p)) * free).max() <= 1e-13 * np.abs(g0).max()
+    g = pp.force(u, p)
+    du = rng.normal(0.0, 1.0, shape)
+    eps = 1e-6 * min(s.h)
+
+    def content(v):
+        return float(np.sum(p * s.content(v)))
+
+    fd = (content(u + eps * du) - content(u - eps * du)) / (2 * eps)
+    assert np.vdot(g, du) == pytest.approx(fd, rel=1e-7)
+    Hd = pp.tangent(u, p, du)
+    fd_g = (pp.force(u + eps * du, p) - pp.force(u - eps * du, p)) / (2 * eps)
+    assert np.abs(Hd - fd_g).max() <= 1e-6 * np.abs(Hd).max()
+    dv = rng.normal(0.0, 1.0, shape)  # symmetric
+    assert np.vdot(dv, pp.tangent(u, p, du)) == pytest.approx(
+        np.vdot(du, pp.tangent(u, p, dv)), rel=1e-10)
+    twin = PorePressureForce(s.h, s.mask, s.alpha, engine="numpy")  # the kernels' twin
+    assert np.abs(twin.force(u, p) - g).max() <= 1e-12 * np.abs(g).max()
+    assert np.abs(twin.tangent(u, p, du) - Hd).max() <= 1e-12 * np.abs(Hd).max()
+
+
 # ----------------------------------------------------------------------------- the limits
 def test_small_load_equals_the_linear_poroelastic_solve():
     """Suction of 5e-5 Pa on E = 1 kPa (strain ~1e-8): the large-deformation solve (SVK
@@ -116,19 +151,23 @@ def test_drained_limit_equals_the_nonlinear_elastic_solve():
     assert _rel(lin, ref) > 1e-2  # large deformation matters at this load
 
 
-def test_air_through_the_hilum_is_the_current_volume_change_over_a_cycle():
+@pytest.mark.parametrize("k", [1e-10, 1e-11])
+def test_air_through_the_hilum_is_the_current_volume_change_over_a_cycle(k):
     """A breath (seed waveform, 1 s, 10 steps) of 100 Pa suction on the block, pleural
-    pressure following the deformed faces, k = 1e-10 m² (the air lags): the air volume in
-    through the hilum equals the current-configuration volume change — the volume enclosed
-    by the deformed pleura, :meth:`FollowerPressure.volume` — within 1 % of its peak at
-    every output (measured ~1e-4: the air's own compression p/K_air); the small-strain
-    measure ∫∇·u dV would miss it by more."""
+    pressure following the deformed faces, k = 1e-10 and 1e-11 m² (the air lags; at 1e-11
+    nearly undrained — where a reference-configuration pore force made the tangent
+    indefinite and the run stop): the air volume in through the hilum equals the
+    current-configuration volume change — the volume enclosed by the deformed pleura,
+    :meth:`FollowerPressure.volume` — plus the air's own compression Σ p V/M, to round-off,
+    at every output. That term is 0.1 % of the peak at 1e-10 (so the air equals the volume
+    change within 1 %) and 1.1 % at 1e-11 (|p| ~ 70 Pa against K_air = 1 atm). The
+    small-strain measure ∫∇·u dV misses the volume change by more than 1 %."""
     from voxlung.breathing import seed_waveform
 
     mech, hilum = _block(-100.0)
     wave = seed_waveform(1.0, 0.4)
     t = np.round(np.arange(11) * 0.1, 12)
-    prob = PoroelasticProblem(mech, BiotMaterial(permeability_m2=1e-10), drain_voxels=hilum,
+    prob = PoroelasticProblem(mech, BiotMaterial(permeability_m2=k), drain_voxels=hilum,
                               load_factor=lambda s: float(wave(np.array([s]))[0]),
                               period_s=1.0, geometry="nonlinear", pressure="follower")
     sol = solve_poroelastic(prob, t, tol=1e-9)
@@ -139,7 +178,10 @@ def test_air_through_the_hilum_is_the_current_volume_change_over_a_cycle():
     air_in = -sol.air_through_drains_ml
     peak = np.abs(dV).max()
     assert peak > 0
-    assert np.abs(air_in - dV).max() <= 0.01 * peak
+    compression = np.array([np.sum((s.S * p)[s.mask]) for p in sol._p]) / ml
+    assert np.abs(air_in - (dV + compression)).max() <= 1e-8 * peak
+    if k >= 1e-10:
+        assert np.abs(air_in - dV).max() <= 0.01 * peak
     assert np.abs(sol.volume_change_ml - dV).max() <= 1e-9 * peak
     small = np.array([np.sum(s.B(u)) for u in sol._u]) / ml
     assert np.abs(small - dV).max() > 0.01 * peak

@@ -403,6 +403,10 @@ class _Newton:
         self.fol_norm = 0.0 if follower is None else float(np.linalg.norm(
             follower.force(np.zeros(op.shape)) * self.free))
         self._f = np.empty(op.shape)
+        #: an optional displacement-dependent force along the path (the pore pressure of
+        #: :mod:`voxlung.mechanics.poro`): ``.force(u, t)``, ``.tangent(u, du, t)`` (its
+        #: symmetric derivative) and ``.norm(t)``; the residual is ``… − extra.force(u, t)``
+        self.extra = None
         self.segment(np.zeros(op.shape), f_ext, np.zeros(op.shape), uD)
 
     def segment(self, f_a, f_b, uD_a, uD_b, c_a=0.0, c_b=1.0) -> None:
@@ -424,6 +428,8 @@ class _Newton:
         R = self.svk.force(u, self._f) - self.f_a - t * self.df
         if self.follower is not None:
             R -= (self.c_a + t * self.dc) * self.follower.force(u)
+        if self.extra is not None:
+            R -= self.extra.force(u, t)
         R *= self.free
         return R, float(np.linalg.norm(R))
 
@@ -431,7 +437,8 @@ class _Newton:
         x = x0.copy()
         R, r = self.residual(x, t)
         c = self.c_a + t * self.dc
-        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, abs(c) * self.fol_norm, 1e-300)
+        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, abs(c) * self.fol_norm,
+                  0.0 if self.extra is None else self.extra.norm(t), 1e-300)
         res, cgits, alphas = [r / ref], [], []
 
         def fail(why):
@@ -445,10 +452,12 @@ class _Newton:
                 return x, NewtonStep(t, dt, res, cgits, alphas, True, "")
             u = self.displacement(x, t)
 
-            def apply_A(v, out, u=u, c=c, fol=self.follower):
+            def apply_A(v, out, u=u, c=c, fol=self.follower, ext=self.extra):
                 svk.tangent(u, v, out)
                 if fol is not None:
                     out -= c * fol.tangent(u, v)
+                if ext is not None:
+                    out -= ext.tangent(u, v, t)
                 out *= free
                 return out
 

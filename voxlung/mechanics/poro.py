@@ -74,20 +74,22 @@ Large deformation — porosity and permeability updated with J
 ``nonlinear_geometry`` effects together), fixed-stress split only:
 
 * the **mechanics step** of every fixed-stress iteration is the total-Lagrangian
-  St Venant–Kirchhoff equilibrium ``f_int(u) = f(t) + Bᵀ p`` of
+  St Venant–Kirchhoff equilibrium ``f_int(u) = f(t) + g(u; p)`` of
   :mod:`voxlung.mechanics.nonlinear` (Newton with line search, the linear multigrid as the
   tangent's preconditioner, adaptive load steps from the previous iterate; pressures dead
-  or following the deformed faces, ``pressure=``). The pore pressure's force ``Bᵀ p`` is
-  the Biot coupling **in the reference configuration** (``α p`` times the reference
-  divergence row): the first Piola stress of the pore pressure, ``−α p J F⁻ᵀ``, is
-  replaced by ``−α p I``, an error of the order of the strain times ``p`` — small next to
-  the skeleton's stress while ``|p| ≪ E`` (the lung: a few Pa against a kPa). Not the
-  consistent tangent either: ``Bᵀ p`` is a dead load in Newton.
+  or following the deformed faces, ``pressure=``). The pore pressure acts on the
+  *deformed* skeleton — first Piola stress ``−α p J F⁻ᵀ``, :class:`PorePressureForce`,
+  with its tangent in Newton; ``g(0; p) = Bᵀ p``. (A reference-configuration coupling
+  ``Bᵀ p`` was tried first: it is not frame-indifferent, so with the pleural pressure a
+  follower load the tangent lost definiteness in the undrained limit — k = 1e-11 m² on a
+  2-mm block stopped with CG on an indefinite tangent; the consistent force converges.)
+  The fixed-stress stabilisation ``L = α²/K_dr`` keeps the reference ``K_dr``.
 * the **fluid content** of a voxel is its current volume change ``α V (J̄ − 1)``
   (:func:`volume_ratio`: the exact volume of the deformed hexahedron, 2×2×2 Gauss) in
   place of ``α V ∇·u``, so the air through the hilum balances the *current* lung volume
   change (to the air's own compression ``p/M``), as the mass balance of the air requires;
-  ``1/M`` stays at its reference value.
+  it is the potential of ``g`` (``g = ∂/∂u Σ α p V J̄``), so coupling and content stay
+  adjoint. ``1/M`` stays at its reference value.
 * the **permeability** follows the deformation: ``φ(J) = 1 − (1 − φ₀)/J``
   (:func:`porosity_of_J`: the solid incompressible, its volume conserved) and the
   Kozeny–Carman law ``k = k₀ (φ/φ₀)³ ((1 − φ₀)/(1 − φ))²`` (:func:`kozeny_carman`),
@@ -100,7 +102,8 @@ Large deformation — porosity and permeability updated with J
 Tests (``tests/test_poro_nonlinear.py``): a small load equals the linear solve (≤ 1e-6),
 ``k → ∞`` equals the SVK elastic solve (≤ 1e-6), the laws are exact at ``J = 1`` and
 conserve the solid, and over a breath the air through the hilum equals the volume enclosed
-by the deformed pleura within 1 % (measured 1e-4). Not built: inertia with poroelasticity,
+by the deformed pleura plus the air's compression ``Σ p V/M`` to round-off (within 1 % without
+that term while ``|p| ≲ 10 Pa``). Not built: inertia with poroelasticity,
 and the monolithic scheme for large deformation.
 
 Units: public surface mm, Pa, s, m² (permeability), Pa·s (viscosity); kernel units those of
@@ -143,6 +146,11 @@ MIN_STEPS_PER_PERIOD = 8
 #: :func:`scene_cycle` factorises the block system directly up to this many displacement
 #: unknowns, and uses the fixed-stress split with the multigrid above.
 MONOLITHIC_MAX_DOFS = 3000
+
+#: The large-deformation mechanics step stops Newton at a residual of at least this, relative
+#: to the load (round-off of the SVK internal force is about 1e-12 of it; measured: CG on
+#: the tangent fails on the round-off residual below ~1e-10).
+NEWTON_MIN_RTOL = 1e-10
 
 #: :func:`scene_cycle` factorises the flow step (a 7-point scalar operator) up to this many
 #: cells and preconditions its CG with pyamg smoothed aggregation above.
@@ -355,6 +363,120 @@ def pullback_factors(u, h) -> np.ndarray:
     Finv = np.linalg.inv(F)
     Cinv = Finv @ np.swapaxes(Finv, -1, -2)
     return J[..., None] * np.diagonal(Cinv, axis1=-2, axis2=-1)
+
+
+class PorePressureForce:
+    """The pore pressure's nodal force on the deformed skeleton (large deformation):
+    ``g_a(u) = ∂/∂u_a Σ_e α p_e V J̄_e(u) = Σ_e α p_e (V/8) Σ_g J_g F_g⁻ᵀ ∇N_a(X_g)``
+    (2×2×2 Gauss), the first Piola stress ``−α p J F⁻ᵀ`` of the pressure (Nanson: the
+    pressure on the *current* faces). It is the gradient of the fluid content
+    ``α V (J̄ − 1)`` of :meth:`PoroSystem.content`, so coupling and content stay adjoint at
+    every deformation, and a uniform ``p`` balances the same pleural pressure following the
+    deformed pleura exactly. At ``u = 0`` it is ``Bᵀ p``.
+
+    On the cropped lattice (kernel units): ``u`` ``(nz+1, ny+1, nx+1, 3)``, ``p``
+    ``(nz, ny, nx)``. ``engine="numba"``: the kernels
+    :func:`voxlung.kernels.darcy.pore_pressure_corners` and ``gather_corners``;
+    ``"numpy"``: the readable twin (keeps the Gauss-point ``F⁻¹`` and ``J`` of the last
+    ``u``; measured ~30× slower on the toy lungs, loaded machine).
+    """
+
+    def __init__(self, h, mask, alpha, *, engine: str = "numba"):
+        if engine not in ("numba", "numpy"):
+            raise InputError(f"engine must be 'numba' or 'numpy', got {engine!r}")
+        self.engine = engine
+        self.h = tuple(float(x) for x in h)
+        self.mask = np.asarray(mask, dtype=bool)
+        self.scale = alpha * float(np.prod(self.h)) / 8.0
+        self.points = [(sx, sy, sz) for sz in _GP for sy in _GP for sx in _GP]
+        # ∇N_a at each Gauss point: (8 points, 8 corners, 3), corner a = (a&1, a>>1&1, a>>2&1)
+        self.dN = np.zeros((8, 8, 3))
+        for g, s_ in enumerate(self.points):
+            for a in range(8):
+                d = (a & 1, (a >> 1) & 1, (a >> 2) & 1)
+                for j in range(3):
+                    w = (2 * d[j] - 1) / self.h[j]
+                    for m in range(3):
+                        if m != j:
+                            w *= s_[m] if d[m] else 1.0 - s_[m]
+                    self.dN[g, a, j] = w
+        self._key = None
+        self._kin = None
+
+    def _kinematics(self, u):
+        if self._key is not u:
+            eye = np.eye(3)
+            kin = []
+            for s_ in self.points:
+                F = eye + _gradient_at(u, self.h, s_)
+                Finv = np.linalg.inv(F)
+                kin.append((Finv, np.linalg.det(F)))
+            self._key, self._kin = u, kin
+        return self._kin
+
+    def _scatter(self, q, stress):
+        """Nodal forces ``Σ_g q P_g ∇N_a(g)`` of per-point tensors ``P_g`` (…, 3, 3)."""
+        nz, ny, nx = self.mask.shape
+        out = np.zeros((nz + 1, ny + 1, nx + 1, 3))
+        for g, P in enumerate(stress):
+            P = P * q[..., None, None]
+            for a in range(8):
+                di, dj, dk = a & 1, (a >> 1) & 1, (a >> 2) & 1
+                out[dk:dk + nz, dj:dj + ny, di:di + nx] += P @ self.dN[g, a]
+        return out
+
+    def _q(self, p):
+        return np.where(self.mask, p, 0.0) * self.scale
+
+    def _numba(self, u, du, p, tangent):
+        q = np.ascontiguousarray(self._q(p))
+        fe = np.empty(q.shape + (8, 3))
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        du = u if du is None else np.ascontiguousarray(du, dtype=np.float64)
+        _kernel(_kd.pore_pressure_corners, u.size, u, du, q, self.dN, tangent, fe)
+        out = np.empty(u.shape)
+        _kernel(_kd.gather_corners, u.size, fe, out)
+        return out
+
+    def force(self, u, p) -> np.ndarray:
+        """``g(u)`` for pore pressure ``p`` (kernel units)."""
+        if self.engine == "numba":
+            return self._numba(u, None, p, False)
+        kin = self._kinematics(u)
+        return self._scatter(self._q(p), [J[..., None, None] * np.swapaxes(Finv, -1, -2)
+                                          for Finv, J in kin])
+
+    def tangent(self, u, p, du) -> np.ndarray:
+        """``(∂g/∂u) du``: with ``A = F⁻¹ dF``, ``d(J F⁻ᵀ) = J (tr A · F⁻ᵀ − (A F⁻¹)ᵀ)``
+        (symmetric: the Hessian of ``Σ α p V J̄``)."""
+        if self.engine == "numba":
+            return self._numba(u, du, p, True)
+        kin = self._kinematics(u)
+        out = []
+        for s_, (Finv, J) in zip(self.points, kin, strict=True):
+            A = Finv @ _gradient_at(du, self.h, s_)
+            tr = np.trace(A, axis1=-2, axis2=-1)
+            out.append(J[..., None, None] * (tr[..., None, None] * np.swapaxes(Finv, -1, -2)
+                                             - np.swapaxes(A @ Finv, -1, -2)))
+        return self._scatter(self._q(p), out)
+
+
+class _PorePath:
+    """The pore-pressure force along a Newton load path ``p(t) = p_a + t (p_b − p_a)``."""
+
+    def __init__(self, pp: PorePressureForce, p_a, p_b, free, norm_b):
+        self.pp, self.p_a, self.dp, self.free = pp, p_a, p_b - p_a, free
+        self.norm_a, self.norm_b = float(np.linalg.norm(pp.force(np.zeros(free.shape), p_a)
+                                                         * free)), norm_b
+
+    def force(self, u, t):
+        return self.pp.force(u, self.p_a + t * self.dp)
+
+    def tangent(self, u, du, t):
+        return self.pp.tangent(u, self.p_a + t * self.dp, du) * self.free
+
+    def norm(self, t):
+        return (1.0 - t) * self.norm_a + t * self.norm_b
 
 
 # =============================================================================== flow operator
@@ -889,10 +1011,14 @@ class PoroSystem:
 
     def mech_newton(self, x, p, t, mech_method, mech_options, rtol):
         """Large-deformation mechanics of one fixed-stress iteration: the SVK equilibrium
-        ``f_int(u) = f(t) + Bᵀ p`` (total Lagrangian, :mod:`voxlung.mechanics.nonlinear`;
-        the pore pressure's force in the reference configuration, the pressures dead or
-        following the faces) by Newton with line search from the previous iterate, the load
-        path from the previous iteration's forces, cut back when a step fails.
+        ``f_int(u) = f(t) + g(u; p)`` (total Lagrangian, :mod:`voxlung.mechanics.nonlinear`;
+        ``g`` the pore pressure on the deformed skeleton, :class:`PorePressureForce`, with
+        its tangent; the loads' pressures dead or following the faces) by Newton with line
+        search from the previous iterate, the load path from the previous iteration's
+        forces and pore pressure, cut back when a step fails.
+
+        Newton's tolerance is ``rtol`` relative to the load, not below
+        :data:`NEWTON_MIN_RTOL`.
 
         Returns ``(x, u_all)``: free part and full displacement (kernel units).
 
@@ -919,15 +1045,22 @@ class PoroSystem:
                 self._dead[0] = self._dead[0] - fol.force(np.zeros(op.shape)) * free
             self._pres = [np.zeros(op.shape) if s_.prescribed is None
                           else np.asarray(s_.prescribed, np.float64) for s_ in self.load_systems]
-            self._nl_prev = (np.zeros(op.shape), np.zeros(op.shape), 0.0)
+            self._pore = PorePressureForce(self.h, self.mask, self.alpha)
+            self._nl_prev = (np.zeros(op.shape), np.zeros(op.shape), 0.0,
+                             np.zeros(self.mask.shape))
         newton = self._newton
-        newton.rtol = rtol
+        # not below NEWTON_MIN_RTOL: the SVK force's round-off is ~1e-12 of the load, and CG
+        # on the tangent breaks down on a residual that is round-off alone
+        newton.rtol = max(rtol, NEWTON_MIN_RTOL)
         a = [float(f(t)) for _, _, f in self.loads]
-        f_new = sum(ai * d for ai, d in zip(a, self._dead, strict=True)) + self.Bt(p)
+        f_new = sum(ai * d for ai, d in zip(a, self._dead, strict=True))
         uD_new = sum(ai * d for ai, d in zip(a, self._pres, strict=True))
         c_new = a[0] if newton.follower is not None else 0.0
-        f_a, uD_a, c_a = self._nl_prev
+        f_a, uD_a, c_a, p_a = self._nl_prev
+        p_b = np.where(self.mask, p, 0.0)
         newton.segment(f_a, f_new, uD_a, uD_new, c_a, c_new)
+        newton.extra = _PorePath(self._pore, p_a, p_b, newton.free,
+                                 float(np.linalg.norm(self.Bt(p_b))))
         steps, attempts = [], []
         x, reached, why = _follow(newton, x, auto=True, dt=1.0, min_step=1.0 / 64,
                                   max_steps=100, steps=steps, attempts=attempts)
@@ -939,7 +1072,7 @@ class PoroSystem:
                 "up to the previous time step converged; reduce the load or the time step",
                 [r for s_ in attempts for r in s_.residuals], load_factor=reached,
                 attempts=tuple(attempts))
-        self._nl_prev = (f_new, uD_new, c_new)
+        self._nl_prev = (f_new, uD_new, c_new, p_b)
         return x, newton.displacement(x, 1.0)
 
     def _monolithic_factor(self, dt):
