@@ -15,9 +15,11 @@ Three parts, in one process so that every ratio is between measurements of the s
   monolithic (one LU per Δt).
 
 * ``popi`` (``--popi``, off by default): the cost of each effect on the POPI lungs (2 mm CT,
-  lungs segmented from HU, :file:`scenes/popi_ct.toml`) relative to the linear drained cycle
+  lungs segmented from HU, :file:`scenes/popi_ct.toml`, then coarsened 3× to 6 mm —
+  ``--popi-coarsen``) relative to the linear drained cycle
   measured in the same run — the scene's cycle (:func:`voxlung.pipeline.solve_cycle`) with
-  poroelasticity, inertia and nonlinear geometry off, then each one on alone (one timed run
+  poroelasticity, inertia and nonlinear geometry off, then each one on alone and
+  poroelastic + nonlinear together (one timed run
   each after an untimed warm-up of every path on the toy lungs; output every 0.25 s over the
   5-s breath, a step the poroelastic rule accepts). Skipped, with the reason, when the data
   is not on the machine (``VOXLUNG_DATA``).
@@ -147,8 +149,14 @@ POPI_EFFECT_SETS = {
     "linear drained": {},
     "poroelastic": {"poroelastic": True},
     "nonlinear_geometry": {"nonlinear_geometry": True},
+    "poroelastic + nonlinear_geometry": {"poroelastic": True, "nonlinear_geometry": True},
     "inertia": {"inertia": True},
 }
+
+#: the POPI lungs are segmented on the 2-mm CT (~0.7 M lung voxels) and coarsened this many
+#: times for the effect costs (6 mm: ~26 k voxels) — every effect on the full lattice takes
+#: hours on the shared 2-core machine
+POPI_COARSEN = 3
 TRANSIENT = ("poroelastic", "nonlinear_geometry", "inertia")
 
 
@@ -229,8 +237,44 @@ def _warm_effect_paths() -> None:
     effect_costs(parse_scene(doc), model, dt_s=0.5)
 
 
-def popi_case(say=None) -> dict:
-    """:func:`effect_costs` on the POPI lungs (``scenes/popi_ct.toml``), or why skipped."""
+def coarsen_model(model, factor: int):
+    """The model on a ``factor``-times coarser lattice: lungs by majority of the fine voxels,
+    left/right by the larger share, apex and hilum where any fine voxel is (inside the
+    coarse lungs), CT (HU) block-averaged over the lung voxels (E and density follow from it
+    through the scene's material rule), landmarks dropped."""
+    import dataclasses
+
+    from voxlung.chain import _blocks
+
+    f = int(factor)
+    if f == 1:
+        return model
+    grid = model.grid.downsample(f)
+
+    def mean(a):
+        return _blocks(np.asarray(a, dtype=np.float64), f).mean(axis=(1, 3, 5))
+
+    lung_frac = mean(model.lungs)
+    lungs = lung_frac >= 0.5
+    left = lungs & (mean(model.masks["lung_left"]) >= mean(model.masks["lung_right"]))
+    masks = {"lungs": lungs, "lung_left": left, "lung_right": lungs & ~left}
+    for name in ("apex", "hilum"):
+        if name in model.masks:
+            masks[name] = lungs & (mean(model.masks[name]) > 0)
+    ct = None
+    if model.ct is not None:
+        w = mean(model.lungs)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ct = np.where(w > 0, mean(np.where(model.lungs, model.ct, 0.0)) / w, mean(model.ct))
+    z = np.zeros(grid.shape)
+    return dataclasses.replace(model, grid=grid, masks=masks, E=z, density=z.copy(), ct=ct,
+                               landmarks=None, landmarks_inhale=None, ct_inhale=None,
+                               truth_displacement=None, truth_E=None, truth_density=None)
+
+
+def popi_case(say=None, coarsen: int = POPI_COARSEN) -> dict:
+    """:func:`effect_costs` on the POPI lungs (``scenes/popi_ct.toml``, segmented on the
+    2-mm CT, coarsened ``coarsen`` times), or why skipped."""
     from voxlung.datasets import popi_ct
     from voxlung.pipeline import build_model
     from voxlung.scene import load_scene
@@ -247,10 +291,13 @@ def popi_case(say=None) -> dict:
     scene = load_scene(path)
     say("building the POPI model (read + segment)")
     t0 = time.perf_counter()
-    model = build_model(scene)
+    fine = build_model(scene)
+    model = coarsen_model(fine, coarsen)
     out = {"scene": path.name, "build_s": time.perf_counter() - t0,
+           "segmented_lung_voxels_2mm": int(fine.lungs.sum()), "coarsen": int(coarsen),
            "lung_voxels": int(model.lungs.sum()), "lung_volume_ml": model.lung_volume_ml,
-           "shape_zyx": list(model.grid.shape), "spacing_mm": list(model.grid.spacing)}
+           "shape_zyx": list(model.grid.shape),
+           "spacing_mm": [float(x) for x in model.grid.spacing]}
     out.update(effect_costs(scene, model, say=say))
     return out
 
@@ -259,7 +306,8 @@ def print_effect_costs(r: dict) -> None:
     if "skipped" in r:
         print(f"POPI: skipped ({r['skipped']})")
         return
-    print(f"POPI lungs: {r['lung_voxels']} voxels, {len(r['sets'])} effect sets, "
+    print(f"POPI lungs ({r['coarsen']}x coarsened): {r['lung_voxels']} voxels, "
+          f"{len(r['sets'])} effect sets, "
           f"{r['output_times']} output times (dt {r['dt_s']} s)")
     rows = []
     for name, x in r["sets"].items():
@@ -273,9 +321,10 @@ def print_effect_costs(r: dict) -> None:
 
 
 def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
-                  only_popi: bool = False) -> dict:
+                  only_popi: bool = False, popi_coarsen: int = POPI_COARSEN) -> dict:
     if only_popi:
-        res = popi_case(say=lambda s: print(f"[bench poro] {s}", flush=True))
+        res = popi_case(say=lambda s: print(f"[bench poro] {s}", flush=True),
+                        coarsen=popi_coarsen)
         doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "machine": machine_info(), "quick": False,
                "results": {"note": "loaded shared 2-core machine; ratios are within this run",
@@ -295,7 +344,7 @@ def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
     results = {"note": "loaded shared 2-core machine; ratios are within this run",
                "coupling": coupling, "dt_accuracy": acc, "cost_vs_drained": cost}
     if popi:
-        results["popi"] = popi_case()
+        results["popi"] = popi_case(coarsen=popi_coarsen)
     results["peak_rss_mb"] = peak_rss_mb()
     doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "machine": machine_info(), "quick": bool(quick), "results": results}
@@ -323,8 +372,12 @@ def main(argv=None) -> int:
     ap.add_argument("--popi", action="store_true",
                     help="add the effect costs on the POPI lungs (needs VOXLUNG_DATA)")
     ap.add_argument("--only-popi", action="store_true", help="run only the POPI section")
+    ap.add_argument("--popi-coarsen", type=int, default=POPI_COARSEN,
+                    help=f"coarsen the 2-mm POPI lattice this many times (default "
+                         f"{POPI_COARSEN}: 6 mm)")
     a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick, popi=a.popi, only_popi=a.only_popi)
+    run_benchmark(a.json, quick=a.quick, popi=a.popi, only_popi=a.only_popi,
+                  popi_coarsen=a.popi_coarsen)
     return 0
 
 

@@ -40,3 +40,26 @@ def test_quick_benchmark_writes_complete_json(tmp_path):
     assert cost["fixed-stress"]["ratio_to_drained_solve"] > 0
     assert cost["fixed_stress_vs_monolithic_max_dp_Pa"] < 1e-3 * cost["monolithic"][
         "peak_pressure_Pa"]
+
+
+def test_popi_section_skips_cleanly_without_the_data(monkeypatch):
+    import voxlung.datasets as datasets
+
+    monkeypatch.setattr(datasets, "popi_ct", lambda resolution="2mm": None)
+    res = _load().popi_case()
+    assert set(res) == {"skipped"} and "VOXLUNG_DATA" in res["skipped"]
+
+
+def test_coarsened_model_keeps_the_lungs_and_the_hilum():
+    """The POPI section's 3× coarsening on the toy lungs: lung volume within 10 %, the
+    hilum and apex stay inside the coarse lungs and non-empty."""
+    from voxlung.pipeline import ellipsoid_lungs
+
+    fine = ellipsoid_lungs((24, 20, 28), (5.0, 5.0, 5.0))
+    coarse = _load().coarsen_model(fine, 3)
+    assert coarse.grid.shape == (8, 7, 10)
+    assert abs(coarse.lung_volume_ml / fine.lung_volume_ml - 1) < 0.1
+    for name in ("hilum", "apex"):
+        m = coarse.masks[name]
+        assert m.any() and not (m & ~coarse.lungs).any()
+    assert not (coarse.masks["lung_left"] & coarse.masks["lung_right"]).any()
