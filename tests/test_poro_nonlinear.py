@@ -241,10 +241,14 @@ def small_lungs():
 def test_scene_runs_poroelastic_with_nonlinear_geometry(small_lungs):
     """A 60-mL breath of the 536-mL toy lungs (peak principal strain ~0.11), t_c/T ≈ 0.01:
     the scene engine runs both effects together — the air balances the current volume
-    change (measured 3e-4 of the peak) and the field differs from small strain (~6 %)."""
+    change (measured 3e-4 of the peak) and the field differs from small strain (~6 %).
+    ``nonlinear_geometry = "auto"``: predicted off (ΔV/3V = 0.04), turned on by the measured
+    peak strain, and the poroelastic cycle is then re-run with large deformation."""
     from voxlung.pipeline import solve_cycle
 
-    res = solve_cycle(_scene(poroelastic=True, nonlinear_geometry=True), small_lungs)
+    res = solve_cycle(_scene(poroelastic=True, nonlinear_geometry="auto"), small_lungs)
+    d = res.decisions["nonlinear_geometry"]
+    assert d.enabled and "measured" in d.reason
     st = res.stats["poroelastic"]
     assert st["geometry"] == "nonlinear" and st["permeability_law"] == "kozeny-carman"
     assert st["newton_iterations"] > 0 and res.transient is None
