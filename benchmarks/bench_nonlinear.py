@@ -29,6 +29,11 @@ hilum anchored, pleural pressure on the pleura, E 1 kPa with a base-to-apex grad
     second order from the start, as the bar shows. (A suddenly applied load excites every
     lattice mode: the ramp keeps the comparison about the modes that carry the motion.)
 
+``--popi`` adds ``popi``: the cost of every effect (nonlinear geometry and inertia among
+them) on the POPI lungs against the linear drained cycle of the same run — the section of
+``benchmarks/bench_poro.py`` (:func:`bench_poro.popi_case`; skipped with the reason without
+``VOXLUNG_DATA``).
+
 ``--quick`` shrinks the lattice and the tables (a smoke run of well under a minute on an
 idle machine). Numba is warmed up first (untimed); times are medians of ``--repeat`` runs.
 
@@ -256,7 +261,8 @@ def _warm_up():
     solve_dynamic(p, np.arange(3) * 1e-4)
 
 
-def run(quick=False, *, repeat=None, threads=None, verbose=False, sections=SECTIONS):
+def run(quick=False, *, repeat=None, threads=None, verbose=False, sections=SECTIONS,
+        popi=False):
     if threads is not None:
         import numba
 
@@ -269,6 +275,10 @@ def run(quick=False, *, repeat=None, threads=None, verbose=False, sections=SECTI
     for name in SECTIONS:
         if name in sections:
             out[name] = globals()[name](quick, repeat, say)
+    if popi:
+        import bench_poro
+
+        out["popi"] = bench_poro.popi_case(say=say)
     out["total_s"] = time.perf_counter() - t0
     return out
 
@@ -317,6 +327,11 @@ def print_summary(r: dict) -> None:
         for row in nm["bar"]["rows"]:
             print(f" bar {row['steps_per_period']:4d} steps/T1: period error "
                   f"{row['measured_period_error']:.3%} (predicted {row['predicted']:.3%})")
+    if "popi" in r:
+        import bench_poro
+
+        print()
+        bench_poro.print_effect_costs(r["popi"])
     print(f"\ntotal {r['total_s']:.1f} s")
 
 
@@ -329,9 +344,11 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="numba threads")
     ap.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
     ap.add_argument("-v", "--verbose", action="store_true", help="say what runs")
+    ap.add_argument("--popi", action="store_true",
+                    help="add the effect costs on the POPI lungs (bench_poro's section)")
     a = ap.parse_args(argv)
     doc = run_benchmark(a.json, quick=a.quick, repeat=a.repeat, threads=a.threads,
-                        verbose=a.verbose, sections=tuple(a.sections))
+                        verbose=a.verbose, sections=tuple(a.sections), popi=a.popi)
     print_summary(doc["results"])
     return 0
 
