@@ -1411,6 +1411,8 @@ def solve_poroelastic(problem: PoroelasticProblem, times, *, scheme: str = "fixe
         Strictly increasing. The state at ``times[0]`` is the undrained response (Δt = 0)
         to the loads at that time; then one backward-Euler step per interval.
     scheme : {"fixed-stress", "monolithic"}
+        ``problem.geometry == "nonlinear"`` needs ``"fixed-stress"`` (its mechanics step is
+        the SVK Newton solve; the monolithic block system is linear).
     tol : float
         Fixed-stress stop: relative change of ``p`` and of ``B u`` per iteration.
     maxiter : int
