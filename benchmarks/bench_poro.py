@@ -20,9 +20,9 @@ Three parts, in one process so that every ratio is between measurements of the s
   measured in the same run — the scene's cycle (:func:`voxlung.pipeline.solve_cycle`) with
   poroelasticity, inertia and nonlinear geometry off, then each one on alone and
   poroelastic + nonlinear together (one timed run
-  each after an untimed warm-up of every path on the toy lungs; output every 0.25 s over the
-  5-s breath, a step the poroelastic rule accepts). Skipped, with the reason, when the data
-  is not on the machine (``VOXLUNG_DATA``).
+  each after an untimed warm-up of every path on the toy lungs; output every 0.5 s over the
+  5-s breath, a step the poroelastic rule accepts; each set's row is printed as it ends).
+  Skipped, with the reason, when the data is not on the machine (``VOXLUNG_DATA``).
 
     python benchmarks/bench_poro.py --json poro.json          # the toy lungs at 5 mm (minutes)
     python benchmarks/bench_poro.py --json poro.json --quick  # small sizes (≤ 1 min smoke run)
@@ -32,6 +32,7 @@ Three parts, in one process so that every ratio is between measurements of the s
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -182,13 +183,16 @@ def _effect_counts(res) -> dict:
     return out
 
 
-def effect_costs(scene, model, *, dt_s: float = 0.25, sets=None, say=None) -> dict:
+def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
+                 on_row=None) -> dict:
     """Cost of each transient effect against the linear drained cycle of the same scene.
 
     Every set switches the transient effects (poroelasticity, nonlinear geometry, inertia)
     off except its own; one timed :func:`~voxlung.pipeline.solve_cycle` each, in this
     process (ratios within one run). A set that stops with a voxlung error is recorded with
-    the error instead of a time.
+    the error instead of a time. ``on_row(name, row)`` is called after each set (partial
+    results survive a run cut short). Output every ``dt_s`` = 0.5 s: 11 outputs over the
+    5-s breath, within the poroelastic rule (≤ period/8).
     """
     import dataclasses
     import warnings
@@ -212,11 +216,15 @@ def effect_costs(scene, model, *, dt_s: float = 0.25, sets=None, say=None) -> di
         except VoxlungError as exc:
             rows[name] = {"error": f"{type(exc).__name__}: {exc}",
                           "wall_s": time.perf_counter() - t0}
+            if on_row is not None:
+                on_row(name, rows[name])
             continue
         rows[name] = {"wall_s": time.perf_counter() - t0,
                       "effects_on": sorted(k for k, d in res.decisions.items() if d.enabled),
                       "tidal_volume_ml": float(res.volume_ml.max() - res.volume_ml.min()),
                       **_effect_counts(res)}
+        if on_row is not None:
+            on_row(name, rows[name])
     base = rows.get("linear drained", {}).get("wall_s")
     for r in rows.values():
         if base and "error" not in r:
@@ -298,7 +306,12 @@ def popi_case(say=None, coarsen: int = POPI_COARSEN) -> dict:
            "lung_voxels": int(model.lungs.sum()), "lung_volume_ml": model.lung_volume_ml,
            "shape_zyx": list(model.grid.shape),
            "spacing_mm": [float(x) for x in model.grid.spacing]}
-    out.update(effect_costs(scene, model, say=say))
+    say(f"coarse POPI model: {out['lung_voxels']} lung voxels on {out['shape_zyx']}")
+
+    def on_row(name, row):
+        say(f"{name}: " + json.dumps(row, default=float))
+
+    out.update(effect_costs(scene, model, say=say, on_row=on_row))
     return out
 
 
