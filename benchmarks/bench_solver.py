@@ -659,10 +659,12 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
             prepared["popi_slab_desc"] = desc
             prepared["popi_grid"] = inputs["grid"].as_dict()
     if phantom:
-        from voxlung.demo import demo_scene
+        from voxlung.demo import demo_model, demo_scene
+        from voxlung.pipeline import scene_problems
 
         _log("phantom: building the demo scene")
-        prob = demo_scene("quick").problem
+        scene = demo_scene("quick")
+        prob = scene_problems(scene, demo_model(scene))["pressure"]
         prepared["phantom"] = sc.save_inputs(sc.problem_inputs(prob), tmp / "phantom.npz")
     return prepared
 

@@ -537,36 +537,21 @@ def _unit_pressure_load(problem) -> np.ndarray:
     return pressure_load(problem.mask[vs], problem.grid.spacing, 1.0)
 
 
-def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
-                say: Callable[[str], None] | None = None,
-                decisions: dict[str, EffectDecision] | None = None) -> CycleResult:
-    """Solve the linear drained quasi-static cycle of a scene by superposition.
+def scene_problems(scene: Scene, model: LungModel) -> dict:
+    """The static load patterns of a scene as :class:`~voxlung.mechanics.MechanicsProblem`.
 
-    One solve per enabled load pattern (pleural pressure; gravity when on) with the
-    constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``.
-
-    Raises
-    ------
-    EffectNotAvailableError
-        An effect is called for (explicitly or by "auto") that this version cannot build.
-    UnsupportedGravityError
-        Gravity is on, the chest wall off, and the anchors alone would carry the weight with
-        a strain ``ρgL/E`` above the small-strain threshold.
+    The same problems :func:`solve_cycle` solves (its material, effect decisions, anchors and
+    chest-wall support): ``{"pressure": unit pleural pressure (1 Pa), "gravity": body force}``,
+    gravity only when that effect is on. For benchmarks and studies of one static solve.
     """
+    model = apply_material(scene, model)
+    numbers = scene_numbers(scene, model)
+    return _pattern_problems(scene, model, numbers, decide_effects(scene, numbers))
+
+
+def _pattern_problems(scene: Scene, model: LungModel, numbers, decisions) -> dict:
     from voxlung.mechanics import MechanicsProblem
 
-    say = say or (lambda s: None)
-    model = apply_material(scene, model)
-    check_targets(scene, model)
-    numbers = scene_numbers(scene, model)
-    decisions = decisions or decide_effects(scene, numbers)
-    require_built(decisions)
-    _one_transient(decisions)
-    if decisions["poroelastic"].enabled:  # its time-step rule and hilum, before any solve
-        from voxlung.mechanics.poro import check_scene_times, scene_hilum
-
-        check_scene_times(scene)
-        scene_hilum(model)
     on = {k: d.enabled for k, d in decisions.items()}
     lungs = model.lungs
     E = model.E if on["heterogeneity"] else np.where(lungs, numbers.E_mean_Pa, 0.0)
@@ -594,6 +579,39 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     if on["gravity"]:
         problems["gravity"] = MechanicsProblem(model.grid, lungs, E, density=model.density,
                                                gravity=scene.loading.gravity_m_s2, **common)
+    return problems
+
+
+def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
+                say: Callable[[str], None] | None = None,
+                decisions: dict[str, EffectDecision] | None = None) -> CycleResult:
+    """Solve the linear drained quasi-static cycle of a scene by superposition.
+
+    One solve per enabled load pattern (pleural pressure; gravity when on) with the
+    constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``.
+
+    Raises
+    ------
+    EffectNotAvailableError
+        An effect is called for (explicitly or by "auto") that this version cannot build.
+    UnsupportedGravityError
+        Gravity is on, the chest wall off, and the anchors alone would carry the weight with
+        a strain ``ρgL/E`` above the small-strain threshold.
+    """
+    say = say or (lambda s: None)
+    model = apply_material(scene, model)
+    check_targets(scene, model)
+    numbers = scene_numbers(scene, model)
+    decisions = decisions or decide_effects(scene, numbers)
+    require_built(decisions)
+    _one_transient(decisions)
+    if decisions["poroelastic"].enabled:  # its time-step rule and hilum, before any solve
+        from voxlung.mechanics.poro import check_scene_times, scene_hilum
+
+        check_scene_times(scene)
+        scene_hilum(model)
+    on = {k: d.enabled for k, d in decisions.items()}
+    problems = _pattern_problems(scene, model, numbers, decisions)
     patterns = solve_patterns(problems, scene.solver, progress=progress, say=say)
     p_prob = problems["pressure"]
     f1 = _unit_pressure_load(p_prob)
