@@ -222,4 +222,25 @@ def test_invert_returns_converged_points_or_raises_with_count_and_residual():
     with pytest.raises(ConvergenceError, match=r"1 of 3 points .* 1 not finite"):
         AnalyticMotion.invert(m.lung_field, np.where([[0], [1], [0]], np.nan, y), 1.0)
     with pytest.raises(ConvergenceError, match="in 1 iterations"):
-        AnalyticMotion.invert(m.lung_field, y, 1.0, max_iter=1)
+        AnalyticMotion.invert(m.lung_field, y, 1.0, max_iter=1, newton_iter=0)
+    # Newton finishes what one fixed-point iteration leaves
+    X1 = AnalyticMotion.invert(m.lung_field, y, 1.0, max_iter=1)
+    assert np.max(np.abs(X1 + m.lung_field(X1) - y)) < 1e-4
+
+
+def test_invert_finishes_a_stretching_map_by_newton():
+    """A field that stretches (U = 0.97 X: contraction factor 0.97, as at the mechanical
+    truth's soft apex) leaves the fixed-point iteration far from converged after 30
+    iterations (0.97^30 ≈ 0.4 of the start error); Newton then solves it exactly
+    (X = y / 1.97). An orientation-reversing map (U = −3 X, det(I + ∇U) = −8) is refused
+    although it has a linear inverse."""
+    from voxlung.errors import ConvergenceError
+    from voxlung.phantom.motion import AnalyticMotion
+
+    y = np.array([[10.0, 20.0, -40.0], [-50.0, 0.0, -80.0]])
+    with pytest.raises(ConvergenceError):
+        AnalyticMotion.invert(lambda p: 0.97 * p, y, 1.0, newton_iter=0)
+    X = AnalyticMotion.invert(lambda p: 0.97 * p, y, 1.0)
+    np.testing.assert_allclose(X, y / 1.97, atol=1e-6)
+    with pytest.raises(ConvergenceError, match="orientation"):
+        AnalyticMotion.invert(lambda p: -3.0 * p, y, 1.0)

@@ -39,3 +39,58 @@ def test_pleural_pressure_drop_inflates_the_lungs_with_the_requested_peak():
                                       & np.roll(lungs, 1, 2) & np.roll(lungs, -1, 2)
                                       & np.roll(lungs, 1, 1) & np.roll(lungs, -1, 1)]
     assert J.min() > 0.0 and J.mean() > 1.0
+
+
+def test_harmonic_continuation_is_smooth_where_the_nearest_copy_jumps():
+    """Two boxes moving apart (+5 / −5 mm): the nearest-voxel copy jumps by 10 mm across the
+    plane midway between them (gradient 10 mm / 1 voxel = 2 per mm, a map that folds); the
+    harmonic continuation stays between the two values (maximum principle), keeps the
+    boxes' values and spreads the change over the 20 mm gap (gradient ≈ 10 / 20 = 0.5)."""
+    from voxlung.phantom.phantom import _continue_harmonic, _extend
+
+    shape, h = (12, 12, 40), 1.0
+    mask = np.zeros(shape, bool)
+    mask[3:9, 3:9, 4:10] = True
+    mask[3:9, 3:9, 30:36] = True
+    v = np.zeros(shape)
+    v[..., :20] = 5.0
+    v[..., 20:] = -5.0
+    v = np.where(mask, v, 0.0)
+    near = _extend(v, mask)
+    smooth = _continue_harmonic(v, mask, (h, h, h), np.ones(shape, bool))
+    assert np.max(np.abs(np.diff(near, axis=2))) == 10.0
+    assert np.array_equal(smooth[mask], v[mask])
+    assert smooth.min() >= -5.0 - 1e-9 and smooth.max() <= 5.0 + 1e-9
+    g = np.max(np.abs(np.diff(smooth, axis=2)))
+    assert g < 0.8, g
+    # vector fields continue component by component
+    both = _continue_harmonic(np.stack([v, -v], -1), mask, (h, h, h), np.ones(shape, bool))
+    np.testing.assert_allclose(both[..., 0], smooth, atol=1e-9)
+    np.testing.assert_allclose(both[..., 1], -smooth, atol=1e-9)
+
+
+def test_mechanical_phantom_builds_and_its_inverse_map_round_trips():
+    """`make_phantom(motion="mechanical")` used to fail inside AnalyticMotion.invert (164
+    points of the "quick" phantom did not converge; 10 on this 5 mm one): the lung field,
+    continued outside the lungs by a nearest-voxel copy, folded there, and the soft apex
+    stretches (det J ≈ 2) beyond what the fixed-point iteration converges on. Built here
+    at 5 mm with the solve on the same lattice; the inverse of the lung map must send every
+    lung voxel's image X + U(X) back to X (an independent check: the forward map is the
+    truth field at the voxel centres), and the inhaled lungs are larger and darker."""
+    from voxlung.phantom import make_phantom
+    from voxlung.phantom.motion import AnalyticMotion
+    from voxlung.phantom.phantom import _mechanical_lung_field
+
+    ph = make_phantom("tiny", motion="mechanical", mechanical_refine=1)
+    g, lungs = ph.grid, ph.masks["lungs"]
+    U = ph.displacement(0)  # end-inhale, amplitude 1
+    assert abs(np.linalg.norm(U, axis=-1).max() - 15.0) < 1.5  # block-averaged 15 mm peak
+    fn = _mechanical_lung_field(U, lungs, g)
+    X = g.voxel_centres()[lungs]
+    y = X + U[lungs]
+    Xi = AnalyticMotion.invert(fn, y, 1.0)
+    assert np.max(np.abs(Xi + fn(Xi) - y)) < 1e-4      # the residual the build relies on
+    assert np.max(np.abs(Xi - X)) < 1e-3               # and the map is one-to-one there
+    inhale, exhale = ph.lung_masks_phase[0], ph.lung_masks_phase[ph.reference_phase]
+    assert inhale.sum() > 1.05 * exhale.sum()
+    assert np.mean(ph.ct[0][exhale & inhale]) < np.mean(ph.ct[5][exhale & inhale]) - 10.0

@@ -112,41 +112,99 @@ class AnalyticMotion:
     # ---------------------------------------------------------------- maps
     @staticmethod
     def invert(field, y: np.ndarray, a: float, *, tol_mm: float = 1e-4,
-               max_iter: int = 30) -> np.ndarray:
-        """Points ``X`` with ``X + a·field(X) = y`` by fixed-point iteration (the fields are
-        contractions, ``a·|∇U| < 0.5``, so it converges geometrically); stops when no point
-        moves by more than ``tol_mm``.
+               max_iter: int = 30, newton_iter: int = 20, h_mm: float = 0.25) -> np.ndarray:
+        """Points ``X`` with ``X + a·field(X) = y``.
 
-        Rule for points that do not converge: after ``max_iter`` iterations, every point
-        whose residual ``|X + a·field(X) − y|`` (max norm, mm) exceeds ``tol_mm`` (or is not
-        finite) makes the call raise :class:`~voxlung.errors.ConvergenceError` with their
-        count and the largest residual — unconverged points are never returned silently.
+        First fixed-point iteration ``X ← y − a·field(X)``, which converges geometrically
+        where the field is a contraction (``a·‖∇U‖ < 1``; the analytic fields have
+        ``a·‖∇U‖ < 0.5``), for at most ``max_iter`` iterations, each point stopping once it
+        moves by less than ``tol_mm``. The points left are finished by Newton's method on
+        ``r(X) = X + a·field(X) − y`` with the Jacobian ``I + a·∇U`` by central differences
+        (step ``h_mm``) and step halving, at most ``newton_iter`` steps; a Newton solution is
+        accepted only where ``det(I + a·∇U) > 0`` (an orientation-preserving local inverse).
+        Newton is what a strongly *stretching* field needs: the mechanical truth's soft apex
+        (``det J ≈ 2``, ``‖∇U‖ ≈ 0.95``) makes the fixed-point iteration's contraction factor
+        ≈ 0.95 and it stalls in a cycle there (mm-size residuals after hundreds of
+        iterations), while Newton converges in about five steps.
+
+        Rule for points that do not converge: every point whose residual
+        ``|X + a·field(X) − y|`` (max norm, mm) still exceeds ``tol_mm`` (or is not finite)
+        makes the call raise :class:`~voxlung.errors.ConvergenceError` with their count and
+        the largest residual — unconverged points are never returned silently.
 
         Raises
         ------
         ConvergenceError
-            Some points did not converge (the field is not a contraction at amplitude ``a``
-            there, or ``y`` holds NaN/inf).
+            Some points did not converge (the map ``X + a·field(X)`` is not one-to-one there,
+            e.g. it folds or reverses orientation, or ``y`` holds NaN/inf).
         """
+        y = np.asarray(y, dtype=np.float64)
         X = np.array(y, dtype=np.float64, copy=True)
-        if a == 0.0:
+        if a == 0.0 or X.size == 0:
             return X
+        shape = X.shape
+        X = X.reshape(-1, 3)
+        yf = y.reshape(-1, 3)
+        active = np.arange(len(X))
         for _ in range(max_iter):
-            X_new = y - a * field(X)
-            step = float(np.max(np.abs(X_new - X))) if X.size else 0.0
-            X = X_new
-            if step < tol_mm:
-                return X
-        res = np.max(np.abs(X + a * field(X) - y), axis=-1) if X.size else np.zeros(0)
-        bad = ~(res <= tol_mm)
+            X_new = yf[active] - a * field(X[active])
+            step = np.max(np.abs(X_new - X[active]), axis=-1)
+            X[active] = X_new
+            active = active[~(step < tol_mm)]
+            if active.size == 0:
+                break
+
+        def residual(Xs, ys):
+            return np.max(np.abs(Xs + a * field(Xs) - ys), axis=-1)
+
+        res = residual(X, yf)  # every point: a small last step need not mean a small residual
+        active = np.flatnonzero(~(res <= tol_mm))
+        res = res[active]
+        for _ in range(newton_iter):
+            ok = np.isfinite(res)
+            active, res = active[ok], res[ok]
+            if active.size == 0:
+                break
+            Xa, ya = X[active], yf[active]
+            r = Xa + a * field(Xa) - ya
+            A = np.empty(Xa.shape + (3,))
+            for j in range(3):
+                e = np.zeros(3)
+                e[j] = h_mm
+                A[:, :, j] = a * (field(Xa + e) - field(Xa - e)) / (2.0 * h_mm)
+            A += np.eye(3)
+            det = np.linalg.det(A)
+            good = det > 0.0  # a folding / orientation-reversing map has no usable inverse
+            active, res, Xa, ya, r, A = (active[good], res[good], Xa[good], ya[good],
+                                         r[good], A[good])
+            if active.size == 0:
+                break
+            dx = np.linalg.solve(A, r[..., None])[..., 0]
+            t = np.ones(len(Xa))
+            for _halve in range(8):
+                trial = residual(Xa - t[:, None] * dx, ya)
+                worse = ~(trial < res)
+                if not worse.any():
+                    break
+                t = np.where(worse, 0.5 * t, t)
+            X_new = Xa - t[:, None] * dx
+            res_new = residual(X_new, ya)
+            better = res_new < res
+            X[active[better]] = X_new[better]
+            res = np.where(better, res_new, res)
+            done = res <= tol_mm
+            active, res = active[~done], res[~done]
+        res_all = residual(X, yf)
+        bad = ~(res_all <= tol_mm)
         if bad.any():
             from voxlung.errors import ConvergenceError
 
-            worst = float(np.nanmax(res)) if np.isfinite(res).any() else float("nan")
+            worst = float(np.nanmax(res_all)) if np.isfinite(res_all).any() else float("nan")
             raise ConvergenceError(
                 f"AnalyticMotion.invert: {int(bad.sum())} of {bad.size} points did not "
                 f"converge in {max_iter} iterations (largest residual {worst:.3g} mm > "
-                f"tol {tol_mm:g} mm; {int(np.sum(~np.isfinite(res)))} not finite): the field "
-                f"is not a contraction at amplitude {a} there; lower the amplitude or raise "
-                "max_iter")
-        return X
+                f"tol {tol_mm:g} mm; {int(np.sum(~np.isfinite(res_all)))} not finite; then "
+                f"{newton_iter} Newton steps): the map X + a·field(X) is not one-to-one "
+                f"(or not orientation-preserving) at amplitude {a} there; lower the "
+                "amplitude, smooth the field, or raise max_iter / newton_iter")
+        return X.reshape(shape)

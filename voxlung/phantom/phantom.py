@@ -31,6 +31,7 @@ __all__ = ["Phantom", "make_phantom", "phantom_grid", "LABELS", "N_LANDMARKS", "
 
 #: lattice of each size: (shape z, y, x), spacing (x, y, z) mm
 SIZES = {
+    "tiny": ((40, 38, 52), (5.0, 5.0, 5.0)),
     "quick": ((80, 76, 104), (2.5, 2.5, 2.5)),
     "full": ((80, 190, 260), (1.0, 1.0, 2.5)),
 }
@@ -51,8 +52,9 @@ E_OTHER = {"body": 1.0e4, "heart": 1.0e4, "bone": 1.0e7}
 
 
 def phantom_grid(size: str = "quick") -> VoxelGrid:
-    """The lattice of a phantom size: ``"quick"`` (2.5 mm isotropic, 104 × 76 × 80 voxels) or
-    ``"full"`` (1 × 1 × 2.5 mm, 260 × 190 × 80); box 260 × 190 × 200 mm centred on the origin."""
+    """The lattice of a phantom size: ``"tiny"`` (5 mm isotropic, 52 × 38 × 40 voxels, for
+    tests), ``"quick"`` (2.5 mm isotropic, 104 × 76 × 80) or ``"full"`` (1 × 1 × 2.5 mm,
+    260 × 190 × 80); box 260 × 190 × 200 mm centred on the origin."""
     if size not in SIZES:
         raise InputError(f"phantom size must be one of {sorted(SIZES)}, got {size!r}")
     shape, spacing = SIZES[size]
@@ -197,6 +199,67 @@ def _extend(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return values[tuple(idx)]
 
 
+def _continue_harmonic(values: np.ndarray, mask: np.ndarray, spacing_zyx, band: np.ndarray,
+                       *, rtol: float = 1e-6) -> np.ndarray:
+    """``values`` (``mask.shape`` or ``mask.shape + (C,)``) inside ``mask``, continued outside
+    it *smoothly*: harmonic (discrete Laplace, spacing-weighted 7-point stencil) in
+    ``band & ~mask`` with the mask's values and, beyond ``band``, the nearest-mask copy of
+    :func:`_extend` as Dirichlet data (Neumann at the array border).
+
+    Why not :func:`_extend` alone: the nearest-voxel copy jumps where the nearest mask voxel
+    changes (between the lungs, above the apex), so a motion field continued that way folds
+    outside the lungs (``|∇U|`` up to 4.4 on the mechanical truth of the ``"quick"`` phantom)
+    and ``X + U(X) = y`` has no solution there; the harmonic continuation is smooth (there
+    ``|∇U| < 1``). Solved by Jacobi-preconditioned CG, one solve per component (seconds).
+    """
+    from scipy import sparse
+    from scipy.sparse.linalg import cg
+
+    idx = ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
+    out = np.asarray(values, dtype=np.float64)[tuple(idx)]
+    vec = out.reshape(mask.shape + (-1,))  # view: (..., C)
+    unk = np.flatnonzero(band & ~mask)
+    n = unk.size
+    if n == 0:
+        return out
+    num = np.full(mask.size, -1, dtype=np.int64)
+    num[unk] = np.arange(n)
+    coords = np.unravel_index(unk, mask.shape)
+    flat = vec.reshape(mask.size, -1)
+    diag = np.zeros(n)
+    rhs = np.zeros((n, flat.shape[1]))
+    rows, cols, vals = [], [], []
+    for ax in range(3):
+        w = 1.0 / float(spacing_zyx[ax]) ** 2
+        stride = int(np.prod(mask.shape[ax + 1:]))
+        for s in (-1, 1):
+            ok = (coords[ax] + s >= 0) & (coords[ax] + s < mask.shape[ax])
+            i_ok = np.flatnonzero(ok)
+            nb = unk[ok] + s * stride
+            j = num[nb]
+            diag[i_ok] += w
+            inner = j >= 0
+            rows.append(i_ok[inner])
+            cols.append(j[inner])
+            vals.append(np.full(int(inner.sum()), -w))
+            rhs[i_ok[~inner]] += w * flat[nb[~inner]]  # Dirichlet neighbours
+    rows.append(np.arange(n))
+    cols.append(np.arange(n))
+    vals.append(diag)
+    A = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(n, n))
+    M = sparse.diags(1.0 / diag)
+    for c in range(flat.shape[1]):
+        x, info = cg(A, rhs[:, c], x0=flat[unk, c], rtol=rtol, maxiter=5000, M=M)
+        if info != 0:  # pragma: no cover - an SPD system: CG converges
+            from voxlung.errors import ConvergenceError
+
+            raise ConvergenceError(f"harmonic continuation of the lung field: CG did not "
+                                   f"converge in 5000 iterations (info {info})")
+        flat[unk, c] = x
+    return out
+
+
 def _farthest_points(cands: np.ndarray, chosen: np.ndarray, n: int,
                      rng: np.random.Generator) -> np.ndarray:
     """Add ``n`` points of ``cands`` one by one, each the farthest from all chosen so far."""
@@ -222,9 +285,12 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
 
     Parameters
     ----------
-    size : {"quick", "full"}
+    size : {"tiny", "quick", "full"}
         ``"quick"``: 2.5 mm voxels, 104 × 76 × 80 (≈ 0.63 M voxels), a few seconds — the demo and
         test default. ``"full"``: 1 × 1 × 2.5 mm, 260 × 190 × 80 (≈ 4 M voxels), for benchmarks.
+        ``"tiny"``: 5 mm voxels, 52 × 38 × 40 (79 k voxels), for tests that need a whole
+        phantom cheaply (the mechanical one with ``mechanical_refine=1``: ≈ 18 s on a loaded
+        2-core machine); vessels and airways are only partial-volume blur at this size.
     seed : int
         Seeds everything random: vessel and airway trees, tumour position and size, parenchyma
         texture, E texture, motion amplitudes (±10–15 %), CT noise.
@@ -237,9 +303,13 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
         (:func:`voxlung.phantom.mechanical.mechanical_motion`). **Inverse-crime risk**: a
         phantom made by the same discretisation that an inverse method then uses flatters that
         method; prefer ``"analytic"`` for registration and validation claims.
-        The forward solve runs on a ``mechanical_refine``-times finer lattice (2 by default,
-        minutes on two cores for ``"quick"``) loaded by a pleural-pressure drop scaled so that the
-        peak motion is 15 mm; outside the lungs the motion is zero.
+        The forward solve runs on a ``mechanical_refine``-times finer lattice (2 by default:
+        22 min for ``"quick"`` measured on a heavily loaded 2-core machine) loaded by a
+        pleural-pressure drop scaled so that the peak motion is 15 mm; outside the lungs the
+        motion is zero. The phases are built by inverting the lung map with the lung field
+        continued *smoothly* outside the lungs (harmonic; a nearest-voxel copy folds there)
+        and Newton steps where the soft apex stretches (``det J ≈ 2``), see
+        :meth:`~voxlung.phantom.motion.AnalyticMotion.invert`.
     noise_hu : float
         Standard deviation of the white CT noise added to every phase (HU).
     mechanical_refine : int
@@ -391,14 +461,16 @@ def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
     """Warp the clean end-exhale CT into every phase with sliding and mass preservation."""
     hu_lung = _extend(hu, lungs)    # lung intensities continued outwards (no wall mixing)
     hu_wall = _extend(hu, ~lungs)   # wall intensities continued into the lungs
+    # distances (mm) to decide where each inverse map is needed at all
+    d_out = ndimage.distance_transform_edt(~lungs, sampling=grid.spacing_zyx)
+    d_in = ndimage.distance_transform_edt(lungs, sampling=grid.spacing_zyx)
+    u_max = float(np.sqrt(np.max(np.sum(U * U, axis=-1))))
+    margin = 2.0 * float(grid.spacing.max())
     if model is not None:
         lung_fn, wall_fn, inside = model.lung_field, model.wall_field, A.lungs
     else:
-        U_lung = np.stack([_extend(U[..., c], lungs) for c in range(3)], axis=-1)
+        lung_fn = _mechanical_lung_field(U, lungs, grid, d_out=d_out)
         U_wall = np.stack([_extend(U[..., c], ~lungs) for c in range(3)], axis=-1)
-
-        def lung_fn(X):
-            return np.stack([_sample(U_lung[..., c], grid, X) for c in range(3)], axis=-1)
 
         def wall_fn(X):
             return np.stack([_sample(U_wall[..., c], grid, X) for c in range(3)], axis=-1)
@@ -408,11 +480,6 @@ def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
         def inside(X):
             return _sample(lungs_f, grid, X) >= 0.5
 
-    # distances (mm) to decide where each inverse map is needed at all
-    d_out = ndimage.distance_transform_edt(~lungs, sampling=grid.spacing_zyx)
-    d_in = ndimage.distance_transform_edt(lungs, sampling=grid.spacing_zyx)
-    u_max = float(np.sqrt(np.max(np.sum(U * U, axis=-1))))
-    margin = 2.0 * float(grid.spacing.max())
     clean = {}  # amplitude -> (clean warped image, lungs in that phase); phases share them
     ct, lung_phase = [], []
     for p, a in enumerate(amplitude):
@@ -427,6 +494,25 @@ def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
         ct.append(img.astype(np.float32))
         lung_phase.append(lp.copy())
     return ct, lung_phase
+
+
+def _mechanical_lung_field(U: np.ndarray, lungs: np.ndarray, grid: VoxelGrid, *,
+                           d_out: np.ndarray | None = None):
+    """The mechanical truth's lung field ``U_L`` as a callable on world points (trilinear):
+    ``U`` inside the lungs, continued smoothly outwards (:func:`_continue_harmonic`) as far as
+    the inversion ``X + a U_L(X) = y`` can reach — a point within ``u_max + margin`` of the
+    lungs whose iterates move by at most ``u_max`` (a nearest-voxel copy there folds and
+    the inversion failed, issue 12)."""
+    if d_out is None:
+        d_out = ndimage.distance_transform_edt(~lungs, sampling=grid.spacing_zyx)
+    u_max = float(np.sqrt(np.max(np.sum(U * U, axis=-1))))
+    margin = 2.0 * float(grid.spacing.max())
+    U_lung = _continue_harmonic(U, lungs, grid.spacing_zyx, d_out <= 2.0 * (u_max + margin))
+
+    def lung_fn(X):
+        return np.stack([_sample(U_lung[..., c], grid, X) for c in range(3)], axis=-1)
+
+    return lung_fn
 
 
 def _warp_clean(grid, P, hu, lungs, hu_lung, hu_wall, lung_fn, wall_fn, inside, a, d_out, d_in,
