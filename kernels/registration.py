@@ -527,6 +527,37 @@ def jacobian_det_ref(u, sx, sy, sz):
 
 
 # ------------------------------------------------------------ compartment-wise median
+@njit(cache=True, inline="always")
+def _select(buf, n, h):
+    """Partial sort of ``buf[:n]`` in place (Hoare quickselect, middle pivot, no
+    allocation): afterwards ``buf[h]`` is the ``h``-th smallest value and every ``buf[a]``,
+    ``a < h``, is ``<=`` it. Replaces a full insertion sort of the ≤ 27 values (the median
+    kernel's cost was a third of a ``default`` registration)."""
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        pivot = buf[(lo + hi) // 2]
+        a = lo
+        b = hi
+        while a <= b:
+            while buf[a] < pivot:
+                a += 1
+            while buf[b] > pivot:
+                b -= 1
+            if a <= b:
+                t = buf[a]
+                buf[a] = buf[b]
+                buf[b] = t
+                a += 1
+                b -= 1
+        if h <= b:
+            hi = b
+        elif h >= a:
+            lo = a
+        else:
+            return
+
+
 @njit(parallel=True, cache=True)
 def median_flow(u, labels, out):
     """3 × 3 × 3 median of each flow component over the neighbours of the *same label*.
@@ -565,17 +596,16 @@ def median_flow(u, labels, out):
                                     continue
                                 buf[n] = u[kk, jj, ii, c]
                                 n += 1
-                    for a in range(1, n):  # insertion sort: n <= 27, no allocation
-                        v = buf[a]
-                        b = a - 1
-                        while b >= 0 and buf[b] > v:
-                            buf[b + 1] = buf[b]
-                            b -= 1
-                        buf[b + 1] = v
+                    h = n // 2
+                    _select(buf, n, h)  # buf[h] is the h-th smallest, buf[:h] <= it
                     if n % 2 == 1:
-                        out[k, j, i, c] = buf[n // 2]
+                        out[k, j, i, c] = buf[h]
                     else:
-                        out[k, j, i, c] = 0.5 * (buf[n // 2 - 1] + buf[n // 2])
+                        lo = buf[0]
+                        for a in range(1, h):
+                            if buf[a] > lo:
+                                lo = buf[a]
+                        out[k, j, i, c] = 0.5 * (lo + buf[h])
 
 
 def median_flow_ref(u, labels):

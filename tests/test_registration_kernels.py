@@ -193,6 +193,10 @@ def test_median_flow_matches_twin(rng, dtype):
     out = np.empty_like(u)
     K.median_flow(u, labels, out)
     assert np.max(np.abs(out - K.median_flow_ref(u, labels))) < _tol(dtype)
+    # many ties (a few distinct values: the quickselect's pivot equals its neighbours)
+    w = rng.integers(0, 3, SHAPE + (3,)).astype(dtype)
+    K.median_flow(w, labels, out)
+    assert np.array_equal(out, K.median_flow_ref(w, labels))
     v = np.zeros(SHAPE + (3,), dtype)
     v[2, 3, 3, 2] = 40.0  # a 40 mm jump of one voxel
     lab = np.zeros(SHAPE, np.uint8)
@@ -201,3 +205,26 @@ def test_median_flow_matches_twin(rng, dtype):
     K.median_flow(v, lab, out)
     assert out[2, 3, 3, 2] == 0.0
     assert np.all(out[:, :, 4:, 0] == 5.0) and np.all(out[:, :, :4, 0] == 0.0)
+
+
+def test_closed_form_min_eigenvalue_agrees_with_eigvalsh():
+    """The structure-tensor eigenvalue of the confidence map: closed form vs LAPACK, on
+    random symmetric, positive semi-definite (rank 1: λ_min = 0) and diagonal (repeated
+    eigenvalues: p = 0) matrices."""
+    from voxlung.registration.diagnostics import min_eigenvalue_sym3
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(2000, 3, 3))
+    sym = A + np.swapaxes(A, 1, 2)
+    v = rng.normal(size=(500, 3))
+    rank1 = v[:, :, None] * v[:, None, :]
+    diag = np.zeros((3, 3, 3))
+    diag[0] = np.eye(3) * 2.0
+    diag[1] = np.diag([1.0, 1.0, 5.0])
+    for M in (sym, rank1, diag):
+        got = min_eigenvalue_sym3(M[:, 0, 0], M[:, 0, 1], M[:, 0, 2], M[:, 1, 1], M[:, 1, 2],
+                                  M[:, 2, 2])
+        ref = np.linalg.eigvalsh(M)[:, 0]
+        scale = np.abs(np.linalg.eigvalsh(M)).max(axis=1)
+        # arccos near r = ±1 (two equal eigenvalues) limits it to ~sqrt(eps)
+        assert np.max(np.abs(got - ref) / np.maximum(scale, 1e-300)) < 1e-7

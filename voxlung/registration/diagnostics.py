@@ -220,13 +220,34 @@ def _min_structure_eigenvalue(image: np.ndarray, spacing_zyx, sigma_vox: float,
     T = {ij: ndimage.gaussian_filter(grads[ij[0]] * grads[ij[1]], window_vox, mode="nearest")
          for ij in pairs}
     del grads
-    slab = np.empty(a.shape[1:] + (3, 3), np.float32)
-    for k in range(a.shape[0]):  # slab by slab: eigvalsh's workspace stays small
-        for (i, j), t in T.items():
-            slab[..., i, j] = t[k]
-            slab[..., j, i] = t[k]
-        lam[k] = np.linalg.eigvalsh(slab)[..., 0]
+    for k in range(a.shape[0]):  # slab by slab: the float64 temporaries stay small
+        lam[k] = min_eigenvalue_sym3(*(T[ij][k] for ij in pairs))
     return np.maximum(lam, 0.0)
+
+
+def min_eigenvalue_sym3(a00, a01, a02, a11, a12, a22) -> np.ndarray:
+    """Smallest eigenvalue of the symmetric 3 × 3 matrices ``[[a00, a01, a02], [a01, a11,
+    a12], [a02, a12, a22]]`` given component-wise (arrays of one shape), float64.
+
+    Closed form (trigonometric solution of the characteristic cubic): with
+    ``q = tr A / 3``, ``p = sqrt(|A − qI|²_F / 6)``, ``r = det((A − qI) / p) / 2``,
+    ``λ_min = q + 2 p cos(arccos(r) / 3 + 2π / 3)``. Agrees with ``numpy.linalg.eigvalsh``
+    to 1e-7 relative to the largest eigenvalue (≈ √eps where two eigenvalues coincide;
+    test); replaces ``eigvalsh`` in :func:`confidence_map`, where that took a tenth of a
+    ``default`` registration's time.
+    """
+    a00, a01, a02, a11, a12, a22 = (np.asarray(x, np.float64)
+                                    for x in (a00, a01, a02, a11, a12, a22))
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)
+    p = np.sqrt(p2 / 6.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
+               + a02 * (a01 * a12 - b11 * a02))
+        r = np.where(p > 0.0, det / (2.0 * p * p * p), 0.0)
+    phi = np.arccos(np.clip(r, -1.0, 1.0)) / 3.0
+    return np.where(p > 0.0, q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0), q)
 
 
 def _strain_energy(u: np.ndarray, spacing_zyx) -> np.ndarray:
