@@ -79,6 +79,26 @@ def test_chain_refuses_a_scene_without_chain_or_a_volume_with_one_phase():
         run_chain(chained, m)  # the toy model has no inhale phase
 
 
+@pytest.mark.parametrize("effect", ["nonlinear_geometry", "poroelastic", "inertia"])
+def test_chain_refuses_effects_its_linear_models_do_not_have(effect, monkeypatch):
+    """A scene asking for large deformation, poroelasticity or inertia is refused before
+    the registration runs, not fused and inverted with a linear drained model instead."""
+    import voxlung.registration
+    from voxlung.effects import EffectNotAvailableError
+
+    def no_registration(*a, **k):
+        raise AssertionError("the chain started work before refusing the effect")
+    monkeypatch.setattr(voxlung.registration, "register", no_registration)
+    m = ellipsoid_lungs()
+    m = dataclasses.replace(m, ct_inhale=m.ct.copy())
+    others = "".join(f"{n} = false\n" for n in ("nonlinear_geometry", "poroelastic", "inertia")
+                     if n != effect)
+    scene = loads_scene(f"[material]\nE = 1000.0\ndensity = 250.0\n[effects]\n"
+                        f"{effect} = true\n{others}[registration]")
+    with pytest.raises(EffectNotAvailableError, match=f"turns on {effect}"):
+        run_chain(scene, m)
+
+
 def test_coarse_lattice_drops_pieces_no_anchor_holds():
     m = ellipsoid_lungs((24, 20, 28), (4.0, 4.0, 4.0))
     lungs = m.lungs.copy()

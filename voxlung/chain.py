@@ -296,6 +296,21 @@ def _fuse(spec: ChainSpec, u_model, u_dir, reg, model: LungModel):
     return fus, noise
 
 
+def _require_linear_chain(decisions) -> None:
+    """The chain's models and the inverse are linear, drained and quasi-static: a scene that
+    turns on another effect is refused before any work, never run without it."""
+    from voxlung.effects import EffectNotAvailableError
+
+    on = [n for n in ("nonlinear_geometry", "poroelastic", "inertia") if decisions[n].enabled]
+    if on:
+        why = "; ".join(f"{n}: {decisions[n].reason}" for n in on)
+        raise EffectNotAvailableError(
+            f"the chain (fusion, inverse E*, validation) is built for linear, drained, "
+            f"quasi-static models only, and this scene turns on {', '.join(on)} ({why}). "
+            "Set " + ", ".join(f"effects.{n} = false" for n in on) + " for the chain, or run "
+            "the breathing cycle with those effects in a scene without the chain sections")
+
+
 def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = False,
               say: Callable[[str], None] | None = None) -> ChainResult:
     """Run the end-to-end chain of a scene (see the module docstring).
@@ -318,6 +333,9 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     ------
     SceneError
         The scene has no chain or the model has no second phase.
+    EffectNotAvailableError
+        The scene turns on large deformation, poroelasticity or inertia: the chain's models
+        and the inverse are linear, drained and quasi-static.
     """
     from voxlung.effects import decide_effects
     from voxlung.mechanics import MechanicsProblem
@@ -337,6 +355,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     grid, lungs = model.grid, model.lungs
     numbers = scene_numbers(scene, model)
     decisions = cycle.decisions if cycle is not None else decide_effects(scene, numbers)
+    _require_linear_chain(decisions)
     chest_wall = bool(decisions["chest_wall"].enabled)
     costal = scene.constraints.chest_wall_faces == "costal"
     anchors = model.anchors(scene.constraints.anchors)
