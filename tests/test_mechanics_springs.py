@@ -280,7 +280,8 @@ def test_scene_chooses_the_chest_wall_springs():
            "time": {"dt_s": 0.5}, "effects": {"nonlinear_geometry": False, "gravity": True,
                                               "chest_wall": True}}
     model = ellipsoid_lungs()
-    assert parse_scene(doc).constraints.chest_wall_springs == "normal"
+    default_mode = parse_scene(doc).constraints.chest_wall_springs
+    assert default_mode == "normal"
     for springs in ("normal", "axis"):
         sc = parse_scene({**doc, "constraints": {"chest_wall_springs": springs}})
         res = solve_cycle(sc, model)
