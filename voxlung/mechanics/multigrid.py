@@ -266,15 +266,8 @@ class _PieceOperator:
     apply = apply_masked
 
     def diagonal(self):
-        d = np.empty(self.shape)
-        _ag.piece_diagonal(self.conn, self.E, np.ascontiguousarray(np.diag(self.K_ref)),
-                           self.free, d)
-        if self.springs is not None:
-            d += self.springs * self.free
-        if self.blocks is not None:
-            rows, B = self.blocks
-            d[rows] += np.diagonal(B, axis1=1, axis2=2) * self.free[rows]
-        return d
+        return _op.piece_mesh_diagonal(self.conn, self.E, self.K_ref, self.free, self.springs,
+                                       self.blocks)
 
     def assemble(self, compress: bool = True):
         """Constrained BSR matrix (identity rows on fixed DOFs) and ``nodes = arange(n)``."""

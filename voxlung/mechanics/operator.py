@@ -340,6 +340,20 @@ def _run_small_serial(n_dofs: int, fn, *args) -> None:
         fn(*args)
 
 
+
+def piece_mesh_diagonal(conn, E, K_ref, free, springs=None, blocks=None) -> np.ndarray:
+    """Diagonal of a constrained operator on an element list (compact fine level or a
+    multigrid piece mesh), ``(n_nodes, 3)``: element diagonals, axis springs and the diagonal
+    of 3×3 spring blocks ``(nodes, blocks)``, all zero on removed DOFs (``free`` = 0)."""
+    d = np.empty(free.shape)
+    _ag.piece_diagonal(conn, E, np.ascontiguousarray(np.diag(K_ref)), free, d)
+    if springs is not None:
+        d += springs * free
+    if blocks is not None:
+        nodes, B = blocks
+        d[nodes] += np.diagonal(B, axis1=1, axis2=2) * free[nodes]
+    return d
+
 class CompactElasticityOperator(ElasticityOperator):
     """``W (K(E) + S) W`` stored over the active voxels and nodes only (no bounding box).
 
@@ -516,15 +530,8 @@ class CompactElasticityOperator(ElasticityOperator):
     def diagonal(self) -> np.ndarray:
         """Diagonal of the constrained operator (0 on removed DOFs), ``(n_nodes, 3)``."""
         if self._diag is None:
-            d = np.empty(self.shape)
-            _ag.piece_diagonal(self.conn, self.E, np.ascontiguousarray(np.diag(self.K_ref)),
-                               self.free, d)
-            if self.springs is not None:
-                d += self.springs * self.free
-            if self.spring_blocks is not None:
-                nodes, blocks = self.spring_blocks
-                d[nodes] += np.diagonal(blocks, axis1=1, axis2=2) * self.free[nodes]
-            self._diag = d
+            self._diag = piece_mesh_diagonal(self.conn, self.E, self.K_ref, self.free,
+                                             self.springs, self.spring_blocks)
         return self._diag
 
     def stencil(self):  # pragma: no cover - box-only helper
