@@ -20,9 +20,11 @@ Piola–Kirchhoff ``P = F S``, nodal force ``f_a = Σ_p P ∇N_a``.
 The tangent product is the exact derivative of the force: ``δH = Σ δu_a ⊗ ∇N_a``,
 ``δE = sym(Fᵀ δH)``, ``δS = 2 μ w_μ δE + λ w_λ tr(δE) I``, ``δP = δH S + F δS``.
 
-Kernels: :func:`svk_force`, :func:`svk_tangent` (``out = K_T(u) du``), :func:`svk_energy`;
-twins ``*_ref`` in vectorised NumPy. Race-free parallelism as in hex8: element layers ``k``
-of equal parity share no node.
+Kernels: :func:`svk_force`, :func:`svk_tangent` (``out = K_T(u) du``), :func:`svk_energy`,
+:func:`svk_sensitivity` (per voxel ``λ_eᵀ f_e(u)`` at unit modulus: the internal force is
+linear in E, ``f_int(u; E) = Σ_e E_e f_e(u)``, so this is the gradient the inverse Young's
+modulus needs); twins ``*_ref`` in vectorised NumPy. Race-free parallelism as in hex8:
+element layers ``k`` of equal parity share no node.
 """
 
 from __future__ import annotations
@@ -30,8 +32,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["svk_force", "svk_tangent", "svk_energy", "svk_force_ref", "svk_tangent_ref",
-           "svk_energy_ref"]
+__all__ = ["svk_force", "svk_tangent", "svk_energy", "svk_sensitivity", "svk_force_ref",
+           "svk_tangent_ref", "svk_energy_ref", "svk_sensitivity_ref"]
 
 
 @nb.njit(cache=True, inline="always")
@@ -233,6 +235,55 @@ def svk_energy(u, E, lam1, mu1, G, wmu, wlam):
     return total
 
 
+@nb.njit(cache=True, parallel=True)
+def svk_sensitivity(lam, u, E, lam1, mu1, G, wmu, wlam, out):
+    """``out[e] = λ_eᵀ f_e(u)``: each active voxel's SVK internal force at unit modulus,
+    contracted with the adjoint field (0 where ``E == 0``).
+
+    ``∂(λᵀ f_int(u; E))/∂E_e`` (u held fixed), since the force is linear in E; the inverse's
+    gradient is ``−E_e out[e]`` for ``θ = log E``. Arguments as :func:`svk_force`; ``lam``
+    like ``u``; ``out`` ``(nz, ny, nx)``, overwritten. Each voxel writes only its own entry:
+    the layers run in parallel without races.
+    """
+    nz, ny, nx = E.shape
+    npts = G.shape[0]
+    for k in nb.prange(nz):
+        loc = np.empty((8, 3))
+        lloc = np.empty((8, 3))
+        H = np.empty((3, 3))
+        Eg = np.empty((3, 3))
+        S = np.empty((3, 3))
+        for j in range(ny):
+            for i in range(nx):
+                if E[k, j, i] == 0.0:
+                    out[k, j, i] = 0.0
+                    continue
+                _gather(u, k, j, i, loc)
+                _gather(lam, k, j, i, lloc)
+                acc = 0.0
+                for p in range(npts):
+                    _grad(loc, G, p, H)
+                    _green(H, Eg)
+                    tr = Eg[0, 0] + Eg[1, 1] + Eg[2, 2]
+                    cm = 2.0 * mu1 * wmu[p]
+                    cl = lam1 * wlam[p] * tr
+                    for r in range(3):
+                        for s in range(3):
+                            S[r, s] = cm * Eg[r, s]
+                        S[r, r] += cl
+                    # λ_e · f_e = Σ_a λ_a · (P ∇N_a) = P : L with L = Σ_a λ_a ⊗ ∇N_a
+                    for r in range(3):
+                        for s in range(3):
+                            l_rs = 0.0
+                            for a in range(8):
+                                l_rs += lloc[a, r] * G[p, a, s]
+                            P_rs = S[r, s] + (H[r, 0] * S[0, s] + H[r, 1] * S[1, s]
+                                              + H[r, 2] * S[2, s])
+                            acc += P_rs * l_rs
+                out[k, j, i] = acc
+    return out
+
+
 # ============================================================================ NumPy twins
 def _corner(a, shape):
     nz, ny, nx = shape
@@ -303,3 +354,17 @@ def svk_energy_ref(u, E, lam1, mu1, G, wmu, wlam):
         tr = np.trace(Eg, axis1=-2, axis2=-1)
         W += mu1 * wmu[p] * np.sum(Eg * Eg, axis=(-2, -1)) + 0.5 * lam1 * wlam[p] * tr ** 2
     return float(np.sum(E * W))
+
+
+def svk_sensitivity_ref(lam, u, E, lam1, mu1, G, wmu, wlam):
+    """NumPy twin of :func:`svk_sensitivity`: the unit-modulus element forces of
+    :func:`svk_force_ref`, contracted with the element DOFs of ``lam`` (returns a new array)."""
+    ue = _element_dofs(u, E.shape)
+    le = _element_dofs(lam, E.shape)
+    fe = np.zeros(ue.shape)
+    for p in range(G.shape[0]):
+        H, Eg = _kinematics(ue, G[p])
+        tr = np.trace(Eg, axis1=-2, axis2=-1)
+        S = 2.0 * mu1 * wmu[p] * Eg + lam1 * wlam[p] * tr[..., None, None] * np.eye(3)
+        fe += np.einsum("...rs,as->...ar", S + H @ S, G[p])
+    return np.where(E != 0.0, np.einsum("...ar,...ar->...", le, fe), 0.0)

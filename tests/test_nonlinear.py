@@ -57,6 +57,21 @@ def test_kernels_agree_with_numpy_twins(integration):
     assert K.svk_energy(u, *args) == pytest.approx(K.svk_energy_ref(u, *args), rel=1e-13)
 
 
+@pytest.mark.parametrize("integration", ["sri", "full"])
+def test_sensitivity_kernel_agrees_with_twin_and_is_the_modulus_derivative(integration):
+    E, u, lam = _random_state(3)
+    G, wmu, wlam = integration_rule(SPACING, integration)
+    rest = (0.7, 0.4, G, wmu, wlam)
+    g = K.svk_sensitivity(lam, u, E, *rest, np.empty(E.shape))
+    g_ref = K.svk_sensitivity_ref(lam, u, E, *rest)
+    assert np.abs(g - g_ref).max() <= 1e-13 * np.abs(g_ref).max()
+    assert g[0, 0, 0] == 0.0  # the inactive voxel
+    # the force is linear in E: Σ_e δE_e g_e = λ · f_int(u; δE) for any δE on the active voxels
+    dE = np.where(E > 0, np.random.default_rng(4).normal(size=E.shape), 0.0)
+    assert float(np.sum(dE * g)) == pytest.approx(
+        float(np.vdot(lam, K.svk_force_ref(u, dE, *rest))), rel=1e-12)
+
+
 def test_tangent_is_the_derivative_of_the_force_and_force_the_gradient_of_energy():
     E, u, du = _random_state(1)
     G, wmu, wlam = integration_rule(SPACING)

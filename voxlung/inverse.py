@@ -57,7 +57,7 @@ import numba
 import numpy as np
 from scipy import ndimage, optimize
 
-from voxlung.errors import InputError
+from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.grid import VoxelGrid
 from voxlung.kernels.hex8 import hex8_apply
 from voxlung.kernels.sensitivity import hex8_sensitivity
@@ -67,7 +67,8 @@ from voxlung.mechanics.operator import PARALLEL_MIN_DOFS
 from voxlung.mechanics.problem import MechanicsProblem
 from voxlung.mechanics.solvers import SolveInfo, pcg
 
-__all__ = ["ModulusEstimate", "ModulusObjective", "NoLoadError", "InverseCase",
+__all__ = ["ModulusEstimate", "ModulusObjective", "NonlinearModulusObjective", "NoLoadError",
+           "make_objective", "InverseCase",
            "estimate_modulus", "make_inverse_case", "h1_regulariser", "tv_regulariser",
            "relative_weight", "prolong_modulus",
            "noise_level", "STAGES", "PRIOR_LOG_JUMP"]
@@ -419,29 +420,186 @@ class ModulusObjective:
         wr = self.w[:, None] * r
         J = 0.5 * float(np.sum(wr * r))
         b = self._Ct(wr) * sys_.operator.free
-        lam = self._solve(sys_, b, self._lam)
+        lam = self._adjoint_solve(sys_, b, self._lam)
         self._lam = lam
         self.n_adjoint += 1
-        g = self._sensitivity(sys_, lam, self._total(sys_, self._x))
+        g = self._gradient(sys_, lam)
         rms = float(np.sqrt(2.0 * J / self.w_sum))
         return J, g, rms
 
-    # ------------------------------------------------------ linearisation (tests)
-    def linearised(self, theta, dtheta) -> np.ndarray:
-        """``δu = (∂u/∂θ) δθ`` (n, 3) mm: ``A δx = −(∂A/∂θ · δθ) u``."""
-        u, sys_ = self.forward(theta)
+    # the three model-specific pieces (the nonlinear objective overrides them)
+    def _adjoint_solve(self, sys_, b, x0) -> np.ndarray:
+        """``A(E)ᵀ λ = b`` (``A`` symmetric: the forward solve's operator)."""
+        return self._solve(sys_, b, x0)
+
+    def _gradient(self, sys_, lam) -> np.ndarray:
+        """``−λᵀ ∂R/∂θ`` on the mask voxels at the last forward state."""
+        return self._sensitivity(sys_, lam, self._total(sys_, self._x))
+
+    def _dR(self, sys_, dtheta) -> np.ndarray:
+        """``(∂R/∂θ) δθ`` at the last forward state (nodal, kernel force, unconstrained)."""
         op = sys_.operator
         dA_u = np.empty(op.shape)  # raw kernel: δE may be negative (with_E would drop it)
         hex8_apply(np.ascontiguousarray(self._total(sys_, self._x)),
                    op.E * _on_box(dtheta, self.mask_c), self.rows, self.cols, self.vals, dA_u)
-        dx = self._solve(sys_, -dA_u * op.free, None)
+        return dA_u
+
+    # ------------------------------------------------------ linearisation (tests)
+    def linearised(self, theta, dtheta) -> np.ndarray:
+        """``δu = (∂u/∂θ) δθ`` (n, 3) mm: ``A δx = −(∂A/∂θ · δθ) u``."""
+        _, sys_ = self.forward(theta)
+        dx = self._adjoint_solve(sys_, -self._dR(sys_, dtheta) * sys_.operator.free, None)
         return self._C(dx)
 
     def adjoint(self, theta, y) -> np.ndarray:
         """``(∂u/∂θ)ᵀ y`` (n,) for ``y`` (n, 3) mm."""
         _, sys_ = self.forward(theta)
-        lam = self._solve(sys_, self._Ct(y) * sys_.operator.free, None)
-        return self._sensitivity(sys_, lam, self._total(sys_, self._x))
+        lam = self._adjoint_solve(sys_, self._Ct(y) * sys_.operator.free, None)
+        return self._gradient(sys_, lam)
+
+
+class NonlinearModulusObjective(ModulusObjective):
+    """:class:`ModulusObjective` with a large-deformation forward model (total-Lagrangian
+    St Venant–Kirchhoff, :mod:`voxlung.mechanics.nonlinear`).
+
+    The forward model is the equilibrium ``R(u; θ) = f_int(u; e^θ) + S u − f_ext(u) = 0`` on
+    the free DOFs (``f_ext`` the pleural pressure — a follower load on the deformed pleura by
+    default, as the scene engine's nonlinear cycle applies it — plus the dead body force),
+    solved by Newton with line search from the previous evaluation's equilibrium (load
+    stepping from rest when that fails). The internal force is linear in E,
+    ``f_int(u; E) = Σ_e E_e f_e(u)``, so with the tangent ``K_T = ∂R/∂u`` at the solution::
+
+        K_Tᵀ λ = Cᵀ W (C u − d),        ∂J/∂θ_e = −E_e λ_eᵀ f_e(u)
+
+    (:func:`voxlung.kernels.svk.svk_sensitivity`). ``K_T`` is symmetric (the SVK Hessian plus
+    springs, and the follower load stiffness of a uniform pressure on a closed surface), so
+    the adjoint is one CG solve on the forward's last tangent, preconditioned by the linear
+    multigrid of the current E (refreshed for every forward evaluation).
+
+    Parameters
+    ----------
+    problem, u_target, weight, method, rtol, maxiter
+        As :class:`ModulusObjective`; ``rtol`` is the adjoint's CG tolerance.
+    pressure : {"follower", "dead"}
+        How the pleural pressure acts (see :func:`~voxlung.mechanics.nonlinear.solve_nonlinear`).
+    newton_rtol : float
+        Newton tolerance of every forward solve (relative residual).
+    max_newton : int
+        Newton iterations per attempt before the load is stepped from rest.
+    """
+
+    def __init__(self, problem: MechanicsProblem, u_target, weight=None, *,
+                 method: str = "gmg", rtol: float = 1e-8, maxiter: int = 1000,
+                 pressure: str = "follower", newton_rtol: float = 1e-10, max_newton: int = 12):
+        from voxlung.mechanics.nonlinear import FollowerPressure, SVKOperator
+
+        if pressure not in ("follower", "dead"):
+            raise InputError(f"pressure must be 'follower' or 'dead', got {pressure!r}")
+        super().__init__(problem, u_target, weight, method=method, rtol=rtol, maxiter=maxiter)
+        self.pressure = pressure
+        self.newton_rtol, self.max_newton = float(newton_rtol), int(max_newton)
+        fol = FollowerPressure(self.system) if pressure == "follower" else None
+        self.follower = None if fol is None or fol.empty else fol
+        self._svk_cls = SVKOperator
+        self._svk = None
+        self._newton = None
+        self._u = None
+        self.newton_iterations = 0
+        self.load_stepped = 0
+
+    def _refresh(self, sys_):
+        from voxlung.mechanics.nonlinear import _Newton
+
+        self.solver.update(sys_)
+        self.n_refresh += 1
+        self._svk = self._svk_cls(sys_.operator)
+        self._newton = _Newton(sys_, self._svk, self.solver.preconditioner,
+                               rtol=self.newton_rtol, max_newton=self.max_newton,
+                               cg_maxiter=self.maxiter, follower=self.follower)
+        return self._newton
+
+    def forward(self, theta, *, from_rest: bool = False) -> tuple[np.ndarray, object]:
+        """Voxel-centre displacement (n, 3) mm at ``θ`` and the system (one Newton solve).
+
+        Newton starts from the last equilibrium. When that fails, the load is carried from
+        rest with adaptive steps only on the first solve or with ``from_rest``; otherwise
+        :class:`~voxlung.errors.NonlinearConvergenceError` is raised at once (a line-search
+        trial far from the last iterate: the optimiser then backtracks, see
+        :func:`estimate_modulus`), which costs one Newton attempt instead of a load path."""
+        from voxlung.mechanics.nonlinear import _follow
+
+        sys_ = self._system(theta)
+        newton = self._refresh(sys_)
+        first = self._x is None
+        x0 = np.zeros(sys_.operator.shape) if first else self._x
+        if not first:  # from a nearby equilibrium Newton converges in a few steps, or not
+            newton.max_newton = min(self.max_newton, WARM_NEWTON)
+        x, rec = newton.solve(x0, 1.0, 1.0)
+        newton.max_newton = self.max_newton
+        attempts = [rec]
+        if not rec.converged and not (first or from_rest):
+            self.newton_iterations += rec.newton_iterations
+            self.cg_iterations += int(sum(rec.cg_iterations))
+            raise NonlinearConvergenceError(
+                f"no equilibrium reached from the last one ({rec.reason})", rec.residuals,
+                attempts=(rec,))
+        if not rec.converged:  # carry the load from rest
+            self.load_stepped += 1
+            x, t, why = _follow(newton, np.zeros(sys_.operator.shape), auto=True, dt=1.0,
+                                min_step=1.0 / 256, max_steps=200, steps=[],
+                                attempts=attempts)
+            if why:
+                raise NonlinearConvergenceError(
+                    f"the nonlinear forward model of the inverse did not converge ({why}) at a "
+                    f"modulus between {float(np.exp(theta.min())):.3g} and "
+                    f"{float(np.exp(theta.max())):.3g} Pa: the load is too large for these "
+                    "moduli (St Venant–Kirchhoff has a limit point). Narrow bounds_pa, start "
+                    "from a stiffer init, or use kinematics='linear'",
+                    [r for s_ in attempts for r in s_.residuals], load_factor=t,
+                    attempts=tuple(attempts))
+        self.newton_iterations += sum(s_.newton_iterations for s_ in attempts)
+        self.cg_iterations += int(sum(sum(s_.cg_iterations) for s_ in attempts))
+        self._x = x
+        self._u = newton.displacement(x, 1.0)
+        self.n_forward += 1
+        return self._C(self._u), sys_
+
+    def _adjoint_solve(self, sys_, b, x0) -> np.ndarray:
+        """CG on the tangent ``K_T(u)`` at the last forward solution (symmetric)."""
+        svk, fol, free, u = self._svk, self.follower, sys_.operator.free, self._u
+
+        def apply_A(v, out):
+            svk.tangent(u, v, out)
+            if fol is not None:
+                out -= fol.tangent(u, v)
+            out *= free
+            return out
+
+        b = np.asarray(b, dtype=np.float64).reshape(u.shape) * free
+        x, info = pcg(apply_A, b, self.solver.preconditioner.apply,
+                      x0=None if x0 is None else x0 * free, rtol=self.rtol,
+                      maxiter=self.maxiter, info=SolveInfo("svk-tangent"))
+        self.last_info = info
+        self.cg_iterations += info.iterations
+        return x * free
+
+    def _gradient(self, sys_, lam) -> np.ndarray:
+        from voxlung.kernels.svk import svk_sensitivity
+
+        svk = self._svk
+        g = np.empty(svk.E.shape)
+        svk._run(svk_sensitivity, np.ascontiguousarray(lam), np.ascontiguousarray(self._u),
+                 svk.E, svk.lam1, svk.mu1, svk.G, svk.wmu, svk.wlam, g)
+        return -(svk.E * g)[self.mask_c]
+
+    def _dR(self, sys_, dtheta) -> np.ndarray:
+        from voxlung.kernels.svk import svk_force
+
+        svk = self._svk
+        out = np.empty(svk.shape)  # f_int is linear in E: (∂R/∂θ) δθ = f_int(u; E δθ)
+        svk._run(svk_force, np.ascontiguousarray(self._u), svk.E * _on_box(dtheta, self.mask_c),
+                 svk.lam1, svk.mu1, svk.G, svk.wmu, svk.wlam, out)
+        return out
 
 
 def _on_box(values, mask):
@@ -659,7 +817,8 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
                      method: str = "gmg", tv_eps: float = 0.02,
                      progress: bool | Callable = False,
                      blas_threads: int | None = 1, threads: int | None = None,
-                     ftol: float = 1e-10) -> ModulusEstimate:
+                     ftol: float = 1e-10, kinematics: str = "linear",
+                     pressure: str = "follower") -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -717,6 +876,15 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         numba threads of the kernels while the estimate runs (restored after; None: numba's
         setting). On a machine whose cores are busy with other work, 1 can be much faster
         than 2 (a parallel product waits for its descheduled partner thread).
+    kinematics : {"linear", "nonlinear"}
+        The forward model: small-strain elasticity (one CG solve per evaluation) or
+        large-deformation St Venant–Kirchhoff (:class:`NonlinearModulusObjective`: a Newton
+        solve warm-started from the last equilibrium, the adjoint on its tangent). For a
+        scene whose ``nonlinear_geometry`` effect is on; each evaluation costs a few linear
+        solves more (measured on the 5-mm test lungs: see ``tests/test_inverse_nonlinear.py``).
+    pressure : {"follower", "dead"}
+        ``kinematics="nonlinear"`` only: the pleural pressure on the deformed pleura
+        (default, as the scene's nonlinear cycle) or on the reference faces.
 
     Returns
     -------
@@ -730,20 +898,53 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         ``regularisation``, ``reg_weight``, ``maxiter`` — all before any solve.
     NoLoadError
         The problem applies no load.
+    NonlinearConvergenceError
+        ``kinematics="nonlinear"``: a forward solve could not carry the load (a modulus so
+        low that St Venant–Kirchhoff meets its limit point); the message says what to change.
     """
     with _blas_threads(blas_threads), _numba_threads(threads):
         return _estimate(problem, u_target, weight=weight, regions=regions, stages=stages,
                          block=block, init=init, bounds_pa=bounds_pa,
                          regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
                          rtol=rtol, method=method, tv_eps=tv_eps, progress=progress,
-                         ftol=ftol)
+                         ftol=ftol, kinematics=kinematics, pressure=pressure)
+
+
+KINEMATICS = ("linear", "nonlinear")
+
+#: the (normalised) objective reported for a line-search trial whose nonlinear forward model
+#: has no equilibrium: 100× the misfit of no motion at all, so the trial is rejected
+_FAILED_OBJECTIVE = 100.0
+#: Newton iterations allowed from the last equilibrium before a trial counts as having none
+#: (quadratic convergence from a nearby state takes 3–5 at the inverse's tolerance)
+WARM_NEWTON = 6
+#: such trials tolerated per estimate before the error is raised
+MAX_FAILED_FORWARD = 25
+
+
+def make_objective(problem: MechanicsProblem, u_target, weight=None, *,
+                   kinematics: str = "linear", pressure: str = "follower", method: str = "gmg",
+                   rtol: float = 1e-8) -> ModulusObjective:
+    """The misfit objective of a problem for a forward model: :class:`ModulusObjective`
+    (``"linear"``) or :class:`NonlinearModulusObjective` (``"nonlinear"``)."""
+    if kinematics not in KINEMATICS:
+        raise InputError(f"kinematics must be one of {KINEMATICS}, got {kinematics!r}")
+    if kinematics == "linear":
+        return ModulusObjective(problem, u_target, weight, method=method, rtol=rtol)
+    return NonlinearModulusObjective(problem, u_target, weight, method=method, rtol=rtol,
+                                     pressure=pressure)
 
 
 def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
-              regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress, ftol):
+              regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress, ftol,
+              kinematics, pressure):
     t_start = time.perf_counter()
     if not (math.isfinite(ftol) and 0 < ftol < 1):
         raise InputError(f"ftol must be a number in (0, 1), got {ftol!r}")
+    if kinematics not in KINEMATICS:
+        raise InputError(f"kinematics must be one of {KINEMATICS}, got {kinematics!r}")
+    if pressure not in ("follower", "dead"):
+        raise InputError(f"pressure must be 'follower' or 'dead', got {pressure!r}")
     u, w, E0, (lo, hi), labels = _check_inputs(problem, u_target, weight, init, bounds_pa,
                                                regions)
     plan = _stage_list(stages, block)
@@ -764,7 +965,8 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
     if not (0.0 < float(rtol) < 1.0):
         raise InputError(f"rtol must be in (0, 1), got {rtol!r}")
 
-    obj = ModulusObjective(problem, u, w, method=method, rtol=rtol)
+    obj = make_objective(problem, u, w, kinematics=kinematics, pressure=pressure, method=method,
+                         rtol=rtol)
     _check_load(obj)
     mask_c = obj.mask_c
     labels_c = labels[obj._vs]
@@ -786,6 +988,7 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
     theta = np.clip(obj.theta_of(np.where(problem.mask, E0, 1.0)), np.log(lo), np.log(hi))
     history: list[dict] = []
     params: list[dict] = []
+    failed: list[float] = []  # nonlinear forward solves that found no equilibrium
     converged = True
     for stage, k in plan:
         if stage == "regions":
@@ -804,7 +1007,16 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
 
         def fun(phi, groups=groups, ng=ng, b_s=b_s, cache=cache):
             th = phi[groups]
-            J, g, rms = obj.misfit(th)
+            try:
+                J, g, rms = obj.misfit(th)
+            except NonlinearConvergenceError:
+                # a trial step of the line search so far out that the large-deformation model
+                # has no equilibrium (SVK's limit point): report a misfit far above any
+                # reachable one, so that the line search backtracks toward the last iterate
+                failed.append(float(np.exp(th.min())))
+                if len(failed) > MAX_FAILED_FORWARD:
+                    raise
+                return _FAILED_OBJECTIVE, np.zeros_like(phi)
             R, gR = reg_fn(th, pairs, tv_eps) if regularisation == "tv" else reg_fn(th, pairs)
             total = J + b_s * R
             gt = g + b_s * gR
@@ -851,18 +1063,26 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
                        "misfit_rms_mm": None if last is None else last[4],
                        "regularised": b_s > 0, "message": str(res.message),
                        "success": bool(res.success), "time_s": time.perf_counter() - t_stage})
-    u_fit = obj.forward(theta)[0]
+    u_fit = (obj.forward(theta, from_rest=True) if kinematics == "nonlinear"
+             else obj.forward(theta))[0]
     rms = float(np.sqrt(np.sum(obj.w[:, None] * (u_fit - obj.d) ** 2) / obj.w_sum))
     loads = dict(problem.load_summary())
     loads.update(nu=problem.nu, pleural_pressure_pa=loads.get("pleural_pressure_Pa"),
+                 kinematics=kinematics,
                  scale_note="E* is fixed only relative to these loads: scaling every load by "
                             "c scales E* by c (the displacements are unchanged)")
+    if kinematics == "nonlinear":
+        loads["pressure"] = pressure
+    solver = {"method": method, "rtol": float(rtol), "cg_iterations": obj.cg_iterations,
+              "preconditioner_refreshes": obj.n_refresh, "kinematics": kinematics}
+    if kinematics == "nonlinear":
+        solver.update(newton_iterations=obj.newton_iterations,
+                      forward_load_stepped=obj.load_stepped,
+                      forward_without_equilibrium=len(failed))
     return ModulusEstimate(obj.E_full(theta), loads, reg_info, params, history, rms,
                            obj.n_forward, obj.n_adjoint, time.perf_counter() - t_start,
                            mask=problem.mask.copy(), noise_mm=noise, converged=converged,
-                           solver={"method": method, "rtol": float(rtol),
-                                   "cg_iterations": obj.cg_iterations,
-                                   "preconditioner_refreshes": obj.n_refresh})
+                           solver=solver)
 
 
 # =============================================================================== cases
@@ -973,7 +1193,7 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
                       support_stiffness: float = 0.5,
                       nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8,
                       coarsen: int = 2, phantom_seed: int = 0, truth=None,
-                      phantom=None) -> InverseCase:
+                      phantom=None, kinematics: str = "linear") -> InverseCase:
     """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
 
     The same analytic geometry (two ellipsoid lungs, a hilum ball on each medial face; the toy
@@ -1016,6 +1236,11 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
         phantom grid downsampled by ``coarsen`` (5 mm by default), its data the block averages
         of the truth. ``shape``, ``spacing_mm``, ``peak_mm``, the pressure and the support are
         the mechanical truth's then (support 0.5 Pa/mm, ν 0.3).
+    kinematics : {"linear", "nonlinear"}
+        The fine lattice's forward model. ``"nonlinear"``: total-Lagrangian St Venant–Kirchhoff
+        with the pleural pressure a follower load (the scene engine's large-deformation
+        model); the pressure is still scaled by a linear solve, so the nonlinear peak differs
+        from ``peak_mm`` by the nonlinear effect (reported in ``info``). Not for ``"phantom"``.
     """
     from voxlung.phantom.mechanical import _block_mean, refined_grid
 
@@ -1026,7 +1251,12 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     if not (np.isfinite(noise_mm) and noise_mm >= 0):
         raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
     r = int(refine)
+    if kinematics not in KINEMATICS:
+        raise InputError(f"kinematics must be one of {KINEMATICS}, got {kinematics!r}")
     if kind == "phantom":
+        if kinematics != "linear":
+            raise InputError("the phantom case's mechanical truth is linear: use "
+                             "kinematics='linear' with kind='phantom'")
         return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
                              init_pa=init_pa, phantom_seed=phantom_seed, truth=truth,
                              phantom=phantom)
@@ -1056,6 +1286,21 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
             raise InputError(f"peak_mm must be > 0 mm or None, got {peak_mm!r}")
         scale = float(peak_mm) / float(np.linalg.norm(sol.displacement, axis=-1).max())
         U, p = U * scale, p * scale
+    nl_info = {}
+    if kinematics == "nonlinear":
+        from voxlung.mechanics.nonlinear import solve_nonlinear
+
+        u_lin = U
+        t0 = time.perf_counter()
+        with _blas_threads(1):
+            sol = solve_nonlinear(dataclasses.replace(fine_problem, pleural_pressure=p),
+                                  pressure="follower")
+        U = _block_mean(sol.displacement * lungs_f[..., None], r)
+        nl_info = {"fine_nonlinear_s": time.perf_counter() - t0,
+                   "fine_newton_iterations": sol.newton_iterations,
+                   "nonlinear_minus_linear_max_mm": float(np.linalg.norm(
+                       np.where(lungs[..., None], (U - u_lin) / np.maximum(frac, 1e-12)[..., None],
+                                0.0), axis=-1).max())}
     U = np.where((lungs & (frac > 0))[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
     U_clean = U
     if noise_mm > 0:
@@ -1071,7 +1316,8 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
                                support_stiffness=support_stiffness)
     info = {"pleural_pressure_pa": p, "fine_shape": fine.shape, "fine_solve_s": t_fine,
             "fine_iterations": sol.info.iterations, "coarse_voxels": int(lungs.sum()),
-            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max())}
+            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
+            "kinematics": kinematics, **nl_info}
     return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
                        float(noise_mm), r, info, U_clean)
 
