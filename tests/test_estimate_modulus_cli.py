@@ -206,3 +206,26 @@ def test_pressure_sign_against_the_volume_change(case, tmp_path, capsys):
     assert "did you mean" in capsys.readouterr().err
     assert main(_args(files, tmp_path / "E.nii.gz", **{"--maxiter": "1"})) == 0
     assert "did you mean" not in capsys.readouterr().err
+
+
+def test_nonlinear_kinematics_recover_same_lattice_nonlinear_data(tmp_path):
+    """``--kinematics nonlinear`` on data from the same lattice's large-deformation solve
+    (follower pleural pressure): the regions stage recovers E almost exactly (< 1 %; a wiring
+    check — tests/test_inverse_nonlinear.py tests the accuracy), and the report names the
+    model."""
+    c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=1,
+                          kinematics="nonlinear")
+    g = c.problem.grid
+    files = {"mask": tmp_path / "mask.nii.gz", "u": tmp_path / "u.nii.gz",
+             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz",
+             "case": c}
+    write_image(files["mask"], c.mask.astype(np.uint8), g)
+    write_image(files["u"], c.u_target, g)
+    write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
+    write_image(files["regions"], c.regions.astype(np.int16), g)
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "nonlinear.json"
+    assert main(_args(files, out, **{"--json": rep, "--kinematics": "nonlinear"})) == 0
+    assert float(np.median(c.relative_error(read_image(out)[0]))) < 0.01
+    r = json.loads(rep.read_text(encoding="utf-8"))
+    assert r["options"]["kinematics"] == "nonlinear"
+    assert r["estimate"]["loads"]["kinematics"] == "nonlinear"

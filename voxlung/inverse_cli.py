@@ -102,6 +102,10 @@ def add_commands(subparsers) -> None:
                    help='regularisation weight (mm^2) or "auto" (default)')
     p.add_argument("--maxiter", type=int, default=30, help="L-BFGS-B iterations per stage")
     p.add_argument("--rtol", type=float, default=1e-8, help="relative residual of each solve")
+    p.add_argument("--kinematics", choices=("linear", "nonlinear"), default="linear",
+                   help="forward model: small-strain (default) or large-deformation St "
+                        "Venant-Kirchhoff with the pleural pressure on the deformed pleura "
+                        "(for large breaths; each evaluation is a Newton solve)")
     p.add_argument("--threads", type=int, metavar="N",
                    help="numba threads of the kernels during the estimate (default: numba's; "
                         "1 is fastest on a machine whose cores are busy)")
@@ -344,7 +348,8 @@ def run_estimate_modulus(args) -> int:
                                bounds_pa=tuple(args.bounds),
                                regularisation=args.regularisation, reg_weight=reg_weight,
                                maxiter=args.maxiter, rtol=args.rtol,
-                               progress=not args.no_progress, threads=args.threads)
+                               progress=not args.no_progress, threads=args.threads,
+                               kinematics=args.kinematics)
     for w in caught:
         print(f"voxlung estimate-modulus: warning: {w.message}", file=sys.stderr)
         notes.append(str(w.message))
@@ -367,6 +372,7 @@ def run_estimate_modulus(args) -> int:
                               "regularisation": args.regularisation,
                               "reg_weight": reg_weight, "maxiter": args.maxiter,
                               "rtol": args.rtol, "threads": args.threads,
+                              "kinematics": args.kinematics,
                               "relative_weight_floor_mm": args.relative_weight},
                   "grid": grid.as_dict(), "anchored_voxels": int(anchors.sum()),
                   "lung_voxels": int(mask.sum()), "notes": notes}
