@@ -17,6 +17,11 @@ Two parts, in one process:
     python benchmarks/bench_inverse.py --json inverse.json            # minutes
     python benchmarks/bench_inverse.py --json inverse.json --quick    # ≤ 1 min smoke run
     python benchmarks/bench_inverse.py --json inverse.json --truth-cache truth.npz
+    python benchmarks/bench_inverse.py --json kin.json --only-kinematics   # linear vs SVK
+
+* ``kinematics`` (``--only-kinematics``): linear vs large-deformation (St Venant–Kirchhoff)
+  inverse on data from a nonlinear forward solve on the 2× finer lattice, against L-BFGS
+  iterations (:func:`kinematics_part`).
 """
 
 from __future__ import annotations
@@ -81,6 +86,43 @@ def sweep(shape, *, quick: bool, repeat: int = 3) -> dict:
     return {"case": "gradient-nodule", "shape": list(shape),
             "lung_voxels": int(case.mask.sum()), "fine_lattice": case.info["fine_shape"],
             "peak_mm": case.info["peak_mm"], "rows": rows}
+
+
+# --------------------------------------------------------------------------- kinematics
+def kinematics_part(shape=(12, 10, 14), *, maxiters=(5, 15)) -> dict:
+    """Linear vs large-deformation inverse on data from a *nonlinear* forward solve (the
+    factory's ``kinematics="nonlinear"``: SVK, follower pleural pressure, 2× finer lattice):
+    median E error, misfit, time and Newton/CG work per kinematics × L-BFGS iterations. One
+    timed run each (tens of seconds; the first of each kind after a warm-up call)."""
+    out = {"shape": list(shape), "cases": {}}
+    for kind in ("two-regions", "gradient-nodule"):
+        case = make_inverse_case(kind, shape=shape, kinematics="nonlinear")
+        rows = []
+        for kin in ("linear", "nonlinear"):
+            for m in maxiters:
+                kw = dict(weight=case.weight, regions=case.regions, init=500.0, maxiter=m,
+                          kinematics=kin)
+                if not rows or rows[-1]["kinematics"] != kin:  # warm-up (numba, caches)
+                    estimate_modulus(case.problem, case.u_target, **{**kw, "maxiter": 1,
+                                                                     "stages": ("regions",)})
+                t0 = time.perf_counter()
+                est = estimate_modulus(case.problem, case.u_target, **kw)
+                dt = time.perf_counter() - t0
+                err = case.relative_error(est.E)
+                rows.append({"kinematics": kin, "maxiter": m, "time_s": dt,
+                             "median_error": float(np.median(err)),
+                             "p90_error": float(np.percentile(err, 90)),
+                             "misfit_rms_mm": est.misfit_rms_mm,
+                             "forward_solves": est.n_forward,
+                             "newton_iterations": est.solver.get("newton_iterations"),
+                             "cg_iterations": est.solver["cg_iterations"],
+                             "trials_without_equilibrium":
+                                 est.solver.get("forward_without_equilibrium")})
+        out["cases"][kind] = {"lung_voxels": int(case.mask.sum()),
+                              "peak_mm": case.info["peak_mm"],
+                              "nonlinear_minus_linear_data_max_mm":
+                                  case.info["nonlinear_minus_linear_max_mm"], "rows": rows}
+    return out
 
 
 # --------------------------------------------------------------------------- phantom
@@ -209,10 +251,24 @@ def phantom_part(*, refine: int = 2, threads: int = 1, cache: Path | None = None
 
 # --------------------------------------------------------------------------- driver
 def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = None,
-                  refine: int = 2, threads: int = 1, sweep_part: bool = True) -> dict:
+                  refine: int = 2, threads: int = 1, sweep_part: bool = True,
+                  only_kinematics: bool = False) -> dict:
     """Run the parts and write the JSON document to ``path`` (if given); return it."""
     results = {"note": "loaded shared 2-core machine: times are of this run; OpenBLAS runs "
                        "single-threaded inside estimate_modulus"}
+    if only_kinematics:
+        results["kinematics"] = kinematics_part()
+        for kind, c in results["kinematics"]["cases"].items():
+            print(f"{kind}: {c['lung_voxels']} voxels, data {c['peak_mm']:.1f} mm peak, "
+                  f"{c['nonlinear_minus_linear_data_max_mm']:.2f} mm from linear")
+            print_table(c["rows"], ["kinematics", "maxiter", "time_s", "median_error",
+                                    "p90_error", "misfit_rms_mm", "forward_solves",
+                                    "newton_iterations", "cg_iterations"])
+        doc = {"benchmark": "inverse", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+               "machine": machine_info(), "quick": False, "results": results}
+        if path is not None:
+            write_json(path, doc, what="inverse benchmark")
+        return doc
     results["sweep"] = (sweep((12, 10, 14) if quick else (16, 12, 18), quick=quick)
                         if sweep_part or quick else {"rows": []})
     if quick:
@@ -272,9 +328,12 @@ def main(argv=None) -> int:
                     help="sub-voxels per phantom voxel of the mechanical truth (2: 1.25 mm)")
     ap.add_argument("--threads", type=int, default=1, help="numba threads of the estimates")
     ap.add_argument("--skip-sweep", action="store_true", help="only the phantom part")
+    ap.add_argument("--only-kinematics", action="store_true",
+                    help="only linear vs large-deformation inverse on nonlinear data (minutes)")
     a = ap.parse_args(argv)
     run_benchmark(a.json, quick=a.quick, truth_cache=a.truth_cache, refine=a.refine,
-                  threads=a.threads, sweep_part=not a.skip_sweep)
+                  threads=a.threads, sweep_part=not a.skip_sweep,
+                  only_kinematics=a.only_kinematics)
     return 0
 
 

@@ -79,10 +79,10 @@ def test_chain_refuses_a_scene_without_chain_or_a_volume_with_one_phase():
         run_chain(chained, m)  # the toy model has no inhale phase
 
 
-@pytest.mark.parametrize("effect", ["nonlinear_geometry", "poroelastic", "inertia"])
-def test_chain_refuses_effects_its_linear_models_do_not_have(effect, monkeypatch):
-    """A scene asking for large deformation, poroelasticity or inertia is refused before
-    the registration runs, not fused and inverted with a linear drained model instead."""
+@pytest.mark.parametrize("effect", ["poroelastic", "inertia"])
+def test_chain_refuses_effects_its_models_do_not_have(effect, monkeypatch):
+    """A scene asking for poroelasticity or inertia is refused before the registration runs,
+    not fused and inverted with a drained quasi-static model instead."""
     import voxlung.registration
     from voxlung.effects import EffectNotAvailableError
 
@@ -107,3 +107,44 @@ def test_coarse_lattice_drops_pieces_no_anchor_holds():
     m2 = dataclasses.replace(m, masks={**m.masks, "lungs": lungs})
     c = coarsen_lungs(m2, m.masks["apex"] | m.masks["hilum"], 2, costal_support=False)
     assert not c.lungs[0, 0, 0] and not c.lungs[1, 1, 1] and c.lungs.sum() > 100
+
+
+def test_nonlinear_scene_runs_the_chain_with_large_deformation_models(monkeypatch):
+    """A scene with ``nonlinear_geometry = true`` runs every model of the chain (calibration,
+    E₀, the inverse, E*) with St Venant–Kirchhoff kinematics. The registration is replaced by
+    a known field: each lung stretched by 4 % about its centre (a volume change of 12.5 %,
+    strains far from small), so the target volume is exact. The calibrated model's enclosed
+    volume change is within 1 % of it, at a Δp more than 1 % away from the linear
+    calibration's, and the inverse reports its kinematics."""
+    from types import SimpleNamespace
+
+    import voxlung.registration
+    m = ellipsoid_lungs((16, 14, 18), (6.0, 6.0, 6.0))
+    X = m.grid.voxel_centres()
+    u = np.zeros(m.grid.shape + (3,))
+    for name in ("lung_left", "lung_right"):
+        c = X[m.masks[name]].mean(axis=0)
+        side = X[..., 0] > 0 if c[0] > 0 else X[..., 0] <= 0
+        u[side] = 0.04 * (X[side] - c)
+
+    def known_registration(*a, **k):
+        return SimpleNamespace(displacement=u, confidence=np.ones(m.grid.shape),
+                               diagnostics={})
+    monkeypatch.setattr(voxlung.registration, "register", known_registration)
+    m = dataclasses.replace(m, ct_inhale=m.ct.copy())
+    scene = loads_scene("[material]\nE = 1000.0\nnu = 0.35\ndensity = 250.0\n[effects]\n"
+                        "gravity = false\nnonlinear_geometry = true\nporoelastic = false\n"
+                        "inertia = false\n[registration]\n[inverse]\ncoarsen = 1\n"
+                        "stages = ['regions']\nmaxiter = 4\n")
+    ch = run_chain(scene, m)
+    cal = ch.calibration
+    assert cal["kinematics"] == "nonlinear"
+    target = phase_volume_change_ml(u, m.grid, m.lungs)
+    assert cal["volume_change_ml"] == pytest.approx(target)
+    assert cal["volume_change_model_ml"] == pytest.approx(target, rel=0.01)
+    assert abs(cal["pleural_pressure_Pa"] / cal["pleural_pressure_linear_Pa"] - 1) > 0.01
+    assert ch.estimate.loads["kinematics"] == "nonlinear"
+    assert ch.estimate.solver["newton_iterations"] > 0
+    for name in ("model E0 (homogeneous)", "fused", "model E*", "model mean E* (homogeneous)"):
+        assert np.all(np.isfinite(ch.fields[name]))
+    assert np.all(ch.E_star[m.lungs] > 0)

@@ -51,6 +51,7 @@ from voxlung.pipeline import (
 from voxlung.scene import ChainSpec, Scene, SceneError
 
 __all__ = ["ChainResult", "run_chain", "coarsen_lungs", "CoarseLungs", "phase_volume_change_ml",
+           "enclosed_volume_change_ml",
            "registration_noise_mm", "chain_scene"]
 
 
@@ -296,19 +297,81 @@ def _fuse(spec: ChainSpec, u_model, u_dir, reg, model: LungModel):
     return fus, noise
 
 
-def _require_linear_chain(decisions) -> None:
-    """The chain's models and the inverse are linear, drained and quasi-static: a scene that
-    turns on another effect is refused before any work, never run without it."""
+def _chain_kinematics(decisions) -> str:
+    """``"nonlinear"`` when the scene turns on large deformation, else ``"linear"``. The
+    chain's models and the inverse are drained and quasi-static: a scene that turns on
+    poroelasticity or inertia is refused before any work, never run without it."""
     from voxlung.effects import EffectNotAvailableError
 
-    on = [n for n in ("nonlinear_geometry", "poroelastic", "inertia") if decisions[n].enabled]
+    on = [n for n in ("poroelastic", "inertia") if decisions[n].enabled]
     if on:
         why = "; ".join(f"{n}: {decisions[n].reason}" for n in on)
         raise EffectNotAvailableError(
-            f"the chain (fusion, inverse E*, validation) is built for linear, drained, "
-            f"quasi-static models only, and this scene turns on {', '.join(on)} ({why}). "
-            "Set " + ", ".join(f"effects.{n} = false" for n in on) + " for the chain, or run "
-            "the breathing cycle with those effects in a scene without the chain sections")
+            f"the chain (fusion, inverse E*, validation) is built for drained, quasi-static "
+            f"models (linear or large-deformation), and this scene turns on {', '.join(on)} "
+            f"({why}). Set " + ", ".join(f"effects.{n} = false" for n in on) + " for the "
+            "chain, or run the breathing cycle with those effects in a scene without the "
+            "chain sections")
+    return "nonlinear" if decisions["nonlinear_geometry"].enabled else "linear"
+
+
+#: the nonlinear calibration stops when the model's volume change is within this fraction
+#: of the registered one
+CALIBRATION_RTOL = 0.01
+
+
+def _solve_model(problem, kinematics: str, s, progress, x0=None):
+    """One forward solve of the chain: linear (CG) or SVK (Newton, follower pressure)."""
+    if kinematics == "linear":
+        return problem.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter,
+                             progress=progress, x0=x0)
+    from voxlung.mechanics.nonlinear import solve_nonlinear
+
+    return solve_nonlinear(problem, pressure="follower", method=s.method,
+                           rtol=max(s.rtol, 1e-10))
+
+
+def enclosed_volume_change_ml(sol) -> float:
+    """Volume change of the lungs of a (large-deformation) solution, mL: the volume enclosed
+    by the deformed pleural faces minus the reference one
+    (:meth:`~voxlung.mechanics.nonlinear.FollowerPressure.volume`, exact for the bilinear
+    faces; its linearisation is the linear calibration's ``∮ u·n dA``). Not the voxel
+    ``∫ (det F − 1)`` of :func:`phase_volume_change_ml`, whose finite differences see the
+    model's field drop to 0 outside the mask (measured: half the volume change)."""
+    from voxlung.mechanics.nonlinear import FollowerPressure
+
+    sys_ = sol.system
+    fol = FollowerPressure(sys_)
+    lpm = sys_.units.length_per_mm
+    u = np.asarray(sys_.grid.vector_to_lattice(sol.nodal_displacement)) * lpm
+    # volume() orients each face by the sign of its load, i.e. the outward normal times the
+    # sign of the pressure: a suction (Δp < 0, inflation) flips it
+    sign = float(np.sign(np.mean(np.asarray(sol.problem.pleural_pressure, dtype=float))))
+    return sign * float((fol.volume(u) - fol.volume(np.zeros_like(u))) / (1000.0 * lpm ** 3))
+
+
+def _calibrate_nonlinear(p_unit, dp_lin, dV, s, progress, say):
+    """Δp whose large-deformation model changes the enclosed lung volume by ``dV`` (mL), by
+    secant steps on ``ΔV(Δp)`` from the linear calibration; ≤ 6 nonlinear solves."""
+    pts = []
+    dp = dp_lin
+    for _ in range(6):
+        sol = _solve_model(dataclasses.replace(p_unit, pleural_pressure=dp), "nonlinear", s,
+                           progress)
+        v = enclosed_volume_change_ml(sol)
+        pts.append((dp, v, sol))
+        say(f"  nonlinear calibration: Δp = {dp:+.2f} Pa → ΔV = {v:.1f} mL (target {dV:.1f})")
+        if abs(v - dV) <= CALIBRATION_RTOL * abs(dV):
+            return dp, sol, pts
+        if len(pts) == 1:
+            dp = dp * dV / v  # ΔV ∝ Δp to first order
+        else:
+            (p1, v1, _), (p2, v2, _) = pts[-2], pts[-1]
+            dp = p2 + (dV - v2) * (p2 - p1) / (v2 - v1) if v2 != v1 else p2 * dV / v2
+    raise InputError(f"the large-deformation model could not be calibrated to the registered "
+                     f"volume change {dV:.0f} mL in 6 solves (last {pts[-1][1]:.0f} mL at "
+                     f"{pts[-1][0]:+.1f} Pa); the breath may be beyond the material's range: "
+                     "set effects.nonlinear_geometry = false to use the linear model")
 
 
 def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = False,
@@ -334,8 +397,11 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     SceneError
         The scene has no chain or the model has no second phase.
     EffectNotAvailableError
-        The scene turns on large deformation, poroelasticity or inertia: the chain's models
-        and the inverse are linear, drained and quasi-static.
+        The scene turns on poroelasticity or inertia: the chain's models and the inverse are
+        drained and quasi-static. With ``nonlinear_geometry`` on, every model of the chain
+        (calibration, E₀, E*, mean E*) and the inverse use large-deformation St Venant–Kirchhoff
+        kinematics with the pleural pressure on the deformed pleura; Δp is calibrated by
+        secant steps on the nonlinear volume change (``calibration["nonlinear_solves"]``).
     """
     from voxlung.effects import decide_effects
     from voxlung.mechanics import MechanicsProblem
@@ -355,7 +421,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     grid, lungs = model.grid, model.lungs
     numbers = scene_numbers(scene, model)
     decisions = cycle.decisions if cycle is not None else decide_effects(scene, numbers)
-    _require_linear_chain(decisions)
+    kinematics = _chain_kinematics(decisions)
     chest_wall = bool(decisions["chest_wall"].enabled)
     costal = scene.constraints.chest_wall_faces == "costal"
     anchors = model.anchors(scene.constraints.anchors)
@@ -391,11 +457,23 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
                          "the anchors and the mask")
     dp = dV / dV1
     u_model = sol0.displacement * dp
-    timings["forward_E0"] = time.perf_counter() - t0
     calibration = {"target": "registered volume change", "volume_change_ml": dV,
                    "volume_per_Pa_ml": dV1, "pleural_pressure_Pa": dp, "E0_Pa": E0,
-                   "segmented_volume_change_ml": model.phase_volume_change_ml}
+                   "segmented_volume_change_ml": model.phase_volume_change_ml,
+                   "kinematics": kinematics}
     solver = {"forward_E0": sol0.info.as_dict()}
+    if kinematics == "nonlinear":
+        say("calibrating the large-deformation model (St Venant–Kirchhoff, follower pressure)")
+        calibration["pleural_pressure_linear_Pa"] = dp
+        dp, sol_nl, pts = _calibrate_nonlinear(p0, dp, dV, s, progress, say)
+        u_model = sol_nl.displacement
+        calibration.update(pleural_pressure_Pa=dp, nonlinear_solves=len(pts),
+                           volume_change_model_ml=pts[-1][1],
+                           linear_minus_nonlinear_max_mm=float(np.linalg.norm(
+                               (sol0.displacement * calibration["pleural_pressure_linear_Pa"]
+                                - u_model)[lungs], axis=-1).max()))
+        solver["forward_E0"] = sol_nl.summary()
+    timings["forward_E0"] = time.perf_counter() - t0
 
     # 3. fusion ------------------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -434,7 +512,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
                                     init=E0, regularisation=spec.inverse_regularisation,
                                     reg_weight=spec.inverse_reg_weight,
                                     maxiter=spec.inverse_maxiter, rtol=max(s.rtol, 1e-6),
-                                    ftol=1e-6,
+                                    ftol=1e-6, kinematics=kinematics,
                                     progress=progress or _inverse_lines(say))
         timings["inverse"] = time.perf_counter() - t0
         E_star = coarse.prolong(estimate.E, grid.shape, lungs)
@@ -443,14 +521,19 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         t0 = time.perf_counter()
         say("forward model with E*")
         p1 = MechanicsProblem(grid, lungs, E_star, pleural_pressure=dp, **common)
-        sol1 = p1.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter, progress=progress,
-                        x0=sol0.nodal_displacement * dp)
-        solver["forward_E_star"] = sol1.info.as_dict()
+        sol1 = _solve_model(p1, kinematics, s, progress,
+                            x0=sol0.nodal_displacement * dp if kinematics == "linear" else None)
+        solver["forward_E_star"] = (sol1.info.as_dict() if kinematics == "linear"
+                                    else sol1.summary())
         timings["forward_E_star"] = time.perf_counter() - t0
         E_mean = float(E_star[lungs].mean())
         fields["model E*"] = sol1.displacement
-        # homogeneous: u scales as 1/E exactly
-        fields["model mean E* (homogeneous)"] = u_model * (E0 / E_mean)
+        if kinematics == "linear":  # homogeneous: u scales as 1/E exactly
+            fields["model mean E* (homogeneous)"] = u_model * (E0 / E_mean)
+        else:
+            pm = dataclasses.replace(p1, E=np.where(lungs, E_mean, 0.0))
+            fields["model mean E* (homogeneous)"] = _solve_model(pm, kinematics, s,
+                                                                 progress).displacement
     if cycle is not None and "gravity" in cycle.patterns:
         k = cycle.peak_index
         fields["cycle, gravity (sag from the CT geometry)"] = cycle.displacement(k)

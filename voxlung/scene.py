@@ -112,8 +112,8 @@ class VolumeSpec:
     Attributes
     ----------
     source : {"phantom", "ct", "4dct"}
-    size : {"quick", "full"}
-        Phantom size (``source = "phantom"``).
+    size : {"tiny", "quick", "full"}
+        Phantom size (``source = "phantom"``; "tiny" is the 5-mm phantom for tests).
     seed : int
         Phantom seed.
     ct : str or None
@@ -605,7 +605,7 @@ def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
 
     t = _sub(top, "volume")
     source = t.string("source", "phantom", choices=("phantom", "ct", "4dct"))
-    size = t.string("size", "quick", choices=("quick", "full"))
+    size = t.string("size", "quick", choices=("tiny", "quick", "full"))
     seed = t.integer("seed", 0, lo=0)
     ct = t.string("ct", None)
     phases = t.strings("phases", [])
@@ -871,7 +871,7 @@ description = ""
 
 [volume]
 source = "phantom"          # "phantom" (embedded synthetic 4DCT) | "ct" | "4dct"
-size = "quick"              # phantom: "quick" (2.5 mm) | "full" (1 x 1 x 2.5 mm)
+size = "quick"              # phantom: "tiny" (5 mm) | "quick" (2.5 mm) | "full" (1 x 1 x 2.5 mm)
 seed = 0                    # phantom seed
 # ct = "ct.nii.gz"          # source = "ct": one CT (file or DICOM folder), HU
 # phases = ["p00.nii.gz", "p50.nii.gz"]   # source = "4dct": phase images
