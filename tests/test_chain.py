@@ -148,3 +148,8 @@ def test_nonlinear_scene_runs_the_chain_with_large_deformation_models(monkeypatc
     for name in ("model E0 (homogeneous)", "fused", "model E*", "model mean E* (homogeneous)"):
         assert np.all(np.isfinite(ch.fields[name]))
     assert np.all(ch.E_star[m.lungs] > 0)
+    from voxlung.chain_report import chain_markdown
+
+    md = chain_markdown(ch)
+    assert "large-deformation (SVK, 2 solves" in md or "large-deformation (SVK, 3 solves" in md
+    assert "Every model of this chain and the inverse are large-deformation" in md

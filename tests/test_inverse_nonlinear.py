@@ -94,3 +94,18 @@ def test_bad_kinematics_and_pressure_are_named(case):
         make_objective(case.problem, case.u_target, kinematics="svk")
     with pytest.raises(InputError, match="linear"):
         make_inverse_case("phantom", kinematics="nonlinear")
+
+
+def test_a_load_no_start_can_carry_stops_with_a_named_error(case):
+    """A pleural pressure 30× the case's on a 50 Pa start has no St Venant–Kirchhoff
+    equilibrium (the limit point): the estimate stops with NonlinearConvergenceError naming
+    what to change, instead of returning the start as if it had converged."""
+    import dataclasses
+
+    from voxlung.errors import NonlinearConvergenceError
+
+    p = case.problem
+    big = dataclasses.replace(p, pleural_pressure=30.0 * float(p.pleural_pressure))
+    with pytest.raises(NonlinearConvergenceError, match="bounds_pa|kinematics='linear'"):
+        estimate_modulus(big, case.u_target, weight=case.weight, regions=case.regions,
+                         init=50.0, maxiter=3, stages=("regions",), kinematics="nonlinear")

@@ -259,8 +259,12 @@ def chain_markdown(ch, figures=()) -> str:
     L.append(f"| registration ({ch.spec.registration_preset}) | volume change "
              f"{c['volume_change_ml']:.0f} mL, det J min {_fmt(jac.get('min'))}, folding "
              f"{_fmt(jac.get('folding_fraction'))} | {_fmt(t.get('registration'))} |")
-    L.append(f"| forward model E₀ = {ch.E0_Pa:.0f} Pa | calibrated pleural Δp = "
-             f"{ch.pressure_Pa:+.1f} Pa ({c['volume_per_Pa_ml']:.3g} mL/Pa) | "
+    kin = c.get("kinematics", "linear")
+    model = ("linear" if kin == "linear" else
+             f"large-deformation (SVK, {c.get('nonlinear_solves')} solves to calibrate; linear "
+             f"guess {c.get('pleural_pressure_linear_Pa', float('nan')):+.1f} Pa)")
+    L.append(f"| forward model E₀ = {ch.E0_Pa:.0f} Pa, {model} | calibrated pleural Δp = "
+             f"{ch.pressure_Pa:+.1f} Pa ({c['volume_per_Pa_ml']:.3g} mL/Pa linear) | "
              f"{_fmt(t.get('forward_E0'))} |")
     f = ch.fusion
     L.append(f"| fusion | α = {f.alpha:.3g} ({f.alpha_rule or 'given'}), β = {f.beta:g} mm², "
@@ -277,7 +281,10 @@ def chain_markdown(ch, figures=()) -> str:
     L += ["", f"E* assumes the pleural pressure change Δp = {ch.pressure_Pa:+.1f} Pa (calibrated "
           "so that the homogeneous model reaches the registered volume change); displacements "
           "fix E only up to the scale of the load. In the linear drained model the weight "
-          "acts alike in both phases and cancels from the phase-to-phase motion.", ""]
+          "acts alike in both phases and cancels from the phase-to-phase motion."
+          + ("" if kin == "linear" else " Every model of this chain and the inverse are "
+             "large-deformation (St Venant–Kirchhoff, the pleural pressure on the deformed "
+             "pleura)."), ""]
     inv = s.get("inverse")
     if inv:
         es = inv["E_star_Pa"]

@@ -39,6 +39,16 @@ thirds and 28–35 % in the basal third with the partial-volume weight (10.2–1
 The estimate is reported with the loads it assumes (:attr:`ModulusEstimate.loads`), and a
 problem without a load is refused (:class:`NoLoadError`).
 
+**Large deformation.** ``kinematics="nonlinear"`` (:class:`NonlinearModulusObjective`) puts
+the total-Lagrangian St Venant–Kirchhoff model in place of ``A(E) x = b``: each evaluation is a
+Newton solve from the last equilibrium, the adjoint one CG solve on its tangent, and the
+gradient ``−E_e λ_eᵀ f_e(u)`` (:func:`voxlung.kernels.svk.svk_sensitivity`). A line-search
+trial so far out that the model has no equilibrium is rejected (a misfit far above any
+reachable one) and the line search backtracks. Measured on 536 lung voxels with data from a
+nonlinear solve on the 2× finer lattice (9 mm peak, 1.2–1.7 mm from the linear answer): median
+error 7 % (gradient + nodule) and 9 % (two regions) in 18–67 s, where the linear inverse on the
+same data errs 18 % and 21 % in 2–3 s.
+
 :func:`make_inverse_case` is the one factory of test cases with a known E whose data come from a
 finer lattice than the inverse uses (no inverse crime); tests, the benchmark and the notebook
 use it.
@@ -1012,7 +1022,10 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
             except NonlinearConvergenceError:
                 # a trial step of the line search so far out that the large-deformation model
                 # has no equilibrium (SVK's limit point): report a misfit far above any
-                # reachable one, so that the line search backtracks toward the last iterate
+                # reachable one, so that the line search backtracks toward the last iterate.
+                # A stage's start has no iterate to go back to: that failure is the answer
+                if "last" not in cache:
+                    raise
                 failed.append(float(np.exp(th.min())))
                 if len(failed) > MAX_FAILED_FORWARD:
                     raise
