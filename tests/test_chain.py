@@ -153,3 +153,47 @@ def test_nonlinear_scene_runs_the_chain_with_large_deformation_models(monkeypatc
     md = chain_markdown(ch)
     assert "large-deformation (SVK, 2 solves" in md or "large-deformation (SVK, 3 solves" in md
     assert "Every model of this chain and the inverse are large-deformation" in md
+
+
+def test_nonlinear_chain_keeps_the_inverse_lattice_answer_when_the_ct_lattice_has_none(
+        monkeypatch):
+    """When the large-deformation model with E* finds no equilibrium on the CT lattice (E*
+    was fitted on the 2× coarser inverse lattice; finer soft spots can reach the limit
+    point), the chain keeps the inverse lattice's solve with E*, carried to the CT lattice,
+    and records why — instead of failing at its last step."""
+    from types import SimpleNamespace
+
+    import voxlung.chain as chain_mod
+    import voxlung.registration
+    from voxlung.errors import NonlinearConvergenceError
+
+    m = ellipsoid_lungs((16, 14, 18), (6.0, 6.0, 6.0))
+    X = m.grid.voxel_centres()
+    u = np.zeros(m.grid.shape + (3,))
+    for name in ("lung_left", "lung_right"):
+        c = X[m.masks[name]].mean(axis=0)
+        side = X[..., 0] > 0 if c[0] > 0 else X[..., 0] <= 0
+        u[side] = 0.03 * (X[side] - c)
+    monkeypatch.setattr(voxlung.registration, "register", lambda *a, **k: SimpleNamespace(
+        displacement=u, confidence=np.ones(m.grid.shape), diagnostics={}))
+    real = chain_mod._solve_model
+
+    def no_fine_equilibrium(problem, kinematics, *a, **k):
+        E = problem.E[problem.mask]
+        if problem.grid.shape == m.grid.shape and np.ptp(E) > 0:  # the CT lattice with E*
+            raise NonlinearConvergenceError("nonlinear solve stopped: a limit point. More")
+        return real(problem, kinematics, *a, **k)
+    monkeypatch.setattr(chain_mod, "_solve_model", no_fine_equilibrium)
+    m = dataclasses.replace(m, ct_inhale=m.ct.copy())
+    scene = loads_scene("[material]\nE = 1000.0\nnu = 0.35\ndensity = 250.0\n[effects]\n"
+                        "gravity = false\nnonlinear_geometry = true\nporoelastic = false\n"
+                        "inertia = false\n[registration]\n[inverse]\ncoarsen = 2\n"
+                        "stages = ['regions']\nmaxiter = 3\n")
+    lines = []
+    ch = run_chain(scene, m, say=lines.append)
+    fwd = ch.solver["forward_E_star"]
+    assert fwd["lattice"].startswith("inverse") and "limit point" in fwd["why"]
+    assert any("no equilibrium on the CT lattice" in ln for ln in lines)
+    uf = ch.fields["model E*"]
+    assert uf.shape == u.shape and np.all(np.isfinite(uf))
+    assert np.all(uf[~m.lungs] == 0) and np.abs(uf[m.lungs]).max() > 0.1

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from voxlung.errors import InputError
+from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.grid import VoxelGrid
 from voxlung.pipeline import (
     LungModel,
@@ -328,7 +328,7 @@ def _solve_model(problem, kinematics: str, s, progress, x0=None):
     from voxlung.mechanics.nonlinear import solve_nonlinear
 
     return solve_nonlinear(problem, pressure="follower", method=s.method,
-                           rtol=max(s.rtol, 1e-10))
+                           rtol=max(s.rtol, 1e-10), progress=progress)
 
 
 def enclosed_volume_change_ml(sol) -> float:
@@ -521,13 +521,29 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         t0 = time.perf_counter()
         say("forward model with E*")
         p1 = MechanicsProblem(grid, lungs, E_star, pleural_pressure=dp, **common)
-        sol1 = _solve_model(p1, kinematics, s, progress,
-                            x0=sol0.nodal_displacement * dp if kinematics == "linear" else None)
-        solver["forward_E_star"] = (sol1.info.as_dict() if kinematics == "linear"
-                                    else sol1.summary())
+        try:
+            sol1 = _solve_model(p1, kinematics, s, progress,
+                                x0=sol0.nodal_displacement * dp if kinematics == "linear"
+                                else None)
+            u_star = sol1.displacement
+            solver["forward_E_star"] = (sol1.info.as_dict() if kinematics == "linear"
+                                        else sol1.summary())
+        except NonlinearConvergenceError as exc:
+            # E* was fitted on the inverse's lattice, where the model has an equilibrium; on
+            # the CT lattice its finer soft spots may reach SVK's limit point (measured on the
+            # tiny phantom: load factor 0.85). Keep the chain's answer: the inverse lattice's
+            # solve with E*, carried to the CT lattice, and say so
+            say(f"the large-deformation model with E* has no equilibrium on the CT lattice "
+                f"({str(exc).split('. ')[0]}); using its solve on the inverse's lattice")
+            solc = _solve_model(dataclasses.replace(pc, E=estimate.E), kinematics, s, progress)
+            u_star = np.stack([coarse.prolong(solc.displacement[..., c], grid.shape, lungs)
+                               for c in range(3)], axis=-1)
+            solver["forward_E_star"] = {
+                **solc.summary(), "lattice": f"inverse ({spec.inverse_coarsen}x coarser)",
+                "why": "no equilibrium on the CT lattice: " + str(exc).split(". ")[0]}
         timings["forward_E_star"] = time.perf_counter() - t0
         E_mean = float(E_star[lungs].mean())
-        fields["model E*"] = sol1.displacement
+        fields["model E*"] = u_star
         if kinematics == "linear":  # homogeneous: u scales as 1/E exactly
             fields["model mean E* (homogeneous)"] = u_model * (E0 / E_mean)
         else:
