@@ -290,3 +290,46 @@ def test_scene_chooses_the_chest_wall_springs():
         assert (op.springs is not None) == (springs == "axis")
     with pytest.raises(SceneError, match="chest_wall_springs"):
         parse_scene({"constraints": {"chest_wall_springs": "tangent"}})
+
+
+def test_large_deformation_column_on_normal_springs():
+    """The St Venant–Kirchhoff solve keeps the normal springs (3 × 3 blocks, not diagonal
+    springs): the ν = 0 column under a dead top pressure p has one uniform stretch λ with
+    ``λ (λ² − 1)/2 · E = −p`` (nominal stress −p, no lateral strain) on a base that sinks by
+    p/k — ``u_z(z) = −p/k + (λ − 1) z``, exact at the nodes. Without the springs the column
+    has no vertical support and no equilibrium."""
+    from voxlung.mechanics.nonlinear import solve_nonlinear
+
+    L, E, k, p = 6, 800.0, 40.0, 100.0
+    grid, mask, base = _column(L)
+    prob = MechanicsProblem(grid, mask, E, nu=0.0, support_stiffness=k, support_faces=base,
+                            support_mode="normal", fixed_nodes=an.rollers("-x", "-y"),
+                            pressure=Pressure(p, on="+z"))
+    assert prob.discretise().operator.springs is None  # the blocks alone hold it
+    sol = solve_nonlinear(prob, rtol=1e-12)
+    lam = float(np.roots([E / 2, 0.0, -E / 2, p])[np.argmin(np.abs(np.roots(
+        [E / 2, 0.0, -E / 2, p]) - 1.0))].real)  # the root near 1 (λ ≈ 0.87)
+    z = np.arange(L + 1) * grid.spacing[2]
+    exact = -p / k + (lam - 1.0) * z
+    uz, spread = _nodal_z(sol)
+    assert np.max(np.abs(uz - exact)) <= 1e-8 * np.max(np.abs(exact))
+    assert spread <= 1e-8 * np.max(np.abs(exact))
+    assert abs(lam - 1.0 + p / E) > 0.01  # far from the linear stretch: the check has teeth
+    assert np.isclose(sol.support_force_total[2], p * 36e-6, rtol=1e-8)
+
+
+def test_inertial_operator_keeps_the_normal_springs(rng):
+    """Newmark's effective operator ``A + c M`` carries the normal spring blocks of ``A``."""
+    from voxlung.mechanics.dynamics import _effective
+
+    grid, mask, base = _column(4)
+    prob = MechanicsProblem(grid, mask, 800.0, nu=0.3, support_stiffness=40.0,
+                            support_faces=base, support_mode="normal",
+                            fixed_nodes=an.rollers("-x", "-y"))
+    op = prob.discretise().operator
+    assert op.spring_blocks is not None and op.springs is None
+    m3 = rng.uniform(1.0, 2.0, op.shape)
+    x = rng.normal(size=op.shape) * op.free
+    eff = _effective(op, m3, 0.7)
+    ref = op.apply(x) + 0.7 * m3 * x * op.free
+    assert np.abs(eff.apply(x) - ref).max() <= 1e-12 * np.abs(ref).max()

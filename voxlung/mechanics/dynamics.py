@@ -169,7 +169,7 @@ class DynamicSolution:
 def _effective(op: ElasticityOperator, m3: np.ndarray, c: float) -> ElasticityOperator:
     springs = c * m3 if op.springs is None else op.springs + c * m3
     return ElasticityOperator(op.E, op.spacing, op.nu, fixed=op.fixed, springs=springs,
-                              integration=op.integration)
+                              integration=op.integration, spring_blocks=op.spring_blocks)
 
 
 def fundamental_frequency(system: DiscreteSystem, m3: np.ndarray, *, method: str = "gmg",

@@ -125,6 +125,9 @@ class SVKOperator:
         self.E = linear.E
         self.free = linear.free
         self.springs = linear.springs
+        #: the chest-wall springs, diagonal and 3 × 3 blocks (``S u``, linear in u): the
+        #: normal springs of ``support_mode="normal"`` are blocks, not ``springs``
+        self.has_springs = linear.has_springs
         self.shape = linear.shape
         self.engine = engine
         lam1, mu1 = lame(1.0, linear.nu)
@@ -156,8 +159,8 @@ class SVKOperator:
             if out is None:
                 out = np.empty(self.shape)
             self._run(_k.svk_force, u, *args, out)
-        if self.springs is not None:
-            out += self.springs * u
+        if self.has_springs:
+            out += self.linear.spring_force(u)
         return out
 
     def tangent(self, u: np.ndarray, du: np.ndarray, out: np.ndarray | None = None
@@ -176,8 +179,8 @@ class SVKOperator:
             if out is None:
                 out = np.empty(self.shape)
             self._run(_k.svk_tangent, u, du, *args, out)
-        if self.springs is not None:
-            out += self.springs * du
+        if self.has_springs:
+            out += self.linear.spring_force(du)
         return out
 
     def energy(self, u: np.ndarray) -> float:
@@ -188,8 +191,8 @@ class SVKOperator:
             w = _k.svk_energy_ref(u, *args)
         else:
             w = float(self._run(_k.svk_energy, u, *args))
-        if self.springs is not None:
-            w += 0.5 * float(np.vdot(u, self.springs * u))
+        if self.has_springs:
+            w += 0.5 * float(np.vdot(u, self.linear.spring_force(u)))
         return w
 
 
@@ -655,9 +658,9 @@ def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: _Newton, x, t, ste
     units, grid = sys_.units, sys_.grid
     reactions_n = grid.vector_to_world(units.force_to_newton(reactions))
     support = np.zeros(3)
-    if op.springs is not None:
+    if op.has_springs:
         support = grid.vector_to_world(units.force_to_newton(
-            -(op.springs * u)).reshape(-1, 3).sum(0))
+            -op.spring_force(u)).reshape(-1, 3).sum(0))
     fields = {f_.name: getattr(base, f_.name) for f_ in dataclasses.fields(StaticSolution)}
     fields.update(reactions=reactions_n, support_force_total=support,
                   applied_load_total=t * base.applied_load_total)
