@@ -158,6 +158,12 @@ POPI_EFFECT_SETS = {
 #: times for the effect costs (6 mm: ~26 k voxels) — every effect on the full lattice takes
 #: hours on the shared 2-core machine
 POPI_COARSEN = 3
+#: wall-clock cap (s) on the load-stepped SVK solves of a set with nonlinear geometry
+#: (:func:`voxlung.mechanics.nonlinear.time_limit`): on the POPI lungs the St Venant–Kirchhoff
+#: cycle meets its compressive limit point once gravity is fully on (linear strains down to
+#: −0.54 at 6 mm; SVK's uniaxial limit is a stretch of 1/√3, strain −0.42) and would cut its
+#: load steps back for hours; the cap stops it with the named error and the rate reached
+POPI_TIME_LIMIT_S = 600.0
 TRANSIENT = ("poroelastic", "nonlinear_geometry", "inertia")
 
 
@@ -183,8 +189,28 @@ def _effect_counts(res) -> dict:
     return out
 
 
+def _stopped_counts(exc) -> dict:
+    """What a capped or failed large-deformation run reached (from its error)."""
+    out = {}
+    last = getattr(exc, "last_converged", None)
+    if last is not None and hasattr(last, "summary"):  # a NonlinearSequence
+        n = last.summary()
+        out.update(output_times_reached=n["states"], sequence_s=n["elapsed_s"],
+                   newton_iterations_reached=n["newton_iterations"],
+                   cg_iterations_reached=n["cg_iterations"], cut_backs_reached=n["cut_backs"])
+        if n["states"] > 1:  # the first output time is the unloaded state
+            out["s_per_output_time_reached"] = n["elapsed_s"] / (n["states"] - 1)
+    att = getattr(exc, "attempts", ())
+    if att:
+        out.update(failed_segment_attempts=len(att),
+                   failed_segment_newton_iterations=int(sum(a.newton_iterations for a in att)),
+                   failed_segment_cg_iterations=int(sum(sum(a.cg_iterations) for a in att)),
+                   failed_segment_load_factor=float(exc.load_factor))
+    return out
+
+
 def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
-                 on_row=None) -> dict:
+                 on_row=None, time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     """Cost of each transient effect against the linear drained cycle of the same scene.
 
     Every set switches the transient effects (poroelasticity, nonlinear geometry, inertia)
@@ -192,12 +218,17 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
     process (ratios within one run). A set that stops with a voxlung error is recorded with
     the error instead of a time. ``on_row(name, row)`` is called after each set (partial
     results survive a run cut short). Output every ``dt_s`` = 0.5 s: 11 outputs over the
-    5-s breath, within the poroelastic rule (≤ period/8).
+    5-s breath, within the poroelastic rule (≤ period/8). A set with nonlinear geometry runs
+    under :func:`~voxlung.mechanics.nonlinear.time_limit` ``(time_limit_s)`` (None: no cap);
+    one that stops there records the error, the output times reached and the seconds per
+    output time.
     """
+    import contextlib
     import dataclasses
     import warnings
 
     from voxlung.errors import VoxlungError
+    from voxlung.mechanics.nonlinear import time_limit
     from voxlung.pipeline import solve_cycle
 
     say = say or (lambda s: None)
@@ -208,14 +239,18 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
         eff = {e: bool(on.get(e, False)) for e in TRANSIENT}
         sc = sc0.with_effects(**eff)
         say(f"effect set {name!r}")
+        cap = time_limit(time_limit_s) if eff["nonlinear_geometry"] and time_limit_s \
+            else contextlib.nullcontext()
         t0 = time.perf_counter()
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), cap:
                 warnings.simplefilter("ignore")
                 res = solve_cycle(sc, model)
         except VoxlungError as exc:
             rows[name] = {"error": f"{type(exc).__name__}: {exc}",
-                          "wall_s": time.perf_counter() - t0}
+                          "wall_s": time.perf_counter() - t0, **_stopped_counts(exc)}
+            if eff["nonlinear_geometry"] and time_limit_s:
+                rows[name]["time_limit_s"] = time_limit_s
             if on_row is not None:
                 on_row(name, rows[name])
             continue
@@ -229,7 +264,8 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
     for r in rows.values():
         if base and "error" not in r:
             r["ratio_to_linear_drained"] = r["wall_s"] / base
-    return {"dt_s": dt_s, "output_times": len(sc0.time.times()), "sets": rows}
+    return {"dt_s": dt_s, "output_times": len(sc0.time.times()), "time_limit_s": time_limit_s,
+            "sets": rows}
 
 
 def _warm_effect_paths() -> None:
@@ -280,7 +316,8 @@ def coarsen_model(model, factor: int):
                                truth_displacement=None, truth_E=None, truth_density=None)
 
 
-def popi_case(say=None, coarsen: int = POPI_COARSEN) -> dict:
+def popi_case(say=None, coarsen: int = POPI_COARSEN,
+              time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     """:func:`effect_costs` on the POPI lungs (``scenes/popi_ct.toml``, segmented on the
     2-mm CT, coarsened ``coarsen`` times), or why skipped."""
     from voxlung.datasets import popi_ct
@@ -311,7 +348,7 @@ def popi_case(say=None, coarsen: int = POPI_COARSEN) -> dict:
     def on_row(name, row):
         say(f"{name}: " + json.dumps(row, default=float))
 
-    out.update(effect_costs(scene, model, say=say, on_row=on_row))
+    out.update(effect_costs(scene, model, say=say, on_row=on_row, time_limit_s=time_limit_s))
     return out
 
 
@@ -326,18 +363,21 @@ def print_effect_costs(r: dict) -> None:
     for name, x in r["sets"].items():
         its = {k: x[k] for k in ("pattern_cg_iterations", "fixed_stress_iterations_mean",
                                  "mech_cg_iterations", "newton_iterations", "cg_iterations",
-                                 "cg_iterations_total") if k in x}
+                                 "cg_iterations_total", "output_times_reached",
+                                 "s_per_output_time_reached", "newton_iterations_reached",
+                                 "failed_segment_newton_iterations") if k in x}
         rows.append({"set": name, "wall_s": x["wall_s"],
-                     "ratio": x.get("ratio_to_linear_drained", x.get("error", "")),
+                     "ratio": x.get("ratio_to_linear_drained", x.get("error", "")[:90]),
                      "solves/its": ", ".join(f"{k}={v:g}" for k, v in its.items())})
     print_table(rows, ["set", "wall_s", "ratio", "solves/its"])
 
 
 def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
-                  only_popi: bool = False, popi_coarsen: int = POPI_COARSEN) -> dict:
+                  only_popi: bool = False, popi_coarsen: int = POPI_COARSEN,
+                  popi_time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     if only_popi:
         res = popi_case(say=lambda s: print(f"[bench poro] {s}", flush=True),
-                        coarsen=popi_coarsen)
+                        coarsen=popi_coarsen, time_limit_s=popi_time_limit_s)
         doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "machine": machine_info(), "quick": False,
                "results": {"note": "loaded shared 2-core machine; ratios are within this run",
@@ -357,7 +397,7 @@ def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
     results = {"note": "loaded shared 2-core machine; ratios are within this run",
                "coupling": coupling, "dt_accuracy": acc, "cost_vs_drained": cost}
     if popi:
-        results["popi"] = popi_case(coarsen=popi_coarsen)
+        results["popi"] = popi_case(coarsen=popi_coarsen, time_limit_s=popi_time_limit_s)
     results["peak_rss_mb"] = peak_rss_mb()
     doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "machine": machine_info(), "quick": bool(quick), "results": results}
@@ -388,9 +428,12 @@ def main(argv=None) -> int:
     ap.add_argument("--popi-coarsen", type=int, default=POPI_COARSEN,
                     help=f"coarsen the 2-mm POPI lattice this many times (default "
                          f"{POPI_COARSEN}: 6 mm)")
+    ap.add_argument("--popi-time-limit", type=float, default=POPI_TIME_LIMIT_S,
+                    help=f"cap (s) on the SVK solves of a POPI set with nonlinear geometry "
+                         f"(default {POPI_TIME_LIMIT_S:g}; 0: none)")
     a = ap.parse_args(argv)
     run_benchmark(a.json, quick=a.quick, popi=a.popi, only_popi=a.only_popi,
-                  popi_coarsen=a.popi_coarsen)
+                  popi_coarsen=a.popi_coarsen, popi_time_limit_s=a.popi_time_limit or None)
     return 0
 
 

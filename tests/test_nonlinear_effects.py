@@ -126,6 +126,30 @@ def test_sequence_equals_each_state_solved_from_rest():
     assert np.abs(seq.nodal_displacement[0]).max() == 0.0
 
 
+def test_time_limit_stops_a_sequence_with_the_named_error_and_the_states_reached():
+    from voxlung.errors import NonlinearConvergenceError
+    from voxlung.mechanics.nonlinear import time_limit
+
+    pressure = _block(pressure=Pressure(1.0, on="+z"))
+    systems = {"p": pressure.discretise()}
+    fac = {"p": np.array([0.0, -40.0, -80.0])}
+    free = solve_nonlinear_sequence(systems, fac, rtol=1e-10)
+    with time_limit(600.0):  # a limit that does not bind changes nothing
+        capped = solve_nonlinear_sequence(systems, fac, rtol=1e-10)
+    assert np.array_equal(capped.nodal_displacement, free.nodal_displacement)
+    with pytest.raises(NonlinearConvergenceError, match="time limit of 1e-09 s") as exc:
+        with time_limit(1e-9):
+            solve_nonlinear_sequence(systems, fac, rtol=1e-10)
+    assert exc.value.last_converged.nodal_displacement.shape[0] == 0
+    with pytest.raises(NonlinearConvergenceError, match="time limit"):
+        with time_limit(1e-9):
+            solve_nonlinear(_block(pressure=Pressure(-40.0, on="+z")))
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(InputError, match="time_limit"):
+            with time_limit(bad):
+                pass
+
+
 def test_sequence_with_a_follower_pressure_matches_the_closed_form():
     """Hydrostatic box (see test_nonlinear): a follower pressure p gives F = λI with
     (3K/2)(λ² − 1)/λ = −p at every state of the sequence, inflation and compression alike."""

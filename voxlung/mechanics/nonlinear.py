@@ -47,10 +47,12 @@ named error, never a wrong answer. Lung strains of a breath (≲ 20 %) are far f
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numba
@@ -66,7 +68,7 @@ from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
 
 __all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
-           "NonlinearSequence", "solve_nonlinear_sequence"]
+           "NonlinearSequence", "solve_nonlinear_sequence", "time_limit"]
 
 
 # ============================================================================ closed form
@@ -600,6 +602,36 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     return _solution(sys_, svk, newton, x, t, steps, attempts, t0)
 
 
+#: (deadline on time.perf_counter(), seconds) of the innermost :func:`time_limit`, or None
+_DEADLINE: contextvars.ContextVar = contextvars.ContextVar("voxlung_svk_deadline", default=None)
+
+
+@contextlib.contextmanager
+def time_limit(seconds: float) -> Iterator[None]:
+    """A wall-clock cap on every load-stepped SVK solve inside the block.
+
+    :func:`solve_nonlinear`, :func:`solve_nonlinear_sequence` and the large-deformation
+    mechanics of :mod:`voxlung.mechanics.poro` check it before each load-step attempt and stop
+    with :class:`~voxlung.errors.NonlinearConvergenceError` ("the time limit of … s ran out",
+    the states reached in ``.last_converged`` where the solver keeps them) once ``seconds``
+    have passed since the block was entered. For benchmarks and batch runs: a scene beyond
+    the material's range (St Venant–Kirchhoff near its compressive limit point, where every
+    step is cut back) stops with a named reason and a rate instead of running for hours.
+    Nested blocks: the earlier deadline holds.
+    """
+    if not (isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
+            and seconds > 0 and math.isfinite(seconds)):
+        raise InputError(f"time_limit needs a finite number of seconds > 0, got {seconds!r}")
+    now = time.perf_counter()
+    outer = _DEADLINE.get()
+    new = (now + float(seconds), float(seconds))
+    token = _DEADLINE.set(new if outer is None or new[0] < outer[0] else outer)
+    try:
+        yield
+    finally:
+        _DEADLINE.reset(token)
+
+
 def _follow(newton: _Newton, x, *, auto, dt, min_step, max_steps, steps, attempts,
             callback=None):
     """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
@@ -607,10 +639,14 @@ def _follow(newton: _Newton, x, *, auto, dt, min_step, max_steps, steps, attempt
     Returns ``(x, t, why)``: the last converged state and ``why`` = "" on success, else the
     reason the run stops (``x`` at ``t`` < 1 then)."""
     t = 0.0
+    deadline = _DEADLINE.get()
     while t < 1.0 - 1e-12:
         dt = min(dt, 1.0 - t)
         if len(attempts) >= max_steps:
             return x, t, f"reached max_steps={max_steps} attempts at load factor {t:.4g}"
+        if deadline is not None and time.perf_counter() >= deadline[0]:
+            return x, t, (f"the time limit of {deadline[1]:g} s (time_limit) ran out at load "
+                          f"factor {t:.4g} after {len(attempts)} attempts")
         t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
         x_new, rec = newton.solve(x, t_new, dt)
         attempts.append(rec)
