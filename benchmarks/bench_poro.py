@@ -193,19 +193,24 @@ def _stopped_counts(exc) -> dict:
     """What a capped or failed large-deformation run reached (from its error)."""
     out = {}
     last = getattr(exc, "last_converged", None)
-    if last is not None and hasattr(last, "summary"):  # a NonlinearSequence
-        n = last.summary()
-        out.update(output_times_reached=n["states"], sequence_s=n["elapsed_s"],
-                   newton_iterations_reached=n["newton_iterations"],
-                   cg_iterations_reached=n["cg_iterations"], cut_backs_reached=n["cut_backs"])
-        if n["states"] > 1:  # the first output time is the unloaded state
-            out["s_per_output_time_reached"] = n["elapsed_s"] / (n["states"] - 1)
+    if last is not None and hasattr(last, "nodal_displacement") and hasattr(last, "summary"):
+        k = int(last.nodal_displacement.shape[0])  # a NonlinearSequence: states 0 … k−1
+        done = [a for per in last.attempts[:k] for a in per]
+        secs = float(sum(a.elapsed_s for a in done))
+        out.update(output_times_reached=k, sequence_s=last.elapsed_s,
+                   newton_iterations_reached=int(sum(a.newton_iterations for a in done)),
+                   cg_iterations_reached=int(sum(sum(a.cg_iterations) for a in done)),
+                   cut_backs_reached=int(sum(not a.converged for a in done)),
+                   newton_s_reached=secs)
+        if k > 1:  # the first output time is the unloaded state
+            out["s_per_output_time_reached"] = secs / (k - 1)
     att = getattr(exc, "attempts", ())
     if att:
         out.update(failed_segment_attempts=len(att),
                    failed_segment_newton_iterations=int(sum(a.newton_iterations for a in att)),
                    failed_segment_cg_iterations=int(sum(sum(a.cg_iterations) for a in att)),
-                   failed_segment_load_factor=float(exc.load_factor))
+                   failed_segment_load_factor=float(exc.load_factor),
+                   failed_segment_s=float(sum(a.elapsed_s for a in att)))
     return out
 
 

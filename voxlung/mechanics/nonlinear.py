@@ -321,6 +321,8 @@ class NewtonStep:
     converged : bool
     reason : str
         Why a step failed ("" when it converged).
+    elapsed_s : float
+        Wall-clock seconds of the attempt (set by the load stepping; 0 when not timed).
     """
 
     load_factor: float
@@ -330,6 +332,7 @@ class NewtonStep:
     line_search: list = field(default_factory=list)
     converged: bool = False
     reason: str = ""
+    elapsed_s: float = 0.0
 
     @property
     def newton_iterations(self) -> int:
@@ -614,9 +617,11 @@ def time_limit(seconds: float) -> Iterator[None]:
     mechanics of :mod:`voxlung.mechanics.poro` check it before each load-step attempt and stop
     with :class:`~voxlung.errors.NonlinearConvergenceError` ("the time limit of … s ran out",
     the states reached in ``.last_converged`` where the solver keeps them) once ``seconds``
-    have passed since the block was entered. For benchmarks and batch runs: a scene beyond
-    the material's range (St Venant–Kirchhoff near its compressive limit point, where every
-    step is cut back) stops with a named reason and a rate instead of running for hours.
+    have passed since the block was entered; an attempt under way when the time runs out
+    finishes first (at most ``max_newton`` Newton iterations of ``cg_maxiter`` CG each).
+    For benchmarks and batch runs: a scene beyond the material's range (St Venant–Kirchhoff
+    near its compressive limit point, where every step is cut back) stops with a named
+    reason and a rate instead of running for hours.
     Nested blocks: the earlier deadline holds.
     """
     if not (isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
@@ -648,7 +653,9 @@ def _follow(newton: _Newton, x, *, auto, dt, min_step, max_steps, steps, attempt
             return x, t, (f"the time limit of {deadline[1]:g} s (time_limit) ran out at load "
                           f"factor {t:.4g} after {len(attempts)} attempts")
         t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
+        t_att = time.perf_counter()
         x_new, rec = newton.solve(x, t_new, dt)
+        rec = dataclasses.replace(rec, elapsed_s=time.perf_counter() - t_att)
         attempts.append(rec)
         if rec.converged:
             x, t = x_new, t_new
