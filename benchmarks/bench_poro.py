@@ -22,11 +22,46 @@ Three parts, in one process so that every ratio is between measurements of the s
   poroelastic + nonlinear together (one timed run
   each after an untimed warm-up of every path on the toy lungs; output every 0.5 s over the
   5-s breath, a step the poroelastic rule accepts; each set's row is printed as it ends).
-  Skipped, with the reason, when the data is not on the machine (``VOXLUNG_DATA``).
+  Skipped, with the reason, when the data is not on the machine (``VOXLUNG_DATA``). A set
+  with nonlinear geometry runs under a wall-clock cap (``--popi-time-limit``, default
+  :data:`POPI_TIME_LIMIT_S` = 600 s, :func:`voxlung.mechanics.nonlinear.time_limit`) and,
+  when it stops there, records the named error, the output times reached and their rate.
+
+  Measured 2026-12-19, coarsen 3 (6 mm: 25 987 lung voxels, 88 329 DOF), 11 output times,
+  one run, loaded shared 2-core machine (ratios within the run)::
+
+      set                               wall s   ratio   iterations
+      linear drained                      15.1    1.0    2 pattern solves, 31 CG
+      poroelastic                          128    8.5    11 steps, fixed-stress 4.6 mean
+                                                         (max 5), 209 mechanics CG
+      nonlinear_geometry             stopped at the 600-s cap (658 s): output time 1 in
+                                     8 Newton / 199 CG (≈ 100 s, 0.5 s per CG iteration);
+                                     output time 2 (gravity 0.5 → 1, −13 → −46 Pa) reached
+                                     load factor 0.19 after 6 attempts (4 cut-backs, 22
+                                     Newton, 1066 CG, ≈ 540 s)
+      poroelastic + nonlinear_geometry  stopped at the cap (610 s) at t = 1 s (gravity full)
+                                     at load factor 0.125 after 5 attempts (17 Newton,
+                                     725 CG)
+      inertia                             1050   69.7    330 Newmark steps per pattern (33 per
+                                                         output interval: 1 % period error at
+                                                         f₁ = 3.6 Hz), 3396 CG; 4.6 mm at most
+                                                         from the quasi-static cycle
+
+  Why the large-deformation sets stop: the St Venant–Kirchhoff lung meets its compressive
+  limit point once gravity is fully on. The linear strains of that output time reach −0.54
+  (1 % of the voxels below −0.21; SVK's uniaxial nominal stress peaks at strain −0.42),
+  the tangent turns indefinite (CG on it breaks down at the first Newton iteration of the
+  full and the half step), the line search shrinks to 1/8…1/128 and every step is cut back
+  — hours without the cap. Before 17dab4f the SVK operator also dropped the chest-wall
+  normal springs (the lung held by apex and hilum alone): output time 1 failed twice in
+  7 min (first Newton step 119 mm median, 2.8 m max; line search at 1/32 for 12 Newton
+  iterations) and the run was stopped after 36 min.
 
     python benchmarks/bench_poro.py --json poro.json          # the toy lungs at 5 mm (minutes)
     python benchmarks/bench_poro.py --json poro.json --quick  # small sizes (≤ 1 min smoke run)
-    python benchmarks/bench_poro.py --json popi.json --popi --only-popi   # POPI (~10–20 min)
+    python benchmarks/bench_poro.py --json popi.json --popi --only-popi   # POPI (~45 min)
+    VOXLUNG_DATA=<data folder> nice -n 5 env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE \
+        python benchmarks/bench_poro.py --json popi.json --only-popi      # the run above
 """
 
 from __future__ import annotations
