@@ -35,10 +35,11 @@ Three parts, in one process so that every ratio is between measurements of the s
       poroelastic                          128    8.5    11 steps, fixed-stress 4.6 mean
                                                          (max 5), 209 mechanics CG
       nonlinear_geometry             stopped at the 600-s cap (658 s): output time 1 in
-                                     8 Newton / 199 CG (≈ 100 s, 0.5 s per CG iteration);
-                                     output time 2 (gravity 0.5 → 1, −13 → −46 Pa) reached
-                                     load factor 0.19 after 6 attempts (4 cut-backs, 22
-                                     Newton, 1066 CG, ≈ 540 s)
+                                     8 Newton / 199 CG (104 s in a rerun beside a 15.4-s
+                                     linear cycle: 6.8× the whole linear cycle per output
+                                     time); output time 2 (gravity 0.5 → 1, −13 → −46 Pa)
+                                     reached load factor 0.19 after 6 attempts (4
+                                     cut-backs, 22 Newton, 1066 CG, ≈ 540 s)
       poroelastic + nonlinear_geometry  stopped at the cap (610 s) at t = 1 s (gravity full)
                                      at load factor 0.125 after 5 attempts (17 Newton,
                                      725 CG)
