@@ -324,10 +324,15 @@ def _warm_effect_paths() -> None:
 
 def coarsen_model(model, factor: int):
     """The model on a ``factor``-times coarser lattice: lungs by majority of the fine voxels,
-    left/right by the larger share, apex and hilum where any fine voxel is (inside the
-    coarse lungs), CT (HU) block-averaged over the lung voxels (E and density follow from it
-    through the scene's material rule), landmarks dropped."""
+    less the face-connected islands under 1 % of them (at 8 and 10 mm the majority vote
+    leaves single voxels that touch the lungs by an edge or a corner at most: unsupported,
+    the solve stops with SingularSystemError; the 6-mm POPI lungs have none), left/right by
+    the larger share, apex and hilum where any fine voxel is (inside the coarse lungs), CT
+    (HU) block-averaged over the lung voxels (E and density follow from it through the
+    scene's material rule), landmarks dropped."""
     import dataclasses
+
+    from scipy import ndimage
 
     from voxlung.chain import _blocks
 
@@ -341,6 +346,12 @@ def coarsen_model(model, factor: int):
 
     lung_frac = mean(model.lungs)
     lungs = lung_frac >= 0.5
+    lab, n = ndimage.label(lungs)  # face connectivity
+    if n > 1:
+        size = np.bincount(lab.ravel())
+        keep = size >= 0.01 * lungs.sum()
+        keep[0] = False
+        lungs = keep[lab]
     left = lungs & (mean(model.masks["lung_left"]) >= mean(model.masks["lung_right"]))
     masks = {"lungs": lungs, "lung_left": left, "lung_right": lungs & ~left}
     for name in ("apex", "hilum"):

@@ -6,6 +6,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
+
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_poro.py"
 
 
@@ -63,3 +65,21 @@ def test_coarsened_model_keeps_the_lungs_and_the_hilum():
         m = coarse.masks[name]
         assert m.any() and not (m & ~coarse.lungs).any()
     assert not (coarse.masks["lung_left"] & coarse.masks["lung_right"]).any()
+
+
+def test_coarsening_drops_islands_of_single_voxels():
+    """A fine voxel cluster that the majority vote turns into a lone coarse voxel (touching
+    the lungs by a corner at most) is dropped; the lungs themselves stay."""
+    import dataclasses
+
+    from voxlung.pipeline import ellipsoid_lungs
+
+    fine = ellipsoid_lungs((24, 20, 28), (5.0, 5.0, 5.0))
+    ref = _load().coarsen_model(fine, 3)
+    lungs = fine.lungs.copy()
+    lungs[:3, :3, :3] = True  # one coarse block of lung, alone in a corner of the grid
+    assert not ref.lungs[0, 0, 0]
+    masks = dict(fine.masks, lungs=lungs, lung_left=fine.masks["lung_left"] | lungs & ~fine.lungs)
+    coarse = _load().coarsen_model(dataclasses.replace(fine, masks=masks), 3)
+    assert not coarse.lungs[0, 0, 0]
+    assert np.array_equal(coarse.lungs, ref.lungs)
