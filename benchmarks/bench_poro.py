@@ -53,7 +53,10 @@ Three parts, in one process so that every ratio is between measurements of the s
   (1 % of the voxels below −0.21; SVK's uniaxial nominal stress peaks at strain −0.42),
   the tangent turns indefinite (CG on it breaks down at the first Newton iteration of the
   full and the half step), the line search shrinks to 1/8…1/128 and every step is cut back
-  — hours without the cap. Before 17dab4f the SVK operator also dropped the chest-wall
+  — hours without the cap. The same at 8 mm (``--popi-coarsen 4``, 11 017 voxels, cap
+  240 s, same load): output time 1 in 10 Newton / 255 CG (83 s beside a 20-s linear
+  cycle), output time 2 at load factor 0.125 after 4 attempts — the limit point is the
+  material's, not the lattice's. Before 17dab4f the SVK operator also dropped the chest-wall
   normal springs (the lung held by apex and hilum alone): output time 1 failed twice in
   7 min (first Newton step 119 mm median, 2.8 m max; line search at 1/32 for 12 Newton
   iterations) and the run was stopped after 36 min.
