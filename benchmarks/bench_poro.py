@@ -22,11 +22,50 @@ Three parts, in one process so that every ratio is between measurements of the s
   poroelastic + nonlinear together (one timed run
   each after an untimed warm-up of every path on the toy lungs; output every 0.5 s over the
   5-s breath, a step the poroelastic rule accepts; each set's row is printed as it ends).
-  Skipped, with the reason, when the data is not on the machine (``VOXLUNG_DATA``).
+  Skipped, with the reason, when the data is not on the machine (``VOXLUNG_DATA``). A set
+  with nonlinear geometry runs under a wall-clock cap (``--popi-time-limit``, default
+  :data:`POPI_TIME_LIMIT_S` = 600 s, :func:`voxlung.mechanics.nonlinear.time_limit`) and,
+  when it stops there, records the named error, the output times reached and their rate.
+
+  Measured 2026-12-19, coarsen 3 (6 mm: 25 987 lung voxels, 88 329 DOF), 11 output times,
+  one run, loaded shared 2-core machine (ratios within the run)::
+
+      set                               wall s   ratio   iterations
+      linear drained                      15.1    1.0    2 pattern solves, 31 CG
+      poroelastic                          128    8.5    11 steps, fixed-stress 4.6 mean
+                                                         (max 5), 209 mechanics CG
+      nonlinear_geometry             stopped at the 600-s cap (658 s): output time 1 in
+                                     8 Newton / 199 CG (104 s in a rerun beside a 15.4-s
+                                     linear cycle: 6.8× the whole linear cycle per output
+                                     time); output time 2 (gravity 0.5 → 1, −13 → −46 Pa)
+                                     reached load factor 0.19 after 6 attempts (4
+                                     cut-backs, 22 Newton, 1066 CG, ≈ 540 s)
+      poroelastic + nonlinear_geometry  stopped at the cap (610 s) at t = 1 s (gravity full)
+                                     at load factor 0.125 after 5 attempts (17 Newton,
+                                     725 CG)
+      inertia                             1050   69.7    330 Newmark steps per pattern (33 per
+                                                         output interval: 1 % period error at
+                                                         f₁ = 3.6 Hz), 3396 CG; 4.6 mm at most
+                                                         from the quasi-static cycle
+
+  Why the large-deformation sets stop: the St Venant–Kirchhoff lung meets its compressive
+  limit point once gravity is fully on. The linear strains of that output time reach −0.54
+  (1 % of the voxels below −0.21; SVK's uniaxial nominal stress peaks at strain −0.42),
+  the tangent turns indefinite (CG on it breaks down at the first Newton iteration of the
+  full and the half step), the line search shrinks to 1/8…1/128 and every step is cut back
+  — hours without the cap. The same at 8 mm (``--popi-coarsen 4``, 11 017 voxels, cap
+  240 s, same load): output time 1 in 10 Newton / 255 CG (83 s beside a 20-s linear
+  cycle), output time 2 at load factor 0.125 after 4 attempts — the limit point is the
+  material's, not the lattice's. Before 17dab4f the SVK operator also dropped the chest-wall
+  normal springs (the lung held by apex and hilum alone): output time 1 failed twice in
+  7 min (first Newton step 119 mm median, 2.8 m max; line search at 1/32 for 12 Newton
+  iterations) and the run was stopped after 36 min.
 
     python benchmarks/bench_poro.py --json poro.json          # the toy lungs at 5 mm (minutes)
     python benchmarks/bench_poro.py --json poro.json --quick  # small sizes (≤ 1 min smoke run)
-    python benchmarks/bench_poro.py --json popi.json --popi --only-popi   # POPI (~10–20 min)
+    python benchmarks/bench_poro.py --json popi.json --popi --only-popi   # POPI (~45 min)
+    VOXLUNG_DATA=<data folder> nice -n 5 env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE \
+        python benchmarks/bench_poro.py --json popi.json --only-popi      # the run above
 """
 
 from __future__ import annotations
@@ -158,6 +197,12 @@ POPI_EFFECT_SETS = {
 #: times for the effect costs (6 mm: ~26 k voxels) — every effect on the full lattice takes
 #: hours on the shared 2-core machine
 POPI_COARSEN = 3
+#: wall-clock cap (s) on the load-stepped SVK solves of a set with nonlinear geometry
+#: (:func:`voxlung.mechanics.nonlinear.time_limit`): on the POPI lungs the St Venant–Kirchhoff
+#: cycle meets its compressive limit point once gravity is fully on (linear strains down to
+#: −0.54 at 6 mm; SVK's uniaxial limit is a stretch of 1/√3, strain −0.42) and would cut its
+#: load steps back for hours; the cap stops it with the named error and the rate reached
+POPI_TIME_LIMIT_S = 600.0
 TRANSIENT = ("poroelastic", "nonlinear_geometry", "inertia")
 
 
@@ -183,8 +228,33 @@ def _effect_counts(res) -> dict:
     return out
 
 
+def _stopped_counts(exc) -> dict:
+    """What a capped or failed large-deformation run reached (from its error)."""
+    out = {}
+    last = getattr(exc, "last_converged", None)
+    if last is not None and hasattr(last, "nodal_displacement") and hasattr(last, "summary"):
+        k = int(last.nodal_displacement.shape[0])  # a NonlinearSequence: states 0 … k−1
+        done = [a for per in last.attempts[:k] for a in per]
+        secs = float(sum(a.elapsed_s for a in done))
+        out.update(output_times_reached=k, sequence_s=last.elapsed_s,
+                   newton_iterations_reached=int(sum(a.newton_iterations for a in done)),
+                   cg_iterations_reached=int(sum(sum(a.cg_iterations) for a in done)),
+                   cut_backs_reached=int(sum(not a.converged for a in done)),
+                   newton_s_reached=secs)
+        if k > 1:  # the first output time is the unloaded state
+            out["s_per_output_time_reached"] = secs / (k - 1)
+    att = getattr(exc, "attempts", ())
+    if att:
+        out.update(failed_segment_attempts=len(att),
+                   failed_segment_newton_iterations=int(sum(a.newton_iterations for a in att)),
+                   failed_segment_cg_iterations=int(sum(sum(a.cg_iterations) for a in att)),
+                   failed_segment_load_factor=float(exc.load_factor),
+                   failed_segment_s=float(sum(a.elapsed_s for a in att)))
+    return out
+
+
 def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
-                 on_row=None) -> dict:
+                 on_row=None, time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     """Cost of each transient effect against the linear drained cycle of the same scene.
 
     Every set switches the transient effects (poroelasticity, nonlinear geometry, inertia)
@@ -192,12 +262,17 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
     process (ratios within one run). A set that stops with a voxlung error is recorded with
     the error instead of a time. ``on_row(name, row)`` is called after each set (partial
     results survive a run cut short). Output every ``dt_s`` = 0.5 s: 11 outputs over the
-    5-s breath, within the poroelastic rule (≤ period/8).
+    5-s breath, within the poroelastic rule (≤ period/8). A set with nonlinear geometry runs
+    under :func:`~voxlung.mechanics.nonlinear.time_limit` ``(time_limit_s)`` (None: no cap);
+    one that stops there records the error, the output times reached and the seconds per
+    output time.
     """
+    import contextlib
     import dataclasses
     import warnings
 
     from voxlung.errors import VoxlungError
+    from voxlung.mechanics.nonlinear import time_limit
     from voxlung.pipeline import solve_cycle
 
     say = say or (lambda s: None)
@@ -208,14 +283,18 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
         eff = {e: bool(on.get(e, False)) for e in TRANSIENT}
         sc = sc0.with_effects(**eff)
         say(f"effect set {name!r}")
+        cap = time_limit(time_limit_s) if eff["nonlinear_geometry"] and time_limit_s \
+            else contextlib.nullcontext()
         t0 = time.perf_counter()
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), cap:
                 warnings.simplefilter("ignore")
                 res = solve_cycle(sc, model)
         except VoxlungError as exc:
             rows[name] = {"error": f"{type(exc).__name__}: {exc}",
-                          "wall_s": time.perf_counter() - t0}
+                          "wall_s": time.perf_counter() - t0, **_stopped_counts(exc)}
+            if eff["nonlinear_geometry"] and time_limit_s:
+                rows[name]["time_limit_s"] = time_limit_s
             if on_row is not None:
                 on_row(name, rows[name])
             continue
@@ -229,7 +308,8 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
     for r in rows.values():
         if base and "error" not in r:
             r["ratio_to_linear_drained"] = r["wall_s"] / base
-    return {"dt_s": dt_s, "output_times": len(sc0.time.times()), "sets": rows}
+    return {"dt_s": dt_s, "output_times": len(sc0.time.times()), "time_limit_s": time_limit_s,
+            "sets": rows}
 
 
 def _warm_effect_paths() -> None:
@@ -247,10 +327,15 @@ def _warm_effect_paths() -> None:
 
 def coarsen_model(model, factor: int):
     """The model on a ``factor``-times coarser lattice: lungs by majority of the fine voxels,
-    left/right by the larger share, apex and hilum where any fine voxel is (inside the
-    coarse lungs), CT (HU) block-averaged over the lung voxels (E and density follow from it
-    through the scene's material rule), landmarks dropped."""
+    less the face-connected islands under 1 % of them (at 8 and 10 mm the majority vote
+    leaves single voxels that touch the lungs by an edge or a corner at most: unsupported,
+    the solve stops with SingularSystemError; the 6-mm POPI lungs have none), left/right by
+    the larger share, apex and hilum where any fine voxel is (inside the coarse lungs), CT
+    (HU) block-averaged over the lung voxels (E and density follow from it through the
+    scene's material rule), landmarks dropped."""
     import dataclasses
+
+    from scipy import ndimage
 
     from voxlung.chain import _blocks
 
@@ -264,6 +349,12 @@ def coarsen_model(model, factor: int):
 
     lung_frac = mean(model.lungs)
     lungs = lung_frac >= 0.5
+    lab, n = ndimage.label(lungs)  # face connectivity
+    if n > 1:
+        size = np.bincount(lab.ravel())
+        keep = size >= 0.01 * lungs.sum()
+        keep[0] = False
+        lungs = keep[lab]
     left = lungs & (mean(model.masks["lung_left"]) >= mean(model.masks["lung_right"]))
     masks = {"lungs": lungs, "lung_left": left, "lung_right": lungs & ~left}
     for name in ("apex", "hilum"):
@@ -280,7 +371,8 @@ def coarsen_model(model, factor: int):
                                truth_displacement=None, truth_E=None, truth_density=None)
 
 
-def popi_case(say=None, coarsen: int = POPI_COARSEN) -> dict:
+def popi_case(say=None, coarsen: int = POPI_COARSEN,
+              time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     """:func:`effect_costs` on the POPI lungs (``scenes/popi_ct.toml``, segmented on the
     2-mm CT, coarsened ``coarsen`` times), or why skipped."""
     from voxlung.datasets import popi_ct
@@ -311,7 +403,7 @@ def popi_case(say=None, coarsen: int = POPI_COARSEN) -> dict:
     def on_row(name, row):
         say(f"{name}: " + json.dumps(row, default=float))
 
-    out.update(effect_costs(scene, model, say=say, on_row=on_row))
+    out.update(effect_costs(scene, model, say=say, on_row=on_row, time_limit_s=time_limit_s))
     return out
 
 
@@ -326,18 +418,21 @@ def print_effect_costs(r: dict) -> None:
     for name, x in r["sets"].items():
         its = {k: x[k] for k in ("pattern_cg_iterations", "fixed_stress_iterations_mean",
                                  "mech_cg_iterations", "newton_iterations", "cg_iterations",
-                                 "cg_iterations_total") if k in x}
+                                 "cg_iterations_total", "output_times_reached",
+                                 "s_per_output_time_reached", "newton_iterations_reached",
+                                 "failed_segment_newton_iterations") if k in x}
         rows.append({"set": name, "wall_s": x["wall_s"],
-                     "ratio": x.get("ratio_to_linear_drained", x.get("error", "")),
+                     "ratio": x.get("ratio_to_linear_drained", x.get("error", "")[:90]),
                      "solves/its": ", ".join(f"{k}={v:g}" for k, v in its.items())})
     print_table(rows, ["set", "wall_s", "ratio", "solves/its"])
 
 
 def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
-                  only_popi: bool = False, popi_coarsen: int = POPI_COARSEN) -> dict:
+                  only_popi: bool = False, popi_coarsen: int = POPI_COARSEN,
+                  popi_time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     if only_popi:
         res = popi_case(say=lambda s: print(f"[bench poro] {s}", flush=True),
-                        coarsen=popi_coarsen)
+                        coarsen=popi_coarsen, time_limit_s=popi_time_limit_s)
         doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "machine": machine_info(), "quick": False,
                "results": {"note": "loaded shared 2-core machine; ratios are within this run",
@@ -357,7 +452,7 @@ def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
     results = {"note": "loaded shared 2-core machine; ratios are within this run",
                "coupling": coupling, "dt_accuracy": acc, "cost_vs_drained": cost}
     if popi:
-        results["popi"] = popi_case(coarsen=popi_coarsen)
+        results["popi"] = popi_case(coarsen=popi_coarsen, time_limit_s=popi_time_limit_s)
     results["peak_rss_mb"] = peak_rss_mb()
     doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "machine": machine_info(), "quick": bool(quick), "results": results}
@@ -388,9 +483,12 @@ def main(argv=None) -> int:
     ap.add_argument("--popi-coarsen", type=int, default=POPI_COARSEN,
                     help=f"coarsen the 2-mm POPI lattice this many times (default "
                          f"{POPI_COARSEN}: 6 mm)")
+    ap.add_argument("--popi-time-limit", type=float, default=POPI_TIME_LIMIT_S,
+                    help=f"cap (s) on the SVK solves of a POPI set with nonlinear geometry "
+                         f"(default {POPI_TIME_LIMIT_S:g}; 0: none)")
     a = ap.parse_args(argv)
     run_benchmark(a.json, quick=a.quick, popi=a.popi, only_popi=a.only_popi,
-                  popi_coarsen=a.popi_coarsen)
+                  popi_coarsen=a.popi_coarsen, popi_time_limit_s=a.popi_time_limit or None)
     return 0
 
 

@@ -47,10 +47,12 @@ named error, never a wrong answer. Lung strains of a breath (≲ 20 %) are far f
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numba
@@ -66,7 +68,7 @@ from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
 
 __all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
-           "NonlinearSequence", "solve_nonlinear_sequence"]
+           "NonlinearSequence", "solve_nonlinear_sequence", "time_limit"]
 
 
 # ============================================================================ closed form
@@ -125,6 +127,9 @@ class SVKOperator:
         self.E = linear.E
         self.free = linear.free
         self.springs = linear.springs
+        #: the chest-wall springs, diagonal and 3 × 3 blocks (``S u``, linear in u): the
+        #: normal springs of ``support_mode="normal"`` are blocks, not ``springs``
+        self.has_springs = linear.has_springs
         self.shape = linear.shape
         self.engine = engine
         lam1, mu1 = lame(1.0, linear.nu)
@@ -156,8 +161,8 @@ class SVKOperator:
             if out is None:
                 out = np.empty(self.shape)
             self._run(_k.svk_force, u, *args, out)
-        if self.springs is not None:
-            out += self.springs * u
+        if self.has_springs:
+            out += self.linear.spring_force(u)
         return out
 
     def tangent(self, u: np.ndarray, du: np.ndarray, out: np.ndarray | None = None
@@ -176,8 +181,8 @@ class SVKOperator:
             if out is None:
                 out = np.empty(self.shape)
             self._run(_k.svk_tangent, u, du, *args, out)
-        if self.springs is not None:
-            out += self.springs * du
+        if self.has_springs:
+            out += self.linear.spring_force(du)
         return out
 
     def energy(self, u: np.ndarray) -> float:
@@ -188,8 +193,8 @@ class SVKOperator:
             w = _k.svk_energy_ref(u, *args)
         else:
             w = float(self._run(_k.svk_energy, u, *args))
-        if self.springs is not None:
-            w += 0.5 * float(np.vdot(u, self.springs * u))
+        if self.has_springs:
+            w += 0.5 * float(np.vdot(u, self.linear.spring_force(u)))
         return w
 
 
@@ -316,6 +321,8 @@ class NewtonStep:
     converged : bool
     reason : str
         Why a step failed ("" when it converged).
+    elapsed_s : float
+        Wall-clock seconds of the attempt (set by the load stepping; 0 when not timed).
     """
 
     load_factor: float
@@ -325,6 +332,7 @@ class NewtonStep:
     line_search: list = field(default_factory=list)
     converged: bool = False
     reason: str = ""
+    elapsed_s: float = 0.0
 
     @property
     def newton_iterations(self) -> int:
@@ -597,6 +605,38 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     return _solution(sys_, svk, newton, x, t, steps, attempts, t0)
 
 
+#: (deadline on time.perf_counter(), seconds) of the innermost :func:`time_limit`, or None
+_DEADLINE: contextvars.ContextVar = contextvars.ContextVar("voxlung_svk_deadline", default=None)
+
+
+@contextlib.contextmanager
+def time_limit(seconds: float) -> Iterator[None]:
+    """A wall-clock cap on every load-stepped SVK solve inside the block.
+
+    :func:`solve_nonlinear`, :func:`solve_nonlinear_sequence` and the large-deformation
+    mechanics of :mod:`voxlung.mechanics.poro` check it before each load-step attempt and stop
+    with :class:`~voxlung.errors.NonlinearConvergenceError` ("the time limit of … s ran out",
+    the states reached in ``.last_converged`` where the solver keeps them) once ``seconds``
+    have passed since the block was entered; an attempt under way when the time runs out
+    finishes first (at most ``max_newton`` Newton iterations of ``cg_maxiter`` CG each).
+    For benchmarks and batch runs: a scene beyond the material's range (St Venant–Kirchhoff
+    near its compressive limit point, where every step is cut back) stops with a named
+    reason and a rate instead of running for hours.
+    Nested blocks: the earlier deadline holds.
+    """
+    if not (isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
+            and seconds > 0 and math.isfinite(seconds)):
+        raise InputError(f"time_limit needs a finite number of seconds > 0, got {seconds!r}")
+    now = time.perf_counter()
+    outer = _DEADLINE.get()
+    new = (now + float(seconds), float(seconds))
+    token = _DEADLINE.set(new if outer is None or new[0] < outer[0] else outer)
+    try:
+        yield
+    finally:
+        _DEADLINE.reset(token)
+
+
 def _follow(newton: _Newton, x, *, auto, dt, min_step, max_steps, steps, attempts,
             callback=None):
     """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
@@ -604,12 +644,18 @@ def _follow(newton: _Newton, x, *, auto, dt, min_step, max_steps, steps, attempt
     Returns ``(x, t, why)``: the last converged state and ``why`` = "" on success, else the
     reason the run stops (``x`` at ``t`` < 1 then)."""
     t = 0.0
+    deadline = _DEADLINE.get()
     while t < 1.0 - 1e-12:
         dt = min(dt, 1.0 - t)
         if len(attempts) >= max_steps:
             return x, t, f"reached max_steps={max_steps} attempts at load factor {t:.4g}"
+        if deadline is not None and time.perf_counter() >= deadline[0]:
+            return x, t, (f"the time limit of {deadline[1]:g} s (time_limit) ran out at load "
+                          f"factor {t:.4g} after {len(attempts)} attempts")
         t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
+        t_att = time.perf_counter()
         x_new, rec = newton.solve(x, t_new, dt)
+        rec = dataclasses.replace(rec, elapsed_s=time.perf_counter() - t_att)
         attempts.append(rec)
         if rec.converged:
             x, t = x_new, t_new
@@ -655,9 +701,9 @@ def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: _Newton, x, t, ste
     units, grid = sys_.units, sys_.grid
     reactions_n = grid.vector_to_world(units.force_to_newton(reactions))
     support = np.zeros(3)
-    if op.springs is not None:
+    if op.has_springs:
         support = grid.vector_to_world(units.force_to_newton(
-            -(op.springs * u)).reshape(-1, 3).sum(0))
+            -op.spring_force(u)).reshape(-1, 3).sum(0))
     fields = {f_.name: getattr(base, f_.name) for f_ in dataclasses.fields(StaticSolution)}
     fields.update(reactions=reactions_n, support_force_total=support,
                   applied_load_total=t * base.applied_load_total)
