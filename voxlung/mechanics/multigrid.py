@@ -102,6 +102,7 @@ from scipy import ndimage
 from voxlung.errors import InputError
 from voxlung.kernels import agglomerate as _ag
 from voxlung.kernels import hex8 as _hex8
+from voxlung.kernels import pair as _pair
 from voxlung.kernels import transfer as _t
 from voxlung.kernels import vector as _v
 from voxlung.mechanics import operator as _op
@@ -922,6 +923,116 @@ class GeometricMultigrid:
                                0)
         finally:
             numba.set_num_threads(self._threads)
+
+    # --------------------------------------------------------------- pairs
+    @property
+    def supports_pair(self) -> bool:
+        """True when :meth:`apply_pair` can run: the default hierarchy (topology coarsening,
+        assembled Galerkin coarse levels) on a box-storage fine operator."""
+        return (self._outer is None and type(self._ops[0]) is ElasticityOperator
+                and all(isinstance(o, _AssembledOperator) for o in self._ops[1:])
+                and all(isinstance(L.transfer, _PieceTransfer) for L in self.levels))
+
+    def apply_pair(self, r2: np.ndarray, out2: np.ndarray) -> np.ndarray:
+        """Two preconditioner applications at once: ``out2[..., j] = M⁻¹ r2[..., j]`` for
+        the pair ``r2`` (nodal shape + ``(2,)``), one V-cycle whose every operator,
+        transfer, smoother and coarse solve treats both columns in one pass
+        (:mod:`voxlung.kernels.pair`); each column equals :meth:`apply` of it to rounding.
+
+        Raises
+        ------
+        InputError
+            The hierarchy has no pair path (:attr:`supports_pair` is False).
+        """
+        if not self.supports_pair:
+            raise InputError("apply_pair needs the default hierarchy (coarsening='topology', "
+                             "coarse='galerkin', storage='box'); apply each column instead")
+        if getattr(self, "_pair_levels", None) is None:
+            # (r, d, t, x, b) per level; the finest level writes into out2 and reads r2
+            self._pair_levels = [tuple(np.zeros(L.op.shape + (2,)) for _ in range(3))
+                                 + ((None, None) if i == 0 else
+                                    (np.zeros(L.op.shape + (2,)), np.zeros(L.op.shape + (2,))))
+                                 for i, L in enumerate(self.levels)]
+        self._threads = numba.get_num_threads()
+        try:
+            shape = self._ops[0].shape + (2,)
+            return self._vcycle2(r2.reshape(shape), out2.reshape(shape), 0)
+        finally:
+            numba.set_num_threads(self._threads)
+
+    def _apply2(self, op, x, out):
+        """``out = W A W x`` on a pair for a level operator of the pair path."""
+        if isinstance(op, _AssembledOperator):
+            return _pair.bsr_apply2(op.indptr, op.indices, op.data, x, out)
+        rows, cols, vals = op._modal
+        _pair.hex8_apply_w2(x, op.E, rows, cols, vals, op.free, out)
+        if op.springs is not None:
+            _pair.diag_add2(op.springs.reshape(-1), x.reshape(-1, 2), out.reshape(-1, 2))
+        if op.spring_blocks is not None:
+            nodes, blocks = op.spring_blocks
+            _pair.node_blocks_add_w2(x.reshape(-1, 3, 2), nodes, blocks,
+                                     op.free.reshape(-1, 3), out.reshape(-1, 3, 2))
+        return out
+
+    def _smooth2(self, i: int, x, b, zero_guess: bool) -> None:
+        """:meth:`_smooth` on a pair (fused kernels only)."""
+        L = self.levels[i]
+        r, d, t = self._pair_levels[i][:3]
+        lmax = L.lmax
+        lmin = lmax / self.smooth_ratio
+        theta = 0.5 * (lmax + lmin)
+        delta = 0.5 * (lmax - lmin)
+        sigma = theta / delta
+        rho = 1.0 / sigma
+        degree = self.degree if i == 0 else self.coarse_degree
+        xf, rf, df, tf, bf = (v.reshape(-1, 2) for v in (x, r, d, t, b))
+        dinvf = L.dinv.reshape(-1)
+        if not zero_guess:
+            self._apply2(L.op, x, t)
+        _pair.cheb_start2(xf, bf, tf, rf, df, dinvf, 1.0 / theta, zero_guess)
+        for _ in range(1, degree):
+            self._apply2(L.op, d, t)
+            rho_new = 1.0 / (2.0 * sigma - rho)
+            _pair.cheb_step2(xf, rf, df, tf, dinvf, rho_new * rho, 2.0 * rho_new / delta)
+            rho = rho_new
+
+    def _coarse_solve2(self, b, out) -> None:
+        nodes, free = self._coarse_nodes, self._coarse_free
+        bv = b.reshape(-1, 3, 2)[nodes].reshape(-1, 2)
+        bv = np.where(free[:, None], bv, 0.0)
+        xv = self._coarse_lu.solve(bv)
+        xv = np.where(free[:, None], xv, 0.0)
+        out[...] = 0.0
+        out.reshape(-1, 3, 2)[nodes] = xv.reshape(-1, 3, 2)
+
+    def _vcycle2(self, b, out, level: int):
+        if level == len(self.levels):
+            if out is None:
+                out = np.empty(self._coarse_shape + (2,))
+            self._coarse_solve2(b, out)
+            return out
+        L = self.levels[level]
+        _, _, t, xb, bb = self._pair_levels[level]
+        r = self._pair_levels[level][0]
+        x = xb if out is None else out
+        parallel = L.op.shape[0] * int(np.prod(L.op.shape[1:])) >= _op.PARALLEL_MIN_DOFS
+        numba.set_num_threads(self._threads if parallel else 1)
+        self._smooth2(level, x, b, zero_guess=True)
+        nxt_op = self._ops[level + 1]
+        bc = (self._pair_levels[level + 1][4] if level + 1 < len(self.levels)
+              else np.empty(nxt_op.shape + (2,)))
+        self._apply2(L.op, x, t)
+        np.subtract(b, t, out=r)
+        tr = L.transfer
+        r_ptr, r_row = tr._r
+        p_ptr, p_col = tr._p
+        _pair.restrict_rows2(r_ptr, r_row, p_ptr, tr.rowmap, r.reshape(-1, 3, 2), tr.wf, tr.wc,
+                             bc)
+        xc = self._vcycle2(bc, None, level + 1)
+        numba.set_num_threads(self._threads if parallel else 1)
+        _pair.prolong_add_rows2(p_ptr, p_col, tr.rowmap, xc, tr.wc, tr.wf, x.reshape(-1, 3, 2))
+        self._smooth2(level, x, b, zero_guess=False)
+        return x
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""

@@ -598,15 +598,53 @@ class MechanicsProblem:
         hi = np.minimum(idx.max(0) + 2, np.array(self.grid.shape))
         return lo, hi
 
-    def discretise(self) -> DiscreteSystem:
+    def same_operator(self, other: MechanicsProblem) -> bool:
+        """True when ``other`` declares the same operator (grid, mask, E, ν, constraints,
+        support, integration, units): the two differ at most in their loads, so one
+        discretisation's operator serves both (:meth:`discretise` ``operator_of=``)."""
+        def same(a, b):
+            if a is b:
+                return True
+            if a is None or b is None:
+                return False
+            if isinstance(a, tuple) or isinstance(b, tuple):
+                return (isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b)
+                        and all(same(x, y) for x, y in zip(a, b, strict=True)))
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                return np.shape(a) == np.shape(b) and bool(np.array_equal(a, b))
+            return a == b
+
+        if not isinstance(other, MechanicsProblem):
+            return False
+        names = ("mask", "E", "nu", "anchors", "prescribed", "support_stiffness",
+                 "support_faces", "support_mode", "support_smoothing", "integration")
+        same_grid = self.grid is other.grid or (
+            self.grid == other.grid
+            and np.array_equal(self.grid.spacing, other.grid.spacing))
+        return (same_grid and self.units == other.units
+                and all(same(getattr(self, n), getattr(other, n)) for n in names)
+                and len(self.fixed_nodes) == len(other.fixed_nodes)
+                and all(a is b or a == b for a, b in zip(self.fixed_nodes, other.fixed_nodes,
+                                                         strict=True)))
+
+    def discretise(self, *, operator_of: DiscreteSystem | None = None) -> DiscreteSystem:
         """A new :class:`DiscreteSystem` (kernel units, cropped lattice).
+
+        Parameters
+        ----------
+        operator_of : DiscreteSystem, optional
+            The discretisation of a problem with the same operator (:meth:`same_operator`:
+            another load pattern of one scene): its operator, constraints and springs are
+            re-used and only this problem's loads are discretised (measured on the quick
+            phantom with normal chest-wall springs: 0.09 s against 0.5 s for the whole).
 
         Raises
         ------
         SingularSystemError
             A component of the mask has no anchor and no support.
         InputError
-            Dirichlet conditions that select no node or contradict each other.
+            Dirichlet conditions that select no node or contradict each other;
+            ``operator_of`` from a problem with another operator.
         """
         u = self.units
         lo, hi = self.crop
@@ -614,6 +652,14 @@ class MechanicsProblem:
         ns = _slices(lo, hi + 1)
         mask = self.mask[vs]
         h = u.length(self.grid.spacing)  # (hx, hy, hz) lattice axes
+        if operator_of is not None:
+            if not self.same_operator(operator_of.problem):
+                raise InputError("discretise(operator_of=...): that system's problem declares "
+                                 "another operator (mask, E, nu, constraints or support "
+                                 "differ); discretise this problem on its own")
+            op = operator_of.operator
+            return self._with_loads(op, operator_of.constrained, operator_of.prescribed,
+                                    lo, hi, vs, ns, mask, h)
         E = np.where(mask, u.stress(self.E[vs]), 0.0)
         fixed = np.zeros(tuple(n + 1 for n in mask.shape) + (3,), dtype=bool)
         values = None  # prescribed values, mm, only where a condition gives some
@@ -648,6 +694,15 @@ class MechanicsProblem:
                                 integration=self.integration, spring_blocks=blocks)
         check_supported(mask, fixed & op.active[..., None], springs, h, grid=self.grid,
                         offset_zyx=tuple(lo), spring_blocks=op.spring_blocks)
+        constrained = fixed & op.active[..., None]
+        prescribed = None
+        if values is not None and np.any(values[constrained] != 0):
+            prescribed = u.length(np.where(constrained, values, 0.0))
+        return self._with_loads(op, constrained, prescribed, lo, hi, vs, ns, mask, h)
+
+    def _with_loads(self, op, constrained, prescribed, lo, hi, vs, ns, mask, h):
+        """The :class:`DiscreteSystem` of this problem's loads on the operator ``op``."""
+        u = self.units
         f = np.zeros(op.shape)
         for q in self._pressures():
             pk = u.stress(q.value[vs] if np.ndim(q.value) else q.value)
@@ -664,11 +719,8 @@ class MechanicsProblem:
             f += u.force(self.nodal_forces[ns])
         f *= op.active_dofs
         load_total = f.reshape(-1, 3).sum(0)
-        constrained = fixed & op.active[..., None]
         constrained_load = f.reshape(-1)[np.flatnonzero(constrained)].copy()
-        prescribed = None
-        if values is not None and np.any(values[constrained] != 0):
-            prescribed = u.length(np.where(constrained, values, 0.0))
+        if prescribed is not None:
             f -= op.apply(prescribed, constrained=False)
         f *= op.free  # rhs = W (f − A u_D), in place: one nodal vector
         node_grid = self.grid.crop(lo, hi).node_grid()

@@ -23,13 +23,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from voxlung.errors import ConvergenceError, InputError
+from voxlung.kernels import pair as _pair
 from voxlung.kernels import vector as _v
 from voxlung.mechanics import preconditioners as _pre
 from voxlung.mechanics.operator import ElasticityOperator
 from voxlung.mechanics.preconditioners import METHODS, rigid_modes_compressed
 
-__all__ = ["SolveInfo", "LinearSolver", "pcg", "solve_operator", "check_tolerances", "METHODS",
-           "rigid_modes_compressed", "ENGINES"]
+__all__ = ["SolveInfo", "LinearSolver", "pcg", "block_pcg2", "solve_operator", "check_tolerances",
+           "METHODS", "rigid_modes_compressed", "ENGINES"]
 
 
 @dataclass
@@ -64,6 +65,11 @@ class SolveInfo:
     levels: list = field(default_factory=list)
     preconditioner_info: dict = field(default_factory=dict)
     preconditioner: object = field(default=None, repr=False, compare=False)
+    #: set when the solve was one column of a block (two right-hand sides) CG:
+    #: ``{"columns": 2, "column": j, "iterations": block iterations, "solve_s": the block's
+    #: seconds}`` (``solve_s`` of the columns then splits the block's time: all of it on
+    #: column 0, 0 on column 1, so that sums over solves stay right)
+    block: dict | None = None
 
     @property
     def convergence_factor(self) -> float:
@@ -78,7 +84,8 @@ class SolveInfo:
                 "final_residual": self.residuals[-1] if self.residuals else None,
                 "setup_s": self.setup_s, "solve_s": self.solve_s, "levels": self.levels,
                 "preconditioner": {k: v for k, v in self.preconditioner_info.items()
-                                   if k != "levels"}}
+                                   if k != "levels"},
+                **({"block": dict(self.block)} if self.block else {})}
 
 
 #: CG vector-update engines: fused serial numba passes (default) or NumPy/BLAS (reference).
@@ -198,6 +205,103 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     return x, info
 
 
+#: block CG stops its block iterations (and finishes each column alone) when the 2 × 2
+#: matrix ``PᵀAP`` of its search directions has a condition number above this (the two
+#: directions have become dependent: proportional right-hand sides, or one column converged
+#: to rounding)
+BLOCK_COND_MAX = 1e10
+
+
+def block_pcg2(apply_A2: Callable, b: np.ndarray, apply_M2: Callable, *, rtol: float = 1e-8,
+               maxiter: int = 500, infos=None):
+    """Block preconditioned CG for two right-hand sides at once (O'Leary's block CG).
+
+    The two columns share one Krylov space: every iteration applies ``A`` and ``M⁻¹`` to
+    both columns in one pass (``apply_A2``, ``apply_M2`` on pairs, :mod:`voxlung.kernels.
+    pair`) and minimises the energy error of each column over both columns' directions, so
+    it needs at most as many iterations as the slower column alone — measured on the quick
+    phantom (pleural pressure and gravity, rtol 1e-8): 17 block iterations against 16 and
+    18 single ones. Each column stops on its own criterion ``‖b_j − A x_j‖ ≤ rtol ‖b_j‖``
+    (the columns are scaled to unit norm inside, which changes no iterate). When the 2 × 2
+    matrix ``PᵀAP`` loses rank (cond > :data:`BLOCK_COND_MAX`: proportional right-hand
+    sides) or stops being positive definite, the block loop stops and the caller finishes
+    the unconverged columns with single CG from the block's iterate.
+
+    Parameters
+    ----------
+    apply_A2, apply_M2 : callable ``(v2, out2) -> out2``
+        ``A`` and ``M⁻¹`` on a pair (shape ``b.shape``), both SPD.
+    b : ndarray ``(..., 2)``
+        The two right-hand sides, stacked on the last axis; both nonzero.
+    infos : list of two SolveInfo, optional
+
+    Returns
+    -------
+    x : ndarray ``b.shape``
+    infos : list of two SolveInfo
+        Per column: residual history, ``iterations`` (the block iterations), ``converged``.
+    complete : bool
+        False when the block loop stopped on a rank loss before both columns converged.
+    """
+    infos = infos or [SolveInfo("pcg"), SolveInfo("pcg")]
+    t0 = time.perf_counter()
+    shape = b.shape
+    bn = np.sqrt((b.reshape(-1, 2) ** 2).sum(axis=0))
+    if not np.all(bn > 0):
+        raise InputError("block_pcg2 needs two nonzero right-hand sides")
+    R = np.ascontiguousarray(b / bn)
+    X = np.zeros(shape)
+    Z = np.empty(shape)
+    Q = np.empty(shape)
+    Rf, Xf, Zf, Qf = (v.reshape(-1, 2) for v in (R, X, Z, Q))
+    for inf in infos:
+        inf.rtol = rtol
+        inf.residuals = [1.0]
+    apply_M2(R, Z)
+    P = Z.copy()
+    Pf = P.reshape(-1, 2)
+    G = _pair.gram2(Zf, Rf, np.empty((2, 2)))
+    G = 0.5 * (G + G.T)
+    PQ = np.empty((2, 2))
+    rr = np.empty(2)
+    res = np.ones(2)
+    k = 0
+    complete = True
+    while res.max() > rtol and k < maxiter:
+        apply_A2(P, Q)
+        _pair.gram2(Pf, Qf, PQ)
+        PQ = 0.5 * (PQ + PQ.T)
+        if not (np.all(np.isfinite(PQ)) and PQ[0, 0] > 0 and PQ[1, 1] > 0
+                and np.linalg.det(PQ) > 0 and np.linalg.cond(PQ) < BLOCK_COND_MAX):
+            complete = False
+            break
+        alpha = np.linalg.solve(PQ, G)
+        _pair.block_step2(Xf, Rf, Pf, Qf, alpha, rr)
+        k += 1
+        res = np.sqrt(np.maximum(rr, 0.0))
+        for j in range(2):
+            infos[j].residuals.append(float(res[j]))
+        if res.max() <= rtol or not np.all(np.isfinite(res)):
+            break
+        apply_M2(R, Z)
+        Gn = _pair.gram2(Zf, Rf, np.empty((2, 2)))
+        Gn = 0.5 * (Gn + Gn.T)
+        if not (np.all(np.isfinite(Gn)) and np.linalg.det(G) > 0):
+            complete = False
+            break
+        beta = np.linalg.solve(G, Gn)
+        G = Gn
+        _pair.block_direction2(Pf, Zf, beta)
+    X *= bn
+    dt = time.perf_counter() - t0
+    for j, inf in enumerate(infos):
+        inf.iterations = k
+        inf.converged = bool(res[j] <= rtol)
+        inf.block = {"columns": 2, "column": j, "iterations": k, "solve_s": dt}
+        inf.solve_s = dt if j == 0 else 0.0
+    return X, infos, complete and bool(res.max() <= rtol)
+
+
 def check_tolerances(rtol, maxiter) -> tuple[float, int]:
     """Validate ``rtol`` (0 < rtol < 1) and ``maxiter`` (an integer ≥ 1); InputError otherwise."""
     try:
@@ -304,6 +408,64 @@ class LinearSolver:
         info.preconditioner = M
         x *= op.free
         return x, info
+
+
+    def solve_pair(self, b0: np.ndarray, b1: np.ndarray, *, rtol: float = 1e-8,
+                   maxiter: int = 500) -> tuple[list, list]:
+        """Solve ``A x_j = b_j`` for two right-hand sides; ``([x0, x1], [info0, info1])``.
+
+        With a preconditioner that has a pair path (GMG on its default hierarchy:
+        :meth:`~voxlung.mechanics.multigrid.GeometricMultigrid.apply_pair`) the two run as
+        one block CG (:func:`block_pcg2`: each operator and V-cycle sweep serves both
+        columns); a column it leaves unconverged (rank loss) is finished by single CG from
+        the block's iterate. Otherwise, or when a right-hand side is zero, two single
+        solves. Every column meets its own ``rtol``; the infos say which path ran
+        (``info.block``).
+
+        Raises
+        ------
+        InputError, ConvergenceError
+            As :meth:`solve`.
+        """
+        rtol, maxiter = check_tolerances(rtol, maxiter)
+        op = self.operator
+        bs = []
+        for b in (b0, b1):
+            b = np.asarray(b, dtype=np.float64)
+            if b.size != int(np.prod(op.shape)):
+                raise InputError(f"right-hand side has shape {b.shape}, expected {op.shape}")
+            bs.append(b.reshape(op.shape) * op.free)
+        M = self.preconditioner
+        mg = getattr(M, "mg", None)
+        if mg is None or not getattr(mg, "supports_pair", False) or \
+                not all(np.any(b) for b in bs):
+            out = [self.solve(b, rtol=rtol, maxiter=maxiter) for b in bs]
+            return [o[0] for o in out], [o[1] for o in out]
+        infos = [SolveInfo(self.method), SolveInfo(self.method)]
+        infos[0].setup_s, self._unreported_setup = self._unreported_setup, 0.0
+
+        def apply_A2(x, out):
+            return mg._apply2(op, x, out)
+
+        X, infos, complete = block_pcg2(apply_A2, np.stack(bs, axis=-1), mg.apply_pair,
+                                        rtol=rtol, maxiter=maxiter, infos=infos)
+        xs = [np.ascontiguousarray(X[..., j]) * op.free for j in range(2)]
+        d = M.describe()
+        for j, inf in enumerate(infos):
+            if not inf.converged:  # finish alone from the block's iterate
+                k, t_block = inf.iterations, inf.solve_s
+                xs[j], single = self.solve(bs[j], x0=xs[j], rtol=rtol,
+                                           maxiter=max(maxiter - k, 1))
+                inf.residuals = inf.residuals + single.residuals[1:]
+                inf.iterations = k + single.iterations
+                inf.converged = single.converged
+                inf.solve_s = t_block + single.solve_s
+                inf.block = {**inf.block, "finished_alone_iterations": single.iterations,
+                             "complete": complete}
+            inf.levels = d.get("levels", [])
+            inf.preconditioner_info = d
+            inf.preconditioner = M
+        return xs, infos
 
 
 def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg",
