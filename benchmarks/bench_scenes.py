@@ -9,14 +9,15 @@ Four sections, one JSON document (``{"benchmark": "scenes", "machine": …, "res
     (:func:`~voxlung.runfolder.write_cycle`, into a temporary folder), with the time each set
     saves against the full set — what "only what the scene calls for" saves.
 ``superposition_vs_stepping``
-    The pressure + gravity + chest-wall cycle solved by superposition (one solve per load
-    pattern) and by stepping (one full solve per output time with the combined load, warm
-    started from the previous step, one preconditioner shared by all steps), the largest
-    difference between them (mm) and the time ratio; against one cold static solve with the
-    peak load, the issue's target: ≤ 3 solves and a cycle ≤ 1.5 × one static solve (plus the
-    output, which both sides pay) — recorded as met or missed, with the profile of both
-    sides (set-up, each pattern's CG seconds and iterations, the rest) and the ratio the
-    cycle would reach were the later patterns' solves free.
+    The pressure + gravity + chest-wall cycle solved by superposition (both load patterns
+    in one block CG, :meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`; and, side
+    by side, one cold solve per pattern) and by stepping (one full solve per output time
+    with the combined load, warm started from the previous step, one preconditioner shared
+    by all steps), the largest difference between them (mm) and the time ratio; against one
+    cold static solve with the peak load, the issue's target: ≤ 3 solves and a cycle ≤ 1.5 ×
+    one static solve (plus the output, which both sides pay) — recorded as met or missed,
+    with the profile of both sides (set-up, CG seconds and iterations, the rest), the cost
+    of a block iteration against a single one, and the ratio one solve per pattern gives.
 ``accuracy``
     Accuracy costs time: ``dt`` (0.5 … 0.05 s; landmark and volume trajectories interpolated
     linearly onto the finest ``dt``'s times, difference in mm and mL) and the CG tolerance
@@ -164,16 +165,16 @@ def _toy_model():
     return dataclasses.replace(m, landmarks=np.array(pts))
 
 
-def _cycle(scene, model, out_dir: Path | None, repeat: int) -> dict:
+def _cycle(scene, model, out_dir: Path | None, repeat: int, block: bool = True) -> dict:
     """Time solve_cycle (and write_cycle into ``out_dir`` when given): the row of one case,
     medians over the repeats of the wall time and of the solver's set-up and iteration
-    times."""
+    times. ``block=False``: one solve per pattern instead of the block CG of both."""
     from voxlung.pipeline import solve_cycle
 
     runs = []
     for _ in range(max(1, repeat)):
         t0 = time.perf_counter()
-        res, warns = _quiet(lambda: solve_cycle(scene, model))
+        res, warns = _quiet(lambda: solve_cycle(scene, model, block=block))
         runs.append((time.perf_counter() - t0, res))
     walls = [w for w, _ in runs]
     solver = [r.stats["solver"].values() for _, r in runs]
@@ -189,6 +190,13 @@ def _cycle(scene, model, out_dir: Path | None, repeat: int) -> dict:
                                                 for _, r in runs)
                            for n in res.stats["solver"]}
     row["rest_of_cycle_s"] = max(row["cycle_s"] - row["setup_s"] - row["iterations_s"], 0.0)
+    blk = [s.get("block") for s in res.stats["solver"].values()]
+    if blk and blk[0]:  # the patterns were solved together: the block's iterations and time
+        row["block_cg"] = {"patterns": list(res.stats["solver"]),
+                           "iterations": blk[0]["iterations"],
+                           "cg_s": statistics.median(
+                               next(iter(r.stats["solver"].values()))["block"]["solve_s"]
+                               for _, r in runs)}
     if out_dir is not None:
         from voxlung.runfolder import write_cycle
 
@@ -301,6 +309,8 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
     say(f"superposition cycle ({sc.time.dt_s} s steps)")
     sup = _cycle(sc, model, tmp / "superposition", repeat)
     res = sup.pop("_result")
+    say("the same cycle with one solve per pattern (no block CG)")
+    one = _public(_cycle(sc, model, None, repeat, block=False))
     k = res.peak_index
     spec = sc.solver
     say("one cold static solve with the peak load")
@@ -330,9 +340,13 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
     }
     target["met"] = bool(target["solves_met"] and target["time_met"])
     target["profile"] = _cycle_profile(sup, static_s, static_runs)
+    target["one_solve_per_pattern"] = {
+        "cycle_s": one["cycle_s"], "iterations": one["iterations"],
+        "cycle_over_static": one["cycle_s"] / static_s,
+        "block_over_one_solve_per_pattern": sup["cycle_s"] / one["cycle_s"]}
     return {
         "dt_s": sc.time.dt_s, "output_times": len(res.times_s),
-        "superposition": sup,
+        "superposition": sup, "superposition_one_solve_per_pattern": one,
         "static_solve": {"timing": t_static, "static_s": static_s,
                          "iterations": static.info.iterations, "setup_s": static.info.setup_s,
                          "iterations_s": static.info.solve_s, "load": "peak pressure + gravity"},
@@ -357,7 +371,7 @@ def _cycle_profile(sup: dict, static_s: float, static_infos: list) -> dict:
     s_setup = statistics.median(i.setup_s for i in static_infos)
     s_cg = statistics.median(i.solve_s for i in static_infos)
     first_part = sup["cycle_s"] - later
-    return {
+    out = {
         "cycle": {"setup_s": sup["setup_s"], "pattern_cg_s": dict(cg),
                   "pattern_iterations": dict(sup["iterations"]),
                   "rest_s": max(sup["cycle_s"] - sup["setup_s"] - sum(cg.values()), 0.0),
@@ -370,6 +384,18 @@ def _cycle_profile(sup: dict, static_s: float, static_infos: list) -> dict:
         "ratio_if_later_patterns_free": first_part / static_s,
         "later_patterns_budget_s": TARGET_MAX_RATIO * static_s - first_part,
     }
+    if "block_cg" in sup:  # one block CG for all patterns (its time sits on the first)
+        b = sup["block_cg"]
+        per_block = b["cg_s"] / max(b["iterations"], 1)
+        per_static = s_cg / max(static_infos[-1].iterations, 1)
+        out["block"] = {
+            **b, "seconds_per_block_iteration": per_block,
+            "block_iteration_over_static_iteration": per_block / per_static if per_static else
+            None,
+            "note": "the patterns share every iteration: 'later patterns free' does not apply; "
+                    "the figure that decides the ratio is the cost of a block iteration "
+                    "against a single one"}
+    return out
 
 
 def _interp_to(t_from, y_from, t_to):
@@ -595,7 +621,18 @@ def print_summary(results: dict) -> None:
         print(f"  cycle: set-up {c['setup_s']:.3g} s, CG {cg}, rest {c['rest_s']:.3g} s; "
               f"static: set-up {st['setup_s']:.3g} s, CG {st['cg_s']:.3g} s "
               f"({st['iterations']} it), rest {st['rest_s']:.3g} s; ratio were the later "
-              f"patterns free {pr['ratio_if_later_patterns_free']:.3g}\n")
+              f"patterns free {pr['ratio_if_later_patterns_free']:.3g}")
+        if "block" in pr:
+            b = pr["block"]
+            print(f"  block CG: {b['iterations']} iterations for {', '.join(b['patterns'])}, "
+                  f"{b['cg_s']:.3g} s, a block iteration "
+                  f"{b['block_iteration_over_static_iteration']:.3g} x a single one")
+        o = t.get("one_solve_per_pattern")
+        if o:
+            print(f"  one solve per pattern instead: cycle {o['cycle_s']:.3g} s "
+                  f"({o['cycle_over_static']:.3g} x static); block / that "
+                  f"{o['block_over_one_solve_per_pattern']:.3g}")
+        print()
     if "accuracy" in results:
         _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",
                                            "total_s", "volume_error_ml", "landmark_error_mm"])

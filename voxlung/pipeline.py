@@ -584,11 +584,14 @@ def _pattern_problems(scene: Scene, model: LungModel, numbers, decisions) -> dic
 
 def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
                 say: Callable[[str], None] | None = None,
-                decisions: dict[str, EffectDecision] | None = None) -> CycleResult:
+                decisions: dict[str, EffectDecision] | None = None,
+                block: bool = True) -> CycleResult:
     """Solve the linear drained quasi-static cycle of a scene by superposition.
 
     One solve per enabled load pattern (pleural pressure; gravity when on) with the
-    constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``.
+    constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``. With
+    both patterns and GMG the two are solved together by block CG (``block=False``: one
+    cold solve after the other, see :func:`solve_patterns`).
 
     Raises
     ------
@@ -612,7 +615,8 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
         scene_hilum(model)
     on = {k: d.enabled for k, d in decisions.items()}
     problems = _pattern_problems(scene, model, numbers, decisions)
-    patterns = solve_patterns(problems, scene.solver, progress=progress, say=say)
+    patterns = solve_patterns(problems, scene.solver, progress=progress, say=say,
+                              block=block)
     p_prob = problems["pressure"]
     f1 = _unit_pressure_load(p_prob)
     dV = {n: volume_change_ml(s, f1) for n, s in patterns.items()}
@@ -762,9 +766,10 @@ def _transient_cycle(res: CycleResult, say) -> None:
             for u in res.transient.nodal_displacement])
 
 
-def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None) -> dict:
+def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,
+                   block: bool = True) -> dict:
     """Solve load patterns that share one operator (same lattice, E, constraints) with one
-    preconditioner: the first solve builds it, the others re-use it.
+    discretisation of the operator and one preconditioner.
 
     Parameters
     ----------
@@ -772,6 +777,10 @@ def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None) -> 
         Problems that differ only in their loads.
     solver_spec : SolverSpec
         Method, rtol, maxiter.
+    block : bool
+        Two patterns with the default GMG: solve them together by block CG
+        (:meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`); False: one cold CG
+        solve per pattern (the scheme before, kept for comparison).
 
     Returns
     -------
@@ -779,23 +788,48 @@ def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None) -> 
 
     Notes
     -----
-    Each pattern is a cold CG solve to ``rtol`` of its own load: the multigrid spectrum has
-    no outliers to recycle. Measured on the quick phantom (pressure + gravity + chest wall,
-    rtol 1e-8, 2-core machine loaded): pressure 16, gravity 18 iterations cold; gravity
-    started from the Galerkin projection onto the pressure solve's 16 A-conjugate directions
-    19, with those directions deflated 16 (at 2 × 16 stored vectors, 272 MB), with smooth
-    polynomial fields (degree ≤ 2, 30 vectors) deflated 18 — none pays for itself.
+    The first pattern is discretised in full; the others re-use its operator, constraints
+    and springs (:meth:`~voxlung.mechanics.MechanicsProblem.discretise` ``operator_of=``)
+    when they declare the same operator, and only their loads are discretised. Each pattern
+    meets ``rtol`` on its own right-hand side either way.
+
+    Measured on the quick phantom (pressure + gravity + chest wall, rtol 1e-8, 2-core
+    machine loaded): one cold solve per pattern, pressure 16 and gravity 18 iterations;
+    gravity started from the Galerkin projection onto the pressure solve's 16 A-conjugate
+    directions 19, with those directions deflated 16 (at 2 × 16 stored vectors, 272 MB),
+    with smooth polynomial fields (degree ≤ 2, 30 vectors) deflated 18 — none pays for
+    itself. Block CG (the default): 17 iterations for both, a block iteration 1.9 × a
+    single one under that load, the patterns' CG 0.95 × the two single solves; with the
+    second pattern's operator re-used, the whole cycle 0.90–0.95 × the cycle with one
+    solve per pattern (3 interleaved rounds, twice). The progress bar shows single solves
+    only.
     """
     from voxlung.mechanics.problem import progress_callback
 
     say = say or (lambda s: None)
     solver = None
     out = {}
+    systems = {}
+    first = None
     for name, prob in problems.items():
+        reuse = first is not None and prob.same_operator(first.problem)
+        systems[name] = prob.discretise(operator_of=first if reuse else None)
+        first = first or systems[name]
+    names = list(problems)
+    solver = first.solver(solver_spec.method) if names else None
+    pair = (block and len(names) == 2 and solver_spec.method == "gmg"
+            and systems[names[1]].operator is first.operator)
+    if pair:
+        say(f"solving the {' and '.join(names)} patterns together (block CG)")
+        xs, infos = solver.solve_pair(*(systems[n].rhs for n in names), rtol=solver_spec.rtol,
+                                      maxiter=solver_spec.maxiter)
+        return {n: systems[n].solution(x, info) for n, x, info in zip(names, xs, infos,
+                                                                      strict=True)}
+    for name in names:
         say(f"solving the {name} pattern")
-        system = prob.discretise()
-        if solver is None:
-            solver = system.solver(solver_spec.method)
+        system = systems[name]
+        if system.operator is not solver.operator:
+            solver.update(system)
         callback, bar = progress_callback(progress, solver_spec.rtol)
         try:
             x, info = solver.solve(system.rhs, rtol=solver_spec.rtol,

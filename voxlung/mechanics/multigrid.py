@@ -938,6 +938,8 @@ class GeometricMultigrid:
         the pair ``r2`` (nodal shape + ``(2,)``), one V-cycle whose every operator,
         transfer, smoother and coarse solve treats both columns in one pass
         (:mod:`voxlung.kernels.pair`); each column equals :meth:`apply` of it to rounding.
+        The first call allocates three pair work vectors per level (and two more on the
+        coarse levels); :meth:`release_pair` frees them.
 
         Raises
         ------
@@ -959,6 +961,10 @@ class GeometricMultigrid:
             return self._vcycle2(r2.reshape(shape), out2.reshape(shape), 0)
         finally:
             numba.set_num_threads(self._threads)
+
+    def release_pair(self) -> None:
+        """Free the pair work vectors of :meth:`apply_pair` (allocated again on next use)."""
+        self._pair_levels = None
 
     def _apply2(self, op, x, out):
         """``out = W A W x`` on a pair for a level operator of the pair path."""

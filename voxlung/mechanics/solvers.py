@@ -422,6 +422,14 @@ class LinearSolver:
         solves. Every column meets its own ``rtol``; the infos say which path ran
         (``info.block``).
 
+        Cost, measured on the quick phantom (pressure and gravity, 0.44 M free DOFs in a
+        1.06 M-entry box, rtol 1e-8, 2-core machine loaded, 3 interleaved rounds): 17 block
+        iterations against 16 + 18 single ones; a block iteration costs 1.9 × a single one
+        under that load (its operator kernel alone 1.4–2 ×, less the less loaded), so the
+        two patterns' CG takes 0.95 × the two single solves. Memory: about 11 more box-sized
+        nodal vectors at the peak than one single solve (5 pair CG vectors and 3 pair
+        smoother vectors, freed at the end).
+
         Raises
         ------
         InputError, ConvergenceError
@@ -447,8 +455,11 @@ class LinearSolver:
         def apply_A2(x, out):
             return mg._apply2(op, x, out)
 
-        X, infos, complete = block_pcg2(apply_A2, np.stack(bs, axis=-1), mg.apply_pair,
-                                        rtol=rtol, maxiter=maxiter, infos=infos)
+        try:
+            X, infos, complete = block_pcg2(apply_A2, np.stack(bs, axis=-1), mg.apply_pair,
+                                            rtol=rtol, maxiter=maxiter, infos=infos)
+        finally:
+            mg.release_pair()  # the pair vectors live only as long as the block solve
         xs = [np.ascontiguousarray(X[..., j]) * op.free for j in range(2)]
         d = M.describe()
         for j, inf in enumerate(infos):
