@@ -494,13 +494,26 @@ def bench_popi(tmp: Path, repeat: int, say=None) -> dict:
 
 # ------------------------------------------------------------------ driver
 def _warm_up() -> None:
-    """Compile the numba kernels (solve, strain, output) on a tiny model, untimed."""
-    from voxlung.pipeline import ellipsoid_lungs, solve_cycle
+    """Compile the numba kernels (solve, strain, output) on a tiny model, untimed: the
+    cycle, and single and block (pair) solves on a multigrid hierarchy of two levels (the
+    tiny model alone is factorised directly, which would leave the smoother, transfer and
+    coarse-level kernels to compile inside the first timed multi-level solve)."""
+    from voxlung.pipeline import ellipsoid_lungs, scene_problems, solve_cycle
 
     m = ellipsoid_lungs((8, 8, 10), (10.0, 10.0, 10.0))
     sc = _scene(TOY_SCENE, loading={"target_volume_ml": 0.01 * m.lung_volume_ml},
-                time={"dt_s": 2.5})
-    _quiet(lambda: solve_cycle(sc.with_effects(gravity=True, chest_wall=True), m))
+                time={"dt_s": 2.5}).with_effects(gravity=True, chest_wall=True)
+    _quiet(lambda: solve_cycle(sc, m))
+
+    def levels():
+        probs = scene_problems(sc, m)
+        p = probs["pressure"].discretise()
+        g = probs["gravity"].discretise(operator_of=p)
+        solver = p.solver("gmg", {"coarse_nodes": 60})
+        solver.solve_pair(p.rhs, g.rhs, rtol=1e-6)
+        solver.solve(g.rhs, rtol=1e-6)
+
+    _quiet(levels)
 
 
 #: the sections of the results, in the order they run
@@ -620,8 +633,9 @@ def print_summary(results: dict) -> None:
                        for n, v in c["pattern_cg_s"].items())
         print(f"  cycle: set-up {c['setup_s']:.3g} s, CG {cg}, rest {c['rest_s']:.3g} s; "
               f"static: set-up {st['setup_s']:.3g} s, CG {st['cg_s']:.3g} s "
-              f"({st['iterations']} it), rest {st['rest_s']:.3g} s; ratio were the later "
-              f"patterns free {pr['ratio_if_later_patterns_free']:.3g}")
+              f"({st['iterations']} it), rest {st['rest_s']:.3g} s"
+              + ("" if "block" in pr else "; ratio were the later patterns free "
+                 f"{pr['ratio_if_later_patterns_free']:.3g}"))
         if "block" in pr:
             b = pr["block"]
             print(f"  block CG: {b['iterations']} iterations for {', '.join(b['patterns'])}, "
