@@ -9,15 +9,17 @@ Four sections, one JSON document (``{"benchmark": "scenes", "machine": …, "res
     (:func:`~voxlung.runfolder.write_cycle`, into a temporary folder), with the time each set
     saves against the full set — what "only what the scene calls for" saves.
 ``superposition_vs_stepping``
-    The pressure + gravity + chest-wall cycle solved by superposition (both load patterns
-    in one block CG, :meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`; and, side
-    by side, one cold solve per pattern) and by stepping (one full solve per output time
-    with the combined load, warm started from the previous step, one preconditioner shared
-    by all steps), the largest difference between them (mm) and the time ratio; against one
-    cold static solve with the peak load, the issue's target: ≤ 3 solves and a cycle ≤ 1.5 ×
-    one static solve (plus the output, which both sides pay) — recorded as met or missed,
-    with the profile of both sides (set-up, CG seconds and iterations, the rest), the cost
-    of a block iteration against a single one, and the ratio one solve per pattern gives.
+    The pressure + gravity + chest-wall cycle solved by superposition (one cold solve per
+    load pattern; and, side by side, both patterns in one block CG,
+    :meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`) and by stepping (one full
+    solve per output time with the combined load, warm started from the previous step,
+    one preconditioner shared by all steps), the largest difference between them (mm) and
+    the time ratio; against one cold static solve with the peak load, the issue's target:
+    ≤ 3 solves and a cycle ≤ 1.5 × one static solve (plus the output, which both sides
+    pay) — recorded as met or missed, with the profile of both sides (set-up, CG seconds
+    and iterations, the rest), the ratio the cycle would reach were the later patterns'
+    solves free, and the block CG's ratio and the cost of a block iteration against a
+    single one.
 ``accuracy``
     Accuracy costs time: ``dt`` (0.5 … 0.05 s; landmark and volume trajectories interpolated
     linearly onto the finest ``dt``'s times, difference in mm and mL) and the CG tolerance
@@ -165,10 +167,10 @@ def _toy_model():
     return dataclasses.replace(m, landmarks=np.array(pts))
 
 
-def _cycle(scene, model, out_dir: Path | None, repeat: int, block: bool = True) -> dict:
+def _cycle(scene, model, out_dir: Path | None, repeat: int, block: bool = False) -> dict:
     """Time solve_cycle (and write_cycle into ``out_dir`` when given): the row of one case,
     medians over the repeats of the wall time and of the solver's set-up and iteration
-    times. ``block=False``: one solve per pattern instead of the block CG of both."""
+    times. ``block=True``: the block CG of both patterns instead of one solve per pattern."""
     from voxlung.pipeline import solve_cycle
 
     runs = []
@@ -309,8 +311,8 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
     say(f"superposition cycle ({sc.time.dt_s} s steps)")
     sup = _cycle(sc, model, tmp / "superposition", repeat)
     res = sup.pop("_result")
-    say("the same cycle with one solve per pattern (no block CG)")
-    one = _public(_cycle(sc, model, None, repeat, block=False))
+    say("the same cycle with both patterns in one block CG")
+    blk = _public(_cycle(sc, model, None, repeat, block=True))
     k = res.peak_index
     spec = sc.solver
     say("one cold static solve with the peak load")
@@ -340,13 +342,14 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
     }
     target["met"] = bool(target["solves_met"] and target["time_met"])
     target["profile"] = _cycle_profile(sup, static_s, static_runs)
-    target["one_solve_per_pattern"] = {
-        "cycle_s": one["cycle_s"], "iterations": one["iterations"],
-        "cycle_over_static": one["cycle_s"] / static_s,
-        "block_over_one_solve_per_pattern": sup["cycle_s"] / one["cycle_s"]}
+    target["block_cg"] = {
+        "cycle_s": blk["cycle_s"], "iterations": blk["iterations"],
+        "cycle_over_static": blk["cycle_s"] / static_s,
+        "block_over_one_solve_per_pattern": blk["cycle_s"] / sup["cycle_s"],
+        "profile": _cycle_profile(blk, static_s, static_runs).get("block")}
     return {
         "dt_s": sc.time.dt_s, "output_times": len(res.times_s),
-        "superposition": sup, "superposition_one_solve_per_pattern": one,
+        "superposition": sup, "superposition_block_cg": blk,
         "static_solve": {"timing": t_static, "static_s": static_s,
                          "iterations": static.info.iterations, "setup_s": static.info.setup_s,
                          "iterations_s": static.info.solve_s, "load": "peak pressure + gravity"},
@@ -641,11 +644,14 @@ def print_summary(results: dict) -> None:
             print(f"  block CG: {b['iterations']} iterations for {', '.join(b['patterns'])}, "
                   f"{b['cg_s']:.3g} s, a block iteration "
                   f"{b['block_iteration_over_static_iteration']:.3g} x a single one")
-        o = t.get("one_solve_per_pattern")
+        o = t.get("block_cg")
         if o:
-            print(f"  one solve per pattern instead: cycle {o['cycle_s']:.3g} s "
-                  f"({o['cycle_over_static']:.3g} x static); block / that "
-                  f"{o['block_over_one_solve_per_pattern']:.3g}")
+            b = o.get("profile") or {}
+            print(f"  block CG instead: cycle {o['cycle_s']:.3g} s "
+                  f"({o['cycle_over_static']:.3g} x static, "
+                  f"{o['block_over_one_solve_per_pattern']:.3g} x one solve per pattern), "
+                  f"{b.get('iterations')} block iterations, each "
+                  f"{b.get('block_iteration_over_static_iteration') or 0:.3g} x a single one")
         print()
     if "accuracy" in results:
         _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",

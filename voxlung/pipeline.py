@@ -585,13 +585,13 @@ def _pattern_problems(scene: Scene, model: LungModel, numbers, decisions) -> dic
 def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
                 say: Callable[[str], None] | None = None,
                 decisions: dict[str, EffectDecision] | None = None,
-                block: bool = True) -> CycleResult:
+                block: bool = False) -> CycleResult:
     """Solve the linear drained quasi-static cycle of a scene by superposition.
 
     One solve per enabled load pattern (pleural pressure; gravity when on) with the
-    constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``. With
-    both patterns and GMG the two are solved together by block CG (``block=False``: one
-    cold solve after the other, see :func:`solve_patterns`).
+    constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``.
+    ``block=True`` solves both patterns together by block CG (see :func:`solve_patterns`:
+    measured no faster on this machine, so not the default).
 
     Raises
     ------
@@ -767,7 +767,7 @@ def _transient_cycle(res: CycleResult, say) -> None:
 
 
 def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,
-                   block: bool = True) -> dict:
+                   block: bool = False) -> dict:
     """Solve load patterns that share one operator (same lattice, E, constraints) with one
     discretisation of the operator and one preconditioner.
 
@@ -778,9 +778,9 @@ def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,
     solver_spec : SolverSpec
         Method, rtol, maxiter.
     block : bool
-        Two patterns with the default GMG: solve them together by block CG
-        (:meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`); False: one cold CG
-        solve per pattern (the scheme before, kept for comparison).
+        True: two patterns with the default GMG are solved together by block CG
+        (:meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`). Default False: one
+        cold CG solve per pattern (faster or as fast, measured below).
 
     Returns
     -------
@@ -798,11 +798,11 @@ def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,
     gravity started from the Galerkin projection onto the pressure solve's 16 A-conjugate
     directions 19, with those directions deflated 16 (at 2 × 16 stored vectors, 272 MB),
     with smooth polynomial fields (degree ≤ 2, 30 vectors) deflated 18 — none pays for
-    itself. Block CG (the default): 17 iterations for both, a block iteration 1.9 × a
-    single one under that load, the patterns' CG 0.95 × the two single solves; with the
-    second pattern's operator re-used, the whole cycle 0.90–0.95 × the cycle with one
-    solve per pattern (3 interleaved rounds, twice). The progress bar shows single solves
-    only.
+    itself. Block CG (``block=True``): 17 iterations for both, but a block iteration costs
+    1.9 × a single one with the machine heavily loaded (load average 6: the whole cycle
+    0.90–0.95 × one solve per pattern, medians of 3 interleaved rounds, twice) and 2.2–2.3 ×
+    with it less loaded (load 3: 0.95–1.01 ×; one benchmark run 1.13 ×), so it does not
+    pay and is not the default. The progress bar shows single solves only.
     """
     from voxlung.mechanics.problem import progress_callback
 

@@ -219,7 +219,8 @@ def block_pcg2(apply_A2: Callable, b: np.ndarray, apply_M2: Callable, *, rtol: f
     The two columns share one Krylov space: every iteration applies ``A`` and ``M⁻¹`` to
     both columns in one pass (``apply_A2``, ``apply_M2`` on pairs, :mod:`voxlung.kernels.
     pair`) and minimises the energy error of each column over both columns' directions, so
-    it needs at most as many iterations as the slower column alone — measured on the quick
+    each column's energy error after k block iterations is at most that of k single CG
+    iterations (the residual criterion usually stops it no later) — measured on the quick
     phantom (pleural pressure and gravity, rtol 1e-8): 17 block iterations against 16 and
     18 single ones. Each column stops on its own criterion ``‖b_j − A x_j‖ ≤ rtol ‖b_j‖``
     (the columns are scaled to unit norm inside, which changes no iterate). When the 2 × 2
@@ -423,10 +424,11 @@ class LinearSolver:
         (``info.block``).
 
         Cost, measured on the quick phantom (pressure and gravity, 0.44 M free DOFs in a
-        1.06 M-entry box, rtol 1e-8, 2-core machine loaded, 3 interleaved rounds): 17 block
+        1.06 M-entry box, rtol 1e-8, 2-core machine, 3 interleaved rounds): 17 block
         iterations against 16 + 18 single ones; a block iteration costs 1.9 × a single one
-        under that load (its operator kernel alone 1.4–2 ×, less the less loaded), so the
-        two patterns' CG takes 0.95 × the two single solves. Memory: about 11 more box-sized
+        at load average 6 and 2.2–2.3 × at load 3 (the two-column operator kernel alone
+        measured 1.4–2.3 × one single product), so the two patterns' CG takes 0.85–1.03 ×
+        the two single solves: no reliable gain here. Memory: about 11 more box-sized
         nodal vectors at the peak than one single solve (5 pair CG vectors and 3 pair
         smoother vectors, freed at the end).
 
