@@ -78,6 +78,18 @@ def _green(H, Eg):
             Eg[r, s] = 0.5 * (H[r, s] + H[s, r] + acc)
 
 
+@nb.njit(cache=True, inline="always")
+def _stress(H, Eg, cm, cl, S, P):
+    # S = cm E + cl I (cl = λ w tr E), then P = F S = S + H S
+    for r in range(3):
+        for s in range(3):
+            S[r, s] = cm * Eg[r, s]
+        S[r, r] += cl
+    for r in range(3):
+        for s in range(3):
+            P[r, s] = S[r, s] + (H[r, 0] * S[0, s] + H[r, 1] * S[1, s] + H[r, 2] * S[2, s])
+
+
 @nb.njit(cache=True, parallel=True)
 def svk_force(u, E, lam1, mu1, G, wmu, wlam, out):
     """``out = f_int(u)``: SVK internal nodal forces (kernel force units).
@@ -121,16 +133,7 @@ def svk_force(u, E, lam1, mu1, G, wmu, wlam, out):
                         _grad(loc, G, p, H)
                         _green(H, Eg)
                         tr = Eg[0, 0] + Eg[1, 1] + Eg[2, 2]
-                        cm = 2.0 * mu1 * wmu[p]
-                        cl = lam1 * wlam[p] * tr
-                        for r in range(3):
-                            for s in range(3):
-                                S[r, s] = cm * Eg[r, s]
-                            S[r, r] += cl
-                        for r in range(3):
-                            for s in range(3):
-                                P[r, s] = S[r, s] + (H[r, 0] * S[0, s] + H[r, 1] * S[1, s]
-                                                     + H[r, 2] * S[2, s])
+                        _stress(H, Eg, 2.0 * mu1 * wmu[p], lam1 * wlam[p] * tr, S, P)
                         for a in range(8):
                             for r in range(3):
                                 res[a, r] += (P[r, 0] * G[p, a, 0] + P[r, 1] * G[p, a, 1]
@@ -253,6 +256,8 @@ def svk_sensitivity(lam, u, E, lam1, mu1, G, wmu, wlam, out):
         H = np.empty((3, 3))
         Eg = np.empty((3, 3))
         S = np.empty((3, 3))
+        P = np.empty((3, 3))
+        L = np.empty((3, 3))
         for j in range(ny):
             for i in range(nx):
                 if E[k, j, i] == 0.0:
@@ -265,21 +270,12 @@ def svk_sensitivity(lam, u, E, lam1, mu1, G, wmu, wlam, out):
                     _grad(loc, G, p, H)
                     _green(H, Eg)
                     tr = Eg[0, 0] + Eg[1, 1] + Eg[2, 2]
-                    cm = 2.0 * mu1 * wmu[p]
-                    cl = lam1 * wlam[p] * tr
-                    for r in range(3):
-                        for s in range(3):
-                            S[r, s] = cm * Eg[r, s]
-                        S[r, r] += cl
+                    _stress(H, Eg, 2.0 * mu1 * wmu[p], lam1 * wlam[p] * tr, S, P)
                     # λ_e · f_e = Σ_a λ_a · (P ∇N_a) = P : L with L = Σ_a λ_a ⊗ ∇N_a
+                    _grad(lloc, G, p, L)
                     for r in range(3):
                         for s in range(3):
-                            l_rs = 0.0
-                            for a in range(8):
-                                l_rs += lloc[a, r] * G[p, a, s]
-                            P_rs = S[r, s] + (H[r, 0] * S[0, s] + H[r, 1] * S[1, s]
-                                              + H[r, 2] * S[2, s])
-                            acc += P_rs * l_rs
+                            acc += P[r, s] * L[r, s]
                 out[k, j, i] = acc
     return out
 

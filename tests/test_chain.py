@@ -109,6 +109,32 @@ def test_coarse_lattice_drops_pieces_no_anchor_holds():
     assert not c.lungs[0, 0, 0] and not c.lungs[1, 1, 1] and c.lungs.sum() > 100
 
 
+def _stretched_toy(monkeypatch, strain):
+    """Toy lungs (6 mm) with two phases and the registration replaced by a known field: each
+    lung stretched by ``strain`` about its centre (defined over each half of the box)."""
+    from types import SimpleNamespace
+
+    import voxlung.registration
+
+    m = ellipsoid_lungs((16, 14, 18), (6.0, 6.0, 6.0))
+    X = m.grid.voxel_centres()
+    u = np.zeros(m.grid.shape + (3,))
+    for name in ("lung_left", "lung_right"):
+        c = X[m.masks[name]].mean(axis=0)
+        side = X[..., 0] > 0 if c[0] > 0 else X[..., 0] <= 0
+        u[side] = strain * (X[side] - c)
+    monkeypatch.setattr(voxlung.registration, "register", lambda *a, **k: SimpleNamespace(
+        displacement=u, confidence=np.ones(m.grid.shape), diagnostics={}))
+    return dataclasses.replace(m, ct_inhale=m.ct.copy()), u
+
+
+def _nonlinear_scene(coarsen, maxiter):
+    return loads_scene("[material]\nE = 1000.0\nnu = 0.35\ndensity = 250.0\n[effects]\n"
+                       "gravity = false\nnonlinear_geometry = true\nporoelastic = false\n"
+                       f"inertia = false\n[registration]\n[inverse]\ncoarsen = {coarsen}\n"
+                       f"stages = ['regions']\nmaxiter = {maxiter}\n")
+
+
 def test_nonlinear_scene_runs_the_chain_with_large_deformation_models(monkeypatch):
     """A scene with ``nonlinear_geometry = true`` runs every model of the chain (calibration,
     E₀, the inverse, E*) with St Venant–Kirchhoff kinematics. The registration is replaced by
@@ -116,26 +142,8 @@ def test_nonlinear_scene_runs_the_chain_with_large_deformation_models(monkeypatc
     strains far from small), so the target volume is exact. The calibrated model's enclosed
     volume change is within 1 % of it, at a Δp more than 1 % away from the linear
     calibration's, and the inverse reports its kinematics."""
-    from types import SimpleNamespace
-
-    import voxlung.registration
-    m = ellipsoid_lungs((16, 14, 18), (6.0, 6.0, 6.0))
-    X = m.grid.voxel_centres()
-    u = np.zeros(m.grid.shape + (3,))
-    for name in ("lung_left", "lung_right"):
-        c = X[m.masks[name]].mean(axis=0)
-        side = X[..., 0] > 0 if c[0] > 0 else X[..., 0] <= 0
-        u[side] = 0.04 * (X[side] - c)
-
-    def known_registration(*a, **k):
-        return SimpleNamespace(displacement=u, confidence=np.ones(m.grid.shape),
-                               diagnostics={})
-    monkeypatch.setattr(voxlung.registration, "register", known_registration)
-    m = dataclasses.replace(m, ct_inhale=m.ct.copy())
-    scene = loads_scene("[material]\nE = 1000.0\nnu = 0.35\ndensity = 250.0\n[effects]\n"
-                        "gravity = false\nnonlinear_geometry = true\nporoelastic = false\n"
-                        "inertia = false\n[registration]\n[inverse]\ncoarsen = 1\n"
-                        "stages = ['regions']\nmaxiter = 4\n")
+    m, u = _stretched_toy(monkeypatch, 0.04)
+    scene = _nonlinear_scene(1, 4)
     ch = run_chain(scene, m)
     cal = ch.calibration
     assert cal["kinematics"] == "nonlinear"
@@ -161,21 +169,10 @@ def test_nonlinear_chain_keeps_the_inverse_lattice_answer_when_the_ct_lattice_ha
     was fitted on the 2× coarser inverse lattice; finer soft spots can reach the limit
     point), the chain keeps the inverse lattice's solve with E*, carried to the CT lattice,
     and records why — instead of failing at its last step."""
-    from types import SimpleNamespace
-
     import voxlung.chain as chain_mod
-    import voxlung.registration
     from voxlung.errors import NonlinearConvergenceError
 
-    m = ellipsoid_lungs((16, 14, 18), (6.0, 6.0, 6.0))
-    X = m.grid.voxel_centres()
-    u = np.zeros(m.grid.shape + (3,))
-    for name in ("lung_left", "lung_right"):
-        c = X[m.masks[name]].mean(axis=0)
-        side = X[..., 0] > 0 if c[0] > 0 else X[..., 0] <= 0
-        u[side] = 0.03 * (X[side] - c)
-    monkeypatch.setattr(voxlung.registration, "register", lambda *a, **k: SimpleNamespace(
-        displacement=u, confidence=np.ones(m.grid.shape), diagnostics={}))
+    m, u = _stretched_toy(monkeypatch, 0.03)
     real = chain_mod._solve_model
 
     def no_fine_equilibrium(problem, kinematics, *a, **k):
@@ -184,11 +181,7 @@ def test_nonlinear_chain_keeps_the_inverse_lattice_answer_when_the_ct_lattice_ha
             raise NonlinearConvergenceError("nonlinear solve stopped: a limit point. More")
         return real(problem, kinematics, *a, **k)
     monkeypatch.setattr(chain_mod, "_solve_model", no_fine_equilibrium)
-    m = dataclasses.replace(m, ct_inhale=m.ct.copy())
-    scene = loads_scene("[material]\nE = 1000.0\nnu = 0.35\ndensity = 250.0\n[effects]\n"
-                        "gravity = false\nnonlinear_geometry = true\nporoelastic = false\n"
-                        "inertia = false\n[registration]\n[inverse]\ncoarsen = 2\n"
-                        "stages = ['regions']\nmaxiter = 3\n")
+    scene = _nonlinear_scene(2, 3)
     lines = []
     ch = run_chain(scene, m, say=lines.append)
     fwd = ch.solver["forward_E_star"]

@@ -21,10 +21,8 @@ from voxlung.inverse import make_inverse_case
 from voxlung.io import read_image, write_image
 
 
-@pytest.fixture(scope="module")
-def case(tmp_path_factory):
-    c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=1)
-    d = tmp_path_factory.mktemp("estimate_modulus")
+def _write_case(c, d) -> dict:
+    """The case's mask, target, anchors and regions as NIfTI files in folder ``d``."""
     g = c.problem.grid
     files = {"mask": d / "mask.nii.gz", "u": d / "u.nii.gz", "anchors": d / "anchors.nii.gz",
              "regions": d / "regions.nii.gz", "case": c}
@@ -32,7 +30,13 @@ def case(tmp_path_factory):
     write_image(files["u"], c.u_target, g)
     write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
     write_image(files["regions"], c.regions.astype(np.int16), g)
-    return c, files
+    return files
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=1)
+    return c, _write_case(c, tmp_path_factory.mktemp("estimate_modulus"))
 
 
 def _pressure(c) -> float:
@@ -165,13 +169,7 @@ def test_default_stages_with_weight_on_finer_data(tmp_path):
     sensible E (median relative error ≤ 25 %)."""
     c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=2)
     g = c.problem.grid
-    files = {"mask": tmp_path / "mask.nii.gz", "u": tmp_path / "u.nii.gz",
-             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz",
-             "case": c}
-    write_image(files["mask"], c.mask.astype(np.uint8), g)
-    write_image(files["u"], c.u_target, g)
-    write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
-    write_image(files["regions"], c.regions.astype(np.int16), g)
+    files = _write_case(c, tmp_path)
     write_image(tmp_path / "w.nii.gz", c.weight, g)
     out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
     argv = _args(files, out, **{"--stages": "regions,blocks,voxels", "--json": rep,
@@ -215,14 +213,7 @@ def test_nonlinear_kinematics_recover_same_lattice_nonlinear_data(tmp_path):
     model."""
     c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0, refine=1,
                           kinematics="nonlinear")
-    g = c.problem.grid
-    files = {"mask": tmp_path / "mask.nii.gz", "u": tmp_path / "u.nii.gz",
-             "anchors": tmp_path / "anchors.nii.gz", "regions": tmp_path / "regions.nii.gz",
-             "case": c}
-    write_image(files["mask"], c.mask.astype(np.uint8), g)
-    write_image(files["u"], c.u_target, g)
-    write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
-    write_image(files["regions"], c.regions.astype(np.int16), g)
+    files = _write_case(c, tmp_path)
     out, rep = tmp_path / "E.nii.gz", tmp_path / "nonlinear.json"
     assert main(_args(files, out, **{"--json": rep, "--kinematics": "nonlinear"})) == 0
     assert float(np.median(c.relative_error(read_image(out)[0]))) < 0.01

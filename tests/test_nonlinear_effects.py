@@ -137,7 +137,8 @@ def test_time_limit_stops_a_sequence_with_the_named_error_and_the_states_reached
     with time_limit(600.0):  # a limit that does not bind changes nothing
         capped = solve_nonlinear_sequence(systems, fac, rtol=1e-10)
     assert np.array_equal(capped.nodal_displacement, free.nodal_displacement)
-    assert all(a.elapsed_s > 0.0 for per in capped.attempts for a in per)  # each attempt timed
+    timed = [a.elapsed_s for per in capped.attempts for a in per]  # each attempt timed
+    assert timed and min(timed) > 0.0
     with pytest.raises(NonlinearConvergenceError, match="time limit of 1e-09 s") as exc:
         with time_limit(1e-9):
             solve_nonlinear_sequence(systems, fac, rtol=1e-10)
