@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from voxlung.kernels.hex8 import _butterfly, _butterfly_t
+from voxlung.kernels.hex8 import _box_dense, _box_product, _butterfly, _butterfly_t, _wht8, _wht8_t
 
 __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_ref",
            "prolong_add_csr", "restrict_csr", "prolong_ref", "restrict_ref",
@@ -53,35 +53,66 @@ def piece_apply(u, conn, E, layer_ptr, rows, cols, vals, out):
     layer_ptr : int64 (n_layers + 1,)
     rows, cols, vals : sparse modal element matrix for E = 1 (see :mod:`.hex8`).
     """
-    nnz = vals.shape[0]
     nlay = layer_ptr.shape[0] - 1
+    K, box = _box_dense(rows, cols, vals)
     out[...] = 0.0
     for parity in range(2):
         for kk in nb.prange((nlay - parity + 1) // 2):
             k = 2 * kk + parity
-            loc = np.empty(24)
-            res = np.empty(24)
-            for e in range(layer_ptr[k], layer_ptr[k + 1]):
-                ee = E[e]
-                if ee == 0.0:
-                    continue
-                for a in range(8):
-                    n = conn[e, a]
-                    for c in range(3):
-                        loc[3 * a + c] = u[n, c]
-                for c in range(3):
-                    _butterfly(loc, c)
-                for q in range(24):
-                    res[q] = 0.0
-                for m in range(nnz):
-                    res[rows[m]] += vals[m] * loc[cols[m]]
-                for c in range(3):
-                    _butterfly_t(res, c)
-                for a in range(8):
-                    n = conn[e, a]
-                    for c in range(3):
-                        out[n, c] += ee * res[3 * a + c]
+            _piece_layer(u, conn, E, layer_ptr[k], layer_ptr[k + 1], K, box, rows, cols, vals,
+                         out)
     return out
+
+
+@nb.njit(cache=True)
+def _piece_modal(u, n0, n1, n2, n3, n4, n5, n6, n7, c):
+    # gather of component c at an element's 8 node copies, forward butterfly
+    return _wht8(u[n0, c], u[n1, c], u[n2, c], u[n3, c], u[n4, c], u[n5, c], u[n6, c],
+                 u[n7, c])
+
+
+@nb.njit(cache=True)
+def _piece_layer(u, conn, E, e0, e1, K, box, rows, cols, vals, out):
+    # the elements e0:e1 of one layer (box elements unrolled, others by the sparse loop)
+    loc = np.empty(24)
+    res = np.empty(24)
+    for e in range(e0, e1):
+        ee = E[e]
+        if ee == 0.0:
+            continue
+        if box:
+            n0, n1, n2, n3 = conn[e, 0], conn[e, 1], conn[e, 2], conn[e, 3]
+            n4, n5, n6, n7 = conn[e, 4], conn[e, 5], conn[e, 6], conn[e, 7]
+            rs = _box_product(K, _piece_modal(u, n0, n1, n2, n3, n4, n5, n6, n7, 0),
+                              _piece_modal(u, n0, n1, n2, n3, n4, n5, n6, n7, 1),
+                              _piece_modal(u, n0, n1, n2, n3, n4, n5, n6, n7, 2))
+            for c in range(3):
+                f0, f1, f2, f3, f4, f5, f6, f7 = _wht8_t(rs[c])
+                out[n0, c] += ee * f0
+                out[n1, c] += ee * f1
+                out[n2, c] += ee * f2
+                out[n3, c] += ee * f3
+                out[n4, c] += ee * f4
+                out[n5, c] += ee * f5
+                out[n6, c] += ee * f6
+                out[n7, c] += ee * f7
+            continue
+        for a in range(8):
+            n = conn[e, a]
+            for c in range(3):
+                loc[3 * a + c] = u[n, c]
+        for c in range(3):
+            _butterfly(loc, c)
+        for q in range(24):
+            res[q] = 0.0
+        for m in range(vals.shape[0]):
+            res[rows[m]] += vals[m] * loc[cols[m]]
+        for c in range(3):
+            _butterfly_t(res, c)
+        for a in range(8):
+            n = conn[e, a]
+            for c in range(3):
+                out[n, c] += ee * res[3 * a + c]
 
 
 def piece_apply_ref(u, conn, E, K):

@@ -18,6 +18,14 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from voxlung.kernels.hex8 import (
+    _box_dense,
+    _box_product,
+    _butterfly,
+    _butterfly_t,
+    _modal,
+    _scatter,
+)
 
 __all__ = ["hex8_apply_w2", "hex8_apply_w2_ref", "node_blocks_add_w2", "node_blocks_add_w2_ref",
            "diag_add2", "diag_add2_ref", "bsr_apply2", "bsr_apply2_ref", "prolong_add_rows2",
@@ -27,71 +35,77 @@ __all__ = ["hex8_apply_w2", "hex8_apply_w2_ref", "node_blocks_add_w2", "node_blo
 
 
 # ----------------------------------------------------------------------------- operators
+@nb.njit(cache=True)
+def _apply_layer2(u6, E, k, K, box, rows, cols, vals, o6):
+    # one element layer of A u for both columns, on the (..., 6) view (column j of
+    # component c at 2 c + j): box elements unrolled with both columns gathered before
+    # either is scattered (so the compiler can pair their arithmetic), others generic
+    ny, nx = E.shape[1], E.shape[2]
+    loc = np.empty(24)
+    res = np.empty(24)
+    for j in range(ny):
+        for i in range(nx):
+            e = E[k, j, i]
+            if e == 0.0:
+                continue
+            if box:
+                xa = _modal(u6, k, j, i, 0)
+                xb = _modal(u6, k, j, i, 1)
+                ya = _modal(u6, k, j, i, 2)
+                yb = _modal(u6, k, j, i, 3)
+                za = _modal(u6, k, j, i, 4)
+                zb = _modal(u6, k, j, i, 5)
+                rxa, rya, rza = _box_product(K, xa, ya, za)
+                rxb, ryb, rzb = _box_product(K, xb, yb, zb)
+                _scatter(o6, k, j, i, 0, e, rxa)
+                _scatter(o6, k, j, i, 1, e, rxb)
+                _scatter(o6, k, j, i, 2, e, rya)
+                _scatter(o6, k, j, i, 3, e, ryb)
+                _scatter(o6, k, j, i, 4, e, rza)
+                _scatter(o6, k, j, i, 5, e, rzb)
+            else:
+                for m in range(2):
+                    _generic_element2(u6, k, j, i, e, m, rows, cols, vals, loc, res, o6)
+
+
+@nb.njit(cache=True)
+def _generic_element2(u6, k, j, i, e, m, rows, cols, vals, loc, res, o6):
+    # the sparse modal product of column m (components at 2 c + m of the (..., 6) view)
+    for a in range(8):
+        for c in range(3):
+            loc[3 * a + c] = u6[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), 2 * c + m]
+    for c in range(3):
+        _butterfly(loc, c)
+    for q in range(24):
+        res[q] = 0.0
+    for n in range(vals.shape[0]):
+        res[rows[n]] += vals[n] * loc[cols[n]]
+    for c in range(3):
+        _butterfly_t(res, c)
+    for a in range(8):
+        for c in range(3):
+            o6[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), 2 * c + m] += e * res[3 * a + c]
+
+
 @nb.njit(cache=True, parallel=True, fastmath=True)
 def hex8_apply_w2(u, E, rows, cols, vals, w, out):
     """``out[..., j] = W (A u[..., j])`` for both columns: :func:`~voxlung.kernels.hex8.
-    hex8_apply_w` on a pair ``u, out`` ``(nz+1, ny+1, nx+1, 3, 2)``; ``w`` uint8
-    ``(nz+1, ny+1, nx+1, 3)``; ``rows, cols, vals`` the modal stiffness."""
+    hex8_apply_w` on a pair ``u, out`` ``(nz+1, ny+1, nx+1, 3, 2)`` (C-contiguous); ``w``
+    uint8 ``(nz+1, ny+1, nx+1, 3)``; ``rows, cols, vals`` the modal stiffness.
+
+    Box elements take the unrolled product of :mod:`~voxlung.kernels.hex8` for both columns
+    at once: 1.5 × one single-vector product (measured at 64³, one thread, loaded machine),
+    where the generic sparse loop for two columns cost 2.6 ×.
+    """
     nz, ny, nx = E.shape
-    nnz = vals.shape[0]
-    out[...] = 0.0
+    u6 = u.reshape((nz + 1, ny + 1, nx + 1, 6))
+    o6 = out.reshape((nz + 1, ny + 1, nx + 1, 6))
+    K, box = _box_dense(rows, cols, vals)
+    o6[...] = 0.0
     for parity in range(2):
         nlayers = (nz - parity + 1) // 2
         for kk in nb.prange(nlayers):
-            k = 2 * kk + parity
-            loc = np.empty((24, 2))
-            res = np.empty((24, 2))
-            for j in range(ny):
-                for i in range(nx):
-                    e = E[k, j, i]
-                    if e == 0.0:
-                        continue
-                    for a in range(8):
-                        di = a & 1
-                        dj = (a >> 1) & 1
-                        dk = (a >> 2) & 1
-                        for c in range(3):
-                            loc[3 * a + c, 0] = u[k + dk, j + dj, i + di, c, 0]
-                            loc[3 * a + c, 1] = u[k + dk, j + dj, i + di, c, 1]
-                    # forward Walsh–Hadamard butterfly per component (see hex8._butterfly)
-                    for c in range(3):
-                        for step in (1, 2, 4):
-                            for a in range(8):
-                                if a & step == 0:
-                                    i0 = 3 * a + c
-                                    i1 = 3 * (a + step) + c
-                                    for m in range(2):
-                                        x0 = loc[i0, m]
-                                        x1 = loc[i1, m]
-                                        loc[i0, m] = x0 + x1
-                                        loc[i1, m] = x1 - x0
-                    for q in range(24):
-                        res[q, 0] = 0.0
-                        res[q, 1] = 0.0
-                    for n in range(nnz):
-                        v = vals[n]
-                        r = rows[n]
-                        s = cols[n]
-                        res[r, 0] += v * loc[s, 0]
-                        res[r, 1] += v * loc[s, 1]
-                    for c in range(3):
-                        for step in (1, 2, 4):
-                            for a in range(8):
-                                if a & step == 0:
-                                    i0 = 3 * a + c
-                                    i1 = 3 * (a + step) + c
-                                    for m in range(2):
-                                        w0 = res[i0, m]
-                                        w1 = res[i1, m]
-                                        res[i0, m] = w0 - w1
-                                        res[i1, m] = w0 + w1
-                    for a in range(8):
-                        di = a & 1
-                        dj = (a >> 1) & 1
-                        dk = (a >> 2) & 1
-                        for c in range(3):
-                            out[k + dk, j + dj, i + di, c, 0] += e * res[3 * a + c, 0]
-                            out[k + dk, j + dj, i + di, c, 1] += e * res[3 * a + c, 1]
+            _apply_layer2(u6, E, 2 * kk + parity, K, box, rows, cols, vals, o6)
     for k in nb.prange(nz + 1):
         for j in range(ny + 1):
             for i in range(nx + 1):

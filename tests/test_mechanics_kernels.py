@@ -46,6 +46,44 @@ def test_hex8_apply_matches_numpy_twin(rng, nu, integration):
         1e-12 * np.max(np.abs(ref)))
 
 
+def _non_box_matrix(rng):
+    """A symmetric 24 × 24 element matrix with modal entries outside the box pattern."""
+    A = rng.standard_normal((24, 24))
+    return A @ A.T
+
+
+def test_hex8_apply_generic_path_matches_twin(rng):
+    """A matrix that does not fit the box pattern takes the sparse loop, and agrees too."""
+    E, u, free, _ = _random_problem(rng)
+    K = _non_box_matrix(rng)
+    rows, cols, vals = modal_stiffness(K)
+    assert not k_hex8._box_dense(rows, cols, vals)[1]
+    out = np.empty_like(u)
+    ref = k_hex8.hex8_apply_ref(u, E, K)
+    k_hex8.hex8_apply(u, E, rows, cols, vals, out)
+    assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
+    k_hex8.hex8_apply_w(u, E, rows, cols, vals, free, out)
+    assert np.max(np.abs(out - ref * free)) <= 1e-12 * np.max(np.abs(ref))
+
+
+@pytest.mark.parametrize("spacing", [(1.0, 1.0, 1.0), (0.98, 0.98, 2.0), (3.0, 1.2, 0.7)])
+@pytest.mark.parametrize("integration", ["sri", "full"])
+def test_box_elements_fit_the_unrolled_pattern(spacing, integration):
+    """Every box element's modal matrix lies on ``BOX_GROUPS`` (so it takes the unrolled
+    product), and the pattern is no larger than needed: each group holds a nonzero."""
+    used = np.zeros((24, 24), dtype=bool)
+    for nu in (0.0, 0.3, 0.499):
+        rows, cols, vals = modal_stiffness(reference_stiffness(spacing, nu,
+                                                               integration=integration))
+        assert k_hex8._box_dense(rows, cols, vals)[1]
+        used[rows, cols] = True
+    assert not np.any(used & ~k_hex8.box_pattern())
+    groups = k_hex8.BOX_GROUPS if integration == "full" else [
+        g for g in k_hex8.BOX_GROUPS if g not in ((9, 20), (10, 17), (15, 19))]
+    for g in groups:
+        assert used[np.ix_(g, g)][np.diag_indices(len(g))].all()
+
+
 def test_hex8_diagonal_matches_numpy_twin(rng):
     E, _, free, spacing = _random_problem(rng)
     K = reference_stiffness(spacing, 0.3)

@@ -57,6 +57,10 @@ def test_piece_kernels_match_numpy_twins(rng):
     k_ag.piece_apply(u, conn, Ee, lp, rows, cols, vals, out)
     ref = k_ag.piece_apply_ref(u, conn, Ee, K)
     assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
+    A = rng.standard_normal((24, 24))  # not a box element: the generic sparse loop
+    k_ag.piece_apply(u, conn, Ee, lp, *modal_stiffness(A @ A.T), out)
+    ref_a = k_ag.piece_apply_ref(u, conn, Ee, A @ A.T)
+    assert np.max(np.abs(out - ref_a)) <= 1e-12 * np.max(np.abs(ref_a))
     # on the fine lattice it is the hex8 operator restricted to active nodes
     ub = np.zeros(op.shape)
     ub.reshape(-1, 3)[rowmap] = u

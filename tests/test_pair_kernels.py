@@ -52,6 +52,9 @@ def test_hex8_pair_apply_matches_twin(rng):
     out = np.empty_like(u)
     kp.hex8_apply_w2(u, E, *modal_stiffness(K), w, out)
     assert _close(out, kp.hex8_apply_w2_ref(u, E, K, w))
+    A = rng.standard_normal((24, 24))  # not a box element: the generic sparse loop
+    kp.hex8_apply_w2(u, E, *modal_stiffness(A @ A.T), w, out)
+    assert _close(out, kp.hex8_apply_w2_ref(u, E, A @ A.T, w))
 
 
 def test_small_pair_kernels_match_twins(rng):
