@@ -64,14 +64,14 @@ def piece_apply(u, conn, E, layer_ptr, rows, cols, vals, out):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _piece_modal(u, n0, n1, n2, n3, n4, n5, n6, n7, c):
     # gather of component c at an element's 8 node copies, forward butterfly
     return _wht8(u[n0, c], u[n1, c], u[n2, c], u[n3, c], u[n4, c], u[n5, c], u[n6, c],
                  u[n7, c])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _piece_layer(u, conn, E, e0, e1, K, box, rows, cols, vals, out):
     # the elements e0:e1 of one layer (box elements unrolled, others by the sparse loop)
     loc = np.empty(24)

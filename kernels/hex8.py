@@ -94,7 +94,7 @@ def _box_dense(rows, cols, vals):
     return K, ok
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _wht8(v0, v1, v2, v3, v4, v5, v6, v7):
     # forward butterfly of one component's 8 corner values (corner a = di + 2 dj + 4 dk):
     # the monomial coefficients 1..7 (x, y, xy, z, xz, yz, xyz); the constant one is unused
@@ -117,7 +117,7 @@ def _wht8(v0, v1, v2, v3, v4, v5, v6, v7):
     return (b1 + b5, b2 + b6, b3 + b7, b4 - b0, b5 - b1, b6 - b2, b7 - b3)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _wht8_t(w):
     # transposed butterfly of the modal coefficients (0, w1, ..., w7): the 8 corner values
     w1, w2, w3, w4, w5, w6, w7 = w
@@ -140,7 +140,7 @@ def _wht8_t(w):
     return (b0 - b4, b1 - b5, b2 - b6, b3 - b7, b0 + b4, b1 + b5, b2 + b6, b3 + b7)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _box_product(K, x, y, z):
     # the modal element product on the BOX_GROUPS pattern: x, y, z are the monomial
     # coefficients 1..7 of each component; returns the same for the result
@@ -170,7 +170,7 @@ def _box_product(K, x, y, z):
             (rz1, rz2, rz3, rz4, rz5, rz6, K[23, 23] * z7))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _modal(u, k, j, i, c):
     # lattice gather of component c at voxel (k, j, i)'s corners, forward butterfly
     return _wht8(u[k, j, i, c], u[k, j, i + 1, c], u[k, j + 1, i, c], u[k, j + 1, i + 1, c],
@@ -178,7 +178,7 @@ def _modal(u, k, j, i, c):
                  u[k + 1, j + 1, i + 1, c])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _scatter(out, k, j, i, c, e, w):
     # out[corners of voxel (k, j, i), c] += e · (transposed butterfly of w)
     f0, f1, f2, f3, f4, f5, f6, f7 = _wht8_t(w)
@@ -192,7 +192,7 @@ def _scatter(out, k, j, i, c, e, w):
     out[k + 1, j + 1, i + 1, c] += e * f7
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _generic_element(u, k, j, i, e, rows, cols, vals, loc, res, out):
     # the modal product of any element matrix (sparse loop over its nonzeros)
     for a in range(8):
@@ -217,7 +217,7 @@ def _generic_element(u, k, j, i, e, rows, cols, vals, loc, res, out):
             out[k + dk, j + dj, i + di, c] += e * res[3 * a + c]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _apply_layer(u, E, k, K, box, rows, cols, vals, out):
     # one element layer k of A u (box elements unrolled, any other element matrix generic)
     ny, nx = E.shape[1], E.shape[2]

@@ -35,7 +35,7 @@ __all__ = ["hex8_apply_w2", "hex8_apply_w2_ref", "node_blocks_add_w2", "node_blo
 
 
 # ----------------------------------------------------------------------------- operators
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _apply_layer2(u6, E, k, K, box, rows, cols, vals, o6):
     # one element layer of A u for both columns, on the (..., 6) view (column j of
     # component c at 2 c + j): box elements unrolled with both columns gathered before
@@ -68,7 +68,7 @@ def _apply_layer2(u6, E, k, K, box, rows, cols, vals, o6):
                     _generic_element2(u6, k, j, i, e, m, rows, cols, vals, loc, res, o6)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=True)
 def _generic_element2(u6, k, j, i, e, m, rows, cols, vals, loc, res, o6):
     # the sparse modal product of column m (components at 2 c + m of the (..., 6) view)
     for a in range(8):
