@@ -16,7 +16,10 @@ The fast kernel works in the monomial ("modal") basis of each element: a
 Walsh–Hadamard butterfly turns the 8 nodal values of each component into
 monomial coefficients, the element stiffness is sparse there (``rows, cols,
 vals`` from :func:`voxlung.mechanics.element.modal_stiffness`, ~40 nonzeros
-instead of 576), and the transposed butterfly brings the result back.
+instead of 576), and the transposed butterfly brings the result back. A box element's
+nonzeros lie on the fixed blocks of :data:`BOX_GROUPS`, so for it the kernels run the
+butterflies and the product as straight-line code on scalars (``_box_product``); any
+other element matrix takes a loop over its nonzeros (both are tested against the twin).
 Race-free parallelism: element layers ``k`` of equal parity share no node, so
 each parity is one ``prange`` over layers.
 """
