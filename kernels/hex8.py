@@ -196,14 +196,13 @@ def _scatter(out, k, j, i, c, e, w):
 
 
 @nb.njit(cache=True, fastmath=True)
-def _generic_element(u, k, j, i, e, rows, cols, vals, loc, res, out):
-    # the modal product of any element matrix (sparse loop over its nonzeros)
+def _generic_element(u, k, j, i, e, stride, m, rows, cols, vals, loc, res, out):
+    # the modal product of any element matrix (sparse loop over its nonzeros); component c
+    # sits at index stride * c + m of the last axis (stride 1, m 0 for one vector; stride 2
+    # and column m on a pair's (..., 6) view)
     for a in range(8):
-        di = a & 1
-        dj = (a >> 1) & 1
-        dk = (a >> 2) & 1
         for c in range(3):
-            loc[3 * a + c] = u[k + dk, j + dj, i + di, c]
+            loc[3 * a + c] = u[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), stride * c + m]
     for c in range(3):
         _butterfly(loc, c)
     for q in range(24):
@@ -213,11 +212,9 @@ def _generic_element(u, k, j, i, e, rows, cols, vals, loc, res, out):
     for c in range(3):
         _butterfly_t(res, c)
     for a in range(8):
-        di = a & 1
-        dj = (a >> 1) & 1
-        dk = (a >> 2) & 1
         for c in range(3):
-            out[k + dk, j + dj, i + di, c] += e * res[3 * a + c]
+            out[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), stride * c + m] += (
+                e * res[3 * a + c])
 
 
 @nb.njit(cache=True, fastmath=True)
@@ -238,7 +235,7 @@ def _apply_layer(u, E, k, K, box, rows, cols, vals, out):
                 _scatter(out, k, j, i, 1, e, ry)
                 _scatter(out, k, j, i, 2, e, rz)
             else:
-                _generic_element(u, k, j, i, e, rows, cols, vals, loc, res, out)
+                _generic_element(u, k, j, i, e, 1, 0, rows, cols, vals, loc, res, out)
 
 
 @nb.njit(cache=True, parallel=True, fastmath=True)

@@ -21,8 +21,7 @@ import numpy as np
 from voxlung.kernels.hex8 import (
     _box_dense,
     _box_product,
-    _butterfly,
-    _butterfly_t,
+    _generic_element,
     _modal,
     _scatter,
 )
@@ -65,26 +64,7 @@ def _apply_layer2(u6, E, k, K, box, rows, cols, vals, o6):
                 _scatter(o6, k, j, i, 5, e, rzb)
             else:
                 for m in range(2):
-                    _generic_element2(u6, k, j, i, e, m, rows, cols, vals, loc, res, o6)
-
-
-@nb.njit(cache=True, fastmath=True)
-def _generic_element2(u6, k, j, i, e, m, rows, cols, vals, loc, res, o6):
-    # the sparse modal product of column m (components at 2 c + m of the (..., 6) view)
-    for a in range(8):
-        for c in range(3):
-            loc[3 * a + c] = u6[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), 2 * c + m]
-    for c in range(3):
-        _butterfly(loc, c)
-    for q in range(24):
-        res[q] = 0.0
-    for n in range(vals.shape[0]):
-        res[rows[n]] += vals[n] * loc[cols[n]]
-    for c in range(3):
-        _butterfly_t(res, c)
-    for a in range(8):
-        for c in range(3):
-            o6[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), 2 * c + m] += e * res[3 * a + c]
+                    _generic_element(u6, k, j, i, e, 2, m, rows, cols, vals, loc, res, o6)
 
 
 @nb.njit(cache=True, parallel=True, fastmath=True)
