@@ -57,6 +57,10 @@ def cube_inputs(n: int, *, integration: str = "sri", seed: int = 0,
         from benchmarks._parosol import as_parosol_sees, axial_prescribed
 
         inp["E"] = as_parosol_sees(inp["E"])
+        # ParOSol's Dirichlet data replace the cube's own axial test: the same nodes, but
+        # the top displacement rounded to float32 (the problem declaration refuses two
+        # conditions that disagree on a node)
+        inp.pop("fixed_nodes", None)
         inp["prescribed"] = axial_prescribed(inp["E"], inp["grid"].spacing)
     return inp
 

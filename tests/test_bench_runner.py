@@ -150,3 +150,17 @@ def test_quick_benchmark_writes_only_its_json(tmp_path, monkeypatch):
     assert {"second_solve_after_E_change", "adjoint_solve", "popi_2mm_iterations"} <= ids
     rep = data["results"]["repeated_solves"]["variants"]
     assert any(v.get("supported") for v in rep.values())
+
+
+def test_parosol_cube_inputs_declare_one_consistent_axial_test():
+    """ParOSol's Dirichlet data replace the cube's own (they differ by float32 rounding of
+    the top displacement, which the declaration would refuse as two clashing conditions):
+    bottom clamped, top held laterally and pressed by 1 % of the height."""
+    inp = sc.cube_inputs(4, integration="full", parosol=True)
+    assert "fixed_nodes" not in inp
+    op, b, uD = _mech.discretise(_mech.make_problem(inp))
+    fixed, values = inp["prescribed"]
+    assert fixed[0].all() and fixed[-1].all() and not fixed[1:-1].any()
+    assert np.all(values[0] == 0.0) and np.all(values[-1, ..., :2] == 0.0)
+    assert np.allclose(values[-1, ..., 2], -0.01 * 4 * inp["grid"].spacing[2], rtol=1e-6)
+    assert op.n_free == 3 * 5 * 5 * 3  # the three inner node planes
