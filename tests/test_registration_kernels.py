@@ -207,6 +207,25 @@ def test_median_flow_matches_twin(rng, dtype):
     assert np.all(out[:, :, 4:, 0] == 5.0) and np.all(out[:, :, :4, 0] == 0.0)
 
 
+def test_median_flow_fast_path_matches_twin(rng, dtype):
+    """The sorted-plane fast path (interior voxels whose whole 3³ block has one label) and the
+    quickselect fallback beside it give the twin's median exactly: a lattice large enough that
+    most voxels take the fast path, one label slab (fallback along its faces), smooth values
+    (the flow the guard sees), random values and many ties."""
+    shape = (9, 10, 12)
+    labels = np.zeros(shape, np.uint8)
+    labels[:, 4:7, 5:] = 1
+    k, j, i = np.meshgrid(*(np.arange(n) for n in shape), indexing="ij")
+    smooth = np.stack([0.3 * i + 0.1 * j * k, np.sin(0.4 * j) + 0.2 * k, 0.05 * i * j], -1)
+    out = np.empty(shape + (3,), dtype)
+    for u in (smooth + 0.05 * rng.standard_normal(shape + (3,)),
+              rng.standard_normal(shape + (3,)),
+              rng.integers(0, 3, shape + (3,))):
+        u = u.astype(dtype)
+        K.median_flow(u, labels, out)
+        assert np.array_equal(out, K.median_flow_ref(u, labels))
+
+
 def test_closed_form_min_eigenvalue_agrees_with_eigvalsh():
     """The structure-tensor eigenvalue of the confidence map: closed form vs LAPACK, on
     random symmetric, positive semi-definite (rank 1: λ_min = 0) and diagonal (repeated
