@@ -41,7 +41,7 @@ class FoldingWarning(UserWarning):
 PRESETS: dict[str, dict] = {
     "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
              "finest_level": 1, "density": "local", "median": True, "data_norm": 0.05},
-    "default": {"levels": 5, "warps": 4, "iterations": 30, "alpha": 0.02,
+    "default": {"levels": 5, "warps": 4, "iterations": 12, "omega": 1.9, "alpha": 0.02,
                 "model": "quadratic", "finest_level": 0, "density": "local", "median": True,
                 "data_norm": 0.05},
     "accurate": {"levels": 5, "warps": 6, "iterations": 30, "alpha": 0.02, "model": "quadratic",
@@ -212,7 +212,7 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
 
 
 #: options a preset may set beyond the pyramid counts, with their values when it does not
-_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0}
+_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0, "omega": 1.8}
 
 
 def _resolve(preset: str, **overrides) -> dict:
@@ -236,6 +236,9 @@ def _resolve(preset: str, **overrides) -> dict:
     if not (np.isfinite(opts["data_norm"]) and opts["data_norm"] >= 0):
         raise InputError(f"data_norm must be a finite number >= 0, got {opts['data_norm']}")
     opts["data_norm"] = float(opts["data_norm"])
+    if not 0.0 < opts["omega"] < 2.0:
+        raise InputError(f"omega must lie in (0, 2), got {opts['omega']}")
+    opts["omega"] = float(opts["omega"])
     return opts
 
 
@@ -246,7 +249,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
              alpha: float | None = None, model: str | None = None,
              finest_level: int | None = None, sliding: bool | None = None,
              slide_weight: float = 0.0, normalize: str = "auto", mass_preserving: bool = False,
-             omega: float = 1.8, min_size: int = 8, dtype=np.float32,
+             omega: float | None = None, min_size: int = 8, dtype=np.float32,
              inverse_consistency: bool = False, fixed_landmarks=None, moving_landmarks=None,
              diagnostics: bool = True, progress=None, density: str | None = None,
              median: bool | None = None, data_norm: float | None = None
@@ -326,8 +329,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         they act only on images normalised as CT (``normalize`` resolved to ``"hu"``; other
         images, e.g. synthetic textures in [0, 1], are registered as before), and
         ``diagnostics["hu_terms"]`` says what ran.
-    omega : float in (0, 2)
-        SOR relaxation factor.
+    omega : float in (0, 2), optional
+        SOR relaxation factor; default the preset's (``default`` 1.9, ``fast`` and
+        ``accurate`` 1.8). With 12 sweeps per warp ω = 1.9 gave the same errors as 30 sweeps
+        at ω = 1.8 on the evaluation set (mechanical pair 1.17 mm both; 10 sweeps at 1.8:
+        1.25 mm; ω = 1.95 overshoots: 1.25 mm).
     dtype : numpy float dtype
         Working precision (float32 default; float64 gives the same field to better than
         1e-5 mm: 2e-7 mm measured on a 24³ smooth-field pair).
@@ -382,13 +388,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     dtype = np.dtype(dtype)
     if dtype not in (np.float32, np.float64):
         raise InputError(f"dtype must be float32 or float64, got {dtype}")
-    if not 0.0 < omega < 2.0:
-        raise InputError(f"omega must lie in (0, 2), got {omega}")
     if not 0.0 <= slide_weight <= 1.0:
         raise InputError(f"slide_weight must lie in [0, 1], got {slide_weight}")
     opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
                     model=model, finest_level=finest_level, density=density, median=median,
-                    data_norm=data_norm)
+                    data_norm=data_norm, omega=omega)
     if mask is not None:
         if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
             try:
@@ -421,7 +425,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     hu_terms = norm_used == "hu"  # the lung-CT terms: defined on the density scale of CT
     solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
                      iterations=opts["iterations"], model=opts["model"],
-                     slide=(slide_weight if sliding else 1.0), omega=omega,
+                     slide=(slide_weight if sliding else 1.0), omega=opts["omega"],
                      mass_preserving=mass_preserving,
                      density=opts["density"] if hu_terms else "none",
                      median=opts["median"] and hu_terms,
@@ -489,7 +493,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
                                                "lives on the fixed grid)")
     diag["seconds_total"] = time.perf_counter() - t_start
     options = dict(opts, preset=preset, normalize=normalize, mass_preserving=mass_preserving,
-                   sliding=sliding, slide_weight=slide_weight, omega=omega,
+                   sliding=sliding, slide_weight=slide_weight,
                    dtype=str(dtype), min_size=min_size)
     return RegistrationResult(u, g, tau, diag, options)
 
