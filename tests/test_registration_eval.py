@@ -63,8 +63,9 @@ def test_score_of_the_truth_is_zero(small_pair):
 
 def test_default_preset_regression_on_the_small_density_pair(small_pair):
     """voxlung's default on the small analytic+density pair (7.8 mm voxels, 15 mm motion,
-    lung density change, CT noise, segmented mask). Measured: mean 1.31 mm, p95 2.59 mm,
-    max 9.1 mm, no folding, τ rank correlation −0.33 (the presets of before issue 12 gave
+    lung density change, CT noise, segmented mask). Measured: mean 1.32 mm, p95 2.59 mm,
+    max 9.1 mm, no folding, τ rank correlation −0.34 (30 sweeps at ω = 1.8 gave 1.31 / 2.59
+    / 9.1 mm, −0.33; the presets of before issue 12 gave
     3.10 / 6.28 / 13.5 mm here); the bounds leave ~25 % margin."""
     from voxlung.registration import register
 
@@ -78,7 +79,7 @@ def test_default_preset_regression_on_the_small_density_pair(small_pair):
     assert s["tau_spearman"] < -0.2  # τ is high where the error is low
 
 
-#: measured on the small pair (1.31 / 2.59 mm), ~25 % margin
+#: measured on the small pair (1.32 / 2.59 mm), ~25 % margin
 BOUND_MEAN = 1.65
 BOUND_P95 = 3.25
 

@@ -35,9 +35,11 @@ class FoldingWarning(UserWarning):
 #: the compartment-wise median after every warp (the outlier guard) and a normalised data
 #: term (``data_norm``), chosen on the registration evaluation set
 #: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
-#: change). Mean EPE over its 8 pairs / time per pair: fast 1.89 mm / 1-3 s, default
-#: 0.87 mm / 4-11 s, accurate 0.82 mm / 9-15 s (demons 1.34 mm, elastix 1.32 mm); per pair
-#: in the README's registration section.
+#: change). Mean EPE over its 8 pairs / time per pair (one run, 2 threads, loaded 2-core
+#: machine): fast 1.89 mm / 0.7-1.6 s, default 0.87 mm / 2.3-5.0 s, accurate 0.82 mm /
+#: 5.3-9.7 s (demons 1.34 mm / 5.5-10.5 s, elastix 1.32 mm); per pair in the README's
+#: registration section. ``default`` runs 12 SOR sweeps per warp at ω = 1.9: the same errors
+#: as 30 at ω = 1.8 in 0.4× the sweeps.
 PRESETS: dict[str, dict] = {
     "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
              "finest_level": 1, "density": "local", "median": True, "data_norm": 0.05},
@@ -279,10 +281,13 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         On the registration evaluation set (POPI texture, 3.9 mm, four independent motion
         models with and without density change; README, "Registration") they are ordered
         by accuracy — mean endpoint error over the eight pairs / time per pair (2 threads,
-        shared machine): ``fast`` 1.89 mm / 1–3 s (half resolution), ``default`` 0.87 mm /
-        4–11 s, ``accurate`` 0.82 mm / 9–15 s (6 warps per level; best on the mechanical
-        pairs, 0.95 and 1.13 mm against default's 1.17 and 1.40); SimpleITK demons 1.34 mm,
-        elastix 1.32 mm in the same run.
+        shared machine, loaded): ``fast`` 1.89 mm / 0.7–1.6 s (half resolution), ``default``
+        0.87 mm / 2.3–5.0 s (0.26–0.49× demons' time on seven pairs of the run, 0.90× on
+        one during a load spike; a second run, medians of 3: 0.25–0.48× on seven, 0.60× on
+        another), ``accurate`` 0.82 mm / 5.3–9.7 s (6 warps per level, 30
+        sweeps at ω = 1.8; best on the mechanical pairs, 0.95 and 1.13 mm against default's
+        1.17 and 1.40); SimpleITK demons 1.34 mm / 5.5–10.5 s, elastix 1.32 mm in the same
+        run.
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
