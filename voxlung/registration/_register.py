@@ -35,13 +35,15 @@ class FoldingWarning(UserWarning):
 #: the compartment-wise median after every warp (the outlier guard) and a normalised data
 #: term (``data_norm``), chosen on the registration evaluation set
 #: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
-#: change). Mean EPE over its 8 pairs / time per pair: fast 1.89 mm / 1-3 s, default
-#: 0.87 mm / 4-11 s, accurate 0.82 mm / 9-15 s (demons 1.34 mm, elastix 1.32 mm); per pair
-#: in the README's registration section.
+#: change). Mean EPE over its 8 pairs / time per pair (one run, 2 threads, loaded 2-core
+#: machine): fast 1.89 mm / 0.7-1.6 s, default 0.87 mm / 2.3-5.0 s, accurate 0.82 mm /
+#: 5.3-9.7 s (demons 1.34 mm / 5.5-10.5 s, elastix 1.32 mm); per pair in the README's
+#: registration section. ``default`` runs 12 SOR sweeps per warp at ω = 1.9: the same errors
+#: as 30 at ω = 1.8 in 0.4× the sweeps.
 PRESETS: dict[str, dict] = {
     "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
              "finest_level": 1, "density": "local", "median": True, "data_norm": 0.05},
-    "default": {"levels": 5, "warps": 4, "iterations": 30, "alpha": 0.02,
+    "default": {"levels": 5, "warps": 4, "iterations": 12, "omega": 1.9, "alpha": 0.02,
                 "model": "quadratic", "finest_level": 0, "density": "local", "median": True,
                 "data_norm": 0.05},
     "accurate": {"levels": 5, "warps": 6, "iterations": 30, "alpha": 0.02, "model": "quadratic",
@@ -212,7 +214,7 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
 
 
 #: options a preset may set beyond the pyramid counts, with their values when it does not
-_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0}
+_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0, "omega": 1.8}
 
 
 def _resolve(preset: str, **overrides) -> dict:
@@ -236,6 +238,9 @@ def _resolve(preset: str, **overrides) -> dict:
     if not (np.isfinite(opts["data_norm"]) and opts["data_norm"] >= 0):
         raise InputError(f"data_norm must be a finite number >= 0, got {opts['data_norm']}")
     opts["data_norm"] = float(opts["data_norm"])
+    if not 0.0 < opts["omega"] < 2.0:
+        raise InputError(f"omega must lie in (0, 2), got {opts['omega']}")
+    opts["omega"] = float(opts["omega"])
     return opts
 
 
@@ -246,7 +251,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
              alpha: float | None = None, model: str | None = None,
              finest_level: int | None = None, sliding: bool | None = None,
              slide_weight: float = 0.0, normalize: str = "auto", mass_preserving: bool = False,
-             omega: float = 1.8, min_size: int = 8, dtype=np.float32,
+             omega: float | None = None, min_size: int = 8, dtype=np.float32,
              inverse_consistency: bool = False, fixed_landmarks=None, moving_landmarks=None,
              diagnostics: bool = True, progress=None, density: str | None = None,
              median: bool | None = None, data_norm: float | None = None
@@ -276,10 +281,13 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         On the registration evaluation set (POPI texture, 3.9 mm, four independent motion
         models with and without density change; README, "Registration") they are ordered
         by accuracy — mean endpoint error over the eight pairs / time per pair (2 threads,
-        shared machine): ``fast`` 1.89 mm / 1–3 s (half resolution), ``default`` 0.87 mm /
-        4–11 s, ``accurate`` 0.82 mm / 9–15 s (6 warps per level; best on the mechanical
-        pairs, 0.95 and 1.13 mm against default's 1.17 and 1.40); SimpleITK demons 1.34 mm,
-        elastix 1.32 mm in the same run.
+        shared machine, loaded): ``fast`` 1.89 mm / 0.7–1.6 s (half resolution), ``default``
+        0.87 mm / 2.3–5.0 s (0.26–0.49× demons' time on seven pairs of the run, 0.90× on
+        one during a load spike; a second run, medians of 3: 0.25–0.48× on seven, 0.60× on
+        another), ``accurate`` 0.82 mm / 5.3–9.7 s (6 warps per level, 30
+        sweeps at ω = 1.8; best on the mechanical pairs, 0.95 and 1.13 mm against default's
+        1.17 and 1.40); SimpleITK demons 1.34 mm / 5.5–10.5 s, elastix 1.32 mm in the same
+        run.
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
@@ -326,8 +334,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         they act only on images normalised as CT (``normalize`` resolved to ``"hu"``; other
         images, e.g. synthetic textures in [0, 1], are registered as before), and
         ``diagnostics["hu_terms"]`` says what ran.
-    omega : float in (0, 2)
-        SOR relaxation factor.
+    omega : float in (0, 2), optional
+        SOR relaxation factor; default the preset's (``default`` 1.9, ``fast`` and
+        ``accurate`` 1.8). With 12 sweeps per warp ω = 1.9 gave the same errors as 30 sweeps
+        at ω = 1.8 on the evaluation set (mechanical pair 1.17 mm both; 10 sweeps at 1.8:
+        1.25 mm; ω = 1.95 overshoots: 1.25 mm).
     dtype : numpy float dtype
         Working precision (float32 default; float64 gives the same field to better than
         1e-5 mm: 2e-7 mm measured on a 24³ smooth-field pair).
@@ -382,13 +393,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     dtype = np.dtype(dtype)
     if dtype not in (np.float32, np.float64):
         raise InputError(f"dtype must be float32 or float64, got {dtype}")
-    if not 0.0 < omega < 2.0:
-        raise InputError(f"omega must lie in (0, 2), got {omega}")
     if not 0.0 <= slide_weight <= 1.0:
         raise InputError(f"slide_weight must lie in [0, 1], got {slide_weight}")
     opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
                     model=model, finest_level=finest_level, density=density, median=median,
-                    data_norm=data_norm)
+                    data_norm=data_norm, omega=omega)
     if mask is not None:
         if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
             try:
@@ -421,7 +430,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     hu_terms = norm_used == "hu"  # the lung-CT terms: defined on the density scale of CT
     solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
                      iterations=opts["iterations"], model=opts["model"],
-                     slide=(slide_weight if sliding else 1.0), omega=omega,
+                     slide=(slide_weight if sliding else 1.0), omega=opts["omega"],
                      mass_preserving=mass_preserving,
                      density=opts["density"] if hu_terms else "none",
                      median=opts["median"] and hu_terms,
@@ -489,7 +498,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
                                                "lives on the fixed grid)")
     diag["seconds_total"] = time.perf_counter() - t_start
     options = dict(opts, preset=preset, normalize=normalize, mass_preserving=mass_preserving,
-                   sliding=sliding, slide_weight=slide_weight, omega=omega,
+                   sliding=sliding, slide_weight=slide_weight,
                    dtype=str(dtype), min_size=min_size)
     return RegistrationResult(u, g, tau, diag, options)
 
