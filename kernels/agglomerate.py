@@ -38,7 +38,9 @@ from voxlung.kernels.hex8 import _butterfly, _butterfly_t
 __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_ref",
            "prolong_add_csr", "restrict_csr", "prolong_ref", "restrict_ref",
            "prolong_add_rows", "restrict_rows", "row_weights",
-           "node_incidence", "coarsen_pieces", "prolongation"]
+           "node_incidence", "coarsen_pieces", "prolongation", "bsr_upper_pattern",
+           "bsr_add_elements_upper", "bsr_sym_apply", "bsr_sym_apply_ref", "bsr_sym_full",
+           "restrict_scatter"]
 
 
 # ----------------------------------------------------------------------------- operator
@@ -589,4 +591,154 @@ def galerkin_elements_ref(child_idx_of_q, child_s, child_conn, Ke, wf, rowmap, w
         P = np.kron(W[child_s[e]], np.eye(3))
         P = wf[rowmap[child_conn[e]]].reshape(24)[:, None] * P * wc[cconn_q].reshape(24)[None]
         out += P.T @ Ke[e] @ P
+    return out
+
+
+# ----------------------------------------------------------------- symmetric (upper) storage
+@nb.njit(cache=True)
+def bsr_upper_pattern(indptr, indices):
+    """The upper triangle (block columns ``m ≥ n`` of row ``n``) of a block pattern with
+    sorted rows: ``(indptr, indices)`` of the kept blocks; the diagonal block comes first in
+    each row (``diagpos = indptr[:-1]``) when the pattern has every diagonal block."""
+    n = indptr.shape[0] - 1
+    ptr = np.zeros(n + 1, np.int64)
+    for r in range(n):
+        c = 0
+        for k in range(indptr[r], indptr[r + 1]):
+            if indices[k] >= r:
+                c += 1
+        ptr[r + 1] = ptr[r] + c
+    ind = np.empty(ptr[n], np.int32)
+    for r in range(n):
+        q = ptr[r]
+        for k in range(indptr[r], indptr[r + 1]):
+            if indices[k] >= r:
+                ind[q] = indices[k]
+                q += 1
+    return ptr, ind
+
+
+@nb.njit(cache=True)
+def bsr_add_elements_upper(Ke, conn, indptr, indices, data):
+    """:func:`bsr_add_elements` into upper-triangle storage: only the blocks ``(r, col)``
+    with ``col ≥ r`` are added (the element matrices are symmetric, so the lower blocks are
+    their transposes)."""
+    for e in range(Ke.shape[0]):
+        for a in range(8):
+            r = conn[e, a]
+            for b in range(8):
+                col = conn[e, b]
+                if col < r:
+                    continue
+                lo = indptr[r]
+                hi = indptr[r + 1] - 1
+                while lo < hi:  # binary search for the column
+                    mid = (lo + hi) // 2
+                    if indices[mid] < col:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                for i in range(3):
+                    for j in range(3):
+                        data[lo, i, j] += Ke[e, 3 * a + i, 3 * b + j]
+    return data
+
+
+@nb.njit(cache=True, parallel=True)
+def bsr_sym_apply(indptr, indices, data, layer_ptr, x, out):
+    """``out = A x`` for a symmetric block matrix stored by its upper triangle (3 × 3 blocks,
+    :func:`bsr_upper_pattern`; the diagonal block first in each row), ``x, out`` (n, 3).
+
+    Each stored block ``B = A[n, m]`` (``m > n``) serves twice: ``out[n] += B x[m]`` and
+    ``out[m] += Bᵀ x[n]``. Rows are node copies sorted by lattice layer (``layer_ptr``, as
+    the piece meshes' node copies are) and a block couples layer ``k`` to ``k`` or ``k + 1``
+    only, so layers of equal parity write disjoint rows: ``prange`` over them, race-free.
+    Half the matrix memory of :func:`bsr_apply` (and of its memory traffic)."""
+    nlay = layer_ptr.shape[0] - 1
+    out[...] = 0.0
+    for parity in range(2):
+        for kk in nb.prange((nlay - parity + 1) // 2):
+            k = 2 * kk + parity
+            for n in range(layer_ptr[k], layer_ptr[k + 1]):
+                xn0 = x[n, 0]
+                xn1 = x[n, 1]
+                xn2 = x[n, 2]
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+                for q in range(indptr[n], indptr[n + 1]):
+                    m = indices[q]
+                    x0 = x[m, 0]
+                    x1 = x[m, 1]
+                    x2 = x[m, 2]
+                    s0 += data[q, 0, 0] * x0 + data[q, 0, 1] * x1 + data[q, 0, 2] * x2
+                    s1 += data[q, 1, 0] * x0 + data[q, 1, 1] * x1 + data[q, 1, 2] * x2
+                    s2 += data[q, 2, 0] * x0 + data[q, 2, 1] * x1 + data[q, 2, 2] * x2
+                    if m != n:
+                        out[m, 0] += data[q, 0, 0] * xn0 + data[q, 1, 0] * xn1 \
+                            + data[q, 2, 0] * xn2
+                        out[m, 1] += data[q, 0, 1] * xn0 + data[q, 1, 1] * xn1 \
+                            + data[q, 2, 1] * xn2
+                        out[m, 2] += data[q, 0, 2] * xn0 + data[q, 1, 2] * xn1 \
+                            + data[q, 2, 2] * xn2
+                out[n, 0] += s0
+                out[n, 1] += s1
+                out[n, 2] += s2
+    return out
+
+
+def bsr_sym_full(indptr, indices, data):
+    """The full symmetric matrix (scipy BSR, float64) of upper-triangle storage: the NumPy
+    twin of :func:`bsr_sym_apply` is ``bsr_sym_full(...) @ x``."""
+    import scipy.sparse as sp
+
+    n = indptr.shape[0] - 1
+    U = sp.bsr_matrix((np.asarray(data, np.float64), indices, indptr), shape=(3 * n, 3 * n))
+    rows = np.repeat(np.arange(n), np.diff(indptr))
+    diag = rows == indices
+    D = sp.bsr_matrix((np.asarray(data[diag], np.float64), indices[diag],
+                       np.searchsorted(rows[diag], np.arange(n + 1))), shape=U.shape)
+    return sp.bsr_matrix(U + U.T - D, blocksize=(3, 3))
+
+
+def bsr_sym_apply_ref(indptr, indices, data, x):
+    """NumPy twin of :func:`bsr_sym_apply`."""
+    return (bsr_sym_full(indptr, indices, data) @ np.asarray(x).reshape(-1)).reshape(-1, 3)
+
+
+@nb.njit(cache=True, parallel=True)
+def restrict_scatter(p_ptr, p_col, layer_ptr, rf, wf, wc, out):
+    """:func:`restrict_rows` from ``P``'s rows alone (no transposed pattern: 4 B per entry
+    and 8 B per coarse copy less): ``out = W_c Pᵀ W_f rf``, the fine rows scattering into
+    their coarse copies, rows of ``rf`` = rows of ``P`` (no ``rowmap``).
+
+    The fine rows are sorted by lattice layer (``layer_ptr``); fine layers ``2m, 2m + 1``
+    feed coarse layers ``m, m + 1`` only, so pairs of fine layers with ``m`` of equal parity
+    write disjoint coarse rows: ``prange`` over them, race-free."""
+    out[...] = 0.0
+    nlay = layer_ptr.shape[0] - 1
+    ngrp = (nlay + 1) // 2
+    for parity in range(2):
+        for mm in nb.prange((ngrp - parity + 1) // 2):
+            m = 2 * mm + parity
+            lo = layer_ptr[2 * m]
+            hi = layer_ptr[min(2 * m + 2, nlay)]
+            for n in range(lo, hi):
+                a = p_ptr[n]
+                b = p_ptr[n + 1]
+                if b == a:
+                    continue
+                w = 1.0 / (b - a)
+                v0 = rf[n, 0] * wf[n, 0] * w
+                v1 = rf[n, 1] * wf[n, 1] * w
+                v2 = rf[n, 2] * wf[n, 2] * w
+                for k in range(a, b):
+                    q = p_col[k]
+                    out[q, 0] += v0
+                    out[q, 1] += v1
+                    out[q, 2] += v2
+    for q in nb.prange(out.shape[0]):
+        for c in range(3):
+            if wc[q, c] == 0:
+                out[q, c] = 0.0
     return out

@@ -161,3 +161,92 @@ def test_benchmark_case_in_compact_storage_gives_the_box_solution():
     # two solves to rtol 1e-8 of a bridged (ill-conditioned) problem: measured 1.5e-7 apart
     # (float32 coarse matrices; 1e-10 with float64 ones)
     assert u.shape == v.shape and np.max(np.abs(u - v)) <= 1e-6 * np.max(np.abs(u))
+
+
+def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng):
+    """Compact storage keeps each Galerkin level by its upper triangle (diagonal block first
+    in every row) and restricts without ``Pᵀ``: the symmetric product equals its NumPy twin
+    and the box hierarchy's full-storage level; the scatter restriction equals ``Pᵀ`` of the
+    box hierarchy's transfer; and they store fewer than 0.6 × the blocks."""
+    from voxlung.kernels import agglomerate as k_ag
+
+    op, _, _ = _lungs({"support_stiffness": 0.5, "support_mode": "normal"}).system()
+    mgc = GeometricMultigrid(op.compact(), coarse_nodes=40)
+    mgb = GeometricMultigrid(op, coarse_nodes=40)
+    assert mgc.n_levels == mgb.n_levels >= 3
+    for c, b in zip(mgc._ops[1:], mgb._ops[1:], strict=True):
+        assert c.symmetric and not b.symmetric
+        rows = np.repeat(np.arange(c.shape[0]), np.diff(c.indptr))
+        assert np.all(c.indices >= rows) and np.array_equal(c.indices[c.indptr[:-1]],
+                                                            np.arange(c.shape[0]))
+        assert c.data.shape[0] < 0.6 * b.data.shape[0]
+        x = rng.standard_normal(c.shape)
+        y = c.apply(x, np.empty(c.shape))
+        scale = np.max(np.abs(y))
+        assert np.max(np.abs(y - k_ag.bsr_sym_apply_ref(c.indptr, c.indices, c.data, x))) \
+            <= 1e-13 * scale
+        assert np.max(np.abs(y - b.apply(x, np.empty(b.shape)))) <= 1e-13 * scale
+        Ac, Ab = c.assemble()[0], b.assemble()[0]
+        a_max = abs(Ab).max()  # the diagonal blocks are symmetric to rounding only
+        assert abs(Ac - Ac.T).max() <= 1e-13 * a_max and abs(Ac - Ab).max() <= 1e-13 * a_max
+    for Lc, Lb in zip(mgc.levels, mgb.levels, strict=True):
+        assert Lc.transfer._r is None and Lb.transfer._r is not None
+        nf = Lc.transfer.wf.shape[0]
+        rf = rng.standard_normal((nf, 3))
+        rb = np.zeros(Lb.op.shape)  # the finest box level has box-shaped vectors
+        rb.reshape(-1, 3)[Lb.transfer.rowmap] = rf
+        got, want = np.empty(Lc.transfer.wc.shape), np.empty(Lb.transfer.wc.shape)
+        Lc.transfer.restrict(rf, got)
+        Lb.transfer.restrict(rb, want)
+        assert np.max(np.abs(got - want)) <= 1e-13 * np.max(np.abs(want))
+        assert np.max(np.abs(got - k_ag.restrict_ref(*Lc.transfer.p, Lc.transfer.rowmap, rf,
+                                                      Lc.transfer.wf, Lc.transfer.wc))) \
+            <= 1e-13 * np.max(np.abs(want))
+
+
+def test_float32_inverse_diagonal_keeps_the_iterations(monkeypatch):
+    """The smoothers' D⁻¹ in float32 (preconditioner-only data) against float64: CG needs the
+    same iterations within 1 and reaches the same solution within the solver tolerance."""
+    import voxlung.mechanics.multigrid as mgm
+
+    op, b, _ = _lungs({"support_stiffness": 0.5}).system()
+    oc = op.compact()
+    bc = oc.compress(b)
+    opts = {"coarse_nodes": 40}
+    x32, i32 = solve_operator(oc, bc, rtol=1e-10, mg_options=opts)
+    assert i32.preconditioner.mg.levels[0].dinv.dtype == np.float32
+    monkeypatch.setattr(mgm, "_DINV_DTYPE", np.float64)
+    x64, i64 = solve_operator(oc, bc, rtol=1e-10, mg_options=opts)
+    assert i64.preconditioner.mg.levels[0].dinv.dtype == np.float64
+    assert abs(i32.iterations - i64.iterations) <= 1
+    assert np.max(np.abs(x32 - x64)) <= 1e-9 * np.max(np.abs(x64))
+
+
+def test_cg_keeps_its_product_in_the_vcycle_scratch(monkeypatch):
+    """CG's ``A p`` lives in the finest smoother's product vector (one nodal vector less):
+    the iterates are exactly those of CG with its own vector; a box operator outside a
+    compact V-cycle lends nothing (other shapes)."""
+    from voxlung.mechanics.multigrid import GeometricMultigrid as GMG
+
+    op, b, _ = _lungs({}).system()
+    oc = op.compact()
+    bc = oc.compress(b)
+    x1, i1 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
+    mg = i1.preconditioner.mg
+    assert mg.work_vector() is mg.levels[0].t and mg.work_vector().shape == oc.shape
+    assert GMG(op, storage="compact", coarse_nodes=40).work_vector() is None
+    monkeypatch.setattr(GMG, "work_vector", lambda self: None)
+    x2, i2 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
+    assert i1.iterations == i2.iterations and np.array_equal(x1, x2)
+
+
+def test_compact_operator_derives_its_masks_and_uses_int32_indices():
+    """``fixed`` and ``active_dofs`` of a compact operator are derived from ``free`` (not
+    stored), and the flat box indices are int32 below 2³¹ box nodes."""
+    op, _, _ = _lungs({}).system()
+    oc = op.compact()
+    assert oc.nodes.dtype == oc.voxels.dtype == np.int32
+    assert np.array_equal(oc.fixed, op.fixed.reshape(-1, 3)[oc.nodes] & True)
+    assert np.array_equal(oc.free, op.free.reshape(-1, 3)[oc.nodes])
+    assert oc.active_dofs.shape == oc.shape and np.all(oc.active_dofs == 1)
+    assert "fixed" not in vars(oc) and "active_dofs" not in vars(oc)

@@ -120,6 +120,9 @@ _FUSED = True
 #: Relative diagonal shift of a factorised Galerkin coarsest level (see ``_setup_coarsest``).
 _COARSE_SHIFT = 1e-9
 
+#: Storage of the smoothers' inverse diagonals ``D⁻¹`` (preconditioner-only data).
+_DINV_DTYPE = np.float32
+
 
 def coarsen_E(E: np.ndarray) -> np.ndarray:
     """Arithmetic mean of the 8 children of each coarse voxel (missing children count 0)."""
@@ -294,10 +297,19 @@ class _PieceOperator:
 
 class _AssembledOperator:
     """Assembled Galerkin level ``W_c Pᵀ A P W_c`` (block CSR, 3 × 3 blocks; identity rows on
-    removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``."""
+    removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``.
 
-    def __init__(self, pattern, data, free, springs=None, blocks=None, dtype=np.float64):
+    ``layer_ptr`` given: the matrix is stored by its upper triangle only (``pattern`` from
+    :func:`voxlung.kernels.agglomerate.bsr_upper_pattern`, half the memory) and applied by
+    :func:`~voxlung.kernels.agglomerate.bsr_sym_apply` over the node copies' lattice layers
+    ``layer_ptr``; otherwise every block is stored (the pair path's
+    :func:`voxlung.kernels.pair.bsr_apply2` reads full storage)."""
+
+    def __init__(self, pattern, data, free, springs=None, blocks=None, dtype=np.float64,
+                 layer_ptr=None):
         self.indptr, self.indices, self.diagpos = pattern
+        self.layer_ptr = layer_ptr
+        self.symmetric = layer_ptr is not None
         self.free = free
         self.shape = (free.shape[0], 3)
         idx = np.arange(3)
@@ -314,7 +326,10 @@ class _AssembledOperator:
         self.data = data if data.dtype == dtype else data.astype(dtype)
 
     def apply_masked(self, x, out):
-        _ag.bsr_apply(self.indptr, self.indices, self.data, x, out)
+        if self.symmetric:
+            _ag.bsr_sym_apply(self.indptr, self.indices, self.data, self.layer_ptr, x, out)
+        else:
+            _ag.bsr_apply(self.indptr, self.indices, self.data, x, out)
         return out
 
     apply = apply_masked
@@ -325,6 +340,8 @@ class _AssembledOperator:
 
     def assemble(self, compress: bool = True):
         n = self.shape[0]
+        if self.symmetric:
+            return _ag.bsr_sym_full(self.indptr, self.indices, self.data), np.arange(n)
         A = sp.bsr_matrix((self.data, self.indices, self.indptr), shape=(3 * n, 3 * n))
         return A, np.arange(n)
 
@@ -345,10 +362,16 @@ class _BoxTransfer:
 class _PieceTransfer:
     """Composite transfers (CSR ``P`` and ``Pᵀ`` between node copies). Only the pattern is
     stored (``p = (p_ptr, p_col)``, ``r = (r_ptr, r_row)``): every weight of the trilinear
-    ``P`` is ``1 / row length`` (:func:`voxlung.kernels.agglomerate.prolong_add_rows`)."""
+    ``P`` is ``1 / row length`` (:func:`voxlung.kernels.agglomerate.prolong_add_rows`).
 
-    def __init__(self, p, r, rowmap, fine_free, coarse_free):
-        self._p, self._r, self.rowmap = p[:2], r[:2], rowmap
+    ``layer_ptr`` given (compact hierarchies: fine rows sorted by lattice layer, no
+    ``rowmap``): ``Pᵀ`` is not stored; the restriction scatters ``P``'s rows
+    (:func:`voxlung.kernels.agglomerate.restrict_scatter`)."""
+
+    def __init__(self, p, r, rowmap, fine_free, coarse_free, layer_ptr=None):
+        self._p, self.rowmap = p[:2], rowmap
+        self.layer_ptr = layer_ptr
+        self._r = None if layer_ptr is not None else r[:2]
         self.wf = fine_free.reshape(-1, 3)
         self.wc = coarse_free
 
@@ -358,6 +381,10 @@ class _PieceTransfer:
         return (*self._p, _ag.row_weights(self._p[0]))
 
     def restrict(self, rf, out):
+        if self._r is None:
+            _ag.restrict_scatter(self._p[0], self._p[1], self.layer_ptr, rf.reshape(-1, 3),
+                                 self.wf, self.wc, out)
+            return
         r_ptr, r_row = self._r
         _ag.restrict_rows(r_ptr, r_row, self._p[0], self.rowmap, rf.reshape(-1, 3), self.wf,
                           self.wc, out)
@@ -479,6 +506,9 @@ class GeometricMultigrid:
             self._outer = op
             op = op.compact()
         self.storage = op.storage
+        # compact storage keeps the Galerkin matrices by their upper triangle (half the
+        # memory); box storage keeps full blocks for the pair path (kernels.pair.bsr_apply2)
+        self._symmetric = self.storage == "compact"
         if self.storage == "compact" and coarsening == "box":
             raise InputError("storage='compact' needs coarsening='topology' (the box "
                              "hierarchy works on bounding-box arrays)")
@@ -585,8 +615,17 @@ class GeometricMultigrid:
                    "p": (p_ptr, p_col), "r": (r_ptr, r_row),  # weights: 1 / row length
                    "child_ptr": child_ptr, "child_idx": child_idx,
                    "child_s": child_s.astype(np.int8), "child_conn": conn}
+            if self._symmetric:  # compact rows sorted by lattice layer: Pᵀ by scatter
+                lvl["fine_layer_ptr"] = _layer_ptr(npos)
+                lvl["r"] = None
+                if p_ptr[-1] < 2**31:  # int32 row pointers (half of int64)
+                    lvl["p"] = (p_ptr.astype(np.int32), p_col)
             if galerkin:
                 lvl["pattern"] = _ag.bsr_pattern(cconn, ncn)
+                if self._symmetric:  # upper triangle only: the diagonal block leads each row
+                    ptr, ind = _ag.bsr_upper_pattern(*lvl["pattern"][:2])
+                    lvl["pattern"] = (ptr, ind, ptr[:-1].copy())
+                    lvl["node_layer_ptr"] = _layer_ptr(cnpos)
             struct.append(lvl)
             epos, conn, npos, n = cpos, cconn, cnpos, ncn
             wf_rows = free_c
@@ -594,10 +633,17 @@ class GeometricMultigrid:
             springs_f = springs_c
             blocks_f = blocks_c
             rowmap = np.arange(n, dtype=np.int32)
+        for lv in struct:  # kept lattice positions of the copies: int32 (half of int64)
+            lv["npos"] = lv["npos"].astype(np.int32)
+            if galerkin:  # the Galerkin numerics never read the cells or parents
+                del lv["parent"], lv["cpos"]
         self._struct = struct
         ops = [op] + self._topology_numerics(op, coarse)
-        transfers = [_PieceTransfer(lv["p"], lv["r"], lv["rowmap"], f.free, c.free)
+        transfers = [_PieceTransfer(lv["p"], lv["r"], lv["rowmap"], f.free, c.free,
+                                    layer_ptr=lv.get("fine_layer_ptr"))
                      for lv, f, c in zip(struct, ops[:-1], ops[1:], strict=True)]
+        for lv in struct:
+            lv.pop("r", None)  # the transfers hold what they use
         return ops, transfers
 
     def _topology_numerics(self, op, coarse):
@@ -633,17 +679,19 @@ class GeometricMultigrid:
         datas = [np.zeros((lv["pattern"][1].size, 3, 3), dtype=self.coarse_dtype)
                  for lv in struct]
 
+        add_elements = _ag.bsr_add_elements_upper if self._symmetric else _ag.bsr_add_elements
+
         def add(i, K, lo, hi):
             ip, ind, _ = struct[i]["pattern"]
-            _ag.bsr_add_elements(K, struct[i]["conn"][lo:hi], ip, ind, datas[i])
+            add_elements(K, struct[i]["conn"][lo:hi], ip, ind, datas[i])
 
-        n_e1 = struct[0]["cpos"].shape[0]
+        n_e1 = struct[0]["conn"].shape[0]
         if len(struct) == 1:
             add(0, elements(0, 0, n_e1, empty, 0, Ef), 0, n_e1)
             K_prev = None
         else:  # level 1 streamed by level-2 layers: its element matrices are never all stored
             lp1, lp2 = struct[0]["layer_ptr"], struct[1]["layer_ptr"]
-            K_prev = np.empty((struct[1]["cpos"].shape[0], 24, 24))
+            K_prev = np.empty((struct[1]["conn"].shape[0], 24, 24))
             for m in range(lp2.size - 1):
                 lo2, hi2 = lp2[m], lp2[m + 1]
                 lo1 = lp1[min(2 * m, lp1.size - 1)]
@@ -654,20 +702,23 @@ class GeometricMultigrid:
                     K_prev[lo2:hi2] = elements(1, lo2, hi2, K1, lo1, Ef)
             add(1, K_prev, 0, K_prev.shape[0])
             for i in range(2, len(struct)):
-                K_new = elements(i, 0, struct[i]["cpos"].shape[0], K_prev, 0, Ef)
+                K_new = elements(i, 0, struct[i]["conn"].shape[0], K_prev, 0, Ef)
                 add(i, K_new, 0, K_new.shape[0])
                 K_prev = K_new
         del K_prev
         for i, lv in enumerate(struct):
             out.append(_AssembledOperator(lv["pattern"], datas[i], lv["free"], lv["springs"],
-                                          lv["blocks"], dtype=self.coarse_dtype))
+                                          lv["blocks"], dtype=self.coarse_dtype,
+                                          layer_ptr=lv.get("node_layer_ptr")))
             datas[i] = None
         return out
 
     # --------------------------------------------------------------- setup
     def _make_level(self, op, transfer, *, finest: bool = False) -> _Level:
         diag = op.diagonal()
-        dinv = np.zeros_like(diag)
+        # D⁻¹ only scales the smoother (a preconditioner): float32 (half its memory) changes
+        # the V-cycle to float32 rounding of D and no CG iteration count measured
+        dinv = np.zeros(diag.shape, dtype=_DINV_DTYPE)
         np.divide(1.0, diag, out=dinv, where=diag > 0)
         if hasattr(op, "_diag"):
             op._diag = None  # the operator recomputes it on demand; keep only D⁻¹
@@ -1039,6 +1090,16 @@ class GeometricMultigrid:
         _pair.prolong_add_rows2(p_ptr, p_col, tr.rowmap, xc, tr.wc, tr.wf, x.reshape(-1, 3, 2))
         self._smooth2(level, x, b, zero_guess=False)
         return x
+
+    def work_vector(self) -> np.ndarray | None:
+        """A vector of the caller's shape that :meth:`apply` only ever overwrites before it
+        reads it (the finest smoother's product vector), so a Krylov loop may keep its
+        ``A p`` there between applications (:func:`voxlung.mechanics.solvers.pcg`'s
+        ``work``): one nodal vector less at the solve's peak. ``None`` when :meth:`apply`
+        gathers box vectors into a compact V-cycle (other shapes) or there is no level."""
+        if self._outer is not None or not self.levels:
+            return None
+        return self.levels[0].t
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""

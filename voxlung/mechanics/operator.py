@@ -366,8 +366,9 @@ class CompactElasticityOperator(ElasticityOperator):
     runs the piece-mesh kernel :func:`voxlung.kernels.agglomerate.piece_apply` over active
     voxels only (``prange`` over voxel layers of equal parity).
 
-    Memory per active node (≈ 3 DOFs): 24 B per vector, 3 + 3 B of masks, 8 B of node index;
-    per active voxel 8 B of E, 32 B of connectivity, 8 B of voxel index — against 24 B per
+    Memory per active node (≈ 3 DOFs): 24 B per vector, 3 B of mask, 4 B of node index;
+    per active voxel 8 B of E, 32 B of connectivity, 4 B of voxel index (int32 indices while
+    the box has < 2³¹ nodes, int64 beyond) — against 24 B per
     *box* node per vector (plus masks and E over the box) in box storage. On the POPI lungs
     at 2 mm the active DOFs are 29 % of the box's.
 
@@ -381,19 +382,20 @@ class CompactElasticityOperator(ElasticityOperator):
         self.conn = np.ascontiguousarray(conn, dtype=np.int32)
         self.E = np.ascontiguousarray(E, dtype=np.float64)
         self.layer_ptr = np.ascontiguousarray(layer_ptr, dtype=np.int64)
-        self.voxels = np.ascontiguousarray(voxels, dtype=np.int64)
-        self.nodes = np.ascontiguousarray(nodes, dtype=np.int64)
         self.voxel_shape = tuple(int(n) for n in voxel_shape)
         self.node_shape = tuple(n + 1 for n in self.voxel_shape)
+        # flat box indices: int32 while the box allows (half the memory of int64)
+        idx = np.int32 if int(np.prod(self.node_shape)) < 2**31 else np.int64
+        self.voxels = np.ascontiguousarray(np.asarray(voxels).reshape(-1), dtype=idx)
+        self.nodes = np.ascontiguousarray(np.asarray(nodes).reshape(-1), dtype=idx)
         self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
         self.nu = float(nu)
         self.integration = integration
         self.K_ref = reference_stiffness(self.spacing, self.nu, integration=integration)
         self._modal = modal_stiffness(self.K_ref)
         n = self.nodes.size
-        self.fixed = np.asarray(fixed, dtype=bool).reshape(n, 3)
-        self.free = (~self.fixed).astype(np.uint8)
-        self.active_dofs = np.ones((n, 3), dtype=np.uint8)
+        # every node is active: ``fixed`` and ``active_dofs`` derive from ``free`` on demand
+        self.free = (~np.asarray(fixed, dtype=bool).reshape(n, 3)).astype(np.uint8)
         self.springs = None if springs is None else np.ascontiguousarray(
             springs, np.float64).reshape(n, 3)
         self.spring_blocks = _check_blocks(spring_blocks, n)
@@ -451,6 +453,16 @@ class CompactElasticityOperator(ElasticityOperator):
     @property
     def n_active_voxels(self) -> int:
         return int(np.count_nonzero(self.E))
+
+    @property
+    def fixed(self) -> np.ndarray:
+        """Dirichlet DOFs ``(n_nodes, 3)`` bool (a new array: ``free == 0``)."""
+        return self.free == 0
+
+    @property
+    def active_dofs(self) -> np.ndarray:
+        """All ones ``(n_nodes, 3)`` uint8 (a new array: every stored node is active)."""
+        return np.ones(self.shape, dtype=np.uint8)
 
     def compress(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """A box nodal field ``(nz+1, ny+1, nx+1, 3)`` on the active nodes: ``(n_nodes, 3)``."""

@@ -1,7 +1,9 @@
 """One preconditioner protocol and a registry of the methods.
 
 Every preconditioner is built the same way, ``build(name, operator, **options)``, and
-offers the same three methods on nodal arrays (kernel units, shape ``operator.shape``):
+offers the same three methods on nodal arrays (kernel units, shape ``operator.shape``)
+(and optionally ``work_vector()``: a vector ``apply`` overwrites before reading, which CG
+may use as its ``A p`` vector — one nodal vector less; GMG lends its finest smoother's):
 
 ``apply(r, out)``
     ``out = M⁻¹ r`` (``M`` symmetric positive definite; zero on removed DOFs).
@@ -95,6 +97,11 @@ class Preconditioner:
         self._timed_build(operator)
         self.updates += 1
 
+    def work_vector(self) -> np.ndarray | None:
+        """A nodal vector that :meth:`apply` overwrites before reading (free for the Krylov
+        loop between applications), or ``None`` (the default: none to lend)."""
+        return None
+
     def describe(self) -> dict:
         return {"method": self.method, "builds": self.builds, "updates": self.updates,
                 "setup_s": self.setup_s, "options": dict(self.options),
@@ -129,6 +136,9 @@ class GMGPreconditioner(Preconditioner):
 
     def apply(self, r, out):
         return self.mg.apply(r, out)
+
+    def work_vector(self):
+        return self.mg.work_vector()
 
     def _levels(self) -> list:
         return self.mg.describe()

@@ -95,7 +95,7 @@ ENGINES = ("numba", "numpy")
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
         callback: Callable | None = None, raise_on_failure: bool = True,
-        engine: str = "numba"):
+        engine: str = "numba", work: np.ndarray | None = None):
     """Solve ``A x = b`` by preconditioned CG, with five work vectors and no temporaries.
 
     Parameters
@@ -118,6 +118,13 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         ``‖r‖²``; :func:`~voxlung.kernels.vector.dot`; :func:`~voxlung.kernels.vector.
         cg_direction`) instead of seven NumPy/BLAS passes whose thread team is slow on a
         shared machine; ``"numpy"`` is the reference path (same iterates to rounding).
+    work : ndarray, optional
+        A float64 C-contiguous array of ``b``'s shape to hold ``q = A p`` (overwritten):
+        a vector that ``apply_M`` overwrites before reading may serve
+        (:meth:`GeometricMultigrid.work_vector
+        <voxlung.mechanics.multigrid.GeometricMultigrid.work_vector>`), since ``q`` is dead
+        whenever ``apply_M`` runs — four vectors of CG's own then, not five. Ignored when
+        it does not fit.
 
     Returns
     -------
@@ -138,7 +145,9 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         info.converged, info.residuals = True, [0.0]
         info.solve_s = time.perf_counter() - t0
         return x, info
-    q = np.empty_like(b)
+    fits = (work is not None and work.shape == b.shape and work.dtype == np.float64
+            and work.flags.c_contiguous and work is not b)
+    q = work if fits else np.empty_like(b)
     if x0 is not None:
         apply_A(x, q)
         r = b - q
@@ -401,8 +410,10 @@ class LinearSolver:
         info = SolveInfo(self.method)
         M = self.preconditioner
         info.setup_s, self._unreported_setup = self._unreported_setup, 0.0
+        work = getattr(M, "work_vector", lambda: None)()  # CG's A p in the V-cycle's scratch
         x, info = pcg(op.apply_masked, b, M.apply, x0=x0, rtol=rtol, maxiter=maxiter,
-                      info=info, callback=callback, raise_on_failure=raise_on_failure)
+                      info=info, callback=callback, raise_on_failure=raise_on_failure,
+                      work=work)
         d = M.describe()
         info.levels = d.get("levels", [])
         info.preconditioner_info = d
