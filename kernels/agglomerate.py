@@ -39,8 +39,10 @@ __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_r
            "prolong_add_csr", "restrict_csr", "prolong_ref", "restrict_ref",
            "prolong_add_rows", "restrict_rows", "row_weights",
            "node_incidence", "coarsen_pieces", "prolongation", "bsr_upper_pattern",
-           "bsr_add_elements_upper", "bsr_sym_apply", "bsr_sym_apply_ref", "bsr_sym_full",
-           "restrict_scatter"]
+           "bsr_add_elements_upper", "bsr_sym_apply", "bsr_sym_apply_acc", "bsr_sym_apply_ref",
+           "bsr_sym_full",
+           "restrict_scatter", "piece_apply_sub_w", "piece_apply_sub_w_ref", "springs_sub_w",
+           "springs_sub_w_ref"]
 
 
 # ----------------------------------------------------------------------------- operator
@@ -645,9 +647,10 @@ def bsr_add_elements_upper(Ke, conn, indptr, indices, data):
 
 
 @nb.njit(cache=True, parallel=True)
-def bsr_sym_apply(indptr, indices, data, layer_ptr, x, out):
-    """``out = A x`` for a symmetric block matrix stored by its upper triangle (3 × 3 blocks,
-    :func:`bsr_upper_pattern`; the diagonal block first in each row), ``x, out`` (n, 3).
+def bsr_sym_apply_acc(indptr, indices, data, layer_ptr, x, alpha, out):
+    """``out += α A x`` for a symmetric block matrix stored by its upper triangle (3 × 3
+    blocks, :func:`bsr_upper_pattern`; the diagonal block first in each row), ``x, out``
+    (n, 3); ``α = −1`` is the in-place residual update ``r −= A x``.
 
     Each stored block ``B = A[n, m]`` (``m > n``) serves twice: ``out[n] += B x[m]`` and
     ``out[m] += Bᵀ x[n]``. Rows are node copies sorted by lattice layer (``layer_ptr``, as
@@ -655,14 +658,13 @@ def bsr_sym_apply(indptr, indices, data, layer_ptr, x, out):
     only, so layers of equal parity write disjoint rows: ``prange`` over them, race-free.
     Half the matrix memory of :func:`bsr_apply` (and of its memory traffic)."""
     nlay = layer_ptr.shape[0] - 1
-    out[...] = 0.0
     for parity in range(2):
         for kk in nb.prange((nlay - parity + 1) // 2):
             k = 2 * kk + parity
             for n in range(layer_ptr[k], layer_ptr[k + 1]):
-                xn0 = x[n, 0]
-                xn1 = x[n, 1]
-                xn2 = x[n, 2]
+                xn0 = alpha * x[n, 0]
+                xn1 = alpha * x[n, 1]
+                xn2 = alpha * x[n, 2]
                 s0 = 0.0
                 s1 = 0.0
                 s2 = 0.0
@@ -681,10 +683,16 @@ def bsr_sym_apply(indptr, indices, data, layer_ptr, x, out):
                             + data[q, 2, 1] * xn2
                         out[m, 2] += data[q, 0, 2] * xn0 + data[q, 1, 2] * xn1 \
                             + data[q, 2, 2] * xn2
-                out[n, 0] += s0
-                out[n, 1] += s1
-                out[n, 2] += s2
+                out[n, 0] += alpha * s0
+                out[n, 1] += alpha * s1
+                out[n, 2] += alpha * s2
     return out
+
+
+def bsr_sym_apply(indptr, indices, data, layer_ptr, x, out):
+    """``out = A x`` (:func:`bsr_sym_apply_acc` into a zeroed ``out``)."""
+    out[...] = 0.0
+    return bsr_sym_apply_acc(indptr, indices, data, layer_ptr, x, 1.0, out)
 
 
 def bsr_sym_full(indptr, indices, data):
@@ -742,3 +750,76 @@ def restrict_scatter(p_ptr, p_col, layer_ptr, rf, wf, wc, out):
             if wc[q, c] == 0:
                 out[q, c] = 0.0
     return out
+
+
+# ----------------------------------------------------------------- residual updates in place
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def piece_apply_sub_w(u, conn, E, layer_ptr, rows, cols, vals, w, out):
+    """``out −= W Σ_e E_e P_eᵀ K_ref P_e u`` in place (``w`` the 0/1 mask ``W``): the
+    residual update ``r −= A d`` of a smoother without a vector for ``A d`` (one nodal
+    vector less than :func:`piece_apply` + a subtraction). Same layout and layer-parity
+    ``prange`` as :func:`piece_apply`."""
+    nnz = vals.shape[0]
+    nlay = layer_ptr.shape[0] - 1
+    for parity in range(2):
+        for kk in nb.prange((nlay - parity + 1) // 2):
+            k = 2 * kk + parity
+            loc = np.empty(24)
+            res = np.empty(24)
+            for e in range(layer_ptr[k], layer_ptr[k + 1]):
+                ee = E[e]
+                if ee == 0.0:
+                    continue
+                for a in range(8):
+                    n = conn[e, a]
+                    for c in range(3):
+                        loc[3 * a + c] = u[n, c]
+                for c in range(3):
+                    _butterfly(loc, c)
+                for q in range(24):
+                    res[q] = 0.0
+                for m in range(nnz):
+                    res[rows[m]] += vals[m] * loc[cols[m]]
+                for c in range(3):
+                    _butterfly_t(res, c)
+                for a in range(8):
+                    n = conn[e, a]
+                    for c in range(3):
+                        if w[n, c] != 0:
+                            out[n, c] -= ee * res[3 * a + c]
+    return out
+
+
+def piece_apply_sub_w_ref(u, conn, E, K, w, out):
+    """NumPy twin of :func:`piece_apply_sub_w` (a new array)."""
+    return out - w * piece_apply_ref(u, conn, E, K)
+
+
+@nb.njit(cache=True)
+def springs_sub_w(s, x, w, nodes, blocks, out):
+    """``out −= W S x`` for diagonal springs ``s`` (n, 3) (an empty ``s`` for none) and
+    3 × 3 nodal blocks ``blocks`` on the distinct ``nodes`` (empty for none), in place."""
+    if s.shape[0] > 0:
+        for n in range(out.shape[0]):
+            for c in range(3):
+                if w[n, c] != 0:
+                    out[n, c] -= s[n, c] * x[n, c]
+    for m in range(nodes.shape[0]):
+        n = nodes[m]
+        x0 = x[n, 0]
+        x1 = x[n, 1]
+        x2 = x[n, 2]
+        for a in range(3):
+            if w[n, a] != 0:
+                out[n, a] -= blocks[m, a, 0] * x0 + blocks[m, a, 1] * x1 + blocks[m, a, 2] * x2
+    return out
+
+
+def springs_sub_w_ref(s, x, w, nodes, blocks, out):
+    """NumPy twin of :func:`springs_sub_w` (a new array)."""
+    y = np.zeros_like(out)
+    if s.shape[0] > 0:
+        y += s * x
+    if nodes.shape[0] > 0:
+        y[nodes] += np.einsum("mab,mb->ma", blocks, x[nodes])
+    return out - w * y

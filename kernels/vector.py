@@ -23,7 +23,8 @@ import numpy as np
 
 __all__ = ["cheb_start", "cheb_start_ref", "cheb_step", "cheb_step_ref", "cg_step",
            "cg_step_ref", "cg_direction", "cg_direction_ref", "jacobi_residual_step",
-           "jacobi_residual_step_ref", "dot", "dot_ref"]
+           "jacobi_residual_step_ref", "dot", "dot_ref", "cheb_start_r", "cheb_start_r_ref",
+           "cheb_step_r", "cheb_step_r_ref"]
 
 
 @nb.njit(cache=True)
@@ -146,3 +147,45 @@ def dot_ref(a, b):
     """NumPy twin of :func:`dot`."""
     return float(np.vdot(a, b))
 
+
+
+@nb.njit(cache=True)
+def cheb_start_r(x, r, d, dinv, s, zero_guess):
+    """Start of a Chebyshev pass whose residual ``r`` is already computed in place:
+    ``d = s D⁻¹ r``, ``x += d`` (``x = d`` for a zero guess)."""
+    n = x.shape[0]
+    for i in range(n):
+        di = s * dinv[i] * r[i]
+        d[i] = di
+        x[i] = di if zero_guess else x[i] + di
+    return x
+
+
+def cheb_start_r_ref(x, r, d, dinv, s, zero_guess):
+    """NumPy twin of :func:`cheb_start_r`."""
+    d[...] = s * (dinv * r)  # in float64 also for a float32 D⁻¹
+    if zero_guess:
+        x[...] = d
+    else:
+        x += d
+    return x
+
+
+@nb.njit(cache=True)
+def cheb_step_r(x, r, d, dinv, a, c):
+    """A Chebyshev step after ``r −= A d`` was done in place: ``d = a d + c D⁻¹ r``,
+    ``x += d`` (:func:`cheb_step` without the vector ``t = A d``)."""
+    n = x.shape[0]
+    for i in range(n):
+        di = a * d[i] + c * dinv[i] * r[i]
+        d[i] = di
+        x[i] += di
+    return x
+
+
+def cheb_step_r_ref(x, r, d, dinv, a, c):
+    """NumPy twin of :func:`cheb_step_r`."""
+    d *= a
+    d += c * (dinv * r)
+    x += d
+    return x

@@ -186,10 +186,14 @@ def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng)
         assert np.max(np.abs(y - k_ag.bsr_sym_apply_ref(c.indptr, c.indices, c.data, x))) \
             <= 1e-13 * scale
         assert np.max(np.abs(y - b.apply(x, np.empty(b.shape)))) <= 1e-13 * scale
+        r = rng.standard_normal(c.shape)  # the in-place residual update r −= A x
+        assert c.in_place_residual and not b.in_place_residual
+        assert np.max(np.abs(c.apply_sub(x, r.copy()) - (r - y))) <= 1e-13 * scale
         Ac, Ab = c.assemble()[0], b.assemble()[0]
         a_max = abs(Ab).max()  # the diagonal blocks are symmetric to rounding only
         assert abs(Ac - Ac.T).max() <= 1e-13 * a_max and abs(Ac - Ab).max() <= 1e-13 * a_max
     for Lc, Lb in zip(mgc.levels, mgb.levels, strict=True):
+        assert Lc.t is None and Lb.t is not None  # no vector for A d in the compact smoother
         assert Lc.transfer._r is None and Lb.transfer._r is not None
         nf = Lc.transfer.wf.shape[0]
         rf = rng.standard_normal((nf, 3))
@@ -233,7 +237,8 @@ def test_cg_keeps_its_product_in_the_vcycle_scratch(monkeypatch):
     bc = oc.compress(b)
     x1, i1 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
     mg = i1.preconditioner.mg
-    assert mg.work_vector() is mg.levels[0].t and mg.work_vector().shape == oc.shape
+    L = mg.levels[0]  # the compact finest level updates residuals in place: no t to lend
+    assert L.t is None and mg.work_vector() is L.r and L.r.shape == oc.shape
     assert GMG(op, storage="compact", coarse_nodes=40).work_vector() is None
     monkeypatch.setattr(GMG, "work_vector", lambda self: None)
     x2, i2 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
@@ -250,3 +255,51 @@ def test_compact_operator_derives_its_masks_and_uses_int32_indices():
     assert np.array_equal(oc.free, op.free.reshape(-1, 3)[oc.nodes])
     assert oc.active_dofs.shape == oc.shape and np.all(oc.active_dofs == 1)
     assert "fixed" not in vars(oc) and "active_dofs" not in vars(oc)
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_in_place_residual_updates_match_their_twins(rng, support, monkeypatch):
+    """``apply_sub`` (``r −= W A W d`` in place: the hex8 part, axis and block springs) and
+    the Chebyshev updates without ``A d`` equal their NumPy twins and ``r − apply(d)``; the
+    compact V-cycle built on them equals the NumPy reference smoother to rounding."""
+    from voxlung.kernels import agglomerate as k_ag
+    from voxlung.kernels import vector as k_v
+
+    import voxlung.mechanics.multigrid as mgm
+
+    op, _, _ = _lungs(support).system()
+    oc = op.compact()
+    d = rng.standard_normal(oc.shape) * oc.free
+    r = rng.standard_normal(oc.shape)
+    want = r - oc.apply_masked(d, np.empty(oc.shape))
+    got = oc.apply_sub(d, r.copy())
+    scale = np.max(np.abs(want))
+    assert np.max(np.abs(got - want)) <= 1e-13 * scale
+    rows, cols, vals = oc._modal
+    y = k_ag.piece_apply_sub_w(d, oc.conn, oc.E, oc.layer_ptr, rows, cols, vals, oc.free,
+                               r.copy())
+    assert np.max(np.abs(y - k_ag.piece_apply_sub_w_ref(d, oc.conn, oc.E, oc.K_ref, oc.free,
+                                                         r))) <= 1e-13 * scale
+    nodes = np.array([1, 5, 9])
+    B = rng.standard_normal((3, 3, 3))
+    s = rng.uniform(0, 1, oc.shape)
+    y = k_ag.springs_sub_w(s, d, oc.free, nodes, B, r.copy())
+    assert np.max(np.abs(y - k_ag.springs_sub_w_ref(s, d, oc.free, nodes, B, r))) <= 1e-13 * (
+        1 + np.max(np.abs(r)))
+    dinv = rng.uniform(0.5, 2, r.size).astype(np.float32)
+    for zero in (True, False):
+        a = [rng.standard_normal(r.size) for _ in range(3)]  # x, r, d
+        b = [v.copy() for v in a]
+        k_v.cheb_start_r(a[0], a[1], a[2], dinv, 0.7, zero)
+        k_v.cheb_start_r_ref(b[0], b[1], b[2], dinv, 0.7, zero)
+        k_v.cheb_step_r(a[0], a[1], a[2], dinv, 0.3, 1.1)
+        k_v.cheb_step_r_ref(b[0], b[1], b[2], dinv, 0.3, 1.1)
+        for u, v in zip(a, b, strict=True):
+            assert np.max(np.abs(u - v)) <= 1e-14 * np.max(np.abs(v))
+    mg = GeometricMultigrid(oc, coarse_nodes=40)
+    assert mg.levels[0].t is None
+    rr = rng.standard_normal(oc.shape) * oc.free
+    z = mg(rr)
+    monkeypatch.setattr(mgm, "_FUSED", False)
+    zref = mg(rr)
+    assert np.max(np.abs(z - zref)) <= 1e-12 * np.max(np.abs(zref))

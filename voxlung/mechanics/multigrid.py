@@ -334,6 +334,19 @@ class _AssembledOperator:
 
     apply = apply_masked
 
+    @property
+    def in_place_residual(self) -> bool:
+        """True when :meth:`apply_sub` runs in place (upper-triangle storage)."""
+        return self.symmetric
+
+    def apply_sub(self, x, out):
+        """``out −= A x`` (in place for upper-triangle storage: no vector for ``A x``)."""
+        if self.symmetric:
+            return _ag.bsr_sym_apply_acc(self.indptr, self.indices, self.data,
+                                         self.layer_ptr, x, -1.0, out)
+        out -= self.apply_masked(x, np.empty(self.shape))
+        return out
+
     def diagonal(self):
         idx = np.arange(3)
         return self.data[self.diagpos][:, idx, idx].astype(np.float64) * self.free
@@ -445,7 +458,7 @@ class _Level:
     lmax: float
     r: np.ndarray
     d: np.ndarray
-    t: np.ndarray
+    t: np.ndarray | None     # None: the operator updates residuals in place (apply_sub)
     x: np.ndarray | None     # coarse levels only (the finest writes into the caller's array)
     b: np.ndarray | None
 
@@ -606,6 +619,8 @@ class GeometricMultigrid:
             # only; the solve never reads them)
             child_idx = np.argsort(parent, kind="stable").astype(np.int32)
             child_ptr = np.searchsorted(parent[child_idx], np.arange(cpos.shape[0] + 1))
+            if child_ptr[-1] < 2**31:
+                child_ptr = child_ptr.astype(np.int32)
             child_s = (epos - 2 * cpos[parent]) @ np.array([4, 2, 1])
             parent = parent.astype(np.int32)
             lvl = {"parent": parent, "cpos": cpos, "conn": cconn, "npos": cnpos,
@@ -624,7 +639,9 @@ class GeometricMultigrid:
                 lvl["pattern"] = _ag.bsr_pattern(cconn, ncn)
                 if self._symmetric:  # upper triangle only: the diagonal block leads each row
                     ptr, ind = _ag.bsr_upper_pattern(*lvl["pattern"][:2])
-                    lvl["pattern"] = (ptr, ind, ptr[:-1].copy())
+                    if ptr[-1] < 2**31:
+                        ptr = ptr.astype(np.int32)
+                    lvl["pattern"] = (ptr, ind, ptr[:-1])
                     lvl["node_layer_ptr"] = _layer_ptr(cnpos)
             struct.append(lvl)
             epos, conn, npos, n = cpos, cconn, cnpos, ncn
@@ -727,7 +744,9 @@ class GeometricMultigrid:
         s = op.shape
         # the finest level smooths into the caller's output and reads the caller's rhs
         xb = (None, None) if finest else (np.zeros(s), np.zeros(s))
-        return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
+        # an operator with an in-place residual update (r −= A d) needs no vector for A d
+        t = None if getattr(op, "in_place_residual", False) else np.zeros(s)
+        return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), t, *xb)
 
     @staticmethod
     def _lambda_max(op, dinv, iters: int = 15) -> float:
@@ -894,8 +913,22 @@ class GeometricMultigrid:
         delta = 0.5 * (lmax - lmin)
         sigma = theta / delta
         rho = 1.0 / sigma
-        r, d, t = L.r, L.d, L.t
         degree = self.degree if L is self.levels[0] else self.coarse_degree
+        if _FUSED and L.t is None:  # residual updated in place by the operator: no t
+            xf, rf, df, dinvf = (v.reshape(-1) for v in (x, L.r, L.d, L.dinv))
+            np.copyto(L.r, b)
+            if not zero_guess:
+                L.op.apply_sub(x, L.r)
+            _v.cheb_start_r(xf, rf, df, dinvf, 1.0 / theta, zero_guess)
+            for _ in range(1, degree):
+                L.op.apply_sub(L.d, L.r)
+                rho_new = 1.0 / (2.0 * sigma - rho)
+                _v.cheb_step_r(xf, rf, df, dinvf, rho_new * rho, 2.0 * rho_new / delta)
+                rho = rho_new
+            return
+        if L.t is None:  # the reference paths below need the product vector
+            L.t = np.zeros(L.r.shape)
+        r, d, t = L.r, L.d, L.t
         if not _FUSED:  # NumPy reference path (for comparison and tests)
             if zero_guess:
                 x[...] = 0.0
@@ -949,8 +982,12 @@ class GeometricMultigrid:
         nxt_op = self._ops[level + 1]
         bc = (self.levels[level + 1].b if level + 1 < len(self.levels)
               else np.empty(nxt_op.shape))
-        L.op.apply_masked(x, L.t)
-        np.subtract(b, L.t, out=L.r)
+        if L.t is None:  # r = b − A x in place
+            np.copyto(L.r, b)
+            L.op.apply_sub(x, L.r)
+        else:
+            L.op.apply_masked(x, L.t)
+            np.subtract(b, L.t, out=L.r)
         L.transfer.restrict(L.r, bc)
         xc = self.vcycle(bc, None, level + 1)
         numba.set_num_threads(self._threads if parallel else 1)
@@ -1095,11 +1132,14 @@ class GeometricMultigrid:
         """A vector of the caller's shape that :meth:`apply` only ever overwrites before it
         reads it (the finest smoother's product vector), so a Krylov loop may keep its
         ``A p`` there between applications (:func:`voxlung.mechanics.solvers.pcg`'s
-        ``work``): one nodal vector less at the solve's peak. ``None`` when :meth:`apply`
+        ``work``): one nodal vector less at the solve's peak (the residual vector when
+        the finest level updates residuals in place, else the product vector ``A d``).
+        ``None`` when :meth:`apply`
         gathers box vectors into a compact V-cycle (other shapes) or there is no level."""
         if self._outer is not None or not self.levels:
             return None
-        return self.levels[0].t
+        L = self.levels[0]
+        return L.r if L.t is None else L.t
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""

@@ -532,6 +532,24 @@ class CompactElasticityOperator(ElasticityOperator):
 
     __call__ = apply
 
+    #: :meth:`apply_sub` runs in place (no vector for ``A x``; the multigrid smoother uses it)
+    in_place_residual = True
+
+    def apply_sub(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out −= W (K + S) W x`` in place, for ``x`` already in the free subspace: the
+        residual update ``r −= A d`` with no vector for ``A d`` (the multigrid smoother's
+        finest level keeps one nodal vector less). Equals ``out − apply_masked(x)`` to
+        rounding."""
+        rows, cols, vals = self._modal
+        _run_small_serial(out.size, _ag.piece_apply_sub_w, x, self.conn, self.E,
+                          self.layer_ptr, rows, cols, vals, self.free, out)
+        if self.springs is not None or self.spring_blocks is not None:
+            s = self.springs if self.springs is not None else np.zeros((0, 3))
+            nodes, blocks = self.spring_blocks if self.spring_blocks is not None else (
+                np.zeros(0, np.int64), np.zeros((0, 3, 3)))
+            _ag.springs_sub_w(s, x, self.free, nodes, blocks, out)
+        return out
+
     def spring_force(self, u: np.ndarray) -> np.ndarray:
         u = np.ascontiguousarray(u, dtype=np.float64).reshape(self.shape)
         out = np.zeros(self.shape) if self.springs is None else self.springs * u
