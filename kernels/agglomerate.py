@@ -156,9 +156,13 @@ def restrict_csr(r_ptr, r_row, r_w, rowmap, rf, wf, wc, out):
 def prolong_add_rows(p_ptr, p_col, rowmap, xc, wc, wf, out):
     """:func:`prolong_add_csr` without stored weights: a row of the trilinear ``P`` holds
     ``2^m`` entries of weight ``2^-m`` (``m`` = odd coordinates of the fine node), so the
-    weight is ``1 / row length`` — the weights need no memory (8 B per entry less)."""
+    weight is ``1 / row length`` — the weights need no memory (8 B per entry less). An empty
+    ``rowmap`` is the identity (fine rows = rows of ``out``: no index array stored)."""
+    ident = rowmap.shape[0] == 0
     for n in nb.prange(p_ptr.shape[0] - 1):
-        r = rowmap[n]
+        r = np.int64(n)
+        if not ident:
+            r = np.int64(rowmap[n])
         lo = p_ptr[n]
         hi = p_ptr[n + 1]
         if hi == lo:

@@ -195,6 +195,7 @@ def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng)
     for Lc, Lb in zip(mgc.levels, mgb.levels, strict=True):
         assert Lc.t is None and Lb.t is not None  # no vector for A d in the compact smoother
         assert Lc.transfer._r is None and Lb.transfer._r is not None
+        assert Lc.transfer._rowmap.size == 0  # the identity row map is not stored
         nf = Lc.transfer.wf.shape[0]
         rf = rng.standard_normal((nf, 3))
         rb = np.zeros(Lb.op.shape)  # the finest box level has box-shaped vectors
@@ -246,8 +247,9 @@ def test_cg_keeps_its_product_in_the_vcycle_scratch(monkeypatch):
 
 
 def test_compact_operator_derives_its_masks_and_uses_int32_indices():
-    """``fixed`` and ``active_dofs`` of a compact operator are derived from ``free`` (not
-    stored), and the flat box indices are int32 below 2³¹ box nodes."""
+    """``fixed`` and ``active_dofs`` of a compact operator are derived from ``free`` and the
+    voxel indices from the connectivity (not stored), and the flat box indices are int32
+    below 2³¹ box nodes."""
     op, _, _ = _lungs({}).system()
     oc = op.compact()
     assert oc.nodes.dtype == oc.voxels.dtype == np.int32
@@ -255,6 +257,8 @@ def test_compact_operator_derives_its_masks_and_uses_int32_indices():
     assert np.array_equal(oc.free, op.free.reshape(-1, 3)[oc.nodes])
     assert oc.active_dofs.shape == oc.shape and np.all(oc.active_dofs == 1)
     assert "fixed" not in vars(oc) and "active_dofs" not in vars(oc)
+    assert "voxels" not in vars(oc) and np.array_equal(oc.voxels, np.flatnonzero(op.E > 0))
+    assert np.array_equal(oc.with_E(2 * oc.E).voxels, oc.voxels)
 
 
 @pytest.mark.parametrize("support", SUPPORTS)

@@ -124,6 +124,30 @@ _COARSE_SHIFT = 1e-9
 _DINV_DTYPE = np.float32
 
 
+def _release_free_heap() -> None:
+    """Return the C heap's free pages to the OS (glibc ``malloc_trim``; a no-op elsewhere).
+
+    The set-up's temporaries (element matrices, index arrays, Lanczos vectors) are freed
+    into heap holes that glibc keeps resident (its mmap threshold rises to the size of the
+    largest block freed, up to 32 MB, so later arrays below that come from the heap): on
+    the POPI lungs at 2 mm that was 55–85 MB of resident free memory after the set-up, of
+    which the solve re-used only part. Releasing them once per set-up costs milliseconds."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
+_LIBC = None
+
+
 def coarsen_E(E: np.ndarray) -> np.ndarray:
     """Arithmetic mean of the 8 children of each coarse voxel (missing children count 0)."""
     nz, ny, nx = E.shape
@@ -382,11 +406,19 @@ class _PieceTransfer:
     (:func:`voxlung.kernels.agglomerate.restrict_scatter`)."""
 
     def __init__(self, p, r, rowmap, fine_free, coarse_free, layer_ptr=None):
-        self._p, self.rowmap = p[:2], rowmap
+        self._p, self._rowmap = p[:2], rowmap  # empty: the identity (compact levels)
         self.layer_ptr = layer_ptr
         self._r = None if layer_ptr is not None else r[:2]
         self.wf = fine_free.reshape(-1, 3)
         self.wc = coarse_free
+
+    @property
+    def rowmap(self) -> np.ndarray:
+        """Row of the fine vector array of each row of ``P`` (a new ``arange`` when the map
+        is the identity, which is then not stored)."""
+        if self._rowmap.size == 0:
+            return np.arange(self._p[0].size - 1, dtype=np.int32)
+        return self._rowmap
 
     @property
     def p(self):
@@ -399,12 +431,12 @@ class _PieceTransfer:
                                  self.wf, self.wc, out)
             return
         r_ptr, r_row = self._r
-        _ag.restrict_rows(r_ptr, r_row, self._p[0], self.rowmap, rf.reshape(-1, 3), self.wf,
+        _ag.restrict_rows(r_ptr, r_row, self._p[0], self._rowmap, rf.reshape(-1, 3), self.wf,
                           self.wc, out)
 
     def prolong_add(self, xc, out):
         p_ptr, p_col = self._p
-        _ag.prolong_add_rows(p_ptr, p_col, self.rowmap, xc, self.wc, self.wf,
+        _ag.prolong_add_rows(p_ptr, p_col, self._rowmap, xc, self.wc, self.wf,
                              out.reshape(-1, 3))
 
 
@@ -547,6 +579,7 @@ class GeometricMultigrid:
         if self._outer is not None:  # compact in/out vectors of apply()
             self._rc = np.empty(op.shape)
             self._xc = np.empty(op.shape)
+        _release_free_heap()
 
     @staticmethod
     def _box_hierarchy(op, coarse, coarse_nodes, max_levels):
@@ -600,6 +633,9 @@ class GeometricMultigrid:
                 break
             p_ptr, p_col, p_w, r_ptr, r_row, r_w, _ = _ag.prolongation(
                 npos, conn, parent, cpos, cconn, ncn)
+            # the kernel returns a view of its 8-entries-per-row work buffer: keep an exact
+            # copy (on the POPI lungs at 2 mm the buffer was 24 MB for 10 MB of pattern)
+            p_col = p_col.copy()
             rows = np.repeat(np.arange(n), np.diff(p_ptr))
             if galerkin:  # a coarse DOF is removed only when no free fine DOF feeds it
                 free_c = np.stack([np.bincount(p_col, weights=wf_rows[rows, c], minlength=ncn)
@@ -633,6 +669,7 @@ class GeometricMultigrid:
             if self._symmetric:  # compact rows sorted by lattice layer: Pᵀ by scatter
                 lvl["fine_layer_ptr"] = _layer_ptr(npos)
                 lvl["r"] = None
+                lvl["rowmap"] = np.zeros(0, np.int32)  # the identity, not stored
                 if p_ptr[-1] < 2**31:  # int32 row pointers (half of int64)
                     lvl["p"] = (p_ptr.astype(np.int32), p_col)
             if galerkin:
@@ -682,13 +719,18 @@ class GeometricMultigrid:
         empty = np.zeros((0, 24, 24))
         fine_free = op.free.reshape(-1, 3)
 
+        # identity row maps (compact levels) are not stored: materialised for the set-up only
+        rowmaps = [lv["rowmap"] if lv["rowmap"].size else np.arange(
+            (fine_free if i == 0 else struct[i - 1]["free"]).shape[0], dtype=np.int32)
+            for i, lv in enumerate(struct)]
+
         def elements(i, lo, hi, K_child, k_off, scale):
             lv = struct[i]
             wf = fine_free if i == 0 else struct[i - 1]["free"]
             res = np.empty((hi - lo, 24, 24))
             _ag.galerkin_elements(lo, hi, lv["child_ptr"], lv["child_idx"], k_off,
                                   lv["child_s"][k_off:], lv["child_conn"][k_off:],
-                                  scale, K_child, op.K_ref, G, wf, lv["rowmap"],
+                                  scale, K_child, op.K_ref, G, wf, rowmaps[i],
                                   lv["free"], lv["conn"], W, res)
             return res
 
@@ -881,6 +923,7 @@ class GeometricMultigrid:
             L.lmax = self._lambda_max(lvl_op, L.dinv)
         last = ops[-1]
         self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
+        _release_free_heap()
         return self
 
     @property

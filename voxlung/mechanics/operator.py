@@ -367,8 +367,8 @@ class CompactElasticityOperator(ElasticityOperator):
     voxels only (``prange`` over voxel layers of equal parity).
 
     Memory per active node (≈ 3 DOFs): 24 B per vector, 3 B of mask, 4 B of node index;
-    per active voxel 8 B of E, 32 B of connectivity, 4 B of voxel index (int32 indices while
-    the box has < 2³¹ nodes, int64 beyond) — against 24 B per
+    per active voxel 8 B of E and 32 B of connectivity (int32 node indices while the box has
+    < 2³¹ nodes, int64 beyond; the voxel indices are derived, not stored) — against 24 B per
     *box* node per vector (plus masks and E over the box) in box storage. On the POPI lungs
     at 2 mm the active DOFs are 29 % of the box's.
 
@@ -386,8 +386,11 @@ class CompactElasticityOperator(ElasticityOperator):
         self.node_shape = tuple(n + 1 for n in self.voxel_shape)
         # flat box indices: int32 while the box allows (half the memory of int64)
         idx = np.int32 if int(np.prod(self.node_shape)) < 2**31 else np.int64
-        self.voxels = np.ascontiguousarray(np.asarray(voxels).reshape(-1), dtype=idx)
         self.nodes = np.ascontiguousarray(np.asarray(nodes).reshape(-1), dtype=idx)
+        if voxels is not None and np.size(voxels) != self.conn.shape[0]:
+            raise ValueError(f"{np.size(voxels)} voxel indices for {self.conn.shape[0]} "
+                             "voxels of conn")
+        # the voxel indices are not stored: corner 0 of each voxel is the voxel (``voxels``)
         self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
         self.nu = float(nu)
         self.integration = integration
@@ -455,6 +458,21 @@ class CompactElasticityOperator(ElasticityOperator):
         return int(np.count_nonzero(self.E))
 
     @property
+    def voxels(self) -> np.ndarray:
+        """Flat indices of the active voxels into ``voxel_shape``, ascending (a new array,
+        derived from the corner-0 node of each voxel: not stored)."""
+        f = self.nodes[self.conn[:, 0]]  # in the index dtype: every value < box size
+        Ny, Nx = self.node_shape[1], self.node_shape[2]
+        k, rem = np.divmod(f, Ny * Nx)
+        j, i = np.divmod(rem, Nx)
+        ny, nx = self.voxel_shape[1], self.voxel_shape[2]
+        k *= ny
+        k += j
+        k *= nx
+        k += i
+        return k
+
+    @property
     def fixed(self) -> np.ndarray:
         """Dirichlet DOFs ``(n_nodes, 3)`` bool (a new array: ``free == 0``)."""
         return self.free == 0
@@ -498,7 +516,7 @@ class CompactElasticityOperator(ElasticityOperator):
             raise ValueError(f"with_E: E has shape {E.shape}, expected {self.E.shape} (active "
                              f"voxels) or {self.voxel_shape}")
         return CompactElasticityOperator(
-            self.conn, E, self.layer_ptr, self.voxels, self.nodes, self.voxel_shape,
+            self.conn, E, self.layer_ptr, None, self.nodes, self.voxel_shape,
             self.spacing, self.nu, fixed=self.fixed, springs=self.springs,
             spring_blocks=self.spring_blocks, integration=self.integration)
 
