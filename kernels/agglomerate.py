@@ -41,7 +41,8 @@ __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_r
            "node_incidence", "coarsen_pieces", "prolongation", "bsr_upper_pattern",
            "bsr_add_elements_upper", "bsr_sym_apply", "bsr_sym_apply_acc", "bsr_sym_apply_ref",
            "bsr_sym_full",
-           "restrict_scatter", "piece_apply_sub_w", "piece_apply_sub_w_ref", "springs_sub_w",
+           "restrict_scatter", "bsr_upper_pattern_ref", "bsr_add_elements_upper_ref",
+           "piece_apply_sub_w", "piece_apply_sub_w_ref", "springs_sub_w",
            "springs_sub_w_ref"]
 
 
@@ -624,6 +625,14 @@ def bsr_upper_pattern(indptr, indices):
     return ptr, ind
 
 
+def bsr_upper_pattern_ref(indptr, indices):
+    """NumPy twin of :func:`bsr_upper_pattern`."""
+    rows = np.repeat(np.arange(indptr.size - 1), np.diff(indptr))
+    keep = indices >= rows
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(rows[keep], minlength=indptr.size - 1))])
+    return ptr.astype(np.int64), indices[keep].astype(np.int32)
+
+
 @nb.njit(cache=True)
 def bsr_add_elements_upper(Ke, conn, indptr, indices, data):
     """:func:`bsr_add_elements` into upper-triangle storage: only the blocks ``(r, col)``
@@ -648,6 +657,23 @@ def bsr_add_elements_upper(Ke, conn, indptr, indices, data):
                     for j in range(3):
                         data[lo, i, j] += Ke[e, 3 * a + i, 3 * b + j]
     return data
+
+
+def bsr_add_elements_upper_ref(Ke, conn, indptr, indices, n_nodes):
+    """NumPy twin of :func:`bsr_add_elements_upper` (from zero): the upper blocks of the
+    assembled ``Σ_e`` element matrices, ``(nnz, 3, 3)`` in the pattern's order."""
+    import scipy.sparse as sp
+
+    dof = (3 * conn.astype(np.int64)[:, :, None] + np.arange(3)).reshape(-1, 24)
+    r = np.broadcast_to(dof[:, :, None], Ke.shape).ravel()
+    c = np.broadcast_to(dof[:, None, :], Ke.shape).ravel()
+    A = sp.coo_matrix((Ke.ravel(), (r, c)), shape=(3 * n_nodes, 3 * n_nodes)).tocsr()
+    rows = np.repeat(np.arange(n_nodes), np.diff(indptr))
+    out = np.empty((indices.size, 3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[:, i, j] = np.asarray(A[3 * rows + i, 3 * indices + j]).ravel()
+    return out
 
 
 @nb.njit(cache=True, parallel=True)

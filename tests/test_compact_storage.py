@@ -244,6 +244,10 @@ def test_cg_keeps_its_product_in_the_vcycle_scratch(monkeypatch):
     monkeypatch.setattr(GMG, "work_vector", lambda self: None)
     x2, i2 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
     assert i1.iterations == i2.iterations and np.array_equal(x1, x2)
+    from voxlung.mechanics.solvers import pcg  # a work vector that does not fit is ignored
+
+    x3, i3 = pcg(oc.apply_masked, bc, mg.apply, rtol=1e-10, work=np.empty(7))
+    assert i3.iterations == i1.iterations and np.array_equal(x3, x1)
 
 
 def test_compact_operator_derives_its_masks_and_uses_int32_indices():
@@ -307,3 +311,23 @@ def test_in_place_residual_updates_match_their_twins(rng, support, monkeypatch):
     monkeypatch.setattr(mgm, "_FUSED", False)
     zref = mg(rr)
     assert np.max(np.abs(z - zref)) <= 1e-12 * np.max(np.abs(zref))
+
+
+def test_upper_pattern_and_upper_assembly_match_their_twins(rng):
+    """:func:`~voxlung.kernels.agglomerate.bsr_upper_pattern` and
+    :func:`~voxlung.kernels.agglomerate.bsr_add_elements_upper` against their NumPy twins on
+    a piece mesh's pattern and random symmetric element matrices."""
+    from voxlung.kernels import agglomerate as k_ag
+
+    op, _, _ = _lungs({}).system()
+    oc = op.compact()
+    conn, n = oc.conn[:400], oc.nodes.size
+    ip, ind, _ = k_ag.bsr_pattern(conn, n)
+    up, ui = k_ag.bsr_upper_pattern(ip, ind)
+    rp, ri = k_ag.bsr_upper_pattern_ref(ip, ind)
+    assert np.array_equal(up, rp) and np.array_equal(ui, ri)
+    K = rng.standard_normal((conn.shape[0], 24, 24))
+    K = K + K.transpose(0, 2, 1)
+    got = k_ag.bsr_add_elements_upper(K, conn, up, ui, np.zeros((ui.size, 3, 3)))
+    want = k_ag.bsr_add_elements_upper_ref(K, conn, up, ui, n)
+    assert np.max(np.abs(got - want)) <= 1e-12 * np.max(np.abs(want))

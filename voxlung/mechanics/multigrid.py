@@ -56,15 +56,41 @@ Storage (``storage=``, ``coarse_dtype=``; defaults unchanged: box, float64). Wit
 Jacobi diagonal and smoother vectors over active voxels and nodes only, the product over
 active voxels only); a compact operator passed in keeps CG's vectors compact too.
 ``coarse_dtype="float32"`` halves the Galerkin matrices. The composite transfers store only
-their pattern (every trilinear weight is 1 / row length). Measured on the POPI lungs at 2 mm
-(HU E, 2.14 M DOF, rtol 1e-8; child-process peak RSS growth over the loaded inputs, loaded
-machine): box 486 B/DOF; compact operator + compact V-cycle 262; + float32 Galerkin 215,
-17 CG iterations in every case (float32 changes no iteration count measured: POPI, test
-lungs). Full-resolution POPI (8.4 M DOF) compact + float32: 1.65 GB growth, 27 iterations
-(box: 4.95 GB process peak). What remains at 215 B/DOF: CG's five vectors and the
-right-hand side (~51 B/DOF), the finest smoother's three vectors and D⁻¹ (~34), the level-1
-Galerkin blocks (~45 in float32), the fine connectivity (~10), the composite transfers and
-setup structure (~25), the declaration and discretisation (the rest).
+their pattern (every trilinear weight is 1 / row length). A compact hierarchy also stores
+each Galerkin level by its upper triangle (applied by a layer-parity symmetric product,
+:func:`~voxlung.kernels.agglomerate.bsr_sym_apply_acc`), restricts by scattering ``P``'s
+rows (no ``Pᵀ`` stored), updates its smoothers' residuals in place (``r −= A d``: no vector
+for ``A d`` on any level) and lends CG its finest residual vector for ``A p``
+(:meth:`GeometricMultigrid.work_vector`); on every hierarchy the smoothers' ``D⁻¹`` is
+float32 (preconditioner-only data; no iteration count changed: POPI 2 mm and full
+resolution, test lungs).
+
+Measured on the POPI lungs at 2 mm (HU E, 2.14 M DOF, rtol 1e-8; child-process peak RSS
+growth over the loaded inputs, loaded machine): box 486 B/DOF; compact operator + compact
+V-cycle 262; + float32 Galerkin 215; with the compact layout above 150–158 (17 CG
+iterations in every case, the same final residual to 8 digits). That RSS figure varies by a
+few B/DOF from run to run with glibc's heap: the arrays themselves (tracemalloc at the first
+CG iteration) are 262 MB = 128 B/DOF, and with ``MALLOC_MMAP_THRESHOLD_=1048576`` in the
+environment (large blocks always returned to the OS) the same run measured 133 B/DOF. The
+arrays at the peak, per DOF: CG's four vectors 32 and the right-hand side 8; the finest
+smoother's two vectors and float32 ``D⁻¹`` 20; the level-1 Galerkin upper triangle 25
+(float32 blocks + indices) and the deeper levels 4; the fine connectivity, moduli, node
+indices and mask 15; the transfers 7; the coarse levels' vectors 6; the structure kept for
+:meth:`update` 4; the coarsest LU 4. Full-resolution POPI (8.4 M DOF) compact + float32:
+1.71 GB process peak (0.64 GB of it the loaded inputs), 1.07 GB growth = 133 B/DOF, 27
+iterations — before this layout 2.29 GB peak, 1.65 GB growth, 27 iterations (box storage:
+4.95 GB process peak). By phase (growth retained / peak): discretised 332 / 686 MB (the box
+system before compression), preconditioner built 717 / 930 MB, solve peak 1067 MB.
+
+Why box storage stays the default: timed side by side (the whole system compact against
+box, float64 coarse matrices, median of 3 interleaved runs, loaded 2-core machine) compact
+took 0.95× / 0.78× / 1.00× the box time on cubes 32³ / 48³ / 64³ but 1.08× on the POPI
+lungs at 2 mm (set-up 16.6 s against 12.3 s, CG 85 s against 90 s), with the same iteration
+counts; a box operator given ``storage="compact"`` keeps CG's vectors in the box (only the
+V-cycle is compact: the memory win needs the system compressed first,
+:meth:`ElasticityOperator.compact <voxlung.mechanics.operator.ElasticityOperator.compact>`);
+and the two-right-hand-side pair path (:meth:`GeometricMultigrid.apply_pair`) needs box
+storage.
 
 Chest-wall springs enter every coarse level lumped: the diagonal (axis) springs as
 ``Σ_f P_fc s_f`` per coarse DOF, the 3 × 3 nodal blocks of the normal springs
@@ -129,9 +155,9 @@ def _release_free_heap() -> None:
 
     The set-up's temporaries (element matrices, index arrays, Lanczos vectors) are freed
     into heap holes that glibc keeps resident (its mmap threshold rises to the size of the
-    largest block freed, up to 32 MB, so later arrays below that come from the heap): on
-    the POPI lungs at 2 mm that was 55–85 MB of resident free memory after the set-up, of
-    which the solve re-used only part. Releasing them once per set-up costs milliseconds."""
+    largest block freed, up to 32 MB, so later arrays below that come from the heap). On the
+    POPI lungs at 2 mm this returned 15 MB after the set-up (resident 251 → 236 MB over the
+    loaded inputs); it does not bound the solve's own heap growth. Milliseconds per set-up."""
     global _LIBC
     if _LIBC is None:
         try:
@@ -748,9 +774,16 @@ class GeometricMultigrid:
         if len(struct) == 1:
             add(0, elements(0, 0, n_e1, empty, 0, Ef), 0, n_e1)
             K_prev = None
-        else:  # level 1 streamed by level-2 layers: its element matrices are never all stored
+        else:  # levels 1 and 2 streamed by layers: their element matrices are never all
+            # stored (level-1 elements of two layers make one level-2 layer, level-2 elements
+            # of two layers one level-3 layer); level 3 and deeper are stored whole
             lp1, lp2 = struct[0]["layer_ptr"], struct[1]["layer_ptr"]
-            K_prev = np.empty((struct[1]["conn"].shape[0], 24, 24))
+            deep = len(struct) > 2
+            K_prev = None
+            if deep:
+                lp3 = struct[2]["layer_ptr"]
+                K_prev = np.empty((struct[2]["conn"].shape[0], 24, 24))
+            pending = []  # level-2 element matrices of the current level-3 layer
             for m in range(lp2.size - 1):
                 lo2, hi2 = lp2[m], lp2[m + 1]
                 lo1 = lp1[min(2 * m, lp1.size - 1)]
@@ -758,9 +791,22 @@ class GeometricMultigrid:
                 if hi1 > lo1:
                     K1 = elements(0, lo1, hi1, empty, 0, Ef)
                     add(0, K1, lo1, hi1)
-                    K_prev[lo2:hi2] = elements(1, lo2, hi2, K1, lo1, Ef)
-            add(1, K_prev, 0, K_prev.shape[0])
-            for i in range(2, len(struct)):
+                    K2 = elements(1, lo2, hi2, K1, lo1, Ef)
+                    del K1
+                    add(1, K2, lo2, hi2)
+                    if deep:
+                        pending.append(K2)
+                    del K2
+                if deep and (m % 2 == 1 or m == lp2.size - 2):
+                    q = m // 2
+                    lo3, hi3 = lp3[min(q, lp3.size - 1)], lp3[min(q + 1, lp3.size - 1)]
+                    if hi3 > lo3:
+                        K_prev[lo3:hi3] = elements(2, lo3, hi3, np.concatenate(pending),
+                                                   lp2[2 * q], Ef)
+                    pending = []
+            if deep:
+                add(2, K_prev, 0, K_prev.shape[0])
+            for i in range(3, len(struct)):
                 K_new = elements(i, 0, struct[i]["conn"].shape[0], K_prev, 0, Ef)
                 add(i, K_new, 0, K_new.shape[0])
                 K_prev = K_new

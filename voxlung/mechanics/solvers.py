@@ -96,7 +96,8 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
         callback: Callable | None = None, raise_on_failure: bool = True,
         engine: str = "numba", work: np.ndarray | None = None):
-    """Solve ``A x = b`` by preconditioned CG, with five work vectors and no temporaries.
+    """Solve ``A x = b`` by preconditioned CG, with five work vectors (four when the
+    preconditioner lends ``work``) and no temporaries.
 
     Parameters
     ----------
