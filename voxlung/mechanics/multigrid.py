@@ -67,20 +67,23 @@ resolution, test lungs).
 
 Measured on the POPI lungs at 2 mm (HU E, 2.14 M DOF, rtol 1e-8; child-process peak RSS
 growth over the loaded inputs, loaded machine): box 486 B/DOF; compact operator + compact
-V-cycle 262; + float32 Galerkin 215; with the compact layout above 150–158 (17 CG
-iterations in every case, the same final residual to 8 digits). That RSS figure varies by a
-few B/DOF from run to run with glibc's heap: the arrays themselves (tracemalloc at the first
-CG iteration) are 262 MB = 128 B/DOF, and with ``MALLOC_MMAP_THRESHOLD_=1048576`` in the
-environment (large blocks always returned to the OS) the same run measured 133 B/DOF. The
+V-cycle 262; + float32 Galerkin 215; with the compact layout above 154.5 (HU and
+homogeneous E alike, 4 runs within 0.1; 17 and 12 CG iterations, the same final residuals
+to 8 digits; set-up peak 267 MB, solve peak 316 MB over the inputs). Of that RSS, the
+arrays (tracemalloc at the first CG iteration) are 262 MB = 128 B/DOF; the rest is glibc
+heap kept resident and untraced (numba-made arrays, SuperLU): with
+``MALLOC_MMAP_THRESHOLD_=1048576`` in the environment (large blocks always returned to the
+OS; not set by voxlung) the case measured 133 B/DOF one step before the last index
+savings. The
 arrays at the peak, per DOF: CG's four vectors 32 and the right-hand side 8; the finest
 smoother's two vectors and float32 ``D⁻¹`` 20; the level-1 Galerkin upper triangle 25
 (float32 blocks + indices) and the deeper levels 4; the fine connectivity, moduli, node
 indices and mask 15; the transfers 7; the coarse levels' vectors 6; the structure kept for
 :meth:`update` 4; the coarsest LU 4. Full-resolution POPI (8.4 M DOF) compact + float32:
-1.71 GB process peak (0.64 GB of it the loaded inputs), 1.07 GB growth = 133 B/DOF, 27
+1.71 GB process peak (0.64 GB of it the loaded inputs), 1.08 GB growth = 134 B/DOF, 27
 iterations — before this layout 2.29 GB peak, 1.65 GB growth, 27 iterations (box storage:
 4.95 GB process peak). By phase (growth retained / peak): discretised 332 / 686 MB (the box
-system before compression), preconditioner built 717 / 930 MB, solve peak 1067 MB.
+system before compression), preconditioner built 717 / 915 MB, solve peak 1075 MB.
 
 Why box storage stays the default: timed side by side (the whole system compact against
 box, float64 coarse matrices, median of 3 interleaved runs, loaded 2-core machine) compact
