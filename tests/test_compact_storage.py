@@ -161,3 +161,173 @@ def test_benchmark_case_in_compact_storage_gives_the_box_solution():
     # two solves to rtol 1e-8 of a bridged (ill-conditioned) problem: measured 1.5e-7 apart
     # (float32 coarse matrices; 1e-10 with float64 ones)
     assert u.shape == v.shape and np.max(np.abs(u - v)) <= 1e-6 * np.max(np.abs(u))
+
+
+def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng):
+    """Compact storage keeps each Galerkin level by its upper triangle (diagonal block first
+    in every row) and restricts without ``Pᵀ``: the symmetric product equals its NumPy twin
+    and the box hierarchy's full-storage level; the scatter restriction equals ``Pᵀ`` of the
+    box hierarchy's transfer; and they store fewer than 0.6 × the blocks."""
+    from voxlung.kernels import agglomerate as k_ag
+
+    op, _, _ = _lungs({"support_stiffness": 0.5, "support_mode": "normal"}).system()
+    mgc = GeometricMultigrid(op.compact(), coarse_nodes=40)
+    mgb = GeometricMultigrid(op, coarse_nodes=40)
+    assert mgc.n_levels == mgb.n_levels >= 3
+    for c, b in zip(mgc._ops[1:], mgb._ops[1:], strict=True):
+        assert c.symmetric and not b.symmetric
+        rows = np.repeat(np.arange(c.shape[0]), np.diff(c.indptr))
+        assert np.all(c.indices >= rows) and np.array_equal(c.indices[c.indptr[:-1]],
+                                                            np.arange(c.shape[0]))
+        assert c.data.shape[0] < 0.6 * b.data.shape[0]
+        x = rng.standard_normal(c.shape)
+        y = c.apply(x, np.empty(c.shape))
+        scale = np.max(np.abs(y))
+        assert np.max(np.abs(y - k_ag.bsr_sym_apply_ref(c.indptr, c.indices, c.data, x))) \
+            <= 1e-13 * scale
+        assert np.max(np.abs(y - b.apply(x, np.empty(b.shape)))) <= 1e-13 * scale
+        r = rng.standard_normal(c.shape)  # the in-place residual update r −= A x
+        assert c.in_place_residual and not b.in_place_residual
+        assert np.max(np.abs(c.apply_sub(x, r.copy()) - (r - y))) <= 1e-13 * scale
+        Ac, Ab = c.assemble()[0], b.assemble()[0]
+        a_max = abs(Ab).max()  # the diagonal blocks are symmetric to rounding only
+        assert abs(Ac - Ac.T).max() <= 1e-13 * a_max and abs(Ac - Ab).max() <= 1e-13 * a_max
+    for Lc, Lb in zip(mgc.levels, mgb.levels, strict=True):
+        assert Lc.t is None and Lb.t is not None  # no vector for A d in the compact smoother
+        assert Lc.transfer._r is None and Lb.transfer._r is not None
+        assert Lc.transfer._rowmap.size == 0  # the identity row map is not stored
+        nf = Lc.transfer.wf.shape[0]
+        rf = rng.standard_normal((nf, 3))
+        rb = np.zeros(Lb.op.shape)  # the finest box level has box-shaped vectors
+        rb.reshape(-1, 3)[Lb.transfer.rowmap] = rf
+        got, want = np.empty(Lc.transfer.wc.shape), np.empty(Lb.transfer.wc.shape)
+        Lc.transfer.restrict(rf, got)
+        Lb.transfer.restrict(rb, want)
+        assert np.max(np.abs(got - want)) <= 1e-13 * np.max(np.abs(want))
+        assert np.max(np.abs(got - k_ag.restrict_ref(*Lc.transfer.p, Lc.transfer.rowmap, rf,
+                                                      Lc.transfer.wf, Lc.transfer.wc))) \
+            <= 1e-13 * np.max(np.abs(want))
+
+
+def test_float32_inverse_diagonal_keeps_the_iterations(monkeypatch):
+    """The smoothers' D⁻¹ in float32 (preconditioner-only data) against float64: CG needs the
+    same iterations within 1 and reaches the same solution within the solver tolerance."""
+    import voxlung.mechanics.multigrid as mgm
+
+    op, b, _ = _lungs({"support_stiffness": 0.5}).system()
+    oc = op.compact()
+    bc = oc.compress(b)
+    opts = {"coarse_nodes": 40}
+    x32, i32 = solve_operator(oc, bc, rtol=1e-10, mg_options=opts)
+    assert i32.preconditioner.mg.levels[0].dinv.dtype == np.float32
+    monkeypatch.setattr(mgm, "_DINV_DTYPE", np.float64)
+    x64, i64 = solve_operator(oc, bc, rtol=1e-10, mg_options=opts)
+    assert i64.preconditioner.mg.levels[0].dinv.dtype == np.float64
+    assert abs(i32.iterations - i64.iterations) <= 1
+    assert np.max(np.abs(x32 - x64)) <= 1e-9 * np.max(np.abs(x64))
+
+
+def test_cg_keeps_its_product_in_the_vcycle_scratch(monkeypatch):
+    """CG's ``A p`` lives in the finest smoother's product vector (one nodal vector less):
+    the iterates are exactly those of CG with its own vector; a box operator outside a
+    compact V-cycle lends nothing (other shapes)."""
+    from voxlung.mechanics.multigrid import GeometricMultigrid as GMG
+
+    op, b, _ = _lungs({}).system()
+    oc = op.compact()
+    bc = oc.compress(b)
+    x1, i1 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
+    mg = i1.preconditioner.mg
+    L = mg.levels[0]  # the compact finest level updates residuals in place: no t to lend
+    assert L.t is None and mg.work_vector() is L.r and L.r.shape == oc.shape
+    assert GMG(op, storage="compact", coarse_nodes=40).work_vector() is None
+    monkeypatch.setattr(GMG, "work_vector", lambda self: None)
+    x2, i2 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
+    assert i1.iterations == i2.iterations and np.array_equal(x1, x2)
+    from voxlung.mechanics.solvers import pcg  # a work vector that does not fit is ignored
+
+    x3, i3 = pcg(oc.apply_masked, bc, mg.apply, rtol=1e-10, work=np.empty(7))
+    assert i3.iterations == i1.iterations and np.array_equal(x3, x1)
+
+
+def test_compact_operator_derives_its_masks_and_uses_int32_indices():
+    """``fixed`` and ``active_dofs`` of a compact operator are derived from ``free`` and the
+    voxel indices from the connectivity (not stored), and the flat box indices are int32
+    below 2³¹ box nodes."""
+    op, _, _ = _lungs({}).system()
+    oc = op.compact()
+    assert oc.nodes.dtype == oc.voxels.dtype == np.int32
+    assert np.array_equal(oc.fixed, op.fixed.reshape(-1, 3)[oc.nodes] & True)
+    assert np.array_equal(oc.free, op.free.reshape(-1, 3)[oc.nodes])
+    assert oc.active_dofs.shape == oc.shape and np.all(oc.active_dofs == 1)
+    assert "fixed" not in vars(oc) and "active_dofs" not in vars(oc)
+    assert "voxels" not in vars(oc) and np.array_equal(oc.voxels, np.flatnonzero(op.E > 0))
+    assert np.array_equal(oc.with_E(2 * oc.E).voxels, oc.voxels)
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_in_place_residual_updates_match_their_twins(rng, support, monkeypatch):
+    """``apply_sub`` (``r −= W A W d`` in place: the hex8 part, axis and block springs) and
+    the Chebyshev updates without ``A d`` equal their NumPy twins and ``r − apply(d)``; the
+    compact V-cycle built on them equals the NumPy reference smoother to rounding."""
+    from voxlung.kernels import agglomerate as k_ag
+    from voxlung.kernels import vector as k_v
+
+    import voxlung.mechanics.multigrid as mgm
+
+    op, _, _ = _lungs(support).system()
+    oc = op.compact()
+    d = rng.standard_normal(oc.shape) * oc.free
+    r = rng.standard_normal(oc.shape)
+    want = r - oc.apply_masked(d, np.empty(oc.shape))
+    got = oc.apply_sub(d, r.copy())
+    scale = np.max(np.abs(want))
+    assert np.max(np.abs(got - want)) <= 1e-13 * scale
+    rows, cols, vals = oc._modal
+    y = k_ag.piece_apply_sub_w(d, oc.conn, oc.E, oc.layer_ptr, rows, cols, vals, oc.free,
+                               r.copy())
+    assert np.max(np.abs(y - k_ag.piece_apply_sub_w_ref(d, oc.conn, oc.E, oc.K_ref, oc.free,
+                                                         r))) <= 1e-13 * scale
+    nodes = np.array([1, 5, 9])
+    B = rng.standard_normal((3, 3, 3))
+    s = rng.uniform(0, 1, oc.shape)
+    y = k_ag.springs_sub_w(s, d, oc.free, nodes, B, r.copy())
+    assert np.max(np.abs(y - k_ag.springs_sub_w_ref(s, d, oc.free, nodes, B, r))) <= 1e-13 * (
+        1 + np.max(np.abs(r)))
+    dinv = rng.uniform(0.5, 2, r.size).astype(np.float32)
+    for zero in (True, False):
+        a = [rng.standard_normal(r.size) for _ in range(3)]  # x, r, d
+        b = [v.copy() for v in a]
+        k_v.cheb_start_r(a[0], a[1], a[2], dinv, 0.7, zero)
+        k_v.cheb_start_r_ref(b[0], b[1], b[2], dinv, 0.7, zero)
+        k_v.cheb_step_r(a[0], a[1], a[2], dinv, 0.3, 1.1)
+        k_v.cheb_step_r_ref(b[0], b[1], b[2], dinv, 0.3, 1.1)
+        for u, v in zip(a, b, strict=True):
+            assert np.max(np.abs(u - v)) <= 1e-14 * np.max(np.abs(v))
+    mg = GeometricMultigrid(oc, coarse_nodes=40)
+    assert mg.levels[0].t is None
+    rr = rng.standard_normal(oc.shape) * oc.free
+    z = mg(rr)
+    monkeypatch.setattr(mgm, "_FUSED", False)
+    zref = mg(rr)
+    assert np.max(np.abs(z - zref)) <= 1e-12 * np.max(np.abs(zref))
+
+
+def test_upper_pattern_and_upper_assembly_match_their_twins(rng):
+    """:func:`~voxlung.kernels.agglomerate.bsr_upper_pattern` and
+    :func:`~voxlung.kernels.agglomerate.bsr_add_elements_upper` against their NumPy twins on
+    a piece mesh's pattern and random symmetric element matrices."""
+    from voxlung.kernels import agglomerate as k_ag
+
+    op, _, _ = _lungs({}).system()
+    oc = op.compact()
+    conn, n = oc.conn[:400], oc.nodes.size
+    ip, ind, _ = k_ag.bsr_pattern(conn, n)
+    up, ui = k_ag.bsr_upper_pattern(ip, ind)
+    rp, ri = k_ag.bsr_upper_pattern_ref(ip, ind)
+    assert np.array_equal(up, rp) and np.array_equal(ui, ri)
+    K = rng.standard_normal((conn.shape[0], 24, 24))
+    K = K + K.transpose(0, 2, 1)
+    got = k_ag.bsr_add_elements_upper(K, conn, up, ui, np.zeros((ui.size, 3, 3)))
+    want = k_ag.bsr_add_elements_upper_ref(K, conn, up, ui, n)
+    assert np.max(np.abs(got - want)) <= 1e-12 * np.max(np.abs(want))

@@ -56,15 +56,44 @@ Storage (``storage=``, ``coarse_dtype=``; defaults unchanged: box, float64). Wit
 Jacobi diagonal and smoother vectors over active voxels and nodes only, the product over
 active voxels only); a compact operator passed in keeps CG's vectors compact too.
 ``coarse_dtype="float32"`` halves the Galerkin matrices. The composite transfers store only
-their pattern (every trilinear weight is 1 / row length). Measured on the POPI lungs at 2 mm
-(HU E, 2.14 M DOF, rtol 1e-8; child-process peak RSS growth over the loaded inputs, loaded
-machine): box 486 B/DOF; compact operator + compact V-cycle 262; + float32 Galerkin 215,
-17 CG iterations in every case (float32 changes no iteration count measured: POPI, test
-lungs). Full-resolution POPI (8.4 M DOF) compact + float32: 1.65 GB growth, 27 iterations
-(box: 4.95 GB process peak). What remains at 215 B/DOF: CG's five vectors and the
-right-hand side (~51 B/DOF), the finest smoother's three vectors and D⁻¹ (~34), the level-1
-Galerkin blocks (~45 in float32), the fine connectivity (~10), the composite transfers and
-setup structure (~25), the declaration and discretisation (the rest).
+their pattern (every trilinear weight is 1 / row length). A compact hierarchy also stores
+each Galerkin level by its upper triangle (applied by a layer-parity symmetric product,
+:func:`~voxlung.kernels.agglomerate.bsr_sym_apply_acc`), restricts by scattering ``P``'s
+rows (no ``Pᵀ`` stored), updates its smoothers' residuals in place (``r −= A d``: no vector
+for ``A d`` on any level) and lends CG its finest residual vector for ``A p``
+(:meth:`GeometricMultigrid.work_vector`); on every hierarchy the smoothers' ``D⁻¹`` is
+float32 (preconditioner-only data; no iteration count changed: POPI 2 mm and full
+resolution, test lungs).
+
+Measured on the POPI lungs at 2 mm (HU E, 2.14 M DOF, rtol 1e-8; child-process peak RSS
+growth over the loaded inputs, loaded machine): box 486 B/DOF; compact operator + compact
+V-cycle 262; + float32 Galerkin 215; with the compact layout above 154.5 (HU and
+homogeneous E alike, 4 runs within 0.1; 17 and 12 CG iterations, the same final residuals
+to 8 digits; set-up peak 267 MB, solve peak 316 MB over the inputs). Of that RSS, the
+arrays (tracemalloc at the first CG iteration) are 262 MB = 128 B/DOF; the rest is glibc
+heap kept resident and untraced (numba-made arrays, SuperLU): with
+``MALLOC_MMAP_THRESHOLD_=1048576`` in the environment (large blocks always returned to the
+OS; not set by voxlung) the case measured 133 B/DOF one step before the last index
+savings. The
+arrays at the peak, per DOF: CG's four vectors 32 and the right-hand side 8; the finest
+smoother's two vectors and float32 ``D⁻¹`` 20; the level-1 Galerkin upper triangle 25
+(float32 blocks + indices) and the deeper levels 4; the fine connectivity, moduli, node
+indices and mask 15; the transfers 7; the coarse levels' vectors 6; the structure kept for
+:meth:`update` 4; the coarsest LU 4. Full-resolution POPI (8.4 M DOF) compact + float32:
+1.71 GB process peak (0.64 GB of it the loaded inputs), 1.08 GB growth = 134 B/DOF, 27
+iterations — before this layout 2.29 GB peak, 1.65 GB growth, 27 iterations (box storage:
+4.95 GB process peak). By phase (growth retained / peak): discretised 332 / 686 MB (the box
+system before compression), preconditioner built 717 / 915 MB, solve peak 1075 MB.
+
+Why box storage stays the default: timed side by side (the whole system compact against
+box, float64 coarse matrices, median of 3 interleaved runs, loaded 2-core machine) compact
+took 0.95× / 0.78× / 1.00× the box time on cubes 32³ / 48³ / 64³ but 1.08× on the POPI
+lungs at 2 mm (set-up 16.6 s against 12.3 s, CG 85 s against 90 s), with the same iteration
+counts; a box operator given ``storage="compact"`` keeps CG's vectors in the box (only the
+V-cycle is compact: the memory win needs the system compressed first,
+:meth:`ElasticityOperator.compact <voxlung.mechanics.operator.ElasticityOperator.compact>`);
+and the two-right-hand-side pair path (:meth:`GeometricMultigrid.apply_pair`) needs box
+storage.
 
 Chest-wall springs enter every coarse level lumped: the diagonal (axis) springs as
 ``Σ_f P_fc s_f`` per coarse DOF, the 3 × 3 nodal blocks of the normal springs
@@ -119,6 +148,33 @@ _FUSED = True
 
 #: Relative diagonal shift of a factorised Galerkin coarsest level (see ``_setup_coarsest``).
 _COARSE_SHIFT = 1e-9
+
+#: Storage of the smoothers' inverse diagonals ``D⁻¹`` (preconditioner-only data).
+_DINV_DTYPE = np.float32
+
+
+def _release_free_heap() -> None:
+    """Return the C heap's free pages to the OS (glibc ``malloc_trim``; a no-op elsewhere).
+
+    The set-up's temporaries (element matrices, index arrays, Lanczos vectors) are freed
+    into heap holes that glibc keeps resident (its mmap threshold rises to the size of the
+    largest block freed, up to 32 MB, so later arrays below that come from the heap). On the
+    POPI lungs at 2 mm this returned 15 MB after the set-up (resident 251 → 236 MB over the
+    loaded inputs); it does not bound the solve's own heap growth. Milliseconds per set-up."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
+_LIBC = None
 
 
 def coarsen_E(E: np.ndarray) -> np.ndarray:
@@ -294,10 +350,19 @@ class _PieceOperator:
 
 class _AssembledOperator:
     """Assembled Galerkin level ``W_c Pᵀ A P W_c`` (block CSR, 3 × 3 blocks; identity rows on
-    removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``."""
+    removed DOFs) of the composite hierarchy. Vectors ``(n_nodes, 3)``.
 
-    def __init__(self, pattern, data, free, springs=None, blocks=None, dtype=np.float64):
+    ``layer_ptr`` given: the matrix is stored by its upper triangle only (``pattern`` from
+    :func:`voxlung.kernels.agglomerate.bsr_upper_pattern`, half the memory) and applied by
+    :func:`~voxlung.kernels.agglomerate.bsr_sym_apply` over the node copies' lattice layers
+    ``layer_ptr``; otherwise every block is stored (the pair path's
+    :func:`voxlung.kernels.pair.bsr_apply2` reads full storage)."""
+
+    def __init__(self, pattern, data, free, springs=None, blocks=None, dtype=np.float64,
+                 layer_ptr=None):
         self.indptr, self.indices, self.diagpos = pattern
+        self.layer_ptr = layer_ptr
+        self.symmetric = layer_ptr is not None
         self.free = free
         self.shape = (free.shape[0], 3)
         idx = np.arange(3)
@@ -314,10 +379,26 @@ class _AssembledOperator:
         self.data = data if data.dtype == dtype else data.astype(dtype)
 
     def apply_masked(self, x, out):
-        _ag.bsr_apply(self.indptr, self.indices, self.data, x, out)
+        if self.symmetric:
+            _ag.bsr_sym_apply(self.indptr, self.indices, self.data, self.layer_ptr, x, out)
+        else:
+            _ag.bsr_apply(self.indptr, self.indices, self.data, x, out)
         return out
 
     apply = apply_masked
+
+    @property
+    def in_place_residual(self) -> bool:
+        """True when :meth:`apply_sub` runs in place (upper-triangle storage)."""
+        return self.symmetric
+
+    def apply_sub(self, x, out):
+        """``out −= A x`` (in place for upper-triangle storage: no vector for ``A x``)."""
+        if self.symmetric:
+            return _ag.bsr_sym_apply_acc(self.indptr, self.indices, self.data,
+                                         self.layer_ptr, x, -1.0, out)
+        out -= self.apply_masked(x, np.empty(self.shape))
+        return out
 
     def diagonal(self):
         idx = np.arange(3)
@@ -325,6 +406,8 @@ class _AssembledOperator:
 
     def assemble(self, compress: bool = True):
         n = self.shape[0]
+        if self.symmetric:
+            return _ag.bsr_sym_full(self.indptr, self.indices, self.data), np.arange(n)
         A = sp.bsr_matrix((self.data, self.indices, self.indptr), shape=(3 * n, 3 * n))
         return A, np.arange(n)
 
@@ -345,12 +428,26 @@ class _BoxTransfer:
 class _PieceTransfer:
     """Composite transfers (CSR ``P`` and ``Pᵀ`` between node copies). Only the pattern is
     stored (``p = (p_ptr, p_col)``, ``r = (r_ptr, r_row)``): every weight of the trilinear
-    ``P`` is ``1 / row length`` (:func:`voxlung.kernels.agglomerate.prolong_add_rows`)."""
+    ``P`` is ``1 / row length`` (:func:`voxlung.kernels.agglomerate.prolong_add_rows`).
 
-    def __init__(self, p, r, rowmap, fine_free, coarse_free):
-        self._p, self._r, self.rowmap = p[:2], r[:2], rowmap
+    ``layer_ptr`` given (compact hierarchies: fine rows sorted by lattice layer, no
+    ``rowmap``): ``Pᵀ`` is not stored; the restriction scatters ``P``'s rows
+    (:func:`voxlung.kernels.agglomerate.restrict_scatter`)."""
+
+    def __init__(self, p, r, rowmap, fine_free, coarse_free, layer_ptr=None):
+        self._p, self._rowmap = p[:2], rowmap  # empty: the identity (compact levels)
+        self.layer_ptr = layer_ptr
+        self._r = None if layer_ptr is not None else r[:2]
         self.wf = fine_free.reshape(-1, 3)
         self.wc = coarse_free
+
+    @property
+    def rowmap(self) -> np.ndarray:
+        """Row of the fine vector array of each row of ``P`` (a new ``arange`` when the map
+        is the identity, which is then not stored)."""
+        if self._rowmap.size == 0:
+            return np.arange(self._p[0].size - 1, dtype=np.int32)
+        return self._rowmap
 
     @property
     def p(self):
@@ -358,13 +455,17 @@ class _PieceTransfer:
         return (*self._p, _ag.row_weights(self._p[0]))
 
     def restrict(self, rf, out):
+        if self._r is None:
+            _ag.restrict_scatter(self._p[0], self._p[1], self.layer_ptr, rf.reshape(-1, 3),
+                                 self.wf, self.wc, out)
+            return
         r_ptr, r_row = self._r
-        _ag.restrict_rows(r_ptr, r_row, self._p[0], self.rowmap, rf.reshape(-1, 3), self.wf,
+        _ag.restrict_rows(r_ptr, r_row, self._p[0], self._rowmap, rf.reshape(-1, 3), self.wf,
                           self.wc, out)
 
     def prolong_add(self, xc, out):
         p_ptr, p_col = self._p
-        _ag.prolong_add_rows(p_ptr, p_col, self.rowmap, xc, self.wc, self.wf,
+        _ag.prolong_add_rows(p_ptr, p_col, self._rowmap, xc, self.wc, self.wf,
                              out.reshape(-1, 3))
 
 
@@ -418,7 +519,7 @@ class _Level:
     lmax: float
     r: np.ndarray
     d: np.ndarray
-    t: np.ndarray
+    t: np.ndarray | None     # None: the operator updates residuals in place (apply_sub)
     x: np.ndarray | None     # coarse levels only (the finest writes into the caller's array)
     b: np.ndarray | None
 
@@ -479,6 +580,9 @@ class GeometricMultigrid:
             self._outer = op
             op = op.compact()
         self.storage = op.storage
+        # compact storage keeps the Galerkin matrices by their upper triangle (half the
+        # memory); box storage keeps full blocks for the pair path (kernels.pair.bsr_apply2)
+        self._symmetric = self.storage == "compact"
         if self.storage == "compact" and coarsening == "box":
             raise InputError("storage='compact' needs coarsening='topology' (the box "
                              "hierarchy works on bounding-box arrays)")
@@ -504,6 +608,7 @@ class GeometricMultigrid:
         if self._outer is not None:  # compact in/out vectors of apply()
             self._rc = np.empty(op.shape)
             self._xc = np.empty(op.shape)
+        _release_free_heap()
 
     @staticmethod
     def _box_hierarchy(op, coarse, coarse_nodes, max_levels):
@@ -557,6 +662,9 @@ class GeometricMultigrid:
                 break
             p_ptr, p_col, p_w, r_ptr, r_row, r_w, _ = _ag.prolongation(
                 npos, conn, parent, cpos, cconn, ncn)
+            # the kernel returns a view of its 8-entries-per-row work buffer: keep an exact
+            # copy (on the POPI lungs at 2 mm the buffer was 24 MB for 10 MB of pattern)
+            p_col = p_col.copy()
             rows = np.repeat(np.arange(n), np.diff(p_ptr))
             if galerkin:  # a coarse DOF is removed only when no free fine DOF feeds it
                 free_c = np.stack([np.bincount(p_col, weights=wf_rows[rows, c], minlength=ncn)
@@ -576,6 +684,8 @@ class GeometricMultigrid:
             # only; the solve never reads them)
             child_idx = np.argsort(parent, kind="stable").astype(np.int32)
             child_ptr = np.searchsorted(parent[child_idx], np.arange(cpos.shape[0] + 1))
+            if child_ptr[-1] < 2**31:
+                child_ptr = child_ptr.astype(np.int32)
             child_s = (epos - 2 * cpos[parent]) @ np.array([4, 2, 1])
             parent = parent.astype(np.int32)
             lvl = {"parent": parent, "cpos": cpos, "conn": cconn, "npos": cnpos,
@@ -585,8 +695,20 @@ class GeometricMultigrid:
                    "p": (p_ptr, p_col), "r": (r_ptr, r_row),  # weights: 1 / row length
                    "child_ptr": child_ptr, "child_idx": child_idx,
                    "child_s": child_s.astype(np.int8), "child_conn": conn}
+            if self._symmetric:  # compact rows sorted by lattice layer: Pᵀ by scatter
+                lvl["fine_layer_ptr"] = _layer_ptr(npos)
+                lvl["r"] = None
+                lvl["rowmap"] = np.zeros(0, np.int32)  # the identity, not stored
+                if p_ptr[-1] < 2**31:  # int32 row pointers (half of int64)
+                    lvl["p"] = (p_ptr.astype(np.int32), p_col)
             if galerkin:
                 lvl["pattern"] = _ag.bsr_pattern(cconn, ncn)
+                if self._symmetric:  # upper triangle only: the diagonal block leads each row
+                    ptr, ind = _ag.bsr_upper_pattern(*lvl["pattern"][:2])
+                    if ptr[-1] < 2**31:
+                        ptr = ptr.astype(np.int32)
+                    lvl["pattern"] = (ptr, ind, ptr[:-1])
+                    lvl["node_layer_ptr"] = _layer_ptr(cnpos)
             struct.append(lvl)
             epos, conn, npos, n = cpos, cconn, cnpos, ncn
             wf_rows = free_c
@@ -594,10 +716,17 @@ class GeometricMultigrid:
             springs_f = springs_c
             blocks_f = blocks_c
             rowmap = np.arange(n, dtype=np.int32)
+        for lv in struct:  # kept lattice positions of the copies: int32 (half of int64)
+            lv["npos"] = lv["npos"].astype(np.int32)
+            if galerkin:  # the Galerkin numerics never read the cells or parents
+                del lv["parent"], lv["cpos"]
         self._struct = struct
         ops = [op] + self._topology_numerics(op, coarse)
-        transfers = [_PieceTransfer(lv["p"], lv["r"], lv["rowmap"], f.free, c.free)
+        transfers = [_PieceTransfer(lv["p"], lv["r"], lv["rowmap"], f.free, c.free,
+                                    layer_ptr=lv.get("fine_layer_ptr"))
                      for lv, f, c in zip(struct, ops[:-1], ops[1:], strict=True)]
+        for lv in struct:
+            lv.pop("r", None)  # the transfers hold what they use
         return ops, transfers
 
     def _topology_numerics(self, op, coarse):
@@ -619,13 +748,18 @@ class GeometricMultigrid:
         empty = np.zeros((0, 24, 24))
         fine_free = op.free.reshape(-1, 3)
 
+        # identity row maps (compact levels) are not stored: materialised for the set-up only
+        rowmaps = [lv["rowmap"] if lv["rowmap"].size else np.arange(
+            (fine_free if i == 0 else struct[i - 1]["free"]).shape[0], dtype=np.int32)
+            for i, lv in enumerate(struct)]
+
         def elements(i, lo, hi, K_child, k_off, scale):
             lv = struct[i]
             wf = fine_free if i == 0 else struct[i - 1]["free"]
             res = np.empty((hi - lo, 24, 24))
             _ag.galerkin_elements(lo, hi, lv["child_ptr"], lv["child_idx"], k_off,
                                   lv["child_s"][k_off:], lv["child_conn"][k_off:],
-                                  scale, K_child, op.K_ref, G, wf, lv["rowmap"],
+                                  scale, K_child, op.K_ref, G, wf, rowmaps[i],
                                   lv["free"], lv["conn"], W, res)
             return res
 
@@ -633,17 +767,26 @@ class GeometricMultigrid:
         datas = [np.zeros((lv["pattern"][1].size, 3, 3), dtype=self.coarse_dtype)
                  for lv in struct]
 
+        add_elements = _ag.bsr_add_elements_upper if self._symmetric else _ag.bsr_add_elements
+
         def add(i, K, lo, hi):
             ip, ind, _ = struct[i]["pattern"]
-            _ag.bsr_add_elements(K, struct[i]["conn"][lo:hi], ip, ind, datas[i])
+            add_elements(K, struct[i]["conn"][lo:hi], ip, ind, datas[i])
 
-        n_e1 = struct[0]["cpos"].shape[0]
+        n_e1 = struct[0]["conn"].shape[0]
         if len(struct) == 1:
             add(0, elements(0, 0, n_e1, empty, 0, Ef), 0, n_e1)
             K_prev = None
-        else:  # level 1 streamed by level-2 layers: its element matrices are never all stored
+        else:  # levels 1 and 2 streamed by layers: their element matrices are never all
+            # stored (level-1 elements of two layers make one level-2 layer, level-2 elements
+            # of two layers one level-3 layer); level 3 and deeper are stored whole
             lp1, lp2 = struct[0]["layer_ptr"], struct[1]["layer_ptr"]
-            K_prev = np.empty((struct[1]["cpos"].shape[0], 24, 24))
+            deep = len(struct) > 2
+            K_prev = None
+            if deep:
+                lp3 = struct[2]["layer_ptr"]
+                K_prev = np.empty((struct[2]["conn"].shape[0], 24, 24))
+            pending = []  # level-2 element matrices of the current level-3 layer
             for m in range(lp2.size - 1):
                 lo2, hi2 = lp2[m], lp2[m + 1]
                 lo1 = lp1[min(2 * m, lp1.size - 1)]
@@ -651,23 +794,39 @@ class GeometricMultigrid:
                 if hi1 > lo1:
                     K1 = elements(0, lo1, hi1, empty, 0, Ef)
                     add(0, K1, lo1, hi1)
-                    K_prev[lo2:hi2] = elements(1, lo2, hi2, K1, lo1, Ef)
-            add(1, K_prev, 0, K_prev.shape[0])
-            for i in range(2, len(struct)):
-                K_new = elements(i, 0, struct[i]["cpos"].shape[0], K_prev, 0, Ef)
+                    K2 = elements(1, lo2, hi2, K1, lo1, Ef)
+                    del K1
+                    add(1, K2, lo2, hi2)
+                    if deep:
+                        pending.append(K2)
+                    del K2
+                if deep and (m % 2 == 1 or m == lp2.size - 2):
+                    q = m // 2
+                    lo3, hi3 = lp3[min(q, lp3.size - 1)], lp3[min(q + 1, lp3.size - 1)]
+                    if hi3 > lo3:
+                        K_prev[lo3:hi3] = elements(2, lo3, hi3, np.concatenate(pending),
+                                                   lp2[2 * q], Ef)
+                    pending = []
+            if deep:
+                add(2, K_prev, 0, K_prev.shape[0])
+            for i in range(3, len(struct)):
+                K_new = elements(i, 0, struct[i]["conn"].shape[0], K_prev, 0, Ef)
                 add(i, K_new, 0, K_new.shape[0])
                 K_prev = K_new
         del K_prev
         for i, lv in enumerate(struct):
             out.append(_AssembledOperator(lv["pattern"], datas[i], lv["free"], lv["springs"],
-                                          lv["blocks"], dtype=self.coarse_dtype))
+                                          lv["blocks"], dtype=self.coarse_dtype,
+                                          layer_ptr=lv.get("node_layer_ptr")))
             datas[i] = None
         return out
 
     # --------------------------------------------------------------- setup
     def _make_level(self, op, transfer, *, finest: bool = False) -> _Level:
         diag = op.diagonal()
-        dinv = np.zeros_like(diag)
+        # D⁻¹ only scales the smoother (a preconditioner): float32 (half its memory) changes
+        # the V-cycle to float32 rounding of D and no CG iteration count measured
+        dinv = np.zeros(diag.shape, dtype=_DINV_DTYPE)
         np.divide(1.0, diag, out=dinv, where=diag > 0)
         if hasattr(op, "_diag"):
             op._diag = None  # the operator recomputes it on demand; keep only D⁻¹
@@ -676,7 +835,9 @@ class GeometricMultigrid:
         s = op.shape
         # the finest level smooths into the caller's output and reads the caller's rhs
         xb = (None, None) if finest else (np.zeros(s), np.zeros(s))
-        return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), np.zeros(s), *xb)
+        # an operator with an in-place residual update (r −= A d) needs no vector for A d
+        t = None if getattr(op, "in_place_residual", False) else np.zeros(s)
+        return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), t, *xb)
 
     @staticmethod
     def _lambda_max(op, dinv, iters: int = 15) -> float:
@@ -811,6 +972,7 @@ class GeometricMultigrid:
             L.lmax = self._lambda_max(lvl_op, L.dinv)
         last = ops[-1]
         self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
+        _release_free_heap()
         return self
 
     @property
@@ -843,8 +1005,22 @@ class GeometricMultigrid:
         delta = 0.5 * (lmax - lmin)
         sigma = theta / delta
         rho = 1.0 / sigma
-        r, d, t = L.r, L.d, L.t
         degree = self.degree if L is self.levels[0] else self.coarse_degree
+        if _FUSED and L.t is None:  # residual updated in place by the operator: no t
+            xf, rf, df, dinvf = (v.reshape(-1) for v in (x, L.r, L.d, L.dinv))
+            np.copyto(L.r, b)
+            if not zero_guess:
+                L.op.apply_sub(x, L.r)
+            _v.cheb_start_r(xf, rf, df, dinvf, 1.0 / theta, zero_guess)
+            for _ in range(1, degree):
+                L.op.apply_sub(L.d, L.r)
+                rho_new = 1.0 / (2.0 * sigma - rho)
+                _v.cheb_step_r(xf, rf, df, dinvf, rho_new * rho, 2.0 * rho_new / delta)
+                rho = rho_new
+            return
+        if L.t is None:  # the reference paths below need the product vector
+            L.t = np.zeros(L.r.shape)
+        r, d, t = L.r, L.d, L.t
         if not _FUSED:  # NumPy reference path (for comparison and tests)
             if zero_guess:
                 x[...] = 0.0
@@ -898,8 +1074,12 @@ class GeometricMultigrid:
         nxt_op = self._ops[level + 1]
         bc = (self.levels[level + 1].b if level + 1 < len(self.levels)
               else np.empty(nxt_op.shape))
-        L.op.apply_masked(x, L.t)
-        np.subtract(b, L.t, out=L.r)
+        if L.t is None:  # r = b − A x in place
+            np.copyto(L.r, b)
+            L.op.apply_sub(x, L.r)
+        else:
+            L.op.apply_masked(x, L.t)
+            np.subtract(b, L.t, out=L.r)
         L.transfer.restrict(L.r, bc)
         xc = self.vcycle(bc, None, level + 1)
         numba.set_num_threads(self._threads if parallel else 1)
@@ -1039,6 +1219,19 @@ class GeometricMultigrid:
         _pair.prolong_add_rows2(p_ptr, p_col, tr.rowmap, xc, tr.wc, tr.wf, x.reshape(-1, 3, 2))
         self._smooth2(level, x, b, zero_guess=False)
         return x
+
+    def work_vector(self) -> np.ndarray | None:
+        """A vector of the caller's shape that :meth:`apply` only ever overwrites before it
+        reads it (the finest smoother's product vector), so a Krylov loop may keep its
+        ``A p`` there between applications (:func:`voxlung.mechanics.solvers.pcg`'s
+        ``work``): one nodal vector less at the solve's peak (the residual vector when
+        the finest level updates residuals in place, else the product vector ``A d``).
+        ``None`` when :meth:`apply`
+        gathers box vectors into a compact V-cycle (other shapes) or there is no level."""
+        if self._outer is not None or not self.levels:
+            return None
+        L = self.levels[0]
+        return L.r if L.t is None else L.t
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""

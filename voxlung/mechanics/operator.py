@@ -366,8 +366,9 @@ class CompactElasticityOperator(ElasticityOperator):
     runs the piece-mesh kernel :func:`voxlung.kernels.agglomerate.piece_apply` over active
     voxels only (``prange`` over voxel layers of equal parity).
 
-    Memory per active node (≈ 3 DOFs): 24 B per vector, 3 + 3 B of masks, 8 B of node index;
-    per active voxel 8 B of E, 32 B of connectivity, 8 B of voxel index — against 24 B per
+    Memory per active node (≈ 3 DOFs): 24 B per vector, 3 B of mask, 4 B of node index;
+    per active voxel 8 B of E and 32 B of connectivity (int32 node indices while the box has
+    < 2³¹ nodes, int64 beyond; the voxel indices are derived, not stored) — against 24 B per
     *box* node per vector (plus masks and E over the box) in box storage. On the POPI lungs
     at 2 mm the active DOFs are 29 % of the box's.
 
@@ -381,19 +382,23 @@ class CompactElasticityOperator(ElasticityOperator):
         self.conn = np.ascontiguousarray(conn, dtype=np.int32)
         self.E = np.ascontiguousarray(E, dtype=np.float64)
         self.layer_ptr = np.ascontiguousarray(layer_ptr, dtype=np.int64)
-        self.voxels = np.ascontiguousarray(voxels, dtype=np.int64)
-        self.nodes = np.ascontiguousarray(nodes, dtype=np.int64)
         self.voxel_shape = tuple(int(n) for n in voxel_shape)
         self.node_shape = tuple(n + 1 for n in self.voxel_shape)
+        # flat box indices: int32 while the box allows (half the memory of int64)
+        idx = np.int32 if int(np.prod(self.node_shape)) < 2**31 else np.int64
+        self.nodes = np.ascontiguousarray(np.asarray(nodes).reshape(-1), dtype=idx)
+        if voxels is not None and np.size(voxels) != self.conn.shape[0]:
+            raise ValueError(f"{np.size(voxels)} voxel indices for {self.conn.shape[0]} "
+                             "voxels of conn")
+        # the voxel indices are not stored: corner 0 of each voxel is the voxel (``voxels``)
         self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
         self.nu = float(nu)
         self.integration = integration
         self.K_ref = reference_stiffness(self.spacing, self.nu, integration=integration)
         self._modal = modal_stiffness(self.K_ref)
         n = self.nodes.size
-        self.fixed = np.asarray(fixed, dtype=bool).reshape(n, 3)
-        self.free = (~self.fixed).astype(np.uint8)
-        self.active_dofs = np.ones((n, 3), dtype=np.uint8)
+        # every node is active: ``fixed`` and ``active_dofs`` derive from ``free`` on demand
+        self.free = (~np.asarray(fixed, dtype=bool).reshape(n, 3)).astype(np.uint8)
         self.springs = None if springs is None else np.ascontiguousarray(
             springs, np.float64).reshape(n, 3)
         self.spring_blocks = _check_blocks(spring_blocks, n)
@@ -452,6 +457,31 @@ class CompactElasticityOperator(ElasticityOperator):
     def n_active_voxels(self) -> int:
         return int(np.count_nonzero(self.E))
 
+    @property
+    def voxels(self) -> np.ndarray:
+        """Flat indices of the active voxels into ``voxel_shape``, ascending (a new array,
+        derived from the corner-0 node of each voxel: not stored)."""
+        f = self.nodes[self.conn[:, 0]]  # in the index dtype: every value < box size
+        Ny, Nx = self.node_shape[1], self.node_shape[2]
+        k, rem = np.divmod(f, Ny * Nx)
+        j, i = np.divmod(rem, Nx)
+        ny, nx = self.voxel_shape[1], self.voxel_shape[2]
+        k *= ny
+        k += j
+        k *= nx
+        k += i
+        return k
+
+    @property
+    def fixed(self) -> np.ndarray:
+        """Dirichlet DOFs ``(n_nodes, 3)`` bool (a new array: ``free == 0``)."""
+        return self.free == 0
+
+    @property
+    def active_dofs(self) -> np.ndarray:
+        """All ones ``(n_nodes, 3)`` uint8 (a new array: every stored node is active)."""
+        return np.ones(self.shape, dtype=np.uint8)
+
     def compress(self, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """A box nodal field ``(nz+1, ny+1, nx+1, 3)`` on the active nodes: ``(n_nodes, 3)``."""
         v = np.asarray(v).reshape(-1, 3)
@@ -486,7 +516,7 @@ class CompactElasticityOperator(ElasticityOperator):
             raise ValueError(f"with_E: E has shape {E.shape}, expected {self.E.shape} (active "
                              f"voxels) or {self.voxel_shape}")
         return CompactElasticityOperator(
-            self.conn, E, self.layer_ptr, self.voxels, self.nodes, self.voxel_shape,
+            self.conn, E, self.layer_ptr, None, self.nodes, self.voxel_shape,
             self.spacing, self.nu, fixed=self.fixed, springs=self.springs,
             spring_blocks=self.spring_blocks, integration=self.integration)
 
@@ -519,6 +549,24 @@ class CompactElasticityOperator(ElasticityOperator):
         return out
 
     __call__ = apply
+
+    #: :meth:`apply_sub` runs in place (no vector for ``A x``; the multigrid smoother uses it)
+    in_place_residual = True
+
+    def apply_sub(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out −= W (K + S) W x`` in place, for ``x`` already in the free subspace: the
+        residual update ``r −= A d`` with no vector for ``A d`` (the multigrid smoother's
+        finest level keeps one nodal vector less). Equals ``out − apply_masked(x)`` to
+        rounding."""
+        rows, cols, vals = self._modal
+        _run_small_serial(out.size, _ag.piece_apply_sub_w, x, self.conn, self.E,
+                          self.layer_ptr, rows, cols, vals, self.free, out)
+        if self.springs is not None or self.spring_blocks is not None:
+            s = self.springs if self.springs is not None else np.zeros((0, 3))
+            nodes, blocks = self.spring_blocks if self.spring_blocks is not None else (
+                np.zeros(0, np.int64), np.zeros((0, 3, 3)))
+            _ag.springs_sub_w(s, x, self.free, nodes, blocks, out)
+        return out
 
     def spring_force(self, u: np.ndarray) -> np.ndarray:
         u = np.ascontiguousarray(u, dtype=np.float64).reshape(self.shape)
