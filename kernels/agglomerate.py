@@ -65,7 +65,7 @@ def piece_apply(u, conn, E, layer_ptr, rows, cols, vals, out):
         for kk in nb.prange((nlay - parity + 1) // 2):
             k = 2 * kk + parity
             _piece_layer(u, conn, E, layer_ptr[k], layer_ptr[k + 1], K, box, rows, cols, vals,
-                         out)
+                         1.0, _NO_MASK, False, out)
     return out
 
 
@@ -77,12 +77,20 @@ def _piece_modal(u, n0, n1, n2, n3, n4, n5, n6, n7, c):
 
 
 @nb.njit(cache=True, fastmath=True)
-def _piece_layer(u, conn, E, e0, e1, K, box, rows, cols, vals, out):
-    # the elements e0:e1 of one layer (box elements unrolled, others by the sparse loop)
+def _piece_add(out, n, c, v, w, masked):
+    # out[n, c] += v, on the free rows only when masked
+    if not masked or w[n, c] != 0:
+        out[n, c] += v
+
+
+@nb.njit(cache=True, fastmath=True)
+def _piece_layer(u, conn, E, e0, e1, K, box, rows, cols, vals, sign, w, masked, out):
+    # out += sign · (A u) over the elements e0:e1 of one layer, on the rows w keeps when
+    # masked (box elements unrolled, others by the sparse loop)
     loc = np.empty(24)
     res = np.empty(24)
     for e in range(e0, e1):
-        ee = E[e]
+        ee = sign * E[e]
         if ee == 0.0:
             continue
         if box:
@@ -93,14 +101,14 @@ def _piece_layer(u, conn, E, e0, e1, K, box, rows, cols, vals, out):
                               _piece_modal(u, n0, n1, n2, n3, n4, n5, n6, n7, 2))
             for c in range(3):
                 f0, f1, f2, f3, f4, f5, f6, f7 = _wht8_t(rs[c])
-                out[n0, c] += ee * f0
-                out[n1, c] += ee * f1
-                out[n2, c] += ee * f2
-                out[n3, c] += ee * f3
-                out[n4, c] += ee * f4
-                out[n5, c] += ee * f5
-                out[n6, c] += ee * f6
-                out[n7, c] += ee * f7
+                _piece_add(out, n0, c, ee * f0, w, masked)
+                _piece_add(out, n1, c, ee * f1, w, masked)
+                _piece_add(out, n2, c, ee * f2, w, masked)
+                _piece_add(out, n3, c, ee * f3, w, masked)
+                _piece_add(out, n4, c, ee * f4, w, masked)
+                _piece_add(out, n5, c, ee * f5, w, masked)
+                _piece_add(out, n6, c, ee * f6, w, masked)
+                _piece_add(out, n7, c, ee * f7, w, masked)
             continue
         for a in range(8):
             n = conn[e, a]
@@ -117,7 +125,11 @@ def _piece_layer(u, conn, E, e0, e1, K, box, rows, cols, vals, out):
         for a in range(8):
             n = conn[e, a]
             for c in range(3):
-                out[n, c] += ee * res[3 * a + c]
+                _piece_add(out, n, c, ee * res[3 * a + c], w, masked)
+
+
+#: the mask argument of the unmasked piece kernels (never read)
+_NO_MASK = np.zeros((0, 3), dtype=np.uint8)
 
 
 def piece_apply_ref(u, conn, E, K):
@@ -820,34 +832,13 @@ def piece_apply_sub_w(u, conn, E, layer_ptr, rows, cols, vals, w, out):
     residual update ``r −= A d`` of a smoother without a vector for ``A d`` (one nodal
     vector less than :func:`piece_apply` + a subtraction). Same layout and layer-parity
     ``prange`` as :func:`piece_apply`."""
-    nnz = vals.shape[0]
     nlay = layer_ptr.shape[0] - 1
+    K, box = _box_dense(rows, cols, vals)
     for parity in range(2):
         for kk in nb.prange((nlay - parity + 1) // 2):
             k = 2 * kk + parity
-            loc = np.empty(24)
-            res = np.empty(24)
-            for e in range(layer_ptr[k], layer_ptr[k + 1]):
-                ee = E[e]
-                if ee == 0.0:
-                    continue
-                for a in range(8):
-                    n = conn[e, a]
-                    for c in range(3):
-                        loc[3 * a + c] = u[n, c]
-                for c in range(3):
-                    _butterfly(loc, c)
-                for q in range(24):
-                    res[q] = 0.0
-                for m in range(nnz):
-                    res[rows[m]] += vals[m] * loc[cols[m]]
-                for c in range(3):
-                    _butterfly_t(res, c)
-                for a in range(8):
-                    n = conn[e, a]
-                    for c in range(3):
-                        if w[n, c] != 0:
-                            out[n, c] -= ee * res[3 * a + c]
+            _piece_layer(u, conn, E, layer_ptr[k], layer_ptr[k + 1], K, box, rows, cols, vals,
+                         -1.0, w, True, out)
     return out
 
 

@@ -10,6 +10,7 @@ import pytest
 from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.element import modal_stiffness
 from voxlung.mechanics.multigrid import GeometricMultigrid
 from voxlung.mechanics.operator import CompactElasticityOperator
 from voxlung.mechanics.solvers import solve_operator
@@ -288,6 +289,11 @@ def test_in_place_residual_updates_match_their_twins(rng, support, monkeypatch):
                                r.copy())
     assert np.max(np.abs(y - k_ag.piece_apply_sub_w_ref(d, oc.conn, oc.E, oc.K_ref, oc.free,
                                                          r))) <= 1e-13 * scale
+    A = rng.standard_normal((24, 24))  # not a box element: the generic sparse loop
+    y = k_ag.piece_apply_sub_w(d, oc.conn, oc.E, oc.layer_ptr, *modal_stiffness(A @ A.T),
+                               oc.free, r.copy())
+    want_a = k_ag.piece_apply_sub_w_ref(d, oc.conn, oc.E, A @ A.T, oc.free, r)
+    assert np.max(np.abs(y - want_a)) <= 1e-12 * np.max(np.abs(want_a))
     nodes = np.array([1, 5, 9])
     B = rng.standard_normal((3, 3, 3))
     s = rng.uniform(0, 1, oc.shape)
