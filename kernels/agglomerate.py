@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from voxlung.kernels.hex8 import _box_dense, _box_product, _butterfly, _butterfly_t, _wht8, _wht8_t
+from voxlung.kernels.hex8 import _box_dense, _box_product, _sparse_modal_product, _wht8, _wht8_t
 
 __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_ref",
            "prolong_add_csr", "restrict_csr", "prolong_ref", "restrict_ref",
@@ -114,14 +114,7 @@ def _piece_layer(u, conn, E, e0, e1, K, box, rows, cols, vals, sign, w, masked, 
             n = conn[e, a]
             for c in range(3):
                 loc[3 * a + c] = u[n, c]
-        for c in range(3):
-            _butterfly(loc, c)
-        for q in range(24):
-            res[q] = 0.0
-        for m in range(vals.shape[0]):
-            res[rows[m]] += vals[m] * loc[cols[m]]
-        for c in range(3):
-            _butterfly_t(res, c)
+        _sparse_modal_product(loc, rows, cols, vals, res)
         for a in range(8):
             n = conn[e, a]
             for c in range(3):

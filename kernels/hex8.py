@@ -196,13 +196,9 @@ def _scatter(out, k, j, i, c, e, w):
 
 
 @nb.njit(cache=True, fastmath=True)
-def _generic_element(u, k, j, i, e, stride, m, rows, cols, vals, loc, res, out):
-    # the modal product of any element matrix (sparse loop over its nonzeros); component c
-    # sits at index stride * c + m of the last axis (stride 1, m 0 for one vector; stride 2
-    # and column m on a pair's (..., 6) view)
-    for a in range(8):
-        for c in range(3):
-            loc[3 * a + c] = u[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), stride * c + m]
+def _sparse_modal_product(loc, rows, cols, vals, res):
+    # res = (the element matrix given by its modal nonzeros) loc, for 24 gathered element
+    # DOFs loc (overwritten by its butterfly): butterfly, sparse product, transposed one
     for c in range(3):
         _butterfly(loc, c)
     for q in range(24):
@@ -211,6 +207,17 @@ def _generic_element(u, k, j, i, e, stride, m, rows, cols, vals, loc, res, out):
         res[rows[n]] += vals[n] * loc[cols[n]]
     for c in range(3):
         _butterfly_t(res, c)
+
+
+@nb.njit(cache=True, fastmath=True)
+def _generic_element(u, k, j, i, e, stride, m, rows, cols, vals, loc, res, out):
+    # the modal product of any element matrix (sparse loop over its nonzeros); component c
+    # sits at index stride * c + m of the last axis (stride 1, m 0 for one vector; stride 2
+    # and column m on a pair's (..., 6) view)
+    for a in range(8):
+        for c in range(3):
+            loc[3 * a + c] = u[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), stride * c + m]
+    _sparse_modal_product(loc, rows, cols, vals, res)
     for a in range(8):
         for c in range(3):
             out[k + ((a >> 2) & 1), j + ((a >> 1) & 1), i + (a & 1), stride * c + m] += (
