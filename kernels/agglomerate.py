@@ -586,11 +586,20 @@ def bsr_pattern(conn, n_nodes):
 @nb.njit(cache=True)
 def bsr_add_elements(Ke, conn, indptr, indices, data):
     """``data += Σ_e`` element matrices ``Ke[e]`` (24 × 24) scattered into 3 × 3 blocks."""
+    return _bsr_add(Ke, conn, indptr, indices, data, False)
+
+
+@nb.njit(cache=True)
+def _bsr_add(Ke, conn, indptr, indices, data, upper):
+    # scatter the element matrices into the 3 × 3 blocks of a block-CSR pattern (binary
+    # search per block column); upper: only the blocks (r, col) with col ≥ r
     for e in range(Ke.shape[0]):
         for a in range(8):
             r = conn[e, a]
             for b in range(8):
                 col = conn[e, b]
+                if upper and col < r:
+                    continue
                 lo = indptr[r]
                 hi = indptr[r + 1] - 1
                 while lo < hi:  # binary search for the column
@@ -674,25 +683,7 @@ def bsr_add_elements_upper(Ke, conn, indptr, indices, data):
     """:func:`bsr_add_elements` into upper-triangle storage: only the blocks ``(r, col)``
     with ``col ≥ r`` are added (the element matrices are symmetric, so the lower blocks are
     their transposes)."""
-    for e in range(Ke.shape[0]):
-        for a in range(8):
-            r = conn[e, a]
-            for b in range(8):
-                col = conn[e, b]
-                if col < r:
-                    continue
-                lo = indptr[r]
-                hi = indptr[r + 1] - 1
-                while lo < hi:  # binary search for the column
-                    mid = (lo + hi) // 2
-                    if indices[mid] < col:
-                        lo = mid + 1
-                    else:
-                        hi = mid
-                for i in range(3):
-                    for j in range(3):
-                        data[lo, i, j] += Ke[e, 3 * a + i, 3 * b + j]
-    return data
+    return _bsr_add(Ke, conn, indptr, indices, data, True)
 
 
 def bsr_add_elements_upper_ref(Ke, conn, indptr, indices, n_nodes):
