@@ -19,7 +19,9 @@ Four sections, one JSON document (``{"benchmark": "scenes", "machine": …, "res
     pay) — recorded as met or missed, with the profile of both sides (set-up, CG seconds
     and iterations, the rest), the ratio the cycle would reach were the later patterns'
     solves free, and the block CG's ratio and the cost of a block iteration against a
-    single one.
+    single one. Beside it (``static_calibrated``, not the target's baseline): a static
+    analysis of the calibrated scene at its peak solved directly — the calibration solve,
+    then the calibrated peak load warm-started from it — and the cycle's ratio to that.
 ``accuracy``
     Accuracy costs time: ``dt`` (0.5 … 0.05 s; landmark and volume trajectories interpolated
     linearly onto the finest ``dt``'s times, difference in mm and mL) and the CG tolerance
@@ -304,6 +306,30 @@ def _stepping(res, method: str, rtol: float, maxiter: int) -> dict:
             "preconditioner": "built once, shared by all steps; x0 = previous step"}
 
 
+def _static_calibrated(res, method: str, rtol: float, maxiter: int):
+    """A static analysis of the calibrated scene at its peak, solved the direct way: the
+    calibration solve (unit pleural pressure, amplitude = target volume / its volume
+    change), then the combined peak load (calibrated pressure + gravity) as one solve
+    warm-started from the scaled calibration solution; one discretisation of the operator
+    and one preconditioner. The second solution and its SolveInfos."""
+    from voxlung.pipeline import _unit_pressure_load, volume_change_ml
+
+    k = res.peak_index
+    unit = res.patterns["pressure"].problem
+    system = unit.discretise()
+    solver = system.solver(method)
+    x, info_p = solver.solve(system.rhs, rtol=rtol, maxiter=maxiter)
+    sol_p = system.solution(x, info_p)
+    target = res.calibration.get("target_volume_ml")
+    amp = (target / volume_change_ml(sol_p, _unit_pressure_load(unit)) if target
+           else res.amplitude_Pa)
+    a_p = amp * float(res.factors["pressure"][k]) / res.amplitude_Pa
+    peak = dataclasses.replace(_static_problem(res, k), pleural_pressure=a_p)
+    psys = peak.discretise(operator_of=system)
+    x, info = solver.solve(psys.rhs, x0=a_p * x, rtol=rtol, maxiter=maxiter)
+    return psys.solution(x, info), [info_p, info]
+
+
 def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=None) -> dict:
     """Superposition (solve_cycle) vs one solve per output time, and the issue's target."""
     say = say or (lambda s: None)
@@ -325,6 +351,17 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
         return sol
 
     t_static, static = _timed(one_static, repeat)
+    say("a static analysis of the calibrated scene (calibration solve + peak-load solve)")
+    cal_runs = []
+
+    def one_calibrated():
+        sol, infos = _static_calibrated(res, spec.method, spec.rtol, spec.maxiter)
+        cal_runs.append(infos)
+        return sol
+
+    t_cal, cal = _timed(one_calibrated, repeat)
+    cal_diff = float(np.linalg.norm(cal.displacement - res.displacement(k), axis=-1)[
+        model.lungs].max())
     say(f"stepping: {len(res.times_s)} full solves")
     step = _stepping(res, spec.method, spec.rtol, spec.maxiter)
     scale = float(np.linalg.norm(res.displacement(k), axis=-1)[model.lungs].max())
@@ -353,6 +390,18 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
         "static_solve": {"timing": t_static, "static_s": static_s,
                          "iterations": static.info.iterations, "setup_s": static.info.setup_s,
                          "iterations_s": static.info.solve_s, "load": "peak pressure + gravity"},
+        "static_calibrated": {
+            "timing": t_cal, "static_s": t_cal["median_s"],
+            "solves": 2, "iterations": [i.iterations for i in cal_runs[-1]],
+            "setup_s": cal_runs[-1][0].setup_s,
+            "iterations_s": sum(i.solve_s for i in cal_runs[-1]),
+            "cycle_over_static_calibrated": sup["cycle_s"] / t_cal["median_s"],
+            "max_difference_mm": cal_diff,
+            "max_difference_relative": cal_diff / scale if scale else 0.0,
+            "note": "the other reading of 'one static solve' for a calibrated scene: what a "
+                    "static analysis of this scene at its peak costs when solved directly "
+                    "(calibration solve, then the calibrated peak load). The target above is "
+                    "checked against the single cold solve of the given peak load."},
         "stepping": step,
         "stepping_over_superposition": step["wall_s"] / sup["cycle_s"],
         "target": target,
@@ -652,6 +701,10 @@ def print_summary(results: dict) -> None:
                   f"{o['block_over_one_solve_per_pattern']:.3g} x one solve per pattern), "
                   f"{b.get('iterations')} block iterations, each "
                   f"{b.get('block_iteration_over_static_iteration') or 0:.3g} x a single one")
+        c = sv.get("static_calibrated")
+        if c:
+            print(f"  static analysis of the calibrated scene (2 solves, {c['iterations']} it): "
+                  f"{c['static_s']:.3g} s; cycle / that {c['cycle_over_static_calibrated']:.3g}")
         print()
     if "accuracy" in results:
         _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",

@@ -61,6 +61,11 @@ def test_scenes_benchmark_quick_writes_every_section(tmp_path):
     assert st["setup_s"] + st["cg_s"] <= sv["target"]["static_solve_s"] + 1e-9  # one repeat
     assert st["iterations"] == sv["static_solve"]["iterations"]
     assert pr["ratio_if_later_patterns_free"] <= sv["target"]["cycle_over_static"] + 1e-12
+    cal = sv["static_calibrated"]  # the calibrated static analysis: 2 solves, same peak
+    assert cal["solves"] == 2 and len(cal["iterations"]) == 2
+    assert cal["max_difference_relative"] < 1e-6
+    assert cal["cycle_over_static_calibrated"] == pytest.approx(
+        sv["superposition"]["cycle_s"] / cal["static_s"])
 
     dts = [row["dt_s"] for row in r["accuracy"]["dt"]]
     assert dts == [0.5, 0.25, 0.1, 0.05]
