@@ -160,7 +160,9 @@ def test_mismatched_inputs_raise_value_error(what):
 
 
 @pytest.mark.parametrize("kw", [{"preset": "slow"}, {"alpha": -1.0}, {"model": "l7"},
-                                {"omega": 2.5}, {"sliding": True}, {"dtype": np.int16}])
+                                {"omega": 2.5}, {"sliding": True}, {"dtype": np.int16},
+                                {"edge_data": 1.5}, {"edge_data": float("nan")},
+                                {"ct_alpha": 0.0}])
 def test_bad_options_raise_value_error(kw):
     img = textured_volume((12, 12, 12))
     with pytest.raises(ValueError):
@@ -191,6 +193,45 @@ def test_presets_trade_time_for_accuracy_in_the_stated_direction():
     assert err["fast"] > 1.3 * err["default"], err
     assert err["accurate"] <= 1.02 * err["default"], err
     assert PRESETS["fast"]["finest_level"] > PRESETS["default"]["finest_level"]
+
+
+def test_compartment_edge_is_one_face_layer_on_each_side_of_the_boundary():
+    """A cube of side n inside the grid: its inner boundary layer holds n³ − (n − 2)³ voxels
+    and the face-neighbour layer outside it 6 n² (no edges or corners: 6-connectivity)."""
+    from voxlung.registration._optical_flow import compartment_edge
+
+    n = 6
+    labels = np.zeros((12, 13, 14), np.uint8)
+    labels[3:3 + n, 4:4 + n, 2:2 + n] = 1
+    edge = compartment_edge(labels)
+    inside = labels.astype(bool)
+    assert int((edge & inside).sum()) == n**3 - (n - 2) ** 3
+    assert int((edge & ~inside).sum()) == 6 * n * n
+    assert not compartment_edge(np.ones((4, 4, 4), np.uint8)).any()
+
+
+def test_edge_data_acts_only_on_the_compartment_boundary_of_ct_images():
+    """``edge_data`` reweights the data term only where the mask's boundary is: on a synthetic
+    [0, 1] texture (not CT) it is not applied (the lung-CT terms' rule), and on CT-scaled
+    images without sliding there is no boundary, so the field is bit-identical either way;
+    with sliding on CT it changes the flow."""
+    p = smooth_field_pair((24, 24, 24), amplitude_vox=1.5, seed=3)
+    mask = np.zeros(p.grid.shape, bool)
+    mask[4:20, 4:20, 4:20] = True
+    a = register(p.fixed, p.moving, grid=p.grid, mask=mask, preset="fast", edge_data=1.0)
+    b = register(p.fixed, p.moving, grid=p.grid, mask=mask, preset="fast", edge_data=0.0)
+    assert np.array_equal(a.displacement, b.displacement)
+    assert b.diagnostics["hu_terms"]["edge_data"] == 1.0
+    F, M = p.fixed * 1100.0 - 1000.0, p.moving * 1100.0 - 1000.0  # air to tissue, HU
+    F[..., :3] = M[..., :3] = -1000.0  # a slab of air outside the body
+    kw = dict(grid=p.grid, preset="fast", normalize="hu")
+    a = register(F, M, mask=mask, sliding=False, edge_data=1.0, **kw)
+    b = register(F, M, mask=mask, sliding=False, edge_data=0.0, **kw)
+    assert np.array_equal(a.displacement, b.displacement)
+    a = register(F, M, mask=mask, edge_data=1.0, **kw)
+    b = register(F, M, mask=mask, edge_data=0.0, **kw)
+    assert b.diagnostics["hu_terms"]["edge_data"] == 0.0
+    assert not np.array_equal(a.displacement, b.displacement)
 
 
 # ------------------------------------------------------------------ diagnostics
@@ -264,3 +305,22 @@ def test_quick_phantom_pair_inside_the_lungs(quick_phantom):
     assert r.diagnostics["jacobian"]["folding_fraction"] < 1e-3
     plain = register(F, M)
     assert D.endpoint_error(plain.displacement, U, lungs)["mean"] > 1.3 * e["mean"]
+
+
+def test_ct_alpha_is_the_presets_alpha_on_ct_and_an_explicit_alpha_wins():
+    """The presets smooth CT (density scale) with ``ct_alpha`` and other images with
+    ``alpha``; an explicit ``alpha`` holds on both."""
+    p = smooth_field_pair((16, 16, 16), amplitude_vox=1.0, seed=1)
+    F, M = p.fixed * 1100.0 - 1000.0, p.moving * 1100.0 - 1000.0
+    F[..., :3] = M[..., :3] = -1000.0
+    kw = dict(grid=p.grid, preset="fast")
+    used = {
+        "other": register(p.fixed, p.moving, **kw).diagnostics["hu_terms"]["alpha"],
+        "ct": register(F, M, normalize="hu", **kw).diagnostics["hu_terms"]["alpha"],
+        "ct explicit": register(F, M, normalize="hu", alpha=0.03,
+                                **kw).diagnostics["hu_terms"]["alpha"],
+        "ct both": register(F, M, normalize="hu", alpha=0.03, ct_alpha=0.001,
+                            **kw).diagnostics["hu_terms"]["alpha"]}
+    assert used == {"other": PRESETS["fast"]["alpha"], "ct": PRESETS["fast"]["ct_alpha"],
+                    "ct explicit": 0.03, "ct both": 0.001}, used
+    assert PRESETS["fast"]["ct_alpha"] < PRESETS["fast"]["alpha"]

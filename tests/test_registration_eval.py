@@ -63,10 +63,11 @@ def test_score_of_the_truth_is_zero(small_pair):
 
 def test_default_preset_regression_on_the_small_density_pair(small_pair):
     """voxlung's default on the small analytic+density pair (7.8 mm voxels, 15 mm motion,
-    lung density change, CT noise, segmented mask). Measured: mean 1.32 mm, p95 2.59 mm,
-    max 9.1 mm, no folding, τ rank correlation −0.34 (30 sweeps at ω = 1.8 gave 1.31 / 2.59
-    / 9.1 mm, −0.33; the presets of before issue 12 gave
-    3.10 / 6.28 / 13.5 mm here); the bounds leave ~25 % margin."""
+    lung density change, CT noise, segmented mask). Measured: mean 1.35 mm, p95 3.22 mm,
+    max 10.6 mm, no folding, τ rank correlation −0.30 (the α = 0.02, ζ = 0.05 default of
+    before, better on this coarse pair and worse on the 3.9 mm set, gave 1.32 / 2.59 / 9.1
+    mm, −0.34; the presets of before issue 12 gave 3.10 / 6.28 / 13.5 mm here); the bounds
+    leave ~25 % margin."""
     from voxlung.registration import register
 
     p = small_pair
@@ -79,9 +80,9 @@ def test_default_preset_regression_on_the_small_density_pair(small_pair):
     assert s["tau_spearman"] < -0.2  # τ is high where the error is low
 
 
-#: measured on the small pair (1.32 / 2.59 mm), ~25 % margin
-BOUND_MEAN = 1.65
-BOUND_P95 = 3.25
+#: measured on the small pair (1.35 / 3.22 mm), ~25 % margin
+BOUND_MEAN = 1.70
+BOUND_P95 = 4.0
 
 
 def test_mask_that_misses_lung_is_reported(small_pair):

@@ -59,6 +59,21 @@ def local_density_ratio(F: np.ndarray, Mw: np.ndarray, valid: np.ndarray, region
     return np.where(region, c, 1.0).astype(F.dtype)
 
 
+def compartment_edge(labels: np.ndarray) -> np.ndarray:
+    """Bool ``labels.shape``: voxels with a face neighbour (6-connectivity) of another label,
+    on both sides of every compartment boundary; all False for a single label."""
+    L = np.asarray(labels)
+    edge = np.zeros(L.shape, bool)
+    for a in range(L.ndim):
+        lo = [slice(None)] * L.ndim
+        hi = [slice(None)] * L.ndim
+        lo[a], hi[a] = slice(0, -1), slice(1, None)
+        d = L[tuple(lo)] != L[tuple(hi)]
+        edge[tuple(lo)] |= d
+        edge[tuple(hi)] |= d
+    return edge
+
+
 def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 labels: np.ndarray, *, alpha: float, warps: int, iterations: int,
                 model: str = "quadratic", slide: float = 1.0, omega: float = 1.8,
@@ -66,7 +81,7 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 eps_smooth: float = 0.05, lag_every: int = 10, density: str = "none",
                 density_sigma_mm: float = 12.0, median: bool = False,
                 data_norm: float = 0.0, region: np.ndarray | None = None,
-                median_every_warp: bool = True) -> np.ndarray:
+                median_every_warp: bool = True, edge_data: float = 1.0) -> np.ndarray:
     """Refine flow ``u`` (``grid.shape + (3,)``, mm, lattice frame) on one level, in place.
 
     Parameters
@@ -104,6 +119,13 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     region : bool ndarray, optional
         Where the density ratio applies (the lungs); default ``labels == 1`` if any, else
         everywhere.
+    edge_data : float in [0, 1]
+        Weight of the data term in the compartment-boundary layer
+        (:func:`compartment_edge`: the voxels with a face neighbour of the other label).
+        Their trilinear samples mix the two sides of a sliding interface (and the mask's
+        segmentation error lives there), so with ``edge_data < 1`` the smoothness inside
+        each compartment carries more of their flow. 1 = no change; no effect without
+        labels.
     """
     if model not in ("quadratic", "tv"):
         raise ValueError(f"model must be 'quadratic' or 'tv', got {model!r}")
@@ -122,6 +144,13 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     if region is None:
         region = labels > 0 if labels.any() else np.ones(F.shape, bool)
     med = np.empty_like(u) if median else None
+    edge_w = None
+    if edge_data != 1.0:
+        if not 0.0 <= edge_data <= 1.0:
+            raise ValueError(f"edge_data must lie in [0, 1], got {edge_data}")
+        edge = compartment_edge(labels)
+        if edge.any():
+            edge_w = np.where(edge, dtype.type(edge_data), dtype.type(1.0)).astype(dtype)
     threads = numba.get_num_threads()
     if F.size < PARALLEL_MIN_VOXELS:
         numba.set_num_threads(1)
@@ -141,6 +170,8 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 if data_norm > 0:
                     z2 = dtype.type(data_norm * data_norm)
                     wd *= z2 / (np.einsum("...i,...i->...", g, g) + z2)
+                if edge_w is not None:
+                    wd *= edge_w
                 _k.sor_flow(u, g, b, wd, labels, diff, False, ax, ay, az, slide, omega,
                             iterations)
             else:
@@ -148,6 +179,8 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 while done < iterations:
                     n = min(lag_every, iterations - done)
                     _k.robust_data_weights(g, b, u, valid, eps_data, wd)
+                    if edge_w is not None:
+                        wd *= edge_w
                     _k.tv_diffusivity(u, sx, sy, sz, eps_smooth, diff)
                     _k.sor_flow(u, g, b, wd, labels, diff, True, ax, ay, az, slide, omega, n)
                     done += n
