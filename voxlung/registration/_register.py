@@ -31,15 +31,18 @@ class FoldingWarning(UserWarning):
     deformation (inputs with different intensity conventions, too small α, ...)."""
 
 #: Named settings. ``finest_level=1`` stops at half resolution (the field is resampled).
-#: All three use the data term that absorbs the lung's density change (``density="local"``),
-#: the compartment-wise median after every warp (the outlier guard) and a normalised data
-#: term (``data_norm``), chosen on the registration evaluation set
+#: All three use, on CT images, the lung-CT terms: the data term that absorbs the lung's
+#: density change (``density="local"``), the compartment-wise median after every warp (the
+#: outlier guard), a normalised data term (``data_norm``), a weaker data term in the mask's
+#: boundary layer (``edge_data``) and their own smoothness weight ``ct_alpha`` (``alpha``
+#: holds on other images), chosen on the registration evaluation set
 #: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
-#: change). Mean EPE over its 8 pairs / time per pair (one run, 2 threads, loaded 2-core
-#: machine): fast 1.89 mm / 0.7-1.6 s, default 0.87 mm / 2.3-5.0 s, accurate 0.82 mm /
-#: 5.3-9.7 s (demons 1.34 mm / 5.5-10.5 s, elastix 1.32 mm); per pair in the README's
-#: registration section. ``default`` runs 12 SOR sweeps per warp at ω = 1.9: the same errors
-#: as 30 at ω = 1.8 in 0.4× the sweeps.
+#: change). Mean EPE over its 8 pairs / time per pair (one run, 2 threads, medians of 3,
+#: loaded 2-core machine): fast 1.72 mm / 1.1-2.3 s, default 0.68 mm / 3.7-7.9 s, accurate
+#: 0.66 mm / 6.9-12 s (demons 1.34 mm / 8.2-18 s); per pair in the README's registration
+#: section. ``default`` runs 12 SOR sweeps per warp at ω = 1.9 (the same errors as 30 at
+#: ω = 1.8 in 0.4× the sweeps), ``accurate`` 6 warps of 20 sweeps at ω = 1.9 (the same
+#: errors as 30 at ω = 1.8 to 0.01 mm).
 PRESETS: dict[str, dict] = {
     "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "ct_alpha": 0.005,
              "model": "quadratic", "finest_level": 1, "density": "local", "median": True,
@@ -288,25 +291,26 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         Geometry for plain arrays (``moving_grid`` defaults to ``grid``). Without any, unit
         spacing is assumed.
     preset : {"fast", "default", "accurate"}
-        Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, model,
-        finest_level, density, median, data_norm`` given explicitly overrides the preset.
-        On the registration evaluation set (POPI texture, 3.9 mm, four independent motion
-        models with and without density change; README, "Registration") they are ordered
-        by accuracy — mean endpoint error over the eight pairs / time per pair (2 threads,
-        shared machine, loaded): ``fast`` 1.89 mm / 0.7–1.6 s (half resolution), ``default``
-        0.87 mm / 2.3–5.0 s (0.26–0.49× demons' time on seven pairs of the run, 0.90× on
-        one during a load spike; a second run, medians of 3: 0.25–0.48× on seven, 0.60× on
-        another), ``accurate`` 0.82 mm / 5.3–9.7 s (6 warps per level, 30
-        sweeps at ω = 1.8; best on the mechanical pairs, 0.95 and 1.13 mm against default's
-        1.17 and 1.40); SimpleITK demons 1.34 mm / 5.5–10.5 s, elastix 1.32 mm in the same
-        run.
+        Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, ct_alpha,
+        model, finest_level, density, median, data_norm, edge_data`` given explicitly
+        overrides the preset. On the registration evaluation set (POPI texture, 3.9 mm, four
+        independent motion models with and without density change; README, "Registration")
+        they are ordered by accuracy — mean endpoint error over the eight pairs / time per
+        pair (2 threads, medians of 3, shared machine, loaded): ``fast`` 1.72 mm / 1.1–2.3 s
+        (half resolution), ``default`` 0.68 mm / 3.7–7.9 s (0.34–0.50× demons' time on seven
+        pairs of the run, 0.67× on one while tests ran beside it), ``accurate`` 0.66 mm /
+        6.9–12 s (6 warps per level, 20 sweeps at ω = 1.9; best on the mechanical pairs,
+        0.61 and 0.66 mm against default's 0.69 and 0.77); SimpleITK demons 1.34 mm /
+        8.2–18 s in the same run. Mean error ≤ 0.8× demons' on six of the eight pairs; on
+        the random-field pairs 0.95× and 0.86× (``default``).
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
     warps, iterations : int
         Linearisations per level and SOR sweeps per linearisation.
     alpha : float
-        Smoothness weight α (squared normalised-intensity units; spacing independent).
+        Smoothness weight α (squared normalised-intensity units; spacing independent); on CT
+        images the preset's ``ct_alpha`` is used instead unless ``alpha`` is given.
     model : {"quadratic", "tv"}
     finest_level : int
         Stop at this pyramid level (0 = full resolution) and resample the field up.
@@ -363,10 +367,11 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         change): 0.74 mm without, 0.70 mm with 0.3; 0 (no data at all in the layer) is
         worse on the random-field pair (0.78 → 1.06 mm).
     omega : float in (0, 2), optional
-        SOR relaxation factor; default the preset's (``default`` 1.9, ``fast`` and
-        ``accurate`` 1.8). With 12 sweeps per warp ω = 1.9 gave the same errors as 30 sweeps
-        at ω = 1.8 on the evaluation set (mechanical pair 1.17 mm both; 10 sweeps at 1.8:
-        1.25 mm; ω = 1.95 overshoots: 1.25 mm).
+        SOR relaxation factor; default the preset's (``default`` and ``accurate`` 1.9,
+        ``fast`` 1.8). With 12 sweeps per warp ω = 1.9 gave the same errors as 30 sweeps
+        at ω = 1.8 on the evaluation set (α = 0.02: mechanical pair 1.17 mm both; 10 sweeps
+        at 1.8: 1.25 mm; ω = 1.95 overshoots: 1.25 mm); with 6 warps and ``ct_alpha``
+        0.005, 20 sweeps at 1.9 matched 30 at 1.8 to 0.01 mm on all eight pairs.
     dtype : numpy float dtype
         Working precision (float32 default; float64 gives the same field to better than
         1e-5 mm: 2e-7 mm measured on a 24³ smooth-field pair).
