@@ -298,7 +298,8 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         they are ordered by accuracy — mean endpoint error over the eight pairs / time per
         pair (2 threads, medians of 3, shared machine, loaded): ``fast`` 1.72 mm / 1.1–2.3 s
         (half resolution), ``default`` 0.68 mm / 3.7–7.9 s (0.34–0.50× demons' time on seven
-        pairs of the run, 0.67× on one while tests ran beside it), ``accurate`` 0.66 mm /
+        pairs of the run, 0.67× on one while tests ran beside it; a second run: 0.39–0.42× on
+        three pairs, 0.51× on the analytic one), ``accurate`` 0.66 mm /
         6.9–12 s (6 warps per level, 20 sweeps at ω = 1.9; best on the mechanical pairs,
         0.61 and 0.66 mm against default's 0.69 and 0.77); SimpleITK demons 1.34 mm /
         8.2–18 s in the same run. Mean error ≤ 0.8× demons' on six of the eight pairs; on
