@@ -31,23 +31,28 @@ class FoldingWarning(UserWarning):
     deformation (inputs with different intensity conventions, too small α, ...)."""
 
 #: Named settings. ``finest_level=1`` stops at half resolution (the field is resampled).
-#: All three use the data term that absorbs the lung's density change (``density="local"``),
-#: the compartment-wise median after every warp (the outlier guard) and a normalised data
-#: term (``data_norm``), chosen on the registration evaluation set
+#: All three use, on CT images, the lung-CT terms: the data term that absorbs the lung's
+#: density change (``density="local"``), the compartment-wise median after every warp (the
+#: outlier guard), a normalised data term (``data_norm``), a weaker data term in the mask's
+#: boundary layer (``edge_data``) and their own smoothness weight ``ct_alpha`` (``alpha``
+#: holds on other images), chosen on the registration evaluation set
 #: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
-#: change). Mean EPE over its 8 pairs / time per pair (one run, 2 threads, loaded 2-core
-#: machine): fast 1.89 mm / 0.7-1.6 s, default 0.87 mm / 2.3-5.0 s, accurate 0.82 mm /
-#: 5.3-9.7 s (demons 1.34 mm / 5.5-10.5 s, elastix 1.32 mm); per pair in the README's
-#: registration section. ``default`` runs 12 SOR sweeps per warp at ω = 1.9: the same errors
-#: as 30 at ω = 1.8 in 0.4× the sweeps.
+#: change). Mean EPE over its 8 pairs / time per pair (one run, 2 threads, medians of 3,
+#: loaded 2-core machine): fast 1.72 mm / 1.1-2.3 s, default 0.68 mm / 3.7-7.9 s, accurate
+#: 0.66 mm / 6.9-12 s (demons 1.34 mm / 8.2-18 s); per pair in the README's registration
+#: section. ``default`` runs 12 SOR sweeps per warp at ω = 1.9 (the same errors as 30 at
+#: ω = 1.8 in 0.4× the sweeps), ``accurate`` 6 warps of 20 sweeps at ω = 1.9 (the same
+#: errors as 30 at ω = 1.8 to 0.01 mm).
 PRESETS: dict[str, dict] = {
-    "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "model": "quadratic",
-             "finest_level": 1, "density": "local", "median": True, "data_norm": 0.05},
+    "fast": {"levels": 4, "warps": 3, "iterations": 20, "alpha": 0.02, "ct_alpha": 0.005,
+             "model": "quadratic", "finest_level": 1, "density": "local", "median": True,
+             "data_norm": 0.025, "edge_data": 0.3},
     "default": {"levels": 5, "warps": 4, "iterations": 12, "omega": 1.9, "alpha": 0.02,
-                "model": "quadratic", "finest_level": 0, "density": "local", "median": True,
-                "data_norm": 0.05},
-    "accurate": {"levels": 5, "warps": 6, "iterations": 30, "alpha": 0.02, "model": "quadratic",
-                 "finest_level": 0, "density": "local", "median": True, "data_norm": 0.05},
+                "ct_alpha": 0.005, "model": "quadratic", "finest_level": 0, "density": "local",
+                "median": True, "data_norm": 0.025, "edge_data": 0.3},
+    "accurate": {"levels": 5, "warps": 6, "iterations": 20, "omega": 1.9, "alpha": 0.02,
+                 "ct_alpha": 0.005, "model": "quadratic", "finest_level": 0,
+                 "density": "local", "median": True, "data_norm": 0.025, "edge_data": 0.3},
 }
 
 
@@ -214,7 +219,8 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
 
 
 #: options a preset may set beyond the pyramid counts, with their values when it does not
-_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0, "omega": 1.8}
+_METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0, "omega": 1.8,
+                    "edge_data": 1.0, "ct_alpha": None}
 
 
 def _resolve(preset: str, **overrides) -> dict:
@@ -229,6 +235,11 @@ def _resolve(preset: str, **overrides) -> dict:
         opts[key] = int(opts[key])
     if not (opts["alpha"] > 0 and np.isfinite(opts["alpha"])):
         raise InputError(f"alpha must be a finite number > 0, got {opts['alpha']}")
+    explicit_alpha = overrides.get("alpha") is not None and overrides.get("ct_alpha") is None
+    if explicit_alpha or opts["ct_alpha"] is None:
+        opts["ct_alpha"] = opts["alpha"]  # an explicit alpha holds on every image
+    if not (opts["ct_alpha"] > 0 and np.isfinite(opts["ct_alpha"])):
+        raise InputError(f"ct_alpha must be a finite number > 0, got {opts['ct_alpha']}")
     if opts["model"] not in ("quadratic", "tv"):
         raise InputError(f"model must be 'quadratic' or 'tv', got {opts['model']!r}")
     opts["finest_level"] = int(min(max(opts["finest_level"], 0), opts["levels"] - 1))
@@ -241,6 +252,9 @@ def _resolve(preset: str, **overrides) -> dict:
     if not 0.0 < opts["omega"] < 2.0:
         raise InputError(f"omega must lie in (0, 2), got {opts['omega']}")
     opts["omega"] = float(opts["omega"])
+    if not (np.isfinite(opts["edge_data"]) and 0.0 <= opts["edge_data"] <= 1.0):
+        raise InputError(f"edge_data must lie in [0, 1], got {opts['edge_data']}")
+    opts["edge_data"] = float(opts["edge_data"])
     return opts
 
 
@@ -254,7 +268,8 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
              omega: float | None = None, min_size: int = 8, dtype=np.float32,
              inverse_consistency: bool = False, fixed_landmarks=None, moving_landmarks=None,
              diagnostics: bool = True, progress=None, density: str | None = None,
-             median: bool | None = None, data_norm: float | None = None
+             median: bool | None = None, data_norm: float | None = None,
+             edge_data: float | None = None, ct_alpha: float | None = None
              ) -> RegistrationResult:
     """Deformable registration of two CT volumes by multiresolution variational optical flow.
 
@@ -276,25 +291,27 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         Geometry for plain arrays (``moving_grid`` defaults to ``grid``). Without any, unit
         spacing is assumed.
     preset : {"fast", "default", "accurate"}
-        Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, model,
-        finest_level, density, median, data_norm`` given explicitly overrides the preset.
-        On the registration evaluation set (POPI texture, 3.9 mm, four independent motion
-        models with and without density change; README, "Registration") they are ordered
-        by accuracy — mean endpoint error over the eight pairs / time per pair (2 threads,
-        shared machine, loaded): ``fast`` 1.89 mm / 0.7–1.6 s (half resolution), ``default``
-        0.87 mm / 2.3–5.0 s (0.26–0.49× demons' time on seven pairs of the run, 0.90× on
-        one during a load spike; a second run, medians of 3: 0.25–0.48× on seven, 0.60× on
-        another), ``accurate`` 0.82 mm / 5.3–9.7 s (6 warps per level, 30
-        sweeps at ω = 1.8; best on the mechanical pairs, 0.95 and 1.13 mm against default's
-        1.17 and 1.40); SimpleITK demons 1.34 mm / 5.5–10.5 s, elastix 1.32 mm in the same
-        run.
+        Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, ct_alpha,
+        model, finest_level, density, median, data_norm, edge_data`` given explicitly
+        overrides the preset. On the registration evaluation set (POPI texture, 3.9 mm, four
+        independent motion models with and without density change; README, "Registration")
+        they are ordered by accuracy — mean endpoint error over the eight pairs / time per
+        pair (2 threads, medians of 3, shared machine, loaded): ``fast`` 1.72 mm / 1.1–2.3 s
+        (half resolution), ``default`` 0.68 mm / 3.7–7.9 s (0.34–0.50× demons' time on seven
+        pairs of the run, 0.67× on one while tests ran beside it; a second run: 0.39–0.42× on
+        three pairs, 0.51× on the analytic one), ``accurate`` 0.66 mm /
+        6.9–12 s (6 warps per level, 20 sweeps at ω = 1.9; best on the mechanical pairs,
+        0.61 and 0.66 mm against default's 0.69 and 0.77); SimpleITK demons 1.34 mm /
+        8.2–18 s in the same run. Mean error ≤ 0.8× demons' on six of the eight pairs; on
+        the random-field pairs 0.95× and 0.86× (``default``).
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
     warps, iterations : int
         Linearisations per level and SOR sweeps per linearisation.
     alpha : float
-        Smoothness weight α (squared normalised-intensity units; spacing independent).
+        Smoothness weight α (squared normalised-intensity units; spacing independent); on CT
+        images the preset's ``ct_alpha`` is used instead unless ``alpha`` is given.
     model : {"quadratic", "tv"}
     finest_level : int
         Stop at this pyramid level (0 = full resolution) and resample the field up.
@@ -334,11 +351,28 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         they act only on images normalised as CT (``normalize`` resolved to ``"hu"``; other
         images, e.g. synthetic textures in [0, 1], are registered as before), and
         ``diagnostics["hu_terms"]`` says what ran.
+    ct_alpha : float, optional
+        The smoothness weight α used on CT images (``normalize`` resolved to ``"hu"``; presets
+        0.005, against ``alpha`` 0.02 on other images). On the density scale (air 0, water 1)
+        the parenchyma's texture has a far smaller contrast than a [0, 1] texture, so the
+        same α smooths much more; 0.005 was chosen on the evaluation set (``default``, mean
+        EPE over the eight pairs 0.87 → 0.68 mm with ``data_norm`` 0.025 and ``edge_data``
+        0.3; α 0.0025 was no better). An explicit ``alpha`` is used on every image.
+    edge_data : float in [0, 1], optional
+        Weight of the data term in the one-voxel layer on both sides of the mask boundary
+        (presets 0.3; 1 = off; a lung-CT term like the three above, and only with
+        ``sliding``). There the trilinear samples mix lung and chest wall that slide along
+        each other, and the segmentation error of the mask lives there, so the smoothness
+        inside each compartment carries more of the flow. Measured on the evaluation set
+        (``default``, α = 0.005, ζ = 0.05; mean EPE over the four pairs without density
+        change): 0.74 mm without, 0.70 mm with 0.3; 0 (no data at all in the layer) is
+        worse on the random-field pair (0.78 → 1.06 mm).
     omega : float in (0, 2), optional
-        SOR relaxation factor; default the preset's (``default`` 1.9, ``fast`` and
-        ``accurate`` 1.8). With 12 sweeps per warp ω = 1.9 gave the same errors as 30 sweeps
-        at ω = 1.8 on the evaluation set (mechanical pair 1.17 mm both; 10 sweeps at 1.8:
-        1.25 mm; ω = 1.95 overshoots: 1.25 mm).
+        SOR relaxation factor; default the preset's (``default`` and ``accurate`` 1.9,
+        ``fast`` 1.8). With 12 sweeps per warp ω = 1.9 gave the same errors as 30 sweeps
+        at ω = 1.8 on the evaluation set (α = 0.02: mechanical pair 1.17 mm both; 10 sweeps
+        at 1.8: 1.25 mm; ω = 1.95 overshoots: 1.25 mm); with 6 warps and ``ct_alpha``
+        0.005, 20 sweeps at 1.9 matched 30 at 1.8 to 0.01 mm on all eight pairs.
     dtype : numpy float dtype
         Working precision (float32 default; float64 gives the same field to better than
         1e-5 mm: 2e-7 mm measured on a 24³ smooth-field pair).
@@ -397,7 +431,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         raise InputError(f"slide_weight must lie in [0, 1], got {slide_weight}")
     opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
                     model=model, finest_level=finest_level, density=density, median=median,
-                    data_norm=data_norm, omega=omega)
+                    data_norm=data_norm, omega=omega, edge_data=edge_data, ct_alpha=ct_alpha)
     if mask is not None:
         if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
             try:
@@ -428,13 +462,15 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     labels = (mask.astype(np.uint8) if sliding else np.zeros(g.shape, dtype=np.uint8))
     F, M, norm_used = normalize_intensities(F0, M0, method=normalize, dtype=dtype)
     hu_terms = norm_used == "hu"  # the lung-CT terms: defined on the density scale of CT
-    solver = partial(_solver, alpha=opts["alpha"], warps=opts["warps"],
+    alpha_used = opts["ct_alpha"] if hu_terms else opts["alpha"]
+    solver = partial(_solver, alpha=alpha_used, warps=opts["warps"],
                      iterations=opts["iterations"], model=opts["model"],
                      slide=(slide_weight if sliding else 1.0), omega=opts["omega"],
                      mass_preserving=mass_preserving,
                      density=opts["density"] if hu_terms else "none",
                      median=opts["median"] and hu_terms,
-                     data_norm=opts["data_norm"] if hu_terms else 0.0)
+                     data_norm=opts["data_norm"] if hu_terms else 0.0,
+                     edge_data=opts["edge_data"] if hu_terms else 1.0)
     u_lat, level_info = coarse_to_fine(F, M, g, labels, solver, levels=opts["levels"],
                                        min_size=min_size, finest_level=opts["finest_level"],
                                        progress=progress)
@@ -451,7 +487,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     diag: dict = {"normalize": norm_used, "levels": level_info, "seconds_solve": t_solve,
                   "hu_terms": {"density": opts["density"] if hu_terms else "none",
                                "median": opts["median"] and hu_terms,
-                               "data_norm": opts["data_norm"] if hu_terms else 0.0},
+                               "data_norm": opts["data_norm"] if hu_terms else 0.0,
+                               "edge_data": opts["edge_data"] if hu_terms else 1.0,
+                               "alpha": alpha_used},
                   "confidence": tau_info, "sliding": sliding, "warnings": []}
     jac = _diag.jacobian_stats(u, g, mask)
     if jac["folding_fraction"] > FOLDING_WARN_FRACTION:
@@ -492,6 +530,7 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
                             warps=warps, iterations=iterations, alpha=alpha, model=model,
                             finest_level=finest_level, sliding=False, normalize=normalize,
                             mass_preserving=mass_preserving, omega=omega, min_size=min_size,
+                            ct_alpha=ct_alpha,
                             dtype=dtype, diagnostics=False)
         diag["inverse_consistency"] = _diag.inverse_consistency(u, back.displacement, g, mask)
         diag["inverse_consistency"]["note"] = ("backward registration without a mask (the mask "
