@@ -42,7 +42,8 @@ __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_r
            "bsr_add_elements_upper", "bsr_sym_apply", "bsr_sym_apply_acc", "bsr_sym_apply_ref",
            "bsr_sym_full",
            "restrict_scatter", "bsr_upper_pattern_ref", "bsr_add_elements_upper_ref",
-           "piece_apply_sub_w", "piece_apply_sub_w_ref", "springs_sub_w",
+           "piece_apply_sub_w", "piece_apply_sub_w_ref", "piece_apply_sub_held",
+           "piece_apply_sub_held_ref", "held_entries", "springs_sub_w",
            "springs_sub_w_ref"]
 
 
@@ -829,6 +830,45 @@ def piece_apply_sub_w(u, conn, E, layer_ptr, rows, cols, vals, w, out):
 def piece_apply_sub_w_ref(u, conn, E, K, w, out):
     """NumPy twin of :func:`piece_apply_sub_w` (a new array)."""
     return out - w * piece_apply_ref(u, conn, E, K)
+
+
+def held_entries(w: np.ndarray) -> np.ndarray:
+    """Flat indices (int64, ascending) of the entries a 0/1 DOF mask ``w`` removes
+    (``w == 0``): the ``held`` argument of :func:`piece_apply_sub_held`."""
+    return np.flatnonzero(np.asarray(w).reshape(-1) == 0).astype(np.int64)
+
+
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def piece_apply_sub_held(u, conn, E, layer_ptr, rows, cols, vals, held, out):
+    """:func:`piece_apply_sub_w` with the mask given by its zeros: ``out −= W A u`` where
+    ``W`` removes the flat entries ``held`` of ``out`` (int64, :func:`held_entries`), which
+    keep their values. The elements scatter without a mask test (the removed entries are
+    saved before and restored after: O(len(held)) work), so each of the 24 writes of an
+    element is one add instead of a load of the mask, a branch and an add.
+
+    Measured on the POPI lungs at 2 mm (703 k elements, the finest smoother's product, loaded
+    2-core machine, median of 7, side by side): 0.75–0.8 × :func:`piece_apply_sub_w`."""
+    flat = out.reshape(-1)
+    saved = np.empty(held.shape[0])
+    for m in range(held.shape[0]):
+        saved[m] = flat[held[m]]
+    nlay = layer_ptr.shape[0] - 1
+    K, box = _box_dense(rows, cols, vals)
+    for parity in range(2):
+        for kk in nb.prange((nlay - parity + 1) // 2):
+            k = 2 * kk + parity
+            _piece_layer(u, conn, E, layer_ptr[k], layer_ptr[k + 1], K, box, rows, cols, vals,
+                         -1.0, _NO_MASK, False, out)
+    for m in range(held.shape[0]):
+        flat[held[m]] = saved[m]
+    return out
+
+
+def piece_apply_sub_held_ref(u, conn, E, K, held, out):
+    """NumPy twin of :func:`piece_apply_sub_held` (a new array)."""
+    w = np.ones(out.size)
+    w[held] = 0.0
+    return out - w.reshape(out.shape) * piece_apply_ref(u, conn, E, K)
 
 
 @nb.njit(cache=True)

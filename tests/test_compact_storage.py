@@ -294,6 +294,16 @@ def test_in_place_residual_updates_match_their_twins(rng, support, monkeypatch):
                                oc.free, r.copy())
     want_a = k_ag.piece_apply_sub_w_ref(d, oc.conn, oc.E, A @ A.T, oc.free, r)
     assert np.max(np.abs(y - want_a)) <= 1e-12 * np.max(np.abs(want_a))
+    held = k_ag.held_entries(oc.free)
+    assert held.size == int((oc.free == 0).sum()) > 0
+    for Km in (oc.K_ref, A @ A.T):  # the mask given by its zeros: the same update
+        y = k_ag.piece_apply_sub_held(d, oc.conn, oc.E, oc.layer_ptr, *modal_stiffness(Km),
+                                      held, r.copy())
+        want_h = k_ag.piece_apply_sub_held_ref(d, oc.conn, oc.E, Km, held, r)
+        assert np.max(np.abs(y - want_h)) <= 1e-12 * np.max(np.abs(want_h))
+        assert np.array_equal(y.reshape(-1)[held], r.reshape(-1)[held])  # held rows untouched
+        assert np.max(np.abs(want_h - k_ag.piece_apply_sub_w_ref(
+            d, oc.conn, oc.E, Km, oc.free, r))) <= 1e-13 * np.max(np.abs(want_h))
     nodes = np.array([1, 5, 9])
     B = rng.standard_normal((3, 3, 3))
     s = rng.uniform(0, 1, oc.shape)

@@ -404,6 +404,7 @@ class CompactElasticityOperator(ElasticityOperator):
         self.spring_blocks = _check_blocks(spring_blocks, n)
         self._diag = None
         self._sx = None
+        self._held = None
 
     @classmethod
     def from_box(cls, op: ElasticityOperator) -> CompactElasticityOperator:
@@ -544,11 +545,19 @@ class CompactElasticityOperator(ElasticityOperator):
         if self.spring_blocks is not None:
             nodes, blocks = self.spring_blocks
             _k.node_blocks_add(x, nodes, blocks, out)
-        if constrained:
-            out *= w
+        if constrained:  # W on the output: only the removed entries change (no full pass)
+            out.reshape(-1)[self.held] = 0.0
         return out
 
     __call__ = apply
+
+    @property
+    def held(self) -> np.ndarray:
+        """Flat indices (int64) of the removed DOFs (``free == 0``) of compact vectors, made
+        once (8 B per removed DOF): the mask of the products, applied by its zeros."""
+        if getattr(self, "_held", None) is None:
+            self._held = _ag.held_entries(self.free)
+        return self._held
 
     #: :meth:`apply_sub` runs in place (no vector for ``A x``; the multigrid smoother uses it)
     in_place_residual = True
@@ -559,8 +568,8 @@ class CompactElasticityOperator(ElasticityOperator):
         finest level keeps one nodal vector less). Equals ``out − apply_masked(x)`` to
         rounding."""
         rows, cols, vals = self._modal
-        _run_small_serial(out.size, _ag.piece_apply_sub_w, x, self.conn, self.E,
-                          self.layer_ptr, rows, cols, vals, self.free, out)
+        _run_small_serial(out.size, _ag.piece_apply_sub_held, x, self.conn, self.E,
+                          self.layer_ptr, rows, cols, vals, self.held, out)
         if self.springs is not None or self.spring_blocks is not None:
             s = self.springs if self.springs is not None else np.zeros((0, 3))
             nodes, blocks = self.spring_blocks if self.spring_blocks is not None else (
