@@ -47,7 +47,9 @@ Sections:
     Issue 8's targets, each with the measured value, the limit and met/missed.
 
 GMG variants are named ``mg_options`` (default: ``box`` and ``topology``
-coarsening); e.g. the Galerkin-vs-rediscretised comparison of the multigrid
+coarsening, and ``compact``: topology coarsening with the whole system stored over the
+active nodes and float32 Galerkin matrices — the variant issue 8's memory target is met
+with); e.g. the Galerkin-vs-rediscretised comparison of the multigrid
 docstring is ``--variant redisc='{"coarse": "rediscretise"}' --variant
 galerkin='{"coarse": "galerkin"}'``.
 
@@ -93,7 +95,8 @@ from benchmarks.naive_hex8 import naive_apply  # noqa: E402
 
 #: Named multigrid variants (``mg_options`` of ``GeometricMultigrid``); a variant
 #: whose options this voxlung does not accept is recorded as unsupported.
-DEFAULT_VARIANTS = {"box": {"coarsening": "box"}, "topology": {"coarsening": "topology"}}
+DEFAULT_VARIANTS = {"box": {"coarsening": "box"}, "topology": {"coarsening": "topology"},
+                    "compact": {"storage": "compact", "coarse_dtype": "float32"}}
 
 CASES = "benchmarks._solver_cases"
 

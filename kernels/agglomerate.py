@@ -846,8 +846,9 @@ def piece_apply_sub_held(u, conn, E, layer_ptr, rows, cols, vals, held, out):
     saved before and restored after: O(len(held)) work), so each of the 24 writes of an
     element is one add instead of a load of the mask, a branch and an add.
 
-    Measured on the POPI lungs at 2 mm (703 k elements, the finest smoother's product, loaded
-    2-core machine, median of 7, side by side): 0.75–0.8 × :func:`piece_apply_sub_w`."""
+    Measured on the POPI lungs at 2 mm (703 k elements, 126 k removed entries: the anchors;
+    the finest smoother's product, loaded 2-core machine, median of 9 interleaved calls):
+    0.81 × the time of :func:`piece_apply_sub_w` (100 ms against 124 ms)."""
     flat = out.reshape(-1)
     saved = np.empty(held.shape[0])
     for m in range(held.shape[0]):

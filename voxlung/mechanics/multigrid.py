@@ -105,10 +105,32 @@ the sliding the normal springs leave free is softer.
 
 Smoothing: Chebyshev polynomials in ``D⁻¹A`` (Jacobi-preconditioned) of degree
 ``degree``, pre and post, on ``[λ_max / smooth_ratio, λ_max]`` with ``λ_max`` from
-CG-Lanczos; the V-cycle is symmetric, so it is a valid CG preconditioner. Degree 6 on
-``[λ_max/30, λ_max]`` was chosen by measurement (box hierarchy): degrees 3…12 cost about
-the same time to rtol 1e-8 on the benchmark cube and the POPI lung, and degree 6 needs
-~25 % fewer iterations than degree 3. The smoother's vector updates are fused numba
+CG-Lanczos; the V-cycle is symmetric, so it is a valid CG preconditioner. Degree 7 on
+``[λ_max/60, λ_max]`` (the default since the solver benchmark's POPI case; before: degree 6
+on ``[λ_max/30, λ_max]``) was chosen by measurement on the topology hierarchy (run with
+compact storage + float32 Galerkin matrices, which keep box storage's iteration counts;
+rtol 1e-8; CG iterations with HU / homogeneous E on the solver benchmark's POPI 2 mm case;
+each V-cycle costs ``2 · degree`` fine products, CG one more):
+
+==============================  ===========  ============================================
+degree / interval ratio         iterations   fine products per solve (HU)
+==============================  ===========  ============================================
+6 / 30 (the old default)        17 / 12      221
+6 / 60, 6 / 100                 16 / 11      208
+5 / 60                          17 / –       187
+7 / 60 (default)                15 / 11      225
+7 / 100                         15 / –       225
+8 / 30                          15 / 11      255
+8 / 60                          14 / 10      238
+6 / 60, coarse degree 4; 3      18; 19 (HU)  –
+==============================  ===========  ============================================
+
+so 7 / 60 is the cheapest setting with ≤ 15 iterations, at the old default's work (the
+wider interval smooths more of the spectrum at no cost; lowering the coarse levels' degree
+costs iterations). On the benchmark's random-modulus cubes 32³ / 48³ / 64³ (topology
+coarsening, box storage) it took 12 / 11 / 11 iterations against 13 / 12 / 12, the same
+time within the noise of the loaded machine. Earlier, on the box hierarchy, degrees 3…12
+had cost about the same time to rtol 1e-8. The smoother's vector updates are fused numba
 kernels (:mod:`voxlung.kernels.vector`), and levels with fewer than
 :data:`~voxlung.mechanics.operator.PARALLEL_MIN_DOFS` unknowns run on one thread. The
 coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised (SuperLU).
@@ -540,7 +562,8 @@ class GeometricMultigrid:
         exact assembled ``Pᵀ A P``) and ``"rediscretise"`` with ``"box"`` (where
         ``"galerkin"`` means a matrix-free Galerkin level 1 only).
     degree : int
-        Chebyshev smoothing degree (pre and post) on the finest level.
+        Chebyshev smoothing degree (pre and post) on the finest level (default 7, with
+        ``smooth_ratio`` 60: see the module docstring's table).
     coarse_degree : int, optional
         The same on the coarse levels (default ``degree``).
     smooth_ratio : float
@@ -564,7 +587,7 @@ class GeometricMultigrid:
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
-                 coarse: str | None = None, degree: int = 6, smooth_ratio: float = 30.0,
+                 coarse: str | None = None, degree: int = 7, smooth_ratio: float = 60.0,
                  coarse_nodes: int = 3000, max_levels: int = 12,
                  coarse_degree: int | None = None, storage: str = "box",
                  coarse_dtype: str = "float64"):
@@ -831,13 +854,28 @@ class GeometricMultigrid:
         if hasattr(op, "_diag"):
             op._diag = None  # the operator recomputes it on demand; keep only D⁻¹
         del diag
-        lmax = self._lambda_max(op, dinv)
+        lmax = self._lambda_max_threads(op, dinv)
         s = op.shape
         # the finest level smooths into the caller's output and reads the caller's rhs
         xb = (None, None) if finest else (np.zeros(s), np.zeros(s))
         # an operator with an in-place residual update (r −= A d) needs no vector for A d
         t = None if getattr(op, "in_place_residual", False) else np.zeros(s)
         return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), t, *xb)
+
+    @classmethod
+    def _lambda_max_threads(cls, op, dinv) -> float:
+        """:meth:`_lambda_max` under the V-cycle's thread rule: a level below
+        :data:`~voxlung.mechanics.operator.PARALLEL_MIN_DOFS` unknowns on one numba thread
+        (profiled on the POPI lungs at 2 mm, loaded 2-core machine, before this rule: the 45
+        Lanczos products of the three Galerkin levels took 1.2 s of a 7.8 s set-up, the 15
+        of the fine level 1.3 s; the small levels' products ran on a 2-thread team)."""
+        threads = numba.get_num_threads()
+        if int(np.prod(op.shape)) < _op.PARALLEL_MIN_DOFS and threads > 1:
+            numba.set_num_threads(1)
+        try:
+            return cls._lambda_max(op, dinv)
+        finally:
+            numba.set_num_threads(threads)
 
     @staticmethod
     def _lambda_max(op, dinv, iters: int = 15) -> float:
@@ -969,7 +1007,7 @@ class GeometricMultigrid:
             np.divide(1.0, diag, out=L.dinv, where=diag > 0)
             if hasattr(lvl_op, "_diag"):
                 lvl_op._diag = None
-            L.lmax = self._lambda_max(lvl_op, L.dinv)
+            L.lmax = self._lambda_max_threads(lvl_op, L.dinv)
         last = ops[-1]
         self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
         _release_free_heap()
