@@ -25,7 +25,8 @@ Each coarser level halves the lattice per axis (2× coarsening, trilinear prolon
     deeper levels rediscretised. Coarse Dirichlet DOFs: fixed if any fine DOF within one
     fine node is fixed.
 
-Measured (rtol 1e-8, pleural pressure −100 Pa, anchors apex | hilum; CG iterations, the
+Measured (smoother then degree 6 on ``[λ_max/30, λ_max]``; rtol 1e-8, pleural pressure
+−100 Pa, anchors apex | hilum; CG iterations, the
 2-core machine shared with other jobs, so seconds are indicative only; ``/tmp/mg`` scripts
 of the study are quoted in the merge report):
 
@@ -89,7 +90,12 @@ Why box storage stays the default: timed side by side (the whole system compact 
 box, float64 coarse matrices, median of 3 interleaved runs, loaded 2-core machine) compact
 took 0.95× / 0.78× / 1.00× the box time on cubes 32³ / 48³ / 64³ but 1.08× on the POPI
 lungs at 2 mm (set-up 16.6 s against 12.3 s, CG 85 s against 90 s), with the same iteration
-counts; a box operator given ``storage="compact"`` keeps CG's vectors in the box (only the
+counts — since the compact residual update masks by its zeros
+(:func:`~voxlung.kernels.agglomerate.piece_apply_sub_held`), with float32 Galerkin
+matrices and the degree-7 smoother, compact took 37.3 s against box's 42.4 s with the old
+smoother and 53.3 s with the new one (medians of 3 interleaved fresh-process runs on the
+loaded machine; README's solver section); a box operator given ``storage="compact"``
+keeps CG's vectors in the box (only the
 V-cycle is compact: the memory win needs the system compressed first,
 :meth:`ElasticityOperator.compact <voxlung.mechanics.operator.ElasticityOperator.compact>`);
 and the two-right-hand-side pair path (:meth:`GeometricMultigrid.apply_pair`) needs box
