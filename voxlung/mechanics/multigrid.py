@@ -94,7 +94,8 @@ counts — since the compact residual update masks by its zeros
 (:func:`~voxlung.kernels.agglomerate.piece_apply_sub_held`), with float32 Galerkin
 matrices and the degree-7 smoother, compact took 37.3 s against box's 42.4 s with the old
 smoother and 53.3 s with the new one (medians of 3 interleaved fresh-process runs on the
-loaded machine; README's solver section); a box operator given ``storage="compact"``
+loaded machine; in one process on one box hierarchy the new smoother's CG took 1.00 × the
+old one's: README's solver section); a box operator given ``storage="compact"``
 keeps CG's vectors in the box (only the
 V-cycle is compact: the memory win needs the system compressed first,
 :meth:`ElasticityOperator.compact <voxlung.mechanics.operator.ElasticityOperator.compact>`);
