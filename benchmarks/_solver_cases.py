@@ -378,3 +378,39 @@ def sequence_case(inputs: dict, *, E2, gravity_inputs: dict, mg_options: dict | 
             "sub_convergence": {"cold": _conv(i1), "adjoint": _conv(ia),
                                 "pattern2": _conv(ig), "second": _conv(i2)},
             "preconditioner_refresh": how, "dofs": op.n_free}
+
+
+def inverse_loop_case(inputs: dict, *, E_true, block: int = 8, maxiter: int = 3,
+                      rtol: float = 1e-8, cold_repeat: int = 3) -> dict:
+    """The inverse's inner loop: the forward and adjoint solves of L-BFGS evaluations, each
+    against a cold solve of the same problem.
+
+    The data are the voxel displacements of ``E_true`` (e.g. the start E changed ±30 % per
+    voxel); :func:`~voxlung.inverse.estimate_modulus` runs its ``"blocks"`` stage (``block``
+    voxels per edge) from the inputs' E for ``maxiter`` L-BFGS iterations on the default GMG.
+    Each evaluation's E differs from the last by the optimiser's step; its forward solve is
+    warm-started from the last forward solution and its adjoint from the last adjoint, on one
+    preconditioner refreshed only when a solve needs twice the iterations of the last
+    refresh (:meth:`~voxlung.inverse.ModulusObjective.solve_costs`). ``cold_s`` is one
+    declare + discretise + build + solve of the inputs (the same path as :func:`gmg_case`'s
+    total, box storage, default options), the median of ``cold_repeat`` runs."""
+    from voxlung.inverse import estimate_modulus
+
+    truth = _mech.make_problem({**inputs, "E": E_true}).solve(method="gmg", rtol=rtol)
+    colds = []
+    for _ in range(cold_repeat):
+        t0 = time.perf_counter()
+        cold = _mech.make_problem(inputs).solve(method="gmg", rtol=rtol)
+        colds.append(time.perf_counter() - t0)
+    est = estimate_modulus(_mech.make_problem(inputs), truth.displacement,
+                           stages=("blocks",), block=block, maxiter=maxiter, rtol=rtol,
+                           blas_threads=None)
+    costs = est.solver["solve_costs"]
+    cold_s = float(np.median(colds))
+    fwd = costs.get("forward", {}).get("median_s", float("nan"))
+    adj = costs.get("adjoint", {}).get("median_s", float("nan"))
+    return {"phases": {"cold_s": cold_s, "forward_s": fwd, "adjoint_s": adj},
+            "cold_runs_s": colds, "convergence": _conv(cold.info),
+            "solve_costs": costs, "evaluations": int(est.n_forward),
+            "refreshes": int(est.solver["preconditioner_refreshes"]),
+            "forward_over_cold": fwd / cold_s, "adjoint_over_cold": adj / cold_s}

@@ -40,7 +40,9 @@ Sections:
 ``repeated_solves``
     Cold solve, adjoint solve (same preconditioner), a second load pattern
     (gravity) on the same preconditioner, and a solve after a random ±30 % change
-    of E (warm start, preconditioner updated or rebuilt).
+    of E (warm start, preconditioner updated or rebuilt); beside them the inverse's own
+    inner loop (``inverse_loop``: the forward and adjoint solves of L-BFGS evaluations,
+    warm-started, against a cold solve).
 ``accuracy``
     Lamé shell: RMS error vs time (and a Pareto PNG next to the JSON).
 ``targets``
@@ -438,6 +440,20 @@ def section_repeated(cfg: _Config, case: str, inputs: dict, density, *,
         _log(f"{case} repeated [{name}]: cold {ph['cold_s']:.2f} s, adjoint "
              f"{ph['adjoint_s']:.2f} s, pattern2 {ph['pattern2_s']:.2f} s, second "
              f"{ph['second_s']:.2f} s ({row['preconditioner_refresh']})")
+    # the inverse's own inner loop (default GMG): forward and adjoint solves of L-BFGS
+    # evaluations, warm-started, on one lazily refreshed preconditioner, against a cold solve
+    try:
+        loop = sc.inverse_loop_case(inputs, E_true=E2, rtol=cfg.rtol,
+                                    cold_repeat=max(cfg.repeat, 3))
+        loop["what"] = ("estimate_modulus blocks stage (8 voxels per edge), 3 L-BFGS "
+                        "iterations, data from E2; medians over the evaluations after the "
+                        "first; cold = declare + discretise + build + solve, median of 3")
+        out["inverse_loop"] = loop
+        _log(f"{case} inverse loop: cold {loop['phases']['cold_s']:.2f} s, forward "
+             f"{loop['phases']['forward_s']:.2f} s ({loop['forward_over_cold']:.2f}x), "
+             f"adjoint {loop['phases']['adjoint_s']:.2f} s ({loop['adjoint_over_cold']:.2f}x)")
+    except Exception as exc:  # noqa: BLE001 - a benchmark reports, it does not stop
+        out["inverse_loop"] = {"error": f"{type(exc).__name__}: {exc}"}
     return out
 
 

@@ -42,6 +42,12 @@ def test_solver_quick(tmp_path):
     assert {"cubes", "accuracy", "popi", "targets", "repeated_solves"} <= set(r)
     assert r["cubes"] and all(v["convergence"]["iterations"] > 0 and v["convergence"]["converged"]
                               for c in r["cubes"] for v in c["gmg"].values() if v["supported"])
+    loop = r["repeated_solves"]["inverse_loop"]  # the inverse's inner loop, measured
+    assert "error" not in loop, loop
+    assert loop["convergence"]["converged"] and loop["evaluations"] >= 2
+    costs = loop["solve_costs"]
+    assert costs["forward"]["n"] >= 1 and costs["adjoint"]["n"] >= 1
+    assert loop["forward_over_cold"] > 0 and loop["adjoint_over_cold"] > 0
     _only(tmp_path, "x.pareto.png")
 
 

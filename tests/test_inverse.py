@@ -154,6 +154,11 @@ def test_estimate_reports_loads_regularisation_stages_and_history(small_case):
     assert {"stage", "iteration", "objective", "misfit_rms_mm", "regulariser", "grad_norm",
             "n_solves", "time_s"} <= set(est.history[0])
     assert est.n_forward >= 1 and est.n_adjoint >= 1
+    costs = est.solver["solve_costs"]  # every solve is accounted for, the first apart
+    n_later = costs["forward"]["n"] + costs["adjoint"]["n"]
+    assert n_later + 1 == est.n_forward + est.n_adjoint
+    assert costs["first"]["kind"] == "forward" and costs["first"]["iterations"] >= 1
+    assert costs["adjoint"]["median_s"] > 0 and costs["forward"]["median_iterations"] >= 1
     json.dumps(est.as_dict())
     out = ~small_case.mask
     assert np.array_equal(est.E[out], small_case.problem.E[out])

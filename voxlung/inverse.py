@@ -129,7 +129,10 @@ class ModulusEstimate:
     converged : bool
         Every stage ended by L-BFGS-B's tolerance (not by ``maxiter``).
     solver : dict
-        The linear solves: method, rtol, CG iterations in all, preconditioner refreshes.
+        The linear solves: method, rtol, CG iterations in all, preconditioner refreshes, and
+        (linear kinematics) ``solve_costs``: the first solve (it builds the preconditioner)
+        and the medians of the later forward and adjoint solves — the inverse's inner loop
+        (:meth:`ModulusObjective.solve_costs`).
     """
 
     E: np.ndarray
@@ -330,6 +333,10 @@ class ModulusObjective:
         self._fresh_its = None
         self.n_refresh = 0
         self.cg_iterations = 0
+        #: one record per linear solve: ``kind`` ("forward" / "adjoint"), ``iterations``,
+        #: ``seconds`` (CG, any preconditioner refresh and, for a forward solve, the new E's
+        #: system: ``system_s``), ``refresh_s``, ``warm`` (x0 given)
+        self.solve_log: list[dict] = []
 
     # ---------------------------------------------------------------- pieces
     def E_full(self, theta) -> np.ndarray:
@@ -357,42 +364,79 @@ class ModulusObjective:
     def _system(self, theta):
         return self.system.with_E(self.E_full(theta))
 
-    def _solve(self, sys_, b, x0):
+    def _solve(self, sys_, b, x0, kind: str = "forward"):
         """Solve ``A(E) x = b`` by CG with the held preconditioner, refreshed lazily.
 
         The preconditioner built for an earlier E stays SPD, so CG still converges with it,
         only in more iterations; it is refreshed (``LinearSolver.update``) when a solve needs
         more than ``max(2 n₀, n₀ + 10)`` iterations, ``n₀`` the count right after the last
-        refresh (and on the first solve)."""
+        refresh (and on the first solve). Each solve appends its cost to :attr:`solve_log`."""
+        t0 = time.perf_counter()
         op = sys_.operator
         b = np.asarray(b, dtype=np.float64).reshape(op.shape) * op.free
+        warm = x0 is not None
         x0 = None if x0 is None else x0 * op.free
+        its = 0
         if self._fresh_its is not None:
             limit = max(2 * self._fresh_its, self._fresh_its + 10)
             x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
                           rtol=self.rtol, maxiter=min(limit, self.maxiter),
                           info=SolveInfo(self.solver.method), raise_on_failure=False)
+            its = info.iterations
             if info.converged:
                 self.last_info = info
                 self.cg_iterations += info.iterations
+                self._log(kind, its, t0, 0.0, warm)
                 return x * op.free
             x0 = x  # continue from there after the refresh
+        t_ref = time.perf_counter()
         self.solver.update(sys_)
+        refresh_s = time.perf_counter() - t_ref
         self.n_refresh += 1
         x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
                       rtol=self.rtol, maxiter=self.maxiter, info=SolveInfo(self.solver.method))
         self._fresh_its = max(info.iterations, 1)
         self.last_info = info
         self.cg_iterations += info.iterations
+        # the first solve builds the preconditioner (on first access above): counted in it
+        self._log(kind, its + info.iterations, t0, refresh_s, warm)
         return x * op.free
+
+    def _log(self, kind, its, t0, refresh_s, warm) -> None:
+        self.solve_log.append({"kind": kind, "iterations": int(its),
+                               "seconds": time.perf_counter() - t0,
+                               "refresh_s": float(refresh_s), "warm": bool(warm)})
+
+    def solve_costs(self) -> dict:
+        """Medians of :attr:`solve_log` per kind, the first solve (which builds the
+        preconditioner) apart: ``{"first": {...}, "forward": {...}, "adjoint": {...}}``,
+        each with ``n``, ``median_s``, ``median_iterations``, ``refreshes``."""
+        out = {}
+        if self.solve_log:
+            f = self.solve_log[0]
+            out["first"] = {"kind": f["kind"], "seconds": f["seconds"],
+                            "iterations": f["iterations"]}
+        for kind in ("forward", "adjoint"):
+            rows = [r for r in self.solve_log[1:] if r["kind"] == kind]
+            if rows:
+                out[kind] = {"n": len(rows),
+                             "median_s": float(np.median([r["seconds"] for r in rows])),
+                             "median_iterations": float(np.median([r["iterations"]
+                                                                   for r in rows])),
+                             "refreshes": sum(r["refresh_s"] > 0 for r in rows)}
+        return out
 
     def _total(self, sys_, x):
         return x if sys_.prescribed is None else x + sys_.prescribed
 
     def forward(self, theta) -> tuple[np.ndarray, object]:
         """Voxel-centre displacement (n, 3) mm at ``θ`` and the system (one solve)."""
+        t0 = time.perf_counter()
         sys_ = self._system(theta)
+        t_sys = time.perf_counter() - t0
         x = self._solve(sys_, sys_.rhs, self._x)
+        self.solve_log[-1]["seconds"] += t_sys  # the new E's system belongs to the forward
+        self.solve_log[-1]["system_s"] = t_sys
         self._x = x
         self.n_forward += 1
         return self._C(self._total(sys_, x)), sys_
@@ -440,7 +484,7 @@ class ModulusObjective:
     # the three model-specific pieces (the nonlinear objective overrides them)
     def _adjoint_solve(self, sys_, b, x0) -> np.ndarray:
         """``A(E)ᵀ λ = b`` (``A`` symmetric: the forward solve's operator)."""
-        return self._solve(sys_, b, x0)
+        return self._solve(sys_, b, x0, kind="adjoint")
 
     def _gradient(self, sys_, lam) -> np.ndarray:
         """``−λᵀ ∂R/∂θ`` on the mask voxels at the last forward state."""
@@ -1088,6 +1132,8 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
         loads["pressure"] = pressure
     solver = {"method": method, "rtol": float(rtol), "cg_iterations": obj.cg_iterations,
               "preconditioner_refreshes": obj.n_refresh, "kinematics": kinematics}
+    if kinematics == "linear":
+        solver["solve_costs"] = obj.solve_costs()
     if kinematics == "nonlinear":
         solver.update(newton_iterations=obj.newton_iterations,
                       forward_load_stepped=obj.load_stepped,
