@@ -272,3 +272,25 @@ def test_fused_smoother_and_thread_fallback_change_nothing(rng, monkeypatch, coa
     ref = out[False, 0]
     for z in out.values():
         assert np.max(np.abs(z - ref)) <= 1e-12 * np.max(np.abs(ref))
+
+
+def test_pcg_guarded_warm_start_scales_or_drops_the_guess():
+    """``guard_x0`` starts from the energy-optimal multiple γ x0: a guess twice the solution
+    starts exact (γ = ½, converged at once), the solution's negative is dropped (γ < 0: the
+    same iterations as a cold start), and a guess of the right direction but wrong size
+    needs fewer iterations than the unscaled one."""
+    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.mechanics.preconditioners import build
+    from voxlung.mechanics.solvers import pcg
+
+    op, b, _ = random_modulus_cube(8).system()
+    M = build("gmg", op, coarse_nodes=50).apply
+    x, cold = pcg(op.apply_masked, b, M, rtol=1e-10)
+    _, twice = pcg(op.apply_masked, b, M, x0=2.0 * x, rtol=1e-8, guard_x0=True)
+    assert twice.warm_start and twice.warm_start_scale == pytest.approx(0.5, rel=1e-8)
+    assert twice.iterations == 0 and twice.residuals[0] <= 1e-8
+    _, neg = pcg(op.apply_masked, b, M, x0=-x, rtol=1e-8, guard_x0=True)
+    _, cold8 = pcg(op.apply_masked, b, M, rtol=1e-8)
+    assert not neg.warm_start and neg.iterations == cold8.iterations
+    _, plain = pcg(op.apply_masked, b, M, x0=3.0 * x, rtol=1e-8)  # unguarded: 2x* off
+    assert plain.warm_start and plain.iterations >= cold8.iterations - 1

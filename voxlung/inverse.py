@@ -337,6 +337,9 @@ class ModulusObjective:
         #: ``seconds`` (CG, any preconditioner refresh and, for a forward solve, the new E's
         #: system: ``system_s``), ``refresh_s``, ``warm`` (x0 given)
         self.solve_log: list[dict] = []
+        #: start each solve from the best multiple of the last solution (zero when that
+        #: multiple is ≤ 0): :func:`~voxlung.mechanics.solvers.pcg`'s ``guard_x0``
+        self.guard_warm_start = True
 
     # ---------------------------------------------------------------- pieces
     def E_full(self, theta) -> np.ndarray:
@@ -381,7 +384,9 @@ class ModulusObjective:
             limit = max(2 * self._fresh_its, self._fresh_its + 10)
             x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
                           rtol=self.rtol, maxiter=min(limit, self.maxiter),
-                          info=SolveInfo(self.solver.method), raise_on_failure=False)
+                          info=SolveInfo(self.solver.method), raise_on_failure=False,
+                          guard_x0=self.guard_warm_start)
+            warm = info.warm_start
             its = info.iterations
             if info.converged:
                 self.last_info = info
@@ -394,7 +399,9 @@ class ModulusObjective:
         refresh_s = time.perf_counter() - t_ref
         self.n_refresh += 1
         x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
-                      rtol=self.rtol, maxiter=self.maxiter, info=SolveInfo(self.solver.method))
+                      rtol=self.rtol, maxiter=self.maxiter, info=SolveInfo(self.solver.method),
+                      guard_x0=self.guard_warm_start)
+        warm = warm and info.warm_start
         self._fresh_its = max(info.iterations, 1)
         self.last_info = info
         self.cg_iterations += info.iterations
@@ -410,7 +417,9 @@ class ModulusObjective:
     def solve_costs(self) -> dict:
         """Medians of :attr:`solve_log` per kind, the first solve (which builds the
         preconditioner) apart: ``{"first": {...}, "forward": {...}, "adjoint": {...}}``,
-        each with ``n``, ``median_s``, ``median_iterations``, ``refreshes``."""
+        each with ``n``, ``median_s``, ``median_iterations``, ``refreshes`` and
+        ``warm_starts`` (solves that started from a positive multiple of the last solution;
+        the others started from zero: the last solution pointed away)."""
         out = {}
         if self.solve_log:
             f = self.solve_log[0]
@@ -423,7 +432,8 @@ class ModulusObjective:
                              "median_s": float(np.median([r["seconds"] for r in rows])),
                              "median_iterations": float(np.median([r["iterations"]
                                                                    for r in rows])),
-                             "refreshes": sum(r["refresh_s"] > 0 for r in rows)}
+                             "refreshes": sum(r["refresh_s"] > 0 for r in rows),
+                             "warm_starts": sum(r["warm"] for r in rows)}
         return out
 
     def _total(self, sys_, x):

@@ -70,6 +70,11 @@ class SolveInfo:
     #: seconds}`` (``solve_s`` of the columns then splits the block's time: all of it on
     #: column 0, 0 on column 1, so that sums over solves stay right)
     block: dict | None = None
+    #: whether CG started from the given ``x0`` (False: from zero, also when ``guard_x0``
+    #: dropped an ``x0`` whose residual was not below ``‖b‖``)
+    warm_start: bool = False
+    #: the factor ``γ`` applied to ``x0`` by ``guard_x0`` (1.0 without it, 0.0 cold)
+    warm_start_scale: float = 1.0
 
     @property
     def convergence_factor(self) -> float:
@@ -95,7 +100,7 @@ ENGINES = ("numba", "numpy")
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
         callback: Callable | None = None, raise_on_failure: bool = True,
-        engine: str = "numba", work: np.ndarray | None = None):
+        engine: str = "numba", work: np.ndarray | None = None, guard_x0: bool = False):
     """Solve ``A x = b`` by preconditioned CG, with five work vectors (four when the
     preconditioner lends ``work``) and no temporaries.
 
@@ -108,6 +113,12 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         Writes ``M⁻¹ r`` into ``out``; ``M`` SPD.
     x0 : ndarray, optional
         Initial guess (warm start); zero by default.
+    guard_x0 : bool
+        Start from ``γ x0`` with the ``γ`` that minimises the energy error
+        ``‖x* − γ x0‖_A`` (``γ = x0ᵀb / x0ᵀA x0``, no extra product), and from zero when
+        ``γ ≤ 0``: a warm start from the solution of another right-hand side (the last
+        adjoint of an inverse) is then never worse than none in the energy norm.
+        ``info.warm_start`` and ``info.warm_start_scale`` say what was used.
     rtol : float
         Stop when ``‖b − A x‖₂ ≤ rtol ‖b‖₂``.
     maxiter : int
@@ -156,6 +167,21 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         r = b.copy()
     xf, rf, qf = x.reshape(-1), r.reshape(-1), q.reshape(-1)
     rr = dot(rf, rf)
+    info.warm_start = x0 is not None
+    if x0 is not None and guard_x0:
+        # the start γ x0 with the least energy error ‖x* − γ x0‖_A: γ = x0ᵀb / x0ᵀA x0
+        # (γ = 0, no warm start, when x0 points away from the solution)
+        xq = dot(xf, qf)
+        gamma = dot(xf, b.reshape(-1)) / xq if xq > 0.0 else 0.0
+        if not (np.isfinite(gamma) and gamma > 0.0):
+            x[...] = 0.0
+            r[...] = b
+            info.warm_start = False
+        elif gamma != 1.0:
+            x *= gamma
+            np.subtract(b, gamma * q, out=r)
+        info.warm_start_scale = float(gamma) if info.warm_start else 0.0
+        rr = dot(rf, rf)
     res = float(np.sqrt(rr)) / bnorm
     info.residuals = [res]
     if apply_M is not None:
