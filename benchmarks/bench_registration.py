@@ -402,6 +402,79 @@ def memory_check(shape=(141, 512, 512), spacing=(0.977, 0.977, 2.0), preset="def
             "time_s": out.get("times"), "error": out.get("error")}
 
 
+def _si_warp_mm(nz: int) -> np.ndarray:
+    """The full-resolution check's test warp: its SI (LPS z) component per slice, mm."""
+    z = np.linspace(0.0, 1.0, nz)
+    return -10.0 * z ** 1.5
+
+
+def _popi_full_child(conn, case, preset):
+    """In a forked child (the pair already loaded by the parent): register with ``preset``'s
+    own counts at full resolution; send the time, the child's peak RSS and its growth over
+    the loaded pair, and the EPE inside the lungs (the analytic warp, slice by slice)."""
+    try:
+        import numba
+
+        numba.set_num_threads(min(THREADS, numba.config.NUMBA_NUM_THREADS))
+        base = peak_rss_mb()
+        t0 = time.perf_counter()
+        res = register((case["fixed"], case["grid"]), (case["moving"], case["grid"]),
+                       mask=case["mask"], preset=preset, finest_level=0)
+        dt = time.perf_counter() - t0
+        peak = peak_rss_mb()
+        u, m, tz = res.displacement, case["mask"], _si_warp_mm(case["grid"].shape[0])
+        err = np.concatenate([np.sqrt(u[k, ..., 0] ** 2 + u[k, ..., 1] ** 2
+                                      + (u[k, ..., 2] - tz[k]) ** 2)[m[k]]
+                              for k in range(m.shape[0])])
+        conn.send({"time_s": dt, "peak_rss_mb": peak, "peak_mb_above_inputs": peak - base,
+                   "epe_mean_mm": float(err.mean()),
+                   "epe_p95_mm": float(np.percentile(err, 95)),
+                   "lung_voxels": int(m.sum())})
+    except Exception:  # report, never hang the parent
+        conn.send({"error": traceback.format_exc(limit=3)})
+    finally:
+        conn.close()
+
+
+def popi_full_check(preset: str = "default") -> dict:
+    """Issue 12's full-resolution target: the POPI CT (512 × 512 × 141) registered to itself
+    warped by a smooth SI field (10 mm at the base, :func:`_si_warp_mm`), with ``preset``'s
+    own levels, warps and sweeps and the lung-CT terms (HU images, the segmented mask). The
+    pair is read, segmented and warped here; one forked child then runs only the
+    registration: wall time, peak RSS of that child (the pair's ~0.35 GB included) and its
+    growth over the loaded pair, EPE in the lungs."""
+    import gc
+
+    from voxlung.datasets import popi_ct
+    from voxlung.io import read_image
+    from voxlung.registration.warp import warp_image
+    from voxlung.segment import segment_lungs
+
+    path = popi_ct("full")
+    if path is None:
+        return {"reason": "full-resolution POPI CT not found (set VOXLUNG_DATA)"}
+    hu, g = read_image(path)
+    lungs = segment_lungs(hu, g).masks["lungs"]
+    hu = hu.astype(np.float32)
+    truth = np.zeros(g.shape + (3,), np.float32)
+    truth[..., 2] = _si_warp_mm(g.shape[0]).astype(np.float32)[:, None, None]
+    case = {"fixed": warp_image(hu, g, truth), "moving": hu, "grid": g, "mask": lungs}
+    del truth
+    gc.collect()
+    ctx = mp.get_context("fork")
+    a, b = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_popi_full_child, args=(b, case, preset))
+    p.start()
+    b.close()
+    try:
+        out = a.recv()
+    except EOFError:
+        out = {"error": "child process died"}
+    p.join()
+    return {"preset": preset, "shape_zyx": list(g.shape), "repeats": 1,
+            "load_average_1_5_15": list(os.getloadavg()), **out}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", default=None, help="write results here (and *_pareto.png "
@@ -412,7 +485,17 @@ def main(argv=None):
     ap.add_argument("--no-pareto", action="store_true")
     ap.add_argument("--no-popi", action="store_true", help="skip the POPI real-texture case")
     ap.add_argument("--memory", action="store_true", help="only the 512x512x141 memory check")
+    ap.add_argument("--popi-full", default=None, metavar="PRESET",
+                    help="only the full-resolution POPI pair with PRESET's own counts "
+                         "(time, peak RSS, EPE; minutes)")
     a = ap.parse_args(argv)
+    if a.popi_full:
+        res = popi_full_check(a.popi_full)
+        print(res)
+        doc = write_json(None, "registration-popi-full", res)
+        if a.json is not None:
+            jsonio.write_json(a.json, doc, what="registration full-resolution check")
+        return 0
     if a.memory:
         res = memory_check()
         print(res)
