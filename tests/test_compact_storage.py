@@ -230,8 +230,9 @@ def test_float32_inverse_diagonal_keeps_the_iterations(monkeypatch):
 
 def test_cg_keeps_its_product_in_the_vcycle_scratch(monkeypatch):
     """CG's ``A p`` lives in the finest smoother's product vector (one nodal vector less):
-    the iterates are exactly those of CG with its own vector; a box operator outside a
-    compact V-cycle lends nothing (other shapes)."""
+    the iterates are exactly those of CG without it, which keeps ``A p`` in ``z``'s memory
+    (``z`` is dead between the direction update and the next preconditioner application);
+    a box operator outside a compact V-cycle lends nothing (other shapes)."""
     from voxlung.mechanics.multigrid import GeometricMultigrid as GMG
 
     op, b, _ = _lungs({}).system()
@@ -347,3 +348,133 @@ def test_upper_pattern_and_upper_assembly_match_their_twins(rng):
     got = k_ag.bsr_add_elements_upper(K, conn, up, ui, np.zeros((ui.size, 3, 3)))
     want = k_ag.bsr_add_elements_upper_ref(K, conn, up, ui, n)
     assert np.max(np.abs(got - want)) <= 1e-12 * np.max(np.abs(want))
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_float32_smoother_kernels_match_their_float64_twins(rng, support):
+    """The float32-vector specialisations the ``smoother_dtype="float32"`` V-cycle runs —
+    the in-place residual update (float32 ``d`` or float64 ``x`` into a float32 ``r``, the
+    hex8 part and the springs), the Chebyshev updates (float32 ``r, d``, float64 ``x``) and
+    the restriction of a float32 residual — against the float64 NumPy twins fed with the
+    same (float32-rounded) inputs. Tolerance: every entry of a float32 output is rounded
+    once per element or spring that adds into it (≤ 9 roundings of 2⁻²⁴ of a partial sum)
+    and once when stored: ≤ 1e-6 of the largest partial sum (``|r| + |A d|``)."""
+    from voxlung.kernels import agglomerate as k_ag
+    from voxlung.kernels import vector as k_v
+
+    op, _, _ = _lungs(support).system()
+    oc = op.compact()
+    f32 = np.float32
+    r32 = rng.standard_normal(oc.shape).astype(f32)
+    d64 = rng.standard_normal(oc.shape) * oc.free
+    for d in (d64.astype(f32), d64):  # a float32 d (smoother steps) or float64 x (residual)
+        dd = d.astype(np.float64)
+        want = r32.astype(np.float64) - oc.apply_masked(dd, np.empty(oc.shape))
+        scale = np.max(np.abs(r32)) + np.max(np.abs(want - r32))
+        got = oc.apply_sub(d, r32.copy())
+        assert got.dtype == f32
+        assert np.max(np.abs(got - want)) <= 1e-6 * scale
+        rows, cols, vals = oc._modal
+        held = oc.held
+        got = k_ag.piece_apply_sub_held(d, oc.conn, oc.E, oc.layer_ptr, rows, cols, vals,
+                                        held, r32.copy())
+        want_h = k_ag.piece_apply_sub_held_ref(dd, oc.conn, oc.E, oc.K_ref, held,
+                                               r32.astype(np.float64))
+        assert np.max(np.abs(got - want_h)) <= 1e-6 * scale
+        assert np.array_equal(got.reshape(-1)[held], r32.reshape(-1)[held])
+    nodes = np.array([1, 5, 9])
+    B = rng.standard_normal((3, 3, 3))
+    s = rng.uniform(0, 1, oc.shape)
+    d = d64.astype(f32)
+    got = k_ag.springs_sub_w(s, d, oc.free, nodes, B, r32.copy())
+    want = k_ag.springs_sub_w_ref(s, d.astype(np.float64), oc.free, nodes, B,
+                                  r32.astype(np.float64))
+    assert got.dtype == f32 and np.max(np.abs(got - want)) <= 1e-6 * np.max(np.abs(want))
+    dinv = rng.uniform(0.5, 2, r32.size).astype(f32)
+    for zero in (True, False):
+        x = rng.standard_normal(r32.size)
+        rv = rng.standard_normal(r32.size).astype(f32)
+        dv = rng.standard_normal(r32.size).astype(f32)
+        a = [x.copy(), rv.copy(), dv.copy()]
+        b = [x.copy(), rv.astype(np.float64), dv.astype(np.float64)]
+        k_v.cheb_start_r(a[0], a[1], a[2], dinv, 0.7, zero)
+        k_v.cheb_start_r_ref(b[0], b[1], b[2], dinv, 0.7, zero)
+        k_v.cheb_step_r(a[0], a[1], a[2], dinv, 0.3, 1.1)
+        k_v.cheb_step_r_ref(b[0], b[1], b[2], dinv, 0.3, 1.1)
+        assert a[0].dtype == np.float64 and a[2].dtype == f32
+        for u, v in zip(a, b, strict=True):
+            assert np.max(np.abs(u - v)) <= 1e-6 * np.max(np.abs(v))
+    mg = GeometricMultigrid(oc, coarse_nodes=40, coarse_dtype="float32")
+    tr = mg.levels[0].transfer
+    assert tr.layer_ptr is not None  # the compact restriction: P's rows scattered
+    rf = rng.standard_normal(oc.shape).astype(f32)
+    nc = mg._ops[1].shape
+    got = np.empty(nc)
+    tr.restrict(rf, got)
+    want = np.empty(nc)
+    tr.restrict(rf.astype(np.float64), want)
+    p_ptr, p_col, p_w = tr.p
+    ref = k_ag.restrict_ref(p_ptr, p_col, p_w, np.arange(oc.shape[0]), rf.astype(np.float64),
+                            tr.wf, tr.wc)
+    assert np.max(np.abs(got - want)) <= 1e-13 * np.max(np.abs(want))
+    assert np.max(np.abs(got - ref.reshape(nc))) <= 1e-12 * np.max(np.abs(ref))
+    got32 = np.empty(nc, f32)  # a float32 coarse residual (coarse vectors in float32)
+    tr.restrict(rf, got32)
+    assert np.max(np.abs(got32 - ref.reshape(nc))) <= 1e-6 * np.max(np.abs(ref))
+    xc = rng.standard_normal(nc).astype(f32)  # prolongation of a float32 coarse correction
+    for out_dt in (f32, np.float64):
+        base = rng.standard_normal(oc.shape).astype(out_dt)
+        got = base.copy()
+        tr.prolong_add(xc, got)
+        want = k_ag.prolong_ref(p_ptr, p_col, p_w, np.arange(oc.shape[0]),
+                                xc.astype(np.float64), tr.wc, tr.wf,
+                                base.astype(np.float64))
+        assert got.dtype == out_dt
+        assert np.max(np.abs(got - want)) <= 1e-6 * np.max(np.abs(want))
+    A = mg._ops[1]  # a float32 coarse level in upper-triangle storage on float32 vectors
+    assert A.symmetric and A.data.dtype == f32
+    x32 = rng.standard_normal(nc).astype(f32)
+    r0 = rng.standard_normal(nc).astype(f32)
+    got = A.apply_sub(x32, r0.copy())
+    want = r0 - k_ag.bsr_sym_apply_ref(A.indptr, A.indices, A.data, x32.astype(np.float64))
+    scale = np.max(np.abs(r0)) + np.max(np.abs(want - r0))
+    assert got.dtype == f32 and np.max(np.abs(got - want)) <= 1e-6 * scale
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_float32_smoother_vectors_keep_the_iterations(support):
+    """``smoother_dtype="float32"`` (the finest smoother's ``r`` and ``d`` in float32): the
+    same CG iteration count as float64 vectors, a float64 solution meeting the tolerance
+    (its residual recomputed here), within the tolerance of the float64 smoother's; CG keeps
+    ``A p`` in ``z`` (no work vector lent); ``update`` equals a fresh build."""
+    op, b, _ = _lungs(support).system()
+    oc = op.compact()
+    bc = oc.compress(b)
+    base = {"coarse_nodes": 40, "coarse_dtype": "float32"}
+    x64, i64 = solve_operator(oc, bc, rtol=1e-10, mg_options=base)
+    x32, i32 = solve_operator(oc, bc, rtol=1e-10, mg_options={**base,
+                                                               "smoother_dtype": "float32"})
+    mg = i32.preconditioner.mg
+    assert all(v.dtype == np.float32 for L in mg.levels for v in (L.r, L.d))
+    assert all(L.x.dtype == L.b.dtype == np.float32 for L in mg.levels[1:])
+    assert mg.work_vector() is None
+    assert x32.dtype == np.float64 and i32.iterations == i64.iterations
+    res = np.linalg.norm(bc - oc.apply(x32)) / np.linalg.norm(bc)
+    assert res <= 1e-10
+    assert np.max(np.abs(x32 - x64)) <= 1e-9 * np.max(np.abs(x64))
+    E2 = oc.E * np.random.default_rng(3).uniform(0.7, 1.3, oc.E.shape)
+    fresh = GeometricMultigrid(oc.with_E(E2), smoother_dtype="float32", **base)
+    assert mg.update(oc.with_E(E2)) is mg
+    r = np.random.default_rng(4).standard_normal(oc.shape) * oc.free
+    a, c = mg(r), fresh(r)
+    assert np.max(np.abs(a - c)) <= 1e-12 * np.max(np.abs(c))
+
+
+def test_float32_smoother_bad_options_are_named_errors():
+    op, _, _ = _lungs({}).system()
+    with pytest.raises(InputError, match="smoother_dtype='float32' needs storage='compact'"):
+        GeometricMultigrid(op, smoother_dtype="float32")
+    with pytest.raises(InputError, match="smoother_dtype must be"):
+        GeometricMultigrid(op.compact(), smoother_dtype="float16")
+    mg = GeometricMultigrid(op, storage="compact", smoother_dtype="float32")  # box outside
+    assert mg.levels[0].r.dtype == np.float32 and mg.work_vector() is None

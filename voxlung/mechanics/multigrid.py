@@ -86,6 +86,23 @@ iterations — before this layout 2.29 GB peak, 1.65 GB growth, 27 iterations (b
 4.95 GB process peak). By phase (growth retained / peak): discretised 332 / 686 MB (the box
 system before compression), preconditioner built 717 / 915 MB, solve peak 1075 MB.
 
+The coarsest level and a mixed-precision smoother (POPI lungs 2 mm, compact + float32
+Galerkin matrices, the solver benchmark's protocol: child-process peak RSS growth over the
+loaded inputs, timings loaded, 2026-12-20). The topology hierarchy with Galerkin levels now
+coarsens to ≤ 600 nodes (``coarse_nodes``; 3000 before and for the other hierarchies): one
+level more, a coarsest level of 196 node copies instead of 714, SuperLU factors of 1.1 MB
+instead of 8.0 MB, the same CG iterations (15 HU, 11 homogeneous) and 140.6 / 140.7 B per
+DOF instead of 155.0 / 155.0 (more than the factors: the factorisation's workspace stayed
+resident in the C heap). ``smoother_dtype="float32"`` on top (every level's smoother
+vectors in float32; CG, its operator and its residual in float64): 129.8 / 129.8 B/DOF,
+the same iterations, final residuals equal to 7 digits, solutions 4e-15 apart — but a
+slower CG phase (in one process on one system, hierarchies built in turn, medians of 3
+interleaved rounds: see the README's mechanics section), because the element product is
+compute-bound, not memory-bound: with float32 vectors it only gains conversions (the finest
+in-place product 1.06–1.10 × the float64 one's time; float32 moduli and element matrix as
+well: 1.06 ×), while the fused vector updates, 7 % of an iteration, ran 1.7–1.9 × faster. So
+float64 stays the default and float32 is an option where memory binds.
+
 Why box storage stays the default: timed side by side (the whole system compact against
 box, float64 coarse matrices, median of 3 interleaved runs, loaded 2-core machine) compact
 took 0.95× / 0.78× / 1.00× the box time on cubes 32³ / 48³ / 64³ but 1.08× on the POPI
@@ -140,7 +157,8 @@ time within the noise of the loaded machine. Earlier, on the box hierarchy, degr
 had cost about the same time to rtol 1e-8. The smoother's vector updates are fused numba
 kernels (:mod:`voxlung.kernels.vector`), and levels with fewer than
 :data:`~voxlung.mechanics.operator.PARALLEL_MIN_DOFS` unknowns run on one thread. The
-coarsest level (≤ ``coarse_nodes`` nodes) is assembled and factorised (SuperLU).
+coarsest level (≤ ``coarse_nodes`` nodes: by default 600 on the topology hierarchy with
+Galerkin levels, 3000 otherwise) is assembled and factorised (SuperLU).
 
 Repeated solves: :meth:`GeometricMultigrid.update` refreshes the hierarchy for new moduli
 on the same mask and constraints, re-using all the structure (see its docstring for the
@@ -178,8 +196,16 @@ _FUSED = True
 #: Relative diagonal shift of a factorised Galerkin coarsest level (see ``_setup_coarsest``).
 _COARSE_SHIFT = 1e-9
 
+#: Default ``coarse_nodes`` of the topology hierarchy with Galerkin levels, and of the others.
+COARSE_NODES_GALERKIN = 600
+COARSE_NODES_REDISCRETISED = 3000
+
 #: Storage of the smoothers' inverse diagonals ``D⁻¹`` (preconditioner-only data).
 _DINV_DTYPE = np.float32
+
+#: ``smoother_dtype`` also for the coarse levels' vectors (``x, b, r, d``), not only the
+#: finest level's ``r, d``.
+_COARSE_VECTORS_IN_SMOOTHER_DTYPE = True
 
 
 def _release_free_heap() -> None:
@@ -575,8 +601,17 @@ class GeometricMultigrid:
         The same on the coarse levels (default ``degree``).
     smooth_ratio : float
         Chebyshev interval ``[λ_max/smooth_ratio, λ_max]``.
-    coarse_nodes : int
-        Assemble and factorise once a level has at most this many nodes.
+    coarse_nodes : int, optional
+        Assemble and factorise once a level has at most this many nodes. Default 600 for
+        the exact Galerkin levels of ``coarsening="topology"`` (coarsening further costs no
+        iteration there and shrinks the coarsest factorisation), else 3000 (deeper
+        rediscretised levels cost iterations). Measured (rtol 1e-8, CG iterations with 3000
+        → 600): POPI lungs 2 mm HU / homogeneous E 15 → 15 / 11 → 11, quick phantom 14 →
+        14, cubes 32³ / 48³ 12 → 12 / 11 → 11 (box storage and compact alike); the box
+        hierarchy on the POPI lungs 30 → 32. On the POPI lungs the coarsest level fell from
+        714 to 196 nodes, its SuperLU factors from 8.0 to 1.1 MB, and the compact + float32
+        case's child-process peak RSS growth from 155.2 to 140.6 B per DOF (the
+        factorisation's workspace counted too).
     max_levels : int
     storage : {"box", "compact"}
         Layout of the finest level's arrays (smoother vectors, Jacobi diagonal, moduli,
@@ -591,13 +626,22 @@ class GeometricMultigrid:
         halves their memory (the element matrices are computed in float64 and summed into
         the float32 blocks; products accumulate in float64; the coarsest level is
         factorised in float64).
+    smoother_dtype : {"float64", "float32"}
+        Storage of the finest level's smoother vectors (its residual ``r`` and update ``d``;
+        compact storage only): float32 halves them (8 B per fine DOF less). The V-cycle's
+        input and output and CG's own vectors, operator and residual stay float64, so the
+        solution still meets ``rtol`` in float64; the smoother's products read the float64
+        moduli and element matrix and compute in float64 (numba's float32-vector
+        specialisation of the same kernels), rounding only what they store. CG then keeps
+        ``A p`` in ``z``'s memory (:func:`~voxlung.mechanics.solvers.pcg`), as the float32
+        residual vector cannot hold it. See the module docstring for what was measured.
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
                  coarse: str | None = None, degree: int = 7, smooth_ratio: float = 60.0,
-                 coarse_nodes: int = 3000, max_levels: int = 12,
+                 coarse_nodes: int | None = None, max_levels: int = 12,
                  coarse_degree: int | None = None, storage: str = "box",
-                 coarse_dtype: str = "float64"):
+                 coarse_dtype: str = "float64", smoother_dtype: str = "float64"):
         if coarsening not in COARSENINGS:
             raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
         if storage not in _op.STORAGES:
@@ -605,6 +649,10 @@ class GeometricMultigrid:
         if coarse_dtype not in ("float64", "float32"):
             raise InputError(f"coarse_dtype must be 'float64' or 'float32', got {coarse_dtype!r}")
         self.coarse_dtype = np.dtype(coarse_dtype)
+        if smoother_dtype not in ("float64", "float32"):
+            raise InputError("smoother_dtype must be 'float64' or 'float32', got "
+                             f"{smoother_dtype!r}")
+        self.smoother_dtype = np.dtype(smoother_dtype)
         self._outer = None  # the box operator whose vectors apply() gathers / scatters
         if storage == "compact" and op.storage == "box":
             self._outer = op
@@ -616,10 +664,18 @@ class GeometricMultigrid:
         if self.storage == "compact" and coarsening == "box":
             raise InputError("storage='compact' needs coarsening='topology' (the box "
                              "hierarchy works on bounding-box arrays)")
+        if self.smoother_dtype != np.float64 and self.storage != "compact":
+            raise InputError("smoother_dtype='float32' needs storage='compact' (the "
+                             "compact finest level's in-place residual update); use "
+                             "storage='compact' or smoother_dtype='float64'")
         if coarse is None:
             coarse = "galerkin" if coarsening == "topology" else "rediscretise"
         if coarse not in ("galerkin", "rediscretise"):
             raise ValueError(f"coarse must be 'galerkin' or 'rediscretise', got {coarse!r}")
+        if coarse_nodes is None:  # exact Galerkin levels coarsen further for free
+            coarse_nodes = (COARSE_NODES_GALERKIN if coarsening == "topology"
+                            and coarse == "galerkin" else COARSE_NODES_REDISCRETISED)
+        self.coarse_nodes = int(coarse_nodes)
         self.coarsening = coarsening
         self.coarse = coarse
         self.degree = int(degree)
@@ -863,11 +919,16 @@ class GeometricMultigrid:
         del diag
         lmax = self._lambda_max_threads(op, dinv)
         s = op.shape
-        # the finest level smooths into the caller's output and reads the caller's rhs
-        xb = (None, None) if finest else (np.zeros(s), np.zeros(s))
         # an operator with an in-place residual update (r −= A d) needs no vector for A d
         t = None if getattr(op, "in_place_residual", False) else np.zeros(s)
-        return _Level(op, transfer, dinv, lmax, np.zeros(s), np.zeros(s), t, *xb)
+        # the level's vectors in smoother_dtype (compact storage: t is None on every level,
+        # so every product of the smoother reads d and updates r in place)
+        dt = self.smoother_dtype if t is None else np.float64
+        if not finest and not _COARSE_VECTORS_IN_SMOOTHER_DTYPE:
+            dt = np.float64
+        # the finest level smooths into the caller's output and reads the caller's rhs
+        xb = (None, None) if finest else (np.zeros(s, dt), np.zeros(s, dt))
+        return _Level(op, transfer, dinv, lmax, np.zeros(s, dt), np.zeros(s, dt), t, *xb)
 
     @classmethod
     def _lambda_max_threads(cls, op, dinv) -> float:
@@ -1098,7 +1159,7 @@ class GeometricMultigrid:
 
     def _coarse_solve(self, b: np.ndarray, out: np.ndarray) -> None:
         bv = b.reshape(-1, 3)[self._coarse_nodes].ravel()
-        bv = np.where(self._coarse_free, bv, 0.0)
+        bv = np.where(self._coarse_free, bv, 0.0).astype(np.float64, copy=False)
         xv = self._coarse_lu.solve(bv)
         xv = np.where(self._coarse_free, xv, 0.0)
         out[...] = 0.0
@@ -1272,11 +1333,13 @@ class GeometricMultigrid:
         ``work``): one nodal vector less at the solve's peak (the residual vector when
         the finest level updates residuals in place, else the product vector ``A d``).
         ``None`` when :meth:`apply`
-        gathers box vectors into a compact V-cycle (other shapes) or there is no level."""
+        gathers box vectors into a compact V-cycle (other shapes), the finest smoother's
+        vectors are float32 (``smoother_dtype``) or there is no level."""
         if self._outer is not None or not self.levels:
             return None
         L = self.levels[0]
-        return L.r if L.t is None else L.t
+        v = L.r if L.t is None else L.t
+        return v if v.dtype == np.float64 else None  # a float32 r cannot hold CG's A p
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""

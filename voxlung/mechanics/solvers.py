@@ -96,8 +96,8 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
         callback: Callable | None = None, raise_on_failure: bool = True,
         engine: str = "numba", work: np.ndarray | None = None):
-    """Solve ``A x = b`` by preconditioned CG, with five work vectors (four when the
-    preconditioner lends ``work``) and no temporaries.
+    """Solve ``A x = b`` by preconditioned CG, with four work vectors (``x, r, p`` and
+    ``z``, which also holds ``q = A p``; five unpreconditioned) and no temporaries.
 
     Parameters
     ----------
@@ -124,8 +124,10 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         a vector that ``apply_M`` overwrites before reading may serve
         (:meth:`GeometricMultigrid.work_vector
         <voxlung.mechanics.multigrid.GeometricMultigrid.work_vector>`), since ``q`` is dead
-        whenever ``apply_M`` runs — four vectors of CG's own then, not five. Ignored when
-        it does not fit.
+        whenever ``apply_M`` runs. Ignored when it does not fit. Without it, ``q`` lives in
+        ``z``'s memory when ``apply_M`` is given (``apply_M`` must write its whole ``out``
+        before reading it, as every preconditioner here does), so ``work`` then saves
+        nothing more; unpreconditioned, ``q`` has its own vector.
 
     Returns
     -------
@@ -148,7 +150,11 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         return x, info
     fits = (work is not None and work.shape == b.shape and work.dtype == np.float64
             and work.flags.c_contiguous and work is not b)
-    q = work if fits else np.empty_like(b)
+    # z = M⁻¹ r is dead from the direction update until the next apply_M, which overwrites
+    # it, and q = A p is dead from the residual update until the next product: without a
+    # work vector q lives in z's memory (four vectors of CG's own, not five)
+    z = np.empty_like(b) if apply_M is not None else None
+    q = work if fits else (z if z is not None else np.empty_like(b))
     if x0 is not None:
         apply_A(x, q)
         r = b - q
@@ -159,7 +165,6 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     res = float(np.sqrt(rr)) / bnorm
     info.residuals = [res]
     if apply_M is not None:
-        z = np.empty_like(b)
         apply_M(r, z)
     else:
         z = r  # unpreconditioned: z is r itself (never written through z)
