@@ -203,10 +203,6 @@ COARSE_NODES_REDISCRETISED = 3000
 #: Storage of the smoothers' inverse diagonals ``D⁻¹`` (preconditioner-only data).
 _DINV_DTYPE = np.float32
 
-#: ``smoother_dtype`` also for the coarse levels' vectors (``x, b, r, d``), not only the
-#: finest level's ``r, d``.
-_COARSE_VECTORS_IN_SMOOTHER_DTYPE = True
-
 
 def _release_free_heap() -> None:
     """Return the C heap's free pages to the OS (glibc ``malloc_trim``; a no-op elsewhere).
@@ -627,14 +623,17 @@ class GeometricMultigrid:
         the float32 blocks; products accumulate in float64; the coarsest level is
         factorised in float64).
     smoother_dtype : {"float64", "float32"}
-        Storage of the finest level's smoother vectors (its residual ``r`` and update ``d``;
-        compact storage only): float32 halves them (8 B per fine DOF less). The V-cycle's
-        input and output and CG's own vectors, operator and residual stay float64, so the
-        solution still meets ``rtol`` in float64; the smoother's products read the float64
-        moduli and element matrix and compute in float64 (numba's float32-vector
-        specialisation of the same kernels), rounding only what they store. CG then keeps
-        ``A p`` in ``z``'s memory (:func:`~voxlung.mechanics.solvers.pcg`), as the float32
-        residual vector cannot hold it. See the module docstring for what was measured.
+        Storage of every level's smoother vectors (the finest level's residual ``r`` and
+        update ``d``, the coarse levels' ``x, b, r, d``; compact storage only): float32
+        halves them. The V-cycle's input and output and CG's own vectors, operator and
+        residual stay float64, so the solution still meets ``rtol`` in float64; the
+        smoothers' products read the float64 moduli (float32 Galerkin blocks with
+        ``coarse_dtype``) and compute in float64 (numba's float32-vector specialisations of
+        the same kernels), rounding only what they store; the coarsest solve is float64.
+        CG then keeps ``A p`` in ``z``'s memory (:func:`~voxlung.mechanics.solvers.pcg`),
+        as the float32 residual vector cannot hold it. Measured on the POPI lungs at 2 mm
+        (module docstring): the same iterations, 130 instead of 141 B/DOF, CG 1.09–1.15 ×
+        slower — hence not the default.
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
@@ -924,8 +923,6 @@ class GeometricMultigrid:
         # the level's vectors in smoother_dtype (compact storage: t is None on every level,
         # so every product of the smoother reads d and updates r in place)
         dt = self.smoother_dtype if t is None else np.float64
-        if not finest and not _COARSE_VECTORS_IN_SMOOTHER_DTYPE:
-            dt = np.float64
         # the finest level smooths into the caller's output and reads the caller's rhs
         xb = (None, None) if finest else (np.zeros(s, dt), np.zeros(s, dt))
         return _Level(op, transfer, dinv, lmax, np.zeros(s, dt), np.zeros(s, dt), t, *xb)
