@@ -162,7 +162,9 @@ def test_mismatched_inputs_raise_value_error(what):
 @pytest.mark.parametrize("kw", [{"preset": "slow"}, {"alpha": -1.0}, {"model": "l7"},
                                 {"omega": 2.5}, {"sliding": True}, {"dtype": np.int16},
                                 {"edge_data": 1.5}, {"edge_data": float("nan")},
-                                {"ct_alpha": 0.0}])
+                                {"ct_alpha": 0.0}, {"ct_alpha_finest": 0.0},
+                                {"mask_ring": -1}, {"ring_data": 1.5},
+                                {"ring_eps": float("nan")}, {"density_sigma_mm": 0.0}])
 def test_bad_options_raise_value_error(kw):
     img = textured_volume((12, 12, 12))
     with pytest.raises(ValueError):
@@ -232,6 +234,86 @@ def test_edge_data_acts_only_on_the_compartment_boundary_of_ct_images():
     b = register(F, M, mask=mask, edge_data=0.0, **kw)
     assert b.diagnostics["hu_terms"]["edge_data"] == 0.0
     assert not np.array_equal(a.displacement, b.displacement)
+
+
+def test_dilate_labels_grows_the_lung_by_one_face_layer():
+    """One step of growth adds the 6 n² face neighbours of an n-cube (6-connectivity) and
+    reports exactly them as the ring; no growth, an empty or a full volume change nothing."""
+    from voxlung.registration._optical_flow import dilate_labels
+
+    n = 5
+    labels = np.zeros((11, 12, 13), np.uint8)
+    labels[3:3 + n, 4:4 + n, 2:2 + n] = 1
+    grown, ring = dilate_labels(labels, 1)
+    assert int(ring.sum()) == 6 * n * n
+    assert np.array_equal(grown.astype(bool), labels.astype(bool) | ring)
+    assert not (ring & labels.astype(bool)).any()
+    for lab, k in ((labels, 0), (np.zeros_like(labels), 1), (np.ones_like(labels), 1)):
+        same, r = dilate_labels(lab, k)
+        assert np.array_equal(same, lab) and not r.any()
+
+
+def test_wide_density_window_on_the_half_lattice_matches_the_direct_filter():
+    """The 24 mm density window is smoothed on the 2×-coarsened lattice
+    (:func:`~voxlung.registration._optical_flow._gaussian_half`): against the direct
+    Gaussian of a smooth random texture (σ = 6 voxels, odd shape) the difference is 2.4 % of
+    the filtered field's range inside (12 % at a corner, where the border block is
+    clamped); numerator and denominator of the ratio share it, so the ratio follows a
+    smooth density change to 1 %."""
+    from scipy import ndimage
+
+    from voxlung.registration._optical_flow import _gaussian_half, local_density_ratio
+
+    rng = np.random.default_rng(4)
+    a = ndimage.gaussian_filter(rng.random((41, 36, 47)), 2.0).astype(np.float32)
+    sig = np.array([6.0, 6.2, 6.1])
+    (half,) = _gaussian_half((a,), sig)
+    full = ndimage.gaussian_filter(a, sig, mode="nearest")
+    assert half.shape == a.shape and half.dtype == a.dtype
+    span = full.max() - full.min()
+    diff = np.abs(half - full)
+    assert diff[3:-3, 3:-3, 3:-3].max() < 0.04 * span
+    assert diff.max() < 0.2 * span
+    g = VoxelGrid(a.shape, (4.0, 4.0, 4.0))
+    F = (0.2 + 0.2 * a).astype(np.float32)
+    z = np.arange(a.shape[0])[:, None, None] / a.shape[0]
+    J = (1.0 + 0.2 * z).astype(np.float32)  # the moving lung less dense towards the top
+    Mw = F / J
+    valid = np.ones(a.shape, np.uint8)
+    region = np.ones(a.shape, bool)
+    c = local_density_ratio(F, Mw, valid, region, g, sigma_mm=24.0)
+    inner = (slice(8, -8),) * 3
+    assert np.abs(c[inner] / np.broadcast_to(J, a.shape)[inner] - 1.0).max() < 0.01
+
+
+def test_finest_level_ring_acts_only_with_sliding_on_ct_images():
+    """The grown mask and its ring (``mask_ring``, ``ring_data``, ``ring_eps``) act only on
+    the finest level of CT images with sliding: without sliding the field is bit-identical
+    with and without them; with sliding each of them changes the flow, and the diagnostics
+    say what ran."""
+    p = smooth_field_pair((24, 24, 24), amplitude_vox=1.5, seed=3)
+    mask = np.zeros(p.grid.shape, bool)
+    mask[4:20, 4:20, 4:20] = True
+    F, M = p.fixed * 1100.0 - 1000.0, p.moving * 1100.0 - 1000.0
+    F[..., :3] = M[..., :3] = -1000.0
+    kw = dict(grid=p.grid, preset="default", normalize="hu", levels=2, warps=2,
+              diagnostics=False)
+    off = dict(mask_ring=0)
+    a = register(F, M, mask=mask, sliding=False, **kw)
+    b = register(F, M, mask=mask, sliding=False, **off, **kw)
+    assert np.array_equal(a.displacement, b.displacement)
+    assert a.diagnostics["hu_terms"]["mask_ring"] == 0
+    on = register(F, M, mask=mask, **kw)
+    assert on.diagnostics["hu_terms"]["mask_ring"] == 1
+    for change in (off, {"ring_data": 0.0}, {"ring_eps": 0.0}):
+        other = register(F, M, mask=mask, **change, **kw)
+        assert not np.array_equal(on.displacement, other.displacement), change
+    # an explicit ct_alpha holds on every level unless ct_alpha_finest is given too
+    one = register(F, M, mask=mask, ct_alpha=0.004, **kw).diagnostics["hu_terms"]
+    two = register(F, M, mask=mask, ct_alpha=0.004, ct_alpha_finest=0.002,
+                   **kw).diagnostics["hu_terms"]
+    assert (one["alpha"], one["alpha_finest"]) == (0.004, 0.004)
+    assert (two["alpha"], two["alpha_finest"]) == (0.004, 0.002)
 
 
 # ------------------------------------------------------------------ diagnostics

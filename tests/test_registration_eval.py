@@ -63,11 +63,13 @@ def test_score_of_the_truth_is_zero(small_pair):
 
 def test_default_preset_regression_on_the_small_density_pair(small_pair):
     """voxlung's default on the small analytic+density pair (7.8 mm voxels, 15 mm motion,
-    lung density change, CT noise, segmented mask). Measured: mean 1.35 mm, p95 3.22 mm,
-    max 10.6 mm, no folding, τ rank correlation −0.30 (the α = 0.02, ζ = 0.05 default of
-    before, better on this coarse pair and worse on the 3.9 mm set, gave 1.32 / 2.59 / 9.1
-    mm, −0.34; the presets of before issue 12 gave 3.10 / 6.28 / 13.5 mm here); the bounds
-    leave ~25 % margin."""
+    lung density change, CT noise, segmented mask). Measured: mean 1.58 mm, p95 2.88 mm,
+    max 12.9 mm, no folding, τ rank correlation −0.23. This coarse pair is *worse* with the
+    finest-level ring, α 0.003 and the 24 mm density window that won on the 3.9 mm set
+    (before them: 1.35 / 3.22 / 10.6 mm, −0.30; the 24 mm window alone 1.63 mm), a cost
+    stated in the README; the α = 0.02, ζ = 0.05 default of before gave 1.32 / 2.59 / 9.1 mm,
+    the presets of before issue 12 3.10 / 6.28 / 13.5 mm here. The bounds leave ~20 %
+    margin."""
     from voxlung.registration import register
 
     p = small_pair
@@ -80,15 +82,35 @@ def test_default_preset_regression_on_the_small_density_pair(small_pair):
     assert s["tau_spearman"] < -0.2  # τ is high where the error is low
 
 
-#: measured on the small pair (1.35 / 3.22 mm), ~25 % margin
-BOUND_MEAN = 1.70
-BOUND_P95 = 4.0
+#: measured on the small pair (1.58 / 2.88 mm), ~20 % margin
+BOUND_MEAN = 1.90
+BOUND_P95 = 3.5
+
+
+def test_default_preset_regression_on_the_small_random_pair(popi_2mm):
+    """The random-field pair (independent smooth lung and wall fields, a sliding discontinuity
+    at the pleura no breathing template has) at the small size: the pair where the grown mask
+    with its robust ring pays most. Measured: mean 0.879 mm, p95 1.73 mm, max 3.9 mm (the
+    default before it: 0.993 / 2.01 / 4.4 mm, which fails these bounds); ~8 % margin.
+    (τ carries little information on this small pair, −0.05, so it is not asserted here.)"""
+    from voxlung.registration import register
+
+    p = EP.eval_pair("random", density=False, source_factor=2)
+    r = register((p.fixed, p.grid), (p.moving, p.grid), mask=p.user_mask, diagnostics=False)
+    s = EP.score(p, r.displacement)
+    assert s["epe"]["mean"] < 0.95, s["epe"]
+    assert s["epe"]["p95"] < 1.9, s["epe"]
+    assert s["epe"]["max"] < 2.0 * p.max_motion_mm
+    assert s["folding_pct"] < 0.1
 
 
 def test_mask_that_misses_lung_is_reported(small_pair):
     """A mask eroded by 2 voxels in the lower third (the base missed, as a poor segmentation
-    does): lung-like voxels just outside it move unlike the lung beside them. Measured: 1018
-    voxels (11 % of the mask) and a warning; 107 (1 %) and none with the segmented mask."""
+    does): lung-like voxels just outside it move unlike the lung beside them. Measured: 390
+    voxels (4.3 % of the mask) and a warning; 39 (0.4 %) and none with the segmented mask.
+    (The default grows the mask by one voxel on the finest level, which absorbs one of the
+    two eroded layers: without that ring 1132 voxels, 12.5 %, and 161 with the segmented
+    mask.)"""
     from scipy import ndimage
 
     from voxlung.registration import register
@@ -100,7 +122,7 @@ def test_mask_that_misses_lung_is_reported(small_pair):
     with pytest.warns(UserWarning, match="mask disagrees with the image"):
         r = register((p.fixed, p.grid), (p.moving, p.grid), mask=bad)
     mc = r.diagnostics["mask_check"]
-    assert mc["fraction_of_mask"] > 0.05 and mc["moving_unlike_lung"] > 300, mc
+    assert mc["fraction_of_mask"] > 0.03 and mc["moving_unlike_lung"] > 300, mc
 
 
 def test_bench_registration_eval_quick(tmp_path, popi_2mm):

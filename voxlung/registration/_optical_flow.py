@@ -36,6 +36,37 @@ from voxlung.kernels import registration as _k
 PARALLEL_MIN_VOXELS = 1 << 15
 
 
+#: a density window this wide (σ in voxels on every axis) is smoothed on the lattice
+#: block-averaged by 2 (:func:`_gaussian_half`)
+HALF_GRID_SIGMA_VOX = 4.0
+
+
+def _gaussian_half(arrays, sigma_vox) -> tuple[np.ndarray, ...]:
+    """``gaussian_filter(a, sigma_vox, mode="nearest")`` for each of a few same-shape arrays,
+    computed on their 2×2×2 block means with σ / 2 and interpolated back trilinearly at the
+    fine voxel centres (clamped at the border). For σ ≥ 4 voxels the box adds 1/3 voxel² to
+    σ² ≥ 16; on a smooth random texture at σ = 6 voxels the result differs from the direct
+    filter by 2.4 % of the filtered range inside and 12 % at a corner, and as numerator and
+    denominator of :func:`local_density_ratio` share the difference, the registration
+    errors on the evaluation set did not change (to 0.001 mm on three pairs).
+    Measured (:func:`local_density_ratio`, 91 × 73 × 70, the 24 mm window on the 3.9 mm
+    lattice, loaded): 0.17 s per call against 0.35 s with the direct filters."""
+    shape = arrays[0].shape
+    st = np.stack(arrays, axis=-1)
+    pad = [(0, n % 2) for n in shape] + [(0, 0)]
+    if any(p[1] for p in pad):
+        st = np.pad(st, pad, mode="edge")
+    nz, ny, nx = (n // 2 for n in st.shape[:3])
+    c = st.reshape(nz, 2, ny, 2, nx, 2, st.shape[-1]).mean(axis=(1, 3, 5)).astype(st.dtype)
+    half = np.asarray(sigma_vox, dtype=np.float64) / 2.0
+    for ch in range(c.shape[-1]):
+        c[..., ch] = ndimage.gaussian_filter(c[..., ch], half, mode="nearest")
+    zc, yc, xc = (np.arange(n, dtype=np.float64) / 2.0 - 0.25 for n in shape)
+    out = np.empty(shape + (c.shape[-1],), dtype=st.dtype)
+    _k.resample_separable(np.ascontiguousarray(c), zc, yc, xc, out)
+    return tuple(out[..., ch] for ch in range(out.shape[-1]))
+
+
 def local_density_ratio(F: np.ndarray, Mw: np.ndarray, valid: np.ndarray, region: np.ndarray,
                         grid: VoxelGrid, *, sigma_mm: float = 12.0,
                         lo: float = 0.02, hi: float = 0.6, clip: float = 2.0) -> np.ndarray:
@@ -50,9 +81,12 @@ def local_density_ratio(F: np.ndarray, Mw: np.ndarray, valid: np.ndarray, region
     """
     sig = sigma_mm / grid.spacing_zyx
     w = (region & (valid > 0) & (F > lo) & (F < hi) & (Mw > lo) & (Mw < hi)).astype(F.dtype)
-    num = ndimage.gaussian_filter(F * w, sig, mode="nearest")
-    den = ndimage.gaussian_filter(Mw * w, sig, mode="nearest")
-    cnt = ndimage.gaussian_filter(w, sig, mode="nearest")
+    if np.all(sig >= HALF_GRID_SIGMA_VOX) and min(F.shape) >= 8:
+        num, den, cnt = _gaussian_half((F * w, Mw * w, w), sig)
+    else:
+        num = ndimage.gaussian_filter(F * w, sig, mode="nearest")
+        den = ndimage.gaussian_filter(Mw * w, sig, mode="nearest")
+        cnt = ndimage.gaussian_filter(w, sig, mode="nearest")
     with np.errstate(divide="ignore", invalid="ignore"):
         c = np.where((cnt > 0.05) & (den > 1e-6), num / den, 1.0)
     c = np.clip(c, 1.0 / clip, clip)
@@ -74,6 +108,22 @@ def compartment_edge(labels: np.ndarray) -> np.ndarray:
     return edge
 
 
+def dilate_labels(labels: np.ndarray, voxels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grow compartment 1 of a 0/1 label volume by ``voxels`` face-neighbour steps.
+
+    Returns ``(labels', ring)``: the grown labels (uint8) and the bool ring that changed
+    from 0 to 1. A user's segmentation misses lung at its edge (on the evaluation set 1.6 k
+    of 89 k lung voxels lie outside the mask, Dice 0.987), so the lung's outer layer sat on
+    the sliding boundary, where the data term is weakened; grown by one voxel, that layer
+    is inside the lung compartment and the ring absorbs the segmentation error.
+    """
+    lab = np.asarray(labels) > 0
+    if voxels <= 0 or not lab.any() or lab.all():
+        return np.asarray(labels, np.uint8), np.zeros(lab.shape, bool)
+    grown = ndimage.binary_dilation(lab, iterations=int(voxels))
+    return grown.astype(np.uint8), grown & ~lab
+
+
 def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 labels: np.ndarray, *, alpha: float, warps: int, iterations: int,
                 model: str = "quadratic", slide: float = 1.0, omega: float = 1.8,
@@ -81,7 +131,9 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                 eps_smooth: float = 0.05, lag_every: int = 10, density: str = "none",
                 density_sigma_mm: float = 12.0, median: bool = False,
                 data_norm: float = 0.0, region: np.ndarray | None = None,
-                median_every_warp: bool = True, edge_data: float = 1.0) -> np.ndarray:
+                median_every_warp: bool = True, edge_data: float = 1.0,
+                ring: np.ndarray | None = None, ring_data: float = 0.0,
+                ring_eps: float = 0.0) -> np.ndarray:
     """Refine flow ``u`` (``grid.shape + (3,)``, mm, lattice frame) on one level, in place.
 
     Parameters
@@ -126,6 +178,18 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
         segmentation error lives there), so with ``edge_data < 1`` the smoothness inside
         each compartment carries more of their flow. 1 = no change; no effect without
         labels.
+    ring : bool ndarray, optional
+        Voxels whose data term is weighted by ``ring_data`` instead (the ring a mask was
+        dilated by, :func:`dilate_labels`: they smooth with the lung but their samples are
+        mostly chest wall, whose texture must not drag the lung along).
+    ring_data : float in [0, 1]
+        Data weight in ``ring``.
+    ring_eps : float
+        > 0: the ring's data weight is also multiplied by ``ε² / (ρ² + ε²)``, ``ρ = Mw − F``
+        the residual of the current warp (image units; Geman–McClure-type weight, lagged
+        once per warp): chest-wall texture that does not move with the lung (a rigid wall
+        the lung slides along) stops pulling the lung, while the pleural edge, which moves
+        with the lung, keeps its pull. 0 = off.
     """
     if model not in ("quadratic", "tv"):
         raise ValueError(f"model must be 'quadratic' or 'tv', got {model!r}")
@@ -151,6 +215,14 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
         edge = compartment_edge(labels)
         if edge.any():
             edge_w = np.where(edge, dtype.type(edge_data), dtype.type(1.0)).astype(dtype)
+    if ring is not None and ring.any():
+        if not 0.0 <= ring_data <= 1.0:
+            raise ValueError(f"ring_data must lie in [0, 1], got {ring_data}")
+        if edge_w is None:
+            edge_w = np.ones(F.shape, dtype=dtype)
+        edge_w[ring] = dtype.type(ring_data)
+    ring_w = ring if (ring is not None and ring.any() and ring_eps > 0 and not tv) else None
+    e2 = dtype.type(ring_eps * ring_eps)
     threads = numba.get_num_threads()
     if F.size < PARALLEL_MIN_VOXELS:
         numba.set_num_threads(1)
@@ -172,6 +244,9 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
                     wd *= z2 / (np.einsum("...i,...i->...", g, g) + z2)
                 if edge_w is not None:
                     wd *= edge_w
+                if ring_w is not None:
+                    rr = (Mw - F)[ring_w]
+                    wd[ring_w] *= e2 / (rr * rr + e2)
                 _k.sor_flow(u, g, b, wd, labels, diff, False, ax, ay, az, slide, omega,
                             iterations)
             else:

@@ -13,7 +13,7 @@ from voxlung.errors import ConvergenceError, InputError
 from voxlung.grid import VoxelGrid
 from voxlung.io.finite import check_finite
 from voxlung.registration import diagnostics as _diag
-from voxlung.registration._optical_flow import solve_level
+from voxlung.registration._optical_flow import dilate_labels, solve_level
 from voxlung.registration._pyramid import coarse_to_fine
 
 __all__ = ["register", "RegistrationResult", "PRESETS", "normalize_intensities",
@@ -35,11 +35,14 @@ class FoldingWarning(UserWarning):
 #: density change (``density="local"``), the compartment-wise median after every warp (the
 #: outlier guard), a normalised data term (``data_norm``), a weaker data term in the mask's
 #: boundary layer (``edge_data``) and their own smoothness weight ``ct_alpha`` (``alpha``
-#: holds on other images), chosen on the registration evaluation set
+#: holds on other images); ``default`` and ``accurate`` add a 24 mm density window
+#: (``density_sigma_mm``) and, on the finest level, the lung grown by one voxel with a
+#: robust data weight in the ring (``mask_ring``, ``ring_data``, ``ring_eps``) and their own
+#: α (``ct_alpha_finest``); all chosen on the registration evaluation set
 #: (``benchmarks/registration_eval.py``, POPI texture at 3.9 mm, 4 motion models ± density
 #: change). Mean EPE over its 8 pairs / time per pair (one run, 2 threads, medians of 3,
-#: loaded 2-core machine): fast 1.72 mm / 1.1-2.3 s, default 0.68 mm / 3.7-7.9 s, accurate
-#: 0.66 mm / 6.9-12 s (demons 1.34 mm / 8.2-18 s); per pair in the README's registration
+#: loaded 2-core machine): fast 1.72 mm / 0.8-1.7 s, default 0.64 mm / 2.6-5.1 s, accurate
+#: 0.61 mm / 4.1-9.6 s (demons 1.34 mm / 6.1-12 s); per pair in the README's registration
 #: section. ``default`` runs 12 SOR sweeps per warp at ω = 1.9 (the same errors as 30 at
 #: ω = 1.8 in 0.4× the sweeps), ``accurate`` 6 warps of 20 sweeps at ω = 1.9 (the same
 #: errors as 30 at ω = 1.8 to 0.01 mm).
@@ -49,10 +52,14 @@ PRESETS: dict[str, dict] = {
              "data_norm": 0.025, "edge_data": 0.3},
     "default": {"levels": 5, "warps": 4, "iterations": 12, "omega": 1.9, "alpha": 0.02,
                 "ct_alpha": 0.005, "model": "quadratic", "finest_level": 0, "density": "local",
-                "median": True, "data_norm": 0.025, "edge_data": 0.3},
+                "median": True, "data_norm": 0.025, "edge_data": 0.3,
+                "density_sigma_mm": 24.0, "ct_alpha_finest": 0.003, "mask_ring": 1,
+                "ring_data": 0.3, "ring_eps": 0.1},
     "accurate": {"levels": 5, "warps": 6, "iterations": 20, "omega": 1.9, "alpha": 0.02,
                  "ct_alpha": 0.005, "model": "quadratic", "finest_level": 0,
-                 "density": "local", "median": True, "data_norm": 0.025, "edge_data": 0.3},
+                 "density": "local", "median": True, "data_norm": 0.025, "edge_data": 0.3,
+                 "density_sigma_mm": 24.0, "ct_alpha_finest": 0.003, "mask_ring": 1,
+                 "ring_data": 0.3, "ring_eps": 0.1},
 }
 
 
@@ -220,7 +227,9 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
 
 #: options a preset may set beyond the pyramid counts, with their values when it does not
 _METHOD_DEFAULTS = {"density": "none", "median": False, "data_norm": 0.0, "omega": 1.8,
-                    "edge_data": 1.0, "ct_alpha": None}
+                    "edge_data": 1.0, "ct_alpha": None, "density_sigma_mm": 12.0,
+                    "ct_alpha_finest": None, "mask_ring": 0, "ring_data": 0.0,
+                    "ring_eps": 0.0}
 
 
 def _resolve(preset: str, **overrides) -> dict:
@@ -255,6 +264,23 @@ def _resolve(preset: str, **overrides) -> dict:
     if not (np.isfinite(opts["edge_data"]) and 0.0 <= opts["edge_data"] <= 1.0):
         raise InputError(f"edge_data must lie in [0, 1], got {opts['edge_data']}")
     opts["edge_data"] = float(opts["edge_data"])
+    if overrides.get("ct_alpha_finest") is None and (
+            opts["ct_alpha_finest"] is None or explicit_alpha
+            or overrides.get("ct_alpha") is not None):
+        opts["ct_alpha_finest"] = opts["ct_alpha"]  # an explicit alpha holds on every level
+    if not (opts["ct_alpha_finest"] > 0 and np.isfinite(opts["ct_alpha_finest"])):
+        raise InputError(f"ct_alpha_finest must be a finite number > 0, got "
+                         f"{opts['ct_alpha_finest']}")
+    opts["mask_ring"] = int(opts["mask_ring"])
+    if opts["mask_ring"] < 0:
+        raise InputError(f"mask_ring must be >= 0, got {opts['mask_ring']}")
+    if not (np.isfinite(opts["ring_data"]) and 0.0 <= opts["ring_data"] <= 1.0):
+        raise InputError(f"ring_data must lie in [0, 1], got {opts['ring_data']}")
+    if not (np.isfinite(opts["ring_eps"]) and opts["ring_eps"] >= 0):
+        raise InputError(f"ring_eps must be a finite number >= 0, got {opts['ring_eps']}")
+    opts["ring_data"], opts["ring_eps"] = float(opts["ring_data"]), float(opts["ring_eps"])
+    if not (np.isfinite(opts["density_sigma_mm"]) and opts["density_sigma_mm"] > 0):
+        raise InputError(f"density_sigma_mm must be > 0, got {opts['density_sigma_mm']}")
     return opts
 
 
@@ -269,7 +295,10 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
              inverse_consistency: bool = False, fixed_landmarks=None, moving_landmarks=None,
              diagnostics: bool = True, progress=None, density: str | None = None,
              median: bool | None = None, data_norm: float | None = None,
-             edge_data: float | None = None, ct_alpha: float | None = None
+             edge_data: float | None = None, ct_alpha: float | None = None,
+             ct_alpha_finest: float | None = None, mask_ring: int | None = None,
+             ring_data: float | None = None, ring_eps: float | None = None,
+             density_sigma_mm: float | None = None
              ) -> RegistrationResult:
     """Deformable registration of two CT volumes by multiresolution variational optical flow.
 
@@ -292,18 +321,18 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         spacing is assumed.
     preset : {"fast", "default", "accurate"}
         Settings in :data:`PRESETS`; any of ``levels, warps, iterations, alpha, ct_alpha,
-        model, finest_level, density, median, data_norm, edge_data`` given explicitly
+        model, finest_level, density, median, data_norm, edge_data, ct_alpha_finest,
+        mask_ring, ring_data, ring_eps, density_sigma_mm`` given explicitly
         overrides the preset. On the registration evaluation set (POPI texture, 3.9 mm, four
         independent motion models with and without density change; README, "Registration")
         they are ordered by accuracy — mean endpoint error over the eight pairs / time per
-        pair (2 threads, medians of 3, shared machine, loaded): ``fast`` 1.72 mm / 1.1–2.3 s
-        (half resolution), ``default`` 0.68 mm / 3.7–7.9 s (0.34–0.50× demons' time on seven
-        pairs of the run, 0.67× on one while tests ran beside it; a second run: 0.39–0.42× on
-        three pairs, 0.51× on the analytic one), ``accurate`` 0.66 mm /
-        6.9–12 s (6 warps per level, 20 sweeps at ω = 1.9; best on the mechanical pairs,
-        0.61 and 0.66 mm against default's 0.69 and 0.77); SimpleITK demons 1.34 mm /
-        8.2–18 s in the same run. Mean error ≤ 0.8× demons' on six of the eight pairs; on
-        the random-field pairs 0.95× and 0.86× (``default``).
+        pair (2 threads, medians of 3, shared machine, loaded): ``fast`` 1.72 mm / 0.8–1.7 s
+        (half resolution), ``default`` 0.64 mm / 2.6–5.1 s (0.38–0.46× demons' time on the
+        eight pairs of the run), ``accurate`` 0.61 mm / 4.1–9.6 s (6 warps per level, 20
+        sweeps at ω = 1.9; best on the mechanical pairs, 0.61 and 0.74 mm against default's
+        0.68 and 0.84); SimpleITK demons 1.34 mm / 6.1–12 s in the same run. Mean error
+        ≤ 0.8× demons' on all eight pairs (``default`` 0.28–0.78×; the random-field pairs
+        0.78× and 0.73×).
     levels : int
         Maximum number of pyramid levels (coarsest at least ``min_size`` voxels per halved
         axis).
@@ -338,8 +367,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     density : {"none", "local"}, optional
         ``"local"`` (every preset): inside the mask, the warped moving image is scaled by the
         smooth local ratio of lung densities (:func:`~voxlung.registration._optical_flow.
-        local_density_ratio`, 12 mm window), so parenchyma that is darker or brighter in the
-        other phase (HU + 1000 ∝ 1/J) still matches; it is ≈ 1 where nothing changed.
+        local_density_ratio`, window ``density_sigma_mm``), so parenchyma that is darker or
+        brighter in the other phase (HU + 1000 ∝ 1/J) still matches; it is ≈ 1 where
+        nothing changed.
     median : bool, optional
         Compartment-wise 3³ median of the flow after every warp (every preset): the outlier
         guard (no voxel jumps tens of mm in the textureless airway lumen), blind to the
@@ -367,6 +397,30 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         (``default``, α = 0.005, ζ = 0.05; mean EPE over the four pairs without density
         change): 0.74 mm without, 0.70 mm with 0.3; 0 (no data at all in the layer) is
         worse on the random-field pair (0.78 → 1.06 mm).
+    ct_alpha_finest : float, optional
+        α on the finest (input) level of CT images (``default`` and ``accurate`` 0.003;
+        ``ct_alpha`` holds on the coarser levels, and an explicit ``alpha`` or ``ct_alpha``
+        on all of them unless this is given too). Measured on the evaluation set with the
+        ring below (``default``, mean EPE): 0.005 → 0.003 took ``random`` 0.665 → 0.629 mm
+        and ``mechanical`` 0.704 → 0.679, and cost ``analytic`` 0.521 → 0.561 mm.
+    mask_ring, ring_data, ring_eps : int, float in [0, 1], float, optional
+        On the finest level of CT images with ``sliding``, the lung compartment is grown by
+        ``mask_ring`` face-neighbour layers (``default``/``accurate`` 1; 0 = off; a user's
+        segmentation misses lung at its edge: 1.6 k of 89 k lung voxels on the evaluation
+        set), with data weight ``ring_data`` (0.3) in the ring, times the robust weight
+        ``ε² / (ρ² + ε²)`` of its current residual ρ with ε = ``ring_eps`` (0.1, 100 HU;
+        0 = off), so the chest wall's texture that does not move with the lung (a rigid
+        wall the lung slides along) stops dragging it. Measured (``default``, mean EPE
+        ``random`` / ``mechanical`` / ``analytic``, mm): no ring 0.738 / 0.625 / 0.591
+        (24 mm density window), ring without data 0.708 / 0.618 / –, ring 0.3 without the
+        robust weight 0.642 / 1.102 / – (the rigid wall drags the lung), with it and α 0.003
+        0.629 / 0.679 / 0.561.
+    density_sigma_mm : float, optional
+        Gaussian σ (mm) of the local density ratio of ``density="local"`` (``default`` and
+        ``accurate`` 24, ``fast`` 12): a narrower window also absorbs misalignment as if it
+        were density change (12 → 24 mm: ``random`` 0.768 → 0.738, ``mechanical``
+        0.691 → 0.625, ``mechanical+density`` 0.77 → 0.71 mm, the others within 0.01 mm;
+        on the coarse 7.8 mm test pair it costs 1.35 → 1.63 mm).
     omega : float in (0, 2), optional
         SOR relaxation factor; default the preset's (``default`` and ``accurate`` 1.9,
         ``fast`` 1.8). With 12 sweeps per warp ω = 1.9 gave the same errors as 30 sweeps
@@ -431,7 +485,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         raise InputError(f"slide_weight must lie in [0, 1], got {slide_weight}")
     opts = _resolve(preset, levels=levels, warps=warps, iterations=iterations, alpha=alpha,
                     model=model, finest_level=finest_level, density=density, median=median,
-                    data_norm=data_norm, omega=omega, edge_data=edge_data, ct_alpha=ct_alpha)
+                    data_norm=data_norm, omega=omega, edge_data=edge_data, ct_alpha=ct_alpha,
+                    ct_alpha_finest=ct_alpha_finest, mask_ring=mask_ring, ring_data=ring_data,
+                    ring_eps=ring_eps, density_sigma_mm=density_sigma_mm)
     if mask is not None:
         if isinstance(mask, tuple) and len(mask) == 2 and isinstance(mask[1], VoxelGrid):
             try:
@@ -470,7 +526,13 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
                      density=opts["density"] if hu_terms else "none",
                      median=opts["median"] and hu_terms,
                      data_norm=opts["data_norm"] if hu_terms else 0.0,
-                     edge_data=opts["edge_data"] if hu_terms else 1.0)
+                     edge_data=opts["edge_data"] if hu_terms else 1.0,
+                     density_sigma_mm=opts["density_sigma_mm"],
+                     finest_shape=g.shape,
+                     finest=({"alpha": opts["ct_alpha_finest"], "mask_ring": opts["mask_ring"],
+                              "ring_data": opts["ring_data"], "ring_eps": opts["ring_eps"]}
+                             if hu_terms and sliding else
+                             {"alpha": opts["ct_alpha_finest"]} if hu_terms else {}))
     u_lat, level_info = coarse_to_fine(F, M, g, labels, solver, levels=opts["levels"],
                                        min_size=min_size, finest_level=opts["finest_level"],
                                        progress=progress)
@@ -489,7 +551,14 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
                                "median": opts["median"] and hu_terms,
                                "data_norm": opts["data_norm"] if hu_terms else 0.0,
                                "edge_data": opts["edge_data"] if hu_terms else 1.0,
-                               "alpha": alpha_used},
+                               "alpha": alpha_used,
+                               "alpha_finest": (opts["ct_alpha_finest"] if hu_terms
+                                                else alpha_used),
+                               "mask_ring": (opts["mask_ring"] if hu_terms and sliding
+                                             else 0),
+                               "ring_data": opts["ring_data"],
+                               "ring_eps": opts["ring_eps"],
+                               "density_sigma_mm": opts["density_sigma_mm"]},
                   "confidence": tau_info, "sliding": sliding, "warnings": []}
     jac = _diag.jacobian_stats(u, g, mask)
     if jac["folding_fraction"] > FOLDING_WARN_FRACTION:
@@ -565,7 +634,17 @@ def _check_flow(u: np.ndarray, where: str) -> None:
             "alpha, a smaller omega, or model='quadratic'")
 
 
-def _solver(F, M, grid, u, labels, **kw):
+def _solver(F, M, grid, u, labels, *, finest_shape=None, finest=None, **kw):
+    """One level of :func:`solve_level`; on the input lattice (``finest_shape``) the
+    ``finest`` settings apply: its own α, and the lung compartment grown by ``mask_ring``
+    voxels with data weight ``ring_data`` in the ring."""
+    if finest and tuple(grid.shape) == tuple(finest_shape):
+        kw["alpha"] = finest.get("alpha", kw["alpha"])
+        if finest.get("mask_ring", 0) > 0 and labels.any():
+            orig = labels > 0
+            labels, ring = dilate_labels(labels, finest["mask_ring"])
+            kw.update(ring=ring, ring_data=finest["ring_data"], ring_eps=finest["ring_eps"],
+                      region=orig)
     u = solve_level(F, M, grid, u, labels, **kw)
     _check_flow(u, f"the flow of pyramid level {grid.shape}")  # before it is warped again
     return u
