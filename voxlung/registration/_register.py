@@ -414,7 +414,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         ``random`` / ``mechanical`` / ``analytic``, mm): no ring 0.738 / 0.625 / 0.591
         (24 mm density window), ring without data 0.708 / 0.618 / –, ring 0.3 without the
         robust weight 0.642 / 1.102 / – (the rigid wall drags the lung), with it and α 0.003
-        0.629 / 0.679 / 0.561.
+        0.629 / 0.679 / 0.561. With an exact (not segmented) mask the ring only adds chest
+        wall to the lung: pass ``mask_ring=0`` (quick phantom, truth mask, landmark error
+        0.437 mm without, 0.505 mm with the ring).
     density_sigma_mm : float, optional
         Gaussian σ (mm) of the local density ratio of ``density="local"`` (``default`` and
         ``accurate`` 24, ``fast`` 12): a narrower window also absorbs misalignment as if it
