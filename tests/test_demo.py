@@ -70,16 +70,13 @@ def test_demo_runs_the_calibrated_cycle(tmp_path, capsys):
     for f in ("registration", "model E0 (homogeneous)", "fused", "model E*", "no motion"):
         assert f in lm, f
     # Since the issue-12 presets (CT smoothness ct_alpha = 0.005, edge_data, zeta 0.025) the
-    # registration alone is ahead of the fused field on this phantom (measured: registration
-    # 0.454 mm, fused 0.491 mm mean landmark error): the fusion's alpha rule, chosen with the
-    # smoother registration of before, now gives the model too much weight here. With the
-    # finest-level ring of the default (the lung grown by one voxel, for a segmented mask
-    # that misses the lung's edge) both are worse here, where the chain passes the
-    # phantom's exact lung mask: registration 0.50 mm, fused 0.59 mm (registration alone on
-    # the quick phantom's phase 0: 0.437 mm without the ring, 0.505 with it). Open for the
-    # fusion and for the ring: the bound keeps the fused field within 25 % of the
-    # registration.
-    assert lm["fused"]["mean"] <= 1.25 * lm["registration"]["mean"], lm
+    # registration alone is ahead of the fused field on this phantom (measured with today's
+    # presets: registration 0.437 mm, fused 0.468 mm mean landmark error): the fusion's alpha
+    # rule, chosen with the smoother registration of before, now gives the model too much
+    # weight here. Open for the fusion: the bound keeps the fused field within 15 % of the
+    # registration. (The chain turns the presets' finest-level ring off for the phantom's
+    # exact mask, chain._mask_terms: with it, 0.50 / 0.59 mm.)
+    assert lm["fused"]["mean"] <= 1.15 * lm["registration"]["mean"], lm
     assert lm["fused"]["mean"] <= 1.5
     assert lm["registration"]["mean"] < lm["no motion"]["mean"] / 4
     E, g = read_image(out / "E_star.nii.gz")

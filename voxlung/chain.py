@@ -258,6 +258,16 @@ def _constraints(scene: Scene, grid: VoxelGrid, lungs, anchors, support, chest_w
     return common
 
 
+def _mask_terms(scene) -> dict:
+    """Registration options that depend on where the lung mask came from: the phantom's own
+    labels are exact by construction, so the presets' one-voxel ring (``mask_ring``, grown
+    to absorb the edge a segmented mask misses) would only add chest wall to the lung there
+    (quick phantom, registration landmark error 0.44 mm without it, 0.51 mm with it);
+    a segmented or user-supplied mask keeps the preset's ring."""
+    exact = scene.volume.source == "phantom" and scene.labels.source == "auto"
+    return {"mask_ring": 0} if exact else {}
+
+
 def registration_noise_mm(spec: ChainSpec, grid: VoxelGrid) -> float:
     """The registration's expected error σ per component (mm) the fusion's discrepancy rule
     uses: ``fusion_noise_mm``, or for "auto" a tenth of the mean voxel size — the sub-voxel
@@ -432,7 +442,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         f"({spec.registration_preset})")
     reg = register(model.ct, model.ct_inhale, mask=lungs, grid=grid,
                    preset=spec.registration_preset, sliding=spec.sliding,
-                   progress=say if progress else None)
+                   progress=say if progress else None, **_mask_terms(scene))
     u_dir = np.asarray(reg.displacement, dtype=np.float64)
     timings["registration"] = time.perf_counter() - t0
     dV = phase_volume_change_ml(u_dir, grid, lungs)
