@@ -51,20 +51,26 @@ def _gaussian_half(arrays, sigma_vox) -> tuple[np.ndarray, ...]:
     errors on the evaluation set did not change (to 0.001 mm on three pairs).
     Measured (:func:`local_density_ratio`, 91 × 73 × 70, the 24 mm window on the 3.9 mm
     lattice, loaded): 0.17 s per call against 0.35 s with the direct filters."""
-    shape = arrays[0].shape
-    st = np.stack(arrays, axis=-1)
+    return tuple(_gaussian_half_one(a, sigma_vox) for a in arrays)
+
+
+def _gaussian_half_one(a: np.ndarray, sigma_vox) -> np.ndarray:
+    """:func:`_gaussian_half` of one array (one at a time: on the full-resolution POPI CT
+    the three arrays stacked with their results held 1.3 GB of temporaries)."""
+    shape = a.shape
+    st = a[..., None]
     pad = [(0, n % 2) for n in shape] + [(0, 0)]
     if any(p[1] for p in pad):
         st = np.pad(st, pad, mode="edge")
     nz, ny, nx = (n // 2 for n in st.shape[:3])
-    c = st.reshape(nz, 2, ny, 2, nx, 2, st.shape[-1]).mean(axis=(1, 3, 5)).astype(st.dtype)
+    c = st.reshape(nz, 2, ny, 2, nx, 2, 1).mean(axis=(1, 3, 5)).astype(a.dtype)
+    del st
     half = np.asarray(sigma_vox, dtype=np.float64) / 2.0
-    for ch in range(c.shape[-1]):
-        c[..., ch] = ndimage.gaussian_filter(c[..., ch], half, mode="nearest")
+    c[..., 0] = ndimage.gaussian_filter(c[..., 0], half, mode="nearest")
     zc, yc, xc = (np.arange(n, dtype=np.float64) / 2.0 - 0.25 for n in shape)
-    out = np.empty(shape + (c.shape[-1],), dtype=st.dtype)
+    out = np.empty(shape + (1,), dtype=a.dtype)
     _k.resample_separable(np.ascontiguousarray(c), zc, yc, xc, out)
-    return tuple(out[..., ch] for ch in range(out.shape[-1]))
+    return out[..., 0]
 
 
 def local_density_ratio(F: np.ndarray, Mw: np.ndarray, valid: np.ndarray, region: np.ndarray,
@@ -82,15 +88,22 @@ def local_density_ratio(F: np.ndarray, Mw: np.ndarray, valid: np.ndarray, region
     sig = sigma_mm / grid.spacing_zyx
     w = (region & (valid > 0) & (F > lo) & (F < hi) & (Mw > lo) & (Mw < hi)).astype(F.dtype)
     if np.all(sig >= HALF_GRID_SIGMA_VOX) and min(F.shape) >= 8:
-        num, den, cnt = _gaussian_half((F * w, Mw * w, w), sig)
+        # one product at a time: each is freed once filtered
+        num = _gaussian_half_one(F * w, sig)
+        den = _gaussian_half_one(Mw * w, sig)
+        cnt = _gaussian_half_one(w, sig)
     else:
         num = ndimage.gaussian_filter(F * w, sig, mode="nearest")
         den = ndimage.gaussian_filter(Mw * w, sig, mode="nearest")
         cnt = ndimage.gaussian_filter(w, sig, mode="nearest")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        c = np.where((cnt > 0.05) & (den > 1e-6), num / den, 1.0)
-    c = np.clip(c, 1.0 / clip, clip)
-    return np.where(region, c, 1.0).astype(F.dtype)
+    ok = (cnt > 0.05) & (den > 1e-6)
+    del cnt
+    c = np.ones(F.shape, dtype=F.dtype)  # in place from here: no full-size temporaries
+    np.divide(num, den, out=c, where=ok)
+    del num, den, ok
+    np.clip(c, 1.0 / clip, clip, out=c)
+    c[~region] = 1.0
+    return c
 
 
 def compartment_edge(labels: np.ndarray) -> np.ndarray:
@@ -193,6 +206,7 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     """
     if model not in ("quadratic", "tv"):
         raise ValueError(f"model must be 'quadratic' or 'tv', got {model!r}")
+    F = np.ascontiguousarray(F)  # (a no-op for the pyramid's levels) flat views below
     dtype = F.dtype
     sx, sy, sz = (float(s) for s in grid.spacing)
     Mw = np.empty_like(F)
@@ -221,7 +235,10 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
         if edge_w is None:
             edge_w = np.ones(F.shape, dtype=dtype)
         edge_w[ring] = dtype.type(ring_data)
-    ring_w = ring if (ring is not None and ring.any() and ring_eps > 0 and not tv) else None
+    # the ring's flat indices: its robust weight reads only those voxels (no full-size
+    # residual temporary: 0.15 GB on the full-resolution POPI CT)
+    ring_w = (np.flatnonzero(ring) if (ring is not None and ring.any() and ring_eps > 0
+                                       and not tv) else None)
     e2 = dtype.type(ring_eps * ring_eps)
     threads = numba.get_num_threads()
     if F.size < PARALLEL_MIN_VOXELS:
@@ -239,14 +256,19 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
             _k.data_terms(F, Mw, valid, u, sx, sy, sz, g, b)
             if not tv:
                 np.copyto(wd, valid, casting="unsafe")
-                if data_norm > 0:
+                if data_norm > 0:  # wd *= ζ² / (|∇M|² + ζ²), one temporary
                     z2 = dtype.type(data_norm * data_norm)
-                    wd *= z2 / (np.einsum("...i,...i->...", g, g) + z2)
+                    t = np.einsum("...i,...i->...", g, g)
+                    t += z2
+                    np.divide(z2, t, out=t)
+                    wd *= t
+                    del t
                 if edge_w is not None:
                     wd *= edge_w
                 if ring_w is not None:
-                    rr = (Mw - F)[ring_w]
-                    wd[ring_w] *= e2 / (rr * rr + e2)
+                    rr = Mw.reshape(-1)[ring_w] - F.reshape(-1)[ring_w]
+                    wdf = wd.reshape(-1)
+                    wdf[ring_w] *= e2 / (rr * rr + e2)
                 _k.sor_flow(u, g, b, wd, labels, diff, False, ax, ay, az, slide, omega,
                             iterations)
             else:
