@@ -48,10 +48,11 @@ Sections:
 ``targets``
     Issue 8's targets, each with the measured value, the limit and met/missed.
 
-GMG variants are named ``mg_options`` (default: ``box`` and ``topology``
-coarsening, and ``compact``: topology coarsening with the whole system stored over the
-active nodes and float32 Galerkin matrices — the variant issue 8's memory target is met
-with); e.g. the Galerkin-vs-rediscretised comparison of the multigrid
+GMG variants are named ``mg_options`` (default: ``default``, no options — what a user
+gets: ``coarsening="auto"``, the box hierarchy on a cube, the topology one on lungs —
+``box`` and ``topology`` coarsening, and ``compact``: topology coarsening with the whole
+system stored over the active nodes and float32 Galerkin matrices — the variant issue 8's
+memory target is met with); e.g. the Galerkin-vs-rediscretised comparison of the multigrid
 docstring is ``--variant redisc='{"coarse": "rediscretise"}' --variant
 galerkin='{"coarse": "galerkin"}'``.
 
@@ -97,7 +98,8 @@ from benchmarks.naive_hex8 import naive_apply  # noqa: E402
 
 #: Named multigrid variants (``mg_options`` of ``GeometricMultigrid``); a variant
 #: whose options this voxlung does not accept is recorded as unsupported.
-DEFAULT_VARIANTS = {"box": {"coarsening": "box"}, "topology": {"coarsening": "topology"},
+DEFAULT_VARIANTS = {"default": {}, "box": {"coarsening": "box"},
+                    "topology": {"coarsening": "topology"},
                     "compact": {"storage": "compact", "coarse_dtype": "float32"}}
 
 CASES = "benchmarks._solver_cases"
@@ -878,7 +880,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sections", nargs="*", help="subset of sections to run")
     ap.add_argument("--variant", action="append", metavar="NAME=JSON",
                     help='GMG variant, e.g. topology=\'{"coarsening": "topology"}\' '
-                         "(repeatable; default: box and topology)")
+                         "(repeatable; default: default, box, topology and compact)")
     a = ap.parse_args(argv)
     variants = dict(_parse_variant(v) for v in a.variant) if a.variant else None
     run_benchmark(a.json, quick=a.quick, sizes=a.sizes, pyamg_max=a.pyamg_max,

@@ -30,7 +30,7 @@ import numba as nb
 import numpy as np
 
 __all__ = ["BOX_GROUPS", "box_pattern", "hex8_apply", "hex8_apply_w", "hex8_apply_ref",
-           "hex8_diagonal", "hex8_diagonal_ref", "node_blocks_add", "node_blocks_add_ref",
+           "hex8_apply_sub_w", "hex8_apply_sub_w_ref", "hex8_diagonal", "hex8_diagonal_ref", "node_blocks_add", "node_blocks_add_ref",
            "node_blocks_add_w"]
 
 
@@ -225,14 +225,15 @@ def _generic_element(u, k, j, i, e, stride, m, rows, cols, vals, loc, res, out):
 
 
 @nb.njit(cache=True, fastmath=True)
-def _apply_layer(u, E, k, K, box, rows, cols, vals, out):
-    # one element layer k of A u (box elements unrolled, any other element matrix generic)
+def _apply_layer(u, E, k, K, box, rows, cols, vals, scale, out):
+    # one element layer k of scale · A u added to out (box elements unrolled, any other
+    # element matrix generic)
     ny, nx = E.shape[1], E.shape[2]
     loc = np.empty(24)
     res = np.empty(24)
     for j in range(ny):
         for i in range(nx):
-            e = E[k, j, i]
+            e = scale * E[k, j, i]
             if e == 0.0:
                 continue
             if box:
@@ -271,7 +272,7 @@ def hex8_apply(u, E, rows, cols, vals, out):
     for parity in range(2):
         nlayers = (nz - parity + 1) // 2
         for kk in nb.prange(nlayers):
-            _apply_layer(u, E, 2 * kk + parity, K, box, rows, cols, vals, out)
+            _apply_layer(u, E, 2 * kk + parity, K, box, rows, cols, vals, 1.0, out)
     return out
 
 
@@ -285,7 +286,7 @@ def hex8_apply_w(u, E, rows, cols, vals, w, out):
     for parity in range(2):
         nlayers = (nz - parity + 1) // 2
         for kk in nb.prange(nlayers):
-            _apply_layer(u, E, 2 * kk + parity, K, box, rows, cols, vals, out)
+            _apply_layer(u, E, 2 * kk + parity, K, box, rows, cols, vals, 1.0, out)
     for k in nb.prange(nz + 1):
         for j in range(ny + 1):
             for i in range(nx + 1):
@@ -293,6 +294,34 @@ def hex8_apply_w(u, E, rows, cols, vals, w, out):
                     if w[k, j, i, c] == 0:
                         out[k, j, i, c] = 0.0
     return out
+
+
+@nb.njit(cache=True, parallel=True, fastmath=True)
+def hex8_apply_sub_w(u, E, rows, cols, vals, w, out):
+    """``out = W (out − A u)`` in place: the residual update ``r −= W A u`` with no vector
+    for ``A u`` (:func:`hex8_apply_w`'s element loop, scattering ``−E_e``).
+
+    Equals ``out − hex8_apply_w(u, …)`` wherever ``w`` is 1 and sets the entries where
+    ``w`` is 0 to zero: the same thing for a residual that is already zero there (every
+    residual of the multigrid smoother and V-cycle)."""
+    nz, ny, nx = E.shape
+    K, box = _box_dense(rows, cols, vals)
+    for parity in range(2):
+        nlayers = (nz - parity + 1) // 2
+        for kk in nb.prange(nlayers):
+            _apply_layer(u, E, 2 * kk + parity, K, box, rows, cols, vals, -1.0, out)
+    for k in nb.prange(nz + 1):
+        for j in range(ny + 1):
+            for i in range(nx + 1):
+                for c in range(3):
+                    if w[k, j, i, c] == 0:
+                        out[k, j, i, c] = 0.0
+    return out
+
+
+def hex8_apply_sub_w_ref(u, E, K, w, out):
+    """NumPy twin of :func:`hex8_apply_sub_w` (a new array): ``W (out − A u)``."""
+    return w * (out - hex8_apply_ref(u, E, K))
 
 
 def _corner_slices(a: int, shape):

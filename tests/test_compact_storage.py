@@ -193,8 +193,10 @@ def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng)
         Ac, Ab = c.assemble()[0], b.assemble()[0]
         a_max = abs(Ab).max()  # the diagonal blocks are symmetric to rounding only
         assert abs(Ac - Ac.T).max() <= 1e-13 * a_max and abs(Ac - Ab).max() <= 1e-13 * a_max
-    for Lc, Lb in zip(mgc.levels, mgb.levels, strict=True):
-        assert Lc.t is None and Lb.t is not None  # no vector for A d in the compact smoother
+    for i, (Lc, Lb) in enumerate(zip(mgc.levels, mgb.levels, strict=True)):
+        # no vector for A d in the compact smoother; in the box one only on the matrix-free
+        # finest level (its full-storage Galerkin levels keep one)
+        assert Lc.t is None and (Lb.t is None) == (i == 0)
         assert Lc.transfer._r is None and Lb.transfer._r is not None
         assert Lc.transfer._rowmap.size == 0  # the identity row map is not stored
         nf = Lc.transfer.wf.shape[0]

@@ -46,6 +46,41 @@ def test_hex8_apply_matches_numpy_twin(rng, nu, integration):
         1e-12 * np.max(np.abs(ref)))
 
 
+@pytest.mark.parametrize("generic", [False, True])
+def test_hex8_apply_sub_matches_numpy_twin(rng, generic):
+    """``out = W (out − A u)`` in place, box-unrolled and generic element paths."""
+    E, u, free, spacing = _random_problem(rng)
+    K = _non_box_matrix(rng) if generic else reference_stiffness(spacing, 0.3)
+    rows, cols, vals = modal_stiffness(K)
+    r0 = rng.standard_normal(u.shape)
+    out = r0.copy()
+    k_hex8.hex8_apply_sub_w(u, E, rows, cols, vals, free, out)
+    ref = k_hex8.hex8_apply_sub_w_ref(u, E, K, free, r0)
+    assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
+    assert np.all(out[free == 0] == 0.0)
+
+
+@pytest.mark.parametrize("springs", ["none", "axis", "normal"])
+def test_operator_apply_sub_is_the_masked_residual_update(rng, springs):
+    """The box operator's in-place residual update equals ``r − apply_masked(x)`` for a
+    residual and a vector in the free subspace, with diagonal or block springs too."""
+    E, _, free, spacing = _random_problem(rng)
+    nshape = free.shape
+    kw = {}
+    if springs == "axis":
+        kw["springs"] = rng.uniform(0.1, 1.0, nshape)
+    elif springs == "normal":
+        nodes = np.unique(rng.integers(0, int(np.prod(nshape[:-1])), 40))
+        a = rng.standard_normal((nodes.size, 3, 3))
+        kw["spring_blocks"] = (nodes, np.einsum("mab,mcb->mac", a, a))
+    op = ElasticityOperator(E, spacing, 0.3, fixed=free == 0, **kw)
+    x = rng.standard_normal(nshape) * op.free
+    r = rng.standard_normal(nshape) * op.free
+    want = r - op.apply_masked(x, np.empty(nshape))
+    got = op.apply_sub(x, r.copy())
+    assert np.max(np.abs(got - want)) <= 1e-12 * np.max(np.abs(want))
+
+
 def _non_box_matrix(rng):
     """A symmetric 24 × 24 element matrix with modal entries outside the box pattern."""
     A = rng.standard_normal((24, 24))
@@ -262,12 +297,15 @@ def test_fused_smoother_and_thread_fallback_change_nothing(rng, monkeypatch, coa
     from voxlung.mechanics.cases import random_modulus_cube
 
     op, _, _ = random_modulus_cube(10).system()
-    mg = mgm.GeometricMultigrid(op, coarsening=coarsening, coarse_nodes=50)
     r = rng.standard_normal(op.shape) * op.free
     out = {}
     for fused, thr in ((False, 0), (True, 0), (True, 1 << 30)):
         monkeypatch.setattr(mgm, "_FUSED", fused)
         monkeypatch.setattr(opm, "PARALLEL_MIN_DOFS", thr)
+        # a fresh hierarchy each time: the NumPy path gives in-place levels a product vector
+        mg = mgm.GeometricMultigrid(op, coarsening=coarsening, coarse_nodes=50)
+        if fused and coarsening == "box":  # box levels update their residuals in place
+            assert all(L.t is None for L in mg.levels)
         out[fused, thr] = mg(r)
     ref = out[False, 0]
     for z in out.values():

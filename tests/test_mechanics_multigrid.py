@@ -88,3 +88,24 @@ def test_update_refuses_another_shape_or_non_finite_moduli(rng):
     E[1, 1, 1] = 0.0
     with pytest.raises(InputError, match="active voxels"):
         mg.update(op.with_E(E))
+
+
+def test_auto_coarsening_builds_the_box_hierarchy_only_for_a_mask_that_fills_its_lattice():
+    """``coarsening="auto"`` (the default): a cube specimen gets the plain lattice hierarchy
+    (nothing to keep apart, no cut cell), a mask with a hole or a gap the topology one;
+    an explicit ``coarse`` or compact storage keeps topology. Both solve the cube alike."""
+    op, b, _ = random_modulus_cube(12).system()
+    assert GeometricMultigrid(op).coarsening == "box"
+    assert GeometricMultigrid(op).coarsening_requested == "auto"
+    assert GeometricMultigrid(op, coarse="galerkin").coarsening == "topology"
+    assert GeometricMultigrid(op, storage="compact").coarsening == "topology"
+    holed = op.with_E(np.where(np.arange(op.E.size).reshape(op.E.shape) == 100, 0.0, op.E))
+    assert GeometricMultigrid(holed).coarsening == "topology"
+    with pytest.raises(ValueError, match="coarsening"):
+        GeometricMultigrid(op, coarsening="lattice")
+    x_auto, i_auto = solve_operator(op, b, method="gmg", rtol=1e-10)
+    x_top, i_top = solve_operator(op, b, method="gmg", rtol=1e-10,
+                                  mg_options={"coarsening": "topology"})
+    assert i_auto.converged and i_top.converged
+    assert np.linalg.norm(x_auto - x_top) <= 1e-8 * np.linalg.norm(x_top)
+    assert i_auto.iterations <= i_top.iterations + 2

@@ -2,9 +2,10 @@
 
 Level 0 is the fine :class:`~voxlung.mechanics.operator.ElasticityOperator` (matrix-free).
 Each coarser level halves the lattice per axis (2× coarsening, trilinear prolongation
-``P``, restriction ``Pᵀ``). Two constructions of the coarse spaces (``coarsening=``):
+``P``, restriction ``Pᵀ``). Two constructions of the coarse spaces (``coarsening=``), and
+the default's choice between them:
 
-``"topology"`` (default) — composite, connectivity-preserving coarsening
+``"topology"`` (default on a mask that does not fill its lattice) — composite coarsening
     The children of a coarse cell that are connected through shared nodes form one coarse
     element; a coarse node gets one *copy* per connected piece of the fine voxels in its
     support (the 8 cells around it), so a coarse basis function never spans two pieces of
@@ -17,6 +18,12 @@ Each coarser level halves the lattice per axis (2× coarsening, trilinear prolon
     product; a coarse DOF is removed only when no free fine DOF feeds it. ``"rediscretise"``
     — hex8 on the coarse pieces with the sum of the children's moduli / 8 (cheap, no
     assembly; Dirichlet as in ``"box"``). See :mod:`voxlung.kernels.agglomerate`.
+``"auto"`` (default) — ``"box"`` for a mask that fills its whole lattice, else ``"topology"``
+    A cube specimen has no piece to keep apart and no cut coarse cell: the composite
+    coarsening would build the plain lattice anyway, and its exact Galerkin levels buy at
+    most one CG iteration there for ~25 stored 3 × 3 blocks per coarse node. So the default
+    builds the box hierarchy with rediscretised levels down to ≤ 600 nodes on it
+    (:meth:`GeometricMultigrid.auto_coarsening`; measured below and in the README).
 ``"box"`` — the plain lattice hierarchy (the scheme before, kept for comparison)
     Coarse voxels are the 2 × 2 × 2 boxes of the bounding box, whatever the mask inside:
     they bridge thin gaps. ``coarse="rediscretise"`` (its default): hex8 on voxels of twice
@@ -187,8 +194,8 @@ from voxlung.mechanics.operator import ElasticityOperator
 
 __all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS"]
 
-#: Coarse-space constructions (see the module docstring).
-COARSENINGS = ("box", "topology")
+#: Coarse-space constructions (see the module docstring); ``"auto"`` picks one of them.
+COARSENINGS = ("auto", "box", "topology")
 
 #: Fused numba vector updates in the smoother (False: the NumPy reference path).
 _FUSED = True
@@ -196,7 +203,8 @@ _FUSED = True
 #: Relative diagonal shift of a factorised Galerkin coarsest level (see ``_setup_coarsest``).
 _COARSE_SHIFT = 1e-9
 
-#: Default ``coarse_nodes`` of the topology hierarchy with Galerkin levels, and of the others.
+#: Default ``coarse_nodes`` of the topology hierarchy with Galerkin levels (and of the box
+#: hierarchy ``coarsening="auto"`` builds on a full lattice), and of the others.
 COARSE_NODES_GALERKIN = 600
 COARSE_NODES_REDISCRETISED = 3000
 
@@ -582,10 +590,12 @@ class GeometricMultigrid:
     ----------
     op : ElasticityOperator
         Fine operator (kernel units).
-    coarsening : {"topology", "box"}
-        ``"topology"`` (default): composite coarse spaces that never tie together voxels
-        the mask does not connect; ``"box"``: the plain 2× lattice hierarchy (the scheme
-        before; kept for comparison). See the module docstring.
+    coarsening : {"auto", "topology", "box"}
+        ``"topology"``: composite coarse spaces that never tie together voxels the mask
+        does not connect; ``"box"``: the plain 2× lattice hierarchy (the scheme before;
+        kept for comparison). See the module docstring. ``"auto"`` (default): ``"box"``
+        for a mask that fills its lattice (a cube specimen), else ``"topology"``
+        (:meth:`auto_coarsening`); ``self.coarsening`` is the one built.
     coarse : {"galerkin", "rediscretise"}, optional
         Coarse operators. Default ``"galerkin"`` with ``"topology"`` (every coarse level the
         exact assembled ``Pᵀ A P``) and ``"rediscretise"`` with ``"box"`` (where
@@ -636,7 +646,7 @@ class GeometricMultigrid:
         slower — hence not the default.
     """
 
-    def __init__(self, op: ElasticityOperator, *, coarsening: str = "topology",
+    def __init__(self, op: ElasticityOperator, *, coarsening: str = "auto",
                  coarse: str | None = None, degree: int = 7, smooth_ratio: float = 60.0,
                  coarse_nodes: int | None = None, max_levels: int = 12,
                  coarse_degree: int | None = None, storage: str = "box",
@@ -652,6 +662,9 @@ class GeometricMultigrid:
             raise InputError("smoother_dtype must be 'float64' or 'float32', got "
                              f"{smoother_dtype!r}")
         self.smoother_dtype = np.dtype(smoother_dtype)
+        self.coarsening_requested = coarsening
+        if coarsening == "auto":
+            coarsening = self.auto_coarsening(op, storage=storage, coarse=coarse)
         self._outer = None  # the box operator whose vectors apply() gathers / scatters
         if storage == "compact" and op.storage == "box":
             self._outer = op
@@ -671,9 +684,12 @@ class GeometricMultigrid:
             coarse = "galerkin" if coarsening == "topology" else "rediscretise"
         if coarse not in ("galerkin", "rediscretise"):
             raise ValueError(f"coarse must be 'galerkin' or 'rediscretise', got {coarse!r}")
-        if coarse_nodes is None:  # exact Galerkin levels coarsen further for free
-            coarse_nodes = (COARSE_NODES_GALERKIN if coarsening == "topology"
-                            and coarse == "galerkin" else COARSE_NODES_REDISCRETISED)
+        if coarse_nodes is None:  # exact Galerkin levels (or a full lattice) coarsen further
+            coarse_nodes = (COARSE_NODES_GALERKIN if (coarsening == "topology"
+                                                      and coarse == "galerkin")
+                            or (self.coarsening_requested == "auto" and coarsening == "box")
+                            else
+                            COARSE_NODES_REDISCRETISED)
         self.coarse_nodes = int(coarse_nodes)
         self.coarsening = coarsening
         self.coarse = coarse
@@ -694,6 +710,25 @@ class GeometricMultigrid:
             self._rc = np.empty(op.shape)
             self._xc = np.empty(op.shape)
         _release_free_heap()
+
+    @staticmethod
+    def auto_coarsening(op, *, storage: str = "box", coarse: str | None = None) -> str:
+        """The hierarchy ``coarsening="auto"`` builds for ``op``: ``"box"`` when the mask fills
+        its whole lattice (every voxel active; box storage; ``coarse`` not given), else
+        ``"topology"``.
+
+        A mask that fills its box has no piece to keep apart and no cut coarse cell, so the
+        composite coarsening would build the plain lattice hierarchy anyway, and the exact
+        Galerkin levels buy at most one CG iteration there while storing ~25 3 × 3 blocks
+        per coarse node. Measured on the random-modulus cubes (rtol 1e-8, 2-core machine,
+        see the README's solver section): box 13 / 12 iterations at 32³ / 48³ against
+        topology's 12 / 11, with a shorter CG phase (0.67 × / 0.80 ×) and about half the
+        memory. On anything else (lungs, phantoms, two blocks) ``"topology"``.
+        """
+        if storage != "box" or coarse is not None or getattr(op, "storage", "box") != "box":
+            return "topology"
+        E = np.asarray(op.E)
+        return "box" if E.size and bool(np.all(E > 0)) else "topology"
 
     @staticmethod
     def _box_hierarchy(op, coarse, coarse_nodes, max_levels):

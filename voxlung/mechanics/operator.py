@@ -218,6 +218,36 @@ class ElasticityOperator:
 
     __call__ = apply
 
+    @property
+    def in_place_residual(self) -> bool:
+        """True: :meth:`apply_sub` updates a residual in place (the multigrid smoother then
+        keeps no vector for ``A d`` on this level: one nodal vector less per box level)."""
+        return True
+
+    def apply_sub(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out = W (out − (K + S) x)`` in place, for ``x`` in the free subspace: the
+        residual update ``r −= A d`` with no vector for ``A d``. Equals
+        ``out − apply_masked(x)`` (to rounding) for an ``out`` that is zero on the removed
+        DOFs, as every residual of CG and the multigrid is; the removed DOFs come out 0."""
+        rows, cols, vals = self._modal
+        if out.size < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
+            threads = numba.get_num_threads()
+            numba.set_num_threads(1)
+            try:
+                _k.hex8_apply_sub_w(x, self.E, rows, cols, vals, self.free, out)
+            finally:
+                numba.set_num_threads(threads)
+        else:
+            _k.hex8_apply_sub_w(x, self.E, rows, cols, vals, self.free, out)
+        if self.springs is not None or self.spring_blocks is not None:
+            s = (self.springs.reshape(-1, 3) if self.springs is not None
+                 else np.zeros((0, 3)))
+            nodes, blocks = self.spring_blocks if self.spring_blocks is not None else (
+                np.zeros(0, np.int64), np.zeros((0, 3, 3)))
+            _ag.springs_sub_w(s, x.reshape(-1, 3), self.free.reshape(-1, 3), nodes, blocks,
+                              out.reshape(-1, 3))
+        return out
+
     def diagonal(self) -> np.ndarray:
         """Diagonal of the constrained operator (0 on removed DOFs), nodal shape."""
         if self._diag is None:
