@@ -30,8 +30,8 @@ import numba as nb
 import numpy as np
 
 __all__ = ["BOX_GROUPS", "box_pattern", "hex8_apply", "hex8_apply_w", "hex8_apply_ref",
-           "hex8_apply_sub_w", "hex8_apply_sub_w_ref", "hex8_diagonal", "hex8_diagonal_ref", "node_blocks_add", "node_blocks_add_ref",
-           "node_blocks_add_w"]
+           "hex8_apply_sub_w", "hex8_apply_sub_w_ref", "hex8_diagonal", "hex8_diagonal_ref",
+           "node_blocks_add", "node_blocks_add_ref", "node_blocks_add_w"]
 
 
 @nb.njit(cache=True, inline="always")

@@ -720,10 +720,11 @@ class GeometricMultigrid:
         A mask that fills its box has no piece to keep apart and no cut coarse cell, so the
         composite coarsening would build the plain lattice hierarchy anyway, and the exact
         Galerkin levels buy at most one CG iteration there while storing ~25 3 × 3 blocks
-        per coarse node. Measured on the random-modulus cubes (rtol 1e-8, 2-core machine,
-        see the README's solver section): box 13 / 12 iterations at 32³ / 48³ against
-        topology's 12 / 11, with a shorter CG phase (0.67 × / 0.80 ×) and about half the
-        memory. On anything else (lungs, phantoms, two blocks) ``"topology"``.
+        per coarse node. Measured on the random-modulus cubes 32³ … 128³ (solver benchmark,
+        rtol 1e-8, quiet 2-core machine, medians of 3, child-process peak RSS; README's
+        solver section): box 12–13 iterations against topology's 11–12, 0.55–0.80 × its
+        total time and 83–113 against 218–275 B/DOF. On anything else (lungs, phantoms,
+        two blocks) ``"topology"``.
         """
         if storage != "box" or coarse is not None or getattr(op, "storage", "box") != "box":
             return "topology"
