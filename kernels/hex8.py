@@ -276,6 +276,16 @@ def hex8_apply(u, E, rows, cols, vals, out):
     return out
 
 
+@nb.njit(cache=True, fastmath=True)
+def _zero_unset_layer(w, out, k):
+    # out[k, ...] = 0 where the 0/1 DOF mask w is 0 (one node layer)
+    for j in range(out.shape[1]):
+        for i in range(out.shape[2]):
+            for c in range(3):
+                if w[k, j, i, c] == 0:
+                    out[k, j, i, c] = 0.0
+
+
 @nb.njit(cache=True, parallel=True, fastmath=True)
 def hex8_apply_w(u, E, rows, cols, vals, w, out):
     """``out = W (A u)``: :func:`hex8_apply` with the 0/1 DOF mask ``w`` (uint8, shape of
@@ -288,11 +298,7 @@ def hex8_apply_w(u, E, rows, cols, vals, w, out):
         for kk in nb.prange(nlayers):
             _apply_layer(u, E, 2 * kk + parity, K, box, rows, cols, vals, 1.0, out)
     for k in nb.prange(nz + 1):
-        for j in range(ny + 1):
-            for i in range(nx + 1):
-                for c in range(3):
-                    if w[k, j, i, c] == 0:
-                        out[k, j, i, c] = 0.0
+        _zero_unset_layer(w, out, k)
     return out
 
 
@@ -311,11 +317,7 @@ def hex8_apply_sub_w(u, E, rows, cols, vals, w, out):
         for kk in nb.prange(nlayers):
             _apply_layer(u, E, 2 * kk + parity, K, box, rows, cols, vals, -1.0, out)
     for k in nb.prange(nz + 1):
-        for j in range(ny + 1):
-            for i in range(nx + 1):
-                for c in range(3):
-                    if w[k, j, i, c] == 0:
-                        out[k, j, i, c] = 0.0
+        _zero_unset_layer(w, out, k)
     return out
 
 
