@@ -97,6 +97,21 @@ def update_gmg(mg, op, mg_options: dict | None):
                 else "rebuild (GeometricMultigrid has no update())")
 
 
+def solve_lazy(preconditioner, op_built, op, b, *, fresh_iterations: int, rtol: float,
+               maxiter: int = 500, x0=None):
+    """PCG on ``op`` with ``preconditioner`` (built for ``op_built``, an earlier E) kept by
+    ``LinearSolver.update(op, refresh="lazy")``, whose yardstick is ``fresh_iterations``
+    (a solve with the fresh preconditioner). ``(x, info, info.lazy)``; never raises on
+    non-convergence."""
+    from voxlung.mechanics.solvers import LinearSolver
+
+    solver = LinearSolver(op_built, "gmg", preconditioner=preconditioner)
+    solver.fresh_iterations = int(fresh_iterations)  # the count measured with it
+    solver.update(op, refresh="lazy")
+    x, info = solver.solve(b, x0=x0, rtol=rtol, maxiter=maxiter, raise_on_failure=False)
+    return x, info, info.lazy
+
+
 def solve(op, b, *, preconditioner, rtol: float, maxiter: int = 500, x0=None):
     """PCG with a built GMG preconditioner; never raises on non-convergence."""
     return solve_operator(op, b, method="gmg", rtol=rtol, maxiter=maxiter, x0=x0,

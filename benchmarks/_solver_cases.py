@@ -339,9 +339,12 @@ def sequence_case(inputs: dict, *, E2, gravity_inputs: dict, mg_options: dict | 
        reusing the forward preconditioner; no warm start.
     3. *second load pattern*: gravity (density × g) as a second right-hand side on
        the same operator and preconditioner (its discretisation is timed too).
-    4. *E changed*: a new declaration with ``E2``; the GMG is updated
-       (``GeometricMultigrid.update``) or rebuilt, and CG starts from the cold
-       solution (warm start).
+    4. *E changed*: a new declaration with ``E2``, CG warm-started from the cold solution,
+       two ways on the same new system: ``second_lazy`` keeps the preconditioner
+       (``LinearSolver.update(refresh="lazy")``: refreshed only if CG needs more than
+       ``max(2 n₀, n₀ + 10)`` iterations with it, ``n₀`` the second pattern's count), then
+       ``second`` updates the GMG (``GeometricMultigrid.update``) or rebuilds it. Both
+       totals count the new system's discretisation.
     """
     t0 = time.perf_counter()
     p1 = _mech.make_problem(inputs)
@@ -364,6 +367,9 @@ def sequence_case(inputs: dict, *, E2, gravity_inputs: dict, mg_options: dict | 
     p2 = _mech.make_problem({**inputs, "E": E2})
     op2, b2, _ = _mech.discretise(p2)
     t7 = time.perf_counter()
+    _, il, lazy = _mech.solve_lazy(mg, op, op2, b2, fresh_iterations=ig.iterations,
+                                   rtol=rtol, maxiter=maxiter, x0=x1)
+    t7b = time.perf_counter()
     mg2, how = _mech.update_gmg(mg, op2, mg_options)
     t8 = time.perf_counter()
     _, i2 = _mech.solve(op2, b2, preconditioner=mg2, rtol=rtol, maxiter=maxiter, x0=x1)
@@ -372,11 +378,15 @@ def sequence_case(inputs: dict, *, E2, gravity_inputs: dict, mg_options: dict | 
                        "cold_setup_s": t2 - t1, "cold_solve_s": t3 - t2,
                        "adjoint_s": t4 - t3, "pattern2_s": t6 - t4,
                        "pattern2_discretise_s": t5 - t4, "pattern2_solve_s": t6 - t5,
-                       "second_s": t9 - t6, "second_discretise_s": t7 - t6,
-                       "second_update_s": t8 - t7, "second_solve_s": t9 - t8},
+                       "second_s": (t7 - t6) + (t9 - t8 + t8 - t7b),
+                       "second_discretise_s": t7 - t6,
+                       "second_update_s": t8 - t7b, "second_solve_s": t9 - t8,
+                       "second_lazy_s": t7b - t6, "second_lazy_solve_s": t7b - t7},
             "convergence": _conv(i1),
             "sub_convergence": {"cold": _conv(i1), "adjoint": _conv(ia),
-                                "pattern2": _conv(ig), "second": _conv(i2)},
+                                "pattern2": _conv(ig), "second": _conv(i2),
+                                "second_lazy": _conv(il)},
+            "second_lazy": lazy,
             "preconditioner_refresh": how, "dofs": op.n_free}
 
 

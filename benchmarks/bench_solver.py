@@ -420,13 +420,19 @@ def section_repeated(cfg: _Config, case: str, inputs: dict, density, *,
             continue
         ph = t.phase_medians()
         subs = {k: convergence([{"convergence": r["sub_convergence"][k]} for r in t.results])
-                for k in ("cold", "adjoint", "pattern2", "second")}
+                for k in ("cold", "adjoint", "pattern2", "second", "second_lazy")}
         ok = {k: v["converged"] for k, v in subs.items()}
         row = {"supported": True, "dofs": t.result["dofs"], "timing": t.as_dict(),
                "convergence": subs, "preconditioner_refresh": t.result["preconditioner_refresh"],
                "second_over_first": ratio(ph["second_s"], ph["cold_s"],
                                           num_converged=ok["second"], den_converged=ok["cold"],
                                           what="solve after E change (total) / cold solve"),
+               "second_lazy_over_first": ratio(
+                   ph["second_lazy_s"], ph["cold_s"], num_converged=ok["second_lazy"],
+                   den_converged=ok["cold"],
+                   what="solve after E change, preconditioner kept (refresh='lazy'; "
+                        "total) / cold solve"),
+               "second_lazy": t.result.get("second_lazy"),
                "adjoint_over_cold": ratio(ph["adjoint_s"], ph["cold_s"],
                                           num_converged=ok["adjoint"], den_converged=ok["cold"],
                                           what="adjoint solve / cold solve"),
@@ -441,7 +447,8 @@ def section_repeated(cfg: _Config, case: str, inputs: dict, density, *,
         out["variants"][name] = row
         _log(f"{case} repeated [{name}]: cold {ph['cold_s']:.2f} s, adjoint "
              f"{ph['adjoint_s']:.2f} s, pattern2 {ph['pattern2_s']:.2f} s, second "
-             f"{ph['second_s']:.2f} s ({row['preconditioner_refresh']})")
+             f"{ph['second_s']:.2f} s ({row['preconditioner_refresh']}), second kept "
+             f"{ph['second_lazy_s']:.2f} s ({subs['second_lazy'].get('iterations')} it)")
     # the inverse's own inner loop (default GMG): forward and adjoint solves of L-BFGS
     # evaluations, warm-started, on one lazily refreshed preconditioner, against a cold solve
     try:
@@ -593,7 +600,12 @@ def compute_targets(results: dict) -> list[dict]:
     for name, r in (variants.items() if variants else [(None, {})]):
         for tid, key, lim, desc in (
                 ("second_solve_after_E_change", "second_over_first", 0.6,
-                 "solve after a random ±30 % E change / first solve (total times)"),
+                 "solve after a random ±30 % E change / first solve (total times), "
+                 "preconditioner refreshed (update)"),
+                ("second_solve_after_E_change_lazy", "second_lazy_over_first", 0.6,
+                 "the same with the preconditioner kept (LinearSolver.update("
+                 "refresh='lazy'), refreshed only if CG needs more than max(2 n0, n0 + 10) "
+                 "iterations)"),
                 ("adjoint_solve", "adjoint_over_cold", 0.5, "adjoint solve / cold solve")):
             rr = (r or {}).get(key) or {}
             rows.append(target_row(tid, measured=rr.get("value"), limit=lim, unit="x",

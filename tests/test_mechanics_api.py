@@ -268,6 +268,52 @@ def test_solver_update_follows_a_new_modulus(method):
         solver.update(other)
 
 
+def test_lazy_update_keeps_the_preconditioner_until_it_goes_stale():
+    """``refresh="lazy"``: after a ±30 % per-voxel change of E the kept multigrid converges
+    within the limit (no refresh, the fresh solver's answer to rtol); after a change of E's
+    pattern (a 1000 × stiffer half, a 1000:1 checkerboard) it reaches the limit
+    ``max(2 n₀, n₀ + 10)``, is refreshed, and CG finishes from there with the right answer.
+    Unknown ``refresh`` values and another lattice are named errors."""
+    rng = np.random.default_rng(3)
+    shape = (12, 12, 16)
+    opts = {"coarse_nodes": 60}
+    s = _block(shape, (1.0, 1.0, 1.0), pressure=Pressure(5.0, "+z")).discretise()
+    solver = s.solver("gmg", opts)
+    first = s.solve(solver=solver, rtol=1e-10)
+    n0 = first.info.iterations
+    assert len(first.info.levels) >= 3 and first.info.lazy is None
+
+    def fresh(sys_):
+        return sys_.solve(method="gmg", options=opts, rtol=1e-10).nodal_displacement
+
+    noisy = s.with_E(1000.0 * (1.0 + rng.uniform(-0.3, 0.3, shape)))
+    kept = noisy.solve(solver=solver, rtol=1e-10, refresh="lazy")
+    assert solver.preconditioner.updates == 0 and solver.preconditioner.builds == 1
+    assert kept.info.lazy == {"limit": max(2 * n0, n0 + 10),
+                              "kept_iterations": kept.info.iterations, "refreshed": False,
+                              "refresh_s": 0.0}
+    assert kept.info.converged and kept.info.as_dict()["lazy"]["refreshed"] is False
+    u = fresh(noisy)
+    assert np.abs(kept.nodal_displacement - u).max() < 1e-8 * np.abs(u).max()
+    x = np.arange(shape[2])[None, None, :]
+    patterns = {"half": np.where(x < 8, 1e6, 1e3) * np.ones(shape),
+                "checkerboard": np.where((np.indices(shape) // 2).sum(0) % 2 == 0, 1e6, 1e3)}
+    for k, E in enumerate(patterns.values(), start=1):
+        stiff = s.with_E(E)
+        out = stiff.solve(solver=solver, rtol=1e-10, refresh="lazy")
+        limit = out.info.lazy["limit"]
+        assert out.info.lazy["refreshed"] and out.info.lazy["kept_iterations"] == limit
+        assert solver.preconditioner.updates == k and out.info.iterations > limit
+        assert out.info.converged and len(out.info.residuals) == out.info.iterations + 1
+        u = fresh(stiff)
+        assert np.abs(out.nodal_displacement - u).max() < 1e-8 * np.abs(u).max()
+    with pytest.raises(InputError, match="refresh must be one of"):
+        solver.update(noisy, refresh="sometimes")
+    other = _block((4, 4, 4), pressure=Pressure(5.0, "+z")).discretise()
+    with pytest.raises(InputError, match="same lattice"):
+        solver.update(other, refresh="lazy")
+
+
 def test_direct_checks_its_residual():
     """'direct' reports the residual it computed and fails honestly when it cannot reach
     rtol (it used to claim convergence unconditionally)."""

@@ -90,6 +90,12 @@ class Preconditioner:
                 f"(shape {old.shape}, {old.n_free} free DOFs); got shape {operator.shape} with "
                 f"{operator.n_free} free DOFs: build a new solver instead")
 
+    def check_update(self, operator: ElasticityOperator) -> None:
+        """Refuse an operator this preconditioner cannot serve, without refreshing it (what
+        :meth:`update` checks first; :class:`~voxlung.mechanics.solvers.LinearSolver`'s
+        ``refresh="lazy"`` keeps the preconditioner after this check)."""
+        self._check_same_lattice(operator)
+
     def update(self, operator: ElasticityOperator) -> None:
         """Follow ``operator`` (same lattice and constraints): default is a rebuild."""
         self._check_same_lattice(operator)
@@ -122,6 +128,11 @@ class GMGPreconditioner(Preconditioner):
         from voxlung.mechanics.multigrid import GeometricMultigrid
 
         self.mg = GeometricMultigrid(operator, **self.options)
+
+    def check_update(self, operator) -> None:
+        self._check_same_lattice(operator)
+        if hasattr(self.mg, "check_update"):
+            self.mg.check_update(operator)
 
     def update(self, operator) -> None:
         self._check_same_lattice(operator)

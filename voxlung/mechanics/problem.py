@@ -248,14 +248,16 @@ class DiscreteSystem:
 
     def solve(self, *, method: str = "gmg", rtol: float = 1e-8, maxiter: int = 500,
               options: dict | None = None, x0=None, callback: Callable | None = None,
-              solver: LinearSolver | None = None) -> StaticSolution:
+              solver: LinearSolver | None = None, refresh: str = "always") -> StaticSolution:
         """Solve with ``solver`` (re-used; updated first if it was built for another
-        operator, e.g. before :meth:`with_E`) or a new :class:`LinearSolver` (``method``,
-        ``options``); ``x0`` as in :meth:`x0_from`."""
+        operator, e.g. before :meth:`with_E`, with ``refresh`` as in
+        :meth:`LinearSolver.update <voxlung.mechanics.solvers.LinearSolver.update>`: the
+        preconditioner refreshed now, or ``"lazy"``: kept while CG converges with it) or a
+        new :class:`LinearSolver` (``method``, ``options``); ``x0`` as in :meth:`x0_from`."""
         check_tolerances(rtol, maxiter)
         solver = solver or self.solver(method, options)
         if solver.operator is not self.operator:
-            solver.update(self)
+            solver.update(self, refresh=refresh)
         xk = None if x0 is None else self.x0_from(x0)
         x, info = solver.solve(self.rhs, x0=xk, rtol=rtol, maxiter=maxiter, callback=callback)
         return self.solution(x, info)

@@ -30,7 +30,7 @@ from voxlung.mechanics.operator import ElasticityOperator
 from voxlung.mechanics.preconditioners import METHODS, rigid_modes_compressed
 
 __all__ = ["SolveInfo", "LinearSolver", "pcg", "block_pcg2", "solve_operator", "check_tolerances",
-           "METHODS", "rigid_modes_compressed", "ENGINES"]
+           "METHODS", "rigid_modes_compressed", "ENGINES", "REFRESHES"]
 
 
 @dataclass
@@ -75,6 +75,11 @@ class SolveInfo:
     warm_start: bool = False
     #: the factor ``γ`` applied to ``x0`` by ``guard_x0`` (1.0 without it, 0.0 cold)
     warm_start_scale: float = 1.0
+    #: set when the solve followed a ``LinearSolver.update(..., refresh="lazy")``:
+    #: ``{"limit": iterations allowed with the kept preconditioner, "kept_iterations": those
+    #: run with it, "refreshed": whether it was refreshed (and CG went on from there),
+    #: "refresh_s": seconds of that refresh (also counted in setup_s)}``
+    lazy: dict | None = None
 
     @property
     def convergence_factor(self) -> float:
@@ -90,11 +95,16 @@ class SolveInfo:
                 "setup_s": self.setup_s, "solve_s": self.solve_s, "levels": self.levels,
                 "preconditioner": {k: v for k, v in self.preconditioner_info.items()
                                    if k != "levels"},
-                **({"block": dict(self.block)} if self.block else {})}
+                **({"block": dict(self.block)} if self.block else {}),
+                **({"lazy": dict(self.lazy)} if self.lazy else {})}
 
 
 #: CG vector-update engines: fused serial numba passes (default) or NumPy/BLAS (reference).
 ENGINES = ("numba", "numpy")
+
+#: what :meth:`LinearSolver.update` does with the preconditioner: refresh it now, or keep it
+#: and refresh only when a solve shows it has gone stale
+REFRESHES = ("always", "lazy")
 
 
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
@@ -388,6 +398,11 @@ class LinearSolver:
         self.options = dict(options or {})
         self._M = preconditioner
         self._unreported_setup = 0.0
+        #: iterations of the last solve with a freshly built or refreshed preconditioner
+        #: (the yardstick ``n₀`` of ``refresh="lazy"``; None before the first solve)
+        self.fresh_iterations: int | None = None
+        #: whether the held preconditioner was kept from an earlier E (``refresh="lazy"``)
+        self._stale = False
         if preconditioner is not None and preconditioner.operator is not self.operator:
             preconditioner.update(self.operator)
             self._unreported_setup = preconditioner.setup_s
@@ -400,14 +415,55 @@ class LinearSolver:
             self._unreported_setup = self._M.setup_s
         return self._M
 
-    def update(self, system) -> None:
-        """Follow a new system or operator on the same lattice and constraints (another E):
-        the preconditioner's ``update`` re-uses what it can."""
+    def update(self, system, *, refresh: str = "always") -> None:
+        """Follow a new system or operator on the same lattice and constraints (another E).
+
+        Parameters
+        ----------
+        system : DiscreteSystem or ElasticityOperator
+            E.g. ``old_system.with_E(E_new)``.
+        refresh : {"always", "lazy"}
+            ``"always"`` (default): the preconditioner's ``update`` refreshes it now,
+            re-using what does not depend on E (GMG: :meth:`GeometricMultigrid.update
+            <voxlung.mechanics.multigrid.GeometricMultigrid.update>`). ``"lazy"``: it is
+            checked (same lattice, constraints and active voxels; finite moduli) and kept;
+            the next :meth:`solve` runs CG with the kept one, at most
+            ``max(2 n₀, n₀ + 10)`` iterations (``n₀``: the count of the last solve with a
+            fresh preconditioner), and only if that does not converge refreshes it and goes
+            on from the iterate it reached (the policy the inverse problem uses). A
+            preconditioner built for another E is still SPD, so CG converges with it, only
+            in more iterations: how many more depends on how E changed.
+
+        Cost of the two paths, measured on the POPI lungs at 2 mm (HU E, 2.14 M DOF, quiet
+        2-core machine, medians of 3, the solver benchmark's ``repeated_solves``: a random
+        ±30 % change of E per voxel, CG warm-started from the first solution, the new
+        system's discretisation counted): refreshed, 12 CG iterations after an update of
+        2.5 s, 0.80 × the cold solve's total time; kept, 15 iterations, 0.79 × (box
+        storage; with the V-cycle stored compactly: update 1.7 s, 0.85 ×; kept 0.84 ×) —
+        for so rough a change the saved update buys the iterations it costs. For the small
+        steps of an inverse iteration the kept preconditioner is what makes a forward solve
+        cheap (0.39–0.47 × a cold solve in the inverse's own loop, no refresh needed). A
+        change of E's pattern (a 1000 × stiffer half) exceeds the limit; the solve then
+        refreshes and finishes.
+
+        Raises
+        ------
+        InputError
+            ``refresh`` not one of :data:`REFRESHES`; an operator of another lattice,
+            constraints or active voxels (as the preconditioner's ``update``).
+        """
+        if refresh not in REFRESHES:
+            raise InputError(f"refresh must be one of {REFRESHES}, got {refresh!r}")
         op = system if isinstance(system, ElasticityOperator) else system.operator
-        self.system = None if isinstance(system, ElasticityOperator) else system
         if self._M is not None:
-            self._M.update(op)
-            self._unreported_setup = self._M.setup_s
+            if refresh == "lazy" and self.fresh_iterations is not None:
+                self._M.check_update(op)
+                self._stale = self._stale or op is not self._M.operator
+            else:
+                self._M.update(op)
+                self._unreported_setup = self._M.setup_s
+                self._stale = False
+        self.system = None if isinstance(system, ElasticityOperator) else system
         self.operator = op
 
     def solve(self, b=None, *, x0=None, rtol: float = 1e-8, maxiter: int = 500,
@@ -443,9 +499,13 @@ class LinearSolver:
         M = self.preconditioner
         info.setup_s, self._unreported_setup = self._unreported_setup, 0.0
         work = getattr(M, "work_vector", lambda: None)()  # CG's A p in the V-cycle's scratch
-        x, info = pcg(op.apply_masked, b, M.apply, x0=x0, rtol=rtol, maxiter=maxiter,
-                      info=info, callback=callback, raise_on_failure=raise_on_failure,
-                      work=work)
+        if self._stale:
+            x, info = self._solve_lazy(b, x0, rtol, maxiter, info, callback, raise_on_failure)
+        else:
+            x, info = pcg(op.apply_masked, b, M.apply, x0=x0, rtol=rtol, maxiter=maxiter,
+                          info=info, callback=callback, raise_on_failure=raise_on_failure,
+                          work=work)
+            self.fresh_iterations = max(info.iterations, 1)
         d = M.describe()
         info.levels = d.get("levels", [])
         info.preconditioner_info = d
@@ -453,6 +513,45 @@ class LinearSolver:
         x *= op.free
         return x, info
 
+
+    def _solve_lazy(self, b, x0, rtol, maxiter, info, callback, raise_on_failure):
+        """CG with the kept preconditioner up to the lazy limit; refresh and go on if not
+        converged by then (``info.lazy`` records which)."""
+        op, M = self.operator, self._M
+        n0 = self.fresh_iterations
+        limit = min(max(2 * n0, n0 + 10), maxiter)
+        work = getattr(M, "work_vector", lambda: None)()
+        x, info = pcg(op.apply_masked, b, M.apply, x0=x0, rtol=rtol, maxiter=limit,
+                      info=info, callback=callback, raise_on_failure=False, work=work)
+        info.lazy = {"limit": limit, "kept_iterations": info.iterations, "refreshed": False,
+                     "refresh_s": 0.0}
+        if info.converged or limit >= maxiter:
+            if not info.converged and raise_on_failure:
+                raise ConvergenceError(
+                    f"{self.method}-CG did not reach rtol {rtol:g} in {maxiter} iterations "
+                    f"with the preconditioner kept from an earlier E (relative residual "
+                    f"{info.residuals[-1]:.3g}): raise maxiter or update(refresh='always')",
+                    info.residuals)
+            return x, info
+        t0 = time.perf_counter()
+        M.update(op)
+        refresh_s = time.perf_counter() - t0
+        self._stale = False
+        first = info
+        if not np.isfinite(first.residuals[-1]):  # a breakdown: start again from x0
+            x = x0
+        work = getattr(M, "work_vector", lambda: None)()
+        x, info = pcg(op.apply_masked, b, M.apply, x0=x, rtol=rtol,
+                      maxiter=maxiter - first.iterations, info=SolveInfo(self.method),
+                      callback=callback, raise_on_failure=raise_on_failure, work=work)
+        self.fresh_iterations = max(info.iterations, 1)
+        info.residuals = first.residuals + info.residuals[1:]
+        info.iterations += first.iterations
+        info.solve_s += first.solve_s
+        info.setup_s = first.setup_s + refresh_s
+        info.warm_start = first.warm_start
+        info.lazy = {**first.lazy, "refreshed": True, "refresh_s": refresh_s}
+        return x, info
 
     def solve_pair(self, b0: np.ndarray, b1: np.ndarray, *, rtol: float = 1e-8,
                    maxiter: int = 500) -> tuple[list, list]:
@@ -489,6 +588,10 @@ class LinearSolver:
                 raise InputError(f"right-hand side has shape {b.shape}, expected {op.shape}")
             bs.append(b.reshape(op.shape) * op.free)
         M = self.preconditioner
+        if self._stale:  # block CG has no lazy path: refresh a kept preconditioner first
+            M.update(op)
+            self._unreported_setup += M.setup_s
+            self._stale = False
         mg = getattr(M, "mg", None)
         if mg is None or not getattr(mg, "supports_pair", False) or \
                 not all(np.any(b) for b in bs):
