@@ -37,8 +37,8 @@ __all__ = ["hex8_apply_w2", "hex8_apply_w2_ref", "node_blocks_add_w2", "node_blo
 @nb.njit(cache=True, fastmath=True)
 def _apply_layer2(u6, E, k, K, box, rows, cols, vals, o6):
     # one element layer of A u for both columns, on the (..., 6) view (column j of
-    # component c at 2 c + j): box elements unrolled with both columns gathered before
-    # either is scattered (so the compiler can pair their arithmetic), others generic
+    # component c at 2 c + j): box elements unrolled one column after the other (gather,
+    # product, scatter; the element's modulus and position read once), others generic
     ny, nx = E.shape[1], E.shape[2]
     loc = np.empty(24)
     res = np.empty(24)
@@ -48,20 +48,13 @@ def _apply_layer2(u6, E, k, K, box, rows, cols, vals, o6):
             if e == 0.0:
                 continue
             if box:
-                xa = _modal(u6, k, j, i, 0)
-                xb = _modal(u6, k, j, i, 1)
-                ya = _modal(u6, k, j, i, 2)
-                yb = _modal(u6, k, j, i, 3)
-                za = _modal(u6, k, j, i, 4)
-                zb = _modal(u6, k, j, i, 5)
-                rxa, rya, rza = _box_product(K, xa, ya, za)
-                rxb, ryb, rzb = _box_product(K, xb, yb, zb)
-                _scatter(o6, k, j, i, 0, e, rxa)
-                _scatter(o6, k, j, i, 1, e, rxb)
-                _scatter(o6, k, j, i, 2, e, rya)
-                _scatter(o6, k, j, i, 3, e, ryb)
-                _scatter(o6, k, j, i, 4, e, rza)
-                _scatter(o6, k, j, i, 5, e, rzb)
+                for m in range(2):
+                    rx, ry, rz = _box_product(K, _modal(u6, k, j, i, m),
+                                              _modal(u6, k, j, i, 2 + m),
+                                              _modal(u6, k, j, i, 4 + m))
+                    _scatter(o6, k, j, i, m, e, rx)
+                    _scatter(o6, k, j, i, 2 + m, e, ry)
+                    _scatter(o6, k, j, i, 4 + m, e, rz)
             else:
                 for m in range(2):
                     _generic_element(u6, k, j, i, e, 2, m, rows, cols, vals, loc, res, o6)
@@ -73,9 +66,12 @@ def hex8_apply_w2(u, E, rows, cols, vals, w, out):
     hex8_apply_w` on a pair ``u, out`` ``(nz+1, ny+1, nx+1, 3, 2)`` (C-contiguous); ``w``
     uint8 ``(nz+1, ny+1, nx+1, 3)``; ``rows, cols, vals`` the modal stiffness.
 
-    Box elements take the unrolled product of :mod:`~voxlung.kernels.hex8` for both columns
-    at once: 1.5 × one single-vector product (measured at 64³, one thread, loaded machine),
-    where the generic sparse loop for two columns cost 2.6 ×.
+    Box elements take the unrolled product of :mod:`~voxlung.kernels.hex8`, one column
+    after the other inside each element. Measured on 2 threads, quiet machine, medians of
+    30 interleaved: 9.6 ms on the quick phantom's lungs (74 × 55 × 87 nodes) and 11.9 ms on
+    a 64³ cube, the time of two single-vector products (9.7 / 12.0 ms) — the element
+    product is compute-bound, so a second column shares only the modulus and the loop.
+    Gathering both columns before either scatters (the form before) took 10.9 / 13.1 ms.
     """
     nz, ny, nx = E.shape
     u6 = u.reshape((nz + 1, ny + 1, nx + 1, 6))
