@@ -173,7 +173,7 @@ def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng)
 
     op, _, _ = _lungs({"support_stiffness": 0.5, "support_mode": "normal"}).system()
     mgc = GeometricMultigrid(op.compact(), coarse_nodes=40)
-    mgb = GeometricMultigrid(op, coarse_nodes=40)
+    mgb = GeometricMultigrid(op, coarse_nodes=40, storage="box")
     assert mgc.n_levels == mgb.n_levels >= 3
     for c, b in zip(mgc._ops[1:], mgb._ops[1:], strict=True):
         assert c.symmetric and not b.symmetric
@@ -475,7 +475,8 @@ def test_float32_smoother_vectors_keep_the_iterations(support):
 def test_float32_smoother_bad_options_are_named_errors():
     op, _, _ = _lungs({}).system()
     with pytest.raises(InputError, match="smoother_dtype='float32' needs storage='compact'"):
-        GeometricMultigrid(op, smoother_dtype="float32")
+        GeometricMultigrid(op, smoother_dtype="float32", storage="box")
+    assert GeometricMultigrid(op, smoother_dtype="float32").storage == "compact"  # auto
     with pytest.raises(InputError, match="smoother_dtype must be"):
         GeometricMultigrid(op.compact(), smoother_dtype="float16")
     mg = GeometricMultigrid(op, storage="compact", smoother_dtype="float32")  # box outside

@@ -33,7 +33,8 @@ def lung_systems(lung_problems):
     p, g = lung_problems
     sp_ = p.discretise()
     sg = g.discretise(operator_of=sp_)
-    solver = sp_.solver("gmg", {"coarse_nodes": 300})  # three levels on this small lung
+    # three levels on this small lung; the pair path needs box storage
+    solver = sp_.solver("gmg", {"coarse_nodes": 300, "storage": "box"})
     return sp_, sg, solver
 
 

@@ -816,9 +816,11 @@ def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,
         systems[name] = prob.discretise(operator_of=first if reuse else None)
         first = first or systems[name]
     names = list(problems)
-    solver = first.solver(solver_spec.method) if names else None
     pair = (block and len(names) == 2 and solver_spec.method == "gmg"
             and systems[names[1]].operator is first.operator)
+    # the pair path runs on box arrays (GeometricMultigrid.supports_pair)
+    solver = (first.solver(solver_spec.method, {"storage": "box"} if pair else None)
+              if names else None)
     if pair:
         say(f"solving the {' and '.join(names)} patterns together (block CG)")
         xs, infos = solver.solve_pair(*(systems[n].rhs for n in names), rtol=solver_spec.rtol,

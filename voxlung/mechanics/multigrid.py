@@ -58,7 +58,10 @@ Cost: the Galerkin levels store ~25 3 × 3 blocks per coarse node — on the POP
 their setup measured 1.2× (POPI), 1.8× (phantom) and 2.0× (cubes 48³, 64³) the box setup;
 the solve phase is shorter wherever the iterations drop.
 
-Storage (``storage=``, ``coarse_dtype=``; defaults unchanged: box, float64). With
+Storage (``storage=``, ``coarse_dtype=``; defaults: ``"auto"``, float64). ``"auto"``
+(:meth:`GeometricMultigrid.auto_storage`) stores the V-cycle compactly on the topology
+hierarchy of a mask that leaves part of its lattice empty — every lung — and in the box
+otherwise (full lattices, the box hierarchy). With
 ``storage="compact"`` the finest level runs on
 :class:`~voxlung.mechanics.operator.CompactElasticityOperator` (moduli, connectivity, masks,
 Jacobi diagonal and smoother vectors over active voxels and nodes only, the product over
@@ -110,7 +113,9 @@ in-place product 1.06–1.10 × the float64 one's time; float32 moduli and eleme
 well: 1.06 ×), while the fused vector updates, 7 % of an iteration, ran 1.7–1.9 × faster. So
 float64 stays the default and float32 is an option where memory binds.
 
-Why box storage stays the default: timed side by side (the whole system compact against
+Why the whole system is not compressed by default (only the V-cycle is, under a box
+operator: CG's vectors, the operator and everything the inverse, poroelastic and nonlinear
+solvers read stay in the box): timed side by side (the whole system compact against
 box, float64 coarse matrices, median of 3 interleaved runs, loaded 2-core machine) compact
 took 0.95× / 0.78× / 1.00× the box time on cubes 32³ / 48³ / 64³ but 1.08× on the POPI
 lungs at 2 mm (set-up 16.6 s against 12.3 s, CG 85 s against 90 s), with the same iteration
@@ -192,9 +197,13 @@ from voxlung.mechanics import operator as _op
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.operator import ElasticityOperator
 
-__all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS"]
+__all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS", "STORAGE_CHOICES"]
 
 #: Coarse-space constructions (see the module docstring); ``"auto"`` picks one of them.
+#: the ``storage`` values :class:`GeometricMultigrid` takes ("auto": :meth:`GeometricMultigrid.
+#: auto_storage`)
+STORAGE_CHOICES = ("auto",) + _op.STORAGES
+
 COARSENINGS = ("auto", "box", "topology")
 
 #: Fused numba vector updates in the smoother (False: the NumPy reference path).
@@ -619,11 +628,16 @@ class GeometricMultigrid:
         case's child-process peak RSS growth from 155.2 to 140.6 B per DOF (the
         factorisation's workspace counted too).
     max_levels : int
-    storage : {"box", "compact"}
+    storage : {"auto", "box", "compact"}
         Layout of the finest level's arrays (smoother vectors, Jacobi diagonal, moduli,
-        connectivity). ``"box"`` (default): the operator as given. ``"compact"``: the V-cycle
-        runs on :meth:`op.compact() <voxlung.mechanics.operator.ElasticityOperator.compact>`
-        — vectors over the active nodes only — and :meth:`apply` gathers / scatters the box
+        connectivity). ``"auto"`` (default, :meth:`auto_storage`): ``"compact"`` wherever the
+        hierarchy is the topology one and the mask leaves part of its lattice empty (lungs,
+        phantoms), ``"box"`` on a mask that fills its lattice, with
+        ``coarse="rediscretise"`` or when the box hierarchy is asked for. ``"box"``: the
+        operator as given.
+        ``"compact"``: the V-cycle runs on
+        :meth:`op.compact() <voxlung.mechanics.operator.ElasticityOperator.compact>` —
+        vectors over the active nodes only — and :meth:`apply` gathers / scatters the box
         vectors of a box ``op`` at its ends. An ``op`` that is already a
         :class:`~voxlung.mechanics.operator.CompactElasticityOperator` is always compact
         (``apply`` then takes compact vectors). Topology coarsening only.
@@ -649,12 +663,12 @@ class GeometricMultigrid:
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "auto",
                  coarse: str | None = None, degree: int = 7, smooth_ratio: float = 60.0,
                  coarse_nodes: int | None = None, max_levels: int = 12,
-                 coarse_degree: int | None = None, storage: str = "box",
+                 coarse_degree: int | None = None, storage: str = "auto",
                  coarse_dtype: str = "float64", smoother_dtype: str = "float64"):
         if coarsening not in COARSENINGS:
             raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
-        if storage not in _op.STORAGES:
-            raise InputError(f"storage must be one of {_op.STORAGES}, got {storage!r}")
+        if storage not in STORAGE_CHOICES:
+            raise InputError(f"storage must be one of {STORAGE_CHOICES}, got {storage!r}")
         if coarse_dtype not in ("float64", "float32"):
             raise InputError(f"coarse_dtype must be 'float64' or 'float32', got {coarse_dtype!r}")
         self.coarse_dtype = np.dtype(coarse_dtype)
@@ -663,8 +677,16 @@ class GeometricMultigrid:
                              f"{smoother_dtype!r}")
         self.smoother_dtype = np.dtype(smoother_dtype)
         self.coarsening_requested = coarsening
+        self.storage_requested = storage
         if coarsening == "auto":
-            coarsening = self.auto_coarsening(op, storage=storage, coarse=coarse)
+            pre = storage
+            if storage == "auto":  # only a compact op or a float32 smoother force compact
+                pre = ("compact" if getattr(op, "storage", "box") == "compact"
+                       or self.smoother_dtype != np.float64 else "box")
+            coarsening = self.auto_coarsening(op, storage=pre, coarse=coarse)
+        if storage == "auto":
+            storage = self.auto_storage(op, coarsening=coarsening, coarse=coarse,
+                                        smoother_dtype=self.smoother_dtype)
         self._outer = None  # the box operator whose vectors apply() gathers / scatters
         if storage == "compact" and op.storage == "box":
             self._outer = op
@@ -730,6 +752,30 @@ class GeometricMultigrid:
             return "topology"
         E = np.asarray(op.E)
         return "box" if E.size and bool(np.all(E > 0)) else "topology"
+
+    @staticmethod
+    def auto_storage(op, *, coarsening: str, coarse: str | None = None,
+                     smoother_dtype=np.float64) -> str:
+        """The layout ``storage="auto"`` picks: ``"compact"`` for the topology hierarchy on a
+        mask that leaves part of its lattice empty (and always for an already compact
+        ``op`` or a float32 smoother, which needs it), else ``"box"`` (a mask that fills
+        its lattice, the box hierarchy, or rediscretised coarse levels).
+
+        Why: the V-cycle then touches active nodes only, so its vectors, diagonal and
+        connectivity shrink with the mask. Measured with the same hierarchy and CG
+        iterations (2-core machine, quiet, rtol 1e-8): POPI lungs at 2 mm (35 % of the box
+        active, HU E) cold solve 10.7 s against 14.3 s in box storage (medians of 3; compact
+        V-cycle with float32 Galerkin matrices: the solver benchmark's ``repeated_solves``),
+        the quick phantom (48 % active, chest-wall springs) 2.63 s against 3.06 s for the
+        pressure pattern and 1.78 s against 2.01 s for gravity on the same preconditioner
+        (medians of 3 interleaved, float64). A full lattice has nothing to drop, and the
+        box hierarchy and the two-right-hand-side pair path work on box arrays."""
+        if getattr(op, "storage", "box") == "compact" or np.dtype(smoother_dtype) != np.float64:
+            return "compact"
+        if coarsening != "topology" or coarse not in (None, "galerkin"):
+            return "box"
+        E = np.asarray(op.E)
+        return "compact" if E.size and not bool(np.all(E > 0)) else "box"
 
     @staticmethod
     def _box_hierarchy(op, coarse, coarse_nodes, max_levels):
@@ -1037,6 +1083,37 @@ class GeometricMultigrid:
         self._coarse_shape = op.shape
 
     # --------------------------------------------------------------- update
+    def check_update(self, op: ElasticityOperator) -> None:
+        """Refuse an operator this hierarchy cannot serve (:meth:`update`'s checks, without
+        the refresh): another storage or lattice, non-finite or negative moduli, another
+        set of active voxels, other constraints or springs.
+
+        Raises
+        ------
+        InputError
+            Naming what differs and what to do.
+        """
+        old = self._ops[0] if self._outer is None else self._outer
+        if getattr(op, "storage", "box") != old.storage:
+            raise InputError(f"update: the multigrid was built for a {old.storage}-storage "
+                             f"operator, got a {getattr(op, 'storage', '?')}-storage one")
+        E = getattr(op, "E", None)
+        if E is None or np.shape(E) != old.E.shape:
+            raise InputError(f"update: E has shape {np.shape(E)}, but the multigrid was built "
+                             f"for {old.E.shape}; build a new GeometricMultigrid for another "
+                             "lattice")
+        if not np.all(np.isfinite(E)):
+            raise InputError(f"update: E has {int((~np.isfinite(E)).sum())} NaN/inf values; "
+                             "fill them before solving")
+        if np.any(E < 0):
+            raise InputError("update: E must be >= 0 (0 marks voxels outside the mask)")
+        if not np.array_equal(E > 0, old.E > 0):
+            raise InputError("update: the set of active voxels (E > 0) changed; a new mask "
+                             "needs a new GeometricMultigrid")
+        if not np.array_equal(op.free, old.free) or not _same_springs(op, old):
+            raise InputError("update: the constraints or springs changed; build a new "
+                             "GeometricMultigrid")
+
     def update(self, op: ElasticityOperator) -> GeometricMultigrid:
         """Refresh the hierarchy for ``op``: the same lattice, mask, constraints and springs
         with new moduli ``op.E`` (e.g. ``old_op.with_E(E_new)``), in place.
@@ -1063,26 +1140,7 @@ class GeometricMultigrid:
             ``op.E`` has another shape, non-finite or negative values, or another set of
             active voxels, or the constraints differ: build a new preconditioner instead.
         """
-        old = self._ops[0] if self._outer is None else self._outer
-        if getattr(op, "storage", "box") != old.storage:
-            raise InputError(f"update: the multigrid was built for a {old.storage}-storage "
-                             f"operator, got a {getattr(op, 'storage', '?')}-storage one")
-        E = getattr(op, "E", None)
-        if E is None or np.shape(E) != old.E.shape:
-            raise InputError(f"update: E has shape {np.shape(E)}, but the multigrid was built "
-                             f"for {old.E.shape}; build a new GeometricMultigrid for another "
-                             "lattice")
-        if not np.all(np.isfinite(E)):
-            raise InputError(f"update: E has {int((~np.isfinite(E)).sum())} NaN/inf values; "
-                             "fill them before solving")
-        if np.any(E < 0):
-            raise InputError("update: E must be >= 0 (0 marks voxels outside the mask)")
-        if not np.array_equal(E > 0, old.E > 0):
-            raise InputError("update: the set of active voxels (E > 0) changed; a new mask "
-                             "needs a new GeometricMultigrid")
-        if not np.array_equal(op.free, old.free) or not _same_springs(op, old):
-            raise InputError("update: the constraints or springs changed; build a new "
-                             "GeometricMultigrid")
+        self.check_update(op)
         if self._outer is not None:  # box operator outside, compact V-cycle inside
             self._outer = op
             op = self._ops[0].with_E(op.E.ravel()[self._ops[0].voxels])
@@ -1246,8 +1304,9 @@ class GeometricMultigrid:
     # --------------------------------------------------------------- pairs
     @property
     def supports_pair(self) -> bool:
-        """True when :meth:`apply_pair` can run: the default hierarchy (topology coarsening,
-        assembled Galerkin coarse levels) on a box-storage fine operator."""
+        """True when :meth:`apply_pair` can run: the topology hierarchy with assembled
+        Galerkin coarse levels on a box-storage fine operator, ``storage="box"`` (the
+        default ``"auto"`` stores the V-cycle of a lung-like mask compactly: no pair path)."""
         return (self._outer is None and type(self._ops[0]) is ElasticityOperator
                 and all(isinstance(o, _AssembledOperator) for o in self._ops[1:])
                 and all(isinstance(L.transfer, _PieceTransfer) for L in self.levels))
@@ -1266,8 +1325,9 @@ class GeometricMultigrid:
             The hierarchy has no pair path (:attr:`supports_pair` is False).
         """
         if not self.supports_pair:
-            raise InputError("apply_pair needs the default hierarchy (coarsening='topology', "
-                             "coarse='galerkin', storage='box'); apply each column instead")
+            raise InputError("apply_pair needs the topology hierarchy in box storage "
+                             "(coarsening='topology', coarse='galerkin', storage='box'); "
+                             "apply each column instead")
         if getattr(self, "_pair_levels", None) is None:
             # (r, d, t, x, b) per level; the finest level writes into out2 and reads r2
             self._pair_levels = [tuple(np.zeros(L.op.shape + (2,)) for _ in range(3))
