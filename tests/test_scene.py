@@ -272,6 +272,34 @@ def test_voxel_strain_of_a_homogeneous_stretch_is_exact():
     np.testing.assert_allclose(eps, np.broadcast_to(0.5 * (F + F.T), eps.shape), atol=1e-14)
 
 
+def test_voxel_strain_and_principal_strains_equal_their_reference_twins():
+    """The edge-difference strain equals the 8-corner sum on a random field (anisotropic
+    voxels, a sparse mask); the closed-form principal strains equal LAPACK's to 1e-12 of
+    the tensor's norm for distinct eigenvalues and to 1e-7 for degenerate tensors (zero,
+    isotropic, two equal: the cubic's double root), and come out ascending."""
+    from voxlung.breathing import principal_strains, principal_strains_ref, voxel_strain_ref
+
+    rng = np.random.default_rng(5)
+    u = rng.standard_normal((7, 9, 11, 3))
+    mask = rng.random((6, 8, 10)) < 0.4
+    a = voxel_strain(u, (1.0, 1.3, 2.0), mask)
+    b = voxel_strain_ref(u, (1.0, 1.3, 2.0), mask)
+    assert a.shape == b.shape == (int(mask.sum()), 3, 3)
+    assert np.abs(a - b).max() <= 1e-14 * np.abs(b).max()
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    special = np.stack([np.zeros((3, 3)), 0.02 * np.eye(3),
+                        Q @ np.diag([0.01, 0.01, -0.03]) @ Q.T,
+                        Q @ np.diag([1e-9, 2e-9, 2e-9]) @ Q.T])
+    eps = np.concatenate([a, 1e3 * a[:5], special])
+    lam, ref = principal_strains(eps), principal_strains_ref(eps)
+    scale = np.maximum(np.linalg.norm(eps, axis=(1, 2)), 1e-300)
+    err = np.abs(lam - ref).max(axis=1) / scale
+    assert err[:-4].max() <= 1e-12  # distinct eigenvalues
+    assert err[-4:].max() <= 1e-7  # a double root of the cubic: ~sqrt(machine epsilon)
+    assert np.all(np.diff(lam, axis=1) >= -1e-15 * scale[:, None])
+    assert np.all(lam[-4] == 0.0)
+
+
 # ------------------------------------------------------------------ commands
 def test_scene_init_writes_a_template_that_loads_and_refuses_to_overwrite(tmp_path, capsys):
     p = tmp_path / "my.toml"
