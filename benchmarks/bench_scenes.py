@@ -561,8 +561,10 @@ def _warm_up() -> None:
         probs = scene_problems(sc, m)
         p = probs["pressure"].discretise()
         g = probs["gravity"].discretise(operator_of=p)
-        solver = p.solver("gmg", {"coarse_nodes": 60})
+        # box storage: the pair path's (block=True builds that); then the compact default
+        solver = p.solver("gmg", {"coarse_nodes": 60, "storage": "box"})
         solver.solve_pair(p.rhs, g.rhs, rtol=1e-6)
+        p.solver("gmg", {"coarse_nodes": 60}).solve(g.rhs, rtol=1e-6)
         solver.solve(g.rhs, rtol=1e-6)
 
     _quiet(levels)

@@ -779,8 +779,10 @@ def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,
         Method, rtol, maxiter.
     block : bool
         True: two patterns with the default GMG are solved together by block CG
-        (:meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`). Default False: one
-        cold CG solve per pattern (faster or as fast, measured below).
+        (:meth:`~voxlung.mechanics.solvers.LinearSolver.solve_pair`; its multigrid then
+        stored in the box, which the pair path needs). Default False: one cold CG solve per
+        pattern on the default (compact) V-cycle (faster or as fast, measured below; since
+        the compact default, block CG took 1.07–1.18 × the two solves on the quick phantom).
 
     Returns
     -------
