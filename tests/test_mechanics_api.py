@@ -307,6 +307,10 @@ def test_lazy_update_keeps_the_preconditioner_until_it_goes_stale():
         assert out.info.converged and len(out.info.residuals) == out.info.iterations + 1
         u = fresh(stiff)
         assert np.abs(out.nodal_displacement - u).max() < 1e-8 * np.abs(u).max()
+    back = solver.preconditioner.operator  # the E it was last refreshed for: not stale
+    solver.update(back, refresh="lazy")
+    _, info = solver.solve(s.rhs, rtol=1e-10)
+    assert info.lazy is None and info.converged
     with pytest.raises(InputError, match="refresh must be one of"):
         solver.update(noisy, refresh="sometimes")
     other = _block((4, 4, 4), pressure=Pressure(5.0, "+z")).discretise()

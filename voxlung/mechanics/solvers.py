@@ -458,7 +458,7 @@ class LinearSolver:
         if self._M is not None:
             if refresh == "lazy" and self.fresh_iterations is not None:
                 self._M.check_update(op)
-                self._stale = self._stale or op is not self._M.operator
+                self._stale = op is not self._M.operator  # back to its own op: fresh
             else:
                 self._M.update(op)
                 self._unreported_setup = self._M.setup_s
