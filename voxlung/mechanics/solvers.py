@@ -430,7 +430,8 @@ class LinearSolver:
             the next :meth:`solve` runs CG with the kept one, at most
             ``max(2 n₀, n₀ + 10)`` iterations (``n₀``: the count of the last solve with a
             fresh preconditioner), and only if that does not converge refreshes it and goes
-            on from the iterate it reached (the policy the inverse problem uses). A
+            on from the iterate it reached (the policy the inverse problem uses; before
+            the first solve there is no ``n₀``, and it is refreshed at once). A
             preconditioner built for another E is still SPD, so CG converges with it, only
             in more iterations: how many more depends on how E changed.
 
@@ -512,7 +513,6 @@ class LinearSolver:
         info.preconditioner = M
         x *= op.free
         return x, info
-
 
     def _solve_lazy(self, b, x0, rtol, maxiter, info, callback, raise_on_failure):
         """CG with the kept preconditioner up to the lazy limit; refresh and go on if not
