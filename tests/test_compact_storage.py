@@ -481,3 +481,56 @@ def test_float32_smoother_bad_options_are_named_errors():
         GeometricMultigrid(op.compact(), smoother_dtype="float16")
     mg = GeometricMultigrid(op, storage="compact", smoother_dtype="float32")  # box outside
     assert mg.levels[0].r.dtype == np.float32 and mg.work_vector() is None
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_linear_solver_runs_cg_on_the_compact_vcycle_operator(support):
+    """On a lung-like mask the default LinearSolver runs CG over active nodes only (the
+    compact V-cycle's fine operator): the same iterations and solution as CG in the box
+    (``cg_storage="box"``) to rounding, box arrays in and out, the box vectors of the
+    V-cycle never made; warm starts, updates and the lazy path take the same route."""
+    from voxlung.mechanics.solvers import CG_STORAGES, LinearSolver
+
+    system = _lungs(support).discretise()
+    op = system.operator
+    mgo = {"coarse_nodes": 40}
+    auto = LinearSolver(system, "gmg", mgo)
+    box = LinearSolver(system, "gmg", mgo, cg_storage="box")
+    xa, ia = auto.solve(rtol=1e-10)
+    xb, ib = box.solve(rtol=1e-10)
+    assert ia.cg_storage == "compact" and ib.cg_storage == "box"
+    assert ia.as_dict()["cg_storage"] == "compact"
+    mg = auto.preconditioner.mg
+    assert mg.compact_operator is mg._ops[0] and mg._rc is None  # no box gather vectors
+    assert xa.shape == op.shape and not np.any(xa[op.free == 0])
+    scale = np.max(np.abs(xb))
+    assert ia.iterations == ib.iterations
+    assert np.max(np.abs(xa - xb)) <= 1e-10 * scale
+    assert np.max(np.abs(op.apply_masked(xa, np.empty_like(xa)) - system.rhs)) <= \
+        1e-8 * np.max(np.abs(system.rhs))
+    # a warm start from the solution converges at once, in either storage
+    _, iw = auto.solve(rtol=1e-10, x0=xa)
+    assert iw.iterations <= 1
+    # another E: refreshed and lazy updates solve the new system on the compact operator
+    E2 = system.problem.E * np.random.default_rng(1).uniform(0.7, 1.3, system.problem.E.shape)
+    s2 = system.with_E(E2)
+    ref, _ = LinearSolver(s2, "gmg", mgo, cg_storage="box").solve(rtol=1e-10)
+    for refresh in ("always", "lazy"):
+        solver = LinearSolver(system, "gmg", mgo)
+        solver.solve(rtol=1e-10)
+        solver.update(s2, refresh=refresh)
+        x2, i2 = solver.solve(rtol=1e-10, x0=xa)
+        assert i2.cg_storage == "compact" and (i2.lazy is not None) == (refresh == "lazy")
+        assert np.max(np.abs(x2 - ref)) <= 1e-9 * np.max(np.abs(ref)), refresh
+        mg2 = solver.preconditioner.mg  # CG's operator has the new E, the V-cycle's is kept
+        assert np.array_equal(mg2.compact_operator_for(s2.operator).E, s2.operator.compact().E)
+        assert (mg2.compact_operator is mg2.compact_operator_for(s2.operator)) == \
+            (refresh == "always")
+    # a box V-cycle has no compact view: CG stays in the box
+    xs, is_ = LinearSolver(system, "gmg", {**mgo, "storage": "box"}).solve(rtol=1e-10)
+    assert is_.cg_storage == "box" and np.max(np.abs(xs - xb)) <= 1e-10 * scale
+    assert CG_STORAGES == ("auto", "box")
+    with pytest.raises(InputError, match="cg_storage"):
+        LinearSolver(system, "gmg", cg_storage="compact")
+    with pytest.raises(InputError, match="apply_compact"):
+        GeometricMultigrid(op, storage="box").apply_compact(np.zeros(op.shape), None)

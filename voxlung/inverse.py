@@ -75,7 +75,7 @@ from voxlung.lattice import corner_mean, scatter_corners
 from voxlung.mechanics.element import modal_stiffness
 from voxlung.mechanics.operator import PARALLEL_MIN_DOFS
 from voxlung.mechanics.problem import MechanicsProblem
-from voxlung.mechanics.solvers import SolveInfo, pcg
+from voxlung.mechanics.solvers import SolveInfo, pcg, pcg_with
 
 __all__ = ["ModulusEstimate", "ModulusObjective", "NonlinearModulusObjective", "NoLoadError",
            "make_objective", "InverseCase",
@@ -382,10 +382,10 @@ class ModulusObjective:
         its = 0
         if self._fresh_its is not None:
             limit = max(2 * self._fresh_its, self._fresh_its + 10)
-            x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
-                          rtol=self.rtol, maxiter=min(limit, self.maxiter),
-                          info=SolveInfo(self.solver.method), raise_on_failure=False,
-                          guard_x0=self.guard_warm_start)
+            x, info = pcg_with(op, self.solver.preconditioner, b, x0=x0,
+                               rtol=self.rtol, maxiter=min(limit, self.maxiter),
+                               info=SolveInfo(self.solver.method), raise_on_failure=False,
+                               guard_x0=self.guard_warm_start)
             warm = info.warm_start
             its = info.iterations
             if info.converged:
@@ -398,9 +398,9 @@ class ModulusObjective:
         self.solver.update(sys_)
         refresh_s = time.perf_counter() - t_ref
         self.n_refresh += 1
-        x, info = pcg(op.apply_masked, b, self.solver.preconditioner.apply, x0=x0,
-                      rtol=self.rtol, maxiter=self.maxiter, info=SolveInfo(self.solver.method),
-                      guard_x0=self.guard_warm_start)
+        x, info = pcg_with(op, self.solver.preconditioner, b, x0=x0,
+                           rtol=self.rtol, maxiter=self.maxiter,
+                           info=SolveInfo(self.solver.method), guard_x0=self.guard_warm_start)
         warm = warm and info.warm_start
         self._fresh_its = max(info.iterations, 1)
         self.last_info = info

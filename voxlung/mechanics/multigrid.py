@@ -728,9 +728,10 @@ class GeometricMultigrid:
             self.levels.append(self._make_level(lvl_op, transfers[i], finest=(i == 0)))
         last = ops[-1]
         self._setup_coarsest(last._redisc if isinstance(last, _GalerkinLevel) else last)
-        if self._outer is not None:  # compact in/out vectors of apply()
-            self._rc = np.empty(op.shape)
-            self._xc = np.empty(op.shape)
+        # compact in/out vectors of apply() on box vectors: made on the first such call
+        # (a solver that runs CG on the compact operator, apply_compact, never needs them)
+        self._rc = self._xc = None
+        self._compact_for = None  # (box op, its compact copy) for a kept V-cycle
         _release_free_heap()
 
     @staticmethod
@@ -1141,6 +1142,7 @@ class GeometricMultigrid:
             active voxels, or the constraints differ: build a new preconditioner instead.
         """
         self.check_update(op)
+        self._compact_for = None
         if self._outer is not None:  # box operator outside, compact V-cycle inside
             self._outer = op
             op = self._ops[0].with_E(op.E.ravel()[self._ops[0].voxels])
@@ -1293,6 +1295,8 @@ class GeometricMultigrid:
         try:
             if self._outer is not None:  # box vectors outside, compact V-cycle inside
                 fine = self._ops[0]
+                if self._rc is None:
+                    self._rc, self._xc = np.empty(fine.shape), np.empty(fine.shape)
                 fine.compress(r, self._rc)
                 self.vcycle(self._rc, self._xc, 0)
                 return fine.expand(self._xc, out.reshape(fine.box_shape))
@@ -1300,6 +1304,53 @@ class GeometricMultigrid:
                                0)
         finally:
             numba.set_num_threads(self._threads)
+
+    @property
+    def compact_operator(self):
+        """The compact fine operator the V-cycle runs on under a box operator
+        (:class:`~voxlung.mechanics.operator.CompactElasticityOperator` of the current E),
+        or ``None`` when :meth:`apply` takes the vectors of its own operator (box
+        storage, or a compact operator passed in). A Krylov solver may run on it with
+        :meth:`apply_compact` (no gather and scatter per application, every CG vector
+        over active nodes only): what :class:`~voxlung.mechanics.solvers.LinearSolver`
+        does."""
+        return None if self._outer is None else self._ops[0]
+
+    def compact_operator_for(self, op: ElasticityOperator):
+        """:attr:`compact_operator` for the box operator ``op`` CG solves with: the
+        V-cycle's own when ``op`` is the one it was built or updated for, else (a V-cycle
+        kept for an operator with another E: ``LinearSolver.update(refresh="lazy")``) the
+        same compact structure with ``op``'s moduli (made once per ``op``; the caller has
+        checked ``op`` with :meth:`check_update`). ``None`` without a compact V-cycle under
+        a box operator."""
+        if self._outer is None:
+            return None
+        if op is self._outer:
+            return self._ops[0]
+        if self._compact_for is None or self._compact_for[0] is not op:
+            self._compact_for = None  # drop the old copy before making the new one
+            self._compact_for = (op, self._ops[0].with_E(np.asarray(op.E)))
+        return self._compact_for[1]
+
+    def apply_compact(self, r: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """One V-cycle on vectors of :attr:`compact_operator` (``(n_nodes, 3)``)."""
+        if self._outer is None:
+            raise InputError("apply_compact needs a compact V-cycle under a box operator "
+                             "(storage='compact' or 'auto' on a lung-like mask); use apply()")
+        self._threads = numba.get_num_threads()
+        try:
+            return self.vcycle(r, out, 0)
+        finally:
+            numba.set_num_threads(self._threads)
+
+    def compact_work_vector(self) -> np.ndarray | None:
+        """As :meth:`work_vector`, for a Krylov loop on :attr:`compact_operator`'s vectors
+        (``None`` without a compact V-cycle under a box operator)."""
+        if self._outer is None or not self.levels:
+            return None
+        L = self.levels[0]
+        v = L.r if L.t is None else L.t
+        return v if v.dtype == np.float64 else None
 
     # --------------------------------------------------------------- pairs
     @property

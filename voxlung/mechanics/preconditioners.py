@@ -108,6 +108,16 @@ class Preconditioner:
         loop between applications), or ``None`` (the default: none to lend)."""
         return None
 
+    def compact_view(self, operator: ElasticityOperator | None = None):
+        """``(compact operator, apply, work)``: a compact form of ``operator`` (default: the
+        one this preconditioner was built or updated for; another E on the same structure
+        when it was kept, ``refresh="lazy"``) with every vector over active nodes only, and
+        the preconditioner on such vectors — or ``None`` (the default: no compact form).
+        GMG returns the compact fine operator of its compact V-cycle,
+        :meth:`~voxlung.mechanics.multigrid.GeometricMultigrid.apply_compact` and its work
+        vector; :class:`~voxlung.mechanics.solvers.LinearSolver` then runs CG there."""
+        return None
+
     def describe(self) -> dict:
         return {"method": self.method, "builds": self.builds, "updates": self.updates,
                 "setup_s": self.setup_s, "options": dict(self.options),
@@ -150,6 +160,12 @@ class GMGPreconditioner(Preconditioner):
 
     def work_vector(self):
         return self.mg.work_vector()
+
+    def compact_view(self, operator=None):
+        if getattr(self.mg, "compact_operator", None) is None:
+            return None
+        cop = self.mg.compact_operator_for(self.operator if operator is None else operator)
+        return cop, self.mg.apply_compact, self.mg.compact_work_vector()
 
     def _levels(self) -> list:
         return self.mg.describe()

@@ -30,7 +30,8 @@ from voxlung.mechanics.operator import ElasticityOperator
 from voxlung.mechanics.preconditioners import METHODS, rigid_modes_compressed
 
 __all__ = ["SolveInfo", "LinearSolver", "pcg", "block_pcg2", "solve_operator", "check_tolerances",
-           "METHODS", "rigid_modes_compressed", "ENGINES", "REFRESHES"]
+           "METHODS", "rigid_modes_compressed", "ENGINES", "REFRESHES", "CG_STORAGES",
+           "pcg_with"]
 
 
 @dataclass
@@ -80,6 +81,10 @@ class SolveInfo:
     #: run with it, "refreshed": whether it was refreshed (and CG went on from there),
     #: "refresh_s": seconds of that refresh (also counted in setup_s)}``
     lazy: dict | None = None
+    #: where CG's vectors lived: ``"box"`` (the operator's bounding-box arrays) or
+    #: ``"compact"`` (active nodes only, on the preconditioner's compact operator:
+    #: :meth:`LinearSolver.solve`)
+    cg_storage: str = "box"
 
     @property
     def convergence_factor(self) -> float:
@@ -95,6 +100,7 @@ class SolveInfo:
                 "setup_s": self.setup_s, "solve_s": self.solve_s, "levels": self.levels,
                 "preconditioner": {k: v for k, v in self.preconditioner_info.items()
                                    if k != "levels"},
+                "cg_storage": self.cg_storage,
                 **({"block": dict(self.block)} if self.block else {}),
                 **({"lazy": dict(self.lazy)} if self.lazy else {})}
 
@@ -105,6 +111,11 @@ ENGINES = ("numba", "numpy")
 #: what :meth:`LinearSolver.update` does with the preconditioner: refresh it now, or keep it
 #: and refresh only when a solve shows it has gone stale
 REFRESHES = ("always", "lazy")
+
+#: where :class:`LinearSolver` keeps CG's vectors: ``"auto"`` (over active nodes only
+#: wherever the preconditioner runs a compact V-cycle under the box operator, else in the
+#: box) or ``"box"``
+CG_STORAGES = ("auto", "box")
 
 
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
@@ -382,6 +393,17 @@ class LinearSolver:
         Options of the preconditioner (``mg_options`` for GMG).
     preconditioner : Preconditioner, optional
         An already built one (its ``update`` is called when the operator differs).
+    cg_storage : {"auto", "box"}
+        Where CG's vectors live. ``"auto"`` (default): where the preconditioner runs its
+        V-cycle on a compact copy of the operator (GMG's default on every lung-like mask:
+        :meth:`GeometricMultigrid.auto_storage
+        <voxlung.mechanics.multigrid.GeometricMultigrid.auto_storage>`), CG runs there
+        too — the right-hand side is gathered onto the active nodes once, every CG vector
+        and operator product covers active nodes only, and the solution is scattered back
+        to the box once; the caller sees box arrays either way. Elsewhere, and with
+        ``"box"``, CG runs on the box operator. Measured on the POPI lungs at 2 mm (HU E,
+        2.14 M DOF, 35 % of the box's nodes active; solver benchmark, quiet 2-core machine):
+        see the README's solver section for the time and child-process peak RSS of each.
 
     The preconditioner is built on the first :meth:`solve` (its time is that solve's
     ``setup_s``); later solves re-use it (``setup_s`` 0, ``preconditioner_info["builds"]``
@@ -389,9 +411,12 @@ class LinearSolver:
     """
 
     def __init__(self, system, method: str = "gmg", options: dict | None = None, *,
-                 preconditioner=None):
+                 preconditioner=None, cg_storage: str = "auto"):
         if method not in _pre.REGISTRY:
             raise InputError(f"method must be one of {tuple(_pre.REGISTRY)}, got {method!r}")
+        if cg_storage not in CG_STORAGES:
+            raise InputError(f"cg_storage must be one of {CG_STORAGES}, got {cg_storage!r}")
+        self.cg_storage = cg_storage
         self.system = None if isinstance(system, ElasticityOperator) else system
         self.operator = system if isinstance(system, ElasticityOperator) else system.operator
         self.method = method
@@ -499,13 +524,11 @@ class LinearSolver:
         info = SolveInfo(self.method)
         M = self.preconditioner
         info.setup_s, self._unreported_setup = self._unreported_setup, 0.0
-        work = getattr(M, "work_vector", lambda: None)()  # CG's A p in the V-cycle's scratch
         if self._stale:
             x, info = self._solve_lazy(b, x0, rtol, maxiter, info, callback, raise_on_failure)
         else:
-            x, info = pcg(op.apply_masked, b, M.apply, x0=x0, rtol=rtol, maxiter=maxiter,
-                          info=info, callback=callback, raise_on_failure=raise_on_failure,
-                          work=work)
+            x, info = self._pcg(b, x0, rtol=rtol, maxiter=maxiter, info=info,
+                                callback=callback, raise_on_failure=raise_on_failure)
             self.fresh_iterations = max(info.iterations, 1)
         d = M.describe()
         info.levels = d.get("levels", [])
@@ -514,15 +537,20 @@ class LinearSolver:
         x *= op.free
         return x, info
 
+    def _pcg(self, b, x0, *, rtol, maxiter, info, callback, raise_on_failure):
+        """:func:`pcg_with` on this solver's operator and preconditioner."""
+        return pcg_with(self.operator, self._M, b, x0=x0, cg_storage=self.cg_storage,
+                        rtol=rtol, maxiter=maxiter, info=info, callback=callback,
+                        raise_on_failure=raise_on_failure)
+
     def _solve_lazy(self, b, x0, rtol, maxiter, info, callback, raise_on_failure):
         """CG with the kept preconditioner up to the lazy limit; refresh and go on if not
         converged by then (``info.lazy`` records which)."""
         op, M = self.operator, self._M
         n0 = self.fresh_iterations
         limit = min(max(2 * n0, n0 + 10), maxiter)
-        work = getattr(M, "work_vector", lambda: None)()
-        x, info = pcg(op.apply_masked, b, M.apply, x0=x0, rtol=rtol, maxiter=limit,
-                      info=info, callback=callback, raise_on_failure=False, work=work)
+        x, info = self._pcg(b, x0, rtol=rtol, maxiter=limit, info=info, callback=callback,
+                            raise_on_failure=False)
         info.lazy = {"limit": limit, "kept_iterations": info.iterations, "refreshed": False,
                      "refresh_s": 0.0}
         if info.converged or limit >= maxiter:
@@ -540,10 +568,9 @@ class LinearSolver:
         first = info
         if not np.isfinite(first.residuals[-1]):  # a breakdown: start again from x0
             x = x0
-        work = getattr(M, "work_vector", lambda: None)()
-        x, info = pcg(op.apply_masked, b, M.apply, x0=x, rtol=rtol,
-                      maxiter=maxiter - first.iterations, info=SolveInfo(self.method),
-                      callback=callback, raise_on_failure=raise_on_failure, work=work)
+        x, info = self._pcg(b, x, rtol=rtol, maxiter=maxiter - first.iterations,
+                            info=SolveInfo(self.method), callback=callback,
+                            raise_on_failure=raise_on_failure)
         self.fresh_iterations = max(info.iterations, 1)
         info.residuals = first.residuals + info.residuals[1:]
         info.iterations += first.iterations
@@ -625,6 +652,33 @@ class LinearSolver:
             inf.preconditioner_info = d
             inf.preconditioner = M
         return xs, infos
+
+
+def pcg_with(op: ElasticityOperator, M, b: np.ndarray, *, x0=None, cg_storage: str = "auto",
+             info: SolveInfo | None = None, **pcg_options):
+    """:func:`pcg` for ``op x = b`` preconditioned by ``M`` (a preconditioner of the registry),
+    on box arrays in and out, with CG's vectors where ``cg_storage`` says
+    (:class:`LinearSolver`): with ``"auto"`` and a preconditioner that offers a compact form
+    of ``op`` (:meth:`~voxlung.mechanics.preconditioners.Preconditioner.compact_view`: GMG's
+    compact V-cycle), ``b`` and ``x0`` are gathered onto the active nodes, CG runs there
+    and ``x`` is scattered back to the box (zero on inactive nodes); otherwise CG runs on
+    ``op`` with ``M.apply``. ``pcg_options``: :func:`pcg`'s (``rtol``, ``maxiter``,
+    ``callback``, ``raise_on_failure``, ``guard_x0``, ...). Returns ``(x, info)``;
+    ``info.cg_storage`` says which ran."""
+    if cg_storage not in CG_STORAGES:
+        raise InputError(f"cg_storage must be one of {CG_STORAGES}, got {cg_storage!r}")
+    info = SolveInfo(getattr(M, "method", "custom")) if info is None else info
+    view = getattr(M, "compact_view", lambda op: None)(op) if cg_storage == "auto" else None
+    if view is None:
+        work = getattr(M, "work_vector", lambda: None)()  # CG's A p in the V-cycle's scratch
+        return pcg(op.apply_masked, b, M.apply, x0=x0, info=info, work=work, **pcg_options)
+    cop, apply_c, work = view
+    bc = cop.compress(b)
+    x0c = None if x0 is None else cop.compress(x0)
+    info.cg_storage = "compact"
+    xc, info = pcg(cop.apply_masked, bc, apply_c, x0=x0c, info=info, work=work, **pcg_options)
+    del bc, x0c
+    return cop.expand(xc), info
 
 
 def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg",
