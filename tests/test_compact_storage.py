@@ -87,10 +87,15 @@ def test_float32_coarse_matrices_keep_the_iterations(rng):
     op, b, _ = _lungs({"support_stiffness": 0.5, "support_mode": "normal"}).system()
     oc = op.compact()
     bc = oc.compress(b)
-    x64, i64 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
+    x64, i64 = solve_operator(oc, bc, rtol=1e-10,
+                              mg_options={"coarse_nodes": 40, "coarse_dtype": "float64"})
     mg32 = GeometricMultigrid(oc, coarse_dtype="float32", coarse_nodes=40)
-    mg64 = GeometricMultigrid(oc, coarse_nodes=40)
+    mg64 = GeometricMultigrid(oc, coarse_nodes=40, coarse_dtype="float64")
     assert mg64.n_levels >= 3
+    # "auto" (the default): float32 where the V-cycle is compact, float64 in the box
+    assert GeometricMultigrid(oc, coarse_nodes=40).coarse_dtype == np.float32
+    assert GeometricMultigrid(op, coarse_nodes=40).coarse_dtype == np.float32
+    assert GeometricMultigrid(op, coarse_nodes=40, storage="box").coarse_dtype == np.float64
     for a, c in zip(mg32._ops[1:], mg64._ops[1:], strict=True):
         assert a.data.dtype == np.float32 and c.data.dtype == np.float64
         assert np.max(np.abs(a.data - c.data)) <= 1e-6 * np.max(np.abs(c.data))
@@ -172,7 +177,7 @@ def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng)
     from voxlung.kernels import agglomerate as k_ag
 
     op, _, _ = _lungs({"support_stiffness": 0.5, "support_mode": "normal"}).system()
-    mgc = GeometricMultigrid(op.compact(), coarse_nodes=40)
+    mgc = GeometricMultigrid(op.compact(), coarse_nodes=40, coarse_dtype="float64")
     mgb = GeometricMultigrid(op, coarse_nodes=40, storage="box")
     assert mgc.n_levels == mgb.n_levels >= 3
     for c, b in zip(mgc._ops[1:], mgb._ops[1:], strict=True):

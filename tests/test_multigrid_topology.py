@@ -119,7 +119,8 @@ def test_galerkin_levels_are_exact_triple_products(rng):
     """Every composite Galerkin level equals ``W_c Pᵀ W_f A W_f P W_c`` (scipy), heterogeneous E."""
     op, _, _ = _blocks(n=8).system()
     op = op.with_E(np.where(op.E > 0, np.exp(rng.uniform(-3, 3, op.E.shape)), 0.0))
-    mg = GeometricMultigrid(op, coarsening="topology", coarse="galerkin", coarse_nodes=20)
+    mg = GeometricMultigrid(op, coarsening="topology", coarse="galerkin", coarse_nodes=20,
+                            coarse_dtype="float64")
     assert mg.n_levels >= 4
     A0, nodes = op.assemble()
     wf = op.free.reshape(-1, 3)[nodes].ravel().astype(float)

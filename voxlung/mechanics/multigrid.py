@@ -58,7 +58,7 @@ Cost: the Galerkin levels store ~25 3 × 3 blocks per coarse node — on the POP
 their setup measured 1.2× (POPI), 1.8× (phantom) and 2.0× (cubes 48³, 64³) the box setup;
 the solve phase is shorter wherever the iterations drop.
 
-Storage (``storage=``, ``coarse_dtype=``; defaults: ``"auto"``, float64). ``"auto"``
+Storage (``storage=``, ``coarse_dtype=``; defaults ``"auto"``: see below). ``"auto"``
 (:meth:`GeometricMultigrid.auto_storage`) stores the V-cycle compactly on the topology
 hierarchy of a mask that leaves part of its lattice empty — every lung — and in the box
 otherwise (full lattices, the box hierarchy). With
@@ -197,13 +197,17 @@ from voxlung.mechanics import operator as _op
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.operator import ElasticityOperator
 
-__all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS", "STORAGE_CHOICES"]
+__all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS", "STORAGE_CHOICES", "COARSE_DTYPES"]
 
-#: Coarse-space constructions (see the module docstring); ``"auto"`` picks one of them.
+#: the ``coarse_dtype`` values :class:`GeometricMultigrid` takes ("auto": float32 where the
+#: V-cycle is stored compactly, float64 in box storage)
+COARSE_DTYPES = ("auto", "float64", "float32")
+
 #: the ``storage`` values :class:`GeometricMultigrid` takes ("auto": :meth:`GeometricMultigrid.
 #: auto_storage`)
 STORAGE_CHOICES = ("auto",) + _op.STORAGES
 
+#: Coarse-space constructions (see the module docstring); ``"auto"`` picks one of them.
 COARSENINGS = ("auto", "box", "topology")
 
 #: Fused numba vector updates in the smoother (False: the NumPy reference path).
@@ -641,11 +645,15 @@ class GeometricMultigrid:
         vectors of a box ``op`` at its ends. An ``op`` that is already a
         :class:`~voxlung.mechanics.operator.CompactElasticityOperator` is always compact
         (``apply`` then takes compact vectors). Topology coarsening only.
-    coarse_dtype : {"float64", "float32"}
+    coarse_dtype : {"auto", "float64", "float32"}
         Storage of the assembled Galerkin coarse matrices (topology + galerkin): float32
         halves their memory (the element matrices are computed in float64 and summed into
         the float32 blocks; products accumulate in float64; the coarsest level is
-        factorised in float64).
+        factorised in float64). ``"auto"`` (default): float32 where the V-cycle is stored
+        compactly (every lung), float64 in box storage (the pair path's kernels read
+        float64 blocks). Measured on the POPI lungs at 2 mm (default path, CG on the
+        compact operator, child-process peak RSS, quiet machine): 193 against 217 B/DOF,
+        the same 15 (HU) / 11 (homogeneous) iterations, 9.5 against 9.7 s.
     smoother_dtype : {"float64", "float32"}
         Storage of every level's smoother vectors (the finest level's residual ``r`` and
         update ``d``, the coarse levels' ``x, b, r, d``; compact storage only): float32
@@ -664,14 +672,15 @@ class GeometricMultigrid:
                  coarse: str | None = None, degree: int = 7, smooth_ratio: float = 60.0,
                  coarse_nodes: int | None = None, max_levels: int = 12,
                  coarse_degree: int | None = None, storage: str = "auto",
-                 coarse_dtype: str = "float64", smoother_dtype: str = "float64"):
+                 coarse_dtype: str = "auto", smoother_dtype: str = "float64"):
         if coarsening not in COARSENINGS:
             raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
         if storage not in STORAGE_CHOICES:
             raise InputError(f"storage must be one of {STORAGE_CHOICES}, got {storage!r}")
-        if coarse_dtype not in ("float64", "float32"):
-            raise InputError(f"coarse_dtype must be 'float64' or 'float32', got {coarse_dtype!r}")
-        self.coarse_dtype = np.dtype(coarse_dtype)
+        if coarse_dtype not in COARSE_DTYPES:
+            raise InputError(f"coarse_dtype must be one of {COARSE_DTYPES}, got "
+                             f"{coarse_dtype!r}")
+        self.coarse_dtype_requested = coarse_dtype
         if smoother_dtype not in ("float64", "float32"):
             raise InputError("smoother_dtype must be 'float64' or 'float32', got "
                              f"{smoother_dtype!r}")
@@ -692,6 +701,9 @@ class GeometricMultigrid:
             self._outer = op
             op = op.compact()
         self.storage = op.storage
+        if coarse_dtype == "auto":  # float32 Galerkin blocks where the V-cycle is compact
+            coarse_dtype = "float32" if self.storage == "compact" else "float64"
+        self.coarse_dtype = np.dtype(coarse_dtype)
         # compact storage keeps the Galerkin matrices by their upper triangle (half the
         # memory); box storage keeps full blocks for the pair path (kernels.pair.bsr_apply2)
         self._symmetric = self.storage == "compact"
