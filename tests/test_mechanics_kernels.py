@@ -332,3 +332,33 @@ def test_pcg_guarded_warm_start_scales_or_drops_the_guess():
     assert not neg.warm_start and neg.iterations == cold8.iterations
     _, plain = pcg(op.apply_masked, b, M, x0=3.0 * x, rtol=1e-8)  # unguarded: 2x* off
     assert plain.warm_start and plain.iterations >= cold8.iterations - 1
+
+
+@pytest.mark.parametrize("start", ["cold", "warm", "guarded", "dropped"])
+def test_pcg_in_lent_memory_gives_the_same_iterates(start):
+    """``overwrite_b`` (the residual in ``b``'s memory) and ``vectors`` (z and p in memory
+    the caller lends) change where CG's vectors live, not what they hold: bit-identical
+    iterates for cold, warm, guarded and dropped (γ < 0) starts; ``b`` destroyed only when
+    asked, the lent vectors written, and a vector that does not fit ignored."""
+    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.mechanics.preconditioners import build
+    from voxlung.mechanics.solvers import pcg
+
+    op, b, _ = random_modulus_cube(8).system()
+    M = build("gmg", op, coarse_nodes=50).apply
+    xs, _ = pcg(op.apply_masked, b, M, rtol=1e-4)
+    x0 = {"cold": None, "warm": 0.7 * xs, "guarded": 0.7 * xs, "dropped": -xs}[start]
+    guard = start in ("guarded", "dropped")
+    ref, iref = pcg(op.apply_masked, b.copy(), M, x0=x0, rtol=1e-10, guard_x0=guard)
+    bb = b.copy()
+    lent = (np.full(op.shape, 7.0), np.full(op.shape, 7.0), np.empty(5))
+    x, info = pcg(op.apply_masked, bb, M, x0=x0, rtol=1e-10, guard_x0=guard,
+                  overwrite_b=True, vectors=lent)
+    assert np.array_equal(x, ref) and info.residuals == iref.residuals
+    assert info.warm_start == iref.warm_start
+    assert info.warm_start_scale == iref.warm_start_scale
+    assert not np.array_equal(bb, b)  # the residual lived there
+    assert not np.any(lent[0] == 7.0) and not np.any(lent[1] == 7.0)
+    kept = b.copy()
+    pcg(op.apply_masked, kept, M, x0=x0, rtol=1e-10, guard_x0=guard)
+    assert np.array_equal(kept, b)  # not asked: b untouched

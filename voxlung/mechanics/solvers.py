@@ -121,7 +121,8 @@ CG_STORAGES = ("auto", "box")
 def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0=None,
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
         callback: Callable | None = None, raise_on_failure: bool = True,
-        engine: str = "numba", work: np.ndarray | None = None, guard_x0: bool = False):
+        engine: str = "numba", work: np.ndarray | None = None, guard_x0: bool = False,
+        overwrite_b: bool = False, vectors: tuple = ()):
     """Solve ``A x = b`` by preconditioned CG, with four work vectors (``x, r, p`` and
     ``z``, which also holds ``q = A p``; five unpreconditioned) and no temporaries.
 
@@ -160,6 +161,14 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         ``z``'s memory when ``apply_M`` is given (``apply_M`` must write its whole ``out``
         before reading it, as every preconditioner here does), so ``work`` then saves
         nothing more; unpreconditioned, ``q`` has its own vector.
+    overwrite_b : bool
+        Let the residual ``r`` live in ``b``'s memory (``b`` is then destroyed; only when
+        ``b`` is already a float64 C-contiguous array): one vector less.
+    vectors : tuple of ndarray
+        Up to two float64 C-contiguous arrays of ``b``'s shape for ``z`` and ``p``
+        (overwritten; ignored where they do not fit): memory the caller needs only after
+        the solve, such as the box array a compact solution is scattered into
+        (:func:`pcg_with`).
 
     Returns
     -------
@@ -173,6 +182,7 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     info = info or SolveInfo("pcg")
     info.rtol = rtol
     t0 = time.perf_counter()
+    own_b = isinstance(b, np.ndarray) and b.dtype == np.float64 and b.flags.c_contiguous
     b = np.ascontiguousarray(b, dtype=np.float64)
     bnorm = float(np.sqrt(dot(b.reshape(-1), b.reshape(-1))))
     x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64, copy=True)
@@ -180,35 +190,42 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         info.converged, info.residuals = True, [0.0]
         info.solve_s = time.perf_counter() - t0
         return x, info
-    fits = (work is not None and work.shape == b.shape and work.dtype == np.float64
-            and work.flags.c_contiguous and work is not b)
+    def fits(v):
+        return (v is not None and v.shape == b.shape and v.dtype == np.float64
+                and v.flags.c_contiguous and v is not b)
+
+    lent = [v for v in vectors if fits(v) and v is not work][:2]
     # z = M⁻¹ r is dead from the direction update until the next apply_M, which overwrites
     # it, and q = A p is dead from the residual update until the next product: without a
     # work vector q lives in z's memory (four vectors of CG's own, not five)
-    z = np.empty_like(b) if apply_M is not None else None
-    q = work if fits else (z if z is not None else np.empty_like(b))
+    z = (lent.pop(0) if lent else np.empty_like(b)) if apply_M is not None else None
+    q = work if fits(work) else (z if z is not None else np.empty_like(b))
+    in_b = overwrite_b and own_b  # r in b's memory
+    info.warm_start = x0 is not None
     if x0 is not None:
         apply_A(x, q)
-        r = b - q
-    else:
-        r = b.copy()
-    xf, rf, qf = x.reshape(-1), r.reshape(-1), q.reshape(-1)
-    rr = dot(rf, rf)
-    info.warm_start = x0 is not None
-    if x0 is not None and guard_x0:
-        # the start γ x0 with the least energy error ‖x* − γ x0‖_A: γ = x0ᵀb / x0ᵀA x0
-        # (γ = 0, no warm start, when x0 points away from the solution)
-        xq = dot(xf, qf)
-        gamma = dot(xf, b.reshape(-1)) / xq if xq > 0.0 else 0.0
-        if not (np.isfinite(gamma) and gamma > 0.0):
+        gamma = 1.0
+        if guard_x0:
+            # the start γ x0 with the least energy error ‖x* − γ x0‖_A: γ = x0ᵀb / x0ᵀA x0
+            # (γ = 0, no warm start, when x0 points away from the solution)
+            xq = dot(x.reshape(-1), q.reshape(-1))
+            gamma = dot(x.reshape(-1), b.reshape(-1)) / xq if xq > 0.0 else 0.0
+            if not (np.isfinite(gamma) and gamma > 0.0):
+                gamma = 0.0
+                info.warm_start = False
+            info.warm_start_scale = float(gamma) if info.warm_start else 0.0
+        if gamma == 0.0:  # no warm start after all
             x[...] = 0.0
-            r[...] = b
-            info.warm_start = False
+            r = b if in_b else b.copy()
         elif gamma != 1.0:
             x *= gamma
-            np.subtract(b, gamma * q, out=r)
-        info.warm_start_scale = float(gamma) if info.warm_start else 0.0
-        rr = dot(rf, rf)
+            r = np.subtract(b, gamma * q, out=b if in_b else None)
+        else:
+            r = np.subtract(b, q, out=b if in_b else None)
+    else:
+        r = b if in_b else b.copy()
+    xf, rf, qf = x.reshape(-1), r.reshape(-1), q.reshape(-1)
+    rr = dot(rf, rf)
     res = float(np.sqrt(rr)) / bnorm
     info.residuals = [res]
     if apply_M is not None:
@@ -216,7 +233,11 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     else:
         z = r  # unpreconditioned: z is r itself (never written through z)
     zf = z.reshape(-1)
-    p = z.copy()
+    if lent:
+        p = lent.pop(0)
+        p[...] = z
+    else:
+        p = z.copy()
     pf = p.reshape(-1)
     rz = dot(rf, zf) if apply_M is not None else rr
     k = 0
@@ -673,12 +694,19 @@ def pcg_with(op: ElasticityOperator, M, b: np.ndarray, *, x0=None, cg_storage: s
         work = getattr(M, "work_vector", lambda: None)()  # CG's A p in the V-cycle's scratch
         return pcg(op.apply_masked, b, M.apply, x0=x0, info=info, work=work, **pcg_options)
     cop, apply_c, work = view
+    # the box solution's memory holds two of CG's compact vectors until the solution is
+    # scattered into it, and the residual lives in the gathered right-hand side's
+    out = np.empty(op.shape)
+    n = int(np.prod(cop.shape))
+    flat = out.reshape(-1)
+    lent = tuple(flat[i * n:(i + 1) * n].reshape(cop.shape) for i in range(min(2, flat.size // n)))
     bc = cop.compress(b)
     x0c = None if x0 is None else cop.compress(x0)
     info.cg_storage = "compact"
-    xc, info = pcg(cop.apply_masked, bc, apply_c, x0=x0c, info=info, work=work, **pcg_options)
-    del bc, x0c
-    return cop.expand(xc), info
+    xc, info = pcg(cop.apply_masked, bc, apply_c, x0=x0c, info=info, work=work,
+                   overwrite_b=True, vectors=lent, **pcg_options)
+    del bc, x0c, lent, flat
+    return cop.expand(xc, out), info
 
 
 def solve_operator(op: ElasticityOperator, b: np.ndarray, *, method: str = "gmg",
