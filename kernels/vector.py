@@ -24,7 +24,7 @@ import numpy as np
 __all__ = ["cheb_start", "cheb_start_ref", "cheb_step", "cheb_step_ref", "cg_step",
            "cg_step_ref", "cg_direction", "cg_direction_ref", "jacobi_residual_step",
            "jacobi_residual_step_ref", "dot", "dot_ref", "cheb_start_r", "cheb_start_r_ref",
-           "cheb_step_r", "cheb_step_r_ref"]
+           "cheb_step_r", "cheb_step_r_ref", "expand_in_place", "expand_in_place_ref"]
 
 
 @nb.njit(cache=True)
@@ -189,3 +189,36 @@ def cheb_step_r_ref(x, r, d, dinv, a, c):
     d += c * (dinv * r)
     x += d
     return x
+
+
+@nb.njit(cache=True)
+def expand_in_place(buf, nodes, n):
+    """Scatter a compact nodal field held in ``buf[:3 n]`` to the box, in place.
+
+    ``buf``: flat float64 box nodal array (3 entries per box node); its first ``3 n``
+    entries hold the field on the ``n`` active nodes, whose box indices ``nodes`` ascend.
+    Afterwards ``buf`` is the box field: node ``nodes[i]`` holds entry ``i``, every other
+    node 0. Safe in place because ``nodes[i] ≥ i``: walking ``i`` downwards, each write
+    lands on a node whose compact entry has already moved (or on itself), and each zeroed
+    gap lies above every entry still to move."""
+    hi = buf.shape[0] // 3  # box nodes at and above hi are final
+    for i in range(n - 1, -1, -1):
+        t = nodes[i]
+        for g in range(3 * (t + 1), 3 * hi):
+            buf[g] = 0.0
+        v0 = buf[3 * i]
+        v1 = buf[3 * i + 1]
+        v2 = buf[3 * i + 2]
+        buf[3 * t] = v0
+        buf[3 * t + 1] = v1
+        buf[3 * t + 2] = v2
+        hi = t
+    for g in range(3 * hi):
+        buf[g] = 0.0
+
+
+def expand_in_place_ref(buf, nodes, n):
+    """NumPy twin of :func:`expand_in_place` (with a copy of the compact field)."""
+    v = buf[:3 * n].reshape(n, 3).copy()
+    buf[:] = 0.0
+    buf.reshape(-1, 3)[nodes] = v

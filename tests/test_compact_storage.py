@@ -539,3 +539,27 @@ def test_linear_solver_runs_cg_on_the_compact_vcycle_operator(support):
         LinearSolver(system, "gmg", cg_storage="compact")
     with pytest.raises(InputError, match="apply_compact"):
         GeometricMultigrid(op, storage="box").apply_compact(np.zeros(op.shape), None)
+
+
+@pytest.mark.parametrize("fill", [0.05, 0.31, 0.9, 1.0])
+def test_in_place_expansion_matches_its_twin(rng, fill):
+    """Scattering a compact field held at the front of a box array over that array, in
+    place: the numba kernel equals its NumPy twin (and a plain expand) exactly, for sparse
+    and dense active sets, first and last node included or not."""
+    from voxlung.kernels import vector as k_v
+
+    m = 5000
+    for nodes in (np.flatnonzero(rng.random(m) < fill),
+                  np.r_[0, np.flatnonzero(rng.random(m - 2) < fill) + 1, m - 1]):
+        for idx in (nodes.astype(np.int32), nodes.astype(np.int64)):
+            n = idx.size
+            v = rng.standard_normal((n, 3))
+            want = np.zeros((m, 3))
+            want[idx] = v
+            bufs = [rng.standard_normal(3 * m) for _ in range(2)]
+            for buf in bufs:
+                buf[:3 * n] = v.ravel()
+            k_v.expand_in_place(bufs[0], idx, n)
+            k_v.expand_in_place_ref(bufs[1], idx, n)
+            assert np.array_equal(bufs[0].reshape(m, 3), want)
+            assert np.array_equal(bufs[1].reshape(m, 3), want)

@@ -122,7 +122,7 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         rtol: float = 1e-8, maxiter: int = 500, info: SolveInfo | None = None,
         callback: Callable | None = None, raise_on_failure: bool = True,
         engine: str = "numba", work: np.ndarray | None = None, guard_x0: bool = False,
-        overwrite_b: bool = False, vectors: tuple = ()):
+        overwrite_b: bool = False, vectors: tuple = (), x_out: np.ndarray | None = None):
     """Solve ``A x = b`` by preconditioned CG, with four work vectors (``x, r, p`` and
     ``z``, which also holds ``q = A p``; five unpreconditioned) and no temporaries.
 
@@ -169,6 +169,9 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         (overwritten; ignored where they do not fit): memory the caller needs only after
         the solve, such as the box array a compact solution is scattered into
         (:func:`pcg_with`).
+    x_out : ndarray, optional
+        A float64 C-contiguous array of ``b``'s shape to hold the iterate ``x`` (and the
+        returned solution; ignored where it does not fit).
 
     Returns
     -------
@@ -185,7 +188,16 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     own_b = isinstance(b, np.ndarray) and b.dtype == np.float64 and b.flags.c_contiguous
     b = np.ascontiguousarray(b, dtype=np.float64)
     bnorm = float(np.sqrt(dot(b.reshape(-1), b.reshape(-1))))
-    x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64, copy=True)
+    fit_x = (x_out is not None and x_out.shape == b.shape and x_out.dtype == np.float64
+             and x_out.flags.c_contiguous and x_out is not b)
+    if fit_x:
+        x = x_out
+        if x0 is None:
+            x[...] = 0.0
+        else:
+            x[...] = x0
+    else:
+        x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64, copy=True)
     if bnorm == 0.0:
         info.converged, info.residuals = True, [0.0]
         info.solve_s = time.perf_counter() - t0
@@ -194,7 +206,7 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         return (v is not None and v.shape == b.shape and v.dtype == np.float64
                 and v.flags.c_contiguous and v is not b)
 
-    lent = [v for v in vectors if fits(v) and v is not work][:2]
+    lent = [v for v in vectors if fits(v) and v is not work and v is not x][:2]
     # z = M⁻¹ r is dead from the direction update until the next apply_M, which overwrites
     # it, and q = A p is dead from the residual update until the next product: without a
     # work vector q lives in z's memory (four vectors of CG's own, not five)
@@ -694,18 +706,22 @@ def pcg_with(op: ElasticityOperator, M, b: np.ndarray, *, x0=None, cg_storage: s
         work = getattr(M, "work_vector", lambda: None)()  # CG's A p in the V-cycle's scratch
         return pcg(op.apply_masked, b, M.apply, x0=x0, info=info, work=work, **pcg_options)
     cop, apply_c, work = view
-    # the box solution's memory holds two of CG's compact vectors until the solution is
-    # scattered into it, and the residual lives in the gathered right-hand side's
+    # the box solution's memory holds CG's compact iterate and, where they fit, z and p;
+    # the residual lives in the gathered right-hand side's; the iterate is then scattered
+    # over the box in place (kernels.vector.expand_in_place)
     out = np.empty(op.shape)
     n = int(np.prod(cop.shape))
     flat = out.reshape(-1)
-    lent = tuple(flat[i * n:(i + 1) * n].reshape(cop.shape) for i in range(min(2, flat.size // n)))
+    parts = [flat[i * n:(i + 1) * n].reshape(cop.shape) for i in range(min(3, flat.size // n))]
     bc = cop.compress(b)
     x0c = None if x0 is None else cop.compress(x0)
     info.cg_storage = "compact"
     xc, info = pcg(cop.apply_masked, bc, apply_c, x0=x0c, info=info, work=work,
-                   overwrite_b=True, vectors=lent, **pcg_options)
-    del bc, x0c, lent, flat
+                   overwrite_b=True, x_out=parts[0], vectors=tuple(parts[1:]), **pcg_options)
+    del bc, x0c, parts
+    if xc.base is not None and np.shares_memory(xc, out):
+        _v.expand_in_place(flat, cop.nodes, cop.nodes.size)
+        return out, info
     return cop.expand(xc, out), info
 
 
