@@ -113,23 +113,28 @@ in-place product 1.06–1.10 × the float64 one's time; float32 moduli and eleme
 well: 1.06 ×), while the fused vector updates, 7 % of an iteration, ran 1.7–1.9 × faster. So
 float64 stays the default and float32 is an option where memory binds.
 
-Why the whole system is not compressed by default (only the V-cycle is, under a box
-operator: CG's vectors, the operator and everything the inverse, poroelastic and nonlinear
-solvers read stay in the box): timed side by side (the whole system compact against
-box, float64 coarse matrices, median of 3 interleaved runs, loaded 2-core machine) compact
-took 0.95× / 0.78× / 1.00× the box time on cubes 32³ / 48³ / 64³ but 1.08× on the POPI
-lungs at 2 mm (set-up 16.6 s against 12.3 s, CG 85 s against 90 s), with the same iteration
-counts — since the compact residual update masks by its zeros
-(:func:`~voxlung.kernels.agglomerate.piece_apply_sub_held`), with float32 Galerkin
-matrices and the degree-7 smoother, compact took 37.3 s against box's 42.4 s with the old
-smoother and 53.3 s with the new one (medians of 3 interleaved fresh-process runs on the
-loaded machine; in one process on one box hierarchy the new smoother's CG took 1.00 × the
-old one's: README's solver section); a box operator given ``storage="compact"``
-keeps CG's vectors in the box (only the
-V-cycle is compact: the memory win needs the system compressed first,
-:meth:`ElasticityOperator.compact <voxlung.mechanics.operator.ElasticityOperator.compact>`);
-and the two-right-hand-side pair path (:meth:`GeometricMultigrid.apply_pair`) needs box
-storage.
+What is compact by default. The system a caller holds
+(:meth:`MechanicsProblem.discretise <voxlung.mechanics.problem.MechanicsProblem.discretise>`)
+stays in the box: its operator, right-hand side and everything the inverse, poroelastic and
+nonlinear solvers read. The V-cycle of a lung-like mask is compact (``storage="auto"``),
+with float32 Galerkin blocks (``coarse_dtype="auto"``), and
+:class:`~voxlung.mechanics.solvers.LinearSolver` runs CG on the V-cycle's compact fine
+operator (``cg_storage="auto"``: :attr:`GeometricMultigrid.compact_operator`,
+:meth:`GeometricMultigrid.apply_compact`, :func:`~voxlung.mechanics.solvers.pcg_with`):
+the right-hand side is gathered onto the active nodes once per solve (CG's residual then
+lives in it), CG's iterate and two of its vectors live in the box solution's memory, and
+the iterate is scattered over the box in place at the end. Measured on the POPI lungs at
+2 mm (HU E, 2.14 M DOF; solver benchmark, child-process peak RSS growth over the loaded
+inputs, quiet 2-core machine, 2026-12-22): CG in the box under the compact V-cycle 311
+B/DOF; CG on the compact operator 217; + float32 Galerkin blocks 193; + the lent memory
+185 (10.2 s, 15 iterations; homogeneous E 8.5 s, 11) — against 140 when the whole system
+is compressed before the solve and the box system dropped (the benchmark's ``compact``
+variant, :meth:`ElasticityOperator.compact
+<voxlung.mechanics.operator.ElasticityOperator.compact>`: 10.1 s). The difference is the
+box system itself (right-hand side, moduli and masks over the box: 104 MB = 48 B/DOF by
+tracemalloc). The full-resolution lungs (8.4 M DOF) on the default path: 2051 MB process
+peak (640 MB of it the loaded inputs), 24 iterations. The two-right-hand-side pair path
+(:meth:`GeometricMultigrid.apply_pair`) needs box storage.
 
 Chest-wall springs enter every coarse level lumped: the diagonal (axis) springs as
 ``Σ_f P_fc s_f`` per coarse DOF, the 3 × 3 nodal blocks of the normal springs

@@ -128,12 +128,20 @@ class ElasticityOperator:
             raise ValueError(f"fixed has shape {self.fixed.shape}, expected "
                              f"{self.node_shape + (3,)}")
         self.free = (self.active[..., None] & ~self.fixed).astype(np.uint8)
-        self.active_dofs = np.repeat(self.active[..., None], 3, axis=-1).astype(np.uint8)
+        self._active_dofs = None  # made on first use (unconstrained products only)
         self.springs = None if springs is None else np.ascontiguousarray(springs, np.float64)
         self.spring_blocks = _check_blocks(spring_blocks, int(np.prod(self.node_shape)))
         self._diag = None
 
     # ----------------------------------------------------------------- sizes
+    @property
+    def active_dofs(self) -> np.ndarray:
+        """DOFs of active nodes, uint8 ``shape`` (the mask of unconstrained products; made
+        on first use and kept: 3 B per box node that a plain solve never spends)."""
+        if self._active_dofs is None:
+            self._active_dofs = np.repeat(self.active[..., None], 3, axis=-1).astype(np.uint8)
+        return self._active_dofs
+
     @property
     def shape(self) -> tuple[int, int, int, int]:
         """Shape of nodal vectors ``(nz+1, ny+1, nx+1, 3)``."""

@@ -719,7 +719,7 @@ class MechanicsProblem:
             f += _loads.gravity_load(mask, h, u.body_force(self.grid.vector_to_lattice(bf)))
         if self.nodal_forces is not None:
             f += u.force(self.nodal_forces[ns])
-        f *= op.active_dofs
+        f *= op.active[..., None]
         load_total = f.reshape(-1, 3).sum(0)
         constrained_load = f.reshape(-1)[np.flatnonzero(constrained)].copy()
         if prescribed is not None:

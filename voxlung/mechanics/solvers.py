@@ -435,8 +435,12 @@ class LinearSolver:
         and operator product covers active nodes only, and the solution is scattered back
         to the box once; the caller sees box arrays either way. Elsewhere, and with
         ``"box"``, CG runs on the box operator. Measured on the POPI lungs at 2 mm (HU E,
-        2.14 M DOF, 35 % of the box's nodes active; solver benchmark, quiet 2-core machine):
-        see the README's solver section for the time and child-process peak RSS of each.
+        2.14 M DOF, 31 % of the cropped box's nodes active; solver benchmark, child-process
+        peak RSS growth, quiet 2-core machine): CG in the box 12.0 s and 311 B/DOF (the
+        day before), on the compact operator 9.7 s and 217 B/DOF, the same 15 iterations
+        (with the float32
+        Galerkin blocks and the lent memory of :func:`pcg_with`, today's default: 185
+        B/DOF).
 
     The preconditioner is built on the first :meth:`solve` (its time is that solve's
     ``setup_s``); later solves re-use it (``setup_s`` 0, ``preconditioner_info["builds"]``
