@@ -502,7 +502,8 @@ class LinearSolver:
         ±30 % change of E per voxel, CG warm-started from the first solution, the new
         system's discretisation counted): refreshed, 12 CG iterations after an update of
         2.5 s, 0.80 × the cold solve's total time; kept, 15 iterations, 0.79 × (box
-        storage; with the V-cycle stored compactly: update 1.7 s, 0.85 ×; kept 0.84 ×) —
+        storage; with the V-cycle stored compactly: update 1.7 s, 0.85 ×; kept 0.84 ×; with
+        CG on the compact operator too, 2026-12-22: update 2.0 s, 0.86 ×; kept 0.85 ×) —
         for so rough a change the saved update buys the iterations it costs. For the small
         steps of an inverse iteration the kept preconditioner is what makes a forward solve
         cheap (0.39–0.47 × a cold solve in the inverse's own loop, no refresh needed). A
