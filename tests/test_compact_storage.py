@@ -488,6 +488,30 @@ def test_float32_smoother_bad_options_are_named_errors():
     assert mg.levels[0].r.dtype == np.float32 and mg.work_vector() is None
 
 
+def test_compact_route_keeps_cg_in_memory_it_owns(monkeypatch):
+    """The compact route lends CG the box solution's memory (iterate, z, p) and the
+    gathered right-hand side (residual): the solution returned is the array that held the
+    iterate, and nothing else of box size is made for it."""
+    import voxlung.mechanics.solvers as solvers
+
+    seen = {}
+    real = solvers.pcg
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(solvers, "pcg", spy)
+    system = _lungs({}).discretise()
+    x, info = solvers.LinearSolver(system, "gmg", {"coarse_nodes": 40}).solve(rtol=1e-10)
+    assert info.cg_storage == "compact" and seen["overwrite_b"] is True
+    lent = [seen["x_out"], *seen["vectors"]]
+    # as many compact vectors as the box holds, up to three (here 1707 of 4095 nodes: two)
+    assert len(lent) == min(3, x.size // lent[0].size) == 2
+    assert all(np.shares_memory(v, x) for v in lent)
+    assert not any(np.shares_memory(a, b) for i, a in enumerate(lent) for b in lent[i + 1:])
+
+
 @pytest.mark.parametrize("support", SUPPORTS)
 def test_linear_solver_runs_cg_on_the_compact_vcycle_operator(support):
     """On a lung-like mask the default LinearSolver runs CG over active nodes only (the
