@@ -132,8 +132,8 @@ is compressed before the solve and the box system dropped (the benchmark's ``com
 variant, :meth:`ElasticityOperator.compact
 <voxlung.mechanics.operator.ElasticityOperator.compact>`: 10.1 s). The difference is the
 box system itself (right-hand side, moduli and masks over the box: 104 MB = 48 B/DOF by
-tracemalloc). The full-resolution lungs (8.4 M DOF) on the default path: 2051 MB process
-peak (640 MB of it the loaded inputs), 24 iterations. The two-right-hand-side pair path
+tracemalloc). The full-resolution lungs (8.4 M DOF) on the default path: 1990 MiB process
+peak (640 MiB of it the loaded inputs), 24 iterations. The two-right-hand-side pair path
 (:meth:`GeometricMultigrid.apply_pair`) needs box storage.
 
 Chest-wall springs enter every coarse level lumped: the diagonal (axis) springs as
@@ -1363,7 +1363,12 @@ class GeometricMultigrid:
     def compact_work_vector(self) -> np.ndarray | None:
         """As :meth:`work_vector`, for a Krylov loop on :attr:`compact_operator`'s vectors
         (``None`` without a compact V-cycle under a box operator)."""
-        if self._outer is None or not self.levels:
+        return None if self._outer is None else self._finest_scratch()
+
+    def _finest_scratch(self) -> np.ndarray | None:
+        """The finest smoother's vector that :meth:`vcycle` overwrites before reading (the
+        residual when it updates residuals in place, else the product vector), if float64."""
+        if not self.levels:
             return None
         L = self.levels[0]
         v = L.r if L.t is None else L.t
@@ -1496,11 +1501,8 @@ class GeometricMultigrid:
         ``None`` when :meth:`apply`
         gathers box vectors into a compact V-cycle (other shapes), the finest smoother's
         vectors are float32 (``smoother_dtype``) or there is no level."""
-        if self._outer is not None or not self.levels:
-            return None
-        L = self.levels[0]
-        v = L.r if L.t is None else L.t
-        return v if v.dtype == np.float64 else None  # a float32 r cannot hold CG's A p
+        # (a float32 r cannot hold CG's A p)
+        return None if self._outer is not None else self._finest_scratch()
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """Preconditioner ``z = M⁻¹ r`` (a new array, nodal shape)."""
