@@ -9,12 +9,12 @@ is adopted by editing these functions only:
 
 * :func:`make_problem`        ``MechanicsProblem(**inputs)`` (a fresh declaration per repeat;
   no private cache is ever reset),
-* :func:`discretise`          ``problem.system()`` → ``problem.discretise()``,
+* :func:`discretise`          ``problem.system()`` → ``problem.discretise(storage=)``,
+* :func:`default_storage`     the storage ``problem.solve()`` picks (``auto_storage``),
 * :func:`build_gmg` / :func:`update_gmg`   GMG with named ``mg_options``; an option this
   version does not know is reported as :class:`Unsupported`, not raised,
 * :func:`build_amg`           pyamg smoothed aggregation, same settings as ``solve_operator``,
 * :func:`solve`               PCG through ``solve_operator`` with a given preconditioner,
-* :func:`compact`             the system over active nodes only (``storage="compact"`` cases),
 * :func:`nodal_mm`            kernel-unit solution → nodal displacement in mm.
 """
 
@@ -43,17 +43,18 @@ def make_problem(inputs: dict) -> MechanicsProblem:
     return MechanicsProblem(**inputs)
 
 
-def discretise(problem: MechanicsProblem):
-    """``(operator, rhs, prescribed_values_or_None)`` in kernel units (a fresh system)."""
-    s = problem.discretise()
+def discretise(problem: MechanicsProblem, storage: str = "box"):
+    """``(operator, rhs, prescribed_values_or_None)`` in kernel units (a fresh system, in
+    ``storage``: ``"box"`` or ``"compact"``, the latter's arrays over active nodes)."""
+    s = problem.discretise() if storage == "box" else problem.discretise(storage=storage)
     return s.operator, s.rhs, s.prescribed
 
 
-def compact(op, b, u_prescribed=None):
-    """``(operator, rhs, prescribed)`` over the active nodes only (compact storage); the
-    prescribed values stay in box storage (they are only added back to the solution)."""
-    oc = op.compact()
-    return oc, oc.compress(b), u_prescribed
+def default_storage(problem: MechanicsProblem, mg_options: dict | None = None) -> str:
+    """The storage ``problem.solve(method="gmg", mg_options=...)`` discretises in."""
+    if not hasattr(problem, "auto_storage"):  # a voxlung before compact systems
+        return "box"
+    return problem.auto_storage("gmg", mg_options)
 
 
 def _gmg_parameters() -> set:

@@ -256,18 +256,20 @@ def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8
              maxiter: int = 500, keep_solution: bool = False, storage: str | None = None) -> dict:
     """Declare, discretise, build GMG, solve: loaded inputs → solution (timed as a whole).
 
-    ``storage="compact"`` (default: ``mg_options["storage"]``, else ``"box"``): the
-    discretised system is compressed to the active nodes
-    (:meth:`~voxlung.mechanics.operator.ElasticityOperator.compact`) and the box arrays are
-    dropped before the preconditioner is built, so CG, the V-cycle and every vector live
-    over active voxels and nodes only (the compression counts as discretisation)."""
-    if storage is None:
-        storage = (mg_options or {}).get("storage", "box")
+    ``storage`` of the discretised system: ``"compact"`` — over the active nodes only
+    (the box arrays are made and dropped before the preconditioner is built, so CG, the
+    V-cycle and every vector live over active voxels and nodes only; the compression counts
+    as discretisation); ``"box"``; default (None): ``"compact"`` when ``mg_options`` ask
+    for a compact V-cycle, else what :meth:`MechanicsProblem.solve
+    <voxlung.mechanics.problem.MechanicsProblem.solve>` discretises in
+    (:meth:`~voxlung.mechanics.problem.MechanicsProblem.auto_storage`: compact on lung-like
+    masks, box on full blocks) — the default path."""
     t0 = time.perf_counter()
     problem = _mech.make_problem(inputs)
-    op, b, uD = _mech.discretise(problem)
-    if storage == "compact":
-        op, b, uD = _mech.compact(op, b, uD)
+    if storage is None:
+        storage = ("compact" if (mg_options or {}).get("storage") == "compact"
+                   else _mech.default_storage(problem, mg_options))
+    op, b, uD = _mech.discretise(problem, storage=storage)
     t1 = time.perf_counter()
     mark("discretised")
     mg = _mech.build_gmg(op, mg_options)
@@ -278,10 +280,12 @@ def gmg_case(inputs: dict, *, mg_options: dict | None = None, rtol: float = 1e-8
     mark("solved")
     out = {"phases": {"discretise_s": t1 - t0, "setup_s": t2 - t1, "solve_s": t3 - t2},
            "convergence": _conv(info), "dofs": op.n_free,
-           "active_voxels": op.n_active_voxels, "levels": len(info.levels)}
+           "active_voxels": op.n_active_voxels, "levels": len(info.levels),
+           "system_storage": op.storage}
     if keep_solution:
-        if storage == "compact":
+        if op.storage == "compact":
             x = op.expand(x)
+            uD = None if uD is None else op.expand(uD)
         out["solution"] = _mech.nodal_mm(problem, x, uD)
     return out
 
@@ -402,8 +406,9 @@ def inverse_loop_case(inputs: dict, *, E_true, block: int = 8, maxiter: int = 3,
     warm-started from the last forward solution and its adjoint from the last adjoint, on one
     preconditioner refreshed only when a solve needs twice the iterations of the last
     refresh (:meth:`~voxlung.inverse.ModulusObjective.solve_costs`). ``cold_s`` is one
-    declare + discretise + build + solve of the inputs (the same path as :func:`gmg_case`'s
-    total, box storage, default options), the median of ``cold_repeat`` runs."""
+    declare + discretise + build + solve of the inputs (``MechanicsProblem.solve``, the
+    default path of :func:`gmg_case`: default options and storage), the median of
+    ``cold_repeat`` runs."""
     from voxlung.inverse import estimate_modulus
 
     truth = _mech.make_problem({**inputs, "E": E_true}).solve(method="gmg", rtol=rtol)

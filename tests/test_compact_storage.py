@@ -4,6 +4,8 @@ results — operator products, diagonal, solutions — to rounding."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -158,9 +160,15 @@ def test_benchmark_case_in_compact_storage_gives_the_box_solution():
     from benchmarks import _solver_cases as sc
 
     inputs = sc.two_blocks_inputs(6)
-    box = sc.gmg_case(inputs, mg_options={"coarse_nodes": 40}, keep_solution=True)
+    box = sc.gmg_case(inputs, mg_options={"coarse_nodes": 40}, keep_solution=True,
+                      storage="box")
     cmp_ = sc.gmg_case(inputs, mg_options={"coarse_nodes": 40, "storage": "compact",
                                            "coarse_dtype": "float32"}, keep_solution=True)
+    auto = sc.gmg_case(inputs, mg_options={"coarse_nodes": 40}, keep_solution=True)
+    assert (box["system_storage"], cmp_["system_storage"], auto["system_storage"]) == (
+        "box", "compact", "compact")  # the default path discretises a partial mask compactly
+    assert np.max(np.abs(auto["solution"] - cmp_["solution"])) <= 1e-12 * np.max(
+        np.abs(cmp_["solution"]))
     assert cmp_["dofs"] == box["dofs"]
     assert cmp_["convergence"]["iterations"] == box["convergence"]["iterations"]
     u, v = box["solution"], cmp_["solution"]
@@ -587,3 +595,101 @@ def test_in_place_expansion_matches_its_twin(rng, fill):
             k_v.expand_in_place_ref(bufs[1], idx, n)
             assert np.array_equal(bufs[0].reshape(m, 3), want)
             assert np.array_equal(bufs[1].reshape(m, 3), want)
+
+
+def _lungs_loaded(support: dict) -> MechanicsProblem:
+    """:func:`_lungs` with gravity and a non-zero prescribed displacement of the anchored
+    tops (0.05 mm along z): every term of the right-hand side and of the reactions."""
+    p = _lungs(support)
+    top = np.zeros(tuple(n + 1 for n in p.mask.shape), bool)
+    for a in range(8):
+        k, j, i = (a >> 2) & 1, (a >> 1) & 1, a & 1
+        top[k:k + p.mask.shape[0], j:j + p.mask.shape[1], i:i + p.mask.shape[2]] |= p.anchors
+    values = np.zeros(top.shape + (3,))
+    values[..., 2] = 0.05
+    return dataclasses.replace(p, anchors=None, density=1000.0,
+                               gravity=np.array([0.0, 9.81, 0.0]),
+                               prescribed=(np.repeat(top[..., None], 3, axis=-1), values))
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_compact_system_gives_the_direct_box_solution(support):
+    """``MechanicsProblem.solve`` discretises lung-like masks compactly by default; its
+    solution (nodal and voxel displacements, reactions, totals) is the box system's direct
+    solution, with gravity, pressure, springs and prescribed non-zero displacements."""
+    p = _lungs_loaded(support)
+    assert p.auto_storage() == "compact" and p.auto_storage("direct") == "box"
+    ref = p.solve(method="direct", rtol=1e-12)
+    sol = p.solve(rtol=1e-11)
+    assert ref.system.storage == "box" and sol.system.storage == "compact"
+    assert sol.system.rhs.shape == sol.system.operator.shape == (sol.system.operator.nodes.size,
+                                                                  3)
+    scale = np.abs(ref.nodal_displacement).max()
+    assert scale > 0.04  # the prescribed 0.05 mm and the loads move it
+    assert np.abs(sol.nodal_displacement - ref.nodal_displacement).max() <= 1e-8 * scale
+    assert np.abs(sol.displacement - ref.displacement).max() <= 1e-8 * scale
+    rs = np.abs(ref.reactions).max()
+    assert rs > 0 and np.abs(sol.reactions - ref.reactions).max() <= 1e-7 * rs
+    assert np.allclose(sol.applied_load_total, ref.applied_load_total, rtol=1e-12, atol=0)
+    assert np.allclose(sol.reaction_total, ref.reaction_total, rtol=1e-7,
+                       atol=1e-7 * np.abs(ref.reaction_total).max())
+    box = p.solve(storage="box", rtol=1e-11)  # the box route of the same solver
+    assert box.info.iterations == sol.info.iterations
+    assert np.abs(box.nodal_displacement - sol.nodal_displacement).max() <= 1e-10 * scale
+
+
+def test_compact_system_load_with_E_x0_and_patterns_match_the_box_system(rng):
+    """What a compact system offers besides solve(): the load vector, another E (with the
+    prescribed-displacement term of the right-hand side refreshed), a warm start from a
+    solution, another load pattern on its operator, and the box form."""
+    p = _lungs_loaded({"support_stiffness": 0.5, "support_mode": "normal"})
+    sb = p.discretise()
+    sc = p.discretise(storage="compact")
+    oc = sc.operator
+    assert sc.storage == "compact" and p.discretise(storage="auto").storage == "compact"
+    assert np.array_equal(oc.expand(sc.rhs), sb.rhs)
+    assert np.array_equal(oc.expand(sc.load), sb.load)
+    assert np.array_equal(oc.expand(sc.prescribed), sb.prescribed)
+    assert np.array_equal(sc.constrained_load, sb.constrained_load)
+    assert np.array_equal(oc.expand(sc.constrained), sb.constrained)
+    E2 = p.E * rng.uniform(0.7, 1.3, p.E.shape)
+    b2, c2 = sb.with_E(E2), sc.with_E(E2)
+    assert c2.storage == "compact"
+    assert np.allclose(oc.expand(c2.rhs), b2.rhs, rtol=0, atol=1e-12 * np.abs(b2.rhs).max())
+    ref = b2.solve(method="direct", rtol=1e-12)
+    sol = c2.solve(rtol=1e-10)
+    scale = np.abs(ref.nodal_displacement).max()
+    assert np.abs(sol.nodal_displacement - ref.nodal_displacement).max() <= 1e-7 * scale
+    warm = c2.solve(rtol=1e-10, x0=sol)
+    assert warm.info.iterations <= 1 < sol.info.iterations
+    assert np.array_equal(c2.x0_from(sol), oc.compress(b2.x0_from(sol)))
+    grav = dataclasses.replace(p, prescribed=None, anchors=_lungs({}).anchors,
+                               pleural_pressure=0.0)
+    with pytest.raises(InputError, match="another operator"):
+        grav.discretise(operator_of=sc)
+    pb = dataclasses.replace(p, pleural_pressure=-300.0)  # same operator, other loads
+    pat_c = pb.discretise(operator_of=sc)
+    pat_b = pb.discretise(operator_of=sb)
+    assert pat_c.storage == "compact" and pat_c.operator is oc
+    assert np.array_equal(oc.expand(pat_c.rhs), pat_b.rhs)
+    assert pb.discretise(operator_of=sb, storage="compact").storage == "compact"
+    assert sc.box().storage == "box" and np.array_equal(sc.box().rhs, sb.rhs)
+
+
+def test_auto_storage_follows_the_mask_method_and_options():
+    """Box for a full block, for methods other than GMG and when the options ask for a
+    box V-cycle; compact for a lung-like mask; a bad storage is a named error."""
+    p = _lungs({})
+    assert p.auto_storage() == "compact"
+    for opts in ({"storage": "box"}, {"coarsening": "box"}, {"coarse": "rediscretise"}):
+        assert p.auto_storage("gmg", opts) == "box"
+    assert p.auto_storage("amg") == "box"
+    full = np.ones((4, 5, 6), bool)
+    block = MechanicsProblem(box_grid(full.shape, (1.0, 1.0, 1.0)), full, 1000.0,
+                             anchors=full & (np.arange(4) == 0)[:, None, None],
+                             pleural_pressure=-10.0)
+    assert block.auto_storage() == "box" and block.solve().system.storage == "box"
+    with pytest.raises(InputError, match="storage must be"):
+        p.discretise(storage="sparse")
+    with pytest.raises(InputError, match="storage must be"):
+        p.solve(storage="sparse")

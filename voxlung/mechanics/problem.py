@@ -47,7 +47,7 @@ from voxlung.mechanics.solvers import METHODS, LinearSolver, SolveInfo, check_to
 from voxlung.mechanics.units import MM_KPA, UnitSystem
 
 __all__ = ["MechanicsProblem", "DiscreteSystem", "StaticSolution", "solve_static",
-           "STANDARD_GRAVITY", "NU_WARN", "NU_MAX", "SUPPORT_MODES"]
+           "STANDARD_GRAVITY", "NU_WARN", "NU_MAX", "SUPPORT_MODES", "SYSTEM_STORAGES"]
 
 #: m/s²
 STANDARD_GRAVITY = 9.80665
@@ -62,6 +62,9 @@ NU_MAX = 0.4995
 
 #: Chest-wall spring models (``MechanicsProblem.support_mode``).
 SUPPORT_MODES = ("axis", "normal")
+
+#: Storages of a :class:`DiscreteSystem` (``MechanicsProblem.discretise(storage=)``).
+SYSTEM_STORAGES = ("box", "compact", "auto")
 
 
 # =============================================================================== solution
@@ -148,15 +151,25 @@ class StaticSolution:
 class DiscreteSystem:
     """A discretised problem on the cropped lattice (kernel units, lattice frame).
 
+    Two storages (:attr:`storage`, :meth:`MechanicsProblem.discretise` ``storage=``):
+    ``"box"`` — nodal vectors, moduli and masks over the cropped bounding box (what every
+    solver and model of voxlung reads); ``"compact"`` — over the active nodes and voxels only
+    (:class:`~voxlung.mechanics.operator.CompactElasticityOperator`; nodal vectors
+    ``(n_nodes, 3)``), for one large static solve: :meth:`solve` and :meth:`solution` give
+    the same :class:`StaticSolution` (box arrays), :meth:`with_E`, :meth:`x0_from` and
+    :attr:`load` work alike; :meth:`box` makes the box form. On the POPI lungs at 2 mm the
+    box form's operator and right-hand side are 46 B per free DOF (31 % of the box's nodes
+    active), the compact one's 15.
+
     Attributes
     ----------
-    operator : ElasticityOperator
-        ``A`` on the cropped box.
+    operator : ElasticityOperator or CompactElasticityOperator
+        ``A`` on the cropped box (or on its active nodes).
     rhs : ndarray ``operator.shape``
         Right-hand side on the free DOFs: ``W (f − A u_D)``.
     prescribed : ndarray or None
-        Dirichlet values ``u_D`` (kernel length, lattice components; zero elsewhere), None
-        when all are zero.
+        Dirichlet values ``u_D`` (kernel length, lattice components; zero elsewhere;
+        ``operator.shape``), None when all are zero.
     constrained_load : ndarray, 1-D
         External nodal forces on the constrained DOFs (``np.flatnonzero(constrained)``
         order), kernel force: what the reactions balance there (the full load is
@@ -190,10 +203,37 @@ class DiscreteSystem:
     problem: MechanicsProblem = field(repr=False)
 
     @property
+    def storage(self) -> str:
+        """``"box"`` or ``"compact"`` (the operator's storage)."""
+        return self.operator.storage
+
+    @property
     def constrained(self) -> np.ndarray:
         """Dirichlet DOFs of active nodes, bool ``operator.shape``."""
         op = self.operator
+        if op.storage == "compact":  # every stored node is active
+            return op.fixed
         return op.fixed & op.active[..., None]
+
+    def compact(self) -> DiscreteSystem:
+        """This system over the active nodes and voxels only (``storage="compact"``; itself
+        if it already is): operator :meth:`ElasticityOperator.compact
+        <voxlung.mechanics.operator.ElasticityOperator.compact>`, right-hand side and
+        prescribed values gathered (the constrained loads keep their order: compact nodes
+        ascend in the box's flat order)."""
+        if self.storage == "compact":
+            return self
+        oc = self.operator.compact()
+        pre = None if self.prescribed is None else oc.compress(self.prescribed)
+        return dataclasses.replace(self, operator=oc, rhs=oc.compress(self.rhs),
+                                   prescribed=pre)
+
+    def box(self) -> DiscreteSystem:
+        """This system in box storage (itself if it already is; else rebuilt from the
+        problem, with this system's moduli)."""
+        if self.storage == "box":
+            return self
+        return self.problem.discretise()
 
     @property
     def load(self) -> np.ndarray:
@@ -219,7 +259,7 @@ class DiscreteSystem:
         _check_modulus(Ef, self.problem.mask)
         vs = _slices(self.offset, self.stop)
         Ek = np.where(self.mask, self.units.stress(Ef[vs]), 0.0)
-        op = self.operator.with_E(Ek)
+        op = self.operator.with_E(Ek)  # a compact operator reads Ek on its active voxels
         rhs = self.rhs
         if self.prescribed is not None:  # W (f − A' u_D) = rhs + W (A − A') u_D
             rhs = rhs + (self.operator.apply(self.prescribed, constrained=False)
@@ -234,14 +274,18 @@ class DiscreteSystem:
             x0 = x0.nodal_displacement
         u = np.asarray(x0, dtype=np.float64)
         full = tuple(n + 1 for n in self.grid.shape) + (3,)
+        op = self.operator
+        box = op.box_shape if op.storage == "compact" else op.shape
         if u.shape == full:
             u = u[_slices(self.offset, tuple(b + 1 for b in self.stop))]
-        if u.shape != self.operator.shape:
+        if u.shape != box:
             raise InputError(f"x0 has shape {u.shape}: give a StaticSolution or a nodal "
-                             f"displacement (mm, LPS) of shape {self.operator.shape} or {full}")
+                             f"displacement (mm, LPS) of shape {box} or {full}")
         if not np.all(np.isfinite(u)):
             raise InputError("x0 has NaN/inf values")
         x = self.units.length(self.grid.vector_to_lattice(u))
+        if op.storage == "compact":
+            x = op.compress(x)
         if self.prescribed is not None:
             x = x - self.prescribed
         return x * self.operator.free
@@ -265,10 +309,12 @@ class DiscreteSystem:
     def solution(self, x: np.ndarray, info: SolveInfo) -> StaticSolution:
         """Public :class:`StaticSolution` from the free-DOF solution ``x`` (kernel units)."""
         op = self.operator
+        compact = op.storage == "compact"
         u = np.array(x, dtype=np.float64).reshape(op.shape)
         if self.prescribed is not None:
             u += self.prescribed
-        u *= op.active[..., None]
+        if not compact:  # every compact node is active
+            u *= op.active[..., None]
         if not np.all(np.isfinite(u)):
             raise ConvergenceError(
                 f"{info.method}: the solve produced {int((~np.isfinite(u)).sum())} non-finite "
@@ -281,11 +327,13 @@ class DiscreteSystem:
         reactions.reshape(-1)[idx] = (op.apply(u, constrained=False).reshape(-1)[idx]
                                       - self.constrained_load)
         to_n = units.force_to_newton
-        reactions_n = grid.vector_to_world(to_n(reactions))
         load_total = grid.vector_to_world(to_n(self.load_total))
         support = np.zeros(3)
         if op.has_springs:
             support = grid.vector_to_world(to_n(-op.spring_force(u)).reshape(-1, 3).sum(0))
+        if compact:  # the solution is reported on the box
+            u, reactions = op.expand(u), op.expand(reactions)
+        reactions_n = grid.vector_to_world(to_n(reactions))
         u_world = grid.vector_to_world(units.displacement_to_mm(u))
         centres = corner_mean(u_world)
         full = np.zeros(grid.shape + (3,))
@@ -629,7 +677,8 @@ class MechanicsProblem:
                 and all(a is b or a == b for a, b in zip(self.fixed_nodes, other.fixed_nodes,
                                                          strict=True)))
 
-    def discretise(self, *, operator_of: DiscreteSystem | None = None) -> DiscreteSystem:
+    def discretise(self, *, operator_of: DiscreteSystem | None = None,
+                   storage: str = "box") -> DiscreteSystem:
         """A new :class:`DiscreteSystem` (kernel units, cropped lattice).
 
         Parameters
@@ -639,6 +688,12 @@ class MechanicsProblem:
             another load pattern of one scene): its operator, constraints and springs are
             re-used and only this problem's loads are discretised (measured on the quick
             phantom with normal chest-wall springs: 0.09 s against 0.5 s for the whole).
+            A compact one gives a compact system whatever ``storage`` says.
+        storage : {"box", "compact", "auto"}
+            ``"box"`` (default): arrays over the cropped bounding box, what every model of
+            voxlung reads. ``"compact"``: over the active nodes and voxels only
+            (:meth:`DiscreteSystem.compact`; the box form is made and dropped).
+            ``"auto"``: :meth:`auto_storage`.
 
         Raises
         ------
@@ -646,8 +701,14 @@ class MechanicsProblem:
             A component of the mask has no anchor and no support.
         InputError
             Dirichlet conditions that select no node or contradict each other;
-            ``operator_of`` from a problem with another operator.
+            ``operator_of`` from a problem with another operator; an unknown ``storage``.
         """
+        if storage not in SYSTEM_STORAGES:
+            raise InputError(f"storage must be one of {SYSTEM_STORAGES}, got {storage!r}")
+        if storage == "auto":
+            storage = self.auto_storage()
+        if storage == "compact" and operator_of is None:
+            return self.discretise().compact()
         u = self.units
         lo, hi = self.crop
         vs = _slices(lo, hi)
@@ -660,8 +721,9 @@ class MechanicsProblem:
                                  "another operator (mask, E, nu, constraints or support "
                                  "differ); discretise this problem on its own")
             op = operator_of.operator
-            return self._with_loads(op, operator_of.constrained, operator_of.prescribed,
-                                    lo, hi, vs, ns, mask, h)
+            out = self._with_loads(op, operator_of.constrained, operator_of.prescribed,
+                                   lo, hi, vs, ns, mask, h)
+            return out.compact() if storage == "compact" else out
         E = np.where(mask, u.stress(self.E[vs]), 0.0)
         fixed = np.zeros(tuple(n + 1 for n in mask.shape) + (3,), dtype=bool)
         values = None  # prescribed values, mm, only where a condition gives some
@@ -705,7 +767,8 @@ class MechanicsProblem:
     def _with_loads(self, op, constrained, prescribed, lo, hi, vs, ns, mask, h):
         """The :class:`DiscreteSystem` of this problem's loads on the operator ``op``."""
         u = self.units
-        f = np.zeros(op.shape)
+        compact = op.storage == "compact"
+        f = np.zeros(op.node_shape + (3,))  # loads are assembled on the box
         for q in self._pressures():
             pk = u.stress(q.value[vs] if np.ndim(q.value) else q.value)
             f += _loads.faces_load(q.on.select(mask, vs), h, pk)
@@ -720,6 +783,8 @@ class MechanicsProblem:
         if self.nodal_forces is not None:
             f += u.force(self.nodal_forces[ns])
         f *= op.active[..., None]
+        if compact:
+            f = op.compress(f)
         load_total = f.reshape(-1, 3).sum(0)
         constrained_load = f.reshape(-1)[np.flatnonzero(constrained)].copy()
         if prescribed is not None:
@@ -741,6 +806,29 @@ class MechanicsProblem:
     def _discrete(self) -> DiscreteSystem:
         # computed once per (immutable) declaration; dataclasses.replace makes a new one
         return self.discretise()
+
+    @cached_property
+    def _discrete_compact(self) -> DiscreteSystem:
+        # the compact form for solve(); the box form is not kept alongside
+        if "_discrete" in self.__dict__:
+            return self._discrete.compact()
+        return self.discretise(storage="compact")
+
+    def auto_storage(self, method: str = "gmg", options: dict | None = None) -> str:
+        """The storage :meth:`solve` (``storage="auto"``) discretises in: ``"compact"`` for
+        ``method="gmg"`` on a mask that leaves part of its cropped box empty (every lung,
+        where GMG's V-cycle and CG run compactly anyway:
+        :meth:`GeometricMultigrid.auto_storage
+        <voxlung.mechanics.multigrid.GeometricMultigrid.auto_storage>`) unless ``options``
+        ask for a box V-cycle (``storage``, ``coarsening="box"``,
+        ``coarse="rediscretise"``); ``"box"`` otherwise (a full block, other methods)."""
+        opts = options or {}
+        if method != "gmg" or opts.get("storage", "auto") == "box" or \
+                opts.get("coarsening", "auto") == "box" or \
+                opts.get("coarse", "galerkin") == "rediscretise":
+            return "box"
+        lo, hi = self.crop
+        return "box" if bool(self.mask[_slices(lo, hi)].all()) else "compact"
 
     def system(self):
         """``(operator, rhs, u_prescribed)`` of this declaration's discretisation (computed
@@ -774,7 +862,7 @@ class MechanicsProblem:
     # ------------------------------------------------------------ solve
     def solve(self, *, method: str = "gmg", rtol: float = 1e-8, maxiter: int = 500,
               progress: bool | Callable = False, mg_options: dict | None = None,
-              options: dict | None = None, x0=None) -> StaticSolution:
+              options: dict | None = None, x0=None, storage: str = "auto") -> StaticSolution:
         """Solve the static problem.
 
         Parameters
@@ -796,11 +884,18 @@ class MechanicsProblem:
         x0 : StaticSolution or ndarray, optional
             Warm start: an earlier solution, or a nodal displacement in mm (LPS) on its
             ``node_grid`` or on the input grid's nodes.
+        storage : {"auto", "box", "compact"}
+            Storage of the system solved (:meth:`discretise`); ``"auto"`` (default):
+            :meth:`auto_storage` — compact on lung-like masks with GMG. The solution is the
+            same (box arrays); ``solution.system`` has this storage
+            (:meth:`DiscreteSystem.box` gives the box form). Measured on the POPI lungs at
+            2 mm (HU E, 2.14 M free DOFs, child-process peak RSS growth over the loaded
+            inputs, solver benchmark): box 185, compact 140 B per free DOF.
 
         Raises
         ------
         InputError
-            rtol, maxiter or x0 unusable, unknown method or options.
+            rtol, maxiter or x0 unusable, unknown method, options or storage.
         SingularSystemError
             A component of the mask has no anchor and no support.
         ConvergenceError
@@ -816,7 +911,11 @@ class MechanicsProblem:
                 raise InputError(f"mg_options are options of method='gmg', not {method!r}; "
                                  "use options=")
             opts.update(mg_options)
-        system = self._discrete
+        if storage not in SYSTEM_STORAGES:
+            raise InputError(f"storage must be one of {SYSTEM_STORAGES}, got {storage!r}")
+        if storage == "auto":
+            storage = self.auto_storage(method, opts)
+        system = self._discrete_compact if storage == "compact" else self._discrete
         callback, bar = progress_callback(progress, rtol)
         try:
             return system.solve(method=method, rtol=rtol, maxiter=maxiter, options=opts,
