@@ -306,7 +306,7 @@ def _union(parent, a, b):
 
 
 @nb.njit(cache=True)
-def coarsen_pieces(epos, conn, n_nodes):
+def coarsen_pieces(epos, conn, n_nodes, fk=2, fj=2, fi=2):
     """One composite coarsening step of a piece mesh (see the module docstring).
 
     Parameters
@@ -316,6 +316,10 @@ def coarsen_pieces(epos, conn, n_nodes):
     conn : int32 (n_elem, 8)
         Fine node copies of each element.
     n_nodes : int
+    fk, fj, fi : {1, 2}
+        Coarsening factor per lattice axis: 2 (default) halves it, 1 keeps it
+        (semi-coarsening of an anisotropic lattice); a coarse cell holds
+        ``fk · fj · fi`` children.
 
     Returns
     -------
@@ -336,8 +340,9 @@ def coarsen_pieces(epos, conn, n_nodes):
             e1 = inc[x]
             for y in range(x + 1, ptr[n + 1]):
                 e2 = inc[y]
-                if (epos[e1, 0] // 2 == epos[e2, 0] // 2 and epos[e1, 1] // 2 == epos[e2, 1] // 2
-                        and epos[e1, 2] // 2 == epos[e2, 2] // 2):
+                if (epos[e1, 0] // fk == epos[e2, 0] // fk
+                        and epos[e1, 1] // fj == epos[e2, 1] // fj
+                        and epos[e1, 2] // fi == epos[e2, 2] // fi):
                     _union(par, e1, e2)
     label = -np.ones(ne, np.int64)
     parent = np.empty(ne, np.int64)
@@ -350,8 +355,9 @@ def coarsen_pieces(epos, conn, n_nodes):
         parent[e] = label[r]
     cpos = np.empty((nc, 3), np.int64)
     for e in range(ne):
-        for d in range(3):
-            cpos[parent[e], d] = epos[e, d] // 2
+        cpos[parent[e], 0] = epos[e, 0] // fk
+        cpos[parent[e], 1] = epos[e, 1] // fj
+        cpos[parent[e], 2] = epos[e, 2] // fi
     # 2. coarse node copies: items (coarse element q, corner a) = 8 q + a, joined when two
     #    coarse elements share a fine node copy and both have that coarse lattice node as corner
     items = np.arange(8 * nc)
@@ -387,8 +393,10 @@ def coarsen_pieces(epos, conn, n_nodes):
 
 
 @nb.njit(cache=True)
-def prolongation(npos, conn, parent, cpos, cconn, n_coarse_nodes):
-    """Trilinear prolongation between a piece mesh and its composite coarsening.
+def prolongation(npos, conn, parent, cpos, cconn, n_coarse_nodes, fk=2, fj=2, fi=2):
+    """Trilinear prolongation between a piece mesh and its composite coarsening
+    (coarsening factors ``fk, fj, fi`` as in :func:`coarsen_pieces`; along an axis of factor 1
+    fine and coarse nodes coincide).
 
     Returns ``(p_ptr, p_col, p_w)`` (CSR by fine copy) and ``(r_ptr, r_row, r_w)`` (the
     transpose, CSR by coarse copy), and the coarse copies' lattice nodes ``cnpos``. Weights
@@ -403,12 +411,13 @@ def prolongation(npos, conn, parent, cpos, cconn, n_coarse_nodes):
     m = 0
     lo = np.empty(3, np.int64)
     hi = np.empty(3, np.int64)
+    f = np.array([fk, fj, fi], np.int64)
     for n in range(nn):
         if ptr[n + 1] > ptr[n]:
             q = parent[inc[ptr[n]]]
             for d in range(3):
-                lo[d] = npos[n, d] // 2
-                hi[d] = (npos[n, d] + 1) // 2
+                lo[d] = npos[n, d] // f[d]
+                hi[d] = (npos[n, d] + f[d] - 1) // f[d]
             for ck in range(lo[0], hi[0] + 1):
                 for cj in range(lo[1], hi[1] + 1):
                     for ci in range(lo[2], hi[2] + 1):
@@ -446,18 +455,25 @@ def prolongation(npos, conn, parent, cpos, cconn, n_coarse_nodes):
 
 
 # ----------------------------------------------------------------------------- Galerkin
-def local_weights() -> np.ndarray:
+def local_weights(factors=(2, 2, 2)) -> np.ndarray:
     """Trilinear weights inside one coarse cell: ``W[s, a, b]`` = weight of coarse corner ``b``
-    at local node ``a`` of the child cell ``s`` (all indices ``di + 2 dj + 4 dk``), (8, 8, 8)."""
-    w1 = np.array([[1.0, 0.0], [0.5, 0.5], [0.0, 1.0]])  # fine coordinate 0, 1, 2 -> corners
+    at local node ``a`` of the child cell ``s`` (all indices ``di + 2 dj + 4 dk``), (8, 8, 8).
+    ``factors`` ``(fk, fj, fi)``: the coarsening factor per axis (:func:`coarsen_pieces`);
+    along an axis of factor 1 the child spans the coarse cell (its ``s`` bit is 0)."""
+    w2 = np.array([[1.0, 0.0], [0.5, 0.5], [0.0, 1.0]])  # fine coordinate 0, 1, 2 -> corners
+    w1 = np.array([[1.0, 0.0], [0.0, 1.0]])  # factor 1: fine coordinate 0, 1 = the corners
     W = np.zeros((8, 8, 8))
     for s in range(8):
         for a in range(8):
             for b in range(8):
                 w = 1.0
                 for bit in range(3):
+                    fac = factors[2 - bit]  # bit 0: i (axis 2), bit 1: j, bit 2: k
                     f = ((s >> bit) & 1) + ((a >> bit) & 1)
-                    w *= w1[f, (b >> bit) & 1]
+                    if fac == 1:
+                        w *= w1[f, (b >> bit) & 1] if f < 2 else 0.0
+                    else:
+                        w *= w2[f, (b >> bit) & 1]
                 W[s, a, b] = w
     return W
 
@@ -538,9 +554,10 @@ def galerkin_elements(q_lo, q_hi, child_ptr, child_idx, k_off, child_s, child_co
     return out
 
 
-def galerkin_reference(Kref) -> np.ndarray:
-    """``G[s] = P_sᵀ Kref P_s`` for the 8 child cells ``s`` of a coarse cell: (8, 24, 24)."""
-    W = local_weights()
+def galerkin_reference(Kref, factors=(2, 2, 2)) -> np.ndarray:
+    """``G[s] = P_sᵀ Kref P_s`` for the 8 child cells ``s`` of a coarse cell: (8, 24, 24)
+    (``factors`` as in :func:`local_weights`; unused child positions are computed too)."""
+    W = local_weights(factors)
     G = np.empty((8, 24, 24))
     for s in range(8):
         P = np.kron(W[s], np.eye(3))
@@ -636,9 +653,10 @@ def bsr_apply(indptr, indices, data, x, out):
     return out
 
 
-def galerkin_elements_ref(child_idx_of_q, child_s, child_conn, Ke, wf, rowmap, wc, cconn_q):
+def galerkin_elements_ref(child_idx_of_q, child_s, child_conn, Ke, wf, rowmap, wc, cconn_q,
+                          factors=(2, 2, 2)):
     """NumPy twin of :func:`galerkin_elements` for one coarse element (list of children)."""
-    W = local_weights()
+    W = local_weights(factors)
     out = np.zeros((24, 24))
     for e in child_idx_of_q:
         P = np.kron(W[child_s[e]], np.eye(3))

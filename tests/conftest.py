@@ -22,6 +22,17 @@ def popi_2mm():
     return path
 
 
+@pytest.fixture(scope="session")
+def popi_full():
+    """Path of the full-resolution POPI CT (0.98 × 0.98 × 2 mm); skips when absent."""
+    from voxlung.datasets import popi_ct
+
+    path = popi_ct("full")
+    if path is None:
+        pytest.skip("full-resolution POPI CT not found (shared/data); the test needs it")
+    return path
+
+
 @pytest.fixture()
 def rng():
     import numpy as np

@@ -9,6 +9,7 @@ import pytest
 import scipy.sparse as sp
 from voxlung.kernels import agglomerate as k_ag
 
+from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
@@ -245,3 +246,105 @@ def test_springs_supported_lungs_with_hilum_anchors_converge():
                             pleural_pressure=-100.0, support_stiffness=0.5)
     sol = prob.solve(method="gmg", rtol=1e-8)
     assert sol.info.converged and sol.info.iterations <= 20
+
+
+# --------------------------------------------------------------------------- semi-coarsening
+def test_coarsening_factors_halve_the_fine_axes_of_an_anisotropic_lattice():
+    """(k, j, i) factors from (hx, hy, hz): the in-plane axes only while z is coarser, every
+    axis once the level is near isotropic; "all" always halves every axis."""
+    from voxlung.mechanics.multigrid import coarsening_factors
+
+    assert coarsening_factors((0.98, 0.98, 2.0)) == (1, 2, 2)
+    assert coarsening_factors((1.96, 1.96, 2.0)) == (2, 2, 2)
+    assert coarsening_factors((1.0, 2.0, 4.0)) == (1, 2, 2)
+    assert coarsening_factors((2.0, 4.0, 4.0)) == (1, 1, 2)
+    assert coarsening_factors((2.0, 1.0, 1.0)) == (2, 2, 1)
+    assert coarsening_factors((0.98, 0.98, 2.0), "all") == (2, 2, 2)
+
+
+def _aniso_lungs(hz: float, seed: int = 0):
+    """Two ellipsoids on a lattice with voxels ``1 × 1 × hz`` (z coarser), heterogeneous E,
+    anchored at their tops, pleural pressure."""
+    nz, ny, nx = 10, 20, 28
+    z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
+                          (np.arange(nx) + 0.5) / nx, indexing="ij")
+    mask = np.zeros((nz, ny, nx), bool)
+    for cx in (0.27, 0.73):
+        mask |= ((x - cx) / 0.22) ** 2 + ((y - 0.5) / 0.42) ** 2 + ((z - 0.5) / 0.48) ** 2 <= 1
+    top = np.nonzero(mask.any(axis=(1, 2)))[0].max()
+    anchors = np.zeros_like(mask)
+    anchors[top] = mask[top]
+    E = np.where(mask, np.exp(np.random.default_rng(seed).uniform(np.log(300.0),
+                                                                   np.log(30e3), mask.shape)),
+                 0.0)
+    return MechanicsProblem(box_grid(mask.shape, (1.0, 1.0, hz)), mask, E, nu=0.35,
+                            anchors=anchors, pleural_pressure=-100.0)
+
+
+@pytest.mark.parametrize("hz", [2.0, 4.0])
+def test_semi_coarsened_galerkin_levels_are_exact_and_hold_rigid_modes(hz):
+    """With z coarser than x and y the first levels halve x and y only (twice for
+    hz = 4, which streams a level-2 layer from one level-1 layer); every Galerkin level is
+    still the exact ``W_c Pᵀ W_f A W_f P W_c`` and ``P`` still interpolates linear fields
+    (the rigid modes) exactly."""
+    op, _, _ = _aniso_lungs(hz).system()
+    mg = GeometricMultigrid(op, coarsening="topology", coarse="galerkin", coarse_nodes=20,
+                            coarse_dtype="float64", storage="box")
+    factors = [lv["factors"] for lv in mg._struct]
+    want = [(1, 2, 2), (2, 2, 2)] if hz == 2.0 else [(1, 2, 2), (1, 2, 2), (2, 2, 2)]
+    assert factors[:len(want)] == want and mg.n_levels >= 4
+    assert [d["coarsen_factors"] for d in mg.describe()[1:]] == factors
+    A0, nodes = op.assemble()
+    wf = op.free.reshape(-1, 3)[nodes].ravel().astype(float)
+    A = A0.tocsr() - sp.diags(1.0 - wf)
+    _, _, fine_pos, _, _ = _fine_piece_mesh(op)
+    for i, L in enumerate(mg.levels):
+        P1 = _P(L.transfer)
+        P = sp.kron(P1, sp.eye(3))
+        wc = L.transfer.wc.ravel().astype(float)
+        Pt = sp.diags(wf) @ P @ sp.diags(wc)
+        Ac = Pt.T @ A @ Pt
+        mine = mg._ops[i + 1].assemble()[0].tocsr() - sp.diags(1.0 - wc)
+        assert abs(Ac - mine).max() <= 1e-12 * abs(Ac).max(), i
+        cpos = mg._struct[i]["npos"].astype(np.int64)
+        Bf = _modes_at(fine_pos).reshape(-1, 3, 6)
+        Bc = _modes_at(cpos * np.array(factors[i])).reshape(-1, 3, 6)
+        for m in range(6):
+            assert np.allclose(P1 @ Bc[:, :, m], Bf[:, :, m], atol=1e-12), (i, m)
+        A, wf, fine_pos = Ac, wc, cpos
+
+
+def test_semi_coarsening_converges_on_ct_voxels_as_on_cubic_ones(popi_full):
+    """A 16 × 64 × 64 block of the full-resolution POPI CT (0.98 × 0.98 × 2 mm voxels, E
+    from HU: 0.2–80 kPa), clamped at its bottom, pressure on the rest, rtol 1e-8: the
+    default semi-coarsening needs no more CG iterations than the same block on cubic voxels
+    and fewer than halving every axis. Measured: 10, cubic 10, all axes 12 (at full
+    resolution the whole lungs: 18 against 24, see the module docstring)."""
+    from benchmarks._solver_cases import hu_modulus
+    from voxlung.io import read_image
+
+    hu, grid = read_image(popi_full)
+    assert np.allclose(grid.spacing, (0.9765625, 0.9765625, 2.0))
+    sub = np.asarray(hu[36:52, 166:230, 146:210], dtype=np.float64)
+    mask = np.ones(sub.shape, bool)
+    anchors = np.zeros_like(mask)
+    anchors[0] = True
+
+    def its(h, **mgo):
+        p = MechanicsProblem(box_grid(sub.shape, h), mask, hu_modulus(sub, mask), nu=0.35,
+                             anchors=anchors, pleural_pressure=-100.0)
+        op, b, _ = p.system()
+        _, info = solve_operator(op, b, rtol=1e-8,
+                                 mg_options={"coarsening": "topology", **mgo})
+        assert info.converged
+        return info.iterations
+
+    ct = (0.9765625, 0.9765625, 2.0)
+    semi, full, cubic = its(ct), its(ct, coarsen_axes="all"), its((0.9765625,) * 3)
+    assert semi <= cubic and semi < full, (semi, full, cubic)
+
+
+def test_bad_coarsen_axes_is_a_named_error():
+    op, _, _ = _aniso_lungs(2.0).system()
+    with pytest.raises(InputError, match="coarsen_axes"):
+        GeometricMultigrid(op, coarsen_axes="xy")

@@ -24,6 +24,23 @@ the default's choice between them:
     most one CG iteration there for ~25 stored 3 × 3 blocks per coarse node. So the default
     builds the box hierarchy with rediscretised levels down to ≤ 600 nodes on it
     (:meth:`GeometricMultigrid.auto_coarsening`; measured below and in the README).
+Semi-coarsening (``coarsen_axes="auto"``, the default of ``"topology"``): a level whose
+    voxels are anisotropic halves only its fine axes (:func:`coarsening_factors`; e.g. the
+    full-resolution CT's 0.98 × 0.98 × 2 mm voxels → 1.95 × 1.95 × 2 mm, then every axis). The
+    in-plane couplings of such voxels are stronger than the ones along z, so the point smoother
+    leaves errors that are smooth in x and y only, and a level halved along z as well (1.95 ×
+    1.95 × 4 mm cells) cannot represent them: on the full-resolution POPI lungs (HU E) 24 CG
+    iterations against 15 on the 2 mm CT, with homogeneous E 14 against 11; a 40 × 80 × 80 crop
+    of them (clamped on its cut faces) took 20 (HU) and 10 (homogeneous) iterations, the same
+    crop on cubic voxels 15 and 7, and semi-coarsened 15 and 7. On the whole lungs
+    semi-coarsening gives 18 (see ``coarsen_axes``). The transfers stay trilinear (factor-1 axes
+    interpolate nothing) and every Galerkin level exact. A modulus-weighted prolongation (each
+    fine copy on a coarse edge, face or cell interpolating its neighbours in proportion to the
+    moduli of the fine edges between them, Dendy's collapsed-stencil weights in scalar form) was
+    tried on the same crop and gave 22 instead of 20 (HU) and 9 instead of 10 (homogeneous):
+    with the element-local pattern of the trilinear ``P`` — what keeps the coarse stencil at 27
+    points — the only weights that interpolate the rigid rotations exactly are the trilinear
+    ones, and giving rotations up costs more than the contrast gains.
 ``"box"`` — the plain lattice hierarchy (the scheme before, kept for comparison)
     Coarse voxels are the 2 × 2 × 2 boxes of the bounding box, whatever the mask inside:
     they bridge thin gaps. ``coarse="rediscretise"`` (its default): hex8 on voxels of twice
@@ -214,6 +231,12 @@ STORAGE_CHOICES = ("auto",) + _op.STORAGES
 
 #: Coarse-space constructions (see the module docstring); ``"auto"`` picks one of them.
 COARSENINGS = ("auto", "box", "topology")
+#: axes the topology hierarchy coarsens (``coarsen_axes=``): ``"auto"`` semi-coarsens
+#: anisotropic levels (:func:`coarsening_factors`), ``"all"`` halves every axis
+COARSEN_AXES = ("auto", "all")
+#: ``coarsen_axes="auto"``: an axis is halved when its spacing is below this fraction of
+#: the coarsest axis's
+SEMI_RATIO = 0.7
 
 #: Fused numba vector updates in the smoother (False: the NumPy reference path).
 _FUSED = True
@@ -564,10 +587,25 @@ def _fine_piece_mesh(op: ElasticityOperator):
     return epos, conn, npos, rowmap, vox
 
 
-def _coarsen_piece_mesh(epos, conn, n_nodes):
+def coarsening_factors(spacing, rule: str = "auto") -> tuple[int, int, int]:
+    """Coarsening factor per lattice axis ``(k, j, i)`` for a level of ``spacing``
+    ``(hx, hy, hz)`` (mm or kernel units): ``rule="all"`` halves every axis; ``"auto"``
+    halves only the axes finer than ``SEMI_RATIO`` × the coarsest one (semi-coarsening of
+    an anisotropic lattice, e.g. 0.98 × 0.98 × 2 mm → the in-plane axes only, giving
+    1.95 × 1.95 × 2 mm), every axis when none is."""
+    if rule == "all":
+        return (2, 2, 2)
+    h = np.asarray(spacing, dtype=np.float64)[::-1]  # (hz, hy, hx): lattice axes k, j, i
+    fine = h < SEMI_RATIO * h.max()
+    if not fine.any():
+        return (2, 2, 2)
+    return tuple(2 if f else 1 for f in fine)
+
+
+def _coarsen_piece_mesh(epos, conn, n_nodes, factors=(2, 2, 2)):
     """Composite coarsening with coarse elements sorted by lattice cell and coarse node
     copies by lattice node (memory locality). Returns ``(parent, cpos, cconn, cnpos)``."""
-    parent, cpos, cconn, ncn = _ag.coarsen_pieces(epos, conn, n_nodes)
+    parent, cpos, cconn, ncn = _ag.coarsen_pieces(epos, conn, n_nodes, *factors)
     order = np.lexsort((cpos[:, 2], cpos[:, 1], cpos[:, 0]))
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
@@ -671,15 +709,33 @@ class GeometricMultigrid:
         as the float32 residual vector cannot hold it. Measured on the POPI lungs at 2 mm
         (module docstring): the same iterations, 130 instead of 141 B/DOF, CG 1.09–1.15 ×
         slower — hence not the default.
+    coarsen_axes : {"auto", "all"}
+        Axes the topology hierarchy halves at each coarsening. ``"auto"`` (default,
+        :func:`coarsening_factors`): on an anisotropic lattice only the axes finer than
+        ``SEMI_RATIO`` × the coarsest (semi-coarsening), every axis once the level is about
+        isotropic — the full-resolution CT's 0.98 × 0.98 × 2 mm voxels coarsen in x and y
+        first (1.95 × 1.95 × 2 mm), then in all three; lattices within the ratio (the 2 mm
+        CT, cubes, phantoms on cubic voxels) are unchanged. ``"all"``: halve every axis
+        (the scheme before, kept for comparison). Measured on the full-resolution POPI
+        lungs (HU E, 8.4 M DOF, rtol 1e-8, default path, one fresh child process each,
+        quiet 2-core machine): 18 against 24 CG iterations, 71 against 69 s (a level 1 of
+        a quarter instead of an eighth of the fine nodes: its Galerkin blocks are twice as
+        large), 2097 against 1684 MiB process peak; with ``smoother_dtype="float32"`` 18
+        iterations and 1962 MiB.
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "auto",
                  coarse: str | None = None, degree: int = 7, smooth_ratio: float = 60.0,
                  coarse_nodes: int | None = None, max_levels: int = 12,
                  coarse_degree: int | None = None, storage: str = "auto",
-                 coarse_dtype: str = "auto", smoother_dtype: str = "float64"):
+                 coarse_dtype: str = "auto", smoother_dtype: str = "float64",
+                 coarsen_axes: str = "auto"):
         if coarsening not in COARSENINGS:
             raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
+        if coarsen_axes not in COARSEN_AXES:
+            raise InputError(f"coarsen_axes must be one of {COARSEN_AXES}, got "
+                             f"{coarsen_axes!r}")
+        self.coarsen_axes = coarsen_axes
         if storage not in STORAGE_CHOICES:
             raise InputError(f"storage must be one of {STORAGE_CHOICES}, got {storage!r}")
         if coarse_dtype not in COARSE_DTYPES:
@@ -841,12 +897,13 @@ class GeometricMultigrid:
         n = npos.shape[0]
         struct = []
         while len(struct) + 1 < max_levels and n > coarse_nodes:
-            parent, cpos, cconn, cnpos = _coarsen_piece_mesh(epos, conn, n)
+            factors = coarsening_factors(spacing, self.coarsen_axes)
+            parent, cpos, cconn, cnpos = _coarsen_piece_mesh(epos, conn, n, factors)
             ncn = cnpos.shape[0]
             if ncn >= n:
                 break
             p_ptr, p_col, p_w, r_ptr, r_row, r_w, _ = _ag.prolongation(
-                npos, conn, parent, cpos, cconn, ncn)
+                npos, conn, parent, cpos, cconn, ncn, *factors)
             # the kernel returns a view of its 8-entries-per-row work buffer: keep an exact
             # copy (on the POPI lungs at 2 mm the buffer was 24 MB for 10 MB of pattern)
             p_col = p_col.copy()
@@ -864,14 +921,14 @@ class GeometricMultigrid:
                                                   minlength=ncn) for c in range(3)], axis=1)
             blocks_c = None if blocks_f is None else _lump_blocks(
                 blocks_f, wf_rows, p_ptr, p_col, p_w)
-            spacing = spacing * 2.0
+            spacing = spacing * np.array(factors[::-1], dtype=np.float64)  # (hx, hy, hz)
             # kept for update(): int32 indices and int8 child positions (setup structure
             # only; the solve never reads them)
             child_idx = np.argsort(parent, kind="stable").astype(np.int32)
             child_ptr = np.searchsorted(parent[child_idx], np.arange(cpos.shape[0] + 1))
             if child_ptr[-1] < 2**31:
                 child_ptr = child_ptr.astype(np.int32)
-            child_s = (epos - 2 * cpos[parent]) @ np.array([4, 2, 1])
+            child_s = (epos - np.array(factors) * cpos[parent]) @ np.array([4, 2, 1])
             parent = parent.astype(np.int32)
             lvl = {"parent": parent, "cpos": cpos, "conn": cconn, "npos": cnpos,
                    "free": free_c, "springs": springs_c, "blocks": blocks_c,
@@ -879,7 +936,8 @@ class GeometricMultigrid:
                    "layer_ptr": _layer_ptr(cpos), "rowmap": rowmap,
                    "p": (p_ptr, p_col), "r": (r_ptr, r_row),  # weights: 1 / row length
                    "child_ptr": child_ptr, "child_idx": child_idx,
-                   "child_s": child_s.astype(np.int8), "child_conn": conn}
+                   "child_s": child_s.astype(np.int8), "child_conn": conn,
+                   "factors": factors}
             if self._symmetric:  # compact rows sorted by lattice layer: Pᵀ by scatter
                 lvl["fine_layer_ptr"] = _layer_ptr(npos)
                 lvl["r"] = None
@@ -923,13 +981,14 @@ class GeometricMultigrid:
             return out
         if coarse == "rediscretise":
             for lv in struct:
-                Ef = np.bincount(lv["parent"], weights=Ef, minlength=lv["cpos"].shape[0]) / 8.0
+                Ef = (np.bincount(lv["parent"], weights=Ef, minlength=lv["cpos"].shape[0])
+                      / float(np.prod(lv["factors"])))
                 out.append(_PieceOperator(lv["conn"], Ef, lv["layer_ptr"], lv["npos"],
                                           lv["spacing"], op.nu, lv["free"] == 0, lv["springs"],
                                           op.integration, lv["blocks"]))
             return out
-        W = _ag.local_weights()
-        G = _ag.galerkin_reference(op.K_ref)
+        Ws = [_ag.local_weights(lv["factors"]) for lv in struct]
+        G = _ag.galerkin_reference(op.K_ref, struct[0]["factors"])
         empty = np.zeros((0, 24, 24))
         fine_free = op.free.reshape(-1, 3)
 
@@ -945,7 +1004,7 @@ class GeometricMultigrid:
             _ag.galerkin_elements(lo, hi, lv["child_ptr"], lv["child_idx"], k_off,
                                   lv["child_s"][k_off:], lv["child_conn"][k_off:],
                                   scale, K_child, op.K_ref, G, wf, rowmaps[i],
-                                  lv["free"], lv["conn"], W, res)
+                                  lv["free"], lv["conn"], Ws[i], res)
             return res
 
         # accumulated in the storage dtype: a float32 hierarchy never holds a float64 copy
@@ -963,10 +1022,13 @@ class GeometricMultigrid:
             add(0, elements(0, 0, n_e1, empty, 0, Ef), 0, n_e1)
             K_prev = None
         else:  # levels 1 and 2 streamed by layers: their element matrices are never all
-            # stored (level-1 elements of two layers make one level-2 layer, level-2 elements
-            # of two layers one level-3 layer); level 3 and deeper are stored whole
+            # stored (level-1 elements of f2 layers make one level-2 layer, level-2 elements
+            # of f3 layers one level-3 layer: f = 2, or 1 where the axis k is not coarsened);
+            # level 3 and deeper are stored whole
             lp1, lp2 = struct[0]["layer_ptr"], struct[1]["layer_ptr"]
             deep = len(struct) > 2
+            f2 = struct[1]["factors"][0]
+            f3 = struct[2]["factors"][0] if deep else 2
             K_prev = None
             if deep:
                 lp3 = struct[2]["layer_ptr"]
@@ -974,8 +1036,8 @@ class GeometricMultigrid:
             pending = []  # level-2 element matrices of the current level-3 layer
             for m in range(lp2.size - 1):
                 lo2, hi2 = lp2[m], lp2[m + 1]
-                lo1 = lp1[min(2 * m, lp1.size - 1)]
-                hi1 = lp1[min(2 * m + 2, lp1.size - 1)]
+                lo1 = lp1[min(f2 * m, lp1.size - 1)]
+                hi1 = lp1[min(f2 * (m + 1), lp1.size - 1)]
                 if hi1 > lo1:
                     K1 = elements(0, lo1, hi1, empty, 0, Ef)
                     add(0, K1, lo1, hi1)
@@ -985,12 +1047,12 @@ class GeometricMultigrid:
                     if deep:
                         pending.append(K2)
                     del K2
-                if deep and (m % 2 == 1 or m == lp2.size - 2):
-                    q = m // 2
+                if deep and (m % f3 == f3 - 1 or m == lp2.size - 2):
+                    q = m // f3
                     lo3, hi3 = lp3[min(q, lp3.size - 1)], lp3[min(q + 1, lp3.size - 1)]
                     if hi3 > lo3:
                         K_prev[lo3:hi3] = elements(2, lo3, hi3, np.concatenate(pending),
-                                                   lp2[2 * q], Ef)
+                                                   lp2[f3 * q], Ef)
                     pending = []
             if deep:
                 add(2, K_prev, 0, K_prev.shape[0])
@@ -1205,8 +1267,11 @@ class GeometricMultigrid:
                 kind = "composite-galerkin"
             if i == len(self._ops) - 1:
                 kind += "+direct"
-            out.append({"level": i, "nodes": int(np.prod(op.shape[:-1])),
-                        "free_dofs": int(op.free.sum()), "operator": kind})
+            row = {"level": i, "nodes": int(np.prod(op.shape[:-1])),
+                   "free_dofs": int(op.free.sum()), "operator": kind}
+            if i > 0 and self.coarsening == "topology":  # (k, j, i) factors from level i - 1
+                row["coarsen_factors"] = tuple(int(f) for f in self._struct[i - 1]["factors"])
+            out.append(row)
         return out
 
     # --------------------------------------------------------------- cycle
