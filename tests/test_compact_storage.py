@@ -496,6 +496,32 @@ def test_float32_smoother_bad_options_are_named_errors():
     assert mg.levels[0].r.dtype == np.float32 and mg.work_vector() is None
 
 
+def test_auto_smoother_dtype_is_float32_on_large_compact_hierarchies(monkeypatch):
+    """``smoother_dtype="auto"`` (default): float32 vectors on a compact hierarchy from
+    ``SMOOTHER32_DOFS`` free DOFs on (lowered here to the test lungs' size), float64 below
+    it and in box storage whatever the size; with float32 the same iterations and the same
+    solution to the tolerance as float64."""
+    import voxlung.mechanics.multigrid as mgm
+
+    op, b, _ = _lungs({}).system()
+    oc = op.compact()
+    bc = oc.compress(b)
+    assert GeometricMultigrid(oc).levels[0].r.dtype == np.float64  # 4 M DOFs: far above
+    monkeypatch.setattr(mgm, "SMOOTHER32_DOFS", int(oc.n_free))
+    mg = GeometricMultigrid(oc)
+    assert mg.smoother_dtype == np.float32 and mg.levels[0].r.dtype == np.float32
+    assert GeometricMultigrid(op, storage="box").levels[0].r.dtype == np.float64
+    monkeypatch.setattr(mgm, "SMOOTHER32_DOFS", int(oc.n_free) + 1)
+    assert GeometricMultigrid(oc).smoother_dtype == np.float64
+    monkeypatch.setattr(mgm, "SMOOTHER32_DOFS", 1)
+    x32, i32 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40})
+    x64, i64 = solve_operator(oc, bc, rtol=1e-10, mg_options={"coarse_nodes": 40,
+                                                               "smoother_dtype": "float64"})
+    assert i32.preconditioner.mg.smoother_dtype == np.float32
+    assert i32.iterations == i64.iterations
+    assert np.max(np.abs(x32 - x64)) <= 1e-9 * np.max(np.abs(x64))
+
+
 def test_compact_route_keeps_cg_in_memory_it_owns(monkeypatch):
     """The compact route lends CG the box solution's memory (iterate, z, p) and the
     gathered right-hand side (residual): the solution returned is the array that held the

@@ -224,6 +224,11 @@ __all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS", "STORAGE_CHOICES", 
 #: the ``coarse_dtype`` values :class:`GeometricMultigrid` takes ("auto": float32 where the
 #: V-cycle is stored compactly, float64 in box storage)
 COARSE_DTYPES = ("auto", "float64", "float32")
+#: storages of the smoothers' vectors (``smoother_dtype=``)
+SMOOTHER_DTYPES = ("auto", "float64", "float32")
+#: ``smoother_dtype="auto"``: float32 smoother vectors on a compact hierarchy from this many
+#: free fine DOFs on (see :class:`GeometricMultigrid`)
+SMOOTHER32_DOFS = 4_000_000
 
 #: the ``storage`` values :class:`GeometricMultigrid` takes ("auto": :meth:`GeometricMultigrid.
 #: auto_storage`)
@@ -697,7 +702,7 @@ class GeometricMultigrid:
         float64 blocks). Measured on the POPI lungs at 2 mm (default path, CG on the
         compact operator, child-process peak RSS, quiet machine): 193 against 217 B/DOF,
         the same 15 (HU) / 11 (homogeneous) iterations, 9.5 against 9.7 s.
-    smoother_dtype : {"float64", "float32"}
+    smoother_dtype : {"auto", "float64", "float32"}
         Storage of every level's smoother vectors (the finest level's residual ``r`` and
         update ``d``, the coarse levels' ``x, b, r, d``; compact storage only): float32
         halves them. The V-cycle's input and output and CG's own vectors, operator and
@@ -708,7 +713,12 @@ class GeometricMultigrid:
         CG then keeps ``A p`` in ``z``'s memory (:func:`~voxlung.mechanics.solvers.pcg`),
         as the float32 residual vector cannot hold it. Measured on the POPI lungs at 2 mm
         (module docstring): the same iterations, 130 instead of 141 B/DOF, CG 1.09–1.15 ×
-        slower — hence not the default.
+        slower; on the full-resolution lungs (8.4 M DOF, in one process, second of two
+        interleaved rounds, quiet) the same 18 iterations, CG 37.2 against 36.9 s, and
+        1962 against 2097 MiB process peak (one fresh child each). ``"auto"`` (default):
+        float32 on a compact hierarchy from :data:`SMOOTHER32_DOFS` (4 M) free DOFs on —
+        where the vectors are large enough for their memory to matter and it costs no time
+        measurably — float64 below.
     coarsen_axes : {"auto", "all"}
         Axes the topology hierarchy halves at each coarsening. ``"auto"`` (default,
         :func:`coarsening_factors`): on an anisotropic lattice only the axes finer than
@@ -728,7 +738,7 @@ class GeometricMultigrid:
                  coarse: str | None = None, degree: int = 7, smooth_ratio: float = 60.0,
                  coarse_nodes: int | None = None, max_levels: int = 12,
                  coarse_degree: int | None = None, storage: str = "auto",
-                 coarse_dtype: str = "auto", smoother_dtype: str = "float64",
+                 coarse_dtype: str = "auto", smoother_dtype: str = "auto",
                  coarsen_axes: str = "auto"):
         if coarsening not in COARSENINGS:
             raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
@@ -742,10 +752,12 @@ class GeometricMultigrid:
             raise InputError(f"coarse_dtype must be one of {COARSE_DTYPES}, got "
                              f"{coarse_dtype!r}")
         self.coarse_dtype_requested = coarse_dtype
-        if smoother_dtype not in ("float64", "float32"):
-            raise InputError("smoother_dtype must be 'float64' or 'float32', got "
+        if smoother_dtype not in SMOOTHER_DTYPES:
+            raise InputError(f"smoother_dtype must be one of {SMOOTHER_DTYPES}, got "
                              f"{smoother_dtype!r}")
-        self.smoother_dtype = np.dtype(smoother_dtype)
+        self.smoother_dtype_requested = smoother_dtype
+        # "auto" is resolved once the storage is known (float64 until then)
+        self.smoother_dtype = np.dtype("float64" if smoother_dtype == "auto" else smoother_dtype)
         self.coarsening_requested = coarsening
         self.storage_requested = storage
         if coarsening == "auto":
@@ -771,6 +783,9 @@ class GeometricMultigrid:
         if self.storage == "compact" and coarsening == "box":
             raise InputError("storage='compact' needs coarsening='topology' (the box "
                              "hierarchy works on bounding-box arrays)")
+        if smoother_dtype == "auto" and self.storage == "compact" and \
+                int(op.n_free) >= SMOOTHER32_DOFS:  # memory over speed at this size
+            self.smoother_dtype = np.dtype(np.float32)
         if self.smoother_dtype != np.float64 and self.storage != "compact":
             raise InputError("smoother_dtype='float32' needs storage='compact' (the "
                              "compact finest level's in-place residual update); use "
