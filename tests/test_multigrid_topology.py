@@ -312,6 +312,15 @@ def test_semi_coarsened_galerkin_levels_are_exact_and_hold_rigid_modes(hz):
         for m in range(6):
             assert np.allclose(P1 @ Bc[:, :, m], Bf[:, :, m], atol=1e-12), (i, m)
         A, wf, fine_pos = Ac, wc, cpos
+    # update() on the semi-coarsened hierarchy equals a fresh build
+    E2 = op.E * np.random.default_rng(7).uniform(0.7, 1.3, op.E.shape)
+    opts = {"coarsening": "topology", "coarse": "galerkin", "coarse_nodes": 20,
+            "coarse_dtype": "float64", "storage": "box"}
+    fresh = GeometricMultigrid(op.with_E(E2), **opts)
+    assert mg.update(op.with_E(E2)) is mg
+    r = np.random.default_rng(8).standard_normal(op.shape) * op.free
+    a, c = mg(r), fresh(r)
+    assert np.max(np.abs(a - c)) <= 1e-12 * np.max(np.abs(c))
 
 
 def test_semi_coarsening_converges_on_ct_voxels_as_on_cubic_ones(popi_full):
