@@ -583,7 +583,8 @@ def compute_targets(results: dict) -> list[dict]:
                                reason=mem.get("error") or (None if ok else "did not converge"),
                                description="full-resolution POPI lungs (HU E), peak RSS of the "
                                            "child process (inputs included)"))
-        two = (((results.get("popi") or {}).get("hu") or {}).get("variants") or {}).get(name)
+        popi_hu = (results.get("popi") or {}).get("hu")
+        two = _rows_of(popi_hu).get(name)  # the 2 mm run of the same variant
         it2 = ((two or {}).get("convergence") or {}).get("iterations")
         ratio = (conv["iterations"] / it2 if ok and it2 else None)
         rows.append(target_row("popi_full_iterations_vs_2mm", variant=name, measured=ratio,

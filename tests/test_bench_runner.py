@@ -164,3 +164,27 @@ def test_parosol_cube_inputs_declare_one_consistent_axial_test():
     assert np.all(values[0] == 0.0) and np.all(values[-1, ..., :2] == 0.0)
     assert np.allclose(values[-1, ..., 2], -0.01 * 4 * inp["grid"].spacing[2], rtol=1e-6)
     assert op.n_free == 3 * 5 * 5 * 3  # the three inner node planes
+
+
+def test_full_resolution_iteration_target_reads_the_2mm_run_of_the_same_variant():
+    """``popi_full_iterations_vs_2mm`` = full-resolution / 2 mm CG iterations of the same
+    variant (HU E): computed, met at ≤ 1.2 ×, refused when the 2 mm run is missing."""
+    from benchmarks.bench_solver import compute_targets
+
+    def results(it_full, it_2mm):
+        conv = {"converged": True, "rtol": 1e-8}
+        popi = {"hu": {"gmg": {"default": {"supported": True, "memory": {},
+                                           "timing": {"median_s": 10.0},
+                                           "convergence": {**conv, "iterations": it_2mm}}}}}
+        full = {"variants": {"default": {"memory": {"peak_rss_MB": 1900.0},
+                                         "convergence": {**conv, "iterations": it_full}}}}
+        return {"popi": popi, "popi_full": full}
+
+    def row(res):
+        return next(r for r in compute_targets(res) if r["id"] == "popi_full_iterations_vs_2mm")
+
+    assert row(results(18, 15))["measured"] == pytest.approx(1.2) and row(results(18, 15))["met"]
+    assert row(results(19, 15))["met"] is False
+    missing = results(18, 15)
+    del missing["popi"]
+    assert row(missing)["measured"] is None and "2 mm" in row(missing)["reason"]

@@ -715,10 +715,10 @@ class GeometricMultigrid:
         (module docstring): the same iterations, 130 instead of 141 B/DOF, CG 1.09–1.15 ×
         slower; on the full-resolution lungs (8.4 M DOF, in one process, second of two
         interleaved rounds, quiet) the same 18 iterations, CG 37.2 against 36.9 s, and
-        1962 against 2097 MiB process peak (one fresh child each). ``"auto"`` (default):
-        float32 on a compact hierarchy from :data:`SMOOTHER32_DOFS` (4 M) free DOFs on —
-        where the vectors are large enough for their memory to matter and it costs no time
-        measurably — float64 below.
+        1237 against 1344 MiB peak RSS growth over the inputs (one fresh child each).
+        ``"auto"`` (default): float32 on a compact hierarchy from :data:`SMOOTHER32_DOFS`
+        (4 M) free DOFs on — where the vectors are large enough for their memory to matter
+        and it costs no time measurably — float64 below.
     coarsen_axes : {"auto", "all"}
         Axes the topology hierarchy halves at each coarsening. ``"auto"`` (default,
         :func:`coarsening_factors`): on an anisotropic lattice only the axes finer than
@@ -730,8 +730,9 @@ class GeometricMultigrid:
         lungs (HU E, 8.4 M DOF, rtol 1e-8, default path, one fresh child process each,
         quiet 2-core machine): 18 against 24 CG iterations, 71 against 69 s (a level 1 of
         a quarter instead of an eighth of the fine nodes: its Galerkin blocks are twice as
-        large), 2097 against 1684 MiB process peak; with ``smoother_dtype="float32"`` 18
-        iterations and 1962 MiB.
+        large), 1344 against 1043 MiB peak RSS growth over the inputs; with float32
+        smoother vectors (``smoother_dtype="auto"`` at this size) 18 iterations, 1237 MiB
+        growth, 1877 MiB process peak.
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "auto",

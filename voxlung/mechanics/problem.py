@@ -158,8 +158,8 @@ class DiscreteSystem:
     ``(n_nodes, 3)``), for one large static solve: :meth:`solve` and :meth:`solution` give
     the same :class:`StaticSolution` (box arrays), :meth:`with_E`, :meth:`x0_from` and
     :attr:`load` work alike; :meth:`box` makes the box form. On the POPI lungs at 2 mm the
-    box form's operator and right-hand side are 46 B per free DOF (31 % of the box's nodes
-    active), the compact one's 15.
+    box form's operator and right-hand side take 45 B per free DOF (31 % of the box's nodes
+    active), the compact form's 24.5.
 
     Attributes
     ----------
@@ -890,7 +890,7 @@ class MechanicsProblem:
             same (box arrays); ``solution.system`` has this storage
             (:meth:`DiscreteSystem.box` gives the box form). Measured on the POPI lungs at
             2 mm (HU E, 2.14 M free DOFs, child-process peak RSS growth over the loaded
-            inputs, solver benchmark): box 185, compact 140 B per free DOF.
+            inputs, solver benchmark): box 185, compact 141 B per free DOF.
 
         Raises
         ------

@@ -439,8 +439,10 @@ class LinearSolver:
         2.14 M DOF, 31 % of the cropped box's nodes active; solver benchmark, child-process
         peak RSS growth, quiet 2-core machine): CG in the box 12.0 s and 311 B/DOF (the
         day before), on the compact operator 9.7 s and 217 B/DOF, the same 15 iterations
-        (with the float32 Galerkin blocks and the lent memory of :func:`pcg_with`, today's
-        default: 185 B/DOF).
+        (with the float32 Galerkin blocks and the lent memory of :func:`pcg_with`: 185
+        B/DOF; a compact :class:`~voxlung.mechanics.problem.DiscreteSystem`, which
+        ``MechanicsProblem.solve`` discretises lungs into since, runs CG on its own compact
+        operator: 141 B/DOF).
 
     The preconditioner is built on the first :meth:`solve` (its time is that solve's
     ``setup_s``); later solves re-use it (``setup_s`` 0, ``preconditioner_info["builds"]``
