@@ -90,26 +90,18 @@ def two_blocks_inputs(n: int = 8, *, E: float = 1000.0, nu: float = 0.3,
 
 def lung_pair_inputs(scale: int = 1, *, nu: float = 0.35, pressure: float = -100.0,
                      seed: int = 0) -> dict:
-    """Two ellipsoidal 'lungs' in a small box, anchored at their top slices, heterogeneous E.
+    """Two ellipsoidal 'lungs' in a small box, anchored at their top slices, heterogeneous E
+    (:func:`voxlung.mechanics.cases.lung_pair_problem`, as inputs).
 
     A cheap stand-in of the lung cases for the quick mode (two components, curved
     boundary, pressure on the outside). ``scale`` multiplies the size (base 16 × 20 × 28).
     """
-    from voxlung.mechanics.analytic import box_grid
+    from voxlung.mechanics.cases import lung_pair_problem
 
-    nz, ny, nx = 16 * scale, 20 * scale, 28 * scale
-    z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
-                          (np.arange(nx) + 0.5) / nx, indexing="ij")
-    mask = np.zeros((nz, ny, nx), bool)
-    for cx in (0.27, 0.73):
-        mask |= ((x - cx) / 0.22) ** 2 + ((y - 0.5) / 0.42) ** 2 + ((z - 0.5) / 0.45) ** 2 <= 1
-    top = np.nonzero(mask.any(axis=(1, 2)))[0].max()
-    anchors = np.zeros_like(mask)
-    anchors[top - scale:top + 1] = mask[top - scale:top + 1]
-    rng = np.random.default_rng(seed)
-    E = np.where(mask, np.exp(rng.uniform(np.log(300.0), np.log(30e3), mask.shape)), 0.0)
-    return {"grid": box_grid(mask.shape, (2.0, 2.0, 2.0)), "mask": mask, "E": E, "nu": nu,
-            "anchors": anchors, "pleural_pressure": pressure}
+    p = lung_pair_problem((16 * scale, 20 * scale, 28 * scale), anchor_slices=scale + 1,
+                          seed=seed, nu=nu, pleural_pressure=pressure)
+    return {"grid": p.grid, "mask": np.array(p.mask), "E": np.array(p.E), "nu": nu,
+            "anchors": np.array(p.anchors), "pleural_pressure": pressure}
 
 
 def hu_modulus(hu: np.ndarray, mask: np.ndarray, *, E_ref: float = 1000.0,

@@ -11,26 +11,25 @@ matplotlib.use("Agg")
 os.environ.setdefault("VOXLUNG_SMALL", "1")
 
 
+def _popi_path(resolution: str, what: str):
+    from voxlung.datasets import popi_ct
+
+    path = popi_ct(resolution)
+    if path is None:
+        pytest.skip(f"{what} not found (shared/data); the test needs it")
+    return path
+
+
 @pytest.fixture(scope="session")
 def popi_2mm():
     """Path of the POPI 2 mm CT; skips the test when the sample data are absent."""
-    from voxlung.datasets import popi_ct
-
-    path = popi_ct("2mm")
-    if path is None:
-        pytest.skip("POPI sample CT not found (shared/data); the test needs it")
-    return path
+    return _popi_path("2mm", "POPI sample CT")
 
 
 @pytest.fixture(scope="session")
 def popi_full():
     """Path of the full-resolution POPI CT (0.98 × 0.98 × 2 mm); skips when absent."""
-    from voxlung.datasets import popi_ct
-
-    path = popi_ct("full")
-    if path is None:
-        pytest.skip("full-resolution POPI CT not found (shared/data); the test needs it")
-    return path
+    return _popi_path("full", "full-resolution POPI CT")
 
 
 @pytest.fixture()

@@ -12,6 +12,7 @@ import pytest
 from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.cases import lung_pair_problem
 from voxlung.mechanics.element import modal_stiffness
 from voxlung.mechanics.multigrid import GeometricMultigrid
 from voxlung.mechanics.operator import CompactElasticityOperator
@@ -23,20 +24,7 @@ SUPPORTS = [{}, {"support_stiffness": 0.5}, {"support_stiffness": 0.5, "support_
 def _lungs(support: dict, seed: int = 0) -> MechanicsProblem:
     """Two ellipsoids in a box (29 % of it active at this size), heterogeneous E, anchored at
     their tops, pleural pressure, optionally on chest-wall springs."""
-    nz, ny, nx = 12, 14, 20
-    z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
-                          (np.arange(nx) + 0.5) / nx, indexing="ij")
-    mask = np.zeros((nz, ny, nx), bool)
-    for cx in (0.27, 0.73):
-        mask |= ((x - cx) / 0.22) ** 2 + ((y - 0.5) / 0.42) ** 2 + ((z - 0.5) / 0.45) ** 2 <= 1
-    top = np.nonzero(mask.any(axis=(1, 2)))[0].max()
-    anchors = np.zeros_like(mask)
-    anchors[top] = mask[top]
-    E = np.where(mask, np.exp(np.random.default_rng(seed).uniform(np.log(300.0),
-                                                                   np.log(30e3), mask.shape)),
-                 0.0)
-    return MechanicsProblem(box_grid(mask.shape, (2.0, 2.0, 2.0)), mask, E, nu=0.35,
-                            anchors=anchors, pleural_pressure=-100.0, **support)
+    return lung_pair_problem((12, 14, 20), seed=seed, **support)
 
 
 @pytest.mark.parametrize("support", SUPPORTS)

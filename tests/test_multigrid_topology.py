@@ -12,6 +12,7 @@ from voxlung.kernels import agglomerate as k_ag
 from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.cases import lung_pair_problem
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.multigrid import GeometricMultigrid, _fine_piece_mesh
 from voxlung.mechanics.solvers import solve_operator
@@ -265,20 +266,7 @@ def test_coarsening_factors_halve_the_fine_axes_of_an_anisotropic_lattice():
 def _aniso_lungs(hz: float, seed: int = 0):
     """Two ellipsoids on a lattice with voxels ``1 × 1 × hz`` (z coarser), heterogeneous E,
     anchored at their tops, pleural pressure."""
-    nz, ny, nx = 10, 20, 28
-    z, y, x = np.meshgrid((np.arange(nz) + 0.5) / nz, (np.arange(ny) + 0.5) / ny,
-                          (np.arange(nx) + 0.5) / nx, indexing="ij")
-    mask = np.zeros((nz, ny, nx), bool)
-    for cx in (0.27, 0.73):
-        mask |= ((x - cx) / 0.22) ** 2 + ((y - 0.5) / 0.42) ** 2 + ((z - 0.5) / 0.48) ** 2 <= 1
-    top = np.nonzero(mask.any(axis=(1, 2)))[0].max()
-    anchors = np.zeros_like(mask)
-    anchors[top] = mask[top]
-    E = np.where(mask, np.exp(np.random.default_rng(seed).uniform(np.log(300.0),
-                                                                   np.log(30e3), mask.shape)),
-                 0.0)
-    return MechanicsProblem(box_grid(mask.shape, (1.0, 1.0, hz)), mask, E, nu=0.35,
-                            anchors=anchors, pleural_pressure=-100.0)
+    return lung_pair_problem((10, 20, 28), spacing=(1.0, 1.0, hz), z_semi=0.48, seed=seed)
 
 
 @pytest.mark.parametrize("hz", [2.0, 4.0])
