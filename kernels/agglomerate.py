@@ -798,7 +798,8 @@ def restrict_scatter(p_ptr, p_col, layer_ptr, rf, wf, wc, out):
 
     The fine rows are sorted by lattice layer (``layer_ptr``); fine layers ``2m, 2m + 1``
     feed coarse layers ``m, m + 1`` only, so pairs of fine layers with ``m`` of equal parity
-    write disjoint coarse rows: ``prange`` over them, race-free."""
+    write disjoint coarse rows: ``prange`` over them, race-free. (A semi-coarsened level,
+    factor 1 along ``k``, maps fine layer ``k`` onto coarse layer ``k``: disjoint too.)"""
     out[...] = 0.0
     nlay = layer_ptr.shape[0] - 1
     ngrp = (nlay + 1) // 2
