@@ -732,7 +732,10 @@ class GeometricMultigrid:
         a quarter instead of an eighth of the fine nodes: its Galerkin blocks are twice as
         large), 1344 against 1043 MiB peak RSS growth over the inputs; with float32
         smoother vectors (``smoother_dtype="auto"`` at this size) 18 iterations, 1237 MiB
-        growth, 1877 MiB process peak.
+        growth, 1877 MiB process peak. The full-size phantom (1 × 1 × 2.5 mm voxels, 2.6 M
+        DOF, pressure pattern of the demo scene; two interleaved rounds in one process): 15
+        against 19 iterations, 18.9–19.6 against 17.9–21.7 s — fewer iterations for about
+        the same time.
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "auto",
