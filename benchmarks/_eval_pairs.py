@@ -3,13 +3,13 @@
 One factory, :func:`eval_pairs`, builds every pair for the benchmark
 (``benchmarks/registration_eval.py``) and the regression test alike; :func:`score` scores a
 displacement field on a pair. Everything is built by code from the POPI phase-00 CT in
-``shared/data`` (located by :mod:`voxlung.datasets`); nothing is downloaded.
+``shared/data`` (located by :mod:`voxlung.io.datasets`); nothing is downloaded.
 
 How a pair is made
 ------------------
 The pair itself (source lattice, truth lungs, the motion models ``analytic``, ``mechanical``,
 ``random``, ``large``, the inverse warp, the density change, the CT noise) is the library's
-one factory, :func:`voxlung.synthetic.breath_pair` (its module docstring describes every
+one factory, :func:`voxlung.phantom.breath.breath_pair` (its module docstring describes every
 step), on the POPI 2 mm CT (``source_factor=2`` first block-averages it to 3.9 × 3.9 × 4 mm,
 for tests; ``factor`` takes the source lattice to the evaluation lattice). This module adds
 what the benchmark scores with:
@@ -38,7 +38,7 @@ import numpy as np
 from scipy import ndimage
 
 from voxlung.grid import VoxelGrid
-from voxlung.synthetic import (
+from voxlung.phantom.breath import (
     MOTION_MODELS,
     BreathMotion,
     BreathSource,
@@ -93,8 +93,8 @@ class EvalPair:
 
 
 def popi_available() -> bool:
-    """True if the POPI 2 mm CT is on this machine (:func:`voxlung.datasets.popi_ct`)."""
-    from voxlung.datasets import popi_ct
+    """True if the POPI 2 mm CT is on this machine (:func:`voxlung.io.datasets.popi_ct`)."""
+    from voxlung.io.datasets import popi_ct
 
     return popi_ct("2mm") is not None
 
@@ -102,9 +102,9 @@ def popi_available() -> bool:
 # ------------------------------------------------------------------ the base scene
 @functools.lru_cache(maxsize=4)
 def _scene(source_factor: int, factor: int) -> BreathSource:
-    """The POPI 2 mm CT prepared by :func:`voxlung.synthetic.breath_source` (cached)."""
-    from voxlung.datasets import popi_ct
+    """The POPI 2 mm CT prepared by :func:`voxlung.phantom.breath.breath_source` (cached)."""
     from voxlung.io import read_image
+    from voxlung.io.datasets import popi_ct
 
     path = popi_ct("2mm")
     if path is None:
@@ -213,7 +213,7 @@ def score(pair: EvalPair, u: np.ndarray, *, tau: np.ndarray | None = None) -> di
     error / largest truth motion) and, with ``tau``, ``tau_spearman`` (rank correlation of τ
     with the error over the scored voxels; negative = high confidence where the error is low).
     """
-    from voxlung.registration.diagnostics import jacobian_determinant
+    from voxlung.lattice import jacobian_determinant
 
     u = np.asarray(u, np.float32)
     e = np.linalg.norm(u - pair.truth, axis=-1)

@@ -499,7 +499,7 @@ def write_json(path: str | Path | None, name: str, results: dict, *,
         if strict:
             _write_json_strict(path, doc, what=f"{name} benchmark result")
         else:
-            from voxlung.io._atomic import write_text_atomic
+            from voxlung.io.atomic import write_text_atomic
 
             write_text_atomic(path, json.dumps(doc, indent=2, default=json_default) + "\n")
     return doc

@@ -49,7 +49,7 @@ def cube_inputs(n: int, *, integration: str = "sri", seed: int = 0,
     data of ParOSol's axial test (:func:`benchmarks._parosol.axial_prescribed`), so
     both tools solve the same discrete problem.
     """
-    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.cases.lungs import random_modulus_cube
 
     inp = problem_inputs(random_modulus_cube(int(n), seed=seed))
     inp["integration"] = integration
@@ -91,12 +91,12 @@ def two_blocks_inputs(n: int = 8, *, E: float = 1000.0, nu: float = 0.3,
 def lung_pair_inputs(scale: int = 1, *, nu: float = 0.35, pressure: float = -100.0,
                      seed: int = 0) -> dict:
     """Two ellipsoidal 'lungs' in a small box, anchored at their top slices, heterogeneous E
-    (:func:`voxlung.mechanics.cases.lung_pair_problem`, as inputs).
+    (:func:`voxlung.cases.lungs.lung_pair_problem`, as inputs).
 
     A cheap stand-in of the lung cases for the quick mode (two components, curved
     boundary, pressure on the outside). ``scale`` multiplies the size (base 16 × 20 × 28).
     """
-    from voxlung.mechanics.cases import lung_pair_problem
+    from voxlung.cases.lungs import lung_pair_problem
 
     p = lung_pair_problem((16 * scale, 20 * scale, 28 * scale), anchor_slices=scale + 1,
                           seed=seed, nu=nu, pleural_pressure=pressure)

@@ -166,9 +166,9 @@ def alpha_sweep(n: int, *, n_alpha: int = 25, beta: float = 16.0) -> dict:
 
 def landmark_sweep(n_alpha: int = 13) -> dict:
     """α vs landmark error on the quick phantom with the chain's registration and model."""
-    from voxlung.chain import chain_scene, registration_noise_mm, run_chain
-    from voxlung.demo import demo_scene
-    from voxlung.pipeline import build_model
+    from voxlung.cli.demo import demo_scene
+    from voxlung.pipeline.chain import chain_scene, registration_noise_mm, run_chain
+    from voxlung.pipeline.cycle import build_model
     from voxlung.registration.diagnostics import landmark_error
 
     scene = chain_scene(demo_scene(), inverse=False)

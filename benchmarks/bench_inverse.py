@@ -2,7 +2,7 @@
 
 Two parts, in one process:
 
-* ``sweep``: on :func:`voxlung.inverse.make_inverse_case` ("gradient-nodule": log-linear
+* ``sweep``: on :func:`voxlung.cases.inverse.make_inverse_case` ("gradient-nodule": log-linear
   4 kPa → 0.5 kPa with a 5× nodule, data from a 2× finer lattice), the parameter grid (regions
   only → + blocks of k voxels → + voxels) and the L-BFGS iterations per stage against the
   median relative E error and the time (median of ≥ 3 repeats after a warm-up).
@@ -37,9 +37,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import machine_info, measure, peak_rss_mb, print_table, target_row  # noqa: E402
 
+from voxlung.cases.inverse import make_inverse_case  # noqa: E402
 from voxlung.inverse import (  # noqa: E402
     estimate_modulus,
-    make_inverse_case,
     prolong_modulus,
     relative_weight,
 )
@@ -139,9 +139,9 @@ def _truth(cache: Path | None, refine: int):
             return MechanicalTruth(z["U"], float(z["p"]), refined_grid(g, refine), info), 0.0
     ph = make_phantom("quick")
     t0 = time.perf_counter()
-    from voxlung.inverse import _blas_threads
+    from voxlung.threads import blas_threads
 
-    with _blas_threads(1):
+    with blas_threads(1):
         truth = mechanical_motion(ph.grid, ph.E, refine=refine)
     dt = time.perf_counter() - t0
     if cache is not None:

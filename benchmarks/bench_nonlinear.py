@@ -1,7 +1,7 @@
 """Nonlinear-geometry and inertia benchmark: what large deformation and dynamics cost, and buy.
 
 Sections of one JSON document (``{"benchmark": "nonlinear", "machine": …, "results": …}``),
-all on the two-ellipsoid toy lungs of :func:`~voxlung.pipeline.ellipsoid_lungs` (apex and
+all on the two-ellipsoid toy lungs of :func:`~voxlung.pipeline.cycle.ellipsoid_lungs` (apex and
 hilum anchored, pleural pressure on the pleura, E 1 kPa with a base-to-apex gradient):
 
 ``newton_vs_load``
@@ -13,7 +13,7 @@ hilum anchored, pleural pressure on the pleura, E 1 kPa with a base-to-apex grad
     nonlinear − linear displacement difference (mm).
 ``cycle``
     Accuracy costs time — linear vs nonlinear: the same calibrated breathing cycle
-    (:func:`~voxlung.pipeline.solve_cycle`) with ``nonlinear_geometry`` off and on, for
+    (:func:`~voxlung.pipeline.cycle.solve_cycle`) with ``nonlinear_geometry`` off and on, for
     tidal volumes of a few to 30 % of the lung volume (the nonlinear cycle's pleural
     pressure a follower load): cycle time of each and the nonlinear − linear difference in
     mm at every output time.
@@ -72,7 +72,7 @@ def _timed(fn, repeat):
 
 
 def _model(quick):
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
 
     if quick:
         return ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0), E_Pa=1000.0, gradient=0.5)
@@ -87,7 +87,7 @@ def _problem(model, p_pa, nu=0.3):
 
 
 def _peak_strain(sol, model):
-    from voxlung.breathing import principal_strains, voxel_strain
+    from voxlung.scene.breathing import principal_strains, voxel_strain
 
     lo, hi = sol.problem.crop
     vs = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
@@ -135,7 +135,7 @@ def newton_vs_load(quick, repeat, say):
 
 
 def cycle(quick, repeat, say):
-    from voxlung.pipeline import solve_cycle
+    from voxlung.pipeline.cycle import solve_cycle
     from voxlung.scene import parse_scene
 
     model = _model(quick)

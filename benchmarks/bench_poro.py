@@ -8,7 +8,7 @@ Three parts, in one process so that every ratio is between measurements of the s
   i.e. ``τ/(1 + τ)`` — iterations grow like ``(1 + τ)``.
 * ``dt_accuracy``: Terzaghi (20 voxels) with uniform ``ΔT_v``: max ``|p − p_series| / p₀`` at
   ``T_v`` = 0.05, 0.2, 0.8 and the run time, monolithic and fixed-stress — error vs time.
-* ``cost_vs_drained``: the toy two-lung model (:func:`voxlung.pipeline.ellipsoid_lungs`),
+* ``cost_vs_drained``: the toy two-lung model (:func:`voxlung.pipeline.cycle.ellipsoid_lungs`),
   hilum as the airway, pleural suction with the seed waveform over one 1-s cycle
   (10 steps): one drained elastic solve (the linear cycle's whole cost is one such solve by
   superposition) against the poroelastic cycle, fixed-stress (GMG inside, built once) and
@@ -17,7 +17,7 @@ Three parts, in one process so that every ratio is between measurements of the s
 * ``popi`` (``--popi``, off by default): the cost of each effect on the POPI lungs (2 mm CT,
   lungs segmented from HU, :file:`scenes/popi_ct.toml`, then coarsened 3× to 6 mm —
   ``--popi-coarsen``) relative to the linear drained cycle
-  measured in the same run — the scene's cycle (:func:`voxlung.pipeline.solve_cycle`) with
+  measured in the same run — the scene's cycle (:func:`voxlung.pipeline.cycle.solve_cycle`) with
   poroelasticity, inertia and nonlinear geometry off, then each one on alone and
   poroelastic + nonlinear together (one timed run
   each after an untimed warm-up of every path on the toy lungs; output every 0.5 s over the
@@ -140,8 +140,8 @@ def dt_accuracy_case(dts, *, nz: int = 20, repeat: int = 3) -> list[dict]:
 
 def cost_case(shape, spacing, *, repeat: int = 3, k: float = 3e-10) -> dict:
     """Drained elastic solve vs the poroelastic cycle on the toy lungs (one 1-s cycle)."""
-    from voxlung.breathing import seed_waveform
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
+    from voxlung.scene.breathing import seed_waveform
 
     model = ellipsoid_lungs(shape, spacing)
     lungs = model.lungs
@@ -258,7 +258,7 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
     """Cost of each transient effect against the linear drained cycle of the same scene.
 
     Every set switches the transient effects (poroelasticity, nonlinear geometry, inertia)
-    off except its own; one timed :func:`~voxlung.pipeline.solve_cycle` each, in this
+    off except its own; one timed :func:`~voxlung.pipeline.cycle.solve_cycle` each, in this
     process (ratios within one run). A set that stops with a voxlung error is recorded with
     the error instead of a time. ``on_row(name, row)`` is called after each set (partial
     results survive a run cut short). Output every ``dt_s`` = 0.5 s: 11 outputs over the
@@ -273,7 +273,7 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
 
     from voxlung.errors import VoxlungError
     from voxlung.mechanics.nonlinear import time_limit
-    from voxlung.pipeline import solve_cycle
+    from voxlung.pipeline.cycle import solve_cycle
 
     say = say or (lambda s: None)
     sets = sets or POPI_EFFECT_SETS
@@ -314,7 +314,7 @@ def effect_costs(scene, model, *, dt_s: float = 0.5, sets=None, say=None,
 
 def _warm_effect_paths() -> None:
     """Compile every effect path (numba) on the toy lungs, untimed."""
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
     from voxlung.scene import parse_scene
 
     model = ellipsoid_lungs((10, 8, 12), (10.0,) * 3)
@@ -337,7 +337,7 @@ def coarsen_model(model, factor: int):
 
     from scipy import ndimage
 
-    from voxlung.chain import _blocks
+    from voxlung.pipeline.chain import _blocks
 
     f = int(factor)
     if f == 1:
@@ -375,8 +375,8 @@ def popi_case(say=None, coarsen: int = POPI_COARSEN,
               time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     """:func:`effect_costs` on the POPI lungs (``scenes/popi_ct.toml``, segmented on the
     2-mm CT, coarsened ``coarsen`` times), or why skipped."""
-    from voxlung.datasets import popi_ct
-    from voxlung.pipeline import build_model
+    from voxlung.io.datasets import popi_ct
+    from voxlung.pipeline.cycle import build_model
     from voxlung.scene import load_scene
 
     say = say or (lambda s: None)
@@ -385,7 +385,7 @@ def popi_case(say=None, coarsen: int = POPI_COARSEN,
         return {"skipped": f"no scene file {path}"}
     if popi_ct("2mm") is None:
         return {"skipped": "the POPI sample CT (popi-4dct-phase00-2mm.nii.gz) is not on this "
-                           "machine: set VOXLUNG_DATA (see voxlung.datasets)"}
+                           "machine: set VOXLUNG_DATA (see voxlung.io.datasets)"}
     say("warming up the effect paths on the toy lungs")
     _warm_effect_paths()
     scene = load_scene(path)

@@ -51,7 +51,7 @@ from _runner import measure, peak_rss_mb, print_table, write_json  # noqa: E402
 
 from voxlung.grid import VoxelGrid  # noqa: E402
 from voxlung.io import jsonio  # noqa: E402
-from voxlung.io._atomic import staging_dir  # noqa: E402
+from voxlung.io.atomic import staging_dir  # noqa: E402
 from voxlung.io.outputs import check_output_file  # noqa: E402
 from voxlung.registration import diagnostics as D  # noqa: E402
 from voxlung.registration import register  # noqa: E402
@@ -72,8 +72,8 @@ def _phantom_case(size: str) -> dict:
 
 
 def _popi_case(amplitude_mm: float = 15.0) -> dict | None:
-    from voxlung.datasets import popi_ct
     from voxlung.io import read_image
+    from voxlung.io.datasets import popi_ct
 
     path = popi_ct("2mm")
     if path is None:
@@ -384,7 +384,7 @@ def memory_check(shape=(141, 512, 512), spacing=(0.977, 0.977, 2.0), preset="def
     """Peak RSS of registering a POPI-sized pair (synthetic texture, smooth motion) at full
     resolution (``finest_level=0``). Memory does not depend on the sweep counts, so few
     are used; the time reported is therefore not that of the preset."""
-    from voxlung.registration.synthetic import textured_volume, warp_image
+    from voxlung.cases.registration import textured_volume, warp_image
 
     g = VoxelGrid(shape, spacing)
     moving = textured_volume(shape, seed=0)
@@ -445,8 +445,8 @@ def popi_full_check(preset: str = "default") -> dict:
     growth over the loaded pair, EPE in the lungs."""
     import gc
 
-    from voxlung.datasets import popi_ct
     from voxlung.io import read_image
+    from voxlung.io.datasets import popi_ct
     from voxlung.registration.warp import warp_image
     from voxlung.segment import segment_lungs
 

@@ -5,8 +5,8 @@ Four sections, one JSON document (``{"benchmark": "scenes", "machine": …, "res
 ``effect_sets``
     The same cycle with effect sets from {pressure only} to {pressure + gravity + chest wall}
     and {heterogeneity off}: load-pattern solves, CG iterations, preconditioner set-up,
-    iterations, the rest of :func:`~voxlung.pipeline.solve_cycle` and the run-folder output
-    (:func:`~voxlung.runfolder.write_cycle`, into a temporary folder), with the time each set
+    iterations, the rest of :func:`~voxlung.pipeline.cycle.solve_cycle` and the run-folder output
+    (:func:`~voxlung.report.runfolder.write_cycle`, into a temporary folder), with the time each set
     saves against the full set — what "only what the scene calls for" saves.
 ``superposition_vs_stepping``
     The pressure + gravity + chest-wall cycle solved by superposition (one cold solve per
@@ -33,7 +33,7 @@ Four sections, one JSON document (``{"benchmark": "scenes", "machine": …, "res
 
 The full mode models the quick phantom (seed-like patient 1: HU-rule E, HU density, 400 mL
 breath); ``--quick`` models the small two-ellipsoid lung of
-:func:`~voxlung.pipeline.ellipsoid_lungs` (a smoke run: well under a minute on an idle
+:func:`~voxlung.pipeline.cycle.ellipsoid_lungs` (a smoke run: well under a minute on an idle
 machine). Numba is warmed up first; each case is timed ``--repeat`` times and the median is
 reported with the spread (the full mode defaults to one repeat: a cycle of the phantom takes
 tens of seconds). Nothing is written outside a temporary folder and the JSON file.
@@ -155,7 +155,7 @@ def _with(scene, *, effects=None, dt_s=None, rtol=None, fields=None):
 def _toy_model():
     """The quick mode's lung: two small ellipsoids with a base-to-apex E gradient and
     landmarks (apex, mid and base of each lung)."""
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
 
     m = ellipsoid_lungs(TOY_SHAPE, TOY_SPACING_MM, E_Pa=1000.0, gradient=0.8)
     X = m.grid.voxel_centres()
@@ -173,7 +173,7 @@ def _cycle(scene, model, out_dir: Path | None, repeat: int, block: bool = False)
     """Time solve_cycle (and write_cycle into ``out_dir`` when given): the row of one case,
     medians over the repeats of the wall time and of the solver's set-up and iteration
     times. ``block=True``: the block CG of both patterns instead of one solve per pattern."""
-    from voxlung.pipeline import solve_cycle
+    from voxlung.pipeline.cycle import solve_cycle
 
     runs = []
     for _ in range(max(1, repeat)):
@@ -202,7 +202,7 @@ def _cycle(scene, model, out_dir: Path | None, repeat: int, block: bool = False)
                                next(iter(r.stats["solver"].values()))["block"]["solve_s"]
                                for _, r in runs)}
     if out_dir is not None:
-        from voxlung.runfolder import write_cycle
+        from voxlung.report.runfolder import write_cycle
 
         k = [0]
 
@@ -312,7 +312,7 @@ def _static_calibrated(res, method: str, rtol: float, maxiter: int):
     change), then the combined peak load (calibrated pressure + gravity) as one solve
     warm-started from the scaled calibration solution; one discretisation of the operator
     and one preconditioner. The second solution and its SolveInfos."""
-    from voxlung.pipeline import _unit_pressure_load, volume_change_ml
+    from voxlung.pipeline.cycle import unit_pressure_load, volume_change_ml
 
     k = res.peak_index
     unit = res.patterns["pressure"].problem
@@ -321,7 +321,7 @@ def _static_calibrated(res, method: str, rtol: float, maxiter: int):
     x, info_p = solver.solve(system.rhs, rtol=rtol, maxiter=maxiter)
     sol_p = system.solution(x, info_p)
     target = res.calibration.get("target_volume_ml")
-    amp = (target / volume_change_ml(sol_p, _unit_pressure_load(unit)) if target
+    amp = (target / volume_change_ml(sol_p, unit_pressure_load(unit)) if target
            else res.amplitude_Pa)
     a_p = amp * float(res.factors["pressure"][k]) / res.amplitude_Pa
     peak = dataclasses.replace(_static_problem(res, k), pleural_pressure=a_p)
@@ -523,8 +523,8 @@ def bench_rtol(scene, model, repeat: int, say=None) -> list[dict]:
 
 def bench_popi(tmp: Path, repeat: int, say=None) -> dict:
     """Effect sets on the POPI lungs (scenes/popi_ct.toml), or why they were skipped."""
-    from voxlung.datasets import popi_ct
-    from voxlung.pipeline import build_model
+    from voxlung.io.datasets import popi_ct
+    from voxlung.pipeline.cycle import build_model
     from voxlung.scene import load_scene
 
     say = say or (lambda s: None)
@@ -533,7 +533,7 @@ def bench_popi(tmp: Path, repeat: int, say=None) -> dict:
         return {"skipped": f"no scene file {path}"}
     if popi_ct("2mm") is None:
         return {"skipped": "the POPI sample CT (popi-4dct-phase00-2mm.nii.gz) is not on this "
-                           "machine (see voxlung.datasets)"}
+                           "machine (see voxlung.io.datasets)"}
     scene = load_scene(path)
     say("building the POPI model (read + segment)")
     t_build, model = _timed(lambda: build_model(scene), 1)
@@ -550,7 +550,7 @@ def _warm_up() -> None:
     cycle, and single and block (pair) solves on a multigrid hierarchy of two levels (the
     tiny model alone is factorised directly, which would leave the smoother, transfer and
     coarse-level kernels to compile inside the first timed multi-level solve)."""
-    from voxlung.pipeline import ellipsoid_lungs, scene_problems, solve_cycle
+    from voxlung.pipeline.cycle import ellipsoid_lungs, scene_problems, solve_cycle
 
     m = ellipsoid_lungs((8, 8, 10), (10.0, 10.0, 10.0))
     sc = _scene(TOY_SCENE, loading={"target_volume_ml": 0.01 * m.lung_volume_ml},
@@ -595,7 +595,7 @@ def run(quick: bool = False, *, repeat: int | None = None, popi: bool = True,
         scene = _scene(TOY_SCENE, loading={"target_volume_ml": 0.02 * model.lung_volume_ml})
         build = None
     else:
-        from voxlung.pipeline import build_model
+        from voxlung.pipeline.cycle import build_model
 
         scene = _scene(PHANTOM_SCENE)
         say("building the quick phantom")

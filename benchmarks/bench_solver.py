@@ -675,7 +675,7 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
     warm = sc.two_blocks_inputs(6) if cfg.quick else sc.lung_pair_inputs(1)
     prepared["warm_npz"] = sc.save_inputs(warm, tmp / "warm_lungs.npz")
     if popi:
-        from voxlung.datasets import popi_ct
+        from voxlung.io.datasets import popi_ct
 
         path = popi_ct("2mm")
         if path is None:
@@ -693,8 +693,8 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
             prepared["popi_slab_desc"] = desc
             prepared["popi_grid"] = inputs["grid"].as_dict()
     if phantom:
-        from voxlung.demo import demo_model, demo_scene
-        from voxlung.pipeline import scene_problems
+        from voxlung.cli.demo import demo_model, demo_scene
+        from voxlung.pipeline.cycle import scene_problems
 
         _log("phantom: building the demo scene")
         scene = demo_scene("quick")
@@ -706,7 +706,7 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
 def _popi_full(tmp: Path, cfg: _Config, warm_npz: Path, wanted: bool) -> dict:
     if not wanted:
         return {"reason": "skipped (quick mode or --no-popi)"}
-    from voxlung.datasets import popi_ct
+    from voxlung.io.datasets import popi_ct
 
     path = popi_ct("full")
     if path is None:

@@ -16,8 +16,8 @@
 #
 # A linear, drained, quasi-static lung is a sum of one solve per load pattern — a unit
 # pleural-pressure change and gravity — scaled by their time functions (the seed study's breath:
-# inhale 2 s, exhale 3 s; gravity ramped in over the first second). `voxlung.pipeline.solve_cycle`
-# does that for a scene; here we
+# inhale 2 s, exhale 3 s; gravity ramped in over the first second).
+# `voxlung.pipeline.cycle.solve_cycle` does that for a scene; here we
 #
 # 1. follow landmarks over a cycle with and without gravity (the breath calibrated to the same
 #    tidal volume in both, the chest wall carrying the weight), and
@@ -33,8 +33,8 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from voxlung.compare import compare_effect
-from voxlung.pipeline import build_model, solve_cycle
+from voxlung.pipeline.compare import compare_effect
+from voxlung.pipeline.cycle import build_model, solve_cycle
 from voxlung.scene import parse_scene
 
 small = os.environ.get("VOXLUNG_SMALL", "0") == "1"
@@ -130,7 +130,7 @@ assert abs(r - 10.0) < 1e-6 * 10, r
 #   the deformed pleura) differs from the linear one by millimetres.
 
 # %%
-from voxlung.pipeline import ellipsoid_lungs  # noqa: E402
+from voxlung.pipeline.cycle import ellipsoid_lungs  # noqa: E402
 
 toy = ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
 toy_base = {"scene": {"name": "toy"}, "volume": {"source": "phantom"},

@@ -31,9 +31,9 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from voxlung.datasets import popi_ct
 from voxlung.grid import VoxelGrid
 from voxlung.io import read_image
+from voxlung.io.datasets import popi_ct
 from voxlung.phantom import make_phantom
 from voxlung.segment import dice, segment_lungs
 

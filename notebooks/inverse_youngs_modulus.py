@@ -36,10 +36,11 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
-from voxlung.chain import chain_scene, run_chain
-from voxlung.demo import demo_scene
-from voxlung.inverse import estimate_modulus, make_inverse_case
-from voxlung.pipeline import build_model
+from voxlung.cases.inverse import make_inverse_case
+from voxlung.cli.demo import demo_scene
+from voxlung.inverse import estimate_modulus
+from voxlung.pipeline.chain import chain_scene, run_chain
+from voxlung.pipeline.cycle import build_model
 
 small = os.environ.get("VOXLUNG_SMALL", "0") == "1"
 

@@ -12,7 +12,7 @@ os.environ.setdefault("VOXLUNG_SMALL", "1")
 
 
 def _popi_path(resolution: str, what: str):
-    from voxlung.datasets import popi_ct
+    from voxlung.io.datasets import popi_ct
 
     path = popi_ct(resolution)
     if path is None:

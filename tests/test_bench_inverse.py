@@ -36,6 +36,6 @@ def test_quick_benchmark_writes_complete_json(tmp_path):
 
 
 def test_registered_as_voxlung_bench_inverse():
-    from voxlung.bench import BENCHMARKS
+    from voxlung.cli.bench import BENCHMARKS
 
     assert BENCHMARKS["inverse"] == "bench_inverse.py"

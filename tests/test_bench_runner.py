@@ -13,7 +13,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from voxlung.bench import benchmarks_dir
+from voxlung.cli.bench import benchmarks_dir
 
 sys.path.insert(0, str(benchmarks_dir().parent))
 
@@ -135,7 +135,7 @@ def test_inputs_round_trip_through_npz(tmp_path):
 
 def test_quick_benchmark_writes_only_its_json(tmp_path, monkeypatch):
     """Issue 7: a benchmark writes into its output folder or a temporary folder only."""
-    bench = __import__("voxlung.bench", fromlist=["load_benchmark"]).load_benchmark("solver")
+    bench = __import__("voxlung.cli.bench", fromlist=["load_benchmark"]).load_benchmark("solver")
     work = tmp_path / "cwd"
     out = tmp_path / "out"
     work.mkdir()

@@ -8,9 +8,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from voxlung.chain import coarsen_lungs, phase_volume_change_ml, run_chain
 from voxlung.grid import VoxelGrid
-from voxlung.pipeline import ellipsoid_lungs
+from voxlung.pipeline.chain import coarsen_lungs, phase_volume_change_ml, run_chain
+from voxlung.pipeline.cycle import ellipsoid_lungs
 from voxlung.scene import SceneError, loads_scene
 
 
@@ -84,7 +84,7 @@ def test_chain_refuses_effects_its_models_do_not_have(effect, monkeypatch):
     """A scene asking for poroelasticity or inertia is refused before the registration runs,
     not fused and inverted with a drained quasi-static model instead."""
     import voxlung.registration
-    from voxlung.effects import EffectNotAvailableError
+    from voxlung.scene.effects import EffectNotAvailableError
 
     def no_registration(*a, **k):
         raise AssertionError("the chain started work before refusing the effect")
@@ -156,7 +156,7 @@ def test_nonlinear_scene_runs_the_chain_with_large_deformation_models(monkeypatc
     for name in ("model E0 (homogeneous)", "fused", "model E*", "model mean E* (homogeneous)"):
         assert np.all(np.isfinite(ch.fields[name]))
     assert np.all(ch.E_star[m.lungs] > 0)
-    from voxlung.chain_report import chain_markdown
+    from voxlung.report.chain import chain_markdown
 
     md = chain_markdown(ch)
     assert "large-deformation (SVK, 2 solves" in md or "large-deformation (SVK, 3 solves" in md
@@ -169,7 +169,7 @@ def test_nonlinear_chain_keeps_the_inverse_lattice_answer_when_the_ct_lattice_ha
     was fitted on the 2× coarser inverse lattice; finer soft spots can reach the limit
     point), the chain keeps the inverse lattice's solve with E*, carried to the CT lattice,
     and records why — instead of failing at its last step."""
-    import voxlung.chain as chain_mod
+    import voxlung.pipeline.chain as chain_mod
     from voxlung.errors import NonlinearConvergenceError
 
     m, u = _stretched_toy(monkeypatch, 0.03)

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import voxlung.bench
-import voxlung.demo
+import voxlung.cli.bench
+import voxlung.cli.demo
 import voxlung.phantom
 from voxlung.cli import main
 from voxlung.errors import InputError, VoxlungError
@@ -38,9 +38,9 @@ def _forbid(monkeypatch, module, name):
 @pytest.fixture
 def no_compute(monkeypatch):
     """Every command fails the test if it gets as far as computing."""
-    _forbid(monkeypatch, voxlung.demo, "demo_scene")
+    _forbid(monkeypatch, voxlung.cli.demo, "demo_scene")
     _forbid(monkeypatch, voxlung.phantom, "make_phantom")
-    _forbid(monkeypatch, voxlung.bench, "load_benchmark")
+    _forbid(monkeypatch, voxlung.cli.bench, "load_benchmark")
 
 
 def _unwritable(monkeypatch):
@@ -168,7 +168,7 @@ def test_phantom_refusal_names_no_option_it_lacks(tmp_path, capsys, no_compute):
 # ------------------------------------------------------------------ demo: marker written last
 def _tiny_model(scene):
     """Two small ellipsoid lungs instead of the phantom: the demo's pipeline in seconds."""
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
 
     return ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
 
@@ -176,8 +176,8 @@ def _tiny_model(scene):
 def _tiny_demo(monkeypatch):
     """The demo's run folder on the toy lungs: no inhale phase, so the chain is left out
     (the whole chain on the phantom is test_demo's)."""
-    monkeypatch.setattr(voxlung.demo, "demo_model", _tiny_model)
-    monkeypatch.setattr(voxlung.demo, "run_chain", lambda *a, **k: None)
+    monkeypatch.setattr(voxlung.cli.demo, "demo_model", _tiny_model)
+    monkeypatch.setattr(voxlung.cli.demo, "run_chain", lambda *a, **k: None)
 
 
 def _files(out):
@@ -188,11 +188,11 @@ def test_demo_writes_its_marker_last_and_overwrite_replaces(tmp_path, capsys, mo
     _tiny_demo(monkeypatch)
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
-    marker = out / voxlung.demo.MARKER
+    marker = out / voxlung.cli.demo.MARKER
     record = json.loads(marker.read_text(encoding="utf-8"))
-    assert record["status"] == "complete" and record["files"][-1] == voxlung.demo.MARKER
+    assert record["status"] == "complete" and record["files"][-1] == voxlung.cli.demo.MARKER
     assert _files(out) == sorted(record["files"])
-    assert set(record["files"]) <= set(voxlung.demo.RUN_FILES)
+    assert set(record["files"]) <= set(voxlung.cli.demo.RUN_FILES)
     last = max(os.stat(out / n).st_mtime_ns for n in record["files"][:-1])
     assert marker.stat().st_mtime_ns >= last
     # the folder is now non-empty: refused without --overwrite, replaced with it
@@ -204,7 +204,7 @@ def test_demo_writes_its_marker_last_and_overwrite_replaces(tmp_path, capsys, mo
 def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys, monkeypatch):
     """An old marker is removed before the re-run starts: a run that then fails (here a full
     disk while writing a figure) leaves no marker, exit 2 and the file named."""
-    import voxlung.report
+    import voxlung.report.figures
 
     _tiny_demo(monkeypatch)
     out = tmp_path / "run"
@@ -213,12 +213,12 @@ def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys,
 
     def disk_full(path, *a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
-    monkeypatch.setattr(voxlung.report, "orthogonal_slices_png", disk_full)
+    monkeypatch.setattr(voxlung.report.figures, "orthogonal_slices_png", disk_full)
     assert main(["demo", "--out", str(out), "--no-progress", "--overwrite"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert "displacement_peak.png" in err and "No space left" in err
-    assert not (out / voxlung.demo.MARKER).exists()
+    assert not (out / voxlung.cli.demo.MARKER).exists()
 
 
 def test_demo_refuses_overwriting_a_run_file_that_is_a_folder(tmp_path, capsys, no_compute):
@@ -232,7 +232,7 @@ def test_demo_refuses_overwriting_a_run_file_that_is_a_folder(tmp_path, capsys, 
 def test_figure_write_failure_leaves_nothing(tmp_path, monkeypatch):
     import matplotlib.figure
 
-    from voxlung.report import orthogonal_slices_png
+    from voxlung.report.figures import orthogonal_slices_png
 
     def half_written(self, fname, *a, **k):
         with open(fname, "wb") as f:
@@ -259,7 +259,7 @@ def test_results_attribute_with_nan_is_refused_with_its_location(tmp_path):
 def _raising(monkeypatch, exc):
     def run(args):
         raise exc
-    monkeypatch.setattr(voxlung.bench, "_run", run)
+    monkeypatch.setattr(voxlung.cli.bench, "_run", run)
     return ["bench", "solver", "--json", "x.json"]
 
 

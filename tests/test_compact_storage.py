@@ -9,10 +9,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from voxlung.cases.lungs import lung_pair_problem
 from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
-from voxlung.mechanics.cases import lung_pair_problem
 from voxlung.mechanics.element import modal_stiffness
 from voxlung.mechanics.multigrid import GeometricMultigrid
 from voxlung.mechanics.operator import CompactElasticityOperator

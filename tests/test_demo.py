@@ -87,7 +87,7 @@ def test_demo_runs_the_calibrated_cycle(tmp_path, capsys):
 
 
 def test_demo_scene_is_the_example_scene():
-    from voxlung.demo import demo_scene
+    from voxlung.cli.demo import demo_scene
     from voxlung.scene import load_scene
 
     p = Path(__file__).resolve().parent.parent / "scenes" / "full_pipeline.toml"

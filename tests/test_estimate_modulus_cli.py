@@ -1,6 +1,6 @@
 """``voxlung estimate-modulus``: the inverse from plain images, and its refusals.
 
-The case is :func:`voxlung.inverse.make_inverse_case` on a tiny lattice (two ellipsoid lungs,
+The case is :func:`voxlung.cases.inverse.make_inverse_case` on a tiny lattice (two ellipsoid lungs,
 hilum anchors, 1 kPa above / 3 kPa below in each lung, the case's pleural-pressure drop,
 chest-wall springs 0.5 Pa/mm), written to NIfTI. With ``refine=1`` the data come from the same
 lattice, so the regions stage must recover E almost exactly: a check of the command's wiring
@@ -15,9 +15,9 @@ import json
 import numpy as np
 import pytest
 
+from voxlung.cases.inverse import make_inverse_case
 from voxlung.cli import main
 from voxlung.grid import VoxelGrid
-from voxlung.inverse import make_inverse_case
 from voxlung.io import read_image, write_image
 
 

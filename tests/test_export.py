@@ -11,14 +11,14 @@ import SimpleITK as sitk
 from scipy.spatial.transform import Rotation
 
 from voxlung.errors import InputError
-from voxlung.export import (
+from voxlung.grid import VoxelGrid
+from voxlung.io import read_image
+from voxlung.io.export import (
     displacement_transform,
     write_displacement,
     write_scalar_map,
     write_vtk,
 )
-from voxlung.grid import VoxelGrid
-from voxlung.io import read_image
 
 ROT = Rotation.from_euler("zyx", [20.0, -10.0, 15.0], degrees=True).as_matrix()
 

@@ -1,7 +1,7 @@
 """The inverse Young's modulus: adjoint gradient, recovery without inverse crime, bad input.
 
-Cases come from :func:`voxlung.inverse.make_inverse_case`: two ellipsoid lungs whose data are a
-forward solve on a 2× finer lattice (other boundary, other E sampling) block-averaged onto the
+Cases come from :func:`voxlung.cases.inverse.make_inverse_case`: two ellipsoid lungs whose data
+are a forward solve on a 2× finer lattice (other boundary, other E sampling) block-averaged onto the
 inverse's voxels.
 """
 
@@ -12,13 +12,13 @@ import dataclasses
 import numpy as np
 import pytest
 
+from voxlung.cases.inverse import make_inverse_case
 from voxlung.errors import InputError
 from voxlung.inverse import (
     ModulusObjective,
     NoLoadError,
     estimate_modulus,
     h1_regulariser,
-    make_inverse_case,
     tv_regulariser,
 )
 

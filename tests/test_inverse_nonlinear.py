@@ -1,6 +1,6 @@
 """The inverse Young's modulus with a large-deformation forward model (St Venant–Kirchhoff).
 
-Cases from :func:`voxlung.inverse.make_inverse_case` with ``kinematics="nonlinear"``: two
+Cases from :func:`voxlung.cases.inverse.make_inverse_case` with ``kinematics="nonlinear"``: two
 ellipsoid lungs whose data are a *nonlinear* forward solve (follower pleural pressure, ~9 mm
 peak, 1.2–1.7 mm away from the linear answer) on a 2× finer lattice, block-averaged onto the
 inverse's 5-mm voxels — no inverse crime. The nonlinear objective's gradient passes the adjoint
@@ -13,11 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from voxlung.cases.inverse import make_inverse_case
 from voxlung.errors import InputError
 from voxlung.inverse import (
     NonlinearModulusObjective,
     estimate_modulus,
-    make_inverse_case,
     make_objective,
 )
 

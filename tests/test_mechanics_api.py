@@ -412,7 +412,7 @@ def test_poisson_ratio_limits():
 def test_with_E_refreshes_the_right_hand_side_of_prescribed_displacements():
     """Displacement-driven axial test: scaling E leaves u unchanged and scales the
     reactions (the right-hand side −A u_D depends on E and is rebuilt)."""
-    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.cases.lungs import random_modulus_cube
 
     s = random_modulus_cube(4).discretise()
     a = s.solve(method="direct", rtol=1e-12)

@@ -263,7 +263,7 @@ def test_fused_vector_kernels_match_numpy_twins(rng):
 def test_pcg_fused_engine_equals_numpy_engine(preconditioned):
     """CG with the fused numba updates takes the same iterates as the NumPy/BLAS path (to
     rounding): the same iteration count, residual history and solution."""
-    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.cases.lungs import random_modulus_cube
     from voxlung.mechanics.preconditioners import build
     from voxlung.mechanics.solvers import pcg
 
@@ -294,7 +294,7 @@ def test_fused_smoother_and_thread_fallback_change_nothing(rng, monkeypatch, coa
     single-thread fallback for small levels."""
     import voxlung.mechanics.multigrid as mgm
     import voxlung.mechanics.operator as opm
-    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.cases.lungs import random_modulus_cube
 
     op, _, _ = random_modulus_cube(10).system()
     r = rng.standard_normal(op.shape) * op.free
@@ -317,7 +317,7 @@ def test_pcg_guarded_warm_start_scales_or_drops_the_guess():
     starts exact (γ = ½, converged at once), the solution's negative is dropped (γ < 0: the
     same iterations as a cold start), and a guess of the right direction but wrong size
     needs fewer iterations than the unscaled one."""
-    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.cases.lungs import random_modulus_cube
     from voxlung.mechanics.preconditioners import build
     from voxlung.mechanics.solvers import pcg
 
@@ -340,7 +340,7 @@ def test_pcg_in_lent_memory_gives_the_same_iterates(start):
     the caller lends) change where CG's vectors live, not what they hold: bit-identical
     iterates for cold, warm, guarded and dropped (γ < 0) starts; ``b`` destroyed only when
     asked, the lent vectors written, and a vector that does not fit ignored."""
-    from voxlung.mechanics.cases import random_modulus_cube
+    from voxlung.cases.lungs import random_modulus_cube
     from voxlung.mechanics.preconditioners import build
     from voxlung.mechanics.solvers import pcg
 

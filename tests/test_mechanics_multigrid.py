@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from voxlung.mechanics.cases import random_modulus_cube
+from voxlung.cases.lungs import random_modulus_cube
 from voxlung.mechanics.multigrid import GeometricMultigrid
 from voxlung.mechanics.solvers import solve_operator
 

@@ -272,7 +272,7 @@ def test_block_springs_are_kept_by_with_E():
 def test_scene_chooses_the_chest_wall_springs():
     """Scenes put the chest wall on normal springs by default; ``constraints.
     chest_wall_springs = "axis"`` selects the axis springs; other values are named errors."""
-    from voxlung.pipeline import ellipsoid_lungs, solve_cycle
+    from voxlung.pipeline.cycle import ellipsoid_lungs, solve_cycle
     from voxlung.scene import SceneError, parse_scene
 
     doc = {"volume": {"source": "phantom"}, "material": {"E": 1000.0, "density": 250.0},

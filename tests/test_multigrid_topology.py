@@ -9,10 +9,10 @@ import pytest
 import scipy.sparse as sp
 from voxlung.kernels import agglomerate as k_ag
 
+from voxlung.cases.lungs import lung_pair_problem
 from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
-from voxlung.mechanics.cases import lung_pair_problem
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.multigrid import GeometricMultigrid, _fine_piece_mesh
 from voxlung.mechanics.solvers import solve_operator

@@ -13,7 +13,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from voxlung.effects import BUILT_EFFECTS, decide_effects
 from voxlung.errors import InputError
 from voxlung.mechanics import Dirichlet, MechanicsProblem, Pressure
 from voxlung.mechanics.analytic import box_grid
@@ -23,8 +22,9 @@ from voxlung.mechanics.nonlinear import (
     solve_nonlinear,
     solve_nonlinear_sequence,
 )
-from voxlung.pipeline import ellipsoid_lungs, scene_numbers, solve_cycle
+from voxlung.pipeline.cycle import ellipsoid_lungs, scene_numbers, solve_cycle
 from voxlung.scene import parse_scene
+from voxlung.scene.effects import BUILT_EFFECTS, decide_effects
 
 BASE = {"scene": {"name": "toy"}, "volume": {"source": "phantom"},
         "material": {"E": 1000.0, "density": 250.0},
@@ -175,7 +175,7 @@ def test_sequence_with_a_follower_pressure_matches_the_closed_form():
 
 def test_two_transient_effects_together_are_a_named_error_before_any_solve(toy, monkeypatch):
     import voxlung.mechanics.problem as problem
-    from voxlung.effects import EffectNotAvailableError
+    from voxlung.scene.effects import EffectNotAvailableError
 
     monkeypatch.setattr(problem.MechanicsProblem, "discretise",
                         lambda self: (_ for _ in ()).throw(AssertionError("solved")))

@@ -12,7 +12,7 @@ from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.solvers import block_pcg2
-from voxlung.pipeline import ellipsoid_lungs
+from voxlung.pipeline.cycle import ellipsoid_lungs
 
 
 @pytest.fixture(scope="module")

@@ -46,7 +46,8 @@ def test_harmonic_continuation_is_smooth_where_the_nearest_copy_jumps():
     plane midway between them (gradient 10 mm / 1 voxel = 2 per mm, a map that folds); the
     harmonic continuation stays between the two values (maximum principle), keeps the
     boxes' values and spreads the change over the 20 mm gap (gradient ≈ 10 / 20 = 0.5)."""
-    from voxlung.phantom.phantom import _continue_harmonic, _extend
+    from voxlung.lattice import nearest_fill as _extend
+    from voxlung.phantom.phantom import _continue_harmonic
 
     shape, h = (12, 12, 40), 1.0
     mask = np.zeros(shape, bool)

@@ -332,15 +332,15 @@ def _toy_scene(dt_s=0.1, **material):
 
 @pytest.fixture(scope="module")
 def small_lungs():
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
 
     return ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
 
 
 def test_seed_parameters_stay_drained_and_poroelasticity_is_built(small_lungs):
-    from voxlung.effects import BUILT_EFFECTS, decide_effects
-    from voxlung.pipeline import scene_numbers
+    from voxlung.pipeline.cycle import scene_numbers
     from voxlung.scene import parse_scene
+    from voxlung.scene.effects import BUILT_EFFECTS, decide_effects
 
     assert "poroelastic" in BUILT_EFFECTS
     seed = parse_scene({"material": {"E": 1000.0, "density": 700.0}})  # k 1e-5, μ 1.83e-5, 5 s
@@ -354,8 +354,8 @@ def test_poroelastic_breathing_cycle_air_through_the_hilum_is_the_volume_change(
     lags the drained (calibrated) one and stays below it; the air through the hilum equals
     the volume change within 1 % of the tidal volume at every output (measured 0.3 %; the
     rest is the air's compression p/K_air)."""
-    from voxlung.effects import decide_effects
-    from voxlung.pipeline import scene_numbers, solve_cycle
+    from voxlung.pipeline.cycle import scene_numbers, solve_cycle
+    from voxlung.scene.effects import decide_effects
 
     sc = _toy_scene(permeability_m2=3e-10)
     d = decide_effects(sc, scene_numbers(sc, small_lungs))["poroelastic"]
@@ -374,7 +374,7 @@ def test_poroelastic_breathing_cycle_air_through_the_hilum_is_the_volume_change(
 
 
 def test_poroelastic_scene_refuses_a_too_large_step_before_any_solve(small_lungs, monkeypatch):
-    import voxlung.pipeline as pipeline
+    import voxlung.pipeline.cycle as pipeline
 
     def boom(*a, **k):
         raise AssertionError("solved before checking the time step")
@@ -388,7 +388,7 @@ def test_poroelastic_scene_refuses_a_too_large_step_before_any_solve(small_lungs
                                          ("outside", "entirely outside the lungs")])
 def test_poroelastic_scene_refuses_a_bad_hilum_before_any_solve(small_lungs, monkeypatch,
                                                                 hilum, what):
-    import voxlung.pipeline as pipeline
+    import voxlung.pipeline.cycle as pipeline
 
     def boom(*a, **k):
         raise AssertionError("solved before checking the hilum")
@@ -455,7 +455,7 @@ def test_heterogeneous_permeability_uses_harmonic_face_means():
 def test_poroelastic_cycle_landmarks_follow_the_stepped_field(small_lungs):
     import dataclasses as dc
 
-    from voxlung.pipeline import sample_nodal, solve_cycle
+    from voxlung.pipeline.cycle import sample_nodal, solve_cycle
 
     X = small_lungs.grid.world_from_index(np.argwhere(small_lungs.lungs)[::50, ::-1])
     model = dc.replace(small_lungs, landmarks=X)

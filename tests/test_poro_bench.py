@@ -45,7 +45,7 @@ def test_quick_benchmark_writes_complete_json(tmp_path):
 
 
 def test_popi_section_skips_cleanly_without_the_data(monkeypatch):
-    import voxlung.datasets as datasets
+    import voxlung.io.datasets as datasets
 
     monkeypatch.setattr(datasets, "popi_ct", lambda resolution="2mm": None)
     res = _load().popi_case()
@@ -55,7 +55,7 @@ def test_popi_section_skips_cleanly_without_the_data(monkeypatch):
 def test_coarsened_model_keeps_the_lungs_and_the_hilum():
     """The POPI section's 3× coarsening on the toy lungs: lung volume within 10 %, the
     hilum and apex stay inside the coarse lungs and non-empty."""
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
 
     fine = ellipsoid_lungs((24, 20, 28), (5.0, 5.0, 5.0))
     coarse = _load().coarsen_model(fine, 3)
@@ -72,7 +72,7 @@ def test_coarsening_drops_islands_of_single_voxels():
     the lungs by a corner at most) is dropped; the lungs themselves stay."""
     import dataclasses
 
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
 
     fine = ellipsoid_lungs((24, 20, 28), (5.0, 5.0, 5.0))
     ref = _load().coarsen_model(fine, 3)

@@ -24,7 +24,7 @@ from voxlung.mechanics.poro import (
     solve_poroelastic,
     volume_ratio,
 )
-from voxlung.pipeline import LargeStrainWarning
+from voxlung.pipeline.cycle import LargeStrainWarning
 
 
 def _block(p_pa=-50.0):
@@ -162,7 +162,7 @@ def test_air_through_the_hilum_is_the_current_volume_change_over_a_cycle(k):
     at every output. That term is 0.1 % of the peak at 1e-10 (so the air equals the volume
     change within 1 %) and 1.1 % at 1e-11 (|p| ~ 70 Pa against K_air = 1 atm). The
     small-strain measure ∫∇·u dV misses the volume change by more than 1 %."""
-    from voxlung.breathing import seed_waveform
+    from voxlung.scene.breathing import seed_waveform
 
     mech, hilum = _block(-100.0)
     wave = seed_waveform(1.0, 0.4)
@@ -233,7 +233,7 @@ def _scene(**effects):
 
 @pytest.fixture(scope="module")
 def small_lungs():
-    from voxlung.pipeline import ellipsoid_lungs
+    from voxlung.pipeline.cycle import ellipsoid_lungs
 
     return ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
 
@@ -244,7 +244,7 @@ def test_scene_runs_poroelastic_with_nonlinear_geometry(small_lungs):
     change (measured 3e-4 of the peak) and the field differs from small strain (~6 %).
     ``nonlinear_geometry = "auto"``: predicted off (ΔV/3V = 0.04), turned on by the measured
     peak strain, and the poroelastic cycle is then re-run with large deformation."""
-    from voxlung.pipeline import solve_cycle
+    from voxlung.pipeline.cycle import solve_cycle
 
     res = solve_cycle(_scene(poroelastic=True, nonlinear_geometry="auto"), small_lungs)
     d = res.decisions["nonlinear_geometry"]
@@ -265,8 +265,8 @@ def test_scene_runs_poroelastic_with_nonlinear_geometry(small_lungs):
 
 def test_inertia_with_poroelasticity_stays_a_named_error_before_any_solve(small_lungs,
                                                                          monkeypatch):
-    import voxlung.pipeline as pipeline
-    from voxlung.effects import EffectNotAvailableError
+    import voxlung.pipeline.cycle as pipeline
+    from voxlung.scene.effects import EffectNotAvailableError
 
     def boom(*a, **k):
         raise AssertionError("solved before refusing the combination")

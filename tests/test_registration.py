@@ -1,6 +1,6 @@
 """Properties of :func:`voxlung.register` on problems with known answers.
 
-Pairs come from :mod:`voxlung.registration.synthetic` (``fixed(X) = moving(X + u(X))``, so the
+Pairs come from :mod:`voxlung.cases.registration` (``fixed(X) = moving(X + u(X))``, so the
 truth ``u`` is exact) and from the quick phantom. Volumes are 24–40³ to keep the suite fast.
 """
 
@@ -9,16 +9,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from voxlung.errors import InputError
-from voxlung.grid import VoxelGrid
-from voxlung.registration import PRESETS, register
-from voxlung.registration import diagnostics as D
-from voxlung.registration.synthetic import (
+from voxlung.cases.registration import (
     sliding_blocks_pair,
     smooth_field_pair,
     textured_volume,
     translation_pair,
 )
+from voxlung.errors import InputError
+from voxlung.grid import VoxelGrid
+from voxlung.registration import PRESETS, register
+from voxlung.registration import diagnostics as D
 
 
 def _epe_vox(u, truth, spacing, sl=(slice(None),) * 3):

@@ -8,6 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
+from voxlung.cases.registration import smooth_field_pair, textured_volume
 from voxlung.errors import ConvergenceError, InputError
 from voxlung.io.jsonio import to_json
 from voxlung.registration import (
@@ -18,7 +19,6 @@ from voxlung.registration import (
 )
 from voxlung.registration import _register as R
 from voxlung.registration.diagnostics import landmark_error
-from voxlung.registration.synthetic import smooth_field_pair, textured_volume
 
 FAST = {"levels": 2, "warps": 2, "iterations": 10}
 

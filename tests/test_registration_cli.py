@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import voxlung.io as io
+from voxlung.cases.registration import translation_pair
 from voxlung.cli import main
 from voxlung.grid import VoxelGrid
 from voxlung.registration import diagnostics as D
-from voxlung.registration.synthetic import translation_pair
 
 
 @pytest.fixture()

@@ -17,7 +17,7 @@ import sys
 import numpy as np
 import pytest
 
-from voxlung.bench import benchmarks_dir
+from voxlung.cli.bench import benchmarks_dir
 
 sys.path.insert(0, str(benchmarks_dir().parent))
 from benchmarks import _eval_pairs as EP  # noqa: E402

@@ -51,7 +51,7 @@ def test_a_method_writing_into_the_current_folder_writes_into_a_temporary_one(
     # the benchmark picks numba's threading layer for itself: keep that out of this process
     import numba
 
-    from voxlung.bench import load_benchmark
+    from voxlung.cli.bench import load_benchmark
 
     monkeypatch.delenv("NUMBA_THREADING_LAYER", raising=False)
     monkeypatch.setattr(numba.config, "THREADING_LAYER", numba.config.THREADING_LAYER)

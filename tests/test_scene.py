@@ -16,7 +16,18 @@ import dataclasses
 import numpy as np
 import pytest
 
-from voxlung.breathing import (
+from voxlung.cli import main
+from voxlung.errors import InputError
+from voxlung.grid import VoxelGrid
+from voxlung.mechanics import MechanicsProblem
+from voxlung.pipeline.cycle import (
+    UnsupportedGravityError,
+    ellipsoid_lungs,
+    scene_numbers,
+    solve_cycle,
+)
+from voxlung.scene import Scene, SceneError, load_scene, parse_scene, scene_template
+from voxlung.scene.breathing import (
     CM_H2O_PA,
     csv_waveform,
     gravity_ramp,
@@ -24,18 +35,7 @@ from voxlung.breathing import (
     seed_waveform,
     voxel_strain,
 )
-from voxlung.cli import main
-from voxlung.effects import decide_effects
-from voxlung.errors import InputError
-from voxlung.grid import VoxelGrid
-from voxlung.mechanics import MechanicsProblem
-from voxlung.pipeline import (
-    UnsupportedGravityError,
-    ellipsoid_lungs,
-    scene_numbers,
-    solve_cycle,
-)
-from voxlung.scene import Scene, SceneError, load_scene, parse_scene, scene_template
+from voxlung.scene.effects import decide_effects
 
 # ------------------------------------------------------------------ small fixtures
 TOY = {"scene": {"name": "toy"}, "volume": {"source": "phantom"},
@@ -200,7 +200,7 @@ def test_calibration_target_larger_than_the_lung_is_refused(toy_model):
 
 
 # ------------------------------------------------------------------ the cycle
-@pytest.mark.filterwarnings("ignore::voxlung.pipeline.LargeStrainWarning")
+@pytest.mark.filterwarnings("ignore::voxlung.pipeline.cycle.LargeStrainWarning")
 def test_superposition_equals_solving_each_time_step(toy_model):
     """u(t) = a_p(t) u_p + a_g(t) u_g against a direct solve with the combined load."""
     sc = toy_scene(effects={"gravity": True, "chest_wall": True})
@@ -277,7 +277,7 @@ def test_voxel_strain_and_principal_strains_equal_their_reference_twins():
     voxels, a sparse mask); the closed-form principal strains equal LAPACK's to 1e-12 of
     the tensor's norm for distinct eigenvalues and to 1e-7 for degenerate tensors (zero,
     isotropic, two equal: the cubic's double root), and come out ascending."""
-    from voxlung.breathing import principal_strains, principal_strains_ref, voxel_strain_ref
+    from voxlung.scene.breathing import principal_strains, principal_strains_ref, voxel_strain_ref
 
     rng = np.random.default_rng(5)
     u = rng.standard_normal((7, 9, 11, 3))
@@ -340,13 +340,13 @@ def test_example_scenes_load():
         load_scene(q)
 
 
-@pytest.mark.filterwarnings("ignore::voxlung.pipeline.LargeStrainWarning")
+@pytest.mark.filterwarnings("ignore::voxlung.pipeline.cycle.LargeStrainWarning")
 def test_4dct_scene_calibrates_to_the_volume_change_between_its_phases(tmp_path):
     """Two phantom phases written as CT files: the lungs are segmented from HU in both, and
     the breath is calibrated to their volume difference (close to the phantom's truth)."""
     from voxlung.io import write_image
     from voxlung.phantom import make_phantom
-    from voxlung.pipeline import build_model
+    from voxlung.pipeline.cycle import build_model
 
     ph = make_phantom("quick", seed=0)
     for p in (0, ph.reference_phase):

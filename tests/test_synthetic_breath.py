@@ -1,4 +1,4 @@
-"""Synthetic breathing on the POPI CT (:mod:`voxlung.synthetic`) and its example scene
+"""Synthetic breathing on the POPI CT (:mod:`voxlung.phantom.breath`) and its example scene
 (``scenes/popi_synthetic_breath.toml``, ``[volume.synthetic_motion]``): the scene parses and
 names bad keys; the factory's pair has the declared motion, its segmented volume change
 agrees with the truth's, its landmarks and inverse truth are consistent; the chain runs
@@ -96,7 +96,7 @@ def small_source(popi_2mm):
     """The POPI 2 mm CT prepared on a heavily reduced lattice: a 3.9 mm warp source, the pair
     on 7.8 × 7.8 × 8 mm (35 × 37 × 46)."""
     from voxlung.io import read_image
-    from voxlung.synthetic import breath_source
+    from voxlung.phantom.breath import breath_source
 
     ct, g = read_image(popi_2mm)
     return breath_source(ct, g, source_factor=2, factor=2)
@@ -104,7 +104,7 @@ def small_source(popi_2mm):
 
 @pytest.fixture(scope="module")
 def small_pair(small_source):
-    from voxlung.synthetic import breath_pair
+    from voxlung.phantom.breath import breath_pair
 
     return breath_pair(small_source, "analytic", amplitude_mm=12.0, seed=0)
 
@@ -141,8 +141,8 @@ def test_synthetic_pair_has_the_declared_motion(small_pair):
 def test_landmarks_and_inverse_truth_agree(small_pair):
     """Landmarks move by the lung field exactly, and the moving → fixed truth brings them
     back (trilinear on 7.8 mm voxels; measured max 0.30 mm, mean 0.012 mm)."""
+    from voxlung.phantom.breath import _field_fn
     from voxlung.registration.diagnostics import sample_field
-    from voxlung.synthetic import _field_fn
 
     p = small_pair
     Xf, Xm = p.landmarks(100, seed=0)
@@ -165,8 +165,8 @@ def test_chain_runs_through_the_synthetic_scene(tmp_path, popi_2mm, capsys):
     truth E). Measured: about 30 s CPU (170 s wall on the shared, heavily loaded cores)."""
     import json
 
-    from voxlung.chain_report import CHAIN_FILES
     from voxlung.cli import main
+    from voxlung.report.chain import CHAIN_FILES
 
     text = SCENE.read_text(encoding="utf-8")
     for a, b in (("landmarks = 300", "landmarks = 40\nsource_coarsen = 2"),

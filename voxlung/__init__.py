@@ -1,14 +1,14 @@
 """voxlung: patient-specific mechanics of the breathing lung on the CT voxel lattice.
 
 What it holds: the voxel grid and image / label / landmark / HDF5 I/O
-(:mod:`voxlung.grid`, :mod:`voxlung.io`, :mod:`voxlung.export`), the synthetic
+(:mod:`voxlung.grid`, :mod:`voxlung.io`, :mod:`voxlung.io.export`), the synthetic
 4DCT phantom with exact truth (:mod:`voxlung.phantom`), lung segmentation
 (:mod:`voxlung.segment`), optical-flow registration (:mod:`voxlung.registration`),
 static hex8 elasticity with multigrid CG (:mod:`voxlung.mechanics`), scenes and the
-linear breathing cycle (:mod:`voxlung.scene`, :mod:`voxlung.effects`,
-:mod:`voxlung.pipeline`), spectral Tikhonov fusion of model and registration
-(:mod:`voxlung.fusion`), run reports (:mod:`voxlung.report`,
-:mod:`voxlung.runfolder`) and the ``voxlung`` command line (:mod:`voxlung.cli`).
+linear breathing cycle (:mod:`voxlung.scene`, :mod:`voxlung.scene.effects`,
+:mod:`voxlung.pipeline.cycle`), spectral Tikhonov fusion of model and registration
+(:mod:`voxlung.fusion`), run reports (:mod:`voxlung.report.figures`,
+:mod:`voxlung.report.runfolder`) and the ``voxlung`` command line (:mod:`voxlung.cli`).
 """
 
 from voxlung.grid import LabelMap, VoxelGrid

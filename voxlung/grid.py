@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["VoxelGrid", "LabelMap"]
+__all__ = ["VoxelGrid", "LabelMap", "sample_field"]
 
 
 def _as_vec3(value, name: str) -> np.ndarray:
@@ -293,3 +293,13 @@ class LabelMap:
     def volume_ml(self, *names: str) -> float:
         """Volume of the named labels in millilitres (cm³)."""
         return float(self.mask(*names).sum() * self.grid.voxel_volume / 1000.0)
+
+def sample_field(u: np.ndarray, grid: VoxelGrid, points) -> np.ndarray:
+    """Trilinear samples of field ``u`` at LPS points ``(N, 3)`` mm (clamped at the border)."""
+    from scipy import ndimage
+
+    grid.check_array(u, "displacement", vector=True)
+    idx = grid.index_from_world(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    coords = idx[:, ::-1].T  # (k, j, i)
+    return np.stack([ndimage.map_coordinates(np.asarray(u[..., c], dtype=np.float64), coords,
+                                             order=1, mode="nearest") for c in range(3)], axis=-1)

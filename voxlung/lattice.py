@@ -14,11 +14,13 @@ Faces: the face of voxel ``[k, j, i]`` on side ``s`` = ±1 of lattice component 
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 from voxlung.errors import InputError
 
 __all__ = ["as_mask", "CORNERS", "FACE_SIDES", "COMPONENT_AXIS", "parse_side", "scatter_corners",
-           "voxel_corner_nodes", "gather_corners", "corner_mean", "face_to_nodes", "smoothstep"]
+           "voxel_corner_nodes", "gather_corners", "corner_mean", "face_to_nodes", "smoothstep",
+           "block_mean", "nearest_fill", "jacobian_determinant"]
 
 #: corner offsets (dk, dj, di) of local node a = di + 2 dj + 4 dk
 CORNERS = tuple((a >> 2 & 1, a >> 1 & 1, a & 1) for a in range(8))
@@ -162,3 +164,33 @@ def smoothstep(e0: float, e1: float, x):
     """Hermite smoothstep: 0 for ``x ≤ e0``, 1 for ``x ≥ e1``, ``3t² − 2t³`` in between."""
     t = np.clip((np.asarray(x) - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
+
+
+def block_mean(a: np.ndarray, f: int) -> np.ndarray:
+    """Mean of ``f × f × f`` blocks of ``a`` (``[z, y, x]`` or ``[z, y, x, c]``; the axes
+    trimmed to multiples of ``f``)."""
+    nz, ny, nx = (n // f for n in a.shape[:3])
+    a = a[: nz * f, : ny * f, : nx * f]
+    return a.reshape(nz, f, ny, f, nx, f, *a.shape[3:]).mean(axis=(1, 3, 5))
+
+
+def nearest_fill(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``values`` inside ``mask``, the value of the nearest ``mask`` voxel outside it."""
+    idx = ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
+    return values[tuple(idx)]
+
+
+def jacobian_determinant(u: np.ndarray, grid) -> np.ndarray:
+    """``det(I + ∇u)`` per voxel of the map ``X → X + u(X)``; < 0 means folding.
+
+    ``u``: ``grid.shape + (3,)`` mm in LPS components (x, y, z) on the
+    :class:`~voxlung.grid.VoxelGrid` ``grid``; central differences in the lattice's own
+    frame (the determinant does not depend on the frame).
+    """
+    grid.check_array(u, "displacement", vector=True)
+    from voxlung.kernels import registration as _kr
+
+    ul = np.ascontiguousarray(grid.vector_to_lattice(u).astype(u.dtype))
+    out = np.empty(grid.shape, dtype=np.result_type(u.dtype, np.float32))
+    _kr.jacobian_det(ul, *map(float, grid.spacing), out)
+    return out

@@ -29,7 +29,7 @@ import numpy as np
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
-from voxlung.io._atomic import staging_dir
+from voxlung.io.atomic import staging_dir
 from voxlung.io.jsonio import to_json
 
 __all__ = ["save_results", "load_results", "Results", "UNSPECIFIED_UNITS"]

@@ -30,8 +30,8 @@ import SimpleITK as sitk
 
 from voxlung.errors import InputError, TruncatedFileError
 from voxlung.grid import LabelMap, VoxelGrid
-from voxlung.io._atomic import staging_dir, write_text_atomic
 from voxlung.io._integrity import metaimage_diagnosis, nifti_check, nrrd_check
+from voxlung.io.atomic import staging_dir, write_text_atomic
 from voxlung.io.finite import check_finite
 
 __all__ = ["read_image", "write_image", "write_dicom_series", "read_labels", "write_labels",
@@ -297,7 +297,7 @@ def write_image(path: str | Path, array: np.ndarray, grid: VoxelGrid, *, dtype=N
     array : ndarray, shape ``grid.shape`` or ``grid.shape + (3,)``
         ``[z, y, x]`` values. A last axis of 3 makes a vector image whose components are world
         (LPS) ``(x, y, z)``; holding displacements in mm, it *is* an ITK displacement field
-        (see :func:`voxlung.export.write_displacement`). Booleans are written as uint8.
+        (see :func:`voxlung.io.export.write_displacement`). Booleans are written as uint8.
     grid : VoxelGrid
         Geometry of the lattice.
     dtype : numpy dtype, optional

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from voxlung.errors import InputError
-from voxlung.io._atomic import write_text_atomic
+from voxlung.io.atomic import write_text_atomic
 
 __all__ = ["json_default", "to_json", "write_json", "find_non_finite"]
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
-from voxlung.io._atomic import write_text_atomic
+from voxlung.io.atomic import write_text_atomic
 
 __all__ = ["read_landmarks", "write_landmarks", "read_dirlab", "write_dirlab",
            "read_markups_json", "write_markups_json", "read_fcsv", "write_fcsv",

@@ -30,7 +30,7 @@ import numpy as np
 __all__ = ["lame", "node_offsets", "hex8_matrices", "reference_stiffness", "modal_stiffness",
            "hadamard8", "element_B"]
 
-_GAUSS = 1.0 / np.sqrt(3.0)
+GAUSS = 1.0 / np.sqrt(3.0)
 
 
 def lame(E, nu):
@@ -50,7 +50,7 @@ def node_offsets() -> np.ndarray:
     return np.stack([a & 1, (a >> 1) & 1, (a >> 2) & 1], axis=1)
 
 
-def _shape_gradients(xi: np.ndarray, h: np.ndarray) -> np.ndarray:
+def shape_gradients(xi: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Physical gradients ∂N_a/∂x_d at local point ``xi`` ∈ [-1, 1]³: shape (8, 3)."""
     s = 2.0 * node_offsets() - 1.0  # corner signs
     one = 1.0 + s * xi  # (8, 3)
@@ -64,7 +64,7 @@ def _shape_gradients(xi: np.ndarray, h: np.ndarray) -> np.ndarray:
 def element_B(xi, spacing) -> np.ndarray:
     """Strain-displacement matrix B (6 × 24), Voigt order (xx, yy, zz, yz, xz, xy), engineering
     shear strains, at local point ``xi`` of a box element with ``spacing`` (hx, hy, hz)."""
-    g = _shape_gradients(np.asarray(xi, dtype=np.float64), np.asarray(spacing, dtype=np.float64))
+    g = shape_gradients(np.asarray(xi, dtype=np.float64), np.asarray(spacing, dtype=np.float64))
     B = np.zeros((6, 24))
     for a in range(8):
         gx, gy, gz = g[a]
@@ -86,7 +86,7 @@ def _hex8_matrices_cached(hx: float, hy: float, hz: float, integration: str):
     Kmu = np.zeros((24, 24))
     Klam = np.zeros((24, 24))
     for p in node_offsets():
-        xi = (2.0 * p - 1.0) * _GAUSS
+        xi = (2.0 * p - 1.0) * GAUSS
         B = element_B(xi, h)
         Kmu += B.T @ Dmu @ B * (vol / 8.0)
         if integration == "full":

@@ -218,6 +218,7 @@ from voxlung.kernels import vector as _v
 from voxlung.mechanics import operator as _op
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.operator import ElasticityOperator
+from voxlung.threads import serial_below
 
 __all__ = ["GeometricMultigrid", "coarsen_E", "COARSENINGS", "STORAGE_CHOICES", "COARSE_DTYPES"]
 
@@ -1115,13 +1116,8 @@ class GeometricMultigrid:
         (profiled on the POPI lungs at 2 mm, loaded 2-core machine, before this rule: the 45
         Lanczos products of the three Galerkin levels took 1.2 s of a 7.8 s set-up, the 15
         of the fine level 1.3 s; the small levels' products ran on a 2-thread team)."""
-        threads = numba.get_num_threads()
-        if int(np.prod(op.shape)) < _op.PARALLEL_MIN_DOFS and threads > 1:
-            numba.set_num_threads(1)
-        try:
+        with serial_below(int(np.prod(op.shape))):
             return cls._lambda_max(op, dinv)
-        finally:
-            numba.set_num_threads(threads)
 
     @staticmethod
     def _lambda_max(op, dinv, iters: int = 15) -> float:

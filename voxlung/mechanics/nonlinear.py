@@ -55,16 +55,16 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.kernels import svk as _k
 from voxlung.lattice import corner_mean
-from voxlung.mechanics.element import _GAUSS, _shape_gradients, lame, node_offsets
-from voxlung.mechanics.operator import PARALLEL_MIN_DOFS, ElasticityOperator
+from voxlung.mechanics.element import GAUSS, lame, node_offsets, shape_gradients
+from voxlung.mechanics.operator import ElasticityOperator
 from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem, StaticSolution
 from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
+from voxlung.threads import run_kernel
 
 __all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
@@ -101,8 +101,8 @@ def integration_rule(spacing, integration: str = "sri"):
         raise InputError(f"integration must be 'sri' or 'full', got {integration!r}")
     h = np.asarray(spacing, dtype=np.float64).reshape(3)
     vol = float(np.prod(h))
-    pts = [(2.0 * p - 1.0) * _GAUSS for p in node_offsets()] + [np.zeros(3)]
-    G = np.ascontiguousarray(np.stack([_shape_gradients(np.asarray(x, float), h) for x in pts]))
+    pts = [(2.0 * p - 1.0) * GAUSS for p in node_offsets()] + [np.zeros(3)]
+    G = np.ascontiguousarray(np.stack([shape_gradients(np.asarray(x, float), h) for x in pts]))
     wmu = np.array([vol / 8.0] * 8 + [0.0])
     wlam = np.array([0.0] * 8 + [vol]) if integration == "sri" else wmu.copy()
     return G, wmu, wlam
@@ -137,15 +137,7 @@ class SVKOperator:
         self.G, self.wmu, self.wlam = integration_rule(linear.spacing, linear.integration)
 
     def _run(self, kernel, *args):
-        if self.shape[0] * self.shape[1] * self.shape[2] * 3 < PARALLEL_MIN_DOFS \
-                and numba.get_num_threads() > 1:
-            threads = numba.get_num_threads()
-            numba.set_num_threads(1)
-            try:
-                return kernel(*args)
-            finally:
-                numba.set_num_threads(threads)
-        return kernel(*args)
+        return run_kernel(kernel, self.shape[0] * self.shape[1] * self.shape[2] * 3, *args)
 
     def force(self, u: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Unconstrained ``f_int(u) + S u`` on the nodes (kernel force)."""
@@ -393,7 +385,7 @@ class NonlinearSolution(StaticSolution):
 #: decrease (round-off of the internal force: a tighter rtol cannot be reached).
 _ROUND_OFF = 1e-13
 
-class _Newton:
+class NewtonSolver:
     """Newton with line search at one load factor (private: :func:`solve_nonlinear`)."""
 
     def __init__(self, system: DiscreteSystem, svk: SVKOperator, M, *, rtol, max_newton,
@@ -588,13 +580,13 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     if pressure == "follower":
         fol = FollowerPressure(sys_)
         fol = None if fol.empty else fol
-    newton = _Newton(sys_, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
+    newton = NewtonSolver(sys_, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
                      follower=fol)
     auto = load_steps == "auto"
     steps, attempts = [], []
     cb, bar = _progress(progress)
     try:
-        x, t, why = _follow(newton, np.zeros(sys_.operator.shape), auto=auto,
+        x, t, why = follow_load(newton, np.zeros(sys_.operator.shape), auto=auto,
                             dt=1.0 if auto else 1.0 / int(load_steps), min_step=min_step,
                             max_steps=max_steps, steps=steps, attempts=attempts, callback=cb)
     finally:
@@ -637,7 +629,7 @@ def time_limit(seconds: float) -> Iterator[None]:
         _DEADLINE.reset(token)
 
 
-def _follow(newton: _Newton, x, *, auto, dt, min_step, max_steps, steps, attempts,
+def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps, attempts,
             callback=None):
     """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
 
@@ -683,7 +675,7 @@ def _stop(why, sys_, svk, newton, x, t, steps, attempts, t0):
         last_converged=last, load_factor=t, attempts=tuple(attempts))
 
 
-def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: _Newton, x, t, steps, attempts,
+def _solution(sys_: DiscreteSystem, svk: SVKOperator, newton: NewtonSolver, x, t, steps, attempts,
               t0) -> NonlinearSolution:
     info = SolveInfo("svk-newton", iterations=sum(s.newton_iterations for s in attempts),
                      converged=bool(steps) or t == 0.0,
@@ -817,7 +809,7 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     M = first.solver(method).preconditioner
     fol = None if follower is None else FollowerPressure(systems[follower])
     fol = None if fol is None or fol.empty else fol
-    newton = _Newton(first, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
+    newton = NewtonSolver(first, svk, M, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
                      follower=fol)
     free = newton.free
     loads = {n: systems[n].load * free for n in names}
@@ -840,7 +832,7 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         c_k = 0.0 if fol is None else float(fac[follower][k])
         newton.segment(f_prev, f_k, uD_prev, uD_k, c_prev, c_k)
         steps, attempts = [], []
-        x, t, why = _follow(newton, x, auto=True, dt=1.0, min_step=min_step,
+        x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
                             max_steps=max_steps, steps=steps, attempts=attempts)
         all_steps.append(tuple(steps))
         all_attempts.append(tuple(attempts))

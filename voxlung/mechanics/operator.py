@@ -15,13 +15,13 @@ in ``E``, so :meth:`ElasticityOperator.with_E` makes a sibling cheaply.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 import scipy.sparse as sp
 
 from voxlung.kernels import agglomerate as _ag
 from voxlung.kernels import hex8 as _k
 from voxlung.mechanics.element import modal_stiffness, node_offsets, reference_stiffness
+from voxlung.threads import PARALLEL_MIN_DOFS, run_kernel
 
 __all__ = ["ElasticityOperator", "CompactElasticityOperator", "rigid_body_modes", "active_nodes",
            "PARALLEL_MIN_DOFS", "STORAGES"]
@@ -33,7 +33,6 @@ STORAGES = ("box", "compact")
 #: Below this many nodal DOFs an operator product (and a multigrid level) runs on one numba
 #: thread: waking the thread team for a small product costs more than the product, and on a
 #: loaded machine a 2-thread team was measured up to 20× slower than one thread.
-PARALLEL_MIN_DOFS = 1 << 16
 
 
 def active_nodes(E: np.ndarray) -> np.ndarray:
@@ -195,15 +194,7 @@ class ElasticityOperator:
         rows, cols, vals = self._modal
         # W (K x) in one kernel (the mask inside its parallel region); x = W x, so the
         # diagonal springs need no mask and the block springs mask the rows they write
-        if out.size < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
-            threads = numba.get_num_threads()
-            numba.set_num_threads(1)
-            try:
-                _k.hex8_apply_w(x, self.E, rows, cols, vals, w, out)
-            finally:
-                numba.set_num_threads(threads)
-        else:
-            _k.hex8_apply_w(x, self.E, rows, cols, vals, w, out)
+        run_kernel(_k.hex8_apply_w, out.size, x, self.E, rows, cols, vals, w, out)
         if self.springs is not None:  # S x without a temporary per product (CG hot path)
             if getattr(self, "_sx", None) is None:
                 self._sx = np.empty(self.shape)
@@ -238,15 +229,7 @@ class ElasticityOperator:
         ``out − apply_masked(x)`` (to rounding) for an ``out`` that is zero on the removed
         DOFs, as every residual of CG and the multigrid is; the removed DOFs come out 0."""
         rows, cols, vals = self._modal
-        if out.size < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
-            threads = numba.get_num_threads()
-            numba.set_num_threads(1)
-            try:
-                _k.hex8_apply_sub_w(x, self.E, rows, cols, vals, self.free, out)
-            finally:
-                numba.set_num_threads(threads)
-        else:
-            _k.hex8_apply_sub_w(x, self.E, rows, cols, vals, self.free, out)
+        run_kernel(_k.hex8_apply_sub_w, out.size, x, self.E, rows, cols, vals, self.free, out)
         if self.springs is not None or self.spring_blocks is not None:
             s = (self.springs.reshape(-1, 3) if self.springs is not None
                  else np.zeros((0, 3)))
@@ -362,20 +345,6 @@ class ElasticityOperator:
         """The same operator stored over active voxels and nodes only (see
         :class:`CompactElasticityOperator`); equal to this one on every active DOF."""
         return CompactElasticityOperator.from_box(self)
-
-
-def _run_small_serial(n_dofs: int, fn, *args) -> None:
-    """Call the numba kernel ``fn(*args)`` on one thread when ``n_dofs`` is small (see
-    :data:`PARALLEL_MIN_DOFS`)."""
-    if n_dofs < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
-        threads = numba.get_num_threads()
-        numba.set_num_threads(1)
-        try:
-            fn(*args)
-        finally:
-            numba.set_num_threads(threads)
-    else:
-        fn(*args)
 
 
 
@@ -573,8 +542,8 @@ class CompactElasticityOperator(ElasticityOperator):
         if not masked and constrained:
             x = x * w
         rows, cols, vals = self._modal
-        _run_small_serial(out.size, _ag.piece_apply, x, self.conn, self.E, self.layer_ptr,
-                          rows, cols, vals, out)
+        run_kernel(_ag.piece_apply, out.size, x, self.conn, self.E, self.layer_ptr,
+                   rows, cols, vals, out)
         if self.springs is not None:
             if self._sx is None:
                 self._sx = np.empty(self.shape)
@@ -606,8 +575,8 @@ class CompactElasticityOperator(ElasticityOperator):
         finest level keeps one nodal vector less). Equals ``out − apply_masked(x)`` to
         rounding."""
         rows, cols, vals = self._modal
-        _run_small_serial(out.size, _ag.piece_apply_sub_held, x, self.conn, self.E,
-                          self.layer_ptr, rows, cols, vals, self.held, out)
+        run_kernel(_ag.piece_apply_sub_held, out.size, x, self.conn, self.E,
+                   self.layer_ptr, rows, cols, vals, self.held, out)
         if self.springs is not None or self.spring_blocks is not None:
             s = self.springs if self.springs is not None else np.zeros((0, 3))
             nodes, blocks = self.spring_blocks if self.spring_blocks is not None else (

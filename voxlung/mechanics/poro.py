@@ -117,7 +117,6 @@ import time
 from collections.abc import Callable
 from dataclasses import KW_ONLY, dataclass, field
 
-import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -126,10 +125,10 @@ from voxlung.errors import ConvergenceError, InputError, NonlinearConvergenceErr
 from voxlung.kernels import darcy as _kd
 from voxlung.lattice import FACE_SIDES, as_mask
 from voxlung.mechanics.loads import FaceSet
-from voxlung.mechanics.operator import PARALLEL_MIN_DOFS
 from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem
 from voxlung.mechanics.solvers import LinearSolver, pcg
 from voxlung.mechanics.units import UnitSystem
+from voxlung.threads import run_kernel
 
 __all__ = ["BiotMaterial", "PoroelasticProblem", "PoroSystem", "PoroSolution", "DarcyOperator",
            "AIR_BULK_MODULUS_PA", "MIN_STEPS_PER_PERIOD", "solve_poroelastic", "scene_cycle",
@@ -169,20 +168,6 @@ def _time_function(f, name):
     if not np.isfinite(v):
         raise InputError(f"{name} must be finite, got {f!r}")
     return lambda t: v
-
-
-def _kernel(fn, size: int, *args):
-    """Call a parallel kernel, on one numba thread below ``PARALLEL_MIN_DOFS`` values: waking
-    the thread team costs more than a small product (measured 14 ms per call on the loaded
-    2-core machine for a 20-voxel column, against microseconds of work)."""
-    if size < PARALLEL_MIN_DOFS and numba.get_num_threads() > 1:
-        threads = numba.get_num_threads()
-        numba.set_num_threads(1)
-        try:
-            return fn(*args)
-        finally:
-            numba.set_num_threads(threads)
-    return fn(*args)
 
 
 def _dt_key(dt: float) -> float:
@@ -433,9 +418,9 @@ class PorePressureForce:
         fe = np.empty(q.shape + (8, 3))
         u = np.ascontiguousarray(u, dtype=np.float64)
         du = u if du is None else np.ascontiguousarray(du, dtype=np.float64)
-        _kernel(_kd.pore_pressure_corners, u.size, u, du, q, self.dN, tangent, fe)
+        run_kernel(_kd.pore_pressure_corners, u.size, u, du, q, self.dN, tangent, fe)
         out = np.empty(u.shape)
-        _kernel(_kd.gather_corners, u.size, fe, out)
+        run_kernel(_kd.gather_corners, u.size, fe, out)
         return out
 
     def force(self, u, p) -> np.ndarray:
@@ -514,7 +499,7 @@ class DarcyOperator:
             p = p * self.w
         if out is None:
             out = np.empty(self.shape)
-        _kernel(_kd.tpfa_apply, p.size, p, self.tx, self.ty, self.tz, self.diag, out)
+        run_kernel(_kd.tpfa_apply, p.size, p, self.tx, self.ty, self.tz, self.diag, out)
         if constrained:
             out *= self.w
         return out
@@ -868,7 +853,7 @@ class PoroSystem:
     def B(self, u_all: np.ndarray) -> np.ndarray:
         """``(B u)_e = α V ∇·u`` per voxel (kernel length³), zero outside the mask."""
         out = np.empty(self.mask.shape)
-        _kernel(_kd.voxel_divergence, u_all.size, np.ascontiguousarray(u_all), *self.h, out)
+        run_kernel(_kd.voxel_divergence, u_all.size, np.ascontiguousarray(u_all), *self.h, out)
         out *= self.alpha * self.vol
         out *= self.mask
         return out
@@ -878,7 +863,7 @@ class PoroSystem:
         op = self.mech.operator
         out = np.empty(op.shape)
         q = np.ascontiguousarray(np.where(self.mask, p, 0.0) * (self.alpha * self.vol))
-        _kernel(_kd.divergence_transpose, out.size, q, *self.h, out)
+        run_kernel(_kd.divergence_transpose, out.size, q, *self.h, out)
         out *= op.free
         return out
 
@@ -1028,7 +1013,12 @@ class PoroSystem:
             The load step cannot be carried (``.last_converged`` is None: the last
             converged poroelastic state is the previous time step of the run).
         """
-        from voxlung.mechanics.nonlinear import FollowerPressure, SVKOperator, _follow, _Newton
+        from voxlung.mechanics.nonlinear import (
+            FollowerPressure,
+            NewtonSolver,
+            SVKOperator,
+            follow_load,
+        )
 
         op = self.mech.operator
         if self._newton is None:
@@ -1037,7 +1027,7 @@ class PoroSystem:
                 fol = FollowerPressure(self.mech)
                 fol = None if fol.empty else fol
             M = self.mech_solver(mech_method, mech_options).preconditioner
-            self._newton = _Newton(self.mech, SVKOperator(op), M, rtol=rtol, max_newton=12,
+            self._newton = NewtonSolver(self.mech, SVKOperator(op), M, rtol=rtol, max_newton=12,
                                    cg_maxiter=500, follower=fol)
             free = self._newton.free
             self._dead = [s_.load * free for s_ in self.load_systems]
@@ -1062,7 +1052,7 @@ class PoroSystem:
         newton.extra = _PorePath(self._pore, p_a, p_b, newton.free,
                                  float(np.linalg.norm(self.Bt(p_b))))
         steps, attempts = [], []
-        x, reached, why = _follow(newton, x, auto=True, dt=1.0, min_step=1.0 / 64,
+        x, reached, why = follow_load(newton, x, auto=True, dt=1.0, min_step=1.0 / 64,
                                   max_steps=100, steps=steps, attempts=attempts)
         self.newton_iterations += sum(s_.newton_iterations for s_ in attempts)
         self.mech_solve_info.append(int(sum(sum(s_.cg_iterations) for s_ in attempts)))
@@ -1314,7 +1304,7 @@ def check_scene_times(scene) -> None:
 def scene_hilum(model) -> np.ndarray:
     """The airway opening of a scene's lungs: the ``"hilum"`` region intersected with the
     lungs (a label that spills over the lung boundary keeps its lung voxels). Called before
-    any solve (:func:`voxlung.pipeline.solve_cycle`).
+    any solve (:func:`voxlung.pipeline.cycle.solve_cycle`).
 
     Raises
     ------
@@ -1343,14 +1333,14 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
                 say: Callable[[str], None] | None = None, nonlinear: bool = False
                 ) -> PoroSolution:
     """The poroelastic breathing cycle of a scene (the hook of
-    :func:`voxlung.pipeline.solve_cycle` when the ``poroelastic`` effect is on).
+    :func:`voxlung.pipeline.cycle.solve_cycle` when the ``poroelastic`` effect is on).
 
     Parameters
     ----------
     scene : voxlung.scene.Scene
         Its material gives ``k`` (m²), ``μ_air`` (Pa·s) and ``φ``; α = 1 (incompressible
         tissue), ``K_f`` the isothermal air (:data:`AIR_BULK_MODULUS_PA`).
-    model : voxlung.pipeline.LungModel
+    model : voxlung.pipeline.cycle.LungModel
         Its ``"hilum"`` region (:func:`scene_hilum`: its lung voxels) is the airway
         opening, ``p = 0`` there.
     problems : dict name → MechanicsProblem

@@ -24,6 +24,7 @@ import numpy as np
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
+from voxlung.lattice import block_mean
 from voxlung.phantom.anatomy import lung_shape_masks
 
 __all__ = ["mechanical_motion", "MechanicalTruth", "refined_grid"]
@@ -45,11 +46,6 @@ def refined_grid(grid: VoxelGrid, refine: int) -> VoxelGrid:
     r = int(refine)
     first = grid.world_from_index(np.full(3, -0.5 + 0.5 / r))
     return VoxelGrid(tuple(n * r for n in grid.shape), grid.spacing / r, first, grid.direction)
-
-
-def _block_mean(a: np.ndarray, r: int) -> np.ndarray:
-    nz, ny, nx = (n // r for n in a.shape[:3])
-    return a.reshape(nz, r, ny, r, nx, r, *a.shape[3:]).mean(axis=(1, 3, 5))
 
 
 def mechanical_motion(grid: VoxelGrid, E: np.ndarray, *, refine: int = 2, peak_mm: float = 15.0,
@@ -96,9 +92,9 @@ def mechanical_motion(grid: VoxelGrid, E: np.ndarray, *, refine: int = 2, peak_m
     if not np.isfinite(peak) or peak == 0.0:
         raise InputError("the forward solve gave no motion; check E and the loads")
     scale = peak_mm / peak
-    U = _block_mean(u * scale, r)
+    U = block_mean(u * scale, r)
     coarse_lungs = lung_shape_masks(grid)["lungs"]
-    frac = _block_mean(lungs.astype(float), r)
+    frac = block_mean(lungs.astype(float), r)
     U = np.where(coarse_lungs[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
     info = {"refine": r, "fine_shape": fine.shape, "solve_peak_mm_at_p0": peak,
             "p0_pa": p0, "support_stiffness_pa_per_mm": support_stiffness, "nu": nu}

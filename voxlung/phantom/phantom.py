@@ -18,6 +18,7 @@ from scipy import ndimage
 
 from voxlung.errors import InputError
 from voxlung.grid import LabelMap, VoxelGrid
+from voxlung.lattice import nearest_fill
 from voxlung.phantom import anatomy as A
 from voxlung.phantom.motion import (
     N_PHASES,
@@ -157,7 +158,7 @@ class Phantom:
         if self._lung_field is None:  # mechanical truth: differences on the grid
             lungs = self.masks["lungs"]
             inside = lungs if region == "lungs" else ~lungs
-            u = np.stack([_extend(self._U[..., c], inside) for c in range(3)], axis=-1)
+            u = np.stack([nearest_fill(self._U[..., c], inside) for c in range(3)], axis=-1)
             G = np.stack([np.stack(np.gradient(self.amplitude[p] * u[..., c],
                                                *self.grid.spacing_zyx)[::-1], axis=-1)
                           for c in range(3)], axis=-2)
@@ -193,20 +194,14 @@ def _sample(image: np.ndarray, grid: VoxelGrid, X: np.ndarray) -> np.ndarray:
     return vals.reshape(X.shape[:-1])
 
 
-def _extend(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``values`` inside ``mask``, the value of the nearest ``mask`` voxel outside it."""
-    idx = ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
-    return values[tuple(idx)]
-
-
 def _continue_harmonic(values: np.ndarray, mask: np.ndarray, spacing_zyx, band: np.ndarray,
                        *, rtol: float = 1e-6) -> np.ndarray:
     """``values`` (``mask.shape`` or ``mask.shape + (C,)``) inside ``mask``, continued outside
     it *smoothly*: harmonic (discrete Laplace, spacing-weighted 7-point stencil) in
     ``band & ~mask`` with the mask's values and, beyond ``band``, the nearest-mask copy of
-    :func:`_extend` as Dirichlet data (Neumann at the array border).
+    :func:`nearest_fill` as Dirichlet data (Neumann at the array border).
 
-    Why not :func:`_extend` alone: the nearest-voxel copy jumps where the nearest mask voxel
+    Why not :func:`nearest_fill` alone: the nearest-voxel copy jumps where the nearest mask voxel
     changes (between the lungs, above the apex), so a motion field continued that way folds
     outside the lungs (``|∇U|`` up to 4.4 on the mechanical truth of the ``"quick"`` phantom)
     and ``X + U(X) = y`` has no solution there; the harmonic continuation is smooth (there
@@ -448,7 +443,7 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
     if model is not None:
         UX = model.lung_field(X)
     else:  # the lung field continued outwards, so sampling does not mix in the wall's zero
-        UX = np.stack([_sample(_extend(U[..., c], lungs), grid, X) for c in range(3)], axis=-1)
+        UX = np.stack([_sample(nearest_fill(U[..., c], lungs), grid, X) for c in range(3)], axis=-1)
     landmarks = X[None] + amplitude[:, None, None] * UX[None]
 
     return Phantom(grid=grid, ct=ct, reference_phase=REFERENCE_PHASE, labels=labels,
@@ -459,8 +454,8 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
 
 def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
     """Warp the clean end-exhale CT into every phase with sliding and mass preservation."""
-    hu_lung = _extend(hu, lungs)    # lung intensities continued outwards (no wall mixing)
-    hu_wall = _extend(hu, ~lungs)   # wall intensities continued into the lungs
+    hu_lung = nearest_fill(hu, lungs)    # lung intensities continued outwards (no wall mixing)
+    hu_wall = nearest_fill(hu, ~lungs)   # wall intensities continued into the lungs
     # distances (mm) to decide where each inverse map is needed at all
     d_out = ndimage.distance_transform_edt(~lungs, sampling=grid.spacing_zyx)
     d_in = ndimage.distance_transform_edt(lungs, sampling=grid.spacing_zyx)
@@ -470,7 +465,7 @@ def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
         lung_fn, wall_fn, inside = model.lung_field, model.wall_field, A.lungs
     else:
         lung_fn = _mechanical_lung_field(U, lungs, grid, d_out=d_out)
-        U_wall = np.stack([_extend(U[..., c], ~lungs) for c in range(3)], axis=-1)
+        U_wall = np.stack([nearest_fill(U[..., c], ~lungs) for c in range(3)], axis=-1)
 
         def wall_fn(X):
             return np.stack([_sample(U_wall[..., c], grid, X) for c in range(3)], axis=-1)
@@ -485,7 +480,7 @@ def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
     for p, a in enumerate(amplitude):
         key = round(float(a), 12)
         if key not in clean:
-            clean[key] = _warp_clean(grid, P, hu, lungs, hu_lung, hu_wall, lung_fn, wall_fn,
+            clean[key] = warp_clean(grid, P, hu, lungs, hu_lung, hu_wall, lung_fn, wall_fn,
                                      inside, float(a), d_out, d_in, a * u_max + margin)
         img, lp = clean[key]
         if noise_hu > 0:
@@ -515,7 +510,7 @@ def _mechanical_lung_field(U: np.ndarray, lungs: np.ndarray, grid: VoxelGrid, *,
     return lung_fn
 
 
-def _warp_clean(grid, P, hu, lungs, hu_lung, hu_wall, lung_fn, wall_fn, inside, a, d_out, d_in,
+def warp_clean(grid, P, hu, lungs, hu_lung, hu_wall, lung_fn, wall_fn, inside, a, d_out, d_in,
                 reach):
     """The clean CT and lung mask at amplitude ``a``: every voxel centre ``y`` takes the lung
     value at ``X_L`` (``X_L + a U_L(X_L) = y``) if that point is lung, else the wall value at

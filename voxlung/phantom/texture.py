@@ -16,6 +16,7 @@ from scipy import ndimage
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
+from voxlung.lattice import nearest_fill
 from voxlung.lattice import smoothstep as _smoothstep
 from voxlung.phantom.motion import AnalyticMotion
 
@@ -50,7 +51,7 @@ class FittedMotion(AnalyticMotion):
         return np.stack([ux, uy, -self._D(x) * fd * m * g], axis=-1)
 
 
-def _fit_motion(grid: VoxelGrid, lungs: np.ndarray, P: np.ndarray, amplitude_mm: float,
+def fit_motion(grid: VoxelGrid, lungs: np.ndarray, P: np.ndarray, amplitude_mm: float,
                 rng: np.random.Generator) -> FittedMotion:
     if abs(grid.direction[2, 2]) < 0.9:
         raise InputError("real_texture_pair needs axial slices (lattice k along the patient's "
@@ -101,7 +102,7 @@ def real_texture_pair(ct: np.ndarray, grid: VoxelGrid, *, seed: int = 0,
         moving image (lung motion inside the lungs, wall motion outside: sliding at the pleura)
     lung_mask : bool ``grid.shape`` — the lungs of the fixed image
     """
-    from voxlung.phantom.phantom import _extend, _warp_clean
+    from voxlung.phantom.phantom import warp_clean
 
     ct = np.asarray(ct)
     if ct.shape != grid.shape:
@@ -117,7 +118,7 @@ def real_texture_pair(ct: np.ndarray, grid: VoxelGrid, *, seed: int = 0,
         raise InputError("lung_mask must be a non-empty boolean mask on the CT grid")
     P = grid.voxel_centres()
     rng = np.random.default_rng([int(seed), 7])
-    model = _fit_motion(grid, lungs, P, amplitude_mm, rng)
+    model = fit_motion(grid, lungs, P, amplitude_mm, rng)
     U = np.where(lungs[..., None], model.lung_field(P), model.wall_field(P))
     hu = ct.astype(np.float32)
     lungs_f = lungs.astype(np.float32)
@@ -131,6 +132,6 @@ def real_texture_pair(ct: np.ndarray, grid: VoxelGrid, *, seed: int = 0,
     d_out = ndimage.distance_transform_edt(~lungs, sampling=grid.spacing_zyx)
     d_in = ndimage.distance_transform_edt(lungs, sampling=grid.spacing_zyx)
     reach = float(np.sqrt(np.max(np.sum(U * U, axis=-1)))) + 2.0 * float(grid.spacing.max())
-    moving, _ = _warp_clean(grid, P, hu, lungs, _extend(hu, lungs), _extend(hu, ~lungs),
+    moving, _ = warp_clean(grid, P, hu, lungs, nearest_fill(hu, lungs), nearest_fill(hu, ~lungs),
                             model.lung_field, model.wall_field, inside, 1.0, d_out, d_in, reach)
     return hu, moving.astype(np.float32), U, lungs

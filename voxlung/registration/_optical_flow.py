@@ -24,12 +24,12 @@ still matches.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from scipy import ndimage
 
 from voxlung.grid import VoxelGrid
 from voxlung.kernels import registration as _k
+from voxlung.threads import serial_below
 
 #: below this many voxels a level runs the single-threaded SOR kernel (a half-sweep is then
 #: shorter than waking the thread team, especially on a loaded machine)
@@ -240,10 +240,7 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     ring_w = (np.flatnonzero(ring) if (ring is not None and ring.any() and ring_eps > 0
                                        and not tv) else None)
     e2 = dtype.type(ring_eps * ring_eps)
-    threads = numba.get_num_threads()
-    if F.size < PARALLEL_MIN_VOXELS:
-        numba.set_num_threads(1)
-    try:
+    with serial_below(F.size, PARALLEL_MIN_VOXELS):
         for w in range(warps):
             _k.warp_trilinear(M, u, sx, sy, sz, Mw, valid)
             if mass_preserving:
@@ -284,6 +281,4 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
             if median and (median_every_warp or w == warps - 1):
                 _k.median_flow(u, labels, med)
                 u[...] = med
-    finally:
-        numba.set_num_threads(threads)
     return u

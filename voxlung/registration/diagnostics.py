@@ -11,8 +11,8 @@ import numpy as np
 from scipy import ndimage
 
 from voxlung.errors import InputError
-from voxlung.grid import VoxelGrid
-from voxlung.kernels import registration as _k
+from voxlung.grid import VoxelGrid, sample_field
+from voxlung.lattice import jacobian_determinant
 
 __all__ = ["sample_field", "landmark_error", "jacobian_determinant", "jacobian_stats",
            "inverse_consistency", "residual_stats", "noise_sigma", "confidence_map",
@@ -26,15 +26,6 @@ def _lattice(u: np.ndarray, grid: VoxelGrid) -> np.ndarray:
     if np.allclose(grid.direction, np.eye(3)):
         return u
     return grid.vector_to_lattice(u).astype(u.dtype)
-
-
-def sample_field(u: np.ndarray, grid: VoxelGrid, points) -> np.ndarray:
-    """Trilinear samples of field ``u`` at LPS points ``(N, 3)`` mm (clamped at the border)."""
-    grid.check_array(u, "displacement", vector=True)
-    idx = grid.index_from_world(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-    coords = idx[:, ::-1].T  # (k, j, i)
-    return np.stack([ndimage.map_coordinates(np.asarray(u[..., c], dtype=np.float64), coords,
-                                             order=1, mode="nearest") for c in range(3)], axis=-1)
 
 
 def _stats(e: np.ndarray) -> dict:
@@ -100,15 +91,6 @@ def landmark_error(u: np.ndarray, grid: VoxelGrid, fixed_points, moving_points, 
     out = {"n": int(len(X)), "snapped": bool(snap), "units": "mm"}
     out.update(table(d))
     out["before"] = table(d0)
-    return out
-
-
-def jacobian_determinant(u: np.ndarray, grid: VoxelGrid) -> np.ndarray:
-    """``det(I + ∇u)`` per voxel (central differences, mm); < 0 means folding."""
-    grid.check_array(u, "displacement", vector=True)
-    ul = np.ascontiguousarray(_lattice(u, grid))
-    out = np.empty(grid.shape, dtype=np.result_type(u.dtype, np.float32))
-    _k.jacobian_det(ul, *map(float, grid.spacing), out)
     return out
 
 

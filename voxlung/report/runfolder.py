@@ -19,7 +19,7 @@ Run folder::
                              command, version, options, files, summary}
 
 A scene with a chain (``[registration]``, ``[fusion]``, ``[inverse]``) adds the chain's files
-(:data:`voxlung.chain_report.CHAIN_FILES`: fields, E*, landmark tables, figures and
+(:data:`voxlung.report.chain.CHAIN_FILES`: fields, E*, landmark tables, figures and
 ``report.md``) and its headline numbers to ``report.json``, ``summary.md`` and the marker.
 
 The folder is checked before anything is computed (by the commands). Everything is
@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from voxlung.breathing import CM_H2O_PA, QUIET_BREATHING
-from voxlung.pipeline import CycleResult
+from voxlung.pipeline.cycle import CycleResult
+from voxlung.scene.breathing import CM_H2O_PA, QUIET_BREATHING
 
 __all__ = ["write_cycle", "MARKER", "RUN_FILES", "check_run_folder"]
 
@@ -56,7 +56,7 @@ RUN_FILES = ("cycle.h5", "volume.csv", "landmarks.csv", "displacement_peak.nii.g
 
 
 def _all_files() -> tuple[str, ...]:
-    from voxlung.chain_report import CHAIN_FILES
+    from voxlung.report.chain import CHAIN_FILES
 
     return RUN_FILES[:-1] + CHAIN_FILES + (MARKER,)
 
@@ -101,7 +101,7 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     progress : callable ``str -> None``, optional
     command, options : recorded in the marker.
     chain : ChainResult, optional
-        The end-to-end chain of the same scene (:func:`voxlung.chain.run_chain`): its files
+        The end-to-end chain of the same scene (:func:`voxlung.pipeline.chain.run_chain`): its files
         join the folder, its numbers the reports.
 
     Returns
@@ -119,7 +119,7 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     try:
         _write_all(res, tmp, say, chain)
         if chain is not None:
-            from voxlung.chain_report import write_chain
+            from voxlung.report.chain import write_chain
 
             write_chain(chain, tmp, say)
         out.mkdir(parents=True, exist_ok=True)
@@ -144,7 +144,7 @@ def chain_headline(chain) -> dict:
     h = {"pleural_pressure_Pa": chain.pressure_Pa, "E0_Pa": chain.E0_Pa,
          "fusion_alpha": chain.fusion.alpha, "timings_s": chain.timings_s}
     if chain.validation is not None:
-        from voxlung.chain_report import overall_errors
+        from voxlung.validation import overall_errors
 
         h["landmark_error_mm"] = {n: v["mean"] for n, v in
                                   overall_errors(chain.validation).items()}
@@ -174,9 +174,9 @@ def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
     import h5py
 
     from voxlung import __version__
-    from voxlung.export import write_displacement
+    from voxlung.io.export import write_displacement
     from voxlung.io.jsonio import to_json, write_json
-    from voxlung.report import orthogonal_slices_png
+    from voxlung.report.figures import orthogonal_slices_png
 
     model, scene = res.model, res.scene
     grid, lungs = model.grid, model.lungs
@@ -243,7 +243,7 @@ def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
                           title=f"|u| at end-inhale (t = {t[k_peak]:.1f} s)")
     _breathing_png(res, d / "breathing.png")
     if scene.output.movie:
-        from voxlung.movie import write_slice_movie
+        from voxlung.report.movie import write_slice_movie
 
         say("writing the movie")
         labels = [f"t = {t[k]:.1f} s   p = {res.factors['pressure'][k]:+.0f} Pa   "

@@ -19,7 +19,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from voxlung.breathing import (
+from voxlung.errors import InputError
+from voxlung.grid import VoxelGrid
+from voxlung.scene import HU_PRESETS, Scene, SceneError
+from voxlung.scene.breathing import (
     QUIET_BREATHING,
     Waveform,
     compliance_ml_per_cmh2o,
@@ -31,7 +34,7 @@ from voxlung.breathing import (
     superpose,
     voxel_strain,
 )
-from voxlung.effects import (
+from voxlung.scene.effects import (
     THRESHOLDS,
     EffectDecision,
     SceneNumbers,
@@ -39,9 +42,6 @@ from voxlung.effects import (
     require_built,
     revise_nonlinear,
 )
-from voxlung.errors import InputError
-from voxlung.grid import VoxelGrid
-from voxlung.scene import HU_PRESETS, Scene, SceneError
 
 __all__ = ["LungModel", "build_model", "apply_material", "ellipsoid_lungs", "scene_numbers",
            "hu_to_E", "hu_to_density", "CycleResult", "solve_cycle", "UnsupportedGravityError",
@@ -93,7 +93,7 @@ class LungModel:
         Reference CT, HU.
     landmarks : ndarray ``(n, 3)`` or None
         Reference landmark positions, LPS mm (the phantom's truth, or a synthetic phase's:
-        ``[volume.synthetic_motion]``, :mod:`voxlung.synthetic`).
+        ``[volume.synthetic_motion]``, :mod:`voxlung.phantom.breath`).
     landmarks_inhale : ndarray ``(n, 3)`` or None
         The same landmarks at end-inhale (the same truth), for comparison.
     phase_volume_change_ml : float or None
@@ -204,7 +204,7 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
     """Build the :class:`LungModel` of a scene (reads images, segments, applies the material).
 
     With ``[volume.synthetic_motion]`` the CT is phase 0 (end-inhale) and a synthetic exhale
-    (:func:`voxlung.synthetic.breath_pair`) the reference phase 1: the model lives on the
+    (:func:`voxlung.phantom.breath.breath_pair`) the reference phase 1: the model lives on the
     CT's lung crop coarsened by ``coarsen × source_coarsen``, its lungs segmented from the
     synthetic phase, with the synthesis's landmarks and true displacement (no truth E).
     Measured (POPI 2 mm CT, ``coarsen = 2``, 2 shared cores, loaded): the whole model 44 s
@@ -294,10 +294,10 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
 
 
 def _synthetic_phases(sm, ct: np.ndarray, grid: VoxelGrid, say):
-    """The two phases of ``[volume.synthetic_motion]`` (:func:`voxlung.synthetic.breath_pair`):
+    """The two phases of ``[volume.synthetic_motion]`` (:func:`voxlung.phantom.breath.breath_pair`):
     the synthetic exhale (reference) and the CT (inhale) on the CT's lung crop coarsened by
     ``sm.coarsen``, the landmarks in both, and the true reference → inhale displacement."""
-    from voxlung.synthetic import breath_pair, breath_source
+    from voxlung.phantom.breath import breath_pair, breath_source
 
     say(f"synthesising the exhale phase: {sm.model} motion, {sm.base_motion_mm:g} mm "
         f"(segmenting the CT, warping it on a {sm.source_coarsen}× coarsened lattice, then "
@@ -410,7 +410,7 @@ def scene_numbers(scene: Scene, model: LungModel) -> SceneNumbers:
     nu = scene.material.nu
     V = model.lung_volume_ml
     target = _target_volume_ml(scene, model)
-    from voxlung.effects import bulk_modulus
+    from voxlung.scene.effects import bulk_modulus
 
     if target is not None:
         eps_v = target / V
@@ -529,7 +529,7 @@ def volume_change_ml(sol, unit_load: np.ndarray) -> float:
     return float(-np.vdot(unit_load, u_lat) / 1000.0)
 
 
-def _unit_pressure_load(problem) -> np.ndarray:
+def unit_pressure_load(problem) -> np.ndarray:
     from voxlung.mechanics.loads import pressure_load
 
     lo, hi = problem.crop
@@ -618,7 +618,7 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     patterns = solve_patterns(problems, scene.solver, progress=progress, say=say,
                               block=block)
     p_prob = problems["pressure"]
-    f1 = _unit_pressure_load(p_prob)
+    f1 = unit_pressure_load(p_prob)
     dV = {n: volume_change_ml(s, f1) for n, s in patterns.items()}
     target = _target_volume_ml(scene, model)
     wave = waveform_of(scene)
@@ -688,7 +688,7 @@ COMBINABLE = frozenset({"poroelastic", "nonlinear_geometry"})
 def _one_transient(decisions) -> None:
     """Poroelasticity, nonlinear geometry and inertia each alone, or poroelasticity with
     nonlinear geometry; inertia with either is not built."""
-    from voxlung.effects import EffectNotAvailableError
+    from voxlung.scene.effects import EffectNotAvailableError
 
     both = [e for e in ("poroelastic", "nonlinear_geometry", "inertia")
             if e in decisions and decisions[e].enabled]
@@ -745,7 +745,7 @@ def _transient_cycle(res: CycleResult, say) -> None:
     else:  # linear in u: the same functional as the quasi-static cycle's
         from types import SimpleNamespace
 
-        f1 = _unit_pressure_load(res.patterns["pressure"].problem)
+        f1 = unit_pressure_load(res.patterns["pressure"].problem)
         g = res.model.grid
         volume = np.array([volume_change_ml(SimpleNamespace(grid=g, nodal_displacement=u), f1)
                            for u in res.transient.nodal_displacement])

@@ -3,14 +3,14 @@
 It runs the demo scene — the same declaration as ``scenes/full_pipeline.toml``,
 embedded here so that an installed package needs no file — in two parts.
 
-**The end-to-end chain** (:mod:`voxlung.chain`): the phantom's end-exhale and end-inhale
+**The end-to-end chain** (:mod:`voxlung.pipeline.chain`): the phantom's end-exhale and end-inhale
 CT phases are registered; a forward model with a homogeneous E₀ is calibrated to the
 registered volume change; model and registration are fused; the Young's modulus E* is
 estimated from the fused field; the model with E* is solved; and registration, model,
 fused field and model with E* are validated on the phantom's 300 landmarks (per lung, per
 region, per SI layer). The report (``report.md`` with figures and tables) is the chain's.
 
-**The breathing cycle** (:mod:`voxlung.pipeline`): both lungs of the
+**The breathing cycle** (:mod:`voxlung.pipeline.cycle`): both lungs of the
 quick phantom, heterogeneous Young's modulus from its CT by the Gibson–Ashby HU
 rule, density from HU, anchored at the apex and hilum regions, supine gravity
 carried by chest-wall springs on the costal pleura, and one breathing cycle
@@ -21,7 +21,7 @@ is requested explicitly, and the report warns where its peak strain leaves the
 small-strain range.
 
 Run folder (``--out``; new or empty, or any folder with ``--overwrite``): the
-files of :mod:`voxlung.runfolder` — ``cycle.h5``, ``displacement_peak.nii.gz``,
+files of :mod:`voxlung.report.runfolder` — ``cycle.h5``, ``displacement_peak.nii.gz``,
 ``volume.csv``, ``landmarks.csv``, ``breathing.png``, ``displacement_peak.png``,
 ``cycle.mp4``, ``report.json``, ``summary.md`` and ``run.json``, the completion
 marker, written LAST (``{"status": "complete", ...}``). The folder is checked
@@ -32,15 +32,14 @@ run, and ``--overwrite`` removes an old marker first.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 import warnings
 from pathlib import Path
 
-from voxlung.chain import run_chain
-from voxlung.pipeline import LungModel, build_model, solve_cycle
-from voxlung.runfolder import (
+from voxlung.pipeline.chain import run_chain
+from voxlung.pipeline.cycle import LungModel, build_model, solve_cycle
+from voxlung.report.runfolder import (
     MARKER,
     RUN_FILES,
     chain_headline,
@@ -48,92 +47,11 @@ from voxlung.runfolder import (
     run_summary,
     write_cycle,
 )
-from voxlung.scene import Scene, SceneError, loads_scene
+from voxlung.scene import Scene
+from voxlung.scene.demo import DEMO_SCENE_TOML, demo_scene
 
 __all__ = ["demo_scene", "demo_model", "run_demo", "add_commands", "MARKER", "RUN_FILES",
            "DEMO_SCENE_TOML"]
-
-#: the demo's scene (identical to ``scenes/full_pipeline.toml``, which a test checks)
-DEMO_SCENE_TOML = """\
-# The full pipeline on seed-like patient 1: the quick phantom (seed 0). The chain registers
-# end-exhale (phase 5) to end-inhale (phase 0), calibrates a homogeneous model to the
-# registered volume change, fuses, estimates E* and validates on the landmarks. The cycle:
-# heterogeneous E from its CT by the Gibson-Ashby HU rule, anchored at apex and hilum,
-# supine gravity carried by the costal chest wall, breath calibrated to a 400 mL tidal
-# volume (seed waveform: inhale 2 s, exhale 3 s).
-[scene]
-name = "full pipeline, seed-like patient 1"
-description = "Quick phantom seed 0: registration, calibrated model, fusion, inverse E*, landmark validation; breathing cycle with HU-rule E, 400 mL, supine gravity with costal chest-wall support."
-
-[volume]
-source = "phantom"
-size = "quick"
-seed = 0
-
-[material]
-E = "hu-rule"
-E_preset = "gibson-ashby"
-nu = 0.35
-density = "hu"
-
-[loading]
-waveform = "seed"
-calibrate = "volume"
-target_volume_ml = 400
-
-[effects]
-gravity = true
-chest_wall = "auto"
-# the linear model is requested explicitly: a 400 mL breath strains parts of this small lung
-# beyond 10 %; the large-deformation cycle (nonlinear_geometry = true) costs 13-30x the
-# linear one, so the demo stays linear and its report warns
-nonlinear_geometry = false
-
-[time]
-period_s = 5.0
-inhale_s = 2.0
-dt_s = 0.1
-
-[registration]
-preset = "default"
-sliding = true
-
-[fusion]
-alpha = "auto"
-beta_mm2 = 4.0
-confidence = false
-
-[inverse]
-coarsen = 2
-stages = ["regions", "blocks"]
-block = 4
-maxiter = 20
-regularisation = "h1"
-
-[validation]
-si_layers = 5
-"""  # noqa: E501
-
-
-def demo_scene(size: str = "quick", *, seed: int = 0, method: str = "gmg",
-               rtol: float = 1e-8) -> Scene:
-    """The one factory of the demo's scene (used by the CLI, tests and notebooks).
-
-    Parameters
-    ----------
-    size : {"quick", "full"}
-        Phantom size (quick: 2.5 mm voxels).
-    seed : int
-        Phantom seed.
-    method, rtol : the linear solver (see :class:`voxlung.scene.SolverSpec`).
-    """
-    scene = loads_scene(DEMO_SCENE_TOML)
-    if size not in ("quick", "full"):
-        raise SceneError(f"demo size {size!r}: allowed 'quick', 'full'")
-    return dataclasses.replace(
-        scene, volume=dataclasses.replace(scene.volume, size=size, seed=int(seed)),
-        solver=dataclasses.replace(scene.solver, method=method, rtol=float(rtol)))
-
 
 def demo_model(scene: Scene) -> LungModel:
     """The demo's lung model (the phantom of the scene)."""

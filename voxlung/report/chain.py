@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from voxlung.io._atomic import staging_dir, write_text_atomic
-from voxlung.report import _centre_of
+from voxlung.io.atomic import staging_dir, write_text_atomic
+from voxlung.report.figures import centre_of
+from voxlung.validation import overall_errors
 
 __all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
 
@@ -56,7 +57,7 @@ def _save(fig, path: Path) -> None:
 
 def _slices(grid, mask):
     """(name, index tuple, extent, origin, xlabel, ylabel) of a coronal and an axial cut."""
-    k, j, _ = _centre_of(mask, grid.shape)
+    k, j, _ = centre_of(mask, grid.shape)
     lo = grid.world_from_index([-0.5, -0.5, -0.5])
     hi = grid.world_from_index(np.array(grid.shape[::-1], dtype=float) - 0.5)
     (x0, y0, z0), (x1, y1, z1) = lo, hi
@@ -182,16 +183,6 @@ def _write_figures(ch, d: Path) -> list[str]:
 def _overall_rows(tab) -> list[tuple[str, float, float]]:
     """(field, mean, sd) of the magnitude error over all landmarks, from the table."""
     return [(n, v["mean"], v["sd"]) for n, v in overall_errors(tab).items()]
-
-
-def overall_errors(tab) -> dict:
-    """Field → {"mean", "sd", "max"} of the 3-D landmark error over all landmarks, mm."""
-    out = {}
-    for f in tab.fields:
-        st = tab.stats(f, "all")
-        out[f] = {"mean": st.get("magnitude_mean"), "sd": st.get("magnitude_sd"),
-                  "max": st.get("magnitude_max")}
-    return out
 
 
 def write_chain(ch, d: Path, say=None) -> list[str]:

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from voxlung.effects import decide_effects
-from voxlung.pipeline import CycleResult, LungModel, scene_numbers, solve_cycle
+from voxlung.pipeline.cycle import CycleResult, LungModel, scene_numbers, solve_cycle
 from voxlung.scene import EFFECTS, Scene, SceneError
+from voxlung.scene.effects import decide_effects
 
 __all__ = ["compare_effect", "write_comparison"]
 
@@ -86,7 +86,7 @@ def write_comparison(cmp: dict, out: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from voxlung.io._atomic import staging_dir
+    from voxlung.io.atomic import staging_dir
     from voxlung.io.jsonio import to_json
 
     out = Path(out)

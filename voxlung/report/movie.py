@@ -79,10 +79,10 @@ def write_slice_movie(path: str | Path, frames_fn: Callable[[int], np.ndarray], 
     """
     import cv2
 
-    from voxlung.report import _centre_of
+    from voxlung.report.figures import centre_of
 
     path = Path(path)
-    centre = _centre_of(mask, grid.shape)
+    centre = centre_of(mask, grid.shape)
     if vmax is None:
         vmax = max(float(np.max(frames_fn(k)[mask])) for k in range(n))
     first = slice_frame(frames_fn(0), grid, mask, centre, vmax=vmax,

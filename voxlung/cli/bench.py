@@ -28,7 +28,7 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
 
 def benchmarks_dir() -> Path:
     """The checkout's ``benchmarks/`` folder; :class:`InputError` if this is no checkout."""
-    d = Path(__file__).resolve().parent.parent / "benchmarks"
+    d = Path(__file__).resolve().parents[2] / "benchmarks"
     if not (d / "_runner.py").is_file():
         raise InputError("the benchmarks ship with the source checkout, not with an installed "
                          "wheel: clone the repository and `pip install -e .[bench]`")

@@ -66,7 +66,7 @@ _AUTO = "auto"
 @dataclass(frozen=True)
 class SyntheticMotionSpec:
     """A second phase synthesised from a single CT by a known breathing motion
-    (``[volume.synthetic_motion]``, :func:`voxlung.synthetic.breath_pair`): the CT is taken as
+    (``[volume.synthetic_motion]``, :func:`voxlung.phantom.breath.breath_pair`): the CT is taken as
     end-inhale (phase 0), the synthetic phase is its exhale (phase 1, the reference). The
     motion is independent of voxlung's mechanics, so the chain's landmark errors are against
     a truth the model did not make.
@@ -74,7 +74,7 @@ class SyntheticMotionSpec:
     Attributes
     ----------
     model : {"analytic", "large"}
-        :data:`voxlung.synthetic.BREATHING_MODELS` (the phantom's analytic breathing fitted
+        :data:`voxlung.phantom.breath.BREATHING_MODELS` (the phantom's analytic breathing fitted
         to the CT's lungs, or a steeper profile with asymmetry and shear).
     base_motion_mm : float
         The model's amplitude, the diaphragm excursion, mm.
@@ -306,7 +306,7 @@ class TimeSpec:
 
     def times(self) -> np.ndarray:
         """The output times, s."""
-        from voxlung.breathing import output_times
+        from voxlung.scene.breathing import output_times
 
         if self.output_times_s:
             return np.asarray(self.output_times_s, dtype=np.float64)
@@ -360,7 +360,7 @@ class ChainSpec:
         Data weight α of the fusion (dimensionless), or chosen by ``fusion_alpha_rule``.
     fusion_alpha_rule : {"auto", "gcv", "lcurve", "discrepancy"}
         "auto": the discrepancy principle with ``fusion_noise_mm``
-        (:func:`voxlung.chain.registration_noise_mm`); the rule runs on the exact spectral
+        (:func:`voxlung.pipeline.chain.registration_noise_mm`); the rule runs on the exact spectral
         solve (τ ≡ 1).
     fusion_noise_mm : float or "auto"
         The registration's expected error per component, mm (discrepancy rule); "auto": a
@@ -427,11 +427,11 @@ class Scene:
 
     def path(self, p: str | None) -> Path | None:
         """A path of the scene file, resolved against the scene file's folder;
-        ``"data:NAME"`` names a sample-data file (:mod:`voxlung.datasets`)."""
+        ``"data:NAME"`` names a sample-data file (:mod:`voxlung.io.datasets`)."""
         if p is None:
             return None
         if p.startswith("data:"):
-            from voxlung.datasets import data_dirs, find_data_file
+            from voxlung.io.datasets import data_dirs, find_data_file
 
             found = find_data_file(p[5:])
             if found is None:
@@ -757,7 +757,7 @@ def _parse_synthetic(vol: _Table, source: str) -> SyntheticMotionSpec | None:
     if source != "ct":
         raise SceneError(f'[volume.synthetic_motion]: synthesises a second phase of one CT; '
                          f'needs volume.source = "ct" (got {source!r})')
-    from voxlung.synthetic import BREATHING_MODELS
+    from voxlung.phantom.breath import BREATHING_MODELS
 
     t = _Table(vol.raw("synthetic_motion", {}), "volume.synthetic_motion")
     d = SyntheticMotionSpec()

@@ -49,37 +49,34 @@ nonlinear solve on the 2× finer lattice (9 mm peak, 1.2–1.7 mm from the linea
 error 7 % (gradient + nodule) and 9 % (two regions) in 18–67 s, where the linear inverse on the
 same data errs 18 % and 21 % in 2–3 s.
 
-:func:`make_inverse_case` is the one factory of test cases with a known E whose data come from a
-finer lattice than the inverse uses (no inverse crime); tests, the benchmark and the notebook
-use it.
+:func:`voxlung.cases.inverse.make_inverse_case` is the one factory of test cases with a known E
+whose data come from a finer lattice than the inverse uses (no inverse crime); tests, the
+benchmark and the notebook use it.
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 from scipy import ndimage, optimize
 
+from voxlung import threads as thread_policy
 from voxlung.errors import InputError, NonlinearConvergenceError
-from voxlung.grid import VoxelGrid
 from voxlung.kernels.hex8 import hex8_apply
 from voxlung.kernels.sensitivity import hex8_sensitivity
 from voxlung.lattice import corner_mean, scatter_corners
 from voxlung.mechanics.element import modal_stiffness
-from voxlung.mechanics.operator import PARALLEL_MIN_DOFS
 from voxlung.mechanics.problem import MechanicsProblem
 from voxlung.mechanics.solvers import SolveInfo, pcg, pcg_with
+from voxlung.threads import run_kernel
 
 __all__ = ["ModulusEstimate", "ModulusObjective", "NonlinearModulusObjective", "NoLoadError",
-           "make_objective", "InverseCase",
-           "estimate_modulus", "make_inverse_case", "h1_regulariser", "tv_regulariser",
+           "make_objective",
+           "estimate_modulus", "h1_regulariser", "tv_regulariser",
            "relative_weight", "prolong_modulus",
            "noise_level", "STAGES", "PRIOR_LOG_JUMP"]
 
@@ -465,15 +462,7 @@ class ModulusObjective:
         g = np.empty(Ek.shape)
         args = (np.ascontiguousarray(lam), np.ascontiguousarray(u_tot), Ek, self.rows,
                 self.cols, self.vals, g)
-        threads = numba.get_num_threads()
-        if lam.size < PARALLEL_MIN_DOFS and threads > 1:  # as the operator: small → 1 thread
-            numba.set_num_threads(1)
-            try:
-                hex8_sensitivity(*args)
-            finally:
-                numba.set_num_threads(threads)
-        else:
-            hex8_sensitivity(*args)
+        run_kernel(hex8_sensitivity, lam.size, *args)
         return -(Ek * g)[self.mask_c]
 
     def misfit(self, theta) -> tuple[float, np.ndarray, float]:
@@ -572,12 +561,12 @@ class NonlinearModulusObjective(ModulusObjective):
         self.load_stepped = 0
 
     def _refresh(self, sys_):
-        from voxlung.mechanics.nonlinear import _Newton
+        from voxlung.mechanics.nonlinear import NewtonSolver
 
         self.solver.update(sys_)
         self.n_refresh += 1
         self._svk = self._svk_cls(sys_.operator)
-        self._newton = _Newton(sys_, self._svk, self.solver.preconditioner,
+        self._newton = NewtonSolver(sys_, self._svk, self.solver.preconditioner,
                                rtol=self.newton_rtol, max_newton=self.max_newton,
                                cg_maxiter=self.maxiter, follower=self.follower)
         return self._newton
@@ -590,7 +579,7 @@ class NonlinearModulusObjective(ModulusObjective):
         :class:`~voxlung.errors.NonlinearConvergenceError` is raised at once (a line-search
         trial far from the last iterate: the optimiser then backtracks, see
         :func:`estimate_modulus`), which costs one Newton attempt instead of a load path."""
-        from voxlung.mechanics.nonlinear import _follow
+        from voxlung.mechanics.nonlinear import follow_load
 
         sys_ = self._system(theta)
         newton = self._refresh(sys_)
@@ -609,7 +598,7 @@ class NonlinearModulusObjective(ModulusObjective):
                 attempts=(rec,))
         if not rec.converged:  # carry the load from rest
             self.load_stepped += 1
-            x, t, why = _follow(newton, np.zeros(sys_.operator.shape), auto=True, dt=1.0,
+            x, t, why = follow_load(newton, np.zeros(sys_.operator.shape), auto=True, dt=1.0,
                                 min_step=1.0 / 256, max_steps=200, steps=[],
                                 attempts=attempts)
             if why:
@@ -811,68 +800,6 @@ def auto_reg_weight(noise_mm: float, data_rms_mm: float, *,
     return beta, rule
 
 
-# =============================================================================== threads
-_BLAS_SYMBOLS = (("openblas_get_num_threads", "openblas_set_num_threads"),
-                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-                 ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"))
-
-
-@contextlib.contextmanager
-def _blas_threads(n: int | None):
-    """Run the block with ``n`` OpenBLAS threads in every OpenBLAS the process has loaded
-    (numpy's and scipy's own copies), restoring the old counts after; ``None`` changes nothing.
-
-    Why: CG on the inverse's systems (10³–10⁵ DOFs) makes thousands of small dot products and
-    axpys; on a loaded 2-core machine each threaded BLAS call waits for a descheduled helper
-    thread. Measured on the 16 × 12 × 18 recovery case with 6 other jobs running: 125 s with
-    2 BLAS threads, 14 s with 1 (the kernels' own numba threads are unaffected).
-    """
-    if n is None:
-        yield
-        return
-    import ctypes
-
-    restore = []
-    try:
-        with open("/proc/self/maps", encoding="utf-8") as f:
-            paths = {ln.split()[-1] for ln in f
-                     if "openblas" in ln.lower() and ln.split()[-1].startswith("/")}
-    except OSError:  # not Linux: leave the threads alone
-        paths = set()
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for get, set_ in _BLAS_SYMBOLS:
-            g, s = getattr(lib, get, None), getattr(lib, set_, None)
-            if g is not None and s is not None:
-                old = int(g())
-                s(int(n))
-                restore.append((s, old))
-                break
-    try:
-        yield
-    finally:
-        for s, old in restore:
-            s(old)
-
-
-@contextlib.contextmanager
-def _numba_threads(n: int | None):
-    """Run the block with ``n`` numba threads (restored after); ``None`` changes nothing."""
-    if n is None:
-        yield
-        return
-    old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
-
-
 # =============================================================================== driver
 def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, regions=None,
                      stages: Sequence[str] = STAGES, block: int | Sequence[int] = 4,
@@ -935,7 +862,8 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         history record.
     blas_threads : int or None
         OpenBLAS threads while the estimate runs (restored after; None: leave them). One is
-        fastest for CG on these systems on a loaded machine (see ``_blas_threads``).
+        fastest for CG on these systems on a loaded machine
+        (see :func:`voxlung.threads.blas_threads`).
     threads : int or None
         numba threads of the kernels while the estimate runs (restored after; None: numba's
         setting). On a machine whose cores are busy with other work, 1 can be much faster
@@ -966,7 +894,7 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         ``kinematics="nonlinear"``: a forward solve could not carry the load (a modulus so
         low that St Venant–Kirchhoff meets its limit point); the message says what to change.
     """
-    with _blas_threads(blas_threads), _numba_threads(threads):
+    with thread_policy.blas_threads(blas_threads), thread_policy.numba_threads(threads):
         return _estimate(problem, u_target, weight=weight, regions=regions, stages=stages,
                          block=block, init=init, bounds_pa=bounds_pa,
                          regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
@@ -1152,287 +1080,3 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
                            obj.n_forward, obj.n_adjoint, time.perf_counter() - t_start,
                            mask=problem.mask.copy(), noise_mm=noise, converged=converged,
                            solver=solver)
-
-
-# =============================================================================== cases
-@dataclass(frozen=True, eq=False)
-class InverseCase:
-    """A test case of the inverse with a known E (see :func:`make_inverse_case`).
-
-    Attributes
-    ----------
-    kind : str
-    problem : MechanicsProblem
-        The coarse problem the inverse uses (its E is a uniform start value).
-    u_target : ndarray ``grid.shape + (3,)``, mm
-        Data: the fine lattice's voxel-centre displacement block-averaged onto the coarse
-        voxels (plus noise).
-    E_true : ndarray ``grid.shape``, Pa
-        The truth on the coarse grid (geometric mean of the sub-voxels' E).
-    regions : int ndarray ``grid.shape``
-        Region labels of the regions stage.
-    weight : ndarray ``grid.shape``
-        The fraction of each coarse voxel's sub-voxels inside the fine mask (0 outside).
-    noise_mm : float
-    refine : int
-    info : dict
-        The fine solve (shape, time, iterations), the scaled pleural pressure, the peak.
-    u_clean : ndarray
-        The target before noise.
-    truth : MechanicalTruth or None
-        The phantom's mechanical truth (``kind="phantom"``), for re-use.
-    """
-
-    kind: str
-    problem: MechanicsProblem
-    u_target: np.ndarray
-    E_true: np.ndarray
-    regions: np.ndarray
-    weight: np.ndarray
-    noise_mm: float
-    refine: int
-    info: dict = field(default_factory=dict)
-    u_clean: np.ndarray | None = field(default=None, repr=False)
-    truth: object = field(default=None, repr=False)
-
-    @property
-    def mask(self) -> np.ndarray:
-        return self.problem.mask
-
-    def with_noise(self, noise_mm: float, *, seed: int = 0) -> InverseCase:
-        """The same case with Gaussian noise of ``noise_mm`` (mm, per component) added to the
-        noise-free target inside the mask (no new forward solve)."""
-        if not (np.isfinite(noise_mm) and noise_mm >= 0):
-            raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
-        clean = self.u_target if self.u_clean is None else self.u_clean
-        rng = np.random.default_rng(seed)
-        u = clean + np.where(self.mask[..., None], rng.normal(0.0, noise_mm, clean.shape), 0.0)
-        return dataclasses.replace(self, u_target=u, noise_mm=float(noise_mm))
-
-    def relative_error(self, E) -> np.ndarray:
-        """``|E − E_true| / E_true`` on the mask voxels (1-D)."""
-        m = self.mask
-        return np.abs(np.asarray(E)[m] - self.E_true[m]) / self.E_true[m]
-
-
-INVERSE_CASES = ("two-regions", "gradient-nodule", "phantom")
-
-
-def _lung_geometry(grid: VoxelGrid, extent_xyz, hilum_radius_mm: float):
-    """Two ellipsoid lungs (as :func:`voxlung.pipeline.ellipsoid_lungs`) rasterised at the
-    voxel centres of ``grid``: masks ``lungs``, ``hilum`` and the centres X."""
-    X = grid.voxel_centres()
-    ext = np.asarray(extent_xyz, dtype=np.float64)
-    a = np.array([0.21, 0.42, 0.45]) * ext
-    lungs = np.zeros(grid.shape, dtype=bool)
-    hilum = np.zeros(grid.shape, dtype=bool)
-    side = np.zeros(grid.shape, dtype=np.int64)
-    for n, cx in enumerate((+0.25 * ext[0], -0.25 * ext[0])):
-        r = ((X[..., 0] - cx) / a[0]) ** 2 + (X[..., 1] / a[1]) ** 2 + (X[..., 2] / a[2]) ** 2
-        m = r <= 1.0
-        lungs |= m
-        side[m] = n + 1
-        medial = cx - np.sign(cx) * 0.6 * a[0]
-        hilum |= m & (np.linalg.norm(X - np.array([medial, 0.0, 0.0]), axis=-1)
-                      <= hilum_radius_mm)
-    return lungs, hilum, side, X, a
-
-
-def _truth_E(kind: str, X, side, a, ext, rng) -> tuple[np.ndarray, np.ndarray]:
-    """E (Pa) at points X and region labels: the analytic truth of a case."""
-    z = X[..., 2]
-    if kind == "two-regions":
-        # upper / lower "lobes" of each lung split at z = 0.15 a_z: 1 kPa above, 3 kPa below
-        upper = z > 0.15 * a[2]
-        E = np.where(upper, 1000.0, 3000.0)
-        regions = np.where(side > 0, 2 * side - upper.astype(np.int64), 0)
-        return E, regions
-    # base-to-apex log-linear 4 kPa → 0.5 kPa, a stiff nodule (5×) in the left lung
-    t = np.clip((z + a[2]) / (2 * a[2]), 0.0, 1.0)
-    E = np.exp(np.log(4000.0) + t * (np.log(500.0) - np.log(4000.0)))
-    c = np.array([+0.25 * ext[0] + 0.1 * a[0], -0.15 * a[1], -0.35 * a[2]])
-    nodule = np.linalg.norm(X - c, axis=-1) <= 0.5 * a[0]
-    E = np.where(nodule, 5.0 * E, E)
-    return E, side
-
-
-def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_mm=5.0,
-                      refine: int = 2, noise_mm: float = 0.0, seed: int = 0,
-                      peak_mm: float | None = 10.0, pleural_pressure_pa: float = -100.0,
-                      support_stiffness: float = 0.5,
-                      nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8,
-                      coarsen: int = 2, phantom_seed: int = 0, truth=None,
-                      phantom=None, kinematics: str = "linear") -> InverseCase:
-    """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
-
-    The same analytic geometry (two ellipsoid lungs, a hilum ball on each medial face; the toy
-    model of :func:`voxlung.pipeline.ellipsoid_lungs`) and the same analytic E are rasterised
-    on the coarse grid (the inverse's) and on the fine one (``refine³`` sub-voxels per voxel,
-    :func:`voxlung.phantom.mechanical.refined_grid`); the fine forward solve (pleural pressure,
-    hilum anchored, chest-wall springs) is block-averaged onto the coarse voxels as in
-    :func:`voxlung.phantom.mechanical.mechanical_motion`. Discretisation, boundary and E differ
-    between the two lattices: no inverse crime.
-
-    Parameters
-    ----------
-    kind : {"two-regions", "gradient-nodule"}
-        ``"two-regions"``: 1 kPa upper and 3 kPa lower region in each lung (4 region labels).
-        ``"gradient-nodule"``: log-linear 4 kPa (base) → 0.5 kPa (apex) with a 5× stiffer ball
-        in the lower left lung (2 region labels: the lungs).
-    shape : tuple of 3 int
-        Coarse lattice ``(nz, ny, nx)``.
-    spacing_mm : float
-        Coarse voxel size, mm (isotropic).
-    refine : int
-        Sub-voxels per coarse voxel and axis of the data's lattice (≥ 2 avoids the crime).
-    noise_mm : float
-        Standard deviation of Gaussian noise added to each displacement component, mm.
-    seed : int
-        Seed of the noise.
-    peak_mm : float or None
-        Scale the pleural pressure (linearity makes this exact) so that the largest data
-        displacement is ``peak_mm`` (lungs move ~10–15 mm between exhale and inhale); None
-        keeps ``pleural_pressure_pa``.
-    pleural_pressure_pa, support_stiffness, nu : the loads and material of both lattices.
-    init_pa : float
-        The coarse problem's (uniform) E: the inverse's default start.
-    coarsen, phantom_seed, truth
-        ``kind="phantom"`` only: the quick phantom (:func:`voxlung.phantom.make_phantom`,
-        2.5 mm, E ~10 Pa at the apex to ~4 kPa at the base, a 20× stiffer tumour) with its
-        mechanical truth (:func:`~voxlung.phantom.mechanical.mechanical_motion` on a ``refine``×
-        finer lattice, 15 mm peak; pass ``truth`` and ``phantom`` to re-use them); the inverse's
-        lattice is the
-        phantom grid downsampled by ``coarsen`` (5 mm by default), its data the block averages
-        of the truth. ``shape``, ``spacing_mm``, ``peak_mm``, the pressure and the support are
-        the mechanical truth's then (support 0.5 Pa/mm, ν 0.3).
-    kinematics : {"linear", "nonlinear"}
-        The fine lattice's forward model. ``"nonlinear"``: total-Lagrangian St Venant–Kirchhoff
-        with the pleural pressure a follower load (the scene engine's large-deformation
-        model); the pressure is still scaled by a linear solve, so the nonlinear peak differs
-        from ``peak_mm`` by the nonlinear effect (reported in ``info``). Not for ``"phantom"``.
-    """
-    from voxlung.phantom.mechanical import _block_mean, refined_grid
-
-    if kind not in INVERSE_CASES:
-        raise InputError(f"kind must be one of {INVERSE_CASES}, got {kind!r}")
-    if isinstance(refine, bool) or int(refine) != refine or int(refine) < 1:
-        raise InputError(f"refine must be an integer >= 1, got {refine!r}")
-    if not (np.isfinite(noise_mm) and noise_mm >= 0):
-        raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
-    r = int(refine)
-    if kinematics not in KINEMATICS:
-        raise InputError(f"kinematics must be one of {KINEMATICS}, got {kinematics!r}")
-    if kind == "phantom":
-        if kinematics != "linear":
-            raise InputError("the phantom case's mechanical truth is linear: use "
-                             "kinematics='linear' with kind='phantom'")
-        return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
-                             init_pa=init_pa, phantom_seed=phantom_seed, truth=truth,
-                             phantom=phantom)
-    shape = tuple(int(n) for n in shape)
-    h = float(spacing_mm)
-    grid = VoxelGrid(shape, (h, h, h), origin=-(np.array(shape[::-1]) - 1) * h / 2)
-    ext = np.array(shape[::-1], dtype=np.float64) * h
-    hilum_r = 1.6 * h
-    rng = np.random.default_rng(seed)
-    fine = refined_grid(grid, r)
-    lungs_f, hilum_f, side_f, X_f, a = _lung_geometry(fine, ext, hilum_r)
-    E_f, _ = _truth_E(kind, X_f, side_f, a, ext, rng)
-    E_f = np.where(lungs_f, E_f, 1.0)
-    fine_problem = MechanicsProblem(fine, lungs_f, E_f, nu=nu, anchors=hilum_f,
-                                    pleural_pressure=pleural_pressure_pa,
-                                    support_stiffness=support_stiffness)
-    t0 = time.perf_counter()
-    with _blas_threads(1):
-        sol = fine_problem.solve(rtol=rtol)
-    t_fine = time.perf_counter() - t0
-    lungs, hilum, side, X, _ = _lung_geometry(grid, ext, hilum_r)
-    frac = _block_mean(lungs_f.astype(np.float64), r)
-    U = _block_mean(sol.displacement * lungs_f[..., None], r)
-    p = float(pleural_pressure_pa)
-    if peak_mm is not None:
-        if not (np.isfinite(peak_mm) and peak_mm > 0):
-            raise InputError(f"peak_mm must be > 0 mm or None, got {peak_mm!r}")
-        scale = float(peak_mm) / float(np.linalg.norm(sol.displacement, axis=-1).max())
-        U, p = U * scale, p * scale
-    nl_info = {}
-    if kinematics == "nonlinear":
-        from voxlung.mechanics.nonlinear import solve_nonlinear
-
-        u_lin = U
-        t0 = time.perf_counter()
-        with _blas_threads(1):
-            sol = solve_nonlinear(dataclasses.replace(fine_problem, pleural_pressure=p),
-                                  pressure="follower")
-        U = _block_mean(sol.displacement * lungs_f[..., None], r)
-        nl_info = {"fine_nonlinear_s": time.perf_counter() - t0,
-                   "fine_newton_iterations": sol.newton_iterations,
-                   "nonlinear_minus_linear_max_mm": float(np.linalg.norm(
-                       np.where(lungs[..., None], (U - u_lin) / np.maximum(frac, 1e-12)[..., None],
-                                0.0), axis=-1).max())}
-    U = np.where((lungs & (frac > 0))[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
-    U_clean = U
-    if noise_mm > 0:
-        U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
-    # truth on the coarse grid: geometric mean of the sub-voxels' E inside the fine lungs
-    logE = _block_mean(np.where(lungs_f, np.log(E_f), 0.0), r)
-    E_true = np.where(frac > 0, np.exp(logE / np.maximum(frac, 1e-12)), 0.0)
-    E_c, regions = _truth_E(kind, X, side, a, ext, rng)
-    E_true = np.where(lungs & (frac > 0), E_true, np.where(lungs, E_c, 0.0))
-    weight = np.where(lungs, frac, 0.0)
-    problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0), nu=nu,
-                               anchors=hilum, pleural_pressure=p,
-                               support_stiffness=support_stiffness)
-    info = {"pleural_pressure_pa": p, "fine_shape": fine.shape, "fine_solve_s": t_fine,
-            "fine_iterations": sol.info.iterations, "coarse_voxels": int(lungs.sum()),
-            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
-            "kinematics": kinematics, **nl_info}
-    return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
-                       float(noise_mm), r, info, U_clean)
-
-
-def _phantom_case(*, refine, coarsen, noise_mm, seed, init_pa, phantom_seed, truth, phantom):
-    from voxlung.phantom import make_phantom
-    from voxlung.phantom.anatomy import lung_shape_masks
-    from voxlung.phantom.mechanical import _block_mean, mechanical_motion
-
-    if isinstance(coarsen, bool) or int(coarsen) != coarsen or int(coarsen) < 1:
-        raise InputError(f"coarsen must be an integer >= 1, got {coarsen!r}")
-    c = int(coarsen)
-    ph = make_phantom("quick", seed=phantom_seed) if phantom is None else phantom
-    t0 = time.perf_counter()
-    if truth is None:
-        with _blas_threads(1):
-            truth = mechanical_motion(ph.grid, ph.E, refine=refine)
-    t_truth = time.perf_counter() - t0
-    if any(n % c for n in ph.grid.shape):
-        raise InputError(f"coarsen={c} does not divide the phantom grid {ph.grid.shape}")
-    grid = ph.grid.downsample(c)
-    m_f = ph.masks["lungs"]
-    masks = lung_shape_masks(grid)
-    lungs = masks["lungs"]
-    frac = _block_mean(m_f.astype(np.float64), c)
-    lungs = lungs & (frac > 0)
-    U = _block_mean(truth.U * m_f[..., None], c)
-    U = np.where(lungs[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
-    logE = _block_mean(np.where(m_f, np.log(np.where(m_f, ph.E, 1.0)), 0.0), c)
-    E_true = np.where(lungs, np.exp(logE / np.maximum(frac, 1e-12)), 0.0)
-    regions = np.where(masks["lung_left"], 1, np.where(masks["lung_right"], 2, 0)) * lungs
-    problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0),
-                               nu=truth.info["nu"], anchors=masks["hilum"] & lungs,
-                               pleural_pressure=truth.pleural_pressure_pa,
-                               support_stiffness=truth.info["support_stiffness_pa_per_mm"])
-    U_clean = U
-    if noise_mm > 0:
-        rng = np.random.default_rng(seed)
-        U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
-    apex = masks["apex"] & lungs
-    info = {"pleural_pressure_pa": truth.pleural_pressure_pa, "truth_refine": refine,
-            "truth_lattice": list(truth.fine_grid.shape), "truth_solve_s": t_truth,
-            "phantom_grid": list(ph.grid.shape), "coarsen": c, "coarse_voxels": int(lungs.sum()),
-            "anchored_voxels": int(problem.anchors.sum()), "apex_voxels": int(apex.sum()),
-            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
-            "E_true_range_pa": [float(E_true[lungs].min()), float(E_true[lungs].max())]}
-    return InverseCase("phantom", problem, U, E_true, regions.astype(np.int64),
-                       np.where(lungs, frac, 0.0), float(noise_mm), int(refine), info, U_clean,
-                       truth)

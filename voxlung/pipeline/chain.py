@@ -1,7 +1,7 @@
 """The end-to-end chain: registration → model → fusion → inverse E* → validation (DESIGN §5, §7).
 
 :func:`run_chain` takes a scene with a chain (:class:`voxlung.scene.ChainSpec`) and its
-:class:`~voxlung.pipeline.LungModel` (two phases: the reference, end-exhale, and the inhale
+:class:`~voxlung.pipeline.cycle.LungModel` (two phases: the reference, end-exhale, and the inhale
 phase) and runs, in order:
 
 1. **registration** of the reference phase to the inhale phase
@@ -40,12 +40,12 @@ import numpy as np
 
 from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.grid import VoxelGrid
-from voxlung.pipeline import (
+from voxlung.pipeline.cycle import (
     LungModel,
-    _unit_pressure_load,
     apply_material,
     inferior_surface,
     scene_numbers,
+    unit_pressure_load,
     volume_change_ml,
 )
 from voxlung.scene import ChainSpec, Scene, SceneError
@@ -148,7 +148,7 @@ def coarsen_lungs(model: LungModel, anchors: np.ndarray, factor: int, *,
 
 def phase_volume_change_ml(u: np.ndarray, grid: VoxelGrid, lungs: np.ndarray) -> float:
     """Lung volume change of a displacement field, ``∫_lungs (det(I + ∇u) − 1) dV``, mL."""
-    from voxlung.registration.diagnostics import jacobian_determinant
+    from voxlung.lattice import jacobian_determinant
 
     J = jacobian_determinant(u, grid)
     return float(np.sum(J[lungs] - 1.0) * grid.voxel_volume / 1000.0)
@@ -236,7 +236,7 @@ class ChainResult:
                 "p95": float(np.percentile(self.E_star[lungs], 95))}
             s["inverse"]["E_error_vs_truth"] = self.E_error()
         if self.validation is not None:
-            from voxlung.chain_report import overall_errors
+            from voxlung.validation import overall_errors
 
             s["landmark_error_mm"] = overall_errors(self.validation)
         return s
@@ -311,7 +311,7 @@ def _chain_kinematics(decisions) -> str:
     """``"nonlinear"`` when the scene turns on large deformation, else ``"linear"``. The
     chain's models and the inverse are drained and quasi-static: a scene that turns on
     poroelasticity or inertia is refused before any work, never run without it."""
-    from voxlung.effects import EffectNotAvailableError
+    from voxlung.scene.effects import EffectNotAvailableError
 
     on = [n for n in ("poroelastic", "inertia") if decisions[n].enabled]
     if on:
@@ -413,9 +413,9 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         kinematics with the pleural pressure on the deformed pleura; Δp is calibrated by
         secant steps on the nonlinear volume change (``calibration["nonlinear_solves"]``).
     """
-    from voxlung.effects import decide_effects
     from voxlung.mechanics import MechanicsProblem
     from voxlung.registration import register
+    from voxlung.scene.effects import decide_effects
 
     say = say or (lambda s: None)
     spec = scene.chain
@@ -461,7 +461,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     p0 = MechanicsProblem(grid, lungs, np.where(lungs, E0, 0.0), pleural_pressure=1.0,
                           **common)
     sol0 = p0.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter, progress=progress)
-    dV1 = volume_change_ml(sol0, _unit_pressure_load(p0))
+    dV1 = volume_change_ml(sol0, unit_pressure_load(p0))
     if dV1 == 0:
         raise InputError("the unit pleural pressure does not change the lung volume; check "
                          "the anchors and the mask")

@@ -53,16 +53,15 @@ from typing import Any
 import numpy as np
 
 from voxlung.errors import InputError
-from voxlung.grid import VoxelGrid
-from voxlung.io._atomic import staging_dir
+from voxlung.grid import VoxelGrid, sample_field
+from voxlung.io.atomic import staging_dir
 from voxlung.io.finite import check_finite
 from voxlung.io.jsonio import to_json
 from voxlung.io.outputs import check_output_file
-from voxlung.registration.diagnostics import sample_field
 
-__all__ = ["landmark_errors", "lungs_from_masks", "ValidationTable", "ErrorStats", "Comparison",
-           "compare_tables", "write_validation", "read_validation", "NO_MOTION", "TABLES",
-           "DIRECTIONS", "REGIONS"]
+__all__ = ["landmark_errors", "overall_errors", "lungs_from_masks", "ValidationTable", "ErrorStats",
+           "Comparison", "compare_tables", "write_validation", "read_validation", "NO_MOTION",
+           "TABLES", "DIRECTIONS", "REGIONS"]
 
 #: name of the baseline row (``u = 0``)
 NO_MOTION = "no motion"
@@ -922,3 +921,13 @@ def read_validation(path: str | Path) -> ValidationTable:
 
 def _dec(v) -> str:
     return v.decode("utf-8") if isinstance(v, bytes) else str(v)
+
+
+def overall_errors(tab) -> dict:
+    """Field → {"mean", "sd", "max"} of the 3-D landmark error over all landmarks, mm."""
+    out = {}
+    for f in tab.fields:
+        st = tab.stats(f, "all")
+        out[f] = {"mean": st.get("magnitude_mean"), "sd": st.get("magnitude_sd"),
+                  "max": st.get("magnitude_max")}
+    return out

@@ -28,7 +28,7 @@ def data_dirs() -> list[Path]:
     env = os.environ.get("VOXLUNG_DATA")
     if env:
         dirs.append(Path(env))
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     dirs += [root.parent / "shared" / "data", root / "shared" / "data"]
     return dirs
 

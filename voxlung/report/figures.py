@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from voxlung.grid import VoxelGrid
-from voxlung.io._atomic import staging_dir, write_text_atomic
+from voxlung.io.atomic import staging_dir, write_text_atomic
 
 __all__ = ["orthogonal_slices_png", "write_summary_md"]
 
 
-def _centre_of(mask: np.ndarray | None, shape) -> tuple[int, int, int]:
+def centre_of(mask: np.ndarray | None, shape) -> tuple[int, int, int]:
     """Per axis, the slice that cuts the largest area of the mask (the middle if none)."""
     if mask is None or not mask.any():
         return tuple(n // 2 for n in shape)
@@ -51,7 +51,7 @@ def orthogonal_slices_png(path: str | Path, volume: np.ndarray, grid: VoxelGrid,
     import matplotlib.pyplot as plt
 
     grid.check_array(volume, "volume")
-    k, j, i = centre_zyx if centre_zyx is not None else _centre_of(mask, grid.shape)
+    k, j, i = centre_zyx if centre_zyx is not None else centre_of(mask, grid.shape)
     v = np.where(mask, volume, np.nan) if mask is not None else volume
     vmax = float(np.nanmax(v)) if vmax is None else vmax
     # extents in LPS mm of the voxel faces (lattice axes; exact for identity direction)

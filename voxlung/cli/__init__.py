@@ -20,13 +20,13 @@ from voxlung.errors import VoxlungError
 
 #: modules that add sub-commands (each defines ``add_commands(subparsers)``)
 _COMMAND_MODULES = (
-    "voxlung.demo",
-    "voxlung.bench",
-    "voxlung.phantom.cli",
-    "voxlung.registration.cli",
-    "voxlung.segment.cli",
-    "voxlung.scene_cli",
-    "voxlung.inverse_cli",
+    "voxlung.cli.demo",
+    "voxlung.cli.bench",
+    "voxlung.cli.phantom",
+    "voxlung.cli.register",
+    "voxlung.cli.segment",
+    "voxlung.cli.scene",
+    "voxlung.cli.estimate_modulus",
 )
 
 

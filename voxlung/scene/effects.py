@@ -38,7 +38,7 @@ Effects that are called for but not built in this version raise
 ``poroelastic`` and ``nonlinear_geometry`` run together (the fixed-stress split with the SVK
 Newton mechanics, porosity and permeability updated with J:
 :mod:`voxlung.mechanics.poro`); ``inertia`` with either of them is refused with that reason
-before any solve (:func:`voxlung.pipeline.solve_cycle`).
+before any solve (:func:`voxlung.pipeline.cycle.solve_cycle`).
 """
 
 from __future__ import annotations

@@ -66,6 +66,7 @@ from scipy import ndimage
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
+from voxlung.lattice import block_mean, nearest_fill
 
 __all__ = ["MOTION_MODELS", "BREATHING_MODELS", "CROP_MARGIN_MM", "BreathSource",
            "BreathMotion", "BreathPair", "breath_source", "breath_motion", "breath_pair",
@@ -84,28 +85,11 @@ DEFAULT_AMPLITUDE_MM = {"analytic": 15.0, "mechanical": 15.0, "random": 10.0, "l
 
 
 # ------------------------------------------------------------------ lattice helpers
-def block_mean(a: np.ndarray, f: int) -> np.ndarray:
-    """Mean of ``f × f × f`` blocks of ``a`` (``[z, y, x]`` or ``[z, y, x, c]``; the axes
-    trimmed to multiples of ``f``)."""
-    nz, ny, nx = (n // f for n in a.shape[:3])
-    a = a[: nz * f, : ny * f, : nx * f]
-    return a.reshape(nz, f, ny, f, nx, f, *a.shape[3:]).mean(axis=(1, 3, 5))
-
-
-_block_mean = block_mean
-
-
 def block_any(a: np.ndarray, f: int) -> np.ndarray:
     """True where any voxel of an ``f × f × f`` block of boolean ``a`` is (axes trimmed)."""
     nz, ny, nx = (n // f for n in a.shape[:3])
     a = a[: nz * f, : ny * f, : nx * f]
     return a.reshape(nz, f, ny, f, nx, f).any(axis=(1, 3, 5))
-
-
-def _extend(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``values`` inside ``mask``, the value of the nearest ``mask`` voxel outside it."""
-    idx = ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
-    return values[tuple(idx)]
 
 
 def _sample(a: np.ndarray, grid: VoxelGrid, X: np.ndarray, order: int = 1) -> np.ndarray:
@@ -179,7 +163,7 @@ class BreathSource:
     @property
     def lungs(self) -> np.ndarray:
         """The truth lungs on the evaluation lattice (source voxels at least half lung)."""
-        return _block_mean(self.lungs_src.astype(np.float32), self.factor) >= 0.5
+        return block_mean(self.lungs_src.astype(np.float32), self.factor) >= 0.5
 
 
 def breath_source(ct: np.ndarray, grid: VoxelGrid, *, source_factor: int = 1, factor: int = 2,
@@ -215,7 +199,7 @@ def breath_source(ct: np.ndarray, grid: VoxelGrid, *, source_factor: int = 1, fa
     if source_factor > 1:
         keep = [(n // source_factor) * source_factor for n in ct.shape]
         g = g.crop([0, 0, 0], keep).downsample(source_factor)
-        ct = _block_mean(ct, source_factor).astype(np.float32)
+        ct = block_mean(ct, source_factor).astype(np.float32)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -244,7 +228,7 @@ def breath_source(ct: np.ndarray, grid: VoxelGrid, *, source_factor: int = 1, fa
 
 def _lung_frame(sc: BreathSource):
     P = sc.grid.voxel_centres()
-    lungs = _block_mean(sc.lungs_src.astype(np.float32), sc.factor) >= 0.5
+    lungs = block_mean(sc.lungs_src.astype(np.float32), sc.factor) >= 0.5
     pl = P[lungs]
     return P, lungs, pl.min(0), pl.max(0)
 
@@ -259,7 +243,7 @@ def _smooth_random(shape, sigma_vox, rng) -> np.ndarray:
 
 def _limit_folding(U: np.ndarray, grid: VoxelGrid, min_det: float = 0.25) -> np.ndarray:
     """Scale ``U`` down until ``det(I + ∇U) >= min_det`` everywhere (an invertible map)."""
-    from voxlung.registration.diagnostics import jacobian_determinant
+    from voxlung.lattice import jacobian_determinant
 
     for _ in range(20):
         if float(jacobian_determinant(U.astype(np.float32), grid).min()) >= min_det:
@@ -269,10 +253,10 @@ def _limit_folding(U: np.ndarray, grid: VoxelGrid, min_det: float = 0.25) -> np.
 
 
 def _model_analytic(sc: BreathSource, rng, amplitude_mm: float = 15.0):
-    from voxlung.phantom.texture import _fit_motion
+    from voxlung.phantom.texture import fit_motion
 
     P, lungs, _, _ = _lung_frame(sc)
-    model = _fit_motion(sc.grid, lungs, P, amplitude_mm, rng)
+    model = fit_motion(sc.grid, lungs, P, amplitude_mm, rng)
     return model.lung_field(P), model.wall_field(P), {"amplitude_mm": amplitude_mm,
                                                       "family": "phantom analytic (fitted)"}
 
@@ -280,10 +264,10 @@ def _model_analytic(sc: BreathSource, rng, amplitude_mm: float = 15.0):
 def _model_large(sc: BreathSource, rng, base_mm: float = 20.0):
     """Steeper SI profile, L/R asymmetry and lateral shear: 20 mm at the base."""
     from voxlung.lattice import smoothstep
-    from voxlung.phantom.texture import _fit_motion
+    from voxlung.phantom.texture import fit_motion
 
     P, lungs, lo, hi = _lung_frame(sc)
-    model = _fit_motion(sc.grid, lungs, P, base_mm, rng)
+    model = fit_motion(sc.grid, lungs, P, base_mm, rng)
     x, y, z = P[..., 0], P[..., 1], P[..., 2]
     t = np.clip((hi[2] - z) / (hi[2] - lo[2]), 0.0, 1.0)
     xm = 0.5 * (lo[0] + hi[0])
@@ -322,9 +306,9 @@ def _model_mechanical(sc: BreathSource, rng, peak_mm: float = 15.0):
     f_mech = max(1, int(round(7.8 / float(sc.src_grid.spacing.min()))))
     keep = [(n // f_mech) * f_mech for n in sc.src_grid.shape]
     gm = sc.src_grid.crop([0, 0, 0], keep).downsample(f_mech)
-    lungs = _block_mean(sc.lungs_src.astype(np.float32), f_mech) >= 0.5
+    lungs = block_mean(sc.lungs_src.astype(np.float32), f_mech) >= 0.5
     lungs = ndimage.binary_opening(lungs)
-    hilum = (_block_mean(sc.hilum_src.astype(np.float32), f_mech) >= 0.25) & lungs
+    hilum = (block_mean(sc.hilum_src.astype(np.float32), f_mech) >= 0.25) & lungs
     P = gm.voxel_centres()
     pl = P[lungs]
     t = np.clip((pl.max(0)[2] - P[..., 2]) / np.ptp(pl[:, 2]), 0.0, 1.0)
@@ -334,7 +318,7 @@ def _model_mechanical(sc: BreathSource, rng, peak_mm: float = 15.0):
     u = np.asarray(sol.displacement, np.float64) * lungs[..., None]
     peak = float(np.sqrt(np.max(np.sum(u * u, axis=-1))))
     u *= peak_mm / peak
-    u = np.stack([ndimage.gaussian_filter(_extend(u[..., c], lungs), 1.0) for c in range(3)],
+    u = np.stack([ndimage.gaussian_filter(nearest_fill(u[..., c], lungs), 1.0) for c in range(3)],
                  axis=-1)
     p = float(-100.0 * peak_mm / peak)
     Pe = sc.grid.voxel_centres().reshape(-1, 3)
@@ -352,7 +336,7 @@ def _warp_source(sc: BreathSource, UL: np.ndarray, UW: np.ndarray):
     lung_fn, wall_fn = _field_fn(UL, sc.grid), _field_fn(UW, sc.grid)
     lungs = sc.lungs_src
     hu = sc.hu_src.astype(np.float64)
-    hu_l, hu_w = _extend(hu, lungs), _extend(hu, ~lungs)
+    hu_l, hu_w = nearest_fill(hu, lungs), nearest_fill(hu, ~lungs)
     lungs_f = lungs.astype(np.float32)
     umax = float(max(np.max(np.linalg.norm(UL, axis=-1)), np.max(np.linalg.norm(UW, axis=-1))))
     reach = umax + 2.0 * float(g.spacing.max())
@@ -478,7 +462,7 @@ class BreathPair:
     def volume_change_ml(self) -> float:
         """Lung volume change fixed → moving of the truth, ``∫_lungs (det(I + ∇U_L) − 1) dV``
         over the truth lungs, mL (negative: the synthetic phase is the exhale)."""
-        from voxlung.registration.diagnostics import jacobian_determinant
+        from voxlung.lattice import jacobian_determinant
 
         J = jacobian_determinant(self.motion.lung_field.astype(np.float32), self.grid)
         return float(np.sum(J[self.lungs] - 1.0) * self.grid.voxel_volume / 1000.0)
@@ -573,9 +557,9 @@ def breath_pair(source: BreathSource, model: str, *, density: bool = True,
     truth = np.where(lungs[..., None], motion.lung_field, motion.wall_field).astype(np.float32)
     nrng = np.random.default_rng([seed, 100 + MOTION_MODELS.index(model), int(density)])
     moving_src = motion.moving_density_src if density else motion.moving_plain_src
-    fixed = (_block_mean(source.hu_src, f) + nrng.normal(0.0, noise_hu, grid.shape)
+    fixed = (block_mean(source.hu_src, f) + nrng.normal(0.0, noise_hu, grid.shape)
              ).astype(np.float32)
-    moving = (_block_mean(moving_src, f) + nrng.normal(0.0, noise_hu, grid.shape)
+    moving = (block_mean(moving_src, f) + nrng.normal(0.0, noise_hu, grid.shape)
               ).astype(np.float32)
     info = {"model": model, "density": bool(density), "motion": dict(motion.info),
             "source_spacing_xyz_mm": source.src_grid.spacing.tolist(),

@@ -312,7 +312,7 @@ def run_estimate_modulus(args) -> int:
                                  floor_mm=float(args.relative_weight))
     density = None
     if args.ct:
-        from voxlung.pipeline import hu_to_density
+        from voxlung.pipeline.cycle import hu_to_density
 
         ct = _read_on(args.ct, grid, "--ct")
         if ct.ndim != 3:

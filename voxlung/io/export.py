@@ -27,7 +27,7 @@ import SimpleITK as sitk
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
-from voxlung.io._atomic import staging_dir
+from voxlung.io.atomic import staging_dir
 from voxlung.io.images import write_image
 
 __all__ = ["write_displacement", "displacement_transform", "write_scalar_map", "write_vtk"]

@@ -1,4 +1,4 @@
-"""``voxlung phantom`` sub-command (``voxlung segment`` lives in :mod:`voxlung.segment.cli`).
+"""``voxlung phantom`` sub-command (``voxlung segment`` lives in :mod:`voxlung.cli.segment`).
 
 ``voxlung phantom --out DIR [--size quick|full] [--seed N] [--motion analytic|mechanical]``
 writes into DIR (created; it must not exist or be empty — it appears complete or not at all)::
@@ -45,8 +45,8 @@ def add_commands(subparsers) -> None:
 def write_phantom(ph, out: str | Path) -> Path:
     """Write a :class:`~voxlung.phantom.Phantom` into the new folder ``out`` (see module doc);
     all files are written in a temporary folder that is renamed to ``out`` at the end."""
-    from voxlung.export import write_displacement, write_scalar_map
     from voxlung.io import write_image, write_labels, write_landmarks
+    from voxlung.io.export import write_displacement, write_scalar_map
     from voxlung.io.jsonio import write_json
 
     out = check_output_dir(out, what="phantom --out folder", overwrite_option=None)

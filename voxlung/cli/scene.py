@@ -3,15 +3,15 @@
 
 ``voxlung run SCENE --out DIR``
     Build the scene's lung model, decide its effects, solve the breathing cycle, run the
-    end-to-end chain when the scene declares one (:mod:`voxlung.chain`), and write the run
-    folder (:mod:`voxlung.runfolder`).
+    end-to-end chain when the scene declares one (:mod:`voxlung.pipeline.chain`), and write the run
+    folder (:mod:`voxlung.report.runfolder`).
 ``voxlung effects SCENE``
     Print every effect's decision with its number and reason; no solve.
 ``voxlung scene init PATH``
     Write a commented scene template.
 ``voxlung compare SCENE --toggle EFFECT --out DIR``
     Solve with the effect on and off; per lung and axis the peak change, per SI layer the
-    mean change (:mod:`voxlung.compare`).
+    mean change (:mod:`voxlung.pipeline.compare`).
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ def _say(s: str) -> None:
 
 
 def _run(args) -> int:
-    from voxlung.pipeline import build_model, solve_cycle
-    from voxlung.runfolder import check_run_folder, write_cycle
+    from voxlung.pipeline.cycle import build_model, solve_cycle
+    from voxlung.report.runfolder import check_run_folder, write_cycle
     from voxlung.scene import load_scene
 
     scene = load_scene(args.scene)
@@ -41,7 +41,7 @@ def _run(args) -> int:
         warnings.simplefilter("always")
         res = solve_cycle(scene, model, progress=not args.no_progress, say=_say)
         if scene.chain is not None:
-            from voxlung.chain import run_chain
+            from voxlung.pipeline.chain import run_chain
 
             chain = run_chain(scene, model, cycle=res, progress=not args.no_progress, say=_say)
     for w in caught:
@@ -63,9 +63,9 @@ def _run(args) -> int:
 
 
 def _effects(args) -> int:
-    from voxlung.effects import decide_effects
-    from voxlung.pipeline import build_model, scene_numbers
+    from voxlung.pipeline.cycle import build_model, scene_numbers
     from voxlung.scene import load_scene
+    from voxlung.scene.effects import decide_effects
 
     scene = load_scene(args.scene)
     model = build_model(scene, progress=_say)
@@ -80,7 +80,7 @@ def _effects(args) -> int:
 
 def _init(args) -> int:
     from voxlung.errors import OutputPathError
-    from voxlung.io._atomic import write_text_atomic
+    from voxlung.io.atomic import write_text_atomic
     from voxlung.io.outputs import check_output_file
     from voxlung.scene import scene_template
 
@@ -95,9 +95,9 @@ def _init(args) -> int:
 
 
 def _compare(args) -> int:
-    from voxlung.compare import compare_effect, write_comparison
     from voxlung.io.outputs import check_output_dir
-    from voxlung.pipeline import build_model
+    from voxlung.pipeline.compare import compare_effect, write_comparison
+    from voxlung.pipeline.cycle import build_model
     from voxlung.scene import load_scene
 
     scene = load_scene(args.scene)

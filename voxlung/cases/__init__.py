@@ -1,0 +1,1 @@
+"""voxlung.cases."""

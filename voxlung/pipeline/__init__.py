@@ -1,0 +1,1 @@
+"""voxlung.pipeline.cycle."""

@@ -1,0 +1,1 @@
+"""voxlung.report.figures."""

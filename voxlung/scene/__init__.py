@@ -1,0 +1,53 @@
+"""Scenes: typed, frozen declarations of one simulation (DESIGN §6).
+
+:mod:`voxlung.scene.spec` holds the dataclasses and the TOML parser,
+:mod:`voxlung.scene.effects` the effect decisions from dimensionless numbers,
+:mod:`voxlung.scene.breathing` the pleural-pressure waveforms and breathing numbers,
+:mod:`voxlung.scene.demo` the flagship demo scene.
+"""
+
+from voxlung.scene.spec import (
+    CHAIN_SECTIONS,
+    EFFECTS,
+    HU_PRESETS,
+    ChainSpec,
+    ConstraintsSpec,
+    EffectsSpec,
+    LabelsSpec,
+    LoadingSpec,
+    MaterialSpec,
+    OutputSpec,
+    Scene,
+    SceneError,
+    SolverSpec,
+    SyntheticMotionSpec,
+    TimeSpec,
+    VolumeSpec,
+    load_scene,
+    loads_scene,
+    parse_scene,
+    scene_template,
+)
+
+__all__ = [
+    "Scene",
+    "VolumeSpec",
+    "SyntheticMotionSpec",
+    "LabelsSpec",
+    "MaterialSpec",
+    "LoadingSpec",
+    "ConstraintsSpec",
+    "EffectsSpec",
+    "TimeSpec",
+    "SolverSpec",
+    "OutputSpec",
+    "ChainSpec",
+    "load_scene",
+    "loads_scene",
+    "parse_scene",
+    "scene_template",
+    "SceneError",
+    "EFFECTS",
+    "HU_PRESETS",
+    "CHAIN_SECTIONS",
+]

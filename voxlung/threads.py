@@ -1,0 +1,106 @@
+"""One thread policy for numba kernels and BLAS (ground floor).
+
+Every parallel numba kernel of voxlung runs on its full thread team only when the work is
+large enough to pay for waking it: below :data:`PARALLEL_MIN_DOFS` values a kernel runs on
+one thread (waking a 2-thread team costs more than a small product — measured 14 ms per call
+on a loaded 2-core machine for a 20-voxel column, against microseconds of work).
+
+- :func:`serial_below` — the "one thread when small" rule, as a context manager;
+- :func:`run_kernel` — call one kernel under that rule;
+- :func:`numba_threads` — run a block with a given numba thread count;
+- :func:`blas_threads` — run a block with a given OpenBLAS thread count in every OpenBLAS the
+  process has loaded (numpy's and scipy's own copies).
+
+All of them restore the previous counts on exit, also on an exception.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import numba
+
+__all__ = ["PARALLEL_MIN_DOFS", "serial_below", "run_kernel", "numba_threads", "blas_threads"]
+
+#: below this many values (DOFs, voxels) a parallel kernel runs on one numba thread
+PARALLEL_MIN_DOFS = 1 << 16
+
+_BLAS_SYMBOLS = (("openblas_get_num_threads", "openblas_set_num_threads"),
+                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+                 ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"))
+
+
+@contextlib.contextmanager
+def serial_below(size: int, threshold: int = PARALLEL_MIN_DOFS) -> Iterator[None]:
+    """Run the block on one numba thread when ``size < threshold``; else change nothing."""
+    threads = numba.get_num_threads()
+    if int(size) < threshold and threads > 1:
+        numba.set_num_threads(1)
+        try:
+            yield
+        finally:
+            numba.set_num_threads(threads)
+    else:
+        yield
+
+
+def run_kernel(fn, size: int, *args, threshold: int = PARALLEL_MIN_DOFS):
+    """``fn(*args)`` under :func:`serial_below` ``(size, threshold)``; returns its result."""
+    with serial_below(size, threshold):
+        return fn(*args)
+
+
+@contextlib.contextmanager
+def numba_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``n`` numba threads (restored after); ``None`` changes nothing."""
+    if n is None:
+        yield
+        return
+    old = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
+
+
+@contextlib.contextmanager
+def blas_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``n`` OpenBLAS threads in every OpenBLAS the process has loaded,
+    restoring the old counts after; ``None`` changes nothing.
+
+    Why: CG on small systems (10³–10⁵ DOFs) makes thousands of small dot products and
+    axpys; on a loaded 2-core machine each threaded BLAS call waits for a descheduled helper
+    thread (the inverse's recovery case: 125 s with 2 BLAS threads, 14 s with 1).
+    """
+    if n is None:
+        yield
+        return
+    import ctypes
+
+    restore = []
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = {ln.split()[-1] for ln in f
+                     if "openblas" in ln.lower() and ln.split()[-1].startswith("/")}
+    except OSError:  # not Linux: leave the threads alone
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, set_ in _BLAS_SYMBOLS:
+            g, s = getattr(lib, get, None), getattr(lib, set_, None)
+            if g is not None and s is not None:
+                old = int(g())
+                s(int(n))
+                restore.append((s, old))
+                break
+    try:
+        yield
+    finally:
+        for s, old in restore:
+            s(old)
