@@ -14,11 +14,11 @@ from functools import cache
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-GROUND = ("grid", "lattice", "errors", "threads")
+GROUND = ("grid", "lattice", "errors", "threads", "version")
 STAGES = ("io", "segment", "phantom", "mechanics", "registration", "fusion", "inverse",
           "validation", "scene", "pipeline", "report", "cli", "cases")
 #: the declared order, bottom first: a room imports only rooms of lower rank
-RANK = {"kernels": 0, "errors": 0, "grid": 1, "lattice": 2, "threads": 0, "io": 3,
+RANK = {"kernels": 0, "errors": 0, "grid": 1, "lattice": 2, "threads": 0, "version": 0, "io": 3,
         "segment": 4, "mechanics": 4, "fusion": 4, "registration": 5, "inverse": 5,
         "validation": 5, "phantom": 6, "scene": 7, "pipeline": 8, "report": 9, "cli": 10,
         "cases": 10}

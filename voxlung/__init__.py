@@ -12,8 +12,7 @@ linear breathing cycle (:mod:`voxlung.scene`, :mod:`voxlung.scene.effects`,
 """
 
 from voxlung.grid import LabelMap, VoxelGrid
-
-__version__ = "0.1.0"
+from voxlung.version import __version__
 
 __all__ = ["VoxelGrid", "LabelMap", "register", "solve_static", "make_phantom", "fuse",
            "load_scene", "__version__"]

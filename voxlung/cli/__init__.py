@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="voxlung",
         description="Patient-specific lung mechanics on the CT voxel lattice.",
     )
-    from voxlung import __version__
+    from voxlung.version import __version__
 
     parser.add_argument("--version", action="version", version=f"voxlung {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -81,7 +81,7 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
         ``out`` is a file, a non-empty folder without ``overwrite``, or not writable
         (checked before anything is computed).
     """
-    from voxlung import __version__
+    from voxlung.version import __version__
 
     out = check_run_folder(out, overwrite=overwrite, what="demo --out folder")
     say = (lambda *a: None) if quiet else print

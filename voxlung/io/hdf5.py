@@ -71,7 +71,7 @@ class Results:
 def _versions() -> dict:
     import SimpleITK as sitk
 
-    from voxlung import __version__
+    from voxlung.version import __version__
 
     return {"voxlung": __version__, "numpy": np.__version__, "h5py": h5py.__version__,
             "SimpleITK": sitk.Version.VersionString(), "python": platform.python_version()}

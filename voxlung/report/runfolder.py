@@ -109,8 +109,8 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     list of str
         The files written, the marker last.
     """
-    from voxlung import __version__
     from voxlung.io.jsonio import write_json
+    from voxlung.version import __version__
 
     out = check_run_folder(out, overwrite=overwrite)
     say = progress or (lambda s: None)
@@ -173,10 +173,10 @@ def run_summary(res: CycleResult) -> dict:
 def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
     import h5py
 
-    from voxlung import __version__
     from voxlung.io.export import write_displacement
     from voxlung.io.jsonio import to_json, write_json
     from voxlung.report.figures import orthogonal_slices_png
+    from voxlung.version import __version__
 
     model, scene = res.model, res.scene
     grid, lungs = model.grid, model.lungs
@@ -276,7 +276,7 @@ def _chain_summary_md(chain) -> str:
 
 def run_report(res: CycleResult) -> dict:
     """The run's report as a JSON-ready dict (scene, effects, loads, calibration, results)."""
-    from voxlung import __version__
+    from voxlung.version import __version__
 
     n = res.numbers
     return {
