@@ -43,7 +43,9 @@ def _module_name(path: Path) -> str:
 def _imports() -> list[tuple[str, str, str | None]]:
     """(importing module, imported module, imported name or None) for every voxlung import."""
     out = []
-    files = list((ROOT / "voxlung").rglob("*.py")) + list((ROOT / "kernels").rglob("*.py"))
+    files = [f for f in (ROOT / "voxlung").rglob("*.py")
+             if not f.is_relative_to(ROOT / "voxlung" / "kernels")]
+    files += list((ROOT / "kernels").rglob("*.py"))
     for f in files:
         me = _module_name(f)
         for node in ast.walk(ast.parse(f.read_text(), str(f))):
@@ -96,8 +98,10 @@ def test_each_stage_is_one_folder_and_the_top_holds_only_the_ground_floor():
     top = sorted(p.stem for p in (ROOT / "voxlung").glob("*.py") if p.stem != "__init__")
     assert top == sorted(GROUND), f"flat modules at the top of voxlung/: {top}"
     pkgs = sorted(p.name for p in (ROOT / "voxlung").iterdir()
-                  if p.is_dir() and (p / "__init__.py").is_file())
+                  if p.is_dir() and not p.is_symlink() and (p / "__init__.py").is_file())
     assert pkgs == sorted(STAGES)
+    # the one link: kernels/ seen from the package, as it installs (voxlung.kernels)
+    assert (ROOT / "voxlung" / "kernels").resolve() == (ROOT / "kernels").resolve()
 
 
 def test_no_circles_and_at_most_eight_floors():
