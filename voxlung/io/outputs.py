@@ -16,7 +16,7 @@ from pathlib import Path
 
 from voxlung.errors import OutputPathError
 
-__all__ = ["check_output_file", "check_output_dir", "OutputPathError"]
+__all__ = ["check_output_file", "check_output_dir", "check_not_inputs", "OutputPathError"]
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -105,3 +105,58 @@ def check_output_dir(path: str | Path, *, what: str = "output folder",
                               f"folder{hint}")
     _probe_writable(path, what, path)
     return path
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """``a`` and ``b`` name one file: the same resolved path, or (both existing) the same
+    inode — hard links and two names through symbolic links included."""
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist: no inode to share
+        return False
+
+
+def _contains(folder: Path, path: Path) -> bool:
+    """``path`` lies inside ``folder`` (resolved)."""
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return False
+    return True
+
+
+def check_not_inputs(outputs, inputs) -> None:
+    """Refuse any output that would overwrite an input (checked before any computation).
+
+    Parameters
+    ----------
+    outputs : mapping of str to path, or iterable of (str, path, bool)
+        What the command will write: ``{what: path}`` for files, or triples
+        ``(what, path, is_folder)``; a folder output collides with every input inside it
+        (its contents are replaced as a whole).
+    inputs : mapping of str to path
+        What the command reads (``None`` values are skipped).
+
+    Raises
+    ------
+    OutputPathError
+        An output names an input file (the same path, a hard link, or another name through
+        a symbolic link), or an output folder holds an input; the message names both.
+    """
+    items = ([(w, p, False) for w, p in outputs.items()] if hasattr(outputs, "items")
+             else list(outputs))
+    ins = [(w, Path(p)) for w, p in inputs.items() if p is not None]
+    for what, out, is_folder in items:
+        if out is None:
+            continue
+        out = Path(out)
+        for in_what, inp in ins:
+            if _same_file(out, inp):
+                raise OutputPathError(f"{what} {out} is the {in_what} {inp}: voxlung never "
+                                      "overwrites an input; choose another name")
+            if is_folder and _contains(out, inp):
+                raise OutputPathError(f"{what} {out} holds the {in_what} {inp}: the folder's "
+                                      "contents are replaced as a whole; choose a folder "
+                                      "that holds no input")
