@@ -194,7 +194,7 @@ def test_presets_trade_time_for_accuracy_in_the_stated_direction():
     assert work["fast"] < work["default"] < work["accurate"], work
     assert err["fast"] > 1.3 * err["default"], err
     assert err["accurate"] <= 1.02 * err["default"], err
-    assert PRESETS["fast"]["finest_level"] > PRESETS["default"]["finest_level"]
+    assert PRESETS["fast"].finest_level > PRESETS["default"].finest_level
 
 
 def test_compartment_edge_is_one_face_layer_on_each_side_of_the_boundary():
@@ -403,6 +403,6 @@ def test_ct_alpha_is_the_presets_alpha_on_ct_and_an_explicit_alpha_wins():
                                 **kw).diagnostics["hu_terms"]["alpha"],
         "ct both": register(F, M, normalize="hu", alpha=0.03, ct_alpha=0.001,
                             **kw).diagnostics["hu_terms"]["alpha"]}
-    assert used == {"other": PRESETS["fast"]["alpha"], "ct": PRESETS["fast"]["ct_alpha"],
+    assert used == {"other": PRESETS["fast"].alpha, "ct": PRESETS["fast"].ct_alpha,
                     "ct explicit": 0.03, "ct both": 0.001}, used
-    assert PRESETS["fast"]["ct_alpha"] < PRESETS["fast"]["alpha"]
+    assert PRESETS["fast"].ct_alpha < PRESETS["fast"].alpha
