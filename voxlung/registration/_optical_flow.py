@@ -24,6 +24,8 @@ still matches.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
 
@@ -206,35 +208,17 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     """
     if model not in ("quadratic", "tv"):
         raise ValueError(f"model must be 'quadratic' or 'tv', got {model!r}")
+    if density not in ("none", "local"):
+        raise ValueError(f"density must be 'none' or 'local', got {density!r}")
     F = np.ascontiguousarray(F)  # (a no-op for the pyramid's levels) flat views below
     dtype = F.dtype
     sx, sy, sz = (float(s) for s in grid.spacing)
-    Mw = np.empty_like(F)
-    b = np.empty_like(F)
-    valid = np.empty(F.shape, dtype=np.uint8)
-    g = np.empty(F.shape + (3,), dtype=dtype)
-    wd = np.empty_like(F)
     tv = model == "tv"
-    diff = np.empty_like(F) if tv else np.ones((1, 1, 1), dtype=dtype)
+    work = _Work.allocate(F, u, tv=tv, median=median)
     ax, ay, az = (alpha / sx**2, alpha / sy**2, alpha / sz**2)
-    if density not in ("none", "local"):
-        raise ValueError(f"density must be 'none' or 'local', got {density!r}")
     if region is None:
         region = labels > 0 if labels.any() else np.ones(F.shape, bool)
-    med = np.empty_like(u) if median else None
-    edge_w = None
-    if edge_data != 1.0:
-        if not 0.0 <= edge_data <= 1.0:
-            raise ValueError(f"edge_data must lie in [0, 1], got {edge_data}")
-        edge = compartment_edge(labels)
-        if edge.any():
-            edge_w = np.where(edge, dtype.type(edge_data), dtype.type(1.0)).astype(dtype)
-    if ring is not None and ring.any():
-        if not 0.0 <= ring_data <= 1.0:
-            raise ValueError(f"ring_data must lie in [0, 1], got {ring_data}")
-        if edge_w is None:
-            edge_w = np.ones(F.shape, dtype=dtype)
-        edge_w[ring] = dtype.type(ring_data)
+    layer_w = layer_data_weight(labels, edge_data, ring, ring_data, dtype)
     # the ring's flat indices: its robust weight reads only those voxels (no full-size
     # residual temporary: 0.15 GB on the full-resolution POPI CT)
     ring_w = (np.flatnonzero(ring) if (ring is not None and ring.any() and ring_eps > 0
@@ -242,43 +226,115 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
     e2 = dtype.type(ring_eps * ring_eps)
     with serial_below(F.size, PARALLEL_MIN_VOXELS):
         for w in range(warps):
-            _k.warp_trilinear(M, u, sx, sy, sz, Mw, valid)
-            if mass_preserving:
-                _k.jacobian_det(u, sx, sy, sz, b)
-                np.clip(b, 0.25, 4.0, out=b)
-                Mw *= b
-            if density == "local":
-                Mw *= local_density_ratio(F, Mw, valid, region, grid,
-                                          sigma_mm=density_sigma_mm)
-            _k.data_terms(F, Mw, valid, u, sx, sy, sz, g, b)
+            _warp_moving(F, M, u, grid, work, mass_preserving=mass_preserving,
+                         density=density, region=region, density_sigma_mm=density_sigma_mm)
+            _k.data_terms(F, work.Mw, work.valid, u, sx, sy, sz, work.g, work.b)
             if not tv:
-                np.copyto(wd, valid, casting="unsafe")
-                if data_norm > 0:  # wd *= ζ² / (|∇M|² + ζ²), one temporary
-                    z2 = dtype.type(data_norm * data_norm)
-                    t = np.einsum("...i,...i->...", g, g)
-                    t += z2
-                    np.divide(z2, t, out=t)
-                    wd *= t
-                    del t
-                if edge_w is not None:
-                    wd *= edge_w
-                if ring_w is not None:
-                    rr = Mw.reshape(-1)[ring_w] - F.reshape(-1)[ring_w]
-                    wdf = wd.reshape(-1)
-                    wdf[ring_w] *= e2 / (rr * rr + e2)
-                _k.sor_flow(u, g, b, wd, labels, diff, False, ax, ay, az, slide, omega,
-                            iterations)
+                _quadratic_data_weight(F, work, data_norm, layer_w, ring_w, e2)
+                _k.sor_flow(u, work.g, work.b, work.wd, labels, work.diff, False, ax, ay, az,
+                            slide, omega, iterations)
             else:
                 done = 0
                 while done < iterations:
                     n = min(lag_every, iterations - done)
-                    _k.robust_data_weights(g, b, u, valid, eps_data, wd)
-                    if edge_w is not None:
-                        wd *= edge_w
-                    _k.tv_diffusivity(u, sx, sy, sz, eps_smooth, diff)
-                    _k.sor_flow(u, g, b, wd, labels, diff, True, ax, ay, az, slide, omega, n)
+                    _k.robust_data_weights(work.g, work.b, u, work.valid, eps_data, work.wd)
+                    if layer_w is not None:
+                        work.wd *= layer_w
+                    _k.tv_diffusivity(u, sx, sy, sz, eps_smooth, work.diff)
+                    _k.sor_flow(u, work.g, work.b, work.wd, labels, work.diff, True, ax, ay, az,
+                                slide, omega, n)
                     done += n
             if median and (median_every_warp or w == warps - 1):
-                _k.median_flow(u, labels, med)
-                u[...] = med
+                _k.median_flow(u, labels, work.med)
+                u[...] = work.med
     return u
+
+
+@dataclass
+class _Work:
+    """The arrays one level's warps write into (``F.shape``, the dtype of ``F``): the warped
+    moving image ``Mw``, its in-image map ``valid``, the data term's gradient ``g`` and
+    right-hand side ``b``, the data weight ``wd``, TV's diffusivity ``diff`` (a 1³ dummy
+    for the quadratic model) and the median's output ``med``."""
+
+    Mw: np.ndarray
+    b: np.ndarray
+    valid: np.ndarray
+    g: np.ndarray
+    wd: np.ndarray
+    diff: np.ndarray
+    med: np.ndarray | None
+
+    @classmethod
+    def allocate(cls, F: np.ndarray, u: np.ndarray, *, tv: bool, median: bool) -> _Work:
+        dtype = F.dtype
+        return cls(Mw=np.empty_like(F), b=np.empty_like(F),
+                   valid=np.empty(F.shape, dtype=np.uint8),
+                   g=np.empty(F.shape + (3,), dtype=dtype), wd=np.empty_like(F),
+                   diff=np.empty_like(F) if tv else np.ones((1, 1, 1), dtype=dtype),
+                   med=np.empty_like(u) if median else None)
+
+
+def layer_data_weight(labels: np.ndarray, edge_data: float, ring: np.ndarray | None,
+                      ring_data: float, dtype) -> np.ndarray | None:
+    """The fixed part of the data weight, ``labels.shape``: ``edge_data`` in the
+    compartment-boundary layer (:func:`compartment_edge`), ``ring_data`` in ``ring``, 1
+    elsewhere; None where it is 1 everywhere (``edge_data == 1`` or no boundary, no ring).
+
+    Raises
+    ------
+    ValueError
+        ``edge_data`` or (with a ring) ``ring_data`` outside [0, 1].
+    """
+    dtype = np.dtype(dtype)
+    weight = None
+    if edge_data != 1.0:
+        if not 0.0 <= edge_data <= 1.0:
+            raise ValueError(f"edge_data must lie in [0, 1], got {edge_data}")
+        edge = compartment_edge(labels)
+        if edge.any():
+            weight = np.where(edge, dtype.type(edge_data), dtype.type(1.0)).astype(dtype)
+    if ring is not None and ring.any():
+        if not 0.0 <= ring_data <= 1.0:
+            raise ValueError(f"ring_data must lie in [0, 1], got {ring_data}")
+        if weight is None:
+            weight = np.ones(labels.shape, dtype=dtype)
+        weight[ring] = dtype.type(ring_data)
+    return weight
+
+
+def _warp_moving(F, M, u, grid: VoxelGrid, work: _Work, *, mass_preserving: bool,
+                 density: str, region: np.ndarray, density_sigma_mm: float) -> None:
+    """``work.Mw = M(x + u)`` (and ``work.valid``), times ``det(I + ∇u)`` with
+    ``mass_preserving`` (lagged, clipped to [0.25, 4]) and the local density ratio with
+    ``density="local"``."""
+    sx, sy, sz = (float(s) for s in grid.spacing)
+    _k.warp_trilinear(M, u, sx, sy, sz, work.Mw, work.valid)
+    if mass_preserving:
+        _k.jacobian_det(u, sx, sy, sz, work.b)
+        np.clip(work.b, 0.25, 4.0, out=work.b)
+        work.Mw *= work.b
+    if density == "local":
+        work.Mw *= local_density_ratio(F, work.Mw, work.valid, region, grid,
+                                       sigma_mm=density_sigma_mm)
+
+
+def _quadratic_data_weight(F, work: _Work, data_norm: float, layer_w, ring_w, e2) -> None:
+    """``work.wd`` of the quadratic model for this warp: the in-image map, times
+    ``ζ² / (|g|² + ζ²)`` (``data_norm`` ζ > 0), times ``layer_w``, times the ring's robust
+    weight ``ε² / (ρ² + ε²)`` at the flat indices ``ring_w`` (``e2`` = ε²)."""
+    wd = work.wd
+    np.copyto(wd, work.valid, casting="unsafe")
+    if data_norm > 0:  # wd *= ζ² / (|∇M|² + ζ²), one temporary
+        z2 = wd.dtype.type(data_norm * data_norm)
+        t = np.einsum("...i,...i->...", work.g, work.g)
+        t += z2
+        np.divide(z2, t, out=t)
+        wd *= t
+        del t
+    if layer_w is not None:
+        wd *= layer_w
+    if ring_w is not None:
+        rr = work.Mw.reshape(-1)[ring_w] - F.reshape(-1)[ring_w]
+        wdf = wd.reshape(-1)
+        wdf[ring_w] *= e2 / (rr * rr + e2)
