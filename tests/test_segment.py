@@ -108,7 +108,7 @@ def test_segment_command_checks_its_outputs_before_reading(tmp_path, capsys):
 
 
 def test_segment_cli_lives_in_its_own_module():
-    from voxlung.phantom import cli as phantom_cli
-    from voxlung.segment import cli as segment_cli
+    from voxlung.cli import phantom as phantom_cli
+    from voxlung.cli import segment as segment_cli
 
     assert hasattr(segment_cli, "run_segment") and not hasattr(phantom_cli, "run_segment")

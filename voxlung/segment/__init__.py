@@ -264,8 +264,39 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
     check_finite(ct, name)
     check_hu(ct, name)
     hu = ct.astype(np.float32, copy=False)
-    vox_ml = grid.voxel_volume / 1000.0
+    body, candidate = _body_and_air(hu, grid, threshold_hu, min_lung_ml, name)
+    P = grid.voxel_centres()
+    seed = _find_trachea(candidate, body, grid, P)
+    airway = (_grow_airway(hu, candidate, seed, grid) if seed is not None
+              else np.zeros(grid.shape, bool))
+    sides = _left_and_right(candidate & ~airway, body, grid, P, min_lung_ml, name)
+    filled = _filled_lungs(sides, body, grid)
+    lung_left = filled.get("left", np.zeros(grid.shape, bool))
+    lung_right = filled.get("right", np.zeros(grid.shape, bool))
+    lungs = lung_left | lung_right
+    airway &= ~lungs
+    apex, hilum, hilum_points = _regions(lung_left, lung_right, airway, seed, grid, P)
 
+    arr = np.zeros(grid.shape, np.uint8)
+    arr[airway] = SEGMENT_LABELS["airway"]
+    arr[lung_right] = SEGMENT_LABELS["lung_right"]
+    arr[lung_left] = SEGMENT_LABELS["lung_left"]
+    labels = LabelMap(arr, grid, dict(SEGMENT_LABELS))
+    masks = {"lungs": lungs, "lung_left": lung_left, "lung_right": lung_right, "apex": apex,
+             "hilum": hilum, "airway": airway, "body": body}
+    vox_ml = grid.voxel_volume / 1000.0
+    volumes = {"lung_left": float(lung_left.sum() * vox_ml),
+               "lung_right": float(lung_right.sum() * vox_ml),
+               "lungs": float(lungs.sum() * vox_ml)}
+    return LungSegmentation(labels, masks, hilum_points, volumes)
+
+
+def _body_and_air(hu: np.ndarray, grid: VoxelGrid, threshold_hu: float, min_lung_ml: float,
+                  name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Steps 2 and 3: the body (largest region above ``threshold_hu``, holes filled per
+    slice) and the lung candidates in it (its up to three largest air regions of at least
+    ``min_lung_ml``)."""
+    vox_ml = grid.voxel_volume / 1000.0
     dense = hu > threshold_hu
     parts = _largest(dense, 1)
     if not parts:
@@ -280,12 +311,15 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
     candidate = np.zeros(grid.shape, bool)
     for c in cands:
         candidate |= c
+    return body, candidate
 
-    P = grid.voxel_centres()
-    seed = _find_trachea(candidate, body, grid, P)
-    airway = (_grow_airway(hu, candidate, seed, grid) if seed is not None
-              else np.zeros(grid.shape, bool))
-    lungs_air = candidate & ~airway
+
+def _left_and_right(lungs_air: np.ndarray, body: np.ndarray, grid: VoxelGrid, P: np.ndarray,
+                    min_lung_ml: float, name: str) -> dict:
+    """Step 5: side → mask of the two largest air pieces once the airways are removed
+    (``lungs_air``), split by erosion when joined, named by their LPS x against the body's
+    (x > 0 is the patient's left)."""
+    vox_ml = grid.voxel_volume / 1000.0
     lungs_air = ndimage.binary_opening(lungs_air, iterations=1)
     pieces = [p for p in _largest(lungs_air, 2) if p.sum() * vox_ml >= min_lung_ml / 2]
     if not pieces:
@@ -294,7 +328,7 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
         pieces = _split_two(pieces[0])
     if len(pieces) == 1:
         warnings.warn(f"{name}: found one lung region only; it is labelled by its side",
-                      stacklevel=2)
+                      stacklevel=3)
     P_x = P[..., 0]
     sides = {}
     for p in pieces:
@@ -302,7 +336,13 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
         if side in sides:
             side = "right" if side == "left" else "left"
         sides[side] = p
-    # fill vessels and holes, per lung
+    return sides
+
+
+def _filled_lungs(sides: dict, body: np.ndarray, grid: VoxelGrid) -> dict:
+    """Step 6: each lung with its vessels and holes filled (a closing by a ball of twice the
+    largest spacing, 3D and per-slice hole filling), inside the body; a voxel in both goes
+    to the left lung where it was the left's air, else to the right."""
     ball = _ball(2.0 * float(grid.spacing.max()), grid)
     pad = max(ball.shape) // 2 + 1
     filled = {}
@@ -318,12 +358,14 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
         overlap = filled["left"] & filled["right"]
         filled["left"] &= ~overlap | sides["left"]
         filled["right"] &= ~filled["left"]
-    lung_left = filled.get("left", np.zeros(grid.shape, bool))
-    lung_right = filled.get("right", np.zeros(grid.shape, bool))
-    lungs = lung_left | lung_right
-    airway &= ~lungs
+    return filled
 
-    # regions
+
+def _regions(lung_left: np.ndarray, lung_right: np.ndarray, airway: np.ndarray, seed,
+             grid: VoxelGrid, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Step 7: ``(apex, hilum, hilum_points)``: the top :data:`APEX_DEPTH_MM` of each lung,
+    and the lung within :data:`HILUM_RADIUS_MM` of where the airway from the trachea first
+    reaches it (fallback: its most medial point at mid height)."""
     apex = np.zeros(grid.shape, bool)
     hilum = np.zeros(grid.shape, bool)
     hilum_points = {}
@@ -342,15 +384,4 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
             point = P[mid][medial] if mid.any() else P[m].mean(0)
         hilum_points[side] = point
         hilum |= m & (np.sum((P - point) ** 2, axis=-1) <= HILUM_RADIUS_MM ** 2)
-
-    arr = np.zeros(grid.shape, np.uint8)
-    arr[airway] = SEGMENT_LABELS["airway"]
-    arr[lung_right] = SEGMENT_LABELS["lung_right"]
-    arr[lung_left] = SEGMENT_LABELS["lung_left"]
-    labels = LabelMap(arr, grid, dict(SEGMENT_LABELS))
-    masks = {"lungs": lungs, "lung_left": lung_left, "lung_right": lung_right, "apex": apex,
-             "hilum": hilum, "airway": airway, "body": body}
-    volumes = {"lung_left": float(lung_left.sum() * vox_ml),
-               "lung_right": float(lung_right.sum() * vox_ml),
-               "lungs": float(lungs.sum() * vox_ml)}
-    return LungSegmentation(labels, masks, hilum_points, volumes)
+    return apex, hilum, hilum_points
