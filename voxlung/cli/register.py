@@ -1,8 +1,11 @@
 """``voxlung register``: deformable registration of two CT volumes from the command line.
 
     voxlung register FIXED MOVING -o DISP.nii.gz [--mask M]
-        [--fixed-landmarks F --moving-landmarks M] [--preset fast|default|accurate]
-        [--json REPORT]
+        [--fixed-landmarks F --moving-landmarks M] [--preset NAME] [--json REPORT]
+
+``--preset`` offers the names of :data:`voxlung.registration.PRESETS`; ``--alpha``,
+``--levels``, ``--warps``, ``--iterations`` and ``--model`` replace the preset's values
+(:meth:`voxlung.registration.RegistrationOptions.replace`).
 
 Reads anything :func:`voxlung.io.read_image` reads (NIfTI, MetaImage, NRRD, DICOM folders) and
 writes an ITK displacement field (vector image on the fixed grid, LPS mm, float64) that 3D
@@ -24,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from voxlung.errors import InputError
+from voxlung.registration.options import PRESETS
 
 
 def add_commands(subparsers) -> None:
@@ -38,12 +42,15 @@ def add_commands(subparsers) -> None:
     p.add_argument("--fixed-landmarks", help="landmarks of the fixed image (DIR-Lab .txt, "
                    "Slicer .mrk.json/.fcsv, CSV in mm)")
     p.add_argument("--moving-landmarks", help="corresponding landmarks of the moving image")
-    p.add_argument("--preset", choices=["fast", "default", "accurate"], default="default")
-    p.add_argument("--alpha", type=float, help="smoothness weight (overrides the preset)")
+    p.add_argument("--preset", choices=list(PRESETS), default="default",
+                   help="named settings, from fastest to most accurate (default: default)")
+    p.add_argument("--alpha", type=float, help="smoothness weight alpha on every image and "
+                   "pyramid level (overrides the preset)")
     p.add_argument("--levels", type=int, help="pyramid levels (overrides the preset)")
     p.add_argument("--warps", type=int, help="warps per level (overrides the preset)")
     p.add_argument("--iterations", type=int, help="SOR sweeps per warp (overrides the preset)")
-    p.add_argument("--model", choices=["quadratic", "tv"], help="regulariser (overrides preset)")
+    p.add_argument("--model", choices=["quadratic", "tv"],
+                   help="regulariser: quadratic (Horn-Schunck) or tv (overrides the preset)")
     p.add_argument("--no-sliding", action="store_true",
                    help="one smoothness across the mask boundary")
     p.add_argument("--mass-preserving", action="store_true",
@@ -92,10 +99,40 @@ def run_register(args) -> int:
     never leaves a displacement without it)."""
     import warnings
 
-    from voxlung.io import read_image, read_landmarks, write_image
-    from voxlung.io.jsonio import to_json, write_json
-    from voxlung.io.outputs import check_output_file
+    from voxlung.io.jsonio import to_json
     from voxlung.registration import register
+
+    _check_outputs(args)
+    fixed, grid, moving, mgrid, mask, X, Y = _read_inputs(args)
+    with warnings.catch_warnings():  # printed below as one line each, and in the report
+        warnings.simplefilter("ignore")
+        res = register((fixed, grid), (moving, mgrid), mask=mask, options=args.preset,
+                       alpha=args.alpha, levels=args.levels, warps=args.warps,
+                       iterations=args.iterations, model=args.model,
+                       sliding=(False if args.no_sliding else None),
+                       mass_preserving=args.mass_preserving,
+                       inverse_consistency=args.inverse_consistency, fixed_landmarks=X,
+                       moving_landmarks=Y,
+                       progress=lambda s: print("  " + s, file=sys.stderr))
+    warped = res.warp(moving.astype(np.float32)) if args.warped else None
+    report = None
+    if args.json:
+        report = res.report()
+        report["inputs"] = {"fixed": str(args.fixed), "moving": str(args.moving),
+                            "mask": args.mask, "fixed_landmarks": args.fixed_landmarks,
+                            "moving_landmarks": args.moving_landmarks,
+                            "output": str(args.output), "confidence": args.confidence,
+                            "warped": args.warped}
+        to_json(report, what="registration report")  # refuses NaN now, before any file
+    for text in res.diagnostics.get("warnings", []):
+        print(f"voxlung register: warning: {text}", file=sys.stderr)
+    _write_outputs(args, res, grid, warped, report)
+    return 0
+
+
+def _check_outputs(args) -> None:
+    """Every output location writable and each its own file, before anything is read."""
+    from voxlung.io.outputs import check_output_file
 
     outputs = {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
                "--warped image": args.warped, "--json report": args.json}
@@ -109,6 +146,12 @@ def run_register(args) -> int:
                              "file")
         seen[key] = what
         check_output_file(path, what=what)
+
+
+def _read_inputs(args):
+    """``(fixed, grid, moving, moving_grid, mask, X, Y)``: the two scalar images on one
+    lattice, the mask (bool, or None) and the landmarks (``(N, 3)`` LPS mm, or None)."""
+    from voxlung.io import read_image, read_landmarks
 
     fixed, grid = read_image(args.fixed)
     moving, mgrid = read_image(args.moving)
@@ -133,28 +176,13 @@ def run_register(args) -> int:
         if X.shape != Y.shape:
             raise InputError(f"landmark files hold {len(X)} and {len(Y)} points; they must "
                              "correspond one to one")
-    with warnings.catch_warnings():  # printed below as one line each, and in the report
-        warnings.simplefilter("ignore")
-        res = register((fixed, grid), (moving, mgrid), mask=mask, preset=args.preset,
-                       alpha=args.alpha, levels=args.levels, warps=args.warps,
-                       iterations=args.iterations, model=args.model,
-                       sliding=(False if args.no_sliding else None),
-                       mass_preserving=args.mass_preserving,
-                       inverse_consistency=args.inverse_consistency, fixed_landmarks=X,
-                       moving_landmarks=Y,
-                       progress=lambda s: print("  " + s, file=sys.stderr))
-    warped = res.warp(moving.astype(np.float32)) if args.warped else None
-    report = None
-    if args.json:
-        report = res.report()
-        report["inputs"] = {"fixed": str(args.fixed), "moving": str(args.moving),
-                            "mask": args.mask, "fixed_landmarks": args.fixed_landmarks,
-                            "moving_landmarks": args.moving_landmarks,
-                            "output": str(args.output), "confidence": args.confidence,
-                            "warped": args.warped}
-        to_json(report, what="registration report")  # refuses NaN now, before any file
-    for text in res.diagnostics.get("warnings", []):
-        print(f"voxlung register: warning: {text}", file=sys.stderr)
+    return fixed, grid, moving, mgrid, mask, X, Y
+
+
+def _write_outputs(args, res, grid, warped, report) -> None:
+    """The displacement field, the optional images, the summary, the JSON report last."""
+    from voxlung.io import write_image
+    from voxlung.io.jsonio import write_json
 
     out = write_image(args.output, res.displacement.astype(np.float64), grid)
     print(f"wrote displacement field {out} (mm, LPS, fixed grid {grid.shape[::-1]} x,y,z)")
@@ -165,4 +193,3 @@ def run_register(args) -> int:
     print(_summary(res.diagnostics))
     if report is not None:
         write_json(args.json, report, what="registration report")
-    return 0
