@@ -53,8 +53,8 @@ from voxlung.grid import VoxelGrid  # noqa: E402
 from voxlung.io import jsonio  # noqa: E402
 from voxlung.io.atomic import staging_dir  # noqa: E402
 from voxlung.io.outputs import check_output_file  # noqa: E402
+from voxlung.registration import PRESETS, register  # noqa: E402
 from voxlung.registration import diagnostics as D  # noqa: E402
-from voxlung.registration import register  # noqa: E402
 
 THREADS = 2
 
@@ -312,25 +312,55 @@ def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
         else:
             cases.append(c)
             notes.append(f"POPI case: {c['note']}")
-    repeat = 3
-    methods = {f"voxlung-{p}": voxlung_method(p) for p in ("fast", "default", "accurate")}
-    peer_status = {}
+    methods = {f"voxlung-{p}": voxlung_method(p) for p in PRESETS}
+    peer_methods, peer_status = _peers(peers, notes)
+    methods.update(peer_methods)
+    rows = _timed_rows(cases, methods, quick=quick, repeat=3)
+    cols = ["case", "method", "epe_mean", "epe_p95", "epe_max", "tre_mean", "folding_pct",
+            "time_s", "time_vs_elastix", "peak_mb"]
+    print_table(rows, cols)
+    results = {"rows": rows, "notes": notes, "threads": THREADS, "peers": peer_status,
+               "cases": {c["name"]: {"shape_zyx": list(c["grid"].shape),
+                                     "spacing_xyz_mm": c["grid"].spacing.tolist(),
+                                     "note": c["note"]} for c in cases}}
+    if pareto:
+        sw = sweep(cases[0], quick=quick)
+        results["sweep"] = {"case": cases[0]["name"], "rows": sw}
+        print_table([r for r in sw if r["pareto"]],
+                    ["levels", "warps", "iterations", "alpha", "time_s", "epe_mean", "folding_pct"])
+        if png is not None:
+            pareto_png(sw, png, f"voxlung registration, {cases[0]['name']}")
+            results["sweep"]["png"] = png
+    doc = write_json(None, "registration", results)  # the document; written strictly below
+    if json_path is not None:
+        jsonio.write_json(json_path, doc, what="registration benchmark")
+    return doc
+
+
+def _peers(peers: bool, notes: list) -> tuple[dict, dict]:
+    """The peer methods that can run here, and each peer's status (a note when missing)."""
+    methods, status = {}, {}
     for name, (module, fn) in PEERS.items():
         if not peers:
-            peer_status[name] = {"module": module, "available": None, "ran": False,
-                                 "note": "peers not requested"}
+            status[name] = {"module": module, "available": None, "ran": False,
+                            "note": "peers not requested"}
             continue
         try:
             __import__(module)
         except ImportError:
-            peer_status[name] = {"module": module, "available": False, "ran": False,
-                                 "note": f"{module} not installed (pip install "
-                                         "'voxlung[bench]')"}
+            status[name] = {"module": module, "available": False, "ran": False,
+                            "note": f"{module} not installed (pip install 'voxlung[bench]')"}
             notes.append(f"{name} skipped: {module} not installed (pip install "
                          "'voxlung[bench]')")
             continue
-        peer_status[name] = {"module": module, "available": True, "ran": True}
+        status[name] = {"module": module, "available": True, "ran": True}
         methods[name] = fn
+    return methods, status
+
+
+def _timed_rows(cases: list, methods: dict, *, quick: bool, repeat: int) -> list:
+    """One row per case and method: errors, median time, peak memory; with elastix in the
+    run, each row's time and error against its on the same case."""
     rows = []
     for case in cases:
         for name, fn in methods.items():
@@ -358,25 +388,7 @@ def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
                 if r["case"] == case["name"] and "time_s" in r:
                     r["time_vs_elastix"] = r["time_s"] / ref["time_s"]
                     r["epe_vs_elastix"] = r["epe_mean"] / ref["epe_mean"]
-    cols = ["case", "method", "epe_mean", "epe_p95", "epe_max", "tre_mean", "folding_pct",
-            "time_s", "time_vs_elastix", "peak_mb"]
-    print_table(rows, cols)
-    results = {"rows": rows, "notes": notes, "threads": THREADS, "peers": peer_status,
-               "cases": {c["name"]: {"shape_zyx": list(c["grid"].shape),
-                                     "spacing_xyz_mm": c["grid"].spacing.tolist(),
-                                     "note": c["note"]} for c in cases}}
-    if pareto:
-        sw = sweep(cases[0], quick=quick)
-        results["sweep"] = {"case": cases[0]["name"], "rows": sw}
-        print_table([r for r in sw if r["pareto"]],
-                    ["levels", "warps", "iterations", "alpha", "time_s", "epe_mean", "folding_pct"])
-        if png is not None:
-            pareto_png(sw, png, f"voxlung registration, {cases[0]['name']}")
-            results["sweep"]["png"] = png
-    doc = write_json(None, "registration", results)  # the document; written strictly below
-    if json_path is not None:
-        jsonio.write_json(json_path, doc, what="registration benchmark")
-    return doc
+    return rows
 
 
 def memory_check(shape=(141, 512, 512), spacing=(0.977, 0.977, 2.0), preset="default",

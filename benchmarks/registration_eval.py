@@ -54,9 +54,10 @@ from _runner import peak_rss_mb, write_json  # noqa: E402
 
 from voxlung.io import jsonio  # noqa: E402
 from voxlung.io.outputs import check_output_file  # noqa: E402
+from voxlung.registration.options import PRESETS as _OPTIONS  # noqa: E402
 
 THREADS = BR.THREADS
-PRESETS = ("fast", "default", "accurate")
+PRESETS = tuple(_OPTIONS)  # the names of voxlung.registration.PRESETS
 PEERS = ("sitk-demons", "elastix")
 
 
