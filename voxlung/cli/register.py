@@ -131,8 +131,9 @@ def run_register(args) -> int:
 
 
 def _check_outputs(args) -> None:
-    """Every output location writable and each its own file, before anything is read."""
-    from voxlung.io.outputs import check_output_file
+    """Every output location writable, each its own file and none an input, before anything
+    is read."""
+    from voxlung.io.outputs import check_not_inputs, check_output_file
 
     outputs = {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
                "--warped image": args.warped, "--json report": args.json}
@@ -146,6 +147,9 @@ def _check_outputs(args) -> None:
                              "file")
         seen[key] = what
         check_output_file(path, what=what)
+    check_not_inputs(outputs, {"fixed image": args.fixed, "moving image": args.moving,
+                               "--mask": args.mask, "--fixed-landmarks": args.fixed_landmarks,
+                               "--moving-landmarks": args.moving_landmarks})
 
 
 def _read_inputs(args):

@@ -44,13 +44,17 @@ def run_segment(args: argparse.Namespace) -> int:
     from voxlung.grid import LabelMap
     from voxlung.io import read_image, write_labels
     from voxlung.io.images import label_sidecar_path
-    from voxlung.io.outputs import check_output_file
+    from voxlung.io.outputs import check_not_inputs, check_output_file
     from voxlung.segment import segment_lungs
 
     regions_path = _regions_path(args.out)
+    outputs = {}
     for what, p in (("--out label image", args.out), ("regions image", regions_path)):
         check_output_file(p, what=what)
         check_output_file(label_sidecar_path(p), what=f"names sidecar of {p.name}")
+        outputs[what] = p
+        outputs[f"names sidecar of {p.name}"] = label_sidecar_path(p)
+    check_not_inputs(outputs, {"CT": args.ct})
     ct, grid = read_image(args.ct)
     if ct.ndim != 3:
         raise InputError(f"{args.ct}: a CT must be a scalar image, got a vector image")
