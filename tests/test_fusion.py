@@ -290,6 +290,22 @@ def test_lcurve_and_spatial_tau_rules(case12):
         fuse(c.u_model, c.u_dir, grid=c.grid, alpha="auto", beta=2.0, tau=tau, alpha_rule="gcv")
 
 
+def test_curve_rtol_is_the_alpha_curves_tolerance(case12):
+    """Spatial τ, ``alpha="auto"``: the curve's CG solves run to ``curve_rtol`` (default 1e-5,
+    whatever the final ``rtol``); the final solve to ``rtol``. A looser curve moves the chosen
+    α a little, the default and an explicit 1e-5 agree to the bit."""
+    c = case12
+    tau = _ball_tau(c.grid.shape)
+    kw = dict(grid=c.grid, alpha="auto", beta=2.0, tau=tau, alphas=np.logspace(-1, 2, 7))
+    a = fuse(c.u_model, c.u_dir, rtol=1e-6, **kw)
+    b = fuse(c.u_model, c.u_dir, rtol=1e-6, curve_rtol=1e-5, **kw)
+    loose = fuse(c.u_model, c.u_dir, rtol=1e-6, curve_rtol=1e-1, **kw)
+    assert a.alpha == b.alpha and np.array_equal(a.f, b.f)
+    assert a.curve["seminorm"] == b.curve["seminorm"]
+    assert loose.curve["seminorm"] != a.curve["seminorm"]
+    assert loose.residual_history[-1] <= 1e-6
+
+
 # ---------------------------------------------------------------- bad input
 def _bad(case12, **kw):
     c = case12
@@ -316,6 +332,10 @@ def _bad(case12, **kw):
     ({"method": "spectral", "tau": np.linspace(0.1, 1, 12**3).reshape(12, 12, 12)}, "constant"),
     ({"dir_grid": VoxelGrid((12, 12, 12), spacing=1.0)}, "another grid"),
     ({"mask": np.zeros((12, 12, 12), bool)}, "mask is empty"),
+    ({"curve_rtol": 0.0}, "curve_rtol"),
+    ({"curve_rtol": 1.0}, "curve_rtol"),
+    ({"curve_rtol": float("nan")}, "curve_rtol"),
+    ({"curve_rtol": "loose"}, "curve_rtol"),
 ])
 def test_bad_input_named(case12, kw, match):
     """Each bad input raises InputError naming the problem."""
