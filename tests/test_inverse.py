@@ -74,9 +74,9 @@ def test_taylor_misfit(objective, rng):
 def test_taylor_regularisers(reg, small_case, rng):
     """Both regularisers' gradients pass the Taylor test (slope 2 of the first-order
     remainder) on the case's mask."""
-    from voxlung.inverse import _neighbour_pairs
+    from voxlung.inverse import neighbour_pairs
 
-    pairs = _neighbour_pairs(small_case.mask, small_case.problem.grid.spacing)
+    pairs = neighbour_pairs(small_case.mask, small_case.problem.grid.spacing)
     theta = rng.standard_normal(int(small_case.mask.sum()))
     d = rng.standard_normal(theta.size)
     R0, g = reg(theta, pairs)

@@ -1,0 +1,450 @@
+"""The driver of the inverse: :func:`estimate_modulus`, stage by stage (see :mod:`voxlung.inverse`).
+
+:func:`estimate_modulus` sets the thread policy and calls :func:`_estimate`, which reads as
+its steps: every check (:mod:`~voxlung.inverse.checks`), the objective
+(:mod:`~voxlung.inverse.objective`), the regulariser and its weight
+(:func:`_fit_setup`, :mod:`~voxlung.inverse.regularise`), one L-BFGS-B run per stage of the
+coarse → fine plan (:func:`_run_stage`, :mod:`~voxlung.inverse.stages`) and the summary
+(:func:`_summary` → :class:`ModulusEstimate`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize
+
+from voxlung import threads as thread_policy
+from voxlung.errors import NonlinearConvergenceError
+from voxlung.inverse.checks import (
+    check_inputs,
+    check_iterations,
+    check_load,
+    check_model_options,
+    check_regularisation,
+)
+from voxlung.inverse.data import noise_level
+from voxlung.inverse.objective import ModulusObjective, make_objective
+from voxlung.inverse.regularise import REGULARISERS, auto_reg_weight, neighbour_pairs
+from voxlung.inverse.stages import STAGES, block_groups, region_groups, stage_plan
+from voxlung.mechanics.problem import MechanicsProblem
+
+__all__ = ["ModulusEstimate", "estimate_modulus", "MAX_FAILED_FORWARD"]
+
+#: the (normalised) objective reported for a line-search trial whose nonlinear forward model
+#: has no equilibrium: 100× the misfit of no motion at all, so the trial is rejected
+_FAILED_OBJECTIVE = 100.0
+#: such trials tolerated per estimate before the error is raised
+MAX_FAILED_FORWARD = 25
+
+
+# =============================================================================== results
+@dataclass(frozen=True, eq=False)
+class ModulusEstimate:
+    """The estimated Young's modulus and how it was found.
+
+    Attributes
+    ----------
+    E : ndarray ``grid.shape``, Pa
+        The estimate inside the mask; outside it, the problem's E.
+    loads : dict
+        The loads the estimate assumes (:meth:`MechanicsProblem.load_summary` plus ν and a
+        note): E is fixed only up to their scale.
+    regularisation : dict
+        ``{"kind", "weight", "rule", ...}``: the regulariser, its weight β (mm², the misfit's
+        unit) and how β was chosen.
+    parameterisation : list of dict
+        The coarse → fine stages run, e.g. ``[{"kind": "regions", "n": 2}, {"kind": "blocks",
+        "k": 4, "n": 61}, {"kind": "voxels", "n": 2270}]``, each with its iterations, result
+        and time.
+    history : list of dict
+        One record per L-BFGS iteration: ``stage``, ``iteration``, ``objective`` (mm²),
+        ``misfit_rms_mm``, ``regulariser``, ``grad_norm``, ``n_solves``, ``time_s``.
+    misfit_rms_mm : float
+        Weighted RMS of ``|u(E*) − d|`` over the weighted voxels, mm.
+    n_forward, n_adjoint : int
+        Linear solves made.
+    time_s : float
+        Wall-clock seconds of :func:`estimate_modulus`.
+    mask : ndarray bool
+        The voxels whose E was estimated.
+    noise_mm : float
+        The data noise level estimated from the target
+        (:func:`~voxlung.inverse.data.noise_level`), mm.
+    converged : bool
+        Every stage ended by L-BFGS-B's tolerance (not by ``maxiter``).
+    solver : dict
+        The linear solves: method, rtol, CG iterations in all, preconditioner refreshes, and
+        (linear kinematics) ``solve_costs``: the first solve (it builds the preconditioner)
+        and the medians of the later forward and adjoint solves — the inverse's inner loop
+        (:meth:`ModulusObjective.solve_costs`).
+    """
+
+    E: np.ndarray
+    loads: dict
+    regularisation: dict
+    parameterisation: list
+    history: list
+    misfit_rms_mm: float
+    n_forward: int
+    n_adjoint: int
+    time_s: float
+    mask: np.ndarray | None = field(default=None, repr=False)
+    noise_mm: float | None = None
+    converged: bool | None = None
+    solver: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary (no arrays; E summarised by its quantiles inside the mask)."""
+        Em = self.E[self.mask] if self.mask is not None else self.E.ravel()
+        q = np.quantile(Em, [0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0])
+        return {"E_pa_quantiles": dict(zip(("min", "p05", "p25", "median", "p75", "p95",
+                                             "max"), (float(v) for v in q), strict=True)),
+                "E_pa_geometric_mean": float(np.exp(np.mean(np.log(Em)))),
+                "loads": _jsonable(self.loads), "regularisation": _jsonable(self.regularisation),
+                "parameterisation": _jsonable(self.parameterisation),
+                "history": _jsonable(self.history), "misfit_rms_mm": float(self.misfit_rms_mm),
+                "noise_mm": None if self.noise_mm is None else float(self.noise_mm),
+                "n_forward": int(self.n_forward), "n_adjoint": int(self.n_adjoint),
+                "time_s": float(self.time_s), "converged": self.converged,
+                "solver": _jsonable(self.solver)}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+# =============================================================================== driver
+def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, regions=None,
+                     stages: Sequence[str] = STAGES, block: int | Sequence[int] = 4,
+                     init=None, bounds_pa=(1.0, 1e6), regularisation: str = "h1",
+                     reg_weight: float | str = "auto", maxiter: int = 30, rtol: float = 1e-8,
+                     method: str = "gmg", tv_eps: float = 0.02,
+                     progress: bool | Callable = False,
+                     blas_threads: int | None = 1, threads: int | None = None,
+                     ftol: float = 1e-10, kinematics: str = "linear",
+                     pressure: str = "follower") -> ModulusEstimate:
+    """Estimate the Young's modulus that makes the model reproduce a displacement field.
+
+    Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
+    L-BFGS-B with adjoint gradients, on coarse → fine parameter grids (see the module notes).
+
+    Parameters
+    ----------
+    problem : MechanicsProblem
+        Mask, anchors, ν, loads and support (its E is the default start and the value kept
+        outside the mask). Must apply a load (pleural pressure, gravity, body or nodal force).
+    u_target : ndarray ``grid.shape + (3,)``
+        Target displacement at the voxel centres, mm, LPS components, ``X → X + u(X)``.
+    weight : ndarray ``grid.shape``, bool or float, optional
+        Weight ``w`` of each voxel's misfit (e.g. a registration confidence); default 1 on the
+        mask. Ignored outside the mask.
+    regions : int ndarray ``grid.shape``, optional
+        Labels of the ``"regions"`` stage (one parameter per label present in the mask; lobes,
+        lungs); default the mask's connected components. Blocks never straddle two labels.
+    stages : sequence of {"regions", "blocks", "voxels"}
+        The parameter grids, run in order, each started from the previous estimate.
+    block : int or sequence of int
+        Block edge ``k`` (voxels) of the ``"blocks"`` stage; a sequence runs one blocks stage
+        per entry (e.g. ``(8, 4)``).
+    init : float or ndarray, optional
+        Starting modulus, Pa (default the problem's E); clipped into ``bounds_pa``.
+    bounds_pa : (float, float)
+        Bounds of E, Pa, ``0 < low < high``.
+    regularisation : {"h1", "tv"}
+        ``R`` on log E over face-neighbour voxel pairs: ``½ Σ (θ_i − θ_j)²`` (smooth E) or
+        ``Σ √((θ_i − θ_j)² + ε²) − ε`` (piecewise-constant E, sharp jumps). Applied in the
+        blocks and voxels stages; the regions stage (a few parameters) is unregularised.
+    reg_weight : float or "auto"
+        β (mm², the misfit's unit); ``"auto"``:
+        :func:`~voxlung.inverse.regularise.auto_reg_weight` (reported with its rule in
+        :attr:`ModulusEstimate.regularisation`).
+    maxiter : int
+        L-BFGS-B iterations per stage.
+    rtol : float
+        Relative residual of every forward and adjoint solve.
+    method : str
+        Preconditioner of the solves (``"gmg"`` default).
+    tv_eps : float
+        ε of the TV regulariser (log E).
+    ftol : float
+        L-BFGS-B's relative objective-decrease tolerance per stage (``(f_k − f_{k+1}) /
+        max(|f_k|, |f_{k+1}|, 1) ≤ ftol`` stops a stage). The default runs each stage to
+        ``maxiter`` in practice; 1e-6 ends a stage that has stalled (the demo: the regions
+        stage stops after ~9 of its 20 iterations, its misfit unchanged to 4 digits).
+    progress : bool or callable
+        A tqdm bar per stage (iterations, misfit), or ``progress(record)`` called with each
+        history record.
+    blas_threads : int or None
+        OpenBLAS threads while the estimate runs (restored after; None: leave them). One is
+        fastest for CG on these systems on a loaded machine
+        (see :func:`voxlung.threads.blas_threads`).
+    threads : int or None
+        numba threads of the kernels while the estimate runs (restored after; None: numba's
+        setting). On a machine whose cores are busy with other work, 1 can be much faster
+        than 2 (a parallel product waits for its descheduled partner thread).
+    kinematics : {"linear", "nonlinear"}
+        The forward model: small-strain elasticity (one CG solve per evaluation) or
+        large-deformation St Venant–Kirchhoff
+        (:class:`~voxlung.inverse.objective.NonlinearModulusObjective`: a Newton solve
+        warm-started from the last equilibrium, the adjoint on its tangent). For a
+        scene whose ``nonlinear_geometry`` effect is on; each evaluation costs a few linear
+        solves more (measured on the 5-mm test lungs: see ``tests/test_inverse_nonlinear.py``).
+    pressure : {"follower", "dead"}
+        ``kinematics="nonlinear"`` only: the pleural pressure on the deformed pleura
+        (default, as the scene's nonlinear cycle) or on the reference faces.
+
+    Returns
+    -------
+    ModulusEstimate
+
+    Raises
+    ------
+    InputError
+        ``u_target`` of the wrong shape or not finite in the mask, ``weight`` zero everywhere or
+        negative, ``init`` ≤ 0 or not finite, invalid ``bounds_pa``, ``stages``, ``block``,
+        ``regularisation``, ``reg_weight``, ``maxiter`` — all before any solve.
+    NoLoadError
+        The problem applies no load.
+    NonlinearConvergenceError
+        ``kinematics="nonlinear"``: a forward solve could not carry the load (a modulus so
+        low that St Venant–Kirchhoff meets its limit point); the message says what to change.
+    """
+    with thread_policy.blas_threads(blas_threads), thread_policy.numba_threads(threads):
+        return _estimate(problem, u_target, weight=weight, regions=regions, stages=stages,
+                         block=block, init=init, bounds_pa=bounds_pa,
+                         regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
+                         rtol=rtol, method=method, tv_eps=tv_eps, progress=progress,
+                         ftol=ftol, kinematics=kinematics, pressure=pressure)
+
+
+def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
+              regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress, ftol,
+              kinematics, pressure) -> ModulusEstimate:
+    t_start = time.perf_counter()
+    check_model_options(ftol=ftol, kinematics=kinematics, pressure=pressure)
+    u, w, E0, (lo, hi), labels = check_inputs(problem, u_target, weight, init, bounds_pa,
+                                              regions)
+    plan = stage_plan(stages, block)
+    beta = check_regularisation(regularisation, reg_weight)
+    check_iterations(maxiter, rtol)
+
+    obj = make_objective(problem, u, w, kinematics=kinematics, pressure=pressure, method=method,
+                         rtol=rtol)
+    check_load(obj)
+    fit = _fit_setup(obj, u, labels, regularisation=regularisation, reg_weight=reg_weight,
+                     beta=beta, tv_eps=tv_eps, plan=plan, bounds=(lo, hi))
+    run = _Run(t_start=t_start, progress=progress, maxiter=int(maxiter), ftol=float(ftol))
+    theta = np.clip(obj.theta_of(np.where(problem.mask, E0, 1.0)), np.log(lo), np.log(hi))
+    params: list[dict] = []
+    converged = True
+    for stage, k in plan:
+        theta, record = _run_stage(fit, run, stage, k, theta)
+        params.append(record)
+        converged = converged and record["success"]
+    return _summary(fit, run, theta, params, converged, kinematics=kinematics,
+                    pressure=pressure, method=method, rtol=rtol)
+
+
+# =============================================================================== pieces
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    """What every stage shares: the objective, the regulariser and the scales."""
+
+    obj: ModulusObjective
+    labels_c: np.ndarray        # region labels inside the objective's crop
+    pairs: tuple                # face-neighbour pairs of the mask voxels
+    regularisation: str
+    tv_eps: float
+    beta: float                 # regulariser weight (mm²)
+    reg_info: dict
+    noise_mm: float
+    J_scale: float              # the misfit of no motion (mm²): L-BFGS-B sees J / J_scale
+    log_bounds: tuple
+
+    def regulariser(self, theta) -> tuple[float, np.ndarray]:
+        reg_fn = REGULARISERS[self.regularisation]
+        if self.regularisation == "tv":
+            return reg_fn(theta, self.pairs, self.tv_eps)
+        return reg_fn(theta, self.pairs)
+
+
+@dataclass(eq=False)
+class _Run:
+    """The options and the records of one estimate, across its stages."""
+
+    t_start: float
+    progress: bool | Callable
+    maxiter: int
+    ftol: float
+    history: list = field(default_factory=list)
+    failed: list = field(default_factory=list)  # nonlinear forward solves with no equilibrium
+
+
+def _fit_setup(obj: ModulusObjective, u, labels, *, regularisation, reg_weight, beta, tv_eps,
+               plan, bounds) -> _Fit:
+    """The regulariser on the objective's mask, its weight β (given or ``"auto"``) and how it
+    was chosen, and the objective's scale."""
+    problem = obj.problem
+    pairs = neighbour_pairs(obj.mask_c, problem.grid.spacing)
+    noise = noise_level(u, problem.mask)
+    data_rms = float(np.sqrt(np.sum(obj.w[:, None] * obj.d ** 2) / obj.w_sum))
+    if isinstance(reg_weight, str):
+        beta, rule = auto_reg_weight(noise, data_rms)
+    else:
+        rule = "given"
+    reg_info = {"kind": regularisation, "weight": beta, "rule": rule,
+                "on": "log E over face-neighbour voxel pairs, weight (h_min/h_axis)^2",
+                "stages": [s for s, _ in plan if s != "regions"]}
+    if regularisation == "tv":
+        reg_info["eps"] = tv_eps
+    J_scale = max(0.5 * float(np.sum(obj.w[:, None] * obj.d ** 2)), 1e-300)
+    lo, hi = bounds
+    return _Fit(obj=obj, labels_c=labels[obj.crop], pairs=pairs, regularisation=regularisation,
+                tv_eps=tv_eps, beta=beta, reg_info=reg_info, noise_mm=noise, J_scale=J_scale,
+                log_bounds=(np.log(lo), np.log(hi)))
+
+
+def _groups(fit: _Fit, stage: str, k: int | None) -> np.ndarray:
+    """The parameter of each mask voxel in ``stage``."""
+    if stage == "regions":
+        return region_groups(fit.labels_c, fit.obj.mask_c)
+    if stage == "blocks":
+        return block_groups(fit.labels_c, fit.obj.mask_c, k)
+    return np.arange(fit.obj.n, dtype=np.int64)
+
+
+def _run_stage(fit: _Fit, run: _Run, stage: str, k: int | None, theta) -> tuple[np.ndarray,
+                                                                                 dict]:
+    """One L-BFGS-B run on the parameters of ``stage`` from ``theta`` (log E per mask voxel),
+    started from the log-mean of each group. Returns the new ``theta`` and the stage record."""
+    obj = fit.obj
+    groups = _groups(fit, stage, k)
+    ng = int(groups.max()) + 1
+    counts = np.bincount(groups, minlength=ng).astype(np.float64)
+    phi0 = np.bincount(groups, weights=theta, minlength=ng) / counts  # log-mean per group
+    b_s = 0.0 if stage == "regions" else fit.beta
+    cache: dict = {}
+    t_stage = time.perf_counter()
+    n0 = obj.n_forward + obj.n_adjoint
+    fun = _stage_objective(fit, run, groups, ng, b_s, cache)
+    bar = _progress_bar(run, stage, k, ng)
+    record = _recorder(fit, run, stage, k, cache, bar)
+    try:
+        res = optimize.minimize(fun, phi0, jac=True, method="L-BFGS-B",
+                                bounds=[fit.log_bounds] * ng, callback=record,
+                                options={"maxiter": run.maxiter, "ftol": run.ftol,
+                                         "gtol": 1e-9, "maxcor": 20})
+    finally:
+        if bar is not None:
+            bar.close()
+    last = cache.get("last")
+    return res.x[groups], {
+        "kind": stage, **({"k": k} if k else {}), "n": ng, "iterations": int(res.nit),
+        "evaluations": int(res.nfev), "solves": obj.n_forward + obj.n_adjoint - n0,
+        "misfit_rms_mm": None if last is None else last[4], "regularised": b_s > 0,
+        "message": str(res.message), "success": bool(res.success),
+        "time_s": time.perf_counter() - t_stage}
+
+
+def _stage_objective(fit: _Fit, run: _Run, groups, ng: int, b_s: float, cache: dict):
+    """``φ ↦ (J(Pφ) + β_s R(Pφ), Pᵀ∇)`` scaled by ``1 / J_scale``; the last evaluation is kept
+    in ``cache["last"]`` for the records."""
+    obj = fit.obj
+
+    def fun(phi):
+        th = phi[groups]
+        try:
+            J, g, rms = obj.misfit(th)
+        except NonlinearConvergenceError:
+            # a trial step of the line search so far out that the large-deformation model
+            # has no equilibrium (SVK's limit point): report a misfit far above any
+            # reachable one, so that the line search backtracks toward the last iterate.
+            # A stage's start has no iterate to go back to: that failure is the answer
+            if "last" not in cache:
+                raise
+            run.failed.append(float(np.exp(th.min())))
+            if len(run.failed) > MAX_FAILED_FORWARD:
+                raise
+            return _FAILED_OBJECTIVE, np.zeros_like(phi)
+        R, gR = fit.regulariser(th)
+        total = J + b_s * R
+        gt = g + b_s * gR
+        gphi = np.bincount(groups, weights=gt, minlength=ng)
+        cache["last"] = (phi.copy(), total, J, R, rms, float(np.linalg.norm(gphi)))
+        return total / fit.J_scale, gphi / fit.J_scale
+
+    return fun
+
+
+def _progress_bar(run: _Run, stage: str, k: int | None, ng: int):
+    """A tqdm bar for the stage when ``progress is True``, else None."""
+    if run.progress is not True:
+        return None
+    from tqdm.auto import tqdm
+
+    desc = f"inverse E: {stage}" + (f" k={k}" if k else "") + f" ({ng} parameters)"
+    return tqdm(total=run.maxiter, desc=desc, unit="it")
+
+
+def _recorder(fit: _Fit, run: _Run, stage: str, k: int | None, cache: dict, bar):
+    """L-BFGS-B's callback: one history record per iteration, shown on the bar or passed to
+    a ``progress`` callable."""
+    obj = fit.obj
+
+    def record(phi):
+        _, total, J, R, rms, gn = cache["last"]
+        cache["it"] = cache.get("it", 0) + 1
+        rec = {"stage": stage if k is None else f"{stage}:{k}",
+               "iteration": cache["it"], "objective": total, "misfit": J,
+               "misfit_rms_mm": rms, "regulariser": R, "grad_norm": gn,
+               "n_solves": obj.n_forward + obj.n_adjoint,
+               "time_s": time.perf_counter() - run.t_start}
+        run.history.append(rec)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"misfit {rms:.3f} mm", refresh=False)
+        elif callable(run.progress):
+            run.progress(rec)
+
+    return record
+
+
+def _summary(fit: _Fit, run: _Run, theta, params: list, converged: bool, *, kinematics: str,
+             pressure: str, method: str, rtol: float) -> ModulusEstimate:
+    """The estimate at ``theta``: the fit's RMS, the loads it assumes, the solves it made."""
+    obj = fit.obj
+    problem = obj.problem
+    u_fit = (obj.forward(theta, from_rest=True) if kinematics == "nonlinear"
+             else obj.forward(theta))[0]
+    rms = float(np.sqrt(np.sum(obj.w[:, None] * (u_fit - obj.d) ** 2) / obj.w_sum))
+    loads = dict(problem.load_summary())
+    loads.update(nu=problem.nu, pleural_pressure_pa=loads.get("pleural_pressure_Pa"),
+                 kinematics=kinematics,
+                 scale_note="E* is fixed only relative to these loads: scaling every load by "
+                            "c scales E* by c (the displacements are unchanged)")
+    if kinematics == "nonlinear":
+        loads["pressure"] = pressure
+    solver = {"method": method, "rtol": float(rtol), "cg_iterations": obj.cg_iterations,
+              "preconditioner_refreshes": obj.n_refresh, "kinematics": kinematics}
+    if kinematics == "linear":
+        solver["solve_costs"] = obj.solve_costs()
+    if kinematics == "nonlinear":
+        solver.update(newton_iterations=obj.newton_iterations,
+                      forward_load_stepped=obj.load_stepped,
+                      forward_without_equilibrium=len(run.failed))
+    return ModulusEstimate(obj.E_full(theta), loads, fit.reg_info, params, run.history, rms,
+                           obj.n_forward, obj.n_adjoint, time.perf_counter() - run.t_start,
+                           mask=problem.mask.copy(), noise_mm=fit.noise_mm,
+                           converged=converged, solver=solver)
