@@ -265,6 +265,20 @@ def test_writers_round_trip(case, tmp_path):
     assert int(allrow["b_better"]) == len(X)
 
 
+def test_reader_refuses_other_files(tmp_path):
+    """read_validation names a missing file, a file that is not HDF5 and an HDF5 file of
+    another format (the same checks as the results reader's, voxlung.io.hdf5.open_h5)."""
+    with pytest.raises(InputError, match="no such validation file"):
+        read_validation(tmp_path / "missing.h5")
+    (tmp_path / "x.h5").write_text("not hdf5", encoding="utf-8")
+    with pytest.raises(InputError, match="not an HDF5 file"):
+        read_validation(tmp_path / "x.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as h:
+        h.attrs["format"] = "voxlung-results"
+    with pytest.raises(InputError, match="not a voxlung validation file"):
+        read_validation(tmp_path / "other.h5")
+
+
 def test_writer_nothing_partial(case, tmp_path):
     """An existing file without overwrite, or non-finite notes, stop before anything is
     written."""

@@ -32,7 +32,8 @@ from voxlung.grid import VoxelGrid
 from voxlung.io.atomic import staging_dir
 from voxlung.io.jsonio import to_json
 
-__all__ = ["save_results", "load_results", "Results", "UNSPECIFIED_UNITS"]
+__all__ = ["save_results", "load_results", "Results", "UNSPECIFIED_UNITS", "open_h5",
+           "h5_text"]
 
 FORMAT = "voxlung-results"
 FORMAT_VERSION = 1
@@ -196,13 +197,7 @@ def load_results(path: str | Path) -> Results:
         Missing file, not HDF5, or not a voxlung results file.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such results file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise InputError(f"{path}: not an HDF5 file ({exc})") from exc
-    with f:
+    with open_h5(path, what="results") as f:
         if f.attrs.get("format") != FORMAT or "grid" not in f or "fields" not in f:
             raise InputError(f"{path}: not a voxlung results file (no format={FORMAT!r} "
                              "attribute or no /grid, /fields)")
@@ -228,10 +223,38 @@ def load_results(path: str | Path) -> Results:
                     node = node.setdefault(p, {})
                 node[parts[-1]] = obj[()]
                 u = obj.attrs.get("units", UNSPECIFIED_UNITS)
-                units[name] = u.decode() if isinstance(u, bytes) else str(u)
+                units[name] = h5_text(u)
 
         f["fields"].visititems(visit)
     return Results(fields, grid, attrs, units)
+
+
+def open_h5(path: str | Path, *, what: str) -> h5py.File:
+    """Open an HDF5 file for reading (use it as a context manager).
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        The kind of file, for the messages (``"results"``: "no such results file").
+
+    Raises
+    ------
+    InputError
+        ``path`` is not a file, or not an HDF5 file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such {what} file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"{path}: not an HDF5 file ({exc})") from exc
+
+
+def h5_text(value) -> str:
+    """A string attribute or element as h5py returns it (``bytes`` or ``str``) as ``str``."""
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
 
 
 def _plain(value):
