@@ -106,7 +106,7 @@ def _lung_geometry(grid: VoxelGrid, extent_xyz, hilum_radius_mm: float):
     return lungs, hilum, side, X, a
 
 
-def _truth_E(kind: str, X, side, a, ext, rng) -> tuple[np.ndarray, np.ndarray]:
+def _truth_E(kind: str, X, side, a, ext) -> tuple[np.ndarray, np.ndarray]:
     """E (Pa) at points X and region labels: the analytic truth of a case."""
     z = X[..., 2]
     if kind == "two-regions":
@@ -143,7 +143,7 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
 
     Parameters
     ----------
-    kind : {"two-regions", "gradient-nodule"}
+    kind : {"two-regions", "gradient-nodule", "phantom"}
         ``"two-regions"``: 1 kPa upper and 3 kPa lower region in each lung (4 region labels).
         ``"gradient-nodule"``: log-linear 4 kPa (base) → 0.5 kPa (apex) with a 5× stiffer ball
         in the lower left lung (2 region labels: the lungs).
@@ -169,43 +169,110 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
         2.5 mm, E ~10 Pa at the apex to ~4 kPa at the base, a 20× stiffer tumour) with its
         mechanical truth (:func:`~voxlung.phantom.mechanical.mechanical_motion` on a ``refine``×
         finer lattice, 15 mm peak; pass ``truth`` and ``phantom`` to re-use them); the inverse's
-        lattice is the
-        phantom grid downsampled by ``coarsen`` (5 mm by default), its data the block averages
-        of the truth. ``shape``, ``spacing_mm``, ``peak_mm``, the pressure and the support are
-        the mechanical truth's then (support 0.5 Pa/mm, ν 0.3).
+        lattice is the phantom grid downsampled by ``coarsen`` (5 mm by default), its data the
+        block averages of the truth. ``shape``, ``spacing_mm``, ``peak_mm``, the pressure and
+        the support are the mechanical truth's then (support 0.5 Pa/mm, ν 0.3).
     kinematics : {"linear", "nonlinear"}
         The fine lattice's forward model. ``"nonlinear"``: total-Lagrangian St Venant–Kirchhoff
         with the pleural pressure a follower load (the scene engine's large-deformation
         model); the pressure is still scaled by a linear solve, so the nonlinear peak differs
         from ``peak_mm`` by the nonlinear effect (reported in ``info``). Not for ``"phantom"``.
     """
-    from voxlung.phantom.mechanical import refined_grid
+    r = _checked(kind, refine=refine, noise_mm=noise_mm, kinematics=kinematics,
+                 peak_mm=peak_mm)
+    if kind == "phantom":
+        return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
+                             init_pa=init_pa, phantom_seed=phantom_seed, truth=truth,
+                             phantom=phantom)
+    return _lung_pair_case(kind, shape=shape, spacing_mm=spacing_mm, refine=r,
+                           noise_mm=noise_mm, seed=seed, peak_mm=peak_mm,
+                           pleural_pressure_pa=pleural_pressure_pa,
+                           support_stiffness=support_stiffness, nu=nu, init_pa=init_pa,
+                           rtol=rtol, kinematics=kinematics)
 
+
+def _checked(kind: str, *, refine, noise_mm, kinematics: str, peak_mm) -> int:
+    """The options every case checks before any solve; returns ``refine`` as an int."""
     if kind not in INVERSE_CASES:
         raise InputError(f"kind must be one of {INVERSE_CASES}, got {kind!r}")
     if isinstance(refine, bool) or int(refine) != refine or int(refine) < 1:
         raise InputError(f"refine must be an integer >= 1, got {refine!r}")
     if not (np.isfinite(noise_mm) and noise_mm >= 0):
         raise InputError(f"noise_mm must be >= 0 mm, got {noise_mm!r}")
-    r = int(refine)
     if kinematics not in KINEMATICS:
         raise InputError(f"kinematics must be one of {KINEMATICS}, got {kinematics!r}")
-    if kind == "phantom":
-        if kinematics != "linear":
-            raise InputError("the phantom case's mechanical truth is linear: use "
-                             "kinematics='linear' with kind='phantom'")
-        return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
-                             init_pa=init_pa, phantom_seed=phantom_seed, truth=truth,
-                             phantom=phantom)
+    if kind == "phantom" and kinematics != "linear":
+        raise InputError("the phantom case's mechanical truth is linear: use "
+                         "kinematics='linear' with kind='phantom'")
+    if kind != "phantom" and peak_mm is not None and not (np.isfinite(peak_mm) and peak_mm > 0):
+        raise InputError(f"peak_mm must be > 0 mm or None, got {peak_mm!r}")
+    return int(refine)
+
+
+def _lung_pair_case(kind, *, shape, spacing_mm, refine, noise_mm, seed, peak_mm,
+                    pleural_pressure_pa, support_stiffness, nu, init_pa, rtol,
+                    kinematics) -> InverseCase:
+    """The two-ellipsoid cases: the data from the fine lattice, the problem on the coarse."""
+    r = refine
     shape = tuple(int(n) for n in shape)
     h = float(spacing_mm)
     grid = VoxelGrid(shape, (h, h, h), origin=-(np.array(shape[::-1]) - 1) * h / 2)
     ext = np.array(shape[::-1], dtype=np.float64) * h
     hilum_r = 1.6 * h
     rng = np.random.default_rng(seed)
+    fine = _fine_solve(kind, grid, r, ext, hilum_r, nu=nu,
+                       pleural_pressure_pa=pleural_pressure_pa,
+                       support_stiffness=support_stiffness, rtol=rtol)
+    lungs, hilum, side, X, _ = _lung_geometry(grid, ext, hilum_r)
+    frac = block_mean(fine.lungs.astype(np.float64), r)
+    U = block_mean(fine.solution.displacement * fine.lungs[..., None], r)
+    p = float(pleural_pressure_pa)
+    if peak_mm is not None:  # linearity makes the scaled pressure's solution exact
+        scale = float(peak_mm) / float(np.linalg.norm(fine.solution.displacement,
+                                                      axis=-1).max())
+        U, p = U * scale, p * scale
+    sol, nl_info = fine.solution, {}
+    if kinematics == "nonlinear":
+        U, sol, nl_info = _nonlinear_data(fine, p, r, lungs, frac, U)
+    U = np.where((lungs & (frac > 0))[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
+    U_clean = U
+    if noise_mm > 0:
+        U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
+    E_true, regions = _coarse_truth(kind, fine, r, frac, lungs, X, side, ext)
+    weight = np.where(lungs, frac, 0.0)
+    problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0), nu=nu,
+                               anchors=hilum, pleural_pressure=p,
+                               support_stiffness=support_stiffness)
+    info = {"pleural_pressure_pa": p, "fine_shape": fine.grid.shape,
+            "fine_solve_s": fine.seconds, "fine_iterations": sol.info.iterations,
+            "coarse_voxels": int(lungs.sum()),
+            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
+            "kinematics": kinematics, **nl_info}
+    return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
+                       float(noise_mm), r, info, U_clean)
+
+
+@dataclass(frozen=True, eq=False)
+class _Fine:
+    """The data's lattice: geometry, the true E, the problem and its linear solve."""
+
+    grid: VoxelGrid
+    lungs: np.ndarray
+    E: np.ndarray
+    a: np.ndarray          # the ellipsoids' semi-axes (mm)
+    problem: MechanicsProblem
+    solution: object
+    seconds: float
+
+
+def _fine_solve(kind, grid: VoxelGrid, r: int, ext, hilum_r: float, *, nu, pleural_pressure_pa,
+                support_stiffness, rtol) -> _Fine:
+    """The case on the ``r``-times finer lattice, solved (linear, the given pressure)."""
+    from voxlung.phantom.mechanical import refined_grid
+
     fine = refined_grid(grid, r)
     lungs_f, hilum_f, side_f, X_f, a = _lung_geometry(fine, ext, hilum_r)
-    E_f, _ = _truth_E(kind, X_f, side_f, a, ext, rng)
+    E_f, _ = _truth_E(kind, X_f, side_f, a, ext)
     E_f = np.where(lungs_f, E_f, 1.0)
     fine_problem = MechanicsProblem(fine, lungs_f, E_f, nu=nu, anchors=hilum_f,
                                     pleural_pressure=pleural_pressure_pa,
@@ -213,50 +280,35 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
     t0 = time.perf_counter()
     with blas_threads(1):
         sol = fine_problem.solve(rtol=rtol)
-    t_fine = time.perf_counter() - t0
-    lungs, hilum, side, X, _ = _lung_geometry(grid, ext, hilum_r)
-    frac = block_mean(lungs_f.astype(np.float64), r)
-    U = block_mean(sol.displacement * lungs_f[..., None], r)
-    p = float(pleural_pressure_pa)
-    if peak_mm is not None:
-        if not (np.isfinite(peak_mm) and peak_mm > 0):
-            raise InputError(f"peak_mm must be > 0 mm or None, got {peak_mm!r}")
-        scale = float(peak_mm) / float(np.linalg.norm(sol.displacement, axis=-1).max())
-        U, p = U * scale, p * scale
-    nl_info = {}
-    if kinematics == "nonlinear":
-        from voxlung.mechanics.nonlinear import solve_nonlinear
+    return _Fine(fine, lungs_f, E_f, a, fine_problem, sol, time.perf_counter() - t0)
 
-        u_lin = U
-        t0 = time.perf_counter()
-        with blas_threads(1):
-            sol = solve_nonlinear(dataclasses.replace(fine_problem, pleural_pressure=p),
-                                  pressure="follower")
-        U = block_mean(sol.displacement * lungs_f[..., None], r)
-        nl_info = {"fine_nonlinear_s": time.perf_counter() - t0,
-                   "fine_newton_iterations": sol.newton_iterations,
-                   "nonlinear_minus_linear_max_mm": float(np.linalg.norm(
-                       np.where(lungs[..., None], (U - u_lin) / np.maximum(frac, 1e-12)[..., None],
-                                0.0), axis=-1).max())}
-    U = np.where((lungs & (frac > 0))[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
-    U_clean = U
-    if noise_mm > 0:
-        U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
-    # truth on the coarse grid: geometric mean of the sub-voxels' E inside the fine lungs
-    logE = block_mean(np.where(lungs_f, np.log(E_f), 0.0), r)
+
+def _nonlinear_data(fine: _Fine, p: float, r: int, lungs, frac, u_lin):
+    """The fine lattice's St Venant–Kirchhoff solve at the scaled pressure ``p`` (a follower
+    load), block-averaged: ``(U, solution, info)``."""
+    from voxlung.mechanics.nonlinear import solve_nonlinear
+
+    t0 = time.perf_counter()
+    with blas_threads(1):
+        sol = solve_nonlinear(dataclasses.replace(fine.problem, pleural_pressure=p),
+                              pressure="follower")
+    U = block_mean(sol.displacement * fine.lungs[..., None], r)
+    info = {"fine_nonlinear_s": time.perf_counter() - t0,
+            "fine_newton_iterations": sol.newton_iterations,
+            "nonlinear_minus_linear_max_mm": float(np.linalg.norm(
+                np.where(lungs[..., None], (U - u_lin) / np.maximum(frac, 1e-12)[..., None],
+                         0.0), axis=-1).max())}
+    return U, sol, info
+
+
+def _coarse_truth(kind, fine: _Fine, r: int, frac, lungs, X, side, ext):
+    """E on the coarse grid (geometric mean of the sub-voxels' E inside the fine lungs; the
+    analytic E where no sub-voxel is in the lungs) and the region labels."""
+    logE = block_mean(np.where(fine.lungs, np.log(fine.E), 0.0), r)
     E_true = np.where(frac > 0, np.exp(logE / np.maximum(frac, 1e-12)), 0.0)
-    E_c, regions = _truth_E(kind, X, side, a, ext, rng)
+    E_c, regions = _truth_E(kind, X, side, fine.a, ext)
     E_true = np.where(lungs & (frac > 0), E_true, np.where(lungs, E_c, 0.0))
-    weight = np.where(lungs, frac, 0.0)
-    problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0), nu=nu,
-                               anchors=hilum, pleural_pressure=p,
-                               support_stiffness=support_stiffness)
-    info = {"pleural_pressure_pa": p, "fine_shape": fine.shape, "fine_solve_s": t_fine,
-            "fine_iterations": sol.info.iterations, "coarse_voxels": int(lungs.sum()),
-            "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
-            "kinematics": kinematics, **nl_info}
-    return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
-                       float(noise_mm), r, info, U_clean)
+    return E_true, regions
 
 
 def _phantom_case(*, refine, coarsen, noise_mm, seed, init_pa, phantom_seed, truth, phantom):
