@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -234,11 +235,7 @@ def _sign_note(pressure: float, u, mask, grid) -> str | None:
 
 def run_estimate_modulus(args) -> int:
     """Check options, outputs and inputs, estimate, then write E and the report."""
-    from voxlung.inverse import NoLoadError, estimate_modulus
-    from voxlung.io import read_image, write_image
-    from voxlung.io.jsonio import to_json, write_json
-    from voxlung.io.outputs import check_output_file
-    from voxlung.mechanics import MechanicsProblem
+    from voxlung.inverse import NoLoadError
 
     _check_numbers(args)
     stages = _stages(args.stages)
@@ -246,6 +243,20 @@ def run_estimate_modulus(args) -> int:
     gravity = bool(args.gravity or args.density is not None or args.ct is not None)
     if args.pleural_pressure == 0 and not gravity:
         raise NoLoadError(_no_load_message())
+    _check_outputs(args)
+    inputs = _read_inputs(args)
+    problem = _problem(args, inputs, gravity)
+    for text in inputs.notes:
+        print(f"voxlung estimate-modulus: note: {text}", file=sys.stderr)
+    est = _estimate(args, problem, inputs, stages, reg_weight)
+    _write(args, est, inputs, gravity=gravity, stages=stages, reg_weight=reg_weight)
+    return 0
+
+
+def _check_outputs(args) -> None:
+    """Each output its own file, none of them an input, every location writable."""
+    from voxlung.io.outputs import check_output_file
+
     outputs = {"-o/--output modulus map": args.output, "--json report": args.json}
     seen: dict[Path, str] = {}
     inputs = [p for p in (args.mask, args.displacement, args.anchors, args.ct, args.regions,
@@ -262,7 +273,25 @@ def run_estimate_modulus(args) -> int:
         seen[key] = what
         check_output_file(path, what=what)
 
-    # -- inputs, all on the mask's grid
+
+@dataclass
+class _Inputs:
+    """The images of the command, read and checked on the mask's grid."""
+
+    grid: object
+    mask: np.ndarray
+    u: np.ndarray
+    anchors: np.ndarray
+    regions: np.ndarray | None
+    weight: np.ndarray | None
+    density: np.ndarray | float | None
+    notes: list = field(default_factory=list)
+
+
+def _read_inputs(args) -> _Inputs:
+    """Read every input, all on the mask's grid, and check what each must hold."""
+    from voxlung.io import read_image
+
     marr, grid = read_image(args.mask)
     if marr.ndim != 3:
         raise InputError(f"--mask {args.mask} is a vector image (shape {marr.shape}); give a "
@@ -276,6 +305,19 @@ def run_estimate_modulus(args) -> int:
                          f"shape {u.shape}); give an ITK displacement field: 3 components per "
                          "voxel (x, y, z in mm, LPS)")
     _same_grid(grid, ugrid, f"--displacement {args.displacement}")
+    anchors, notes = _anchors(args, grid, mask)
+    regions = None
+    if args.regions:
+        regions = _labels(_read_on(args.regions, grid, "--regions"), "--regions", args.regions)
+        if not np.any(regions[mask] != 0):
+            raise InputError(f"--regions {args.regions} has no nonzero label inside the mask")
+    weight = _weight(args, grid, mask, u)
+    density = _density(args, grid)
+    return _Inputs(grid, mask, u, anchors, regions, weight, density, notes)
+
+
+def _anchors(args, grid, mask) -> tuple[np.ndarray, list[str]]:
+    """The anchor voxels inside the mask, and a note on those outside it."""
     anchors_all = _labels(_read_on(args.anchors, grid, "--anchors"), "--anchors",
                           args.anchors) != 0
     if not anchors_all.any():
@@ -291,11 +333,11 @@ def run_estimate_modulus(args) -> int:
     if n_out:
         notes.append(f"{n_out} of {int(anchors_all.sum())} anchor voxels lie outside the mask "
                      "and are ignored")
-    regions = None
-    if args.regions:
-        regions = _labels(_read_on(args.regions, grid, "--regions"), "--regions", args.regions)
-        if not np.any(regions[mask] != 0):
-            raise InputError(f"--regions {args.regions} has no nonzero label inside the mask")
+    return anchors, notes
+
+
+def _weight(args, grid, mask, u) -> np.ndarray | None:
+    """The misfit weight of ``--weight`` and/or ``--relative-weight`` (None: the mask)."""
     weight = None
     if args.weight:
         weight = _read_on(args.weight, grid, "--weight")
@@ -310,41 +352,58 @@ def run_estimate_modulus(args) -> int:
 
         weight = relative_weight(u, mask if weight is None else weight,
                                  floor_mm=float(args.relative_weight))
-    density = None
+    return weight
+
+
+def _density(args, grid):
+    """Density for gravity, kg/m³: from ``--ct`` (HU + 1000), ``--density``, or None."""
     if args.ct:
         from voxlung.pipeline.cycle import hu_to_density
 
         ct = _read_on(args.ct, grid, "--ct")
         if ct.ndim != 3:
             raise InputError(f"--ct {args.ct} is a vector image; give a CT in HU")
-        density = hu_to_density(np.asarray(ct, dtype=np.float64))
-    elif args.density is not None:
-        density = float(args.density)
+        return hu_to_density(np.asarray(ct, dtype=np.float64))
+    if args.density is not None:
+        return float(args.density)
+    return None
 
-    sign = _sign_note(float(args.pleural_pressure), u, mask, grid)
+
+def _problem(args, inputs: _Inputs, gravity: bool):
+    """The static problem of the inputs and loads; its warnings and the notes on the load's
+    sign and on gravity without support join ``inputs.notes``."""
+    from voxlung.mechanics import MechanicsProblem
+
+    grid, mask, notes = inputs.grid, inputs.mask, inputs.notes
+    sign = _sign_note(float(args.pleural_pressure), inputs.u, mask, grid)
     if sign and not gravity:
         notes.append(sign)
     E0 = np.where(mask, float(args.init), 0.0)
     kw = {}
     if gravity:
-        kw.update(density=density, gravity=_SUPINE)
+        kw.update(density=inputs.density, gravity=_SUPINE)
     if args.chest_wall is not None:
         kw["support_stiffness"] = float(args.chest_wall)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        problem = MechanicsProblem(grid, mask, E0, nu=args.nu, anchors=anchors,
+        problem = MechanicsProblem(grid, mask, E0, nu=args.nu, anchors=inputs.anchors,
                                    pleural_pressure=float(args.pleural_pressure), **kw)
     notes += [str(w.message) for w in caught]
     if gravity and args.chest_wall is None:
         notes.append("gravity without --chest-wall: the anchors alone carry the lung's weight; "
                      "a soft lung then strains far beyond the linear model's range")
-    for text in notes:
-        print(f"voxlung estimate-modulus: note: {text}", file=sys.stderr)
+    return problem
+
+
+def _estimate(args, problem, inputs: _Inputs, stages, reg_weight):
+    """:func:`voxlung.inverse.estimate_modulus` with the command's options; its warnings are
+    shown and join ``inputs.notes``."""
+    from voxlung.inverse import estimate_modulus
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        est = estimate_modulus(problem, u, weight=weight, regions=regions, stages=stages,
-                               block=args.block, init=float(args.init),
+        est = estimate_modulus(problem, inputs.u, weight=inputs.weight, regions=inputs.regions,
+                               stages=stages, block=args.block, init=float(args.init),
                                bounds_pa=tuple(args.bounds),
                                regularisation=args.regularisation, reg_weight=reg_weight,
                                maxiter=args.maxiter, rtol=args.rtol,
@@ -352,30 +411,45 @@ def run_estimate_modulus(args) -> int:
                                kinematics=args.kinematics)
     for w in caught:
         print(f"voxlung estimate-modulus: warning: {w.message}", file=sys.stderr)
-        notes.append(str(w.message))
+        inputs.notes.append(str(w.message))
+    return est
 
+
+def _report(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> dict:
+    """The JSON report: the estimate's summary, the inputs, the options and the notes."""
+    return {"command": "voxlung estimate-modulus", "estimate": est.as_dict(),
+            "inputs": {"mask": str(args.mask), "displacement": str(args.displacement),
+                       "anchors": str(args.anchors), "ct": args.ct,
+                       "regions": args.regions, "weight": args.weight,
+                       "output": str(args.output)},
+            "options": {"pleural_pressure_Pa": float(args.pleural_pressure),
+                        "nu": float(args.nu), "gravity_m_s2": list(_SUPINE) if gravity
+                        else None,
+                        "density": ("from CT (HU + 1000)" if args.ct else args.density),
+                        "chest_wall_Pa_per_mm": args.chest_wall,
+                        "init_Pa": float(args.init), "bounds_Pa": list(args.bounds),
+                        "stages": list(stages), "block": args.block,
+                        "regularisation": args.regularisation,
+                        "reg_weight": reg_weight, "maxiter": args.maxiter,
+                        "rtol": args.rtol, "threads": args.threads,
+                        "kinematics": args.kinematics,
+                        "relative_weight_floor_mm": args.relative_weight},
+            "grid": inputs.grid.as_dict(), "anchored_voxels": int(inputs.anchors.sum()),
+            "lung_voxels": int(inputs.mask.sum()), "notes": inputs.notes}
+
+
+def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> None:
+    """The modulus map, a summary on stdout, then the JSON report (serialised before the map
+    is written, so a report that cannot be written never leaves a map without it)."""
+    from voxlung.io import write_image
+    from voxlung.io.jsonio import to_json, write_json
+
+    grid, mask = inputs.grid, inputs.mask
     E = np.where(mask, est.E, 0.0).astype(np.float32)
     report = None
     if args.json:
-        report = {"command": "voxlung estimate-modulus", "estimate": est.as_dict(),
-                  "inputs": {"mask": str(args.mask), "displacement": str(args.displacement),
-                             "anchors": str(args.anchors), "ct": args.ct,
-                             "regions": args.regions, "weight": args.weight,
-                             "output": str(args.output)},
-                  "options": {"pleural_pressure_Pa": float(args.pleural_pressure),
-                              "nu": float(args.nu), "gravity_m_s2": list(_SUPINE) if gravity
-                              else None,
-                              "density": ("from CT (HU + 1000)" if args.ct else args.density),
-                              "chest_wall_Pa_per_mm": args.chest_wall,
-                              "init_Pa": float(args.init), "bounds_Pa": list(args.bounds),
-                              "stages": list(stages), "block": args.block,
-                              "regularisation": args.regularisation,
-                              "reg_weight": reg_weight, "maxiter": args.maxiter,
-                              "rtol": args.rtol, "threads": args.threads,
-                              "kinematics": args.kinematics,
-                              "relative_weight_floor_mm": args.relative_weight},
-                  "grid": grid.as_dict(), "anchored_voxels": int(anchors.sum()),
-                  "lung_voxels": int(mask.sum()), "notes": notes}
+        report = _report(args, est, inputs, gravity=gravity, stages=stages,
+                         reg_weight=reg_weight)
         to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
     out = write_image(args.output, E, grid)
     q = est.as_dict().get("E_pa_quantiles", {})
@@ -389,4 +463,3 @@ def run_estimate_modulus(args) -> int:
           + (f", chest wall {args.chest_wall:g} Pa/mm" if args.chest_wall is not None else ""))
     if report is not None:
         write_json(args.json, report, what="estimate-modulus report")
-    return 0
