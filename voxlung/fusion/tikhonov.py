@@ -167,16 +167,10 @@ def fuse(u_model, u_dir, *, grid: VoxelGrid, alpha="auto", beta: float = 4.0, ta
 
     Notes
     -----
-    Measured cost (``benchmarks/bench_fusion.py --parts spectral --rounds 2``, loaded 2-core
-    machine, pyfftw 2 threads, FFTW_ESTIMATE for the fusion and the baselines alike, warm plans,
-    medians of 3 per round, ratio per round, median over the rounds): τ ≡ 1 at 256³, float64
-    3-component fields, fixed α: 8.8 s = 7.6× one real-to-complex FFT of one 256³ float64
-    field (7.4–7.8× over the rounds; 7.9× in a 3-round run at a heavier load), 2.5× one complex
-    FFT, 7.5× one DCT-II (the floor is the 6 DCTs); ``alpha="auto"`` (GCV: 3 DCTs, ~45
-    one-pass evaluations of the α curve, 3 inverse DCTs) 9.9 s = 8.5× the real FFT
-    (8.1–9.0×), 2.8× the complex FFT. float32: 5.8× the (float64) real FFT. At 128³ and 192³
-    the DCT-II plan of FFTW_ESTIMATE costs 2–3× the real FFT, and the fixed-α fusion 21× and
-    15× it (7.0× one DCT).
+    Cost with τ ≡ 1 and no divergence term: three forward and three inverse 3-D DCTs of the
+    field and two numba passes (the difference in, ``u_model`` back); ``alpha="auto"`` adds
+    about 45 one-pass evaluations of the α curve on the same coefficients and no transform.
+    ``benchmarks/bench_fusion.py --parts spectral`` measures it against one FFT of the field.
     """
     p = _checked(u_model, u_dir, grid=grid, alpha=alpha, beta=beta, tau=tau, mask=mask,
                  divergence=divergence, noise_mm=noise_mm, rtol=rtol, curve_rtol=curve_rtol,
