@@ -70,7 +70,7 @@ def room_graph() -> dict[str, set[str]]:
     g: dict[str, set[str]] = {}
     for me, mod, name in _imports():
         a, b = _room(me), _room(mod)
-        if b is None and name is not None and name != "__version__":
+        if b is None and name is not None:
             b = name if name in RANK else None
         if a is None or b is None or a == b:
             continue
@@ -112,6 +112,13 @@ def test_no_circles_and_at_most_eight_floors():
 def test_no_arrow_runs_back_up():
     up = sorted((a, b) for a, bs in room_graph().items() for b in bs if RANK[b] >= RANK[a])
     assert up == [], f"imports against the declared order: {up}"
+
+
+def test_no_stage_imports_the_root_package():
+    """``voxlung/__init__`` draws every stage in behind it (``register``, ``fuse``, ...):
+    a stage that asks it for anything imports the whole house."""
+    bad = sorted({me for me, mod, _ in _imports() if mod == "voxlung" and me != "voxlung"})
+    assert bad == [], f"import from the root package (use voxlung.version etc.): {bad}"
 
 
 def test_kernels_import_nothing_of_voxlung():

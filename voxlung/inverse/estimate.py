@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize
 
-from voxlung import threads as thread_policy
+import voxlung.threads as thread_policy
 from voxlung.errors import NonlinearConvergenceError
 from voxlung.inverse.checks import (
     check_inputs,

@@ -116,7 +116,7 @@ def _table_dtype():
 def _write_h5(path: Path, table: ValidationTable, attrs_json: dict) -> None:
     import h5py
 
-    from voxlung import __version__
+    from voxlung.version import __version__
 
     dt = _table_dtype()
     with h5py.File(path, "w") as f:
