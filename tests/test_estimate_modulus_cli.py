@@ -151,7 +151,7 @@ def _bad(kind, case, tmp_path):
     ("stages", "--stages"),
     ("threads", "--threads"),
     ("relative_weight", "--relative-weight"),
-    ("output_is_input", "one of the inputs"),
+    ("output_is_input", "never overwrites an input"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(kind, match, case, tmp_path, capsys):
     argv = _bad(kind, case, tmp_path)

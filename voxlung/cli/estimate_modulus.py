@@ -255,12 +255,10 @@ def run_estimate_modulus(args) -> int:
 
 def _check_outputs(args) -> None:
     """Each output its own file, none of them an input, every location writable."""
-    from voxlung.io.outputs import check_output_file
+    from voxlung.io.outputs import check_not_inputs, check_output_file
 
     outputs = {"-o/--output modulus map": args.output, "--json report": args.json}
     seen: dict[Path, str] = {}
-    inputs = [p for p in (args.mask, args.displacement, args.anchors, args.ct, args.regions,
-                          args.weight) if p]
     for what, path in outputs.items():
         if path is None:
             continue
@@ -268,10 +266,11 @@ def _check_outputs(args) -> None:
         if key in seen:
             raise InputError(f"{what} {path} is also the {seen[key]}; give each output its own "
                              "file")
-        if any(Path(i).resolve() == key for i in inputs):
-            raise InputError(f"{what} {path} is one of the inputs; choose another file name")
         seen[key] = what
         check_output_file(path, what=what)
+    check_not_inputs(outputs, {"--mask": args.mask, "--displacement": args.displacement,
+                               "--anchors": args.anchors, "--ct": args.ct,
+                               "--regions": args.regions, "--weight": args.weight})
 
 
 @dataclass
