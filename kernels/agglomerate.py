@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
 from voxlung.kernels.hex8 import _box_dense, _box_product, _sparse_modal_product, _wht8, _wht8_t
 
 __all__ = ["piece_apply", "piece_apply_ref", "piece_diagonal", "piece_diagonal_ref",

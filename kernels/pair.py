@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
 from voxlung.kernels.hex8 import (
     _box_dense,
     _box_product,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
 from voxlung.kernels.hex8 import _butterfly
 
 __all__ = ["hex8_sensitivity", "hex8_sensitivity_ref"]

@@ -275,10 +275,9 @@ def test_in_place_residual_updates_match_their_twins(rng, support, monkeypatch):
     """``apply_sub`` (``r −= W A W d`` in place: the hex8 part, axis and block springs) and
     the Chebyshev updates without ``A d`` equal their NumPy twins and ``r − apply(d)``; the
     compact V-cycle built on them equals the NumPy reference smoother to rounding."""
+    import voxlung.mechanics.multigrid as mgm
     from voxlung.kernels import agglomerate as k_ag
     from voxlung.kernels import vector as k_v
-
-    import voxlung.mechanics.multigrid as mgm
 
     op, _, _ = _lungs(support).system()
     oc = op.compact()

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from voxlung.kernels.sensitivity import hex8_sensitivity, hex8_sensitivity_ref
 
+from voxlung.kernels.sensitivity import hex8_sensitivity, hex8_sensitivity_ref
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from voxlung.kernels import hex8 as k_hex8
 from voxlung.kernels import transfer as k_transfer
-
 from voxlung.mechanics.element import (
     element_B,
     hadamard8,

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from voxlung.kernels import hex8 as k_hex8
 
 from voxlung.errors import InputError, SingularSystemError
+from voxlung.kernels import hex8 as k_hex8
 from voxlung.mechanics import MechanicsProblem, Pressure
 from voxlung.mechanics import analytic as an
 from voxlung.mechanics.loads import foundation_springs, normal_springs, surface_normals

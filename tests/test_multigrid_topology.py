@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from voxlung.kernels import agglomerate as k_ag
 
 from voxlung.cases.lungs import lung_pair_problem
 from voxlung.errors import InputError
+from voxlung.kernels import agglomerate as k_ag
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness

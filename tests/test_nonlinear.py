@@ -20,9 +20,9 @@ import math
 
 import numpy as np
 import pytest
-from voxlung.kernels import svk as K
 
 from voxlung.errors import InputError, NonlinearConvergenceError
+from voxlung.kernels import svk as K
 from voxlung.mechanics import Dirichlet, ElasticityOperator, MechanicsProblem, Pressure
 from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.nonlinear import (

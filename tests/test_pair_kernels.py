@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from voxlung.kernels import pair as kp
 
 from voxlung.errors import InputError
+from voxlung.kernels import pair as kp
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
 from voxlung.mechanics.solvers import block_pcg2

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from voxlung.kernels import darcy as kd
 
+from voxlung.kernels import darcy as kd
 from voxlung.mechanics.element import element_B
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from voxlung.kernels import registration as K
 
 SHAPE = (5, 6, 7)
