@@ -62,9 +62,10 @@ def _apply_layer2(u6, E, k, K, box, rows, cols, vals, o6):
 
 @nb.njit(cache=True, parallel=True, fastmath=True)
 def hex8_apply_w2(u, E, rows, cols, vals, w, out):
-    """``out[..., j] = W (A u[..., j])`` for both columns: :func:`~voxlung.kernels.hex8.
-    hex8_apply_w` on a pair ``u, out`` ``(nz+1, ny+1, nx+1, 3, 2)`` (C-contiguous); ``w``
-    uint8 ``(nz+1, ny+1, nx+1, 3)``; ``rows, cols, vals`` the modal stiffness.
+    """``out[..., j] = W (A u[..., j])`` for both columns:
+    :func:`~voxlung.kernels.hex8.hex8_apply_w` on a pair ``u, out``
+    ``(nz+1, ny+1, nx+1, 3, 2)`` (C-contiguous); ``w`` uint8 ``(nz+1, ny+1, nx+1, 3)``;
+    ``rows, cols, vals`` the modal stiffness.
 
     Box elements take the unrolled product of :mod:`~voxlung.kernels.hex8`, one column
     after the other inside each element. Measured on 2 threads, quiet machine, medians of
@@ -101,8 +102,9 @@ def hex8_apply_w2_ref(u, E, K, w):
 
 @nb.njit(cache=True)
 def node_blocks_add_w2(x, nodes, blocks, w, out):
-    """``out[n, :, j] += W_n B_m x[n, :, j]`` for both columns: :func:`~voxlung.kernels.hex8.
-    node_blocks_add_w` on pairs ``x, out`` ``(N, 3, 2)``; ``w`` uint8 ``(N, 3)``."""
+    """``out[n, :, j] += W_n B_m x[n, :, j]`` for both columns:
+    :func:`~voxlung.kernels.hex8.node_blocks_add_w` on pairs ``x, out`` ``(N, 3, 2)``; ``w``
+    uint8 ``(N, 3)``."""
     for m in range(nodes.shape[0]):
         n = nodes[m]
         for j in range(2):

@@ -2,7 +2,7 @@
 
 Given a static problem (mask, anchors, loads: pleural pressure, gravity, support) and a target
 displacement ``d`` at the voxel centres (a registration's or a fused field, mm, LPS), find the
-modulus ``E* = exp(θ*)`` that minimises
+modulus ``E* = exp(θ*)`` that minimises::
 
     J(θ) = ½ Σ_v w_v |u_v(e^θ) − d_v|²  +  β R(θ)
 
@@ -264,9 +264,10 @@ def relative_weight(u_target, weight, *, floor_mm: float = 1.0) -> np.ndarray:
 
 
 def prolong_modulus(E_coarse, factor: int, mask) -> np.ndarray:
-    """A modulus on a lattice ``factor`` times coarser (:meth:`VoxelGrid.downsample`) repeated
-    onto the fine lattice, to start :func:`estimate_modulus` there (e.g. a 10 mm estimate
-    starting a ``stages=("voxels",)`` run on 5 mm). Fine mask voxels whose coarse voxel has no
+    """A modulus on a lattice ``factor`` times coarser
+    (:meth:`voxlung.grid.VoxelGrid.downsample`) repeated onto the fine lattice, to start
+    :func:`estimate_modulus` there (e.g. a 10 mm estimate starting a ``stages=("voxels",)``
+    run on 5 mm). Fine mask voxels whose coarse voxel has no
     modulus get the coarse estimate's geometric mean; 0 outside ``mask``. Pa."""
     Ec = np.asarray(E_coarse, dtype=np.float64)
     f = int(factor)

@@ -7,7 +7,8 @@
   target phase; ITK's ``DisplacementFieldTransform`` built from the file does exactly that, so
   resampling the *target* image with it gives the target pulled back onto the reference grid.
 * :func:`displacement_transform` — the same as an in-memory ``SimpleITK`` transform.
-* :func:`write_scalar_map` — E, |u|, error maps, … as float32 NIfTI (or NRRD/MHA) on the CT grid.
+* :func:`write_scalar_map` — E, ``|u|``, error maps, … as float32 NIfTI (or NRRD/MHA) on the
+  CT grid.
 * :func:`write_vtk` — point data on the voxel centres for ParaView: VTK XML ImageData (``.vti``)
   for axis-aligned grids, StructuredGrid (``.vts``, explicit LPS coordinates) for oblique ones.
 
@@ -73,7 +74,7 @@ def displacement_transform(u: np.ndarray, grid: VoxelGrid) -> sitk.DisplacementF
 
 def write_scalar_map(path: str | Path, values: np.ndarray, grid: VoxelGrid, *,
                      dtype=np.float32) -> Path:
-    """Write a scalar map (E in Pa, |u| in mm, an error map, …) on the CT grid, float32 by
+    """Write a scalar map (E in Pa, ``|u|`` in mm, an error map, …) on the CT grid, float32 by
     default. NaN/inf raise ``InputError`` (mask them explicitly first)."""
     values = np.asarray(values)
     if values.shape != grid.shape:

@@ -106,9 +106,9 @@ class DynamicSolution:
     Attributes
     ----------
     times_s : ndarray (n,)
-    nodal_displacement : ndarray (n, *node_grid.shape, 3)
+    nodal_displacement : ndarray ``(n, *node_grid.shape, 3)``
         u at the nodes of the cropped lattice at every time, mm, LPS.
-    velocity : ndarray (*node_grid.shape, 3)
+    velocity : ndarray ``(*node_grid.shape, 3)``
         u̇ at the last time, mm/s, LPS.
     kinetic_energy_J, strain_energy_J : ndarray (n,)
         ``½ u̇ᵀ M u̇`` (free DOFs) and ``½ uᵀ (K + S) u``, J.

@@ -17,7 +17,7 @@ Symbols (any consistent units; the tests use the dimensionless set of the issue:
   with the square on ``(1 − 2ν)``: some public codes carry ``(1 − 2ν)`` there, which is
   wrong by the factor ``1 − 2ν`` — 0.6 for ν = 0.2).
 
-Series are summed with enough terms for |error| < 1e-10 at the times the tests use
+Series are summed with enough terms for ``|error| < 1e-10`` at the times the tests use
 (``T_v ≥ 1e-3``).
 """
 
@@ -103,10 +103,11 @@ def _terzaghi_terms(Tv):
 
 
 def terzaghi_pressure(b: BiotConstants, z, t, *, H: float, load: float = 1.0):
-    """Pore pressure of Terzaghi's column (Wang 2000 §6.5): height ``H``, impermeable
-    bottom ``z = 0``, drained top ``z = H`` where a step load ``load`` (compressive) acts
-    from ``t = 0``; laterally confined. ``p₀ = α M load / (K_u + 4G/3)`` and, with
-    ``T_v = c t / H²`` and ``ζ = H − z``::
+    """Pore pressure of Terzaghi's column (Wang 2000 §6.5).
+
+    Height ``H``, impermeable bottom ``z = 0``, drained top ``z = H`` where a step load
+    ``load`` (compressive) acts from ``t = 0``; laterally confined.
+    ``p₀ = α M load / (K_u + 4G/3)`` and, with ``T_v = c t / H²`` and ``ζ = H − z``::
 
         p = p₀ Σ_{m≥0} 4/((2m+1)π) sin((2m+1)π ζ/(2H)) exp(−(2m+1)² π² T_v / 4)
     """
@@ -166,7 +167,9 @@ def mandel_pressure(b: BiotConstants, x, t, *, a: float, F: float = 1.0, n: int 
 
 
 def mandel_vertical_strain(b: BiotConstants, t, *, a: float, F: float = 1.0, n: int = 200):
-    """``ε_zz(t) = u_z / z`` of Mandel's slab (uniform)::
+    """The vertical strain of Mandel's slab (uniform).
+
+    ``ε_zz(t) = u_z / z``::
 
         ε_zz = −F (1 − ν)/(2 G a) + F (1 − ν_u)/(G a) Σ_n sin α_n cos α_n
                  / (α_n − sin α_n cos α_n) exp(−α_n² c t / a²)

@@ -104,7 +104,7 @@ class StaticSolution:
     support_force_total: np.ndarray | None = None
 
     def magnitude(self) -> np.ndarray:
-        """|u| at voxel centres, mm."""
+        """``|u|`` at voxel centres, mm."""
         return np.linalg.norm(self.displacement, axis=-1)
 
     @property
@@ -948,8 +948,8 @@ def progress_callback(progress, rtol):
 def solve_static(grid: VoxelGrid, mask, E, *, method: str = "gmg", rtol: float = 1e-8,
                  maxiter: int = 500, progress=False, mg_options: dict | None = None,
                  options: dict | None = None, x0=None, **problem_kwargs) -> StaticSolution:
-    """Build a :class:`MechanicsProblem` and solve it (see its parameters and
-    :meth:`MechanicsProblem.solve` for the solver options).
+    """Build a :class:`~voxlung.mechanics.MechanicsProblem` and solve it (see its parameters
+    and :meth:`~voxlung.mechanics.MechanicsProblem.solve` for the solver options).
 
     Returns
     -------

@@ -149,9 +149,10 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     engine : {"numba", "numpy"}
         Vector updates: ``"numba"`` (default) runs each iteration's updates as three fused
         serial passes (:func:`~voxlung.kernels.vector.cg_step`: ``x += αp, r −= αq`` and
-        ``‖r‖²``; :func:`~voxlung.kernels.vector.dot`; :func:`~voxlung.kernels.vector.
-        cg_direction`) instead of seven NumPy/BLAS passes whose thread team is slow on a
-        shared machine; ``"numpy"`` is the reference path (same iterates to rounding).
+        ``‖r‖²``; :func:`~voxlung.kernels.vector.dot`;
+        :func:`~voxlung.kernels.vector.cg_direction`) instead of seven NumPy/BLAS passes whose
+        thread team is slow on a shared machine; ``"numpy"`` is the reference path (same
+        iterates to rounding).
     work : ndarray, optional
         A float64 C-contiguous array of ``b``'s shape to hold ``q = A p`` (overwritten):
         a vector that ``apply_M`` overwrites before reading may serve
@@ -313,12 +314,13 @@ def block_pcg2(apply_A2: Callable, b: np.ndarray, apply_M2: Callable, *, rtol: f
     """Block preconditioned CG for two right-hand sides at once (O'Leary's block CG).
 
     The two columns share one Krylov space: every iteration applies ``A`` and ``M⁻¹`` to
-    both columns in one pass (``apply_A2``, ``apply_M2`` on pairs, :mod:`voxlung.kernels.
-    pair`) and minimises the energy error of each column over both columns' directions, so
-    each column's energy error after k block iterations is at most that of k single CG
-    iterations (the residual criterion usually stops it no later) — measured on the quick
-    phantom (pleural pressure and gravity, rtol 1e-8): 17 block iterations against 16 and
-    18 single ones. Each column stops on its own criterion ``‖b_j − A x_j‖ ≤ rtol ‖b_j‖``
+    both columns in one pass (``apply_A2``, ``apply_M2`` on pairs,
+    :mod:`voxlung.kernels.pair`) and minimises the energy error of each column over both
+    columns' directions, so each column's energy error after k block iterations is at most
+    that of k single CG iterations (the residual criterion usually stops it no later) —
+    measured on the quick phantom (pleural pressure and gravity, rtol 1e-8): 17 block
+    iterations against 16 and 18 single ones. Each column stops on its own criterion
+    ``‖b_j − A x_j‖ ≤ rtol ‖b_j‖``
     (the columns are scaled to unit norm inside, which changes no iterate). When the 2 × 2
     matrix ``PᵀAP`` loses rank (cond > :data:`BLOCK_COND_MAX`: proportional right-hand
     sides) or stops being positive definite, the block loop stops and the caller finishes

@@ -42,7 +42,7 @@ class MechanicalTruth:
 
 
 def refined_grid(grid: VoxelGrid, refine: int) -> VoxelGrid:
-    """The lattice of ``refine``³ sub-voxels per voxel covering the same box."""
+    """The lattice of r³ sub-voxels per voxel (``r = refine``) covering the same box."""
     r = int(refine)
     first = grid.world_from_index(np.full(3, -0.5 + 0.5 / r))
     return VoxelGrid(tuple(n * r for n in grid.shape), grid.spacing / r, first, grid.direction)

@@ -37,7 +37,7 @@ def compare_effect(scene: Scene, model: LungModel, effect: str, *, layer_mm: flo
 
     Returns
     -------
-    dict with ``"per_lung"`` (lung → axis → peak |Δu| mm and mean Δu mm), ``"layers"``
+    dict with ``"per_lung"`` (lung → axis → peak ``|Δu|`` mm and mean Δu mm), ``"layers"``
     (SI layer centre mm → mean Δu per axis), ``"on"`` / ``"off"`` cycle results.
     """
     if effect not in EFFECTS:

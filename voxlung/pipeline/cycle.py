@@ -5,8 +5,8 @@
 the ``run``, ``effects`` and ``compare`` commands, the tests, the benchmarks and
 the notebooks. :func:`scene_numbers` measures the scales the "auto" decisions
 need; :func:`solve_cycle` builds only the operators of the enabled effects and
-solves the linear drained cycle by superposition; :func:`run_scene` writes the
-run folder (see :func:`write_cycle`).
+solves the linear drained cycle by superposition;
+:func:`voxlung.report.runfolder.write_cycle` writes the run folder.
 """
 
 from __future__ import annotations

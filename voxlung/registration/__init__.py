@@ -3,7 +3,8 @@
 Layers (as scikit-image's registration): the public :func:`register` with keyword-only
 options, a private one-level solver (:mod:`._optical_flow`), a generic coarse-to-fine driver
 (:mod:`._pyramid`) and numba kernels with NumPy twins (:mod:`voxlung.kernels.registration`).
-Diagnostics live in :mod:`.diagnostics`, problems with known answers in :mod:`.synthetic`.
+Diagnostics live in :mod:`.diagnostics`, problems with known answers in
+:mod:`voxlung.cases.registration`.
 """
 
 from voxlung.registration._register import (

@@ -366,8 +366,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         data term and folded on the issue-12 density pair.
     density : {"none", "local"}, optional
         ``"local"`` (every preset): inside the mask, the warped moving image is scaled by the
-        smooth local ratio of lung densities (:func:`~voxlung.registration._optical_flow.
-        local_density_ratio`, window ``density_sigma_mm``), so parenchyma that is darker or
+        smooth local ratio of lung densities
+        (:func:`~voxlung.registration._optical_flow.local_density_ratio`, window
+        ``density_sigma_mm``), so parenchyma that is darker or
         brighter in the other phase (HU + 1000 ∝ 1/J) still matches; it is ≈ 1 where
         nothing changed.
     median : bool, optional
@@ -454,6 +455,9 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
         a bad option; NaN/inf voxels (count and box); an image that carries no information
         (constant); images with different intensity conventions (rule above); non-finite
         landmarks (with the row).
+    ConvergenceError
+        The flow became non-finite at some pyramid level (raised before it is warped again:
+        a NaN flow is never replaced by zeros and returned).
 
     Notes
     -----
@@ -461,9 +465,6 @@ def register(fixed, moving, *, mask=None, grid: VoxelGrid | None = None,
     (:func:`~voxlung.registration.diagnostics.mask_disagreement`) counts lung-looking voxels
     just outside the mask that move unlike the lung beside them; above
     :data:`MASK_WARN_FRACTION` of the mask it warns (the mask misses lung).
-    ConvergenceError
-        The flow became non-finite at some pyramid level (raised before it is warped again:
-        a NaN flow is never replaced by zeros and returned).
 
     Warns
     -----

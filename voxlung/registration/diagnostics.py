@@ -135,7 +135,7 @@ def endpoint_error(u: np.ndarray, truth: np.ndarray, mask=None) -> dict:
 
 
 def residual_stats(fixed: np.ndarray, warped: np.ndarray, mask=None) -> dict:
-    """Intensity residual ``warped − fixed`` (in the images' units): mean |r|, rms, p95."""
+    """Intensity residual ``warped − fixed`` (in the images' units): mean ``|r|``, rms, p95."""
     r = np.asarray(warped, np.float64) - np.asarray(fixed, np.float64)
     if mask is not None:
         r = r[mask]

@@ -39,7 +39,7 @@ def orthogonal_slices_png(path: str | Path, volume: np.ndarray, grid: VoxelGrid,
     Parameters
     ----------
     volume : ndarray ``grid.shape``
-        Scalar field (e.g. |u| in mm); shown only inside ``mask`` if given.
+        Scalar field (e.g. ``|u|`` in mm); shown only inside ``mask`` if given.
     mask : bool ndarray, optional
         Region to show (outline drawn in white).
     units : str

@@ -1,7 +1,7 @@
 """Movies of a field over the breathing cycle, written with OpenCV (``VideoWriter``, MP4).
 
 Each frame shows a coronal slice (superior up, patient left on the right) and an
-axial slice (seen from the feet) of a scalar field — by default |u| in mm — in
+axial slice (seen from the feet) of a scalar field — by default ``|u|`` in mm — in
 physical aspect ratio, with a fixed colour scale over the whole cycle and a line
 of text with the time and the pleural pressure.
 """
@@ -64,7 +64,7 @@ def write_slice_movie(path: str | Path, frames_fn: Callable[[int], np.ndarray], 
     Parameters
     ----------
     frames_fn : callable ``k -> ndarray grid.shape``
-        The field (e.g. |u(t_k)| in mm); evaluated twice per frame at most.
+        The field (e.g. ``|u(t_k)|`` in mm); evaluated twice per frame at most.
     labels : sequence of str
         Text per frame (time, pressure).
     vmax : float, optional
