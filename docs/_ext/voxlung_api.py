@@ -57,7 +57,9 @@ def _skip_non_canonical(app, what, name, obj, skip, options):
     """``autodoc-skip-member``: a module's member is documented only on its canonical page."""
     if what != "module" or skip:
         return None
-    here = getattr(app.env.current_document, "autodoc_module", "")
+    doc = getattr(app.env, "current_document", None)       # Sphinx ≥ 8.2
+    here = (getattr(doc, "autodoc_module", "") if doc is not None
+            else app.env.temp_data.get("autodoc:module", ""))
     home = canonical_module(obj)
     if here and home is not None and home != here:
         return True
