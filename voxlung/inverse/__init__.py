@@ -2,7 +2,7 @@
 
 Given a static problem (mask, anchors, loads: pleural pressure, gravity, support) and a target
 displacement ``d`` at the voxel centres (a registration's or a fused field, mm, LPS), find the
-modulus ``E* = exp(θ*)`` that minimises
+modulus ``E* = exp(θ*)`` that minimises::
 
     J(θ) = ½ Σ_v w_v |u_v(e^θ) − d_v|²  +  β R(θ)
 

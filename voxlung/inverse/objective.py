@@ -55,9 +55,9 @@ class ModulusObjective:
     ----------
     crop : tuple of slice
         The box of the discretised system inside the grid (``grid.shape``); arrays of the
-        grid's shape, cropped with it, line up with :attr:`mask_c`.
+        grid's shape, cropped with it, line up with ``mask_c``.
     mask_c : ndarray of bool
-        The mask inside :attr:`crop`; ``θ`` lists its voxels in C order.
+        The mask inside ``crop``; ``θ`` lists its voxels in C order.
     d, w : ndarray
         Target ``(n, 3)`` (mm) and weight ``(n,)`` on the mask voxels; ``w_sum = Σ w``.
     """

@@ -61,9 +61,10 @@ def stage_plan(stages, block) -> list[tuple[str, int | None]]:
 
 
 def prolong_modulus(E_coarse, factor: int, mask) -> np.ndarray:
-    """A modulus on a lattice ``factor`` times coarser (:meth:`VoxelGrid.downsample`) repeated
-    onto the fine lattice, to start :func:`estimate_modulus` there (e.g. a 10 mm estimate
-    starting a ``stages=("voxels",)`` run on 5 mm). Fine mask voxels whose coarse voxel has no
+    """A modulus on a lattice ``factor`` times coarser
+    (:meth:`voxlung.grid.VoxelGrid.downsample`) repeated onto the fine lattice, to start
+    :func:`estimate_modulus` there (e.g. a 10 mm estimate starting a ``stages=("voxels",)``
+    run on 5 mm). Fine mask voxels whose coarse voxel has no
     modulus get the coarse estimate's geometric mean; 0 outside ``mask``. Pa."""
     Ec = np.asarray(E_coarse, dtype=np.float64)
     f = int(factor)

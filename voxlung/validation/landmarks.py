@@ -115,9 +115,10 @@ def _split(name: str, m: np.ndarray, grid: VoxelGrid, midline_x: float | None,
 
 
 def lungs_from_masks(masks: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The ``lungs=`` argument from voxlung's mask dicts (:attr:`Phantom.masks`,
-    :attr:`LungModel.masks`, a segmentation's masks): ``{"left": lung_left, "right":
-    lung_right}`` where both are there and non-empty, else ``{"lungs": lungs}``.
+    """The ``lungs=`` argument from voxlung's mask dicts (:attr:`voxlung.phantom.Phantom.masks`,
+    :attr:`voxlung.pipeline.cycle.LungModel.masks`, a segmentation's masks):
+    ``{"left": lung_left, "right": lung_right}`` where both are there and non-empty, else
+    ``{"lungs": lungs}``.
 
     Raises
     ------

@@ -117,7 +117,7 @@ class ValidationTable:
     rows : dict of str → list of (field, lung, group, ErrorStats)
         The three tables :data:`TABLES`.
     grid : dict
-        :meth:`VoxelGrid.as_dict` of the fields' grid.
+        :meth:`voxlung.grid.VoxelGrid.as_dict` of the fields' grid.
     notes : dict
         Free metadata the caller passed (loads, phases, E used …), kept in every output.
     """
