@@ -3,9 +3,15 @@
 Every ``benchmarks/bench_*.py`` builds its cases with the library's factories,
 times every tool — voxlung and each peer — through :func:`measure`, measures
 memory through :func:`child_peak_rss` (or :func:`process_tree_peak_rss` for a
-native peer), and writes one JSON document with :func:`write_json`. Ratios
-(:func:`ratio`) are taken only between measurements made in the same run, and
-never when a side did not converge.
+native peer), and hands its results to :func:`publish`: one JSON document and,
+beside it, the markdown page :func:`markdown` makes of it (machine, date,
+command, then the tables the benchmark declares with :func:`table` and
+:func:`values`). Its command line is :func:`main`, the one driver of every
+``bench_*.py`` (``--json`` defaults to the git-ignored ``bench-results/``).
+Ratios (:func:`ratio`) are taken only between measurements made in the same
+run, and never when a side did not converge. The documentation's benchmark
+pages are :func:`markdown` of small committed snapshots (:func:`trim`,
+``benchmarks/snapshot.py``).
 
 Benchmark hygiene on these 2-core machines:
 
@@ -26,11 +32,13 @@ Benchmark hygiene on these 2-core machines:
 
 from __future__ import annotations
 
+import argparse
 import gc
 import importlib
 import json
 import os
 import platform
+import shlex
 import statistics
 import subprocess
 import sys
@@ -49,6 +57,9 @@ from voxlung.io.jsonio import write_json as _write_json_strict
 
 #: root of the source checkout (the parent of ``benchmarks/``)
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+#: where a benchmark writes when given no ``--json`` (git-ignored: results stay out of git)
+RESULTS_DIR = REPO_ROOT / "bench-results"
 
 #: marker of the child's one-line JSON answer on stdout
 _CHILD_MARK = "@@voxlung-bench-child@@"
@@ -151,6 +162,23 @@ def measure(fn: Callable[[], Any], *, repeat: int = 3, warmup: int = 1,
     how = ("none" if warmup <= 0 else
            f"{warmup} untimed call(s) of {'a smaller instance' if warmup_fn else 'the case'}")
     return Timing(times, results[-1], phases, results, how)
+
+
+def timed(fn: Callable[[], Any], repeat: int = 1) -> tuple[dict, Any]:
+    """Time ``fn()`` ``max(1, repeat)`` times, no warm-up: for cases of seconds or more.
+
+    Returns
+    -------
+    (dict, object)
+        :meth:`Timing.as_dict` of the wall times (median, min, max, repeats, spread) and
+        what the last call returned.
+    """
+    times, out = [], None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return Timing(times).as_dict(), out
 
 
 def convergence(results: list[dict]) -> dict:
@@ -484,6 +512,60 @@ def machine_info() -> dict:
     return info
 
 
+def command_line() -> str:
+    """The command that runs this process, as typed (:data:`sys.orig_argv`).
+
+    The interpreter by its name (``python3``), a script by its path relative to the
+    working folder or the checkout, and the console script ``voxlung`` as ``voxlung ...``.
+    Environment variables set on the command line are not seen.
+    """
+    argv = list(getattr(sys, "orig_argv", None) or [sys.executable, *sys.argv])
+    words = [Path(argv[0]).name, *argv[1:]]
+    if len(words) > 1 and Path(words[1]).name == "voxlung":
+        return shlex.join(["voxlung", *words[2:]])
+    if len(words) > 1 and words[1].endswith(".py"):
+        words[1] = _shown(Path(words[1]))
+    return shlex.join(words)
+
+
+def _shown(path: Path) -> str:
+    for base in (Path.cwd(), REPO_ROOT):
+        try:
+            return path.resolve().relative_to(base.resolve()).as_posix()
+        except ValueError:
+            continue
+    return str(path)
+
+
+def document(name: str, results: dict, *, quick: bool | None = None,
+             description: str | None = None, tables: list[dict] | None = None) -> dict:
+    """The benchmark's JSON document: name, date, command, machine, mode, results, tables.
+
+    Parameters
+    ----------
+    name : str
+        The benchmark (``"fusion"``, ...).
+    results : dict
+        What it measured.
+    quick : bool, optional
+        The smoke-test mode (recorded when given).
+    description : str, optional
+        One line saying what the benchmark measures (the markdown page's first line).
+    tables : list of dict, optional
+        The tables of its markdown page (:func:`table`, :func:`values`).
+    """
+    doc = {"benchmark": name, "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+           "command": command_line(), "machine": machine_info()}
+    if quick is not None:
+        doc["quick"] = bool(quick)
+    if description:
+        doc["description"] = description
+    doc["results"] = results
+    if tables:
+        doc["tables"] = list(tables)
+    return doc
+
+
 def write_json(path: str | Path | None, name: str, results: dict, *,
                strict: bool = False) -> dict:
     """Write ``{"benchmark": name, "machine": ..., "results": results}`` to ``path``.
@@ -491,8 +573,7 @@ def write_json(path: str | Path | None, name: str, results: dict, *,
     Written atomically. ``strict=True`` goes through the library's strict writer,
     which refuses NaN/inf (naming where) instead of writing invalid JSON.
     """
-    doc = {"benchmark": name, "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-           "machine": machine_info(), "results": results}
+    doc = document(name, results)
     if path is not None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -505,23 +586,422 @@ def write_json(path: str | Path | None, name: str, results: dict, *,
     return doc
 
 
-def print_table(rows: list[dict], columns: list[str], *, file=None) -> None:
-    """Print ``rows`` as a fixed-width text table with the given columns."""
-    file = file or sys.stdout
-    cells = [[_fmt(r.get(c, "")) for c in columns] for r in rows]
-    widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c)
-              for i, c in enumerate(columns)]
-    print("  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True)), file=file)
-    for row in cells:
-        print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)), file=file)
+def markdown_path(json_path: str | Path) -> Path:
+    """The markdown page written beside a benchmark's JSON: ``x.json`` → ``x.md``."""
+    return Path(json_path).with_suffix(".md")
 
 
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.3g}" if (abs(v) < 1e-2 or abs(v) >= 1e4) and v != 0 else f"{v:.3f}"
+def write_outputs(path: str | Path, doc: dict) -> tuple[Path, Path]:
+    """Write ``doc`` as strict JSON to ``path`` (atomically) and :func:`markdown` beside it."""
+    from voxlung.io.atomic import write_text_atomic
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_json_strict(path, doc, what=f"{doc.get('benchmark', '?')} benchmark result")
+    md = markdown_path(path)
+    write_text_atomic(md, markdown(doc))
+    return path, md
+
+
+def publish(path: str | Path | None, name: str, results: dict, *, quick: bool | None = None,
+            description: str | None = None, tables: list[dict] | None = None,
+            echo: bool = True) -> dict:
+    """End of every benchmark: its document, printed as tables and written as JSON + markdown.
+
+    Parameters
+    ----------
+    path : path or None
+        The JSON file (nothing is written when None); the markdown page goes beside it
+        (:func:`markdown_path`).
+    name, results, quick, description, tables
+        As :func:`document`.
+    echo : bool
+        Print the tables to standard output (:func:`print_tables`).
+
+    Returns
+    -------
+    dict
+        The document.
+    """
+    doc = document(name, results, quick=quick, description=description, tables=tables)
+    if echo:
+        print_tables(doc)
+    if path is not None:
+        write_outputs(path, doc)
+    return doc
+
+
+def main(name: str, run_benchmark: Callable[..., dict], argv: list[str] | None = None, *,
+         description: str, quick_help: str,
+         arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+         after: Callable[[dict], None] | None = None) -> int:
+    """The command line of every ``benchmarks/bench_*.py``: parse, run, write, report.
+
+    Every benchmark takes ``--json FILE`` (default ``bench-results/<name>.json`` in the
+    checkout, git-ignored; the markdown page goes beside it) and ``--quick`` (its smoke
+    test); ``arguments`` adds its own options, whose ``dest`` names are keywords of
+    ``run_benchmark(json_path, *, quick, **options)``.
+
+    Parameters
+    ----------
+    name : str
+        The benchmark.
+    run_benchmark : callable
+        ``run_benchmark(json_path, *, quick, **options) -> document``.
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    description : str
+        The ``--help`` text.
+    quick_help : str
+        What ``--quick`` does.
+    arguments : callable, optional
+        Adds the benchmark's own options to the parser.
+    after : callable, optional
+        Called with the document once written (a printed summary).
+
+    Returns
+    -------
+    int
+        The exit status (0).
+    """
+    ap = argparse.ArgumentParser(description=description,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    default = RESULTS_DIR / f"{name}.json"
+    ap.add_argument("--json", type=Path, default=default,
+                    help=f"write the results here, and the markdown table beside it "
+                         f"(default: {default.relative_to(REPO_ROOT)} in the checkout)")
+    ap.add_argument("--quick", action="store_true", help=quick_help)
+    if arguments is not None:
+        arguments(ap)
+    options = vars(ap.parse_args(argv))
+    path, quick = options.pop("json"), options.pop("quick")
+    doc = run_benchmark(path, quick=quick, **options)
+    if after is not None:
+        after(doc)
+    print(f"wrote {path} and {markdown_path(path)}")
+    return 0
+
+
+# --------------------------------------------------------------------------- tables
+def table(title: str, rows: str, columns: list, *, key: str | None = None,
+          note: str | None = None) -> dict:
+    """A table of a benchmark's markdown page: rows at a path of its results.
+
+    Parameters
+    ----------
+    title : str
+        The table's heading.
+    rows : str
+        Dotted path in ``results`` (``"sweep.rows"``) of a list of dicts (one row each)
+        or of a dict of dicts (one row per key; non-dict values are passed over).
+    columns : list
+        Each a path inside a row (``"error.median"``; also the header), or
+        ``(header, path)``, or ``(header, path, format)`` with a format spec (``".1%"``);
+        without one, numbers are rounded by :func:`format_cell`.
+    key : str, optional
+        For a dict of dicts: the header of the column holding the keys (first column).
+    note : str, optional
+        A line printed under the table.
+    """
+    cols = [_column(c) for c in columns]
+    if key is not None:
+        cols.insert(0, [key, None, None])
+    out = {"title": title, "rows": rows, "columns": cols}
+    if note:
+        out["note"] = note
+    return out
+
+
+def values(title: str, items: list, *, note: str | None = None) -> dict:
+    """A two-column table (quantity, value) of single results, e.g. a target.
+
+    ``items`` as the ``columns`` of :func:`table`, paths in ``results``.
+    """
+    out = {"title": title, "values": [_column(c) for c in items]}
+    if note:
+        out["note"] = note
+    return out
+
+
+def _column(c) -> list:
+    if isinstance(c, str):
+        return [c, c, None]
+    c = list(c)
+    return [c[0], c[1], c[2] if len(c) > 2 else None]
+
+
+def _keys(obj, path: str) -> list | None:
+    """The key sequence of dotted ``path`` in ``obj`` (a key may hold dots: ``"Tv_0.05"``)."""
+    if path == "":
+        return []
+    if isinstance(obj, dict) and path in obj:
+        return [path]
+    head, dot, rest = path.partition(".")
+    if not dot or not isinstance(obj, dict) or head not in obj:
+        return None
+    tail = _keys(obj[head], rest)
+    return None if tail is None else [head, *tail]
+
+
+def resolve(obj, path: str, default=None):
+    """The value at dotted ``path`` in nested dicts ``obj``, or ``default``."""
+    keys = _keys(obj, path)
+    if keys is None:
+        return default
+    for k in keys:
+        obj = obj[k]
+    return obj
+
+
+def format_cell(v, fmt: str | None = None) -> str:
+    """One table cell: ``fmt`` (a format spec) for a number when given; else a float to 3
+    significant figures (``0.123``, ``34.7``, ``0.00123``, ``1.23e+07``), all the digits
+    before the point from 100 to 10⁶ (``2390``); ``-`` for missing, ``yes``/``no``, a
+    two-number list as a range ``lo – hi``."""
     if v is None:
         return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float, np.integer, np.floating)) and fmt:
+        return format(v, fmt)
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return f"{v:.0f}" if 100 <= abs(v) < 1e6 else f"{v:.3g}"
+    if isinstance(v, (list, tuple)):
+        parts = [format_cell(x, fmt) for x in v]
+        return " – ".join(parts) if len(parts) == 2 else ", ".join(parts)
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {format_cell(x, fmt)}" for k, x in v.items())
     return str(v)
+
+
+def _rendered(doc: dict) -> list[dict]:
+    """The tables of ``doc`` as text cells: ``{title, headers, cells, numeric, note}``.
+
+    A table whose rows are missing is left out; one whose section was skipped (a dict with
+    ``skipped`` or ``reason`` and no rows) says why in its note.
+    """
+    results = doc.get("results") or {}
+    out = []
+    for spec in doc.get("tables") or []:
+        if "values" in spec:
+            items = [(h, resolve(results, p), f) for h, p, f in spec["values"]]
+            items = [(h, v, f) for h, v, f in items if v is not None]
+            if not items:
+                continue
+            raw = [[h, v] for h, v, _ in items]
+            cells = [[h, format_cell(v, f)] for h, v, f in items]
+            out.append({"title": spec["title"], "headers": ["quantity", "value"],
+                        "cells": cells, "numeric": [False, _numeric([r[1] for r in raw])],
+                        "note": spec.get("note")})
+            continue
+        rows = _rows(results, spec)
+        cols = spec["columns"]
+        if not rows:
+            why = _why_not(results, spec["rows"])
+            if why:
+                out.append({"title": spec["title"], "headers": [], "cells": [], "numeric": [],
+                            "note": f"not run: {why[1]}"})
+            continue
+        raw = [[k if p is None else resolve(r, p) for _, p, _ in cols] for k, r in rows]
+        cells = [[format_cell(v, c[2]) for v, c in zip(row, cols, strict=True)] for row in raw]
+        out.append({"title": spec["title"], "headers": [c[0] for c in cols], "cells": cells,
+                    "numeric": [_numeric([row[i] for row in raw]) for i in range(len(cols))],
+                    "note": spec.get("note")})
+    return out
+
+
+def _rows(results: dict, spec: dict) -> list[tuple]:
+    """``(key or None, row dict)`` of a :func:`table`: a list's dicts, or a dict's dict
+    values when the table has a key column."""
+    src = resolve(results, spec["rows"])
+    if isinstance(src, list):
+        return [(None, r) for r in src if isinstance(r, dict)]
+    if isinstance(src, dict) and spec["columns"] and spec["columns"][0][1] is None:
+        return [(k, r) for k, r in src.items() if isinstance(r, dict)]
+    return []
+
+
+def _why_not(results: dict, path: str) -> tuple[list, str] | None:
+    """Why the rows at ``path`` are missing: ``(key path, reason)`` of the nearest enclosing
+    section that says ``skipped`` or ``reason``, or None."""
+    parts = path.split(".")
+    for i in range(len(parts), 0, -1):
+        keys = _keys(results, ".".join(parts[:i]))
+        obj = resolve(results, ".".join(parts[:i]))
+        if keys is not None and isinstance(obj, dict):
+            for k in ("skipped", "reason"):
+                if isinstance(obj.get(k), str):
+                    return [*keys, k], obj[k]
+    return None
+
+
+def _numeric(vals) -> bool:
+    have = [v for v in vals if v is not None]
+    return bool(have) and all(isinstance(v, (int, float, np.integer, np.floating))
+                              and not isinstance(v, bool) for v in have)
+
+
+def _md_cell(text: str) -> str:
+    return text.replace("\\", "\\\\").replace("|", "\\|").replace("*", "\\*").replace(
+        "\n", " ")
+
+
+def _machine_line(m: dict) -> str:
+    parts = [m.get("platform") or "?"]
+    if m.get("cpu_count"):
+        parts.append(f"{m['cpu_count']} CPUs")
+    for label, k in (("Python", "python"), ("NumPy", "numpy"), ("numba", "numba")):
+        if m.get(k):
+            parts.append(f"{label} {m[k]}")
+    if m.get("numba") and m.get("numba_threads"):
+        n = m["numba_threads"]
+        parts[-1] += f" ({n} thread{'s' if n != 1 else ''})"
+    if m.get("load_average_1_5_15"):
+        parts.append("load average " + " / ".join(f"{x:.1f}" for x in
+                                                   m["load_average_1_5_15"]))
+    return ", ".join(parts)
+
+
+def markdown(doc: dict, *, intro: str | None = None) -> str:
+    """A benchmark's JSON document as a markdown page: machine, date, command, tables.
+
+    Parameters
+    ----------
+    doc : dict
+        What :func:`publish` writes (or a :func:`trim` snapshot of it).
+    intro : str, optional
+        A paragraph placed under the page's heading.
+
+    Returns
+    -------
+    str
+        ``# <name> benchmark``, the description, a list of date, machine, command and
+        mode, then one ``##`` section per table of ``doc["tables"]``: numbers rounded
+        (:func:`format_cell`), numeric columns right-aligned.
+    """
+    name = doc.get("benchmark", "?")
+    lines = [f"# {name} benchmark", ""]
+    if doc.get("description"):
+        lines += [doc["description"], ""]
+    if intro:
+        lines += [intro.strip(), ""]
+    command = doc.get("command")
+    meta = [("date", doc.get("date")),
+            ("machine", _md_cell(_machine_line(doc.get("machine") or {}))),
+            ("command", f"`{command}`" if command else None),
+            ("mode", {True: "quick", False: "full"}.get(doc.get("quick")))]
+    lines += [f"- {k}: {v}" for k, v in meta if v]
+    tables = _rendered(doc)
+    if not doc.get("tables"):
+        lines += ["", "This benchmark declares no tables: its figures are in the JSON."]
+    for t in tables:
+        lines += ["", f"## {t['title']}", ""]
+        if t["headers"]:
+            lines.append("| " + " | ".join(_md_cell(h) for h in t["headers"]) + " |")
+            lines.append("|" + "|".join("---:" if n else "---" for n in t["numeric"]) + "|")
+            lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in t["cells"]]
+        if t["note"]:
+            if t["headers"]:
+                lines.append("")
+            lines.append(_md_cell(t["note"]))
+    return "\n".join(lines) + "\n"
+
+
+def print_tables(doc: dict, *, file=None) -> None:
+    """Print the tables of ``doc`` (as :func:`markdown` renders them) as fixed-width text."""
+    file = file or sys.stdout
+    for t in _rendered(doc):
+        print(f"\n{t['title']}", file=file)
+        if t["headers"]:
+            _print_cells(t["headers"], t["cells"], file)
+        if t["note"]:
+            print(t["note"], file=file)
+
+
+def trim(doc: dict) -> dict:
+    """A snapshot of ``doc``: its metadata and only the results its tables show.
+
+    The documentation commits such snapshots (``docs/benchmarks/data/``); :func:`markdown`
+    renders a snapshot exactly as it renders the full document.
+    """
+    results = doc.get("results") or {}
+    kept: dict = {}
+    for spec in doc.get("tables") or []:
+        if "values" in spec:
+            for _, p, _ in spec["values"]:
+                _copy(results, kept, p)
+            continue
+        rows = _rows(results, spec)
+        if not rows:
+            why = _why_not(results, spec["rows"])
+            if why:
+                _put(kept, *why)
+            continue
+        keys = _keys(results, spec["rows"])
+        paths = [p for _, p, _ in spec["columns"] if p is not None]
+        new: list | dict
+        if rows[0][0] is None:
+            new = [_subset(r, paths) for _, r in rows]
+        else:
+            new = {k: _subset(r, paths) for k, r in rows}
+        old = resolve(kept, spec["rows"]) if _keys(kept, spec["rows"]) else None
+        if isinstance(old, list) and len(old) == len(new):
+            new = [_merge(a, b) for a, b in zip(old, new, strict=True)]
+        elif isinstance(old, dict):
+            new = {k: _merge(old.get(k, {}), v) for k, v in new.items()}
+        _put(kept, keys, new)
+    out = {k: v for k, v in doc.items() if k not in ("results",)}
+    out["results"] = kept
+    return out
+
+
+def _subset(row: dict, paths: list[str]) -> dict:
+    out: dict = {}
+    for p in paths:
+        _copy(row, out, p)
+    return out
+
+
+def _copy(src: dict, dst: dict, path: str) -> None:
+    keys = _keys(src, path)
+    if keys is not None:
+        v = src
+        for k in keys:
+            v = v[k]
+        _put(dst, keys, v)
+
+
+def _put(dst: dict, keys: list, value) -> None:
+    for k in keys[:-1]:
+        dst = dst.setdefault(k, {})
+    if isinstance(value, dict) and isinstance(dst.get(keys[-1]), dict):
+        dst[keys[-1]] = _merge(dst[keys[-1]], value)
+    else:
+        dst[keys[-1]] = value
+
+
+def _merge(a, b):
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = dict(a)
+        for k, v in b.items():
+            out[k] = _merge(out[k], v) if k in out else v
+        return out
+    return b
+
+
+def print_table(rows: list[dict], columns: list[str], *, file=None) -> None:
+    """Print ``rows`` as a fixed-width text table with the given columns."""
+    _print_cells(columns, [[format_cell(r.get(c)) if c in r else "" for c in columns]
+                           for r in rows], file or sys.stdout)
+
+
+def _print_cells(headers: list[str], cells: list[list[str]], file) -> None:
+    widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c)
+              for i, c in enumerate(headers)]
+    print("  ".join(c.rjust(w) for c, w in zip(headers, widths, strict=True)), file=file)
+    for row in cells:
+        print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)), file=file)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,6 @@ Three parts, all in one process so that every ratio is between measurements of t
 
 from __future__ import annotations
 
-import argparse
 import gc
 import sys
 import time
@@ -37,11 +36,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import machine_info, measure, peak_rss_mb, print_table  # noqa: E402
+from _runner import main as bench_main  # noqa: E402
+from _runner import measure, peak_rss_mb, publish, table, values  # noqa: E402
 
 from voxlung.fusion import fuse, make_fusion_case, spectral_basis  # noqa: E402
 from voxlung.grid import VoxelGrid  # noqa: E402
-from voxlung.io.jsonio import write_json  # noqa: E402
 
 THREADS = 2
 FLAG = "FFTW_ESTIMATE"
@@ -207,7 +206,8 @@ def landmark_sweep(n_alpha: int = 13) -> dict:
 
 def run_benchmark(path=None, quick: bool = False, *, sizes=None, rounds: int | None = None,
                   planner: str = FLAG, parts=("spectral", "cg", "sweep", "landmarks")) -> dict:
-    """Run the ``parts`` and write the JSON document to ``path`` (if given); return it.
+    """Run the ``parts``; write the JSON document to ``path`` (if given, and the markdown
+    beside it); return it.
 
     ``sizes`` (cube edges of the spectral part, default 64 … 256, quick 32, 48), ``rounds``
     (interleaved timing rounds of the spectral part, default 2, quick 1) and ``planner`` (FFTW
@@ -243,35 +243,45 @@ def run_benchmark(path=None, quick: bool = False, *, sizes=None, rounds: int | N
         "threads": THREADS, "planner": planner, "parts": list(parts), "spectral": spectral,
         "cg": cg, "alpha_sweep": sweep, "landmarks": landmarks, "target": target,
         "peak_rss_mb": peak_rss_mb()}
-    doc = {"benchmark": "fusion", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-           "machine": machine_info(), "quick": bool(quick), "results": results}
-    print_table(spectral, ["n", "dtype", "fusion_median_s", "fusion_auto_median_s",
-                           "rfft_median_s", "fft_c2c_median_s", "dct_median_s", "ratio_vs_rfft",
-                           "ratio_vs_fft_c2c", "ratio_vs_dct", "auto_ratio_vs_rfft",
-                           "auto_ratio_vs_fft_c2c"])
-    if cg:
-        print_table(cg, ["n", "alpha", "iterations", "median_s", "spread"])
+    doc = publish(path, "fusion", results, quick=quick, description=DESCRIPTION,
+                  tables=TABLES)
     if sweep is not None:
-        print_table([{"rule": k, **{kk: v[kk] for kk in ("alpha", "rms_error_mm",
-                                                         "ratio_to_optimal_alpha")}}
-                     for k, v in sweep["rules"].items()],
-                    ["rule", "alpha", "rms_error_mm", "ratio_to_optimal_alpha"])
         print(f"optimal alpha {sweep['optimal_alpha']:.3g}: rms "
               f"{sweep['optimal_rms_error_mm']:.3f} mm (model {sweep['model_rms_error_mm']:.3f},"
               f" registration {sweep['registration_rms_error_mm']:.3f})")
-    if landmarks is not None:
-        print_table(landmarks["rows"], ["alpha", "landmark_error_mm", "rms_vs_truth_mm"])
-        print_table([{"rule": k, **v} for k, v in landmarks["rules"].items()],
-                    ["rule", "alpha", "landmark_error_mm", "rms_vs_truth_mm"])
-    if path is not None:
-        write_json(path, doc, what="fusion benchmark")
     return doc
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=None, help="write results here")
-    ap.add_argument("--quick", action="store_true", help="small sizes (≤ 30 s smoke run)")
+#: the tables of the markdown page (:func:`_runner.table`)
+TABLES = [
+    table("Fusion against one FFT", "spectral",
+          ["n", "dtype", "fusion_median_s", "fusion_auto_median_s", "rfft_median_s",
+           "fft_c2c_median_s", "dct_median_s", "ratio_vs_rfft", "ratio_vs_fft_c2c",
+           "ratio_vs_dct", "auto_ratio_vs_rfft", "auto_ratio_vs_fft_c2c"]),
+    values("Target: fused in at most 10 FFTs (fixed α, largest size)", [
+        ("size n", "target.n"), ("the target's size (256)", "target.applies"),
+        ("fusion / r2c FFT", "target.ratio_vs_rfft"),
+        ("fusion / c2c FFT", "target.ratio_vs_fft_c2c"),
+        ("met against the r2c FFT", "target.met_vs_rfft"),
+        ("met against the c2c FFT", "target.met_vs_fft_c2c"),
+        ("α = auto: fusion / r2c FFT", "target.auto_alpha.ratio_vs_rfft")]),
+    table("Spatial τ: CG", "cg", ["n", "alpha", "iterations", "median_s", "spread"]),
+    table("α rules on the synthetic case", "alpha_sweep.rules",
+          ["alpha", "rms_error_mm", "ratio_to_optimal_alpha"], key="rule"),
+    values("α sweep: the optimum", [
+        ("optimal α", "alpha_sweep.optimal_alpha"),
+        ("RMS error at the optimum (mm)", "alpha_sweep.optimal_rms_error_mm"),
+        ("model RMS error (mm)", "alpha_sweep.model_rms_error_mm"),
+        ("registration RMS error (mm)", "alpha_sweep.registration_rms_error_mm")]),
+    table("Landmarks on the quick phantom against α", "landmarks.rows",
+          ["alpha", "landmark_error_mm", "rms_vs_truth_mm"]),
+    table("Landmarks: the α each rule picks", "landmarks.rules",
+          ["alpha", "landmark_error_mm", "rms_vs_truth_mm"], key="rule"),
+]
+DESCRIPTION = __doc__.splitlines()[0]
+
+
+def _arguments(ap) -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=None,
                     help="cube edges of the fusion-vs-FFT part (default 64 128 192 256)")
     ap.add_argument("--rounds", type=int, default=None,
@@ -283,10 +293,11 @@ def main(argv=None) -> int:
                     choices=["spectral", "cg", "sweep", "landmarks"],
                     help="parts to run (the fusion-vs-FFT part always runs); e.g. "
                          "'--parts spectral' for the FFT comparison alone")
-    a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick, sizes=a.sizes, rounds=a.rounds, planner=a.planner,
-                  parts=tuple(a.parts))
-    return 0
+
+
+def main(argv=None) -> int:
+    return bench_main("fusion", run_benchmark, argv, description=DESCRIPTION,
+                      quick_help="small sizes (≤ 30 s smoke run)", arguments=_arguments)
 
 
 if __name__ == "__main__":

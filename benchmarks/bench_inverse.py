@@ -26,7 +26,6 @@ Two parts, in one process:
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -35,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import machine_info, measure, peak_rss_mb, print_table, target_row  # noqa: E402
+from _runner import main as bench_main  # noqa: E402
+from _runner import measure, peak_rss_mb, publish, table, target_row  # noqa: E402
 
 from voxlung.cases.inverse import make_inverse_case  # noqa: E402
 from voxlung.inverse import (  # noqa: E402
@@ -43,7 +43,6 @@ from voxlung.inverse import (  # noqa: E402
     prolong_modulus,
     relative_weight,
 )
-from voxlung.io.jsonio import write_json  # noqa: E402
 
 ERROR_LIMIT = 0.10
 TIME_LIMIT_S = 60.0
@@ -250,25 +249,43 @@ def phantom_part(*, refine: int = 2, threads: int = 1, cache: Path | None = None
 
 
 # --------------------------------------------------------------------------- driver
+_KIN_COLUMNS = ["kinematics", "maxiter", "time_s", "median_error", "p90_error",
+                "misfit_rms_mm", "forward_solves", "newton_iterations", "cg_iterations"]
+#: the tables of the markdown page (:func:`_runner.table`)
+TABLES = [
+    table("Accuracy costs time: parameter grid and L-BFGS iterations (gradient-nodule case)",
+          "sweep.rows", ["grid", "maxiter", "parameters", "median_error", "p90_error",
+                         "misfit_rms_mm", "solves", "time_median_s"]),
+    table("E* on the quick phantom", "phantom.runs",
+          ["protocol", "weight", "threads", "time_s", ("median", "error.median"),
+           ("base", "error.si_thirds.base.median_error"),
+           ("middle", "error.si_thirds.middle.median_error"),
+           ("apex", "error.si_thirds.apex.median_error"),
+           ("vs_2.5mm", "error.median_vs_phantom_grid")]),
+    table("Targets", "targets", ["id", "measured", "target", "met", "reason"]),
+    table("Linear against large-deformation inverse: two regions",
+          "kinematics.cases.two-regions.rows", _KIN_COLUMNS),
+    table("Linear against large-deformation inverse: gradient and nodule",
+          "kinematics.cases.gradient-nodule.rows", _KIN_COLUMNS),
+]
+DESCRIPTION = __doc__.splitlines()[0]
+NOTE = ("loaded shared 2-core machine: times are of this run; OpenBLAS runs single-threaded "
+        "inside estimate_modulus")
+
+
 def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = None,
                   refine: int = 2, threads: int = 1, sweep_part: bool = True,
                   only_kinematics: bool = False) -> dict:
-    """Run the parts and write the JSON document to ``path`` (if given); return it."""
-    results = {"note": "loaded shared 2-core machine: times are of this run; OpenBLAS runs "
-                       "single-threaded inside estimate_modulus"}
+    """Run the parts; write the JSON document to ``path`` (if given, and the markdown beside
+    it); return it."""
+    results = {"note": NOTE}
     if only_kinematics:
         results["kinematics"] = kinematics_part()
         for kind, c in results["kinematics"]["cases"].items():
             print(f"{kind}: {c['lung_voxels']} voxels, data {c['peak_mm']:.1f} mm peak, "
                   f"{c['nonlinear_minus_linear_data_max_mm']:.2f} mm from linear")
-            print_table(c["rows"], ["kinematics", "maxiter", "time_s", "median_error",
-                                    "p90_error", "misfit_rms_mm", "forward_solves",
-                                    "newton_iterations", "cg_iterations"])
-        doc = {"benchmark": "inverse", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-               "machine": machine_info(), "quick": False, "results": results}
-        if path is not None:
-            write_json(path, doc, what="inverse benchmark")
-        return doc
+        return publish(path, "inverse", results, quick=False, description=DESCRIPTION,
+                       tables=TABLES)
     results["sweep"] = (sweep((12, 10, 14) if quick else (16, 12, 18), quick=quick)
                         if sweep_part or quick else {"rows": []})
     if quick:
@@ -296,45 +313,25 @@ def run_benchmark(path=None, quick: bool = False, *, truth_cache: Path | None = 
                                    description="estimate_modulus wall time, " + what))
     results["targets"] = rows
     results["peak_rss_mb"] = peak_rss_mb()
-    doc = {"benchmark": "inverse", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-           "machine": machine_info(), "quick": bool(quick), "results": results}
-    print_table(results["sweep"]["rows"], ["grid", "maxiter", "parameters", "median_error",
-                                           "p90_error", "misfit_rms_mm", "solves",
-                                           "time_median_s"])
-    if results["phantom"]:
-        print_table([{"protocol": r["protocol"], "weight": r["weight"], "time_s": r["time_s"],
-                      "median": r["error"]["median"],
-                      "base": r["error"]["si_thirds"]["base"]["median_error"],
-                      "middle": r["error"]["si_thirds"]["middle"]["median_error"],
-                      "apex": r["error"]["si_thirds"]["apex"]["median_error"],
-                      "vs_2.5mm": r["error"]["median_vs_phantom_grid"]}
-                     for r in results["phantom"]["runs"]],
-                    ["protocol", "weight", "time_s", "median", "base", "middle", "apex",
-                     "vs_2.5mm"])
-    for r in rows:
-        print(f"{r['id']}: measured {r['measured']} (target {r['target']}): met {r['met']}")
-    if path is not None:
-        write_json(path, doc, what="inverse benchmark")
-    return doc
+    return publish(path, "inverse", results, quick=quick, description=DESCRIPTION,
+                   tables=TABLES)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=None, help="write results here")
-    ap.add_argument("--quick", action="store_true", help="small sizes (≤ 1 min smoke run)")
+def _arguments(ap) -> None:
     ap.add_argument("--truth-cache", type=Path, default=None,
                     help="npz file: re-use (or save) the phantom's mechanical truth")
     ap.add_argument("--refine", type=int, default=2,
                     help="sub-voxels per phantom voxel of the mechanical truth (2: 1.25 mm)")
     ap.add_argument("--threads", type=int, default=1, help="numba threads of the estimates")
-    ap.add_argument("--skip-sweep", action="store_true", help="only the phantom part")
+    ap.add_argument("--skip-sweep", dest="sweep_part", action="store_false",
+                    help="only the phantom part")
     ap.add_argument("--only-kinematics", action="store_true",
                     help="only linear vs large-deformation inverse on nonlinear data (minutes)")
-    a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick, truth_cache=a.truth_cache, refine=a.refine,
-                  threads=a.threads, sweep_part=not a.skip_sweep,
-                  only_kinematics=a.only_kinematics)
-    return 0
+
+
+def main(argv=None) -> int:
+    return bench_main("inverse", run_benchmark, argv, description=DESCRIPTION,
+                      quick_help="small sizes (≤ 1 min smoke run)", arguments=_arguments)
 
 
 if __name__ == "__main__":

@@ -43,10 +43,8 @@ idle machine). Numba is warmed up first (untimed); times are medians of ``--repe
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
-import statistics
 import sys
 import time
 import warnings
@@ -55,20 +53,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import machine_info  # noqa: E402
+from _runner import main as bench_main  # noqa: E402
+from _runner import publish, table, timed  # noqa: E402
 
 SECTIONS = ("newton_vs_load", "cycle", "newmark_dt")
-
-
-def _timed(fn, repeat):
-    times, out = [], None
-    for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    med = float(statistics.median(times))
-    return {"median_s": med, "min_s": min(times), "max_s": max(times), "repeats": len(times),
-            "spread": (max(times) - min(times)) / med if med > 0 else 0.0}, out
 
 
 def _model(quick):
@@ -110,11 +98,11 @@ def newton_vs_load(quick, repeat, say):
         p = -eps / per_pa
         say(f"newton_vs_load: linear peak strain {eps:.2f} (pleural {p:.1f} Pa)")
         prob = _problem(model, p)
-        t_lin, lin = _timed(lambda prob=prob: prob.solve(rtol=1e-10), repeat)
+        t_lin, lin = timed(lambda prob=prob: prob.solve(rtol=1e-10), repeat)
         row = {"linear_peak_strain": eps, "pleural_pressure_Pa": p,
                "linear_s": t_lin["median_s"], "linear_cg_iterations": lin.info.iterations}
         try:
-            t_nl, nl = _timed(lambda prob=prob: solve_nonlinear(prob, rtol=1e-8), repeat)
+            t_nl, nl = timed(lambda prob=prob: solve_nonlinear(prob, rtol=1e-8), repeat)
         except NonlinearConvergenceError as exc:
             row.update(converged=False, reached_load_factor=exc.load_factor, error=str(exc))
             rows.append(row)
@@ -157,7 +145,7 @@ def cycle(quick, repeat, say):
             sc = parse_scene(doc)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                t, res = _timed(lambda sc=sc: solve_cycle(sc, model), repeat)
+                t, res = timed(lambda sc=sc: solve_cycle(sc, model), repeat)
             out[f"{name}_s"] = t["median_s"]
             out[name] = t
             if flag:
@@ -203,7 +191,7 @@ def newmark_dt(quick, repeat, say):
     rows = []
     for sub in subs:
         dt = T1 / 4 / sub
-        t, sol = _timed(lambda sub=sub: solve_dynamic(prob, t_out, ramp, substeps=sub,
+        t, sol = timed(lambda sub=sub: solve_dynamic(prob, t_out, ramp, substeps=sub,
                                                       period_error=None, rtol=1e-10,
                                                       system=sys_), repeat)
         err = np.linalg.norm(sol.nodal_displacement - ref.nodal_displacement, axis=-1).max()
@@ -283,16 +271,34 @@ def run(quick=False, *, repeat=None, threads=None, verbose=False, sections=SECTI
     return out
 
 
-def run_benchmark(path, quick: bool = False, **kw) -> dict:
-    """Run the benchmark and write its JSON document to ``path`` (``voxlung bench``)."""
-    from voxlung.io.jsonio import write_json
+#: the tables of the markdown page (:func:`_runner.table`)
+TABLES = [
+    table("Newton against the load (toy lungs, SVK, adaptive load steps)",
+          "newton_vs_load.rows",
+          ["linear_peak_strain", "load_steps", "cut_backs", "newton_iterations",
+           "cg_per_newton_mean", "nonlinear_s", "linear_s", "time_ratio", "max_difference_mm",
+           "reached_load_factor"]),
+    table("Linear against nonlinear cycle", "cycle.rows",
+          [("tidal_fraction", "tidal_fraction", ".0%"), "linear_s", "nonlinear_s",
+           "time_ratio", "max_difference_mm", "newton_iterations"]),
+    table("Newmark: error against the step (toy lungs)", "newmark_dt.rows",
+          ["steps_per_period", "dt_s", ("predicted_period_error", "predicted_period_error",
+                                        ".2%"), "max_error_mm", "wall_s"]),
+    table("Newmark: period error of the 1-D bar", "newmark_dt.bar.rows",
+          ["steps_per_period", ("measured_period_error", "measured_period_error", ".3%"),
+           ("predicted", "predicted", ".3%")]),
+    table("Effect costs on the POPI lungs", "popi.sets",
+          ["wall_s", "ratio_to_linear_drained", "newton_iterations", "cg_iterations",
+           "output_times_reached", "error"], key="set"),
+]
+DESCRIPTION = __doc__.splitlines()[0]
 
-    doc = {"benchmark": "nonlinear", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-           "machine": machine_info(), "results": run(quick, **kw)}
-    if path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        write_json(path, doc, what="benchmark result")
-    return doc
+
+def run_benchmark(path, quick: bool = False, **kw) -> dict:
+    """Run the benchmark; write its JSON document to ``path`` and the markdown beside it
+    (``voxlung bench``)."""
+    return publish(path, "nonlinear", run(quick, **kw), quick=quick, description=DESCRIPTION,
+                   tables=TABLES, echo=False)
 
 
 def print_summary(r: dict) -> None:
@@ -335,10 +341,7 @@ def print_summary(r: dict) -> None:
     print(f"\ntotal {r['total_s']:.1f} s")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=None, help="write results here")
-    ap.add_argument("--quick", action="store_true", help="small lattice, short tables")
+def _arguments(ap) -> None:
     ap.add_argument("--repeat", type=int, default=None,
                     help="timed runs per case (default 1 quick, 3 full)")
     ap.add_argument("--threads", type=int, default=None, help="numba threads")
@@ -346,11 +349,12 @@ def main(argv=None) -> int:
     ap.add_argument("-v", "--verbose", action="store_true", help="say what runs")
     ap.add_argument("--popi", action="store_true",
                     help="add the effect costs on the POPI lungs (bench_poro's section)")
-    a = ap.parse_args(argv)
-    doc = run_benchmark(a.json, quick=a.quick, repeat=a.repeat, threads=a.threads,
-                        verbose=a.verbose, sections=tuple(a.sections), popi=a.popi)
-    print_summary(doc["results"])
-    return 0
+
+
+def main(argv=None) -> int:
+    return bench_main("nonlinear", run_benchmark, argv, description=DESCRIPTION,
+                      quick_help="small lattice, short tables", arguments=_arguments,
+                      after=lambda doc: print_summary(doc["results"]))
 
 
 if __name__ == "__main__":

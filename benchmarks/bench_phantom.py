@@ -11,12 +11,11 @@ the segmentation Dice against the truth labels for each size.
     voxlung bench phantom --quick --json phantom.json                  # the same
 
 No peer tools. The children build phantoms in memory only: nothing is written but the
-``--json`` file.
+``--json`` file and its markdown table (``phantom.md``).
 """
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import queue
 import sys
@@ -26,9 +25,8 @@ import tracemalloc
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import Timing, measure, peak_rss_mb, print_table, write_json  # noqa: E402
-
-from voxlung.io import jsonio  # noqa: E402
+from _runner import Timing, measure, peak_rss_mb, publish, table  # noqa: E402
+from _runner import main as bench_main  # noqa: E402
 
 
 def _case(size: str, repeat: int, out_q) -> None:
@@ -84,19 +82,24 @@ def run(sizes, repeat: int) -> list[dict]:
     return rows
 
 
+#: the table of the markdown page (:func:`_runner.table`)
+TABLES = [table("Phantom generation", "cases",
+                ["size", "voxels", "median_s", "spread", "peak_rss_growth_mb", "traced_peak_mb",
+                 "lungs_ml", "segment_dice", "error"])]
+DESCRIPTION = __doc__.splitlines()[0]
+
+
 def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, repeat: int = 3) -> dict:
     """Run the benchmark and return its document; ``json_path`` (when given) is written as
-    strict JSON, atomically. ``quick`` (a smoke test): the quick size only, one timed build."""
+    strict JSON, atomically, with the markdown table beside it. ``quick`` (a smoke test): the
+    quick size only, one timed build."""
     if sizes is None:
         sizes = ["quick"] if quick else ["quick", "full"]
     if quick:
         repeat = 1
     rows = run(sizes, repeat)
-    print_table(rows, ["size", "voxels", "median_s", "spread", "peak_rss_growth_mb",
-                       "traced_peak_mb", "lungs_ml", "segment_dice"])
-    doc = write_json(None, "phantom", {"cases": rows})
-    if json_path is not None:
-        jsonio.write_json(json_path, doc, what="phantom benchmark")
+    doc = publish(json_path, "phantom", {"cases": rows}, quick=quick, description=DESCRIPTION,
+                  tables=TABLES)
     failed = [r for r in rows if "error" in r]
     if failed:  # recorded in the JSON; a failed build is a bug, not a result
         raise RuntimeError("phantom benchmark: " + "; ".join(
@@ -104,17 +107,16 @@ def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, repeat: in
     return doc
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def _arguments(ap) -> None:
     ap.add_argument("--sizes", nargs="+", default=None, choices=["quick", "full"],
                     help="default: quick and full (quick only with --quick)")
-    ap.add_argument("--quick", action="store_true",
-                    help="the quick size only, one timed build (a smoke test)")
     ap.add_argument("--repeat", type=int, default=3, help="timed builds per size (>= 3)")
-    ap.add_argument("--json", type=Path, default=None, help="write results here")
-    a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick, sizes=a.sizes, repeat=a.repeat)
-    return 0
+
+
+def main(argv=None) -> int:
+    return bench_main("phantom", run_benchmark, argv, description=DESCRIPTION,
+                      quick_help="the quick size only, one timed build (a smoke test)",
+                      arguments=_arguments)
 
 
 if __name__ == "__main__":

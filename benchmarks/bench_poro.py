@@ -70,7 +70,6 @@ Three parts, in one process so that every ratio is between measurements of the s
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -79,9 +78,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import machine_info, measure, peak_rss_mb, print_table  # noqa: E402
+import _popi  # noqa: E402
+from _runner import main as bench_main  # noqa: E402
+from _runner import measure, peak_rss_mb, print_table, publish, table  # noqa: E402
 
-from voxlung.io.jsonio import write_json  # noqa: E402
 from voxlung.mechanics import MechanicsProblem  # noqa: E402
 from voxlung.mechanics.poro import BiotMaterial, PoroelasticProblem  # noqa: E402
 from voxlung.mechanics.poro_analytic import (  # noqa: E402
@@ -375,25 +375,19 @@ def popi_case(say=None, coarsen: int = POPI_COARSEN,
               time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
     """:func:`effect_costs` on the POPI lungs (``scenes/popi_ct.toml``, segmented on the
     2-mm CT, coarsened ``coarsen`` times), or why skipped."""
-    from voxlung.io.datasets import popi_ct
-    from voxlung.pipeline.cycle import build_model
-    from voxlung.scene import load_scene
-
     say = say or (lambda s: None)
-    path = Path(__file__).resolve().parent.parent / "scenes" / "popi_ct.toml"
-    if not path.is_file():
-        return {"skipped": f"no scene file {path}"}
-    if popi_ct("2mm") is None:
-        return {"skipped": "the POPI sample CT (popi-4dct-phase00-2mm.nii.gz) is not on this "
-                           "machine: set VOXLUNG_DATA (see voxlung.io.datasets)"}
-    say("warming up the effect paths on the toy lungs")
-    _warm_effect_paths()
-    scene = load_scene(path)
-    say("building the POPI model (read + segment)")
+
+    def warm_up():
+        say("warming up the effect paths on the toy lungs")
+        _warm_effect_paths()
+
+    try:
+        scene, fine, build_s = _popi.model(say, before_build=warm_up)
+    except _popi.Unavailable as exc:
+        return {"skipped": str(exc)}
     t0 = time.perf_counter()
-    fine = build_model(scene)
     model = coarsen_model(fine, coarsen)
-    out = {"scene": path.name, "build_s": time.perf_counter() - t0,
+    out = {"scene": _popi.SCENE.name, "build_s": build_s + time.perf_counter() - t0,
            "segmented_lung_voxels_2mm": int(fine.lungs.sum()), "coarsen": int(coarsen),
            "lung_voxels": int(model.lungs.sum()), "lung_volume_ml": model.lung_volume_ml,
            "shape_zyx": list(model.grid.shape),
@@ -427,20 +421,37 @@ def print_effect_costs(r: dict) -> None:
     print_table(rows, ["set", "wall_s", "ratio", "solves/its"])
 
 
+#: the tables of the markdown page (:func:`_runner.table`)
+TABLES = [
+    table("Fixed-stress iterations against the coupling strength", "coupling",
+          ["tau", "dT_v", "contraction_theory", "iterations_undrained_step",
+           "iterations_per_step", "wall_s"]),
+    table("Terzaghi: error against the step", "dt_accuracy",
+          ["dT_v", "steps", "scheme", "max_err_over_p0", "Tv_0.05", "Tv_0.2", "Tv_0.8",
+           "median_s"]),
+    table("Cost against one drained solve (toy lungs)", "cost_vs_drained",
+          ["median_s", "spread", "ratio_to_drained_solve", "cg_iterations", "skipped"],
+          key="what"),
+    table("Effect costs on the POPI lungs", "popi.sets",
+          ["wall_s", "ratio_to_linear_drained", "pattern_cg_iterations",
+           "fixed_stress_iterations_mean", "newton_iterations", "cg_iterations",
+           "output_times_reached", "error"], key="set"),
+]
+DESCRIPTION = __doc__.splitlines()[0]
+NOTE = "loaded shared 2-core machine; ratios are within this run"
+
+
 def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
                   only_popi: bool = False, popi_coarsen: int = POPI_COARSEN,
                   popi_time_limit_s: float | None = POPI_TIME_LIMIT_S) -> dict:
+    """Run the parts; write the JSON document to ``path`` (and its markdown beside it)."""
     if only_popi:
         res = popi_case(say=lambda s: print(f"[bench poro] {s}", flush=True),
                         coarsen=popi_coarsen, time_limit_s=popi_time_limit_s)
-        doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-               "machine": machine_info(), "quick": False,
-               "results": {"note": "loaded shared 2-core machine; ratios are within this run",
-                           "popi": res, "peak_rss_mb": peak_rss_mb()}}
+        results = {"note": NOTE, "popi": res, "peak_rss_mb": peak_rss_mb()}
         print_effect_costs(res)
-        if path is not None:
-            write_json(path, doc, what="poroelasticity benchmark")
-        return doc
+        return publish(path, "poro", results, quick=False, description=DESCRIPTION,
+                       tables=TABLES, echo=False)
     repeat = 3
     taus = [0.1, 1.0, 10.0] if quick else [0.1, 0.5, 1.0, 4.0, 10.0, 50.0]
     dts = [1e-3, 0.05] if quick else [1e-4, 1e-3, 0.01, 0.05, 0.2]
@@ -449,47 +460,31 @@ def run_benchmark(path: Path | None, *, quick: bool = False, popi: bool = False,
                            repeat=repeat)
     cost = cost_case((12, 10, 14) if quick else (24, 20, 28), (10.0,) * 3 if quick else
                      (5.0,) * 3, repeat=repeat)
-    results = {"note": "loaded shared 2-core machine; ratios are within this run",
-               "coupling": coupling, "dt_accuracy": acc, "cost_vs_drained": cost}
+    results = {"note": NOTE, "coupling": coupling, "dt_accuracy": acc,
+               "cost_vs_drained": cost}
     if popi:
         results["popi"] = popi_case(coarsen=popi_coarsen, time_limit_s=popi_time_limit_s)
     results["peak_rss_mb"] = peak_rss_mb()
-    doc = {"benchmark": "poro", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-           "machine": machine_info(), "quick": bool(quick), "results": results}
-    print_table(coupling, ["tau", "dT_v", "contraction_theory", "iterations_undrained_step",
-                           "iterations_per_step", "wall_s"])
-    print_table(acc, ["dT_v", "steps", "scheme", "max_err_over_p0", "Tv_0.05", "Tv_0.2",
-                      "Tv_0.8", "median_s"])
-    rows = [{"what": "drained solve", "median_s": cost["drained_solve"]["median_s"]}]
-    for s in ("fixed-stress", "monolithic"):
-        if "median_s" in cost[s]:
-            rows.append({"what": f"cycle {s}", "median_s": cost[s]["median_s"],
-                         "ratio": cost[s]["ratio_to_drained_solve"]})
-    print_table(rows, ["what", "median_s", "ratio"])
-    if "popi" in results:
-        print_effect_costs(results["popi"])
-    if path is not None:
-        write_json(path, doc, what="poroelasticity benchmark")
-    return doc
+    return publish(path, "poro", results, quick=quick, description=DESCRIPTION,
+                   tables=TABLES)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=None, help="write results here")
-    ap.add_argument("--quick", action="store_true", help="small sizes (≤ 1 min smoke run)")
+def _arguments(ap) -> None:
     ap.add_argument("--popi", action="store_true",
                     help="add the effect costs on the POPI lungs (needs VOXLUNG_DATA)")
     ap.add_argument("--only-popi", action="store_true", help="run only the POPI section")
     ap.add_argument("--popi-coarsen", type=int, default=POPI_COARSEN,
                     help=f"coarsen the 2-mm POPI lattice this many times (default "
                          f"{POPI_COARSEN}: 6 mm)")
-    ap.add_argument("--popi-time-limit", type=float, default=POPI_TIME_LIMIT_S,
+    ap.add_argument("--popi-time-limit", dest="popi_time_limit_s",
+                    type=lambda s: float(s) or None, default=POPI_TIME_LIMIT_S,
                     help=f"cap (s) on the SVK solves of a POPI set with nonlinear geometry "
                          f"(default {POPI_TIME_LIMIT_S:g}; 0: none)")
-    a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick, popi=a.popi, only_popi=a.only_popi,
-                  popi_coarsen=a.popi_coarsen, popi_time_limit_s=a.popi_time_limit or None)
-    return 0
+
+
+def main(argv=None) -> int:
+    return bench_main("poro", run_benchmark, argv, description=DESCRIPTION,
+                      quick_help="small sizes (≤ 1 min smoke run)", arguments=_arguments)
 
 
 if __name__ == "__main__":

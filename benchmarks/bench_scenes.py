@@ -36,7 +36,8 @@ breath); ``--quick`` models the small two-ellipsoid lung of
 :func:`~voxlung.pipeline.cycle.ellipsoid_lungs` (a smoke run: well under a minute on an idle
 machine). Numba is warmed up first; each case is timed ``--repeat`` times and the median is
 reported with the spread (the full mode defaults to one repeat: a cycle of the phantom takes
-tens of seconds). Nothing is written outside a temporary folder and the JSON file.
+tens of seconds). Nothing is written outside a temporary folder, the JSON file and its
+markdown table beside it (``scenes.md``).
 
     python benchmarks/bench_scenes.py --json scenes.json                 # full
     python benchmarks/bench_scenes.py --json scenes.json --quick
@@ -45,7 +46,6 @@ tens of seconds). Nothing is written outside a temporary folder and the JSON fil
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import statistics
 import sys
@@ -57,7 +57,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import machine_info  # noqa: E402
+import _popi  # noqa: E402
+from _runner import Timing, print_table, publish, table, timed, values  # noqa: E402
+from _runner import main as bench_main  # noqa: E402
 
 #: the issue's target for a linear drained cycle with pressure and gravity
 TARGET_MAX_SOLVES = 3
@@ -106,22 +108,6 @@ TOY_SPACING_MM = (8.0, 8.0, 8.0)
 
 
 # ------------------------------------------------------------------ small helpers
-def _stats(times: list[float]) -> dict:
-    med = float(statistics.median(times))
-    return {"median_s": med, "min_s": min(times), "max_s": max(times), "repeats": len(times),
-            "spread": (max(times) - min(times)) / med if med > 0 else 0.0}
-
-
-def _timed(fn, repeat: int) -> tuple[dict, object]:
-    """Run ``fn`` ``repeat`` times; ``(timing dict of _stats, last result)``."""
-    times, out = [], None
-    for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return _stats(times), out
-
-
 def _quiet(fn):
     """Call ``fn()`` with warnings recorded; ``(result, [messages])``."""
     with warnings.catch_warnings(record=True) as caught:
@@ -186,7 +172,7 @@ def _cycle(scene, model, out_dir: Path | None, repeat: int, block: bool = False)
     iters_s = [sum(s["solve_s"] for s in v) for v in solver]
     res = runs[-1][1]
     row = _cycle_row(res)
-    cyc = _stats(walls)
+    cyc = Timing(walls).as_dict()
     row.update(cycle=cyc, cycle_s=cyc["median_s"], setup_s=statistics.median(setup),
                iterations_s=statistics.median(iters_s), warnings=warns)
     # per pattern, in solve order: the first builds the preconditioner, the others re-use it
@@ -210,7 +196,7 @@ def _cycle(scene, model, out_dir: Path | None, repeat: int, block: bool = False)
             k[0] += 1
             return write_cycle(res, out_dir / f"run{k[0]}")
 
-        t_out, _ = _timed(lambda: _quiet(write), repeat)
+        t_out, _ = timed(lambda: _quiet(write), repeat)
         row["output"] = t_out
         row["output_s"] = t_out["median_s"]
         row["total_s"] = row["cycle_s"] + row["output_s"]
@@ -350,7 +336,7 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
         static_runs.append(sol.info)
         return sol
 
-    t_static, static = _timed(one_static, repeat)
+    t_static, static = timed(one_static, repeat)
     say("a static analysis of the calibrated scene (calibration solve + peak-load solve)")
     cal_runs = []
 
@@ -359,7 +345,7 @@ def bench_superposition_vs_stepping(scene, model, tmp: Path, repeat: int, say=No
         cal_runs.append(infos)
         return sol
 
-    t_cal, cal = _timed(one_calibrated, repeat)
+    t_cal, cal = timed(one_calibrated, repeat)
     cal_diff = float(np.linalg.norm(cal.displacement - res.displacement(k), axis=-1)[
         model.lungs].max())
     say(f"stepping: {len(res.times_s)} full solves")
@@ -523,21 +509,11 @@ def bench_rtol(scene, model, repeat: int, say=None) -> list[dict]:
 
 def bench_popi(tmp: Path, repeat: int, say=None) -> dict:
     """Effect sets on the POPI lungs (scenes/popi_ct.toml), or why they were skipped."""
-    from voxlung.io.datasets import popi_ct
-    from voxlung.pipeline.cycle import build_model
-    from voxlung.scene import load_scene
-
-    say = say or (lambda s: None)
-    path = Path(__file__).resolve().parent.parent / "scenes" / "popi_ct.toml"
-    if not path.is_file():
-        return {"skipped": f"no scene file {path}"}
-    if popi_ct("2mm") is None:
-        return {"skipped": "the POPI sample CT (popi-4dct-phase00-2mm.nii.gz) is not on this "
-                           "machine (see voxlung.io.datasets)"}
-    scene = load_scene(path)
-    say("building the POPI model (read + segment)")
-    t_build, model = _timed(lambda: build_model(scene), 1)
-    out = {"scene": str(path.name), "build": t_build,
+    try:
+        scene, model, build_s = _popi.model(say)
+    except _popi.Unavailable as exc:
+        return {"skipped": str(exc)}
+    out = {"scene": _popi.SCENE.name, "build": Timing([build_s]).as_dict(),
            "lung_voxels": int(model.lungs.sum()), "lung_volume_ml": model.lung_volume_ml,
            "shape_zyx": list(model.grid.shape)}
     out.update(bench_effect_sets(scene, model, tmp / "popi", repeat, sets=POPI_SETS, say=say))
@@ -578,6 +554,7 @@ def run(quick: bool = False, *, repeat: int | None = None, popi: bool = True,
         threads: int | None = None, verbose: bool = False, sections=SECTIONS) -> dict:
     """Run the ``sections`` (default: all of :data:`SECTIONS`); the ``results`` of the JSON
     document."""
+    sections = tuple(sections)
     say = _say(verbose)
     if threads:
         import numba
@@ -599,7 +576,7 @@ def run(quick: bool = False, *, repeat: int | None = None, popi: bool = True,
 
         scene = _scene(PHANTOM_SCENE)
         say("building the quick phantom")
-        build, model = _timed(lambda: build_model(scene), 1)
+        build, model = timed(lambda: build_model(scene), 1)
     config = {"quick": quick, "repeat": repeat, "sections": list(sections),
               "dts_s": list(DTS_S), "rtols": list(RTOLS), "rtol_reference": RTOL_REF,
               "numba_threads": _numba_threads()}
@@ -641,36 +618,50 @@ def _numba_threads() -> int:
     return int(numba.get_num_threads())
 
 
+_SET_COLUMNS = ["solves", "iterations_total", "setup_s", "iterations_s", "cycle_s", "output_s",
+                "total_s"]
+#: the tables of the markdown page (:func:`_runner.table`)
+TABLES = [
+    table("Effect sets", "effect_sets.sets",
+          [*_SET_COLUMNS, ("saves (s)", "saves_vs_full_set.total_s")], key="set"),
+    values("Superposition against stepping, and the target", [
+        ("output times", "superposition_vs_stepping.output_times"),
+        ("superposition cycle (s)", "superposition_vs_stepping.superposition.cycle_s"),
+        ("superposition solves", "superposition_vs_stepping.superposition.solves"),
+        ("block CG cycle (s)", "superposition_vs_stepping.superposition_block_cg.cycle_s"),
+        ("stepping (s)", "superposition_vs_stepping.stepping.wall_s"),
+        ("stepping solves", "superposition_vs_stepping.stepping.solves"),
+        ("stepping / superposition", "superposition_vs_stepping.stepping_over_superposition"),
+        ("stepping max difference (mm)",
+         "superposition_vs_stepping.stepping.max_difference_mm"),
+        ("one static solve (s)", "superposition_vs_stepping.target.static_solve_s"),
+        ("cycle / static solve", "superposition_vs_stepping.target.cycle_over_static"),
+        ("static analysis of the calibrated scene (s)",
+         "superposition_vs_stepping.static_calibrated.static_s"),
+        ("target: solves met", "superposition_vs_stepping.target.solves_met"),
+        ("target: time met", "superposition_vs_stepping.target.time_met"),
+        ("target met", "superposition_vs_stepping.target.met")]),
+    table("Accuracy against dt", "accuracy.dt",
+          ["dt_s", "output_times", "cycle_s", "output_s", "total_s", "volume_error_ml",
+           "landmark_error_mm"]),
+    table("Accuracy against the CG tolerance", "accuracy.rtol",
+          ["rtol", "iterations_total", "cycle_s", "max_error_mm", "volume_error_ml"]),
+    table("Effect sets on the POPI lungs", "popi.sets", _SET_COLUMNS, key="set"),
+]
+DESCRIPTION = __doc__.splitlines()[0]
+
+
 def run_benchmark(path, quick: bool = False, **kw) -> dict:
-    """Run the benchmark and write its JSON document to ``path`` (``voxlung bench``)."""
-    from voxlung.io.jsonio import write_json
-
-    doc = {"benchmark": "scenes", "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
-           "machine": machine_info(), "results": run(quick, **kw)}
-    if path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        write_json(path, doc, what="benchmark result")
-    return doc
-
-
-def _table(rows: list[dict], cols: list[str]) -> None:
-    def f(v):
-        if isinstance(v, float):
-            return f"{v:.3g}"
-        return str(v)
-
-    cells = [[f(r.get(c, "")) for c in cols] for r in rows]
-    w = [max([len(c)] + [len(x[i]) for x in cells]) for i, c in enumerate(cols)]
-    print("  ".join(c.rjust(n) for c, n in zip(cols, w, strict=True)))
-    for x in cells:
-        print("  ".join(v.rjust(n) for v, n in zip(x, w, strict=True)))
+    """Run the benchmark; write its JSON document to ``path`` and the markdown beside it."""
+    return publish(path, "scenes", run(quick, **kw), quick=quick, description=DESCRIPTION,
+                   tables=TABLES, echo=False)
 
 
 def print_summary(results: dict) -> None:
     cols = ["set", "solves", "iterations_total", "setup_s", "iterations_s", "cycle_s",
             "output_s", "total_s"]
     if "effect_sets" in results:
-        _table([{"set": n, **r} for n, r in results["effect_sets"]["sets"].items()], cols)
+        print_table([{"set": n, **r} for n, r in results["effect_sets"]["sets"].items()], cols)
     if "superposition_vs_stepping" in results:
         sv = results["superposition_vs_stepping"]
         sup, step, t = sv["superposition"], sv["stepping"], sv["target"]
@@ -709,39 +700,37 @@ def print_summary(results: dict) -> None:
                   f"{c['static_s']:.3g} s; cycle / that {c['cycle_over_static_calibrated']:.3g}")
         print()
     if "accuracy" in results:
-        _table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",
+        print_table(results["accuracy"]["dt"], ["dt_s", "output_times", "cycle_s", "output_s",
                                            "total_s", "volume_error_ml", "landmark_error_mm"])
         print()
-        _table(results["accuracy"]["rtol"], ["rtol", "iterations_total", "cycle_s",
+        print_table(results["accuracy"]["rtol"], ["rtol", "iterations_total", "cycle_s",
                                              "max_error_mm", "volume_error_ml"])
     popi = results.get("popi")
     if popi is not None and "skipped" in popi:
         print(f"\nPOPI: skipped ({popi['skipped']})")
     elif popi is not None:
         print(f"\nPOPI ({popi['lung_voxels']} lung voxels):")
-        _table([{"set": n, **r} for n, r in popi["sets"].items()], cols)
+        print_table([{"set": n, **r} for n, r in popi["sets"].items()], cols)
     print(f"\ntotal {results['total_s']:.1f} s")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=None, help="write results here")
-    ap.add_argument("--quick", action="store_true",
-                    help="toy two-ellipsoid lungs instead of the quick phantom (smoke run)")
+def _arguments(ap) -> None:
     ap.add_argument("--repeat", type=int, default=None,
                     help="timed runs per case (default 3 quick, 1 full)")
-    ap.add_argument("--no-popi", action="store_true", help="skip the POPI section")
+    ap.add_argument("--no-popi", dest="popi", action="store_false",
+                    help="skip the POPI section")
     ap.add_argument("--threads", type=int, default=None,
                     help="numba threads (default: numba's own choice)")
     ap.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS),
                     help="run only these sections (default: all)")
     ap.add_argument("-v", "--verbose", action="store_true", help="say what runs")
-    a = ap.parse_args(argv)
-    doc = run_benchmark(a.json, quick=a.quick, repeat=a.repeat, popi=not a.no_popi,
-                        threads=a.threads, verbose=a.verbose,
-                        sections=tuple(a.sections))
-    print_summary(doc["results"])
-    return 0
+
+
+def main(argv=None) -> int:
+    return bench_main("scenes", run_benchmark, argv, description=DESCRIPTION,
+                      quick_help="toy two-ellipsoid lungs instead of the quick phantom "
+                                 "(smoke run)",
+                      arguments=_arguments, after=lambda doc: print_summary(doc["results"]))
 
 
 if __name__ == "__main__":

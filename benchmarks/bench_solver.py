@@ -70,7 +70,6 @@ this script never does.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -82,7 +81,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks import _mech  # noqa: E402
+from benchmarks import _mech, _popi  # noqa: E402
 from benchmarks import _solver_cases as sc  # noqa: E402
 from benchmarks._runner import (  # noqa: E402
     child_peak_rss,
@@ -90,10 +89,13 @@ from benchmarks._runner import (  # noqa: E402
     measure,
     memory_method_check,
     print_table,
+    publish,
     ratio,
+    table,
     target_row,
-    write_json,
+    values,
 )
+from benchmarks._runner import main as bench_main  # noqa: E402
 from benchmarks.naive_hex8 import naive_apply  # noqa: E402
 
 #: Named multigrid variants (``mg_options`` of ``GeometricMultigrid``); a variant
@@ -675,11 +677,10 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
     warm = sc.two_blocks_inputs(6) if cfg.quick else sc.lung_pair_inputs(1)
     prepared["warm_npz"] = sc.save_inputs(warm, tmp / "warm_lungs.npz")
     if popi:
-        from voxlung.io.datasets import popi_ct
-
-        path = popi_ct("2mm")
-        if path is None:
-            prepared["popi"] = {"reason": "POPI 2 mm CT not found (set VOXLUNG_DATA)"}
+        try:
+            path = _popi.ct_path("2mm")
+        except _popi.Unavailable as exc:
+            prepared["popi"] = {"reason": str(exc)}
         else:
             _log("POPI: reading and segmenting")
             inputs, hu = sc.popi_inputs(path, E="hu")
@@ -706,11 +707,10 @@ def _prepare_lungs(tmp: Path, cfg: _Config, popi: bool, phantom: bool) -> dict:
 def _popi_full(tmp: Path, cfg: _Config, warm_npz: Path, wanted: bool) -> dict:
     if not wanted:
         return {"reason": "skipped (quick mode or --no-popi)"}
-    from voxlung.io.datasets import popi_ct
-
-    path = popi_ct("full")
-    if path is None:
-        return {"reason": "full-resolution POPI CT not found (set VOXLUNG_DATA)"}
+    try:
+        path = _popi.ct_path("full")
+    except _popi.Unavailable as exc:
+        return {"reason": str(exc)}
     _log("POPI full resolution: reading and segmenting")
     inputs, _ = sc.popi_inputs(path, E="hu")
     npz = sc.save_inputs(inputs, tmp / "popi_full_hu.npz")
@@ -723,13 +723,14 @@ def run_benchmark(json_path=None, *, quick: bool = False, sizes=None, pyamg_max:
                   phantom: bool = True, popi_parosol: bool = True,
                   variants: dict | None = None, memory: bool = True,
                   sections=None, png=None, rtol: float = 1e-8, parosol_ranks: int = 2) -> dict:
-    """Run the sections and write the JSON (``quick``: a smoke test, well under a minute).
+    """Run the sections; write the JSON and the markdown beside it (``quick``: a smoke test,
+    well under a minute).
 
     Parameters
     ----------
     json_path : path, optional
-        Output JSON; the Pareto PNG goes next to it. Nothing else is written outside
-        a temporary folder.
+        Output JSON; its markdown table (``.md``) and the Pareto PNG go next to it.
+        Nothing else is written outside a temporary folder.
     quick : bool
         Tiny sizes, no real data, no ParOSol above 8³, one memory child, one numba
         thread (a smoke test of every code path, not a measurement).
@@ -857,10 +858,8 @@ def _run_benchmark(json_path, *, quick, sizes, pyamg_max, parosol_max, repeat, p
     results["unsupported_variants"] = cfg.unsupported
     results["targets"] = compute_targets(results)
     results["wall_s"] = time.perf_counter() - t_start
-    print_table([{k: r.get(k) for k in ("id", "variant", "E", "measured", "target", "met")}
-                 for r in results["targets"]],
-                ["id", "variant", "E", "measured", "target", "met"])
-    return write_json(json_path, "solver", results, strict=True)
+    return publish(json_path, "solver", results, quick=quick, description=DESCRIPTION,
+                   tables=TABLES)
 
 
 def _parse_variant(text: str) -> tuple[str, dict]:
@@ -874,35 +873,73 @@ def _parse_variant(text: str) -> tuple[str, dict]:
     return name, opts
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", default="bench-results/solver.json")
-    ap.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test)")
-    ap.add_argument("--sizes", type=int, nargs="*")
-    ap.add_argument("--pyamg-max", type=int, default=64)
-    ap.add_argument("--parosol-max", type=int, default=128)
-    ap.add_argument("--parosol-ranks", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--rtol", type=float, default=1e-8)
-    ap.add_argument("--no-popi", action="store_true")
-    ap.add_argument("--no-phantom", action="store_true")
-    ap.add_argument("--no-popi-parosol", action="store_true",
+def _arguments(ap) -> None:
+    ap.add_argument("--sizes", type=int, nargs="*", help="cube edges (default 32 … 128)")
+    ap.add_argument("--pyamg-max", type=int, default=64, help="largest cube for pyamg")
+    ap.add_argument("--parosol-max", type=int, default=128, help="largest cube for ParOSol")
+    ap.add_argument("--parosol-ranks", type=int, default=2, help="ParOSol's MPI ranks")
+    ap.add_argument("--repeat", type=int, default=3, help="timed repeats (>= 3)")
+    ap.add_argument("--rtol", type=float, default=1e-8, help="CG tolerance of every solver")
+    ap.add_argument("--no-popi", dest="popi", action="store_false",
+                    help="skip the POPI lungs")
+    ap.add_argument("--no-phantom", dest="phantom", action="store_false",
+                    help="skip the phantom's lungs")
+    ap.add_argument("--no-popi-parosol", dest="popi_parosol", action="store_false",
                     help="skip ParOSol's axial test on the POPI lungs (minutes per run)")
-    ap.add_argument("--no-memory", action="store_true", help="skip the memory children")
+    ap.add_argument("--no-memory", dest="memory", action="store_false",
+                    help="skip the memory children")
     ap.add_argument("--sections", nargs="*", help="subset of sections to run")
-    ap.add_argument("--variant", action="append", metavar="NAME=JSON",
+    ap.add_argument("--variant", dest="variants", action="append", type=_parse_variant,
+                    metavar="NAME=JSON",
                     help='GMG variant, e.g. topology=\'{"coarsening": "topology"}\' '
                          "(repeatable; default: default, box, topology and compact)")
-    a = ap.parse_args(argv)
-    variants = dict(_parse_variant(v) for v in a.variant) if a.variant else None
-    run_benchmark(a.json, quick=a.quick, sizes=a.sizes, pyamg_max=a.pyamg_max,
-                  parosol_max=a.parosol_max, repeat=a.repeat, popi=not a.no_popi,
-                  phantom=not a.no_phantom, popi_parosol=not a.no_popi_parosol,
-                  variants=variants, memory=not a.no_memory,
-                  sections=a.sections, rtol=a.rtol, parosol_ranks=a.parosol_ranks)
-    print(f"wrote {a.json}")
-    return 0
+
+
+def _variant_columns(title: str, rows: str) -> dict:
+    return table(title, rows, [("DOF", "dofs"), ("iterations", "convergence.iterations"),
+                               ("converged", "convergence.converged"),
+                               ("median_s", "timing.median_s"), ("spread", "timing.spread"),
+                               ("B/DOF", "memory.bytes_per_dof"), "reason"], key="variant")
+
+
+#: the tables of the markdown page (:func:`benchmarks._runner.table`), for the default
+#: variants (a variant named otherwise shows in the JSON)
+TABLES = [
+    table("Cubes: voxlung GMG variants, pyamg and the naive kernel", "cubes",
+          ["N", ("DOF", "gmg.default.dofs"),
+           ("default it", "gmg.default.convergence.iterations"),
+           ("default s", "gmg.default.timing.median_s"), ("box s", "gmg.box.timing.median_s"),
+           ("topology s", "gmg.topology.timing.median_s"),
+           ("compact s", "gmg.compact.timing.median_s"),
+           ("compact B/DOF", "gmg.compact.memory.bytes_per_dof"),
+           ("pyamg s", "pyamg.timing.median_s"),
+           ("naive / fast matvec", "matvec.speedup_vs_naive.value")]),
+    _variant_columns("Two blocks joined by one voxel", "two_blocks.gmg"),
+    _variant_columns("Phantom lungs", "phantom.gmg"),
+    _variant_columns("POPI lungs at 2 mm, E from HU", "popi.hu.gmg"),
+    _variant_columns("POPI lungs at 2 mm, homogeneous E", "popi.homogeneous.gmg"),
+    table("Repeated solves (ratios to a cold solve)", "repeated_solves.variants",
+          [("after E change", "second_over_first.value"),
+           ("after E change, preconditioner kept", "second_lazy_over_first.value"),
+           ("adjoint", "adjoint_over_cold.value"),
+           ("second load pattern", "pattern2_over_cold.value"), "reason"], key="variant"),
+    values("The inverse's inner loop (ratios to a cold solve)", [
+        ("evaluations", "repeated_solves.inverse_loop.evaluations"),
+        ("forward solve", "repeated_solves.inverse_loop.forward_over_cold"),
+        ("adjoint solve", "repeated_solves.inverse_loop.adjoint_over_cold"),
+        ("error", "repeated_solves.inverse_loop.error")]),
+    table("Accuracy costs time: Lamé shell", "accuracy",
+          ["b_over_h", "rtol", "dofs", "iterations", "rms_rel_error", "max_rel_error",
+           "time_s"]),
+    table("Targets (issue 8)", "targets", ["id", "variant", "E", "measured", "target", "met",
+                                           "reason"]),
+]
+DESCRIPTION = __doc__.splitlines()[0]
+
+
+def main(argv=None) -> int:
+    return bench_main("solver", run_benchmark, argv, description=__doc__,
+                      quick_help="tiny sizes (a smoke test)", arguments=_arguments)
 
 
 if __name__ == "__main__":

@@ -142,7 +142,7 @@ def test_quick_benchmark_writes_only_its_json(tmp_path, monkeypatch):
     monkeypatch.chdir(work)
     doc = bench.run_benchmark(out / "solver.json", quick=True,
                               sections=["two_blocks", "repeated_solves"], memory=False)
-    assert sorted(p.name for p in out.iterdir()) == ["solver.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["solver.json", "solver.md"]
     assert list(work.iterdir()) == []
     data = json.loads((out / "solver.json").read_text(encoding="utf-8"))
     assert data["results"]["mode"] == "quick"
@@ -188,3 +188,109 @@ def test_full_resolution_iteration_target_reads_the_2mm_run_of_the_same_variant(
     missing = results(18, 15)
     del missing["popi"]
     assert row(missing)["measured"] is None and "2 mm" in row(missing)["reason"]
+
+
+def _small_doc() -> dict:
+    return {
+        "benchmark": "demo", "date": "2026-12-25T08:00:00", "command": "python bench_demo.py",
+        "machine": {"platform": "Linux-x", "cpu_count": 2, "python": "3.11.7"}, "quick": True,
+        "results": {
+            "rows": [{"n": 8, "median_s": 0.123456, "ratio": 12345.678, "met": True,
+                      "error": {"median": 0.04567}},
+                     {"n": 16, "median_s": None, "ratio": 0.0012345, "met": False,
+                      "error": {"median": 0.5}, "extra": [1.0, 2.0]}],
+            "sets": {"a|b": {"wall_s": 2.0}, "c": {"wall_s": 3.5}, "note": "not a row"},
+            "target": {"value": 0.25, "limit": 10},
+            "popi": {"skipped": "no data here"},
+        },
+        "tables": [
+            _runner.table("Rows", "rows", ["n", "median_s", "ratio", "met",
+                                           ("median error", "error.median", ".1%")]),
+            _runner.table("Sets", "sets", ["wall_s"], key="set"),
+            _runner.values("Target", [("value", "target.value"), ("limit", "target.limit"),
+                                      ("missing", "target.nothing")]),
+            _runner.table("POPI", "popi.sets", ["wall_s"], key="set"),
+            _runner.table("Never run", "absent.rows", ["x"]),
+        ],
+    }
+
+
+def test_markdown_renders_columns_rounding_keys_and_skipped_sections():
+    """The JSON → markdown function of every benchmark's ``.md`` and of the docs pages."""
+    md = _runner.markdown(_small_doc())
+    lines = md.splitlines()
+    assert lines[0] == "# demo benchmark"
+    assert lines[2:6] == ["- date: 2026-12-25T08:00:00",
+                          "- machine: Linux-x, 2 CPUs, Python 3.11.7",
+                          "- command: `python bench_demo.py`", "- mode: quick"]
+    i = lines.index("## Rows")
+    # header, alignment (numbers right, booleans left), rounding to 3 significant figures
+    # (every digit before the point from 100 on), the column's own format, '-' for missing
+    assert lines[i + 2:i + 6] == ["| n | median_s | ratio | met | median error |",
+                                  "|---:|---:|---:|---|---:|",
+                                  "| 8 | 0.123 | 12346 | yes | 4.6% |",
+                                  "| 16 | - | 0.00123 | no | 50.0% |"]
+    i = lines.index("## Sets")  # a dict of rows: its keys in the key column, '|' escaped
+    assert lines[i + 2:i + 6] == ["| set | wall_s |", "|---|---:|", "| a\\|b | 2 |",
+                                  "| c | 3.5 |"]
+    i = lines.index("## Target")  # single values; a missing one is left out
+    assert lines[i + 2:i + 6] == ["| quantity | value |", "|---|---:|", "| value | 0.25 |",
+                                  "| limit | 10 |"]
+    assert "not run: no data here" in lines[lines.index("## POPI") + 2]
+    assert "## Never run" not in lines  # rows that are not there and no reason: no table
+    assert [_runner.format_cell(x) for x in (12345678.0, 2389.719, 34.713, 0.0, [1.0, 2.5],
+                                             np.float32(0.5), 7)] == [
+        "1.23e+07", "2390", "34.7", "0", "1 – 2.5", "0.5", "7"]
+
+
+def test_trim_keeps_only_what_the_tables_show_and_renders_the_same():
+    doc = _small_doc()
+    snap = _runner.trim(doc)
+    assert _runner.markdown(snap) == _runner.markdown(doc)
+    assert "extra" not in snap["results"]["rows"][1] and "note" not in snap["results"]["sets"]
+    assert snap["results"]["popi"] == {"skipped": "no data here"}
+    assert {k: snap[k] for k in ("benchmark", "date", "command", "machine", "quick")} == {
+        k: doc[k] for k in ("benchmark", "date", "command", "machine", "quick")}
+
+
+def test_publish_writes_strict_json_and_the_markdown_beside_it(tmp_path):
+    doc = _runner.publish(tmp_path / "out" / "demo.json", "demo", {"rows": [{"n": 1}]},
+                          quick=True, tables=[_runner.table("Rows", "rows", ["n"])],
+                          echo=False)
+    back = json.loads((tmp_path / "out" / "demo.json").read_text(encoding="utf-8"))
+    assert back["results"] == {"rows": [{"n": 1}]} and back["quick"] is True
+    assert {"date", "command", "machine", "tables"} <= set(back)
+    assert (tmp_path / "out" / "demo.md").read_text(encoding="utf-8") == _runner.markdown(doc)
+    with pytest.raises(Exception, match="NaN|nan|finite"):  # strict: no NaN written
+        _runner.publish(tmp_path / "bad.json", "demo", {"x": float("nan")}, echo=False)
+
+
+def test_docs_extension_writes_one_page_per_snapshot_and_drops_stale_ones(tmp_path):
+    import importlib.util
+
+    path = benchmarks_dir().parent / "docs" / "_ext" / "benchtables.py"
+    spec = importlib.util.spec_from_file_location("benchtables", path)
+    ext = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ext)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "demo.json").write_text(json.dumps(_runner.trim(_small_doc())),
+                                                 encoding="utf-8")
+    stale = tmp_path / "old.md"
+    stale.write_text(ext.MARK.format(name="old") + "\n", encoding="utf-8")
+    (tmp_path / "index.md").write_text("# Benchmarks\n", encoding="utf-8")
+    assert ext.write_pages(tmp_path) == [tmp_path / "demo.md"]
+    page = (tmp_path / "demo.md").read_text(encoding="utf-8")
+    assert "# demo benchmark" in page and "docs/benchmarks/data/demo.json" in page
+    assert "| 8 | 0.123 | 12346 | yes | 4.6% |" in page
+    assert not stale.exists() and (tmp_path / "index.md").exists()
+
+
+def test_command_line_is_recorded_as_typed(monkeypatch):
+    monkeypatch.chdir(_runner.REPO_ROOT)
+    monkeypatch.setattr(sys, "orig_argv", ["/usr/bin/python3",
+                                           str(_runner.REPO_ROOT / "benchmarks" / "bench_x.py"),
+                                           "--quick", "--json", "a b.json"], raising=False)
+    assert _runner.command_line() == "python3 benchmarks/bench_x.py --quick --json 'a b.json'"
+    monkeypatch.setattr(sys, "orig_argv", ["/usr/bin/python3", "/usr/local/bin/voxlung",
+                                           "bench", "fusion", "--quick"], raising=False)
+    assert _runner.command_line() == "voxlung bench fusion --quick"

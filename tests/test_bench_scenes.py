@@ -1,8 +1,8 @@
 """The scenes benchmark's quick mode runs and writes every section (no timing assertions).
 
 Run in its own process from an empty working folder with a relative ``--json`` path, as a
-user runs it: nothing but that JSON may appear in the folder (run folders go to a temporary
-directory).
+user runs it: nothing but that JSON and its markdown table may appear in the folder (run
+folders go to a temporary directory).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def test_scenes_benchmark_quick_writes_every_section(tmp_path):
                            "--json", "x.json"], cwd=tmp_path, env=env, capture_output=True,
                           text=True, encoding="utf-8", errors="replace", timeout=1800)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    assert sorted(os.listdir(tmp_path)) == ["x.json"]
+    assert sorted(os.listdir(tmp_path)) == ["x.json", "x.md"]  # + its table
     doc = json.loads((tmp_path / "x.json").read_text(encoding="utf-8"))
     assert doc["benchmark"] == "scenes"
     assert {"date", "machine", "results"} <= set(doc)

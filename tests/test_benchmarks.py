@@ -3,8 +3,8 @@
 Each runs in its own process (as a user runs it; numba's threading layer is chosen per
 process, and the registration benchmark forks), from an empty working folder given a
 relative ``--json`` path: the JSON holds the benchmark's top-level sections, and nothing but
-that JSON and its figures appears in the folder. Peer tools of the ``bench`` extra are not
-needed: a missing one is recorded as unavailable.
+that JSON, its markdown table (``x.md``) and its figures appears in the folder. Peer tools of
+the ``bench`` extra are not needed: a missing one is recorded as unavailable.
 """
 
 from __future__ import annotations
@@ -34,7 +34,16 @@ def _bench(name: str, cwd) -> dict:
 
 def _only(cwd, *allowed):
     left = sorted(os.listdir(cwd))
-    assert set(left) <= {"x.json", *allowed}, f"benchmark left {left} in its working folder"
+    assert set(left) <= {"x.json", "x.md", *allowed}, \
+        f"benchmark left {left} in its working folder"
+
+
+def _markdown(cwd, name: str) -> str:
+    """The markdown page written beside the JSON: the benchmark, its machine and a table."""
+    text = (cwd / "x.md").read_text(encoding="utf-8")
+    assert text.startswith(f"# {name} benchmark") and "\n- machine: " in text
+    assert "\n|---" in text
+    return text
 
 
 def test_solver_quick(tmp_path):
@@ -48,6 +57,7 @@ def test_solver_quick(tmp_path):
     costs = loop["solve_costs"]
     assert costs["forward"]["n"] >= 1 and costs["adjoint"]["n"] >= 1
     assert loop["forward_over_cold"] > 0 and loop["adjoint_over_cold"] > 0
+    assert "## Targets" in _markdown(tmp_path, "solver")
     _only(tmp_path, "x.pareto.png")
 
 
@@ -72,4 +82,5 @@ def test_phantom_quick(tmp_path):
     assert [c["size"] for c in r["cases"]] == ["quick"]
     case = r["cases"][0]
     assert "error" not in case and case["median_s"] > 0 and case["segment_dice"] > 0.95
+    assert "## Phantom generation" in _markdown(tmp_path, "phantom")
     _only(tmp_path)

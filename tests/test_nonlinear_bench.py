@@ -1,5 +1,6 @@
 """The nonlinear benchmark's quick mode runs and writes every section (no timing assertions),
-from an empty working folder with a relative ``--json`` path: nothing else appears there."""
+from an empty working folder with a relative ``--json`` path: nothing but the JSON and its
+markdown table appears there."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ def test_nonlinear_benchmark_quick_writes_every_section(tmp_path):
                           capture_output=True, text=True, encoding="utf-8", errors="replace",
                           timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    assert sorted(os.listdir(tmp_path)) == ["x.json"]
+    assert sorted(os.listdir(tmp_path)) == ["x.json", "x.md"]  # + its table
     doc = json.loads((tmp_path / "x.json").read_text(encoding="utf-8"))
     assert doc["benchmark"] == "nonlinear" and {"date", "machine", "results"} <= set(doc)
     r = doc["results"]
