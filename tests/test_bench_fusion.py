@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_fusion.py"
+from voxlung.cli.bench import load_benchmark
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("bench_fusion", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """``benchmarks/bench_fusion.py``, imported as ``voxlung bench fusion`` imports it."""
+    return load_benchmark("fusion")
 
 
 def test_quick_benchmark_writes_complete_json(tmp_path):

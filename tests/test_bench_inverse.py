@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_inverse.py"
+from voxlung.cli.bench import load_benchmark
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("bench_inverse", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """``benchmarks/bench_inverse.py``, imported as ``voxlung bench inverse`` imports it."""
+    return load_benchmark("inverse")
 
 
 def test_quick_benchmark_writes_complete_json(tmp_path):
@@ -24,6 +20,8 @@ def test_quick_benchmark_writes_complete_json(tmp_path):
     assert _load().main(["--json", str(out), "--quick"]) == 0
     doc = json.loads(out.read_text(encoding="utf-8"))
     assert doc["benchmark"] == "inverse" and doc["quick"] is True
+    md = out.with_suffix(".md").read_text(encoding="utf-8")  # its table, beside the JSON
+    assert md.startswith("# inverse benchmark") and "\n|---" in md
     rows = doc["results"]["sweep"]["rows"]
     assert {r["grid"] for r in rows} == {"regions", "regions+blocks4", "regions+blocks4+voxels"}
     for r in rows:

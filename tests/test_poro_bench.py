@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_poro.py"
+from voxlung.cli.bench import load_benchmark
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("bench_poro", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """``benchmarks/bench_poro.py``, imported as ``voxlung bench poro`` imports it."""
+    return load_benchmark("poro")
 
 
 def test_quick_benchmark_writes_complete_json(tmp_path):
