@@ -476,7 +476,7 @@ def _arguments(ap) -> None:
     ap.add_argument("--popi-coarsen", type=int, default=POPI_COARSEN,
                     help=f"coarsen the 2-mm POPI lattice this many times (default "
                          f"{POPI_COARSEN}: 6 mm)")
-    ap.add_argument("--popi-time-limit", dest="popi_time_limit_s",
+    ap.add_argument("--popi-time-limit", dest="popi_time_limit_s", metavar="SECONDS",
                     type=lambda s: float(s) or None, default=POPI_TIME_LIMIT_S,
                     help=f"cap (s) on the SVK solves of a POPI set with nonlinear geometry "
                          f"(default {POPI_TIME_LIMIT_S:g}; 0: none)")
