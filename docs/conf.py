@@ -32,6 +32,7 @@ extensions = [
     "scene_reference",      # the scene-file reference, generated from voxlung.scene
     "notebook_pages",       # notebooks/*.py rendered as pages, never executed
     "house",                # the layers and the command reference, drawn from the code
+    "benchtables",          # benchmark pages from the snapshots in docs/benchmarks/data
 ]
 
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
