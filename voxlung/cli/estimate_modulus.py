@@ -47,7 +47,6 @@ import argparse
 import sys
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -255,22 +254,12 @@ def run_estimate_modulus(args) -> int:
 
 def _check_outputs(args) -> None:
     """Each output its own file, none of them an input, every location writable."""
-    from voxlung.io.outputs import check_not_inputs, check_output_file
+    from voxlung.io.outputs import check_output_files
 
-    outputs = {"-o/--output modulus map": args.output, "--json report": args.json}
-    seen: dict[Path, str] = {}
-    for what, path in outputs.items():
-        if path is None:
-            continue
-        key = Path(path).resolve()
-        if key in seen:
-            raise InputError(f"{what} {path} is also the {seen[key]}; give each output its own "
-                             "file")
-        seen[key] = what
-        check_output_file(path, what=what)
-    check_not_inputs(outputs, {"--mask": args.mask, "--displacement": args.displacement,
-                               "--anchors": args.anchors, "--ct": args.ct,
-                               "--regions": args.regions, "--weight": args.weight})
+    check_output_files({"-o/--output modulus map": args.output, "--json report": args.json},
+                       {"--mask": args.mask, "--displacement": args.displacement,
+                        "--anchors": args.anchors, "--ct": args.ct, "--regions": args.regions,
+                        "--weight": args.weight})
 
 
 @dataclass

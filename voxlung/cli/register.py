@@ -22,7 +22,6 @@ report is serialised, and so checked for NaN, before any file is written), the J
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -133,23 +132,13 @@ def run_register(args) -> int:
 def _check_outputs(args) -> None:
     """Every output location writable, each its own file and none an input, before anything
     is read."""
-    from voxlung.io.outputs import check_not_inputs, check_output_file
+    from voxlung.io.outputs import check_output_files
 
-    outputs = {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
-               "--warped image": args.warped, "--json report": args.json}
-    seen: dict[Path, str] = {}
-    for what, path in outputs.items():
-        if path is None:
-            continue
-        key = Path(path).resolve()
-        if key in seen:
-            raise InputError(f"{what} {path} is also the {seen[key]}; give each output its own "
-                             "file")
-        seen[key] = what
-        check_output_file(path, what=what)
-    check_not_inputs(outputs, {"fixed image": args.fixed, "moving image": args.moving,
-                               "--mask": args.mask, "--fixed-landmarks": args.fixed_landmarks,
-                               "--moving-landmarks": args.moving_landmarks})
+    check_output_files(
+        {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
+         "--warped image": args.warped, "--json report": args.json},
+        {"fixed image": args.fixed, "moving image": args.moving, "--mask": args.mask,
+         "--fixed-landmarks": args.fixed_landmarks, "--moving-landmarks": args.moving_landmarks})
 
 
 def _read_inputs(args):

@@ -16,7 +16,8 @@ from pathlib import Path
 
 from voxlung.errors import OutputPathError
 
-__all__ = ["check_output_file", "check_output_dir", "check_not_inputs", "OutputPathError"]
+__all__ = ["check_output_file", "check_output_dir", "check_not_inputs", "check_output_files",
+           "OutputPathError"]
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -160,3 +161,32 @@ def check_not_inputs(outputs, inputs) -> None:
                 raise OutputPathError(f"{what} {out} holds the {in_what} {inp}: the folder's "
                                       "contents are replaced as a whole; choose a folder "
                                       "that holds no input")
+
+
+def check_output_files(outputs, inputs) -> None:
+    """A command's output files, before it reads anything: each its own file, each location
+    writable (:func:`check_output_file`), none of them an input (:func:`check_not_inputs`).
+
+    Parameters
+    ----------
+    outputs : mapping of str to path or None
+        ``{how the message names it: path}``; ``None`` (an output not asked for) is skipped.
+    inputs : mapping of str to path or None
+        The files the command reads.
+
+    Raises
+    ------
+    OutputPathError
+        Two outputs name one file, a location cannot be written, or an output is an input.
+    """
+    seen: dict[Path, str] = {}
+    for what, path in outputs.items():
+        if path is None:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise OutputPathError(f"{what} {path} is also the {seen[key]}; give each output "
+                                  "its own file")
+        seen[key] = what
+        check_output_file(path, what=what)
+    check_not_inputs(outputs, inputs)
