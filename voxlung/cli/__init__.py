@@ -1,7 +1,9 @@
 """The ``voxlung`` command line.
 
-Each stage contributes its sub-commands through a module with an
-``add_commands(subparsers)`` function; this module only wires them together.
+One module per command (``voxlung.cli.<command>``, each with an
+``add_commands(subparsers)`` function and a plain-text ``--help`` description); this
+module only wires them together and dispatches. What the commands share (notes on
+stderr, caught warnings, the first-run compile note) is in :mod:`voxlung.cli.common`.
 Errors that users can fix (:class:`~voxlung.errors.VoxlungError`: bad input, an
 output location that cannot be written, a singular system, a solver that did not
 converge) and refusals of the file system (:class:`OSError`, with the file named)
@@ -16,35 +18,47 @@ import argparse
 import importlib
 import sys
 
+from voxlung.cli.common import note_kernel_compilation
 from voxlung.errors import VoxlungError
 
-#: modules that add sub-commands (each defines ``add_commands(subparsers)``)
+__all__ = ["main", "build_parser", "note_kernel_compilation"]
+
+#: modules that add sub-commands (each defines ``add_commands(subparsers)``), in the order
+#: ``voxlung --help`` lists them
 _COMMAND_MODULES = (
     "voxlung.cli.demo",
     "voxlung.cli.bench",
     "voxlung.cli.phantom",
     "voxlung.cli.register",
     "voxlung.cli.segment",
+    "voxlung.cli.run",
+    "voxlung.cli.effects",
     "voxlung.cli.scene",
+    "voxlung.cli.compare",
     "voxlung.cli.estimate_modulus",
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``voxlung`` argument parser with every command's sub-parser."""
     parser = argparse.ArgumentParser(
         prog="voxlung",
         description="Patient-specific lung mechanics on the CT voxel lattice.",
     )
     from voxlung import __version__
 
-    parser.add_argument("--version", action="version", version=f"voxlung {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.add_argument("--version", action="version", version=f"voxlung {__version__}",
+                        help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND",
+                                help="one of the commands below; `voxlung COMMAND --help` "
+                                     "tells more")
     for name in _COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``voxlung`` command line; returns the exit status (2: a user error)."""
     for stream in (sys.stdout, sys.stderr):  # units and symbols (µ, ±, →) on any terminal
         try:
             stream.reconfigure(errors="backslashreplace")

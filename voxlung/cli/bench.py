@@ -26,6 +26,19 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "registration-eval": "registration_eval.py"}
 
 
+#: ``voxlung bench --help`` (plain text; the module docstring is the Sphinx page)
+DESCRIPTION = """\
+Run a benchmark of the source checkout and write its JSON report.
+
+Benchmarks live in benchmarks/bench_*.py beside the package (they compare against peer
+tools of the optional "bench" extra, which the library never imports), so this command
+needs a source checkout (an editable install). --quick is the benchmark's smoke-test size.
+A peer that is not installed is skipped and recorded as unavailable in the JSON. The
+--json location is checked before the benchmark starts; a benchmark writes only that file
+and figures beside it.
+"""
+
+
 def benchmarks_dir() -> Path:
     """The checkout's ``benchmarks/`` folder; :class:`InputError` if this is no checkout."""
     d = Path(__file__).resolve().parents[2] / "benchmarks"
@@ -67,8 +80,10 @@ def _run(args) -> int:
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark (source checkout) and write JSON",
-                       description=__doc__)
-    p.add_argument("name", choices=sorted(BENCHMARKS))
+                       description=DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", choices=sorted(BENCHMARKS), metavar="NAME",
+                   help="the benchmark: " + ", ".join(sorted(BENCHMARKS)))
     p.add_argument("--json", required=True, help="output JSON file")
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     p.set_defaults(func=_run)

@@ -37,6 +37,7 @@ import time
 import warnings
 from pathlib import Path
 
+from voxlung.cli.common import note_kernel_compilation, print_warnings
 from voxlung.pipeline.chain import run_chain
 from voxlung.pipeline.cycle import LungModel, build_model, solve_cycle
 from voxlung.report.runfolder import (
@@ -51,7 +52,34 @@ from voxlung.scene import Scene
 from voxlung.scene.demo import DEMO_SCENE_TOML, demo_scene
 
 __all__ = ["demo_scene", "demo_model", "run_demo", "add_commands", "MARKER", "RUN_FILES",
-           "DEMO_SCENE_TOML"]
+           "DEMO_SCENE_TOML", "DESCRIPTION"]
+
+#: ``voxlung demo --help`` (plain text; the module docstring is the Sphinx page)
+DESCRIPTION = """\
+Run the main job on the embedded synthetic phantom (no download).
+
+The demo scene is the declaration of scenes/full_pipeline.toml, embedded in the package.
+It runs in two parts.
+
+The end-to-end chain: the phantom's end-exhale and end-inhale CT phases are registered; a
+forward model with a homogeneous Young's modulus E0 is calibrated to the registered volume
+change; model and registration are fused; the Young's modulus E* is estimated from the
+fused field; the model with E* is solved; and every field is validated on the phantom's
+300 landmarks (per lung, per region, per SI layer).
+
+The breathing cycle: both lungs of the phantom, Young's modulus from the CT by the
+Gibson-Ashby HU rule, density from HU, anchored at the apex and hilum, supine gravity
+carried by chest-wall springs, one breath (inhale 2 s, exhale 3 s) whose pleural pressure
+is calibrated so that the lungs take in 400 mL. Poroelasticity and inertia are decided
+automatically (drained, quasi-static); the report warns where the peak strain leaves the
+small-strain range.
+
+Run folder (--out, new or empty, or any folder with --overwrite): cycle.h5,
+displacement_peak.nii.gz, volume.csv, landmarks.csv, breathing.png,
+displacement_peak.png, cycle.mp4, report.json, summary.md, the chain's fields, figures
+and report.md, and run.json, the completion marker, written last. The folder is checked
+before anything is computed; a folder without run.json is an unfinished run.
+"""
 
 def demo_model(scene: Scene) -> LungModel:
     """The demo's lung model (the phantom of the scene)."""
@@ -89,6 +117,8 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     t0 = time.perf_counter()
     scene = demo_scene(size, seed=seed, method=method, rtol=rtol)
     say(f"voxlung {__version__} demo: {scene.name} — {scene.description}")
+    if not quiet:
+        note_kernel_compilation(("hex8", "registration"))
     model = demo_model(scene)
     say(f"  {model.description}: lungs {model.lung_volume_ml:.0f} mL "
         f"({int(model.lungs.sum())} voxels), grid {model.grid}")
@@ -96,13 +126,12 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
         warnings.simplefilter("always")
         res = solve_cycle(scene, model, progress=progress, say=note)
         chain = run_chain(scene, model, cycle=res, progress=progress, say=note)
-    for w in caught:
-        print(f"voxlung demo: warning: {w.message}", file=sys.stderr)
+    messages = print_warnings("demo", caught)
     for d in res.decisions.values():
         say("  " + d.line())
     files = write_cycle(res, out, overwrite=overwrite, progress=note, command="voxlung demo",
                         options={"size": size, "seed": seed, "method": method, "rtol": rtol},
-                        chain=chain)
+                        chain=chain, caught_warnings=messages)
     s = run_summary(res)
     s["wall_s"] = round(time.perf_counter() - t0, 1)
     if chain is not None:
@@ -129,16 +158,26 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the main job on the embedded synthetic phantom",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="voxlung-demo",
                    help="run folder, new or empty (default: ./voxlung-demo)")
     p.add_argument("--overwrite", action="store_true",
                    help="write into a non-empty --out folder, replacing its run files")
-    p.add_argument("--size", choices=("quick", "full"), default="quick")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--method", choices=("gmg", "amg", "jacobi", "direct"), default="gmg")
-    p.add_argument("--rtol", type=float, default=1e-8)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--size", choices=("quick", "full"), default="quick",
+                   help="phantom size: quick, 2.5 mm voxels (default); full, 1 x 1 x "
+                        "2.5 mm voxels")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the phantom's anatomy and texture (default 0)")
+    p.add_argument("--method", choices=("gmg", "amg", "jacobi", "direct"), default="gmg",
+                   help="preconditioner of the mechanics' conjugate gradients: gmg, "
+                        "geometric multigrid (default); amg, algebraic multigrid (pyamg); "
+                        "jacobi, diagonal scaling; direct, a SuperLU factorisation (small "
+                        "grids only)")
+    p.add_argument("--rtol", type=float, default=1e-8,
+                   help="relative residual at which each linear solve stops (default 1e-8)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bars (the step notes on stderr stay)")
     p.set_defaults(func=_run)
 
 

@@ -45,7 +45,7 @@ def _probe_writable(folder: Path, what: str, target: Path) -> None:
 
 
 def check_output_file(path: str | Path, *, what: str = "output file",
-                      overwrite: bool = True) -> Path:
+                      overwrite: bool = True, overwrite_option: str | None = None) -> Path:
     """Check that ``path`` can be written as a file.
 
     Parameters
@@ -55,6 +55,9 @@ def check_output_file(path: str | Path, *, what: str = "output file",
         How the message names the output (``"--json report"``).
     overwrite : bool
         Whether an existing file may be replaced.
+    overwrite_option : str or None
+        The command's option that allows replacing it, named in the message (None: the
+        message names none).
 
     Returns
     -------
@@ -70,7 +73,8 @@ def check_output_file(path: str | Path, *, what: str = "output file",
     if path.is_dir():
         raise OutputPathError(f"{what} {path} is a folder; give a file name")
     if path.exists() and not overwrite:
-        raise OutputPathError(f"{what} {path} exists; remove it or choose another name")
+        hint = f", or pass {overwrite_option}" if overwrite_option else ""
+        raise OutputPathError(f"{what} {path} exists; remove it or choose another name{hint}")
     _probe_writable(path.parent, what, path)
     return path
 

@@ -89,7 +89,7 @@ def check_run_folder(out: str | Path, *, overwrite: bool = False,
 
 def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
                 progress=None, command: str = "voxlung run", options: dict | None = None,
-                chain=None) -> list[str]:
+                chain=None, caught_warnings: list[str] | None = None) -> list[str]:
     """Write the run folder of a solved cycle (see the module docstring).
 
     Parameters
@@ -103,6 +103,9 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     chain : ChainResult, optional
         The end-to-end chain of the same scene (:func:`voxlung.pipeline.chain.run_chain`): its files
         join the folder, its numbers the reports.
+    caught_warnings : list of str, optional
+        The warnings the command caught while solving (their count opens the reports;
+        None: not collected).
 
     Returns
     -------
