@@ -301,3 +301,51 @@ def test_bench_checks_its_figure_location_before_running(tmp_path, capsys, monke
     assert main(["bench", "registration", "--quick", "--json", str(tmp_path / "x.json")]) == 2
     assert "x_pareto.png is a folder" in _err(capsys)
     assert os.listdir(tmp_path) == ["x_pareto.png"]
+
+
+# ------------------------------------------------------------------ what a newcomer reads
+def test_a_cold_kernel_cache_is_announced_before_the_work(tmp_path, monkeypatch, capsys):
+    """The first run says that numba compiles (instead of a progress bar frozen at 0); a
+    cache with the kernels' index files says nothing."""
+    import voxlung.cli.common as common
+
+    monkeypatch.setattr(common, "kernel_cache_dirs", lambda: [tmp_path])
+    assert common.note_kernel_compilation(("hex8",))
+    assert common.COMPILE_NOTE in capsys.readouterr().err
+    (tmp_path / "hex8.apply-10.py311.nbi").write_bytes(b"")
+    assert not common.note_kernel_compilation(("hex8",))
+    assert capsys.readouterr().err == ""
+    assert common.note_kernel_compilation(("hex8", "registration"))  # one module still cold
+    # the demo says it before its first solve
+    _tiny_demo(monkeypatch)
+    (tmp_path / "hex8.apply-10.py311.nbi").unlink()
+    assert main(["demo", "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert common.COMPILE_NOTE in err
+    assert err.index(common.COMPILE_NOTE) < err.index("solving the pressure pattern")
+
+
+def test_summary_opens_with_the_headline_and_rounds_its_numbers(tmp_path, capsys, monkeypatch):
+    """summary.md: a title, the five headline lines (what ran, the breath, the landmark error,
+    the Young's modulus, the warnings), one heading level per section, numbers rounded, the
+    warnings the command printed counted and listed in report.json too."""
+    import re
+
+    _tiny_demo(monkeypatch)
+    out = tmp_path / "run"
+    assert main(["demo", "--out", str(out), "--no-progress"]) == 0
+    md = (out / "summary.md").read_text(encoding="utf-8").splitlines()
+    assert md[0].startswith("# voxlung run: ")
+    bullets = [ln for ln in md if ln.startswith("- **")][:5]
+    assert [b.split("**")[1] for b in bullets] == [
+        "What ran", "Calibrated breath", "Landmark error of the final field",
+        "Young's modulus", "Warnings"]
+    assert md.index(bullets[0]) < next(i for i, ln in enumerate(md) if ln.startswith("## "))
+    assert "tidal volume 400 mL" in bullets[1] and " Pa " in bullets[1]
+    heads = [ln.split()[0] for ln in md if ln.startswith("#")]
+    assert heads[0] == "#" and set(heads[1:]) == {"##"}
+    text = "\n".join(md)
+    assert not re.search(r"\d\.\d{5,}", text), re.findall(r"\S*\d\.\d{5,}\S*", text)
+    assert "principal strain" in text and " %" in text  # strain in per cent
+    rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    assert rep["warnings"] and "Warnings**: 1:" in bullets[4]

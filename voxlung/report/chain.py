@@ -19,12 +19,14 @@ Files (in the run folder, next to the cycle's)::
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
 from voxlung.io.atomic import staging_dir, write_text_atomic
 from voxlung.report.figures import centre_of
+from voxlung.report.headline import FIELD_ORDER, headline_lines, percent, sig
 from voxlung.validation import overall_errors
 
 __all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
@@ -93,28 +95,42 @@ def _panel_grid(path: Path, grid, mask, panels, *, cmap, vmin, vmax, label, titl
 
 
 def _write_figures(ch, d: Path) -> list[str]:
-    model, grid, lungs = ch.model, ch.model.grid, ch.model.lungs
+    """Draw the chain's figures into ``d``; returns the names of those drawn."""
     out = []
-    # E
-    if ch.E_star is not None:
-        panels = []
-        if model.truth_E is not None:
-            panels.append(("truth E", np.where(lungs, model.truth_E, 0.0)))
-        panels.append(("E0 (homogeneous)", np.where(lungs, ch.E0_Pa, 0.0)))
-        panels.append(("E* (estimated)", ch.E_star))
-        vals = np.concatenate([p[1][lungs] for p in panels])
-        vmin, vmax = np.log10(np.percentile(vals, 1)), np.log10(np.percentile(vals, 99))
-        _panel_grid(d / "E_true_vs_estimated.png", grid, lungs, panels, cmap="magma",
-                    vmin=vmin, vmax=vmax, label="log10 E (Pa)", log=True,
-                    title=f"Young's modulus (E* assumes pleural Δp = {ch.pressure_Pa:+.0f} Pa)")
-        out.append("E_true_vs_estimated.png")
-    names = [n for n in ("registration", "model E0 (homogeneous)", "fused", "model E*")
-             if n in ch.fields]
+    for draw in (_modulus_figure, _displacement_figures, _alpha_figure, _inverse_figure,
+                 _landmark_figure):
+        out += draw(ch, d)
+    return out
+
+
+def _modulus_figure(ch, d: Path) -> list[str]:
+    """``E_true_vs_estimated.png``: truth E (phantom), E₀ and E* on coronal and axial cuts."""
+    if ch.E_star is None:
+        return []
+    model, lungs = ch.model, ch.model.lungs
+    panels = []
+    if model.truth_E is not None:
+        panels.append(("truth E", np.where(lungs, model.truth_E, 0.0)))
+    panels.append(("E0 (homogeneous)", np.where(lungs, ch.E0_Pa, 0.0)))
+    panels.append(("E* (estimated)", ch.E_star))
+    vals = np.concatenate([p[1][lungs] for p in panels])
+    vmin, vmax = np.log10(np.percentile(vals, 1)), np.log10(np.percentile(vals, 99))
+    _panel_grid(d / "E_true_vs_estimated.png", model.grid, lungs, panels, cmap="magma",
+                vmin=vmin, vmax=vmax, label="Young's modulus, log10(E / 1 Pa)", log=True,
+                title=f"Young's modulus (E* assumes pleural Δp = {ch.pressure_Pa:+.0f} Pa)")
+    return ["E_true_vs_estimated.png"]
+
+
+def _displacement_figures(ch, d: Path) -> list[str]:
+    """``displacement_maps.png`` (|u| of every field) and ``error_maps.png`` (|Δu| against
+    the phantom's truth, or against the registration)."""
+    model, grid, lungs = ch.model, ch.model.grid, ch.model.lungs
+    names = [n for n in FIELD_ORDER if n in ch.fields]
     mags = [(n, np.linalg.norm(ch.fields[n], axis=-1)) for n in names]
     vmax = float(max(np.percentile(m[lungs], 99.5) for _, m in mags))
     _panel_grid(d / "displacement_maps.png", grid, lungs, mags, cmap="viridis", vmin=0.0,
-                vmax=vmax, label="|u| (mm)", title="reference → inhale displacement")
-    out.append("displacement_maps.png")
+                vmax=vmax, label="displacement magnitude |u| (mm)",
+                title="reference (end-exhale) → end-inhale displacement")
     ref = model.truth_displacement
     ref_name = "truth" if ref is not None else "registration"
     if ref is None:
@@ -123,61 +139,83 @@ def _write_figures(ch, d: Path) -> list[str]:
             if not (ref_name == "registration" and n == "registration")]
     vmax = float(max(np.percentile(e[lungs], 99) for _, e in errs))
     _panel_grid(d / "error_maps.png", grid, lungs, errs, cmap="inferno", vmin=0.0, vmax=vmax,
-                label="|Δu| (mm)", title=f"displacement error against the {ref_name}")
-    out.append("error_maps.png")
-    plt = _plt()
+                label=f"displacement difference |u − u_{ref_name}| (mm)",
+                title=f"displacement error against the {ref_name}")
+    return ["displacement_maps.png", "error_maps.png"]
+
+
+def _alpha_figure(ch, d: Path) -> list[str]:
+    """``alpha_curve.png``: the fusion's trade-off curve and its score against α."""
     c = ch.fusion.curve
-    if c:
-        fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-        a = np.asarray(c["alpha"])
-        axes[0].loglog(c["residual_norm"], c["seminorm"], "o-", ms=3)
-        i = int(np.argmin(np.abs(np.log(a) - np.log(ch.fusion.alpha))))
-        axes[0].loglog([c["residual_norm"][i]], [c["seminorm"][i]], "r*", ms=12,
-                       label=f"chosen α = {ch.fusion.alpha:.3g}")
-        axes[0].set_xlabel("‖τ(u_dir − f)‖ (mm)")
-        axes[0].set_ylabel("correction seminorm (mm)")
-        axes[0].legend()
-        axes[0].set_title(f"fusion α curve ({ch.fusion.alpha_rule or 'given'})")
-        if c.get("gcv"):
-            axes[1].loglog(a, c["gcv"], "o-", ms=3)
-            axes[1].set_ylabel("GCV (mm²)")
-        else:
-            axes[1].loglog(a, c["residual_norm"], "o-", ms=3, label="residual")
-            axes[1].loglog(a, c["seminorm"], "s-", ms=3, label="seminorm")
-            axes[1].legend()
-        axes[1].axvline(ch.fusion.alpha, color="r", lw=0.8)
-        axes[1].set_xlabel("α")
-        _save(fig, d / "alpha_curve.png")
-        out.append("alpha_curve.png")
+    if not c:
+        return []
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    a = np.asarray(c["alpha"])
+    alpha = ch.fusion.alpha
+    axes[0].loglog(c["residual_norm"], c["seminorm"], "o-", ms=3)
+    i = int(np.argmin(np.abs(np.log(a) - np.log(alpha))))
+    axes[0].loglog([c["residual_norm"][i]], [c["seminorm"][i]], "r*", ms=12,
+                   label=f"chosen α = {alpha:.3g}")
+    axes[0].set_xlabel("misfit to the registration ‖τ(u_reg − u_fused)‖ (mm)")
+    axes[0].set_ylabel("size and roughness of the model's\ncorrection, seminorm (mm)")
+    axes[0].legend()
+    axes[0].set_title(f"fusion trade-off, one point per α (rule: "
+                      f"{ch.fusion.alpha_rule or 'α given'})", fontsize=10)
+    if c.get("gcv"):
+        axes[1].loglog(a, c["gcv"], "o-", ms=3)
+        axes[1].set_ylabel("generalised cross-validation score (mm²)")
+    else:
+        axes[1].loglog(a, c["residual_norm"], "o-", ms=3, label="misfit to the registration")
+        axes[1].loglog(a, c["seminorm"], "s-", ms=3, label="correction seminorm")
+        axes[1].set_ylabel("norm (mm)")
+        axes[1].legend()
+    axes[1].axvline(alpha, color="r", lw=0.8)
+    axes[1].set_xlabel("fusion weight α of the registration (dimensionless)")
+    _save(fig, d / "alpha_curve.png")
+    return ["alpha_curve.png"]
+
+
+def _inverse_figure(ch, d: Path) -> list[str]:
+    """``inverse_history.png``: the RMS misfit over the L-BFGS iterations of every stage."""
     est = ch.estimate
-    if est is not None and est.history:
-        fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
-        stages = [h.get("stage", "") for h in est.history]
-        x = np.arange(len(est.history))
-        ax.semilogy(x, [h.get("misfit_rms_mm", np.nan) for h in est.history], "o-", ms=3,
-                    label="misfit RMS (mm)")
-        for k in range(1, len(stages)):
-            if stages[k] != stages[k - 1]:
-                ax.axvline(k - 0.5, color="0.6", lw=0.8)
-        ax.set_xlabel("L-BFGS iteration (stages separated)")
-        ax.set_title(" → ".join(dict.fromkeys(str(s) for s in stages)))
-        ax.legend()
-        _save(fig, d / "inverse_history.png")
-        out.append("inverse_history.png")
-    tab = ch.validation
-    if tab is not None:
-        rows = _overall_rows(tab)
-        if rows:
-            fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
-            labels = [r[0] for r in rows]
-            y = np.arange(len(rows))
-            ax.barh(y, [r[1] for r in rows], xerr=[r[2] for r in rows], color="C0")
-            ax.set_yticks(y, labels, fontsize=8)
-            ax.invert_yaxis()
-            ax.set_xlabel("landmark error magnitude, mean ± sd (mm)")
-            _save(fig, d / "landmark_errors.png")
-            out.append("landmark_errors.png")
-    return out
+    if est is None or not est.history:
+        return []
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    stages = [h.get("stage", "") for h in est.history]
+    x = np.arange(1, len(est.history) + 1)
+    ax.semilogy(x, [h.get("misfit_rms_mm", np.nan) for h in est.history], "o-", ms=3,
+                label="RMS misfit of the model with E to the fused field")
+    for k in range(1, len(stages)):
+        if stages[k] != stages[k - 1]:
+            ax.axvline(k + 0.5, color="0.6", lw=0.8)
+    ax.set_xlabel("L-BFGS iteration (grey lines: the next parameter stage starts)")
+    ax.set_ylabel("RMS misfit (mm)")
+    ax.set_title("inverse E, stages: " + " → ".join(dict.fromkeys(str(s) for s in stages)),
+                 fontsize=10)
+    ax.legend()
+    _save(fig, d / "inverse_history.png")
+    return ["inverse_history.png"]
+
+
+def _landmark_figure(ch, d: Path) -> list[str]:
+    """``landmark_errors.png``: mean ± sd landmark error of every validated field."""
+    if ch.validation is None:
+        return []
+    rows = _overall_rows(ch.validation)
+    if not rows:
+        return []
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
+    y = np.arange(len(rows))
+    ax.barh(y, [r[1] for r in rows], xerr=[r[2] for r in rows], color="C0")
+    ax.set_yticks(y, [r[0] for r in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("landmark error |X + u(X) − target|, mean ± sd over "
+                  f"{ch.validation.n} landmarks (mm)")
+    _save(fig, d / "landmark_errors.png")
+    return ["landmark_errors.png"]
 
 
 def _overall_rows(tab) -> list[tuple[str, float, float]]:
@@ -185,8 +223,13 @@ def _overall_rows(tab) -> list[tuple[str, float, float]]:
     return [(n, v["mean"], v["sd"]) for n, v in overall_errors(tab).items()]
 
 
-def write_chain(ch, d: Path, say=None) -> list[str]:
-    """Write the chain's files (see the module docstring) into folder ``d``."""
+def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None) -> list[str]:
+    """Write the chain's files (see the module docstring) into folder ``d``.
+
+    ``headline``: the five lines ``report.md`` opens with (default: the chain's own,
+    :func:`voxlung.report.headline.headline_lines`); the run folder passes the ones its
+    ``summary.md`` opens with.
+    """
     from voxlung.io.hdf5 import save_results
     from voxlung.io.images import write_image
 
@@ -222,7 +265,7 @@ def write_chain(ch, d: Path, say=None) -> list[str]:
     say("drawing the chain's figures")
     figs = _write_figures(ch, d)
     files += figs
-    write_text_atomic(d / "report.md", chain_markdown(ch, figs))
+    write_text_atomic(d / "report.md", chain_markdown(ch, figs, headline=headline))
     files.append("report.md")
     return files
 
@@ -231,40 +274,78 @@ def _fmt(v, nd=3):
     if v is None:
         return "—"
     if isinstance(v, float):
-        return f"{v:.{nd}g}"
+        return sig(v, nd)
     return str(v)
 
 
-def chain_markdown(ch, figures=()) -> str:
-    """The chain's report as markdown (figures referenced by file name)."""
-    s = ch.summary()
-    c = ch.calibration
-    L = [f"# voxlung report — {ch.scene.name}", "", ch.scene.description, "",
-         "## Chain", "",
+def _error_value(key: str, v) -> str:
+    """A cell of the E-against-truth table, with its unit."""
+    if v is None:
+        return "—"
+    if "relative_error" in key:
+        return percent(v)
+    if "log10" in key:
+        return f"{sig(v)} decades"
+    if "correlation" in key:
+        return f"{sig(v)} (−1 to 1)"
+    return _fmt(v)
+
+
+def chain_markdown(ch, figures=(), *, headline: list[str] | None = None) -> str:
+    """The chain's ``report.md`` (figures referenced by file name).
+
+    Parameters
+    ----------
+    ch : voxlung.pipeline.chain.ChainResult
+    figures : sequence of str
+        The figure files to show.
+    headline : list of str, optional
+        The five headline lines (:func:`voxlung.report.headline.headline_lines`) the run
+        folder's ``summary.md`` opens with too; default: the chain's own.
+    """
+    if headline is None:
+        headline = headline_lines(None, ch)
+    L = [f"# voxlung report: {ch.scene.name}", ""]
+    if ch.scene.description:
+        L += [ch.scene.description, ""]
+    L += headline + ["", "The breathing cycle of the same scene (effects, loads, results, "
+                     "solver) is explained in summary.md, which opens with the same headline.",
+                     ""]
+    L += _steps_md(ch) + _modulus_md(ch) + _landmarks_md(ch)
+    if figures:
+        L += ["## Figures", ""]
+        L += [f"![{Path(p).stem}]({p})" for p in figures]
+        L.append("")
+    return "\n".join(L)
+
+
+def _steps_md(ch) -> list[str]:
+    """The chain's table: one row per step with its result and time."""
+    c, t, f = ch.calibration, ch.timings_s, ch.fusion
+    jac = ch.registration.diagnostics.get("jacobian") or {}
+    L = ["## Chain", "",
          "phases → registration → forward model (homogeneous E₀, calibrated Δp) → fusion → "
          "inverse E* → forward model with E* → landmark validation.", "",
          "| step | result | time (s) |", "|---|---|---|"]
-    t = ch.timings_s
-    reg = ch.registration.diagnostics
-    jac = reg.get("jacobian") or {}
+    folding = jac.get("folding_fraction")
     L.append(f"| registration ({ch.spec.registration_preset}) | volume change "
-             f"{c['volume_change_ml']:.0f} mL, det J min {_fmt(jac.get('min'))}, folding "
-             f"{_fmt(jac.get('folding_fraction'))} | {_fmt(t.get('registration'))} |")
+             f"{sig(c['volume_change_ml'])} mL, det J min {_fmt(jac.get('min'))}, folding "
+             f"{percent(folding) if folding is not None else '—'} of the lung voxels | "
+             f"{_fmt(t.get('registration'))} |")
     kin = c.get("kinematics", "linear")
     model = ("linear" if kin == "linear" else
              f"large-deformation (SVK, {c.get('nonlinear_solves')} solves to calibrate; linear "
              f"guess {c.get('pleural_pressure_linear_Pa', float('nan')):+.1f} Pa)")
-    L.append(f"| forward model E₀ = {ch.E0_Pa:.0f} Pa, {model} | calibrated pleural Δp = "
-             f"{ch.pressure_Pa:+.1f} Pa ({c['volume_per_Pa_ml']:.3g} mL/Pa linear) | "
+    L.append(f"| forward model E₀ = {sig(ch.E0_Pa)} Pa, {model} | calibrated pleural Δp = "
+             f"{ch.pressure_Pa:+.1f} Pa ({sig(c['volume_per_Pa_ml'])} mL/Pa linear) | "
              f"{_fmt(t.get('forward_E0'))} |")
-    f = ch.fusion
-    L.append(f"| fusion | α = {f.alpha:.3g} ({f.alpha_rule or 'given'}), β = {f.beta:g} mm², "
+    L.append(f"| fusion | α = {sig(f.alpha)} ({f.alpha_rule or 'given'}), β = {f.beta:g} mm², "
              f"{f.method}, {f.iterations} CG iterations | {_fmt(t.get('fusion'))} |")
     if ch.estimate is not None:
         e = ch.estimate
         stages = " → ".join(str(p.get("kind", p)) if isinstance(p, dict) else str(p)
                             for p in e.parameterisation)
-        L.append(f"| inverse E* ({stages}) | misfit RMS {e.misfit_rms_mm:.3g} mm, "
+        L.append(f"| inverse E* ({stages}) | RMS misfit {sig(e.misfit_rms_mm)} mm, "
                  f"{e.n_forward} forward + {e.n_adjoint} adjoint solves, regularisation "
                  f"{e.regularisation.get('kind')} weight {_fmt(e.regularisation.get('weight'))}"
                  f" ({e.regularisation.get('rule', '')}) | {_fmt(t.get('inverse'))} |")
@@ -276,26 +357,47 @@ def chain_markdown(ch, figures=()) -> str:
           + ("" if kin == "linear" else " Every model of this chain and the inverse are "
              "large-deformation (St Venant–Kirchhoff, the pleural pressure on the deformed "
              "pleura)."), ""]
-    inv = s.get("inverse")
-    if inv:
-        es = inv["E_star_Pa"]
-        L += ["## Young's modulus", "",
-              f"E* median {es['median']:.0f} Pa (5–95 %: {es['p5']:.0f}–{es['p95']:.0f} Pa).", ""]
-        err = inv.get("E_error_vs_truth")
-        if err:
-            L += ["| against the phantom's truth E | value |", "|---|---|"]
-            L += [f"| {k.replace('_', ' ')} | {_fmt(v)} |" for k, v in err.items()]
-            L += ["", "The phantom's breathing motion is its analytic model (not made by this "
-                  "mechanical model), so E* is the modulus that makes the pressure-loaded model "
-                  "reproduce that motion, not a recovery of the phantom's E; the inverse's "
-                  "accuracy on data a mechanical truth made is measured by `voxlung bench "
-                  "inverse`.", ""]
-    if ch.validation is not None:
-        L += ["## Landmark errors", ""]
-        L.append(ch.validation.to_markdown() if hasattr(ch.validation, "to_markdown") else "")
-        L.append("")
-    if figures:
-        L += ["## Figures", ""]
-        L += [f"![{Path(p).stem}]({p})" for p in figures]
-        L.append("")
-    return "\n".join(L)
+    return L
+
+
+def _modulus_md(ch) -> list[str]:
+    inv = ch.summary().get("inverse")
+    if not inv:
+        return []
+    es = inv["E_star_Pa"]
+    L = ["## Young's modulus E*", "",
+         f"E* median {sig(es['median'])} Pa (5–95 %: {sig(es['p5'])}–{sig(es['p95'])} Pa).",
+         ""]
+    err = inv.get("E_error_vs_truth")
+    if err:
+        L += ["| against the phantom's truth E | value |", "|---|---|"]
+        L += [f"| {k.replace('_', ' ')} | {_error_value(k, v)} |" for k, v in err.items()]
+        L += ["", "The phantom's breathing motion is its analytic model (not made by this "
+              "mechanical model), so E* is the modulus that makes the pressure-loaded model "
+              "reproduce that motion, not a recovery of the phantom's E; the inverse's "
+              "accuracy on data a mechanical truth made is measured by `voxlung bench "
+              "inverse`.", ""]
+    return L
+
+
+def _landmarks_md(ch) -> list[str]:
+    """The validation's tables as sections of this report: its own title and notes (the
+    chain's Δp and E₀, stated above) dropped, each table one ``##`` section."""
+    tab = ch.validation
+    if tab is None or not hasattr(tab, "to_markdown"):
+        return []
+    out, in_tables = ["## Landmark errors", ""], False
+    for line in tab.to_markdown().splitlines():
+        if line.startswith("# "):
+            continue
+        if line.startswith("## "):
+            in_tables = True
+            head = line[3:]
+            if head.startswith("Per "):
+                head = "Landmark errors " + head[0].lower() + head[1:]
+            out.append("## " + head)
+        elif not in_tables and line.startswith("- "):
+            continue
+        else:
+            out.append(line)
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).strip("\n").split("\n") + [""]

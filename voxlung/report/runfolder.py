@@ -11,10 +11,13 @@ Run folder::
     landmarks.csv            landmark trajectories (phantom), one row per time and point
     breathing.png            pressure, volume and landmark SI motion over the cycle
     displacement_peak.png    |u| at end-inhale on orthogonal slices
-    cycle.mp4                coronal and axial |u(t)| over the cycle (OpenCV)
+    cycle.mp4                coronal and axial |u(t)| over the cycle, as the PNGs show them
+                             (OpenCV; H.264 where the build has it, else MPEG-4 Part 2)
     report.json              scene, effect decisions with numbers and reasons, loads,
-                             calibration, results
-    summary.md               the same, for people
+                             calibration, results, the warnings the command printed
+    summary.md               the same, for people: the five-line headline
+                             (:mod:`voxlung.report.headline`), then model, effects, loads,
+                             results and solver
     run.json                 completion marker, written LAST: {"status": "complete",
                              command, version, options, files, summary}
 
@@ -41,9 +44,11 @@ from pathlib import Path
 import numpy as np
 
 from voxlung.pipeline.cycle import CycleResult
+from voxlung.report.headline import chain_headline, headline_lines, percent, sig
 from voxlung.scene.breathing import CM_H2O_PA, QUIET_BREATHING
 
-__all__ = ["write_cycle", "MARKER", "RUN_FILES", "check_run_folder"]
+__all__ = ["write_cycle", "MARKER", "RUN_FILES", "check_run_folder", "run_report",
+           "run_summary", "summary_markdown", "chain_headline"]
 
 #: the completion marker of a run folder (written last)
 MARKER = "run.json"
@@ -101,11 +106,11 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     progress : callable ``str -> None``, optional
     command, options : recorded in the marker.
     chain : ChainResult, optional
-        The end-to-end chain of the same scene (:func:`voxlung.pipeline.chain.run_chain`): its files
-        join the folder, its numbers the reports.
+        The end-to-end chain of the same scene (:func:`voxlung.pipeline.chain.run_chain`):
+        its files join the folder, its numbers the reports.
     caught_warnings : list of str, optional
-        The warnings the command caught while solving (their count opens the reports;
-        None: not collected).
+        The warnings the command caught while solving (their count opens the reports and
+        ``report.json`` lists them; None: not collected).
 
     Returns
     -------
@@ -120,11 +125,19 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        _write_all(res, tmp, say, chain)
+        report = run_report(res)
+        if chain is not None:
+            report["chain"] = chain.summary()
+        if caught_warnings is not None:
+            report["warnings"] = list(caught_warnings)
+        headline = headline_lines(report, chain, command=command,
+                                  caught_warnings=caught_warnings)
+        _write_all(res, tmp, say, report)
         if chain is not None:
             from voxlung.report.chain import write_chain
 
-            write_chain(chain, tmp, say)
+            write_chain(chain, tmp, say, headline=headline)
+        _write_reports(report, tmp, chain, headline)
         out.mkdir(parents=True, exist_ok=True)
         files = [n for n in _all_files() if (tmp / n).is_file()]
         for name in files:
@@ -142,23 +155,6 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     return files
 
 
-def chain_headline(chain) -> dict:
-    """The chain's headline numbers (landmark error per field, E* error, times)."""
-    h = {"pleural_pressure_Pa": chain.pressure_Pa, "E0_Pa": chain.E0_Pa,
-         "fusion_alpha": chain.fusion.alpha, "timings_s": chain.timings_s}
-    if chain.validation is not None:
-        from voxlung.validation import overall_errors
-
-        h["landmark_error_mm"] = {n: v["mean"] for n, v in
-                                  overall_errors(chain.validation).items()}
-    err = chain.E_error()
-    if err is not None:
-        h["E_star_median_relative_error_vs_truth"] = err["median_relative_error"]
-    if chain.estimate is not None:
-        h["inverse_misfit_rms_mm"] = chain.estimate.misfit_rms_mm
-    return h
-
-
 def run_summary(res: CycleResult) -> dict:
     """The headline numbers of a run (for the marker and the command line)."""
     c, s = res.calibration, res.stats
@@ -173,30 +169,35 @@ def run_summary(res: CycleResult) -> dict:
             "effects_on": [k for k, d in res.decisions.items() if d.enabled]}
 
 
-def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
+def _write_all(res: CycleResult, d: Path, say, report: dict) -> None:
+    """The cycle's data files and figures (not its reports) into the staging folder ``d``."""
+    say(f"writing {len(res.times_s)} output times")
+    _write_h5(res, d / "cycle.h5", report)
+    _write_volume_csv(res, d / "volume.csv")
+    if res.landmarks_mm is not None and res.scene.output.landmarks:
+        _write_landmarks_csv(res, d / "landmarks.csv")
+    _write_peak(res, d)
+    _breathing_png(res, d / "breathing.png")
+    if res.scene.output.movie:
+        say("writing the movie")
+        report["movie"] = {"file": "cycle.mp4", "codec": _write_movie(res, d / "cycle.mp4")}
+
+
+def _write_h5(res: CycleResult, path: Path, report: dict) -> None:
+    """``cycle.h5``: times, factors, volume, patterns, masks, E, landmarks and u(t)."""
     import h5py
 
     from voxlung import __version__
-    from voxlung.io.export import write_displacement
-    from voxlung.io.jsonio import to_json, write_json
-    from voxlung.report.figures import orthogonal_slices_png
+    from voxlung.io.jsonio import to_json
 
-    model, scene = res.model, res.scene
-    grid, lungs = model.grid, model.lungs
-    t = res.times_s
-    nt = len(t)
-    bb = _bbox(lungs)
-    k_peak = res.peak_index
-    report = run_report(res)
-    if chain is not None:
-        report["chain"] = chain.summary()
-    say(f"writing {nt} output times")
+    model, lungs, t = res.model, res.model.lungs, res.times_s
+    nt, bb = len(t), _bbox(lungs)
     opts = dict(compression="gzip", compression_opts=4, shuffle=True)
-    with h5py.File(d / "cycle.h5", "w") as h:
+    with h5py.File(path, "w") as h:
         h.attrs["format"] = "voxlung-cycle"
         h.attrs["version"] = __version__
         h.attrs["report"] = to_json(report, indent=None)
-        h.attrs["grid"] = to_json(grid.as_dict(), indent=None)
+        h.attrs["grid"] = to_json(model.grid.as_dict(), indent=None)
         h.attrs["convention"] = ("u maps reference (end-exhale) X to X + u(X); components "
                                  "(x, y, z) LPS mm; fields cropped to [bbox] of the lungs")
         h.attrs["bbox_zyx"] = np.array([[s.start, s.stop] for s in bb])
@@ -214,7 +215,7 @@ def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
                          **opts).attrs["units"] = "Pa"
         if res.landmarks_mm is not None:
             h.create_dataset("landmarks", data=res.landmarks_mm).attrs["units"] = "mm (LPS)"
-        if scene.output.fields:
+        if res.scene.output.fields:
             shp = (nt,) + lungs[bb].shape + (3,)
             # quantised to 1 µm (HDF5 scale-offset filter) before gzip: half the size
             ds = h.create_dataset("displacement", shape=shp, dtype=np.float32,
@@ -223,6 +224,10 @@ def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
             ds.attrs["precision"] = "0.001 mm"
             for k in range(nt):
                 ds[k] = res.displacement(k)[bb].astype(np.float32)
+
+
+def _write_volume_csv(res: CycleResult, path: Path) -> None:
+    t, nt = res.times_s, len(res.times_s)
     rows = io.StringIO()
     w = csv.writer(rows)
     w.writerow(["time_s", "pleural_pressure_Pa", "gravity_factor", "volume_change_mL"])
@@ -230,51 +235,71 @@ def _write_all(res: CycleResult, d: Path, say, chain=None) -> None:
     for k in range(nt):
         w.writerow([f"{t[k]:.6g}", f"{res.factors['pressure'][k]:.6g}", f"{g[k]:.6g}",
                     f"{res.volume_ml[k]:.6g}"])
-    (d / "volume.csv").write_text(rows.getvalue(), encoding="utf-8")
-    if res.landmarks_mm is not None and scene.output.landmarks:
-        rows = io.StringIO()
-        w = csv.writer(rows)
-        w.writerow(["time_s", "landmark", "x_mm", "y_mm", "z_mm"])
-        for k in range(nt):
-            for i, p in enumerate(res.landmarks_mm[k]):
-                w.writerow([f"{t[k]:.6g}", i, f"{p[0]:.4f}", f"{p[1]:.4f}", f"{p[2]:.4f}"])
-        (d / "landmarks.csv").write_text(rows.getvalue(), encoding="utf-8")
-    u_peak = res.displacement(k_peak)
-    write_displacement(d / "displacement_peak.nii.gz", u_peak, grid)
-    orthogonal_slices_png(d / "displacement_peak.png", np.linalg.norm(u_peak, axis=-1), grid,
-                          mask=lungs, units="|u| (mm)",
-                          title=f"|u| at end-inhale (t = {t[k_peak]:.1f} s)")
-    _breathing_png(res, d / "breathing.png")
-    if scene.output.movie:
-        from voxlung.report.movie import write_slice_movie
+    path.write_text(rows.getvalue(), encoding="utf-8")
 
-        say("writing the movie")
-        labels = [f"t = {t[k]:.1f} s   p = {res.factors['pressure'][k]:+.0f} Pa   "
-                  f"dV = {res.volume_ml[k]:+.0f} mL" for k in range(nt)]
-        write_slice_movie(d / "cycle.mp4",
-                          lambda k: np.linalg.norm(res.displacement(k), axis=-1), nt, grid,
-                          lungs, labels=labels, fps=1.0 / scene.time.dt_s)
+
+def _write_landmarks_csv(res: CycleResult, path: Path) -> None:
+    t = res.times_s
+    rows = io.StringIO()
+    w = csv.writer(rows)
+    w.writerow(["time_s", "landmark", "x_mm", "y_mm", "z_mm"])
+    for k in range(len(t)):
+        for i, p in enumerate(res.landmarks_mm[k]):
+            w.writerow([f"{t[k]:.6g}", i, f"{p[0]:.4f}", f"{p[1]:.4f}", f"{p[2]:.4f}"])
+    path.write_text(rows.getvalue(), encoding="utf-8")
+
+
+def _write_peak(res: CycleResult, d: Path) -> None:
+    """``displacement_peak.nii.gz`` and ``displacement_peak.png`` at end-inhale."""
+    from voxlung.io.export import write_displacement
+    from voxlung.report.figures import orthogonal_slices_png
+
+    k = res.peak_index
+    u_peak = res.displacement(k)
+    write_displacement(d / "displacement_peak.nii.gz", u_peak, res.model.grid)
+    orthogonal_slices_png(d / "displacement_peak.png", np.linalg.norm(u_peak, axis=-1),
+                          res.model.grid, mask=res.model.lungs,
+                          units="displacement magnitude |u| (mm)",
+                          title=f"|u| at end-inhale (t = {res.times_s[k]:.1f} s)")
+
+
+def _write_movie(res: CycleResult, path: Path) -> str | None:
+    """``cycle.mp4``; returns the codec used (FourCC)."""
+    from voxlung.report.movie import movie_codec, write_slice_movie
+
+    t, nt = res.times_s, len(res.times_s)
+    labels = [f"t = {t[k]:.1f} s   p = {res.factors['pressure'][k]:+.0f} Pa   "
+              f"dV = {res.volume_ml[k]:+.0f} mL" for k in range(nt)]
+    codec = movie_codec()
+    write_slice_movie(path, lambda k: np.linalg.norm(res.displacement(k), axis=-1), nt,
+                      res.model.grid, res.model.lungs, labels=labels,
+                      fps=1.0 / res.scene.time.dt_s, codec=codec)
+    return codec
+
+
+def _write_reports(report: dict, d: Path, chain, headline: list[str]) -> None:
+    """``report.json`` and ``summary.md``."""
+    from voxlung.io.jsonio import write_json
+
     write_json(d / "report.json", report)
-    md = summary_markdown(report)
-    if chain is not None:
-        md += _chain_summary_md(chain)
+    md = summary_markdown(report, headline=headline, chain=chain)
     (d / "summary.md").write_text(md, encoding="utf-8")
 
 
-def _chain_summary_md(chain) -> str:
+def _chain_summary_md(chain) -> list[str]:
     h = chain_headline(chain)
     lines = ["## End-to-end chain (details: report.md)", "",
-             f"- registration → homogeneous model E₀ = {h['E0_Pa']:.0f} Pa, calibrated "
+             f"- registration → homogeneous model E₀ = {sig(h['E0_Pa'])} Pa, calibrated "
              f"pleural Δp {h['pleural_pressure_Pa']:+.1f} Pa to the registered volume change",
-             f"- fusion α = {h['fusion_alpha']:.3g}"]
+             f"- fusion weight α = {sig(h['fusion_alpha'])} (dimensionless)"]
     if "inverse_misfit_rms_mm" in h:
-        lines.append(f"- inverse E*: misfit RMS {h['inverse_misfit_rms_mm']:.2f} mm" + (
+        lines.append(f"- inverse E*: RMS misfit {sig(h['inverse_misfit_rms_mm'])} mm" + (
             f", median relative error against the phantom's E "
-            f"{h['E_star_median_relative_error_vs_truth']:.2f}"
+            f"{percent(h['E_star_median_relative_error_vs_truth'])}"
             if "E_star_median_relative_error_vs_truth" in h else ""))
     for n, v in h.get("landmark_error_mm", {}).items():
         lines.append(f"- landmark error, {n}: {v:.2f} mm")
-    return "\n".join(lines) + "\n"
+    return lines + [""]
 
 
 def run_report(res: CycleResult) -> dict:
@@ -315,60 +340,103 @@ def run_report(res: CycleResult) -> dict:
     }
 
 
-def summary_markdown(r: dict) -> str:
-    """A short markdown summary of :func:`run_report`."""
-    c, s, lo = r["calibration"], r["results"], r["loads"]
+def summary_markdown(r: dict, *, headline: list[str] | None = None, chain=None) -> str:
+    """The run's ``summary.md``: the headline, then effects, loads, results and solver.
+
+    Parameters
+    ----------
+    r : dict
+        :func:`run_report`.
+    headline : list of str, optional
+        The five headline lines (:func:`voxlung.report.headline.headline_lines`); default:
+        made from ``r`` and ``chain``.
+    chain : ChainResult, optional
+        Adds the chain's section and the pointer to ``report.md``.
+    """
+    if headline is None:
+        headline = headline_lines(r, chain, caught_warnings=r.get("warnings"))
+    lines = [f"# voxlung run: {r['scene']['name']}", ""]
+    if r["scene"]["description"]:
+        lines += [r["scene"]["description"], ""]
+    lines += headline + [""]
+    if chain is not None:
+        lines += ["The end-to-end chain (every step, the Young's modulus E*, the landmark "
+                  "tables and the figures) is explained in report.md, which opens with the "
+                  "same headline.", ""]
+    m = r["model"]
+    lines += ["## Model", "",
+              f"{m['description']}: lungs {sig(m['lung_volume_ml'])} mL ({m['lung_voxels']} "
+              f"voxels of {' × '.join(sig(v) for v in m['spacing_mm'])} mm).", ""]
+    lines += _effects_md(r) + _loads_md(r) + _results_md(r) + _solver_md(r)
+    if chain is not None:
+        lines += _chain_summary_md(chain)
+    if r.get("warnings"):
+        lines += ["## Warnings", ""] + [f"- {w}" for w in r["warnings"]] + [""]
+    return "\n".join(lines)
+
+
+def _effects_md(r: dict) -> list[str]:
+    lines = ["## Effects", "", "| effect | on | requested | deciding number (1) | reason |",
+             "|---|---|---|---:|---|"]
+    for k, d in r["effects"].items():
+        lines.append(f"| {k} | {'yes' if d['enabled'] else 'no'} | {d['requested']} | "
+                     f"{sig(d['number']) if d['number'] is not None else '–'} | "
+                     f"{d['reason']} |")
+    return lines + [""]
+
+
+def _loads_md(r: dict) -> list[str]:
+    c, lo = r["calibration"], r["loads"]
+    dp = lo["pleural_pressure_peak_Pa"]
+    g = lo["gravity_m_s2"]
+    gravity = (f"on, g = ({', '.join(sig(v) for v in g)}) m/s² (LPS)" if lo["gravity"]
+               else "off")
+    k = lo["chest_wall_support_Pa_per_mm"]
+    return ["## Loads (every result assumes these)", "",
+            f"- pleural pressure: peak change {dp:+.1f} Pa ({sig(dp / CM_H2O_PA, sign=True)} "
+            f"cmH₂O), waveform {lo['pleural_pressure_waveform']}" +
+            (f", calibrated to {sig(c['target_volume_ml'])} mL ({c['mode']})"
+             if c["mode"] != "none" else ""),
+            f"- gravity: {gravity}; density {lo['density']}",
+            f"- chest-wall support: {sig(k) + ' Pa/mm' if k else 'none'}",
+            f"- anchors: {', '.join(lo['anchors']) or 'none'}", ""]
+
+
+def _results_md(r: dict) -> list[str]:
+    c, s = r["calibration"], r["results"]
     ok = s["in_quiet_breathing_range"]
     mark = {True: "inside", False: "**outside**"}
     rng = r["quiet_breathing_ranges"]
-    lines = [f"# voxlung run: {r['scene']['name']}", "",
-             r["scene"]["description"] or "", "",
-             f"Model: {r['model']['description']}, lungs {r['model']['lung_volume_ml']:.0f} mL "
-             f"({r['model']['lung_voxels']} voxels).", "",
-             "## Effects", "", "| effect | on | requested | number | reason |",
-             "|---|---|---|---|---|"]
-    for k, d in r["effects"].items():
-        num = "–" if d["number"] is None else f"{d['number']:.3g}"
-        lines.append(f"| {k} | {'yes' if d['enabled'] else 'no'} | {d['requested']} | {num} | "
-                     f"{d['reason']} |")
-    lines += ["", "## Loads (every result assumes these)", "",
-              f"- pleural pressure: peak change {lo['pleural_pressure_peak_Pa']:+.1f} Pa "
-              f"({lo['pleural_pressure_peak_Pa'] / CM_H2O_PA:+.2f} cmH₂O), waveform "
-              f"{lo['pleural_pressure_waveform']}" +
-              (f", calibrated to {c['target_volume_ml']:.0f} mL ({c['mode']})"
-               if c["mode"] != "none" else ""),
-              f"- gravity: {'on, ' + str(lo['gravity_m_s2']) + ' m/s²' if lo['gravity'] else 'off'}"
-              f"; density {lo['density']}",
-              f"- chest-wall support: "
-              f"{str(lo['chest_wall_support_Pa_per_mm']) + ' Pa/mm' if lo['chest_wall_support_Pa_per_mm'] else 'none'}",  # noqa: E501
-              f"- anchors: {', '.join(lo['anchors']) or 'none'}",
-              "", "## Results", "",
-              f"- tidal volume change: {c['tidal_volume_ml']:.0f} mL "
-              f"({mark[ok['tidal_volume_ml']]} the quiet-breathing range "
-              f"{rng['tidal_volume_ml'][0]:.0f}–"
-              f"{rng['tidal_volume_ml'][1]:.0f} mL)",
-              f"- base motion (95th percentile SI, inferior 15 % of the lungs): "
-              f"{s['base_motion_mm']:.1f} mm {s['base_motion_direction']} "
-              f"({mark[ok['base_motion_mm']]} {rng['base_motion_mm'][0]:.0f}–"
-              f"{rng['base_motion_mm'][1]:.0f} mm)",
-              f"- compliance: {c['compliance_ml_per_cmh2o']:.0f} mL/cmH₂O "
-              f"({mark[ok['compliance_ml_per_cmh2o']]} {rng['compliance_ml_per_cmh2o'][0]:.0f}–"
-              f"{rng['compliance_ml_per_cmh2o'][1]:.0f})",
-              f"- peak displacement {s['peak_displacement_mm']:.1f} mm, mean "
-              f"{s['mean_displacement_mm']:.1f} mm (end-inhale)",
-              f"- peak principal strain {s['peak_principal_strain']:.3f} (99th percentile; max "
-              f"{s['max_principal_strain']:.3f})"]
+    lines = ["## Results", "",
+             f"- tidal volume change: {sig(c['tidal_volume_ml'])} mL "
+             f"({mark[ok['tidal_volume_ml']]} the quiet-breathing range "
+             f"{sig(rng['tidal_volume_ml'][0])}–{sig(rng['tidal_volume_ml'][1])} mL)",
+             f"- base motion (95th percentile SI, inferior 15 % of the lungs): "
+             f"{sig(s['base_motion_mm'])} mm {s['base_motion_direction']} "
+             f"({mark[ok['base_motion_mm']]} {sig(rng['base_motion_mm'][0])}–"
+             f"{sig(rng['base_motion_mm'][1])} mm)",
+             f"- compliance: {sig(c['compliance_ml_per_cmh2o'])} mL/cmH₂O "
+             f"({mark[ok['compliance_ml_per_cmh2o']]} "
+             f"{sig(rng['compliance_ml_per_cmh2o'][0])}–"
+             f"{sig(rng['compliance_ml_per_cmh2o'][1])} mL/cmH₂O)",
+             f"- displacement at end-inhale: peak {sig(s['peak_displacement_mm'])} mm, mean "
+             f"{sig(s['mean_displacement_mm'])} mm",
+             f"- peak principal strain {percent(s['peak_principal_strain'])} (99th "
+             f"percentile; max {percent(s['max_principal_strain'])})"]
     if "gravity_peak_displacement_mm" in s:
-        lines.append(f"- gravity alone: peak {s['gravity_peak_displacement_mm']:.2f} mm, mean "
-                     f"{s['gravity_mean_displacement_mm']:.2f} mm")
-    lines += ["", "## Solver", ""]
+        lines.append(f"- gravity alone: peak {sig(s['gravity_peak_displacement_mm'])} mm, "
+                     f"mean {sig(s['gravity_mean_displacement_mm'])} mm")
+    return lines + [""]
+
+
+def _solver_md(r: dict) -> list[str]:
+    lines = ["## Solver", ""]
     for n, info in r["solver"].items():
-        lines.append(f"- {n}: {info['method']}, {info['iterations']} iterations, residual "
-                     f"{info['final_residual']:.1e}, setup {info['setup_s']:.2f} s, solve "
-                     f"{info['solve_s']:.2f} s")
-    lines += [f"- {s['solves']} solves for {r['times_s']['outputs']} output times "
-              "(superposition)", ""]
-    return "\n".join(lines) + "\n"
+        lines.append(f"- {n}: {info['method']}, {info['iterations']} iterations, relative "
+                     f"residual {info['final_residual']:.1e}, set-up {sig(info['setup_s'])} s, "
+                     f"solve {sig(info['solve_s'])} s")
+    return lines + [f"- {r['results']['solves']} solves for {r['times_s']['outputs']} output "
+                    "times (superposition)", ""]
 
 
 def _breathing_png(res: CycleResult, path: Path) -> None:
@@ -381,17 +449,18 @@ def _breathing_png(res: CycleResult, path: Path) -> None:
     n_ax = 3 if res.landmarks_mm is not None else 2
     fig, ax = plt.subplots(n_ax, 1, figsize=(7, 2.2 * n_ax), sharex=True)
     ax[0].plot(t, res.factors["pressure"], color="tab:blue")
-    ax[0].set_ylabel("pleural Δp (Pa)")
+    ax[0].set_ylabel("pleural pressure\nchange Δp (Pa)")
     ax[1].plot(t, res.volume_ml, color="tab:green")
-    ax[1].set_ylabel("ΔV (mL)")
+    ax[1].set_ylabel("lung volume\nchange ΔV (mL)")
     if res.landmarks_mm is not None:
         dz = res.landmarks_mm[..., 2] - res.landmarks_mm[0, :, 2][None]
         order = np.argsort(res.landmarks_mm[0, :, 2])
         for i in np.concatenate([order[:5], order[-5:]]):
             ax[2].plot(t, dz[:, i], lw=0.8,
                        color="tab:red" if i in order[:5] else "tab:purple")
-        ax[2].set_ylabel("landmark SI (mm)")
-        ax[2].set_title("5 lowest (red) and 5 highest (purple) landmarks", fontsize=8)
+        ax[2].set_ylabel("landmark SI\ndisplacement (mm, + = S)")
+        ax[2].set_title("5 most inferior (red) and 5 most superior (purple) landmarks",
+                        fontsize=8)
     ax[-1].set_xlabel("time (s)")
     fig.suptitle(f"{res.scene.name}: breathing cycle")
     fig.tight_layout()
