@@ -345,7 +345,8 @@ def test_summary_opens_with_the_headline_and_rounds_its_numbers(tmp_path, capsys
     heads = [ln.split()[0] for ln in md if ln.startswith("#")]
     assert heads[0] == "#" and set(heads[1:]) == {"##"}
     text = "\n".join(md)
-    assert not re.search(r"\d\.\d{5,}", text), re.findall(r"\S*\d\.\d{5,}\S*", text)
+    long_decimals = re.findall(r"\S*\d\.0*[1-9]\d{3,}\S*", text)  # 0.43712891, not 0.00659
+    assert long_decimals == []
     assert "principal strain" in text and " %" in text  # strain in per cent
     rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
     assert rep["warnings"] and "Warnings**: 1:" in bullets[4]

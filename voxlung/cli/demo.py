@@ -40,6 +40,7 @@ from pathlib import Path
 from voxlung.cli.common import note_kernel_compilation, print_warnings
 from voxlung.pipeline.chain import run_chain
 from voxlung.pipeline.cycle import LungModel, build_model, solve_cycle
+from voxlung.report.headline import percent
 from voxlung.report.runfolder import (
     MARKER,
     RUN_FILES,
@@ -135,11 +136,19 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     s = run_summary(res)
     s["wall_s"] = round(time.perf_counter() - t0, 1)
     if chain is not None:
-        s["chain"] = h = chain_headline(chain)
+        s["chain"] = chain_headline(chain)
+    _say_results(say, res, s, out, files)
+    return s
+
+
+def _say_results(say, res, s: dict, out: Path, files: list[str]) -> None:
+    """The demo's closing lines: the chain's numbers, the breath, the solves, the files."""
+    h = s.get("chain")
+    if h is not None:
         say(f"  chain: registration → model (E0 {h['E0_Pa']:.0f} Pa, Δp "
             f"{h['pleural_pressure_Pa']:+.1f} Pa) → fusion (α {h['fusion_alpha']:.3g}) → E*" +
-            (f" (median error vs the phantom's E "
-             f"{h['E_star_median_relative_error_vs_truth']:.2f})"
+            (f" (median relative error vs the phantom's E "
+             f"{percent(h['E_star_median_relative_error_vs_truth'])})"
              if "E_star_median_relative_error_vs_truth" in h else ""))
         for n, v in h.get("landmark_error_mm", {}).items():
             say(f"    landmark error {n:<45s} {v:6.2f} mm")
@@ -153,7 +162,6 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     say(f"  {s['solves']} solves (CG iterations: {its}) for {len(res.times_s)} output times; "
         f"{s['wall_s']:.0f} s")
     say(f"  wrote {out}/: {', '.join(files)}")
-    return s
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:

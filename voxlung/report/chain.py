@@ -94,6 +94,21 @@ def _panel_grid(path: Path, grid, mask, panels, *, cmap, vmin, vmax, label, titl
     _save(fig, path)
 
 
+def _plain_log_ticks(axis) -> None:
+    """Tick labels of a log axis as plain numbers (0.6, 2, 2.4), not 6 × 10⁻¹; minor ticks
+    labelled where the axis spans less than two decades."""
+    from matplotlib.ticker import FuncFormatter
+
+    def minor(v, pos):
+        lo, hi = sorted(axis.get_view_interval())
+        span = hi / lo if lo > 0 else np.inf
+        lead = int(round(v / 10 ** np.floor(np.log10(v)))) if v > 0 else 0
+        return sig(v, 2) if span < 10 or (span < 100 and lead in (2, 3, 5)) else ""
+
+    axis.set_major_formatter(FuncFormatter(lambda v, _: sig(v, 2)))
+    axis.set_minor_formatter(FuncFormatter(minor))
+
+
 def _write_figures(ch, d: Path) -> list[str]:
     """Draw the chain's figures into ``d``; returns the names of those drawn."""
     out = []
@@ -165,6 +180,7 @@ def _alpha_figure(ch, d: Path) -> list[str]:
     if c.get("gcv"):
         axes[1].loglog(a, c["gcv"], "o-", ms=3)
         axes[1].set_ylabel("generalised cross-validation score (mm²)")
+        _plain_log_ticks(axes[1].yaxis)
     else:
         axes[1].loglog(a, c["residual_norm"], "o-", ms=3, label="misfit to the registration")
         axes[1].loglog(a, c["seminorm"], "s-", ms=3, label="correction seminorm")
@@ -192,6 +208,7 @@ def _inverse_figure(ch, d: Path) -> list[str]:
             ax.axvline(k + 0.5, color="0.6", lw=0.8)
     ax.set_xlabel("L-BFGS iteration (grey lines: the next parameter stage starts)")
     ax.set_ylabel("RMS misfit (mm)")
+    _plain_log_ticks(ax.yaxis)
     ax.set_title("inverse E, stages: " + " → ".join(dict.fromkeys(str(s) for s in stages)),
                  fontsize=10)
     ax.legend()

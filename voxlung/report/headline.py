@@ -105,8 +105,8 @@ def _what_ran(command, report, chain) -> str:
         if chain.validation is not None:
             steps += " → landmark validation"
         parts.append(f"the chain {steps}")
-    who = f"`{command}` on" if command else "scene"
-    return (f"- **What ran**: {who} “{name}”, {model} (lungs {sig(lung_ml)} mL): "
+    who = f"`{command}`, scene" if command else "scene"
+    return (f"- **What ran**: {who} “{name}” on {model}, lungs {sig(lung_ml)} mL: "
             + " and ".join(parts) + ".")
 
 

@@ -376,10 +376,12 @@ def summary_markdown(r: dict, *, headline: list[str] | None = None, chain=None) 
 
 
 def _effects_md(r: dict) -> list[str]:
-    lines = ["## Effects", "", "| effect | on | requested | deciding number (1) | reason |",
+    lines = ["## Effects", "",
+             "| effect | on | requested | deciding number (dimensionless) | reason |",
              "|---|---|---|---:|---|"]
     for k, d in r["effects"].items():
-        lines.append(f"| {k} | {'yes' if d['enabled'] else 'no'} | {d['requested']} | "
+        req = str(d["requested"]).lower() if isinstance(d["requested"], bool) else d["requested"]
+        lines.append(f"| {k} | {'yes' if d['enabled'] else 'no'} | {req} | "
                      f"{sig(d['number']) if d['number'] is not None else '–'} | "
                      f"{d['reason']} |")
     return lines + [""]
