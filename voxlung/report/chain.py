@@ -11,10 +11,15 @@ Files (in the run folder, next to the cycle's)::
     E_true_vs_estimated.png      truth E (phantom), E₀ and E* on coronal and axial slices
     displacement_maps.png        |u| of registration, model, fused, model E*
     error_maps.png               |u − truth| (phantom) or |u − u_dir| of each field
-    alpha_curve.png              the fusion's α curve and the chosen α
-    inverse_history.png          misfit and objective over the L-BFGS iterations per stage
-    landmark_errors.png          mean ± sd landmark error of every field, per lung
-    report.md                    the narrative with every table and figure
+    alpha_curve.png              the fusion's trade-off (misfit to the registration against
+                                 the correction's seminorm) and its score against the fusion
+                                 weight α, the chosen α marked
+    inverse_history.png          RMS misfit to the fused field over the L-BFGS iterations,
+                                 stage by stage
+    landmark_errors.png          mean ± sd landmark error of every field
+    report.md                    the narrative: the five-line headline
+                                 (:mod:`voxlung.report.headline`), the chain's steps, E*, the
+                                 landmark tables and the figures, one ``##`` per section
 """
 
 from __future__ import annotations

@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["sig", "percent", "headline_lines", "chain_headline", "final_field"]
+import numpy as np
+
+from voxlung.scene.breathing import CM_H2O_PA
+
+__all__ = ["sig", "percent", "headline_lines", "chain_headline", "final_field", "FIELD_ORDER"]
 
 #: the chain's fields, the last one present is the chain's answer (its "final field")
 FIELD_ORDER = ("registration", "model E0 (homogeneous)", "fused", "model E*")
@@ -115,8 +119,6 @@ def _breath(report, chain) -> str:
     if report is not None:
         c = report["calibration"]
         dp = c["peak_pressure_Pa"]
-        from voxlung.scene.breathing import CM_H2O_PA
-
         how = f", calibrated to {sig(c['target_volume_ml'])} mL" if c["mode"] != "none" else ""
         bits.append(f"tidal volume {sig(c['tidal_volume_ml'])} mL at a pleural pressure change "
                     f"Δp = {dp:+.1f} Pa ({sig(dp / CM_H2O_PA, sign=True)} cmH₂O){how}; "
@@ -131,11 +133,12 @@ def _breath(report, chain) -> str:
 
 
 def _landmarks(chain) -> str:
-    if chain is None or chain.validation is None:
+    lm = {} if chain is None or chain.validation is None else (
+        chain_headline(chain)["landmark_error_mm"])
+    fin = final_field(lm)
+    if fin is None:
         return ("- **Landmark error of the final field**: not measured (the scene has no "
                 "chain with landmark targets).")
-    lm = chain_headline(chain)["landmark_error_mm"]
-    fin = final_field(lm)
     others = [f"{n} {lm[n]:.2f} mm" for n in ("registration", "fused", "no motion")
               if n in lm and n != fin]
     return (f"- **Landmark error of the final field** ({fin}): {lm[fin]:.2f} mm mean over "
@@ -145,10 +148,7 @@ def _landmarks(chain) -> str:
 
 def _modulus(report, chain) -> str:
     if chain is not None and chain.estimate is not None:
-        lungs = chain.model.lungs
-        import numpy as np
-
-        e = chain.E_star[lungs]
+        e = chain.E_star[chain.model.lungs]
         line = (f"- **Young's modulus**: E* median {sig(np.median(e))} Pa (5–95 %: "
                 f"{sig(np.percentile(e, 5))}–{sig(np.percentile(e, 95))} Pa), for the "
                 f"assumed Δp = {chain.pressure_Pa:+.1f} Pa")
@@ -170,7 +170,8 @@ def _warnings(caught) -> str:
     if not caught:
         return "- **Warnings**: none."
     first = caught[0] if len(caught[0]) <= 160 else caught[0][:157] + "..."
-    more = f" (and {len(caught) - 1} more, listed below)" if len(caught) > 1 else ""
+    more = (f" (and {len(caught) - 1} more; report.json lists them all)" if len(caught) > 1
+            else "")
     return f"- **Warnings**: {len(caught)}: {first}{more}"
 
 
