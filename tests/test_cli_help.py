@@ -19,7 +19,7 @@ MARKUP = re.compile(r"``|:(mod|func|class|data|meth|attr|obj|ref):|\*\*")
 
 #: commands whose modules other helpers of issue 24 own: their help strings land with them
 #: (remove the mark once they do)
-_PENDING = {"register", "estimate-modulus"}
+_PENDING: set[str] = set()
 
 
 def _subparsers(parser: argparse.ArgumentParser):

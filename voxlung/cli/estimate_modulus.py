@@ -50,9 +50,30 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from voxlung.cli.common import note_kernel_compilation
 from voxlung.errors import InputError
 
-__all__ = ["add_commands", "run_estimate_modulus"]
+__all__ = ["add_commands", "run_estimate_modulus", "DESCRIPTION"]
+
+#: the command's description in --help (plain text; the module docstring is for the docs)
+DESCRIPTION = """\
+Estimate the Young's modulus E(x) (Pa) that makes the forward model reproduce a
+displacement field, by adjoint gradients and L-BFGS on log E.
+
+Inputs (NIfTI, MetaImage, NRRD or DICOM folders), all on the mask's lattice:
+  --mask          the lungs (every nonzero voxel)
+  --displacement  an ITK displacement field (3 components, mm, LPS, X -> X + u(X)), e.g.
+                  from voxlung register, elastix/transformix, plastimatch or ANTs
+  --anchors       label image: its nonzero voxels inside the mask are clamped (u = 0)
+  --regions, --weight  optional: regions of the first parameter grid, misfit weight
+
+The load fixes the scale: displacements determine E only relative to the loads (twice the
+pressure, twice the E). Give --pleural-pressure (Pa; negative inflates) and/or gravity
+(--gravity with --density or --ct); the report states the load it assumed.
+
+Output: -o E.nii.gz (Pa, on the mask's grid) and, with --json, a report with the misfit,
+the stages and the load. Nothing is written if the estimate fails.
+"""
 
 #: supine gravity in LPS (DESIGN §2: gravity points to +y, posterior), m/s²
 _SUPINE = (0.0, 9.80665, 0.0)
@@ -62,7 +83,7 @@ def add_commands(subparsers) -> None:
     p = subparsers.add_parser(
         "estimate-modulus",
         help="estimate the Young's modulus map that reproduces a displacement field",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--mask", required=True, help="lung mask or label image (lungs = nonzero)")
     p.add_argument("--displacement", required=True,
                    help="ITK displacement field on the mask's grid (3-component vector image, "
@@ -244,6 +265,7 @@ def run_estimate_modulus(args) -> int:
         raise NoLoadError(_no_load_message())
     _check_outputs(args)
     inputs = _read_inputs(args)
+    note_kernel_compilation(("hex8", "sensitivity"))
     problem = _problem(args, inputs, gravity)
     for text in inputs.notes:
         print(f"voxlung estimate-modulus: note: {text}", file=sys.stderr)

@@ -25,6 +25,7 @@ import sys
 
 import numpy as np
 
+from voxlung.cli.common import note_kernel_compilation
 from voxlung.errors import InputError
 from voxlung.registration.options import PRESETS
 
@@ -103,6 +104,7 @@ def run_register(args) -> int:
 
     _check_outputs(args)
     fixed, grid, moving, mgrid, mask, X, Y = _read_inputs(args)
+    note_kernel_compilation(("registration",))
     with warnings.catch_warnings():  # printed below as one line each, and in the report
         warnings.simplefilter("ignore")
         res = register((fixed, grid), (moving, mgrid), mask=mask, options=args.preset,
