@@ -157,3 +157,45 @@ def test_the_measure_sees_a_planted_violation(tmp_path, monkeypatch):
         raise AssertionError("a circle was not found")
     assert floors({"report": {"pipeline"}, "pipeline": {"scene"}}) == {
         "scene": 1, "pipeline": 2, "report": 3}
+
+
+#: the longest a function outside kernels/ may be, in code lines (docstring, comments and
+#: blank lines not counted): a longer one mixes concerns and splits (issue 24)
+MAX_FUNCTION_LINES = 80
+
+
+def _code_lines(fn: ast.FunctionDef, lines: list[str]) -> int:
+    body = fn.body
+    first = body[0]
+    doc = isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) \
+        and isinstance(first.value.value, str)
+    start = (first.end_lineno + 1) if doc else first.lineno
+    code = [ln for ln in lines[start - 1:fn.end_lineno]
+            if ln.strip() and not ln.strip().startswith("#")]
+    return len(code)
+
+
+def long_functions(limit: int = MAX_FUNCTION_LINES) -> list[tuple[int, str]]:
+    """(code lines, "module:function") of every function outside kernels/ over ``limit``."""
+    out = []
+    for f in (ROOT / "voxlung").rglob("*.py"):
+        if f.is_relative_to(ROOT / "voxlung" / "kernels"):
+            continue
+        src = f.read_text()
+        lines = src.splitlines()
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = _code_lines(node, lines)
+                if n > limit:
+                    out.append((n, f"{_module_name(f)}:{node.name}"))
+    return sorted(out, reverse=True)
+
+
+def test_no_function_outside_the_kernels_is_longer_than_80_code_lines():
+    assert long_functions() == []
+
+
+def test_the_length_measure_counts_code_only():
+    src = 'def f():\n    """doc\n\n    more doc\n    """\n    # a comment\n\n    x = 1\n    return x\n'
+    fn = ast.parse(src).body[0]
+    assert _code_lines(fn, src.splitlines()) == 2
