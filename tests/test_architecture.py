@@ -196,6 +196,7 @@ def test_no_function_outside_the_kernels_is_longer_than_80_code_lines():
 
 
 def test_the_length_measure_counts_code_only():
-    src = 'def f():\n    """doc\n\n    more doc\n    """\n    # a comment\n\n    x = 1\n    return x\n'
+    src = ('def f():\n    """doc\n\n    more doc\n    """\n    # a comment\n\n'
+           '    x = 1\n    return x\n')
     fn = ast.parse(src).body[0]
     assert _code_lines(fn, src.splitlines()) == 2
