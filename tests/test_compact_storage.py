@@ -216,7 +216,7 @@ def test_compact_hierarchy_stores_half_the_galerkin_matrix_and_no_transpose(rng)
 def test_float32_inverse_diagonal_keeps_the_iterations(monkeypatch):
     """The smoothers' D⁻¹ in float32 (preconditioner-only data) against float64: CG needs the
     same iterations within 1 and reaches the same solution within the solver tolerance."""
-    import voxlung.mechanics.multigrid as mgm
+    import voxlung.mechanics.multigrid.smoothers as mgm
 
     op, b, _ = _lungs({"support_stiffness": 0.5}).system()
     oc = op.compact()
@@ -278,7 +278,7 @@ def test_in_place_residual_updates_match_their_twins(rng, support, monkeypatch):
     from voxlung.kernels import agglomerate as k_ag
     from voxlung.kernels import vector as k_v
 
-    import voxlung.mechanics.multigrid as mgm
+    import voxlung.mechanics.multigrid.smoothers as mgm
 
     op, _, _ = _lungs(support).system()
     oc = op.compact()
@@ -489,7 +489,7 @@ def test_auto_smoother_dtype_is_float32_on_large_compact_hierarchies(monkeypatch
     ``SMOOTHER32_DOFS`` free DOFs on (lowered here to the test lungs' size), float64 below
     it and in box storage whatever the size; with float32 the same iterations and the same
     solution to the tolerance as float64."""
-    import voxlung.mechanics.multigrid as mgm
+    import voxlung.mechanics.multigrid.multilevel as mgm
 
     op, b, _ = _lungs({}).system()
     oc = op.compact()

@@ -293,14 +293,15 @@ def test_fused_smoother_and_thread_fallback_change_nothing(rng, monkeypatch, coa
     """The V-cycle with fused numba updates equals the NumPy path, with or without the
     single-thread fallback for small levels."""
     import voxlung.mechanics.multigrid as mgm
-    import voxlung.mechanics.operator as opm
+    import voxlung.mechanics.multigrid.smoothers as smm
+    import voxlung.threads as opm
     from voxlung.cases.lungs import random_modulus_cube
 
     op, _, _ = random_modulus_cube(10).system()
     r = rng.standard_normal(op.shape) * op.free
     out = {}
     for fused, thr in ((False, 0), (True, 0), (True, 1 << 30)):
-        monkeypatch.setattr(mgm, "_FUSED", fused)
+        monkeypatch.setattr(smm, "_FUSED", fused)
         monkeypatch.setattr(opm, "PARALLEL_MIN_DOFS", thr)
         # a fresh hierarchy each time: the NumPy path gives in-place levels a product vector
         mg = mgm.GeometricMultigrid(op, coarsening=coarsening, coarse_nodes=50)

@@ -8,6 +8,7 @@ import pytest
 
 from voxlung.cases.lungs import random_modulus_cube
 from voxlung.mechanics.multigrid import GeometricMultigrid
+from voxlung.mechanics.multigrid.smoothers import lambda_max
 from voxlung.mechanics.solvers import solve_operator
 
 
@@ -22,7 +23,7 @@ def test_lanczos_lambda_max_brackets_the_true_value():
     dinv = np.zeros(op.shape)
     diag = op.diagonal()
     np.divide(1.0, diag, out=dinv, where=diag > 0)
-    est = GeometricMultigrid._lambda_max(op, dinv)
+    est = lambda_max(op, dinv)
     assert true <= est <= 1.15 * true
 
 

@@ -14,7 +14,8 @@ from voxlung.errors import InputError
 from voxlung.mechanics import MechanicsProblem
 from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.element import modal_stiffness, reference_stiffness
-from voxlung.mechanics.multigrid import GeometricMultigrid, _fine_piece_mesh
+from voxlung.mechanics.multigrid import GeometricMultigrid
+from voxlung.mechanics.multigrid.hierarchy import coarsen_piece_mesh, fine_piece_mesh
 from voxlung.mechanics.solvers import solve_operator
 
 TOPOLOGY = [{"coarsening": "topology", "coarse": "galerkin"},
@@ -49,7 +50,7 @@ def test_piece_kernels_match_numpy_twins(rng):
     from voxlung.mechanics.operator import ElasticityOperator
 
     op = ElasticityOperator(E, (1.0, 1.2, 2.0), 0.3)
-    epos, conn, npos, rowmap, vox = _fine_piece_mesh(op)
+    epos, conn, npos, rowmap, vox = fine_piece_mesh(op)
     Ee = E.ravel()[vox]
     K = reference_stiffness(op.spacing, 0.3)
     rows, cols, vals = modal_stiffness(K)
@@ -110,10 +111,9 @@ def test_transfer_and_bsr_kernels_match_numpy_twins(rng):
 
 def _prolongation_args(op, mg):
     """Arguments of ``prolongation`` for the fine → level-1 step of ``mg``."""
-    from voxlung.mechanics.multigrid import _coarsen_piece_mesh
 
-    epos, conn, npos, _, _ = _fine_piece_mesh(op)
-    parent, cpos, cconn, cnpos = _coarsen_piece_mesh(epos, conn, npos.shape[0])
+    epos, conn, npos, _, _ = fine_piece_mesh(op)
+    parent, cpos, cconn, cnpos = coarsen_piece_mesh(epos, conn, npos.shape[0])
     return npos, conn, parent, cpos, cconn, cnpos.shape[0]
 
 
@@ -158,7 +158,7 @@ def test_coarse_space_holds_rigid_modes_of_each_piece():
     op, _, _ = _blocks(n=8, gap=1, bridge=False).system()
     mg = GeometricMultigrid(op, coarsening="topology", coarse="galerkin", coarse_nodes=10)
     assert mg.n_levels >= 3
-    _, _, npos, _, _ = _fine_piece_mesh(op)
+    _, _, npos, _, _ = fine_piece_mesh(op)
     fine_pos, fine_side = npos, npos[:, 2] <= 8  # block A: node columns 0..8
     for lv, L in zip(mg._struct, mg.levels, strict=True):
         P = _P(L.transfer)
@@ -285,7 +285,7 @@ def test_semi_coarsened_galerkin_levels_are_exact_and_hold_rigid_modes(hz):
     A0, nodes = op.assemble()
     wf = op.free.reshape(-1, 3)[nodes].ravel().astype(float)
     A = A0.tocsr() - sp.diags(1.0 - wf)
-    _, _, fine_pos, _, _ = _fine_piece_mesh(op)
+    _, _, fine_pos, _, _ = fine_piece_mesh(op)
     for i, L in enumerate(mg.levels):
         P1 = _P(L.transfer)
         P = sp.kron(P1, sp.eye(3))

@@ -133,7 +133,7 @@ def test_pair_vcycle_equals_two_single_vcycles(rng, lung_systems):
     for j in range(2):
         assert _close(out2[..., j], mg(np.ascontiguousarray(r2[..., j])), 1e-12)
     a2 = np.empty_like(r2)
-    mg._apply2(op, r2, a2)
+    mg.pair_product(op, r2, a2)
     assert _close(a2[..., 1], op.apply_masked(np.ascontiguousarray(r2[..., 1]),
                                               np.empty(op.shape)))
 
@@ -167,7 +167,7 @@ def test_block_pcg2_refuses_a_zero_column(lung_systems):
     mg = solver.preconditioner.mg
     b = np.stack([sp_.rhs, np.zeros_like(sp_.rhs)], axis=-1)
     with pytest.raises(InputError, match="nonzero"):
-        block_pcg2(lambda x, o: mg._apply2(sp_.operator, x, o), b, mg.apply_pair)
+        block_pcg2(lambda x, o: mg.pair_product(sp_.operator, x, o), b, mg.apply_pair)
     # the solver object takes the single path for a zero right-hand side
     xs, infos = solver.solve_pair(sp_.rhs, np.zeros_like(sp_.rhs), rtol=1e-8)
     assert not np.any(xs[1]) and infos[1].block is None

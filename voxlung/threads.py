@@ -8,6 +8,8 @@ on a loaded 2-core machine for a 20-voxel column, against microseconds of work).
 - :func:`serial_below` — the "one thread when small" rule, as a context manager;
 - :func:`run_kernel` — call one kernel under that rule;
 - :func:`numba_threads` — run a block with a given numba thread count;
+- :func:`level_threads` — run one level of a multilevel method (a multigrid level) on a
+  given thread count, or on one thread when the level is small;
 - :func:`blas_threads` — run a block with a given OpenBLAS thread count in every OpenBLAS the
   process has loaded (numpy's and scipy's own copies).
 
@@ -21,7 +23,8 @@ from collections.abc import Iterator
 
 import numba
 
-__all__ = ["PARALLEL_MIN_DOFS", "serial_below", "run_kernel", "numba_threads", "blas_threads"]
+__all__ = ["PARALLEL_MIN_DOFS", "serial_below", "run_kernel", "numba_threads", "level_threads",
+           "blas_threads"]
 
 #: below this many values (DOFs, voxels) a parallel kernel runs on one numba thread
 PARALLEL_MIN_DOFS = 1 << 16
@@ -64,6 +67,14 @@ def numba_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         numba.set_num_threads(old)
+
+
+def level_threads(size: int, threads: int) -> contextlib.AbstractContextManager:
+    """Run one level of a multilevel method (``size`` values) on ``threads`` numba threads,
+    or on one below :data:`PARALLEL_MIN_DOFS` (read at the call); the previous count is
+    restored on exit. Nested levels each set their own count, so a coarse level's single
+    thread ends with it and its finer level goes on with ``threads``."""
+    return numba_threads(threads if int(size) >= PARALLEL_MIN_DOFS else 1)
 
 
 @contextlib.contextmanager

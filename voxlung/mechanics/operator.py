@@ -24,7 +24,7 @@ from voxlung.mechanics.element import modal_stiffness, node_offsets, reference_s
 from voxlung.threads import PARALLEL_MIN_DOFS, run_kernel
 
 __all__ = ["ElasticityOperator", "CompactElasticityOperator", "rigid_body_modes", "active_nodes",
-           "PARALLEL_MIN_DOFS", "STORAGES"]
+           "PARALLEL_MIN_DOFS", "STORAGES", "piece_mesh_diagonal", "piece_mesh_assemble"]
 
 #: Storage layouts of the operator and its vectors: ``"box"`` (nodal arrays over the bounding
 #: box) and ``"compact"`` (over active voxels and nodes only, :class:`CompactElasticityOperator`).
@@ -134,6 +134,12 @@ class ElasticityOperator:
 
     # ----------------------------------------------------------------- sizes
     @property
+    def modal(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(rows, cols, vals)``: the element stiffness ``K_ref`` in the sparse modal form
+        the hex8 kernels take (:func:`voxlung.mechanics.element.modal_stiffness`)."""
+        return self._modal
+
+    @property
     def active_dofs(self) -> np.ndarray:
         """DOFs of active nodes, uint8 ``shape`` (the mask of unconstrained products; made
         on first use and kept: 3 B per box node that a plain solve never spends)."""
@@ -239,19 +245,25 @@ class ElasticityOperator:
                               out.reshape(-1, 3))
         return out
 
-    def diagonal(self) -> np.ndarray:
-        """Diagonal of the constrained operator (0 on removed DOFs), nodal shape."""
-        if self._diag is None:
-            d = np.empty(self.shape)
-            _k.hex8_diagonal(self.E, self.free, np.ascontiguousarray(np.diag(self.K_ref)), d)
-            if self.springs is not None:
-                d += self.springs * self.free
-            if self.spring_blocks is not None:
-                nodes, blocks = self.spring_blocks
-                dv = d.reshape(-1, 3)
-                dv[nodes] += np.diagonal(blocks, axis1=1, axis2=2) * self.free.reshape(-1, 3)[nodes]
+    def diagonal(self, *, keep: bool = True) -> np.ndarray:
+        """Diagonal of the constrained operator (0 on removed DOFs), nodal shape.
+
+        Kept for later calls; ``keep=False`` computes it without keeping it (the multigrid
+        keeps only its inverse, in float32). A diagonal already kept is returned either way.
+        """
+        if self._diag is not None:
+            return self._diag
+        d = np.empty(self.shape)
+        _k.hex8_diagonal(self.E, self.free, np.ascontiguousarray(np.diag(self.K_ref)), d)
+        if self.springs is not None:
+            d += self.springs * self.free
+        if self.spring_blocks is not None:
+            nodes, blocks = self.spring_blocks
+            dv = d.reshape(-1, 3)
+            dv[nodes] += np.diagonal(blocks, axis1=1, axis2=2) * self.free.reshape(-1, 3)[nodes]
+        if keep:
             self._diag = d
-        return self._diag
+        return d
 
     def energy(self, u: np.ndarray) -> float:
         """Strain (plus spring) energy ``½ uᵀ A u`` of the unconstrained operator."""
@@ -360,6 +372,48 @@ def piece_mesh_diagonal(conn, E, K_ref, free, springs=None, blocks=None) -> np.n
         nodes, B = blocks
         d[nodes] += np.diagonal(B, axis1=1, axis2=2) * free[nodes]
     return d
+
+
+def piece_mesh_assemble(conn, E, K_ref, free, springs=None, blocks=None
+                        ) -> tuple[sp.bsr_matrix, np.ndarray]:
+    """Assembled constrained operator on an element list (compact fine level or a
+    multigrid piece mesh): ``A = W (Σ_e E_e P_eᵀ K_ref P_e + S) W + (I − W)`` as a BSR
+    matrix with 3 × 3 blocks, ``3 n × 3 n`` for ``n = free.shape[0]`` nodes, and the node
+    indices ``arange(n)``.
+
+    Parameters
+    ----------
+    conn : ndarray of int, shape (n_elements, 8)
+        Each element's 8 nodes (local node ``a = di + 2 dj + 4 dk``).
+    E : ndarray, shape (n_elements,)
+        Modulus per element (kernel stress units).
+    K_ref : ndarray, shape (24, 24)
+        Element stiffness at unit modulus.
+    free : ndarray of uint8, shape (n, 3)
+        1 on the unknowns, 0 on removed DOFs (identity rows there).
+    springs : ndarray, shape (n, 3), optional
+        Diagonal springs per DOF.
+    blocks : tuple (nodes, blocks), optional
+        3 × 3 spring blocks ``(m,) int``, ``(m, 3, 3)`` on the listed nodes.
+    """
+    n = free.shape[0]
+    dof = (3 * conn.astype(np.int64)[:, :, None] + np.arange(3)).reshape(-1, 24)
+    vals = E[:, None, None] * K_ref[None]
+    rows = np.broadcast_to(dof[:, :, None], vals.shape).ravel()
+    cols = np.broadcast_to(dof[:, None, :], vals.shape).ravel()
+    A = sp.coo_matrix((vals.ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
+    if springs is not None:
+        A = A + sp.diags(springs.ravel())
+    if blocks is not None:
+        bn, B = blocks
+        r3 = 3 * bn[:, None] + np.arange(3)
+        A = A + sp.coo_matrix((B.ravel(), (np.repeat(r3, 3, axis=1).ravel(),
+                                           np.tile(r3, (1, 3)).ravel())),
+                              shape=A.shape).tocsr()
+    w = free.ravel().astype(np.float64)
+    A = sp.diags(w) @ A @ sp.diags(w) + sp.diags(1.0 - w)
+    return sp.bsr_matrix(A, blocksize=(3, 3)), np.arange(n)
+
 
 class CompactElasticityOperator(ElasticityOperator):
     """``W (K(E) + S) W`` stored over the active voxels and nodes only (no bounding box).
@@ -591,12 +645,16 @@ class CompactElasticityOperator(ElasticityOperator):
             _k.node_blocks_add(u, self.spring_blocks[0], self.spring_blocks[1], out)
         return out
 
-    def diagonal(self) -> np.ndarray:
-        """Diagonal of the constrained operator (0 on removed DOFs), ``(n_nodes, 3)``."""
-        if self._diag is None:
-            self._diag = piece_mesh_diagonal(self.conn, self.E, self.K_ref, self.free,
-                                             self.springs, self.spring_blocks)
-        return self._diag
+    def diagonal(self, *, keep: bool = True) -> np.ndarray:
+        """Diagonal of the constrained operator (0 on removed DOFs), ``(n_nodes, 3)``; kept
+        unless ``keep=False`` (as :meth:`ElasticityOperator.diagonal`)."""
+        if self._diag is not None:
+            return self._diag
+        d = piece_mesh_diagonal(self.conn, self.E, self.K_ref, self.free, self.springs,
+                                self.spring_blocks)
+        if keep:
+            self._diag = d
+        return d
 
     def stencil(self):  # pragma: no cover - box-only helper
         raise NotImplementedError("stencil() needs box storage: use assemble()")
@@ -604,23 +662,8 @@ class CompactElasticityOperator(ElasticityOperator):
     def assemble(self, *, compress: bool = True) -> tuple[sp.bsr_matrix, np.ndarray]:
         """Assembled constrained system (BSR, 3 × 3 blocks; identity rows on removed DOFs)
         over the active nodes; ``nodes = arange(n_nodes)`` (compact row indices)."""
-        n = self.nodes.size
-        dof = (3 * self.conn.astype(np.int64)[:, :, None] + np.arange(3)).reshape(-1, 24)
-        vals = self.E[:, None, None] * self.K_ref[None]
-        rows = np.broadcast_to(dof[:, :, None], vals.shape).ravel()
-        cols = np.broadcast_to(dof[:, None, :], vals.shape).ravel()
-        A = sp.coo_matrix((vals.ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
-        if self.springs is not None:
-            A = A + sp.diags(self.springs.ravel())
-        if self.spring_blocks is not None:
-            bn, B = self.spring_blocks
-            r3 = 3 * bn[:, None] + np.arange(3)
-            A = A + sp.coo_matrix((B.ravel(), (np.repeat(r3, 3, axis=1).ravel(),
-                                               np.tile(r3, (1, 3)).ravel())),
-                                  shape=A.shape).tocsr()
-        w = self.free.ravel().astype(np.float64)
-        A = sp.diags(w) @ A @ sp.diags(w) + sp.diags(1.0 - w)
-        return sp.bsr_matrix(A, blocksize=(3, 3)), np.arange(n)
+        return piece_mesh_assemble(self.conn, self.E, self.K_ref, self.free, self.springs,
+                                   self.spring_blocks)
 
     def rigid_body_modes(self) -> np.ndarray:
         """Rigid-body modes on the active nodes, ``(n_nodes * 3, 6)``."""

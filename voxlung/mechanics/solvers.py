@@ -668,7 +668,7 @@ class LinearSolver:
         infos[0].setup_s, self._unreported_setup = self._unreported_setup, 0.0
 
         def apply_A2(x, out):
-            return mg._apply2(op, x, out)
+            return mg.pair_product(op, x, out)
 
         try:
             X, infos, complete = block_pcg2(apply_A2, np.stack(bs, axis=-1), mg.apply_pair,
