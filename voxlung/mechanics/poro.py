@@ -114,6 +114,7 @@ one place (:meth:`BiotMaterial.mobility`).
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import KW_ONLY, dataclass, field
 
@@ -133,7 +134,8 @@ from voxlung.threads import run_kernel
 __all__ = ["BiotMaterial", "PoroelasticProblem", "PoroSystem", "PoroSolution", "DarcyOperator",
            "AIR_BULK_MODULUS_PA", "MIN_STEPS_PER_PERIOD", "solve_poroelastic", "scene_cycle",
            "check_scene_times", "scene_hilum", "MONOLITHIC_MAX_DOFS", "PERMEABILITY_LAWS",
-           "porosity_of_J", "kozeny_carman", "volume_ratio", "pullback_factors"]
+           "porosity_of_J", "kozeny_carman", "volume_ratio", "pullback_factors",
+           "NEWTON_MIN_RTOL", "SCENE_MECH_RTOL_MAX", "ToleranceFloorWarning"]
 
 #: Isothermal bulk modulus of air at one atmosphere, Pa (``K_f = p_atm``).
 AIR_BULK_MODULUS_PA = 101325.0
@@ -146,10 +148,21 @@ MIN_STEPS_PER_PERIOD = 8
 #: unknowns, and uses the fixed-stress split with the multigrid above.
 MONOLITHIC_MAX_DOFS = 3000
 
-#: The large-deformation mechanics step stops Newton at a residual of at least this, relative
-#: to the load (round-off of the SVK internal force is about 1e-12 of it; measured: CG on
-#: the tangent fails on the round-off residual below ~1e-10).
+#: Default of ``newton_min_rtol`` (:meth:`PoroSystem.run`): the smallest Newton tolerance of
+#: the large-deformation mechanics step, relative to the load (round-off of the SVK internal
+#: force is about 1e-12 of it; measured: CG on the tangent fails on the round-off residual
+#: below ~1e-10).
 NEWTON_MIN_RTOL = 1e-10
+
+#: :func:`scene_cycle`'s default mechanics tolerance is the scene's linear ``rtol`` but at
+#: most this: the fixed-stress split stops on the relative change of ``B u``, which needs
+#: the mechanics solved tighter than a static solve's usual 1e-6 … 1e-8.
+SCENE_MECH_RTOL_MAX = 1e-8
+
+
+class ToleranceFloorWarning(UserWarning):
+    """A declared tolerance is below what the solver can reach; the floor is used instead
+    (and recorded in the result)."""
 
 #: :func:`scene_cycle` factorises the flow step (a 7-point scalar operator) up to this many
 #: cells and preconditions its CG with pyamg smoothed aggregation above.
@@ -945,8 +958,9 @@ class PoroSystem:
 
     # ------------------------------------------------------------------ steps
     def step_fixed_stress(self, dt, t, u_n, p_n, x_prev, *, tol, maxiter, mech_method,
-                          mech_options, mech_rtol, flow_method):
-        """One backward-Euler step by the fixed-stress split. Returns
+                          mech_options, mech_rtol, flow_method, newton_rtol=None):
+        """One backward-Euler step by the fixed-stress split (mechanics CG to ``mech_rtol``;
+        with large deformation Newton to ``newton_rtol``). Returns
         ``(u_all, p_all, x, iterations, history)``."""
         if dt == 0.0 and np.any(self.S[self.free] <= 0):
             raise InputError(
@@ -972,7 +986,8 @@ class PoroSystem:
                             rtol=min(1e-12, tol * 1e-3), maxiter=200)
             p_new = pf * self.free + p_fix
             if self.nonlinear:
-                x, u_new = self.mech_newton(x, p_new, t, mech_method, mech_options, mech_rtol)
+                x, u_new = self.mech_newton(x, p_new, t, mech_method, mech_options,
+                                            newton_rtol)
             else:
                 b = frhs + self.Bt(p_new)
                 x, minfo = solver.solve(b, x0=x, rtol=mech_rtol, maxiter=1000)
@@ -1002,8 +1017,8 @@ class PoroSystem:
         search from the previous iterate, the load path from the previous iteration's
         forces and pore pressure, cut back when a step fails.
 
-        Newton's tolerance is ``rtol`` relative to the load, not below
-        :data:`NEWTON_MIN_RTOL`.
+        Newton's tolerance is ``rtol`` relative to the load (:meth:`run` passes its
+        ``newton_rtol``, never below the declared floor ``newton_min_rtol``).
 
         Returns ``(x, u_all)``: free part and full displacement (kernel units).
 
@@ -1028,7 +1043,7 @@ class PoroSystem:
                 fol = None if fol.empty else fol
             M = self.mech_solver(mech_method, mech_options).preconditioner
             self._newton = NewtonSolver(self.mech, SVKOperator(op), M, rtol=rtol, max_newton=12,
-                                   cg_maxiter=500, follower=fol)
+                                        cg_maxiter=500, follower=fol)
             free = self._newton.free
             self._dead = [s_.load * free for s_ in self.load_systems]
             if fol is not None:  # the follower's reference part is not a dead load
@@ -1039,21 +1054,20 @@ class PoroSystem:
             self._nl_prev = (np.zeros(op.shape), np.zeros(op.shape), 0.0,
                              np.zeros(self.mask.shape))
         newton = self._newton
-        # not below NEWTON_MIN_RTOL: the SVK force's round-off is ~1e-12 of the load, and CG
-        # on the tangent breaks down on a residual that is round-off alone
-        newton.rtol = max(rtol, NEWTON_MIN_RTOL)
+        if newton.rtol != rtol:  # a later run() with another tolerance
+            newton.set_rtol(rtol)
         a = [float(f(t)) for _, _, f in self.loads]
         f_new = sum(ai * d for ai, d in zip(a, self._dead, strict=True))
         uD_new = sum(ai * d for ai, d in zip(a, self._pres, strict=True))
         c_new = a[0] if newton.follower is not None else 0.0
         f_a, uD_a, c_a, p_a = self._nl_prev
         p_b = np.where(self.mask, p, 0.0)
-        newton.segment(f_a, f_new, uD_a, uD_new, c_a, c_new)
-        newton.extra = _PorePath(self._pore, p_a, p_b, newton.free,
-                                 float(np.linalg.norm(self.Bt(p_b))))
+        newton.segment(f_a, f_new, uD_a, uD_new, c_a, c_new,
+                       extra=_PorePath(self._pore, p_a, p_b, newton.free,
+                                       float(np.linalg.norm(self.Bt(p_b)))))
         steps, attempts = [], []
         x, reached, why = follow_load(newton, x, auto=True, dt=1.0, min_step=1.0 / 64,
-                                  max_steps=100, steps=steps, attempts=attempts)
+                                      max_steps=100, steps=steps, attempts=attempts)
         self.newton_iterations += sum(s_.newton_iterations for s_ in attempts)
         self.mech_solve_info.append(int(sum(sum(s_.cg_iterations) for s_ in attempts)))
         if why:
@@ -1120,8 +1134,8 @@ class PoroSystem:
 
     # ------------------------------------------------------------------ run
     def run(self, times, *, scheme="fixed-stress", tol=1e-8, maxiter=200, mech_method="gmg",
-            mech_options=None, mech_rtol=None, flow_method="direct", progress=None
-            ) -> PoroSolution:
+            mech_options=None, mech_rtol=None, flow_method="direct", progress=None,
+            newton_min_rtol: float = NEWTON_MIN_RTOL) -> PoroSolution:
         """Step through ``times`` (s); see :func:`solve_poroelastic`."""
         if scheme not in ("fixed-stress", "monolithic"):
             raise InputError(f"scheme must be 'fixed-stress' or 'monolithic', got {scheme!r}")
@@ -1129,12 +1143,20 @@ class PoroSystem:
             raise InputError(f"flow_method must be 'direct' or 'amg', got {flow_method!r}")
         if not (0 < tol < 1):
             raise InputError(f"tol must be in (0, 1), got {tol!r}")
+        if not (isinstance(newton_min_rtol, (int, float)) and not isinstance(newton_min_rtol, bool)
+                and 0.0 < newton_min_rtol < 1.0):
+            raise InputError(f"newton_min_rtol must be a relative residual in (0, 1), got "
+                             f"{newton_min_rtol!r}")
         if self.nonlinear and scheme != "fixed-stress":
             raise InputError("geometry='nonlinear' is solved by the fixed-stress split only "
                              "(its mechanics step is the SVK Newton solve): use "
                              "scheme='fixed-stress'")
         t_all = self.problem.check_times(times)
+        declared = mech_rtol
         mech_rtol = mech_rtol or min(1e-10, tol * 1e-2)
+        newton_rtol = (self.newton_tolerance(mech_rtol, newton_min_rtol,
+                                             declared=declared is not None)
+                       if self.nonlinear else None)
         op = self.mech.operator
         u_n = np.zeros(op.shape)
         p_n = np.zeros(self.mask.shape)
@@ -1151,7 +1173,7 @@ class PoroSystem:
                 u_all, p, x, it, hist = self.step_fixed_stress(
                     dt, float(t), u_n, p_n, x, tol=tol, maxiter=maxiter,
                     mech_method=mech_method, mech_options=mech_options, mech_rtol=mech_rtol,
-                    flow_method=flow_method)
+                    flow_method=flow_method, newton_rtol=newton_rtol)
             else:
                 u_all, p, x = self.step_monolithic(dt, float(t), u_n, p_n)
                 it, hist = 1, []
@@ -1166,7 +1188,27 @@ class PoroSystem:
                 progress(n, float(t), it)
         return PoroSolution(self, t_all, np.array(us), np.array(ps), iters, hists,
                             np.array(out_vol), scheme, time.perf_counter() - t0,
-                            tol if scheme == "fixed-stress" else None)
+                            tol if scheme == "fixed-stress" else None, newton_rtol)
+
+    @staticmethod
+    def newton_tolerance(rtol: float, floor: float, *, declared: bool) -> float:
+        """Newton's tolerance of the large-deformation mechanics for the mechanics tolerance
+        ``rtol``: ``rtol`` itself when it is at least ``floor`` (``newton_min_rtol``: what
+        CG on the SVK tangent can reach above the internal force's round-off), else
+        ``floor``. A declared ``rtol`` below the floor is not replaced silently: a
+        :class:`ToleranceFloorWarning` names both (the tolerance used is
+        :attr:`PoroSolution.newton_rtol`); the default ``min(1e-10, tol/100)`` is meant to
+        sit at the floor and gives no warning."""
+        if rtol >= floor:
+            return float(rtol)
+        if declared:
+            warnings.warn(ToleranceFloorWarning(
+                f"mech_rtol={rtol:g} is below newton_min_rtol={floor:g}, the smallest Newton "
+                "tolerance of the large-deformation mechanics (the SVK force's round-off is "
+                "~1e-12 of the load and CG on the tangent breaks down on a residual of "
+                f"round-off alone): Newton stops at {floor:g} (PoroSolution.newton_rtol); "
+                "pass a lower newton_min_rtol to insist"), stacklevel=3)
+        return float(floor)
 
 
 # =============================================================================== solution
@@ -1186,6 +1228,9 @@ class PoroSolution:
     tol : float or None
         The fixed-stress tolerance (relative change of ``p`` and ``B u``); None for the
         monolithic scheme.
+    newton_rtol : float or None
+        Newton's tolerance of the large-deformation mechanics (relative to the load,
+        :meth:`PoroSystem.newton_tolerance`); None for small strain.
     """
 
     system: PoroSystem = field(repr=False)
@@ -1198,6 +1243,7 @@ class PoroSolution:
     scheme: str = "fixed-stress"
     wall_s: float = 0.0
     tol: float | None = None
+    newton_rtol: float | None = None
 
     @property
     def grid(self):
@@ -1277,6 +1323,7 @@ class PoroSolution:
         it = np.asarray(self.iterations)
         s = self.system
         return {"scheme": self.scheme, "steps": len(self.times_s), "tol": self.tol,
+                "newton_rtol": self.newton_rtol,
                 "geometry": s.problem.geometry, "permeability_law": s.law,
                 "newton_iterations": s.newton_iterations,
                 "iterations_mean": float(it.mean()), "iterations_max": int(it.max()),
@@ -1330,8 +1377,8 @@ def scene_hilum(model) -> np.ndarray:
 
 
 def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
-                say: Callable[[str], None] | None = None, nonlinear: bool = False
-                ) -> PoroSolution:
+                say: Callable[[str], None] | None = None, nonlinear: bool = False,
+                mech_rtol: float | None = None) -> PoroSolution:
     """The poroelastic breathing cycle of a scene (the hook of
     :func:`voxlung.pipeline.cycle.solve_cycle` when the ``poroelastic`` effect is on).
 
@@ -1354,6 +1401,9 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
         split with the SVK Newton mechanics, the pleural pressure following the pleura, the
         permeability by Kozeny–Carman (``geometry="nonlinear"`` of
         :class:`PoroelasticProblem`).
+    mech_rtol : float, optional
+        The mechanics tolerance (CG; Newton's with ``nonlinear``): default the scene's
+        ``solver.rtol`` but at most :data:`SCENE_MECH_RTOL_MAX` (1e-8).
 
     The monolithic scheme is used up to :data:`MONOLITHIC_MAX_DOFS` displacement unknowns
     (exact, one factorisation per Δt), the fixed-stress split with the scene's multigrid
@@ -1384,14 +1434,17 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
     say(f"poroelastic cycle: {len(times)} backward-Euler steps ({scheme}"
         f"{', large deformation' if nonlinear else ''})")
     flow = "direct" if int(system.free.sum()) <= FLOW_DIRECT_MAX_CELLS else "amg"
+    if mech_rtol is None:
+        mech_rtol = min(scene.solver.rtol, SCENE_MECH_RTOL_MAX)
     return system.run(times, scheme=scheme, mech_method=scene.solver.method,
-                      mech_rtol=min(scene.solver.rtol, 1e-8), maxiter=500, flow_method=flow)
+                      mech_rtol=mech_rtol, maxiter=500, flow_method=flow)
 
 
 def solve_poroelastic(problem: PoroelasticProblem, times, *, scheme: str = "fixed-stress",
                       tol: float = 1e-8, maxiter: int = 200, mech_method: str = "gmg",
                       mech_options: dict | None = None, mech_rtol: float | None = None,
-                      flow_method: str = "direct", progress=None) -> PoroSolution:
+                      flow_method: str = "direct", progress=None,
+                      newton_min_rtol: float = NEWTON_MIN_RTOL) -> PoroSolution:
     """Solve a poroelastic problem at the output ``times``.
 
     Parameters
@@ -1409,9 +1462,16 @@ def solve_poroelastic(problem: PoroelasticProblem, times, *, scheme: str = "fixe
         Fixed-stress iterations per step (:class:`~voxlung.errors.ConvergenceError` beyond).
     mech_method, mech_options, mech_rtol
         The mechanics :class:`~voxlung.mechanics.solvers.LinearSolver` (built once) and its
-        CG tolerance (default ``min(1e-10, tol/100)``).
+        CG tolerance (default ``min(1e-10, tol/100)``); with ``geometry="nonlinear"`` also
+        Newton's tolerance relative to the load, not below ``newton_min_rtol``.
     flow_method : {"direct", "amg"}
         Preconditioner of the flow CG: a sparse LU (exact) or pyamg smoothed aggregation.
+    newton_min_rtol : float
+        The smallest Newton tolerance of the large-deformation mechanics, in (0, 1)
+        (default :data:`NEWTON_MIN_RTOL` = 1e-10: the SVK internal force's round-off is
+        about 1e-12 of the load). A declared ``mech_rtol`` below it warns
+        (:class:`ToleranceFloorWarning`) and Newton stops at the floor; the tolerance used
+        is ``PoroSolution.newton_rtol``.
 
     Returns
     -------
@@ -1420,4 +1480,4 @@ def solve_poroelastic(problem: PoroelasticProblem, times, *, scheme: str = "fixe
     return problem.discretise().run(times, scheme=scheme, tol=tol, maxiter=maxiter,
                                     mech_method=mech_method, mech_options=mech_options,
                                     mech_rtol=mech_rtol, flow_method=flow_method,
-                                    progress=progress)
+                                    progress=progress, newton_min_rtol=newton_min_rtol)

@@ -769,7 +769,7 @@ class MechanicsProblem:
         u = self.units
         compact = op.storage == "compact"
         f = np.zeros(op.node_shape + (3,))  # loads are assembled on the box
-        for q in self._pressures():
+        for q in self.pressures():
             pk = u.stress(q.value[vs] if np.ndim(q.value) else q.value)
             f += _loads.faces_load(q.on.select(mask, vs), h, pk)
         bf = np.zeros(3) if self.body_force is None or self.body_force.ndim == 4 else \
@@ -795,7 +795,9 @@ class MechanicsProblem:
                               tuple(int(v) for v in lo), tuple(int(v) for v in hi), self.grid,
                               node_grid, mask, u, self)
 
-    def _pressures(self) -> tuple[Pressure, ...]:
+    def pressures(self) -> tuple[Pressure, ...]:
+        """Every pressure load of the declaration: ``pressure`` and, when nonzero, the
+        pleural pressure on the exposed faces (``pressure_faces``)."""
         out = list(self.pressure)
         p = self.pleural_pressure
         if np.any(np.asarray(p) != 0):

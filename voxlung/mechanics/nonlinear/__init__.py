@@ -1,0 +1,67 @@
+"""Geometric nonlinearity: total-Lagrangian St Venant–Kirchhoff on the voxel lattice.
+
+The same declaration as the linear solve (:class:`~voxlung.mechanics.MechanicsProblem`:
+lattice, E, ν, Dirichlet conditions, pressure, body force, chest-wall springs) is solved with
+large-deformation kinematics (DESIGN §3): Green–Lagrange strain ``E = ½(FᵀF − I)``, second
+Piola–Kirchhoff stress ``S = λ tr(E) I + 2μ E`` (St Venant–Kirchhoff), equilibrium in the
+reference configuration
+
+    R(u) = f_int(u) + S_springs u − t f_ext = 0     on the free DOFs,
+
+for the load factor ``t`` stepped from 0 to 1. Every load of the problem is scaled by
+``t``: prescribed displacements, pressures, body force and nodal forces.
+
+**Loads.** By default every load is a dead load: pressure tractions act on the
+*reference* faces with the reference normal and area (``−p N dA₀``), the body force per
+reference volume. ``pressure="follower"`` makes the pressures follow the deforming faces
+(``−p n da``, :class:`FollowerPressure`, with its load stiffness in the tangent); the
+difference is of the order of the strain times the load (a hydrostatic test has both
+closed forms). Body forces stay dead. In a sequence (:func:`solve_nonlinear_sequence`)
+one load pattern may follow (the breathing cycle's pleural pressure does).
+
+**Integration (locking).** The shear energy ``μ E:E`` is integrated at the 2×2×2 Gauss
+points, the volumetric energy ``½ λ (tr E)²`` at the voxel centre only (selective-reduced
+integration). In the small-strain limit this is exactly the linear SRI element of
+:mod:`voxlung.mechanics.element`, which does not lock as ν → 0.5 (full 2×2×2 integration of
+the λ term locks the hex8 for ν ≳ 0.45); the shear part stays fully integrated, so no
+hourglass modes appear. ``integration="full"`` follows the problem's choice.
+
+**Solver.** Newton–Raphson with a backtracking (Armijo) line search on ``‖R‖``, each linear
+solve by CG on the exact tangent ``K_T(u)``, preconditioned by the *linear-elastic*
+multigrid of the problem (built once: the tangent at moderate strain is spectrally close to
+the small-strain stiffness). The inner tolerance follows the Newton residual
+(``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``), which keeps the convergence
+quadratic down to the round-off level. Load stepping is adaptive: a step that fails (too
+many Newton iterations, a stalled line search, an indefinite tangent, a NaN) is cut in half
+and retried from the last converged state; a run whose step would fall below ``min_step``
+stops with :class:`~voxlung.errors.NonlinearConvergenceError`, which carries the last
+converged state. :func:`solve_nonlinear_sequence` follows a sequence of load combinations
+(a breathing cycle's output times), each from the previous equilibrium.
+
+**Limits of the material.** St Venant–Kirchhoff softens in compression: the uniaxial
+nominal stress has its extreme ``−E/(3√3)`` at the stretch ``1/√3``, and a strong lateral
+contraction makes the tangent indefinite (measured: a uniaxial stretch of 1.5 at ν = 0.49,
+lateral stretch 0.62, stops near load factor 0.99; 1.3 converges). Such runs stop with the
+named error, never a wrong answer. Lung strains of a breath (≲ 20 %) are far from this.
+
+Layout: :mod:`.laws` (the St Venant–Kirchhoff law, its integration rule and
+:class:`SVKOperator`), :mod:`.follower` (:class:`FollowerPressure`), :mod:`.newton` (the
+public :class:`NewtonSolver`, :func:`follow_load`, :func:`time_limit`) and :mod:`.solve`
+(:func:`solve_nonlinear`, :func:`solve_nonlinear_sequence` and their results).
+"""
+
+from voxlung.errors import NonlinearConvergenceError
+from voxlung.mechanics.nonlinear.follower import FollowerPressure
+from voxlung.mechanics.nonlinear.laws import SVKOperator, integration_rule, svk_uniaxial
+from voxlung.mechanics.nonlinear.newton import NewtonSolver, NewtonStep, follow_load, time_limit
+from voxlung.mechanics.nonlinear.solve import (
+    NonlinearSequence,
+    NonlinearSolution,
+    solve_nonlinear,
+    solve_nonlinear_sequence,
+)
+
+__all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
+           "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
+           "NonlinearSequence", "solve_nonlinear_sequence", "time_limit", "NewtonSolver",
+           "follow_load"]

@@ -1,0 +1,337 @@
+"""The public Newton solver of the SVK equilibrium and its adaptive load stepping.
+
+- :class:`NewtonSolver` — Newton–Raphson with a backtracking (Armijo) line search on ``‖R‖``
+  at one load factor of a load path (:meth:`NewtonSolver.segment`), each linear solve by CG
+  on the exact tangent ``K_T(u)``, preconditioned by a linear-elastic preconditioner, the
+  inner tolerance following the Newton residual (``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖,
+  10⁻⁸))``);
+- :func:`follow_load` — carry a load segment from t = 0 to 1 by adaptive steps (a failing
+  step is halved and retried from the last converged state);
+- :func:`time_limit` — a wall-clock cap on every load-stepped solve inside a block;
+- :class:`NewtonStep` — the record of one attempted load step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import dataclasses
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from voxlung.errors import InputError
+from voxlung.mechanics.nonlinear.follower import FollowerPressure
+from voxlung.mechanics.nonlinear.laws import SVKOperator
+from voxlung.mechanics.problem import DiscreteSystem
+from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
+
+__all__ = ["NewtonStep", "NewtonSolver", "follow_load", "time_limit", "check_load_stepping",
+           "ROUND_OFF"]
+
+
+@dataclass(frozen=True)
+class NewtonStep:
+    """One load step (converged or not).
+
+    Attributes
+    ----------
+    load_factor : float
+        The load factor ``t`` this step aimed at.
+    increment : float
+        ``Δt`` of the step.
+    residuals : list of float
+        ``‖R_k‖ / ‖R_ref‖`` before each Newton iteration (index 0 = the step's start), with
+        ``‖R_ref‖ = max(‖R_0‖, t ‖f_ext‖)``.
+    cg_iterations : list of int
+        CG iterations of each Newton iteration.
+    line_search : list of float
+        Accepted step length α of each Newton iteration.
+    converged : bool
+    reason : str
+        Why a step failed ("" when it converged).
+    elapsed_s : float
+        Wall-clock seconds of the attempt (set by the load stepping; 0 when not timed).
+    """
+
+    load_factor: float
+    increment: float
+    residuals: list = field(default_factory=list)
+    cg_iterations: list = field(default_factory=list)
+    line_search: list = field(default_factory=list)
+    converged: bool = False
+    reason: str = ""
+    elapsed_s: float = 0.0
+
+    @property
+    def newton_iterations(self) -> int:
+        return len(self.cg_iterations)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self) | {"newton_iterations": self.newton_iterations}
+
+
+
+
+#: A relative residual this small counts as converged when the line search finds no
+#: decrease (round-off of the internal force: a tighter rtol cannot be reached).
+ROUND_OFF = 1e-13
+
+
+class NewtonSolver:
+    """Newton with line search at one load factor of a load path (kernel units).
+
+    The residual at path parameter ``t`` and free displacement ``x`` is
+
+        R(x, t) = W (f_int(u) + S u − f(t) − c(t) g(u) − h(u, t)),   u = x + u_D(t),
+
+    with ``f(t)`` the dead load, ``g`` the follower pressure at unit factor, ``h`` an
+    optional displacement-dependent force (``extra`` of :meth:`segment`: the pore pressure of
+    :mod:`voxlung.mechanics.poro`) and ``W`` the free-DOF mask. :meth:`solve` stops at
+    ``‖R‖ ≤ rtol · ‖R_ref‖``, ``‖R_ref‖ = max(‖R_0‖, ‖f(t)‖, |c(t)| ‖W g(0)‖, ‖h‖(t))``.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The problem's discrete system: its load and prescribed values are the path's end
+        (``t = 1``) until :meth:`segment` sets another.
+    svk : SVKOperator
+        Internal force and tangent.
+    M : Preconditioner
+        Of the tangent CG (``M.apply(r, out)``): the linear-elastic one of the problem.
+    rtol : float
+        Newton tolerance relative to ``‖R_ref‖``, in (0, 1).
+    max_newton : int
+        Newton iterations per :meth:`solve` before it reports failure (the load stepping
+        then cuts the step back). A public attribute: a caller may lower it for one solve.
+    cg_maxiter : int
+        CG iterations per Newton iteration.
+    follower : FollowerPressure, optional
+        The pressures that follow the faces (their reference part is then not a dead load).
+    """
+
+    def __init__(self, system: DiscreteSystem, svk: SVKOperator, M, *, rtol, max_newton,
+                 cg_maxiter, follower: FollowerPressure | None = None):
+        self.system, self.svk, self.M = system, svk, M
+        op = system.operator
+        self.free = op.free.astype(np.float64)
+        f_ext = system.load * self.free
+        self.follower = follower
+        if follower is not None:  # the dead part is what is not pressure
+            f_ext = f_ext - follower.force(np.zeros(op.shape)) * self.free
+        uD = (np.zeros(op.shape) if system.prescribed is None
+              else np.asarray(system.prescribed, dtype=np.float64))
+        self.rtol, self.max_newton, self.cg_maxiter = rtol, max_newton, cg_maxiter
+        self.fol_norm = 0.0 if follower is None else float(np.linalg.norm(
+            follower.force(np.zeros(op.shape)) * self.free))
+        self._f = np.empty(op.shape)
+        self.segment(np.zeros(op.shape), f_ext, np.zeros(op.shape), uD)
+
+    def set_rtol(self, rtol: float) -> None:
+        """Newton's tolerance for the following solves (validated: in (0, 1))."""
+        self.rtol, _ = check_tolerances(rtol, 1)
+
+    def segment(self, f_a, f_b, uD_a, uD_b, c_a=0.0, c_b=1.0, extra=None) -> None:
+        """Follow the load path ``f(t) = f_a + t (f_b − f_a)``, ``u_D(t)`` and the follower
+        pressure's factor ``c(t)`` alike, t ∈ [0, 1] (free-DOF forces and prescribed values,
+        kernel units).
+
+        ``extra``: an optional displacement-dependent force along the path (the pore
+        pressure of :mod:`voxlung.mechanics.poro`) with ``.force(u, t)``,
+        ``.tangent(u, du, t)`` (its symmetric derivative) and ``.norm(t)``; the residual is
+        ``… − extra.force(u, t)``."""
+        self.c_a, self.dc = float(c_a), float(c_b) - float(c_a)
+        self.f_a, self.df = f_a, f_b - f_a
+        self.uD_a, self.duD = uD_a, uD_b - uD_a
+        self.fa_norm = float(np.linalg.norm(f_a))
+        self.f_norm = float(np.linalg.norm(f_b))
+        self.extra = extra
+
+    def displacement(self, x, t):
+        """Full nodal displacement at path parameter ``t`` (free part ``x``)."""
+        return x + self.uD_a + t * self.duD
+
+    def residual(self, x, t):
+        """``(R, ‖R‖)`` at free displacement ``x`` and path parameter ``t``."""
+        u = self.displacement(x, t)
+        R = self.svk.force(u, self._f) - self.f_a - t * self.df
+        if self.follower is not None:
+            R -= (self.c_a + t * self.dc) * self.follower.force(u)
+        if self.extra is not None:
+            R -= self.extra.force(u, t)
+        R *= self.free
+        return R, float(np.linalg.norm(R))
+
+    def _tangent(self, u, c, t):
+        """``v ↦ W (K_T(u) + S − c ∂g/∂u − ∂h/∂u) v`` as a CG operator ``(v, out)``."""
+        svk, free, fol, ext = self.svk, self.free, self.follower, self.extra
+
+        def apply_A(v, out):
+            svk.tangent(u, v, out)
+            if fol is not None:
+                out -= c * fol.tangent(u, v)
+            if ext is not None:
+                out -= ext.tangent(u, v, t)
+            out *= free
+            return out
+
+        return apply_A
+
+    def _direction(self, x, R, r, ref, c, t):
+        """The Newton direction ``du`` by CG on the tangent: ``(du, cg iterations, why)``,
+        ``why`` non-empty (and ``du`` None) when the linear solve failed."""
+        apply_A = self._tangent(self.displacement(x, t), c, t)
+        eta = min(1e-2, max(0.1 * r / ref, 1e-8))
+        try:
+            du, info = pcg(apply_A, -R, self.M.apply, rtol=eta, maxiter=self.cg_maxiter,
+                           info=SolveInfo("newton-cg"), raise_on_failure=False)
+        except (FloatingPointError, ValueError) as exc:  # pragma: no cover - defensive
+            return None, None, f"the linear solve failed: {exc}"
+        if not info.converged:
+            last = info.residuals[-1] if info.residuals else math.nan
+            if not (last < 0.5):
+                return None, info.iterations, (
+                    f"CG on the tangent failed (relative residual {last:.2e} after "
+                    f"{info.iterations} iterations: an indefinite or singular tangent — a "
+                    "limit point or buckling)")
+        du *= self.free
+        return du, info.iterations, ""
+
+    def _line_search(self, x, du, r, t):
+        """Backtracking on ``‖R‖`` (Armijo, halving from α = 1): ``(α, x + α du, R, ‖R‖)``,
+        or ``(α, None, None, None)`` once α falls below 1/64 (a stalled search)."""
+        alpha = 1.0
+        while True:
+            xt = x + alpha * du
+            Rt, rt = self.residual(xt, t)
+            if math.isfinite(rt) and rt <= (1.0 - 1e-4 * alpha) * r:
+                return alpha, xt, Rt, rt
+            alpha *= 0.5
+            if alpha < 1.0 / 64:
+                return alpha, None, None, None
+
+    def solve(self, x0, t, dt) -> tuple[np.ndarray, NewtonStep]:
+        """Newton from the free displacement ``x0`` at path parameter ``t`` (a load step of
+        increment ``dt``, for the record). Returns ``(x, step)``: the converged state, or
+        ``x0`` with ``step.converged`` False and the reason."""
+        x = x0.copy()
+        R, r = self.residual(x, t)
+        c = self.c_a + t * self.dc
+        ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, abs(c) * self.fol_norm,
+                  0.0 if self.extra is None else self.extra.norm(t), 1e-300)
+        res, cgits, alphas = [r / ref], [], []
+
+        def done(ok, why=""):
+            return (x if ok else x0), NewtonStep(t, dt, res, cgits, alphas, ok, why)
+
+        if not math.isfinite(r):
+            return done(False, "the residual is not finite")
+        for _ in range(self.max_newton):
+            if r <= self.rtol * ref:
+                return done(True)
+            du, its, why = self._direction(x, R, r, ref, c, t)
+            if its is not None:
+                cgits.append(its)
+            if why:
+                return done(False, why)
+            alpha, xt, Rt, rt = self._line_search(x, du, r, t)
+            if xt is None:
+                if r <= ROUND_OFF * ref:  # nothing left to decrease: round-off level
+                    return done(True)
+                alphas.append(alpha)
+                return done(False, "the line search stalled (no decrease of the residual)")
+            alphas.append(alpha)
+            x, R, r = xt, Rt, rt
+            res.append(r / ref)
+        if r <= self.rtol * ref:
+            return done(True)
+        return done(False, f"no convergence in max_newton={self.max_newton} iterations "
+                           f"(relative residual {r / ref:.2e} > rtol {self.rtol:.1e})")
+
+
+def check_load_stepping(load_steps, max_newton, min_step, max_steps) -> None:
+    """Validate the load-stepping options of :func:`~voxlung.mechanics.nonlinear.
+    solve_nonlinear` (``load_steps`` "auto" or an integer ≥ 1, ``max_newton`` and
+    ``max_steps`` integers ≥ 1, ``min_step`` in (0, 1]); InputError otherwise."""
+    if isinstance(load_steps, str):
+        if load_steps != "auto":
+            raise InputError(f"load_steps must be 'auto' or an integer >= 1, got {load_steps!r}")
+    elif isinstance(load_steps, bool) or not isinstance(load_steps, (int, np.integer)) \
+            or load_steps < 1:
+        raise InputError(f"load_steps must be 'auto' or an integer >= 1, got {load_steps!r}")
+    for name, v in (("max_newton", max_newton), ("max_steps", max_steps)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise InputError(f"{name} must be an integer >= 1, got {v!r}")
+    if not (isinstance(min_step, (int, float)) and 0.0 < min_step <= 1.0):
+        raise InputError(f"min_step must be a load-factor increment in (0, 1], got {min_step!r}")
+
+
+#: (deadline on time.perf_counter(), seconds) of the innermost :func:`time_limit`, or None
+_DEADLINE: contextvars.ContextVar = contextvars.ContextVar("voxlung_svk_deadline", default=None)
+
+
+@contextlib.contextmanager
+def time_limit(seconds: float) -> Iterator[None]:
+    """A wall-clock cap on every load-stepped SVK solve inside the block.
+
+    :func:`solve_nonlinear`, :func:`solve_nonlinear_sequence` and the large-deformation
+    mechanics of :mod:`voxlung.mechanics.poro` check it before each load-step attempt and stop
+    with :class:`~voxlung.errors.NonlinearConvergenceError` ("the time limit of … s ran out",
+    the states reached in ``.last_converged`` where the solver keeps them) once ``seconds``
+    have passed since the block was entered; an attempt under way when the time runs out
+    finishes first (at most ``max_newton`` Newton iterations of ``cg_maxiter`` CG each).
+    For benchmarks and batch runs: a scene beyond the material's range (St Venant–Kirchhoff
+    near its compressive limit point, where every step is cut back) stops with a named
+    reason and a rate instead of running for hours.
+    Nested blocks: the earlier deadline holds.
+    """
+    if not (isinstance(seconds, (int, float)) and not isinstance(seconds, bool)
+            and seconds > 0 and math.isfinite(seconds)):
+        raise InputError(f"time_limit needs a finite number of seconds > 0, got {seconds!r}")
+    now = time.perf_counter()
+    outer = _DEADLINE.get()
+    new = (now + float(seconds), float(seconds))
+    token = _DEADLINE.set(new if outer is None or new[0] < outer[0] else outer)
+    try:
+        yield
+    finally:
+        _DEADLINE.reset(token)
+
+
+def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps, attempts,
+                callback=None):
+    """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
+
+    Returns ``(x, t, why)``: the last converged state and ``why`` = "" on success, else the
+    reason the run stops (``x`` at ``t`` < 1 then)."""
+    t = 0.0
+    deadline = _DEADLINE.get()
+    while t < 1.0 - 1e-12:
+        dt = min(dt, 1.0 - t)
+        if len(attempts) >= max_steps:
+            return x, t, f"reached max_steps={max_steps} attempts at load factor {t:.4g}"
+        if deadline is not None and time.perf_counter() >= deadline[0]:
+            return x, t, (f"the time limit of {deadline[1]:g} s (time_limit) ran out at load "
+                          f"factor {t:.4g} after {len(attempts)} attempts")
+        t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
+        t_att = time.perf_counter()
+        x_new, rec = newton.solve(x, t_new, dt)
+        rec = dataclasses.replace(rec, elapsed_s=time.perf_counter() - t_att)
+        attempts.append(rec)
+        if rec.converged:
+            x, t = x_new, t_new
+            steps.append(rec)
+            if callback is not None:
+                callback(t, rec)
+            if auto and rec.newton_iterations <= 4:
+                dt *= 2.0
+        else:
+            dt *= 0.5
+            if dt < min_step * (1.0 - 1e-12):
+                return x, t, (f"the step from load factor {t:.4g} failed ({rec.reason}) and "
+                              f"would need an increment below min_step={min_step:g}")
+    return x, 1.0, ""
+

@@ -1,0 +1,389 @@
+"""Solving the SVK problem: one load (:func:`solve_nonlinear`) or a sequence of load
+combinations each reached from the previous equilibrium (:func:`solve_nonlinear_sequence`),
+with their results (:class:`NonlinearSolution`, :class:`NonlinearSequence`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from voxlung.errors import InputError, NonlinearConvergenceError
+from voxlung.lattice import corner_mean
+from voxlung.mechanics.nonlinear.follower import FollowerPressure
+from voxlung.mechanics.nonlinear.laws import SVKOperator
+from voxlung.mechanics.nonlinear.newton import NewtonSolver, check_load_stepping, follow_load
+from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem, StaticSolution
+from voxlung.mechanics.solvers import SolveInfo, check_tolerances
+
+__all__ = ["NonlinearSolution", "solve_nonlinear", "NonlinearSequence",
+           "solve_nonlinear_sequence"]
+
+
+@dataclass(frozen=True, eq=False)
+class NonlinearSolution(StaticSolution):
+    """A :class:`~voxlung.mechanics.StaticSolution` of the SVK problem (mm, N, LPS), with
+    the load-stepping record. ``reactions`` are the nonlinear ones
+    (``f_int(u) + S u − t f`` on the constrained DOFs).
+
+    Attributes
+    ----------
+    load_factor : float
+        The load factor reached (1.0 for a complete solve; less in the ``last_converged`` of
+        a :class:`~voxlung.errors.NonlinearConvergenceError`).
+    steps : tuple of NewtonStep
+        Converged steps, in order.
+    attempts : tuple of NewtonStep
+        Every attempted step, the failed (cut-back) ones included.
+    """
+
+    load_factor: float = 1.0
+    steps: tuple = ()
+    attempts: tuple = ()
+    elapsed_s: float = 0.0
+
+    @property
+    def newton_iterations(self) -> int:
+        """Newton iterations of all attempts (failed ones included)."""
+        return sum(s.newton_iterations for s in self.attempts)
+
+    @property
+    def cg_iterations(self) -> int:
+        """CG iterations of all attempts."""
+        return sum(sum(s.cg_iterations) for s in self.attempts)
+
+    @property
+    def cut_backs(self) -> int:
+        """Failed (cut-back) attempts."""
+        return sum(not s.converged for s in self.attempts)
+
+    def summary(self) -> dict:
+        m = self.magnitude()[self.problem.mask]
+        return {"max_displacement_mm": float(m.max()) if m.size else 0.0,
+                "load_factor": self.load_factor, "load_steps": len(self.steps),
+                "cut_backs": self.cut_backs, "newton_iterations": self.newton_iterations,
+                "cg_iterations": self.cg_iterations, "elapsed_s": self.elapsed_s,
+                "reaction_total_N": self.reaction_total.tolist()}
+
+
+
+def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto",
+                    rtol: float = 1e-10, max_newton: int = 12, min_step: float = 1.0 / 256,
+                    max_steps: int = 200, method: str = "gmg", cg_maxiter: int = 500,
+                    progress: bool | Callable = False, engine: str = "numba",
+                    pressure: str = "dead", system: DiscreteSystem | None = None
+                    ) -> NonlinearSolution:
+    """Solve ``problem`` with total-Lagrangian St Venant–Kirchhoff kinematics.
+
+    Parameters
+    ----------
+    problem : MechanicsProblem
+        The declaration (public units: mm, Pa, N). Every load (pressure — a dead load on
+        the reference faces —, body force, nodal forces, prescribed displacements) is
+        applied in full at load factor 1.
+    load_steps : "auto" or int
+        ``"auto"``: start with the full load and adapt — halve a step that fails, double the
+        next one after a step that took ≤ 4 Newton iterations. An integer ``n``: ``n`` equal
+        steps (a failing one is still cut back).
+    rtol : float
+        Newton tolerance ``‖R‖ ≤ rtol · max(‖R_0‖, t ‖f_ext‖)`` per step, in (0, 1).
+    max_newton : int
+        Newton iterations per attempt before the step is cut back.
+    min_step : float
+        Smallest load-factor increment; a step that must be cut below it stops the run.
+    max_steps : int
+        Attempts in all (converged and failed) before the run stops.
+    method : str
+        Preconditioner of the tangent CG, built once on the linear operator ("gmg").
+    cg_maxiter : int
+        CG iterations per Newton iteration.
+    progress : bool or callable
+        ``True``: a tqdm bar of the load factor; a callable gets ``(t, NewtonStep)``.
+    engine : {"numba", "numpy"}
+        Kernels or their NumPy twins.
+    pressure : {"dead", "follower"}
+        ``"dead"``: pressures act on the reference faces (default). ``"follower"``: on the
+        deformed faces, ``−p n da`` (:class:`FollowerPressure`; its load stiffness is
+        symmetric — as CG needs — for a uniform pressure on a closed surface such as the
+        pleura, or one closed by symmetry rollers).
+    system : DiscreteSystem, optional
+        ``problem.discretise()`` when already at hand.
+
+    Returns
+    -------
+    NonlinearSolution
+        Displacements like :class:`~voxlung.mechanics.StaticSolution` (mm, LPS) and the
+        Newton record per step.
+
+    Raises
+    ------
+    NonlinearConvergenceError
+        The load could not be carried to 1 (``.last_converged`` holds the
+        :class:`NonlinearSolution` at the last converged load factor, ``.attempts`` every
+        step tried).
+    InputError
+        Bad options.
+    """
+    rtol, _ = check_tolerances(rtol, 1)
+    check_tolerances(1e-8, cg_maxiter)
+    check_load_stepping(load_steps, max_newton, min_step, max_steps)
+    if pressure not in ("dead", "follower"):
+        raise InputError(f"pressure must be 'dead' or 'follower', got {pressure!r}")
+    t0 = time.perf_counter()
+    sys_ = problem.discretise() if system is None else system
+    newton = _newton(sys_, sys_ if pressure == "follower" else None, method=method,
+                     engine=engine, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+    auto = load_steps == "auto"
+    steps, attempts = [], []
+    cb, bar = _progress(progress)
+    try:
+        x, t, why = follow_load(newton, np.zeros(sys_.operator.shape), auto=auto,
+                                dt=1.0 if auto else 1.0 / int(load_steps), min_step=min_step,
+                                max_steps=max_steps, steps=steps, attempts=attempts,
+                                callback=cb)
+    finally:
+        if bar is not None:
+            bar.close()
+    if why:
+        raise _stop(why, sys_, newton, x, t, steps, attempts, t0)
+    return _solution(sys_, newton, x, t, steps, attempts, t0)
+
+
+def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, method, rtol,
+            max_newton, cg_maxiter, engine="numba") -> NewtonSolver:
+    """The Newton solver of ``system``: its SVK operator, the linear preconditioner
+    ``method`` built once, and the follower pressures of ``follower_system`` (None: every
+    load dead; a system without pressures: none follows)."""
+    svk = SVKOperator(system.operator, engine=engine)
+    M = system.solver(method).preconditioner
+    fol = None if follower_system is None else FollowerPressure(follower_system)
+    fol = None if fol is None or fol.empty else fol
+    return NewtonSolver(system, svk, M, rtol=rtol, max_newton=max_newton,
+                        cg_maxiter=cg_maxiter, follower=fol)
+
+
+def _stop(why, sys_, newton, x, t, steps, attempts, t0):
+    last = _solution(sys_, newton, x, t, steps, attempts, t0)
+    history = [r for s in attempts for r in s.residuals]
+    return NonlinearConvergenceError(
+        f"nonlinear solve stopped: {why}. The last converged state (load factor {t:.4g}) is "
+        "in .last_converged. Try more load steps, a smaller load, a larger max_newton, or "
+        "check for a physical limit point (St Venant–Kirchhoff softens in compression: a "
+        "uniaxial dead load above E/(3√3) has no equilibrium)", history,
+        last_converged=last, load_factor=t, attempts=tuple(attempts))
+
+
+def _solution(sys_: DiscreteSystem, newton: NewtonSolver, x, t, steps, attempts,
+              t0) -> NonlinearSolution:
+    svk = newton.svk
+    info = SolveInfo("svk-newton", iterations=sum(s.newton_iterations for s in attempts),
+                     converged=bool(steps) or t == 0.0,
+                     residuals=[r for s in steps for r in s.residuals], rtol=newton.rtol)
+    # DiscreteSystem.solution adds the full prescribed values: hand it u − u_D
+    u = newton.displacement(x, t)
+    base = sys_.solution(u - (0.0 if sys_.prescribed is None else sys_.prescribed), info)
+    op = sys_.operator
+    idx = np.flatnonzero(sys_.constrained)
+    reactions = np.zeros(op.shape)
+    f = svk.force(u)
+    if newton.follower is not None:  # the constrained part of the pressure follows too
+        f -= t * (newton.follower.force(u) - newton.follower.force(np.zeros_like(u)))
+    reactions.reshape(-1)[idx] = f.reshape(-1)[idx] - t * sys_.constrained_load
+    units, grid = sys_.units, sys_.grid
+    reactions_n = grid.vector_to_world(units.force_to_newton(reactions))
+    support = np.zeros(3)
+    if op.has_springs:
+        support = grid.vector_to_world(units.force_to_newton(
+            -op.spring_force(u)).reshape(-1, 3).sum(0))
+    fields = {f_.name: getattr(base, f_.name) for f_ in dataclasses.fields(StaticSolution)}
+    fields.update(reactions=reactions_n, support_force_total=support,
+                  applied_load_total=t * base.applied_load_total)
+    return NonlinearSolution(**fields, load_factor=float(t), steps=tuple(steps),
+                             attempts=tuple(attempts), elapsed_s=time.perf_counter() - t0)
+
+
+
+# ============================================================================ sequences
+@dataclass(frozen=True, eq=False)
+class NonlinearSequence:
+    """SVK equilibria along a sequence of load combinations (e.g. a breathing cycle's
+    output times), each reached from the previous one (public units: mm, LPS).
+
+    Attributes
+    ----------
+    nodal_displacement : ndarray (n, *node_shape, 3)
+        u at the nodes of the cropped lattice for every load combination, mm, LPS.
+    steps : tuple of tuple of NewtonStep
+        The converged load steps that reached each combination from the previous one.
+    attempts : tuple of tuple of NewtonStep
+        Every step tried, per combination.
+    system : DiscreteSystem
+        The first pattern's system (lattice, crop, units).
+    """
+
+    nodal_displacement: np.ndarray
+    steps: tuple
+    attempts: tuple
+    system: DiscreteSystem = field(repr=False)
+    elapsed_s: float = 0.0
+    #: change of the volume enclosed by the follower pattern's faces (the pleura), mL,
+    #: exact for the deformed faces (:meth:`FollowerPressure.volume`); None without follower
+    volume_change_ml: np.ndarray | None = None
+
+    @property
+    def newton_iterations(self) -> int:
+        return sum(a.newton_iterations for per in self.attempts for a in per)
+
+    @property
+    def cg_iterations(self) -> int:
+        return sum(sum(a.cg_iterations) for per in self.attempts for a in per)
+
+    @property
+    def cut_backs(self) -> int:
+        return sum(not a.converged for per in self.attempts for a in per)
+
+    def displacement(self, k: int) -> np.ndarray:
+        """u at voxel centres for combination ``k``, ``grid.shape + (3,)``, mm, LPS."""
+        s = self.system
+        full = np.zeros(s.grid.shape + (3,))
+        sl = tuple(slice(a, b) for a, b in zip(s.offset, s.stop, strict=True))
+        full[sl] = corner_mean(self.nodal_displacement[k]) * s.mask[..., None]
+        return full
+
+    def summary(self) -> dict:
+        return {"states": int(self.nodal_displacement.shape[0]),
+                "newton_iterations": self.newton_iterations,
+                "cg_iterations": self.cg_iterations, "cut_backs": self.cut_backs,
+                "elapsed_s": self.elapsed_s}
+
+
+
+def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8,
+                             max_newton: int = 12, min_step: float = 1.0 / 64,
+                             max_steps: int = 100, method: str = "gmg",
+                             cg_maxiter: int = 500, follower: str | None = None
+                             ) -> NonlinearSequence:
+    """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
+    each reached from the previous one by adaptive load steps (a quasi-static path: the
+    loads are dead loads, every pattern's loads scaled by its factor).
+
+    Parameters
+    ----------
+    systems : dict name → DiscreteSystem
+        Load patterns on one lattice with the same E, constraints and springs (e.g. the
+        unit pleural pressure and full gravity of a scene).
+    factors : dict name → ndarray (n,)
+        Each pattern's factor at every combination (Pa for a unit-pressure pattern).
+    rtol, max_newton, min_step, method, cg_maxiter
+        As :func:`solve_nonlinear`; ``max_steps`` counts attempts per combination.
+    follower : str, optional
+        The pattern whose pressures follow the deforming faces (``pressure="follower"`` of
+        :func:`solve_nonlinear`), e.g. ``"pressure"``; the others stay dead loads.
+
+    Raises
+    ------
+    NonlinearConvergenceError
+        A combination cannot be reached; ``.last_converged`` is the sequence up to the last
+        reached combination, ``.load_factor`` the fraction of the failed segment reached.
+    """
+    rtol, _ = check_tolerances(rtol, 1)
+    check_load_stepping("auto", max_newton, min_step, max_steps)
+    t0 = time.perf_counter()
+    names, fac, n_t = _check_patterns(systems, factors, follower)
+    first = systems[names[0]]
+    op = first.operator
+    newton = _newton(first, None if follower is None else systems[follower], method=method,
+                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+    fol = newton.follower
+    loads, pres = _pattern_paths(systems, names, newton, follower)
+    units, grid = first.units, first.grid
+    U = np.empty((n_t,) + op.shape)
+    dV = None if fol is None else np.zeros(n_t)
+    V0 = 0.0 if fol is None else fol.volume(np.zeros(op.shape))
+    ml = 1000.0 * units.length_per_mm ** 3  # kernel length³ per mL
+    x = np.zeros(op.shape)
+    f_prev, uD_prev, c_prev = np.zeros(op.shape), np.zeros(op.shape), 0.0
+    all_steps, all_attempts = [], []
+    for k in range(n_t):
+        f_k = sum(fac[n][k] * loads[n] for n in names)
+        uD_k = sum(fac[n][k] * pres[n] for n in names)
+        c_k = 0.0 if fol is None else float(fac[follower][k])
+        newton.segment(f_prev, f_k, uD_prev, uD_k, c_prev, c_k)
+        steps, attempts = [], []
+        x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
+                                max_steps=max_steps, steps=steps, attempts=attempts)
+        all_steps.append(tuple(steps))
+        all_attempts.append(tuple(attempts))
+        if why:
+            part = NonlinearSequence(
+                grid.vector_to_world(units.displacement_to_mm(U[:k])), tuple(all_steps[:k]),
+                tuple(all_attempts), first, time.perf_counter() - t0)
+            raise NonlinearConvergenceError(
+                f"nonlinear sequence stopped at combination {k} of {n_t}: {why}. The states "
+                f"reached are in .last_converged", [r for a in attempts for r in a.residuals],
+                last_converged=part, load_factor=t, attempts=tuple(attempts))
+        U[k] = newton.displacement(x, 1.0) * op.active[..., None]
+        if dV is not None:
+            dV[k] = (fol.volume(U[k]) - V0) / ml
+        f_prev, uD_prev, c_prev = f_k, uD_k, c_k
+    return NonlinearSequence(grid.vector_to_world(units.displacement_to_mm(U)),
+                             tuple(all_steps), tuple(all_attempts), first,
+                             time.perf_counter() - t0, dV)
+
+
+def _check_patterns(systems: dict, factors: dict, follower: str | None):
+    """The load patterns of a sequence share one operator and have one finite factor per
+    combination: ``(names, factors as float arrays, number of combinations)``."""
+    if not systems or set(systems) != set(factors):
+        raise InputError("systems and factors must name the same load patterns")
+    names = list(systems)
+    op = systems[names[0]].operator
+    for n in names[1:]:
+        o = systems[n].operator
+        if o.shape != op.shape or not np.array_equal(o.free, op.free) \
+                or not np.array_equal(o.E, op.E):
+            raise InputError(f"pattern {n!r} is on another lattice, E or constraints than "
+                             f"{names[0]!r}: a sequence needs one operator")
+    fac = {n: np.asarray(factors[n], dtype=np.float64).reshape(-1) for n in names}
+    n_t = fac[names[0]].size
+    if any(f.size != n_t or not np.all(np.isfinite(f)) for f in fac.values()):
+        raise InputError("every pattern needs one finite factor per combination")
+    if follower is not None and follower not in systems:
+        raise InputError(f"follower names no pattern: {follower!r} (have {names})")
+    return names, fac, n_t
+
+
+def _pattern_paths(systems: dict, names: list, newton: NewtonSolver, follower: str | None):
+    """Each pattern's dead free-DOF load (the follower pattern's without its reference
+    pressure, which follows) and prescribed values at unit factor: ``(loads, prescribed)``."""
+    op = systems[names[0]].operator
+    free, fol = newton.free, newton.follower
+    loads = {n: systems[n].load * free for n in names}
+    if fol is not None:
+        loads[follower] = loads[follower] - fol.force(np.zeros(op.shape)) * free
+    pres = {n: (np.zeros(op.shape) if systems[n].prescribed is None
+                else np.asarray(systems[n].prescribed)) for n in names}
+    return loads, pres
+
+
+def _progress(progress):
+    if callable(progress):
+        return progress, None
+    if not progress:
+        return None, None
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=1.0, desc="SVK load factor", bar_format="{desc}: {bar} {n:.3f} "
+               "[{elapsed}] {postfix}")
+
+    def cb(t, rec):
+        bar.n = round(t, 3)
+        bar.set_postfix_str(f"{rec.newton_iterations} Newton its", refresh=False)
+        bar.refresh()
+
+    return cb, bar
+
