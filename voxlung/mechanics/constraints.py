@@ -340,6 +340,25 @@ def check_supported(mask, fixed, springs, spacing, *, grid: VoxelGrid | None = N
     if springs is not None:
         constrained |= np.asarray(springs) > 0
     h = np.asarray(spacing, dtype=np.float64)
+    G, counts, cen, size = _rigid_gram(labels, n, node_label, constrained, h)
+    if spring_blocks is not None and len(spring_blocks[0]):
+        G += _block_gram(spring_blocks, node_label, cen, size, h, n)
+    bad = []
+    for comp in range(1, n + 1):
+        w = np.linalg.eigvalsh(G[comp])
+        scale = max(float(counts[comp]) ** (2.0 / 3.0), 1.0)
+        free_modes = int(np.sum(w < 1e-8 * scale))
+        if free_modes:
+            bad.append((comp, free_modes))
+    if bad:
+        raise _singular(bad, labels, counts, n, grid, offset_zyx)
+    return n
+
+
+def _rigid_gram(labels, n, node_label, constrained, h):
+    """Per component, the 6 × 6 Gram matrix ``Σ R_iᵀ R_i`` of the rigid-body modes over its
+    constrained DOFs (translations and rotations about its centroid, lengths scaled by its
+    size): ``(G (n+1, 6, 6), voxel counts, centroids, sizes)``, index 0 unused."""
     kk, jj, ii, cc = np.nonzero(constrained & (node_label[..., None] > 0))
     lab = node_label[kk, jj, ii]
     # geometry relative to each component's centroid, scaled by its size
@@ -363,35 +382,30 @@ def check_supported(mask, fixed, springs, spacing, *, grid: VoxelGrid | None = N
         for q in range(p, 6):
             G[:, p, q] = G[:, q, p] = np.bincount(lab, weights=R[:, p] * R[:, q],
                                                   minlength=n + 1)
-    if spring_blocks is not None and len(spring_blocks[0]):
-        G += _block_gram(spring_blocks, node_label, cen, size, h, n)
-    bad = []
-    for comp in range(1, n + 1):
-        w = np.linalg.eigvalsh(G[comp])
-        scale = max(float(counts[comp]) ** (2.0 / 3.0), 1.0)
-        free_modes = int(np.sum(w < 1e-8 * scale))
-        if free_modes:
-            bad.append((comp, free_modes))
-    if bad:
-        lines = []
-        for comp, free_modes in bad[:5]:
-            idx = np.argwhere(labels == comp)
-            lo, hi = idx.min(0), idx.max(0)
-            where = f"voxels z,y,x {(lo + offset_zyx).tolist()}..{(hi + offset_zyx).tolist()}"
-            if grid is not None:
-                cm = np.zeros(grid.shape, dtype=bool)
-                sl = tuple(slice(o + a, o + b + 1) for o, a, b in zip(offset_zyx, lo, hi,
-                                                                        strict=True))
-                cm[sl] = True
-                bmin, bmax = grid.bounding_box_mm(cm)
-                where = (f"bounding box {np.round(bmin, 1).tolist()} .. "
-                         f"{np.round(bmax, 1).tolist()} mm (LPS)")
-            kind = ("no anchor and no support" if free_modes == 6 else
-                    f"{free_modes} of 6 rigid-body motions unconstrained")
-            lines.append(f"component {comp} of {n}: {int(counts[comp])} voxels, {where}: {kind}")
-        more = f" (and {len(bad) - 5} more)" if len(bad) > 5 else ""
-        raise SingularSystemError(
-            "the system is singular: " + "; ".join(lines) + more
-            + ". Anchor each component (e.g. an apex or hilum label), add chest-wall support "
-            "(support_stiffness), or remove the component from the mask.")
-    return n
+    return G, counts, cen, size
+
+
+def _singular(bad, labels, counts, n, grid, offset_zyx) -> SingularSystemError:
+    """The error naming the unsupported components ``bad`` ((label, free modes), the first
+    five): their voxels' index range, or bounding box in mm with a ``grid``."""
+    lines = []
+    for comp, free_modes in bad[:5]:
+        idx = np.argwhere(labels == comp)
+        lo, hi = idx.min(0), idx.max(0)
+        where = f"voxels z,y,x {(lo + offset_zyx).tolist()}..{(hi + offset_zyx).tolist()}"
+        if grid is not None:
+            cm = np.zeros(grid.shape, dtype=bool)
+            sl = tuple(slice(o + a, o + b + 1) for o, a, b in zip(offset_zyx, lo, hi,
+                                                                    strict=True))
+            cm[sl] = True
+            bmin, bmax = grid.bounding_box_mm(cm)
+            where = (f"bounding box {np.round(bmin, 1).tolist()} .. "
+                     f"{np.round(bmax, 1).tolist()} mm (LPS)")
+        kind = ("no anchor and no support" if free_modes == 6 else
+                f"{free_modes} of 6 rigid-body motions unconstrained")
+        lines.append(f"component {comp} of {n}: {int(counts[comp])} voxels, {where}: {kind}")
+    more = f" (and {len(bad) - 5} more)" if len(bad) > 5 else ""
+    return SingularSystemError(
+        "the system is singular: " + "; ".join(lines) + more
+        + ". Anchor each component (e.g. an apex or hilum label), add chest-wall support "
+        "(support_stiffness), or remove the component from the mask.")

@@ -262,8 +262,43 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
         ``period_error``, bad initial state.
     """
     t_start = time.perf_counter()
-    t, dt = _times(times_s)
+    t, dt_out = _times(times_s)
     check_tolerances(rtol, maxiter)
+    rho = _density(problem, density)
+    if period_error is not None and not (0.0 < float(period_error) < 1.0):
+        raise InputError(f"period_error must be in (0, 1) or None, got {period_error!r}")
+    sys_ = problem.discretise() if system is None else system
+    op, units = sys_.operator, sys_.units
+    vs = tuple(slice(a, b) for a, b in zip(sys_.offset, sys_.stop, strict=True))
+    m = lumped_mass(np.where(sys_.mask, rho[vs], 0.0), problem.grid.spacing, units=units)
+    m3 = np.repeat(m[..., None], 3, axis=-1)
+    free = op.free.astype(np.float64)
+    _check_substeps(substeps, period_error)
+    dt, substeps, omega1, perr = _time_step(sys_, m3, dt_out, substeps, period_error, method)
+    c = 4.0 / dt ** 2
+    solver = LinearSolver(_effective(op, m3, c), method)
+    s = (lambda _t: 1.0) if load_fn is None else load_fn
+
+    def load_factor(tt):
+        val = float(s(tt))
+        if not math.isfinite(val):
+            raise InputError(f"load_fn({tt:g}) = {val!r} is not finite")
+        return val
+
+    x = np.zeros(op.shape) if u0 is None else sys_.x0_from(u0) * free
+    v = np.zeros(op.shape) if v0 is None else _velocity(sys_, v0) * free
+    U, v, ek, es, wext, its = _newmark(sys_, solver, m3 * free, t, dt, substeps, x, v,
+                                       load_factor, rtol=rtol, maxiter=maxiter)
+    grid = sys_.grid
+    U_world = grid.vector_to_world(units.displacement_to_mm(U * op.active[..., None]))
+    v_world = grid.vector_to_world(units.displacement_to_mm(v))
+    return DynamicSolution(t, U_world, v_world, ek, es, wext, its, dt, omega1, perr, grid,
+                           sys_.node_grid, sys_, time.perf_counter() - t_start)
+
+
+def _density(problem: MechanicsProblem, density) -> np.ndarray:
+    """The density field (kg/m³, ``grid.shape``) of the inertia: ``density`` or the
+    problem's, finite and > 0 in the mask (InputError otherwise)."""
     rho = problem.density if density is None else density
     if rho is None:
         raise InputError("inertia needs a density (kg/m³): set density= on the problem or "
@@ -273,16 +308,10 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
     if not np.all(np.isfinite(rm)) or np.any(rm <= 0):
         raise InputError(f"density must be finite and > 0 kg/m³ inside the mask for inertia "
                          f"(min {np.nanmin(rm):g}): a massless voxel has no dynamics")
-    if period_error is not None and not (0.0 < float(period_error) < 1.0):
-        raise InputError(f"period_error must be in (0, 1) or None, got {period_error!r}")
-    sys_ = problem.discretise() if system is None else system
-    op, units = sys_.operator, sys_.units
-    vs = tuple(slice(a, b) for a, b in zip(sys_.offset, sys_.stop, strict=True))
-    m = lumped_mass(np.where(sys_.mask, rho[vs], 0.0), problem.grid.spacing, units=units)
-    m3 = np.repeat(m[..., None], 3, axis=-1)
-    free = op.free.astype(np.float64)
-    mf = m3 * free
-    omega1, perr = math.nan, math.nan
+    return rho
+
+
+def _check_substeps(substeps, period_error) -> None:
     if isinstance(substeps, str):
         if substeps != "auto" or period_error is None:
             raise InputError(f"substeps must be an integer >= 1 or 'auto' (with a "
@@ -290,39 +319,42 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
     elif isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) \
             or substeps < 1:
         raise InputError(f"substeps must be an integer >= 1 or 'auto', got {substeps!r}")
-    dt_out = dt
-    if period_error is not None:
-        omega1 = fundamental_frequency(sys_, m3, method=method)
-        if substeps == "auto":
-            substeps = max(1, math.ceil(dt_out / _dt_for(period_error, omega1) - 1e-9))
-        dt = dt_out / substeps
-        perr = newmark_period_error(omega1 * dt)
-        if perr > period_error:
-            dt_max = _dt_for(period_error, omega1)
-            raise InputError(
-                f"dt = {dt:g} s is too large for the fundamental mode (Rayleigh estimate "
-                f"f₁ = {omega1 / (2 * math.pi):.4g} Hz, period {2 * math.pi / omega1:.4g} s, "
-                f"{2 * math.pi / omega1 / dt:.1f} steps per period): the average-acceleration "
-                f"scheme is stable for any dt but lengthens that period by {perr:.2%} > "
-                f"{period_error:.2%}. Use dt <= {dt_max:.4g} s (or substeps='auto'), or raise "
-                "period_error")
-    else:
-        dt = dt_out / substeps
+
+
+def _time_step(sys_: DiscreteSystem, m3, dt_out: float, substeps, period_error, method):
+    """``(dt, substeps, ω₁, period error)`` of the Newmark steps within output intervals of
+    ``dt_out``: ``substeps`` ("auto": the fewest that meet ``period_error``), checked against
+    ``period_error`` with the Rayleigh ω₁ (NaN for both without a check)."""
+    if period_error is None:
+        return dt_out / substeps, substeps, math.nan, math.nan
+    omega1 = fundamental_frequency(sys_, m3, method=method)
+    if substeps == "auto":
+        substeps = max(1, math.ceil(dt_out / _dt_for(period_error, omega1) - 1e-9))
+    dt = dt_out / substeps
+    perr = newmark_period_error(omega1 * dt)
+    if perr > period_error:
+        dt_max = _dt_for(period_error, omega1)
+        raise InputError(
+            f"dt = {dt:g} s is too large for the fundamental mode (Rayleigh estimate "
+            f"f₁ = {omega1 / (2 * math.pi):.4g} Hz, period {2 * math.pi / omega1:.4g} s, "
+            f"{2 * math.pi / omega1 / dt:.1f} steps per period): the average-acceleration "
+            f"scheme is stable for any dt but lengthens that period by {perr:.2%} > "
+            f"{period_error:.2%}. Use dt <= {dt_max:.4g} s (or substeps='auto'), or raise "
+            "period_error")
+    return dt, substeps, omega1, perr
+
+
+def _newmark(sys_: DiscreteSystem, solver: LinearSolver, mf, t, dt, substeps, x, v,
+             load_factor, *, rtol, maxiter):
+    """Average-acceleration Newmark steps from ``(x, v)`` (free DOFs, kernel units) at
+    ``t[0]``, ``substeps`` per output interval, each a CG solve of ``(A + 4/Δt² M) x = …``
+    with ``solver``. Returns ``(U, v, kinetic J, strain J, external work J, CG iterations)``
+    at the output times (``U`` nodal, kernel units, prescribed part included)."""
+    op, units = sys_.operator, sys_.units
     c = 4.0 / dt ** 2
-    eff = _effective(op, m3, c)
-    solver = LinearSolver(eff, method)
-    s = (lambda _t: 1.0) if load_fn is None else load_fn
     b = sys_.rhs
     uD = np.zeros(op.shape) if sys_.prescribed is None else sys_.prescribed
-    x = np.zeros(op.shape) if u0 is None else sys_.x0_from(u0) * free
-    v = np.zeros(op.shape) if v0 is None else _velocity(sys_, v0) * free
-
-    def load_factor(tt):
-        val = float(s(tt))
-        if not math.isfinite(val):
-            raise InputError(f"load_fn({tt:g}) = {val!r} is not finite")
-        return val
-
+    free = op.free.astype(np.float64)
     s0 = load_factor(t[0])
     Ax = np.empty(op.shape)
     op.apply_masked(x, Ax)
@@ -360,11 +392,7 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
         if j % substeps == 0:
             wext[j // substeps] = w
             record(j // substeps, x, v, si)
-    grid = sys_.grid
-    U_world = grid.vector_to_world(units.displacement_to_mm(U * op.active[..., None]))
-    v_world = grid.vector_to_world(units.displacement_to_mm(v))
-    return DynamicSolution(t, U_world, v_world, ek, es, wext, its, dt, omega1, perr, grid,
-                           sys_.node_grid, sys_, time.perf_counter() - t_start)
+    return U, v, ek, es, wext, its
 
 
 def _dt_for(period_error: float, omega1: float) -> float:

@@ -538,41 +538,58 @@ class MechanicsProblem:
             raise InputError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
         shape = grid.shape
         nshape = tuple(n + 1 for n in shape) + (3,)
+        # frozen: every field is normalised once, here (object.__setattr__)
+        self._declare_tissue(shape)
+        self._declare_constraints(shape, nshape)
+        self._declare_loads(shape)
+        self._declare_support(shape)
+        self._declare_nodal_forces(nshape)
+        self._declare_options()
 
-        def set_(name, value):  # frozen: normalise once, here
-            object.__setattr__(self, name, value)
+    def _set(self, name, value) -> None:
+        object.__setattr__(self, name, value)
 
+    def _declare_tissue(self, shape) -> None:
+        """The mask, E, ν and the anchors."""
         mask = _voxel_mask(self.mask, shape, "mask")
         if not mask.any():
             raise InputError("the mask is empty: there is no tissue to model; check the "
                              "segmentation or the label value")
-        set_("mask", mask)
+        self._set("mask", mask)
         E = _voxel_field(self.E, shape, "E (Young's modulus, Pa)")
         _check_modulus(E, mask)
-        set_("E", E)
-        set_("nu", _check_poisson(self.nu))
+        self._set("E", E)
+        self._set("nu", _check_poisson(self.nu))
         if self.anchors is not None:
-            set_("anchors", _voxel_mask(self.anchors, shape, "anchors"))
+            self._set("anchors", _voxel_mask(self.anchors, shape, "anchors"))
+
+    def _declare_constraints(self, shape, nshape) -> None:
+        """The Dirichlet conditions and the prescribed ``(fixed, values)`` pair."""
         fixed_nodes = _as_tuple(self.fixed_nodes, Dirichlet, "fixed_nodes")
         for d in fixed_nodes:
             d.check(shape)
-        set_("fixed_nodes", fixed_nodes)
-        if self.prescribed is not None:
-            try:
-                fixed, values = self.prescribed
-            except (TypeError, ValueError):
-                raise InputError("prescribed must be a pair (fixed, values)") from None
-            fixed = as_mask(fixed, "prescribed fixed mask")
-            if fixed.shape != nshape:
-                raise InputError(f"prescribed fixed mask has shape {fixed.shape}, expected "
-                                 f"{nshape} (nodes = voxels + 1, components x, y, z)")
-            try:
-                values = np.broadcast_to(np.asarray(values, dtype=np.float64), nshape)
-            except ValueError:
-                raise InputError(f"prescribed values must broadcast to {nshape}") from None
-            if not np.all(np.isfinite(values[fixed])):
-                raise InputError("prescribed displacement values must be finite")
-            set_("prescribed", (_readonly(fixed, bool), _readonly(values, np.float64)))
+        self._set("fixed_nodes", fixed_nodes)
+        if self.prescribed is None:
+            return
+        try:
+            fixed, values = self.prescribed
+        except (TypeError, ValueError):
+            raise InputError("prescribed must be a pair (fixed, values)") from None
+        fixed = as_mask(fixed, "prescribed fixed mask")
+        if fixed.shape != nshape:
+            raise InputError(f"prescribed fixed mask has shape {fixed.shape}, expected "
+                             f"{nshape} (nodes = voxels + 1, components x, y, z)")
+        try:
+            values = np.broadcast_to(np.asarray(values, dtype=np.float64), nshape)
+        except ValueError:
+            raise InputError(f"prescribed values must broadcast to {nshape}") from None
+        if not np.all(np.isfinite(values[fixed])):
+            raise InputError("prescribed displacement values must be finite")
+        self._set("prescribed", (_readonly(fixed, bool), _readonly(values, np.float64)))
+
+    def _declare_loads(self, shape) -> None:
+        """Pressures (a number or array is one pressure on the exposed faces), the pleural
+        pressure and its faces, density, gravity and the body force."""
         p = self.pressure
         if p is None or (isinstance(p, tuple) and not p):
             p = ()
@@ -581,47 +598,58 @@ class MechanicsProblem:
         p = _as_tuple(p, Pressure, "pressure")
         for q in p:
             q.check(shape)
-        set_("pressure", p)
-        set_("pleural_pressure", _scalar_or_field(self.pleural_pressure, shape,
-                                                  "pleural_pressure"))
+        self._set("pressure", p)
+        self._set("pleural_pressure", _scalar_or_field(self.pleural_pressure, shape,
+                                                       "pleural_pressure"))
         if self.pressure_faces is not None:
-            set_("pressure_faces", _voxel_mask(self.pressure_faces, shape, "pressure_faces"))
+            self._set("pressure_faces", _voxel_mask(self.pressure_faces, shape,
+                                                    "pressure_faces"))
         if self.density is not None:
             rho = _voxel_field(self.density, shape, "density (kg/m³)")
-            rm = rho[mask]
+            rm = rho[self.mask]
             if not np.all(np.isfinite(rm)):
                 raise InputError(f"density has {int((~np.isfinite(rm)).sum())} NaN/inf values "
                                  "inside the mask; fill them (kg/m³) before solving")
             if np.any(rm < 0):
                 raise InputError("density must be >= 0 kg/m³ inside the mask")
-            set_("density", rho)
+            self._set("density", rho)
         if self.gravity is not None:
             g = np.asarray(self.gravity, dtype=np.float64)
             if g.shape != (3,) or not np.all(np.isfinite(g)):
                 raise InputError(f"gravity must be a finite LPS vector (3,) in m/s², got {g}")
             if self.density is None:
                 raise InputError("gravity needs a density (kg/m³): pass density=")
-            set_("gravity", _readonly(g, np.float64))
+            self._set("gravity", _readonly(g, np.float64))
         if self.body_force is not None:
             b = np.asarray(self.body_force, dtype=np.float64)
             if b.shape not in ((3,), shape + (3,)):
                 raise InputError(f"body_force has shape {b.shape}; expected (3,) or "
                                  f"{shape + (3,)} (N/m³, LPS components)")
-            if not np.all(np.isfinite(b[mask] if b.ndim == 4 else b)):
+            if not np.all(np.isfinite(b[self.mask] if b.ndim == 4 else b)):
                 raise InputError("body_force must be finite inside the mask (N/m³)")
-            set_("body_force", _readonly(b, np.float64))
+            self._set("body_force", _readonly(b, np.float64))
+
+    def _declare_support(self, shape) -> None:
+        """The chest-wall spring stiffness and the faces it acts on."""
         if self.support_stiffness is not None:
-            set_("support_stiffness", _scalar_or_field(
+            self._set("support_stiffness", _scalar_or_field(
                 self.support_stiffness, shape, "support_stiffness (Pa/mm)", nonneg=True))
         if self.support_faces is not None:
-            set_("support_faces", _voxel_mask(self.support_faces, shape, "support_faces"))
-        if self.nodal_forces is not None:
-            f = np.asarray(self.nodal_forces, dtype=np.float64)
-            if f.shape != nshape:
-                raise InputError(f"nodal_forces has shape {f.shape}, expected {nshape}")
-            if not np.all(np.isfinite(f)):
-                raise InputError("nodal_forces must be finite (N)")
-            set_("nodal_forces", _readonly(f, np.float64))
+            self._set("support_faces", _voxel_mask(self.support_faces, shape,
+                                                   "support_faces"))
+
+    def _declare_nodal_forces(self, nshape) -> None:
+        if self.nodal_forces is None:
+            return
+        f = np.asarray(self.nodal_forces, dtype=np.float64)
+        if f.shape != nshape:
+            raise InputError(f"nodal_forces has shape {f.shape}, expected {nshape}")
+        if not np.all(np.isfinite(f)):
+            raise InputError("nodal_forces must be finite (N)")
+        self._set("nodal_forces", _readonly(f, np.float64))
+
+    def _declare_options(self) -> None:
+        """Units, integration rule, spring model and its smoothing."""
         if not isinstance(self.units, UnitSystem):
             raise InputError(f"units must be a UnitSystem, got {type(self.units).__name__}")
         if self.integration not in ("sri", "full"):
@@ -636,7 +664,7 @@ class MechanicsProblem:
         if not (np.isfinite(sm) and sm > 0):
             raise InputError("support_smoothing must be a number of voxels > 0, got "
                              f"{self.support_smoothing!r}")
-        set_("support_smoothing", sm)
+        self._set("support_smoothing", sm)
 
     # ------------------------------------------------------------ system
     @property
@@ -725,6 +753,23 @@ class MechanicsProblem:
                                    lo, hi, vs, ns, mask, h)
             return out.compact() if storage == "compact" else out
         E = np.where(mask, u.stress(self.E[vs]), 0.0)
+        fixed, values = self._dirichlet(mask, lo, hi, ns)
+        springs, blocks = self._springs(mask, vs, h)
+        op = ElasticityOperator(E, h, self.nu, fixed=fixed, springs=springs,
+                                integration=self.integration, spring_blocks=blocks)
+        check_supported(mask, fixed & op.active[..., None], springs, h, grid=self.grid,
+                        offset_zyx=tuple(lo), spring_blocks=op.spring_blocks)
+        constrained = fixed & op.active[..., None]
+        prescribed = None
+        if values is not None and np.any(values[constrained] != 0):
+            prescribed = u.length(np.where(constrained, values, 0.0))
+        return self._with_loads(op, constrained, prescribed, lo, hi, vs, ns, mask, h)
+
+    def _dirichlet(self, mask, lo, hi, ns):
+        """``(fixed, values)`` on the cropped node lattice: the anchors' nodes, then each
+        Dirichlet condition and the prescribed pair in turn (values in mm; ``None`` when no
+        condition gives any). Raises InputError where two conditions prescribe different
+        values on one DOF."""
         fixed = np.zeros(tuple(n + 1 for n in mask.shape) + (3,), dtype=bool)
         values = None  # prescribed values, mm, only where a condition gives some
         if self.anchors is not None:
@@ -744,25 +789,23 @@ class MechanicsProblem:
                                  "anchor) already fixes")
             values = np.where(fx, val, values)
             fixed |= fx
+        return fixed, values
+
+    def _springs(self, mask, vs, h):
+        """``(springs, blocks)``: the chest-wall springs (kernel units) of
+        ``support_mode`` — diagonal axis springs or the normal springs' 3 × 3 blocks —
+        or ``(None, None)`` without support."""
         springs = blocks = None
         if self.support_stiffness is not None:
             k = self.support_stiffness
-            k = u.foundation(k[vs] if np.ndim(k) else k)
+            k = self.units.foundation(k[vs] if np.ndim(k) else k)
             faces = None if self.support_faces is None else self.support_faces[vs]
             if self.support_mode == "normal":
                 blocks = _loads.normal_springs(mask, h, k, faces=faces,
                                                smoothing=self.support_smoothing)
             else:
                 springs = _loads.foundation_springs(mask, h, k, faces=faces)
-        op = ElasticityOperator(E, h, self.nu, fixed=fixed, springs=springs,
-                                integration=self.integration, spring_blocks=blocks)
-        check_supported(mask, fixed & op.active[..., None], springs, h, grid=self.grid,
-                        offset_zyx=tuple(lo), spring_blocks=op.spring_blocks)
-        constrained = fixed & op.active[..., None]
-        prescribed = None
-        if values is not None and np.any(values[constrained] != 0):
-            prescribed = u.length(np.where(constrained, values, 0.0))
-        return self._with_loads(op, constrained, prescribed, lo, hi, vs, ns, mask, h)
+        return springs, blocks
 
     def _with_loads(self, op, constrained, prescribed, lo, hi, vs, ns, mask, h):
         """The :class:`DiscreteSystem` of this problem's loads on the operator ``op``."""

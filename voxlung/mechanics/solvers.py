@@ -188,55 +188,92 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     own_b = isinstance(b, np.ndarray) and b.dtype == np.float64 and b.flags.c_contiguous
     b = np.ascontiguousarray(b, dtype=np.float64)
     bnorm = float(np.sqrt(dot(b.reshape(-1), b.reshape(-1))))
-    fit_x = (x_out is not None and x_out.shape == b.shape and x_out.dtype == np.float64
-             and x_out.flags.c_contiguous and x_out is not b)
-    if fit_x:
+    x = _start_vector(b, x0, x_out)
+    if bnorm == 0.0:
+        info.converged, info.residuals = True, [0.0]
+        info.solve_s = time.perf_counter() - t0
+        return x, info
+    z, q, lent = _work_vectors(b, x, apply_M, work, vectors)
+    r = _initial_residual(apply_A, b, x, q, x0, guard_x0=guard_x0,
+                          in_b=overwrite_b and own_b, dot=dot, info=info)
+    k, res, failure = _cg_iterations(apply_A, apply_M, bnorm, x, r, z, q, lent, rtol=rtol,
+                                     maxiter=maxiter, callback=callback, fused=fused,
+                                     dot=dot, info=info)
+    info.iterations = k
+    info.converged = bool(res <= rtol) and failure is None
+    info.solve_s = time.perf_counter() - t0
+    if not info.converged and raise_on_failure:
+        why = failure or f"reached maxiter={maxiter}"
+        raise ConvergenceError(
+            f"{info.method}: CG stopped after {k} iterations at relative residual {res:.2e} "
+            f"> rtol {rtol:.1e}: {why}. Try a looser rtol, a larger maxiter, or check the "
+            "constraints and moduli.", info.residuals)
+    return x, info
+
+
+def _fits(v, b) -> bool:
+    """``v`` can serve as a work vector of ``b``'s shape (float64, C-contiguous, not ``b``)."""
+    return (v is not None and v.shape == b.shape and v.dtype == np.float64
+            and v.flags.c_contiguous and v is not b)
+
+
+def _start_vector(b, x0, x_out):
+    """CG's iterate: ``x_out`` (where it fits) or a new array, holding ``x0`` (or 0)."""
+    if _fits(x_out, b):
         x = x_out
         if x0 is None:
             x[...] = 0.0
         else:
             x[...] = x0
-    else:
-        x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64, copy=True)
-    if bnorm == 0.0:
-        info.converged, info.residuals = True, [0.0]
-        info.solve_s = time.perf_counter() - t0
-        return x, info
+        return x
+    return np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64, copy=True)
 
-    def fits(v):
-        return (v is not None and v.shape == b.shape and v.dtype == np.float64
-                and v.flags.c_contiguous and v is not b)
 
-    lent = [v for v in vectors if fits(v) and v is not work and v is not x][:2]
-    # z = M⁻¹ r is dead from the direction update until the next apply_M, which overwrites
-    # it, and q = A p is dead from the residual update until the next product: without a
-    # work vector q lives in z's memory (four vectors of CG's own, not five)
+def _work_vectors(b, x, apply_M, work, vectors):
+    """``(z, q, lent)``: the preconditioned residual ``z`` (None unpreconditioned), the
+    product vector ``q`` and the lent vectors left for ``p``.
+
+    ``z = M⁻¹ r`` is dead from the direction update until the next ``apply_M``, which
+    overwrites it, and ``q = A p`` is dead from the residual update until the next product:
+    without a work vector ``q`` lives in ``z``'s memory (four vectors of CG's own, not
+    five)."""
+    lent = [v for v in vectors if _fits(v, b) and v is not work and v is not x][:2]
     z = (lent.pop(0) if lent else np.empty_like(b)) if apply_M is not None else None
-    q = work if fits(work) else (z if z is not None else np.empty_like(b))
-    in_b = overwrite_b and own_b  # r in b's memory
+    q = work if _fits(work, b) else (z if z is not None else np.empty_like(b))
+    return z, q, lent
+
+
+def _initial_residual(apply_A, b, x, q, x0, *, guard_x0, in_b, dot, info):
+    """``r = b − A x0`` (in ``b``'s memory when ``in_b``), ``x0`` first scaled by the
+    energy-optimal ``γ`` with ``guard_x0`` (``x`` is then ``γ x0``, or 0)."""
     info.warm_start = x0 is not None
-    if x0 is not None:
-        apply_A(x, q)
-        gamma = 1.0
-        if guard_x0:
-            # the start γ x0 with the least energy error ‖x* − γ x0‖_A: γ = x0ᵀb / x0ᵀA x0
-            # (γ = 0, no warm start, when x0 points away from the solution)
-            xq = dot(x.reshape(-1), q.reshape(-1))
-            gamma = dot(x.reshape(-1), b.reshape(-1)) / xq if xq > 0.0 else 0.0
-            if not (np.isfinite(gamma) and gamma > 0.0):
-                gamma = 0.0
-                info.warm_start = False
-            info.warm_start_scale = float(gamma) if info.warm_start else 0.0
-        if gamma == 0.0:  # no warm start after all
-            x[...] = 0.0
-            r = b if in_b else b.copy()
-        elif gamma != 1.0:
-            x *= gamma
-            r = np.subtract(b, gamma * q, out=b if in_b else None)
-        else:
-            r = np.subtract(b, q, out=b if in_b else None)
-    else:
-        r = b if in_b else b.copy()
+    if x0 is None:
+        return b if in_b else b.copy()
+    apply_A(x, q)
+    gamma = 1.0
+    if guard_x0:
+        # the start γ x0 with the least energy error ‖x* − γ x0‖_A: γ = x0ᵀb / x0ᵀA x0
+        # (γ = 0, no warm start, when x0 points away from the solution)
+        xq = dot(x.reshape(-1), q.reshape(-1))
+        gamma = dot(x.reshape(-1), b.reshape(-1)) / xq if xq > 0.0 else 0.0
+        if not (np.isfinite(gamma) and gamma > 0.0):
+            gamma = 0.0
+            info.warm_start = False
+        info.warm_start_scale = float(gamma) if info.warm_start else 0.0
+    if gamma == 0.0:  # no warm start after all
+        x[...] = 0.0
+        return b if in_b else b.copy()
+    if gamma != 1.0:
+        x *= gamma
+        return np.subtract(b, gamma * q, out=b if in_b else None)
+    return np.subtract(b, q, out=b if in_b else None)
+
+
+def _cg_iterations(apply_A, apply_M, bnorm, x, r, z, q, lent, *, rtol, maxiter, callback,
+                   fused, dot, info):
+    """The CG iterations from the residual ``r`` of ``x`` (updated in place): ``(k, relative
+    residual, failure)``, ``failure`` None or why CG broke down. ``info.residuals`` gets the
+    history."""
     xf, rf, qf = x.reshape(-1), r.reshape(-1), q.reshape(-1)
     rr = dot(rf, rf)
     res = float(np.sqrt(rr)) / bnorm
@@ -254,21 +291,18 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     pf = p.reshape(-1)
     rz = dot(rf, zf) if apply_M is not None else rr
     k = 0
-    failure = None
     while res > rtol and k < maxiter:
         if not np.isfinite(rz):
-            failure = "a NaN or infinity appeared in the residual"
-            break
+            return k, res, "a NaN or infinity appeared in the residual"
         if rz <= 0.0:
-            failure = ("the preconditioner is not positive definite "
-                       f"(r·M⁻¹r = {rz:.3e}) — a singular or indefinite system")
-            break
+            return k, res, ("the preconditioner is not positive definite "
+                            f"(r·M⁻¹r = {rz:.3e}) — a singular or indefinite system")
         apply_A(p, q)
         pq = dot(pf, qf)
         if not (pq > 0.0):
-            failure = (f"the operator is not positive definite (pᵀAp = {pq:.3e}): the system "
-                       "is singular (a floating part?) or a modulus is not positive")
-            break
+            return k, res, (f"the operator is not positive definite (pᵀAp = {pq:.3e}): the "
+                            "system is singular (a floating part?) or a modulus is not "
+                            "positive")
         alpha = rz / pq
         rr = (_v.cg_step if fused else _v.cg_step_ref)(xf, rf, pf, qf, alpha)
         k += 1
@@ -279,8 +313,7 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         if res <= rtol:
             break
         if not np.isfinite(res):
-            failure = "a NaN or infinity appeared in the residual"
-            break
+            return k, res, "a NaN or infinity appeared in the residual"
         if apply_M is not None:
             apply_M(r, z)
             rz_new = dot(rf, zf)
@@ -289,17 +322,7 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
         beta = rz_new / rz
         rz = rz_new
         (_v.cg_direction if fused else _v.cg_direction_ref)(pf, zf, beta)
-    info.iterations = k
-    info.converged = bool(res <= rtol) and failure is None
-    info.solve_s = time.perf_counter() - t0
-    if not info.converged and raise_on_failure:
-        why = failure or f"reached maxiter={maxiter}"
-        raise ConvergenceError(
-            f"{info.method}: CG stopped after {k} iterations at relative residual {res:.2e} "
-            f"> rtol {rtol:.1e}: {why}. Try a looser rtol, a larger maxiter, or check the "
-            "constraints and moduli.", info.residuals)
-    return x, info
-
+    return k, res, None
 
 #: block CG stops its block iterations (and finishes each column alone) when the 2 × 2
 #: matrix ``PᵀAP`` of its search directions has a condition number above this (the two
@@ -348,12 +371,29 @@ def block_pcg2(apply_A2: Callable, b: np.ndarray, apply_M2: Callable, *, rtol: f
         raise InputError("block_pcg2 needs two nonzero right-hand sides")
     R = np.ascontiguousarray(b / bn)
     X = np.zeros(shape)
-    Z = np.empty(shape)
-    Q = np.empty(shape)
-    Rf, Xf, Zf, Qf = (v.reshape(-1, 2) for v in (R, X, Z, Q))
     for inf in infos:
         inf.rtol = rtol
         inf.residuals = [1.0]
+    k, res, complete = _block_iterations(apply_A2, apply_M2, R, X, rtol=rtol,
+                                         maxiter=maxiter, infos=infos)
+    X *= bn
+    dt = time.perf_counter() - t0
+    for j, inf in enumerate(infos):
+        inf.iterations = k
+        inf.converged = bool(res[j] <= rtol)
+        inf.block = {"columns": 2, "column": j, "iterations": k, "solve_s": dt}
+        inf.solve_s = dt if j == 0 else 0.0
+    return X, infos, complete and bool(res.max() <= rtol)
+
+
+def _block_iterations(apply_A2, apply_M2, R, X, *, rtol, maxiter, infos):
+    """Block CG iterations on the unit-norm pair residual ``R`` and iterate ``X`` (both
+    updated in place): ``(k, per-column relative residuals, complete)``; ``complete`` False
+    when ``PᵀAP`` or ``ZᵀR`` lost rank or definiteness. Appends each column's residual to
+    its info."""
+    Z = np.empty(R.shape)
+    Q = np.empty(R.shape)
+    Rf, Xf, Zf, Qf = (v.reshape(-1, 2) for v in (R, X, Z, Q))
     apply_M2(R, Z)
     P = Z.copy()
     Pf = P.reshape(-1, 2)
@@ -363,15 +403,13 @@ def block_pcg2(apply_A2: Callable, b: np.ndarray, apply_M2: Callable, *, rtol: f
     rr = np.empty(2)
     res = np.ones(2)
     k = 0
-    complete = True
     while res.max() > rtol and k < maxiter:
         apply_A2(P, Q)
         _pair.gram2(Pf, Qf, PQ)
         PQ = 0.5 * (PQ + PQ.T)
         if not (np.all(np.isfinite(PQ)) and PQ[0, 0] > 0 and PQ[1, 1] > 0
                 and np.linalg.det(PQ) > 0 and np.linalg.cond(PQ) < BLOCK_COND_MAX):
-            complete = False
-            break
+            return k, res, False
         alpha = np.linalg.solve(PQ, G)
         _pair.block_step2(Xf, Rf, Pf, Qf, alpha, rr)
         k += 1
@@ -384,19 +422,11 @@ def block_pcg2(apply_A2: Callable, b: np.ndarray, apply_M2: Callable, *, rtol: f
         Gn = _pair.gram2(Zf, Rf, np.empty((2, 2)))
         Gn = 0.5 * (Gn + Gn.T)
         if not (np.all(np.isfinite(Gn)) and np.linalg.det(G) > 0):
-            complete = False
-            break
+            return k, res, False
         beta = np.linalg.solve(G, Gn)
         G = Gn
         _pair.block_direction2(Pf, Zf, beta)
-    X *= bn
-    dt = time.perf_counter() - t0
-    for j, inf in enumerate(infos):
-        inf.iterations = k
-        inf.converged = bool(res[j] <= rtol)
-        inf.block = {"columns": 2, "column": j, "iterations": k, "solve_s": dt}
-        inf.solve_s = dt if j == 0 else 0.0
-    return X, infos, complete and bool(res.max() <= rtol)
+    return k, res, True
 
 
 def check_tolerances(rtol, maxiter) -> tuple[float, int]:
