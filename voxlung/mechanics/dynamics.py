@@ -43,7 +43,6 @@ import numpy as np
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
-from voxlung.lattice import corner_mean
 from voxlung.mechanics.operator import ElasticityOperator
 from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem, StaticSolution
 from voxlung.mechanics.solvers import LinearSolver, check_tolerances
@@ -149,11 +148,7 @@ class DynamicSolution:
 
     def displacement(self, i: int) -> np.ndarray:
         """u at voxel centres at time index ``i``, ``grid.shape + (3,)``, mm, LPS."""
-        s = self.system
-        full = np.zeros(self.grid.shape + (3,))
-        sl = tuple(slice(a, b) for a, b in zip(s.offset, s.stop, strict=True))
-        full[sl] = corner_mean(self.nodal_displacement[i]) * s.mask[..., None]
-        return full
+        return self.system.voxel_centres(self.nodal_displacement[i])
 
     def summary(self) -> dict:
         m = np.linalg.norm(self.nodal_displacement, axis=-1)

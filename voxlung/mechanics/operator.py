@@ -113,11 +113,7 @@ class ElasticityOperator:
     def __init__(self, E, spacing, nu, *, fixed=None, springs=None, integration: str = "sri",
                  spring_blocks=None):
         self.E = np.ascontiguousarray(E, dtype=np.float64)
-        self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
-        self.nu = float(nu)
-        self.integration = integration
-        self.K_ref = reference_stiffness(self.spacing, self.nu, integration=integration)
-        self._modal = modal_stiffness(self.K_ref)
+        self._set_element(spacing, nu, integration)
         self.node_shape = tuple(n + 1 for n in self.E.shape)
         self.active = active_nodes(self.E)
         if fixed is None:
@@ -131,6 +127,15 @@ class ElasticityOperator:
         self.springs = None if springs is None else np.ascontiguousarray(springs, np.float64)
         self.spring_blocks = _check_blocks(spring_blocks, int(np.prod(self.node_shape)))
         self._diag = None
+
+    def _set_element(self, spacing, nu, integration) -> None:
+        """The element of this lattice: spacing ``(hx, hy, hz)``, ν, integration rule, the
+        unit-modulus stiffness ``K_ref`` and its modal form."""
+        self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
+        self.nu = float(nu)
+        self.integration = integration
+        self.K_ref = reference_stiffness(self.spacing, self.nu, integration=integration)
+        self._modal = modal_stiffness(self.K_ref)
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -452,11 +457,7 @@ class CompactElasticityOperator(ElasticityOperator):
             raise ValueError(f"{np.size(voxels)} voxel indices for {self.conn.shape[0]} "
                              "voxels of conn")
         # the voxel indices are not stored: corner 0 of each voxel is the voxel (``voxels``)
-        self.spacing = np.asarray(spacing, dtype=np.float64).reshape(3)
-        self.nu = float(nu)
-        self.integration = integration
-        self.K_ref = reference_stiffness(self.spacing, self.nu, integration=integration)
-        self._modal = modal_stiffness(self.K_ref)
+        self._set_element(spacing, nu, integration)
         n = self.nodes.size
         # every node is active: ``fixed`` and ``active_dofs`` derive from ``free`` on demand
         self.free = (~np.asarray(fixed, dtype=bool).reshape(n, 3)).astype(np.uint8)

@@ -1275,13 +1275,9 @@ class PoroSolution:
     def displacement(self, k: int) -> np.ndarray:
         """u at output time ``k`` on the voxel centres of the input grid, ``grid.shape + (3,)``,
         mm, LPS (mean of the 8 corners; zero outside the mask)."""
-        from voxlung.lattice import corner_mean
-
         s = self.system
-        u = s.mech.grid.vector_to_world(s.units.displacement_to_mm(self._u[k]))
-        full = np.zeros(s.mech.grid.shape + (3,))
-        full[s.vs] = corner_mean(u) * s.mask[..., None]
-        return full
+        return s.mech.voxel_centres(s.mech.grid.vector_to_world(
+            s.units.displacement_to_mm(self._u[k])))
 
     def sample(self, points_mm: np.ndarray) -> np.ndarray:
         """u at world points over time: trilinear interpolation of the nodal field, mm, LPS,

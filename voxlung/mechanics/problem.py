@@ -335,11 +335,16 @@ class DiscreteSystem:
             u, reactions = op.expand(u), op.expand(reactions)
         reactions_n = grid.vector_to_world(to_n(reactions))
         u_world = grid.vector_to_world(units.displacement_to_mm(u))
-        centres = corner_mean(u_world)
-        full = np.zeros(grid.shape + (3,))
-        full[_slices(self.offset, self.stop)] = centres * self.mask[..., None]
-        return StaticSolution(grid, full, self.node_grid, u_world, info, self.problem,
-                              reactions_n, self, load_total, support)
+        return StaticSolution(grid, self.voxel_centres(u_world), self.node_grid, u_world, info,
+                              self.problem, reactions_n, self, load_total, support)
+
+    def voxel_centres(self, u_nodal: np.ndarray) -> np.ndarray:
+        """A nodal vector field on the cropped lattice (``node_grid``, e.g. u in mm, LPS:
+        ``(nz+1, ny+1, nx+1, 3)``) at the voxel centres of the input grid: the mean of each
+        voxel's 8 corners inside the mask, zero outside; ``grid.shape + (3,)``."""
+        full = np.zeros(self.grid.shape + (3,))
+        full[_slices(self.offset, self.stop)] = corner_mean(u_nodal) * self.mask[..., None]
+        return full
 
 
 def _slices(lo, hi):

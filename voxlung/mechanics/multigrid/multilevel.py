@@ -512,17 +512,12 @@ def _check_choices(*, coarsening, coarsen_axes, storage, coarse_dtype, smoother_
     """The named options of :class:`GeometricMultigrid` take one of their listed values."""
     if coarsening not in COARSENINGS:
         raise ValueError(f"coarsening must be one of {COARSENINGS}, got {coarsening!r}")
-    if coarsen_axes not in COARSEN_AXES:
-        raise InputError(f"coarsen_axes must be one of {COARSEN_AXES}, got "
-                         f"{coarsen_axes!r}")
-    if storage not in STORAGE_CHOICES:
-        raise InputError(f"storage must be one of {STORAGE_CHOICES}, got {storage!r}")
-    if coarse_dtype not in COARSE_DTYPES:
-        raise InputError(f"coarse_dtype must be one of {COARSE_DTYPES}, got "
-                         f"{coarse_dtype!r}")
-    if smoother_dtype not in SMOOTHER_DTYPES:
-        raise InputError(f"smoother_dtype must be one of {SMOOTHER_DTYPES}, got "
-                         f"{smoother_dtype!r}")
+    for name, value, choices in (("coarsen_axes", coarsen_axes, COARSEN_AXES),
+                                 ("storage", storage, STORAGE_CHOICES),
+                                 ("coarse_dtype", coarse_dtype, COARSE_DTYPES),
+                                 ("smoother_dtype", smoother_dtype, SMOOTHER_DTYPES)):
+        if value not in choices:
+            raise InputError(f"{name} must be one of {choices}, got {value!r}")
 
 
 def _same_springs(a, b) -> bool:

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from voxlung.errors import InputError, NonlinearConvergenceError
-from voxlung.lattice import corner_mean
 from voxlung.mechanics.nonlinear.follower import FollowerPressure
 from voxlung.mechanics.nonlinear.laws import SVKOperator
 from voxlung.mechanics.nonlinear.newton import NewtonSolver, check_load_stepping, follow_load
@@ -248,11 +247,7 @@ class NonlinearSequence:
 
     def displacement(self, k: int) -> np.ndarray:
         """u at voxel centres for combination ``k``, ``grid.shape + (3,)``, mm, LPS."""
-        s = self.system
-        full = np.zeros(s.grid.shape + (3,))
-        sl = tuple(slice(a, b) for a, b in zip(s.offset, s.stop, strict=True))
-        full[sl] = corner_mean(self.nodal_displacement[k]) * s.mask[..., None]
-        return full
+        return self.system.voxel_centres(self.nodal_displacement[k])
 
     def summary(self) -> dict:
         return {"states": int(self.nodal_displacement.shape[0]),
