@@ -106,7 +106,7 @@ class NewtonSolver:
         Newton tolerance relative to ``‖R_ref‖``, in (0, 1).
     max_newton : int
         Newton iterations per :meth:`solve` before it reports failure (the load stepping
-        then cuts the step back). A public attribute: a caller may lower it for one solve.
+        then cuts the step back); :meth:`solve` takes another for one solve.
     cg_maxiter : int
         CG iterations per Newton iteration.
     follower : FollowerPressure, optional
@@ -213,10 +213,13 @@ class NewtonSolver:
             if alpha < 1.0 / 64:
                 return alpha, None, None, None
 
-    def solve(self, x0, t, dt) -> tuple[np.ndarray, NewtonStep]:
+    def solve(self, x0, t, dt, *, max_newton: int | None = None
+              ) -> tuple[np.ndarray, NewtonStep]:
         """Newton from the free displacement ``x0`` at path parameter ``t`` (a load step of
-        increment ``dt``, for the record). Returns ``(x, step)``: the converged state, or
-        ``x0`` with ``step.converged`` False and the reason."""
+        increment ``dt``, for the record), at most ``max_newton`` iterations (default the
+        solver's). Returns ``(x, step)``: the converged state, or ``x0`` with
+        ``step.converged`` False and the reason."""
+        max_newton = self.max_newton if max_newton is None else int(max_newton)
         x = x0.copy()
         R, r = self.residual(x, t)
         c = self.c_a + t * self.dc
@@ -229,7 +232,7 @@ class NewtonSolver:
 
         if not math.isfinite(r):
             return done(False, "the residual is not finite")
-        for _ in range(self.max_newton):
+        for _ in range(max_newton):
             if r <= self.rtol * ref:
                 return done(True)
             du, its, why = self._direction(x, R, r, ref, c, t)
@@ -248,7 +251,7 @@ class NewtonSolver:
             res.append(r / ref)
         if r <= self.rtol * ref:
             return done(True)
-        return done(False, f"no convergence in max_newton={self.max_newton} iterations "
+        return done(False, f"no convergence in max_newton={max_newton} iterations "
                            f"(relative residual {r / ref:.2e} > rtol {self.rtol:.1e})")
 
 
