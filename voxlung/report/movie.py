@@ -122,7 +122,7 @@ def slice_frame(volume: np.ndarray, grid: VoxelGrid, mask: np.ndarray, centre_zy
     Parameters
     ----------
     volume : ndarray ``grid.shape``
-        The scalar field (e.g. |u| in mm).
+        The scalar field (e.g. ``|u|`` in mm).
     mask : bool ndarray ``grid.shape``
     centre_zyx : tuple of int
         The slices: axial index ``k`` (z) and coronal index ``j`` (y).

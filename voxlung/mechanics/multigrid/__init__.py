@@ -55,7 +55,7 @@ Measured (smoother then degree 6 on ``[λ_max/30, λ_max]``; rtol 1e-8, pleural 
 of the study are quoted in the merge report):
 
 =================================  ========  ==================  ==================
-case (free DOFs)                  box       topology, redisc.   topology, Galerkin
+case (free DOFs)                   box       topology, redisc.   topology, Galerkin
 =================================  ========  ==================  ==================
 POPI lungs 2 mm, E = 5 kPa (2.1M)  25        23                  12
 POPI lungs 2 mm, E from HU (2.1M)  27        24                  13
@@ -107,7 +107,8 @@ arrays at the peak, per DOF: CG's four vectors 32 and the right-hand side 8; the
 smoother's two vectors and float32 ``D⁻¹`` 20; the level-1 Galerkin upper triangle 25
 (float32 blocks + indices) and the deeper levels 4; the fine connectivity, moduli, node
 indices and mask 15; the transfers 7; the coarse levels' vectors 6; the structure kept for
-:meth:`update` 4; the coarsest LU 4. Full-resolution POPI (8.4 M DOF) compact + float32:
+:meth:`~voxlung.mechanics.multigrid.GeometricMultigrid.update` 4; the coarsest LU 4.
+Full-resolution POPI (8.4 M DOF) compact + float32:
 1.71 GB process peak (0.64 GB of it the loaded inputs), 1.08 GB growth = 134 B/DOF, 27
 iterations — before this layout 2.29 GB peak, 1.65 GB growth, 27 iterations (box storage:
 4.95 GB process peak). By phase (growth retained / peak): discretised 332 / 686 MB (the box

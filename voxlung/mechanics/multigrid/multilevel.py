@@ -2,7 +2,8 @@
 
 It builds the hierarchy (:mod:`.hierarchy`: levels, transfers, coarse operators), the
 smoother of each level (:mod:`.smoothers`) and the coarsest factorisation (:mod:`.levels`),
-and applies the V-cycle (:mod:`.cycle`). See :mod:`voxlung.mechanics.multigrid` for the
+and applies the V-cycle
+(:mod:`voxlung.mechanics.multigrid.cycle`). See :mod:`voxlung.mechanics.multigrid` for the
 constructions and their measurements.
 """
 
@@ -44,8 +45,8 @@ SMOOTHER_DTYPES = ("auto", "float64", "float32")
 #: free fine DOFs on (see :class:`GeometricMultigrid`)
 SMOOTHER32_DOFS = 4_000_000
 
-#: the ``storage`` values :class:`GeometricMultigrid` takes ("auto": :meth:`GeometricMultigrid.
-#: auto_storage`)
+#: the ``storage`` values :class:`GeometricMultigrid` takes ("auto":
+#: :meth:`GeometricMultigrid.auto_storage`)
 STORAGE_CHOICES = ("auto",) + _op.STORAGES
 
 

@@ -214,7 +214,7 @@ class NonlinearSequence:
 
     Attributes
     ----------
-    nodal_displacement : ndarray (n, *node_shape, 3)
+    nodal_displacement : ndarray ``(n, *node_shape, 3)``
         u at the nodes of the cropped lattice for every load combination, mm, LPS.
     steps : tuple of tuple of NewtonStep
         The converged load steps that reached each combination from the previous one.
