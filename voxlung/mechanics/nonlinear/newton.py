@@ -258,7 +258,8 @@ class NewtonSolver:
 def check_load_stepping(load_steps, max_newton, min_step, max_steps) -> None:
     """Validate the load-stepping options of
     :func:`~voxlung.mechanics.nonlinear.solve_nonlinear` (``load_steps`` "auto" or an integer
-    ≥ 1, ``max_newton`` and ``max_steps`` integers ≥ 1, ``min_step`` in (0, 1]); InputError otherwise."""
+    ≥ 1, ``max_newton`` and ``max_steps`` integers ≥ 1, ``min_step`` in (0, 1]); InputError
+    otherwise."""
     if isinstance(load_steps, str):
         if load_steps != "auto":
             raise InputError(f"load_steps must be 'auto' or an integer >= 1, got {load_steps!r}")
