@@ -3,7 +3,8 @@
 One factory, :func:`eval_pairs`, builds every pair for the benchmark
 (``benchmarks/registration_eval.py``) and the regression test alike; :func:`score` scores a
 displacement field on a pair. Everything is built by code from the POPI phase-00 CT in
-``shared/data`` (located by :mod:`voxlung.io.datasets`); nothing is downloaded.
+``shared/data`` (located by :mod:`benchmarks._popi`, the benchmarks' one POPI loader); nothing
+is downloaded.
 
 How a pair is made
 ------------------
@@ -37,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from benchmarks import _popi
 from voxlung.grid import VoxelGrid
 from voxlung.phantom.breath import (
     MOTION_MODELS,
@@ -49,13 +51,24 @@ from voxlung.phantom.breath import (
     breath_source,
 )
 
-__all__ = ["MODELS", "EvalPair", "eval_pairs", "eval_pair", "score", "popi_available"]
+__all__ = ["MODELS", "REGIONS", "EvalPair", "eval_pairs", "eval_pair", "score",
+           "popi_available"]
 
 #: motion models of the set, in report order
 MODELS = MOTION_MODELS
 #: distance-to-pleura bins (mm) and motion-magnitude bins (mm)
 PLEURA_BINS = ((0.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, np.inf))
 MOTION_BINS = ((0.0, 5.0), (5.0, 10.0), (10.0, 15.0), (15.0, np.inf))
+
+
+def _bin_name(what: str, a: float, b: float, above: str) -> str:
+    """``"pleura 2-4 mm"``; the open last bin ``"pleura >8 mm"`` (``above`` is ``">"``)."""
+    return f"{what} {a:g}-{b:g} mm" if np.isfinite(b) else f"{what} {above}{a:g} mm"
+
+
+#: the regions of every pair (the keys of :attr:`EvalPair.regions`), in report order
+REGIONS = ([_bin_name("pleura", a, b, ">") for a, b in PLEURA_BINS] + ["base", "middle", "apex"]
+           + [_bin_name("motion", a, b, ">=") for a, b in MOTION_BINS])
 
 
 @dataclass
@@ -93,23 +106,27 @@ class EvalPair:
 
 
 def popi_available() -> bool:
-    """True if the POPI 2 mm CT is on this machine (:func:`voxlung.io.datasets.popi_ct`)."""
-    from voxlung.io.datasets import popi_ct
-
-    return popi_ct("2mm") is not None
+    """True if the POPI 2 mm CT is on this machine (:func:`benchmarks._popi.ct_path`)."""
+    try:
+        _popi.ct_path("2mm")
+    except _popi.Unavailable:
+        return False
+    return True
 
 
 # ------------------------------------------------------------------ the base scene
 @functools.lru_cache(maxsize=4)
 def _scene(source_factor: int, factor: int) -> BreathSource:
-    """The POPI 2 mm CT prepared by :func:`voxlung.phantom.breath.breath_source` (cached)."""
-    from voxlung.io import read_image
-    from voxlung.io.datasets import popi_ct
+    """The POPI 2 mm CT prepared by :func:`voxlung.phantom.breath.breath_source` (cached).
 
-    path = popi_ct("2mm")
-    if path is None:
-        raise FileNotFoundError("POPI 2 mm CT not found (shared/data, or set VOXLUNG_DATA)")
-    ct, g = read_image(path)
+    Raises
+    ------
+    benchmarks._popi.Unavailable
+        When the POPI 2 mm CT is not on this machine.
+    """
+    from voxlung.io import read_image
+
+    ct, g = read_image(_popi.ct_path("2mm"))
     return breath_source(ct, g, source_factor=source_factor, factor=factor)
 
 
@@ -174,14 +191,12 @@ def eval_pair(model: str, *, density: bool, source_factor: int = 1, factor: int 
     mag = np.linalg.norm(truth, axis=-1)
     regions = {}
     for a, b in PLEURA_BINS:
-        regions[f"pleura {a:g}-{b:g} mm" if np.isfinite(b) else f"pleura >{a:g} mm"] = (
-            score_mask & (d >= a) & (d < b))
+        regions[_bin_name("pleura", a, b, ">")] = score_mask & (d >= a) & (d < b)
     regions["base"] = score_mask & (z < z1)
     regions["middle"] = score_mask & (z >= z1) & (z < z2)
     regions["apex"] = score_mask & (z >= z2)
     for a, b in MOTION_BINS:
-        regions[f"motion {a:g}-{b:g} mm" if np.isfinite(b) else f"motion >={a:g} mm"] = (
-            score_mask & (mag >= a) & (mag < b))
+        regions[_bin_name("motion", a, b, ">=")] = score_mask & (mag >= a) & (mag < b)
     info = {**bp.info,
             "user_mask_dice_vs_truth": dice(user, lungs),
             "scored_voxels": int(score_mask.sum()),
