@@ -2,20 +2,28 @@
 
 Cases (same pairs for every method): the quick phantom (end-exhale → end-inhale), the full
 phantom (``--full``), and a real-texture pair made from the POPI 2 mm CT with phantom-style
-motion (when the sample data are present). Metrics: endpoint error inside the lungs (mean,
-p95, max, mm), landmark error (phantoms), folding % of lung voxels, median time of repeats,
-peak memory (RSS growth of a forked child that runs the method, MB). All methods run with 2
-threads. A Pareto sweep over levels × warps × iterations × α writes a table and a PNG.
+motion (when the sample data are present; not in the ``--quick`` smoke test). Metrics:
+endpoint error inside the lungs (mean, p95, max, mm), landmark error (phantoms), folding % of
+lung voxels, median time of repeats, peak memory (RSS growth of a forked child that runs the
+method, MB). All methods run with 2 threads. A Pareto sweep over levels × warps × iterations
+× α writes a table and a PNG.
 
-    python benchmarks/bench_registration.py --json reg.json            # quick phantom + POPI
-    python benchmarks/bench_registration.py --json reg.json --full     # + full phantom
-    voxlung bench registration --quick --json reg.json                 # smoke test: no POPI
+    python benchmarks/bench_registration.py                  # quick phantom + POPI
+    python benchmarks/bench_registration.py --full           # + full phantom, bigger sweep
+    python benchmarks/bench_registration.py --quick          # smoke test: no POPI
+    voxlung bench registration --quick --json reg.json       # the same smoke test
+    python benchmarks/bench_registration.py --memory         # 512 x 512 x 141 peak RSS only
+    python benchmarks/bench_registration.py --popi-full default  # full-resolution POPI only
+
+The results go to ``--json`` (default ``bench-results/registration.json``; ``--memory`` and
+``--popi-full`` default to ``registration-memory.json`` and ``registration-popi-full.json``)
+with the markdown page of their tables beside it (:func:`_runner.publish`).
 
 Peers are optional (the ``bench`` extra); a missing one is skipped, and recorded in the JSON
 (``results.peers``: available or not, and why). They are imported here only, never by the
 library. Every method runs in a forked child whose working folder is a fresh temporary folder
 (elastix/transformix also get an explicit temporary output folder), so the benchmark writes
-nothing but the ``--json`` file and its ``*_pareto.png`` beside it.
+nothing but the ``--json`` file, its markdown page and its ``*_pareto.png`` beside it.
 
 POPI data citation: J. Vandemeulebroucke, D. Sarrut, P. Clarysse, "The POPI-model, a
 point-validated pixel-based breathing thorax model", ICCR, Toronto, 2007.
@@ -47,10 +55,19 @@ if not _numba_parallel._is_initialized:
     numba.config.THREADING_LAYER = os.environ["NUMBA_THREADING_LAYER"]
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _runner import measure, peak_rss_mb, print_table, write_json  # noqa: E402
+import _popi  # noqa: E402
+from _runner import (  # noqa: E402
+    RESULTS_DIR,
+    markdown_path,
+    measure,
+    peak_rss_mb,
+    publish,
+    table,
+    values,
+)
+from _runner import main as bench_main  # noqa: E402
 
 from voxlung.grid import VoxelGrid  # noqa: E402
-from voxlung.io import jsonio  # noqa: E402
 from voxlung.io.atomic import staging_dir  # noqa: E402
 from voxlung.io.outputs import check_output_file  # noqa: E402
 from voxlung.registration import PRESETS, register  # noqa: E402
@@ -71,14 +88,11 @@ def _phantom_case(size: str) -> dict:
             "note": "phantom end-exhale -> end-inhale, analytic motion with sliding"}
 
 
-def _popi_case(amplitude_mm: float = 15.0) -> dict | None:
+def _popi_case(amplitude_mm: float = 15.0) -> dict:
+    """The real-texture pair of the POPI 2 mm CT; :class:`_popi.Unavailable` without it."""
     from voxlung.io import read_image
-    from voxlung.io.datasets import popi_ct
 
-    path = popi_ct("2mm")
-    if path is None:
-        return None
-    ct, grid = read_image(path)
+    ct, grid = read_image(_popi.ct_path("2mm"))
     from voxlung.phantom import real_texture_pair
 
     fixed, moving, truth, mask = real_texture_pair(ct, grid, seed=0, amplitude_mm=amplitude_mm)
@@ -285,56 +299,89 @@ def pareto_png(rows, path, title):
         plt.close(fig)
 
 
-def run_benchmark(json_path=None, *, quick: bool = True, peers: bool = True,
-                  pareto: bool = True, popi: bool | None = None) -> dict:
-    """Run the registration benchmark; write JSON (and ``*_pareto.png`` beside it).
+def run_benchmark(json_path=None, *, quick: bool = True, full: bool | None = None,
+                  peers: bool = True, pareto: bool = True, popi: bool | None = None,
+                  memory: bool = False, popi_full: str | None = None) -> dict:
+    """Run the registration benchmark; write its JSON, the markdown page and
+    ``*_pareto.png`` beside it.
 
-    ``quick``: the quick phantom only (``popi`` defaults to ``not quick``), one timed run per
-    peer, the small sweep. The JSON is strict (no NaN) and written atomically.
+    Parameters
+    ----------
+    json_path : path, optional
+        The JSON document (strict: no NaN; written atomically); nothing is written without.
+    quick : bool
+        The smoke test: the quick phantom, no POPI (``voxlung bench registration --quick``).
+    full : bool, optional
+        The full phantom too, 3 timed runs per peer, the big sweep; default ``not quick``
+        (so ``voxlung bench registration`` without ``--quick`` is the full run). Without
+        ``quick`` or ``full``: the quick phantom and the POPI case.
+    peers, pareto : bool
+        Run the installed peers; the Pareto sweep (table and PNG).
+    popi : bool, optional
+        Add the POPI real-texture case (default ``not quick``; skipped with a note when the
+        sample CT is missing).
+    memory : bool
+        Only :func:`memory_check` (the document ``registration-memory``).
+    popi_full : str, optional
+        Only :func:`popi_full_check` with this preset (the document
+        ``registration-popi-full``).
+
+    Returns
+    -------
+    dict
+        The document (:func:`_runner.publish`).
     """
+    if full is None:
+        full = not quick
+    if quick and full:
+        raise ValueError("--quick and --full contradict each other: choose one")
     os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
     if popi is None:
         popi = not quick
     png = None
-    if json_path is not None:  # both outputs checked before the minutes of work
+    if json_path is not None:  # every output checked before the minutes of work
         check_output_file(json_path, what="benchmark JSON")
+        check_output_file(markdown_path(json_path), what="benchmark markdown page")
         png = Path(json_path).with_suffix("").as_posix() + "_pareto.png"
-        if pareto:
+        if pareto and not (memory or popi_full):
             check_output_file(png, what="Pareto figure")
+    if popi_full:
+        return publish(json_path, "registration-popi-full", popi_full_check(popi_full),
+                       description=POPI_FULL_DESCRIPTION, tables=POPI_FULL_TABLES)
+    if memory:
+        return publish(json_path, "registration-memory", memory_check(),
+                       description=MEMORY_DESCRIPTION, tables=MEMORY_TABLES)
     cases = [_phantom_case("quick")]
-    if not quick:
+    if full:
         cases.append(_phantom_case("full"))
-    notes = []
+    notes, popi_skipped = [], None
     if popi:
-        c = _popi_case()
-        if c is None:
-            notes.append("POPI sample CT not found: real-texture case skipped")
+        try:
+            c = _popi_case()
+        except _popi.Unavailable as exc:
+            popi_skipped = f"{exc}: real-texture case skipped"
+            notes.append(popi_skipped)
         else:
             cases.append(c)
             notes.append(f"POPI case: {c['note']}")
     methods = {f"voxlung-{p}": voxlung_method(p) for p in PRESETS}
     peer_methods, peer_status = _peers(peers, notes)
     methods.update(peer_methods)
-    rows = _timed_rows(cases, methods, quick=quick, repeat=3)
-    cols = ["case", "method", "epe_mean", "epe_p95", "epe_max", "tre_mean", "folding_pct",
-            "time_s", "time_vs_elastix", "peak_mb"]
-    print_table(rows, cols)
+    rows = _timed_rows(cases, methods, quick=not full, repeat=3)
     results = {"rows": rows, "notes": notes, "threads": THREADS, "peers": peer_status,
                "cases": {c["name"]: {"shape_zyx": list(c["grid"].shape),
                                      "spacing_xyz_mm": c["grid"].spacing.tolist(),
                                      "note": c["note"]} for c in cases}}
+    if popi_skipped:
+        results["popi_skipped"] = popi_skipped
     if pareto:
-        sw = sweep(cases[0], quick=quick)
+        sw = sweep(cases[0], quick=not full)
         results["sweep"] = {"case": cases[0]["name"], "rows": sw}
-        print_table([r for r in sw if r["pareto"]],
-                    ["levels", "warps", "iterations", "alpha", "time_s", "epe_mean", "folding_pct"])
         if png is not None:
             pareto_png(sw, png, f"voxlung registration, {cases[0]['name']}")
             results["sweep"]["png"] = png
-    doc = write_json(None, "registration", results)  # the document; written strictly below
-    if json_path is not None:
-        jsonio.write_json(json_path, doc, what="registration benchmark")
-    return doc
+    return publish(json_path, "registration", results, quick=not full,
+                   description=DESCRIPTION, tables=TABLES)
 
 
 def _peers(peers: bool, notes: list) -> tuple[dict, dict]:
@@ -458,13 +505,13 @@ def popi_full_check(preset: str = "default") -> dict:
     import gc
 
     from voxlung.io import read_image
-    from voxlung.io.datasets import popi_ct
     from voxlung.registration.warp import warp_image
     from voxlung.segment import segment_lungs
 
-    path = popi_ct("full")
-    if path is None:
-        return {"reason": "full-resolution POPI CT not found (set VOXLUNG_DATA)"}
+    try:
+        path = _popi.ct_path("full")
+    except _popi.Unavailable as exc:
+        return {"reason": str(exc)}
     hu, g = read_image(path)
     lungs = segment_lungs(hu, g).masks["lungs"]
     hu = hu.astype(np.float32)
@@ -487,37 +534,76 @@ def popi_full_check(preset: str = "default") -> dict:
             "load_average_1_5_15": list(os.getloadavg()), **out}
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", default=None, help="write results here (and *_pareto.png "
-                    "beside it); nothing is written without it")
-    ap.add_argument("--full", action="store_true", help="full phantom, 3 repeats for peers, "
-                    "bigger sweep")
-    ap.add_argument("--no-peers", action="store_true")
-    ap.add_argument("--no-pareto", action="store_true")
-    ap.add_argument("--no-popi", action="store_true", help="skip the POPI real-texture case")
-    ap.add_argument("--memory", action="store_true", help="only the 512x512x141 memory check")
-    ap.add_argument("--popi-full", default=None, metavar="PRESET",
+#: the tables of the markdown page (:func:`_runner.table`)
+TABLES = [
+    table("Registration against the truth (EPE and TRE in mm, folding in %, time in s)",
+          "rows", ["case", "method", "epe_mean", "epe_p95", "epe_max", "tre_mean",
+                   "folding_pct", "time_s", "repeats", "time_vs_elastix", "epe_vs_elastix",
+                   "peak_mb", "error"]),
+    table("Pareto sweep of voxlung's levels × warps × iterations × α (first case)",
+          "sweep.rows", ["levels", "warps", "iterations", "alpha", "time_s", "epe_mean",
+                         "epe_p95", "folding_pct", "pareto"]),
+    table("Cases", "cases", ["shape_zyx", "spacing_xyz_mm", "note"], key="case"),
+    table("Peers", "peers", ["module", "available", "ran", "note"], key="peer"),
+    values("The POPI real-texture case", [("not run", "popi_skipped")]),
+]
+DESCRIPTION = __doc__.splitlines()[0]
+
+MEMORY_DESCRIPTION = ("Peak memory of registering a POPI-sized pair (512 × 512 × 141, "
+                      "synthetic texture) at full resolution")
+MEMORY_TABLES = [
+    values("Peak memory at full resolution", [
+        ("shape (z, y, x)", "shape_zyx"), ("preset", "preset"),
+        ("peak RSS above the inputs (MB)", "peak_mb_above_inputs"),
+        ("time (s; few sweeps, not the preset's)", "time_s"), ("error", "error")]),
+]
+POPI_FULL_DESCRIPTION = ("The full-resolution POPI CT registered to itself warped by a smooth "
+                         "SI field, with a preset's own counts")
+POPI_FULL_TABLES = [
+    values("Full-resolution POPI pair", [
+        ("preset", "preset"), ("shape (z, y, x)", "shape_zyx"), ("time (s)", "time_s"),
+        ("peak RSS of the child (MB)", "peak_rss_mb"),
+        ("peak RSS above the loaded pair (MB)", "peak_mb_above_inputs"),
+        ("EPE mean in the lungs (mm)", "epe_mean_mm"),
+        ("EPE p95 in the lungs (mm)", "epe_p95_mm"), ("lung voxels", "lung_voxels"),
+        ("load average (1, 5, 15 min)", "load_average_1_5_15"), ("not run", "reason"),
+        ("error", "error")]),
+]
+
+
+class _OwnDocument(argparse.Action):
+    """``--memory`` / ``--popi-full``: a check of its own, whose default ``--json`` is its own
+    ``bench-results/registration-<check>.json`` (the benchmark's results are kept)."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        setattr(namespace, self.dest, True if self.nargs == 0 else value)
+        if namespace.json == RESULTS_DIR / "registration.json":
+            namespace.json = RESULTS_DIR / f"registration-{self.dest.replace('_', '-')}.json"
+
+
+def _arguments(ap) -> None:
+    ap.add_argument("--full", action="store_true",
+                    help="full phantom too, 3 repeats for peers, bigger sweep (without "
+                         "--quick or --full: the quick phantom and the POPI case)")
+    ap.add_argument("--no-peers", dest="peers", action="store_false",
+                    help="voxlung's presets only (no SimpleITK, elastix, scikit-image)")
+    ap.add_argument("--no-pareto", dest="pareto", action="store_false",
+                    help="skip the sweep of voxlung's settings (its table and PNG)")
+    ap.add_argument("--no-popi", dest="popi", action="store_const", const=False, default=None,
+                    help="skip the POPI real-texture case")
+    ap.add_argument("--memory", action=_OwnDocument, nargs=0, default=False,
+                    help="only the 512x512x141 memory check (default --json "
+                         "bench-results/registration-memory.json)")
+    ap.add_argument("--popi-full", action=_OwnDocument, default=None, metavar="PRESET",
                     help="only the full-resolution POPI pair with PRESET's own counts "
-                         "(time, peak RSS, EPE; minutes)")
-    a = ap.parse_args(argv)
-    if a.popi_full:
-        res = popi_full_check(a.popi_full)
-        print(res)
-        doc = write_json(None, "registration-popi-full", res)
-        if a.json is not None:
-            jsonio.write_json(a.json, doc, what="registration full-resolution check")
-        return 0
-    if a.memory:
-        res = memory_check()
-        print(res)
-        doc = write_json(None, "registration-memory", res)
-        if a.json is not None:
-            jsonio.write_json(a.json, doc, what="registration memory check")
-        return 0
-    run_benchmark(a.json, quick=not a.full, peers=not a.no_peers, pareto=not a.no_pareto,
-                  popi=not a.no_popi)  # run directly, the quick run includes POPI if present
-    return 0
+                         "(time, peak RSS, EPE; minutes; default --json "
+                         "bench-results/registration-popi-full.json)")
+
+
+def main(argv=None) -> int:
+    return bench_main("registration", run_benchmark, argv, description=__doc__,
+                      quick_help="smoke test: the quick phantom, no POPI",
+                      arguments=_arguments)
 
 
 if __name__ == "__main__":
