@@ -18,9 +18,11 @@ p95 / max per pair and per region (distance to the pleura, base / middle / apex,
 magnitude), folding (% det J ≤ 0), time (one timed run after an untimed warm-up of voxlung's
 kernels on a small pair; ``--repeat N`` for medians of N), and for voxlung the Spearman rank
 correlation of the confidence τ with the error. Targets of the issue are checked per pair
-against demons of the same run. JSON (``--json``) and a markdown table (``--md``) are written.
+against demons of the same run. The JSON (``--json``, default
+``bench-results/registration-eval.json``) and the markdown page of its tables beside it are
+written by :func:`_runner.publish`.
 
-    python benchmarks/registration_eval.py --json eval.json --md eval.md       # 3.9 mm, 8 pairs
+    python benchmarks/registration_eval.py                                     # 3.9 mm, 8 pairs
     voxlung bench registration-eval --quick --json eval.json                   # 7.8 mm smoke run
     python benchmarks/registration_eval.py --pairs analytic+density --methods voxlung-default
 
@@ -35,7 +37,6 @@ point-validated pixel-based breathing thorax model", ICCR, Toronto, 2007.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import os
 import sys
@@ -46,13 +47,19 @@ from pathlib import Path
 # every method runs in a forked child (see bench_registration)
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_registration as BR  # noqa: E402
 import numpy as np  # noqa: E402
-from _eval_pairs import MODELS, eval_pair, popi_available, score  # noqa: E402
-from _runner import peak_rss_mb, write_json  # noqa: E402
 
-from voxlung.io import jsonio  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the checkout: benchmarks.*
+from benchmarks import bench_registration as BR  # noqa: E402
+from benchmarks._eval_pairs import (  # noqa: E402
+    MODELS,
+    REGIONS,
+    eval_pair,
+    popi_available,
+    score,
+)
+from benchmarks._runner import main as bench_main  # noqa: E402
+from benchmarks._runner import markdown_path, peak_rss_mb, publish, table, values  # noqa: E402
 from voxlung.io.outputs import check_output_file  # noqa: E402
 from voxlung.registration.options import PRESETS as _OPTIONS  # noqa: E402
 
@@ -238,57 +245,28 @@ def targets(rows: list[dict]) -> list[dict]:
     return out
 
 
-def markdown(doc_results: dict) -> str:
-    rows = [r for r in doc_results["rows"] if "epe" in r]
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    pairs = list(dict.fromkeys(r["pair"] for r in rows))
-    by = {(r["pair"], r["method"]): r for r in rows}
-    lines = ["| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
-    for p in pairs:
-        cells = []
-        for m in methods:
-            r = by.get((p, m))
-            cells.append("—" if r is None else
-                         f"{r['epe']['mean']:.2f} / {r['epe']['p95']:.2f} / {r['epe']['max']:.1f}"
-                         f" · {r['folding_pct']:.2f} % · {r['time_s']:.1f} s")
-        lines.append(f"| {p} | " + " | ".join(cells) + " |")
-    lines.append("")
-    lines.append("Cells: EPE mean / p95 / max (mm) · folding (% det J ≤ 0) · time (s, "
-                 f"{THREADS} threads), inside the truth lungs without the airway lumen.")
-    regions = list(rows[0]["regions"]) if rows else []
-    if regions:
-        lines += ["", "Mean EPE (mm) per region, averaged over the pairs:", "",
-                  "| region | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
-        for reg in regions:
-            cells = []
-            for m in methods:
-                v = [by[(p, m)]["regions"][reg].get("mean") for p in pairs if (p, m) in by]
-                v = [x for x in v if x is not None]
-                cells.append(f"{np.mean(v):.2f}" if v else "—")
-            lines.append(f"| {reg} | " + " | ".join(cells) + " |")
-    taus = [(r["pair"], r["method"], r.get("tau_spearman")) for r in rows
-            if r.get("tau_spearman") is not None]
-    if taus:
-        lines += ["", "Spearman rank correlation of τ with the error (negative = informative):",
-                  "", "| pair | " + " | ".join(m for m in methods if m.startswith("voxlung"))
-                  + " |", "|---|" + "---|" * sum(m.startswith("voxlung") for m in methods)]
-        for p in pairs:
-            cells = [f"{by[(p, m)]['tau_spearman']:+.2f}" if (p, m) in by
-                     and by[(p, m)].get("tau_spearman") is not None else "—"
-                     for m in methods if m.startswith("voxlung")]
-            lines.append(f"| {p} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+def region_means(rows: list[dict]) -> dict:
+    """``{method: {region: mean EPE (mm) averaged over the pairs}}`` (None where unscored)."""
+    out: dict = {}
+    for method in dict.fromkeys(r["method"] for r in rows if "epe" in r):
+        mine = [r for r in rows if r["method"] == method and "epe" in r]
+        out[method] = {}
+        for reg in REGIONS:
+            v = [r["regions"][reg].get("mean") for r in mine if reg in r["regions"]]
+            v = [x for x in v if x is not None]
+            out[method][reg] = float(np.mean(v)) if v else None
+    return out
 
 
 # ------------------------------------------------------------------------ driver
 def run_benchmark(json_path=None, *, quick: bool = True, pairs=None, methods=None,
-                  repeat: int = 1, md_path=None, source_factor: int | None = None) -> dict:
-    """Build the set, run every method on every pair (one run), score, write JSON/markdown."""
+                  repeat: int = 1, source_factor: int | None = None) -> dict:
+    """Build the set, run every method on every pair (one run), score; write the JSON and the
+    markdown page beside it (:func:`_runner.publish`); return the document."""
     os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
-    if json_path is not None:
+    if json_path is not None:  # both outputs checked before the minutes of work
         check_output_file(json_path, what="benchmark JSON")
-    if md_path is not None:
-        check_output_file(md_path, what="markdown table")
+        check_output_file(markdown_path(json_path), what="benchmark markdown page")
     names = list(methods or (["sitk-demons", "elastix"] + [f"voxlung-{p}" for p in PRESETS]))
     fns, status = methods_available(names, quick=quick)
     notes = []
@@ -296,6 +274,7 @@ def run_benchmark(json_path=None, *, quick: bool = True, pairs=None, methods=Non
     if not popi_available():
         notes.append("POPI sample CT not found (shared/data or $VOXLUNG_DATA): evaluation set "
                      "skipped")
+        results["skipped"] = notes[-1]
         print(notes[-1])
     else:
         if source_factor is None:
@@ -328,21 +307,36 @@ def run_benchmark(json_path=None, *, quick: bool = True, pairs=None, methods=Non
                 print(f"  {name:>17}: EPE {e['mean']:.3f} / {e['p95']:.2f} / {e['max']:.1f} mm,"
                       f" fold {row['folding_pct']:.3f} %, {row['time_s']:.1f} s{tau}", flush=True)
         results["targets"] = targets(results["rows"])
-    doc = write_json(None, "registration-eval", results)
-    if json_path is not None:
-        jsonio.write_json(json_path, doc, what="registration evaluation")
-    if md_path is not None and results["rows"]:
-        Path(md_path).write_text(markdown(results), encoding="utf-8")
-    if results["rows"]:
-        print(markdown(results))
-    return doc
+        results["region_means"] = region_means(results["rows"])
+    return publish(json_path, "registration-eval", results, quick=quick,
+                   description=DESCRIPTION, tables=TABLES)
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--md", default=None, help="write the markdown table here")
-    ap.add_argument("--quick", action="store_true", help="7.8 mm lattice, the analytic pairs")
+#: the tables of the markdown page (:func:`_runner.table`)
+TABLES = [
+    table(f"EPE inside the truth lungs without the airway lumen (mm), folding (% det J ≤ 0), "
+          f"time (s, {THREADS} threads)", "rows",
+          ["pair", "method", ("EPE mean", "epe.mean"), ("EPE p95", "epe.p95"),
+           ("EPE max", "epe.max"), "max_over_motion", "folding_pct", "tau_spearman", "time_s",
+           "repeats", "peak_mb", "error"],
+          note="tau_spearman: Spearman rank correlation of voxlung's confidence τ with the "
+               "error (negative: τ is high where the error is low)."),
+    table("Mean EPE (mm) per region, averaged over the pairs", "region_means", REGIONS,
+          key="method"),
+    table("The issue's targets, against demons of the same run", "targets",
+          ["pair", "method", "mean_le_0.8x_demons", "p95_le_demons", "max_le_2x_motion",
+           "folding_lt_0.1pct", "time_le_0.5x_demons", "mean_vs_demons", "time_vs_demons"]),
+    table("Pairs", "pairs", ["shape_zyx", "spacing_xyz_mm", "max_motion_mm",
+                             "user_mask_dice_vs_truth", "scored_voxels", "build_seconds"],
+          key="pair"),
+    table("Methods", "methods", ["available", "iterations_per_resolution", "note"],
+          key="method"),
+    values("The evaluation set", [("not run", "skipped")]),
+]
+DESCRIPTION = __doc__.splitlines()[0]
+
+
+def _arguments(ap) -> None:
     ap.add_argument("--pairs", nargs="*", default=None,
                     help="e.g. analytic analytic+density large+density")
     ap.add_argument("--methods", nargs="*", default=None,
@@ -350,10 +344,12 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=1, help="timed runs per method and pair")
     ap.add_argument("--source-factor", type=int, default=None,
                     help="1: build on the 2 mm CT (default), 2: on 3.9 mm (quick)")
-    a = ap.parse_args(argv)
-    run_benchmark(a.json, quick=a.quick, pairs=a.pairs, methods=a.methods, repeat=a.repeat,
-                  md_path=a.md, source_factor=a.source_factor)
-    return 0
+
+
+def main(argv=None) -> int:
+    return bench_main("registration-eval", run_benchmark, argv, description=__doc__,
+                      quick_help="7.8 mm lattice, the analytic+density pair",
+                      arguments=_arguments)
 
 
 if __name__ == "__main__":
