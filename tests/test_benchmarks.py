@@ -74,7 +74,39 @@ def test_registration_quick(tmp_path):
         assert peer["available"] is available and peer["ran"] is available, (name, peer)
         assert (name in methods) is available
     assert any(row["pareto"] for row in r["sweep"]["rows"])
+    md = _markdown(tmp_path, "registration")
+    assert "## Registration against the truth" in md and "| phantom-quick | voxlung-default |" in md
     _only(tmp_path, "x_pareto.png")
+
+
+def test_registration_modes_and_their_default_json(monkeypatch):
+    """``--quick`` (smoke test), no option (quick phantom + POPI), ``--full``; ``--memory`` and
+    ``--popi-full`` write their own documents, by default not over the benchmark's results."""
+    import numba
+
+    from voxlung.cli.bench import load_benchmark
+
+    # the benchmark picks numba's threading layer for itself: keep that out of this process
+    monkeypatch.delenv("NUMBA_THREADING_LAYER", raising=False)
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", numba.config.THREADING_LAYER)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    bench = load_benchmark("registration")
+    with pytest.raises(ValueError, match="contradict"):
+        bench.run_benchmark(None, quick=True, full=True)
+    seen = []
+    monkeypatch.setattr(bench, "run_benchmark",
+                        lambda path, **kw: seen.append((path.name, kw)) or {})
+    for argv in ([], ["--quick"], ["--full", "--no-popi"], ["--memory"],
+                 ["--popi-full", "fast"], ["--json", "m.json", "--memory"]):
+        assert bench.main(argv) == 0
+    base = {"quick": False, "full": False, "peers": True, "pareto": True, "popi": None,
+            "memory": False, "popi_full": None}
+    assert seen == [("registration.json", base),
+                    ("registration.json", {**base, "quick": True}),
+                    ("registration.json", {**base, "full": True, "popi": False}),
+                    ("registration-memory.json", {**base, "memory": True}),
+                    ("registration-popi-full.json", {**base, "popi_full": "fast"}),
+                    ("m.json", {**base, "memory": True})]
 
 
 def test_phantom_quick(tmp_path):

@@ -125,9 +125,60 @@ def test_mask_that_misses_lung_is_reported(small_pair):
     assert mc["fraction_of_mask"] > 0.03 and mc["moving_unlike_lung"] > 300, mc
 
 
+def _load_eval(monkeypatch):
+    """``benchmarks/registration_eval.py``, imported here without changing this process's
+    numba threading layer (the benchmark picks its own)."""
+    import numba
+
+    from voxlung.cli.bench import load_benchmark
+
+    monkeypatch.delenv("NUMBA_THREADING_LAYER", raising=False)
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", numba.config.THREADING_LAYER)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    return load_benchmark("registration-eval")
+
+
+def test_eval_tables_show_the_rows_the_region_means_and_the_targets(monkeypatch):
+    """The markdown page of the evaluation, from made-up rows (no POPI needed): one row per
+    pair and method, each region's mean EPE over the pairs, the targets against demons."""
+    from benchmarks import _runner
+
+    ev = _load_eval(monkeypatch)
+
+    def row(pair, method, mean, time_s):
+        return {"pair": pair, "method": method,
+                "epe": {"n": 9, "mean": mean, "p95": 2 * mean, "max": 4 * mean},
+                "regions": {r: {"n": 3, "mean": mean} for r in EP.REGIONS},
+                "folding_pct": 0.0, "max_over_motion": 0.25, "time_s": time_s, "repeats": 1,
+                "peak_mb": 12.0, "tau_spearman": -0.3 if method.startswith("voxlung") else None}
+
+    rows = [row("a", "sitk-demons", 2.0, 4.0), row("a", "voxlung-default", 1.0, 1.0),
+            row("b", "voxlung-default", 3.0, 1.0), {"pair": "b", "method": "elastix",
+                                                   "error": "RuntimeError: boom"}]
+    means = ev.region_means(rows)
+    assert list(means) == ["sitk-demons", "voxlung-default"]
+    assert means["voxlung-default"] == dict.fromkeys(EP.REGIONS, 2.0)
+    results = {"rows": rows, "notes": [], "threads": 2, "methods": {}, "pairs": {},
+               "targets": ev.targets(rows), "region_means": means}
+    md = _runner.markdown(_runner.document("registration-eval", results, quick=True,
+                                           tables=ev.TABLES))
+    lines = md.splitlines()
+    assert "| a | voxlung-default | 1 | 2 | 4 | 0.25 | 0 | -0.3 | 1 | 1 | 12 | - |" in lines
+    assert "| b | elastix | - | - | - | - | - | - | - | - | - | RuntimeError: boom |" in lines
+    i = next(k for k, line in enumerate(lines) if line.startswith("## Mean EPE"))
+    assert lines[i + 2] == "| method | " + " | ".join(EP.REGIONS) + " |"
+    assert lines[i + 5] == "| voxlung-default | " + " | ".join(["2"] * len(EP.REGIONS)) + " |"
+    target = next(t for t in results["targets"] if t["pair"] == "a")
+    assert target["mean_le_0.8x_demons"] and target["time_le_0.5x_demons"]
+    assert "| a | voxlung-default | yes | yes | yes | yes | yes | 0.5 | 0.25 |" in lines
+    skipped = _runner.markdown(_runner.document(
+        "registration-eval", {"rows": [], "skipped": "no POPI here"}, tables=ev.TABLES))
+    assert "| not run | no POPI here |" in skipped.splitlines()
+
+
 def test_bench_registration_eval_quick(tmp_path, popi_2mm):
-    """`voxlung bench registration-eval --quick` runs and writes its JSON (and nothing
-    else into the working folder)."""
+    """`voxlung bench registration-eval --quick` runs and writes its JSON and its markdown
+    page (and nothing else into the working folder)."""
     env = dict(os.environ, MPLBACKEND="Agg")
     proc = subprocess.run([sys.executable, "-m", "voxlung.cli", "bench", "registration-eval",
                            "--quick", "--json", "x.json"], cwd=tmp_path, env=env,
@@ -143,4 +194,8 @@ def test_bench_registration_eval_quick(tmp_path, popi_2mm):
     for row in r["rows"]:
         assert "error" not in row, row
         assert set(row["regions"]) >= {"base", "middle", "apex", "pleura 0-2 mm"}
-    assert sorted(os.listdir(tmp_path)) == ["x.json"]
+    assert set(r["region_means"]) == methods
+    assert sorted(os.listdir(tmp_path)) == ["x.json", "x.md"]
+    md = (tmp_path / "x.md").read_text(encoding="utf-8")
+    assert md.startswith("# registration-eval benchmark") and "\n## Mean EPE (mm)" in md
+    assert "| analytic+density | voxlung-default |" in md
