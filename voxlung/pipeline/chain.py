@@ -1,7 +1,7 @@
 """The end-to-end chain: registration → model → fusion → inverse E* → validation (DESIGN §5, §7).
 
 :func:`run_chain` takes a scene with a chain (:class:`voxlung.scene.ChainSpec`) and its
-:class:`~voxlung.pipeline.cycle.LungModel` (two phases: the reference, end-exhale, and the inhale
+:class:`~voxlung.pipeline.problems.LungModel` (two phases: the reference, end-exhale, and the inhale
 phase) and runs, in order:
 
 1. **registration** of the reference phase to the inhale phase
@@ -40,15 +40,18 @@ import numpy as np
 
 from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.grid import VoxelGrid
-from voxlung.pipeline.cycle import (
+from voxlung.pipeline.problems import (
     LungModel,
     apply_material,
+    constraint_terms,
     inferior_surface,
+    pressure_problem,
     scene_numbers,
+    support_faces,
     unit_pressure_load,
     volume_change_ml,
 )
-from voxlung.scene import ChainSpec, Scene, SceneError
+from voxlung.scene import ChainSpec, Scene, SceneError, SolverSpec
 
 __all__ = ["ChainResult", "run_chain", "coarsen_lungs", "CoarseLungs", "phase_volume_change_ml",
            "enclosed_volume_change_ml",
@@ -248,16 +251,6 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(spearmanr(a, b).statistic)
 
 
-def _constraints(scene: Scene, grid: VoxelGrid, lungs, anchors, support, chest_wall: bool):
-    common = {"nu": scene.material.nu, "anchors": anchors if anchors.any() else None}
-    if chest_wall:
-        common["support_stiffness"] = scene.constraints.chest_wall_stiffness_Pa_per_mm
-        common["support_mode"] = scene.constraints.chest_wall_springs
-        if support is not None:
-            common["support_faces"] = support
-    return common
-
-
 def _mask_terms(scene) -> dict:
     """Registration options that depend on where the lung mask came from: the phantom's own
     labels are exact by construction, so the presets' one-voxel ring (``mask_ring``, grown
@@ -281,11 +274,11 @@ def registration_noise_mm(spec: ChainSpec, grid: VoxelGrid) -> float:
     return 0.1 * float(np.mean(grid.spacing)) if v == "auto" else float(v)
 
 
-def _fuse(spec: ChainSpec, u_model, u_dir, reg, model: LungModel):
+def _fuse(spec: ChainSpec, solver: SolverSpec, u_model, u_dir, reg, model: LungModel):
     """The chain's fusion: α by the spec's rule (default: the discrepancy principle with the
     noise level :func:`registration_noise_mm`) on the exact spectral solve over the box
     (τ ≡ 1); with ``fusion_confidence`` the final field is then solved with the
-    registration's confidence τ in the lungs (CG) at that α."""
+    registration's confidence τ in the lungs (CG to ``solver.fusion_rtol``) at that α."""
     from voxlung.fusion import fuse
 
     grid, lungs = model.grid, model.lungs
@@ -302,7 +295,8 @@ def _fuse(spec: ChainSpec, u_model, u_dir, reg, model: LungModel):
     if spec.fusion_confidence:
         curve, rule_used = fus.curve, fus.alpha_rule
         fus = fuse(u_model, u_dir, grid=grid, alpha=fus.alpha, beta=spec.fusion_beta_mm2,
-                   tau=reg.confidence, mask=lungs, rtol=1e-6, maxiter=500)
+                   tau=reg.confidence, mask=lungs, rtol=solver.fusion_rtol,
+                   maxiter=solver.fusion_maxiter)
         fus = dataclasses.replace(fus, curve=curve, alpha_rule=rule_used)
     return fus, noise
 
@@ -325,20 +319,16 @@ def _chain_kinematics(decisions) -> str:
     return "nonlinear" if decisions["nonlinear_geometry"].enabled else "linear"
 
 
-#: the nonlinear calibration stops when the model's volume change is within this fraction
-#: of the registered one
-CALIBRATION_RTOL = 0.01
-
-
-def _solve_model(problem, kinematics: str, s, progress, x0=None):
-    """One forward solve of the chain: linear (CG) or SVK (Newton, follower pressure)."""
+def _solve_model(problem, kinematics: str, s: SolverSpec, progress, x0=None):
+    """One forward solve of the chain: linear (CG to ``s.rtol``) or SVK (Newton to
+    ``s.newton_rtol``, follower pressure)."""
     if kinematics == "linear":
         return problem.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter,
                              progress=progress, x0=x0)
     from voxlung.mechanics.nonlinear import solve_nonlinear
 
     return solve_nonlinear(problem, pressure="follower", method=s.method,
-                           rtol=max(s.rtol, 1e-10), progress=progress)
+                           rtol=s.newton_rtol, progress=progress)
 
 
 def enclosed_volume_change_ml(sol) -> float:
@@ -360,18 +350,19 @@ def enclosed_volume_change_ml(sol) -> float:
     return sign * float((fol.volume(u) - fol.volume(np.zeros_like(u))) / (1000.0 * lpm ** 3))
 
 
-def _calibrate_nonlinear(p_unit, dp_lin, dV, s, progress, say):
+def _calibrate_nonlinear(p_unit, dp_lin, dV, s: SolverSpec, progress, say):
     """Δp whose large-deformation model changes the enclosed lung volume by ``dV`` (mL), by
-    secant steps on ``ΔV(Δp)`` from the linear calibration; ≤ 6 nonlinear solves."""
+    secant steps on ``ΔV(Δp)`` from the linear calibration: until the volume change is within
+    ``s.calibration_rtol`` of ``dV``, in at most ``s.calibration_maxiter`` nonlinear solves."""
     pts = []
     dp = dp_lin
-    for _ in range(6):
+    for _ in range(s.calibration_maxiter):
         sol = _solve_model(dataclasses.replace(p_unit, pleural_pressure=dp), "nonlinear", s,
                            progress)
         v = enclosed_volume_change_ml(sol)
         pts.append((dp, v, sol))
         say(f"  nonlinear calibration: Δp = {dp:+.2f} Pa → ΔV = {v:.1f} mL (target {dV:.1f})")
-        if abs(v - dV) <= CALIBRATION_RTOL * abs(dV):
+        if abs(v - dV) <= s.calibration_rtol * abs(dV):
             return dp, sol, pts
         if len(pts) == 1:
             dp = dp * dV / v  # ΔV ∝ Δp to first order
@@ -379,9 +370,10 @@ def _calibrate_nonlinear(p_unit, dp_lin, dV, s, progress, say):
             (p1, v1, _), (p2, v2, _) = pts[-2], pts[-1]
             dp = p2 + (dV - v2) * (p2 - p1) / (v2 - v1) if v2 != v1 else p2 * dV / v2
     raise InputError(f"the large-deformation model could not be calibrated to the registered "
-                     f"volume change {dV:.0f} mL in 6 solves (last {pts[-1][1]:.0f} mL at "
-                     f"{pts[-1][0]:+.1f} Pa); the breath may be beyond the material's range: "
-                     "set effects.nonlinear_geometry = false to use the linear model")
+                     f"volume change {dV:.0f} mL in {s.calibration_maxiter} solves (last "
+                     f"{pts[-1][1]:.0f} mL at {pts[-1][0]:+.1f} Pa); the breath may be beyond "
+                     "the material's range: set effects.nonlinear_geometry = false to use the "
+                     "linear model")
 
 
 def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = False,
@@ -413,153 +405,52 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         kinematics with the pleural pressure on the deformed pleura; Δp is calibrated by
         secant steps on the nonlinear volume change (``calibration["nonlinear_solves"]``).
     """
-    from voxlung.mechanics import MechanicsProblem
-    from voxlung.registration import register
     from voxlung.scene.effects import decide_effects
 
     say = say or (lambda s: None)
-    spec = scene.chain
-    if spec is None:
-        raise SceneError("the scene has no chain: add a [registration] section (see `voxlung "
-                         "scene init`)")
-    if model.ct is None or model.ct_inhale is None:
-        raise SceneError("the chain registers two phases, but this volume has one; use "
-                         'volume.source = "4dct" (with inhale_phase) or "phantom", or add a '
-                         "[volume.synthetic_motion] table to a single CT")
+    spec = _chain_spec(scene, model)
     timings: dict[str, float] = {}
     model = apply_material(scene, model)
     grid, lungs = model.grid, model.lungs
     numbers = scene_numbers(scene, model)
     decisions = cycle.decisions if cycle is not None else decide_effects(scene, numbers)
-    kinematics = _chain_kinematics(decisions)
-    chest_wall = bool(decisions["chest_wall"].enabled)
-    costal = scene.constraints.chest_wall_faces == "costal"
-    anchors = model.anchors(scene.constraints.anchors)
+    m = _chain_mechanics(scene, model, decisions, progress)
 
     # 1. registration ------------------------------------------------------------------
     t0 = time.perf_counter()
-    say(f"registering phase {scene.volume.reference_phase} → {scene.volume.inhale_phase} "
-        f"({spec.registration_preset})")
-    reg = register(model.ct, model.ct_inhale, mask=lungs, grid=grid,
-                   preset=spec.registration_preset, sliding=spec.sliding,
-                   progress=say if progress else None, **_mask_terms(scene))
-    u_dir = np.asarray(reg.displacement, dtype=np.float64)
+    reg, u_dir = _register_phases(scene, spec, model, progress, say)
     timings["registration"] = time.perf_counter() - t0
-    dV = phase_volume_change_ml(u_dir, grid, lungs)
-    if not dV > 0:
-        raise InputError(f"the registered lung volume change is {dV:+.0f} mL: the inhale phase "
-                         "is not larger than the reference; check volume.reference_phase / "
-                         "inhale_phase")
+    dV = _registered_volume_change(u_dir, grid, lungs)
 
     # 2. calibrated forward model with E0 -------------------------------------------------
     t0 = time.perf_counter()
     E0 = float(numbers.E_mean_Pa)
-    support = lungs & ~inferior_surface(lungs, grid) if costal else None
-    common = _constraints(scene, grid, lungs, anchors, support, chest_wall)
-    s = scene.solver
-    say(f"forward model, homogeneous E0 = {E0:.0f} Pa")
-    p0 = MechanicsProblem(grid, lungs, np.where(lungs, E0, 0.0), pleural_pressure=1.0,
-                          **common)
-    sol0 = p0.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter, progress=progress)
-    dV1 = volume_change_ml(sol0, unit_pressure_load(p0))
-    if dV1 == 0:
-        raise InputError("the unit pleural pressure does not change the lung volume; check "
-                         "the anchors and the mask")
-    dp = dV / dV1
-    u_model = sol0.displacement * dp
-    calibration = {"target": "registered volume change", "volume_change_ml": dV,
-                   "volume_per_Pa_ml": dV1, "pleural_pressure_Pa": dp, "E0_Pa": E0,
-                   "segmented_volume_change_ml": model.phase_volume_change_ml,
-                   "kinematics": kinematics}
-    solver = {"forward_E0": sol0.info.as_dict()}
-    if kinematics == "nonlinear":
-        say("calibrating the large-deformation model (St Venant–Kirchhoff, follower pressure)")
-        calibration["pleural_pressure_linear_Pa"] = dp
-        dp, sol_nl, pts = _calibrate_nonlinear(p0, dp, dV, s, progress, say)
-        u_model = sol_nl.displacement
-        calibration.update(pleural_pressure_Pa=dp, nonlinear_solves=len(pts),
-                           volume_change_model_ml=pts[-1][1],
-                           linear_minus_nonlinear_max_mm=float(np.linalg.norm(
-                               (sol0.displacement * calibration["pleural_pressure_linear_Pa"]
-                                - u_model)[lungs], axis=-1).max()))
-        solver["forward_E0"] = sol_nl.summary()
+    sol0, dp, u_model, calibration, solver = _calibrated_model(m, model, E0, dV, say)
     timings["forward_E0"] = time.perf_counter() - t0
 
     # 3. fusion ------------------------------------------------------------------------------
     t0 = time.perf_counter()
     say("fusing model and registration")
-    fus, noise = _fuse(spec, u_model, u_dir, reg, model)
+    fus, noise = _fuse(spec, m.solver, u_model, u_dir, reg, model)
     u_fused = np.where(lungs[..., None], fus.f, 0.0)
     timings["fusion"] = time.perf_counter() - t0
     calibration["registration_noise_mm"] = noise
     fields = {"registration": u_dir, "model E0 (homogeneous)": u_model, "fused": u_fused}
 
-    # 4. inverse E* ----------------------------------------------------------------------------
+    # 4. inverse E* and 5. the forward models with E* and its mean -------------------------
     estimate = E_star = coarse = None
     if spec.inverse:
-        from voxlung.inverse import estimate_modulus
-
         t0 = time.perf_counter()
-        coarse = coarsen_lungs(model, anchors, spec.inverse_coarsen,
-                               costal_support=costal)
-        cg = coarse.grid
-        say(f"estimating E* on the {spec.inverse_coarsen}× coarser lattice {cg.shape[::-1]} "
-            f"({int(coarse.lungs.sum())} voxels), Δp = {dp:+.1f} Pa")
-        f_c = coarse.restrict(u_fused, lungs)
-        regions = np.zeros(cg.shape, dtype=np.int32)
-        zc = cg.world_from_index(np.argwhere(coarse.lungs)[:, ::-1])[:, 2]
-        zmid = 0.5 * (zc.min() + zc.max())
-        zall = cg.voxel_centres()[..., 2]
-        for k, (m, upper) in enumerate(((coarse.right, False), (coarse.right, True),
-                                        (coarse.left, False), (coarse.left, True)), start=1):
-            regions[m & ((zall >= zmid) == upper)] = k
-        common_c = _constraints(scene, cg, coarse.lungs, coarse.anchors, coarse.support,
-                                chest_wall)
-        pc = MechanicsProblem(cg, coarse.lungs, np.where(coarse.lungs, E0, 0.0),
-                              pleural_pressure=dp, **common_c)
-        estimate = estimate_modulus(pc, f_c, weight=coarse.lungs, regions=regions,
-                                    stages=spec.inverse_stages, block=spec.inverse_block,
-                                    init=E0, regularisation=spec.inverse_regularisation,
-                                    reg_weight=spec.inverse_reg_weight,
-                                    maxiter=spec.inverse_maxiter, rtol=max(s.rtol, 1e-6),
-                                    ftol=1e-6, kinematics=kinematics,
-                                    progress=progress or _inverse_lines(say))
+        estimate, E_star, coarse, pc = _estimate_E(m, spec, model, u_fused, E0, dp, say)
         timings["inverse"] = time.perf_counter() - t0
-        E_star = coarse.prolong(estimate.E, grid.shape, lungs)
-
-        # 5. forward with E* (and its mean) ------------------------------------------------
         t0 = time.perf_counter()
         say("forward model with E*")
-        p1 = MechanicsProblem(grid, lungs, E_star, pleural_pressure=dp, **common)
-        try:
-            sol1 = _solve_model(p1, kinematics, s, progress,
-                                x0=sol0.nodal_displacement * dp if kinematics == "linear"
-                                else None)
-            u_star = sol1.displacement
-            solver["forward_E_star"] = (sol1.info.as_dict() if kinematics == "linear"
-                                        else sol1.summary())
-        except NonlinearConvergenceError as exc:
-            # E* was fitted on the inverse's lattice, where the model has an equilibrium; on
-            # the CT lattice its finer soft spots may reach SVK's limit point (measured on the
-            # tiny phantom: load factor 0.85). Keep the chain's answer: the inverse lattice's
-            # solve with E*, carried to the CT lattice, and say so
-            say(f"the large-deformation model with E* has no equilibrium on the CT lattice "
-                f"({str(exc).split('. ')[0]}); using its solve on the inverse's lattice")
-            solc = _solve_model(dataclasses.replace(pc, E=estimate.E), kinematics, s, progress)
-            u_star = np.stack([coarse.prolong(solc.displacement[..., c], grid.shape, lungs)
-                               for c in range(3)], axis=-1)
-            solver["forward_E_star"] = {
-                **solc.summary(), "lattice": f"inverse ({spec.inverse_coarsen}x coarser)",
-                "why": "no equilibrium on the CT lattice: " + str(exc).split(". ")[0]}
+        p1 = pressure_problem(grid, lungs, E_star, m.terms, pressure_Pa=dp)
+        fields["model E*"], solver["forward_E_star"] = _forward_E_star(
+            m, spec, model, p1, pc, estimate, coarse, sol0.nodal_displacement * dp, say)
         timings["forward_E_star"] = time.perf_counter() - t0
-        E_mean = float(E_star[lungs].mean())
-        fields["model E*"] = u_star
-        if kinematics == "linear":  # homogeneous: u scales as 1/E exactly
-            fields["model mean E* (homogeneous)"] = u_model * (E0 / E_mean)
-        else:
-            pm = dataclasses.replace(p1, E=np.where(lungs, E_mean, 0.0))
-            fields["model mean E* (homogeneous)"] = _solve_model(pm, kinematics, s,
-                                                                 progress).displacement
+        fields["model mean E* (homogeneous)"] = _forward_mean_E_star(m, p1, E_star, lungs,
+                                                                     u_model, E0)
     if cycle is not None and "gravity" in cycle.patterns:
         k = cycle.peak_index
         fields["cycle, gravity (sag from the CT geometry)"] = cycle.displacement(k)
@@ -569,19 +460,225 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     # 6. validation ------------------------------------------------------------------------
     table = None
     if model.landmarks is not None and model.landmarks_inhale is not None:
-        from voxlung.validation import landmark_errors
-
         t0 = time.perf_counter()
-        table = landmark_errors(fields, grid, model.landmarks, model.landmarks_inhale,
-                                lungs={"left": model.masks["lung_left"],
-                                       "right": model.masks["lung_right"]},
-                                n_layers=spec.validation_layers,
-                                notes={"pleural_pressure_Pa": dp, "E0_Pa": E0,
-                                       "phases": [scene.volume.reference_phase,
-                                                  scene.volume.inhale_phase]})
+        table = _validate(scene, spec, model, fields, dp, E0)
         timings["validation"] = time.perf_counter() - t0
     return ChainResult(scene, model, spec, fields, E0, dp, calibration, reg, fus, estimate,
                        E_star, table, coarse, timings, solver)
+
+
+@dataclass(frozen=True)
+class _ChainMechanics:
+    """What every mechanics model of the chain shares: kinematics, constraints on the CT
+    lattice (``terms``, :func:`~voxlung.pipeline.problems.constraint_terms`), the solver
+    settings and whether progress bars are shown."""
+
+    scene: Scene
+    solver: SolverSpec
+    kinematics: str
+    chest_wall: bool
+    costal: bool
+    anchors: np.ndarray
+    terms: dict
+    progress: bool
+
+
+def _chain_spec(scene: Scene, model: LungModel) -> ChainSpec:
+    """The scene's chain, refused without one or without a second phase."""
+    spec = scene.chain
+    if spec is None:
+        raise SceneError("the scene has no chain: add a [registration] section (see `voxlung "
+                         "scene init`)")
+    if model.ct is None or model.ct_inhale is None:
+        raise SceneError("the chain registers two phases, but this volume has one; use "
+                         'volume.source = "4dct" (with inhale_phase) or "phantom", or add a '
+                         "[volume.synthetic_motion] table to a single CT")
+    return spec
+
+
+def _chain_mechanics(scene: Scene, model: LungModel, decisions, progress) -> _ChainMechanics:
+    """The chain's kinematics (refusing the effects it does not model) and its constraints:
+    the scene's anchors and, with the chest wall, its springs on the support faces."""
+    kinematics = _chain_kinematics(decisions)
+    chest_wall = bool(decisions["chest_wall"].enabled)
+    costal = scene.constraints.chest_wall_faces == "costal"
+    anchors = model.anchors(scene.constraints.anchors)
+    support = support_faces(scene, model.lungs, model.grid)
+    terms = constraint_terms(scene, anchors, chest_wall=chest_wall, support=support)
+    return _ChainMechanics(scene, scene.solver, kinematics, chest_wall, costal, anchors, terms,
+                           progress)
+
+
+def _register_phases(scene: Scene, spec: ChainSpec, model: LungModel, progress, say):
+    """Register the reference phase to the inhale phase: the result and ``u_dir`` (float64,
+    ``grid.shape + (3,)``, mm)."""
+    from voxlung.registration import register
+
+    say(f"registering phase {scene.volume.reference_phase} → {scene.volume.inhale_phase} "
+        f"({spec.registration_preset})")
+    reg = register(model.ct, model.ct_inhale, mask=model.lungs, grid=model.grid,
+                   preset=spec.registration_preset, sliding=spec.sliding,
+                   progress=say if progress else None, **_mask_terms(scene))
+    return reg, np.asarray(reg.displacement, dtype=np.float64)
+
+
+def _registered_volume_change(u_dir: np.ndarray, grid: VoxelGrid, lungs: np.ndarray) -> float:
+    """The registered lung volume change (mL), refused when not positive."""
+    dV = phase_volume_change_ml(u_dir, grid, lungs)
+    if not dV > 0:
+        raise InputError(f"the registered lung volume change is {dV:+.0f} mL: the inhale phase "
+                         "is not larger than the reference; check volume.reference_phase / "
+                         "inhale_phase")
+    return dV
+
+
+def _calibrated_model(m: _ChainMechanics, model: LungModel, E0: float, dV: float, say):
+    """The forward model with the homogeneous E₀, its pleural pressure Δp calibrated to the
+    registered volume change ``dV`` (linear: ``Δp = dV / ΔV(1 Pa)``; large deformation: then
+    secant steps on the nonlinear volume change).
+
+    Returns
+    -------
+    sol0 : the unit-pressure (1 Pa) linear solution
+    dp : float, Pa
+    u_model : ndarray ``grid.shape + (3,)``, mm
+    calibration, solver : dict
+    """
+    grid, lungs, s = model.grid, model.lungs, m.solver
+    say(f"forward model, homogeneous E0 = {E0:.0f} Pa")
+    p0 = pressure_problem(grid, lungs, np.where(lungs, E0, 0.0), m.terms)
+    sol0 = p0.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter, progress=m.progress)
+    dV1 = volume_change_ml(sol0, unit_pressure_load(p0))
+    if dV1 == 0:
+        raise InputError("the unit pleural pressure does not change the lung volume; check "
+                         "the anchors and the mask")
+    dp = dV / dV1
+    u_model = sol0.displacement * dp
+    calibration = {"target": "registered volume change", "volume_change_ml": dV,
+                   "volume_per_Pa_ml": dV1, "pleural_pressure_Pa": dp, "E0_Pa": E0,
+                   "segmented_volume_change_ml": model.phase_volume_change_ml,
+                   "kinematics": m.kinematics}
+    solver = {"forward_E0": sol0.info.as_dict()}
+    if m.kinematics == "nonlinear":
+        say("calibrating the large-deformation model (St Venant–Kirchhoff, follower pressure)")
+        calibration["pleural_pressure_linear_Pa"] = dp
+        dp, sol_nl, pts = _calibrate_nonlinear(p0, dp, dV, s, m.progress, say)
+        u_model = sol_nl.displacement
+        calibration.update(pleural_pressure_Pa=dp, nonlinear_solves=len(pts),
+                           volume_change_model_ml=pts[-1][1],
+                           linear_minus_nonlinear_max_mm=float(np.linalg.norm(
+                               (sol0.displacement * calibration["pleural_pressure_linear_Pa"]
+                                - u_model)[lungs], axis=-1).max()))
+        solver["forward_E0"] = sol_nl.summary()
+    return sol0, dp, u_model, calibration, solver
+
+
+def _quadrant_regions(coarse: CoarseLungs) -> np.ndarray:
+    """The inverse's ``"regions"`` stage: lower and upper half of each lung (1-4, 0 outside)
+    on the coarse lattice."""
+    cg = coarse.grid
+    regions = np.zeros(cg.shape, dtype=np.int32)
+    zc = cg.world_from_index(np.argwhere(coarse.lungs)[:, ::-1])[:, 2]
+    zmid = 0.5 * (zc.min() + zc.max())
+    zall = cg.voxel_centres()[..., 2]
+    for k, (mask, upper) in enumerate(((coarse.right, False), (coarse.right, True),
+                                       (coarse.left, False), (coarse.left, True)), start=1):
+        regions[mask & ((zall >= zmid) == upper)] = k
+    return regions
+
+
+def _estimate_E(m: _ChainMechanics, spec: ChainSpec, model: LungModel, u_fused, E0: float,
+                dp: float, say):
+    """The inverse Young's modulus E* from the fused field under Δp, on the
+    ``spec.inverse_coarsen``-times coarser lattice, carried back to the CT lattice.
+
+    Returns
+    -------
+    estimate : ModulusEstimate
+    E_star : ndarray ``grid.shape``, Pa (0 outside the lungs)
+    coarse : CoarseLungs
+    pc : MechanicsProblem
+        The coarse-lattice problem with E₀ the inverse started from.
+    """
+    from voxlung.inverse import estimate_modulus
+
+    s = m.solver
+    coarse = coarsen_lungs(model, m.anchors, spec.inverse_coarsen, costal_support=m.costal)
+    cg = coarse.grid
+    say(f"estimating E* on the {spec.inverse_coarsen}× coarser lattice {cg.shape[::-1]} "
+        f"({int(coarse.lungs.sum())} voxels), Δp = {dp:+.1f} Pa")
+    f_c = coarse.restrict(u_fused, model.lungs)
+    regions = _quadrant_regions(coarse)
+    terms_c = constraint_terms(m.scene, coarse.anchors, chest_wall=m.chest_wall,
+                               support=coarse.support)
+    pc = pressure_problem(cg, coarse.lungs, np.where(coarse.lungs, E0, 0.0), terms_c,
+                          pressure_Pa=dp)
+    estimate = estimate_modulus(pc, f_c, weight=coarse.lungs, regions=regions,
+                                stages=spec.inverse_stages, block=spec.inverse_block,
+                                init=E0, regularisation=spec.inverse_regularisation,
+                                reg_weight=spec.inverse_reg_weight,
+                                maxiter=spec.inverse_maxiter, rtol=s.inverse_rtol,
+                                ftol=s.inverse_ftol, kinematics=m.kinematics,
+                                progress=m.progress or _inverse_lines(say))
+    E_star = coarse.prolong(estimate.E, model.grid.shape, model.lungs)
+    return estimate, E_star, coarse, pc
+
+
+def _forward_E_star(m: _ChainMechanics, spec: ChainSpec, model: LungModel, p1, pc, estimate,
+                    coarse: CoarseLungs, x0_linear, say):
+    """The forward model with E* on the CT lattice (``p1``; linear from ``x0_linear``).
+    Large deformation without an equilibrium there keeps the inverse lattice's solve with
+    E*, carried to the CT lattice, and says why.
+
+    Returns
+    -------
+    u_star : ndarray ``grid.shape + (3,)``, mm
+    info : dict
+        The solver report.
+    """
+    grid, lungs, s = model.grid, model.lungs, m.solver
+    linear = m.kinematics == "linear"
+    try:
+        sol1 = _solve_model(p1, m.kinematics, s, m.progress, x0=x0_linear if linear else None)
+        return sol1.displacement, (sol1.info.as_dict() if linear else sol1.summary())
+    except NonlinearConvergenceError as exc:
+        # E* was fitted on the inverse's lattice, where the model has an equilibrium; on
+        # the CT lattice its finer soft spots may reach SVK's limit point (measured on the
+        # tiny phantom: load factor 0.85). Keep the chain's answer: the inverse lattice's
+        # solve with E*, carried to the CT lattice, and say so
+        say(f"the large-deformation model with E* has no equilibrium on the CT lattice "
+            f"({str(exc).split('. ')[0]}); using its solve on the inverse's lattice")
+        solc = _solve_model(dataclasses.replace(pc, E=estimate.E), m.kinematics, s, m.progress)
+        u_star = np.stack([coarse.prolong(solc.displacement[..., c], grid.shape, lungs)
+                           for c in range(3)], axis=-1)
+        return u_star, {**solc.summary(),
+                        "lattice": f"inverse ({spec.inverse_coarsen}x coarser)",
+                        "why": "no equilibrium on the CT lattice: " + str(exc).split(". ")[0]}
+
+
+def _forward_mean_E_star(m: _ChainMechanics, p1, E_star: np.ndarray, lungs: np.ndarray,
+                         u_model: np.ndarray, E0: float) -> np.ndarray:
+    """The forward model with the mean of E* (homogeneous): linear, ``u`` scales as ``1/E``
+    exactly; large deformation, one more solve."""
+    E_mean = float(E_star[lungs].mean())
+    if m.kinematics == "linear":
+        return u_model * (E0 / E_mean)
+    pm = dataclasses.replace(p1, E=np.where(lungs, E_mean, 0.0))
+    return _solve_model(pm, m.kinematics, m.solver, m.progress).displacement
+
+
+def _validate(scene: Scene, spec: ChainSpec, model: LungModel, fields: dict, dp: float,
+              E0: float):
+    """The landmark tables of every field (per lung, region and SI layer)."""
+    from voxlung.validation import landmark_errors
+
+    return landmark_errors(fields, model.grid, model.landmarks, model.landmarks_inhale,
+                           lungs={"left": model.masks["lung_left"],
+                                  "right": model.masks["lung_right"]},
+                           n_layers=spec.validation_layers,
+                           notes={"pleural_pressure_Pa": dp, "E0_Pa": E0,
+                                  "phases": [scene.volume.reference_phase,
+                                             scene.volume.inhale_phase]})
 
 
 def _inverse_lines(say):

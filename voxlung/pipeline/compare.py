@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from voxlung.pipeline.cycle import CycleResult, LungModel, scene_numbers, solve_cycle
+from voxlung.pipeline.cycle import CycleResult, solve_cycle
+from voxlung.pipeline.problems import LungModel, scene_numbers
 from voxlung.scene import EFFECTS, Scene, SceneError
 from voxlung.scene.effects import decide_effects
 

@@ -1,12 +1,14 @@
-"""From a scene to a run folder: build the lung model, decide the effects, solve the cycle.
+"""The breathing cycle of a scene: decide the effects, solve the load patterns, superpose.
 
-:func:`build_model` turns a :class:`~voxlung.scene.Scene` into a :class:`LungModel`
-(grid, lung mask, anchors, E, density, landmarks) — the one factory shared by
-the ``run``, ``effects`` and ``compare`` commands, the tests, the benchmarks and
-the notebooks. :func:`scene_numbers` measures the scales the "auto" decisions
-need; :func:`solve_cycle` builds only the operators of the enabled effects and
-solves the linear drained cycle by superposition; :func:`run_scene` writes the
-run folder (see :func:`write_cycle`).
+:func:`solve_cycle` takes a scene and its :class:`~voxlung.pipeline.problems.LungModel`
+(:func:`~voxlung.pipeline.problems.build_model`), decides the effects, solves the load
+patterns of :func:`~voxlung.pipeline.problems.pattern_problems` once each (one operator, one
+preconditioner: :func:`solve_patterns`) and superposes them over the cycle's time axis,
+calibrated to the scene's tidal volume; the poroelastic, nonlinear or inertial cycle follows
+when that effect is on. The run folder is written by :func:`voxlung.report.runfolder.write_cycle`.
+
+The model and the problems come from :mod:`voxlung.pipeline.problems`, the one scene →
+mechanics factory; their names are re-exported here.
 """
 
 from __future__ import annotations
@@ -20,8 +22,23 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from voxlung.errors import InputError
-from voxlung.grid import VoxelGrid
-from voxlung.scene import HU_PRESETS, Scene, SceneError
+from voxlung.mechanics.material import hu_to_density, hu_to_E
+from voxlung.pipeline.problems import (
+    LungModel,
+    UnsupportedGravityError,
+    apply_material,
+    build_model,
+    check_targets,
+    ellipsoid_lungs,
+    inferior_surface,
+    pattern_problems,
+    scene_numbers,
+    scene_problems,
+    target_volume_ml,
+    unit_pressure_load,
+    volume_change_ml,
+)
+from voxlung.scene import Scene, SceneError
 from voxlung.scene.breathing import (
     QUIET_BREATHING,
     Waveform,
@@ -43,408 +60,17 @@ from voxlung.scene.effects import (
     revise_nonlinear,
 )
 
-__all__ = ["LungModel", "build_model", "apply_material", "ellipsoid_lungs", "scene_numbers",
-           "hu_to_E", "hu_to_density", "CycleResult", "solve_cycle", "UnsupportedGravityError",
-           "LargeStrainWarning", "volume_change_ml", "solve_patterns", "inferior_surface"]
-
-
-class UnsupportedGravityError(InputError):
-    """Gravity is on but nothing that can carry the lung's weight is (no chest-wall support)."""
+__all__ = ["CycleResult", "solve_cycle", "solve_patterns", "waveform_of", "sample_nodal",
+           "LargeStrainWarning", "COMBINABLE", "timed",
+           # the model and its problems (voxlung.pipeline.problems) and the HU rules
+           # (voxlung.mechanics.material), re-exported
+           "LungModel", "build_model", "apply_material", "ellipsoid_lungs", "scene_numbers",
+           "check_targets", "scene_problems", "unit_pressure_load", "volume_change_ml",
+           "inferior_surface", "UnsupportedGravityError", "hu_to_E", "hu_to_density"]
 
 
 class LargeStrainWarning(UserWarning):
     """The linear model's peak strain exceeds the small-strain threshold."""
-
-
-# ------------------------------------------------------------------ material rules
-def hu_to_density(hu: np.ndarray) -> np.ndarray:
-    """Mass density from HU, kg/m³: ``ρ = HU + 1000`` (water 1000, air ≈ 0), clipped to
-    [1.2, 2000]."""
-    return np.clip(np.asarray(hu, dtype=np.float64) + 1000.0, 1.2, 2000.0)
-
-
-def hu_to_E(hu: np.ndarray, preset: str = "gibson-ashby") -> np.ndarray:
-    """Young's modulus from HU by a named rule of :data:`voxlung.scene.HU_PRESETS`, Pa:
-    ``E = E_ref (ρ/ρ_ref)^n`` with ``ρ = HU + 1000`` kg/m³ clipped, E clipped."""
-    if preset not in HU_PRESETS:
-        raise InputError(f"unknown HU rule preset {preset!r}; allowed: {sorted(HU_PRESETS)}")
-    p = HU_PRESETS[preset]
-    rho = np.clip(np.asarray(hu, dtype=np.float64) + 1000.0, p["rho_min_kg_m3"],
-                  p["rho_max_kg_m3"])
-    E = p["E_ref_Pa"] * (rho / p["rho_ref_kg_m3"]) ** p["n"]
-    return np.clip(E, p["E_min_Pa"], p["E_max_Pa"])
-
-
-# ------------------------------------------------------------------ the model
-@dataclass(frozen=True)
-class LungModel:
-    """The lung a scene models, on the reference (end-exhale) grid.
-
-    Attributes
-    ----------
-    grid : VoxelGrid
-    masks : dict of bool arrays ``grid.shape``
-        ``"lungs"`` (the mechanics domain), ``"lung_left"``, ``"lung_right"``, ``"apex"``,
-        ``"hilum"`` (subsets of the lungs).
-    E : ndarray, Pa
-        Young's modulus as declared (0 outside the lungs).
-    density : ndarray, kg/m³
-    ct : ndarray or None
-        Reference CT, HU.
-    landmarks : ndarray ``(n, 3)`` or None
-        Reference landmark positions, LPS mm (the phantom's truth, or a synthetic phase's:
-        ``[volume.synthetic_motion]``, :mod:`voxlung.phantom.breath`).
-    landmarks_inhale : ndarray ``(n, 3)`` or None
-        The same landmarks at end-inhale (the same truth), for comparison.
-    phase_volume_change_ml : float or None
-        Lung volume change between the reference and the inhale phase (segmented), mL.
-    description : str
-    truth_E, truth_density : ndarray or None
-        The phantom's true E (Pa) and density (kg/m³), when the model is a phantom.
-    ct_inhale : ndarray or None
-        The inhale phase's CT (HU) on the same grid, when the volume has one (the chain
-        registers it).
-    truth_displacement : ndarray ``grid.shape + (3,)`` or None
-        The true reference → inhale displacement (mm, LPS) of the phantom or of a synthetic
-        phase.
-    """
-
-    grid: VoxelGrid
-    masks: dict
-    E: np.ndarray
-    density: np.ndarray
-    ct: np.ndarray | None = None
-    landmarks: np.ndarray | None = None
-    landmarks_inhale: np.ndarray | None = None
-    phase_volume_change_ml: float | None = None
-    description: str = ""
-    truth_E: np.ndarray | None = field(default=None, repr=False)
-    truth_density: np.ndarray | None = field(default=None, repr=False)
-    ct_inhale: np.ndarray | None = field(default=None, repr=False)
-    truth_displacement: np.ndarray | None = field(default=None, repr=False)
-
-    @property
-    def lungs(self) -> np.ndarray:
-        return self.masks["lungs"]
-
-    @property
-    def lung_volume_ml(self) -> float:
-        return float(self.lungs.sum() * self.grid.voxel_volume / 1000.0)
-
-    def anchors(self, names) -> np.ndarray:
-        """Union of the named anchor regions, restricted to the lungs."""
-        a = np.zeros(self.grid.shape, dtype=bool)
-        for n in names:
-            if n not in self.masks:
-                raise SceneError(f"constraints.anchors: region {n!r} is not available for this "
-                                 f"volume (have: {sorted(self.masks)})")
-            a |= self.masks[n]
-        a &= self.lungs
-        if names and not a.any():
-            raise SceneError(f"constraints.anchors = {list(names)}: the regions are empty "
-                             "inside the lungs; check the labels")
-        return a
-
-
-def ellipsoid_lungs(shape_zyx=(24, 20, 28), spacing_mm=(5.0, 5.0, 5.0), *,
-                    E_Pa: float | np.ndarray = 1000.0, density_kg_m3: float = 250.0,
-                    gradient: float = 0.0) -> LungModel:
-    """A small two-lung model for tests, benchmarks and notebooks (no image needed).
-
-    Two ellipsoids side by side (left lung at +x, LPS), each with its apex (the top 12 % of
-    its SI extent) and a hilum (a small ball on its medial face at mid height), and a
-    synthetic CT consistent with the density (``HU = ρ − 1000`` in the lungs, air outside),
-    so that HU-rule materials apply too.
-
-    Parameters
-    ----------
-    shape_zyx : tuple of 3 int
-        Lattice size ``(nz, ny, nx)``.
-    spacing_mm : (3,)
-        Voxel size ``(x, y, z)``, mm.
-    E_Pa : float or ndarray
-        Young's modulus; with ``gradient`` ≠ 0 it varies base → apex as
-        ``E (1 + gradient (z − z̄)/H)`` (H the lung height).
-    density_kg_m3 : float
-    """
-    grid = VoxelGrid(tuple(shape_zyx), spacing_mm,
-                     origin=-(np.array(shape_zyx[::-1]) - 1) * np.asarray(spacing_mm) / 2)
-    X = grid.voxel_centres()
-    ext = np.array(shape_zyx[::-1]) * np.asarray(spacing_mm)
-    a = np.array([0.21, 0.42, 0.45]) * ext            # semi-axes x, y, z
-    masks = {}
-    for name, cx in (("lung_left", +0.25 * ext[0]), ("lung_right", -0.25 * ext[0])):
-        r = ((X[..., 0] - cx) / a[0]) ** 2 + (X[..., 1] / a[1]) ** 2 + (X[..., 2] / a[2]) ** 2
-        masks[name] = r <= 1.0
-    lungs = masks["lung_left"] | masks["lung_right"]
-    z = X[..., 2]
-    apex = np.zeros_like(lungs)
-    hilum = np.zeros_like(lungs)
-    for name, cx in (("lung_left", +0.25 * ext[0]), ("lung_right", -0.25 * ext[0])):
-        m = masks[name]
-        zt = z[m].max()
-        apex |= m & (z >= zt - 0.12 * (zt - z[m].min()))
-        medial = cx - np.sign(cx) * 0.6 * a[0]
-        hilum |= m & (np.linalg.norm(X - np.array([medial, 0.0, 0.0]), axis=-1)
-                      <= 1.6 * max(spacing_mm))
-    masks.update(lungs=lungs, apex=apex, hilum=hilum)
-    E = np.broadcast_to(np.asarray(E_Pa, dtype=np.float64), grid.shape).copy()
-    if gradient:
-        H = z[lungs].max() - z[lungs].min()
-        E = E * (1.0 + gradient * (z - z[lungs].mean()) / H)
-    E = np.where(lungs, E, 0.0)
-    rho = np.where(lungs, float(density_kg_m3), 0.0)
-    ct = np.where(lungs, rho - 1000.0, -1000.0)  # HU consistent with ρ = HU + 1000
-    return LungModel(grid, masks, E, rho, ct, None, None, None,
-                     f"two ellipsoid lungs {shape_zyx[::-1]} voxels", truth_E=E,
-                     truth_density=rho)
-
-
-def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) -> LungModel:
-    """Build the :class:`LungModel` of a scene (reads images, segments, applies the material).
-
-    With ``[volume.synthetic_motion]`` the CT is phase 0 (end-inhale) and a synthetic exhale
-    (:func:`voxlung.phantom.breath.breath_pair`) the reference phase 1: the model lives on the
-    CT's lung crop coarsened by ``coarsen × source_coarsen``, its lungs segmented from the
-    synthetic phase, with the synthesis's landmarks and true displacement (no truth E).
-    Measured (POPI 2 mm CT, ``coarsen = 2``, 2 shared cores, loaded): the whole model 44 s
-    CPU (132 s wall); with ``source_coarsen = 2`` 5 s CPU.
-
-    Raises
-    ------
-    SceneError, InputError
-        Missing files, an empty lung, a map on another grid.
-    """
-    say = progress or (lambda s: None)
-    v = scene.volume
-    ct = landmarks = landmarks_inhale = ct_inhale = truth_u = None
-    dV_phases = None
-    if v.source == "phantom":
-        from voxlung.phantom import make_phantom
-
-        say(f"building the {v.size} phantom (seed {v.seed})")
-        ph = make_phantom(v.size, seed=v.seed)
-        grid = ph.grid
-        masks = {k: ph.masks[k].copy() for k in ("lungs", "lung_left", "lung_right", "apex",
-                                                 "hilum")}
-        ct = ph.ct[v.reference_phase]
-        landmarks = ph.landmarks[v.reference_phase]
-        landmarks_inhale = ph.landmarks[v.inhale_phase]
-        vol = [m.sum() * grid.voxel_volume / 1000.0 for m in ph.lung_masks_phase]
-        dV_phases = float(vol[v.inhale_phase] - vol[v.reference_phase])
-        E_phantom, rho_phantom = ph.E, ph.density
-        ct_inhale = ph.ct[v.inhale_phase]
-        truth_u = ph.displacement(v.inhale_phase) - ph.displacement(v.reference_phase)
-    else:
-        from voxlung.io import read_image
-
-        paths = [scene.path(v.ct)] if v.source == "ct" else [scene.path(p) for p in v.phases]
-        ref_path = paths[0] if v.source == "ct" else paths[v.reference_phase]
-        say(f"reading {ref_path}")
-        ct, grid = read_image(ref_path)
-        if ct.ndim != 3:
-            raise SceneError(f"volume: {ref_path} is a vector image, not a CT")
-        if v.synthetic_motion is not None:
-            ct, ct_inhale, grid, landmarks, landmarks_inhale, truth_u = _synthetic_phases(
-                v.synthetic_motion, ct, grid, say)
-        masks = _labels_for(scene, ct, grid, say)
-        if v.synthetic_motion is not None and scene.loading.calibrate == "phases":
-            from voxlung.segment import segment_lungs
-
-            say("segmenting the synthetic inhale phase (the CT)")
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                seg_i = segment_lungs(ct_inhale, grid, name="inhale phase (the CT)")
-            dV_phases = float(seg_i.volumes_ml["lungs"]
-                              - masks["lungs"].sum() * grid.voxel_volume / 1000.0)
-        if v.source == "4dct" and (scene.loading.calibrate == "phases"
-                                   or scene.chain is not None):
-            inh_path = paths[v.inhale_phase]
-            say(f"reading {inh_path}")
-            ct_i, grid_i = read_image(inh_path)
-            grid.check_same(grid_i, f"phase {inh_path}")
-            if ct_i.ndim != 3:
-                raise SceneError(f"volume: {inh_path} is a vector image, not a CT")
-            ct_inhale = ct_i
-        if v.source == "4dct" and scene.loading.calibrate == "phases":
-            from voxlung.segment import segment_lungs
-
-            say(f"segmenting {inh_path}")
-            seg_i = segment_lungs(ct_i, grid_i, name=str(inh_path))
-            dV_phases = float(seg_i.volumes_ml["lungs"]
-                              - masks["lungs"].sum() * grid.voxel_volume / 1000.0)
-        E_phantom = rho_phantom = None
-    lungs = masks["lungs"]
-    if not lungs.any():
-        raise SceneError("the lung mask is empty: check [labels]")
-    model = LungModel(grid, masks, np.zeros(grid.shape), np.zeros(grid.shape), ct, landmarks,
-                      landmarks_inhale, dV_phases, "", truth_E=E_phantom,
-                      truth_density=rho_phantom, ct_inhale=ct_inhale,
-                      truth_displacement=truth_u)
-    sm = v.synthetic_motion
-    ct_desc = f"CT {v.ct}" if sm is None else (
-        f"CT {v.ct} (end-inhale) and its synthetic exhale ({sm.model} motion, "
-        f"{sm.base_motion_mm:g} mm, density change {'on' if sm.density_change else 'off'}, "
-        f"noise {sm.noise_hu:g} HU, seed {sm.seed}) on a "
-        f"{sm.coarsen * sm.source_coarsen}× coarser lattice")
-    desc = {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": ct_desc,
-            "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
-            }[v.source]
-    return apply_material(scene, dataclasses.replace(model, description=desc))
-
-
-def _synthetic_phases(sm, ct: np.ndarray, grid: VoxelGrid, say):
-    """The two phases of ``[volume.synthetic_motion]`` (:func:`voxlung.phantom.breath.breath_pair`):
-    the synthetic exhale (reference) and the CT (inhale) on the CT's lung crop coarsened by
-    ``sm.coarsen``, the landmarks in both, and the true reference → inhale displacement."""
-    from voxlung.phantom.breath import breath_pair, breath_source
-
-    say(f"synthesising the exhale phase: {sm.model} motion, {sm.base_motion_mm:g} mm "
-        f"(segmenting the CT, warping it on a {sm.source_coarsen}× coarsened lattice, then "
-        f"{sm.coarsen}× block average)")
-    src = breath_source(ct, grid, source_factor=sm.source_coarsen, factor=sm.coarsen)
-    pair = breath_pair(src, sm.model, density=sm.density_change,
-                       amplitude_mm=sm.base_motion_mm, noise_hu=sm.noise_hu, seed=sm.seed)
-    X_inhale, X_exhale = pair.landmarks(sm.landmarks, seed=sm.seed)
-    truth_u = pair.inverse_truth()
-    return (pair.moving.astype(np.float64), pair.fixed.astype(np.float64), pair.grid,
-            X_exhale, X_inhale, truth_u)
-
-
-def apply_material(scene: Scene, model: LungModel) -> LungModel:
-    """The model with E and density as the scene's material declares them (Pa, kg/m³; zero
-    outside the lungs). A constant, the phantom's truth (``model.truth_E``), an HU rule on
-    ``model.ct``, or a map file.
-
-    Raises
-    ------
-    SceneError
-        The material needs what the model lacks (an HU rule without a CT), or a map with
-        non-finite or non-positive values in the lungs.
-    """
-    m, grid, lungs = scene.material, model.grid, model.lungs
-    if isinstance(m.E, float):
-        E = np.full(grid.shape, m.E)
-    elif m.E == "phantom":
-        if model.truth_E is None:
-            raise SceneError('material.E = "phantom": this model has no truth E')
-        E = np.asarray(model.truth_E, dtype=np.float64)
-    elif m.E == "hu-rule":
-        if model.ct is None:
-            raise SceneError('material.E = "hu-rule": this model has no CT')
-        E = hu_to_E(model.ct, m.E_preset)
-    else:
-        from voxlung.io import read_image
-
-        E, g = read_image(scene.path(m.E_map))
-        grid.check_same(g, f"material.E_map {m.E_map}")
-        E = np.asarray(E, dtype=np.float64)
-        bad = lungs & ~(np.isfinite(E) & (E > 0))
-        if bad.any():
-            raise SceneError(f"material.E_map {m.E_map}: {int(bad.sum())} lung voxels have a "
-                             "non-finite or non-positive modulus")
-    if isinstance(m.density, float):
-        rho = np.full(grid.shape, m.density)
-    elif m.density == "phantom":
-        if model.truth_density is None:
-            raise SceneError('material.density = "phantom": this model has no truth density')
-        rho = np.asarray(model.truth_density, dtype=np.float64)
-    else:
-        if model.ct is None:
-            raise SceneError('material.density = "hu": this model has no CT')
-        rho = hu_to_density(model.ct)
-    return dataclasses.replace(model, E=np.where(lungs, E, 0.0),
-                               density=np.where(lungs, rho, 0.0))
-
-
-def _labels_for(scene: Scene, ct, grid, say) -> dict:
-    lab = scene.labels
-    if lab.source == "auto":
-        from voxlung.segment import segment_lungs
-
-        say("segmenting the lungs (HU threshold)")
-        seg = segment_lungs(ct, grid, name="reference CT")
-        return {k: seg.masks[k] for k in ("lungs", "lung_left", "lung_right", "apex", "hilum")}
-    from voxlung.io import read_image
-
-    arr, g = read_image(scene.path(lab.file))
-    grid.check_same(g, f"labels.file {lab.file}")
-    arr = np.rint(np.nan_to_num(arr, nan=0.0)).astype(np.int64)
-    lungs = np.isin(arr, lab.lung_values)
-    masks = {"lungs": lungs}
-    if len(lab.lung_values) >= 2:
-        masks["lung_left"] = arr == lab.lung_values[0]
-        masks["lung_right"] = arr == lab.lung_values[1]
-    if lab.regions_file:
-        reg, g2 = read_image(scene.path(lab.regions_file))
-        grid.check_same(g2, f"labels.regions_file {lab.regions_file}")
-        reg = np.rint(np.nan_to_num(reg, nan=0.0)).astype(np.int64)
-        masks["apex"] = (reg == 1) & lungs
-        masks["hilum"] = (reg == 2) & lungs
-    return masks
-
-
-def inferior_surface(mask: np.ndarray, grid: VoxelGrid) -> np.ndarray:
-    """Voxels of ``mask`` whose inferior neighbour (world −z, along the lattice axis closest
-    to SI) is outside the mask: the diaphragmatic surface of a lung."""
-    col = np.abs(grid.direction[2])          # world z component of each lattice axis (x, y, z)
-    lat = int(np.argmax(col))                 # lattice axis closest to SI
-    ax = 2 - lat                              # array axis (z, y, x order)
-    up = np.sign(grid.direction[2, lat])      # +1: index grows superior
-    m = np.pad(np.asarray(mask, dtype=bool), 1)
-    below = np.roll(m, int(up), axis=ax)      # value of the inferior neighbour
-    return (m & ~below)[1:-1, 1:-1, 1:-1]
-
-
-def scene_numbers(scene: Scene, model: LungModel) -> SceneNumbers:
-    """The physical scales of a scene for the "auto" decisions (SI), with the scene's
-    material applied to the model."""
-    model = apply_material(scene, model)
-    lungs = model.lungs
-    z = np.flatnonzero(lungs.any(axis=(1, 2)))
-    length_m = (z[-1] - z[0] + 1) * model.grid.spacing[2] / 1000.0
-    E = model.E[lungs]
-    E_mean = float(E.mean())
-    cv = float(E.std() / E_mean)
-    rho = float(model.density[lungs].mean())
-    nu = scene.material.nu
-    V = model.lung_volume_ml
-    target = _target_volume_ml(scene, model)
-    from voxlung.scene.effects import bulk_modulus
-
-    if target is not None:
-        eps_v = target / V
-        pressure = bulk_modulus(E_mean, nu) * eps_v
-    else:
-        eps_v = None
-        pressure = abs(scene.loading.amplitude_Pa or 0.0) or 1.0
-    g = float(np.linalg.norm(scene.loading.gravity_m_s2))
-    return SceneNumbers(length_m, E_mean, cv, rho, nu, pressure, eps_v, g)
-
-
-def _target_volume_ml(scene: Scene, model: LungModel) -> float | None:
-    L = scene.loading
-    if L.calibrate == "volume":
-        return float(L.target_volume_ml)
-    if L.calibrate == "phases":
-        if model.phase_volume_change_ml is None:
-            raise SceneError('loading.calibrate = "phases": the volume has no inhale phase '
-                             "to measure the volume change from")
-        if model.phase_volume_change_ml <= 0:
-            raise SceneError(f"loading.calibrate = \"phases\": the inhale phase is not larger "
-                             f"than the reference ({model.phase_volume_change_ml:+.0f} mL); "
-                             "check volume.reference_phase / inhale_phase")
-        return float(model.phase_volume_change_ml)
-    return None
-
-
-def check_targets(scene: Scene, model: LungModel) -> None:
-    """Calibration targets that cannot be met: negative, or larger than the lung."""
-    target = _target_volume_ml(scene, model)
-    if target is not None and target >= model.lung_volume_ml:
-        raise SceneError(f"loading.target_volume_ml = {target:g}: larger than the lung itself "
-                         f"({model.lung_volume_ml:.0f} mL); a tidal volume is a fraction of it "
-                         "(quiet breathing 400–600 mL)")
 
 
 def waveform_of(scene: Scene) -> Waveform:
@@ -521,67 +147,6 @@ class CycleResult:
         return int(np.argmax(np.abs(self.volume_ml)))
 
 
-def volume_change_ml(sol, unit_load: np.ndarray) -> float:
-    """Volume change of the mask for a solution, mL: ``ΔV = ∮ u·n dA = −f₁ · u`` with
-    ``f₁`` the nodal load of a unit pressure on the exposed faces (exact for the discrete
-    field); ``unit_load`` in mm² per node along the lattice axes on the solution's node grid."""
-    u_lat = sol.grid.vector_to_lattice(sol.nodal_displacement)
-    return float(-np.vdot(unit_load, u_lat) / 1000.0)
-
-
-def unit_pressure_load(problem) -> np.ndarray:
-    from voxlung.mechanics.loads import pressure_load
-
-    lo, hi = problem.crop
-    vs = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
-    return pressure_load(problem.mask[vs], problem.grid.spacing, 1.0)
-
-
-def scene_problems(scene: Scene, model: LungModel) -> dict:
-    """The static load patterns of a scene as :class:`~voxlung.mechanics.MechanicsProblem`.
-
-    The same problems :func:`solve_cycle` solves (its material, effect decisions, anchors and
-    chest-wall support): ``{"pressure": unit pleural pressure (1 Pa), "gravity": body force}``,
-    gravity only when that effect is on. For benchmarks and studies of one static solve.
-    """
-    model = apply_material(scene, model)
-    numbers = scene_numbers(scene, model)
-    return _pattern_problems(scene, model, numbers, decide_effects(scene, numbers))
-
-
-def _pattern_problems(scene: Scene, model: LungModel, numbers, decisions) -> dict:
-    from voxlung.mechanics import MechanicsProblem
-
-    on = {k: d.enabled for k, d in decisions.items()}
-    lungs = model.lungs
-    E = model.E if on["heterogeneity"] else np.where(lungs, numbers.E_mean_Pa, 0.0)
-    anchors = model.anchors(scene.constraints.anchors)
-    if on["gravity"] and not on["chest_wall"]:
-        hang = numbers.density_kg_m3 * numbers.gravity_m_s2 * numbers.length_m / \
-            numbers.E_mean_Pa
-        if hang > THRESHOLDS["nonlinear_geometry"]:
-            names = ", ".join(scene.constraints.anchors) or "none"
-            raise UnsupportedGravityError(
-                f"gravity is on but the chest wall is off: the anchors ({names}) alone would "
-                "carry the lung's weight "
-                f"with a strain ρgL/E ≈ {hang:.2f} (ρ {numbers.density_kg_m3:.0f} kg/m³, L "
-                f"{numbers.length_m * 1000:.0f} mm, E {numbers.E_mean_Pa:.0f} Pa) — far beyond "
-                "small strain. Turn effects.chest_wall on (or \"auto\"), or gravity off")
-    common = dict(nu=scene.material.nu, anchors=anchors if anchors.any() else None)
-    if on["chest_wall"]:
-        common["support_stiffness"] = scene.constraints.chest_wall_stiffness_Pa_per_mm
-        # default: springs along the smoothed pleural normal, the lung slides along the wall
-        common["support_mode"] = scene.constraints.chest_wall_springs
-        if scene.constraints.chest_wall_faces == "costal":
-            common["support_faces"] = lungs & ~inferior_surface(lungs, model.grid)
-    problems = {"pressure": MechanicsProblem(model.grid, lungs, E, pleural_pressure=1.0,
-                                             **common)}
-    if on["gravity"]:
-        problems["gravity"] = MechanicsProblem(model.grid, lungs, E, density=model.density,
-                                               gravity=scene.loading.gravity_m_s2, **common)
-    return problems
-
-
 def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
                 say: Callable[[str], None] | None = None,
                 decisions: dict[str, EffectDecision] | None = None,
@@ -606,6 +171,23 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     check_targets(scene, model)
     numbers = scene_numbers(scene, model)
     decisions = decisions or decide_effects(scene, numbers)
+    _check_before_solving(scene, model, decisions)
+    problems = pattern_problems(scene, model, numbers, decisions)
+    patterns = solve_patterns(problems, scene.solver, progress=progress, say=say,
+                              block=block)
+    f1 = unit_pressure_load(problems["pressure"])
+    dV = {n: volume_change_ml(s, f1) for n, s in patterns.items()}
+    t, factors, amplitude, volume, calibration = _calibrated_factors(scene, model, dV)
+    res = CycleResult(t, factors, patterns, amplitude, volume, decisions, numbers, calibration,
+                      {}, model, scene)
+    res.stats.update(_cycle_stats(res))
+    _after_the_patterns(res, problems, say)
+    return res
+
+
+def _check_before_solving(scene: Scene, model: LungModel, decisions: dict) -> None:
+    """What can be refused before any solve: effects not built or not combinable, and the
+    poroelastic effect's time-step rule and hilum."""
     require_built(decisions)
     _one_transient(decisions)
     if decisions["poroelastic"].enabled:  # its time-step rule and hilum, before any solve
@@ -613,14 +195,22 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
 
         check_scene_times(scene)
         scene_hilum(model)
-    on = {k: d.enabled for k, d in decisions.items()}
-    problems = _pattern_problems(scene, model, numbers, decisions)
-    patterns = solve_patterns(problems, scene.solver, progress=progress, say=say,
-                              block=block)
-    p_prob = problems["pressure"]
-    f1 = unit_pressure_load(p_prob)
-    dV = {n: volume_change_ml(s, f1) for n, s in patterns.items()}
-    target = _target_volume_ml(scene, model)
+
+
+def _calibrated_factors(scene: Scene, model: LungModel, dV: dict):
+    """The time functions of the patterns, the amplitude calibrated to the scene's target
+    (or as declared), and the lung volume over the cycle.
+
+    Parameters
+    ----------
+    dV : dict pattern → float
+        Volume change of each unit pattern, mL (``"pressure"``: per Pa).
+
+    Returns
+    -------
+    times_s, factors (dict pattern → (n_t,)), amplitude_Pa, volume_ml (n_t,), calibration
+    """
+    target = target_volume_ml(scene, model)
     wave = waveform_of(scene)
     if target is not None:
         if dV["pressure"] == 0:
@@ -636,35 +226,39 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
                        "volume_per_Pa_ml": dV["pressure"]}
     t = scene.time.times()
     factors = {"pressure": amplitude * wave(t)}
-    if "gravity" in patterns:
+    if "gravity" in dV:
         factors["gravity"] = gravity_ramp(t, scene.loading.gravity_ramp_s)
-    volume = sum(factors[n] * dV[n] for n in patterns)
+    volume = sum(factors[n] * dV[n] for n in dV)
     peak_p = float(np.max(np.abs(factors["pressure"])))
-    tidal = float(np.max(volume) - np.min(volume)) if "gravity" not in patterns else float(
+    tidal = float(np.max(volume) - np.min(volume)) if "gravity" not in dV else float(
         abs(peak_p * dV["pressure"]))
     calibration["tidal_volume_ml"] = tidal
     calibration["peak_pressure_Pa"] = float(factors["pressure"][np.argmax(
         np.abs(factors["pressure"]))])
     calibration["compliance_ml_per_cmh2o"] = compliance_ml_per_cmh2o(tidal, peak_p)
-    res = CycleResult(t, factors, patterns, amplitude, volume, decisions, numbers, calibration,
-                      {}, model, scene)
-    res.stats.update(_cycle_stats(res))
+    return t, factors, amplitude, volume, calibration
+
+
+def _after_the_patterns(res: CycleResult, problems: dict, say) -> None:
+    """The effects that follow the linear patterns: the poroelastic cycle, the nonlinear
+    decision revised by the measured strain, landmarks, the large-strain warning, and the
+    nonlinear or inertial cycle."""
+    on = {k: d.enabled for k, d in res.decisions.items()}
     if on["poroelastic"]:  # step the coupled air–tissue cycle (the drained solves calibrate it)
         _poro_cycle(res, problems, on["nonlinear_geometry"], say)
-    res.decisions = revise_nonlinear(decisions, res.stats["peak_principal_strain"])
+    res.decisions = revise_nonlinear(res.decisions, res.stats["peak_principal_strain"])
     if on["poroelastic"] and res.decisions["nonlinear_geometry"].enabled and \
             not on["nonlinear_geometry"]:  # "auto" turned it on: the large-deformation cycle
         _poro_cycle(res, problems, True, say)
-    if model.landmarks is not None:
+    if res.model.landmarks is not None:
         res.landmarks_mm = _landmark_trajectories(res)
     if res.stats["peak_principal_strain"] > THRESHOLDS["nonlinear_geometry"] and not \
             res.decisions["nonlinear_geometry"].enabled:
         warnings.warn(f"peak principal strain {res.stats['peak_principal_strain']:.3f} exceeds "
                       f"the small-strain threshold {THRESHOLDS['nonlinear_geometry']}: the "
-                      "linear model is outside its range", LargeStrainWarning, stacklevel=2)
+                      "linear model is outside its range", LargeStrainWarning, stacklevel=3)
     require_built(res.decisions)
     _transient_cycle(res, say)
-    return res
 
 
 def _poro_cycle(res: CycleResult, problems: dict, nonlinear: bool, say) -> None:
@@ -722,7 +316,7 @@ def _transient_cycle(res: CycleResult, say) -> None:
         say("solving the nonlinear (St Venant–Kirchhoff) cycle")
         res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
             {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
-            rtol=max(res.scene.solver.rtol, 1e-10), method=res.scene.solver.method)
+            rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method)
         key, info = "nonlinear", res.transient.summary()
     else:
         from voxlung.mechanics.dynamics import solve_dynamic
@@ -730,7 +324,7 @@ def _transient_cycle(res: CycleResult, say) -> None:
         say("solving the inertial (Newmark) cycle")
         dyn = {n: solve_dynamic(s.problem, t, (lambda tt, f=res.factors[n]: np.interp(tt, t, f)),
                                 density=res.model.density, substeps="auto", system=s.system,
-                                rtol=max(res.scene.solver.rtol, 1e-10),
+                                rtol=res.scene.solver.rtol,  # linear Newmark steps
                                 method=res.scene.solver.method)
                for n, s in res.patterns.items()}
         first = next(iter(dyn.values()))

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from voxlung.scene.spec import Scene, SceneError, loads_scene
+from voxlung.scene.parse import loads_scene
+from voxlung.scene.spec import Scene, SceneError
 
 __all__ = ["DEMO_SCENE_TOML", "demo_scene"]
 
@@ -84,13 +85,15 @@ def demo_scene(size: str = "quick", *, seed: int = 0, method: str = "gmg",
         Phantom size (quick: 2.5 mm voxels).
     seed : int
         Phantom seed.
-    method, rtol : the linear solver (see :class:`voxlung.scene.SolverSpec`).
+    method, rtol : the linear solver (see :class:`voxlung.scene.SolverSpec`); ``rtol`` is
+        also the Newton tolerance, as in a scene file that declares no ``newton_rtol``.
     """
     scene = loads_scene(DEMO_SCENE_TOML)
     if size not in ("quick", "full"):
         raise SceneError(f"demo size {size!r}: allowed 'quick', 'full'")
     return dataclasses.replace(
         scene, volume=dataclasses.replace(scene.volume, size=size, seed=int(seed)),
-        solver=dataclasses.replace(scene.solver, method=method, rtol=float(rtol)))
+        solver=dataclasses.replace(scene.solver, method=method, rtol=float(rtol),
+                                   newton_rtol=float(rtol)))
 
 

@@ -1,12 +1,11 @@
-"""Scenes: a typed, validated declaration of what to simulate (DESIGN §6).
+"""Scenes: the frozen declarations of what to simulate (DESIGN §6).
 
-A scene is a small TOML file naming the volume, the labels, the material, the
-loads, the constraints, the physical effects to include, the time axis, the
-solver and the outputs. :func:`load_scene` reads it into frozen dataclasses
-and validates every key on load: an error names the key, the value it got and
-what is allowed; unknown keys are errors (a typo never silently drops a
-setting). :func:`scene_template` writes a commented template
-(``voxlung scene init``).
+A scene names the volume, the labels, the material, the loads, the constraints, the
+physical effects to include, the time axis, the solver and the outputs, one frozen
+dataclass per TOML section (change one with :func:`dataclasses.replace`).
+:mod:`voxlung.scene.parse` reads and validates a TOML file into them
+(:func:`~voxlung.scene.parse.load_scene`), :mod:`voxlung.scene.template` writes the
+commented template (``voxlung scene init``).
 
 Units in a scene file are those of the public surface, written into the key
 names where they could be mistaken: ``*_Pa``, ``*_mm``, ``*_ml``, ``*_s``,
@@ -16,25 +15,18 @@ names where they could be mistaken: ``*_Pa``, ``*_mm``, ``*_ml``, ``*_s``,
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from voxlung.errors import InputError
-
-try:  # Python ≥ 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
+from voxlung.mechanics.material import HU_PRESETS
 
 __all__ = ["Scene", "VolumeSpec", "SyntheticMotionSpec", "LabelsSpec", "MaterialSpec",
            "LoadingSpec", "ConstraintsSpec", "EffectsSpec", "TimeSpec", "SolverSpec", "OutputSpec",
-           "ChainSpec", "load_scene", "loads_scene", "parse_scene", "scene_template",
-           "SceneError", "EFFECTS", "HU_PRESETS", "CHAIN_SECTIONS"]
+           "ChainSpec", "SceneError", "EFFECTS", "HU_PRESETS", "CHAIN_SECTIONS", "AUTO",
+           "TOLERANCE_MAX", "TOLERANCES", "check_tolerance"]
 
 
 class SceneError(InputError):
@@ -45,22 +37,8 @@ class SceneError(InputError):
 EFFECTS = ("heterogeneity", "gravity", "chest_wall", "poroelastic", "nonlinear_geometry",
            "inertia")
 
-#: HU → Young's modulus rules: ``E = E_ref · (ρ/ρ_ref)^n`` with ``ρ = HU + 1000`` kg/m³
-#: (clipped to ``[rho_min, rho_max]``), then clipped to ``[E_min, E_max]`` Pa.
-#: ``"gibson-ashby"``: open-cell foam scaling (n = 2) of alveolar parenchyma, 1 kPa at
-#: 250 kg/m³ (HU ≈ −750); ``"linear"``: n = 1; ``"seed"``: n = 2 with the seed study's
-#: reported range (E from ~0.1 to ~10 kPa across the lung).
-HU_PRESETS: dict[str, dict[str, float]] = {
-    "gibson-ashby": {"E_ref_Pa": 1000.0, "rho_ref_kg_m3": 250.0, "n": 2.0, "E_min_Pa": 50.0,
-                     "E_max_Pa": 1.0e5, "rho_min_kg_m3": 20.0, "rho_max_kg_m3": 1100.0},
-    "linear": {"E_ref_Pa": 1000.0, "rho_ref_kg_m3": 250.0, "n": 1.0, "E_min_Pa": 50.0,
-               "E_max_Pa": 1.0e5, "rho_min_kg_m3": 20.0, "rho_max_kg_m3": 1100.0},
-    "seed": {"E_ref_Pa": 1000.0, "rho_ref_kg_m3": 200.0, "n": 2.0, "E_min_Pa": 100.0,
-             "E_max_Pa": 1.0e4, "rho_min_kg_m3": 20.0, "rho_max_kg_m3": 1100.0},
-}
-
-_AUTO = "auto"
-
+#: the value of a key that the engine decides (an effect, the fusion's α, …)
+AUTO = "auto"
 
 # ------------------------------------------------------------------ sections
 @dataclass(frozen=True)
@@ -268,12 +246,12 @@ class ConstraintsSpec:
 class EffectsSpec:
     """Each effect is ``True``, ``False`` or ``"auto"`` (decided from dimensionless numbers)."""
 
-    heterogeneity: bool | str = _AUTO
+    heterogeneity: bool | str = AUTO
     gravity: bool | str = True
-    chest_wall: bool | str = _AUTO
-    poroelastic: bool | str = _AUTO
-    nonlinear_geometry: bool | str = _AUTO
-    inertia: bool | str = _AUTO
+    chest_wall: bool | str = AUTO
+    poroelastic: bool | str = AUTO
+    nonlinear_geometry: bool | str = AUTO
+    inertia: bool | str = AUTO
 
     def requested(self) -> dict[str, bool | str]:
         return {name: getattr(self, name) for name in EFFECTS}
@@ -313,13 +291,86 @@ class TimeSpec:
         return output_times(self.period_s, self.dt_s, self.cycles)
 
 
+#: the one range rule of every tolerance of ``[solver]``: ``0 < tol ≤ TOLERANCE_MAX``
+TOLERANCE_MAX = 0.1
+#: the tolerances of :class:`SolverSpec` (each a relative tolerance, dimensionless)
+TOLERANCES = ("rtol", "newton_rtol", "inverse_rtol", "inverse_ftol", "fusion_rtol",
+              "calibration_rtol")
+
+
+def check_tolerance(key: str, value) -> float:
+    """``value`` as a float, if it obeys the tolerance rule ``0 < value ≤ TOLERANCE_MAX``.
+
+    Raises
+    ------
+    SceneError
+        Naming ``key``, the value and the rule.
+    """
+    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+          and 0.0 < float(value) <= TOLERANCE_MAX)
+    if not ok:
+        raise SceneError(f"{key} = {value!r}: allowed: 0.0 < value ≤ {TOLERANCE_MAX} "
+                         "(a relative tolerance)")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class SolverSpec:
-    """Linear solver: method (``"gmg"``, ``"amg"``, ``"jacobi"``, ``"direct"``), tolerance."""
+    """Every solver setting and tolerance a run uses (``[solver]``), each stated, none
+    replaced on the way down.
+
+    All tolerances are relative and obey one rule, ``0 < tol ≤`` :data:`TOLERANCE_MAX`
+    (:func:`check_tolerance`, checked on construction); iteration limits are ``≥ 1``.
+
+    Attributes
+    ----------
+    method : {"gmg", "amg", "jacobi", "direct"}
+        Linear solver (preconditioner) of every mechanics solve.
+    rtol : float
+        Relative residual of the linear solves (cycle patterns, Newmark steps, the chain's
+        linear models).
+    maxiter : int
+        Iteration limit of the linear solves.
+    newton_rtol : float
+        Relative residual of the large-deformation Newton solves (the nonlinear cycle and
+        the chain's nonlinear models); in a scene file it defaults to ``rtol``.
+    inverse_rtol : float
+        Relative residual of the inverse's forward and adjoint solves.
+    inverse_ftol : float
+        Relative change of the inverse's objective that ends an L-BFGS-B stage.
+    fusion_rtol : float
+        Relative residual of the fusion's CG solve with the registration's confidence.
+    fusion_maxiter : int
+        Iteration limit of that CG solve.
+    calibration_rtol : float
+        The chain's large-deformation calibration stops when the model's volume change is
+        within this fraction of the registered one.
+    calibration_maxiter : int
+        Nonlinear solves that calibration may take.
+    """
 
     method: str = "gmg"
     rtol: float = 1e-8
     maxiter: int = 500
+    newton_rtol: float = 1e-8
+    inverse_rtol: float = 1e-6
+    inverse_ftol: float = 1e-6
+    fusion_rtol: float = 1e-6
+    fusion_maxiter: int = 500
+    calibration_rtol: float = 0.01
+    calibration_maxiter: int = 6
+
+    def __post_init__(self):
+        for k in TOLERANCES:
+            check_tolerance(f"solver.{k}", getattr(self, k))
+        for k in ("maxiter", "fusion_maxiter", "calibration_maxiter"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise SceneError(f"solver.{k} = {v!r}: allowed: an integer ≥ 1")
+
+    def as_dict(self) -> dict:
+        """The settings as a JSON-ready dict (written into ``report.json`` and ``run.json``)."""
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -389,9 +440,9 @@ class ChainSpec:
 
     registration_preset: str = "default"
     sliding: bool = True
-    fusion_alpha: float | str = _AUTO
-    fusion_alpha_rule: str = _AUTO
-    fusion_noise_mm: float | str = _AUTO
+    fusion_alpha: float | str = AUTO
+    fusion_alpha_rule: str = AUTO
+    fusion_noise_mm: float | str = AUTO
     fusion_beta_mm2: float = 4.0
     fusion_confidence: bool = False
     inverse: bool = True
@@ -400,7 +451,7 @@ class ChainSpec:
     inverse_block: int = 4
     inverse_maxiter: int = 30
     inverse_regularisation: str = "h1"
-    inverse_reg_weight: float | str = _AUTO
+    inverse_reg_weight: float | str = AUTO
     validation_layers: int = 5
 
 
@@ -453,519 +504,3 @@ class Scene:
         d = dataclasses.asdict(self)
         d.pop("base_dir")
         return d
-
-
-# ------------------------------------------------------------------ validation
-class _Table:
-    """One TOML table being read: typed getters that name the key, and unknown-key checks."""
-
-    def __init__(self, data: Any, where: str):
-        if not isinstance(data, Mapping):
-            raise SceneError(f"[{where}] must be a table (key = value lines), got "
-                             f"{type(data).__name__} {data!r}")
-        self.data = dict(data)
-        self.where = where
-        self.used: set[str] = set()
-
-    def key(self, k: str) -> str:
-        return f"{self.where}.{k}" if self.where else k
-
-    def has(self, k: str) -> bool:
-        return k in self.data
-
-    def raw(self, k: str, default):
-        self.used.add(k)
-        return self.data.get(k, default)
-
-    def _bad(self, k: str, v, allowed: str) -> SceneError:
-        return SceneError(f"{self.key(k)} = {v!r}: {allowed}")
-
-    def string(self, k, default, *, choices: Sequence[str] | None = None):
-        v = self.raw(k, default)
-        if v is None:
-            return None
-        if not isinstance(v, str):
-            raise self._bad(k, v, "expected a string" + (
-                f", one of {', '.join(map(repr, choices))}" if choices else ""))
-        if choices is not None and v not in choices:
-            raise self._bad(k, v, f"allowed: {', '.join(map(repr, choices))}")
-        return v
-
-    def number(self, k, default, *, lo=None, hi=None, lo_open=False, hi_open=False,
-               unit: str = "", allow_none: bool = False):
-        v = self.raw(k, default)
-        if v is None and allow_none:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self._bad(k, v, f"expected a number{' in ' + unit if unit else ''}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise self._bad(k, v, "must be finite")
-        rng = _range_text(lo, hi, lo_open, hi_open, unit)
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self._bad(k, v, f"allowed: {rng}")
-        if hi is not None and (v > hi or (hi_open and v == hi)):
-            raise self._bad(k, v, f"allowed: {rng}")
-        return v
-
-    def integer(self, k, default, *, lo=None, hi=None):
-        v = self.raw(k, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self._bad(k, v, "expected an integer")
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise self._bad(k, v, f"allowed: {_range_text(lo, hi, False, False, '')}")
-        return v
-
-    def boolean(self, k, default):
-        v = self.raw(k, default)
-        if not isinstance(v, bool):
-            raise self._bad(k, v, "expected true or false")
-        return v
-
-    def tristate(self, k, default):
-        v = self.raw(k, default)
-        if isinstance(v, bool) or v == _AUTO:
-            return v
-        raise self._bad(k, v, 'allowed: true, false or "auto"')
-
-    def strings(self, k, default, *, choices=None):
-        v = self.raw(k, default)
-        if isinstance(v, str):
-            v = [v]
-        if not isinstance(v, (list, tuple)) or not all(isinstance(s, str) for s in v):
-            raise self._bad(k, v, "expected a list of strings")
-        if choices is not None:
-            for s in v:
-                if s not in choices:
-                    raise self._bad(k, v, f"{s!r} is not allowed; allowed: "
-                                          f"{', '.join(map(repr, choices))}")
-        return tuple(v)
-
-    def integers(self, k, default):
-        v = self.raw(k, default)
-        if not isinstance(v, (list, tuple)) or not all(
-                isinstance(s, int) and not isinstance(s, bool) for s in v):
-            raise self._bad(k, v, "expected a list of integers")
-        return tuple(v)
-
-    def vector3(self, k, default, unit=""):
-        v = self.raw(k, default)
-        if (not isinstance(v, (list, tuple)) or len(v) != 3 or not all(
-                isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s)
-                for s in v)):
-            raise self._bad(k, v, f"expected three finite numbers [x, y, z]"
-                                  f"{' in ' + unit if unit else ''} (LPS)")
-        return tuple(float(s) for s in v)
-
-    def finish(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            allowed = ", ".join(sorted(self.used))
-            raise SceneError(f"unknown key {self.key(unknown[0])!r}"
-                             f"{' (and ' + ', '.join(unknown[1:]) + ')' if unknown[1:] else ''}; "
-                             f"allowed in [{self.where or 'top level'}]: {allowed}")
-
-
-def _range_text(lo, hi, lo_open, hi_open, unit) -> str:
-    u = f" {unit}" if unit else ""
-    if lo is not None and hi is not None:
-        return f"{lo} {'<' if lo_open else '≤'} value {'<' if hi_open else '≤'} {hi}{u}"
-    if lo is not None:
-        return f"value {'>' if lo_open else '≥'} {lo}{u}"
-    return f"value {'<' if hi_open else '≤'} {hi}{u}"
-
-
-def _sub(top: _Table, name: str) -> _Table:
-    return _Table(top.raw(name, {}), name)
-
-
-def _number_or_choice(t: _Table, k, default, choices, *, lo=None, lo_open=False, unit=""):
-    v = t.raw(k, default)
-    if isinstance(v, str):
-        if v not in choices:
-            raise t._bad(k, v, f"a number in {unit} or one of {', '.join(map(repr, choices))}")
-        return v
-    t.used.discard(k)
-    return t.number(k, default, lo=lo, lo_open=lo_open, unit=unit)
-
-
-def parse_scene(data: Mapping, *, base_dir: str | Path = ".") -> Scene:
-    """Build a validated :class:`Scene` from a mapping (a parsed TOML document).
-
-    Raises
-    ------
-    SceneError
-        Naming the key, the value and what is allowed.
-    """
-    top = _Table(data, "")
-    meta = _sub(top, "scene")
-    name = meta.string("name", "scene")
-    description = meta.string("description", "") or ""
-    meta.finish()
-
-    t = _sub(top, "volume")
-    source = t.string("source", "phantom", choices=("phantom", "ct", "4dct"))
-    size = t.string("size", "quick", choices=("tiny", "quick", "full"))
-    seed = t.integer("seed", 0, lo=0)
-    ct = t.string("ct", None)
-    phases = t.strings("phases", [])
-    synth = _parse_synthetic(t, source)
-    ref = t.integer("reference_phase", 5 if source == "phantom" else 1 if synth else 0, lo=0)
-    inh = t.integer("inhale_phase", 0, lo=0)
-    t.finish()
-    if synth is not None and (ref, inh) != (1, 0):
-        raise SceneError(f"volume.reference_phase = {ref}, inhale_phase = {inh}: with "
-                         "[volume.synthetic_motion] the CT is phase 0 (end-inhale) and the "
-                         "synthetic exhale phase 1 (the reference); leave both out")
-    if source == "ct" and not ct:
-        raise SceneError('volume.ct: source = "ct" needs the CT file or DICOM folder '
-                         '(ct = "path")')
-    if source == "4dct":
-        if len(phases) < 2:
-            raise SceneError(f'volume.phases = {list(phases)!r}: source = "4dct" needs at '
-                             'least two phase files')
-        for k, v in (("reference_phase", ref), ("inhale_phase", inh)):
-            if v >= len(phases):
-                raise SceneError(f"volume.{k} = {v}: allowed 0 … {len(phases) - 1} (the "
-                                 "index into volume.phases)")
-    if source == "phantom":
-        for k, v in (("reference_phase", ref), ("inhale_phase", inh)):
-            if v > 9:
-                raise SceneError(f"volume.{k} = {v}: the phantom has phases 0 … 9")
-    volume = VolumeSpec(source, size, seed, ct, phases, ref, inh, synth)
-
-    t = _sub(top, "labels")
-    labels = LabelsSpec(t.string("source", "auto", choices=("auto", "file")),
-                        t.string("file", None), t.integers("lung_values", [1, 2]),
-                        t.string("regions_file", None))
-    t.finish()
-    if labels.source == "file" and not labels.file:
-        raise SceneError('labels.file: source = "file" needs a label image (file = "path")')
-    if labels.source == "file" and synth is not None:
-        raise SceneError('labels.source = "file": with [volume.synthetic_motion] the phases '
-                         'live on a cropped, coarsened lattice and the reference is the '
-                         'synthetic phase; the lungs are segmented from it (source = "auto")')
-
-    t = _sub(top, "material")
-    E = _number_or_choice(t, "E", "phantom" if source == "phantom" else "hu-rule",
-                          ("phantom", "hu-rule", "map"), lo=0.0, lo_open=True, unit="Pa")
-    preset = t.string("E_preset", "gibson-ashby", choices=tuple(HU_PRESETS))
-    E_map = t.string("E_map", None)
-    nu = t.number("nu", 0.35, lo=-1.0, hi=0.499, lo_open=True)
-    density = _number_or_choice(t, "density", "phantom" if source == "phantom" else "hu",
-                                ("hu", "phantom"), lo=0.0, lo_open=True, unit="kg/m³")
-    k = t.number("permeability_m2", 1.0e-5, lo=0.0, lo_open=True, unit="m²")
-    mu = t.number("air_viscosity_Pa_s", 1.83e-5, lo=0.0, lo_open=True, unit="Pa·s")
-    phi = t.number("porosity", 0.99, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
-    rho_f = t.number("air_density_kg_m3", 1.205, lo=0.0, unit="kg/m³")
-    t.finish()
-    if E == "map" and not E_map:
-        raise SceneError('material.E_map: E = "map" needs an image of E in Pa (E_map = "path")')
-    if source != "phantom" and "phantom" in (E, density):
-        raise SceneError(f'material: E/density = "phantom" needs volume.source = "phantom" '
-                         f"(got {source!r}); use a number, \"hu-rule\"/\"hu\" or a map")
-    material = MaterialSpec(E, preset, E_map, nu, density, k, mu, phi, rho_f)
-
-    t = _sub(top, "time")
-    period = t.number("period_s", 5.0, lo=0.0, lo_open=True, unit="s")
-    inhale = t.number("inhale_s", min(2.0, 0.4 * period), lo=0.0, hi=period, lo_open=True,
-                      hi_open=True, unit="s")
-    dt = t.number("dt_s", 0.1, lo=0.0, hi=period, lo_open=True, unit="s")
-    cycles = t.integer("cycles", 1, lo=1, hi=100)
-    outs = t.raw("output_times_s", [])
-    if (not isinstance(outs, (list, tuple)) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            for v in outs)):
-        raise t._bad("output_times_s", outs, "expected a list of finite times in s")
-    outs = tuple(float(v) for v in outs)
-    if outs and (outs[0] < 0 or outs[-1] > cycles * period or any(
-            b <= a for a, b in zip(outs[:-1], outs[1:], strict=True))):
-        raise t._bad("output_times_s", list(outs), f"times must increase within [0, "
-                                                   f"{cycles * period:g}] s (cycles × period)")
-    t.finish()
-    if not outs:
-        n = round(cycles * period / dt)
-        if abs(n * dt - cycles * period) > 1e-9 * period:
-            raise SceneError(f"time.dt_s = {dt}: does not divide the cycle ({cycles} × "
-                             f"{period} s) into whole steps; choose a divisor or give "
-                             "output_times_s")
-    time = TimeSpec(period, inhale, dt, cycles, outs)
-
-    t = _sub(top, "loading")
-    waveform = t.string("waveform", "seed", choices=("seed", "sinusoid", "csv"))
-    wcsv = t.string("waveform_csv", None)
-    has_amp = t.has("amplitude_Pa")
-    amp = t.number("amplitude_Pa", None, unit="Pa", allow_none=True)
-    calibrate = t.string("calibrate", "none" if has_amp else "volume",
-                         choices=("none", "volume", "phases"))
-    target = t.number("target_volume_ml", 500.0 if calibrate == "volume" else None,
-                      lo=0.0, lo_open=True, unit="mL", allow_none=True)
-    g = t.vector3("gravity_m_s2", [0.0, 9.80665, 0.0], unit="m/s²")
-    ramp = t.number("gravity_ramp_s", 1.0, lo=0.0, unit="s")
-    t.finish()
-    if waveform == "csv" and not wcsv:
-        raise SceneError('loading.waveform_csv: waveform = "csv" needs a CSV file with '
-                         "columns time_s, pressure_Pa")
-    if calibrate == "none" and amp is None and waveform != "csv":
-        raise SceneError("loading.amplitude_Pa: give the peak pleural-pressure change in Pa, "
-                         'or calibrate = "volume" with target_volume_ml')
-    if calibrate != "none" and has_amp:
-        raise SceneError(f"loading.amplitude_Pa = {amp}: exclusive with calibrate = "
-                         f'"{calibrate}" (the calibration chooses the amplitude)')
-    if calibrate == "volume" and target is None:
-        raise SceneError('loading.target_volume_ml: calibrate = "volume" needs the tidal '
-                         "volume change in mL")
-    if calibrate == "phases" and not volume.two_phases:
-        raise SceneError('loading.calibrate = "phases": needs two phases (volume.source = '
-                         '"4dct" or "phantom", or a [volume.synthetic_motion] of the CT)')
-    loading = LoadingSpec(waveform, wcsv, amp, calibrate, target, g, ramp)
-
-    t = _sub(top, "constraints")
-    anchors = t.strings("anchors", ["apex", "hilum"], choices=("apex", "hilum"))
-    kcw = t.number("chest_wall_stiffness_Pa_per_mm", 50.0, lo=0.0, lo_open=True,
-                   unit="Pa/mm")
-    faces = t.string("chest_wall_faces", "costal", choices=("costal", "all"))
-    springs = t.string("chest_wall_springs", "normal", choices=("normal", "axis"))
-    t.finish()
-    constraints = ConstraintsSpec(anchors, kcw, faces, springs)
-
-    t = _sub(top, "effects")
-    defaults = EffectsSpec()
-    effects = EffectsSpec(**{e: t.tristate(e, getattr(defaults, e)) for e in EFFECTS})
-    t.finish()
-
-    t = _sub(top, "solver")
-    solver = SolverSpec(t.string("method", "gmg", choices=("gmg", "amg", "jacobi", "direct")),
-                        t.number("rtol", 1e-8, lo=0.0, hi=0.1, lo_open=True),
-                        t.integer("maxiter", 500, lo=1))
-    t.finish()
-
-    t = _sub(top, "output")
-    output = OutputSpec(t.boolean("fields", True), t.boolean("movie", True),
-                        t.boolean("landmarks", True))
-    t.finish()
-    chain = _parse_chain(top, volume)
-    top.finish()
-    return Scene(name, description, volume, labels, material, loading, constraints, effects,
-                 time, solver, output, str(base_dir), chain)
-
-
-def _parse_synthetic(vol: _Table, source: str) -> SyntheticMotionSpec | None:
-    if not vol.has("synthetic_motion"):
-        vol.used.add("synthetic_motion")
-        return None
-    if source != "ct":
-        raise SceneError(f'[volume.synthetic_motion]: synthesises a second phase of one CT; '
-                         f'needs volume.source = "ct" (got {source!r})')
-    from voxlung.phantom.breath import BREATHING_MODELS
-
-    t = _Table(vol.raw("synthetic_motion", {}), "volume.synthetic_motion")
-    d = SyntheticMotionSpec()
-    model = t.raw("model", d.model)
-    why = {"mechanical": "voxlung's own mechanics made that motion, and the chain would judge "
-                         "the model on its own forward model",
-           "random": "volume-neutral (about 0 mL), no breath to calibrate to"}
-    if model in why:
-        raise t._bad("model", model, f"{why[model]}; allowed: "
-                     f"{', '.join(map(repr, BREATHING_MODELS))}")
-    model = t.string("model", d.model, choices=BREATHING_MODELS)
-    spec = SyntheticMotionSpec(
-        model, t.number("base_motion_mm", d.base_motion_mm, lo=0.0, hi=40.0, lo_open=True,
-                        unit="mm"),
-        t.boolean("density_change", d.density_change),
-        t.number("noise_hu", d.noise_hu, lo=0.0, hi=500.0, unit="HU"),
-        t.integer("seed", d.seed, lo=0),
-        t.integer("landmarks", d.landmarks, lo=10, hi=10000),
-        t.integer("coarsen", d.coarsen, lo=1, hi=8),
-        t.integer("source_coarsen", d.source_coarsen, lo=1, hi=8))
-    t.finish()
-    return spec
-
-
-def _parse_chain(top: _Table, volume: VolumeSpec) -> ChainSpec | None:
-    if not any(top.has(k) for k in CHAIN_SECTIONS):
-        for k in CHAIN_SECTIONS:
-            top.used.add(k)
-        return None
-    if not volume.two_phases:
-        raise SceneError('[registration]/[fusion]/[inverse]: the chain registers two phases; '
-                         'volume.source = "ct" has one (use "4dct" or "phantom", or add a '
-                         '[volume.synthetic_motion] table)')
-    d = ChainSpec()
-    t = _sub(top, "registration")
-    preset = t.string("preset", d.registration_preset, choices=("fast", "default", "accurate"))
-    sliding = t.boolean("sliding", d.sliding)
-    t.finish()
-    t = _sub(top, "fusion")
-    alpha = _number_or_choice(t, "alpha", _AUTO, (_AUTO,), lo=0.0, unit="(dimensionless)")
-    rule = t.string("alpha_rule", _AUTO, choices=(_AUTO, "gcv", "lcurve", "discrepancy"))
-    noise = _number_or_choice(t, "noise_mm", _AUTO, (_AUTO,), lo=0.0, lo_open=True, unit="mm")
-    beta = t.number("beta_mm2", d.fusion_beta_mm2, lo=0.0, unit="mm²")
-    conf = t.boolean("confidence", d.fusion_confidence)
-    t.finish()
-    t = _sub(top, "inverse")
-    enabled = t.boolean("enabled", True)
-    coarsen = t.integer("coarsen", d.inverse_coarsen, lo=1, hi=8)
-    stages = t.strings("stages", list(d.inverse_stages),
-                       choices=("regions", "blocks", "voxels"))
-    if not stages:
-        raise t._bad("stages", [], 'give at least one of "regions", "blocks", "voxels"')
-    block = t.integer("block", d.inverse_block, lo=2, hi=64)
-    maxiter = t.integer("maxiter", d.inverse_maxiter, lo=1, hi=1000)
-    reg = t.string("regularisation", d.inverse_regularisation, choices=("h1", "tv"))
-    w = _number_or_choice(t, "reg_weight", _AUTO, (_AUTO,), lo=0.0, unit="(dimensionless)")
-    t.finish()
-    t = _sub(top, "validation")
-    layers = t.integer("si_layers", d.validation_layers, lo=1, hi=50)
-    t.finish()
-    return ChainSpec(preset, sliding, alpha, rule, noise, beta, conf, enabled, coarsen, stages,
-                     block, maxiter, reg, w, layers)
-
-
-def load_scene(path: str | Path) -> Scene:
-    """Read and validate a scene TOML file (paths inside resolve against its folder).
-
-    Raises
-    ------
-    SceneError
-        The file is missing, not TOML, or a key is invalid (the message names it).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise SceneError(f"{path}: no such scene file (write one with `voxlung scene init "
-                         f"{path}`)")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(f"{path}: not a valid TOML file: {exc}") from None
-    except UnicodeDecodeError:
-        raise SceneError(f"{path}: not a UTF-8 text file") from None
-    try:
-        return parse_scene(data, base_dir=path.resolve().parent)
-    except SceneError as exc:
-        raise SceneError(f"{path}: {exc}") from None
-
-
-def loads_scene(text: str, *, base_dir: str | Path = ".") -> Scene:
-    """Parse and validate a scene from TOML text (paths resolve against ``base_dir``)."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(f"not valid TOML: {exc}") from None
-    return parse_scene(data, base_dir=base_dir)
-
-
-def scene_template() -> str:
-    """A commented scene file with every key at its default (``voxlung scene init``)."""
-    return _TEMPLATE
-
-
-_TEMPLATE = '''\
-# voxlung scene: what to simulate. Every key is optional; shown are the defaults.
-# Units are in the key names (Pa, mm, mL, s, kg_m3, m2, Pa_s, Pa_per_mm, m_s2).
-# Each effect is true, false or "auto"; `voxlung effects THIS.toml` shows the decisions.
-
-[scene]
-name = "my scene"
-description = ""
-
-[volume]
-source = "phantom"          # "phantom" (embedded synthetic 4DCT) | "ct" | "4dct"
-size = "quick"              # phantom: "tiny" (5 mm) | "quick" (2.5 mm) | "full" (1 x 1 x 2.5 mm)
-seed = 0                    # phantom seed
-# ct = "ct.nii.gz"          # source = "ct": one CT (file or DICOM folder), HU
-# phases = ["p00.nii.gz", "p50.nii.gz"]   # source = "4dct": phase images
-reference_phase = 5         # end-exhale: the model lives on this phase's grid
-inhale_phase = 0            # end-inhale (calibrate = "phases")
-# [volume.synthetic_motion]  # source = "ct": a synthetic exhale phase (1) of the CT (0, taken
-# model = "analytic"         # as end-inhale) by a known motion independent of the model:
-# base_motion_mm = 15.0      #   "analytic" | "large"; diaphragm excursion, mm
-# density_change = true      # exhaled lung HU follow mass preservation
-# noise_hu = 15.0            # CT noise added to each phase (sigma)
-# seed = 0
-# landmarks = 300            # validation landmarks with their exact motion
-# coarsen = 2                # the phases' lattice: the warp's source block-averaged by this
-# source_coarsen = 1         # the warp's source: the CT block-averaged by this first
-
-[labels]
-source = "auto"             # "auto": phantom labels or HU segmentation | "file"
-# file = "labels.nii.gz"    # label image on the reference grid
-lung_values = [1, 2]        # label values that form the lungs
-# regions_file = "regions.nii.gz"   # anchor regions: 1 apex, 2 hilum
-
-[material]
-E = "phantom"               # a number (Pa) | "phantom" | "hu-rule" | "map"
-E_preset = "gibson-ashby"   # hu-rule preset: "gibson-ashby" | "linear" | "seed"
-# E_map = "E.nii.gz"        # E = "map": Young's modulus image, Pa
-nu = 0.35                   # Poisson's ratio (-1 < nu <= 0.499)
-density = "phantom"         # a number (kg/m3) | "hu" (rho = HU + 1000) | "phantom"
-permeability_m2 = 1e-5      # Darcy permeability of parenchyma
-air_viscosity_Pa_s = 1.83e-5
-porosity = 0.99
-air_density_kg_m3 = 1.205
-
-[loading]
-waveform = "seed"           # "seed" (inhale 2 s, exhale 3 s) | "sinusoid" | "csv"
-# waveform_csv = "pressure.csv"     # columns time_s, pressure_Pa
-calibrate = "volume"        # "volume" | "phases" | "none" (then give amplitude_Pa)
-target_volume_ml = 500      # tidal volume change (calibrate = "volume"), mL
-# amplitude_Pa = -300       # peak pleural-pressure change (negative inflates)
-gravity_m_s2 = [0.0, 9.80665, 0.0]  # LPS; supine gravity points posterior (+y)
-gravity_ramp_s = 1.0        # gravity ramps in over this time
-
-[constraints]
-anchors = ["apex", "hilum"] # clamped regions
-chest_wall_stiffness_Pa_per_mm = 50.0   # normal springs on the pleura (chest_wall effect)
-chest_wall_faces = "costal" # "costal": all but the diaphragmatic surface | "all"
-chest_wall_springs = "normal"  # "normal": along the smoothed pleural normal (the lung slides
-                               # along the wall) | "axis": along each voxel face's axis
-
-[effects]
-heterogeneity = "auto"      # spatially varying E (off: the lung's mean E)
-gravity = true              # body force rho g
-chest_wall = "auto"         # pleural springs (on with gravity: they carry the weight)
-poroelastic = "auto"        # Darcy air flow coupled to the tissue
-nonlinear_geometry = "auto" # large deformation
-inertia = "auto"            # dynamics
-
-[time]
-period_s = 5.0
-inhale_s = 2.0
-dt_s = 0.1                  # output interval
-cycles = 1
-# output_times_s = [0.0, 2.0, 5.0]   # explicit output times instead of every dt_s
-
-[solver]
-method = "gmg"              # "gmg" | "amg" | "jacobi" | "direct"
-rtol = 1e-8
-maxiter = 500
-
-[output]
-fields = true               # displacement at every output time (cycle.h5)
-movie = true                # MP4 of coronal and axial slices (OpenCV)
-landmarks = true            # landmark trajectories (phantom)
-
-# --- The end-to-end chain (optional: any of these sections turns it on; needs two phases).
-# Registration of the reference -> inhale phase, a forward model with a homogeneous E0
-# calibrated to the registered volume change, fusion, the inverse Young's modulus E*, the
-# forward model with E*, and landmark tables (DESIGN 5, 7).
-# [registration]
-# preset = "default"        # "fast" | "default" | "accurate"
-# sliding = true            # smoothness separately inside/outside the lungs
-# [fusion]
-# alpha = "auto"            # data weight (dimensionless) or "auto"
-# alpha_rule = "auto"       # "auto" (discrepancy with noise_mm) | "gcv" | "lcurve"
-# noise_mm = "auto"         # registration error per component, mm ("auto": voxel size / 10)
-# beta_mm2 = 4.0            # smoothness of the correction, mm2
-# confidence = false        # final solve weighted by the registration's confidence tau (CG)
-# [inverse]
-# enabled = true
-# coarsen = 2               # the inverse runs on a 2x coarser lattice
-# stages = ["regions", "blocks", "voxels"]
-# block = 4                 # voxels per block edge (blocks stage)
-# maxiter = 30              # L-BFGS-B iterations per stage
-# regularisation = "h1"     # "h1" | "tv"
-# reg_weight = "auto"
-# [validation]
-# si_layers = 5             # SI layers per lung in the landmark tables
-'''
