@@ -145,56 +145,9 @@ class AnalyticMotion:
         shape = X.shape
         X = X.reshape(-1, 3)
         yf = y.reshape(-1, 3)
-        active = np.arange(len(X))
-        for _ in range(max_iter):
-            X_new = yf[active] - a * field(X[active])
-            step = np.max(np.abs(X_new - X[active]), axis=-1)
-            X[active] = X_new
-            active = active[~(step < tol_mm)]
-            if active.size == 0:
-                break
-
-        def residual(Xs, ys):
-            return np.max(np.abs(Xs + a * field(Xs) - ys), axis=-1)
-
-        res = residual(X, yf)  # every point: a small last step need not mean a small residual
-        active = np.flatnonzero(~(res <= tol_mm))
-        res = res[active]
-        for _ in range(newton_iter):
-            ok = np.isfinite(res)
-            active, res = active[ok], res[ok]
-            if active.size == 0:
-                break
-            Xa, ya = X[active], yf[active]
-            r = Xa + a * field(Xa) - ya
-            A = np.empty(Xa.shape + (3,))
-            for j in range(3):
-                e = np.zeros(3)
-                e[j] = h_mm
-                A[:, :, j] = a * (field(Xa + e) - field(Xa - e)) / (2.0 * h_mm)
-            A += np.eye(3)
-            det = np.linalg.det(A)
-            good = det > 0.0  # a folding / orientation-reversing map has no usable inverse
-            active, res, Xa, ya, r, A = (active[good], res[good], Xa[good], ya[good],
-                                         r[good], A[good])
-            if active.size == 0:
-                break
-            dx = np.linalg.solve(A, r[..., None])[..., 0]
-            t = np.ones(len(Xa))
-            for _halve in range(8):
-                trial = residual(Xa - t[:, None] * dx, ya)
-                worse = ~(trial < res)
-                if not worse.any():
-                    break
-                t = np.where(worse, 0.5 * t, t)
-            X_new = Xa - t[:, None] * dx
-            res_new = residual(X_new, ya)
-            better = res_new < res
-            X[active[better]] = X_new[better]
-            res = np.where(better, res_new, res)
-            done = res <= tol_mm
-            active, res = active[~done], res[~done]
-        res_all = residual(X, yf)
+        _fixed_point(field, X, yf, a, tol_mm=tol_mm, max_iter=max_iter)
+        _newton(field, X, yf, a, tol_mm=tol_mm, newton_iter=newton_iter, h_mm=h_mm)
+        res_all = _residual(field, a, X, yf)
         bad = ~(res_all <= tol_mm)
         if bad.any():
             from voxlung.errors import ConvergenceError
@@ -208,3 +161,73 @@ class AnalyticMotion:
                 f"(or not orientation-preserving) at amplitude {a} there; lower the "
                 "amplitude, smooth the field, or raise max_iter / newton_iter")
         return X.reshape(shape)
+
+
+def _residual(field, a: float, Xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """``|X + a·field(X) − y|`` (max norm per point, mm)."""
+    return np.max(np.abs(Xs + a * field(Xs) - ys), axis=-1)
+
+
+def _fixed_point(field, X: np.ndarray, yf: np.ndarray, a: float, *, tol_mm: float,
+                 max_iter: int) -> None:
+    """``X ← y − a·field(X)`` in place (``X``, ``yf``: ``(n, 3)``, mm), each point until it
+    moves by less than ``tol_mm``, at most ``max_iter`` sweeps."""
+    active = np.arange(len(X))
+    for _ in range(max_iter):
+        X_new = yf[active] - a * field(X[active])
+        step = np.max(np.abs(X_new - X[active]), axis=-1)
+        X[active] = X_new
+        active = active[~(step < tol_mm)]
+        if active.size == 0:
+            break
+
+
+def _map_jacobian(field, Xa: np.ndarray, a: float, h_mm: float) -> np.ndarray:
+    """``I + a·∇U`` at the points ``Xa`` ``(n, 3)`` by central differences (step ``h_mm``):
+    ``(n, 3, 3)``."""
+    A = np.empty(Xa.shape + (3,))
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h_mm
+        A[:, :, j] = a * (field(Xa + e) - field(Xa - e)) / (2.0 * h_mm)
+    A += np.eye(3)
+    return A
+
+
+def _newton(field, X: np.ndarray, yf: np.ndarray, a: float, *, tol_mm: float,
+            newton_iter: int, h_mm: float) -> None:
+    """Newton steps with step halving, in place, on the points whose residual exceeds
+    ``tol_mm`` (or is not finite); a point is dropped where ``det(I + a·∇U) ≤ 0`` (no
+    orientation-preserving local inverse) and kept only where a step lowers its residual."""
+    # every point: a small last fixed-point step need not mean a small residual
+    res = _residual(field, a, X, yf)
+    active = np.flatnonzero(~(res <= tol_mm))
+    res = res[active]
+    for _ in range(newton_iter):
+        ok = np.isfinite(res)
+        active, res = active[ok], res[ok]
+        if active.size == 0:
+            break
+        Xa, ya = X[active], yf[active]
+        r = Xa + a * field(Xa) - ya
+        A = _map_jacobian(field, Xa, a, h_mm)
+        good = np.linalg.det(A) > 0.0  # a folding / orientation-reversing map has no inverse
+        active, res, Xa, ya, r, A = (active[good], res[good], Xa[good], ya[good],
+                                     r[good], A[good])
+        if active.size == 0:
+            break
+        dx = np.linalg.solve(A, r[..., None])[..., 0]
+        t = np.ones(len(Xa))
+        for _halve in range(8):
+            trial = _residual(field, a, Xa - t[:, None] * dx, ya)
+            worse = ~(trial < res)
+            if not worse.any():
+                break
+            t = np.where(worse, 0.5 * t, t)
+        X_new = Xa - t[:, None] * dx
+        res_new = _residual(field, a, X_new, ya)
+        better = res_new < res
+        X[active[better]] = X_new[better]
+        res = np.where(better, res_new, res)
+        done = res <= tol_mm
+        active, res = active[~done], res[~done]

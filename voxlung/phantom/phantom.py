@@ -19,6 +19,7 @@ from scipy import ndimage
 from voxlung.errors import InputError
 from voxlung.grid import LabelMap, VoxelGrid
 from voxlung.lattice import nearest_fill
+from voxlung.mechanics.material import hu_to_density
 from voxlung.phantom import anatomy as A
 from voxlung.phantom.motion import (
     N_PHASES,
@@ -319,10 +320,76 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
     if not np.isfinite(noise_hu) or noise_hu < 0:
         raise InputError(f"noise_hu must be a finite value >= 0 HU, got {noise_hu}")
     grid = phantom_grid(size)
+    # one random stream, drawn in a fixed order: trees, tumour, CT texture, E texture,
+    # motion amplitudes, landmarks
     rng = np.random.default_rng([int(seed), 3])
     P = grid.voxel_centres()  # world == anatomy reference frame on the phantom grid
-    h = float(grid.spacing.mean())
 
+    T = _tissues(grid, P, rng)
+    hu = _clean_ct(grid, P, T, rng)
+    labels, regions = _label_maps(grid, T)
+    masks = T.masks
+    masks.update({"tumour": T.tumour, "vessel": T.vessel, "airway": T.airway, "bone": T.bone,
+                  "body": T.body | T.lungs, "heart": T.heart})
+    E = _young_modulus(grid, P, T, rng)
+    density = hu_to_density(hu)  # ρ = HU + 1000 (the clean CT stays below the upper clip)
+
+    # -- motion truth
+    lungs = T.lungs
+    amplitude = breathing_amplitude(np.arange(N_PHASES))
+    if motion == "analytic":
+        model = AnalyticMotion.from_seed(rng)
+        U = np.where(lungs[..., None], model.lung_field(P), model.wall_field(P))
+    else:
+        from voxlung.phantom.mechanical import mechanical_motion
+
+        model = None
+        truth = mechanical_motion(grid, E, refine=mechanical_refine)
+        U = truth.U
+    ct, lung_phase = _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed)
+
+    # -- landmarks: vessel bifurcations, then spread points
+    X = _choose_landmarks(grid, P, masks, T.bifurcations, rng, model)
+    if model is not None:
+        UX = model.lung_field(X)
+    else:  # the lung field continued outwards, so sampling does not mix in the wall's zero
+        UX = np.stack([_sample(nearest_fill(U[..., c], lungs), grid, X) for c in range(3)], axis=-1)
+    landmarks = X[None] + amplitude[:, None, None] * UX[None]
+
+    return Phantom(grid=grid, ct=ct, reference_phase=REFERENCE_PHASE, labels=labels,
+                   regions=regions, masks=masks, E=E, density=density, landmarks=landmarks,
+                   lung_masks_phase=lung_phase, hu_clean=hu, amplitude=amplitude, seed=int(seed),
+                   size=size, motion=motion, _U=U, _lung_field=model)
+
+
+@dataclass
+class _Tissue:
+    """The phantom's anatomy on its grid (bool masks ``grid.shape``; distances in mm)."""
+
+    masks: dict              # lungs, lung_left, lung_right, apex, hilum
+    body: np.ndarray
+    ribs: np.ndarray
+    spine: np.ndarray
+    sternum: np.ndarray
+    bone: np.ndarray
+    heart: np.ndarray
+    abdomen: np.ndarray
+    zd: np.ndarray           # diaphragm height under every voxel, mm
+    vessel_sd: np.ndarray    # signed distance to the vessel tubes, mm
+    airway_sd: np.ndarray    # signed distance to the airway tubes, mm
+    vessel: np.ndarray
+    airway: np.ndarray
+    trachea_wall: np.ndarray
+    bifurcations: np.ndarray  # (n, 3) vessel bifurcation points, mm
+    tumour: np.ndarray
+
+    @property
+    def lungs(self) -> np.ndarray:
+        return self.masks["lungs"]
+
+
+def _tissues(grid: VoxelGrid, P: np.ndarray, rng: np.random.Generator) -> _Tissue:
+    """Body, bones, heart, abdomen and lungs; the vessel and airway trees; the tumour."""
     masks = A.lung_shape_masks(grid)
     lungs = masks["lungs"]
     body = A.body(P)
@@ -331,8 +398,20 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
     heart = A.heart(P) & ~lungs
     zd = A.diaphragm_z(P[..., 0], P[..., 1])
     abdomen = body & (P[..., 2] < zd) & (A.cavity_radius(P[..., 0], P[..., 1]) < 1.0) & ~lungs
+    vessel_sd, airway_sd, central_sd, bifurcations = _trees(grid, P, rng)
+    vessel = (vessel_sd <= 0) & lungs
+    airway = (airway_sd <= 0) & (lungs | body) & ~vessel
+    trachea_wall = (central_sd > 0) & (central_sd <= 2.0) & ~lungs
+    tumour = _tumour(grid, P, masks, rng)
+    return _Tissue(masks, body, ribs, spine, sternum, bone, heart, abdomen, zd, vessel_sd,
+                   airway_sd, vessel, airway, trachea_wall, bifurcations, tumour)
 
-    # -- trees (reference frame == world here)
+
+def _trees(grid: VoxelGrid, P: np.ndarray, rng: np.random.Generator):
+    """The vessel and airway trees of both lungs (reference frame == world here), the
+    trachea and main bronchi: signed distances (vessels, airways, central airways; mm) and
+    the vessel bifurcations ``(n, 3)``."""
+    h = float(grid.spacing.mean())
     lo, hi = -A.REF_EXTENT / 2, A.REF_EXTENT / 2
     vessel_sd = np.full(grid.shape, np.inf)
     airway_sd = np.full(grid.shape, np.inf)
@@ -357,99 +436,87 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
     central_sd = tube_signed_distance(grid, P, np.array(central), np.array(radii),
                                       reach=4.0 * h)
     airway_sd = np.minimum(airway_sd, central_sd)
-    vessel = (vessel_sd <= 0) & lungs
-    airway = (airway_sd <= 0) & (lungs | body) & ~vessel
-    trachea_wall = (central_sd > 0) & (central_sd <= 2.0) & ~lungs
+    return vessel_sd, airway_sd, central_sd, np.concatenate(bifurcations)
 
-    # -- tumour: right lower lung, away from the pleura
+
+def _tumour(grid: VoxelGrid, P: np.ndarray, masks: dict, rng: np.random.Generator):
+    """A ball of radius 9-13 mm in the right lower lung, away from the pleura."""
+    lungs = masks["lungs"]
     r_t = float(rng.uniform(9.0, 13.0))
     depth = ndimage.distance_transform_edt(masks["lung_right"], sampling=grid.spacing_zyx)
     cand = np.argwhere((depth >= r_t + 8.0) & (P[..., 2] < 0.0) & masks["lung_right"])
     if len(cand) == 0:  # pragma: no cover - the anatomy always leaves room
         cand = np.argwhere(depth >= depth.max() * 0.8)
     centre = P[tuple(cand[rng.integers(len(cand))])]
-    tumour = (np.sum((P - centre) ** 2, axis=-1) <= r_t ** 2) & lungs
+    return (np.sum((P - centre) ** 2, axis=-1) <= r_t ** 2) & lungs
 
-    # -- clean end-exhale CT
+
+def _clean_ct(grid: VoxelGrid, P: np.ndarray, T: _Tissue, rng: np.random.Generator):
+    """The clean end-exhale CT, HU (float32): tissue values, parenchyma texture and its AP
+    gradient, partial-volume tubes, the tumour."""
+    h = float(grid.spacing.mean())
+    lungs, body = T.lungs, T.body
     hu = np.full(grid.shape, HU["air"], dtype=np.float32)
     skin_depth = ndimage.distance_transform_edt(body, sampling=grid.spacing_zyx)
     hu[body] = HU["muscle"]
     hu[body & (skin_depth <= 10.0)] = HU["fat"]
-    hu[abdomen] = HU["abdomen"]
-    hu[heart] = HU["heart"]
-    hu[ribs & body] = HU["rib"]
-    hu[(spine | sternum) & body] = HU["spine"]
-    hu[trachea_wall & body] = HU["muscle"]
+    hu[T.abdomen] = HU["abdomen"]
+    hu[T.heart] = HU["heart"]
+    hu[T.ribs & body] = HU["rib"]
+    hu[(T.spine | T.sternum) & body] = HU["spine"]
+    hu[T.trachea_wall & body] = HU["muscle"]
     yc = A.LUNG_PARAMS["right"]["yc"]
     texture = _random_field(grid.shape, 1.5 / grid.spacing_zyx, rng)
     paren = HU["parenchyma"] + 35.0 * (P[..., 1] - yc) / 66.0 + 30.0 * texture
     hu[lungs] = paren[lungs]
     # partial-volume blending of tubes (vessels in the lungs, airways everywhere)
-    fv = np.clip(0.5 - vessel_sd / h, 0.0, 1.0) * lungs
+    fv = np.clip(0.5 - T.vessel_sd / h, 0.0, 1.0) * lungs
     hu = (1 - fv) * hu + fv * HU["blood"]
-    fa = np.clip(0.5 - airway_sd / h, 0.0, 1.0) * (lungs | (body & ~bone))
+    fa = np.clip(0.5 - T.airway_sd / h, 0.0, 1.0) * (lungs | (body & ~T.bone))
     hu = ((1 - fa) * hu + fa * HU["airway"]).astype(np.float32)
-    hu[tumour] = HU["tumour"] + 10.0 * texture[tumour]
+    hu[T.tumour] = HU["tumour"] + 10.0 * texture[T.tumour]
+    return hu
 
-    # -- labels and regions
+
+def _label_maps(grid: VoxelGrid, T: _Tissue) -> tuple[LabelMap, LabelMap]:
+    """The tissue labels (:data:`LABELS`, later ones drawn over earlier ones) and the anchor
+    regions (:data:`REGION_LABELS`)."""
+    masks = T.masks
     lab = np.zeros(grid.shape, dtype=np.uint8)
-    lab[body] = LABELS["body"]
-    lab[bone] = LABELS["bone"]
-    lab[heart] = LABELS["heart"]
+    lab[T.body] = LABELS["body"]
+    lab[T.bone] = LABELS["bone"]
+    lab[T.heart] = LABELS["heart"]
     lab[masks["lung_right"]] = LABELS["lung_right"]
     lab[masks["lung_left"]] = LABELS["lung_left"]
-    lab[airway] = LABELS["airway"]
-    lab[vessel] = LABELS["vessel"]
-    lab[tumour] = LABELS["tumour"]
-    labels = LabelMap(lab, grid, dict(LABELS))
+    lab[T.airway] = LABELS["airway"]
+    lab[T.vessel] = LABELS["vessel"]
+    lab[T.tumour] = LABELS["tumour"]
     reg = np.zeros(grid.shape, dtype=np.uint8)
     reg[masks["apex"]] = REGION_LABELS["apex"]
     reg[masks["hilum"]] = REGION_LABELS["hilum"]
-    regions = LabelMap(reg, grid, dict(REGION_LABELS))
-    masks.update({"tumour": tumour, "vessel": vessel, "airway": airway, "bone": bone,
-                  "body": body | lungs, "heart": heart})
+    return LabelMap(lab, grid, dict(LABELS)), LabelMap(reg, grid, dict(REGION_LABELS))
 
-    # -- material truth
+
+def _young_modulus(grid: VoxelGrid, P: np.ndarray, T: _Tissue,
+                   rng: np.random.Generator) -> np.ndarray:
+    """The true E, Pa: the chest tissues' constants; in the lungs log-linear from
+    :data:`E_APEX` to :data:`E_BASE` with a smooth texture; the tumour
+    :data:`E_TUMOUR_FACTOR` times stiffer."""
+    masks, lungs = T.masks, T.lungs
     E = np.zeros(grid.shape)
-    E[body] = E_OTHER["body"]
-    E[heart] = E_OTHER["heart"]
-    E[bone] = E_OTHER["bone"]
+    E[T.body] = E_OTHER["body"]
+    E[T.heart] = E_OTHER["heart"]
+    E[T.bone] = E_OTHER["bone"]
     t_si = np.zeros(grid.shape)
     for side in ("left", "right"):
         m = masks[f"lung_{side}"]
         top = A.LUNG_PARAMS[side]["z_top"]
-        t_si[m] = np.clip((top - P[..., 2][m]) / (top - zd[m]), 0.0, 1.0)
+        t_si[m] = np.clip((top - P[..., 2][m]) / (top - T.zd[m]), 0.0, 1.0)
     E_tex = np.exp(0.15 * _random_field(grid.shape, 8.0 / grid.spacing_zyx, rng))
     E_paren = E_APEX * (E_BASE / E_APEX) ** t_si * E_tex
     E[lungs] = E_paren[lungs]
-    E[tumour] = E_TUMOUR_FACTOR * E_paren[tumour]
-    density = np.maximum(hu.astype(np.float64) + 1000.0, 1.2)
-
-    # -- motion truth
-    amplitude = breathing_amplitude(np.arange(N_PHASES))
-    if motion == "analytic":
-        model = AnalyticMotion.from_seed(rng)
-        U = np.where(lungs[..., None], model.lung_field(P), model.wall_field(P))
-    else:
-        from voxlung.phantom.mechanical import mechanical_motion
-
-        model = None
-        truth = mechanical_motion(grid, E, refine=mechanical_refine)
-        U = truth.U
-    ct, lung_phase = _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed)
-
-    # -- landmarks: vessel bifurcations, then spread points
-    X = _choose_landmarks(grid, P, masks, np.concatenate(bifurcations), rng, model)
-    if model is not None:
-        UX = model.lung_field(X)
-    else:  # the lung field continued outwards, so sampling does not mix in the wall's zero
-        UX = np.stack([_sample(nearest_fill(U[..., c], lungs), grid, X) for c in range(3)], axis=-1)
-    landmarks = X[None] + amplitude[:, None, None] * UX[None]
-
-    return Phantom(grid=grid, ct=ct, reference_phase=REFERENCE_PHASE, labels=labels,
-                   regions=regions, masks=masks, E=E, density=density, landmarks=landmarks,
-                   lung_masks_phase=lung_phase, hu_clean=hu, amplitude=amplitude, seed=int(seed),
-                   size=size, motion=motion, _U=U, _lung_field=model)
+    E[T.tumour] = E_TUMOUR_FACTOR * E_paren[T.tumour]
+    return E
 
 
 def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
