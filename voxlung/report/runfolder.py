@@ -165,7 +165,7 @@ def run_summary(res: CycleResult) -> dict:
             "base_motion_mm": s["base_motion_mm"],
             "peak_displacement_mm": s["peak_displacement_mm"],
             "peak_principal_strain": s["peak_principal_strain"],
-            "solves": s["solves"],
+            "solves": s["solves"], "solver": res.scene.solver.as_dict(),
             "in_quiet_breathing_range": s["in_quiet_breathing_range"],
             "effects_on": [k for k, d in res.decisions.items() if d.enabled]}
 
