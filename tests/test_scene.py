@@ -301,6 +301,122 @@ def test_voxel_strain_and_principal_strains_equal_their_reference_twins():
 
 
 # ------------------------------------------------------------------ commands
+def _template_keys():
+    """(section, key, value text, comment) of every key line of the template, commented
+    out or not (a ``[section]`` header, commented or not, opens a section)."""
+    import re
+
+    section, out = "", []
+    for line in scene_template().splitlines():
+        body = line.lstrip("# ").rstrip() if line.startswith("#") else line
+        m = re.match(r"^\[([\w.]+)\]", body)
+        if m:
+            section = m.group(1)
+            continue
+        m = re.match(r"^(\w+) = (\S.*?)(?:\s+#\s?(.*))?$", body)
+        if m and section and not line.startswith("# ---"):
+            out.append((section, m.group(1), m.group(2), m.group(3) or ""))
+    return out
+
+
+#: keys that a value needs beside it (the parser refuses it alone, by design)
+_COMPANIONS = {("volume", "source", "ct"): {"volume": {"ct": "phantom/ct_phase05.nii.gz"},
+                                            "material": {"E": "hu-rule", "density": "hu"}},
+               ("volume", "source", "4dct"): {
+                   "volume": {"phases": ["phantom/ct_phase00.nii.gz",
+                                         "phantom/ct_phase05.nii.gz"],
+                              "reference_phase": 1, "inhale_phase": 0},
+                   "material": {"E": "hu-rule", "density": "hu"}},
+               ("labels", "source", "file"): {"labels": {"file": "phantom/labels.nii.gz"}},
+               ("material", "E", "map"): {"material": {"E_map": "phantom/E.nii.gz"}},
+               ("loading", "waveform", "csv"): {"loading": {"waveform_csv": "run/volume.csv"}},
+               ("loading", "calibrate", "none"): {"loading": {"amplitude_Pa": -300.0}},
+               ("loading", "amplitude_Pa", "-300"): {"loading": {"calibrate": "none"}}}
+
+
+def _doc(section, key, value, extra=None):
+    try:  # Python ≥ 3.11
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+
+    d = {}
+    for sec, kv in (extra or {}).items():
+        d.setdefault(sec, {}).update(kv)
+    parts = section.split(".")
+    t = d
+    for p in parts:
+        t = t.setdefault(p, {})
+    t[key] = tomllib.loads(f"v = {value}")["v"]
+    if parts[0] in ("registration", "fusion", "inverse", "validation"):
+        d.setdefault("registration", {})
+    if parts == ["volume", "synthetic_motion"]:
+        d["volume"].update(source="ct", ct="phantom/ct_phase05.nii.gz")
+        d.setdefault("material", {}).update(E="hu-rule", density="hu")
+    return d
+
+
+def test_every_value_the_template_offers_is_accepted():
+    """Each key's shown value, and each quoted alternative its comment offers ("a" | "b"),
+    parses (with the keys that value needs beside it)."""
+    import re
+
+    keys = _template_keys()
+    assert len(keys) >= 80
+    for section, key, value, comment in keys:
+        extra = _COMPANIONS.get((section, key, value.strip('"')))
+        parse_scene(_doc(section, key, value, extra))
+        offered = re.findall(r'"([\w-]+)"(?:\s*\([^)]*\))?\s*(?:\||$)', comment)
+        if "|" in comment:
+            for alt in offered:
+                extra = _COMPANIONS.get((section, key, alt))
+                parse_scene(_doc(section, key, f'"{alt}"', extra))
+
+
+def test_the_template_names_only_what_the_repository_makes():
+    """Files in the template are the outputs of ``voxlung phantom`` and ``voxlung run`` or
+    scenes of the repository."""
+    import re
+    from pathlib import Path
+
+    import voxlung.cli.phantom as phantom_cli
+    from voxlung.report.runfolder import RUN_FILES
+
+    text = scene_template()
+    root = Path(__file__).resolve().parent.parent
+    for name in set(re.findall(r"phantom/([\w.]+)", text)):
+        assert name in phantom_cli.__doc__ or re.sub(r"\d\d", "00", name) in \
+            phantom_cli.__doc__, name
+    for name in set(re.findall(r"run/([\w.]+)", text)):
+        assert name in RUN_FILES, name
+    for name in set(re.findall(r"scenes/[\w.]+\.toml", text)):
+        assert (root / name).is_file(), name
+    files = set(re.findall(r'"([\w./:-]+\.(?:nii\.gz|csv|toml))"', text))
+    assert files and all(f.startswith(("phantom/", "run/")) for f in files), files
+
+
+def test_solver_tolerances_obey_one_rule_and_newton_follows_rtol():
+    from voxlung.scene import SolverSpec
+    from voxlung.scene.spec import TOLERANCE_MAX, TOLERANCES
+
+    assert parse_scene({"solver": {"rtol": 1e-10}}).solver.newton_rtol == 1e-10
+    assert parse_scene({"solver": {"rtol": 1e-10, "newton_rtol": 1e-7}}).solver.newton_rtol \
+        == 1e-7
+    d = parse_scene({}).solver
+    assert (d.rtol, d.newton_rtol, d.inverse_rtol, d.inverse_ftol, d.fusion_rtol,
+            d.fusion_maxiter, d.calibration_rtol, d.calibration_maxiter) == (
+        1e-8, 1e-8, 1e-6, 1e-6, 1e-6, 500, 0.01, 6)
+    for k in TOLERANCES:
+        for bad in (0.0, -1e-3, 2 * TOLERANCE_MAX):
+            with pytest.raises(SceneError, match=f"solver.{k} = "):
+                parse_scene({"solver": {k: bad}})
+            with pytest.raises(SceneError, match=f"solver.{k} = "):
+                SolverSpec(**{k: bad})
+        assert getattr(parse_scene({"solver": {k: TOLERANCE_MAX}}).solver, k) == TOLERANCE_MAX
+    with pytest.raises(SceneError, match="solver.fusion_maxiter = 0"):
+        parse_scene({"solver": {"fusion_maxiter": 0}})
+
+
 def test_scene_init_writes_a_template_that_loads_and_refuses_to_overwrite(tmp_path, capsys):
     p = tmp_path / "my.toml"
     assert main(["scene", "init", str(p)]) == 0

@@ -39,20 +39,21 @@ seed = 0                    # phantom seed
 #                           # (for "4dct" an index into phases: 1 for the two above)
 # inhale_phase = 0          # end-inhale (calibrate = "phases", the chain)
 # [volume.synthetic_motion]  # source = "ct": a synthetic exhale phase (1) of the CT (0, taken
-# model = "analytic"         # as end-inhale) by a known motion independent of the model:
-# base_motion_mm = 15.0      #   "analytic" | "large"; diaphragm excursion, mm (0-40)
+#                            # as end-inhale) by a known motion independent of the model
+#                            # (scenes/popi_synthetic_breath.toml is a worked example)
+# model = "analytic"         # "analytic" | "large"
+# base_motion_mm = 15.0      # diaphragm excursion, mm (0-40)
 # density_change = true      # exhaled lung HU follow mass preservation
 # noise_hu = 15.0            # CT noise added to each phase (sigma, 0-500)
 # seed = 0
 # landmarks = 300            # validation landmarks with their exact motion (10-10000)
 # coarsen = 2                # the phases' lattice: the warp's source block-averaged by this
 # source_coarsen = 1         # the warp's source: the CT block-averaged by this first
-#                            # (scenes/popi_synthetic_breath.toml is a worked example)
 
 [labels]
 source = "auto"             # "auto": phantom labels or HU segmentation | "file"
-# file = "phantom/labels.nii.gz"       # label image on the reference grid (the phantom's:
-#                                      # lung_values = [5, 4], left lung first)
+# file = "phantom/labels.nii.gz"       # label image on the reference grid; the phantom's
+#                                      # lungs are its labels 5 (left) and 4 (right)
 lung_values = [1, 2]        # label values that form the lungs (left, right)
 # regions_file = "phantom/regions.nii.gz"   # anchor regions: 1 apex, 2 hilum
 
