@@ -34,7 +34,7 @@ from voxlung.kernels import registration as _k
 from voxlung.threads import serial_below
 
 #: below this many voxels a level runs the single-threaded SOR kernel (a half-sweep is then
-#: shorter than waking the thread team, especially on a loaded machine)
+#: shorter than waking the thread team, the more so when other work holds the cores)
 PARALLEL_MIN_VOXELS = 1 << 15
 
 
@@ -47,18 +47,16 @@ def _gaussian_half(arrays, sigma_vox) -> tuple[np.ndarray, ...]:
     """``gaussian_filter(a, sigma_vox, mode="nearest")`` for each of a few same-shape arrays,
     computed on their 2×2×2 block means with σ / 2 and interpolated back trilinearly at the
     fine voxel centres (clamped at the border). For σ ≥ 4 voxels the box adds 1/3 voxel² to
-    σ² ≥ 16; on a smooth random texture at σ = 6 voxels the result differs from the direct
-    filter by 2.4 % of the filtered range inside and 12 % at a corner, and as numerator and
-    denominator of :func:`local_density_ratio` share the difference, the registration
-    errors on the evaluation set did not change (to 0.001 mm on three pairs).
-    Measured (:func:`local_density_ratio`, 91 × 73 × 70, the 24 mm window on the 3.9 mm
-    lattice, loaded): 0.17 s per call against 0.35 s with the direct filters."""
+    σ² ≥ 16, so the result stays close to the direct filter (least so at the corners), and
+    as numerator and denominator of :func:`local_density_ratio` share the difference, the
+    registration errors on the evaluation set (``benchmarks/registration_eval.py``) do not
+    change; the filters run on an eighth of the voxels."""
     return tuple(_gaussian_half_one(a, sigma_vox) for a in arrays)
 
 
 def _gaussian_half_one(a: np.ndarray, sigma_vox) -> np.ndarray:
-    """:func:`_gaussian_half` of one array (one at a time: on the full-resolution POPI CT
-    the three arrays stacked with their results held 1.3 GB of temporaries)."""
+    """:func:`_gaussian_half` of one array (one at a time, so that the temporaries of only
+    one array and its result are alive, not those of all three stacked)."""
     shape = a.shape
     st = a[..., None]
     pad = [(0, n % 2) for n in shape] + [(0, 0)]
@@ -127,8 +125,8 @@ def dilate_labels(labels: np.ndarray, voxels: int) -> tuple[np.ndarray, np.ndarr
     """Grow compartment 1 of a 0/1 label volume by ``voxels`` face-neighbour steps.
 
     Returns ``(labels', ring)``: the grown labels (uint8) and the bool ring that changed
-    from 0 to 1. A user's segmentation misses lung at its edge (on the evaluation set 1.6 k
-    of 89 k lung voxels lie outside the mask, Dice 0.987), so the lung's outer layer sat on
+    from 0 to 1. A user's segmentation misses lung at its edge (on the evaluation set part
+    of the lung's outer layer lies outside the mask), so the lung's outer layer sat on
     the sliding boundary, where the data term is weakened; grown by one voxel, that layer
     is inside the lung compartment and the ring absorbs the segmentation error.
     """
@@ -220,7 +218,7 @@ def solve_level(F: np.ndarray, M: np.ndarray, grid: VoxelGrid, u: np.ndarray,
         region = labels > 0 if labels.any() else np.ones(F.shape, bool)
     layer_w = layer_data_weight(labels, edge_data, ring, ring_data, dtype)
     # the ring's flat indices: its robust weight reads only those voxels (no full-size
-    # residual temporary: 0.15 GB on the full-resolution POPI CT)
+    # residual temporary)
     ring_w = (np.flatnonzero(ring) if (ring is not None and ring.any() and ring_eps > 0
                                        and not tv) else None)
     e2 = dtype.type(ring_eps * ring_eps)

@@ -196,8 +196,8 @@ def _min_structure_eigenvalue(image: np.ndarray, spacing_zyx, sigma_vox: float,
         grads.append(ndimage.gaussian_filter(a, sigma_vox, order=order, mode="nearest")
                      / np.float32(spacing_zyx[axis]))
     lam = np.empty(a.shape, np.float32)
-    # the six distinct tensor components as separate volumes (not one (..., 3, 3) array:
-    # a third less memory at 512 × 512 × 141), each window-smoothed
+    # the six distinct tensor components as separate volumes (not one (..., 3, 3) array
+    # of nine: a third less memory), each window-smoothed
     pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
     T = {ij: ndimage.gaussian_filter(grads[ij[0]] * grads[ij[1]], window_vox, mode="nearest")
          for ij in pairs}
@@ -215,8 +215,8 @@ def min_eigenvalue_sym3(a00, a01, a02, a11, a12, a22) -> np.ndarray:
     ``q = tr A / 3``, ``p = sqrt(|A − qI|²_F / 6)``, ``r = det((A − qI) / p) / 2``,
     ``λ_min = q + 2 p cos(arccos(r) / 3 + 2π / 3)``. Agrees with ``numpy.linalg.eigvalsh``
     to 1e-7 relative to the largest eigenvalue (≈ √eps where two eigenvalues coincide;
-    test); replaces ``eigvalsh`` in :func:`confidence_map`, where that took a tenth of a
-    ``default`` registration's time.
+    test); replaces ``eigvalsh`` in :func:`confidence_map`: one vectorised pass over the
+    volume instead of an eigen-decomposition per voxel.
     """
     a00, a01, a02, a11, a12, a22 = (np.asarray(x, np.float64)
                                     for x in (a00, a01, a02, a11, a12, a22))
@@ -267,8 +267,9 @@ def confidence_map(fixed: np.ndarray, warped: np.ndarray, grid: VoxelGrid, *, va
       next to the pleura.
 
     On the registration evaluation set (``benchmarks/registration_eval.py``) the full map's
-    Spearman rank correlation with the actual error is negative (−0.45 on the analytic +
-    density pair, −0.70 on the mechanical + density pair; the original map gave +0.3).
+    Spearman rank correlation with the actual error is negative on the analytic and the
+    mechanical pair with a density change (a high τ where the error is small); without the
+    structure-tensor, strain and edge factors the map ranked the voxels the wrong way round.
     Zero where the moving sample fell outside the image (``valid == 0``).
     Returns ``(tau, info)``.
     """

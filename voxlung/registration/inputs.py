@@ -114,8 +114,8 @@ def normalize_intensities(fixed: np.ndarray, moving: np.ndarray, *, method: str 
       above −200), else ``"minmax"``.
 
     Non-finite voxels are refused (:class:`~voxlung.errors.InputError` with their count and
-    box, the rule of :mod:`voxlung.io.finite`): they used to become a plausible intensity
-    (``+inf`` bone-like after the HU clip). The same map is applied to both images.
+    box, the rule of :mod:`voxlung.io.finite`): the map would turn them into a plausible
+    intensity (``+inf`` bone-like after the HU clip). The same map is applied to both images.
     """
     check_finite(fixed, "fixed image")
     check_finite(moving, "moving image")

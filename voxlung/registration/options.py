@@ -310,14 +310,14 @@ def _float_dtype(value) -> np.dtype:
 #: at half resolution (``finest_level=1``). All chosen on the registration evaluation set
 #: (``benchmarks/registration_eval.py``: POPI texture at 3.9 mm, four motion models with and
 #: without density change), where they are ordered by accuracy (mean endpoint error over
-#: its eight pairs: fast 1.72 mm, default 0.64 mm, accurate 0.61 mm; SimpleITK demons
-#: 1.34 mm). ``default`` runs 12 SOR sweeps per warp at ω = 1.9 (the errors of 30 sweeps
-#: at ω = 1.8), ``accurate`` 6 warps of 20 sweeps at ω = 1.9. Measured on that set, mean
-#: EPE: ``ct_alpha`` 0.005 against α 0.02 took 0.87 to 0.68 mm (0.0025 was no better);
-#: ``edge_data`` 0.3 took 0.74 to 0.70 mm on the four pairs without density change (0, no
-#: data in the layer, was worse); the 24 mm density window against 12 mm took the
-#: mechanical pair 0.691 to 0.625 mm; the ring with its robust weight and
-#: ``ct_alpha_finest`` 0.003 took the random-field pair 0.738 to 0.629 mm.
+#: its eight pairs: ``fast`` the least accurate, ``accurate`` the most; that script runs
+#: SimpleITK demons beside them). ``default`` runs 12 SOR sweeps per warp at ω = 1.9 (as
+#: accurate there as more sweeps at ω = 1.8), ``accurate`` 6 warps of 20 sweeps at ω = 1.9.
+#: Each lung-CT term was kept because it lowered the mean endpoint error on that set:
+#: ``ct_alpha`` below α (a smaller one was no better); ``edge_data`` 0.3 on the pairs
+#: without density change (0, no data in the layer, was worse); the 24 mm density window
+#: against 12 mm on the mechanical pair; the ring with its robust weight and
+#: ``ct_alpha_finest`` on the random-field pair.
 PRESETS: dict[str, RegistrationOptions] = {
     "fast": RegistrationOptions(
         levels=4, warps=3, iterations=20, omega=1.8, alpha=0.02, ct_alpha=0.005,
