@@ -38,13 +38,13 @@ through ``τ``):
 * With a spatial ``τ`` (the registration's confidence map) the operator has variable
   coefficients: preconditioned CG on the SPD operator, the preconditioner being the exact
   constant-coefficient spectral solve with ``α`` replaced by ``α · q₁₀(τ²)``, the 10th
-  percentile of τ² (measured on 32³, τ = 1 in a ball and 0.1 outside, rtol 1e-8: 4 / 9 / 22 /
-  33 / 20 iterations at α = 0.1 / 1 / 10 / 100 / 1000 against 4 / 9 / 24 / 48 / 34 with
-  ``α · mean(τ²)``; a shift at the low end of ``ατ²`` keeps the preconditioned spectrum above
-  1 with few outliers, the percentile rather than the minimum keeps a few τ ≈ 0 voxels from
-  pulling it to zero). Any constant shift leaves a condition number of about
-  ``(1 + α max τ²)/(1 + α min τ²)``, so the count grows slowly with α (about 50 for a τ = 0 /
-  1 mask at α = 1000).
+  percentile of τ² (on a τ = 1 ball in a τ = 0.1 box it needs no more CG iterations than
+  ``α · mean(τ²)`` at small α and fewer at large α; a shift at the low end of ``ατ²`` keeps
+  the preconditioned spectrum above 1 with few outliers, the percentile rather than the
+  minimum keeps a few τ ≈ 0 voxels from pulling it to zero). Any constant shift leaves a
+  condition number of about ``(1 + α max τ²)/(1 + α min τ²)``, so the count grows slowly
+  with α; the fusion benchmark (``benchmarks/bench_fusion.py``, part ``cg``) tables it on
+  such a τ.
 
 Transforms are pyfftw's multi-dimensional real-to-real FFTW plans (``pyfftw.FFTW`` with
 ``direction=['FFTW_REDFT10'] * 3``: ``pyfftw.builders.dct`` only offers 1-D transforms, and one

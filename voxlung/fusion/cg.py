@@ -56,7 +56,7 @@ def _pcg(apply_A, b, precond, *, rtol, maxiter, x0=None):
 def cg_solve(d, t2, alpha: float, *, beta: float, gamma: float, basis: SpectralBasis,
              spacing_zyx, rtol: float, maxiter: int, x0=None):
     """CG on ``(ατ² + 1 − βΔ − γ∇∇·) g = ατ² d`` preconditioned by the spectral solve with the
-    constant shift ``α · q₁₀(τ²)`` (module docstring: measured against ``α · mean(τ²)``).
+    constant shift ``α · q₁₀(τ²)`` (:mod:`voxlung.fusion` compares it with ``α · mean(τ²)``).
 
     Parameters
     ----------

@@ -52,12 +52,13 @@ class SpectralBasis:
     threads : int
         FFTW threads.
     planner_effort : str
-        FFTW planner flag. ``FFTW_ESTIMATE`` (default) plans in milliseconds; ``FFTW_MEASURE``
-        takes tens of seconds for 3-D r2r transforms and gains ~25 % at 256³.
+        FFTW planner flag. ``FFTW_ESTIMATE`` (default) plans at once; ``FFTW_MEASURE`` times
+        candidate plans, which for 3-D r2r transforms takes far longer than it saves on a
+        few solves, and pays only for many solves on one large lattice.
 
     Memory: λ and one scalar buffer (8 bytes per voxel each in float64); the τ-constant solve
     without divergence adds on first use the batched 3-component buffer (24 bytes per voxel)
-    and the last transfer function (8): about 0.6 GB at 256³ in float64.
+    and the last transfer function (8).
     """
 
     def __init__(self, shape, spacing_zyx, *, dtype=np.float64, divergence: bool = False,

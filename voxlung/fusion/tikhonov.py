@@ -143,8 +143,8 @@ def fuse(u_model, u_dir, *, grid: VoxelGrid, alpha="auto", beta: float = 4.0, ta
     method : {"auto", "spectral", "cg"}
         "auto": spectral when τ is constant, else CG.
     dtype : float64 or float32
-        Working precision of the spectral solve (float32 halves the memory: 256³ × 3 is 400 MB
-        per float64 field).
+        Working precision of the spectral solve (float32 halves the memory of every field
+        and buffer it holds).
     basis : SpectralBasis, optional
         Plans to reuse (default: the cached :func:`spectral_basis` of ``grid``).
     threads : int
@@ -169,7 +169,8 @@ def fuse(u_model, u_dir, *, grid: VoxelGrid, alpha="auto", beta: float = 4.0, ta
     -----
     Cost with τ ≡ 1 and no divergence term: three forward and three inverse 3-D DCTs of the
     field and two numba passes (the difference in, ``u_model`` back); ``alpha="auto"`` adds
-    about 45 one-pass evaluations of the α curve on the same coefficients and no transform.
+    one-pass evaluations of the α curve (its grid, then the refinement between neighbours)
+    on the same coefficients and no transform.
     ``benchmarks/bench_fusion.py --parts spectral`` measures it against one FFT of the field.
     """
     p = _checked(u_model, u_dir, grid=grid, alpha=alpha, beta=beta, tau=tau, mask=mask,
