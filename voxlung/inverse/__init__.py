@@ -29,11 +29,9 @@ with ``n`` parameters sets ``θ = P φ`` (``P`` piecewise constant) and its grad
 (the hilum) do not strain at all, and stiff tissue embedded in soft tissue (the phantom's base,
 ~2 kPa under ~0.3 kPa) strains little and moves with its surroundings, so the data bound its E
 mainly from below; there the estimate leans on the regulariser (toward its neighbours: too
-soft). On the quick phantom (1.25 mm mechanical truth, 5 mm inverse lattice, measured with
-``benchmarks/bench_inverse.py``) the median relative error is 6–9 % in the middle and apical
-thirds and 28–35 % in the basal third with the partial-volume weight (10.2–10.5 % overall);
-:func:`relative_weight`, which makes the small motions count, brings it to 5–7 %, 20–25 % and
-8.2–8.6 % overall.
+soft). On the quick phantom (``benchmarks/bench_inverse.py``, part ``phantom``) the median
+relative error is largest in the basal third; :func:`relative_weight`, which makes the small
+motions count, lowers it there and overall.
 
 **Scale.** Displacements fix E only relative to the loads: doubling every load doubles E*.
 The estimate is reported with the loads it assumes (:attr:`ModulusEstimate.loads`), and a
@@ -44,10 +42,9 @@ the total-Lagrangian St Venant–Kirchhoff model in place of ``A(E) x = b``: eac
 Newton solve from the last equilibrium, the adjoint one CG solve on its tangent, and the
 gradient ``−E_e λ_eᵀ f_e(u)`` (:func:`voxlung.kernels.svk.svk_sensitivity`). A line-search
 trial so far out that the model has no equilibrium is rejected (a misfit far above any
-reachable one) and the line search backtracks. Measured on 536 lung voxels with data from a
-nonlinear solve on the 2× finer lattice (9 mm peak, 1.2–1.7 mm from the linear answer): median
-error 7 % (gradient + nodule) and 9 % (two regions) in 18–67 s, where the linear inverse on the
-same data errs 18 % and 21 % in 2–3 s.
+reachable one) and the line search backtracks. On data from a nonlinear solve on the 2× finer
+lattice the nonlinear inverse errs markedly less than the linear inverse on the same data, at
+a higher cost per evaluation (``benchmarks/bench_inverse.py --only-kinematics``).
 
 :func:`voxlung.cases.inverse.make_inverse_case` is the one factory of test cases with a known E
 whose data come from a finer lattice than the inverse uses (no inverse crime); tests, the

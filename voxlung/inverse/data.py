@@ -35,10 +35,10 @@ def relative_weight(u_target, weight, *, floor_mm: float = 1.0) -> np.ndarray:
     """A misfit weight that fits every voxel's motion relative to its size:
     ``weight / max(|d|, floor_mm)``.
 
-    The plain misfit is dominated by the voxels that move most (the soft apex moves ~10× the
-    stiff base under a pleural pressure); dividing by ``|d|`` makes the small motions of stiff
-    tissue count too. ``floor_mm`` (mm) keeps nearly still voxels, whose ``|d|`` is mostly
-    noise, from taking over: use at least twice the displacement noise.
+    The plain misfit is dominated by the voxels that move most (the soft apex moves far
+    more than the stiff base under a pleural pressure); dividing by ``|d|`` makes the small
+    motions of stiff tissue count too. ``floor_mm`` (mm) keeps nearly still voxels, whose
+    ``|d|`` is mostly noise, from taking over: use at least twice the displacement noise.
 
     Parameters
     ----------

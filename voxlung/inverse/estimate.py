@@ -181,14 +181,14 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     ftol : float
         L-BFGS-B's relative objective-decrease tolerance per stage (``(f_k − f_{k+1}) /
         max(|f_k|, |f_{k+1}|, 1) ≤ ftol`` stops a stage). The default runs each stage to
-        ``maxiter`` in practice; 1e-6 ends a stage that has stalled (the demo: the regions
-        stage stops after ~9 of its 20 iterations, its misfit unchanged to 4 digits).
+        ``maxiter`` in practice; 1e-6 ends a stage that has stalled (its misfit no longer
+        changing in its leading digits) before ``maxiter``.
     progress : bool or callable
         A tqdm bar per stage (iterations, misfit), or ``progress(record)`` called with each
         history record.
     blas_threads : int or None
         OpenBLAS threads while the estimate runs (restored after; None: leave them). One is
-        fastest for CG on these systems on a loaded machine
+        fastest for CG on these systems when the cores are shared with other work
         (see :func:`voxlung.threads.blas_threads`).
     threads : int or None
         numba threads of the kernels while the estimate runs (restored after; None: numba's
@@ -200,7 +200,7 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         (:class:`~voxlung.inverse.objective.NonlinearModulusObjective`: a Newton solve
         warm-started from the last equilibrium, the adjoint on its tangent). For a
         scene whose ``nonlinear_geometry`` effect is on; each evaluation costs a few linear
-        solves more (measured on the 5-mm test lungs: see ``tests/test_inverse_nonlinear.py``).
+        solves more (the 5-mm test lungs of ``tests/test_inverse_nonlinear.py``).
     pressure : {"follower", "dead"}
         ``kinematics="nonlinear"`` only: the pleural pressure on the deformed pleura
         (default, as the scene's nonlinear cycle) or on the reference faces.

@@ -28,7 +28,7 @@ __all__ = ["ModulusObjective", "NonlinearModulusObjective", "make_objective", "K
 KINEMATICS = ("linear", "nonlinear")
 
 #: Newton iterations allowed from the last equilibrium before a trial counts as having none
-#: (quadratic convergence from a nearby state takes 3–5 at the inverse's tolerance)
+#: (quadratic convergence from a nearby state takes only a few at the inverse's tolerance)
 WARM_NEWTON = 6
 
 
