@@ -4,7 +4,7 @@ note that numba is compiling its kernels on a first run.
 numba compiles the kernels on their first use and caches the machine code beside their
 source (``voxlung/kernels/__pycache__/*.nbi`` index and ``*.nbc`` data files), in
 ``NUMBA_CACHE_DIR`` when that is set, or in the user's cache folder when the package folder
-cannot be written. A first run therefore spends its first minute compiling with every
+cannot be written. A first run therefore starts with a long compilation, every
 progress bar at 0; :func:`note_kernel_compilation` says so beforehand when no index file of
 the kernels a command uses exists in any of those places.
 """

@@ -14,7 +14,7 @@
 
 VTK files are written with **pyevtk** (small, pure Python + NumPy, MIT licence, writes VTK's XML
 binary formats, maintained by the pyscience-projects group) rather than hand-written XML; the full
-``vtk`` wheel (hundreds of MB) would bring nothing this export needs, and meshio does not write
+``vtk`` wheel (a large download) would bring nothing this export needs, and meshio does not write
 image data. pyevtk is imported only when a VTK file is written.
 """
 

@@ -217,7 +217,8 @@ def _write_h5(res: CycleResult, path: Path, report: dict) -> None:
             h.create_dataset("landmarks", data=res.landmarks_mm).attrs["units"] = "mm (LPS)"
         if res.scene.output.fields:
             shp = (nt,) + lungs[bb].shape + (3,)
-            # quantised to 1 µm (HDF5 scale-offset filter) before gzip: half the size
+            # quantised to 1 µm (HDF5 scale-offset filter) before gzip: the noise digits
+            # below 1 µm no longer reach gzip, which then compresses far better
             ds = h.create_dataset("displacement", shape=shp, dtype=np.float32,
                                   chunks=(1,) + shp[1:], scaleoffset=3, **opts)
             ds.attrs["units"] = "mm"
