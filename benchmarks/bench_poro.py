@@ -337,7 +337,7 @@ def coarsen_model(model, factor: int):
 
     from scipy import ndimage
 
-    from voxlung.pipeline.chain import _blocks
+    from voxlung.pipeline.chain import padded_blocks
 
     f = int(factor)
     if f == 1:
@@ -345,7 +345,7 @@ def coarsen_model(model, factor: int):
     grid = model.grid.downsample(f)
 
     def mean(a):
-        return _blocks(np.asarray(a, dtype=np.float64), f).mean(axis=(1, 3, 5))
+        return padded_blocks(np.asarray(a, dtype=np.float64), f).mean(axis=(1, 3, 5))
 
     lung_frac = mean(model.lungs)
     lungs = lung_frac >= 0.5

@@ -87,14 +87,14 @@ class CoarseLungs:
         """Weighted block mean of a fine field (scalar or ``(..., 3)``) onto the coarse
         lattice: ``Σ w a / Σ w`` per coarse voxel (0 where ``Σ w = 0``)."""
         f = self.factor
-        w = _blocks(np.asarray(weight, dtype=np.float64), f)
+        w = padded_blocks(np.asarray(weight, dtype=np.float64), f)
         s = w.sum(axis=(1, 3, 5))
         a = np.asarray(a, dtype=np.float64)
         if a.ndim == 4:
-            num = np.stack([(_blocks(a[..., c], f) * w).sum(axis=(1, 3, 5)) for c in range(3)],
+            num = np.stack([(padded_blocks(a[..., c], f) * w).sum(axis=(1, 3, 5)) for c in range(3)],
                            axis=-1)
             return np.where(s[..., None] > 0, num / np.maximum(s, 1e-300)[..., None], 0.0)
-        num = (_blocks(a, f) * w).sum(axis=(1, 3, 5))
+        num = (padded_blocks(a, f) * w).sum(axis=(1, 3, 5))
         return np.where(s > 0, num / np.maximum(s, 1e-300), 0.0)
 
     def prolong(self, a: np.ndarray, fine_shape, fine_lungs: np.ndarray) -> np.ndarray:
@@ -113,7 +113,7 @@ class CoarseLungs:
         return np.where(fine_lungs, up, 0.0)
 
 
-def _blocks(a: np.ndarray, f: int) -> np.ndarray:
+def padded_blocks(a: np.ndarray, f: int) -> np.ndarray:
     """``a`` (zero-padded to multiples of ``f``) viewed as ``(nz, f, ny, f, nx, f)``."""
     pad = [(0, (-n) % f) for n in a.shape[:3]]
     a = np.pad(a, pad)
@@ -128,9 +128,9 @@ def coarsen_lungs(model: LungModel, anchors: np.ndarray, factor: int, *,
     grid = model.grid.downsample(f)
     from scipy import ndimage
 
-    frac = _blocks(model.lungs.astype(np.float64), f).mean(axis=(1, 3, 5))
+    frac = padded_blocks(model.lungs.astype(np.float64), f).mean(axis=(1, 3, 5))
     lungs = frac >= 0.5
-    anch = _blocks(anchors.astype(np.float64), f).max(axis=(1, 3, 5)) > 0
+    anch = padded_blocks(anchors.astype(np.float64), f).max(axis=(1, 3, 5)) > 0
     anch &= lungs
     if not anch.any() and anchors.any():
         raise InputError(f"the anchors vanish on the {f}× coarser inverse lattice; lower "
@@ -142,8 +142,8 @@ def coarsen_lungs(model: LungModel, anchors: np.ndarray, factor: int, *,
     if anchors.any() and n > 1:
         held = np.unique(lab[anch])
         lungs &= np.isin(lab, held[held > 0])
-    left = lungs & (_blocks(model.masks["lung_left"].astype(float), f).mean(axis=(1, 3, 5))
-                    >= _blocks(model.masks["lung_right"].astype(float), f).mean(axis=(1, 3, 5)))
+    left = lungs & (padded_blocks(model.masks["lung_left"].astype(float), f).mean(axis=(1, 3, 5))
+                    >= padded_blocks(model.masks["lung_right"].astype(float), f).mean(axis=(1, 3, 5)))
     right = lungs & ~left
     support = lungs & ~inferior_surface(lungs, grid) if costal_support else None
     return CoarseLungs(grid, lungs, anch, support, left, right, frac, f)
