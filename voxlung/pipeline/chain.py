@@ -91,8 +91,8 @@ class CoarseLungs:
         s = w.sum(axis=(1, 3, 5))
         a = np.asarray(a, dtype=np.float64)
         if a.ndim == 4:
-            num = np.stack([(padded_blocks(a[..., c], f) * w).sum(axis=(1, 3, 5)) for c in range(3)],
-                           axis=-1)
+            num = np.stack([(padded_blocks(a[..., c], f) * w).sum(axis=(1, 3, 5))
+                            for c in range(3)], axis=-1)
             return np.where(s[..., None] > 0, num / np.maximum(s, 1e-300)[..., None], 0.0)
         num = (padded_blocks(a, f) * w).sum(axis=(1, 3, 5))
         return np.where(s > 0, num / np.maximum(s, 1e-300), 0.0)
@@ -142,8 +142,9 @@ def coarsen_lungs(model: LungModel, anchors: np.ndarray, factor: int, *,
     if anchors.any() and n > 1:
         held = np.unique(lab[anch])
         lungs &= np.isin(lab, held[held > 0])
-    left = lungs & (padded_blocks(model.masks["lung_left"].astype(float), f).mean(axis=(1, 3, 5))
-                    >= padded_blocks(model.masks["lung_right"].astype(float), f).mean(axis=(1, 3, 5)))
+    frac_left = padded_blocks(model.masks["lung_left"].astype(float), f).mean(axis=(1, 3, 5))
+    frac_right = padded_blocks(model.masks["lung_right"].astype(float), f).mean(axis=(1, 3, 5))
+    left = lungs & (frac_left >= frac_right)
     right = lungs & ~left
     support = lungs & ~inferior_surface(lungs, grid) if costal_support else None
     return CoarseLungs(grid, lungs, anch, support, left, right, frac, f)
