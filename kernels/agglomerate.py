@@ -864,11 +864,9 @@ def piece_apply_sub_held(u, conn, E, layer_ptr, rows, cols, vals, held, out):
     ``W`` removes the flat entries ``held`` of ``out`` (int64, :func:`held_entries`), which
     keep their values. The elements scatter without a mask test (the removed entries are
     saved before and restored after: O(len(held)) work), so each of the 24 writes of an
-    element is one add instead of a load of the mask, a branch and an add.
-
-    Measured on the POPI lungs at 2 mm (703 k elements, 126 k removed entries: the anchors;
-    the finest smoother's product, loaded 2-core machine, median of 9 interleaved calls):
-    0.81 × the time of :func:`piece_apply_sub_w` (100 ms against 124 ms)."""
+    element is one add instead of a load of the mask, a branch and an add: cheaper than
+    :func:`piece_apply_sub_w` where the removed entries (the anchors) are few against the
+    element writes, as in the finest smoother's product."""
     flat = out.reshape(-1)
     saved = np.empty(held.shape[0])
     for m in range(held.shape[0]):

@@ -14,8 +14,8 @@ The fused field of the τ-constant problem is ``f = u_model + IDCT(T · DCT(u_di
   ``Σ P (1 − h)²``, ``Σ P (1 + βλ) h²`` and ``Σ h`` with ``h = a / (1 + a + βλ)`` and
   ``λ = λ_z + λ_y + λ_x`` built per mode from the 1-D eigenvalues (no 3-D λ array is read).
   The sums are taken per ``z`` slab and the slabs added in order, so the result does not
-  depend on the number of threads; within a slab they may be reassociated (SIMD: 1.6× faster
-  at 256³, sums equal to ~1e-15 relative).
+  depend on the number of threads; within a slab they may be reassociated (SIMD; the sums
+  agree to rounding).
 
 Each ``*_ref`` is the readable NumPy twin (``tests/test_fusion.py`` checks that they agree).
 Arrays are C-contiguous; dtypes follow the inputs (float32 buffers get float64 arithmetic
@@ -38,7 +38,7 @@ def difference_cf(u_dir, u_model, out):
     for k in nb.prange(nz):
         for j in range(ny):
             # one output row at a time: the three output streams lie a whole field apart
-            # (same cache sets), interleaving their stores per voxel is ~3× slower
+            # (same cache sets), interleaving their stores per voxel is much slower
             for c in range(3):
                 for i in range(nx):
                     out[c, k, j, i] = u_dir[k, j, i, c] - u_model[k, j, i, c]

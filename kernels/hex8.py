@@ -263,8 +263,8 @@ def hex8_apply(u, E, rows, cols, vals, out):
     Notes
     -----
     A box element's matrix fits :data:`BOX_GROUPS`; its product is then unrolled on
-    scalars (45 multiply-adds, nothing through memory but the gather and scatter): 1.8–2 ×
-    faster than the generic sparse loop, which any other matrix takes.
+    scalars (45 multiply-adds, nothing through memory but the gather and scatter), faster
+    than the generic sparse loop, which any other matrix takes.
     """
     nz = E.shape[0]
     K, box = _box_dense(rows, cols, vals)

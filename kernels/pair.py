@@ -69,11 +69,9 @@ def hex8_apply_w2(u, E, rows, cols, vals, w, out):
     ``rows, cols, vals`` the modal stiffness.
 
     Box elements take the unrolled product of :mod:`~voxlung.kernels.hex8`, one column
-    after the other inside each element. Measured on 2 threads, quiet machine, medians of
-    30 interleaved: 9.6 ms on the quick phantom's lungs (74 × 55 × 87 nodes) and 11.9 ms on
-    a 64³ cube, the time of two single-vector products (9.7 / 12.0 ms) — the element
-    product is compute-bound, so a second column shares only the modulus and the loop.
-    Gathering both columns before either scatters (the form before) took 10.9 / 13.1 ms.
+    after the other inside each element: the element product is compute-bound, so a second
+    column shares only the modulus and the loop and the pair costs about two single-vector
+    products. Gathering both columns before either scatters is slower.
     """
     nz, ny, nx = E.shape
     u6 = u.reshape((nz + 1, ny + 1, nx + 1, 6))

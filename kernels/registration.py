@@ -532,7 +532,7 @@ def _select(buf, n, h):
     """Partial sort of ``buf[:n]`` in place (Hoare quickselect, middle pivot, no
     allocation): afterwards ``buf[h]`` is the ``h``-th smallest value and every ``buf[a]``,
     ``a < h``, is ``<=`` it. Replaces a full insertion sort of the ≤ 27 values (the median
-    kernel's cost was a third of a ``default`` registration)."""
+    kernel is a sizeable part of a ``default`` registration's cost)."""
     lo = 0
     hi = n - 1
     while lo < hi:
@@ -676,8 +676,8 @@ def median_flow(u, labels, out):
     network and shared by the three voxels whose blocks contain it; the median is then the
     13th step of a branch-free three-way merge. Elsewhere (borders, label boundaries) the same-label
     neighbours are gathered and quickselected. Both give the exact order statistic, so the
-    result is bitwise the one of a full sort; on the 91 × 73 × 70 evaluation lattice the
-    fast path made the kernel 3–4× faster than quickselect everywhere (loaded machine).
+    result is bitwise the one of a full sort; the fast path is much cheaper than
+    quickselect everywhere.
 
     Parameters
     ----------

@@ -6,14 +6,13 @@ the operator, dominated the V-cycle. Arrays are 1D float64 views of contiguous v
 length (nodal arrays ``.reshape(-1)``); updates are in place.
 
 The kernels are deliberately serial: a fused update is one memory-bound pass, and a numba
-thread team woken for it costs more than it saves whenever the cores are shared. Measured on
-the 2-core machine under load (300 k entries, median of 5 × 50 calls): NumPy 3.4 ms,
-fused serial 1.3 ms, fused ``parallel=True`` 15 ms (1.5 ms on one thread).
+thread team woken for it costs more than it saves whenever the cores are shared (a fused
+serial pass beats both NumPy and a fused ``parallel=True`` pass there).
 
 The same holds for the BLAS calls they replace in CG (``daxpy``, ``ddot``, ``dnrm2``): the
-threaded BLAS wakes its own thread team for every call, and on the shared 2-core machine a
-``daxpy`` of 100 k entries was measured at 26 ms and a ``ddot`` at 32 ms under load — more
-than the V-cycle's whole finest-level smoothing. Serial numba passes are immune to that.
+threaded BLAS wakes its own thread team for every call, and when the cores are shared a
+single such call can cost more than the V-cycle's whole finest-level smoothing. Serial
+numba passes are immune to that.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 Every parallel numba kernel of voxlung runs on its full thread team only when the work is
 large enough to pay for waking it: below :data:`PARALLEL_MIN_DOFS` values a kernel runs on
-one thread (waking a 2-thread team costs more than a small product — measured 14 ms per call
-on a loaded 2-core machine for a 20-voxel column, against microseconds of work).
+one thread (on shared cores, waking a thread team costs far more than the microseconds of
+work of a small product).
 
 - :func:`serial_below` — the "one thread when small" rule, as a context manager;
 - :func:`run_kernel` — call one kernel under that rule;
@@ -83,8 +83,8 @@ def blas_threads(n: int | None) -> Iterator[None]:
     restoring the old counts after; ``None`` changes nothing.
 
     Why: CG on small systems (10³–10⁵ DOFs) makes thousands of small dot products and
-    axpys; on a loaded 2-core machine each threaded BLAS call waits for a descheduled helper
-    thread (the inverse's recovery case: 125 s with 2 BLAS threads, 14 s with 1).
+    axpys; when the cores are shared, each threaded BLAS call waits for a descheduled
+    helper thread (the inverse's recovery case is the one that shows it most).
     """
     if n is None:
         yield
