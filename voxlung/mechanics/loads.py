@@ -335,11 +335,9 @@ def surface_normals(mask, spacing, *, smoothing: float = 1.5) -> np.ndarray:
     mask : bool (nz, ny, nx)
     spacing : (hx, hy, hz)
     smoothing : float
-        Gaussian σ in voxels (> 0). Measured on a sphere of radius 12 voxels, median (95th
-        percentile) angle to the exact normal at the surface nodes: σ = 0.5: 9.8° (20°),
-        1: 3.0° (6.2°), 1.5: 1.1° (3.2°), 2: 0.6° (1.8°); the area of
-        :func:`normal_springs` at σ = 1.5 is 1808.6 against 4πR² = 1809.6 voxel faces.
-        Larger σ rounds edges and corners over about 2σ. Default 1.5.
+        Gaussian σ in voxels (> 0). A larger σ brings the normals of a smooth surface
+        closer to the exact ones (the staircase of the voxel faces is averaged out) but
+        rounds edges and corners over about 2σ. Default 1.5.
 
     Returns
     -------

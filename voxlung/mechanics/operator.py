@@ -31,8 +31,8 @@ __all__ = ["ElasticityOperator", "CompactElasticityOperator", "rigid_body_modes"
 STORAGES = ("box", "compact")
 
 #: Below this many nodal DOFs an operator product (and a multigrid level) runs on one numba
-#: thread: waking the thread team for a small product costs more than the product, and on a
-#: loaded machine a 2-thread team was measured up to 20× slower than one thread.
+#: thread: waking the thread team for a small product costs more than the product, all the
+#: more when the cores are shared.
 
 
 def active_nodes(E: np.ndarray) -> np.ndarray:
@@ -435,8 +435,8 @@ class CompactElasticityOperator(ElasticityOperator):
     Memory per active node (≈ 3 DOFs): 24 B per vector, 3 B of mask, 4 B of node index;
     per active voxel 8 B of E and 32 B of connectivity (int32 node indices while the box has
     < 2³¹ nodes, int64 beyond; the voxel indices are derived, not stored) — against 24 B per
-    *box* node per vector (plus masks and E over the box) in box storage. On the POPI lungs
-    at 2 mm the active DOFs are 29 % of the box's.
+    *box* node per vector (plus masks and E over the box) in box storage; lungs fill only
+    part of their bounding box.
 
     Use :meth:`compress` / :meth:`expand` to move nodal fields between the two layouts.
     """

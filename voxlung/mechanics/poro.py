@@ -39,7 +39,7 @@ Darcy operator is the natural, locally mass-conservative flow discretisation (th
 volume through the hilum balances the lung's volume change to round-off), and P0 pressure
 needs no pressure nodes on the pleura. Q1–P0 is not uniformly inf–sup stable: in the
 undrained, nearly incompressible limit (the lung: ``α² M / K_dr`` ≈ 60) it can show
-checkerboard pressures; measured here it does not (the undrained footing at ν_u → 0.5
+checkerboard pressures; here it does not (the undrained footing at ν_u → 0.5
 and Terzaghi's first tiny step stay monotone and free of zigzags: ``tests/test_poro.py``),
 so the stabilisation is off by default. The optional stabilisation adds to the mass balance the
 perturbation ``−β ∇·∇(∂p/∂t)`` with ``β = h² / (4 (λ + 2G))`` (Aguilar, Gaspar, Lisbona &
@@ -80,9 +80,9 @@ Large deformation — porosity and permeability updated with J
   or following the deformed faces, ``pressure=``). The pore pressure acts on the
   *deformed* skeleton — first Piola stress ``−α p J F⁻ᵀ``, :class:`PorePressureForce`,
   with its tangent in Newton; ``g(0; p) = Bᵀ p``. (A reference-configuration coupling
-  ``Bᵀ p`` was tried first: it is not frame-indifferent, so with the pleural pressure a
-  follower load the tangent lost definiteness in the undrained limit — k = 1e-11 m² on a
-  2-mm block stopped with CG on an indefinite tangent; the consistent force converges.)
+  ``Bᵀ p`` is not frame-indifferent, so with the pleural pressure a follower load the
+  tangent loses definiteness in the undrained limit and CG stops on an indefinite
+  tangent; the consistent force converges.)
   The fixed-stress stabilisation ``L = α²/K_dr`` keeps the reference ``K_dr``.
 * the **fluid content** of a voxel is its current volume change ``α V (J̄ − 1)``
   (:func:`volume_ratio`: the exact volume of the deformed hexahedron, 2×2×2 Gauss) in
@@ -150,8 +150,8 @@ MONOLITHIC_MAX_DOFS = 3000
 
 #: Default of ``newton_min_rtol`` (:meth:`PoroSystem.run`): the smallest Newton tolerance of
 #: the large-deformation mechanics step, relative to the load (round-off of the SVK internal
-#: force is about 1e-12 of it; measured: CG on the tangent fails on the round-off residual
-#: below ~1e-10).
+#: force is about 1e-12 of it, and CG on the tangent fails on a round-off residual below
+#: this tolerance).
 NEWTON_MIN_RTOL = 1e-10
 
 #: :func:`scene_cycle`'s default mechanics tolerance is the scene's linear ``rtol`` but at
@@ -376,7 +376,7 @@ class PorePressureForce:
     ``(nz, ny, nx)``. ``engine="numba"``: the kernels
     :func:`voxlung.kernels.darcy.pore_pressure_corners` and ``gather_corners``;
     ``"numpy"``: the readable twin (keeps the Gauss-point ``F⁻¹`` and ``J`` of the last
-    ``u``; measured ~30× slower on the toy lungs, loaded machine).
+    ``u``; much slower).
     """
 
     def __init__(self, h, mask, alpha, *, engine: str = "numba"):

@@ -53,10 +53,9 @@ __all__ = ["MechanicsProblem", "DiscreteSystem", "StaticSolution", "solve_static
 STANDARD_GRAVITY = 9.80665
 
 #: Poisson's ratios above NU_WARN are accepted with a warning of the cost, above NU_MAX refused.
-#: Measured (Lamé octant shell, b/h = 24, SRI hex8, GMG-CG to rtol 1e-8): ν = 0.45: 8 CG
-#: iterations, 0.49: 20, 0.499: 115, 0.4995: 215, 0.4999: 995 (over the default maxiter;
-#: 40× the time of 0.499) — the count grows like (1 − 2ν)^(−0.9) — for no change of the
-#: answer (RMS error vs Lamé 4.775e-2 at 0.499, 0.4995 and 0.4999 alike).
+#: With SRI hex8 and GMG-CG the iteration count grows like (1 − 2ν)^(−0.9) as ν → 0.5 (Lamé
+#: octant shell) for no change of the answer: reduced integration does not lock, so above
+#: NU_WARN only the cost grows (warned), up to NU_MAX.
 NU_WARN = 0.499
 NU_MAX = 0.4995
 
@@ -157,9 +156,9 @@ class DiscreteSystem:
     (:class:`~voxlung.mechanics.operator.CompactElasticityOperator`; nodal vectors
     ``(n_nodes, 3)``), for one large static solve: :meth:`solve` and :meth:`solution` give
     the same :class:`StaticSolution` (box arrays), :meth:`with_E`, :meth:`x0_from` and
-    :attr:`load` work alike; :meth:`box` makes the box form. On the POPI lungs at 2 mm the
-    box form's operator and right-hand side take 45 B per free DOF (31 % of the box's nodes
-    active), the compact form's 24.5.
+    :attr:`load` work alike; :meth:`box` makes the box form. On lungs, which fill only part
+    of their box, the compact form's operator and right-hand side take much less memory per
+    free DOF than the box form's.
 
     Attributes
     ----------
@@ -495,7 +494,7 @@ class MechanicsProblem:
     support_faces : bool ndarray, optional
         Voxels whose exposed faces get springs (default: all).
     support_mode : {"axis", "normal"}
-        ``"axis"`` (default, the scheme before): each exposed voxel face gets a spring along
+        ``"axis"`` (default): each exposed voxel face gets a spring along
         its own lattice axis (a diagonal term; on a staircase surface it also resists sliding
         along the wall). ``"normal"``: one spring per surface node along the smooth outward
         normal, stiffness block ``k A n nᵀ`` (``n`` from the Gaussian-smoothed signed distance
@@ -503,7 +502,7 @@ class MechanicsProblem:
         along the chest wall (:func:`~voxlung.mechanics.loads.normal_springs`).
     support_smoothing : float
         ``"normal"`` mode: σ of the Gaussian smoothing of the signed distance, in voxels
-        (> 0; default 1.5 — 1.1° median normal error on a sphere of 12 voxels radius).
+        (> 0; default 1.5; see :func:`~voxlung.mechanics.loads.surface_normals`).
     nodal_forces : ndarray ``(nz+1, ny+1, nx+1, 3)``, optional
         Extra nodal forces in N along the lattice axes.
     units : UnitSystem
@@ -719,8 +718,8 @@ class MechanicsProblem:
         operator_of : DiscreteSystem, optional
             The discretisation of a problem with the same operator (:meth:`same_operator`:
             another load pattern of one scene): its operator, constraints and springs are
-            re-used and only this problem's loads are discretised (measured on the quick
-            phantom with normal chest-wall springs: 0.09 s against 0.5 s for the whole).
+            re-used and only this problem's loads are discretised (a fraction of the cost
+            of discretising the whole problem).
             A compact one gives a compact system whatever ``storage`` says.
         storage : {"box", "compact", "auto"}
             ``"box"`` (default): arrays over the cropped bounding box, what every model of
@@ -938,9 +937,9 @@ class MechanicsProblem:
             Storage of the system solved (:meth:`discretise`); ``"auto"`` (default):
             :meth:`auto_storage` — compact on lung-like masks with GMG. The solution is the
             same (box arrays); ``solution.system`` has this storage
-            (:meth:`DiscreteSystem.box` gives the box form). Measured on the POPI lungs at
-            2 mm (HU E, 2.14 M free DOFs, child-process peak RSS growth over the loaded
-            inputs, solver benchmark): box 185, compact 141 B per free DOF.
+            (:meth:`DiscreteSystem.box` gives the box form). On lungs the compact system
+            needs less memory per free DOF (the ``popi`` section of
+            ``benchmarks/bench_solver.py``).
 
         Raises
         ------

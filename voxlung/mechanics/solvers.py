@@ -340,9 +340,8 @@ def block_pcg2(apply_A2: Callable, b: np.ndarray, apply_M2: Callable, *, rtol: f
     both columns in one pass (``apply_A2``, ``apply_M2`` on pairs,
     :mod:`voxlung.kernels.pair`) and minimises the energy error of each column over both
     columns' directions, so each column's energy error after k block iterations is at most
-    that of k single CG iterations (the residual criterion usually stops it no later) —
-    measured on the quick phantom (pleural pressure and gravity, rtol 1e-8): 17 block
-    iterations against 16 and 18 single ones. Each column stops on its own criterion
+    that of k single CG iterations (the residual criterion usually stops it no later).
+    Each column stops on its own criterion
     ``‖b_j − A x_j‖ ≤ rtol ‖b_j‖``
     (the columns are scaled to unit norm inside, which changes no iterate). When the 2 × 2
     matrix ``PᵀAP`` loses rank (cond > :data:`BLOCK_COND_MAX`: proportional right-hand
@@ -467,14 +466,12 @@ class LinearSolver:
         too — the right-hand side is gathered onto the active nodes once, every CG vector
         and operator product covers active nodes only, and the solution is scattered back
         to the box once; the caller sees box arrays either way. Elsewhere, and with
-        ``"box"``, CG runs on the box operator. Measured on the POPI lungs at 2 mm (HU E,
-        2.14 M DOF, 31 % of the cropped box's nodes active; solver benchmark, child-process
-        peak RSS growth, quiet 2-core machine): CG in the box 12.0 s and 311 B/DOF (the
-        day before), on the compact operator 9.7 s and 217 B/DOF, the same 15 iterations
-        (with the float32 Galerkin blocks and the lent memory of :func:`pcg_with`: 185
-        B/DOF; a compact :class:`~voxlung.mechanics.problem.DiscreteSystem`, which
-        ``MechanicsProblem.solve`` discretises lungs into since, runs CG on its own compact
-        operator: 141 B/DOF).
+        ``"box"``, CG runs on the box operator. On lungs, which fill only part of their
+        box, the compact path takes the same iterations with less time and memory per
+        DOF; a compact :class:`~voxlung.mechanics.problem.DiscreteSystem` (what
+        ``MechanicsProblem.solve`` discretises lungs into) runs CG on its own compact
+        operator and needs less still (see the ``popi`` section of
+        ``benchmarks/bench_solver.py`` and ``docs/benchmarks``).
 
     The preconditioner is built on the first :meth:`solve` (its time is that solve's
     ``setup_s``); later solves re-use it (``setup_s`` 0, ``preconditioner_info["builds"]``
@@ -531,18 +528,13 @@ class LinearSolver:
             preconditioner built for another E is still SPD, so CG converges with it, only
             in more iterations: how many more depends on how E changed.
 
-        Cost of the two paths, measured on the POPI lungs at 2 mm (HU E, 2.14 M DOF, quiet
-        2-core machine, medians of 3, the solver benchmark's ``repeated_solves``: a random
-        ±30 % change of E per voxel, CG warm-started from the first solution, the new
-        system's discretisation counted): refreshed, 12 CG iterations after an update of
-        2.5 s, 0.80 × the cold solve's total time; kept, 15 iterations, 0.79 × (box
-        storage; with the V-cycle stored compactly: update 1.7 s, 0.85 ×; kept 0.84 ×; with
-        CG on the compact operator too, 2026-12-22: update 2.0 s, 0.86 ×; kept 0.85 ×) —
-        for so rough a change the saved update buys the iterations it costs. For the small
-        steps of an inverse iteration the kept preconditioner is what makes a forward solve
-        cheap (0.39–0.47 × a cold solve in the inverse's own loop, no refresh needed). A
-        change of E's pattern (a 1000 × stiffer half) exceeds the limit; the solve then
-        refreshes and finishes.
+        Cost of the two paths (the ``repeated_solves`` section of
+        ``benchmarks/bench_solver.py``: a rough random change of E per voxel, CG
+        warm-started from the first solution): for so rough a change the saved update buys
+        about the iterations it costs, and both paths cost alike. For the small steps of an
+        inverse iteration the kept preconditioner is what makes a forward solve cheap (no
+        refresh needed). A change of E's pattern (a 1000 × stiffer half) exceeds the limit;
+        the solve then refreshes and finishes.
 
         Raises
         ------
@@ -664,14 +656,12 @@ class LinearSolver:
         solves. Every column meets its own ``rtol``; the infos say which path ran
         (``info.block``).
 
-        Cost, measured on the quick phantom (pressure and gravity, 0.44 M free DOFs in a
-        1.06 M-entry box, rtol 1e-8, 2-core machine, 3 interleaved rounds): 17 block
-        iterations against 16 + 18 single ones; a block iteration costs 1.9 × a single one
-        at load average 6 and 2.2–2.3 × at load 3 (the two-column operator kernel alone
-        measured 1.4–2.3 × one single product), so the two patterns' CG takes 0.85–1.03 ×
-        the two single solves: no reliable gain here. Memory: about 11 more box-sized
-        nodal vectors at the peak than one single solve (5 pair CG vectors and 3 pair
-        smoother vectors, freed at the end).
+        Cost: the block CG takes about as many iterations as the slower single solve, but
+        a block iteration costs about two single ones (the two-column operator product is
+        compute-bound), so the pair is no reliable gain in time over two single solves
+        (``benchmarks/bench_scenes.py`` times both). Memory: about 11 more box-sized nodal
+        vectors at the peak than one single solve (5 pair CG vectors and 3 pair smoother
+        vectors, freed at the end).
 
         Raises
         ------
