@@ -63,9 +63,8 @@ def release_free_heap() -> None:
 
     The set-up's temporaries (element matrices, index arrays, Lanczos vectors) are freed
     into heap holes that glibc keeps resident (its mmap threshold rises to the size of the
-    largest block freed, up to 32 MB, so later arrays below that come from the heap). On the
-    POPI lungs at 2 mm this returned 15 MB after the set-up (resident 251 → 236 MB over the
-    loaded inputs); it does not bound the solve's own heap growth. Milliseconds per set-up."""
+    largest block freed, up to 32 MB, so later arrays below that come from the heap). It
+    does not bound the solve's own heap growth; its own cost is small against a set-up."""
     global _LIBC
     if _LIBC is None:
         try:
@@ -84,7 +83,7 @@ def auto_coarsening(op, *, storage: str = "box", coarse: str | None = None) -> s
     """The hierarchy ``coarsening="auto"`` builds for ``op``: ``"box"`` when the mask fills
     its whole lattice (every voxel active; box storage; ``coarse`` not given), else
     ``"topology"`` (see :meth:`GeometricMultigrid.auto_coarsening
-    <voxlung.mechanics.multigrid.GeometricMultigrid.auto_coarsening>` for the measurements)."""
+    <voxlung.mechanics.multigrid.GeometricMultigrid.auto_coarsening>` for the reason)."""
     if storage != "box" or coarse is not None or getattr(op, "storage", "box") != "box":
         return "topology"
     E = np.asarray(op.E)
@@ -362,7 +361,7 @@ def _coarsen_once(epos, conn, npos, fine: _FineRows, rowmap, spacing, factors, *
     p_ptr, p_col, p_w, r_ptr, r_row, r_w, _ = _ag.prolongation(
         npos, conn, parent, cpos, cconn, ncn, *factors)
     # the kernel returns a view of its 8-entries-per-row work buffer: keep an exact
-    # copy (on the POPI lungs at 2 mm the buffer was 24 MB for 10 MB of pattern)
+    # copy (the buffer is larger than the pattern it holds)
     p_col = p_col.copy()
     rows = np.repeat(np.arange(n), np.diff(p_ptr))
     free_c, springs_c, blocks_c = _coarse_constraints(fine, p_ptr, p_col, p_w, rows, ncn,

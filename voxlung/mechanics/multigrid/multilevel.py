@@ -4,7 +4,7 @@ It builds the hierarchy (:mod:`.hierarchy`: levels, transfers, coarse operators)
 smoother of each level (:mod:`.smoothers`) and the coarsest factorisation (:mod:`.levels`),
 and applies the V-cycle
 (:mod:`voxlung.mechanics.multigrid.cycle`). See :mod:`voxlung.mechanics.multigrid` for the
-constructions and their measurements.
+constructions and the reasons for them.
 """
 
 from __future__ import annotations
@@ -59,8 +59,8 @@ class GeometricMultigrid:
         Fine operator (kernel units).
     coarsening : {"auto", "topology", "box"}
         ``"topology"``: composite coarse spaces that never tie together voxels the mask
-        does not connect; ``"box"``: the plain 2× lattice hierarchy (the scheme before;
-        kept for comparison). See the module docstring. ``"auto"`` (default): ``"box"``
+        does not connect; ``"box"``: the plain 2× lattice hierarchy (kept for
+        comparison). See the module docstring. ``"auto"`` (default): ``"box"``
         for a mask that fills its lattice (a cube specimen), else ``"topology"``
         (:meth:`auto_coarsening`); ``self.coarsening`` is the one built.
     coarse : {"galerkin", "rediscretise"}, optional
@@ -69,7 +69,7 @@ class GeometricMultigrid:
         ``"galerkin"`` means a matrix-free Galerkin level 1 only).
     degree : int
         Chebyshev smoothing degree (pre and post) on the finest level (default 7, with
-        ``smooth_ratio`` 60: see the module docstring's table).
+        ``smooth_ratio`` 60: see the module docstring).
     coarse_degree : int, optional
         The same on the coarse levels (default ``degree``).
     smooth_ratio : float
@@ -77,14 +77,8 @@ class GeometricMultigrid:
     coarse_nodes : int, optional
         Assemble and factorise once a level has at most this many nodes. Default 600 for
         the exact Galerkin levels of ``coarsening="topology"`` (coarsening further costs no
-        iteration there and shrinks the coarsest factorisation), else 3000 (deeper
-        rediscretised levels cost iterations). Measured (rtol 1e-8, CG iterations with 3000
-        → 600): POPI lungs 2 mm HU / homogeneous E 15 → 15 / 11 → 11, quick phantom 14 →
-        14, cubes 32³ / 48³ 12 → 12 / 11 → 11 (box storage and compact alike); the box
-        hierarchy on the POPI lungs 30 → 32. On the POPI lungs the coarsest level fell from
-        714 to 196 nodes, its SuperLU factors from 8.0 to 1.1 MB, and the compact + float32
-        case's child-process peak RSS growth from 155.2 to 140.6 B per DOF (the
-        factorisation's workspace counted too).
+        iteration there and shrinks the coarsest factorisation, its factors and its
+        workspace), else 3000 (deeper rediscretised levels cost iterations).
     max_levels : int
     storage : {"auto", "box", "compact"}
         Layout of the finest level's arrays (smoother vectors, Jacobi diagonal, moduli,
@@ -105,9 +99,8 @@ class GeometricMultigrid:
         the float32 blocks; products accumulate in float64; the coarsest level is
         factorised in float64). ``"auto"`` (default): float32 where the V-cycle is stored
         compactly (every lung), float64 in box storage (the pair path's kernels read
-        float64 blocks). Measured on the POPI lungs at 2 mm (default path, CG on the
-        compact operator, child-process peak RSS, quiet machine): 193 against 217 B/DOF,
-        the same 15 (HU) / 11 (homogeneous) iterations, 9.5 against 9.7 s.
+        float64 blocks). The CG iteration counts do not change (see the solver benchmark
+        tables in ``docs/benchmarks``).
     smoother_dtype : {"auto", "float64", "float32"}
         Storage of every level's smoother vectors (the finest level's residual ``r`` and
         update ``d``, the coarse levels' ``x, b, r, d``; compact storage only): float32
@@ -117,13 +110,10 @@ class GeometricMultigrid:
         ``coarse_dtype``) and compute in float64 (numba's float32-vector specialisations of
         the same kernels), rounding only what they store; the coarsest solve is float64.
         CG then keeps ``A p`` in ``z``'s memory (:func:`~voxlung.mechanics.solvers.pcg`),
-        as the float32 residual vector cannot hold it. Measured on the POPI lungs at 2 mm
-        (module docstring): the same iterations, 130 instead of 141 B/DOF, CG 1.09–1.15 ×
-        slower; on the full-resolution lungs (8.4 M DOF, in one process, second of two
-        interleaved rounds, quiet) the same 18 iterations, CG 37.2 against 36.9 s, and
-        1237 against 1344 MiB peak RSS growth over the inputs (one fresh child each).
-        ``"auto"`` (default): float32 on a compact hierarchy from :data:`SMOOTHER32_DOFS`
-        (4 M) free DOFs on — where the vectors are large enough for their memory to matter
+        as the float32 residual vector cannot hold it. The CG iteration counts do not
+        change; on small lattices the saved memory costs some CG time. ``"auto"``
+        (default): float32 on a compact hierarchy from :data:`SMOOTHER32_DOFS` (4 M) free
+        DOFs on — where the vectors are large enough for their memory to matter
         and it costs no time measurably — float64 below.
     coarsen_axes : {"auto", "all"}
         Axes the topology hierarchy halves at each coarsening. ``"auto"`` (default,
@@ -132,16 +122,10 @@ class GeometricMultigrid:
         isotropic — the full-resolution CT's 0.98 × 0.98 × 2 mm voxels coarsen in x and y
         first (1.95 × 1.95 × 2 mm), then in all three; lattices within the ratio (the 2 mm
         CT, cubes, phantoms on cubic voxels) are unchanged. ``"all"``: halve every axis
-        (the scheme before, kept for comparison). Measured on the full-resolution POPI
-        lungs (HU E, 8.4 M DOF, rtol 1e-8, default path, one fresh child process each,
-        quiet 2-core machine): 18 against 24 CG iterations, 71 against 69 s (a level 1 of
-        a quarter instead of an eighth of the fine nodes: its Galerkin blocks are twice as
-        large), 1344 against 1043 MiB peak RSS growth over the inputs; with float32
-        smoother vectors (``smoother_dtype="auto"`` at this size) 18 iterations, 1237 MiB
-        growth, 1877 MiB process peak. The full-size phantom (1 × 1 × 2.5 mm voxels, 2.6 M
-        DOF, pressure pattern of the demo scene; two interleaved rounds in one process): 15
-        against 19 iterations, 18.9–19.6 against 17.9–21.7 s — fewer iterations for about
-        the same time.
+        (kept for comparison). Semi-coarsening keeps the CG iteration count on anisotropic
+        voxels close to that of cubic ones, for about the same time and more memory (its
+        level 1 keeps a quarter instead of an eighth of the fine nodes, so its Galerkin
+        blocks are twice as many); see the solver benchmark tables in ``docs/benchmarks``.
     """
 
     def __init__(self, op: ElasticityOperator, *, coarsening: str = "auto",
@@ -250,12 +234,10 @@ class GeometricMultigrid:
 
         A mask that fills its box has no piece to keep apart and no cut coarse cell, so the
         composite coarsening would build the plain lattice hierarchy anyway, and the exact
-        Galerkin levels buy at most one CG iteration there while storing ~25 3 × 3 blocks
-        per coarse node. Measured on the random-modulus cubes 32³ … 128³ (solver benchmark,
-        rtol 1e-8, quiet 2-core machine, medians of 3, child-process peak RSS; README's
-        solver section): box 12–13 iterations against topology's 11–12, 0.55–0.80 × its
-        total time and 83–113 against 218–275 B/DOF. On anything else (lungs, phantoms,
-        two blocks) ``"topology"``.
+        Galerkin levels buy at most about one CG iteration there while storing ~25 3 × 3
+        blocks per coarse node, so the box hierarchy costs less time and memory (the
+        ``cubes`` section of ``benchmarks/bench_solver.py``). On anything else (lungs,
+        phantoms, two blocks) ``"topology"``.
         """
         return auto_coarsening(op, storage=storage, coarse=coarse)
 
@@ -268,14 +250,11 @@ class GeometricMultigrid:
         its lattice, the box hierarchy, or rediscretised coarse levels).
 
         Why: the V-cycle then touches active nodes only, so its vectors, diagonal and
-        connectivity shrink with the mask. Measured with the same hierarchy and CG
-        iterations (2-core machine, quiet, rtol 1e-8): POPI lungs at 2 mm (35 % of the box
-        active, HU E) cold solve 10.7 s against 14.3 s in box storage (medians of 3; compact
-        V-cycle with float32 Galerkin matrices: the solver benchmark's ``repeated_solves``),
-        the quick phantom (48 % active, chest-wall springs) 2.63 s against 3.06 s for the
-        pressure pattern and 1.78 s against 2.01 s for gravity on the same preconditioner
-        (medians of 3 interleaved, float64). A full lattice has nothing to drop, and the
-        box hierarchy and the two-right-hand-side pair path work on box arrays."""
+        connectivity shrink with the mask: with the same hierarchy and CG iterations, a
+        solve on lungs or phantoms (which leave much of their box empty) is faster than in
+        box storage (see the solver benchmark tables in ``docs/benchmarks``). A full
+        lattice has nothing to drop, and the box hierarchy and the two-right-hand-side pair
+        path work on box arrays."""
         return auto_storage(op, coarsening=coarsening, coarse=coarse,
                             smoother_dtype=smoother_dtype)
 
@@ -322,13 +301,12 @@ class GeometricMultigrid:
         bounds ``λ_max`` and the coarsest factorisation (SuperLU has no numeric-only
         refactorisation). The result equals a fresh build on ``op``.
 
-        Cost, measured on the POPI lungs at 2 mm (HU-derived E, 2.14 M DOF, 2 cores, machine
-        otherwise idle) after a random ±30 % per-voxel change of E: ``update`` 3.6 s against
-        5.1 s for a fresh build (0.71×: the E-dependent part — the Galerkin element
-        matrices, ``λ_max`` and the coarsest factorisation — is most of the setup). The
-        first solve took 21.1 s (build 5.3 s + 13 iterations); the second, warm-started from
-        the first solution (``x0=``), 11 iterations, and update + solve 0.77× the first
-        (cold-started: 13 iterations, 0.86×). The adjoint of a self-adjoint problem re-uses
+        Cost: an ``update`` saves only part of a fresh build, since the E-dependent part —
+        the Galerkin element matrices, ``λ_max`` and the coarsest factorisation — is most
+        of the set-up; a solve after it takes fewer iterations when warm-started from the
+        previous solution (``x0=``; the ``repeated_solves`` section of
+        ``benchmarks/bench_solver.py``).
+        The adjoint of a self-adjoint problem re-uses
         the same preconditioner unchanged (pass it as ``preconditioner=``).
 
         Raises

@@ -55,7 +55,7 @@ def inverse_diagonal(op, out: np.ndarray | None = None) -> np.ndarray:
     ``out``; the operator does not keep its diagonal for it.
 
     ``D⁻¹`` only scales the smoother (a preconditioner): float32 (half its memory) changes the
-    V-cycle to float32 rounding of ``D`` and no CG iteration count measured."""
+    V-cycle only to float32 rounding of ``D``, not the CG iteration counts."""
     diag = op.diagonal(keep=False)
     if out is None:
         out = np.zeros(diag.shape, dtype=_DINV_DTYPE)
@@ -90,10 +90,9 @@ def refresh_level(L: Level, op) -> None:
 
 def lambda_max_threads(op, dinv) -> float:
     """:func:`lambda_max` under the V-cycle's thread rule: a level below
-    :data:`~voxlung.threads.PARALLEL_MIN_DOFS` unknowns on one numba thread (profiled on the
-    POPI lungs at 2 mm, loaded 2-core machine, before this rule: the 45 Lanczos products of
-    the three Galerkin levels took 1.2 s of a 7.8 s set-up, the 15 of the fine level 1.3 s;
-    the small levels' products ran on a 2-thread team)."""
+    :data:`~voxlung.threads.PARALLEL_MIN_DOFS` unknowns on one numba thread (the small
+    levels' Lanczos products would otherwise wake a thread team each, a large part of the
+    set-up on shared cores)."""
     with serial_below(int(np.prod(op.shape))):
         return lambda_max(op, dinv)
 

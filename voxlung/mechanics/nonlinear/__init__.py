@@ -40,9 +40,9 @@ converged state. :func:`solve_nonlinear_sequence` follows a sequence of load com
 
 **Limits of the material.** St Venant–Kirchhoff softens in compression: the uniaxial
 nominal stress has its extreme ``−E/(3√3)`` at the stretch ``1/√3``, and a strong lateral
-contraction makes the tangent indefinite (measured: a uniaxial stretch of 1.5 at ν = 0.49,
-lateral stretch 0.62, stops near load factor 0.99; 1.3 converges). Such runs stop with the
-named error, never a wrong answer. Lung strains of a breath (≲ 20 %) are far from this.
+contraction makes the tangent indefinite (a uniaxial stretch of 1.5 at ν = 0.49 reaches
+it before the full load; 1.3 does not). Such runs stop with the named error, never a wrong
+answer. Lung strains of a breath (≲ 20 %) are far from this.
 
 Layout: :mod:`.laws` (the St Venant–Kirchhoff law, its integration rule and
 :class:`SVKOperator`), :mod:`.follower` (:class:`FollowerPressure`), :mod:`.newton` (the
