@@ -315,8 +315,8 @@ def test_semi_coarsening_converges_on_ct_voxels_as_on_cubic_ones(popi_full):
     """A 16 × 64 × 64 block of the full-resolution POPI CT (0.98 × 0.98 × 2 mm voxels, E
     from HU: 0.2–80 kPa), clamped at its bottom, pressure on the rest, rtol 1e-8: the
     default semi-coarsening needs no more CG iterations than the same block on cubic voxels
-    and fewer than halving every axis. Measured: 10, cubic 10, all axes 12 (at full
-    resolution the whole lungs: 18 against 24, see the module docstring)."""
+    and fewer than halving every axis. Measured: 10, cubic 10, all axes 12 (the whole lungs at full
+    resolution: the solver benchmark's POPI rows)."""
     from benchmarks._solver_cases import hu_modulus
     from voxlung.io import read_image
 
