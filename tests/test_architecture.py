@@ -48,7 +48,7 @@ def _imports() -> list[tuple[str, str, str | None]]:
     files += list((ROOT / "kernels").rglob("*.py"))
     for f in files:
         me = _module_name(f)
-        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"), str(f))):
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 if node.module.split(".")[0] == "voxlung":
                     for a in node.names:
@@ -181,7 +181,7 @@ def long_functions(limit: int = MAX_FUNCTION_LINES) -> list[tuple[int, str]]:
     for f in (ROOT / "voxlung").rglob("*.py"):
         if f.is_relative_to(ROOT / "voxlung" / "kernels"):
             continue
-        src = f.read_text()
+        src = f.read_text(encoding="utf-8")
         lines = src.splitlines()
         for node in ast.walk(ast.parse(src)):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
