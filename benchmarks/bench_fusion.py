@@ -39,7 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import main as bench_main  # noqa: E402
 from _runner import measure, peak_rss_mb, publish, table, values  # noqa: E402
 
-from voxlung.fusion import fuse, make_fusion_case, spectral_basis  # noqa: E402
+from voxlung.cases.fusion import make_fusion_case  # noqa: E402
+from voxlung.fusion import fuse, spectral_basis  # noqa: E402
 from voxlung.grid import VoxelGrid  # noqa: E402
 
 THREADS = 2

@@ -14,8 +14,9 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from voxlung.cases.fusion import make_fusion_case
 from voxlung.errors import ConvergenceError, InputError
-from voxlung.fusion import fuse, make_fusion_case
+from voxlung.fusion import fuse
 from voxlung.grid import VoxelGrid
 from voxlung.io.jsonio import to_json
 

@@ -62,18 +62,17 @@ Layout, by role: :mod:`~voxlung.fusion.tikhonov` (the public :func:`fuse`: check
 solve, :class:`FusionResult`), :mod:`~voxlung.fusion.spectral` (the exact per-wavenumber solve
 and α curve, :class:`SpectralBasis`), :mod:`~voxlung.fusion.cg` (the τ-weighted CG and its α
 curve), :mod:`~voxlung.fusion.alpha` (the rules: discrepancy, GCV, L-curve),
-:mod:`~voxlung.fusion.operator` (the real-space operator, the reference of both solves) and
-:mod:`~voxlung.fusion.case` (:func:`make_fusion_case`).
+:mod:`~voxlung.fusion.operator` (the real-space operator, the reference of both solves). Its
+test case with a known answer is :func:`voxlung.cases.fusion.make_fusion_case`.
 """
 
 from __future__ import annotations
 
 from voxlung.fusion.alpha import ALPHA_RULES
-from voxlung.fusion.case import FusionCase, make_fusion_case
 from voxlung.fusion.operator import fusion_operator
 from voxlung.fusion.spectral import SpectralBasis, spectral_basis
 from voxlung.fusion.tikhonov import FusionResult, fuse
 
 __all__ = ["fuse", "FusionResult", "SpectralBasis", "spectral_basis", "fusion_operator",
-           "FusionCase", "make_fusion_case",
+
            "ALPHA_RULES"]
