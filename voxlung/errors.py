@@ -29,6 +29,11 @@ class ConvergenceError(VoxlungError):
         self.history = list(history or [])
 
 
+class GridMismatchError(InputError):
+    """Two images meant for one lattice are on different lattices (shape, spacing, origin or
+    direction): resample one onto the other first."""
+
+
 class OutputPathError(InputError):
     """An output location cannot be written (checked before any computation)."""
 

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from voxlung.errors import GridMismatchError, InputError
+
 __all__ = ["VoxelGrid", "LabelMap", "sample_field"]
 
 
@@ -67,9 +69,14 @@ class VoxelGrid:
     direction: np.ndarray = field(default_factory=lambda: np.eye(3))
 
     def __post_init__(self) -> None:
-        shape = tuple(int(n) for n in self.shape)
-        if len(shape) != 3 or min(shape) < 1:
-            raise ValueError(f"shape must be 3 positive integers (nz, ny, nx), got {self.shape}")
+        try:
+            shape = tuple(int(n) for n in self.shape)
+            whole = all(not isinstance(n, bool) and float(n) == int(n) for n in self.shape)
+        except (TypeError, ValueError):
+            shape, whole = (), False
+        if len(shape) != 3 or min(shape, default=0) < 1 or not whole:
+            raise InputError(f"shape must be 3 positive integers (nz, ny, nx), got "
+                             f"{tuple(self.shape) if np.iterable(self.shape) else self.shape}")
         spacing = _as_vec3(self.spacing, "spacing")
         if np.any(spacing <= 0):
             raise ValueError(f"spacing must be positive (mm), got {spacing.tolist()}")
@@ -135,17 +142,20 @@ class VoxelGrid:
         )
 
     def check_same(self, other: VoxelGrid, what: str = "image") -> None:
-        """Raise ``ValueError`` naming the difference if ``other`` is another lattice."""
+        """Raise :class:`~voxlung.errors.GridMismatchError` (a ``ValueError``) naming the
+        difference if ``other`` is another lattice."""
         if self.shape != other.shape:
-            raise ValueError(f"{what}: shape {other.shape} differs from the reference {self.shape}")
+            raise GridMismatchError(f"{what}: shape {other.shape} differs from the reference "
+                                    f"{self.shape}; resample first")
         if not np.allclose(self.spacing, other.spacing, rtol=1e-6):
-            raise ValueError(f"{what}: spacing {other.spacing.tolist()} mm differs from the "
-                             f"reference {self.spacing.tolist()} mm; resample first")
+            raise GridMismatchError(f"{what}: spacing {other.spacing.tolist()} mm differs from "
+                                    f"the reference {self.spacing.tolist()} mm; resample first")
         if not np.allclose(self.origin, other.origin, atol=1e-4):
-            raise ValueError(f"{what}: origin {other.origin.tolist()} mm differs from the "
-                             f"reference {self.origin.tolist()} mm; resample first")
+            raise GridMismatchError(f"{what}: origin {other.origin.tolist()} mm differs from "
+                                    f"the reference {self.origin.tolist()} mm; resample first")
         if not np.allclose(self.direction, other.direction, atol=1e-6):
-            raise ValueError(f"{what}: direction differs from the reference; resample first")
+            raise GridMismatchError(f"{what}: direction differs from the reference; resample "
+                                    "first")
 
     def check_array(self, array: np.ndarray, name: str = "array", *, vector: bool = False) -> None:
         """Raise ``ValueError`` if ``array`` does not live on this grid."""

@@ -11,6 +11,7 @@ the kernels a command uses exists in any of those places.
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import importlib.util
 import os
@@ -19,7 +20,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 __all__ = ["say", "print_warnings", "kernel_cache_dirs", "kernels_cached",
-           "note_kernel_compilation", "COMPILE_NOTE", "MAIN_KERNELS"]
+           "note_kernel_compilation", "COMPILE_NOTE", "MAIN_KERNELS", "positive_float", "seed_int"]
 
 #: the line printed (on stderr) before a first run compiles the kernels
 COMPILE_NOTE = "compiling numba kernels (first run only, cached afterwards)..."
@@ -111,3 +112,28 @@ def note_kernel_compilation(modules: Iterable[str] = MAIN_KERNELS, *, stream=Non
         return False
     print(COMPILE_NOTE, file=stream or sys.stderr, flush=True)
     return True
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (``nan``, ``inf``, 0 and negatives are refused
+    with a one-line message and exit status 2)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number > 0")
+    return v
+
+
+def seed_int(text: str) -> int:
+    """argparse type: a random seed, an integer ≥ 0."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text}: a seed is an integer >= 0")
+    return v

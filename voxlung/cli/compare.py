@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import warnings
 
-from voxlung.cli.common import note_kernel_compilation, print_warnings, say
+from voxlung.cli.common import note_kernel_compilation, positive_float, print_warnings, say
 
 __all__ = ["add_commands", "DESCRIPTION"]
 
@@ -60,7 +60,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder (new or empty)")
     p.add_argument("--overwrite", action="store_true",
                    help="write into a non-empty --out folder, replacing its files")
-    p.add_argument("--layer-mm", type=float, default=10.0,
+    p.add_argument("--layer-mm", type=positive_float, default=10.0,
                    help="thickness of the SI layers of the per-layer table, mm (default 10)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (the step notes on stderr stay)")

@@ -37,7 +37,7 @@ import time
 import warnings
 from pathlib import Path
 
-from voxlung.cli.common import note_kernel_compilation, print_warnings
+from voxlung.cli.common import note_kernel_compilation, positive_float, print_warnings, seed_int
 from voxlung.pipeline.chain import run_chain
 from voxlung.pipeline.cycle import LungModel, build_model, solve_cycle
 from voxlung.report.headline import percent
@@ -175,14 +175,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", choices=("quick", "full"), default="quick",
                    help="phantom size: quick, 2.5 mm voxels (default); full, 1 x 1 x "
                         "2.5 mm voxels")
-    p.add_argument("--seed", type=int, default=0,
+    p.add_argument("--seed", type=seed_int, default=0,
                    help="random seed of the phantom's anatomy and texture (default 0)")
     p.add_argument("--method", choices=("gmg", "amg", "jacobi", "direct"), default="gmg",
                    help="preconditioner of the mechanics' conjugate gradients: gmg, "
                         "geometric multigrid (default); amg, algebraic multigrid (pyamg); "
                         "jacobi, diagonal scaling; direct, a SuperLU factorisation (small "
                         "grids only)")
-    p.add_argument("--rtol", type=float, default=1e-8,
+    p.add_argument("--rtol", type=positive_float, default=1e-8,
                    help="relative residual at which each linear solve stops (default 1e-8)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (the step notes on stderr stay)")

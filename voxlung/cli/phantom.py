@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from voxlung.cli.common import seed_int
 from voxlung.io.outputs import check_output_dir
 
 
@@ -36,7 +37,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder (new or empty)")
     p.add_argument("--size", choices=("quick", "full"), default="quick",
                    help="quick: 2.5 mm voxels (default); full: 1 x 1 x 2.5 mm")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed, >= 0 (default 0)")
     p.add_argument("--motion", choices=("analytic", "mechanical"), default="analytic",
                    help="motion truth model (default analytic)")
     p.set_defaults(func=run_phantom)

@@ -319,6 +319,8 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
         raise InputError(f"motion must be 'analytic' or 'mechanical', got {motion!r}")
     if not np.isfinite(noise_hu) or noise_hu < 0:
         raise InputError(f"noise_hu must be a finite value >= 0 HU, got {noise_hu}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"seed must be an integer >= 0, got {seed!r}")
     grid = phantom_grid(size)
     # one random stream, drawn in a fixed order: trees, tumour, CT texture, E texture,
     # motion amplitudes, landmarks

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from voxlung.errors import InputError
 from voxlung.pipeline.cycle import CycleResult, solve_cycle
 from voxlung.pipeline.problems import LungModel, scene_numbers
 from voxlung.scene import EFFECTS, Scene, SceneError
@@ -43,6 +44,9 @@ def compare_effect(scene: Scene, model: LungModel, effect: str, *, layer_mm: flo
     """
     if effect not in EFFECTS:
         raise SceneError(f"--toggle {effect!r}: allowed: {', '.join(EFFECTS)}")
+    if not (isinstance(layer_mm, (int, float)) and np.isfinite(layer_mm) and layer_mm > 0):
+        raise InputError(f"layer_mm = {layer_mm!r}: the SI layer thickness must be a finite "
+                         "number of mm > 0")
     base = decide_effects(scene, scene_numbers(scene, model))
     frozen = {k: d.enabled for k, d in base.items()}
     runs: dict[str, CycleResult] = {}

@@ -327,6 +327,9 @@ def _parse_loading(t: _Table, volume: VolumeSpec) -> LoadingSpec:
     if calibrate == "none" and amp is None and waveform != "csv":
         raise SceneError("loading.amplitude_Pa: give the peak pleural-pressure change in Pa, "
                          'or calibrate = "volume" with target_volume_ml')
+    if amp is not None and amp == 0:
+        raise SceneError("loading.amplitude_Pa = 0: a breath needs a nonzero pleural-pressure "
+                         "change (negative inflates, e.g. -100 Pa), or use calibrate = \"volume\"")
     if calibrate != "none" and has_amp:
         raise SceneError(f"loading.amplitude_Pa = {amp}: exclusive with calibrate = "
                          f'"{calibrate}" (the calibration chooses the amplitude)')

@@ -1,0 +1,79 @@
+"""User input that once ended in a traceback or a silently wrong result (issue 25) now ends
+as a named error: one line on stderr, exit status 2, nothing written."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voxlung.errors import GridMismatchError, InputError
+from voxlung.grid import VoxelGrid
+
+
+@pytest.mark.parametrize("shape", [(4.5, 4, 4), (4, 4), (0, 4, 4), ("a", 4, 4)])
+def test_voxel_grid_refuses_a_shape_that_is_not_three_positive_integers(shape):
+    """(4.5, 4, 4) was truncated to (4, 4, 4) without a word."""
+    with pytest.raises(InputError, match="3 positive integers"):
+        VoxelGrid(shape, (1.0, 1.0, 1.0))
+    assert VoxelGrid((4.0, np.int64(4), 4), (1.0, 1.0, 1.0)).shape == (4, 4, 4)
+
+
+def test_a_grid_mismatch_is_a_named_input_error():
+    a = VoxelGrid((4, 4, 4), (1.0, 1.0, 1.0))
+    for b in (VoxelGrid((4, 4, 5), (1.0, 1.0, 1.0)), VoxelGrid((4, 4, 4), (1.0, 1.0, 2.0)),
+              VoxelGrid((4, 4, 4), (1.0, 1.0, 1.0), origin=(0.0, 0.0, 3.0))):
+        with pytest.raises(GridMismatchError, match="resample first"):
+            a.check_same(b, "labels")
+    assert issubclass(GridMismatchError, ValueError)  # callers catching ValueError still do
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["compare", "{scene}", "--toggle", "gravity", "--out", "{out}", "--layer-mm", "-10"],
+     "finite number > 0"),
+    (["compare", "{scene}", "--toggle", "gravity", "--out", "{out}", "--layer-mm", "0"],
+     "finite number > 0"),
+    (["compare", "{scene}", "--toggle", "gravity", "--out", "{out}", "--layer-mm", "nan"],
+     "finite number > 0"),
+    (["phantom", "--out", "{out}", "--seed", "-1"], "integer >= 0"),
+    (["demo", "--out", "{out}", "--rtol", "nan"], "finite number > 0"),
+    (["demo", "--out", "{out}", "--seed", "-3"], "integer >= 0"),
+])
+def test_bad_numbers_on_the_command_line_are_one_line_errors(tmp_path, capsys, argv, message):
+    """`compare --layer-mm -10` wrote an empty table with exit 0; `--layer-mm 0` or `nan`
+    and `phantom --seed -1` ended in tracebacks; `demo --rtol nan` was found after the solves."""
+    from voxlung.cli import main
+
+    scene = tmp_path / "s.toml"
+    scene.write_text('[volume]\nsource = "phantom"\nsize = "tiny"\n')
+    out = tmp_path / "out"
+    args = [a.format(scene=scene, out=out) for a in argv]
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_compare_effect_refuses_a_bad_layer_thickness_before_solving():
+    from voxlung.pipeline.compare import compare_effect
+
+    for bad in (-10.0, 0.0, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="layer thickness"):
+            compare_effect(None, None, "gravity", layer_mm=bad)
+
+
+def test_make_phantom_refuses_a_negative_seed():
+    from voxlung.phantom import make_phantom
+
+    with pytest.raises(InputError, match="seed"):
+        make_phantom("tiny", seed=-1)
+
+
+def test_a_zero_pressure_amplitude_is_a_scene_error():
+    """`loading.amplitude_Pa = 0` ended in a ZeroDivisionError."""
+    from voxlung.scene import SceneError, loads_scene
+
+    with pytest.raises(SceneError, match="amplitude_Pa = 0"):
+        loads_scene('[volume]\nsource = "phantom"\n[loading]\ncalibrate = "none"\n'
+                    'amplitude_Pa = 0\n')
