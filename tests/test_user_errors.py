@@ -77,3 +77,23 @@ def test_a_zero_pressure_amplitude_is_a_scene_error():
     with pytest.raises(SceneError, match="amplitude_Pa = 0"):
         loads_scene('[volume]\nsource = "phantom"\n[loading]\ncalibrate = "none"\n'
                     'amplitude_Pa = 0\n')
+
+
+def test_run_refuses_a_chain_scene_with_inertia_before_the_cycle(tmp_path, monkeypatch,
+                                                                 capsys):
+    """`voxlung run` on a chain scene with inertia = true ran the Newmark cycle (minutes)
+    before the chain refused the effect."""
+    import voxlung.pipeline.cycle as cycle
+    from voxlung.cli import main
+
+    def no_cycle(*a, **k):
+        raise AssertionError("the breathing cycle ran before the refusal")
+    monkeypatch.setattr(cycle, "solve_cycle", no_cycle)
+    scene = tmp_path / "chain.toml"
+    scene.write_text('[volume]\nsource = "phantom"\nsize = "tiny"\n[effects]\ninertia = true\n'
+                     'nonlinear_geometry = false\n[registration]\n')
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "turns on inertia" in err and "Traceback" not in err
+    assert not out.exists() or not any(out.iterdir())

@@ -37,6 +37,10 @@ def _run(args) -> int:
     check_run_folder(args.out, overwrite=args.overwrite, what="run --out folder")
     note_kernel_compilation(("hex8", "registration") if scene.chain is not None else ("hex8",))
     model = build_model(scene, progress=say)
+    if scene.chain is not None:  # refused before the cycle, not after it
+        from voxlung.pipeline.chain import check_chain_scene
+
+        check_chain_scene(scene, model)
     chain = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

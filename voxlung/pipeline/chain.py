@@ -53,8 +53,8 @@ from voxlung.pipeline.problems import (
 )
 from voxlung.scene import ChainSpec, Scene, SceneError, SolverSpec
 
-__all__ = ["ChainResult", "run_chain", "coarsen_lungs", "CoarseLungs", "phase_volume_change_ml",
-           "enclosed_volume_change_ml",
+__all__ = ["ChainResult", "run_chain", "check_chain_scene", "chain_kinematics", "coarsen_lungs",
+           "CoarseLungs", "phase_volume_change_ml", "enclosed_volume_change_ml",
            "registration_noise_mm", "chain_scene"]
 
 
@@ -302,7 +302,22 @@ def _fuse(spec: ChainSpec, solver: SolverSpec, u_model, u_dir, reg, model: LungM
     return fus, noise
 
 
-def _chain_kinematics(decisions) -> str:
+def check_chain_scene(scene: Scene, model: LungModel) -> str:
+    """Refuse, before any work, a chain scene whose effects the chain's models do not have
+    (poroelasticity, inertia): the breathing cycle runs first in ``voxlung run``, so the
+    refusal cannot wait for the chain. Returns the chain's kinematics; cheap (no solve).
+
+    Raises
+    ------
+    EffectNotAvailableError
+        The scene turns on poroelasticity or inertia.
+    """
+    from voxlung.scene.effects import decide_effects
+
+    return chain_kinematics(decide_effects(scene, scene_numbers(scene, model)))
+
+
+def chain_kinematics(decisions) -> str:
     """``"nonlinear"`` when the scene turns on large deformation, else ``"linear"``. The
     chain's models and the inverse are drained and quasi-static: a scene that turns on
     poroelasticity or inertia is refused before any work, never run without it."""
@@ -500,7 +515,7 @@ def _chain_spec(scene: Scene, model: LungModel) -> ChainSpec:
 def _chain_mechanics(scene: Scene, model: LungModel, decisions, progress) -> _ChainMechanics:
     """The chain's kinematics (refusing the effects it does not model) and its constraints:
     the scene's anchors and, with the chest wall, its springs on the support faces."""
-    kinematics = _chain_kinematics(decisions)
+    kinematics = chain_kinematics(decisions)
     chest_wall = bool(decisions["chest_wall"].enabled)
     costal = scene.constraints.chest_wall_faces == "costal"
     anchors = model.anchors(scene.constraints.anchors)
