@@ -97,3 +97,43 @@ def test_run_refuses_a_chain_scene_with_inertia_before_the_cycle(tmp_path, monke
     err = capsys.readouterr().err
     assert "turns on inertia" in err and "Traceback" not in err
     assert not out.exists() or not any(out.iterdir())
+
+
+_SIGNAL_SCRIPT = r"""
+import os, signal, sys
+import voxlung.io as vio
+from voxlung.cli import main
+
+calls = []
+real = vio.write_landmarks
+
+def write_then_signal(*a, **k):
+    calls.append(1)
+    if len(calls) == 3:          # in the middle of writing the folder
+        os.kill(os.getpid(), getattr(signal, sys.argv[2]))
+    return real(*a, **k)
+
+vio.write_landmarks = write_then_signal
+import voxlung.phantom as vp
+make = vp.make_phantom
+vp.make_phantom = lambda size, **k: make("tiny", **k)   # the small phantom, same writer
+sys.exit(main(["phantom", "--out", sys.argv[1]]))
+"""
+
+
+@pytest.mark.parametrize("sig, code", [("SIGTERM", 143), ("SIGHUP", 129), ("SIGINT", 130)])
+def test_a_signal_while_writing_leaves_nothing_behind(tmp_path, sig, code):
+    """SIGTERM while a command wrote left its hidden staging folder beside --out forever."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "ph"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(__import__("pathlib").Path(__file__).resolve().parents[1])]
+        + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    r = subprocess.run([sys.executable, "-c", _SIGNAL_SCRIPT, str(out), sig],
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == code, r.stderr[-2000:]
+    assert "no partial output was kept" in r.stderr and "Traceback" not in r.stderr
+    assert list(tmp_path.iterdir()) == [], "a staging folder or a partial --out was left"

@@ -15,7 +15,9 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
 
 from voxlung.cli.common import note_kernel_compilation
@@ -57,6 +59,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP arrived: raised where the program is, so that every ``finally``
+    (staging folders, temporary files) runs before the command exits with 128 + signal."""
+
+    def __init__(self, signum: int):
+        self.signum = int(signum)
+        self.name = signal.Signals(signum).name
+        super().__init__(self.name)
+
+
+@contextlib.contextmanager
+def _signals_raise():
+    """While a command works, SIGTERM and SIGHUP raise :class:`Terminated` (the default
+    action kills the process at once and leaves its staging folders behind)."""
+    def handler(signum, frame):
+        raise Terminated(signum)
+
+    wanted = [s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None))
+              if s is not None]
+    old = {}
+    try:
+        for s in wanted:
+            old[s] = signal.signal(s, handler)
+    except ValueError:  # not the main thread (an embedding application): leave signals alone
+        old = {}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``voxlung`` command line; returns the exit status (2: a user error)."""
     for stream in (sys.stdout, sys.stderr):  # units and symbols (µ, ±, →) on any terminal
@@ -70,7 +104,16 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     try:
-        return int(args.func(args) or 0)
+        with _signals_raise():
+            return int(args.func(args) or 0)
+    except KeyboardInterrupt:  # Ctrl-C: every staging folder is removed on the way out
+        print(f"voxlung {args.command}: interrupted; no partial output was kept",
+              file=sys.stderr)
+        return 130
+    except Terminated as exc:
+        print(f"voxlung {args.command}: stopped by {exc.name}; no partial output was kept",
+              file=sys.stderr)
+        return 128 + exc.signum
     except VoxlungError as exc:
         print(f"voxlung {args.command}: error: {exc}", file=sys.stderr)
         return 2
