@@ -137,3 +137,32 @@ def test_a_signal_while_writing_leaves_nothing_behind(tmp_path, sig, code):
     assert r.returncode == code, r.stderr[-2000:]
     assert "no partial output was kept" in r.stderr and "Traceback" not in r.stderr
     assert list(tmp_path.iterdir()) == [], "a staging folder or a partial --out was left"
+
+
+_TINY = ('[volume]\nsource = "phantom"\nsize = "tiny"\n[effects]\nnonlinear_geometry = false\n'
+         '[output]\nfields = false\nmovie = {movie}\n')
+
+
+def test_overwrite_leaves_no_file_of_the_earlier_run(tmp_path):
+    """`--overwrite` kept the previous run's cycle.mp4 in a folder whose run.json said
+    "complete" for a run that wrote no movie."""
+    from voxlung.cli import main
+
+    out = tmp_path / "run"
+    for movie, extra in (("true", []), ("false", ["--overwrite"])):
+        scene = tmp_path / f"movie_{movie}.toml"
+        scene.write_text(_TINY.format(movie=movie))
+        assert main(["run", str(scene), "--out", str(out), "--no-progress", *extra]) == 0
+        assert (out / "cycle.mp4").exists() == (movie == "true")
+    assert (out / "run.json").is_file()
+
+
+def test_run_refuses_an_out_folder_that_holds_its_scene(tmp_path, capsys):
+    """With --overwrite the folder's run files are replaced: the scene must not live there."""
+    from voxlung.cli import main
+
+    scene = tmp_path / "scene.toml"
+    scene.write_text(_TINY.format(movie="false"))
+    assert main(["run", str(scene), "--out", str(tmp_path), "--overwrite", "--no-progress"]) == 2
+    assert "holds the scene file" in capsys.readouterr().err
+    assert scene.is_file()

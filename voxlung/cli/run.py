@@ -12,6 +12,7 @@ import argparse
 import warnings
 
 from voxlung.cli.common import note_kernel_compilation, print_warnings, say
+from voxlung.io.outputs import check_not_inputs
 
 __all__ = ["add_commands", "DESCRIPTION"]
 
@@ -34,6 +35,7 @@ def _run(args) -> int:
     from voxlung.scene import load_scene
 
     scene = load_scene(args.scene)
+    check_not_inputs([("run --out folder", args.out, True)], {"scene file": args.scene})
     check_run_folder(args.out, overwrite=args.overwrite, what="run --out folder")
     note_kernel_compilation(("hex8", "registration") if scene.chain is not None else ("hex8",))
     model = build_model(scene, progress=say)

@@ -142,6 +142,8 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
         files = [n for n in _all_files() if (tmp / n).is_file()]
         for name in files:
             os.replace(tmp / name, out / name)
+        for name in set(_all_files()) - set(files):  # an earlier run's file this run has not
+            (out / name).unlink(missing_ok=True)       # (a stale movie): never left beside it
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     files.append(MARKER)
