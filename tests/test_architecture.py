@@ -105,6 +105,7 @@ def test_each_stage_is_one_folder_and_the_top_holds_only_the_ground_floor():
 
 
 def test_no_circles_and_at_most_eight_floors():
+    """Each ground-floor module and kernels counted as a room of its own (the strict count)."""
     fl = floors(room_graph())
     assert max(fl.values()) <= 8, sorted(fl.items(), key=lambda kv: kv[1])
 

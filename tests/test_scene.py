@@ -484,3 +484,12 @@ def test_4dct_scene_calibrates_to_the_volume_change_between_its_phases(tmp_path)
         bad = dataclasses.replace(sc, volume=dataclasses.replace(sc.volume, reference_phase=1,
                                                                  inhale_phase=0))
         solve_cycle(bad, build_model(bad))
+
+
+def test_the_scene_breathing_models_are_phantom_motion_models():
+    """The scene's vocabulary of synthetic breaths is a subset of what the phantom makes."""
+    from voxlung.phantom.breath import MOTION_MODELS
+    from voxlung.scene.spec import BREATHING_MODELS
+
+    assert set(BREATHING_MODELS) <= set(MOTION_MODELS)
+    assert "mechanical" not in BREATHING_MODELS  # the chain would judge its own model

@@ -68,16 +68,12 @@ from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
 from voxlung.lattice import block_mean, nearest_fill
 
-__all__ = ["MOTION_MODELS", "BREATHING_MODELS", "CROP_MARGIN_MM", "BreathSource",
+__all__ = ["MOTION_MODELS", "CROP_MARGIN_MM", "BreathSource",
            "BreathMotion", "BreathPair", "breath_source", "breath_motion", "breath_pair",
            "block_mean", "block_any"]
 
 #: motion models, in report order (their index seeds the random streams)
 MOTION_MODELS = ("analytic", "mechanical", "random", "large")
-#: breathing models independent of voxlung's mechanics, for a scene's synthetic phase
-#: (``random`` is volume-neutral, ~0 mL: no breath to calibrate to; ``mechanical`` is
-#: voxlung's own model)
-BREATHING_MODELS = ("analytic", "large")
 #: lung margin of the crop (x, y, z), mm
 CROP_MARGIN_MM = (24.0, 24.0, 40.0)
 #: default amplitude of each model, mm

@@ -15,6 +15,7 @@ from typing import Any
 
 from voxlung.scene.spec import (
     AUTO,
+    BREATHING_MODELS,
     CHAIN_SECTIONS,
     EFFECTS,
     HU_PRESETS,
@@ -391,8 +392,6 @@ def _parse_synthetic(vol: _Table, source: str) -> SyntheticMotionSpec | None:
     if source != "ct":
         raise SceneError(f'[volume.synthetic_motion]: synthesises a second phase of one CT; '
                          f'needs volume.source = "ct" (got {source!r})')
-    from voxlung.phantom.breath import BREATHING_MODELS
-
     t = _Table(vol.raw("synthetic_motion", {}), "volume.synthetic_motion")
     d = SyntheticMotionSpec()
     model = t.raw("model", d.model)

@@ -26,7 +26,12 @@ from voxlung.mechanics.material import HU_PRESETS
 __all__ = ["Scene", "VolumeSpec", "SyntheticMotionSpec", "LabelsSpec", "MaterialSpec",
            "LoadingSpec", "ConstraintsSpec", "EffectsSpec", "TimeSpec", "SolverSpec", "OutputSpec",
            "ChainSpec", "SceneError", "EFFECTS", "HU_PRESETS", "CHAIN_SECTIONS", "AUTO",
-           "TOLERANCE_MAX", "TOLERANCES", "check_tolerance"]
+           "TOLERANCE_MAX", "TOLERANCES", "check_tolerance", "BREATHING_MODELS"]
+
+#: the phantom's motion models (:data:`voxlung.phantom.breath.MOTION_MODELS`) a scene's
+#: synthetic phase may use: those independent of voxlung's mechanics (``random`` is
+#: volume-neutral, ~0 mL: no breath to calibrate to; ``mechanical`` is voxlung's own model)
+BREATHING_MODELS = ("analytic", "large")
 
 
 class SceneError(InputError):
@@ -52,7 +57,7 @@ class SyntheticMotionSpec:
     Attributes
     ----------
     model : {"analytic", "large"}
-        :data:`voxlung.phantom.breath.BREATHING_MODELS` (the phantom's analytic breathing fitted
+        :data:`voxlung.scene.spec.BREATHING_MODELS` (the phantom's analytic breathing fitted
         to the CT's lungs, or a steeper profile with asymmetry and shear).
     base_motion_mm : float
         The model's amplitude, the diaphragm excursion, mm.
