@@ -199,17 +199,17 @@ def _small_doc() -> dict:
                       "error": {"median": 0.04567}},
                      {"n": 16, "median_s": None, "ratio": 0.0012345, "met": False,
                       "error": {"median": 0.5}, "extra": [1.0, 2.0]}],
-            "sets": {"a|b": {"wall_s": 2.0}, "c": {"wall_s": 3.5}, "note": "not a row"},
+            "sets": {"a|b": {"median_s": 2.0}, "c": {"median_s": 3.5}, "note": "not a row"},
             "target": {"value": 0.25, "limit": 10},
             "popi": {"skipped": "no data here"},
         },
         "tables": [
             _runner.table("Rows", "rows", ["n", "median_s", "ratio", "met",
                                            ("median error", "error.median", ".1%")]),
-            _runner.table("Sets", "sets", ["wall_s"], key="set"),
+            _runner.table("Sets", "sets", ["median_s"], key="set"),
             _runner.values("Target", [("value", "target.value"), ("limit", "target.limit"),
                                       ("missing", "target.nothing")]),
-            _runner.table("POPI", "popi.sets", ["wall_s"], key="set"),
+            _runner.table("POPI", "popi.sets", ["median_s"], key="set"),
             _runner.table("Never run", "absent.rows", ["x"]),
         ],
     }
@@ -231,7 +231,7 @@ def test_markdown_renders_columns_rounding_keys_and_skipped_sections():
                                   "| 8 | 0.123 | 12346 | yes | 4.6% |",
                                   "| 16 | - | 0.00123 | no | 50.0% |"]
     i = lines.index("## Sets")  # a dict of rows: its keys in the key column, '|' escaped
-    assert lines[i + 2:i + 6] == ["| set | wall_s |", "|---|---:|", "| a\\|b | 2 |",
+    assert lines[i + 2:i + 6] == ["| set | median_s |", "|---|---:|", "| a\\|b | 2 |",
                                   "| c | 3.5 |"]
     i = lines.index("## Target")  # single values; a missing one is left out
     assert lines[i + 2:i + 6] == ["| quantity | value |", "|---|---:|", "| value | 0.25 |",
