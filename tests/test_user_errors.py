@@ -166,3 +166,30 @@ def test_run_refuses_an_out_folder_that_holds_its_scene(tmp_path, capsys):
     assert main(["run", str(scene), "--out", str(tmp_path), "--overwrite", "--no-progress"]) == 2
     assert "holds the scene file" in capsys.readouterr().err
     assert scene.is_file()
+
+
+@pytest.mark.parametrize("amplitude, breath", [(100.0, "deflation"), (-100.0, "inflation")])
+def test_a_load_that_deflates_is_reported_as_deflation(tmp_path, capsys, amplitude, breath):
+    """A positive pleural-pressure amplitude deflates the lungs; summary.md and run.json
+    reported a tidal volume of +737 mL and a quiet-breathing range without a word."""
+    import json
+
+    from voxlung.cli import main
+
+    scene = tmp_path / "s.toml"
+    scene.write_text('[volume]\nsource = "phantom"\nsize = "tiny"\n[loading]\ncalibrate = "none"\n'
+                     f'amplitude_Pa = {amplitude}\n[effects]\nnonlinear_geometry = false\n'
+                     'gravity = false\n[output]\nfields = false\nmovie = false\n')
+    out = tmp_path / "run"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
+    s = json.loads((out / "run.json").read_text())["summary"]
+    assert s["breath"] == breath
+    assert (s["volume_change_ml"] < 0) == (breath == "deflation")
+    assert abs(abs(s["volume_change_ml"]) - s["tidal_volume_ml"]) < 1e-6 * s["tidal_volume_ml"]
+    said = " ".join(s.get("warnings", []))
+    md = (out / "summary.md").read_text()
+    if breath == "deflation":
+        assert "deflates the lungs" in said and "deflation" in md
+        assert s["in_quiet_breathing_range"]["tidal_volume_ml"] is False
+    else:
+        assert "deflates" not in said and "deflation" not in md

@@ -73,6 +73,11 @@ class LargeStrainWarning(UserWarning):
     """The linear model's peak strain exceeds the small-strain threshold."""
 
 
+class DeflationWarning(UserWarning):
+    """The scene's pleural-pressure change deflates the lungs (a rise of pleural pressure):
+    what it calls a breath is an exhalation below the reference volume."""
+
+
 def waveform_of(scene: Scene) -> Waveform:
     """The scene's pleural-pressure waveform."""
     L, T = scene.loading, scene.time
@@ -236,6 +241,15 @@ def _calibrated_factors(scene: Scene, model: LungModel, dV: dict):
     calibration["peak_pressure_Pa"] = float(factors["pressure"][np.argmax(
         np.abs(factors["pressure"]))])
     calibration["compliance_ml_per_cmh2o"] = compliance_ml_per_cmh2o(tidal, peak_p)
+    # the sign of the breath: the pressure pattern's volume change at the peak pressure
+    signed = float(calibration["peak_pressure_Pa"] * dV["pressure"])
+    calibration["volume_change_ml"] = signed
+    calibration["breath"] = "inflation" if signed >= 0 else "deflation"
+    if signed < 0:
+        warnings.warn(f"the pleural pressure change {calibration['peak_pressure_Pa']:+.1f} Pa "
+                      f"deflates the lungs by {-signed:.0f} mL: this 'breath' is an "
+                      "exhalation below the reference volume (a breath in is a pressure "
+                      "drop: a negative loading.amplitude_Pa)", DeflationWarning, stacklevel=2)
     return t, factors, amplitude, volume, calibration
 
 
@@ -475,7 +489,8 @@ def _cycle_stats(res: CycleResult) -> dict:
     ranges = QUIET_BREATHING
     stats["in_quiet_breathing_range"] = {
         "tidal_volume_ml": _inside(res.calibration["tidal_volume_ml"],
-                                   ranges["tidal_volume_ml"]),
+                                   ranges["tidal_volume_ml"])
+        and res.calibration.get("breath", "inflation") == "inflation",
         "base_motion_mm": _inside(stats["base_motion_mm"], ranges["base_motion_mm"]),
         "compliance_ml_per_cmh2o": _inside(res.calibration["compliance_ml_per_cmh2o"],
                                            ranges["compliance_ml_per_cmh2o"]),

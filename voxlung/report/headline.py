@@ -120,6 +120,9 @@ def _breath(report, chain) -> str:
         c = report["calibration"]
         dp = c["peak_pressure_Pa"]
         how = f", calibrated to {sig(c['target_volume_ml'])} mL" if c["mode"] != "none" else ""
+        if c.get("breath") == "deflation":
+            bits.append(f"**deflation**: the lungs lose {sig(-c['volume_change_ml'])} mL "
+                        "below the reference volume (the pleural pressure rises)")
         bits.append(f"tidal volume {sig(c['tidal_volume_ml'])} mL at a pleural pressure change "
                     f"Δp = {dp:+.1f} Pa ({sig(dp / CM_H2O_PA, sign=True)} cmH₂O){how}; "
                     f"compliance {sig(c['compliance_ml_per_cmh2o'])} mL/cmH₂O")

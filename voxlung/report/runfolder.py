@@ -150,6 +150,8 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     summary = run_summary(res)
     if chain is not None:
         summary["chain"] = chain_headline(chain)
+    if caught_warnings is not None:  # every warning the run printed is also in its record
+        summary["warnings"] = list(caught_warnings)
     write_json(out / MARKER, {"status": "complete", "command": command,
                               "version": __version__, "options": options or {},
                               "files": files, "summary": summary},
@@ -162,6 +164,7 @@ def run_summary(res: CycleResult) -> dict:
     c, s = res.calibration, res.stats
     return {"scene": res.scene.name, "peak_pleural_pressure_Pa": c["peak_pressure_Pa"],
             "tidal_volume_ml": c["tidal_volume_ml"],
+            "volume_change_ml": c.get("volume_change_ml"), "breath": c.get("breath"),
             "compliance_ml_per_cmh2o": c["compliance_ml_per_cmh2o"],
             "base_motion_mm": s["base_motion_mm"],
             "peak_displacement_mm": s["peak_displacement_mm"],
