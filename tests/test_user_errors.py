@@ -182,12 +182,12 @@ def test_a_load_that_deflates_is_reported_as_deflation(tmp_path, capsys, amplitu
                      'gravity = false\n[output]\nfields = false\nmovie = false\n')
     out = tmp_path / "run"
     assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
-    s = json.loads((out / "run.json").read_text())["summary"]
+    s = json.loads((out / "run.json").read_text(encoding="utf-8"))["summary"]
     assert s["breath"] == breath
     assert (s["volume_change_ml"] < 0) == (breath == "deflation")
     assert abs(abs(s["volume_change_ml"]) - s["tidal_volume_ml"]) < 1e-6 * s["tidal_volume_ml"]
     said = " ".join(s.get("warnings", []))
-    md = (out / "summary.md").read_text()
+    md = (out / "summary.md").read_text(encoding="utf-8")
     if breath == "deflation":
         assert "deflates the lungs" in said and "deflation" in md
         assert s["in_quiet_breathing_range"]["tidal_volume_ml"] is False
