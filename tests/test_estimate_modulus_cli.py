@@ -83,7 +83,8 @@ def test_gravity_from_a_ct(case, tmp_path):
     ct = tmp_path / "ct.nii.gz"
     write_image(ct, np.where(c.mask, -750, -1000).astype(np.int16), c.problem.grid)
     out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
-    assert main(_args(files, out, **{"--ct": ct, "--json": rep, "--maxiter": "3"})) == 0
+    assert main(_args(files, out, **{"--ct": ct, "--json": rep, "--maxiter": "3",
+                                     "--allow-unconverged": True})) == 0
     loads = json.loads(rep.read_text(encoding="utf-8"))["estimate"]["loads"]
     assert loads["gravity_m_s2"] == [0.0, 9.80665, 0.0]
     assert abs(loads["density_kg_m3_mean"] - 250.0) < 1e-9
@@ -189,21 +190,113 @@ def test_anchors_partly_outside_the_mask_are_ignored_with_a_note(case, tmp_path,
     write_image(tmp_path / "a.nii.gz", a.astype(np.uint8), g)
     out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
     assert main(_args(files, out, **{"--anchors": tmp_path / "a.nii.gz", "--json": rep,
-                                     "--maxiter": "2"})) == 0
+                                     "--maxiter": "2", "--allow-unconverged": True})) == 0
     assert "outside the mask and are ignored" in capsys.readouterr().err
     report = json.loads(rep.read_text(encoding="utf-8"))
     assert report["anchored_voxels"] == int(c.problem.anchors.sum())
 
 
-def test_pressure_sign_against_the_volume_change(case, tmp_path, capsys):
-    """The case's field inflates the lungs; a positive pressure (which deflates) is noted."""
+def _report_of(path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def test_pressure_sign_against_the_motion_is_refused_before_the_fit(case, tmp_path, capsys):
+    """The case's field inflates the lungs; a positive pressure (which deflates) does negative
+    work on it: exit 3 before any fit, no map, the report says why (issue 25: E = 1e6 Pa
+    everywhere with exit 0)."""
     c, files = case
-    argv = _args(files, tmp_path / "E.nii.gz", **{"--maxiter": "1"})
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    argv = _args(files, out, **{"--json": rep})
     argv[argv.index("--pleural-pressure") + 1] = repr(-_pressure(c))
-    assert main(argv) == 0
-    assert "did you mean" in capsys.readouterr().err
-    assert main(_args(files, tmp_path / "E.nii.gz", **{"--maxiter": "1"})) == 0
+    assert main(argv) == 3
+    err = capsys.readouterr().err
+    assert "did you mean" in err and "negative work" in err and "no fit made" in err
+    assert not out.exists()
+    r = _report_of(rep)
+    assert [w["code"] for w in r["warnings"]] == ["load_inconsistent"]
+    assert r["estimate"] is None and r["exit_status"] == 3
+    # the right sign passes the check
+    assert main(_args(files, out)) == 0
     assert "did you mean" not in capsys.readouterr().err
+
+
+def test_zero_displacement_is_refused_unless_allowed(case, tmp_path, capsys):
+    """An all-zero field: exit 3, no fit, no map; --allow-unconverged fits (E runs to the
+    upper bound, also reported) and exits 0 with both warnings recorded."""
+    c, files = case
+    zero = tmp_path / "zero.nii.gz"
+    write_image(zero, np.zeros_like(c.u_target), c.problem.grid)
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    assert main(_args(files, out, **{"--displacement": zero, "--json": rep})) == 3
+    assert "negligible" in capsys.readouterr().err
+    assert not out.exists()
+    assert [w["code"] for w in _report_of(rep)["warnings"]] == ["negligible_displacement"]
+    assert main(_args(files, out, **{"--displacement": zero, "--json": rep,
+                                     "--allow-unconverged": True})) == 0
+    err = capsys.readouterr().err
+    assert "negligible" in err and "at a bound" in err
+    r = _report_of(rep)
+    assert [w["code"] for w in r["warnings"]] == ["negligible_displacement", "at_bounds"]
+    assert r["estimate"]["warnings"] == r["warnings"] and r["exit_status"] == 0
+    assert out.exists()
+
+
+def test_iteration_limit_exits_3_with_the_map_and_the_warning(case, tmp_path, capsys):
+    """--maxiter 1: the fit stops at its limit; the map and the report are written, the
+    warning printed and recorded, exit 3 (0 with --allow-unconverged)."""
+    c, files = case
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    assert main(_args(files, out, **{"--maxiter": "1", "--json": rep})) == 3
+    err = capsys.readouterr().err
+    assert "iteration limit" in err and "--allow-unconverged" in err
+    assert out.exists()
+    r = _report_of(rep)
+    assert [w["code"] for w in r["warnings"]] == ["iteration_limit"]
+    assert r["estimate"]["converged"] is False and r["exit_status"] == 3
+    out.unlink()
+    assert main(_args(files, out, **{"--maxiter": "1", "--json": rep,
+                                     "--allow-unconverged": True})) == 0
+    assert "iteration limit" in capsys.readouterr().err
+    assert _report_of(rep)["warnings"][0]["code"] == "iteration_limit"
+
+
+def test_modulus_at_its_bounds_exits_3(case, tmp_path, capsys):
+    """Bounds that cut off the stiff half of the case (true 1 and 3 kPa, upper bound
+    1.5 kPa): E sits at the bound on a large part of the mask."""
+    c, files = case
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    assert main(_args(files, out, **{"--json": rep}) + ["--bounds", "1", "1500"]) == 3
+    assert "at a bound" in capsys.readouterr().err
+    r = _report_of(rep)
+    assert "at_bounds" in [w["code"] for w in r["warnings"]]
+    assert r["estimate"]["checks"]["at_upper_fraction"] > 0.1
+
+
+def test_lbfgs_not_converged_is_reported(case, tmp_path, capsys, monkeypatch):
+    """L-BFGS-B ending abnormally (scipy status 2, e.g. a failed line search; forced here):
+    its message is printed and recorded, exit 3."""
+    from scipy import optimize
+
+    real = optimize.minimize
+
+    def abnormal(*a, **k):
+        res = real(*a, **k)
+        res.status, res.success, res.message = 2, False, "ABNORMAL_TERMINATION_IN_LNSRCH"
+        return res
+
+    monkeypatch.setattr(optimize, "minimize", abnormal)
+    c, files = case
+    out, rep = tmp_path / "E.nii.gz", tmp_path / "r.json"
+    assert main(_args(files, out, **{"--json": rep})) == 3
+    assert "ABNORMAL_TERMINATION_IN_LNSRCH" in capsys.readouterr().err
+    assert [w["code"] for w in _report_of(rep)["warnings"]] == ["not_converged"]
+
+
+def test_help_documents_the_exit_status(capsys):
+    with pytest.raises(SystemExit):
+        main(["estimate-modulus", "--help"])
+    text = capsys.readouterr().out
+    assert "Exit status" in text and "--allow-unconverged" in text and "3 an estimate" in text
 
 
 def test_nonlinear_kinematics_recover_same_lattice_nonlinear_data(tmp_path):

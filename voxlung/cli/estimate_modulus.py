@@ -39,6 +39,15 @@ estimate starts; the modulus map (Pa, float32, 0 outside the mask, the mask's ge
 written only when the estimate has finished, the JSON report (strict JSON, the estimate's
 summary with the loads it assumes, the inputs and the options) last. User errors exit with
 status 2 and one message.
+
+An estimate not to be trusted exits with status 3 (:data:`EXIT_UNTRUSTED`), each reason
+printed as a warning and recorded in the report's ``"warnings"``
+(:mod:`voxlung.inverse.plausibility`). Before the fit, with no solve: a negligible
+displacement, or one on which the load does negative work (the pressure's sign inverted, a
+field of the other direction) — then no fit is made and no map written, since E would only
+run to a bound. After the fit (map and report written): E at its bounds on more than 10 % of
+the mask, a stage stopped at ``--maxiter``, L-BFGS-B not converged. ``--allow-unconverged``
+fits anyway and exits 0 with the warnings still printed and recorded.
 """
 
 from __future__ import annotations
@@ -53,7 +62,11 @@ import numpy as np
 from voxlung.cli.common import note_kernel_compilation
 from voxlung.errors import InputError
 
-__all__ = ["add_commands", "run_estimate_modulus", "DESCRIPTION"]
+__all__ = ["add_commands", "run_estimate_modulus", "DESCRIPTION", "EXIT_UNTRUSTED"]
+
+#: the exit status of an estimate not to be trusted (a warning of
+#: :mod:`voxlung.inverse.plausibility`) without ``--allow-unconverged``
+EXIT_UNTRUSTED = 3
 
 #: the command's description in --help (plain text; the module docstring is for the docs)
 DESCRIPTION = """\
@@ -72,7 +85,15 @@ pressure, twice the E). Give --pleural-pressure (Pa; negative inflates) and/or g
 (--gravity with --density or --ct); the report states the load it assumed.
 
 Output: -o E.nii.gz (Pa, on the mask's grid) and, with --json, a report with the misfit,
-the stages and the load. Nothing is written if the estimate fails.
+the stages, the load and the warnings. Nothing is written if the estimate fails.
+
+Exit status: 0 done; 2 a user error (one message, nothing written); 3 an estimate not to
+be trusted, each reason printed as a warning and recorded in the report's "warnings":
+  before the fit (then no fit is made and no map written): a negligible displacement, or
+  one on which the load does negative work (wrong pressure sign, field of the other
+  direction); after the fit (map and report written): E at its bounds on more than 10 %
+  of the mask, a stage stopped at --maxiter, L-BFGS-B not converged.
+  --allow-unconverged fits anyway and exits 0, the warnings still printed and recorded.
 """
 
 #: supine gravity in LPS (DESIGN §2: gravity points to +y, posterior), m/s²
@@ -134,6 +155,11 @@ def add_commands(subparsers) -> None:
                                                          "E.nii.gz")
     p.add_argument("--json", help="write the report (JSON) to this file")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--allow-unconverged", action="store_true",
+                   help="an estimate with warnings (no motion, a motion the load cannot "
+                        "cause, E at its bounds, --maxiter reached, not converged) exits 0 "
+                        f"instead of {EXIT_UNTRUSTED}; the warnings are still printed and "
+                        "recorded in the report")
     p.set_defaults(func=run_estimate_modulus)
 
 
@@ -229,30 +255,6 @@ def _no_load_message() -> str:
             "the lung's weight (--density RHO or --ct CT)")
 
 
-def _volume_change_ml(u: np.ndarray, mask: np.ndarray, grid) -> float:
-    """∫ div u over the mask, mL: the lung's volume change the displacement field implies."""
-    ul = grid.vector_to_lattice(u) if not np.allclose(grid.direction, np.eye(3)) else u
-    sx, sy, sz = grid.spacing
-    div = (np.gradient(ul[..., 0], sx, axis=2) + np.gradient(ul[..., 1], sy, axis=1)
-           + np.gradient(ul[..., 2], sz, axis=0))
-    return float(div[mask].sum() * grid.voxel_volume / 1000.0)
-
-
-def _sign_note(pressure: float, u, mask, grid) -> str | None:
-    """A note when the pressure's sign contradicts the field's volume change (a negative
-    pleural pressure change inflates the lung, a positive one deflates it)."""
-    if pressure == 0:
-        return None
-    dV = _volume_change_ml(u, mask, grid)
-    volume_ml = float(mask.sum() * grid.voxel_volume / 1000.0)
-    if dV * pressure > 0 and abs(dV) > 0.01 * volume_ml:
-        return (f"the displacement field {'inflates' if dV > 0 else 'deflates'} the lungs "
-                f"({dV:+.0f} mL) but --pleural-pressure {pressure:+g} Pa "
-                f"{'deflates' if pressure > 0 else 'inflates'} them (negative = a drop, which "
-                f"inflates): did you mean {-pressure:+g}? With this sign E runs to its bounds")
-    return None
-
-
 def run_estimate_modulus(args) -> int:
     """Check options, outputs and inputs, estimate, then write E and the report."""
     from voxlung.inverse import NoLoadError
@@ -269,9 +271,50 @@ def run_estimate_modulus(args) -> int:
     problem = _problem(args, inputs, gravity)
     for text in inputs.notes:
         print(f"voxlung estimate-modulus: note: {text}", file=sys.stderr)
-    est = _estimate(args, problem, inputs, stages, reg_weight)
-    _write(args, est, inputs, gravity=gravity, stages=stages, reg_weight=reg_weight)
-    return 0
+    found = _check_target(problem, inputs)
+    if found and not args.allow_unconverged:
+        return _refuse_before_fit(args, found, inputs, gravity=gravity, stages=stages,
+                                  reg_weight=reg_weight)
+    est = _estimate(args, problem, inputs, stages, reg_weight, shown={w.code for w in found})
+    status = EXIT_UNTRUSTED if est.warnings and not args.allow_unconverged else 0
+    _write(args, est, inputs, gravity=gravity, stages=stages, reg_weight=reg_weight,
+           status=status)
+    if status:
+        print(f"voxlung estimate-modulus: the estimate is not to be trusted (warnings above, "
+              f"recorded in the report): exit {status}; --allow-unconverged accepts it",
+              file=sys.stderr)
+    return status
+
+
+def _warn(w) -> None:
+    print(f"voxlung estimate-modulus: warning: {w.message}", file=sys.stderr)
+
+
+def _check_target(problem, inputs: _Inputs) -> list:
+    """The checks on the data that need no solve (:func:`voxlung.inverse.check_target`),
+    printed."""
+    from voxlung.inverse import check_target
+
+    found, _ = check_target(problem, inputs.u, inputs.weight)
+    for w in found:
+        _warn(w)
+    return found
+
+
+def _refuse_before_fit(args, found, inputs: _Inputs, *, gravity, stages, reg_weight) -> int:
+    """No fit on data that cannot fix E: the report (with ``--json``) records why; no map."""
+    from voxlung.io.jsonio import write_json
+
+    if args.json:
+        report = _report(args, None, inputs, gravity=gravity, stages=stages,
+                         reg_weight=reg_weight)
+        report.update(warnings=[w.as_dict() for w in found], exit_status=EXIT_UNTRUSTED,
+                      result="no fit made: the data cannot fix E (see warnings)")
+        write_json(args.json, report, what="estimate-modulus report")
+    print(f"voxlung estimate-modulus: no fit made and no modulus map written: the data "
+          f"cannot fix E (exit {EXIT_UNTRUSTED}); --allow-unconverged fits anyway",
+          file=sys.stderr)
+    return EXIT_UNTRUSTED
 
 
 def _check_outputs(args) -> None:
@@ -380,14 +423,11 @@ def _density(args, grid):
 
 
 def _problem(args, inputs: _Inputs, gravity: bool):
-    """The static problem of the inputs and loads; its warnings and the notes on the load's
-    sign and on gravity without support join ``inputs.notes``."""
+    """The static problem of the inputs and loads; its warnings and the note on gravity
+    without support join ``inputs.notes``."""
     from voxlung.mechanics import MechanicsProblem
 
     grid, mask, notes = inputs.grid, inputs.mask, inputs.notes
-    sign = _sign_note(float(args.pleural_pressure), inputs.u, mask, grid)
-    if sign and not gravity:
-        notes.append(sign)
     E0 = np.where(mask, float(args.init), 0.0)
     kw = {}
     if gravity:
@@ -405,10 +445,11 @@ def _problem(args, inputs: _Inputs, gravity: bool):
     return problem
 
 
-def _estimate(args, problem, inputs: _Inputs, stages, reg_weight):
+def _estimate(args, problem, inputs: _Inputs, stages, reg_weight, shown=()):
     """:func:`voxlung.inverse.estimate_modulus` with the command's options; its warnings are
-    shown and join ``inputs.notes``."""
-    from voxlung.inverse import estimate_modulus
+    shown (those with a code in ``shown`` were already) and its other warnings join
+    ``inputs.notes`` (the estimate's own are in its ``warnings``)."""
+    from voxlung.inverse import EstimateWarning, estimate_modulus
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -420,14 +461,22 @@ def _estimate(args, problem, inputs: _Inputs, stages, reg_weight):
                                progress=not args.no_progress, threads=args.threads,
                                kinematics=args.kinematics)
     for w in caught:
+        if isinstance(w.message, EstimateWarning):
+            continue
         print(f"voxlung estimate-modulus: warning: {w.message}", file=sys.stderr)
         inputs.notes.append(str(w.message))
+    for w in est.warnings:
+        if w.code not in shown:
+            _warn(w)
     return est
 
 
 def _report(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> dict:
-    """The JSON report: the estimate's summary, the inputs, the options and the notes."""
-    return {"command": "voxlung estimate-modulus", "estimate": est.as_dict(),
+    """The JSON report: the estimate's summary (None: no fit made), the inputs, the options,
+    the notes and the warnings."""
+    return {"command": "voxlung estimate-modulus",
+            "estimate": None if est is None else est.as_dict(),
+            "warnings": [] if est is None else [w.as_dict() for w in est.warnings],
             "inputs": {"mask": str(args.mask), "displacement": str(args.displacement),
                        "anchors": str(args.anchors), "ct": args.ct,
                        "regions": args.regions, "weight": args.weight,
@@ -448,7 +497,8 @@ def _report(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) ->
             "lung_voxels": int(inputs.mask.sum()), "notes": inputs.notes}
 
 
-def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> None:
+def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight,
+           status: int = 0) -> None:
     """The modulus map, a summary on stdout, then the JSON report (serialised before the map
     is written, so a report that cannot be written never leaves a map without it)."""
     from voxlung.io import write_image
@@ -460,6 +510,8 @@ def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> 
     if args.json:
         report = _report(args, est, inputs, gravity=gravity, stages=stages,
                          reg_weight=reg_weight)
+        report.update(exit_status=status, result=("estimate" if not est.warnings else
+                                                  "estimate with warnings: not to be trusted"))
         to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
     out = write_image(args.output, E, grid)
     q = est.as_dict().get("E_pa_quantiles", {})

@@ -55,7 +55,9 @@ Layout, by role: :mod:`~voxlung.inverse.estimate` (the driver :func:`estimate_mo
 gradient, linear and nonlinear), :mod:`~voxlung.inverse.regularise` (H¹ / TV on log E and the
 ``"auto"`` weight), :mod:`~voxlung.inverse.stages` (the coarse → fine parameter grids),
 :mod:`~voxlung.inverse.data` (noise level and relative weight of a target) and
-:mod:`~voxlung.inverse.checks` (every input check, :class:`NoLoadError`).
+:mod:`~voxlung.inverse.checks` (every input check, :class:`NoLoadError`) and
+:mod:`~voxlung.inverse.plausibility` (whether an estimate is to be trusted: the data before
+the fit, the fit after it; :class:`EstimateWarning`, :attr:`ModulusEstimate.warnings`).
 """
 
 from __future__ import annotations
@@ -69,6 +71,15 @@ from voxlung.inverse.objective import (
     ModulusObjective,
     NonlinearModulusObjective,
     make_objective,
+)
+from voxlung.inverse.plausibility import (
+    AT_BOUND_FRACTION,
+    NEGLIGIBLE_DISPLACEMENT_MM,
+    WARNING_CODES,
+    EstimateWarning,
+    check_fit,
+    check_target,
+    load_work,
 )
 from voxlung.inverse.regularise import (
     PRIOR_LOG_JUMP,
@@ -85,4 +96,5 @@ __all__ = ["ModulusEstimate", "ModulusObjective", "NonlinearModulusObjective", "
            "relative_weight", "prolong_modulus",
            "noise_level", "STAGES", "PRIOR_LOG_JUMP",
            "neighbour_pairs", "auto_reg_weight", "KINEMATICS", "WARM_NEWTON",
-           "MAX_FAILED_FORWARD"]
+           "MAX_FAILED_FORWARD", "EstimateWarning", "WARNING_CODES", "check_target",
+           "check_fit", "load_work", "NEGLIGIBLE_DISPLACEMENT_MM", "AT_BOUND_FRACTION"]

@@ -10,6 +10,7 @@ coarse → fine plan (:func:`_run_stage`, :mod:`~voxlung.inverse.stages`) and th
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ from voxlung.inverse.checks import (
 )
 from voxlung.inverse.data import noise_level
 from voxlung.inverse.objective import ModulusObjective, make_objective
+from voxlung.inverse.plausibility import check_fit, check_target, issue_warnings
 from voxlung.inverse.regularise import REGULARISERS, auto_reg_weight, neighbour_pairs
 from voxlung.inverse.stages import STAGES, block_groups, region_groups, stage_plan
 from voxlung.mechanics.problem import MechanicsProblem
@@ -75,12 +77,20 @@ class ModulusEstimate:
         The data noise level estimated from the target
         (:func:`~voxlung.inverse.data.noise_level`), mm.
     converged : bool
-        Every stage ended by L-BFGS-B's tolerance (not by ``maxiter``).
+        Every stage ended by L-BFGS-B's tolerance (not by ``maxiter``, not by an abnormal
+        line search).
     solver : dict
         The linear solves: method, rtol, CG iterations in all, preconditioner refreshes, and
         (linear kinematics) ``solve_costs``: the first solve (it builds the preconditioner)
         and the medians of the later forward and adjoint solves — the inverse's inner loop
         (:meth:`ModulusObjective.solve_costs`).
+    warnings : tuple of EstimateWarning
+        Why not to trust the estimate (:mod:`~voxlung.inverse.plausibility`): a negligible or
+        load-inconsistent target (found before the fit), E at its bounds, a stage stopped by
+        its iteration limit or not converged. Empty for a fit to be trusted (:attr:`ok`).
+    checks : dict
+        The facts behind them: the load's work on the target and its cosine, the fractions
+        of the mask voxels at each bound, the stages stopped at their iteration limit.
     """
 
     E: np.ndarray
@@ -96,6 +106,13 @@ class ModulusEstimate:
     noise_mm: float | None = None
     converged: bool | None = None
     solver: dict = field(default_factory=dict)
+    warnings: tuple = ()
+    checks: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """Converged and without :attr:`warnings`."""
+        return bool(self.converged) and not self.warnings
 
     def as_dict(self) -> dict:
         """JSON-ready summary (no arrays; E summarised by its quantiles inside the mask)."""
@@ -110,7 +127,9 @@ class ModulusEstimate:
                 "noise_mm": None if self.noise_mm is None else float(self.noise_mm),
                 "n_forward": int(self.n_forward), "n_adjoint": int(self.n_adjoint),
                 "time_s": float(self.time_s), "converged": self.converged,
-                "solver": _jsonable(self.solver)}
+                "solver": _jsonable(self.solver),
+                "warnings": [w.as_dict() for w in self.warnings],
+                "checks": _jsonable(self.checks)}
 
 
 def _jsonable(x):
@@ -243,6 +262,8 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
     obj = make_objective(problem, u, w, kinematics=kinematics, pressure=pressure, method=method,
                          rtol=rtol)
     check_load(obj)
+    found, target_facts = check_target(problem, u, w, system=obj.system)
+    issue_warnings(found)  # now: the fit may take minutes
     fit = _fit_setup(obj, u, labels, regularisation=regularisation, reg_weight=reg_weight,
                      beta=beta, tv_eps=tv_eps, plan=plan, bounds=(lo, hi))
     run = _Run(t_start=t_start, progress=progress, maxiter=int(maxiter), ftol=float(ftol))
@@ -253,8 +274,12 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
         theta, record = _run_stage(fit, run, stage, k, theta)
         params.append(record)
         converged = converged and record["success"]
-    return _summary(fit, run, theta, params, converged, kinematics=kinematics,
-                    pressure=pressure, method=method, rtol=rtol)
+    est = _summary(fit, run, theta, params, converged, kinematics=kinematics,
+                   pressure=pressure, method=method, rtol=rtol)
+    after, facts = check_fit(est.E, problem.mask, (lo, hi), params)
+    issue_warnings(after)
+    return dataclasses.replace(est, warnings=tuple(found + after),
+                               checks={**target_facts, **facts})
 
 
 # =============================================================================== pieces
@@ -355,6 +380,7 @@ def _run_stage(fit: _Fit, run: _Run, stage: str, k: int | None, theta) -> tuple[
         "evaluations": int(res.nfev), "solves": obj.n_forward + obj.n_adjoint - n0,
         "misfit_rms_mm": None if last is None else last[4], "regularised": b_s > 0,
         "message": str(res.message), "success": bool(res.success),
+        "status": int(res.status),
         "time_s": time.perf_counter() - t_stage}
 
 
