@@ -9,7 +9,12 @@ Inputs (anything :func:`voxlung.io.read_image` reads: NIfTI, MetaImage, NRRD, DI
 all on one lattice — the mask's (same shape, spacing, origin and direction; resample first
 otherwise):
 
-* ``--mask``: the lungs, every nonzero voxel (a binary mask or a label image of both lungs).
+* ``--mask``: the lungs — of a label image whose ``.json`` sidecar names them (a phantom
+  folder's or ``voxlung segment``'s ``labels.nii.gz``), the ``lung_left`` / ``lung_right``
+  labels; else every nonzero voxel (a binary mask or a label image of both lungs). The
+  report's notes say which labels were used. With ``--ct`` the median HU under the mask must
+  be lung-like (:func:`voxlung.segment.check_lung_mask`; ``--allow-non-lung-mask`` accepts
+  another).
 * ``--displacement``: an ITK displacement field — a vector image with 3 components on the
   mask's grid, voxel-centre samples, mm, LPS, mapping a reference (end-exhale) point ``X`` to
   ``X + u(X)`` in the target phase; what ``voxlung register``, elastix/transformix
@@ -74,7 +79,9 @@ Estimate the Young's modulus E(x) (Pa) that makes the forward model reproduce a
 displacement field, by adjoint gradients and L-BFGS on log E.
 
 Inputs (NIfTI, MetaImage, NRRD or DICOM folders), all on the mask's lattice:
-  --mask          the lungs (every nonzero voxel)
+  --mask          the lungs: lung_left/lung_right of a label image with a .json
+                  sidecar (phantom, segment), else every nonzero voxel; with --ct its
+                  median HU must be lung-like (-950..-400) unless --allow-non-lung-mask
   --displacement  an ITK displacement field (3 components, mm, LPS, X -> X + u(X)), e.g.
                   from voxlung register, elastix/transformix, plastimatch or ANTs
   --anchors       label image: its nonzero voxels inside the mask are clamped (u = 0)
@@ -105,7 +112,13 @@ def add_commands(subparsers) -> None:
         "estimate-modulus",
         help="estimate the Young's modulus map that reproduces a displacement field",
         description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mask", required=True, help="lung mask or label image (lungs = nonzero)")
+    p.add_argument("--mask", required=True,
+                   help="lung mask or label image: its lung_left / lung_right labels if its "
+                        ".json sidecar names them (a phantom folder's or segment's "
+                        "labels.nii.gz), else every nonzero voxel")
+    p.add_argument("--allow-non-lung-mask", action="store_true",
+                   help="with --ct: accept a mask whose median HU is not lung-like (outside "
+                        "-950 to -400)")
     p.add_argument("--displacement", required=True,
                    help="ITK displacement field on the mask's grid (3-component vector image, "
                         "mm, LPS, X -> X + u(X))")
@@ -344,14 +357,9 @@ class _Inputs:
 def _read_inputs(args) -> _Inputs:
     """Read every input, all on the mask's grid, and check what each must hold."""
     from voxlung.io import read_image
+    from voxlung.segment import describe_labels, read_lung_mask
 
-    marr, grid = read_image(args.mask)
-    if marr.ndim != 3:
-        raise InputError(f"--mask {args.mask} is a vector image (shape {marr.shape}); give a "
-                         "binary mask or label image")
-    mask = marr != 0
-    if not mask.any():
-        raise InputError(f"--mask {args.mask} is empty (no nonzero voxel)")
+    mask, grid, used = read_lung_mask(args.mask, what="--mask")
     u, ugrid = read_image(args.displacement)
     if u.ndim != 4 or u.shape[-1] != 3:
         raise InputError(f"--displacement {args.displacement} is not a vector image (array "
@@ -365,7 +373,8 @@ def _read_inputs(args) -> _Inputs:
         if not np.any(regions[mask] != 0):
             raise InputError(f"--regions {args.regions} has no nonzero label inside the mask")
     weight = _weight(args, grid, mask, u)
-    density = _density(args, grid)
+    density = _density(args, grid, mask)
+    notes.insert(0, f"--mask {args.mask}: the lungs are {describe_labels(used)}")
     return _Inputs(grid, mask, u, anchors, regions, weight, density, notes)
 
 
@@ -408,14 +417,19 @@ def _weight(args, grid, mask, u) -> np.ndarray | None:
     return weight
 
 
-def _density(args, grid):
-    """Density for gravity, kg/m³: from ``--ct`` (HU + 1000), ``--density``, or None."""
+def _density(args, grid, mask):
+    """Density for gravity, kg/m³: from ``--ct`` (HU + 1000; the mask lung-like on it unless
+    ``--allow-non-lung-mask``), ``--density``, or None."""
     if args.ct:
         from voxlung.pipeline.cycle import hu_to_density
+        from voxlung.segment import check_lung_mask
 
         ct = _read_on(args.ct, grid, "--ct")
         if ct.ndim != 3:
             raise InputError(f"--ct {args.ct} is a vector image; give a CT in HU")
+        if not args.allow_non_lung_mask:
+            check_lung_mask(ct, mask, grid, what=f"--mask {args.mask} on --ct {args.ct}",
+                            override="give --allow-non-lung-mask")
         return hu_to_density(np.asarray(ct, dtype=np.float64))
     if args.density is not None:
         return float(args.density)

@@ -3,6 +3,12 @@
     voxlung register FIXED MOVING -o DISP.nii.gz [--mask M]
         [--fixed-landmarks F --moving-landmarks M] [--preset NAME] [--json REPORT]
 
+``--mask`` takes the lungs of a label image by their names (its ``.json`` sidecar:
+``lung_left``, ``lung_right``; a phantom folder's or ``voxlung segment``'s ``labels.nii.gz``
+holds body and airways too), else every nonzero voxel, and says which labels it used; on a CT
+the median HU under it must be lung-like (:func:`voxlung.segment.check_lung_mask`), unless
+``--allow-non-lung-mask``.
+
 ``--preset`` offers the names of :data:`voxlung.registration.PRESETS`; ``--alpha``,
 ``--levels``, ``--warps``, ``--iterations`` and ``--model`` replace the preset's values
 (:meth:`voxlung.registration.RegistrationOptions.replace`).
@@ -38,7 +44,14 @@ def add_commands(subparsers) -> None:
     p.add_argument("fixed", help="reference image (e.g. end-exhale phase)")
     p.add_argument("moving", help="image to register (e.g. end-inhale phase)")
     p.add_argument("-o", "--output", required=True, help="displacement field file (.nii.gz, ...)")
-    p.add_argument("--mask", help="lung mask on the fixed grid (enables sliding regularisation)")
+    p.add_argument("--mask", help="lung mask or label image on the fixed grid (enables sliding "
+                                  "regularisation); of a label image with names (its .json "
+                                  "sidecar, e.g. a phantom folder's or segment's "
+                                  "labels.nii.gz) only lung_left / lung_right count, else "
+                                  "every nonzero voxel; the median HU under it on FIXED must "
+                                  "be lung-like (-950 to -400)")
+    p.add_argument("--allow-non-lung-mask", action="store_true",
+                   help="accept a --mask whose median HU on FIXED is not lung-like")
     p.add_argument("--fixed-landmarks", help="landmarks of the fixed image (DIR-Lab .txt, "
                    "Slicer .mrk.json/.fcsv, CSV in mm)")
     p.add_argument("--moving-landmarks", help="corresponding landmarks of the moving image")
@@ -120,7 +133,10 @@ def run_register(args) -> int:
     if args.json:
         report = res.report()
         report["inputs"] = {"fixed": str(args.fixed), "moving": str(args.moving),
-                            "mask": args.mask, "fixed_landmarks": args.fixed_landmarks,
+                            "mask": args.mask,
+                            "mask_labels": getattr(args, "mask_labels", None),
+                            "mask_hu": getattr(args, "mask_hu", None),
+                            "fixed_landmarks": args.fixed_landmarks,
                             "moving_landmarks": args.moving_landmarks,
                             "output": str(args.output), "confidence": args.confidence,
                             "warped": args.warped}
@@ -155,13 +171,7 @@ def _read_inputs(args):
             raise InputError(f"{name} image must be scalar (one value per voxel), got array "
                              f"shape {a.shape}")
     _same_grid(grid, mgrid, f"moving image {args.moving}")
-    mask = None
-    if args.mask:
-        marr, mg = read_image(args.mask)
-        _same_grid(grid, mg, f"mask {args.mask}")
-        mask = marr > 0
-        if not mask.any():
-            raise InputError(f"mask {args.mask} is empty")
+    mask = _read_mask(args, fixed, grid)
     if bool(args.fixed_landmarks) != bool(args.moving_landmarks):
         raise InputError("give both --fixed-landmarks and --moving-landmarks")
     X = Y = None
@@ -172,6 +182,25 @@ def _read_inputs(args):
             raise InputError(f"landmark files hold {len(X)} and {len(Y)} points; they must "
                              "correspond one to one")
     return fixed, grid, moving, mgrid, mask, X, Y
+
+
+def _read_mask(args, fixed, grid):
+    """The lungs of ``--mask`` (by their label names if it has them, which is said), on the
+    fixed grid and lung-like on the fixed CT (unless ``--allow-non-lung-mask``); or None."""
+    if not args.mask:
+        return None
+    from voxlung.registration.inputs import intensity_convention
+    from voxlung.segment import check_lung_mask, describe_labels, read_lung_mask
+
+    mask, mg, used = read_lung_mask(args.mask, what="--mask")
+    _same_grid(grid, mg, f"mask {args.mask}")
+    args.mask_labels = used
+    print(f"voxlung register: --mask {args.mask}: the lungs are {describe_labels(used)}",
+          file=sys.stderr)
+    if not args.allow_non_lung_mask and intensity_convention(fixed) == "ct":
+        args.mask_hu = check_lung_mask(fixed, mask, grid, what=f"--mask {args.mask}",
+                                       override="give --allow-non-lung-mask")
+    return mask
 
 
 def _write_outputs(args, res, grid, warped, report) -> None:

@@ -37,8 +37,14 @@ SIZES = {
     "quick": ((80, 76, 104), (2.5, 2.5, 2.5)),
     "full": ((80, 190, 260), (1.0, 1.0, 2.5)),
 }
-#: tissue labels of :attr:`Phantom.labels` (exclusive; later ones drawn over earlier ones)
-LABELS = {"body": 1, "bone": 2, "heart": 3, "lung_right": 4, "lung_left": 5, "airway": 6,
+#: tissue labels of :attr:`Phantom.labels` (exclusive; drawn body, bone, heart, lungs,
+#: airway, vessel, tumour, later ones over earlier ones). The lungs and the airway carry
+#: :func:`~voxlung.segment.segment_lungs`' numbers (``SEGMENT_LABELS``: lung_left 1,
+#: lung_right 2, airway 3), so a phantom folder's ``labels.nii.gz`` and a segmentation select
+#: the same lungs by number. Before 2026-12 they were body 1, bone 2, heart 3, lung_right 4,
+#: lung_left 5, airway 6: a folder of that time names them in its ``labels.json`` sidecar,
+#: which every reader by name follows (:func:`voxlung.io.read_labels`).
+LABELS = {"lung_left": 1, "lung_right": 2, "airway": 3, "body": 4, "bone": 5, "heart": 6,
           "vessel": 7, "tumour": 8}
 #: region labels of :attr:`Phantom.regions` (subsets of the lungs)
 REGION_LABELS = {"apex": 1, "hilum": 2}

@@ -355,6 +355,13 @@ def _labels_for(scene: Scene, ct, grid, say) -> dict:
     grid.check_same(g, f"labels.file {lab.file}")
     arr = np.rint(np.nan_to_num(arr, nan=0.0)).astype(np.int64)
     lungs = np.isin(arr, lab.lung_values)
+    if not lab.allow_non_lung_mask:
+        from voxlung.segment import check_lung_mask, sidecar_lung_hint
+
+        check_lung_mask(ct, lungs, grid, what=f"labels.file {lab.file} (lung_values "
+                        f"{list(lab.lung_values)})",
+                        override="set labels.allow_non_lung_mask = true",
+                        hint=sidecar_lung_hint(scene.path(lab.file), lab.lung_values))
     masks = {"lungs": lungs}
     if len(lab.lung_values) >= 2:
         masks["lung_left"] = arr == lab.lung_values[0]

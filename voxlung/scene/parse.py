@@ -251,7 +251,8 @@ def _parse_volume(t: _Table) -> VolumeSpec:
 def _parse_labels(t: _Table, volume: VolumeSpec) -> LabelsSpec:
     labels = LabelsSpec(t.string("source", "auto", choices=("auto", "file")),
                         t.string("file", None), t.integers("lung_values", [1, 2]),
-                        t.string("regions_file", None))
+                        t.string("regions_file", None),
+                        t.boolean("allow_non_lung_mask", False))
     t.finish()
     if labels.source == "file" and not labels.file:
         raise SceneError('labels.file: source = "file" needs a label image (file = "path")')

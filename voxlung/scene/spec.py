@@ -141,12 +141,18 @@ class LabelsSpec:
         Label values that form the lungs in ``file``.
     regions_file : str or None
         Label image of anchor regions (1 apex, 2 hilum) for ``source = "file"``.
+    allow_non_lung_mask : bool
+        Accept a ``file`` whose lungs are not lung-like on the CT. By default the median HU
+        under them must lie in :data:`voxlung.segment.LUNG_MEDIAN_HU` (−950 to −400 HU;
+        :func:`voxlung.segment.check_lung_mask`), which refuses the wrong label numbers or
+        another CT's labels.
     """
 
     source: str = "auto"
     file: str | None = None
     lung_values: tuple[int, ...] = (1, 2)
     regions_file: str | None = None
+    allow_non_lung_mask: bool = False
 
 
 @dataclass(frozen=True)

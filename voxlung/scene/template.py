@@ -53,9 +53,10 @@ seed = 0                    # phantom seed
 [labels]
 source = "auto"             # "auto": phantom labels or HU segmentation | "file"
 # file = "phantom/labels.nii.gz"       # label image on the reference grid; the phantom's
-#                                      # lungs are its labels 5 (left) and 4 (right)
+#                                      # lungs are labels 1 (left) and 2 (right), as segment's
 lung_values = [1, 2]        # label values that form the lungs (left, right)
 # regions_file = "phantom/regions.nii.gz"   # anchor regions: 1 apex, 2 hilum
+# allow_non_lung_mask = false  # accept lungs whose median HU is outside -950..-400
 
 [material]
 E = "phantom"               # a number (Pa) | "phantom" (source = "phantom") | "hu-rule" | "map"

@@ -20,7 +20,12 @@ Steps of :func:`segment_lungs` (all on the CT's own lattice, world positions via
    point at mid height).
 
 The result is a :class:`LungSegmentation` with a :class:`~voxlung.grid.LabelMap`
-(``lung_left`` = 1, ``lung_right`` = 2, ``airway`` = 3) and masks for the regions.
+(``lung_left`` = 1, ``lung_right`` = 2, ``airway`` = 3; the phantom's labels use the same
+numbers) and masks for the regions.
+
+A lung mask a user brings is checked against its CT by :func:`check_lung_mask`
+(:mod:`voxlung.segment.mask_check`: the median HU under it must be lung-like), and
+:func:`lungs_of_labels` takes the lungs of a label image by their names.
 """
 
 from __future__ import annotations
@@ -34,9 +39,21 @@ from scipy import ndimage
 from voxlung.errors import InputError
 from voxlung.grid import LabelMap, VoxelGrid
 from voxlung.io.finite import check_finite
+from voxlung.segment.mask_check import (
+    LUNG_LABEL_NAMES,
+    LUNG_MEDIAN_HU,
+    NotLungMaskError,
+    check_lung_mask,
+    describe_labels,
+    lungs_of_labels,
+    read_lung_mask,
+    sidecar_lung_hint,
+)
 
 __all__ = ["segment_lungs", "LungSegmentation", "NotHUWarning", "check_hu", "dice",
-           "SEGMENT_LABELS"]
+           "SEGMENT_LABELS", "check_lung_mask", "NotLungMaskError", "LUNG_MEDIAN_HU",
+           "lungs_of_labels", "LUNG_LABEL_NAMES", "read_lung_mask", "describe_labels",
+           "sidecar_lung_hint"]
 
 SEGMENT_LABELS = {"lung_left": 1, "lung_right": 2, "airway": 3}
 APEX_DEPTH_MM = 25.0
