@@ -28,6 +28,7 @@ from voxlung.phantom.motion import (
     breathing_amplitude,
 )
 from voxlung.phantom.trees import grow_tree, sample_points, tube_signed_distance
+from voxlung.segment import SEGMENT_LABELS
 
 __all__ = ["Phantom", "make_phantom", "phantom_grid", "LABELS", "N_LANDMARKS", "SIZES"]
 
@@ -44,8 +45,7 @@ SIZES = {
 #: the same lungs by number. Before 2026-12 they were body 1, bone 2, heart 3, lung_right 4,
 #: lung_left 5, airway 6: a folder of that time names them in its ``labels.json`` sidecar,
 #: which every reader by name follows (:func:`voxlung.io.read_labels`).
-LABELS = {"lung_left": 1, "lung_right": 2, "airway": 3, "body": 4, "bone": 5, "heart": 6,
-          "vessel": 7, "tumour": 8}
+LABELS = {**SEGMENT_LABELS, "body": 4, "bone": 5, "heart": 6, "vessel": 7, "tumour": 8}
 #: region labels of :attr:`Phantom.regions` (subsets of the lungs)
 REGION_LABELS = {"apex": 1, "hilum": 2}
 N_LANDMARKS = 300
