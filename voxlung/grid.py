@@ -19,6 +19,7 @@ Conventions (DESIGN §2), enforced here and only here:
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -26,7 +27,7 @@ import numpy as np
 
 from voxlung.errors import GridMismatchError, InputError
 
-__all__ = ["VoxelGrid", "LabelMap", "sample_field"]
+__all__ = ["VoxelGrid", "LabelMap", "LatticeReorder", "sample_field"]
 
 
 def _as_vec3(value, name: str) -> np.ndarray:
@@ -242,6 +243,79 @@ class VoxelGrid:
         return cls(tuple(d["shape_zyx"]), d["spacing_xyz_mm"], d["origin_xyz_mm"],
                    np.asarray(d["direction"]).reshape(3, 3))
 
+    # ------------------------------------------------------------ axis order
+    @property
+    def axis_aligned(self) -> bool:
+        """True if the direction is a signed permutation: every lattice axis runs along one
+        world axis (LPS x, y or z), forwards or backwards."""
+        return bool(np.allclose(np.abs(self.direction).max(axis=0), 1.0, atol=1e-6))
+
+    def canonical(self) -> LatticeReorder:
+        """The same voxels reordered so that the direction is as close to the identity as an
+        exact permutation and flips of the array axes can bring it (no resampling).
+
+        Array axis 0 of the canonical lattice runs as near world +z (superior) as the lattice
+        allows, axis 1 near +y (posterior), axis 2 near +x (left). For an axis-aligned grid
+        (:attr:`axis_aligned`) the canonical direction is the identity exactly; for an
+        oblique grid the rotation that remains is the smallest one a reordering leaves.
+
+        Returns
+        -------
+        LatticeReorder
+            The canonical grid (``.grid``) and the reordering, with
+            :meth:`~LatticeReorder.apply` and :meth:`~LatticeReorder.undo` for arrays on this
+            grid.
+
+        Examples
+        --------
+        >>> g = VoxelGrid((4, 5, 6), 2.0, direction=[[0, 0, 1], [0, -1, 0], [1, 0, 0]])
+        >>> c = g.canonical()
+        >>> c.grid.shape, c.grid.direction.tolist() == np.eye(3).tolist()
+        ((6, 5, 4), True)
+        """
+        D = self.direction
+        # lattice axis (ITK order) that becomes canonical lattice axis c: the assignment of
+        # world axes to lattice axes with the largest total alignment (3! candidates)
+        perm = max(itertools.permutations(range(3)),
+                   key=lambda p: sum(abs(D[c, p[c]]) for c in range(3)))
+        axes = tuple(2 - perm[2 - a] for a in range(3))
+        flips = tuple(bool(D[2 - a, perm[2 - a]] < 0) for a in range(3))
+        return self.reorder(axes, flips)
+
+    def reorder(self, axes, flips=(False, False, False)) -> LatticeReorder:
+        """This grid's voxels stored in another order: array axis ``a`` of the new lattice is
+        array axis ``axes[a]`` of this one, run backwards where ``flips[a]``; the direction,
+        spacing and origin follow, so every voxel keeps its world position.
+
+        Parameters
+        ----------
+        axes : tuple of 3 int
+            A permutation of ``(0, 1, 2)`` (array axes ``z, y, x`` of this grid).
+        flips : tuple of 3 bool
+
+        Returns
+        -------
+        LatticeReorder
+            ``source`` this grid, ``grid`` the reordered one.
+        """
+        axes = tuple(int(a) for a in axes)
+        flips = tuple(bool(f) for f in flips)
+        if sorted(axes) != [0, 1, 2] or len(flips) != 3:
+            raise InputError(f"axes must be a permutation of (0, 1, 2) and flips 3 booleans, "
+                             f"got {axes}, {flips}")
+        if axes == (0, 1, 2) and not any(flips):
+            return LatticeReorder(self, self, axes, flips)
+        src = [2 - axes[2 - c] for c in range(3)]  # source lattice axis of new lattice axis c
+        signs = np.array([-1.0 if flips[2 - c] else 1.0 for c in range(3)])
+        n_xyz = np.array(self.shape[::-1])
+        first = np.zeros(3)  # source lattice index (i, j, k) of the new voxel 0
+        for c in range(3):
+            if signs[c] < 0:
+                first[src[c]] = n_xyz[src[c]] - 1
+        grid = VoxelGrid(tuple(self.shape[a] for a in axes), self.spacing[src],
+                         self.world_from_index(first), self.direction[:, src] * signs)
+        return LatticeReorder(self, grid, axes, flips)
+
     # ------------------------------------------------------------ SimpleITK
     @classmethod
     def from_sitk(cls, image) -> VoxelGrid:
@@ -267,6 +341,75 @@ class VoxelGrid:
         ident = np.allclose(self.direction, np.eye(3))
         return (f"VoxelGrid(shape(z,y,x)={self.shape}, spacing(x,y,z)=({sp}) mm, "
                 f"origin=({org}) mm LPS{'' if ident else ', oblique direction'})")
+
+
+@dataclass(frozen=True, eq=False)
+class LatticeReorder:
+    """An exact reordering of a grid's voxels (permuted and flipped array axes), made by
+    :meth:`VoxelGrid.canonical` or :meth:`VoxelGrid.reorder`.
+
+    The reordering changes no voxel value and no world position: ``apply`` and ``undo`` move
+    arrays between the two lattices. Vector fields keep their components, which are world
+    (LPS) ``(x, y, z)`` on every grid.
+
+    Attributes
+    ----------
+    source : VoxelGrid
+        The grid as stored (e.g. as the file was written).
+    grid : VoxelGrid
+        The reordered grid (for :meth:`VoxelGrid.canonical`: direction the identity when
+        ``source`` is axis aligned).
+    axes : tuple of 3 int
+        Array axis of ``source`` that becomes array axis ``a`` of ``grid``.
+    flips : tuple of 3 bool
+        Whether canonical array axis ``a`` runs backwards through ``source``.
+    """
+
+    source: VoxelGrid
+    grid: VoxelGrid
+    axes: tuple[int, int, int]
+    flips: tuple[bool, bool, bool]
+
+    @property
+    def identity(self) -> bool:
+        """True if nothing is reordered (apply and undo return their argument)."""
+        return self.axes == (0, 1, 2) and not any(self.flips)
+
+    def apply(self, array: np.ndarray) -> np.ndarray:
+        """An array on ``source`` (its first three axes ``[z, y, x]``: a scalar, label, vector
+        or any per-voxel array) reordered onto ``grid`` (C-contiguous; ``array`` itself
+        when :attr:`identity`).
+
+        Also works on per-node arrays of ``source.node_grid()`` (they map onto
+        ``grid.node_grid()``)."""
+        array = np.asarray(array)
+        if self.identity:
+            return array
+        rest = tuple(range(3, array.ndim))
+        out = np.transpose(array, self.axes + rest)
+        index = tuple(slice(None, None, -1) if f else slice(None) for f in self.flips)
+        return np.ascontiguousarray(out[index])
+
+    def undo(self, array: np.ndarray) -> np.ndarray:
+        """An array on ``grid`` put back onto ``source`` (the inverse of :meth:`apply`)."""
+        array = np.asarray(array)
+        if self.identity:
+            return array
+        index = tuple(slice(None, None, -1) if f else slice(None) for f in self.flips)
+        back = tuple(int(np.argsort(self.axes)[a]) for a in range(3))
+        rest = tuple(range(3, array.ndim))
+        return np.ascontiguousarray(np.transpose(array[index], back + rest))
+
+    def index_to_canonical(self, index_zyx) -> np.ndarray:
+        """Integer array indices ``(..., 3)`` in ``[z, y, x]`` order on ``source`` → the same
+        voxels' indices on ``grid``."""
+        idx = np.asarray(index_zyx)
+        out = idx[..., list(self.axes)].copy()
+        n = np.array(self.grid.shape)
+        for a in range(3):
+            if self.flips[a]:
+                out[..., a] = n[a] - 1 - out[..., a]
+        return out
 
 
 @dataclass

@@ -1,6 +1,9 @@
 """Lung segmentation of a chest CT from Hounsfield units, with apex and hilum regions.
 
-Steps of :func:`segment_lungs` (all on the CT's own lattice, world positions via the grid):
+Steps of :func:`segment_lungs` (on the CT's canonical lattice, :meth:`VoxelGrid.canonical
+<voxlung.grid.VoxelGrid.canonical>`: the same voxels with array axis 0 along SI, so a CT stored
+with permuted or flipped axes gets the same answer; world positions via the grid; the labels
+and masks come back on the CT's own lattice):
 
 1. **HU check**: a CT whose air is not near −1000 HU (e.g. stored values without the rescale
    intercept, or an MR image) gets a :class:`NotHUWarning` that says why.
@@ -129,12 +132,6 @@ def _ball(radius_mm: float, grid: VoxelGrid) -> np.ndarray:
     return (zz * s[0]) ** 2 + (yy * s[1]) ** 2 + (xx * s[2]) ** 2 <= radius_mm ** 2 + 1e-9
 
 
-def _world_axis_up(grid: VoxelGrid) -> int:
-    """Array axis (0 z, 1 y, 2 x) closest to world +z (superior) and its sign."""
-    col = np.argmax(np.abs(grid.direction[2]))  # lattice axis i, j, k most along world z
-    return 2 - int(col)
-
-
 def _find_trachea(air: np.ndarray, body: np.ndarray, grid: VoxelGrid,
                   P: np.ndarray) -> np.ndarray | None:
     """Seed voxels of the trachea: in the top 40 % of the air region, the first axial slice
@@ -244,7 +241,10 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
     ct : ndarray, shape ``grid.shape``
         CT in Hounsfield units ``[z, y, x]``.
     grid : VoxelGrid
-        Its geometry (LPS; +x is the patient's left, +z superior).
+        Its geometry (LPS; +x is the patient's left, +z superior). Any axis order: the CT is
+        segmented on its canonical lattice (:meth:`~voxlung.grid.VoxelGrid.canonical`) and
+        the labels and masks returned on ``grid``. An oblique direction is segmented with
+        its axial slices along the lattice axis nearest to SI.
     threshold_hu : float
         Air/parenchyma threshold in HU (−400 by default).
     min_lung_ml : float
@@ -263,6 +263,19 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
         raise InputError(f"{name}: CT shape {ct.shape} does not match the grid {grid.shape}")
     check_finite(ct, name)
     check_hu(ct, name)
+    order = grid.canonical()
+    if order.identity:
+        return _segment_canonical(ct, grid, threshold_hu, min_lung_ml, name)
+    seg = _segment_canonical(order.apply(ct), order.grid, threshold_hu, min_lung_ml, name)
+    labels = LabelMap(order.undo(seg.labels.array), grid, dict(seg.labels.names))
+    masks = {k: order.undo(m) for k, m in seg.masks.items()}
+    return LungSegmentation(labels, masks, seg.hilum_points, seg.volumes_ml)
+
+
+def _segment_canonical(ct: np.ndarray, grid: VoxelGrid, threshold_hu: float,
+                       min_lung_ml: float, name: str) -> LungSegmentation:
+    """:func:`segment_lungs` on a canonical lattice (array axis 0 along SI, as near as the
+    lattice allows: axial slices are ``ct[k]``)."""
     hu = ct.astype(np.float32, copy=False)
     body, candidate = _body_and_air(hu, grid, threshold_hu, min_lung_ml, name)
     P = grid.voxel_centres()
