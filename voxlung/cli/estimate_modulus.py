@@ -296,6 +296,7 @@ class _Inputs:
     weight: np.ndarray | None
     density: np.ndarray | float | None
     notes: list = field(default_factory=list)
+    order: object = None  # LatticeReorder: the mask's lattice (as stored) -> canonical ``grid``
 
 
 def _read_inputs(args) -> _Inputs:
@@ -323,7 +324,13 @@ def _read_inputs(args) -> _Inputs:
             raise InputError(f"--regions {args.regions} has no nonzero label inside the mask")
     weight = _weight(args, grid, mask, u)
     density = _density(args, grid)
-    return _Inputs(grid, mask, u, anchors, regions, weight, density, notes)
+    # solved on the canonical lattice (same voxels, axis order nearest to LPS): a mask stored
+    # with permuted or flipped axes gets the same E; written back on the mask's own lattice
+    o = grid.canonical()
+    return _Inputs(o.grid, o.apply(mask), o.apply(u), o.apply(anchors),
+                   None if regions is None else o.apply(regions),
+                   None if weight is None else o.apply(weight),
+                   o.apply(density) if isinstance(density, np.ndarray) else density, notes, o)
 
 
 def _anchors(args, grid, mask) -> tuple[np.ndarray, list[str]]:
@@ -444,7 +451,7 @@ def _report(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) ->
                         "rtol": args.rtol, "threads": args.threads,
                         "kinematics": args.kinematics,
                         "relative_weight_floor_mm": args.relative_weight},
-            "grid": inputs.grid.as_dict(), "anchored_voxels": int(inputs.anchors.sum()),
+            "grid": inputs.order.source.as_dict(), "anchored_voxels": int(inputs.anchors.sum()),
             "lung_voxels": int(inputs.mask.sum()), "notes": inputs.notes}
 
 
@@ -454,8 +461,9 @@ def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> 
     from voxlung.io import write_image
     from voxlung.io.jsonio import to_json, write_json
 
-    grid, mask = inputs.grid, inputs.mask
-    E = np.where(mask, est.E, 0.0).astype(np.float32)
+    grid, mask = inputs.order.source, inputs.mask
+    E_canonical = np.where(mask, est.E, 0.0).astype(np.float32)
+    E = inputs.order.undo(E_canonical)
     report = None
     if args.json:
         report = _report(args, est, inputs, gravity=gravity, stages=stages,
@@ -464,7 +472,7 @@ def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> 
     out = write_image(args.output, E, grid)
     q = est.as_dict().get("E_pa_quantiles", {})
     print(f"wrote modulus map {out} (Pa, mask grid {grid.shape[::-1]} x,y,z): median "
-          f"{q.get('median', float(np.median(E[mask]))):.0f} Pa, p05–p95 "
+          f"{q.get('median', float(np.median(E_canonical[mask]))):.0f} Pa, p05–p95 "
           f"{q.get('p05', float('nan')):.0f}–{q.get('p95', float('nan')):.0f} Pa; misfit RMS "
           f"{est.misfit_rms_mm:.3f} mm; {est.n_forward} forward + {est.n_adjoint} adjoint "
           f"solves in {est.time_s:.1f} s")

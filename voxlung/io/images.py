@@ -208,7 +208,8 @@ def _grid_and_array(image: sitk.Image, path: Path) -> tuple[np.ndarray, VoxelGri
     return array, grid
 
 
-def read_image(path: str | Path, *, non_finite: str = "raise") -> tuple[np.ndarray, VoxelGrid]:
+def read_image(path: str | Path, *, non_finite: str = "raise",
+               canonical: bool = False) -> tuple[np.ndarray, VoxelGrid]:
     """Read a 3D image file, or a DICOM series folder, with its geometry.
 
     Parameters
@@ -221,6 +222,13 @@ def read_image(path: str | Path, *, non_finite: str = "raise") -> tuple[np.ndarr
         :mod:`voxlung.io.finite`): ``"raise"`` refuses the image with their count and index
         box; ``"keep"`` returns them as stored (also from NIfTI, whose reader would turn them
         into 0).
+    canonical : bool
+        Return the voxels on the image's canonical lattice
+        (:meth:`~voxlung.grid.VoxelGrid.canonical`: the array axes permuted and flipped, no
+        resampling, so that the direction is the identity for any axis-aligned image; vector
+        components stay world ``(x, y, z)``) instead of in the order the file stores them.
+        Two images of one lattice stored in different axis orders then come back on one
+        grid.
 
     Returns
     -------
@@ -229,7 +237,8 @@ def read_image(path: str | Path, *, non_finite: str = "raise") -> tuple[np.ndarr
         the rescale is integral). A vector image comes back as shape ``grid.shape + (3,)`` with
         world (LPS) components ``(x, y, z)`` as the last axis (mm for a displacement field).
     grid : VoxelGrid
-        Spacing (mm), origin (mm, LPS) and direction of the lattice.
+        Spacing (mm), origin (mm, LPS) and direction of the lattice (the canonical lattice
+        with ``canonical=True``).
 
     Raises
     ------
@@ -250,6 +259,9 @@ def read_image(path: str | Path, *, non_finite: str = "raise") -> tuple[np.ndarr
         array = _restore_non_finite(array, raw)
     if non_finite == "raise":
         check_finite(array, str(path))
+    if canonical:
+        order = grid.canonical()
+        return order.apply(array), order.grid
     return array, grid
 
 

@@ -223,7 +223,7 @@ def _image_model(scene: Scene, say) -> LungModel:
     paths = [scene.path(v.ct)] if v.source == "ct" else [scene.path(p) for p in v.phases]
     ref_path = paths[0] if v.source == "ct" else paths[v.reference_phase]
     say(f"reading {ref_path}")
-    ct, grid = read_image(ref_path)
+    ct, grid = read_image(ref_path, canonical=True)
     if ct.ndim != 3:
         raise SceneError(f"volume: {ref_path} is a vector image, not a CT")
     landmarks = landmarks_inhale = ct_inhale = truth_u = dV_phases = None
@@ -241,7 +241,7 @@ def _image_model(scene: Scene, say) -> LungModel:
     if v.source == "4dct" and (phases or scene.chain is not None):
         inh_path = paths[v.inhale_phase]
         say(f"reading {inh_path}")
-        ct_i, grid_i = read_image(inh_path)
+        ct_i, grid_i = read_image(inh_path, canonical=True)
         grid.check_same(grid_i, f"phase {inh_path}")
         if ct_i.ndim != 3:
             raise SceneError(f"volume: {inh_path} is a vector image, not a CT")
@@ -320,7 +320,7 @@ def apply_material(scene: Scene, model: LungModel) -> LungModel:
     else:
         from voxlung.io import read_image
 
-        E, g = read_image(scene.path(m.E_map))
+        E, g = read_image(scene.path(m.E_map), canonical=True)
         grid.check_same(g, f"material.E_map {m.E_map}")
         E = np.asarray(E, dtype=np.float64)
         bad = lungs & ~(np.isfinite(E) & (E > 0))
@@ -351,7 +351,7 @@ def _labels_for(scene: Scene, ct, grid, say) -> dict:
         return {k: seg.masks[k] for k in MODEL_MASKS}
     from voxlung.io import read_image
 
-    arr, g = read_image(scene.path(lab.file))
+    arr, g = read_image(scene.path(lab.file), canonical=True)
     grid.check_same(g, f"labels.file {lab.file}")
     arr = np.rint(np.nan_to_num(arr, nan=0.0)).astype(np.int64)
     lungs = np.isin(arr, lab.lung_values)
@@ -360,7 +360,7 @@ def _labels_for(scene: Scene, ct, grid, say) -> dict:
         masks["lung_left"] = arr == lab.lung_values[0]
         masks["lung_right"] = arr == lab.lung_values[1]
     if lab.regions_file:
-        reg, g2 = read_image(scene.path(lab.regions_file))
+        reg, g2 = read_image(scene.path(lab.regions_file), canonical=True)
         grid.check_same(g2, f"labels.regions_file {lab.regions_file}")
         reg = np.rint(np.nan_to_num(reg, nan=0.0)).astype(np.int64)
         masks["apex"] = (reg == 1) & lungs
@@ -374,8 +374,7 @@ def scene_numbers(scene: Scene, model: LungModel) -> SceneNumbers:
     material applied to the model."""
     model = apply_material(scene, model)
     lungs = model.lungs
-    z = np.flatnonzero(lungs.any(axis=(1, 2)))
-    length_m = (z[-1] - z[0] + 1) * model.grid.spacing[2] / 1000.0
+    length_m = _height_mm(lungs, model.grid) / 1000.0
     E = model.E[lungs]
     E_mean = float(E.mean())
     cv = float(E.std() / E_mean)
@@ -392,6 +391,18 @@ def scene_numbers(scene: Scene, model: LungModel) -> SceneNumbers:
         pressure = abs(scene.loading.amplitude_Pa or 0.0) or 1.0
     g = float(np.linalg.norm(scene.loading.gravity_m_s2))
     return SceneNumbers(length_m, E_mean, cv, rho, nu, pressure, eps_v, g)
+
+
+def _height_mm(mask: np.ndarray, grid: VoxelGrid) -> float:
+    """Extent along world z (SI) of the lattice bounding box of ``mask``, voxel faces to
+    faces, mm: the mask's height in any axis order (exact for an axis-aligned grid)."""
+    dz = grid.direction[2] * grid.spacing  # world z step per lattice index (i, j, k)
+    z = grid.origin[2]
+    for a in range(3):  # array axis a is lattice axis 2 - a
+        occupied = np.flatnonzero(mask.any(axis=tuple(b for b in range(3) if b != a)))
+        ends = np.array([occupied[0], occupied[-1]]) * dz[2 - a]
+        z = z + np.array([ends.min(), ends.max()])
+    return float(z[1] - z[0] + np.abs(dz).sum())
 
 
 def target_volume_ml(scene: Scene, model: LungModel) -> float | None:

@@ -18,7 +18,7 @@ from functools import partial
 import numpy as np
 
 from voxlung.errors import ConvergenceError, InputError
-from voxlung.grid import VoxelGrid
+from voxlung.grid import LatticeReorder, VoxelGrid
 from voxlung.registration import diagnostics as _diag
 from voxlung.registration._optical_flow import dilate_labels, solve_level
 from voxlung.registration._pyramid import coarse_to_fine
@@ -111,6 +111,7 @@ class _Pair:
     sliding: bool
     fixed_points: np.ndarray | None
     moving_points: np.ndarray | None
+    order: LatticeReorder
 
 
 # -------------------------------------------------------------------------- API
@@ -156,7 +157,10 @@ def register(fixed, moving, *, options: RegistrationOptions | str | None = None,
     Returns
     -------
     RegistrationResult
-        ``displacement`` (mm, LPS, fixed grid), ``confidence`` τ, ``diagnostics``
+        ``displacement`` (mm, LPS, on the fixed image's own grid, in its stored axis order:
+        the flow is solved on the canonical lattice of :meth:`VoxelGrid.canonical
+        <voxlung.grid.VoxelGrid.canonical>`, so images stored with permuted or flipped axes
+        give the same field at the same world points), ``confidence`` τ, ``diagnostics``
         (``diagnostics["warnings"]``: list of str, the warnings below, for the JSON report).
 
     Raises
@@ -225,14 +229,18 @@ def register(fixed, moving, *, options: RegistrationOptions | str | None = None,
                             sliding=False, inverse_consistency=False, diagnostics=False)
         diag["inverse_consistency"] = _inverse_consistency(pair, u, back)
     diag["seconds_total"] = time.perf_counter() - t_start
-    return RegistrationResult(u, pair.grid, tau, diag,
+    order = pair.order
+    return RegistrationResult(order.undo(u), order.source, order.undo(tau), diag,
                               dict(run.as_dict(), preset=name, sliding=pair.sliding))
 
 
 # ------------------------------------------------------------------------ inputs
 def _check_inputs(fixed, moving, run: RegistrationOptions, *, grid, moving_grid, mask,
                   fixed_landmarks, moving_landmarks) -> _Pair:
-    """Images on one lattice, the mask on it, ``sliding`` resolved, the landmarks."""
+    """Images on one lattice, the mask on it, ``sliding`` resolved, the landmarks; all on
+    the canonical lattice of the fixed grid (:meth:`~voxlung.grid.VoxelGrid.canonical`:
+    the same voxels in the axis order nearest to LPS, so that an image stored with permuted
+    or flipped axes is registered alike; ``order`` undoes it)."""
     F0, g = as_image(fixed, grid, "fixed")
     M0, gm = as_image(moving, moving_grid if moving_grid is not None else grid, "moving")
     try:
@@ -245,7 +253,9 @@ def _check_inputs(fixed, moving, run: RegistrationOptions, *, grid, moving_grid,
     if sliding and mask is None:
         raise InputError("sliding=True needs a mask")
     X, Y = check_landmark_pair(fixed_landmarks, moving_landmarks)
-    return _Pair(F0, M0, g, mask, sliding, X, Y)
+    order = g.canonical()
+    return _Pair(order.apply(F0), order.apply(M0), order.grid,
+                 None if mask is None else order.apply(mask), sliding, X, Y, order)
 
 
 # ------------------------------------------------------------------------ solve
