@@ -242,15 +242,15 @@ def _close(a, b, path=""):
         assert a == b, (path, a, b)
 
 
-_NOT_PHYSICAL = ("seconds", "time_s", "wall", "path", "file", "created", "version", "grid",
-                 "scene", "out", "host", "timing")
+_NOT_PHYSICAL = ("seconds", "wall", "path", "file", "created", "version", "grid", "scene",
+                 "out", "host", "timing")
 
 
 def _physical(d):
-    """A report without its timings, paths and lattice description."""
+    """A report without its timings (keys ``*_s``), paths and lattice description."""
     if isinstance(d, dict):
         return {k: _physical(v) for k, v in d.items()
-                if not any(w in k.lower() for w in _NOT_PHYSICAL)}
+                if not (k.endswith("_s") or any(w in k.lower() for w in _NOT_PHYSICAL))}
     if isinstance(d, list):
         return [_physical(v) for v in d]
     return d
@@ -258,8 +258,9 @@ def _physical(d):
 
 def test_run_reports_the_same_breath_for_permuted_axes(stored, tmp_path, capsys):
     """The run's headline numbers (tidal volume, compliance, peak and base motion, strains,
-    effects) agree for the CT and labels stored with permuted axes."""
-    root, _ = stored
+    effects) and the peak displacement field at the same world points agree for the CT and
+    labels stored with permuted axes."""
+    root, ph = stored
     docs = {}
     for tag in ("std", "perm"):
         out = tmp_path / tag
@@ -267,8 +268,11 @@ def test_run_reports_the_same_breath_for_permuted_axes(stored, tmp_path, capsys)
         docs[tag] = json.loads((out / "report.json").read_text(encoding="utf-8"))
     capsys.readouterr()
     a, b = _physical(docs["std"]), _physical(docs["perm"])
-    assert a, docs["std"]
+    assert a["calibration"]["tidal_volume_ml"] > 0 and a["results"]["peak_displacement_mm"] > 0
     _close(a, b)
+    ua = _on_std(tmp_path / "std" / "displacement_peak.nii.gz", ph.grid, vector=True)
+    ub = _on_std(tmp_path / "perm" / "displacement_peak.nii.gz", ph.grid, vector=True)
+    assert np.allclose(ua, ub, rtol=RTOL, atol=1e-9 * np.abs(ua).max())
 
 
 def test_register_gives_the_same_field_for_permuted_axes(stored, tmp_path, capsys):
@@ -301,24 +305,48 @@ def test_register_gives_the_same_field_for_permuted_axes(stored, tmp_path, capsy
     assert g_u == g_fixed
 
 
-def test_estimate_modulus_gives_the_same_E_for_permuted_axes(stored, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def small_lungs(tmp_path_factory):
+    """Two ellipsoid lungs on a 10 mm lattice (a few hundred voxels) with an inflating
+    displacement field, standard and permuted: the inverse in seconds."""
+    from voxlung.io import write_image
+    from voxlung.pipeline.problems import ellipsoid_lungs
+
+    m = ellipsoid_lungs((12, 10, 14), (10.0, 10.0, 10.0))
+    X = m.grid.voxel_centres()
+    lungs = m.lungs
+    u = np.where(lungs[..., None], 0.02 * X * np.array([1.0, 0.5, 1.5]), 0.0)
+    labels = np.where(m.masks["lung_left"], 1, np.where(m.masks["lung_right"], 2, 0))
+    root = tmp_path_factory.mktemp("orientation_small")
+    for tag, f, g in (("std", lambda a: np.asarray(a), m.grid),
+                      ("perm", _permuted, _permuted_grid(m.grid))):
+        d = root / tag
+        d.mkdir()
+        write_image(d / "lungs.nii.gz", f(lungs.astype(np.uint8)), g)
+        write_image(d / "labels.nii.gz", f(labels.astype(np.uint8)), g)
+        write_image(d / "anchors.nii.gz", f(m.anchors(["apex", "hilum"]).astype(np.uint8)), g)
+        write_image(d / "u.nii.gz", f(u), g)
+    return root, m
+
+
+def test_estimate_modulus_gives_the_same_E_for_permuted_axes(small_lungs, tmp_path, capsys):
     """E at the same world points and the report's summary agree; the map is written on the
     mask's own (permuted) lattice."""
-    root, ph = stored
+    root, m = small_lungs
     reports = {}
     for tag in ("std", "perm"):
         d = root / tag
         assert main(["estimate-modulus", "--mask", str(d / "lungs.nii.gz"),
                      "--displacement", str(d / "u.nii.gz"),
                      "--anchors", str(d / "anchors.nii.gz"), "--pleural-pressure", "-100",
-                     "--stages", "regions", "--regions", str(d / "labels.nii.gz"),
-                     "--maxiter", "10", "--no-progress",
+                     "--stages", "regions,blocks", "--block", "3",
+                     "--regions", str(d / "labels.nii.gz"), "--maxiter", "8", "--no-progress",
                      "-o", str(tmp_path / f"{tag}_E.nii.gz"),
                      "--json", str(tmp_path / f"{tag}.json")]) == 0
         reports[tag] = json.loads((tmp_path / f"{tag}.json").read_text(encoding="utf-8"))
     capsys.readouterr()
-    Ea = _on_std(tmp_path / "std_E.nii.gz", ph.grid)
-    Eb = _on_std(tmp_path / "perm_E.nii.gz", ph.grid)
+    Ea = _on_std(tmp_path / "std_E.nii.gz", m.grid)
+    Eb = _on_std(tmp_path / "perm_E.nii.gz", m.grid)
     assert Ea.max() > 0
     assert np.allclose(Ea, Eb, rtol=1e-6)  # float32 map
     _close(_physical(reports["std"]["estimate"]), _physical(reports["perm"]["estimate"]))
