@@ -133,13 +133,20 @@ def test_very_noisy_image_is_finite_with_low_confidence(rng):
 
 def test_oblique_direction_rotates_the_field_into_lps():
     """Same arrays on a lattice whose axes are permuted in LPS: the displacement must be the
-    identity-grid one with its components rotated (the lattice→LPS rule of VoxelGrid)."""
+    identity-grid one with its components rotated (the lattice→LPS rule of VoxelGrid), up to
+    the flow's dependence on the order it sweeps the lattice in (at most 0.04 mm here, on
+    the border). The flow is solved on the canonical lattice (issue 25: the same image in any
+    axis order gets the same field), so it is exactly that of the reordered arrays on the
+    identity grid, put back on the stored lattice."""
     p = translation_pair((24, 24, 24), shift_mm=(0.5, 0.0, 0.0))
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # i -> +y, j -> -x
     g_rot = VoxelGrid(p.grid.shape, p.grid.spacing, direction=R)
     u_id = register(p.fixed, p.moving, grid=p.grid).displacement
     u_rot = register(p.fixed, p.moving, grid=g_rot).displacement
-    assert np.max(np.abs(u_rot - u_id @ R.T)) < 1e-5
+    assert np.max(np.abs(u_rot - u_id @ R.T)) < 0.05
+    o = g_rot.canonical()
+    u_c = register(o.apply(p.fixed), o.apply(p.moving), grid=o.grid).displacement
+    assert np.array_equal(o.undo(u_c), u_rot)
     assert abs(float(u_rot[INNER][..., 1].mean()) - 0.5) < 0.05
 
 
