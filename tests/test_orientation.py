@@ -355,3 +355,17 @@ def test_estimate_modulus_gives_the_same_E_for_permuted_axes(small_lungs, tmp_pa
     _, g_mask = read_image(root / "perm" / "lungs.nii.gz")
     _, g_E = read_image(tmp_path / "perm_E.nii.gz")
     assert g_E == g_mask
+
+
+def test_breath_source_is_the_same_for_permuted_axes(stored):
+    """The synthetic breath's source (``[volume.synthetic_motion]``): segmented, cropped with
+    margins in x, y, z mm and coarsened on the canonical lattice, the same for either copy."""
+    from voxlung.io import read_image
+    from voxlung.phantom.breath import breath_source
+
+    root, _ = stored
+    a = breath_source(*read_image(root / "std" / "ref.nii.gz"), factor=2)
+    b = breath_source(*read_image(root / "perm" / "ref.nii.gz"), factor=2)
+    assert a.src_grid == b.src_grid and a.grid == b.grid
+    for name in ("hu_src", "lungs_src", "airway_src", "hilum_src"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name

@@ -173,7 +173,8 @@ def breath_source(ct: np.ndarray, grid: VoxelGrid, *, source_factor: int = 1, fa
     ----------
     ct : ndarray ``grid.shape``, HU
     grid : VoxelGrid
-        The CT's lattice (axial slices: lattice k along SI).
+        The CT's lattice, in any axis order: the source is built on its canonical lattice
+        (:meth:`~voxlung.grid.VoxelGrid.canonical`, axial slices along array axis 0).
     source_factor, factor : int ≥ 1
         Block averaging before the warp, and from the source to the evaluation lattice.
 
@@ -191,7 +192,8 @@ def breath_source(ct: np.ndarray, grid: VoxelGrid, *, source_factor: int = 1, fa
     ct = np.asarray(ct, np.float32)
     if ct.shape != tuple(grid.shape):
         raise InputError(f"the CT has shape {ct.shape}, its grid {tuple(grid.shape)}")
-    g = grid
+    order = grid.canonical()
+    ct, g = order.apply(ct), order.grid
     if source_factor > 1:
         keep = [(n // source_factor) * source_factor for n in ct.shape]
         g = g.crop([0, 0, 0], keep).downsample(source_factor)
