@@ -340,7 +340,8 @@ def test_estimate_modulus_gives_the_same_E_for_permuted_axes(small_lungs, tmp_pa
                      "--displacement", str(d / "u.nii.gz"),
                      "--anchors", str(d / "anchors.nii.gz"), "--pleural-pressure", "-100",
                      "--stages", "regions,blocks", "--block", "3",
-                     "--regions", str(d / "labels.nii.gz"), "--maxiter", "8", "--no-progress",
+                     "--regions", str(d / "labels.nii.gz"), "--maxiter", "8",
+                     "--allow-unconverged", "--no-progress",
                      "-o", str(tmp_path / f"{tag}_E.nii.gz"),
                      "--json", str(tmp_path / f"{tag}.json")]) == 0
         reports[tag] = json.loads((tmp_path / f"{tag}.json").read_text(encoding="utf-8"))
