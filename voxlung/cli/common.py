@@ -20,7 +20,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 __all__ = ["say", "print_warnings", "kernel_cache_dirs", "kernels_cached",
-           "note_kernel_compilation", "COMPILE_NOTE", "MAIN_KERNELS", "positive_float", "seed_int"]
+           "note_kernel_compilation", "COMPILE_NOTE", "MAIN_KERNELS", "positive_float", "seed_int",
+           "check_image_names"]
 
 #: the line printed (on stderr) before a first run compiles the kernels
 COMPILE_NOTE = "compiling numba kernels (first run only, cached afterwards)..."
@@ -137,3 +138,27 @@ def seed_int(text: str) -> int:
     if v < 0:
         raise argparse.ArgumentTypeError(f"{text}: a seed is an integer >= 0")
     return v
+
+
+def check_image_names(outputs: dict) -> None:
+    """Refuse, before any work, an image output whose name has no image file ending (the
+    writer would refuse it only after the computation).
+
+    Parameters
+    ----------
+    outputs : dict
+        ``{how the message names it: path or None}`` (None: not asked for).
+
+    Raises
+    ------
+    OutputPathError
+        Naming the option, the path and the endings allowed
+        (:data:`voxlung.io.images.IMAGE_SUFFIXES`).
+    """
+    from voxlung.errors import OutputPathError
+    from voxlung.io.images import IMAGE_SUFFIXES
+
+    for what, path in outputs.items():
+        if path is not None and not str(path).lower().endswith(IMAGE_SUFFIXES):
+            raise OutputPathError(f"{what} {path}: unknown image file ending; use one of "
+                                  f"{', '.join(IMAGE_SUFFIXES)} (checked before any work)")

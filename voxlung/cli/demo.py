@@ -120,11 +120,11 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     say(f"voxlung {__version__} demo: {scene.name} — {scene.description}")
     if not quiet:
         note_kernel_compilation(("hex8", "registration"))
-    model = demo_model(scene)
-    say(f"  {model.description}: lungs {model.lung_volume_ml:.0f} mL "
-        f"({int(model.lungs.sum())} voxels), grid {model.grid}")
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught:  # every warning, the model's too
         warnings.simplefilter("always")
+        model = demo_model(scene)
+        say(f"  {model.description}: lungs {model.lung_volume_ml:.0f} mL "
+            f"({int(model.lungs.sum())} voxels), grid {model.grid}")
         res = solve_cycle(scene, model, progress=progress, say=note)
         chain = run_chain(scene, model, cycle=res, progress=progress, say=note)
     messages = print_warnings("demo", caught)
@@ -134,6 +134,7 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
                         options={"size": size, "seed": seed, "method": method, "rtol": rtol},
                         chain=chain, caught_warnings=messages)
     s = run_summary(res)
+    s["warnings"] = list(messages)  # as in run.json
     s["wall_s"] = round(time.perf_counter() - t0, 1)
     if chain is not None:
         s["chain"] = chain_headline(chain)

@@ -134,8 +134,11 @@ def run_register(args) -> int:
 def _check_outputs(args) -> None:
     """Every output location writable, each its own file and none an input, before anything
     is read."""
+    from voxlung.cli.common import check_image_names
     from voxlung.io.outputs import check_output_files
 
+    check_image_names({"-o/--output displacement field": args.output,
+                       "--confidence map": args.confidence, "--warped image": args.warped})
     check_output_files(
         {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
          "--warped image": args.warped, "--json report": args.json},

@@ -214,8 +214,8 @@ def _times(times_s):
 def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None = None, *,
                   u0=None, v0=None, density=None, rtol: float = 1e-10, maxiter: int = 500,
                   method: str = "gmg", period_error: float | None = 0.01,
-                  substeps: int | str = 1, system: DiscreteSystem | None = None
-                  ) -> DynamicSolution:
+                  substeps: int | str = 1, system: DiscreteSystem | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> DynamicSolution:
     """Integrate ``M ü + (K + S) u = s(t) f`` in time with implicit Newmark (β = ¼, γ = ½).
 
     Parameters
@@ -245,6 +245,8 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
         Newmark steps per output interval (``Δt = (times_s[1] − times_s[0]) / substeps``);
         ``"auto"``: the fewest that meet ``period_error`` (a breathing scene's 0.1 s outputs
         with a fundamental period of a fraction of a second).
+    progress : callable ``(j, n) -> None``, optional
+        Called after Newmark step ``j`` of ``n`` (1-based).
 
     Returns
     -------
@@ -283,7 +285,8 @@ def solve_dynamic(problem: MechanicsProblem, times_s, load_fn: Callable | None =
     x = np.zeros(op.shape) if u0 is None else sys_.x0_from(u0) * free
     v = np.zeros(op.shape) if v0 is None else _velocity(sys_, v0) * free
     U, v, ek, es, wext, its = _newmark(sys_, solver, m3 * free, t, dt, substeps, x, v,
-                                       load_factor, rtol=rtol, maxiter=maxiter)
+                                       load_factor, rtol=rtol, maxiter=maxiter,
+                                       progress=progress)
     grid = sys_.grid
     U_world = grid.vector_to_world(units.displacement_to_mm(U * op.active[..., None]))
     v_world = grid.vector_to_world(units.displacement_to_mm(v))
@@ -340,7 +343,7 @@ def _time_step(sys_: DiscreteSystem, m3, dt_out: float, substeps, period_error, 
 
 
 def _newmark(sys_: DiscreteSystem, solver: LinearSolver, mf, t, dt, substeps, x, v,
-             load_factor, *, rtol, maxiter):
+             load_factor, *, rtol, maxiter, progress=None):
     """Average-acceleration Newmark steps from ``(x, v)`` (free DOFs, kernel units) at
     ``t[0]``, ``substeps`` per output interval, each a CG solve of ``(A + 4/Δt² M) x = …``
     with ``solver``. Returns ``(U, v, kinetic J, strain J, external work J, CG iterations)``
@@ -384,6 +387,8 @@ def _newmark(sys_: DiscreteSystem, solver: LinearSolver, mf, t, dt, substeps, x,
         v_new = v + 0.5 * dt * (a + a_new)
         w += 0.5 * (s_prev + si) * float(np.vdot(f_full, x_new - x)) * e_to_J
         x, v, a, s_prev = x_new, v_new, a_new, si
+        if progress is not None:
+            progress(j, (n - 1) * substeps)
         if j % substeps == 0:
             wext[j // substeps] = w
             record(j // substeps, x, v, si)

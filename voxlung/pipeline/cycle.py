@@ -14,6 +14,7 @@ mechanics factory; their names are re-exported here.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 import warnings
 from collections.abc import Callable
@@ -51,6 +52,7 @@ from voxlung.scene.breathing import (
     superpose,
     voxel_strain,
 )
+from voxlung.scene.cost import RunEstimate, check_run_cost, estimate_run
 from voxlung.scene.effects import (
     THRESHOLDS,
     EffectDecision,
@@ -61,7 +63,7 @@ from voxlung.scene.effects import (
 )
 
 __all__ = ["CycleResult", "solve_cycle", "solve_patterns", "waveform_of", "sample_nodal",
-           "LargeStrainWarning", "COMBINABLE", "timed",
+           "LargeStrainWarning", "COMBINABLE", "timed", "estimate_cycle",
            # the model and its problems (voxlung.pipeline.problems) and the HU rules
            # (voxlung.mechanics.material), re-exported
            "LungModel", "build_model", "apply_material", "ellipsoid_lungs", "scene_numbers",
@@ -155,7 +157,7 @@ class CycleResult:
 def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
                 say: Callable[[str], None] | None = None,
                 decisions: dict[str, EffectDecision] | None = None,
-                block: bool = False) -> CycleResult:
+                block: bool = False, force: bool = False) -> CycleResult:
     """Solve the linear drained quasi-static cycle of a scene by superposition.
 
     One solve per enabled load pattern (pleural pressure; gravity when on) with the
@@ -163,8 +165,18 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     ``block=True`` solves both patterns together by block CG (see :func:`solve_patterns`:
     measured no faster on this machine, so not the default).
 
+    Everything that needs no solve is checked first: the waveform (a CSV file is read and
+    checked), the targets, the effects' combinations, and the run's size
+    (:func:`voxlung.scene.cost.estimate_run`, said on ``say`` and kept in
+    ``stats["estimate"]``): a run above :data:`voxlung.scene.cost.LIMITS` is refused unless
+    ``force``. When ``"auto"`` turns large deformation on after the linear solve, the switch
+    is said with its reason and estimated cost (and checked against the limits), and the
+    large-deformation and inertial cycles say their progress per output time / step.
+
     Raises
     ------
+    RunCostError
+        The run exceeds :data:`voxlung.scene.cost.LIMITS` and ``force`` is False.
     EffectNotAvailableError
         An effect is called for (explicitly or by "auto") that this version cannot build.
     UnsupportedGravityError
@@ -172,22 +184,48 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
         a strain ``ρgL/E`` above the small-strain threshold.
     """
     say = say or (lambda s: None)
+    wave = waveform_of(scene)  # a CSV file's errors before any solve, not after them
     model = apply_material(scene, model)
     check_targets(scene, model)
     numbers = scene_numbers(scene, model)
     decisions = decisions or decide_effects(scene, numbers)
     _check_before_solving(scene, model, decisions)
+    estimate = estimate_cycle(scene, model, decisions, numbers)
+    say(estimate.line())
+    check_run_cost(estimate, force=force)
     problems = pattern_problems(scene, model, numbers, decisions)
     patterns = solve_patterns(problems, scene.solver, progress=progress, say=say,
                               block=block)
     f1 = unit_pressure_load(problems["pressure"])
     dV = {n: volume_change_ml(s, f1) for n, s in patterns.items()}
-    t, factors, amplitude, volume, calibration = _calibrated_factors(scene, model, dV)
+    t, factors, amplitude, volume, calibration = _calibrated_factors(scene, model, dV, wave)
     res = CycleResult(t, factors, patterns, amplitude, volume, decisions, numbers, calibration,
                       {}, model, scene)
     res.stats.update(_cycle_stats(res))
-    _after_the_patterns(res, problems, say)
+    res.stats["estimate"] = estimate.as_dict()
+    _after_the_patterns(res, problems, say, force)
     return res
+
+
+def estimate_cycle(scene: Scene, model: LungModel, decisions: dict | None = None,
+                   numbers: SceneNumbers | None = None) -> RunEstimate:
+    """The size of a scene's cycle before any solve (:func:`voxlung.scene.cost.estimate_run`):
+    output times, uncompressed fields on the lungs' bounding box, solves, Newmark steps
+    (ω₁ of the bar estimate of the inertia decision), Newton iterations."""
+    if numbers is None:
+        model = apply_material(scene, model)
+        numbers = scene_numbers(scene, model)
+    decisions = decisions or decide_effects(scene, numbers)
+    idx = np.argwhere(model.lungs)
+    box = int(np.prod(idx.max(0) - idx.min(0) + 1)) if len(idx) else 0
+    on = {k: d.enabled for k, d in decisions.items()}
+    omega1 = math.pi * math.sqrt(numbers.E_mean_Pa / numbers.density_kg_m3) / (
+        2.0 * numbers.length_m)
+    nl = decisions["nonlinear_geometry"]
+    return estimate_run(scene, box_voxels=box, patterns=1 + int(on["gravity"]),
+                        inertia=on["inertia"], nonlinear=on["nonlinear_geometry"],
+                        nonlinear_auto=nl.requested == "auto" and not nl.enabled,
+                        omega1_rad_s=omega1)
 
 
 def _check_before_solving(scene: Scene, model: LungModel, decisions: dict) -> None:
@@ -202,7 +240,7 @@ def _check_before_solving(scene: Scene, model: LungModel, decisions: dict) -> No
         scene_hilum(model)
 
 
-def _calibrated_factors(scene: Scene, model: LungModel, dV: dict):
+def _calibrated_factors(scene: Scene, model: LungModel, dV: dict, wave: Waveform):
     """The time functions of the patterns, the amplitude calibrated to the scene's target
     (or as declared), and the lung volume over the cycle.
 
@@ -211,12 +249,14 @@ def _calibrated_factors(scene: Scene, model: LungModel, dV: dict):
     dV : dict pattern → float
         Volume change of each unit pattern, mL (``"pressure"``: per Pa).
 
+    wave : Waveform
+        The scene's waveform (:func:`waveform_of`, read before the solves).
+
     Returns
     -------
     times_s, factors (dict pattern → (n_t,)), amplitude_Pa, volume_ml (n_t,), calibration
     """
     target = target_volume_ml(scene, model)
-    wave = waveform_of(scene)
     if target is not None:
         if dV["pressure"] == 0:
             raise InputError("the unit pleural pressure does not change the lung volume; "
@@ -253,14 +293,16 @@ def _calibrated_factors(scene: Scene, model: LungModel, dV: dict):
     return t, factors, amplitude, volume, calibration
 
 
-def _after_the_patterns(res: CycleResult, problems: dict, say) -> None:
+def _after_the_patterns(res: CycleResult, problems: dict, say, force: bool = False) -> None:
     """The effects that follow the linear patterns: the poroelastic cycle, the nonlinear
-    decision revised by the measured strain, landmarks, the large-strain warning, and the
-    nonlinear or inertial cycle."""
+    decision revised by the measured strain (a switch said with its cost, checked against the
+    limits), landmarks, the large-strain warning, and the nonlinear or inertial cycle."""
     on = {k: d.enabled for k, d in res.decisions.items()}
     if on["poroelastic"]:  # step the coupled air–tissue cycle (the drained solves calibrate it)
         _poro_cycle(res, problems, on["nonlinear_geometry"], say)
     res.decisions = revise_nonlinear(res.decisions, res.stats["peak_principal_strain"])
+    if res.decisions["nonlinear_geometry"].enabled and not on["nonlinear_geometry"]:
+        _announce_switch(res, say, force)
     if on["poroelastic"] and res.decisions["nonlinear_geometry"].enabled and \
             not on["nonlinear_geometry"]:  # "auto" turned it on: the large-deformation cycle
         _poro_cycle(res, problems, True, say)
@@ -273,6 +315,34 @@ def _after_the_patterns(res: CycleResult, problems: dict, say) -> None:
                       "linear model is outside its range", LargeStrainWarning, stacklevel=3)
     require_built(res.decisions)
     _transient_cycle(res, say)
+
+
+#: the large-deformation cycle's wall time over the linear pattern solves' (measured on the
+#: demo scene, quick and full phantom: 13–30 ×), for the estimate said at an automatic switch
+NONLINEAR_COST_RANGE = (13.0, 30.0)
+
+
+def _announce_switch(res: CycleResult, say, force: bool) -> None:
+    """``"auto"`` turned large deformation on after the linear solve: say so with the reason
+    and the estimated cost (Newton iterations; seconds scaled from the linear solves' wall
+    time), record it, and refuse it above the limits unless ``force``."""
+    d = res.decisions["nonlinear_geometry"]
+    est = dataclasses.replace(RunEstimate(**{k: v for k, v in res.stats["estimate"].items()
+                                             if k != "limits"}),
+                              newton_iterations=res.stats["estimate"][
+                                  "newton_iterations_if_switched"])
+    lin_s = sum(i.get("setup_s", 0.0) + i.get("solve_s", 0.0)
+                for i in res.stats["solver"].values())
+    lo, hi = (f * lin_s for f in NONLINEAR_COST_RANGE)
+    res.stats["estimate"] = {**est.as_dict(), "switched": "nonlinear_geometry",
+                             "nonlinear_seconds_estimate": [round(lo, 1), round(hi, 1)]}
+    say(f"large deformation switched on (nonlinear_geometry = \"auto\"): {d.reason}. The "
+        f"St Venant–Kirchhoff cycle replaces the linear one: {len(res.times_s)} output "
+        f"times, ~{est.newton_iterations} Newton iterations, estimated {lo:.0f}–{hi:.0f} s "
+        f"({NONLINEAR_COST_RANGE[0]:g}–{NONLINEAR_COST_RANGE[1]:g} × the linear solves' "
+        f"{lin_s:.1f} s); set effects.nonlinear_geometry = false to keep the linear model")
+    check_run_cost(est, force=force, what="the large-deformation cycle switched on by "
+                                          "nonlinear_geometry = \"auto\"")
 
 
 def _poro_cycle(res: CycleResult, problems: dict, nonlinear: bool, say) -> None:
@@ -327,19 +397,22 @@ def _transient_cycle(res: CycleResult, say) -> None:
     if on["nonlinear_geometry"]:
         from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
 
-        say("solving the nonlinear (St Venant–Kirchhoff) cycle")
+        say(f"solving the nonlinear (St Venant–Kirchhoff) cycle: {len(t)} output times")
         res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
             {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
-            rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method)
+            rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method,
+            progress=_NewtonNotes(say, t))
         key, info = "nonlinear", res.transient.summary()
     else:
         from voxlung.mechanics.dynamics import solve_dynamic
 
-        say("solving the inertial (Newmark) cycle")
+        say(f"solving the inertial (Newmark) cycle: {len(res.patterns)} pattern(s), about "
+            f"{res.stats['estimate']['newmark_steps']} steps")
         dyn = {n: solve_dynamic(s.problem, t, (lambda tt, f=res.factors[n]: np.interp(tt, t, f)),
                                 density=res.model.density, substeps="auto", system=s.system,
                                 rtol=res.scene.solver.rtol,  # linear Newmark steps
-                                method=res.scene.solver.method)
+                                method=res.scene.solver.method,
+                                progress=_StepNotes(say, f"Newmark, {n} pattern"))
                for n, s in res.patterns.items()}
         first = next(iter(dyn.values()))
         res.transient = dataclasses.replace(
@@ -372,6 +445,53 @@ def _transient_cycle(res: CycleResult, say) -> None:
         res.landmarks_mm = res.model.landmarks[None] + np.stack([sample_nodal(
             SimpleNamespace(node_grid=ng, nodal_displacement=u), res.model.landmarks)
             for u in res.transient.nodal_displacement])
+
+
+class _StepNotes:
+    """``progress(j, n)`` of a stepped solve as a note every tenth of the steps, with the
+    elapsed time and the time left at the pace so far."""
+
+    def __init__(self, say, what: str):
+        self.say, self.what, self.t0, self.next = say, what, time.perf_counter(), 0.1
+
+    def __call__(self, j: int, n: int) -> None:
+        if j < n and j / n < self.next:
+            return
+        self.next = math.floor(10.0 * j / n + 1.0) / 10.0
+        el = time.perf_counter() - self.t0
+        self.say(f"{self.what}: step {j}/{n}, {el:.0f} s elapsed, ~{el * (n - j) / j:.0f} s "
+                 "left")
+
+
+class _NewtonNotes:
+    """``progress(k, n, t, step)`` of the large-deformation sequence as a note per output
+    time reached: its load steps and Newton iterations, the elapsed time and the time left."""
+
+    #: a load step inside an output interval is said when the last note is this old (s)
+    QUIET_S = 10.0
+
+    def __init__(self, say, times_s):
+        self.say, self.times, self.t0 = say, times_s, time.perf_counter()
+        self.steps = self.newton = 0
+        self.last = self.t0
+
+    def __call__(self, k: int, n: int, t: float, step) -> None:
+        self.steps += 1
+        self.newton += step.newton_iterations
+        now = time.perf_counter()
+        if t < 1.0:  # a load step inside the output interval
+            if now - self.last >= self.QUIET_S:
+                self.last = now
+                self.say(f"large deformation: output {k + 1}/{n}, load factor {t:.3g} after "
+                         f"{self.steps} load step(s), {self.newton} Newton iterations; "
+                         f"{now - self.t0:.0f} s elapsed")
+            return
+        self.last = now
+        el = now - self.t0
+        self.say(f"large deformation: output {k + 1}/{n} (t = {self.times[k]:.3g} s) after "
+                 f"{self.steps} load step(s), {self.newton} Newton iterations; {el:.0f} s "
+                 f"elapsed, ~{el * (n - k - 1) / (k + 1):.0f} s left")
+        self.steps = self.newton = 0
 
 
 def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,

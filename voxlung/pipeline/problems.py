@@ -186,6 +186,9 @@ def build_model(scene: Scene, *, progress: Callable[[str], None] | None = None) 
     SceneError, InputError
         Missing files, an empty lung, a map on another grid.
     """
+    from voxlung.scene.files import check_scene_files
+
+    check_scene_files(scene)  # every file the scene names, before any is read
     say = progress or (lambda s: None)
     v = scene.volume
     model = _phantom_model(v, say) if v.source == "phantom" else _image_model(scene, say)

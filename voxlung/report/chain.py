@@ -245,12 +245,14 @@ def _overall_rows(tab) -> list[tuple[str, float, float]]:
     return [(n, v["mean"], v["sd"]) for n, v in overall_errors(tab).items()]
 
 
-def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None) -> list[str]:
+def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None,
+                warnings: list[str] | None = None) -> list[str]:
     """Write the chain's files (see the module docstring) into folder ``d``.
 
     ``headline``: the five lines ``report.md`` opens with (default: the chain's own,
     :func:`voxlung.report.headline.headline_lines`); the run folder passes the ones its
-    ``summary.md`` opens with.
+    ``summary.md`` opens with. ``warnings``: every warning the command printed, listed in
+    ``report.md``'s Warnings section.
     """
     from voxlung.io.hdf5 import save_results
     from voxlung.io.images import write_image
@@ -287,7 +289,8 @@ def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None) -> 
     say("drawing the chain's figures")
     figs = _write_figures(ch, d)
     files += figs
-    write_text_atomic(d / "report.md", chain_markdown(ch, figs, headline=headline))
+    write_text_atomic(d / "report.md", chain_markdown(ch, figs, headline=headline,
+                                                      warnings=warnings))
     files.append("report.md")
     return files
 
@@ -313,7 +316,8 @@ def _error_value(key: str, v) -> str:
     return _fmt(v)
 
 
-def chain_markdown(ch, figures=(), *, headline: list[str] | None = None) -> str:
+def chain_markdown(ch, figures=(), *, headline: list[str] | None = None,
+                   warnings: list[str] | None = None) -> str:
     """The chain's ``report.md`` (figures referenced by file name).
 
     Parameters
@@ -324,6 +328,8 @@ def chain_markdown(ch, figures=(), *, headline: list[str] | None = None) -> str:
     headline : list of str, optional
         The five headline lines (:func:`voxlung.report.headline.headline_lines`) the run
         folder's ``summary.md`` opens with too; default: the chain's own.
+    warnings : list of str, optional
+        Every warning the command printed: a Warnings section lists them all.
     """
     if headline is None:
         headline = headline_lines(None, ch)
@@ -338,6 +344,8 @@ def chain_markdown(ch, figures=(), *, headline: list[str] | None = None) -> str:
         L += ["## Figures", ""]
         L += [f"![{Path(p).stem}]({p})" for p in figures]
         L.append("")
+    if warnings:
+        L += ["## Warnings", ""] + [f"- {w}" for w in warnings] + [""]
     return "\n".join(L)
 
 

@@ -136,7 +136,7 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
         if chain is not None:
             from voxlung.report.chain import write_chain
 
-            write_chain(chain, tmp, say, headline=headline)
+            write_chain(chain, tmp, say, headline=headline, warnings=caught_warnings)
         _write_reports(report, tmp, chain, headline)
         out.mkdir(parents=True, exist_ok=True)
         files = [n for n in _all_files() if (tmp / n).is_file()]
@@ -171,7 +171,8 @@ def run_summary(res: CycleResult) -> dict:
             "peak_principal_strain": s["peak_principal_strain"],
             "solves": s["solves"], "solver": res.scene.solver.as_dict(),
             "in_quiet_breathing_range": s["in_quiet_breathing_range"],
-            "effects_on": [k for k, d in res.decisions.items() if d.enabled]}
+            "effects_on": [k for k, d in res.decisions.items() if d.enabled],
+            "estimate": s.get("estimate")}
 
 
 def _write_all(res: CycleResult, d: Path, say, report: dict) -> None:
@@ -338,7 +339,8 @@ def run_report(res: CycleResult) -> dict:
             "anchors": list(res.scene.constraints.anchors),
         },
         "calibration": res.calibration,
-        "results": {k: v for k, v in res.stats.items() if k != "solver"},
+        "results": {k: v for k, v in res.stats.items() if k not in ("solver", "estimate")},
+        "estimate": res.stats.get("estimate"),
         "quiet_breathing_ranges": QUIET_BREATHING,
         "solver": res.stats["solver"],
         "times_s": {"start": float(res.times_s[0]), "end": float(res.times_s[-1]),
@@ -443,8 +445,34 @@ def _solver_md(r: dict) -> list[str]:
         lines.append(f"- {n}: {info['method']}, {info['iterations']} iterations, relative "
                      f"residual {info['final_residual']:.1e}, set-up {sig(info['setup_s'])} s, "
                      f"solve {sig(info['solve_s'])} s")
-    return lines + [f"- {r['results']['solves']} solves for {r['times_s']['outputs']} output "
-                    "times (superposition)", ""]
+    lines.append(f"- {r['results']['solves']} solves for {r['times_s']['outputs']} output "
+                 "times (superposition)")
+    e = r.get("estimate")
+    if e:
+        lines.append(_estimate_md(e))
+    return lines + [""]
+
+
+def _estimate_md(e: dict) -> str:
+    """The run's size as estimated before it started (:mod:`voxlung.scene.cost`)."""
+    parts = [f"{e['output_times']} output times", f"{e['linear_solves']} linear solves"]
+    if e.get("field_MB"):
+        parts.append(f"fields {sig(e['field_MB'])} MB before compression")
+    if e.get("newmark_steps"):
+        parts.append(f"{e['newmark_steps']} Newmark steps")
+    if e.get("newton_iterations"):
+        parts.append(f"~{e['newton_iterations']} Newton iterations")
+    line = "- estimated before the start: " + ", ".join(parts)
+    if e.get("switched"):
+        lo, hi = e["nonlinear_seconds_estimate"]
+        line += (f"; large deformation switched on by \"auto\" after the linear solve "
+                 f"(estimated {sig(lo)}–{sig(hi)} s)")
+    lim = e.get("limits", {})
+    if lim:
+        line += (f" (limits without --force: {lim['output_times']} output times, "
+                 f"{sig(lim['field_MB'])} MB, {lim['newmark_steps']} Newmark steps, "
+                 f"{lim['newton_iterations']} Newton iterations)")
+    return line
 
 
 def _breathing_png(res: CycleResult, path: Path) -> None:

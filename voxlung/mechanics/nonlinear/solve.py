@@ -260,8 +260,8 @@ class NonlinearSequence:
 def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8,
                              max_newton: int = 12, min_step: float = 1.0 / 64,
                              max_steps: int = 100, method: str = "gmg",
-                             cg_maxiter: int = 500, follower: str | None = None
-                             ) -> NonlinearSequence:
+                             cg_maxiter: int = 500, follower: str | None = None,
+                             progress: Callable | None = None) -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
     loads are dead loads, every pattern's loads scaled by its factor).
@@ -278,6 +278,10 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     follower : str, optional
         The pattern whose pressures follow the deforming faces (``pressure="follower"`` of
         :func:`solve_nonlinear`), e.g. ``"pressure"``; the others stay dead loads.
+    progress : callable, optional
+        ``progress(k, n, t, step)`` after every converged load step: combination ``k`` of
+        ``n`` (0-based), load factor ``t`` within it (1: reached), the
+        :class:`~voxlung.mechanics.nonlinear.newton.NewtonStep` (its Newton iterations).
 
     Raises
     ------
@@ -309,8 +313,11 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         c_k = 0.0 if fol is None else float(fac[follower][k])
         newton.segment(f_prev, f_k, uD_prev, uD_k, c_prev, c_k)
         steps, attempts = [], []
+        cb = None if progress is None else (
+            lambda t, rec, k=k: progress(k, n_t, t, rec))
         x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
-                                max_steps=max_steps, steps=steps, attempts=attempts)
+                                max_steps=max_steps, steps=steps, attempts=attempts,
+                                callback=cb)
         all_steps.append(tuple(steps))
         all_attempts.append(tuple(attempts))
         if why:
