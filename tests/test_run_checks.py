@@ -15,7 +15,6 @@ from voxlung.cli import main
 from voxlung.errors import InputError, OutputPathError
 from voxlung.pipeline.cycle import ellipsoid_lungs, solve_cycle
 from voxlung.scene import SceneError, parse_scene
-from voxlung.scene.cost import LIMITS, RunCostError
 
 _TINY = '[volume]\nsource = "phantom"\nsize = "tiny"\n'
 
@@ -42,6 +41,12 @@ def no_phantom(monkeypatch):
     import voxlung.phantom as vp
 
     monkeypatch.setattr(vp, "make_phantom", _no_computation)
+
+
+def _limits():
+    from voxlung.scene.cost import LIMITS, RunCostError
+
+    return LIMITS, RunCostError
 
 
 def _run(tmp_path, text: str, *extra) -> tuple[int, str, object]:
@@ -81,7 +86,8 @@ def test_solve_cycle_reads_the_waveform_before_any_solve(tmp_path, no_solve):
     (tmp_path / "flat.csv").write_text("0,5\n1,5\n5,5\n", encoding="utf-8")
     sc = parse_scene({"volume": {"source": "phantom"},
                       "material": {"E": 1000.0, "density": 250.0},
-                      "loading": {"waveform": "csv", "waveform_csv": "flat.csv"},
+                      "loading": {"waveform": "csv", "waveform_csv": "flat.csv",
+                                  "target_volume_ml": 15.0},
                       "effects": {"gravity": False, "chest_wall": False,
                                   "nonlinear_geometry": False}}, base_dir=tmp_path)
     toy = ellipsoid_lungs(shape_zyx=(8, 6, 8), spacing_mm=(10.0, 10.0, 10.0))
@@ -123,6 +129,7 @@ def test_check_image_names_names_the_option():
 # ------------------------------------------------------------------- size and duration
 def test_a_run_with_50001_output_times_is_refused_before_it_starts(tmp_path, no_solve, capsys):
     """`time.dt_s = 0.0001` ran for minutes and filled a 760 MB staging folder."""
+    LIMITS, RunCostError = _limits()
     rc, _, out = _run(tmp_path, _TINY + "[time]\ndt_s = 0.0001\n[effects]\n"
                       "nonlinear_geometry = false\n")
     err = capsys.readouterr().err
@@ -139,6 +146,7 @@ def test_force_lets_the_large_run_start(tmp_path, no_solve):
 
 
 def test_the_newmark_steps_are_estimated_and_refused_above_the_limit(monkeypatch, no_solve):
+    LIMITS, RunCostError = _limits()
     from voxlung.pipeline.cycle import estimate_cycle
 
     toy = ellipsoid_lungs(shape_zyx=(12, 10, 14), spacing_mm=(10.0, 10.0, 10.0))
@@ -203,6 +211,7 @@ def test_an_automatic_switch_to_large_deformation_is_said_with_its_cost(toy):
 
 def test_an_automatic_switch_above_the_limit_is_refused_before_the_nonlinear_cycle(
         toy, monkeypatch):
+    LIMITS, RunCostError = _limits()
     import voxlung.mechanics.nonlinear as nl
 
     monkeypatch.setattr(nl, "solve_nonlinear_sequence", _no_computation)
@@ -230,27 +239,9 @@ _STRAIN = (_TINY + "[effects]\nnonlinear_geometry = false\n[output]\nfields = fa
            "movie = false\n")
 
 
-def test_the_large_strain_warning_is_in_every_record_of_a_run(tmp_path, capsys):
-    """The large-strain warning was printed on the terminal only."""
-    rc, _, out = _run(tmp_path, _STRAIN)
-    assert rc == 0
-    err = capsys.readouterr().err
-    assert "warning: peak principal strain" in err
-    rec = json.loads((out / "run.json").read_text(encoding="utf-8"))
-    assert any("small-strain threshold" in w for w in rec["summary"]["warnings"])
-    rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
-    assert any("small-strain threshold" in w for w in rep["warnings"])
-    md = (out / "summary.md").read_text(encoding="utf-8")
-    assert "## Warnings" in md and "small-strain threshold" in md
-    # the estimate is recorded too
-    assert rec["summary"]["estimate"]["output_times"] == 51
-    assert rep["estimate"]["limits"] == LIMITS
-    assert "estimated before the start: 51 output times" in md
-
-
-def test_a_warning_of_the_model_build_is_recorded(tmp_path, capsys, monkeypatch):
-    """Warnings raised while the model was built (segmentation: a CT not in HU) fell outside
-    the recording."""
+def test_every_warning_of_a_run_is_in_its_records(tmp_path, capsys, monkeypatch):
+    """The large-strain warning was printed on the terminal only; a warning raised while the
+    model was built (segmentation: a CT not in HU) fell outside the recording."""
     import warnings
 
     import voxlung.pipeline.cycle as cycle
@@ -258,14 +249,27 @@ def test_a_warning_of_the_model_build_is_recorded(tmp_path, capsys, monkeypatch)
     real = cycle.build_model
 
     def warn_then_build(*a, **k):
-        warnings.warn("the model's own warning", UserWarning)
+        warnings.warn("the model's own warning", UserWarning, stacklevel=2)
         return real(*a, **k)
 
     monkeypatch.setattr(cycle, "build_model", warn_then_build)
     rc, _, out = _run(tmp_path, _STRAIN)
     assert rc == 0
+    err = capsys.readouterr().err
+    assert "warning: peak principal strain" in err
     rec = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    assert any("small-strain threshold" in w for w in rec["summary"]["warnings"])
     assert "the model's own warning" in rec["summary"]["warnings"]
+    rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    assert any("small-strain threshold" in w for w in rep["warnings"])
+    md = (out / "summary.md").read_text(encoding="utf-8")
+    assert "## Warnings" in md and "small-strain threshold" in md
+    assert "the model's own warning" in md
+    # the estimate is recorded too
+    LIMITS, _ = _limits()
+    assert rec["summary"]["estimate"]["output_times"] == 51
+    assert rep["estimate"]["limits"] == LIMITS
+    assert "estimated before the start: 51 output times" in md
 
 
 def test_the_demo_records_its_warnings(tmp_path, monkeypatch):
@@ -290,23 +294,17 @@ def test_the_demo_records_its_warnings(tmp_path, monkeypatch):
     assert "small-strain threshold" in (out / "summary.md").read_text(encoding="utf-8")
 
 
-def test_report_md_lists_every_warning():
+def test_report_md_lists_every_warning(monkeypatch):
+    """The chain's report.md showed the first warning in its headline only."""
     from types import SimpleNamespace
 
-    from voxlung.report.chain import chain_markdown
-
-    ch = SimpleNamespace(scene=SimpleNamespace(name="x", description=""))
     import voxlung.report.chain as rc
 
-    md = rc.chain_markdown.__wrapped__ if hasattr(chain_markdown, "__wrapped__") else None
-    assert md is None  # a plain function
-    lines = ["- a", "- b", "- c", "- d", "- e"]
-    orig = (rc._steps_md, rc._modulus_md, rc._landmarks_md)
-    try:
-        rc._steps_md = rc._modulus_md = rc._landmarks_md = lambda ch: []
-        text = chain_markdown(ch, headline=lines, warnings=["first one", "second one"])
-    finally:
-        rc._steps_md, rc._modulus_md, rc._landmarks_md = orig
+    for name in ("_steps_md", "_modulus_md", "_landmarks_md"):
+        monkeypatch.setattr(rc, name, lambda ch: [])
+    ch = SimpleNamespace(scene=SimpleNamespace(name="x", description=""))
+    text = rc.chain_markdown(ch, headline=["- a", "- b", "- c", "- d", "- e"],
+                             warnings=["first one", "second one"])
     assert "## Warnings" in text and "- first one" in text and "- second one" in text
 
 

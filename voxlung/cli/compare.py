@@ -38,7 +38,7 @@ def _compare(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         cmp = compare_effect(scene, model, args.toggle, layer_mm=args.layer_mm, say=say,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, force=args.force)
     print_warnings("compare", caught)
     write_comparison(cmp, args.out)
     for lung, axes in cmp["per_lung"].items():
@@ -62,6 +62,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="write into a non-empty --out folder, replacing its files")
     p.add_argument("--layer-mm", type=positive_float, default=10.0,
                    help="thickness of the SI layers of the per-layer table, mm (default 10)")
+    p.add_argument("--force", action="store_true",
+                   help="solve cycles whose estimated size exceeds the limits of `voxlung "
+                        "run` (refused otherwise, before any solve)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (the step notes on stderr stay)")
     p.set_defaults(func=_compare)

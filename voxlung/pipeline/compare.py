@@ -27,7 +27,7 @@ _AXES = ("LR (x)", "AP (y)", "SI (z)")
 
 
 def compare_effect(scene: Scene, model: LungModel, effect: str, *, layer_mm: float = 10.0,
-                   say=None, progress=False) -> dict:
+                   say=None, progress=False, force: bool = False) -> dict:
     """Solve the scene with ``effect`` on and off; tabulate the change of u at end-inhale.
 
     Parameters
@@ -36,6 +36,8 @@ def compare_effect(scene: Scene, model: LungModel, effect: str, *, layer_mm: flo
         One of :data:`voxlung.scene.EFFECTS`.
     layer_mm : float
         Thickness of the SI layers of the per-layer table, mm.
+    force : bool
+        Solve cycles above :data:`voxlung.scene.cost.LIMITS` (else refused before a solve).
 
     Returns
     -------
@@ -54,7 +56,8 @@ def compare_effect(scene: Scene, model: LungModel, effect: str, *, layer_mm: flo
         eff = dict(frozen, **{effect: state})
         sc = scene.with_effects(**eff)
         (say or (lambda s: None))(f"{effect} {'on' if state else 'off'}")
-        runs["on" if state else "off"] = solve_cycle(sc, model, progress=progress, say=say)
+        runs["on" if state else "off"] = solve_cycle(sc, model, progress=progress, say=say,
+                                                      force=force)
     k_on, k_off = runs["on"].peak_index, runs["off"].peak_index
     du = runs["on"].displacement(k_on) - runs["off"].displacement(k_off)
     per_lung = {}

@@ -90,13 +90,15 @@ heterogeneity = "auto"      # spatially varying E (off: the lung's mean E)
 gravity = true              # body force rho g
 chest_wall = "auto"         # pleural springs (on with gravity: they carry the weight)
 poroelastic = "auto"        # Darcy air flow coupled to the tissue
-nonlinear_geometry = "auto" # large deformation
+nonlinear_geometry = "auto" # large deformation ("auto": on when the linear solve's peak strain
+                            # exceeds 0.1; that cycle costs 13-30x the linear one, and the run
+                            # says so with its estimate; false keeps the linear model)
 inertia = "auto"            # dynamics
 
 [time]
 period_s = 5.0
 inhale_s = 2.0
-dt_s = 0.1                  # output interval
+dt_s = 0.1                  # output interval (a run above 2000 output times needs --force)
 cycles = 1
 # output_times_s = [0.0, 2.0, 5.0]   # explicit output times instead of every dt_s
 
