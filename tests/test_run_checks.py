@@ -81,6 +81,17 @@ def test_a_missing_E_map_is_refused_before_the_phantom_is_built(tmp_path, no_pha
     assert rc == 2 and "material.E_map" in err and "no such file" in err
 
 
+def test_scene_check_checks_the_files_without_building(tmp_path, no_phantom, capsys):
+    scene = tmp_path / "s.toml"
+    scene.write_text(_TINY + '[loading]\nwaveform = "csv"\nwaveform_csv = "w.csv"\n',
+                     encoding="utf-8")
+    assert main(["scene", "check", str(scene)]) == 2
+    assert "loading.waveform_csv" in capsys.readouterr().err
+    (tmp_path / "w.csv").write_text("0,0\n2,-50\n5,0\n", encoding="utf-8")
+    assert main(["scene", "check", str(scene)]) == 0
+    assert "is valid; files: loading.waveform_csv" in capsys.readouterr().out
+
+
 def test_solve_cycle_reads_the_waveform_before_any_solve(tmp_path, no_solve):
     """The Python API too: the CSV's error, not the solve, comes first."""
     (tmp_path / "flat.csv").write_text("0,5\n1,5\n5,5\n", encoding="utf-8")
