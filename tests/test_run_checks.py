@@ -332,3 +332,13 @@ def test_estimate_counts():
     # ω₁Δt ≤ √0.12: ω₁ = 10 rad/s, Δt_max 0.0346 s, 0.1 s outputs → 3 substeps
     assert newmark_substeps(0.1, 10.0) == 3 and newmark_substeps(0.1, float("nan")) == 1
     assert np.isclose(np.sqrt(0.12) / 10.0, 0.034641, atol=1e-6)
+
+
+def test_a_chain_scene_on_one_phase_is_refused_before_the_cycle(toy):
+    """The chain's two-phase refusal came after the breathing cycle (run_chain)."""
+    from voxlung.pipeline.chain import check_chain_scene
+
+    sc = _toy_scene(registration={"preset": "fast"})
+    assert sc.chain is not None and toy.ct_inhale is None
+    with pytest.raises(SceneError, match="two phases"):
+        check_chain_scene(sc, toy)

@@ -309,11 +309,14 @@ def check_chain_scene(scene: Scene, model: LungModel) -> str:
 
     Raises
     ------
+    SceneError
+        The scene has no chain, or the model no second phase.
     EffectNotAvailableError
         The scene turns on poroelasticity or inertia.
     """
     from voxlung.scene.effects import decide_effects
 
+    _chain_spec(scene, model)
     return chain_kinematics(decide_effects(scene, scene_numbers(scene, model)))
 
 
