@@ -342,3 +342,24 @@ def test_a_chain_scene_on_one_phase_is_refused_before_the_cycle(toy):
     assert sc.chain is not None and toy.ct_inhale is None
     with pytest.raises(SceneError, match="two phases"):
         check_chain_scene(sc, toy)
+
+
+def test_the_nonlinear_sequence_reports_every_load_step_tried():
+    """The large-deformation cycle printed nothing for 9.5 minutes: its sequence now calls
+    ``progress(k, n, t, step)`` for every load step tried, cut-backs included."""
+    from voxlung.mechanics import Dirichlet, MechanicsProblem, Pressure
+    from voxlung.mechanics.analytic import box_grid
+    from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
+
+    shape = (4, 3, 3)
+    prob = MechanicsProblem(box_grid(shape, (1.0, 1.0, 1.0)), np.ones(shape, bool), 1000.0,
+                            nu=0.3, fixed_nodes=(Dirichlet.clamp("-z"),),
+                            pressure=Pressure(1.0, on="+z"))
+    calls = []
+    seq = solve_nonlinear_sequence({"p": prob.discretise()}, {"p": np.array([0.0, -40.0, -80.0])},
+                                   rtol=1e-10, progress=lambda *a: calls.append(a))
+    tried = sum(len(a) for a in seq.attempts)
+    assert len(calls) == tried and {c[1] for c in calls} == {3}
+    reached = [c for c in calls if c[3].converged and c[2] >= 1.0]
+    assert [c[0] for c in reached] == [0, 1, 2]
+    assert sum(c[3].newton_iterations for c in calls) == seq.newton_iterations

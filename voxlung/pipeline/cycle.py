@@ -465,33 +465,35 @@ class _StepNotes:
 
 class _NewtonNotes:
     """``progress(k, n, t, step)`` of the large-deformation sequence as a note per output
-    time reached: its load steps and Newton iterations, the elapsed time and the time left."""
+    time reached (its load steps, cut-backs and Newton iterations, the elapsed time and the
+    time left), and a note on the load step tried when the last note is :attr:`QUIET_S` old."""
 
     #: a load step inside an output interval is said when the last note is this old (s)
     QUIET_S = 10.0
 
     def __init__(self, say, times_s):
         self.say, self.times, self.t0 = say, times_s, time.perf_counter()
-        self.steps = self.newton = 0
+        self.steps = self.cuts = self.newton = 0
         self.last = self.t0
 
     def __call__(self, k: int, n: int, t: float, step) -> None:
-        self.steps += 1
         self.newton += step.newton_iterations
+        self.steps += bool(step.converged)
+        self.cuts += not step.converged
         now = time.perf_counter()
-        if t < 1.0:  # a load step inside the output interval
+        done = f"{self.steps} load step(s), {self.cuts} cut back, {self.newton} Newton iterations"
+        if not (step.converged and t >= 1.0):  # a step inside the output interval
             if now - self.last >= self.QUIET_S:
                 self.last = now
-                self.say(f"large deformation: output {k + 1}/{n}, load factor {t:.3g} after "
-                         f"{self.steps} load step(s), {self.newton} Newton iterations; "
+                self.say(f"large deformation: output {k + 1}/{n}, load factor {t:.3g} "
+                         f"{'reached' if step.converged else 'cut back'}; {done}; "
                          f"{now - self.t0:.0f} s elapsed")
             return
         self.last = now
         el = now - self.t0
         self.say(f"large deformation: output {k + 1}/{n} (t = {self.times[k]:.3g} s) after "
-                 f"{self.steps} load step(s), {self.newton} Newton iterations; {el:.0f} s "
-                 f"elapsed, ~{el * (n - k - 1) / (k + 1):.0f} s left")
-        self.steps = self.newton = 0
+                 f"{done}; {el:.0f} s elapsed, ~{el * (n - k - 1) / (k + 1):.0f} s left")
+        self.steps = self.cuts = self.newton = 0
 
 
 def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,

@@ -306,8 +306,11 @@ def time_limit(seconds: float) -> Iterator[None]:
 
 
 def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps, attempts,
-                callback=None):
+                callback=None, on_attempt=None):
     """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
+
+    ``callback(t, step)`` follows every converged step, ``on_attempt(t_new, step)`` every
+    step tried (converged or cut back; for progress notes).
 
     Returns ``(x, t, why)``: the last converged state and ``why`` = "" on success, else the
     reason the run stops (``x`` at ``t`` < 1 then)."""
@@ -325,6 +328,8 @@ def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps
         x_new, rec = newton.solve(x, t_new, dt)
         rec = dataclasses.replace(rec, elapsed_s=time.perf_counter() - t_att)
         attempts.append(rec)
+        if on_attempt is not None:
+            on_attempt(t_new, rec)
         if rec.converged:
             x, t = x_new, t_new
             steps.append(rec)

@@ -279,9 +279,10 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         The pattern whose pressures follow the deforming faces (``pressure="follower"`` of
         :func:`solve_nonlinear`), e.g. ``"pressure"``; the others stay dead loads.
     progress : callable, optional
-        ``progress(k, n, t, step)`` after every converged load step: combination ``k`` of
-        ``n`` (0-based), load factor ``t`` within it (1: reached), the
-        :class:`~voxlung.mechanics.nonlinear.newton.NewtonStep` (its Newton iterations).
+        ``progress(k, n, t, step)`` after every load step tried: combination ``k`` of ``n``
+        (0-based), the load factor ``t`` tried within it (1 and ``step.converged``: the
+        combination is reached), the :class:`~voxlung.mechanics.nonlinear.newton.NewtonStep`
+        (its Newton iterations; not converged: the step is cut back).
 
     Raises
     ------
@@ -317,7 +318,7 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
             lambda t, rec, k=k: progress(k, n_t, t, rec))
         x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
                                 max_steps=max_steps, steps=steps, attempts=attempts,
-                                callback=cb)
+                                on_attempt=cb)
         all_steps.append(tuple(steps))
         all_attempts.append(tuple(attempts))
         if why:
