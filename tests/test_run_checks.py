@@ -355,9 +355,11 @@ def test_the_nonlinear_sequence_reports_every_load_step_tried():
     prob = MechanicsProblem(box_grid(shape, (1.0, 1.0, 1.0)), np.ones(shape, bool), 1000.0,
                             nu=0.3, fixed_nodes=(Dirichlet.clamp("-z"),),
                             pressure=Pressure(1.0, on="+z"))
-    calls = []
+    calls, its = [], []
     seq = solve_nonlinear_sequence({"p": prob.discretise()}, {"p": np.array([0.0, -40.0, -80.0])},
-                                   rtol=1e-10, progress=lambda *a: calls.append(a))
+                                   rtol=1e-10, progress=lambda *a: calls.append(a),
+                                   newton_progress=lambda *a: its.append(a))
+    assert len(its) == seq.newton_iterations > 0 and {a[0] for a in its} == {1, 2}
     tried = sum(len(a) for a in seq.attempts)
     assert len(calls) == tried and {c[1] for c in calls} == {3}
     reached = [c for c in calls if c[3].converged and c[2] >= 1.0]

@@ -219,8 +219,9 @@ def estimate_cycle(scene: Scene, model: LungModel, decisions: dict | None = None
     idx = np.argwhere(model.lungs)
     box = int(np.prod(idx.max(0) - idx.min(0) + 1)) if len(idx) else 0
     on = {k: d.enabled for k, d in decisions.items()}
-    omega1 = math.pi * math.sqrt(numbers.E_mean_Pa / numbers.density_kg_m3) / (
-        2.0 * numbers.length_m)
+    rho, L = numbers.density_kg_m3, numbers.length_m
+    omega1 = (math.pi * math.sqrt(numbers.E_mean_Pa / rho) / (2.0 * L)
+              if rho > 0 and L > 0 and numbers.E_mean_Pa > 0 else math.nan)
     nl = decisions["nonlinear_geometry"]
     return estimate_run(scene, box_voxels=box, patterns=1 + int(on["gravity"]),
                         inertia=on["inertia"], nonlinear=on["nonlinear_geometry"],
@@ -248,7 +249,6 @@ def _calibrated_factors(scene: Scene, model: LungModel, dV: dict, wave: Waveform
     ----------
     dV : dict pattern → float
         Volume change of each unit pattern, mL (``"pressure"``: per Pa).
-
     wave : Waveform
         The scene's waveform (:func:`waveform_of`, read before the solves).
 
@@ -398,10 +398,11 @@ def _transient_cycle(res: CycleResult, say) -> None:
         from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
 
         say(f"solving the nonlinear (St Venant–Kirchhoff) cycle: {len(t)} output times")
+        notes = _NewtonNotes(say, t)
         res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
             {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
             rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method,
-            progress=_NewtonNotes(say, t))
+            progress=notes, newton_progress=notes.iteration)
         key, info = "nonlinear", res.transient.summary()
     else:
         from voxlung.mechanics.dynamics import solve_dynamic
@@ -494,6 +495,15 @@ class _NewtonNotes:
         self.say(f"large deformation: output {k + 1}/{n} (t = {self.times[k]:.3g} s) after "
                  f"{done}; {el:.0f} s elapsed, ~{el * (n - k - 1) / (k + 1):.0f} s left")
         self.steps = self.cuts = self.newton = 0
+
+    def iteration(self, k: int, t: float, i: int, relres: float) -> None:
+        """A Newton iteration: said when the last note is :attr:`QUIET_S` old."""
+        now = time.perf_counter()
+        if now - self.last >= self.QUIET_S:
+            self.last = now
+            self.say(f"large deformation: output {k + 1}/{len(self.times)}, load factor "
+                     f"{t:.3g}: Newton iteration {i}, relative residual {relres:.1e}; "
+                     f"{now - self.t0:.0f} s elapsed")
 
 
 def solve_patterns(problems: dict, solver_spec, *, progress=False, say=None,

@@ -173,8 +173,8 @@ def _warnings(caught) -> str:
     if not caught:
         return "- **Warnings**: none."
     first = caught[0] if len(caught[0]) <= 160 else caught[0][:157] + "..."
-    more = (f" (and {len(caught) - 1} more; report.json lists them all)" if len(caught) > 1
-            else "")
+    more = (f" (and {len(caught) - 1} more; the Warnings section and report.json list them "
+            "all)" if len(caught) > 1 else "")
     return f"- **Warnings**: {len(caught)}: {first}{more}"
 
 

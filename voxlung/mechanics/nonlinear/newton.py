@@ -213,12 +213,13 @@ class NewtonSolver:
             if alpha < 1.0 / 64:
                 return alpha, None, None, None
 
-    def solve(self, x0, t, dt, *, max_newton: int | None = None
+    def solve(self, x0, t, dt, *, max_newton: int | None = None, on_iteration=None
               ) -> tuple[np.ndarray, NewtonStep]:
         """Newton from the free displacement ``x0`` at path parameter ``t`` (a load step of
         increment ``dt``, for the record), at most ``max_newton`` iterations (default the
-        solver's). Returns ``(x, step)``: the converged state, or ``x0`` with
-        ``step.converged`` False and the reason."""
+        solver's). ``on_iteration(t, i, relres)`` follows every Newton iteration ``i``
+        (1-based; the relative residual reached). Returns ``(x, step)``: the converged
+        state, or ``x0`` with ``step.converged`` False and the reason."""
         max_newton = self.max_newton if max_newton is None else int(max_newton)
         x = x0.copy()
         R, r = self.residual(x, t)
@@ -249,6 +250,8 @@ class NewtonSolver:
             alphas.append(alpha)
             x, R, r = xt, Rt, rt
             res.append(r / ref)
+            if on_iteration is not None:
+                on_iteration(t, len(res) - 1, r / ref)
         if r <= self.rtol * ref:
             return done(True)
         return done(False, f"no convergence in max_newton={max_newton} iterations "
@@ -306,11 +309,12 @@ def time_limit(seconds: float) -> Iterator[None]:
 
 
 def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps, attempts,
-                callback=None, on_attempt=None):
+                callback=None, on_attempt=None, on_iteration=None):
     """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
 
     ``callback(t, step)`` follows every converged step, ``on_attempt(t_new, step)`` every
-    step tried (converged or cut back; for progress notes).
+    step tried (converged or cut back), ``on_iteration`` every Newton iteration
+    (:meth:`NewtonSolver.solve`); the last two for progress notes.
 
     Returns ``(x, t, why)``: the last converged state and ``why`` = "" on success, else the
     reason the run stops (``x`` at ``t`` < 1 then)."""
@@ -325,7 +329,7 @@ def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps
                           f"factor {t:.4g} after {len(attempts)} attempts")
         t_new = 1.0 if abs(t + dt - 1.0) < 1e-12 else t + dt
         t_att = time.perf_counter()
-        x_new, rec = newton.solve(x, t_new, dt)
+        x_new, rec = newton.solve(x, t_new, dt, on_iteration=on_iteration)
         rec = dataclasses.replace(rec, elapsed_s=time.perf_counter() - t_att)
         attempts.append(rec)
         if on_attempt is not None:

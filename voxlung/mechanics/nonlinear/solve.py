@@ -261,7 +261,8 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                              max_newton: int = 12, min_step: float = 1.0 / 64,
                              max_steps: int = 100, method: str = "gmg",
                              cg_maxiter: int = 500, follower: str | None = None,
-                             progress: Callable | None = None) -> NonlinearSequence:
+                             progress: Callable | None = None,
+                             newton_progress: Callable | None = None) -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
     loads are dead loads, every pattern's loads scaled by its factor).
@@ -283,6 +284,9 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         (0-based), the load factor ``t`` tried within it (1 and ``step.converged``: the
         combination is reached), the :class:`~voxlung.mechanics.nonlinear.newton.NewtonStep`
         (its Newton iterations; not converged: the step is cut back).
+    newton_progress : callable, optional
+        ``newton_progress(k, t, i, relres)`` after every Newton iteration ``i`` of a load
+        step at load factor ``t`` of combination ``k`` (relres: the relative residual).
 
     Raises
     ------
@@ -316,9 +320,11 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         steps, attempts = [], []
         cb = None if progress is None else (
             lambda t, rec, k=k: progress(k, n_t, t, rec))
+        it = None if newton_progress is None else (
+            lambda t, i, rr, k=k: newton_progress(k, t, i, rr))
         x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
                                 max_steps=max_steps, steps=steps, attempts=attempts,
-                                on_attempt=cb)
+                                on_attempt=cb, on_iteration=it)
         all_steps.append(tuple(steps))
         all_attempts.append(tuple(attempts))
         if why:
