@@ -332,8 +332,10 @@ def _refuse_before_fit(args, found, inputs: _Inputs, *, gravity, stages, reg_wei
 
 def _check_outputs(args) -> None:
     """Each output its own file, none of them an input, every location writable."""
+    from voxlung.cli.common import check_image_names
     from voxlung.io.outputs import check_output_files
 
+    check_image_names({"-o/--output modulus map": args.output})
     check_output_files({"-o/--output modulus map": args.output, "--json report": args.json},
                        {"--mask": args.mask, "--displacement": args.displacement,
                         "--anchors": args.anchors, "--ct": args.ct, "--regions": args.regions,
