@@ -201,15 +201,17 @@ def test_demo_writes_its_marker_last_and_overwrite_replaces(tmp_path, capsys, mo
     assert _files(out) == sorted(record["files"])  # no staging left over
 
 
-def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys, monkeypatch):
-    """An old marker is removed before the re-run starts: a run that then fails (here a full
-    disk while writing a figure) leaves no marker, exit 2 and the file named."""
+def test_failed_overwrite_leaves_the_earlier_complete_run(tmp_path, capsys, monkeypatch):
+    """--overwrite replaces the folder as a whole (issue 25): a re-run that fails (here a
+    full disk while writing a figure) exits 2 with the file named and leaves the earlier
+    run's complete folder exactly as it was, no staging folder beside it."""
     import voxlung.report.figures
 
     _tiny_demo(monkeypatch)
     out = tmp_path / "run"
     assert main(["demo", "--out", str(out), "--no-progress"]) == 0
     capsys.readouterr()
+    before = {n: (out / n).read_bytes() for n in _files(out)}
 
     def disk_full(path, *a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
@@ -218,7 +220,8 @@ def test_failed_overwrite_leaves_the_folder_visibly_unfinished(tmp_path, capsys,
     err = capsys.readouterr().err
     assert "Traceback" not in err
     assert "displacement_peak.png" in err and "No space left" in err
-    assert not (out / voxlung.cli.demo.MARKER).exists()
+    assert {n: (out / n).read_bytes() for n in _files(out)} == before
+    assert os.listdir(tmp_path) == ["run"]
 
 
 def test_demo_refuses_overwriting_a_run_file_that_is_a_folder(tmp_path, capsys, no_compute):

@@ -38,6 +38,21 @@ class OutputPathError(InputError):
     """An output location cannot be written (checked before any computation)."""
 
 
+class OutputWriteError(OutputPathError, OSError):
+    """Writing an output failed part-way (a full file system, a quota, a permission, a
+    read-only mount, a folder another voxlung command is writing): nothing partial was left
+    behind. It is an :class:`OSError` too (``errno`` and ``filename`` set), so code that
+    catches the file system's refusals keeps catching it.
+    """
+
+    def __init__(self, message: str, *, errno: int | None = None, filename=None):
+        OSError.__init__(self, errno, message, None if filename is None else str(filename))
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
 class TruncatedFileError(InputError):
     """An input file is cut short or damaged (fewer bytes than its header promises, a gzip
     stream without its end or with a wrong CRC)."""

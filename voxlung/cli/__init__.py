@@ -103,9 +103,14 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
+    from voxlung.io.atomic import unlock_all_folders
+
     try:
         with _signals_raise():
-            return int(args.func(args) or 0)
+            try:
+                return int(args.func(args) or 0)
+            finally:  # the output folders this command claimed (a failure before writing)
+                unlock_all_folders()
     except KeyboardInterrupt:  # Ctrl-C: every staging folder is removed on the way out
         print(f"voxlung {args.command}: interrupted; no partial output was kept",
               file=sys.stderr)

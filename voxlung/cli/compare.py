@@ -27,12 +27,13 @@ the end-inhale displacement (mm), and per SI layer the mean change (mm).
 
 def _compare(args) -> int:
     from voxlung.io.outputs import check_output_dir
-    from voxlung.pipeline.compare import compare_effect, write_comparison
+    from voxlung.pipeline.compare import COMPARISON_FILES, compare_effect, write_comparison
     from voxlung.pipeline.cycle import build_model
     from voxlung.scene import load_scene
 
     scene = load_scene(args.scene)
-    check_output_dir(args.out, overwrite=args.overwrite)
+    check_output_dir(args.out, what="compare --out folder", overwrite=args.overwrite,
+                     allowed=COMPARISON_FILES.__contains__, lock=True)
     note_kernel_compilation(("hex8",))
     model = build_model(scene, progress=say)
     with warnings.catch_warnings(record=True) as caught:
@@ -40,7 +41,7 @@ def _compare(args) -> int:
         cmp = compare_effect(scene, model, args.toggle, layer_mm=args.layer_mm, say=say,
                              progress=not args.no_progress)
     print_warnings("compare", caught)
-    write_comparison(cmp, args.out)
+    write_comparison(cmp, args.out, overwrite=args.overwrite)
     for lung, axes in cmp["per_lung"].items():
         row = ", ".join(f"{ax} {v['peak_abs_mm']:.2f}" for ax, v in axes.items())
         print(f"  {lung}: peak |Δu| (mm) {row}")
@@ -59,7 +60,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="the effect to switch on and off: " + ", ".join(EFFECTS))
     p.add_argument("--out", required=True, help="output folder (new or empty)")
     p.add_argument("--overwrite", action="store_true",
-                   help="write into a non-empty --out folder, replacing its files")
+                   help="replace a comparison folder's contents as a whole")
     p.add_argument("--layer-mm", type=positive_float, default=10.0,
                    help="thickness of the SI layers of the per-layer table, mm (default 10)")
     p.add_argument("--no-progress", action="store_true",

@@ -461,7 +461,15 @@ def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> 
         report = _report(args, est, inputs, gravity=gravity, stages=stages,
                          reg_weight=reg_weight)
         to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
-    out = write_image(args.output, E, grid)
+    from pathlib import Path
+
+    from voxlung.io.atomic import staged_files
+
+    out = Path(args.output)
+    with staged_files([out, args.json], what="estimate-modulus output") as st:  # both or none
+        write_image(st[out], E, grid)
+        if report is not None:
+            write_json(st[Path(args.json)], report, what="estimate-modulus report")
     q = est.as_dict().get("E_pa_quantiles", {})
     print(f"wrote modulus map {out} (Pa, mask grid {grid.shape[::-1]} x,y,z): median "
           f"{q.get('median', float(np.median(E[mask]))):.0f} Pa, p05–p95 "
@@ -471,5 +479,3 @@ def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) -> 
     print(f"  loads assumed (E scales with them): pleural pressure {args.pleural_pressure:+g} "
           f"Pa" + (", gravity (supine)" if gravity else "")
           + (f", chest wall {args.chest_wall:g} Pa/mm" if args.chest_wall is not None else ""))
-    if report is not None:
-        write_json(args.json, report, what="estimate-modulus report")

@@ -1,7 +1,9 @@
 """``voxlung phantom`` sub-command (``voxlung segment`` lives in :mod:`voxlung.cli.segment`).
 
 ``voxlung phantom --out DIR [--size quick|full] [--seed N] [--motion analytic|mechanical]``
-writes into DIR (created; it must not exist or be empty — it appears complete or not at all)::
+writes into DIR (created; it must not exist or be empty — it appears complete or not at all:
+the files are written into a hidden staging folder beside it, renamed into place at the end,
+and a second command aimed at DIR while this one works is refused)::
 
     ct_phase00.nii.gz … ct_phase09.nii.gz   CT per phase, int16 HU (phase 5 = end-exhale)
     labels.nii.gz + labels.json             tissue labels and their names
@@ -18,9 +20,6 @@ writes into DIR (created; it must not exist or be empty — it appears complete 
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -47,13 +46,12 @@ def write_phantom(ph, out: str | Path) -> Path:
     """Write a :class:`~voxlung.phantom.Phantom` into the new folder ``out`` (see module doc);
     all files are written in a temporary folder that is renamed to ``out`` at the end."""
     from voxlung.io import write_image, write_labels, write_landmarks
+    from voxlung.io.atomic import staged_folder
     from voxlung.io.export import write_displacement, write_scalar_map
     from voxlung.io.jsonio import write_json
 
     out = check_output_dir(out, what="phantom --out folder", overwrite_option=None)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with staged_folder(out, what="phantom --out folder", overwrite_option=None) as tmp:
         g = ph.grid
         for p, img in enumerate(ph.ct):
             hu = np.clip(np.rint(img), -32768, 32767).astype(np.int16)
@@ -73,19 +71,14 @@ def write_phantom(ph, out: str | Path) -> Path:
                           "landmarks": "mm (LPS)"},
                 "convention": "truth_u_phaseNN maps reference (end-exhale) X to X + u(X)"}
         write_json(tmp / "phantom.json", meta, what="phantom metadata")
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
 def run_phantom(args: argparse.Namespace) -> int:
     from voxlung.phantom import make_phantom
 
-    # before the minutes of work
-    check_output_dir(args.out, what="phantom --out folder", overwrite_option=None)
+    # before the minutes of work; claimed, so that a second command aimed at it is refused
+    check_output_dir(args.out, what="phantom --out folder", overwrite_option=None, lock=True)
     ph = make_phantom(args.size, seed=args.seed, motion=args.motion)
     write_phantom(ph, args.out)
     lungs_ml = ph.masks["lungs"].sum() * ph.grid.voxel_volume / 1000.0

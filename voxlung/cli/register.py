@@ -13,8 +13,9 @@ Slicer, elastix/transformix and plastimatch read.
 
 Every output location (``-o``, ``--confidence``, ``--warped``, ``--json``) is checked before
 anything is read or computed; the files are written only once everything is computed (the
-report is serialised, and so checked for NaN, before any file is written), the JSON report
-(strict JSON, atomic, :func:`voxlung.io.jsonio.write_json`) last. Warnings (folding above
+report is serialised, and so checked for NaN, before any file is written), and they appear
+together or not at all (:func:`voxlung.io.atomic.staged_files`: a full disk while writing
+the last one leaves none of them). Warnings (folding above
 1 % inside the mask, implausible HU) are printed to stderr and kept in the report's
 ``diagnostics.warnings``.
 """
@@ -175,16 +176,23 @@ def _read_inputs(args):
 
 
 def _write_outputs(args, res, grid, warped, report) -> None:
-    """The displacement field, the optional images, the summary, the JSON report last."""
+    """The displacement field, the optional images and the JSON report, all or none; then
+    the summary."""
+    from pathlib import Path
+
     from voxlung.io import write_image
+    from voxlung.io.atomic import staged_files
     from voxlung.io.jsonio import write_json
 
-    out = write_image(args.output, res.displacement.astype(np.float64), grid)
+    out = Path(args.output)
+    with staged_files([out, args.confidence, args.warped, args.json],
+                      what="register output") as st:  # all of them, or none
+        write_image(st[out], res.displacement.astype(np.float64), grid)
+        if args.confidence:
+            write_image(st[Path(args.confidence)], res.confidence, grid)
+        if warped is not None:
+            write_image(st[Path(args.warped)], warped, grid)
+        if report is not None:
+            write_json(st[Path(args.json)], report, what="registration report")
     print(f"wrote displacement field {out} (mm, LPS, fixed grid {grid.shape[::-1]} x,y,z)")
-    if args.confidence:
-        write_image(args.confidence, res.confidence, grid)
-    if warped is not None:
-        write_image(args.warped, warped, grid)
     print(_summary(res.diagnostics))
-    if report is not None:
-        write_json(args.json, report, what="registration report")

@@ -62,8 +62,15 @@ def run_segment(args: argparse.Namespace) -> int:
     reg = np.zeros(grid.shape, np.uint8)
     reg[seg.masks["apex"]] = 1
     reg[seg.masks["hilum"]] = 2
-    write_labels(args.out, seg.labels)
-    write_labels(regions_path, LabelMap(reg, grid, {"apex": 1, "hilum": 2}))
+    from voxlung.io.atomic import staged_files
+
+    files = [args.out, label_sidecar_path(args.out), regions_path,
+             label_sidecar_path(regions_path)]
+    with staged_files(files, what="segment output") as st:  # all four, or none
+        write_labels(st[files[0]], seg.labels)
+        write_labels(st[files[2]], LabelMap(reg, grid, {"apex": 1, "hilum": 2}))
+        for image, side in ((files[0], files[1]), (files[2], files[3])):
+            label_sidecar_path(st[image]).replace(st[side])
     v = seg.volumes_ml
     print(f"voxlung segment: lungs {v['lungs']:.0f} mL (left {v['lung_left']:.0f}, right "
           f"{v['lung_right']:.0f}); wrote {args.out} and {regions_path}")

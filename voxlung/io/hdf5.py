@@ -14,13 +14,24 @@ Layout of a file written by :func:`save_results`::
 Vector fields keep the voxlung layout ``grid.shape + (3,)`` (components x, y, z, LPS).
 The file is written to a temporary name and renamed, so a failure leaves nothing behind;
 NaN or inf in any field is refused (``InputError``) rather than stored silently.
+
+Every HDF5 file voxlung writes is created with :func:`create_h5`. HDF5 itself never meets a
+failed write there: it writes through a Python file object that, once the file system
+refuses (a full disk, a quota), keeps the rest of the file in memory, so that the library
+can still finish and close the file cleanly; the refusal is raised afterwards as a named
+error. (Written directly, a disk that fills up leaves HDF5 with a file it can neither write
+nor close, and the process dies in a segmentation fault at exit.) Ctrl-C, SIGTERM and SIGHUP
+are held while HDF5 works and delivered between datasets.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import os
 import platform
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,11 +40,11 @@ import numpy as np
 
 from voxlung.errors import InputError
 from voxlung.grid import VoxelGrid
-from voxlung.io.atomic import staging_dir
+from voxlung.io.atomic import deferred_signals, staging_dir, write_error
 from voxlung.io.jsonio import to_json
 
 __all__ = ["save_results", "load_results", "Results", "UNSPECIFIED_UNITS", "open_h5",
-           "h5_text"]
+           "h5_text", "create_h5"]
 
 FORMAT = "voxlung-results"
 FORMAT_VERSION = 1
@@ -165,8 +176,8 @@ def save_results(path: str | Path, fields: Mapping, *, grid: VoxelGrid,
         if is_json:
             json_names.append(name)
 
-    with staging_dir(path) as tmp:
-        with h5py.File(tmp / path.name, "w") as f:
+    with staging_dir(path, what="results file") as tmp:
+        with create_h5(tmp / path.name, destination=path, what="results file") as f:
             f.attrs["format"] = FORMAT
             f.attrs["format_version"] = FORMAT_VERSION
             for name, value in stored_attrs.items():
@@ -180,6 +191,7 @@ def save_results(path: str | Path, fields: Mapping, *, grid: VoxelGrid,
                 comp = compression if arr.size > 1 else None
                 ds = fg.create_dataset(name, data=arr, compression=comp)
                 ds.attrs["units"] = str(units.get(name, UNSPECIFIED_UNITS))
+                f.check()
     return path
 
 
@@ -227,6 +239,172 @@ def load_results(path: str | Path) -> Results:
 
         f["fields"].visititems(visit)
     return Results(fields, grid, attrs, units)
+
+
+class _Sink(io.RawIOBase):
+    """The file object HDF5 writes through (h5py's ``fileobj`` driver).
+
+    Writes go to the file at ``path`` until the file system refuses one; from then on (and
+    after an exception of any kind inside a call, a signal included) they go to memory, so
+    HDF5 sees only successful writes and can finish and close the file. The first refusal is
+    kept in :attr:`error`.
+    """
+
+    def __init__(self, path: Path):
+        super().__init__()
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.path = path
+        self.pos = 0
+        self.size = 0
+        self.error: BaseException | None = None
+        self.memory: dict[int, bytes] = {}
+
+    def readable(self):
+        return True
+
+    def writable(self):
+        return True
+
+    def seekable(self):
+        return True
+
+    def seek(self, offset, whence=os.SEEK_SET):
+        base = {os.SEEK_SET: 0, os.SEEK_CUR: self.pos, os.SEEK_END: self.size}[whence]
+        self.pos = base + offset
+        return self.pos
+
+    def tell(self):
+        return self.pos
+
+    def write(self, b):
+        data = bytes(b)
+        if self.error is None:
+            try:
+                view, at = memoryview(data), self.pos
+                while view:
+                    n = os.pwrite(self.fd, view, at)
+                    view, at = view[n:], at + n
+            except BaseException as exc:  # noqa: BLE001 - HDF5 must never see it
+                self.error = exc
+        if self.error is not None:  # newest last: a later write wins where they overlap
+            self.memory.pop(self.pos, None)
+            self.memory[self.pos] = data
+        self.pos += len(data)
+        self.size = max(self.size, self.pos)
+        return len(data)
+
+    def readinto(self, buf):
+        out = memoryview(buf).cast("B")
+        n = len(out)
+        got = 0
+        try:
+            got = len(data := os.pread(self.fd, n, self.pos))
+            out[:got] = data
+        except BaseException as exc:  # noqa: BLE001 - HDF5 must never see it
+            self.error = self.error or exc
+        out[got:] = bytes(n - got)
+        for at, data in self.memory.items():
+            lo, hi = max(at, self.pos), min(at + len(data), self.pos + n)
+            if lo < hi:
+                out[lo - self.pos:hi - self.pos] = data[lo - at:hi - at]
+        n = max(0, min(n, self.size - self.pos))
+        self.pos += n
+        return n
+
+    def truncate(self, size=None):
+        size = self.pos if size is None else size
+        if self.error is None:
+            try:
+                os.ftruncate(self.fd, size)
+            except BaseException as exc:  # noqa: BLE001 - HDF5 must never see it
+                self.error = exc
+        self.size = size
+        return size
+
+    def flush(self):
+        pass
+
+    def finish(self) -> None:
+        """Flush to the device and close; a refusal then (a quota, a network file system)
+        becomes :attr:`error` too."""
+        if self.error is None:
+            try:
+                os.fsync(self.fd)
+            except OSError as exc:
+                self.error = exc
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
+
+
+class _H5Output(h5py.File):
+    """An HDF5 file being written by :func:`create_h5`; :meth:`check` raises at once what
+    went wrong so far (a refused write, a held signal)."""
+
+    def __init__(self, sink: _Sink, check_signals):
+        super().__init__(sink, "w")
+        self._voxlung_sink = sink
+        self._voxlung_signals = check_signals
+
+    def check(self) -> None:
+        """Raise a refusal of the file system or a held signal now (call it between
+        datasets: a loop over many frames stops at the first refused one)."""
+        self._voxlung_signals()
+        if self._voxlung_sink.error is not None:
+            raise self._voxlung_sink.error
+
+
+@contextlib.contextmanager
+def create_h5(path: str | Path, *, destination: str | Path | None = None,
+              what: str = "HDF5 file") -> Iterator[h5py.File]:
+    """Create the HDF5 file ``path`` for writing, safely (see the module docstring).
+
+    Use it as ``with create_h5(tmp / "x.h5", destination=out / "x.h5") as f: ...``; the
+    yielded :class:`h5py.File` has a ``check()`` method that raises a refusal met so far
+    (call it between datasets). Write into a staging folder (:func:`voxlung.io.atomic.
+    staging_dir`): on an error the file is incomplete and must not be moved into place.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to create (replaced).
+    destination : str or Path, optional
+        What the user asked for, named in the error (default ``path``).
+    what : str
+        How the error names it.
+
+    Raises
+    ------
+    OutputWriteError
+        The file system refused a write (disk full, quota, permission): raised after HDF5
+        closed the file cleanly.
+    """
+    path = Path(path)
+    dest = Path(destination) if destination is not None else path
+    with deferred_signals() as check_signals:
+        try:
+            sink = _Sink(path)
+        except OSError as exc:
+            raise write_error(exc, dest, what=what) from exc
+        try:
+            with _H5Output(sink, check_signals) as f:
+                yield f
+        except BaseException as exc:
+            sink.finish()
+            if exc is sink.error:
+                _raise_refusal(exc, path, dest, what)
+            raise
+        sink.finish()
+        if sink.error is not None:
+            _raise_refusal(sink.error, path, dest, what)
+
+
+def _raise_refusal(err: BaseException, path: Path, dest: Path, what: str):
+    """Raise what the sink met: a file system refusal as the named error, else itself."""
+    if isinstance(err, OSError) and err.errno is not None:
+        if not err.filename:
+            err.filename = str(path)
+        raise write_error(err, dest, what=what) from err
+    raise err
 
 
 def open_h5(path: str | Path, *, what: str) -> h5py.File:

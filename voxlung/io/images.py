@@ -20,15 +20,19 @@ Writers are atomic: files appear complete or not at all.
 
 from __future__ import annotations
 
+import errno
+import gzip
 import json
+import shutil
 import time
 import warnings
+import zlib
 from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
 
-from voxlung.errors import InputError, TruncatedFileError
+from voxlung.errors import InputError, OutputWriteError, TruncatedFileError
 from voxlung.grid import LabelMap, VoxelGrid
 from voxlung.io._integrity import metaimage_diagnosis, nifti_check, nrrd_check
 from voxlung.io.atomic import staging_dir, write_text_atomic
@@ -323,12 +327,56 @@ def write_image(path: str | Path, array: np.ndarray, grid: VoxelGrid, *, dtype=N
     if dtype is not None and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         raise InputError(f"{path}: values overflow dtype {np.dtype(dtype)}")
     image = _to_sitk(arr, grid, vector)
-    with staging_dir(path) as tmp:
+    with staging_dir(path, what="image") as tmp:
         try:
             sitk.WriteImage(image, str(tmp / path.name), compress)
         except RuntimeError as exc:
-            raise InputError(f"{path}: cannot write ({exc})") from exc
+            raise _refused(path, tmp / path.name, " ".join(str(exc).split())) from exc
+        problem = _written_incomplete(tmp / path.name, arr.nbytes)
+        if problem:  # ITK's NIfTI writer reports a full disk on stderr only, and goes on
+            raise _refused(path, tmp / path.name, problem)
     return path
+
+
+def _refused(path: Path, written: Path, detail: str) -> InputError:
+    """The error for an image ITK could not write: a full file system (the usual cause)
+    named as such, anything else as it came."""
+    try:
+        free = shutil.disk_usage(written.parent).free
+    except OSError:  # pragma: no cover
+        free = None
+    if free is not None and free < (1 << 20):
+        return OutputWriteError(f"cannot write image {path}: the file system is full "
+                                f"({free / 1e6:.1f} MB free; {detail}); free some space or "
+                                "choose another location; nothing partial was kept",
+                                errno=errno.ENOSPC, filename=path)
+    return OutputWriteError(f"cannot write image {path} ({detail}); check the location; "
+                            "nothing partial was kept", errno=errno.EIO, filename=path)
+
+
+def _written_incomplete(path: Path, data_bytes: int) -> str | None:
+    """What is wrong with an image file just written (None: complete): its data shorter
+    than the array's, a gzip stream cut short, a truncated MetaImage or NRRD."""
+    name = path.name.lower()
+    try:
+        if name.endswith(".nii.gz"):
+            size = 0
+            with gzip.open(path, "rb") as f:  # read to the end: length and CRC checked
+                while b := f.read(1 << 22):
+                    size += len(b)
+            return None if size >= data_bytes else (
+                f"its gzip stream holds {size} of at least {data_bytes} bytes")
+        if name.endswith(".nii"):
+            size = path.stat().st_size
+            return None if size >= data_bytes else (
+                f"the file holds {size} of at least {data_bytes} bytes")
+        if name.endswith((".mha", ".mhd")):  # ITK's MetaImage reader refuses a short file
+            sitk.ReadImage(str(path))
+        if name.endswith(".nrrd"):
+            nrrd_check(path)
+    except (EOFError, gzip.BadGzipFile, zlib.error, TruncatedFileError, RuntimeError) as exc:
+        return " ".join(str(exc).split())[:300]
+    return None
 
 
 # --------------------------------------------------------------------------- DICOM
@@ -412,7 +460,7 @@ def write_dicom_series(folder: str | Path, array: np.ndarray, grid: VoxelGrid, *
     # folder may be new: stage inside the parent, then move the whole folder into place
     parent = folder.parent
     parent.mkdir(parents=True, exist_ok=True)
-    with staging_dir(parent / (folder.name + ".dicomstage")) as tmp:
+    with staging_dir(parent / (folder.name + ".dicomstage"), what="DICOM series") as tmp:
         out = tmp / "series"
         out.mkdir()
         for k in range(nz):
@@ -445,10 +493,15 @@ def write_dicom_series(folder: str | Path, array: np.ndarray, grid: VoxelGrid, *
             try:
                 writer.Execute(sl)
             except RuntimeError as exc:  # pragma: no cover - GDCM failure
-                raise InputError(f"{folder}: cannot write DICOM slice {k} ({exc})") from exc
+                raise _refused(folder, out, f"slice {k}: {' '.join(str(exc).split())}"
+                               ) from exc
         folder.mkdir(parents=True, exist_ok=True)
-        for f in sorted(out.iterdir()):
-            f.replace(folder / f.name)
+        from voxlung.io.atomic import staged_files
+
+        names = sorted(f.name for f in out.iterdir())
+        with staged_files([folder / n for n in names], what="DICOM series") as st:
+            for n in names:
+                (out / n).replace(st[folder / n])
         out.rmdir()
     return folder
 
@@ -467,7 +520,8 @@ def write_labels(path: str | Path, labels: LabelMap) -> Path:
 
     The image is uint8 when every value fits, else int16/int32; the sidecar
     (:func:`label_sidecar_path`) holds ``{"format": "voxlung-labels", "version": 1,
-    "names": {name: value}}``. Both files are written atomically (sidecar last).
+    "names": {name: value}}``. Both files appear together or not at all
+    (:func:`voxlung.io.atomic.staged_files`).
     """
     path = Path(path)
     arr = np.asarray(labels.array)
@@ -478,10 +532,14 @@ def write_labels(path: str | Path, labels: LabelMap) -> Path:
     for name, value in labels.names.items():
         if not isinstance(name, str) or not isinstance(value, int | np.integer):
             raise InputError(f"{path}: label names must map str -> int, got {name!r}: {value!r}")
-    write_image(path, arr.astype(dt), labels.grid)
     doc = {"format": "voxlung-labels", "version": 1,
            "names": {str(k): int(v) for k, v in labels.names.items()}}
-    write_text_atomic(label_sidecar_path(path), json.dumps(doc, indent=2) + "\n")
+    from voxlung.io.atomic import staged_files
+
+    side = label_sidecar_path(path)
+    with staged_files([path, side], what="label map") as st:  # both, or neither
+        write_image(st[path], arr.astype(dt), labels.grid)
+        write_text_atomic(st[side], json.dumps(doc, indent=2) + "\n")
     return path
 
 

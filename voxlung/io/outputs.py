@@ -81,8 +81,8 @@ def check_output_file(path: str | Path, *, what: str = "output file",
 
 
 def check_output_dir(path: str | Path, *, what: str = "output folder",
-                     overwrite: bool = False, overwrite_option: str | None = "--overwrite"
-                     ) -> Path:
+                     overwrite: bool = False, overwrite_option: str | None = "--overwrite",
+                     allowed=None, lock: bool = False) -> Path:
     """Check that ``path`` can be used as a new (or empty) output folder.
 
     Parameters
@@ -90,25 +90,38 @@ def check_output_dir(path: str | Path, *, what: str = "output folder",
     path : str or Path
     what : str
     overwrite : bool
-        Allow a non-empty existing folder (its files are replaced).
+        Allow a non-empty existing folder (its contents are replaced as a whole when the
+        command writes it, :func:`voxlung.io.atomic.staged_folder`).
     overwrite_option : str or None
         The command's option that allows it, named in the message (None: the command has
         none).
+    allowed : callable ``str -> bool``, optional
+        The names a folder to overwrite may hold (the command's own files); a folder with
+        other entries is refused, not emptied. Default: any.
+    lock : bool
+        Also claim the folder for this process (:func:`voxlung.io.atomic.lock_folder`), so
+        that a second command aimed at it is refused now rather than after its work; the
+        lock is released when the folder is written or the process ends.
 
     Raises
     ------
     OutputPathError
-        ``path`` is a file, is a non-empty folder without ``overwrite``, or cannot be
-        created or written.
+        ``path`` is a file, is a non-empty folder without ``overwrite``, holds files that
+        ``allowed`` refuses, cannot be created or written, or (``lock``) another command
+        is writing it.
     """
+    from voxlung.io.atomic import check_folder, lock_folder
+
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise OutputPathError(f"{what} {path} is a file; give a folder name")
-    if path.is_dir() and not overwrite and any(path.iterdir()):
-        hint = f" or pass {overwrite_option}" if overwrite_option else ""
-        raise OutputPathError(f"{what} {path} exists and is not empty; choose a new "
-                              f"folder{hint}")
-    _probe_writable(path, what, path)
+    check_folder(path, overwrite=overwrite, what=what, allowed=allowed,
+                 overwrite_option=overwrite_option)
+    _probe_writable(path.parent if not path.exists() else path, what, path)
+    if path.is_dir():  # its contents are moved aside as a whole: the parent must take it
+        _probe_writable(path.parent, what, path)
+    if lock:
+        lock_folder(path, what=what)
+        check_folder(path, overwrite=overwrite, what=what, allowed=allowed,
+                     overwrite_option=overwrite_option)  # again, now that it is ours
     return path
 
 

@@ -21,7 +21,7 @@ from voxlung.pipeline.problems import LungModel, scene_numbers
 from voxlung.scene import EFFECTS, Scene, SceneError
 from voxlung.scene.effects import decide_effects
 
-__all__ = ["compare_effect", "write_comparison"]
+__all__ = ["compare_effect", "write_comparison", "COMPARISON_FILES"]
 
 _AXES = ("LR (x)", "AP (y)", "SI (z)")
 
@@ -83,19 +83,40 @@ def compare_effect(scene: Scene, model: LungModel, effect: str, *, layer_mm: flo
             "on": runs["on"], "off": runs["off"]}
 
 
-def write_comparison(cmp: dict, out: str | Path) -> Path:
+#: the files of a comparison folder (:func:`write_comparison`)
+COMPARISON_FILES = ("comparison.json", "layers.csv", "comparison.md", "layers.png")
+
+
+def write_comparison(cmp: dict, out: str | Path, *, overwrite: bool = False) -> Path:
     """Write ``comparison.json``, ``layers.csv``, ``comparison.md`` and ``layers.png`` into
-    the (new or empty) folder ``out``, atomically."""
+    the folder ``out`` as a whole (:func:`voxlung.io.atomic.staged_folder`).
+
+    Parameters
+    ----------
+    cmp : dict
+        :func:`compare_effect`.
+    out : str or Path
+        A new or empty folder, or (``overwrite``) a comparison folder, whose contents are
+        then replaced as a whole.
+    overwrite : bool
+
+    Raises
+    ------
+    OutputPathError
+        ``out`` is a file, non-empty without ``overwrite``, holds other files, or another
+        command writes it.
+    OutputWriteError
+        The file system refused a write; ``out`` is as it was.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from voxlung.io.atomic import staging_dir
+    from voxlung.io.atomic import staged_folder
     from voxlung.io.jsonio import to_json
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     eff = cmp["effect"]
     doc = {k: v for k, v in cmp.items() if k not in ("on", "off")}
     doc["on_effects"] = {k: d.as_dict() for k, d in cmp["on"].decisions.items()}
@@ -112,7 +133,8 @@ def write_comparison(cmp: dict, out: str | Path) -> Path:
         for ax, v in axes.items():
             md.append(f"| {lung} | {ax} | {v['peak_abs_mm']:.2f} | {v['mean_mm']:+.2f} |")
     md += ["", f"Mean Δu per {cmp['layer_mm']:.0f} mm SI layer: layers.csv, layers.png", ""]
-    with staging_dir(out / "comparison.json") as tmp:
+    with staged_folder(out, overwrite=overwrite, what="compare --out folder",
+                       allowed=COMPARISON_FILES.__contains__) as tmp:
         (tmp / "comparison.json").write_text(to_json(doc) + "\n", encoding="utf-8")
         (tmp / "layers.csv").write_text(buf.getvalue(), encoding="utf-8")
         (tmp / "comparison.md").write_text("\n".join(md) + "\n", encoding="utf-8")

@@ -17,6 +17,7 @@ the build has an encoder for it, else MPEG-4 Part 2 (``mp4v``), which desktop pl
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import os
 import tempfile
@@ -258,16 +259,54 @@ def write_slice_movie(path: str | Path, frames_fn: Callable[[int], np.ndarray], 
                         text=labels[0] if labels else "", units=units)
     h, w = first.shape[:2]
     tmp = path.with_name(f".{path.name}.tmp.mp4")
-    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*codec), float(fps), (w, h))
-    if not writer.isOpened():
-        raise InputError(f"{path}: OpenCV cannot write MP4 here (no {codec} encoder); set "
-                         "output.movie = false")
     try:
-        writer.write(first)
-        for k in range(1, n):
-            writer.write(slice_frame(frames_fn(k), grid, mask, centre, vmax=vmax,
-                                     text=labels[k] if k < len(labels) else "", units=units))
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*codec), float(fps), (w, h))
+        if not writer.isOpened():
+            _raise_if_refused(path, tmp)
+            raise InputError(f"{path}: OpenCV cannot write MP4 here (no {codec} encoder); set "
+                             "output.movie = false")
+        try:
+            writer.write(first)
+            for k in range(1, n):
+                writer.write(slice_frame(frames_fn(k), grid, mask, centre, vmax=vmax,
+                                         text=labels[k] if k < len(labels) else "",
+                                         units=units))
+        finally:
+            writer.release()
+        _check_movie(path, tmp, n)
+        tmp.replace(path)
     finally:
-        writer.release()
-    tmp.replace(path)
+        tmp.unlink(missing_ok=True)
     return path
+
+
+def _raise_if_refused(path: Path, tmp: Path) -> None:
+    """OpenCV says nothing when the file system refuses: try the file ourselves."""
+    from voxlung.io.atomic import write_error
+
+    try:
+        with open(tmp, "wb") as f:
+            f.write(b"\0" * 65536)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as exc:
+        raise write_error(exc, path, what="movie") from exc
+
+
+def _check_movie(path: Path, tmp: Path, n: int) -> None:
+    """The movie just written holds its ``n`` frames (OpenCV drops the frames it cannot
+    write, a full disk included, without a word)."""
+    import cv2
+
+    from voxlung.errors import OutputWriteError
+
+    cap = cv2.VideoCapture(str(tmp))
+    try:
+        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    if frames < n:
+        _raise_if_refused(path, tmp)
+        raise OutputWriteError(f"cannot write movie {path}: it holds {frames} of its {n} "
+                               "frames (is the file system full?); nothing partial was kept",
+                               errno=errno.EIO, filename=path)

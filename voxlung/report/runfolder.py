@@ -25,20 +25,20 @@ A scene with a chain (``[registration]``, ``[fusion]``, ``[inverse]``) adds the 
 (:data:`voxlung.report.chain.CHAIN_FILES`: fields, E*, landmark tables, figures and
 ``report.md``) and its headline numbers to ``report.json``, ``summary.md`` and the marker.
 
-The folder is checked before anything is computed (by the commands). Everything is
-written into a staging folder first and moved into place at the end, the marker last, so a
-failure leaves no partial file behind and a folder without ``run.json`` is unfinished.
-``overwrite`` first removes an old ``run.json``, so an interrupted re-run is never mistaken
-for a finished one.
+The folder is checked, and claimed with a lock beside it (``.NAME.voxlung-lock``), before
+anything is computed (by the commands): a second command aimed at the same folder is
+refused at once, naming the first. Everything, the marker last, is written into a hidden
+staging folder beside ``out``, which is then swapped in as a whole
+(:func:`voxlung.io.atomic.staged_folder`): a failure (a full disk, a signal) leaves no
+partial file behind and ``out`` as it was, and ``overwrite`` replaces the folder's contents
+as a whole, so a complete run folder holds only this run's files (an interrupted re-run
+leaves the earlier complete run).
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -72,24 +72,31 @@ def _bbox(mask: np.ndarray) -> tuple[slice, ...]:
     return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
 
 
+def _is_run_file(name: str) -> bool:
+    return name in _all_files()
+
+
 def check_run_folder(out: str | Path, *, overwrite: bool = False,
                      what: str = "--out folder") -> Path:
-    """Check a run folder before computing: new or empty, or (``overwrite``) a folder whose
-    run files can all be replaced; with ``overwrite`` the old marker is removed at once, so
-    the folder reads as unfinished until the new run completes.
+    """Check a run folder before computing, and claim it for this process.
+
+    It must be new or empty, or (``overwrite``) a folder of run files only (a run folder
+    of voxlung's): its contents are replaced as a whole when the run completes, so a folder
+    holding other files is refused rather than emptied. The folder is locked
+    (:func:`voxlung.io.atomic.lock_folder`) until :func:`write_cycle` has written it or
+    the process ends, so that a second command aimed at it is refused now, not after its
+    work.
 
     Raises
     ------
     OutputPathError
+        A file, a non-empty folder without ``overwrite``, a folder holding other files, an
+        unwritable location, or a folder another command is writing.
     """
-    from voxlung.io.outputs import check_output_dir, check_output_file
+    from voxlung.io.outputs import check_output_dir
 
-    out = check_output_dir(out, what=what, overwrite=overwrite)
-    if out.is_dir() and overwrite:
-        for name in _all_files():
-            check_output_file(out / name, what="run file")
-        (out / MARKER).unlink(missing_ok=True)
-    return out
+    return check_output_dir(out, what=what, overwrite=overwrite, allowed=_is_run_file,
+                            lock=True)
 
 
 def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
@@ -103,6 +110,7 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     out : str or Path
         New (or empty) folder; an existing non-empty one only with ``overwrite``.
     overwrite : bool
+        Replace a run folder's contents as a whole.
     progress : callable ``str -> None``, optional
     command, options : recorded in the marker.
     chain : ChainResult, optional
@@ -116,46 +124,45 @@ def write_cycle(res: CycleResult, out: str | Path, *, overwrite: bool = False,
     -------
     list of str
         The files written, the marker last.
+
+    Raises
+    ------
+    OutputPathError
+        See :func:`check_run_folder`.
+    OutputWriteError
+        The file system refused a write (a full disk, a quota): nothing is left behind and
+        ``out`` is as it was.
     """
+    from voxlung.io.atomic import staged_folder
     from voxlung.io.jsonio import write_json
     from voxlung.version import __version__
 
     out = check_run_folder(out, overwrite=overwrite)
     say = progress or (lambda s: None)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
-        report = run_report(res)
-        if chain is not None:
-            report["chain"] = chain.summary()
-        if caught_warnings is not None:
-            report["warnings"] = list(caught_warnings)
-        headline = headline_lines(report, chain, command=command,
-                                  caught_warnings=caught_warnings)
+    report = run_report(res)
+    if chain is not None:
+        report["chain"] = chain.summary()
+    if caught_warnings is not None:
+        report["warnings"] = list(caught_warnings)
+    headline = headline_lines(report, chain, command=command, caught_warnings=caught_warnings)
+    summary = run_summary(res)
+    if chain is not None:
+        summary["chain"] = chain_headline(chain)
+    if caught_warnings is not None:  # every warning the run printed is also in its record
+        summary["warnings"] = list(caught_warnings)
+    with staged_folder(out, overwrite=overwrite, what="run folder", allowed=_is_run_file
+                       ) as tmp:
         _write_all(res, tmp, say, report)
         if chain is not None:
             from voxlung.report.chain import write_chain
 
             write_chain(chain, tmp, say, headline=headline)
         _write_reports(report, tmp, chain, headline)
-        out.mkdir(parents=True, exist_ok=True)
-        files = [n for n in _all_files() if (tmp / n).is_file()]
-        for name in files:
-            os.replace(tmp / name, out / name)
-        for name in set(_all_files()) - set(files):  # an earlier run's file this run has not
-            (out / name).unlink(missing_ok=True)       # (a stale movie): never left beside it
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    files.append(MARKER)
-    summary = run_summary(res)
-    if chain is not None:
-        summary["chain"] = chain_headline(chain)
-    if caught_warnings is not None:  # every warning the run printed is also in its record
-        summary["warnings"] = list(caught_warnings)
-    write_json(out / MARKER, {"status": "complete", "command": command,
-                              "version": __version__, "options": options or {},
-                              "files": files, "summary": summary},
-               what="run record")
+        files = [n for n in _all_files() if (tmp / n).is_file()] + [MARKER]
+        write_json(tmp / MARKER, {"status": "complete", "command": command,
+                                  "version": __version__, "options": options or {},
+                                  "files": files, "summary": summary},
+                   what="run record")
     return files
 
 
@@ -190,15 +197,14 @@ def _write_all(res: CycleResult, d: Path, say, report: dict) -> None:
 
 def _write_h5(res: CycleResult, path: Path, report: dict) -> None:
     """``cycle.h5``: times, factors, volume, patterns, masks, E, landmarks and u(t)."""
-    import h5py
-
+    from voxlung.io.hdf5 import create_h5
     from voxlung.io.jsonio import to_json
     from voxlung.version import __version__
 
     model, lungs, t = res.model, res.model.lungs, res.times_s
     nt, bb = len(t), _bbox(lungs)
     opts = dict(compression="gzip", compression_opts=4, shuffle=True)
-    with h5py.File(path, "w") as h:
+    with create_h5(path, what="cycle file") as h:
         h.attrs["format"] = "voxlung-cycle"
         h.attrs["version"] = __version__
         h.attrs["report"] = to_json(report, indent=None)
@@ -230,6 +236,8 @@ def _write_h5(res: CycleResult, path: Path, report: dict) -> None:
             ds.attrs["precision"] = "0.001 mm"
             for k in range(nt):
                 ds[k] = res.displacement(k)[bb].astype(np.float32)
+                h.check()  # a full disk stops the loop at the first refused frame
+        h.check()
 
 
 def _write_volume_csv(res: CycleResult, path: Path) -> None:

@@ -1,4 +1,6 @@
-"""The validation files: HDF5, CSV and markdown written atomically, and the HDF5 read back."""
+"""The validation files: HDF5, CSV and markdown written together (all or none, a full disk
+included: :func:`voxlung.io.atomic.staged_files`, :func:`voxlung.io.hdf5.create_h5`), and
+the HDF5 read back."""
 
 from __future__ import annotations
 
@@ -9,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from voxlung.errors import InputError
-from voxlung.io.atomic import staging_dir
-from voxlung.io.hdf5 import h5_text, open_h5
+from voxlung.io.atomic import staged_files
+from voxlung.io.hdf5 import create_h5, h5_text, open_h5
 from voxlung.io.jsonio import to_json
 from voxlung.io.outputs import check_output_file
 from voxlung.validation.compare import Comparison
@@ -91,17 +93,19 @@ def write_validation(table: ValidationTable, folder: str | Path, *, stem: str = 
                   "comparisons": to_json([c.as_dict() for c in comparisons], indent=None,
                                          what="validation comparisons")}
     paths = {"h5": folder / f"{stem}.h5", "md": folder / f"{stem}.md"}
-    with staging_dir(folder / f"{stem}.h5") as tmp:
-        _write_h5(tmp / f"{stem}.h5", table, attrs_json)
-        (tmp / f"{stem}.md").write_text(md, encoding="utf-8")
+    for t in csvs:
+        paths[f"csv_{t}"] = folder / f"{stem}_{t}.csv"
+    if comparisons:
+        paths["csv_contrasts"] = folder / f"{stem}_contrasts.csv"
+    with staged_files(paths.values(), what="validation output") as st:
+        _write_h5(st[paths["h5"]], table, attrs_json, destination=paths["h5"])
+        st[paths["md"]].write_text(md, encoding="utf-8")
         for t, text in csvs.items():
-            (tmp / f"{stem}_{t}.csv").write_text(text, encoding="utf-8")
-            paths[f"csv_{t}"] = folder / f"{stem}_{t}.csv"
+            st[paths[f"csv_{t}"]].write_text(text, encoding="utf-8")
         if comparisons:
             text = "".join(c.csv_text() if i == 0 else c.csv_text().split("\n", 1)[1]
                            for i, c in enumerate(comparisons))
-            (tmp / f"{stem}_contrasts.csv").write_text(text, encoding="utf-8")
-            paths["csv_contrasts"] = folder / f"{stem}_contrasts.csv"
+            st[paths["csv_contrasts"]].write_text(text, encoding="utf-8")
     return paths
 
 
@@ -113,13 +117,14 @@ def _table_dtype():
                     + [(c, np.float64) for c in STAT_COLUMNS])
 
 
-def _write_h5(path: Path, table: ValidationTable, attrs_json: dict) -> None:
+def _write_h5(path: Path, table: ValidationTable, attrs_json: dict, *,
+              destination: Path | None = None) -> None:
     import h5py
 
     from voxlung.version import __version__
 
     dt = _table_dtype()
-    with h5py.File(path, "w") as f:
+    with create_h5(path, destination=destination, what="validation file") as f:
         f.attrs["format"] = FORMAT
         f.attrs["format_version"] = FORMAT_VERSION
         f.attrs["voxlung"] = __version__
