@@ -123,9 +123,23 @@ def write_error(exc: OSError, destination: str | Path, *, what: str = "output"
         advice = "; choose a location you can write"
     else:
         advice = "; check the location and try again"
-    return OutputWriteError(f"cannot write {what} {destination}: {reason}{where}{advice}; "
-                            "nothing partial was kept", errno=code,
-                            filename=getattr(exc, "filename", None) or destination)
+    err = OutputWriteError(f"cannot write {what} {destination}: {reason}{where}{advice}; "
+                           "nothing partial was kept", errno=code,
+                           filename=getattr(exc, "filename", None) or destination)
+    err.detail = detail
+    return err
+
+
+def _renamed(err: OutputWriteError, staging: Path, base: Path, named: Path, what: str
+             ) -> OutputWriteError:
+    """``err`` named after what the user asked for (``named``; the staging folder's files
+    as if they were in ``base``) when it names a file of the staging folder, which the user
+    never saw."""
+    name = str(err.filename or "")
+    if not getattr(err, "detail", None) or not name.startswith(str(staging) + os.sep):
+        return err
+    inner = OSError(err.errno, err.detail, str(base / Path(name).relative_to(staging)))
+    return write_error(inner, named, what=what)
 
 
 @contextlib.contextmanager
@@ -234,7 +248,10 @@ def staging_dir(destination: str | Path, *, what: str = "output file") -> Iterat
         parent.mkdir(parents=True, exist_ok=True)
         tmp = _mkdtemp(f".{destination.name}.", parent)
         try:
-            yield tmp
+            try:
+                yield tmp
+            except OutputWriteError as exc:
+                raise _renamed(exc, tmp, parent, destination, what) from exc
             with _signals_blocked():
                 for f in sorted(tmp.iterdir()):
                     os.replace(f, parent / f.name)
@@ -569,14 +586,17 @@ def staged_folder(out: str | Path, *, overwrite: bool = False, what: str = "outp
     lock_folder(out, what=what)
     try:
         check_folder(out, overwrite=overwrite, what=what, allowed=allowed,
-                      overwrite_option=overwrite_option)
+                     overwrite_option=overwrite_option)
         with output_errors(out, what=what):
             out.parent.mkdir(parents=True, exist_ok=True)
             tmp = _mkdtemp(f".{out.name}.", out.parent, mode_like=out)
             try:
-                yield tmp
+                try:
+                    yield tmp
+                except OutputWriteError as exc:
+                    raise _renamed(exc, tmp, out, out, what) from exc
                 check_folder(out, overwrite=overwrite, what=what, allowed=allowed,
-                              overwrite_option=overwrite_option)
+                             overwrite_option=overwrite_option)
                 with _signals_blocked():
                     _swap_in(tmp, out)
             finally:

@@ -338,7 +338,7 @@ def write_image(path: str | Path, array: np.ndarray, grid: VoxelGrid, *, dtype=N
     return path
 
 
-def _refused(path: Path, written: Path, detail: str) -> InputError:
+def _refused(path: Path, written: Path, detail: str) -> OutputWriteError:
     """The error for an image ITK could not write: a full file system (the usual cause)
     named as such, anything else as it came."""
     try:
@@ -346,12 +346,17 @@ def _refused(path: Path, written: Path, detail: str) -> InputError:
     except OSError:  # pragma: no cover
         free = None
     if free is not None and free < (1 << 20):
-        return OutputWriteError(f"cannot write image {path}: the file system is full "
-                                f"({free / 1e6:.1f} MB free; {detail}); free some space or "
-                                "choose another location; nothing partial was kept",
-                                errno=errno.ENOSPC, filename=path)
-    return OutputWriteError(f"cannot write image {path} ({detail}); check the location; "
-                            "nothing partial was kept", errno=errno.EIO, filename=path)
+        err = OutputWriteError(f"cannot write image {path}: the file system is full "
+                               f"({free / 1e6:.1f} MB free; {detail}); free some space or "
+                               "choose another location; nothing partial was kept",
+                               errno=errno.ENOSPC, filename=written)
+        err.detail = f"No space left on device; {detail}"
+    else:
+        err = OutputWriteError(f"cannot write image {path}: the written file is incomplete "
+                               f"({detail}); check the location; nothing partial was kept",
+                               errno=errno.EIO, filename=written)
+        err.detail = f"the written file is incomplete: {detail}"
+    return err
 
 
 def _written_incomplete(path: Path, data_bytes: int) -> str | None:
