@@ -83,14 +83,14 @@ def _clean(dest: Path, before: dict, inputs: dict, capsys, code: int,
     """The command failed as it should (one line naming the ``reason``), and left nothing."""
     err = capsys.readouterr().err
     assert code == 2, err[-2000:]
+    assert _tree(dest) == before, "a partial output, staging folder or lock file was left"
+    for path, digest in inputs.items():
+        assert hashlib.sha1(Path(path).read_bytes()).hexdigest() == digest, path
     assert "Traceback" not in err
     msg = [line for line in err.splitlines() if ": error: " in line]
     assert len(msg) == 1, err[-2000:]
     assert any(r in msg[0] for r in reason), msg[0]
     assert "nothing partial was kept" in msg[0]
-    assert _tree(dest) == before, "a partial output, staging folder or lock file was left"
-    for path, digest in inputs.items():
-        assert hashlib.sha1(Path(path).read_bytes()).hexdigest() == digest, path
     return msg[0]
 
 
@@ -340,8 +340,8 @@ def test_estimate_modulus_on_a_full_disk(place, inverse_files, monkeypatch, caps
     code = main(["estimate-modulus", "--no-progress", "--mask", str(files["mask"]),
                  "--displacement", str(files["u"]), "--anchors", str(files["anchors"]),
                  "--pleural-pressure", repr(p), "--nu", "0.3", "--chest-wall", "0.5",
-                 "--regions", str(files["regions"]), "--stages", "regions", "-o", str(dest / "E.nii.gz"), "--json",
-                 str(dest / "E.json")])
+                 "--regions", str(files["regions"]), "--stages", "regions",
+                 "-o", str(dest / "E.nii.gz"), "--json", str(dest / "E.json")])
     _clean(dest, before, _digests(*files.values()), capsys, code)
 
 

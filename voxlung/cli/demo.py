@@ -26,7 +26,8 @@ files of :mod:`voxlung.report.runfolder` — ``cycle.h5``, ``displacement_peak.n
 ``cycle.mp4``, ``report.json``, ``summary.md`` and ``run.json``, the completion
 marker, written LAST (``{"status": "complete", ...}``). The folder is checked
 before anything is computed; a folder without ``run.json`` is an unfinished
-run, and ``--overwrite`` removes an old marker first.
+run, and ``--overwrite`` replaces the folder's contents as a whole (an interrupted
+re-run leaves the earlier complete run).
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     out : str or Path
         Run folder: new or empty unless ``overwrite``.
     overwrite : bool
-        Reuse a non-empty folder: its old marker is removed first, its run files replaced.
+        Replace a run folder's contents as a whole (staged, then swapped in).
 
     Returns
     -------
@@ -171,7 +172,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="voxlung-demo",
                    help="run folder, new or empty (default: ./voxlung-demo)")
     p.add_argument("--overwrite", action="store_true",
-                   help="write into a non-empty --out folder, replacing its run files")
+                   help="replace a run folder's contents as a whole")
     p.add_argument("--size", choices=("quick", "full"), default="quick",
                    help="phantom size: quick, 2.5 mm voxels (default); full, 1 x 1 x "
                         "2.5 mm voxels")

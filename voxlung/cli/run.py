@@ -76,7 +76,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scene", help="scene TOML file (write one with `voxlung scene init`)")
     p.add_argument("--out", required=True, help="run folder to write (new or empty)")
     p.add_argument("--overwrite", action="store_true",
-                   help="write into a non-empty --out folder, replacing its run files")
+                   help="replace a run folder's contents as a whole")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (the step notes on stderr stay)")
     p.set_defaults(func=_run)

@@ -582,7 +582,7 @@ def staged_folder(out: str | Path, *, overwrite: bool = False, what: str = "outp
         Another command writes it, or the file system refused a write; nothing is left
         behind (the staging folder is removed; ``out`` is as it was).
     """
-    out = Path(os.path.abspath(out))
+    out = Path(os.path.realpath(out))  # a link to a folder: the folder is replaced, not it
     lock_folder(out, what=what)
     try:
         check_folder(out, overwrite=overwrite, what=what, allowed=allowed,

@@ -325,15 +325,15 @@ class _Sink(io.RawIOBase):
         pass
 
     def finish(self) -> None:
-        """Flush to the device and close; a refusal then (a quota, a network file system)
-        becomes :attr:`error` too."""
-        if self.error is None:
-            try:
-                os.fsync(self.fd)
-            except OSError as exc:
-                self.error = exc
-        with contextlib.suppress(OSError):
+        """Close the file; a refusal then (a quota or a network file system may report
+        only there) becomes :attr:`error` too."""
+        if self.fd < 0:
+            return
+        try:
             os.close(self.fd)
+        except OSError as exc:
+            self.error = self.error or exc
+        self.fd = -1
 
 
 class _H5Output(h5py.File):
