@@ -359,3 +359,40 @@ def test_scene_init_on_a_full_disk(place, monkeypatch, capsys):
         monkeypatch.setattr(voxlung.io.atomic.os, "fsync", lambda fd: _raise_enospc(fd))
     code = main(["scene", "init", str(dest / "s.toml")])
     _clean(dest, before, {}, capsys, code)
+
+
+@pytest.mark.parametrize("place", MODES, indirect=True)
+def test_the_movie_on_a_full_disk(place, monkeypatch):
+    """OpenCV drops the frames it cannot write without a word (or cannot open the file and
+    blames the codec): the movie is checked after writing, and nothing is left."""
+    import cv2
+
+    from voxlung.errors import OutputWriteError
+    from voxlung.grid import VoxelGrid
+    from voxlung.report.movie import movie_codec, write_slice_movie
+
+    dest, mode = place
+    if movie_codec() is None:
+        pytest.skip("this OpenCV build writes no MP4")
+    g = VoxelGrid((20, 20, 20), (2.0, 2.0, 2.0))
+    mask = np.zeros(g.shape, bool)
+    mask[4:16, 4:16, 4:16] = True
+    before = _prepare(dest, mode, 0)
+    if mode == "patched":  # every frame dropped, as on a full disk
+        class Dropping:
+            def __init__(self, *a, **k):
+                pass
+
+            def isOpened(self):
+                return True
+
+            def write(self, frame):
+                pass
+
+            def release(self):
+                pass
+        monkeypatch.setattr(cv2, "VideoWriter", Dropping)
+    rng = np.random.default_rng(0)
+    with pytest.raises(OutputWriteError, match="nothing partial was kept"):
+        write_slice_movie(dest / "m.mp4", lambda k: rng.random(g.shape) * (k + 1), 12, g, mask)
+    assert _tree(dest) == before

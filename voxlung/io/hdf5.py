@@ -360,8 +360,9 @@ def create_h5(path: str | Path, *, destination: str | Path | None = None,
 
     Use it as ``with create_h5(tmp / "x.h5", destination=out / "x.h5") as f: ...``; the
     yielded :class:`h5py.File` has a ``check()`` method that raises a refusal met so far
-    (call it between datasets). Write into a staging folder (:func:`voxlung.io.atomic.
-    staging_dir`): on an error the file is incomplete and must not be moved into place.
+    (call it between datasets). Write into a staging folder
+    (:func:`voxlung.io.atomic.staging_dir`): on an error the file is incomplete and must not
+    be moved into place.
 
     Parameters
     ----------

@@ -284,13 +284,16 @@ def _raise_if_refused(path: Path, tmp: Path) -> None:
     """OpenCV says nothing when the file system refuses: try the file ourselves."""
     from voxlung.io.atomic import write_error
 
+    probe = tmp.with_name(tmp.name + ".probe")
     try:
-        with open(tmp, "wb") as f:
+        with open(probe, "wb") as f:
             f.write(b"\0" * 65536)
             f.flush()
             os.fsync(f.fileno())
     except OSError as exc:
         raise write_error(exc, path, what="movie") from exc
+    finally:
+        probe.unlink(missing_ok=True)
 
 
 def _check_movie(path: Path, tmp: Path, n: int) -> None:
@@ -305,8 +308,9 @@ def _check_movie(path: Path, tmp: Path, n: int) -> None:
         frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
     finally:
         cap.release()
-    if frames < n:
-        _raise_if_refused(path, tmp)
+    if frames < n:  # a full disk is named as such; a count off by a frame or two is not
+        _raise_if_refused(path, tmp)  # ours to judge (containers differ), an empty one is
+    if frames == 0:
         raise OutputWriteError(f"cannot write movie {path}: it holds {frames} of its {n} "
                                "frames (is the file system full?); nothing partial was kept",
                                errno=errno.EIO, filename=path)
