@@ -269,3 +269,35 @@ def test_a_signal_inside_the_hdf5_write_stops_the_run_and_leaves_nothing(tmp_pat
     assert r.returncode == code, r.stderr[-2000:]
     assert "no partial output was kept" in r.stderr and "Traceback" not in r.stderr
     assert sorted(os.listdir(tmp_path)) == ["scene.toml"]
+
+
+_NIFTI_SIGNAL_SCRIPT = r"""
+import os, signal, sys, threading
+import voxlung.io.images as images
+import voxlung.phantom as vp
+from voxlung.cli import main
+
+real = images.sitk.WriteImage
+calls = []
+
+def write(*a, **k):                # the signal lands while ITK writes the third image
+    calls.append(1)
+    if len(calls) == 3:
+        threading.Timer(0.01, os.kill, (os.getpid(), getattr(signal, sys.argv[2]))).start()
+    return real(*a, **k)
+
+images.sitk.WriteImage = write
+make = vp.make_phantom
+vp.make_phantom = lambda size, **k: make("tiny", **k)
+sys.exit(main(["phantom", "--out", sys.argv[1]]))
+"""
+
+
+@pytest.mark.parametrize("sig, code", [("SIGTERM", 143), ("SIGHUP", 129)])
+def test_a_signal_while_itk_writes_a_nifti_leaves_nothing(tmp_path, sig, code):
+    out = tmp_path / "ph"
+    r = subprocess.run([sys.executable, "-c", _NIFTI_SIGNAL_SCRIPT, str(out), sig],
+                       env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == code, r.stderr[-2000:]
+    assert "no partial output was kept" in r.stderr and "Traceback" not in r.stderr
+    assert os.listdir(tmp_path) == []
