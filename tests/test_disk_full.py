@@ -290,7 +290,10 @@ def test_register_on_a_full_disk_leaves_no_first_file(place, ct_pair, monkeypatc
                  str(dest / "u.nii.gz"), "--confidence", str(dest / "tau.nii.gz"),
                  "--warped", str(dest / "warped.nii.gz"), "--json", str(dest / "r.json"),
                  "--preset", "fast"])
-    _clean(dest, before, inputs, capsys, code)
+    msg = _clean(dest, before, inputs, capsys, code)
+    assert ".tmp" not in msg and "01." not in msg  # the output's name, not its staging file's
+    if mode == "patched":
+        assert str(dest / "tau.nii.gz") in msg
 
 
 @pytest.mark.parametrize("place", MODES, indirect=True)

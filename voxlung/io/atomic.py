@@ -303,12 +303,27 @@ def staged_files(destinations: Iterable[str | Path | None], *, what: str = "outp
                 if parent not in stages:
                     stages[parent] = _mkdtemp(f".{d.name}.", parent)
                 mapping[d] = stages[parent] / f"{len(mapping):02d}.{d.name}"
-            yield dict(mapping)
+            try:
+                yield dict(mapping)
+            except OSError as exc:  # named after the output, not its staging file
+                if exc.errno is None and not isinstance(exc, OutputWriteError):
+                    raise
+                raise _name_staged(exc, mapping, what) from exc
             with _signals_blocked():
                 _commit_files(mapping, stages)
     finally:
         for s in stages.values():
             shutil.rmtree(s, ignore_errors=True)
+
+
+def _name_staged(exc: OSError, mapping: dict[Path, Path], what: str) -> OutputWriteError:
+    """The error of a write into a staged file, naming the destination it stands for."""
+    name = str(exc.filename or "")
+    for dest, staged in mapping.items():
+        if name == str(staged) or name.startswith(str(staged.parent / f".{staged.name}.")):
+            detail = getattr(exc, "detail", None) or exc.strerror or str(exc)
+            return write_error(OSError(exc.errno, detail, str(dest)), dest, what=what)
+    return write_error(exc, next(iter(mapping), Path(".")), what=what)
 
 
 def _commit_files(mapping: dict[Path, Path], stages: dict[Path, Path]) -> None:
