@@ -158,6 +158,28 @@ def test_the_swap_step_refuses_a_folder_filled_meanwhile(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["out"]
 
 
+def test_the_swap_itself_never_replaces_a_folder_filled_after_the_last_check(tmp_path,
+                                                                           monkeypatch):
+    """Between the last check and the rename a program that takes no lock may still fill
+    the folder: the rename is then refused atomically, its files are kept."""
+    out = tmp_path / "out"
+    real = atomic.check_folder
+    calls = []
+
+    def check_then_fill(*a, **k):
+        real(*a, **k)
+        calls.append(1)
+        if len(calls) == 2:  # the check just before the swap
+            out.mkdir()
+            (out / "theirs.txt").write_text("theirs", encoding="utf-8")
+    monkeypatch.setattr(atomic, "check_folder", check_then_fill)
+    with pytest.raises(OutputPathError, match="filled by another program"):
+        with staged_folder(out, what="test folder") as tmp:
+            (tmp / "a.txt").write_text("mine", encoding="utf-8")
+    assert os.listdir(out) == ["theirs.txt"]
+    assert sorted(os.listdir(tmp_path)) == ["out"]
+
+
 def test_a_second_claim_in_one_process_is_no_conflict_and_release_removes_the_lock(tmp_path):
     out = tmp_path / "out"
     atomic.lock_folder(out)

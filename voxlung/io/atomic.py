@@ -542,13 +542,18 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(code, os.strerror(code), str(b))
 
 
-def _swap_in(tmp: Path, out: Path) -> None:
-    """Put the complete folder ``tmp`` at ``out`` (new, empty or replaced as a whole)."""
-    if not out.exists():
-        os.rename(tmp, out)
-        return
-    if not any(out.iterdir()):
-        os.rename(tmp, out)  # a folder replaces an empty one in one rename
+def _swap_in(tmp: Path, out: Path, *, overwrite: bool, what: str) -> None:
+    """Put the complete folder ``tmp`` at ``out`` (new, empty or, with ``overwrite``,
+    replaced as a whole)."""
+    if not overwrite or not out.exists() or not any(out.iterdir()):
+        try:  # onto nothing or an empty folder; atomically refused onto a non-empty one
+            os.rename(tmp, out)
+        except OSError as exc:
+            if exc.errno not in (_errno.ENOTEMPTY, _errno.EEXIST):
+                raise
+            raise OutputPathError(f"{what} {out} was filled by another program while this "
+                                  "command worked; its files are kept and this command's "
+                                  "are not; choose another folder") from None
         return
     if _exchange(tmp, out):  # tmp now holds the old contents; the caller removes it
         return
@@ -613,7 +618,7 @@ def staged_folder(out: str | Path, *, overwrite: bool = False, what: str = "outp
                 check_folder(out, overwrite=overwrite, what=what, allowed=allowed,
                              overwrite_option=overwrite_option)
                 with _signals_blocked():
-                    _swap_in(tmp, out)
+                    _swap_in(tmp, out, overwrite=overwrite, what=what)
             finally:
                 shutil.rmtree(tmp, ignore_errors=True)
     finally:
