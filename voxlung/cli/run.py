@@ -98,7 +98,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scene", help="scene TOML file (write one with `voxlung scene init`)")
     p.add_argument("--out", required=True, help="run folder to write (new or empty)")
     p.add_argument("--overwrite", action="store_true",
-                   help="write into a non-empty --out folder, replacing its run files")
+                   help="replace a run folder's contents as a whole")
     p.add_argument("--force", action="store_true",
                    help="run a scene whose estimated size exceeds the limits (output times, "
                         "field data, Newmark steps, Newton iterations; see "
