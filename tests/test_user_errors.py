@@ -193,3 +193,37 @@ def test_a_load_that_deflates_is_reported_as_deflation(tmp_path, capsys, amplitu
         assert s["in_quiet_breathing_range"]["tidal_volume_ml"] is False
     else:
         assert "deflates" not in said and "deflation" not in md
+
+
+@pytest.mark.parametrize("stop, code", [("term", 143), ("int", 130)])
+def test_a_signal_inside_a_compiled_kernel_stops_cleanly(monkeypatch, capsys, stop, code):
+    """SIGTERM (or Ctrl-C) whose handler raised while a numba kernel returned ended in a
+    traceback, ``SystemError: CPUDispatcher(...) returned a result with an exception set``
+    (seen when `timeout` stopped a run; Ctrl-C in `demo` likewise)."""
+    import signal
+
+    import voxlung.cli.phantom as cli_phantom
+    from voxlung.cli import Terminated, main
+
+    def kernel_interrupted(args):
+        cause = Terminated(signal.SIGTERM) if stop == "term" else KeyboardInterrupt()
+        raise SystemError("CPUDispatcher(<function k>) returned a result with an exception "
+                          "set") from cause
+
+    monkeypatch.setattr(cli_phantom, "run_phantom", kernel_interrupted)
+    assert main(["phantom", "--out", "unused"]) == code
+    err = capsys.readouterr().err
+    assert "no partial output was kept" in err and "Traceback" not in err
+
+
+def test_a_system_error_without_a_signal_keeps_its_traceback(monkeypatch):
+    """Only a signal's SystemError is a stop; any other is a bug and is not hidden."""
+    import voxlung.cli.phantom as cli_phantom
+    from voxlung.cli import main
+
+    def broken(args):
+        raise SystemError("a real bug")
+
+    monkeypatch.setattr(cli_phantom, "run_phantom", broken)
+    with pytest.raises(SystemError, match="a real bug"):
+        main(["phantom", "--out", "unused"])

@@ -91,6 +91,22 @@ def _signals_raise():
             signal.signal(s, h)
 
 
+def _signal_behind(exc: BaseException) -> BaseException | None:
+    """The Ctrl-C or :class:`Terminated` that a :class:`SystemError` stands for, if any.
+
+    A signal whose handler raises while a numba kernel returns reaches Python as
+    ``SystemError: CPUDispatcher(...) returned a result with an exception set``, the
+    signal's exception as its cause; the command stops as for the signal itself."""
+    seen = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, (KeyboardInterrupt, Terminated)):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``voxlung`` command line; returns the exit status (2: a user error)."""
     for stream in (sys.stdout, sys.stderr):  # units and symbols (µ, ±, →) on any terminal
@@ -108,7 +124,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _signals_raise():
             try:
-                return int(args.func(args) or 0)
+                try:
+                    return int(args.func(args) or 0)
+                except SystemError as exc:  # a signal that arrived inside a compiled kernel
+                    stop = _signal_behind(exc)
+                    if stop is None:
+                        raise
+                    raise stop from None
             finally:  # the output folders this command claimed (a failure before writing)
                 unlock_all_folders()
     except KeyboardInterrupt:  # Ctrl-C: every staging folder is removed on the way out
