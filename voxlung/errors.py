@@ -34,6 +34,13 @@ class GridMismatchError(InputError):
     direction): resample one onto the other first."""
 
 
+class UnknownLabelError(InputError, KeyError):
+    """A label name that a label map does not hold (also a ``KeyError``, as a missing
+    name was before)."""
+
+    __str__ = Exception.__str__  # the message, not KeyError's quoted repr of it
+
+
 class OutputPathError(InputError):
     """An output location cannot be written (checked before any computation)."""
 

@@ -24,19 +24,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from voxlung.errors import GridMismatchError, InputError
+from voxlung.errors import GridMismatchError, InputError, UnknownLabelError
 
 __all__ = ["VoxelGrid", "LabelMap", "sample_field"]
 
 
 def _as_vec3(value, name: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be 3 numbers (x, y, z), got {value!r}") from None
     if arr.size == 1:
         arr = np.repeat(arr, 3)
     if arr.shape != (3,):
-        raise ValueError(f"{name} must have 3 entries (x, y, z), got {np.shape(value)}")
+        raise InputError(f"{name} must have 3 entries (x, y, z), got {np.shape(value)}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+        raise InputError(f"{name} must be finite, got {arr.tolist()}")
     return arr
 
 
@@ -79,15 +82,20 @@ class VoxelGrid:
                              f"{tuple(self.shape) if np.iterable(self.shape) else self.shape}")
         spacing = _as_vec3(self.spacing, "spacing")
         if np.any(spacing <= 0):
-            raise ValueError(f"spacing must be positive (mm), got {spacing.tolist()}")
+            raise InputError(f"spacing must be positive (mm), got {spacing.tolist()}")
         origin = _as_vec3(self.origin, "origin")
-        direction = np.asarray(self.direction, dtype=np.float64)
+        try:
+            direction = np.asarray(self.direction, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"direction must be a 3 x 3 matrix of numbers, got "
+                             f"{self.direction!r}") from None
         if direction.size == 9:
             direction = direction.reshape(3, 3)
         if direction.shape != (3, 3):
-            raise ValueError(f"direction must be 3 x 3, got shape {direction.shape}")
-        if not np.allclose(direction.T @ direction, np.eye(3), atol=1e-6):
-            raise ValueError("direction must be an orthonormal matrix "
+            raise InputError(f"direction must be 3 x 3, got shape {direction.shape}")
+        if not (np.all(np.isfinite(direction))
+                and np.allclose(direction.T @ direction, np.eye(3), atol=1e-6)):
+            raise InputError("direction must be an orthonormal matrix "
                              "(columns = lattice axes in LPS)")
         for name, value in (("shape", shape), ("spacing", spacing), ("origin", origin),
                             ("direction", direction)):
@@ -158,10 +166,11 @@ class VoxelGrid:
                                     "first")
 
     def check_array(self, array: np.ndarray, name: str = "array", *, vector: bool = False) -> None:
-        """Raise ``ValueError`` if ``array`` does not live on this grid."""
+        """Raise :class:`~voxlung.errors.InputError` (a ``ValueError``) if ``array`` does not
+        live on this grid."""
         expect = self.shape + ((3,) if vector else ())
         if np.shape(array) != expect:
-            raise ValueError(f"{name} has shape {np.shape(array)}, expected {expect} for this grid"
+            raise InputError(f"{name} has shape {np.shape(array)}, expected {expect} for this grid"
                              + (" (vector components x, y, z as the last axis)" if vector else ""))
 
     # ------------------------------------------------------------ coordinates
@@ -197,7 +206,7 @@ class VoxelGrid:
         self.check_array(mask, "mask")
         idx = np.argwhere(mask)
         if idx.size == 0:
-            raise ValueError("mask is empty: no bounding box")
+            raise InputError("mask is empty: no bounding box")
         lo, hi = idx.min(0)[::-1], idx.max(0)[::-1]
         corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1])
                             for c in (lo[2], hi[2])], dtype=np.float64)
@@ -215,7 +224,7 @@ class VoxelGrid:
         lo = np.asarray(lo_zyx, dtype=int)
         hi = np.asarray(hi_zyx, dtype=int)
         if np.any(lo < 0) or np.any(hi > np.array(self.shape)) or np.any(hi <= lo):
-            raise ValueError(f"crop [{lo.tolist()}, {hi.tolist()}) outside shape {self.shape}")
+            raise InputError(f"crop [{lo.tolist()}, {hi.tolist()}) outside shape {self.shape}")
         return VoxelGrid(tuple((hi - lo).tolist()), self.spacing,
                          self.world_from_index(lo[::-1].astype(float)), self.direction)
 
@@ -289,14 +298,15 @@ class LabelMap:
     def __post_init__(self) -> None:
         self.grid.check_array(self.array, "label array")
         if not np.issubdtype(np.asarray(self.array).dtype, np.integer):
-            raise ValueError(f"labels must be integers, got dtype {self.array.dtype}")
+            raise InputError(f"labels must be integers, got dtype {self.array.dtype}")
 
     def mask(self, *names: str) -> np.ndarray:
         """Boolean mask of the union of the named labels."""
         out = np.zeros(self.grid.shape, dtype=bool)
         for n in names:
             if n not in self.names:
-                raise KeyError(f"no label named {n!r}; known labels: {sorted(self.names)}")
+                raise UnknownLabelError(f"no label named {n!r}; known labels: "
+                                        f"{sorted(self.names)}")
             out |= self.array == self.names[n]
         return out
 

@@ -276,8 +276,10 @@ def run_estimate_modulus(args) -> int:
 
 def _check_outputs(args) -> None:
     """Each output its own file, none of them an input, every location writable."""
+    from voxlung.io.images import check_image_name
     from voxlung.io.outputs import check_output_files
 
+    check_image_name(args.output, "-o/--output modulus map")
     check_output_files({"-o/--output modulus map": args.output, "--json report": args.json},
                        {"--mask": args.mask, "--displacement": args.displacement,
                         "--anchors": args.anchors, "--ct": args.ct, "--regions": args.regions,

@@ -103,6 +103,7 @@ def run_register(args) -> int:
     from voxlung.registration import register
 
     _check_outputs(args)
+    _check_options(args)
     fixed, grid, moving, mgrid, mask, X, Y = _read_inputs(args)
     note_kernel_compilation(("registration",))
     with warnings.catch_warnings():  # printed below as one line each, and in the report
@@ -134,13 +135,25 @@ def run_register(args) -> int:
 def _check_outputs(args) -> None:
     """Every output location writable, each its own file and none an input, before anything
     is read."""
+    from voxlung.io.images import check_image_name
     from voxlung.io.outputs import check_output_files
 
+    images = {"-o/--output displacement field": args.output,
+              "--confidence map": args.confidence, "--warped image": args.warped}
+    for what, path in images.items():
+        check_image_name(path, what)
     check_output_files(
-        {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
-         "--warped image": args.warped, "--json report": args.json},
+        {**images, "--json report": args.json},
         {"fixed image": args.fixed, "moving image": args.moving, "--mask": args.mask,
          "--fixed-landmarks": args.fixed_landmarks, "--moving-landmarks": args.moving_landmarks})
+
+
+def _check_options(args) -> None:
+    """The registration options (preset and overrides), checked before anything is read."""
+    from voxlung.registration.options import resolve_options
+
+    resolve_options(args.preset, alpha=args.alpha, levels=args.levels, warps=args.warps,
+                    iterations=args.iterations, model=args.model)
 
 
 def _read_inputs(args):
@@ -159,6 +172,9 @@ def _read_inputs(args):
     if args.mask:
         marr, mg = read_image(args.mask)
         _same_grid(grid, mg, f"mask {args.mask}")
+        if marr.ndim != 3:
+            raise InputError(f"mask {args.mask} is a vector image (array shape {marr.shape}); "
+                             "give a binary mask or label image on the fixed grid")
         mask = marr > 0
         if not mask.any():
             raise InputError(f"mask {args.mask} is empty")

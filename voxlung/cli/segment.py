@@ -25,9 +25,20 @@ def add_commands(subparsers) -> None:
     s.add_argument("ct", type=Path, help="CT image file (NIfTI, MHA, NRRD) or DICOM folder")
     s.add_argument("--out", required=True, type=Path, help="label image to write, e.g. "
                    "lungs.nii.gz")
-    s.add_argument("--threshold", type=float, default=-400.0,
+    s.add_argument("--threshold", type=_threshold, default=-400.0,
                    help="air/tissue threshold in HU (default -400)")
     s.set_defaults(func=run_segment)
+
+
+def _threshold(text: str) -> float:
+    """argparse type of ``--threshold``: a finite HU value in the range of CT values."""
+    from voxlung.segment import check_threshold_hu
+
+    try:
+        return check_threshold_hu(float(text))
+    except ValueError as exc:  # float() of a word, or InputError (a ValueError)
+        raise argparse.ArgumentTypeError(str(exc) if isinstance(exc, InputError)
+                                         else f"{text!r} is not a number") from None
 
 
 def _regions_path(path: Path) -> Path:

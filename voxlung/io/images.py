@@ -28,14 +28,14 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from voxlung.errors import InputError, TruncatedFileError
+from voxlung.errors import InputError, OutputPathError, TruncatedFileError
 from voxlung.grid import LabelMap, VoxelGrid
 from voxlung.io._integrity import metaimage_diagnosis, nifti_check, nrrd_check
 from voxlung.io.atomic import staging_dir, write_text_atomic
 from voxlung.io.finite import check_finite
 
 __all__ = ["read_image", "write_image", "write_dicom_series", "read_labels", "write_labels",
-           "label_sidecar_path", "IMAGE_SUFFIXES"]
+           "label_sidecar_path", "check_image_name", "IMAGE_SUFFIXES"]
 
 #: file endings voxlung writes (longest first so ``.nii.gz`` wins over ``.gz``)
 IMAGE_SUFFIXES = (".nii.gz", ".nii", ".mha", ".mhd", ".nrrd", ".nhdr")
@@ -49,6 +49,20 @@ def _suffix(path: Path) -> str | None:
         if name.endswith(s):
             return s
     return None
+
+
+def check_image_name(path: str | Path | None, what: str = "output image") -> None:
+    """Refuse an output image name whose ending :func:`write_image` cannot write, before any
+    computation (``None``: an output not asked for, accepted).
+
+    Raises
+    ------
+    OutputPathError
+        The name ends in none of :data:`IMAGE_SUFFIXES`.
+    """
+    if path is not None and _suffix(Path(path)) is None:
+        raise OutputPathError(f"{what} {path}: unknown image file ending; use one of "
+                              f"{', '.join(IMAGE_SUFFIXES)}")
 
 
 # --------------------------------------------------------------------------- reading
@@ -470,6 +484,9 @@ def write_labels(path: str | Path, labels: LabelMap) -> Path:
     "names": {name: value}}``. Both files are written atomically (sidecar last).
     """
     path = Path(path)
+    if not isinstance(labels, LabelMap):
+        raise InputError(f"{path}: write_labels takes a LabelMap (array, grid and names), got "
+                         f"{type(labels).__name__}; for a plain array use write_image")
     arr = np.asarray(labels.array)
     lo, hi = (int(arr.min()), int(arr.max())) if arr.size else (0, 0)
     for dt in (np.uint8, np.int16, np.int32):

@@ -227,29 +227,29 @@ def _image_model(scene: Scene, say) -> LungModel:
     if ct.ndim != 3:
         raise SceneError(f"volume: {ref_path} is a vector image, not a CT")
     landmarks = landmarks_inhale = ct_inhale = truth_u = dV_phases = None
+    phases = scene.loading.calibrate == "phases"
+    if v.source == "4dct" and (phases or scene.chain is not None):
+        # read (and checked against the reference grid) before any segmentation
+        inh_path = paths[v.inhale_phase]
+        say(f"reading {inh_path}")
+        ct_inhale, grid_i = read_image(inh_path)
+        grid.check_same(grid_i, f"phase {inh_path}")
+        if ct_inhale.ndim != 3:
+            raise SceneError(f"volume: {inh_path} is a vector image, not a CT")
     if v.synthetic_motion is not None:
         ct, ct_inhale, grid, landmarks, landmarks_inhale, truth_u = _synthetic_phases(
             v.synthetic_motion, ct, grid, say)
     masks = _labels_for(scene, ct, grid, say)
-    phases = scene.loading.calibrate == "phases"
     if v.synthetic_motion is not None and phases:
         say("segmenting the synthetic inhale phase (the CT)")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             dV_phases = _segmented_volume_change(ct_inhale, grid, "inhale phase (the CT)",
                                                  masks["lungs"], grid)
-    if v.source == "4dct" and (phases or scene.chain is not None):
-        inh_path = paths[v.inhale_phase]
-        say(f"reading {inh_path}")
-        ct_i, grid_i = read_image(inh_path)
-        grid.check_same(grid_i, f"phase {inh_path}")
-        if ct_i.ndim != 3:
-            raise SceneError(f"volume: {inh_path} is a vector image, not a CT")
-        ct_inhale = ct_i
-        if phases:
-            say(f"segmenting {inh_path}")
-            dV_phases = _segmented_volume_change(ct_i, grid_i, str(inh_path), masks["lungs"],
-                                                 grid)
+    if v.source == "4dct" and phases:
+        say(f"segmenting {inh_path}")
+        dV_phases = _segmented_volume_change(ct_inhale, grid_i, str(inh_path),
+                                             masks["lungs"], grid)
     return LungModel(grid, masks, np.zeros(grid.shape), np.zeros(grid.shape), ct, landmarks,
                      landmarks_inhale, dV_phases, "", ct_inhale=ct_inhale,
                      truth_displacement=truth_u)
@@ -318,11 +318,8 @@ def apply_material(scene: Scene, model: LungModel) -> LungModel:
             raise SceneError('material.E = "hu-rule": this model has no CT')
         E = hu_to_E(model.ct, m.E_preset)
     else:
-        from voxlung.io import read_image
-
-        E, g = read_image(scene.path(m.E_map))
-        grid.check_same(g, f"material.E_map {m.E_map}")
-        E = np.asarray(E, dtype=np.float64)
+        E = np.asarray(_scalar_image(scene, "material.E_map", m.E_map, grid),
+                       dtype=np.float64)
         bad = lungs & ~(np.isfinite(E) & (E > 0))
         if bad.any():
             raise SceneError(f"material.E_map {m.E_map}: {int(bad.sum())} lung voxels have a "
@@ -349,23 +346,39 @@ def _labels_for(scene: Scene, ct, grid, say) -> dict:
         say("segmenting the lungs (HU threshold)")
         seg = segment_lungs(ct, grid, name="reference CT")
         return {k: seg.masks[k] for k in MODEL_MASKS}
-    from voxlung.io import read_image
-
-    arr, g = read_image(scene.path(lab.file))
-    grid.check_same(g, f"labels.file {lab.file}")
-    arr = np.rint(np.nan_to_num(arr, nan=0.0)).astype(np.int64)
+    arr = _label_image(scene, "labels.file", lab.file, grid)
     lungs = np.isin(arr, lab.lung_values)
     masks = {"lungs": lungs}
     if len(lab.lung_values) >= 2:
         masks["lung_left"] = arr == lab.lung_values[0]
         masks["lung_right"] = arr == lab.lung_values[1]
     if lab.regions_file:
-        reg, g2 = read_image(scene.path(lab.regions_file))
-        grid.check_same(g2, f"labels.regions_file {lab.regions_file}")
-        reg = np.rint(np.nan_to_num(reg, nan=0.0)).astype(np.int64)
+        reg = _label_image(scene, "labels.regions_file", lab.regions_file, grid)
         masks["apex"] = (reg == 1) & lungs
         masks["hilum"] = (reg == 2) & lungs
     return masks
+
+
+def _scalar_image(scene: Scene, key: str, path: str, grid: VoxelGrid) -> np.ndarray:
+    """The image a scene key names, read and checked: on ``grid``, one value per voxel."""
+    from voxlung.io import read_image
+
+    arr, g = read_image(scene.path(path))
+    grid.check_same(g, f"{key} {path}")
+    if arr.ndim != 3:
+        raise SceneError(f"{key} {path}: a vector image (array shape {arr.shape}); give an "
+                         "image with one value per voxel")
+    return arr
+
+
+def _label_image(scene: Scene, key: str, path: str, grid: VoxelGrid) -> np.ndarray:
+    """A label image of the scene (integers on ``grid``); a non-integer image is refused
+    (rounding it would move voxels between labels without a word)."""
+    arr = _scalar_image(scene, key, path, grid)
+    if arr.dtype.kind == "f" and not np.array_equal(arr, np.round(arr)):
+        raise SceneError(f"{key} {path}: holds non-integer values; give a label image "
+                         "(integer labels)")
+    return arr.astype(np.int64)
 
 
 # ------------------------------------------------------------------ scales and targets

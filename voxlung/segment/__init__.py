@@ -36,9 +36,11 @@ from voxlung.grid import LabelMap, VoxelGrid
 from voxlung.io.finite import check_finite
 
 __all__ = ["segment_lungs", "LungSegmentation", "NotHUWarning", "check_hu", "dice",
-           "SEGMENT_LABELS"]
+           "SEGMENT_LABELS", "THRESHOLD_RANGE_HU", "check_threshold_hu"]
 
 SEGMENT_LABELS = {"lung_left": 1, "lung_right": 2, "airway": 3}
+#: the air/tissue thresholds :func:`segment_lungs` accepts, HU (the range of CT values)
+THRESHOLD_RANGE_HU = (-1024.0, 3071.0)
 APEX_DEPTH_MM = 25.0
 HILUM_RADIUS_MM = 20.0
 
@@ -235,6 +237,22 @@ def _split_two(mask: np.ndarray, max_iter: int = 12) -> list[np.ndarray]:
     return [mask]
 
 
+def check_threshold_hu(value) -> float:
+    """``value`` as a float if it is an air/tissue threshold in :data:`THRESHOLD_RANGE_HU`.
+
+    Raises
+    ------
+    InputError
+        Not a number, not finite, or outside the range of CT values.
+    """
+    lo, hi = THRESHOLD_RANGE_HU
+    ok = isinstance(value, int | float | np.number) and not isinstance(value, bool | np.bool_)
+    if not ok or not (np.isfinite(value) and lo <= value <= hi):
+        raise InputError(f"threshold {value!r} HU: must be a finite number in [{lo:g}, {hi:g}] "
+                         "HU (the air/tissue threshold, e.g. -400)")
+    return float(value)
+
+
 def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400.0,
                   min_lung_ml: float = 100.0, name: str = "CT") -> LungSegmentation:
     """Segment the left and right lungs (vessels filled), the airways, apex and hilum regions.
@@ -258,6 +276,13 @@ def segment_lungs(ct: np.ndarray, grid: VoxelGrid, *, threshold_hu: float = -400
         Wrong shape, NaN/inf voxels (count and index box; see :mod:`voxlung.io.finite`), or no
         lung found (no air region of ``min_lung_ml`` inside the body).
     """
+    threshold_hu = check_threshold_hu(threshold_hu)
+    if not (isinstance(min_lung_ml, int | float) and np.isfinite(min_lung_ml)
+            and min_lung_ml > 0):
+        raise InputError(f"min_lung_ml = {min_lung_ml!r}: must be a volume > 0 mL")
+    if not isinstance(grid, VoxelGrid):
+        raise InputError(f"{name}: grid must be the CT's VoxelGrid (as read_image returns it), "
+                         f"got {type(grid).__name__}")
     ct = np.asarray(ct)
     if ct.shape != grid.shape:
         raise InputError(f"{name}: CT shape {ct.shape} does not match the grid {grid.shape}")
