@@ -403,6 +403,41 @@ SCENES = {
     "validation_layers": _phantom_scene("[validation]\nsi_layers = 0\n"),
     "validation_unknown": _phantom_scene("[validation]\nlayers = 5\n"),
     "chain_section_value": _phantom_scene("registration = 'fast'\n"),
+    "array_of_tables": "[[volume]]\nsource = 'phantom'\n",
+    "scene_description_number": "[scene]\ndescription = 5\n" + _phantom_scene(""),
+    "volume_ct_empty_string": "[volume]\nsource = 'ct'\nct = ''\n",
+    "volume_ct_folder_of_niftis": "[volume]\nsource = 'ct'\nct = 'ph'\n[material]\nE = 3000\n",
+    "volume_ct_text": "[volume]\nsource = 'ct'\nct = 'text.nii'\n[material]\nE = 3000\n",
+    "volume_ct_slice": "[volume]\nsource = 'ct'\nct = 'slice.nii.gz'\n[material]\nE = 3000\n",
+    "volume_seed_float_huge": "[volume]\nsource = 'phantom'\nseed = 1e30\n",
+    "volume_phases_vector": (
+        "[volume]\nsource = '4dct'\n"
+        "phases = ['ph/truth_u_phase00.nii.gz', 'ph/ct_phase05.nii.gz']\n"
+        "reference_phase = 1\ninhale_phase = 0\n[loading]\ncalibrate = 'phases'\n"
+        "[material]\nE = 3000\n"),
+    "volume_phases_ref_vector": (
+        "[volume]\nsource = '4dct'\n"
+        "phases = ['ph/ct_phase00.nii.gz', 'ph/truth_u_phase00.nii.gz']\n"
+        "reference_phase = 1\ninhale_phase = 0\n[material]\nE = 3000\n"),
+    "volume_phases_dir": (
+        "[volume]\nsource = '4dct'\nphases = ['adir', 'ph/ct_phase05.nii.gz']\n"
+        "reference_phase = 1\ninhale_phase = 0\n[loading]\ncalibrate = 'phases'\n"
+        "[material]\nE = 3000\n"),
+    "labels_values_empty": _ct_scene("").replace("lung_values = [4, 5]", "lung_values = []"),
+    "labels_garbage": _ct_scene("", labels="garbage.nii.gz"),
+    "labels_2d": _ct_scene("", labels="img2d.nii.gz"),
+    "labels_nan": _ct_scene("", labels="ct_nan.nii"),
+    "material_E_map_garbage": _ct_scene("").replace(
+        "E = 3000", "E = 'map'\nE_map = 'garbage.nii.gz'"),
+    "material_E_map_dir": _ct_scene("").replace("E = 3000", "E = 'map'\nE_map = 'adir'"),
+    "material_hu_rule_without_ct": _phantom_scene("[material]\nE = 'hu-rule'\n"
+                                                  "E_preset = 3\n"),
+    "loading_waveform_csv_number": _phantom_scene("[loading]\nwaveform = 'csv'\n"
+                                                  "waveform_csv = 3\n"),
+    "time_inhale_zero": _phantom_scene("[time]\ninhale_s = 0\n"),
+    "time_dt_huge": _phantom_scene("[time]\ndt_s = 1e300\n"),
+    "time_period_huge": _phantom_scene("[time]\nperiod_s = 1e400\n"),
+    "solver_maxiter_huge_float": _phantom_scene("[solver]\nmaxiter = 1e300\n"),
 }
 
 
@@ -485,6 +520,11 @@ _BAD_IMAGES = ["nothere.nii.gz", "adir", "notdicom", "empty.nii.gz", "garbage.ni
                "noext", "img2d.nii.gz", "img4d.nii.gz", "img2comp.nii.gz", "slice.nii.gz",
                "ct_nan.nii"]
 
+#: the images every other image option meets (the reader is the same; what differs is the
+#: option's own check)
+_SOME_BAD_IMAGES = ["nothere.nii.gz", "adir", "garbage.nii.gz", "img2d.nii.gz", "img4d.nii.gz",
+                    "ct_nan.nii"]
+
 CLI_CASES = {}
 #: estimate-modulus inputs that are values, not errors (a mask of every voxel is the
 #: plausibility check of another slice of issue 25)
@@ -504,8 +544,8 @@ CLI_CASES["segment-out-in-file"] = ["segment", "{d}/ph/ct_phase05.nii.gz", "--ou
                                     "{d}/ph/labels.nii.gz/x.nii.gz"]
 # --- register
 for i, what in ((1, "fixed"), (2, "moving")):
-    for img in _BAD_IMAGES + ["ph/truth_u_phase00.nii.gz", "ct_crop.nii.gz",
-                              "ct_spacing.nii.gz"]:
+    for img in (_BAD_IMAGES if what == "fixed" else _SOME_BAD_IMAGES) + [
+            "ph/truth_u_phase00.nii.gz", "ct_crop.nii.gz", "ct_spacing.nii.gz"]:
         CLI_CASES[f"register-{what}-{img}"] = _swap(_REG, i, "{d}/" + img)
 for img in ["nothere.nii.gz", "adir", "empty.nii.gz", "img4d.nii.gz", "labels_crop.nii.gz",
             "labels_spacing.nii.gz", "labels_shifted.nii.gz", "zeros.nii.gz",
@@ -558,8 +598,9 @@ CLI_CASES["estimate-gravity-no-density"] = _EST + ["--gravity"]
 CLI_CASES["estimate-density-and-ct"] = _EST + ["--density", "300", "--ct",
                                                "{d}/ph/ct_phase05.nii.gz"]
 for opt in ("--mask", "--displacement", "--anchors", "--regions", "--weight", "--ct"):
-    imgs = _BAD_IMAGES + ["labels_crop.nii.gz", "labels_spacing.nii.gz", "labels_shifted.nii.gz",
-                          "zeros.nii.gz", "labels_float.nii.gz"]
+    imgs = (_BAD_IMAGES if opt in ("--mask", "--displacement") else _SOME_BAD_IMAGES) + [
+        "labels_crop.nii.gz", "labels_spacing.nii.gz", "labels_shifted.nii.gz", "zeros.nii.gz",
+        "labels_float.nii.gz"]
     if opt != "--displacement":
         imgs = imgs + ["ph/truth_u_phase00.nii.gz"]
     else:
@@ -594,6 +635,29 @@ CLI_CASES["demo-out-nonempty"] = ["demo", "--out", "{d}/ph"]
 CLI_CASES["bench-name"] = ["bench", "speed", "--json", "{out}.json"]
 CLI_CASES["bench-json-dir"] = ["bench", "solver", "--json", "{d}/adir"]
 CLI_CASES["bench-no-json"] = ["bench", "solver"]
+for name, argv in {"segment-out": ["segment", "{d}/ph/ct_phase05.nii.gz", "--out", ""],
+                   "segment-ct": ["segment", "", "--out", "{out}.nii.gz"],
+                   "register-output": _swap(_REG, 4, ""),
+                   "register-fixed": _swap(_REG, 1, ""),
+                   "register-json": _REG + ["--json", ""],
+                   "estimate-output": _opt(_EST, "-o", ""),
+                   "estimate-mask": _opt(_EST, "--mask", ""),
+                   "phantom-out": ["phantom", "--out", ""],
+                   "run-out": ["run", "{d}/scene_ok.toml", "--out", ""],
+                   "run-scene": ["run", "", "--out", "{out}"],
+                   "effects-scene": ["effects", ""],
+                   "compare-out": ["compare", "{d}/scene_ok.toml", "--toggle", "gravity",
+                                   "--out", ""],
+                   "scene-init": ["scene", "init", ""],
+                   "bench-json": ["bench", "solver", "--json", ""]}.items():
+    CLI_CASES[f"empty-string-{name}"] = argv
+for opt in ("--fixed", "--mask"):
+    for f in ("ph/landmarks_phase00.csv", "ph/phantom.json", "ph/landmarks_phase00.mrk.json"):
+        CLI_CASES[f"register{opt}-{f}"] = (_swap(_REG, 1, "{d}/" + f) if opt == "--fixed"
+                                           else _REG + ["--mask", "{d}/" + f])
+for lm in ["lm_badrow.csv", "lm_nan.csv", "lm_bad.txt", "lm_outside.txt", "lm_bad.mrk.json"]:
+    CLI_CASES[f"register-moving-landmarks-{lm}"] = _REG + [
+        "--fixed-landmarks", "{d}/ph/landmarks_phase05.csv", "--moving-landmarks", "{d}/" + lm]
 CLI_CASES["unknown-command"] = ["simulate"]
 CLI_CASES["unknown-option"] = ["segment", "{d}/ph/ct_phase05.nii.gz", "--out", "{out}.nii.gz",
                                "--fast"]
@@ -609,6 +673,23 @@ def test_a_bad_input_is_one_line_error(d, scenes, tmp_path, capsys, no_work, cas
     code, err = _cli(argv, capsys)
     _assert_one_line_error(code, err, argv)
     assert not list(tmp_path.iterdir()), "a refused command wrote something"
+
+
+def test_the_command_in_its_own_process_prints_one_line(d, scenes, tmp_path):
+    """The same through ``python -m voxlung.cli`` in its own process: what a terminal shows
+    (a displacement field given as the label image ended in a broadcasting ValueError)."""
+    import os
+    import subprocess
+    import sys
+
+    argv = ["effects", str(d / "scene_labels_vector.toml")]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(Path(__file__).resolve().parents[1])]
+        + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    r = subprocess.run([sys.executable, "-m", "voxlung.cli", *argv], capture_output=True,
+                       text=True, encoding="utf-8", env=env, timeout=300)
+    _assert_one_line_error(r.returncode, r.stderr, argv)
+    assert not list(tmp_path.iterdir())
 
 
 # ------------------------------------------------------------------ the Python API
@@ -805,7 +886,33 @@ API_CASES = {
     "fuse-noise": lambda a, t: _vx().fuse(a.u, a.u, grid=a.g, noise_mm=-1.0),
     "fuse-dtype": lambda a, t: _vx().fuse(a.u, a.u, grid=a.g, alpha=1.0, dtype=np.int32),
     "fuse-alphas": lambda a, t: _vx().fuse(a.u, a.u, grid=a.g, alphas=[-1.0, np.nan]),
+    # the inverse
+    "estimate-u-shape": lambda a, t: _est(a, a.u[:-1]),
+    "estimate-u-scalar": lambda a, t: _est(a, a.E),
+    "estimate-u-nan": lambda a, t: _est(a, _nan(a.u, (3, 3, 3, 0))),
+    "estimate-weight-negative": lambda a, t: _est(a, a.u, weight=-np.ones(a.g.shape)),
+    "estimate-weight-shape": lambda a, t: _est(a, a.u, weight=np.ones((2, 2, 2))),
+    "estimate-weight-nan": lambda a, t: _est(a, a.u, weight=_nan(np.ones(a.g.shape))),
+    "estimate-regions-shape": lambda a, t: _est(a, a.u, regions=np.ones((2, 2, 2), int)),
+    "estimate-regions-float": lambda a, t: _est(a, a.u, regions=np.full(a.g.shape, 0.5)),
+    "estimate-stages": lambda a, t: _est(a, a.u, stages=("lobes",)),
+    "estimate-stages-empty": lambda a, t: _est(a, a.u, stages=()),
+    "estimate-block": lambda a, t: _est(a, a.u, block=0),
+    "estimate-bounds": lambda a, t: _est(a, a.u, bounds_pa=(10.0, 1.0)),
+    "estimate-bounds-nan": lambda a, t: _est(a, a.u, bounds_pa=(np.nan, 1.0)),
+    "estimate-init": lambda a, t: _est(a, a.u, init=-5.0),
+    "estimate-init-shape": lambda a, t: _est(a, a.u, init=np.ones((2, 2, 2))),
+    "estimate-regularisation": lambda a, t: _est(a, a.u, regularisation="l2"),
+    "estimate-reg-weight": lambda a, t: _est(a, a.u, reg_weight=-1.0),
+    "estimate-reg-weight-word": lambda a, t: _est(a, a.u, reg_weight="big"),
+    "estimate-maxiter": lambda a, t: _est(a, a.u, maxiter=0),
+    "estimate-rtol": lambda a, t: _est(a, a.u, rtol=np.nan),
+    "estimate-kinematics": lambda a, t: _est(a, a.u, kinematics="quadratic"),
+    "estimate-pressure": lambda a, t: _est(a, a.u, kinematics="nonlinear", pressure="wind"),
+    "estimate-method": lambda a, t: _est(a, a.u, method="lu"),
+    "estimate-problem": lambda a, t: _inverse().estimate_modulus("problem", a.u),
     # scenes
+    "load_scene-binary": lambda a, t: _vx().load_scene(_bytes(t / "b.toml", b"\xff\xfe\x00")),
     "load_scene-missing": lambda a, t: _vx().load_scene(t / "nothere.toml"),
     "load_scene-dir": lambda a, t: _vx().load_scene(t),
     "loads_scene-bad": lambda a, t: _scene().loads_scene("[volume\n"),
@@ -817,6 +924,24 @@ API_CASES = {
     "SolverSpec-maxiter": lambda a, t: _scene().SolverSpec(maxiter=0),
     "scene-path-data": lambda a, t: _scene().Scene().path("data:no_such_file.nii"),
 }
+
+
+def _est(a, u, **kw):
+    from voxlung.mechanics import MechanicsProblem
+
+    p = MechanicsProblem(a.g, a.mask, 3000.0, anchors=a.anchors, pleural_pressure=-10.0)
+    return _inverse().estimate_modulus(p, u, **kw)
+
+
+def _inverse():
+    import voxlung.inverse
+
+    return voxlung.inverse
+
+
+def _bytes(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path
 
 
 def _vx():

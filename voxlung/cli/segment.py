@@ -26,7 +26,8 @@ def add_commands(subparsers) -> None:
     s.add_argument("--out", required=True, type=Path, help="label image to write, e.g. "
                    "lungs.nii.gz")
     s.add_argument("--threshold", type=_threshold, default=-400.0,
-                   help="air/tissue threshold in HU (default -400)")
+                   help="air/tissue threshold in HU, a number from -1024 to 3071 "
+                        "(default -400)")
     s.set_defaults(func=run_segment)
 
 
