@@ -911,6 +911,18 @@ API_CASES = {
     "estimate-pressure": lambda a, t: _est(a, a.u, kinematics="nonlinear", pressure="wind"),
     "estimate-method": lambda a, t: _est(a, a.u, method="lu"),
     "estimate-problem": lambda a, t: _inverse().estimate_modulus("problem", a.u),
+    # validation
+    "landmark_errors-field-shape": lambda a, t: _val(a, {"u": a.u[:-1]}),
+    "landmark_errors-field-nan": lambda a, t: _val(a, {"u": _nan(a.u, (3, 3, 3, 0))}),
+    "landmark_errors-points-shape": lambda a, t: _val(a, {"u": a.u}, X=np.zeros((4, 2))),
+    "landmark_errors-points-nan": lambda a, t: _val(a, {"u": a.u}, X=np.full((4, 3), np.nan)),
+    "landmark_errors-points-count": lambda a, t: _val(a, {"u": a.u}, Y=np.zeros((3, 3))),
+    "landmark_errors-lungs-shape": lambda a, t: _val(a, {"u": a.u},
+                                                     lungs={"left": a.mask[:-1]}),
+    "landmark_errors-lungs-empty": lambda a, t: _val(
+        a, {"u": a.u}, lungs={"left": np.zeros(a.g.shape, bool)}),
+    "landmark_errors-layers": lambda a, t: _val(a, {"u": a.u}, n_layers=0),
+    "ValidationTable-stats-unknown": lambda a, t: _val(a, {"u": a.u}).stats("v", "all"),
     # scenes
     "load_scene-binary": lambda a, t: _vx().load_scene(_bytes(t / "b.toml", b"\xff\xfe\x00")),
     "load_scene-missing": lambda a, t: _vx().load_scene(t / "nothere.toml"),
@@ -931,6 +943,16 @@ def _est(a, u, **kw):
 
     p = MechanicsProblem(a.g, a.mask, 3000.0, anchors=a.anchors, pleural_pressure=-10.0)
     return _inverse().estimate_modulus(p, u, **kw)
+
+
+def _val(a, fields, X=None, Y=None, **kw):
+    from voxlung.validation import landmark_errors
+
+    inside = a.g.world_from_index(np.array([[3.0, 3.0, 3.0], [4.0, 4.0, 4.0], [5.0, 4.0, 3.0],
+                                            [6.0, 5.0, 4.0]]))
+    kw.setdefault("lungs", {"left": a.mask})
+    return landmark_errors(fields, a.g, inside if X is None else X, inside if Y is None else Y,
+                           **kw)
 
 
 def _inverse():

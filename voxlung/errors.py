@@ -34,9 +34,9 @@ class GridMismatchError(InputError):
     direction): resample one onto the other first."""
 
 
-class UnknownLabelError(InputError, KeyError):
-    """A label name that a label map does not hold (also a ``KeyError``, as a missing
-    name was before)."""
+class UnknownNameError(InputError, KeyError):
+    """A name that is not there: a label a label map does not hold, a row a table lacks
+    (also a ``KeyError``, as a missing name was before)."""
 
     __str__ = Exception.__str__  # the message, not KeyError's quoted repr of it
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from voxlung.errors import GridMismatchError, InputError, UnknownLabelError
+from voxlung.errors import GridMismatchError, InputError, UnknownNameError
 
 __all__ = ["VoxelGrid", "LabelMap", "sample_field"]
 
@@ -230,7 +230,12 @@ class VoxelGrid:
 
     def downsample(self, factor: int | tuple[int, int, int]) -> VoxelGrid:
         """Grid of ``factor``-times coarser voxels covering the same box (block averaging)."""
-        f = np.broadcast_to(np.asarray(factor, dtype=int), (3,))[::-1]  # zyx -> xyz order
+        try:
+            f = np.broadcast_to(np.asarray(factor, dtype=int), (3,))[::-1]  # zyx -> xyz order
+        except (TypeError, ValueError):
+            f = np.zeros(3, int)
+        if np.any(f < 1):
+            raise InputError(f"downsample factor must be 1 or 3 integers >= 1, got {factor!r}")
         shape = tuple(int(-(-n // ff)) for n, ff in zip(self.shape, f[::-1], strict=True))
         spacing = self.spacing * f
         origin = self.world_from_index((f - 1) / 2.0)
@@ -305,8 +310,8 @@ class LabelMap:
         out = np.zeros(self.grid.shape, dtype=bool)
         for n in names:
             if n not in self.names:
-                raise UnknownLabelError(f"no label named {n!r}; known labels: "
-                                        f"{sorted(self.names)}")
+                raise UnknownNameError(f"no label named {n!r}; known labels: "
+                                       f"{sorted(self.names)}")
             out |= self.array == self.names[n]
         return out
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from voxlung.errors import UnknownNameError
 from voxlung.io.jsonio import to_json
 
 __all__ = ["ErrorStats", "ValidationTable", "Group", "landmark_groups", "tabulate",
@@ -154,8 +155,8 @@ class ValidationTable:
                 if f == field_name and g == group:
                     return s
         groups = sorted({g for t in TABLES for _f, _l, g, _s in self.rows[t]})
-        raise KeyError(f"no row for field {field_name!r} and group {group!r}; fields: "
-                       f"{list(self.fields)}; groups: {groups}")
+        raise UnknownNameError(f"no row for field {field_name!r} and group {group!r}; fields: "
+                               f"{list(self.fields)}; groups: {groups}")
 
     def summary_lines(self, group: str = "all") -> list[str]:
         """One line per field for ``group``: mean ± sd of the 3D error and per direction, mm
