@@ -155,10 +155,7 @@ def check_image_names(outputs: dict) -> None:
         Naming the option, the path and the endings allowed
         (:data:`voxlung.io.images.IMAGE_SUFFIXES`).
     """
-    from voxlung.errors import OutputPathError
-    from voxlung.io.images import IMAGE_SUFFIXES
+    from voxlung.io.images import check_image_name
 
     for what, path in outputs.items():
-        if path is not None and not str(path).lower().endswith(IMAGE_SUFFIXES):
-            raise OutputPathError(f"{what} {path}: unknown image file ending; use one of "
-                                  f"{', '.join(IMAGE_SUFFIXES)} (checked before any work)")
+        check_image_name(path, what)

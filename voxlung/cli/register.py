@@ -117,6 +117,7 @@ def run_register(args) -> int:
     from voxlung.registration import register
 
     _check_outputs(args)
+    _check_options(args)
     fixed, grid, moving, mgrid, mask, X, Y = _read_inputs(args)
     note_kernel_compilation(("registration",))
     with warnings.catch_warnings():  # printed below as one line each, and in the report
@@ -154,13 +155,21 @@ def _check_outputs(args) -> None:
     from voxlung.cli.common import check_image_names
     from voxlung.io.outputs import check_output_files
 
-    check_image_names({"-o/--output displacement field": args.output,
-                       "--confidence map": args.confidence, "--warped image": args.warped})
+    images = {"-o/--output displacement field": args.output,
+              "--confidence map": args.confidence, "--warped image": args.warped}
+    check_image_names(images)
     check_output_files(
-        {"-o/--output displacement field": args.output, "--confidence map": args.confidence,
-         "--warped image": args.warped, "--json report": args.json},
+        {**images, "--json report": args.json},
         {"fixed image": args.fixed, "moving image": args.moving, "--mask": args.mask,
          "--fixed-landmarks": args.fixed_landmarks, "--moving-landmarks": args.moving_landmarks})
+
+
+def _check_options(args) -> None:
+    """The registration options (preset and overrides), checked before anything is read."""
+    from voxlung.registration.options import resolve_options
+
+    resolve_options(args.preset, alpha=args.alpha, levels=args.levels, warps=args.warps,
+                    iterations=args.iterations, model=args.model)
 
 
 def _read_inputs(args):
