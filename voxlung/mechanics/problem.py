@@ -37,7 +37,7 @@ import numpy as np
 
 from voxlung.errors import ConvergenceError, InputError
 from voxlung.grid import VoxelGrid
-from voxlung.lattice import as_mask, corner_mean
+from voxlung.lattice import as_mask, gather_corners
 from voxlung.mechanics import loads as _loads
 from voxlung.mechanics.constraints import Dirichlet, NodeSet, check_supported
 from voxlung.mechanics.element import check_nu
@@ -71,40 +71,61 @@ SYSTEM_STORAGES = ("box", "compact", "auto")
 class StaticSolution:
     """Result of a static solve (public units: mm, N, LPS components).
 
+    The fields are stored on the mask's bounding box (:attr:`box`: the crop of the
+    :class:`DiscreteSystem`, one voxel wider than the mask), where the FE solution lives; the whole-grid forms
+    (:attr:`displacement`, :meth:`displacement_full`, :meth:`nodal_displacement_full`,
+    :meth:`reactions_full`) are padded with zeros when asked for, into a new array each
+    time (not cached: the result never grows after the solve; keep the array if you use it
+    repeatedly). On lungs that fill a small part of the CT this keeps the result a fraction
+    of the whole-grid float64 field (the POPI CT at 2 mm: 53 MB on the box against 211 MB on
+    the grid; ``benchmarks/bench_static_memory.py``).
+
     Attributes
     ----------
     grid : VoxelGrid
         The input grid.
-    displacement : ndarray, shape ``grid.shape + (3,)``
-        u at voxel centres (mean of the 8 corner nodes), mm, LPS components
-        ``(x, y, z)``; zero outside the mask.
+    displacement_box : ndarray, shape ``box_shape + (3,)``, float64
+        u at the voxel centres of :attr:`box` (mean of the 8 corner nodes), mm, LPS
+        components ``(x, y, z)``; zero outside the mask. The stored field.
     node_grid : VoxelGrid
         Grid of the voxel corners of the cropped box where the FE solution lives
         (see :meth:`nodal_displacement_full` for the input grid's nodes).
     nodal_displacement : ndarray, shape ``node_grid.shape + (3,)``
         u at the nodes, mm, LPS components; zero at nodes touched by no voxel.
-    reactions : ndarray, shape ``node_grid.shape + (3,)``
-        Reaction force of the Dirichlet constraints on each constrained DOF, N, LPS
-        components (``(K + S) u − f`` there; zero on free DOFs).
     info : SolveInfo
+        The linear solve (a result of :meth:`MechanicsProblem.solve` keeps no reference to
+        the preconditioner it built: hold a :class:`~voxlung.mechanics.solvers.LinearSolver`
+        to re-use one).
     problem : MechanicsProblem
+    reaction_nodes : ndarray of int, shape ``(n,)``
+        Flat indices (C order of ``node_grid``) of the nodes with a constrained DOF.
+    reaction_forces : ndarray, shape ``(n, 3)``
+        The reaction force on each of those nodes, N, LPS components (:attr:`reactions`
+        is the same on the whole node box).
     system : DiscreteSystem
+    applied_load_total, support_force_total : ndarray (3,)
+        Sums of the applied loads and of the chest-wall spring forces, N, LPS.
     """
 
     grid: VoxelGrid
-    displacement: np.ndarray
+    displacement_box: np.ndarray
     node_grid: VoxelGrid
     nodal_displacement: np.ndarray
     info: SolveInfo
     problem: MechanicsProblem = field(repr=False)
-    reactions: np.ndarray | None = field(default=None, repr=False)
+    reaction_nodes: np.ndarray | None = field(default=None, repr=False)
+    reaction_forces: np.ndarray | None = field(default=None, repr=False)
     system: DiscreteSystem | None = field(default=None, repr=False)
     applied_load_total: np.ndarray | None = None
     support_force_total: np.ndarray | None = None
 
-    def magnitude(self) -> np.ndarray:
-        """``|u|`` at voxel centres, mm."""
-        return np.linalg.norm(self.displacement, axis=-1)
+    # ------------------------------------------------------------ where the fields live
+    @property
+    def box(self) -> tuple[slice, slice, slice]:
+        """The voxels of the input grid where :attr:`displacement_box` lives: slices
+        ``(z, y, x)`` of the mask's bounding box and one voxel around it, clipped to the
+        grid (:attr:`MechanicsProblem.crop`; ``grid.shape`` indices)."""
+        return _slices(self.system.offset, self.system.stop)
 
     @property
     def node_offset(self) -> tuple[int, int, int]:
@@ -116,16 +137,76 @@ class StaticSolution:
         """The node lattice of the input grid (``grid.shape + 1``)."""
         return self.grid.node_grid()
 
-    def _embed(self, a: np.ndarray) -> np.ndarray:
-        full = np.zeros(tuple(n + 1 for n in self.grid.shape) + a.shape[3:])
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays this result stores (its problem and system aside)."""
+        return sum(int(v.nbytes) for v in vars(self).values() if isinstance(v, np.ndarray))
+
+    # ------------------------------------------------------------ whole-grid fields
+    @property
+    def displacement(self) -> np.ndarray:
+        """u at the voxel centres of the whole input grid, ``grid.shape + (3,)``, float64,
+        mm, LPS components; zero outside the mask. Padded from :attr:`displacement_box`
+        into a new array on every access (``grid.shape`` × 24 bytes): inside voxlung, and
+        wherever the box suffices, use :attr:`displacement_box` or :meth:`displacement_in`."""
+        return self.displacement_full()
+
+    def displacement_full(self, dtype=np.float64) -> np.ndarray:
+        """:attr:`displacement` in ``dtype`` (``np.float32`` for export: half the bytes,
+        about 1e-7 relative rounding; no float64 whole-grid array is made on the way)."""
+        return self.displacement_in(tuple(slice(0, n) for n in self.grid.shape), dtype)
+
+    def displacement_in(self, region, dtype=np.float64) -> np.ndarray:
+        """u at the voxel centres of ``region`` of the input grid, mm, LPS.
+
+        Parameters
+        ----------
+        region : tuple of 3 slices
+            Voxels ``(z, y, x)`` of the input grid (step 1, within ``grid.shape``), e.g. the
+            lungs' bounding box of a run folder.
+        dtype : numpy dtype
+            Of the returned array (float64 or float32).
+
+        Returns
+        -------
+        ndarray, shape ``region's shape + (3,)``
+            A new array; zero outside the stored :attr:`box`.
+        """
+        return _box_to(self.displacement_box, self.system.offset, region, self.grid.shape,
+                       dtype)
+
+    def magnitude(self) -> np.ndarray:
+        """``|u|`` at the voxel centres of the whole input grid, mm (padded: a new array)."""
+        full = np.zeros(self.grid.shape)
+        full[self.box] = self.magnitude_box()
+        return full
+
+    def magnitude_box(self) -> np.ndarray:
+        """``|u|`` at the voxel centres of :attr:`box`, mm."""
+        return np.linalg.norm(self.displacement_box, axis=-1)
+
+    def _embed(self, a: np.ndarray, dtype=np.float64) -> np.ndarray:
+        full = np.zeros(tuple(n + 1 for n in self.grid.shape) + a.shape[3:], dtype=dtype)
         lo = self.node_offset
         full[tuple(slice(o, o + n) for o, n in zip(lo, a.shape[:3], strict=True))] = a
         return full
 
-    def nodal_displacement_full(self) -> np.ndarray:
+    def nodal_displacement_full(self, dtype=np.float64) -> np.ndarray:
         """u at every node of the input grid, ``(nz+1, ny+1, nx+1, 3)``, mm, LPS; zero at
-        nodes touched by no mask voxel."""
-        return self._embed(self.nodal_displacement)
+        nodes touched by no mask voxel (a new array, in ``dtype``: float32 for export)."""
+        return self._embed(self.nodal_displacement, dtype)
+
+    # ------------------------------------------------------------ reactions
+    @property
+    def reactions(self) -> np.ndarray:
+        """Reaction force of the Dirichlet constraints on each node of ``node_grid``,
+        ``node_grid.shape + (3,)``, N, LPS components (``(K + S) u − f`` on the constrained
+        DOFs, rotated to LPS; zero elsewhere). Made from :attr:`reaction_forces` on every
+        access (a new array)."""
+        out = np.zeros(tuple(self.node_grid.shape) + (3,))
+        if self.reaction_nodes is not None:
+            out.reshape(-1, 3)[self.reaction_nodes] = self.reaction_forces
+        return out
 
     def reactions_full(self) -> np.ndarray:
         """:attr:`reactions` on every node of the input grid, N, LPS."""
@@ -135,14 +216,48 @@ class StaticSolution:
     def reaction_total(self) -> np.ndarray:
         """Sum of the reaction forces, N, LPS ``(3,)``. In equilibrium
         ``reaction_total + applied_load_total + support_force_total = 0``."""
-        return self.reactions.reshape(-1, 3).sum(axis=0)
+        if self.reaction_forces is None:
+            return np.zeros(3)
+        return self.reaction_forces.reshape(-1, 3).sum(axis=0)
 
     def summary(self) -> dict:
-        m = self.magnitude()[self.problem.mask]
+        m = self.magnitude_box()[self.system.mask]
         return {"max_displacement_mm": float(m.max()), "mean_displacement_mm": float(m.mean()),
                 "reaction_total_N": self.reaction_total.tolist(),
                 "applied_load_total_N": self.applied_load_total.tolist(),
                 **self.info.as_dict()}
+
+
+def _box_to(a: np.ndarray, offset, region, shape, dtype) -> np.ndarray:
+    """The voxel field ``a`` (stored on the box starting at voxel ``offset``) on ``region``
+    (3 slices of a grid of ``shape``), zero outside the box: a new ``dtype`` array."""
+    if not (isinstance(region, tuple) and len(region) == 3
+            and all(isinstance(r, slice) for r in region)):
+        raise InputError("region must be a tuple of 3 slices (z, y, x) of the input grid")
+    rs = []
+    for r, n in zip(region, shape, strict=True):
+        start, stop, step = r.indices(n)
+        if step != 1:
+            raise InputError("region's slices must have step 1")
+        rs.append((start, max(stop, start)))
+    out = np.zeros(tuple(b - a_ for a_, b in rs) + a.shape[3:], dtype=dtype)
+    src, dst = [], []
+    for (r0, r1), o, m in zip(rs, offset, a.shape[:3], strict=True):
+        lo, hi = max(r0, int(o)), min(r1, int(o) + m)
+        if hi <= lo:
+            return out
+        src.append(slice(lo - int(o), hi - int(o)))
+        dst.append(slice(lo - r0, hi - r0))
+    out[tuple(dst)] = a[tuple(src)]
+    return out
+
+
+def _to_world(grid: VoxelGrid, v: np.ndarray) -> np.ndarray:
+    """``grid.vector_to_world(v)`` for a float64 ``v``; ``v`` itself (no copy) when the
+    direction is the identity (the same values: the rotation is exact then)."""
+    if np.array_equal(grid.direction, np.eye(3)):
+        return v
+    return grid.vector_to_world(v)
 
 
 # =============================================================================== system
@@ -298,15 +413,22 @@ class DiscreteSystem:
         preconditioner refreshed now, or ``"lazy"``: kept while CG converges with it) or a
         new :class:`LinearSolver` (``method``, ``options``); ``x0`` as in :meth:`x0_from`."""
         check_tolerances(rtol, maxiter)
+        own = solver is None
         solver = solver or self.solver(method, options)
         if solver.operator is not self.operator:
             solver.update(self, refresh=refresh)
         xk = None if x0 is None else self.x0_from(x0)
         x, info = solver.solve(self.rhs, x0=xk, rtol=rtol, maxiter=maxiter, callback=callback)
+        if own:  # the preconditioner made here is freed before the result is made
+            info.preconditioner = None
+            del solver
         return self.solution(x, info)
 
     def solution(self, x: np.ndarray, info: SolveInfo) -> StaticSolution:
-        """Public :class:`StaticSolution` from the free-DOF solution ``x`` (kernel units)."""
+        """Public :class:`StaticSolution` from the free-DOF solution ``x`` (kernel units;
+        not modified): its fields on the cropped box, the reactions on the constrained
+        nodes only. Made with one nodal vector on the box and one voxel field on the box
+        beyond what the result keeps (no whole-grid array)."""
         op = self.operator
         compact = op.storage == "compact"
         u = np.array(x, dtype=np.float64).reshape(op.shape)
@@ -322,27 +444,49 @@ class DiscreteSystem:
                 "and the constraints", info.residuals)
         units, grid = self.units, self.grid
         idx = np.flatnonzero(self.constrained)
-        reactions = np.zeros(op.shape)
-        reactions.reshape(-1)[idx] = (op.apply(u, constrained=False).reshape(-1)[idx]
-                                      - self.constrained_load)
+        r = op.apply(u, constrained=False).reshape(-1)[idx] - self.constrained_load
+        nodes, forces = self.node_forces(idx, r)
         to_n = units.force_to_newton
         load_total = grid.vector_to_world(to_n(self.load_total))
         support = np.zeros(3)
         if op.has_springs:
             support = grid.vector_to_world(to_n(-op.spring_force(u)).reshape(-1, 3).sum(0))
         if compact:  # the solution is reported on the box
-            u, reactions = op.expand(u), op.expand(reactions)
-        reactions_n = grid.vector_to_world(to_n(reactions))
-        u_world = grid.vector_to_world(units.displacement_to_mm(u))
-        return StaticSolution(grid, self.voxel_centres(u_world), self.node_grid, u_world, info,
-                              self.problem, reactions_n, self, load_total, support)
+            u = op.expand(u)
+        u /= units.length_per_mm  # kernel length → mm, in place
+        u_world = _to_world(grid, u)
+        return StaticSolution(grid, self.voxel_centres_box(u_world), self.node_grid, u_world,
+                              info, self.problem, nodes, forces, self, load_total, support)
+
+    def node_forces(self, idx: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Kernel forces ``values`` on the DOFs ``idx`` (flat, ``operator.shape``) as
+        ``(nodes, forces)``: the flat box indices (``node_grid``) of the nodes they touch
+        and their force there, N, LPS ``(n, 3)`` (the storage of
+        :attr:`StaticSolution.reaction_forces`)."""
+        op = self.operator
+        rows, col = np.divmod(np.asarray(idx, dtype=np.int64), 3)
+        nodes, pos = np.unique(rows, return_inverse=True)
+        f = np.zeros((nodes.size, 3))
+        f[pos, col] = values
+        if op.storage == "compact":
+            nodes = np.asarray(op.nodes, dtype=np.int64)[nodes]
+        f = self.grid.vector_to_world(self.units.force_to_newton(f))
+        return nodes, f
+
+    def voxel_centres_box(self, u_nodal: np.ndarray) -> np.ndarray:
+        """A nodal vector field on the cropped lattice (``node_grid``, e.g. u in mm, LPS:
+        ``(nz+1, ny+1, nx+1, 3)``) at the voxel centres of the cropped box: the mean of
+        each voxel's 8 corners inside the mask, zero outside; ``mask.shape + (3,)``."""
+        c = gather_corners(u_nodal)
+        c /= 8.0
+        c *= self.mask[..., None]
+        return c
 
     def voxel_centres(self, u_nodal: np.ndarray) -> np.ndarray:
-        """A nodal vector field on the cropped lattice (``node_grid``, e.g. u in mm, LPS:
-        ``(nz+1, ny+1, nx+1, 3)``) at the voxel centres of the input grid: the mean of each
-        voxel's 8 corners inside the mask, zero outside; ``grid.shape + (3,)``."""
+        """:meth:`voxel_centres_box` on the whole input grid (zero outside the box),
+        ``grid.shape + (3,)``."""
         full = np.zeros(self.grid.shape + (3,))
-        full[_slices(self.offset, self.stop)] = corner_mean(u_nodal) * self.mask[..., None]
+        full[_slices(self.offset, self.stop)] = self.voxel_centres_box(u_nodal)
         return full
 
 

@@ -30,13 +30,16 @@ hourglass modes appear. ``integration="full"`` follows the problem's choice.
 solve by CG on the exact tangent ``K_T(u)``, preconditioned by the *linear-elastic*
 multigrid of the problem (built once: the tangent at moderate strain is spectrally close to
 the small-strain stiffness). The inner tolerance follows the Newton residual
-(``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``), which keeps the convergence
-quadratic down to the round-off level. Load stepping is adaptive: a step that fails (too
-many Newton iterations, a stalled line search, an indefinite tangent, a NaN) is cut in half
-and retried from the last converged state; a run whose step would fall below ``min_step``
-stops with :class:`~voxlung.errors.NonlinearConvergenceError`, which carries the last
-converged state. :func:`solve_nonlinear_sequence` follows a sequence of load combinations
-(a breathing cycle's output times), each from the previous equilibrium.
+(``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``), which keeps the convergence quadratic
+down to the round-off level. A tangent CG that stops short of its tolerance is never used silently:
+the attempt fails (residual ≥ 0.5, or ``cg_cap="cut"``) or the inexact direction is used and
+the solve warns (:class:`LinearSolveCapWarning`, also in the result's ``warnings``;
+:mod:`.newton` says why this is the default). Load stepping is adaptive: a step that fails
+(too many Newton iterations, a stalled line search, an indefinite tangent, a NaN) is cut in
+half and retried from the last converged state; a run whose step would fall below
+``min_step`` stops with :class:`~voxlung.errors.NonlinearConvergenceError`, which carries
+the last converged state. :func:`solve_nonlinear_sequence` follows a sequence of load
+combinations (a breathing cycle's output times), each from the previous equilibrium.
 
 **Limits of the material.** St Venant–Kirchhoff softens in compression: the uniaxial
 nominal stress has its extreme ``−E/(3√3)`` at the stretch ``1/√3``, and a strong lateral
@@ -53,7 +56,13 @@ public :class:`NewtonSolver`, :func:`follow_load`, :func:`time_limit`) and :mod:
 from voxlung.errors import NonlinearConvergenceError
 from voxlung.mechanics.nonlinear.follower import FollowerPressure
 from voxlung.mechanics.nonlinear.laws import SVKOperator, integration_rule, svk_uniaxial
-from voxlung.mechanics.nonlinear.newton import NewtonSolver, NewtonStep, follow_load, time_limit
+from voxlung.mechanics.nonlinear.newton import (
+    LinearSolveCapWarning,
+    NewtonSolver,
+    NewtonStep,
+    follow_load,
+    time_limit,
+)
 from voxlung.mechanics.nonlinear.solve import (
     NonlinearSequence,
     NonlinearSolution,
@@ -64,4 +73,4 @@ from voxlung.mechanics.nonlinear.solve import (
 __all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
            "NonlinearSequence", "solve_nonlinear_sequence", "time_limit", "NewtonSolver",
-           "follow_load"]
+           "follow_load", "LinearSolveCapWarning"]

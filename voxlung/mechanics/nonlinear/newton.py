@@ -8,7 +8,24 @@
 - :func:`follow_load` — carry a load segment from t = 0 to 1 by adaptive steps (a failing
   step is halved and retried from the last converged state);
 - :func:`time_limit` — a wall-clock cap on every load-stepped solve inside a block;
-- :class:`NewtonStep` — the record of one attempted load step.
+- :class:`NewtonStep` — the record of one attempted load step;
+- :class:`LinearSolveCapWarning` — raised (as a warning) by the solvers of this package when
+  an accepted step used a tangent CG that stopped short of its tolerance
+  (:func:`cg_cap_warning`).
+
+A tangent CG that stops short of its tolerance (``cg_maxiter`` reached, or a breakdown on a
+tangent that is not positive definite) is never used silently. With a relative residual
+≥ 0.5 the direction is useless and the attempt fails (the load step is cut back). Below
+that, what the solver does is ``cg_cap``'s choice: ``"warn"`` (default) uses it as an
+*inexact* Newton direction — it is still a descent direction of ``‖R‖`` and the line search
+keeps only a decrease, so a step is accepted only once Newton's own residual meets ``rtol``:
+the equilibrium is as solved as any other —, records it (:attr:`NewtonStep.cg_stops`) and
+the solver warns once per solve (:class:`LinearSolveCapWarning`, also in the result's
+``warnings``); ``"cut"`` fails the attempt instead, so the load step is halved. Cutting is
+not the default because the usual cause does not shrink with the step: a follower pressure
+on an open surface has a non-symmetric load stiffness (proportional to the pressure reached,
+not to the increment), which CG — a method for symmetric operators — cannot solve to
+tolerance at any load step, while the Newton iteration still converges on it.
 """
 
 from __future__ import annotations
@@ -30,7 +47,19 @@ from voxlung.mechanics.problem import DiscreteSystem
 from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
 
 __all__ = ["NewtonStep", "NewtonSolver", "follow_load", "time_limit", "check_load_stepping",
-           "ROUND_OFF"]
+           "ROUND_OFF", "CG_CAP_POLICIES", "LinearSolveCapWarning", "cg_cap_warning"]
+
+#: what Newton does with a tangent CG that stopped short of its tolerance but reduced the
+#: residual below 0.5 (``cg_cap`` of :class:`NewtonSolver`): use the inexact direction and
+#: report it, or fail the attempt (the load step is cut back)
+CG_CAP_POLICIES = ("warn", "cut")
+
+
+class LinearSolveCapWarning(UserWarning):
+    """Accepted Newton steps used tangent directions whose CG stopped short of its tolerance
+    (its iteration cap ``cg_maxiter``, or a breakdown): the equilibrium meets Newton's
+    ``rtol``, but the tangent is likely not symmetric positive definite (a follower pressure
+    on an open surface, a state near a limit point) and the solve cost more than it should."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +79,10 @@ class NewtonStep:
         CG iterations of each Newton iteration.
     line_search : list of float
         Accepted step length α of each Newton iteration.
+    cg_stops : list of str
+        Per Newton iteration: ``""`` where its CG reached its tolerance, else why it stopped
+        short (``cg_maxiter`` reached or a breakdown, with the relative residual reached):
+        the direction was then an inexact one (``cg_cap="warn"``) or the attempt failed.
     converged : bool
     reason : str
         Why a step failed ("" when it converged).
@@ -65,13 +98,20 @@ class NewtonStep:
     converged: bool = False
     reason: str = ""
     elapsed_s: float = 0.0
+    cg_stops: list = field(default_factory=list)
 
     @property
     def newton_iterations(self) -> int:
         return len(self.cg_iterations)
 
+    @property
+    def cg_capped(self) -> int:
+        """Newton iterations whose CG stopped short of its tolerance."""
+        return sum(bool(w) for w in self.cg_stops)
+
     def as_dict(self) -> dict:
-        return dataclasses.asdict(self) | {"newton_iterations": self.newton_iterations}
+        return dataclasses.asdict(self) | {"newton_iterations": self.newton_iterations,
+                                           "cg_capped": self.cg_capped}
 
 
 
@@ -111,10 +151,17 @@ class NewtonSolver:
         CG iterations per Newton iteration.
     follower : FollowerPressure, optional
         The pressures that follow the faces (their reference part is then not a dead load).
+    cg_cap : {"warn", "cut"}
+        A tangent CG that stops short of its tolerance with a relative residual below 0.5:
+        ``"warn"`` uses it as an inexact direction, recorded in :attr:`NewtonStep.cg_stops`
+        (the callers warn: :func:`cg_cap_warning`); ``"cut"`` fails the attempt. Above 0.5
+        the attempt always fails. See the module's notes.
     """
 
     def __init__(self, system: DiscreteSystem, svk: SVKOperator, M, *, rtol, max_newton,
-                 cg_maxiter, follower: FollowerPressure | None = None):
+                 cg_maxiter, follower: FollowerPressure | None = None, cg_cap: str = "warn"):
+        check_cg_cap(cg_cap)
+        self.cg_cap = cg_cap
         self.system, self.svk, self.M = system, svk, M
         op = system.operator
         self.free = op.free.astype(np.float64)
@@ -181,24 +228,33 @@ class NewtonSolver:
         return apply_A
 
     def _direction(self, x, R, r, ref, c, t):
-        """The Newton direction ``du`` by CG on the tangent: ``(du, cg iterations, why)``,
-        ``why`` non-empty (and ``du`` None) when the linear solve failed."""
+        """The Newton direction ``du`` by CG on the tangent: ``(du, cg iterations, stop,
+        why)``; ``stop`` non-empty when CG stopped short of its tolerance (the direction is
+        then inexact), ``why`` non-empty (and ``du`` None) when the attempt must fail."""
         apply_A = self._tangent(self.displacement(x, t), c, t)
         eta = min(1e-2, max(0.1 * r / ref, 1e-8))
         try:
             du, info = pcg(apply_A, -R, self.M.apply, rtol=eta, maxiter=self.cg_maxiter,
                            info=SolveInfo("newton-cg"), raise_on_failure=False)
         except (FloatingPointError, ValueError) as exc:  # pragma: no cover - defensive
-            return None, None, f"the linear solve failed: {exc}"
+            return None, None, "", f"the linear solve failed: {exc}"
+        stop = ""
         if not info.converged:
             last = info.residuals[-1] if info.residuals else math.nan
+            how = (f"cg_maxiter={self.cg_maxiter} reached" if info.iterations >= self.cg_maxiter
+                   else f"CG broke down after {info.iterations} iterations")
+            stop = f"{how} at relative residual {last:.2e} > {eta:.1e}"
             if not (last < 0.5):
-                return None, info.iterations, (
+                return None, info.iterations, stop, (
                     f"CG on the tangent failed (relative residual {last:.2e} after "
                     f"{info.iterations} iterations: an indefinite or singular tangent — a "
                     "limit point or buckling)")
+            if self.cg_cap == "cut":
+                return None, info.iterations, stop, (
+                    f"CG on the tangent stopped short of its tolerance ({stop}; "
+                    "cg_cap='cut')")
         du *= self.free
-        return du, info.iterations, ""
+        return du, info.iterations, stop, ""
 
     def _line_search(self, x, du, r, t):
         """Backtracking on ``‖R‖`` (Armijo, halving from α = 1): ``(α, x + α du, R, ‖R‖)``,
@@ -225,19 +281,21 @@ class NewtonSolver:
         c = self.c_a + t * self.dc
         ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, abs(c) * self.fol_norm,
                   0.0 if self.extra is None else self.extra.norm(t), 1e-300)
-        res, cgits, alphas = [r / ref], [], []
+        res, cgits, alphas, stops = [r / ref], [], [], []
 
         def done(ok, why=""):
-            return (x if ok else x0), NewtonStep(t, dt, res, cgits, alphas, ok, why)
+            return (x if ok else x0), NewtonStep(t, dt, res, cgits, alphas, ok, why,
+                                                 cg_stops=stops)
 
         if not math.isfinite(r):
             return done(False, "the residual is not finite")
         for _ in range(max_newton):
             if r <= self.rtol * ref:
                 return done(True)
-            du, its, why = self._direction(x, R, r, ref, c, t)
+            du, its, stop, why = self._direction(x, R, r, ref, c, t)
             if its is not None:
                 cgits.append(its)
+                stops.append(stop)
             if why:
                 return done(False, why)
             alpha, xt, Rt, rt = self._line_search(x, du, r, t)
@@ -271,6 +329,31 @@ def check_load_stepping(load_steps, max_newton, min_step, max_steps) -> None:
             raise InputError(f"{name} must be an integer >= 1, got {v!r}")
     if not (isinstance(min_step, (int, float)) and 0.0 < min_step <= 1.0):
         raise InputError(f"min_step must be a load-factor increment in (0, 1], got {min_step!r}")
+
+
+def check_cg_cap(cg_cap) -> None:
+    """``cg_cap`` must be one of :data:`CG_CAP_POLICIES`; InputError otherwise."""
+    if not isinstance(cg_cap, str) or cg_cap not in CG_CAP_POLICIES:
+        raise InputError(f"cg_cap must be one of {CG_CAP_POLICIES}, got {cg_cap!r}")
+
+
+def cg_cap_warning(steps, cg_maxiter: int, rtol: float) -> str:
+    """The warning text for accepted ``steps`` (NewtonStep) that used a tangent CG stopped
+    short of its tolerance, or ``""`` when none did."""
+    capped = [w for s in steps for w in s.cg_stops if w]
+    if not capped:
+        return ""
+    n_its = sum(s.newton_iterations for s in steps)
+    n_steps = sum(1 for s in steps if s.cg_capped)
+    return (f"{len(capped)} of {n_its} Newton iterations in {n_steps} accepted load step(s) "
+            f"used a tangent CG that stopped short of its tolerance (cg_maxiter={cg_maxiter}; "
+            f"first: {capped[0]}). The equilibrium meets Newton's rtol={rtol:.1e} (its "
+            "residual is checked), but those directions were inexact and the solve cost more. "
+            "A CG that cannot solve the tangent usually means the tangent is not symmetric "
+            "positive definite: a follower pressure on an open surface (its load stiffness is "
+            "symmetric only on a closed surface or one closed by symmetry rollers) or a state "
+            "near a limit point. Use pressure='dead' or close the loaded surface, raise "
+            "cg_maxiter, or pass cg_cap='cut' to refuse such steps")
 
 
 #: (deadline on time.perf_counter(), seconds) of the innermost :func:`time_limit`, or None

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -15,7 +16,14 @@ import numpy as np
 from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.mechanics.nonlinear.follower import FollowerPressure
 from voxlung.mechanics.nonlinear.laws import SVKOperator
-from voxlung.mechanics.nonlinear.newton import NewtonSolver, check_load_stepping, follow_load
+from voxlung.mechanics.nonlinear.newton import (
+    LinearSolveCapWarning,
+    NewtonSolver,
+    cg_cap_warning,
+    check_cg_cap,
+    check_load_stepping,
+    follow_load,
+)
 from voxlung.mechanics.problem import DiscreteSystem, MechanicsProblem, StaticSolution
 from voxlung.mechanics.solvers import SolveInfo, check_tolerances
 
@@ -38,12 +46,17 @@ class NonlinearSolution(StaticSolution):
         Converged steps, in order.
     attempts : tuple of NewtonStep
         Every attempted step, the failed (cut-back) ones included.
+    warnings : tuple of str
+        What the solve warned about (:class:`~voxlung.mechanics.nonlinear.newton.
+        LinearSolveCapWarning`: accepted steps whose tangent CG stopped short of its
+        tolerance), also in :meth:`summary`.
     """
 
     load_factor: float = 1.0
     steps: tuple = ()
     attempts: tuple = ()
     elapsed_s: float = 0.0
+    warnings: tuple = ()
 
     @property
     def newton_iterations(self) -> int:
@@ -60,13 +73,20 @@ class NonlinearSolution(StaticSolution):
         """Failed (cut-back) attempts."""
         return sum(not s.converged for s in self.attempts)
 
+    @property
+    def cg_capped(self) -> int:
+        """Newton iterations of the accepted steps whose tangent CG stopped short of its
+        tolerance (inexact directions; :attr:`warnings` says so)."""
+        return sum(s.cg_capped for s in self.steps)
+
     def summary(self) -> dict:
-        m = self.magnitude()[self.problem.mask]
+        m = self.magnitude_box()[self.system.mask]
         return {"max_displacement_mm": float(m.max()) if m.size else 0.0,
                 "load_factor": self.load_factor, "load_steps": len(self.steps),
                 "cut_backs": self.cut_backs, "newton_iterations": self.newton_iterations,
-                "cg_iterations": self.cg_iterations, "elapsed_s": self.elapsed_s,
-                "reaction_total_N": self.reaction_total.tolist()}
+                "cg_iterations": self.cg_iterations, "cg_capped": self.cg_capped,
+                "elapsed_s": self.elapsed_s, "reaction_total_N": self.reaction_total.tolist(),
+                "warnings": list(self.warnings)}
 
 
 
@@ -74,8 +94,8 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
                     rtol: float = 1e-10, max_newton: int = 12, min_step: float = 1.0 / 256,
                     max_steps: int = 200, method: str = "gmg", cg_maxiter: int = 500,
                     progress: bool | Callable = False, engine: str = "numba",
-                    pressure: str = "dead", system: DiscreteSystem | None = None
-                    ) -> NonlinearSolution:
+                    pressure: str = "dead", system: DiscreteSystem | None = None,
+                    cg_cap: str = "warn") -> NonlinearSolution:
     """Solve ``problem`` with total-Lagrangian St Venant–Kirchhoff kinematics.
 
     Parameters
@@ -111,12 +131,24 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         pleura, or one closed by symmetry rollers).
     system : DiscreteSystem, optional
         ``problem.discretise()`` when already at hand.
+    cg_cap : {"warn", "cut"}
+        A tangent CG that stops short of its tolerance (``cg_maxiter`` reached) but below a
+        relative residual of 0.5: ``"warn"`` (default) uses it as an inexact Newton
+        direction — a step is still accepted only when Newton's residual meets ``rtol`` —
+        and warns (:class:`~voxlung.mechanics.nonlinear.newton.LinearSolveCapWarning`,
+        recorded in ``.warnings`` and ``summary()``); ``"cut"`` fails that attempt, so the
+        load step is cut back.
 
     Returns
     -------
     NonlinearSolution
         Displacements like :class:`~voxlung.mechanics.StaticSolution` (mm, LPS) and the
         Newton record per step.
+
+    Warns
+    -----
+    LinearSolveCapWarning
+        Accepted steps used tangent CG solves that hit ``cg_maxiter`` (``cg_cap="warn"``).
 
     Raises
     ------
@@ -132,10 +164,12 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     check_load_stepping(load_steps, max_newton, min_step, max_steps)
     if pressure not in ("dead", "follower"):
         raise InputError(f"pressure must be 'dead' or 'follower', got {pressure!r}")
+    check_cg_cap(cg_cap)
     t0 = time.perf_counter()
     sys_ = problem.discretise() if system is None else system
     newton = _newton(sys_, sys_ if pressure == "follower" else None, method=method,
-                     engine=engine, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+                     engine=engine, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
+                     cg_cap=cg_cap)
     auto = load_steps == "auto"
     steps, attempts = [], []
     cb, bar = _progress(progress)
@@ -149,11 +183,14 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
             bar.close()
     if why:
         raise _stop(why, sys_, newton, x, t, steps, attempts, t0)
-    return _solution(sys_, newton, x, t, steps, attempts, t0)
+    sol = _solution(sys_, newton, x, t, steps, attempts, t0)
+    for w in sol.warnings:
+        warnings.warn(w, LinearSolveCapWarning, stacklevel=2)
+    return sol
 
 
 def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, method, rtol,
-            max_newton, cg_maxiter, engine="numba") -> NewtonSolver:
+            max_newton, cg_maxiter, engine="numba", cg_cap="warn") -> NewtonSolver:
     """The Newton solver of ``system``: its SVK operator, the linear preconditioner
     ``method`` built once, and the follower pressures of ``follower_system`` (None: every
     load dead; a system without pressures: none follows)."""
@@ -162,7 +199,7 @@ def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, m
     fol = None if follower_system is None else FollowerPressure(follower_system)
     fol = None if fol is None or fol.empty else fol
     return NewtonSolver(system, svk, M, rtol=rtol, max_newton=max_newton,
-                        cg_maxiter=cg_maxiter, follower=fol)
+                        cg_maxiter=cg_maxiter, follower=fol, cg_cap=cg_cap)
 
 
 def _stop(why, sys_, newton, x, t, steps, attempts, t0):
@@ -187,22 +224,23 @@ def _solution(sys_: DiscreteSystem, newton: NewtonSolver, x, t, steps, attempts,
     base = sys_.solution(u - (0.0 if sys_.prescribed is None else sys_.prescribed), info)
     op = sys_.operator
     idx = np.flatnonzero(sys_.constrained)
-    reactions = np.zeros(op.shape)
     f = svk.force(u)
     if newton.follower is not None:  # the constrained part of the pressure follows too
         f -= t * (newton.follower.force(u) - newton.follower.force(np.zeros_like(u)))
-    reactions.reshape(-1)[idx] = f.reshape(-1)[idx] - t * sys_.constrained_load
+    nodes, forces = sys_.node_forces(idx, f.reshape(-1)[idx] - t * sys_.constrained_load)
+    del f
     units, grid = sys_.units, sys_.grid
-    reactions_n = grid.vector_to_world(units.force_to_newton(reactions))
     support = np.zeros(3)
     if op.has_springs:
         support = grid.vector_to_world(units.force_to_newton(
             -op.spring_force(u)).reshape(-1, 3).sum(0))
     fields = {f_.name: getattr(base, f_.name) for f_ in dataclasses.fields(StaticSolution)}
-    fields.update(reactions=reactions_n, support_force_total=support,
+    fields.update(reaction_nodes=nodes, reaction_forces=forces, support_force_total=support,
                   applied_load_total=t * base.applied_load_total)
+    warned = cg_cap_warning(steps, newton.cg_maxiter, newton.rtol)
     return NonlinearSolution(**fields, load_factor=float(t), steps=tuple(steps),
-                             attempts=tuple(attempts), elapsed_s=time.perf_counter() - t0)
+                             attempts=tuple(attempts), elapsed_s=time.perf_counter() - t0,
+                             warnings=(warned,) if warned else ())
 
 
 
@@ -232,6 +270,9 @@ class NonlinearSequence:
     #: change of the volume enclosed by the follower pattern's faces (the pleura), mL,
     #: exact for the deformed faces (:meth:`FollowerPressure.volume`); None without follower
     volume_change_ml: np.ndarray | None = None
+    #: what the solve warned about (:class:`LinearSolveCapWarning` of
+    #: :mod:`~voxlung.mechanics.nonlinear.newton`), also in :meth:`summary`
+    warnings: tuple = ()
 
     @property
     def newton_iterations(self) -> int:
@@ -245,6 +286,12 @@ class NonlinearSequence:
     def cut_backs(self) -> int:
         return sum(not a.converged for per in self.attempts for a in per)
 
+    @property
+    def cg_capped(self) -> int:
+        """Newton iterations of the accepted steps whose tangent CG stopped short of its
+        tolerance."""
+        return sum(s.cg_capped for per in self.steps for s in per)
+
     def displacement(self, k: int) -> np.ndarray:
         """u at voxel centres for combination ``k``, ``grid.shape + (3,)``, mm, LPS."""
         return self.system.voxel_centres(self.nodal_displacement[k])
@@ -253,15 +300,16 @@ class NonlinearSequence:
         return {"states": int(self.nodal_displacement.shape[0]),
                 "newton_iterations": self.newton_iterations,
                 "cg_iterations": self.cg_iterations, "cut_backs": self.cut_backs,
-                "elapsed_s": self.elapsed_s}
+                "cg_capped": self.cg_capped, "elapsed_s": self.elapsed_s,
+                "warnings": list(self.warnings)}
 
 
 
 def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8,
                              max_newton: int = 12, min_step: float = 1.0 / 64,
                              max_steps: int = 100, method: str = "gmg",
-                             cg_maxiter: int = 500, follower: str | None = None
-                             ) -> NonlinearSequence:
+                             cg_maxiter: int = 500, follower: str | None = None,
+                             cg_cap: str = "warn") -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
     loads are dead loads, every pattern's loads scaled by its factor).
@@ -278,6 +326,13 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     follower : str, optional
         The pattern whose pressures follow the deforming faces (``pressure="follower"`` of
         :func:`solve_nonlinear`), e.g. ``"pressure"``; the others stay dead loads.
+    cg_cap : {"warn", "cut"}
+        As :func:`solve_nonlinear` (a warning recorded in ``.warnings`` and ``summary()``).
+
+    Warns
+    -----
+    LinearSolveCapWarning
+        Accepted steps used tangent CG solves that hit ``cg_maxiter`` (``cg_cap="warn"``).
 
     Raises
     ------
@@ -287,12 +342,13 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     """
     rtol, _ = check_tolerances(rtol, 1)
     check_load_stepping("auto", max_newton, min_step, max_steps)
+    check_cg_cap(cg_cap)
     t0 = time.perf_counter()
     names, fac, n_t = _check_patterns(systems, factors, follower)
     first = systems[names[0]]
     op = first.operator
     newton = _newton(first, None if follower is None else systems[follower], method=method,
-                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter)
+                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap)
     fol = newton.follower
     loads, pres = _pattern_paths(systems, names, newton, follower)
     units, grid = first.units, first.grid
@@ -314,9 +370,11 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         all_steps.append(tuple(steps))
         all_attempts.append(tuple(attempts))
         if why:
+            warned = cg_cap_warning([s for per in all_steps[:k] for s in per], cg_maxiter, rtol)
             part = NonlinearSequence(
                 grid.vector_to_world(units.displacement_to_mm(U[:k])), tuple(all_steps[:k]),
-                tuple(all_attempts), first, time.perf_counter() - t0)
+                tuple(all_attempts), first, time.perf_counter() - t0,
+                warnings=(warned,) if warned else ())
             raise NonlinearConvergenceError(
                 f"nonlinear sequence stopped at combination {k} of {n_t}: {why}. The states "
                 f"reached are in .last_converged", [r for a in attempts for r in a.residuals],
@@ -325,9 +383,12 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         if dV is not None:
             dV[k] = (fol.volume(U[k]) - V0) / ml
         f_prev, uD_prev, c_prev = f_k, uD_k, c_k
+    warned = cg_cap_warning([s for per in all_steps for s in per], cg_maxiter, rtol)
+    if warned:
+        warnings.warn(warned, LinearSolveCapWarning, stacklevel=2)
     return NonlinearSequence(grid.vector_to_world(units.displacement_to_mm(U)),
                              tuple(all_steps), tuple(all_attempts), first,
-                             time.perf_counter() - t0, dV)
+                             time.perf_counter() - t0, dV, (warned,) if warned else ())
 
 
 def _check_patterns(systems: dict, factors: dict, follower: str | None):

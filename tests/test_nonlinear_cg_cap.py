@@ -1,0 +1,85 @@
+"""Newton never uses a tangent CG that hit its cap without saying so (issue 25).
+
+The case: a cantilever (clamped at −z) under a *follower* pressure on one side face (+x), an
+open surface, so the follower load stiffness is not symmetric and CG cannot solve the
+tangent to its tolerance. Before the fix the last Newton iteration's CG ran to its cap and
+the step was accepted without a word (CG counts …, 36, 54, 500 with ``cg_maxiter=500``;
+here ``cg_maxiter=60`` keeps the test quick).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from voxlung.errors import InputError, NonlinearConvergenceError
+from voxlung.mechanics import Dirichlet, MechanicsProblem, Pressure
+from voxlung.mechanics.analytic import box_grid
+from voxlung.mechanics.nonlinear import LinearSolveCapWarning, solve_nonlinear
+
+CG_MAXITER = 60
+
+
+def _open_face_follower(p=10.0, shape=(8, 3, 3)):
+    return MechanicsProblem(box_grid(shape, (1.0, 1.0, 1.0)), np.ones(shape, bool), 1000.0,
+                            nu=0.3, fixed_nodes=(Dirichlet.clamp("-z"),),
+                            pressure=Pressure(p, on="+x"))
+
+
+def test_capped_cg_in_an_accepted_step_is_recorded_and_warned():
+    with pytest.warns(LinearSolveCapWarning, match="cg_maxiter=60") as caught:
+        sol = solve_nonlinear(_open_face_follower(), pressure="follower",
+                              cg_maxiter=CG_MAXITER)
+    assert sol.load_factor == 1.0
+    # every accepted Newton iteration whose CG ran to the cap is recorded as such
+    capped = [(s, k) for s in sol.steps for k, n in enumerate(s.cg_iterations)
+              if n >= CG_MAXITER]
+    assert capped, [s.cg_iterations for s in sol.steps]  # the case does hit the cap
+    for s, k in capped:
+        assert "cg_maxiter=60 reached" in s.cg_stops[k]
+    assert sol.cg_capped == len(capped)
+    # recorded in the result and its summary, the same text as the warning
+    assert len(sol.warnings) == 1 and sol.warnings[0] == str(caught[0].message)
+    summary = sol.summary()
+    assert summary["cg_capped"] == len(capped) and summary["warnings"] == list(sol.warnings)
+    assert "follower pressure on an open surface" in sol.warnings[0]
+    assert all(s.as_dict()["cg_capped"] == s.cg_capped for s in sol.attempts)
+
+
+def test_cut_policy_refuses_capped_steps():
+    """``cg_cap="cut"``: a capped CG fails its attempt (the step is cut back). On this case
+    the asymmetry grows with the pressure reached, not the increment, so cutting cannot
+    help and the run stops with the named error — why "warn" is the default."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LinearSolveCapWarning)
+        with pytest.raises(NonlinearConvergenceError) as exc:
+            solve_nonlinear(_open_face_follower(), pressure="follower",
+                            cg_maxiter=CG_MAXITER, cg_cap="cut")
+    err = exc.value
+    assert any("cg_cap='cut'" in a.reason for a in err.attempts)
+    assert all(a.cg_capped == 0 for a in err.last_converged.steps)
+    assert err.last_converged.warnings == ()
+
+
+def test_a_closed_surface_follower_solve_has_no_cap_warning():
+    """The hydrostatic box (follower pressure on a surface closed by symmetry rollers): a
+    symmetric tangent, CG converges, nothing to report."""
+    from voxlung.mechanics.loads import FaceSet
+
+    shape = (3, 3, 3)
+    prob = MechanicsProblem(box_grid(shape, (1.0, 1.2, 0.8)), np.ones(shape, bool), 1000.0,
+                            nu=0.3, fixed_nodes=(Dirichlet.roller("-x"), Dirichlet.roller("-y"),
+                                                 Dirichlet.roller("-z")),
+                            pressure=Pressure(100.0, on=FaceSet.exposed()))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LinearSolveCapWarning)
+        sol = solve_nonlinear(prob, pressure="follower")
+    assert sol.cg_capped == 0 and sol.warnings == ()
+    assert all(w == "" for s in sol.attempts for w in s.cg_stops)
+
+
+def test_bad_cg_cap_is_an_input_error():
+    with pytest.raises(InputError, match="cg_cap"):
+        solve_nonlinear(_open_face_follower(), cg_cap="ignore")
