@@ -72,13 +72,15 @@ class StaticSolution:
     """Result of a static solve (public units: mm, N, LPS components).
 
     The fields are stored on the mask's bounding box (:attr:`box`: the crop of the
-    :class:`DiscreteSystem`, one voxel wider than the mask), where the FE solution lives; the whole-grid forms
-    (:attr:`displacement`, :meth:`displacement_full`, :meth:`nodal_displacement_full`,
-    :meth:`reactions_full`) are padded with zeros when asked for, into a new array each
-    time (not cached: the result never grows after the solve; keep the array if you use it
-    repeatedly). On lungs that fill a small part of the CT this keeps the result a fraction
-    of the whole-grid float64 field (the POPI CT at 2 mm: 53 MB on the box against 211 MB on
-    the grid; ``benchmarks/bench_static_memory.py``).
+    :class:`DiscreteSystem`, one voxel wider than the mask), where the FE solution lives;
+    the whole-grid forms (:attr:`displacement`, :meth:`displacement_full`,
+    :meth:`nodal_displacement_full`, :meth:`reactions_full`) are padded with zeros when
+    asked for, into a new array each time. They are not cached: the result never grows
+    after the solve, at the price of one pass over the grid per access (keep the array if
+    you use it repeatedly; a cached copy would keep the whole-grid float64 field —
+    ``grid.shape`` × 24 bytes — for the result's life, which is what this storage avoids).
+    On lungs, which fill a small part of the CT, the result is then a fraction of the
+    whole-grid field (``benchmarks/bench_static_memory.py``).
 
     Attributes
     ----------

@@ -144,8 +144,15 @@ class CycleResult:
             return self.poro.displacement(k)
         if self.transient is not None:
             return self.transient.displacement(k)
-        return superpose({n: s.displacement for n, s in self.patterns.items()},
-                         {n: f[k:k + 1] for n, f in self.factors.items()})[0]
+        # superposed on the patterns' common box, padded once (patterns store their box)
+        box = next(iter(self.patterns.values())).box
+        if any(s.box != box for s in self.patterns.values()):
+            return superpose({n: s.displacement for n, s in self.patterns.items()},
+                             {n: f[k:k + 1] for n, f in self.factors.items()})[0]
+        out = np.zeros(self.model.grid.shape + (3,))
+        out[box] = superpose({n: s.displacement_box for n, s in self.patterns.items()},
+                             {n: f[k:k + 1] for n, f in self.factors.items()})[0]
+        return out
 
     @property
     def peak_index(self) -> int:

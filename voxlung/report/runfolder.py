@@ -212,7 +212,7 @@ def _write_h5(res: CycleResult, path: Path, report: dict) -> None:
                 "Pa" if n == "pressure" else "1")
         h.create_dataset("volume_change", data=res.volume_ml).attrs["units"] = "mL"
         for n, s in res.patterns.items():
-            ds = h.create_dataset(f"patterns/{n}", data=s.displacement[bb].astype(np.float32),
+            ds = h.create_dataset(f"patterns/{n}", data=s.displacement_in(bb, np.float32),
                                   **opts)
             ds.attrs["units"] = "mm per Pa" if n == "pressure" else "mm"
         h.create_dataset("masks/lungs", data=lungs[bb].astype(np.uint8), **opts)
