@@ -54,6 +54,9 @@ class SolveInfo:
         ``describe()`` of the preconditioner (builds, updates, set-up time, options).
     preconditioner : object
         The preconditioner used (pass a :class:`LinearSolver` around to re-use it).
+    failure : str
+        Why CG broke down before its tolerance (a NaN, an operator or preconditioner that
+        is not positive definite); ``""`` when it converged or ran to ``maxiter``.
     """
 
     method: str
@@ -81,6 +84,7 @@ class SolveInfo:
     #: run with it, "refreshed": whether it was refreshed (and CG went on from there),
     #: "refresh_s": seconds of that refresh (also counted in setup_s)}``
     lazy: dict | None = None
+    failure: str = ""
     #: where CG's vectors lived: ``"box"`` (the operator's bounding-box arrays) or
     #: ``"compact"`` (active nodes only, on the preconditioner's compact operator:
     #: :meth:`LinearSolver.solve`)
@@ -202,6 +206,7 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
                                      dot=dot, info=info)
     info.iterations = k
     info.converged = bool(res <= rtol) and failure is None
+    info.failure = failure or ""
     info.solve_s = time.perf_counter() - t0
     if not info.converged and raise_on_failure:
         why = failure or f"reached maxiter={maxiter}"

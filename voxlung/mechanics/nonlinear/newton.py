@@ -241,8 +241,8 @@ class NewtonSolver:
         stop = ""
         if not info.converged:
             last = info.residuals[-1] if info.residuals else math.nan
-            how = (f"cg_maxiter={self.cg_maxiter} reached" if info.iterations >= self.cg_maxiter
-                   else f"CG broke down after {info.iterations} iterations")
+            how = (f"CG broke down after {info.iterations} iterations ({info.failure})"
+                   if info.failure else f"cg_maxiter={self.cg_maxiter} reached")
             stop = f"{how} at relative residual {last:.2e} > {eta:.1e}"
             if not (last < 0.5):
                 return None, info.iterations, stop, (
