@@ -339,21 +339,27 @@ def check_cg_cap(cg_cap) -> None:
 
 def cg_cap_warning(steps, cg_maxiter: int, rtol: float) -> str:
     """The warning text for accepted ``steps`` (NewtonStep) that used a tangent CG stopped
-    short of its tolerance, or ``""`` when none did."""
-    capped = [w for s in steps for w in s.cg_stops if w]
-    if not capped:
+    short of its tolerance — at its cap or at a breakdown —, or ``""`` when none did."""
+    stops = [w for s in steps for w in s.cg_stops if w]
+    if not stops:
         return ""
+    broke = sum(w.startswith("CG broke down") for w in stops)
     n_its = sum(s.newton_iterations for s in steps)
     n_steps = sum(1 for s in steps if s.cg_capped)
-    return (f"{len(capped)} of {n_its} Newton iterations in {n_steps} accepted load step(s) "
-            f"used a tangent CG that stopped short of its tolerance (cg_maxiter={cg_maxiter}; "
-            f"first: {capped[0]}). The equilibrium meets Newton's rtol={rtol:.1e} (its "
-            "residual is checked), but those directions were inexact and the solve cost more. "
-            "A CG that cannot solve the tangent usually means the tangent is not symmetric "
-            "positive definite: a follower pressure on an open surface (its load stiffness is "
-            "symmetric only on a closed surface or one closed by symmetry rollers) or a state "
-            "near a limit point. Use pressure='dead' or close the loaded surface, raise "
-            "cg_maxiter, or pass cg_cap='cut' to refuse such steps")
+    what = " and ".join(x for x in (
+        f"{len(stops) - broke} ran the tangent CG to its cap (cg_maxiter={cg_maxiter})"
+        if len(stops) > broke else "",
+        f"{broke} stopped at a CG breakdown (the tangent not positive definite along a "
+        "search direction)" if broke else "") if x)
+    return (f"{len(stops)} of {n_its} Newton iterations in {n_steps} accepted load step(s) "
+            f"used an inexact tangent solve: {what}; first: {stops[0]}. The equilibrium "
+            f"meets Newton's rtol={rtol:.1e} (its residual is checked), but those Newton "
+            "directions were inexact and the solve cost more. A tangent CG cannot solve "
+            "usually means a tangent that is not symmetric positive definite: a follower "
+            "pressure on an open surface (its load stiffness is symmetric only on a closed "
+            "surface or one closed by symmetry rollers), or states near a limit point (St "
+            "Venant–Kirchhoff softens in compression). Use pressure='dead' or close the "
+            "loaded surface, raise cg_maxiter, or pass cg_cap='cut' to refuse such steps")
 
 
 #: (deadline on time.perf_counter(), seconds) of the innermost :func:`time_limit`, or None
