@@ -21,8 +21,9 @@ high-water-mark reset); growth / free DOFs is the figure. Cases:
 
 Each row also records the bytes of the arrays the result stores (``result_stored_MB``).
 
-    python benchmarks/bench_static_memory.py --json bench-results/static_memory.json
+    python benchmarks/bench_static_memory.py --json bench-results/static-memory.json
     python benchmarks/bench_static_memory.py --quick      # a small phantom-free smoke test
+    voxlung bench static-memory --json static-memory.json # the same
 
 ``--quick`` solves the two-ellipsoid stand-in of ``bench_solver`` instead of POPI.
 Nothing is written but the ``--json`` file and its markdown page; the POPI inputs go to a
@@ -141,7 +142,7 @@ def run_benchmark(json_path=None, *, quick: bool = False) -> dict:
         reason=results.get("reason") or ("quick mode: not the POPI lungs" if quick else None),
         description="peak RSS growth of one solve_static call on the POPI lungs at 2 mm, the "
                     "returned result included, per free DOF (fresh child process)")]
-    return publish(json_path, "static_memory", results, quick=quick,
+    return publish(json_path, "static-memory", results, quick=quick,
                    description=__doc__.splitlines()[0], tables=TABLES)
 
 
@@ -152,7 +153,7 @@ TABLES = [table("Peak memory of one static solve (fresh child process)", "cases"
 
 
 def main(argv=None) -> int:
-    return bench_main("static_memory", run_benchmark, argv,
+    return bench_main("static-memory", run_benchmark, argv,
                       description=__doc__.splitlines()[0],
                       quick_help="a small stand-in problem instead of POPI (a smoke test)")
 

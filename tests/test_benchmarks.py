@@ -116,3 +116,18 @@ def test_phantom_quick(tmp_path):
     assert "error" not in case and case["median_s"] > 0 and case["segment_dice"] > 0.95
     assert "## Phantom generation" in _markdown(tmp_path, "phantom")
     _only(tmp_path)
+
+
+def test_static_memory_quick(tmp_path):
+    """The static-solve memory benchmark (issue 25): each case in a fresh child process,
+    the result's stored arrays on the box, the POPI target not covered in quick mode."""
+    r = _bench("static-memory", tmp_path)["results"]
+    assert set(r["cases"]) == {"call", "call_full_field", "call_export_float32"}
+    for case in r["cases"].values():
+        assert "error" not in case and case["bytes_per_dof"] > 0 and case["dofs"] > 0
+        assert "displacement_box" in case["note"]
+    assert "extra array float32" in r["cases"]["call_export_float32"]["note"]
+    target = r["targets"][0]
+    assert target["id"] == "popi_2mm_static_call_bytes_per_dof" and target["met"] is None
+    assert "## Peak memory of one static solve" in _markdown(tmp_path, "static-memory")
+    _only(tmp_path)

@@ -23,7 +23,8 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "phantom": "bench_phantom.py", "scenes": "bench_scenes.py",
               "fusion": "bench_fusion.py", "poro": "bench_poro.py",
               "inverse": "bench_inverse.py", "nonlinear": "bench_nonlinear.py",
-              "registration-eval": "registration_eval.py"}
+              "registration-eval": "registration_eval.py",
+              "static-memory": "bench_static_memory.py"}
 
 
 #: ``voxlung bench --help`` (plain text; the module docstring is the Sphinx page)
