@@ -413,7 +413,9 @@ class DiscreteSystem:
         operator, e.g. before :meth:`with_E`, with ``refresh`` as in
         :meth:`LinearSolver.update <voxlung.mechanics.solvers.LinearSolver.update>`: the
         preconditioner refreshed now, or ``"lazy"``: kept while CG converges with it) or a
-        new :class:`LinearSolver` (``method``, ``options``); ``x0`` as in :meth:`x0_from`."""
+        new :class:`LinearSolver` (``method``, ``options``); ``x0`` as in :meth:`x0_from`.
+        A solver made here is dropped before the result is made (its
+        ``info.preconditioner`` is None: pass ``solver=`` to re-use one)."""
         check_tolerances(rtol, maxiter)
         own = solver is None
         solver = solver or self.solver(method, options)

@@ -53,7 +53,9 @@ class SolveInfo:
     preconditioner_info : dict
         ``describe()`` of the preconditioner (builds, updates, set-up time, options).
     preconditioner : object
-        The preconditioner used (pass a :class:`LinearSolver` around to re-use it).
+        The preconditioner used (pass a :class:`LinearSolver` around to re-use it); None
+        in the result of a solve that made and dropped its own solver
+        (:meth:`MechanicsProblem.solve <voxlung.mechanics.problem.MechanicsProblem.solve>`).
     failure : str
         Why CG broke down before its tolerance (a NaN, an operator or preconditioner that
         is not positive definite); ``""`` when it converged or ran to ``maxiter``.

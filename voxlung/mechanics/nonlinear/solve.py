@@ -47,9 +47,9 @@ class NonlinearSolution(StaticSolution):
     attempts : tuple of NewtonStep
         Every attempted step, the failed (cut-back) ones included.
     warnings : tuple of str
-        What the solve warned about (:class:`~voxlung.mechanics.nonlinear.newton.
-        LinearSolveCapWarning`: accepted steps whose tangent CG stopped short of its
-        tolerance), also in :meth:`summary`.
+        What the solve warned about
+        (:class:`~voxlung.mechanics.nonlinear.newton.LinearSolveCapWarning`: accepted
+        steps whose tangent CG stopped short of its tolerance), also in :meth:`summary`.
     """
 
     load_factor: float = 1.0
