@@ -9,6 +9,7 @@ here ``cg_maxiter=60`` keeps the test quick).
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -83,3 +84,25 @@ def test_a_closed_surface_follower_solve_has_no_cap_warning():
 def test_bad_cg_cap_is_an_input_error():
     with pytest.raises(InputError, match="cg_cap"):
         solve_nonlinear(_open_face_follower(), cg_cap="ignore")
+
+
+def test_breakdowns_are_recorded_and_warned_only_next_to_the_equilibrium():
+    """A CG breakdown (negative curvature) at a step's first iterate is recorded but not
+    warned about; at its last Newton iteration (the tangent next to the accepted state) it
+    is; a CG run to its cap always is."""
+    from voxlung.mechanics.nonlinear.newton import NewtonStep, cg_cap_warning
+
+    broke = "CG broke down after 1 iterations (the operator is not positive definite) " \
+            "at relative residual 1.1e-01 > 1.0e-02"
+    capped = "cg_maxiter=60 reached at relative residual 2.0e-03 > 1.0e-08"
+    first = NewtonStep(1.0, 1.0, [1.0, 0.1, 1e-3, 1e-12], [1, 5, 8], [1.0] * 3,
+                       converged=True, cg_stops=[broke, "", ""])
+    assert first.cg_breakdowns == 1 and first.cg_capped == 0 and not first.final_breakdown
+    assert cg_cap_warning([first], 60, 1e-10) == ""
+    last = dataclasses.replace(first, cg_stops=["", "", broke])
+    assert last.final_breakdown
+    assert "unstable equilibrium" in cg_cap_warning([first, last], 60, 1e-10)
+    cap = dataclasses.replace(first, cg_stops=["", capped, ""])
+    text = cg_cap_warning([cap], 60, 1e-10)
+    assert "cg_maxiter=60" in text and "1 of 3 Newton iterations" in text
+    assert cap.as_dict()["cg_capped"] == 1 and cap.as_dict()["cg_breakdowns"] == 0

@@ -32,9 +32,10 @@ multigrid of the problem (built once: the tangent at moderate strain is spectral
 the small-strain stiffness). The inner tolerance follows the Newton residual
 (``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``), which keeps the convergence quadratic
 down to the round-off level. A tangent CG that stops short of its tolerance is never used silently:
-the attempt fails (residual ≥ 0.5, or ``cg_cap="cut"``) or the inexact direction is used and
-the solve warns (:class:`LinearSolveCapWarning`, also in the result's ``warnings``;
-:mod:`.newton` says why this is the default). Load stepping is adaptive: a step that fails
+the attempt fails (residual ≥ 0.5, or a capped CG with ``cg_cap="cut"``) or the inexact
+direction is used, recorded and — for a CG run to its cap — warned about
+(:class:`LinearSolveCapWarning`, also in the result's ``warnings``; :mod:`.newton` says why
+this is the default). Load stepping is adaptive: a step that fails
 (too many Newton iterations, a stalled line search, an indefinite tangent, a NaN) is cut in
 half and retried from the last converged state; a run whose step would fall below
 ``min_step`` stops with :class:`~voxlung.errors.NonlinearConvergenceError`, which carries

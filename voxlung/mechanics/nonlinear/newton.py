@@ -13,19 +13,29 @@
   an accepted step used a tangent CG that stopped short of its tolerance
   (:func:`cg_cap_warning`).
 
-A tangent CG that stops short of its tolerance (``cg_maxiter`` reached, or a breakdown on a
-tangent that is not positive definite) is never used silently. With a relative residual
-≥ 0.5 the direction is useless and the attempt fails (the load step is cut back). Below
-that, what the solver does is ``cg_cap``'s choice: ``"warn"`` (default) uses it as an
-*inexact* Newton direction — it is still a descent direction of ``‖R‖`` and the line search
-keeps only a decrease, so a step is accepted only once Newton's own residual meets ``rtol``:
-the equilibrium is as solved as any other —, records it (:attr:`NewtonStep.cg_stops`) and
-the solver warns once per solve (:class:`LinearSolveCapWarning`, also in the result's
-``warnings``); ``"cut"`` fails the attempt instead, so the load step is halved. Cutting is
-not the default because the usual cause does not shrink with the step: a follower pressure
-on an open surface has a non-symmetric load stiffness (proportional to the pressure reached,
-not to the increment), which CG — a method for symmetric operators — cannot solve to
-tolerance at any load step, while the Newton iteration still converges on it.
+A tangent CG that stops short of its tolerance is never used silently. With a relative
+residual ≥ 0.5 the direction is useless and the attempt fails (the load step is cut back).
+Below that the direction is an *inexact* Newton direction — still a descent direction of
+``‖R‖``, and the line search keeps only a decrease, so a step is accepted only once Newton's
+own residual meets ``rtol``: the equilibrium is as solved as any other — and what happens
+depends on why CG stopped:
+
+- it ran to its cap ``cg_maxiter``: ``cg_cap="warn"`` (default) uses the direction, records
+  it (:attr:`NewtonStep.cg_stops`) and the solver warns once per solve
+  (:class:`LinearSolveCapWarning`, also in the result's ``warnings``); ``cg_cap="cut"`` fails
+  the attempt, so the load step is halved. Cutting is not the default because the usual
+  cause does not shrink with the step: a follower pressure on an open surface has a
+  non-symmetric load stiffness (proportional to the pressure reached, not to the increment),
+  which CG — a method for symmetric operators — cannot solve to tolerance at any load step
+  (measured: the test case then stops with every cut step refused), while Newton still
+  converges on it;
+- it broke down on a direction of negative curvature (the tangent not positive definite):
+  recorded, and warned about only when it happens at the last Newton iteration of an
+  accepted step — the tangent next to the equilibrium is then indefinite, which may be an
+  unstable equilibrium (a limit point). At the first iterate of a step (the previous
+  equilibrium under the new load) it is common and harmless: a pleural suction that follows
+  the surface softens the tangent there, and the following iterations converge
+  quadratically (measured on the chain's large-deformation scene).
 """
 
 from __future__ import annotations
@@ -49,17 +59,20 @@ from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
 __all__ = ["NewtonStep", "NewtonSolver", "follow_load", "time_limit", "check_load_stepping",
            "ROUND_OFF", "CG_CAP_POLICIES", "LinearSolveCapWarning", "cg_cap_warning"]
 
-#: what Newton does with a tangent CG that stopped short of its tolerance but reduced the
-#: residual below 0.5 (``cg_cap`` of :class:`NewtonSolver`): use the inexact direction and
-#: report it, or fail the attempt (the load step is cut back)
+#: what Newton does with a tangent CG that ran to its cap but reduced the residual below 0.5
+#: (``cg_cap`` of :class:`NewtonSolver`): use the inexact direction and report it, or fail
+#: the attempt (the load step is cut back)
 CG_CAP_POLICIES = ("warn", "cut")
+
+#: how :attr:`NewtonStep.cg_stops` entries begin
+_CAPPED, _BROKE = "cg_maxiter=", "CG broke down"
 
 
 class LinearSolveCapWarning(UserWarning):
-    """Accepted Newton steps used tangent directions whose CG stopped short of its tolerance
-    (its iteration cap ``cg_maxiter``, or a breakdown): the equilibrium meets Newton's
-    ``rtol``, but the tangent is likely not symmetric positive definite (a follower pressure
-    on an open surface, a state near a limit point) and the solve cost more than it should."""
+    """Accepted Newton steps used tangent directions whose CG ran to its cap
+    ``cg_maxiter`` (or broke down next to the accepted state): the equilibrium meets
+    Newton's ``rtol``, but the tangent is likely not symmetric positive definite (a follower
+    pressure on an open surface; a state near a limit point) and the solve cost more."""
 
 
 @dataclass(frozen=True)
@@ -81,8 +94,8 @@ class NewtonStep:
         Accepted step length α of each Newton iteration.
     cg_stops : list of str
         Per Newton iteration: ``""`` where its CG reached its tolerance, else why it stopped
-        short (``cg_maxiter`` reached or a breakdown, with the relative residual reached):
-        the direction was then an inexact one (``cg_cap="warn"``) or the attempt failed.
+        short (``"cg_maxiter=… reached …"`` or ``"CG broke down …"``, with the relative
+        residual reached): the direction was then an inexact one or the attempt failed.
     converged : bool
     reason : str
         Why a step failed ("" when it converged).
@@ -106,12 +119,24 @@ class NewtonStep:
 
     @property
     def cg_capped(self) -> int:
-        """Newton iterations whose CG stopped short of its tolerance."""
-        return sum(bool(w) for w in self.cg_stops)
+        """Newton iterations whose CG ran to its cap ``cg_maxiter`` short of its tolerance."""
+        return sum(w.startswith(_CAPPED) for w in self.cg_stops)
+
+    @property
+    def cg_breakdowns(self) -> int:
+        """Newton iterations whose CG broke down (a tangent not positive definite)."""
+        return sum(w.startswith(_BROKE) for w in self.cg_stops)
+
+    @property
+    def final_breakdown(self) -> bool:
+        """The last Newton iteration's CG broke down: the tangent next to this step's
+        state is not positive definite."""
+        return bool(self.cg_stops) and self.cg_stops[-1].startswith(_BROKE)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self) | {"newton_iterations": self.newton_iterations,
-                                           "cg_capped": self.cg_capped}
+                                           "cg_capped": self.cg_capped,
+                                           "cg_breakdowns": self.cg_breakdowns}
 
 
 
@@ -152,7 +177,7 @@ class NewtonSolver:
     follower : FollowerPressure, optional
         The pressures that follow the faces (their reference part is then not a dead load).
     cg_cap : {"warn", "cut"}
-        A tangent CG that stops short of its tolerance with a relative residual below 0.5:
+        A tangent CG that runs to ``cg_maxiter`` with a relative residual below 0.5:
         ``"warn"`` uses it as an inexact direction, recorded in :attr:`NewtonStep.cg_stops`
         (the callers warn: :func:`cg_cap_warning`); ``"cut"`` fails the attempt. Above 0.5
         the attempt always fails. See the module's notes.
@@ -249,7 +274,7 @@ class NewtonSolver:
                     f"CG on the tangent failed (relative residual {last:.2e} after "
                     f"{info.iterations} iterations: an indefinite or singular tangent — a "
                     "limit point or buckling)")
-            if self.cg_cap == "cut":
+            if self.cg_cap == "cut" and not info.failure:
                 return None, info.iterations, stop, (
                     f"CG on the tangent stopped short of its tolerance ({stop}; "
                     "cg_cap='cut')")
@@ -338,28 +363,31 @@ def check_cg_cap(cg_cap) -> None:
 
 
 def cg_cap_warning(steps, cg_maxiter: int, rtol: float) -> str:
-    """The warning text for accepted ``steps`` (NewtonStep) that used a tangent CG stopped
-    short of its tolerance — at its cap or at a breakdown —, or ``""`` when none did."""
-    stops = [w for s in steps for w in s.cg_stops if w]
-    if not stops:
+    """The warning text for accepted ``steps`` (NewtonStep) that used a tangent CG run to its
+    cap, or whose last Newton iteration's CG broke down; ``""`` when none did (a breakdown at
+    an earlier iteration is only recorded: see the module's notes)."""
+    capped = [w for s in steps for w in s.cg_stops if w.startswith(_CAPPED)]
+    final = [s.cg_stops[-1] for s in steps if s.final_breakdown]
+    if not capped and not final:
         return ""
-    broke = sum(w.startswith("CG broke down") for w in stops)
     n_its = sum(s.newton_iterations for s in steps)
-    n_steps = sum(1 for s in steps if s.cg_capped)
-    what = " and ".join(x for x in (
-        f"{len(stops) - broke} ran the tangent CG to its cap (cg_maxiter={cg_maxiter})"
-        if len(stops) > broke else "",
-        f"{broke} stopped at a CG breakdown (the tangent not positive definite along a "
-        "search direction)" if broke else "") if x)
-    return (f"{len(stops)} of {n_its} Newton iterations in {n_steps} accepted load step(s) "
-            f"used an inexact tangent solve: {what}; first: {stops[0]}. The equilibrium "
-            f"meets Newton's rtol={rtol:.1e} (its residual is checked), but those Newton "
-            "directions were inexact and the solve cost more. A tangent CG cannot solve "
-            "usually means a tangent that is not symmetric positive definite: a follower "
-            "pressure on an open surface (its load stiffness is symmetric only on a closed "
-            "surface or one closed by symmetry rollers), or states near a limit point (St "
-            "Venant–Kirchhoff softens in compression). Use pressure='dead' or close the "
-            "loaded surface, raise cg_maxiter, or pass cg_cap='cut' to refuse such steps")
+    what = []
+    if capped:
+        what.append(f"{len(capped)} of {n_its} Newton iterations of the accepted load steps "
+                    f"ran the tangent CG to its cap (cg_maxiter={cg_maxiter}) short of its "
+                    f"tolerance (first: {capped[0]})")
+    if final:
+        what.append(f"in {len(final)} accepted load step(s) the last Newton iteration's CG "
+                    f"broke down (first: {final[0]}): the tangent next to that equilibrium "
+                    "is not positive definite, which may be an unstable equilibrium")
+    return ("; ".join(what) + f". The equilibrium meets Newton's rtol={rtol:.1e} (its "
+            "residual is checked), but those Newton directions were inexact and the solve "
+            "cost more. A tangent CG cannot solve usually means a tangent that is not "
+            "symmetric positive definite: a follower pressure on an open surface (its load "
+            "stiffness is symmetric only on a closed surface or one closed by symmetry "
+            "rollers), or a state near a limit point (St Venant–Kirchhoff softens in "
+            "compression). Use pressure='dead' or close the loaded surface, raise "
+            "cg_maxiter, or pass cg_cap='cut' to refuse capped steps")
 
 
 #: (deadline on time.perf_counter(), seconds) of the innermost :func:`time_limit`, or None

@@ -75,9 +75,14 @@ class NonlinearSolution(StaticSolution):
 
     @property
     def cg_capped(self) -> int:
-        """Newton iterations of the accepted steps whose tangent CG stopped short of its
-        tolerance (inexact directions; :attr:`warnings` says so)."""
+        """Newton iterations of the accepted steps whose tangent CG ran to its cap
+        (inexact directions; :attr:`warnings` says so)."""
         return sum(s.cg_capped for s in self.steps)
+
+    @property
+    def cg_breakdowns(self) -> int:
+        """Newton iterations of the accepted steps whose tangent CG broke down."""
+        return sum(s.cg_breakdowns for s in self.steps)
 
     def summary(self) -> dict:
         m = self.magnitude_box()[self.system.mask]
@@ -85,7 +90,8 @@ class NonlinearSolution(StaticSolution):
                 "load_factor": self.load_factor, "load_steps": len(self.steps),
                 "cut_backs": self.cut_backs, "newton_iterations": self.newton_iterations,
                 "cg_iterations": self.cg_iterations, "cg_capped": self.cg_capped,
-                "elapsed_s": self.elapsed_s, "reaction_total_N": self.reaction_total.tolist(),
+                "cg_breakdowns": self.cg_breakdowns, "elapsed_s": self.elapsed_s,
+                "reaction_total_N": self.reaction_total.tolist(),
                 "warnings": list(self.warnings)}
 
 
@@ -132,7 +138,7 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     system : DiscreteSystem, optional
         ``problem.discretise()`` when already at hand.
     cg_cap : {"warn", "cut"}
-        A tangent CG that stops short of its tolerance (``cg_maxiter`` reached) but below a
+        A tangent CG that runs to ``cg_maxiter`` short of its tolerance but below a
         relative residual of 0.5: ``"warn"`` (default) uses it as an inexact Newton
         direction — a step is still accepted only when Newton's residual meets ``rtol`` —
         and warns (:class:`~voxlung.mechanics.nonlinear.newton.LinearSolveCapWarning`,
@@ -148,7 +154,9 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     Warns
     -----
     LinearSolveCapWarning
-        Accepted steps used tangent CG solves that hit ``cg_maxiter`` (``cg_cap="warn"``).
+        Accepted steps used tangent CG solves that hit ``cg_maxiter`` (``cg_cap="warn"``),
+        or whose last Newton iteration's CG broke down (an indefinite tangent next to the
+        equilibrium).
 
     Raises
     ------
@@ -288,9 +296,13 @@ class NonlinearSequence:
 
     @property
     def cg_capped(self) -> int:
-        """Newton iterations of the accepted steps whose tangent CG stopped short of its
-        tolerance."""
+        """Newton iterations of the accepted steps whose tangent CG ran to its cap."""
         return sum(s.cg_capped for per in self.steps for s in per)
+
+    @property
+    def cg_breakdowns(self) -> int:
+        """Newton iterations of the accepted steps whose tangent CG broke down."""
+        return sum(s.cg_breakdowns for per in self.steps for s in per)
 
     def displacement(self, k: int) -> np.ndarray:
         """u at voxel centres for combination ``k``, ``grid.shape + (3,)``, mm, LPS."""
@@ -300,8 +312,8 @@ class NonlinearSequence:
         return {"states": int(self.nodal_displacement.shape[0]),
                 "newton_iterations": self.newton_iterations,
                 "cg_iterations": self.cg_iterations, "cut_backs": self.cut_backs,
-                "cg_capped": self.cg_capped, "elapsed_s": self.elapsed_s,
-                "warnings": list(self.warnings)}
+                "cg_capped": self.cg_capped, "cg_breakdowns": self.cg_breakdowns,
+                "elapsed_s": self.elapsed_s, "warnings": list(self.warnings)}
 
 
 
@@ -332,7 +344,9 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     Warns
     -----
     LinearSolveCapWarning
-        Accepted steps used tangent CG solves that hit ``cg_maxiter`` (``cg_cap="warn"``).
+        Accepted steps used tangent CG solves that hit ``cg_maxiter`` (``cg_cap="warn"``),
+        or whose last Newton iteration's CG broke down (an indefinite tangent next to the
+        equilibrium).
 
     Raises
     ------
