@@ -105,11 +105,13 @@ def test_two_runs_into_one_folder_one_wins_the_other_is_refused(tmp_path, scene)
     refused at once with a named error naming the first; the folder holds one complete run."""
     out, go = tmp_path / "run", tmp_path / "go"
     a = subprocess.Popen([sys.executable, "-c", _RUN_SCRIPT, str(scene), str(out), str(go)],
-                         env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, encoding="utf-8")
     try:
         _wait_for(lock_path(out), a)
         b = subprocess.run([sys.executable, "-c", _RUN_SCRIPT, str(scene), str(out)],
-                           env=_env(), capture_output=True, text=True, timeout=300)
+                           env=_env(), capture_output=True, text=True, encoding="utf-8",
+                           timeout=300)
         go.touch()
         a_out, a_err = a.communicate(timeout=300)
     finally:
@@ -127,7 +129,8 @@ def test_two_runs_into_one_folder_one_wins_the_other_is_refused(tmp_path, scene)
 def test_overwrite_does_not_break_into_a_folder_being_written(tmp_path, scene, capsys):
     out = tmp_path / "run"
     holder = subprocess.Popen([sys.executable, "-c", _HOLD_SCRIPT, str(out)], env=_env(),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, encoding="utf-8")
     try:
         assert holder.stdout.readline().strip() == "locked"
         assert main(["run", str(scene), "--out", str(out), "--no-progress",
@@ -287,7 +290,8 @@ def test_a_signal_inside_the_hdf5_write_stops_the_run_and_leaves_nothing(tmp_pat
     stop the run with its exit status, no crash, and nothing left."""
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-c", _SIGNAL_SCRIPT, str(scene), str(out), sig],
-                       env=_env(), capture_output=True, text=True, timeout=300)
+                       env=_env(), capture_output=True, text=True, encoding="utf-8",
+                           timeout=300)
     assert r.returncode == code, r.stderr[-2000:]
     assert "no partial output was kept" in r.stderr and "Traceback" not in r.stderr
     assert sorted(os.listdir(tmp_path)) == ["scene.toml"]
@@ -319,7 +323,8 @@ sys.exit(main(["phantom", "--out", sys.argv[1]]))
 def test_a_signal_while_itk_writes_a_nifti_leaves_nothing(tmp_path, sig, code):
     out = tmp_path / "ph"
     r = subprocess.run([sys.executable, "-c", _NIFTI_SIGNAL_SCRIPT, str(out), sig],
-                       env=_env(), capture_output=True, text=True, timeout=300)
+                       env=_env(), capture_output=True, text=True, encoding="utf-8",
+                           timeout=300)
     assert r.returncode == code, r.stderr[-2000:]
     assert "no partial output was kept" in r.stderr and "Traceback" not in r.stderr
     assert os.listdir(tmp_path) == []

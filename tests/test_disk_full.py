@@ -291,7 +291,8 @@ def test_register_on_a_full_disk_leaves_no_first_file(place, ct_pair, monkeypatc
                  "--warped", str(dest / "warped.nii.gz"), "--json", str(dest / "r.json"),
                  "--preset", "fast"])
     msg = _clean(dest, before, inputs, capsys, code)
-    assert ".tmp" not in msg and "01." not in msg  # the output's name, not its staging file's
+    # the output's name, not its staging folder's (".u.nii.gz.<random>.tmp")
+    assert ".tmp" not in msg and "/.u.nii.gz." not in msg
     if mode == "patched":
         assert str(dest / "tau.nii.gz") in msg
 
