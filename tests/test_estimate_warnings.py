@@ -94,3 +94,23 @@ def test_check_fit_reports_scipy_status():
     E[0] = 1e6
     found, facts = check_fit(E, mask, (1.0, 1e6), stages[:1])
     assert [w.code for w in found] == ["at_bounds"] and facts["at_upper_fraction"] == 0.5
+
+
+def test_an_earlier_stage_at_its_limit_only_seeds_the_next():
+    """The blocks stage of the default coarse-to-fine fit often stops at --maxiter while the
+    voxel stage converges: that is no warning (its iterate only seeds the voxel stage), but
+    the final stage at its limit is."""
+    import numpy as np
+
+    from voxlung.inverse.plausibility import check_fit
+
+    mask = np.ones((3, 3, 3), bool)
+    E = np.full(mask.shape, 1000.0)
+    seeded = [{"kind": "regions", "iterations": 7, "status": 0},
+              {"kind": "blocks", "k": 4, "iterations": 30, "status": 1},
+              {"kind": "voxels", "iterations": 22, "status": 0}]
+    found, facts = check_fit(E, mask, (1.0, 1e6), seeded)
+    assert found == [] and facts["stages_at_iteration_limit"] == ["blocks:4"]
+    seeded[-1]["status"] = 1
+    found, _ = check_fit(E, mask, (1.0, 1e6), seeded)
+    assert [w.code for w in found] == ["iteration_limit"] and "voxels" in found[0].message

@@ -66,6 +66,7 @@ import numpy as np
 
 from voxlung.cli.common import note_kernel_compilation
 from voxlung.errors import InputError
+from voxlung.scene.spec import SolverSpec
 
 __all__ = ["add_commands", "run_estimate_modulus", "DESCRIPTION", "EXIT_UNTRUSTED"]
 
@@ -156,6 +157,10 @@ def add_commands(subparsers) -> None:
     p.add_argument("--reg-weight", default="auto",
                    help='regularisation weight (mm^2) or "auto" (default)')
     p.add_argument("--maxiter", type=int, default=30, help="L-BFGS-B iterations per stage")
+    p.add_argument("--ftol", type=float, default=SolverSpec.inverse_ftol,
+                   help="a stage stops when an L-BFGS-B step lowers the objective by less "
+                        "than this fraction (default %(default)g, the scene's "
+                        "solver.inverse_ftol)")
     p.add_argument("--rtol", type=float, default=1e-8, help="relative residual of each solve")
     p.add_argument("--kinematics", choices=("linear", "nonlinear"), default="linear",
                    help="forward model: small-strain (default) or large-deformation St "
@@ -255,6 +260,8 @@ def _check_numbers(args) -> None:
         raise InputError(f"--threads {args.threads}: must be >= 1")
     if not (np.isfinite(args.rtol) and 0 < args.rtol < 1):
         raise InputError(f"--rtol {args.rtol}: must lie in (0, 1)")
+    if not (np.isfinite(args.ftol) and 0 < args.ftol < 1):
+        raise InputError(f"--ftol {args.ftol}: must lie in (0, 1)")
     if args.gravity and args.density is None and args.ct is None:
         raise InputError("--gravity needs the lung's density: give --density RHO (kg/m^3) or "
                          "--ct CT (HU)")
@@ -480,7 +487,7 @@ def _estimate(args, problem, inputs: _Inputs, stages, reg_weight, shown=()):
                                stages=stages, block=args.block, init=float(args.init),
                                bounds_pa=tuple(args.bounds),
                                regularisation=args.regularisation, reg_weight=reg_weight,
-                               maxiter=args.maxiter, rtol=args.rtol,
+                               maxiter=args.maxiter, rtol=args.rtol, ftol=args.ftol,
                                progress=not args.no_progress, threads=args.threads,
                                kinematics=args.kinematics)
     for w in caught:
@@ -512,7 +519,7 @@ def _report(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) ->
                         "init_Pa": float(args.init), "bounds_Pa": list(args.bounds),
                         "stages": list(stages), "block": args.block,
                         "regularisation": args.regularisation,
-                        "reg_weight": reg_weight, "maxiter": args.maxiter,
+                        "reg_weight": reg_weight, "maxiter": args.maxiter, "ftol": args.ftol,
                         "rtol": args.rtol, "threads": args.threads,
                         "kinematics": args.kinematics,
                         "relative_weight_floor_mm": args.relative_weight},

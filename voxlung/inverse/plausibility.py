@@ -185,7 +185,8 @@ def check_fit(E, mask, bounds_pa, stages) -> tuple[list[EstimateWarning], dict]:
     found : list of EstimateWarning
     facts : dict
         ``at_lower_fraction``, ``at_upper_fraction`` (of the mask voxels) and
-        ``stages_at_iteration_limit``.
+        ``stages_at_iteration_limit`` (every stage stopped there; only the final one's is
+        a warning, an earlier stage only seeds the next).
     """
     lo, hi = bounds_pa
     Em = np.asarray(E, dtype=np.float64)[np.asarray(mask, dtype=bool)]
@@ -202,12 +203,14 @@ def check_fit(E, mask, bounds_pa, stages) -> tuple[list[EstimateWarning], dict]:
             "or widen the bounds"))
     name = [p["kind"] + (f":{p['k']}" if p.get("k") else "") for p in stages]
     limit = [n for n, p in zip(name, stages, strict=True) if p.get("status") == 1]
-    if limit:
+    # only the last stage's iterate is the estimate: an earlier stage stopped at its limit
+    # merely seeds the next one (recorded in the facts, not a warning)
+    if stages and stages[-1].get("status") == 1:
         found.append(EstimateWarning(
             "iteration_limit",
-            f"the fit stopped at its iteration limit before converging (stage "
-            f"{', '.join(limit)}: {stages[name.index(limit[0])]['iterations']} iterations): "
-            "the estimate is the last iterate, not a minimum. Raise --maxiter (maxiter=)"))
+            f"the fit stopped at its iteration limit before converging (final stage "
+            f"{name[-1]}: {stages[-1]['iterations']} iterations): the estimate is the last "
+            "iterate, not a minimum. Raise --maxiter (maxiter=) or loosen --ftol (ftol=)"))
     other = [(n, p) for n, p in zip(name, stages, strict=True) if (p.get("status") or 0) > 1]
     if other:
         found.append(EstimateWarning(
