@@ -21,7 +21,11 @@ phase) and runs, in order:
    (:func:`voxlung.inverse.estimate_modulus`), on a lattice ``inverse_coarsen`` times coarser
    than the CT's (the fused field block-averaged onto it), carried back to the CT lattice;
 5. the **forward model with E***, and with the mean of E* (homogeneous);
-6. **validation** on the landmarks (:func:`voxlung.validation.landmark_errors`): every field
+6. the **model check** (:func:`model_check`): the misfit of the model with E* to the
+   registered field against the registration's expected error; above
+   :data:`MODEL_CHECK_THRESHOLD` the model's boundary assumptions cannot explain the motion,
+   E* is not a material property there, and a :class:`ModelMisfitWarning` says so and where;
+7. **validation** on the landmarks (:func:`voxlung.validation.landmark_errors`): every field
    per lung, region and SI layer; with the breathing cycle of the same scene (when given) the
    cycle's end-inhale field with gravity (its sag from the unloaded CT geometry included)
    and without.
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -55,7 +60,24 @@ from voxlung.scene import ChainSpec, Scene, SceneError, SolverSpec
 
 __all__ = ["ChainResult", "run_chain", "check_chain_scene", "chain_kinematics", "coarsen_lungs",
            "CoarseLungs", "phase_volume_change_ml", "enclosed_volume_change_ml",
-           "registration_noise_mm", "chain_scene"]
+           "registration_noise_mm", "chain_scene", "model_check", "misfit_regions",
+           "explains_motion", "model_check_message", "ModelMisfitWarning",
+           "MODEL_CHECK_THRESHOLD"]
+
+#: discrepancy ratio (RMS misfit of the model with E* to the registered field over the
+#: registration's expected error) above which the chain's model is said not to explain the
+#: motion. A model that explains the motion leaves a misfit of about the registration's own
+#: error (ratio ≈ 1; a ratio of 2 leaves three quarters of the misfit's energy unexplained by
+#: that error, a margin for the error's being a stated prior, not a measurement). Measured:
+#: 4.6 on the quick demo (analytic, non-mechanical motion), 6.6 on a real-lung case whose
+#: boundary assumptions were wrong (issue 26); a tiny case whose motion the same forward
+#: model made stays below 1 (tests/test_chain_model_check.py).
+MODEL_CHECK_THRESHOLD = 2.0
+
+
+class ModelMisfitWarning(UserWarning):
+    """The chain's model with E* cannot explain the registered motion (its discrepancy ratio
+    is above the threshold): E* is not a material property there."""
 
 
 @dataclass
@@ -180,6 +202,11 @@ class ChainResult:
     validation : ValidationTable
     coarse : CoarseLungs or None
     timings_s : dict
+    solver : dict
+        The solver reports of the chain's models.
+    model_check : dict or None
+        :func:`model_check` of the model with E* against the registration (None without
+        the inverse).
     """
 
     scene: Scene = field(repr=False)
@@ -197,6 +224,7 @@ class ChainResult:
     coarse: CoarseLungs | None = field(repr=False)
     timings_s: dict = field(default_factory=dict)
     solver: dict = field(default_factory=dict)
+    model_check: dict | None = None
 
     def E_error(self) -> dict | None:
         """E* against the phantom's truth E on the lungs (median / mean relative error,
@@ -239,6 +267,8 @@ class ChainResult:
                 "p5": float(np.percentile(self.E_star[lungs], 5)),
                 "p95": float(np.percentile(self.E_star[lungs], 95))}
             s["inverse"]["E_error_vs_truth"] = self.E_error()
+        if self.model_check is not None:
+            s["model_check"] = self.model_check
         if self.validation is not None:
             from voxlung.validation import overall_errors
 
@@ -273,6 +303,122 @@ def registration_noise_mm(spec: ChainSpec, grid: VoxelGrid) -> float:
     0.007 mm there) misses its smooth errors."""
     v = spec.fusion_noise_mm
     return 0.1 * float(np.mean(grid.spacing)) if v == "auto" else float(v)
+
+
+def misfit_regions(model: LungModel) -> dict[str, np.ndarray]:
+    """The regions the model check reports: each lung (``"left lung"``, ``"right lung"``)
+    and the inferior, middle and superior thirds of the lungs' SI extent (``"base"``,
+    ``"middle"``, ``"apex"``, as in :meth:`ChainResult.E_error`).
+
+    Returns
+    -------
+    dict name → bool ndarray ``grid.shape``
+        Each a subset of ``model.lungs`` (empty regions left out).
+    """
+    lungs = model.lungs
+    out = {}
+    for side in ("left", "right"):
+        m = model.masks.get(f"lung_{side}")
+        if m is not None and (np.asarray(m, bool) & lungs).any():
+            out[f"{side} lung"] = np.asarray(m, bool) & lungs
+    idx = np.argwhere(lungs)
+    zs = model.grid.world_from_index(idx[:, ::-1].astype(float))[:, 2]
+    lo, hi = zs.min(), zs.max()
+    third = (hi - lo) / 3.0
+    for name, sel in (("base", zs < lo + third), ("middle", (zs >= lo + third)
+                                                  & (zs < hi - third)),
+                      ("apex", zs >= hi - third)):
+        if sel.any():
+            r = np.zeros(lungs.shape, dtype=bool)
+            r[tuple(idx[sel].T)] = True
+            out[name] = r
+    return out
+
+
+def explains_motion(ratio: float, threshold: float = MODEL_CHECK_THRESHOLD) -> bool:
+    """The model check's rule: the model explains the motion when its discrepancy ratio
+    (misfit over the registration's expected error, dimensionless) is at most
+    ``threshold`` (:data:`MODEL_CHECK_THRESHOLD`)."""
+    return bool(float(ratio) <= float(threshold))
+
+
+def model_check(u_model: np.ndarray, u_registered: np.ndarray, lungs: np.ndarray,
+                noise_mm: float, *, regions: dict | None = None,
+                threshold: float = MODEL_CHECK_THRESHOLD) -> dict:
+    """Can the model explain the registered motion? Its misfit against the registration's
+    expected error (the discrepancy ratio).
+
+    The misfit is the RMS over the lungs of ``|u_model − u_registered|`` (mm); the
+    registration's expected error of a displacement vector is ``√3 σ`` with σ the error per
+    component the fusion's discrepancy rule uses (:func:`registration_noise_mm`: the
+    scene's ``fusion.noise_mm``, or a tenth of the voxel size). The ratio is their quotient;
+    above ``threshold`` the model's boundary assumptions cannot explain the motion
+    (:func:`explains_motion`).
+
+    Parameters
+    ----------
+    u_model, u_registered : ndarray ``grid.shape + (3,)``, mm
+    lungs : bool ndarray ``grid.shape``
+    noise_mm : float
+        σ, the registration's expected error per component, mm (> 0).
+    regions : dict name → bool ndarray ``grid.shape``, optional
+        Where to report the misfit too (e.g. :func:`misfit_regions`).
+    threshold : float
+        The ratio above which the model does not explain the motion (dimensionless).
+
+    Returns
+    -------
+    dict
+        ``misfit_rms_mm``, ``noise_mm`` (√3 σ), ``noise_per_component_mm`` (σ), ``ratio``,
+        ``threshold``, ``explains_motion`` and ``by_region``: name → ``misfit_rms_mm``,
+        ``ratio``, ``share`` (its fraction of the summed squared misfit) and ``voxels``;
+        ``worst_region``: the region with the largest ratio (None without regions).
+    """
+    sigma = float(noise_mm)
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise InputError(f"the registration's noise level must be > 0 mm, got {noise_mm!r}")
+    lungs = np.asarray(lungs, dtype=bool)
+    if not lungs.any():
+        raise InputError("the model check needs lung voxels; the mask is empty")
+    e2 = np.sum((np.asarray(u_model, float) - np.asarray(u_registered, float)) ** 2, axis=-1)
+    total = float(e2[lungs].sum())
+    noise = float(np.sqrt(3.0) * sigma)
+    rms = float(np.sqrt(e2[lungs].mean()))
+    by_region = {}
+    for name, r in (regions or {}).items():
+        sel = np.asarray(r, dtype=bool) & lungs
+        if not sel.any():
+            continue
+        r_rms = float(np.sqrt(e2[sel].mean()))
+        by_region[name] = {"misfit_rms_mm": r_rms, "ratio": r_rms / noise,
+                           "share": float(e2[sel].sum() / total) if total > 0 else 0.0,
+                           "voxels": int(sel.sum())}
+    worst = max(by_region, key=lambda n: by_region[n]["ratio"]) if by_region else None
+    return {"misfit_rms_mm": rms, "noise_mm": noise, "noise_per_component_mm": sigma,
+            "ratio": rms / noise, "threshold": float(threshold),
+            "explains_motion": explains_motion(rms / noise, threshold),
+            "misfit_of": "model E* − registration", "by_region": by_region,
+            "worst_region": worst}
+
+
+def model_check_message(check: dict) -> str:
+    """The model check's verdict in one sentence (the warning's text and the reports')."""
+    c = check
+    head = (f"the chain's model with E* misses the registered motion by "
+            f"{c['misfit_rms_mm']:.2f} mm RMS over the lungs, {c['ratio']:.1f}× the "
+            f"registration's expected error {c['noise_mm']:.2f} mm (threshold "
+            f"{c['threshold']:g}×)")
+    if c["explains_motion"]:
+        return head + ": the model explains the motion to within the registration's error"
+    where = ""
+    w = c.get("worst_region")
+    if w is not None:
+        r = c["by_region"][w]
+        where = (f"; the misfit is largest in the {w} ({r['misfit_rms_mm']:.2f} mm RMS, "
+                 f"{r['ratio']:.1f}×; map: chain_misfit.nii.gz)")
+    return (head + ": the model's boundary assumptions (anchors, chest-wall support, a "
+            "uniform pleural pressure) cannot explain the motion, and E* is not a material "
+            "property here, only the modulus that brings this model closest to it" + where)
 
 
 def _fuse(spec: ChainSpec, solver: SolverSpec, u_model, u_dir, reg, model: LungModel):
@@ -470,6 +616,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         timings["forward_E_star"] = time.perf_counter() - t0
         fields["model mean E* (homogeneous)"] = _forward_mean_E_star(m, p1, E_star, lungs,
                                                                      u_model, E0)
+    check = _check_model(fields, model, noise, say)
     if cycle is not None and "gravity" in cycle.patterns:
         k = cycle.peak_index
         fields["cycle, gravity (sag from the CT geometry)"] = cycle.displacement(k)
@@ -483,7 +630,21 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         table = _validate(scene, spec, model, fields, dp, E0)
         timings["validation"] = time.perf_counter() - t0
     return ChainResult(scene, model, spec, fields, E0, dp, calibration, reg, fus, estimate,
-                       E_star, table, coarse, timings, solver)
+                       E_star, table, coarse, timings, solver, model_check=check)
+
+
+def _check_model(fields: dict, model: LungModel, noise: float, say) -> dict | None:
+    """The model check of the model with E* (None without it); a
+    :class:`ModelMisfitWarning` when the model does not explain the motion."""
+    if "model E*" not in fields:
+        return None
+    check = model_check(fields["model E*"], fields["registration"], model.lungs, noise,
+                        regions=misfit_regions(model))
+    text = model_check_message(check)
+    say("model check: " + text)
+    if not check["explains_motion"]:
+        warnings.warn(text, ModelMisfitWarning, stacklevel=3)
+    return check
 
 
 @dataclass(frozen=True)

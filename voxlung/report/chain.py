@@ -6,6 +6,8 @@ Files (in the run folder, next to the cycle's)::
     registration_displacement.nii.gz, fused_displacement.nii.gz
                                  ITK displacement fields (mm, LPS, X → X + u(X))
     E_star.nii.gz                the estimated Young's modulus, Pa
+    chain_misfit.nii.gz          |u(E*) − u_dir|, the model check's misfit per voxel, mm
+                                 (0 outside the lungs)
     validation.h5, validation_{lungs,regions,layers}.csv, validation.md
                                  landmark tables (:mod:`voxlung.validation`)
     E_true_vs_estimated.png      truth E (phantom), E₀ and E* on coronal and axial slices
@@ -19,7 +21,14 @@ Files (in the run folder, next to the cycle's)::
     landmark_errors.png          mean ± sd landmark error of every field
     report.md                    the narrative: the five-line headline
                                  (:mod:`voxlung.report.headline`), the chain's steps, E*, the
-                                 landmark tables and the figures, one ``##`` per section
+                                 model check, the landmark tables and the figures, one ``##``
+                                 per section
+
+The model check (:func:`voxlung.pipeline.chain.model_check`) compares the misfit of the model
+with E* to the registered field with the registration's expected error; above the threshold
+report.md's "Model check" section says that the model's boundary assumptions cannot explain
+the motion and that E* is not a material property here, with the misfit per lung and per
+third of the lungs' height.
 """
 
 from __future__ import annotations
@@ -38,7 +47,7 @@ __all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
 
 #: files :func:`write_chain` writes (those that apply)
 CHAIN_FILES = ("chain.h5", "registration_displacement.nii.gz", "fused_displacement.nii.gz",
-               "E_star.nii.gz", "validation.h5", "validation_lungs.csv",
+               "E_star.nii.gz", "chain_misfit.nii.gz", "validation.h5", "validation_lungs.csv",
                "validation_regions.csv", "validation_layers.csv", "validation.md",
                "E_true_vs_estimated.png", "displacement_maps.png", "error_maps.png",
                "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md")
@@ -281,6 +290,11 @@ def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None,
     if ch.E_star is not None:
         write_image(d / "E_star.nii.gz", ch.E_star.astype(np.float32), grid)
         files.append("E_star.nii.gz")
+    if "model E*" in ch.fields:
+        mis = np.linalg.norm(ch.fields["model E*"] - ch.fields["registration"], axis=-1)
+        write_image(d / "chain_misfit.nii.gz", np.where(lungs, mis, 0.0).astype(np.float32),
+                    grid)
+        files.append("chain_misfit.nii.gz")
     if ch.validation is not None:
         from voxlung.validation import write_validation
 
@@ -339,7 +353,7 @@ def chain_markdown(ch, figures=(), *, headline: list[str] | None = None,
     L += headline + ["", "The breathing cycle of the same scene (effects, loads, results, "
                      "solver) is explained in summary.md, which opens with the same headline.",
                      ""]
-    L += _steps_md(ch) + _modulus_md(ch) + _landmarks_md(ch)
+    L += _steps_md(ch) + _modulus_md(ch) + _model_check_md(ch) + _landmarks_md(ch)
     if figures:
         L += ["## Figures", ""]
         L += [f"![{Path(p).stem}]({p})" for p in figures]
@@ -407,6 +421,36 @@ def _modulus_md(ch) -> list[str]:
               "reproduce that motion, not a recovery of the phantom's E; the inverse's "
               "accuracy on data a mechanical truth made is measured by `voxlung bench "
               "inverse`.", ""]
+    return L
+
+
+def _model_check_md(ch) -> list[str]:
+    """The model check: the verdict, the discrepancy ratio's parts and the misfit per
+    region."""
+    from voxlung.pipeline.chain import model_check_message
+
+    c = getattr(ch, "model_check", None)
+    if c is None:
+        return []
+    verdict = ("The model explains the motion." if c["explains_motion"] else
+               "**The model does not explain the motion: E* is not a material property "
+               "here.**")
+    L = ["## Model check", "", verdict, "",
+         model_check_message(c)[0].upper() + model_check_message(c)[1:] + ".", "",
+         f"Misfit: the RMS over the lungs of |u(E*) − u_dir| (the forward model with E* "
+         f"against the registered field), {sig(c['misfit_rms_mm'])} mm. Registration's expected "
+         f"error: √3 σ = {sig(c['noise_mm'])} mm for σ = {sig(c['noise_per_component_mm'])} mm "
+         "per component, the noise level the fusion's discrepancy rule uses (the scene's "
+         "fusion.noise_mm, or a tenth of the voxel size). Discrepancy ratio "
+         f"{sig(c['ratio'])}; the model is said to explain the motion up to a ratio of "
+         f"{c['threshold']:g} (a model that explains it leaves about the registration's "
+         "error, ratio ≈ 1). The misfit per voxel is in chain_misfit.nii.gz.", ""]
+    if c["by_region"]:
+        L += ["| region | voxels | RMS misfit (mm) | ratio to the expected error | share of "
+              "the squared misfit |", "|---|---:|---:|---:|---:|"]
+        L += [f"| {n} | {r['voxels']} | {sig(r['misfit_rms_mm'])} | {sig(r['ratio'])} | "
+              f"{percent(r['share'])} |" for n, r in c["by_region"].items()]
+        L.append("")
     return L
 
 

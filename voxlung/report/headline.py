@@ -2,7 +2,9 @@
 
 The headline says, in this order: what ran; the calibrated breath (tidal volume in mL at a
 pleural pressure change Δp in Pa); the landmark error of the final field (mm); the Young's
-modulus E* (Pa); how many warnings the run printed. Both reports open with the same lines,
+modulus E* (Pa), and when the chain's model check fails
+(:func:`voxlung.pipeline.chain.model_check`) that E* is not a material property there; how
+many warnings the run printed. Both reports open with the same lines,
 so a reader of either learns the same first.
 
 Numbers are rounded to three significant figures (:func:`sig`), fractions are given in
@@ -74,7 +76,9 @@ def chain_headline(chain) -> dict:
     dict
         ``pleural_pressure_Pa``, ``E0_Pa``, ``fusion_alpha``, ``timings_s`` and, where they
         exist, ``landmark_error_mm`` (field → mean error, mm),
-        ``E_star_median_relative_error_vs_truth`` and ``inverse_misfit_rms_mm``.
+        ``E_star_median_relative_error_vs_truth``, ``inverse_misfit_rms_mm`` and
+        ``model_check`` (:func:`voxlung.pipeline.chain.model_check`: the discrepancy ratio,
+        whether the model explains the motion, the misfit per region).
     """
     h = {"pleural_pressure_Pa": chain.pressure_Pa, "E0_Pa": chain.E0_Pa,
          "fusion_alpha": chain.fusion.alpha, "timings_s": chain.timings_s}
@@ -88,6 +92,9 @@ def chain_headline(chain) -> dict:
         h["E_star_median_relative_error_vs_truth"] = err["median_relative_error"]
     if chain.estimate is not None:
         h["inverse_misfit_rms_mm"] = chain.estimate.misfit_rms_mm
+    check = getattr(chain, "model_check", None)
+    if check is not None:
+        h["model_check"] = check
     return h
 
 
@@ -159,6 +166,11 @@ def _modulus(report, chain) -> str:
         if err is not None:
             line += (f"; median relative error against the phantom's E "
                      f"{percent(err['median_relative_error'])}")
+        check = getattr(chain, "model_check", None)
+        if check is not None and not check["explains_motion"]:
+            line += (f"; **the model does not explain the motion** (misfit "
+                     f"{sig(check['ratio'], 2)}× the registration's expected error, threshold "
+                     f"{check['threshold']:g}×): E* is not a material property here")
         return line + "."
     if report is not None:
         n = report["numbers"]

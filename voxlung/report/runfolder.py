@@ -312,6 +312,13 @@ def _chain_summary_md(chain) -> list[str]:
             f", median relative error against the phantom's E "
             f"{percent(h['E_star_median_relative_error_vs_truth'])}"
             if "E_star_median_relative_error_vs_truth" in h else ""))
+    check = h.get("model_check")
+    if check is not None:
+        from voxlung.pipeline.chain import model_check_message
+
+        verdict = "explains" if check["explains_motion"] else "does **not** explain"
+        lines.append(f"- model check: the model with E* {verdict} the registered motion: "
+                     + model_check_message(check))
     for n, v in h.get("landmark_error_mm", {}).items():
         lines.append(f"- landmark error, {n}: {v:.2f} mm")
     return lines + [""]
