@@ -276,9 +276,13 @@ class ChainResult:
         return s
 
 
-def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+def _spearman(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Spearman's rank correlation; None where either side is constant (a homogeneous
+    truth E: undefined, and a NaN would make the chain's record invalid JSON)."""
     from scipy.stats import spearmanr
 
+    if np.ptp(a) == 0 or np.ptp(b) == 0:
+        return None
     return float(spearmanr(a, b).statistic)
 
 
