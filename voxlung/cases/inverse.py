@@ -20,7 +20,7 @@ from voxlung.lattice import block_mean
 from voxlung.mechanics.problem import MechanicsProblem
 from voxlung.threads import blas_threads
 
-__all__ = ["InverseCase", "make_inverse_case"]
+__all__ = ["InverseCase", "make_inverse_case", "INVERSE_CASES", "inclusion_centre"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,6 +49,8 @@ class InverseCase:
         The target before noise.
     truth : MechanicalTruth or None
         The phantom's mechanical truth (``kind="phantom"``), for re-use.
+    inclusion : ndarray bool ``grid.shape`` or None
+        ``kind="inclusion"``: the coarse voxels whose centre lies in the ball.
     """
 
     kind: str
@@ -62,6 +64,7 @@ class InverseCase:
     info: dict = field(default_factory=dict)
     u_clean: np.ndarray | None = field(default=None, repr=False)
     truth: object = field(default=None, repr=False)
+    inclusion: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def mask(self) -> np.ndarray:
@@ -82,8 +85,56 @@ class InverseCase:
         m = self.mask
         return np.abs(np.asarray(E)[m] - self.E_true[m]) / self.E_true[m]
 
+    def contrast(self, E) -> float:
+        """``mean E in the ball / mean E outside it`` on the mask voxels (``kind="inclusion"``;
+        arithmetic means over the coarse voxels of :attr:`inclusion` and the rest of the
+        mask). ``contrast(E_true)`` is the truth on this lattice."""
+        if self.inclusion is None:
+            raise InputError(f"contrast needs kind='inclusion', this case is {self.kind!r}")
+        E = np.asarray(E, dtype=np.float64)
+        inside = self.inclusion & self.mask
+        outside = self.mask & ~self.inclusion
+        return float(E[inside].mean() / E[outside].mean())
 
-INVERSE_CASES = ("two-regions", "gradient-nodule", "phantom")
+
+INVERSE_CASES = ("two-regions", "gradient-nodule", "phantom", "inclusion")
+
+#: ``kind="inclusion"``: the background E (Pa) and the default shape (room for a 25 mm ball)
+INCLUSION_BACKGROUND_PA = 1000.0
+INCLUSION_SHAPE = (24, 20, 32)
+
+
+def inclusion_centre(a) -> np.ndarray:
+    """The ball's centre ``(x, y, z)`` mm in the left lung (semi-axes ``a``, mm, of
+    :func:`_lung_geometry`): the lung's axis, 0.35 ``a_z`` below its centre (away from the
+    hilum, which sits 0.6 ``a_x`` medial at z = 0)."""
+    ext_x = a[0] / 0.21
+    return np.array([+0.25 * ext_x, 0.0, -0.35 * a[2]])
+
+
+def _check_ball_fits(grid: VoxelGrid, radius: float, hilum_r: float) -> None:
+    """Refuse a ball that leaves the left lung or touches its hilum (:class:`InputError`
+    with the largest radius that fits)."""
+    ext = np.array(grid.shape[::-1], dtype=np.float64) * np.asarray(grid.spacing)
+    a = np.array([0.21, 0.42, 0.45]) * ext
+    c = inclusion_centre(a)
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(2000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    cx = +0.25 * ext[0]
+    hil = np.array([cx - 0.6 * a[0], 0.0, 0.0])
+
+    def fits(r):
+        P = c + r * n
+        q = ((P[:, 0] - cx) / a[0]) ** 2 + (P[:, 1] / a[1]) ** 2 + (P[:, 2] / a[2]) ** 2
+        return bool(np.all(q <= 0.95 ** 2)) and np.linalg.norm(c - hil) - r > hilum_r
+
+    if not fits(radius):
+        rs = np.linspace(0.0, radius, 400)
+        r_max = max([r for r in rs if fits(r)], default=0.0)
+        raise InputError(f"inclusion_radius_mm={radius:g} mm does not fit in the left lung of "
+                         f"shape {grid.shape} (largest ~{r_max:.1f} mm): give a smaller radius "
+                         f"or a larger shape")
 
 
 def _lung_geometry(grid: VoxelGrid, extent_xyz, hilum_radius_mm: float):
@@ -106,9 +157,15 @@ def _lung_geometry(grid: VoxelGrid, extent_xyz, hilum_radius_mm: float):
     return lungs, hilum, side, X, a
 
 
-def _truth_E(kind: str, X, side, a, ext) -> tuple[np.ndarray, np.ndarray]:
-    """E (Pa) at points X and region labels: the analytic truth of a case."""
+def _truth_E(kind: str, X, side, a, ext, ball=None) -> tuple[np.ndarray, np.ndarray]:
+    """E (Pa) at points X and region labels: the analytic truth of a case (``ball``:
+    ``(radius_mm, contrast)`` of ``kind="inclusion"``)."""
     z = X[..., 2]
+    if kind == "inclusion":
+        radius, contrast = ball
+        inside = np.linalg.norm(X - inclusion_centre(a), axis=-1) <= radius
+        E = np.where(inside, contrast * INCLUSION_BACKGROUND_PA, INCLUSION_BACKGROUND_PA)
+        return E, side
     if kind == "two-regions":
         # upper / lower "lobes" of each lung split at z = 0.15 a_z: 1 kPa above, 3 kPa below
         upper = z > 0.15 * a[2]
@@ -124,13 +181,15 @@ def _truth_E(kind: str, X, side, a, ext) -> tuple[np.ndarray, np.ndarray]:
     return E, side
 
 
-def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_mm=5.0,
+def make_inverse_case(kind: str = "two-regions", *, shape=None, spacing_mm=5.0,
                       refine: int = 2, noise_mm: float = 0.0, seed: int = 0,
                       peak_mm: float | None = 10.0, pleural_pressure_pa: float = -100.0,
                       support_stiffness: float = 0.5,
                       nu: float = 0.3, init_pa: float = 1000.0, rtol: float = 1e-8,
                       coarsen: int = 2, phantom_seed: int = 0, truth=None,
-                      phantom=None, kinematics: str = "linear") -> InverseCase:
+                      phantom=None, kinematics: str = "linear",
+                      inclusion_radius_mm: float = 15.0,
+                      inclusion_contrast: float = 8.0) -> InverseCase:
     """A two-lung case with a known E whose data come from a ``refine``-times finer lattice.
 
     The same analytic geometry (two ellipsoid lungs, a hilum ball on each medial face; the toy
@@ -143,12 +202,17 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
 
     Parameters
     ----------
-    kind : {"two-regions", "gradient-nodule", "phantom"}
+    kind : {"two-regions", "gradient-nodule", "phantom", "inclusion"}
         ``"two-regions"``: 1 kPa upper and 3 kPa lower region in each lung (4 region labels).
         ``"gradient-nodule"``: log-linear 4 kPa (base) → 0.5 kPa (apex) with a 5× stiffer ball
         in the lower left lung (2 region labels: the lungs).
-    shape : tuple of 3 int
-        Coarse lattice ``(nz, ny, nx)``.
+        ``"inclusion"``: uniform 1 kPa with one ball of ``inclusion_radius_mm`` and
+        ``inclusion_contrast`` × 1 kPa in the lower left lung (:func:`inclusion_centre`; 2
+        region labels: the lungs); :attr:`InverseCase.inclusion` and
+        :meth:`InverseCase.contrast` judge the estimate.
+    shape : tuple of 3 int, optional
+        Coarse lattice ``(nz, ny, nx)``; default ``(20, 16, 24)``, for ``"inclusion"``
+        ``(24, 20, 32)`` (a ball up to ~20 mm at 5 mm voxels).
     spacing_mm : float
         Coarse voxel size, mm (isotropic).
     refine : int
@@ -177,6 +241,11 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
         with the pleural pressure a follower load (the scene engine's large-deformation
         model); the pressure is still scaled by a linear solve, so the nonlinear peak differs
         from ``peak_mm`` by the nonlinear effect (reported in ``info``). Not for ``"phantom"``.
+    inclusion_radius_mm : float
+        ``kind="inclusion"``: the ball's radius, mm (it must fit inside the left lung, clear
+        of the hilum: :class:`InputError` says the largest that fits).
+    inclusion_contrast : float
+        ``kind="inclusion"``: the ball's E over the background's (> 0; < 1 a soft ball).
     """
     r = _checked(kind, refine=refine, noise_mm=noise_mm, kinematics=kinematics,
                  peak_mm=peak_mm)
@@ -184,11 +253,34 @@ def make_inverse_case(kind: str = "two-regions", *, shape=(20, 16, 24), spacing_
         return _phantom_case(refine=r, coarsen=coarsen, noise_mm=noise_mm, seed=seed,
                              init_pa=init_pa, phantom_seed=phantom_seed, truth=truth,
                              phantom=phantom)
+    ball = None
+    if shape is None:
+        shape = INCLUSION_SHAPE if kind == "inclusion" else (20, 16, 24)
+    if kind == "inclusion":
+        ball = _checked_ball(inclusion_radius_mm, inclusion_contrast, shape, spacing_mm)
     return _lung_pair_case(kind, shape=shape, spacing_mm=spacing_mm, refine=r,
                            noise_mm=noise_mm, seed=seed, peak_mm=peak_mm,
                            pleural_pressure_pa=pleural_pressure_pa,
                            support_stiffness=support_stiffness, nu=nu, init_pa=init_pa,
-                           rtol=rtol, kinematics=kinematics)
+                           rtol=rtol, kinematics=kinematics, ball=ball)
+
+
+def _checked_ball(radius, contrast, shape, spacing_mm) -> tuple[float, float]:
+    """``(radius_mm, contrast)`` of ``kind="inclusion"``, checked (it fits the left lung)."""
+    try:
+        radius, contrast = float(radius), float(contrast)
+    except (TypeError, ValueError):
+        raise InputError(f"inclusion_radius_mm and inclusion_contrast must be numbers, got "
+                         f"{radius!r}, {contrast!r}") from None
+    if not (np.isfinite(radius) and radius > 0):
+        raise InputError(f"inclusion_radius_mm must be > 0 mm, got {radius!r}")
+    if not (np.isfinite(contrast) and contrast > 0):
+        raise InputError(f"inclusion_contrast must be > 0 (x background), got {contrast!r}")
+    h = float(spacing_mm)
+    shape = tuple(int(n) for n in shape)
+    grid = VoxelGrid(shape, (h, h, h), origin=-(np.array(shape[::-1]) - 1) * h / 2)
+    _check_ball_fits(grid, radius, 1.6 * h)
+    return radius, contrast
 
 
 def _checked(kind: str, *, refine, noise_mm, kinematics: str, peak_mm) -> int:
@@ -211,7 +303,7 @@ def _checked(kind: str, *, refine, noise_mm, kinematics: str, peak_mm) -> int:
 
 def _lung_pair_case(kind, *, shape, spacing_mm, refine, noise_mm, seed, peak_mm,
                     pleural_pressure_pa, support_stiffness, nu, init_pa, rtol,
-                    kinematics) -> InverseCase:
+                    kinematics, ball=None) -> InverseCase:
     """The two-ellipsoid cases: the data from the fine lattice, the problem on the coarse."""
     r = refine
     shape = tuple(int(n) for n in shape)
@@ -222,8 +314,8 @@ def _lung_pair_case(kind, *, shape, spacing_mm, refine, noise_mm, seed, peak_mm,
     rng = np.random.default_rng(seed)
     fine = _fine_solve(kind, grid, r, ext, hilum_r, nu=nu,
                        pleural_pressure_pa=pleural_pressure_pa,
-                       support_stiffness=support_stiffness, rtol=rtol)
-    lungs, hilum, side, X, _ = _lung_geometry(grid, ext, hilum_r)
+                       support_stiffness=support_stiffness, rtol=rtol, ball=ball)
+    lungs, hilum, side, X, a = _lung_geometry(grid, ext, hilum_r)
     frac = block_mean(fine.lungs.astype(np.float64), r)
     U = block_mean(fine.solution.displacement * fine.lungs[..., None], r)
     p = float(pleural_pressure_pa)
@@ -238,7 +330,7 @@ def _lung_pair_case(kind, *, shape, spacing_mm, refine, noise_mm, seed, peak_mm,
     U_clean = U
     if noise_mm > 0:
         U = U + np.where(lungs[..., None], rng.normal(0.0, noise_mm, U.shape), 0.0)
-    E_true, regions = _coarse_truth(kind, fine, r, frac, lungs, X, side, ext)
+    E_true, regions = _coarse_truth(kind, fine, r, frac, lungs, X, side, ext, ball)
     weight = np.where(lungs, frac, 0.0)
     problem = MechanicsProblem(grid, lungs, np.where(lungs, float(init_pa), 0.0), nu=nu,
                                anchors=hilum, pleural_pressure=p,
@@ -248,8 +340,14 @@ def _lung_pair_case(kind, *, shape, spacing_mm, refine, noise_mm, seed, peak_mm,
             "coarse_voxels": int(lungs.sum()),
             "peak_mm": float(np.linalg.norm(U_clean, axis=-1).max()),
             "kinematics": kinematics, **nl_info}
+    inclusion = None
+    if ball is not None:
+        inclusion = lungs & (np.linalg.norm(X - inclusion_centre(a), axis=-1) <= ball[0])
+        info.update(inclusion_radius_mm=ball[0], inclusion_contrast=ball[1],
+                    inclusion_voxels=int(inclusion.sum()),
+                    inclusion_centre_mm=inclusion_centre(a).tolist())
     return InverseCase(kind, problem, U, E_true, regions.astype(np.int64), weight,
-                       float(noise_mm), r, info, U_clean)
+                       float(noise_mm), r, info, U_clean, inclusion=inclusion)
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,13 +364,13 @@ class _Fine:
 
 
 def _fine_solve(kind, grid: VoxelGrid, r: int, ext, hilum_r: float, *, nu, pleural_pressure_pa,
-                support_stiffness, rtol) -> _Fine:
+                support_stiffness, rtol, ball=None) -> _Fine:
     """The case on the ``r``-times finer lattice, solved (linear, the given pressure)."""
     from voxlung.phantom.mechanical import refined_grid
 
     fine = refined_grid(grid, r)
     lungs_f, hilum_f, side_f, X_f, a = _lung_geometry(fine, ext, hilum_r)
-    E_f, _ = _truth_E(kind, X_f, side_f, a, ext)
+    E_f, _ = _truth_E(kind, X_f, side_f, a, ext, ball)
     E_f = np.where(lungs_f, E_f, 1.0)
     fine_problem = MechanicsProblem(fine, lungs_f, E_f, nu=nu, anchors=hilum_f,
                                     pleural_pressure=pleural_pressure_pa,
@@ -301,12 +399,12 @@ def _nonlinear_data(fine: _Fine, p: float, r: int, lungs, frac, u_lin):
     return U, sol, info
 
 
-def _coarse_truth(kind, fine: _Fine, r: int, frac, lungs, X, side, ext):
+def _coarse_truth(kind, fine: _Fine, r: int, frac, lungs, X, side, ext, ball=None):
     """E on the coarse grid (geometric mean of the sub-voxels' E inside the fine lungs; the
     analytic E where no sub-voxel is in the lungs) and the region labels."""
     logE = block_mean(np.where(fine.lungs, np.log(fine.E), 0.0), r)
     E_true = np.where(frac > 0, np.exp(logE / np.maximum(frac, 1e-12)), 0.0)
-    E_c, regions = _truth_E(kind, X, side, fine.a, ext)
+    E_c, regions = _truth_E(kind, X, side, fine.a, ext, ball)
     E_true = np.where(lungs & (frac > 0), E_true, np.where(lungs, E_c, 0.0))
     return E_true, regions
 
