@@ -88,13 +88,13 @@ from voxlung.inverse.regularise import (
     neighbour_pairs,
     tv_regulariser,
 )
-from voxlung.inverse.stages import STAGES, prolong_modulus
+from voxlung.inverse.stages import DEFAULT_STAGES, STAGES, prolong_modulus
 
 __all__ = ["ModulusEstimate", "ModulusObjective", "NonlinearModulusObjective", "NoLoadError",
            "make_objective",
            "estimate_modulus", "h1_regulariser", "tv_regulariser",
            "relative_weight", "prolong_modulus",
-           "noise_level", "STAGES", "PRIOR_LOG_JUMP",
+           "noise_level", "STAGES", "DEFAULT_STAGES", "PRIOR_LOG_JUMP",
            "neighbour_pairs", "auto_reg_weight", "KINEMATICS", "WARM_NEWTON",
            "MAX_FAILED_FORWARD", "EstimateWarning", "WARNING_CODES", "check_target",
            "check_fit", "load_work", "NEGLIGIBLE_DISPLACEMENT_MM", "AT_BOUND_FRACTION"]

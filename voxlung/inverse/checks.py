@@ -146,20 +146,21 @@ def check_bounds(bounds_pa) -> tuple[float, float]:
 
 
 def check_regularisation(regularisation: str, reg_weight) -> float | None:
-    """The regulariser's name and its weight β (mm²): the number, or None for ``"auto"``."""
+    """The regulariser's name and its weight β (mm²): the number, or None for a rule
+    (``"auto"``, ``"discrepancy"``)."""
     if regularisation not in REGULARISERS:
         raise InputError(f"regularisation must be one of {tuple(REGULARISERS)}, got "
                          f"{regularisation!r}")
-    if isinstance(reg_weight, str) and reg_weight == "auto":
+    if isinstance(reg_weight, str) and reg_weight in ("auto", "discrepancy"):
         return None
     try:
         beta = float(reg_weight)
     except (TypeError, ValueError):
-        raise InputError(f"reg_weight must be a number >= 0 or 'auto', got "
+        raise InputError(f"reg_weight must be a number >= 0, 'auto' or 'discrepancy', got "
                          f"{reg_weight!r}") from None
     if not (np.isfinite(beta) and beta >= 0):
-        raise InputError(f"reg_weight must be a finite number >= 0 or 'auto', got "
-                         f"{reg_weight!r}")
+        raise InputError(f"reg_weight must be a finite number >= 0, 'auto' or 'discrepancy', "
+                         f"got {reg_weight!r}")
     return beta
 
 

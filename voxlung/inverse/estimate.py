@@ -30,17 +30,41 @@ from voxlung.inverse.checks import (
 from voxlung.inverse.data import noise_level
 from voxlung.inverse.objective import ModulusObjective, make_objective
 from voxlung.inverse.plausibility import check_fit, check_target, issue_warnings
-from voxlung.inverse.regularise import REGULARISERS, auto_reg_weight, neighbour_pairs
-from voxlung.inverse.stages import STAGES, block_groups, region_groups, stage_plan
+from voxlung.inverse.regularise import (
+    DATA_RMS_FLOOR,
+    REGULARISERS,
+    auto_reg_weight,
+    neighbour_pairs,
+)
+from voxlung.inverse.stages import (
+    ADAPTIVE_MARK,
+    ADAPTIVE_MAX_ROUNDS,
+    ADAPTIVE_MIN_GAIN,
+    DEFAULT_STAGES,
+    block_groups,
+    child_groups,
+    leaf_groups,
+    leaf_indicator,
+    mark_leaves,
+    region_groups,
+    stage_plan,
+)
 from voxlung.mechanics.problem import MechanicsProblem
 
-__all__ = ["ModulusEstimate", "estimate_modulus", "MAX_FAILED_FORWARD"]
+__all__ = ["ModulusEstimate", "estimate_modulus", "MAX_FAILED_FORWARD", "DISCREPANCY_TAU",
+           "DISCREPANCY_RTOL", "DISCREPANCY_MAX_FITS"]
 
 #: the (normalised) objective reported for a line-search trial whose nonlinear forward model
 #: has no equilibrium: 100× the misfit of no motion at all, so the trial is rejected
 _FAILED_OBJECTIVE = 100.0
 #: such trials tolerated per estimate before the error is raised
 MAX_FAILED_FORWARD = 25
+#: ``reg_weight="discrepancy"``: τ (the target misfit RMS is τ σ √3), the relative tolerance
+#: on it, the fits of the final stage at most, and the β range searched (× the "auto" β)
+DISCREPANCY_TAU = 1.1
+DISCREPANCY_RTOL = 0.05
+DISCREPANCY_MAX_FITS = 8
+DISCREPANCY_RANGE = 1e4
 
 
 # =============================================================================== results
@@ -91,6 +115,9 @@ class ModulusEstimate:
     checks : dict
         The facts behind them: the load's work on the target and its cosine, the fractions
         of the mask voxels at each bound, the stages stopped at their iteration limit.
+    leaf_edge : int ndarray ``grid.shape`` or None
+        An ``"adaptive"`` stage ran: the edge (voxels) of the leaf block each mask voxel
+        ended in (1 = refined to voxels; 0 outside the mask). Not in :meth:`as_dict`.
     """
 
     E: np.ndarray
@@ -108,6 +135,7 @@ class ModulusEstimate:
     solver: dict = field(default_factory=dict)
     warnings: tuple = ()
     checks: dict = field(default_factory=dict)
+    leaf_edge: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def ok(self) -> bool:
@@ -146,14 +174,15 @@ def _jsonable(x):
 
 # =============================================================================== driver
 def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, regions=None,
-                     stages: Sequence[str] = STAGES, block: int | Sequence[int] = 4,
+                     stages: Sequence[str] = DEFAULT_STAGES, block: int | Sequence[int] = 4,
                      init=None, bounds_pa=(1.0, 1e6), regularisation: str = "h1",
                      reg_weight: float | str = "auto", maxiter: int = 30, rtol: float = 1e-8,
                      method: str = "gmg", tv_eps: float = 0.02,
                      progress: bool | Callable = False,
                      blas_threads: int | None = 1, threads: int | None = None,
                      ftol: float = 1e-10, kinematics: str = "linear",
-                     pressure: str = "follower") -> ModulusEstimate:
+                     pressure: str = "follower", noise_mm: float | None = None,
+                     discrepancy_tau: float = DISCREPANCY_TAU) -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -172,8 +201,15 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     regions : int ndarray ``grid.shape``, optional
         Labels of the ``"regions"`` stage (one parameter per label present in the mask; lobes,
         lungs); default the mask's connected components. Blocks never straddle two labels.
-    stages : sequence of {"regions", "blocks", "voxels"}
+    stages : sequence of {"regions", "blocks", "voxels", "adaptive"}
         The parameter grids, run in order, each started from the previous estimate.
+        ``"adaptive"``: blocks refined only where the data ask (:mod:`~voxlung.inverse.stages`):
+        it starts from blocks of the largest ``block`` (rounded up to a power of 2), fits,
+        splits the leaves that carry 70 % of the refinement indicator's ``Σ η²`` into their 8
+        children, fits again, … until a round lowers the objective by less than 2 %
+        (:data:`~voxlung.inverse.stages.ADAPTIVE_MIN_GAIN`), no leaf is larger than a voxel,
+        or after 6 rounds (each of ``maxiter`` iterations); its record lists every round (:attr:`ModulusEstimate.leaf_edge`
+        the final leaves).
     block : int or sequence of int
         Block edge ``k`` (voxels) of the ``"blocks"`` stage; a sequence runs one blocks stage
         per entry (e.g. ``(8, 4)``).
@@ -185,10 +221,19 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         ``R`` on log E over face-neighbour voxel pairs: ``½ Σ (θ_i − θ_j)²`` (smooth E) or
         ``Σ √((θ_i − θ_j)² + ε²) − ε`` (piecewise-constant E, sharp jumps). Applied in the
         blocks and voxels stages; the regions stage (a few parameters) is unregularised.
-    reg_weight : float or "auto"
+    reg_weight : float, "auto" or "discrepancy"
         β (mm², the misfit's unit); ``"auto"``:
         :func:`~voxlung.inverse.regularise.auto_reg_weight` (reported with its rule in
-        :attr:`ModulusEstimate.regularisation`).
+        :attr:`ModulusEstimate.regularisation`); ``"discrepancy"``: Morozov's discrepancy
+        principle — the earlier stages run with the ``"auto"`` β, then the final stage is fitted
+        for several β (a bracketing search by factors of 10 from the ``"auto"`` β, then
+        regula falsi on ``log β``, each fit warm-started from the last) until the misfit RMS
+        is within 5 % (:data:`DISCREPANCY_RTOL`) of the target ``τ σ √3`` (σ per component,
+        the RMS is of the 3-vector), at most 8 fits (:data:`DISCREPANCY_MAX_FITS`);
+        ``regularisation`` reports the rule, β, the target, the misfit reached and every
+        trial. Where no β in ``[10⁻⁴, 10⁴] ×`` the ``"auto"`` β reaches the target (data
+        without noise: the model's own error exceeds it) the closest trial is kept and
+        ``reached`` is False.
     maxiter : int
         L-BFGS-B iterations per stage.
     rtol : float
@@ -223,6 +268,12 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
     pressure : {"follower", "dead"}
         ``kinematics="nonlinear"`` only: the pleural pressure on the deformed pleura
         (default, as the scene's nonlinear cycle) or on the reference faces.
+    noise_mm : float, optional
+        σ, the data noise per component (mm) for ``reg_weight="discrepancy"`` (and the
+        report); default the estimate from the target
+        (:func:`~voxlung.inverse.data.noise_level`) floored at 1 % of the data's RMS.
+    discrepancy_tau : float
+        τ ≥ 1 of the discrepancy principle (default 1.1).
 
     Returns
     -------
@@ -245,12 +296,13 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
                          block=block, init=init, bounds_pa=bounds_pa,
                          regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
                          rtol=rtol, method=method, tv_eps=tv_eps, progress=progress,
-                         ftol=ftol, kinematics=kinematics, pressure=pressure)
+                         ftol=ftol, kinematics=kinematics, pressure=pressure,
+                         noise_mm=noise_mm, discrepancy_tau=discrepancy_tau)
 
 
 def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
               regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress, ftol,
-              kinematics, pressure) -> ModulusEstimate:
+              kinematics, pressure, noise_mm, discrepancy_tau) -> ModulusEstimate:
     t_start = time.perf_counter()
     check_model_options(ftol=ftol, kinematics=kinematics, pressure=pressure)
     u, w, E0, (lo, hi), labels = check_inputs(problem, u_target, weight, init, bounds_pa,
@@ -258,6 +310,8 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
     plan = stage_plan(stages, block)
     beta = check_regularisation(regularisation, reg_weight)
     check_iterations(maxiter, rtol)
+    discrepancy = isinstance(reg_weight, str) and reg_weight == "discrepancy"
+    _check_discrepancy(noise_mm, discrepancy_tau)
 
     obj = make_objective(problem, u, w, kinematics=kinematics, pressure=pressure, method=method,
                          rtol=rtol)
@@ -265,13 +319,25 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
     found, target_facts = check_target(problem, u, w, system=obj.system)
     issue_warnings(found)  # now: the fit may take minutes
     fit = _fit_setup(obj, u, labels, regularisation=regularisation, reg_weight=reg_weight,
-                     beta=beta, tv_eps=tv_eps, plan=plan, bounds=(lo, hi))
+                     beta=beta, tv_eps=tv_eps, plan=plan, bounds=(lo, hi), noise_mm=noise_mm)
     run = _Run(t_start=t_start, progress=progress, maxiter=int(maxiter), ftol=float(ftol))
     theta = np.clip(obj.theta_of(np.where(problem.mask, E0, 1.0)), np.log(lo), np.log(hi))
     params: list[dict] = []
     converged = True
-    for stage, k in plan:
-        theta, record = _run_stage(fit, run, stage, k, theta)
+    leaf_edge = None
+    for n_stage, (stage, k) in enumerate(plan):
+        if discrepancy and n_stage == len(plan) - 1:
+            theta, record, edge, fit = _discrepancy_stage(fit, run, stage, k, theta,
+                                                          tau=float(discrepancy_tau))
+            if edge is not None:
+                leaf_edge = np.zeros(problem.grid.shape, dtype=np.int64)
+                leaf_edge[obj.crop][obj.mask_c] = edge
+        elif stage == "adaptive":
+            theta, record, edge = _run_adaptive(fit, run, k, theta)
+            leaf_edge = np.zeros(problem.grid.shape, dtype=np.int64)
+            leaf_edge[obj.crop][obj.mask_c] = edge
+        else:
+            theta, record = _run_stage(fit, run, stage, k, theta)
         params.append(record)
         converged = converged and record["success"]
     est = _summary(fit, run, theta, params, converged, kinematics=kinematics,
@@ -279,7 +345,7 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
     after, facts = check_fit(est.E, problem.mask, (lo, hi), params)
     issue_warnings(after)
     return dataclasses.replace(est, warnings=tuple(found + after),
-                               checks={**target_facts, **facts})
+                               checks={**target_facts, **facts}, leaf_edge=leaf_edge)
 
 
 # =============================================================================== pieces
@@ -317,16 +383,37 @@ class _Run:
     failed: list = field(default_factory=list)  # nonlinear forward solves with no equilibrium
 
 
+def _check_discrepancy(noise_mm, tau) -> None:
+    """``noise_mm`` None or > 0 (mm), ``tau`` ≥ 1."""
+    from voxlung.errors import InputError
+
+    if noise_mm is not None:
+        try:
+            ok = np.isfinite(float(noise_mm)) and float(noise_mm) > 0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise InputError(f"noise_mm must be a number > 0 (mm) or None, got {noise_mm!r}")
+    try:
+        ok = np.isfinite(float(tau)) and float(tau) >= 1.0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError(f"discrepancy_tau must be a number >= 1, got {tau!r}")
+
+
 def _fit_setup(obj: ModulusObjective, u, labels, *, regularisation, reg_weight, beta, tv_eps,
-               plan, bounds) -> _Fit:
-    """The regulariser on the objective's mask, its weight β (given or ``"auto"``) and how it
-    was chosen, and the objective's scale."""
+               plan, bounds, noise_mm=None) -> _Fit:
+    """The regulariser on the objective's mask, its weight β (given or ``"auto"``; the
+    ``"auto"`` start of ``"discrepancy"``) and how it was chosen, and the objective's scale."""
     problem = obj.problem
     pairs = neighbour_pairs(obj.mask_c, problem.grid.spacing)
-    noise = noise_level(u, problem.mask)
+    noise = noise_level(u, problem.mask) if noise_mm is None else float(noise_mm)
     data_rms = float(np.sqrt(np.sum(obj.w[:, None] * obj.d ** 2) / obj.w_sum))
     if isinstance(reg_weight, str):
         beta, rule = auto_reg_weight(noise, data_rms)
+        if reg_weight == "discrepancy":
+            rule = "discrepancy (start: " + rule + ")"
     else:
         rule = "given"
     reg_info = {"kind": regularisation, "weight": beta, "rule": rule,
@@ -350,12 +437,14 @@ def _groups(fit: _Fit, stage: str, k: int | None) -> np.ndarray:
     return np.arange(fit.obj.n, dtype=np.int64)
 
 
-def _run_stage(fit: _Fit, run: _Run, stage: str, k: int | None, theta) -> tuple[np.ndarray,
-                                                                                 dict]:
-    """One L-BFGS-B run on the parameters of ``stage`` from ``theta`` (log E per mask voxel),
-    started from the log-mean of each group. Returns the new ``theta`` and the stage record."""
+def _run_stage(fit: _Fit, run: _Run, stage: str, k: int | None, theta,
+               groups=None) -> tuple[np.ndarray, dict]:
+    """One L-BFGS-B run on the parameters of ``stage`` (or the given ``groups``) from
+    ``theta`` (log E per mask voxel), started from the log-mean of each group. Returns the
+    new ``theta`` and the stage record."""
     obj = fit.obj
-    groups = _groups(fit, stage, k)
+    if groups is None:
+        groups = _groups(fit, stage, k)
     ng = int(groups.max()) + 1
     counts = np.bincount(groups, minlength=ng).astype(np.float64)
     phi0 = np.bincount(groups, weights=theta, minlength=ng) / counts  # log-mean per group
@@ -379,9 +468,139 @@ def _run_stage(fit: _Fit, run: _Run, stage: str, k: int | None, theta) -> tuple[
         "kind": stage, **({"k": k} if k else {}), "n": ng, "iterations": int(res.nit),
         "evaluations": int(res.nfev), "solves": obj.n_forward + obj.n_adjoint - n0,
         "misfit_rms_mm": None if last is None else last[4], "regularised": b_s > 0,
+        "objective": float(res.fun) * fit.J_scale,
         "message": str(res.message), "success": bool(res.success),
         "status": int(res.status),
         "time_s": time.perf_counter() - t_stage}
+
+
+def _run_adaptive(fit: _Fit, run: _Run, k0: int, theta) -> tuple[np.ndarray, dict,
+                                                                    np.ndarray]:
+    """The ``"adaptive"`` stage: fit on leaf blocks (edge ``k0`` first), split the Dörfler-marked
+    leaves (:func:`~voxlung.inverse.stages.mark_leaves` of
+    :func:`~voxlung.inverse.stages.leaf_indicator` at the fit), fit again, until a round gains
+    less than :data:`ADAPTIVE_MIN_GAIN` of the objective, no leaf can be split, or
+    :data:`ADAPTIVE_MAX_ROUNDS` (each round ``maxiter`` L-BFGS-B iterations). Returns
+    ``theta``, the stage record and the leaf edge per mask voxel."""
+    obj = fit.obj
+    t0 = time.perf_counter()
+    n0 = obj.n_forward + obj.n_adjoint
+    edge = np.full(obj.n, int(k0), dtype=np.int64)
+    rounds: list[dict] = []
+    prev = None
+    stop = "rounds"
+    while True:
+        leaves = leaf_groups(fit.labels_c, obj.mask_c, edge)
+        theta, rec = _run_stage(fit, run, "adaptive", int(edge.max()), theta, groups=leaves)
+        rec["round"] = len(rounds) + 1
+        rec["max_leaf_edge"] = int(edge.max())
+        rounds.append(rec)
+        now = rec["objective"]
+        if prev is not None and prev - now < ADAPTIVE_MIN_GAIN * prev:
+            stop = f"gain below {ADAPTIVE_MIN_GAIN:g} of the objective"
+            break
+        if len(rounds) >= ADAPTIVE_MAX_ROUNDS:
+            break
+        if edge.max() <= 1:
+            stop = "every leaf is a voxel"
+            break
+        _, g, _ = obj.misfit(theta)
+        _, gR = fit.regulariser(theta)
+        eta = leaf_indicator(g + fit.beta * gR, leaves,
+                             child_groups(fit.labels_c, obj.mask_c, edge), edge)
+        marked = mark_leaves(eta, ADAPTIVE_MARK)
+        if not marked.any():
+            stop = "no leaf asks to be split"
+            break
+        rec["split_leaves"] = int(marked.sum())
+        split = marked[leaves]
+        edge = np.where(split, np.maximum(edge // 2, 1), edge)
+        prev = now
+    last = rounds[-1]
+    ks, counts = np.unique(edge, return_counts=True)
+    record = {"kind": "adaptive", "k": int(k0), "n": last["n"],
+              "iterations": int(sum(r["iterations"] for r in rounds)),
+              "evaluations": int(sum(r["evaluations"] for r in rounds)),
+              "solves": obj.n_forward + obj.n_adjoint - n0,
+              "misfit_rms_mm": last["misfit_rms_mm"], "regularised": last["regularised"],
+              "objective": last["objective"], "message": last["message"],
+              "success": last["success"], "status": last["status"], "stop": stop,
+              "mark_share": ADAPTIVE_MARK, "min_gain": ADAPTIVE_MIN_GAIN,
+              "leaf_voxels_by_edge": {int(k): int(c) for k, c in zip(ks, counts, strict=True)},
+              "rounds": [{key: r[key] for key in ("round", "n", "max_leaf_edge", "iterations",
+                                                   "misfit_rms_mm", "objective", "solves")}
+                         | {"split_leaves": r.get("split_leaves", 0)} for r in rounds],
+              "time_s": time.perf_counter() - t0}
+    return theta, record, edge
+
+
+def _discrepancy_stage(fit: _Fit, run: _Run, stage: str, k, theta, *, tau: float):
+    """The final stage fitted for the β whose misfit RMS is ``τ σ √3`` (see
+    :func:`estimate_modulus`, ``reg_weight="discrepancy"``): returns ``theta``, the stage
+    record, the leaf edges (adaptive stage, else None) and the fit with the chosen β."""
+    data_rms = float(np.sqrt(np.sum(fit.obj.w[:, None] * fit.obj.d ** 2) / fit.obj.w_sum))
+    sigma = max(float(fit.noise_mm), DATA_RMS_FLOOR * data_rms)
+    target = tau * sigma * np.sqrt(3.0)
+    beta0 = fit.beta
+    trials: list[dict] = []
+    results: dict = {}
+
+    def trial(log_b, start):
+        f = dataclasses.replace(fit, beta=float(np.exp(log_b)))
+        if stage == "adaptive":
+            th, rec, edge = _run_adaptive(f, run, k, start)
+        else:
+            (th, rec), edge = _run_stage(f, run, stage, k, start), None
+        rms = float(rec["misfit_rms_mm"])
+        trials.append({"beta": f.beta, "misfit_rms_mm": rms, "solves": rec["solves"]})
+        results[log_b] = (th, rec, edge, f, float(np.log(rms / target)))
+        return results[log_b][4]
+
+    lb0 = float(np.log(max(beta0, 1e-300)))
+    lo_lim, hi_lim = lb0 - np.log(DISCREPANCY_RANGE), lb0 + np.log(DISCREPANCY_RANGE)
+    a, fa = lb0, trial(lb0, theta)
+    b, fb = a, fa
+    step = np.log(10.0) * (-1.0 if fa > 0 else 1.0)
+    while abs(fa) > np.log1p(DISCREPANCY_RTOL) and len(trials) < DISCREPANCY_MAX_FITS:
+        nb = b + step
+        if not lo_lim <= nb <= hi_lim:
+            break
+        start = results[b][0]
+        b, fb = nb, trial(nb, start)
+        if np.sign(fb) != np.sign(fa) or abs(fb) <= np.log1p(DISCREPANCY_RTOL):
+            break
+        a, fa = b, fb
+    if np.sign(fb) != np.sign(fa):  # bracketed: regula falsi (Illinois) on log β
+        side = 0
+        while len(trials) < DISCREPANCY_MAX_FITS:
+            c = (a * fb - b * fa) / (fb - fa)
+            start = results[min(results, key=lambda x: abs(x - c))][0]
+            fc = trial(c, start)
+            if abs(fc) <= np.log1p(DISCREPANCY_RTOL):
+                break
+            if np.sign(fc) == np.sign(fb):
+                b, fb = c, fc
+                if side == -1:
+                    fa *= 0.5
+                side = -1
+            else:
+                a, fa = c, fc
+                if side == 1:
+                    fb *= 0.5
+                side = 1
+    th, rec, edge, f, _ = min(results.values(), key=lambda r: abs(r[4]))
+    achieved = float(rec["misfit_rms_mm"])
+    reached = abs(np.log(achieved / target)) <= np.log1p(DISCREPANCY_RTOL)
+    info = dict(f.reg_info, weight=f.beta, rule=(
+        f"discrepancy principle: misfit RMS = tau sigma sqrt(3) = {target:.3g} mm with "
+        f"tau = {tau:g}, sigma = {sigma:.3g} mm per component (max of the noise "
+        f"{fit.noise_mm:.3g} mm and {100 * DATA_RMS_FLOOR:g} % of the data RMS); "
+        f"{len(trials)} fits of the final stage"), tau=tau, sigma_mm=sigma,
+        target_misfit_rms_mm=target, achieved_misfit_rms_mm=achieved, reached=bool(reached),
+        rtol=DISCREPANCY_RTOL, auto_weight=beta0, trials=trials)
+    f = dataclasses.replace(f, reg_info=info)
+    rec = dict(rec, discrepancy_fits=len(trials))
+    return th, rec, edge, f
 
 
 def _stage_objective(fit: _Fit, run: _Run, groups, ng: int, b_s: float, cache: dict):
