@@ -150,12 +150,20 @@ def add_commands(subparsers) -> None:
                    help="bounds of E, Pa (default 1 1e6)")
     p.add_argument("--stages", default="regions,blocks,voxels",
                    help="coarse-to-fine parameter grids, comma-separated, from regions, "
-                        "blocks, voxels (default: all three)")
+                        "blocks, voxels, adaptive (default: regions,blocks,voxels; adaptive: "
+                        "blocks from --block split only where the data ask)")
     p.add_argument("--block", type=int, default=4, help="block edge of the blocks stage, voxels")
     p.add_argument("--regularisation", choices=("h1", "tv"), default="h1",
                    help="regulariser of log E (default h1)")
     p.add_argument("--reg-weight", default="auto",
-                   help='regularisation weight (mm^2) or "auto" (default)')
+                   help='regularisation weight (mm^2), "auto" (default) or "discrepancy" '
+                        '(misfit RMS = tau sigma sqrt(3), see --noise-mm)')
+    # -- the discrepancy rule of --reg-weight (issue 26, inclusions)
+    p.add_argument("--noise-mm", type=float, default=None, metavar="SIGMA",
+                   help="noise of the displacement per component, mm, for --reg-weight "
+                        "discrepancy (default: estimated from the field)")
+    p.add_argument("--discrepancy-tau", type=float, default=1.1, metavar="TAU",
+                   help="tau >= 1 of --reg-weight discrepancy (default 1.1)")
     p.add_argument("--maxiter", type=int, default=30, help="L-BFGS-B iterations per stage")
     p.add_argument("--ftol", type=float, default=SolverSpec.inverse_ftol,
                    help="a stage stops when an L-BFGS-B step lowers the objective by less "
@@ -216,12 +224,13 @@ def _stages(text: str) -> tuple[str, ...]:
 
 
 def _reg_weight(text: str):
-    if text == "auto":
-        return "auto"
+    if text in ("auto", "discrepancy"):
+        return text
     try:
         v = float(text)
     except ValueError:
-        raise InputError(f'--reg-weight {text!r}: give a number (mm^2) or "auto"') from None
+        raise InputError(f'--reg-weight {text!r}: give a number (mm^2), "auto" or '
+                         '"discrepancy"') from None
     if not (np.isfinite(v) and v >= 0):
         raise InputError(f"--reg-weight {text}: must be a finite number >= 0")
     return v
@@ -489,7 +498,8 @@ def _estimate(args, problem, inputs: _Inputs, stages, reg_weight, shown=()):
                                regularisation=args.regularisation, reg_weight=reg_weight,
                                maxiter=args.maxiter, rtol=args.rtol, ftol=args.ftol,
                                progress=not args.no_progress, threads=args.threads,
-                               kinematics=args.kinematics)
+                               kinematics=args.kinematics,
+                               noise_mm=args.noise_mm, discrepancy_tau=args.discrepancy_tau)
     for w in caught:
         if isinstance(w.message, EstimateWarning):
             continue
@@ -522,7 +532,8 @@ def _report(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) ->
                         "reg_weight": reg_weight, "maxiter": args.maxiter, "ftol": args.ftol,
                         "rtol": args.rtol, "threads": args.threads,
                         "kinematics": args.kinematics,
-                        "relative_weight_floor_mm": args.relative_weight},
+                        "relative_weight_floor_mm": args.relative_weight,
+                        "noise_mm": args.noise_mm, "discrepancy_tau": args.discrepancy_tau},
             "grid": inputs.order.source.as_dict(), "anchored_voxels": int(inputs.anchors.sum()),
             "lung_voxels": int(inputs.mask.sum()), "notes": inputs.notes}
 

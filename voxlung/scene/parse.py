@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from voxlung.inverse.stages import STAGES
 from voxlung.scene.spec import (
     AUTO,
     BREATHING_MODELS,
@@ -440,10 +441,9 @@ def _parse_chain(top: _Table, volume: VolumeSpec) -> ChainSpec | None:
     t = _sub(top, "inverse")
     enabled = t.boolean("enabled", True)
     coarsen = t.integer("coarsen", d.inverse_coarsen, lo=1, hi=8)
-    stages = t.strings("stages", list(d.inverse_stages),
-                       choices=("regions", "blocks", "voxels"))
+    stages = t.strings("stages", list(d.inverse_stages), choices=STAGES)
     if not stages:
-        raise t.bad("stages", [], 'give at least one of "regions", "blocks", "voxels"')
+        raise t.bad("stages", [], "give at least one of " + ", ".join(f'"{s}"' for s in STAGES))
     block = t.integer("block", d.inverse_block, lo=2, hi=64)
     maxiter = t.integer("maxiter", d.inverse_maxiter, lo=1, hi=1000)
     reg = t.string("regularisation", d.inverse_regularisation, choices=("h1", "tv"))

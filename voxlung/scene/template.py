@@ -138,7 +138,7 @@ landmarks = true            # landmark trajectories (phantom)
 # [inverse]
 # enabled = true
 # coarsen = 2               # the inverse runs on a 2x coarser lattice (1-8)
-# stages = ["regions", "blocks", "voxels"]
+# stages = ["regions", "blocks", "voxels"]   # or "adaptive" (blocks split where the data ask)
 # block = 4                 # voxels per block edge (blocks stage, 2-64)
 # maxiter = 30              # L-BFGS-B iterations per stage
 # regularisation = "h1"     # "h1" | "tv"
