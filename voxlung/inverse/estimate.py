@@ -208,8 +208,8 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         splits the leaves that carry 70 % of the refinement indicator's ``Σ η²`` into their 8
         children, fits again, … until a round lowers the objective by less than 2 %
         (:data:`~voxlung.inverse.stages.ADAPTIVE_MIN_GAIN`), no leaf is larger than a voxel,
-        or after 6 rounds (each of ``maxiter`` iterations); its record lists every round (:attr:`ModulusEstimate.leaf_edge`
-        the final leaves).
+        or after 6 rounds (each of ``maxiter`` iterations); its record lists every round
+        (:attr:`ModulusEstimate.leaf_edge`: the final leaves).
     block : int or sequence of int
         Block edge ``k`` (voxels) of the ``"blocks"`` stage; a sequence runs one blocks stage
         per entry (e.g. ``(8, 4)``).
