@@ -22,7 +22,7 @@ inverse's lattice. A second table sweeps the knobs (stages / block edge, L-BFGS 
 on one case: accuracy against time. One timed run per row (each is seconds to a minute),
 after a warm-up estimate.
 
-    python benchmarks/bench_inclusions.py --json inclusions.json          # ~15 min, 2 cores
+    python benchmarks/bench_inclusions.py --json inclusions.json          # ~20 min, 2 cores
     python benchmarks/bench_inclusions.py --json inclusions.json --quick  # a few minutes
     voxlung bench inclusions --json inclusions.json                       # the same
 """
@@ -40,11 +40,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import main as bench_main  # noqa: E402
 from _runner import publish, table  # noqa: E402
 
-from voxlung.cases.inverse import make_inverse_case  # noqa: E402
+from voxlung.cases.inverse import INCLUSION_SHAPE, make_inverse_case  # noqa: E402
 from voxlung.inverse import estimate_modulus, make_objective  # noqa: E402
 
 DESCRIPTION = __doc__.splitlines()[0]
 SHAPE = (18, 14, 24)          # 5 mm voxels: balls up to ~10 mm radius fit the left lung
+#: (beyond 10 mm the factory's default (24, 20, 32), up to ~19 mm)
 TV_EPS = 0.1
 TV_BETA_FACTOR = 0.1
 #: "recovered": the estimated contrast within 50 % of the true one (on log scale: the ratio
@@ -107,14 +108,20 @@ def sensitivity(case) -> dict:
             "misfit_uniform_mm": obj.misfit(obj.theta_of(np.where(case.mask, 1000.0, 0.0)))[2]}
 
 
+def _shape(radius: float) -> tuple:
+    """The lattice of a ball: :data:`SHAPE` up to 10 mm, the factory's larger default beyond."""
+    return SHAPE if radius <= 10.0 else INCLUSION_SHAPE
+
+
 def sweep(*, radii, contrasts, noises, maxiter: int) -> dict:
     rows, cases = [], []
     for radius in radii:
         for contrast in contrasts:
-            base = make_inverse_case("inclusion", shape=SHAPE, inclusion_radius_mm=radius,
-                                     inclusion_contrast=contrast)
+            base = make_inverse_case("inclusion", shape=_shape(radius),
+                                     inclusion_radius_mm=radius, inclusion_contrast=contrast)
             s = sensitivity(base)
             cases.append({"radius_mm": radius, "contrast": contrast,
+                          "shape": list(_shape(radius)),
                           "ball_voxels": int(base.inclusion.sum()),
                           "true_contrast_on_lattice": base.contrast(base.E_true), **s})
             for noise in noises:
@@ -166,10 +173,10 @@ def run_benchmark(path, *, quick: bool = False) -> dict:
                                   maxiter=15),
                    "knobs": knobs(radius=10.0, contrast=8.0, maxiters=(15,))}
     else:
-        results = {"sweep": sweep(radii=(5.0, 7.5, 10.0), contrasts=(0.35, 3.0, 8.0),
+        results = {"sweep": sweep(radii=(5.0, 10.0, 15.0), contrasts=(0.35, 3.0, 8.0),
                                   noises=(0.0, 0.5), maxiter=20),
                    "knobs": knobs(radius=10.0, contrast=8.0, maxiters=(10, 30))}
-    results["shape"] = list(SHAPE)
+    results["shape"] = {"radius <= 10 mm": list(SHAPE), "radius > 10 mm": list(INCLUSION_SHAPE)}
     results["spacing_mm"] = 5.0
     results["note"] = (f"TV eps {TV_EPS}, beta {TV_BETA_FACTOR} x the auto beta; recovered = "
                        f"estimated contrast within {RECOVERED:.0%} of the true one")
@@ -182,7 +189,7 @@ TABLES = [table("Recovered contrast per ball, noise and method", "sweep.rows",
                  "recovered_contrast", "contrast_ratio", "median_error", "misfit_rms_mm",
                  "parameters", "solves", "time_s"]),
           table("Data sensitivity to the ball (misfit RMS, mm)", "sweep.cases",
-                ["radius_mm", "contrast", "ball_voxels", "true_contrast_on_lattice",
+                ["radius_mm", "contrast", "shape", "ball_voxels", "true_contrast_on_lattice",
                  "misfit_true_mm", "misfit_contrast_div4_mm", "misfit_uniform_mm"]),
           table("Smallest ball recovered within 50 % of its contrast (every contrast)",
                 "sweep.smallest", ["noise_mm", "method", "smallest_radius_recovered_mm"]),

@@ -20,7 +20,8 @@ from voxlung.lattice import block_mean
 from voxlung.mechanics.problem import MechanicsProblem
 from voxlung.threads import blas_threads
 
-__all__ = ["InverseCase", "make_inverse_case", "INVERSE_CASES", "inclusion_centre"]
+__all__ = ["InverseCase", "make_inverse_case", "INVERSE_CASES", "INCLUSION_SHAPE",
+           "inclusion_centre"]
 
 
 @dataclass(frozen=True, eq=False)
