@@ -15,6 +15,10 @@ error, the misfit, the solves and the time. Methods:
     regions → ``"adaptive"`` blocks from edge 4, TV (ε = 0.1), the same β.
 ``tv-discrepancy`` (noisy data only)
     As ``tv`` with ``reg_weight="discrepancy"`` (τ = 1.1, σ the added noise).
+``tv-discrepancy-1.02`` (noisy data only)
+    As ``tv-discrepancy`` with τ = 1.02: with ~10⁴ data the
+    noise's own misfit varies by ~1.5 %, and τ = 1.1 (21 % in the squared misfit) leaves a
+    ball's signal unexplained.
 
 Each case also records the data's sensitivity to the ball: the misfit RMS of the true E and
 of the true E with the ball's contrast divided by 4 (8× → 2×), both forward solves on the
@@ -63,12 +67,19 @@ def _methods(noise: float) -> dict:
         m["tv-discrepancy"] = {"stages": ("regions", "blocks"), "block": 2,
                                "regularisation": "tv", "tv_eps": TV_EPS,
                                "reg_weight": "discrepancy", "noise_mm": noise}
+        m["tv-discrepancy-1.02"] = {
+            "stages": ("regions", "blocks"), "block": 2, "regularisation": "tv",
+            "tv_eps": TV_EPS, "reg_weight": "discrepancy", "noise_mm": noise,
+            "discrepancy_tau": 1.02}
     return m
 
 
 def _auto_beta(case) -> float:
-    est = estimate_modulus(case.problem, case.u_target, weight=case.weight,
-                           regions=case.regions, stages=("regions",), maxiter=1)
+    """The ``"auto"`` β of the case (from a one-iteration regions fit's report)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = estimate_modulus(case.problem, case.u_target, weight=case.weight,
+                               regions=case.regions, stages=("regions",), maxiter=1)
     return float(est.regularisation["weight"])
 
 

@@ -131,3 +131,18 @@ def test_static_memory_quick(tmp_path):
     assert target["id"] == "popi_2mm_static_call_bytes_per_dof" and target["met"] is None
     assert "## Peak memory of one static solve" in _markdown(tmp_path, "static-memory")
     _only(tmp_path)
+
+
+def test_inclusions_quick(tmp_path):
+    """The inclusions benchmark (issue 26): one ball radius, two contrasts, two noise levels,
+    every method; the recovered contrast and the data's sensitivity to the ball per case."""
+    r = _bench("inclusions", tmp_path)["results"]
+    rows = r["sweep"]["rows"]
+    assert {row["method"] for row in rows} == {"h1", "tv", "tv-adaptive", "tv-discrepancy",
+                                               "tv-discrepancy-1.02"}
+    assert all(row["recovered_contrast"] > 0 and row["solves"] > 0 for row in rows)
+    for case in r["sweep"]["cases"]:
+        assert case["misfit_contrast_div4_mm"] > case["misfit_true_mm"]
+    assert r["knobs"]["rows"]
+    assert "## Recovered contrast per ball" in _markdown(tmp_path, "inclusions")
+    _only(tmp_path)

@@ -207,7 +207,9 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         it starts from blocks of the largest ``block`` (rounded up to a power of 2), fits,
         splits the leaves that carry 70 % of the refinement indicator's ``Σ η²`` into their 8
         children, fits again, … until a round lowers the objective by less than 2 %
-        (:data:`~voxlung.inverse.stages.ADAPTIVE_MIN_GAIN`), no leaf is larger than a voxel,
+        (:data:`~voxlung.inverse.stages.ADAPTIVE_MIN_GAIN`) of its part above the noise's
+        own misfit ``½ · 3σ² · Σ w`` (σ as for ``"discrepancy"``), the objective reaches
+        that floor, no leaf is larger than a voxel,
         or after 6 rounds (each of ``maxiter`` iterations); its record lists every round
         (:attr:`ModulusEstimate.leaf_edge`: the final leaves).
     block : int or sequence of int
@@ -474,12 +476,22 @@ def _run_stage(fit: _Fit, run: _Run, stage: str, k: int | None, theta,
         "time_s": time.perf_counter() - t_stage}
 
 
+def _noise_floor(fit: _Fit) -> float:
+    """The misfit ``½ Σ w |r|²`` (mm²) of noise alone: ``½ · 3σ² · Σ w``, σ the noise level
+    floored at 1 % of the data's RMS (as the ``"auto"`` and ``"discrepancy"`` rules)."""
+    obj = fit.obj
+    data_rms = float(np.sqrt(np.sum(obj.w[:, None] * obj.d ** 2) / obj.w_sum))
+    sigma = max(float(fit.noise_mm), DATA_RMS_FLOOR * data_rms)
+    return 0.5 * 3.0 * sigma ** 2 * obj.w_sum
+
+
 def _run_adaptive(fit: _Fit, run: _Run, k0: int, theta) -> tuple[np.ndarray, dict,
                                                                     np.ndarray]:
     """The ``"adaptive"`` stage: fit on leaf blocks (edge ``k0`` first), split the Dörfler-marked
     leaves (:func:`~voxlung.inverse.stages.mark_leaves` of
     :func:`~voxlung.inverse.stages.leaf_indicator` at the fit), fit again, until a round gains
-    less than :data:`ADAPTIVE_MIN_GAIN` of the objective, no leaf can be split, or
+    less than :data:`ADAPTIVE_MIN_GAIN` of the objective above the noise floor
+    (:func:`_noise_floor`), the objective reaches that floor, no leaf can be split, or
     :data:`ADAPTIVE_MAX_ROUNDS` (each round ``maxiter`` L-BFGS-B iterations). Returns
     ``theta``, the stage record and the leaf edge per mask voxel."""
     obj = fit.obj
@@ -489,6 +501,7 @@ def _run_adaptive(fit: _Fit, run: _Run, k0: int, theta) -> tuple[np.ndarray, dic
     rounds: list[dict] = []
     prev = None
     stop = "rounds"
+    floor = _noise_floor(fit)
     while True:
         leaves = leaf_groups(fit.labels_c, obj.mask_c, edge)
         theta, rec = _run_stage(fit, run, "adaptive", int(edge.max()), theta, groups=leaves)
@@ -496,8 +509,11 @@ def _run_adaptive(fit: _Fit, run: _Run, k0: int, theta) -> tuple[np.ndarray, dic
         rec["max_leaf_edge"] = int(edge.max())
         rounds.append(rec)
         now = rec["objective"]
-        if prev is not None and prev - now < ADAPTIVE_MIN_GAIN * prev:
-            stop = f"gain below {ADAPTIVE_MIN_GAIN:g} of the objective"
+        if now <= floor:
+            stop = "misfit at the noise level"
+            break
+        if prev is not None and prev - now < ADAPTIVE_MIN_GAIN * (prev - floor):
+            stop = f"gain below {ADAPTIVE_MIN_GAIN:g} of the objective above the noise level"
             break
         if len(rounds) >= ADAPTIVE_MAX_ROUNDS:
             break
@@ -526,6 +542,7 @@ def _run_adaptive(fit: _Fit, run: _Run, k0: int, theta) -> tuple[np.ndarray, dic
               "objective": last["objective"], "message": last["message"],
               "success": last["success"], "status": last["status"], "stop": stop,
               "mark_share": ADAPTIVE_MARK, "min_gain": ADAPTIVE_MIN_GAIN,
+              "noise_floor": floor,
               "leaf_voxels_by_edge": {int(k): int(c) for k, c in zip(ks, counts, strict=True)},
               "rounds": [{key: r[key] for key in ("round", "n", "max_leaf_edge", "iterations",
                                                    "misfit_rms_mm", "objective", "solves")}

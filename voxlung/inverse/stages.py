@@ -33,7 +33,7 @@ DEFAULT_STAGES = ("regions", "blocks", "voxels")
 #: Dörfler share: the refined leaves carry this share of the total ``Σ η²``
 ADAPTIVE_MARK = 0.7
 #: the adaptive stage stops when a refinement round lowers the objective by less than this
-#: share of the previous round's
+#: share of the previous round's objective above the noise's own misfit (``½ · 3σ² · Σ w``)
 ADAPTIVE_MIN_GAIN = 0.02
 #: refinement rounds at most (each one L-BFGS-B fit)
 ADAPTIVE_MAX_ROUNDS = 6
