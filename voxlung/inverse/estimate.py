@@ -230,12 +230,12 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         principle — the earlier stages run with the ``"auto"`` β, then the final stage is fitted
         for several β (a bracketing search by factors of 10 from the ``"auto"`` β, then
         regula falsi on ``log β``, each fit warm-started from the last) until the misfit RMS
-        is within 5 % (:data:`DISCREPANCY_RTOL`) of the target ``τ σ √3`` (σ per component,
-        the RMS is of the 3-vector), at most 8 fits (:data:`DISCREPANCY_MAX_FITS`);
-        ``regularisation`` reports the rule, β, the target, the misfit reached and every
-        trial. Where no β in ``[10⁻⁴, 10⁴] ×`` the ``"auto"`` β reaches the target (data
-        without noise: the model's own error exceeds it) the closest trial is kept and
-        ``reached`` is False.
+        is within 5 % (:data:`~voxlung.inverse.estimate.DISCREPANCY_RTOL`) of the target
+        ``τ σ √3`` (σ per component, the RMS is of the 3-vector), at most 8 fits
+        (:data:`~voxlung.inverse.estimate.DISCREPANCY_MAX_FITS`); ``regularisation`` reports
+        the rule, β, the target, the misfit reached and every trial. Where no β in
+        ``[10⁻⁴, 10⁴] ×`` the ``"auto"`` β reaches the target (data without noise: the
+        model's own error exceeds it) the closest trial is kept and ``reached`` is False.
     maxiter : int
         L-BFGS-B iterations per stage.
     rtol : float
