@@ -230,7 +230,8 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         principle — the earlier stages run with the ``"auto"`` β, then the final stage is fitted
         for several β (a bracketing search by factors of 10 from the ``"auto"`` β, then
         regula falsi on ``log β``, each fit warm-started from the last) until the misfit RMS
-        is within 5 % (:data:`~voxlung.inverse.estimate.DISCREPANCY_RTOL`) of the target
+        is within 5 % (:data:`~voxlung.inverse.estimate.DISCREPANCY_RTOL`; at most
+        ``(τ − 1) / 2``, so that the misfit accepted is above the noise's) of the target
         ``τ σ √3`` (σ per component, the RMS is of the 3-vector), at most 8 fits
         (:data:`~voxlung.inverse.estimate.DISCREPANCY_MAX_FITS`); ``regularisation`` reports
         the rule, β, the target, the misfit reached and every trial. Where no β in
@@ -558,6 +559,9 @@ def _discrepancy_stage(fit: _Fit, run: _Run, stage: str, k, theta, *, tau: float
     data_rms = float(np.sqrt(np.sum(fit.obj.w[:, None] * fit.obj.d ** 2) / fit.obj.w_sum))
     sigma = max(float(fit.noise_mm), DATA_RMS_FLOOR * data_rms)
     target = tau * sigma * np.sqrt(3.0)
+    # the tolerance stays below τ − 1: an accepted misfit is above the noise's own
+    rtol = min(DISCREPANCY_RTOL, 0.5 * (tau - 1.0)) if tau > 1.0 else DISCREPANCY_RTOL
+    tol = np.log1p(rtol)
     beta0 = fit.beta
     trials: list[dict] = []
     results: dict = {}
@@ -578,13 +582,13 @@ def _discrepancy_stage(fit: _Fit, run: _Run, stage: str, k, theta, *, tau: float
     a, fa = lb0, trial(lb0, theta)
     b, fb = a, fa
     step = np.log(10.0) * (-1.0 if fa > 0 else 1.0)
-    while abs(fa) > np.log1p(DISCREPANCY_RTOL) and len(trials) < DISCREPANCY_MAX_FITS:
+    while abs(fa) > tol and len(trials) < DISCREPANCY_MAX_FITS:
         nb = b + step
         if not lo_lim <= nb <= hi_lim:
             break
         start = results[b][0]
         b, fb = nb, trial(nb, start)
-        if np.sign(fb) != np.sign(fa) or abs(fb) <= np.log1p(DISCREPANCY_RTOL):
+        if np.sign(fb) != np.sign(fa) or abs(fb) <= tol:
             break
         a, fa = b, fb
     if np.sign(fb) != np.sign(fa):  # bracketed: regula falsi (Illinois) on log β
@@ -593,7 +597,7 @@ def _discrepancy_stage(fit: _Fit, run: _Run, stage: str, k, theta, *, tau: float
             c = (a * fb - b * fa) / (fb - fa)
             start = results[min(results, key=lambda x: abs(x - c))][0]
             fc = trial(c, start)
-            if abs(fc) <= np.log1p(DISCREPANCY_RTOL):
+            if abs(fc) <= tol:
                 break
             if np.sign(fc) == np.sign(fb):
                 b, fb = c, fc
@@ -607,14 +611,14 @@ def _discrepancy_stage(fit: _Fit, run: _Run, stage: str, k, theta, *, tau: float
                 side = 1
     th, rec, edge, f, _ = min(results.values(), key=lambda r: abs(r[4]))
     achieved = float(rec["misfit_rms_mm"])
-    reached = abs(np.log(achieved / target)) <= np.log1p(DISCREPANCY_RTOL)
+    reached = abs(np.log(achieved / target)) <= tol
     info = dict(f.reg_info, weight=f.beta, rule=(
         f"discrepancy principle: misfit RMS = tau sigma sqrt(3) = {target:.3g} mm with "
         f"tau = {tau:g}, sigma = {sigma:.3g} mm per component (max of the noise "
         f"{fit.noise_mm:.3g} mm and {100 * DATA_RMS_FLOOR:g} % of the data RMS); "
         f"{len(trials)} fits of the final stage"), tau=tau, sigma_mm=sigma,
         target_misfit_rms_mm=target, achieved_misfit_rms_mm=achieved, reached=bool(reached),
-        rtol=DISCREPANCY_RTOL, auto_weight=beta0, trials=trials)
+        rtol=rtol, auto_weight=beta0, trials=trials)
     f = dataclasses.replace(f, reg_info=info)
     rec = dict(rec, discrepancy_fits=len(trials))
     return th, rec, edge, f
