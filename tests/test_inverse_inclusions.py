@@ -215,3 +215,45 @@ def test_discrepancy_rule_reaches_tau_sigma(ball):
     with pytest.raises(InputError):
         estimate_modulus(c.problem, c.u_target, reg_weight="discrepancy",
                          discrepancy_tau=0.5)
+
+
+# ------------------------------------------------------------------------------- command line
+def test_cli_adaptive_stage_and_discrepancy_rule_in_the_report(tmp_path):
+    """``estimate-modulus --stages regions,adaptive --reg-weight discrepancy --noise-mm σ``:
+    the JSON report carries the rule, β, the target τσ√3 and the misfit reached, and the
+    adaptive stage's rounds."""
+    import json
+
+    from voxlung.cli import main
+    from voxlung.io import write_image
+
+    sigma = 0.3
+    c = make_inverse_case("two-regions", shape=(10, 8, 12), spacing_mm=8.0,
+                          refine=1).with_noise(sigma, seed=2)
+    g = c.problem.grid
+    files = {k: tmp_path / f"{k}.nii.gz" for k in ("mask", "u", "anchors", "regions")}
+    write_image(files["mask"], c.mask.astype(np.uint8), g)
+    write_image(files["u"], c.u_target, g)
+    write_image(files["anchors"], c.problem.anchors.astype(np.uint8), g)
+    write_image(files["regions"], c.regions.astype(np.int16), g)
+    rep = tmp_path / "report.json"
+    argv = ["estimate-modulus", "--no-progress", "--mask", str(files["mask"]),
+            "--displacement", str(files["u"]), "--anchors", str(files["anchors"]),
+            "--regions", str(files["regions"]),
+            "--pleural-pressure", repr(float(c.problem.pleural_pressure)), "--nu", "0.3",
+            "--chest-wall", "0.5", "--stages", "regions,adaptive", "--block", "2",
+            "--maxiter", "10", "--reg-weight", "discrepancy", "--noise-mm", str(sigma),
+            "--allow-unconverged", "--threads", "1", "-o", str(tmp_path / "E.nii.gz"),
+            "--json", str(rep)]
+    assert main(argv) == 0
+    r = json.loads(rep.read_text(encoding="utf-8"))
+    reg = r["estimate"]["regularisation"]
+    assert reg["rule"].startswith("discrepancy principle")
+    assert reg["target_misfit_rms_mm"] == pytest.approx(1.1 * sigma * np.sqrt(3.0))
+    assert reg["trials"] and reg["weight"] in [t["beta"] for t in reg["trials"]]
+    assert reg["reached"] == (abs(reg["achieved_misfit_rms_mm"] / reg["target_misfit_rms_mm"]
+                                  - 1) <= 0.05 + 1e-12)
+    last = r["estimate"]["parameterisation"][-1]
+    assert last["kind"] == "adaptive" and last["rounds"]
+    assert r["options"]["noise_mm"] == sigma and r["options"]["stages"] == ["regions",
+                                                                            "adaptive"]

@@ -81,7 +81,9 @@ class ModulusEstimate:
         note): E is fixed only up to their scale.
     regularisation : dict
         ``{"kind", "weight", "rule", ...}``: the regulariser, its weight β (mm², the misfit's
-        unit) and how β was chosen.
+        unit) and how β was chosen; ``reg_weight="discrepancy"`` adds ``tau``, ``sigma_mm``,
+        ``target_misfit_rms_mm``, ``achieved_misfit_rms_mm``, ``reached``, ``rtol``,
+        ``auto_weight`` and ``trials`` (β and misfit RMS of each fit).
     parameterisation : list of dict
         The coarse → fine stages run, e.g. ``[{"kind": "regions", "n": 2}, {"kind": "blocks",
         "k": 4, "n": 61}, {"kind": "voxels", "n": 2270}]``, each with its iterations, result
