@@ -257,3 +257,12 @@ def test_cli_adaptive_stage_and_discrepancy_rule_in_the_report(tmp_path):
     assert last["kind"] == "adaptive" and last["rounds"]
     assert r["options"]["noise_mm"] == sigma and r["options"]["stages"] == ["regions",
                                                                             "adaptive"]
+
+
+def test_scene_inverse_stages_accept_adaptive():
+    from voxlung.scene import SceneError, loads_scene
+
+    s = loads_scene("[inverse]\nstages = ['regions', 'adaptive']")
+    assert s.chain.inverse_stages == ("regions", "adaptive")
+    with pytest.raises(SceneError, match="adaptive"):  # the message lists what is allowed
+        loads_scene("[inverse]\nstages = ['lobes']")
