@@ -114,3 +114,25 @@ def test_an_earlier_stage_at_its_limit_only_seeds_the_next():
     seeded[-1]["status"] = 1
     found, _ = check_fit(E, mask, (1.0, 1e6), seeded)
     assert [w.code for w in found] == ["iteration_limit"] and "voxels" in found[0].message
+
+
+def test_the_default_stage_tolerance_lets_the_voxel_stage_work():
+    """The scene's and the command's default ``inverse_ftol`` must not end the voxel stage
+    before it starts: L-BFGS-B compares the change of the scaled objective (~1e-3 of the
+    misfit of no motion at that stage) with ftol absolutely. At 1e-6 (the old default) the
+    voxel stage of the gradient-nodule case stopped after 1 iteration with a median error of
+    11.8 %; at 1e-7 it converges in 28 iterations (of 30) at 1.99 %."""
+    from voxlung.scene import SolverSpec
+
+    c = make_inverse_case("gradient-nodule")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        est = estimate_modulus(c.problem, c.u_target, weight=c.weight, threads=1,
+                               stages=("regions", "blocks", "voxels"),
+                               ftol=SolverSpec().inverse_ftol, maxiter=30)
+    issued = [w.message.code for w in caught if isinstance(w.message, EstimateWarning)]
+    voxels = est.parameterisation[-1]
+    assert voxels["kind"] == "voxels" and voxels["iterations"] > 5
+    assert "iteration_limit" not in issued
+    err = np.abs(est.E[c.mask] / c.E_true[c.mask] - 1.0)
+    assert np.median(err) < 0.04

@@ -405,7 +405,7 @@ def test_solver_tolerances_obey_one_rule_and_newton_follows_rtol():
     d = parse_scene({}).solver
     assert (d.rtol, d.newton_rtol, d.inverse_rtol, d.inverse_ftol, d.fusion_rtol,
             d.fusion_maxiter, d.calibration_rtol, d.calibration_maxiter) == (
-        1e-8, 1e-8, 1e-6, 1e-6, 1e-6, 500, 0.01, 6)
+        1e-8, 1e-8, 1e-6, 1e-7, 1e-6, 500, 0.01, 6)
     for k in TOLERANCES:
         for bad in (0.0, -1e-3, 2 * TOLERANCE_MAX):
             with pytest.raises(SceneError, match=f"solver.{k} = "):

@@ -348,7 +348,10 @@ class SolverSpec:
     inverse_rtol : float
         Relative residual of the inverse's forward and adjoint solves.
     inverse_ftol : float
-        Relative change of the inverse's objective that ends an L-BFGS-B stage.
+        Change of the inverse's objective (scaled by the misfit of no motion) per L-BFGS-B
+        iteration that ends a stage. 1e-7: at 1e-6 the voxel stage of the gradient-nodule
+        case stopped after one iteration (median error 11.8 % against 1.99 % at 1e-7, which
+        converges in 28 iterations), as the scaled objective is ~1e-3 there.
     fusion_rtol : float
         Relative residual of the fusion's CG solve with the registration's confidence.
     fusion_maxiter : int
@@ -365,7 +368,7 @@ class SolverSpec:
     maxiter: int = 500
     newton_rtol: float = 1e-8
     inverse_rtol: float = 1e-6
-    inverse_ftol: float = 1e-6
+    inverse_ftol: float = 1e-7
     fusion_rtol: float = 1e-6
     fusion_maxiter: int = 500
     calibration_rtol: float = 0.01
