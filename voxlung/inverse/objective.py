@@ -96,6 +96,7 @@ class ModulusObjective:
         #: start each solve from the best multiple of the last solution (zero when that
         #: multiple is ≤ 0): :func:`~voxlung.mechanics.solvers.pcg`'s ``guard_x0``
         self.guard_warm_start = True
+        self._lin_sys = None  # the state held by linearise()
 
     # ---------------------------------------------------------------- pieces
     def E_full(self, theta) -> np.ndarray:
@@ -255,6 +256,37 @@ class ModulusObjective:
         hex8_apply(np.ascontiguousarray(self._total(sys_, self._x)),
                    op.E * _on_box(dtheta, self.mask_c), self.rows, self.cols, self.vals, dA_u)
         return dA_u
+
+    # ------------------------------------------- linearisation at the last forward state
+    def linearise(self, theta) -> np.ndarray:
+        """Solve the forward model at ``θ`` once and hold that state for :meth:`tangent`,
+        :meth:`tangent_adjoint` and :meth:`gn_hessian_product`; returns ``u(θ)`` (n, 3) mm."""
+        u, sys_ = self.forward(theta)
+        self._lin_sys = sys_
+        return u
+
+    def _lin_state(self):
+        sys_ = self._lin_sys
+        if sys_ is None:
+            raise InputError("call linearise(theta) before tangent products")
+        return sys_
+
+    def tangent(self, dtheta) -> np.ndarray:
+        """``J δθ = (∂u/∂θ) δθ`` (n, 3) mm at the :meth:`linearise` state: one solve."""
+        sys_ = self._lin_state()
+        dx = self._adjoint_solve(sys_, -self._dR(sys_, dtheta) * sys_.operator.free, None)
+        return self._C(dx)
+
+    def tangent_adjoint(self, y) -> np.ndarray:
+        """``Jᵀ y`` (n,) for ``y`` (n, 3) mm at the :meth:`linearise` state: one solve."""
+        sys_ = self._lin_state()
+        lam = self._adjoint_solve(sys_, self._Ct(y) * sys_.operator.free, None)
+        return self._gradient(sys_, lam)
+
+    def gn_hessian_product(self, dtheta) -> np.ndarray:
+        """The Gauss–Newton Hessian of the misfit times ``δθ``, ``Jᵀ W J δθ`` (n,), mm², at
+        the :meth:`linearise` state: one tangent and one adjoint solve."""
+        return self.tangent_adjoint(self.w[:, None] * self.tangent(dtheta))
 
     # ------------------------------------------------------ linearisation (tests)
     def linearised(self, theta, dtheta) -> np.ndarray:

@@ -1,0 +1,574 @@
+"""The uncertainty of E*: the Laplace approximation around the MAP estimate.
+
+The estimate minimises ``½ Σ w |u(e^θ) − d|² + β R(θ)`` over ``θ = log E``
+(:func:`~voxlung.inverse.estimate_modulus`). Read as a negative log posterior it says:
+
+- **noise**: Gaussian, independent per displacement component, variance ``σ² / w_v`` at voxel
+  ``v`` (σ in mm: ``noise_mm`` when given; else the σ the ``"auto"`` weight rule used,
+  ``σ = s √β`` with ``s`` = :data:`~voxlung.inverse.regularise.PRIOR_LOG_JUMP`; else the
+  larger of the target's noise level and the fit's RMS per component, ``rms / √3``);
+- **prior**: Gaussian on the parameters ``m`` (``θ = P m``, ``P`` the piecewise-constant map of
+  the stage: voxels, blocks or regions) with the precision ::
+
+      Γ_pr⁻¹ = (β / σ²) Pᵀ L P  +  Pᵀ P / (n_vox · s_mean²)
+
+  ``L`` the Hessian of ``R`` at θ*: the weighted graph Laplacian of the face-neighbour pairs
+  (H¹: the pair weights; TV: ``w ε² / (Δθ² + ε²)^{3/2}``), and the mass term ``PᵀP`` (voxels per
+  parameter) that makes it invertible: it gives the mean of log E over the mask a prior
+  standard deviation ``s_mean`` (``prior_mean_sd``, default 1: the loads, not the prior, fix
+  the scale of E).
+
+The posterior is then approximated by a Gaussian around θ* with the Gauss–Newton Hessian of
+the misfit, ``H = Pᵀ Jᵀ W J P / σ²`` (``J = ∂u/∂θ``; each product one tangent and one adjoint
+linear solve with the objective's operator and preconditioner,
+:meth:`~voxlung.inverse.objective.ModulusObjective.gn_hessian_product`). The generalised
+eigenproblem ``H v = λ Γ_pr⁻¹ v`` (the prior-preconditioned Hessian) is solved to rank ``r`` by
+a randomised double-pass eigensolver (``r + oversampling`` random directions, Halko, Martinsson
+& Tropp 2011; the prior-weighted variant as in hIPPYlib), ``2 (r + oversampling)`` Hessian
+products in all; with ``Vᵀ Γ_pr⁻¹ V = I`` ::
+
+    Γ_post ≈ Γ_pr − V D Vᵀ,    D = diag(λ / (1 + λ))
+
+(Sherman–Morrison–Woodbury), the per-parameter variance ``diag(Γ_pr) − Σ_i D_i V_i²`` and the
+model resolution matrix ``R = Γ_post H ≈ V D Vᵀ Γ_pr⁻¹`` (its column ``j``: how a unit change of
+parameter ``j`` is smeared by the estimate; no solves). ``diag(Γ_pr)`` is exact (a dense
+Cholesky inverse) up to :data:`EXACT_DIAG_MAX` parameters, and beyond that the prior's 32
+smallest-eigenvalue modes exactly plus a Hutchinson probing estimate of the rest
+(:attr:`Posterior.diag_method` says which). Eigenvalues ``λ ≪ 1`` are directions the data do
+not inform; ``Σ λ / (1 + λ)`` (the trace of ``R``) counts the parameters the data determine.
+
+The approximation is local and linearised: parameters at their bounds, or a misfit far from
+its noise level, make it optimistic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import linalg, ndimage, sparse, stats
+from scipy.sparse import linalg as splinalg
+
+from voxlung.errors import InputError
+from voxlung.inverse.objective import make_objective
+from voxlung.inverse.regularise import PRIOR_LOG_JUMP, neighbour_pairs
+from voxlung.inverse.stages import block_groups, region_groups
+
+__all__ = ["Posterior", "posterior", "lowrank_posterior", "laplace_prior_precision",
+           "RankError", "PriorVarianceError", "ResolutionPointError", "EXACT_DIAG_MAX",
+           "MAX_MEMORY_BYTES"]
+
+#: parameters up to which diag(Γ_pr) is computed exactly (dense Cholesky inverse)
+EXACT_DIAG_MAX = 3000
+#: the memory the eigensolver's blocks may take before :class:`RankError` (bytes)
+MAX_MEMORY_BYTES = 2 * 1024 ** 3
+#: probes of the Hutchinson estimate of diag(Γ_pr) above EXACT_DIAG_MAX, and deflated modes
+_N_PROBES, _N_DEFLATE = 100, 32
+
+
+class RankError(InputError):
+    """The requested rank does not fit the problem: larger than the parameter count, below 1,
+    or blocks larger than the memory allowed."""
+
+
+class PriorVarianceError(InputError):
+    """The prior has a zero, negative or non-finite variance (or precision)."""
+
+
+class ResolutionPointError(InputError):
+    """A point-spread point outside the grid or outside the estimated mask."""
+
+
+# ====================================================================== the posterior
+@dataclass(frozen=True, eq=False)
+class Posterior:
+    """The Laplace approximation of the posterior of ``m = log E`` (see the module notes).
+
+    Attributes
+    ----------
+    m_map : ndarray ``(p,)``
+        The MAP estimate per parameter, log(Pa).
+    eigenvalues : ndarray ``(r,)``
+        The largest eigenvalues of the prior-preconditioned Gauss–Newton Hessian, descending.
+    eigenvectors : ndarray ``(p, r)``
+        Their eigenvectors ``V``, ``Vᵀ Γ_pr⁻¹ V = I``.
+    prior_precision : sparse ``(p, p)``
+        ``Γ_pr⁻¹``.
+    prior_var : ndarray ``(p,)``
+        ``diag(Γ_pr)``, (log Pa)².
+    diag_method : str
+        How ``prior_var`` was found (``"exact"`` or ``"deflated-probing"``).
+    n_hessian_products : int
+        Gauss–Newton Hessian products made (each two linear solves in the mechanics case).
+    oversampling : int
+    groups : ndarray ``(n_vox,)`` of int, optional
+        The parameter of each mask voxel (``np.flatnonzero(mask)`` order).
+    mask : ndarray ``grid.shape`` of bool, optional
+    grid : VoxelGrid, optional
+    info : dict
+        The noise model, the prior and the solves (for :meth:`as_dict`).
+    """
+
+    m_map: np.ndarray
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray = field(repr=False)
+    prior_precision: sparse.spmatrix = field(repr=False)
+    prior_var: np.ndarray = field(repr=False)
+    diag_method: str
+    n_hessian_products: int
+    oversampling: int
+    groups: np.ndarray | None = field(default=None, repr=False)
+    mask: np.ndarray | None = field(default=None, repr=False)
+    grid: object = field(default=None, repr=False)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def rank(self) -> int:
+        return int(self.eigenvalues.size)
+
+    @property
+    def variance(self) -> np.ndarray:
+        """Posterior variance per parameter ``(p,)``, (log Pa)²."""
+        d = self.eigenvalues / (1.0 + self.eigenvalues)
+        v = self.prior_var - (self.eigenvectors ** 2) @ d
+        return np.maximum(v, 1e-300)
+
+    @property
+    def std(self) -> np.ndarray:
+        """Posterior standard deviation of log E per parameter ``(p,)``."""
+        return np.sqrt(self.variance)
+
+    @property
+    def std_logE(self) -> np.ndarray:
+        """Posterior standard deviation of log E, ``grid.shape``; NaN outside the mask
+        (``(p,)`` per parameter when the posterior has no grid)."""
+        return self._on_grid(self.std)
+
+    @property
+    def data_determined(self) -> float:
+        """``Σ λ / (1 + λ)``: the trace of the resolution matrix, the number of parameter
+        combinations the data determine (of ``p``)."""
+        return float(np.sum(self.eigenvalues / (1.0 + self.eigenvalues)))
+
+    def interval_log(self, level: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+        """Central credible interval of log E per parameter, ``(lo, hi)`` each ``(p,)``."""
+        z = _z(level)
+        s = self.std
+        return self.m_map - z * s, self.m_map + z * s
+
+    def interval(self, level: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+        """Central credible interval of E, ``(lo, hi)`` Pa maps of ``grid.shape`` (NaN
+        outside the mask; ``(p,)`` when the posterior has no grid). ``level`` in (0, 1)."""
+        lo, hi = self.interval_log(level)
+        return self._on_grid(np.exp(lo)), self._on_grid(np.exp(hi))
+
+    def covariance_apply(self, x) -> np.ndarray:
+        """``Γ_post x`` for ``x`` of shape ``(p,)`` or ``(p, k)`` (a sparse solve and the
+        low-rank update)."""
+        x = np.asarray(x, dtype=np.float64)
+        lu = splinalg.splu(sparse.csc_matrix(self.prior_precision))
+        d = self.eigenvalues / (1.0 + self.eigenvalues)
+        V = self.eigenvectors
+        upd = V @ (d[:, None] * (V.T @ x.reshape(x.shape[0], -1)))
+        return lu.solve(x.reshape(x.shape[0], -1)).reshape(x.shape) - upd.reshape(x.shape)
+
+    def parameter_of(self, *, voxel=None, world_mm=None, parameter=None) -> int:
+        """The parameter index of a voxel ``(k, j, i)`` (array order), of a world point
+        ``(x, y, z)`` mm (LPS, nearest voxel) or given directly.
+
+        Raises
+        ------
+        ResolutionPointError
+            The point is outside the grid or the mask, or the index out of range.
+        """
+        if sum(a is not None for a in (voxel, world_mm, parameter)) != 1:
+            raise ResolutionPointError("give exactly one of voxel=, world_mm=, parameter=")
+        p = self.m_map.size
+        if parameter is not None:
+            j = int(parameter)
+            if not 0 <= j < p:
+                raise ResolutionPointError(f"parameter {parameter} is not in [0, {p})")
+            return j
+        if self.mask is None:
+            raise ResolutionPointError("this posterior has no grid: give parameter=")
+        if world_mm is not None:
+            ijk = np.rint(self.grid.index_from_world(np.asarray(world_mm, float)))
+            voxel = tuple(int(v) for v in ijk[::-1])
+        voxel = tuple(int(v) for v in voxel)
+        if len(voxel) != 3 or any(not 0 <= v < n for v, n in zip(voxel, self.mask.shape,
+                                                                 strict=True)):
+            raise ResolutionPointError(f"point {voxel} (voxel k, j, i) is outside the grid "
+                                       f"{self.mask.shape}")
+        if not self.mask[voxel]:
+            raise ResolutionPointError(f"voxel {voxel} is outside the estimated mask: E has "
+                                       "no uncertainty there; choose a point inside the lungs")
+        order = np.cumsum(self.mask.ravel()) - 1
+        return int(self.groups[order[np.ravel_multi_index(voxel, self.mask.shape)]])
+
+    def point_spread(self, voxel=None, *, world_mm=None, parameter=None) -> np.ndarray:
+        """Column ``j`` of the model resolution matrix ``R ≈ V D Vᵀ Γ_pr⁻¹``: the change of
+        the estimate (log E) caused by a unit change of log E at parameter ``j``; ``grid.shape``
+        (NaN outside the mask; ``(p,)`` without a grid). A well-resolved point gives a spike
+        near 1; a smeared one a low, wide blob. See :meth:`parameter_of` for the point."""
+        j = self.parameter_of(voxel=voxel, world_mm=world_mm, parameter=parameter)
+        e = np.zeros(self.m_map.size)
+        e[j] = 1.0
+        d = self.eigenvalues / (1.0 + self.eigenvalues)
+        V = self.eigenvectors
+        col = V @ (d * (V.T @ (self.prior_precision @ e)))
+        return self._on_grid(col)
+
+    def _on_grid(self, values) -> np.ndarray:
+        if self.mask is None:
+            return np.asarray(values)
+        out = np.full(self.mask.shape, np.nan)
+        out[self.mask] = np.asarray(values)[self.groups]
+        return out
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary: eigenvalues, solves, the noise and prior models, the posterior
+        sd of log E (quantiles over the parameters) and the data-determined count."""
+        q = np.quantile(self.std, [0.0, 0.05, 0.5, 0.95, 1.0])
+        lam = self.eigenvalues
+        return {"rank": self.rank, "oversampling": int(self.oversampling),
+                "n_parameters": int(self.m_map.size),
+                "eigenvalues": [float(v) for v in lam],
+                "n_hessian_products": int(self.n_hessian_products),
+                "data_determined": self.data_determined,
+                "truncation_eigenvalue": float(lam[-1]) if lam.size else None,
+                "truncation_note": "the rank captures the data's information when the last "
+                                   "eigenvalue is well below 1",
+                "std_logE_quantiles": dict(zip(("min", "p05", "median", "p95", "max"),
+                                               (float(v) for v in q), strict=True)),
+                "diag_method": self.diag_method, **_jsonable(self.info)}
+
+
+def _z(level) -> float:
+    if not (np.isfinite(level) and 0 < level < 1):
+        raise InputError(f"level must be in (0, 1), got {level!r}")
+    return float(stats.norm.ppf(0.5 + 0.5 * level))
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+# ====================================================================== the prior
+def laplace_prior_precision(groups, pairs, n_params: int, *, coupling: float,
+                            prior_mean_sd: float = 1.0, pair_weights=None) -> sparse.csr_matrix:
+    """``Γ_pr⁻¹ = c Pᵀ L P + Pᵀ P / (n_vox s_mean²)`` on the parameters (module notes).
+
+    Parameters
+    ----------
+    groups : ndarray ``(n_vox,)`` of int
+        The parameter of each mask voxel.
+    pairs : (i, j, w)
+        Face-neighbour voxel pairs and weights
+        (:func:`~voxlung.inverse.regularise.neighbour_pairs`).
+    n_params : int
+    coupling : float
+        ``c = β / σ²`` (1/mm² · mm² = dimensionless), ≥ 0.
+    prior_mean_sd : float
+        ``s_mean`` > 0, the prior sd of the mean of log E over the mask.
+    pair_weights : ndarray, optional
+        Weights replacing ``w`` (the TV regulariser's Hessian at θ*).
+
+    Raises
+    ------
+    PriorVarianceError
+        ``coupling`` < 0 or ``prior_mean_sd`` ≤ 0 or either not finite.
+    """
+    if not (np.isfinite(coupling) and coupling >= 0):
+        raise PriorVarianceError(f"the prior's coupling beta/sigma^2 must be finite and >= 0, "
+                                 f"got {coupling!r}: check reg_weight and noise_mm")
+    if not (np.isfinite(prior_mean_sd) and prior_mean_sd > 0):
+        raise PriorVarianceError(f"prior_mean_sd must be > 0 (log E), got {prior_mean_sd!r}: "
+                                 "a zero or negative prior variance has no Gaussian")
+    groups = np.asarray(groups, dtype=np.int64)
+    n_vox = groups.size
+    i, j, w = pairs
+    w = np.asarray(w if pair_weights is None else pair_weights, dtype=np.float64)
+    gi, gj = groups[i], groups[j]
+    off = gi != gj  # pairs inside one parameter do not couple it
+    gi, gj, w = gi[off], gj[off], w[off]
+    A = sparse.coo_matrix((np.concatenate([w, w]), (np.concatenate([gi, gj]),
+                                                    np.concatenate([gj, gi]))),
+                          shape=(n_params, n_params)).tocsr()
+    lap = sparse.diags(np.asarray(A.sum(axis=1)).ravel()) - A
+    counts = np.bincount(groups, minlength=n_params).astype(np.float64)
+    mass = sparse.diags(counts / (n_vox * prior_mean_sd ** 2))
+    return sparse.csr_matrix(coupling * lap + mass)
+
+
+def _prior_diag(Q, lu) -> tuple[np.ndarray, str]:
+    """``diag(Q⁻¹)``: exact (dense Cholesky) up to EXACT_DIAG_MAX, else the smallest modes of
+    ``Q`` exactly plus a Hutchinson estimate of the rest."""
+    p = Q.shape[0]
+    if p <= EXACT_DIAG_MAX:
+        try:
+            c = linalg.cho_factor(Q.toarray(), lower=True)
+        except linalg.LinAlgError as exc:
+            raise PriorVarianceError("the prior precision is not positive definite") from exc
+        return np.diag(linalg.cho_solve(c, np.eye(p))).copy(), "exact"
+    k = min(_N_DEFLATE, p - 2)
+    mu, U = splinalg.eigsh(Q, k=k, sigma=0.0, which="LM")
+    if np.any(mu <= 0):
+        raise PriorVarianceError("the prior precision is not positive definite")
+    diag = (U ** 2) @ (1.0 / mu)
+    rng = np.random.default_rng(12345)
+    Z = rng.choice([-1.0, 1.0], size=(p, _N_PROBES))
+    R = lu.solve(Z) - U @ ((U.T @ Z) / mu[:, None])  # the remainder Q⁻¹ − U μ⁻¹ Uᵀ
+    return diag + np.mean(Z * R, axis=1), f"deflated-probing ({k} modes, {_N_PROBES} probes)"
+
+
+def _check_prior(Q) -> sparse.csc_matrix:
+    Q = sparse.csc_matrix(Q, dtype=np.float64)
+    d = Q.diagonal()
+    if Q.shape[0] != Q.shape[1] or not np.all(np.isfinite(Q.data)) or np.any(d <= 0):
+        raise PriorVarianceError("the prior precision must be square, finite and have a "
+                                 "positive diagonal (a zero or negative prior variance has "
+                                 "no Gaussian)")
+    if abs(Q - Q.T).max() > 1e-10 * abs(Q).max():
+        raise PriorVarianceError("the prior precision is not symmetric")
+    return Q
+
+
+# ====================================================================== the eigensolver
+def check_rank(rank, oversampling, n_params: int, *, max_memory_bytes=MAX_MEMORY_BYTES):
+    """``(r, l)``: the rank and the block width ``l = min(r + oversampling, p)``.
+
+    Raises
+    ------
+    RankError
+        ``rank`` not an integer in ``[1, p]``, ``oversampling`` < 0, or the eigensolver's
+        blocks (5 of ``p × l`` floats, plus ``p²`` for an exact prior diagonal) above
+        ``max_memory_bytes``; the message says the memory it would take.
+    """
+    if isinstance(rank, bool) or int(rank) != rank or not 1 <= int(rank) <= n_params:
+        raise RankError(f"rank must be an integer in [1, {n_params}] (the parameter count), "
+                        f"got {rank!r}")
+    if isinstance(oversampling, bool) or int(oversampling) != oversampling or oversampling < 0:
+        raise RankError(f"oversampling must be an integer >= 0, got {oversampling!r}")
+    r = int(rank)
+    l_ = min(r + int(oversampling), n_params)
+    need = 8 * (5 * n_params * l_ + (n_params ** 2 if n_params <= EXACT_DIAG_MAX else 0))
+    if need > max_memory_bytes:
+        raise RankError(f"rank {r} + oversampling {oversampling} on {n_params} parameters "
+                        f"needs about {need / 2 ** 30:.2f} GiB, above the limit "
+                        f"{max_memory_bytes / 2 ** 30:.2f} GiB: lower the rank or use "
+                        "coarser blocks")
+    return r, l_
+
+
+def _q_orthonormal(Y, Q) -> np.ndarray:
+    """Columns spanning ``Y`` with ``Zᵀ Q Z = I`` (Gram eigen-decomposition, twice)."""
+    Z = Y
+    for _ in range(2):
+        G = Z.T @ (Q @ Z)
+        s, W = linalg.eigh(0.5 * (G + G.T))
+        keep = s > 1e-13 * max(float(s.max()), 1e-300)
+        Z = Z @ (W[:, keep] / np.sqrt(s[keep]))
+    return Z
+
+
+def lowrank_posterior(hessian, prior_precision, m_map, *, rank: int, oversampling: int = 10,
+                      power_iterations: int = 0, seed: int = 0,
+                      max_memory_bytes: float = MAX_MEMORY_BYTES, **attrs) -> Posterior:
+    """The low-rank Laplace posterior from a Hessian operator and a sparse prior precision.
+
+    Randomised double pass on ``H v = λ Γ_pr⁻¹ v``: ``Y = Γ_pr H Ω`` for ``l = r + oversampling``
+    Gaussian directions ``Ω``, ``Z`` its ``Γ_pr⁻¹``-orthonormal basis, the eigenpairs of
+    ``Zᵀ H Z`` (``2 l`` Hessian products in all), the ``r`` largest kept. ``power_iterations``
+    ``q`` > 0 multiplies ``Ω`` by ``(Γ_pr H)^(q+1)`` (``(q + 2) l`` products): eigenvalues
+    accurate to many more digits where the spectrum decays slowly.
+
+    Parameters
+    ----------
+    hessian : callable
+        ``hessian(X)`` → ``H X`` for ``X`` of shape ``(p, k)`` (the data misfit's Gauss–Newton
+        Hessian, already divided by σ²).
+    prior_precision : sparse or ndarray ``(p, p)``
+        ``Γ_pr⁻¹``, symmetric positive definite.
+    m_map : ndarray ``(p,)``
+        The MAP point.
+    rank, oversampling, seed, max_memory_bytes
+        See :func:`check_rank`; ``seed`` of ``Ω``.
+    power_iterations : int
+        Subspace iterations ``q`` ≥ 0 before the Rayleigh–Ritz step.
+    **attrs
+        Passed to :class:`Posterior` (``groups``, ``mask``, ``grid``, ``info``).
+
+    Returns
+    -------
+    Posterior
+
+    Raises
+    ------
+    RankError, PriorVarianceError
+    """
+    m_map = np.asarray(m_map, dtype=np.float64).ravel()
+    p = m_map.size
+    Q = _check_prior(prior_precision)
+    if Q.shape[0] != p:
+        raise InputError(f"prior precision {Q.shape} does not match {p} parameters")
+    r, l_ = check_rank(rank, oversampling, p, max_memory_bytes=max_memory_bytes)
+    lu = splinalg.splu(Q)
+    prior_var, how = _prior_diag(Q, lu)
+    if np.any(~np.isfinite(prior_var)) or np.any(prior_var <= 0):
+        raise PriorVarianceError("the prior has a non-positive variance: its precision is "
+                                 "not positive definite")
+    Z = np.random.default_rng(seed).standard_normal((p, l_))
+    n_products = 0
+    for _ in range(int(power_iterations) + 1):  # Y = (Γ_pr H)^(q+1) Ω, re-orthonormalised
+        Y = lu.solve(np.asarray(hessian(Z), dtype=np.float64))
+        n_products += Z.shape[1]
+        Z = _q_orthonormal(Y, Q)
+    HZ = np.asarray(hessian(Z), dtype=np.float64)
+    T = Z.T @ HZ
+    lam, U = linalg.eigh(0.5 * (T + T.T))
+    order = np.argsort(lam)[::-1][:r]
+    lam = np.maximum(lam[order], 0.0)  # a GN Hessian is positive semi-definite
+    V = Z @ U[:, order]
+    return Posterior(m_map=m_map, eigenvalues=lam, eigenvectors=V, prior_precision=Q.tocsr(),
+                     prior_var=prior_var, diag_method=how,
+                     n_hessian_products=n_products + Z.shape[1],
+                     oversampling=int(oversampling), **attrs)
+
+
+# ====================================================================== mechanics
+def _noise_sigma(estimate, noise_mm) -> tuple[float, str]:
+    """σ (mm) of the noise model and the rule that gave it (module notes)."""
+    if noise_mm is not None:
+        if not (np.isfinite(noise_mm) and noise_mm > 0):
+            raise PriorVarianceError(f"noise_mm must be > 0 mm, got {noise_mm!r}")
+        return float(noise_mm), "given"
+    reg = estimate.regularisation or {}
+    if str(reg.get("rule", "")).startswith("MAP") and reg.get("weight", 0) > 0:
+        return (float(np.sqrt(reg["weight"]) * PRIOR_LOG_JUMP),
+                "the auto weight's sigma: sqrt(beta) * PRIOR_LOG_JUMP")
+    sigma = max(float(estimate.noise_mm or 0.0), float(estimate.misfit_rms_mm) / np.sqrt(3))
+    if not sigma > 0:
+        raise PriorVarianceError("the noise level is zero (an exact fit, no noise estimate): "
+                                 "give noise_mm")
+    return sigma, "max(target noise level, fit RMS / sqrt 3)"
+
+
+def _stage_groups(estimate, obj, stage, block, regions) -> tuple[np.ndarray, str]:
+    last = (estimate.parameterisation or [{"kind": "voxels"}])[-1]
+    stage = stage or last["kind"]
+    if stage == "voxels":
+        return np.arange(obj.n, dtype=np.int64), "voxels"
+    if stage == "blocks":
+        k = int(block or last.get("k", 4))
+        labels = ndimage.label(obj.problem.mask)[0] if regions is None else regions
+        return block_groups(np.asarray(labels)[obj.crop], obj.mask_c, k), f"blocks:{k}"
+    if stage == "regions":
+        labels = ndimage.label(obj.problem.mask)[0] if regions is None else regions
+        return region_groups(np.asarray(labels)[obj.crop], obj.mask_c), "regions"
+    raise InputError(f"stage must be 'voxels', 'blocks' or 'regions', got {stage!r}")
+
+
+def _pair_weights(estimate, theta, pairs, stage) -> tuple[float, np.ndarray | None, str]:
+    """β of the stage, the Hessian weights of R at θ* (None: the pairs' own, H¹) and a note."""
+    reg = estimate.regularisation or {}
+    beta = 0.0 if stage == "regions" else float(reg.get("weight", 0.0))
+    if reg.get("kind") == "tv":
+        i, j, w = pairs
+        eps = float(reg.get("eps", 0.02))
+        d = theta[i] - theta[j]
+        return beta, w * eps ** 2 / (d * d + eps * eps) ** 1.5, "TV Hessian at theta*"
+    return beta, None, "H1 graph Laplacian"
+
+
+def posterior(problem, estimate, *, weight=None, rank: int = 50, oversampling: int = 10,
+              noise_mm: float | None = None, seed: int = 0, power_iterations: int = 0,
+              stage: str | None = None,
+              block: int | None = None, regions=None, prior_mean_sd: float = 1.0,
+              rtol: float = 1e-10, method: str = "gmg",
+              max_memory_bytes: float = MAX_MEMORY_BYTES) -> Posterior:
+    """The Laplace posterior of log E around an estimate (see the module notes).
+
+    Parameters
+    ----------
+    problem : MechanicsProblem
+        The problem the estimate was made on.
+    estimate : ModulusEstimate
+        The MAP estimate (its E, regulariser, β, kinematics, noise level).
+    weight : ndarray ``grid.shape``, optional
+        The misfit weight the estimate used (default 1 on the mask).
+    rank : int
+        Eigenpairs kept, ``1 ≤ rank ≤ p``; ``2 (rank + oversampling)`` Hessian products.
+    oversampling : int
+        Extra random directions (≥ 0).
+    noise_mm : float, optional
+        σ of the data per component, mm (default: see the module notes).
+    seed : int
+        Seed of the random directions.
+    power_iterations : int
+        Subspace iterations (:func:`lowrank_posterior`).
+    stage, block, regions
+        The parametrisation (default: the estimate's last stage): ``"voxels"``, ``"blocks"``
+        with edge ``block`` (voxels) or ``"regions"`` with labels ``regions``
+        (``grid.shape``; default the mask's connected components).
+    prior_mean_sd : float
+        Prior sd of the mean of log E over the mask (> 0).
+    rtol : float
+        Relative residual of the tangent and adjoint solves.
+    method : str
+        Preconditioner of the solves.
+    max_memory_bytes : float
+        The eigensolver's memory limit (:class:`RankError` above it).
+
+    Returns
+    -------
+    Posterior
+        With ``std_logE``, ``interval``, ``point_spread``; ``info`` holds the noise model,
+        the prior and the solves.
+
+    Raises
+    ------
+    RankError, PriorVarianceError, InputError
+        Before any solve.
+    """
+    kin = (estimate.loads or {}).get("kinematics", "linear")
+    obj = make_objective(problem, np.zeros(problem.grid.shape + (3,)), weight, kinematics=kin,
+                         pressure=(estimate.loads or {}).get("pressure", "follower"),
+                         method=method, rtol=rtol)
+    groups, stage_name = _stage_groups(estimate, obj, stage, block, regions)
+    p = int(groups.max()) + 1
+    check_rank(rank, oversampling, p, max_memory_bytes=max_memory_bytes)
+    sigma, noise_rule = _noise_sigma(estimate, noise_mm)
+    theta = obj.theta_of(estimate.E)
+    counts = np.bincount(groups, minlength=p).astype(np.float64)
+    m_map = np.bincount(groups, weights=theta, minlength=p) / counts
+    pairs = neighbour_pairs(obj.mask_c, problem.grid.spacing)
+    beta, pw, reg_note = _pair_weights(estimate, theta, pairs, stage_name.split(":")[0])
+    Q = laplace_prior_precision(groups, pairs, p, coupling=beta / sigma ** 2,
+                                prior_mean_sd=prior_mean_sd, pair_weights=pw)
+    obj.linearise(m_map[groups])
+
+    def hessian(X):
+        out = np.empty_like(X)
+        for c in range(X.shape[1]):
+            hv = obj.gn_hessian_product(X[:, c][groups])
+            out[:, c] = np.bincount(groups, weights=hv, minlength=p) / sigma ** 2
+        return out
+
+    info = {"noise": {"sigma_mm": sigma, "rule": noise_rule,
+                      "model": "Gaussian, independent per component, variance sigma^2 / w"},
+            "prior": {"precision": "(beta / sigma^2) P^T L P + P^T P / (n_vox s_mean^2)",
+                      "L": reg_note, "beta": beta, "prior_mean_sd": float(prior_mean_sd)},
+            "parametrisation": {"stage": stage_name, "n": p}, "kinematics": kin}
+    post = lowrank_posterior(hessian, Q, m_map, rank=rank, oversampling=oversampling,
+                             seed=seed, power_iterations=power_iterations,
+                             max_memory_bytes=max_memory_bytes, groups=groups,
+                             mask=problem.mask.copy(), grid=problem.grid, info=info)
+    info["solves"] = {"forward": 1, "tangent_and_adjoint": 2 * post.n_hessian_products,
+                      "cg_iterations": int(obj.cg_iterations)}
+    return post
