@@ -372,7 +372,9 @@ def _q_orthonormal(Y, Q) -> np.ndarray:
     for _ in range(2):
         G = Z.T @ (Q @ Z)
         s, W = linalg.eigh(0.5 * (G + G.T))
-        keep = s > 1e-13 * max(float(s.max()), 1e-300)
+        if s.size == 0 or not s.max() > 0:  # H Ω = 0: the data inform nothing
+            return np.zeros((Y.shape[0], 0))
+        keep = s > 1e-13 * float(s.max())
         Z = Z @ (W[:, keep] / np.sqrt(s[keep]))
     return Z
 
