@@ -104,6 +104,15 @@ be trusted, each reason printed as a warning and recorded in the report's "warni
   --allow-unconverged fits anyway and exits 0, the warnings still printed and recorded.
 """
 
+#: the posterior's default rank and oversampling (``--uncertainty``): 2 (40 + 10) = 100
+#: Hessian products
+DEFAULT_RANK, DEFAULT_OVERSAMPLING = 40, 10
+#: the posterior's output files, beside ``-o`` (E_psf_N.nii.gz per point besides)
+UNCERTAINTY_FILES = {"std": "E_std.nii.gz", "ci_lo": "E_ci05.nii.gz", "ci_hi": "E_ci95.nii.gz",
+                     "resolution": "E_resolution.nii.gz"}
+#: the credible level of E_ci05 / E_ci95
+CI_LEVEL = 0.9
+
 #: supine gravity in LPS (DESIGN §2: gravity points to +y, posterior), m/s²
 _SUPINE = (0.0, 9.80665, 0.0)
 
@@ -169,6 +178,28 @@ def add_commands(subparsers) -> None:
     p.add_argument("--threads", type=int, metavar="N",
                    help="numba threads of the kernels during the estimate (default: numba's; "
                         "1 is fastest on a machine whose cores are busy)")
+    u = p.add_argument_group(
+        "uncertainty", "the Laplace posterior of log E around E* (voxlung.inverse.uncertainty): "
+        "written beside -o as E_std.nii.gz (posterior sd of log E), E_ci05/E_ci95.nii.gz (90 %% "
+        "credible bounds, Pa), E_resolution.nii.gz (diagonal of the model resolution matrix, "
+        "0..1) and E_psf_N.nii.gz per --resolution-at point; the summary in the --json report")
+    u.add_argument("--uncertainty", action="store_true",
+                   help="compute the posterior after the estimate (2 x (rank + oversampling) "
+                        "Gauss-Newton Hessian products, each a tangent and an adjoint solve)")
+    u.add_argument("--uncertainty-rank", type=int, default=DEFAULT_RANK, metavar="R",
+                   help="eigenpairs kept (default %(default)s)")
+    u.add_argument("--uncertainty-oversampling", type=int, default=DEFAULT_OVERSAMPLING,
+                   metavar="L", help="extra random directions (default %(default)s; "
+                                     "default rank and oversampling: 100 Hessian products)")
+    u.add_argument("--uncertainty-prior-sd", type=float, default=1.0, metavar="S",
+                   help="prior sd of the mean of log E over the mask (default 1)")
+    u.add_argument("--uncertainty-noise", type=float, metavar="MM",
+                   help="sd of the displacement data per component, mm (default: the noise "
+                        "model of the estimate's regularisation weight)")
+    u.add_argument("--resolution-at", action="append", default=[], metavar="X,Y,Z",
+                   help="a point (mm, patient LPS world coordinates) inside the mask whose "
+                        "point-spread map is written as E_psf_N.nii.gz (repeatable; implies "
+                        "--uncertainty)")
     p.add_argument("-o", "--output", required=True, help="modulus map to write (Pa), e.g. "
                                                          "E.nii.gz")
     p.add_argument("--json", help="write the report (JSON) to this file")
@@ -262,9 +293,81 @@ def _check_numbers(args) -> None:
         raise InputError(f"--rtol {args.rtol}: must lie in (0, 1)")
     if not (np.isfinite(args.ftol) and 0 < args.ftol < 1):
         raise InputError(f"--ftol {args.ftol}: must lie in (0, 1)")
+    _check_uncertainty_options(args)
     if args.gravity and args.density is None and args.ct is None:
         raise InputError("--gravity needs the lung's density: give --density RHO (kg/m^3) or "
                          "--ct CT (HU)")
+
+
+def _points(args) -> list[tuple[float, float, float]]:
+    out = []
+    for text in args.resolution_at:
+        try:
+            pt = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            pt = ()
+        if len(pt) != 3 or not all(np.isfinite(pt)):
+            from voxlung.inverse.uncertainty import ResolutionPointError
+
+            raise ResolutionPointError(f"--resolution-at {text!r}: give three numbers X,Y,Z "
+                                       "(mm, patient LPS), e.g. --resolution-at=-60,20,-100")
+        out.append(pt)
+    return out
+
+
+def _check_uncertainty_options(args) -> None:
+    """The posterior's options that need no file (rank, oversampling, prior, noise, points)."""
+    from voxlung.inverse.uncertainty import PriorVarianceError, RankError
+
+    if args.resolution_at:
+        args.uncertainty = True
+    args.resolution_points = _points(args)
+    if not args.uncertainty:
+        return
+    if args.uncertainty_rank < 1:
+        raise RankError(f"--uncertainty-rank {args.uncertainty_rank}: must be >= 1")
+    if args.uncertainty_oversampling < 0:
+        raise RankError(f"--uncertainty-oversampling {args.uncertainty_oversampling}: must "
+                        "be >= 0")
+    sd = args.uncertainty_prior_sd
+    if not (np.isfinite(sd) and sd > 0):
+        raise PriorVarianceError(f"--uncertainty-prior-sd {sd:g}: the prior sd of log E must "
+                                 "be > 0 (a zero or negative prior variance has no Gaussian)")
+    if args.uncertainty_noise is not None and not (np.isfinite(args.uncertainty_noise)
+                                                   and args.uncertainty_noise > 0):
+        raise PriorVarianceError(f"--uncertainty-noise {args.uncertainty_noise:g}: the data's "
+                                 "noise sd must be > 0 mm")
+
+
+def _uncertainty_paths(args) -> dict:
+    """The posterior's files beside ``-o`` (``{}`` without ``--uncertainty``)."""
+    from pathlib import Path
+
+    if not args.uncertainty:
+        return {}
+    d = Path(args.output).parent
+    out = {k: d / v for k, v in UNCERTAINTY_FILES.items()}
+    for n in range(len(args.resolution_points)):
+        out[f"psf_{n + 1}"] = d / f"E_psf_{n + 1}.nii.gz"
+    return out
+
+
+def _check_uncertainty_request(args, inputs, stages) -> dict | None:
+    """Rank against the case's parameter count and memory, the points against the image and
+    the mask: before any solve (None without ``--uncertainty``)."""
+    from voxlung.inverse import uncertainty
+
+    if not args.uncertainty:
+        return None
+    try:
+        return uncertainty.check_request(
+            inputs.mask, inputs.grid, stage=stages[-1], block=args.block,
+            regions=inputs.regions, rank=args.uncertainty_rank,
+            oversampling=args.uncertainty_oversampling, prior_mean_sd=args.uncertainty_prior_sd,
+            noise_mm=args.uncertainty_noise, points_mm=args.resolution_points,
+            max_memory_bytes=uncertainty.MAX_MEMORY_BYTES)
+    except InputError as exc:
+        raise type(exc)(f"--uncertainty: {exc}") from None
 
 
 def _no_load_message() -> str:
@@ -287,6 +390,7 @@ def run_estimate_modulus(args) -> int:
         raise NoLoadError(_no_load_message())
     _check_outputs(args)
     inputs = _read_inputs(args)
+    request = _check_uncertainty_request(args, inputs, stages)
     note_kernel_compilation(("hex8", "sensitivity"))
     problem = _problem(args, inputs, gravity)
     for text in inputs.notes:
@@ -297,13 +401,108 @@ def run_estimate_modulus(args) -> int:
                                   reg_weight=reg_weight)
     est = _estimate(args, problem, inputs, stages, reg_weight, shown={w.code for w in found})
     status = EXIT_UNTRUSTED if est.warnings and not args.allow_unconverged else 0
+    unc = None if request is None else _posterior(args, problem, est, inputs, request)
     _write(args, est, inputs, gravity=gravity, stages=stages, reg_weight=reg_weight,
-           status=status)
+           status=status, unc=unc)
     if status:
         print(f"voxlung estimate-modulus: the estimate is not to be trusted (warnings above, "
               f"recorded in the report): exit {status}; --allow-unconverged accepts it",
               file=sys.stderr)
     return status
+
+
+@dataclass
+class _Uncertainty:
+    """The posterior's maps (canonical lattice, 0 outside the mask) and its report."""
+
+    maps: dict
+    report: dict
+
+
+def _posterior(args, problem, est, inputs: _Inputs, request: dict) -> _Uncertainty:
+    """The Laplace posterior of log E around E* (:func:`voxlung.inverse.uncertainty.posterior`)
+    with its maps: E_std, E_ci05/E_ci95, E_resolution, a point spread per point."""
+    import time
+
+    from voxlung.inverse.uncertainty import identifiability_summary, posterior
+
+    print(f"voxlung estimate-modulus: posterior of log E: rank {args.uncertainty_rank} + "
+          f"oversampling {args.uncertainty_oversampling} on {request['n_parameters']} "
+          f"parameters, {request['hessian_products']} Hessian products (each a tangent and "
+          "an adjoint solve)", file=sys.stderr)
+    t0 = time.perf_counter()
+    post = posterior(problem, est, weight=inputs.weight, rank=args.uncertainty_rank,
+                     oversampling=args.uncertainty_oversampling,
+                     noise_mm=args.uncertainty_noise, regions=inputs.regions,
+                     prior_mean_sd=args.uncertainty_prior_sd, rtol=args.rtol)
+    mask = inputs.mask
+
+    def grid_map(a):
+        return np.where(mask, np.nan_to_num(a, nan=0.0), 0.0).astype(np.float32)
+
+    lo, hi = post.interval(CI_LEVEL)
+    maps = {"std": grid_map(post.std_logE), "ci_lo": grid_map(lo), "ci_hi": grid_map(hi),
+            "resolution": grid_map(post.on_grid(post.resolution))}
+    points = []
+    for n, (pt, vox) in enumerate(zip(args.resolution_points, request["voxels"],
+                                      strict=True)):
+        psf = post.point_spread(vox)
+        maps[f"psf_{n + 1}"] = grid_map(psf)
+        points.append({"world_mm": list(pt), "voxel_zyx": list(vox),
+                       "resolution": float(psf[vox]), "psf_sum": float(np.nansum(psf)),
+                       "file": f"E_psf_{n + 1}.nii.gz"})
+    rep = post.as_dict()
+    dt = time.perf_counter() - t0
+    solves = rep.get("solves", {})
+    rep.update(time_s=dt, credible_level=CI_LEVEL,
+               forward_solves=solves.get("forward"),
+               tangent_solves=post.n_hessian_products, adjoint_solves=post.n_hessian_products,
+               effective_parameters=post.data_determined,
+               identifiability=identifiability_summary(post, _lung_thirds(mask,
+                                                                           inputs.grid)),
+               points=points,
+               files={k: v for k, v in UNCERTAINTY_FILES.items()},
+               map_units={"E_std": "log E (natural log), dimensionless",
+                          "E_ci05/E_ci95": "Pa", "E_resolution": "0..1",
+                          "E_psf_N": "change of log E per unit change at the point"})
+    if est.warnings:
+        rep["note"] = ("the estimate has warnings: the Laplace approximation around a point "
+                       "that is not a converged minimum is optimistic")
+    print(f"voxlung estimate-modulus: posterior in {dt:.1f} s: {post.n_hessian_products} "
+          f"Hessian products, effective parameters {post.data_determined:.1f} of "
+          f"{post.m_map.size}, median sd of log E {np.median(post.std):.3f}, E not "
+          f"identifiable on {100 * rep['identifiability']['fraction']:.0f} % of the mask",
+          file=sys.stderr)
+    return _Uncertainty(maps, rep)
+
+
+def _lung_thirds(mask, grid) -> dict:
+    """The regions the chain's model check reports: each lung (the mask's two largest
+    connected components, right the one at smaller x in LPS) and the inferior, middle and
+    superior thirds of the mask's SI extent (``"base"``, ``"middle"``, ``"apex"``)."""
+    from scipy import ndimage
+
+    lab, n = ndimage.label(mask)
+    out = {}
+    if n >= 2:
+        sizes = np.bincount(lab.ravel())[1:]
+        keep = np.argsort(sizes)[::-1][:2] + 1
+        xs = [grid.world_from_index(np.argwhere(lab == k)[:, ::-1].astype(float))[:, 0].mean()
+              for k in keep]
+        for k, side in zip(keep[np.argsort(xs)], ("right", "left"), strict=True):
+            out[f"{side} lung"] = lab == k
+    idx = np.argwhere(mask)
+    zs = grid.world_from_index(idx[:, ::-1].astype(float))[:, 2]
+    lo, hi = zs.min(), zs.max()
+    third = (hi - lo) / 3.0
+    for name, sel in (("base", zs < lo + third), ("middle", (zs >= lo + third)
+                                                  & (zs < hi - third)),
+                      ("apex", zs >= hi - third)):
+        if sel.any():
+            r = np.zeros(mask.shape, dtype=bool)
+            r[tuple(idx[sel].T)] = True
+            out[name] = r
+    return out
 
 
 def _warn(w) -> None:
@@ -343,7 +542,9 @@ def _check_outputs(args) -> None:
     from voxlung.io.outputs import check_output_files
 
     check_image_names({"-o/--output modulus map": args.output})
-    check_output_files({"-o/--output modulus map": args.output, "--json report": args.json},
+    unc = {f"--uncertainty {p.name}": p for p in _uncertainty_paths(args).values()}
+    check_output_files({"-o/--output modulus map": args.output, "--json report": args.json,
+                        **unc},
                        {"--mask": args.mask, "--displacement": args.displacement,
                         "--anchors": args.anchors, "--ct": args.ct, "--regions": args.regions,
                         "--weight": args.weight})
@@ -528,7 +729,7 @@ def _report(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight) ->
 
 
 def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight,
-           status: int = 0) -> None:
+           status: int = 0, unc: _Uncertainty | None = None) -> None:
     """The modulus map, a summary on stdout, then the JSON report (serialised before the map
     is written, so a report that cannot be written never leaves a map without it)."""
     from voxlung.io import write_image
@@ -543,14 +744,20 @@ def _write(args, est, inputs: _Inputs, *, gravity: bool, stages, reg_weight,
                          reg_weight=reg_weight)
         report.update(exit_status=status, result=("estimate" if not est.warnings else
                                                   "estimate with warnings: not to be trusted"))
+        if unc is not None:
+            report["uncertainty"] = unc.report
         to_json(report, what="estimate-modulus report")  # refuses NaN now, before any file
     from pathlib import Path
 
     from voxlung.io.atomic import staged_files
 
     out = Path(args.output)
-    with staged_files([out, args.json], what="estimate-modulus output") as st:  # both or none
+    extra = _uncertainty_paths(args) if unc is not None else {}
+    with staged_files([out, args.json, *extra.values()],
+                      what="estimate-modulus output") as st:  # all or none
         write_image(st[out], E, grid)
+        for key, path in extra.items():
+            write_image(st[path], inputs.order.undo(unc.maps[key]), grid)
         if report is not None:
             write_json(st[Path(args.json)], report, what="estimate-modulus report")
     q = est.as_dict().get("E_pa_quantiles", {})

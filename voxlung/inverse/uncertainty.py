@@ -56,12 +56,19 @@ from voxlung.inverse.stages import block_groups, region_groups
 
 __all__ = ["Posterior", "posterior", "lowrank_posterior", "laplace_prior_precision",
            "RankError", "PriorVarianceError", "ResolutionPointError", "EXACT_DIAG_MAX",
-           "MAX_MEMORY_BYTES"]
+           "MAX_MEMORY_BYTES", "NONIDENTIFIABLE_SD_RATIO", "NONIDENTIFIABLE_RESOLUTION",
+           "parameter_count", "check_request", "not_identifiable", "identifiability_summary"]
 
 #: parameters up to which diag(Γ_pr) is computed exactly (dense Cholesky inverse)
 EXACT_DIAG_MAX = 3000
 #: the memory the eigensolver's blocks may take before :class:`RankError` (bytes)
 MAX_MEMORY_BYTES = 2 * 1024 ** 3
+#: the rule "E is not identifiable here" (:func:`not_identifiable`): the data shrink the
+#: prior's sd of log E by less than 10 %: posterior sd ≥ NONIDENTIFIABLE_SD_RATIO × prior sd
+NONIDENTIFIABLE_SD_RATIO = 0.9
+#: ... or the diagonal of the model resolution matrix (the share of the estimate at a
+#: parameter that its own true value determines, 0..1) is below NONIDENTIFIABLE_RESOLUTION
+NONIDENTIFIABLE_RESOLUTION = 0.1
 #: probes of the Hutchinson estimate of diag(Γ_pr) above EXACT_DIAG_MAX, and deflated modes
 _N_PROBES, _N_DEFLATE = 100, 32
 
@@ -145,6 +152,21 @@ class Posterior:
         return self._on_grid(self.std)
 
     @property
+    def prior_std(self) -> np.ndarray:
+        """Prior standard deviation of log E per parameter ``(p,)``."""
+        return np.sqrt(self.prior_var)
+
+    @property
+    def resolution(self) -> np.ndarray:
+        """Diagonal of the model resolution matrix ``R ≈ V D Vᵀ Γ_pr⁻¹`` per parameter ``(p,)``,
+        0..1: how much of the estimate at a parameter its own true value determines (1: the
+        data fix it alone; 0: the prior does). Sums to :attr:`data_determined`."""
+        d = self.eigenvalues / (1.0 + self.eigenvalues)
+        V = self.eigenvectors
+        QV = np.asarray(self.prior_precision @ V)
+        return np.clip(np.sum(V * QV * d[None, :], axis=1), 0.0, 1.0)
+
+    @property
     def data_determined(self) -> float:
         """``Σ λ / (1 + λ)``: the trace of the resolution matrix, the number of parameter
         combinations the data determine (of ``p``)."""
@@ -218,6 +240,10 @@ class Posterior:
         col = V @ (d * (V.T @ (self.prior_precision @ e)))
         return self._on_grid(col)
 
+    def on_grid(self, values) -> np.ndarray:
+        """Per-parameter ``values`` ``(p,)`` as a ``grid.shape`` map, NaN outside the mask."""
+        return self._on_grid(values)
+
     def _on_grid(self, values) -> np.ndarray:
         if self.mask is None:
             return np.asarray(values)
@@ -240,7 +266,66 @@ class Posterior:
                                    "eigenvalue is well below 1",
                 "std_logE_quantiles": dict(zip(("min", "p05", "median", "p95", "max"),
                                                (float(v) for v in q), strict=True)),
+                "resolution_trace": float(np.sum(self.resolution)),
+                "not_identifiable_rule": _RULE,
+                "not_identifiable_parameter_fraction": float(np.mean(not_identifiable(self))),
+                "unconstrained_parameter_fraction": float(np.mean(
+                    self.std >= NONIDENTIFIABLE_SD_RATIO * self.prior_std)),
+                "unresolved_parameter_fraction": float(np.mean(
+                    self.resolution < NONIDENTIFIABLE_RESOLUTION)),
                 "diag_method": self.diag_method, **_jsonable(self.info)}
+
+
+_RULE = (f"posterior sd of log E >= {NONIDENTIFIABLE_SD_RATIO} x prior sd, or model "
+         f"resolution (diagonal of R) < {NONIDENTIFIABLE_RESOLUTION}")
+
+
+def not_identifiable(post: Posterior) -> np.ndarray:
+    """Per parameter ``(p,)`` of bool: E is not identifiable there — the data shrink the
+    prior's sd by less than ``1 − NONIDENTIFIABLE_SD_RATIO`` or the resolution is below
+    :data:`NONIDENTIFIABLE_RESOLUTION`."""
+    return ((post.std >= NONIDENTIFIABLE_SD_RATIO * post.prior_std)
+            | (post.resolution < NONIDENTIFIABLE_RESOLUTION))
+
+
+def identifiability_summary(post: Posterior, regions: dict | None = None) -> dict:
+    """The fraction of lung voxels where E is not identifiable (:func:`not_identifiable`),
+    over the mask and per region.
+
+    Parameters
+    ----------
+    post : Posterior
+        With a grid (``mask``, ``groups``).
+    regions : dict, optional
+        name → ``grid.shape`` bool (e.g. lung and third); voxels outside the mask ignored.
+
+    Returns
+    -------
+    dict
+        ``rule``, ``fraction`` (of the mask's voxels), ``voxels``, ``by_region``: name →
+        ``fraction``, ``voxels``, ``std_logE_median``, ``resolution_median``.
+    """
+    if post.mask is None:
+        raise InputError("identifiability_summary needs a posterior on a grid")
+    bad = not_identifiable(post)[post.groups]  # per mask voxel
+    sd, res = post.std[post.groups], post.resolution[post.groups]
+    out = {"rule": _RULE, "fraction": float(np.mean(bad)), "voxels": int(bad.size),
+           "unconstrained_fraction": float(np.mean(
+               sd >= NONIDENTIFIABLE_SD_RATIO * post.prior_std[post.groups])),
+           "unresolved_fraction": float(np.mean(res < NONIDENTIFIABLE_RESOLUTION)),
+           "note": "the resolution (diagonal of R) is per parameter: on voxels under a "
+                   "smoothing prior it is small everywhere (the estimate at a voxel is a "
+                   "local average of about 1/R voxels); unconstrained_fraction counts where "
+                   "the data do not shrink the prior's sd",
+           "by_region": {}}
+    for name, reg in (regions or {}).items():
+        sel = np.asarray(reg, bool)[post.mask]
+        if not sel.any():
+            continue
+        out["by_region"][name] = {"fraction": float(np.mean(bad[sel])), "voxels": int(sel.sum()),
+                                  "std_logE_median": float(np.median(sd[sel])),
+                                  "resolution_median": float(np.median(res[sel]))}
+    return out
 
 
 def _z(level) -> float:
@@ -474,6 +559,101 @@ def _stage_groups(estimate, obj, stage, block, regions) -> tuple[np.ndarray, str
         labels = ndimage.label(obj.problem.mask)[0] if regions is None else regions
         return region_groups(np.asarray(labels)[obj.crop], obj.mask_c), "regions"
     raise InputError(f"stage must be 'voxels', 'blocks' or 'regions', got {stage!r}")
+
+
+def _crop_to_mask(mask) -> tuple[slice, ...]:
+    """The objective's crop (:attr:`MechanicsProblem.crop`: the mask's bounding box plus one
+    voxel, clipped), on which the blocks are laid."""
+    idx = np.argwhere(mask)
+    lo = np.maximum(idx.min(0) - 1, 0)
+    hi = np.minimum(idx.max(0) + 2, np.array(mask.shape))
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+
+
+def parameter_count(mask, stage: str, *, block: int | None = 4, regions=None) -> int:
+    """The number of parameters of a stage on ``mask`` (no solve): voxels, blocks of edge
+    ``block`` inside the mask's bounding box (per label of ``regions``, default the mask's
+    connected components) or regions."""
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        raise InputError("the mask is empty: no parameters")
+    if stage == "voxels":
+        return int(mask.sum())
+    crop = _crop_to_mask(mask)
+    labels = ndimage.label(mask)[0] if regions is None else np.asarray(regions)
+    if stage == "blocks":
+        return int(block_groups(labels[crop], mask[crop], int(block or 4)).max()) + 1
+    if stage == "regions":
+        return int(region_groups(labels[crop], mask[crop]).max()) + 1
+    raise InputError(f"stage must be 'voxels', 'blocks' or 'regions', got {stage!r}")
+
+
+def check_request(mask, grid, *, stage: str, block: int | None = 4, regions=None,
+                  rank: int = 50, oversampling: int = 10, prior_mean_sd: float = 1.0,
+                  noise_mm: float | None = None, points_mm=(),
+                  max_memory_bytes: float = MAX_MEMORY_BYTES) -> dict:
+    """Every check of a posterior request that needs no solve (call it before the estimate).
+
+    Parameters
+    ----------
+    mask : ndarray ``grid.shape`` of bool
+    grid : VoxelGrid
+    stage, block, regions
+        The parametrisation the posterior will use (the estimate's last stage).
+    rank, oversampling, prior_mean_sd, noise_mm
+        As :func:`posterior`.
+    points_mm : sequence of ``(x, y, z)``
+        Point-spread points, world mm (LPS).
+
+    Returns
+    -------
+    dict
+        ``n_parameters``, ``hessian_products`` (``2 (rank + oversampling)``), ``voxels``: the
+        ``(k, j, i)`` voxel of each point.
+
+    Raises
+    ------
+    RankError
+        Rank not in ``[1, p]`` or blocks above ``max_memory_bytes`` (the memory it would take).
+    PriorVarianceError
+        ``prior_mean_sd`` or ``noise_mm`` zero, negative or not finite.
+    ResolutionPointError
+        A point outside the image or the mask (the message gives the mask's extent in mm).
+    """
+    if not (np.isfinite(prior_mean_sd) and prior_mean_sd > 0):
+        raise PriorVarianceError(f"the prior sd of log E must be > 0, got {prior_mean_sd!r}: "
+                                 "a zero or negative prior variance has no Gaussian")
+    if noise_mm is not None and not (np.isfinite(noise_mm) and noise_mm > 0):
+        raise PriorVarianceError(f"the noise sd must be > 0 mm, got {noise_mm!r}")
+    mask = np.asarray(mask, bool)
+    p = parameter_count(mask, stage, block=block, regions=regions)
+    _, l_ = check_rank(rank, oversampling, p, max_memory_bytes=max_memory_bytes)
+    lo, hi = grid.bounding_box_mm(mask)
+    where = (f"the mask's voxel centres span x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}.."
+             f"{hi[1]:.1f}, z {lo[2]:.1f}..{hi[2]:.1f} mm (LPS)")
+    voxels = []
+    for pt in points_mm:
+        pt = np.asarray(pt, dtype=np.float64)
+        if pt.shape != (3,) or not np.all(np.isfinite(pt)):
+            raise ResolutionPointError(f"a resolution point needs 3 finite coordinates x,y,z "
+                                       f"(mm), got {pt.tolist()}")
+        ijk = np.rint(grid.index_from_world(pt))
+        if np.any(ijk < 0) or np.any(ijk >= np.asarray(grid.shape[::-1])):
+            e0, e1 = grid.bounding_box_mm(np.ones(grid.shape, bool))
+            raise ResolutionPointError(
+                f"resolution point {_fmt(pt)} mm is outside the image (voxel centres x "
+                f"{e0[0]:.1f}..{e1[0]:.1f}, y {e0[1]:.1f}..{e1[1]:.1f}, z {e0[2]:.1f}..{e1[2]:.1f}"
+                f" mm, LPS); {where}")
+        vox = tuple(int(v) for v in ijk[::-1])
+        if not mask[vox]:
+            raise ResolutionPointError(f"resolution point {_fmt(pt)} mm (voxel z,y,x {vox}) is "
+                                       f"outside the mask: E has no uncertainty there; {where}")
+        voxels.append(vox)
+    return {"n_parameters": p, "hessian_products": 2 * l_, "voxels": voxels}
+
+
+def _fmt(pt) -> str:
+    return ",".join(f"{v:g}" for v in pt)
 
 
 def _pair_weights(estimate, theta, pairs, stage) -> tuple[float, np.ndarray | None, str]:
