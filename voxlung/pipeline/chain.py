@@ -62,6 +62,7 @@ __all__ = ["ChainResult", "run_chain", "check_chain_scene", "chain_kinematics", 
            "CoarseLungs", "phase_volume_change_ml", "enclosed_volume_change_ml",
            "registration_noise_mm", "chain_scene", "model_check", "misfit_regions",
            "explains_motion", "model_check_message", "ModelMisfitWarning",
+           "chain_uncertainty", "UNCERTAINTY_OVERSAMPLING",
            "MODEL_CHECK_THRESHOLD"]
 
 #: discrepancy ratio (RMS misfit of the model with E* to the registered field over the
@@ -207,6 +208,11 @@ class ChainResult:
     model_check : dict or None
         :func:`model_check` of the model with E* against the registration (None without
         the inverse).
+    uncertainty : dict or None
+        With ``[inverse] uncertainty = true`` (:func:`chain_uncertainty`): ``summary`` (the
+        posterior's, JSON-ready, with the non-identifiable fraction per lung and third) and
+        the CT-lattice maps ``E_std`` (posterior sd of log E), ``E_resolution`` (diagonal of
+        the model resolution matrix, 0..1) and ``not_identifiable`` (bool).
     """
 
     scene: Scene = field(repr=False)
@@ -225,6 +231,7 @@ class ChainResult:
     timings_s: dict = field(default_factory=dict)
     solver: dict = field(default_factory=dict)
     model_check: dict | None = None
+    uncertainty: dict | None = field(default=None, repr=False)
 
     def E_error(self) -> dict | None:
         """E* against the phantom's truth E on the lungs (median / mean relative error,
@@ -269,6 +276,8 @@ class ChainResult:
             s["inverse"]["E_error_vs_truth"] = self.E_error()
         if self.model_check is not None:
             s["model_check"] = self.model_check
+        if self.uncertainty is not None:
+            s["uncertainty"] = self.uncertainty["summary"]
         if self.validation is not None:
             from voxlung.validation import overall_errors
 
@@ -584,6 +593,8 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     numbers = scene_numbers(scene, model)
     decisions = cycle.decisions if cycle is not None else decide_effects(scene, numbers)
     m = _chain_mechanics(scene, model, decisions, progress)
+    if spec.inverse and spec.inverse_uncertainty:
+        _check_uncertainty(m, spec, model)  # the rank against the inverse's lattice: now
 
     # 1. registration ------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -607,11 +618,15 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     fields = {"registration": u_dir, "model E0 (homogeneous)": u_model, "fused": u_fused}
 
     # 4. inverse E* and 5. the forward models with E* and its mean -------------------------
-    estimate = E_star = coarse = None
+    estimate = E_star = coarse = unc = None
     if spec.inverse:
         t0 = time.perf_counter()
         estimate, E_star, coarse, pc = _estimate_E(m, spec, model, u_fused, E0, dp, say)
         timings["inverse"] = time.perf_counter() - t0
+        if spec.inverse_uncertainty:
+            t0 = time.perf_counter()
+            unc = chain_uncertainty(pc, estimate, coarse, model, spec, m.solver, say)
+            timings["uncertainty"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         say("forward model with E*")
         p1 = pressure_problem(grid, lungs, E_star, m.terms, pressure_Pa=dp)
@@ -634,7 +649,8 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
         table = _validate(scene, spec, model, fields, dp, E0)
         timings["validation"] = time.perf_counter() - t0
     return ChainResult(scene, model, spec, fields, E0, dp, calibration, reg, fus, estimate,
-                       E_star, table, coarse, timings, solver, model_check=check)
+                       E_star, table, coarse, timings, solver, model_check=check,
+                       uncertainty=unc)
 
 
 def _check_model(fields: dict, model: LungModel, noise: float, say) -> dict | None:
@@ -806,6 +822,82 @@ def _estimate_E(m: _ChainMechanics, spec: ChainSpec, model: LungModel, u_fused, 
                                 progress=m.progress or _inverse_lines(say))
     E_star = coarse.prolong(estimate.E, model.grid.shape, model.lungs)
     return estimate, E_star, coarse, pc
+
+
+#: oversampling of the chain's posterior (2 (rank + oversampling) Hessian products)
+UNCERTAINTY_OVERSAMPLING = 10
+
+
+def _check_uncertainty(m: _ChainMechanics, spec: ChainSpec, model: LungModel) -> None:
+    """``[inverse] uncertainty_rank`` against the inverse lattice's parameters and the
+    eigensolver's memory (:func:`voxlung.inverse.uncertainty.check_request`), before any
+    solve of the chain."""
+    from voxlung.inverse import uncertainty as U
+
+    coarse = coarsen_lungs(model, m.anchors, spec.inverse_coarsen, costal_support=m.costal)
+    try:
+        U.check_request(coarse.lungs, coarse.grid, stage=spec.inverse_stages[-1],
+                        block=spec.inverse_block, regions=_quadrant_regions(coarse),
+                        rank=spec.inverse_uncertainty_rank,
+                        oversampling=UNCERTAINTY_OVERSAMPLING,
+                        max_memory_bytes=U.MAX_MEMORY_BYTES)
+    except InputError as exc:
+        raise SceneError(f"[inverse] uncertainty_rank = {spec.inverse_uncertainty_rank}: "
+                         f"{exc}") from None
+
+
+def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec: ChainSpec,
+                      solver: SolverSpec, say) -> dict:
+    """The Laplace posterior of log E around the chain's E* (on the inverse's lattice,
+    :func:`voxlung.inverse.uncertainty.posterior`), its maps carried to the CT lattice and
+    where E is not identifiable per lung and third (:func:`misfit_regions`; the rule
+    :func:`voxlung.inverse.uncertainty.not_identifiable`).
+
+    Returns
+    -------
+    dict
+        ``summary`` (JSON-ready: the posterior's :meth:`~Posterior.as_dict`, ``time_s``,
+        ``identifiability``), ``E_std``, ``E_resolution`` (float ``grid.shape``, 0 outside
+        the lungs) and ``not_identifiable`` (bool ``grid.shape``).
+    """
+    from voxlung.inverse import uncertainty as U
+
+    rank = spec.inverse_uncertainty_rank
+    say(f"posterior of log E: rank {rank} + {UNCERTAINTY_OVERSAMPLING}, "
+        f"{2 * (rank + UNCERTAINTY_OVERSAMPLING)} Hessian products")
+    t0 = time.perf_counter()
+    post = U.posterior(pc, estimate, weight=coarse.lungs, rank=rank,
+                       oversampling=UNCERTAINTY_OVERSAMPLING,
+                       regions=_quadrant_regions(coarse), rtol=solver.inverse_rtol)
+    dt = time.perf_counter() - t0
+    shape, lungs = model.grid.shape, model.lungs
+
+    def fine(values):
+        return coarse.prolong(np.nan_to_num(post.on_grid(values), nan=0.0), shape, lungs)
+
+    sd = fine(post.std)
+    res = fine(post.resolution)
+    bad = (fine(U.not_identifiable(post).astype(np.float64)) > 0.5) & lungs
+    summary = post.as_dict()
+    by_region = {}
+    for name, r in misfit_regions(model).items():
+        by_region[name] = {"fraction": float(np.mean(bad[r])), "voxels": int(r.sum()),
+                           "std_logE_median": float(np.median(sd[r])),
+                           "resolution_median": float(np.median(res[r]))}
+    coarse_summary = U.identifiability_summary(post)
+    summary.update(time_s=dt, effective_parameters=post.data_determined,
+                   lattice=f"inverse ({spec.inverse_coarsen}x coarser)",
+                   identifiability={"rule": coarse_summary["rule"],
+                                    "fraction": float(np.mean(bad[lungs])),
+                                    "unconstrained_fraction":
+                                        coarse_summary["unconstrained_fraction"],
+                                    "unresolved_fraction": coarse_summary["unresolved_fraction"],
+                                    "note": coarse_summary["note"], "by_region": by_region})
+    say(f"posterior in {dt:.1f} s: effective parameters {post.data_determined:.1f} of "
+        f"{post.m_map.size}; E not identifiable on {100 * np.mean(bad[lungs]):.0f} % of the "
+        "lungs")
+    return {"summary": summary, "E_std": np.where(lungs, sd, 0.0),
+            "E_resolution": np.where(lungs, res, 0.0), "not_identifiable": bad}
 
 
 def _forward_E_star(m: _ChainMechanics, spec: ChainSpec, model: LungModel, p1, pc, estimate,

@@ -7,6 +7,11 @@ Files (in the run folder, next to the cycle's)::
                                  ITK displacement fields (mm, LPS, X → X + u(X))
     E_star.nii.gz                the estimated Young's modulus, Pa
     chain_misfit.nii.gz          |u(E*) − u_dir|, the model check's misfit per voxel, mm
+    E_std.nii.gz                 ([inverse] uncertainty) posterior sd of log E per voxel
+    E_resolution.nii.gz          ([inverse] uncertainty) diagonal of the model resolution
+                                 matrix per voxel, 0..1
+    E_uncertainty.png            ([inverse] uncertainty) E*, sd of log E and resolution,
+                                 the voxels where E is not identifiable hatched
                                  (0 outside the lungs)
     validation.h5, validation_{lungs,regions,layers}.csv, validation.md
                                  landmark tables (:mod:`voxlung.validation`)
@@ -47,7 +52,8 @@ __all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
 
 #: files :func:`write_chain` writes (those that apply)
 CHAIN_FILES = ("chain.h5", "registration_displacement.nii.gz", "fused_displacement.nii.gz",
-               "E_star.nii.gz", "chain_misfit.nii.gz", "validation.h5", "validation_lungs.csv",
+               "E_star.nii.gz", "chain_misfit.nii.gz", "E_std.nii.gz", "E_resolution.nii.gz",
+               "E_uncertainty.png", "validation.h5", "validation_lungs.csv",
                "validation_regions.csv", "validation_layers.csv", "validation.md",
                "E_true_vs_estimated.png", "displacement_maps.png", "error_maps.png",
                "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md")
@@ -126,8 +132,8 @@ def _plain_log_ticks(axis) -> None:
 def _write_figures(ch, d: Path) -> list[str]:
     """Draw the chain's figures into ``d``; returns the names of those drawn."""
     out = []
-    for draw in (_modulus_figure, _displacement_figures, _alpha_figure, _inverse_figure,
-                 _landmark_figure):
+    for draw in (_modulus_figure, _uncertainty_figure, _displacement_figures, _alpha_figure,
+                 _inverse_figure, _landmark_figure):
         out += draw(ch, d)
     return out
 
@@ -148,6 +154,50 @@ def _modulus_figure(ch, d: Path) -> list[str]:
                 vmin=vmin, vmax=vmax, label="Young's modulus, log10(E / 1 Pa)", log=True,
                 title=f"Young's modulus (E* assumes pleural Δp = {ch.pressure_Pa:+.0f} Pa)")
     return ["E_true_vs_estimated.png"]
+
+
+def _uncertainty_figure(ch, d: Path) -> list[str]:
+    """``E_uncertainty.png``: E*, the posterior sd of log E and the model resolution on
+    coronal and axial cuts; the voxels where E is not identifiable hatched (red)."""
+    unc = getattr(ch, "uncertainty", None)
+    if unc is None or ch.E_star is None:
+        return []
+    plt = _plt()
+    grid, lungs = ch.model.grid, ch.model.lungs
+    bad = unc["not_identifiable"]
+    E = ch.E_star[lungs]
+    panels = [("E* (Pa, log10)", np.log10(np.where(ch.E_star > 0, ch.E_star, np.nan)), "magma",
+               float(np.log10(E.min())), float(np.log10(E.max()))),
+              ("sd of ln E", unc["E_std"], "viridis", 0.0,
+               float(np.max(unc["E_std"][lungs]))),
+              ("resolution (diag R)", unc["E_resolution"], "cividis", 0.0, 1.0)]
+    cuts = _slices(grid, lungs)
+    fig, axes = plt.subplots(len(cuts), len(panels), figsize=(3.9 * len(panels), 6.6),
+                             constrained_layout=True, squeeze=False)
+    for c, (pname, vol, cmap, vmin, vmax) in enumerate(panels):
+        im = None
+        for r, (cname, sl, extent, origin, xl, yl) in enumerate(cuts):
+            ax = axes[r, c]
+            m = lungs[sl]
+            im = ax.imshow(np.where(m, vol[sl], np.nan), cmap=cmap, vmin=vmin,
+                           vmax=vmax if vmax > vmin else vmin + 1.0, extent=extent,
+                           origin=origin, interpolation="nearest")
+            b = bad[sl] & m
+            if b.any():
+                ax.contourf(b.astype(float), levels=[0.5, 1.5], colors="none",
+                            hatches=["////"], extent=extent, origin=origin)
+                ax.contour(b.astype(float), levels=[0.5], colors="red", linewidths=0.8,
+                           extent=extent, origin=origin)
+            ax.set_facecolor("0.15")
+            ax.set_title(f"{pname} ({cname})", fontsize=9)
+            ax.set_xlabel(xl, fontsize=8)
+            ax.set_ylabel(yl, fontsize=8)
+        fig.colorbar(im, ax=axes[:, c], shrink=0.8)
+    frac = unc["summary"]["identifiability"]["fraction"]
+    fig.suptitle(f"Uncertainty of E*: red hatched = E not identifiable ({percent(frac)} of "
+                 "the lungs)")
+    _save(fig, d / "E_uncertainty.png")
+    return ["E_uncertainty.png"]
 
 
 def _displacement_figures(ch, d: Path) -> list[str]:
@@ -290,6 +340,11 @@ def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None,
     if ch.E_star is not None:
         write_image(d / "E_star.nii.gz", ch.E_star.astype(np.float32), grid)
         files.append("E_star.nii.gz")
+    unc = getattr(ch, "uncertainty", None)
+    if unc is not None:
+        for key in ("E_std", "E_resolution"):
+            write_image(d / f"{key}.nii.gz", unc[key].astype(np.float32), grid)
+            files.append(f"{key}.nii.gz")
     if "model E*" in ch.fields:
         mis = np.linalg.norm(ch.fields["model E*"] - ch.fields["registration"], axis=-1)
         write_image(d / "chain_misfit.nii.gz", np.where(lungs, mis, 0.0).astype(np.float32),
@@ -353,7 +408,8 @@ def chain_markdown(ch, figures=(), *, headline: list[str] | None = None,
     L += headline + ["", "The breathing cycle of the same scene (effects, loads, results, "
                      "solver) is explained in summary.md, which opens with the same headline.",
                      ""]
-    L += _steps_md(ch) + _modulus_md(ch) + _model_check_md(ch) + _landmarks_md(ch)
+    L += (_steps_md(ch) + _modulus_md(ch) + _uncertainty_md(ch) + _model_check_md(ch)
+          + _landmarks_md(ch))
     if figures:
         L += ["## Figures", ""]
         L += [f"![{Path(p).stem}]({p})" for p in figures]
@@ -421,6 +477,46 @@ def _modulus_md(ch) -> list[str]:
               "reproduce that motion, not a recovery of the phantom's E; the inverse's "
               "accuracy on data a mechanical truth made is measured by `voxlung bench "
               "inverse`.", ""]
+    return L
+
+
+def _uncertainty_md(ch) -> list[str]:
+    """The posterior of log E: its cost, the effective parameters and where E is not
+    identifiable (per lung and third)."""
+    unc = getattr(ch, "uncertainty", None)
+    if unc is None:
+        return []
+    u = unc["summary"]
+    ident = u["identifiability"]
+    lam = u["eigenvalues"]
+    L = ["## Uncertainty of E*", "",
+         f"Laplace posterior of log E around E* on the {u.get('lattice', 'inverse lattice')} "
+         f"(rank {u['rank']} + oversampling {u['oversampling']}: {u['n_hessian_products']} "
+         f"Gauss–Newton Hessian products, each a tangent and an adjoint solve, "
+         f"{sig(u['time_s'])} s). The data determine {sig(u['effective_parameters'])} of "
+         f"{u['n_parameters']} parameters (trace of the model resolution matrix); the "
+         f"eigenvalues fall from {sig(lam[0]) if lam else '—'} to "
+         f"{sig(lam[-1]) if lam else '—'} (the rank captures the data's information when the "
+         "last is well below 1). Median posterior sd of ln E: "
+         f"{sig(u['std_logE_quantiles']['median'])} (a factor "
+         f"{sig(float(np.exp(u['std_logE_quantiles']['median'])))} on E).", "",
+         f"**E is not identifiable on {percent(ident['fraction'])} of the lungs** (rule: "
+         f"{ident['rule']}; hatched in E_uncertainty.png; maps E_std.nii.gz and "
+         "E_resolution.nii.gz). Of the parameters, "
+         f"{percent(ident['unconstrained_fraction'])} are not constrained by the data (sd) and "
+         f"{percent(ident['unresolved_fraction'])} not resolved at the parameters' scale "
+         "(resolution).", ""]
+    if ident["by_region"]:
+        L += ["| region | voxels | not identifiable | median sd of ln E | median resolution |",
+              "|---|---:|---:|---:|---:|"]
+        L += [f"| {n} | {r['voxels']} | {percent(r['fraction'])} | "
+              f"{sig(r['std_logE_median'])} | {sig(r['resolution_median'])} |"
+              for n, r in ident["by_region"].items()]
+        L.append("")
+    worst = [n for n, r in ident["by_region"].items() if r["fraction"] >= 0.5]
+    if worst:
+        L += [f"E is not identifiable on most of the {', '.join(worst)}: E* there reflects "
+              "the prior (smoothness and the starting modulus), not the data.", ""]
     return L
 
 

@@ -95,6 +95,14 @@ def chain_headline(chain) -> dict:
     check = getattr(chain, "model_check", None)
     if check is not None:
         h["model_check"] = check
+    unc = getattr(chain, "uncertainty", None)
+    if unc is not None:
+        u = unc["summary"]
+        h["uncertainty"] = {k: u[k] for k in ("rank", "n_hessian_products", "time_s",
+                                              "effective_parameters", "n_parameters")}
+        h["uncertainty"]["not_identifiable_fraction"] = u["identifiability"]["fraction"]
+        h["uncertainty"]["not_identifiable_by_region"] = {
+            n: r["fraction"] for n, r in u["identifiability"]["by_region"].items()}
     return h
 
 

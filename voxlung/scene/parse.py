@@ -448,12 +448,18 @@ def _parse_chain(top: _Table, volume: VolumeSpec) -> ChainSpec | None:
     maxiter = t.integer("maxiter", d.inverse_maxiter, lo=1, hi=1000)
     reg = t.string("regularisation", d.inverse_regularisation, choices=("h1", "tv"))
     w = _number_or_choice(t, "reg_weight", AUTO, (AUTO,), lo=0.0, unit="(dimensionless)")
+    unc = t.boolean("uncertainty", d.inverse_uncertainty)
+    unc_rank = t.integer("uncertainty_rank", d.inverse_uncertainty_rank, lo=1, hi=500)
+    if unc and not enabled:
+        raise t.bad("uncertainty", True, "the posterior of E needs the inverse: set "
+                    "enabled = true or uncertainty = false")
     t.finish()
     t = _sub(top, "validation")
     layers = t.integer("si_layers", d.validation_layers, lo=1, hi=50)
     t.finish()
     return ChainSpec(preset, sliding, alpha, rule, noise, beta, conf, enabled, coarsen, stages,
-                     block, maxiter, reg, w, layers)
+                     block, maxiter, reg, w, layers, inverse_uncertainty=unc,
+                     inverse_uncertainty_rank=unc_rank)
 
 
 def load_scene(path: str | Path) -> Scene:

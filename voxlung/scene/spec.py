@@ -447,6 +447,12 @@ class ChainSpec:
     inverse_reg_weight : float or "auto"
     validation_layers : int
         SI layers per lung of the landmark tables.
+    inverse_uncertainty : bool
+        After E*, the Laplace posterior of log E (:mod:`voxlung.inverse.uncertainty`): the
+        chain writes E_std.nii.gz and E_resolution.nii.gz and reports where E is not
+        identifiable (``[inverse] uncertainty = true``; off by default).
+    inverse_uncertainty_rank : int
+        Its rank (``[inverse] uncertainty_rank``; 2 (rank + 10) Hessian products).
     """
 
     registration_preset: str = "default"
@@ -464,6 +470,8 @@ class ChainSpec:
     inverse_regularisation: str = "h1"
     inverse_reg_weight: float | str = AUTO
     validation_layers: int = 5
+    inverse_uncertainty: bool = False
+    inverse_uncertainty_rank: int = 40
 
 
 CHAIN_SECTIONS = ("registration", "fusion", "inverse", "validation")
