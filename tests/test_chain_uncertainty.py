@@ -50,8 +50,9 @@ def _toy():
 def _registered(monkeypatch, m, scene):
     """The registration replaced by the chain's own forward model's motion (E 1.6 kPa below
     mid height, 0.8 kPa above, Δp −600 Pa), extended over the box."""
-    import voxlung.registration
     from scipy import ndimage
+
+    import voxlung.registration
 
     z = m.grid.voxel_centres()[..., 2]
     E = np.where(m.lungs, np.where(z < np.median(z[m.lungs]), 1600.0, 800.0), 0.0)
@@ -79,7 +80,7 @@ def test_the_chain_writes_and_reports_the_posterior(monkeypatch, tmp_path):
     import json
 
     from voxlung.io.images import read_image
-    from voxlung.report.chain import CHAIN_FILES, chain_markdown, write_chain
+    from voxlung.report.chain import UNCERTAINTY_FILES, chain_markdown, write_chain
     from voxlung.report.headline import chain_headline
 
     m = _toy()
@@ -108,7 +109,7 @@ def test_the_chain_writes_and_reports_the_posterior(monkeypatch, tmp_path):
     assert "not identifiable on" in md and "E_std.nii.gz" in md
     files = write_chain(ch, tmp_path)
     for name in ("E_std.nii.gz", "E_resolution.nii.gz", "E_uncertainty.png"):
-        assert name in files and name in CHAIN_FILES and (tmp_path / name).is_file()
+        assert name in files and name in UNCERTAINTY_FILES and (tmp_path / name).is_file()
     sd, g = read_image(tmp_path / "E_std.nii.gz")
     E, gE = read_image(tmp_path / "E_star.nii.gz")
     assert g == gE and sd.shape == E.shape

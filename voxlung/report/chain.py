@@ -48,15 +48,19 @@ from voxlung.report.figures import centre_of
 from voxlung.report.headline import FIELD_ORDER, headline_lines, percent, sig
 from voxlung.validation import overall_errors
 
-__all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
+__all__ = ["write_chain", "CHAIN_FILES", "UNCERTAINTY_FILES", "chain_markdown",
+           "overall_errors"]
 
 #: files :func:`write_chain` writes (those that apply)
 CHAIN_FILES = ("chain.h5", "registration_displacement.nii.gz", "fused_displacement.nii.gz",
-               "E_star.nii.gz", "chain_misfit.nii.gz", "E_std.nii.gz", "E_resolution.nii.gz",
-               "E_uncertainty.png", "validation.h5", "validation_lungs.csv",
+               "E_star.nii.gz", "chain_misfit.nii.gz", "validation.h5", "validation_lungs.csv",
                "validation_regions.csv", "validation_layers.csv", "validation.md",
                "E_true_vs_estimated.png", "displacement_maps.png", "error_maps.png",
                "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md")
+
+
+#: the files of the posterior of E* (``[inverse] uncertainty = true`` only)
+UNCERTAINTY_FILES = ("E_std.nii.gz", "E_resolution.nii.gz", "E_uncertainty.png")
 
 
 def _plt():
