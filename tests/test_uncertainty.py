@@ -252,3 +252,41 @@ def test_bad_rank_memory_prior_and_point_are_named_errors(case, block_post):
         block_post.interval(1.5)
     for cls in (RankError, PriorVarianceError, ResolutionPointError):
         assert issubclass(cls, InputError)
+
+
+# ------------------------------------------------------------- (f) sd against the actual error
+def test_posterior_sd_ranks_the_actual_error_per_lung_third():
+    """Issue 26: the regions where E* is less certain are those where it is further off. On
+    the gradient-nodule case (log-linear 4 kPa → 0.5 kPa, a 5× nodule, data from the 2×
+    finer lattice, 0.2 mm noise) E* by the default stages and the auto weight, the posterior
+    at rank 20 + 10: per lung third (6 regions) the median posterior sd of log E and the
+    median |log(E*/E_true)| have Spearman ≥ 0.5 (measured 0.77; with means at rank 40 on
+    noise seeds 2–4: 0.77, 0.77, 0.89). Per block of 4 voxels it is 0.28–0.44 and per voxel
+    about 0.2 (seeds 1–4), and on the
+    two-regions case (a 3× jump the H¹ prior smooths) it is negative (-0.54): there the
+    error is the regulariser's bias, which a Laplace sd does not measure."""
+    import warnings
+
+    from scipy import stats
+
+    from voxlung.inverse import estimate_modulus
+
+    c = make_inverse_case("gradient-nodule", shape=SMALL, noise_mm=0.2, seed=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = estimate_modulus(c.problem, c.u_target, weight=c.weight, regions=c.regions,
+                               maxiter=30, progress=False)
+    post = posterior(c.problem, est, weight=c.weight, rank=20, oversampling=10,
+                     regions=c.regions)
+    m = c.mask
+    err = np.abs(np.log(est.E[m] / c.E_true[m]))
+    sd = post.std_logE[m]
+    lung = ndimage.label(m)[0][m] - 1
+    z = c.problem.grid.world_from_index(np.argwhere(m)[:, ::-1].astype(float))[:, 2]
+    third = np.digitize(z, np.quantile(z, [1 / 3, 2 / 3]))
+    region = 3 * lung + third
+    assert np.bincount(region).size == 6 and np.all(np.bincount(region) > 20)
+    s6 = [np.median(sd[region == r]) for r in range(6)]
+    e6 = [np.median(err[region == r]) for r in range(6)]
+    rho = stats.spearmanr(s6, e6)[0]
+    assert rho >= 0.5, (rho, s6, e6)
