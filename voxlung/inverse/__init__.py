@@ -57,7 +57,9 @@ gradient, linear and nonlinear), :mod:`~voxlung.inverse.regularise` (H¹ / TV on
 :mod:`~voxlung.inverse.data` (noise level and relative weight of a target) and
 :mod:`~voxlung.inverse.checks` (every input check, :class:`NoLoadError`) and
 :mod:`~voxlung.inverse.plausibility` (whether an estimate is to be trusted: the data before
-the fit, the fit after it; :class:`EstimateWarning`, :attr:`ModulusEstimate.warnings`).
+the fit, the fit after it; :class:`EstimateWarning`, :attr:`ModulusEstimate.warnings`) and
+:mod:`~voxlung.inverse.uncertainty` (the Laplace posterior of log E around an estimate: sd,
+credible intervals, model resolution, point spreads).
 """
 
 from __future__ import annotations

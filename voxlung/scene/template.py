@@ -143,6 +143,8 @@ landmarks = true            # landmark trajectories (phantom)
 # maxiter = 30              # L-BFGS-B iterations per stage
 # regularisation = "h1"     # "h1" | "tv"
 # reg_weight = "auto"       # a number (dimensionless) or "auto"
+# uncertainty = false       # the posterior of log E after E*: E_std/E_resolution.nii.gz
+# uncertainty_rank = 40     # its rank, 1-500 (2 x (rank + 10) Hessian products)
 # [validation]
 # si_layers = 5             # SI layers per lung in the landmark tables
 '''
