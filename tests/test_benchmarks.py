@@ -131,3 +131,19 @@ def test_static_memory_quick(tmp_path):
     assert target["id"] == "popi_2mm_static_call_bytes_per_dof" and target["met"] is None
     assert "## Peak memory of one static solve" in _markdown(tmp_path, "static-memory")
     _only(tmp_path)
+
+
+def test_uncertainty_quick(tmp_path):
+    """The uncertainty benchmark (issue 26): E* and the posterior at two ranks on the small
+    inverse case, the smaller rank's error against the larger, the POPI time target not
+    covered in quick mode, the Hessian products counted."""
+    r = _bench("uncertainty", tmp_path)["results"]
+    assert set(r["ranks"]) == {"5", "10"}
+    small, big = r["ranks"]["5"], r["ranks"]["10"]
+    assert small["hessian_products"] == 30 and big["hessian_products"] == 40
+    assert 0 <= small["eig_rel_change_max"] and "eig_rel_change_max" not in big
+    assert 0 < small["trace_R"] <= big["trace_R"] + 1e-9
+    time_target, products = r["targets"]
+    assert time_target["met"] is None and products["met"] is True
+    assert "## Posterior against its rank" in _markdown(tmp_path, "uncertainty")
+    _only(tmp_path)
