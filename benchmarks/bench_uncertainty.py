@@ -102,19 +102,23 @@ def _thirds(grid, mask) -> list[np.ndarray]:
     return out
 
 
+def _say(text: str) -> None:
+    print(f"bench uncertainty: {text}", file=sys.stderr, flush=True)
+
+
 def _posterior_row(problem, est, E_true, rank, ref=None) -> tuple[dict, object]:
     from scipy import stats
 
     from voxlung.inverse.uncertainty import identifiability_summary, posterior
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     post = posterior(problem, est, rank=rank, oversampling=OVERSAMPLING, rtol=1e-8)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     mask = problem.mask
     sd = post.std_logE[mask]
     err = np.abs(np.log(est.E[mask] / E_true[mask]))
     z = 1.6448536269514722
-    row = {"rank": rank, "oversampling": OVERSAMPLING, "time_s": dt,
+    row = {"rank": rank, "oversampling": OVERSAMPLING, "time_s": dt, "cpu_s": cpu,
            "n_parameters": int(post.m_map.size),
            "hessian_products": post.n_hessian_products,
            "tangent_solves": post.n_hessian_products, "adjoint_solves": post.n_hessian_products,
@@ -141,15 +145,24 @@ def _posterior_row(problem, est, E_true, rank, ref=None) -> tuple[dict, object]:
     return row, post
 
 
-def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2) -> dict:
+def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2,
+                  ranks: str | None = None) -> dict:
     """Run the benchmark and return its document (``json_path``: written with its markdown
-    page beside it). ``quick``: the small inverse case instead of POPI (a smoke test)."""
+    page beside it). ``quick``: the small inverse case instead of POPI (a smoke test);
+    ``ranks``: comma-separated ranks instead of :data:`RANKS` (a reduced run)."""
+    import os
+
     import numba
 
     from voxlung.inverse import estimate_modulus
 
-    results: dict = {"threads": threads, "repeats": 1}
-    ranks = (5, 10) if quick else RANKS
+    results: dict = {"threads": threads, "repeats": 1,
+                     "load_average_at_start": list(os.getloadavg())}
+    if ranks:
+        ranks = tuple(sorted(int(r) for r in ranks.split(",")))
+        results["reduced"] = f"ranks {ranks} instead of {RANKS}"
+    else:
+        ranks = (5, 10) if quick else RANKS
     try:
         problem, u, E_true, label = _case(quick)
     except _popi.Unavailable as exc:
@@ -157,6 +170,7 @@ def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2) -> d
         problem = None
     if problem is not None:
         results["input"] = label
+        _say(label)
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
         # warm numba on the tiny case (not timed)
         wp, wu, wE, _ = _case(True)
@@ -164,25 +178,31 @@ def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2) -> d
             warnings.simplefilter("ignore")
             west = estimate_modulus(wp, wu, stages=("blocks",), maxiter=2, progress=False)
         _posterior_row(wp, west, wE, 2)
-        t0 = time.perf_counter()
+        _say("warm; estimating E*")
+        t0, c0 = time.perf_counter(), time.process_time()
         est = estimate_modulus(problem, u, stages=("blocks", "voxels"), maxiter=30,
                                progress=False, threads=threads)
         t_est = time.perf_counter() - t0
-        results["estimate"] = {"time_s": t_est, "forward_solves": est.n_forward,
+        results["estimate"] = {"time_s": t_est, "cpu_s": time.process_time() - c0,
+                               "forward_solves": est.n_forward,
                                "adjoint_solves": est.n_adjoint,
                                "misfit_rms_mm": est.misfit_rms_mm,
                                "median_abs_log_error": float(np.median(np.abs(np.log(
                                    est.E[problem.mask] / E_true[problem.mask])))),
                                "warnings": [w.code for w in est.warnings]}
         rows, ref = {}, None
+        _say(f"E* in {t_est:.0f} s ({est.n_forward} forward solves)")
         for rank in sorted(ranks, reverse=True):  # the reference (largest rank) first
             row, post = _posterior_row(problem, est, E_true, rank, ref)
+            _say(f"rank {rank}: {row['time_s']:.0f} s, {row['hessian_products']} products")
             ref = ref or post
             rows[str(rank)] = row
         results["ranks"] = {str(r): rows[str(r)] for r in ranks}
         results["peak_rss_MB"] = peak_rss_mb()
         default = rows[str(ranks[-1])]
         results["total_default_s"] = t_est + default["time_s"]
+        results["total_default_cpu_s"] = results["estimate"]["cpu_s"] + default["cpu_s"]
+        results["load_average_at_end"] = list(os.getloadavg())
         results["default_hessian_products"] = default["hessian_products"]
     results["targets"] = [
         target_row("popi_4mm_estimate_plus_posterior_s", measured=results.get("total_default_s"),
@@ -210,6 +230,8 @@ TABLES = [table("Posterior against its rank (error: change against the largest r
 
 def _arguments(ap) -> None:
     ap.add_argument("--threads", type=int, default=2, help="numba threads (default 2)")
+    ap.add_argument("--ranks", help="comma-separated ranks (default 10,25,40; the largest is "
+                                    "the reference)")
 
 
 def main(argv=None) -> int:

@@ -45,6 +45,13 @@ written only when the estimate has finished, the JSON report (strict JSON, the e
 summary with the loads it assumes, the inputs and the options) last. User errors exit with
 status 2 and one message.
 
+``--uncertainty`` adds the Laplace posterior of log E around E*
+(:func:`voxlung.inverse.uncertainty.posterior`, rank ``--uncertainty-rank``, default 40, plus
+``--uncertainty-oversampling`` 10: 100 Gauss–Newton Hessian products): ``E_std.nii.gz``,
+``E_ci05.nii.gz``/``E_ci95.nii.gz``, ``E_resolution.nii.gz`` and ``E_psf_N.nii.gz`` per
+``--resolution-at X,Y,Z`` (mm, LPS) beside ``-o``, written with it (all or none), and the
+report's ``"uncertainty"``. Its rank, prior, noise and points are checked before any solve.
+
 An estimate not to be trusted exits with status 3 (:data:`EXIT_UNTRUSTED`), each reason
 printed as a warning and recorded in the report's ``"warnings"``
 (:mod:`voxlung.inverse.plausibility`). Before the fit, with no solve: a negligible
@@ -93,7 +100,8 @@ pressure, twice the E). Give --pleural-pressure (Pa; negative inflates) and/or g
 (--gravity with --density or --ct); the report states the load it assumed.
 
 Output: -o E.nii.gz (Pa, on the mask's grid) and, with --json, a report with the misfit,
-the stages, the load and the warnings. Nothing is written if the estimate fails.
+the stages, the load and the warnings; with --uncertainty also E_std, E_ci05/E_ci95,
+E_resolution (and E_psf_N) .nii.gz beside it. Nothing is written if the estimate fails.
 
 Exit status: 0 done; 2 a user error (one message, nothing written); 3 an estimate not to
 be trusted, each reason printed as a warning and recorded in the report's "warnings":
@@ -179,10 +187,11 @@ def add_commands(subparsers) -> None:
                    help="numba threads of the kernels during the estimate (default: numba's; "
                         "1 is fastest on a machine whose cores are busy)")
     u = p.add_argument_group(
-        "uncertainty", "the Laplace posterior of log E around E* (voxlung.inverse.uncertainty): "
-        "written beside -o as E_std.nii.gz (posterior sd of log E), E_ci05/E_ci95.nii.gz (90 %% "
-        "credible bounds, Pa), E_resolution.nii.gz (diagonal of the model resolution matrix, "
-        "0..1) and E_psf_N.nii.gz per --resolution-at point; the summary in the --json report")
+        "uncertainty",
+        "the Laplace posterior of log E around E* (voxlung.inverse.uncertainty), written\n"
+        "beside -o: E_std.nii.gz (posterior sd of ln E), E_ci05/E_ci95.nii.gz (90 % credible\n"
+        "bounds, Pa), E_resolution.nii.gz (diagonal of the model resolution matrix, 0..1),\n"
+        "E_psf_N.nii.gz per --resolution-at point; its summary in the --json report")
     u.add_argument("--uncertainty", action="store_true",
                    help="compute the posterior after the estimate (2 x (rank + oversampling) "
                         "Gauss-Newton Hessian products, each a tangent and an adjoint solve)")
