@@ -856,7 +856,7 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
     Returns
     -------
     dict
-        ``summary`` (JSON-ready: the posterior's :meth:`~Posterior.as_dict`, ``time_s``,
+        ``summary`` (JSON-ready: :meth:`voxlung.inverse.uncertainty.Posterior.as_dict`, ``time_s``,
         ``identifiability``), ``E_std``, ``E_resolution`` (float ``grid.shape``, 0 outside
         the lungs) and ``not_identifiable`` (bool ``grid.shape``).
     """
