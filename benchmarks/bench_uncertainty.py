@@ -66,8 +66,8 @@ def _truth(grid, mask) -> np.ndarray:
     return E
 
 
-def _case(quick: bool, seed: int = 0):
-    """``(problem at E0 = 1 kPa, u_data, E_true, label)``."""
+def _case(quick: bool, seed: int = 0, downsample: int = 2):
+    """``(problem at E0 = 1 kPa, u_data, E_true, label)``; ``downsample`` of the 2 mm CT."""
     from voxlung.cases.lungs import ct_lung_problem
 
     if quick:
@@ -77,14 +77,15 @@ def _case(quick: bool, seed: int = 0):
                               seed=seed)
         return c.problem, c.u_target, c.E_true, "inverse case gradient-nodule (5 mm, 536 voxels)"
     path = _popi.ct_path("2mm")
-    problem, grid = ct_lung_problem(path, downsample=2)
+    problem, grid = ct_lung_problem(path, downsample=downsample)
     E_true = _truth(grid, problem.mask)
     truth = dataclasses.replace(problem, E=E_true)
     u = truth.solve(rtol=1e-10).displacement
     rng = np.random.default_rng(seed)
     u = np.where(problem.mask[..., None], u + NOISE_MM * rng.standard_normal(u.shape), 0.0)
     p0 = dataclasses.replace(problem, E=np.where(problem.mask, 1000.0, 0.0))
-    return p0, u, E_true, (f"POPI phase 00 at 4 mm: {int(problem.mask.sum())} lung voxels, "
+    return p0, u, E_true, (f"POPI phase 00 at {2 * downsample} mm: {int(problem.mask.sum())} "
+                           "lung voxels, "
                            "apex + hilum anchored, -100 Pa, E log-linear SI 4 kPa -> 0.5 kPa, "
                            f"noise {NOISE_MM} mm")
 
@@ -146,10 +147,11 @@ def _posterior_row(problem, est, E_true, rank, ref=None) -> tuple[dict, object]:
 
 
 def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2,
-                  ranks: str | None = None) -> dict:
+                  ranks: str | None = None, downsample: int = 2) -> dict:
     """Run the benchmark and return its document (``json_path``: written with its markdown
     page beside it). ``quick``: the small inverse case instead of POPI (a smoke test);
-    ``ranks``: comma-separated ranks instead of :data:`RANKS` (a reduced run)."""
+    ``ranks``: comma-separated ranks instead of :data:`RANKS` (a reduced run);
+    ``downsample``: of the 2 mm CT (2: the 4 mm target lattice; 4: 8 mm, a reduced run)."""
     import os
 
     import numba
@@ -164,7 +166,10 @@ def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2,
     else:
         ranks = (5, 10) if quick else RANKS
     try:
-        problem, u, E_true, label = _case(quick)
+        problem, u, E_true, label = _case(quick, downsample=downsample)
+        if downsample != 2 and not quick:
+            results["reduced"] = (results.get("reduced", "") + f"; {2 * downsample} mm "
+                                  "instead of 4 mm").lstrip("; ")
     except _popi.Unavailable as exc:
         results["reason"] = str(exc)
         problem = None
@@ -206,11 +211,13 @@ def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2,
         results["default_hessian_products"] = default["hessian_products"]
     results["targets"] = [
         target_row("popi_4mm_estimate_plus_posterior_s", measured=results.get("total_default_s"),
-                   limit=TIME_LIMIT_S, unit="s", coverage_ok=not quick,
+                   limit=TIME_LIMIT_S, unit="s",
+                   coverage_ok=(not quick and downsample == 2
+                                and ranks[-1] == RANKS[-1]),
                    reason=results.get("reason") or ("quick mode: not the POPI lungs"
-                                                    if quick else None),
+                                                    if quick else results.get("reduced")),
                    description=f"E* + posterior at rank {ranks[-1]} on the POPI lungs at "
-                               f"4 mm, {threads} threads"),
+                               f"{2 * downsample} mm, {threads} threads"),
         target_row("posterior_hessian_products", measured=results.get(
             "default_hessian_products"), limit=PRODUCTS_LIMIT, unit="products",
             reason=results.get("reason"),
@@ -230,6 +237,8 @@ TABLES = [table("Posterior against its rank (error: change against the largest r
 
 def _arguments(ap) -> None:
     ap.add_argument("--threads", type=int, default=2, help="numba threads (default 2)")
+    ap.add_argument("--downsample", type=int, default=2,
+                    help="of the 2 mm CT (default 2: 4 mm; 4: 8 mm, a reduced run)")
     ap.add_argument("--ranks", help="comma-separated ranks (default 10,25,40; the largest is "
                                     "the reference)")
 
