@@ -115,6 +115,8 @@ def test_rank_above_the_parameter_count_is_refused_before_any_solve(case, tmp_pa
     c, files = case
     _refused(_argv(c, files, tmp_path / "E.nii.gz", rank=10_000), tmp_path, capsys,
              "rank must be an integer in [1, ")
+    _refused(_argv(c, files, tmp_path / "E.nii.gz", rank=10_000), tmp_path, capsys,
+             "MiB, but only ")
     _refused(_argv(c, files, tmp_path / "E.nii.gz", rank=0), tmp_path, capsys,
              "--uncertainty-rank 0")
 

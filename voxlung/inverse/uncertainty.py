@@ -435,11 +435,16 @@ def check_rank(rank, oversampling, n_params: int, *, max_memory_bytes=MAX_MEMORY
         blocks (5 of ``p × l`` floats, plus ``p²`` for an exact prior diagonal) above
         ``max_memory_bytes``; the message says the memory it would take.
     """
-    if isinstance(rank, bool) or int(rank) != rank or not 1 <= int(rank) <= n_params:
-        raise RankError(f"rank must be an integer in [1, {n_params}] (the parameter count), "
-                        f"got {rank!r}")
     if isinstance(oversampling, bool) or int(oversampling) != oversampling or oversampling < 0:
         raise RankError(f"oversampling must be an integer >= 0, got {oversampling!r}")
+    if isinstance(rank, bool) or int(rank) != rank or not 1 <= int(rank) <= n_params:
+        extra = ""
+        if isinstance(rank, (int, np.integer)) and rank > n_params:
+            asked = 8 * (5 * n_params * (int(rank) + int(oversampling)))
+            extra = (f"; its {int(rank) + int(oversampling)} directions would take "
+                     f"{asked / 2 ** 20:.1f} MiB, but only {n_params} eigenpairs exist")
+        raise RankError(f"rank must be an integer in [1, {n_params}] (the parameter count), "
+                        f"got {rank!r}{extra}")
     r = int(rank)
     l_ = min(r + int(oversampling), n_params)
     need = 8 * (5 * n_params * l_ + (n_params ** 2 if n_params <= EXACT_DIAG_MAX else 0))
