@@ -192,3 +192,22 @@ def test_an_output_named_like_an_input_is_refused(case, tmp_path, capsys):
     assert main(argv) == 2
     assert "never overwrites an input" in capsys.readouterr().err
     assert sorted(p.name for p in d.iterdir()) == before
+
+
+def test_a_posterior_that_fails_leaves_no_estimate_either(case, tmp_path, capsys, monkeypatch):
+    """A solve of the posterior that does not converge (after E* was found): no E*, no
+    report, no map — the command's outputs are written together once everything is done."""
+    from voxlung.errors import ConvergenceError
+
+    c, files = case
+
+    def fails(*a, **k):
+        raise ConvergenceError("CG did not converge in the tangent solve")
+
+    monkeypatch.setattr(unc, "posterior", fails)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code = main(_argv(c, files, tmp_path / "E.nii.gz", "--json", str(tmp_path / "r.json")))
+    assert code != 0
+    err = capsys.readouterr().err
+    assert "did not converge" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
