@@ -290,3 +290,29 @@ def test_posterior_sd_ranks_the_actual_error_per_lung_third():
     e6 = [np.median(err[region == r]) for r in range(6)]
     rho = stats.spearmanr(s6, e6)[0]
     assert rho >= 0.5, (rho, s6, e6)
+
+
+def test_the_not_identifiable_rule_on_a_toy_with_known_answers():
+    """Independent unit-variance priors, data (σ = 0.1) on the first 10 of 40 parameters
+    only: those have resolution λ/(1+λ) > 0.9 and sd far below the prior's (identifiable),
+    the other 30 keep the prior's sd and resolution 0 (not identifiable); the summary's
+    fractions count them (30/40) and name the rule's constants."""
+    rng = np.random.default_rng(3)
+    G = np.zeros((10, 40))
+    G[:, :10] = np.eye(10) + 0.1 * rng.standard_normal((10, 10))
+    H = G.T @ G / 0.1 ** 2
+    post = lowrank_posterior(lambda X: H @ X, sparse.identity(40, format="csr"), np.zeros(40),
+                             rank=10, oversampling=5)
+    res, ratio = post.resolution, post.std / post.prior_std
+    exact = np.diag(np.linalg.inv(H + np.eye(40)) @ H)
+    np.testing.assert_allclose(res, exact, atol=1e-9)
+    assert np.all(res[:10] > 0.9) and np.all(ratio[:10] < 0.5)
+    assert np.all(res[10:] < 1e-9) and np.allclose(ratio[10:], 1.0)
+    bad = unc.not_identifiable(post)
+    assert not bad[:10].any() and bad[10:].all()
+    d = post.as_dict()
+    assert d["not_identifiable_parameter_fraction"] == pytest.approx(0.75)
+    assert d["unconstrained_parameter_fraction"] == pytest.approx(0.75)
+    assert str(unc.NONIDENTIFIABLE_SD_RATIO) in d["not_identifiable_rule"]
+    assert str(unc.NONIDENTIFIABLE_RESOLUTION) in d["not_identifiable_rule"]
+    assert sum(res) == pytest.approx(post.data_determined, rel=1e-9)

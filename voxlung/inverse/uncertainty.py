@@ -309,10 +309,11 @@ def identifiability_summary(post: Posterior, regions: dict | None = None) -> dic
         raise InputError("identifiability_summary needs a posterior on a grid")
     bad = not_identifiable(post)[post.groups]  # per mask voxel
     sd, res = post.std[post.groups], post.resolution[post.groups]
+    loose = sd >= NONIDENTIFIABLE_SD_RATIO * post.prior_std[post.groups]
+    blurred = res < NONIDENTIFIABLE_RESOLUTION
     out = {"rule": _RULE, "fraction": float(np.mean(bad)), "voxels": int(bad.size),
-           "unconstrained_fraction": float(np.mean(
-               sd >= NONIDENTIFIABLE_SD_RATIO * post.prior_std[post.groups])),
-           "unresolved_fraction": float(np.mean(res < NONIDENTIFIABLE_RESOLUTION)),
+           "unconstrained_fraction": float(np.mean(loose)),
+           "unresolved_fraction": float(np.mean(blurred)),
            "note": "the resolution (diagonal of R) is per parameter: on voxels under a "
                    "smoothing prior it is small everywhere (the estimate at a voxel is a "
                    "local average of about 1/R voxels); unconstrained_fraction counts where "
@@ -323,6 +324,8 @@ def identifiability_summary(post: Posterior, regions: dict | None = None) -> dic
         if not sel.any():
             continue
         out["by_region"][name] = {"fraction": float(np.mean(bad[sel])), "voxels": int(sel.sum()),
+                                  "unconstrained_fraction": float(np.mean(loose[sel])),
+                                  "unresolved_fraction": float(np.mean(blurred[sel])),
                                   "std_logE_median": float(np.median(sd[sel])),
                                   "resolution_median": float(np.median(res[sel]))}
     return out

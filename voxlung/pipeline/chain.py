@@ -878,10 +878,15 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
     sd = fine(post.std)
     res = fine(post.resolution)
     bad = (fine(U.not_identifiable(post).astype(np.float64)) > 0.5) & lungs
+    loose = (fine((post.std >= U.NONIDENTIFIABLE_SD_RATIO * post.prior_std).astype(float))
+             > 0.5) & lungs
+    blurred = (res < U.NONIDENTIFIABLE_RESOLUTION) & lungs
     summary = post.as_dict()
     by_region = {}
     for name, r in misfit_regions(model).items():
         by_region[name] = {"fraction": float(np.mean(bad[r])), "voxels": int(r.sum()),
+                           "unconstrained_fraction": float(np.mean(loose[r])),
+                           "unresolved_fraction": float(np.mean(blurred[r])),
                            "std_logE_median": float(np.median(sd[r])),
                            "resolution_median": float(np.median(res[r]))}
     coarse_summary = U.identifiability_summary(post)
@@ -889,9 +894,8 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
                    lattice=f"inverse ({spec.inverse_coarsen}x coarser)",
                    identifiability={"rule": coarse_summary["rule"],
                                     "fraction": float(np.mean(bad[lungs])),
-                                    "unconstrained_fraction":
-                                        coarse_summary["unconstrained_fraction"],
-                                    "unresolved_fraction": coarse_summary["unresolved_fraction"],
+                                    "unconstrained_fraction": float(np.mean(loose[lungs])),
+                                    "unresolved_fraction": float(np.mean(blurred[lungs])),
                                     "note": coarse_summary["note"], "by_region": by_region})
     say(f"posterior in {dt:.1f} s: effective parameters {post.data_determined:.1f} of "
         f"{post.m_map.size}; E not identifiable on {100 * np.mean(bad[lungs]):.0f} % of the "

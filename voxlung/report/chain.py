@@ -506,21 +506,30 @@ def _uncertainty_md(ch) -> list[str]:
          f"{sig(float(np.exp(u['std_logE_quantiles']['median'])))} on E).", "",
          f"**E is not identifiable on {percent(ident['fraction'])} of the lungs** (rule: "
          f"{ident['rule']}; hatched in E_uncertainty.png; maps E_std.nii.gz and "
-         "E_resolution.nii.gz). Of the parameters, "
-         f"{percent(ident['unconstrained_fraction'])} are not constrained by the data (sd) and "
-         f"{percent(ident['unresolved_fraction'])} not resolved at the parameters' scale "
-         "(resolution).", ""]
+         "E_resolution.nii.gz). Of the lungs, "
+         f"{percent(ident['unconstrained_fraction'])} are not constrained by the data (the "
+         f"sd stays near the prior's) and {percent(ident['unresolved_fraction'])} not resolved "
+         "at the parameters' scale (resolution < 0.1: E* there is a smoothed average of "
+         "about 1/resolution parameters; on the voxel stage under a smoothing prior that is "
+         "most voxels).", ""]
     if ident["by_region"]:
-        L += ["| region | voxels | not identifiable | median sd of ln E | median resolution |",
-              "|---|---:|---:|---:|---:|"]
+        L += ["| region | voxels | not identifiable | not constrained | not resolved | "
+              "median sd of ln E | median resolution |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
         L += [f"| {n} | {r['voxels']} | {percent(r['fraction'])} | "
+              f"{percent(r['unconstrained_fraction'])} | {percent(r['unresolved_fraction'])} | "
               f"{sig(r['std_logE_median'])} | {sig(r['resolution_median'])} |"
               for n, r in ident["by_region"].items()]
         L.append("")
-    worst = [n for n, r in ident["by_region"].items() if r["fraction"] >= 0.5]
-    if worst:
-        L += [f"E is not identifiable on most of the {', '.join(worst)}: E* there reflects "
-              "the prior (smoothness and the starting modulus), not the data.", ""]
+    loose = [n for n, r in ident["by_region"].items() if r["unconstrained_fraction"] >= 0.5]
+    blurred = [n for n, r in ident["by_region"].items()
+               if r["unresolved_fraction"] >= 0.5 and n not in loose]
+    if loose:
+        L += [f"The data do not constrain E on most of the {', '.join(loose)}: E* there "
+              "reflects the prior (smoothness and the starting modulus), not the data.", ""]
+    if blurred:
+        L += [f"On most of the {', '.join(blurred)} the data fix only smoothed averages of E, "
+              "not its value voxel by voxel.", ""]
     return L
 
 
