@@ -186,6 +186,21 @@ def add_commands(subparsers) -> None:
     p.add_argument("--threads", type=int, metavar="N",
                    help="numba threads of the kernels during the estimate (default: numba's; "
                         "1 is fastest on a machine whose cores are busy)")
+    _add_uncertainty_arguments(p)
+    p.add_argument("-o", "--output", required=True, help="modulus map to write (Pa), e.g. "
+                                                         "E.nii.gz")
+    p.add_argument("--json", help="write the report (JSON) to this file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--allow-unconverged", action="store_true",
+                   help="an estimate with warnings (no motion, a motion the load cannot "
+                        "cause, E at its bounds, --maxiter reached, not converged) exits 0 "
+                        f"instead of {EXIT_UNTRUSTED}; the warnings are still printed and "
+                        "recorded in the report")
+    p.set_defaults(func=run_estimate_modulus)
+
+
+def _add_uncertainty_arguments(p) -> None:
+    """The options of ``--uncertainty``."""
     u = p.add_argument_group(
         "uncertainty",
         "the Laplace posterior of log E around E* (voxlung.inverse.uncertainty), written\n"
@@ -209,16 +224,6 @@ def add_commands(subparsers) -> None:
                    help="a point (mm, patient LPS world coordinates) inside the mask whose "
                         "point-spread map is written as E_psf_N.nii.gz (repeatable; implies "
                         "--uncertainty)")
-    p.add_argument("-o", "--output", required=True, help="modulus map to write (Pa), e.g. "
-                                                         "E.nii.gz")
-    p.add_argument("--json", help="write the report (JSON) to this file")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--allow-unconverged", action="store_true",
-                   help="an estimate with warnings (no motion, a motion the load cannot "
-                        "cause, E at its bounds, --maxiter reached, not converged) exits 0 "
-                        f"instead of {EXIT_UNTRUSTED}; the warnings are still printed and "
-                        "recorded in the report")
-    p.set_defaults(func=run_estimate_modulus)
 
 
 def _same_grid(grid, other, what: str) -> None:
