@@ -146,3 +146,19 @@ def test_inclusions_quick(tmp_path):
     assert r["knobs"]["rows"]
     assert "## Recovered contrast per ball" in _markdown(tmp_path, "inclusions")
     _only(tmp_path)
+
+
+def test_uncertainty_quick(tmp_path):
+    """The uncertainty benchmark (issue 26): E* and the posterior at two ranks on the small
+    inverse case, the smaller rank's error against the larger, the POPI time target not
+    covered in quick mode, the Hessian products counted."""
+    r = _bench("uncertainty", tmp_path)["results"]
+    assert set(r["ranks"]) == {"5", "10"}
+    small, big = r["ranks"]["5"], r["ranks"]["10"]
+    assert small["hessian_products"] == 30 and big["hessian_products"] == 40
+    assert 0 <= small["eig_rel_change_max"] and "eig_rel_change_max" not in big
+    assert 0 < small["trace_R"] <= big["trace_R"] + 1e-9
+    time_target, products = r["targets"]
+    assert time_target["met"] is None and products["met"] is True
+    assert "## Posterior against its rank" in _markdown(tmp_path, "uncertainty")
+    _only(tmp_path)

@@ -25,7 +25,8 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "inverse": "bench_inverse.py", "nonlinear": "bench_nonlinear.py",
               "registration-eval": "registration_eval.py",
               "static-memory": "bench_static_memory.py",
-              "inclusions": "bench_inclusions.py"}
+              "inclusions": "bench_inclusions.py",
+              "uncertainty": "bench_uncertainty.py"}
 
 
 #: ``voxlung bench --help`` (plain text; the module docstring is the Sphinx page)
