@@ -316,3 +316,36 @@ def test_the_not_identifiable_rule_on_a_toy_with_known_answers():
     assert str(unc.NONIDENTIFIABLE_SD_RATIO) in d["not_identifiable_rule"]
     assert str(unc.NONIDENTIFIABLE_RESOLUTION) in d["not_identifiable_rule"]
     assert sum(res) == pytest.approx(post.data_determined, rel=1e-9)
+
+
+def test_scale_resolution_is_the_row_of_r_summed_over_the_box(case, block_post):
+    """:meth:`Posterior.scale_resolution` against a brute-force twin: the dense resolution
+    matrix ``R = V D Vᵀ Γ_pr⁻¹`` and, for each mask voxel, the box of
+    ``2 round(s / 2h) + 1`` voxels around it, each parameter ``k`` counted by the share of
+    its voxels inside; averaged over the voxels of each parameter. A box holding the whole
+    mask gives the row sums of R."""
+    post = block_post
+    d = post.eigenvalues / (1.0 + post.eigenvalues)
+    V = post.eigenvectors
+    R = V @ (d[:, None] * np.asarray(post.prior_precision @ V).T)  # (p, p)
+    idx = np.argwhere(case.mask)
+    g = post.groups
+    count = np.bincount(g).astype(float)
+    h = np.asarray(case.problem.grid.spacing, float)[::-1]
+    for scale in (10.0, 20.0):
+        half = np.array([round(scale / (2 * hi)) for hi in h])
+        acc = np.zeros(g.size)
+        for v, (pos, j) in enumerate(zip(idx, g, strict=True)):
+            inside = np.all(np.abs(idx - pos) <= half, axis=1)
+            share = np.bincount(g[inside], minlength=count.size) / count
+            acc[v] = R[j] @ share
+        want = np.bincount(g, weights=acc) / count
+        np.testing.assert_allclose(post.scale_resolution(scale), want, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(post.scale_resolution(1e4), R.sum(axis=1), rtol=1e-10,
+                               atol=1e-12)
+    # the rule judges resolution at the scale on a grid, not by the diagonal
+    assert "20 mm" in unc.identifiability_summary(post)["rule"]
+    np.testing.assert_array_equal(
+        unc.not_identifiable(post),
+        (post.std >= unc.NONIDENTIFIABLE_SD_RATIO * post.prior_std)
+        | (post.scale_resolution() < unc.NONIDENTIFIABLE_SCALE_RESOLUTION))

@@ -57,7 +57,8 @@ from voxlung.inverse.stages import block_groups, region_groups
 __all__ = ["Posterior", "posterior", "lowrank_posterior", "laplace_prior_precision",
            "RankError", "PriorVarianceError", "ResolutionPointError", "EXACT_DIAG_MAX",
            "MAX_MEMORY_BYTES", "NONIDENTIFIABLE_SD_RATIO", "NONIDENTIFIABLE_RESOLUTION",
-           "parameter_count", "check_request", "not_identifiable", "identifiability_summary"]
+           "parameter_count", "check_request", "not_identifiable", "identifiability_summary",
+           "RESOLUTION_SCALE_MM", "NONIDENTIFIABLE_SCALE_RESOLUTION"]
 
 #: parameters up to which diag(Γ_pr) is computed exactly (dense Cholesky inverse)
 EXACT_DIAG_MAX = 3000
@@ -69,6 +70,15 @@ NONIDENTIFIABLE_SD_RATIO = 0.9
 #: ... or the diagonal of the model resolution matrix (the share of the estimate at a
 #: parameter that its own true value determines, 0..1) is below NONIDENTIFIABLE_RESOLUTION
 NONIDENTIFIABLE_RESOLUTION = 0.1
+#: On a grid the resolution rule is judged at a scale, not per parameter (whose diagonal of R
+#: is small on every voxel under a smoothing prior, whatever the data): the response of the
+#: estimate at a voxel to a unit change of log E over a box about RESOLUTION_SCALE_MM wide
+#: around it (:meth:`Posterior.scale_resolution`; the share of a ~20 mm inclusion's log
+#: contrast the estimate recovers there) ...
+RESOLUTION_SCALE_MM = 20.0
+#: ... below NONIDENTIFIABLE_SCALE_RESOLUTION (less than half of it recovered) is "not
+#: identifiable at that scale"
+NONIDENTIFIABLE_SCALE_RESOLUTION = 0.5
 #: probes of the Hutchinson estimate of diag(Γ_pr) above EXACT_DIAG_MAX, and deflated modes
 _N_PROBES, _N_DEFLATE = 100, 32
 
@@ -165,6 +175,37 @@ class Posterior:
         V = self.eigenvectors
         QV = np.asarray(self.prior_precision @ V)
         return np.clip(np.sum(V * QV * d[None, :], axis=1), 0.0, 1.0)
+
+    def scale_resolution(self, scale_mm: float = RESOLUTION_SCALE_MM) -> np.ndarray:
+        """The estimate's response at each parameter to a unit change of log E over a box
+        about ``scale_mm`` wide around it: ``Σ_k R_jk`` over the parameters ``k`` of the
+        mask voxels in the box (a parameter counted by the share of its voxels inside), per
+        parameter ``(p,)`` (the mean over its voxels), dimensionless. 1: a change of that
+        size is recovered in full; 0: not seen. Needs the grid (without one: the diagonal,
+        :attr:`resolution`). Costs ``r`` box filters of the grid (``r`` the rank), no solves.
+
+        The box has ``2 round(scale / (2 h)) + 1`` voxels along an axis of spacing ``h``
+        (at least 1): 25 mm at 5 mm voxels for the default 20 mm.
+        """
+        if self.mask is None or self.grid is None or self.rank == 0:
+            return self.resolution
+        from scipy import ndimage
+
+        h = np.asarray(self.grid.spacing, float)[::-1]  # array axes (k, j, i)
+        size = tuple(int(2 * round(float(scale_mm) / (2.0 * hi)) + 1) for hi in h)
+        d = self.eigenvalues / (1.0 + self.eigenvalues)
+        W = np.asarray(self.prior_precision @ self.eigenvectors)  # (p, r): (Vᵀ Γ_pr⁻¹)ᵀ
+        count = np.bincount(self.groups, minlength=self.m_map.size).astype(float)
+        per_voxel = 1.0 / np.maximum(count[self.groups], 1.0)
+        vol = float(np.prod(size))
+        g = self.groups
+        acc = np.zeros(g.size)
+        img = np.zeros(self.mask.shape)
+        for i in range(self.rank):
+            img[self.mask] = W[g, i] * per_voxel  # R's row weights spread over the voxels
+            box = ndimage.uniform_filter(img, size=size, mode="constant") * vol
+            acc += d[i] * self.eigenvectors[g, i] * box[self.mask]
+        return np.bincount(g, weights=acc, minlength=self.m_map.size) / np.maximum(count, 1.0)
 
     @property
     def data_determined(self) -> float:
@@ -267,25 +308,40 @@ class Posterior:
                 "std_logE_quantiles": dict(zip(("min", "p05", "median", "p95", "max"),
                                                (float(v) for v in q), strict=True)),
                 "resolution_trace": float(np.sum(self.resolution)),
-                "not_identifiable_rule": _RULE,
+                "not_identifiable_rule": _rule(self),
                 "not_identifiable_parameter_fraction": float(np.mean(not_identifiable(self))),
                 "unconstrained_parameter_fraction": float(np.mean(
                     self.std >= NONIDENTIFIABLE_SD_RATIO * self.prior_std)),
-                "unresolved_parameter_fraction": float(np.mean(
-                    self.resolution < NONIDENTIFIABLE_RESOLUTION)),
+                "unresolved_parameter_fraction": float(np.mean(_unresolved(self))),
                 "diag_method": self.diag_method, **_jsonable(self.info)}
 
 
 _RULE = (f"posterior sd of log E >= {NONIDENTIFIABLE_SD_RATIO} x prior sd, or model "
          f"resolution (diagonal of R) < {NONIDENTIFIABLE_RESOLUTION}")
+_GRID_RULE = (f"posterior sd of log E >= {NONIDENTIFIABLE_SD_RATIO} x prior sd, or a change "
+              f"of log E over a box ~{RESOLUTION_SCALE_MM:g} mm wide recovered at less than "
+              f"{NONIDENTIFIABLE_SCALE_RESOLUTION} (the row of R summed over the box)")
+
+
+def _rule(post: Posterior) -> str:
+    return _RULE if post.mask is None or post.grid is None else _GRID_RULE
+
+
+def _unresolved(post: Posterior) -> np.ndarray:
+    """Per parameter: the resolution part of :func:`not_identifiable`."""
+    if post.mask is None or post.grid is None:
+        return post.resolution < NONIDENTIFIABLE_RESOLUTION
+    return post.scale_resolution() < NONIDENTIFIABLE_SCALE_RESOLUTION
 
 
 def not_identifiable(post: Posterior) -> np.ndarray:
     """Per parameter ``(p,)`` of bool: E is not identifiable there — the data shrink the
-    prior's sd by less than ``1 − NONIDENTIFIABLE_SD_RATIO`` or the resolution is below
+    prior's sd by less than ``1 − NONIDENTIFIABLE_SD_RATIO``, or the data do not resolve it:
+    on a grid, a change of log E over a box about :data:`RESOLUTION_SCALE_MM` wide is
+    recovered at less than :data:`NONIDENTIFIABLE_SCALE_RESOLUTION`
+    (:meth:`Posterior.scale_resolution`); without a grid, the diagonal of R is below
     :data:`NONIDENTIFIABLE_RESOLUTION`."""
-    return ((post.std >= NONIDENTIFIABLE_SD_RATIO * post.prior_std)
-            | (post.resolution < NONIDENTIFIABLE_RESOLUTION))
+    return ((post.std >= NONIDENTIFIABLE_SD_RATIO * post.prior_std) | _unresolved(post))
 
 
 def identifiability_summary(post: Posterior, regions: dict | None = None) -> dict:
@@ -307,17 +363,21 @@ def identifiability_summary(post: Posterior, regions: dict | None = None) -> dic
     """
     if post.mask is None:
         raise InputError("identifiability_summary needs a posterior on a grid")
-    bad = not_identifiable(post)[post.groups]  # per mask voxel
+    unres = _unresolved(post)
+    bad = ((post.std >= NONIDENTIFIABLE_SD_RATIO * post.prior_std) | unres)[post.groups]
     sd, res = post.std[post.groups], post.resolution[post.groups]
+    scale_res = post.scale_resolution()[post.groups]
     loose = sd >= NONIDENTIFIABLE_SD_RATIO * post.prior_std[post.groups]
-    blurred = res < NONIDENTIFIABLE_RESOLUTION
-    out = {"rule": _RULE, "fraction": float(np.mean(bad)), "voxels": int(bad.size),
+    blurred = unres[post.groups]
+    out = {"rule": _rule(post), "fraction": float(np.mean(bad)), "voxels": int(bad.size),
            "unconstrained_fraction": float(np.mean(loose)),
            "unresolved_fraction": float(np.mean(blurred)),
-           "note": "the resolution (diagonal of R) is per parameter: on voxels under a "
+           "resolution_scale_mm": RESOLUTION_SCALE_MM,
+           "note": "the diagonal of R (E_resolution) is per parameter: on voxels under a "
                    "smoothing prior it is small everywhere (the estimate at a voxel is a "
-                   "local average of about 1/R voxels); unconstrained_fraction counts where "
-                   "the data do not shrink the prior's sd",
+                   "local average), so resolution is judged at a scale: the estimate's "
+                   "response to a change over a box about resolution_scale_mm wide; "
+                   "unconstrained_fraction counts where the data do not shrink the prior's sd",
            "by_region": {}}
     for name, reg in (regions or {}).items():
         sel = np.asarray(reg, bool)[post.mask]
@@ -327,7 +387,9 @@ def identifiability_summary(post: Posterior, regions: dict | None = None) -> dic
                                   "unconstrained_fraction": float(np.mean(loose[sel])),
                                   "unresolved_fraction": float(np.mean(blurred[sel])),
                                   "std_logE_median": float(np.median(sd[sel])),
-                                  "resolution_median": float(np.median(res[sel]))}
+                                  "resolution_median": float(np.median(res[sel])),
+                                  "scale_resolution_median": float(np.median(
+                                      scale_res[sel]))}
     return out
 
 

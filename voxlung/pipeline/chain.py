@@ -880,7 +880,8 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
     bad = (fine(U.not_identifiable(post).astype(np.float64)) > 0.5) & lungs
     loose = (fine((post.std >= U.NONIDENTIFIABLE_SD_RATIO * post.prior_std).astype(float))
              > 0.5) & lungs
-    blurred = (res < U.NONIDENTIFIABLE_RESOLUTION) & lungs
+    blurred = (fine(U._unresolved(post).astype(float)) > 0.5) & lungs
+    scale_res = fine(post.scale_resolution())
     summary = post.as_dict()
     by_region = {}
     for name, r in misfit_regions(model).items():
@@ -888,7 +889,8 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
                            "unconstrained_fraction": float(np.mean(loose[r])),
                            "unresolved_fraction": float(np.mean(blurred[r])),
                            "std_logE_median": float(np.median(sd[r])),
-                           "resolution_median": float(np.median(res[r]))}
+                           "resolution_median": float(np.median(res[r])),
+                           "scale_resolution_median": float(np.median(scale_res[r]))}
     coarse_summary = U.identifiability_summary(post)
     summary.update(time_s=dt, effective_parameters=post.data_determined,
                    lattice=f"inverse ({spec.inverse_coarsen}x coarser)",
@@ -896,6 +898,7 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
                                     "fraction": float(np.mean(bad[lungs])),
                                     "unconstrained_fraction": float(np.mean(loose[lungs])),
                                     "unresolved_fraction": float(np.mean(blurred[lungs])),
+                                    "resolution_scale_mm": U.RESOLUTION_SCALE_MM,
                                     "note": coarse_summary["note"], "by_region": by_region})
     say(f"posterior in {dt:.1f} s: effective parameters {post.data_determined:.1f} of "
         f"{post.m_map.size}; E not identifiable on {100 * np.mean(bad[lungs]):.0f} % of the "
