@@ -27,7 +27,13 @@ from voxlung.grid import VoxelGrid
 from voxlung.lattice import block_mean
 from voxlung.phantom.anatomy import lung_shape_masks
 
-__all__ = ["mechanical_motion", "MechanicalTruth", "refined_grid"]
+__all__ = ["mechanical_motion", "MechanicalTruth", "refined_grid", "SCENE_PHYSICS"]
+
+#: the physics of the inclusions truth (``make_phantom(E_truth="inclusions")``), which the
+#: mechanical demo scene (:data:`voxlung.scene.demo.MECHANICAL_SCENE_TOML`) declares for its
+#: chain: apex and hilum anchored, a uniform pleural pressure on every exposed lung face, no
+#: chest-wall springs (``support_stiffness`` None), no gravity, Poisson's ratio 0.35
+SCENE_PHYSICS = {"anchors": ("apex", "hilum"), "support_stiffness": None, "nu": 0.35}
 
 
 @dataclass
@@ -50,7 +56,8 @@ def refined_grid(grid: VoxelGrid, refine: int) -> VoxelGrid:
 
 def mechanical_motion(grid: VoxelGrid, E: np.ndarray, *, refine: int = 2, peak_mm: float = 15.0,
                       nu: float = 0.3, support_stiffness: float | None = 0.5,
-                      rtol: float = 1e-6) -> MechanicalTruth:
+                      rtol: float = 1e-6,
+                      anchors: tuple[str, ...] = ("hilum",)) -> MechanicalTruth:
     """Full-inhale motion of the phantom lungs from voxlung's forward solve.
 
     Parameters
@@ -69,6 +76,9 @@ def mechanical_motion(grid: VoxelGrid, E: np.ndarray, *, refine: int = 2, peak_m
         Chest-wall springs on the pleural faces, Pa/mm (None: hilum anchors only).
     rtol : float
         Relative residual of the solve.
+    anchors : tuple of str
+        The clamped regions of :func:`lung_shape_masks` on the fine lattice (``"apex"``,
+        ``"hilum"``).
     """
     from voxlung.mechanics import solve_static
 
@@ -83,7 +93,13 @@ def mechanical_motion(grid: VoxelGrid, E: np.ndarray, *, refine: int = 2, peak_m
     E_f = np.repeat(np.repeat(np.repeat(np.asarray(E, float), r, 0), r, 1), r, 2)
     E_f = np.where(lungs & (E_f > 0), E_f, 1.0e3)
     p0 = -100.0  # Pa: a drop of pleural pressure inflates the lungs
-    kwargs = {"nu": nu, "anchors": m["hilum"], "pleural_pressure": p0, "rtol": rtol}
+    unknown = [a for a in anchors if a not in ("apex", "hilum")]
+    if unknown or not anchors:
+        raise InputError(f"anchors must name 'apex' and/or 'hilum', got {list(anchors)!r}")
+    held = np.zeros(fine.shape, dtype=bool)
+    for a in anchors:
+        held |= m[a]
+    kwargs = {"nu": nu, "anchors": held, "pleural_pressure": p0, "rtol": rtol}
     if support_stiffness is not None:
         kwargs["support_stiffness"] = support_stiffness
     sol = solve_static(fine, lungs, E_f, **kwargs)
@@ -97,5 +113,7 @@ def mechanical_motion(grid: VoxelGrid, E: np.ndarray, *, refine: int = 2, peak_m
     frac = block_mean(lungs.astype(float), r)
     U = np.where(coarse_lungs[..., None], U / np.maximum(frac, 1e-12)[..., None], 0.0)
     info = {"refine": r, "fine_shape": fine.shape, "solve_peak_mm_at_p0": peak,
-            "p0_pa": p0, "support_stiffness_pa_per_mm": support_stiffness, "nu": nu}
+            "p0_pa": p0, "support_stiffness_pa_per_mm": support_stiffness, "nu": nu,
+            "anchors": list(anchors), "peak_mm": float(peak_mm),
+            "pleural_pressure_pa": p0 * scale, "solver": sol.info.as_dict()}
     return MechanicalTruth(U, p0 * scale, fine, info)

@@ -109,7 +109,15 @@ class Phantom:
         The noise-free end-exhale CT.
     amplitude : ndarray (10,)
         Breathing amplitude per phase (1 end-inhale, 0 end-exhale).
-    seed, size, motion : the factory's arguments.
+    seed, size, motion, E_truth : the factory's arguments.
+    inclusions : list of dict
+        ``E_truth="inclusions"``: each inclusion's ``name``, ``kind`` (stiff / soft),
+        ``centre_mm`` (LPS), ``radius_mm``, ``contrast`` (E over the background E) and
+        ``lung`` (:data:`voxlung.phantom.inclusions.INCLUSIONS`), plus ``voxels`` (the ball
+        ∩ its lung, tumour excluded, on :attr:`grid`); empty otherwise.
+    mechanical : dict or None
+        ``motion="mechanical"``: the forward solve's record (refine, anchors, ν, chest-wall
+        springs, the pleural pressure that made the end-inhale motion, Pa; solver report).
     """
 
     grid: VoxelGrid
@@ -129,6 +137,9 @@ class Phantom:
     motion: str
     _U: np.ndarray = field(repr=False)
     _lung_field: object = field(repr=False, default=None)
+    E_truth: str = "default"
+    inclusions: list = field(default_factory=list)
+    mechanical: dict | None = None
 
     @property
     def n_phases(self) -> int:
@@ -282,7 +293,8 @@ def _farthest_points(cands: np.ndarray, chosen: np.ndarray, n: int,
 
 # --------------------------------------------------------------------------- factory
 def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic",
-                 noise_hu: float = 15.0, mechanical_refine: int = 2) -> Phantom:
+                 noise_hu: float = 15.0, mechanical_refine: int = 2,
+                 E_truth: str = "default") -> Phantom:
     """Build the synthetic 4DCT lung phantom with exact motion, labels, E, density, landmarks.
 
     Parameters
@@ -316,6 +328,15 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
         Standard deviation of the white CT noise added to every phase (HU).
     mechanical_refine : int
         Sub-voxels per voxel and axis of the mechanical solve.
+    E_truth : {"default", "inclusions"}
+        The lungs' true E. ``"default"``: log-linear ~10 Pa apex → ~4 kPa base with a
+        ±15 % texture, the tumour 20× stiffer. ``"inclusions"``
+        (:mod:`voxlung.phantom.inclusions`): a 500 Pa apex → 1500 Pa base gradient with the
+        same texture, two stiff (3×) and two soft (1/3×) balls of 18 mm radius the CT does not
+        show, the tumour 20× stiffer; with ``motion="mechanical"`` the motion is then solved
+        under :data:`voxlung.phantom.mechanical.SCENE_PHYSICS` (apex and hilum anchored,
+        uniform pleural pressure, no chest-wall springs, ν 0.35), the physics the mechanical
+        demo scene declares (the default E keeps the hilum anchor and 0.5 Pa/mm springs).
 
     Returns
     -------
@@ -323,6 +344,8 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
     """
     if motion not in ("analytic", "mechanical"):
         raise InputError(f"motion must be 'analytic' or 'mechanical', got {motion!r}")
+    if E_truth not in ("default", "inclusions"):
+        raise InputError(f"E_truth must be 'default' or 'inclusions', got {E_truth!r}")
     if not np.isfinite(noise_hu) or noise_hu < 0:
         raise InputError(f"noise_hu must be a finite value >= 0 HU, got {noise_hu}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -333,27 +356,32 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
     rng = np.random.default_rng([int(seed), 3])
     P = grid.voxel_centres()  # world == anatomy reference frame on the phantom grid
 
-    T = _tissues(grid, P, rng)
+    T = _tissues(grid, P, rng, inclusions=E_truth == "inclusions")
     hu = _clean_ct(grid, P, T, rng)
     labels, regions = _label_maps(grid, T)
     masks = T.masks
     masks.update({"tumour": T.tumour, "vessel": T.vessel, "airway": T.airway, "bone": T.bone,
                   "body": T.body | T.lungs, "heart": T.heart})
-    E = _young_modulus(grid, P, T, rng)
+    E, inclusions = _young_modulus(grid, P, T, rng, inclusions=E_truth == "inclusions")
     density = hu_to_density(hu)  # ρ = HU + 1000 (the clean CT stays below the upper clip)
 
     # -- motion truth
     lungs = T.lungs
     amplitude = breathing_amplitude(np.arange(N_PHASES))
+    mech = None
     if motion == "analytic":
         model = AnalyticMotion.from_seed(rng)
         U = np.where(lungs[..., None], model.lung_field(P), model.wall_field(P))
     else:
-        from voxlung.phantom.mechanical import mechanical_motion
+        from voxlung.phantom.mechanical import SCENE_PHYSICS, mechanical_motion
 
         model = None
-        truth = mechanical_motion(grid, E, refine=mechanical_refine)
+        physics = ({"anchors": SCENE_PHYSICS["anchors"], "nu": SCENE_PHYSICS["nu"],
+                    "support_stiffness": SCENE_PHYSICS["support_stiffness"]}
+                   if E_truth == "inclusions" else {})
+        truth = mechanical_motion(grid, E, refine=mechanical_refine, **physics)
         U = truth.U
+        mech = dict(truth.info)
     ct, lung_phase = _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed)
 
     # -- landmarks: vessel bifurcations, then spread points
@@ -367,7 +395,8 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
     return Phantom(grid=grid, ct=ct, reference_phase=REFERENCE_PHASE, labels=labels,
                    regions=regions, masks=masks, E=E, density=density, landmarks=landmarks,
                    lung_masks_phase=lung_phase, hu_clean=hu, amplitude=amplitude, seed=int(seed),
-                   size=size, motion=motion, _U=U, _lung_field=model)
+                   size=size, motion=motion, _U=U, _lung_field=model, E_truth=E_truth,
+                   inclusions=inclusions, mechanical=mech)
 
 
 @dataclass
@@ -396,8 +425,10 @@ class _Tissue:
         return self.masks["lungs"]
 
 
-def _tissues(grid: VoxelGrid, P: np.ndarray, rng: np.random.Generator) -> _Tissue:
-    """Body, bones, heart, abdomen and lungs; the vessel and airway trees; the tumour."""
+def _tissues(grid: VoxelGrid, P: np.ndarray, rng: np.random.Generator, *,
+             inclusions: bool = False) -> _Tissue:
+    """Body, bones, heart, abdomen and lungs; the vessel and airway trees; the tumour (kept
+    clear of the inclusions with ``inclusions``)."""
     masks = A.lung_shape_masks(grid)
     lungs = masks["lungs"]
     body = A.body(P)
@@ -410,7 +441,7 @@ def _tissues(grid: VoxelGrid, P: np.ndarray, rng: np.random.Generator) -> _Tissu
     vessel = (vessel_sd <= 0) & lungs
     airway = (airway_sd <= 0) & (lungs | body) & ~vessel
     trachea_wall = (central_sd > 0) & (central_sd <= 2.0) & ~lungs
-    tumour = _tumour(grid, P, masks, rng)
+    tumour = _tumour(grid, P, masks, rng, avoid_inclusions=inclusions)
     return _Tissue(masks, body, ribs, spine, sternum, bone, heart, abdomen, zd, vessel_sd,
                    airway_sd, vessel, airway, trachea_wall, bifurcations, tumour)
 
@@ -447,12 +478,21 @@ def _trees(grid: VoxelGrid, P: np.ndarray, rng: np.random.Generator):
     return vessel_sd, airway_sd, central_sd, np.concatenate(bifurcations)
 
 
-def _tumour(grid: VoxelGrid, P: np.ndarray, masks: dict, rng: np.random.Generator):
-    """A ball of radius 9-13 mm in the right lower lung, away from the pleura."""
+def _tumour(grid: VoxelGrid, P: np.ndarray, masks: dict, rng: np.random.Generator, *,
+            avoid_inclusions: bool = False):
+    """A ball of radius 9-13 mm in the right lower lung, away from the pleura (and, with
+    ``avoid_inclusions``, 5 mm clear of every inclusion)."""
     lungs = masks["lungs"]
     r_t = float(rng.uniform(9.0, 13.0))
     depth = ndimage.distance_transform_edt(masks["lung_right"], sampling=grid.spacing_zyx)
-    cand = np.argwhere((depth >= r_t + 8.0) & (P[..., 2] < 0.0) & masks["lung_right"])
+    ok = (depth >= r_t + 8.0) & (P[..., 2] < 0.0) & masks["lung_right"]
+    if avoid_inclusions:
+        from voxlung.phantom.inclusions import INCLUSIONS
+
+        for inc in INCLUSIONS:
+            d2 = np.sum((P - np.asarray(inc.centre_mm)) ** 2, axis=-1)
+            ok &= d2 > (inc.radius_mm + r_t + 5.0) ** 2
+    cand = np.argwhere(ok)
     if len(cand) == 0:  # pragma: no cover - the anatomy always leaves room
         cand = np.argwhere(depth >= depth.max() * 0.8)
     centre = P[tuple(cand[rng.integers(len(cand))])]
@@ -505,26 +545,49 @@ def _label_maps(grid: VoxelGrid, T: _Tissue) -> tuple[LabelMap, LabelMap]:
     return LabelMap(lab, grid, dict(LABELS)), LabelMap(reg, grid, dict(REGION_LABELS))
 
 
-def _young_modulus(grid: VoxelGrid, P: np.ndarray, T: _Tissue,
-                   rng: np.random.Generator) -> np.ndarray:
+def _young_modulus(grid: VoxelGrid, P: np.ndarray, T: _Tissue, rng: np.random.Generator,
+                   *, inclusions: bool = False) -> tuple[np.ndarray, list]:
     """The true E, Pa: the chest tissues' constants; in the lungs log-linear from
     :data:`E_APEX` to :data:`E_BASE` with a smooth texture; the tumour
-    :data:`E_TUMOUR_FACTOR` times stiffer."""
-    masks, lungs = T.masks, T.lungs
+    :data:`E_TUMOUR_FACTOR` times stiffer. With ``inclusions`` the inclusions truth
+    (:mod:`voxlung.phantom.inclusions`): the gradient of
+    :data:`~voxlung.phantom.inclusions.E_GRADIENT_PA` with the same texture, each inclusion
+    (its ball ∩ its lung, tumour excluded) ``contrast`` × that background, the tumour
+    :data:`E_TUMOUR_FACTOR` × it. Returns ``(E, records)``: the records of the inclusions
+    (dicts, with their ``voxels``; empty without)."""
+    lungs = T.lungs
     E = np.zeros(grid.shape)
     E[T.body] = E_OTHER["body"]
     E[T.heart] = E_OTHER["heart"]
     E[T.bone] = E_OTHER["bone"]
-    t_si = np.zeros(grid.shape)
+    t_si = _height_fraction(P, T)
+    E_tex = np.exp(0.15 * _random_field(grid.shape, 8.0 / grid.spacing_zyx, rng))
+    records: list = []
+    if not inclusions:
+        E_paren = E_APEX * (E_BASE / E_APEX) ** t_si * E_tex
+        E[lungs] = E_paren[lungs]
+    else:
+        from voxlung.phantom.inclusions import E_GRADIENT_PA, INCLUSIONS, inclusion_masks
+
+        e_apex, e_base = E_GRADIENT_PA
+        E_paren = e_apex * (e_base / e_apex) ** t_si * E_tex
+        E[lungs] = E_paren[lungs]
+        for inc, m in zip(INCLUSIONS, inclusion_masks(P, T.masks), strict=True):
+            m = m & ~T.tumour
+            E[m] = inc.contrast * E_paren[m]
+            records.append({**inc.as_dict(), "voxels": int(m.sum())})
+    E[T.tumour] = E_TUMOUR_FACTOR * E_paren[T.tumour]
+    return E, records
+
+
+def _height_fraction(P: np.ndarray, T: _Tissue) -> np.ndarray:
+    """0 at each lung's top, 1 at the diaphragm under it (clipped), 0 outside the lungs."""
+    t_si = np.zeros(P.shape[:-1])
     for side in ("left", "right"):
-        m = masks[f"lung_{side}"]
+        m = T.masks[f"lung_{side}"]
         top = A.LUNG_PARAMS[side]["z_top"]
         t_si[m] = np.clip((top - P[..., 2][m]) / (top - T.zd[m]), 0.0, 1.0)
-    E_tex = np.exp(0.15 * _random_field(grid.shape, 8.0 / grid.spacing_zyx, rng))
-    E_paren = E_APEX * (E_BASE / E_APEX) ** t_si * E_tex
-    E[lungs] = E_paren[lungs]
-    E[T.tumour] = E_TUMOUR_FACTOR * E_paren[T.tumour]
-    return E
+    return t_si
 
 
 def _make_phases(grid, P, hu, lungs, U, model, amplitude, noise_hu, seed):
