@@ -80,6 +80,10 @@ class LungModel:
     truth_displacement : ndarray ``grid.shape + (3,)`` or None
         The true reference → inhale displacement (mm, LPS) of the phantom or of a synthetic
         phase.
+    truth_inclusions : tuple of dict
+        The phantom's inclusions (``E_truth = "inclusions"``: name, kind, ``centre_mm`` LPS,
+        ``radius_mm``, ``contrast``, lung; :attr:`voxlung.phantom.Phantom.inclusions`), or
+        empty.
     """
 
     grid: VoxelGrid
@@ -95,6 +99,7 @@ class LungModel:
     truth_density: np.ndarray | None = field(default=None, repr=False)
     ct_inhale: np.ndarray | None = field(default=None, repr=False)
     truth_displacement: np.ndarray | None = field(default=None, repr=False)
+    truth_inclusions: tuple = field(default=(), repr=False)
 
     @property
     def lungs(self) -> np.ndarray:
@@ -202,8 +207,10 @@ def _phantom_model(v, say) -> LungModel:
     inhale phase and true displacement; E and density not yet applied (zeros)."""
     from voxlung.phantom import make_phantom
 
-    say(f"building the {v.size} phantom (seed {v.seed})")
-    ph = make_phantom(v.size, seed=v.seed)
+    say(f"building the {v.size} phantom (seed {v.seed}"
+        + (f", {v.motion} motion" if v.motion != "analytic" else "")
+        + (f", E truth {v.E_truth}" if v.E_truth != "default" else "") + ")")
+    ph = make_phantom(v.size, seed=v.seed, motion=v.motion, E_truth=v.E_truth)
     grid = ph.grid
     masks = {k: ph.masks[k].copy() for k in MODEL_MASKS}
     vol = [m.sum() * grid.voxel_volume / 1000.0 for m in ph.lung_masks_phase]
@@ -213,7 +220,7 @@ def _phantom_model(v, say) -> LungModel:
                      ph.ct[v.reference_phase], ph.landmarks[v.reference_phase],
                      ph.landmarks[v.inhale_phase], dV_phases, "", truth_E=ph.E,
                      truth_density=ph.density, ct_inhale=ph.ct[v.inhale_phase],
-                     truth_displacement=truth_u)
+                     truth_displacement=truth_u, truth_inclusions=tuple(ph.inclusions))
 
 
 def _image_model(scene: Scene, say) -> LungModel:
@@ -275,7 +282,11 @@ def _description(v) -> str:
         f"{sm.base_motion_mm:g} mm, density change {'on' if sm.density_change else 'off'}, "
         f"noise {sm.noise_hu:g} HU, seed {sm.seed}) on a "
         f"{sm.coarsen * sm.source_coarsen}× coarser lattice")
-    return {"phantom": f"the {v.size} phantom (seed {v.seed})", "ct": ct_desc,
+    extra = ", ".join(x for x in ((f"{v.motion} motion" if v.motion != "analytic" else ""),
+                                  ("E with inclusions" if v.E_truth == "inclusions" else ""))
+                      if x)
+    return {"phantom": f"the {v.size} phantom (seed {v.seed}{', ' + extra if extra else ''})",
+            "ct": ct_desc,
             "4dct": f"4DCT reference phase {v.phases[v.reference_phase] if v.phases else ''}"
             }[v.source]
 

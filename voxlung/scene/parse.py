@@ -225,7 +225,12 @@ def _parse_volume(t: _Table) -> VolumeSpec:
     synth = _parse_synthetic(t, source)
     ref = t.integer("reference_phase", 5 if source == "phantom" else 1 if synth else 0, lo=0)
     inh = t.integer("inhale_phase", 0, lo=0)
+    motion = t.string("motion", "analytic", choices=("analytic", "mechanical"))
+    E_truth = t.string("E_truth", "default", choices=("default", "inclusions"))
     t.finish()
+    if source != "phantom" and (motion, E_truth) != ("analytic", "default"):
+        raise SceneError(f'volume.motion / volume.E_truth: options of the phantom (source = '
+                         f'"phantom"), not of source = {source!r}; leave them out')
     if synth is not None and (ref, inh) != (1, 0):
         raise SceneError(f"volume.reference_phase = {ref}, inhale_phase = {inh}: with "
                          "[volume.synthetic_motion] the CT is phase 0 (end-inhale) and the "
@@ -245,7 +250,7 @@ def _parse_volume(t: _Table) -> VolumeSpec:
         for k, v in (("reference_phase", ref), ("inhale_phase", inh)):
             if v > 9:
                 raise SceneError(f"volume.{k} = {v}: the phantom has phases 0 … 9")
-    return VolumeSpec(source, size, seed, ct, phases, ref, inh, synth)
+    return VolumeSpec(source, size, seed, ct, phases, ref, inh, synth, motion, E_truth)
 
 
 def _parse_labels(t: _Table, volume: VolumeSpec) -> LabelsSpec:

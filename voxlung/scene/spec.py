@@ -109,6 +109,11 @@ class VolumeSpec:
         Index of the end-inhale phase (for calibration to the phases' volume change).
     synthetic_motion : SyntheticMotionSpec or None
         ``source = "ct"`` only: a synthetic exhale phase (1) of the CT (0) with a known motion.
+    motion : {"analytic", "mechanical"}
+        ``source = "phantom"``: the phantom's motion (:func:`voxlung.phantom.make_phantom`).
+    E_truth : {"default", "inclusions"}
+        ``source = "phantom"``: the phantom's true E (``"inclusions"``: a gradient and stiff
+        and soft balls the CT does not show, :mod:`voxlung.phantom.inclusions`).
     """
 
     source: str = "phantom"
@@ -119,6 +124,8 @@ class VolumeSpec:
     reference_phase: int = 5
     inhale_phase: int = 0
     synthetic_motion: SyntheticMotionSpec | None = None
+    motion: str = "analytic"
+    E_truth: str = "default"
 
     @property
     def two_phases(self) -> bool:

@@ -31,6 +31,10 @@ description = ""
 source = "phantom"          # "phantom" (embedded synthetic 4DCT) | "ct" | "4dct"
 size = "quick"              # phantom: "tiny" (5 mm) | "quick" (2.5 mm) | "full" (1 x 1 x 2.5 mm)
 seed = 0                    # phantom seed
+# motion = "analytic"       # phantom: "analytic" (independent of the model) | "mechanical"
+#                           # (voxlung's forward solve on a 2x finer lattice)
+# E_truth = "default"       # phantom: "default" | "inclusions" (a gradient, stiff and soft
+#                           # balls the CT does not show; scenes/mechanical_inclusions.toml)
 # ct = "phantom/ct_phase05.nii.gz"   # source = "ct": one CT (file or DICOM folder), HU;
 #                           # "data:NAME" names a sample-data file (scenes/popi_ct.toml)
 # phases = ["phantom/ct_phase00.nii.gz", "phantom/ct_phase05.nii.gz"]  # source = "4dct"
