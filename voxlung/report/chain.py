@@ -41,6 +41,7 @@ import numpy as np
 from voxlung.io.atomic import staging_dir, write_text_atomic
 from voxlung.report.figures import centre_of
 from voxlung.report.headline import FIELD_ORDER, headline_lines, percent, sig
+from voxlung.report.inclusions import INCLUSION_FILES, chain_inclusion_files, chain_inclusions_md
 from voxlung.validation import overall_errors
 
 __all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
@@ -50,7 +51,8 @@ CHAIN_FILES = ("chain.h5", "registration_displacement.nii.gz", "fused_displaceme
                "E_star.nii.gz", "chain_misfit.nii.gz", "validation.h5", "validation_lungs.csv",
                "validation_regions.csv", "validation_layers.csv", "validation.md",
                "E_true_vs_estimated.png", "displacement_maps.png", "error_maps.png",
-               "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md")
+               "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md"
+               ) + INCLUSION_FILES  # a phantom with inclusions (voxlung.report.inclusions)
 
 
 def _plt():
@@ -302,7 +304,7 @@ def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None,
         files += [Path(p).name for p in written.values()]
     say("drawing the chain's figures")
     figs = _write_figures(ch, d)
-    files += figs
+    files += figs + chain_inclusion_files(ch, d)
     write_text_atomic(d / "report.md", chain_markdown(ch, figs, headline=headline,
                                                       warnings=warnings))
     files.append("report.md")
@@ -353,7 +355,8 @@ def chain_markdown(ch, figures=(), *, headline: list[str] | None = None,
     L += headline + ["", "The breathing cycle of the same scene (effects, loads, results, "
                      "solver) is explained in summary.md, which opens with the same headline.",
                      ""]
-    L += _steps_md(ch) + _modulus_md(ch) + _model_check_md(ch) + _landmarks_md(ch)
+    L += (_steps_md(ch) + _modulus_md(ch) + chain_inclusions_md(ch) + _model_check_md(ch)
+          + _landmarks_md(ch))
     if figures:
         L += ["## Figures", ""]
         L += [f"![{Path(p).stem}]({p})" for p in figures]
@@ -420,7 +423,10 @@ def _modulus_md(ch) -> list[str]:
               "mechanical model), so E* is the modulus that makes the pressure-loaded model "
               "reproduce that motion, not a recovery of the phantom's E; the inverse's "
               "accuracy on data a mechanical truth made is measured by `voxlung bench "
-              "inverse`.", ""]
+              "inverse`.", ""] if ch.scene.volume.motion != "mechanical" else [
+              "", "The phantom's motion was made by voxlung's forward model with its true E "
+              "on a 2× finer lattice: the scale of E* follows the calibrated Δp, and E* "
+              "against the truth measures the recovery of E.", ""]
     return L
 
 

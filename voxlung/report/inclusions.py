@@ -1,0 +1,267 @@
+"""Inclusion contrasts: how much of a phantom's stiff and soft inclusions E* recovers.
+
+For each inclusion (a ball: centre in LPS mm, radius in mm) the *contrast* of a modulus map
+is the mean E over the ball's lung voxels divided by the mean E over a shell of lung around
+it (``radius < d ≤ radius + shell_mm``, the other inclusions' balls excluded). The same
+rule applied to the truth and to E* gives the true and the recovered contrast; their ratio
+says how much of the inclusion the inverse found (1: all, a contrast of 1: none). A map that
+is ``c`` inside a ball and constant around it has contrast ``c`` exactly.
+
+Files (:func:`write_inclusions`, in the chain's run folder)::
+
+    inclusions.csv               one row per inclusion: true and recovered contrast, mean E
+                                 inside and outside (Pa), voxel counts
+    E_inclusions.png             truth E beside E* on a coronal cut through each inclusion
+                                 (the balls outlined), one log colour scale
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+
+from voxlung.grid import VoxelGrid
+from voxlung.io.atomic import staging_dir, write_text_atomic
+
+__all__ = ["inclusion_contrasts", "scale_free_error", "inclusions_markdown",
+           "write_inclusions", "chain_inclusions", "chain_inclusion_files",
+           "chain_inclusions_md", "INCLUSION_FILES", "SHELL_MM"]
+
+#: the thickness of the shell of lung around an inclusion that its contrast compares with, mm
+SHELL_MM = 10.0
+#: files :func:`write_inclusions` writes
+INCLUSION_FILES = ("inclusions.csv", "E_inclusions.png")
+
+_COLUMNS = ("name", "kind", "lung", "centre_x_mm", "centre_y_mm", "centre_z_mm", "radius_mm",
+            "nominal_contrast", "true_contrast", "recovered_contrast", "recovered_over_true",
+            "E_true_inside_Pa", "E_true_outside_Pa", "E_star_inside_Pa", "E_star_outside_Pa",
+            "voxels_inside", "voxels_outside")
+
+
+def _balls(grid: VoxelGrid, lungs: np.ndarray, inclusions, shell_mm: float):
+    """Per inclusion the (inside, shell) lung voxels."""
+    X = grid.voxel_centres()
+    d = [np.sqrt(np.sum((X - np.asarray(inc["centre_mm"], float)) ** 2, axis=-1))
+         for inc in inclusions]
+    any_ball = np.zeros(grid.shape, dtype=bool)
+    for inc, di in zip(inclusions, d, strict=True):
+        any_ball |= di <= float(inc["radius_mm"])
+    out = []
+    for inc, di in zip(inclusions, d, strict=True):
+        r = float(inc["radius_mm"])
+        out.append((lungs & (di <= r), lungs & (di > r) & (di <= r + shell_mm) & ~any_ball))
+    return out
+
+
+def inclusion_contrasts(E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
+                        lungs: np.ndarray, inclusions, *,
+                        shell_mm: float = SHELL_MM) -> list[dict]:
+    """The true and recovered contrast of each inclusion.
+
+    Parameters
+    ----------
+    E_star, E_true : ndarray ``grid.shape``, Pa
+        The estimated and the true Young's modulus.
+    grid : VoxelGrid
+    lungs : bool ndarray ``grid.shape``
+        Only lung voxels count.
+    inclusions : sequence of dict
+        Each with ``name``, ``centre_mm`` (LPS, ``(x, y, z)``), ``radius_mm`` and optionally
+        ``kind``, ``lung``, ``contrast`` (the nominal one)
+        (:attr:`voxlung.phantom.Phantom.inclusions`).
+    shell_mm : float
+        Thickness of the comparison shell, mm (> 0).
+
+    Returns
+    -------
+    list of dict
+        Per inclusion: the keys of ``inclusions.csv`` (``true_contrast``,
+        ``recovered_contrast``, ``recovered_over_true``, mean E inside / outside in Pa, voxel
+        counts); contrasts are None where the ball or its shell has no lung voxel.
+    """
+    from voxlung.errors import InputError
+
+    if not (np.isfinite(shell_mm) and shell_mm > 0):
+        raise InputError(f"shell_mm must be > 0 mm, got {shell_mm!r}")
+    lungs = np.asarray(lungs, dtype=bool)
+    grid.check_array(E_star, "E_star")
+    grid.check_array(E_true, "E_true")
+    rows = []
+    for inc, (inside, shell) in zip(inclusions, _balls(grid, lungs, inclusions, shell_mm),
+                                    strict=True):
+        c = [float(v) for v in inc["centre_mm"]]
+        row = {"name": inc["name"], "kind": inc.get("kind", ""), "lung": inc.get("lung", ""),
+               "centre_x_mm": c[0], "centre_y_mm": c[1], "centre_z_mm": c[2],
+               "radius_mm": float(inc["radius_mm"]),
+               "nominal_contrast": inc.get("contrast"),
+               "voxels_inside": int(inside.sum()), "voxels_outside": int(shell.sum())}
+        ok = inside.any() and shell.any()
+        for tag, E in (("true", E_true), ("star", E_star)):
+            E = np.asarray(E, dtype=np.float64)
+            row[f"E_{tag}_inside_Pa"] = float(E[inside].mean()) if inside.any() else None
+            row[f"E_{tag}_outside_Pa"] = float(E[shell].mean()) if shell.any() else None
+        row["true_contrast"] = (row["E_true_inside_Pa"] / row["E_true_outside_Pa"]
+                                if ok else None)
+        row["recovered_contrast"] = (row["E_star_inside_Pa"] / row["E_star_outside_Pa"]
+                                     if ok else None)
+        row["recovered_over_true"] = (row["recovered_contrast"] / row["true_contrast"]
+                                      if ok else None)
+        rows.append({k: row[k] for k in _COLUMNS})
+    return rows
+
+
+def scale_free_error(E_star: np.ndarray, E_true: np.ndarray, lungs: np.ndarray) -> dict:
+    """E*'s error once its overall scale is taken out (the scale follows the assumed load).
+
+    Returns
+    -------
+    dict
+        ``scale``: ``s = exp(median(log(E_true / E*)))`` over the lungs (dimensionless, the
+        factor E* is off by overall); ``median_relative_error``: the median of
+        ``|s E* − E_true| / E_true`` over the lungs.
+    """
+    lungs = np.asarray(lungs, dtype=bool)
+    a = np.asarray(E_star, dtype=np.float64)[lungs]
+    b = np.asarray(E_true, dtype=np.float64)[lungs]
+    s = float(np.exp(np.median(np.log(b / a))))
+    return {"scale": s, "median_relative_error": float(np.median(np.abs(s * a - b) / b))}
+
+
+def _sig(v, nd=3) -> str:
+    return "—" if v is None else f"{v:.{nd}g}"
+
+
+def inclusions_markdown(rows: list[dict], scale_free: dict | None = None) -> list[str]:
+    """The ``## Inclusions`` section of a report: the contrast table and what it means."""
+    L = ["## Inclusions", "",
+         f"Contrast: mean E over each inclusion's lung voxels over the mean E in a "
+         f"{SHELL_MM:g} mm shell of lung around it (other inclusions excluded), for the "
+         "phantom's truth and for E* (1 = no contrast). Recovered / true = 1: the inverse "
+         "found all of it. Table: inclusions.csv; figure: E_inclusions.png.", "",
+         "| inclusion | centre (mm, LPS) | radius (mm) | true contrast | recovered contrast | "
+         "recovered / true | mean E inside, truth / E* (Pa) | mean E outside, truth / E* "
+         "(Pa) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        L.append(f"| {r['name']} | ({r['centre_x_mm']:g}, {r['centre_y_mm']:g}, "
+                 f"{r['centre_z_mm']:g}) | {r['radius_mm']:g} | {_sig(r['true_contrast'])} | "
+                 f"{_sig(r['recovered_contrast'])} | {_sig(r['recovered_over_true'])} | "
+                 f"{_sig(r['E_true_inside_Pa'])} / {_sig(r['E_star_inside_Pa'])} | "
+                 f"{_sig(r['E_true_outside_Pa'])} / {_sig(r['E_star_outside_Pa'])} |")
+    L.append("")
+    if scale_free is not None:
+        L += [f"With its overall scale taken out (E* × {scale_free['scale']:.3g}: the scale "
+              "follows the calibrated pleural pressure, not the data), E*'s median relative "
+              f"error against the truth is {100 * scale_free['median_relative_error']:.0f} %.",
+              ""]
+    return L
+
+
+def _csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r[k] is None else r[k]) for k in _COLUMNS})
+    return buf.getvalue()
+
+
+def _figure(path: Path, E_star, E_true, grid: VoxelGrid, lungs, inclusions) -> None:
+    """Truth E beside E* on the coronal cuts through the inclusions' centres (one row per
+    distinct cut)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    vals = np.concatenate([np.asarray(E_true)[lungs], np.asarray(E_star)[lungs]])
+    vals = vals[vals > 0]
+    vmin, vmax = np.log10(np.percentile(vals, 1)), np.log10(np.percentile(vals, 99))
+    lo = grid.world_from_index([-0.5, -0.5, -0.5])
+    hi = grid.world_from_index(np.array(grid.shape[::-1], dtype=float) - 0.5)
+    extent = (lo[0], hi[0], lo[2], hi[2])
+    cuts: dict[int, list[str]] = {}
+    for inc in inclusions:
+        c = np.asarray(inc["centre_mm"], float)
+        j = int(np.clip(np.rint(grid.index_from_world(c)[1]), 0, grid.shape[1] - 1))
+        cuts.setdefault(j, []).append(str(inc["name"]))
+    n = len(cuts)
+    fig, axes = plt.subplots(n, 2, figsize=(8.0, 3.3 * n), constrained_layout=True,
+                             squeeze=False)
+    im = None
+    for r, (j, names) in enumerate(cuts.items()):
+        m = lungs[:, j, :]
+        for k, (label, E) in enumerate((("truth E", E_true), ("E*", E_star))):
+            ax = axes[r, k]
+            img = np.where(m & (np.asarray(E)[:, j, :] > 0), np.asarray(E)[:, j, :], np.nan)
+            im = ax.imshow(np.log10(img), cmap="magma", vmin=vmin, vmax=vmax, extent=extent,
+                           origin="lower", interpolation="nearest")
+            for other in inclusions:  # every ball this cut crosses
+                oc = np.asarray(other["centre_mm"], float)
+                dy = abs(oc[1] - grid.world_from_index([0, j, 0])[1])
+                rr = float(other["radius_mm"])
+                if dy < rr:
+                    ax.add_patch(plt.Circle((oc[0], oc[2]), np.sqrt(rr * rr - dy * dy),
+                                            fill=False, color="c", lw=0.8))
+            ax.set_facecolor("0.15")
+            ax.set_title(f"{label}: coronal y = {grid.world_from_index([0, j, 0])[1]:.0f} mm "
+                         f"({'; '.join(names)})", fontsize=7)
+            ax.set_xlabel("x (mm, → L)", fontsize=8)
+            ax.set_ylabel("z (mm, → S)", fontsize=8)
+    fig.colorbar(im, ax=axes, shrink=0.6, label="log10 E (Pa)")
+    try:
+        with staging_dir(path) as tmp:  # atomic: no half-written PNG on failure
+            fig.savefig(tmp / path.name, dpi=90)
+    finally:
+        plt.close(fig)
+
+
+def write_inclusions(d: str | Path, E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
+                     lungs: np.ndarray, inclusions) -> tuple[list[str], list[dict]]:
+    """Write ``inclusions.csv`` and ``E_inclusions.png`` into folder ``d``.
+
+    Parameters are those of :func:`inclusion_contrasts`.
+
+    Returns
+    -------
+    files : list of str
+        The names written.
+    rows : list of dict
+        :func:`inclusion_contrasts`.
+    """
+    d = Path(d)
+    lungs = np.asarray(lungs, dtype=bool)
+    rows = inclusion_contrasts(E_star, E_true, grid, lungs, inclusions)
+    write_text_atomic(d / "inclusions.csv", _csv_text(rows))
+    _figure(d / "E_inclusions.png", E_star, E_true, grid, lungs, inclusions)
+    return list(INCLUSION_FILES), rows
+
+
+def chain_inclusions(ch) -> list[dict] | None:
+    """:func:`inclusion_contrasts` of a chain result whose phantom has inclusions (None when
+    it has none or the inverse was off)."""
+    model = ch.model
+    incs = getattr(model, "truth_inclusions", ())
+    if not incs or ch.E_star is None or model.truth_E is None:
+        return None
+    return inclusion_contrasts(ch.E_star, model.truth_E, model.grid, model.lungs, incs)
+
+
+def chain_inclusion_files(ch, d: str | Path) -> list[str]:
+    """:func:`write_inclusions` of a chain result (nothing without inclusions)."""
+    if chain_inclusions(ch) is None:
+        return []
+    m = ch.model
+    return write_inclusions(d, ch.E_star, m.truth_E, m.grid, m.lungs, m.truth_inclusions)[0]
+
+
+def chain_inclusions_md(ch) -> list[str]:
+    """The ``## Inclusions`` section of the chain's report.md (nothing without inclusions)."""
+    rows = chain_inclusions(ch)
+    if rows is None:
+        return []
+    m = ch.model
+    return inclusions_markdown(rows, scale_free_error(ch.E_star, m.truth_E, m.lungs)) + [
+        "![E_inclusions](E_inclusions.png)", ""]
