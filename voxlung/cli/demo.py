@@ -1,7 +1,16 @@
 """``voxlung demo``: the main job, on the embedded synthetic phantom (no download).
 
 It runs the demo scene — the same declaration as ``scenes/full_pipeline.toml``,
-embedded here so that an installed package needs no file — in two parts.
+embedded here so that an installed package needs no file — in two parts. The phantom's
+motion there is analytic, made by no mechanical model: the chain's model check fires and the
+report says that E* is not a material property.
+
+``voxlung demo --scene mechanical`` runs ``scenes/mechanical_inclusions.toml`` instead (see
+:mod:`voxlung.scene.demo`): the tiny phantom with a known E — a gradient and stiff and soft
+inclusions the CT does not show — whose motion voxlung's forward model made on a 2× finer
+lattice under the physics the scene declares. The model check passes there, and the report
+sets E* beside the truth with each inclusion's recovered contrast (``inclusions.csv``,
+``E_inclusions.png``).
 
 **The end-to-end chain** (:mod:`voxlung.pipeline.chain`): the phantom's end-exhale and end-inhale
 CT phases are registered; a forward model with a homogeneous E₀ is calibrated to the
@@ -61,7 +70,12 @@ DESCRIPTION = """\
 Run the main job on the embedded synthetic phantom (no download).
 
 The demo scene is the declaration of scenes/full_pipeline.toml, embedded in the package.
-It runs in two parts.
+It runs in two parts. Its phantom's motion is analytic (made by no mechanical model): the
+chain's model check fires and the report says that E* is not a material property there.
+--scene mechanical runs scenes/mechanical_inclusions.toml instead: the tiny phantom with a
+known E (a gradient, stiff and soft inclusions the CT does not show) and a motion made by
+voxlung's forward model with it; the model check passes and the report sets E* beside the
+truth with each inclusion's recovered contrast.
 
 The end-to-end chain: the phantom's end-exhale and end-inhale CT phases are registered; a
 forward model with a homogeneous Young's modulus E0 is calibrated to the registered volume
@@ -88,15 +102,20 @@ def demo_model(scene: Scene) -> LungModel:
     return build_model(scene)
 
 
-def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str = "gmg",
-             rtol: float = 1e-8, progress: bool = True, quiet: bool = False,
-             overwrite: bool = False) -> dict:
+def run_demo(out: str | Path, *, size: str | None = None, seed: int = 0,
+             method: str = "gmg", rtol: float = 1e-8, progress: bool = True,
+             quiet: bool = False, overwrite: bool = False, scene: str = "analytic") -> dict:
     """Run the demo and write its run folder (see the module docstring).
 
     Parameters
     ----------
     out : str or Path
         Run folder: new or empty unless ``overwrite``.
+    size : str or None
+        Phantom size; None: the scene's own (quick for ``"analytic"``, tiny for
+        ``"mechanical"``; :func:`voxlung.scene.demo.demo_scene`).
+    scene : {"analytic", "mechanical"}
+        Which demo scene (:data:`voxlung.scene.demo.DEMO_SCENES`).
     overwrite : bool
         Replace a run folder's contents as a whole (staged, then swapped in).
 
@@ -117,7 +136,9 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     say = (lambda *a: None) if quiet else print
     note = (lambda s: None) if quiet else (lambda s: print(f"  {s}", file=sys.stderr))
     t0 = time.perf_counter()
-    scene = demo_scene(size, seed=seed, method=method, rtol=rtol)
+    name = scene
+    scene = demo_scene(size, seed=seed, method=method, rtol=rtol, scene=name)
+    size = scene.volume.size
     say(f"voxlung {__version__} demo: {scene.name} — {scene.description}")
     if not quiet:
         note_kernel_compilation(("hex8", "registration"))
@@ -132,7 +153,8 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     for d in res.decisions.values():
         say("  " + d.line())
     files = write_cycle(res, out, overwrite=overwrite, progress=note, command="voxlung demo",
-                        options={"size": size, "seed": seed, "method": method, "rtol": rtol},
+                        options={"size": size, "seed": seed, "method": method, "rtol": rtol,
+                                 "scene": name},
                         chain=chain, caught_warnings=messages)
     s = run_summary(res)
     s["warnings"] = list(messages)  # as in run.json
@@ -140,6 +162,8 @@ def run_demo(out: str | Path, *, size: str = "quick", seed: int = 0, method: str
     if chain is not None:
         s["chain"] = chain_headline(chain)
     _say_results(say, res, s, out, files)
+    if chain is not None:
+        _say_truth(say, chain)
     return s
 
 
@@ -166,6 +190,27 @@ def _say_results(say, res, s: dict, out: Path, files: list[str]) -> None:
     say(f"  wrote {out}/: {', '.join(files)}")
 
 
+def _say_truth(say, chain) -> None:
+    """The model check's ratio, E* against the truth and, with inclusions, their contrasts."""
+    from voxlung.report.inclusions import chain_inclusions
+
+    c = chain.model_check
+    if c is not None:
+        say(f"  model check: discrepancy ratio {c['ratio']:.2f} (threshold "
+            f"{c['threshold']:g}): " + ("the model explains the motion" if c["explains_motion"]
+                                        else "the model does NOT explain the motion; E* is "
+                                        "not a material property here"))
+    err = chain.E_error()
+    if err is not None:
+        rho = err["spearman_rank_correlation"]
+        say(f"  E* against the phantom's E: median relative error "
+            f"{percent(err['median_relative_error'])}, rank correlation "
+            + ("—" if rho is None else f"{rho:.2f}"))
+    for r in chain_inclusions(chain) or []:
+        say(f"    inclusion {r['name']:<20s} true contrast {r['true_contrast']:.2f}, recovered "
+            f"{r['recovered_contrast']:.2f}")
+
+
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the main job on the embedded synthetic phantom",
                        description=DESCRIPTION,
@@ -174,9 +219,15 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="run folder, new or empty (default: ./voxlung-demo)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a run folder's contents as a whole")
-    p.add_argument("--size", choices=("quick", "full"), default="quick",
-                   help="phantom size: quick, 2.5 mm voxels (default); full, 1 x 1 x "
-                        "2.5 mm voxels")
+    p.add_argument("--scene", choices=("analytic", "mechanical"), default="analytic",
+                   help="analytic (default): scenes/full_pipeline.toml, the quick phantom "
+                        "whose motion no mechanical model made (the model check fires); "
+                        "mechanical: scenes/mechanical_inclusions.toml, the tiny phantom "
+                        "with stiff and soft inclusions and a motion voxlung's forward model "
+                        "made (E* against the truth, inclusion contrasts)")
+    p.add_argument("--size", choices=("tiny", "quick", "full"), default=None,
+                   help="phantom size: the scene's own by default (analytic: quick, 2.5 mm "
+                        "voxels, or full, 1 x 1 x 2.5 mm; mechanical: tiny, 5 mm, or quick)")
     p.add_argument("--seed", type=seed_int, default=0,
                    help="random seed of the phantom's anatomy and texture (default 0)")
     p.add_argument("--method", choices=("gmg", "amg", "jacobi", "direct"), default="gmg",
@@ -193,6 +244,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def _run(a: argparse.Namespace) -> int:
     run_demo(a.out, size=a.size, seed=a.seed, method=a.method, rtol=a.rtol,
-             progress=not a.no_progress, overwrite=a.overwrite)
+             progress=not a.no_progress, overwrite=a.overwrite, scene=a.scene)
     return 0
 
