@@ -24,7 +24,8 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "fusion": "bench_fusion.py", "poro": "bench_poro.py",
               "inverse": "bench_inverse.py", "nonlinear": "bench_nonlinear.py",
               "registration-eval": "registration_eval.py",
-              "static-memory": "bench_static_memory.py"}
+              "static-memory": "bench_static_memory.py",
+              "demo-scenes": "bench_demo_scenes.py"}
 
 
 #: ``voxlung bench --help`` (plain text; the module docstring is the Sphinx page)
