@@ -242,9 +242,9 @@ def write_inclusions(d: str | Path, E_star: np.ndarray, E_true: np.ndarray, grid
 def chain_inclusions(ch) -> list[dict] | None:
     """:func:`inclusion_contrasts` of a chain result whose phantom has inclusions (None when
     it has none or the inverse was off)."""
-    model = ch.model
+    model = getattr(ch, "model", None)
     incs = getattr(model, "truth_inclusions", ())
-    if not incs or ch.E_star is None or model.truth_E is None:
+    if not incs or getattr(ch, "E_star", None) is None or model.truth_E is None:
         return None
     return inclusion_contrasts(ch.E_star, model.truth_E, model.grid, model.lungs, incs)
 
