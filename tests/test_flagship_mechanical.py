@@ -312,3 +312,23 @@ def test_the_model_check_fires_on_the_analytic_truth(monkeypatch):
     assert len(fired) == 1
     md = chain_markdown(ch)
     assert "## Inclusions" not in md and "analytic model" in md
+
+
+def test_a_run_folder_with_the_inclusion_files_is_a_run_folder(tmp_path):
+    """`demo --scene mechanical --overwrite` must accept its own earlier folder: the
+    inclusion files are run files (they were listed nowhere, so a second run refused the
+    first one's folder as holding other files), and a stranger file is still refused."""
+    from voxlung.errors import OutputPathError
+    from voxlung.report.runfolder import check_run_folder
+
+    d = tmp_path / "run"
+    d.mkdir()
+    for name in ("run.json", "report.md", "inclusions.csv", "E_inclusions.png"):
+        (d / name).write_text("x", encoding="utf-8")
+    assert check_run_folder(d, overwrite=True) == d
+    e = tmp_path / "other"
+    e.mkdir()
+    (e / "inclusions.csv").write_text("x", encoding="utf-8")
+    (e / "notes.txt").write_text("x", encoding="utf-8")
+    with pytest.raises(OutputPathError):
+        check_run_folder(e, overwrite=True)

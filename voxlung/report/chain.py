@@ -41,7 +41,7 @@ import numpy as np
 from voxlung.io.atomic import staging_dir, write_text_atomic
 from voxlung.report.figures import centre_of
 from voxlung.report.headline import FIELD_ORDER, headline_lines, percent, sig
-from voxlung.report.inclusions import INCLUSION_FILES, chain_inclusion_files, chain_inclusions_md
+from voxlung.report.inclusions import chain_inclusion_files, chain_inclusions_md
 from voxlung.validation import overall_errors
 
 __all__ = ["write_chain", "CHAIN_FILES", "chain_markdown", "overall_errors"]
@@ -51,8 +51,7 @@ CHAIN_FILES = ("chain.h5", "registration_displacement.nii.gz", "fused_displaceme
                "E_star.nii.gz", "chain_misfit.nii.gz", "validation.h5", "validation_lungs.csv",
                "validation_regions.csv", "validation_layers.csv", "validation.md",
                "E_true_vs_estimated.png", "displacement_maps.png", "error_maps.png",
-               "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md"
-               ) + INCLUSION_FILES  # a phantom with inclusions (voxlung.report.inclusions)
+               "alpha_curve.png", "inverse_history.png", "landmark_errors.png", "report.md")
 
 
 def _plt():

@@ -62,8 +62,9 @@ RUN_FILES = ("cycle.h5", "volume.csv", "landmarks.csv", "displacement_peak.nii.g
 
 def _all_files() -> tuple[str, ...]:
     from voxlung.report.chain import CHAIN_FILES
+    from voxlung.report.inclusions import INCLUSION_FILES  # a phantom with inclusions
 
-    return RUN_FILES[:-1] + CHAIN_FILES + (MARKER,)
+    return RUN_FILES[:-1] + CHAIN_FILES + INCLUSION_FILES + (MARKER,)
 
 
 def _bbox(mask: np.ndarray) -> tuple[slice, ...]:
