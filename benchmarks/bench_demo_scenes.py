@@ -34,13 +34,13 @@ from _runner import publish, table, target_row  # noqa: E402
 
 TABLES = [
     table("Demo scenes: model check and E* against the truth", "scenes",
-          ["scene", "size", "wall_s", "model_check_ratio", "explains_motion",
+          ["size", "wall_s", "model_check_ratio", "explains_motion",
            "E_median_relative_error", "E_rank_correlation", "E_scale",
            "E_median_relative_error_scale_free",
            "pleural_pressure_Pa", "truth_pleural_pressure_Pa", "landmark_registration_mm",
            "landmark_model_E_star_mm"], key="scene"),
     table("Inclusion contrasts (mechanical scene)", "inclusions",
-          ["name", "true_contrast", "recovered_contrast", "recovered_over_true",
+          ["true_contrast", "recovered_contrast", "recovered_over_true",
            "E_true_inside_Pa", "E_star_inside_Pa", "E_true_outside_Pa", "E_star_outside_Pa"],
           key="name"),
     table("Targets", "targets", ["id", "target", "measured", "met"]),
