@@ -332,3 +332,14 @@ def test_a_run_folder_with_the_inclusion_files_is_a_run_folder(tmp_path):
     (e / "notes.txt").write_text("x", encoding="utf-8")
     with pytest.raises(OutputPathError):
         check_run_folder(e, overwrite=True)
+
+
+def test_the_demo_scenes_benchmark_is_registered():
+    """`voxlung bench demo-scenes` loads its module (the measurement itself takes minutes:
+    both demos end to end, see the module docstring)."""
+    from voxlung.cli.bench import BENCHMARKS, load_benchmark
+
+    assert BENCHMARKS["demo-scenes"] == "bench_demo_scenes.py"
+    mod = load_benchmark("demo-scenes")
+    assert callable(mod.run_benchmark) and callable(mod.main)
+    assert [t["title"] for t in mod.TABLES][0].startswith("Demo scenes")
