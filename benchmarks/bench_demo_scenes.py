@@ -9,10 +9,10 @@ calibrated pleural pressure against the one that made a mechanical motion, the l
 and, for the mechanical scene, each inclusion's true and recovered contrast. The target: the
 model check fires on the analytic scene and not on the mechanical one.
 
-The full mode runs the analytic demo at its quick size and the mechanical demo at its tiny
-size (minutes each; the mechanical phantom's forward solve on the 2× finer lattice is part of
-its time). ``--quick`` runs only the mechanical scene with a 3-iteration inverse (a smoke
-run, still minutes: the phantom's solve dominates). One repeat (each run takes minutes);
+The full mode runs both demos at their quick size (minutes each; the mechanical phantom's
+forward solve on the 2× finer lattice is part of its time). ``--quick`` runs only the
+mechanical scene, at the tiny size with a 3-iteration inverse (a smoke run, still minutes:
+the phantom's solve dominates). One repeat (each run takes minutes);
 numba is warmed by the first run's own compilation, which its wall time includes — the
 ``cold`` flag says so.
 
@@ -74,7 +74,8 @@ def _run_scene(name: str, *, quick: bool, tmp: Path) -> tuple[dict, list]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            s = demo.run_demo(tmp / name, scene=name, progress=False, quiet=True)
+            s = demo.run_demo(tmp / name, scene=name, progress=False, quiet=True,
+                              size="tiny" if quick else None)
     finally:
         demo.run_chain = run_chain
         demo.demo_scene = scene_factory

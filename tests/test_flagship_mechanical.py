@@ -211,7 +211,8 @@ def test_mechanical_demo_scene_is_the_example_scene_and_declares_the_truths_phys
     sc = demo_scene(None, scene="mechanical")
     assert dataclasses.replace(sc, base_dir=s.base_dir) == s
     assert (s.volume.motion, s.volume.E_truth, s.volume.size) == (
-        "mechanical", "inclusions", "tiny")
+        "mechanical", "inclusions", "quick")
+    assert s.chain.inverse_coarsen == 2  # E* on 5 mm voxels
     assert s.constraints.anchors == SCENE_PHYSICS["anchors"]
     assert s.material.nu == SCENE_PHYSICS["nu"]
     assert s.effects.chest_wall is False and s.effects.gravity is False
@@ -221,9 +222,9 @@ def test_mechanical_demo_scene_is_the_example_scene_and_declares_the_truths_phys
                                                                   "quick")
     with pytest.raises(SceneError, match="allowed 'quick', 'full'"):
         demo_scene("tiny")
-    with pytest.raises(SceneError, match="allowed 'tiny', 'quick'"):
+    with pytest.raises(SceneError, match="allowed 'quick', 'tiny'"):
         demo_scene("full", scene="mechanical")
-    assert demo_scene("quick", scene="mechanical").chain.inverse_coarsen == 2  # 5 mm lattice
+    assert demo_scene("tiny", scene="mechanical").chain.inverse_coarsen == 1  # 5 mm lattice
     with pytest.raises(SceneError, match="demo scene 'nope'"):
         demo_scene(scene="nope")
 

@@ -6,7 +6,7 @@ motion there is analytic, made by no mechanical model: the chain's model check f
 report says that E* is not a material property.
 
 ``voxlung demo --scene mechanical`` runs ``scenes/mechanical_inclusions.toml`` instead (see
-:mod:`voxlung.scene.demo`): the tiny phantom with a known E — a gradient and stiff and soft
+:mod:`voxlung.scene.demo`): the quick phantom with a known E — a gradient and stiff and soft
 inclusions the CT does not show — whose motion voxlung's forward model made on a 2× finer
 lattice under the physics the scene declares. The model check passes there, and the report
 sets E* beside the truth with each inclusion's recovered contrast (``inclusions.csv``,
@@ -72,7 +72,7 @@ Run the main job on the embedded synthetic phantom (no download).
 The demo scene is the declaration of scenes/full_pipeline.toml, embedded in the package.
 It runs in two parts. Its phantom's motion is analytic (made by no mechanical model): the
 chain's model check fires and the report says that E* is not a material property there.
---scene mechanical runs scenes/mechanical_inclusions.toml instead: the tiny phantom with a
+--scene mechanical runs scenes/mechanical_inclusions.toml instead: the quick phantom with a
 known E (a gradient, stiff and soft inclusions the CT does not show) and a motion made by
 voxlung's forward model with it; the model check passes and the report sets E* beside the
 truth with each inclusion's recovered contrast.
@@ -112,8 +112,8 @@ def run_demo(out: str | Path, *, size: str | None = None, seed: int = 0,
     out : str or Path
         Run folder: new or empty unless ``overwrite``.
     size : str or None
-        Phantom size; None: the scene's own (quick for ``"analytic"``, tiny for
-        ``"mechanical"``; :func:`voxlung.scene.demo.demo_scene`).
+        Phantom size; None: the scene's own (quick;
+        :func:`voxlung.scene.demo.demo_scene`).
     scene : {"analytic", "mechanical"}
         Which demo scene (:data:`voxlung.scene.demo.DEMO_SCENES`).
     overwrite : bool
@@ -222,12 +222,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scene", choices=("analytic", "mechanical"), default="analytic",
                    help="analytic (default): scenes/full_pipeline.toml, the quick phantom "
                         "whose motion no mechanical model made (the model check fires); "
-                        "mechanical: scenes/mechanical_inclusions.toml, the tiny phantom "
+                        "mechanical: scenes/mechanical_inclusions.toml, the quick phantom "
                         "with stiff and soft inclusions and a motion voxlung's forward model "
                         "made (E* against the truth, inclusion contrasts)")
     p.add_argument("--size", choices=("tiny", "quick", "full"), default=None,
                    help="phantom size: the scene's own by default (analytic: quick, 2.5 mm "
-                        "voxels, or full, 1 x 1 x 2.5 mm; mechanical: tiny, 5 mm, or quick)")
+                        "voxels, or full, 1 x 1 x 2.5 mm; mechanical: quick, or tiny, 5 mm)")
     p.add_argument("--seed", type=seed_int, default=0,
                    help="random seed of the phantom's anatomy and texture (default 0)")
     p.add_argument("--method", choices=("gmg", "amg", "jacobi", "direct"), default="gmg",

@@ -5,7 +5,7 @@
   check fires there: E* is the modulus that brings the model closest to a motion it cannot
   explain, not a material property.
 * :data:`MECHANICAL_SCENE_TOML` (``scenes/mechanical_inclusions.toml``,
-  ``voxlung demo --scene mechanical``): the tiny phantom with the inclusions truth E (a
+  ``voxlung demo --scene mechanical``): the quick phantom with the inclusions truth E (a
   gradient, two stiff and two soft balls the CT does not show) whose motion voxlung's forward
   model made on a 2× finer lattice under the physics this scene declares
   (:data:`voxlung.phantom.mechanical.SCENE_PHYSICS`): the model check passes and E* is
@@ -89,10 +89,10 @@ si_layers = 5
 #: the mechanical demo's scene (identical to ``scenes/mechanical_inclusions.toml``, which a
 #: test checks)
 MECHANICAL_SCENE_TOML = """\
-# E recovered where the model is right: the tiny phantom (5 mm voxels, seed 0) with the
+# E recovered where the model is right: the quick phantom (2.5 mm voxels, seed 0) with the
 # inclusions truth E - a 500 Pa apex to 1500 Pa base gradient, two stiff (3x) and two soft
 # (1/3x) balls of 18 mm radius that the CT does not show - and a motion made by voxlung's
-# forward model with that E on a 2x finer lattice (2.5 mm) under the physics declared here:
+# forward model with that E on a 2x finer lattice (1.25 mm) under the physics declared here:
 # apex and hilum anchored, a uniform pleural-pressure drop, no chest-wall springs, no
 # gravity, nu 0.35. The chain registers end-exhale (5) to end-inhale (0), calibrates a
 # homogeneous 1 kPa model to the registered volume change, fuses, estimates E* on the 5 mm
@@ -101,11 +101,11 @@ MECHANICAL_SCENE_TOML = """\
 # the breath calibrated to the phases' volume change.
 [scene]
 name = "mechanical phantom with inclusions"
-description = "Tiny phantom seed 0, motion from voxlung's forward model with a known E (gradient, stiff and soft inclusions) on a 2x finer lattice: registration, calibrated model, fusion, inverse E* against the truth, inclusion contrasts, landmark validation."
+description = "Quick phantom seed 0, motion from voxlung's forward model with a known E (gradient, stiff and soft inclusions) on a 2x finer lattice: registration, calibrated model, fusion, inverse E* against the truth, inclusion contrasts, landmark validation."
 
 [volume]
 source = "phantom"
-size = "tiny"
+size = "quick"
 seed = 0
 motion = "mechanical"
 E_truth = "inclusions"
@@ -142,7 +142,7 @@ beta_mm2 = 4.0
 confidence = false
 
 [inverse]
-coarsen = 1
+coarsen = 2
 stages = ["regions", "blocks"]
 block = 2
 maxiter = 20
@@ -154,7 +154,7 @@ si_layers = 5
 
 #: the demo's scenes by name (``voxlung demo --scene NAME``): (TOML, sizes allowed)
 DEMO_SCENES = {"analytic": (DEMO_SCENE_TOML, ("quick", "full")),
-               "mechanical": (MECHANICAL_SCENE_TOML, ("tiny", "quick"))}
+               "mechanical": (MECHANICAL_SCENE_TOML, ("quick", "tiny"))}
 
 
 def demo_scene(size: str | None = "quick", *, seed: int = 0, method: str = "gmg",
@@ -164,10 +164,10 @@ def demo_scene(size: str | None = "quick", *, seed: int = 0, method: str = "gmg"
     Parameters
     ----------
     size : {"tiny", "quick", "full"} or None
-        Phantom size (tiny: 5 mm voxels, quick: 2.5 mm); None: the scene's own (quick for
-        ``"analytic"``, tiny for ``"mechanical"``). The analytic scene allows quick and
-        full, the mechanical one tiny and quick; at quick the mechanical scene's inverse
-        works 2× coarser than the CT, so its lattice stays 5 mm.
+        Phantom size (tiny: 5 mm voxels, quick: 2.5 mm); None: the scene's own (quick). The
+        analytic scene allows quick and full, the mechanical one quick and tiny (for
+        tests; there its inverse works on the CT's own lattice, so that lattice stays
+        5 mm).
     seed : int
         Phantom seed.
     method, rtol : the linear solver (see :class:`voxlung.scene.SolverSpec`); ``rtol`` is
@@ -184,8 +184,8 @@ def demo_scene(size: str | None = "quick", *, seed: int = 0, method: str = "gmg"
         raise SceneError(f"demo size {size!r} for the {scene} scene: allowed "
                          f"{', '.join(map(repr, sizes))}")
     chain = sc.chain
-    if scene == "mechanical" and size == "quick":
-        chain = dataclasses.replace(chain, inverse_coarsen=2)
+    if scene == "mechanical" and size == "tiny":
+        chain = dataclasses.replace(chain, inverse_coarsen=1)
     return dataclasses.replace(
         sc, volume=dataclasses.replace(sc.volume, size=size, seed=int(seed)), chain=chain,
         solver=dataclasses.replace(sc.solver, method=method, rtol=float(rtol),
