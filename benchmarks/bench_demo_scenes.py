@@ -40,7 +40,7 @@ TABLES = [
            "pleural_pressure_Pa", "truth_pleural_pressure_Pa", "landmark_registration_mm",
            "landmark_model_E_star_mm"], key="scene"),
     table("Inclusion contrasts (mechanical scene)", "inclusions",
-          ["true_contrast", "recovered_contrast", "recovered_over_true",
+          ["true_contrast", "recovered_contrast", "fraction_recovered",
            "E_true_inside_Pa", "E_star_inside_Pa", "E_true_outside_Pa", "E_star_outside_Pa"],
           key="name"),
     table("Targets", "targets", ["id", "target", "measured", "met"]),

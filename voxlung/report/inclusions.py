@@ -3,8 +3,9 @@
 For each inclusion (a ball: centre in LPS mm, radius in mm) the *contrast* of a modulus map
 is the mean E over the ball's lung voxels divided by the mean E over a shell of lung around
 it (``radius < d ≤ radius + shell_mm``, the other inclusions' balls excluded). The same
-rule applied to the truth and to E* gives the true and the recovered contrast; their ratio
-says how much of the inclusion the inverse found (1: all, a contrast of 1: none). A map that
+rule applied to the truth and to E* gives the true and the recovered contrast; the fraction
+recovered, ``ln(recovered) / ln(true)``, says how much of the inclusion the inverse found
+(1: all, 0: none, negative: the wrong sign), alike for stiff and soft inclusions. A map that
 is ``c`` inside a ball and constant around it has contrast ``c`` exactly.
 
 Files (:func:`write_inclusions`, in the chain's run folder)::
@@ -37,6 +38,7 @@ INCLUSION_FILES = ("inclusions.csv", "E_inclusions.png")
 
 _COLUMNS = ("name", "kind", "lung", "centre_x_mm", "centre_y_mm", "centre_z_mm", "radius_mm",
             "nominal_contrast", "true_contrast", "recovered_contrast", "recovered_over_true",
+            "fraction_recovered",
             "E_true_inside_Pa", "E_true_outside_Pa", "E_star_inside_Pa", "E_star_outside_Pa",
             "voxels_inside", "voxels_outside")
 
@@ -79,8 +81,10 @@ def inclusion_contrasts(E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
     -------
     list of dict
         Per inclusion: the keys of ``inclusions.csv`` (``true_contrast``,
-        ``recovered_contrast``, ``recovered_over_true``, mean E inside / outside in Pa, voxel
-        counts); contrasts are None where the ball or its shell has no lung voxel.
+        ``recovered_contrast``, ``recovered_over_true``, ``fraction_recovered`` =
+        ``ln(recovered) / ln(true)``, mean E inside / outside in Pa, voxel counts); contrasts
+        are None where the ball or its shell has no lung voxel (the fraction also where the
+        true contrast is 1).
     """
     from voxlung.errors import InputError
 
@@ -109,6 +113,9 @@ def inclusion_contrasts(E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
                                      if ok else None)
         row["recovered_over_true"] = (row["recovered_contrast"] / row["true_contrast"]
                                       if ok else None)
+        lt = np.log(row["true_contrast"]) if ok else 0.0
+        row["fraction_recovered"] = (float(np.log(row["recovered_contrast"]) / lt)
+                                     if ok and lt != 0.0 else None)
         rows.append({k: row[k] for k in _COLUMNS})
     return rows
 
@@ -139,15 +146,16 @@ def inclusions_markdown(rows: list[dict], scale_free: dict | None = None) -> lis
     L = ["## Inclusions", "",
          f"Contrast: mean E over each inclusion's lung voxels over the mean E in a "
          f"{SHELL_MM:g} mm shell of lung around it (other inclusions excluded), for the "
-         "phantom's truth and for E* (1 = no contrast). Recovered / true = 1: the inverse "
-         "found all of it. Table: inclusions.csv; figure: E_inclusions.png.", "",
+         "phantom's truth and for E* (1 = no contrast). Fraction recovered: ln(recovered) / "
+         "ln(true), 1 when the inverse found all of it, 0 when none. Table: inclusions.csv; "
+         "figure: E_inclusions.png.", "",
          "| inclusion | centre (mm, LPS) | radius (mm) | true contrast | recovered contrast | "
-         "recovered / true | mean E inside, truth / E* (Pa) | mean E outside, truth / E* "
+         "fraction recovered | mean E inside, truth / E* (Pa) | mean E outside, truth / E* "
          "(Pa) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         L.append(f"| {r['name']} | ({r['centre_x_mm']:g}, {r['centre_y_mm']:g}, "
                  f"{r['centre_z_mm']:g}) | {r['radius_mm']:g} | {_sig(r['true_contrast'])} | "
-                 f"{_sig(r['recovered_contrast'])} | {_sig(r['recovered_over_true'])} | "
+                 f"{_sig(r['recovered_contrast'])} | {_sig(r['fraction_recovered'], 2)} | "
                  f"{_sig(r['E_true_inside_Pa'])} / {_sig(r['E_star_inside_Pa'])} | "
                  f"{_sig(r['E_true_outside_Pa'])} / {_sig(r['E_star_outside_Pa'])} |")
     L.append("")
