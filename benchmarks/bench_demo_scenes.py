@@ -120,18 +120,17 @@ def run_benchmark(json_path=None, *, quick: bool = False) -> dict:
         return ph
 
     vp.make_phantom = recording
-    results: dict = {"scenes": [], "inclusions": []}
+    results: dict = {"scenes": {}, "inclusions": {}}
     try:
         with tempfile.TemporaryDirectory(prefix="voxlung_bench_demo_") as tmp:
             for name in (("mechanical",) if quick else ("analytic", "mechanical")):
                 row, incs = _run_scene(name, quick=quick, tmp=Path(tmp))
-                results["scenes"].append(row)
+                results["scenes"][name] = row
                 if incs:
-                    results["inclusions"] = incs
+                    results["inclusions"] = {r["name"]: r for r in incs}
     finally:
         vp.make_phantom = make
-    by = {r["scene"]: r for r in results["scenes"]}
-    a, m = by.get("analytic", {}), by.get("mechanical", {})
+    a, m = results["scenes"].get("analytic", {}), results["scenes"].get("mechanical", {})
     results["targets"] = [
         target_row("model_check_fires_on_analytic",
                    measured=(2.0 / a["model_check_ratio"]) if a.get("model_check_ratio")
