@@ -337,6 +337,9 @@ def make_phantom(size: str = "quick", *, seed: int = 0, motion: str = "analytic"
         under :data:`voxlung.phantom.mechanical.SCENE_PHYSICS` (apex and hilum anchored,
         uniform pleural pressure, no chest-wall springs, ν 0.35), the physics the mechanical
         demo scene declares (the default E keeps the hilum anchor and 0.5 Pa/mm springs).
+        Its milder contrast keeps the solve well conditioned: the ``"quick"`` inclusions
+        phantom with its mechanical motion took about 1.5 min more than the analytic one
+        (loaded 2 cores), not the 22 min of the default E.
 
     Returns
     -------
