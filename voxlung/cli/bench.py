@@ -26,7 +26,8 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "registration-eval": "registration_eval.py",
               "static-memory": "bench_static_memory.py",
               "inclusions": "bench_inclusions.py",
-              "uncertainty": "bench_uncertainty.py"}
+              "uncertainty": "bench_uncertainty.py",
+              "demo-scenes": "bench_demo_scenes.py"}
 
 
 #: ``voxlung bench --help`` (plain text; the module docstring is the Sphinx page)

@@ -46,6 +46,7 @@ import numpy as np
 from voxlung.io.atomic import staging_dir, write_text_atomic
 from voxlung.report.figures import centre_of
 from voxlung.report.headline import FIELD_ORDER, headline_lines, percent, sig
+from voxlung.report.inclusions import chain_inclusion_files, chain_inclusions_md
 from voxlung.validation import overall_errors
 
 __all__ = ["write_chain", "CHAIN_FILES", "UNCERTAINTY_FILES", "chain_markdown",
@@ -361,7 +362,7 @@ def write_chain(ch, d: Path, say=None, *, headline: list[str] | None = None,
         files += [Path(p).name for p in written.values()]
     say("drawing the chain's figures")
     figs = _write_figures(ch, d)
-    files += figs
+    files += figs + chain_inclusion_files(ch, d)
     write_text_atomic(d / "report.md", chain_markdown(ch, figs, headline=headline,
                                                       warnings=warnings))
     files.append("report.md")
@@ -412,8 +413,8 @@ def chain_markdown(ch, figures=(), *, headline: list[str] | None = None,
     L += headline + ["", "The breathing cycle of the same scene (effects, loads, results, "
                      "solver) is explained in summary.md, which opens with the same headline.",
                      ""]
-    L += (_steps_md(ch) + _modulus_md(ch) + _uncertainty_md(ch) + _model_check_md(ch)
-          + _landmarks_md(ch))
+    L += (_steps_md(ch) + _modulus_md(ch) + _uncertainty_md(ch) + chain_inclusions_md(ch)
+          + _model_check_md(ch) + _landmarks_md(ch))
     if figures:
         L += ["## Figures", ""]
         L += [f"![{Path(p).stem}]({p})" for p in figures]
@@ -480,7 +481,10 @@ def _modulus_md(ch) -> list[str]:
               "mechanical model), so E* is the modulus that makes the pressure-loaded model "
               "reproduce that motion, not a recovery of the phantom's E; the inverse's "
               "accuracy on data a mechanical truth made is measured by `voxlung bench "
-              "inverse`.", ""]
+              "inverse`.", ""] if ch.scene.volume.motion != "mechanical" else [
+              "", "The phantom's motion was made by voxlung's forward model with its true E "
+              "on a 2× finer lattice: the scale of E* follows the calibrated Δp, and E* "
+              "against the truth measures the recovery of E.", ""]
     return L
 
 
