@@ -119,3 +119,25 @@ def test_the_chain_writes_and_reports_the_posterior(monkeypatch, tmp_path):
     plain = dataclasses.replace(ch, uncertainty=None)
     assert "uncertainty" not in plain.summary() and "uncertainty" not in chain_headline(plain)
     assert "Uncertainty" not in chain_markdown(plain)
+
+
+def test_the_report_says_when_the_rank_cuts_informed_directions():
+    """A last kept eigenvalue ≥ 1 means the rank cut directions the data still inform:
+    report.md says the sd is an upper bound and the fraction not identifiable too; below 1
+    it says nothing of the kind. ``rank_captures_data`` records the same in the summary."""
+    from types import SimpleNamespace
+
+    from voxlung.report.chain import _uncertainty_md
+
+    def md(last):
+        u = {"rank": 2, "oversampling": 10, "n_hessian_products": 24, "time_s": 1.0,
+             "effective_parameters": 1.5, "n_parameters": 30, "eigenvalues": [50.0, last],
+             "std_logE_quantiles": {"median": 0.1},
+             "identifiability": {"fraction": 0.5, "rule": "r", "unconstrained_fraction": 0.0,
+                                 "unresolved_fraction": 0.5, "resolution_scale_mm": 20.0,
+                                 "by_region": {}}}
+        return "\n".join(_uncertainty_md(SimpleNamespace(uncertainty={"summary": u})))
+
+    assert "rank is too low" in md(21.9) and "upper bound" in md(21.9)
+    assert "rank is too low" not in md(0.3)
+    assert "~20 mm" in md(0.3)

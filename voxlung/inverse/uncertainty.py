@@ -305,6 +305,7 @@ class Posterior:
                 "truncation_eigenvalue": float(lam[-1]) if lam.size else None,
                 "truncation_note": "the rank captures the data's information when the last "
                                    "eigenvalue is well below 1",
+                "rank_captures_data": bool(lam.size == 0 or lam[-1] < 1.0),
                 "std_logE_quantiles": dict(zip(("min", "p05", "median", "p95", "max"),
                                                (float(v) for v in q), strict=True)),
                 "resolution_trace": float(np.sum(self.resolution)),

@@ -513,9 +513,15 @@ def _uncertainty_md(ch) -> list[str]:
          "E_resolution.nii.gz). Of the lungs, "
          f"{percent(ident['unconstrained_fraction'])} are not constrained by the data (the "
          f"sd stays near the prior's) and {percent(ident['unresolved_fraction'])} not resolved "
-         "at the parameters' scale (resolution < 0.1: E* there is a smoothed average of "
-         "about 1/resolution parameters; on the voxel stage under a smoothing prior that is "
-         "most voxels).", ""]
+         f"at a scale of ~{ident.get('resolution_scale_mm', 20):g} mm (a change of E over a "
+         "box that wide is recovered there at less than half: E* is a smoother average).",
+         ""]
+    if lam and lam[-1] >= 1.0:
+        L += [f"**The rank is too low for these data**: the last eigenvalue kept, "
+              f"{sig(lam[-1])}, is above 1, so directions the data still inform were cut. "
+              "The sd above is an upper bound, the resolution a lower bound, and the "
+              "not-identifiable fraction an upper bound; raise [inverse] uncertainty_rank "
+              "for a sharper answer.", ""]
     if ident["by_region"]:
         L += ["| region | voxels | not identifiable | not constrained | not resolved | "
               "median sd of ln E | median resolution |",

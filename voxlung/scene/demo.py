@@ -147,6 +147,9 @@ stages = ["regions", "blocks"]
 block = 2
 maxiter = 20
 regularisation = "h1"
+# the posterior of log E around E*: E_std/E_resolution.nii.gz, where E is not identifiable
+uncertainty = true
+uncertainty_rank = 40
 
 [validation]
 si_layers = 5
