@@ -185,8 +185,12 @@ def run_benchmark(json_path=None, *, quick: bool = False, threads: int = 2,
         _posterior_row(wp, west, wE, 2)
         _say("warm; estimating E*")
         t0, c0 = time.perf_counter(), time.process_time()
+        from voxlung.scene import SolverSpec
+
+        # the command's stage tolerance (estimate-modulus --ftol), not the library's 1e-10
         est = estimate_modulus(problem, u, stages=("blocks", "voxels"), maxiter=30,
-                               progress=False, threads=threads)
+                               ftol=SolverSpec().inverse_ftol, progress=False,
+                               threads=threads)
         t_est = time.perf_counter() - t0
         results["estimate"] = {"time_s": t_est, "cpu_s": time.process_time() - c0,
                                "forward_solves": est.n_forward,
