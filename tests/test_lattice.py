@@ -67,3 +67,23 @@ def test_as_mask_rule():
 def test_smoothstep():
     x = np.array([-1.0, 0.0, 0.5, 1.0, 2.0])
     assert np.allclose(smoothstep(0.0, 1.0, x), [0.0, 0.0, 0.5, 1.0, 1.0])
+
+
+def test_height_thirds_split_the_mask_along_world_z():
+    """The thirds partition the mask, and follow world z (superior), not the array's first
+    axis: with a direction that stores z along the array's last axis (i ↔ world z), the base
+    is the lowest i, the apex the highest."""
+    from voxlung.grid import VoxelGrid
+    from voxlung.lattice import height_thirds
+
+    mask = np.zeros((4, 5, 9), bool)
+    mask[1:3, 1:4, :] = True
+    swap = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # columns: i → z
+    grid = VoxelGrid(shape=mask.shape, spacing=(2.0, 2.0, 2.0), direction=swap)
+    t = height_thirds(mask, grid)
+    assert list(t) == ["base", "middle", "apex"]
+    total = sum(r.astype(int) for r in t.values())
+    np.testing.assert_array_equal(total, mask.astype(int))
+    assert np.flatnonzero(t["base"].any(axis=(0, 1))).max() < \
+        np.flatnonzero(t["apex"].any(axis=(0, 1))).min()
+    assert height_thirds(np.zeros_like(mask), grid) == {}

@@ -19,6 +19,7 @@ from scipy import ndimage
 from voxlung.errors import InputError
 
 __all__ = ["as_mask", "CORNERS", "FACE_SIDES", "COMPONENT_AXIS", "parse_side", "scatter_corners",
+           "height_thirds",
            "voxel_corner_nodes", "gather_corners", "corner_mean", "face_to_nodes", "smoothstep",
            "block_mean", "nearest_fill", "jacobian_determinant"]
 
@@ -193,4 +194,38 @@ def jacobian_determinant(u: np.ndarray, grid) -> np.ndarray:
     ul = np.ascontiguousarray(grid.vector_to_lattice(u).astype(u.dtype))
     out = np.empty(grid.shape, dtype=np.result_type(u.dtype, np.float32))
     _kr.jacobian_det(ul, *map(float, grid.spacing), out)
+    return out
+
+
+def height_thirds(mask: np.ndarray, grid) -> dict[str, np.ndarray]:
+    """The inferior, middle and superior thirds of a mask's extent along world z (patient
+    superior), ``"base"``, ``"middle"``, ``"apex"``: the regions the chain's and
+    estimate-modulus's reports give per third.
+
+    Parameters
+    ----------
+    mask : bool ndarray ``grid.shape``
+    grid : VoxelGrid
+        Its direction maps voxel indices to LPS mm (z: superior).
+
+    Returns
+    -------
+    dict name → bool ndarray ``grid.shape``
+        Each a subset of ``mask``; empty thirds are left out.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    idx = np.argwhere(mask)
+    out: dict[str, np.ndarray] = {}
+    if idx.size == 0:
+        return out
+    zs = grid.world_from_index(idx[:, ::-1].astype(float))[:, 2]
+    lo, hi = zs.min(), zs.max()
+    third = (hi - lo) / 3.0
+    for name, sel in (("base", zs < lo + third),
+                      ("middle", (zs >= lo + third) & (zs < hi - third)),
+                      ("apex", zs >= hi - third)):
+        if sel.any():
+            r = np.zeros(mask.shape, dtype=bool)
+            r[tuple(idx[sel].T)] = True
+            out[name] = r
     return out

@@ -514,17 +514,9 @@ def _lung_thirds(mask, grid) -> dict:
               for k in keep]
         for k, side in zip(keep[np.argsort(xs)], ("right", "left"), strict=True):
             out[f"{side} lung"] = lab == k
-    idx = np.argwhere(mask)
-    zs = grid.world_from_index(idx[:, ::-1].astype(float))[:, 2]
-    lo, hi = zs.min(), zs.max()
-    third = (hi - lo) / 3.0
-    for name, sel in (("base", zs < lo + third), ("middle", (zs >= lo + third)
-                                                  & (zs < hi - third)),
-                      ("apex", zs >= hi - third)):
-        if sel.any():
-            r = np.zeros(mask.shape, dtype=bool)
-            r[tuple(idx[sel].T)] = True
-            out[name] = r
+    from voxlung.lattice import height_thirds
+
+    out.update(height_thirds(mask, grid))
     return out
 
 

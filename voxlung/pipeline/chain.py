@@ -334,17 +334,9 @@ def misfit_regions(model: LungModel) -> dict[str, np.ndarray]:
         m = model.masks.get(f"lung_{side}")
         if m is not None and (np.asarray(m, bool) & lungs).any():
             out[f"{side} lung"] = np.asarray(m, bool) & lungs
-    idx = np.argwhere(lungs)
-    zs = model.grid.world_from_index(idx[:, ::-1].astype(float))[:, 2]
-    lo, hi = zs.min(), zs.max()
-    third = (hi - lo) / 3.0
-    for name, sel in (("base", zs < lo + third), ("middle", (zs >= lo + third)
-                                                  & (zs < hi - third)),
-                      ("apex", zs >= hi - third)):
-        if sel.any():
-            r = np.zeros(lungs.shape, dtype=bool)
-            r[tuple(idx[sel].T)] = True
-            out[name] = r
+    from voxlung.lattice import height_thirds
+
+    out.update(height_thirds(lungs, model.grid))
     return out
 
 
