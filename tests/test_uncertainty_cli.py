@@ -211,3 +211,20 @@ def test_a_posterior_that_fails_leaves_no_estimate_either(case, tmp_path, capsys
     err = capsys.readouterr().err
     assert "did not converge" in err and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_the_default_rank_fits_a_small_case(case, tmp_path):
+    """Without --uncertainty-rank the rank is 40 or the last stage's parameter count where
+    that is smaller: a small case runs with the defaults (the fixed default 40 was refused
+    on any case with fewer than 40 parameters), and an explicit rank above the count is
+    still refused."""
+    c, files = case
+    argv = [a for a in _argv(c, files, tmp_path / "E.nii.gz", "--json",
+                             str(tmp_path / "r.json")) if a != "--uncertainty-rank"]
+    argv.remove(str(RANK))
+    assert main(argv) == 0
+    r = json.loads((tmp_path / "r.json").read_text(encoding="utf-8"))["uncertainty"]
+    assert r["n_parameters"] < 40 and 0 < r["rank"] <= r["n_parameters"]  # (directions
+    # the data do not inform at all may be dropped by the eigensolver)
+    assert main(_argv(c, files, tmp_path / "F.nii.gz", rank=r["n_parameters"] + 1)) == 2
+    assert not (tmp_path / "F.nii.gz").exists()

@@ -218,8 +218,9 @@ def _add_uncertainty_arguments(p) -> None:
     u.add_argument("--uncertainty", action="store_true",
                    help="compute the posterior after the estimate (2 x (rank + oversampling) "
                         "Gauss-Newton Hessian products, each a tangent and an adjoint solve)")
-    u.add_argument("--uncertainty-rank", type=int, default=DEFAULT_RANK, metavar="R",
-                   help="eigenpairs kept (default %(default)s)")
+    u.add_argument("--uncertainty-rank", type=int, default=None, metavar="R",
+                   help=f"eigenpairs kept (default {DEFAULT_RANK}, or the last stage's "
+                        "parameter count where that is smaller)")
     u.add_argument("--uncertainty-oversampling", type=int, default=DEFAULT_OVERSAMPLING,
                    metavar="L", help="extra random directions (default %(default)s; "
                                      "default rank and oversampling: 100 Hessian products)")
@@ -347,7 +348,7 @@ def _check_uncertainty_options(args) -> None:
     args.resolution_points = _points(args)
     if not args.uncertainty:
         return
-    if args.uncertainty_rank < 1:
+    if args.uncertainty_rank is not None and args.uncertainty_rank < 1:
         raise RankError(f"--uncertainty-rank {args.uncertainty_rank}: must be >= 1")
     if args.uncertainty_oversampling < 0:
         raise RankError(f"--uncertainty-oversampling {args.uncertainty_oversampling}: must "
@@ -382,6 +383,10 @@ def _check_uncertainty_request(args, inputs, stages) -> dict | None:
 
     if not args.uncertainty:
         return None
+    if args.uncertainty_rank is None:  # the default: no more than the case has
+        n = uncertainty.parameter_count(inputs.mask, stages[-1], block=args.block,
+                                        regions=inputs.regions)
+        args.uncertainty_rank = max(1, min(DEFAULT_RANK, n))
     try:
         return uncertainty.check_request(
             inputs.mask, inputs.grid, stage=stages[-1], block=args.block,
