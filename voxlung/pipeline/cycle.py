@@ -402,11 +402,13 @@ def _transient_cycle(res: CycleResult, say) -> None:
     u_lin = sum(res.factors[n][:, None, None, None, None] * s.nodal_displacement
                 for n, s in res.patterns.items())
     if on["nonlinear_geometry"]:
-        from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
+        from voxlung.mechanics.nonlinear.path import solve_nonlinear_path
 
-        say(f"solving the nonlinear (St Venant–Kirchhoff) cycle: {len(t)} output times")
+        say(f"solving the nonlinear (St Venant–Kirchhoff) cycle: {len(t)} output times "
+            "(equilibria at Chebyshev nodes of the load path, interpolated to 0.01 mm, "
+            "where the loads lie on one line)")
         notes = _NewtonNotes(say, t)
-        res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
+        res.transient = solve_nonlinear_path(  # the pleural pressure follows the pleura
             {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
             rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method,
             progress=notes, newton_progress=notes.iteration)
@@ -502,6 +504,20 @@ class _NewtonNotes:
         self.say(f"large deformation: output {k + 1}/{n} (t = {self.times[k]:.3g} s) after "
                  f"{done}; {el:.0f} s elapsed, ~{el * (n - k - 1) / (k + 1):.0f} s left")
         self.steps = self.cuts = self.newton = 0
+
+    def node(self, k: int, n: int, t: float, step) -> None:
+        """A load step towards node ``k`` of an ``n``-node load-path interpolant
+        (:func:`~voxlung.mechanics.nonlinear.path.solve_nonlinear_path`)."""
+        self.newton += step.newton_iterations
+        self.steps += bool(step.converged)
+        self.cuts += not step.converged
+        if step.converged and t >= 1.0:
+            el = time.perf_counter() - self.t0
+            self.last = time.perf_counter()
+            self.say(f"large deformation: load-path node {k + 1} of {n} solved after "
+                     f"{self.steps} load step(s), {self.cuts} cut back, {self.newton} Newton "
+                     f"iterations; {el:.0f} s elapsed")
+            self.steps = self.cuts = self.newton = 0
 
     def iteration(self, k: int, t: float, i: int, relres: float) -> None:
         """A Newton iteration: said when the last note is :attr:`QUIET_S` old."""

@@ -51,7 +51,9 @@ answer. Lung strains of a breath (≲ 20 %) are far from this.
 Layout: :mod:`.laws` (the St Venant–Kirchhoff law, its integration rule and
 :class:`SVKOperator`), :mod:`.follower` (:class:`FollowerPressure`), :mod:`.newton` (the
 public :class:`NewtonSolver`, :func:`follow_load`, :func:`time_limit`) and :mod:`.solve`
-(:func:`solve_nonlinear`, :func:`solve_nonlinear_sequence` and their results).
+(:func:`solve_nonlinear`, :func:`solve_nonlinear_sequence` and their results),
+:mod:`.path` (:func:`solve_nonlinear_path`: a one-parameter load path — a breathing cycle —
+solved at Chebyshev nodes and interpolated to a stated tolerance).
 """
 
 from voxlung.errors import NonlinearConvergenceError
@@ -64,6 +66,7 @@ from voxlung.mechanics.nonlinear.newton import (
     follow_load,
     time_limit,
 )
+from voxlung.mechanics.nonlinear.path import NonlinearPath, solve_nonlinear_path
 from voxlung.mechanics.nonlinear.solve import (
     NonlinearSequence,
     NonlinearSolution,
@@ -74,4 +77,4 @@ from voxlung.mechanics.nonlinear.solve import (
 __all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
            "NonlinearSequence", "solve_nonlinear_sequence", "time_limit", "NewtonSolver",
-           "follow_load", "LinearSolveCapWarning"]
+           "follow_load", "LinearSolveCapWarning", "NonlinearPath", "solve_nonlinear_path"]
