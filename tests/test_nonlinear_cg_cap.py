@@ -4,7 +4,10 @@ The case: a cantilever (clamped at −z) under a *follower* pressure on one side
 open surface, so the follower load stiffness is not symmetric and CG cannot solve the
 tangent to its tolerance. Before the fix the last Newton iteration's CG ran to its cap and
 the step was accepted without a word (CG counts …, 36, 54, 500 with ``cg_maxiter=500``;
-here ``cg_maxiter=60`` keeps the test quick).
+here ``cg_maxiter=60`` keeps the test quick). The capping tests use the explicit
+``cg_cap="warn"``/``"cut"`` and the old residual forcing (``forcing="residual"``, whose
+tight inner tolerance is what runs CG to its cap here); the default ``cg_cap="retry"`` and
+Eisenstat–Walker forcing are tested in ``test_newton_robust.py``.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ def _open_face_follower(p=10.0, shape=(8, 3, 3)):
 def test_capped_cg_in_an_accepted_step_is_recorded_and_warned():
     with pytest.warns(LinearSolveCapWarning, match="cg_maxiter=60") as caught:
         sol = solve_nonlinear(_open_face_follower(), pressure="follower",
-                              cg_maxiter=CG_MAXITER)
+                              cg_maxiter=CG_MAXITER, cg_cap="warn", forcing="residual")
     assert sol.load_factor == 1.0
     # every accepted Newton iteration whose CG ran to the cap is recorded as such
     capped = [(s, k) for s in sol.steps for k, n in enumerate(s.cg_iterations)
@@ -57,7 +60,7 @@ def test_cut_policy_refuses_capped_steps():
         warnings.simplefilter("error", LinearSolveCapWarning)
         with pytest.raises(NonlinearConvergenceError) as exc:
             solve_nonlinear(_open_face_follower(), pressure="follower",
-                            cg_maxiter=CG_MAXITER, cg_cap="cut")
+                            cg_maxiter=CG_MAXITER, cg_cap="cut", forcing="residual")
     err = exc.value
     assert any("cg_cap='cut'" in a.reason for a in err.attempts)
     assert all(a.cg_capped == 0 for a in err.last_converged.steps)

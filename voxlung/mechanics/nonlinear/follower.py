@@ -2,7 +2,9 @@
 
 The nodal forces of each loaded voxel face (a bilinear quad of the current configuration),
 their load stiffness (the tangent) and the volume the faces enclose (the lung volume when
-they are the pleura). NumPy: the faces are a surface, O(N^⅔).
+they are the pleura). The force and tangent run in the serial numba kernels of
+:mod:`voxlung.kernels.follower` (``engine="numba"``, default) or their NumPy twins; the faces
+are a surface, O(N^⅔).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import math
 import numpy as np
 
 from voxlung.errors import InputError
+from voxlung.kernels import follower as _k
 from voxlung.mechanics.problem import DiscreteSystem
 
 __all__ = ["FollowerPressure"]
@@ -19,7 +22,7 @@ __all__ = ["FollowerPressure"]
 
 class FollowerPressure:
     """The problem's pressures as follower loads: traction ``−p n da`` on the *current*
-    faces (kernel units, lattice frame; NumPy — faces are a surface, O(N^⅔)).
+    faces (kernel units, lattice frame).
 
     Each loaded voxel face is a bilinear quad with corners ``x_a = X_a + u_a``; with ξ₁, ξ₂
     along its two tangent axes (ordered so that ``e_t1 × e_t2 = e_n``) the nodal forces are
@@ -27,9 +30,20 @@ class FollowerPressure:
     at ``u = 0`` they equal the dead load of :mod:`voxlung.mechanics.loads`. The load
     stiffness ``∂f/∂u`` is symmetric for a uniform pressure on a closed surface (the
     pleura, or a box closed by symmetry rollers), which CG needs.
+
+    Parameters
+    ----------
+    system : DiscreteSystem
+        The problem's system (its pressures, crop and units).
+    engine : {"numba", "numpy"}
+        :meth:`force` and :meth:`tangent` by the kernels of :mod:`voxlung.kernels.follower`
+        (default) or their NumPy twins (the tests compare them).
     """
 
-    def __init__(self, system: DiscreteSystem):
+    def __init__(self, system: DiscreteSystem, engine: str = "numba"):
+        if engine not in ("numba", "numpy"):
+            raise InputError(f"engine must be 'numba' or 'numpy', got {engine!r}")
+        self.engine = engine
         problem, units = system.problem, system.units
         vs = tuple(slice(a, b) for a, b in zip(system.offset, system.stop, strict=True))
         h = np.asarray(system.operator.spacing, dtype=np.float64)
@@ -68,6 +82,10 @@ class FollowerPressure:
                 self._N.append(0.25 * (1 + s1 * x1) * (1 + s2 * x2))
                 self._d1.append(0.25 * s1 * (1 + s2 * x2))
                 self._d2.append(0.25 * (1 + s1 * x1) * s2)
+        self._Ng, self._d1g, self._d2g = (np.ascontiguousarray(np.stack(a)) for a in
+                                          (self._N, self._d1, self._d2))  # (4 points, 4)
+        self.nodes = np.ascontiguousarray(self.nodes, dtype=np.int64)
+        self.p_side = np.ascontiguousarray(self.p_side, dtype=np.float64)
 
     @property
     def empty(self) -> bool:
@@ -77,19 +95,17 @@ class FollowerPressure:
         x = self.X + u.reshape(-1, 3)
         return x[self.nodes]  # (nf, 4, 3)
 
-    def _scatter(self, fe):
-        out = np.zeros((int(np.prod(self.node_shape)), 3))
-        np.add.at(out, self.nodes.ravel(), fe.reshape(-1, 3))
-        return out.reshape(self.node_shape + (3,))
+    def _flat(self, v):
+        return np.ascontiguousarray(v, dtype=np.float64).reshape(-1, 3)
 
     def force(self, u) -> np.ndarray:
-        """Nodal forces of the pressures on the deformed faces (unit load factor)."""
-        xc = self._corners(u)
-        fe = np.zeros(xc.shape)
-        for N, d1, d2 in zip(self._N, self._d1, self._d2, strict=True):
-            a = np.cross(np.einsum("a,fac->fc", d1, xc), np.einsum("a,fac->fc", d2, xc))
-            fe -= (self.p_side[:, None] * a)[:, None, :] * N[None, :, None]
-        return self._scatter(fe)
+        """Nodal forces of the pressures on the deformed faces (unit load factor),
+        ``node_shape + (3,)``, kernel force."""
+        out = np.empty((self.X.shape[0], 3))
+        kern = _k.follower_force if self.engine == "numba" else _k.follower_force_ref
+        kern(self.nodes, self.p_side, self.X, self._flat(u), self._Ng, self._d1g,
+             self._d2g, out)
+        return out.reshape(self.node_shape + (3,))
 
     def volume(self, u) -> float:
         """Volume enclosed by the loaded faces deformed by ``u``, ``⅓ ∮ x·n da`` (kernel
@@ -107,13 +123,9 @@ class FollowerPressure:
         return v / 3.0
 
     def tangent(self, u, du) -> np.ndarray:
-        """``(∂f/∂u) du`` at ``u`` (unit load factor)."""
-        xc, dxc = self._corners(u), du.reshape(-1, 3)[self.nodes]
-        fe = np.zeros(xc.shape)
-        for N, d1, d2 in zip(self._N, self._d1, self._d2, strict=True):
-            x1, x2 = np.einsum("a,fac->fc", d1, xc), np.einsum("a,fac->fc", d2, xc)
-            dx1, dx2 = np.einsum("a,fac->fc", d1, dxc), np.einsum("a,fac->fc", d2, dxc)
-            da = np.cross(dx1, x2) + np.cross(x1, dx2)
-            fe -= (self.p_side[:, None] * da)[:, None, :] * N[None, :, None]
-        return self._scatter(fe)
-
+        """``(∂f/∂u) du`` at ``u`` (unit load factor), ``node_shape + (3,)``."""
+        out = np.empty((self.X.shape[0], 3))
+        kern = _k.follower_tangent if self.engine == "numba" else _k.follower_tangent_ref
+        kern(self.nodes, self.p_side, self.X, self._flat(u), self._flat(du), self._Ng,
+             self._d1g, self._d2g, out)
+        return out.reshape(self.node_shape + (3,))

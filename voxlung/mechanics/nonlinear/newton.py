@@ -57,12 +57,26 @@ from voxlung.mechanics.problem import DiscreteSystem
 from voxlung.mechanics.solvers import SolveInfo, check_tolerances, pcg
 
 __all__ = ["NewtonStep", "NewtonSolver", "follow_load", "time_limit", "check_load_stepping",
-           "ROUND_OFF", "CG_CAP_POLICIES", "LinearSolveCapWarning", "cg_cap_warning"]
+           "ROUND_OFF", "CG_CAP_POLICIES", "CG_RETRY_FACTOR", "FORCING", "LinearSolveCapWarning",
+           "cg_cap_warning", "forcing_term"]
 
-#: what Newton does with a tangent CG that ran to its cap but reduced the residual below 0.5
-#: (``cg_cap`` of :class:`NewtonSolver`): use the inexact direction and report it, or fail
-#: the attempt (the load step is cut back)
-CG_CAP_POLICIES = ("warn", "cut")
+#: what Newton does with a tangent CG that ran to its cap (``cg_cap`` of
+#: :class:`NewtonSolver`): ``"retry"`` solves that Newton iteration again with a cap
+#: :data:`CG_RETRY_FACTOR` times larger (warm-started from the capped iterate) and fails the
+#: attempt (the load step is cut back) when that too runs to its cap; ``"warn"`` uses the
+#: inexact direction (relative residual below 0.5) and reports it; ``"cut"`` fails the
+#: attempt at once
+CG_CAP_POLICIES = ("retry", "warn", "cut")
+
+#: the retried CG's cap is this many times ``cg_maxiter`` (``cg_cap="retry"``)
+CG_RETRY_FACTOR = 4
+
+#: the inner tolerance ``η_k`` of the tangent CG (``forcing`` of :class:`NewtonSolver`,
+#: :func:`forcing_term`)
+FORCING = ("ew", "residual")
+
+#: Eisenstat–Walker choice 2: ``η_k = γ (‖R_k‖/‖R_{k−1}‖)^α``, at most ``η_max``
+EW_GAMMA, EW_ALPHA, EW_ETA_MAX = 0.9, 2.0, 0.1
 
 #: how :attr:`NewtonStep.cg_stops` entries begin
 _CAPPED, _BROKE = "cg_maxiter=", "CG broke down"
@@ -112,6 +126,12 @@ class NewtonStep:
     reason: str = ""
     elapsed_s: float = 0.0
     cg_stops: list = field(default_factory=list)
+    #: Newton iterations whose capped CG was solved again with a larger cap
+    #: (``cg_cap="retry"``; their CG iterations count both solves)
+    cg_retries: int = 0
+    #: the attempt started from a predicted state (``x0``, a predictor), not from the last
+    #: equilibrium
+    predicted: bool = False
 
     @property
     def newton_iterations(self) -> int:
@@ -176,17 +196,26 @@ class NewtonSolver:
         CG iterations per Newton iteration.
     follower : FollowerPressure, optional
         The pressures that follow the faces (their reference part is then not a dead load).
-    cg_cap : {"warn", "cut"}
-        A tangent CG that runs to ``cg_maxiter`` with a relative residual below 0.5:
-        ``"warn"`` uses it as an inexact direction, recorded in :attr:`NewtonStep.cg_stops`
-        (the callers warn: :func:`cg_cap_warning`); ``"cut"`` fails the attempt. Above 0.5
-        the attempt always fails. See the module's notes.
+    cg_cap : {"retry", "warn", "cut"}
+        A tangent CG that runs to ``cg_maxiter``: ``"retry"`` (default) solves it again
+        with a cap :data:`CG_RETRY_FACTOR` times larger, warm-started from the capped
+        iterate (counted in :attr:`NewtonStep.cg_retries`), and fails the attempt — the
+        load step is cut back — when that too runs to its cap; ``"warn"`` uses a capped
+        direction with a relative residual below 0.5 as an inexact one, recorded in
+        :attr:`NewtonStep.cg_stops` (the callers warn: :func:`cg_cap_warning`); ``"cut"``
+        fails the attempt at once. A relative residual ≥ 0.5 always fails it. See the
+        module's notes.
+    forcing : {"ew", "residual"}
+        The tangent CG's tolerance ``η_k`` (:func:`forcing_term`): Eisenstat–Walker
+        (default) or ``min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``.
     """
 
     def __init__(self, system: DiscreteSystem, svk: SVKOperator, M, *, rtol, max_newton,
-                 cg_maxiter, follower: FollowerPressure | None = None, cg_cap: str = "warn"):
+                 cg_maxiter, follower: FollowerPressure | None = None, cg_cap: str = "retry",
+                 forcing: str = "ew"):
         check_cg_cap(cg_cap)
-        self.cg_cap = cg_cap
+        check_forcing(forcing)
+        self.cg_cap, self.forcing = cg_cap, forcing
         self.system, self.svk, self.M = system, svk, M
         op = system.operator
         self.free = op.free.astype(np.float64)
@@ -252,34 +281,51 @@ class NewtonSolver:
 
         return apply_A
 
-    def _direction(self, x, R, r, ref, c, t):
-        """The Newton direction ``du`` by CG on the tangent: ``(du, cg iterations, stop,
-        why)``; ``stop`` non-empty when CG stopped short of its tolerance (the direction is
-        then inexact), ``why`` non-empty (and ``du`` None) when the attempt must fail."""
+    def _direction(self, x, R, eta, c, t):
+        """The Newton direction ``du`` by CG on the tangent to the relative tolerance
+        ``eta``: ``(du, cg iterations, stop, why, retried)``; ``stop`` non-empty when CG
+        stopped short of its tolerance (the direction is then inexact), ``why`` non-empty
+        (and ``du`` None) when the attempt must fail, ``retried`` True when a capped CG was
+        solved again with a larger cap (``cg_cap="retry"``)."""
         apply_A = self._tangent(self.displacement(x, t), c, t)
-        eta = min(1e-2, max(0.1 * r / ref, 1e-8))
+
+        def cg(maxiter, x0=None):
+            return pcg(apply_A, -R, self.M.apply, x0=x0, rtol=eta, maxiter=maxiter,
+                       info=SolveInfo("newton-cg"), raise_on_failure=False)
+
         try:
-            du, info = pcg(apply_A, -R, self.M.apply, rtol=eta, maxiter=self.cg_maxiter,
-                           info=SolveInfo("newton-cg"), raise_on_failure=False)
+            du, info = cg(self.cg_maxiter)
+            its, retried = info.iterations, False
+            if self.cg_cap == "retry" and not info.converged and not info.failure:
+                retried = True
+                du, info = cg(CG_RETRY_FACTOR * self.cg_maxiter, du)
+                its += info.iterations
         except (FloatingPointError, ValueError) as exc:  # pragma: no cover - defensive
-            return None, None, "", f"the linear solve failed: {exc}"
+            return None, None, "", f"the linear solve failed: {exc}", False
         stop = ""
         if not info.converged:
             last = info.residuals[-1] if info.residuals else math.nan
+            cap = CG_RETRY_FACTOR * self.cg_maxiter if retried else self.cg_maxiter
             how = (f"CG broke down after {info.iterations} iterations ({info.failure})"
-                   if info.failure else f"cg_maxiter={self.cg_maxiter} reached")
+                   if info.failure else f"cg_maxiter={self.cg_maxiter} reached" + (
+                       f" and again when retried with a cap of {cap}" if retried else ""))
             stop = f"{how} at relative residual {last:.2e} > {eta:.1e}"
+            if retried and not info.failure:
+                return None, its, stop, (
+                    f"CG on the tangent ran to its cap ({stop}; cg_cap='retry'): raise "
+                    "cg_maxiter, or see LinearSolveCapWarning for why a tangent CG cannot "
+                    "solve"), retried
             if not (last < 0.5):
-                return None, info.iterations, stop, (
+                return None, its, stop, (
                     f"CG on the tangent failed (relative residual {last:.2e} after "
-                    f"{info.iterations} iterations: an indefinite or singular tangent — a "
-                    "limit point or buckling)")
+                    f"{its} iterations: an indefinite or singular tangent — a "
+                    "limit point or buckling)"), retried
             if self.cg_cap == "cut" and not info.failure:
-                return None, info.iterations, stop, (
+                return None, its, stop, (
                     f"CG on the tangent stopped short of its tolerance ({stop}; "
-                    "cg_cap='cut')")
+                    "cg_cap='cut')"), retried
         du *= self.free
-        return du, info.iterations, stop, ""
+        return du, its, stop, "", retried
 
     def _line_search(self, x, du, r, t):
         """Backtracking on ``‖R‖`` (Armijo, halving from α = 1): ``(α, x + α du, R, ‖R‖)``,
@@ -294,13 +340,14 @@ class NewtonSolver:
             if alpha < 1.0 / 64:
                 return alpha, None, None, None
 
-    def solve(self, x0, t, dt, *, max_newton: int | None = None, on_iteration=None
-              ) -> tuple[np.ndarray, NewtonStep]:
+    def solve(self, x0, t, dt, *, max_newton: int | None = None, on_iteration=None,
+              predicted: bool = False) -> tuple[np.ndarray, NewtonStep]:
         """Newton from the free displacement ``x0`` at path parameter ``t`` (a load step of
         increment ``dt``, for the record), at most ``max_newton`` iterations (default the
         solver's). ``on_iteration(t, i, relres)`` follows every Newton iteration ``i``
         (1-based; the relative residual reached). Returns ``(x, step)``: the converged
-        state, or ``x0`` with ``step.converged`` False and the reason."""
+        state, or ``x0`` with ``step.converged`` False and the reason. ``predicted``: ``x0``
+        is a predicted state (recorded in the step)."""
         max_newton = self.max_newton if max_newton is None else int(max_newton)
         x = x0.copy()
         R, r = self.residual(x, t)
@@ -308,17 +355,21 @@ class NewtonSolver:
         ref = max(r, (1.0 - t) * self.fa_norm + t * self.f_norm, abs(c) * self.fol_norm,
                   0.0 if self.extra is None else self.extra.norm(t), 1e-300)
         res, cgits, alphas, stops = [r / ref], [], [], []
+        retries, r_prev, eta = 0, None, None
 
         def done(ok, why=""):
             return (x if ok else x0), NewtonStep(t, dt, res, cgits, alphas, ok, why,
-                                                 cg_stops=stops)
+                                                 cg_stops=stops, cg_retries=retries,
+                                                 predicted=predicted)
 
         if not math.isfinite(r):
             return done(False, "the residual is not finite")
         for _ in range(max_newton):
             if r <= self.rtol * ref:
                 return done(True)
-            du, its, stop, why = self._direction(x, R, r, ref, c, t)
+            eta = forcing_term(self.forcing, r, ref, self.rtol, r_prev, eta)
+            du, its, stop, why, retried = self._direction(x, R, eta, c, t)
+            retries += retried
             if its is not None:
                 cgits.append(its)
                 stops.append(stop)
@@ -331,6 +382,7 @@ class NewtonSolver:
                 alphas.append(alpha)
                 return done(False, "the line search stalled (no decrease of the residual)")
             alphas.append(alpha)
+            r_prev = r
             x, R, r = xt, Rt, rt
             res.append(r / ref)
             if on_iteration is not None:
@@ -357,6 +409,35 @@ def check_load_stepping(load_steps, max_newton, min_step, max_steps) -> None:
             raise InputError(f"{name} must be an integer >= 1, got {v!r}")
     if not (isinstance(min_step, (int, float)) and 0.0 < min_step <= 1.0):
         raise InputError(f"min_step must be a load-factor increment in (0, 1], got {min_step!r}")
+
+
+def forcing_term(forcing: str, r: float, ref: float, rtol: float, r_prev: float | None = None,
+                 eta_prev: float | None = None) -> float:
+    """The tangent CG's relative tolerance ``η_k`` at a Newton iterate with residual
+    ``r = ‖R_k‖`` (``ref`` = ``‖R_ref‖``, Newton's target ``rtol · ref``).
+
+    ``"residual"``: ``min(10⁻², max(0.1 r/ref, 10⁻⁸))``. ``"ew"``: Eisenstat–Walker choice
+    2, ``η_k = γ (r/r_prev)^α`` (γ = 0.9, α = 2; ``η_max`` = 0.1 at a step's first
+    iteration, ``r_prev`` None), with their safeguard ``η_k ≥ γ η_{k−1}^α`` where that is
+    above 0.1 (no sudden tightening after a lucky step), at most ``η_max`` and at least
+    ``0.5 rtol · ref / r`` (the linear residual need not go below half Newton's target).
+    """
+    if forcing == "residual":
+        return min(1e-2, max(0.1 * r / ref, 1e-8))
+    if r_prev is None or eta_prev is None or r_prev <= 0.0:
+        eta = EW_ETA_MAX
+    else:
+        eta = EW_GAMMA * (r / r_prev) ** EW_ALPHA
+        safe = EW_GAMMA * eta_prev ** EW_ALPHA
+        if safe > 0.1:
+            eta = max(eta, safe)
+    return float(min(EW_ETA_MAX, max(eta, 0.5 * rtol * ref / max(r, 1e-300), 1e-14)))
+
+
+def check_forcing(forcing) -> None:
+    """``forcing`` must be one of :data:`FORCING`; InputError otherwise."""
+    if not isinstance(forcing, str) or forcing not in FORCING:
+        raise InputError(f"forcing must be one of {FORCING}, got {forcing!r}")
 
 
 def check_cg_cap(cg_cap) -> None:
@@ -426,8 +507,13 @@ def time_limit(seconds: float) -> Iterator[None]:
 
 
 def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps, attempts,
-                callback=None, on_attempt=None, on_iteration=None):
+                callback=None, on_attempt=None, on_iteration=None, guess=None):
     """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
+
+    ``guess``: a predicted free displacement at t = 1 (a warm start, a predictor); the
+    first attempt is then the whole segment from it, and when it fails the stepping starts
+    from ``x`` at t = 0 as without it (with at most half the segment when ``auto``): the
+    last converged state stays an equilibrium.
 
     ``callback(t, step)`` follows every converged step, ``on_attempt(t_new, step)`` every
     step tried (converged or cut back), ``on_iteration`` every Newton iteration
@@ -437,6 +523,21 @@ def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps
     reason the run stops (``x`` at ``t`` < 1 then)."""
     t = 0.0
     deadline = _DEADLINE.get()
+    if guess is not None and max_steps >= 1 and (
+            deadline is None or time.perf_counter() < deadline[0]):
+        t_att = time.perf_counter()
+        x_new, rec = newton.solve(guess, 1.0, 1.0, on_iteration=on_iteration, predicted=True)
+        rec = dataclasses.replace(rec, elapsed_s=time.perf_counter() - t_att)
+        attempts.append(rec)
+        if on_attempt is not None:
+            on_attempt(1.0, rec)
+        if rec.converged:
+            steps.append(rec)
+            if callback is not None:
+                callback(1.0, rec)
+            return x_new, 1.0, ""
+        if auto:
+            dt = min(dt, 0.5)
     while t < 1.0 - 1e-12:
         dt = min(dt, 1.0 - t)
         if len(attempts) >= max_steps:

@@ -57,6 +57,8 @@ class NonlinearSolution(StaticSolution):
     attempts: tuple = ()
     elapsed_s: float = 0.0
     warnings: tuple = ()
+    #: CG iterations of the linear solve of ``predictor="linear"`` (0 without)
+    predictor_cg_iterations: int = 0
 
     @property
     def newton_iterations(self) -> int:
@@ -84,16 +86,35 @@ class NonlinearSolution(StaticSolution):
         """Newton iterations of the accepted steps whose tangent CG broke down."""
         return sum(s.cg_breakdowns for s in self.steps)
 
+    @property
+    def cg_retries(self) -> int:
+        """Newton iterations (all attempts) whose capped CG was solved again with a larger
+        cap (``cg_cap="retry"``)."""
+        return sum(s.cg_retries for s in self.attempts)
+
+    @property
+    def cg_cap_cuts(self) -> int:
+        """Attempts that failed because the tangent CG ran to its cap (cut back)."""
+        return _cap_cuts(self.attempts)
+
     def summary(self) -> dict:
         m = self.magnitude_box()[self.system.mask]
         return {"max_displacement_mm": float(m.max()) if m.size else 0.0,
                 "load_factor": self.load_factor, "load_steps": len(self.steps),
                 "cut_backs": self.cut_backs, "newton_iterations": self.newton_iterations,
                 "cg_iterations": self.cg_iterations, "cg_capped": self.cg_capped,
-                "cg_breakdowns": self.cg_breakdowns, "elapsed_s": self.elapsed_s,
+                "cg_breakdowns": self.cg_breakdowns, "cg_retries": self.cg_retries,
+                "cg_cap_cuts": self.cg_cap_cuts,
+                "predictor_cg_iterations": self.predictor_cg_iterations,
+                "elapsed_s": self.elapsed_s,
                 "reaction_total_N": self.reaction_total.tolist(),
                 "warnings": list(self.warnings)}
 
+
+
+def _cap_cuts(attempts) -> int:
+    return sum(not a.converged and ("ran to its cap" in a.reason or "cg_cap='cut'" in a.reason)
+               for a in attempts)
 
 
 def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto",
@@ -101,7 +122,8 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
                     max_steps: int = 200, method: str = "gmg", cg_maxiter: int = 500,
                     progress: bool | Callable = False, engine: str = "numba",
                     pressure: str = "dead", system: DiscreteSystem | None = None,
-                    cg_cap: str = "warn") -> NonlinearSolution:
+                    cg_cap: str = "retry", x0=None, predictor: str | None = None,
+                    forcing: str = "ew") -> NonlinearSolution:
     """Solve ``problem`` with total-Lagrangian St Venant–Kirchhoff kinematics.
 
     Parameters
@@ -137,13 +159,29 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         pleura, or one closed by symmetry rollers).
     system : DiscreteSystem, optional
         ``problem.discretise()`` when already at hand.
-    cg_cap : {"warn", "cut"}
-        A tangent CG that runs to ``cg_maxiter`` short of its tolerance but below a
-        relative residual of 0.5: ``"warn"`` (default) uses it as an inexact Newton
-        direction — a step is still accepted only when Newton's residual meets ``rtol`` —
-        and warns (:class:`~voxlung.mechanics.nonlinear.newton.LinearSolveCapWarning`,
-        recorded in ``.warnings`` and ``summary()``); ``"cut"`` fails that attempt, so the
-        load step is cut back.
+    cg_cap : {"retry", "warn", "cut"}
+        A tangent CG that runs to ``cg_maxiter`` short of its tolerance: ``"retry"``
+        (default) solves that Newton iteration again with a 4× larger cap (counted in
+        ``summary()["cg_retries"]``) and, if that is capped too, fails the attempt so the
+        load step is cut back (``summary()["cg_cap_cuts"]``; a step that cannot be cut
+        further raises NonlinearConvergenceError naming the cap); ``"warn"`` uses a capped
+        direction below a relative residual of 0.5 as an inexact Newton direction — a step
+        is still accepted only when Newton's residual meets ``rtol`` — and warns
+        (:class:`~voxlung.mechanics.nonlinear.newton.LinearSolveCapWarning`, recorded in
+        ``.warnings`` and ``summary()``); ``"cut"`` fails that attempt at once.
+    x0 : ndarray or StaticSolution, optional
+        A warm start: a nodal displacement (mm, LPS) on the cropped node lattice or the
+        input grid's (as :meth:`DiscreteSystem.x0_from
+        <voxlung.mechanics.DiscreteSystem.x0_from>`; its prescribed values are replaced by
+        the problem's). The first attempt is the full load from it; when that fails the
+        load stepping starts from the unloaded state.
+    predictor : {None, "linear"}
+        ``"linear"``: ``x0`` is the linear-elastic solution of the same problem (one
+        multigrid solve with the preconditioner Newton uses anyway; not with ``x0``).
+    forcing : {"ew", "residual"}
+        The tangent CG's tolerance per Newton iteration
+        (:func:`~voxlung.mechanics.nonlinear.newton.forcing_term`): Eisenstat–Walker
+        (default; fewer CG iterations) or the residual rule of earlier versions.
 
     Returns
     -------
@@ -173,11 +211,24 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     if pressure not in ("dead", "follower"):
         raise InputError(f"pressure must be 'dead' or 'follower', got {pressure!r}")
     check_cg_cap(cg_cap)
+    if predictor not in (None, "linear"):
+        raise InputError(f"predictor must be None or 'linear', got {predictor!r}")
+    if predictor is not None and x0 is not None:
+        raise InputError("give x0 or predictor, not both")
     t0 = time.perf_counter()
     sys_ = problem.discretise() if system is None else system
+    guess = None if x0 is None else sys_.x0_from(x0)
+    lin = sys_.solver(method)
     newton = _newton(sys_, sys_ if pressure == "follower" else None, method=method,
                      engine=engine, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
-                     cg_cap=cg_cap)
+                     cg_cap=cg_cap, forcing=forcing, solver=lin)
+    n_pred = 0
+    if predictor == "linear":  # the free part of the linear solution, kernel units
+        guess, info = lin.solve(sys_.rhs, rtol=1e-6, maxiter=cg_maxiter,
+                                raise_on_failure=False)  # only a guess: Newton checks it
+        n_pred = info.iterations
+        guess = guess if np.all(np.isfinite(guess)) else None
+    del lin
     auto = load_steps == "auto"
     steps, attempts = [], []
     cb, bar = _progress(progress)
@@ -185,29 +236,33 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         x, t, why = follow_load(newton, np.zeros(sys_.operator.shape), auto=auto,
                                 dt=1.0 if auto else 1.0 / int(load_steps), min_step=min_step,
                                 max_steps=max_steps, steps=steps, attempts=attempts,
-                                callback=cb)
+                                callback=cb, guess=guess)
     finally:
         if bar is not None:
             bar.close()
     if why:
         raise _stop(why, sys_, newton, x, t, steps, attempts, t0)
-    sol = _solution(sys_, newton, x, t, steps, attempts, t0)
+    sol = dataclasses.replace(_solution(sys_, newton, x, t, steps, attempts, t0),
+                              predictor_cg_iterations=n_pred)
     for w in sol.warnings:
         warnings.warn(w, LinearSolveCapWarning, stacklevel=2)
     return sol
 
 
 def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, method, rtol,
-            max_newton, cg_maxiter, engine="numba", cg_cap="warn") -> NewtonSolver:
+            max_newton, cg_maxiter, engine="numba", cg_cap="retry", forcing="ew",
+            solver=None) -> NewtonSolver:
     """The Newton solver of ``system``: its SVK operator, the linear preconditioner
-    ``method`` built once, and the follower pressures of ``follower_system`` (None: every
-    load dead; a system without pressures: none follows)."""
+    ``method`` built once (that of ``solver`` when given), and the follower pressures of
+    ``follower_system`` (None: every load dead; a system without pressures: none
+    follows)."""
     svk = SVKOperator(system.operator, engine=engine)
-    M = system.solver(method).preconditioner
-    fol = None if follower_system is None else FollowerPressure(follower_system)
+    M = (system.solver(method) if solver is None else solver).preconditioner
+    fol = None if follower_system is None else FollowerPressure(follower_system,
+                                                                engine=engine)
     fol = None if fol is None or fol.empty else fol
     return NewtonSolver(system, svk, M, rtol=rtol, max_newton=max_newton,
-                        cg_maxiter=cg_maxiter, follower=fol, cg_cap=cg_cap)
+                        cg_maxiter=cg_maxiter, follower=fol, cg_cap=cg_cap, forcing=forcing)
 
 
 def _stop(why, sys_, newton, x, t, steps, attempts, t0):
@@ -313,6 +368,8 @@ class NonlinearSequence:
                 "newton_iterations": self.newton_iterations,
                 "cg_iterations": self.cg_iterations, "cut_backs": self.cut_backs,
                 "cg_capped": self.cg_capped, "cg_breakdowns": self.cg_breakdowns,
+                "cg_retries": sum(a.cg_retries for per in self.attempts for a in per),
+                "cg_cap_cuts": sum(_cap_cuts(per) for per in self.attempts),
                 "elapsed_s": self.elapsed_s, "warnings": list(self.warnings)}
 
 
@@ -323,7 +380,8 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                              cg_maxiter: int = 500, follower: str | None = None,
                              progress: Callable | None = None,
                              newton_progress: Callable | None = None,
-                             cg_cap: str = "warn") -> NonlinearSequence:
+                             cg_cap: str = "retry", predictor: str | None = None,
+                             forcing: str = "ew") -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
     loads are dead loads, every pattern's loads scaled by its factor).
@@ -348,8 +406,16 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     newton_progress : callable, optional
         ``newton_progress(k, t, i, relres)`` after every Newton iteration ``i`` of a load
         step at load factor ``t`` of combination ``k`` (relres: the relative residual).
-    cg_cap : {"warn", "cut"}
+    cg_cap : {"retry", "warn", "cut"}
         As :func:`solve_nonlinear` (a warning recorded in ``.warnings`` and ``summary()``).
+    predictor : {None, "secant"}
+        ``"secant"``: each combination's first attempt starts from the linear
+        extrapolation of the two previous equilibria, ``u_{k−1} + s (u_{k−1} − u_{k−2})``
+        (``s`` the projection of the factor increment on the previous one; the unloaded
+        state before the first), and falls back to the load stepping from ``u_{k−1}`` when
+        it fails. None: from ``u_{k−1}``.
+    forcing : {"ew", "residual"}
+        As :func:`solve_nonlinear`.
 
     Warns
     -----
@@ -367,12 +433,15 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     rtol, _ = check_tolerances(rtol, 1)
     check_load_stepping("auto", max_newton, min_step, max_steps)
     check_cg_cap(cg_cap)
+    if predictor not in (None, "secant"):
+        raise InputError(f"predictor must be None or 'secant', got {predictor!r}")
     t0 = time.perf_counter()
     names, fac, n_t = _check_patterns(systems, factors, follower)
     first = systems[names[0]]
     op = first.operator
     newton = _newton(first, None if follower is None else systems[follower], method=method,
-                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap)
+                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap,
+                     forcing=forcing)
     fol = newton.follower
     loads, pres = _pattern_paths(systems, names, newton, follower)
     units, grid = first.units, first.grid
@@ -393,9 +462,12 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
             lambda t, rec, k=k: progress(k, n_t, t, rec))
         it = None if newton_progress is None else (
             lambda t, i, rr, k=k: newton_progress(k, t, i, rr))
+        guess = None
+        if predictor == "secant":
+            guess = _secant(U, k, fac, names, newton.free, uD_k)
         x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
                                 max_steps=max_steps, steps=steps, attempts=attempts,
-                                on_attempt=cb, on_iteration=it)
+                                on_attempt=cb, on_iteration=it, guess=guess)
         all_steps.append(tuple(steps))
         all_attempts.append(tuple(attempts))
         if why:
@@ -418,6 +490,22 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     return NonlinearSequence(grid.vector_to_world(units.displacement_to_mm(U)),
                              tuple(all_steps), tuple(all_attempts), first,
                              time.perf_counter() - t0, dV, (warned,) if warned else ())
+
+
+def _secant(U, k, fac, names, free, uD_k):
+    """The free part at the end of combination ``k`` of ``u_{k−1} + s (u_{k−1} − u_{k−2})``
+    (kernel units; ``u_{−1}`` = 0 at zero factors), ``s`` the factor increment ``k`` projected
+    on increment ``k − 1``; None for the first combination or a zero previous increment."""
+    if k < 1:
+        return None
+    phi = np.array([[fac[n][j] if j >= 0 else 0.0 for n in names] for j in (k - 2, k - 1, k)])
+    d_prev, d_new = phi[1] - phi[0], phi[2] - phi[1]
+    den = float(d_prev @ d_prev)
+    if den == 0.0:
+        return None
+    s = float(d_new @ d_prev) / den
+    u_prev2 = U[k - 2] if k >= 2 else 0.0
+    return (U[k - 1] + s * (U[k - 1] - u_prev2) - uD_k) * free
 
 
 def _check_patterns(systems: dict, factors: dict, follower: str | None):
