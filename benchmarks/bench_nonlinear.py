@@ -29,6 +29,14 @@ hilum anchored, pleural pressure on the pleura, E 1 kPa with a base-to-apex grad
     second order from the start, as the bar shows. (A suddenly applied load excites every
     lattice mode: the ramp keeps the comparison about the modes that carry the motion.)
 
+``newton_options``
+    What Newton's options buy on the same static solves (``rtol`` 1e-8): the starting
+    state (from rest, or ``predictor="linear"``: the linear solution, whose multigrid CG
+    iterations are counted apart) × the tangent CG's forcing (``"residual"``, the rule of
+    earlier versions, or Eisenstat–Walker ``"ew"``): Newton and CG iterations, the final
+    relative residual and the largest difference to the first variant; and a sequence of
+    four equal pleural-pressure increments with and without ``predictor="secant"``.
+
 ``--popi`` adds ``popi``: the cost of every effect (nonlinear geometry and inertia among
 them) on the POPI lungs against the linear drained cycle of the same run — the section of
 ``benchmarks/bench_poro.py`` (:func:`bench_poro.popi_case`; skipped with the reason without
@@ -56,7 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _runner import main as bench_main  # noqa: E402
 from _runner import publish, table, timed  # noqa: E402
 
-SECTIONS = ("newton_vs_load", "cycle", "newmark_dt")
+SECTIONS = ("newton_vs_load", "newton_options", "cycle", "newmark_dt")
 
 
 def _model(quick):
@@ -120,6 +128,46 @@ def newton_vs_load(quick, repeat, say):
                    residuals_first_step=nl.steps[0].residuals)
         rows.append(row)
     return {"lung_voxels": int(model.lungs.sum()), "nu": 0.3, "rows": rows}
+
+
+def newton_options(quick, repeat, say):
+    from voxlung.mechanics.nonlinear import solve_nonlinear, solve_nonlinear_sequence
+
+    model = _model(quick)
+    per_pa = _peak_strain(_problem(model, -1.0).solve(rtol=1e-10), model)
+    rows = []
+    for eps in ((0.05, 0.25) if quick else (0.05, 0.15, 0.25)):
+        prob = _problem(model, -eps / per_pa)
+        ref = None
+        for predictor in (None, "linear"):
+            for forcing in ("residual", "ew"):
+                say(f"newton_options: strain {eps:.2f}, predictor {predictor}, {forcing}")
+                t, sol = timed(lambda prob=prob, p=predictor, f=forcing: solve_nonlinear(
+                    prob, rtol=1e-8, predictor=p, forcing=f), repeat)
+                u = sol.nodal_displacement
+                ref = u if ref is None else ref
+                rows.append({"linear_peak_strain": eps, "predictor": predictor or "none",
+                             "forcing": forcing, "load_steps": len(sol.steps),
+                             "cut_backs": sol.cut_backs,
+                             "newton_iterations": sol.newton_iterations,
+                             "cg_iterations": sol.cg_iterations,
+                             "predictor_cg_iterations": sol.predictor_cg_iterations,
+                             "final_relative_residual": sol.steps[-1].residuals[-1],
+                             "max_difference_mm": float(np.abs(u - ref).max()),
+                             "wall_s": t["median_s"]})
+    seq = []
+    unit = _problem(model, -1.0).discretise()
+    fac = {"p": np.linspace(0.25, 1.0, 4) * 0.2 / per_pa}  # × the −1 Pa pattern
+    for predictor in (None, "secant"):
+        say(f"newton_options: sequence, predictor {predictor}")
+        t, sq = timed(lambda p=predictor: solve_nonlinear_sequence(
+            {"p": unit}, fac, rtol=1e-8, predictor=p), repeat)
+        seq.append({"predictor": predictor or "none",
+                    "newton_iterations": sq.newton_iterations,
+                    "cg_iterations": sq.cg_iterations, "cut_backs": sq.cut_backs,
+                    "wall_s": t["median_s"]})
+    return {"rows": rows, "sequence": {"linear_peak_strain_last": 0.2, "states": 4,
+                                       "rows": seq}}
 
 
 def cycle(quick, repeat, say):
@@ -278,6 +326,13 @@ TABLES = [
           ["linear_peak_strain", "load_steps", "cut_backs", "newton_iterations",
            "cg_per_newton_mean", "nonlinear_s", "linear_s", "time_ratio", "max_difference_mm",
            "reached_load_factor"]),
+    table("Newton options: predictor and forcing (toy lungs, SVK, rtol 1e-8)",
+          "newton_options.rows",
+          ["linear_peak_strain", "predictor", "forcing", "newton_iterations", "cg_iterations",
+           "predictor_cg_iterations", "final_relative_residual", "max_difference_mm",
+           "wall_s"]),
+    table("Newton options: a sequence of 4 pressure increments", "newton_options.sequence.rows",
+          ["predictor", "newton_iterations", "cg_iterations", "cut_backs", "wall_s"]),
     table("Linear against nonlinear cycle", "cycle.rows",
           [("tidal_fraction", "tidal_fraction", ".0%"), "linear_s", "nonlinear_s",
            "time_ratio", "max_difference_mm", "newton_iterations"]),
@@ -315,6 +370,17 @@ def print_summary(r: dict) -> None:
                   f"{row['cg_per_newton_mean']:10.1f} {row['nonlinear_s']:6.2f} "
                   f"{row['linear_s']:6.2f} {row['time_ratio']:6.1f} "
                   f"{row['max_difference_mm']:10.3f}")
+    if "newton_options" in r:
+        print("\nNewton options (toy lungs, rtol 1e-8)")
+        print(" strain  predictor forcing   newton  cg  (+pred cg)  final res  max|du| mm")
+        for row in r["newton_options"]["rows"]:
+            print(f" {row['linear_peak_strain']:6.2f}  {row['predictor']:9s} "
+                  f"{row['forcing']:8s} {row['newton_iterations']:6d} "
+                  f"{row['cg_iterations']:4d} {row['predictor_cg_iterations']:8d} "
+                  f"{row['final_relative_residual']:11.1e} {row['max_difference_mm']:10.2e}")
+        for row in r["newton_options"]["sequence"]["rows"]:
+            print(f" sequence of 4, predictor {row['predictor']}: "
+                  f"{row['newton_iterations']} Newton, {row['cg_iterations']} CG")
     if "cycle" in r:
         print("\nlinear vs nonlinear cycle")
         for row in r["cycle"]["rows"]:

@@ -168,22 +168,29 @@ def test_small_load_limit_equals_linear_solve():
     assert np.abs(d).max() > 1e-3 * np.abs(big.solve().nodal_displacement).max()
 
 
-def test_newton_converges_quadratically():
-    sol = solve_nonlinear(_lung_like(1.0), load_steps=1, rtol=1e-11)
+@pytest.mark.parametrize("forcing", ["residual", "ew"])
+def test_newton_converges_quadratically(forcing):
+    sol = solve_nonlinear(_lung_like(1.0), load_steps=1, rtol=1e-11, forcing=forcing)
     r = np.array(sol.steps[0].residuals)
     assert r[-1] <= 1e-11 and len(r) >= 4
-    # asymptotic phase: each residual below 1e-2 is followed by about its square
-    pairs = [(a, b) for a, b in zip(r[:-1], r[1:], strict=True) if a < 1e-2 and b > 1e-14]
+    # asymptotic phase: each residual below 1e-2 is followed by about its square (with
+    # Eisenstat–Walker but for the last iteration: its inner tolerance is floored at a
+    # tenth of Newton's target, which it then meets without squaring)
+    floor = 1e-11 if forcing == "ew" else 1e-14
+    pairs = [(a, b) for a, b in zip(r[:-1], r[1:], strict=True) if a < 1e-2 and b > floor]
     assert pairs, r
     for a, b in pairs:
         assert math.log(b) / math.log(a) > 1.7, r
     assert all(a == 1.0 for a in sol.steps[0].line_search)
 
 
-def test_failing_step_is_cut_back():
-    """max_newton = 3 cannot carry a 50 % stretch in one step: the first attempt fails and
-    is halved; the run still reaches the full load and the closed form."""
-    sol = solve_nonlinear(_uniaxial(1.5, 0.3), max_newton=3)
+@pytest.mark.parametrize(("forcing", "max_newton"), [("residual", 3), ("ew", 4)])
+def test_failing_step_is_cut_back(forcing, max_newton):
+    """max_newton = 3 (4 with Eisenstat–Walker, whose first iteration of a step solves the
+    tangent only to 0.1: a prescribed stretch takes one more iteration even for a small
+    step) cannot carry a 50 % stretch in one step: the first attempt fails and is halved;
+    the run still reaches the full load and the closed form."""
+    sol = solve_nonlinear(_uniaxial(1.5, 0.3), max_newton=max_newton, forcing=forcing)
     assert not sol.attempts[0].converged and "max_newton" in sol.attempts[0].reason
     assert sol.cut_backs >= 1
     assert sol.steps[0].increment < 1.0

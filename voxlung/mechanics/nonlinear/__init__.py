@@ -29,13 +29,17 @@ hourglass modes appear. ``integration="full"`` follows the problem's choice.
 **Solver.** Newton–Raphson with a backtracking (Armijo) line search on ``‖R‖``, each linear
 solve by CG on the exact tangent ``K_T(u)``, preconditioned by the *linear-elastic*
 multigrid of the problem (built once: the tangent at moderate strain is spectrally close to
-the small-strain stiffness). The inner tolerance follows the Newton residual
-(``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``), which keeps the convergence quadratic
-down to the round-off level. A tangent CG that stops short of its tolerance is never used silently:
-the attempt fails (residual ≥ 0.5, or a capped CG with ``cg_cap="cut"``) or the inexact
-direction is used, recorded and — for a CG run to its cap — warned about
-(:class:`LinearSolveCapWarning`, also in the result's ``warnings``; :mod:`.newton` says why
-this is the default). Load stepping is adaptive: a step that fails
+the small-strain stiffness). The inner tolerance is Eisenstat–Walker's (choice 2,
+``η_k = 0.9 (‖R_k‖/‖R_{k−1}‖)²``, safeguarded, at most 0.1, never below half Newton's
+target; ``forcing="residual"`` keeps the earlier ``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖,
+10⁻⁸))``), which keeps the convergence quadratic with fewer CG iterations. A tangent CG that
+stops short of its tolerance is never used silently: one run to its cap is solved again with
+a 4× cap and, capped again, fails the attempt (the step is cut back; ``cg_cap="retry"``,
+default); with the explicit ``cg_cap="warn"`` the inexact direction is used, recorded and
+warned about (:class:`LinearSolveCapWarning`, also in the result's ``warnings``). A solve
+may start from a guess: ``x0`` or ``predictor="linear"`` (the linear solution) try the full
+load from it first; a sequence may extrapolate from its two last equilibria
+(``predictor="secant"``). Load stepping is adaptive: a step that fails
 (too many Newton iterations, a stalled line search, an indefinite tangent, a NaN) is cut in
 half and retried from the last converged state; a run whose step would fall below
 ``min_step`` stops with :class:`~voxlung.errors.NonlinearConvergenceError`, which carries

@@ -3,10 +3,11 @@
 - :class:`NewtonSolver` — Newton–Raphson with a backtracking (Armijo) line search on ``‖R‖``
   at one load factor of a load path (:meth:`NewtonSolver.segment`), each linear solve by CG
   on the exact tangent ``K_T(u)``, preconditioned by a linear-elastic preconditioner, the
-  inner tolerance following the Newton residual (``η_k = min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖,
-  10⁻⁸))``);
+  inner tolerance ``η_k`` by Eisenstat–Walker (:func:`forcing_term`; ``forcing="residual"``:
+  ``min(10⁻², max(0.1 ‖R_k‖/‖R_ref‖, 10⁻⁸))``, the rule of earlier versions);
 - :func:`follow_load` — carry a load segment from t = 0 to 1 by adaptive steps (a failing
-  step is halved and retried from the last converged state);
+  step is halved and retried from the last converged state), optionally first trying the
+  whole segment from a predicted state (a warm start);
 - :func:`time_limit` — a wall-clock cap on every load-stepped solve inside a block;
 - :class:`NewtonStep` — the record of one attempted load step;
 - :class:`LinearSolveCapWarning` — raised (as a warning) by the solvers of this package when
@@ -20,15 +21,20 @@ Below that the direction is an *inexact* Newton direction — still a descent di
 own residual meets ``rtol``: the equilibrium is as solved as any other — and what happens
 depends on why CG stopped:
 
-- it ran to its cap ``cg_maxiter``: ``cg_cap="warn"`` (default) uses the direction, records
-  it (:attr:`NewtonStep.cg_stops`) and the solver warns once per solve
-  (:class:`LinearSolveCapWarning`, also in the result's ``warnings``); ``cg_cap="cut"`` fails
-  the attempt, so the load step is halved. Cutting is not the default because the usual
-  cause does not shrink with the step: a follower pressure on an open surface has a
-  non-symmetric load stiffness (proportional to the pressure reached, not to the increment),
-  which CG — a method for symmetric operators — cannot solve to tolerance at any load step
-  (measured: the test case then stops with every cut step refused), while Newton still
-  converges on it;
+- it ran to its cap ``cg_maxiter``: ``cg_cap="retry"`` (default) solves that Newton
+  iteration again with a cap :data:`CG_RETRY_FACTOR` (4) times larger, warm-started from the
+  capped iterate (:attr:`NewtonStep.cg_retries`); capped again, the attempt fails and the
+  load step is cut back, and a step that cannot be cut further stops the solve with
+  :class:`~voxlung.errors.NonlinearConvergenceError` naming the cap. ``cg_cap="warn"``
+  (explicit only) uses the capped direction, records it (:attr:`NewtonStep.cg_stops`) and
+  the solver warns once per solve (:class:`LinearSolveCapWarning`, also in the result's
+  ``warnings``); ``cg_cap="cut"`` fails the attempt at once. The usual cause of a capped CG
+  is a follower pressure on an open surface: its load stiffness is not symmetric
+  (proportional to the pressure reached, not to the increment), which CG — a method for
+  symmetric operators — may not solve to a tight tolerance at any load step. With the
+  Eisenstat–Walker tolerance (loose far from the solution) the test case of
+  ``tests/test_nonlinear_cg_cap.py`` no longer caps at all (330 CG iterations against 533
+  with the residual rule and ``"warn"``);
 - it broke down on a direction of negative curvature (the tangent not positive definite):
   recorded, and warned about only when it happens at the last Newton iteration of an
   accepted step — the tangent next to the equilibrium is then indefinite, which may be an
@@ -78,6 +84,11 @@ FORCING = ("ew", "residual")
 #: Eisenstat–Walker choice 2: ``η_k = γ (‖R_k‖/‖R_{k−1}‖)^α``, at most ``η_max``
 EW_GAMMA, EW_ALPHA, EW_ETA_MAX = 0.9, 2.0, 0.1
 
+#: ... and at least ``EW_FLOOR · rtol · ‖R_ref‖ / ‖R_k‖``: the linear residual need not go
+#: far below Newton's target (the classical 0.5 lands the last iterate just above the target
+#: when the line search or the nonlinear remainder adds to it)
+EW_FLOOR = 0.1
+
 #: how :attr:`NewtonStep.cg_stops` entries begin
 _CAPPED, _BROKE = "cg_maxiter=", "CG broke down"
 
@@ -110,6 +121,11 @@ class NewtonStep:
         Per Newton iteration: ``""`` where its CG reached its tolerance, else why it stopped
         short (``"cg_maxiter=… reached …"`` or ``"CG broke down …"``, with the relative
         residual reached): the direction was then an inexact one or the attempt failed.
+    cg_retries : int
+        Newton iterations whose capped CG was solved again with a larger cap
+        (``cg_cap="retry"``; their ``cg_iterations`` count both solves).
+    predicted : bool
+        The attempt started from a predicted state (a warm start), not an equilibrium.
     converged : bool
     reason : str
         Why a step failed ("" when it converged).
@@ -126,11 +142,7 @@ class NewtonStep:
     reason: str = ""
     elapsed_s: float = 0.0
     cg_stops: list = field(default_factory=list)
-    #: Newton iterations whose capped CG was solved again with a larger cap
-    #: (``cg_cap="retry"``; their CG iterations count both solves)
     cg_retries: int = 0
-    #: the attempt started from a predicted state (``x0``, a predictor), not from the last
-    #: equilibrium
     predicted: bool = False
 
     @property
@@ -425,13 +437,13 @@ def forcing_term(forcing: str, r: float, ref: float, rtol: float, r_prev: float 
     if forcing == "residual":
         return min(1e-2, max(0.1 * r / ref, 1e-8))
     if r_prev is None or eta_prev is None or r_prev <= 0.0:
-        eta = EW_ETA_MAX
+        eta = min(EW_ETA_MAX, r / ref)
     else:
         eta = EW_GAMMA * (r / r_prev) ** EW_ALPHA
         safe = EW_GAMMA * eta_prev ** EW_ALPHA
         if safe > 0.1:
             eta = max(eta, safe)
-    return float(min(EW_ETA_MAX, max(eta, 0.5 * rtol * ref / max(r, 1e-300), 1e-14)))
+    return float(min(EW_ETA_MAX, max(eta, EW_FLOOR * rtol * ref / max(r, 1e-300), 1e-14)))
 
 
 def check_forcing(forcing) -> None:
