@@ -25,7 +25,7 @@ from voxlung.mechanics.nonlinear import (
     solve_nonlinear,
     solve_nonlinear_sequence,
 )
-from voxlung.mechanics.nonlinear.newton import EW_ETA_MAX, forcing_term
+from voxlung.mechanics.nonlinear.newton import EW_ETA_MAX, EW_FLOOR, forcing_term
 
 
 def _column(p=-150.0, shape=(10, 4, 4)):
@@ -106,16 +106,17 @@ def test_secant_predictor_of_a_sequence_reaches_the_same_states_in_fewer_iterati
 
 # ------------------------------------------------------------------ forcing
 def test_eisenstat_walker_forcing_term_and_its_safeguards():
-    # first iteration of a step: η_max
+    # first iteration of a step: η_max, or ‖R_0‖/‖R_ref‖ where smaller (a small step)
     assert forcing_term("ew", 1.0, 1.0, 1e-10) == EW_ETA_MAX
+    assert forcing_term("ew", 1e-3, 1.0, 1e-10) == pytest.approx(1e-3)
     # choice 2: 0.9 (r/r_prev)^2
     assert forcing_term("ew", 1e-2, 1.0, 1e-10, r_prev=1e-1, eta_prev=1e-2) == \
         pytest.approx(0.9e-2)
     # safeguard: η_{k-1} = 0.5 -> γ η² = 0.225 > 0.1 keeps η from dropping (then η_max)
     assert forcing_term("ew", 1e-4, 1.0, 1e-10, r_prev=1.0, eta_prev=0.5) == EW_ETA_MAX
-    # floor: no linear residual below half Newton's target rtol·ref
+    # floor: no linear residual below a tenth of Newton's target rtol·ref
     eta = forcing_term("ew", 1e-7, 1.0, 1e-8, r_prev=1e-3, eta_prev=1e-2)
-    assert eta == pytest.approx(0.5 * 1e-8 / 1e-7)
+    assert eta == pytest.approx(EW_FLOOR * 1e-8 / 1e-7)
     assert forcing_term("residual", 1e-3, 1.0, 1e-10) == pytest.approx(1e-4)
 
 

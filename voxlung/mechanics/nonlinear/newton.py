@@ -429,10 +429,11 @@ def forcing_term(forcing: str, r: float, ref: float, rtol: float, r_prev: float 
     ``r = ‖R_k‖`` (``ref`` = ``‖R_ref‖``, Newton's target ``rtol · ref``).
 
     ``"residual"``: ``min(10⁻², max(0.1 r/ref, 10⁻⁸))``. ``"ew"``: Eisenstat–Walker choice
-    2, ``η_k = γ (r/r_prev)^α`` (γ = 0.9, α = 2; ``η_max`` = 0.1 at a step's first
-    iteration, ``r_prev`` None), with their safeguard ``η_k ≥ γ η_{k−1}^α`` where that is
-    above 0.1 (no sudden tightening after a lucky step), at most ``η_max`` and at least
-    ``0.5 rtol · ref / r`` (the linear residual need not go below half Newton's target).
+    2, ``η_k = γ (r/r_prev)^α`` (γ = 0.9, α = 2; ``min(η_max, r/ref)`` at a step's first
+    iteration, ``r_prev`` None: a small step starts tighter), with their safeguard
+    ``η_k ≥ γ η_{k−1}^α`` where that is above 0.1 (no sudden tightening after a lucky
+    step), at most ``η_max`` = 0.1 and at least ``EW_FLOOR · rtol · ref / r`` (the linear
+    residual need not go below a tenth of Newton's target).
     """
     if forcing == "residual":
         return min(1e-2, max(0.1 * r / ref, 1e-8))
