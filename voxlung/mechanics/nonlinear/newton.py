@@ -519,6 +519,12 @@ def time_limit(seconds: float) -> Iterator[None]:
         _DEADLINE.reset(token)
 
 
+def step_growth(newton_iterations: int) -> float:
+    """The factor of the next load increment after a converged step of ``auto`` load
+    stepping: 2 after a step of at most 4 Newton iterations, else 1."""
+    return 2.0 if newton_iterations <= 4 else 1.0
+
+
 def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps, attempts,
                 callback=None, on_attempt=None, on_iteration=None, guess=None):
     """Carry the current load segment of ``newton`` from t = 0 to 1 with adaptive steps.
@@ -570,8 +576,8 @@ def follow_load(newton: NewtonSolver, x, *, auto, dt, min_step, max_steps, steps
             steps.append(rec)
             if callback is not None:
                 callback(t, rec)
-            if auto and rec.newton_iterations <= 4:
-                dt *= 2.0
+            if auto:
+                dt *= step_growth(rec.newton_iterations)
         else:
             dt *= 0.5
             if dt < min_step * (1.0 - 1e-12):
