@@ -158,6 +158,17 @@ def test_a_cg_capped_even_when_retried_cuts_the_step_then_raises_naming_the_cap(
     assert err.last_converged.summary()["cg_cap_cuts"] >= 1
 
 
+def test_a_sequence_retries_capped_cgs_too(column_solution):
+    s = _column(p=-1.0).discretise()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LinearSolveCapWarning)
+        seq = solve_nonlinear_sequence({"p": s}, {"p": np.array([75.0, 150.0])}, rtol=1e-10,
+                                       cg_maxiter=3)
+    summary = seq.summary()
+    assert summary["cg_retries"] >= 1 and summary["cg_capped"] == 0 and seq.warnings == ()
+    assert _rel(seq.nodal_displacement[-1], column_solution.nodal_displacement) < 1e-8
+
+
 def test_the_warn_route_stays_an_explicit_option():
     with pytest.warns(LinearSolveCapWarning, match="cg_maxiter=1"):
         sol = solve_nonlinear(_column(), rtol=1e-8, cg_maxiter=1, cg_cap="warn",

@@ -32,6 +32,17 @@ def test_nonlinear_benchmark_quick_writes_every_section(tmp_path):
     # the nonlinear correction grows with the load
     d = [row["max_difference_mm"] for row in rows]
     assert d == sorted(d) and d[-1] > 10 * d[0]
+    # Newton options: EW needs fewer CG iterations, the linear predictor fewer Newton ones
+    opts = {(row["linear_peak_strain"], row["predictor"], row["forcing"]): row
+            for row in r["newton_options"]["rows"]}
+    for (eps, pred, forcing), row in opts.items():
+        assert row["final_relative_residual"] <= 1e-8
+        if forcing == "ew":
+            assert row["cg_iterations"] < opts[eps, pred, "residual"]["cg_iterations"]
+        if pred == "linear":
+            assert row["newton_iterations"] < opts[eps, "none", forcing]["newton_iterations"]
+    none, secant = r["newton_options"]["sequence"]["rows"]
+    assert secant["newton_iterations"] < none["newton_iterations"]
     assert all(row["max_difference_mm"] > 0 for row in r["cycle"]["rows"])
     nm = r["newmark_dt"]
     errs = [row["max_error_mm"] for row in nm["rows"]]
