@@ -55,7 +55,8 @@ def test_capped_cg_in_an_accepted_step_is_recorded_and_warned():
 def test_cut_policy_refuses_capped_steps():
     """``cg_cap="cut"``: a capped CG fails its attempt (the step is cut back). On this case
     the asymmetry grows with the pressure reached, not the increment, so cutting cannot
-    help and the run stops with the named error — why "warn" is the default."""
+    help and the run stops with the named error (with the residual rule's tight inner
+    tolerance; Eisenstat–Walker's looser one does not cap here)."""
     with warnings.catch_warnings():
         warnings.simplefilter("error", LinearSolveCapWarning)
         with pytest.raises(NonlinearConvergenceError) as exc:
