@@ -505,6 +505,10 @@ class _NewtonNotes:
                  f"{done}; {el:.0f} s elapsed, ~{el * (n - k - 1) / (k + 1):.0f} s left")
         self.steps = self.cuts = self.newton = 0
 
+    def node_start(self, k: int, n: int) -> None:
+        """Node ``k`` of an ``n``-node load-path interpolant is solved next."""
+        self.what = f"load-path node {k + 1} of {n}"
+
     def node(self, k: int, n: int, t: float, step) -> None:
         """A load step towards node ``k`` of an ``n``-node load-path interpolant
         (:func:`~voxlung.mechanics.nonlinear.path.solve_nonlinear_path`)."""
@@ -524,7 +528,8 @@ class _NewtonNotes:
         now = time.perf_counter()
         if now - self.last >= self.QUIET_S:
             self.last = now
-            self.say(f"large deformation: output {k + 1}/{len(self.times)}, load factor "
+            what = getattr(self, "what", None) or f"output {k + 1}/{len(self.times)}"
+            self.say(f"large deformation: {what}, load factor "
                      f"{t:.3g}: Newton iteration {i}, relative residual {relres:.1e}; "
                      f"{now - self.t0:.0f} s elapsed")
 

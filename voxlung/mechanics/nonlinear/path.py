@@ -8,8 +8,9 @@ surface are conservative, so the equilibrium is a function ``u(s)`` of the load 
 load-factor space (pleural pressure alone, or pressure with a constant gravity) the path
 has one parameter ``s`` and ``u(s)`` is smooth; :func:`solve_nonlinear_path` then solves
 only at Chebyshev–Lobatto nodes of ``s`` (each node from the nearest one solved, by the
-adaptive load stepping of :func:`~voxlung.mechanics.nonlinear.solve_nonlinear_sequence`)
-and evaluates the polynomial interpolant at every combination.
+adaptive load stepping of :func:`~voxlung.mechanics.nonlinear.solve_nonlinear_sequence`,
+warm-started by the polynomial through the nearest solved nodes) and evaluates the
+polynomial interpolant at every combination.
 
 **Error control.** The interpolant's Chebyshev coefficients ``c_j`` (from the node values by
 the discrete cosine transform) decay fast for a smooth ``u(s)``; the estimate of the
@@ -154,13 +155,30 @@ def _lagrange_matrix(nodes: np.ndarray, s: np.ndarray) -> np.ndarray:
     return L
 
 
+def _predict(states: dict, sv: float, order: int = 3):
+    """The state at ``sv`` predicted by the polynomial through the (up to) ``order`` solved
+    nodes nearest to it (kernel units), None before two nodes are solved: a warm start for
+    Newton (:func:`~voxlung.mechanics.nonlinear.newton.follow_load`'s ``guess``)."""
+    if len(states) < 2:
+        return None
+    near = sorted(states, key=lambda q: abs(q - sv))[:order]
+    out = 0.0
+    for i, qi in enumerate(near):
+        li = 1.0
+        for j, qj in enumerate(near):
+            if j != i:
+                li *= (sv - qj) / (qi - qj)
+        out = out + li * states[qi]
+    return out
+
+
 def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
                          nodes: int = 5, max_nodes: int = 17, rtol: float = 1e-8,
                          max_newton: int = 12, min_step: float = 1.0 / 64,
                          max_steps: int = 100, method: str = "gmg", cg_maxiter: int = 500,
                          follower: str | None = None, progress: Callable | None = None,
                          newton_progress: Callable | None = None,
-                         cg_cap: str = "warn") -> NonlinearPath:
+                         cg_cap: str = "retry", forcing: str = "ew") -> NonlinearPath:
     """The equilibria of :func:`~voxlung.mechanics.nonlinear.solve_nonlinear_sequence`
     (same arguments, same result) from a few nodes of the load path where that path is one
     line of load-factor space, interpolated to within ``tol_mm`` (see the module).
@@ -168,7 +186,7 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     Parameters
     ----------
     systems, factors, rtol, max_newton, min_step, max_steps, method, cg_maxiter, follower,
-    progress, newton_progress, cg_cap
+    progress, newton_progress, cg_cap, forcing
         As :func:`solve_nonlinear_sequence`. While nodes are solved, ``progress.node(k, n,
         t, step)`` is called instead where ``progress`` has that method (``k`` the nodes
         solved so far, ``n`` the nodes of the current interpolant), else ``progress`` itself
@@ -205,7 +223,8 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     t0 = time.perf_counter()
     names, fac, n_t = _check_patterns(systems, factors, follower)
     kw = dict(rtol=rtol, max_newton=max_newton, min_step=min_step, max_steps=max_steps,
-              method=method, cg_maxiter=cg_maxiter, follower=follower, cg_cap=cg_cap)
+              method=method, cg_maxiter=cg_maxiter, follower=follower, cg_cap=cg_cap,
+              forcing=forcing)
     F = np.stack([fac[n] for n in names], axis=1)
     line = load_line(F)
 
@@ -229,7 +248,8 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     first = systems[names[0]]
     op = first.operator
     newton = _newton(first, None if follower is None else systems[follower], method=method,
-                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap)
+                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap,
+                     forcing=forcing)
     fol = newton.follower
     loads, pres = _pattern_paths(systems, names, newton, follower)
     units, grid = first.units, first.grid
@@ -260,13 +280,19 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
         newton.segment(f0, fk, u0, uk, c0, ck)
         steps, attempts = [], []
         k = len(solved)
+        start = getattr(progress, "node_start", None)
+        if start is not None:
+            start(k, n)
+        guess = _predict(states, sv)
+        if guess is not None:
+            guess = (guess - uk) * newton.free
         note = getattr(progress, "node", progress)
         cb = None if note is None else (lambda t, rec: note(k, n, t, rec))
         it = None if newton_progress is None else (
             lambda t, i, rr: newton_progress(k, t, i, rr))
         x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
                                 max_steps=max_steps, steps=steps, attempts=attempts,
-                                on_attempt=cb, on_iteration=it)
+                                on_attempt=cb, on_iteration=it, guess=guess)
         all_steps.append(tuple(steps))
         all_attempts.append(tuple(attempts))
         if why:
