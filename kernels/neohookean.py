@@ -249,7 +249,8 @@ def neo_tangent(u, du, E, lam1, mu1, G, wmu, wlam, out):
                         # B = δHᵀ A
                         for r in range(3):
                             for s in range(3):
-                                B[r, s] = dH[0, r] * A[0, s] + dH[1, r] * A[1, s] + dH[2, r] * A[2, s]
+                                B[r, s] = (dH[0, r] * A[0, s] + dH[1, r] * A[1, s]
+                                           + dH[2, r] * A[2, s])
                         cv = cl * J * J * tAdH
                         cg = cm - b
                         for r in range(3):

@@ -40,7 +40,7 @@ problem without a load is refused (:class:`NoLoadError`).
 **Large deformation.** ``kinematics="nonlinear"`` (:class:`NonlinearModulusObjective`) puts
 the total-Lagrangian St Venant–Kirchhoff model in place of ``A(E) x = b``: each evaluation is a
 Newton solve from the last equilibrium, the adjoint one CG solve on its tangent, and the
-gradient ``−E_e λ_eᵀ f_e(u)`` (:func:`voxlung.kernels.svk.svk_sensitivity`). A line-search
+gradient ``−E_e λ_eᵀ f_e(u)`` (the law operator's ``sensitivity``). A line-search
 trial so far out that the model has no equilibrium is rejected (a misfit far above any
 reachable one) and the line search backtracks. On data from a nonlinear solve on the 2× finer
 lattice the nonlinear inverse errs markedly less than the linear inverse on the same data, at

@@ -315,7 +315,7 @@ class NonlinearModulusObjective(ModulusObjective):
 
         K_Tᵀ λ = Cᵀ W (C u − d),        ∂J/∂θ_e = −E_e λ_eᵀ f_e(u)
 
-    (:func:`voxlung.kernels.svk.svk_sensitivity`). ``K_T`` is symmetric (the SVK Hessian plus
+    (the operator's ``sensitivity``). ``K_T`` is symmetric (the law's Hessian plus
     springs, and the follower load stiffness of a uniform pressure on a closed surface), so
     the adjoint is one CG solve on the forward's last tangent, preconditioned by the linear
     multigrid of the current E (refreshed for every forward evaluation).
@@ -330,21 +330,26 @@ class NonlinearModulusObjective(ModulusObjective):
         Newton tolerance of every forward solve (relative residual).
     max_newton : int
         Newton iterations per attempt before the load is stepped from rest.
+    law : {"svk", "neo-hookean"}
+        The hyperelastic law of the forward model
+        (:func:`~voxlung.mechanics.nonlinear.hyperelastic_operator`).
     """
 
     def __init__(self, problem: MechanicsProblem, u_target, weight=None, *,
                  method: str = "gmg", rtol: float = 1e-8, maxiter: int = 1000,
-                 pressure: str = "follower", newton_rtol: float = 1e-10, max_newton: int = 12):
-        from voxlung.mechanics.nonlinear import FollowerPressure, SVKOperator
+                 pressure: str = "follower", newton_rtol: float = 1e-10, max_newton: int = 12,
+                 law: str = "svk"):
+        from voxlung.mechanics.nonlinear import FollowerPressure
+        from voxlung.mechanics.nonlinear.laws import check_law
 
         if pressure not in ("follower", "dead"):
             raise InputError(f"pressure must be 'follower' or 'dead', got {pressure!r}")
+        self.law = check_law(law)
         super().__init__(problem, u_target, weight, method=method, rtol=rtol, maxiter=maxiter)
         self.pressure = pressure
         self.newton_rtol, self.max_newton = float(newton_rtol), int(max_newton)
         fol = FollowerPressure(self.system) if pressure == "follower" else None
         self.follower = None if fol is None or fol.empty else fol
-        self._svk_cls = SVKOperator
         self._svk = None
         self._newton = None
         self._u = None
@@ -352,11 +357,11 @@ class NonlinearModulusObjective(ModulusObjective):
         self.load_stepped = 0
 
     def _refresh(self, sys_):
-        from voxlung.mechanics.nonlinear import NewtonSolver
+        from voxlung.mechanics.nonlinear import NewtonSolver, hyperelastic_operator
 
         self.solver.update(sys_)
         self.n_refresh += 1
-        self._svk = self._svk_cls(sys_.operator)
+        self._svk = hyperelastic_operator(sys_.operator, self.law)
         self._newton = NewtonSolver(sys_, self._svk, self.solver.preconditioner,
                                rtol=self.newton_rtol, max_newton=self.max_newton,
                                cg_maxiter=self.maxiter, follower=self.follower)
@@ -429,22 +434,12 @@ class NonlinearModulusObjective(ModulusObjective):
         return x * free
 
     def _gradient(self, sys_, lam) -> np.ndarray:
-        from voxlung.kernels.svk import svk_sensitivity
-
-        svk = self._svk
-        g = np.empty(svk.E.shape)
-        svk._run(svk_sensitivity, np.ascontiguousarray(lam), np.ascontiguousarray(self._u),
-                 svk.E, svk.lam1, svk.mu1, svk.G, svk.wmu, svk.wlam, g)
-        return -(svk.E * g)[self.mask_c]
+        op = self._svk
+        return -(op.E * op.sensitivity(lam, self._u))[self.mask_c]
 
     def _dR(self, sys_, dtheta) -> np.ndarray:
-        from voxlung.kernels.svk import svk_force
-
-        svk = self._svk
-        out = np.empty(svk.shape)  # f_int is linear in E: (∂R/∂θ) δθ = f_int(u; E δθ)
-        svk._run(svk_force, np.ascontiguousarray(self._u), svk.E * _on_box(dtheta, self.mask_c),
-                 svk.lam1, svk.mu1, svk.G, svk.wmu, svk.wlam, out)
-        return out
+        op = self._svk  # f_int is linear in E: (∂R/∂θ) δθ = f_int(u; E δθ)
+        return op.force_at_modulus(self._u, op.E * _on_box(dtheta, self.mask_c))
 
 
 def _on_box(values, mask):
@@ -456,13 +451,14 @@ def _on_box(values, mask):
 
 def make_objective(problem: MechanicsProblem, u_target, weight=None, *,
                    kinematics: str = "linear", pressure: str = "follower", method: str = "gmg",
-                   rtol: float = 1e-8) -> ModulusObjective:
+                   rtol: float = 1e-8, law: str = "svk") -> ModulusObjective:
     """The misfit objective of a problem for a forward model: :class:`ModulusObjective`
-    (``"linear"``) or :class:`NonlinearModulusObjective` (``"nonlinear"``)."""
+    (``"linear"``) or :class:`NonlinearModulusObjective` (``"nonlinear"``, with the
+    hyperelastic ``law``; the linear model has one law: the laws agree at small strain)."""
     if kinematics not in KINEMATICS:
         raise InputError(f"kinematics must be one of {KINEMATICS}, got {kinematics!r}")
     if kinematics == "linear":
         return ModulusObjective(problem, u_target, weight, method=method, rtol=rtol)
     return NonlinearModulusObjective(problem, u_target, weight, method=method, rtol=rtol,
-                                     pressure=pressure)
+                                     pressure=pressure, law=law)
 

@@ -692,6 +692,13 @@ def _chain_mechanics(scene: Scene, model: LungModel, decisions, progress) -> _Ch
     """The chain's kinematics (refusing the effects it does not model) and its constraints:
     the scene's anchors and, with the chest wall, its springs on the support faces."""
     kinematics = chain_kinematics(decisions)
+    if kinematics == "nonlinear" and scene.material.law != "svk":
+        from voxlung.scene.effects import EffectNotAvailableError
+
+        raise EffectNotAvailableError(
+            f"material.law = {scene.material.law!r}: the chain's large-deformation models and "
+            "its inverse are built with St Venant–Kirchhoff only; set material.law = \"svk\" "
+            "or effects.nonlinear_geometry = false for the chain")
     chest_wall = bool(decisions["chest_wall"].enabled)
     costal = scene.constraints.chest_wall_faces == "costal"
     anchors = model.anchors(scene.constraints.anchors)

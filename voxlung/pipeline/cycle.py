@@ -241,6 +241,14 @@ def _check_before_solving(scene: Scene, model: LungModel, decisions: dict) -> No
     poroelastic effect's time-step rule and hilum."""
     require_built(decisions)
     _one_transient(decisions)
+    if (decisions["poroelastic"].enabled and decisions["nonlinear_geometry"].enabled
+            and scene.material.law != "svk"):
+        from voxlung.scene.effects import EffectNotAvailableError
+
+        raise EffectNotAvailableError(
+            f"material.law = {scene.material.law!r}: the poroelastic cycle with large "
+            "deformation is built with St Venant–Kirchhoff only; set material.law = \"svk\" "
+            "or effects.poroelastic = false")
     if decisions["poroelastic"].enabled:  # its time-step rule and hilum, before any solve
         from voxlung.mechanics.poro import check_scene_times, scene_hilum
 
@@ -368,6 +376,8 @@ def _poro_cycle(res: CycleResult, problems: dict, nonlinear: bool, say) -> None:
 #: transient effects that one run can combine (poroelasticity with large deformation:
 #: the fixed-stress split with the SVK Newton solve as its mechanics step)
 COMBINABLE = frozenset({"poroelastic", "nonlinear_geometry"})
+#: how the cycle's messages name the hyperelastic laws (material.law)
+_LAW_NAMES = {"svk": "St Venant–Kirchhoff", "neo-hookean": "neo-Hookean"}
 
 
 def _one_transient(decisions) -> None:
@@ -404,12 +414,13 @@ def _transient_cycle(res: CycleResult, say) -> None:
     if on["nonlinear_geometry"]:
         from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
 
-        say(f"solving the nonlinear (St Venant–Kirchhoff) cycle: {len(t)} output times")
+        law = res.scene.material.law
+        say(f"solving the nonlinear ({_LAW_NAMES[law]}) cycle: {len(t)} output times")
         notes = _NewtonNotes(say, t)
         res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
             {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
             rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method,
-            progress=notes, newton_progress=notes.iteration)
+            progress=notes, newton_progress=notes.iteration, law=law)
         key, info = "nonlinear", res.transient.summary()
     else:
         from voxlung.mechanics.dynamics import solve_dynamic

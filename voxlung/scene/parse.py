@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from voxlung.inverse.stages import STAGES
+from voxlung.mechanics.nonlinear.laws import LAWS
 from voxlung.scene.spec import (
     AUTO,
     BREATHING_MODELS,
@@ -282,13 +283,14 @@ def _parse_material(t: _Table, volume: VolumeSpec) -> MaterialSpec:
     mu = t.number("air_viscosity_Pa_s", 1.83e-5, lo=0.0, lo_open=True, unit="Pa·s")
     phi = t.number("porosity", 0.99, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     rho_f = t.number("air_density_kg_m3", 1.205, lo=0.0, unit="kg/m³")
+    law = t.string("law", "svk", choices=LAWS)
     t.finish()
     if E == "map" and not E_map:
         raise SceneError('material.E_map: E = "map" needs an image of E in Pa (E_map = "path")')
     if source != "phantom" and "phantom" in (E, density):
         raise SceneError(f'material: E/density = "phantom" needs volume.source = "phantom" '
                          f"(got {source!r}); use a number, \"hu-rule\"/\"hu\" or a map")
-    return MaterialSpec(E, preset, E_map, nu, density, k, mu, phi, rho_f)
+    return MaterialSpec(E, preset, E_map, nu, density, k, mu, phi, rho_f, law)
 
 
 def _parse_time(t: _Table) -> TimeSpec:

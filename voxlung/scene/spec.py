@@ -182,6 +182,11 @@ class MaterialSpec:
     permeability_m2, air_viscosity_Pa_s, porosity, air_density_kg_m3 : float
         Darcy flow of air in the parenchyma (DESIGN §3; used by the poroelastic effect and by
         its "auto" decision).
+    law : {"svk", "neo-hookean"}
+        The hyperelastic law of the large-deformation model (effect ``nonlinear_geometry``):
+        St Venant–Kirchhoff or the compressible neo-Hookean law
+        (:data:`voxlung.mechanics.nonlinear.LAWS`); both are linear elasticity with E, ν at
+        small strain.
     """
 
     E: float | str = "phantom"
@@ -193,6 +198,7 @@ class MaterialSpec:
     air_viscosity_Pa_s: float = 1.83e-5
     porosity: float = 0.99
     air_density_kg_m3: float = 1.205
+    law: str = "svk"
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,11 @@
-"""Geometric nonlinearity: total-Lagrangian St Venant–Kirchhoff on the voxel lattice.
+"""Geometric nonlinearity: total-Lagrangian hyperelasticity on the voxel lattice.
 
 The same declaration as the linear solve (:class:`~voxlung.mechanics.MechanicsProblem`:
 lattice, E, ν, Dirichlet conditions, pressure, body force, chest-wall springs) is solved with
 large-deformation kinematics (DESIGN §3): Green–Lagrange strain ``E = ½(FᵀF − I)``, second
-Piola–Kirchhoff stress ``S = λ tr(E) I + 2μ E`` (St Venant–Kirchhoff), equilibrium in the
+Piola–Kirchhoff stress ``S = λ tr(E) I + 2μ E`` (St Venant–Kirchhoff, ``law="svk"``) or the
+compressible neo-Hookean ``W = ½ μ (I₁ − 3 − 2 ln J) + ¼ λ (J² − 1 − 2 ln J)``
+(``law="neo-hookean"``, well posed in compression; :data:`LAWS`), equilibrium in the
 reference configuration
 
     R(u) = f_int(u) + S_springs u − t f_ext = 0     on the free DOFs,
@@ -46,17 +48,29 @@ combinations (a breathing cycle's output times), each from the previous equilibr
 nominal stress has its extreme ``−E/(3√3)`` at the stretch ``1/√3``, and a strong lateral
 contraction makes the tangent indefinite (a uniaxial stretch of 1.5 at ν = 0.49 reaches
 it before the full load; 1.3 does not). Such runs stop with the named error, never a wrong
-answer. Lung strains of a breath (≲ 20 %) are far from this.
+answer. Lung strains of a breath (≲ 20 %) are far from this. The neo-Hookean law has no such
+limit point (its energy grows without bound as ``J → 0``); an inverted voxel (``J ≤ 0``)
+gives a NaN residual, which the line search refuses.
 
-Layout: :mod:`.laws` (the St Venant–Kirchhoff law, its integration rule and
-:class:`SVKOperator`), :mod:`.follower` (:class:`FollowerPressure`), :mod:`.newton` (the
-public :class:`NewtonSolver`, :func:`follow_load`, :func:`time_limit`) and :mod:`.solve`
-(:func:`solve_nonlinear`, :func:`solve_nonlinear_sequence` and their results).
+Layout: :mod:`.laws` (the laws, their integration rule, :class:`SVKOperator`,
+:class:`NeoHookeanOperator` and :func:`hyperelastic_operator`), :mod:`.follower`
+(:class:`FollowerPressure`), :mod:`.newton` (the public :class:`NewtonSolver`,
+:func:`follow_load`, :func:`time_limit`) and :mod:`.solve` (:func:`solve_nonlinear`,
+:func:`solve_nonlinear_sequence` and their results).
 """
 
 from voxlung.errors import NonlinearConvergenceError
 from voxlung.mechanics.nonlinear.follower import FollowerPressure
-from voxlung.mechanics.nonlinear.laws import SVKOperator, integration_rule, svk_uniaxial
+from voxlung.mechanics.nonlinear.laws import (
+    LAWS,
+    NeoHookeanOperator,
+    SVKOperator,
+    hyperelastic_operator,
+    integration_rule,
+    neo_hookean_confined,
+    neo_hookean_uniaxial,
+    svk_uniaxial,
+)
 from voxlung.mechanics.nonlinear.newton import (
     LinearSolveCapWarning,
     NewtonSolver,
@@ -74,4 +88,5 @@ from voxlung.mechanics.nonlinear.solve import (
 __all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
            "NonlinearSequence", "solve_nonlinear_sequence", "time_limit", "NewtonSolver",
-           "follow_load", "LinearSolveCapWarning"]
+           "follow_load", "LinearSolveCapWarning", "LAWS", "NeoHookeanOperator",
+           "hyperelastic_operator", "neo_hookean_uniaxial", "neo_hookean_confined"]

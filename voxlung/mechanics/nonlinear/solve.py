@@ -15,7 +15,7 @@ import numpy as np
 
 from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.mechanics.nonlinear.follower import FollowerPressure
-from voxlung.mechanics.nonlinear.laws import SVKOperator
+from voxlung.mechanics.nonlinear.laws import check_law, hyperelastic_operator
 from voxlung.mechanics.nonlinear.newton import (
     LinearSolveCapWarning,
     NewtonSolver,
@@ -101,8 +101,9 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
                     max_steps: int = 200, method: str = "gmg", cg_maxiter: int = 500,
                     progress: bool | Callable = False, engine: str = "numba",
                     pressure: str = "dead", system: DiscreteSystem | None = None,
-                    cg_cap: str = "warn") -> NonlinearSolution:
-    """Solve ``problem`` with total-Lagrangian St Venant–Kirchhoff kinematics.
+                    cg_cap: str = "warn", law: str = "svk") -> NonlinearSolution:
+    """Solve ``problem`` with total-Lagrangian hyperelasticity (St Venant–Kirchhoff or
+    neo-Hookean).
 
     Parameters
     ----------
@@ -144,6 +145,10 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         and warns (:class:`~voxlung.mechanics.nonlinear.newton.LinearSolveCapWarning`,
         recorded in ``.warnings`` and ``summary()``); ``"cut"`` fails that attempt, so the
         load step is cut back.
+    law : {"svk", "neo-hookean"}
+        The hyperelastic law (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`): St
+        Venant–Kirchhoff (default) or the compressible neo-Hookean law, which has no
+        compressive limit point.
 
     Returns
     -------
@@ -173,11 +178,12 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     if pressure not in ("dead", "follower"):
         raise InputError(f"pressure must be 'dead' or 'follower', got {pressure!r}")
     check_cg_cap(cg_cap)
+    check_law(law)
     t0 = time.perf_counter()
     sys_ = problem.discretise() if system is None else system
     newton = _newton(sys_, sys_ if pressure == "follower" else None, method=method,
                      engine=engine, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
-                     cg_cap=cg_cap)
+                     cg_cap=cg_cap, law=law)
     auto = load_steps == "auto"
     steps, attempts = [], []
     cb, bar = _progress(progress)
@@ -198,11 +204,11 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
 
 
 def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, method, rtol,
-            max_newton, cg_maxiter, engine="numba", cg_cap="warn") -> NewtonSolver:
-    """The Newton solver of ``system``: its SVK operator, the linear preconditioner
+            max_newton, cg_maxiter, engine="numba", cg_cap="warn", law="svk") -> NewtonSolver:
+    """The Newton solver of ``system``: the operator of ``law``, the linear preconditioner
     ``method`` built once, and the follower pressures of ``follower_system`` (None: every
     load dead; a system without pressures: none follows)."""
-    svk = SVKOperator(system.operator, engine=engine)
+    svk = hyperelastic_operator(system.operator, law, engine=engine)
     M = system.solver(method).preconditioner
     fol = None if follower_system is None else FollowerPressure(follower_system)
     fol = None if fol is None or fol.empty else fol
@@ -213,11 +219,15 @@ def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, m
 def _stop(why, sys_, newton, x, t, steps, attempts, t0):
     last = _solution(sys_, newton, x, t, steps, attempts, t0)
     history = [r for s in attempts for r in s.residuals]
+    hint = ("check for a physical limit point (St Venant–Kirchhoff softens in compression: "
+            "a uniaxial dead load above E/(3√3) has no equilibrium; law='neo-hookean' has "
+            "no such limit)" if newton.svk.law == "svk" else
+            "check for inverted voxels (J ≤ 0, where the neo-Hookean law is undefined) or a "
+            "structural instability such as buckling")
     return NonlinearConvergenceError(
         f"nonlinear solve stopped: {why}. The last converged state (load factor {t:.4g}) is "
-        "in .last_converged. Try more load steps, a smaller load, a larger max_newton, or "
-        "check for a physical limit point (St Venant–Kirchhoff softens in compression: a "
-        "uniaxial dead load above E/(3√3) has no equilibrium)", history,
+        f"in .last_converged. Try more load steps, a smaller load, a larger max_newton, or "
+        f"{hint}", history,
         last_converged=last, load_factor=t, attempts=tuple(attempts))
 
 
@@ -323,7 +333,7 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                              cg_maxiter: int = 500, follower: str | None = None,
                              progress: Callable | None = None,
                              newton_progress: Callable | None = None,
-                             cg_cap: str = "warn") -> NonlinearSequence:
+                             cg_cap: str = "warn", law: str = "svk") -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
     loads are dead loads, every pattern's loads scaled by its factor).
@@ -350,6 +360,8 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         step at load factor ``t`` of combination ``k`` (relres: the relative residual).
     cg_cap : {"warn", "cut"}
         As :func:`solve_nonlinear` (a warning recorded in ``.warnings`` and ``summary()``).
+    law : {"svk", "neo-hookean"}
+        The hyperelastic law, as :func:`solve_nonlinear`.
 
     Warns
     -----
@@ -367,12 +379,14 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     rtol, _ = check_tolerances(rtol, 1)
     check_load_stepping("auto", max_newton, min_step, max_steps)
     check_cg_cap(cg_cap)
+    check_law(law)
     t0 = time.perf_counter()
     names, fac, n_t = _check_patterns(systems, factors, follower)
     first = systems[names[0]]
     op = first.operator
     newton = _newton(first, None if follower is None else systems[follower], method=method,
-                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap)
+                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap,
+                     law=law)
     fol = newton.follower
     loads, pres = _pattern_paths(systems, names, newton, follower)
     units, grid = first.units, first.grid
