@@ -330,3 +330,108 @@ def test_scene_material_law_is_parsed_and_checked():
     with pytest.raises(SceneError, match="material.law") as exc:
         parse_scene({"material": {"law": "hooke"}})
     assert "neo-hookean" in str(exc.value)
+
+
+# ---------------------------------------------------------------- the scene's cycle
+_CYCLE = {"scene": {"name": "toy"}, "volume": {"source": "phantom"},
+          "material": {"E": 1000.0, "density": 250.0},
+          "loading": {"calibrate": "volume"}, "time": {"dt_s": 1.25},
+          "solver": {"rtol": 1e-10},
+          "effects": {"gravity": False, "chest_wall": False, "inertia": False}}
+
+
+def _cycle_scene(law, target_ml=15.0, **effects):
+    from voxlung.scene import parse_scene
+
+    d = {k: dict(v) for k, v in _CYCLE.items()}
+    d["material"]["law"] = law
+    d["loading"]["target_volume_ml"] = target_ml
+    d["effects"].update(effects)
+    return parse_scene(d)
+
+
+def test_scene_law_reaches_the_nonlinear_cycle():
+    """``material.law = "neo-hookean"`` runs the cycle's large-deformation sequence with the
+    neo-Hookean law (said on ``say``). The laws share λ, μ at small strain and differ at
+    first order in the strain: the peak displacement of the neo-Hookean cycle minus the SVK
+    cycle's, relative to the peak, scales with the inflation — 0.3 % → 1 % of the lung
+    volume multiplies it by 10/3 (measured 0.20 % → 0.68 %: × 3.30; bound 2.8 … 3.8)."""
+    from voxlung.pipeline.cycle import ellipsoid_lungs, solve_cycle
+
+    toy = ellipsoid_lungs(shape_zyx=(10, 8, 12), spacing_mm=(12.0, 12.0, 12.0))
+    rel = []
+    for frac in (0.003, 0.01):
+        u = {}
+        for law in LAWS:
+            said = []
+            res = solve_cycle(_cycle_scene(law, frac * toy.lung_volume_ml,
+                                           nonlinear_geometry=True), toy, say=said.append)
+            u[law] = res.displacement(res.peak_index)
+            name = "neo-Hookean" if law == "neo-hookean" else "St Venant"
+            assert any(name in s_ and "nonlinear" in s_ for s_ in said)
+        rel.append(np.abs(u["neo-hookean"] - u["svk"]).max() / np.abs(u["svk"]).max())
+    assert 0.0 < rel[0] < 0.01
+    assert 2.8 < rel[1] / rel[0] < 3.8, rel
+
+
+def test_poroelastic_large_deformation_with_neo_hookean_is_refused_before_any_solve():
+    from voxlung.pipeline.cycle import ellipsoid_lungs, solve_cycle
+    from voxlung.scene.effects import EffectNotAvailableError
+
+    toy = ellipsoid_lungs(shape_zyx=(10, 8, 12), spacing_mm=(12.0, 12.0, 12.0))
+    sc = _cycle_scene("neo-hookean", nonlinear_geometry=True, poroelastic=True)
+    with pytest.raises(EffectNotAvailableError, match="material.law"):
+        solve_cycle(sc, toy)
+
+
+def test_chain_with_neo_hookean_large_deformation_is_refused():
+    from voxlung.pipeline.chain import _chain_mechanics
+    from voxlung.scene.effects import EffectNotAvailableError
+
+    on = SimpleNamespace(enabled=True, reason="")
+    off = SimpleNamespace(enabled=False, reason="")
+    decisions = {"nonlinear_geometry": on, "poroelastic": off, "inertia": off,
+                 "chest_wall": off}
+    with pytest.raises(EffectNotAvailableError, match="material.law"):
+        _chain_mechanics(_cycle_scene("neo-hookean"), None, decisions, None)
+
+
+# ---------------------------------------------------------------- the nonlinear inverse
+def test_nonlinear_objective_with_neo_hookean_passes_adjoint_and_taylor_tests():
+    """:class:`NonlinearModulusObjective` with ``law="neo-hookean"`` (its gradient through the
+    operator's ``sensitivity``, its linearisation through ``force_at_modulus``): the adjoint
+    dot product ``⟨F δθ, y⟩ = ⟨δθ, Fᵀ y⟩`` to 10⁻⁸ and Taylor remainders of slope 1 and 2, on
+    a block pulled by a dead 150 Pa traction (strains ~10 %) whose data are a neo-Hookean solve
+    with another E; the SVK objective's misfit at the same θ differs."""
+    from voxlung.inverse import NonlinearModulusObjective, make_objective
+
+    shape = (4, 3, 5)
+    rng = np.random.default_rng(11)
+    E_true = rng.uniform(800.0, 1600.0, shape)
+
+    def block(E):
+        return MechanicsProblem(box_grid(shape, (5.0, 5.0, 5.0)), np.ones(shape, bool), E,
+                                nu=0.3, fixed_nodes=(Dirichlet.clamp("-z"),),
+                                pressure=Pressure(-150.0, on="+z"))
+
+    data = solve_nonlinear(block(E_true), law="neo-hookean").displacement
+    prob = block(np.full(shape, 1000.0))
+    obj = NonlinearModulusObjective(prob, data, pressure="dead", rtol=1e-12,
+                                    law="neo-hookean")
+    theta = obj.theta_of(prob.E) + 0.1 * rng.standard_normal(obj.n)
+    dtheta = rng.standard_normal(obj.n)
+    y = rng.standard_normal((obj.n, 3))
+    lhs = float(np.sum(obj.linearised(theta, dtheta) * y))
+    rhs = float(np.dot(dtheta, obj.adjoint(theta, y)))
+    assert abs(lhs - rhs) <= 1e-8 * max(abs(lhs), abs(rhs))
+    J0, g, _ = obj.misfit(theta)
+    dtheta *= 0.1
+    hs = 2.0 ** -np.arange(3, 8)
+    fs = np.array([obj.misfit(theta + h * dtheta)[0] for h in hs])
+    s1 = np.polyfit(np.log(hs), np.log(np.abs(fs - J0)), 1)[0]
+    s2 = np.polyfit(np.log(hs), np.log(np.abs(fs - J0 - hs * float(g @ dtheta))), 1)[0]
+    assert 0.9 <= s1 <= 1.1 and 1.9 <= s2 <= 2.1, (s1, s2)
+    svk = make_objective(prob, data, kinematics="nonlinear", pressure="dead", rtol=1e-12)
+    assert abs(svk.misfit(theta)[0] - J0) > 1e-3 * J0
+    with pytest.raises(InputError, match="law"):
+        NonlinearModulusObjective(prob, data, pressure="dead", law="hooke")
