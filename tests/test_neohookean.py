@@ -435,3 +435,81 @@ def test_nonlinear_objective_with_neo_hookean_passes_adjoint_and_taylor_tests():
     assert abs(svk.misfit(theta)[0] - J0) > 1e-3 * J0
     with pytest.raises(InputError, match="law"):
         NonlinearModulusObjective(prob, data, pressure="dead", law="hooke")
+
+
+# ---------------------------------------------------------------- thick sphere
+def _radial_sphere(a, b, E, nu, p):
+    """The neo-Hookean thick sphere under a dead inner pressure ``p`` as a 1-D boundary
+    value problem for the deformed radius ``r(R)``: ``λ_r = r'``, ``λ_θ = r/R``,
+    ``P_rr = μ (λ_r − 1/λ_r) + ½ λ (λ_r λ_θ⁴ − 1/λ_r)``,
+    ``P_θθ = μ (λ_θ − 1/λ_θ) + ½ λ (λ_r² λ_θ³ − 1/λ_θ)``, equilibrium
+    ``P_rr' + 2 (P_rr − P_θθ)/R = 0``, ``P_rr(a) = −p``, ``P_rr(b) = 0`` (scipy's
+    ``solve_bvp`` to 10⁻¹⁰, from the linear Lamé solution)."""
+    from scipy.integrate import solve_bvp
+
+    from voxlung.mechanics.element import lame
+
+    lam, mu = (float(v) for v in lame(E, nu))
+
+    def Prr(lr, lt):
+        return mu * (lr - 1 / lr) + 0.5 * lam * (lr * lt ** 4 - 1 / lr)
+
+    def Ptt(lr, lt):
+        return mu * (lt - 1 / lt) + 0.5 * lam * (lr ** 2 * lt ** 3 - 1 / lt)
+
+    def f(R, y):
+        r, rp = y
+        lt = r / R
+        num = -(2 / R) * (Prr(rp, lt) - Ptt(rp, lt)) - 2 * lam * rp * lt ** 3 * (rp - lt) / R
+        return np.vstack([rp, num / (mu * (1 + 1 / rp ** 2) + 0.5 * lam * (lt ** 4 + 1 / rp ** 2))])
+
+    def bc(ya, yb):
+        return np.array([Prr(ya[1], ya[0] / a) + p, Prr(yb[1], yb[0] / b)])
+
+    R = np.linspace(a, b, 201)
+    c = p * a ** 3 / (E * (b ** 3 - a ** 3))
+    guess = np.vstack([R + c * ((1 - 2 * nu) * R + (1 + nu) * b ** 3 / (2 * R ** 2)),
+                       1 + c * ((1 - 2 * nu) - (1 + nu) * b ** 3 / R ** 3)])
+    sol = solve_bvp(f, bc, R, guess, tol=1e-10, max_nodes=100000)
+    assert sol.success, sol.message
+
+    def exact(X):  # u = (r(R) − R) X/R; staircase nodes outside [a, b] extrapolate linearly
+        rr = np.maximum(np.linalg.norm(X, axis=-1), 1e-12)
+        Rc = np.clip(rr, a, b)
+        y = sol.sol(Rc)
+        ur = (y[0] - Rc) + (y[1] - 1.0) * (rr - Rc)
+        return X * (ur / rr)[..., None]
+
+    return sol, exact
+
+
+def test_thick_sphere_matches_the_radial_reference():
+    """Octant of a voxelised shell (a = 10, b = 20 mm, E = 1 kPa, ν = 0.3) under a dead inner
+    pressure of 300 Pa (hoop stretch 1.24 at the cavity). The 1-D reference at small load
+    is Lamé's solution (10⁻³ relative at p = 1 Pa). The FE error against the 1-D reference
+    falls at first order (the staircase; fitted rate ≥ 0.8 over b/h = 8, 12, 16, measured
+    0.94), is at most 1.15× the linear element's error against Lamé at the same b/h (measured
+    1.01–1.06×) and below 10 % at b/h = 16 (measured 8.9 %), while the same FE solution is
+    ≥ 1.5× farther from the linear Lamé answer (measured 17 %): the check has teeth."""
+    a, b, E, nu = 10.0, 20.0, 1000.0, 0.3
+    small, _ = _radial_sphere(a, b, E, nu, 1.0)
+    R = np.linspace(a, b, 7)
+    c = 1.0 * a ** 3 / (E * (b ** 3 - a ** 3))
+    ur_lin = c * ((1 - 2 * nu) * R + (1 + nu) * b ** 3 / (2 * R ** 2))
+    assert np.abs(small.sol(R)[0] - R - ur_lin).max() <= 1e-3 * ur_lin.max()
+    from voxlung.mechanics.analytic import AnalyticCase, lame_shell_case
+
+    _, exact = _radial_sphere(a, b, E, nu, 300.0)
+    ns = np.array([8, 12, 16])
+    err, lin_err, far = [], [], []
+    for n in ns:
+        case = lame_shell_case(int(n), a=a, b=b, E=E, nu=nu, pressure=300.0)
+        sol = solve_nonlinear(case.problem, law="neo-hookean", rtol=1e-10)
+        err.append(AnalyticCase("neo-hookean sphere", case.problem, exact, b).rms_error(sol))
+        lin_err.append(case.rms_error(case.solve(method="gmg", rtol=1e-10)))
+        far.append(case.rms_error(sol))
+    err, lin_err = np.array(err), np.array(lin_err)
+    rate = np.polyfit(np.log(1.0 / ns), np.log(err), 1)[0]
+    assert rate >= 0.8, (rate, err)
+    assert np.all(err <= 1.15 * lin_err), (err, lin_err)
+    assert err[-1] < 0.10 and far[-1] >= 1.5 * err[-1], (err, far)

@@ -63,6 +63,7 @@ from voxlung.errors import NonlinearConvergenceError
 from voxlung.mechanics.nonlinear.follower import FollowerPressure
 from voxlung.mechanics.nonlinear.laws import (
     LAWS,
+    HyperelasticOperator,
     NeoHookeanOperator,
     SVKOperator,
     hyperelastic_operator,
@@ -88,5 +89,6 @@ from voxlung.mechanics.nonlinear.solve import (
 __all__ = ["SVKOperator", "FollowerPressure", "NewtonStep", "NonlinearSolution", "solve_nonlinear",
            "integration_rule", "NonlinearConvergenceError", "svk_uniaxial",
            "NonlinearSequence", "solve_nonlinear_sequence", "time_limit", "NewtonSolver",
-           "follow_load", "LinearSolveCapWarning", "LAWS", "NeoHookeanOperator",
-           "hyperelastic_operator", "neo_hookean_uniaxial", "neo_hookean_confined"]
+           "follow_load", "LinearSolveCapWarning", "LAWS", "HyperelasticOperator",
+           "NeoHookeanOperator", "hyperelastic_operator", "neo_hookean_uniaxial",
+           "neo_hookean_confined"]

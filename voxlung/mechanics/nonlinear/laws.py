@@ -32,7 +32,8 @@ from voxlung.mechanics.operator import ElasticityOperator
 from voxlung.threads import run_kernel
 
 __all__ = ["LAWS", "check_law", "svk_uniaxial", "neo_hookean_uniaxial", "neo_hookean_confined",
-           "integration_rule", "SVKOperator", "NeoHookeanOperator", "hyperelastic_operator"]
+           "integration_rule", "HyperelasticOperator", "SVKOperator", "NeoHookeanOperator",
+           "hyperelastic_operator"]
 
 #: the hyperelastic laws by name (:func:`hyperelastic_operator`, ``law=`` of the solvers,
 #: the scene key ``material.law``)
@@ -135,10 +136,20 @@ def integration_rule(spacing, integration: str = "sri"):
 
 
 
-class _HyperelasticOperator:
+class HyperelasticOperator:
     """Internal force, tangent product, energy and inverse sensitivities of one hyperelastic
     law on a lattice (kernel units, lattice frame), with the constraints and springs of an
-    :class:`ElasticityOperator`. Subclasses name their kernels (``_kernels``)."""
+    :class:`ElasticityOperator`: the base of :class:`SVKOperator` and
+    :class:`NeoHookeanOperator` (each names its kernels; build one by name with
+    :func:`hyperelastic_operator`).
+
+    Parameters
+    ----------
+    linear : ElasticityOperator
+        The small-strain operator of the same problem (E, spacing, ν, free DOFs, springs).
+    engine : {"numba", "numpy"}
+        The kernels or their NumPy twins (tests compare them).
+    """
 
     #: the law's name (an entry of :data:`LAWS`)
     law = ""
@@ -258,7 +269,7 @@ class _HyperelasticOperator:
         return out
 
 
-class SVKOperator(_HyperelasticOperator):
+class SVKOperator(HyperelasticOperator):
     """SVK internal force, tangent product and energy on a lattice (kernel units, lattice
     frame), with the constraints and springs of an :class:`ElasticityOperator`.
 
@@ -276,7 +287,7 @@ class SVKOperator(_HyperelasticOperator):
                 _k.svk_sensitivity_ref)
 
 
-class NeoHookeanOperator(_HyperelasticOperator):
+class NeoHookeanOperator(HyperelasticOperator):
     """Compressible neo-Hookean internal force, tangent product and energy on a lattice
     (kernel units, lattice frame), with the constraints and springs of an
     :class:`ElasticityOperator`; the same interface as :class:`SVKOperator`.
@@ -321,7 +332,7 @@ def check_law(law) -> str:
 
 
 def hyperelastic_operator(linear: ElasticityOperator, law: str = "svk", *,
-                          engine: str = "numba") -> _HyperelasticOperator:
+                          engine: str = "numba") -> HyperelasticOperator:
     """The operator of the hyperelastic ``law`` (one of :data:`LAWS`) on the problem of the
     small-strain operator ``linear``: :class:`SVKOperator` or :class:`NeoHookeanOperator`.
 
