@@ -15,7 +15,12 @@ Problems (each test states its exact answer):
   lateral stretch and reactions to ≤ 1e-10 relative;
 * a dead uniaxial compression to stretch 0.5 converges with the neo-Hookean law and stops
   with the named error under SVK (no SVK equilibrium past the nominal stress E/(3√3));
-* J ≤ 0 gives NaN, never a finite answer; bad names and material constants are named errors.
+* J ≤ 0 gives NaN, never a finite answer (a load step that inverts voxels is cut back);
+  bad names and material constants are named errors;
+* a thick sphere under inner pressure against the 1-D radial reference (``solve_bvp``);
+* ``material.law`` reaches the scene's nonlinear cycle (refused where the chain and the
+  poroelastic cycle are SVK-only), and the nonlinear inverse's gradient with the law passes
+  the adjoint and Taylor tests.
 """
 
 from __future__ import annotations
@@ -214,6 +219,10 @@ def test_uniaxial_stress_matches_closed_form(stretch):
     assert sol.reactions[:, :, -1, 0].sum() == pytest.approx(P11 * A0, rel=1e-10)
     # far from SVK's and from linear elasticity's answers: the check has teeth
     assert abs(P11 - E0 * (stretch - 1.0)) > 0.05 * E0
+    if stretch < 1.0:  # the full prescribed step inverts the voxels beside the +x face (its
+        # nodes move 1.5 voxels while their neighbours rest): NaN residual → cut back
+        bad = [a for a in sol.attempts if not a.converged]
+        assert bad and all(a.reason == "the residual is not finite" for a in bad)
     if stretch > 1.0:
         assert abs(svk_uniaxial(stretch, E0, NU)[1] - P11) > 0.1 * E0
 
