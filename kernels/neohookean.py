@@ -5,8 +5,10 @@ Data layout as in :mod:`voxlung.kernels.hex8` and :mod:`voxlung.kernels.svk`: no
 ``(nz, ny, nx)`` (0 = inactive), integration points ``G`` ``(n_points, 8, 3)`` with the
 weights ``wmu`` / ``wlam`` of the shear and the volumetric part (as the SVK kernels).
 
-Energy density (Ciarlet & Geymonat 1982; Ciarlet, *Mathematical Elasticity I*, 1988, §4.10;
-Holzapfel, *Nonlinear Solid Mechanics*, 2000, eq. 6.138 with this volumetric function), with
+Energy density — the compressible neo-Hookean law with the Ciarlet–Geymonat volumetric
+function (Ciarlet & Geymonat, C. R. Acad. Sci. Paris 295, 1982; Ciarlet, *Mathematical
+Elasticity I*, 1988; Holzapfel, *Nonlinear Solid Mechanics*, 2000, on compressible
+neo-Hookean models; Bonet & Wood's variant has ``½ λ (ln J)²`` instead), with
 ``F = I + H``, ``J = det F``, ``I₁ = tr FᵀF``:
 
     W = w_μ · ½ μ (I₁ − 3 − 2 ln J)  +  w_λ · ¼ λ (J² − 1 − 2 ln J).

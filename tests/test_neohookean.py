@@ -319,11 +319,15 @@ def test_factory_and_bad_input_are_named():
         _block(SHAPE, E0, 0.5, (Dirichlet.clamp("-x"),))
     with pytest.raises(InputError, match="nu"):  # … and so does the operator
         NeoHookeanOperator(SimpleNamespace(nu=0.5, E=E))
+    with pytest.raises(InputError, match="polyconvex"):  # ν < 0: λ < 0, not polyconvex
+        NeoHookeanOperator(ElasticityOperator(E, SPACING, -0.2))
+    assert SVKOperator(ElasticityOperator(E, SPACING, -0.2)).lam1 < 0  # SVK takes it
     with pytest.raises(InputError, match="E must"):
         NeoHookeanOperator(ElasticityOperator(np.where(E > 0, -E, 0.0), SPACING, 0.3))
     with pytest.raises(InputError, match="engine"):
         NeoHookeanOperator(lin, engine="cuda")
-    for bad in ((0.5, 1000.0, 0.5), (0.5, 0.0, 0.3), (0.0, 1000.0, 0.3)):
+    for bad in ((0.5, 1000.0, 0.5), (0.5, 1000.0, -0.2), (0.5, 0.0, 0.3),
+                (0.0, 1000.0, 0.3)):
         with pytest.raises(InputError):
             neo_hookean_uniaxial(*bad)
         with pytest.raises(InputError):

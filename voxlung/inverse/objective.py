@@ -403,7 +403,7 @@ class NonlinearModulusObjective(ModulusObjective):
                     f"the nonlinear forward model of the inverse did not converge ({why}) at a "
                     f"modulus between {float(np.exp(theta.min())):.3g} and "
                     f"{float(np.exp(theta.max())):.3g} Pa: the load is too large for these "
-                    "moduli (St Venant–Kirchhoff has a limit point). Narrow bounds_pa, start "
+                    f"moduli{_LIMIT_NOTE.get(self.law, '')}. Narrow bounds_pa, start "
                     "from a stiffer init, or use kinematics='linear'",
                     [r for s_ in attempts for r in s_.residuals], load_factor=t,
                     attempts=tuple(attempts))
@@ -440,6 +440,11 @@ class NonlinearModulusObjective(ModulusObjective):
     def _dR(self, sys_, dtheta) -> np.ndarray:
         op = self._svk  # f_int is linear in E: (∂R/∂θ) δθ = f_int(u; E δθ)
         return op.force_at_modulus(self._u, op.E * _on_box(dtheta, self.mask_c))
+
+
+#: why a forward model may have no equilibrium, by law (the error of :meth:`forward`)
+_LIMIT_NOTE = {"svk": " (St Venant–Kirchhoff has a limit point)",
+              "neo-hookean": " (or the tangent is indefinite: a buckling-like instability)"}
 
 
 def _on_box(values, mask):

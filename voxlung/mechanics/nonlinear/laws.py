@@ -62,8 +62,9 @@ def _check_closed_form(stretch, E, nu):
         raise InputError(f"stretch must be a finite number > 0, got {stretch!r}")
     if not (math.isfinite(E) and E > 0.0):
         raise InputError(f"E must be a finite modulus > 0, got {E!r}")
-    if not (-1.0 < nu < 0.5):
-        raise InputError(f"Poisson's ratio nu must lie in (-1, 0.5), got {nu!r}")
+    if not (0.0 <= nu < 0.5):
+        raise InputError(f"Poisson's ratio nu must lie in [0, 0.5) for the neo-Hookean law "
+                         f"(NeoHookeanOperator says why), got {nu!r}")
 
 
 def neo_hookean_uniaxial(stretch, E, nu):
@@ -82,7 +83,7 @@ def neo_hookean_uniaxial(stretch, E, nu):
     stretch : float
         ``λ₁ > 0``.
     E, nu : float
-        Young's modulus (> 0, any stress unit) and Poisson's ratio in (−1, 0.5).
+        Young's modulus (> 0, any stress unit) and Poisson's ratio in [0, 0.5).
 
     Returns
     -------
@@ -155,13 +156,17 @@ class HyperelasticOperator:
     law = ""
     #: (force, tangent, energy, sensitivity) kernels and their NumPy twins, in that order
     _kernels: tuple = ()
+    #: the Poisson's ratios the law accepts: ``[_nu_min, 0.5)`` (open at −1)
+    _nu_min, _nu_range, _nu_why = -1.0, "(-1, 0.5)", ""
 
     def __init__(self, linear: ElasticityOperator, *, engine: str = "numba"):
         if engine not in ("numba", "numpy"):
             raise InputError(f"engine must be 'numba' or 'numpy', got {engine!r}")
-        if not (-1.0 < float(linear.nu) < 0.5):
-            raise InputError(f"Poisson's ratio nu must lie in (-1, 0.5) for the {self.law} "
-                             f"law, got {linear.nu!r}")
+        nu = float(linear.nu)
+        lo_ok = nu > -1.0 if self._nu_min == -1.0 else nu >= self._nu_min
+        if not (lo_ok and nu < 0.5):
+            raise InputError(f"Poisson's ratio nu must lie in {self._nu_range} for the "
+                             f"{self.law} law, got {linear.nu!r}{self._nu_why}")
         Ev = np.asarray(linear.E)
         if not np.all(np.isfinite(Ev)) or np.any(Ev < 0.0):
             raise InputError(f"E must be finite and > 0 on the active voxels (0 = inactive) "
@@ -254,8 +259,8 @@ class HyperelasticOperator:
     def sensitivity(self, lam: np.ndarray, u: np.ndarray,
                     out: np.ndarray | None = None) -> np.ndarray:
         """``out[e] = λ_eᵀ f_e(u)``: each active voxel's internal force at unit modulus
-        contracted with the adjoint field ``lam`` (kernel force × length, ``E.shape``;
-        0 on inactive voxels), i.e. ``∂(λᵀ f_int(u; E))/∂E_e``."""
+        contracted with the adjoint field ``lam`` (kernel force × the units of ``lam``;
+        ``E.shape``, 0 on inactive voxels), i.e. ``∂(λᵀ f_int(u; E))/∂E_e``."""
         args = (self._field(lam), self._field(u), *self._material())
         if self.engine == "numpy":
             g = self._kernels[7](*args)
@@ -295,7 +300,8 @@ class NeoHookeanOperator(HyperelasticOperator):
     ``W = ½ μ (I₁ − 3 − 2 ln J) + ¼ λ (J² − 1 − 2 ln J)`` (:mod:`voxlung.kernels.neohookean`).
     Where ``J ≤ 0`` at an integration point (an inverted voxel) the force, tangent and energy
     are NaN, which Newton's line search refuses (the step is cut back);
-    :meth:`min_jacobian` says how close a state is.
+    :meth:`min_jacobian` says how close a state is. Poisson's ratio must lie in [0, 0.5): a
+    negative ν makes λ < 0 and the law lose polyconvexity.
 
     Parameters
     ----------
@@ -306,6 +312,10 @@ class NeoHookeanOperator(HyperelasticOperator):
     """
 
     law = "neo-hookean"
+    _nu_min, _nu_range = 0.0, "[0, 0.5)"
+    _nu_why = (": with ν < 0 the Lamé λ is negative and the volumetric term "
+               "¼ λ (J² − 1 − 2 ln J) concave, so the law is not polyconvex (no lateral "
+               "equilibrium exists in uniaxial tension at large stretch)")
     _kernels = (_neo.neo_force, _neo.neo_tangent, _neo.neo_energy, _neo.neo_sensitivity,
                 _neo.neo_force_ref, _neo.neo_tangent_ref, _neo.neo_energy_ref,
                 _neo.neo_sensitivity_ref)
