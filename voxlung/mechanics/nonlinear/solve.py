@@ -1,6 +1,7 @@
-"""Solving the SVK problem: one load (:func:`solve_nonlinear`) or a sequence of load
-combinations each reached from the previous equilibrium (:func:`solve_nonlinear_sequence`),
-with their results (:class:`NonlinearSolution`, :class:`NonlinearSequence`).
+"""Solving the hyperelastic problem (``law="svk"`` or ``"neo-hookean"``): one load
+(:func:`solve_nonlinear`) or a sequence of load combinations each reached from the previous
+equilibrium (:func:`solve_nonlinear_sequence`), with their results
+(:class:`NonlinearSolution`, :class:`NonlinearSequence`).
 """
 
 from __future__ import annotations
