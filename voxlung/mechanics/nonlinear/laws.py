@@ -249,7 +249,7 @@ class HyperelasticOperator:
                          out: np.ndarray | None = None) -> np.ndarray:
         """``f_int(u; E_field)``: the law's internal force with the voxel moduli
         ``E_field`` ``(nz, ny, nx)`` (kernel stress; 0 = no contribution) instead of
-        :attr:`E`, without springs (kernel force, ``shape``).
+        the operator's ``E``, without springs (kernel force, ``shape``).
 
         The internal force is linear in E (λ, μ ∝ E), so with ``E_field = E δθ`` this is
         the derivative of the residual in ``θ = log E`` along ``δθ``."""
