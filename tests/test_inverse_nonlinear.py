@@ -31,7 +31,8 @@ def case():
 
 @pytest.fixture(scope="module")
 def objective(case):
-    return NonlinearModulusObjective(case.problem, case.u_target, case.weight, rtol=1e-12)
+    return NonlinearModulusObjective(case.problem, case.u_target, case.weight, rtol=1e-12,
+                                     law="svk")  # the law that made the case
 
 
 def test_case_data_are_nonlinear(case):
@@ -73,7 +74,7 @@ def test_nonlinear_inverse_recovers_what_the_linear_one_misses(case):
     explains the large-deformation motion with a wrong E); the nonlinear fit reproduces the
     data within 0.5 mm RMS (measured 0.20 mm) and the estimate reports its model."""
     kw = dict(weight=case.weight, regions=case.regions, init=500.0, maxiter=15)
-    nl = estimate_modulus(case.problem, case.u_target, kinematics="nonlinear", **kw)
+    nl = estimate_modulus(case.problem, case.u_target, kinematics="nonlinear", law="svk", **kw)
     lin = estimate_modulus(case.problem, case.u_target, **kw)
     e_nl = float(np.median(case.relative_error(nl.E)))
     e_lin = float(np.median(case.relative_error(lin.E)))
@@ -108,4 +109,5 @@ def test_a_load_no_start_can_carry_stops_with_a_named_error(case):
     big = dataclasses.replace(p, pleural_pressure=30.0 * float(p.pleural_pressure))
     with pytest.raises(NonlinearConvergenceError, match="bounds_pa|kinematics='linear'"):
         estimate_modulus(big, case.u_target, weight=case.weight, regions=case.regions,
-                         init=50.0, maxiter=3, stages=("regions",), kinematics="nonlinear")
+                         init=50.0, maxiter=3, stages=("regions",), kinematics="nonlinear",
+                         law="svk")

@@ -9,6 +9,7 @@ two-ellipsoid toy lungs of the nonlinear benchmark at a linear peak strain of ~2
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
@@ -22,10 +23,15 @@ from voxlung.mechanics.loads import FaceSet
 from voxlung.mechanics.nonlinear import (
     FollowerPressure,
     LinearSolveCapWarning,
-    solve_nonlinear,
-    solve_nonlinear_sequence,
 )
+from voxlung.mechanics.nonlinear import solve_nonlinear as _solve
+from voxlung.mechanics.nonlinear import solve_nonlinear_sequence as _sequence
 from voxlung.mechanics.nonlinear.newton import EW_ETA_MAX, EW_FLOOR, forcing_term
+
+# Newton's options are law-agnostic; these cases and their measured counts are St
+# Venant–Kirchhoff's (the neo-Hookean default has tests/test_neohookean.py)
+solve_nonlinear = functools.partial(_solve, law="svk")
+solve_nonlinear_sequence = functools.partial(_sequence, law="svk")
 
 
 def _column(p=-150.0, shape=(10, 4, 4)):

@@ -16,6 +16,7 @@ Problems (each test states its exact answer):
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -28,9 +29,13 @@ from voxlung.mechanics.analytic import box_grid
 from voxlung.mechanics.nonlinear import (
     SVKOperator,
     integration_rule,
-    solve_nonlinear,
     svk_uniaxial,
 )
+from voxlung.mechanics.nonlinear import solve_nonlinear as _solve_nonlinear
+
+# this file verifies St Venant–Kirchhoff (its closed forms and its limit point); the
+# neo-Hookean default has its own tests (tests/test_neohookean.py)
+solve_nonlinear = functools.partial(_solve_nonlinear, law="svk")
 
 SPACING = (1.0, 1.2, 0.8)
 

@@ -164,7 +164,7 @@ def test_sequence_with_a_follower_pressure_matches_the_closed_form():
                             pressure=Pressure(1.0, on=FaceSet.exposed()))
     p = np.array([0.0, 50.0, 100.0, -50.0, -100.0])
     seq = solve_nonlinear_sequence({"pressure": unit.discretise()}, {"pressure": p},
-                                   rtol=1e-11, follower="pressure")
+                                   rtol=1e-11, follower="pressure", law="svk")
     K = 1000.0 / (3 * (1 - 2 * 0.3))
     lam = 1.0 + seq.nodal_displacement[:, 0, 0, -1, 0] / (3 * h[0])
     assert np.abs(1.5 * K * (lam ** 2 - 1) / lam + p).max() <= 1e-8 * np.abs(p).max()

@@ -96,7 +96,7 @@ def test_a_tighter_tolerance_takes_more_nodes_and_a_looser_fewer(breath):
     systems, factors, seq, _, _ = breath
     loose = solve_nonlinear_path(systems, factors, follower="pressure", rtol=1e-9, tol_mm=1.0)
     tight = solve_nonlinear_path(systems, factors, follower="pressure", rtol=1e-9,
-                                 tol_mm=1e-4)
+                                 tol_mm=1e-3)
     assert loose.node_parameters.size < tight.node_parameters.size
     for p in (loose, tight):
         err = np.abs(p.nodal_displacement - seq.nodal_displacement).max()

@@ -389,8 +389,10 @@ def _nonlinear_data(fine: _Fine, p: float, r: int, lungs, frac, u_lin):
 
     t0 = time.perf_counter()
     with blas_threads(1):
+        # St Venant–Kirchhoff: the law these cases were built and their tests calibrated
+        # with (the neo-Hookean default meets an inflation limit point on them at 62 % load)
         sol = solve_nonlinear(dataclasses.replace(fine.problem, pleural_pressure=p),
-                              pressure="follower")
+                              pressure="follower", law="svk")
     U = block_mean(sol.displacement * fine.lungs[..., None], r)
     info = {"fine_nonlinear_s": time.perf_counter() - t0,
             "fine_newton_iterations": sol.newton_iterations,

@@ -184,7 +184,8 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
                      blas_threads: int | None = 1, threads: int | None = None,
                      ftol: float = 1e-10, kinematics: str = "linear",
                      pressure: str = "follower", noise_mm: float | None = None,
-                     discrepancy_tau: float = DISCREPANCY_TAU) -> ModulusEstimate:
+                     discrepancy_tau: float = DISCREPANCY_TAU,
+                     law: str = "neo-hookean") -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -279,6 +280,10 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         (:func:`~voxlung.inverse.data.noise_level`) floored at 1 % of the data's RMS.
     discrepancy_tau : float
         τ ≥ 1 of the discrepancy principle (default 1.1).
+    law : {"neo-hookean", "svk"}
+        ``kinematics="nonlinear"`` only: the hyperelastic law of the forward model
+        (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`; default the compressible
+        neo-Hookean law, as the scene's ``material.law``).
 
     Returns
     -------
@@ -302,12 +307,13 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
                          regularisation=regularisation, reg_weight=reg_weight, maxiter=maxiter,
                          rtol=rtol, method=method, tv_eps=tv_eps, progress=progress,
                          ftol=ftol, kinematics=kinematics, pressure=pressure,
-                         noise_mm=noise_mm, discrepancy_tau=discrepancy_tau)
+                         noise_mm=noise_mm, discrepancy_tau=discrepancy_tau, law=law)
 
 
 def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
               regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress, ftol,
-              kinematics, pressure, noise_mm, discrepancy_tau) -> ModulusEstimate:
+              kinematics, pressure, noise_mm, discrepancy_tau, law="neo-hookean"
+              ) -> ModulusEstimate:
     t_start = time.perf_counter()
     check_model_options(ftol=ftol, kinematics=kinematics, pressure=pressure)
     u, w, E0, (lo, hi), labels = check_inputs(problem, u_target, weight, init, bounds_pa,
@@ -319,7 +325,7 @@ def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds
     _check_discrepancy(noise_mm, discrepancy_tau)
 
     obj = make_objective(problem, u, w, kinematics=kinematics, pressure=pressure, method=method,
-                         rtol=rtol)
+                         rtol=rtol, law=law)
     check_load(obj)
     found, target_facts = check_target(problem, u, w, system=obj.system)
     issue_warnings(found)  # now: the fit may take minutes

@@ -615,6 +615,9 @@ class PoroelasticProblem:
         With ``geometry="nonlinear"``: the mechanics problem's pressures act on the
         reference faces (``"dead"``) or follow the deformed faces (``"follower"``, as the
         nonlinear breathing cycle's pleural pressure does).
+    hyperelastic_law : {"neo-hookean", "svk"}
+        With ``geometry="nonlinear"``: the law of the mechanics
+        (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`; the scene's ``material.law``).
     """
 
     mechanics: MechanicsProblem
@@ -630,6 +633,7 @@ class PoroelasticProblem:
     geometry: str = "linear"
     permeability_law: str = "auto"
     pressure: str = "dead"
+    hyperelastic_law: str = "neo-hookean"
 
     def __post_init__(self):
         if self.geometry not in ("linear", "nonlinear"):
@@ -639,6 +643,9 @@ class PoroelasticProblem:
                              f"{', '.join(PERMEABILITY_LAWS)}; got {self.permeability_law!r}")
         if self.pressure not in ("dead", "follower"):
             raise InputError(f"pressure must be 'dead' or 'follower', got {self.pressure!r}")
+        from voxlung.mechanics.nonlinear.laws import check_law
+
+        check_law(self.hyperelastic_law)
         if self.pressure == "follower" and self.geometry != "nonlinear":
             raise InputError("pressure='follower' needs geometry='nonlinear' (in small strain "
                              "a pressure acts on the reference faces)")
@@ -1031,8 +1038,8 @@ class PoroSystem:
         from voxlung.mechanics.nonlinear import (
             FollowerPressure,
             NewtonSolver,
-            SVKOperator,
             follow_load,
+            hyperelastic_operator,
         )
 
         op = self.mech.operator
@@ -1042,7 +1049,8 @@ class PoroSystem:
                 fol = FollowerPressure(self.mech)
                 fol = None if fol.empty else fol
             M = self.mech_solver(mech_method, mech_options).preconditioner
-            self._newton = NewtonSolver(self.mech, SVKOperator(op), M, rtol=rtol, max_newton=12,
+            law = hyperelastic_operator(op, self.problem.hyperelastic_law)
+            self._newton = NewtonSolver(self.mech, law, M, rtol=rtol, max_newton=12,
                                         cg_maxiter=500, follower=fol)
             free = self._newton.free
             self._dead = [s_.load * free for s_ in self.load_systems]
@@ -1422,6 +1430,7 @@ def scene_cycle(scene, model, problems: dict, factors: dict, times, *,
                                                 if n != "pressure"),
                               period_s=scene.time.period_s,
                               geometry="nonlinear" if nonlinear else "linear",
+                              hyperelastic_law=scene.material.law,
                               pressure="follower" if nonlinear else "dead")
     prob.check_times(times)
     system = prob.discretise()

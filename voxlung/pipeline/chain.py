@@ -489,16 +489,17 @@ def chain_kinematics(decisions) -> str:
     return "nonlinear" if decisions["nonlinear_geometry"].enabled else "linear"
 
 
-def _solve_model(problem, kinematics: str, s: SolverSpec, progress, x0=None):
-    """One forward solve of the chain: linear (CG to ``s.rtol``) or SVK (Newton to
-    ``s.newton_rtol``, follower pressure)."""
+def _solve_model(problem, kinematics: str, s: SolverSpec, progress, x0=None,
+                 law: str = "neo-hookean"):
+    """One forward solve of the chain: linear (CG to ``s.rtol``) or hyperelastic of ``law``
+    (Newton to ``s.newton_rtol``, follower pressure)."""
     if kinematics == "linear":
         return problem.solve(method=s.method, rtol=s.rtol, maxiter=s.maxiter,
                              progress=progress, x0=x0)
     from voxlung.mechanics.nonlinear import solve_nonlinear
 
     return solve_nonlinear(problem, pressure="follower", method=s.method,
-                           rtol=s.newton_rtol, progress=progress)
+                           rtol=s.newton_rtol, progress=progress, law=law)
 
 
 def enclosed_volume_change_ml(sol) -> float:
@@ -520,7 +521,8 @@ def enclosed_volume_change_ml(sol) -> float:
     return sign * float((fol.volume(u) - fol.volume(np.zeros_like(u))) / (1000.0 * lpm ** 3))
 
 
-def _calibrate_nonlinear(p_unit, dp_lin, dV, s: SolverSpec, progress, say):
+def _calibrate_nonlinear(p_unit, dp_lin, dV, s: SolverSpec, progress, say,
+                         law: str = "neo-hookean"):
     """Δp whose large-deformation model changes the enclosed lung volume by ``dV`` (mL), by
     secant steps on ``ΔV(Δp)`` from the linear calibration: until the volume change is within
     ``s.calibration_rtol`` of ``dV``, in at most ``s.calibration_maxiter`` nonlinear solves."""
@@ -528,7 +530,7 @@ def _calibrate_nonlinear(p_unit, dp_lin, dV, s: SolverSpec, progress, say):
     dp = dp_lin
     for _ in range(s.calibration_maxiter):
         sol = _solve_model(dataclasses.replace(p_unit, pleural_pressure=dp), "nonlinear", s,
-                           progress)
+                           progress, law=law)
         v = enclosed_volume_change_ml(sol)
         pts.append((dp, v, sol))
         say(f"  nonlinear calibration: Δp = {dp:+.2f} Pa → ΔV = {v:.1f} mL (target {dV:.1f})")
@@ -754,7 +756,8 @@ def _calibrated_model(m: _ChainMechanics, model: LungModel, E0: float, dV: float
     if m.kinematics == "nonlinear":
         say("calibrating the large-deformation model (St Venant–Kirchhoff, follower pressure)")
         calibration["pleural_pressure_linear_Pa"] = dp
-        dp, sol_nl, pts = _calibrate_nonlinear(p0, dp, dV, s, m.progress, say)
+        dp, sol_nl, pts = _calibrate_nonlinear(p0, dp, dV, s, m.progress, say,
+                                               law=m.scene.material.law)
         u_model = sol_nl.displacement
         calibration.update(pleural_pressure_Pa=dp, nonlinear_solves=len(pts),
                            volume_change_model_ml=pts[-1][1],
@@ -811,6 +814,7 @@ def _estimate_E(m: _ChainMechanics, spec: ChainSpec, model: LungModel, u_fused, 
                                 reg_weight=spec.inverse_reg_weight,
                                 maxiter=spec.inverse_maxiter, rtol=s.inverse_rtol,
                                 ftol=s.inverse_ftol, kinematics=m.kinematics,
+                                law=m.scene.material.law,
                                 progress=m.progress or _inverse_lines(say))
     E_star = coarse.prolong(estimate.E, model.grid.shape, model.lungs)
     return estimate, E_star, coarse, pc
@@ -914,7 +918,8 @@ def _forward_E_star(m: _ChainMechanics, spec: ChainSpec, model: LungModel, p1, p
     grid, lungs, s = model.grid, model.lungs, m.solver
     linear = m.kinematics == "linear"
     try:
-        sol1 = _solve_model(p1, m.kinematics, s, m.progress, x0=x0_linear if linear else None)
+        sol1 = _solve_model(p1, m.kinematics, s, m.progress, x0=x0_linear if linear else None,
+                            law=m.scene.material.law)
         return sol1.displacement, (sol1.info.as_dict() if linear else sol1.summary())
     except NonlinearConvergenceError as exc:
         # E* was fitted on the inverse's lattice, where the model has an equilibrium; on
@@ -923,7 +928,8 @@ def _forward_E_star(m: _ChainMechanics, spec: ChainSpec, model: LungModel, p1, p
         # solve with E*, carried to the CT lattice, and say so
         say(f"the large-deformation model with E* has no equilibrium on the CT lattice "
             f"({str(exc).split('. ')[0]}); using its solve on the inverse's lattice")
-        solc = _solve_model(dataclasses.replace(pc, E=estimate.E), m.kinematics, s, m.progress)
+        solc = _solve_model(dataclasses.replace(pc, E=estimate.E), m.kinematics, s, m.progress,
+                            law=m.scene.material.law)
         u_star = np.stack([coarse.prolong(solc.displacement[..., c], grid.shape, lungs)
                            for c in range(3)], axis=-1)
         return u_star, {**solc.summary(),
@@ -939,7 +945,8 @@ def _forward_mean_E_star(m: _ChainMechanics, p1, E_star: np.ndarray, lungs: np.n
     if m.kinematics == "linear":
         return u_model * (E0 / E_mean)
     pm = dataclasses.replace(p1, E=np.where(lungs, E_mean, 0.0))
-    return _solve_model(pm, m.kinematics, m.solver, m.progress).displacement
+    return _solve_model(pm, m.kinematics, m.solver, m.progress,
+                        law=m.scene.material.law).displacement
 
 
 def _validate(scene: Scene, spec: ChainSpec, model: LungModel, fields: dict, dp: float,

@@ -368,6 +368,8 @@ def _poro_cycle(res: CycleResult, problems: dict, nonlinear: bool, say) -> None:
 #: transient effects that one run can combine (poroelasticity with large deformation:
 #: the fixed-stress split with the SVK Newton solve as its mechanics step)
 COMBINABLE = frozenset({"poroelastic", "nonlinear_geometry"})
+#: how the cycle's messages name the hyperelastic laws (material.law)
+_LAW_NAMES = {"svk": "St Venant–Kirchhoff", "neo-hookean": "neo-Hookean"}
 
 
 def _one_transient(decisions) -> None:
@@ -404,14 +406,15 @@ def _transient_cycle(res: CycleResult, say) -> None:
     if on["nonlinear_geometry"]:
         from voxlung.mechanics.nonlinear.path import solve_nonlinear_path
 
-        say(f"solving the nonlinear (St Venant–Kirchhoff) cycle: {len(t)} output times "
+        law = res.scene.material.law
+        say(f"solving the nonlinear ({_LAW_NAMES[law]}) cycle: {len(t)} output times "
             "(equilibria at Chebyshev nodes of the load path, interpolated to 0.01 mm, "
             "where the loads lie on one line)")
         notes = _NewtonNotes(say, t)
         res.transient = solve_nonlinear_path(  # the pleural pressure follows the pleura
             {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
             rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method,
-            progress=notes, newton_progress=notes.iteration)
+            progress=notes, newton_progress=notes.iteration, law=law)
         key, info = "nonlinear", res.transient.summary()
     else:
         from voxlung.mechanics.dynamics import solve_dynamic

@@ -182,6 +182,12 @@ class MaterialSpec:
     permeability_m2, air_viscosity_Pa_s, porosity, air_density_kg_m3 : float
         Darcy flow of air in the parenchyma (DESIGN §3; used by the poroelastic effect and by
         its "auto" decision).
+    law : {"neo-hookean", "svk"}
+        The hyperelastic law of the large-deformation model (effect ``nonlinear_geometry``):
+        the compressible neo-Hookean law (default: no compressive limit point) or St
+        Venant–Kirchhoff
+        (:data:`voxlung.mechanics.nonlinear.LAWS`); both are linear elasticity with E, ν at
+        small strain.
     """
 
     E: float | str = "phantom"
@@ -193,6 +199,7 @@ class MaterialSpec:
     air_viscosity_Pa_s: float = 1.83e-5
     porosity: float = 0.99
     air_density_kg_m3: float = 1.205
+    law: str = "neo-hookean"
 
 
 @dataclass(frozen=True)

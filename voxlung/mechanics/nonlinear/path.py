@@ -178,7 +178,8 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
                          max_steps: int = 100, method: str = "gmg", cg_maxiter: int = 500,
                          follower: str | None = None, progress: Callable | None = None,
                          newton_progress: Callable | None = None,
-                         cg_cap: str = "retry", forcing: str = "ew") -> NonlinearPath:
+                         cg_cap: str = "retry", forcing: str = "ew",
+                         law: str = "neo-hookean") -> NonlinearPath:
     """The equilibria of :func:`~voxlung.mechanics.nonlinear.solve_nonlinear_sequence`
     (same arguments, same result) from a few nodes of the load path where that path is one
     line of load-factor space, interpolated to within ``tol_mm`` (see the module).
@@ -186,7 +187,7 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     Parameters
     ----------
     systems, factors, rtol, max_newton, min_step, max_steps, method, cg_maxiter, follower,
-    progress, newton_progress, cg_cap, forcing
+    progress, newton_progress, cg_cap, forcing, law
         As :func:`solve_nonlinear_sequence`. While nodes are solved, ``progress.node(k, n,
         t, step)`` is called instead where ``progress`` has that method (``k`` the nodes
         solved so far, ``n`` the nodes of the current interpolant), else ``progress`` itself
@@ -224,7 +225,7 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     names, fac, n_t = _check_patterns(systems, factors, follower)
     kw = dict(rtol=rtol, max_newton=max_newton, min_step=min_step, max_steps=max_steps,
               method=method, cg_maxiter=cg_maxiter, follower=follower, cg_cap=cg_cap,
-              forcing=forcing)
+              forcing=forcing, law=law)
     F = np.stack([fac[n] for n in names], axis=1)
     line = load_line(F)
 
@@ -249,7 +250,7 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     op = first.operator
     newton = _newton(first, None if follower is None else systems[follower], method=method,
                      rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap,
-                     forcing=forcing)
+                     forcing=forcing, law=law)
     fol = newton.follower
     loads, pres = _pattern_paths(systems, names, newton, follower)
     units, grid = first.units, first.grid

@@ -1,6 +1,7 @@
-"""Solving the SVK problem: one load (:func:`solve_nonlinear`) or a sequence of load
-combinations each reached from the previous equilibrium (:func:`solve_nonlinear_sequence`),
-with their results (:class:`NonlinearSolution`, :class:`NonlinearSequence`).
+"""Solving the hyperelastic problem (``law="svk"`` or ``"neo-hookean"``): one load
+(:func:`solve_nonlinear`) or a sequence of load combinations each reached from the previous
+equilibrium (:func:`solve_nonlinear_sequence`), with their results
+(:class:`NonlinearSolution`, :class:`NonlinearSequence`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from voxlung.errors import InputError, NonlinearConvergenceError
 from voxlung.mechanics.nonlinear.follower import FollowerPressure
-from voxlung.mechanics.nonlinear.laws import SVKOperator
+from voxlung.mechanics.nonlinear.laws import check_law, hyperelastic_operator
 from voxlung.mechanics.nonlinear.newton import (
     LinearSolveCapWarning,
     NewtonSolver,
@@ -123,8 +124,9 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
                     progress: bool | Callable = False, engine: str = "numba",
                     pressure: str = "dead", system: DiscreteSystem | None = None,
                     cg_cap: str = "retry", x0=None, predictor: str | None = None,
-                    forcing: str = "ew") -> NonlinearSolution:
-    """Solve ``problem`` with total-Lagrangian St Venant–Kirchhoff kinematics.
+                    forcing: str = "ew", law: str = "neo-hookean") -> NonlinearSolution:
+    """Solve ``problem`` with total-Lagrangian hyperelasticity (compressible neo-Hookean by
+    default, or St Venant–Kirchhoff).
 
     Parameters
     ----------
@@ -182,6 +184,10 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         The tangent CG's tolerance per Newton iteration
         (:func:`~voxlung.mechanics.nonlinear.newton.forcing_term`): Eisenstat–Walker
         (default; fewer CG iterations) or the residual rule of earlier versions.
+    law : {"neo-hookean", "svk"}
+        The hyperelastic law (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`): the
+        compressible neo-Hookean law (default; no compressive limit point) or St
+        Venant–Kirchhoff.
 
     Returns
     -------
@@ -215,13 +221,14 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         raise InputError(f"predictor must be None or 'linear', got {predictor!r}")
     if predictor is not None and x0 is not None:
         raise InputError("give x0 or predictor, not both")
+    check_law(law)
     t0 = time.perf_counter()
     sys_ = problem.discretise() if system is None else system
     guess = None if x0 is None else sys_.x0_from(x0)
     lin = sys_.solver(method)
     newton = _newton(sys_, sys_ if pressure == "follower" else None, method=method,
                      engine=engine, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
-                     cg_cap=cg_cap, forcing=forcing, solver=lin)
+                     cg_cap=cg_cap, forcing=forcing, solver=lin, law=law)
     n_pred = 0
     if predictor == "linear":  # the free part of the linear solution, kernel units
         guess, info = lin.solve(sys_.rhs, rtol=1e-6, maxiter=cg_maxiter,
@@ -251,12 +258,12 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
 
 def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, method, rtol,
             max_newton, cg_maxiter, engine="numba", cg_cap="retry", forcing="ew",
-            solver=None) -> NewtonSolver:
-    """The Newton solver of ``system``: its SVK operator, the linear preconditioner
+            solver=None, law="neo-hookean") -> NewtonSolver:
+    """The Newton solver of ``system``: the operator of ``law``, the linear preconditioner
     ``method`` built once (that of ``solver`` when given), and the follower pressures of
     ``follower_system`` (None: every load dead; a system without pressures: none
     follows)."""
-    svk = SVKOperator(system.operator, engine=engine)
+    svk = hyperelastic_operator(system.operator, law, engine=engine)
     M = (system.solver(method) if solver is None else solver).preconditioner
     fol = None if follower_system is None else FollowerPressure(follower_system,
                                                                 engine=engine)
@@ -268,11 +275,15 @@ def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, m
 def _stop(why, sys_, newton, x, t, steps, attempts, t0):
     last = _solution(sys_, newton, x, t, steps, attempts, t0)
     history = [r for s in attempts for r in s.residuals]
+    hint = ("check for a physical limit point (St Venant–Kirchhoff softens in compression: "
+            "a uniaxial dead load above E/(3√3) has no equilibrium; law='neo-hookean' has "
+            "no such limit)" if newton.svk.law == "svk" else
+            "check for inverted voxels (J ≤ 0, where the neo-Hookean law is undefined) or a "
+            "structural instability such as buckling")
     return NonlinearConvergenceError(
         f"nonlinear solve stopped: {why}. The last converged state (load factor {t:.4g}) is "
-        "in .last_converged. Try more load steps, a smaller load, a larger max_newton, or "
-        "check for a physical limit point (St Venant–Kirchhoff softens in compression: a "
-        "uniaxial dead load above E/(3√3) has no equilibrium)", history,
+        f"in .last_converged. Try more load steps, a smaller load, a larger max_newton, or "
+        f"{hint}", history,
         last_converged=last, load_factor=t, attempts=tuple(attempts))
 
 
@@ -381,7 +392,8 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                              progress: Callable | None = None,
                              newton_progress: Callable | None = None,
                              cg_cap: str = "retry", predictor: str | None = None,
-                             forcing: str = "ew") -> NonlinearSequence:
+                             forcing: str = "ew", law: str = "neo-hookean"
+                             ) -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
     loads are dead loads, every pattern's loads scaled by its factor).
@@ -416,6 +428,8 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         it fails. None: from ``u_{k−1}``.
     forcing : {"ew", "residual"}
         As :func:`solve_nonlinear`.
+    law : {"svk", "neo-hookean"}
+        The hyperelastic law, as :func:`solve_nonlinear`.
 
     Warns
     -----
@@ -435,13 +449,14 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
     check_cg_cap(cg_cap)
     if predictor not in (None, "secant"):
         raise InputError(f"predictor must be None or 'secant', got {predictor!r}")
+    check_law(law)
     t0 = time.perf_counter()
     names, fac, n_t = _check_patterns(systems, factors, follower)
     first = systems[names[0]]
     op = first.operator
     newton = _newton(first, None if follower is None else systems[follower], method=method,
                      rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap,
-                     forcing=forcing)
+                     forcing=forcing, law=law)
     fol = newton.follower
     loads, pres = _pattern_paths(systems, names, newton, follower)
     units, grid = first.units, first.grid
