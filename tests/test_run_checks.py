@@ -223,9 +223,9 @@ def test_an_automatic_switch_to_large_deformation_is_said_with_its_cost(toy):
 def test_an_automatic_switch_above_the_limit_is_refused_before_the_nonlinear_cycle(
         toy, monkeypatch):
     LIMITS, RunCostError = _limits()
-    import voxlung.mechanics.nonlinear as nl
+    import voxlung.mechanics.nonlinear.path as nl
 
-    monkeypatch.setattr(nl, "solve_nonlinear_sequence", _no_computation)
+    monkeypatch.setattr(nl, "solve_nonlinear_path", _no_computation)
     monkeypatch.setitem(LIMITS, "newton_iterations", 1)
     with pytest.raises(RunCostError, match="switched on by nonlinear_geometry") as e:
         solve_cycle(_switching_scene(toy), toy)
