@@ -328,7 +328,7 @@ def test_estimate_counts():
     assert (e.output_times, e.field_MB, e.movie_frames) == (51, round(51 * 1000 * 12 / 1e6, 1),
                                                             51)
     assert e.newmark_steps == 0 and e.newton_iterations == 0
-    assert e.newton_iterations_if_switched == 51 * 4 and not e.exceeded()
+    assert e.newton_iterations_if_switched == 17 * 4 and not e.exceeded()
     # ω₁Δt ≤ √0.12: ω₁ = 10 rad/s, Δt_max 0.0346 s, 0.1 s outputs → 3 substeps
     assert newmark_substeps(0.1, 10.0) == 3 and newmark_substeps(0.1, float("nan")) == 1
     assert np.isclose(np.sqrt(0.12) / 10.0, 0.034641, atol=1e-6)

@@ -26,8 +26,11 @@ The counts (all before any solve):
     the bar estimate of :mod:`voxlung.scene.effects` (the solver measures ω₁ on the
     lattice, so the real count may differ by a small factor).
 ``newton_iterations``
-    With large deformation on: ``n_t`` × :data:`NEWTON_PER_OUTPUT` (one load step per
-    output time, a few Newton iterations each; cut-backs add more). With
+    With large deformation on: ``min(n_t, 17)`` × :data:`NEWTON_PER_OUTPUT` — one load
+    step per solved state, a few Newton iterations each (cut-backs add more); the cycle
+    solves at most 17 Chebyshev nodes of its load path when the loads lie on one line
+    (:func:`~voxlung.mechanics.nonlinear.path.solve_nonlinear_path`), every output time
+    otherwise (then the estimate is low by ``n_t / 17``). With
     ``nonlinear_geometry = "auto"`` the linear solve may turn it on (measured strain above
     0.1): ``newton_iterations_if_switched`` is that cost, checked when it happens.
 """
@@ -162,7 +165,7 @@ def estimate_run(scene, *, box_voxels: int, patterns: int, inertia: bool, nonlin
     if inertia and n_t > 1:
         dt_out = float(t[1] - t[0])
         steps = patterns * (n_t - 1) * newmark_substeps(dt_out, omega1_rad_s or 0.0)
-    newton = n_t * NEWTON_PER_OUTPUT
+    newton = min(n_t, 17) * NEWTON_PER_OUTPUT
     return RunEstimate(n_t, round(field, 1), n_t if scene.output.movie else 0, int(patterns),
                        int(steps), newton if nonlinear else 0,
                        newton if nonlinear_auto else 0, int(box_voxels))
