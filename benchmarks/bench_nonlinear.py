@@ -202,7 +202,10 @@ def cycle(quick, repeat, say):
                            max_difference_mm=info["max_difference_mm"],
                            newton_iterations=info["newton_iterations"],
                            cg_iterations=info["cg_iterations"], cut_backs=info["cut_backs"],
-                           times_s=res.times_s.tolist())
+                           times_s=res.times_s.tolist(), law=sc.material.law,
+                           path_mode=info.get("path_mode"), path_nodes=info.get("path_nodes"),
+                           path_error_estimate_mm=info.get("path_error_estimate_mm"),
+                           newton_per_output=info["newton_iterations"] / res.times_s.size)
             else:
                 out["peak_principal_strain_linear"] = res.stats["peak_principal_strain"]
         out["time_ratio"] = out["nonlinear_s"] / out["linear_s"]
