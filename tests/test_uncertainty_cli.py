@@ -96,6 +96,19 @@ def test_writes_the_posterior_maps_and_summary(case, tmp_path):
     assert r["points"][0]["voxel_zyx"] == list(vox)
     assert psf[vox] == pytest.approx(r["points"][0]["resolution"], rel=1e-5)
     assert psf[vox] == pytest.approx(maps["E_resolution.nii.gz"][vox], rel=1e-5)
+    # each region's 90 % interval of its mean E and its contrast with the rest of the mask,
+    # and the bound rule's verdict: the interval holds the MAP's region mean of E*
+    ri = r["region_intervals"]
+    assert {"right lung", "left lung", "base", "middle", "apex"} <= set(ri)
+    assert {f"label {k}" for k in np.unique(c.regions[c.mask])} <= set(ri)
+    for name in ("base", "apex"):
+        v = ri[name]
+        assert v["bound"] in ("bounded", "bounded below only", "bounded above only")
+        lo_c, hi_c = v["contrast_interval"]
+        assert lo_c < v["contrast"] < hi_c
+        lo_e, hi_e = v["mean_E_interval_pa"]
+        assert lo_e < np.exp(v["mean_logE"]) < hi_e
+        assert 0 < v["sd_ratio"] <= 1 + 1e-9
     # the count checked before the fit is the posterior's
     assert r["n_parameters"] == unc.parameter_count(c.mask, "blocks", block=3,
                                                     regions=c.regions)

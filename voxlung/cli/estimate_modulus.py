@@ -452,7 +452,7 @@ def _posterior(args, problem, est, inputs: _Inputs, request: dict) -> _Uncertain
     with its maps: E_std, E_ci05/E_ci95, E_resolution, a point spread per point."""
     import time
 
-    from voxlung.inverse.uncertainty import identifiability_summary, posterior
+    from voxlung.inverse.uncertainty import identifiability_summary, posterior, region_interval
 
     print(f"voxlung estimate-modulus: posterior of log E: rank {args.uncertainty_rank} + "
           f"oversampling {args.uncertainty_oversampling} on {request['n_parameters']} "
@@ -480,6 +480,13 @@ def _posterior(args, problem, est, inputs: _Inputs, request: dict) -> _Uncertain
                        "resolution": float(psf[vox]), "psf_sum": float(np.nansum(psf)),
                        "file": f"E_psf_{n + 1}.nii.gz"})
     rep = post.as_dict()
+    regions = _lung_thirds(mask, inputs.grid)
+    if inputs.regions is not None:  # the --regions labels too
+        for k in np.unique(inputs.regions[mask]):
+            regions[f"label {int(k)}"] = (inputs.regions == k) & mask
+    rep["region_intervals"] = {  # each region's mean log E and its contrast with the rest
+        name: region_interval(post, r, level=CI_LEVEL) for name, r in regions.items()
+        if r.any() and (mask & ~r).any()}
     dt = time.perf_counter() - t0
     solves = rep.get("solves", {})
     rep.update(time_s=dt, credible_level=CI_LEVEL,

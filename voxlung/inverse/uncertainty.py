@@ -58,7 +58,8 @@ __all__ = ["Posterior", "posterior", "lowrank_posterior", "laplace_prior_precisi
            "RankError", "PriorVarianceError", "ResolutionPointError", "EXACT_DIAG_MAX",
            "MAX_MEMORY_BYTES", "NONIDENTIFIABLE_SD_RATIO", "NONIDENTIFIABLE_RESOLUTION",
            "parameter_count", "check_request", "not_identifiable", "identifiability_summary",
-           "RESOLUTION_SCALE_MM", "NONIDENTIFIABLE_SCALE_RESOLUTION"]
+           "RESOLUTION_SCALE_MM", "NONIDENTIFIABLE_SCALE_RESOLUTION", "region_interval",
+           "BOUND_SD_RATIO", "BOUND_RULE"]
 
 #: parameters up to which diag(Γ_pr) is computed exactly (dense Cholesky inverse)
 EXACT_DIAG_MAX = 3000
@@ -79,6 +80,16 @@ RESOLUTION_SCALE_MM = 20.0
 #: ... below NONIDENTIFIABLE_SCALE_RESOLUTION (less than half of it recovered) is "not
 #: identifiable at that scale"
 NONIDENTIFIABLE_SCALE_RESOLUTION = 0.5
+#: the "bounded below only" rule of a region's log contrast (:func:`region_interval`): the data
+#: leave the contrast open when they shrink the prior's sd of the region's log contrast by less
+#: than 10 %: posterior sd >= BOUND_SD_RATIO x prior sd of the same linear functional
+BOUND_SD_RATIO = 0.9
+BOUND_RULE = (f"the log contrast c = mean log E inside - mean log E outside: if its posterior "
+              f"sd >= {BOUND_SD_RATIO} x its prior sd the data do not bound it (the interval "
+              "is the prior's); then a stiffer-than-surroundings estimate (c* > 0) is "
+              "'bounded below only' (the fit found it stiffer; how much stiffer the data "
+              "cannot tell: a stiff region barely moves whatever its E), a softer one "
+              "'bounded above only'; else 'bounded' (the data fix both ends)")
 #: probes of the Hutchinson estimate of diag(Γ_pr) above EXACT_DIAG_MAX, and deflated modes
 _N_PROBES, _N_DEFLATE = 100, 32
 
@@ -234,6 +245,39 @@ class Posterior:
         V = self.eigenvectors
         upd = V @ (d[:, None] * (V.T @ x.reshape(x.shape[0], -1)))
         return lu.solve(x.reshape(x.shape[0], -1)).reshape(x.shape) - upd.reshape(x.shape)
+
+    def weights_of(self, region) -> np.ndarray:
+        """The weights ``w`` ``(p,)`` of the mean of log E over the mask voxels of ``region``
+        (bool ``grid.shape``): ``wᵀ m`` is that mean (a parameter counted by its voxels in
+        the region). Raises :class:`InputError` when the region holds no mask voxel."""
+        if self.mask is None:
+            raise InputError("weights_of needs a posterior on a grid")
+        sel = np.asarray(region, bool)
+        if sel.shape != self.mask.shape:
+            raise InputError(f"region shape {sel.shape} is not the grid's {self.mask.shape}")
+        sel = sel[self.mask]
+        if not sel.any():
+            raise InputError("the region holds no voxel of the estimated mask")
+        return np.bincount(self.groups[sel], minlength=self.m_map.size) / float(sel.sum())
+
+    def linear_variance(self, w) -> tuple[float, float]:
+        """Posterior and prior variance of the linear functional ``wᵀ m`` ((log Pa)²):
+        ``wᵀ Γ_pr w − Σ_i D_i (V_iᵀ w)²`` and ``wᵀ Γ_pr w`` (one sparse solve).
+
+        Parameters
+        ----------
+        w : ndarray ``(p,)``
+            E.g. :meth:`weights_of` (a region's mean of log E) or a difference of two
+            (a log contrast).
+        """
+        w = np.asarray(w, dtype=np.float64).ravel()
+        if w.size != self.m_map.size or not np.all(np.isfinite(w)):
+            raise InputError(f"w must be {self.m_map.size} finite weights, got {w.size}")
+        lu = splinalg.splu(sparse.csc_matrix(self.prior_precision))
+        prior = float(w @ lu.solve(w))
+        d = self.eigenvalues / (1.0 + self.eigenvalues)
+        post = prior - float(np.sum(d * (self.eigenvectors.T @ w) ** 2))
+        return max(post, 0.0), prior
 
     def parameter_of(self, *, voxel=None, world_mm=None, parameter=None) -> int:
         """The parameter index of a voxel ``(k, j, i)`` (array order), of a world point
@@ -392,6 +436,55 @@ def identifiability_summary(post: Posterior, regions: dict | None = None) -> dic
                                   "scale_resolution_median": float(np.median(
                                       scale_res[sel]))}
     return out
+
+
+def region_interval(post: Posterior, inside, outside=None, *, level: float = 0.9) -> dict:
+    """The posterior of a region's mean log E and of its log contrast with its surroundings,
+    and whether the data bound the contrast (the rule :data:`BOUND_RULE`).
+
+    Parameters
+    ----------
+    post : Posterior
+        On a grid.
+    inside : bool ndarray ``grid.shape``
+        The region (e.g. an inclusion's ball ∩ the lungs).
+    outside : bool ndarray ``grid.shape``, optional
+        What it is compared with (e.g. a shell around it); default the rest of the mask.
+    level : float
+        Of the central credible intervals, in (0, 1).
+
+    Returns
+    -------
+    dict
+        ``mean_logE`` (MAP of the region's mean of log E, log Pa), ``mean_sd``,
+        ``mean_prior_sd``, ``mean_E_interval_pa`` (``[lo, hi]`` of exp(mean log E), Pa);
+        ``contrast`` (``exp(c*)``, the MAP's geometric-mean contrast), ``contrast_sd_log``,
+        ``contrast_prior_sd_log``, ``sd_ratio`` (posterior over prior sd of ``c``),
+        ``contrast_interval`` (``[lo, hi]`` of ``exp(c)``), ``bound``: ``"bounded"``,
+        ``"bounded below only"``, ``"bounded above only"``; ``level``, ``rule``.
+    """
+    z = _z(level)
+    w_in = post.weights_of(inside)
+    out = ~np.asarray(inside, bool) if outside is None else np.asarray(outside, bool)
+    w = w_in - post.weights_of(out)
+    m_mean = float(w_in @ post.m_map)
+    v_mean, v_mean_pr = post.linear_variance(w_in)
+    c = float(w @ post.m_map)
+    v, v_pr = post.linear_variance(w)
+    sd, sd_pr = np.sqrt(v), np.sqrt(v_pr)
+    ratio = float(sd / sd_pr) if sd_pr > 0 else 1.0
+    if ratio < BOUND_SD_RATIO:
+        bound = "bounded"
+    else:
+        bound = "bounded below only" if c > 0 else "bounded above only"
+    return {"level": float(level), "mean_logE": m_mean, "mean_sd": float(np.sqrt(v_mean)),
+            "mean_prior_sd": float(np.sqrt(v_mean_pr)),
+            "mean_E_interval_pa": [float(np.exp(m_mean - z * np.sqrt(v_mean))),
+                                   float(np.exp(m_mean + z * np.sqrt(v_mean)))],
+            "contrast": float(np.exp(c)), "contrast_sd_log": float(sd),
+            "contrast_prior_sd_log": float(sd_pr), "sd_ratio": ratio,
+            "contrast_interval": [float(np.exp(c - z * sd)), float(np.exp(c + z * sd))],
+            "bound": bound, "rule": BOUND_RULE}
 
 
 def _z(level) -> float:
