@@ -883,6 +883,10 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
                            "std_logE_median": float(np.median(sd[r])),
                            "resolution_median": float(np.median(res[r])),
                            "scale_resolution_median": float(np.median(scale_res[r]))}
+    if getattr(model, "truth_inclusions", None):  # the flagship: each inclusion's interval
+        from voxlung.report.inclusions import inclusion_intervals
+
+        summary["inclusion_intervals"] = inclusion_intervals(post, model.truth_inclusions)
     coarse_summary = U.identifiability_summary(post)
     summary.update(time_s=dt, effective_parameters=post.data_determined,
                    lattice=f"inverse ({spec.inverse_coarsen}x coarser)",

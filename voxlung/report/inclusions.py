@@ -27,7 +27,7 @@ import numpy as np
 from voxlung.grid import VoxelGrid
 from voxlung.io.atomic import staging_dir, write_text_atomic
 
-__all__ = ["inclusion_contrasts", "scale_free_error", "inclusions_markdown",
+__all__ = ["inclusion_contrasts", "inclusion_intervals", "scale_free_error", "inclusions_markdown",
            "write_inclusions", "chain_inclusions", "chain_inclusion_files",
            "chain_inclusions_md", "INCLUSION_FILES", "SHELL_MM"]
 
@@ -120,6 +120,50 @@ def inclusion_contrasts(E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
     return rows
 
 
+def inclusion_intervals(post, inclusions, *, level: float = 0.9,
+                        shell_mm: float = SHELL_MM) -> list[dict]:
+    """Each inclusion's posterior interval of its contrast and whether the data bound it.
+
+    The contrast here is the geometric one, ``exp(mean ln E inside − mean ln E in the
+    shell)`` (the posterior is Gaussian in ln E), with the ball and shell of
+    :func:`inclusion_contrasts` on the posterior's grid
+    (:func:`voxlung.inverse.uncertainty.region_interval`; the rule
+    :data:`~voxlung.inverse.uncertainty.BOUND_RULE`).
+
+    Parameters
+    ----------
+    post : Posterior
+        On a grid (``post.grid``, ``post.mask``).
+    inclusions : sequence of dict
+        As :func:`inclusion_contrasts`.
+    level : float
+        Of the credible interval.
+    shell_mm : float
+        Thickness of the comparison shell, mm.
+
+    Returns
+    -------
+    list of dict
+        Per inclusion ``name`` and the keys of ``region_interval`` (``contrast``,
+        ``contrast_interval``, ``sd_ratio``, ``bound``, ...); None values where the ball or
+        its shell holds no voxel of the posterior's mask.
+    """
+    from voxlung.inverse.uncertainty import region_interval
+
+    rows = []
+    for inc, (inside, shell) in zip(inclusions, _balls(post.grid, post.mask, inclusions,
+                                                       shell_mm), strict=True):
+        row = {"name": inc["name"], "voxels_inside": int(inside.sum()),
+               "voxels_outside": int(shell.sum())}
+        if inside.any() and shell.any():
+            row.update(region_interval(post, inside, shell, level=level))
+            row.pop("rule")
+        else:
+            row.update(contrast=None, contrast_interval=None, sd_ratio=None, bound=None)
+        rows.append(row)
+    return rows
+
+
 def scale_free_error(E_star: np.ndarray, E_true: np.ndarray, lungs: np.ndarray) -> dict:
     """E*'s error once its overall scale is taken out (the scale follows the assumed load).
 
@@ -141,8 +185,10 @@ def _sig(v, nd=3) -> str:
     return "—" if v is None else f"{v:.{nd}g}"
 
 
-def inclusions_markdown(rows: list[dict], scale_free: dict | None = None) -> list[str]:
-    """The ``## Inclusions`` section of a report: the contrast table and what it means."""
+def inclusions_markdown(rows: list[dict], scale_free: dict | None = None,
+                        intervals: list[dict] | None = None) -> list[str]:
+    """The ``## Inclusions`` section of a report: the contrast table and what it means
+    (``intervals``: :func:`inclusion_intervals`, the posterior's, where it was computed)."""
     L = ["## Inclusions", "",
          f"Contrast: mean E over each inclusion's lung voxels over the mean E in a "
          f"{SHELL_MM:g} mm shell of lung around it (other inclusions excluded), for the "
@@ -159,6 +205,25 @@ def inclusions_markdown(rows: list[dict], scale_free: dict | None = None) -> lis
                  f"{_sig(r['E_true_inside_Pa'])} / {_sig(r['E_star_inside_Pa'])} | "
                  f"{_sig(r['E_true_outside_Pa'])} / {_sig(r['E_star_outside_Pa'])} |")
     L.append("")
+    if intervals:
+        from voxlung.inverse.uncertainty import BOUND_RULE
+
+        level = next((v["level"] for v in intervals if v.get("level")), 0.9)
+        L += [f"Posterior of each contrast (the Laplace posterior of ln E on the inverse's "
+              f"lattice; the geometric contrast exp(mean ln E inside − mean ln E in the "
+              f"shell)), its {100 * level:.0f} % credible interval and what the data bound. "
+              f"Rule: {BOUND_RULE}.", "",
+              f"| inclusion | true contrast | posterior contrast | {100 * level:.0f} % interval "
+              "| sd ratio (posterior / prior) | true inside the interval | the data |",
+              "|---|---:|---:|---:|---:|---|---|"]
+        for r, v in zip(rows, intervals, strict=True):
+            ci, t = v.get("contrast_interval"), r.get("true_contrast")
+            inside = "—" if ci is None or t is None else ("yes" if ci[0] <= t <= ci[1]
+                                                          else "no")
+            cis = "—" if ci is None else f"{_sig(ci[0])} – {_sig(ci[1])}"
+            L.append(f"| {r['name']} | {_sig(t)} | {_sig(v.get('contrast'))} | {cis} | "
+                     f"{_sig(v.get('sd_ratio'), 2)} | {inside} | {v.get('bound') or '—'} |")
+        L.append("")
     if scale_free is not None:
         L += [f"With its overall scale taken out (E* × {scale_free['scale']:.3g}: the scale "
               "follows the calibrated pleural pressure, not the data), E*'s median relative "
@@ -271,5 +336,8 @@ def chain_inclusions_md(ch) -> list[str]:
     if rows is None:
         return []
     m = ch.model
-    return inclusions_markdown(rows, scale_free_error(ch.E_star, m.truth_E, m.lungs)) + [
+    intervals = ((getattr(ch, "uncertainty", None) or {}).get("summary") or {}).get(
+        "inclusion_intervals")
+    return inclusions_markdown(rows, scale_free_error(ch.E_star, m.truth_E, m.lungs),
+                               intervals) + [
         "![E_inclusions](E_inclusions.png)", ""]
