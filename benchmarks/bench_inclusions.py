@@ -23,8 +23,17 @@ error, the misfit, the solves and the time. Methods:
 Each case also records the data's sensitivity to the ball: the misfit RMS of the true E and
 of the true E with the ball's contrast divided by 4 (8× → 2×), both forward solves on the
 inverse's lattice. A second table sweeps the knobs (stages / block edge, L-BFGS iterations)
-on one case: accuracy against time. One timed run per row (each is seconds to a minute),
-after a warm-up estimate.
+on one case: accuracy against time. A third (``intervals``) asks how far the data constrain
+the 8× stiff balls (10 and 15 mm, exact data): the Laplace posterior around each method's
+E* (rank 40), the 90 % credible interval of the ball's log contrast with the rest of the lungs
+(:func:`voxlung.inverse.uncertainty.region_interval`), whether it contains the true contrast
+and the bound rule's verdict ("bounded below only" where the data do not shrink the prior's
+sd of that contrast by 10 %), and the data's own verdict without the Gaussian: the change of
+the misfit, in units of the noise model's σ², when E* in the ball is raised to the true
+contrast (below 2.71, the 90 % point of χ²₁, the data do not exclude the truth); and, per
+~20 mm block of the lungs (4 × 4 × 4 voxels), the Spearman correlation of the posterior sd of
+the block's mean log E with its actual |log error|. One timed run per row (each is seconds to
+a minute), after a warm-up estimate.
 
     python benchmarks/bench_inclusions.py --json inclusions.json          # ~20 min, 2 cores
     python benchmarks/bench_inclusions.py --json inclusions.json --quick  # a few minutes
@@ -175,6 +184,91 @@ def knobs(*, radius: float, contrast: float, maxiters) -> dict:
     return {"radius_mm": radius, "contrast": contrast, "rows": rows}
 
 
+#: the posterior of the intervals table: rank and oversampling (the command's defaults)
+POST_RANK, POST_OVERSAMPLING = 40, 10
+#: the blocks of the sd-against-error correlation: edge in voxels (20 mm at 5 mm)
+SD_BLOCK = 4
+
+
+def _block_regions(mask: np.ndarray, k: int) -> list[np.ndarray]:
+    """The mask cut into cubes of ``k`` voxels (those holding ≥ k³/2 mask voxels)."""
+    idx = np.indices(mask.shape) // k
+    n = [int(np.ceil(s / k)) for s in mask.shape]
+    lab = (idx[0] * n[1] + idx[1]) * n[2] + idx[2]
+    out = []
+    for b in np.unique(lab[mask]):
+        r = mask & (lab == b)
+        if r.sum() >= k ** 3 / 2:
+            out.append(r)
+    return out
+
+
+def intervals(*, radii, contrast: float, maxiter: int, methods=("h1", "tv")) -> dict:
+    """The posterior interval of each stiff ball's contrast and the sd-error correlation."""
+    from scipy import stats
+
+    from voxlung.inverse.uncertainty import posterior, region_interval
+
+    rows = []
+    for radius in radii:
+        case = make_inverse_case("inclusion", shape=_shape(radius), inclusion_radius_mm=radius,
+                                 inclusion_contrast=contrast)
+        sens = sensitivity(case)
+        true_c = float(np.exp(np.mean(np.log(case.E_true[case.inclusion]))
+                              - np.mean(np.log(case.E_true[case.mask & ~case.inclusion]))))
+        for name in methods:
+            est, dt = _estimate(case, _methods(0.0)[name], maxiter)
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                post = posterior(case.problem, est, weight=case.weight, regions=case.regions,
+                                 rank=min(POST_RANK, est.parameterisation[-1]["n"]),
+                                 oversampling=POST_OVERSAMPLING)
+            t_post = time.perf_counter() - t0
+            iv = region_interval(post, case.inclusion)
+            lo, hi = iv["contrast_interval"]
+            sd, err = [], []
+            m = case.mask
+            logerr = np.abs(np.log(est.E[m] / case.E_true[m]))
+            for r in _block_regions(case.mask, SD_BLOCK):
+                sd.append(np.sqrt(post.linear_variance(post.weights_of(r))[0]))
+                err.append(abs(float(np.mean(np.log(est.E[r])) - np.mean(np.log(
+                    case.E_true[r])))))
+            # the data's own verdict on the true contrast (nonlinear, no Gaussian): E* with
+            # the ball raised to the true contrast, the misfit's change in units of σ²
+            obj = make_objective(case.problem, case.u_target, case.weight)
+            sigma = post.info["noise"]["sigma_mm"]
+            J0 = obj.misfit(obj.theta_of(est.E))[0]
+            up = np.where(case.inclusion, est.E * true_c / iv["contrast"], est.E)
+            J1, _, rms1 = obj.misfit(obj.theta_of(up))
+            rows.append({"radius_mm": radius, "contrast": contrast, "method": name,
+                         "true_geo_contrast": true_c, "posterior_contrast": iv["contrast"],
+                         "interval_lo": lo, "interval_hi": hi,
+                         "contains_truth": bool(lo <= true_c <= hi),
+                         "sd_ratio": iv["sd_ratio"], "bound": iv["bound"],
+                         "contrast_sd_log": iv["contrast_sd_log"],
+                         "contrast_prior_sd_log": iv["contrast_prior_sd_log"],
+                         "parameters": int(post.m_map.size),
+                         "sigma_mm": post.info["noise"]["sigma_mm"],
+                         "misfit_rms_mm": est.misfit_rms_mm,
+                         "misfit_rms_at_true_contrast_mm": rms1,
+                         "truth_misfit_rms_mm": sens["misfit_true_mm"],
+                         "truth_contrast_div4_misfit_rms_mm": sens["misfit_contrast_div4_mm"],
+                         "delta_chi2_at_true_contrast": 2.0 * (J1 - J0) / sigma ** 2,
+                         "hessian_products": post.n_hessian_products,
+                         "estimate_s": dt, "posterior_s": t_post,
+                         "sd_blocks": len(sd),
+                         "spearman_sd_error_blocks": float(stats.spearmanr(sd, err)[0]),
+                         "spearman_sd_error_voxels": float(stats.spearmanr(
+                             post.std_logE[m], logerr)[0])})
+            r = rows[-1]
+            print(f"interval r={radius} {name}: {r['posterior_contrast']:.2f} "
+                  f"[{lo:.2f}, {hi:.2f}] true {true_c:.2f} {r['bound']}; sd-error rho "
+                  f"{r['spearman_sd_error_blocks']:.2f} ({len(sd)} blocks)", flush=True)
+    return {"rows": rows, "rank": POST_RANK, "oversampling": POST_OVERSAMPLING,
+            "sd_block_mm": 5.0 * SD_BLOCK, "level": 0.9}
+
+
 def run_benchmark(path, *, quick: bool = False) -> dict:
     # warm-up: numba and the solver caches
     warm = make_inverse_case("inclusion", shape=(12, 10, 16), inclusion_radius_mm=5.0)
@@ -182,11 +276,14 @@ def run_benchmark(path, *, quick: bool = False) -> dict:
     if quick:
         results = {"sweep": sweep(radii=(10.0,), contrasts=(0.35, 8.0), noises=(0.0, 0.5),
                                   maxiter=15),
-                   "knobs": knobs(radius=10.0, contrast=8.0, maxiters=(15,))}
+                   "knobs": knobs(radius=10.0, contrast=8.0, maxiters=(15,)),
+                   "intervals": intervals(radii=(10.0,), contrast=8.0, maxiter=15,
+                                          methods=("h1",))}
     else:
         results = {"sweep": sweep(radii=(5.0, 10.0, 15.0), contrasts=(0.35, 3.0, 8.0),
                                   noises=(0.0, 0.5), maxiter=20),
-                   "knobs": knobs(radius=10.0, contrast=8.0, maxiters=(10, 30))}
+                   "knobs": knobs(radius=10.0, contrast=8.0, maxiters=(10, 30)),
+                   "intervals": intervals(radii=(10.0, 15.0), contrast=8.0, maxiter=20)}
     results["shape"] = {"radius <= 10 mm": list(SHAPE), "radius > 10 mm": list(INCLUSION_SHAPE)}
     results["spacing_mm"] = 5.0
     results["note"] = (f"TV eps {TV_EPS}, beta {TV_BETA_FACTOR} x the auto beta; recovered = "
@@ -204,6 +301,13 @@ TABLES = [table("Recovered contrast per ball, noise and method", "sweep.rows",
                  "misfit_true_mm", "misfit_contrast_div4_mm", "misfit_uniform_mm"]),
           table("Smallest ball recovered within 50 % of its contrast (every contrast)",
                 "sweep.smallest", ["noise_mm", "method", "smallest_radius_recovered_mm"]),
+          table("How far the data constrain the 8x stiff balls (exact data): posterior 90 % "
+                "interval of the ball's geometric contrast with the rest of the lungs",
+                "intervals.rows",
+                ["radius_mm", "method", "true_geo_contrast", "posterior_contrast",
+                 "interval_lo", "interval_hi", "contains_truth", "sd_ratio", "bound",
+                 "delta_chi2_at_true_contrast", "sigma_mm", "spearman_sd_error_blocks",
+                 "sd_blocks", "posterior_s"]),
           table("Accuracy against time (radius 10 mm, 8x)", "knobs.rows",
                 ["grid", "maxiter", "parameters", "recovered_contrast", "true_contrast",
                  "median_error", "solves", "time_s"])]

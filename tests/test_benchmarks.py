@@ -144,6 +144,11 @@ def test_inclusions_quick(tmp_path):
     for case in r["sweep"]["cases"]:
         assert case["misfit_contrast_div4_mm"] > case["misfit_true_mm"]
     assert r["knobs"]["rows"]
+    (iv,) = r["intervals"]["rows"]  # quick: the 10 mm 8x ball, H1
+    lo, hi = iv["interval_lo"], iv["interval_hi"]
+    assert 0 < lo < iv["posterior_contrast"] < hi and iv["hessian_products"] == 100
+    assert iv["bound"] in ("bounded", "bounded below only", "bounded above only")
+    assert iv["contains_truth"] == (lo <= iv["true_geo_contrast"] <= hi)
     assert "## Recovered contrast per ball" in _markdown(tmp_path, "inclusions")
     _only(tmp_path)
 
@@ -161,4 +166,23 @@ def test_uncertainty_quick(tmp_path):
     time_target, products = r["targets"]
     assert time_target["met"] is None and products["met"] is True
     assert "## Posterior against its rank" in _markdown(tmp_path, "uncertainty")
+    _only(tmp_path)
+
+
+def test_image_inverse_quick(tmp_path):
+    """The image inverse benchmark (issue 26, "from images"): the tiny mechanical inclusions
+    phantom registered with the default preset, E* from the exact and from the registered
+    displacement with the true load; EPE, errors, the inclusions' contrasts per row, the
+    targets not covered in quick mode."""
+    r = _bench("image-inverse", tmp_path)["results"]
+    exact, reg = r["rows"]
+    assert exact["data"] == "exact displacement" and reg["data"] == "registered (default)"
+    assert exact["epe_mean_mm"] is None and reg["epe_mean_mm"] > 0
+    for row in r["rows"]:
+        assert 0 <= row["median_error"] and -1 <= row["spearman"] <= 1
+        assert len(row["inclusions"]) == 4 and row["solves"] > 0
+    assert {"base", "middle", "apex"} <= {x["region"] for x in r["regions"]}
+    assert all(t["met"] is None for t in r["targets"])
+    assert "## E* from exact and registered displacement" in _markdown(tmp_path,
+                                                                         "image-inverse")
     _only(tmp_path)

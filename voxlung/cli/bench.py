@@ -27,6 +27,7 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "static-memory": "bench_static_memory.py",
               "inclusions": "bench_inclusions.py",
               "uncertainty": "bench_uncertainty.py",
+              "image-inverse": "bench_image_inverse.py",
               "demo-scenes": "bench_demo_scenes.py"}
 
 
