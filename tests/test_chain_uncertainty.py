@@ -141,3 +141,30 @@ def test_the_report_says_when_the_rank_cuts_informed_directions():
     assert "rank is too low" in md(21.9) and "upper bound" in md(21.9)
     assert "rank is too low" not in md(0.3)
     assert "~20 mm" in md(0.3)
+
+
+def test_the_chain_gives_each_inclusion_its_posterior_interval(monkeypatch):
+    """A model whose truth has an inclusion (a 12 mm ball in the stiff lower part): the chain's
+    posterior summary holds its contrast interval against its shell (the report's
+    :func:`~voxlung.report.inclusions.inclusion_intervals` of the posterior) and the
+    inclusions section of report.md the interval table with the bound rule's verdict."""
+    from voxlung.report.inclusions import chain_inclusions_md
+
+    m = _toy()
+    scene = _scene()
+    _registered(monkeypatch, m, scene)
+    X = m.grid.voxel_centres()
+    z = X[..., 2]
+    E = np.where(m.lungs, np.where(z < np.median(z[m.lungs]), 1600.0, 800.0), 0.0)
+    centre = X[tuple(np.argwhere(m.lungs & (z < np.quantile(z[m.lungs], 0.3)))[0])]
+    inc = {"name": "ball", "kind": "stiff", "centre_mm": [float(c) for c in centre],
+           "radius_mm": 12.0, "contrast": 1.0, "lung": "left"}
+    m = dataclasses.replace(m, truth_E=E, truth_inclusions=(inc,))
+    ch = run_chain(scene, m)
+    (iv,) = ch.uncertainty["summary"]["inclusion_intervals"]
+    assert iv["name"] == "ball" and iv["voxels_inside"] > 0 and iv["voxels_outside"] > 0
+    lo, hi = iv["contrast_interval"]
+    assert lo < iv["contrast"] < hi
+    assert iv["bound"] in ("bounded", "bounded below only", "bounded above only")
+    md = "\n".join(chain_inclusions_md(ch))
+    assert "credible interval" in md and f"| {iv['bound']} |" in md
