@@ -198,6 +198,67 @@ def _row(label: str, est, dt: float, judged: dict, reg: dict | None) -> dict:
     return row
 
 
+#: ``--posterior``: the rank of the Laplace posterior (the command's default) and the edge of
+#: the blocks of the sd-against-error correlation (voxels: 20 mm at 5 mm)
+POST_RANK, SD_BLOCK = 40, 4
+
+
+def posterior_check(case: dict, est) -> dict:
+    """The Laplace posterior around E* (rank :data:`POST_RANK` + 10): Spearman of the
+    posterior sd with the actual |log error| per region (thirds and inclusions) and per
+    ~20 mm block (the sd of the region's mean log E against the error of that mean), and each
+    inclusion's 90 % contrast interval with the bound rule's verdict."""
+    from bench_inclusions import _block_regions
+    from scipy import stats
+
+    from voxlung.inverse.uncertainty import posterior
+    from voxlung.report.inclusions import inclusion_intervals
+
+    p, ph = case["problem"], case["phantom"]
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        post = posterior(p, est, weight=case["weight"], regions=case["regions"],
+                         rank=POST_RANK, oversampling=10)
+    dt = time.perf_counter() - t0
+    logE, logT = np.log(np.where(p.mask, est.E, 1.0)), np.log(np.where(p.mask, case["E_true"],
+                                                                        1.0))
+
+    def corr(regions):
+        sd, err = [], []
+        for r in regions:
+            sd.append(np.sqrt(post.linear_variance(post.weights_of(r))[0]))
+            err.append(abs(float(np.mean(logE[r]) - np.mean(logT[r]))))
+        return float(stats.spearmanr(sd, err)[0]), len(sd)
+
+    named = [r for r in _regions(p.grid, p.mask, ph.inclusions).values() if r.any()]
+    rho_named, n_named = corr(named)
+    rho_blocks, n_blocks = corr(_block_regions(p.mask, SD_BLOCK))
+    iv = inclusion_intervals(post, ph.inclusions)
+    truth = {}
+    for inc, row in zip(ph.inclusions, iv, strict=True):  # the geometric truth, same regions
+        X = p.grid.voxel_centres()
+        d = np.linalg.norm(X - np.asarray(inc["centre_mm"], float), axis=-1)
+        r = float(inc["radius_mm"])
+        others = np.zeros(p.mask.shape, bool)
+        for o in ph.inclusions:
+            others |= np.linalg.norm(X - np.asarray(o["centre_mm"], float), axis=-1) <= float(
+                o["radius_mm"])
+        inside, shell = p.mask & (d <= r), p.mask & (d > r) & (d <= r + 10.0) & ~others
+        truth[inc["name"]] = float(np.exp(np.mean(logT[inside]) - np.mean(logT[shell])))
+        row["true_geo_contrast"] = truth[inc["name"]]
+        lo, hi = row["contrast_interval"]
+        row["contains_truth"] = bool(lo <= truth[inc["name"]] <= hi)
+    return {"time_s": dt, "hessian_products": post.n_hessian_products,
+            "sigma_mm": post.info["noise"]["sigma_mm"],
+            "spearman_sd_error_regions": rho_named, "regions": n_named,
+            "spearman_sd_error_blocks": rho_blocks, "blocks": n_blocks,
+            "spearman_sd_error_voxels": float(stats.spearmanr(
+                post.std_logE[p.mask], np.abs(logE - logT)[p.mask])[0]),
+            "inclusion_intervals": [{k: v for k, v in row.items() if k != "level"}
+                                    for row in iv]}
+
+
 def _region_rows(rows: list[dict]) -> list[dict]:
     out = []
     for row in rows:
@@ -209,7 +270,8 @@ def _region_rows(rows: list[dict]) -> list[dict]:
     return out
 
 
-def run_benchmark(path=None, *, quick: bool = False) -> dict:
+def run_benchmark(path=None, *, quick: bool = False, presets: str | None = None,
+                  posterior: bool = False) -> dict:
     from voxlung.cases.inverse import make_inverse_case
 
     # warm numba (inverse and registration kernels) on tiny cases, untimed
@@ -244,10 +306,21 @@ def run_benchmark(path=None, *, quick: bool = False) -> dict:
     est, dt = estimate(case, coarse_data(case, case["U_true"]))
     rows.append(_row("exact displacement", est, dt, judge(case, est.E), None))
     _say(f"exact: median {rows[-1]['median_error']:.3f}, rho {rows[-1]['spearman']:.3f}")
-    for preset in (PRESETS[:1] if quick else PRESETS):
+    chosen = PRESETS[:1] if quick else PRESETS
+    if presets:
+        chosen = tuple(x.strip() for x in presets.split(","))
+        results["reduced"] = f"presets {list(chosen)}"
+    for preset in chosen:
         u, reg = register_images(case, preset)
         est, dt = estimate(case, coarse_data(case, u))
         rows.append(_row(f"registered ({preset})", est, dt, judge(case, est.E), reg))
+        if posterior and preset == "default":
+            _say("the posterior around the default row's E*")
+            results["posterior"] = posterior_check(case, est)
+            pc = results["posterior"]
+            _say(f"posterior in {pc['time_s']:.0f} s: sd-error rho regions "
+                 f"{pc['spearman_sd_error_regions']:.2f}, blocks "
+                 f"{pc['spearman_sd_error_blocks']:.2f}")
         r = rows[-1]
         _say(f"{preset}: EPE {reg['epe_mean_mm']:.2f} mm in {reg['time_s']:.0f} s; median "
              f"{r['median_error']:.3f}, rho {r['spearman']:.3f} ({dt:.0f} s)")
@@ -277,12 +350,27 @@ TABLES = [table("E* from exact and registered displacement (true load)", "rows",
           table("Inclusion contrasts (mean E in the ball / in a 10 mm shell)", "inclusions",
                 ["data", "name", "true_contrast", "recovered_contrast",
                  "fraction_recovered"]),
+          table("Posterior around the default row's E* (--posterior): each inclusion's 90 % "
+                "interval of its geometric contrast with its 10 mm shell",
+                "posterior.inclusion_intervals",
+                ["name", "true_geo_contrast", "contrast", "contrast_interval",
+                 "contains_truth", "sd_ratio", "bound"]),
           table("Targets", "targets", ["id", "target", "measured", "met"])]
+
+
+def _arguments(ap) -> None:
+    ap.add_argument("--presets", help="comma-separated registration presets (default "
+                                      "default,fast,accurate; quick: default)")
+    ap.add_argument("--posterior", action="store_true",
+                    help="the Laplace posterior (rank 40) around the default preset's E*: "
+                         "sd against the actual error per region and 20 mm block, each "
+                         "inclusion's contrast interval")
 
 
 def main(argv=None) -> int:
     return bench_main("image-inverse", run_benchmark, argv, description=DESCRIPTION,
-                      quick_help="the tiny phantom, default preset only (a smoke test)")
+                      quick_help="the tiny phantom, default preset only (a smoke test)",
+                      arguments=_arguments)
 
 
 if __name__ == "__main__":

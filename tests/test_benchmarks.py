@@ -183,6 +183,7 @@ def test_image_inverse_quick(tmp_path):
         assert len(row["inclusions"]) == 4 and row["solves"] > 0
     assert {"base", "middle", "apex"} <= {x["region"] for x in r["regions"]}
     assert all(t["met"] is None for t in r["targets"])
+    assert "posterior" not in r  # only with --posterior
     assert "## E* from exact and registered displacement" in _markdown(tmp_path,
                                                                          "image-inverse")
     _only(tmp_path)
