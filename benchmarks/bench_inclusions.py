@@ -22,18 +22,18 @@ error, the misfit, the solves and the time. Methods:
 
 Each case also records the data's sensitivity to the ball: the misfit RMS of the true E and
 of the true E with the ball's contrast divided by 4 (8× → 2×), both forward solves on the
-inverse's lattice. A second table sweeps the knobs (stages / block edge, L-BFGS iterations)
-on one case: accuracy against time. A third (``intervals``) asks how far the data constrain
-the 8× stiff balls (10 and 15 mm, exact data): the Laplace posterior around each method's
-E* (rank 40), the 90 % credible interval of the ball's log contrast with the rest of the lungs
-(:func:`voxlung.inverse.uncertainty.region_interval`), whether it contains the true contrast
-and the bound rule's verdict ("bounded below only" where the data do not shrink the prior's
-sd of that contrast by 10 %), and the data's own verdict without the Gaussian: the change of
-the misfit, in units of the noise model's σ², when E* in the ball is raised to the true
-contrast (below 2.71, the 90 % point of χ²₁, the data do not exclude the truth); and, per
-~20 mm block of the lungs (4 × 4 × 4 voxels), the Spearman correlation of the posterior sd of
-the block's mean log E with its actual |log error|. One timed run per row (each is seconds to
-a minute), after a warm-up estimate.
+inverse's lattice. A second table sweeps the knobs (stages / block edge, L-BFGS iterations) on
+one case: accuracy against time. A third (``intervals``) asks how far the data constrain the 8×
+stiff balls (10 and 15 mm, exact data): the Laplace posterior around each method's E* (rank
+40), the 90 % credible interval of the ball's log contrast with a 10 mm shell
+(:func:`voxlung.inverse.uncertainty.region_interval`; and with the rest of the lungs), whether
+it contains the true contrast and the bound rule's verdict ("bounded below only" where the data
+do not shrink the prior's sd of that contrast by 10 %), and the data's own verdict without the
+Gaussian: the change of the misfit, in units of the noise model's σ², when E* in the ball is
+raised to the true contrast (below 2.71, the 90 % point of χ²₁, the data do not exclude the
+truth); and, per ~20 mm block of the lungs (4 × 4 × 4 voxels), the Spearman correlation of the
+posterior sd of the block's mean log E with its actual |log error|. One timed run per row (each
+is seconds to a minute), after a warm-up estimate.
 
     python benchmarks/bench_inclusions.py --json inclusions.json          # ~20 min, 2 cores
     python benchmarks/bench_inclusions.py --json inclusions.json --quick  # a few minutes
@@ -184,6 +184,8 @@ def knobs(*, radius: float, contrast: float, maxiters) -> dict:
     return {"radius_mm": radius, "contrast": contrast, "rows": rows}
 
 
+#: the shell of lung a ball's contrast interval compares with, mm (the flagship's)
+SHELL_MM = 10.0
 #: the posterior of the intervals table: rank and oversampling (the command's defaults)
 POST_RANK, POST_OVERSAMPLING = 40, 10
 #: the blocks of the sd-against-error correlation: edge in voxels (20 mm at 5 mm)
@@ -214,8 +216,11 @@ def intervals(*, radii, contrast: float, maxiter: int, methods=("h1", "tv")) -> 
         case = make_inverse_case("inclusion", shape=_shape(radius), inclusion_radius_mm=radius,
                                  inclusion_contrast=contrast)
         sens = sensitivity(case)
+        X = case.problem.grid.voxel_centres()
+        d = np.linalg.norm(X - np.asarray(case.info["inclusion_centre_mm"]), axis=-1)
+        shell = case.mask & ~case.inclusion & (d <= radius + SHELL_MM)  # as the flagship's
         true_c = float(np.exp(np.mean(np.log(case.E_true[case.inclusion]))
-                              - np.mean(np.log(case.E_true[case.mask & ~case.inclusion]))))
+                              - np.mean(np.log(case.E_true[shell]))))
         for name in methods:
             est, dt = _estimate(case, _methods(0.0)[name], maxiter)
             t0 = time.perf_counter()
@@ -225,7 +230,8 @@ def intervals(*, radii, contrast: float, maxiter: int, methods=("h1", "tv")) -> 
                                  rank=min(POST_RANK, est.parameterisation[-1]["n"]),
                                  oversampling=POST_OVERSAMPLING)
             t_post = time.perf_counter() - t0
-            iv = region_interval(post, case.inclusion)
+            iv = region_interval(post, case.inclusion, shell)
+            rest = region_interval(post, case.inclusion)  # against both lungs' rest
             lo, hi = iv["contrast_interval"]
             sd, err = [], []
             m = case.mask
@@ -248,6 +254,8 @@ def intervals(*, radii, contrast: float, maxiter: int, methods=("h1", "tv")) -> 
                          "sd_ratio": iv["sd_ratio"], "bound": iv["bound"],
                          "contrast_sd_log": iv["contrast_sd_log"],
                          "contrast_prior_sd_log": iv["contrast_prior_sd_log"],
+                         "vs_rest_interval": rest["contrast_interval"],
+                         "vs_rest_sd_ratio": rest["sd_ratio"], "vs_rest_bound": rest["bound"],
                          "parameters": int(post.m_map.size),
                          "sigma_mm": post.info["noise"]["sigma_mm"],
                          "misfit_rms_mm": est.misfit_rms_mm,
@@ -302,7 +310,7 @@ TABLES = [table("Recovered contrast per ball, noise and method", "sweep.rows",
           table("Smallest ball recovered within 50 % of its contrast (every contrast)",
                 "sweep.smallest", ["noise_mm", "method", "smallest_radius_recovered_mm"]),
           table("How far the data constrain the 8x stiff balls (exact data): posterior 90 % "
-                "interval of the ball's geometric contrast with the rest of the lungs",
+                "interval of the ball's geometric contrast with a 10 mm shell",
                 "intervals.rows",
                 ["radius_mm", "method", "true_geo_contrast", "posterior_contrast",
                  "interval_lo", "interval_hi", "contains_truth", "sd_ratio", "bound",
