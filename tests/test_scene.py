@@ -202,8 +202,10 @@ def test_calibration_target_larger_than_the_lung_is_refused(toy_model):
 # ------------------------------------------------------------------ the cycle
 @pytest.mark.filterwarnings("ignore::voxlung.pipeline.cycle.LargeStrainWarning")
 def test_superposition_equals_solving_each_time_step(toy_model):
-    """u(t) = a_p(t) u_p + a_g(t) u_g against a direct solve with the combined load."""
-    sc = toy_scene(effects={"gravity": True, "chest_wall": True})
+    """u(t) = a_p(t) u_p + a_g(t) u_g against a direct solve with the combined load (gravity
+    ramped onto the CT: with the default "ct" reference a_g is 0)."""
+    sc = toy_scene(effects={"gravity": True, "chest_wall": True},
+                   loading={"gravity_reference": "unloaded"})
     res = solve_cycle(sc, toy_model)
     assert res.stats["solves"] == 2
     E = res.patterns["pressure"].problem.E
@@ -331,7 +333,9 @@ _COMPANIONS = {("volume", "source", "ct"): {"volume": {"ct": "phantom/ct_phase05
                ("material", "E", "map"): {"material": {"E_map": "phantom/E.nii.gz"}},
                ("loading", "waveform", "csv"): {"loading": {"waveform_csv": "run/volume.csv"}},
                ("loading", "calibrate", "none"): {"loading": {"amplitude_Pa": -300.0}},
-               ("loading", "amplitude_Pa", "-300"): {"loading": {"calibrate": "none"}}}
+               ("loading", "amplitude_Pa", "-300"): {"loading": {"calibrate": "none"}},
+               ("loading", "gravity_ramp_s", "1.0"): {"loading": {
+                   "gravity_reference": "unloaded"}}}
 
 
 def _doc(section, key, value, extra=None):

@@ -27,8 +27,9 @@ phase) and runs, in order:
    E* is not a material property there, and a :class:`ModelMisfitWarning` says so and where;
 7. **validation** on the landmarks (:func:`voxlung.validation.landmark_errors`): every field
    per lung, region and SI layer; with the breathing cycle of the same scene (when given) the
-   cycle's end-inhale field with gravity (its sag from the unloaded CT geometry included)
-   and without.
+   cycle's end-inhale field with gravity and without (with ``loading.gravity_reference =
+   "unloaded"`` the field with gravity includes its sag from the CT geometry; with the default
+   ``"ct"`` the CT is the loaded state, and in the linear model the two fields are equal).
 
 E* is only determined up to the scale of the load: the report states the Δp it assumes.
 """
@@ -630,7 +631,7 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     check = _check_model(fields, model, noise, say)
     if cycle is not None and "gravity" in cycle.patterns:
         k = cycle.peak_index
-        fields["cycle, gravity (sag from the CT geometry)"] = cycle.displacement(k)
+        fields[_gravity_field_name(cycle.scene)] = cycle.displacement(k)
         fields["cycle, no gravity"] = cycle.factors["pressure"][k] * \
             cycle.patterns["pressure"].displacement
 
@@ -643,6 +644,15 @@ def run_chain(scene: Scene, model: LungModel, *, cycle=None, progress: bool = Fa
     return ChainResult(scene, model, spec, fields, E0, dp, calibration, reg, fus, estimate,
                        E_star, table, coarse, timings, solver, model_check=check,
                        uncertainty=unc)
+
+
+def _gravity_field_name(scene: Scene) -> str:
+    """The landmark tables' name of the cycle's end-inhale field with gravity: with
+    ``gravity_reference = "ct"`` the motion from the gravity-loaded CT (linear: the same as
+    without gravity), with ``"unloaded"`` the sag from the CT geometry included."""
+    return ("cycle, gravity (CT is the loaded state)"
+            if scene.loading.gravity_reference == "ct"
+            else "cycle, gravity (sag from the CT geometry)")
 
 
 def _check_model(fields: dict, model: LungModel, noise: float, say) -> dict | None:

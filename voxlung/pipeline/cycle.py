@@ -106,9 +106,12 @@ class CycleResult:
     ----------
     times_s : ndarray (n_t,)
     factors : dict pattern → ndarray (n_t,)
-        Time function of each pattern (pressure in Pa, gravity 0 … 1).
+        Time function of each pattern in the motion (pressure in Pa; gravity: the ramp
+        0 … 1 with ``loading.gravity_reference = "unloaded"``, 0 with ``"ct"``, where the
+        weight's displacement is already in the CT).
     patterns : dict pattern → StaticSolution
-        The unit solves (``"pressure"``: 1 Pa pleural pressure; ``"gravity"``: full gravity).
+        The unit solves (``"pressure"``: 1 Pa pleural pressure; ``"gravity"``: full gravity,
+        with ``"ct"`` the sag that the imaged geometry already contains).
     amplitude_Pa : float
         Peak pleural-pressure change (given or calibrated).
     volume_ml : ndarray (n_t,)
@@ -169,6 +172,31 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
 
     One solve per enabled load pattern (pleural pressure; gravity when on) with the
     constraints of the enabled effects, then ``u(t) = a_p(t) u_p + a_g(t) u_g``.
+
+    Gravity and the CT (``scene.loading.gravity_reference``):
+
+    * ``"ct"`` (default): the CT geometry is the equilibrium under gravity — the lung was
+      imaged hanging under its own weight — and ``u(t)`` is the motion relative to that
+      loaded state, so the cycle starts and ends at the CT (``u = 0`` wherever the breath's
+      pressure change is 0). In the linear model the gravity displacement ``u_g`` is already
+      in the image and the motion is ``a_p(t) u_p``: ``a_g ≡ 0``, no ramp, and the cycle
+      with gravity equals the cycle without it (the gravity pattern is still solved: its
+      size is reported as the sag the image contains). With large deformation
+      (``nonlinear_geometry``) every output time is solved with gravity at full from
+      ``t = 0`` (no ramp) and the motion is ``u(t) − u_g``, ``u_g`` the equilibrium under
+      full gravity and zero breathing pressure, so gravity changes the motion only through
+      the state it acts on (the tangent at ``u_g``). This is a relative-state approximation:
+      the stress-free reference is still the CT geometry, and ``u(t) − u_g`` is stored at
+      the CT point ``X`` rather than at its loaded position ``X + u_g(X)`` (an error of
+      order ``|u_g| · |∇(u − u_g)|``). A prestress formulation (the CT geometry as the
+      reference carrying the gravity solve's stress ``S₀``) would need an initial-stress term
+      in the SVK residual and tangent kernels, which they do not have. The inertial cycle
+      steps only the pressure pattern (the loaded state is at rest). The poroelastic cycle
+      with large deformation and gravity is refused with ``"ct"`` (it would need an initial
+      state): set ``"unloaded"`` for it.
+    * ``"unloaded"``: the CT is the unloaded geometry and gravity is ramped onto it over
+      ``loading.gravity_ramp_s`` (the behaviour before this key): the cycle contains the sag
+      and does not return to the CT.
     ``block=True`` solves both patterns together by block CG (see :func:`solve_patterns`:
     measured no faster on this machine, so not the default).
 
@@ -241,11 +269,30 @@ def _check_before_solving(scene: Scene, model: LungModel, decisions: dict) -> No
     poroelastic effect's time-step rule and hilum."""
     require_built(decisions)
     _one_transient(decisions)
+    if decisions["nonlinear_geometry"].enabled:
+        _check_gravity_reference(scene, decisions)
     if decisions["poroelastic"].enabled:  # its time-step rule and hilum, before any solve
         from voxlung.mechanics.poro import check_scene_times, scene_hilum
 
         check_scene_times(scene)
         scene_hilum(model)
+
+
+def _check_gravity_reference(scene: Scene, decisions: dict) -> None:
+    """The poroelastic cycle with large deformation and gravity has no relative-state form
+    (it would need the gravity equilibrium as its initial state): refuse it with
+    ``gravity_reference = "ct"``."""
+    from voxlung.scene.effects import EffectNotAvailableError
+
+    on = {k: d.enabled for k, d in decisions.items()}
+    if on["poroelastic"] and on["nonlinear_geometry"] and on["gravity"] and \
+            scene.loading.gravity_reference == "ct":
+        raise EffectNotAvailableError(
+            "the poroelastic cycle with large deformation and gravity is not built with "
+            "loading.gravity_reference = \"ct\" (the CT as the gravity-loaded state needs the "
+            "gravity equilibrium as the coupled cycle's initial state): set gravity_reference "
+            "= \"unloaded\" (gravity ramped onto the CT geometry), or turn gravity, "
+            "poroelastic or nonlinear_geometry off")
 
 
 def _calibrated_factors(scene: Scene, model: LungModel, dV: dict, wave: Waveform):
@@ -278,8 +325,10 @@ def _calibrated_factors(scene: Scene, model: LungModel, dV: dict, wave: Waveform
                        "volume_per_Pa_ml": dV["pressure"]}
     t = scene.time.times()
     factors = {"pressure": amplitude * wave(t)}
-    if "gravity" in dV:
-        factors["gravity"] = gravity_ramp(t, scene.loading.gravity_ramp_s)
+    if "gravity" in dV:  # "ct": the weight's displacement is in the image, not in the motion
+        factors["gravity"] = (gravity_ramp(t, scene.loading.gravity_ramp_s)
+                              if scene.loading.gravity_reference == "unloaded"
+                              else np.zeros_like(t))
     volume = sum(factors[n] * dV[n] for n in dV)
     peak_p = float(np.max(np.abs(factors["pressure"])))
     tidal = float(np.max(volume) - np.min(volume)) if "gravity" not in dV else float(
@@ -309,6 +358,7 @@ def _after_the_patterns(res: CycleResult, problems: dict, say, force: bool = Fal
         _poro_cycle(res, problems, on["nonlinear_geometry"], say)
     res.decisions = revise_nonlinear(res.decisions, res.stats["peak_principal_strain"])
     if res.decisions["nonlinear_geometry"].enabled and not on["nonlinear_geometry"]:
+        _check_gravity_reference(res.scene, res.decisions)
         _announce_switch(res, say, force)
     if on["poroelastic"] and res.decisions["nonlinear_geometry"].enabled and \
             not on["nonlinear_geometry"]:  # "auto" turned it on: the large-deformation cycle
@@ -402,26 +452,29 @@ def _transient_cycle(res: CycleResult, say) -> None:
     u_lin = sum(res.factors[n][:, None, None, None, None] * s.nodal_displacement
                 for n, s in res.patterns.items())
     if on["nonlinear_geometry"]:
-        from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
 
         say(f"solving the nonlinear (St Venant–Kirchhoff) cycle: {len(t)} output times")
         notes = _NewtonNotes(say, t)
-        res.transient = solve_nonlinear_sequence(  # the pleural pressure follows the pleura
-            {n: s.system for n, s in res.patterns.items()}, res.factors, follower="pressure",
-            rtol=res.scene.solver.newton_rtol, method=res.scene.solver.method,
-            progress=notes, newton_progress=notes.iteration)
+        loaded = "gravity" in res.patterns and res.scene.loading.gravity_reference == "ct"
+        res.transient = _nonlinear_cycle(res, notes, loaded)
         key, info = "nonlinear", res.transient.summary()
+        if loaded:
+            info["gravity_reference"] = "ct"
+            info["gravity_state_newton_iterations"] = int(sum(
+                a.newton_iterations for a in res.transient.attempts[0]))
     else:
         from voxlung.mechanics.dynamics import solve_dynamic
 
         say(f"solving the inertial (Newmark) cycle: {len(res.patterns)} pattern(s), about "
             f"{res.stats['estimate']['newmark_steps']} steps")
+        # a pattern with no part in the motion (gravity with "ct": the loaded state is at
+        # rest) stays at rest: not stepped
         dyn = {n: solve_dynamic(s.problem, t, (lambda tt, f=res.factors[n]: np.interp(tt, t, f)),
                                 density=res.model.density, substeps="auto", system=s.system,
                                 rtol=res.scene.solver.rtol,  # linear Newmark steps
                                 method=res.scene.solver.method,
                                 progress=_StepNotes(say, f"Newmark, {n} pattern"))
-               for n, s in res.patterns.items()}
+               for n, s in res.patterns.items() if np.any(res.factors[n] != 0)}
         first = next(iter(dyn.values()))
         res.transient = dataclasses.replace(
             first, nodal_displacement=sum(d.nodal_displacement for d in dyn.values()),
@@ -453,6 +506,42 @@ def _transient_cycle(res: CycleResult, say) -> None:
         res.landmarks_mm = res.model.landmarks[None] + np.stack([sample_nodal(
             SimpleNamespace(node_grid=ng, nodal_displacement=u), res.model.landmarks)
             for u in res.transient.nodal_displacement])
+
+
+def _nonlinear_cycle(res: CycleResult, notes, loaded: bool):
+    """The SVK sequence of the cycle (:func:`solve_nonlinear_sequence`, the pleural pressure
+    a follower load). ``loaded`` (gravity on, ``gravity_reference = "ct"``): gravity at full
+    at every output time, the equilibrium under full gravity and no breath ``u_g`` solved
+    first (combination 0), and the motion ``u(t) − u_g`` (volume change relative to it)
+    returned; its ``steps``/``attempts`` keep combination 0 first."""
+    from voxlung.mechanics.nonlinear import solve_nonlinear_sequence
+
+    systems = {n: s.system for n, s in res.patterns.items()}
+    kw = dict(follower="pressure", rtol=res.scene.solver.newton_rtol,
+              method=res.scene.solver.method)
+    if not loaded:
+        return solve_nonlinear_sequence(systems, res.factors, progress=notes,
+                                        newton_progress=notes.iteration, **kw)
+    fac = {n: np.concatenate([[1.0 if n == "gravity" else 0.0],
+                              np.ones_like(f) if n == "gravity" else f])
+           for n, f in res.factors.items()}
+
+    def progress(k, n, t, step):  # combination 0 is the gravity state, not an output time
+        if k == 0:
+            if step.converged and t >= 1.0:
+                notes.say("large deformation: the equilibrium under full gravity and no "
+                          "breath (the state the CT shows) reached")
+                notes.steps = notes.cuts = notes.newton = 0
+            return
+        notes(k - 1, n - 1, t, step)
+
+    seq = solve_nonlinear_sequence(systems, fac, progress=progress,
+                                   newton_progress=lambda k, t, i, r: notes.iteration(
+                                       max(k - 1, 0), t, i, r), **kw)
+    U = seq.nodal_displacement
+    dV = seq.volume_change_ml
+    return dataclasses.replace(seq, nodal_displacement=U[1:] - U[0],
+                               volume_change_ml=None if dV is None else dV[1:] - dV[0])
 
 
 class _StepNotes:
@@ -625,6 +714,7 @@ def _cycle_stats(res: CycleResult) -> dict:
         g = np.linalg.norm(res.patterns["gravity"].displacement, axis=-1)[lungs]
         stats["gravity_peak_displacement_mm"] = float(g.max())
         stats["gravity_mean_displacement_mm"] = float(g.mean())
+        stats["gravity_reference"] = res.scene.loading.gravity_reference
     ranges = QUIET_BREATHING
     stats["in_quiet_breathing_range"] = {
         "tidal_volume_ml": _inside(res.calibration["tidal_volume_ml"],

@@ -346,6 +346,8 @@ def run_report(res: CycleResult) -> dict:
             "gravity": ("gravity" in res.patterns),
             "gravity_m_s2": list(res.scene.loading.gravity_m_s2) if "gravity" in res.patterns
             else None,
+            "gravity_reference": (res.scene.loading.gravity_reference
+                                  if "gravity" in res.patterns else None),
             "density": ("per voxel from " + str(res.scene.material.density)
                         if isinstance(res.scene.material.density, str)
                         else f"{res.scene.material.density} kg/m³"),
@@ -415,8 +417,12 @@ def _loads_md(r: dict) -> list[str]:
     c, lo = r["calibration"], r["loads"]
     dp = lo["pleural_pressure_peak_Pa"]
     g = lo["gravity_m_s2"]
-    gravity = (f"on, g = ({', '.join(sig(v) for v in g)}) m/s² (LPS)" if lo["gravity"]
-               else "off")
+    ref = {"ct": "the CT is the loaded state (the motion is relative to it)",
+           "unloaded": "ramped onto the CT geometry"}.get(lo.get("gravity_reference"))
+    gravity = "off"
+    if lo["gravity"]:
+        gravity = f"on, g = ({', '.join(sig(v) for v in g)}) m/s² (LPS)" + (
+            f", {ref}" if ref else "")
     k = lo["chest_wall_support_Pa_per_mm"]
     return ["## Loads (every result assumes these)", "",
             f"- pleural pressure: peak change {dp:+.1f} Pa ({sig(dp / CM_H2O_PA, sign=True)} "

@@ -19,11 +19,13 @@ from voxlung.scene.spec import (
     BREATHING_MODELS,
     CHAIN_SECTIONS,
     EFFECTS,
+    GRAVITY_REFERENCES,
     HU_PRESETS,
     TOLERANCE_MAX,
     ChainSpec,
     ConstraintsSpec,
     EffectsSpec,
+    GravityReferenceError,
     LabelsSpec,
     LoadingSpec,
     MaterialSpec,
@@ -327,8 +329,21 @@ def _parse_loading(t: _Table, volume: VolumeSpec) -> LoadingSpec:
     target = t.number("target_volume_ml", 500.0 if calibrate == "volume" else None,
                       lo=0.0, lo_open=True, unit="mL", allow_none=True)
     g = t.vector3("gravity_m_s2", [0.0, 9.80665, 0.0], unit="m/s²")
+    ramp_given = t.has("gravity_ramp_s")
     ramp = t.number("gravity_ramp_s", 1.0, lo=0.0, unit="s")
+    reference = t.raw("gravity_reference", "ct")
+    if reference not in GRAVITY_REFERENCES:
+        raise GravityReferenceError(
+            f"loading.gravity_reference = {reference!r}: allowed \"ct\" (the CT is the "
+            "equilibrium under gravity: the cycle starts and ends at the CT) or \"unloaded\" "
+            "(the CT is the unloaded geometry: gravity is ramped onto it over gravity_ramp_s)")
     t.finish()
+    if ramp_given and reference == "ct":
+        raise GravityReferenceError(
+            f"loading.gravity_ramp_s = {ramp:g}: with gravity_reference = \"ct\" (the "
+            "default: the CT already hangs under its weight) gravity is not ramped in; remove "
+            "gravity_ramp_s, or set gravity_reference = \"unloaded\" to ramp gravity onto "
+            "the CT geometry")
     if waveform == "csv" and not wcsv:
         raise SceneError('loading.waveform_csv: waveform = "csv" needs a CSV file with '
                          "columns time_s, pressure_Pa")
@@ -347,7 +362,7 @@ def _parse_loading(t: _Table, volume: VolumeSpec) -> LoadingSpec:
     if calibrate == "phases" and not volume.two_phases:
         raise SceneError('loading.calibrate = "phases": needs two phases (volume.source = '
                          '"4dct" or "phantom", or a [volume.synthetic_motion] of the CT)')
-    return LoadingSpec(waveform, wcsv, amp, calibrate, target, g, ramp)
+    return LoadingSpec(waveform, wcsv, amp, calibrate, target, g, ramp, reference)
 
 
 def _parse_constraints(t: _Table) -> ConstraintsSpec:

@@ -38,6 +38,15 @@ class SceneError(InputError):
     """A scene file or declaration is invalid (names the key, the value, what is allowed)."""
 
 
+class GravityReferenceError(SceneError):
+    """``loading.gravity_reference`` is not one of :data:`GRAVITY_REFERENCES`, or contradicts
+    another loading key (a gravity ramp with the CT as the loaded state)."""
+
+
+#: what the CT geometry is with respect to the lung's weight (``loading.gravity_reference``):
+#: ``"ct"`` the gravity-loaded equilibrium, ``"unloaded"`` the geometry gravity is ramped onto
+GRAVITY_REFERENCES = ("ct", "unloaded")
+
 #: the physical effects a scene switches on or off (DESIGN §6)
 EFFECTS = ("heterogeneity", "gravity", "chest_wall", "poroelastic", "nonlinear_geometry",
            "inertia")
@@ -220,7 +229,17 @@ class LoadingSpec:
     gravity_m_s2 : tuple of 3 floats
         Gravitational acceleration, LPS, m/s²; supine (0, 9.80665, 0) (posterior).
     gravity_ramp_s : float
-        Gravity ramps in linearly over this time (s).
+        With ``gravity_reference = "unloaded"``: gravity ramps in linearly over this time
+        (s). Not used (and refused when given) with ``"ct"``.
+    gravity_reference : {"ct", "unloaded"}
+        What the CT geometry is with respect to the lung's weight. ``"ct"`` (default): the
+        CT is the equilibrium under gravity (it was imaged hanging under its own weight), so
+        the cycle's motion is relative to the gravity-loaded state: it starts and ends at the
+        CT, and gravity changes the motion only through the state it acts on (linear model:
+        not at all; large deformation: the tangent at the gravity equilibrium; see
+        :func:`voxlung.pipeline.cycle.solve_cycle`). ``"unloaded"``: the CT is the
+        unloaded geometry and gravity is ramped onto it over ``gravity_ramp_s`` (the
+        behaviour before this key: the cycle then includes the sag and does not close).
     """
 
     waveform: str = "seed"
@@ -230,6 +249,7 @@ class LoadingSpec:
     target_volume_ml: float | None = 500.0
     gravity_m_s2: tuple[float, float, float] = (0.0, 9.80665, 0.0)
     gravity_ramp_s: float = 1.0
+    gravity_reference: str = "ct"
 
 
 @dataclass(frozen=True)
