@@ -164,3 +164,20 @@ def test_nonlinear_ct_motion_is_the_state_difference_and_gravity_acts_through_it
 
     u_lm = sample_nodal(SimpleNamespace(node_grid=ng, nodal_displacement=got), X)
     np.testing.assert_allclose(ct.landmarks_mm[k], X + u_lm, rtol=0, atol=1e-12)
+
+
+def test_poroelastic_large_deformation_with_the_ct_reference_is_refused_before_solving(
+        model, monkeypatch):
+    """That cycle would need the gravity equilibrium as its initial state: a named error
+    that says what to set, before any solve."""
+    import voxlung.pipeline.cycle as cycle
+    from voxlung.scene.effects import EffectNotAvailableError
+
+    def boom(*a, **k):
+        raise AssertionError("solved before refusing")
+
+    monkeypatch.setattr(cycle, "solve_patterns", boom)
+    sc = _scene("ct", time={"period_s": 1.0, "inhale_s": 0.4, "dt_s": 0.1},
+                effects={"poroelastic": True, "nonlinear_geometry": True, "inertia": False})
+    with pytest.raises(EffectNotAvailableError, match='gravity_reference = "unloaded"'):
+        cycle.solve_cycle(sc, model)

@@ -27,7 +27,8 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "static-memory": "bench_static_memory.py",
               "inclusions": "bench_inclusions.py",
               "uncertainty": "bench_uncertainty.py",
-              "demo-scenes": "bench_demo_scenes.py"}
+              "demo-scenes": "bench_demo_scenes.py",
+              "gravity-reference": "bench_gravity_reference.py"}
 
 
 #: ``voxlung bench --help`` (plain text; the module docstring is the Sphinx page)
