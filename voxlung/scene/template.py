@@ -82,8 +82,8 @@ target_volume_ml = 500      # tidal volume change (calibrate = "volume"), mL
 # amplitude_Pa = -300       # peak pleural-pressure change (negative inflates)
 gravity_m_s2 = [0.0, 9.80665, 0.0]  # LPS; supine gravity points posterior (+y)
 gravity_reference = "ct"    # "ct" (the CT shows the lung under its weight) | "unloaded"
-#                             "ct": the cycle starts and ends at the CT; "unloaded": gravity
-#                             is ramped onto the CT geometry (the cycle keeps the sag)
+                            # "ct": the cycle starts and ends at the CT; "unloaded": gravity
+                            # is ramped onto the CT geometry (the cycle keeps the sag)
 # gravity_ramp_s = 1.0      # "unloaded" only: gravity ramps in over this time
 
 [constraints]
