@@ -10,7 +10,8 @@ same). For each it records the landmark error of the cycle's end-inhale field ag
 phantom's end-inhale landmarks (:func:`voxlung.validation.landmark_errors`: magnitude mean,
 median, p95 and max, mm), beside "no motion", and how far the cycle is from closing (max |u|
 at the end of the period, mm). ``--nonlinear`` adds the same three with large deformation
-(St Venant–Kirchhoff, follower pleural pressure: minutes at the quick size).
+(St Venant–Kirchhoff, follower pleural pressure: minutes each at the tiny size); a cycle
+that does not converge is recorded with the solver's reason.
 
 The full mode uses the demo's quick phantom (2.5 mm voxels); ``--quick`` the tiny phantom
 (5 mm) of the same scene. One run each (no timing is compared; wall times are recorded).
@@ -34,11 +35,11 @@ from _runner import main as bench_main  # noqa: E402
 from _runner import publish, table  # noqa: E402
 
 COLUMNS = ["geometry", "gravity_reference", "mean_mm", "median_mm", "p95_mm", "max_mm",
-           "closure_mm", "peak_pressure_Pa", "wall_s"]
+           "closure_mm", "peak_pressure_Pa", "wall_s", "failed"]
 TABLES = [table("Landmark error of the cycle's end-inhale field (magnitude, mm)", "rows",
                 COLUMNS, key="case",
                 note="closure_mm: max |u| at the end of the period (0 = the cycle returns "
-                     "to the CT)")]
+                     "to the CT); failed: a large-deformation cycle that did not converge")]
 
 
 def _errors(e: np.ndarray) -> dict:
@@ -57,15 +58,20 @@ def _case(scene, model, reference: str | None, nonlinear: bool) -> tuple[dict, n
     else:
         sc = dataclasses.replace(scene.with_effects(gravity=True, **eff), loading=dataclasses.
                                  replace(scene.loading, gravity_reference=reference))
+    from voxlung.errors import NonlinearConvergenceError
+
+    row = {"geometry": "nonlinear" if nonlinear else "linear",
+           "gravity_reference": reference or "gravity off"}
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the demo's large-strain warning
-        res = solve_cycle(sc, model)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the demo's large-strain warning
+            res = solve_cycle(sc, model)
+    except NonlinearConvergenceError as exc:  # recorded, the other cases still run
+        return {**row, "failed": str(exc), "wall_s": time.perf_counter() - t0}, None
     wall = time.perf_counter() - t0
     k, n = res.peak_index, len(res.times_s) - 1
-    row = {"geometry": "nonlinear" if nonlinear else "linear",
-           "gravity_reference": reference or "gravity off",
-           "closure_mm": float(np.abs(res.displacement(n)).max()),
+    row = {**row, "closure_mm": float(np.abs(res.displacement(n)).max()),
            "peak_pressure_Pa": res.calibration["peak_pressure_Pa"], "peak_index": k,
            "peak_time_s": float(res.times_s[k]), "wall_s": wall,
            "gravity_peak_displacement_mm": res.stats.get("gravity_peak_displacement_mm")}
@@ -89,14 +95,16 @@ def run_benchmark(json_path=None, *, quick: bool = False, nonlinear: bool = Fals
         for ref in ("ct", "unloaded", None):
             row, u = _case(scene, model, ref, nl)
             name = f"{row['geometry']}, {row['gravity_reference']}"
-            rows[name], fields[name] = row, u
+            rows[name] = row
+            if u is not None:
+                fields[name] = u
     table_ = landmark_errors(fields, model.grid, model.landmarks, model.landmarks_inhale,
                              lungs={"left": model.masks["lung_left"],
                                     "right": model.masks["lung_right"]})
     out = {"no motion": {"geometry": "-", "gravity_reference": "-",
                          **_errors(table_.errors["no motion"])}}
     for name, row in rows.items():
-        out[name] = {**row, **_errors(table_.errors[name])}
+        out[name] = {**row, **(_errors(table_.errors[name]) if name in fields else {})}
     results = {"scene": scene.name, "size": scene.volume.size,
                "spacing_mm": model.grid.spacing.tolist(), "landmarks": int(len(model.landmarks)),
                "rows": out}
