@@ -28,7 +28,8 @@ BENCHMARKS = {"solver": "bench_solver.py", "registration": "bench_registration.p
               "inclusions": "bench_inclusions.py",
               "uncertainty": "bench_uncertainty.py",
               "image-inverse": "bench_image_inverse.py",
-              "demo-scenes": "bench_demo_scenes.py"}
+              "demo-scenes": "bench_demo_scenes.py",
+              "gravity-reference": "bench_gravity_reference.py"}
 
 
 #: ``voxlung bench --help`` (plain text; the module docstring is the Sphinx page)
