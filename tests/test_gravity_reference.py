@@ -156,8 +156,8 @@ def test_nonlinear_ct_motion_is_the_state_difference_and_gravity_acts_through_it
     assert scale > 1.0
     assert np.abs(got - direct).max() <= 1e-6 * scale
     diff = np.abs(got - off.transient.nodal_displacement[k]).max()
-    # measured: St Venant–Kirchhoff 0.85 of 3.16 mm (27 %), neo-Hookean (the default law,
-    # softer in tension) 2.40 of 3.42 mm (70 %): gravity's sag changes the tangent a lot
+    # measured: St Venant–Kirchhoff (the default law) 0.85 of 3.16 mm (27 %), neo-Hookean
+    # (softer in tension) 2.40 of 3.42 mm (70 %): gravity's sag changes the tangent a lot
     assert 1e-3 * scale < diff < scale
     # the landmarks follow the same relative motion
     X = ct.model.landmarks

@@ -340,8 +340,7 @@ def test_scene_material_law_is_parsed_and_checked():
 
     sc = parse_scene({"material": {"law": "neo-hookean"}})
     assert sc.material.law == "neo-hookean"
-    assert parse_scene({}).material.law == "neo-hookean"  # the large-deformation default
-    assert parse_scene({"material": {"law": "svk"}}).material.law == "svk"
+    assert parse_scene({}).material.law == "svk"  # the default (see nonlinear/__init__)
     with pytest.raises(SceneError, match="material.law") as exc:
         parse_scene({"material": {"law": "hooke"}})
     assert "neo-hookean" in str(exc.value)

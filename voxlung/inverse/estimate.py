@@ -185,7 +185,7 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
                      ftol: float = 1e-10, kinematics: str = "linear",
                      pressure: str = "follower", noise_mm: float | None = None,
                      discrepancy_tau: float = DISCREPANCY_TAU,
-                     law: str = "neo-hookean") -> ModulusEstimate:
+                     law: str = "svk") -> ModulusEstimate:
     """Estimate the Young's modulus that makes the model reproduce a displacement field.
 
     Minimises ``½ Σ_v w_v |u_v(E) − d_v|² + β R(log E)`` over ``log E`` on the mask voxels by
@@ -280,10 +280,10 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
         (:func:`~voxlung.inverse.data.noise_level`) floored at 1 % of the data's RMS.
     discrepancy_tau : float
         τ ≥ 1 of the discrepancy principle (default 1.1).
-    law : {"neo-hookean", "svk"}
+    law : {"svk", "neo-hookean"}
         ``kinematics="nonlinear"`` only: the hyperelastic law of the forward model
-        (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`; default the compressible
-        neo-Hookean law, as the scene's ``material.law``).
+        (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`; default St Venant–Kirchhoff, as
+        the scene's ``material.law``).
 
     Returns
     -------
@@ -312,7 +312,7 @@ def estimate_modulus(problem: MechanicsProblem, u_target, *, weight=None, region
 
 def _estimate(problem, u_target, *, weight, regions, stages, block, init, bounds_pa,
               regularisation, reg_weight, maxiter, rtol, method, tv_eps, progress, ftol,
-              kinematics, pressure, noise_mm, discrepancy_tau, law="neo-hookean"
+              kinematics, pressure, noise_mm, discrepancy_tau, law="svk"
               ) -> ModulusEstimate:
     t_start = time.perf_counter()
     check_model_options(ftol=ftol, kinematics=kinematics, pressure=pressure)

@@ -338,7 +338,7 @@ class NonlinearModulusObjective(ModulusObjective):
     def __init__(self, problem: MechanicsProblem, u_target, weight=None, *,
                  method: str = "gmg", rtol: float = 1e-8, maxiter: int = 1000,
                  pressure: str = "follower", newton_rtol: float = 1e-10, max_newton: int = 12,
-                 law: str = "neo-hookean"):
+                 law: str = "svk"):
         from voxlung.mechanics.nonlinear import FollowerPressure
         from voxlung.mechanics.nonlinear.laws import check_law
 
@@ -456,7 +456,7 @@ def _on_box(values, mask):
 
 def make_objective(problem: MechanicsProblem, u_target, weight=None, *,
                    kinematics: str = "linear", pressure: str = "follower", method: str = "gmg",
-                   rtol: float = 1e-8, law: str = "neo-hookean") -> ModulusObjective:
+                   rtol: float = 1e-8, law: str = "svk") -> ModulusObjective:
     """The misfit objective of a problem for a forward model: :class:`ModulusObjective`
     (``"linear"``) or :class:`NonlinearModulusObjective` (``"nonlinear"``, with the
     hyperelastic ``law``; the linear model has one law: the laws agree at small strain)."""

@@ -54,7 +54,8 @@ from voxlung.inverse.objective import make_objective
 from voxlung.inverse.regularise import PRIOR_LOG_JUMP, neighbour_pairs
 from voxlung.inverse.stages import block_groups, region_groups
 
-__all__ = ["Posterior", "posterior", "lowrank_posterior", "laplace_prior_precision",
+__all__ = ["inclusion_regions", "inclusion_intervals", "SHELL_MM",
+           "Posterior", "posterior", "lowrank_posterior", "laplace_prior_precision",
            "RankError", "PriorVarianceError", "ResolutionPointError", "EXACT_DIAG_MAX",
            "MAX_MEMORY_BYTES", "NONIDENTIFIABLE_SD_RATIO", "NONIDENTIFIABLE_RESOLUTION",
            "parameter_count", "check_request", "not_identifiable", "identifiability_summary",
@@ -918,3 +919,66 @@ def posterior(problem, estimate, *, weight=None, rank: int = 50, oversampling: i
     info["solves"] = {"forward": 1, "tangent_and_adjoint": 2 * post.n_hessian_products,
                       "cg_iterations": int(obj.cg_iterations)}
     return post
+
+
+#: the thickness of the shell of lung around an inclusion that its contrast compares with, mm
+SHELL_MM = 10.0
+
+
+def inclusion_regions(grid, lungs: np.ndarray, inclusions, shell_mm: float = SHELL_MM):
+    """Per inclusion (dicts with ``centre_mm`` (3,) world mm and ``radius_mm``) the
+    ``(inside, shell)`` lung voxels (bool, ``grid.shape``): the ball, and the lung within
+    ``shell_mm`` of its surface outside every inclusion."""
+    X = grid.voxel_centres()
+    d = [np.sqrt(np.sum((X - np.asarray(inc["centre_mm"], float)) ** 2, axis=-1))
+         for inc in inclusions]
+    any_ball = np.zeros(grid.shape, dtype=bool)
+    for inc, di in zip(inclusions, d, strict=True):
+        any_ball |= di <= float(inc["radius_mm"])
+    out = []
+    for inc, di in zip(inclusions, d, strict=True):
+        r = float(inc["radius_mm"])
+        out.append((lungs & (di <= r), lungs & (di > r) & (di <= r + shell_mm) & ~any_ball))
+    return out
+
+
+def inclusion_intervals(post, inclusions, *, level: float = 0.9,
+                        shell_mm: float = SHELL_MM) -> list[dict]:
+    """Each inclusion's posterior interval of its contrast and whether the data bound it.
+
+    The contrast here is the geometric one, ``exp(mean ln E inside − mean ln E in the
+    shell)`` (the posterior is Gaussian in ln E), with the ball and shell of
+    :func:`voxlung.report.inclusions.inclusion_contrasts` on the posterior's grid
+    (:func:`region_interval`; the rule
+    :data:`~voxlung.inverse.uncertainty.BOUND_RULE`).
+
+    Parameters
+    ----------
+    post : Posterior
+        On a grid (``post.grid``, ``post.mask``).
+    inclusions : sequence of dict
+        As :func:`voxlung.report.inclusions.inclusion_contrasts`.
+    level : float
+        Of the credible interval.
+    shell_mm : float
+        Thickness of the comparison shell, mm.
+
+    Returns
+    -------
+    list of dict
+        Per inclusion ``name`` and the keys of ``region_interval`` (``contrast``,
+        ``contrast_interval``, ``sd_ratio``, ``bound``, ...); None values where the ball or
+        its shell holds no voxel of the posterior's mask.
+    """
+    rows = []
+    for inc, (inside, shell) in zip(inclusions, inclusion_regions(post.grid, post.mask, inclusions,
+                                                       shell_mm), strict=True):
+        row = {"name": inc["name"], "voxels_inside": int(inside.sum()),
+               "voxels_outside": int(shell.sum())}
+        if inside.any() and shell.any():
+            row.update(region_interval(post, inside, shell, level=level))
+            row.pop("rule")
+        else:
+            row.update(contrast=None, contrast_interval=None, sd_ratio=None, bound=None)
+        rows.append(row)
+    return rows

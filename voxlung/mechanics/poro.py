@@ -615,7 +615,7 @@ class PoroelasticProblem:
         With ``geometry="nonlinear"``: the mechanics problem's pressures act on the
         reference faces (``"dead"``) or follow the deformed faces (``"follower"``, as the
         nonlinear breathing cycle's pleural pressure does).
-    hyperelastic_law : {"neo-hookean", "svk"}
+    hyperelastic_law : {"svk", "neo-hookean"}
         With ``geometry="nonlinear"``: the law of the mechanics
         (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`; the scene's ``material.law``).
     """
@@ -633,7 +633,7 @@ class PoroelasticProblem:
     geometry: str = "linear"
     permeability_law: str = "auto"
     pressure: str = "dead"
-    hyperelastic_law: str = "neo-hookean"
+    hyperelastic_law: str = "svk"
 
     def __post_init__(self):
         if self.geometry not in ("linear", "nonlinear"):

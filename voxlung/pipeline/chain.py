@@ -491,7 +491,7 @@ def chain_kinematics(decisions) -> str:
 
 
 def _solve_model(problem, kinematics: str, s: SolverSpec, progress, x0=None,
-                 law: str = "neo-hookean"):
+                 law: str = "svk"):
     """One forward solve of the chain: linear (CG to ``s.rtol``) or hyperelastic of ``law``
     (Newton to ``s.newton_rtol``, follower pressure)."""
     if kinematics == "linear":
@@ -523,7 +523,7 @@ def enclosed_volume_change_ml(sol) -> float:
 
 
 def _calibrate_nonlinear(p_unit, dp_lin, dV, s: SolverSpec, progress, say,
-                         law: str = "neo-hookean"):
+                         law: str = "svk"):
     """Δp whose large-deformation model changes the enclosed lung volume by ``dV`` (mL), by
     secant steps on ``ΔV(Δp)`` from the linear calibration: until the volume change is within
     ``s.calibration_rtol`` of ``dV``, in at most ``s.calibration_maxiter`` nonlinear solves."""
@@ -898,9 +898,7 @@ def chain_uncertainty(pc, estimate, coarse: CoarseLungs, model: LungModel, spec:
                            "resolution_median": float(np.median(res[r])),
                            "scale_resolution_median": float(np.median(scale_res[r]))}
     if getattr(model, "truth_inclusions", None):  # the flagship: each inclusion's interval
-        from voxlung.report.inclusions import inclusion_intervals
-
-        summary["inclusion_intervals"] = inclusion_intervals(post, model.truth_inclusions)
+        summary["inclusion_intervals"] = U.inclusion_intervals(post, model.truth_inclusions)
     coarse_summary = U.identifiability_summary(post)
     summary.update(time_s=dt, effective_parameters=post.data_determined,
                    lattice=f"inverse ({spec.inverse_coarsen}x coarser)",

@@ -25,14 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from voxlung.grid import VoxelGrid
+from voxlung.inverse.uncertainty import SHELL_MM, inclusion_intervals, inclusion_regions
 from voxlung.io.atomic import staging_dir, write_text_atomic
 
 __all__ = ["inclusion_contrasts", "inclusion_intervals", "scale_free_error", "inclusions_markdown",
            "write_inclusions", "chain_inclusions", "chain_inclusion_files",
            "chain_inclusions_md", "INCLUSION_FILES", "SHELL_MM"]
 
-#: the thickness of the shell of lung around an inclusion that its contrast compares with, mm
-SHELL_MM = 10.0
 #: files :func:`write_inclusions` writes
 INCLUSION_FILES = ("inclusions.csv", "E_inclusions.png")
 
@@ -41,21 +40,6 @@ _COLUMNS = ("name", "kind", "lung", "centre_x_mm", "centre_y_mm", "centre_z_mm",
             "fraction_recovered",
             "E_true_inside_Pa", "E_true_outside_Pa", "E_star_inside_Pa", "E_star_outside_Pa",
             "voxels_inside", "voxels_outside")
-
-
-def _balls(grid: VoxelGrid, lungs: np.ndarray, inclusions, shell_mm: float):
-    """Per inclusion the (inside, shell) lung voxels."""
-    X = grid.voxel_centres()
-    d = [np.sqrt(np.sum((X - np.asarray(inc["centre_mm"], float)) ** 2, axis=-1))
-         for inc in inclusions]
-    any_ball = np.zeros(grid.shape, dtype=bool)
-    for inc, di in zip(inclusions, d, strict=True):
-        any_ball |= di <= float(inc["radius_mm"])
-    out = []
-    for inc, di in zip(inclusions, d, strict=True):
-        r = float(inc["radius_mm"])
-        out.append((lungs & (di <= r), lungs & (di > r) & (di <= r + shell_mm) & ~any_ball))
-    return out
 
 
 def inclusion_contrasts(E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
@@ -94,8 +78,8 @@ def inclusion_contrasts(E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
     grid.check_array(E_star, "E_star")
     grid.check_array(E_true, "E_true")
     rows = []
-    for inc, (inside, shell) in zip(inclusions, _balls(grid, lungs, inclusions, shell_mm),
-                                    strict=True):
+    regions = inclusion_regions(grid, lungs, inclusions, shell_mm)
+    for inc, (inside, shell) in zip(inclusions, regions, strict=True):
         c = [float(v) for v in inc["centre_mm"]]
         row = {"name": inc["name"], "kind": inc.get("kind", ""), "lung": inc.get("lung", ""),
                "centre_x_mm": c[0], "centre_y_mm": c[1], "centre_z_mm": c[2],
@@ -117,50 +101,6 @@ def inclusion_contrasts(E_star: np.ndarray, E_true: np.ndarray, grid: VoxelGrid,
         row["fraction_recovered"] = (float(np.log(row["recovered_contrast"]) / lt)
                                      if ok and lt != 0.0 else None)
         rows.append({k: row[k] for k in _COLUMNS})
-    return rows
-
-
-def inclusion_intervals(post, inclusions, *, level: float = 0.9,
-                        shell_mm: float = SHELL_MM) -> list[dict]:
-    """Each inclusion's posterior interval of its contrast and whether the data bound it.
-
-    The contrast here is the geometric one, ``exp(mean ln E inside − mean ln E in the
-    shell)`` (the posterior is Gaussian in ln E), with the ball and shell of
-    :func:`inclusion_contrasts` on the posterior's grid
-    (:func:`voxlung.inverse.uncertainty.region_interval`; the rule
-    :data:`~voxlung.inverse.uncertainty.BOUND_RULE`).
-
-    Parameters
-    ----------
-    post : Posterior
-        On a grid (``post.grid``, ``post.mask``).
-    inclusions : sequence of dict
-        As :func:`inclusion_contrasts`.
-    level : float
-        Of the credible interval.
-    shell_mm : float
-        Thickness of the comparison shell, mm.
-
-    Returns
-    -------
-    list of dict
-        Per inclusion ``name`` and the keys of ``region_interval`` (``contrast``,
-        ``contrast_interval``, ``sd_ratio``, ``bound``, ...); None values where the ball or
-        its shell holds no voxel of the posterior's mask.
-    """
-    from voxlung.inverse.uncertainty import region_interval
-
-    rows = []
-    for inc, (inside, shell) in zip(inclusions, _balls(post.grid, post.mask, inclusions,
-                                                       shell_mm), strict=True):
-        row = {"name": inc["name"], "voxels_inside": int(inside.sum()),
-               "voxels_outside": int(shell.sum())}
-        if inside.any() and shell.any():
-            row.update(region_interval(post, inside, shell, level=level))
-            row.pop("rule")
-        else:
-            row.update(contrast=None, contrast_interval=None, sd_ratio=None, bound=None)
-        rows.append(row)
     return rows
 
 

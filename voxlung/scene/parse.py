@@ -285,7 +285,7 @@ def _parse_material(t: _Table, volume: VolumeSpec) -> MaterialSpec:
     mu = t.number("air_viscosity_Pa_s", 1.83e-5, lo=0.0, lo_open=True, unit="Pa·s")
     phi = t.number("porosity", 0.99, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     rho_f = t.number("air_density_kg_m3", 1.205, lo=0.0, unit="kg/m³")
-    law = t.string("law", "neo-hookean", choices=LAWS)
+    law = t.string("law", "svk", choices=LAWS)
     t.finish()
     if E == "map" and not E_map:
         raise SceneError('material.E_map: E = "map" needs an image of E in Pa (E_map = "path")')

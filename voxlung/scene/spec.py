@@ -191,10 +191,10 @@ class MaterialSpec:
     permeability_m2, air_viscosity_Pa_s, porosity, air_density_kg_m3 : float
         Darcy flow of air in the parenchyma (DESIGN §3; used by the poroelastic effect and by
         its "auto" decision).
-    law : {"neo-hookean", "svk"}
+    law : {"svk", "neo-hookean"}
         The hyperelastic law of the large-deformation model (effect ``nonlinear_geometry``):
-        the compressible neo-Hookean law (default: no compressive limit point) or St
-        Venant–Kirchhoff
+        St Venant–Kirchhoff (default) or the compressible neo-Hookean law (no compressive
+        limit point; an inflation instability on large breaths)
         (:data:`voxlung.mechanics.nonlinear.LAWS`); both are linear elasticity with E, ν at
         small strain.
     """
@@ -208,7 +208,7 @@ class MaterialSpec:
     air_viscosity_Pa_s: float = 1.83e-5
     porosity: float = 0.99
     air_density_kg_m3: float = 1.205
-    law: str = "neo-hookean"
+    law: str = "svk"
 
 
 @dataclass(frozen=True)

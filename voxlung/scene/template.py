@@ -72,7 +72,7 @@ permeability_m2 = 1e-5      # Darcy permeability of parenchyma
 air_viscosity_Pa_s = 1.83e-5
 porosity = 0.99
 air_density_kg_m3 = 1.205
-law = "neo-hookean"         # large-deformation law: "neo-hookean" (no compressive limit) | "svk"
+law = "svk"                 # large-deformation law: "svk" | "neo-hookean" (no compressive limit)
 
 [loading]
 waveform = "seed"           # "seed" (inhale 2 s, exhale 3 s) | "sinusoid" | "csv"

@@ -56,6 +56,18 @@ answer. Lung strains of a breath (≲ 20 %) are far from this. The neo-Hookean l
 limit point (its energy grows without bound as ``J → 0``); an inverted voxel (``J ≤ 0``)
 gives a NaN residual, which the line search refuses.
 
+**Which law carries a breath (measured).** Neither carries every case yet, so the default
+stays St Venant–Kirchhoff. On the toy lungs (gravity off, tidal 2–30 % of the lung volume)
+both complete. On the tiny demo phantom's 400 mL breath (5 mm, peak strain 0.2, gravity
+off) SVK completes (9 load-path nodes, 23 Newton iterations) and the neo-Hookean cycle stops
+with an indefinite tangent between the last two nodes, at 60–70 % of the peak suction (an
+inflation instability under the follower pleural pressure: neo-Hookean is softer than SVK
+in tension); with gravity and the CT as the loaded state both stop (SVK in compression
+under the weight, neo-Hookean at the inflation end). The nonlinear inverse cases of
+:mod:`voxlung.cases.inverse` behave alike (neo-Hookean stops at 62 % of the load). A
+strain-stiffening lung law (an exponential volumetric term, as the poromechanical lung
+models of the literature use) is the next step.
+
 Layout: :mod:`.laws` (the laws, their integration rule, :class:`SVKOperator`,
 :class:`NeoHookeanOperator` and :func:`hyperelastic_operator`), :mod:`.follower`
 (:class:`FollowerPressure`), :mod:`.newton` (the public :class:`NewtonSolver`,

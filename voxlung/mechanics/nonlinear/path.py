@@ -43,9 +43,9 @@ from voxlung.mechanics.nonlinear.newton import (
 )
 from voxlung.mechanics.nonlinear.solve import (
     NonlinearSequence,
-    _check_patterns,
-    _newton,
-    _pattern_paths,
+    check_patterns,
+    newton_solver,
+    pattern_paths,
     solve_nonlinear_sequence,
 )
 from voxlung.mechanics.solvers import check_tolerances
@@ -179,7 +179,7 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
                          follower: str | None = None, progress: Callable | None = None,
                          newton_progress: Callable | None = None,
                          cg_cap: str = "retry", forcing: str = "ew",
-                         law: str = "neo-hookean") -> NonlinearPath:
+                         law: str = "svk") -> NonlinearPath:
     """The equilibria of :func:`~voxlung.mechanics.nonlinear.solve_nonlinear_sequence`
     (same arguments, same result) from a few nodes of the load path where that path is one
     line of load-factor space, interpolated to within ``tol_mm`` (see the module).
@@ -213,21 +213,16 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     InputError
         Bad tolerances or node counts.
     """
-    if not (isinstance(tol_mm, (int, float)) and math.isfinite(tol_mm) and tol_mm > 0):
-        raise InputError(f"tol_mm must be a positive number of mm, got {tol_mm!r}")
-    if int(nodes) != nodes or nodes < 3 or int(max_nodes) != max_nodes or max_nodes < nodes:
-        raise InputError(f"nodes must be an integer ≥ 3 and max_nodes ≥ nodes, got "
-                         f"nodes={nodes!r}, max_nodes={max_nodes!r}")
+    _check_path_options(tol_mm, nodes, max_nodes)
     rtol, _ = check_tolerances(rtol, 1)
     check_load_stepping("auto", max_newton, min_step, max_steps)
     check_cg_cap(cg_cap)
     t0 = time.perf_counter()
-    names, fac, n_t = _check_patterns(systems, factors, follower)
+    names, fac, n_t = check_patterns(systems, factors, follower)
     kw = dict(rtol=rtol, max_newton=max_newton, min_step=min_step, max_steps=max_steps,
               method=method, cg_maxiter=cg_maxiter, follower=follower, cg_cap=cg_cap,
               forcing=forcing, law=law)
-    F = np.stack([fac[n] for n in names], axis=1)
-    line = load_line(F)
+    line = load_line(np.stack([fac[n] for n in names], axis=1))
 
     def every(why):
         seq = solve_nonlinear_sequence(systems, factors, progress=progress,
@@ -239,82 +234,15 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
     if line is None:
         return every("the load combinations do not lie on one line of load-factor space "
                      "(e.g. gravity ramped under a changing pressure): each is solved")
-    origin, d, s = line
-    a, b = float(s.min()), float(s.max())
+    s = line[2]
     distinct = np.unique(np.round(s, 12)).size
     if distinct <= nodes:
         return every(f"{distinct} distinct load combination(s), no more than the "
                      f"{nodes} nodes an interpolant needs: each is solved")
-
-    first = systems[names[0]]
-    op = first.operator
-    newton = _newton(first, None if follower is None else systems[follower], method=method,
-                     rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap,
-                     forcing=forcing, law=law)
-    fol = newton.follower
-    loads, pres = _pattern_paths(systems, names, newton, follower)
-    units, grid = first.units, first.grid
-    to_mm = units.displacement_to_mm(1.0)
-
-    def combo(sv):
-        f = origin + sv * d
-        fk = sum(f[i] * loads[n] for i, n in enumerate(names))
-        uk = sum(f[i] * pres[n] for i, n in enumerate(names))
-        ck = 0.0 if fol is None else float(f[names.index(follower)])
-        return fk, uk, ck
-
-    # the node nearest the unloaded state is reached from rest, the others from their
-    # nearest solved neighbour
-    s_rest = float(np.clip(-(origin @ d), a, b))
-    solved: dict[float, tuple] = {}  # s → (x, f, uD, c)
-    states: dict[float, np.ndarray] = {}
-    all_steps, all_attempts = [], []
-    zero = np.zeros(op.shape)
-
-    def solve_node(sv):
-        if solved:
-            near = min(solved, key=lambda q: abs(q - sv))
-            x, f0, u0, c0 = solved[near]
-        else:
-            x, f0, u0, c0 = zero, zero, zero, 0.0
-        fk, uk, ck = combo(sv)
-        newton.segment(f0, fk, u0, uk, c0, ck)
-        steps, attempts = [], []
-        k = len(solved)
-        start = getattr(progress, "node_start", None)
-        if start is not None:
-            start(k, n)
-        guess = _predict(states, sv)
-        if guess is not None:
-            guess = (guess - uk) * newton.free
-        note = getattr(progress, "node", progress)
-        cb = None if note is None else (lambda t, rec: note(k, n, t, rec))
-        it = None if newton_progress is None else (
-            lambda t, i, rr: newton_progress(k, t, i, rr))
-        x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=min_step,
-                                max_steps=max_steps, steps=steps, attempts=attempts,
-                                on_attempt=cb, on_iteration=it, guess=guess)
-        all_steps.append(tuple(steps))
-        all_attempts.append(tuple(attempts))
-        if why:
-            raise NonlinearConvergenceError(
-                f"nonlinear load path stopped at the node s = {sv:.4g} (load factors "
-                f"{dict(zip(names, (origin + sv * d).round(6).tolist(), strict=True))}): {why}",
-                [r for a_ in attempts for r in a_.residuals], load_factor=t,
-                attempts=tuple(attempts))
-        solved[sv] = (x, fk, uk, ck)
-        states[sv] = newton.displacement(x, 1.0) * op.active[..., None]
-
+    path = _PathNodes(systems, names, line, kw, progress, newton_progress)
     n = int(nodes)
-    est = math.inf
     while True:
-        ss = lobatto_nodes(a, b, n)
-        for sv in sorted(ss, key=lambda q: abs(q - s_rest)):
-            if not any(abs(sv - q) <= 1e-12 * max(b - a, 1e-300) for q in solved):
-                solve_node(float(sv))
-        keys = [min(solved, key=lambda q, v=v: abs(q - v)) for v in ss]
-        V = np.stack([states[q] for q in keys])
-        est = chebyshev_tail(V) * to_mm
+        ss, V, est = path.interpolant(n)
         if est <= tol_mm:
             break
         if 2 * n - 1 > max_nodes or 2 * n - 1 >= distinct:
@@ -322,20 +250,116 @@ def solve_nonlinear_path(systems: dict, factors: dict, *, tol_mm: float = 0.01,
                          f"> tol_mm={tol_mm:g} and {2 * n - 1} nodes would exceed max_nodes="
                          f"{max_nodes} or the {distinct} distinct combinations: each is solved")
         n = 2 * n - 1
-    L = _lagrange_matrix(ss, s)
-    U = (L @ V.reshape(n, -1)).reshape((n_t,) + op.shape)
-    dV = None
-    if fol is not None:
-        ml = 1000.0 * units.length_per_mm ** 3
-        V0 = fol.volume(zero)
-        dV = np.array([(fol.volume(U[k]) - V0) / ml for k in range(n_t)])
-    warned = cg_cap_warning([st for per in all_steps for st in per], cg_maxiter, rtol)
+    U = (_lagrange_matrix(ss, s) @ V.reshape(n, -1)).reshape((n_t,) + V.shape[1:])
+    warned = cg_cap_warning([st for per in path.steps for st in per], cg_maxiter, rtol)
     if warned:
         warnings.warn(warned, LinearSolveCapWarning, stacklevel=2)
-    return NonlinearPath(grid.vector_to_world(units.displacement_to_mm(U)), tuple(all_steps),
-                         tuple(all_attempts), first, time.perf_counter() - t0, dV,
+    first = systems[names[0]]
+    units = first.units
+    return NonlinearPath(first.grid.vector_to_world(units.displacement_to_mm(U)),
+                         tuple(path.steps), tuple(path.attempts), first,
+                         time.perf_counter() - t0, path.volume_change_ml(U),
                          (warned,) if warned else (), mode="interpolated",
                          reason=f"one-parameter load path: {n} Chebyshev nodes for {n_t} "
                                 f"combinations, estimated error {est:.2g} mm ≤ {tol_mm:g} mm",
                          node_parameters=np.asarray(ss), error_estimate_mm=float(est),
                          tol_mm=float(tol_mm))
+
+
+def _check_path_options(tol_mm, nodes, max_nodes) -> None:
+    if not (isinstance(tol_mm, (int, float)) and math.isfinite(tol_mm) and tol_mm > 0):
+        raise InputError(f"tol_mm must be a positive number of mm, got {tol_mm!r}")
+    if int(nodes) != nodes or nodes < 3 or int(max_nodes) != max_nodes or max_nodes < nodes:
+        raise InputError(f"nodes must be an integer ≥ 3 and max_nodes ≥ nodes, got "
+                         f"nodes={nodes!r}, max_nodes={max_nodes!r}")
+
+
+class _PathNodes:
+    """The equilibria at nodes ``s`` of a load line ``origin + s · direction`` (kernel
+    units): the node nearest the unloaded state is reached from rest, every other from its
+    nearest solved neighbour, warm-started by :func:`_predict`."""
+
+    def __init__(self, systems, names, line, kw, progress, newton_progress):
+        self.names, (self.origin, self.d, s) = names, line
+        self.a, self.b = float(s.min()), float(s.max())
+        self.kw, self.progress, self.newton_progress = kw, progress, newton_progress
+        first = systems[names[0]]
+        follower = kw["follower"]
+        self.newton = newton_solver(
+            first, None if follower is None else systems[follower], method=kw["method"],
+            rtol=kw["rtol"], max_newton=kw["max_newton"], cg_maxiter=kw["cg_maxiter"],
+            cg_cap=kw["cg_cap"], forcing=kw["forcing"], law=kw["law"])
+        self.loads, self.pres = pattern_paths(systems, names, self.newton, follower)
+        self.op, self.units = first.operator, first.units
+        self.s_rest = float(np.clip(-(self.origin @ self.d), self.a, self.b))
+        self.solved: dict[float, tuple] = {}  # s → (x, f, uD, c)
+        self.states: dict[float, np.ndarray] = {}
+        self.steps, self.attempts = [], []
+
+    def combo(self, sv):
+        """Dead load, prescribed values and follower factor at ``s = sv``."""
+        f = self.origin + sv * self.d
+        fk = sum(f[i] * self.loads[n] for i, n in enumerate(self.names))
+        uk = sum(f[i] * self.pres[n] for i, n in enumerate(self.names))
+        fol = self.kw["follower"]
+        ck = 0.0 if self.newton.follower is None else float(f[self.names.index(fol)])
+        return fk, uk, ck
+
+    def solve(self, sv: float, n: int) -> None:
+        """Reach the node ``sv`` (of an ``n``-node interpolant)."""
+        zero = np.zeros(self.op.shape)
+        if self.solved:
+            x, f0, u0, c0 = self.solved[min(self.solved, key=lambda q: abs(q - sv))]
+        else:
+            x, f0, u0, c0 = zero, zero, zero, 0.0
+        fk, uk, ck = self.combo(sv)
+        newton, progress, kw = self.newton, self.progress, self.kw
+        newton.segment(f0, fk, u0, uk, c0, ck)
+        steps, attempts = [], []
+        k = len(self.solved)
+        start = getattr(progress, "node_start", None)
+        if start is not None:
+            start(k, n)
+        guess = _predict(self.states, sv)
+        if guess is not None:
+            guess = (guess - uk) * newton.free
+        note = getattr(progress, "node", progress)
+        cb = None if note is None else (lambda t, rec: note(k, n, t, rec))
+        it = None if self.newton_progress is None else (
+            lambda t, i, rr: self.newton_progress(k, t, i, rr))
+        x, t, why = follow_load(newton, x, auto=True, dt=1.0, min_step=kw["min_step"],
+                                max_steps=kw["max_steps"], steps=steps, attempts=attempts,
+                                on_attempt=cb, on_iteration=it, guess=guess)
+        self.steps.append(tuple(steps))
+        self.attempts.append(tuple(attempts))
+        if why:
+            loads = dict(zip(self.names, (self.origin + sv * self.d).round(6).tolist(),
+                             strict=True))
+            raise NonlinearConvergenceError(
+                f"nonlinear load path stopped at the node s = {sv:.4g} (load factors "
+                f"{loads}): {why}", [r for a_ in attempts for r in a_.residuals],
+                load_factor=t, attempts=tuple(attempts))
+        self.solved[sv] = (x, fk, uk, ck)
+        self.states[sv] = newton.displacement(x, 1.0) * self.op.active[..., None]
+
+    def interpolant(self, n: int):
+        """Solve the ``n`` Lobatto nodes not solved yet: ``(nodes, states (n, …), error
+        estimate in mm)``."""
+        ss = lobatto_nodes(self.a, self.b, n)
+        tol = 1e-12 * max(self.b - self.a, 1e-300)
+        for sv in sorted(ss, key=lambda q: abs(q - self.s_rest)):
+            if not any(abs(sv - q) <= tol for q in self.solved):
+                self.solve(float(sv), n)
+        keys = [min(self.solved, key=lambda q, v=v: abs(q - v)) for v in ss]
+        V = np.stack([self.states[q] for q in keys])
+        return ss, V, chebyshev_tail(V) * float(self.units.displacement_to_mm(1.0))
+
+    def volume_change_ml(self, U):
+        """The enclosed volume change of the follower faces at each state of ``U`` (mL), or
+        None without a follower pattern."""
+        fol = self.newton.follower
+        if fol is None:
+            return None
+        ml = 1000.0 * self.units.length_per_mm ** 3
+        V0 = fol.volume(np.zeros(self.op.shape))
+        return np.array([(fol.volume(u) - V0) / ml for u in U])

@@ -124,9 +124,9 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
                     progress: bool | Callable = False, engine: str = "numba",
                     pressure: str = "dead", system: DiscreteSystem | None = None,
                     cg_cap: str = "retry", x0=None, predictor: str | None = None,
-                    forcing: str = "ew", law: str = "neo-hookean") -> NonlinearSolution:
-    """Solve ``problem`` with total-Lagrangian hyperelasticity (compressible neo-Hookean by
-    default, or St Venant–Kirchhoff).
+                    forcing: str = "ew", law: str = "svk") -> NonlinearSolution:
+    """Solve ``problem`` with total-Lagrangian hyperelasticity (St Venant–Kirchhoff by
+    default, or the compressible neo-Hookean law).
 
     Parameters
     ----------
@@ -184,10 +184,12 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
         The tangent CG's tolerance per Newton iteration
         (:func:`~voxlung.mechanics.nonlinear.newton.forcing_term`): Eisenstat–Walker
         (default; fewer CG iterations) or the residual rule of earlier versions.
-    law : {"neo-hookean", "svk"}
-        The hyperelastic law (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`): the
-        compressible neo-Hookean law (default; no compressive limit point) or St
-        Venant–Kirchhoff.
+    law : {"svk", "neo-hookean"}
+        The hyperelastic law (:data:`~voxlung.mechanics.nonlinear.laws.LAWS`): St
+        Venant–Kirchhoff (default: it carries the project's breathing and inverse cases,
+        but has a limit point in compression) or the compressible neo-Hookean law (no
+        compressive limit point, but an inflation instability under follower suction on
+        the phantom's 400 mL breath: see :mod:`voxlung.mechanics.nonlinear`).
 
     Returns
     -------
@@ -226,7 +228,7 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     sys_ = problem.discretise() if system is None else system
     guess = None if x0 is None else sys_.x0_from(x0)
     lin = sys_.solver(method)
-    newton = _newton(sys_, sys_ if pressure == "follower" else None, method=method,
+    newton = newton_solver(sys_, sys_ if pressure == "follower" else None, method=method,
                      engine=engine, rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter,
                      cg_cap=cg_cap, forcing=forcing, solver=lin, law=law)
     n_pred = 0
@@ -256,9 +258,9 @@ def solve_nonlinear(problem: MechanicsProblem, *, load_steps: int | str = "auto"
     return sol
 
 
-def _newton(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, method, rtol,
+def newton_solver(system: DiscreteSystem, follower_system: DiscreteSystem | None, *, method, rtol,
             max_newton, cg_maxiter, engine="numba", cg_cap="retry", forcing="ew",
-            solver=None, law="neo-hookean") -> NewtonSolver:
+            solver=None, law="svk") -> NewtonSolver:
     """The Newton solver of ``system``: the operator of ``law``, the linear preconditioner
     ``method`` built once (that of ``solver`` when given), and the follower pressures of
     ``follower_system`` (None: every load dead; a system without pressures: none
@@ -392,7 +394,7 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
                              progress: Callable | None = None,
                              newton_progress: Callable | None = None,
                              cg_cap: str = "retry", predictor: str | None = None,
-                             forcing: str = "ew", law: str = "neo-hookean"
+                             forcing: str = "ew", law: str = "svk"
                              ) -> NonlinearSequence:
     """SVK equilibria for the load combinations ``Σ_p factors[p][k] · load_p``, k = 0 … n−1,
     each reached from the previous one by adaptive load steps (a quasi-static path: the
@@ -451,14 +453,14 @@ def solve_nonlinear_sequence(systems: dict, factors: dict, *, rtol: float = 1e-8
         raise InputError(f"predictor must be None or 'secant', got {predictor!r}")
     check_law(law)
     t0 = time.perf_counter()
-    names, fac, n_t = _check_patterns(systems, factors, follower)
+    names, fac, n_t = check_patterns(systems, factors, follower)
     first = systems[names[0]]
     op = first.operator
-    newton = _newton(first, None if follower is None else systems[follower], method=method,
+    newton = newton_solver(first, None if follower is None else systems[follower], method=method,
                      rtol=rtol, max_newton=max_newton, cg_maxiter=cg_maxiter, cg_cap=cg_cap,
                      forcing=forcing, law=law)
     fol = newton.follower
-    loads, pres = _pattern_paths(systems, names, newton, follower)
+    loads, pres = pattern_paths(systems, names, newton, follower)
     units, grid = first.units, first.grid
     U = np.empty((n_t,) + op.shape)
     dV = None if fol is None else np.zeros(n_t)
@@ -523,7 +525,7 @@ def _secant(U, k, fac, names, free, uD_k):
     return (U[k - 1] + s * (U[k - 1] - u_prev2) - uD_k) * free
 
 
-def _check_patterns(systems: dict, factors: dict, follower: str | None):
+def check_patterns(systems: dict, factors: dict, follower: str | None):
     """The load patterns of a sequence share one operator and have one finite factor per
     combination: ``(names, factors as float arrays, number of combinations)``."""
     if not systems or set(systems) != set(factors):
@@ -545,7 +547,7 @@ def _check_patterns(systems: dict, factors: dict, follower: str | None):
     return names, fac, n_t
 
 
-def _pattern_paths(systems: dict, names: list, newton: NewtonSolver, follower: str | None):
+def pattern_paths(systems: dict, names: list, newton: NewtonSolver, follower: str | None):
     """Each pattern's dead free-DOF load (the follower pattern's without its reference
     pressure, which follows) and prescribed values at unit factor: ``(loads, prescribed)``."""
     op = systems[names[0]].operator
