@@ -374,9 +374,11 @@ def _after_the_patterns(res: CycleResult, problems: dict, say, force: bool = Fal
     _transient_cycle(res, say)
 
 
-#: the large-deformation cycle's wall time over the linear pattern solves' (measured on the
-#: demo scene, quick and full phantom: 13–30 ×), for the estimate said at an automatic switch
-NONLINEAR_COST_RANGE = (13.0, 30.0)
+#: the large-deformation cycle's wall time over the linear pattern solves', for the estimate
+#: said at an automatic switch: with the load-path solver measured 3.8–5.3 × on the toy lungs
+#: (2–30 % tidal) and 10 × on the tiny demo phantom (SVK, gravity off); every output time
+#: solved, as before the load path, was 13–30 × on the demo scene
+NONLINEAR_COST_RANGE = (4.0, 15.0)
 
 
 def _announce_switch(res: CycleResult, say, force: bool) -> None:

@@ -56,8 +56,9 @@ target_volume_ml = 400
 gravity = true
 chest_wall = "auto"
 # the linear model is requested explicitly: a 400 mL breath strains parts of this small lung
-# beyond 10 %; the large-deformation cycle (nonlinear_geometry = true) costs 13-30x the
-# linear one, so the demo stays linear and its report warns
+# beyond 10 %, but with gravity on the large-deformation cycle meets a limit point with
+# either law (St Venant-Kirchhoff in compression under the weight, neo-Hookean at the
+# inflation end), so the demo stays linear and its report warns
 nonlinear_geometry = false
 
 [time]
