@@ -196,7 +196,8 @@ def pcg(apply_A: Callable, b: np.ndarray, apply_M: Callable | None = None, *, x0
     b = np.ascontiguousarray(b, dtype=np.float64)
     bnorm = float(np.sqrt(dot(b.reshape(-1), b.reshape(-1))))
     x = _start_vector(b, x0, x_out)
-    if bnorm == 0.0:
+    if bnorm == 0.0:  # A x = 0 has the solution 0, whatever the warm start
+        x[...] = 0.0
         info.converged, info.residuals = True, [0.0]
         info.solve_s = time.perf_counter() - t0
         return x, info
