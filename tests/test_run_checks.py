@@ -210,7 +210,7 @@ def test_an_automatic_switch_to_large_deformation_is_said_with_its_cost(toy):
     assert "Newton iterations should the measured strain turn large deformation on" in said[0]
     switch = [s for s in said if s.startswith("large deformation switched on")]
     assert len(switch) == 1 and "measured peak principal strain" in switch[0]
-    assert "Newton iterations, estimated" in switch[0] and " s (13–30 × " in switch[0]
+    assert "Newton iterations, estimated" in switch[0] and " s (4–15 × " in switch[0]
     # progress per output time, with load steps and Newton iterations
     notes = [s for s in said if s.startswith("large deformation: output ")]
     assert len(notes) == 6 and "Newton iterations" in notes[-1] and "output 6/6" in notes[-1]
