@@ -197,6 +197,7 @@ def solve_cycle(scene: Scene, model: LungModel, *, progress=False,
     * ``"unloaded"``: the CT is the unloaded geometry and gravity is ramped onto it over
       ``loading.gravity_ramp_s`` (the behaviour before this key): the cycle contains the sag
       and does not return to the CT.
+
     ``block=True`` solves both patterns together by block CG (see :func:`solve_patterns`:
     measured no faster on this machine, so not the default).
 
